@@ -1,0 +1,127 @@
+"""Dense linear-algebra helpers shared by every model.
+
+The library has exactly one Cholesky entry point, :func:`jittered_cholesky`; all
+other code calls it, and all solves are triangular solves against its factors.
+Every numerical tolerance is keyed by the floating-point type through
+:func:`tolerances`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import LinAlgError, cholesky, solve_triangular
+
+__all__ = [
+    "Tolerances",
+    "jittered_cholesky",
+    "solve_lower",
+    "solve_upper_from_lower",
+    "tolerances",
+]
+
+
+@dataclass(frozen=True)
+class Tolerances:
+    """Tolerances for one floating-point type.
+
+    Attributes
+    ----------
+    eps : float
+        Machine epsilon of the type.
+    variance : float
+        Relative threshold on a conditional (pivot) variance ``p_i / sf2`` below
+        which a candidate is treated as a duplicate of the active set and never
+        inserted.
+    jitter_start : float
+        First diagonal jitter (relative to the mean diagonal) tried by
+        :func:`jittered_cholesky` after a plain factorisation fails.
+    jitter_max : float
+        Largest relative jitter tried before giving up.
+    """
+
+    eps: float
+    variance: float
+    jitter_start: float
+    jitter_max: float
+
+
+def tolerances(dtype: np.dtype | type) -> Tolerances:
+    """Tolerances keyed by ``dtype`` (float64 unless told otherwise)."""
+    eps = float(np.finfo(np.dtype(dtype)).eps)
+    return Tolerances(
+        eps=eps,
+        variance=float(np.sqrt(eps)),
+        jitter_start=100.0 * eps,
+        jitter_max=1e4 * float(np.sqrt(eps)),
+    )
+
+
+def jittered_cholesky(matrix: np.ndarray, *, max_tries: int = 8) -> tuple[np.ndarray, float]:
+    """Lower Cholesky factor of a symmetric positive (semi)definite matrix.
+
+    Tries ``chol(A)`` first; if that fails, ``chol(A + j I)`` with
+    ``j = jitter_start * mean(diag A)`` growing tenfold per try, up to
+    ``jitter_max * mean(diag A)``.
+
+    Parameters
+    ----------
+    matrix : ndarray of shape (k, k)
+        Symmetric matrix ``A``; only its lower triangle is read.
+    max_tries : int
+        Number of jittered attempts after the plain one.
+
+    Returns
+    -------
+    factor : ndarray of shape (k, k)
+        Lower-triangular ``L`` with ``L L^T = A + j I``.
+    jitter : float
+        The absolute jitter ``j`` that was added (0.0 if none).
+
+    Raises
+    ------
+    numpy.linalg.LinAlgError
+        If the matrix has non-finite entries or is not positive definite even
+        with the largest jitter.
+    """
+    if matrix.ndim != 2 or matrix.shape[0] != matrix.shape[1]:
+        raise ValueError(f"expected a square matrix, got shape {matrix.shape}")
+    if matrix.shape[0] == 0:
+        return np.zeros((0, 0), dtype=matrix.dtype), 0.0
+    if not np.all(np.isfinite(np.diag(matrix))):
+        raise LinAlgError("matrix to factorise has non-finite diagonal entries")
+    tol = tolerances(matrix.dtype)
+    try:
+        return cholesky(matrix, lower=True, check_finite=True), 0.0
+    except LinAlgError:
+        pass
+    scale = float(np.mean(np.abs(np.diag(matrix)))) or 1.0
+    jitter = tol.jitter_start * scale
+    eye = np.eye(matrix.shape[0], dtype=matrix.dtype)
+    for _ in range(max_tries):
+        if jitter > tol.jitter_max * scale:
+            break
+        try:
+            return cholesky(matrix + jitter * eye, lower=True, check_finite=False), jitter
+        except LinAlgError:
+            jitter *= 10.0
+    raise LinAlgError(
+        f"matrix of size {matrix.shape[0]} is not positive definite even with jitter "
+        f"{tol.jitter_max * scale:.3g}; inputs may contain duplicates or the "
+        "hyperparameters are degenerate"
+    )
+
+
+def solve_lower(factor: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """Solve ``L x = rhs`` for lower-triangular ``L`` (shape (k, k)); rhs (k,) or (k, r)."""
+    if factor.shape[0] == 0:
+        return np.zeros_like(rhs)
+    return solve_triangular(factor, rhs, lower=True, check_finite=False)
+
+
+def solve_upper_from_lower(factor: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """Solve ``L^T x = rhs`` for lower-triangular ``L`` (shape (k, k)); rhs (k,) or (k, r)."""
+    if factor.shape[0] == 0:
+        return np.zeros_like(rhs)
+    return solve_triangular(factor, rhs, lower=True, trans="T", check_finite=False)
