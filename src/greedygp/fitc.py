@@ -1,0 +1,612 @@
+"""FITC sparse GP regression (Snelson & Ghahramani 2006), the paper's main baseline.
+
+DESIGN §5. ``m`` pseudo-inputs ``Z`` [m, d] (not tied to training rows) and the SE-ARD
+hyperparameters are optimized jointly on the FITC marginal likelihood
+
+    p(y) = N(y | 0, C),    C = Q + Λ,    Q = K_nm K_mm^-1 K_mn,
+    Λ = diag(K_nn - Q) + sn2 I                               (diagonal, n entries).
+
+Notation (all computed in row chunks of the training set, never an n×n matrix):
+
+=========  =========  ============================================================
+symbol     shape      meaning
+=========  =========  ============================================================
+``L``      [m, m]     ``chol(K_mm + j sf2 I)`` with a fixed relative jitter ``j``
+``V``      [m, n]     ``L^-1 K_mn``
+``lam``    [n]        ``λ_j = sf2 - ||V[:, j]||^2 + sn2`` (the diagonal of Λ)
+``A``      [m, m]     ``I + V Λ^-1 V^T``;  ``L_A = chol(A)``
+``r``      [m]        ``V Λ^-1 y``;  ``β = L_A^-1 r``
+``γ``      [m]        ``A^-1 r = L_A^-T β``
+``α``      [n]        ``C^-1 y = Λ^-1 (y - V^T γ)``
+=========  =========  ============================================================
+
+Negative log marginal likelihood (matrix determinant lemma and Woodbury):
+
+    NLL = ½ Σ_j log λ_j + Σ_i log L_A[i, i] + ½ (y^T Λ^-1 y - β^T β) + n/2 log 2π.
+
+Gradient. With ``W = C^-1 - α α^T``, ``dNLL = ½ tr(W dC)``; write ``w = diag(W)``,
+``W~ = W - diag(w)`` and ``B = K_mm^-1 K_mn = L^-T V``. Because ``dC = dQ +
+diag(dK_nn - dQ) + dsn2 I``,
+
+    dNLL = Σ_ij (W_mn)_ij d(K_mn)_ij + Σ_ij (W_mm)_ij d(K_mm)_ij + ½ Σ_j w_j (d(K_nn)_jj + dsn2)
+
+with the two weight matrices
+
+    W_mn = B W~ = L^-T [A^-1 V Λ^-1 - V diag(w)] - (Bα) α^T                    [m, n]
+    W_mm = -½ B W~ B^T = -½ (L^-T (I - A^-1 - V diag(w) V^T) L^-1 - (Bα)(Bα)^T)  [m, m]
+
+using ``B C^-1 = L^-T A^-1 V Λ^-1`` and ``B C^-1 B^T = L^-T (I - A^-1) L^-1``;
+``diag(C^-1)_j = 1/λ_j - V_j^T A^-1 V_j / λ_j^2`` and ``Bα = L^-T (r - A γ + γ)``
+(since ``V α = r - (A - I) γ``). Both weights are contracted against the SE-ARD
+derivatives by :meth:`SquaredExponentialARD.contract_hyper_gradient` and
+:meth:`~SquaredExponentialARD.contract_input_gradient` (the latter twice for
+``K_mm``, whose both arguments are ``Z``), chunk by chunk, so one evaluation costs
+O(n m^2 + n m d) time and O(m^2 + chunk·m) memory (plus ``V`` itself when it fits
+the cache budget, which saves recomputing it).
+
+Prediction at ``x*`` with ``k = k(Z, x*)``: mean ``k^T a`` with ``a = L^-T γ``;
+latent variance ``sf2 - ||L^-1 k||^2 + ||L_A^-1 L^-1 k||^2``. This is the model-file
+formula ``sf2 - ||L^-1 k||^2 + sn2 ||L_M^-1 L^-1 k||^2`` with ``L_M = sqrt(sn2) L_A``,
+which is how :meth:`FITCRegressor.save` stores it (``chol_active = L``,
+``chol_m = sqrt(sn2) L_A``, ``active_inputs = Z``, ``alpha = a``).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import minimize
+from sklearn.base import BaseEstimator, RegressorMixin
+from sklearn.utils.validation import check_is_fitted, validate_data
+
+from ._linalg import jittered_cholesky, solve_lower, solve_upper_from_lower
+from .kernels import Hyperparameters
+
+__all__ = ["FITCRegressor", "FITCState", "fitc_fit_state", "fitc_nll", "fitc_nll_and_grad"]
+
+_LOG_2PI = float(np.log(2.0 * np.pi))
+
+#: fixed jitter on K_mm relative to sf2; part of the model (so the gradient is exact)
+KMM_JITTER = 1e-8
+
+#: largest V (m×n doubles) kept between the two passes of the gradient, in bytes
+_V_CACHE_BYTES = 1 << 29
+
+
+def _chunks(n: int, chunk_size: int):
+    for start in range(0, n, chunk_size):
+        yield slice(start, min(start + chunk_size, n))
+
+
+@dataclass
+class _Pass1:
+    """Quantities of the first pass over the data (see the module docstring)."""
+
+    L: np.ndarray  # chol(K_mm + j sf2 I)            [m, m]
+    L_A: np.ndarray  # chol(I + V Λ^-1 V^T)           [m, m]
+    A: np.ndarray  # I + V Λ^-1 V^T                   [m, m]
+    r: np.ndarray  # V Λ^-1 y                         [m]
+    beta: np.ndarray  # L_A^-1 r                      [m]
+    lam: np.ndarray  # λ                              [n]
+    yLy: float  # y^T Λ^-1 y
+    V_cache: list[np.ndarray] | None
+    K_mm: np.ndarray  # K(Z, Z) without jitter       [m, m]
+
+
+def _first_pass(
+    hyp: Hyperparameters, Z: np.ndarray, X: np.ndarray, y: np.ndarray, chunk_size: int,
+    keep_v: bool,
+) -> _Pass1:
+    kern = hyp.kernel()
+    sf2, sn2 = hyp.signal_var, hyp.noise_var
+    m, n = Z.shape[0], X.shape[0]
+    # L = chol(K_mm + j sf2 I): the fixed jitter is part of the model
+    K_mm = kern.evaluate(Z, Z)
+    L, _ = jittered_cholesky(K_mm + (KMM_JITTER * sf2) * np.eye(m))
+    A = np.eye(m)
+    r = np.zeros(m)
+    lam = np.empty(n)
+    cache: list[np.ndarray] | None = [] if keep_v else None
+    for sl in _chunks(n, chunk_size):
+        # V_c = L^-1 K_mn[:, c]
+        V_c = solve_lower(L, kern.evaluate(Z, X[sl]))
+        # λ_j = sf2 - ||V_j||^2 + sn2 (diag(K - Q) >= 0 up to rounding: clip)
+        lam_c = np.maximum(sf2 - np.einsum("ij,ij->j", V_c, V_c), 0.0) + sn2
+        lam[sl] = lam_c
+        # A += V_c Λ_c^-1 V_c^T,  r += V_c Λ_c^-1 y_c
+        Vs = V_c / lam_c
+        A += Vs @ V_c.T
+        r += Vs @ y[sl]
+        if cache is not None:
+            cache.append(V_c)
+    A = 0.5 * (A + A.T)
+    L_A, _ = jittered_cholesky(A)
+    beta = solve_lower(L_A, r)
+    yLy = float(np.sum(y * y / lam))
+    return _Pass1(L, L_A, A, r, beta, lam, yLy, cache, K_mm)
+
+
+def _nll_from_pass(p: _Pass1, n: int) -> float:
+    # NLL = ½ Σ log λ + Σ log diag L_A + ½ (y^T Λ^-1 y - β^T β) + n/2 log 2π
+    return float(
+        0.5 * np.sum(np.log(p.lam))
+        + np.sum(np.log(np.diag(p.L_A)))
+        + 0.5 * (p.yLy - p.beta @ p.beta)
+        + 0.5 * n * _LOG_2PI
+    )
+
+
+def _check_problem(Z: np.ndarray, X: np.ndarray, y: np.ndarray) -> None:
+    if Z.ndim != 2 or X.ndim != 2 or Z.shape[1] != X.shape[1]:
+        raise ValueError(f"Z {Z.shape} and X {X.shape} must be 2-D with the same columns")
+    if y.shape != (X.shape[0],):
+        raise ValueError(f"y must have shape ({X.shape[0]},), got {y.shape}")
+
+
+def fitc_nll(
+    hyp: Hyperparameters, Z: np.ndarray, X: np.ndarray, y: np.ndarray, *, chunk_size: int = 4096
+) -> float:
+    """FITC negative log marginal likelihood ``-log N(y | 0, Q + Λ)``.
+
+    Parameters
+    ----------
+    hyp : Hyperparameters
+        SE-ARD and noise hyperparameters (d length scales).
+    Z : ndarray of shape (m, d)
+        Pseudo-inputs.
+    X : ndarray of shape (n, d)
+        Training inputs.
+    y : ndarray of shape (n,)
+        Training targets.
+    chunk_size : int
+        Rows of ``X`` processed at a time.
+
+    Returns
+    -------
+    float
+    """
+    _check_problem(Z, X, y)
+    p = _first_pass(hyp, Z, X, y, chunk_size, keep_v=False)
+    return _nll_from_pass(p, X.shape[0])
+
+
+def fitc_nll_and_grad(
+    hyp: Hyperparameters,
+    Z: np.ndarray,
+    X: np.ndarray,
+    y: np.ndarray,
+    *,
+    chunk_size: int = 4096,
+) -> tuple[float, np.ndarray, np.ndarray]:
+    """FITC NLL with its analytic gradient (module docstring for the formulas).
+
+    Parameters
+    ----------
+    hyp : Hyperparameters
+    Z : ndarray of shape (m, d)
+    X : ndarray of shape (n, d)
+    y : ndarray of shape (n,)
+    chunk_size : int
+
+    Returns
+    -------
+    nll : float
+    grad_theta : ndarray of shape (d + 2,)
+        ``dNLL / d[log ell, log sf2, log sn2]``.
+    grad_Z : ndarray of shape (m, d)
+        ``dNLL / dZ``.
+    """
+    _check_problem(Z, X, y)
+    kern = hyp.kernel()
+    sf2, sn2 = hyp.signal_var, hyp.noise_var
+    m, n, d = Z.shape[0], X.shape[0], X.shape[1]
+    keep_v = m * n * 8 <= _V_CACHE_BYTES
+    p = _first_pass(hyp, Z, X, y, chunk_size, keep_v)
+    nll = _nll_from_pass(p, n)
+
+    eye = np.eye(m)
+    # A^-1 by two triangular solves against I: it is a weight matrix of the gradient
+    A_inv = solve_upper_from_lower(p.L_A, solve_lower(p.L_A, eye))
+    A_inv = 0.5 * (A_inv + A_inv.T)
+    # γ = A^-1 r = L_A^-T β;  Bα = L^-T (r - A γ + γ)
+    gamma = solve_upper_from_lower(p.L_A, p.beta)
+    B_alpha = solve_upper_from_lower(p.L, p.r - p.A @ gamma + gamma)
+
+    g_kern = np.zeros(d + 1)  # [log ell, log sf2] from K_mn
+    g_Z = np.zeros((m, d))
+    VwV = np.zeros((m, m))  # Σ_j w_j V_j V_j^T
+    sum_w = 0.0
+    for ci, sl in enumerate(_chunks(n, chunk_size)):
+        Xc = X[sl]
+        K_c = kern.evaluate(Z, Xc)
+        V_c = p.V_cache[ci] if p.V_cache is not None else solve_lower(p.L, K_c)
+        lam_c = p.lam[sl]
+        # α_c = (y_c - V_c^T γ) / λ_c
+        alpha_c = (y[sl] - V_c.T @ gamma) / lam_c
+        # H_c = A^-1 V_c;  diag(C^-1)_j = 1/λ_j - V_j^T A^-1 V_j / λ_j^2
+        H_c = A_inv @ V_c
+        dCinv = 1.0 / lam_c - np.einsum("ij,ij->j", V_c, H_c) / lam_c**2
+        # w = diag(W) = diag(C^-1) - α^2
+        w_c = dCinv - alpha_c**2
+        sum_w += float(w_c.sum())
+        Vw = V_c * w_c
+        VwV += Vw @ V_c.T
+        # W_mn[:, c] = L^-T [A^-1 V_c Λ_c^-1 - V_c diag(w_c)] - (Bα) α_c^T
+        W_c = solve_upper_from_lower(p.L, H_c / lam_c - Vw)
+        W_c -= np.outer(B_alpha, alpha_c)
+        E_c = W_c * K_c
+        g_kern += kern.contract_hyper_gradient(E_c, Z, Xc)
+        g_Z += kern.contract_input_gradient(E_c, Z, Xc)
+
+    # W_mm = -½ (L^-T (I - A^-1 - V w V^T) L^-1 - (Bα)(Bα)^T)
+    S = eye - A_inv - 0.5 * (VwV + VwV.T)
+    T = solve_upper_from_lower(p.L, S)  # L^-T S
+    LSL = solve_upper_from_lower(p.L, T.T).T  # L^-T S L^-1
+    W_mm = -0.5 * (0.5 * (LSL + LSL.T) - np.outer(B_alpha, B_alpha))
+    E_mm = W_mm * p.K_mm
+    g_kern += kern.contract_hyper_gradient(E_mm, Z, Z)
+    # the fixed jitter j sf2 I in K_mm also scales with sf2
+    g_kern[d] += KMM_JITTER * sf2 * float(np.trace(W_mm))
+    # K_mm depends on Z through both arguments: twice the first-argument term
+    g_Z += 2.0 * kern.contract_input_gradient(E_mm, Z, Z)
+    # ½ Σ_j w_j (dK_jj + dsn2): dK_jj/dlog sf2 = sf2, dsn2/dlog sn2 = sn2
+    g_kern[d] += 0.5 * sf2 * sum_w
+    g_noise = 0.5 * sn2 * sum_w
+    return nll, np.concatenate([g_kern, [g_noise]]), g_Z
+
+
+@dataclass
+class FITCState:
+    """What prediction needs for one output (standardized units).
+
+    Attributes
+    ----------
+    hyperparameters : Hyperparameters
+    inducing_inputs : ndarray of shape (m, d)
+        ``Z``.
+    alpha : ndarray of shape (m,)
+        ``a = L^-T A^-1 V Λ^-1 y``; mean is ``k(x*, Z) a``.
+    chol_active : ndarray of shape (m, m)
+        ``L = chol(K_mm + j sf2 I)``.
+    chol_a : ndarray of shape (m, m)
+        ``L_A = chol(I + V Λ^-1 V^T)``.
+    nll : float
+        FITC NLL at these parameters.
+    """
+
+    hyperparameters: Hyperparameters
+    inducing_inputs: np.ndarray
+    alpha: np.ndarray
+    chol_active: np.ndarray
+    chol_a: np.ndarray
+    nll: float
+
+    def predict(
+        self, X: np.ndarray, return_var: bool = False, chunk_size: int = 4096
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """Mean ``k^T a`` and latent variance ``sf2 - ||L^-1 k||^2 + ||L_A^-1 L^-1 k||^2``.
+
+        Parameters
+        ----------
+        X : ndarray of shape (n*, d)
+        return_var : bool
+
+        Returns
+        -------
+        mean : ndarray of shape (n*,)
+        var : ndarray of shape (n*,) or None
+            Latent (noise-free) variance.
+        """
+        kern = self.hyperparameters.kernel()
+        mean = np.empty(X.shape[0])
+        var = np.empty(X.shape[0]) if return_var else None
+        for sl in _chunks(X.shape[0], chunk_size):
+            K = kern.evaluate(self.inducing_inputs, X[sl])  # [m, c]
+            mean[sl] = K.T @ self.alpha
+            if var is not None:
+                Wv = solve_lower(self.chol_active, K)
+                U = solve_lower(self.chol_a, Wv)
+                v = kern.signal_var - np.einsum("ij,ij->j", Wv, Wv) + np.einsum("ij,ij->j", U, U)
+                var[sl] = np.maximum(v, 0.0)
+        return mean, var
+
+
+def fitc_fit_state(
+    hyp: Hyperparameters, Z: np.ndarray, X: np.ndarray, y: np.ndarray, *, chunk_size: int = 4096
+) -> FITCState:
+    """Prediction state for fixed ``hyp`` and pseudo-inputs ``Z`` (one pass over X)."""
+    _check_problem(Z, X, y)
+    p = _first_pass(hyp, Z, X, y, chunk_size, keep_v=False)
+    # a = L^-T γ = L^-T L_A^-T β
+    alpha = solve_upper_from_lower(p.L, solve_upper_from_lower(p.L_A, p.beta))
+    return FITCState(hyp, Z.copy(), alpha, p.L, p.L_A, _nll_from_pass(p, X.shape[0]))
+
+
+# bounds in log space (standardized units) for L-BFGS-B
+_LOG_ELL_BOUNDS = (np.log(1e-3), np.log(1e4))
+_LOG_SF2_BOUNDS = (np.log(1e-4), np.log(1e3))
+_LOG_SN2_BOUNDS = (np.log(1e-7), np.log(10.0))
+
+
+def _optimize_one(
+    X: np.ndarray,
+    y: np.ndarray,
+    hyp0: Hyperparameters,
+    Z0: np.ndarray,
+    n_steps: int,
+    optimize_inducing: bool,
+    chunk_size: int,
+    callback: Callable[[dict], None] | None,
+    output: int,
+) -> tuple[Hyperparameters, np.ndarray, list[float]]:
+    m, d = Z0.shape
+    n_theta = d + 2
+    trace: list[float] = []
+
+    def unpack(v: np.ndarray) -> tuple[Hyperparameters, np.ndarray]:
+        hyp = Hyperparameters.from_vector(v[:n_theta])
+        Z = v[n_theta:].reshape(m, d) if optimize_inducing else Z0
+        return hyp, Z
+
+    def fun(v: np.ndarray) -> tuple[float, np.ndarray]:
+        hyp, Z = unpack(v)
+        try:
+            nll, g_t, g_Z = fitc_nll_and_grad(hyp, Z, X, y, chunk_size=chunk_size)
+        except np.linalg.LinAlgError:
+            # a degenerate trial point: tell the line search to back off
+            return np.inf, np.zeros_like(v)
+        trace.append(nll)
+        if callback is not None:
+            callback({"output": output, "evaluation": len(trace), "nll": nll})
+        g = np.concatenate([g_t, g_Z.ravel()]) if optimize_inducing else g_t
+        return nll, g
+
+    v0 = np.concatenate([hyp0.to_vector(), Z0.ravel()]) if optimize_inducing else hyp0.to_vector()
+    bounds = [_LOG_ELL_BOUNDS] * d + [_LOG_SF2_BOUNDS, _LOG_SN2_BOUNDS]
+    if optimize_inducing:
+        bounds += [(None, None)] * (m * d)
+    if n_steps > 0:
+        res = minimize(
+            fun, v0, jac=True, method="L-BFGS-B", bounds=bounds,
+            options={"maxiter": n_steps, "maxfun": n_steps},
+        )
+        v = res.x
+        # L-BFGS-B returns its best point; guard against a non-finite final value
+        if not np.isfinite(res.fun):
+            v = v0
+    else:
+        v = v0
+    hyp, Z = unpack(v)
+    return hyp, np.array(Z, copy=True), trace
+
+
+class FITCRegressor(RegressorMixin, BaseEstimator):
+    """FITC sparse GP regression with optimized pseudo-inputs (Snelson & Ghahramani 2006).
+
+    Inputs and targets are standardized internally (zero mean, unit variance per
+    column); the hyperparameters live in those units. ``y`` of shape (n, k) gives k
+    independent models.
+
+    Parameters
+    ----------
+    n_inducing : int, default=500
+        Number of pseudo-inputs ``m`` (capped at ``n``).
+    n_steps : int or None, default=None
+        Optimizer steps: L-BFGS-B iterations and gradient evaluations are both capped
+        at this number. ``None`` uses the paper's learning-curve rule ``150 + m/4``;
+        the paper's per-DoF comparison used 650.
+    lengthscale, signal_var, noise_var : float or array-like or None
+        Initial hyperparameters in standardized units (defaults: ``sqrt(d)``, 1, 0.01).
+    optimize_inducing : bool, default=True
+        Optimize ``Z`` jointly with the hyperparameters (False: only the
+        hyperparameters, ``Z`` stays at the random training subset).
+    chunk_size : int, default=4096
+        Training rows per chunk in the likelihood and gradient.
+    random_state : int, Generator or None
+        Seeds the random subset that initialises ``Z``.
+    callback : callable or None
+        Called with a dict ``{"output", "evaluation", "nll"}`` after each evaluation.
+
+    Attributes
+    ----------
+    hyperparameters_ : list of Hyperparameters
+        Per output, standardized units.
+    inducing_inputs_ : list of ndarray of shape (m, d)
+        Per output, standardized units.
+    nll_trace_ : list of list of float
+        NLL at every evaluation, per output.
+    log_marginal_likelihood_ : ndarray of shape (k,)
+        FITC log marginal likelihood of the standardized targets at the optimum.
+    fit_time_ : float
+        Seconds spent in :meth:`fit`.
+    n_features_in_ : int
+    """
+
+    def __init__(
+        self,
+        n_inducing: int = 500,
+        n_steps: int | None = None,
+        lengthscale: float | np.ndarray | None = None,
+        signal_var: float | None = None,
+        noise_var: float | None = None,
+        optimize_inducing: bool = True,
+        chunk_size: int = 4096,
+        random_state: int | np.random.Generator | None = None,
+        callback: Callable[[dict], None] | None = None,
+    ):
+        self.n_inducing = n_inducing
+        self.n_steps = n_steps
+        self.lengthscale = lengthscale
+        self.signal_var = signal_var
+        self.noise_var = noise_var
+        self.optimize_inducing = optimize_inducing
+        self.chunk_size = chunk_size
+        self.random_state = random_state
+        self.callback = callback
+
+    def _validate_params_values(self) -> None:
+        if not isinstance(self.n_inducing, (int, np.integer)) or self.n_inducing < 1:
+            raise ValueError(f"n_inducing must be a positive integer, got {self.n_inducing!r}")
+        if self.n_steps is not None and (
+            not isinstance(self.n_steps, (int, np.integer)) or self.n_steps < 0
+        ):
+            raise ValueError(
+                f"n_steps must be a non-negative integer or None, got {self.n_steps!r}"
+            )
+        if not isinstance(self.chunk_size, (int, np.integer)) or self.chunk_size < 1:
+            raise ValueError(f"chunk_size must be a positive integer, got {self.chunk_size!r}")
+
+    def fit(self, X: np.ndarray, y: np.ndarray) -> FITCRegressor:
+        """Optimize pseudo-inputs and hyperparameters for every output column.
+
+        Parameters
+        ----------
+        X : array-like of shape (n, d)
+        y : array-like of shape (n,) or (n, k)
+
+        Returns
+        -------
+        self
+        """
+        t0 = time.perf_counter()
+        self._validate_params_values()
+        X, y = validate_data(self, X, y, multi_output=True, y_numeric=True, dtype=np.float64)
+        if X.shape[0] < 2:
+            raise ValueError(f"FITC needs at least 2 training samples, got {X.shape[0]}")
+        self._y_1d = y.ndim == 1
+        Y = y.reshape(-1, 1) if y.ndim == 1 else y
+        n, d = X.shape
+        # standardize inputs and targets (constant columns keep scale 1)
+        self.x_mean_ = X.mean(axis=0)
+        xs = X.std(axis=0)
+        self.x_scale_ = np.where(xs > 0, xs, 1.0)
+        Xs = (X - self.x_mean_) / self.x_scale_
+        self.y_mean_ = Y.mean(axis=0)
+        ys = Y.std(axis=0)
+        self.y_scale_ = np.where(ys > 0, ys, 1.0)
+        Ys = (Y - self.y_mean_) / self.y_scale_
+
+        m = int(min(self.n_inducing, n))
+        n_steps = 150 + m // 4 if self.n_steps is None else int(self.n_steps)
+        ell0 = np.sqrt(d) if self.lengthscale is None else self.lengthscale
+        hyp0 = Hyperparameters.from_values(
+            ell0,
+            1.0 if self.signal_var is None else self.signal_var,
+            0.01 if self.noise_var is None else self.noise_var,
+            d,
+        )
+        rng = np.random.default_rng(self.random_state)
+        self.hyperparameters_: list[Hyperparameters] = []
+        self.inducing_inputs_: list[np.ndarray] = []
+        self.nll_trace_: list[list[float]] = []
+        self._states: list[FITCState] = []
+        for k in range(Ys.shape[1]):
+            # initialise Z from a random subset of the training inputs
+            Z0 = Xs[np.sort(rng.choice(n, size=m, replace=False))]
+            hyp, Z, trace = _optimize_one(
+                Xs, Ys[:, k], hyp0, Z0, n_steps, self.optimize_inducing,
+                int(self.chunk_size), self.callback, k,
+            )
+            state = fitc_fit_state(hyp, Z, Xs, Ys[:, k], chunk_size=int(self.chunk_size))
+            self.hyperparameters_.append(hyp)
+            self.inducing_inputs_.append(Z)
+            self.nll_trace_.append(trace)
+            self._states.append(state)
+        self.log_marginal_likelihood_ = np.array([-s.nll for s in self._states])
+        self.n_outputs_ = Ys.shape[1]
+        self.fit_time_ = time.perf_counter() - t0
+        return self
+
+    def predict(
+        self, X: np.ndarray, return_std: bool = False
+    ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+        """Predictive mean (and standard deviation of a noisy target).
+
+        Parameters
+        ----------
+        X : array-like of shape (n*, d)
+        return_std : bool
+            Also return ``sqrt(latent + sn2)`` in target units.
+
+        Returns
+        -------
+        mean : ndarray of shape (n*,) or (n*, k)
+        std : ndarray, same shape, if ``return_std``
+        """
+        check_is_fitted(self, "_states")
+        X = validate_data(self, X, reset=False, dtype=np.float64)
+        Xs = (X - self.x_mean_) / self.x_scale_
+        means, stds = [], []
+        for k, st in enumerate(self._states):
+            mu, var = st.predict(Xs, return_var=return_std, chunk_size=int(self.chunk_size))
+            means.append(self.y_mean_[k] + self.y_scale_[k] * mu)
+            if return_std:
+                stds.append(self.y_scale_[k] * np.sqrt(var + st.hyperparameters.noise_var))
+        mean = np.column_stack(means)
+        std = np.column_stack(stds) if return_std else None
+        if self._y_1d:
+            mean = mean[:, 0]
+            std = std[:, 0] if std is not None else None
+        return (mean, std) if return_std else mean
+
+    def _model_contents(self):
+        from . import __version__
+        from .model_file import ModelFileContents, OutputPredictor
+
+        outputs = []
+        for k, st in enumerate(self._states):
+            sn2 = st.hyperparameters.noise_var
+            outputs.append(
+                OutputPredictor(
+                    hyperparameters=st.hyperparameters,
+                    active_inputs=st.inducing_inputs,
+                    alpha=st.alpha,
+                    chol_active=st.chol_active,
+                    # L_M = sqrt(sn2) L_A turns the DTC variance formula into FITC's
+                    chol_m=np.sqrt(sn2) * st.chol_a,
+                    y_mean=float(self.y_mean_[k]),
+                    y_scale=float(self.y_scale_[k]),
+                )
+            )
+        params = {
+            k: v for k, v in self.get_params().items()
+            if isinstance(v, (int, float, str, bool, type(None))) and k != "callback"
+        }
+        meta = {
+            "library": "greedygp",
+            "library_version": __version__,
+            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "estimator": "FITCRegressor",
+            "params": params,
+            "outputs": [
+                {"active_set": [], "nll_trace": list(map(float, tr)),
+                 "log_marginal_likelihood": float(-st.nll)}
+                for tr, st in zip(self.nll_trace_, self._states, strict=True)
+            ],
+        }
+        return ModelFileContents(
+            x_mean=self.x_mean_, x_scale=self.x_scale_, outputs=outputs, metadata=meta
+        )
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Write the fitted model in the greedygp model-file format (docs/model-format.md).
+
+        Pseudo-inputs are stored as ``active_inputs``; ``chol_m = sqrt(sn2) L_A`` so that
+        the format's variance formula gives FITC's latent variance.
+        """
+        check_is_fitted(self, "_states")
+        from .model_file import write_model
+
+        write_model(path, self._model_contents())
+
+    def _more_tags(self):  # pragma: no cover - sklearn < 1.6 compatibility
+        return {"multioutput": True}
+
+    def __sklearn_tags__(self):
+        tags = super().__sklearn_tags__()
+        tags.target_tags.multi_output = True
+        return tags

@@ -1,0 +1,176 @@
+"""FITC against dense references, finite differences and the model-file formula."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from reference_fitc import exact_gp_dense, fitc_nll_dense, fitc_predict_dense
+
+from greedygp.fitc import FITCRegressor, fitc_fit_state, fitc_nll, fitc_nll_and_grad
+from greedygp.kernels import Hyperparameters
+from greedygp.model_file import decode_model, encode_model
+
+
+def _problem(n=40, m=7, d=3, seed=0):
+    rng = np.random.default_rng(seed)
+    X = rng.normal(size=(n, d))
+    y = np.sin(X @ rng.normal(size=d)) + 0.1 * rng.normal(size=n)
+    Z = rng.normal(size=(m, d))
+    hyp = Hyperparameters(
+        np.log(rng.uniform(0.8, 2.0, size=d)), float(np.log(1.3)), float(np.log(0.05))
+    )
+    return X, y, Z, hyp
+
+
+@pytest.mark.parametrize("chunk", [5, 4096])
+def test_nll_equals_dense_gaussian_density(chunk):
+    X, y, Z, hyp = _problem()
+    dense = fitc_nll_dense(hyp, Z, X, y)
+    assert fitc_nll(hyp, Z, X, y, chunk_size=chunk) == pytest.approx(dense, rel=1e-10)
+    nll, _, _ = fitc_nll_and_grad(hyp, Z, X, y, chunk_size=chunk)
+    assert nll == pytest.approx(dense, rel=1e-10)
+
+
+@pytest.mark.parametrize("chunk", [6, 4096])
+def test_gradient_matches_finite_differences(chunk):
+    X, y, Z, hyp = _problem(n=30, m=6, d=2, seed=1)
+    _, g_t, g_Z = fitc_nll_and_grad(hyp, Z, X, y, chunk_size=chunk)
+    theta = hyp.to_vector()
+    h = 1e-6
+    fd_t = np.empty_like(theta)
+    for i in range(theta.size):
+        e = np.zeros_like(theta)
+        e[i] = h
+        fd_t[i] = (
+            fitc_nll(Hyperparameters.from_vector(theta + e), Z, X, y)
+            - fitc_nll(Hyperparameters.from_vector(theta - e), Z, X, y)
+        ) / (2 * h)
+    np.testing.assert_allclose(g_t, fd_t, rtol=1e-5, atol=1e-7)
+    fd_Z = np.empty_like(Z)
+    for i in range(Z.shape[0]):
+        for k in range(Z.shape[1]):
+            E = np.zeros_like(Z)
+            E[i, k] = h
+            fd_Z[i, k] = (fitc_nll(hyp, Z + E, X, y) - fitc_nll(hyp, Z - E, X, y)) / (2 * h)
+    np.testing.assert_allclose(g_Z, fd_Z, rtol=1e-5, atol=1e-7)
+
+
+def test_prediction_equals_dense_fitc():
+    X, y, Z, hyp = _problem(seed=2)
+    Xs = np.random.default_rng(3).normal(size=(15, X.shape[1]))
+    st = fitc_fit_state(hyp, Z, X, y, chunk_size=9)
+    mu, var = st.predict(Xs, return_var=True, chunk_size=4)
+    mu_d, var_d = fitc_predict_dense(hyp, Z, X, y, Xs)
+    np.testing.assert_allclose(mu, mu_d, rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(var, var_d, rtol=1e-7, atol=1e-10)
+
+
+def test_pseudo_inputs_at_training_inputs_give_exact_gp():
+    # Z = X: Q = K, diag(K - Q) = 0, so FITC is the exact GP (up to the 1e-8 jitter)
+    X, y, _, hyp = _problem(n=15, d=2, seed=4)
+    Xs = np.random.default_rng(5).normal(size=(10, 2))
+    st = fitc_fit_state(hyp, X, X, y)
+    mu, var = st.predict(Xs, return_var=True)
+    mu_e, var_e, nll_e = exact_gp_dense(hyp, X, y, Xs)
+    np.testing.assert_allclose(mu, mu_e, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(var, var_e, rtol=1e-5, atol=1e-6)
+    assert st.nll == pytest.approx(nll_e, rel=1e-6)
+
+
+def test_fixed_pseudo_inputs_at_all_training_inputs_fit_the_exact_gp():
+    # m = n and no pseudo-input optimisation: the hyperparameter fit is an exact-GP fit
+    rng = np.random.default_rng(6)
+    X = rng.uniform(-2, 2, size=(30, 1))
+    y = np.sin(2 * X[:, 0]) + 0.05 * rng.normal(size=30)
+    est = FITCRegressor(n_inducing=30, n_steps=40, optimize_inducing=False, random_state=0)
+    est.fit(X, y)
+    Z = est.inducing_inputs_[0]
+    Xs_std = (X - est.x_mean_) / est.x_scale_
+    np.testing.assert_allclose(np.sort(Z[:, 0]), np.sort(Xs_std[:, 0]))
+    Xt = np.linspace(-2, 2, 9)[:, None]
+    mu, std = est.predict(Xt, return_std=True)
+    hyp = est.hyperparameters_[0]
+    ys = (y - est.y_mean_[0]) / est.y_scale_[0]
+    mu_e, var_e, _ = exact_gp_dense(hyp, Xs_std, ys, (Xt - est.x_mean_) / est.x_scale_)
+    np.testing.assert_allclose(mu, est.y_mean_[0] + est.y_scale_[0] * mu_e, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(
+        std, est.y_scale_[0] * np.sqrt(var_e + hyp.noise_var), rtol=1e-4, atol=1e-5
+    )
+
+
+def test_model_file_formula_gives_fitc_variance(tmp_path):
+    rng = np.random.default_rng(7)
+    X = rng.normal(size=(60, 3))
+    Y = np.column_stack([np.sin(X[:, 0]), np.cos(X[:, 1]) + X[:, 2]])
+    est = FITCRegressor(n_inducing=8, n_steps=15, random_state=1).fit(X, Y)
+    path = tmp_path / "fitc.ggp"
+    est.save(path)
+    contents = decode_model(path.read_bytes())
+    assert contents.has_variance
+    Xt = rng.normal(size=(11, 3))
+    mean, std = est.predict(Xt, return_std=True)
+    z = (Xt - contents.x_mean) / contents.x_scale
+    for j, out in enumerate(contents.outputs):
+        h = out.hyperparameters
+        D = (z[:, None, :] - out.active_inputs[None]) / h.lengthscale
+        k = h.signal_var * np.exp(-0.5 * np.sum(D * D, axis=-1)).T  # [m, n*]
+        mu = out.y_mean + out.y_scale * (k.T @ out.alpha)
+        w = np.linalg.solve(out.chol_active, k)
+        u = np.linalg.solve(out.chol_m, w)
+        latent = out.y_scale**2 * np.maximum(
+            h.signal_var - np.sum(w * w, 0) + h.noise_var * np.sum(u * u, 0), 0
+        )
+        noisy = latent + out.y_scale**2 * h.noise_var
+        np.testing.assert_allclose(mu, mean[:, j], rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(np.sqrt(noisy), std[:, j], rtol=1e-7)
+    # round trip through encode is byte-stable
+    assert encode_model(contents) == path.read_bytes()
+
+
+def test_regressor_learns_and_lowers_nll():
+    rng = np.random.default_rng(8)
+    X = rng.uniform(-3, 3, size=(300, 2))
+    y = np.sin(X[:, 0]) * np.cos(X[:, 1]) + 0.05 * rng.normal(size=300)
+    est = FITCRegressor(n_inducing=20, n_steps=60, random_state=0).fit(X, y)
+    tr = est.nll_trace_[0]
+    assert min(tr) < tr[0]
+    assert est.log_marginal_likelihood_[0] == pytest.approx(-min(tr), rel=1e-6)
+    Xt = rng.uniform(-3, 3, size=(200, 2))
+    yt = np.sin(Xt[:, 0]) * np.cos(Xt[:, 1])
+    assert np.mean((est.predict(Xt) - yt) ** 2) / np.var(yt) < 0.05
+    assert est.predict(Xt).shape == (200,)
+    assert est.score(Xt, yt) > 0.95
+
+
+def test_multi_output_and_reproducible():
+    rng = np.random.default_rng(9)
+    X = rng.normal(size=(80, 2))
+    Y = np.column_stack([X[:, 0], np.sin(X[:, 1]), X[:, 0] * X[:, 1]])
+    a = FITCRegressor(n_inducing=10, n_steps=10, random_state=3).fit(X, Y)
+    b = FITCRegressor(n_inducing=10, n_steps=10, random_state=3).fit(X, Y)
+    pa, sa = a.predict(X[:5], return_std=True)
+    assert pa.shape == (5, 3) and sa.shape == (5, 3) and np.all(sa > 0)
+    np.testing.assert_array_equal(pa, b.predict(X[:5]))
+    assert len(a.hyperparameters_) == 3
+
+
+def test_bad_input_raises():
+    X = np.random.default_rng(0).normal(size=(20, 2))
+    y = X[:, 0].copy()
+    with pytest.raises(ValueError):
+        FITCRegressor(n_steps=1).fit(np.where(X > 1, np.nan, X), y)
+    with pytest.raises(ValueError):
+        FITCRegressor(n_steps=1).fit(X, y[:10])
+    with pytest.raises(ValueError, match="n_inducing"):
+        FITCRegressor(n_inducing=0).fit(X, y)
+    with pytest.raises(ValueError, match="n_steps"):
+        FITCRegressor(n_steps=-1).fit(X, y)
+    with pytest.raises(ValueError):
+        FITCRegressor().fit(np.empty((0, 2)), np.empty(0))
+    est = FITCRegressor(n_inducing=5, n_steps=2).fit(X, y)
+    with pytest.raises(ValueError):
+        est.predict(np.zeros((3, 3)))
+    from sklearn.exceptions import NotFittedError
+
+    with pytest.raises(NotFittedError):
+        FITCRegressor().predict(X)
