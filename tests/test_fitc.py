@@ -84,17 +84,18 @@ def test_fixed_pseudo_inputs_at_all_training_inputs_fit_the_exact_gp():
     y = np.sin(2 * X[:, 0]) + 0.05 * rng.normal(size=30)
     est = FITCRegressor(n_inducing=30, n_steps=40, optimize_inducing=False, random_state=0)
     est.fit(X, y)
-    Z = est.inducing_inputs_[0]
+    out = est.predictors_[0]
+    Z = out.active_inputs
     Xs_std = (X - est.x_mean_) / est.x_scale_
     np.testing.assert_allclose(np.sort(Z[:, 0]), np.sort(Xs_std[:, 0]))
     Xt = np.linspace(-2, 2, 9)[:, None]
-    mu, std = est.predict(Xt, return_std=True)
-    hyp = est.hyperparameters_[0]
-    ys = (y - est.y_mean_[0]) / est.y_scale_[0]
+    mu, std = est.predict(Xt, return_std=True, include_noise=True)
+    hyp = out.hyperparameters
+    ys = (y - out.y_mean) / out.y_scale
     mu_e, var_e, _ = exact_gp_dense(hyp, Xs_std, ys, (Xt - est.x_mean_) / est.x_scale_)
-    np.testing.assert_allclose(mu, est.y_mean_[0] + est.y_scale_[0] * mu_e, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(mu, out.y_mean + out.y_scale * mu_e, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(
-        std, est.y_scale_[0] * np.sqrt(var_e + hyp.noise_var), rtol=1e-4, atol=1e-5
+        std, out.y_scale * np.sqrt(var_e + hyp.noise_var), rtol=1e-4, atol=1e-5
     )
 
 
@@ -102,13 +103,28 @@ def test_model_file_formula_gives_fitc_variance(tmp_path):
     rng = np.random.default_rng(7)
     X = rng.normal(size=(60, 3))
     Y = np.column_stack([np.sin(X[:, 0]), np.cos(X[:, 1]) + X[:, 2]])
+    Y = Y + 0.1 * rng.normal(size=Y.shape)
     est = FITCRegressor(n_inducing=8, n_steps=15, random_state=1).fit(X, Y)
     path = tmp_path / "fitc.ggp"
     est.save(path)
     contents = decode_model(path.read_bytes())
     assert contents.has_variance
     Xt = rng.normal(size=(11, 3))
-    mean, std = est.predict(Xt, return_std=True)
+    mean, std = est.predict(Xt, return_std=True, include_noise=True)
+    # the stored factors give FITC's own variance (fitc_fit_state, checked densely above)
+    for j, out in enumerate(est.predictors_):
+        h = out.hyperparameters
+        Xstd = (X - est.x_mean_) / est.x_scale_
+        ys = (Y[:, j] - out.y_mean) / out.y_scale
+        zt = (Xt - est.x_mean_) / est.x_scale_
+        mu_d, var_d = fitc_predict_dense(h, out.active_inputs, Xstd, ys, zt)
+        # (optimized pseudo-inputs make K_mm ill-conditioned for the dense inverse)
+        np.testing.assert_allclose(
+            mean[:, j], out.y_mean + out.y_scale * mu_d, rtol=1e-4, atol=1e-5
+        )
+        np.testing.assert_allclose(
+            std[:, j], out.y_scale * np.sqrt(var_d + h.noise_var), rtol=1e-4
+        )
     z = (Xt - contents.x_mean) / contents.x_scale
     for j, out in enumerate(contents.outputs):
         h = out.hyperparameters
@@ -123,8 +139,13 @@ def test_model_file_formula_gives_fitc_variance(tmp_path):
         noisy = latent + out.y_scale**2 * h.noise_var
         np.testing.assert_allclose(mu, mean[:, j], rtol=1e-10, atol=1e-10)
         np.testing.assert_allclose(np.sqrt(noisy), std[:, j], rtol=1e-7)
-    # round trip through encode is byte-stable
+    # round trip through encode is byte-stable, and load() predicts the same
     assert encode_model(contents) == path.read_bytes()
+    from greedygp.base import load
+
+    again = load(path)
+    assert type(again) is FITCRegressor
+    np.testing.assert_allclose(again.predict(Xt), mean, rtol=1e-12)
 
 
 def test_regressor_learns_and_lowers_nll():
@@ -134,7 +155,7 @@ def test_regressor_learns_and_lowers_nll():
     est = FITCRegressor(n_inducing=20, n_steps=60, random_state=0).fit(X, y)
     tr = est.nll_trace_[0]
     assert min(tr) < tr[0]
-    assert est.log_marginal_likelihood_[0] == pytest.approx(-min(tr), rel=1e-6)
+    assert est._nll[0] == pytest.approx(min(tr), rel=1e-6)
     Xt = rng.uniform(-3, 3, size=(200, 2))
     yt = np.sin(Xt[:, 0]) * np.cos(Xt[:, 1])
     assert np.mean((est.predict(Xt) - yt) ** 2) / np.var(yt) < 0.05
@@ -152,6 +173,7 @@ def test_multi_output_and_reproducible():
     assert pa.shape == (5, 3) and sa.shape == (5, 3) and np.all(sa > 0)
     np.testing.assert_array_equal(pa, b.predict(X[:5]))
     assert len(a.hyperparameters_) == 3
+    assert a.hyperparameters_[0]["lengthscale"].shape == (2,)
 
 
 def test_bad_input_raises():

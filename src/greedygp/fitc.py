@@ -53,18 +53,20 @@ which is how :meth:`FITCRegressor.save` stores it (``chol_active = L``,
 
 from __future__ import annotations
 
-import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.optimize import minimize
 from sklearn.base import BaseEstimator, RegressorMixin
-from sklearn.utils.validation import check_is_fitted, validate_data
+from sklearn.utils.validation import check_is_fitted
 
 from ._linalg import jittered_cholesky, solve_lower, solve_upper_from_lower
+from .base import GPPredictorMixin, register
 from .kernels import Hyperparameters
+from .model_file import ModelFileContents, OutputPredictor
 
 __all__ = ["FITCRegressor", "FITCState", "fitc_fit_state", "fitc_nll", "fitc_nll_and_grad"]
 
@@ -384,12 +386,16 @@ def _optimize_one(
     return hyp, np.array(Z, copy=True), trace
 
 
-class FITCRegressor(RegressorMixin, BaseEstimator):
+@register
+class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
     """FITC sparse GP regression with optimized pseudo-inputs (Snelson & Ghahramani 2006).
 
     Inputs and targets are standardized internally (zero mean, unit variance per
     column); the hyperparameters live in those units. ``y`` of shape (n, k) gives k
-    independent models.
+    independent models. Prediction, ``score``, ``save`` and ``greedygp.load`` are
+    shared with :class:`greedygp.SparseGPRegressor` (``predict(X, return_std=True,
+    include_noise=False)``); the pseudo-inputs are stored as the model file's
+    ``active_inputs`` and ``chol_m = sqrt(sn2) L_A`` (module docstring).
 
     Parameters
     ----------
@@ -399,8 +405,10 @@ class FITCRegressor(RegressorMixin, BaseEstimator):
         Optimizer steps: L-BFGS-B iterations and gradient evaluations are both capped
         at this number. ``None`` uses the paper's learning-curve rule ``150 + m/4``;
         the paper's per-DoF comparison used 650.
-    lengthscale, signal_var, noise_var : float or array-like or None
-        Initial hyperparameters in standardized units (defaults: ``sqrt(d)``, 1, 0.01).
+    lengthscale : float or array-like of shape (d,) or None
+        Initial length scales in *standardized* input units (default ``sqrt(d)``).
+    signal_var, noise_var : float or None
+        Initial ``sf2``, ``sn2`` in standardized target units (defaults 1 and 0.01).
     optimize_inducing : bool, default=True
         Optimize ``Z`` jointly with the hyperparameters (False: only the
         hyperparameters, ``Z`` stays at the random training subset).
@@ -413,16 +421,16 @@ class FITCRegressor(RegressorMixin, BaseEstimator):
 
     Attributes
     ----------
-    hyperparameters_ : list of Hyperparameters
-        Per output, standardized units.
-    inducing_inputs_ : list of ndarray of shape (m, d)
-        Per output, standardized units.
+    predictors_ : list of OutputPredictor
+        What prediction uses (standardized units); ``active_inputs`` are the
+        optimized pseudo-inputs.
+    hyperparameters_ : list of dict
+        Per output: ``lengthscale`` (input units), ``signal_var``, ``noise_var``
+        (squared target units).
     nll_trace_ : list of list of float
-        NLL at every evaluation, per output.
-    log_marginal_likelihood_ : ndarray of shape (k,)
-        FITC log marginal likelihood of the standardized targets at the optimum.
-    fit_time_ : float
-        Seconds spent in :meth:`fit`.
+        FITC NLL (standardized units) at every evaluation, per output.
+    fit_time_ : list of float
+        Seconds per output.
     n_features_in_ : int
     """
 
@@ -448,7 +456,13 @@ class FITCRegressor(RegressorMixin, BaseEstimator):
         self.random_state = random_state
         self.callback = callback
 
-    def _validate_params_values(self) -> None:
+    def __sklearn_tags__(self):
+        tags = super().__sklearn_tags__()
+        tags.target_tags.multi_output = True
+        tags.target_tags.single_output = True
+        return tags
+
+    def _check_params(self) -> None:
         if not isinstance(self.n_inducing, (int, np.integer)) or self.n_inducing < 1:
             raise ValueError(f"n_inducing must be a positive integer, got {self.n_inducing!r}")
         if self.n_steps is not None and (
@@ -460,7 +474,7 @@ class FITCRegressor(RegressorMixin, BaseEstimator):
         if not isinstance(self.chunk_size, (int, np.integer)) or self.chunk_size < 1:
             raise ValueError(f"chunk_size must be a positive integer, got {self.chunk_size!r}")
 
-    def fit(self, X: np.ndarray, y: np.ndarray) -> FITCRegressor:
+    def fit(self, X: Any, y: Any) -> FITCRegressor:
         """Optimize pseudo-inputs and hyperparameters for every output column.
 
         Parameters
@@ -472,141 +486,75 @@ class FITCRegressor(RegressorMixin, BaseEstimator):
         -------
         self
         """
-        t0 = time.perf_counter()
-        self._validate_params_values()
-        X, y = validate_data(self, X, y, multi_output=True, y_numeric=True, dtype=np.float64)
-        if X.shape[0] < 2:
-            raise ValueError(f"FITC needs at least 2 training samples, got {X.shape[0]}")
-        self._y_1d = y.ndim == 1
-        Y = y.reshape(-1, 1) if y.ndim == 1 else y
-        n, d = X.shape
-        # standardize inputs and targets (constant columns keep scale 1)
-        self.x_mean_ = X.mean(axis=0)
-        xs = X.std(axis=0)
-        self.x_scale_ = np.where(xs > 0, xs, 1.0)
-        Xs = (X - self.x_mean_) / self.x_scale_
-        self.y_mean_ = Y.mean(axis=0)
-        ys = Y.std(axis=0)
-        self.y_scale_ = np.where(ys > 0, ys, 1.0)
-        Ys = (Y - self.y_mean_) / self.y_scale_
-
+        self._check_params()
+        # validation and standardization shared with the DTC estimator
+        Xs, Ys = self._validate_fit_data(X, y)
+        n, d = Xs.shape
+        if n < 2:
+            raise ValueError(f"FITC needs at least 2 training samples, got {n}")
+        self.n_samples_ = n
         m = int(min(self.n_inducing, n))
         n_steps = 150 + m // 4 if self.n_steps is None else int(self.n_steps)
-        ell0 = np.sqrt(d) if self.lengthscale is None else self.lengthscale
         hyp0 = Hyperparameters.from_values(
-            ell0,
+            np.sqrt(d) if self.lengthscale is None else self.lengthscale,
             1.0 if self.signal_var is None else self.signal_var,
             0.01 if self.noise_var is None else self.noise_var,
             d,
         )
         rng = np.random.default_rng(self.random_state)
-        self.hyperparameters_: list[Hyperparameters] = []
-        self.inducing_inputs_: list[np.ndarray] = []
+        self.predictors_: list[OutputPredictor] = []
         self.nll_trace_: list[list[float]] = []
-        self._states: list[FITCState] = []
+        self.fit_time_: list[float] = []
+        self._nll: list[float] = []
         for k in range(Ys.shape[1]):
+            t0 = time.perf_counter()
             # initialise Z from a random subset of the training inputs
             Z0 = Xs[np.sort(rng.choice(n, size=m, replace=False))]
             hyp, Z, trace = _optimize_one(
                 Xs, Ys[:, k], hyp0, Z0, n_steps, self.optimize_inducing,
                 int(self.chunk_size), self.callback, k,
             )
-            state = fitc_fit_state(hyp, Z, Xs, Ys[:, k], chunk_size=int(self.chunk_size))
-            self.hyperparameters_.append(hyp)
-            self.inducing_inputs_.append(Z)
-            self.nll_trace_.append(trace)
-            self._states.append(state)
-        self.log_marginal_likelihood_ = np.array([-s.nll for s in self._states])
-        self.n_outputs_ = Ys.shape[1]
-        self.fit_time_ = time.perf_counter() - t0
-        return self
-
-    def predict(
-        self, X: np.ndarray, return_std: bool = False
-    ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
-        """Predictive mean (and standard deviation of a noisy target).
-
-        Parameters
-        ----------
-        X : array-like of shape (n*, d)
-        return_std : bool
-            Also return ``sqrt(latent + sn2)`` in target units.
-
-        Returns
-        -------
-        mean : ndarray of shape (n*,) or (n*, k)
-        std : ndarray, same shape, if ``return_std``
-        """
-        check_is_fitted(self, "_states")
-        X = validate_data(self, X, reset=False, dtype=np.float64)
-        Xs = (X - self.x_mean_) / self.x_scale_
-        means, stds = [], []
-        for k, st in enumerate(self._states):
-            mu, var = st.predict(Xs, return_var=return_std, chunk_size=int(self.chunk_size))
-            means.append(self.y_mean_[k] + self.y_scale_[k] * mu)
-            if return_std:
-                stds.append(self.y_scale_[k] * np.sqrt(var + st.hyperparameters.noise_var))
-        mean = np.column_stack(means)
-        std = np.column_stack(stds) if return_std else None
-        if self._y_1d:
-            mean = mean[:, 0]
-            std = std[:, 0] if std is not None else None
-        return (mean, std) if return_std else mean
-
-    def _model_contents(self):
-        from . import __version__
-        from .model_file import ModelFileContents, OutputPredictor
-
-        outputs = []
-        for k, st in enumerate(self._states):
-            sn2 = st.hyperparameters.noise_var
-            outputs.append(
+            st = fitc_fit_state(hyp, Z, Xs, Ys[:, k], chunk_size=int(self.chunk_size))
+            self.predictors_.append(
                 OutputPredictor(
                     hyperparameters=st.hyperparameters,
                     active_inputs=st.inducing_inputs,
                     alpha=st.alpha,
                     chol_active=st.chol_active,
                     # L_M = sqrt(sn2) L_A turns the DTC variance formula into FITC's
-                    chol_m=np.sqrt(sn2) * st.chol_a,
-                    y_mean=float(self.y_mean_[k]),
-                    y_scale=float(self.y_scale_[k]),
+                    chol_m=np.sqrt(hyp.noise_var) * st.chol_a,
+                    y_mean=float(self._y_mean[k]),
+                    y_scale=float(self._y_scale[k]),
                 )
             )
-        params = {
-            k: v for k, v in self.get_params().items()
-            if isinstance(v, (int, float, str, bool, type(None))) and k != "callback"
-        }
-        meta = {
-            "library": "greedygp",
-            "library_version": __version__,
-            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            "estimator": "FITCRegressor",
-            "params": params,
-            "outputs": [
-                {"active_set": [], "nll_trace": list(map(float, tr)),
-                 "log_marginal_likelihood": float(-st.nll)}
-                for tr, st in zip(self.nll_trace_, self._states, strict=True)
-            ],
-        }
-        return ModelFileContents(
-            x_mean=self.x_mean_, x_scale=self.x_scale_, outputs=outputs, metadata=meta
-        )
+            self.nll_trace_.append(trace)
+            self._nll.append(st.nll)
+            self.fit_time_.append(time.perf_counter() - t0)
+        return self
 
-    def save(self, path: str | os.PathLike) -> None:
-        """Write the fitted model in the greedygp model-file format (docs/model-format.md).
+    @property
+    def hyperparameters_(self) -> list[dict]:
+        """Per output: ``lengthscale`` [d] (input units), ``signal_var``, ``noise_var``."""
+        check_is_fitted(self, "predictors_")
+        return [
+            {
+                "lengthscale": out.hyperparameters.lengthscale * self.x_scale_,
+                "signal_var": out.hyperparameters.signal_var * out.y_scale**2,
+                "noise_var": out.hyperparameters.noise_var * out.y_scale**2,
+            }
+            for out in self.predictors_
+        ]
 
-        Pseudo-inputs are stored as ``active_inputs``; ``chol_m = sqrt(sn2) L_A`` so that
-        the format's variance formula gives FITC's latent variance.
-        """
-        check_is_fitted(self, "_states")
-        from .model_file import write_model
+    def _output_metadata(self) -> list[dict]:
+        return [
+            {"active_set": [], "nll_trace": [float(v) for v in tr],
+             "negative_log_likelihood": float(nll), "fit_time": float(t)}
+            for tr, nll, t in zip(self.nll_trace_, self._nll, self.fit_time_, strict=True)
+        ]
 
-        write_model(path, self._model_contents())
-
-    def _more_tags(self):  # pragma: no cover - sklearn < 1.6 compatibility
-        return {"multioutput": True}
-
-    def __sklearn_tags__(self):
-        tags = super().__sklearn_tags__()
-        tags.target_tags.multi_output = True
-        return tags
+    def _restore(self, contents: ModelFileContents) -> None:
+        super()._restore(contents)
+        outputs = contents.metadata.get("outputs") or [{} for _ in contents.outputs]
+        self.nll_trace_ = [list(o.get("nll_trace", [])) for o in outputs]
+        self._nll = [float(o.get("negative_log_likelihood", np.nan)) for o in outputs]
+        self.fit_time_ = [float(o.get("fit_time", np.nan)) for o in outputs]
