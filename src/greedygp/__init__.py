@@ -1,3 +1,32 @@
-"""greedygp: sparse GP regression (DTC) with greedy maximum-error active-set selection."""
+"""greedygp: sparse GP regression (DTC) with greedy maximum-error active-set selection.
+
+The estimator API::
+
+    import greedygp
+    model = greedygp.SparseGPRegressor(n_active=1000, criterion="me").fit(X, y)
+    mean, std = model.predict(X_test, return_std=True)
+    model.save("model.ggp")
+    same = greedygp.load("model.ggp")
+"""
 
 __version__ = "0.1.0"
+
+from .base import load  # noqa: E402
+from .criteria import CRITERIA  # noqa: E402
+from .estimator import SparseGPRegressor  # noqa: E402
+from .model_file import ModelFileError  # noqa: E402
+
+__all__ = ["CRITERIA", "ModelFileError", "SparseGPRegressor", "load", "__version__"]
+
+try:  # baselines (issue 3); present once their modules land
+    from .exact import ExactGPRegressor  # noqa: F401,E402
+
+    __all__.append("ExactGPRegressor")
+except ImportError:  # pragma: no cover
+    pass
+try:
+    from .fitc import FITCRegressor  # noqa: F401,E402
+
+    __all__.append("FITCRegressor")
+except ImportError:  # pragma: no cover
+    pass

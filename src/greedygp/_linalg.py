@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import LinAlgError, cholesky, solve_triangular
+from scipy.linalg import LinAlgError, cholesky, get_blas_funcs, solve_triangular
 
 __all__ = [
     "Tolerances",
@@ -113,10 +113,28 @@ def jittered_cholesky(matrix: np.ndarray, *, max_tries: int = 8) -> tuple[np.nda
     )
 
 
+def _trsm(factor: np.ndarray, rhs: np.ndarray, transpose: bool) -> np.ndarray:
+    """``L^-1 rhs`` or ``L^-T rhs`` for a 2-D rhs by BLAS ``trsm``, without layout copies.
+
+    ``scipy.linalg.solve_triangular`` goes through LAPACK ``trtrs`` and converts a
+    C-ordered right-hand side to Fortran order; calling ``trsm`` on the transposed
+    problem (``X^T L^T = rhs^T``) reads both arrays in place and is 2-3x faster.
+    """
+    (trsm,) = get_blas_funcs(("trsm",), (factor, rhs))
+    if rhs.flags.c_contiguous:
+        # rhs.T is Fortran-ordered; factor.T (Fortran view) holds L^T, upper triangular.
+        # X^T op(L^T) = rhs^T with op = identity for L^-1, transpose for L^-T.
+        out = trsm(1.0, factor.T, rhs.T, side=1, lower=0, trans_a=1 if transpose else 0)
+        return out.T
+    return trsm(1.0, factor, rhs, side=0, lower=1, trans_a=1 if transpose else 0)
+
+
 def solve_lower(factor: np.ndarray, rhs: np.ndarray) -> np.ndarray:
     """Solve ``L x = rhs`` for lower-triangular ``L`` (shape (k, k)); rhs (k,) or (k, r)."""
     if factor.shape[0] == 0:
         return np.zeros_like(rhs)
+    if rhs.ndim == 2 and rhs.shape[1] > 1:
+        return _trsm(factor, rhs, transpose=False)
     return solve_triangular(factor, rhs, lower=True, check_finite=False)
 
 
@@ -124,4 +142,6 @@ def solve_upper_from_lower(factor: np.ndarray, rhs: np.ndarray) -> np.ndarray:
     """Solve ``L^T x = rhs`` for lower-triangular ``L`` (shape (k, k)); rhs (k,) or (k, r)."""
     if factor.shape[0] == 0:
         return np.zeros_like(rhs)
+    if rhs.ndim == 2 and rhs.shape[1] > 1:
+        return _trsm(factor, rhs, transpose=True)
     return solve_triangular(factor, rhs, lower=True, trans="T", check_finite=False)

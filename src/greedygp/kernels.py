@@ -132,9 +132,7 @@ class SquaredExponentialARD:
         """``k(x_i, x_i) = sf2`` for every row of X (n, d) -> (n,)."""
         return np.full(X.shape[0], self.signal_var)
 
-    def contract_hyper_gradient(
-        self, E: np.ndarray, X1: np.ndarray, X2: np.ndarray
-    ) -> np.ndarray:
+    def contract_hyper_gradient(self, E: np.ndarray, X1: np.ndarray, X2: np.ndarray) -> np.ndarray:
         """Contracted hyperparameter derivatives of ``K = k(X1, X2)``.
 
         Parameters
@@ -160,9 +158,7 @@ class SquaredExponentialARD:
         g_ell = row @ (Z1 * Z1) + col @ (Z2 * Z2) - 2.0 * cross
         return np.concatenate([g_ell, [row.sum()]])
 
-    def contract_input_gradient(
-        self, E: np.ndarray, X1: np.ndarray, X2: np.ndarray
-    ) -> np.ndarray:
+    def contract_input_gradient(self, E: np.ndarray, X1: np.ndarray, X2: np.ndarray) -> np.ndarray:
         """Gradient of ``sum_ij W_ij K_ij`` with respect to ``X1``.
 
         Parameters

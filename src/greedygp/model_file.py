@@ -131,14 +131,19 @@ def encode_model(contents: ModelFileContents) -> bytes:
     for out in contents.outputs:
         m = out.n_active
         if out.active_inputs.shape != (m, d):
-            raise ValueError(f"active_inputs has shape {out.active_inputs.shape}, expected {(m, d)}")
+            raise ValueError(
+                f"active_inputs has shape {out.active_inputs.shape}, expected {(m, d)}"
+            )
         hyp = out.hyperparameters
         body.append(struct.pack("<Q", m))
         body.append(
             _as_le_f64(
                 np.concatenate(
-                    [[out.y_mean, out.y_scale], hyp.log_lengthscale,
-                     [hyp.log_signal_var, hyp.log_noise_var]]
+                    [
+                        [out.y_mean, out.y_scale],
+                        hyp.log_lengthscale,
+                        [hyp.log_signal_var, hyp.log_noise_var],
+                    ]
                 )
             )
         )
@@ -150,8 +155,17 @@ def encode_model(contents: ModelFileContents) -> bytes:
     payload = b"".join(body)
     total = _HEADER.size + len(payload) + _TRAILER.size
     header = _HEADER.pack(
-        MAGIC, FORMAT_VERSION, FLAG_VARIANCE if with_variance else 0, total,
-        KERNEL_SE_ARD, d, len(contents.outputs), 0, len(metadata), 0, 0,
+        MAGIC,
+        FORMAT_VERSION,
+        FLAG_VARIANCE if with_variance else 0,
+        total,
+        KERNEL_SE_ARD,
+        d,
+        len(contents.outputs),
+        0,
+        len(metadata),
+        0,
+        0,
     )
     data = header + payload
     return data + _TRAILER.pack(zlib.crc32(data) & 0xFFFFFFFF, 0)
@@ -214,8 +228,7 @@ def decode_model(data: bytes, name: str = "model file") -> ModelFileContents:
         )
     if total != len(data):
         raise ModelFileError(
-            f"{name}: header says {total} bytes but the file has {len(data)} "
-            "(truncated or padded)"
+            f"{name}: header says {total} bytes but the file has {len(data)} (truncated or padded)"
         )
     crc, res3 = _TRAILER.unpack_from(data, len(data) - _TRAILER.size)
     if crc != (zlib.crc32(data[: -_TRAILER.size]) & 0xFFFFFFFF):
@@ -258,7 +271,9 @@ def decode_model(data: bytes, name: str = "model file") -> ModelFileContents:
                 raise ModelFileError(f"{name}: output {j} has a Cholesky factor with diagonal <= 0")
         outputs.append(OutputPredictor(hyp, active, alpha, chol_active, chol_m, y_mean, y_scale))
     if reader.pos != reader.end:
-        raise ModelFileError(f"{name}: {reader.end - reader.pos} unexpected bytes before the trailer")
+        raise ModelFileError(
+            f"{name}: {reader.end - reader.pos} unexpected bytes before the trailer"
+        )
     return ModelFileContents(x_mean, x_scale, outputs, metadata)
 
 

@@ -1,0 +1,188 @@
+"""What every greedygp estimator shares: standardisation, prediction from
+:class:`~greedygp.model_file.OutputPredictor` arrays, model files, validation.
+
+Each fitted estimator holds ``x_mean_``, ``x_scale_`` and one ``OutputPredictor``
+per output in ``predictors_``; :meth:`GPPredictorMixin.predict` uses only those,
+so a model loaded from its file predicts exactly as the one that wrote it.
+"""
+
+from __future__ import annotations
+
+import datetime
+import os
+from typing import Any
+
+import numpy as np
+from sklearn.utils.validation import check_is_fitted, validate_data
+
+from . import __version__
+from .dtc import predict as predict_output
+from .model_file import ModelFileContents, OutputPredictor, read_model, write_model
+
+__all__ = ["GPPredictorMixin", "load", "standardize_columns"]
+
+_REGISTRY: dict[str, type] = {}
+
+
+def register(cls: type) -> type:
+    """Class decorator: make ``cls`` loadable by :func:`load` under its name."""
+    _REGISTRY[cls.__name__] = cls
+    return cls
+
+
+def standardize_columns(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Column means and scales (standard deviations; 1 where a column is constant).
+
+    Parameters
+    ----------
+    A : ndarray of shape (n, k)
+
+    Returns
+    -------
+    mean, scale : ndarray of shape (k,)
+    """
+    mean = A.mean(axis=0)
+    scale = A.std(axis=0)
+    scale = np.where(scale > np.finfo(np.float64).eps * np.maximum(np.abs(mean), 1.0), scale, 1.0)
+    return mean, scale
+
+
+class GPPredictorMixin:
+    """Prediction, scoring inputs and model files for the fitted GP estimators."""
+
+    def _validate_fit_data(self, X: Any, y: Any) -> tuple[np.ndarray, np.ndarray]:
+        X, y = validate_data(
+            self,
+            X,
+            y,
+            multi_output=True,
+            y_numeric=True,
+            dtype=np.float64,
+            ensure_min_samples=1,
+        )
+        self._y_2d = y.ndim == 2
+        Y = y.reshape(y.shape[0], -1)
+        self.x_mean_, self.x_scale_ = standardize_columns(X)
+        y_mean, y_scale = standardize_columns(Y)
+        self._y_mean, self._y_scale = y_mean, y_scale
+        return (X - self.x_mean_) / self.x_scale_, (Y - y_mean) / y_scale
+
+    def predict(
+        self, X: Any, return_std: bool = False, include_noise: bool = False
+    ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+        """Predictive mean (eq. 6) and optionally its standard deviation.
+
+        Parameters
+        ----------
+        X : array-like of shape (n_test, d)
+        return_std : bool
+            Also return the predictive standard deviation.
+        include_noise : bool
+            With ``return_std``, the standard deviation of a noisy observation
+            (latent variance + ``sn2``) instead of the latent function's.
+
+        Returns
+        -------
+        mean : ndarray of shape (n_test,) or (n_test, k)
+            In the units of the training targets.
+        std : ndarray of the same shape, if ``return_std``
+        """
+        check_is_fitted(self, "predictors_")
+        X = validate_data(self, X, reset=False, dtype=np.float64)
+        Z = (X - self.x_mean_) / self.x_scale_
+        means, stds = [], []
+        for out in self.predictors_:
+            mean, var = predict_output(out, Z, return_var=return_std)
+            means.append(out.y_mean + out.y_scale * mean)
+            if return_std:
+                if include_noise:
+                    var = var + out.hyperparameters.noise_var
+                stds.append(out.y_scale * np.sqrt(var))
+        shape = (lambda a: np.column_stack(a)) if self._y_2d else (lambda a: a[0])
+        return (shape(means), shape(stds)) if return_std else shape(means)
+
+    # ------------------------------------------------------------------ files
+    def _metadata(self) -> dict:
+        params = {
+            k: v
+            for k, v in self.get_params().items()
+            if isinstance(v, (int, float, str, bool, type(None)))
+        }
+        return {
+            "library": "greedygp",
+            "library_version": __version__,
+            "created": datetime.datetime.now(datetime.timezone.utc).isoformat(),
+            "estimator": type(self).__name__,
+            "params": params,
+            "n_samples": int(getattr(self, "n_samples_", 0)),
+            "y_2d": bool(self._y_2d),
+            "feature_names": [str(f) for f in getattr(self, "feature_names_in_", [])],
+            "outputs": self._output_metadata(),
+        }
+
+    def _output_metadata(self) -> list[dict]:
+        return [{} for _ in self.predictors_]
+
+    def save(self, path: str | os.PathLike, *, include_variance: bool = True) -> None:
+        """Write the fitted model to ``path`` (format: ``docs/model-format.md``).
+
+        Parameters
+        ----------
+        path : str or path-like
+        include_variance : bool
+            Store the Cholesky factors needed by ``predict(return_std=True)``;
+            without them the file holds only what the mean needs (O(md) per output).
+        """
+        check_is_fitted(self, "predictors_")
+        outputs = self.predictors_
+        if not include_variance:
+            outputs = [
+                OutputPredictor(
+                    o.hyperparameters, o.active_inputs, o.alpha, None, None, o.y_mean, o.y_scale
+                )
+                for o in outputs
+            ]
+        write_model(path, ModelFileContents(self.x_mean_, self.x_scale_, outputs, self._metadata()))
+
+    def _restore(self, contents: ModelFileContents) -> None:
+        """Set the fitted attributes from a model file (override to add more)."""
+        meta = contents.metadata
+        self.x_mean_, self.x_scale_ = contents.x_mean, contents.x_scale
+        self.predictors_ = contents.outputs
+        self.n_features_in_ = contents.n_features
+        self._y_2d = bool(meta.get("y_2d", len(contents.outputs) > 1))
+        names = meta.get("feature_names") or []
+        if names:
+            self.feature_names_in_ = np.asarray(names, dtype=object)
+        self.n_samples_ = int(meta.get("n_samples", 0))
+
+
+def load(path: str | os.PathLike):
+    """Load a model file written by ``save()``; returns a fitted estimator.
+
+    Raises
+    ------
+    greedygp.model_file.ModelFileError
+        If the file is missing, truncated, corrupted or of another version.
+    """
+    contents = read_model(path)
+    name = contents.metadata.get("estimator", "SparseGPRegressor")
+    if name not in _REGISTRY:
+        from . import estimator  # noqa: F401  (registers the built-in estimators)
+
+        for module in ("fitc", "exact"):
+            try:
+                __import__(f"greedygp.{module}")
+            except ImportError:
+                pass
+    cls = _REGISTRY.get(name)
+    if cls is None:
+        from .model_file import ModelFileError
+
+        raise ModelFileError(f"{path}: written by unknown estimator {name!r}")
+    params = {
+        k: v for k, v in contents.metadata.get("params", {}).items() if k in cls().get_params()
+    }
+    model = cls(**params)
+    model._restore(contents)
+    return model

@@ -1,0 +1,310 @@
+"""Hyperparameter learning by generalized EM (paper Sec. III-C, DESIGN §4).
+
+E-step: the active set ``I`` for the current hyperparameters, grown greedily by the
+chosen criterion. M-step: a few bounded L-BFGS-B steps in log space on the DTC
+negative log marginal likelihood (corrected eq. 11) with ``I`` fixed; a step that
+does not lower the NLL is not taken, so the NLL trace never rises within an
+M-step. After each M-step the state is rebuilt for the new hyperparameters (same
+active points, inserted in large blocks).
+
+Two schedules:
+
+* ``"incremental"`` (the paper): the ``n_em_iter`` M-steps are interleaved with the
+  growth of ``I``, one after each ``n_active / n_em_iter`` insertions;
+* ``"restart"``: every EM iteration re-selects ``I`` from scratch for the current
+  hyperparameters, then takes an M-step; a final E-step selects ``I`` for the
+  final hyperparameters.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import minimize
+
+from .criteria import Selector
+from .dtc import DTCState, negative_log_likelihood
+from .kernels import Hyperparameters
+
+__all__ = ["FitResult", "Progress", "fit_dtc", "grow", "m_step"]
+
+REBUILD_BLOCK = 256
+# bounds in log space for standardised inputs and targets
+LOG_LENGTHSCALE_BOUNDS = (math.log(1e-3), math.log(1e4))
+LOG_SIGNAL_VAR_BOUNDS = (math.log(1e-4), math.log(1e3))
+LOG_NOISE_VAR_BOUNDS = (math.log(1e-7), math.log(1e2))
+
+
+@dataclass(frozen=True)
+class Progress:
+    """One progress report, passed to the user's callback.
+
+    Attributes
+    ----------
+    stage : {"select", "m_step", "done"}
+    n_active : int
+        Current active-set size.
+    n_active_target : int
+        Final active-set size being aimed at.
+    em_iteration : int
+        M-steps completed so far.
+    n_em_iter : int
+    nll : float or None
+        NLL after the latest M-step (``None`` during selection).
+    output : int
+        Which output is being fitted (set by the estimator).
+    n_outputs : int
+    """
+
+    stage: str
+    n_active: int
+    n_active_target: int
+    em_iteration: int
+    n_em_iter: int
+    nll: float | None = None
+    output: int = 0
+    n_outputs: int = 1
+
+
+@dataclass
+class FitResult:
+    """Outcome of :func:`fit_dtc`.
+
+    Attributes
+    ----------
+    state : DTCState
+        Final state (active set and hyperparameters consistent).
+    hyperparameters : Hyperparameters
+    nll_trace : list of float
+        NLL after the initial E-step and after every M-step (final state last).
+    n_m_step_accepted : int
+        M-steps whose result lowered the NLL.
+    """
+
+    state: DTCState
+    hyperparameters: Hyperparameters
+    nll_trace: list[float] = field(default_factory=list)
+    n_m_step_accepted: int = 0
+
+
+def grow(
+    state: DTCState,
+    selector: Selector,
+    target: int,
+    batch_size: int,
+    report: Callable[[int], None] | None = None,
+) -> None:
+    """Insert points chosen by ``selector`` until ``state.m == target`` or none is left."""
+    target = min(target, state.capacity)
+    while state.m < target:
+        block = selector.select(state, min(batch_size, target - state.m))
+        if block.size == 0:
+            return
+        state.insert(block)
+        if report is not None:
+            report(state.m)
+
+
+def rebuild(state: DTCState, hyperparameters: Hyperparameters) -> DTCState:
+    """A new state for ``hyperparameters`` with the same active points (same order)."""
+    fresh = DTCState(state.X, state.y, hyperparameters, state.capacity)
+    active = state.active_set.copy()
+    for start in range(0, active.size, REBUILD_BLOCK):
+        fresh.insert(active[start : start + REBUILD_BLOCK])
+    return fresh
+
+
+def _bounds(n_features: int) -> list[tuple[float, float]]:
+    return [LOG_LENGTHSCALE_BOUNDS] * n_features + [LOG_SIGNAL_VAR_BOUNDS, LOG_NOISE_VAR_BOUNDS]
+
+
+def m_step(
+    X: np.ndarray,
+    y: np.ndarray,
+    active: np.ndarray,
+    hyperparameters: Hyperparameters,
+    *,
+    max_iter: int,
+    chunk_size: int,
+    rows: np.ndarray | None = None,
+) -> tuple[Hyperparameters, float, float, bool]:
+    """Bounded L-BFGS-B on the DTC NLL with ``I`` fixed (eq. 13).
+
+    Parameters
+    ----------
+    X : ndarray of shape (n, d)
+    y : ndarray of shape (n,)
+    active : ndarray of int, shape (m,)
+    hyperparameters : Hyperparameters
+        Starting point.
+    max_iter : int
+        L-BFGS-B iterations.
+    chunk_size : int
+    rows : ndarray of int or None
+        Optional subset of training rows on which the NLL is evaluated (must
+        contain ``active``); ``None`` uses all rows, as the paper does.
+
+    Returns
+    -------
+    hyperparameters : Hyperparameters
+        The new point, or the old one if no step lowered the NLL.
+    nll_before, nll_after : float
+    accepted : bool
+    """
+    if rows is not None:
+        position = np.full(X.shape[0], -1)
+        position[rows] = np.arange(rows.size)
+        X, y, active = X[rows], y[rows], position[active]
+    theta0 = hyperparameters.to_vector()
+
+    def objective(theta: np.ndarray) -> tuple[float, np.ndarray]:
+        try:
+            value, grad = negative_log_likelihood(theta, X, y, active, chunk_size=chunk_size)
+        except np.linalg.LinAlgError:
+            return math.inf, np.zeros_like(theta)
+        if not (math.isfinite(value) and np.all(np.isfinite(grad))):
+            return math.inf, np.zeros_like(theta)
+        return value, grad
+
+    nll_before, _ = objective(theta0)
+    result = minimize(
+        objective,
+        theta0,
+        jac=True,
+        method="L-BFGS-B",
+        bounds=_bounds(theta0.size - 2),
+        options={"maxiter": max_iter},
+    )
+    if math.isfinite(result.fun) and result.fun < nll_before:
+        return Hyperparameters.from_vector(result.x), nll_before, float(result.fun), True
+    return hyperparameters, nll_before, nll_before, False
+
+
+def fit_dtc(
+    X: np.ndarray,
+    y: np.ndarray,
+    hyperparameters: Hyperparameters,
+    *,
+    n_active: int,
+    selector: Selector,
+    batch_size: int = 1,
+    n_em_iter: int = 10,
+    schedule: str = "incremental",
+    m_step_iter: int = 10,
+    m_step_max_samples: int | None = None,
+    chunk_size: int = 8192,
+    rng: np.random.Generator | None = None,
+    callback: Callable[[Progress], None] | None = None,
+) -> FitResult:
+    """Greedy DTC with generalized-EM hyperparameter learning.
+
+    Parameters
+    ----------
+    X : ndarray of shape (n, d)
+        Standardised inputs.
+    y : ndarray of shape (n,)
+        Standardised targets.
+    hyperparameters : Hyperparameters
+        Initial values.
+    n_active : int
+        Final active-set size ``m`` (capped at ``n``; points that are numerical
+        duplicates are never inserted, so the final size may be smaller).
+    selector : Selector
+    batch_size : int
+        Points inserted per block (1 = the paper).
+    n_em_iter : int
+        Number of M-steps; 0 keeps the initial hyperparameters.
+    schedule : {"incremental", "restart"}
+    m_step_iter : int
+        L-BFGS-B iterations per M-step.
+    m_step_max_samples : int or None
+        If set and ``n`` is larger, each M-step evaluates the NLL on the active
+        points plus a fresh random subset of the others, this many rows in all.
+    chunk_size : int
+        Rows per block in the streamed NLL and gradient.
+    rng : numpy.random.Generator or None
+    callback : callable or None
+        Called with a :class:`Progress` after each block and each M-step.
+
+    Returns
+    -------
+    FitResult
+    """
+    if schedule not in ("incremental", "restart"):
+        raise ValueError(f"unknown EM schedule {schedule!r}; use 'incremental' or 'restart'")
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    if n_em_iter < 0:
+        raise ValueError(f"n_em_iter must be >= 0, got {n_em_iter}")
+    rng = rng if rng is not None else np.random.default_rng()
+    n = X.shape[0]
+    target = int(min(n_active, n))
+    hyp = hyperparameters
+    done_m_steps = 0
+    result = FitResult(state=DTCState(X, y, hyp, target), hyperparameters=hyp)
+
+    def emit(stage: str, m: int, nll: float | None = None) -> None:
+        if callback is not None:
+            callback(Progress(stage, m, target, done_m_steps, n_em_iter, nll))
+
+    def report(m: int) -> None:
+        emit("select", m)
+
+    def subset_rows(active: np.ndarray) -> np.ndarray | None:
+        if m_step_max_samples is None or n <= m_step_max_samples:
+            return None
+        others = np.setdiff1d(np.arange(n), active, assume_unique=False)
+        extra = max(m_step_max_samples - active.size, 0)
+        picked = rng.choice(others, size=min(extra, others.size), replace=False)
+        return np.sort(np.concatenate([active, picked]))
+
+    def do_m_step(state: DTCState) -> DTCState:
+        nonlocal hyp, done_m_steps
+        active = state.active_set.copy()
+        new_hyp, _, _, accepted = m_step(
+            X,
+            y,
+            active,
+            hyp,
+            max_iter=m_step_iter,
+            chunk_size=chunk_size,
+            rows=subset_rows(active),
+        )
+        done_m_steps += 1
+        if accepted:
+            result.n_m_step_accepted += 1
+            hyp = new_hyp
+            state = rebuild(state, hyp)
+        result.nll_trace.append(state.negative_log_likelihood())
+        emit("m_step", state.m, result.nll_trace[-1])
+        return state
+
+    state = result.state
+    if n_em_iter == 0:
+        grow(state, selector, target, batch_size, report)
+        result.nll_trace.append(state.negative_log_likelihood())
+    elif schedule == "incremental":
+        for t in range(1, n_em_iter + 1):
+            grow(state, selector, math.ceil(target * t / n_em_iter), batch_size, report)
+            if t == 1:
+                result.nll_trace.append(state.negative_log_likelihood())
+            state = do_m_step(state)
+        if state.m < target:  # the rebuild dropped points that became duplicates
+            grow(state, selector, target, batch_size, report)
+            result.nll_trace.append(state.negative_log_likelihood())
+    else:  # restart
+        for t in range(n_em_iter + 1):
+            state = DTCState(X, y, hyp, target)
+            grow(state, selector, target, batch_size, report)
+            if t == 0:
+                result.nll_trace.append(state.negative_log_likelihood())
+            if t < n_em_iter:
+                state = do_m_step(state)
+        result.nll_trace.append(state.negative_log_likelihood())
+    result.state = state
+    result.hyperparameters = hyp
+    emit("done", state.m, result.nll_trace[-1])
+    return result

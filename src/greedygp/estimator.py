@@ -1,0 +1,268 @@
+"""``SparseGPRegressor``: the scikit-learn face of greedy DTC with generalized EM.
+
+Thin by design: it validates and standardises the data, builds the initial
+hyperparameters, and for every output column calls :func:`greedygp.em.fit_dtc`
+(independent models, each with its own hyperparameters and active set, as in the
+paper); prediction and model files come from :class:`~greedygp.base.GPPredictorMixin`.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+from sklearn.base import BaseEstimator, RegressorMixin
+from sklearn.utils import check_random_state
+from sklearn.utils.validation import check_is_fitted
+
+from .base import GPPredictorMixin, register
+from .criteria import CRITERIA, Selector
+from .em import Progress, fit_dtc
+from .kernels import Hyperparameters
+from .model_file import ModelFileContents
+
+__all__ = ["SparseGPRegressor"]
+
+
+@register
+class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
+    """Sparse GP regression (DTC) with a greedily grown active set and generalized EM.
+
+    Parameters
+    ----------
+    n_active : int, default=1000
+        Final active-set size ``m``. ``n_active >= n_samples`` uses every usable
+        point, which is the exact GP.
+    criterion : {"me", "random", "ig", "cs", "sb", "variance"}, default="me"
+        Selection criterion (``"me"``: the paper's maximum error, eq. 10).
+    batch_size : int, default=1
+        Points inserted per block. 1 is the paper exactly; 16–64 runs the
+        updates as BLAS-3 products and picks each block with
+        ``min_novelty``-filtered top candidates.
+    n_em_iter : int, default=10
+        Generalized-EM M-steps; 0 keeps the initial hyperparameters.
+    em_schedule : {"incremental", "restart"}, default="incremental"
+        ``"incremental"`` interleaves the M-steps with the growth of the active
+        set (the paper); ``"restart"`` re-selects from scratch every iteration.
+    m_step_iter : int, default=5
+        L-BFGS-B iterations per M-step.
+    m_step_max_samples : int or None, default=None
+        Evaluate each M-step on the active points plus a random subset, this many
+        rows in all (``None``: all rows, as in the paper).
+    lengthscale : float or array-like of shape (d,), default=None
+        Initial SE-ARD length scales in input units; ``None``: ``sqrt(d)`` input
+        standard deviations.
+    signal_var : float, default=None
+        Initial ``sf2`` in squared target units; ``None``: the target variance.
+    noise_var : float, default=None
+        Initial ``sn2`` in squared target units; ``None``: 10% of the target variance.
+    n_candidates : int, default=59
+        ``r`` for ``criterion="sb"``: random candidates scored per inserted point.
+    min_novelty : float, default=0.5
+        Block selection: a candidate joins a block only if at least this fraction
+        of its conditional variance is not explained by the block so far.
+    chunk_size : int, default=8192
+        Rows per block in the streamed likelihood and gradient.
+    random_state : int, RandomState instance or None, default=None
+    callback : callable or None, default=None
+        Called with a :class:`greedygp.em.Progress` after every inserted block and
+        M-step (the CLI draws its progress bar from it).
+
+    Attributes
+    ----------
+    active_set_ : list of ndarray of int
+        Per output, the active training rows in insertion order.
+    hyperparameters_ : list of dict
+        Per output, ``lengthscale`` (input units), ``signal_var`` and
+        ``noise_var`` (squared target units).
+    nll_trace_ : list of list of float
+        Per output, the NLL (standardised units) after the first E-step and
+        after every M-step.
+    predictors_ : list of OutputPredictor
+        What prediction uses, in standardised units.
+    fit_time_ : list of float
+        Per output, seconds spent in :func:`greedygp.em.fit_dtc`.
+    n_features_in_ : int
+    """
+
+    def __init__(
+        self,
+        n_active: int = 1000,
+        criterion: str = "me",
+        batch_size: int = 1,
+        n_em_iter: int = 10,
+        em_schedule: str = "incremental",
+        m_step_iter: int = 5,
+        m_step_max_samples: int | None = None,
+        lengthscale: float | np.ndarray | None = None,
+        signal_var: float | None = None,
+        noise_var: float | None = None,
+        n_candidates: int = 59,
+        min_novelty: float = 0.5,
+        chunk_size: int = 8192,
+        random_state: Any = None,
+        callback: Callable[[Progress], None] | None = None,
+    ):
+        self.n_active = n_active
+        self.criterion = criterion
+        self.batch_size = batch_size
+        self.n_em_iter = n_em_iter
+        self.em_schedule = em_schedule
+        self.m_step_iter = m_step_iter
+        self.m_step_max_samples = m_step_max_samples
+        self.lengthscale = lengthscale
+        self.signal_var = signal_var
+        self.noise_var = noise_var
+        self.n_candidates = n_candidates
+        self.min_novelty = min_novelty
+        self.chunk_size = chunk_size
+        self.random_state = random_state
+        self.callback = callback
+
+    def __sklearn_tags__(self):
+        tags = super().__sklearn_tags__()
+        tags.target_tags.multi_output = True
+        tags.target_tags.single_output = True
+        return tags
+
+    def _check_params(self) -> None:
+        if self.criterion not in CRITERIA:
+            raise ValueError(
+                f"unknown criterion {self.criterion!r}; choose one of {', '.join(CRITERIA)}"
+            )
+        for name in ("n_active", "batch_size", "m_step_iter", "n_candidates", "chunk_size"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, np.integer)) or value < 1:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        if not isinstance(self.n_em_iter, (int, np.integer)) or self.n_em_iter < 0:
+            raise ValueError(f"n_em_iter must be a non-negative integer, got {self.n_em_iter!r}")
+        if self.em_schedule not in ("incremental", "restart"):
+            raise ValueError(
+                f"em_schedule must be 'incremental' or 'restart', got {self.em_schedule!r}"
+            )
+        if not 0.0 <= float(self.min_novelty) <= 1.0:
+            raise ValueError(f"min_novelty must be in [0, 1], got {self.min_novelty!r}")
+
+    def _initial_hyperparameters(self, d: int, y_scale: float) -> Hyperparameters:
+        """Initial values in standardised units (inputs and this output)."""
+        if self.lengthscale is None:
+            ell = np.full(d, math.sqrt(d))
+        else:
+            ell = np.asarray(self.lengthscale, dtype=np.float64)
+            if ell.ndim > 1 or ell.size not in (1, d):
+                raise ValueError(f"lengthscale must be a scalar or have {d} entries")
+            ell = np.broadcast_to(ell, (d,)) / self.x_scale_
+        sf2 = 1.0 if self.signal_var is None else float(self.signal_var) / y_scale**2
+        sn2 = 0.1 if self.noise_var is None else float(self.noise_var) / y_scale**2
+        return Hyperparameters.from_values(ell, sf2, sn2, d)
+
+    def fit(self, X: Any, y: Any) -> SparseGPRegressor:
+        """Fit one sparse GP per target column.
+
+        Parameters
+        ----------
+        X : array-like of shape (n, d)
+        y : array-like of shape (n,) or (n, k)
+
+        Returns
+        -------
+        self
+        """
+        self._check_params()
+        Z, Y = self._validate_fit_data(X, y)
+        n, d = Z.shape
+        self.n_samples_ = n
+        rng = np.random.default_rng(check_random_state(self.random_state).randint(2**31 - 1))
+        k = Y.shape[1]
+        self.predictors_, self.active_set_, self.nll_trace_, self.fit_time_ = [], [], [], []
+        self._raw_nll = []
+        for j in range(k):
+            callback = None
+            if self.callback is not None:
+
+                def callback(progress: Progress, j=j) -> None:
+                    self.callback(replace(progress, output=j, n_outputs=k))
+
+            selector = Selector(
+                self.criterion,
+                n_candidates=self.n_candidates,
+                min_novelty=self.min_novelty,
+                rng=rng,
+            )
+            start = time.perf_counter()
+            result = fit_dtc(
+                Z,
+                Y[:, j],
+                self._initial_hyperparameters(d, self._y_scale[j]),
+                n_active=self.n_active,
+                selector=selector,
+                batch_size=self.batch_size,
+                n_em_iter=self.n_em_iter,
+                schedule=self.em_schedule,
+                m_step_iter=self.m_step_iter,
+                m_step_max_samples=self.m_step_max_samples,
+                chunk_size=self.chunk_size,
+                rng=rng,
+                callback=callback,
+            )
+            self.fit_time_.append(time.perf_counter() - start)
+            predictor = result.state.predictor()
+            predictor.y_mean, predictor.y_scale = float(self._y_mean[j]), float(self._y_scale[j])
+            self.predictors_.append(predictor)
+            self.active_set_.append(result.state.active_set.copy())
+            self.nll_trace_.append(list(result.nll_trace))
+            self._raw_nll.append(result.nll_trace[-1])
+        return self
+
+    @property
+    def hyperparameters_(self) -> list[dict]:
+        """Per output: ``lengthscale`` [d] (input units), ``signal_var``, ``noise_var``."""
+        check_is_fitted(self, "predictors_")
+        return [
+            {
+                "lengthscale": out.hyperparameters.lengthscale * self.x_scale_,
+                "signal_var": out.hyperparameters.signal_var * out.y_scale**2,
+                "noise_var": out.hyperparameters.noise_var * out.y_scale**2,
+            }
+            for out in self.predictors_
+        ]
+
+    def log_marginal_likelihood(self) -> float | np.ndarray:
+        """Eq. 4 at the fitted state, in the caller's target units.
+
+        ``log q(y) = -NLL_std - n log(y_scale)`` (the Jacobian of the target
+        standardisation). A float for 1-D targets, else an array of shape (k,).
+        """
+        check_is_fitted(self, "predictors_")
+        values = np.array(
+            [
+                -nll - self.n_samples_ * math.log(out.y_scale)
+                for nll, out in zip(self._raw_nll, self.predictors_)
+            ]
+        )
+        return values if self._y_2d else float(values[0])
+
+    def _output_metadata(self) -> list[dict]:
+        return [
+            {
+                "active_set": [int(i) for i in active],
+                "nll_trace": [float(v) for v in trace],
+                "negative_log_likelihood": float(nll),
+                "fit_time": float(t),
+            }
+            for active, trace, nll, t in zip(
+                self.active_set_, self.nll_trace_, self._raw_nll, self.fit_time_
+            )
+        ]
+
+    def _restore(self, contents: ModelFileContents) -> None:
+        super()._restore(contents)
+        outputs = contents.metadata.get("outputs") or [{} for _ in contents.outputs]
+        self.active_set_ = [np.asarray(o.get("active_set", []), dtype=np.intp) for o in outputs]
+        self.nll_trace_ = [list(o.get("nll_trace", [])) for o in outputs]
+        self._raw_nll = [float(o.get("negative_log_likelihood", math.nan)) for o in outputs]
+        self.fit_time_ = [float(o.get("fit_time", math.nan)) for o in outputs]

@@ -1,0 +1,118 @@
+"""DTC state: incremental and block updates against dense references."""
+
+import numpy as np
+import pytest
+from reference import DenseDTC, exact_gp, smooth_problem
+from scipy.optimize import approx_fprime
+
+from greedygp.dtc import DTCState, negative_log_likelihood, predict
+from greedygp.kernels import Hyperparameters
+
+ELL = np.array([0.9, 1.3, 1.7])
+SF2, SN2 = 1.4, 0.05
+
+
+def hyp(d=3):
+    return Hyperparameters.from_values(ELL[:d], SF2, SN2, d)
+
+
+def assert_state_matches_dense(state, X, y):
+    ref = DenseDTC(X, y, state.active_set, ELL, SF2, SN2)
+    np.testing.assert_allclose(state.c, ref.c, rtol=1e-8, atol=1e-9)
+    np.testing.assert_allclose(np.maximum(state.p, 0), np.maximum(ref.p, 0), atol=1e-9)
+    np.testing.assert_allclose(state.posterior_var, ref.s, rtol=1e-7, atol=1e-9)
+    b = state.b[: state.m]
+    np.testing.assert_allclose(b @ b, ref.b_norm_sq(), rtol=1e-9)
+    np.testing.assert_allclose(state.negative_log_likelihood(), ref.nll(), rtol=1e-10)
+    np.testing.assert_allclose(state.prediction_vector(), ref.a, rtol=1e-7, atol=1e-9)
+
+
+def test_single_insertions_match_dense_at_every_step():
+    X, y = smooth_problem(80)
+    state = DTCState(X, y, hyp(), capacity=30)
+    order = np.random.default_rng(1).permutation(80)[:30]
+    for i in order:
+        assert state.insert(np.array([i])).tolist() == [i]
+        assert_state_matches_dense(state, X, y)
+
+
+@pytest.mark.parametrize("block_sizes", [[5, 7, 1, 12], [24], [3] * 8])
+def test_block_insertions_match_dense_and_singles(block_sizes):
+    X, y = smooth_problem(90)
+    order = np.random.default_rng(2).permutation(90)[: sum(block_sizes)]
+    blocks = DTCState(X, y, hyp(), capacity=len(order))
+    start = 0
+    for size in block_sizes:
+        blocks.insert(order[start : start + size])
+        start += size
+        assert_state_matches_dense(blocks, X, y)
+    singles = DTCState(X, y, hyp(), capacity=len(order))
+    for i in order:
+        singles.insert(np.array([i]))
+    m = singles.m
+    np.testing.assert_array_equal(blocks.active_set, singles.active_set)
+    for name in ("c", "p", "u2"):
+        np.testing.assert_allclose(getattr(blocks, name), getattr(singles, name), atol=1e-10)
+    np.testing.assert_allclose(blocks.L_M[:m, :m], singles.L_M[:m, :m], atol=1e-10)
+    np.testing.assert_allclose(blocks.V[:m], singles.V[:m], atol=1e-9)
+    np.testing.assert_allclose(blocks.b[:m], singles.b[:m], atol=1e-10)
+
+
+def test_all_points_active_gives_exact_gp():
+    X, y = smooth_problem(60)
+    Xs = np.random.default_rng(3).standard_normal((25, 3))
+    state = DTCState(X, y, hyp(), capacity=60)
+    for start in range(0, 60, 16):
+        state.insert(np.arange(start, min(start + 16, 60)))
+    assert state.m == 60
+    mean, var = predict(state.predictor(), Xs, return_var=True)
+    ref_mean, ref_var, ref_nll = exact_gp(X, y, Xs, ELL, SF2, SN2)
+    np.testing.assert_allclose(mean, ref_mean, rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(var, ref_var, rtol=1e-6, atol=1e-10)
+    np.testing.assert_allclose(state.negative_log_likelihood(), ref_nll, rtol=1e-10)
+
+
+def test_prediction_matches_dense_dtc():
+    X, y = smooth_problem(100)
+    Xs = np.random.default_rng(4).standard_normal((30, 3))
+    state = DTCState(X, y, hyp(), capacity=20)
+    state.insert(np.arange(0, 100, 5))
+    mean, var = predict(state.predictor(), Xs, return_var=True, chunk_size=7)
+    ref_mean, ref_var = DenseDTC(X, y, state.active_set, ELL, SF2, SN2).predict(Xs)
+    np.testing.assert_allclose(mean, ref_mean, rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(var, ref_var, rtol=1e-7, atol=1e-10)
+
+
+def test_duplicates_are_dropped_not_fatal():
+    X, y = smooth_problem(40)
+    X = np.vstack([X, X[:10]])  # exact duplicates of the first ten rows
+    y = np.concatenate([y, y[:10]])
+    state = DTCState(X, y, hyp(), capacity=50)
+    accepted = state.insert(np.array([0, 40, 1, 41, 2]))
+    assert accepted.tolist() == [0, 1, 2]
+    assert not state.available[[40, 41]].any()
+    # a duplicate of an already active point is dropped too
+    assert state.insert(np.array([42, 3])).tolist() == [3]
+    assert_state_matches_dense(state, X, y)
+
+
+def test_nll_function_matches_dense_and_state():
+    X, y = smooth_problem(70)
+    active = np.arange(0, 70, 3)
+    theta = hyp().to_vector()
+    nll, _ = negative_log_likelihood(theta, X, y, active, chunk_size=16)
+    np.testing.assert_allclose(nll, DenseDTC(X, y, active, ELL, SF2, SN2).nll(), rtol=1e-10)
+
+
+@pytest.mark.parametrize("chunk_size", [13, 1000])
+def test_nll_gradient_matches_finite_differences(chunk_size):
+    X, y = smooth_problem(60)
+    active = np.arange(0, 60, 4)
+    theta = hyp().to_vector() + np.random.default_rng(5).normal(0, 0.1, 5)
+    _, grad = negative_log_likelihood(theta, X, y, active, chunk_size=chunk_size)
+
+    def f(t):
+        return negative_log_likelihood(t, X, y, active)[0]
+
+    fd = approx_fprime(theta, f, 1e-6)
+    np.testing.assert_allclose(grad, fd, rtol=1e-4, atol=1e-5)
