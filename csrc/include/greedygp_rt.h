@@ -1,0 +1,130 @@
+/*
+ * greedygp_rt: real-time prediction from a greedygp model file (format version 1).
+ *
+ * A C11 library with no dependency beyond libc and libm. ggrt_load_file() or
+ * ggrt_load_memory() reads a model file written by greedygp's save(), validates it
+ * completely (docs/model-format.md, "Validation a reader must do") and builds a
+ * read-only model laid out for fast prediction. After loading, the predict functions
+ * perform no allocation and no system call, and never write to the model: one model
+ * may be shared between any number of threads, each with its own workspace.
+ *
+ * Errors are returned as ggrt_status codes; the load functions also write a message
+ * naming the problem into a caller-supplied buffer. Nothing in this library aborts,
+ * exits or prints.
+ *
+ * Prediction follows docs/model-format.md exactly: for a raw input x [d],
+ *   z = (x - x_mean) / x_scale
+ *   k_i = sf2 * exp(-0.5 * sum_k ((z_k - active_inputs[i,k]) / ell_k)^2)
+ *   mean = y_mean + y_scale * sum_i k_i alpha_i
+ *   latent = y_scale^2 * max(sf2 - ||L^-1 k||^2 + sn2 ||L_M^-1 L^-1 k||^2, 0)
+ *   noisy = latent + y_scale^2 * sn2
+ */
+#ifndef GREEDYGP_RT_H
+#define GREEDYGP_RT_H
+
+#include <stddef.h>
+
+#ifdef __cplusplus
+extern "C" {
+#endif
+
+#if defined(_WIN32) && defined(GGRT_BUILD_SHARED)
+#define GGRT_API __declspec(dllexport)
+#elif defined(__GNUC__) && defined(GGRT_BUILD_SHARED)
+#define GGRT_API __attribute__((visibility("default")))
+#else
+#define GGRT_API
+#endif
+
+#define GGRT_VERSION_MAJOR 0
+#define GGRT_VERSION_MINOR 1
+#define GGRT_VERSION_PATCH 0
+/* The model file format version this library reads. */
+#define GGRT_FORMAT_VERSION 1
+
+/* Status codes. 0 is success; every other value is an error. */
+typedef enum ggrt_status {
+    GGRT_OK = 0,
+    GGRT_E_ARGUMENT = 1,     /* a NULL pointer, a size of 0 or another bad argument */
+    GGRT_E_IO = 2,           /* the file could not be opened or read */
+    GGRT_E_NOMEM = 3,        /* memory allocation failed (load only) */
+    GGRT_E_NOT_MODEL = 4,    /* bad magic: not a greedygp model file */
+    GGRT_E_VERSION = 5,      /* unsupported format version */
+    GGRT_E_SIZE = 6,         /* truncated, padded, or sizes inconsistent with the file */
+    GGRT_E_CHECKSUM = 7,     /* CRC-32 mismatch: the file is corrupted */
+    GGRT_E_INVALID = 8,      /* a field has an invalid value (kernel, flags, reserved,
+                                non-finite number, non-positive scale or diagonal, ...) */
+    GGRT_E_NO_VARIANCE = 9,  /* variance requested from a model saved without factors */
+    GGRT_E_WORKSPACE = 10,   /* workspace missing or shorter than ggrt_workspace_size() */
+    GGRT_E_INPUT = 11        /* a non-finite value in the input vector */
+} ggrt_status;
+
+/* An opaque, immutable, loaded model. */
+typedef struct ggrt_model ggrt_model;
+
+/* A short static English description of a status code (never NULL). */
+GGRT_API const char *ggrt_strerror(int status);
+
+/* Library version as "MAJOR.MINOR.PATCH" (static string). */
+GGRT_API const char *ggrt_version(void);
+
+/*
+ * Load and validate a model file. On success *out receives a model to release with
+ * ggrt_free() and GGRT_OK is returned; on failure *out is set to NULL, an error code
+ * is returned and, when err != NULL and err_len > 0, a NUL-terminated message naming
+ * the problem is written to err (truncated to err_len bytes).
+ */
+GGRT_API int ggrt_load_file(const char *path, ggrt_model **out, char *err, size_t err_len);
+
+/* As ggrt_load_file(), from the size bytes at data (the buffer is not retained). */
+GGRT_API int ggrt_load_memory(const void *data, size_t size, ggrt_model **out, char *err,
+                              size_t err_len);
+
+/* Release a model (NULL is allowed). No prediction may be running on it. */
+GGRT_API void ggrt_free(ggrt_model *model);
+
+/* Model shape. For a NULL model these return 0. */
+GGRT_API size_t ggrt_n_features(const ggrt_model *model);
+GGRT_API size_t ggrt_n_outputs(const ggrt_model *model);
+/* Active-set size of output j (0 when j is out of range). */
+GGRT_API size_t ggrt_n_active(const ggrt_model *model, size_t j);
+/* 1 when the file holds the variance factors, else 0. */
+GGRT_API int ggrt_has_variance(const ggrt_model *model);
+/*
+ * Number of doubles of workspace a variance prediction needs (the largest active set,
+ * rounded up). A thread allocates it once, before its real-time loop; the mean alone
+ * needs no workspace.
+ */
+GGRT_API size_t ggrt_workspace_size(const ggrt_model *model);
+
+/*
+ * Predict for one raw input x [n_features].
+ *   mean       [n_outputs]  required: the predictive mean of every output.
+ *   latent_var [n_outputs]  optional (NULL to skip): variance of the latent function.
+ *   noisy_var  [n_outputs]  optional (NULL to skip): latent_var + noise variance.
+ *   work, work_len          needed when a variance is requested: at least
+ *                           ggrt_workspace_size(model) doubles, owned by the calling
+ *                           thread; ignored (may be NULL) for the mean alone.
+ * No allocation, no system call, no write to the model. Outputs are written only on
+ * success.
+ */
+GGRT_API int ggrt_predict(const ggrt_model *model, const double *x, double *mean,
+                          double *latent_var, double *noisy_var, double *work,
+                          size_t work_len);
+
+/*
+ * Predict for n raw inputs, X row-major [n][n_features]; results row-major
+ * [n][n_outputs] (latent_var, noisy_var optional as above). Stops at the first input
+ * that fails (e.g. a non-finite value) and returns its error; results for earlier rows
+ * are then already written. When failed_row != NULL it receives the index of the row
+ * that failed (n on success).
+ */
+GGRT_API int ggrt_predict_batch(const ggrt_model *model, size_t n, const double *X,
+                                double *mean, double *latent_var, double *noisy_var,
+                                double *work, size_t work_len, size_t *failed_row);
+
+#ifdef __cplusplus
+}
+#endif
+
+#endif /* GREEDYGP_RT_H */

@@ -1,0 +1,650 @@
+/*
+ * greedygp_rt: real-time prediction from a greedygp model file. See greedygp_rt.h and
+ * docs/model-format.md (format version 1) and docs/realtime.md.
+ *
+ * Layout after load (one allocation, 64-byte aligned arrays), per output j:
+ *   s      [d]          sqrt(1/2) / (ell_k * x_scale_k): raw (x - x_mean) to the
+ *                       pre-scaled space in which the kernel is exp(-||zs - zt_i||^2)
+ *   zt     [d][m_pad]   active inputs pre-scaled by sqrt(1/2)/ell, transposed so that
+ *                       the loop over active points is contiguous (vectorisable);
+ *                       columns m..m_pad-1 are 0
+ *   alpha2 [m_pad]      alpha * sf2 * y_scale (0 in the padding)
+ *   L, LM  [m(m+1)/2]   the two packed lower Cholesky factors (variance files only)
+ * Prediction writes nothing but the caller's arrays and stack buffers.
+ */
+#include "greedygp_rt.h"
+
+#include <math.h>
+#include <stdarg.h>
+#include <stdint.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+/* Function multi-versioning (GCC/clang ifunc, resolved once when the library loads):
+ * the hot loops get AVX-512 and AVX2+FMA versions next to the baseline x86-64 one. */
+#if defined(__x86_64__) && defined(__GNUC__) && defined(__linux__) && \
+    !defined(GGRT_NO_MULTIVERSION) && !defined(__clang__)
+#define GGRT_HOT __attribute__((target_clones("arch=x86-64-v4", "arch=x86-64-v3", "default")))
+#else
+#define GGRT_HOT
+#endif
+
+#if defined(_OPENMP) || defined(GGRT_HAVE_OMP_SIMD)
+#define GGRT_PRAGMA(x) _Pragma(#x)
+#define GGRT_SIMD GGRT_PRAGMA(omp simd)
+#define GGRT_SIMD_SUM(v) GGRT_PRAGMA(omp simd reduction(+ : v))
+#else
+#define GGRT_SIMD
+#define GGRT_SIMD_SUM(v)
+#endif
+
+#define GGRT_ALIGN 64u
+#define GGRT_PAD 8u   /* m is padded to a multiple of this many doubles */
+#define GGRT_BLOCK 256 /* active points per block of the distance computation */
+
+typedef struct ggrt_output {
+    size_t m, m_pad;
+    double y_mean, y_scale, sf2, sn2;
+    double var_scale; /* y_scale^2 */
+    const double *s, *zt, *alpha2, *L, *LM;
+} ggrt_output;
+
+struct ggrt_model {
+    void *raw; /* the malloc'ed block holding this struct and every array */
+    size_t d, k, work_len;
+    int has_var;
+    const double *x_mean;
+    const ggrt_output *out;
+};
+
+/* ------------------------------------------------------------------ messages */
+
+const char *ggrt_strerror(int status) {
+    switch (status) {
+    case GGRT_OK: return "success";
+    case GGRT_E_ARGUMENT: return "invalid argument";
+    case GGRT_E_IO: return "cannot read the model file";
+    case GGRT_E_NOMEM: return "out of memory";
+    case GGRT_E_NOT_MODEL: return "not a greedygp model file";
+    case GGRT_E_VERSION: return "unsupported model format version";
+    case GGRT_E_SIZE: return "model file truncated, padded or with inconsistent sizes";
+    case GGRT_E_CHECKSUM: return "model file checksum mismatch (corrupted)";
+    case GGRT_E_INVALID: return "invalid value in the model file";
+    case GGRT_E_NO_VARIANCE: return "the model file holds no variance factors";
+    case GGRT_E_WORKSPACE: return "workspace missing or too small";
+    case GGRT_E_INPUT: return "non-finite value in the input";
+    default: return "unknown error";
+    }
+}
+
+const char *ggrt_version(void) { return "0.1.0"; }
+
+typedef struct {
+    char *buf;
+    size_t len;
+    const char *name;
+} errsink;
+
+#if defined(__GNUC__)
+__attribute__((format(printf, 3, 4)))
+#endif
+static int fail(errsink *e, int code, const char *fmt, ...) {
+    if (e->buf && e->len > 0) {
+        int n = snprintf(e->buf, e->len, "%s: ", e->name ? e->name : "model");
+        if (n < 0) n = 0;
+        if ((size_t)n < e->len) {
+            va_list ap;
+            va_start(ap, fmt);
+            vsnprintf(e->buf + n, e->len - (size_t)n, fmt, ap);
+            va_end(ap);
+        }
+    }
+    return code;
+}
+
+/* ------------------------------------------------------------ byte helpers */
+
+static uint32_t rd32(const unsigned char *p) {
+    return (uint32_t)p[0] | ((uint32_t)p[1] << 8) | ((uint32_t)p[2] << 16) |
+           ((uint32_t)p[3] << 24);
+}
+
+static uint64_t rd64(const unsigned char *p) {
+    return (uint64_t)rd32(p) | ((uint64_t)rd32(p + 4) << 32);
+}
+
+static double rdf64(const unsigned char *p) {
+    uint64_t u = rd64(p);
+    double v;
+    memcpy(&v, &u, sizeof v);
+    return v;
+}
+
+static int mul_ok(uint64_t a, uint64_t b, uint64_t *r) {
+    if (a != 0 && b > UINT64_MAX / a) return 0;
+    *r = a * b;
+    return 1;
+}
+
+static int add_ok(uint64_t a, uint64_t b, uint64_t *r) {
+    if (b > UINT64_MAX - a) return 0;
+    *r = a + b;
+    return 1;
+}
+
+static uint32_t crc32_buf(const unsigned char *p, size_t n) {
+    uint32_t table[256]; /* built per call: no shared mutable state */
+    for (uint32_t i = 0; i < 256; i++) {
+        uint32_t c = i;
+        for (int j = 0; j < 8; j++) c = (c & 1u) ? 0xEDB88320u ^ (c >> 1) : c >> 1;
+        table[i] = c;
+    }
+    uint32_t crc = 0xFFFFFFFFu;
+    for (size_t i = 0; i < n; i++) crc = table[(crc ^ p[i]) & 0xFFu] ^ (crc >> 8);
+    return crc ^ 0xFFFFFFFFu;
+}
+
+/* ----------------------------------------------------------------- parser */
+
+#define HEADER_SIZE 64u
+#define TRAILER_SIZE 8u
+
+typedef struct {
+    const unsigned char *p;
+    uint64_t pos, end; /* end = start of the trailer */
+    errsink *e;
+} cursor;
+
+/* Claim count doubles at the cursor (checked); *at receives their offset. */
+static int take_doubles(cursor *c, uint64_t count, uint64_t *at, const char *what, size_t j) {
+    uint64_t bytes;
+    if (!mul_ok(count, 8u, &bytes) || bytes > c->end - c->pos)
+        return fail(c->e, GGRT_E_SIZE, "file ends inside output %zu %s (truncated or corrupted)",
+                    j, what);
+    *at = c->pos;
+    c->pos += bytes;
+    return GGRT_OK;
+}
+
+static int all_finite(const unsigned char *p, uint64_t count) {
+    for (uint64_t i = 0; i < count; i++)
+        if (!isfinite(rdf64(p + 8u * i))) return 0;
+    return 1;
+}
+
+/* Bump allocator over the model block; with base == NULL it only measures. */
+typedef struct {
+    unsigned char *base;
+    uint64_t off;
+    int overflow;
+} arena;
+
+static void *arena_take(arena *a, uint64_t bytes) {
+    uint64_t start, end;
+    if (!add_ok(a->off, GGRT_ALIGN - 1u, &start) || !add_ok(start & ~(uint64_t)(GGRT_ALIGN - 1u),
+                                                            bytes, &end)) {
+        a->overflow = 1;
+        return NULL;
+    }
+    start &= ~(uint64_t)(GGRT_ALIGN - 1u);
+    a->off = end;
+    return a->base ? (void *)(a->base + start) : NULL;
+}
+
+static double *arena_doubles(arena *a, uint64_t count) {
+    uint64_t bytes;
+    if (!mul_ok(count, 8u, &bytes)) {
+        a->overflow = 1;
+        return NULL;
+    }
+    return (double *)arena_take(a, bytes);
+}
+
+/*
+ * Validate the file (both passes) and, when a->base != NULL, fill the model placed at
+ * the start of the arena. Returns a status; the message is in e.
+ */
+static int parse(const unsigned char *p, size_t size, arena *a, errsink *e) {
+    if (size < HEADER_SIZE + TRAILER_SIZE)
+        return fail(e, GGRT_E_SIZE, "only %zu bytes, too short to be a greedygp model", size);
+    if (memcmp(p, "GREEDYGP", 8) != 0)
+        return fail(e, GGRT_E_NOT_MODEL, "not a greedygp model file (bad magic)");
+    uint32_t version = rd32(p + 8), flags = rd32(p + 12);
+    uint64_t total = rd64(p + 16);
+    uint32_t kernel = rd32(p + 24), d32 = rd32(p + 28), k32 = rd32(p + 32), res0 = rd32(p + 36);
+    uint64_t meta = rd64(p + 40), res1 = rd64(p + 48), res2 = rd64(p + 56);
+    if (version != GGRT_FORMAT_VERSION)
+        return fail(e, GGRT_E_VERSION,
+                    "unsupported format version %u (this library reads version %d)",
+                    (unsigned)version, GGRT_FORMAT_VERSION);
+    if (total != (uint64_t)size)
+        return fail(e, GGRT_E_SIZE,
+                    "header says %llu bytes but the file has %zu (truncated or padded)",
+                    (unsigned long long)total, size);
+    uint32_t crc = rd32(p + size - 8), res3 = rd32(p + size - 4);
+    if (crc != crc32_buf(p, size - 8))
+        return fail(e, GGRT_E_CHECKSUM, "checksum mismatch (the file is corrupted)");
+    if (kernel != 1) return fail(e, GGRT_E_INVALID, "unknown kernel id %u", (unsigned)kernel);
+    if ((flags & ~1u) || res0 || res1 || res2 || res3)
+        return fail(e, GGRT_E_INVALID, "unknown flags or non-zero reserved fields");
+    if (d32 < 1 || k32 < 1)
+        return fail(e, GGRT_E_INVALID, "n_features=%u, n_outputs=%u; both must be >= 1",
+                    (unsigned)d32, (unsigned)k32);
+    const int has_var = (int)(flags & 1u);
+    const uint64_t d = d32, k = k32;
+    cursor c = {p, HEADER_SIZE, (uint64_t)size - TRAILER_SIZE, e};
+
+    /* metadata and its padding to a multiple of 8 */
+    uint64_t meta_padded;
+    if (!add_ok(meta, 7u, &meta_padded) || (meta_padded & ~(uint64_t)7u) > c.end - c.pos)
+        return fail(e, GGRT_E_SIZE, "file ends inside the metadata (truncated or corrupted)");
+    for (uint64_t i = meta; i < (meta_padded & ~(uint64_t)7u); i++)
+        if (p[c.pos + i] != 0) return fail(e, GGRT_E_INVALID, "non-zero metadata padding");
+    c.pos += meta_padded & ~(uint64_t)7u;
+
+    uint64_t xm_at, xs_at;
+    if (d > (c.end - c.pos) / 16u)
+        return fail(e, GGRT_E_SIZE, "file ends inside x_mean/x_scale (truncated or corrupted)");
+    xm_at = c.pos;
+    xs_at = c.pos + 8u * d;
+    c.pos += 16u * d;
+    if (!all_finite(p + xm_at, 2u * d))
+        return fail(e, GGRT_E_INVALID, "non-finite value in x_mean or x_scale");
+    for (uint64_t i = 0; i < d; i++)
+        if (!(rdf64(p + xs_at + 8u * i) > 0.0))
+            return fail(e, GGRT_E_INVALID, "x_scale must be positive");
+
+    /* the model struct, the output table and x_mean come first in the block */
+    ggrt_model *model = (ggrt_model *)arena_take(a, sizeof(ggrt_model));
+    uint64_t out_bytes;
+    ggrt_output *outs = NULL;
+    if (mul_ok(k, sizeof(ggrt_output), &out_bytes)) outs = (ggrt_output *)arena_take(a, out_bytes);
+    else a->overflow = 1;
+    double *x_mean = arena_doubles(a, d);
+    if (a->base) {
+        model->raw = a->base;
+        model->d = (size_t)d;
+        model->k = (size_t)k;
+        model->has_var = has_var;
+        model->x_mean = x_mean;
+        model->out = outs;
+        model->work_len = 0;
+        for (uint64_t i = 0; i < d; i++) x_mean[i] = rdf64(p + xm_at + 8u * i);
+    }
+
+    const double half_sqrt = sqrt(0.5);
+    uint64_t max_pad = 0;
+    for (uint64_t j = 0; j < k; j++) {
+        size_t jj = (size_t)j;
+        if (c.end - c.pos < 8u)
+            return fail(e, GGRT_E_SIZE, "file ends inside output %zu header (truncated or corrupted)",
+                        jj);
+        uint64_t m = rd64(p + c.pos);
+        c.pos += 8u;
+        if (m < 1) return fail(e, GGRT_E_INVALID, "output %zu has n_active=0", jj);
+        uint64_t head_at = 0, act_at = 0, alpha_at = 0, l_at = 0, lm_at = 0, md = 0, tri = 0, m_pad;
+        int rc;
+        if ((rc = take_doubles(&c, d + 4u, &head_at, "header", jj)) != GGRT_OK) return rc;
+        if (!mul_ok(m, d, &md))
+            return fail(e, GGRT_E_SIZE, "output %zu: n_active=%llu overflows", jj,
+                        (unsigned long long)m);
+        if ((rc = take_doubles(&c, md, &act_at, "active_inputs", jj)) != GGRT_OK) return rc;
+        if ((rc = take_doubles(&c, m, &alpha_at, "alpha", jj)) != GGRT_OK) return rc;
+        if (has_var) {
+            /* m <= file size / 8 here, so m * (m + 1) cannot overflow 64 bits */
+            tri = (m % 2u == 0) ? (m / 2u) * (m + 1u) : m * ((m + 1u) / 2u);
+            if ((rc = take_doubles(&c, tri, &l_at, "chol_active", jj)) != GGRT_OK) return rc;
+            if ((rc = take_doubles(&c, tri, &lm_at, "chol_m", jj)) != GGRT_OK) return rc;
+        }
+        /* every double of the block is finite */
+        if (!all_finite(p + head_at, d + 4u))
+            return fail(e, GGRT_E_INVALID, "non-finite value in output %zu header", jj);
+        if (!all_finite(p + act_at, md))
+            return fail(e, GGRT_E_INVALID, "non-finite value in output %zu active_inputs", jj);
+        if (!all_finite(p + alpha_at, m))
+            return fail(e, GGRT_E_INVALID, "non-finite value in output %zu alpha", jj);
+        if (has_var && !(all_finite(p + l_at, tri) && all_finite(p + lm_at, tri)))
+            return fail(e, GGRT_E_INVALID, "non-finite value in output %zu Cholesky factors",
+                        jj);
+        const double y_mean = rdf64(p + head_at), y_scale = rdf64(p + head_at + 8u);
+        if (!(y_scale > 0.0)) return fail(e, GGRT_E_INVALID, "output %zu has y_scale <= 0", jj);
+        if (has_var) {
+            uint64_t off = 0;
+            for (uint64_t i = 0; i < m; off += i + 1u, i++) {
+                if (!(rdf64(p + l_at + 8u * (off + i)) > 0.0) ||
+                    !(rdf64(p + lm_at + 8u * (off + i)) > 0.0))
+                    return fail(e, GGRT_E_INVALID,
+                                "output %zu has a Cholesky factor with diagonal <= 0", jj);
+            }
+        }
+        /* derived quantities must be finite and positive (no overflow in exp/scaling) */
+        const double sf2 = exp(rdf64(p + head_at + 8u * (d + 2u)));
+        const double sn2 = exp(rdf64(p + head_at + 8u * (d + 3u)));
+        const double var_scale = y_scale * y_scale;
+        if (!(isfinite(sf2) && sf2 > 0.0 && isfinite(sn2) && sn2 > 0.0 && isfinite(var_scale) &&
+              var_scale > 0.0 && isfinite(var_scale * sn2) && isfinite(sf2 * y_scale)))
+            return fail(e, GGRT_E_INVALID,
+                        "output %zu: signal/noise variance or y_scale out of range", jj);
+        for (uint64_t i = 0; i < d; i++) {
+            double ell = exp(rdf64(p + head_at + 8u * (2u + i)));
+            double cs = half_sqrt / ell;
+            double s = cs / rdf64(p + xs_at + 8u * i);
+            /* ell = +inf (cs = 0) ignores the feature, as the Python formula does */
+            if (!(ell > 0.0 && isfinite(cs) && isfinite(s)))
+                return fail(e, GGRT_E_INVALID, "output %zu: length scale %llu out of range", jj,
+                            (unsigned long long)i);
+        }
+        const double ascale = sf2 * y_scale;
+        for (uint64_t i = 0; i < m; i++)
+            if (!isfinite(rdf64(p + alpha_at + 8u * i) * ascale))
+                return fail(e, GGRT_E_INVALID, "output %zu: alpha out of range", jj);
+
+        m_pad = (m + (GGRT_PAD - 1u)) / GGRT_PAD * GGRT_PAD; /* m <= size / 8: no overflow */
+        if (m_pad > max_pad) max_pad = m_pad;
+        uint64_t dm_pad;
+        if (!mul_ok(d, m_pad, &dm_pad)) {
+            a->overflow = 1;
+            dm_pad = 0;
+        }
+        double *s = arena_doubles(a, d);
+        double *zt = arena_doubles(a, dm_pad);
+        double *alpha2 = arena_doubles(a, m_pad);
+        double *L = has_var ? arena_doubles(a, tri) : NULL;
+        double *LM = has_var ? arena_doubles(a, tri) : NULL;
+        if (a->base) {
+            ggrt_output *o = &outs[j];
+            o->m = (size_t)m;
+            o->m_pad = (size_t)m_pad;
+            o->y_mean = y_mean;
+            o->y_scale = y_scale;
+            o->sf2 = sf2;
+            o->sn2 = sn2;
+            o->var_scale = var_scale;
+            for (uint64_t i = 0; i < d; i++) {
+                double cs = half_sqrt / exp(rdf64(p + head_at + 8u * (2u + i)));
+                s[i] = cs / rdf64(p + xs_at + 8u * i);
+                for (uint64_t r = 0; r < m_pad; r++)
+                    zt[i * m_pad + r] = r < m ? rdf64(p + act_at + 8u * (r * d + i)) * cs : 0.0;
+            }
+            for (uint64_t r = 0; r < m_pad; r++)
+                alpha2[r] = r < m ? rdf64(p + alpha_at + 8u * r) * ascale : 0.0;
+            if (has_var) {
+                for (uint64_t i = 0; i < tri; i++) {
+                    L[i] = rdf64(p + l_at + 8u * i);
+                    LM[i] = rdf64(p + lm_at + 8u * i);
+                }
+            }
+            o->s = s;
+            o->zt = zt;
+            o->alpha2 = alpha2;
+            o->L = L;
+            o->LM = LM;
+        }
+    }
+    if (c.pos != c.end)
+        return fail(e, GGRT_E_SIZE, "%llu unexpected bytes before the trailer",
+                    (unsigned long long)(c.end - c.pos));
+    if (a->base) model->work_len = (size_t)max_pad;
+    (void)arena_take(a, 0);
+    if (a->overflow) return fail(e, GGRT_E_NOMEM, "model too large for this machine");
+    return GGRT_OK;
+}
+
+static int load_named(const unsigned char *p, size_t size, ggrt_model **out, errsink *e) {
+    arena measure = {NULL, 0, 0};
+    int rc = parse(p, size, &measure, e);
+    if (rc != GGRT_OK) return rc;
+    uint64_t bytes;
+    if (!add_ok(measure.off, GGRT_ALIGN, &bytes) || bytes > (uint64_t)SIZE_MAX)
+        return fail(e, GGRT_E_NOMEM, "model too large for this machine");
+    void *raw = malloc((size_t)bytes);
+    if (!raw) return fail(e, GGRT_E_NOMEM, "cannot allocate %llu bytes for the model",
+                          (unsigned long long)bytes);
+    uintptr_t base = ((uintptr_t)raw + (GGRT_ALIGN - 1u)) & ~(uintptr_t)(GGRT_ALIGN - 1u);
+    arena fill = {(unsigned char *)base, 0, 0};
+    rc = parse(p, size, &fill, e);
+    if (rc != GGRT_OK) { /* cannot happen: the same bytes passed the first pass */
+        free(raw);
+        return rc;
+    }
+    ggrt_model *model = (ggrt_model *)fill.base;
+    model->raw = raw;
+    *out = model;
+    return GGRT_OK;
+}
+
+int ggrt_load_memory(const void *data, size_t size, ggrt_model **out, char *err,
+                     size_t err_len) {
+    errsink e = {err, err_len, "model"};
+    if (err && err_len) err[0] = '\0';
+    if (!out) return fail(&e, GGRT_E_ARGUMENT, "out is NULL");
+    *out = NULL;
+    if (!data) return fail(&e, GGRT_E_ARGUMENT, "data is NULL");
+    return load_named((const unsigned char *)data, size, out, &e);
+}
+
+int ggrt_load_file(const char *path, ggrt_model **out, char *err, size_t err_len) {
+    errsink e = {err, err_len, path ? path : "model"};
+    if (err && err_len) err[0] = '\0';
+    if (!out) return fail(&e, GGRT_E_ARGUMENT, "out is NULL");
+    *out = NULL;
+    if (!path) return fail(&e, GGRT_E_ARGUMENT, "path is NULL");
+    FILE *f = fopen(path, "rb");
+    if (!f) return fail(&e, GGRT_E_IO, "cannot open the model file");
+    size_t cap = 1u << 16, len = 0;
+    unsigned char *buf = (unsigned char *)malloc(cap);
+    if (!buf) {
+        fclose(f);
+        return fail(&e, GGRT_E_NOMEM, "cannot allocate a read buffer");
+    }
+    for (;;) {
+        if (len == cap) {
+            if (cap > SIZE_MAX / 2u) {
+                free(buf);
+                fclose(f);
+                return fail(&e, GGRT_E_NOMEM, "model file too large");
+            }
+            unsigned char *nb = (unsigned char *)realloc(buf, cap * 2u);
+            if (!nb) {
+                free(buf);
+                fclose(f);
+                return fail(&e, GGRT_E_NOMEM, "cannot allocate a read buffer");
+            }
+            buf = nb;
+            cap *= 2u;
+        }
+        size_t got = fread(buf + len, 1, cap - len, f);
+        len += got;
+        if (got == 0) break;
+    }
+    int read_error = ferror(f);
+    fclose(f);
+    if (read_error) {
+        free(buf);
+        return fail(&e, GGRT_E_IO, "cannot read the model file (is it a directory?)");
+    }
+    int rc = load_named(buf, len, out, &e);
+    free(buf);
+    return rc;
+}
+
+void ggrt_free(ggrt_model *model) {
+    if (model) free(model->raw);
+}
+
+size_t ggrt_n_features(const ggrt_model *model) { return model ? model->d : 0; }
+size_t ggrt_n_outputs(const ggrt_model *model) { return model ? model->k : 0; }
+size_t ggrt_n_active(const ggrt_model *model, size_t j) {
+    return (model && j < model->k) ? model->out[j].m : 0;
+}
+int ggrt_has_variance(const ggrt_model *model) { return model ? model->has_var : 0; }
+size_t ggrt_workspace_size(const ggrt_model *model) { return model ? model->work_len : 0; }
+
+/* -------------------------------------------------------------- prediction */
+
+/*
+ * exp(x) for x <= 0, branch-free so that the loops calling it vectorise. Cody-Waite
+ * reduction x = n ln2 + r, |r| <= ln2/2, Taylor polynomial of degree 13 (truncation
+ * error < 5e-18 relative) by Horner, scaling by 2^n through the exponent bits.
+ * Relative error about 1 ulp; exp(x) for x < -708 (below 3.3e-308) returns 0.
+ */
+static inline double exp_neg(double x) {
+    const double shifter = 6755399441055744.0; /* 1.5 * 2^52 */
+    const double log2e = 1.4426950408889634074;
+    const double ln2hi = 6.93147180369123816490e-01, ln2lo = 1.90821492927058770002e-10;
+    const double xc = x < -708.0 ? -708.0 : x;
+    double kd = xc * log2e + shifter;
+    uint64_t ki;
+    memcpy(&ki, &kd, sizeof ki);
+    kd -= shifter;
+    const double r = (xc - kd * ln2hi) - kd * ln2lo;
+    double q = 1.0 / 6227020800.0;
+    q = q * r + 1.0 / 479001600.0;
+    q = q * r + 1.0 / 39916800.0;
+    q = q * r + 1.0 / 3628800.0;
+    q = q * r + 1.0 / 362880.0;
+    q = q * r + 1.0 / 40320.0;
+    q = q * r + 1.0 / 5040.0;
+    q = q * r + 1.0 / 720.0;
+    q = q * r + 1.0 / 120.0;
+    q = q * r + 1.0 / 24.0;
+    q = q * r + 1.0 / 6.0;
+    q = q * r + 0.5;
+    q = q * r + 1.0;
+    q = q * r + 1.0;
+    const uint64_t sbits = (ki + 1023u) << 52;
+    double scale;
+    memcpy(&scale, &sbits, sizeof scale);
+    const double v = q * scale;
+    return x < -708.0 ? 0.0 : v;
+}
+
+/*
+ * Mean of one output for the raw input x [d]; when e != NULL also store
+ * e_i = exp(-||zs - zt_i||^2) = k_i / sf2 for i < m_pad, where
+ * zs = (x - x_mean) * s is the input pre-scaled the same way as zt.
+ */
+GGRT_HOT
+static double output_mean(const ggrt_output *o, size_t d, const double *x,
+                          const double *x_mean, double *e) {
+    double acc[GGRT_BLOCK];
+    double sum = 0.0;
+    const size_t m_pad = o->m_pad;
+    const double *s = o->s;
+    for (size_t i0 = 0; i0 < m_pad; i0 += GGRT_BLOCK) {
+        const size_t nb = (m_pad - i0) < GGRT_BLOCK ? (m_pad - i0) : GGRT_BLOCK;
+        {
+            const double z0 = (x[0] - x_mean[0]) * s[0];
+            const double *col = o->zt + i0;
+            GGRT_SIMD
+            for (size_t i = 0; i < nb; i++) {
+                const double t = z0 - col[i];
+                acc[i] = t * t;
+            }
+        }
+        for (size_t k = 1; k < d; k++) {
+            const double zk = (x[k] - x_mean[k]) * s[k];
+            const double *col = o->zt + k * m_pad + i0;
+            GGRT_SIMD
+            for (size_t i = 0; i < nb; i++) {
+                const double t = zk - col[i];
+                acc[i] += t * t;
+            }
+        }
+        const double *al = o->alpha2 + i0;
+        if (e) {
+            double *eb = e + i0;
+            GGRT_SIMD_SUM(sum)
+            for (size_t i = 0; i < nb; i++) {
+                const double v = exp_neg(-acc[i]);
+                eb[i] = v;
+                sum += v * al[i];
+            }
+        } else {
+            GGRT_SIMD_SUM(sum)
+            for (size_t i = 0; i < nb; i++) sum += exp_neg(-acc[i]) * al[i];
+        }
+    }
+    return o->y_mean + sum;
+}
+
+/* v <- P^-1 v for a lower triangular P packed by rows; returns ||P^-1 v||^2. */
+GGRT_HOT
+static double forward_solve_packed(const double *P, size_t m, double *v) {
+    double norm2 = 0.0;
+    const double *row = P;
+    for (size_t i = 0; i < m; i++) {
+        double s = 0.0;
+        GGRT_SIMD_SUM(s)
+        for (size_t j = 0; j < i; j++) s += row[j] * v[j];
+        const double vi = (v[i] - s) / row[i];
+        v[i] = vi;
+        norm2 += vi * vi;
+        row += i + 1;
+    }
+    return norm2;
+}
+
+static int predict_one(const ggrt_model *model, const double *x, double *mean,
+                       double *latent_var, double *noisy_var, double *work) {
+    const size_t d = model->d;
+    for (size_t i = 0; i < d; i++)
+        if (!isfinite(x[i])) return GGRT_E_INPUT;
+    const int want_var = latent_var != NULL || noisy_var != NULL;
+    for (size_t j = 0; j < model->k; j++) {
+        const ggrt_output *o = &model->out[j];
+        mean[j] = output_mean(o, d, x, model->x_mean, want_var ? work : NULL);
+        if (want_var) {
+            const double sf2 = o->sf2;
+            const double w2 = forward_solve_packed(o->L, o->m, work);
+            const double u2 = forward_solve_packed(o->LM, o->m, work);
+            double lat = sf2 - sf2 * sf2 * w2 + o->sn2 * sf2 * sf2 * u2;
+            lat = lat > 0.0 ? o->var_scale * lat : 0.0;
+            if (latent_var) latent_var[j] = lat;
+            if (noisy_var) noisy_var[j] = lat + o->var_scale * o->sn2;
+        }
+    }
+    return GGRT_OK;
+}
+
+static int check_call(const ggrt_model *model, const void *x, const double *mean,
+                      const double *latent_var, const double *noisy_var, const double *work,
+                      size_t work_len) {
+    if (!model || !x || !mean) return GGRT_E_ARGUMENT;
+    if (latent_var || noisy_var) {
+        if (!model->has_var) return GGRT_E_NO_VARIANCE;
+        if (!work || work_len < model->work_len) return GGRT_E_WORKSPACE;
+    }
+    return GGRT_OK;
+}
+
+int ggrt_predict(const ggrt_model *model, const double *x, double *mean, double *latent_var,
+                 double *noisy_var, double *work, size_t work_len) {
+    int rc = check_call(model, x, mean, latent_var, noisy_var, work, work_len);
+    if (rc != GGRT_OK) return rc;
+    return predict_one(model, x, mean, latent_var, noisy_var, work);
+}
+
+int ggrt_predict_batch(const ggrt_model *model, size_t n, const double *X, double *mean,
+                       double *latent_var, double *noisy_var, double *work, size_t work_len,
+                       size_t *failed_row) {
+    if (failed_row) *failed_row = 0;
+    if (n == 0) {
+        if (!model) return GGRT_E_ARGUMENT;
+        return GGRT_OK;
+    }
+    int rc = check_call(model, X, mean, latent_var, noisy_var, work, work_len);
+    if (rc != GGRT_OK) return rc;
+    const size_t d = model->d, k = model->k;
+    for (size_t r = 0; r < n; r++) {
+        rc = predict_one(model, X + r * d, mean + r * k, latent_var ? latent_var + r * k : NULL,
+                         noisy_var ? noisy_var + r * k : NULL, work);
+        if (rc != GGRT_OK) {
+            if (failed_row) *failed_row = r;
+            return rc;
+        }
+    }
+    if (failed_row) *failed_row = n;
+    return GGRT_OK;
+}

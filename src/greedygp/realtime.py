@@ -1,0 +1,353 @@
+"""Microsecond prediction through the C library ``greedygp_rt`` (``csrc/``).
+
+The C predictor loads a model file written by ``save()`` (format version 1, see
+``docs/model-format.md``), validates it completely, and predicts with no allocation
+and no system call. This module is its :mod:`ctypes` binding, for Python control
+loops and for testing the C code against the Python library.
+
+The shared library is built by the package's normal install (``pip install .`` or
+``pip install -e .``) as ``greedygp/_greedygp_rt*.so``. The environment variable
+``GREEDYGP_RT_LIBRARY`` may name another build of it (e.g. one made with CMake).
+Importing :mod:`greedygp` never fails because the library is missing; using
+:class:`RealtimePredictor` then raises :class:`RealtimeUnavailableError`.
+
+Examples
+--------
+>>> from greedygp.realtime import RealtimePredictor
+>>> rt = RealtimePredictor.load("model.ggp")            # doctest: +SKIP
+>>> mean = rt.predict(x)                                 # doctest: +SKIP
+>>> mean, latent_var, noisy_var = rt.predict(x, variance=True)  # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import ctypes
+import importlib.machinery
+import os
+from pathlib import Path
+
+import numpy as np
+
+__all__ = [
+    "RealtimeError",
+    "RealtimePredictor",
+    "RealtimeUnavailableError",
+    "library_path",
+]
+
+_ENV_VAR = "GREEDYGP_RT_LIBRARY"
+_ERR_LEN = 1024
+_c_size_t = ctypes.c_size_t
+_c_void_p = ctypes.c_void_p
+
+#: Status codes of ``greedygp_rt.h`` by name.
+STATUS_NAMES = {
+    0: "GGRT_OK",
+    1: "GGRT_E_ARGUMENT",
+    2: "GGRT_E_IO",
+    3: "GGRT_E_NOMEM",
+    4: "GGRT_E_NOT_MODEL",
+    5: "GGRT_E_VERSION",
+    6: "GGRT_E_SIZE",
+    7: "GGRT_E_CHECKSUM",
+    8: "GGRT_E_INVALID",
+    9: "GGRT_E_NO_VARIANCE",
+    10: "GGRT_E_WORKSPACE",
+    11: "GGRT_E_INPUT",
+}
+
+
+class RealtimeUnavailableError(RuntimeError):
+    """The C library was not built or cannot be loaded."""
+
+
+class RealtimeError(ValueError):
+    """An error returned by the C library.
+
+    Attributes
+    ----------
+    code : int
+        The ``ggrt_status`` code.
+    name : str
+        Its symbolic name, e.g. ``"GGRT_E_CHECKSUM"``.
+    message : str
+        The library's message naming the problem.
+    """
+
+    def __init__(self, code: int, message: str):
+        self.code = int(code)
+        self.name = STATUS_NAMES.get(self.code, f"status {self.code}")
+        self.message = message
+        super().__init__(f"{message} [{self.name}]")
+
+
+_lib: ctypes.CDLL | None = None
+_lib_error: str | None = None
+
+
+def library_path() -> Path | None:
+    """Path of the C shared library that would be loaded, or None if there is none."""
+    env = os.environ.get(_ENV_VAR)
+    if env:
+        return Path(env)
+    here = Path(__file__).resolve().parent
+    for suffix in importlib.machinery.EXTENSION_SUFFIXES:
+        candidate = here / f"_greedygp_rt{suffix}"
+        if candidate.is_file():
+            return candidate
+    return None
+
+
+def _load_library() -> ctypes.CDLL:
+    global _lib, _lib_error
+    if _lib is not None:
+        return _lib
+    if _lib_error is not None:
+        raise RealtimeUnavailableError(_lib_error)
+    path = library_path()
+    if path is None:
+        _lib_error = (
+            "the greedygp_rt C library is not built: reinstall greedygp with a C compiler "
+            f"available (pip install .), or set {_ENV_VAR} to a built libgreedygp_rt"
+        )
+        raise RealtimeUnavailableError(_lib_error)
+    try:
+        lib = ctypes.CDLL(str(path))
+    except OSError as exc:
+        _lib_error = f"cannot load the greedygp_rt C library {path}: {exc}"
+        raise RealtimeUnavailableError(_lib_error) from None
+    P = ctypes.POINTER
+    lib.ggrt_strerror.argtypes = [ctypes.c_int]
+    lib.ggrt_strerror.restype = ctypes.c_char_p
+    lib.ggrt_version.argtypes = []
+    lib.ggrt_version.restype = ctypes.c_char_p
+    lib.ggrt_load_file.argtypes = [ctypes.c_char_p, P(_c_void_p), ctypes.c_char_p, _c_size_t]
+    lib.ggrt_load_file.restype = ctypes.c_int
+    lib.ggrt_load_memory.argtypes = [
+        ctypes.c_char_p, _c_size_t, P(_c_void_p), ctypes.c_char_p, _c_size_t,
+    ]
+    lib.ggrt_load_memory.restype = ctypes.c_int
+    lib.ggrt_free.argtypes = [_c_void_p]
+    lib.ggrt_free.restype = None
+    for name in ("ggrt_n_features", "ggrt_n_outputs", "ggrt_workspace_size"):
+        getattr(lib, name).argtypes = [_c_void_p]
+        getattr(lib, name).restype = _c_size_t
+    lib.ggrt_n_active.argtypes = [_c_void_p, _c_size_t]
+    lib.ggrt_n_active.restype = _c_size_t
+    lib.ggrt_has_variance.argtypes = [_c_void_p]
+    lib.ggrt_has_variance.restype = ctypes.c_int
+    # raw addresses (int) rather than ctypes pointers: the cheapest call path
+    lib.ggrt_predict.argtypes = [_c_void_p] * 6 + [_c_size_t]
+    lib.ggrt_predict.restype = ctypes.c_int
+    lib.ggrt_predict_batch.argtypes = (
+        [_c_void_p, _c_size_t] + [_c_void_p] * 5 + [_c_size_t, P(_c_size_t)]
+    )
+    lib.ggrt_predict_batch.restype = ctypes.c_int
+    _lib = lib
+    return lib
+
+
+def is_available() -> bool:
+    """True when the C library can be loaded."""
+    try:
+        _load_library()
+    except RealtimeUnavailableError:
+        return False
+    return True
+
+
+def c_version() -> str:
+    """Version string of the loaded C library."""
+    return _load_library().ggrt_version().decode()
+
+
+class RealtimePredictor:
+    """A model file loaded into the C predictor.
+
+    Build with :meth:`load` (a path) or :meth:`from_bytes`. The loaded model is
+    read-only on the C side; one instance may serve several threads only if each uses
+    its own output buffers, so this wrapper (which reuses its buffers) is meant for
+    one thread. ``predict`` returns fresh arrays unless ``out`` buffers are given.
+
+    Attributes
+    ----------
+    n_features : int
+    n_outputs : int
+    n_active : list of int
+        Active-set size per output.
+    has_variance : bool
+        Whether the file holds the factors needed for the predictive variance.
+    """
+
+    def __init__(self, handle: int, lib: ctypes.CDLL):
+        """Wrap a loaded model handle; use :meth:`load` or :meth:`from_bytes` instead."""
+        self._lib = lib
+        self._handle = handle
+        self.n_features = int(lib.ggrt_n_features(handle))
+        self.n_outputs = int(lib.ggrt_n_outputs(handle))
+        self.n_active = [int(lib.ggrt_n_active(handle, j)) for j in range(self.n_outputs)]
+        self.has_variance = bool(lib.ggrt_has_variance(handle))
+        self._work_len = int(lib.ggrt_workspace_size(handle))
+        self._work = np.zeros(max(self._work_len, 1))
+        self._x = np.zeros(self.n_features)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> RealtimePredictor:
+        """Load and validate a model file.
+
+        Parameters
+        ----------
+        path : str or path-like
+
+        Returns
+        -------
+        RealtimePredictor
+
+        Raises
+        ------
+        RealtimeError
+            The file is missing, unreadable, malformed or of another version; the
+            message names the problem.
+        RealtimeUnavailableError
+            The C library is not built.
+        """
+        lib = _load_library()
+        handle = _c_void_p()
+        err = ctypes.create_string_buffer(_ERR_LEN)
+        rc = lib.ggrt_load_file(os.fsencode(os.fspath(path)), ctypes.byref(handle), err, _ERR_LEN)
+        if rc != 0:
+            raise RealtimeError(rc, err.value.decode("utf-8", "replace"))
+        return cls(int(handle.value), lib)
+
+    @classmethod
+    def from_bytes(cls, data: bytes) -> RealtimePredictor:
+        """Load and validate a model from the bytes of a model file (see :meth:`load`)."""
+        lib = _load_library()
+        data = bytes(data)
+        handle = _c_void_p()
+        err = ctypes.create_string_buffer(_ERR_LEN)
+        rc = lib.ggrt_load_memory(data, len(data), ctypes.byref(handle), err, _ERR_LEN)
+        if rc != 0:
+            raise RealtimeError(rc, err.value.decode("utf-8", "replace"))
+        return cls(int(handle.value), lib)
+
+    def close(self) -> None:
+        """Release the C model (also done when the object is garbage collected)."""
+        handle, self._handle = getattr(self, "_handle", None), None
+        if handle:
+            self._lib.ggrt_free(handle)
+
+    def __del__(self) -> None:
+        self.close()
+
+    def __enter__(self) -> RealtimePredictor:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _check_open(self) -> int:
+        if not self._handle:
+            raise ValueError("this RealtimePredictor has been closed")
+        return self._handle
+
+    def _raise(self, rc: int, row: int | None = None) -> None:
+        message = self._lib.ggrt_strerror(rc).decode()
+        if row is not None:
+            message = f"input row {row}: {message}"
+        raise RealtimeError(rc, message)
+
+    def predict(
+        self, x: np.ndarray, variance: bool = False
+    ) -> np.ndarray | tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Predict every output for one raw input vector.
+
+        Parameters
+        ----------
+        x : array-like of shape (n_features,)
+        variance : bool, default False
+            Also return the latent and noisy predictive variances (needs a model
+            saved with variance factors).
+
+        Returns
+        -------
+        mean : ndarray of shape (n_outputs,)
+            When ``variance`` is False.
+        (mean, latent_var, noisy_var) : tuple of three ndarrays of shape (n_outputs,)
+            When ``variance`` is True.
+
+        Raises
+        ------
+        RealtimeError
+            Non-finite input, or variance requested from a model without factors.
+        ValueError
+            ``x`` has the wrong size.
+        """
+        handle = self._check_open()
+        xa = np.asarray(x, dtype=np.float64)
+        if xa.size != self.n_features:
+            raise ValueError(f"x has {xa.size} values, the model has {self.n_features} features")
+        if not (xa.flags.c_contiguous and xa.ndim == 1):
+            xa = np.ascontiguousarray(xa.reshape(-1))
+        mean = np.empty(self.n_outputs)
+        if not variance:
+            rc = self._lib.ggrt_predict(handle, xa.ctypes.data, mean.ctypes.data, None, None,
+                                        None, 0)
+            if rc:
+                self._raise(rc)
+            return mean
+        latent = np.empty(self.n_outputs)
+        noisy = np.empty(self.n_outputs)
+        rc = self._lib.ggrt_predict(handle, xa.ctypes.data, mean.ctypes.data, latent.ctypes.data,
+                                    noisy.ctypes.data, self._work.ctypes.data, self._work_len)
+        if rc:
+            self._raise(rc)
+        return mean, latent, noisy
+
+    def predict_batch(
+        self, X: np.ndarray, variance: bool = False
+    ) -> np.ndarray | tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Predict every output for many raw inputs.
+
+        Parameters
+        ----------
+        X : array-like of shape (n_samples, n_features)
+        variance : bool, default False
+
+        Returns
+        -------
+        mean : ndarray of shape (n_samples, n_outputs)
+            When ``variance`` is False.
+        (mean, latent_var, noisy_var) : tuple of three such arrays
+            When ``variance`` is True.
+
+        Raises
+        ------
+        RealtimeError
+            A row holds a non-finite value (the message gives the row), or variance
+            requested from a model without factors.
+        ValueError
+            ``X`` has the wrong shape.
+        """
+        handle = self._check_open()
+        Xa = np.ascontiguousarray(X, dtype=np.float64)
+        if Xa.ndim != 2 or Xa.shape[1] != self.n_features:
+            raise ValueError(
+                f"X has shape {Xa.shape}, expected (n_samples, {self.n_features})"
+            )
+        n = Xa.shape[0]
+        mean = np.empty((n, self.n_outputs))
+        failed = _c_size_t(0)
+        if variance:
+            latent = np.empty((n, self.n_outputs))
+            noisy = np.empty((n, self.n_outputs))
+            ptrs = (latent.ctypes.data, noisy.ctypes.data, self._work.ctypes.data, self._work_len)
+        else:
+            ptrs = (None, None, None, 0)
+        rc = self._lib.ggrt_predict_batch(handle, n, Xa.ctypes.data, mean.ctypes.data, *ptrs,
+                                          ctypes.byref(failed))
+        if rc:
+            self._raise(rc, int(failed.value) if rc == 11 else None)
+        if variance:
+            return mean, latent, noisy
+        return mean

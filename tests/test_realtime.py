@@ -1,0 +1,378 @@
+"""The C predictor (``csrc/``, through ``greedygp.realtime``) against the Python library.
+
+Random models are built directly as :class:`ModelFileContents` (random active inputs,
+random ``alpha``, Cholesky factors of real SE-ARD kernel matrices) and compared with a
+NumPy implementation of the prediction formulas of ``docs/model-format.md``; a model
+fitted by :class:`greedygp.SparseGPRegressor` is compared with its ``predict``.
+"""
+
+from __future__ import annotations
+
+import struct
+import zlib
+
+import numpy as np
+import pytest
+
+from greedygp.kernels import Hyperparameters
+from greedygp.model_file import (
+    ModelFileContents,
+    ModelFileError,
+    OutputPredictor,
+    decode_model,
+    encode_model,
+    read_model,
+    write_model,
+)
+from greedygp.realtime import RealtimeError, RealtimePredictor, is_available
+
+pytestmark = pytest.mark.skipif(
+    not is_available(), reason="greedygp_rt C library not built (pip install . with a C compiler)"
+)
+
+RTOL = 1e-12
+
+
+def _kernel(Z1: np.ndarray, Z2: np.ndarray, hyp: Hyperparameters) -> np.ndarray:
+    """SE-ARD by explicit differences, exactly as written in docs/model-format.md."""
+    diff = (Z1[:, None, :] - Z2[None, :, :]) / np.exp(hyp.log_lengthscale)
+    return np.exp(hyp.log_signal_var) * np.exp(-0.5 * np.sum(diff**2, axis=-1))
+
+
+def random_model(
+    rng: np.random.Generator, d: int, k: int, m: int | list[int], variance: bool = True
+) -> ModelFileContents:
+    """A random but well-formed model: real kernel Cholesky factors, random alpha."""
+    ms = [m] * k if isinstance(m, int) else list(m)
+    outputs = []
+    for j in range(k):
+        mj = ms[j]
+        hyp = Hyperparameters(
+            rng.normal(0.3, 0.3, size=d), float(rng.normal(0, 0.5)), float(rng.uniform(-5, -1))
+        )
+        active = rng.normal(size=(mj, d))
+        alpha = rng.normal(size=mj)
+        chol_active = chol_m = None
+        if variance:
+            K = _kernel(active, active, hyp) + 1e-6 * np.exp(hyp.log_signal_var) * np.eye(mj)
+            chol_active = np.linalg.cholesky(K)
+            V = rng.normal(size=(mj, 3 * mj)) * 0.3
+            chol_m = np.linalg.cholesky(np.exp(hyp.log_noise_var) * np.eye(mj) + V @ V.T)
+        outputs.append(
+            OutputPredictor(
+                hyp, active, alpha, chol_active, chol_m,
+                y_mean=float(rng.normal()), y_scale=float(rng.uniform(0.5, 3.0)),
+            )
+        )
+    return ModelFileContents(
+        x_mean=rng.normal(size=d), x_scale=rng.uniform(0.5, 2.0, size=d), outputs=outputs,
+        metadata={"library": "greedygp", "test": True},
+    )
+
+
+def reference_predict(contents: ModelFileContents, X: np.ndarray):
+    """NumPy implementation of docs/model-format.md "Prediction": mean, latent, noisy."""
+    Z = (X - contents.x_mean) / contents.x_scale
+    means, latents, noisys = [], [], []
+    for out in contents.outputs:
+        hyp = out.hyperparameters
+        Ks = _kernel(Z, out.active_inputs, hyp)  # (n, m)
+        means.append(out.y_mean + out.y_scale * Ks @ out.alpha)
+        if out.chol_active is not None:
+            from scipy.linalg import solve_triangular
+
+            W = solve_triangular(out.chol_active, Ks.T, lower=True)
+            U = solve_triangular(out.chol_m, W, lower=True)
+            sf2, sn2 = np.exp(hyp.log_signal_var), np.exp(hyp.log_noise_var)
+            lat = out.y_scale**2 * np.maximum(
+                sf2 - np.sum(W**2, axis=0) + sn2 * np.sum(U**2, axis=0), 0.0
+            )
+            latents.append(lat)
+            noisys.append(lat + out.y_scale**2 * sn2)
+    mean = np.stack(means, axis=1)
+    if latents:
+        return mean, np.stack(latents, axis=1), np.stack(noisys, axis=1)
+    return mean, None, None
+
+
+def _mean_scale(contents: ModelFileContents, X: np.ndarray) -> np.ndarray:
+    """|y_mean| + y_scale * sum_i |k_i alpha_i|: the size of the terms the mean sums.
+
+    The relative tolerance applies to this (the condition of the sum); it equals |mean|
+    up to cancellation between the terms.
+    """
+    Z = (X - contents.x_mean) / contents.x_scale
+    cols = []
+    for out in contents.outputs:
+        Ks = _kernel(Z, out.active_inputs, out.hyperparameters)
+        cols.append(abs(out.y_mean) + out.y_scale * np.abs(Ks) @ np.abs(out.alpha))
+    return np.stack(cols, axis=1)
+
+
+def _var_scale(contents: ModelFileContents) -> np.ndarray:
+    """y_scale^2 * (sf2 + sn2) per output: the size of the terms of the variance."""
+    return np.array([
+        o.y_scale**2 * (np.exp(o.hyperparameters.log_signal_var)
+                        + np.exp(o.hyperparameters.log_noise_var))
+        for o in contents.outputs
+    ])
+
+
+def _inputs(rng: np.random.Generator, contents: ModelFileContents, n: int) -> np.ndarray:
+    """Raw inputs near and between the active points (some far away)."""
+    d = contents.n_features
+    z = rng.normal(size=(n, d)) * rng.choice([0.3, 1.0, 3.0], size=(n, 1))
+    near = min(n // 4, contents.outputs[0].n_active)
+    z[:near] = contents.outputs[0].active_inputs[:near] + 1e-3 * z[:near]
+    return contents.x_mean + contents.x_scale * z
+
+
+@pytest.mark.parametrize(
+    ("d", "k", "m"),
+    [(1, 1, 1), (3, 2, 7), (21, 7, 50), (5, 3, [1, 9, 300]), (21, 2, 257), (70, 1, 40)],
+)
+def test_matches_reference(tmp_path, d, k, m):
+    rng = np.random.default_rng(zlib.crc32(repr((d, k, m)).encode()))
+    contents = random_model(rng, d, k, m)
+    path = tmp_path / "model.ggp"
+    write_model(path, contents)
+    X = _inputs(rng, contents, 40)
+    ref_mean, ref_lat, ref_noisy = reference_predict(contents, X)
+
+    with RealtimePredictor.load(path) as rt:
+        assert rt.n_features == d and rt.n_outputs == k and rt.has_variance
+        assert rt.n_active == ([m] * k if isinstance(m, int) else m)
+        mean_b, lat_b, noisy_b = rt.predict_batch(X, variance=True)
+        scale = _mean_scale(contents, X)
+        vscale = _var_scale(contents)
+        np.testing.assert_array_less(np.abs(mean_b - ref_mean), RTOL * scale)
+        vscale = np.broadcast_to(vscale, lat_b.shape)
+        np.testing.assert_array_less(np.abs(lat_b - ref_lat), RTOL * vscale)
+        np.testing.assert_array_less(np.abs(noisy_b - ref_noisy), RTOL * vscale)
+        # the mean is accurate relative to itself wherever the sum does not cancel
+        ok = np.abs(ref_mean) > 1e-3 * scale
+        np.testing.assert_allclose(mean_b[ok], ref_mean[ok], rtol=RTOL * 1e3, atol=0)
+        for i in range(len(X)):
+            mean = rt.predict(X[i])
+            np.testing.assert_array_equal(mean, mean_b[i])
+            m1, l1, n1 = rt.predict(X[i], variance=True)
+            np.testing.assert_array_equal(m1, mean_b[i])
+            np.testing.assert_array_equal(l1, lat_b[i])
+            np.testing.assert_array_equal(n1, noisy_b[i])
+        np.testing.assert_array_equal(rt.predict_batch(X), mean_b)
+
+
+def test_from_bytes_and_mean_only_model(tmp_path):
+    rng = np.random.default_rng(3)
+    contents = random_model(rng, 4, 2, 30, variance=False)
+    rt = RealtimePredictor.from_bytes(encode_model(contents))
+    assert not rt.has_variance
+    X = _inputs(rng, contents, 10)
+    ref_mean, _, _ = reference_predict(contents, X)
+    np.testing.assert_array_less(np.abs(rt.predict_batch(X) - ref_mean),
+                                 RTOL * _mean_scale(contents, X))
+    with pytest.raises(RealtimeError, match="no variance") as info:
+        rt.predict(X[0], variance=True)
+    assert info.value.name == "GGRT_E_NO_VARIANCE"
+
+
+def test_bad_inputs_raise():
+    rng = np.random.default_rng(4)
+    contents = random_model(rng, 3, 1, 5)
+    rt = RealtimePredictor.from_bytes(encode_model(contents))
+    with pytest.raises(ValueError, match="3 features"):
+        rt.predict(np.zeros(4))
+    with pytest.raises(RealtimeError, match="non-finite") as info:
+        rt.predict(np.array([0.0, np.nan, 0.0]))
+    assert info.value.name == "GGRT_E_INPUT"
+    X = np.zeros((5, 3))
+    X[3, 2] = np.inf
+    with pytest.raises(RealtimeError, match="row 3"):
+        rt.predict_batch(X)
+    with pytest.raises(ValueError, match="shape"):
+        rt.predict_batch(np.zeros((2, 2)))
+    assert rt.predict_batch(np.zeros((0, 3))).shape == (0, 1)
+    rt.close()
+    with pytest.raises(ValueError, match="closed"):
+        rt.predict(np.zeros(3))
+
+
+def test_missing_file_and_directory(tmp_path):
+    with pytest.raises(RealtimeError, match="cannot open") as info:
+        RealtimePredictor.load(tmp_path / "nope.ggp")
+    assert info.value.name == "GGRT_E_IO"
+    with pytest.raises(RealtimeError, match="cannot read") as info:
+        RealtimePredictor.load(tmp_path)
+    assert info.value.name == "GGRT_E_IO"
+
+
+# --------------------------------------------------------------- malformed files
+
+
+def _refresh(data: bytearray) -> bytes:
+    """Recompute total_size and CRC so that a deliberate edit reaches deeper checks."""
+    struct.pack_into("<Q", data, 16, len(data))
+    struct.pack_into("<I", data, len(data) - 8, zlib.crc32(bytes(data[:-8])) & 0xFFFFFFFF)
+    return bytes(data)
+
+
+def _offsets(contents: ModelFileContents, data: bytes) -> dict[str, int]:
+    """Byte offsets of a few fields of the first output (for targeted corruption)."""
+    meta = struct.unpack_from("<Q", data, 40)[0]
+    d = contents.n_features
+    x_mean = 64 + meta + (-meta) % 8
+    out0 = x_mean + 16 * d
+    m = contents.outputs[0].n_active
+    head = out0 + 8
+    active = head + 8 * (d + 4)
+    alpha = active + 8 * m * d
+    chol = alpha + 8 * m
+    return {"x_mean": x_mean, "x_scale": x_mean + 8 * d, "m": out0, "y_scale": head + 8,
+            "log_ell": head + 16, "active": active, "alpha": alpha, "chol": chol,
+            "chol_m": chol + 8 * (m * (m + 1) // 2)}
+
+
+def malformed_corpus(seed: int = 0) -> list[tuple[str, bytes, str | None]]:
+    """(description, bytes, expected error name or None) of malformed model files.
+
+    Every entry must be rejected by both the Python reader and the C library.
+    """
+    rng = np.random.default_rng(seed)
+    contents = random_model(rng, 3, 2, 6)
+    good = encode_model(contents)
+    off = _offsets(contents, good)
+    corpus: list[tuple[str, bytes, str | None]] = []
+    # truncations at every interesting length, and padding
+    for cut in sorted({0, 1, 8, 63, 64, 71, 72, len(good) // 2, len(good) - 9, len(good) - 8,
+                       len(good) - 1, *rng.integers(1, len(good), size=20).tolist()}):
+        corpus.append((f"truncated to {cut}", good[:cut], None))
+    corpus.append(("padded", good + b"\0" * 8, "GGRT_E_SIZE"))
+    # bit flips anywhere (the CRC catches them; flips in the header fields may be caught
+    # earlier by magic, version or size)
+    for pos in [*range(0, 64, 3), *rng.integers(64, len(good), size=60).tolist()]:
+        flipped = bytearray(good)
+        flipped[pos] ^= 1 << int(rng.integers(8))
+        corpus.append((f"bit flip at byte {pos}", bytes(flipped), None))
+    corpus.append(("crc wrong", good[:-8] + struct.pack("<I", 0) + good[-4:], "GGRT_E_CHECKSUM"))
+
+    def edited(name, offset, fmt, value, expected):
+        data = bytearray(good)
+        struct.pack_into(fmt, data, offset, value)
+        corpus.append((name, _refresh(data), expected))
+
+    corpus.append(("bad magic", _refresh(bytearray(b"GREEDYGQ" + good[8:])), "GGRT_E_NOT_MODEL"))
+    for v in (0, 2, 3, 0xFFFFFFFF):
+        edited(f"version {v}", 8, "<I", v, "GGRT_E_VERSION")
+    edited("unknown flag bit", 12, "<I", 3, "GGRT_E_INVALID")
+    edited("kernel 2", 24, "<I", 2, "GGRT_E_INVALID")
+    edited("d = 0", 28, "<I", 0, "GGRT_E_INVALID")
+    edited("d too large", 28, "<I", 0xFFFFFFFF, "GGRT_E_SIZE")
+    edited("k = 0", 32, "<I", 0, "GGRT_E_INVALID")
+    edited("k = 3 (one block missing)", 32, "<I", 3, "GGRT_E_SIZE")
+    edited("k = 1 (trailing bytes)", 32, "<I", 1, "GGRT_E_SIZE")
+    edited("reserved0", 36, "<I", 1, "GGRT_E_INVALID")
+    edited("metadata size huge", 40, "<Q", 2**64 - 1, "GGRT_E_SIZE")
+    edited("metadata size past end", 40, "<Q", len(good), "GGRT_E_SIZE")
+    edited("reserved1", 48, "<Q", 1, "GGRT_E_INVALID")
+    edited("reserved2", 56, "<Q", 1, "GGRT_E_INVALID")
+    edited("reserved3", len(good) - 4, "<I", 1, "GGRT_E_INVALID")
+    edited("flags without variance", 12, "<I", 0, "GGRT_E_SIZE")
+    edited("n_active = 0", off["m"], "<Q", 0, "GGRT_E_INVALID")
+    edited("n_active huge", off["m"], "<Q", 2**64 - 1, "GGRT_E_SIZE")
+    edited("n_active 2^61", off["m"], "<Q", 2**61, "GGRT_E_SIZE")
+    edited("n_active 2^32 + 6", off["m"], "<Q", 2**32 + 6, "GGRT_E_SIZE")
+    edited("n_active + 1", off["m"], "<Q", 7, None)
+    edited("n_active - 1", off["m"], "<Q", 5, None)
+    for field in ("x_mean", "x_scale", "y_scale", "log_ell", "active", "alpha", "chol",
+                  "chol_m"):
+        for bad in (np.nan, np.inf, -np.inf):
+            edited(f"{field} = {bad}", off[field], "<d", bad, "GGRT_E_INVALID")
+    edited("x_scale = 0", off["x_scale"], "<d", 0.0, "GGRT_E_INVALID")
+    edited("x_scale < 0", off["x_scale"], "<d", -1.0, "GGRT_E_INVALID")
+    edited("y_scale = 0", off["y_scale"], "<d", 0.0, "GGRT_E_INVALID")
+    edited("y_scale < 0", off["y_scale"], "<d", -2.0, "GGRT_E_INVALID")
+    edited("chol diagonal 0", off["chol"], "<d", 0.0, "GGRT_E_INVALID")
+    edited("chol_m diagonal < 0", off["chol_m"], "<d", -1.0, "GGRT_E_INVALID")
+    corpus.append(("empty", b"", "GGRT_E_SIZE"))
+    corpus.append(("text", b"hello, this is not a model at all" * 3, "GGRT_E_NOT_MODEL"))
+    return corpus
+
+
+def test_good_file_loads():
+    rng = np.random.default_rng(0)
+    contents = random_model(rng, 3, 2, 6)
+    RealtimePredictor.from_bytes(encode_model(contents)).close()
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_malformed_corpus_rejected(seed):
+    corpus = malformed_corpus(seed)
+    assert len(corpus) > 150
+    for what, data, expected in corpus:
+        with pytest.raises(RealtimeError) as info:
+            RealtimePredictor.from_bytes(data)
+        assert info.value.message.startswith("model: "), what
+        if expected is not None:
+            assert info.value.name == expected, (what, info.value)
+        with pytest.raises(ModelFileError):  # the Python reader agrees
+            decode_model(data)
+
+
+def test_c_rejects_exactly_when_python_does_on_random_corruption():
+    """Random multi-byte corruption with a fixed-up CRC: C and Python agree."""
+    rng = np.random.default_rng(7)
+    contents = random_model(rng, 2, 2, 4)
+    good = bytearray(encode_model(contents))
+    meta_end = 64 + struct.unpack_from("<Q", good, 40)[0]
+    for _ in range(300):
+        data = bytearray(good)
+        for _ in range(int(rng.integers(1, 4))):
+            pos = int(rng.integers(meta_end, len(data) - 8)) if rng.random() < 0.8 else int(
+                rng.integers(0, 64))
+            data[pos] = int(rng.integers(256))
+        data = bytearray(_refresh(data)) if rng.random() < 0.5 else data
+        try:
+            decode_model(bytes(data))
+            python_ok = True
+        except (ModelFileError, ValueError, OverflowError, MemoryError):
+            python_ok = False
+        try:
+            RealtimePredictor.from_bytes(bytes(data)).close()
+            c_ok, c_message = True, ""
+        except RealtimeError as exc:
+            c_ok, c_message = False, exc.message
+        if python_ok and not c_ok:
+            # documented extra C checks: values whose pre-scaling overflows, and
+            # non-zero bytes in the metadata padding
+            assert "out of range" in c_message or "padding" in c_message, c_message
+        else:
+            assert c_ok == python_ok, bytes(data[:64]).hex()
+
+
+def test_against_estimator(tmp_path):
+    """C predictions equal SparseGPRegressor.predict of a fitted, saved model."""
+    greedygp = pytest.importorskip("greedygp")
+    if not hasattr(greedygp, "SparseGPRegressor") or not hasattr(greedygp, "load"):
+        pytest.skip("greedygp.SparseGPRegressor / greedygp.load not available yet")
+    rng = np.random.default_rng(11)
+    X = rng.uniform(-2, 2, size=(300, 3)) * [1.0, 5.0, 0.2] + [0.0, 10.0, -1.0]
+    Y = np.stack([np.sin(X[:, 0]) + 0.1 * X[:, 1], np.cos(X[:, 2] * 4) * X[:, 0]], axis=1)
+    Y += 0.05 * rng.normal(size=Y.shape)
+    est = greedygp.SparseGPRegressor(n_active=40).fit(X, Y)
+    path = tmp_path / "fitted.ggp"
+    est.save(path)
+    Xt = rng.uniform(-2.5, 2.5, size=(50, 3)) * [1.0, 5.0, 0.2] + [0.0, 10.0, -1.0]
+    mean_py, std_py = est.predict(Xt, return_std=True)
+    _, noisy_std_py = est.predict(Xt, return_std=True, include_noise=True)
+    mean_py, std_py, noisy_std_py = (
+        np.asarray(a).reshape(len(Xt), -1) for a in (mean_py, std_py, noisy_std_py)
+    )
+    loaded_mean = np.asarray(greedygp.load(path).predict(Xt)).reshape(len(Xt), -1)
+    np.testing.assert_array_equal(loaded_mean, mean_py)
+    contents = read_model(path)
+    with RealtimePredictor.load(path) as rt:
+        mean_c, latent_c, noisy_c = rt.predict_batch(Xt, variance=True)
+    np.testing.assert_array_less(np.abs(mean_c - mean_py), RTOL * _mean_scale(contents, Xt))
+    vscale = np.broadcast_to(_var_scale(contents), latent_c.shape)
+    np.testing.assert_array_less(np.abs(latent_c - std_py**2), RTOL * vscale)
+    np.testing.assert_array_less(np.abs(noisy_c - noisy_std_py**2), RTOL * vscale)
