@@ -1,0 +1,288 @@
+"""Full GP regression baseline (DESIGN §5): hyperparameters from a subset, exact prediction.
+
+As in the paper's comparison (Sec. IV-A, after Nguyen-Tuong et al.), the SE-ARD
+hyperparameters are fitted on the exact marginal likelihood of a random subset of
+``n_subset`` training rows, and prediction then conditions on *all* n rows:
+
+    K = K(X, X) + sn2 I = L L^T,     a = K^-1 y = L^-T L^-1 y,
+    mean(x*) = k(x*, X) a,           latent var(x*) = sf2 - ||L^-1 k(X, x*)||^2.
+
+Memory: ``K`` is built in row blocks straight into one n×n array and factorised
+(n = 15k: 1.8 GB for ``K`` plus the factor); test points are processed in blocks
+of ``block_size`` rows, so nothing larger than n×n and n×block is ever held. The
+factor is kept only with ``keep_factor=True`` (needed for ``return_std``).
+
+Subset likelihood and gradient (dense, ``s = n_subset``):
+
+    NLL = ½ y^T a + Σ log L_ii + s/2 log 2π,
+    dNLL/dθ = ½ tr((K^-1 - a a^T) dK/dθ),
+
+contracted with :meth:`SquaredExponentialARD.contract_hyper_gradient`; the noise
+term is ``½ sn2 tr(K^-1 - a a^T)``. ``K^-1`` is a weight matrix of the gradient, so it
+is formed by two triangular solves against the identity.
+
+Model files: an exact GP is not written to the sparse model-file format (its
+"active set" would be all n training rows and its factors n×n); :meth:`save` raises
+``NotImplementedError`` saying so.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+from scipy.optimize import minimize
+from sklearn.base import BaseEstimator, RegressorMixin
+from sklearn.utils.validation import check_is_fitted, validate_data
+
+from ._linalg import jittered_cholesky, solve_lower, solve_upper_from_lower
+from .base import standardize_columns
+from .kernels import Hyperparameters
+
+__all__ = ["ExactGPRegressor", "exact_nll_and_grad"]
+
+_LOG_2PI = float(np.log(2.0 * np.pi))
+_BOUNDS_ELL = (np.log(1e-3), np.log(1e4))
+_BOUNDS_SF2 = (np.log(1e-4), np.log(1e3))
+_BOUNDS_SN2 = (np.log(1e-7), np.log(10.0))
+
+
+def exact_nll_and_grad(
+    hyp: Hyperparameters, X: np.ndarray, y: np.ndarray
+) -> tuple[float, np.ndarray]:
+    """Exact GP NLL ``-log N(y | 0, K + sn2 I)`` and its gradient in ``theta``.
+
+    Parameters
+    ----------
+    hyp : Hyperparameters
+    X : ndarray of shape (s, d)
+    y : ndarray of shape (s,)
+
+    Returns
+    -------
+    nll : float
+    grad : ndarray of shape (d + 2,)
+        ``dNLL / d[log ell, log sf2, log sn2]``.
+    """
+    kern = hyp.kernel()
+    s = X.shape[0]
+    K_f = kern.evaluate(X, X)
+    # L = chol(K_f + sn2 I);  a = L^-T L^-1 y
+    L, _ = jittered_cholesky(K_f + hyp.noise_var * np.eye(s))
+    a = solve_upper_from_lower(L, solve_lower(L, y))
+    nll = 0.5 * float(y @ a) + float(np.sum(np.log(np.diag(L)))) + 0.5 * s * _LOG_2PI
+    # W = K^-1 - a a^T, with K^-1 from solves against I
+    K_inv = solve_upper_from_lower(L, solve_lower(L, np.eye(s)))
+    W = K_inv - np.outer(a, a)
+    g_kern = 0.5 * kern.contract_hyper_gradient(W * K_f, X, X)
+    g_noise = 0.5 * hyp.noise_var * float(np.trace(W))
+    return nll, np.concatenate([g_kern, [g_noise]])
+
+
+class ExactGPRegressor(RegressorMixin, BaseEstimator):
+    """Exact GP regression on all n points, hyperparameters from a random subset.
+
+    Parameters
+    ----------
+    n_subset : int, default=2000
+        Rows used for the hyperparameter fit (capped at n).
+    optimizer : {"lbfgs", None}, default="lbfgs"
+        ``None`` keeps the initial hyperparameters (as scikit-learn's ``optimizer=None``).
+    max_iter : int, default=200
+        L-BFGS-B iterations on the subset likelihood.
+    lengthscale : float or array-like of shape (d,) or None
+        Initial length scales in standardized input units (default ``sqrt(d)``).
+    signal_var, noise_var : float or None
+        Initial ``sf2``, ``sn2`` in standardized target units (defaults 1 and 0.01).
+    standardize : bool, default=True
+        Standardize inputs and targets internally (False: hyperparameters are in the
+        caller's units, which is how it is compared with scikit-learn).
+    keep_factor : bool, default=True
+        Keep the n×n Cholesky factor per output, needed by ``return_std``; False
+        halves memory when only the mean is wanted.
+    block_size : int, default=2048
+        Rows per block when building ``K`` and when predicting.
+    random_state : int, Generator or None
+        Seeds the subset.
+
+    Attributes
+    ----------
+    hyperparameters_ : list of Hyperparameters
+        Per output, in the (possibly standardized) units the model works in.
+    alpha_ : list of ndarray of shape (n,)
+        ``K^-1 y`` per output.
+    subset_ : ndarray of int
+        Rows of the hyperparameter subset.
+    fit_time_ : list of float
+        Seconds per output (subset optimization plus the exact factorisation).
+    """
+
+    def __init__(
+        self,
+        n_subset: int = 2000,
+        optimizer: str | None = "lbfgs",
+        max_iter: int = 200,
+        lengthscale: float | np.ndarray | None = None,
+        signal_var: float | None = None,
+        noise_var: float | None = None,
+        standardize: bool = True,
+        keep_factor: bool = True,
+        block_size: int = 2048,
+        random_state: Any = None,
+    ):
+        self.n_subset = n_subset
+        self.optimizer = optimizer
+        self.max_iter = max_iter
+        self.lengthscale = lengthscale
+        self.signal_var = signal_var
+        self.noise_var = noise_var
+        self.standardize = standardize
+        self.keep_factor = keep_factor
+        self.block_size = block_size
+        self.random_state = random_state
+
+    def __sklearn_tags__(self):
+        tags = super().__sklearn_tags__()
+        tags.target_tags.multi_output = True
+        tags.target_tags.single_output = True
+        return tags
+
+    def _check_params(self) -> None:
+        if self.optimizer not in ("lbfgs", None):
+            raise ValueError(f"optimizer must be 'lbfgs' or None, got {self.optimizer!r}")
+        for name in ("n_subset", "block_size", "max_iter"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, np.integer)) or v < (0 if name == "max_iter" else 1):
+                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+
+    def _factorise(self, hyp: Hyperparameters, X: np.ndarray) -> np.ndarray:
+        """``L = chol(K(X, X) + sn2 I)``, ``K`` built block by block in one n×n array."""
+        kern = hyp.kernel()
+        n = X.shape[0]
+        K = np.empty((n, n))
+        Zs = kern.scale(X)
+        for start in range(0, n, self.block_size):
+            rows = slice(start, min(start + self.block_size, n))
+            K[rows] = kern.evaluate_scaled(Zs[rows], Zs)
+        K[np.diag_indices(n)] += hyp.noise_var
+        L, _ = jittered_cholesky(K)
+        return L
+
+    def fit(self, X: Any, y: Any) -> ExactGPRegressor:
+        """Fit hyperparameters on a subset, then factorise the full kernel matrix.
+
+        Parameters
+        ----------
+        X : array-like of shape (n, d)
+        y : array-like of shape (n,) or (n, k)
+
+        Returns
+        -------
+        self
+        """
+        self._check_params()
+        X, y = validate_data(self, X, y, multi_output=True, y_numeric=True, dtype=np.float64)
+        self._y_2d = y.ndim == 2
+        Y = y.reshape(y.shape[0], -1)
+        n, d = X.shape
+        if self.standardize:
+            self.x_mean_, self.x_scale_ = standardize_columns(X)
+            self.y_mean_, self.y_scale_ = standardize_columns(Y)
+        else:
+            self.x_mean_, self.x_scale_ = np.zeros(d), np.ones(d)
+            self.y_mean_, self.y_scale_ = np.zeros(Y.shape[1]), np.ones(Y.shape[1])
+        Xs = (X - self.x_mean_) / self.x_scale_
+        Ys = (Y - self.y_mean_) / self.y_scale_
+        hyp0 = Hyperparameters.from_values(
+            np.sqrt(d) if self.lengthscale is None else self.lengthscale,
+            1.0 if self.signal_var is None else self.signal_var,
+            0.01 if self.noise_var is None else self.noise_var,
+            d,
+        )
+        rng = np.random.default_rng(self.random_state)
+        s = min(int(self.n_subset), n)
+        self.subset_ = np.sort(rng.choice(n, size=s, replace=False))
+        bounds = [_BOUNDS_ELL] * d + [_BOUNDS_SF2, _BOUNDS_SN2]
+        self.hyperparameters_: list[Hyperparameters] = []
+        self.alpha_: list[np.ndarray] = []
+        self._factors: list[np.ndarray | None] = []
+        self.fit_time_: list[float] = []
+        for k in range(Ys.shape[1]):
+            t0 = time.perf_counter()
+            hyp = hyp0
+            if self.optimizer == "lbfgs" and self.max_iter > 0:
+                Xsub, ysub = Xs[self.subset_], Ys[self.subset_, k]
+
+                def fun(theta, Xsub=Xsub, ysub=ysub):
+                    try:
+                        return exact_nll_and_grad(Hyperparameters.from_vector(theta), Xsub, ysub)
+                    except np.linalg.LinAlgError:
+                        return np.inf, np.zeros_like(theta)
+
+                res = minimize(fun, hyp0.to_vector(), jac=True, method="L-BFGS-B",
+                               bounds=bounds, options={"maxiter": int(self.max_iter)})
+                if np.isfinite(res.fun):
+                    hyp = Hyperparameters.from_vector(res.x)
+            # exact conditioning on all n rows: a = L^-T L^-1 y
+            L = self._factorise(hyp, Xs)
+            a = solve_upper_from_lower(L, solve_lower(L, Ys[:, k]))
+            self.hyperparameters_.append(hyp)
+            self.alpha_.append(a)
+            self._factors.append(L if self.keep_factor else None)
+            del L
+            self.fit_time_.append(time.perf_counter() - t0)
+        self._X_train = Xs
+        return self
+
+    def predict(
+        self, X: Any, return_std: bool = False, include_noise: bool = False
+    ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+        """Exact predictive mean (and standard deviation), in blocks of test rows.
+
+        Parameters
+        ----------
+        X : array-like of shape (n*, d)
+        return_std : bool
+        include_noise : bool
+            With ``return_std``: ``sqrt(latent + sn2)`` instead of the latent std.
+
+        Returns
+        -------
+        mean : ndarray of shape (n*,) or (n*, k)
+        std : ndarray of the same shape, if ``return_std``
+        """
+        check_is_fitted(self, "alpha_")
+        X = validate_data(self, X, reset=False, dtype=np.float64)
+        if return_std and any(f is None for f in self._factors):
+            raise ValueError("return_std needs the Cholesky factor: fit with keep_factor=True")
+        Xs = (X - self.x_mean_) / self.x_scale_
+        means, stds = [], []
+        for k, (hyp, a, L) in enumerate(
+            zip(self.hyperparameters_, self.alpha_, self._factors, strict=True)
+        ):
+            kern = hyp.kernel()
+            Ztr = kern.scale(self._X_train)
+            mu = np.empty(Xs.shape[0])
+            var = np.empty(Xs.shape[0]) if return_std else None
+            for start in range(0, Xs.shape[0], self.block_size):
+                rows = slice(start, start + self.block_size)
+                Ks = kern.evaluate_scaled(Ztr, kern.scale(Xs[rows]))  # [n, b]
+                mu[rows] = Ks.T @ a
+                if var is not None:
+                    V = solve_lower(L, Ks)
+                    var[rows] = np.maximum(kern.signal_var - np.einsum("ij,ij->j", V, V), 0.0)
+            means.append(self.y_mean_[k] + self.y_scale_[k] * mu)
+            if return_std:
+                v = var + hyp.noise_var if include_noise else var
+                stds.append(self.y_scale_[k] * np.sqrt(v))
+        shape = (lambda c: np.column_stack(c)) if self._y_2d else (lambda c: c[0])
+        return (shape(means), shape(stds)) if return_std else shape(means)
+
+    def save(self, path: Any) -> None:
+        """Not supported: see the module docstring."""
+        raise NotImplementedError(
+            "ExactGPRegressor is not written to the sparse model-file format (its factors "
+            "are n×n over all training rows); save a SparseGPRegressor or FITCRegressor, "
+            "or pickle/joblib this estimator"
+        )
