@@ -63,7 +63,10 @@ class GPPredictorMixin:
         self._y_2d = y.ndim == 2
         Y = y.reshape(y.shape[0], -1)
         self.x_mean_, self.x_scale_ = standardize_columns(X)
-        y_mean, y_scale = standardize_columns(Y)
+        # per column, so each output's model is independent of the others bit for bit
+        columns = [standardize_columns(np.ascontiguousarray(Y[:, [j]])) for j in range(Y.shape[1])]
+        y_mean = np.concatenate([mean for mean, _ in columns])
+        y_scale = np.concatenate([scale for _, scale in columns])
         self._y_mean, self._y_scale = y_mean, y_scale
         return (X - self.x_mean_) / self.x_scale_, (Y - y_mean) / y_scale
 

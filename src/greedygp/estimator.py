@@ -196,7 +196,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             start = time.perf_counter()
             result = fit_dtc(
                 Z,
-                Y[:, j],
+                np.ascontiguousarray(Y[:, j]),
                 self._initial_hyperparameters(d, self._y_scale[j]),
                 n_active=self.n_active,
                 selector=selector,
@@ -241,7 +241,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         values = np.array(
             [
                 -nll - self.n_samples_ * math.log(out.y_scale)
-                for nll, out in zip(self._raw_nll, self.predictors_)
+                for nll, out in zip(self._raw_nll, self.predictors_, strict=True)
             ]
         )
         return values if self._y_2d else float(values[0])
@@ -255,7 +255,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
                 "fit_time": float(t),
             }
             for active, trace, nll, t in zip(
-                self.active_set_, self.nll_trace_, self._raw_nll, self.fit_time_
+                self.active_set_, self.nll_trace_, self._raw_nll, self.fit_time_, strict=True
             )
         ]
 

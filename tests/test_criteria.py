@@ -1,0 +1,140 @@
+"""Selection criteria against their brute-force definitions."""
+
+import numpy as np
+import pytest
+from reference import DenseDTC, smooth_problem
+
+from greedygp.criteria import Selector, choose_diverse_block, ig_score
+from greedygp.dtc import DTCState
+from greedygp.kernels import Hyperparameters
+
+ELL = np.array([0.8, 1.2, 1.5])
+SF2, SN2 = 1.3, 0.04
+
+
+@pytest.fixture
+def problem():
+    X, y = smooth_problem(70, seed=3)
+    state = DTCState(X, y, Hyperparameters.from_values(ELL, SF2, SN2, 3), capacity=30)
+    state.insert(np.arange(0, 70, 7))
+    ref = DenseDTC(X, y, state.active_set, ELL, SF2, SN2)
+    remaining = np.flatnonzero(state.candidate_mask())
+    return X, y, state, ref, remaining
+
+
+def dense_ig(X, y, active, i):
+    """KL(Q_new || Q) over (f_I, f_i) from the two (m+1)-dim Gaussians in natural form."""
+    from reference import se_ard
+
+    idx = np.append(active, i)
+    K = se_ard(X[idx], X[idx], ELL, SF2)
+    m = len(active)
+    K_I, k_i = K[:m, :m], K[:m, m]
+    K_In = se_ard(X[active], X, ELL, SF2)
+    P = np.linalg.solve(K_I, K_In)  # projection, [m, n]
+    # Q: prior over (f_I, f_i) times the projected likelihood prod_j N(y_j | P_j^T f_I, sn2)
+    prec = np.linalg.inv(K)
+    lin = np.zeros(m + 1)
+    prec[:m, :m] += P @ P.T / SN2
+    lin[:m] += P @ y / SN2
+    # Q_new: point i's factor N(y_i | P_i^T f_I, sn2) replaced by N(y_i | f_i, sn2)
+    e = np.zeros(m + 1)
+    e[m] = 1.0
+    pt = np.append(P[:, i], 0.0)
+    prec_new = prec + (np.outer(e, e) - np.outer(pt, pt)) / SN2
+    lin_new = lin + y[i] * (e - pt) / SN2
+    cov_q, cov_n = np.linalg.inv(prec), np.linalg.inv(prec_new)
+    mu_q, mu_n = cov_q @ lin, cov_n @ lin_new
+    diff = mu_q - mu_n
+    _, logdet_q = np.linalg.slogdet(cov_q)
+    _, logdet_n = np.linalg.slogdet(cov_n)
+    assert np.allclose(k_i, K[m, :m])
+    return 0.5 * (np.trace(prec @ cov_n) + diff @ prec @ diff - (m + 1) + logdet_q - logdet_n)
+
+
+def test_me_is_absolute_residual(problem):
+    X, y, state, ref, remaining = problem
+    score = Selector("me").scores(state, remaining)
+    np.testing.assert_allclose(score, np.abs(y - ref.c)[remaining], rtol=1e-8, atol=1e-10)
+
+
+def test_cs_and_variance_match_dense(problem):
+    X, y, state, ref, remaining = problem
+    c, p, s = ref.c[remaining], ref.p[remaining], ref.s[remaining]
+    cs = Selector("cs").scores(state, remaining)
+    np.testing.assert_allclose(cs, p * ((y[remaining] - c) / (SN2 + s)) ** 2, rtol=1e-6)
+    np.testing.assert_allclose(Selector("variance").scores(state, remaining), p, rtol=1e-7)
+
+
+def test_ig_matches_dense_kl(problem):
+    X, y, state, ref, remaining = problem
+    score = Selector("ig").scores(state, remaining)
+    for pos in range(0, remaining.size, 9):
+        i = remaining[pos]
+        np.testing.assert_allclose(score[pos], dense_ig(X, y, state.active_set, i), rtol=1e-6)
+
+
+def test_ig_is_zero_for_an_active_point():
+    assert ig_score(np.array([0.7]), np.array([0.0]), np.array([0.5]), 0.1)[0] == 0.0
+
+
+def test_sb_matches_refitting(problem):
+    X, y, state, ref, remaining = problem
+    score = Selector("sb").scores(state, remaining)
+    base = ref.b_norm_sq()
+    for pos in range(0, remaining.size, 6):
+        i = remaining[pos]
+        refit = DenseDTC(X, y, np.append(state.active_set, i), ELL, SF2, SN2)
+        np.testing.assert_allclose(score[pos], 0.5 * (refit.b_norm_sq() - base), rtol=1e-6)
+
+
+def test_sb_on_empty_active_set_matches_refitting():
+    X, y = smooth_problem(40)
+    state = DTCState(X, y, Hyperparameters.from_values(ELL, SF2, SN2, 3), capacity=5)
+    cand = np.arange(40)
+    score = Selector("sb").scores(state, cand)
+    expect = [0.5 * DenseDTC(X, y, [i], ELL, SF2, SN2).b_norm_sq() for i in cand]
+    np.testing.assert_allclose(score, expect, rtol=1e-8)
+
+
+def test_selected_point_is_the_argmax(problem):
+    X, y, state, ref, remaining = problem
+    for name in ("me", "ig", "cs", "variance"):
+        selector = Selector(name)
+        chosen = selector.select(state, 1)
+        assert chosen[0] == remaining[np.argmax(selector.scores(state, remaining))]
+
+
+def test_random_is_without_replacement_and_seeded(problem):
+    X, y, state, ref, remaining = problem
+    a = Selector("random", rng=np.random.default_rng(4)).select(state, 20)
+    b = Selector("random", rng=np.random.default_rng(4)).select(state, 20)
+    np.testing.assert_array_equal(a, b)
+    assert np.unique(a).size == 20 and np.isin(a, remaining).all()
+
+
+def test_sb_scores_r_candidates_per_point(problem):
+    X, y, state, ref, remaining = problem
+    rng = np.random.default_rng(0)
+    chosen = Selector("sb", n_candidates=5, rng=rng).select(state, 1)
+    # the choice is the best of 5 random remaining points
+    pool = np.random.default_rng(0).choice(remaining, size=5, replace=False)
+    score = Selector("sb").scores(state, pool)
+    assert chosen[0] == pool[np.argmax(score)]
+
+
+def test_unknown_criterion_is_rejected():
+    with pytest.raises(ValueError, match="unknown criterion 'maxerr'"):
+        Selector("maxerr")
+
+
+def test_diverse_block_skips_explained_candidates():
+    X, y = smooth_problem(30, seed=1)
+    X = 4.0 * X  # base points far apart relative to the length scales
+    X = np.vstack([X, X[:5] + 1e-3])  # near-duplicates of rows 0..4
+    y = np.concatenate([y, y[:5]])
+    state = DTCState(X, y, Hyperparameters.from_values(ELL, SF2, SN2, 3), capacity=20)
+    ranked = np.array([0, 30, 1, 31, 2, 32, 3, 4])
+    block = choose_diverse_block(state, ranked, 4, min_novelty=0.5)
+    assert block.tolist() == [0, 1, 2, 3]
+    assert choose_diverse_block(state, ranked, 4, min_novelty=0.0).tolist() == [0, 30, 1, 31]

@@ -1,0 +1,77 @@
+"""Generalized EM: M-steps lower the NLL, schedules, consistency of the final state."""
+
+import numpy as np
+import pytest
+from reference import DenseDTC, smooth_problem
+
+from greedygp.criteria import Selector
+from greedygp.dtc import negative_log_likelihood
+from greedygp.em import fit_dtc, m_step
+from greedygp.kernels import Hyperparameters
+
+
+def start(d=3):
+    return Hyperparameters.from_values(np.full(d, 2.0), 1.0, 0.3, d)
+
+
+def test_m_step_lowers_nll_or_keeps_hyperparameters():
+    X, y = smooth_problem(150, noise=0.05)
+    active = np.arange(0, 150, 5)
+    hyp0 = start()
+    new, before, after, accepted = m_step(X, y, active, hyp0, max_iter=10, chunk_size=64)
+    assert accepted and after < before
+    np.testing.assert_allclose(
+        negative_log_likelihood(new.to_vector(), X, y, active)[0], after, rtol=1e-10
+    )
+    # at an optimum no further step is taken unless it helps
+    again, before2, after2, _ = m_step(X, y, active, new, max_iter=10, chunk_size=64)
+    assert after2 <= before2
+
+
+def test_m_step_on_a_row_subset_uses_only_those_rows():
+    X, y = smooth_problem(150)
+    active = np.arange(0, 150, 10)
+    rows = np.union1d(active, np.arange(0, 150, 3))
+    new, before, _, _ = m_step(X, y, active, start(), max_iter=0, chunk_size=64, rows=rows)
+    position = np.searchsorted(rows, active)
+    expect = negative_log_likelihood(start().to_vector(), X[rows], y[rows], position)[0]
+    np.testing.assert_allclose(before, expect, rtol=1e-12)
+
+
+@pytest.mark.parametrize("schedule", ["incremental", "restart"])
+def test_fit_gives_a_consistent_final_state(schedule):
+    X, y = smooth_problem(120, noise=0.05)
+    result = fit_dtc(
+        X,
+        y,
+        start(),
+        n_active=30,
+        selector=Selector("me"),
+        batch_size=4,
+        n_em_iter=3,
+        schedule=schedule,
+        m_step_iter=5,
+    )
+    state = result.state
+    assert state.m == 30
+    hyp = result.hyperparameters
+    assert hyp is state.hyperparameters
+    ref = DenseDTC(X, y, state.active_set, hyp.lengthscale, hyp.signal_var, hyp.noise_var)
+    np.testing.assert_allclose(state.c, ref.c, rtol=1e-7, atol=1e-8)
+    np.testing.assert_allclose(result.nll_trace[-1], ref.nll(), rtol=1e-9)
+    assert result.nll_trace[-1] < result.nll_trace[0]
+    assert result.n_m_step_accepted >= 1
+
+
+def test_no_em_iterations_keeps_initial_hyperparameters():
+    X, y = smooth_problem(80)
+    hyp0 = start()
+    result = fit_dtc(X, y, hyp0, n_active=20, selector=Selector("me"), n_em_iter=0)
+    assert result.hyperparameters is hyp0
+    assert len(result.nll_trace) == 1
+
+
+def test_bad_schedule_is_rejected():
+    X, y = smooth_problem(20)
+    with pytest.raises(ValueError, match="unknown EM schedule"):
+        fit_dtc(X, y, start(), n_active=5, selector=Selector("me"), schedule="batch")
