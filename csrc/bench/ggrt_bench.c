@@ -1,0 +1,102 @@
+/*
+ * Latency of greedygp_rt predictions, one call at a time, as a controller sees it.
+ *
+ *   ggrt_bench MODEL INPUTS N_CALLS
+ *
+ * INPUTS is a file of raw little-endian doubles, [n_inputs][n_features]; the calls
+ * cycle through them. Each call is timed with clock_gettime(CLOCK_MONOTONIC) (the
+ * timer itself costs ~20-40 ns). Prints one JSON object per mode (mean, mean+var):
+ * median, p99, p99.9, max and mean in microseconds.
+ */
+#define _POSIX_C_SOURCE 199309L
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <time.h>
+
+#include "greedygp_rt.h"
+
+static double now_ns(void) {
+    struct timespec ts;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    return (double)ts.tv_sec * 1e9 + (double)ts.tv_nsec;
+}
+
+static int cmp_double(const void *a, const void *b) {
+    double x = *(const double *)a, y = *(const double *)b;
+    return (x > y) - (x < y);
+}
+
+static double pct(const double *sorted, size_t n, double p) {
+    size_t i = (size_t)(p * (double)(n - 1) + 0.5);
+    return sorted[i < n ? i : n - 1];
+}
+
+int main(int argc, char **argv) {
+    if (argc != 4) {
+        fprintf(stderr, "usage: %s MODEL INPUTS N_CALLS\n", argv[0]);
+        return 2;
+    }
+    char err[512];
+    ggrt_model *model = NULL;
+    if (ggrt_load_file(argv[1], &model, err, sizeof err) != GGRT_OK) {
+        fprintf(stderr, "%s\n", err);
+        return 1;
+    }
+    size_t d = ggrt_n_features(model), k = ggrt_n_outputs(model);
+    size_t n_calls = (size_t)strtoull(argv[3], NULL, 10);
+    FILE *f = fopen(argv[2], "rb");
+    if (!f) {
+        fprintf(stderr, "cannot open %s\n", argv[2]);
+        return 1;
+    }
+    fseek(f, 0, SEEK_END);
+    long bytes = ftell(f);
+    fseek(f, 0, SEEK_SET);
+    size_t n_in = (size_t)bytes / (8 * d);
+    double *X = malloc((size_t)bytes > 0 ? (size_t)bytes : 1);
+    if (!X || n_in == 0 || fread(X, 8 * d, n_in, f) != n_in) {
+        fprintf(stderr, "cannot read inputs\n");
+        return 1;
+    }
+    fclose(f);
+    size_t wl = ggrt_workspace_size(model);
+    double *work = malloc((wl ? wl : 1) * sizeof(double));
+    double *mean = malloc(k * sizeof(double)), *lat = malloc(k * sizeof(double));
+    double *noisy = malloc(k * sizeof(double));
+    double *t = malloc((n_calls ? n_calls : 1) * sizeof(double));
+    if (!work || !mean || !lat || !noisy || !t) return 1;
+    volatile double sink = 0;
+    for (int mode = 0; mode < 2; mode++) {
+        if (mode == 1 && !ggrt_has_variance(model)) break;
+        size_t warm = n_calls / 10 + 10;
+        for (size_t i = 0; i < warm; i++) {
+            const double *x = X + (i % n_in) * d;
+            ggrt_predict(model, x, mean, mode ? lat : NULL, mode ? noisy : NULL, work, wl);
+            sink += mean[0];
+        }
+        for (size_t i = 0; i < n_calls; i++) {
+            const double *x = X + (i % n_in) * d;
+            double t0 = now_ns();
+            int rc = ggrt_predict(model, x, mean, mode ? lat : NULL, mode ? noisy : NULL, work, wl);
+            double t1 = now_ns();
+            if (rc != GGRT_OK) {
+                fprintf(stderr, "predict: %s\n", ggrt_strerror(rc));
+                return 1;
+            }
+            sink += mean[k - 1];
+            t[i] = (t1 - t0) * 1e-3;
+        }
+        double total = 0;
+        for (size_t i = 0; i < n_calls; i++) total += t[i];
+        qsort(t, n_calls, sizeof(double), cmp_double);
+        printf("{\"mode\": \"%s\", \"calls\": %zu, \"median_us\": %.3f, \"p99_us\": %.3f, "
+               "\"p999_us\": %.3f, \"max_us\": %.3f, \"mean_us\": %.3f}\n",
+               mode ? "mean+var" : "mean", n_calls, pct(t, n_calls, 0.5), pct(t, n_calls, 0.99),
+               pct(t, n_calls, 0.999), t[n_calls - 1], total / (double)n_calls);
+    }
+    (void)sink;
+    free(X), free(work), free(mean), free(lat), free(noisy), free(t);
+    ggrt_free(model);
+    return 0;
+}
