@@ -1,0 +1,200 @@
+"""Learning the PR2 inverse dynamics with greedygp, and the feed-forward wrappers.
+
+One DTC+ME model per joint: :class:`greedygp.SparseGPRegressor` fitted on the
+inputs ``[q, qd, qdd]`` (21-D) and the 7 joint torques as independent outputs
+(each output has its own hyperparameters and active set; ``fit_time_`` gives
+the training time per joint).  In the control loop the model is evaluated by
+the C predictor :mod:`greedygp.realtime` when it is built, else by
+``model.predict`` on one row.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from .arm import ARM_JOINTS, Pr2Arm, inverse_dynamics
+
+
+def nmse(y_true: np.ndarray, y_pred: np.ndarray) -> np.ndarray:
+    """Normalised mean squared error per column: MSE / variance of ``y_true``.
+
+    Parameters
+    ----------
+    y_true, y_pred : ndarray, shape (n, k)
+
+    Returns
+    -------
+    ndarray, shape (k,)
+    """
+    y_true = np.asarray(y_true, dtype=np.float64)
+    y_pred = np.asarray(y_pred, dtype=np.float64)
+    if y_true.shape != y_pred.shape:
+        raise ValueError(f"shape mismatch {y_true.shape} vs {y_pred.shape}")
+    var = y_true.var(axis=0)
+    return np.mean((y_true - y_pred) ** 2, axis=0) / np.maximum(var, 1e-300)
+
+
+@dataclass
+class FitReport:
+    """Training summary.
+
+    Attributes
+    ----------
+    model : greedygp.SparseGPRegressor
+    fit_time_s : ndarray, shape (7,)
+        Training time per joint, s.
+    n_train : int
+    """
+
+    model: object
+    fit_time_s: np.ndarray
+    n_train: int
+
+
+def fit_inverse_dynamics(
+    X: np.ndarray,
+    tau: np.ndarray,
+    *,
+    n_active: int = 1000,
+    n_em_iter: int = 10,
+    batch_size: int = 32,
+    m_step_max_samples: int | None = None,
+    random_state: int = 0,
+    progress: bool = True,
+) -> FitReport:
+    """Fit one DTC+ME sparse GP per joint with greedygp's own API.
+
+    Parameters
+    ----------
+    X : ndarray, shape (n, 21)
+        ``[q, qd, qdd]``.
+    tau : ndarray, shape (n, 7)
+        Applied torques.
+    n_active : int
+        Active-set size ``m`` per joint (paper: 1000).
+    n_em_iter : int
+        Generalised EM steps (paper: 10).
+    batch_size : int
+        Points inserted per block (greedygp option; 1 is the paper exactly).
+    m_step_max_samples : int, optional
+        greedygp option: rows evaluated per M-step (``None``: all rows).
+    random_state : int
+    progress : bool
+        Show a tqdm bar over joints and EM steps.
+
+    Returns
+    -------
+    FitReport
+    """
+    import greedygp
+
+    X = np.asarray(X, dtype=np.float64)
+    tau = np.asarray(tau, dtype=np.float64)
+    if X.ndim != 2 or X.shape[1] != 21:
+        raise ValueError(f"X must be (n, 21) = [q, qd, qdd], got {X.shape}")
+    if tau.shape != (X.shape[0], 7):
+        raise ValueError(f"tau must be (n, 7), got {tau.shape}")
+    total = 7 * (n_em_iter + 1)
+    bar = tqdm(total=total, desc="fit", unit="step", disable=not progress)
+    done = {"n": 0}
+
+    def callback(p) -> None:
+        if p.stage in ("m_step", "done"):
+            bar.set_postfix_str(f"{ARM_JOINTS[p.output]} m={p.n_active}")
+            target = p.output * (n_em_iter + 1) + p.em_iteration + (p.stage == "done")
+            target = min(target, total)
+            if target > done["n"]:
+                bar.update(target - done["n"])
+                done["n"] = target
+
+    model = greedygp.SparseGPRegressor(
+        n_active=n_active,
+        criterion="me",
+        batch_size=batch_size,
+        n_em_iter=n_em_iter,
+        m_step_max_samples=m_step_max_samples,
+        random_state=random_state,
+        callback=callback,
+    )
+    model.fit(X, tau)
+    bar.update(total - done["n"])
+    bar.close()
+    times = np.asarray(getattr(model, "fit_time_", [np.nan] * 7), dtype=np.float64)
+    return FitReport(model=model, fit_time_s=times, n_train=X.shape[0])
+
+
+class GPFeedforward:
+    """The learned model as a feed-forward ``(q_d, qd_d, qdd_d) -> tau_ff``.
+
+    Parameters
+    ----------
+    model : greedygp.SparseGPRegressor
+        Fitted with 7 outputs on ``[q, qd, qdd]``.
+    model_path : path, optional
+        The model saved with ``model.save``; when given and the C predictor
+        :mod:`greedygp.realtime` is available, prediction goes through it.
+
+    Attributes
+    ----------
+    backend : str
+        ``"greedygp.realtime (C)"`` or ``"SparseGPRegressor.predict"``.
+    """
+
+    def __init__(self, model: object, model_path: str | Path | None = None) -> None:
+        self.model = model
+        self._x = np.empty(21)
+        self._rt = None
+        self.backend = "SparseGPRegressor.predict"
+        if model_path is not None:
+            try:
+                from greedygp.realtime import RealtimePredictor
+
+                self._rt = RealtimePredictor.load(model_path)
+                self.backend = "greedygp.realtime (C)"
+            except (ImportError, RuntimeError, OSError):
+                self._rt = None
+
+    def __call__(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> np.ndarray:
+        """Torques, shape (7,), for one desired state (each shape (7,))."""
+        x = self._x
+        x[:7], x[7:14], x[14:] = q, qd, qdd
+        if self._rt is not None:
+            return self._rt.predict(x)
+        return self.model.predict(x[None, :])[0]
+
+    def predict_batch(self, X: np.ndarray) -> np.ndarray:
+        """Torques for many inputs, shape (n, 7)."""
+        if self._rt is not None:
+            return self._rt.predict_batch(np.asarray(X, dtype=np.float64))
+        return self.model.predict(X)
+
+
+def nominal_predict(nominal: Pr2Arm, X: np.ndarray) -> np.ndarray:
+    """Rigid-body nominal model's torques for inputs ``[q, qd, qdd]``, shape (n, 7)."""
+    X = np.asarray(X, dtype=np.float64)
+    return inverse_dynamics(nominal, X[:, :7], X[:, 7:14], X[:, 14:])
+
+
+def time_per_cycle(ff, X: np.ndarray) -> np.ndarray:
+    """Wall time of single-row feed-forward calls, s, one per row of ``X`` (n, 21)."""
+    out = np.empty(len(X))
+    for i, x in enumerate(X):
+        t0 = time.perf_counter()
+        ff(x[:7], x[7:14], x[14:])
+        out[i] = time.perf_counter() - t0
+    return out
+
+
+__all__ = [
+    "FitReport",
+    "GPFeedforward",
+    "fit_inverse_dynamics",
+    "nmse",
+    "nominal_predict",
+    "time_per_cycle",
+]

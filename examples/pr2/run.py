@@ -1,0 +1,365 @@
+"""The whole PR2 experiment (paper Sec. IV-B) from one command.
+
+Full scale (the paper's numbers; the defaults)::
+
+    python -m examples.pr2.run                 # writes results/pr2/
+
+Smoke run of every stage at tiny scale (CI)::
+
+    python -m examples.pr2.run --tiny --out /tmp/pr2-tiny
+
+Stages: build the arm from the URDF; collect training and held-out test data
+(cached in ``--out``); fit one DTC+ME model per joint; NMSE per joint vs. the
+nominal rigid-body model; tracking of circle / figure-eight / star at 100 Hz
+and 1 kHz with four controllers; pushes at the tool; CSV and PNG outputs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .arm import ARM_JOINTS, build_arm, nominal_arm
+from .collect import Dataset, collect
+from .control import (
+    HIGH_FACTOR,
+    LOW_KD,
+    LOW_KP,
+    InverseDynamicsFeedforward,
+    Push,
+    TrackingResult,
+    run_tracking,
+)
+from .learn import GPFeedforward, fit_inverse_dynamics, nmse, nominal_predict
+from .trajectories import SHAPES, make_trajectory
+
+PAPER_N = 517_783
+CONTROLLERS = ("gp_low", "pd_low", "pd_high", "nominal_low")
+CONTROLLER_LABELS = {
+    "gp_low": "low-gain PD + learned DTC+ME",
+    "pd_low": "low-gain PD",
+    "pd_high": f"high-gain PD ({HIGH_FACTOR:g}x)",
+    "nominal_low": "low-gain PD + nominal rigid body",
+}
+JOINT_SHORT = tuple(j.removeprefix("r_").removesuffix("_joint") for j in ARM_JOINTS)
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    """Command-line options (defaults: the paper's scale)."""
+    p = argparse.ArgumentParser(prog="python -m examples.pr2.run", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", type=Path, default=Path("results/pr2"), help="output folder")
+    p.add_argument("--tiny", action="store_true", help="smoke run: tiny data, model and motions")
+    p.add_argument("--n-train", type=int, default=None,
+                   help=f"training samples (default {PAPER_N})")
+    p.add_argument("--n-test", type=int, default=None, help="held-out samples (default 30000)")
+    p.add_argument("--n-active", type=int, default=None, help="active set size m (default 1000)")
+    p.add_argument("--n-em-iter", type=int, default=None, help="generalised EM steps (default 10)")
+    p.add_argument("--batch-size", type=int, default=32, help="greedygp insertion block size")
+    p.add_argument("--m-step-max-samples", type=int, default=None,
+                   help="greedygp: rows per M-step (default: all rows, the paper)")
+    p.add_argument("--reuse-model", action="store_true",
+                   help="load OUT/model.ggp instead of fitting, if it exists")
+    p.add_argument("--rates", type=float, nargs="+", default=[100.0, 1000.0],
+                   help="control rates, Hz")
+    p.add_argument("--push-force", type=float, default=15.0, help="push at the tool, N")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-progress", action="store_true")
+    a = p.parse_args(argv)
+    tiny = a.tiny
+    a.n_train = a.n_train or (3000 if tiny else PAPER_N)
+    a.n_test = a.n_test or (1000 if tiny else 30000)
+    a.n_active = a.n_active or (40 if tiny else 1000)
+    if a.n_em_iter is None:
+        a.n_em_iter = 1 if tiny else 10
+    for name in ("n_train", "n_test", "n_active", "batch_size"):
+        if getattr(a, name) < 1:
+            p.error(f"--{name.replace('_', '-')} must be positive")
+    a.period = 2.0 if tiny else 4.0
+    a.laps = 1 if tiny else 2
+    return a
+
+
+def _data(arm, path: Path, n: int, seed: int, desc: str, progress: bool) -> Dataset:
+    if path.exists():
+        ds = Dataset.load(path)
+        if len(ds) >= n:
+            print(f"[data] reusing {path} ({len(ds)} samples, using {n})")
+            return Dataset(ds.q[:n], ds.qd[:n], ds.qdd[:n], ds.tau[:n], ds.episode[:n])
+    t0 = time.perf_counter()
+    ds = collect(arm, n, seed=seed, progress=progress, desc=desc)
+    ds.save(path)
+    print(f"[data] {desc}: {n} samples in {time.perf_counter() - t0:.1f} s -> {path}")
+    return ds
+
+
+def _write_csv(path: Path, header: list[str], rows: list[list]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(header)
+        for r in rows:
+            w.writerow([f"{v:.6g}" if isinstance(v, float) else v for v in r])
+
+
+def machine_info() -> dict:
+    """CPU, Python and package versions of this machine."""
+    info = {"python": sys.version.split()[0], "platform": platform.platform()}
+    try:
+        lscpu = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout
+        for line in lscpu.splitlines():
+            k, _, v = line.partition(":")
+            if k.strip() in ("Model name", "CPU(s)", "Thread(s) per core", "L3 cache"):
+                info[k.strip()] = v.strip()
+    except (OSError, subprocess.SubprocessError):
+        pass
+    import importlib.metadata as md
+
+    for pkg in ("numpy", "scipy", "mujoco", "example-robot-data", "greedygp"):
+        try:
+            info[pkg] = md.version(pkg)
+        except md.PackageNotFoundError:
+            info[pkg] = "absent"
+    return info
+
+
+def _plots(out: Path, rmse_rows, share_rows, paths, comp_rows, lat) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rates = sorted({r[1] for r in rmse_rows})
+    # Fig. 4b: feed-forward share of torque per joint (learned model, low gains)
+    fig, axes = plt.subplots(1, len(rates), figsize=(6 * len(rates), 3.6), squeeze=False)
+    for ax, rate in zip(axes[0], rates, strict=True):
+        width = 0.8 / len(SHAPES)
+        for i, shape in enumerate(SHAPES):
+            for r in share_rows:
+                if r[0] == shape and r[1] == rate and r[2] == "gp_low":
+                    ax.bar(np.arange(7) + (i - 1) * width, r[3:10], width, label=shape)
+        ax.axhline(50, color="k", lw=0.8, ls="--")
+        ax.set_xticks(np.arange(7), JOINT_SHORT, rotation=35, ha="right", fontsize=8)
+        ax.set_ylabel("feed-forward share of |torque| (%)")
+        ax.set_ylim(0, 100)
+        ax.set_title(f"learned DTC+ME feed-forward, low gains, {rate:g} Hz")
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "fig4b_ff_share.png", dpi=120)
+    plt.close(fig)
+
+    # Fig. 4c: task-space RMSE per axis
+    fig, axes = plt.subplots(len(rates), len(SHAPES), figsize=(4.2 * len(SHAPES), 3.3 * len(rates)),
+                             squeeze=False)
+    for a, rate in enumerate(rates):
+        for b, shape in enumerate(SHAPES):
+            ax = axes[a, b]
+            width = 0.8 / len(CONTROLLERS)
+            for i, ctrl in enumerate(CONTROLLERS):
+                for r in rmse_rows:
+                    if r[0] == shape and r[1] == rate and r[2] == ctrl:
+                        ax.bar(np.arange(3) + (i - 1.5) * width, np.array(r[3:6]) * 1e3, width,
+                               label=CONTROLLER_LABELS[ctrl])
+            ax.set_xticks(np.arange(3), ["x", "y", "z"])
+            ax.set_ylabel("RMSE (mm)")
+            ax.set_title(f"{shape}, {rate:g} Hz")
+    axes[0, 0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "fig4c_rmse.png", dpi=120)
+    plt.close(fig)
+
+    # Fig. 5: desired vs executed paths (y-z plane) at the paper's 100 Hz
+    rate = 100.0 if 100.0 in rates else rates[0]
+    fig, axes = plt.subplots(1, len(SHAPES), figsize=(4.2 * len(SHAPES), 4.2), squeeze=False)
+    for ax, shape in zip(axes[0], SHAPES, strict=True):
+        first = True
+        for ctrl, style in (("gp_low", "-"), ("pd_low", ":"), ("pd_high", "--")):
+            res = paths.get((shape, rate, ctrl))
+            if res is None:
+                continue
+            if first:
+                ax.plot(res.x_des[:, 1], res.x_des[:, 2], "k-", lw=2.5, alpha=0.3, label="desired")
+                first = False
+            ax.plot(res.x[:, 1], res.x[:, 2], style, lw=1.2, label=CONTROLLER_LABELS[ctrl])
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_xlabel("y (m)")
+        ax.set_ylabel("z (m)")
+        ax.set_title(f"{shape}, {rate:g} Hz")
+    axes[0, 0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "fig5_paths.png", dpi=120)
+    plt.close(fig)
+
+    # compliance: deflection vs peak torque
+    if comp_rows:
+        fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+        ctrls = [c for c in CONTROLLERS if any(r[2] == c for r in comp_rows)]
+        width = 0.8 / len(ctrls)
+        for i, ctrl in enumerate(ctrls):
+            rows = [r for r in comp_rows if r[2] == ctrl]
+            axes[0].bar(np.arange(len(rows)) + (i - 1) * width, [r[3] * 1e3 for r in rows], width,
+                        label=CONTROLLER_LABELS[ctrl])
+            axes[1].bar(np.arange(7) + (i - 1) * width,
+                        np.max([r[5:12] for r in rows], axis=0), width,
+                        label=CONTROLLER_LABELS[ctrl])
+        axes[0].set_xticks(np.arange(len(rows)), [f"{r[0]}\n{r[1]:g} Hz" for r in rows],
+                           fontsize=7)
+        axes[0].set_ylabel("tool deflection by the push (mm)")
+        axes[1].set_xticks(np.arange(7), JOINT_SHORT, rotation=35, ha="right", fontsize=8)
+        axes[1].set_ylabel("peak |torque| during push (Nm)")
+        axes[0].legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(out / "fig_compliance.png", dpi=120)
+        plt.close(fig)
+
+    if lat:
+        fig, ax = plt.subplots(figsize=(6, 3.4))
+        for rate, v in sorted(lat.items()):
+            ax.hist(v * 1e6, bins=100, histtype="step", label=f"{rate:g} Hz loop")
+        ax.set_xscale("log")
+        ax.set_xlabel("7-joint prediction latency per cycle (us)")
+        ax.set_ylabel("cycles")
+        ax.legend()
+        fig.tight_layout()
+        fig.savefig(out / "fig_latency.png", dpi=120)
+        plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    """Run the experiment; returns the summary written to ``OUT/summary.json``."""
+    a = parse_args(argv)
+    out: Path = a.out
+    out.mkdir(parents=True, exist_ok=True)
+    progress = not a.no_progress
+    t_start = time.perf_counter()
+    arm = build_arm()
+    nominal = nominal_arm(arm)
+    summary: dict = {"args": {k: (str(v) if isinstance(v, Path) else v)
+                              for k, v in vars(a).items()},
+                     "machine": machine_info()}
+
+    # ---------------------------------------------------------------- data
+    train = _data(arm, out / "data_train.npz", a.n_train, a.seed, "train", progress)
+    test = _data(arm, out / "data_test.npz", a.n_test, a.seed + 1, "test", progress)
+
+    # ---------------------------------------------------------------- learn
+    import greedygp
+
+    model_path = out / "model.ggp"
+    if a.reuse_model and model_path.exists():
+        model = greedygp.load(model_path)
+        fit_times = np.asarray(getattr(model, "fit_time_", [np.nan] * 7), dtype=float)
+        print(f"[learn] reusing {model_path}")
+    else:
+        t0 = time.perf_counter()
+        rep = fit_inverse_dynamics(
+            train.X, train.tau, n_active=a.n_active, n_em_iter=a.n_em_iter,
+            batch_size=a.batch_size, m_step_max_samples=a.m_step_max_samples,
+            random_state=a.seed, progress=progress,
+        )
+        model, fit_times = rep.model, rep.fit_time_s
+        model.save(model_path)
+        print(f"[learn] {a.n_train} samples, m={a.n_active}, {a.n_em_iter} EM steps: "
+              f"{time.perf_counter() - t0:.1f} s")
+    pred = model.predict(test.X)
+    nm_gp = nmse(test.tau, pred)
+    nm_nom = nmse(test.tau, nominal_predict(nominal, test.X))
+    _write_csv(out / "learning.csv",
+               ["joint", "n_train", "n_active", "n_em_iter", "fit_time_s", "nmse_gp",
+                "nmse_nominal"],
+               [[ARM_JOINTS[j], a.n_train, a.n_active, a.n_em_iter, float(fit_times[j]),
+                 float(nm_gp[j]), float(nm_nom[j])] for j in range(7)])
+    summary["learning"] = {"fit_time_s": fit_times.tolist(), "nmse_gp": nm_gp.tolist(),
+                           "nmse_nominal": nm_nom.tolist()}
+    for j in range(7):
+        print(f"  {ARM_JOINTS[j]:24s} fit {fit_times[j]:8.1f} s  NMSE gp {nm_gp[j]:.4f}  "
+              f"nominal {nm_nom[j]:.4f}")
+
+    # ---------------------------------------------------------------- tracking
+    gp_ff = GPFeedforward(model, model_path)
+    ffs = {
+        "gp_low": (LOW_KP, LOW_KD, gp_ff),
+        "pd_low": (LOW_KP, LOW_KD, None),
+        "pd_high": (HIGH_FACTOR * LOW_KP, HIGH_FACTOR * LOW_KD, None),
+        "nominal_low": (LOW_KP, LOW_KD, InverseDynamicsFeedforward(nominal)),
+    }
+    trajs = {s: make_trajectory(arm, s, period=a.period * (1.5 if s == "star" else 1.0),
+                                laps=a.laps) for s in SHAPES}
+    rmse_rows, share_rows, lat_rows, comp_rows = [], [], [], []
+    paths: dict[tuple, TrackingResult] = {}
+    lat: dict[float, list] = {}
+    for rate in a.rates:
+        for shape, traj in trajs.items():
+            for ctrl in CONTROLLERS:
+                kp, kd, ff = ffs[ctrl]
+                res = run_tracking(arm, traj, kp, kd, ff, rate_hz=rate)
+                paths[(shape, rate, ctrl)] = res
+                e = res.rmse_xyz()
+                rmse_rows.append([shape, rate, ctrl, *map(float, e),
+                                  float(np.sqrt(np.mean(np.sum((res.x - res.x_des) ** 2, 1)))),
+                                  float(np.abs(res.tau).max())])
+                share_rows.append([shape, rate, ctrl, *map(float, res.ff_share())])
+                if ctrl == "gp_low":
+                    lat.setdefault(rate, []).append(res.ff_latency_s)
+                print(f"[track] {shape:6s} {rate:6g} Hz {ctrl:12s} RMSE xyz (mm) "
+                      f"{np.array2string(e * 1e3, precision=2)}  ff share "
+                      f"{np.array2string(res.ff_share(), precision=0)}")
+            # compliance: same run with a push, compliant vs. stiff
+            T = traj.duration
+            push = Push(force=np.array([-a.push_force, 0.0, 0.0]), t_start=0.4 * T,
+                        duration=min(1.0, 0.25 * T))
+            for ctrl in ("gp_low", "pd_high"):
+                kp, kd, ff = ffs[ctrl]
+                base = paths[(shape, rate, ctrl)]
+                res = run_tracking(arm, traj, kp, kd, ff, rate_hz=rate, push=push)
+                w = res.push > 0
+                defl = np.linalg.norm(res.x - base.x, axis=1)
+                peak = np.abs(res.tau[w]).max(axis=0)
+                comp_rows.append([shape, rate, ctrl, float(defl.max()),
+                                  float(a.push_force / max(defl.max(), 1e-12)), *map(float, peak),
+                                  float(np.abs(base.tau[w]).max())])
+                print(f"[push]  {shape:6s} {rate:6g} Hz {ctrl:12s} deflection "
+                      f"{defl.max() * 1e3:6.1f} mm, peak |tau| "
+                      f"{np.array2string(peak, precision=1)}")
+    for rate, vs in lat.items():
+        v = np.concatenate(vs)
+        lat[rate] = v
+        lat_rows.append([rate, gp_ff.backend, len(v), float(np.mean(v) * 1e3),
+                         float(np.median(v) * 1e3), float(np.percentile(v, 99) * 1e3),
+                         float(v.max() * 1e3)])
+        print(f"[latency] {rate:g} Hz, {gp_ff.backend}: mean {np.mean(v) * 1e3:.3f} ms, "
+              f"median {np.median(v) * 1e3:.3f} ms, p99 {np.percentile(v, 99) * 1e3:.3f} ms, "
+              f"max {v.max() * 1e3:.3f} ms (paper: < 3 ms for all seven)")
+
+    _write_csv(out / "rmse.csv",
+               ["trajectory", "rate_hz", "controller", "rmse_x_m", "rmse_y_m", "rmse_z_m",
+                "rmse_norm_m", "max_abs_torque_nm"], rmse_rows)
+    _write_csv(out / "ff_share.csv", ["trajectory", "rate_hz", "controller", *JOINT_SHORT],
+               share_rows)
+    _write_csv(out / "latency.csv",
+               ["rate_hz", "backend", "cycles", "mean_ms", "median_ms", "p99_ms", "max_ms"],
+               lat_rows)
+    _write_csv(out / "compliance.csv",
+               ["trajectory", "rate_hz", "controller", "max_deflection_m", "stiffness_n_per_m",
+                *[f"peak_tau_{j}" for j in JOINT_SHORT], "peak_tau_no_push"], comp_rows)
+    _plots(out, rmse_rows, share_rows, paths, comp_rows, lat)
+    summary["latency"] = {str(r[0]): dict(zip(["backend", "cycles", "mean_ms", "median_ms",
+                                               "p99_ms", "max_ms"], r[1:], strict=True))
+                          for r in lat_rows}
+    summary["wall_time_s"] = time.perf_counter() - t_start
+    with open(out / "summary.json", "w") as f:
+        json.dump(summary, f, indent=2)
+    print(f"[done] {summary['wall_time_s']:.0f} s, outputs in {out}")
+    return summary
+
+
+if __name__ == "__main__":
+    main()
