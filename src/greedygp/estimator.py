@@ -80,8 +80,9 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         Per output, ``lengthscale`` (input units), ``signal_var`` and
         ``noise_var`` (squared target units).
     nll_trace_ : list of list of float
-        Per output, the NLL (standardised units) after the first E-step and
-        after every M-step.
+        Per output, the NLL (standardised units) after the first E-step, after
+        every M-step, and once more if the active set had to be regrown because
+        the new hyperparameters made some active points numerical duplicates.
     predictors_ : list of OutputPredictor
         What prediction uses, in standardised units.
     fit_time_ : list of float

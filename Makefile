@@ -1,0 +1,28 @@
+# Two commands from a fresh clone:
+#   make demo   - installs greedygp into .venv and runs the built-in demo
+#   make test   - installs greedygp with its test extras into .venv and runs the tests
+PYTHON ?= python3
+VENV   ?= .venv
+EXTRAS ?= test,robot,bench
+
+.PHONY: demo test install lint clean
+
+$(VENV)/.installed-$(EXTRAS): pyproject.toml setup.py
+	$(PYTHON) -m venv $(VENV)
+	$(VENV)/bin/python -m pip install -q --upgrade pip
+	$(VENV)/bin/python -m pip install -q -e ".[$(EXTRAS)]"
+	touch $@
+
+install: $(VENV)/.installed-$(EXTRAS)
+
+demo: install
+	$(VENV)/bin/greedygp demo
+
+test: install
+	$(VENV)/bin/python -m pytest -q -m "not slow"
+
+lint: install
+	$(VENV)/bin/ruff check src tests benchmarks examples
+
+clean:
+	rm -rf $(VENV) build *.egg-info src/*.egg-info

@@ -1,0 +1,516 @@
+"""The ``greedygp`` command line: ``fit``, ``predict``, ``info`` and ``demo``.
+
+This is the only layer that prints or touches data files; progress from the
+library arrives through the estimator's ``callback`` and is drawn with tqdm.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from . import __version__
+from .base import load
+from .criteria import CRITERIA
+from .estimator import SparseGPRegressor
+from .model_file import ModelFileError, read_model
+
+__all__ = ["main", "read_table", "select_columns"]
+
+
+class CLIError(Exception):
+    """A user-facing error: printed as ``greedygp: error: ...``, exit status 2."""
+
+
+# ----------------------------------------------------------------------- data
+def read_table(path: str | Path, key: str | None = None) -> tuple[np.ndarray, list[str] | None]:
+    """Read a numeric table from CSV, NPZ or MAT.
+
+    Parameters
+    ----------
+    path : path
+        ``.csv``/``.txt`` (comma-separated; an optional header row of column
+        names), ``.npz`` or ``.mat``.
+    key : str or None
+        For NPZ/MAT, the array to read (``None``: the only 2-D array there is).
+
+    Returns
+    -------
+    table : ndarray of shape (n, k)
+    names : list of str or None
+        Column names from a CSV header.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CLIError(f"{path}: no such file")
+    suffix = path.suffix.lower()
+    if suffix in (".npz", ".mat"):
+        try:
+            if suffix == ".npz":
+                with np.load(path, allow_pickle=False) as archive:
+                    arrays = {k: archive[k] for k in archive.files}
+            else:
+                from scipy.io import loadmat
+
+                arrays = {k: v for k, v in loadmat(path).items() if not k.startswith("__")}
+        except Exception as exc:  # zip/MAT parsers raise many types
+            raise CLIError(f"{path}: cannot read {suffix[1:].upper()} file ({exc})") from None
+        if key is None:
+            tables = [k for k, v in arrays.items() if np.ndim(v) in (1, 2)]
+            if len(tables) != 1:
+                raise CLIError(
+                    f"{path}: holds arrays {sorted(arrays)}; choose one with --x-key/--y-key"
+                )
+            key = tables[0]
+        if key not in arrays:
+            raise CLIError(f"{path}: no array {key!r}; it holds {sorted(arrays)}")
+        table = np.asarray(arrays[key])
+        if not np.issubdtype(table.dtype, np.number):
+            raise CLIError(f"{path}: array {key!r} is not numeric (dtype {table.dtype})")
+        return table.reshape(table.shape[0], -1).astype(np.float64), None
+    try:
+        with path.open() as handle:
+            first = handle.readline()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise CLIError(f"{path}: cannot read as text ({exc})") from None
+    cells = [c.strip() for c in first.strip().split(",")]
+    try:
+        [float(c) for c in cells]
+        names, skip = None, 0
+    except ValueError:
+        names, skip = cells, 1
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # "input contained no data"
+            table = np.loadtxt(path, delimiter=",", skiprows=skip, ndmin=2, dtype=np.float64)
+    except ValueError as exc:
+        raise CLIError(f"{path}: not a numeric CSV table ({exc})") from None
+    if table.size == 0:
+        raise CLIError(f"{path}: no data rows")
+    return table, names
+
+
+def select_columns(table: np.ndarray, spec: str, names: list[str] | None, what: str) -> np.ndarray:
+    """Columns of ``table`` chosen by ``spec``: ``"0:21"``, ``"-7:"``, ``"3,5,9"`` or names.
+
+    Parameters
+    ----------
+    table : ndarray of shape (n, k)
+    spec : str
+    names : list of str or None
+    what : str
+        "inputs" or "targets", for messages.
+
+    Returns
+    -------
+    ndarray of int, the column indices
+    """
+    k = table.shape[1]
+    chosen: list[int] = []
+    for part in (p.strip() for p in spec.split(",") if p.strip()):
+        if ":" in part:
+            bounds = part.split(":")
+            try:
+                values = [int(b) if b else None for b in bounds]
+            except ValueError:
+                raise CLIError(f"--{what}: {part!r} is not a slice like 0:21") from None
+            chosen.extend(range(k)[slice(*values)])
+        elif names is not None and part in names:
+            chosen.append(names.index(part))
+        else:
+            try:
+                index = int(part)
+            except ValueError:
+                raise CLIError(f"--{what}: no column named {part!r}") from None
+            if not -k <= index < k:
+                raise CLIError(f"--{what}: column {index} out of range (table has {k})")
+            chosen.append(index % k)
+    if not chosen:
+        raise CLIError(f"--{what} {spec!r} selects no column")
+    return np.asarray(chosen)
+
+
+def _inputs_and_targets(args: argparse.Namespace) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    if args.x_key or args.y_key:
+        X, _ = read_table(args.data, args.x_key)
+        Y, _ = read_table(args.data, args.y_key)
+        if args.targets:
+            Y = Y[:, select_columns(Y, args.targets, None, "targets")]
+        return X, Y, [f"y{j}" for j in range(Y.shape[1])]
+    table, names = read_table(args.data)
+    if not args.targets:
+        raise CLIError("say which columns are targets, e.g. --targets -1 or --targets 21:28")
+    targets = select_columns(table, args.targets, names, "targets")
+    if args.inputs:
+        inputs = select_columns(table, args.inputs, names, "inputs")
+    else:
+        inputs = np.setdiff1d(np.arange(table.shape[1]), targets)
+    if np.intersect1d(inputs, targets).size:
+        raise CLIError("a column cannot be both an input and a target")
+    label = names or [f"column {i}" for i in range(table.shape[1])]
+    return table[:, inputs], table[:, targets], [label[i] for i in targets]
+
+
+# ------------------------------------------------------------------ progress
+class ProgressBars:
+    """Renders :class:`greedygp.em.Progress` events as one tqdm bar per output."""
+
+    def __init__(self, enabled: bool = True):
+        self.enabled = enabled
+        self.bar: tqdm | None = None
+        self.output = -1
+
+    def __call__(self, progress) -> None:
+        if not self.enabled:
+            return
+        if progress.output != self.output:
+            self.close()
+            self.output = progress.output
+            self.bar = tqdm(
+                total=progress.n_active_target,
+                unit="pt",
+                file=sys.stderr,
+                dynamic_ncols=True,
+                desc=f"output {progress.output + 1}/{progress.n_outputs}",
+            )
+        self.bar.update(progress.n_active - self.bar.n)
+        if progress.nll is not None:
+            self.bar.set_postfix(
+                em=f"{progress.em_iteration}/{progress.n_em_iter}", nll=f"{progress.nll:.4g}"
+            )
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+
+
+def _model_from_args(args: argparse.Namespace, callback=None) -> SparseGPRegressor:
+    return SparseGPRegressor(
+        n_active=args.n_active,
+        criterion=args.criterion,
+        batch_size=args.batch_size,
+        n_em_iter=args.n_em_iter,
+        em_schedule=args.em_schedule,
+        m_step_max_samples=args.m_step_max_samples,
+        random_state=args.seed,
+        callback=callback,
+    )
+
+
+# ------------------------------------------------------------------ commands
+def cmd_fit(args: argparse.Namespace) -> int:
+    X, Y, target_names = _inputs_and_targets(args)
+    bars = ProgressBars(not args.quiet)
+    model = _model_from_args(args, bars)
+    start = time.perf_counter()
+    try:
+        model.fit(X, Y if Y.shape[1] > 1 else Y[:, 0])
+    finally:
+        bars.close()
+    model.save(args.output, include_variance=not args.mean_only)
+    print(
+        f"fitted {len(model.predictors_)} output(s) on {X.shape[0]} samples x {X.shape[1]} "
+        f"inputs in {time.perf_counter() - start:.1f} s; wrote {args.output}"
+    )
+    for name, active, hyp in zip(
+        target_names, model.active_set_, model.hyperparameters_, strict=True
+    ):
+        print(
+            f"  {name}: n_active={active.size}  noise_var={hyp['noise_var']:.4g}  "
+            f"signal_var={hyp['signal_var']:.4g}"
+        )
+    return 0
+
+
+def cmd_predict(args: argparse.Namespace) -> int:
+    model = load(args.model)
+    if args.x_key:
+        X, _ = read_table(args.data, args.x_key)
+    else:
+        table, names = read_table(args.data)
+        X = table[:, select_columns(table, args.inputs, names, "inputs")] if args.inputs else table
+    if X.shape[1] != model.n_features_in_:
+        raise CLIError(
+            f"{args.data}: {X.shape[1]} input columns, but the model takes "
+            f"{model.n_features_in_} (choose them with --inputs)"
+        )
+    if args.std:
+        mean, std = model.predict(X, return_std=True, include_noise=args.noisy)
+        mean, std = mean.reshape(len(X), -1), std.reshape(len(X), -1)
+        out = np.hstack([mean, std])
+        header = [f"mean_{j}" for j in range(mean.shape[1])] + [
+            f"std_{j}" for j in range(std.shape[1])
+        ]
+    else:
+        out = np.asarray(model.predict(X)).reshape(len(X), -1)
+        header = [f"mean_{j}" for j in range(out.shape[1])]
+    target = args.output if args.output else sys.stdout
+    np.savetxt(target, out, delimiter=",", header=",".join(header), comments="", fmt="%.17g")
+    if args.output:
+        print(f"wrote {len(X)} predictions to {args.output}", file=sys.stderr)
+    return 0
+
+
+def cmd_info(args: argparse.Namespace) -> int:
+    contents = read_model(args.model)
+    meta = contents.metadata
+    info = {
+        "file": str(args.model),
+        "format_version": 1,
+        "estimator": meta.get("estimator"),
+        "library_version": meta.get("library_version"),
+        "created": meta.get("created"),
+        "n_features": contents.n_features,
+        "n_outputs": len(contents.outputs),
+        "n_samples": meta.get("n_samples"),
+        "variance_factors": contents.has_variance,
+        "params": meta.get("params"),
+        "outputs": [],
+    }
+    extra = meta.get("outputs") or [{} for _ in contents.outputs]
+    for out, more in zip(contents.outputs, extra, strict=False):
+        hyp = out.hyperparameters
+        info["outputs"].append(
+            {
+                "n_active": out.n_active,
+                "lengthscale": (hyp.lengthscale * contents.x_scale).tolist(),
+                "signal_var": hyp.signal_var * out.y_scale**2,
+                "noise_var": hyp.noise_var * out.y_scale**2,
+                "negative_log_likelihood": more.get("negative_log_likelihood"),
+                "nll_trace": more.get("nll_trace"),
+                "fit_time_s": more.get("fit_time"),
+            }
+        )
+    if args.json:
+        print(json.dumps(info, indent=2))
+        return 0
+    print(f"{info['file']}: greedygp model file, format version 1")
+    print(
+        f"  estimator {info['estimator']} (greedygp {info['library_version']}), "
+        f"created {info['created']}"
+    )
+    print(
+        f"  {info['n_features']} inputs, {info['n_outputs']} output(s), trained on "
+        f"{info['n_samples']} samples; variance factors: "
+        f"{'yes' if info['variance_factors'] else 'no (mean only)'}"
+    )
+    for j, out in enumerate(info["outputs"]):
+        nll = out["negative_log_likelihood"]
+        print(
+            f"  output {j}: n_active={out['n_active']}  signal_var={out['signal_var']:.4g}  "
+            f"noise_var={out['noise_var']:.4g}" + (f"  NLL={nll:.6g}" if nll is not None else "")
+        )
+    return 0
+
+
+def demo_data(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Built-in synthetic 'two-link arm' data: 6 inputs (q, qd, qdd of 2 joints), 2 torques.
+
+    The torques follow a two-link arm's rigid-body dynamics (inertia, Coriolis,
+    gravity) plus viscous and Coulomb friction and noise; inputs come from
+    smooth random motions, so the data cluster the way real robot data do.
+    """
+    rng = np.random.default_rng(seed)
+    t = np.linspace(0, 60, 2 * n)
+    freqs = rng.uniform(0.1, 0.8, (2, 3))
+    phases = rng.uniform(0, 2 * np.pi, (2, 3))
+    amps = rng.uniform(0.3, 1.0, (2, 3))
+    q = sum(amps[:, k, None] * np.sin(freqs[:, k, None] * t + phases[:, k, None]) for k in range(3))
+    qd = sum(
+        amps[:, k, None] * freqs[:, k, None] * np.cos(freqs[:, k, None] * t + phases[:, k, None])
+        for k in range(3)
+    )
+    qdd = sum(
+        -amps[:, k, None]
+        * freqs[:, k, None] ** 2
+        * np.sin(freqs[:, k, None] * t + phases[:, k, None])
+        for k in range(3)
+    )
+    q1, q2 = q
+    m1, m2, l1, lc1, lc2, i1, i2, g = 1.0, 0.8, 0.5, 0.25, 0.2, 0.02, 0.015, 9.81
+    c2 = np.cos(q2)
+    h11 = m1 * lc1**2 + m2 * (l1**2 + lc2**2 + 2 * l1 * lc2 * c2) + i1 + i2
+    h12 = m2 * (lc2**2 + l1 * lc2 * c2) + i2
+    h22 = m2 * lc2**2 + i2
+    h = m2 * l1 * lc2 * np.sin(q2)
+    g1 = (m1 * lc1 + m2 * l1) * g * np.cos(q1) + m2 * lc2 * g * np.cos(q1 + q2)
+    g2 = m2 * lc2 * g * np.cos(q1 + q2)
+    tau1 = h11 * qdd[0] + h12 * qdd[1] - h * qd[1] ** 2 - 2 * h * qd[0] * qd[1] + g1
+    tau2 = h12 * qdd[0] + h22 * qdd[1] + h * qd[0] ** 2 + g2
+    tau = np.vstack([tau1, tau2]) + 0.1 * qd + 0.2 * np.tanh(20 * qd)
+    X = np.vstack([q, qd, qdd]).T
+    Y = tau.T + 0.02 * rng.standard_normal(tau.T.shape)
+    idx = rng.permutation(2 * n)
+    return X[idx[:n]], Y[idx[:n]], X[idx[n:]], Y[idx[n:]]
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    X, Y, Xt, Yt = demo_data(args.n_samples, args.seed)
+    print(
+        f"greedygp {__version__} demo: synthetic two-link-arm inverse dynamics, "
+        f"{X.shape[0]} training / {Xt.shape[0]} test samples, {X.shape[1]} inputs, "
+        f"{Y.shape[1]} torques; n_active={args.n_active}, {args.n_em_iter} EM steps"
+    )
+    results = {}
+    for criterion in ("me", "random"):
+        bars = ProgressBars(not args.quiet)
+        model = SparseGPRegressor(
+            n_active=args.n_active,
+            criterion=criterion,
+            batch_size=args.batch_size,
+            n_em_iter=args.n_em_iter,
+            random_state=args.seed,
+            callback=bars,
+        )
+        start = time.perf_counter()
+        try:
+            model.fit(X, Y)
+        finally:
+            bars.close()
+        elapsed = time.perf_counter() - start
+        nmse = np.mean((model.predict(Xt) - Yt) ** 2, axis=0) / np.var(Yt, axis=0)
+        results[criterion] = (nmse, elapsed)
+    print(f"{'output':<8}{'NMSE me':>12}{'NMSE random':>14}{'random/me':>11}")
+    for j in range(Y.shape[1]):
+        me, rnd = results["me"][0][j], results["random"][0][j]
+        print(f"{'tau' + str(j + 1):<8}{me:>12.5f}{rnd:>14.5f}{rnd / me:>11.2f}")
+    print(
+        f"fit time: me {results['me'][1]:.1f} s, random {results['random'][1]:.1f} s "
+        f"(ratio {results['me'][1] / results['random'][1]:.2f})"
+    )
+    return 0
+
+
+# -------------------------------------------------------------------- parser
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="greedygp",
+        description="Sparse GP regression (DTC) with greedy maximum-error active-set selection "
+        "and generalized-EM hyperparameters (Schreiter et al.).",
+        epilog="Examples:\n"
+        "  greedygp demo\n"
+        "  greedygp fit train.csv --targets -1 -o model.ggp --n-active 500\n"
+        "  greedygp fit sarcos.mat --x-key X_train --y-key Y_train -o sarcos.ggp\n"
+        "  greedygp predict model.ggp test.csv --inputs 0:21 --std -o pred.csv\n"
+        "  greedygp info model.ggp",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--version", action="version", version=f"greedygp {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    def model_options(p: argparse.ArgumentParser, n_active: int) -> None:
+        g = p.add_argument_group("model")
+        g.add_argument(
+            "--n-active",
+            type=int,
+            default=n_active,
+            metavar="M",
+            help=f"active-set size m (default {n_active})",
+        )
+        g.add_argument(
+            "--criterion",
+            choices=CRITERIA,
+            default="me",
+            help="selection criterion (default me: the paper's maximum error)",
+        )
+        g.add_argument(
+            "--batch-size",
+            type=int,
+            default=1,
+            metavar="B",
+            help="points inserted per block; 1 = the paper, 32 is much faster (default 1)",
+        )
+        g.add_argument(
+            "--n-em-iter",
+            type=int,
+            default=10,
+            metavar="K",
+            help="generalized-EM M-steps (default 10; 0 keeps initial values)",
+        )
+        g.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+        g.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+
+    fit = sub.add_parser(
+        "fit",
+        help="fit a model to a CSV/NPZ/MAT table and save it",
+        description="Fit one sparse GP per target column and write a model "
+        "file (docs/model-format.md).",
+    )
+    fit.add_argument("data", help="training data: .csv (optional header row), .npz or .mat")
+    fit.add_argument("-o", "--output", required=True, help="model file to write")
+    fit.add_argument("--targets", help="target columns: '-1', '21:28', '5,6' or header names")
+    fit.add_argument("--inputs", help="input columns (default: all non-target columns)")
+    fit.add_argument("--x-key", help="NPZ/MAT: array holding the inputs")
+    fit.add_argument("--y-key", help="NPZ/MAT: array holding the targets")
+    model_options(fit, 1000)
+    fit.add_argument(
+        "--em-schedule",
+        choices=("incremental", "restart"),
+        default="incremental",
+        help="M-steps interleaved with the growth (the paper) or restarted",
+    )
+    fit.add_argument(
+        "--m-step-max-samples",
+        type=int,
+        default=None,
+        metavar="N",
+        help="evaluate each M-step on at most N rows (default: all rows)",
+    )
+    fit.add_argument(
+        "--mean-only",
+        action="store_true",
+        help="store only what the mean needs (smaller file, no --std later)",
+    )
+    fit.set_defaults(func=cmd_fit)
+
+    pred = sub.add_parser(
+        "predict",
+        help="predict with a saved model",
+        description="Write predictions as CSV (stdout unless -o).",
+    )
+    pred.add_argument("model", help="model file written by 'greedygp fit' or save()")
+    pred.add_argument("data", help="inputs: .csv, .npz or .mat")
+    pred.add_argument("--inputs", help="input columns (default: all columns)")
+    pred.add_argument("--x-key", help="NPZ/MAT: array holding the inputs")
+    pred.add_argument("--std", action="store_true", help="also write predictive std columns")
+    pred.add_argument("--noisy", action="store_true", help="std of a noisy observation")
+    pred.add_argument("-o", "--output", help="CSV file to write (default: stdout)")
+    pred.set_defaults(func=cmd_predict)
+
+    info = sub.add_parser("info", help="describe a model file")
+    info.add_argument("model")
+    info.add_argument("--json", action="store_true", help="machine-readable output")
+    info.set_defaults(func=cmd_info)
+
+    demo = sub.add_parser(
+        "demo",
+        help="ME vs random on built-in synthetic robot data",
+        description="Fits greedygp with the maximum-error and random criteria "
+        "on built-in synthetic two-link-arm data and prints per-output NMSE.",
+    )
+    demo.add_argument("--n-samples", type=int, default=4000, help="training samples (4000)")
+    model_options(demo, 150)
+    demo.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except (CLIError, ModelFileError, ValueError) as exc:
+        print(f"greedygp: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

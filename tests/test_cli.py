@@ -1,0 +1,138 @@
+"""The greedygp command line, driven through ``main(argv)``."""
+
+import json
+
+import numpy as np
+import pytest
+
+import greedygp
+from greedygp.cli import demo_data, main
+
+
+@pytest.fixture
+def table(tmp_path):
+    rng = np.random.default_rng(0)
+    X = rng.uniform(-2, 2, (200, 3))
+    Y = np.column_stack([np.sin(X[:, 0]) + X[:, 1], np.cos(X[:, 2])]) + 0.01 * rng.normal(
+        size=(200, 2)
+    )
+    path = tmp_path / "train.csv"
+    np.savetxt(path, np.hstack([X, Y]), delimiter=",", header="a,b,c,t1,t2", comments="")
+    return path, X, Y
+
+
+def test_fit_predict_info_round_trip(tmp_path, table, capsys):
+    path, X, Y = table
+    model_path = tmp_path / "m.ggp"
+    argv = [
+        "fit",
+        str(path),
+        "--targets",
+        "t1,t2",
+        "-o",
+        str(model_path),
+        "--n-active",
+        "30",
+        "--n-em-iter",
+        "2",
+        "-q",
+    ]
+    assert main(argv) == 0
+    assert "fitted 2 output(s) on 200 samples x 3 inputs" in capsys.readouterr().out
+    model = greedygp.load(model_path)
+    np.savetxt(tmp_path / "x.csv", X[:10], delimiter=",")
+    out = tmp_path / "pred.csv"
+    assert main(["predict", str(model_path), str(tmp_path / "x.csv"), "--std", "-o", str(out)]) == 0
+    pred = np.loadtxt(out, delimiter=",", skiprows=1)
+    mean, std = model.predict(X[:10], return_std=True)
+    np.testing.assert_allclose(pred[:, :2], mean, rtol=1e-15)
+    np.testing.assert_allclose(pred[:, 2:], std, rtol=1e-15)
+    assert main(["info", str(model_path), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["n_outputs"] == 2 and info["outputs"][0]["n_active"] == 30
+    assert info["params"]["n_em_iter"] == 2
+    assert len(info["outputs"][1]["nll_trace"]) >= 3  # first E-step + 2 M-steps
+    assert main(["info", str(model_path)]) == 0
+    assert "output 0: n_active=30" in capsys.readouterr().out
+
+
+def test_fit_from_npz_and_mat_keys(tmp_path, table):
+    from scipy.io import savemat
+
+    _, X, Y = table
+    np.savez(tmp_path / "d.npz", X_train=X, Y_train=Y)
+    savemat(tmp_path / "d.mat", {"X_train": X, "Y_train": Y})
+    for name in ("d.npz", "d.mat"):
+        out = tmp_path / f"{name}.ggp"
+        argv = [
+            "fit",
+            str(tmp_path / name),
+            "--x-key",
+            "X_train",
+            "--y-key",
+            "Y_train",
+            "--targets",
+            "0",
+            "-o",
+            str(out),
+            "--n-active",
+            "10",
+            "--n-em-iter",
+            "0",
+            "-q",
+        ]
+        assert main(argv) == 0
+        assert greedygp.load(out).predict(X[:3]).shape == (3,)
+
+
+@pytest.mark.parametrize(
+    "content, argv_extra, message",
+    [
+        ("a,b\n1,2\n3,x\n", ["--targets", "b"], "not a numeric CSV table"),
+        ("a,b\n1,2\n3,nan\n", ["--targets", "b"], "NaN"),
+        ("a,b\n", ["--targets", "b"], "no data rows"),
+        ("a,b\n1,2\n3,4\n", ["--targets", "z"], "no column named 'z'"),
+        ("a,b\n1,2\n3,4\n", [], "say which columns are targets"),
+        (
+            "a,b\n1,2\n3,4\n",
+            ["--targets", "1", "--criterion", "me", "--inputs", "1"],
+            "both an input and a target",
+        ),
+    ],
+)
+def test_bad_data_gives_a_clear_error(tmp_path, capsys, content, argv_extra, message):
+    path = tmp_path / "bad.csv"
+    path.write_text(content)
+    code = main(["fit", str(path), "-o", str(tmp_path / "m.ggp"), "-q", *argv_extra])
+    assert code == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "m.ggp").exists()
+
+
+def test_unreadable_model_file_is_reported(tmp_path, capsys):
+    bad = tmp_path / "m.ggp"
+    bad.write_bytes(b"GREEDYGP" + b"\0" * 10)
+    assert main(["info", str(bad)]) == 2
+    assert "too short" in capsys.readouterr().err
+    assert main(["info", str(tmp_path / "none.ggp")]) == 2
+    assert "no such model file" in capsys.readouterr().err
+
+
+def test_unknown_criterion_is_refused_by_the_parser(capsys):
+    with pytest.raises(SystemExit):
+        main(["fit", "x.csv", "-o", "m", "--criterion", "maxerr"])
+    assert "invalid choice: 'maxerr'" in capsys.readouterr().err
+
+
+def test_demo_runs_and_prints_the_table(capsys):
+    assert main(["demo", "--n-samples", "300", "--n-active", "20", "--n-em-iter", "1", "-q"]) == 0
+    out = capsys.readouterr().out
+    assert "NMSE me" in out and "tau2" in out
+
+
+def test_demo_data_is_deterministic():
+    a = demo_data(100, seed=3)
+    b = demo_data(100, seed=3)
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x, y)
+    assert a[0].shape == (100, 6) and a[1].shape == (100, 2)
