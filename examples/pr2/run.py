@@ -75,16 +75,17 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
     tiny = a.tiny
-    a.n_train = a.n_train or (3000 if tiny else PAPER_N)
-    a.n_test = a.n_test or (1000 if tiny else 30000)
-    a.n_active = a.n_active or (40 if tiny else 1000)
+    a.n_train = a.n_train or (1000 if tiny else PAPER_N)
+    a.n_test = a.n_test or (300 if tiny else 30000)
+    a.n_active = a.n_active or (30 if tiny else 1000)
     if a.n_em_iter is None:
         a.n_em_iter = 1 if tiny else 10
     for name in ("n_train", "n_test", "n_active", "batch_size"):
         if getattr(a, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be positive")
-    a.period = 2.0 if tiny else 4.0
+    a.period = 1.5 if tiny else 4.0
     a.laps = 1 if tiny else 2
+    a.settle_s = 0.3 if tiny else 1.0
     return a
 
 
@@ -300,7 +301,7 @@ def main(argv: list[str] | None = None) -> dict:
         for shape, traj in trajs.items():
             for ctrl in CONTROLLERS:
                 kp, kd, ff = ffs[ctrl]
-                res = run_tracking(arm, traj, kp, kd, ff, rate_hz=rate)
+                res = run_tracking(arm, traj, kp, kd, ff, rate_hz=rate, settle_s=a.settle_s)
                 paths[(shape, rate, ctrl)] = res
                 e = res.rmse_xyz()
                 rmse_rows.append([shape, rate, ctrl, *map(float, e),
@@ -319,7 +320,8 @@ def main(argv: list[str] | None = None) -> dict:
             for ctrl in ("gp_low", "pd_high"):
                 kp, kd, ff = ffs[ctrl]
                 base = paths[(shape, rate, ctrl)]
-                res = run_tracking(arm, traj, kp, kd, ff, rate_hz=rate, push=push)
+                res = run_tracking(arm, traj, kp, kd, ff, rate_hz=rate, push=push,
+                                   settle_s=a.settle_s)
                 w = res.push > 0
                 defl = np.linalg.norm(res.x - base.x, axis=1)
                 peak = np.abs(res.tau[w]).max(axis=0)

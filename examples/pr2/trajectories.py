@@ -159,7 +159,8 @@ def ik_position(
     null_gain : float
         Null-space step size towards ``q0``.
     min_iter : int
-        Iterations done on every target even when already within ``tol``.
+        Iterations with the null-space pull, done on every target even when
+        already within ``tol``; later iterations are plain DLS.
 
     Returns
     -------
@@ -190,7 +191,9 @@ def ik_position(
             J = jacp
             JJt = J @ J.T + damping * np.eye(3)
             Jpinv = J.T @ np.linalg.inv(JJt)
-            dq = Jpinv @ e + null_gain * (np.eye(7) - Jpinv @ J) @ (q_pref - q)
+            dq = Jpinv @ e
+            if it < min_iter:  # null-space pull first, then plain DLS converges fast
+                dq += null_gain * (np.eye(7) - Jpinv @ J) @ (q_pref - q)
             q = np.clip(q + dq, lo, hi)
         d.qpos[:] = q
         mujoco.mj_kinematics(m, d)
