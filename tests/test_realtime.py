@@ -131,7 +131,8 @@ def _inputs(rng: np.random.Generator, contents: ModelFileContents, n: int) -> np
     ("d", "k", "m"),
     [(1, 1, 1), (3, 2, 7), (21, 7, 50), (5, 3, [1, 9, 300]), (21, 2, 257), (70, 1, 40)],
 )
-def test_matches_reference(tmp_path, d, k, m):
+@pytest.mark.parametrize("solve_variance", [False, True])
+def test_matches_reference(tmp_path, d, k, m, solve_variance):
     rng = np.random.default_rng(zlib.crc32(repr((d, k, m)).encode()))
     contents = random_model(rng, d, k, m)
     path = tmp_path / "model.ggp"
@@ -139,8 +140,9 @@ def test_matches_reference(tmp_path, d, k, m):
     X = _inputs(rng, contents, 40)
     ref_mean, ref_lat, ref_noisy = reference_predict(contents, X)
 
-    with RealtimePredictor.load(path) as rt:
+    with RealtimePredictor.load(path, solve_variance=solve_variance) as rt:
         assert rt.n_features == d and rt.n_outputs == k and rt.has_variance
+        assert rt.variance_method == ["solves" if solve_variance else "factor"] * k
         assert rt.n_active == ([m] * k if isinstance(m, int) else m)
         mean_b, lat_b, noisy_b = rt.predict_batch(X, variance=True)
         scale = _mean_scale(contents, X)
@@ -166,7 +168,7 @@ def test_from_bytes_and_mean_only_model(tmp_path):
     rng = np.random.default_rng(3)
     contents = random_model(rng, 4, 2, 30, variance=False)
     rt = RealtimePredictor.from_bytes(encode_model(contents))
-    assert not rt.has_variance
+    assert not rt.has_variance and rt.variance_method == ["none", "none"]
     X = _inputs(rng, contents, 10)
     ref_mean, _, _ = reference_predict(contents, X)
     np.testing.assert_array_less(np.abs(rt.predict_batch(X) - ref_mean),
@@ -370,9 +372,11 @@ def test_against_estimator(tmp_path):
     loaded_mean = np.asarray(greedygp.load(path).predict(Xt)).reshape(len(Xt), -1)
     np.testing.assert_array_equal(loaded_mean, mean_py)
     contents = read_model(path)
-    with RealtimePredictor.load(path) as rt:
-        mean_c, latent_c, noisy_c = rt.predict_batch(Xt, variance=True)
-    np.testing.assert_array_less(np.abs(mean_c - mean_py), RTOL * _mean_scale(contents, Xt))
-    vscale = np.broadcast_to(_var_scale(contents), latent_c.shape)
-    np.testing.assert_array_less(np.abs(latent_c - std_py**2), RTOL * vscale)
-    np.testing.assert_array_less(np.abs(noisy_c - noisy_std_py**2), RTOL * vscale)
+    for solve_variance in (False, True):
+        with RealtimePredictor.load(path, solve_variance=solve_variance) as rt:
+            assert rt.variance_method == ["solves" if solve_variance else "factor"] * 2
+            mean_c, latent_c, noisy_c = rt.predict_batch(Xt, variance=True)
+        np.testing.assert_array_less(np.abs(mean_c - mean_py), RTOL * _mean_scale(contents, Xt))
+        vscale = np.broadcast_to(_var_scale(contents), latent_c.shape)
+        np.testing.assert_array_less(np.abs(latent_c - std_py**2), RTOL * vscale)
+        np.testing.assert_array_less(np.abs(noisy_c - noisy_std_py**2), RTOL * vscale)

@@ -1,8 +1,10 @@
 /*
  * Latency of greedygp_rt predictions, one call at a time, as a controller sees it.
  *
- *   ggrt_bench MODEL INPUTS N_CALLS
+ *   ggrt_bench MODEL INPUTS N_CALLS [N_CALLS_VARIANCE] [solves]
  *
+ * With "solves" the model is loaded with GGRT_LOAD_SOLVE_VARIANCE (two exact triangular
+ * solves per output and call instead of the precomputed factor).
  * INPUTS is a file of raw little-endian doubles, [n_inputs][n_features]; the calls
  * cycle through them. Each call is timed with clock_gettime(CLOCK_MONOTONIC) (the
  * timer itself costs ~20-40 ns). Prints one JSON object per mode (mean, mean+var):
@@ -33,18 +35,32 @@ static double pct(const double *sorted, size_t n, double p) {
 }
 
 int main(int argc, char **argv) {
-    if (argc != 4) {
-        fprintf(stderr, "usage: %s MODEL INPUTS N_CALLS\n", argv[0]);
+    if (argc < 4 || argc > 6) {
+        fprintf(stderr, "usage: %s MODEL INPUTS N_CALLS [N_CALLS_VARIANCE] [solves]\n", argv[0]);
         return 2;
     }
     char err[512];
     ggrt_model *model = NULL;
-    if (ggrt_load_file(argv[1], &model, err, sizeof err) != GGRT_OK) {
+    unsigned flags = (argc == 6 && strcmp(argv[5], "solves") == 0) ? GGRT_LOAD_SOLVE_VARIANCE : 0u;
+    double l0 = now_ns();
+    if (ggrt_load_file_ex(argv[1], flags, &model, err, sizeof err) != GGRT_OK) {
         fprintf(stderr, "%s\n", err);
         return 1;
     }
+    double load_s = (now_ns() - l0) * 1e-9;
+    size_t n_factor = 0;
+    for (size_t j = 0; j < ggrt_n_outputs(model); j++)
+        n_factor += ggrt_variance_method(model, j) == GGRT_VARIANCE_FACTOR;
+    printf("{\"load_s\": %.3f, \"outputs_with_factor\": %zu, \"outputs\": %zu}\n", load_s,
+           n_factor, ggrt_n_outputs(model));
     size_t d = ggrt_n_features(model), k = ggrt_n_outputs(model);
-    size_t n_calls = (size_t)strtoull(argv[3], NULL, 10);
+    size_t n_calls_mean = (size_t)strtoull(argv[3], NULL, 10);
+    size_t n_calls_var = argc >= 5 ? (size_t)strtoull(argv[4], NULL, 10) : n_calls_mean;
+    size_t n_calls = n_calls_mean > n_calls_var ? n_calls_mean : n_calls_var;
+    if (n_calls_mean == 0 || n_calls_var == 0) {
+        fprintf(stderr, "N_CALLS must be >= 1\n");
+        return 2;
+    }
     FILE *f = fopen(argv[2], "rb");
     if (!f) {
         fprintf(stderr, "cannot open %s\n", argv[2]);
@@ -69,6 +85,7 @@ int main(int argc, char **argv) {
     volatile double sink = 0;
     for (int mode = 0; mode < 2; mode++) {
         if (mode == 1 && !ggrt_has_variance(model)) break;
+        n_calls = mode ? n_calls_var : n_calls_mean;
         size_t warm = n_calls / 10 + 10;
         for (size_t i = 0; i < warm; i++) {
             const double *x = X + (i % n_in) * d;

@@ -80,6 +80,26 @@ GGRT_API int ggrt_load_file(const char *path, ggrt_model **out, char *err, size_
 GGRT_API int ggrt_load_memory(const void *data, size_t size, ggrt_model **out, char *err,
                               size_t err_len);
 
+/* Load flags for the _ex functions. */
+#define GGRT_LOAD_SOLVE_VARIANCE 1u /* variance by two exact triangular solves per call
+                                       (as written in docs/model-format.md) instead of
+                                       the precomputed factor T (see ggrt_variance_method) */
+
+/*
+ * As ggrt_load_file() / ggrt_load_memory(), with flags (0 or GGRT_LOAD_SOLVE_VARIANCE).
+ *
+ * By default a variance model precomputes, per output, one lower triangular T with
+ * ||T k||^2 = ||L^-1 k||^2 - sn2 ||L_M^-1 L^-1 k||^2 (O(m^3) at load), so that the
+ * variance costs one triangular matrix-vector product: half the memory traffic of the
+ * two solves and no dependency chain. Where T does not exist numerically (I - sn2 M^-1
+ * not positive definite, which a fitted model never gives), that output falls back to
+ * the solves.
+ */
+GGRT_API int ggrt_load_file_ex(const char *path, unsigned flags, ggrt_model **out, char *err,
+                               size_t err_len);
+GGRT_API int ggrt_load_memory_ex(const void *data, size_t size, unsigned flags,
+                                 ggrt_model **out, char *err, size_t err_len);
+
 /* Release a model (NULL is allowed). No prediction may be running on it. */
 GGRT_API void ggrt_free(ggrt_model *model);
 
@@ -90,6 +110,10 @@ GGRT_API size_t ggrt_n_outputs(const ggrt_model *model);
 GGRT_API size_t ggrt_n_active(const ggrt_model *model, size_t j);
 /* 1 when the file holds the variance factors, else 0. */
 GGRT_API int ggrt_has_variance(const ggrt_model *model);
+/* How output j computes its variance: 0 (none), GGRT_VARIANCE_FACTOR, GGRT_VARIANCE_SOLVES. */
+#define GGRT_VARIANCE_FACTOR 1
+#define GGRT_VARIANCE_SOLVES 2
+GGRT_API int ggrt_variance_method(const ggrt_model *model, size_t j);
 /*
  * Number of doubles of workspace a variance prediction needs (the largest active set,
  * rounded up). A thread allocates it once, before its real-time loop; the mean alone

@@ -9,7 +9,14 @@
  *                       the loop over active points is contiguous (vectorisable);
  *                       columns m..m_pad-1 are 0
  *   alpha2 [m_pad]      alpha * sf2 * y_scale (0 in the padding)
- *   L, LM  [m(m+1)/2]   the two packed lower Cholesky factors (variance files only)
+ *   T      [m(m+1)/2]   variance factor (variance files, default): lower triangular
+ *                       with ||T k||^2 = ||L^-1 k||^2 - sn2 ||L_M^-1 L^-1 k||^2, so the
+ *                       latent variance is sf2 - ||T k||^2, one triangular mat-vec
+ *                       (half the data of two solves, no dependency chain); see
+ *                       build_variance_factor()
+ *   L, LM  [m(m+1)/2]   the two packed Cholesky factors as in the file, used by exact
+ *                       forward solves instead when GGRT_LOAD_SOLVE_VARIANCE is given or
+ *                       the factor T does not exist (I - sn2 M^-1 not positive definite)
  * Prediction writes nothing but the caller's arrays and stack buffers.
  */
 #include "greedygp_rt.h"
@@ -47,6 +54,7 @@ typedef struct ggrt_output {
     size_t m, m_pad;
     double y_mean, y_scale, sf2, sn2;
     double var_scale; /* y_scale^2 */
+    int method;       /* GGRT_VARIANCE_FACTOR: L holds T; GGRT_VARIANCE_SOLVES: L, LM */
     const double *s, *zt, *alpha2, *L, *LM;
 } ggrt_output;
 
@@ -205,7 +213,9 @@ static double *arena_doubles(arena *a, uint64_t count) {
  * Validate the file (both passes) and, when a->base != NULL, fill the model placed at
  * the start of the arena. Returns a status; the message is in e.
  */
-static int parse(const unsigned char *p, size_t size, arena *a, errsink *e) {
+static int build_variance_factor(ggrt_output *o, double *T);
+
+static int parse(const unsigned char *p, size_t size, unsigned flags_in, arena *a, errsink *e) {
     if (size < HEADER_SIZE + TRAILER_SIZE)
         return fail(e, GGRT_E_SIZE, "only %zu bytes, too short to be a greedygp model", size);
     if (memcmp(p, "GREEDYGP", 8) != 0)
@@ -380,6 +390,17 @@ static int parse(const unsigned char *p, size_t size, arena *a, errsink *e) {
             o->alpha2 = alpha2;
             o->L = L;
             o->LM = LM;
+            o->method = has_var ? GGRT_VARIANCE_SOLVES : 0;
+            if (has_var && !(flags_in & GGRT_LOAD_SOLVE_VARIANCE)) {
+                int vr = build_variance_factor(o, L);
+                if (vr == GGRT_E_NOMEM)
+                    return fail(e, GGRT_E_NOMEM, "cannot allocate load-time buffers");
+                if (vr == GGRT_OK) {
+                    o->method = GGRT_VARIANCE_FACTOR;
+                } else { /* no factor: restore L (overwritten) for the exact solves */
+                    for (uint64_t i = 0; i < tri; i++) L[i] = rdf64(p + l_at + 8u * i);
+                }
+            }
         }
     }
     if (c.pos != c.end)
@@ -391,9 +412,10 @@ static int parse(const unsigned char *p, size_t size, arena *a, errsink *e) {
     return GGRT_OK;
 }
 
-static int load_named(const unsigned char *p, size_t size, ggrt_model **out, errsink *e) {
+static int load_named(const unsigned char *p, size_t size, unsigned flags, ggrt_model **out,
+                      errsink *e) {
     arena measure = {NULL, 0, 0};
-    int rc = parse(p, size, &measure, e);
+    int rc = parse(p, size, flags, &measure, e);
     if (rc != GGRT_OK) return rc;
     uint64_t bytes;
     if (!add_ok(measure.off, GGRT_ALIGN, &bytes) || bytes > (uint64_t)SIZE_MAX)
@@ -403,8 +425,8 @@ static int load_named(const unsigned char *p, size_t size, ggrt_model **out, err
                           (unsigned long long)bytes);
     uintptr_t base = ((uintptr_t)raw + (GGRT_ALIGN - 1u)) & ~(uintptr_t)(GGRT_ALIGN - 1u);
     arena fill = {(unsigned char *)base, 0, 0};
-    rc = parse(p, size, &fill, e);
-    if (rc != GGRT_OK) { /* cannot happen: the same bytes passed the first pass */
+    rc = parse(p, size, flags, &fill, e);
+    if (rc != GGRT_OK) { /* only allocation of load-time buffers can fail here */
         free(raw);
         return rc;
     }
@@ -416,20 +438,34 @@ static int load_named(const unsigned char *p, size_t size, ggrt_model **out, err
 
 int ggrt_load_memory(const void *data, size_t size, ggrt_model **out, char *err,
                      size_t err_len) {
+    return ggrt_load_memory_ex(data, size, 0u, out, err, err_len);
+}
+
+int ggrt_load_file(const char *path, ggrt_model **out, char *err, size_t err_len) {
+    return ggrt_load_file_ex(path, 0u, out, err, err_len);
+}
+
+int ggrt_load_memory_ex(const void *data, size_t size, unsigned flags, ggrt_model **out,
+                        char *err, size_t err_len) {
     errsink e = {err, err_len, "model"};
     if (err && err_len) err[0] = '\0';
     if (!out) return fail(&e, GGRT_E_ARGUMENT, "out is NULL");
     *out = NULL;
     if (!data) return fail(&e, GGRT_E_ARGUMENT, "data is NULL");
-    return load_named((const unsigned char *)data, size, out, &e);
+    if (flags & ~(unsigned)GGRT_LOAD_SOLVE_VARIANCE)
+        return fail(&e, GGRT_E_ARGUMENT, "unknown load flags 0x%x", flags);
+    return load_named((const unsigned char *)data, size, flags, out, &e);
 }
 
-int ggrt_load_file(const char *path, ggrt_model **out, char *err, size_t err_len) {
+int ggrt_load_file_ex(const char *path, unsigned flags, ggrt_model **out, char *err,
+                      size_t err_len) {
     errsink e = {err, err_len, path ? path : "model"};
     if (err && err_len) err[0] = '\0';
     if (!out) return fail(&e, GGRT_E_ARGUMENT, "out is NULL");
     *out = NULL;
     if (!path) return fail(&e, GGRT_E_ARGUMENT, "path is NULL");
+    if (flags & ~(unsigned)GGRT_LOAD_SOLVE_VARIANCE)
+        return fail(&e, GGRT_E_ARGUMENT, "unknown load flags 0x%x", flags);
     FILE *f = fopen(path, "rb");
     if (!f) return fail(&e, GGRT_E_IO, "cannot open the model file");
     size_t cap = 1u << 16, len = 0;
@@ -464,7 +500,7 @@ int ggrt_load_file(const char *path, ggrt_model **out, char *err, size_t err_len
         free(buf);
         return fail(&e, GGRT_E_IO, "cannot read the model file (is it a directory?)");
     }
-    int rc = load_named(buf, len, out, &e);
+    int rc = load_named(buf, len, flags, out, &e);
     free(buf);
     return rc;
 }
@@ -480,6 +516,112 @@ size_t ggrt_n_active(const ggrt_model *model, size_t j) {
 }
 int ggrt_has_variance(const ggrt_model *model) { return model ? model->has_var : 0; }
 size_t ggrt_workspace_size(const ggrt_model *model) { return model ? model->work_len : 0; }
+int ggrt_variance_method(const ggrt_model *model, size_t j) {
+    return (model && j < model->k) ? model->out[j].method : 0;
+}
+
+/* ------------------------------------------------- load-time linear algebra */
+
+/* Dense row-major X (m x m, lower part) = inverse of the packed lower triangular P. */
+GGRT_HOT
+static void invert_lower_packed(const double *P, size_t m, double *X) {
+    const double *row = P;
+    for (size_t i = 0; i < m; i++, row += i) {
+        double *xi = X + i * m;
+        for (size_t j = 0; j <= i; j++) xi[j] = 0.0;
+        xi[i] = 1.0;
+        for (size_t k = 0; k < i; k++) { /* xi[0..k] -= L_ik X[k][0..k] */
+            const double lik = row[k];
+            const double *xk = X + k * m;
+            GGRT_SIMD
+            for (size_t j = 0; j <= k; j++) xi[j] -= lik * xk[j];
+        }
+        const double inv = 1.0 / row[i];
+        for (size_t j = 0; j <= i; j++) xi[j] *= inv;
+    }
+}
+
+/*
+ * The variance factor. With S = L^-1, M^-1 = L_M^-T L_M^-1 and P = I - sn2 M^-1 (the
+ * positive definite matrix of a DTC model: M = sn2 I + V V^T), factor P = R R^T with R
+ * upper triangular (Cholesky of P in reversed order); then T = R^T S is lower
+ * triangular and
+ *     ||L^-1 k||^2 - sn2 ||L_M^-1 L^-1 k||^2 = k^T S^T P S k = ||T k||^2.
+ * Cost O(m^3) once at load; returns GGRT_E_INVALID when P is not numerically positive
+ * definite or T is not finite (the caller then keeps the exact solves), GGRT_E_NOMEM
+ * when the two m x m temporaries cannot be allocated.
+ */
+GGRT_HOT
+static int build_variance_factor(ggrt_output *o, double *T) {
+    const size_t m = o->m;
+    if (m > SIZE_MAX / sizeof(double) / m) return GGRT_E_NOMEM;
+    double *A = (double *)malloc(m * m * sizeof(double));
+    double *B = (double *)malloc(m * m * sizeof(double));
+    if (!A || !B) {
+        free(A);
+        free(B);
+        return GGRT_E_NOMEM;
+    }
+    int rc = GGRT_OK;
+    /* A = L_M^-1; B = lower part of M^-1 = A^T A, by rank-1 updates with A's rows */
+    invert_lower_packed(o->LM, m, A);
+    for (size_t i = 0; i < m; i++)
+        for (size_t j = 0; j <= i; j++) B[i * m + j] = 0.0;
+    for (size_t k = 0; k < m; k++) {
+        const double *ak = A + k * m;
+        for (size_t a = 0; a <= k; a++) { /* B[a][0..a] += A_ka A[k][0..a] */
+            const double aka = ak[a];
+            double *ba = B + a * m;
+            GGRT_SIMD
+            for (size_t b = 0; b <= a; b++) ba[b] += aka * ak[b];
+        }
+    }
+    /* A = reversed P: Pf(i, j) = P(m-1-i, m-1-j) = P(m-1-j, m-1-i) for j <= i */
+    for (size_t i = 0; i < m; i++)
+        for (size_t j = 0; j <= i; j++) {
+            const size_t a = m - 1 - j, b = m - 1 - i; /* a >= b */
+            A[i * m + j] = (a == b ? 1.0 : 0.0) - o->sn2 * B[a * m + b];
+        }
+    /* in-place Cholesky of Pf (lower) */
+    for (size_t i = 0; i < m && rc == GGRT_OK; i++) {
+        double *ai = A + i * m;
+        for (size_t j = 0; j <= i; j++) {
+            const double *aj = A + j * m;
+            double acc = 0.0;
+            GGRT_SIMD_SUM(acc)
+            for (size_t k = 0; k < j; k++) acc += ai[k] * aj[k];
+            const double v = ai[j] - acc;
+            if (j == i) {
+                if (!(v > 0.0) || !isfinite(v)) {
+                    rc = GGRT_E_INVALID;
+                    break;
+                }
+                ai[i] = sqrt(v);
+            } else {
+                ai[j] = v / aj[j];
+            }
+        }
+    }
+    if (rc == GGRT_OK) {
+        /* B = S = L^-1; T[i][0..i] = sum_{k <= i} R_ki S[k][0..k], R_ki = Lf(m-1-k, m-1-i) */
+        invert_lower_packed(o->L, m, B);
+        double *ti = T;
+        for (size_t i = 0; i < m; ti += i + 1, i++) {
+            for (size_t j = 0; j <= i; j++) ti[j] = 0.0;
+            for (size_t k = 0; k <= i; k++) {
+                const double rki = A[(m - 1 - k) * m + (m - 1 - i)];
+                const double *sk = B + k * m;
+                GGRT_SIMD
+                for (size_t j = 0; j <= k; j++) ti[j] += rki * sk[j];
+            }
+            for (size_t j = 0; j <= i; j++)
+                if (!isfinite(ti[j])) rc = GGRT_E_INVALID;
+        }
+    }
+    free(A);
+    free(B);
+    return rc;
+}
 
 /* -------------------------------------------------------------- prediction */
 
@@ -569,6 +711,21 @@ static double output_mean(const ggrt_output *o, size_t d, const double *x,
     return o->y_mean + sum;
 }
 
+/* ||T v||^2 for a lower triangular T packed by rows. */
+GGRT_HOT
+static double tri_matvec_norm2_packed(const double *T, size_t m, const double *v) {
+    double norm2 = 0.0;
+    const double *row = T;
+    for (size_t i = 0; i < m; i++) {
+        double s = 0.0;
+        GGRT_SIMD_SUM(s)
+        for (size_t j = 0; j <= i; j++) s += row[j] * v[j];
+        norm2 += s * s;
+        row += i + 1;
+    }
+    return norm2;
+}
+
 /* v <- P^-1 v for a lower triangular P packed by rows; returns ||P^-1 v||^2. */
 GGRT_HOT
 static double forward_solve_packed(const double *P, size_t m, double *v) {
@@ -597,9 +754,14 @@ static int predict_one(const ggrt_model *model, const double *x, double *mean,
         mean[j] = output_mean(o, d, x, model->x_mean, want_var ? work : NULL);
         if (want_var) {
             const double sf2 = o->sf2;
-            const double w2 = forward_solve_packed(o->L, o->m, work);
-            const double u2 = forward_solve_packed(o->LM, o->m, work);
-            double lat = sf2 - sf2 * sf2 * w2 + o->sn2 * sf2 * sf2 * u2;
+            double lat;
+            if (o->method == GGRT_VARIANCE_FACTOR) {
+                lat = sf2 - sf2 * sf2 * tri_matvec_norm2_packed(o->L, o->m, work);
+            } else {
+                const double w2 = forward_solve_packed(o->L, o->m, work);
+                const double u2 = forward_solve_packed(o->LM, o->m, work);
+                lat = sf2 - sf2 * sf2 * w2 + o->sn2 * sf2 * sf2 * u2;
+            }
             lat = lat > 0.0 ? o->var_scale * lat : 0.0;
             if (latent_var) latent_var[j] = lat;
             if (noisy_var) noisy_var[j] = lat + o->var_scale * o->sn2;

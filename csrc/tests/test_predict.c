@@ -13,12 +13,50 @@ static void random_input(const tu_model *mod, double *x, int near_active) {
     }
 }
 
+static void check_loaded(const tu_model *mod, const tu_buf *file, unsigned flags, int n_inputs,
+                         int expect_method);
+
 static void check_model(size_t d, size_t k, const size_t *ms, int has_var, int n_inputs) {
     tu_model mod = tu_random_model(d, k, ms, has_var);
     tu_buf file = tu_encode(&mod);
+    check_loaded(&mod, &file, 0u, n_inputs, has_var ? GGRT_VARIANCE_FACTOR : 0);
+    if (has_var)
+        check_loaded(&mod, &file, GGRT_LOAD_SOLVE_VARIANCE, n_inputs, GGRT_VARIANCE_SOLVES);
+    free(file.p);
+    tu_free_model(&mod);
+}
+
+/* A model whose I - sn2 M^-1 is not positive definite: the factor cannot exist and the
+ * library must fall back to the exact solves (and still match the reference). */
+static void check_fallback(void) {
+    size_t ms[2] = {6, 30};
+    tu_model mod = tu_random_model(4, 2, ms, 1);
+    /* L_M = sqrt(sn2 / 4) I, so M = sn2 / 4 I and I - sn2 M^-1 = -3 I */
+    for (size_t i = 0; i < 30 * 31 / 2; i++) mod.out[1].LM[i] = 0.0;
+    for (size_t i = 0; i < 30; i++)
+        mod.out[1].LM[i * (i + 1) / 2 + i] = sqrt(exp(mod.out[1].log_sn2) / 4.0);
+    tu_buf file = tu_encode(&mod);
+    ggrt_model *model = NULL;
+    CHECK(ggrt_load_memory(file.p, file.len, &model, NULL, 0) == GGRT_OK, "fallback load");
+    CHECK(ggrt_variance_method(model, 0) == GGRT_VARIANCE_FACTOR, "output 0 has the factor");
+    CHECK(ggrt_variance_method(model, 1) == GGRT_VARIANCE_SOLVES, "output 1 falls back");
+    ggrt_free(model);
+    check_loaded(&mod, &file, 0u, 30, -1);
+    free(file.p);
+    tu_free_model(&mod);
+}
+
+static void check_loaded(const tu_model *modp, const tu_buf *filep, unsigned flags, int n_inputs,
+                         int expect_method) {
+    const tu_model mod = *modp;
+    const tu_buf file = *filep;
+    const size_t d = mod.d, k = mod.k;
+    const int has_var = mod.has_var;
+    size_t ms[64];
+    for (size_t j = 0; j < k && j < 64; j++) ms[j] = mod.out[j].m;
     ggrt_model *model = NULL;
     char err[256];
-    int rc = ggrt_load_memory(file.p, file.len, &model, err, sizeof err);
+    int rc = ggrt_load_memory_ex(file.p, file.len, flags, &model, err, sizeof err);
     CHECK(rc == GGRT_OK, "load failed: %s", err);
     if (rc != GGRT_OK) goto done;
     CHECK(ggrt_n_features(model) == d, "n_features");
@@ -26,6 +64,8 @@ static void check_model(size_t d, size_t k, const size_t *ms, int has_var, int n
     CHECK(ggrt_has_variance(model) == has_var, "has_variance");
     for (size_t j = 0; j < k; j++) CHECK(ggrt_n_active(model, j) == ms[j], "n_active %zu", j);
     CHECK(ggrt_n_active(model, k) == 0, "n_active out of range");
+    for (size_t j = 0; j < k && expect_method >= 0; j++)
+        CHECK(ggrt_variance_method(model, j) == expect_method, "method %d", expect_method);
 
     size_t wl = ggrt_workspace_size(model);
     double *work = tu_xmalloc(wl * sizeof(double));
@@ -78,14 +118,13 @@ static void check_model(size_t d, size_t k, const size_t *ms, int has_var, int n
                                "batch variance differs");
         }
     }
-    printf("d=%-3zu k=%zu m0=%-5zu var=%d: worst mean error %.2e, variance error %.2e "
-           "(relative to the summed terms)\n", d, k, ms[0], has_var, worst_mean, worst_var);
+    printf("d=%-3zu k=%zu m0=%-5zu var=%d flags=%u: worst mean error %.2e, variance error "
+           "%.2e (relative to the summed terms)\n", d, k, ms[0], has_var, flags, worst_mean,
+           worst_var);
     free(work), free(X), free(mean), free(lat), free(noisy), free(mean2);
     free(bmean), free(blat), free(bnoisy);
     ggrt_free(model);
-done:
-    free(file.p);
-    tu_free_model(&mod);
+done:;
 }
 
 static void check_api_errors(void) {
@@ -103,6 +142,12 @@ static void check_api_errors(void) {
     CHECK(strstr(err, "/nonexistent/model.ggp") != NULL, "message names the file: %s", err);
     CHECK(ggrt_load_file("/", &model, err, sizeof err) == GGRT_E_IO, "directory");
     CHECK(ggrt_load_memory(file.p, file.len, &model, NULL, 0) == GGRT_OK, "load without err");
+    ggrt_model *other = NULL;
+    CHECK(ggrt_load_memory_ex(file.p, file.len, 2u, &other, err, sizeof err) == GGRT_E_ARGUMENT,
+          "unknown flag");
+    CHECK(ggrt_load_file_ex("x", 4u, &other, err, sizeof err) == GGRT_E_ARGUMENT && !other,
+          "unknown flag (file)");
+    CHECK(ggrt_variance_method(model, 2) == 0 && ggrt_variance_method(NULL, 0) == 0, "method");
     /* a 1-byte message buffer is still NUL-terminated */
     ggrt_model *bad = NULL;
     char tiny[1] = {'x'};
@@ -192,6 +237,7 @@ int main(void) {
     check_model(70, 1, ms4, 1, 20);
     size_t ms5[2] = {1000, 3};
     check_model(21, 2, ms5, 0, 30);
+    check_fallback();
     check_api_errors();
     check_extreme_inputs();
     if (tu_failures) {

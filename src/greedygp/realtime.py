@@ -127,6 +127,16 @@ def _load_library() -> ctypes.CDLL:
         ctypes.c_char_p, _c_size_t, P(_c_void_p), ctypes.c_char_p, _c_size_t,
     ]
     lib.ggrt_load_memory.restype = ctypes.c_int
+    lib.ggrt_load_file_ex.argtypes = [
+        ctypes.c_char_p, ctypes.c_uint, P(_c_void_p), ctypes.c_char_p, _c_size_t,
+    ]
+    lib.ggrt_load_file_ex.restype = ctypes.c_int
+    lib.ggrt_load_memory_ex.argtypes = [
+        ctypes.c_char_p, _c_size_t, ctypes.c_uint, P(_c_void_p), ctypes.c_char_p, _c_size_t,
+    ]
+    lib.ggrt_load_memory_ex.restype = ctypes.c_int
+    lib.ggrt_variance_method.argtypes = [_c_void_p, _c_size_t]
+    lib.ggrt_variance_method.restype = ctypes.c_int
     lib.ggrt_free.argtypes = [_c_void_p]
     lib.ggrt_free.restype = None
     for name in ("ggrt_n_features", "ggrt_n_outputs", "ggrt_workspace_size"):
@@ -177,6 +187,9 @@ class RealtimePredictor:
         Active-set size per output.
     has_variance : bool
         Whether the file holds the factors needed for the predictive variance.
+    variance_method : list of str
+        Per output: ``"factor"`` (one precomputed triangular factor, the default),
+        ``"solves"`` (two triangular solves per call) or ``"none"``.
     """
 
     def __init__(self, handle: int, lib: ctypes.CDLL):
@@ -187,17 +200,25 @@ class RealtimePredictor:
         self.n_outputs = int(lib.ggrt_n_outputs(handle))
         self.n_active = [int(lib.ggrt_n_active(handle, j)) for j in range(self.n_outputs)]
         self.has_variance = bool(lib.ggrt_has_variance(handle))
+        names = {0: "none", 1: "factor", 2: "solves"}
+        self.variance_method = [
+            names.get(int(lib.ggrt_variance_method(handle, j)), "?") for j in range(self.n_outputs)
+        ]
         self._work_len = int(lib.ggrt_workspace_size(handle))
         self._work = np.zeros(max(self._work_len, 1))
         self._x = np.zeros(self.n_features)
 
     @classmethod
-    def load(cls, path: str | os.PathLike) -> RealtimePredictor:
+    def load(cls, path: str | os.PathLike, solve_variance: bool = False) -> RealtimePredictor:
         """Load and validate a model file.
 
         Parameters
         ----------
         path : str or path-like
+        solve_variance : bool, default False
+            Compute the variance by two triangular solves per output and call (the
+            formula of ``docs/model-format.md`` verbatim) instead of precomputing, at
+            load, one triangular factor per output that halves the work per call.
 
         Returns
         -------
@@ -214,19 +235,21 @@ class RealtimePredictor:
         lib = _load_library()
         handle = _c_void_p()
         err = ctypes.create_string_buffer(_ERR_LEN)
-        rc = lib.ggrt_load_file(os.fsencode(os.fspath(path)), ctypes.byref(handle), err, _ERR_LEN)
+        rc = lib.ggrt_load_file_ex(os.fsencode(os.fspath(path)), int(bool(solve_variance)),
+                                   ctypes.byref(handle), err, _ERR_LEN)
         if rc != 0:
             raise RealtimeError(rc, err.value.decode("utf-8", "replace"))
         return cls(int(handle.value), lib)
 
     @classmethod
-    def from_bytes(cls, data: bytes) -> RealtimePredictor:
+    def from_bytes(cls, data: bytes, solve_variance: bool = False) -> RealtimePredictor:
         """Load and validate a model from the bytes of a model file (see :meth:`load`)."""
         lib = _load_library()
         data = bytes(data)
         handle = _c_void_p()
         err = ctypes.create_string_buffer(_ERR_LEN)
-        rc = lib.ggrt_load_memory(data, len(data), ctypes.byref(handle), err, _ERR_LEN)
+        rc = lib.ggrt_load_memory_ex(data, len(data), int(bool(solve_variance)),
+                                     ctypes.byref(handle), err, _ERR_LEN)
         if rc != 0:
             raise RealtimeError(rc, err.value.decode("utf-8", "replace"))
         return cls(int(handle.value), lib)

@@ -1,0 +1,51 @@
+"""Build the C library in ``csrc/`` with CMake into a temporary folder and run ctest.
+
+This makes ``python -m pytest`` cover the C tests too (reference predictions, the
+malformed-file corpus, the no-allocation/no-system-call checks and their
+ASan/UBSan builds). Skipped, saying why, when CMake or a C compiler is missing.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+CSRC = Path(__file__).resolve().parents[1] / "csrc"
+
+
+def _c_compiler() -> str | None:
+    for name in (os.environ.get("CC"), "cc", "gcc", "clang"):
+        if name and shutil.which(name):
+            return name
+    return None
+
+
+@pytest.mark.skipif(shutil.which("cmake") is None, reason="cmake not installed")
+@pytest.mark.skipif(_c_compiler() is None, reason="no C compiler (cc/gcc/clang) found")
+def test_ctest(tmp_path):
+    if not (CSRC / "CMakeLists.txt").is_file():
+        pytest.skip("csrc/ not present (installed package without sources)")
+    build = tmp_path / "build"
+    generator = ["-G", "Ninja"] if shutil.which("ninja") else []
+    configure = subprocess.run(
+        ["cmake", "-S", str(CSRC), "-B", str(build), *generator, "-DCMAKE_BUILD_TYPE=Release",
+         "-DGGRT_BUILD_BENCH=OFF"],
+        capture_output=True, text=True, timeout=120,
+    )
+    assert configure.returncode == 0, configure.stdout + configure.stderr
+    jobs = str(min(os.cpu_count() or 1, 2))
+    built = subprocess.run(
+        ["cmake", "--build", str(build), "--parallel", jobs],
+        capture_output=True, text=True, timeout=300,
+    )
+    assert built.returncode == 0, built.stdout + built.stderr
+    tested = subprocess.run(
+        ["ctest", "--output-on-failure", "--timeout", "120"],
+        cwd=build, capture_output=True, text=True, timeout=300,
+    )
+    assert tested.returncode == 0, tested.stdout + tested.stderr
+    assert "100% tests passed" in tested.stdout, tested.stdout
