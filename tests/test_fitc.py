@@ -163,6 +163,21 @@ def test_regressor_learns_and_lowers_nll():
     assert est.score(Xt, yt) > 0.95
 
 
+def test_optimize_on_subset_conditions_on_all_rows():
+    rng = np.random.default_rng(10)
+    X = rng.uniform(-3, 3, size=(200, 1))
+    y = np.sin(X[:, 0]) + 0.05 * rng.normal(size=200)
+    est = FITCRegressor(n_inducing=10, n_steps=30, optimize_max_samples=50, random_state=0)
+    est.fit(X, y)
+    out = est.predictors_[0]
+    Xs = (X - est.x_mean_) / est.x_scale_
+    st = fitc_fit_state(out.hyperparameters, out.active_inputs, Xs, (y - out.y_mean) / out.y_scale)
+    np.testing.assert_allclose(out.alpha, st.alpha, rtol=1e-10)
+    assert est.score(X, y) > 0.95
+    with pytest.raises(ValueError, match="optimize_max_samples"):
+        FITCRegressor(optimize_max_samples=1).fit(X, y)
+
+
 def test_multi_output_and_reproducible():
     rng = np.random.default_rng(9)
     X = rng.normal(size=(80, 2))

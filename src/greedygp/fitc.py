@@ -414,8 +414,12 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         hyperparameters, ``Z`` stays at the random training subset).
     chunk_size : int, default=4096
         Training rows per chunk in the likelihood and gradient.
+    optimize_max_samples : int or None, default=None
+        Optimize ``Z`` and the hyperparameters on a random subset of this many
+        training rows (``None``: all rows, as in the paper); the final model always
+        conditions on all rows. A budget knob: one evaluation costs O(n m^2).
     random_state : int, Generator or None
-        Seeds the random subset that initialises ``Z``.
+        Seeds the random subsets (pseudo-input initialisation, optimization rows).
     callback : callable or None
         Called with a dict ``{"output", "evaluation", "nll"}`` after each evaluation.
 
@@ -443,6 +447,7 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         noise_var: float | None = None,
         optimize_inducing: bool = True,
         chunk_size: int = 4096,
+        optimize_max_samples: int | None = None,
         random_state: int | np.random.Generator | None = None,
         callback: Callable[[dict], None] | None = None,
     ):
@@ -453,6 +458,7 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self.noise_var = noise_var
         self.optimize_inducing = optimize_inducing
         self.chunk_size = chunk_size
+        self.optimize_max_samples = optimize_max_samples
         self.random_state = random_state
         self.callback = callback
 
@@ -473,6 +479,9 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             )
         if not isinstance(self.chunk_size, (int, np.integer)) or self.chunk_size < 1:
             raise ValueError(f"chunk_size must be a positive integer, got {self.chunk_size!r}")
+        oms = self.optimize_max_samples
+        if oms is not None and (not isinstance(oms, (int, np.integer)) or oms < 2):
+            raise ValueError(f"optimize_max_samples must be an integer >= 2 or None, got {oms!r}")
 
     def fit(self, X: Any, y: Any) -> FITCRegressor:
         """Optimize pseudo-inputs and hyperparameters for every output column.
@@ -508,10 +517,14 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self._nll: list[float] = []
         for k in range(Ys.shape[1]):
             t0 = time.perf_counter()
-            # initialise Z from a random subset of the training inputs
-            Z0 = Xs[np.sort(rng.choice(n, size=m, replace=False))]
+            # rows the optimizer sees (all of them unless a budget is set)
+            rows = np.arange(n)
+            if self.optimize_max_samples is not None and self.optimize_max_samples < n:
+                rows = np.sort(rng.choice(n, size=int(self.optimize_max_samples), replace=False))
+            # initialise Z from a random subset of those training inputs
+            Z0 = Xs[rows[np.sort(rng.choice(rows.size, size=min(m, rows.size), replace=False))]]
             hyp, Z, trace = _optimize_one(
-                Xs, Ys[:, k], hyp0, Z0, n_steps, self.optimize_inducing,
+                Xs[rows], Ys[rows, k], hyp0, Z0, n_steps, self.optimize_inducing,
                 int(self.chunk_size), self.callback, k,
             )
             st = fitc_fit_state(hyp, Z, Xs, Ys[:, k], chunk_size=int(self.chunk_size))
