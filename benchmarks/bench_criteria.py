@@ -1,0 +1,172 @@
+"""Fit time and test NMSE of every selection criterion, B = 1 vs. B = 32 (issue 2).
+
+On the real SARCOS data (n = 13,922, d = 21; first DoF by default) for
+m = 200 ... 2000, every criterion and batch sizes 1 and 32, this prints one row
+per (m, B, criterion): fit time, its ratio to ``random`` at the same m and B
+(measured in the same run), test NMSE on the published split and on the
+de-duplicated test rows, and for B = 32 the speed-up over B = 1 and the NMSE change.
+
+Two modes:
+
+* ``--n-em-iter 0`` (default): fixed hyperparameters, learned once per DoF
+  beforehand, so the numbers isolate active-set selection (DESIGN §2's measurement);
+* ``--n-em-iter 10``: the full fit with generalized EM, as a user would run it.
+
+Regenerate the table in docs/benchmarks.md::
+
+    python benchmarks/bench_criteria.py --out results/bench_criteria
+    python benchmarks/bench_criteria.py --n-em-iter 10 --m 1000 --out results/bench_criteria_em
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+from _common import machine_description
+from tqdm import tqdm
+
+import greedygp
+from greedygp.datasets import deduplicate_test, load_sarcos, nmse
+
+
+def learn_hyperparameters(X, y, seed: int) -> dict:
+    """Hyperparameters from a quick EM on a random active set (m = 300, B = 50)."""
+    model = greedygp.SparseGPRegressor(
+        n_active=300,
+        criterion="random",
+        batch_size=50,
+        n_em_iter=8,
+        m_step_iter=10,
+        random_state=seed,
+    ).fit(X, y)
+    return {k: np.asarray(v).tolist() for k, v in model.hyperparameters_[0].items()}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--data", choices=("real", "sl"), default="real")
+    parser.add_argument("--dof", type=int, default=0, help="output column (default 0)")
+    parser.add_argument("--m", default="200,500,1000,2000", help="active-set sizes")
+    parser.add_argument("--batch", default="1,32", help="batch sizes")
+    parser.add_argument("--criteria", default="random,me,ig,cs,variance,sb")
+    parser.add_argument("--n-em-iter", type=int, default=0)
+    parser.add_argument("--max-train", type=int, default=None, help="subsample training rows")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", default="results/bench_criteria")
+    args = parser.parse_args()
+
+    print(machine_description())
+    ds = load_sarcos(args.data)
+    if args.max_train:
+        ds = ds.subsample_train(args.max_train, seed=args.seed)
+    X, y = ds.X_train, ds.Y_train[:, args.dof]
+    Xt, yt = ds.X_test, ds.Y_test[:, args.dof]
+    Xd, yd = deduplicate_test(X, Xt, yt)
+    print(
+        f"data: {ds.name} DoF {args.dof + 1}: {X.shape[0]} train x {X.shape[1]}, "
+        f"{Xt.shape[0]} test ({Xd.shape[0]} not in the training set)"
+    )
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    fixed = {}
+    if args.n_em_iter == 0:
+        start = time.perf_counter()
+        hyp = learn_hyperparameters(X, y, args.seed)
+        fixed = {
+            "lengthscale": np.array(hyp["lengthscale"]),
+            "signal_var": hyp["signal_var"],
+            "noise_var": hyp["noise_var"],
+        }
+        print(
+            f"fixed hyperparameters learned in {time.perf_counter() - start:.1f} s "
+            f"(random m=300, 8 EM steps): signal_var={hyp['signal_var']:.4g}, "
+            f"noise_var={hyp['noise_var']:.4g}"
+        )
+        (out / "hyperparameters.json").write_text(json.dumps(hyp, indent=1))
+
+    sizes = [int(v) for v in args.m.split(",")]
+    batches = [int(v) for v in args.batch.split(",")]
+    criteria = args.criteria.split(",")
+    runs = [(m, b, c) for m in sizes for b in batches for c in criteria]
+    rows = []
+    for m, b, criterion in tqdm(runs, desc="fits", unit="fit"):
+        model = greedygp.SparseGPRegressor(
+            n_active=m,
+            criterion=criterion,
+            batch_size=b,
+            n_em_iter=args.n_em_iter,
+            random_state=args.seed,
+            **fixed,
+        )
+        start = time.perf_counter()
+        model.fit(X, y)
+        elapsed = time.perf_counter() - start
+        rows.append(
+            {
+                "m": m,
+                "batch_size": b,
+                "criterion": criterion,
+                "fit_time_s": elapsed,
+                "nmse": nmse(yt, model.predict(Xt)),
+                "nmse_dedup": nmse(yd, model.predict(Xd)),
+                "n_active": int(model.active_set_[0].size),
+            }
+        )
+
+    def find(m, b, c):
+        return next(
+            (r for r in rows if (r["m"], r["batch_size"], r["criterion"]) == (m, b, c)), None
+        )
+
+    header = (
+        f"{'m':>5} {'B':>3} {'criterion':<9} {'time s':>8} {'/random':>8} {'NMSE':>9} "
+        f"{'NMSE dedup':>10} {'B32 speedup':>11} {'dNMSE vs B1':>11}"
+    )
+    print("\n" + header)
+    for r in rows:
+        base = find(r["m"], r["batch_size"], "random")
+        r["time_vs_random"] = r["fit_time_s"] / base["fit_time_s"] if base else float("nan")
+        single = find(r["m"], 1, r["criterion"]) if r["batch_size"] != 1 else None
+        r["speedup_vs_b1"] = single["fit_time_s"] / r["fit_time_s"] if single else float("nan")
+        r["nmse_change_vs_b1"] = r["nmse"] / single["nmse"] - 1 if single else float("nan")
+        print(
+            f"{r['m']:>5} {r['batch_size']:>3} {r['criterion']:<9} {r['fit_time_s']:>8.2f} "
+            f"{r['time_vs_random']:>8.2f} {r['nmse']:>9.5f} {r['nmse_dedup']:>10.5f} "
+            f"{r['speedup_vs_b1']:>11.2f} {r['nmse_change_vs_b1']:>+11.1%}"
+        )
+    with (out / "results.csv").open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+
+    print("\ntargets (issue 2):")
+    for m in sizes:
+        for b in batches:
+            me, rnd, sb = find(m, b, "me"), find(m, b, "random"), find(m, b, "sb")
+            if me and rnd:
+                print(
+                    f"  m={m} B={b}: me/random time {me['fit_time_s'] / rnd['fit_time_s']:.2f}"
+                    " (target <= 1.15)"
+                )
+            if me and sb:
+                print(
+                    f"  m={m} B={b}: sb/me time {sb['fit_time_s'] / me['fit_time_s']:.1f}"
+                    " (target >= 10)"
+                )
+        me1, me32 = find(m, 1, "me"), find(m, 32, "me")
+        if me1 and me32:
+            print(
+                f"  m={m}: me B=32 speed-up {me1['fit_time_s'] / me32['fit_time_s']:.1f}x "
+                f"(target >= 4 at m=1000), NMSE {me32['nmse'] / me1['nmse'] - 1:+.1%} "
+                "(target within 2%)"
+            )
+    print(f"\nwrote {out / 'results.csv'}")
+
+
+if __name__ == "__main__":
+    main()
