@@ -44,7 +44,8 @@ def machine_description() -> str:
         [
             f"machine: {cpu}, {os.cpu_count()} cores, {memory}",
             f"python {platform.python_version()}, numpy {np.__version__}, "
-            f"scipy {scipy.__version__}, scikit-learn {sklearn.__version__}, greedygp {greedygp.__version__}",
+            f"scipy {scipy.__version__}, scikit-learn {sklearn.__version__}, "
+            f"greedygp {greedygp.__version__}",
             f"BLAS: {blas}",
             f"load average at start: {', '.join(f'{v:.2f}' for v in os.getloadavg())}",
         ]
