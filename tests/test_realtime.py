@@ -162,6 +162,12 @@ def test_matches_reference(tmp_path, d, k, m, solve_variance):
             np.testing.assert_array_equal(l1, lat_b[i])
             np.testing.assert_array_equal(n1, noisy_b[i])
         np.testing.assert_array_equal(rt.predict_batch(X), mean_b)
+        for j in range(k):
+            assert rt.predict_output(j, X[0]) == mean_b[0, j]
+            assert rt.predict_output(j, X[1], variance=True) == (
+                mean_b[1, j], lat_b[1, j], noisy_b[1, j])
+        with pytest.raises(ValueError, match="out of range"):
+            rt.predict_output(k, X[0])
 
 
 def test_from_bytes_and_mean_only_model(tmp_path):

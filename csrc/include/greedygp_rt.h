@@ -137,6 +137,17 @@ GGRT_API int ggrt_predict(const ggrt_model *model, const double *x, double *mean
                           size_t work_len);
 
 /*
+ * As ggrt_predict() for output j alone (mean, latent_var, noisy_var each point to one
+ * double). The results equal those of ggrt_predict() bit for bit. Lets a controller
+ * spread the outputs of one input over several threads, each with its own workspace:
+ * the variance is memory-bound (one m x m triangle per output), so k outputs on k
+ * cores take about the time of one.
+ */
+GGRT_API int ggrt_predict_output(const ggrt_model *model, size_t j, const double *x,
+                                 double *mean, double *latent_var, double *noisy_var,
+                                 double *work, size_t work_len);
+
+/*
  * Predict for n raw inputs, X row-major [n][n_features]; results row-major
  * [n][n_outputs] (latent_var, noisy_var optional as above). Stops at the first input
  * that fails (e.g. a non-finite value) and returns its error; results for earlier rows

@@ -743,30 +743,40 @@ static double forward_solve_packed(const double *P, size_t m, double *v) {
     return norm2;
 }
 
+/* Output j for an input already checked finite; mean always, variance when asked. */
+static void predict_output(const ggrt_model *model, size_t j, const double *x, double *mean,
+                           double *latent_var, double *noisy_var, double *work) {
+    const ggrt_output *o = &model->out[j];
+    const int want_var = latent_var != NULL || noisy_var != NULL;
+    *mean = output_mean(o, model->d, x, model->x_mean, want_var ? work : NULL);
+    if (want_var) {
+        const double sf2 = o->sf2;
+        double lat;
+        if (o->method == GGRT_VARIANCE_FACTOR) {
+            lat = sf2 - sf2 * sf2 * tri_matvec_norm2_packed(o->L, o->m, work);
+        } else {
+            const double w2 = forward_solve_packed(o->L, o->m, work);
+            const double u2 = forward_solve_packed(o->LM, o->m, work);
+            lat = sf2 - sf2 * sf2 * w2 + o->sn2 * sf2 * sf2 * u2;
+        }
+        lat = lat > 0.0 ? o->var_scale * lat : 0.0;
+        if (latent_var) *latent_var = lat;
+        if (noisy_var) *noisy_var = lat + o->var_scale * o->sn2;
+    }
+}
+
+static int input_finite(const double *x, size_t d) {
+    for (size_t i = 0; i < d; i++)
+        if (!isfinite(x[i])) return 0;
+    return 1;
+}
+
 static int predict_one(const ggrt_model *model, const double *x, double *mean,
                        double *latent_var, double *noisy_var, double *work) {
-    const size_t d = model->d;
-    for (size_t i = 0; i < d; i++)
-        if (!isfinite(x[i])) return GGRT_E_INPUT;
-    const int want_var = latent_var != NULL || noisy_var != NULL;
-    for (size_t j = 0; j < model->k; j++) {
-        const ggrt_output *o = &model->out[j];
-        mean[j] = output_mean(o, d, x, model->x_mean, want_var ? work : NULL);
-        if (want_var) {
-            const double sf2 = o->sf2;
-            double lat;
-            if (o->method == GGRT_VARIANCE_FACTOR) {
-                lat = sf2 - sf2 * sf2 * tri_matvec_norm2_packed(o->L, o->m, work);
-            } else {
-                const double w2 = forward_solve_packed(o->L, o->m, work);
-                const double u2 = forward_solve_packed(o->LM, o->m, work);
-                lat = sf2 - sf2 * sf2 * w2 + o->sn2 * sf2 * sf2 * u2;
-            }
-            lat = lat > 0.0 ? o->var_scale * lat : 0.0;
-            if (latent_var) latent_var[j] = lat;
-            if (noisy_var) noisy_var[j] = lat + o->var_scale * o->sn2;
-        }
-    }
+    if (!input_finite(x, model->d)) return GGRT_E_INPUT;
+    for (size_t j = 0; j < model->k; j++)
+        predict_output(model, j, x, mean + j, latent_var ? latent_var + j : NULL,
+                       noisy_var ? noisy_var + j : NULL, work);
     return GGRT_OK;
 }
 
@@ -786,6 +796,16 @@ int ggrt_predict(const ggrt_model *model, const double *x, double *mean, double 
     int rc = check_call(model, x, mean, latent_var, noisy_var, work, work_len);
     if (rc != GGRT_OK) return rc;
     return predict_one(model, x, mean, latent_var, noisy_var, work);
+}
+
+int ggrt_predict_output(const ggrt_model *model, size_t j, const double *x, double *mean,
+                        double *latent_var, double *noisy_var, double *work, size_t work_len) {
+    int rc = check_call(model, x, mean, latent_var, noisy_var, work, work_len);
+    if (rc != GGRT_OK) return rc;
+    if (j >= model->k) return GGRT_E_ARGUMENT;
+    if (!input_finite(x, model->d)) return GGRT_E_INPUT;
+    predict_output(model, j, x, mean, latent_var, noisy_var, work);
+    return GGRT_OK;
 }
 
 int ggrt_predict_batch(const ggrt_model *model, size_t n, const double *X, double *mean,

@@ -88,6 +88,11 @@ static void check_loaded(const tu_model *modp, const tu_buf *filep, unsigned fla
             memcpy(mean, mean2, k * sizeof(double));
         }
         for (size_t j = 0; j < k; j++) {
+            double om, ol = 0, on = 0;
+            rc = ggrt_predict_output(model, j, x, &om, has_var ? &ol : NULL, has_var ? &on : NULL,
+                                     work, wl);
+            CHECK(rc == GGRT_OK && om == mean[j] && (!has_var || (ol == lat[j] && on == noisy[j])),
+                  "ggrt_predict_output differs for output %zu", j);
             double rm, rl = 0, rn = 0, scale;
             tu_reference(&mod, j, x, &rm, &rl, &rn, &scale);
             CHECK(mean[j] == mean2[j], "mean with/without variance differ");
@@ -161,8 +166,11 @@ static void check_api_errors(void) {
     CHECK(ggrt_predict(model, x, mean, lat, NULL, NULL, 0) == GGRT_E_WORKSPACE, "no work");
     CHECK(ggrt_predict(model, x, mean, NULL, noisy, work, wl - 1) == GGRT_E_WORKSPACE, "short");
     CHECK(ggrt_predict(model, x, mean, lat, noisy, work, wl) == GGRT_OK, "ok");
+    CHECK(ggrt_predict_output(model, 2, x, mean, NULL, NULL, NULL, 0) == GGRT_E_ARGUMENT, "j");
+    CHECK(ggrt_predict_output(model, 1, x, mean, lat, NULL, NULL, 0) == GGRT_E_WORKSPACE, "w");
     x[1] = NAN;
     CHECK(ggrt_predict(model, x, mean, NULL, NULL, NULL, 0) == GGRT_E_INPUT, "nan input");
+    CHECK(ggrt_predict_output(model, 0, x, mean, NULL, NULL, NULL, 0) == GGRT_E_INPUT, "nan");
     x[1] = INFINITY;
     CHECK(ggrt_predict(model, x, mean, NULL, NULL, NULL, 0) == GGRT_E_INPUT, "inf input");
     double X[6] = {0, 0, 1, 1, 2, -INFINITY}, bm[6];

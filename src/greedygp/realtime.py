@@ -149,6 +149,8 @@ def _load_library() -> ctypes.CDLL:
     # raw addresses (int) rather than ctypes pointers: the cheapest call path
     lib.ggrt_predict.argtypes = [_c_void_p] * 6 + [_c_size_t]
     lib.ggrt_predict.restype = ctypes.c_int
+    lib.ggrt_predict_output.argtypes = [_c_void_p, _c_size_t] + [_c_void_p] * 5 + [_c_size_t]
+    lib.ggrt_predict_output.restype = ctypes.c_int
     lib.ggrt_predict_batch.argtypes = (
         [_c_void_p, _c_size_t] + [_c_void_p] * 5 + [_c_size_t, P(_c_size_t)]
     )
@@ -326,6 +328,43 @@ class RealtimePredictor:
         if rc:
             self._raise(rc)
         return mean, latent, noisy
+
+    def predict_output(
+        self, j: int, x: np.ndarray, variance: bool = False
+    ) -> float | tuple[float, float, float]:
+        """Predict output ``j`` alone for one raw input (``ggrt_predict_output``).
+
+        Parameters
+        ----------
+        j : int
+            Output index, ``0 <= j < n_outputs``.
+        x : array-like of shape (n_features,)
+        variance : bool, default False
+
+        Returns
+        -------
+        mean : float
+            When ``variance`` is False.
+        (mean, latent_var, noisy_var) : tuple of float
+            When ``variance`` is True.
+        """
+        handle = self._check_open()
+        if not 0 <= int(j) < self.n_outputs:
+            raise ValueError(f"output index {j} out of range for {self.n_outputs} outputs")
+        xa = np.ascontiguousarray(x, dtype=np.float64).reshape(-1)
+        if xa.size != self.n_features:
+            raise ValueError(f"x has {xa.size} values, the model has {self.n_features} features")
+        res = np.empty(3)
+        addr = res.ctypes.data
+        if variance:
+            rc = self._lib.ggrt_predict_output(handle, int(j), xa.ctypes.data, addr, addr + 8,
+                                               addr + 16, self._work.ctypes.data, self._work_len)
+        else:
+            rc = self._lib.ggrt_predict_output(handle, int(j), xa.ctypes.data, addr, None, None,
+                                               None, 0)
+        if rc:
+            self._raise(rc)
+        return (float(res[0]), float(res[1]), float(res[2])) if variance else float(res[0])
 
     def predict_batch(
         self, X: np.ndarray, variance: bool = False

@@ -1,0 +1,228 @@
+"""Single-input prediction latency: the C predictor against the Python library.
+
+For 7 outputs, d = 21 and m = 200, 1000, 2000 active points (a random model with
+real SE-ARD Cholesky factors, saved in the greedygp model format), this times one
+call at a time:
+
+- ``C mean`` / ``C mean+var``: ``ggrt_predict`` from C (``csrc/bench/ggrt_bench.c``,
+  compiled here with the flags ``setup.py`` uses), as a C/C++ controller sees it;
+  ``C mean+var (solves)`` loads with ``GGRT_LOAD_SOLVE_VARIANCE`` (two triangular
+  solves per output instead of the precomputed factor);
+- ``ctypes mean`` / ``ctypes mean+var``: ``greedygp.realtime.RealtimePredictor.predict``
+  from Python, as the robot example's control loop sees it;
+- ``Python predict`` / ``Python predict std``: ``greedygp.load(path).predict(x[None])``
+  (``return_std=True``), the Python library.
+
+It prints the machine, the versions, the number of calls of every row, and median,
+p99 and max in microseconds. Nothing is hard-coded: every number is measured in this
+run. Run from the repository root::
+
+    python benchmarks/bench_latency.py                 # full run, several minutes
+    python benchmarks/bench_latency.py --quick         # smoke run, ~1 minute
+    python benchmarks/bench_latency.py --json results/latency.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+D, K = 21, 7
+C_FLAGS = ["-std=c11", "-O3", "-fopenmp-simd", "-DGGRT_HAVE_OMP_SIMD=1"]
+
+
+def machine_description() -> str:
+    """CPU model, cores, memory, versions and load average, one line each."""
+    import platform
+
+    import scipy
+
+    import greedygp
+
+    cpu, caches = platform.processor() or "unknown CPU", []
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=False).stdout
+        for line in out.splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "Model name":
+                cpu = value.strip()
+            elif key.strip() in ("L2 cache", "L3 cache"):
+                caches.append(f"{key.strip()} {value.strip()}")
+    except OSError:
+        pass
+    try:
+        memory = f"{os.sysconf('SC_PHYS_PAGES') * os.sysconf('SC_PAGE_SIZE') / 2**30:.0f} GiB"
+    except (ValueError, OSError):
+        memory = "unknown memory"
+    return "\n".join([
+        f"machine: {cpu}, {os.cpu_count()} cores, {memory}, {', '.join(caches)}",
+        f"python {platform.python_version()}, numpy {np.__version__}, scipy {scipy.__version__}, "
+        f"greedygp {greedygp.__version__}",
+        f"load average at start: {', '.join(f'{v:.2f}' for v in os.getloadavg())}",
+    ])
+
+
+def build_c_bench(workdir: Path) -> tuple[Path, str]:
+    """Compile csrc/bench/ggrt_bench.c with the library; returns (binary, compiler)."""
+    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or "cc"
+    exe = workdir / "ggrt_bench"
+    cmd = [cc, *C_FLAGS, "-I", str(ROOT / "csrc" / "include"),
+           str(ROOT / "csrc" / "src" / "greedygp_rt.c"),
+           str(ROOT / "csrc" / "bench" / "ggrt_bench.c"), "-lm", "-o", str(exe)]
+    subprocess.run(cmd, check=True)
+    version = subprocess.run([cc, "--version"], capture_output=True, text=True).stdout
+    return exe, version.splitlines()[0] if version else cc
+
+
+def make_model(m: int, rng: np.random.Generator):
+    """A random 7-output model with real SE-ARD factors, like a fitted one.
+
+    Active inputs are standard normal, length scales around sqrt(d), ``L`` is the
+    Cholesky factor of ``K_I + 1e-6 sf2 I`` and ``L_M`` that of ``sn2 I + V V^T`` for a
+    random ``V`` with 2m columns.
+    """
+    from greedygp.kernels import Hyperparameters
+    from greedygp.model_file import ModelFileContents, OutputPredictor
+
+    outputs = []
+    for _ in range(K):
+        hyp = Hyperparameters(np.log(np.sqrt(D)) + rng.normal(0, 0.3, D),
+                              float(rng.normal(0, 0.3)), float(rng.uniform(-5, -2)))
+        active = rng.normal(size=(m, D))
+        ell = np.exp(hyp.log_lengthscale)
+        sq = np.sum((active / ell) ** 2, axis=1)
+        d2 = np.maximum(sq[:, None] + sq[None, :] - 2 * (active / ell) @ (active / ell).T, 0)
+        sf2 = np.exp(hyp.log_signal_var)
+        L = np.linalg.cholesky(sf2 * np.exp(-0.5 * d2) + 1e-6 * sf2 * np.eye(m))
+        V = 0.3 * rng.normal(size=(m, 2 * m))
+        LM = np.linalg.cholesky(np.exp(hyp.log_noise_var) * np.eye(m) + V @ V.T)
+        outputs.append(OutputPredictor(hyp, active, rng.normal(size=m), L, LM,
+                                       y_mean=float(rng.normal()), y_scale=1.5))
+    meta = {"library": "greedygp", "estimator": "SparseGPRegressor", "y_2d": True,
+            "params": {"n_active": m}, "note": "random model for bench_latency"}
+    return ModelFileContents(np.zeros(D), np.ones(D), outputs, meta)
+
+
+def stats(times_us: np.ndarray) -> dict:
+    return {"calls": int(times_us.size), "median_us": float(np.median(times_us)),
+            "p99_us": float(np.percentile(times_us, 99)), "max_us": float(times_us.max())}
+
+
+def time_python(fn, X: np.ndarray, n_calls: int) -> dict:
+    """Time ``fn(x)`` one call at a time over the rows of X (cycled)."""
+    for i in range(min(50, n_calls)):
+        fn(X[i % len(X)])
+    t = np.empty(n_calls)
+    clock = time.perf_counter_ns
+    for i in range(n_calls):
+        x = X[i % len(X)]
+        t0 = clock()
+        fn(x)
+        t[i] = clock() - t0
+    return stats(t * 1e-3)
+
+
+def run_c(exe: Path, model: Path, inputs: Path, n_mean: int, n_var: int, solves: bool) -> list:
+    cmd = [str(exe), str(model), str(inputs), str(n_mean), str(n_var)]
+    if solves:
+        cmd.append("solves")
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+    return [json.loads(line) for line in out.splitlines() if line.strip()]
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--m", type=int, nargs="+", default=[200, 1000, 2000])
+    parser.add_argument("--calls", type=int, default=100_000,
+                        help="C calls per row (mean, and mean+var where it fits the budget)")
+    parser.add_argument("--var-seconds", type=float, default=40.0,
+                        help="time budget per C mean+var row (fewer calls at large m)")
+    parser.add_argument("--py-calls", type=int, default=2000, help="Python predict calls")
+    parser.add_argument("--quick", action="store_true", help="smoke run: few calls")
+    parser.add_argument("--json", type=Path, help="also write the results here")
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.calls, args.var_seconds, args.py_calls = 5000, 3.0, 200
+
+    import greedygp
+    from greedygp.model_file import write_model
+    from greedygp.realtime import RealtimePredictor, c_version, is_available
+
+    if not is_available():
+        print("greedygp.realtime C library not built: pip install . first", file=sys.stderr)
+        return 1
+    rng = np.random.default_rng(0)
+    results: dict = {"rows": []}
+    with tempfile.TemporaryDirectory() as tmp:
+        tmpdir = Path(tmp)
+        exe, compiler = build_c_bench(tmpdir)
+        header = machine_description() + (
+            f"\nC library greedygp_rt {c_version()}, compiled by {compiler} with "
+            f"{' '.join(C_FLAGS)}\nmodel: {K} outputs, d = {D}; inputs cycle through 1024 "
+            "random vectors; every call timed on its own"
+        )
+        print(header, flush=True)
+        results["machine"] = header
+        for m in args.m:
+            contents = make_model(m, rng)
+            path = tmpdir / f"model_m{m}.ggp"
+            write_model(path, contents)
+            X = rng.normal(size=(1024, D))
+            inputs = tmpdir / "inputs.bin"
+            X.astype("<f8").tofile(inputs)
+            # a short probe sizes the variance rows to the time budget
+            probe = run_c(exe, path, inputs, 10, 20, solves=False)
+            per_var = max(probe[2]["median_us"], 1.0) * 1e-6
+            n_var = int(min(args.calls, max(200, args.var_seconds / per_var)))
+            rows = []
+            factor_run = run_c(exe, path, inputs, args.calls, n_var, solves=False)
+            load_s = factor_run[0]["load_s"]
+            rows.append(("C mean", factor_run[1]))
+            rows.append(("C mean+var", factor_run[2]))
+            probe = run_c(exe, path, inputs, 10, 20, solves=True)
+            per_solve = max(probe[2]["median_us"], 1.0) * 1e-6
+            n_solve = int(min(args.calls, max(100, args.var_seconds / 2 / per_solve)))
+            solve_run = run_c(exe, path, inputs, 10, n_solve, solves=True)
+            rows.append(("C mean+var (solves)", solve_run[2]))
+
+            rt = RealtimePredictor.load(path)
+            rows.append(("ctypes mean", time_python(rt.predict, X, min(args.calls, 20_000))))
+            rows.append(("ctypes mean+var", time_python(
+                lambda x, rt=rt: rt.predict(x, variance=True), X, min(n_var, 5000))))
+            rt.close()
+            est = greedygp.load(path)
+            rows.append(("Python predict", time_python(
+                lambda x, est=est: est.predict(x[None, :]), X, args.py_calls)))
+            n_std = max(20, args.py_calls // (10 if m >= 1000 else 2))
+            rows.append(("Python predict std", time_python(
+                lambda x, est=est: est.predict(x[None, :], return_std=True), X, n_std)))
+
+            print(f"\nm = {m}  (C load with variance factor: {load_s:.2f} s)")
+            print(f"{'implementation':<22}{'calls':>8}{'median µs':>12}{'p99 µs':>12}"
+                  f"{'max µs':>12}")
+            for name, r in rows:
+                print(f"{name:<22}{r['calls']:>8}{r['median_us']:>12.1f}{r['p99_us']:>12.1f}"
+                      f"{r['max_us']:>12.1f}")
+                results["rows"].append({"m": m, "implementation": name, **{
+                    key: r[key] for key in ("calls", "median_us", "p99_us", "max_us")}})
+            sys.stdout.flush()
+        print(f"\nload average at end: {', '.join(f'{v:.2f}' for v in os.getloadavg())}")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(results, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
