@@ -1,0 +1,176 @@
+"""Shared helpers for the paper benchmarks: methods, timing, result files, machine info."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from greedygp.datasets import Dataset, nmse
+
+#: DTC criteria whose result depends on the seed (random candidates or order)
+RANDOM_METHODS = {"random", "sb", "fitc"}
+
+
+def machine_info() -> dict[str, Any]:
+    """CPU model, core count, memory, load, library versions and BLAS (for results files)."""
+    info: dict[str, Any] = {
+        "date_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime()),
+        "python": sys.version.split()[0],
+        "platform": platform.platform(),
+        "cpu_count": os.cpu_count(),
+        "argv": " ".join(sys.argv),
+    }
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout
+        for line in out.splitlines():
+            if line.startswith("Model name:"):
+                info["cpu_model"] = line.split(":", 1)[1].strip()
+    except (OSError, subprocess.SubprocessError):
+        pass
+    try:
+        with open("/proc/meminfo") as f:
+            info["mem_total_gb"] = round(int(f.readline().split()[1]) / 2**20, 1)
+        info["load_avg_at_start"] = os.getloadavg()
+    except OSError:
+        pass
+    import scipy
+    import sklearn
+
+    import greedygp
+
+    info["versions"] = {
+        "numpy": np.__version__, "scipy": scipy.__version__,
+        "scikit-learn": sklearn.__version__, "greedygp": greedygp.__version__,
+    }
+    try:
+        from threadpoolctl import threadpool_info
+
+        info["blas"] = [
+            {k: p.get(k) for k in ("internal_api", "version", "num_threads")}
+            for p in threadpool_info()
+        ]
+    except ImportError:
+        pass
+    return info
+
+
+def print_machine(info: dict[str, Any]) -> None:
+    print(
+        f"machine: {info.get('cpu_model', '?')}, {info.get('cpu_count')} cores, "
+        f"{info.get('mem_total_gb', '?')} GB, load {info.get('load_avg_at_start')}; "
+        f"versions {info['versions']}; BLAS {info.get('blas')}",
+        flush=True,
+    )
+
+
+def make_estimator(method: str, m: int, seed: int, cfg: dict[str, Any]):
+    """The estimator for a method name.
+
+    ``dtc-<criterion>`` -> SparseGPRegressor; ``fitc`` -> FITCRegressor;
+    ``exact`` -> ExactGPRegressor. ``cfg`` carries ``n_em_iter``, ``fitc_steps``,
+    ``fitc_opt_samples``, ``exact_subset``, ``n_candidates``, ``m_step_max_samples``.
+    """
+    if method.startswith("dtc-"):
+        from greedygp import SparseGPRegressor
+
+        return SparseGPRegressor(
+            n_active=m, criterion=method[4:], n_em_iter=cfg.get("n_em_iter", 10),
+            n_candidates=cfg.get("n_candidates", 59),
+            m_step_max_samples=cfg.get("m_step_max_samples"), random_state=seed,
+        )
+    if method == "fitc":
+        from greedygp.fitc import FITCRegressor
+
+        return FITCRegressor(
+            n_inducing=m, n_steps=cfg.get("fitc_steps"),
+            optimize_max_samples=cfg.get("fitc_opt_samples"), random_state=seed,
+        )
+    if method == "exact":
+        from greedygp.exact import ExactGPRegressor
+
+        return ExactGPRegressor(
+            n_subset=cfg.get("exact_subset", 2000), keep_factor=False, random_state=seed
+        )
+    raise ValueError(f"unknown method {method!r}")
+
+
+def fit_and_score(est, ds: Dataset, dof: int, dedup: Dataset) -> dict[str, float]:
+    """Fit on one output column; NMSE on the published and the de-duplicated test set."""
+    t0 = time.perf_counter()
+    est.fit(ds.X_train, ds.Y_train[:, dof])
+    fit_time = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    pred = est.predict(ds.X_test)
+    predict_time = time.perf_counter() - t1
+    pred_d = est.predict(dedup.X_test)
+    return {
+        "fit_time": fit_time,
+        "predict_time": predict_time,
+        "nmse": float(nmse(ds.Y_test[:, dof], pred)),
+        "nmse_dedup": float(nmse(dedup.Y_test[:, dof], pred_d)),
+    }
+
+
+class ResultWriter:
+    """Appends rows to ``<out>/<name>.csv`` as they come (a partial run is still usable)
+    and writes ``<out>/<name>.json`` with the machine info and all rows at the end."""
+
+    def __init__(self, out: Path, name: str, info: dict[str, Any], fields: list[str],
+                 resume: bool = False):
+        self.out = Path(out)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.csv_path = self.out / f"{name}.csv"
+        self.json_path = self.out / f"{name}.json"
+        self.info = info
+        self.fields = fields
+        self.rows: list[dict[str, Any]] = []
+        if resume and self.csv_path.is_file():
+            self.rows = read_csv(self.csv_path)
+        else:
+            with self.csv_path.open("w", newline="") as f:
+                csv.DictWriter(f, fieldnames=fields).writeheader()
+
+    def done(self, **key: Any) -> bool:
+        return any(all(str(r.get(k)) == str(v) for k, v in key.items()) for r in self.rows)
+
+    def add(self, row: dict[str, Any]) -> None:
+        self.rows.append(row)
+        with self.csv_path.open("a", newline="") as f:
+            csv.DictWriter(f, fieldnames=self.fields, extrasaction="ignore").writerow(row)
+        self.flush_json()
+
+    def flush_json(self) -> None:
+        self.json_path.write_text(json.dumps({"machine": self.info, "rows": self.rows},
+                                             indent=1, default=float))
+
+
+def read_csv(path: Path) -> list[dict[str, Any]]:
+    with Path(path).open() as f:
+        rows = list(csv.DictReader(f))
+    for r in rows:
+        for k, v in r.items():
+            try:
+                r[k] = float(v) if k not in ("method", "dataset", "peer", "status") else v
+            except (TypeError, ValueError):
+                pass
+    return rows
+
+
+def group_stats(rows: Iterable[dict[str, Any]], keys: tuple[str, ...], value: str):
+    """``{key tuple: (mean, std, count)}`` of ``value`` over the rows."""
+    groups: dict[tuple, list[float]] = {}
+    for r in rows:
+        v = r.get(value)
+        if isinstance(v, float) and np.isfinite(v):
+            groups.setdefault(tuple(r[k] for k in keys), []).append(v)
+    return {k: (float(np.mean(v)), float(np.std(v)), len(v)) for k, v in groups.items()}

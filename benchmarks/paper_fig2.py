@@ -1,0 +1,154 @@
+"""Paper Fig. 2: NMSE and learning time vs. m on the first DoF of real SARCOS.
+
+Methods: DTC with ME, IG, CS, SB and random selection (generalized EM, 10 M-steps),
+and FITC with ``150 + m/4`` optimizer steps. Methods that depend on the seed
+(random, SB, FITC) are repeated over ``--seeds`` seeds; the others run once.
+
+    python benchmarks/paper_fig2.py                 # the paper's configuration
+    python benchmarks/paper_fig2.py --tiny          # CI smoke run (seconds)
+    python benchmarks/paper_fig2.py --m 200 500 1000 --seeds 3 --methods me random fitc
+
+Writes ``<out>/fig2.csv`` (one row per fit, appended as they finish; ``--resume``
+skips rows already there), ``<out>/fig2.json`` (machine and rows) and
+``<out>/fig2.png`` (panels a: NMSE vs m, b: time vs m, c: time vs NMSE).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import numpy as np  # noqa: E402
+from _paper_common import (  # noqa: E402
+    RANDOM_METHODS,
+    ResultWriter,
+    fit_and_score,
+    group_stats,
+    machine_info,
+    make_estimator,
+    print_machine,
+)
+from tqdm import tqdm  # noqa: E402
+
+from greedygp.datasets import load_sarcos  # noqa: E402
+
+FIELDS = ["method", "m", "seed", "fit_time", "predict_time", "nmse", "nmse_dedup", "status"]
+LABELS = {"dtc-me": "DTC+ME", "dtc-ig": "DTC+IG", "dtc-cs": "DTC+CS", "dtc-sb": "DTC+SB",
+          "dtc-random": "DTC+random", "fitc": "FITC"}
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--m", type=int, nargs="+", default=list(range(200, 2001, 200)))
+    p.add_argument("--methods", nargs="+", default=["me", "ig", "cs", "sb", "random", "fitc"],
+                   help="DTC criteria (me ig cs sb random variance) and/or fitc")
+    p.add_argument("--seeds", type=int, default=10, help="repeats of the seed-dependent methods")
+    p.add_argument("--dof", type=int, default=0)
+    p.add_argument("--dataset", default="real", choices=["real", "sl"])
+    p.add_argument("--n-em-iter", type=int, default=10)
+    p.add_argument("--fitc-steps", type=int, default=None, help="default 150 + m/4 (paper)")
+    p.add_argument("--fitc-m-max", type=int, default=None, help="skip FITC above this m")
+    p.add_argument("--fitc-opt-samples", type=int, default=None,
+                   help="optimize FITC on this many rows (default: all, as in the paper)")
+    p.add_argument("--m-step-max-samples", type=int, default=None)
+    p.add_argument("--n-train", type=int, default=None, help="random training subset")
+    p.add_argument("--data-root", default=None)
+    p.add_argument("--out", default="results/fig2")
+    p.add_argument("--resume", action="store_true")
+    p.add_argument("--tiny", action="store_true", help="CI configuration")
+    a = p.parse_args(argv)
+    if a.tiny:
+        a.m, a.methods, a.seeds, a.n_train = [10, 20], ["me", "random", "sb", "fitc"], 2, 250
+        a.n_em_iter, a.fitc_steps = 2, 5
+    return a
+
+
+def jobs(a: argparse.Namespace) -> list[tuple[str, int, int]]:
+    out = []
+    for m in a.m:
+        for name in a.methods:
+            method = "fitc" if name == "fitc" else f"dtc-{name}"
+            if method == "fitc" and a.fitc_m_max is not None and m > a.fitc_m_max:
+                continue
+            seeds = range(a.seeds) if name in RANDOM_METHODS else range(1)
+            out += [(method, m, s) for s in seeds]
+    return out
+
+
+def plot(rows: list[dict], path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 3, figsize=(15, 4.3))
+    nm = group_stats(rows, ("method", "m"), "nmse")
+    tm = group_stats(rows, ("method", "m"), "fit_time")
+    for method in sorted({r["method"] for r in rows}):
+        ms = sorted(m for (meth, m) in nm if meth == method)
+        if not ms:
+            continue
+        e = np.array([nm[(method, m)][0] for m in ms])
+        es = np.array([nm[(method, m)][1] for m in ms])
+        t = np.array([tm[(method, m)][0] for m in ms])
+        ts = np.array([tm[(method, m)][1] for m in ms])
+        lab = LABELS.get(method, method)
+        ax[0].errorbar(ms, e, yerr=es, marker="o", ms=3, capsize=2, label=lab)
+        ax[1].errorbar(ms, t, yerr=ts, marker="o", ms=3, capsize=2, label=lab)
+        ax[2].plot(e, t, marker="o", ms=3, label=lab)
+    ax[0].set(xlabel="m", ylabel="NMSE (test)", yscale="log", title="(a) NMSE vs. m")
+    ax[1].set(xlabel="m", ylabel="complete learning time [s]", yscale="log",
+              title="(b) learning time vs. m")
+    ax[2].set(xlabel="NMSE (test)", ylabel="complete learning time [s]", xscale="log",
+              yscale="log", title="(c) time vs. NMSE")
+    for x in ax:
+        x.grid(True, which="both", alpha=0.3)
+    ax[0].legend(fontsize=8)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None) -> Path:
+    a = parse_args(argv)
+    info = machine_info()
+    info["config"] = vars(a)
+    print_machine(info)
+    ds = load_sarcos(a.dataset, root=a.data_root)
+    if a.n_train:
+        ds = ds.subsample_train(a.n_train)
+    dedup = ds.deduplicated()
+    print(f"{ds.name}: n={ds.X_train.shape[0]}, test={ds.X_test.shape[0]}, "
+          f"dedup test={dedup.X_test.shape[0]}, DoF {a.dof + 1}", flush=True)
+    out = Path(a.out)
+    w = ResultWriter(out, "fig2", info, FIELDS, resume=a.resume)
+    cfg = {"n_em_iter": a.n_em_iter, "fitc_steps": a.fitc_steps,
+           "fitc_opt_samples": a.fitc_opt_samples, "m_step_max_samples": a.m_step_max_samples}
+    todo = [j for j in jobs(a) if not w.done(method=j[0], m=float(j[1]), seed=float(j[2]))]
+    bar = tqdm(todo, desc="fig2", unit="fit")
+    for method, m, seed in bar:
+        bar.set_postfix_str(f"{method} m={m} seed={seed}")
+        row = {"method": method, "m": m, "seed": seed}
+        try:
+            row.update(fit_and_score(make_estimator(method, m, seed, cfg), ds, a.dof, dedup),
+                       status="ok")
+        except Exception as exc:  # publish failures as rows, keep going
+            row.update(status=f"error: {type(exc).__name__}: {exc}"[:200])
+        w.add(row)
+        tqdm.write(f"{method:11s} m={m:5d} seed={seed}: " + (
+            f"NMSE {row['nmse']:.4f} (dedup {row['nmse_dedup']:.4f}), {row['fit_time']:.1f} s"
+            if row["status"] == "ok" else row["status"]))
+    w.flush_json()
+    ok = [r for r in w.rows if r.get("status") == "ok"]
+    plot(ok, out / "fig2.png", f"{ds.name} DoF {a.dof + 1}, n={ds.X_train.shape[0]}; "
+         f"{info.get('cpu_model', '')}, {info['cpu_count']} cores")
+    print(f"wrote {w.csv_path}, {w.json_path}, {out / 'fig2.png'}")
+    return out
+
+
+if __name__ == "__main__":
+    main()

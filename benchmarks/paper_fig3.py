@@ -1,0 +1,160 @@
+"""Paper Fig. 3: NMSE per DoF (all 7) on real SARCOS and SL SARCOS.
+
+Methods: DTC+ME (generalized EM), FITC (optimized pseudo-inputs), full GPR
+(hyperparameters from a random subset, exact prediction on all n) and DTC+random.
+Peers (scikit-learn, GPyTorch, GPflow) come from ``benchmarks/peers.py``; pass its
+CSV with ``--peers-csv`` to draw them in the same figure.
+
+    python benchmarks/paper_fig3.py            # budget defaults (fit a 2-core machine)
+    python benchmarks/paper_fig3.py --paper    # the paper's m = 2000, 650 FITC steps
+    python benchmarks/paper_fig3.py --tiny     # CI smoke run
+
+The paper's configuration (DTC+ME m = 2000 with 10 EM steps, FITC m = 2000 with 650
+steps) is ``--paper``; on a 2-core machine one FITC evaluation at m = 2000, n = 14k
+takes seconds, so 650 of them for 14 outputs take many hours. The defaults are the
+largest configuration measured to finish within about an hour there (see
+``docs/results.md`` for exactly what ran).
+
+Writes ``<out>/fig3.csv`` (rows appended as they finish; ``--resume`` skips done
+rows), ``<out>/fig3.json`` and ``<out>/fig3.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import numpy as np  # noqa: E402
+from _paper_common import (  # noqa: E402
+    ResultWriter,
+    fit_and_score,
+    machine_info,
+    make_estimator,
+    print_machine,
+    read_csv,
+)
+from tqdm import tqdm  # noqa: E402
+
+from greedygp.datasets import load_sarcos  # noqa: E402
+
+FIELDS = ["dataset", "dof", "method", "m", "seed", "fit_time", "predict_time", "nmse",
+          "nmse_dedup", "status"]
+LABELS = {"dtc-me": "DTC+ME", "fitc": "FITC", "exact": "full GPR (subset hyp.)",
+          "dtc-random": "DTC+random"}
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--datasets", nargs="+", default=["real", "sl"])
+    p.add_argument("--dofs", type=int, nargs="+", default=list(range(7)), help="0-based")
+    p.add_argument("--methods", nargs="+", default=["dtc-me", "fitc", "exact", "dtc-random"])
+    p.add_argument("--m", type=int, default=1000, help="DTC active-set size")
+    p.add_argument("--n-em-iter", type=int, default=10)
+    p.add_argument("--m-step-max-samples", type=int, default=None)
+    p.add_argument("--fitc-m", type=int, default=500)
+    p.add_argument("--fitc-steps", type=int, default=650)
+    p.add_argument("--fitc-opt-samples", type=int, default=3000,
+                   help="optimize FITC on this many rows (0: all rows, as in the paper)")
+    p.add_argument("--exact-subset", type=int, default=2000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--data-root", default=None)
+    p.add_argument("--n-train", type=int, default=None, help="random training subset")
+    p.add_argument("--peers-csv", default=None, help="CSV from benchmarks/peers.py")
+    p.add_argument("--out", default="results/fig3")
+    p.add_argument("--resume", action="store_true")
+    p.add_argument("--paper", action="store_true", help="m = 2000, FITC 650 steps on all rows")
+    p.add_argument("--tiny", action="store_true", help="CI configuration")
+    a = p.parse_args(argv)
+    if a.paper:
+        a.m, a.fitc_m, a.fitc_steps, a.fitc_opt_samples = 2000, 2000, 650, 0
+    if a.tiny:
+        a.datasets, a.dofs, a.m, a.fitc_m, a.fitc_steps = ["real"], [0], 15, 10, 5
+        a.n_em_iter, a.exact_subset, a.n_train, a.fitc_opt_samples = 2, 100, 300, 0
+    return a
+
+
+def plot(rows: list[dict], peers: list[dict], path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    datasets = sorted({r["dataset"] for r in rows})
+    fig, axes = plt.subplots(1, len(datasets), figsize=(8 * len(datasets), 4.5), squeeze=False)
+    for ax, dsname in zip(axes[0], datasets, strict=True):
+        series: dict[str, dict[int, float]] = {}
+        for r in rows:
+            if r["dataset"] == dsname:
+                series.setdefault(LABELS.get(r["method"], r["method"]), {})[int(r["dof"])] = (
+                    100 * r["nmse"])
+        for r in peers:
+            if r.get("dataset") == dsname and r.get("status") == "ok":
+                series.setdefault(str(r["peer"]), {})[int(r["dof"])] = 100 * r["nmse"]
+        dofs = sorted({d for s in series.values() for d in s})
+        width = 0.8 / max(len(series), 1)
+        for i, (name, vals) in enumerate(series.items()):
+            x = np.arange(len(dofs)) + (i - (len(series) - 1) / 2) * width
+            ax.bar(x, [vals.get(d, np.nan) for d in dofs], width, label=name)
+        ax.set_xticks(np.arange(len(dofs)), [str(d + 1) for d in dofs])
+        ax.set(xlabel="degree of freedom", ylabel="NMSE [%] (published test set)",
+               title=dsname, yscale="log")
+        ax.grid(True, axis="y", which="both", alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None) -> Path:
+    a = parse_args(argv)
+    info = machine_info()
+    info["config"] = vars(a)
+    print_machine(info)
+    out = Path(a.out)
+    w = ResultWriter(out, "fig3", info, FIELDS, resume=a.resume)
+    cfg = {"n_em_iter": a.n_em_iter, "fitc_steps": a.fitc_steps,
+           "fitc_opt_samples": a.fitc_opt_samples or None, "exact_subset": a.exact_subset,
+           "m_step_max_samples": a.m_step_max_samples}
+    sizes = {"dtc-me": a.m, "dtc-random": a.m, "fitc": a.fitc_m, "exact": 0}
+    todo = [(d, dof, meth) for d in a.datasets for dof in a.dofs for meth in a.methods
+            if not w.done(dataset=f"sarcos-{d}", dof=float(dof), method=meth)]
+    cache: dict = {}
+    bar = tqdm(todo, desc="fig3", unit="fit")
+    for dname, dof, method in bar:
+        if dname not in cache:
+            ds = load_sarcos(dname, root=a.data_root)
+            if a.n_train:
+                ds = ds.subsample_train(a.n_train, seed=a.seed)
+            cache[dname] = (ds, ds.deduplicated())
+            tqdm.write(f"{ds.name}: n={ds.X_train.shape[0]}, test={ds.X_test.shape[0]}, "
+                       f"dedup test={cache[dname][1].X_test.shape[0]}")
+        ds, dedup = cache[dname]
+        bar.set_postfix_str(f"{dname} DoF {dof + 1} {method}")
+        m = sizes.get(method, a.m)
+        row = {"dataset": ds.name, "dof": dof, "method": method, "m": m, "seed": a.seed}
+        try:
+            row.update(fit_and_score(make_estimator(method, m, a.seed, cfg), ds, dof, dedup),
+                       status="ok")
+        except Exception as exc:  # publish failures as rows, keep going
+            row.update(status=f"error: {type(exc).__name__}: {exc}"[:200])
+        w.add(row)
+        tqdm.write(f"{ds.name} DoF {dof + 1} {method:10s}: " + (
+            f"NMSE {row['nmse']:.4f} (dedup {row['nmse_dedup']:.4f}), {row['fit_time']:.1f} s"
+            if row["status"] == "ok" else row["status"]))
+    w.flush_json()
+    peers = read_csv(Path(a.peers_csv)) if a.peers_csv and Path(a.peers_csv).is_file() else []
+    ok = [r for r in w.rows if r.get("status") == "ok"]
+    plot(ok, peers, out / "fig3.png",
+         f"DTC m={a.m} ({a.n_em_iter} EM), FITC m={a.fitc_m} ({a.fitc_steps} steps), "
+         f"full GPR subset {a.exact_subset}; {info.get('cpu_model', '')}, "
+         f"{info['cpu_count']} cores")
+    print(f"wrote {w.csv_path}, {w.json_path}, {out / 'fig3.png'}")
+    return out
+
+
+if __name__ == "__main__":
+    main()

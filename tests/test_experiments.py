@@ -1,0 +1,68 @@
+"""The paper experiments end to end on their tiny configurations (so they cannot rot).
+
+They need the IAS SARCOS files; without them the tests skip and say where to put them.
+"""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+from greedygp.datasets import DATA_ENV, data_root
+
+BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
+pytestmark = [
+    pytest.mark.data,
+    pytest.mark.skipif(
+        not (data_root() / "Sarcos_data.mat").is_file(),
+        reason=f"IAS SARCOS data not found in {data_root()} (set ${DATA_ENV})",
+    ),
+]
+
+
+def _load(name: str):
+    sys.path.insert(0, str(BENCH))
+    spec = importlib.util.spec_from_file_location(f"bench_{name}", BENCH / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _rows(path: Path) -> list[dict]:
+    with path.open() as f:
+        return list(csv.DictReader(f))
+
+
+def test_fig2_tiny(tmp_path):
+    out = _load("paper_fig2").main(["--tiny", "--out", str(tmp_path)])
+    rows = _rows(out / "fig2.csv")
+    assert {r["method"] for r in rows} == {"dtc-me", "dtc-random", "dtc-sb", "fitc"}
+    assert all(r["status"] == "ok" for r in rows), rows
+    assert all(0 < float(r["nmse"]) < 1 for r in rows)
+    assert (out / "fig2.png").stat().st_size > 0
+    meta = json.loads((out / "fig2.json").read_text())
+    assert meta["machine"]["cpu_count"] >= 1 and len(meta["rows"]) == len(rows)
+
+
+def test_fig3_tiny(tmp_path):
+    out = _load("paper_fig3").main(["--tiny", "--out", str(tmp_path)])
+    rows = _rows(out / "fig3.csv")
+    assert {r["method"] for r in rows} == {"dtc-me", "fitc", "exact", "dtc-random"}
+    assert all(r["status"] == "ok" for r in rows), rows
+    assert all(float(r["nmse_dedup"]) > 0 for r in rows)
+    assert (out / "fig3.png").stat().st_size > 0
+
+
+def test_peers_tiny_records_what_is_installed(tmp_path):
+    out = _load("peers").main(["--tiny", "--peers", "sklearn-subset", "--out", str(tmp_path)])
+    rows = _rows(out / "peers.csv")
+    assert len(rows) == 1 and rows[0]["status"] == "ok" and float(rows[0]["nmse"]) < 1
+    # resuming skips what is done
+    _load("peers").main(["--tiny", "--peers", "sklearn-subset", "--resume", "--out",
+                         str(tmp_path)])
+    assert len(_rows(out / "peers.csv")) == 1
