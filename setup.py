@@ -13,7 +13,8 @@ from __future__ import annotations
 from setuptools import Extension, setup
 from setuptools.command.build_ext import build_ext
 
-_UNIX_FLAGS = ["-std=c11", "-O3", "-fopenmp-simd", "-fvisibility=hidden"]
+# -ffp-contract=fast: fused multiply-adds (ISO C mode turns them off by default)
+_UNIX_FLAGS = ["-std=c11", "-O3", "-ffp-contract=fast", "-fopenmp-simd", "-fvisibility=hidden"]
 
 
 class _BuildRealtime(build_ext):

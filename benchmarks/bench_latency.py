@@ -39,7 +39,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 
 D, K = 21, 7
-C_FLAGS = ["-std=c11", "-O3", "-fopenmp-simd", "-DGGRT_HAVE_OMP_SIMD=1"]
+C_FLAGS = ["-std=c11", "-O3", "-ffp-contract=fast", "-fopenmp-simd", "-DGGRT_HAVE_OMP_SIMD=1"]
 
 
 def machine_description() -> str:

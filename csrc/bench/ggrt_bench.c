@@ -8,7 +8,7 @@
  * INPUTS is a file of raw little-endian doubles, [n_inputs][n_features]; the calls
  * cycle through them. Each call is timed with clock_gettime(CLOCK_MONOTONIC) (the
  * timer itself costs ~20-40 ns). Prints one JSON object per mode (mean, mean+var):
- * median, p99, p99.9, max and mean in microseconds.
+ * min, median, p99, p99.9, max and mean in microseconds.
  */
 #define _POSIX_C_SOURCE 199309L
 #include <stdio.h>
@@ -107,9 +107,9 @@ int main(int argc, char **argv) {
         double total = 0;
         for (size_t i = 0; i < n_calls; i++) total += t[i];
         qsort(t, n_calls, sizeof(double), cmp_double);
-        printf("{\"mode\": \"%s\", \"calls\": %zu, \"median_us\": %.3f, \"p99_us\": %.3f, "
-               "\"p999_us\": %.3f, \"max_us\": %.3f, \"mean_us\": %.3f}\n",
-               mode ? "mean+var" : "mean", n_calls, pct(t, n_calls, 0.5), pct(t, n_calls, 0.99),
+        printf("{\"mode\": \"%s\", \"calls\": %zu, \"min_us\": %.3f, \"median_us\": %.3f, "
+               "\"p99_us\": %.3f, \"p999_us\": %.3f, \"max_us\": %.3f, \"mean_us\": %.3f}\n",
+               mode ? "mean+var" : "mean", n_calls, t[0], pct(t, n_calls, 0.5), pct(t, n_calls, 0.99),
                pct(t, n_calls, 0.999), t[n_calls - 1], total / (double)n_calls);
     }
     (void)sink;

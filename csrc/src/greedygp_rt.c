@@ -48,7 +48,6 @@
 
 #define GGRT_ALIGN 64u
 #define GGRT_PAD 8u   /* m is padded to a multiple of this many doubles */
-#define GGRT_BLOCK 256 /* active points per block of the distance computation */
 
 typedef struct ggrt_output {
     size_t m, m_pad;
@@ -666,32 +665,42 @@ static inline double exp_neg(double x) {
  * Mean of one output for the raw input x [d]; when e != NULL also store
  * e_i = exp(-||zs - zt_i||^2) = k_i / sf2 for i < m_pad, where
  * zs = (x - x_mean) * s is the input pre-scaled the same way as zt.
+ *
+ * Active points go in tiles of GGRT_TILE (a compile-time constant, so that the tile's
+ * squared distances stay in vector registers across the loop over the d features).
  */
+#define GGRT_TILE 32
 GGRT_HOT
 static double output_mean(const ggrt_output *o, size_t d, const double *x,
                           const double *x_mean, double *e) {
-    double acc[GGRT_BLOCK];
     double sum = 0.0;
     const size_t m_pad = o->m_pad;
     const double *s = o->s;
-    for (size_t i0 = 0; i0 < m_pad; i0 += GGRT_BLOCK) {
-        const size_t nb = (m_pad - i0) < GGRT_BLOCK ? (m_pad - i0) : GGRT_BLOCK;
-        {
-            const double z0 = (x[0] - x_mean[0]) * s[0];
-            const double *col = o->zt + i0;
+    for (size_t i0 = 0; i0 < m_pad; i0 += GGRT_TILE) {
+        double acc[GGRT_TILE];
+        const size_t nb = (m_pad - i0) < GGRT_TILE ? (m_pad - i0) : GGRT_TILE;
+        if (nb == GGRT_TILE) {
             GGRT_SIMD
-            for (size_t i = 0; i < nb; i++) {
-                const double t = z0 - col[i];
-                acc[i] = t * t;
+            for (size_t i = 0; i < GGRT_TILE; i++) acc[i] = 0.0;
+            for (size_t k = 0; k < d; k++) {
+                const double zk = (x[k] - x_mean[k]) * s[k];
+                const double *col = o->zt + k * m_pad + i0;
+                GGRT_SIMD
+                for (size_t i = 0; i < GGRT_TILE; i++) {
+                    const double t = zk - col[i];
+                    acc[i] += t * t;
+                }
             }
-        }
-        for (size_t k = 1; k < d; k++) {
-            const double zk = (x[k] - x_mean[k]) * s[k];
-            const double *col = o->zt + k * m_pad + i0;
-            GGRT_SIMD
-            for (size_t i = 0; i < nb; i++) {
-                const double t = zk - col[i];
-                acc[i] += t * t;
+        } else {
+            for (size_t i = 0; i < nb; i++) acc[i] = 0.0;
+            for (size_t k = 0; k < d; k++) {
+                const double zk = (x[k] - x_mean[k]) * s[k];
+                const double *col = o->zt + k * m_pad + i0;
+                GGRT_SIMD
+                for (size_t i = 0; i < nb; i++) {
+                    const double t = zk - col[i];
+                    acc[i] += t * t;
+                }
             }
         }
         const double *al = o->alpha2 + i0;
