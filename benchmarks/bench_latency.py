@@ -13,9 +13,10 @@ call at a time:
 - ``Python predict`` / ``Python predict std``: ``greedygp.load(path).predict(x[None])``
   (``return_std=True``), the Python library.
 
-It prints the machine, the versions, the number of calls of every row, and median,
-p99 and max in microseconds. Nothing is hard-coded: every number is measured in this
-run. Run from the repository root::
+It prints the machine, the versions, the number of calls of every row, and min,
+median, p99 and max in microseconds (min: the cost without interference from other
+processes; the tails include every preemption on a shared machine). Nothing is
+hard-coded: every number is measured in this run. Run from the repository root::
 
     python benchmarks/bench_latency.py                 # full run, several minutes
     python benchmarks/bench_latency.py --quick         # smoke run, ~1 minute
@@ -115,7 +116,8 @@ def make_model(m: int, rng: np.random.Generator):
 
 
 def stats(times_us: np.ndarray) -> dict:
-    return {"calls": int(times_us.size), "median_us": float(np.median(times_us)),
+    return {"calls": int(times_us.size), "min_us": float(times_us.min()),
+            "median_us": float(np.median(times_us)),
             "p99_us": float(np.percentile(times_us, 99)), "max_us": float(times_us.max())}
 
 
@@ -133,8 +135,9 @@ def time_python(fn, X: np.ndarray, n_calls: int) -> dict:
     return stats(t * 1e-3)
 
 
-def run_c(exe: Path, model: Path, inputs: Path, n_mean: int, n_var: int, solves: bool) -> list:
-    cmd = [str(exe), str(model), str(inputs), str(n_mean), str(n_var)]
+def run_c(exe: Path, model: Path, inputs: Path, n_mean: int, n_var: int, var_seconds: float,
+          solves: bool) -> list:
+    cmd = [str(exe), str(model), str(inputs), str(n_mean), str(n_var), str(var_seconds)]
     if solves:
         cmd.append("solves")
     out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
@@ -146,8 +149,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--m", type=int, nargs="+", default=[200, 1000, 2000])
     parser.add_argument("--calls", type=int, default=100_000,
                         help="C calls per row (mean, and mean+var where it fits the budget)")
-    parser.add_argument("--var-seconds", type=float, default=40.0,
-                        help="time budget per C mean+var row (fewer calls at large m)")
+    parser.add_argument("--var-seconds", type=float, default=60.0,
+                        help="time budget of the C mean+var row (fewer calls at large m; the "
+                        "solves row gets half)")
     parser.add_argument("--py-calls", type=int, default=2000, help="Python predict calls")
     parser.add_argument("--quick", action="store_true", help="smoke run: few calls")
     parser.add_argument("--json", type=Path, help="also write the results here")
@@ -181,19 +185,16 @@ def main(argv: list[str] | None = None) -> int:
             X = rng.normal(size=(1024, D))
             inputs = tmpdir / "inputs.bin"
             X.astype("<f8").tofile(inputs)
-            # a short probe sizes the variance rows to the time budget
-            probe = run_c(exe, path, inputs, 10, 20, solves=False)
-            per_var = max(probe[2]["median_us"], 1.0) * 1e-6
-            n_var = int(min(args.calls, max(200, args.var_seconds / per_var)))
+            # the variance rows stop at --calls or at their time budget
             rows = []
-            factor_run = run_c(exe, path, inputs, args.calls, n_var, solves=False)
+            factor_run = run_c(exe, path, inputs, args.calls, args.calls, args.var_seconds,
+                               solves=False)
             load_s = factor_run[0]["load_s"]
             rows.append(("C mean", factor_run[1]))
             rows.append(("C mean+var", factor_run[2]))
-            probe = run_c(exe, path, inputs, 10, 20, solves=True)
-            per_solve = max(probe[2]["median_us"], 1.0) * 1e-6
-            n_solve = int(min(args.calls, max(100, args.var_seconds / 2 / per_solve)))
-            solve_run = run_c(exe, path, inputs, 10, n_solve, solves=True)
+            n_var = factor_run[2]["calls"]
+            solve_run = run_c(exe, path, inputs, 10, args.calls, args.var_seconds / 2,
+                              solves=True)
             rows.append(("C mean+var (solves)", solve_run[2]))
 
             rt = RealtimePredictor.load(path)
@@ -209,13 +210,13 @@ def main(argv: list[str] | None = None) -> int:
                 lambda x, est=est: est.predict(x[None, :], return_std=True), X, n_std)))
 
             print(f"\nm = {m}  (C load with variance factor: {load_s:.2f} s)")
-            print(f"{'implementation':<22}{'calls':>8}{'median µs':>12}{'p99 µs':>12}"
-                  f"{'max µs':>12}")
+            print(f"{'implementation':<22}{'calls':>8}{'min µs':>10}{'median µs':>11}"
+                  f"{'p99 µs':>11}{'max µs':>11}")
             for name, r in rows:
-                print(f"{name:<22}{r['calls']:>8}{r['median_us']:>12.1f}{r['p99_us']:>12.1f}"
-                      f"{r['max_us']:>12.1f}")
+                print(f"{name:<22}{r['calls']:>8}{r['min_us']:>10.1f}{r['median_us']:>11.1f}"
+                      f"{r['p99_us']:>11.1f}{r['max_us']:>11.1f}")
                 results["rows"].append({"m": m, "implementation": name, **{
-                    key: r[key] for key in ("calls", "median_us", "p99_us", "max_us")}})
+                    key: r[key] for key in ("calls", "min_us", "median_us", "p99_us", "max_us")}})
             sys.stdout.flush()
         print(f"\nload average at end: {', '.join(f'{v:.2f}' for v in os.getloadavg())}")
     if args.json:

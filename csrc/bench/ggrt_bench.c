@@ -1,8 +1,10 @@
 /*
  * Latency of greedygp_rt predictions, one call at a time, as a controller sees it.
  *
- *   ggrt_bench MODEL INPUTS N_CALLS [N_CALLS_VARIANCE] [solves]
+ *   ggrt_bench MODEL INPUTS N_CALLS [N_CALLS_VARIANCE [SECONDS_VARIANCE [solves]]]
  *
+ * The variance mode stops after N_CALLS_VARIANCE calls or SECONDS_VARIANCE seconds
+ * (default: no limit), whichever comes first.
  * With "solves" the model is loaded with GGRT_LOAD_SOLVE_VARIANCE (two exact triangular
  * solves per output and call instead of the precomputed factor).
  * INPUTS is a file of raw little-endian doubles, [n_inputs][n_features]; the calls
@@ -35,13 +37,15 @@ static double pct(const double *sorted, size_t n, double p) {
 }
 
 int main(int argc, char **argv) {
-    if (argc < 4 || argc > 6) {
-        fprintf(stderr, "usage: %s MODEL INPUTS N_CALLS [N_CALLS_VARIANCE] [solves]\n", argv[0]);
+    if (argc < 4 || argc > 7) {
+        fprintf(stderr, "usage: %s MODEL INPUTS N_CALLS [N_CALLS_VARIANCE [SECONDS_VARIANCE "
+                "[solves]]]\n", argv[0]);
         return 2;
     }
+    double var_budget_ns = argc >= 6 ? atof(argv[5]) * 1e9 : 0.0;
     char err[512];
     ggrt_model *model = NULL;
-    unsigned flags = (argc == 6 && strcmp(argv[5], "solves") == 0) ? GGRT_LOAD_SOLVE_VARIANCE : 0u;
+    unsigned flags = (argc == 7 && strcmp(argv[6], "solves") == 0) ? GGRT_LOAD_SOLVE_VARIANCE : 0u;
     double l0 = now_ns();
     if (ggrt_load_file_ex(argv[1], flags, &model, err, sizeof err) != GGRT_OK) {
         fprintf(stderr, "%s\n", err);
@@ -86,13 +90,19 @@ int main(int argc, char **argv) {
     for (int mode = 0; mode < 2; mode++) {
         if (mode == 1 && !ggrt_has_variance(model)) break;
         n_calls = mode ? n_calls_var : n_calls_mean;
-        size_t warm = n_calls / 10 + 10;
+        size_t warm = mode ? 20 : n_calls / 10 + 10;
         for (size_t i = 0; i < warm; i++) {
             const double *x = X + (i % n_in) * d;
             ggrt_predict(model, x, mean, mode ? lat : NULL, mode ? noisy : NULL, work, wl);
             sink += mean[0];
         }
+        double start = now_ns();
         for (size_t i = 0; i < n_calls; i++) {
+            if (mode == 1 && var_budget_ns > 0 && i >= 100 && (i & 15) == 0 &&
+                now_ns() - start > var_budget_ns) {
+                n_calls = i;
+                break;
+            }
             const double *x = X + (i % n_in) * d;
             double t0 = now_ns();
             int rc = ggrt_predict(model, x, mean, mode ? lat : NULL, mode ? noisy : NULL, work, wl);
