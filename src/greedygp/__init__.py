@@ -14,19 +14,17 @@ __version__ = "0.1.0"
 from .base import load  # noqa: E402
 from .criteria import CRITERIA  # noqa: E402
 from .estimator import SparseGPRegressor  # noqa: E402
+from .exact import ExactGPRegressor  # noqa: E402
+from .fitc import FITCRegressor  # noqa: E402
 from .model_file import ModelFileError  # noqa: E402
 
-__all__ = ["CRITERIA", "ModelFileError", "SparseGPRegressor", "load", "__version__"]
+__all__ = [
+    "CRITERIA",
+    "ExactGPRegressor",
+    "FITCRegressor",
+    "ModelFileError",
+    "SparseGPRegressor",
+    "__version__",
+    "load",
+]
 
-try:  # baselines (issue 3); present once their modules land
-    from .exact import ExactGPRegressor  # noqa: F401,E402
-
-    __all__.append("ExactGPRegressor")
-except ImportError:  # pragma: no cover
-    pass
-try:
-    from .fitc import FITCRegressor  # noqa: F401,E402
-
-    __all__.append("FITCRegressor")
-except ImportError:  # pragma: no cover
-    pass

@@ -17,7 +17,7 @@ from sklearn.utils.validation import check_is_fitted, validate_data
 
 from . import __version__
 from .dtc import predict as predict_output
-from .model_file import ModelFileContents, OutputPredictor, read_model, write_model
+from .model_file import ModelFileContents, ModelFileError, OutputPredictor, read_model, write_model
 
 __all__ = ["GPPredictorMixin", "load", "standardize_columns"]
 
@@ -169,19 +169,10 @@ def load(path: str | os.PathLike):
         If the file is missing, truncated, corrupted or of another version.
     """
     contents = read_model(path)
+    # importing greedygp (the parent package) has registered every estimator
     name = contents.metadata.get("estimator", "SparseGPRegressor")
-    if name not in _REGISTRY:
-        from . import estimator  # noqa: F401  (registers the built-in estimators)
-
-        for module in ("fitc", "exact"):
-            try:
-                __import__(f"greedygp.{module}")
-            except ImportError:
-                pass
     cls = _REGISTRY.get(name)
     if cls is None:
-        from .model_file import ModelFileError
-
         raise ModelFileError(f"{path}: written by unknown estimator {name!r}")
     params = {
         k: v for k, v in contents.metadata.get("params", {}).items() if k in cls().get_params()

@@ -497,7 +497,7 @@ def build_parser() -> argparse.ArgumentParser:
         "on built-in synthetic two-link-arm data and prints per-output NMSE.",
     )
     demo.add_argument("--n-samples", type=int, default=4000, help="training samples (4000)")
-    model_options(demo, 150)
+    model_options(demo, 50)
     demo.set_defaults(func=cmd_demo)
     return parser
 
