@@ -59,11 +59,6 @@ class DTCState:
         capacity = int(min(max(capacity, 0), n))
         self.X = X
         self.y = y
-        self.hyperparameters = hyperparameters
-        self.kernel = hyperparameters.kernel()
-        self.noise_var = hyperparameters.noise_var
-        self.signal_var = self.kernel.signal_var
-        self.Z = self.kernel.scale(X)  # X / ell, shared by every kernel evaluation
         self.capacity = capacity
         self.tol = tolerances(X.dtype)
         self.L = np.zeros((capacity, capacity))
@@ -71,13 +66,34 @@ class DTCState:
         self.L_M = np.zeros((capacity, capacity))
         self.b = np.zeros(capacity)
         self.c = np.zeros(n)
-        self.p = self.kernel.diag(X).astype(np.float64)
+        self.p = np.empty(n)
         self.u2 = np.zeros(n)
         self.active = np.empty(capacity, dtype=np.intp)
-        self.m = 0
         # points that may still be inserted: not active and not a numerical duplicate
         self.available = np.ones(n, dtype=bool)
         self.yty = float(y @ y)
+        self.reset(hyperparameters)
+
+    def reset(self, hyperparameters: Hyperparameters) -> None:
+        """Empty the active set and switch to ``hyperparameters``, reusing all buffers.
+
+        ``V`` alone is ``capacity * n`` doubles (4.1 GB at n = 517k, m = 1000), so
+        the EM rebuild after each M-step resets the state instead of allocating a
+        second one.
+        """
+        self.hyperparameters = hyperparameters
+        self.kernel = hyperparameters.kernel()
+        self.noise_var = hyperparameters.noise_var
+        self.signal_var = self.kernel.signal_var
+        self.Z = self.kernel.scale(self.X)  # X / ell, shared by every kernel evaluation
+        self.m = 0
+        self.L[:] = 0.0
+        self.L_M[:] = 0.0
+        self.b[:] = 0.0
+        self.c[:] = 0.0
+        self.p[:] = self.kernel.diag(self.X)
+        self.u2[:] = 0.0
+        self.available[:] = True
 
     # ----------------------------------------------------------------- views
     @property

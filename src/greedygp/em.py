@@ -109,12 +109,17 @@ def grow(
 
 
 def rebuild(state: DTCState, hyperparameters: Hyperparameters) -> DTCState:
-    """A new state for ``hyperparameters`` with the same active points (same order)."""
-    fresh = DTCState(state.X, state.y, hyperparameters, state.capacity)
+    """The same active points (same order) under ``hyperparameters``, in place.
+
+    Inserted in blocks of ``REBUILD_BLOCK``, so the rebuild runs at BLAS-3 speed
+    whatever the batch size; points that the new hyperparameters make numerical
+    duplicates are dropped.
+    """
     active = state.active_set.copy()
+    state.reset(hyperparameters)
     for start in range(0, active.size, REBUILD_BLOCK):
-        fresh.insert(active[start : start + REBUILD_BLOCK])
-    return fresh
+        state.insert(active[start : start + REBUILD_BLOCK])
+    return state
 
 
 def _bounds(n_features: int) -> list[tuple[float, float]]:
@@ -297,7 +302,8 @@ def fit_dtc(
             result.nll_trace.append(state.negative_log_likelihood())
     else:  # restart
         for t in range(n_em_iter + 1):
-            state = DTCState(X, y, hyp, target)
+            if t:
+                state.reset(hyp)
             grow(state, selector, target, batch_size, report)
             if t == 0:
                 result.nll_trace.append(state.negative_log_likelihood())
