@@ -1,0 +1,95 @@
+"""Markdown tables for docs/results.md from the CSVs of paper_fig2 / paper_fig3 / peers.
+
+    python benchmarks/results_tables.py --fig2 results/fig2/fig2.csv \
+        --fig3 results/fig3/fig3.csv --peers results/peers/peers.csv
+
+Prints the tables to stdout (mean ± std over seeds where there are several).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import numpy as np  # noqa: E402
+from _paper_common import group_stats, read_csv  # noqa: E402
+
+
+def _fmt(stat, pct=False, digits=4):
+    if stat is None:
+        return "—"
+    mean, std, n = stat
+    f = 100.0 if pct else 1.0
+    s = f"{f * mean:.{digits}g}"
+    return s + (f" ± {f * std:.2g}" if n > 1 else "")
+
+
+def fig2_table(rows: list[dict]) -> str:
+    ok = [r for r in rows if r.get("status") == "ok"]
+    nm = group_stats(ok, ("method", "m"), "nmse")
+    nd = group_stats(ok, ("method", "m"), "nmse_dedup")
+    tm = group_stats(ok, ("method", "m"), "fit_time")
+    methods = sorted({k[0] for k in nm})
+    ms = sorted({k[1] for k in nm})
+    out = ["| method | m | runs | NMSE (published test) | NMSE (dedup test) | learning time [s] |",
+           "|---|---|---|---|---|---|"]
+    for meth in methods:
+        for m in ms:
+            if (meth, m) in nm:
+                out.append(f"| {meth} | {int(m)} | {nm[(meth, m)][2]} | {_fmt(nm[(meth, m)])} | "
+                           f"{_fmt(nd[(meth, m)])} | {_fmt(tm[(meth, m)], digits=3)} |")
+    bad = [r for r in rows if r.get("status") != "ok"]
+    for r in bad:
+        out.append(f"| {r['method']} | {int(r['m'])} | failed | {r['status']} | | |")
+    return "\n".join(out)
+
+
+def fig3_table(rows: list[dict], peers: list[dict], key: str = "nmse") -> str:
+    ok = [dict(r, label=r["method"]) for r in rows if r.get("status") == "ok"]
+    ok += [dict(r, label=r["peer"]) for r in peers if r.get("status") == "ok"]
+    out = []
+    for ds in sorted({r["dataset"] for r in ok}):
+        sub = [r for r in ok if r["dataset"] == ds]
+        labels = list(dict.fromkeys(r["label"] for r in sub))
+        dofs = sorted({int(r["dof"]) for r in sub})
+        val = {(r["label"], int(r["dof"])): r for r in sub}
+        out.append(f"\n**{ds}** — NMSE in percent ({'published' if key == 'nmse' else 'dedup'}"
+                   " test set); last columns: mean over the DoFs present, total fit time\n")
+        out.append("| method | " + " | ".join(f"DoF {d + 1}" for d in dofs)
+                   + " | mean | fit time [s] |")
+        out.append("|---" * (len(dofs) + 3) + "|")
+        for lab in labels:
+            cells = [f"{100 * val[(lab, d)][key]:.3g}" if (lab, d) in val else "—"
+                     for d in dofs]
+            present = [val[(lab, d)] for d in dofs if (lab, d) in val]
+            mean = np.mean([100 * r[key] for r in present])
+            t = np.sum([r["fit_time"] for r in present])
+            out.append(f"| {lab} | " + " | ".join(cells) + f" | {mean:.3g} | {t:.0f} |")
+    return "\n".join(out)
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--fig2")
+    p.add_argument("--fig3")
+    p.add_argument("--peers")
+    a = p.parse_args(argv)
+    peers = read_csv(Path(a.peers)) if a.peers and Path(a.peers).is_file() else []
+    if a.fig2 and Path(a.fig2).is_file():
+        print("### Fig. 2\n")
+        print(fig2_table(read_csv(Path(a.fig2))))
+    if a.fig3 and Path(a.fig3).is_file():
+        rows = read_csv(Path(a.fig3))
+        print("\n### Fig. 3 (published test set)")
+        print(fig3_table(rows, peers, "nmse"))
+        print("\n### Fig. 3 (de-duplicated test set)")
+        print(fig3_table(rows, peers, "nmse_dedup"))
+    elif peers:
+        print(fig3_table([], peers, "nmse"))
+
+
+if __name__ == "__main__":
+    main()
