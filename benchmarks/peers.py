@@ -65,7 +65,7 @@ def fit_gpytorch(X, y, Z, steps, subset, rng):
     import torch
 
     torch.set_default_dtype(torch.float64)
-    torch.set_num_threads(os.cpu_count() or 1)
+    torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", os.cpu_count() or 1)))
     ell, sf2, sn2 = _init(X.shape[1])
     Xt, yt = torch.as_tensor(X), torch.as_tensor(y)
 
