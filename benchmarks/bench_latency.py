@@ -21,6 +21,7 @@ hard-coded: every number is measured in this run. Run from the repository root::
     python benchmarks/bench_latency.py                 # full run, several minutes
     python benchmarks/bench_latency.py --quick         # smoke run, ~1 minute
     python benchmarks/bench_latency.py --json results/latency.json
+    sudo python benchmarks/bench_latency.py --rt   # plus C rows under SCHED_FIFO
 """
 
 from __future__ import annotations
@@ -136,8 +137,8 @@ def time_python(fn, X: np.ndarray, n_calls: int) -> dict:
 
 
 def run_c(exe: Path, model: Path, inputs: Path, n_mean: int, n_var: int, var_seconds: float,
-          solves: bool) -> list:
-    cmd = [str(exe), str(model), str(inputs), str(n_mean), str(n_var), str(var_seconds)]
+          solves: bool, prefix: tuple[str, ...] = ()) -> list:
+    cmd = [*prefix, str(exe), str(model), str(inputs), str(n_mean), str(n_var), str(var_seconds)]
     if solves:
         cmd.append("solves")
     out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
@@ -154,6 +155,9 @@ def main(argv: list[str] | None = None) -> int:
                         "solves row gets half)")
     parser.add_argument("--py-calls", type=int, default=2000, help="Python predict calls")
     parser.add_argument("--quick", action="store_true", help="smoke run: few calls")
+    parser.add_argument("--rt", action="store_true",
+                        help="also time the C rows under SCHED_FIFO priority 80 (chrt -f 80; "
+                        "needs root or CAP_SYS_NICE), as a real-time controller thread runs")
     parser.add_argument("--json", type=Path, help="also write the results here")
     args = parser.parse_args(argv)
     if args.quick:
@@ -196,6 +200,12 @@ def main(argv: list[str] | None = None) -> int:
             solve_run = run_c(exe, path, inputs, 10, args.calls, args.var_seconds / 2,
                               solves=True)
             rows.append(("C mean+var (solves)", solve_run[2]))
+            if args.rt:
+                rt_run = run_c(exe, path, inputs, args.calls, args.calls,
+                               min(args.var_seconds, 15.0), solves=False,
+                               prefix=("chrt", "-f", "80"))
+                rows.append(("C mean, SCHED_FIFO", rt_run[1]))
+                rows.append(("C mean+var, SCHED_FIFO", rt_run[2]))
 
             rt = RealtimePredictor.load(path)
             rows.append(("ctypes mean", time_python(rt.predict, X, min(args.calls, 20_000))))
@@ -210,10 +220,10 @@ def main(argv: list[str] | None = None) -> int:
                 lambda x, est=est: est.predict(x[None, :], return_std=True), X, n_std)))
 
             print(f"\nm = {m}  (C load with variance factor: {load_s:.2f} s)")
-            print(f"{'implementation':<22}{'calls':>8}{'min µs':>10}{'median µs':>11}"
+            print(f"{'implementation':<24}{'calls':>8}{'min µs':>10}{'median µs':>11}"
                   f"{'p99 µs':>11}{'max µs':>11}")
             for name, r in rows:
-                print(f"{name:<22}{r['calls']:>8}{r['min_us']:>10.1f}{r['median_us']:>11.1f}"
+                print(f"{name:<24}{r['calls']:>8}{r['min_us']:>10.1f}{r['median_us']:>11.1f}"
                       f"{r['p99_us']:>11.1f}{r['max_us']:>11.1f}")
                 results["rows"].append({"m": m, "implementation": name, **{
                     key: r[key] for key in ("calls", "min_us", "median_us", "p99_us", "max_us")}})

@@ -216,11 +216,13 @@ static void check_extreme_inputs(void) {
     ggrt_model *model = NULL;
     char err[128];
     CHECK(ggrt_load_memory(file.p, file.len, &model, err, sizeof err) == GGRT_OK, "%s", err);
-    double work[16], mean, lat, noisy;
+    double work[64], mean, lat, noisy;
+    const size_t wl = ggrt_workspace_size(model);
+    CHECK(wl >= 9 && wl <= 64, "workspace %zu for m = 9", wl);
     const double vals[] = {1e3, -1e30, 1e300, -1.7e308, 1.7e308};
     for (size_t v = 0; v < sizeof vals / sizeof vals[0]; v++) {
         double x[3] = {vals[v], 0.0, -vals[v]};
-        CHECK(ggrt_predict(model, x, &mean, &lat, &noisy, work, 16) == GGRT_OK, "extreme");
+        CHECK(ggrt_predict(model, x, &mean, &lat, &noisy, work, wl) == GGRT_OK, "extreme");
         CHECK(mean == mod.out[0].y_mean, "far mean %.17g", mean);
         double prior = mod.out[0].y_scale * mod.out[0].y_scale * exp(mod.out[0].log_sf2);
         CHECK(fabs(lat - prior) <= 1e-12 * prior, "far latent %.17g prior %.17g", lat, prior);
