@@ -49,3 +49,22 @@ def test_ctest(tmp_path):
     )
     assert tested.returncode == 0, tested.stdout + tested.stderr
     assert "100% tests passed" in tested.stdout, tested.stdout
+
+
+def test_missing_library_fails_on_use_not_on_import(tmp_path):
+    """Without the C library, ``import greedygp`` works and use raises a clear error."""
+    import sys
+
+    code = (
+        "import greedygp, greedygp.realtime as r\n"
+        "assert not r.is_available()\n"
+        "try:\n"
+        "    r.RealtimePredictor.load('model.ggp')\n"
+        "except r.RealtimeUnavailableError as exc:\n"
+        "    print('unavailable:', exc)\n"
+    )
+    env = dict(os.environ, GREEDYGP_RT_LIBRARY=str(tmp_path / "libmissing.so"))
+    done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert "unavailable: cannot load the greedygp_rt C library" in done.stdout
