@@ -38,12 +38,14 @@
 #endif
 
 #if defined(_OPENMP) || defined(GGRT_HAVE_OMP_SIMD)
-#define GGRT_PRAGMA(x) _Pragma(#x)
+#define GGRT_PRAGMA(...) _Pragma(#__VA_ARGS__)
 #define GGRT_SIMD GGRT_PRAGMA(omp simd)
 #define GGRT_SIMD_SUM(v) GGRT_PRAGMA(omp simd reduction(+ : v))
+#define GGRT_SIMD_SUM4(a, b, c, d) GGRT_PRAGMA(omp simd reduction(+ : a, b, c, d))
 #else
 #define GGRT_SIMD
 #define GGRT_SIMD_SUM(v)
+#define GGRT_SIMD_SUM4(a, b, c, d)
 #endif
 
 #define GGRT_ALIGN 64u
@@ -521,23 +523,149 @@ int ggrt_variance_method(const ggrt_model *model, size_t j) {
 
 /* ------------------------------------------------- load-time linear algebra */
 
-/* Dense row-major X (m x m, lower part) = inverse of the packed lower triangular P. */
+/*
+ * Load-time kernels. They work on rows in blocks of four, so that every row read
+ * from memory serves four updates (the m x m matrices do not fit in cache).
+ */
+
+/* x_r[0..n) -= l_r * y[0..n) for the four rows x_0..x_3 */
+static inline void axpy4_sub(size_t n, const double *y, double *x0, double *x1, double *x2,
+                             double *x3, double l0, double l1, double l2, double l3) {
+    GGRT_SIMD
+    for (size_t j = 0; j < n; j++) {
+        const double v = y[j];
+        x0[j] -= l0 * v;
+        x1[j] -= l1 * v;
+        x2[j] -= l2 * v;
+        x3[j] -= l3 * v;
+    }
+}
+
+/*
+ * Dense row-major X (m x m) = inverse of the packed lower triangular P; the strictly
+ * upper part of X is set to 0.
+ */
 GGRT_HOT
 static void invert_lower_packed(const double *P, size_t m, double *X) {
-    const double *row = P;
-    for (size_t i = 0; i < m; i++, row += i) {
-        double *xi = X + i * m;
-        for (size_t j = 0; j <= i; j++) xi[j] = 0.0;
-        xi[i] = 1.0;
-        for (size_t k = 0; k < i; k++) { /* xi[0..k] -= L_ik X[k][0..k] */
-            const double lik = row[k];
-            const double *xk = X + k * m;
-            GGRT_SIMD
-            for (size_t j = 0; j <= k; j++) xi[j] -= lik * xk[j];
+    for (size_t i0 = 0; i0 < m; i0 += 4) {
+        const size_t nb = (m - i0) < 4 ? (m - i0) : 4;
+        for (size_t r = 0; r < nb; r++) {
+            double *xi = X + (i0 + r) * m;
+            for (size_t j = 0; j < m; j++) xi[j] = 0.0;
+            xi[i0 + r] = 1.0;
         }
-        const double inv = 1.0 / row[i];
-        for (size_t j = 0; j <= i; j++) xi[j] *= inv;
+        /* rows before the block are final: four rows updated per row read */
+        if (nb == 4) {
+            const double *p0 = P + i0 * (i0 + 1) / 2, *p1 = p0 + i0 + 1, *p2 = p1 + i0 + 2,
+                         *p3 = p2 + i0 + 3;
+            double *x0 = X + i0 * m;
+            for (size_t k = 0; k < i0; k++)
+                axpy4_sub(k + 1, X + k * m, x0, x0 + m, x0 + 2 * m, x0 + 3 * m, p0[k], p1[k],
+                          p2[k], p3[k]);
+        } else {
+            for (size_t r = 0; r < nb; r++) {
+                const size_t i = i0 + r;
+                const double *pi = P + i * (i + 1) / 2;
+                double *xi = X + i * m;
+                for (size_t k = 0; k < i0; k++) {
+                    const double lik = pi[k];
+                    const double *xk = X + k * m;
+                    GGRT_SIMD
+                    for (size_t j = 0; j <= k; j++) xi[j] -= lik * xk[j];
+                }
+            }
+        }
+        /* within the block, in order */
+        for (size_t r = 0; r < nb; r++) {
+            const size_t i = i0 + r;
+            const double *pi = P + i * (i + 1) / 2;
+            double *xi = X + i * m;
+            for (size_t k = i0; k < i; k++) {
+                const double lik = pi[k];
+                const double *xk = X + k * m;
+                GGRT_SIMD
+                for (size_t j = 0; j <= k; j++) xi[j] -= lik * xk[j];
+            }
+            const double inv = 1.0 / pi[i];
+            for (size_t j = 0; j <= i; j++) xi[j] *= inv;
+        }
     }
+}
+
+/*
+ * Lower part of B = A^T A for a lower triangular A stored dense with zeros above the
+ * diagonal: B(a, b) = sum_k A(k, a) A(k, b), b <= a, accumulated four rows k at a time.
+ */
+GGRT_HOT
+static void gram_lower(const double *A, size_t m, double *B) {
+    for (size_t a = 0; a < m; a++)
+        for (size_t b = 0; b <= a; b++) B[a * m + b] = 0.0;
+    for (size_t k0 = 0; k0 < m; k0 += 4) {
+        const size_t nb = (m - k0) < 4 ? (m - k0) : 4;
+        const double *r0 = A + k0 * m;
+        const double *r1 = nb > 1 ? r0 + m : r0, *r2 = nb > 2 ? r0 + 2 * m : r0,
+                     *r3 = nb > 3 ? r0 + 3 * m : r0;
+        const double w1 = nb > 1 ? 1.0 : 0.0, w2 = nb > 2 ? 1.0 : 0.0, w3 = nb > 3 ? 1.0 : 0.0;
+        const size_t amax = k0 + nb; /* A(k, a) = 0 for a > k */
+        for (size_t a = 0; a < amax; a++) {
+            const double c0 = r0[a], c1 = w1 * r1[a], c2 = w2 * r2[a], c3 = w3 * r3[a];
+            double *ba = B + a * m;
+            GGRT_SIMD
+            for (size_t b = 0; b <= a; b++)
+                ba[b] += c0 * r0[b] + c1 * r1[b] + c2 * r2[b] + c3 * r3[b];
+        }
+    }
+}
+
+/*
+ * In-place Cholesky of the dense row-major lower part of A (A = F F^T, F lower);
+ * returns 0 when A is not numerically positive definite. Four rows at a time.
+ */
+GGRT_HOT
+static int cholesky_dense_lower(double *A, size_t m) {
+    for (size_t i0 = 0; i0 < m; i0 += 4) {
+        const size_t nb = (m - i0) < 4 ? (m - i0) : 4;
+        double *a0 = A + i0 * m;
+        double *a1 = nb > 1 ? a0 + m : a0, *a2 = nb > 2 ? a0 + 2 * m : a0,
+               *a3 = nb > 3 ? a0 + 3 * m : a0;
+        /* columns j < i0: rows j are final */
+        for (size_t j = 0; j < i0; j++) {
+            const double *aj = A + j * m;
+            double s0 = 0.0, s1 = 0.0, s2 = 0.0, s3 = 0.0;
+            GGRT_SIMD_SUM4(s0, s1, s2, s3)
+            for (size_t k = 0; k < j; k++) {
+                const double v = aj[k];
+                s0 += a0[k] * v;
+                s1 += a1[k] * v;
+                s2 += a2[k] * v;
+                s3 += a3[k] * v;
+            }
+            const double inv = aj[j];
+            a0[j] = (a0[j] - s0) / inv;
+            if (nb > 1) a1[j] = (a1[j] - s1) / inv;
+            if (nb > 2) a2[j] = (a2[j] - s2) / inv;
+            if (nb > 3) a3[j] = (a3[j] - s3) / inv;
+        }
+        /* the block itself, in order */
+        for (size_t r = 0; r < nb; r++) {
+            const size_t i = i0 + r;
+            double *ai = A + i * m;
+            for (size_t j = i0; j <= i; j++) {
+                const double *aj = A + j * m;
+                double acc = 0.0;
+                GGRT_SIMD_SUM(acc)
+                for (size_t k = 0; k < j; k++) acc += ai[k] * aj[k];
+                const double v = ai[j] - acc;
+                if (j == i) {
+                    if (!(v > 0.0) || !isfinite(v)) return 0;
+                    ai[i] = sqrt(v);
+                } else {
+                    ai[j] = v / aj[j];
+                }
+            }
+        }
+    }
+    return 1;
 }
 
 /*
@@ -562,59 +690,46 @@ static int build_variance_factor(ggrt_output *o, double *T) {
         return GGRT_E_NOMEM;
     }
     int rc = GGRT_OK;
-    /* A = L_M^-1; B = lower part of M^-1 = A^T A, by rank-1 updates with A's rows */
+    /* A = L_M^-1; B = lower part of M^-1 = A^T A */
     invert_lower_packed(o->LM, m, A);
-    for (size_t i = 0; i < m; i++)
-        for (size_t j = 0; j <= i; j++) B[i * m + j] = 0.0;
-    for (size_t k = 0; k < m; k++) {
-        const double *ak = A + k * m;
-        for (size_t a = 0; a <= k; a++) { /* B[a][0..a] += A_ka A[k][0..a] */
-            const double aka = ak[a];
-            double *ba = B + a * m;
-            GGRT_SIMD
-            for (size_t b = 0; b <= a; b++) ba[b] += aka * ak[b];
-        }
-    }
+    gram_lower(A, m, B);
     /* A = reversed P: Pf(i, j) = P(m-1-i, m-1-j) = P(m-1-j, m-1-i) for j <= i */
     for (size_t i = 0; i < m; i++)
         for (size_t j = 0; j <= i; j++) {
             const size_t a = m - 1 - j, b = m - 1 - i; /* a >= b */
             A[i * m + j] = (a == b ? 1.0 : 0.0) - o->sn2 * B[a * m + b];
         }
-    /* in-place Cholesky of Pf (lower) */
-    for (size_t i = 0; i < m && rc == GGRT_OK; i++) {
-        double *ai = A + i * m;
-        for (size_t j = 0; j <= i; j++) {
-            const double *aj = A + j * m;
-            double acc = 0.0;
-            GGRT_SIMD_SUM(acc)
-            for (size_t k = 0; k < j; k++) acc += ai[k] * aj[k];
-            const double v = ai[j] - acc;
-            if (j == i) {
-                if (!(v > 0.0) || !isfinite(v)) {
-                    rc = GGRT_E_INVALID;
-                    break;
-                }
-                ai[i] = sqrt(v);
-            } else {
-                ai[j] = v / aj[j];
-            }
-        }
-    }
+    if (!cholesky_dense_lower(A, m)) rc = GGRT_E_INVALID;
     if (rc == GGRT_OK) {
-        /* B = S = L^-1; T[i][0..i] = sum_{k <= i} R_ki S[k][0..k], R_ki = Lf(m-1-k, m-1-i) */
+        /* B = S = L^-1; T[i][0..i] = sum_{k <= i} R_ki S[k][0..k] with
+         * R_ki = Lf(m-1-k, m-1-i), four rows of T at a time */
         invert_lower_packed(o->L, m, B);
-        double *ti = T;
-        for (size_t i = 0; i < m; ti += i + 1, i++) {
-            for (size_t j = 0; j <= i; j++) ti[j] = 0.0;
-            for (size_t k = 0; k <= i; k++) {
-                const double rki = A[(m - 1 - k) * m + (m - 1 - i)];
-                const double *sk = B + k * m;
-                GGRT_SIMD
-                for (size_t j = 0; j <= k; j++) ti[j] += rki * sk[j];
+        for (size_t i0 = 0; i0 < m && rc == GGRT_OK; i0 += 4) {
+            const size_t nb = (m - i0) < 4 ? (m - i0) : 4;
+            double *t0 = T + i0 * (i0 + 1) / 2;
+            double *tr[4] = {t0, t0 + i0 + 1, t0 + 2 * i0 + 3, t0 + 3 * i0 + 6};
+            for (size_t r = 0; r < nb; r++)
+                for (size_t j = 0; j <= i0 + r; j++) tr[r][j] = 0.0;
+            if (nb == 4) {
+                for (size_t k = 0; k <= i0; k++) {
+                    const double *lf = A + (m - 1 - k) * m + (m - 1 - i0);
+                    /* R_k,i0+r = Lf(m-1-k, m-1-i0-r) = lf[-r] */
+                    axpy4_sub(k + 1, B + k * m, tr[0], tr[1], tr[2], tr[3], -lf[0], -lf[-1],
+                              -lf[-2], -lf[-3]);
+                }
             }
-            for (size_t j = 0; j <= i; j++)
-                if (!isfinite(ti[j])) rc = GGRT_E_INVALID;
+            for (size_t r = 0; r < nb; r++) {
+                const size_t i = i0 + r;
+                for (size_t k = (nb == 4 ? i0 + 1 : 0); k <= i; k++) {
+                    const double rki = A[(m - 1 - k) * m + (m - 1 - i)];
+                    const double *sk = B + k * m;
+                    double *ti = tr[r];
+                    GGRT_SIMD
+                    for (size_t j = 0; j <= k; j++) ti[j] += rki * sk[j];
+                }
+                for (size_t j = 0; j <= i; j++)
+                    if (!isfinite(tr[r][j])) rc = GGRT_E_INVALID;
+            }
         }
     }
     free(A);
