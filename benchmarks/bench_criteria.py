@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import os
 import time
 from pathlib import Path
 
@@ -165,6 +166,7 @@ def main() -> None:
                 f"(target >= 4 at m=1000), NMSE {me32['nmse'] / me1['nmse'] - 1:+.1%} "
                 "(target within 2%)"
             )
+    print("load average at end: " + ", ".join(f"{v:.2f}" for v in os.getloadavg()))
     print(f"\nwrote {out / 'results.csv'}")
 
 
