@@ -21,7 +21,8 @@ hard-coded: every number is measured in this run. Run from the repository root::
     python benchmarks/bench_latency.py                 # full run, several minutes
     python benchmarks/bench_latency.py --quick         # smoke run, ~1 minute
     python benchmarks/bench_latency.py --json results/latency.json
-    sudo python benchmarks/bench_latency.py --rt   # plus C rows under SCHED_FIFO
+    sudo python benchmarks/bench_latency.py --rt   # plus C rows under SCHED_FIFO, and
+                                                   # in a periodic 1 kHz loop
 """
 
 from __future__ import annotations
@@ -137,11 +138,14 @@ def time_python(fn, X: np.ndarray, n_calls: int) -> dict:
 
 
 def run_c(exe: Path, model: Path, inputs: Path, n_mean: int, n_var: int, var_seconds: float,
-          solves: bool, prefix: tuple[str, ...] = ()) -> list:
+          solves: bool, prefix: tuple[str, ...] = (), period_us: float = 0.0) -> list:
     cmd = [*prefix, str(exe), str(model), str(inputs), str(n_mean), str(n_var), str(var_seconds)]
     if solves:
         cmd.append("solves")
-    out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+    env = dict(os.environ)
+    if period_us > 0:
+        env["GGRT_BENCH_PERIOD_US"] = str(period_us)
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True, env=env).stdout
     return [json.loads(line) for line in out.splitlines() if line.strip()]
 
 
@@ -206,6 +210,12 @@ def main(argv: list[str] | None = None) -> int:
                                prefix=("chrt", "-f", "80"))
                 rows.append(("C mean, SCHED_FIFO", rt_run[1]))
                 rows.append(("C mean+var, SCHED_FIFO", rt_run[2]))
+                # a 1 kHz control loop: each call starts on the next millisecond
+                n_loop = min(args.calls, 20_000)
+                loop_run = run_c(exe, path, inputs, n_loop, n_loop, n_loop * 1e-3 / 2,
+                                 solves=False, prefix=("chrt", "-f", "80"), period_us=1000.0)
+                rows.append(("C mean, 1 kHz loop, FIFO", loop_run[1]))
+                rows.append(("C m+var, 1 kHz loop, FIFO", loop_run[2]))
 
             rt = RealtimePredictor.load(path)
             rows.append(("ctypes mean", time_python(rt.predict, X, min(args.calls, 20_000))))
@@ -220,10 +230,10 @@ def main(argv: list[str] | None = None) -> int:
                 lambda x, est=est: est.predict(x[None, :], return_std=True), X, n_std)))
 
             print(f"\nm = {m}  (C load with variance factor: {load_s:.2f} s)")
-            print(f"{'implementation':<24}{'calls':>8}{'min µs':>10}{'median µs':>11}"
+            print(f"{'implementation':<27}{'calls':>8}{'min µs':>10}{'median µs':>11}"
                   f"{'p99 µs':>11}{'max µs':>11}")
             for name, r in rows:
-                print(f"{name:<24}{r['calls']:>8}{r['min_us']:>10.1f}{r['median_us']:>11.1f}"
+                print(f"{name:<27}{r['calls']:>8}{r['min_us']:>10.1f}{r['median_us']:>11.1f}"
                       f"{r['p99_us']:>11.1f}{r['max_us']:>11.1f}")
                 results["rows"].append({"m": m, "implementation": name, **{
                     key: r[key] for key in ("calls", "min_us", "median_us", "p99_us", "max_us")}})

@@ -4,7 +4,9 @@
  *   ggrt_bench MODEL INPUTS N_CALLS [N_CALLS_VARIANCE [SECONDS_VARIANCE [solves]]]
  *
  * The variance mode stops after N_CALLS_VARIANCE calls or SECONDS_VARIANCE seconds
- * (default: no limit), whichever comes first.
+ * (default: no limit), whichever comes first. With the environment variable
+ * GGRT_BENCH_PERIOD_US=P each call starts on the next multiple of P microseconds
+ * (clock_nanosleep), as in a periodic control loop, instead of back to back.
  * With "solves" the model is loaded with GGRT_LOAD_SOLVE_VARIANCE (two exact triangular
  * solves per output and call instead of the precomputed factor).
  * INPUTS is a file of raw little-endian doubles, [n_inputs][n_features]; the calls
@@ -12,7 +14,7 @@
  * timer itself costs ~20-40 ns). Prints one JSON object per mode (mean, mean+var):
  * min, median, p99, p99.9, max and mean in microseconds.
  */
-#define _POSIX_C_SOURCE 199309L
+#define _POSIX_C_SOURCE 200112L
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -87,6 +89,8 @@ int main(int argc, char **argv) {
     double *t = malloc((n_calls ? n_calls : 1) * sizeof(double));
     if (!work || !mean || !lat || !noisy || !t) return 1;
     volatile double sink = 0;
+    const char *period_env = getenv("GGRT_BENCH_PERIOD_US");
+    const long period_ns = period_env ? (long)(atof(period_env) * 1e3) : 0;
     for (int mode = 0; mode < 2; mode++) {
         if (mode == 1 && !ggrt_has_variance(model)) break;
         n_calls = mode ? n_calls_var : n_calls_mean;
@@ -104,6 +108,15 @@ int main(int argc, char **argv) {
                 break;
             }
             const double *x = X + (i % n_in) * d;
+            if (period_ns > 0) {
+                struct timespec ts;
+                clock_gettime(CLOCK_MONOTONIC, &ts);
+                long long next = ((long long)ts.tv_sec * 1000000000LL + ts.tv_nsec) / period_ns + 1;
+                next *= period_ns;
+                ts.tv_sec = (time_t)(next / 1000000000LL);
+                ts.tv_nsec = (long)(next % 1000000000LL);
+                clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &ts, NULL);
+            }
             double t0 = now_ns();
             int rc = ggrt_predict(model, x, mean, mode ? lat : NULL, mode ? noisy : NULL, work, wl);
             double t1 = now_ns();
