@@ -30,6 +30,7 @@ from _paper_common import (  # noqa: E402
     machine_info,
     make_estimator,
     print_machine,
+    read_csv,
 )
 from tqdm import tqdm  # noqa: E402
 
@@ -58,6 +59,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--data-root", default=None)
     p.add_argument("--out", default="results/fig2")
     p.add_argument("--resume", action="store_true")
+    p.add_argument("--plot-only", action="store_true",
+                   help="only redraw fig2.png from the CSV already in --out")
     p.add_argument("--tiny", action="store_true", help="CI configuration")
     a = p.parse_args(argv)
     if a.tiny:
@@ -115,6 +118,13 @@ def plot(rows: list[dict], path: Path, title: str) -> None:
 
 def main(argv=None) -> Path:
     a = parse_args(argv)
+    if a.plot_only:
+        out = Path(a.out)
+        out.mkdir(parents=True, exist_ok=True)
+        rows = [r for r in read_csv(out / "fig2.csv") if r.get("status") == "ok"]
+        plot(rows, out / "fig2.png", f"sarcos-{a.dataset} DoF {a.dof + 1} (from {out}/fig2.csv)")
+        print(f"wrote {out / 'fig2.png'}")
+        return out
     info = machine_info()
     info["config"] = vars(a)
     print_machine(info)

@@ -65,6 +65,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--peers-csv", default=None, help="CSV from benchmarks/peers.py")
     p.add_argument("--out", default="results/fig3")
     p.add_argument("--resume", action="store_true")
+    p.add_argument("--plot-only", nargs="*", default=None, metavar="CSV",
+                   help="only redraw fig3.png in --out from these fig3 CSVs (default: its own)")
     p.add_argument("--paper", action="store_true", help="m = 2000, FITC 650 steps on all rows")
     p.add_argument("--tiny", action="store_true", help="CI configuration")
     a = p.parse_args(argv)
@@ -111,6 +113,15 @@ def plot(rows: list[dict], peers: list[dict], path: Path, title: str) -> None:
 
 def main(argv=None) -> Path:
     a = parse_args(argv)
+    if a.plot_only is not None:
+        out = Path(a.out)
+        out.mkdir(parents=True, exist_ok=True)
+        rows = [r for c in (a.plot_only or [out / "fig3.csv"]) for r in read_csv(Path(c))
+                if r.get("status") == "ok"]
+        peers = read_csv(Path(a.peers_csv)) if a.peers_csv else []
+        plot(rows, peers, out / "fig3.png", f"from {', '.join(map(str, a.plot_only or []))}")
+        print(f"wrote {out / 'fig3.png'}")
+        return out
     info = machine_info()
     info["config"] = vars(a)
     print_machine(info)
