@@ -151,9 +151,10 @@ def test_matches_reference(tmp_path, d, k, m, solve_variance):
         vscale = np.broadcast_to(vscale, lat_b.shape)
         np.testing.assert_array_less(np.abs(lat_b - ref_lat), RTOL * vscale)
         np.testing.assert_array_less(np.abs(noisy_b - ref_noisy), RTOL * vscale)
-        # the mean is accurate relative to itself wherever the sum does not cancel
-        ok = np.abs(ref_mean) > 1e-3 * scale
-        np.testing.assert_allclose(mean_b[ok], ref_mean[ok], rtol=RTOL * 1e3, atol=0)
+        # and to 1e-12 relative to itself wherever the sum cancels by less than 100x
+        ok = np.abs(ref_mean) >= 1e-2 * scale
+        assert ok.mean() > 0.3
+        np.testing.assert_allclose(mean_b[ok], ref_mean[ok], rtol=RTOL, atol=0)
         for i in range(len(X)):
             mean = rt.predict(X[i])
             np.testing.assert_array_equal(mean, mean_b[i])
