@@ -28,10 +28,11 @@
 #include <stdlib.h>
 #include <string.h>
 
-/* Function multi-versioning (GCC/clang ifunc, resolved once when the library loads):
- * the hot loops get AVX-512 and AVX2+FMA versions next to the baseline x86-64 one. */
-#if defined(__x86_64__) && defined(__GNUC__) && defined(__linux__) && \
-    !defined(GGRT_NO_MULTIVERSION) && !defined(__clang__)
+/* Function multi-versioning (GCC >= 11 on x86-64 glibc: ifunc, resolved once when the
+ * library loads): the hot loops get x86-64-v4 (AVX-512) and x86-64-v3 (AVX2 + FMA)
+ * versions next to the baseline one. -DGGRT_NO_MULTIVERSION turns it off. */
+#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__) && __GNUC__ >= 11 && \
+    defined(__linux__) && defined(__GLIBC__) && !defined(GGRT_NO_MULTIVERSION)
 #define GGRT_HOT __attribute__((target_clones("arch=x86-64-v4", "arch=x86-64-v3", "default")))
 #else
 #define GGRT_HOT
