@@ -66,6 +66,7 @@ def fit_inverse_dynamics(
     m_step_max_samples: int | None = None,
     random_state: int = 0,
     progress: bool = True,
+    lengthscale: np.ndarray | None = None,
 ) -> FitReport:
     """Fit one DTC+ME sparse GP per joint with greedygp's own API.
 
@@ -86,6 +87,8 @@ def fit_inverse_dynamics(
     random_state : int
     progress : bool
         Show a tqdm bar over joints and EM steps.
+    lengthscale : ndarray, shape (21,), optional
+        Initial SE-ARD length scales in input units (``None``: greedygp's default).
 
     Returns
     -------
@@ -119,6 +122,7 @@ def fit_inverse_dynamics(
         n_em_iter=n_em_iter,
         m_step_max_samples=m_step_max_samples,
         random_state=random_state,
+        lengthscale=lengthscale,
         callback=callback,
     )
     model.fit(X, tau)

@@ -69,13 +69,19 @@ def report(out: Path) -> str:
          for r in lat]), ""]
     comp = _rows(out / "compliance.csv")
     pk = [k for k in comp[0] if k.startswith("peak_tau_") and k != "peak_tau_no_push"]
-    parts += ["## Push at the tool", "", _table(
+    ex = [k for k in comp[0] if k.startswith("extra_tau_")]
+    parts += ["## Push at the tool", "", "Peak joint torque during the push (Nm):", "", _table(
         ["trajectory", "rate (Hz)", "controller", "deflection (mm)", "stiffness (N/mm)",
          *(k.removeprefix("peak_tau_") for k in pk)],
         [[r["trajectory"], f"{float(r['rate_hz']):g}", r["controller"],
           f"{1e3 * float(r['max_deflection_m']):.1f}",
           f"{float(r['stiffness_n_per_m']) / 1e3:.3f}",
           *(f"{float(r[k]):.1f}" for k in pk)] for r in comp]), ""]
+    if ex:
+        parts += ["Torque the push adds (max |tau_push - tau_no_push|, Nm):", "", _table(
+            ["trajectory", "rate (Hz)", "controller", *(k.removeprefix("extra_tau_") for k in ex)],
+            [[r["trajectory"], f"{float(r['rate_hz']):g}", r["controller"],
+              *(f"{float(r[k]):.1f}" for k in ex)] for r in comp]), ""]
     return "\n".join(parts)
 
 

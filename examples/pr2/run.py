@@ -66,6 +66,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--batch-size", type=int, default=32, help="greedygp insertion block size")
     p.add_argument("--m-step-max-samples", type=int, default=None,
                    help="greedygp: rows per M-step (default: all rows, the paper)")
+    p.add_argument("--init-lengthscale", type=float, default=None,
+                   help="initial SE-ARD length scales as this many input standard deviations "
+                        "(default: greedygp's, sqrt(21) = 4.6)")
     p.add_argument("--reuse-model", action="store_true",
                    help="load OUT/model.ggp instead of fitting, if it exists")
     p.add_argument("--rates", type=float, nargs="+", default=[100.0, 1000.0],
@@ -265,6 +268,8 @@ def main(argv: list[str] | None = None) -> dict:
             train.X, train.tau, n_active=a.n_active, n_em_iter=a.n_em_iter,
             batch_size=a.batch_size, m_step_max_samples=a.m_step_max_samples,
             random_state=a.seed, progress=progress,
+            lengthscale=(None if a.init_lengthscale is None
+                         else a.init_lengthscale * train.X.std(axis=0)),
         )
         model, fit_times = rep.model, rep.fit_time_s
         model.save(model_path)
@@ -325,9 +330,10 @@ def main(argv: list[str] | None = None) -> dict:
                 w = res.push > 0
                 defl = np.linalg.norm(res.x - base.x, axis=1)
                 peak = np.abs(res.tau[w]).max(axis=0)
+                extra = np.abs(res.tau[w] - base.tau[w]).max(axis=0)  # push response
                 comp_rows.append([shape, rate, ctrl, float(defl.max()),
                                   float(a.push_force / max(defl.max(), 1e-12)), *map(float, peak),
-                                  float(np.abs(base.tau[w]).max())])
+                                  float(np.abs(base.tau[w]).max()), *map(float, extra)])
                 print(f"[push]  {shape:6s} {rate:6g} Hz {ctrl:12s} deflection "
                       f"{defl.max() * 1e3:6.1f} mm, peak |tau| "
                       f"{np.array2string(peak, precision=1)}")
@@ -351,7 +357,8 @@ def main(argv: list[str] | None = None) -> dict:
                lat_rows)
     _write_csv(out / "compliance.csv",
                ["trajectory", "rate_hz", "controller", "max_deflection_m", "stiffness_n_per_m",
-                *[f"peak_tau_{j}" for j in JOINT_SHORT], "peak_tau_no_push"], comp_rows)
+                *[f"peak_tau_{j}" for j in JOINT_SHORT], "peak_tau_no_push",
+                *[f"extra_tau_{j}" for j in JOINT_SHORT]], comp_rows)
     _plots(out, rmse_rows, share_rows, paths, comp_rows, lat)
     summary["latency"] = {str(r[0]): dict(zip(["backend", "cycles", "mean_ms", "median_ms",
                                                "p99_ms", "max_ms"], r[1:], strict=True))
