@@ -27,8 +27,13 @@ def contents(m=6, d=3, k=2, variance=True):
         hyp = Hyperparameters(rng.standard_normal(d), 0.3, -2.0)
         outs.append(
             OutputPredictor(
-                hyp, rng.standard_normal((m, d)), rng.standard_normal(m),
-                chol if variance else None, 2 * chol if variance else None, 1.5, 2.5,
+                hyp,
+                rng.standard_normal((m, d)),
+                rng.standard_normal(m),
+                chol if variance else None,
+                2 * chol if variance else None,
+                1.5,
+                2.5,
             )
         )
     return ModelFileContents(rng.standard_normal(d), rng.uniform(1, 2, d), outs, {"a": [1, 2]})
@@ -128,3 +133,20 @@ def test_failed_write_leaves_no_partial_file(tmp_path, monkeypatch):
         write_model(target, contents(m=9))
     assert target.read_bytes() == before
     assert [p.name for p in tmp_path.iterdir()] == ["m.ggp"]
+
+
+def test_extreme_log_hyperparameters_and_padding_are_rejected():
+    bad = contents()
+    bad.outputs[0].hyperparameters.log_lengthscale[0] = -800.0  # exp underflows to 0
+    with pytest.raises(ModelFileError, match="overflow or vanish"):
+        decode_model(encode_model(bad))
+    bad = contents()
+    object.__setattr__(bad.outputs[1].hyperparameters, "log_signal_var", 800.0)
+    with pytest.raises(ModelFileError, match="overflow or vanish"):
+        decode_model(encode_model(bad))
+    good = contents()
+    good.metadata = {"k": "x"}  # 10 bytes of JSON, 6 bytes of padding
+    data = bytearray(encode_model(good))
+    data[64 + 10] = 1
+    with pytest.raises(ModelFileError, match="padding"):
+        decode_model(resign(bytes(data)))

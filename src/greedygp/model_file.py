@@ -245,7 +245,8 @@ def decode_model(data: bytes, name: str = "model file") -> ModelFileContents:
         metadata = json.loads(reader.take(meta_size, "metadata").decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ModelFileError(f"{name}: metadata is not valid UTF-8 JSON ({exc})") from None
-    reader.take((-meta_size) % 8, "metadata padding")
+    if any(reader.take((-meta_size) % 8, "metadata padding")):
+        raise ModelFileError(f"{name}: non-zero metadata padding bytes")
     x_mean = reader.doubles(d, "x_mean")
     x_scale = reader.doubles(d, "x_scale")
     if np.any(x_scale <= 0):
@@ -260,6 +261,13 @@ def decode_model(data: bytes, name: str = "model file") -> ModelFileContents:
         if y_scale <= 0:
             raise ModelFileError(f"{name}: output {j} has y_scale <= 0")
         hyp = Hyperparameters(head[2 : 2 + d].copy(), float(head[2 + d]), float(head[3 + d]))
+        with np.errstate(over="ignore", under="ignore"):
+            natural = np.exp(head[2 : 4 + d])
+        # ell may be +inf (the feature is ignored); ell = 0, sf2 or sn2 = 0 or inf cannot predict
+        if not (np.all(natural[:d] > 0) and np.all(np.isfinite(natural[d:]) & (natural[d:] > 0))):
+            raise ModelFileError(
+                f"{name}: output {j} has hyperparameters whose exponentials overflow or vanish"
+            )
         active = reader.doubles(m * d, f"output {j} active_inputs").reshape(m, d)
         alpha = reader.doubles(m, f"output {j} alpha")
         chol_active = chol_m = None
