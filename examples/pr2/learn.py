@@ -49,11 +49,15 @@ class FitReport:
     fit_time_s : ndarray, shape (7,)
         Training time per joint, s.
     n_train : int
+    y_scale : ndarray, shape (7,), or None
+        When set, the model was fitted on ``tau / y_scale`` and its predictions
+        must be multiplied by it.
     """
 
     model: object
     fit_time_s: np.ndarray
     n_train: int
+    y_scale: np.ndarray | None = None
 
 
 def fit_inverse_dynamics(
@@ -67,6 +71,7 @@ def fit_inverse_dynamics(
     random_state: int = 0,
     progress: bool = True,
     lengthscale: np.ndarray | None = None,
+    noise_frac: float | None = None,
 ) -> FitReport:
     """Fit one DTC+ME sparse GP per joint with greedygp's own API.
 
@@ -89,6 +94,11 @@ def fit_inverse_dynamics(
         Show a tqdm bar over joints and EM steps.
     lengthscale : ndarray, shape (21,), optional
         Initial SE-ARD length scales in input units (``None``: greedygp's default).
+    noise_frac : float, optional
+        Initial noise variance as a fraction of each joint's torque variance
+        (``None``: greedygp's default, 0.1).  greedygp takes one ``noise_var`` in
+        target units for all outputs, so the torques are divided by their standard
+        deviations first (``FitReport.y_scale``).
 
     Returns
     -------
@@ -115,6 +125,14 @@ def fit_inverse_dynamics(
                 bar.update(target - done["n"])
                 done["n"] = target
 
+    y_scale = None
+    noise_var = None
+    if noise_frac is not None:
+        if not 0 < noise_frac < 1:
+            raise ValueError("noise_frac must be in (0, 1)")
+        y_scale = tau.std(axis=0)
+        tau = tau / y_scale
+        noise_var = float(noise_frac)
     model = greedygp.SparseGPRegressor(
         n_active=n_active,
         criterion="me",
@@ -123,13 +141,14 @@ def fit_inverse_dynamics(
         m_step_max_samples=m_step_max_samples,
         random_state=random_state,
         lengthscale=lengthscale,
+        noise_var=noise_var,
         callback=callback,
     )
     model.fit(X, tau)
     bar.update(total - done["n"])
     bar.close()
     times = np.asarray(getattr(model, "fit_time_", [np.nan] * 7), dtype=np.float64)
-    return FitReport(model=model, fit_time_s=times, n_train=X.shape[0])
+    return FitReport(model=model, fit_time_s=times, n_train=X.shape[0], y_scale=y_scale)
 
 
 class GPFeedforward:
@@ -142,6 +161,8 @@ class GPFeedforward:
     model_path : path, optional
         The model saved with ``model.save``; when given and the C predictor
         :mod:`greedygp.realtime` is available, prediction goes through it.
+    y_scale : ndarray, shape (7,), optional
+        Output scale (see :class:`FitReport`).
 
     Attributes
     ----------
@@ -149,8 +170,10 @@ class GPFeedforward:
         ``"greedygp.realtime (C)"`` or ``"SparseGPRegressor.predict"``.
     """
 
-    def __init__(self, model: object, model_path: str | Path | None = None) -> None:
+    def __init__(self, model: object, model_path: str | Path | None = None,
+                 y_scale: np.ndarray | None = None) -> None:
         self.model = model
+        self.y_scale = None if y_scale is None else np.asarray(y_scale, dtype=np.float64)
         self._x = np.empty(21)
         self._rt = None
         self.backend = "SparseGPRegressor.predict"
@@ -168,14 +191,18 @@ class GPFeedforward:
         x = self._x
         x[:7], x[7:14], x[14:] = q, qd, qdd
         if self._rt is not None:
-            return self._rt.predict(x)
-        return self.model.predict(x[None, :])[0]
+            out = self._rt.predict(x)
+        else:
+            out = self.model.predict(x[None, :])[0]
+        return out if self.y_scale is None else out * self.y_scale
 
     def predict_batch(self, X: np.ndarray) -> np.ndarray:
         """Torques for many inputs, shape (n, 7)."""
         if self._rt is not None:
-            return self._rt.predict_batch(np.asarray(X, dtype=np.float64))
-        return self.model.predict(X)
+            out = self._rt.predict_batch(np.asarray(X, dtype=np.float64))
+        else:
+            out = self.model.predict(X)
+        return out if self.y_scale is None else out * self.y_scale
 
 
 def nominal_predict(nominal: Pr2Arm, X: np.ndarray) -> np.ndarray:

@@ -69,6 +69,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--init-lengthscale", type=float, default=None,
                    help="initial SE-ARD length scales as this many input standard deviations "
                         "(default: greedygp's, sqrt(21) = 4.6)")
+    p.add_argument("--init-noise-frac", type=float, default=None,
+                   help="initial noise variance as a fraction of each joint's torque variance "
+                        "(default: greedygp's, 0.1)")
     p.add_argument("--reuse-model", action="store_true",
                    help="load OUT/model.ggp instead of fitting, if it exists")
     p.add_argument("--rates", type=float, nargs="+", default=[100.0, 1000.0],
@@ -258,8 +261,12 @@ def main(argv: list[str] | None = None) -> dict:
     import greedygp
 
     model_path = out / "model.ggp"
+    scale_path = out / "model_y_scale.json"
+    y_scale = None
     if a.reuse_model and model_path.exists():
         model = greedygp.load(model_path)
+        if scale_path.exists():
+            y_scale = np.array(json.loads(scale_path.read_text()))
         fit_times = np.asarray(getattr(model, "fit_time_", [np.nan] * 7), dtype=float)
         print(f"[learn] reusing {model_path}")
     else:
@@ -270,12 +277,18 @@ def main(argv: list[str] | None = None) -> dict:
             random_state=a.seed, progress=progress,
             lengthscale=(None if a.init_lengthscale is None
                          else a.init_lengthscale * train.X.std(axis=0)),
+            noise_frac=a.init_noise_frac,
         )
-        model, fit_times = rep.model, rep.fit_time_s
+        model, fit_times, y_scale = rep.model, rep.fit_time_s, rep.y_scale
         model.save(model_path)
+        if y_scale is not None:
+            scale_path.write_text(json.dumps(y_scale.tolist()))
+        elif scale_path.exists():
+            scale_path.unlink()
         print(f"[learn] {a.n_train} samples, m={a.n_active}, {a.n_em_iter} EM steps: "
               f"{time.perf_counter() - t0:.1f} s")
-    pred = model.predict(test.X)
+    gp_ff = GPFeedforward(model, model_path, y_scale=y_scale)
+    pred = gp_ff.predict_batch(test.X)
     nm_gp = nmse(test.tau, pred)
     nm_nom = nmse(test.tau, nominal_predict(nominal, test.X))
     _write_csv(out / "learning.csv",
@@ -290,7 +303,6 @@ def main(argv: list[str] | None = None) -> dict:
               f"nominal {nm_nom[j]:.4f}")
 
     # ---------------------------------------------------------------- tracking
-    gp_ff = GPFeedforward(model, model_path)
     ffs = {
         "gp_low": (LOW_KP, LOW_KD, gp_ff),
         "pd_low": (LOW_KP, LOW_KD, None),
