@@ -208,3 +208,20 @@ def test_tiny_pipeline_smoke(tmp_path):
     assert [r["joint"] for r in learn] == list(PR2_RIGHT_ARM)
     assert set(summary["latency"]) == {"100.0", "1000.0"}
     json.loads((tmp_path / "summary.json").read_text())
+
+
+def test_gp_feedforward_applies_the_output_scale():
+    from examples.pr2.learn import GPFeedforward, fit_inverse_dynamics
+
+    class Constant:
+        def predict(self, X):
+            return np.ones((len(X), 7))
+
+    ff = GPFeedforward(Constant(), None, y_scale=np.arange(1.0, 8.0))
+    assert ff.backend == "SparseGPRegressor.predict"
+    np.testing.assert_array_equal(ff(np.zeros(7), np.zeros(7), np.zeros(7)), np.arange(1.0, 8.0))
+    np.testing.assert_array_equal(ff.predict_batch(np.zeros((2, 21)))[1], np.arange(1.0, 8.0))
+    with pytest.raises(ValueError, match="21"):
+        fit_inverse_dynamics(np.zeros((5, 20)), np.zeros((5, 7)))
+    with pytest.raises(ValueError, match="noise_frac"):
+        fit_inverse_dynamics(np.zeros((5, 21)), np.zeros((5, 7)), noise_frac=2.0)
