@@ -95,6 +95,7 @@ def main() -> None:
     criteria = args.criteria.split(",")
     runs = [(m, b, c) for m in sizes for b in batches for c in criteria]
     rows = []
+    partial = out / "results_partial.csv"
     for m, b, criterion in tqdm(runs, desc="fits", unit="fit"):
         model = greedygp.SparseGPRegressor(
             n_active=m,
@@ -118,6 +119,13 @@ def main() -> None:
                 "n_active": int(model.active_set_[0].size),
             }
         )
+        # keep what has been measured if the run is cut short
+        with partial.open("a" if len(rows) > 1 else "w", newline="") as handle:
+            writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+            if len(rows) == 1:
+                writer.writeheader()
+            writer.writerow(rows[-1])
+        tqdm.write(f"m={m} B={b} {criterion}: {elapsed:.2f} s, NMSE {rows[-1]['nmse']:.5f}")
 
     def find(m, b, c):
         return next(
