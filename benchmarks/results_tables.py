@@ -56,18 +56,24 @@ def fig3_table(rows: list[dict], peers: list[dict], key: str = "nmse") -> str:
         labels = list(dict.fromkeys(r["label"] for r in sub))
         dofs = sorted({int(r["dof"]) for r in sub})
         val = {(r["label"], int(r["dof"])): r for r in sub}
+        # DoFs that every non-peer method finished: the mean column is over those only
+        core = {r["label"] for r in sub if "method" in r}
+        common = [d for d in dofs if all((lab, d) in val for lab in core)]
         out.append(f"\n**{ds}** — NMSE in percent ({'published' if key == 'nmse' else 'dedup'}"
-                   " test set); last columns: mean over the DoFs present, total fit time\n")
+                   " test set); `mean*`: over the DoFs that every greedygp method finished "
+                   f"({', '.join(str(d + 1) for d in common) or 'none'}); fit time per DoF "
+                   "(mean over the DoFs present)\n")
         out.append("| method | " + " | ".join(f"DoF {d + 1}" for d in dofs)
-                   + " | mean | fit time [s] |")
+                   + " | mean* | fit time per DoF [s] |")
         out.append("|---" * (len(dofs) + 3) + "|")
         for lab in labels:
             cells = [f"{100 * val[(lab, d)][key]:.3g}" if (lab, d) in val else "—"
                      for d in dofs]
             present = [val[(lab, d)] for d in dofs if (lab, d) in val]
-            mean = np.mean([100 * r[key] for r in present])
-            t = np.sum([r["fit_time"] for r in present])
-            out.append(f"| {lab} | " + " | ".join(cells) + f" | {mean:.3g} | {t:.0f} |")
+            mean = (f"{np.mean([100 * val[(lab, d)][key] for d in common]):.3g}"
+                    if common and all((lab, d) in val for d in common) else "—")
+            t = np.mean([r["fit_time"] for r in present])
+            out.append(f"| {lab} | " + " | ".join(cells) + f" | {mean} | {t:.0f} |")
     return "\n".join(out)
 
 
