@@ -59,7 +59,12 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
     signal_var : float, default=None
         Initial ``sf2`` in squared target units; ``None``: the target variance.
     noise_var : float, default=None
-        Initial ``sn2`` in squared target units; ``None``: 10% of the target variance.
+        Initial ``sn2`` in squared target units; ``None``: half the target variance.
+        A small initial noise with a still tiny active set makes the first
+        M-step's NLL huge, and L-BFGS-B then escaped into the "everything is
+        noise" optimum (length scales at their bounds) on 2 of 7 joints of the PR2
+        data set; starting at half the variance avoids it there and changed the
+        SARCOS results only within their seed-to-seed spread.
     n_candidates : int, default=59
         ``r`` for ``criterion="sb"``: random candidates scored per inserted point.
     min_novelty : float, default=0.5
@@ -158,7 +163,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
                 raise ValueError(f"lengthscale must be a scalar or have {d} entries")
             ell = np.broadcast_to(ell, (d,)) / self.x_scale_
         sf2 = 1.0 if self.signal_var is None else float(self.signal_var) / y_scale**2
-        sn2 = 0.1 if self.noise_var is None else float(self.noise_var) / y_scale**2
+        sn2 = 0.5 if self.noise_var is None else float(self.noise_var) / y_scale**2
         return Hyperparameters.from_values(ell, sf2, sn2, d)
 
     def fit(self, X: Any, y: Any) -> SparseGPRegressor:
