@@ -59,7 +59,18 @@ def main() -> None:
     parser.add_argument("--max-train", type=int, default=None, help="subsample training rows")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default="results/bench_criteria")
+    parser.add_argument("--from-csv", help="only print the table of an earlier (partial) run")
     args = parser.parse_args()
+    if args.from_csv:
+        with open(args.from_csv, newline="") as handle:
+            rows = [
+                {k: (float(v) if k not in ("criterion",) else v) for k, v in row.items()}
+                for row in csv.DictReader(handle)
+            ]
+        for row in rows:
+            row["m"], row["batch_size"] = int(row["m"]), int(row["batch_size"])
+        report(rows, Path(args.out))
+        return
 
     print(machine_description())
     ds = load_sarcos(args.data)
@@ -127,6 +138,16 @@ def main() -> None:
             writer.writerow(rows[-1])
         tqdm.write(f"m={m} B={b} {criterion}: {elapsed:.2f} s, NMSE {rows[-1]['nmse']:.5f}")
 
+    report(rows, out)
+    print("load average at end: " + ", ".join(f"{v:.2f}" for v in os.getloadavg()))
+    print(f"\nwrote {out / 'results.csv'}")
+
+
+def report(rows: list[dict], out: Path) -> None:
+    """Print the table with ratios and the issue's targets; write results.csv."""
+    sizes = sorted({r["m"] for r in rows})
+    batches = sorted({r["batch_size"] for r in rows})
+
     def find(m, b, c):
         return next(
             (r for r in rows if (r["m"], r["batch_size"], r["criterion"]) == (m, b, c)), None
@@ -174,8 +195,6 @@ def main() -> None:
                 f"(target >= 4 at m=1000), NMSE {me32['nmse'] / me1['nmse'] - 1:+.1%} "
                 "(target within 2%)"
             )
-    print("load average at end: " + ", ".join(f"{v:.2f}" for v in os.getloadavg()))
-    print(f"\nwrote {out / 'results.csv'}")
 
 
 if __name__ == "__main__":
