@@ -12,9 +12,13 @@ Two modes:
   beforehand, so the numbers isolate active-set selection (DESIGN §2's measurement);
 * ``--n-em-iter 10``: the full fit with generalized EM, as a user would run it.
 
+Fit times are recorded as wall time and as process CPU time; the ratios use CPU
+time, which on a shared machine run with ``OPENBLAS_NUM_THREADS=1`` is barely
+disturbed by other jobs (wall time is, badly).
+
 Regenerate the table in docs/benchmarks.md::
 
-    python benchmarks/bench_criteria.py --out results/bench_criteria
+    OPENBLAS_NUM_THREADS=1 python benchmarks/bench_criteria.py --out results/bench_criteria
     python benchmarks/bench_criteria.py --n-em-iter 10 --m 1000 --out results/bench_criteria_em
 """
 
@@ -59,6 +63,7 @@ def main() -> None:
     parser.add_argument("--max-train", type=int, default=None, help="subsample training rows")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default="results/bench_criteria")
+    parser.add_argument("--hyperparameters", help="JSON of fixed hyperparameters to reuse")
     parser.add_argument("--from-csv", help="only print the table of an earlier (partial) run")
     args = parser.parse_args()
     if args.from_csv:
@@ -86,7 +91,15 @@ def main() -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     fixed = {}
-    if args.n_em_iter == 0:
+    if args.n_em_iter == 0 and args.hyperparameters:
+        hyp = json.loads(Path(args.hyperparameters).read_text())
+        fixed = {
+            "lengthscale": np.array(hyp["lengthscale"]),
+            "signal_var": hyp["signal_var"],
+            "noise_var": hyp["noise_var"],
+        }
+        print(f"fixed hyperparameters from {args.hyperparameters}")
+    elif args.n_em_iter == 0:
         start = time.perf_counter()
         hyp = learn_hyperparameters(X, y, args.seed)
         fixed = {
@@ -116,15 +129,17 @@ def main() -> None:
             random_state=args.seed,
             **fixed,
         )
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         model.fit(X, y)
         elapsed = time.perf_counter() - start
+        cpu = time.process_time() - start_cpu
         rows.append(
             {
                 "m": m,
                 "batch_size": b,
                 "criterion": criterion,
                 "fit_time_s": elapsed,
+                "cpu_time_s": cpu,
                 "nmse": nmse(yt, model.predict(Xt)),
                 "nmse_dedup": nmse(yd, model.predict(Xd)),
                 "n_active": int(model.active_set_[0].size),
@@ -144,7 +159,13 @@ def main() -> None:
 
 
 def report(rows: list[dict], out: Path) -> None:
-    """Print the table with ratios and the issue's targets; write results.csv."""
+    """Print the table with ratios and the issue's targets; write results.csv.
+
+    Ratios use the process CPU time when it was recorded: on a shared machine with
+    ``OPENBLAS_NUM_THREADS=1`` it is far less disturbed by other jobs than wall time.
+    """
+    key = "cpu_time_s" if "cpu_time_s" in rows[0] else "fit_time_s"
+    print(f"times below: {key}")
     sizes = sorted({r["m"] for r in rows})
     batches = sorted({r["batch_size"] for r in rows})
 
@@ -160,12 +181,12 @@ def report(rows: list[dict], out: Path) -> None:
     print("\n" + header)
     for r in rows:
         base = find(r["m"], r["batch_size"], "random")
-        r["time_vs_random"] = r["fit_time_s"] / base["fit_time_s"] if base else float("nan")
+        r["time_vs_random"] = r[key] / base[key] if base else float("nan")
         single = find(r["m"], 1, r["criterion"]) if r["batch_size"] != 1 else None
-        r["speedup_vs_b1"] = single["fit_time_s"] / r["fit_time_s"] if single else float("nan")
+        r["speedup_vs_b1"] = single[key] / r[key] if single else float("nan")
         r["nmse_change_vs_b1"] = r["nmse"] / single["nmse"] - 1 if single else float("nan")
         print(
-            f"{r['m']:>5} {r['batch_size']:>3} {r['criterion']:<9} {r['fit_time_s']:>8.2f} "
+            f"{r['m']:>5} {r['batch_size']:>3} {r['criterion']:<9} {r[key]:>8.2f} "
             f"{r['time_vs_random']:>8.2f} {r['nmse']:>9.5f} {r['nmse_dedup']:>10.5f} "
             f"{r['speedup_vs_b1']:>11.2f} {r['nmse_change_vs_b1']:>+11.1%}"
         )
@@ -179,19 +200,13 @@ def report(rows: list[dict], out: Path) -> None:
         for b in batches:
             me, rnd, sb = find(m, b, "me"), find(m, b, "random"), find(m, b, "sb")
             if me and rnd:
-                print(
-                    f"  m={m} B={b}: me/random time {me['fit_time_s'] / rnd['fit_time_s']:.2f}"
-                    " (target <= 1.15)"
-                )
+                print(f"  m={m} B={b}: me/random time {me[key] / rnd[key]:.2f} (target <= 1.15)")
             if me and sb:
-                print(
-                    f"  m={m} B={b}: sb/me time {sb['fit_time_s'] / me['fit_time_s']:.1f}"
-                    " (target >= 10)"
-                )
+                print(f"  m={m} B={b}: sb/me time {sb[key] / me[key]:.1f} (target >= 10)")
         me1, me32 = find(m, 1, "me"), find(m, 32, "me")
         if me1 and me32:
             print(
-                f"  m={m}: me B=32 speed-up {me1['fit_time_s'] / me32['fit_time_s']:.1f}x "
+                f"  m={m}: me B=32 speed-up {me1[key] / me32[key]:.1f}x "
                 f"(target >= 4 at m=1000), NMSE {me32['nmse'] / me1['nmse'] - 1:+.1%} "
                 "(target within 2%)"
             )
