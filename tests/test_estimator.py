@@ -171,3 +171,15 @@ def test_predict_checks_width():
 @parametrize_with_checks([SparseGPRegressor(n_active=15, n_em_iter=2, random_state=0)])
 def test_sklearn_estimator_checks(estimator, check):
     check(estimator)
+
+
+def test_variances_per_output():
+    X, y, _ = raw_problem(60)
+    Y = np.column_stack([y, 0.01 * y])
+    kwargs = dict(n_active=10, n_em_iter=0, lengthscale=2.0)
+    both = SparseGPRegressor(signal_var=[30.0, 0.003], noise_var=[2.0, 2e-4], **kwargs).fit(X, Y)
+    hyp = both.hyperparameters_
+    np.testing.assert_allclose([hyp[0]["noise_var"], hyp[1]["noise_var"]], [2.0, 2e-4])
+    np.testing.assert_allclose([hyp[0]["signal_var"], hyp[1]["signal_var"]], [30.0, 0.003])
+    with pytest.raises(ValueError, match="one entry per output"):
+        SparseGPRegressor(noise_var=[1.0, 2.0, 3.0], **kwargs).fit(X, Y)

@@ -56,10 +56,12 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
     lengthscale : float or array-like of shape (d,), default=None
         Initial SE-ARD length scales in input units; ``None``: ``sqrt(d)`` input
         standard deviations.
-    signal_var : float, default=None
-        Initial ``sf2`` in squared target units; ``None``: the target variance.
-    noise_var : float, default=None
-        Initial ``sn2`` in squared target units; ``None``: half the target variance.
+    signal_var : float or array-like of shape (k,), default=None
+        Initial ``sf2`` in squared target units, one for all outputs or one per
+        output; ``None``: each target's variance.
+    noise_var : float or array-like of shape (k,), default=None
+        Initial ``sn2`` in squared target units, likewise; ``None``: half of each
+        target's variance.
         A small initial noise with a still tiny active set makes the first
         M-step's NLL huge, and L-BFGS-B then escaped into the "everything is
         noise" optimum (length scales at their bounds) on 2 of 7 joints of the PR2
@@ -105,8 +107,8 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         m_step_iter: int = 5,
         m_step_max_samples: int | None = None,
         lengthscale: float | np.ndarray | None = None,
-        signal_var: float | None = None,
-        noise_var: float | None = None,
+        signal_var: float | np.ndarray | None = None,
+        noise_var: float | np.ndarray | None = None,
         n_candidates: int = 59,
         min_novelty: float = 0.5,
         chunk_size: int = 8192,
@@ -153,8 +155,25 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         if not 0.0 <= float(self.min_novelty) <= 1.0:
             raise ValueError(f"min_novelty must be in [0, 1], got {self.min_novelty!r}")
 
-    def _initial_hyperparameters(self, d: int, y_scale: float) -> Hyperparameters:
+    def _per_output(self, name: str, output: int, n_outputs: int) -> float | None:
+        """A variance parameter given as one value for all outputs or one per output."""
+        value = getattr(self, name)
+        if value is None or np.ndim(value) == 0:
+            return value
+        values = np.asarray(value, dtype=np.float64).ravel()
+        if values.size != n_outputs:
+            raise ValueError(
+                f"{name} must be a scalar or have one entry per output ({n_outputs}), "
+                f"got {values.size}"
+            )
+        return float(values[output])
+
+    def _initial_hyperparameters(
+        self, d: int, y_scale: float, output: int = 0, n_outputs: int = 1
+    ) -> Hyperparameters:
         """Initial values in standardised units (inputs and this output)."""
+        signal_var = self._per_output("signal_var", output, n_outputs)
+        noise_var = self._per_output("noise_var", output, n_outputs)
         if self.lengthscale is None:
             ell = np.full(d, math.sqrt(d))
         else:
@@ -162,8 +181,8 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             if ell.ndim > 1 or ell.size not in (1, d):
                 raise ValueError(f"lengthscale must be a scalar or have {d} entries")
             ell = np.broadcast_to(ell, (d,)) / self.x_scale_
-        sf2 = 1.0 if self.signal_var is None else float(self.signal_var) / y_scale**2
-        sn2 = 0.5 if self.noise_var is None else float(self.noise_var) / y_scale**2
+        sf2 = 1.0 if signal_var is None else float(signal_var) / y_scale**2
+        sn2 = 0.5 if noise_var is None else float(noise_var) / y_scale**2
         return Hyperparameters.from_values(ell, sf2, sn2, d)
 
     def fit(self, X: Any, y: Any) -> SparseGPRegressor:
@@ -203,7 +222,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             result = fit_dtc(
                 Z,
                 np.ascontiguousarray(Y[:, j]),
-                self._initial_hyperparameters(d, self._y_scale[j]),
+                self._initial_hyperparameters(d, self._y_scale[j], j, k),
                 n_active=self.n_active,
                 selector=selector,
                 batch_size=self.batch_size,
