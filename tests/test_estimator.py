@@ -86,6 +86,21 @@ def test_duplicated_inputs_and_m_close_to_n():
     assert np.all(np.isfinite(model.predict(X)))
 
 
+def test_blas_threads_limit_gives_the_same_model():
+    from threadpoolctl import threadpool_info
+
+    X, y, _ = raw_problem(80)
+    seen = []
+
+    def spy(progress):
+        seen.extend(i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas")
+
+    limited = SparseGPRegressor(n_active=15, n_em_iter=1, blas_threads=1, callback=spy).fit(X, y)
+    assert seen and set(seen) == {1}
+    plain = SparseGPRegressor(n_active=15, n_em_iter=1).fit(X, y)
+    np.testing.assert_allclose(limited.predict(X), plain.predict(X), rtol=1e-6)
+
+
 def test_callback_reports_progress():
     X, y, _ = raw_problem(100)
     events = []
@@ -153,6 +168,8 @@ def test_bad_input_names_the_problem(X, y, message):
         ({"em_schedule": "online"}, "em_schedule"),
         ({"noise_var": -1.0}, "must all be positive"),
         ({"lengthscale": [1.0, 2.0]}, "lengthscale must be a scalar or have 3"),
+        ({"blas_threads": 0}, "blas_threads must be a positive integer"),
+        ({"m_step_max_samples": -5}, "m_step_max_samples must be a positive integer"),
     ],
 )
 def test_bad_parameters_are_rejected(params, message):

@@ -18,6 +18,7 @@ import numpy as np
 from sklearn.base import BaseEstimator, RegressorMixin
 from sklearn.utils import check_random_state
 from sklearn.utils.validation import check_is_fitted
+from threadpoolctl import threadpool_limits
 
 from .base import GPPredictorMixin, register
 from .criteria import CRITERIA, Selector
@@ -74,6 +75,11 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         of its conditional variance is not explained by the block so far.
     chunk_size : int, default=8192
         Rows per block in the streamed likelihood and gradient.
+    blas_threads : int or None, default=None
+        Limit the BLAS thread pool to this many threads during ``fit`` (through
+        threadpoolctl). On a machine that other processes keep busy, OpenBLAS's
+        spinning threads made fits several times slower than one thread did
+        (docs/benchmarks.md); ``None`` leaves the pool as it is.
     random_state : int, RandomState instance or None, default=None
     callback : callable or None, default=None
         Called with a :class:`greedygp.em.Progress` after every inserted block and
@@ -112,6 +118,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         n_candidates: int = 59,
         min_novelty: float = 0.5,
         chunk_size: int = 8192,
+        blas_threads: int | None = None,
         random_state: Any = None,
         callback: Callable[[Progress], None] | None = None,
     ):
@@ -128,6 +135,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self.n_candidates = n_candidates
         self.min_novelty = min_novelty
         self.chunk_size = chunk_size
+        self.blas_threads = blas_threads
         self.random_state = random_state
         self.callback = callback
 
@@ -154,6 +162,20 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             )
         if not 0.0 <= float(self.min_novelty) <= 1.0:
             raise ValueError(f"min_novelty must be in [0, 1], got {self.min_novelty!r}")
+        if self.blas_threads is not None and (
+            not isinstance(self.blas_threads, (int, np.integer)) or self.blas_threads < 1
+        ):
+            raise ValueError(
+                f"blas_threads must be a positive integer or None, got {self.blas_threads!r}"
+            )
+        if self.m_step_max_samples is not None and (
+            not isinstance(self.m_step_max_samples, (int, np.integer))
+            or self.m_step_max_samples < 1
+        ):
+            raise ValueError(
+                f"m_step_max_samples must be a positive integer or None, "
+                f"got {self.m_step_max_samples!r}"
+            )
 
     def _per_output(self, name: str, output: int, n_outputs: int) -> float | None:
         """A variance parameter given as one value for all outputs or one per output."""
@@ -198,6 +220,12 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self
         """
         self._check_params()
+        if self.blas_threads is not None:
+            with threadpool_limits(limits=int(self.blas_threads), user_api="blas"):
+                return self._fit(X, y)
+        return self._fit(X, y)
+
+    def _fit(self, X: Any, y: Any) -> SparseGPRegressor:
         Z, Y = self._validate_fit_data(X, y)
         n, d = Z.shape
         self.n_samples_ = n
