@@ -12,8 +12,11 @@ CSV with ``--peers-csv`` to draw them in the same figure.
 The paper's configuration (DTC+ME m = 2000 with 10 EM steps, FITC m = 2000 with 650
 steps) is ``--paper``; on a 2-core machine one FITC evaluation at m = 2000, n = 14k
 takes seconds, so 650 of them for 14 outputs take many hours. The defaults are the
-largest configuration measured to finish within about an hour there (see
-``docs/results.md`` for exactly what ran).
+reduced configuration that produced ``docs/results.md`` (DTC m = 500 with M-steps on
+3000 rows, FITC m = 300 with 300 steps optimized on 4000 rows, full-GPR
+hyperparameters from 1000 rows). On the shared 2-core machine (load 8-11) that took
+about 6 min per output per data set with single-threaded BLAS; it was not timed on an
+idle machine, so whether all 14 outputs fit in an hour there is not measured.
 
 Writes ``<out>/fig3.csv`` (rows appended as they finish; ``--resume`` skips done
 rows), ``<out>/fig3.json`` and ``<out>/fig3.png``.
@@ -51,14 +54,14 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--datasets", nargs="+", default=["real", "sl"])
     p.add_argument("--dofs", type=int, nargs="+", default=list(range(7)), help="0-based")
     p.add_argument("--methods", nargs="+", default=["dtc-me", "fitc", "exact", "dtc-random"])
-    p.add_argument("--m", type=int, default=1000, help="DTC active-set size")
+    p.add_argument("--m", type=int, default=500, help="DTC active-set size")
     p.add_argument("--n-em-iter", type=int, default=10)
-    p.add_argument("--m-step-max-samples", type=int, default=None)
-    p.add_argument("--fitc-m", type=int, default=500)
-    p.add_argument("--fitc-steps", type=int, default=650)
-    p.add_argument("--fitc-opt-samples", type=int, default=3000,
+    p.add_argument("--m-step-max-samples", type=int, default=3000)
+    p.add_argument("--fitc-m", type=int, default=300)
+    p.add_argument("--fitc-steps", type=int, default=300)
+    p.add_argument("--fitc-opt-samples", type=int, default=4000,
                    help="optimize FITC on this many rows (0: all rows, as in the paper)")
-    p.add_argument("--exact-subset", type=int, default=2000)
+    p.add_argument("--exact-subset", type=int, default=1000)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--data-root", default=None)
     p.add_argument("--n-train", type=int, default=None, help="random training subset")
@@ -72,6 +75,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     a = p.parse_args(argv)
     if a.paper:
         a.m, a.fitc_m, a.fitc_steps, a.fitc_opt_samples = 2000, 2000, 650, 0
+        a.m_step_max_samples, a.exact_subset = None, 2000
     if a.tiny:
         a.datasets, a.dofs, a.m, a.fitc_m, a.fitc_steps = ["real"], [0], 15, 10, 5
         a.n_em_iter, a.exact_subset, a.n_train, a.fitc_opt_samples = 2, 100, 300, 0
