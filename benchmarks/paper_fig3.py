@@ -15,7 +15,7 @@ takes seconds, so 650 of them for 14 outputs take many hours. The defaults are t
 reduced configuration that produced ``docs/results.md`` (DTC m = 500 with M-steps on
 3000 rows, FITC m = 300 with 300 steps optimized on 4000 rows, full-GPR
 hyperparameters from 1000 rows). On the shared 2-core machine (load 8-11) that took
-about 6 min per output per data set with single-threaded BLAS; it was not timed on an
+about 12 min per output (all four methods) with single-threaded BLAS; it was not timed on an
 idle machine, so whether all 14 outputs fit in an hour there is not measured.
 
 Writes ``<out>/fig3.csv`` (rows appended as they finish; ``--resume`` skips done
