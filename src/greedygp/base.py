@@ -48,7 +48,18 @@ def standardize_columns(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 class GPPredictorMixin:
-    """Prediction, scoring inputs and model files for the fitted GP estimators."""
+    """Prediction, scoring inputs and model files for the fitted GP estimators.
+
+    Put it first in the bases (``class X(GPPredictorMixin, RegressorMixin,
+    BaseEstimator)``) so its scikit-learn tags extend the regressor's.
+    """
+
+    def __sklearn_tags__(self):
+        # y may be (n,) or (n, k): one independent model per output column
+        tags = super().__sklearn_tags__()
+        tags.target_tags.multi_output = True
+        tags.target_tags.single_output = True
+        return tags
 
     def _validate_fit_data(self, X: Any, y: Any) -> tuple[np.ndarray, np.ndarray]:
         X, y = validate_data(

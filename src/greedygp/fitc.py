@@ -462,12 +462,6 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self.random_state = random_state
         self.callback = callback
 
-    def __sklearn_tags__(self):
-        tags = super().__sklearn_tags__()
-        tags.target_tags.multi_output = True
-        tags.target_tags.single_output = True
-        return tags
-
     def _check_params(self) -> None:
         if not isinstance(self.n_inducing, (int, np.integer)) or self.n_inducing < 1:
             raise ValueError(f"n_inducing must be a positive integer, got {self.n_inducing!r}")
