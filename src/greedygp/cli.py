@@ -200,6 +200,7 @@ def _model_from_args(args: argparse.Namespace, callback=None) -> SparseGPRegress
         n_em_iter=args.n_em_iter,
         em_schedule=args.em_schedule,
         m_step_max_samples=args.m_step_max_samples,
+        blas_threads=args.blas_threads,
         random_state=args.seed,
         callback=callback,
     )
@@ -367,6 +368,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
             criterion=criterion,
             batch_size=args.batch_size,
             n_em_iter=args.n_em_iter,
+            blas_threads=args.blas_threads,
             random_state=args.seed,
             callback=bars,
         )
@@ -436,6 +438,13 @@ def build_parser() -> argparse.ArgumentParser:
             help="generalized-EM M-steps (default 10; 0 keeps initial values)",
         )
         g.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+        g.add_argument(
+            "--blas-threads",
+            type=int,
+            default=None,
+            metavar="T",
+            help="limit BLAS threads during fitting (1 is fastest on a busy machine)",
+        )
         g.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
 
     fit = sub.add_parser(
