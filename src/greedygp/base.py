@@ -9,6 +9,7 @@ so a model loaded from its file predicts exactly as the one that wrote it.
 from __future__ import annotations
 
 import datetime
+import math
 import os
 from typing import Any
 
@@ -17,9 +18,10 @@ from sklearn.utils.validation import check_is_fitted, validate_data
 
 from . import __version__
 from .dtc import predict as predict_output
+from .kernels import Hyperparameters
 from .model_file import ModelFileContents, ModelFileError, OutputPredictor, read_model, write_model
 
-__all__ = ["GPPredictorMixin", "load", "standardize_columns"]
+__all__ = ["GPPredictorMixin", "initial_hyperparameters", "load", "standardize_columns"]
 
 _REGISTRY: dict[str, type] = {}
 
@@ -45,6 +47,62 @@ def standardize_columns(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     scale = A.std(axis=0)
     scale = np.where(scale > np.finfo(np.float64).eps * np.maximum(np.abs(mean), 1.0), scale, 1.0)
     return mean, scale
+
+
+def initial_hyperparameters(
+    lengthscale: Any,
+    signal_var: Any,
+    noise_var: Any,
+    x_scale: np.ndarray,
+    y_scale: float,
+    *,
+    output: int = 0,
+    n_outputs: int = 1,
+    default_noise: float,
+) -> Hyperparameters:
+    """Initial hyperparameters in standardised units from values in the caller's units.
+
+    Parameters
+    ----------
+    lengthscale : None, float or array-like of shape (d,)
+        In input units; ``None``: ``sqrt(d)`` input standard deviations.
+    signal_var, noise_var : None, float or array-like of shape (n_outputs,)
+        In squared target units, one for all outputs or one per output; ``None``:
+        the target variance for ``sf2`` and ``default_noise`` times it for ``sn2``.
+    x_scale : ndarray of shape (d,)
+        Input standardisation scales.
+    y_scale : float
+        This output's target scale.
+    output, n_outputs : int
+        Which output, of how many (for per-output values).
+    default_noise : float
+        ``sn2`` in standardised units when ``noise_var`` is ``None``.
+    """
+    d = x_scale.shape[0]
+    if lengthscale is None:
+        ell = np.full(d, math.sqrt(d))
+    else:
+        ell = np.asarray(lengthscale, dtype=np.float64)
+        if ell.ndim > 1 or ell.size not in (1, d):
+            raise ValueError(f"lengthscale must be a scalar or have {d} entries")
+        ell = np.broadcast_to(ell, (d,)) / x_scale
+
+    def per_output(name: str, value: Any) -> float | None:
+        if value is None or np.ndim(value) == 0:
+            return value
+        values = np.asarray(value, dtype=np.float64).ravel()
+        if values.size != n_outputs:
+            raise ValueError(
+                f"{name} must be a scalar or have one entry per output ({n_outputs}), "
+                f"got {values.size}"
+            )
+        return float(values[output])
+
+    signal_var = per_output("signal_var", signal_var)
+    noise_var = per_output("noise_var", noise_var)
+    sf2 = 1.0 if signal_var is None else float(signal_var) / y_scale**2
+    sn2 = default_noise if noise_var is None else float(noise_var) / y_scale**2
+    return Hyperparameters.from_values(ell, sf2, sn2, d)
 
 
 class GPPredictorMixin:

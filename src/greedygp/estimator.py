@@ -20,10 +20,9 @@ from sklearn.utils import check_random_state
 from sklearn.utils.validation import check_is_fitted
 from threadpoolctl import threadpool_limits
 
-from .base import GPPredictorMixin, register
+from .base import GPPredictorMixin, initial_hyperparameters, register
 from .criteria import CRITERIA, Selector
 from .em import Progress, fit_dtc
-from .kernels import Hyperparameters
 from .model_file import ModelFileContents
 
 __all__ = ["SparseGPRegressor"]
@@ -171,36 +170,6 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
                 f"got {self.m_step_max_samples!r}"
             )
 
-    def _per_output(self, name: str, output: int, n_outputs: int) -> float | None:
-        """A variance parameter given as one value for all outputs or one per output."""
-        value = getattr(self, name)
-        if value is None or np.ndim(value) == 0:
-            return value
-        values = np.asarray(value, dtype=np.float64).ravel()
-        if values.size != n_outputs:
-            raise ValueError(
-                f"{name} must be a scalar or have one entry per output ({n_outputs}), "
-                f"got {values.size}"
-            )
-        return float(values[output])
-
-    def _initial_hyperparameters(
-        self, d: int, y_scale: float, output: int = 0, n_outputs: int = 1
-    ) -> Hyperparameters:
-        """Initial values in standardised units (inputs and this output)."""
-        signal_var = self._per_output("signal_var", output, n_outputs)
-        noise_var = self._per_output("noise_var", output, n_outputs)
-        if self.lengthscale is None:
-            ell = np.full(d, math.sqrt(d))
-        else:
-            ell = np.asarray(self.lengthscale, dtype=np.float64)
-            if ell.ndim > 1 or ell.size not in (1, d):
-                raise ValueError(f"lengthscale must be a scalar or have {d} entries")
-            ell = np.broadcast_to(ell, (d,)) / self.x_scale_
-        sf2 = 1.0 if signal_var is None else float(signal_var) / y_scale**2
-        sn2 = 0.5 if noise_var is None else float(noise_var) / y_scale**2
-        return Hyperparameters.from_values(ell, sf2, sn2, d)
-
     def fit(self, X: Any, y: Any) -> SparseGPRegressor:
         """Fit one sparse GP per target column.
 
@@ -244,7 +213,16 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             result = fit_dtc(
                 Z,
                 np.ascontiguousarray(Y[:, j]),
-                self._initial_hyperparameters(d, self._y_scale[j], j, k),
+                initial_hyperparameters(
+                    self.lengthscale,
+                    self.signal_var,
+                    self.noise_var,
+                    self.x_scale_,
+                    float(self._y_scale[j]),
+                    output=j,
+                    n_outputs=k,
+                    default_noise=0.5,
+                ),
                 n_active=self.n_active,
                 selector=selector,
                 batch_size=self.batch_size,

@@ -37,7 +37,7 @@ from sklearn.base import BaseEstimator, RegressorMixin
 from sklearn.utils.validation import check_is_fitted, validate_data
 
 from ._linalg import jittered_cholesky, solve_lower, solve_upper_from_lower
-from .base import standardize_columns
+from .base import initial_hyperparameters, standardize_columns
 from .kernels import Hyperparameters
 
 __all__ = ["ExactGPRegressor", "exact_nll_and_grad"]
@@ -92,9 +92,11 @@ class ExactGPRegressor(RegressorMixin, BaseEstimator):
     max_iter : int, default=200
         L-BFGS-B iterations on the subset likelihood.
     lengthscale : float or array-like of shape (d,) or None
-        Initial length scales in standardized input units (default ``sqrt(d)``).
-    signal_var, noise_var : float or None
-        Initial ``sf2``, ``sn2`` in standardized target units (defaults 1 and 0.01).
+        Initial length scales in input units (default ``sqrt(d)`` input standard
+        deviations), as for ``SparseGPRegressor``.
+    signal_var, noise_var : float, array-like of shape (k,) or None
+        Initial ``sf2``, ``sn2`` in squared target units, one for all outputs or one
+        per output (defaults: the target variance and 1% of it).
     standardize : bool, default=True
         Standardize inputs and targets internally (False: hyperparameters are in the
         caller's units, which is how it is compared with scikit-learn).
@@ -194,12 +196,6 @@ class ExactGPRegressor(RegressorMixin, BaseEstimator):
             self.y_mean_, self.y_scale_ = np.zeros(Y.shape[1]), np.ones(Y.shape[1])
         Xs = (X - self.x_mean_) / self.x_scale_
         Ys = (Y - self.y_mean_) / self.y_scale_
-        hyp0 = Hyperparameters.from_values(
-            np.sqrt(d) if self.lengthscale is None else self.lengthscale,
-            1.0 if self.signal_var is None else self.signal_var,
-            0.01 if self.noise_var is None else self.noise_var,
-            d,
-        )
         rng = np.random.default_rng(self.random_state)
         s = min(int(self.n_subset), n)
         self.subset_ = np.sort(rng.choice(n, size=s, replace=False))
@@ -210,6 +206,16 @@ class ExactGPRegressor(RegressorMixin, BaseEstimator):
         self.fit_time_: list[float] = []
         for k in range(Ys.shape[1]):
             t0 = time.perf_counter()
+            hyp0 = initial_hyperparameters(
+                self.lengthscale,
+                self.signal_var,
+                self.noise_var,
+                self.x_scale_,
+                float(self.y_scale_[k]),
+                output=k,
+                n_outputs=Ys.shape[1],
+                default_noise=0.01,
+            )
             hyp = hyp0
             if self.optimizer == "lbfgs" and self.max_iter > 0:
                 Xsub, ysub = Xs[self.subset_], Ys[self.subset_, k]
@@ -220,8 +226,14 @@ class ExactGPRegressor(RegressorMixin, BaseEstimator):
                     except np.linalg.LinAlgError:
                         return np.inf, np.zeros_like(theta)
 
-                res = minimize(fun, hyp0.to_vector(), jac=True, method="L-BFGS-B",
-                               bounds=bounds, options={"maxiter": int(self.max_iter)})
+                res = minimize(
+                    fun,
+                    hyp0.to_vector(),
+                    jac=True,
+                    method="L-BFGS-B",
+                    bounds=bounds,
+                    options={"maxiter": int(self.max_iter)},
+                )
                 if np.isfinite(res.fun):
                     hyp = Hyperparameters.from_vector(res.x)
             # exact conditioning on all n rows: a = L^-T L^-1 y

@@ -64,7 +64,7 @@ from sklearn.base import BaseEstimator, RegressorMixin
 from sklearn.utils.validation import check_is_fitted
 
 from ._linalg import jittered_cholesky, solve_lower, solve_upper_from_lower
-from .base import GPPredictorMixin, register
+from .base import GPPredictorMixin, initial_hyperparameters, register
 from .kernels import Hyperparameters
 from .model_file import ModelFileContents, OutputPredictor
 
@@ -100,7 +100,11 @@ class _Pass1:
 
 
 def _first_pass(
-    hyp: Hyperparameters, Z: np.ndarray, X: np.ndarray, y: np.ndarray, chunk_size: int,
+    hyp: Hyperparameters,
+    Z: np.ndarray,
+    X: np.ndarray,
+    y: np.ndarray,
+    chunk_size: int,
     keep_v: bool,
 ) -> _Pass1:
     kern = hyp.kernel()
@@ -373,7 +377,11 @@ def _optimize_one(
         bounds += [(None, None)] * (m * d)
     if n_steps > 0:
         res = minimize(
-            fun, v0, jac=True, method="L-BFGS-B", bounds=bounds,
+            fun,
+            v0,
+            jac=True,
+            method="L-BFGS-B",
+            bounds=bounds,
             options={"maxiter": n_steps, "maxfun": n_steps},
         )
         v = res.x
@@ -406,9 +414,11 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         at this number. ``None`` uses the paper's learning-curve rule ``150 + m/4``;
         the paper's per-DoF comparison used 650.
     lengthscale : float or array-like of shape (d,) or None
-        Initial length scales in *standardized* input units (default ``sqrt(d)``).
-    signal_var, noise_var : float or None
-        Initial ``sf2``, ``sn2`` in standardized target units (defaults 1 and 0.01).
+        Initial length scales in input units (default ``sqrt(d)`` input standard
+        deviations), as for ``SparseGPRegressor``.
+    signal_var, noise_var : float, array-like of shape (k,) or None
+        Initial ``sf2``, ``sn2`` in squared target units, one for all outputs or one
+        per output (defaults: the target variance and 1% of it).
     optimize_inducing : bool, default=True
         Optimize ``Z`` jointly with the hyperparameters (False: only the
         hyperparameters, ``Z`` stays at the random training subset).
@@ -498,12 +508,6 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self.n_samples_ = n
         m = int(min(self.n_inducing, n))
         n_steps = 150 + m // 4 if self.n_steps is None else int(self.n_steps)
-        hyp0 = Hyperparameters.from_values(
-            np.sqrt(d) if self.lengthscale is None else self.lengthscale,
-            1.0 if self.signal_var is None else self.signal_var,
-            0.01 if self.noise_var is None else self.noise_var,
-            d,
-        )
         rng = np.random.default_rng(self.random_state)
         self.predictors_: list[OutputPredictor] = []
         self.nll_trace_: list[list[float]] = []
@@ -511,6 +515,16 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self._nll: list[float] = []
         for k in range(Ys.shape[1]):
             t0 = time.perf_counter()
+            hyp0 = initial_hyperparameters(
+                self.lengthscale,
+                self.signal_var,
+                self.noise_var,
+                self.x_scale_,
+                float(self._y_scale[k]),
+                output=k,
+                n_outputs=Ys.shape[1],
+                default_noise=0.01,
+            )
             # rows the optimizer sees (all of them unless a budget is set)
             rows = np.arange(n)
             if self.optimize_max_samples is not None and self.optimize_max_samples < n:
@@ -518,8 +532,15 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             # initialise Z from a random subset of those training inputs
             Z0 = Xs[rows[np.sort(rng.choice(rows.size, size=min(m, rows.size), replace=False))]]
             hyp, Z, trace = _optimize_one(
-                Xs[rows], Ys[rows, k], hyp0, Z0, n_steps, self.optimize_inducing,
-                int(self.chunk_size), self.callback, k,
+                Xs[rows],
+                Ys[rows, k],
+                hyp0,
+                Z0,
+                n_steps,
+                self.optimize_inducing,
+                int(self.chunk_size),
+                self.callback,
+                k,
             )
             st = fitc_fit_state(hyp, Z, Xs, Ys[:, k], chunk_size=int(self.chunk_size))
             self.predictors_.append(
@@ -554,8 +575,12 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
 
     def _output_metadata(self) -> list[dict]:
         return [
-            {"active_set": [], "nll_trace": [float(v) for v in tr],
-             "negative_log_likelihood": float(nll), "fit_time": float(t)}
+            {
+                "active_set": [],
+                "nll_trace": [float(v) for v in tr],
+                "negative_log_likelihood": float(nll),
+                "fit_time": float(t),
+            }
             for tr, nll, t in zip(self.nll_trace_, self._nll, self.fit_time_, strict=True)
         ]
 
