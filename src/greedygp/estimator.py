@@ -155,20 +155,10 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             )
         if not 0.0 <= float(self.min_novelty) <= 1.0:
             raise ValueError(f"min_novelty must be in [0, 1], got {self.min_novelty!r}")
-        if self.blas_threads is not None and (
-            not isinstance(self.blas_threads, (int, np.integer)) or self.blas_threads < 1
-        ):
-            raise ValueError(
-                f"blas_threads must be a positive integer or None, got {self.blas_threads!r}"
-            )
-        if self.m_step_max_samples is not None and (
-            not isinstance(self.m_step_max_samples, (int, np.integer))
-            or self.m_step_max_samples < 1
-        ):
-            raise ValueError(
-                f"m_step_max_samples must be a positive integer or None, "
-                f"got {self.m_step_max_samples!r}"
-            )
+        for name in ("blas_threads", "m_step_max_samples"):
+            value = getattr(self, name)
+            if value is not None and (not isinstance(value, (int, np.integer)) or value < 1):
+                raise ValueError(f"{name} must be a positive integer or None, got {value!r}")
 
     def fit(self, X: Any, y: Any) -> SparseGPRegressor:
         """Fit one sparse GP per target column.
