@@ -6,6 +6,7 @@ from reference import smooth_problem
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, ConstantKernel
 
+import greedygp
 from greedygp import ExactGPRegressor, SparseGPRegressor
 from greedygp.base import initial_hyperparameters
 
@@ -40,3 +41,44 @@ def test_exact_and_sparse_read_hyperparameters_in_the_same_units():
         normalize_y=True,
     ).fit(X, y)
     np.testing.assert_allclose(exact.predict(X[:10]), peer.predict(X[:10]), rtol=1e-8)
+
+
+def _toy(n: int = 120, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    X = rng.normal(size=(n, 3))
+    Y = np.column_stack([np.sin(X[:, 0]), X[:, 1] * X[:, 2], np.cos(X.sum(axis=1))])
+    return X, Y + 0.05 * rng.normal(size=Y.shape)
+
+
+@pytest.mark.parametrize("cls", [greedygp.SparseGPRegressor, greedygp.FITCRegressor])
+def test_stack_outputs_predicts_as_the_single_output_models(cls, tmp_path):
+    X, Y = _toy()
+    params = {"n_active": 15} if cls is greedygp.SparseGPRegressor else {"n_inducing": 10}
+    singles = [cls(**params, random_state=j).fit(X, Y[:, j]) for j in range(3)]
+    stacked = greedygp.stack_outputs(singles)
+    Xt = _toy(30, seed=1)[0]
+    mean, std = stacked.predict(Xt, return_std=True)
+    assert mean.shape == std.shape == (30, 3)
+    for j, single in enumerate(singles):
+        m_j, s_j = single.predict(Xt, return_std=True)
+        np.testing.assert_array_equal(mean[:, j], m_j)
+        np.testing.assert_array_equal(std[:, j], s_j)
+    # the stacked model keeps per-output fit metadata and survives its file
+    if cls is greedygp.SparseGPRegressor:
+        assert [len(a) for a in stacked.active_set_] == [15, 15, 15]
+        assert stacked.fit_time_ == [s.fit_time_[0] for s in singles]
+    stacked.save(tmp_path / "stacked.ggp")
+    np.testing.assert_array_equal(greedygp.load(tmp_path / "stacked.ggp").predict(Xt), mean)
+
+
+def test_stack_outputs_rejects_models_of_other_inputs_or_classes():
+    X, Y = _toy()
+    a = greedygp.SparseGPRegressor(n_active=10).fit(X, Y[:, 0])
+    b = greedygp.SparseGPRegressor(n_active=10).fit(X[:-1], Y[:-1, 1])
+    with pytest.raises(ValueError, match="standardise their inputs differently"):
+        greedygp.stack_outputs([a, b])
+    c = greedygp.FITCRegressor(n_inducing=5).fit(X, Y[:, 1])
+    with pytest.raises(ValueError, match="cannot stack"):
+        greedygp.stack_outputs([a, c])
+    with pytest.raises(ValueError, match="at least one"):
+        greedygp.stack_outputs([])

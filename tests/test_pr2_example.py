@@ -225,3 +225,28 @@ def test_gp_feedforward_applies_the_output_scale():
         fit_inverse_dynamics(np.zeros((5, 20)), np.zeros((5, 7)))
     with pytest.raises(ValueError, match="noise_frac"):
         fit_inverse_dynamics(np.zeros((5, 21)), np.zeros((5, 7)), noise_frac=2.0)
+
+
+def test_fit_checkpoints_each_joint_and_resumes(tmp_path):
+    from examples.pr2.learn import fit_inverse_dynamics
+
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(300, 21))
+    tau = np.sin(X[:, :7]) + 0.05 * rng.normal(size=(300, 7))
+    first = fit_inverse_dynamics(X, tau, n_active=12, n_em_iter=2, progress=False,
+                                 checkpoint_dir=tmp_path)
+    files = sorted(p.name for p in tmp_path.glob("*.ggp"))
+    assert files == sorted(f"{j}.ggp" for j in ARM_JOINTS)
+    # a lost joint is refitted, the others are read back unchanged
+    (tmp_path / f"{ARM_JOINTS[3]}.ggp").unlink()
+    stamps = {p.name: p.stat().st_mtime_ns for p in tmp_path.glob("*.ggp")}
+    again = fit_inverse_dynamics(X, tau, n_active=12, n_em_iter=2, progress=False,
+                                 checkpoint_dir=tmp_path)
+    assert {p.name: p.stat().st_mtime_ns for p in tmp_path.glob("*.ggp")
+            if p.name in stamps} == stamps
+    np.testing.assert_allclose(again.model.predict(X[:20]), first.model.predict(X[:20]),
+                               rtol=1e-12, atol=1e-12)
+    # another configuration does not reuse the checkpoints
+    other = fit_inverse_dynamics(X, tau, n_active=10, n_em_iter=2, progress=False,
+                                 checkpoint_dir=tmp_path)
+    assert [len(a) for a in other.model.active_set_] == [10] * 7

@@ -72,8 +72,17 @@ def fit_inverse_dynamics(
     progress: bool = True,
     lengthscale: np.ndarray | None = None,
     noise_frac: float | None = None,
+    checkpoint_dir: str | Path | None = None,
+    blas_threads: int | None = None,
 ) -> FitReport:
     """Fit one DTC+ME sparse GP per joint with greedygp's own API.
+
+    Each joint is one single-output :class:`greedygp.SparseGPRegressor` (seeded
+    ``random_state + joint``); the seven are joined by
+    :func:`greedygp.stack_outputs` into the one 7-output model the controller
+    loads. With ``checkpoint_dir`` each joint's model is saved as soon as it is
+    fitted and a joint whose file is already there is loaded instead of refitted,
+    so an interrupted run loses at most one joint.
 
     Parameters
     ----------
@@ -96,9 +105,12 @@ def fit_inverse_dynamics(
         Initial SE-ARD length scales in input units (``None``: greedygp's default).
     noise_frac : float, optional
         Initial noise variance as a fraction of each joint's torque variance
-        (``None``: greedygp's default, 0.1).  greedygp takes one ``noise_var`` in
-        target units for all outputs, so the torques are divided by their standard
-        deviations first (``FitReport.y_scale``).
+        (``None``: greedygp's default, half the variance). The torques are then
+        divided by their standard deviations first (``FitReport.y_scale``).
+    checkpoint_dir : path, optional
+        Folder for the per-joint model files ``<joint name>.ggp``.
+    blas_threads : int, optional
+        Passed to the estimator (``None``: the BLAS default).
 
     Returns
     -------
@@ -112,19 +124,6 @@ def fit_inverse_dynamics(
         raise ValueError(f"X must be (n, 21) = [q, qd, qdd], got {X.shape}")
     if tau.shape != (X.shape[0], 7):
         raise ValueError(f"tau must be (n, 7), got {tau.shape}")
-    total = 7 * (n_em_iter + 1)
-    bar = tqdm(total=total, desc="fit", unit="step", disable=not progress)
-    done = {"n": 0}
-
-    def callback(p) -> None:
-        if p.stage in ("m_step", "done"):
-            bar.set_postfix_str(f"{ARM_JOINTS[p.output]} m={p.n_active}")
-            target = p.output * (n_em_iter + 1) + p.em_iteration + (p.stage == "done")
-            target = min(target, total)
-            if target > done["n"]:
-                bar.update(target - done["n"])
-                done["n"] = target
-
     y_scale = None
     noise_var = None
     if noise_frac is not None:
@@ -133,21 +132,53 @@ def fit_inverse_dynamics(
         y_scale = tau.std(axis=0)
         tau = tau / y_scale
         noise_var = float(noise_frac)
-    model = greedygp.SparseGPRegressor(
-        n_active=n_active,
-        criterion="me",
-        batch_size=batch_size,
-        n_em_iter=n_em_iter,
-        m_step_max_samples=m_step_max_samples,
-        random_state=random_state,
-        lengthscale=lengthscale,
-        noise_var=noise_var,
-        callback=callback,
-    )
-    model.fit(X, tau)
-    bar.update(total - done["n"])
+    folder = None if checkpoint_dir is None else Path(checkpoint_dir)
+    if folder is not None:
+        folder.mkdir(parents=True, exist_ok=True)
+
+    per_joint = n_em_iter + 1
+    bar = tqdm(total=7 * per_joint, desc="fit", unit="step", disable=not progress)
+    models = []
+    for j, joint in enumerate(ARM_JOINTS):
+        params = dict(
+            n_active=n_active,
+            criterion="me",
+            batch_size=batch_size,
+            n_em_iter=n_em_iter,
+            m_step_max_samples=m_step_max_samples,
+            random_state=random_state + j,
+            noise_var=noise_var,
+        )
+        path = None if folder is None else folder / f"{joint}.ggp"
+        if path is not None and path.exists():
+            saved = greedygp.load(path)
+            same = all(saved.get_params()[k] == v for k, v in params.items())
+            if same and lengthscale is None and saved.n_samples_ == X.shape[0]:
+                models.append(saved)
+                bar.update(per_joint)
+                continue
+        done = {"n": 0}
+
+        def callback(p, joint=joint, done=done) -> None:
+            if p.stage in ("m_step", "done"):
+                bar.set_postfix_str(f"{joint} m={p.n_active}")
+                target = min(p.em_iteration + (p.stage == "done"), per_joint)
+                if target > done["n"]:
+                    bar.update(target - done["n"])
+                    done["n"] = target
+
+        model = greedygp.SparseGPRegressor(
+            **params, lengthscale=lengthscale, blas_threads=blas_threads, callback=callback
+        )
+        model.fit(X, tau[:, j])
+        bar.update(per_joint - done["n"])
+        model.callback = None
+        if path is not None:
+            model.save(path)
+        models.append(model)
     bar.close()
-    times = np.asarray(getattr(model, "fit_time_", [np.nan] * 7), dtype=np.float64)
+    model = greedygp.stack_outputs(models)
+    times = np.asarray(model.fit_time_, dtype=np.float64)
     return FitReport(model=model, fit_time_s=times, n_train=X.shape[0], y_scale=y_scale)
 
 

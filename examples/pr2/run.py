@@ -71,7 +71,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         "(default: greedygp's, sqrt(21) = 4.6)")
     p.add_argument("--init-noise-frac", type=float, default=None,
                    help="initial noise variance as a fraction of each joint's torque variance "
-                        "(default: greedygp's, 0.1)")
+                        "(default: greedygp's, 0.5)")
+    p.add_argument("--blas-threads", type=int, default=None,
+                   help="BLAS threads during fitting (default: the BLAS default)")
     p.add_argument("--reuse-model", action="store_true",
                    help="load OUT/model.ggp instead of fitting, if it exists")
     p.add_argument("--rates", type=float, nargs="+", default=[100.0, 1000.0],
@@ -277,7 +279,8 @@ def main(argv: list[str] | None = None) -> dict:
             random_state=a.seed, progress=progress,
             lengthscale=(None if a.init_lengthscale is None
                          else a.init_lengthscale * train.X.std(axis=0)),
-            noise_frac=a.init_noise_frac,
+            noise_frac=a.init_noise_frac, checkpoint_dir=out / "joints",
+            blas_threads=a.blas_threads,
         )
         model, fit_times, y_scale = rep.model, rep.fit_time_s, rep.y_scale
         model.save(model_path)

@@ -11,7 +11,7 @@ The estimator API::
 
 __version__ = "0.1.0"
 
-from .base import load  # noqa: E402
+from .base import load, stack_outputs  # noqa: E402
 from .criteria import CRITERIA  # noqa: E402
 from .estimator import SparseGPRegressor  # noqa: E402
 from .exact import ExactGPRegressor  # noqa: E402
@@ -26,5 +26,6 @@ __all__ = [
     "SparseGPRegressor",
     "__version__",
     "load",
+    "stack_outputs",
 ]
 

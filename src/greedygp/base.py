@@ -21,7 +21,13 @@ from .dtc import predict as predict_output
 from .kernels import Hyperparameters
 from .model_file import ModelFileContents, ModelFileError, OutputPredictor, read_model, write_model
 
-__all__ = ["GPPredictorMixin", "initial_hyperparameters", "load", "standardize_columns"]
+__all__ = [
+    "GPPredictorMixin",
+    "initial_hyperparameters",
+    "load",
+    "stack_outputs",
+    "standardize_columns",
+]
 
 _REGISTRY: dict[str, type] = {}
 
@@ -227,6 +233,58 @@ class GPPredictorMixin:
         if names:
             self.feature_names_in_ = np.asarray(names, dtype=object)
         self.n_samples_ = int(meta.get("n_samples", 0))
+
+
+def stack_outputs(models: list) -> GPPredictorMixin:
+    """One multi-output model from fitted models of the same inputs.
+
+    Outputs are independent in every greedygp estimator, so models fitted one
+    output at a time (in separate processes, or with a checkpoint after each) can
+    be joined into the single model file a controller loads. The models must be
+    of one class and standardise the inputs identically (same ``X`` at fit time):
+    ``x_mean_`` and ``x_scale_`` are compared exactly.
+
+    Parameters
+    ----------
+    models : list of fitted estimators, length >= 1
+        Each with one or more outputs; the result has their outputs in order.
+
+    Returns
+    -------
+    estimator
+        A new fitted estimator of the models' class (parameters of the first),
+        predicting ``(n_test, k_total)``, with the per-output fit metadata kept.
+
+    Raises
+    ------
+    ValueError
+        No models, mixed classes, or a different input standardisation.
+    """
+    models = list(models)
+    if not models:
+        raise ValueError("stack_outputs needs at least one fitted model")
+    first = models[0]
+    for model in models:
+        check_is_fitted(model, "predictors_")
+        if type(model) is not type(first):
+            raise ValueError(
+                f"cannot stack {type(model).__name__} with {type(first).__name__}"
+            )
+        if not (
+            np.array_equal(model.x_mean_, first.x_mean_)
+            and np.array_equal(model.x_scale_, first.x_scale_)
+        ):
+            raise ValueError(
+                "models standardise their inputs differently: they were not fitted on the same X"
+            )
+    metadata = first._metadata()
+    metadata["y_2d"] = True
+    metadata["outputs"] = [o for model in models for o in model._output_metadata()]
+    metadata["n_samples"] = int(first.n_samples_)
+    outputs = [o for model in models for o in model.predictors_]
+    stacked = type(first)(**first.get_params())
+    stacked._restore(ModelFileContents(first.x_mean_, first.x_scale_, outputs, metadata))
+    return stacked
 
 
 def load(path: str | os.PathLike):
