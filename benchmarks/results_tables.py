@@ -48,8 +48,12 @@ def fig2_table(rows: list[dict]) -> str:
 
 
 def fig3_table(rows: list[dict], peers: list[dict], key: str = "nmse") -> str:
-    ok = [dict(r, label=r["method"]) for r in rows if r.get("status") == "ok"]
-    ok += [dict(r, label=r["peer"]) for r in peers if r.get("status") == "ok"]
+    def label(r: dict, name: str) -> str:
+        m = int(float(r.get("m") or 0))
+        return f"{r[name]} (m={m})" if m else r[name]
+
+    ok = [dict(r, label=label(r, "method")) for r in rows if r.get("status") == "ok"]
+    ok += [dict(r, label=label(r, "peer")) for r in peers if r.get("status") == "ok"]
     out = []
     for ds in sorted({r["dataset"] for r in ok}):
         sub = [r for r in ok if r["dataset"] == ds]
@@ -80,15 +84,15 @@ def fig3_table(rows: list[dict], peers: list[dict], key: str = "nmse") -> str:
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--fig2")
-    p.add_argument("--fig3")
-    p.add_argument("--peers")
+    p.add_argument("--fig3", nargs="+", default=[], help="one or more fig3.csv")
+    p.add_argument("--peers", nargs="+", default=[], help="one or more peers.csv")
     a = p.parse_args(argv)
-    peers = read_csv(Path(a.peers)) if a.peers and Path(a.peers).is_file() else []
+    peers = [r for c in a.peers if Path(c).is_file() for r in read_csv(Path(c))]
     if a.fig2 and Path(a.fig2).is_file():
         print("### Fig. 2\n")
         print(fig2_table(read_csv(Path(a.fig2))))
-    if a.fig3 and Path(a.fig3).is_file():
-        rows = read_csv(Path(a.fig3))
+    rows = [r for c in a.fig3 if Path(c).is_file() for r in read_csv(Path(c))]
+    if rows:
         print("\n### Fig. 3 (published test set)")
         print(fig3_table(rows, peers, "nmse"))
         print("\n### Fig. 3 (de-duplicated test set)")

@@ -23,6 +23,7 @@ from .model_file import ModelFileContents, ModelFileError, OutputPredictor, read
 
 __all__ = [
     "GPPredictorMixin",
+    "check_integer_params",
     "initial_hyperparameters",
     "load",
     "stack_outputs",
@@ -36,6 +37,35 @@ def register(cls: type) -> type:
     """Class decorator: make ``cls`` loadable by :func:`load` under its name."""
     _REGISTRY[cls.__name__] = cls
     return cls
+
+
+def check_integer_params(
+    estimator: Any, minimum: dict[str, int], optional: tuple[str, ...] = ()
+) -> None:
+    """Raise ``ValueError`` unless each named parameter is an integer >= its minimum.
+
+    Parameters
+    ----------
+    estimator : object
+        Read with ``getattr``.
+    minimum : dict
+        Parameter name -> smallest allowed value (1: "a positive integer").
+    optional : tuple of str
+        Names that may also be ``None``.
+    """
+    for name, low in minimum.items():
+        value = getattr(estimator, name)
+        if value is None and name in optional:
+            continue
+        if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or (
+            value < low
+        ):
+            kind = {0: "a non-negative integer", 1: "a positive integer"}.get(
+                low, f"an integer >= {low}"
+            )
+            raise ValueError(
+                f"{name} must be {kind}{' or None' if name in optional else ''}, got {value!r}"
+            )
 
 
 def standardize_columns(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

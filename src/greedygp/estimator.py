@@ -20,7 +20,7 @@ from sklearn.utils import check_random_state
 from sklearn.utils.validation import check_is_fitted
 from threadpoolctl import threadpool_limits
 
-from .base import GPPredictorMixin, initial_hyperparameters, register
+from .base import GPPredictorMixin, check_integer_params, initial_hyperparameters, register
 from .criteria import CRITERIA, Selector
 from .em import Progress, fit_dtc
 from .model_file import ModelFileContents
@@ -143,22 +143,26 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             raise ValueError(
                 f"unknown criterion {self.criterion!r}; choose one of {', '.join(CRITERIA)}"
             )
-        for name in ("n_active", "batch_size", "m_step_iter", "n_candidates", "chunk_size"):
-            value = getattr(self, name)
-            if not isinstance(value, (int, np.integer)) or value < 1:
-                raise ValueError(f"{name} must be a positive integer, got {value!r}")
-        if not isinstance(self.n_em_iter, (int, np.integer)) or self.n_em_iter < 0:
-            raise ValueError(f"n_em_iter must be a non-negative integer, got {self.n_em_iter!r}")
+        check_integer_params(
+            self,
+            {
+                "n_active": 1,
+                "batch_size": 1,
+                "m_step_iter": 1,
+                "n_candidates": 1,
+                "chunk_size": 1,
+                "n_em_iter": 0,
+                "blas_threads": 1,
+                "m_step_max_samples": 1,
+            },
+            optional=("blas_threads", "m_step_max_samples"),
+        )
         if self.em_schedule not in ("incremental", "restart"):
             raise ValueError(
                 f"em_schedule must be 'incremental' or 'restart', got {self.em_schedule!r}"
             )
         if not 0.0 <= float(self.min_novelty) <= 1.0:
             raise ValueError(f"min_novelty must be in [0, 1], got {self.min_novelty!r}")
-        for name in ("blas_threads", "m_step_max_samples"):
-            value = getattr(self, name)
-            if value is not None and (not isinstance(value, (int, np.integer)) or value < 1):
-                raise ValueError(f"{name} must be a positive integer or None, got {value!r}")
 
     def fit(self, X: Any, y: Any) -> SparseGPRegressor:
         """Fit one sparse GP per target column.

@@ -37,7 +37,7 @@ from sklearn.base import BaseEstimator, RegressorMixin
 from sklearn.utils.validation import check_is_fitted, validate_data
 
 from ._linalg import jittered_cholesky, solve_lower, solve_upper_from_lower
-from .base import initial_hyperparameters, standardize_columns
+from .base import check_integer_params, initial_hyperparameters, standardize_columns
 from .kernels import Hyperparameters
 
 __all__ = ["ExactGPRegressor", "exact_nll_and_grad"]
@@ -153,10 +153,7 @@ class ExactGPRegressor(RegressorMixin, BaseEstimator):
     def _check_params(self) -> None:
         if self.optimizer not in ("lbfgs", None):
             raise ValueError(f"optimizer must be 'lbfgs' or None, got {self.optimizer!r}")
-        for name in ("n_subset", "block_size", "max_iter"):
-            v = getattr(self, name)
-            if not isinstance(v, (int, np.integer)) or v < (0 if name == "max_iter" else 1):
-                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        check_integer_params(self, {"n_subset": 1, "block_size": 1, "max_iter": 0})
 
     def _factorise(self, hyp: Hyperparameters, X: np.ndarray) -> np.ndarray:
         """``L = chol(K(X, X) + sn2 I)``, ``K`` built block by block in one n×n array."""

@@ -64,7 +64,7 @@ from sklearn.base import BaseEstimator, RegressorMixin
 from sklearn.utils.validation import check_is_fitted
 
 from ._linalg import jittered_cholesky, solve_lower, solve_upper_from_lower
-from .base import GPPredictorMixin, initial_hyperparameters, register
+from .base import GPPredictorMixin, check_integer_params, initial_hyperparameters, register
 from .kernels import Hyperparameters
 from .model_file import ModelFileContents, OutputPredictor
 
@@ -473,19 +473,11 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self.callback = callback
 
     def _check_params(self) -> None:
-        if not isinstance(self.n_inducing, (int, np.integer)) or self.n_inducing < 1:
-            raise ValueError(f"n_inducing must be a positive integer, got {self.n_inducing!r}")
-        if self.n_steps is not None and (
-            not isinstance(self.n_steps, (int, np.integer)) or self.n_steps < 0
-        ):
-            raise ValueError(
-                f"n_steps must be a non-negative integer or None, got {self.n_steps!r}"
-            )
-        if not isinstance(self.chunk_size, (int, np.integer)) or self.chunk_size < 1:
-            raise ValueError(f"chunk_size must be a positive integer, got {self.chunk_size!r}")
-        oms = self.optimize_max_samples
-        if oms is not None and (not isinstance(oms, (int, np.integer)) or oms < 2):
-            raise ValueError(f"optimize_max_samples must be an integer >= 2 or None, got {oms!r}")
+        check_integer_params(
+            self,
+            {"n_inducing": 1, "n_steps": 0, "chunk_size": 1, "optimize_max_samples": 2},
+            optional=("n_steps", "optimize_max_samples"),
+        )
 
     def fit(self, X: Any, y: Any) -> FITCRegressor:
         """Optimize pseudo-inputs and hyperparameters for every output column.
