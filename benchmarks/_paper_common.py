@@ -78,14 +78,15 @@ def make_estimator(method: str, m: int, seed: int, cfg: dict[str, Any]):
 
     ``dtc-<criterion>`` -> SparseGPRegressor; ``fitc`` -> FITCRegressor;
     ``exact`` -> ExactGPRegressor. ``cfg`` carries ``n_em_iter``, ``fitc_steps``,
-    ``fitc_opt_samples``, ``exact_subset``, ``n_candidates``, ``m_step_max_samples``.
+    ``fitc_opt_samples``, ``exact_subset``, ``n_candidates``, ``m_step_max_samples``,
+    ``batch_size``.
     """
     if method.startswith("dtc-"):
         from greedygp import SparseGPRegressor
 
         return SparseGPRegressor(
             n_active=m, criterion=method[4:], n_em_iter=cfg.get("n_em_iter", 10),
-            n_candidates=cfg.get("n_candidates", 59),
+            n_candidates=cfg.get("n_candidates", 59), batch_size=cfg.get("batch_size", 1),
             m_step_max_samples=cfg.get("m_step_max_samples"), random_state=seed,
         )
     if method == "fitc":

@@ -54,6 +54,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--fitc-m-max", type=int, default=None, help="skip FITC above this m")
     p.add_argument("--fitc-opt-samples", type=int, default=None,
                    help="optimize FITC on this many rows (default: all, as in the paper)")
+    p.add_argument("--batch-size", type=int, default=1,
+                   help="DTC points inserted per block (1: the paper)")
     p.add_argument("--m-step-max-samples", type=int, default=None)
     p.add_argument("--n-train", type=int, default=None, help="random training subset")
     p.add_argument("--data-root", default=None)
@@ -137,7 +139,8 @@ def main(argv=None) -> Path:
     out = Path(a.out)
     w = ResultWriter(out, "fig2", info, FIELDS, resume=a.resume)
     cfg = {"n_em_iter": a.n_em_iter, "fitc_steps": a.fitc_steps,
-           "fitc_opt_samples": a.fitc_opt_samples, "m_step_max_samples": a.m_step_max_samples}
+           "fitc_opt_samples": a.fitc_opt_samples, "m_step_max_samples": a.m_step_max_samples,
+           "batch_size": a.batch_size}
     todo = [j for j in jobs(a) if not w.done(method=j[0], m=float(j[1]), seed=float(j[2]))]
     bar = tqdm(todo, desc="fig2", unit="fit")
     for method, m, seed in bar:

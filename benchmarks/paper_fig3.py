@@ -56,6 +56,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--methods", nargs="+", default=["dtc-me", "fitc", "exact", "dtc-random"])
     p.add_argument("--m", type=int, default=500, help="DTC active-set size")
     p.add_argument("--n-em-iter", type=int, default=10)
+    p.add_argument("--batch-size", type=int, default=1,
+                   help="DTC points inserted per block (1: the paper)")
     p.add_argument("--m-step-max-samples", type=int, default=3000)
     p.add_argument("--fitc-m", type=int, default=300)
     p.add_argument("--fitc-steps", type=int, default=300)
@@ -133,7 +135,8 @@ def main(argv=None) -> Path:
     w = ResultWriter(out, "fig3", info, FIELDS, resume=a.resume)
     cfg = {"n_em_iter": a.n_em_iter, "fitc_steps": a.fitc_steps,
            "fitc_opt_samples": a.fitc_opt_samples or None, "exact_subset": a.exact_subset,
-           "m_step_max_samples": a.m_step_max_samples}
+           "m_step_max_samples": a.m_step_max_samples,
+           "batch_size": a.batch_size}
     sizes = {"dtc-me": a.m, "dtc-random": a.m, "fitc": a.fitc_m, "exact": 0}
     todo = [(d, dof, meth) for d in a.datasets for dof in a.dofs for meth in a.methods
             if not w.done(dataset=f"sarcos-{d}", dof=float(dof), method=meth)]
