@@ -419,6 +419,9 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
     signal_var, noise_var : float, array-like of shape (k,) or None
         Initial ``sf2``, ``sn2`` in squared target units, one for all outputs or one
         per output (defaults: the target variance and 1% of it).
+        The noise default is lower than :class:`SparseGPRegressor`'s half of the
+        variance on purpose: that guards the DTC's first M-step, taken with a tenth
+        of the active set; here the likelihood sees the whole model from the start.
     optimize_inducing : bool, default=True
         Optimize ``Z`` jointly with the hyperparameters (False: only the
         hyperparameters, ``Z`` stays at the random training subset).
