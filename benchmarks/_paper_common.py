@@ -73,11 +73,39 @@ def print_machine(info: dict[str, Any]) -> None:
     )
 
 
+class ExactWithDTCHyperparameters:
+    """Full GPR on all rows with the hyperparameters DTC+ME learned (Fig. 3 check).
+
+    Separates the two things the paper's full-GP baseline mixes: exact prediction
+    with all n points, and hyperparameters taken from a small subset. ``fit``
+    fits the DTC model, then conditions an exact GP (``optimizer=None``) on every
+    row with its ``hyperparameters_``; ``fit_time`` covers both.
+    """
+
+    def __init__(self, dtc, random_state=None) -> None:
+        self.dtc = dtc
+        self.random_state = random_state
+
+    def fit(self, X, y):
+        from greedygp.exact import ExactGPRegressor
+
+        hyp = self.dtc.fit(X, y).hyperparameters_[0]
+        self.exact_ = ExactGPRegressor(
+            optimizer=None, lengthscale=hyp["lengthscale"], signal_var=hyp["signal_var"],
+            noise_var=hyp["noise_var"], keep_factor=False, random_state=self.random_state,
+        ).fit(X, y)
+        return self
+
+    def predict(self, X):
+        return self.exact_.predict(X)
+
+
 def make_estimator(method: str, m: int, seed: int, cfg: dict[str, Any]):
     """The estimator for a method name.
 
     ``dtc-<criterion>`` -> SparseGPRegressor; ``fitc`` -> FITCRegressor;
-    ``exact`` -> ExactGPRegressor. ``cfg`` carries ``n_em_iter``, ``fitc_steps``,
+    ``exact`` -> ExactGPRegressor; ``exact-dtc-hyp`` -> ExactWithDTCHyperparameters.
+    ``cfg`` carries ``n_em_iter``, ``fitc_steps``,
     ``fitc_opt_samples``, ``exact_subset``, ``n_candidates``, ``m_step_max_samples``,
     ``batch_size``.
     """
@@ -95,6 +123,10 @@ def make_estimator(method: str, m: int, seed: int, cfg: dict[str, Any]):
         return FITCRegressor(
             n_inducing=m, n_steps=cfg.get("fitc_steps"),
             optimize_max_samples=cfg.get("fitc_opt_samples"), random_state=seed,
+        )
+    if method == "exact-dtc-hyp":
+        return ExactWithDTCHyperparameters(
+            make_estimator("dtc-me", m, seed, cfg), random_state=seed
         )
     if method == "exact":
         from greedygp.exact import ExactGPRegressor

@@ -46,14 +46,21 @@ from greedygp.datasets import load_sarcos  # noqa: E402
 FIELDS = ["dataset", "dof", "method", "m", "seed", "fit_time", "predict_time", "nmse",
           "nmse_dedup", "status"]
 LABELS = {"dtc-me": "DTC+ME", "fitc": "FITC", "exact": "full GPR (subset hyp.)",
-          "dtc-random": "DTC+random"}
+          "dtc-random": "DTC+random", "exact-dtc-hyp": "full GPR (DTC+ME hyp.)"}
+
+
+def _label(r: dict) -> str:
+    m = int(float(r.get("m") or 0))
+    return LABELS.get(r["method"], r["method"]) + (f" m={m}" if m else "")
 
 
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--datasets", nargs="+", default=["real", "sl"])
     p.add_argument("--dofs", type=int, nargs="+", default=list(range(7)), help="0-based")
-    p.add_argument("--methods", nargs="+", default=["dtc-me", "fitc", "exact", "dtc-random"])
+    p.add_argument("--methods", nargs="+", default=["dtc-me", "fitc", "exact", "dtc-random"],
+                   help="dtc-me, dtc-random, fitc, exact, exact-dtc-hyp (full GPR with the "
+                        "hyperparameters DTC+ME learned)")
     p.add_argument("--m", type=int, default=500, help="DTC active-set size")
     p.add_argument("--n-em-iter", type=int, default=10)
     p.add_argument("--batch-size", type=int, default=1,
@@ -96,8 +103,7 @@ def plot(rows: list[dict], peers: list[dict], path: Path, title: str) -> None:
         series: dict[str, dict[int, float]] = {}
         for r in rows:
             if r["dataset"] == dsname:
-                series.setdefault(LABELS.get(r["method"], r["method"]), {})[int(r["dof"])] = (
-                    100 * r["nmse"])
+                series.setdefault(_label(r), {})[int(r["dof"])] = 100 * r["nmse"]
         for r in peers:
             if r.get("dataset") == dsname and r.get("status") == "ok":
                 series.setdefault(str(r["peer"]), {})[int(r["dof"])] = 100 * r["nmse"]
@@ -137,7 +143,7 @@ def main(argv=None) -> Path:
            "fitc_opt_samples": a.fitc_opt_samples or None, "exact_subset": a.exact_subset,
            "m_step_max_samples": a.m_step_max_samples,
            "batch_size": a.batch_size}
-    sizes = {"dtc-me": a.m, "dtc-random": a.m, "fitc": a.fitc_m, "exact": 0}
+    sizes = {"dtc-me": a.m, "dtc-random": a.m, "fitc": a.fitc_m, "exact": 0, "exact-dtc-hyp": a.m}
     todo = [(d, dof, meth) for d in a.datasets for dof in a.dofs for meth in a.methods
             if not w.done(dataset=f"sarcos-{d}", dof=float(dof), method=meth)]
     cache: dict = {}

@@ -58,6 +58,15 @@ def test_fig3_tiny(tmp_path):
     assert (out / "fig3.png").stat().st_size > 0
 
 
+def test_fig3_exact_with_dtc_hyperparameters_tiny(tmp_path):
+    out = _load("paper_fig3").main(
+        ["--tiny", "--methods", "exact-dtc-hyp", "--dofs", "0", "--out", str(tmp_path)]
+    )
+    (row,) = _rows(out / "fig3.csv")
+    assert row["method"] == "exact-dtc-hyp" and row["status"] == "ok", row
+    assert 0 < float(row["nmse"]) < 1
+
+
 def test_peers_tiny_records_what_is_installed(tmp_path):
     out = _load("peers").main(["--tiny", "--peers", "sklearn-subset", "--out", str(tmp_path)])
     rows = _rows(out / "peers.csv")
