@@ -60,11 +60,16 @@ def fig3_table(rows: list[dict], peers: list[dict], key: str = "nmse") -> str:
         labels = list(dict.fromkeys(r["label"] for r in sub))
         dofs = sorted({int(r["dof"]) for r in sub})
         val = {(r["label"], int(r["dof"])): r for r in sub}
-        # DoFs that every non-peer method finished: the mean column is over those only
-        core = {r["label"] for r in sub if "method" in r}
+        # the mean column is over the DoFs that every greedygp method run on the most
+        # DoFs finished (a method run on fewer, as a spot check, gets no mean)
+        count = {}
+        for r in sub:
+            if "method" in r:
+                count[r["label"]] = count.get(r["label"], 0) + 1
+        core = {lab for lab, c in count.items() if c == max(count.values(), default=0)}
         common = [d for d in dofs if all((lab, d) in val for lab in core)]
         out.append(f"\n**{ds}** — NMSE in percent ({'published' if key == 'nmse' else 'dedup'}"
-                   " test set); `mean*`: over the DoFs that every greedygp method finished "
+                   " test set); `mean*`: over the DoFs that every fully run greedygp method finished "
                    f"({', '.join(str(d + 1) for d in common) or 'none'}); fit time per DoF "
                    "(mean over the DoFs present)\n")
         out.append("| method | " + " | ".join(f"DoF {d + 1}" for d in dofs)
