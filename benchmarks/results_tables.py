@@ -69,7 +69,8 @@ def fig3_table(rows: list[dict], peers: list[dict], key: str = "nmse") -> str:
         core = {lab for lab, c in count.items() if c == max(count.values(), default=0)}
         common = [d for d in dofs if all((lab, d) in val for lab in core)]
         out.append(f"\n**{ds}** — NMSE in percent ({'published' if key == 'nmse' else 'dedup'}"
-                   " test set); `mean*`: over the DoFs that every fully run greedygp method finished "
+                   " test set); `mean*`: over the DoFs that every fully run greedygp method"
+                   " finished "
                    f"({', '.join(str(d + 1) for d in common) or 'none'}); fit time per DoF "
                    "(mean over the DoFs present)\n")
         out.append("| method | " + " | ".join(f"DoF {d + 1}" for d in dofs)
