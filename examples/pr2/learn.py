@@ -81,8 +81,9 @@ def fit_inverse_dynamics(
     ``random_state + joint``); the seven are joined by
     :func:`greedygp.stack_outputs` into the one 7-output model the controller
     loads. With ``checkpoint_dir`` each joint's model is saved as soon as it is
-    fitted and a joint whose file is already there is loaded instead of refitted,
-    so an interrupted run loses at most one joint.
+    fitted, and a joint whose file is already there, fitted on as many rows with the
+    same options (and the default initial length scales), is loaded instead of
+    refitted, so an interrupted run loses at most one joint.
 
     Parameters
     ----------
