@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections import Counter
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -62,10 +63,7 @@ def fig3_table(rows: list[dict], peers: list[dict], key: str = "nmse") -> str:
         val = {(r["label"], int(r["dof"])): r for r in sub}
         # the mean column is over the DoFs that every greedygp method run on the most
         # DoFs finished (a method run on fewer, as a spot check, gets no mean)
-        count = {}
-        for r in sub:
-            if "method" in r:
-                count[r["label"]] = count.get(r["label"], 0) + 1
+        count = Counter(r["label"] for r in sub if "method" in r)
         core = {lab for lab, c in count.items() if c == max(count.values(), default=0)}
         common = [d for d in dofs if all((lab, d) in val for lab in core)]
         out.append(f"\n**{ds}** — NMSE in percent ({'published' if key == 'nmse' else 'dedup'}"

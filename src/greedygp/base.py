@@ -310,7 +310,6 @@ def stack_outputs(models: list) -> GPPredictorMixin:
     metadata = first._metadata()
     metadata["y_2d"] = True
     metadata["outputs"] = [o for model in models for o in model._output_metadata()]
-    metadata["n_samples"] = int(first.n_samples_)
     outputs = [o for model in models for o in model.predictors_]
     stacked = type(first)(**first.get_params())
     stacked._restore(ModelFileContents(first.x_mean_, first.x_scale_, outputs, metadata))
