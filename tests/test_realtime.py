@@ -387,3 +387,81 @@ def test_against_estimator(tmp_path):
         vscale = np.broadcast_to(_var_scale(contents), latent_c.shape)
         np.testing.assert_array_less(np.abs(latent_c - std_py**2), RTOL * vscale)
         np.testing.assert_array_less(np.abs(noisy_c - noisy_std_py**2), RTOL * vscale)
+
+
+# ------------------------------------------------------------- copies and pickling
+
+_COPY_SCRIPT = r"""
+import copy, gc, sys
+import numpy as np
+from greedygp.realtime import RealtimePredictor
+rt = RealtimePredictor.from_bytes(open(sys.argv[1], "rb").read())
+x = np.linspace(-1.0, 1.0, rt.n_features)
+expect = rt.predict(x, variance=True)
+shallow, deep = copy.copy(rt), copy.deepcopy(rt)
+assert shallow._work is not rt._work and deep._work is not rt._work
+rt.close()
+rt.close()
+for c in (shallow, deep):
+    for a, b in zip(c.predict(x, variance=True), expect):
+        assert np.array_equal(a, b)
+del rt
+gc.collect()
+shallow.close()
+for a, b in zip(deep.predict(x, variance=True), expect):
+    assert np.array_equal(a, b)
+third = copy.copy(deep)
+del deep
+gc.collect()
+for a, b in zip(third.predict(x, variance=True), expect):
+    assert np.array_equal(a, b)
+del shallow, third
+gc.collect()
+print("copies ok")
+"""
+
+
+def test_copies_are_independent_and_the_handle_is_freed_once(tmp_path):
+    """copy/deepcopy share the C model safely; a crash in the child fails the test."""
+    import subprocess
+    import sys
+
+    path = tmp_path / "model.ggp"
+    write_model(path, random_model(np.random.default_rng(21), 4, 2, 30))
+    done = subprocess.run([sys.executable, "-c", _COPY_SCRIPT, str(path)], capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 0, (done.returncode, done.stderr[-2000:])
+    assert "copies ok" in done.stdout
+
+
+def test_copies_predict_concurrently_with_their_own_workspace():
+    import copy
+    from concurrent.futures import ThreadPoolExecutor
+
+    rng = np.random.default_rng(22)
+    rt = RealtimePredictor.from_bytes(encode_model(random_model(rng, 5, 3, 60)))
+    X = rng.normal(size=(200, 5))
+    expect = rt.predict_batch(X, variance=True)
+
+    def run(pred: RealtimePredictor) -> list[np.ndarray]:
+        rows = [pred.predict(x, variance=True) for x in X]
+        return [np.stack([r[i] for r in rows]) for i in range(3)]
+
+    copies = [copy.copy(rt) for _ in range(4)]
+    with ThreadPoolExecutor(4) as pool:
+        results = list(pool.map(run, copies))
+    for got in results:
+        for a, b in zip(got, expect, strict=True):
+            np.testing.assert_array_equal(a, b)
+
+
+def test_pickle_raises_a_clear_type_error():
+    import pickle
+
+    rt = RealtimePredictor.from_bytes(encode_model(random_model(np.random.default_rng(23),
+                                                                2, 1, 5)))
+    with pytest.raises(TypeError, match="cannot be pickled.*from_bytes"):
+        pickle.dumps(rt)
+    rt.close()
+    with pytest.raises(ValueError, match="closed"):
+        __import__("copy").copy(rt)

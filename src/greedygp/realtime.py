@@ -173,13 +173,38 @@ def c_version() -> str:
     return _load_library().ggrt_version().decode()
 
 
+class _LoadedModel:
+    """Owner of one C model handle; frees it exactly once, when garbage collected.
+
+    Every :class:`RealtimePredictor` built on the handle (the original and its copies)
+    holds a reference to this object, so the handle outlives all of them and is never
+    freed twice: Python's reference counting is the C model's reference count.
+    """
+
+    __slots__ = ("handle", "lib")
+
+    def __init__(self, lib: ctypes.CDLL, handle: int):
+        self.lib = lib
+        self.handle = handle
+
+    def __del__(self) -> None:
+        handle, self.handle = getattr(self, "handle", None), None
+        if handle:
+            self.lib.ggrt_free(handle)
+
+    def __reduce__(self):
+        raise TypeError("a loaded C model cannot be pickled")
+
+
 class RealtimePredictor:
     """A model file loaded into the C predictor.
 
     Build with :meth:`load` (a path) or :meth:`from_bytes`. The loaded model is
-    read-only on the C side; one instance may serve several threads only if each uses
-    its own output buffers, so this wrapper (which reuses its buffers) is meant for
-    one thread. ``predict`` returns fresh arrays unless ``out`` buffers are given.
+    read-only on the C side; an instance reuses its own variance workspace, so it is
+    meant for one thread. For another thread take ``copy.copy(rt)``: the copy shares
+    the C model (reference counted: freed once, when the last sharer is closed or
+    collected) and owns its workspace. Pickling raises :class:`TypeError` (send the
+    file's bytes and use :meth:`from_bytes`). ``predict`` returns fresh arrays.
 
     Attributes
     ----------
@@ -194,9 +219,11 @@ class RealtimePredictor:
         ``"solves"`` (two triangular solves per call) or ``"none"``.
     """
 
-    def __init__(self, handle: int, lib: ctypes.CDLL):
-        """Wrap a loaded model handle; use :meth:`load` or :meth:`from_bytes` instead."""
+    def __init__(self, model: _LoadedModel):
+        """Wrap a loaded C model; use :meth:`load` or :meth:`from_bytes` instead."""
+        lib, handle = model.lib, model.handle
         self._lib = lib
+        self._model: _LoadedModel | None = model
         self._handle = handle
         self.n_features = int(lib.ggrt_n_features(handle))
         self.n_outputs = int(lib.ggrt_n_outputs(handle))
@@ -207,8 +234,8 @@ class RealtimePredictor:
             names.get(int(lib.ggrt_variance_method(handle, j)), "?") for j in range(self.n_outputs)
         ]
         self._work_len = int(lib.ggrt_workspace_size(handle))
+        # this predictor's own workspace: copies never share it
         self._work = np.zeros(max(self._work_len, 1))
-        self._x = np.zeros(self.n_features)
 
     @classmethod
     def load(cls, path: str | os.PathLike, solve_variance: bool = False) -> RealtimePredictor:
@@ -241,7 +268,7 @@ class RealtimePredictor:
                                    ctypes.byref(handle), err, _ERR_LEN)
         if rc != 0:
             raise RealtimeError(rc, err.value.decode("utf-8", "replace"))
-        return cls(int(handle.value), lib)
+        return cls(_LoadedModel(lib, int(handle.value)))
 
     @classmethod
     def from_bytes(cls, data: bytes, solve_variance: bool = False) -> RealtimePredictor:
@@ -254,22 +281,42 @@ class RealtimePredictor:
                                      ctypes.byref(handle), err, _ERR_LEN)
         if rc != 0:
             raise RealtimeError(rc, err.value.decode("utf-8", "replace"))
-        return cls(int(handle.value), lib)
+        return cls(_LoadedModel(lib, int(handle.value)))
 
     def close(self) -> None:
-        """Release the C model (also done when the object is garbage collected)."""
-        handle, self._handle = getattr(self, "_handle", None), None
-        if handle:
-            self._lib.ggrt_free(handle)
+        """Release this predictor's reference to the C model.
 
-    def __del__(self) -> None:
-        self.close()
+        The model itself is freed when the last predictor sharing it (see
+        :meth:`__copy__`) is closed or garbage collected. Closing twice is harmless.
+        """
+        self._handle = None
+        self._model = None
 
     def __enter__(self) -> RealtimePredictor:
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+    def __copy__(self) -> RealtimePredictor:
+        """An independent predictor: the read-only C model is shared (reference
+        counted), the workspace is its own, and closing either leaves the other working.
+        """
+        model = self._model
+        if model is None:
+            raise ValueError("this RealtimePredictor has been closed")
+        return type(self)(model)
+
+    def __deepcopy__(self, memo: dict) -> RealtimePredictor:
+        """As :meth:`__copy__`: the C model is immutable, so sharing it is a deep copy."""
+        return self.__copy__()
+
+    def __reduce__(self):
+        raise TypeError(
+            "a RealtimePredictor cannot be pickled: it wraps a C model. Send the model file's "
+            "bytes instead (Path(path).read_bytes()) and call RealtimePredictor.from_bytes() "
+            "in the receiving process"
+        )
 
     def _check_open(self) -> int:
         if not self._handle:
