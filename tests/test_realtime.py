@@ -465,3 +465,67 @@ def test_pickle_raises_a_clear_type_error():
     rt.close()
     with pytest.raises(ValueError, match="closed"):
         __import__("copy").copy(rt)
+
+
+# ------------------------------------------------ non-finite and negative variances
+
+
+def _one_point_model(chol_active: float, chol_m: float = 1e4) -> ModelFileContents:
+    """m = 1, d = 1, sf2 = 2: at the active point, latent = sf2 - sf2^2 / L^2 + tiny."""
+    hyp = Hyperparameters(np.zeros(1), float(np.log(2.0)), float(np.log(1e-2)))
+    out = OutputPredictor(hyp, np.zeros((1, 1)), np.ones(1), np.array([[chol_active]]),
+                          np.array([[chol_m]]), y_mean=0.0, y_scale=1.0)
+    return ModelFileContents(x_mean=np.zeros(1), x_scale=np.ones(1), outputs=[out],
+                             metadata={"library": "greedygp", "test": True})
+
+
+@pytest.mark.parametrize("solve_variance", [False, True])
+def test_round_off_below_zero_is_clamped_but_a_real_negative_is_an_error(solve_variance):
+    """Latent variance -eps*sf2: 0 within GGRT_VARIANCE_RTOL (1e-6), else GGRT_E_NUMERIC."""
+    sf2 = 2.0
+    for eps, ok in ((1e-9, True), (5e-7, True), (1e-4, False), (0.5, False)):
+        data = encode_model(_one_point_model(np.sqrt(sf2 * (1 - eps))))
+        with RealtimePredictor.from_bytes(data, solve_variance=solve_variance) as rt:
+            if ok:
+                mean, lat, noisy = rt.predict(np.zeros(1), variance=True)
+                assert lat[0] == 0.0 and noisy[0] == pytest.approx(1e-2), eps
+            else:
+                with pytest.raises(RealtimeError, match="non-finite or negative") as info:
+                    rt.predict(np.zeros(1), variance=True)
+                assert info.value.name == "GGRT_E_NUMERIC", eps
+                # the mean alone is still fine
+                assert rt.predict(np.zeros(1))[0] == pytest.approx(sf2)
+    # a positive variance is not touched: L^2 = 2 sf2 gives sf2 / 2 (+ a 1e-8 term)
+    with RealtimePredictor.from_bytes(encode_model(_one_point_model(2.0))) as rt:
+        assert rt.predict(np.zeros(1), variance=True)[1][0] == pytest.approx(1.0, rel=1e-7)
+
+
+@pytest.mark.parametrize("solve_variance", [False, True])
+@pytest.mark.parametrize("value", [1e300, -1e300, 1e200])
+def test_huge_cholesky_entry_gives_an_error_not_a_zero_variance(value, solve_variance):
+    """A valid file (finite entries, right CRC) whose variance overflows: never 0 + OK."""
+    rng = np.random.default_rng(5)
+    contents = random_model(rng, 3, 2, 6)
+    good = encode_model(contents)
+    data = bytearray(good)
+    struct.pack_into("<d", data, _offsets(contents, good)["chol"] + 8, value)  # L[1, 0]
+    data = _refresh(data)
+    decode_model(data)  # a well-formed file for the Python reader as well
+    X = _inputs(rng, contents, 6)
+    with RealtimePredictor.from_bytes(data, solve_variance=solve_variance) as rt:
+        with pytest.raises(RealtimeError) as info:
+            rt.predict(X[0], variance=True)
+        assert info.value.name == "GGRT_E_NUMERIC"
+        with pytest.raises(RealtimeError, match="row 0") as info:
+            rt.predict_batch(X, variance=True)
+        assert info.value.name == "GGRT_E_NUMERIC"
+        # the raw C call writes NaN for output 0 and valid numbers for output 1
+        res = np.full(6, -1.0)
+        addr = res.ctypes.data
+        rc = rt._lib.ggrt_predict(rt._handle, np.ascontiguousarray(X[0]).ctypes.data, addr,
+                                  addr + 16, addr + 32, rt._work.ctypes.data, rt._work_len)
+        assert rc == 12
+        assert np.isnan(res[2]) and np.isnan(res[4])  # latent and noisy of output 0
+        assert np.isfinite(res[[0, 1, 3, 5]]).all() and res[3] >= 0
+        # the mean does not involve the factor
+        np.testing.assert_allclose(rt.predict(X[0]), res[:2])

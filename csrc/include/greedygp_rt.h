@@ -16,7 +16,8 @@
  *   z = (x - x_mean) / x_scale
  *   k_i = sf2 * exp(-0.5 * sum_k ((z_k - active_inputs[i,k]) / ell_k)^2)
  *   mean = y_mean + y_scale * sum_i k_i alpha_i
- *   latent = y_scale^2 * max(sf2 - ||L^-1 k||^2 + sn2 ||L_M^-1 L^-1 k||^2, 0)
+ *   latent = y_scale^2 * (sf2 - ||L^-1 k||^2 + sn2 ||L_M^-1 L^-1 k||^2)
+ *            (round-off below 0 clamped to 0: GGRT_VARIANCE_RTOL)
  *   noisy = latent + y_scale^2 * sn2
  */
 #ifndef GREEDYGP_RT_H
@@ -56,8 +57,20 @@ typedef enum ggrt_status {
                                 non-finite number, non-positive scale or diagonal, ...) */
     GGRT_E_NO_VARIANCE = 9,  /* variance requested from a model saved without factors */
     GGRT_E_WORKSPACE = 10,   /* workspace missing or shorter than ggrt_workspace_size() */
-    GGRT_E_INPUT = 11        /* a non-finite value in the input vector */
+    GGRT_E_INPUT = 11,       /* a non-finite value in the input vector */
+    GGRT_E_NUMERIC = 12      /* a prediction came out non-finite, or a latent variance
+                                below -GGRT_VARIANCE_RTOL * sf2 * y_scale^2: the model's
+                                numbers are broken. The results are still written, with
+                                NaN in place of every value that is not trustworthy */
 } ggrt_status;
+
+/*
+ * The latent variance sf2 - ||L^-1 k||^2 + sn2 ||L_M^-1 L^-1 k||^2 cancels: round-off
+ * can leave it slightly negative. Values in [-GGRT_VARIANCE_RTOL * sf2, 0) (in the
+ * standardised units, i.e. relative to the prior variance) are clamped to 0; anything
+ * lower, and any NaN or infinity, returns GGRT_E_NUMERIC with NaN in that output.
+ */
+#define GGRT_VARIANCE_RTOL 1e-6
 
 /* An opaque, immutable, loaded model. */
 typedef struct ggrt_model ggrt_model;
@@ -65,7 +78,8 @@ typedef struct ggrt_model ggrt_model;
 /* A short static English description of a status code (never NULL). */
 GGRT_API const char *ggrt_strerror(int status);
 
-/* Library version as "MAJOR.MINOR.PATCH" (static string). */
+/* Library version as "MAJOR.MINOR.PATCH" (static string, built from the
+ * GGRT_VERSION_* macros). */
 GGRT_API const char *ggrt_version(void);
 
 /*
@@ -130,7 +144,8 @@ GGRT_API size_t ggrt_workspace_size(const ggrt_model *model);
  *                           ggrt_workspace_size(model) doubles, owned by the calling
  *                           thread; ignored (may be NULL) for the mean alone.
  * No allocation, no system call, no write to the model. Outputs are written only on
- * success.
+ * success, and on GGRT_E_NUMERIC (NaN marks each untrustworthy value; every other
+ * value is as on success).
  */
 GGRT_API int ggrt_predict(const ggrt_model *model, const double *x, double *mean,
                           double *latent_var, double *noisy_var, double *work,

@@ -84,11 +84,17 @@ const char *ggrt_strerror(int status) {
     case GGRT_E_NO_VARIANCE: return "the model file holds no variance factors";
     case GGRT_E_WORKSPACE: return "workspace missing or too small";
     case GGRT_E_INPUT: return "non-finite value in the input";
+    case GGRT_E_NUMERIC: return "non-finite or negative prediction (numerically broken model)";
     default: return "unknown error";
     }
 }
 
-const char *ggrt_version(void) { return "0.1.0"; }
+#define GGRT_STR_(x) #x
+#define GGRT_STR(x) GGRT_STR_(x)
+const char *ggrt_version(void) {
+    return GGRT_STR(GGRT_VERSION_MAJOR) "." GGRT_STR(GGRT_VERSION_MINOR) "." GGRT_STR(
+        GGRT_VERSION_PATCH);
+}
 
 typedef struct {
     char *buf;
@@ -868,12 +874,23 @@ static double forward_solve_packed(const double *P, size_t m, double *v) {
     return norm2;
 }
 
-/* Output j for an input already checked finite; mean always, variance when asked. */
-static void predict_output(const ggrt_model *model, size_t j, const double *x, double *mean,
-                           double *latent_var, double *noisy_var, double *work) {
+/*
+ * Output j for an input already checked finite; mean always, variance when asked.
+ * Returns GGRT_OK, or GGRT_E_NUMERIC with NaN written in place of a non-finite mean or
+ * a variance that is non-finite or negative beyond round-off (GGRT_VARIANCE_RTOL).
+ */
+static int predict_output(const ggrt_model *model, size_t j, const double *x, double *mean,
+                          double *latent_var, double *noisy_var, double *work) {
     const ggrt_output *o = &model->out[j];
     const int want_var = latent_var != NULL || noisy_var != NULL;
-    *mean = output_mean(o, model->d, x, model->x_mean, want_var ? work : NULL);
+    int rc = GGRT_OK;
+    const double mu = output_mean(o, model->d, x, model->x_mean, want_var ? work : NULL);
+    if (isfinite(mu)) {
+        *mean = mu;
+    } else {
+        *mean = NAN;
+        rc = GGRT_E_NUMERIC;
+    }
     if (want_var) {
         const double sf2 = o->sf2;
         double lat;
@@ -884,10 +901,19 @@ static void predict_output(const ggrt_model *model, size_t j, const double *x, d
             const double u2 = forward_solve_packed(o->LM, o->m, work);
             lat = sf2 - sf2 * sf2 * w2 + o->sn2 * sf2 * sf2 * u2;
         }
-        lat = lat > 0.0 ? o->var_scale * lat : 0.0;
+        /* NaN fails every comparison and -inf the second: neither can become 0 */
+        if (lat >= 0.0 && isfinite(lat * o->var_scale)) {
+            lat *= o->var_scale;
+        } else if (lat < 0.0 && lat >= -GGRT_VARIANCE_RTOL * sf2) {
+            lat = 0.0; /* round-off below an exact 0 */
+        } else {
+            lat = NAN;
+            rc = GGRT_E_NUMERIC;
+        }
         if (latent_var) *latent_var = lat;
         if (noisy_var) *noisy_var = lat + o->var_scale * o->sn2;
     }
+    return rc;
 }
 
 static int input_finite(const double *x, size_t d) {
@@ -899,10 +925,12 @@ static int input_finite(const double *x, size_t d) {
 static int predict_one(const ggrt_model *model, const double *x, double *mean,
                        double *latent_var, double *noisy_var, double *work) {
     if (!input_finite(x, model->d)) return GGRT_E_INPUT;
+    int rc = GGRT_OK;
     for (size_t j = 0; j < model->k; j++)
-        predict_output(model, j, x, mean + j, latent_var ? latent_var + j : NULL,
-                       noisy_var ? noisy_var + j : NULL, work);
-    return GGRT_OK;
+        if (predict_output(model, j, x, mean + j, latent_var ? latent_var + j : NULL,
+                           noisy_var ? noisy_var + j : NULL, work) != GGRT_OK)
+            rc = GGRT_E_NUMERIC;
+    return rc;
 }
 
 static int check_call(const ggrt_model *model, const void *x, const double *mean,
@@ -929,8 +957,7 @@ int ggrt_predict_output(const ggrt_model *model, size_t j, const double *x, doub
     if (rc != GGRT_OK) return rc;
     if (j >= model->k) return GGRT_E_ARGUMENT;
     if (!input_finite(x, model->d)) return GGRT_E_INPUT;
-    predict_output(model, j, x, mean, latent_var, noisy_var, work);
-    return GGRT_OK;
+    return predict_output(model, j, x, mean, latent_var, noisy_var, work);
 }
 
 int ggrt_predict_batch(const ggrt_model *model, size_t n, const double *X, double *mean,

@@ -54,6 +54,7 @@ STATUS_NAMES = {
     9: "GGRT_E_NO_VARIANCE",
     10: "GGRT_E_WORKSPACE",
     11: "GGRT_E_INPUT",
+    12: "GGRT_E_NUMERIC",
 }
 
 
@@ -351,7 +352,9 @@ class RealtimePredictor:
         Raises
         ------
         RealtimeError
-            Non-finite input, or variance requested from a model without factors.
+            Non-finite input (``GGRT_E_INPUT``), variance requested from a model
+            without factors (``GGRT_E_NO_VARIANCE``), or a non-finite result from a
+            numerically broken model (``GGRT_E_NUMERIC``; never a silent 0 variance).
         ValueError
             ``x`` has the wrong size.
         """
@@ -433,8 +436,9 @@ class RealtimePredictor:
         Raises
         ------
         RealtimeError
-            A row holds a non-finite value (the message gives the row), or variance
-            requested from a model without factors.
+            A row holds a non-finite value or gives a non-finite result (the message
+            gives the row; ``GGRT_E_INPUT``, ``GGRT_E_NUMERIC``), or variance requested
+            from a model without factors.
         ValueError
             ``X`` has the wrong shape.
         """
@@ -456,7 +460,7 @@ class RealtimePredictor:
         rc = self._lib.ggrt_predict_batch(handle, n, Xa.ctypes.data, mean.ctypes.data, *ptrs,
                                           ctypes.byref(failed))
         if rc:
-            self._raise(rc, int(failed.value) if rc == 11 else None)
+            self._raise(rc, int(failed.value) if rc in (11, 12) else None)
         if variance:
             return mean, latent, noisy
         return mean
