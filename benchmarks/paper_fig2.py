@@ -2,20 +2,31 @@
 
 Methods: DTC with ME, IG, CS, SB and random selection (generalized EM, 10 M-steps),
 and FITC with ``150 + m/4`` optimizer steps. Methods that depend on the seed
-(random, SB, FITC) are repeated over ``--seeds`` seeds; the others run once.
+(random, SB, FITC) are repeated over ``--seeds`` seeds (``--method-seeds`` sets it
+per method); the others run once.
 
-    python benchmarks/paper_fig2.py                 # the paper's configuration
+    python benchmarks/paper_fig2.py --paper         # exactly the paper's grid (resumes)
     python benchmarks/paper_fig2.py --tiny          # CI smoke run (seconds)
     python benchmarks/paper_fig2.py --m 200 500 1000 --seeds 3 --methods me random fitc
 
-Writes ``<out>/fig2.csv`` (one row per fit, appended as they finish; ``--resume``
-skips rows already there), ``<out>/fig2.json`` (machine and rows) and
-``<out>/fig2.png`` (panels a: NMSE vs m, b: time vs m, c: time vs NMSE).
+``--paper`` is Sec. IV-A: m = 200, 400, ..., 2000; ME, IG, CS, SB, random and FITC
+at every m; random averaged over 10 seeds, SB and FITC one run each; B = 1; DTC
+M-steps and FITC optimisation (150 + m/4 steps) on all training rows. It writes to
+``results/fig2-paper`` unless ``--out`` says otherwise, and always resumes.
+
+Writes ``<out>/fig2.csv`` (one row per (method, m, seed), appended the moment the fit
+finishes, so an interrupted run loses at most the fit in progress), ``<out>/fig2.json``
+(machine, code version, configuration and rows) and ``<out>/fig2.png`` (panels a: NMSE
+vs m, b: time vs m, c: time vs NMSE). ``--resume`` skips every (method, m, seed) that
+already has an ``ok`` row and retries those that failed; it refuses to add to a CSV
+written with a different configuration.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import subprocess
 import sys
 from pathlib import Path
 
@@ -37,6 +48,10 @@ from tqdm import tqdm  # noqa: E402
 from greedygp.datasets import load_sarcos  # noqa: E402
 
 FIELDS = ["method", "m", "seed", "fit_time", "predict_time", "nmse", "nmse_dedup", "status"]
+#: settings that change the numbers; a resumed run must use the same ones
+RESULT_SETTINGS = ("dataset", "dof", "n_em_iter", "fitc_steps", "fitc_opt_samples",
+                   "batch_size", "m_step_max_samples", "n_train")
+PAPER_SEEDS = {"random": 10, "sb": 1, "fitc": 1}
 LABELS = {"dtc-me": "DTC+ME", "dtc-ig": "DTC+IG", "dtc-cs": "DTC+CS", "dtc-sb": "DTC+SB",
           "dtc-random": "DTC+random", "fitc": "FITC"}
 
@@ -47,6 +62,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--methods", nargs="+", default=["me", "ig", "cs", "sb", "random", "fitc"],
                    help="DTC criteria (me ig cs sb random variance) and/or fitc")
     p.add_argument("--seeds", type=int, default=10, help="repeats of the seed-dependent methods")
+    p.add_argument("--method-seeds", nargs="+", default=[], metavar="METHOD=N",
+                   help="repeats for one method, e.g. random=10 sb=1 (overrides --seeds)")
     p.add_argument("--dof", type=int, default=0)
     p.add_argument("--dataset", default="real", choices=["real", "sl"])
     p.add_argument("--n-em-iter", type=int, default=10)
@@ -64,11 +81,59 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--plot-only", action="store_true",
                    help="only redraw fig2.png from the CSV already in --out")
     p.add_argument("--tiny", action="store_true", help="CI configuration")
+    p.add_argument("--paper", action="store_true",
+                   help="the paper's full grid (see above); implies --resume")
     a = p.parse_args(argv)
+    if a.tiny and a.paper:
+        p.error("--tiny and --paper are two different configurations; pick one")
+    a.seeds_by_method = {}
+    for item in a.method_seeds:
+        name, _, count = item.partition("=")
+        if not count.isdigit() or int(count) < 1:
+            p.error(f"--method-seeds wants METHOD=N with N >= 1, got {item!r}")
+        a.seeds_by_method[name] = int(count)
     if a.tiny:
         a.m, a.methods, a.seeds, a.n_train = [10, 20], ["me", "random", "sb", "fitc"], 2, 250
         a.n_em_iter, a.fitc_steps = 2, 5
+    if a.paper:
+        a.m, a.methods = list(range(200, 2001, 200)), ["me", "ig", "cs", "sb", "random", "fitc"]
+        a.seeds_by_method, a.batch_size, a.n_em_iter = dict(PAPER_SEEDS), 1, 10
+        a.fitc_steps = a.fitc_m_max = a.fitc_opt_samples = a.m_step_max_samples = None
+        a.n_train, a.resume = None, True
+        if a.out == p.get_default("out"):
+            a.out = "results/fig2-paper"
     return a
+
+
+def code_version() -> str:
+    """``git describe`` of the checkout that runs (``-dirty`` if it has local changes)."""
+    try:
+        return subprocess.run(
+            ["git", "describe", "--always", "--dirty", "--abbrev=12"], capture_output=True,
+            text=True, timeout=10, cwd=Path(__file__).resolve().parent,
+        ).stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def check_resumable(out: Path, a: argparse.Namespace) -> None:
+    """Refuse to resume into results that were produced with other settings."""
+    meta_path = out / "fig2.json"
+    if not (a.resume and meta_path.is_file()):
+        return
+    old = json.loads(meta_path.read_text()).get("machine", {}).get("config", {})
+    differ = {k: (old.get(k), getattr(a, k)) for k in RESULT_SETTINGS
+              if k in old and old.get(k) != getattr(a, k)}
+    if differ:
+        raise SystemExit(
+            f"{out} holds results of another configuration ({differ}, old vs new); "
+            "use another --out or the same settings"
+        )
+    csv_path = out / "fig2.csv"
+    # a run killed in mid-write can leave a line without its newline
+    if csv_path.is_file() and not csv_path.read_bytes().endswith(b"\n"):
+        with csv_path.open("a") as f:
+            f.write("\n")
 
 
 def jobs(a: argparse.Namespace) -> list[tuple[str, int, int]]:
@@ -78,7 +143,8 @@ def jobs(a: argparse.Namespace) -> list[tuple[str, int, int]]:
             method = "fitc" if name == "fitc" else f"dtc-{name}"
             if method == "fitc" and a.fitc_m_max is not None and m > a.fitc_m_max:
                 continue
-            seeds = range(a.seeds) if name in RANDOM_METHODS else range(1)
+            count = a.seeds_by_method.get(name, a.seeds if name in RANDOM_METHODS else 1)
+            seeds = range(count) if name in RANDOM_METHODS else range(1)
             out += [(method, m, s) for s in seeds]
     return out
 
@@ -129,19 +195,23 @@ def main(argv=None) -> Path:
         return out
     info = machine_info()
     info["config"] = vars(a)
+    info["code_version"] = code_version()
     print_machine(info)
+    out = Path(a.out)
+    check_resumable(out, a)
     ds = load_sarcos(a.dataset, root=a.data_root)
     if a.n_train:
         ds = ds.subsample_train(a.n_train)
     dedup = ds.deduplicated()
     print(f"{ds.name}: n={ds.X_train.shape[0]}, test={ds.X_test.shape[0]}, "
           f"dedup test={dedup.X_test.shape[0]}, DoF {a.dof + 1}", flush=True)
-    out = Path(a.out)
     w = ResultWriter(out, "fig2", info, FIELDS, resume=a.resume)
     cfg = {"n_em_iter": a.n_em_iter, "fitc_steps": a.fitc_steps,
            "fitc_opt_samples": a.fitc_opt_samples, "m_step_max_samples": a.m_step_max_samples,
            "batch_size": a.batch_size}
-    todo = [j for j in jobs(a) if not w.done(method=j[0], m=float(j[1]), seed=float(j[2]))]
+    todo = [j for j in jobs(a)
+            if not w.done(method=j[0], m=float(j[1]), seed=float(j[2]), status="ok")]
+    print(f"{len(todo)} of {len(jobs(a))} fits to run (code {info['code_version']})", flush=True)
     bar = tqdm(todo, desc="fig2", unit="fit")
     for method, m, seed in bar:
         bar.set_postfix_str(f"{method} m={m} seed={seed}")

@@ -1,0 +1,96 @@
+"""benchmarks/paper_fig2.py: the paper's grid, and resuming an interrupted run."""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+import sys
+from collections import Counter
+from pathlib import Path
+
+import pytest
+
+from greedygp.datasets import DATA_ENV, data_root
+
+BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
+needs_data = pytest.mark.skipif(
+    not (data_root() / "Sarcos_data.mat").is_file(),
+    reason=f"IAS SARCOS data not found in {data_root()} (set ${DATA_ENV})",
+)
+
+
+@pytest.fixture(scope="module")
+def fig2():
+    sys.path.insert(0, str(BENCH))
+    spec = importlib.util.spec_from_file_location("bench_paper_fig2", BENCH / "paper_fig2.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _rows(path: Path) -> list[dict]:
+    with path.open() as f:
+        return list(csv.DictReader(f))
+
+
+def test_paper_configuration_is_the_papers_grid(fig2):
+    a = fig2.parse_args(["--paper"])
+    jobs = fig2.jobs(a)
+    grid = list(range(200, 2001, 200))
+    per_m = Counter(method for method, _, _ in jobs)
+    expected = {"dtc-me": 1, "dtc-ig": 1, "dtc-cs": 1, "dtc-sb": 1, "dtc-random": 10, "fitc": 1}
+    assert per_m == {k: v * len(grid) for k, v in expected.items()}
+    for method, count in expected.items():
+        for m in grid:
+            seeds = sorted(s for meth, mm, s in jobs if meth == method and mm == m)
+            assert seeds == list(range(count)), (method, m, seeds)
+    # B = 1, 10 EM steps, all rows for the M-steps and for FITC (150 + m/4 steps)
+    assert a.batch_size == 1 and a.n_em_iter == 10 and a.fitc_steps is None
+    assert a.m_step_max_samples is None and a.fitc_opt_samples is None and a.n_train is None
+    assert a.resume and a.out == "results/fig2-paper"
+
+
+def test_paper_and_tiny_are_exclusive(fig2):
+    with pytest.raises(SystemExit):
+        fig2.parse_args(["--paper", "--tiny"])
+
+
+def test_method_seeds_override(fig2):
+    a = fig2.parse_args(["--m", "200", "--methods", "me", "random", "sb", "--seeds", "3",
+                         "--method-seeds", "random=5"])
+    counts = Counter(method for method, _, _ in fig2.jobs(a))
+    assert counts == {"dtc-me": 1, "dtc-random": 5, "dtc-sb": 3}
+    with pytest.raises(SystemExit):
+        fig2.parse_args(["--method-seeds", "random=0"])
+
+
+@pytest.mark.data
+@needs_data
+def test_tiny_run_resumes_after_interruption(fig2, tmp_path):
+    args = ["--tiny", "--out", str(tmp_path)]
+    n_jobs = len(fig2.jobs(fig2.parse_args(args)))
+    out = fig2.main(args)
+    full = _rows(out / "fig2.csv")
+    assert len(full) == n_jobs and all(r["status"] == "ok" for r in full)
+
+    # an interrupted run: three rows written, the third failed, the fourth cut mid-line
+    header = ",".join(full[0].keys())
+    kept = full[:3]
+    kept[2] = dict(kept[2], status="error: MemoryError")
+    lines = [header] + [",".join(r.values()) for r in kept]
+    (out / "fig2.csv").write_text("\n".join(lines) + "\n" + ",".join(full[3].values())[:12])
+    fig2.main(args + ["--resume"])
+    rows = _rows(out / "fig2.csv")
+    ok = [r for r in rows if r["status"] == "ok"]
+    keys = Counter((r["method"], r["m"], r["seed"]) for r in ok)
+    assert len(keys) == n_jobs and set(keys.values()) == {1}, keys  # each fit once, none lost
+    # the two finished fits were kept, not refitted
+    assert [r["fit_time"] for r in ok[:2]] == [r["fit_time"] for r in full[:2]]
+
+    # resuming a complete run fits nothing
+    fig2.main(args + ["--resume"])
+    assert len(_rows(out / "fig2.csv")) == len(rows)
+
+    # and results of another configuration are not mixed in
+    with pytest.raises(SystemExit, match="another configuration"):
+        fig2.main(args + ["--resume", "--batch-size", "2"])
