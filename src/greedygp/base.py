@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 from sklearn.utils.validation import check_is_fitted, validate_data
 
-from . import __version__
+from . import __version__, _gpr
 from .dtc import predict as predict_output
 from .kernels import Hyperparameters
 from .model_file import ModelFileContents, ModelFileError, OutputPredictor, read_model, write_model
@@ -167,6 +167,10 @@ class GPPredictorMixin:
         )
         self._y_2d = y.ndim == 2
         Y = y.reshape(y.shape[0], -1)
+        # the GP models the residual of the prior mean (semi-parametric model)
+        prior = self._prior_mean_at_fit(X, Y.shape[1])
+        if prior is not None:
+            Y = Y - prior
         self.x_mean_, self.x_scale_ = standardize_columns(X)
         # per column, so each output's model is independent of the others bit for bit
         columns = [standardize_columns(np.ascontiguousarray(Y[:, [j]])) for j in range(Y.shape[1])]
@@ -176,38 +180,235 @@ class GPPredictorMixin:
         return (X - self.x_mean_) / self.x_scale_, (Y - y_mean) / y_scale
 
     def predict(
-        self, X: Any, return_std: bool = False, include_noise: bool = False
+        self,
+        X: Any,
+        return_std: bool = False,
+        return_cov: bool = False,
+        include_noise: bool = False,
     ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
-        """Predictive mean (eq. 6) and optionally its standard deviation.
+        """Predictive mean (eq. 6) and optionally its standard deviation or covariance.
+
+        As scikit-learn's ``GaussianProcessRegressor.predict``, except that the
+        standard deviation and covariance are those of the latent function unless
+        ``include_noise=True`` (scikit-learn's include the noise only if the kernel
+        has a ``WhiteKernel``).
 
         Parameters
         ----------
         X : array-like of shape (n_test, d)
         return_std : bool
             Also return the predictive standard deviation.
+        return_cov : bool
+            Also return the joint predictive covariance of the test points
+            (``O(n_test^2)`` memory); at most one of ``return_std`` and
+            ``return_cov`` may be set.
         include_noise : bool
-            With ``return_std``, the standard deviation of a noisy observation
-            (latent variance + ``sn2``) instead of the latent function's.
+            The standard deviation or covariance of noisy observations (latent
+            variance + ``sn2``) instead of the latent function's.
 
         Returns
         -------
         mean : ndarray of shape (n_test,) or (n_test, k)
-            In the units of the training targets.
+            In the units of the training targets, with ``prior_mean(X)`` added.
         std : ndarray of the same shape, if ``return_std``
+        cov : ndarray of shape (n_test, n_test) or (n_test, n_test, k), if ``return_cov``
+            scikit-learn's layout for several outputs.
+        """
+        if return_std and return_cov:
+            raise ValueError("at most one of return_std and return_cov can be requested")
+        check_is_fitted(self, "predictors_")
+        X = validate_data(self, X, reset=False, dtype=np.float64)
+        Z = (X - self.x_mean_) / self.x_scale_
+        prior = self._prior_mean_at_prediction(X)
+        means, spreads = [], []
+        for j, out in enumerate(self.predictors_):
+            mean, var = predict_output(out, Z, return_var=return_std)
+            means.append(out.y_mean + out.y_scale * mean + (0.0 if prior is None else prior[:, j]))
+            if return_std:
+                if include_noise:
+                    var = var + out.hyperparameters.noise_var
+                spreads.append(out.y_scale * np.sqrt(var))
+            elif return_cov:
+                cov = _gpr.output_covariance(out, Z, include_noise=include_noise)
+                spreads.append(out.y_scale**2 * cov)
+        if not self._y_2d:
+            return (means[0], spreads[0]) if spreads else means[0]
+        mean_2d = np.column_stack(means)
+        if return_std:
+            return mean_2d, np.column_stack(spreads)
+        if return_cov:
+            return mean_2d, np.stack(spreads, axis=-1)
+        return mean_2d
+
+    def sample_y(
+        self, X: Any, n_samples: int = 1, random_state: Any = 0, *, include_noise: bool = False
+    ) -> np.ndarray:
+        """Draw functions from the predictive distribution at ``X``.
+
+        As scikit-learn's ``GaussianProcessRegressor.sample_y``: joint draws from
+        ``N(mean, cov)`` of :meth:`predict` with ``return_cov=True``, independent
+        across outputs.
+
+        Parameters
+        ----------
+        X : array-like of shape (n_test, d)
+        n_samples : int
+            Draws per output.
+        random_state : int, RandomState instance or None, default=0
+            scikit-learn's default of 0 makes repeated calls return the same draws.
+        include_noise : bool
+            Draw noisy observations instead of latent function values.
+
+        Returns
+        -------
+        samples : ndarray of shape (n_test, n_samples) or (n_test, k, n_samples)
         """
         check_is_fitted(self, "predictors_")
         X = validate_data(self, X, reset=False, dtype=np.float64)
         Z = (X - self.x_mean_) / self.x_scale_
-        means, stds = [], []
-        for out in self.predictors_:
-            mean, var = predict_output(out, Z, return_var=return_std)
-            means.append(out.y_mean + out.y_scale * mean)
-            if return_std:
-                if include_noise:
-                    var = var + out.hyperparameters.noise_var
-                stds.append(out.y_scale * np.sqrt(var))
-        shape = (lambda a: np.column_stack(a)) if self._y_2d else (lambda a: a[0])
-        return (shape(means), shape(stds)) if return_std else shape(means)
+        prior = self._prior_mean_at_prediction(X)
+        means, covariances = [], []
+        for j, out in enumerate(self.predictors_):
+            mean, _ = predict_output(out, Z)
+            shift = 0.0 if prior is None else prior[:, j]
+            means.append(out.y_mean + out.y_scale * mean + shift)
+            cov = _gpr.output_covariance(out, Z, include_noise=include_noise)
+            covariances.append(out.y_scale**2 * cov)
+        return _gpr.draw_samples(means, covariances, n_samples, random_state, self._y_2d)
+
+    # ------------------------------------------------------- marginal likelihood
+    def log_marginal_likelihood(
+        self, theta: Any = None, eval_gradient: bool = False
+    ) -> float | np.ndarray | tuple[float | np.ndarray, np.ndarray]:
+        """Log marginal likelihood of the training targets, scikit-learn's meaning.
+
+        ``theta`` holds log hyperparameters in the caller's units,
+        ``[log lengthscale (d), log signal_var, log noise_var]`` (the logarithms of
+        :attr:`hyperparameters_`'s entries, see :attr:`theta_`); the model's
+        structure (the active set, or FITC's pseudo-inputs) stays as fitted. Unlike
+        scikit-learn with ``normalize_y=True``, the value is the density of ``y``
+        in the caller's units: it includes the Jacobian ``-n log y_scale`` of the
+        target standardisation, so values of models fitted to rescaled targets
+        compare correctly. Each output is its own model: with k outputs the result
+        has one entry per output (scikit-learn sums them).
+
+        Parameters
+        ----------
+        theta : array-like of shape (d + 2,) or (k, d + 2), default=None
+            ``None``: the value at the fitted hyperparameters,
+            :attr:`log_marginal_likelihood_value_`. Other values need the training
+            data, which a model loaded from a file does not have.
+        eval_gradient : bool
+            Also return the gradient with respect to ``theta`` (only with a
+            ``theta``, as in scikit-learn).
+
+        Returns
+        -------
+        log_likelihood : float or ndarray of shape (k,)
+        log_likelihood_gradient : ndarray of shape (d + 2,) or (k, d + 2)
+            Only if ``eval_gradient``.
+        """
+        check_is_fitted(self, "predictors_")
+        if theta is None:
+            if eval_gradient:
+                raise ValueError("the gradient can only be evaluated for a given theta")
+            return self.log_marginal_likelihood_value_
+        data = getattr(self, "_train_data", None)
+        if data is None:
+            raise ValueError(
+                "log_marginal_likelihood(theta) needs the training data, which this model "
+                "does not keep (it was loaded from a file or joined by stack_outputs); "
+                "theta=None gives the value at the fitted hyperparameters"
+            )
+        X_std, Y_std = data
+
+        def nll(output: int, hyperparameters: Hyperparameters) -> tuple[float, np.ndarray]:
+            return self._negative_log_likelihood(
+                output, hyperparameters, X_std, np.ascontiguousarray(Y_std[:, output])
+            )
+
+        return _gpr.log_marginal_likelihood_at(
+            theta,
+            eval_gradient,
+            x_scale=self.x_scale_,
+            y_scales=[out.y_scale for out in self.predictors_],
+            n_samples=X_std.shape[0],
+            y_2d=self._y_2d,
+            negative_log_likelihood=nll,
+        )
+
+    def _negative_log_likelihood(
+        self, output: int, hyperparameters: Hyperparameters, X: np.ndarray, y: np.ndarray
+    ) -> tuple[float, np.ndarray]:
+        """The model's NLL of standardised targets and its gradient in ``theta_std``."""
+        raise NotImplementedError(f"{type(self).__name__} has no likelihood at other theta")
+
+    def _fitted_negative_log_likelihoods(self) -> list[float]:
+        """Per output, the NLL (standardised units) at the fitted state."""
+        return list(self._raw_nll)
+
+    @property
+    def log_marginal_likelihood_value_(self) -> float | np.ndarray:
+        """Log marginal likelihood at the fitted state, in the caller's units.
+
+        ``-NLL_std - n log y_scale`` per output: a float for 1-D targets, else an
+        array of shape (k,).
+        """
+        check_is_fitted(self, "predictors_")
+        values = np.array(
+            [
+                -nll - self.n_samples_ * math.log(out.y_scale)
+                for nll, out in zip(
+                    self._fitted_negative_log_likelihoods(), self.predictors_, strict=True
+                )
+            ]
+        )
+        return values if self._y_2d else float(values[0])
+
+    @property
+    def theta_(self) -> np.ndarray:
+        """Fitted ``[log lengthscale, log signal_var, log noise_var]``, caller's units.
+
+        Shape (d + 2,), or (k, d + 2) for 2-D targets: the point at which
+        ``log_marginal_likelihood(theta_)`` equals :attr:`log_marginal_likelihood_value_`.
+        """
+        check_is_fitted(self, "predictors_")
+        rows = np.array(
+            [
+                _gpr.theta_from_standardised(out.hyperparameters, self.x_scale_, out.y_scale)
+                for out in self.predictors_
+            ]
+        )
+        return rows if self._y_2d else rows[0]
+
+    # ---------------------------------------------------------------- prior mean
+    def _prior_mean_at_fit(self, X: np.ndarray, n_outputs: int) -> np.ndarray | None:
+        """``prior_mean(X)`` [n, k] for the targets' residual, or None; records the flag."""
+        prior_mean = getattr(self, "prior_mean", None)
+        _gpr.check_prior_mean(prior_mean)
+        self._prior_mean_required = prior_mean is not None
+        if prior_mean is None:
+            return None
+        return _gpr.evaluate_prior_mean(prior_mean, X, n_outputs)
+
+    def _prior_mean_at_prediction(self, X: np.ndarray) -> np.ndarray | None:
+        """``prior_mean(X)`` [n_test, k] to add to the GP's mean, or None."""
+        prior_mean = getattr(self, "prior_mean", None)
+        required = bool(getattr(self, "_prior_mean_required", False))
+        if required and prior_mean is None:
+            raise ValueError(
+                "this model was fitted with a prior mean: pass the same function, "
+                "greedygp.load(path, prior_mean=f) or model.set_params(prior_mean=f)"
+            )
+        if not required and prior_mean is not None:
+            raise ValueError(
+                "prior_mean was set after fitting a model that has none; fit again with it, "
+                "or set prior_mean=None"
+            )
+        if prior_mean is None:
+            return None
+        _gpr.check_prior_mean(prior_mean)
+        return _gpr.evaluate_prior_mean(prior_mean, X, len(self.predictors_))
 
     # ------------------------------------------------------------------ files
     def _metadata(self) -> dict:
@@ -226,6 +427,13 @@ class GPPredictorMixin:
             "y_2d": bool(self._y_2d),
             "feature_names": [str(f) for f in getattr(self, "feature_names_in_", [])],
             "outputs": self._output_metadata(),
+            # the file predicts only the residual: whoever loads it adds prior_mean(X)
+            _gpr.PRIOR_MEAN_REQUIRED_KEY: bool(getattr(self, "_prior_mean_required", False)),
+            _gpr.PRIOR_MEAN_NAME_KEY: (
+                _gpr.prior_mean_name(self.prior_mean)
+                if getattr(self, "prior_mean", None) is not None
+                else None
+            ),
         }
 
     def _output_metadata(self) -> list[dict]:
@@ -263,6 +471,7 @@ class GPPredictorMixin:
         if names:
             self.feature_names_in_ = np.asarray(names, dtype=object)
         self.n_samples_ = int(meta.get("n_samples", 0))
+        self._prior_mean_required = meta.get(_gpr.PRIOR_MEAN_REQUIRED_KEY, False) is True
 
 
 def stack_outputs(models: list) -> GPPredictorMixin:
@@ -313,11 +522,31 @@ def stack_outputs(models: list) -> GPPredictorMixin:
     outputs = [o for model in models for o in model.predictors_]
     stacked = type(first)(**first.get_params())
     stacked._restore(ModelFileContents(first.x_mean_, first.x_scale_, outputs, metadata))
+    # each model's prior mean covers its own outputs (None: zero)
+    priors = [getattr(model, "prior_mean", None) for model in models]
+    if any(f is not None for f in priors):
+        stacked.prior_mean = _gpr.StackedPriorMean(
+            [(f, len(model.predictors_)) for f, model in zip(priors, models, strict=True)]
+        )
+        stacked._prior_mean_required = True
     return stacked
 
 
-def load(path: str | os.PathLike):
+def load(path: str | os.PathLike, *, prior_mean: Any = None):
     """Load a model file written by ``save()``; returns a fitted estimator.
+
+    Parameters
+    ----------
+    path : str or path-like
+    prior_mean : callable or None
+        The prior mean the model was fitted with, if its file says one is required
+        (a function cannot be stored in the file). Without it, such a model refuses
+        to predict instead of returning the residual alone.
+
+    Returns
+    -------
+    estimator
+        Fitted, of the class that wrote the file.
 
     Raises
     ------
@@ -335,4 +564,9 @@ def load(path: str | os.PathLike):
     }
     model = cls(**params)
     model._restore(contents)
+    if prior_mean is not None:
+        _gpr.check_prior_mean(prior_mean)
+        if not model._prior_mean_required:
+            raise ValueError(f"{path}: this model was fitted without a prior mean")
+        model.prior_mean = prior_mean
     return model

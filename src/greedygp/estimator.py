@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import replace
 from typing import Any
@@ -20,9 +21,12 @@ from sklearn.utils import check_random_state
 from sklearn.utils.validation import check_is_fitted
 from threadpoolctl import threadpool_limits
 
+from . import _gpr
 from .base import GPPredictorMixin, check_integer_params, initial_hyperparameters, register
 from .criteria import CRITERIA, Selector
+from .dtc import negative_log_likelihood
 from .em import Progress, fit_dtc
+from .kernels import Hyperparameters
 from .model_file import ModelFileContents
 
 __all__ = ["SparseGPRegressor"]
@@ -83,6 +87,14 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
     callback : callable or None, default=None
         Called with a :class:`greedygp.em.Progress` after every inserted block and
         M-step (the CLI draws its progress bar from it).
+    prior_mean : callable or None, default=None
+        A function ``X (n, d) -> y (n,) or (n, k)`` in the caller's units: the GP
+        models ``y - prior_mean(X)`` and prediction adds ``prior_mean(X)`` back
+        (a semi-parametric model, e.g. rigid-body inverse dynamics with the GP on
+        the residual). Not stored in model files: the file records that one is
+        required, and ``greedygp.load(path, prior_mean=f)`` takes it again.
+    verbose : bool, default=False
+        Show a tqdm progress bar per output on standard error during ``fit``.
 
     Attributes
     ----------
@@ -99,6 +111,15 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         What prediction uses, in standardised units.
     fit_time_ : list of float
         Per output, seconds spent in :func:`greedygp.em.fit_dtc`.
+    n_active_ : ndarray of int, shape (k,)
+        Per output, the final active-set size; below ``min(n_active, n_samples)``
+        when the rest of the points were numerical duplicates of the active set
+        (a warning says so).
+    n_iter_ : ndarray of int, shape (k,)
+        Per output, the generalized-EM M-steps run.
+    log_marginal_likelihood_value_ : float or ndarray of shape (k,)
+        Eq. 4 at the fitted state in the caller's target units (see
+        :meth:`log_marginal_likelihood`).
     n_features_in_ : int
     """
 
@@ -120,6 +141,8 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         blas_threads: int | None = None,
         random_state: Any = None,
         callback: Callable[[Progress], None] | None = None,
+        prior_mean: Callable[[np.ndarray], Any] | None = None,
+        verbose: bool = False,
     ):
         self.n_active = n_active
         self.criterion = criterion
@@ -137,6 +160,8 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self.blas_threads = blas_threads
         self.random_state = random_state
         self.callback = callback
+        self.prior_mean = prior_mean
+        self.verbose = verbose
 
     def _check_params(self) -> None:
         if self.criterion not in CRITERIA:
@@ -190,12 +215,47 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         k = Y.shape[1]
         self.predictors_, self.active_set_, self.nll_trace_, self.fit_time_ = [], [], [], []
         self._raw_nll = []
-        for j in range(k):
-            callback = None
-            if self.callback is not None:
+        self._train_data = (Z, Y)  # for log_marginal_likelihood(theta)
+        self.n_iter_ = np.zeros(k, dtype=int)
+        bar = _gpr.FitProgressBar("pt") if self.verbose else None
+        try:
+            self._fit_outputs(Z, Y, rng, bar)
+        finally:
+            if bar is not None:
+                bar.close()
+        self.n_active_ = np.array([a.size for a in self.active_set_], dtype=int)
+        asked = min(int(self.n_active), n)
+        if np.any(self.n_active_ < asked):
+            warnings.warn(
+                f"only {self.n_active_.min()} of the {asked} active points asked for could be "
+                "used: the other points are numerical duplicates of the active set under the "
+                "learned hyperparameters (see n_active_)",
+                UserWarning,
+                stacklevel=3,
+            )
+        return self
 
-                def callback(progress: Progress, j=j) -> None:
-                    self.callback(replace(progress, output=j, n_outputs=k))
+    def _fit_outputs(
+        self,
+        Z: np.ndarray,
+        Y: np.ndarray,
+        rng: np.random.Generator,
+        bar: _gpr.FitProgressBar | None,
+    ) -> None:
+        k = Y.shape[1]
+        for j in range(k):
+
+            def callback(progress: Progress, j: int = j) -> None:
+                progress = replace(progress, output=j, n_outputs=k)
+                if progress.stage == "m_step":
+                    self.n_iter_[j] += 1
+                if bar is not None:
+                    postfix = {"em": f"{progress.em_iteration}/{progress.n_em_iter}"}
+                    if progress.nll is not None:
+                        postfix["nll"] = f"{progress.nll:.4g}"
+                    bar.update(j, k, progress.n_active, progress.n_active_target, **postfix)
+                if self.callback is not None:
+                    self.callback(progress)
 
             selector = Selector(
                 self.criterion,
@@ -235,7 +295,6 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             self.active_set_.append(result.state.active_set.copy())
             self.nll_trace_.append(list(result.nll_trace))
             self._raw_nll.append(result.nll_trace[-1])
-        return self
 
     @property
     def hyperparameters_(self) -> list[dict]:
@@ -250,20 +309,13 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             for out in self.predictors_
         ]
 
-    def log_marginal_likelihood(self) -> float | np.ndarray:
-        """Eq. 4 at the fitted state, in the caller's target units.
-
-        ``log q(y) = -NLL_std - n log(y_scale)`` (the Jacobian of the target
-        standardisation). A float for 1-D targets, else an array of shape (k,).
-        """
-        check_is_fitted(self, "predictors_")
-        values = np.array(
-            [
-                -nll - self.n_samples_ * math.log(out.y_scale)
-                for nll, out in zip(self._raw_nll, self.predictors_, strict=True)
-            ]
+    def _negative_log_likelihood(
+        self, output: int, hyperparameters: Hyperparameters, X: np.ndarray, y: np.ndarray
+    ) -> tuple[float, np.ndarray]:
+        # eq. 4 / corrected eq. 11 with this output's fitted active set fixed
+        return negative_log_likelihood(
+            hyperparameters.to_vector(), X, y, self.active_set_[output], chunk_size=self.chunk_size
         )
-        return values if self._y_2d else float(values[0])
 
     def _output_metadata(self) -> list[dict]:
         return [
