@@ -63,6 +63,7 @@ from scipy.optimize import minimize
 from sklearn.base import BaseEstimator, RegressorMixin
 from sklearn.utils.validation import check_is_fitted
 
+from . import _gpr
 from ._linalg import jittered_cholesky, solve_lower, solve_upper_from_lower
 from .base import GPPredictorMixin, check_integer_params, initial_hyperparameters, register
 from .kernels import Hyperparameters
@@ -435,6 +436,12 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         Seeds the random subsets (pseudo-input initialisation, optimization rows).
     callback : callable or None
         Called with a dict ``{"output", "evaluation", "nll"}`` after each evaluation.
+    prior_mean : callable or None, default=None
+        A function ``X (n, d) -> y (n,) or (n, k)`` in the caller's units; the GP
+        models the residual ``y - prior_mean(X)`` and prediction adds it back (as
+        for :class:`SparseGPRegressor`).
+    verbose : bool, default=False
+        Show a tqdm progress bar per output (likelihood evaluations) during ``fit``.
 
     Attributes
     ----------
@@ -448,6 +455,14 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         FITC NLL (standardized units) at every evaluation, per output.
     fit_time_ : list of float
         Seconds per output.
+    n_active_ : ndarray of int, shape (k,)
+        Pseudo-inputs per output, ``min(n_inducing, n_samples)``.
+    n_iter_ : ndarray of int, shape (k,)
+        Likelihood-and-gradient evaluations per output (``n_steps`` caps both the
+        L-BFGS-B iterations and these).
+    log_marginal_likelihood_value_ : float or ndarray of shape (k,)
+        The FITC log marginal likelihood at the fitted state, in the caller's
+        target units (see :meth:`log_marginal_likelihood`).
     n_features_in_ : int
     """
 
@@ -463,6 +478,8 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         optimize_max_samples: int | None = None,
         random_state: int | np.random.Generator | None = None,
         callback: Callable[[dict], None] | None = None,
+        prior_mean: Callable[[np.ndarray], Any] | None = None,
+        verbose: bool = False,
     ):
         self.n_inducing = n_inducing
         self.n_steps = n_steps
@@ -474,6 +491,8 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self.optimize_max_samples = optimize_max_samples
         self.random_state = random_state
         self.callback = callback
+        self.prior_mean = prior_mean
+        self.verbose = verbose
 
     def _check_params(self) -> None:
         check_integer_params(
@@ -508,7 +527,37 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self.nll_trace_: list[list[float]] = []
         self.fit_time_: list[float] = []
         self._nll: list[float] = []
-        for k in range(Ys.shape[1]):
+        self._train_data = (Xs, Ys)  # for log_marginal_likelihood(theta)
+        bar = _gpr.FitProgressBar("eval") if self.verbose else None
+        try:
+            self._fit_outputs(Xs, Ys, m, n_steps, rng, bar)
+        finally:
+            if bar is not None:
+                bar.close()
+        self.n_active_ = np.array([out.n_active for out in self.predictors_], dtype=int)
+        self.n_iter_ = np.array([len(trace) for trace in self.nll_trace_], dtype=int)
+        return self
+
+    def _fit_outputs(
+        self,
+        Xs: np.ndarray,
+        Ys: np.ndarray,
+        m: int,
+        n_steps: int,
+        rng: np.random.Generator,
+        bar: _gpr.FitProgressBar | None,
+    ) -> None:
+        n = Xs.shape[0]
+        n_outputs = Ys.shape[1]
+
+        def callback(event: dict) -> None:
+            if bar is not None:
+                nll = f"{event['nll']:.4g}"
+                bar.update(event["output"], n_outputs, event["evaluation"], n_steps, nll=nll)
+            if self.callback is not None:
+                self.callback(event)
+
+        for k in range(n_outputs):
             t0 = time.perf_counter()
             hyp0 = initial_hyperparameters(
                 self.lengthscale,
@@ -534,7 +583,7 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
                 n_steps,
                 self.optimize_inducing,
                 int(self.chunk_size),
-                self.callback,
+                callback,
                 k,
             )
             st = fitc_fit_state(hyp, Z, Xs, Ys[:, k], chunk_size=int(self.chunk_size))
@@ -553,7 +602,6 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             self.nll_trace_.append(trace)
             self._nll.append(st.nll)
             self.fit_time_.append(time.perf_counter() - t0)
-        return self
 
     @property
     def hyperparameters_(self) -> list[dict]:
@@ -567,6 +615,22 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             }
             for out in self.predictors_
         ]
+
+    def _negative_log_likelihood(
+        self, output: int, hyperparameters: Hyperparameters, X: np.ndarray, y: np.ndarray
+    ) -> tuple[float, np.ndarray]:
+        # the FITC NLL with this output's fitted pseudo-inputs fixed
+        nll, grad_theta, _ = fitc_nll_and_grad(
+            hyperparameters,
+            self.predictors_[output].active_inputs,
+            X,
+            y,
+            chunk_size=int(self.chunk_size),
+        )
+        return nll, grad_theta
+
+    def _fitted_negative_log_likelihoods(self) -> list[float]:
+        return list(self._nll)
 
     def _output_metadata(self) -> list[dict]:
         return [
