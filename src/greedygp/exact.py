@@ -29,6 +29,7 @@ Model files: an exact GP is not written to the sparse model-file format (its
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -36,6 +37,7 @@ from scipy.optimize import minimize
 from sklearn.base import BaseEstimator, RegressorMixin
 from sklearn.utils.validation import check_is_fitted, validate_data
 
+from . import _gpr
 from ._linalg import jittered_cholesky, solve_lower, solve_upper_from_lower
 from .base import check_integer_params, initial_hyperparameters, standardize_columns
 from .kernels import Hyperparameters
@@ -110,6 +112,13 @@ class ExactGPRegressor(RegressorMixin, BaseEstimator):
         Rows per block when building ``K`` and when predicting.
     random_state : int, Generator or None
         Seeds the subset.
+    prior_mean : callable or None, default=None
+        A function ``X (n, d) -> y (n,) or (n, k)`` in the caller's units; the GP
+        models the residual ``y - prior_mean(X)`` and prediction adds it back (as
+        for :class:`SparseGPRegressor`).
+    verbose : bool, default=False
+        Show a tqdm progress bar per output (subset-likelihood evaluations) during
+        ``fit``.
 
     Attributes
     ----------
@@ -121,6 +130,12 @@ class ExactGPRegressor(RegressorMixin, BaseEstimator):
         Rows of the hyperparameter subset.
     fit_time_ : list of float
         Seconds per output (subset optimization plus the exact factorisation).
+    n_iter_ : ndarray of int, shape (k,)
+        L-BFGS-B iterations per output (0 with ``optimizer=None``).
+    log_marginal_likelihood_value_ : float or ndarray of shape (k,)
+        Log marginal likelihood of all n training targets at the fitted
+        hyperparameters, in the caller's target units (see
+        :meth:`log_marginal_likelihood`).
     """
 
     def __init__(
@@ -135,6 +150,8 @@ class ExactGPRegressor(RegressorMixin, BaseEstimator):
         keep_factor: bool = True,
         block_size: int = 2048,
         random_state: Any = None,
+        prior_mean: Callable[[np.ndarray], Any] | None = None,
+        verbose: bool = False,
     ):
         self.n_subset = n_subset
         self.optimizer = optimizer
@@ -146,6 +163,8 @@ class ExactGPRegressor(RegressorMixin, BaseEstimator):
         self.keep_factor = keep_factor
         self.block_size = block_size
         self.random_state = random_state
+        self.prior_mean = prior_mean
+        self.verbose = verbose
 
     def __sklearn_tags__(self):
         tags = super().__sklearn_tags__()
@@ -188,6 +207,10 @@ class ExactGPRegressor(RegressorMixin, BaseEstimator):
         self._y_2d = y.ndim == 2
         Y = y.reshape(y.shape[0], -1)
         n, d = X.shape
+        _gpr.check_prior_mean(self.prior_mean)
+        self._prior_mean_required = self.prior_mean is not None
+        if self.prior_mean is not None:
+            Y = Y - _gpr.evaluate_prior_mean(self.prior_mean, X, Y.shape[1])
         if self.standardize:
             self.x_mean_, self.x_scale_ = standardize_columns(X)
             self.y_mean_, self.y_scale_ = standardize_columns(Y)
@@ -204,7 +227,27 @@ class ExactGPRegressor(RegressorMixin, BaseEstimator):
         self.alpha_: list[np.ndarray] = []
         self._factors: list[np.ndarray | None] = []
         self.fit_time_: list[float] = []
-        for k in range(Ys.shape[1]):
+        self.n_iter_ = np.zeros(Ys.shape[1], dtype=int)
+        self._nll: list[float] = []
+        bar = _gpr.FitProgressBar("eval") if self.verbose else None
+        try:
+            self._fit_outputs(Xs, Ys, bounds, bar)
+        finally:
+            if bar is not None:
+                bar.close()
+        self._X_train = Xs
+        self._Y_train = Ys
+        return self
+
+    def _fit_outputs(
+        self,
+        Xs: np.ndarray,
+        Ys: np.ndarray,
+        bounds: list[tuple[float, float]],
+        bar: _gpr.FitProgressBar | None,
+    ) -> None:
+        n_outputs = Ys.shape[1]
+        for k in range(n_outputs):
             t0 = time.perf_counter()
             hyp0 = initial_hyperparameters(
                 self.lengthscale,
@@ -220,7 +263,12 @@ class ExactGPRegressor(RegressorMixin, BaseEstimator):
             if self.optimizer == "lbfgs" and self.max_iter > 0:
                 Xsub, ysub = Xs[self.subset_], Ys[self.subset_, k]
 
-                def fun(theta, Xsub=Xsub, ysub=ysub):
+                evaluations = [0]
+
+                def fun(theta, Xsub=Xsub, ysub=ysub, k=k, evaluations=evaluations):
+                    evaluations[0] += 1
+                    if bar is not None:
+                        bar.update(k, n_outputs, evaluations[0], int(self.max_iter))
                     try:
                         return exact_nll_and_grad(Hyperparameters.from_vector(theta), Xsub, ysub)
                     except np.linalg.LinAlgError:
@@ -236,40 +284,62 @@ class ExactGPRegressor(RegressorMixin, BaseEstimator):
                 )
                 if np.isfinite(res.fun):
                     hyp = Hyperparameters.from_vector(res.x)
+                self.n_iter_[k] = int(res.nit)
             # exact conditioning on all n rows: a = L^-T L^-1 y
             L = self._factorise(hyp, Xs)
             a = solve_upper_from_lower(L, solve_lower(L, Ys[:, k]))
+            # NLL of all n rows: ½ y^T a + Σ log L_ii + n/2 log 2π
+            n = Xs.shape[0]
+            self._nll.append(
+                0.5 * float(Ys[:, k] @ a) + float(np.sum(np.log(np.diag(L)))) + 0.5 * n * _LOG_2PI
+            )
             self.hyperparameters_.append(hyp)
             self.alpha_.append(a)
             self._factors.append(L if self.keep_factor else None)
             del L
             self.fit_time_.append(time.perf_counter() - t0)
-        self._X_train = Xs
-        return self
 
     def predict(
-        self, X: Any, return_std: bool = False, include_noise: bool = False
+        self,
+        X: Any,
+        return_std: bool = False,
+        return_cov: bool = False,
+        include_noise: bool = False,
     ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
-        """Exact predictive mean (and standard deviation), in blocks of test rows.
+        """Exact predictive mean (and standard deviation or covariance), in blocks of test rows.
+
+        Conventions as :meth:`greedygp.SparseGPRegressor.predict`: latent standard
+        deviation and covariance unless ``include_noise``.
 
         Parameters
         ----------
         X : array-like of shape (n*, d)
         return_std : bool
+        return_cov : bool
+            Also return the joint covariance of the test points, shape (n*, n*)
+            per output; at most one of ``return_std`` and ``return_cov``.
         include_noise : bool
-            With ``return_std``: ``sqrt(latent + sn2)`` instead of the latent std.
+            With ``return_std``: ``sqrt(latent + sn2)`` instead of the latent std;
+            with ``return_cov``: ``sn2`` added to the diagonal.
 
         Returns
         -------
         mean : ndarray of shape (n*,) or (n*, k)
+            With ``prior_mean(X)`` added.
         std : ndarray of the same shape, if ``return_std``
+        cov : ndarray of shape (n*, n*) or (n*, n*, k), if ``return_cov``
         """
+        if return_std and return_cov:
+            raise ValueError("at most one of return_std and return_cov can be requested")
         check_is_fitted(self, "alpha_")
         X = validate_data(self, X, reset=False, dtype=np.float64)
-        if return_std and any(f is None for f in self._factors):
-            raise ValueError("return_std needs the Cholesky factor: fit with keep_factor=True")
+        if (return_std or return_cov) and any(f is None for f in self._factors):
+            raise ValueError(
+                "return_std and return_cov need the Cholesky factor: fit with keep_factor=True"
+            )
+        prior = self._prior_mean_at_prediction(X)
         Xs = (X - self.x_mean_) / self.x_scale_
-        means, stds = [], []
+        means, spreads = [], []
         for k, (hyp, a, L) in enumerate(
             zip(self.hyperparameters_, self.alpha_, self._factors, strict=True)
         ):
@@ -284,12 +354,125 @@ class ExactGPRegressor(RegressorMixin, BaseEstimator):
                 if var is not None:
                     V = solve_lower(L, Ks)
                     var[rows] = np.maximum(kern.signal_var - np.einsum("ij,ij->j", V, V), 0.0)
-            means.append(self.y_mean_[k] + self.y_scale_[k] * mu)
-            if return_std:
+            shift = 0.0 if prior is None else prior[:, k]
+            means.append(self.y_mean_[k] + self.y_scale_[k] * mu + shift)
+            if var is not None:
                 v = var + hyp.noise_var if include_noise else var
-                stds.append(self.y_scale_[k] * np.sqrt(v))
-        shape = (lambda c: np.column_stack(c)) if self._y_2d else (lambda c: c[0])
-        return (shape(means), shape(stds)) if return_std else shape(means)
+                spreads.append(self.y_scale_[k] * np.sqrt(v))
+            elif return_cov:
+                cov = _gpr.exact_covariance(hyp, L, self._X_train, Xs, include_noise=include_noise)
+                spreads.append(self.y_scale_[k] ** 2 * cov)
+        if not self._y_2d:
+            return (means[0], spreads[0]) if spreads else means[0]
+        if return_std:
+            return np.column_stack(means), np.column_stack(spreads)
+        if return_cov:
+            return np.column_stack(means), np.stack(spreads, axis=-1)
+        return np.column_stack(means)
+
+    def sample_y(
+        self, X: Any, n_samples: int = 1, random_state: Any = 0, *, include_noise: bool = False
+    ) -> np.ndarray:
+        """Joint draws from the predictive distribution at ``X`` (scikit-learn's ``sample_y``).
+
+        Parameters
+        ----------
+        X : array-like of shape (n*, d)
+        n_samples : int
+        random_state : int, RandomState instance or None, default=0
+        include_noise : bool
+            Draw noisy observations instead of latent function values.
+
+        Returns
+        -------
+        samples : ndarray of shape (n*, n_samples) or (n*, k, n_samples)
+        """
+        mean, cov = self.predict(X, return_cov=True, include_noise=include_noise)
+        if self._y_2d:
+            means = [mean[:, k] for k in range(mean.shape[1])]
+            covariances = [cov[:, :, k] for k in range(cov.shape[2])]
+        else:
+            means, covariances = [mean], [cov]
+        return _gpr.draw_samples(means, covariances, n_samples, random_state, self._y_2d)
+
+    def _prior_mean_at_prediction(self, X: np.ndarray) -> np.ndarray | None:
+        required = bool(getattr(self, "_prior_mean_required", False))
+        if required != (self.prior_mean is not None):
+            raise ValueError(
+                "prior_mean must be the function the model was fitted with"
+                + (" (it has none)" if not required else "; it is missing")
+            )
+        if self.prior_mean is None:
+            return None
+        return _gpr.evaluate_prior_mean(self.prior_mean, X, len(self.alpha_))
+
+    def log_marginal_likelihood(
+        self, theta: Any = None, eval_gradient: bool = False
+    ) -> float | np.ndarray | tuple[float | np.ndarray, np.ndarray]:
+        """Log marginal likelihood of all n training targets (scikit-learn's meaning).
+
+        Conventions as :meth:`greedygp.SparseGPRegressor.log_marginal_likelihood`:
+        ``theta = [log lengthscale, log signal_var, log noise_var]`` in the caller's
+        units (:attr:`theta_`), the value includes ``-n log y_scale``, one value per
+        output. A ``theta`` costs ``O(n^3)`` time and ``O(n^2)`` memory.
+
+        Parameters
+        ----------
+        theta : array-like of shape (d + 2,) or (k, d + 2), default=None
+            ``None``: :attr:`log_marginal_likelihood_value_`.
+        eval_gradient : bool
+            Also return the gradient with respect to ``theta``.
+
+        Returns
+        -------
+        log_likelihood : float or ndarray of shape (k,)
+        log_likelihood_gradient : ndarray of shape (d + 2,) or (k, d + 2)
+            Only if ``eval_gradient``.
+        """
+        check_is_fitted(self, "alpha_")
+        if theta is None:
+            if eval_gradient:
+                raise ValueError("the gradient can only be evaluated for a given theta")
+            return self.log_marginal_likelihood_value_
+
+        def nll(output: int, hyperparameters: Hyperparameters) -> tuple[float, np.ndarray]:
+            y = np.ascontiguousarray(self._Y_train[:, output])
+            return exact_nll_and_grad(hyperparameters, self._X_train, y)
+
+        return _gpr.log_marginal_likelihood_at(
+            theta,
+            eval_gradient,
+            x_scale=self.x_scale_,
+            y_scales=[float(v) for v in self.y_scale_],
+            n_samples=self._X_train.shape[0],
+            y_2d=self._y_2d,
+            negative_log_likelihood=nll,
+        )
+
+    @property
+    def log_marginal_likelihood_value_(self) -> float | np.ndarray:
+        """Log marginal likelihood at the fitted hyperparameters, caller's units."""
+        check_is_fitted(self, "alpha_")
+        n = self._X_train.shape[0]
+        values = np.array(
+            [-nll - n * np.log(s) for nll, s in zip(self._nll, self.y_scale_, strict=True)]
+        )
+        return values if self._y_2d else float(values[0])
+
+    @property
+    def theta_(self) -> np.ndarray:
+        """Fitted ``[log lengthscale, log signal_var, log noise_var]``, caller's units.
+
+        Shape (d + 2,), or (k, d + 2) for 2-D targets.
+        """
+        check_is_fitted(self, "alpha_")
+        rows = np.array(
+            [
+                _gpr.theta_from_standardised(hyp, self.x_scale_, float(s))
+                for hyp, s in zip(self.hyperparameters_, self.y_scale_, strict=True)
+            ]
+        )
+        return rows if self._y_2d else rows[0]
 
     def save(self, path: Any) -> None:
         """Not supported: see the module docstring."""
