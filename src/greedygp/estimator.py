@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 from sklearn.base import BaseEstimator, RegressorMixin
 from sklearn.utils import check_random_state
-from sklearn.utils.validation import check_is_fitted
+from sklearn.utils.validation import check_is_fitted, validate_data
 from threadpoolctl import threadpool_limits
 
 from . import _gpr
@@ -28,6 +28,7 @@ from .dtc import negative_log_likelihood
 from .em import Progress, fit_dtc
 from .kernels import Hyperparameters
 from .model_file import ModelFileContents
+from .online import GrowthRule, OnlineDTC, check_rows
 
 __all__ = ["SparseGPRegressor"]
 
@@ -95,6 +96,19 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         required, and ``greedygp.load(path, prior_mean=f)`` takes it again.
     verbose : bool, default=False
         Show a tqdm progress bar per output on standard error during ``fit``.
+    forgetting : float, default=1.0
+        :meth:`partial_fit` only: ``lambda`` in (0, 1]. Each new row multiplies the
+        weight of every older row's data term by ``lambda`` (the prior ``sn2 I`` never
+        decays; DESIGN §8). 1 is exact.
+    max_active : int or None, default=None
+        :meth:`partial_fit` only: ``None`` keeps the active set fixed; an integer lets
+        it grow online up to this size, then replace points (:mod:`greedygp.online`).
+    growth_error : float, default=2.0
+        Growth: a row qualifies when ``|y - mu|`` exceeds this many noise standard
+        deviations ...
+    growth_variance : float, default=0.05
+        ... and its conditional variance given the active set exceeds this fraction
+        of ``sf2``.
 
     Attributes
     ----------
@@ -121,6 +135,8 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         Eq. 4 at the fitted state in the caller's target units (see
         :meth:`log_marginal_likelihood`).
     n_features_in_ : int
+    n_samples_seen_ : int
+        Rows used so far: the fit's plus those of every :meth:`partial_fit`.
     """
 
     def __init__(
@@ -143,6 +159,10 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         callback: Callable[[Progress], None] | None = None,
         prior_mean: Callable[[np.ndarray], Any] | None = None,
         verbose: bool = False,
+        forgetting: float = 1.0,
+        max_active: int | None = None,
+        growth_error: float = 2.0,
+        growth_variance: float = 0.05,
     ):
         self.n_active = n_active
         self.criterion = criterion
@@ -162,6 +182,10 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self.callback = callback
         self.prior_mean = prior_mean
         self.verbose = verbose
+        self.forgetting = forgetting
+        self.max_active = max_active
+        self.growth_error = growth_error
+        self.growth_variance = growth_variance
 
     def _check_params(self) -> None:
         if self.criterion not in CRITERIA:
@@ -215,6 +239,8 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         k = Y.shape[1]
         self.predictors_, self.active_set_, self.nll_trace_, self.fit_time_ = [], [], [], []
         self._raw_nll = []
+        self._online_b: list[np.ndarray] = []  # b = L_M^-1 V y per output, for partial_fit
+        self._online = None
         self._train_data = (Z, Y)  # for log_marginal_likelihood(theta)
         self.n_iter_ = np.zeros(k, dtype=int)
         bar = _gpr.FitProgressBar("pt") if self.verbose else None
@@ -233,6 +259,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
                 UserWarning,
                 stacklevel=3,
             )
+        self.n_samples_seen_ = n
         return self
 
     def _fit_outputs(
@@ -295,6 +322,108 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             self.active_set_.append(result.state.active_set.copy())
             self.nll_trace_.append(list(result.nll_trace))
             self._raw_nll.append(result.nll_trace[-1])
+            self._online_b.append(result.state.b[: result.state.m].copy())
+
+    def partial_fit(self, X: Any, y: Any) -> SparseGPRegressor:
+        """Add rows to the fitted posterior without the rows seen before (DESIGN §8).
+
+        With the active set and hyperparameters fixed (``max_active=None``) and
+        ``forgetting=1`` the update is exact: the model equals a batch DTC with the
+        same active set and hyperparameters on every row seen, whether rows come in
+        blocks or one at a time. One row costs ``O(m^2 + m d)`` per output (a Givens
+        update of ``L_M`` and ``b``); memory does not depend on the rows seen. With
+        ``forgetting < 1`` each call refactors ``M`` (``O(t m^2 + m^3)``), so feed
+        rows in blocks; with ``max_active`` the active set grows, approximately
+        (:mod:`greedygp.online` states the approximation and the replacement rule).
+
+        The input and target standardisation stays the one of the first ``fit``;
+        the hyperparameters are not re-learned. :meth:`log_marginal_likelihood` is
+        NaN after an update, and with growth ``active_set_`` is emptied (the active
+        points are no longer all training rows; ``predictors_`` holds them).
+
+        Parameters
+        ----------
+        X : array-like of shape (t, d)
+        y : array-like of shape (t,) or (t, k)
+            As in the fit.
+
+        Returns
+        -------
+        self
+
+        Raises
+        ------
+        ValueError
+            Rows with NaN or inf, a wrong number of features or outputs, or bad
+            online parameters; the model is then left unchanged.
+        """
+        if not hasattr(self, "predictors_"):
+            return self.fit(X, y)
+        options = self._online_options()
+        X = validate_data(
+            self, X, reset=False, dtype=np.float64, ensure_all_finite=False, ensure_2d=True
+        )
+        Y = np.asarray(y, dtype=np.float64)
+        k = len(self.predictors_)
+        if Y.ndim == 1 and k == 1:
+            Y = Y[:, None]
+        if Y.ndim != 2 or Y.shape != (X.shape[0], k):
+            raise ValueError(
+                f"expected targets of shape ({X.shape[0]},{'' if k == 1 else f' {k}'}) "
+                f"for {X.shape[0]} rows and {k} output(s), got shape {Y.shape}"
+            )
+        Z = (X - self.x_mean_) / self.x_scale_
+        Ys = [(Y[:, j] - out.y_mean) / out.y_scale for j, out in enumerate(self.predictors_)]
+        for ys in Ys:
+            check_rows(Z, ys, self.n_features_in_)
+        if self._online is None:
+            stored_b = getattr(self, "_online_b", None) or [None] * k
+            self._online = [
+                OnlineDTC.from_predictor(out, b, **options)
+                for out, b in zip(self.predictors_, stored_b, strict=True)
+            ]
+        states = self._online
+        snapshots = [state._arrays() for state in states]
+        try:
+            for state, ys in zip(states, Ys, strict=True):
+                state.forgetting, state.growth = options["forgetting"], options["growth"]
+                state.update(Z, ys)
+        except Exception:
+            for state, arrays in zip(states, snapshots, strict=True):
+                state._restore_arrays(arrays)
+            raise
+        self.predictors_ = [
+            state.predictor(out.y_mean, out.y_scale)
+            for state, out in zip(states, self.predictors_, strict=True)
+        ]
+        self.active_set_ = [
+            active if state.growth is None else np.zeros(0, dtype=np.intp)
+            for active, state in zip(self.active_set_, states, strict=True)
+        ]
+        self.n_samples_seen_ = int(getattr(self, "n_samples_seen_", self.n_samples_)) + X.shape[0]
+        self._raw_nll = [math.nan] * k
+        return self
+
+    def _online_options(self) -> dict:
+        """``forgetting`` and the growth rule, checked (``ValueError`` naming the problem)."""
+        forgetting = self.forgetting
+        if isinstance(forgetting, bool) or not isinstance(forgetting, (int, float, np.floating)):
+            raise ValueError(f"forgetting must be a number in (0, 1], got {forgetting!r}")
+        if not 0.0 < float(forgetting) <= 1.0:
+            raise ValueError(f"forgetting must be in (0, 1], got {forgetting!r}")
+        growth = None
+        if self.max_active is not None:
+            check_integer_params(self, {"max_active": 1})
+            largest = max(out.n_active for out in self.predictors_)
+            if self.max_active < largest:
+                raise ValueError(
+                    f"max_active ({self.max_active}) is below the fitted active-set size "
+                    f"({largest})"
+                )
+            growth = GrowthRule(
+                int(self.max_active), float(self.growth_error), float(self.growth_variance)
+            )
+        return {"forgetting": float(forgetting), "growth": growth}
 
     @property
     def hyperparameters_(self) -> list[dict]:
@@ -322,7 +451,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             {
                 "active_set": [int(i) for i in active],
                 "nll_trace": [float(v) for v in trace],
-                "negative_log_likelihood": float(nll),
+                "negative_log_likelihood": None if math.isnan(nll) else float(nll),
                 "fit_time": float(t),
             }
             for active, trace, nll, t in zip(
@@ -335,5 +464,8 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         outputs = contents.metadata.get("outputs") or [{} for _ in contents.outputs]
         self.active_set_ = [np.asarray(o.get("active_set", []), dtype=np.intp) for o in outputs]
         self.nll_trace_ = [list(o.get("nll_trace", [])) for o in outputs]
-        self._raw_nll = [float(o.get("negative_log_likelihood", math.nan)) for o in outputs]
+        nlls = [o.get("negative_log_likelihood") for o in outputs]
+        self._raw_nll = [math.nan if v is None else float(v) for v in nlls]
         self.fit_time_ = [float(o.get("fit_time", math.nan)) for o in outputs]
+        self.n_samples_seen_ = self.n_samples_
+        self._online_b, self._online = None, None  # b is recovered from alpha if needed
