@@ -459,7 +459,8 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         Pseudo-inputs per output, ``min(n_inducing, n_samples)``.
     n_iter_ : ndarray of int, shape (k,)
         Likelihood-and-gradient evaluations per output (``n_steps`` caps both the
-        L-BFGS-B iterations and these).
+        L-BFGS-B iterations and these; scipy may finish its line search one
+        evaluation past the cap).
     log_marginal_likelihood_value_ : float or ndarray of shape (k,)
         The FITC log marginal likelihood at the fitted state, in the caller's
         target units (see :meth:`log_marginal_likelihood`).
