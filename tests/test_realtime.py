@@ -210,9 +210,121 @@ def test_missing_file_and_directory(tmp_path):
     with pytest.raises(RealtimeError, match="cannot open") as info:
         RealtimePredictor.load(tmp_path / "nope.ggp")
     assert info.value.name == "GGRT_E_IO"
-    with pytest.raises(RealtimeError, match="cannot read") as info:
+    with pytest.raises(RealtimeError, match="not a regular file") as info:
         RealtimePredictor.load(tmp_path)
     assert info.value.name == "GGRT_E_IO"
+
+
+# ------------------------------------------- the file loader reads the header first
+
+_LOAD_SCRIPT = r"""
+import resource, sys, time
+from greedygp.realtime import RealtimeError, RealtimePredictor
+for path in sys.argv[1:]:
+    start = time.perf_counter()
+    try:
+        RealtimePredictor.load(path)
+        result = "loaded"
+    except RealtimeError as exc:
+        result = f"{exc.name} {exc.message}"
+    print(f"{time.perf_counter() - start:.3f}", result, flush=True)
+print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+"""
+
+
+def _load_in_child(*paths) -> tuple[list[tuple[float, str]], float]:
+    """Load each path in one child process (a hang or crash fails the test, not pytest).
+
+    Returns ([(seconds, "NAME message") per path], peak resident set of the child in MB).
+    """
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-c", _LOAD_SCRIPT, *map(str, paths)],
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr[-2000:]
+    lines = done.stdout.splitlines()
+    results = [(float(line.split(" ", 1)[0]), line.split(" ", 1)[1]) for line in lines[:-1]]
+    return results, int(lines[-1]) / 1024
+
+
+@pytest.mark.skipif(not hasattr(__import__("os"), "mkfifo"), reason="no FIFOs on this OS")
+def test_fifo_is_refused_without_blocking(tmp_path):
+    import os
+
+    fifo = tmp_path / "model.ggp"
+    os.mkfifo(fifo)
+    [(_, result)], _ = _load_in_child(fifo)  # the old loader blocked here until the timeout
+    assert result.startswith("GGRT_E_IO") and "not a regular file" in result
+
+
+@pytest.mark.skipif(not __import__("os").path.exists("/dev/zero"), reason="no /dev/zero")
+def test_device_is_refused():
+    with pytest.raises(RealtimeError, match="not a regular file") as info:
+        RealtimePredictor.load("/dev/zero")
+    assert info.value.name == "GGRT_E_IO"
+
+
+def _sparse_file(path, size: int, header: bytes) -> None:
+    with open(path, "wb") as f:
+        f.write(header)
+        f.truncate(size)
+
+
+def _header(total: int, magic: bytes = b"GREEDYGP", version: int = 1) -> bytes:
+    return magic + struct.pack("<IIQIIII", version, 1, total, 1, 1, 1, 0) + bytes(24)
+
+
+def test_large_files_are_refused_from_their_header_without_reading_them(tmp_path):
+    """300 MB of garbage, and a file over GGRT_MAX_FILE_SIZE (4 GiB): refused unread.
+
+    The old loader read the whole file into memory before looking at its header.
+    """
+    size = 300 * 2**20
+    cases = [
+        (size, b"\x7fELF" + bytes(60), "GGRT_E_NOT_MODEL"),
+        (size, _header(size, version=2), "GGRT_E_VERSION"),
+        (size, _header(size + 8), "GGRT_E_SIZE"),  # the declared size is not the file's
+        (2**32 + 72, _header(2**32 + 72), "GGRT_E_SIZE"),  # over the 4 GiB limit
+    ]
+    paths = []
+    for i, (file_size, header, _) in enumerate(cases):
+        paths.append(tmp_path / f"big{i}.ggp")
+        try:
+            _sparse_file(paths[-1], file_size, header)
+        except OSError as exc:
+            pytest.skip(f"cannot create a sparse {file_size}-byte file here: {exc}")
+    results, maxrss_mb = _load_in_child(*paths)
+    for (_, _, expected), (seconds, result) in zip(cases, results, strict=True):
+        assert result.startswith(expected), (expected, result)
+        assert seconds < 2, (result, seconds)
+    assert "over the loader's limit" in results[-1][1]
+    assert maxrss_mb < 250, maxrss_mb  # Python and numpy; the files are 300 MB and 4 GiB
+    # a consistent header is read in full, and then the checksum fails
+    path = tmp_path / "crc.ggp"
+    _sparse_file(path, 2**20, _header(2**20))
+    with pytest.raises(RealtimeError) as info:
+        RealtimePredictor.load(path)
+    assert info.value.name == "GGRT_E_CHECKSUM"
+
+
+def test_short_files_name_the_problem(tmp_path):
+    path = tmp_path / "short.ggp"
+    for data, expected in ((b"", "GGRT_E_SIZE"), (b"GREEDYGP", "GGRT_E_SIZE"),
+                           (b"hello", "GGRT_E_SIZE"), (b"not a model, really", "GGRT_E_NOT_MODEL"),
+                           (_header(72)[:64] + bytes(8), "GGRT_E_CHECKSUM")):
+        path.write_bytes(data)
+        with pytest.raises(RealtimeError) as info:
+            RealtimePredictor.load(path)
+        assert info.value.name == expected, (data, info.value)
+    # the whole corpus gives the same code through the file loader as from memory
+    for what, data, _ in malformed_corpus(0)[::7]:
+        path.write_bytes(data)
+        with pytest.raises(RealtimeError) as from_file:
+            RealtimePredictor.load(path)
+        with pytest.raises(RealtimeError) as from_memory:
+            RealtimePredictor.from_bytes(data)
+        assert from_file.value.name == from_memory.value.name, what
 
 
 # --------------------------------------------------------------- malformed files

@@ -83,7 +83,19 @@ GGRT_API const char *ggrt_strerror(int status);
 GGRT_API const char *ggrt_version(void);
 
 /*
- * Load and validate a model file. On success *out receives a model to release with
+ * The largest model file ggrt_load_file() reads, in bytes (4 GiB: seven outputs with
+ * m = 8000 and factors take 3.6 GB). Define it when compiling the library to change it.
+ */
+#ifndef GGRT_MAX_FILE_SIZE
+#define GGRT_MAX_FILE_SIZE 4294967296ull
+#endif
+
+/*
+ * Load and validate a model file. The 64-byte header is read first: a wrong magic or
+ * version, or a declared size that differs from the file's or exceeds
+ * GGRT_MAX_FILE_SIZE, is refused before anything else is read, and then exactly the
+ * declared size is read. Only regular files are read (a directory, FIFO or device
+ * gives GGRT_E_IO without blocking). On success *out receives a model to release with
  * ggrt_free() and GGRT_OK is returned; on failure *out is set to NULL, an error code
  * is returned and, when err != NULL and err_len > 0, a NUL-terminated message naming
  * the problem is written to err (truncated to err_len bytes).

@@ -19,14 +19,23 @@
  *                       the factor T does not exist (I - sn2 M^-1 not positive definite)
  * Prediction writes nothing but the caller's arrays and stack buffers.
  */
+#if !defined(_WIN32) && !defined(_POSIX_C_SOURCE)
+#define _POSIX_C_SOURCE 200809L /* open, fstat, read, close (the file loader only) */
+#endif
 #include "greedygp_rt.h"
 
+#include <errno.h>
 #include <math.h>
 #include <stdarg.h>
 #include <stdint.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <sys/stat.h>
+#if !defined(_WIN32)
+#include <fcntl.h>
+#include <unistd.h>
+#endif
 
 /* Function multi-versioning (GCC >= 11 on x86-64 glibc: ifunc, resolved once when the
  * library loads): the hot loops get x86-64-v4 (AVX-512) and x86-64-v3 (AVX2 + FMA)
@@ -465,6 +474,121 @@ int ggrt_load_memory_ex(const void *data, size_t size, unsigned flags, ggrt_mode
     return load_named((const unsigned char *)data, size, flags, out, &e);
 }
 
+/*
+ * The file loader reads the 64-byte header first and checks the magic, the version and
+ * the declared total size against the file's size and GGRT_MAX_FILE_SIZE; only then
+ * does it allocate and read exactly that many bytes. Non-regular files (directories,
+ * FIFOs, devices such as /dev/zero) are refused before any read; a FIFO is opened
+ * without blocking (O_NONBLOCK) so that it cannot hang the caller.
+ */
+#if defined(_WIN32)
+typedef struct {
+    FILE *f;
+} model_file;
+
+static int file_open(model_file *mf, const char *path, uint64_t *size, errsink *e) {
+    struct _stat64 st;
+    if (_stat64(path, &st) != 0) return fail(e, GGRT_E_IO, "cannot open the model file");
+    if ((st.st_mode & _S_IFMT) != _S_IFREG)
+        return fail(e, GGRT_E_IO, "not a regular file (a directory or a device?)");
+    mf->f = fopen(path, "rb");
+    if (!mf->f) return fail(e, GGRT_E_IO, "cannot open the model file");
+    *size = (uint64_t)st.st_size;
+    return GGRT_OK;
+}
+
+/* Read exactly n bytes; returns the number read (< n at end of file or on error). */
+static size_t file_read(model_file *mf, unsigned char *buf, size_t n) {
+    return fread(buf, 1, n, mf->f);
+}
+
+static void file_close(model_file *mf) {
+    if (mf->f) fclose(mf->f);
+}
+#else
+typedef struct {
+    int fd;
+} model_file;
+
+static int file_open(model_file *mf, const char *path, uint64_t *size, errsink *e) {
+    mf->fd = open(path, O_RDONLY | O_NONBLOCK | O_CLOEXEC);
+    if (mf->fd < 0) return fail(e, GGRT_E_IO, "cannot open the model file");
+    struct stat st;
+    if (fstat(mf->fd, &st) != 0) return fail(e, GGRT_E_IO, "cannot read the model file");
+    if (!S_ISREG(st.st_mode))
+        return fail(e, GGRT_E_IO,
+                    "not a regular file (is it a directory, a FIFO or a device?)");
+    if (st.st_size < 0) return fail(e, GGRT_E_IO, "cannot read the model file");
+    *size = (uint64_t)st.st_size;
+    return GGRT_OK;
+}
+
+static size_t file_read(model_file *mf, unsigned char *buf, size_t n) {
+    size_t got = 0;
+    while (got < n) {
+        size_t chunk = n - got > ((size_t)1 << 30) ? ((size_t)1 << 30) : n - got;
+        ssize_t r = read(mf->fd, buf + got, chunk);
+        if (r < 0 && errno == EINTR) continue;
+        if (r <= 0) break;
+        got += (size_t)r;
+    }
+    return got;
+}
+
+static void file_close(model_file *mf) {
+    if (mf->fd >= 0) close(mf->fd);
+}
+#endif
+
+static int load_file_checked(model_file *mf, const char *path, unsigned flags, ggrt_model **out,
+                             errsink *e) {
+    uint64_t file_size = 0;
+    int rc = file_open(mf, path, &file_size, e);
+    if (rc != GGRT_OK) return rc;
+    unsigned char head[HEADER_SIZE];
+    const size_t head_len = file_size < HEADER_SIZE ? (size_t)file_size : HEADER_SIZE;
+    if (file_read(mf, head, head_len) != head_len)
+        return fail(e, GGRT_E_IO, "cannot read the model file header");
+    if (file_size < HEADER_SIZE + TRAILER_SIZE) {
+        if (head_len >= 8 && memcmp(head, "GREEDYGP", 8) != 0)
+            return fail(e, GGRT_E_NOT_MODEL, "not a greedygp model file (bad magic)");
+        return fail(e, GGRT_E_SIZE, "only %llu bytes, too short to be a greedygp model",
+                    (unsigned long long)file_size);
+    }
+    if (memcmp(head, "GREEDYGP", 8) != 0)
+        return fail(e, GGRT_E_NOT_MODEL, "not a greedygp model file (bad magic)");
+    if (rd32(head + 8) != GGRT_FORMAT_VERSION)
+        return fail(e, GGRT_E_VERSION,
+                    "unsupported format version %u (this library reads version %d)",
+                    (unsigned)rd32(head + 8), GGRT_FORMAT_VERSION);
+    const uint64_t total = rd64(head + 16);
+    if (total != file_size)
+        return fail(e, GGRT_E_SIZE,
+                    "header says %llu bytes but the file has %llu (truncated or padded)",
+                    (unsigned long long)total, (unsigned long long)file_size);
+    if (total > (uint64_t)GGRT_MAX_FILE_SIZE || total > (uint64_t)SIZE_MAX)
+        return fail(e, GGRT_E_SIZE, "%llu bytes is over the loader's limit of %llu "
+                    "(GGRT_MAX_FILE_SIZE)", (unsigned long long)total,
+                    (unsigned long long)GGRT_MAX_FILE_SIZE);
+    unsigned char *buf = (unsigned char *)malloc((size_t)total);
+    if (!buf) return fail(e, GGRT_E_NOMEM, "cannot allocate %llu bytes to read the file",
+                          (unsigned long long)total);
+    memcpy(buf, head, HEADER_SIZE);
+    unsigned char extra;
+    const size_t rest = (size_t)total - HEADER_SIZE;
+    if (file_read(mf, buf + HEADER_SIZE, rest) != rest) {
+        rc = fail(e, GGRT_E_SIZE, "the file ended before its declared %llu bytes "
+                  "(truncated while reading?)", (unsigned long long)total);
+    } else if (file_read(mf, &extra, 1) != 0) {
+        rc = fail(e, GGRT_E_SIZE, "the file is longer than its declared %llu bytes "
+                  "(written to while reading?)", (unsigned long long)total);
+    } else {
+        rc = load_named(buf, (size_t)total, flags, out, e);
+    }
+    free(buf);
+    return rc;
+}
+
 int ggrt_load_file_ex(const char *path, unsigned flags, ggrt_model **out, char *err,
                       size_t err_len) {
     errsink e = {err, err_len, path ? path : "model"};
@@ -474,42 +598,13 @@ int ggrt_load_file_ex(const char *path, unsigned flags, ggrt_model **out, char *
     if (!path) return fail(&e, GGRT_E_ARGUMENT, "path is NULL");
     if (flags & ~(unsigned)GGRT_LOAD_SOLVE_VARIANCE)
         return fail(&e, GGRT_E_ARGUMENT, "unknown load flags 0x%x", flags);
-    FILE *f = fopen(path, "rb");
-    if (!f) return fail(&e, GGRT_E_IO, "cannot open the model file");
-    size_t cap = 1u << 16, len = 0;
-    unsigned char *buf = (unsigned char *)malloc(cap);
-    if (!buf) {
-        fclose(f);
-        return fail(&e, GGRT_E_NOMEM, "cannot allocate a read buffer");
-    }
-    for (;;) {
-        if (len == cap) {
-            if (cap > SIZE_MAX / 2u) {
-                free(buf);
-                fclose(f);
-                return fail(&e, GGRT_E_NOMEM, "model file too large");
-            }
-            unsigned char *nb = (unsigned char *)realloc(buf, cap * 2u);
-            if (!nb) {
-                free(buf);
-                fclose(f);
-                return fail(&e, GGRT_E_NOMEM, "cannot allocate a read buffer");
-            }
-            buf = nb;
-            cap *= 2u;
-        }
-        size_t got = fread(buf + len, 1, cap - len, f);
-        len += got;
-        if (got == 0) break;
-    }
-    int read_error = ferror(f);
-    fclose(f);
-    if (read_error) {
-        free(buf);
-        return fail(&e, GGRT_E_IO, "cannot read the model file (is it a directory?)");
-    }
-    int rc = load_named(buf, len, flags, out, &e);
-    free(buf);
+#if defined(_WIN32)
+    model_file mf = {NULL};
+#else
+    model_file mf = {-1};
+#endif
+    int rc = load_file_checked(&mf, path, flags, out, &e);
+    file_close(&mf);
     return rc;
 }
 
