@@ -274,6 +274,8 @@ def cmd_info(args: argparse.Namespace) -> int:
         "n_samples": meta.get("n_samples"),
         "variance_factors": contents.has_variance,
         "params": meta.get("params"),
+        "prior_mean_required": meta.get("prior_mean_required", False) is True,
+        "prior_mean_name": meta.get("prior_mean_name"),
         "outputs": [],
     }
     extra = meta.get("outputs") or [{} for _ in contents.outputs]
@@ -303,6 +305,11 @@ def cmd_info(args: argparse.Namespace) -> int:
         f"{info['n_samples']} samples; variance factors: "
         f"{'yes' if info['variance_factors'] else 'no (mean only)'}"
     )
+    if info["prior_mean_required"]:
+        print(
+            f"  prior mean required ({info['prior_mean_name']}): the file predicts the "
+            "residual; add prior_mean(x) to the mean"
+        )
     for j, out in enumerate(info["outputs"]):
         nll = out["negative_log_likelihood"]
         print(
