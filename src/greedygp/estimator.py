@@ -402,6 +402,9 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         ]
         self.n_samples_seen_ = int(getattr(self, "n_samples_seen_", self.n_samples_)) + X.shape[0]
         self._raw_nll = [math.nan] * k
+        # the fit's rows alone no longer define the model: no likelihood at another theta
+        self._train_data = None
+        self.n_active_ = np.array([out.n_active for out in self.predictors_], dtype=int)
         return self
 
     def _online_options(self) -> dict:
