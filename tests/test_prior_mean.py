@@ -75,6 +75,16 @@ def test_prior_mean_helps_where_the_data_run_out():
     assert np.min(np.abs(plain.predict(far) - truth)) > 20.0
 
 
+def test_partial_fit_subtracts_the_prior_mean_too():
+    X, y = problem(120)
+    make = lambda **kw: SparseGPRegressor(n_active=15, n_em_iter=1, random_state=0, **kw)  # noqa: E731
+    semi = make(prior_mean=linear_trend).fit(X[:80], y[:80]).partial_fit(X[80:], y[80:])
+    residual = y - linear_trend(X)
+    ref = make().fit(X[:80], residual[:80]).partial_fit(X[80:], residual[80:])
+    Xs, _ = problem(6, seed=2)
+    np.testing.assert_allclose(semi.predict(Xs), ref.predict(Xs) + linear_trend(Xs), rtol=1e-12)
+
+
 def test_several_outputs_with_one_prior_per_column():
     X, y = problem()
     Y = np.column_stack([y, np.sin(X[:, 2]) + 0.1 * np.cos(X[:, 0])])

@@ -372,6 +372,11 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
                 f"expected targets of shape ({X.shape[0]},{'' if k == 1 else f' {k}'}) "
                 f"for {X.shape[0]} rows and {k} output(s), got shape {Y.shape}"
             )
+        if np.all(np.isfinite(X)):  # (bad rows are refused below, by check_rows)
+            # the GP models the residual of the prior mean, as in fit
+            prior = self._prior_mean_at_prediction(X)
+            if prior is not None:
+                Y = Y - prior
         Z = (X - self.x_mean_) / self.x_scale_
         Ys = [(Y[:, j] - out.y_mean) / out.y_scale for j, out in enumerate(self.predictors_)]
         for ys in Ys:
