@@ -1,0 +1,106 @@
+/*
+ * greedygp_rt_online: online updates of a greedygp model in real time (DESIGN §8).
+ *
+ * With the active set and hyperparameters fixed, the DTC posterior of each output
+ * depends on the data only through S = V V^T [m, m] and r = V y [m], V = L^-1 K_I,.
+ * A new row (x, y) gives v = L^-1 k_I(x) and
+ *
+ *   forgetting = 1 (exact):  L_M <- chol(L_M L_M^T + v v^T),  b <- L_M'^-1 (L_M b + v y)
+ *                            by one sweep of Givens rotations (O(m^2) per output);
+ *                            the prediction vector a = L^-T L_M^-T b is republished
+ *                            after every update;
+ *   forgetting = lambda < 1: S <- lambda S + v v^T, r <- lambda r + v y (O(m^2)); only
+ *                            the data terms decay, never the prior sn2 I.
+ *                            ggrt_online_refresh() refactors M = sn2 I + S (O(m^3))
+ *                            and republishes; it may run on another thread while
+ *                            updates go on, so the update path never waits for it.
+ *
+ * This is the same arithmetic as greedygp.online (Python); the C result agrees with
+ * it to 1e-10 relative (tests/test_online_c.py).
+ *
+ * Threads. One writer per output (the thread that calls ggrt_online_update or
+ * ggrt_online_update_output for it), one refresher (ggrt_online_refresh, forgetting
+ * < 1 only), and up to n_readers threads that call ggrt_online_predict /
+ * ggrt_online_save at the same time. What a reader uses is published by multiple
+ * buffering: each output keeps n_readers + 2 copies of (L_M, b, a); a writer fills
+ * a copy no reader holds and then switches an atomic index to it, and a reader
+ * pins the copy it reads with an atomic count. Nothing blocks and no read is torn.
+ * When more readers than declared hold copies, an update returns GGRT_E_BUSY and
+ * changes nothing.
+ *
+ * After loading, update, refresh and predict perform no allocation and no system
+ * call. Load and save allocate and do I/O.
+ */
+#ifndef GREEDYGP_RT_ONLINE_H
+#define GREEDYGP_RT_ONLINE_H
+
+#include <stddef.h>
+
+#include "greedygp_rt.h"
+
+#ifdef __cplusplus
+extern "C" {
+#endif
+
+/* Returned by an update when every spare buffer is held by a reader. */
+#define GGRT_E_BUSY 20
+
+typedef struct ggrt_online ggrt_online;
+
+/*
+ * Load a model file (format version 1, saved with the variance factors) for online
+ * updates. forgetting in (0, 1]; n_readers >= 1 is the largest number of threads
+ * that predict or save at the same time. Errors as in ggrt_load_file().
+ */
+GGRT_API int ggrt_online_load_file(const char *path, double forgetting, size_t n_readers,
+                                   ggrt_online **out, char *err, size_t err_len);
+GGRT_API int ggrt_online_load_memory(const void *data, size_t size, double forgetting,
+                                     size_t n_readers, ggrt_online **out, char *err,
+                                     size_t err_len);
+/* Release (NULL is allowed). No other call may be running on it. */
+GGRT_API void ggrt_online_free(ggrt_online *model);
+
+GGRT_API size_t ggrt_online_n_features(const ggrt_online *model);
+GGRT_API size_t ggrt_online_n_outputs(const ggrt_online *model);
+GGRT_API size_t ggrt_online_n_active(const ggrt_online *model, size_t j);
+/* Doubles of workspace ggrt_online_predict() needs for a variance (0 for the mean). */
+GGRT_API size_t ggrt_online_workspace_size(const ggrt_online *model);
+
+/*
+ * Add one row: raw input x [n_features], raw targets y [n_outputs]. Every output is
+ * updated; the first error stops the loop (outputs before it are updated).
+ * Returns GGRT_E_INPUT for a non-finite x or y (nothing changed).
+ */
+GGRT_API int ggrt_online_update(ggrt_online *model, const double *x, const double *y);
+/* The same for output j alone, with y its raw target: lets k threads share the work. */
+GGRT_API int ggrt_online_update_output(ggrt_online *model, size_t j, const double *x,
+                                       double y);
+/*
+ * forgetting < 1: refactor every output from its latest S, r and publish (O(m^3)).
+ * At most one thread may refresh at a time; it runs alongside the writers and
+ * readers. forgetting = 1: nothing to do, returns GGRT_OK. Returns GGRT_E_INVALID if
+ * M is not numerically positive definite (nothing published for that output).
+ */
+GGRT_API int ggrt_online_refresh(ggrt_online *model);
+
+/*
+ * Predict from the latest published state, as ggrt_predict(): mean [n_outputs]
+ * required, latent_var [n_outputs] optional (work: ggrt_online_workspace_size()
+ * doubles owned by the calling thread). Safe alongside updates and refreshes.
+ */
+GGRT_API int ggrt_online_predict(const ggrt_online *model, const double *x, double *mean,
+                                 double *latent_var, double *work, size_t work_len);
+
+/*
+ * Write the latest published state as a version-1 model file, readable by
+ * greedygp.load() and ggrt_load_file(): the loaded file with each output's alpha
+ * and chol_m replaced (metadata unchanged). Written to path + ".tmp" and renamed.
+ * Counts as a reader while it copies.
+ */
+GGRT_API int ggrt_online_save(const ggrt_online *model, const char *path);
+
+#ifdef __cplusplus
+}
+#endif
+
+#endif /* GREEDYGP_RT_ONLINE_H */

@@ -1,0 +1,293 @@
+/*
+ * Driver for the greedygp_rt_online checks (run by tests/test_online_c.py and
+ * benchmarks/bench_online.py, which build it with the system C compiler):
+ *
+ *   replay MODEL ROWS OUT LAMBDA   apply every row of ROWS (u64 n, then n rows of
+ *                                  d inputs and k targets, doubles), refresh, save OUT
+ *   guarantees MODEL LAMBDA        no allocation (malloc wrapped) and no system call
+ *                                  (seccomp strict child) in update/refresh/predict
+ *   concurrent MODEL LAMBDA N      a writer (and a refresher when LAMBDA < 1) against
+ *                                  two readers; every mean a reader sees must be one a
+ *                                  sequential run published (no torn reads)
+ *   bench MODEL LAMBDA N           p50/p99/max of update + predict (all outputs, one
+ *                                  thread), in microseconds
+ */
+#define _GNU_SOURCE
+#include <linux/seccomp.h>
+#include <math.h>
+#include <pthread.h>
+#include <stdatomic.h>
+#include <stdint.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <sys/prctl.h>
+#include <sys/syscall.h>
+#include <sys/wait.h>
+#include <time.h>
+#include <unistd.h>
+
+#include "greedygp_rt_online.h"
+
+#ifdef WRAP_MALLOC
+static long n_alloc = 0;
+void *__real_malloc(size_t n);
+void *__real_calloc(size_t a, size_t b);
+void *__real_realloc(void *p, size_t n);
+void __real_free(void *p);
+void *__wrap_malloc(size_t n) { n_alloc++; return __real_malloc(n); }
+void *__wrap_calloc(size_t a, size_t b) { n_alloc++; return __real_calloc(a, b); }
+void *__wrap_realloc(void *p, size_t n) { n_alloc++; return __real_realloc(p, n); }
+void __wrap_free(void *p) { if (p) n_alloc++; __real_free(p); }
+#endif
+
+static void die(const char *what, int status) {
+    fprintf(stderr, "%s: status %d\n", what, status);
+    exit(1);
+}
+
+static ggrt_online *load(const char *path, double lam, size_t readers) {
+    ggrt_online *model = NULL;
+    char err[256];
+    int st = ggrt_online_load_file(path, lam, readers, &model, err, sizeof err);
+    if (st != GGRT_OK) {
+        fprintf(stderr, "load %s: %s\n", path, err);
+        exit(1);
+    }
+    return model;
+}
+
+static uint64_t rng_state = 88172645463325252ull;
+static double uniform(void) {
+    rng_state ^= rng_state << 13;
+    rng_state ^= rng_state >> 7;
+    rng_state ^= rng_state << 17;
+    return (double)(rng_state >> 11) * (1.0 / 9007199254740992.0);
+}
+static double normal(void) {
+    double u = uniform() + 1e-300, v = uniform();
+    return sqrt(-2.0 * log(u)) * cos(6.283185307179586 * v);
+}
+
+static double *random_rows(size_t n, size_t width) {
+    double *rows = malloc(n * width * sizeof(double));
+    for (size_t i = 0; i < n * width; i++) rows[i] = normal();
+    return rows;
+}
+
+static int replay(const char *model_path, const char *rows_path, const char *out, double lam) {
+    ggrt_online *model = load(model_path, lam, 1);
+    size_t d = ggrt_online_n_features(model), k = ggrt_online_n_outputs(model);
+    FILE *f = fopen(rows_path, "rb");
+    uint64_t n = 0;
+    if (!f || fread(&n, 8, 1, f) != 1) die("rows file", 0);
+    double *row = malloc((d + k) * sizeof(double));
+    for (uint64_t i = 0; i < n; i++) {
+        if (fread(row, sizeof(double), d + k, f) != d + k) die("rows file short", 0);
+        int st = ggrt_online_update(model, row, row + d);
+        if (st != GGRT_OK) die("update", st);
+    }
+    fclose(f);
+    int st = ggrt_online_refresh(model);
+    if (st != GGRT_OK) die("refresh", st);
+    st = ggrt_online_save(model, out);
+    if (st != GGRT_OK) die("save", st);
+    free(row);
+    ggrt_online_free(model);
+    return 0;
+}
+
+static void exercise(ggrt_online *model, const double *rows, size_t n, double *mean,
+                     double *var, double *work, size_t wl) {
+    size_t d = ggrt_online_n_features(model), k = ggrt_online_n_outputs(model);
+    for (size_t i = 0; i < n; i++) {
+        const double *r = rows + i * (d + k);
+        if (ggrt_online_update(model, r, r + d) != GGRT_OK) exit(5);
+        if (i % 4 == 3 && ggrt_online_refresh(model) != GGRT_OK) exit(6);
+        if (ggrt_online_predict(model, r, mean, var, work, wl) != GGRT_OK) exit(7);
+        if (ggrt_online_predict(model, r, mean, NULL, NULL, 0) != GGRT_OK) exit(8);
+    }
+}
+
+static int guarantees(const char *path, double lam) {
+    ggrt_online *model = load(path, lam, 2);
+    size_t d = ggrt_online_n_features(model), k = ggrt_online_n_outputs(model);
+    size_t wl = ggrt_online_workspace_size(model);
+    double *rows = random_rows(64, d + k), *work = malloc(wl * sizeof(double));
+    double *mean = malloc(k * sizeof(double)), *var = malloc(k * sizeof(double));
+#ifdef WRAP_MALLOC
+    long before = n_alloc;
+    exercise(model, rows, 32, mean, var, work, wl);
+    if (n_alloc != before) {
+        fprintf(stderr, "%ld allocations during update/refresh/predict\n", n_alloc - before);
+        return 1;
+    }
+#endif
+    pid_t child = fork();
+    if (child == 0) {
+        if (prctl(PR_SET_SECCOMP, SECCOMP_MODE_STRICT) != 0) syscall(SYS_exit, 3);
+        exercise(model, rows + 32 * (d + k), 32, mean, var, work, wl);
+        syscall(SYS_exit, 0);
+    }
+    int status = 0;
+    waitpid(child, &status, 0);
+    if (!WIFEXITED(status) || WEXITSTATUS(status) != 0) {
+        fprintf(stderr, "child under seccomp strict mode failed (status %d): a system call "
+                        "or an error in update/refresh/predict\n", status);
+        return 1;
+    }
+    printf("ok\n");
+    ggrt_online_free(model);
+    free(rows);
+    free(work);
+    free(mean);
+    free(var);
+    return 0;
+}
+
+/* ---------------------------------------------------------------- concurrent */
+typedef struct {
+    ggrt_online *model;
+    const double *x0;
+    const double *expected; /* [(n + 1) * k] */
+    size_t n, k;
+    atomic_int *stop;
+    long reads, bad;
+} reader_arg;
+
+static void *reader(void *p) {
+    reader_arg *a = p;
+    double mean[64];
+    size_t last[64] = {0};
+    while (!atomic_load(a->stop)) {
+        if (ggrt_online_predict(a->model, a->x0, mean, NULL, NULL, 0) != GGRT_OK) a->bad++;
+        for (size_t j = 0; j < a->k; j++) {
+            size_t t = last[j];
+            while (t <= a->n && memcmp(&a->expected[t * a->k + j], &mean[j], 8) != 0) t++;
+            if (t > a->n) a->bad++; /* not a published state, or an older one */
+            else last[j] = t;
+        }
+        a->reads++;
+    }
+    return NULL;
+}
+
+typedef struct {
+    ggrt_online *model;
+    atomic_int *stop;
+    long refreshes;
+} refresher_arg;
+
+static void *refresher(void *p) {
+    refresher_arg *a = p;
+    while (!atomic_load(a->stop)) {
+        if (ggrt_online_refresh(a->model) == GGRT_OK) a->refreshes++;
+    }
+    return NULL;
+}
+
+static int concurrent(const char *path, double lam, size_t n) {
+    ggrt_online *seq = load(path, lam, 2);
+    size_t d = ggrt_online_n_features(seq), k = ggrt_online_n_outputs(seq);
+    if (k > 64) die("k > 64", 0);
+    double *rows = random_rows(n, d + k), *x0 = random_rows(1, d);
+    double *expected = malloc((n + 1) * k * sizeof(double));
+    /* the sequence of published states: after each update (and refresh); both
+     * models start refreshed, so the loaded file's own alpha is never published */
+    if (ggrt_online_refresh(seq) != GGRT_OK) die("refresh", 0);
+    ggrt_online_predict(seq, x0, expected, NULL, NULL, 0);
+    for (size_t i = 0; i < n; i++) {
+        const double *r = rows + i * (d + k);
+        if (ggrt_online_update(seq, r, r + d) != GGRT_OK) die("update", 0);
+        if (ggrt_online_refresh(seq) != GGRT_OK) die("refresh", 0);
+        ggrt_online_predict(seq, x0, expected + (i + 1) * k, NULL, NULL, 0);
+    }
+    ggrt_online *model = load(path, lam, 2);
+    if (ggrt_online_refresh(model) != GGRT_OK) die("refresh", 0);
+    atomic_int stop;
+    atomic_init(&stop, 0);
+    reader_arg ra[2];
+    pthread_t rt[2], ft;
+    for (int t = 0; t < 2; t++) {
+        ra[t] = (reader_arg){model, x0, expected, n, k, &stop, 0, 0};
+        pthread_create(&rt[t], NULL, reader, &ra[t]);
+    }
+    refresher_arg fa = {model, &stop, 0};
+    if (lam < 1.0) pthread_create(&ft, NULL, refresher, &fa);
+    long busy = 0;
+    for (size_t i = 0; i < n; i++) {
+        const double *r = rows + i * (d + k);
+        int st;
+        while ((st = ggrt_online_update(model, r, r + d)) == GGRT_E_BUSY) busy++;
+        if (st != GGRT_OK) die("concurrent update", st);
+    }
+    if (lam < 1.0) {
+        atomic_store(&stop, 1);
+        pthread_join(ft, NULL);
+        atomic_store(&stop, 0);
+        if (ggrt_online_refresh(model) != GGRT_OK) die("final refresh", 0);
+    }
+    atomic_store(&stop, 1);
+    for (int t = 0; t < 2; t++) pthread_join(rt[t], NULL);
+    double last[64];
+    ggrt_online_predict(model, x0, last, NULL, NULL, 0);
+    long bad = ra[0].bad + ra[1].bad;
+    if (memcmp(last, expected + n * k, k * 8) != 0) bad++;
+    printf("reads %ld bad %ld busy %ld refreshes %ld\n", ra[0].reads + ra[1].reads, bad, busy,
+           fa.refreshes);
+    ggrt_online_free(model);
+    ggrt_online_free(seq);
+    free(rows);
+    free(x0);
+    free(expected);
+    return bad == 0 ? 0 : 1;
+}
+
+/* ---------------------------------------------------------------------- bench */
+static double now_us(void) {
+    struct timespec ts;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    return (double)ts.tv_sec * 1e6 + (double)ts.tv_nsec * 1e-3;
+}
+
+static int cmp_double(const void *a, const void *b) {
+    double x = *(const double *)a, y = *(const double *)b;
+    return (x > y) - (x < y);
+}
+
+static int bench(const char *path, double lam, size_t n) {
+    ggrt_online *model = load(path, lam, 1);
+    size_t d = ggrt_online_n_features(model), k = ggrt_online_n_outputs(model);
+    double *rows = random_rows(n + 10, d + k), *t = malloc(n * sizeof(double));
+    double mean[64];
+    for (size_t i = 0; i < n + 10; i++) {
+        const double *r = rows + i * (d + k);
+        double t0 = now_us();
+        if (ggrt_online_update(model, r, r + d) != GGRT_OK) die("update", 0);
+        ggrt_online_predict(model, r, mean, NULL, NULL, 0);
+        if (i >= 10) t[i - 10] = now_us() - t0;
+    }
+    qsort(t, n, sizeof(double), cmp_double);
+    double t_refresh = now_us();
+    ggrt_online_refresh(model);
+    t_refresh = now_us() - t_refresh;
+    size_t p99 = (size_t)ceil(0.99 * (double)n) - 1;
+    printf("m %zu k %zu lambda %g n %zu p50_us %.1f p99_us %.1f max_us %.1f refresh_us %.1f\n",
+           ggrt_online_n_active(model, 0), k, lam, n, t[n / 2], t[p99], t[n - 1], t_refresh);
+    ggrt_online_free(model);
+    free(rows);
+    free(t);
+    return 0;
+}
+
+int main(int argc, char **argv) {
+    if (argc >= 6 && !strcmp(argv[1], "replay"))
+        return replay(argv[2], argv[3], argv[4], atof(argv[5]));
+    if (argc >= 4 && !strcmp(argv[1], "guarantees")) return guarantees(argv[2], atof(argv[3]));
+    if (argc >= 5 && !strcmp(argv[1], "concurrent"))
+        return concurrent(argv[2], atof(argv[3]), (size_t)atol(argv[4]));
+    if (argc >= 5 && !strcmp(argv[1], "bench"))
+        return bench(argv[2], atof(argv[3]), (size_t)atol(argv[4]));
+    fprintf(stderr, "usage: see the comment at the top of test_online_driver.c\n");
+    return 2;
+}
