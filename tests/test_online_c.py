@@ -122,9 +122,7 @@ def test_no_allocation_no_system_call(driver, tmp_path, forgetting):
     assert _run([driver("wrap"), "guarantees", path, repr(forgetting)]).strip() == "ok"
 
 
-@pytest.mark.parametrize(
-    "sanitizer", ["tsan", pytest.param("asan", marks=pytest.mark.slow)]
-)
+@pytest.mark.parametrize("sanitizer", ["tsan", pytest.param("asan", marks=pytest.mark.slow)])
 @pytest.mark.parametrize("forgetting", [1.0, 0.95])
 def test_concurrent_predict_and_update_under_sanitizer(driver, tmp_path, sanitizer, forgetting):
     path, _ = _model(tmp_path, k=3)
