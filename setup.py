@@ -37,7 +37,7 @@ setup(
     ext_modules=[
         Extension(
             "greedygp._greedygp_rt",
-            sources=["csrc/src/greedygp_rt.c"],
+            sources=["csrc/src/greedygp_rt.c", "csrc/src/greedygp_rt_online.c"],
             include_dirs=["csrc/include"],
             depends=["csrc/include/greedygp_rt.h"],
             define_macros=[("GGRT_BUILD_SHARED", "1")],

@@ -40,7 +40,7 @@ endif()
 find_library(GGRT_LIBM m)
 
 function(ggrt_library name type)
-  add_library(${name} ${type} src/greedygp_rt.c include/greedygp_rt.h)
+  add_library(${name} ${type} src/greedygp_rt.c src/greedygp_rt_online.c include/greedygp_rt.h)
   target_include_directories(${name} PUBLIC
     $<BUILD_INTERFACE:${CMAKE_CURRENT_SOURCE_DIR}/include> $<INSTALL_INTERFACE:include>)
   target_compile_options(${name} PRIVATE ${GGRT_FLAGS})
