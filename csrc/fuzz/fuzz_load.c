@@ -3,10 +3,14 @@
  *
  * Each input is loaded twice: as is (exercising the size/CRC checks), and with its
  * total_size and CRC-32 fixed up, so that mutations reach the parser behind the
- * checksum. Any crash, sanitizer report, or a failure without a message is a bug.
- * Build and run: see csrc/README.md ("Fuzzing").
+ * checksum. Any crash, sanitizer report, or a failure without a message is a bug, and
+ * so is a file that loads and then predicts anything but finite means and non-negative
+ * variances with GGRT_OK, or GGRT_E_NUMERIC with a NaN marking the broken value.
+ * Build and run: see csrc/README.md ("Fuzzing"); with libFuzzer (clang) or with the
+ * standalone mutation loop of fuzz_main.c (any compiler).
  */
 #include <stddef.h>
+#include <math.h>
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
@@ -43,7 +47,19 @@ static void load_and_predict(const uint8_t *data, size_t size) {
         for (size_t i = 0; i < d; i++) x[i] = (double)(i % 7) - 3.0;
         int var = ggrt_has_variance(model);
         rc = ggrt_predict(model, x, mean, var ? lat : NULL, var ? noisy : NULL, work, wl);
-        if (rc != GGRT_OK) __builtin_trap();
+        if (rc != GGRT_OK && rc != GGRT_E_NUMERIC) __builtin_trap();
+        int n_nan = 0;
+        for (size_t j = 0; j < k; j++) {
+            if (isnan(mean[j])) n_nan++;
+            else if (!isfinite(mean[j])) __builtin_trap();
+            if (!var) continue;
+            if (isnan(lat[j]) != isnan(noisy[j])) __builtin_trap();
+            if (isnan(lat[j])) n_nan++;
+            else if (!(lat[j] >= 0.0 && noisy[j] >= lat[j] && isfinite(noisy[j])))
+                __builtin_trap();
+        }
+        /* NaN exactly when GGRT_E_NUMERIC: a broken value never hides behind GGRT_OK */
+        if ((rc == GGRT_E_NUMERIC) != (n_nan > 0)) __builtin_trap();
     }
     ggrt_free(model);
 }
