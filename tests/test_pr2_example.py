@@ -42,6 +42,7 @@ from examples.pr2.control import (  # noqa: E402
     run_tracking,
 )
 from examples.pr2.learn import nmse  # noqa: E402
+from examples.pr2.sensing import PR2_REDUCTION, SensingModel  # noqa: E402
 from examples.pr2.trajectories import SHAPES, ik_position, make_trajectory  # noqa: E402
 
 PR2_RIGHT_ARM = (
@@ -201,12 +202,21 @@ def test_tiny_pipeline_smoke(tmp_path):
         assert (tmp_path / name).stat().st_size > 0, name
     with open(tmp_path / "rmse.csv") as f:
         rows = list(csv.DictReader(f))
-    assert len(rows) == 3 * 2 * 4  # shapes x rates x controllers
+    assert len(rows) == 3 * 2 * 5  # shapes x rates x controllers
     assert all(np.isfinite(float(r["rmse_x_m"])) for r in rows)
     with open(tmp_path / "learning.csv") as f:
         learn = list(csv.DictReader(f))
-    assert [r["joint"] for r in learn] == list(PR2_RIGHT_ARM)
+    # the default learns from the measured signals, beside a truth-trained model
+    assert [r["model"] for r in learn] == ["measured"] * 7 + ["truth"] * 7 + ["nominal"] * 7
+    assert [r["joint"] for r in learn[:7]] == list(PR2_RIGHT_ARM)
+    assert all(np.isfinite(float(r[k])) for r in learn
+               for k in ("nmse_vs_measured", "nmse_vs_truth"))
+    assert {r["controller"] for r in rows} >= {"gp_low", "gp_truth_low"}
+    train = Dataset.load(tmp_path / "data_train.npz")
+    assert train.has_measurements and SensingModel.from_json(train.sensing) == SensingModel()
+    assert summary["sensing"]["counts_per_motor_rev"] == SensingModel().counts_per_motor_rev
     assert set(summary["latency"]) == {"100.0", "1000.0"}
+    assert (tmp_path / "model_truth.ggp").stat().st_size > 0
     json.loads((tmp_path / "summary.json").read_text())
 
 
@@ -250,3 +260,134 @@ def test_fit_checkpoints_each_joint_and_resumes(tmp_path):
     other = fit_inverse_dynamics(X, tau, n_active=10, n_em_iter=2, progress=False,
                                  checkpoint_dir=tmp_path)
     assert [len(a) for a in other.model.active_set_] == [10] * 7
+
+
+# ---------------------------------------------------------------- sensing model
+def _phase_delay(est: np.ndarray, true: np.ndarray, t: np.ndarray, freq: float) -> float:
+    """Delay of ``est`` behind ``true`` (s) at one frequency, from their phases."""
+    basis = np.exp(-2j * np.pi * freq * t)
+    lag = np.angle(np.sum(true * basis) / np.sum(est * basis))
+    return float(lag / (2 * np.pi * freq))
+
+
+def test_encoder_quantisation_steps_match_the_resolution():
+    sm = SensingModel()
+    np.testing.assert_allclose(sm.resolution, 2 * np.pi / (4800.0 * PR2_REDUCTION))
+    assert np.all((1e-5 < sm.resolution) & (sm.resolution < 5e-5))
+    ramp = np.linspace(0.0, 3e-3, 5001)[:, None] * np.ones(7)  # a slow ramp on every joint
+    q = sm.quantize(ramp)
+    assert np.max(np.abs(q - ramp) / sm.resolution) <= 0.5 + 1e-9
+    counts = q / sm.resolution
+    np.testing.assert_allclose(counts, np.round(counts), atol=1e-9)
+    for j in range(7):
+        steps = np.diff(q[:, j])
+        np.testing.assert_allclose(steps[steps != 0], sm.resolution[j], rtol=1e-9)
+
+
+def test_filter_delays_match_the_butterworth_group_delay():
+    sm = SensingModel()
+    # order 2: sqrt(2) / (2 pi f_c) at low frequency
+    for fc in (sm.velocity_cutoff_hz, sm.acceleration_cutoff_hz):
+        assert sm.causal_delay_s(fc) == pytest.approx(np.sqrt(2) / (2 * np.pi * fc), rel=0.01)
+    f = 0.5
+    t = np.arange(8000) * sm.dt
+    w = 2 * np.pi * f
+    q = np.sin(w * t)[:, None] * np.ones(7)
+    qd_true, qdd_true = w * np.cos(w * t), -(w**2) * np.sin(w * t)
+    keep = slice(1000, -1000)
+    for zero_phase in (False, True):
+        qd, qdd = sm.differentiate(q, zero_phase=zero_phase)
+        d_v = _phase_delay(qd[keep, 0], qd_true[keep], t[keep], f)
+        d_a = _phase_delay(qdd[keep, 0], qdd_true[keep], t[keep], f)
+        if zero_phase:
+            assert abs(d_v) < 1e-6 and abs(d_a) < 1e-6
+        else:  # the filter's delay plus that of the backward differences
+            assert d_v == pytest.approx(sm.causal_delay_s(sm.velocity_cutoff_hz) + sm.dt / 2,
+                                        rel=0.02)
+            assert d_a == pytest.approx(sm.causal_delay_s(sm.acceleration_cutoff_hz) + sm.dt,
+                                        rel=0.02)
+
+
+def test_torque_noise_and_bias_match_their_parameters():
+    sm = SensingModel()
+    n = 200_000
+    err = sm.measure_torque(np.zeros((n, 7)), np.random.default_rng(1))
+    np.testing.assert_allclose(err.std(axis=0), sm.torque_noise_std, rtol=0.01)
+    assert np.all(np.abs(err.mean(axis=0) - sm.torque_bias) < 5 * sm.torque_noise_std / n**0.5)
+    assert np.all(sm.torque_bias != 0)
+    quiet = SensingModel(torque_noise_std=np.zeros(7), torque_bias=np.zeros(7))
+    np.testing.assert_array_equal(quiet.measure_torque(np.ones((3, 7)), np.random.default_rng()),
+                                  np.ones((3, 7)))
+
+
+def _noise_gain(sm: SensingModel, zero_phase: bool) -> tuple[float, float]:
+    """RMS response of (qd, qdd) to white position noise of unit variance."""
+    n = 4001
+    impulse = np.zeros((n, 7))
+    impulse[n // 2] = 1.0
+    hv, ha = sm.differentiate(impulse, zero_phase=zero_phase)
+    return float(np.sqrt(np.sum(hv[:, 0] ** 2))), float(np.sqrt(np.sum(ha[:, 0] ** 2)))
+
+
+def test_differentiating_a_known_trajectory_recovers_its_derivatives(arm):
+    sm = SensingModel()
+    q, qd, qdd = random_motion(arm, 6.0, np.random.default_rng(4))
+    qd_est, qdd_est = sm.differentiate(sm.quantize(q))
+    keep = slice(250, -250)  # the edges collect() drops
+    # the expected error: quantisation noise (variance res^2 / 12) through the
+    # difference-and-filter operator; the filters' attenuation below 2 Hz is negligible
+    gain_v, gain_a = _noise_gain(sm, zero_phase=True)
+    sigma_q = sm.resolution / np.sqrt(12)
+    rms_v = np.sqrt(np.mean((qd_est - qd)[keep] ** 2, axis=0))
+    rms_a = np.sqrt(np.mean((qdd_est - qdd)[keep] ** 2, axis=0))
+    assert np.all(rms_v < 2.0 * gain_v * sigma_q), (rms_v, gain_v * sigma_q)
+    assert np.all(rms_a < 2.0 * gain_a * sigma_q), (rms_a, gain_a * sigma_q)
+    # and the derivatives are recovered to a small fraction of their size
+    assert np.all(rms_v < 0.01 * qd.std(axis=0))
+    assert np.all(rms_a < 0.05 * qdd.std(axis=0))
+    # without quantisation the error is far smaller (it is the dominant term)
+    qd_exact, _ = sm.differentiate(q)
+    assert np.all(np.sqrt(np.mean((qd_exact - qd)[keep] ** 2, axis=0)) < 0.1 * rms_v)
+
+
+def test_collect_keeps_truth_beside_measurements(arm, tmp_path):
+    sm = SensingModel()
+    ds = collect(arm, 600, episode_s=2.0, seed=5, sensing=sm, progress=False)
+    assert ds.has_measurements and len(ds) == 600
+    # 2 s episodes less 0.25 s at each end: 150 samples each
+    assert np.bincount(ds.episode).tolist() == [150] * 4
+    # the truth is still the simulator's exact inverse dynamics
+    np.testing.assert_allclose(inverse_dynamics(arm, ds.q, ds.qd, ds.qdd), ds.tau, atol=1e-8)
+    assert np.all(np.abs(ds.q_meas - ds.q) <= sm.resolution / 2 + 1e-12)
+    err_tau = ds.tau_meas - ds.tau
+    tolerance = 5 * sm.torque_noise_std / 600**0.5
+    assert np.all(np.abs(err_tau.mean(axis=0) - sm.torque_bias) < tolerance)
+    np.testing.assert_allclose(err_tau.std(axis=0), sm.torque_noise_std, rtol=0.15)
+    for true, meas in ((ds.qd, ds.qd_meas), (ds.qdd, ds.qdd_meas)):
+        rms = np.sqrt(np.mean((meas - true) ** 2, axis=0))
+        assert np.all(rms > 0) and np.all(rms < 0.2 * true.std(axis=0))
+    np.testing.assert_array_equal(ds.inputs("truth"), ds.X)
+    assert ds.inputs("measured").shape == (600, 21)
+    ds.save(tmp_path / "m.npz")
+    back = Dataset.load(tmp_path / "m.npz")
+    np.testing.assert_array_equal(back.tau_meas, ds.tau_meas)
+    assert SensingModel.from_json(back.sensing) == sm
+    head = back.head(10)
+    assert len(head) == 10 and head.qdd_meas.shape == (10, 7) and head.sensing == back.sensing
+
+
+def test_sensing_bad_inputs_raise(arm):
+    with pytest.raises(ValueError, match="reduction"):
+        SensingModel(reduction=np.ones(3))
+    with pytest.raises(ValueError, match="velocity_cutoff_hz"):
+        SensingModel(velocity_cutoff_hz=600.0)
+    with pytest.raises(ValueError, match="sample_hz"):
+        SensingModel(sample_hz=500.0)
+    with pytest.raises(ValueError, match="16 samples"):
+        SensingModel().differentiate(np.zeros((5, 7)))
+    with pytest.raises(ValueError, match="without a sensing model"):
+        collect(arm, 20, episode_s=1.0, progress=False).inputs("measured")
+    with pytest.raises(ValueError, match="signals"):
+        collect(arm, 20, episode_s=1.0, progress=False).inputs("exact")
+    with pytest.raises(ValueError, match="edge_s"):
+        collect(arm, 20, episode_s=1.0, sensing=SensingModel(), edge_s=0.5, progress=False)

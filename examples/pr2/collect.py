@@ -2,12 +2,19 @@
 
 Smooth random joint motions (sums of sinusoids with random centres, amplitudes,
 frequencies and phases, kept inside the joint ranges) are tracked by a PD
-controller at 1 kHz; every 10th physics step (100 Hz) one sample is logged:
-joint angles ``q``, velocities ``qd``, accelerations ``qdd`` (the acceleration
-MuJoCo's forward dynamics computed at that state, i.e. noise-free) and the
-applied motor torque ``tau`` (after clamping to the effort limits).
+controller at 1 kHz. Two versions of every signal are kept:
 
-The regression problem is ``tau = f(q, qd, qdd)`` with inputs of dimension 21.
+* the **simulator truth**: joint angles ``q``, velocities ``qd``, the
+  acceleration ``qdd`` MuJoCo's forward dynamics computed at that state, and the
+  applied motor torque ``tau`` (after clamping to the effort limits);
+* the **measurements** a PR2 would log (:mod:`examples.pr2.sensing`): encoder
+  positions quantised and read at 1 kHz, velocities and accelerations from
+  filtered finite differences of those positions over the whole episode, and
+  the logged effort with actuator noise and bias.
+
+Every 10th physics step (100 Hz) is one sample. The regression problem is
+``tau = f(q, qd, qdd)`` with inputs of dimension 21, learned from the measured
+signals by default.
 """
 
 from __future__ import annotations
@@ -21,9 +28,13 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from .arm import SIM_DT, Pr2Arm
+from .sensing import SensingModel
 
 SAMPLE_HZ = 100
 STEPS_PER_SAMPLE = int(round(1.0 / (SAMPLE_HZ * SIM_DT)))
+SIGNALS = ("measured", "truth")
+"""What a model can be learned from: the PR2's measurements or the simulator truth."""
+_MEASURED = ("q_meas", "qd_meas", "qdd_meas", "tau_meas")
 
 #: PD gains of the data-collection controller (Nm/rad, Nm s/rad).
 COLLECT_KP = np.array([150.0, 150.0, 60.0, 60.0, 20.0, 20.0, 15.0])
@@ -32,15 +43,20 @@ COLLECT_KD = np.array([12.0, 12.0, 4.0, 4.0, 1.0, 1.0, 0.6])
 
 @dataclass
 class Dataset:
-    """Logged samples.
+    """Logged samples: the simulator truth and, optionally, the PR2 measurements.
 
     Attributes
     ----------
     q, qd, qdd, tau : ndarray, shape (n, 7)
-        Joint angles (rad), velocities (rad/s), accelerations (rad/s^2) and
-        applied torques (Nm).
+        Simulator truth: joint angles (rad), velocities (rad/s), accelerations
+        (rad/s^2) and applied torques (Nm).
     episode : ndarray of int, shape (n,)
         Index of the random motion each sample came from.
+    q_meas, qd_meas, qdd_meas, tau_meas : ndarray, shape (n, 7), or None
+        The same signals as the sensing model measures them (``None`` when the
+        data were collected without one).
+    sensing : str or None
+        The sensing model's parameters as JSON (:meth:`SensingModel.to_json`).
     """
 
     q: np.ndarray
@@ -48,20 +64,62 @@ class Dataset:
     qdd: np.ndarray
     tau: np.ndarray
     episode: np.ndarray
+    q_meas: np.ndarray | None = None
+    qd_meas: np.ndarray | None = None
+    qdd_meas: np.ndarray | None = None
+    tau_meas: np.ndarray | None = None
+    sensing: str | None = None
 
     def __len__(self) -> int:
         return int(self.q.shape[0])
 
     @property
+    def has_measurements(self) -> bool:
+        """Whether the measured signals are present."""
+        return self.q_meas is not None
+
+    @property
     def X(self) -> np.ndarray:
-        """Regression inputs ``[q, qd, qdd]``, shape (n, 21)."""
+        """Regression inputs from the simulator truth ``[q, qd, qdd]``, shape (n, 21)."""
         return np.hstack([self.q, self.qd, self.qdd])
 
+    def inputs(self, signals: str) -> np.ndarray:
+        """Regression inputs ``[q, qd, qdd]``, shape (n, 21), measured or true."""
+        if signals == "truth":
+            return self.X
+        self._require_measured(signals)
+        return np.hstack([self.q_meas, self.qd_meas, self.qdd_meas])
+
+    def targets(self, signals: str) -> np.ndarray:
+        """Torques, shape (n, 7): the logged effort (``"measured"``) or the applied torque."""
+        if signals == "truth":
+            return self.tau
+        self._require_measured(signals)
+        return self.tau_meas
+
+    def _require_measured(self, signals: str) -> None:
+        if signals not in SIGNALS:
+            raise ValueError(f"signals must be one of {SIGNALS}, got {signals!r}")
+        if not self.has_measurements:
+            raise ValueError("this data set was collected without a sensing model")
+
+    def head(self, n: int) -> Dataset:
+        """The first ``n`` samples."""
+        cut = {k: (None if v is None else v[:n]) for k, v in self._arrays().items()}
+        return Dataset(**cut, sensing=self.sensing)
+
+    def _arrays(self) -> dict:
+        names = ("q", "qd", "qdd", "tau", "episode", *_MEASURED)
+        return {k: getattr(self, k) for k in names}
+
     def save(self, path: str | Path) -> None:
-        """Write an ``.npz`` file (float64 arrays)."""
+        """Write an ``.npz`` file (float64 arrays; the sensing parameters as JSON)."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        np.savez(path, q=self.q, qd=self.qd, qdd=self.qdd, tau=self.tau, episode=self.episode)
+        arrays = {k: v for k, v in self._arrays().items() if v is not None}
+        if self.sensing is not None:
+            arrays["sensing"] = np.array(self.sensing)
+        np.savez(path, **arrays)
 
     @classmethod
     def load(cls, path: str | Path) -> Dataset:
@@ -70,7 +128,14 @@ class Dataset:
             missing = {"q", "qd", "qdd", "tau", "episode"} - set(f.files)
             if missing:
                 raise ValueError(f"{path} is not a PR2 data set: missing {sorted(missing)}")
-            return cls(*(np.asarray(f[k]) for k in ("q", "qd", "qdd", "tau", "episode")))
+            arrays = {k: np.asarray(f[k]) for k in ("q", "qd", "qdd", "tau", "episode")}
+            present = [k for k in _MEASURED if k in f.files]
+            if present and len(present) != len(_MEASURED):
+                raise ValueError(f"{path} has only some measured signals: {present}")
+            for k in present:
+                arrays[k] = np.asarray(f[k])
+            sensing = str(f["sensing"]) if "sensing" in f.files else None
+        return cls(**arrays, sensing=sensing)
 
 
 def random_motion(
@@ -134,6 +199,8 @@ def collect(
     *,
     episode_s: float = 10.0,
     seed: int = 0,
+    sensing: SensingModel | None = None,
+    edge_s: float = 0.25,
     progress: bool = True,
     desc: str = "collect",
 ) -> Dataset:
@@ -146,10 +213,17 @@ def collect(
     n_samples : int
         Number of samples to log.
     episode_s : float
-        Length of one random motion, seconds; each starts from rest-free
-        initial conditions equal to its reference (a simulation reset).
+        Length of one random motion, seconds; each starts from initial
+        conditions equal to its reference (a simulation reset).
     seed : int
-        Random seed of the motions.
+        Random seed of the motions (the torque noise uses ``sensing.seed + seed``).
+    sensing : SensingModel, optional
+        When given, the measured signals are computed from each episode's 1 kHz
+        record and stored beside the truth, and the first and last ``edge_s``
+        of every episode are dropped (from both), where the zero-phase filters
+        start from a single noisy sample.
+    edge_s : float
+        Seconds dropped at each end of an episode when ``sensing`` is given.
     progress : bool
         Show a tqdm progress bar.
     desc : str
@@ -161,26 +235,37 @@ def collect(
     """
     if n_samples <= 0:
         raise ValueError("n_samples must be positive")
+    if sensing is not None and not 0 <= 4 * edge_s < episode_s:
+        raise ValueError("edge_s must be non-negative and less than a quarter of episode_s")
     rng = np.random.default_rng(seed)
+    noise_rng = None if sensing is None else np.random.default_rng(sensing.seed + seed)
     m = arm.model
     d = mujoco.MjData(m)
-    out = {k: np.empty((n_samples, 7)) for k in ("q", "qd", "qdd", "tau")}
+    names = ("q", "qd", "qdd", "tau")
+    out = {k: np.empty((n_samples, 7)) for k in names}
+    meas = {k: np.empty((n_samples, 7)) for k in names} if sensing is not None else None
     episode = np.empty(n_samples, dtype=np.int64)
     lim = arm.effort_limit
     kp, kd = COLLECT_KP, COLLECT_KD
     cb = arm.cb_coef
     k = 0
     ep = 0
+    edge = 0 if sensing is None else int(round(edge_s / SIM_DT))
+    # the filters of the sensing model need a few dozen samples per episode
+    min_s = 0.1
     bar = tqdm(total=n_samples, desc=desc, unit="sample", disable=not progress, smoothing=0.1)
     while k < n_samples:
         need = n_samples - k
-        dur = min(episode_s, need * STEPS_PER_SAMPLE * SIM_DT)
+        dur = max(min(episode_s, need * STEPS_PER_SAMPLE * SIM_DT + 2 * edge * SIM_DT),
+                  min_s + 2 * edge * SIM_DT)
         qr, qdr, _ = random_motion(arm, dur, rng)
         pre = qr * kp + qdr * kd  # tau = pre - kp q - kd qd
         mujoco.mj_resetData(m, d)
         d.qpos[:] = qr[0]
         d.qvel[:] = qdr[0]
         n_steps = qr.shape[0]
+        rec = {key: np.empty((n_steps, 7)) for key in names}
+        rq, rqd, rqdd, rtau = rec["q"], rec["qd"], rec["qdd"], rec["tau"]
         qpos, qvel, ctrl, qfrc = d.qpos, d.qvel, d.ctrl, d.qfrc_applied
         for s in range(n_steps):
             lift, roll = qpos[1], qpos[2]
@@ -191,21 +276,38 @@ def collect(
             tau = pre[s] - kp * qpos - kd * qvel
             np.clip(tau, -lim, lim, out=tau)
             ctrl[:] = tau
-            if s % STEPS_PER_SAMPLE == 0 and k < n_samples:
-                out["q"][k] = qpos
-                out["qd"][k] = qvel
-                mujoco.mj_step(m, d)
-                # qacc and actuator_force belong to the pre-step state
-                out["qdd"][k] = d.qacc
-                out["tau"][k] = d.actuator_force
-                episode[k] = ep
-                k += 1
-                bar.update(1)
-            else:
-                mujoco.mj_step(m, d)
+            rq[s] = qpos
+            rqd[s] = qvel
+            mujoco.mj_step(m, d)
+            # qacc and actuator_force belong to the pre-step state
+            rqdd[s] = d.qacc
+            rtau[s] = d.actuator_force
+        rows = np.arange(edge, n_steps - edge, STEPS_PER_SAMPLE)[:need]
+        sl_out = slice(k, k + len(rows))
+        for key in names:
+            out[key][sl_out] = rec[key][rows]
+        if meas is not None:
+            measured = sensing.measure(rq, rtau, noise_rng)
+            for key, v in zip(names, measured, strict=True):
+                meas[key][sl_out] = v[rows]
+        episode[sl_out] = ep
+        k += len(rows)
+        bar.update(len(rows))
         ep += 1
     bar.close()
-    return Dataset(out["q"], out["qd"], out["qdd"], out["tau"], episode)
+    extra = {}
+    if meas is not None:
+        extra = {f"{key}_meas": meas[key] for key in names}
+        extra["sensing"] = sensing.to_json()
+    return Dataset(out["q"], out["qd"], out["qdd"], out["tau"], episode, **extra)
 
 
-__all__ = ["COLLECT_KD", "COLLECT_KP", "SAMPLE_HZ", "Dataset", "collect", "random_motion"]
+__all__ = [
+    "COLLECT_KD",
+    "COLLECT_KP",
+    "SAMPLE_HZ",
+    "SIGNALS",
+    "Dataset",
+    "collect",
+    "random_motion",
+]

@@ -43,11 +43,36 @@ def report(out: Path) -> str:
     parts = ["## Run", "", "```", json.dumps(summary["args"], indent=1), "```", "",
              "## Machine", "", "```", json.dumps(summary["machine"], indent=1), "```", ""]
     learn = _rows(out / "learning.csv")
-    parts += ["## Learning", "", _table(
-        ["joint", "n train", "m", "EM", "train time (s)", "NMSE DTC+ME", "NMSE nominal"],
-        [[r["joint"], r["n_train"], r["n_active"], r["n_em_iter"],
-          f"{float(r['fit_time_s']):.1f}", f"{float(r['nmse_gp']):.4f}",
-          f"{float(r['nmse_nominal']):.4f}"] for r in learn]), ""]
+    models = list(dict.fromkeys(r["model"] for r in learn))
+    by = {(r["model"], r["joint"]): r for r in learn}
+    joints = list(dict.fromkeys(r["joint"] for r in learn))
+    first = learn[0]
+    sensing = summary.get("sensing")
+    parts += ["## Learning", "",
+              f"n train = {first['n_train']}, m = {first['n_active']}, "
+              f"{first['n_em_iter']} EM steps. NMSE on the held-out set, two ways: the model "
+              "evaluated on the *measured* test inputs against the *logged* torques (what a "
+              "real robot can check), and on the *true* test states against the *true* "
+              "torques (how well it learned the inverse dynamics).", ""]
+    if sensing is not None:
+        parts += ["Sensing model: `" + json.dumps(sensing, sort_keys=True) + "`", ""]
+    header = ["joint"]
+    for m in models:
+        label = {"measured": "learned from measurements", "truth": "learned from truth",
+                 "nominal": "nominal rigid body"}.get(m, m)
+        if m != "nominal":
+            header.append(f"train time (s), {label}")
+        header += [f"NMSE vs measured, {label}", f"NMSE vs truth, {label}"]
+    rows = []
+    for j in joints:
+        row = [j]
+        for m in models:
+            r = by[(m, j)]
+            if m != "nominal":
+                row.append(f"{float(r['fit_time_s']):.1f}")
+            row += [f"{float(r['nmse_vs_measured']):.4f}", f"{float(r['nmse_vs_truth']):.4f}"]
+        rows.append(row)
+    parts += [_table(header, rows), ""]
     rm = _rows(out / "rmse.csv")
     parts += ["## Task-space RMSE (mm)", "", _table(
         ["trajectory", "rate (Hz)", "controller", "x", "y", "z", "norm"],
@@ -60,7 +85,7 @@ def report(out: Path) -> str:
         ["trajectory", "rate (Hz)", "controller", *joints],
         [[r["trajectory"], f"{float(r['rate_hz']):g}", r["controller"],
           *(f"{float(r[j]):.0f}" for j in joints)]
-         for r in sh if r["controller"] in ("gp_low", "nominal_low")]), ""]
+         for r in sh if r["controller"] in ("gp_low", "gp_truth_low", "nominal_low")]), ""]
     lat = _rows(out / "latency.csv")
     parts += ["## 7-joint prediction latency in the loop (ms)", "", _table(
         ["rate (Hz)", "backend", "cycles", "mean", "median", "p99", "max"],

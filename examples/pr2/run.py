@@ -9,9 +9,12 @@ Smoke run of every stage at tiny scale (CI)::
     python -m examples.pr2.run --tiny --out /tmp/pr2-tiny
 
 Stages: build the arm from the URDF; collect training and held-out test data
-(cached in ``--out``); fit one DTC+ME model per joint; NMSE per joint vs. the
-nominal rigid-body model; tracking of circle / figure-eight / star at 100 Hz
-and 1 kHz with four controllers; pushes at the tool; CSV and PNG outputs.
+with the PR2 sensing model (measured signals beside the simulator truth; cached
+in ``--out``); fit one DTC+ME model per joint on the measured signals and,
+for comparison, one on the simulator truth; NMSE per joint against the
+measured torques and against the true inverse dynamics, beside the nominal
+rigid-body model; tracking of circle / figure-eight / star at 100 Hz and 1 kHz
+with five controllers; pushes at the tool; CSV and PNG outputs.
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from .arm import ARM_JOINTS, build_arm, nominal_arm
-from .collect import Dataset, collect
+from .collect import SIGNALS, Dataset, collect
 from .control import (
     HIGH_FACTOR,
     LOW_KD,
@@ -39,12 +42,16 @@ from .control import (
     run_tracking,
 )
 from .learn import GPFeedforward, fit_inverse_dynamics, nmse, nominal_predict
+from .sensing import SensingModel
 from .trajectories import SHAPES, make_trajectory
 
 PAPER_N = 517_783
-CONTROLLERS = ("gp_low", "pd_low", "pd_high", "nominal_low")
+CONTROLLERS = ("gp_low", "gp_truth_low", "pd_low", "pd_high", "nominal_low")
+#: The learned controllers and the signals their model was learned from.
+GP_CONTROLLERS = {"measured": "gp_low", "truth": "gp_truth_low"}
 CONTROLLER_LABELS = {
-    "gp_low": "low-gain PD + learned DTC+ME",
+    "gp_low": "low-gain PD + DTC+ME learned from measurements",
+    "gp_truth_low": "low-gain PD + DTC+ME learned from simulator truth",
     "pd_low": "low-gain PD",
     "pd_high": f"high-gain PD ({HIGH_FACTOR:g}x)",
     "nominal_low": "low-gain PD + nominal rigid body",
@@ -72,10 +79,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--init-noise-frac", type=float, default=None,
                    help="initial noise variance as a fraction of each joint's torque variance "
                         "(default: greedygp's, 0.5)")
+    p.add_argument("--train-on", nargs="+", choices=SIGNALS, default=list(SIGNALS),
+                   help="signals to learn from, one model each (default: both; the measured "
+                        "one is the default controller gp_low, the truth one gp_truth_low)")
     p.add_argument("--blas-threads", type=int, default=None,
                    help="BLAS threads during fitting (default: the BLAS default)")
     p.add_argument("--reuse-model", action="store_true",
-                   help="load OUT/model.ggp instead of fitting, if it exists")
+                   help="load OUT/model.ggp (and OUT/model_truth.ggp) instead of fitting, "
+                        "if they exist")
     p.add_argument("--rates", type=float, nargs="+", default=[100.0, 1000.0],
                    help="control rates, Hz")
     p.add_argument("--push-force", type=float, default=15.0, help="push at the tool, N")
@@ -97,14 +108,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return a
 
 
-def _data(arm, path: Path, n: int, seed: int, desc: str, progress: bool) -> Dataset:
+def _data(arm, path: Path, n: int, seed: int, desc: str, progress: bool,
+          sensing: SensingModel) -> Dataset:
     if path.exists():
         ds = Dataset.load(path)
-        if len(ds) >= n:
+        if len(ds) >= n and ds.sensing == sensing.to_json():
             print(f"[data] reusing {path} ({len(ds)} samples, using {n})")
-            return Dataset(ds.q[:n], ds.qd[:n], ds.qdd[:n], ds.tau[:n], ds.episode[:n])
+            return ds.head(n)
     t0 = time.perf_counter()
-    ds = collect(arm, n, seed=seed, progress=progress, desc=desc)
+    ds = collect(arm, n, seed=seed, sensing=sensing, progress=progress, desc=desc)
     ds.save(path)
     print(f"[data] {desc}: {n} samples in {time.perf_counter() - t0:.1f} s -> {path}")
     return ds
@@ -140,7 +152,7 @@ def machine_info() -> dict:
     return info
 
 
-def _plots(out: Path, rmse_rows, share_rows, paths, comp_rows, lat) -> None:
+def _plots(out: Path, rmse_rows, share_rows, paths, comp_rows, lat, controllers, timed) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -153,13 +165,13 @@ def _plots(out: Path, rmse_rows, share_rows, paths, comp_rows, lat) -> None:
         width = 0.8 / len(SHAPES)
         for i, shape in enumerate(SHAPES):
             for r in share_rows:
-                if r[0] == shape and r[1] == rate and r[2] == "gp_low":
+                if r[0] == shape and r[1] == rate and r[2] == timed:
                     ax.bar(np.arange(7) + (i - 1) * width, r[3:10], width, label=shape)
         ax.axhline(50, color="k", lw=0.8, ls="--")
         ax.set_xticks(np.arange(7), JOINT_SHORT, rotation=35, ha="right", fontsize=8)
         ax.set_ylabel("feed-forward share of |torque| (%)")
         ax.set_ylim(0, 100)
-        ax.set_title(f"learned DTC+ME feed-forward, low gains, {rate:g} Hz")
+        ax.set_title(f"{CONTROLLER_LABELS[timed]}, {rate:g} Hz", fontsize=8)
         ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(out / "fig4b_ff_share.png", dpi=120)
@@ -171,11 +183,12 @@ def _plots(out: Path, rmse_rows, share_rows, paths, comp_rows, lat) -> None:
     for a, rate in enumerate(rates):
         for b, shape in enumerate(SHAPES):
             ax = axes[a, b]
-            width = 0.8 / len(CONTROLLERS)
-            for i, ctrl in enumerate(CONTROLLERS):
+            width = 0.8 / len(controllers)
+            for i, ctrl in enumerate(controllers):
                 for r in rmse_rows:
                     if r[0] == shape and r[1] == rate and r[2] == ctrl:
-                        ax.bar(np.arange(3) + (i - 1.5) * width, np.array(r[3:6]) * 1e3, width,
+                        shift = (i - (len(controllers) - 1) / 2) * width
+                        ax.bar(np.arange(3) + shift, np.array(r[3:6]) * 1e3, width,
                                label=CONTROLLER_LABELS[ctrl])
             ax.set_xticks(np.arange(3), ["x", "y", "z"])
             ax.set_ylabel("RMSE (mm)")
@@ -190,7 +203,8 @@ def _plots(out: Path, rmse_rows, share_rows, paths, comp_rows, lat) -> None:
     fig, axes = plt.subplots(1, len(SHAPES), figsize=(4.2 * len(SHAPES), 4.2), squeeze=False)
     for ax, shape in zip(axes[0], SHAPES, strict=True):
         first = True
-        for ctrl, style in (("gp_low", "-"), ("pd_low", ":"), ("pd_high", "--")):
+        for ctrl, style in (("gp_low", "-"), ("gp_truth_low", "-."), ("pd_low", ":"),
+                            ("pd_high", "--")):
             res = paths.get((shape, rate, ctrl))
             if res is None:
                 continue
@@ -214,9 +228,10 @@ def _plots(out: Path, rmse_rows, share_rows, paths, comp_rows, lat) -> None:
         width = 0.8 / len(ctrls)
         for i, ctrl in enumerate(ctrls):
             rows = [r for r in comp_rows if r[2] == ctrl]
-            axes[0].bar(np.arange(len(rows)) + (i - 1) * width, [r[3] * 1e3 for r in rows], width,
+            shift = (i - (len(ctrls) - 1) / 2) * width
+            axes[0].bar(np.arange(len(rows)) + shift, [r[3] * 1e3 for r in rows], width,
                         label=CONTROLLER_LABELS[ctrl])
-            axes[1].bar(np.arange(7) + (i - 1) * width,
+            axes[1].bar(np.arange(7) + shift,
                         np.max([r[5:12] for r in rows], axis=0), width,
                         label=CONTROLLER_LABELS[ctrl])
         axes[0].set_xticks(np.arange(len(rows)), [f"{r[0]}\n{r[1]:g} Hz" for r in rows],
@@ -242,6 +257,12 @@ def _plots(out: Path, rmse_rows, share_rows, paths, comp_rows, lat) -> None:
         plt.close(fig)
 
 
+def _model_files(out: Path, signals: str) -> tuple[Path, Path, Path]:
+    """Model file, output-scale file and checkpoint folder of the model learned from ``signals``."""
+    tag = "" if signals == "measured" else f"_{signals}"
+    return out / f"model{tag}.ggp", out / f"model{tag}_y_scale.json", out / f"joints{tag}"
+
+
 def main(argv: list[str] | None = None) -> dict:
     """Run the experiment; returns the summary written to ``OUT/summary.json``."""
     a = parse_args(argv)
@@ -256,62 +277,80 @@ def main(argv: list[str] | None = None) -> dict:
                      "machine": machine_info()}
 
     # ---------------------------------------------------------------- data
-    train = _data(arm, out / "data_train.npz", a.n_train, a.seed, "train", progress)
-    test = _data(arm, out / "data_test.npz", a.n_test, a.seed + 1, "test", progress)
+    sensing = SensingModel()
+    summary["sensing"] = json.loads(sensing.to_json())
+    train = _data(arm, out / "data_train.npz", a.n_train, a.seed, "train", progress, sensing)
+    test = _data(arm, out / "data_test.npz", a.n_test, a.seed + 1, "test", progress, sensing)
 
     # ---------------------------------------------------------------- learn
     import greedygp
 
-    model_path = out / "model.ggp"
-    scale_path = out / "model_y_scale.json"
-    y_scale = None
-    if a.reuse_model and model_path.exists():
-        model = greedygp.load(model_path)
-        if scale_path.exists():
-            y_scale = np.array(json.loads(scale_path.read_text()))
-        fit_times = np.asarray(getattr(model, "fit_time_", [np.nan] * 7), dtype=float)
-        print(f"[learn] reusing {model_path}")
-    else:
-        t0 = time.perf_counter()
-        rep = fit_inverse_dynamics(
-            train.X, train.tau, n_active=a.n_active, n_em_iter=a.n_em_iter,
-            batch_size=a.batch_size, m_step_max_samples=a.m_step_max_samples,
-            random_state=a.seed, progress=progress,
-            lengthscale=(None if a.init_lengthscale is None
-                         else a.init_lengthscale * train.X.std(axis=0)),
-            noise_frac=a.init_noise_frac, checkpoint_dir=out / "joints",
-            blas_threads=a.blas_threads,
-        )
-        model, fit_times, y_scale = rep.model, rep.fit_time_s, rep.y_scale
-        model.save(model_path)
-        if y_scale is not None:
-            scale_path.write_text(json.dumps(y_scale.tolist()))
-        elif scale_path.exists():
-            scale_path.unlink()
-        print(f"[learn] {a.n_train} samples, m={a.n_active}, {a.n_em_iter} EM steps: "
-              f"{time.perf_counter() - t0:.1f} s")
-    gp_ff = GPFeedforward(model, model_path, y_scale=y_scale)
-    pred = gp_ff.predict_batch(test.X)
-    nm_gp = nmse(test.tau, pred)
-    nm_nom = nmse(test.tau, nominal_predict(nominal, test.X))
+    learned: dict[str, GPFeedforward] = {}
+    fit_times: dict[str, np.ndarray] = {}
+    for signals in a.train_on:
+        model_path, scale_path, joints_dir = _model_files(out, signals)
+        y_scale = None
+        if a.reuse_model and model_path.exists():
+            model = greedygp.load(model_path)
+            if scale_path.exists():
+                y_scale = np.array(json.loads(scale_path.read_text()))
+            times = np.asarray(getattr(model, "fit_time_", [np.nan] * 7), dtype=float)
+            print(f"[learn] reusing {model_path}")
+        else:
+            X_train = train.inputs(signals)
+            t0 = time.perf_counter()
+            rep = fit_inverse_dynamics(
+                X_train, train.targets(signals), n_active=a.n_active, n_em_iter=a.n_em_iter,
+                batch_size=a.batch_size, m_step_max_samples=a.m_step_max_samples,
+                random_state=a.seed, progress=progress,
+                lengthscale=(None if a.init_lengthscale is None
+                             else a.init_lengthscale * X_train.std(axis=0)),
+                noise_frac=a.init_noise_frac, checkpoint_dir=joints_dir,
+                blas_threads=a.blas_threads,
+            )
+            model, times, y_scale = rep.model, rep.fit_time_s, rep.y_scale
+            model.save(model_path)
+            if y_scale is not None:
+                scale_path.write_text(json.dumps(y_scale.tolist()))
+            elif scale_path.exists():
+                scale_path.unlink()
+            print(f"[learn] from {signals}: {a.n_train} samples, m={a.n_active}, "
+                  f"{a.n_em_iter} EM steps: {time.perf_counter() - t0:.1f} s")
+        learned[signals] = GPFeedforward(model, model_path, y_scale=y_scale)
+        fit_times[signals] = times
+
+    # held-out NMSE: on the measured test signals against the logged torques (what a
+    # real robot can check), and on the true test states against the true torques
+    X_meas, X_true = test.inputs("measured"), test.inputs("truth")
+    predictors = {s: ff.predict_batch for s, ff in learned.items()}
+    predictors["nominal"] = lambda X: nominal_predict(nominal, X)
+    learn_rows = []
+    summary["learning"] = {}
+    for name, predict in predictors.items():
+        vs_meas = nmse(test.targets("measured"), predict(X_meas))
+        vs_true = nmse(test.targets("truth"), predict(X_true))
+        times = fit_times.get(name, np.full(7, np.nan))
+        summary["learning"][name] = {"fit_time_s": times.tolist(),
+                                     "nmse_vs_measured": vs_meas.tolist(),
+                                     "nmse_vs_truth": vs_true.tolist()}
+        for j in range(7):
+            learn_rows.append([name, ARM_JOINTS[j], a.n_train, a.n_active, a.n_em_iter,
+                               float(times[j]), float(vs_meas[j]), float(vs_true[j])])
+            print(f"  {name:9s} {ARM_JOINTS[j]:24s} fit {times[j]:8.1f} s  NMSE vs measured "
+                  f"{vs_meas[j]:.4f}  vs truth {vs_true[j]:.4f}")
     _write_csv(out / "learning.csv",
-               ["joint", "n_train", "n_active", "n_em_iter", "fit_time_s", "nmse_gp",
-                "nmse_nominal"],
-               [[ARM_JOINTS[j], a.n_train, a.n_active, a.n_em_iter, float(fit_times[j]),
-                 float(nm_gp[j]), float(nm_nom[j])] for j in range(7)])
-    summary["learning"] = {"fit_time_s": fit_times.tolist(), "nmse_gp": nm_gp.tolist(),
-                           "nmse_nominal": nm_nom.tolist()}
-    for j in range(7):
-        print(f"  {ARM_JOINTS[j]:24s} fit {fit_times[j]:8.1f} s  NMSE gp {nm_gp[j]:.4f}  "
-              f"nominal {nm_nom[j]:.4f}")
+               ["model", "joint", "n_train", "n_active", "n_em_iter", "fit_time_s",
+                "nmse_vs_measured", "nmse_vs_truth"], learn_rows)
 
     # ---------------------------------------------------------------- tracking
-    ffs = {
-        "gp_low": (LOW_KP, LOW_KD, gp_ff),
+    ffs = {GP_CONTROLLERS[sig]: (LOW_KP, LOW_KD, ff) for sig, ff in learned.items()}
+    ffs.update({
         "pd_low": (LOW_KP, LOW_KD, None),
         "pd_high": (HIGH_FACTOR * LOW_KP, HIGH_FACTOR * LOW_KD, None),
         "nominal_low": (LOW_KP, LOW_KD, InverseDynamicsFeedforward(nominal)),
-    }
+    })
+    controllers = [c for c in CONTROLLERS if c in ffs]
+    timed = next(c for c in controllers if c in GP_CONTROLLERS.values())
     trajs = {s: make_trajectory(arm, s, period=a.period * (1.5 if s == "star" else 1.0),
                                 laps=a.laps) for s in SHAPES}
     rmse_rows, share_rows, lat_rows, comp_rows = [], [], [], []
@@ -319,7 +358,7 @@ def main(argv: list[str] | None = None) -> dict:
     lat: dict[float, list] = {}
     for rate in a.rates:
         for shape, traj in trajs.items():
-            for ctrl in CONTROLLERS:
+            for ctrl in controllers:
                 kp, kd, ff = ffs[ctrl]
                 res = run_tracking(arm, traj, kp, kd, ff, rate_hz=rate, settle_s=a.settle_s)
                 paths[(shape, rate, ctrl)] = res
@@ -328,7 +367,7 @@ def main(argv: list[str] | None = None) -> dict:
                                   float(np.sqrt(np.mean(np.sum((res.x - res.x_des) ** 2, 1)))),
                                   float(np.abs(res.tau).max())])
                 share_rows.append([shape, rate, ctrl, *map(float, res.ff_share())])
-                if ctrl == "gp_low":
+                if ctrl == timed:
                     lat.setdefault(rate, []).append(res.ff_latency_s)
                 print(f"[track] {shape:6s} {rate:6g} Hz {ctrl:12s} RMSE xyz (mm) "
                       f"{np.array2string(e * 1e3, precision=2)}  ff share "
@@ -337,7 +376,7 @@ def main(argv: list[str] | None = None) -> dict:
             T = traj.duration
             push = Push(force=np.array([-a.push_force, 0.0, 0.0]), t_start=0.4 * T,
                         duration=min(1.0, 0.25 * T))
-            for ctrl in ("gp_low", "pd_high"):
+            for ctrl in [c for c in controllers if c in (*GP_CONTROLLERS.values(), "pd_high")]:
                 kp, kd, ff = ffs[ctrl]
                 base = paths[(shape, rate, ctrl)]
                 res = run_tracking(arm, traj, kp, kd, ff, rate_hz=rate, push=push,
@@ -355,10 +394,10 @@ def main(argv: list[str] | None = None) -> dict:
     for rate, vs in lat.items():
         v = np.concatenate(vs)
         lat[rate] = v
-        lat_rows.append([rate, gp_ff.backend, len(v), float(np.mean(v) * 1e3),
+        lat_rows.append([rate, ffs[timed][2].backend, len(v), float(np.mean(v) * 1e3),
                          float(np.median(v) * 1e3), float(np.percentile(v, 99) * 1e3),
                          float(v.max() * 1e3)])
-        print(f"[latency] {rate:g} Hz, {gp_ff.backend}: mean {np.mean(v) * 1e3:.3f} ms, "
+        print(f"[latency] {rate:g} Hz, {ffs[timed][2].backend}: mean {np.mean(v) * 1e3:.3f} ms, "
               f"median {np.median(v) * 1e3:.3f} ms, p99 {np.percentile(v, 99) * 1e3:.3f} ms, "
               f"max {v.max() * 1e3:.3f} ms (paper: < 3 ms for all seven)")
 
@@ -374,7 +413,7 @@ def main(argv: list[str] | None = None) -> dict:
                ["trajectory", "rate_hz", "controller", "max_deflection_m", "stiffness_n_per_m",
                 *[f"peak_tau_{j}" for j in JOINT_SHORT], "peak_tau_no_push",
                 *[f"extra_tau_{j}" for j in JOINT_SHORT]], comp_rows)
-    _plots(out, rmse_rows, share_rows, paths, comp_rows, lat)
+    _plots(out, rmse_rows, share_rows, paths, comp_rows, lat, controllers, timed)
     summary["latency"] = {str(r[0]): dict(zip(["backend", "cycles", "mean_ms", "median_ms",
                                                "p99_ms", "max_ms"], r[1:], strict=True))
                           for r in lat_rows}
