@@ -1,11 +1,12 @@
 # Two commands from a fresh clone:
 #   make demo   - installs greedygp into .venv and runs the built-in demo
 #   make test   - installs greedygp with its test extras into .venv and runs the tests
+# and, for CI: make docs (the API reference, docs/api/_build/html), make typecheck (mypy)
 PYTHON ?= python3
 VENV   ?= .venv
-EXTRAS ?= test,robot,bench
+EXTRAS ?= test,robot,bench,docs
 
-.PHONY: demo test install lint clean
+.PHONY: demo test install lint docs typecheck clean
 
 $(VENV)/.installed-$(EXTRAS): pyproject.toml setup.py
 	$(PYTHON) -m venv $(VENV)
@@ -21,8 +22,15 @@ demo: install
 test: install
 	$(VENV)/bin/python -m pytest -q -m "not slow"
 
+docs: install
+	$(VENV)/bin/sphinx-build -W --keep-going -q -b html docs/api docs/api/_build/html
+	@echo "API reference: docs/api/_build/html/index.html"
+
+typecheck: install
+	$(VENV)/bin/mypy
+
 lint: install
 	$(VENV)/bin/ruff check src tests benchmarks examples
 
 clean:
-	rm -rf $(VENV) build *.egg-info src/*.egg-info
+	rm -rf $(VENV) build *.egg-info src/*.egg-info docs/api/_build

@@ -4,16 +4,16 @@ Each criterion scores the remaining points from quantities the DTC state already
 holds (``c``, ``p``, ``s``), except Smola–Bartlett, which evaluates a full model
 update for ``r`` random candidates. The highest score is inserted next.
 
-===========  ============================================================  ==========
-name         score for remaining point ``i``                               cost
-===========  ============================================================  ==========
-``me``       ``|y_i - c_i|`` (eq. 10, the paper's maximum error)           O(1)
-``random``   uniform, without replacement                                  O(1)
-``ig``       ``KL(Q_new || Q)`` (Seeger et al. 2003), see :func:`ig_score`  O(1)
-``cs``       ``p_i ((y_i - c_i) / (sn2 + s_i))^2`` (Csató & Opper 2002)    O(1)
-``sb``       ``1/2 b_new^2`` (eq. 9), on ``r`` random candidates           O(nm)
-``variance``  ``p_i`` (greedy pivoted Cholesky; label-free)                O(1)
-===========  ============================================================  ==========
+============  =============================================================  =====
+name          score for remaining point ``i``                                cost
+============  =============================================================  =====
+``me``        ``|y_i - c_i|`` (eq. 10, the paper's maximum error)            O(1)
+``random``    uniform, without replacement                                   O(1)
+``ig``        ``KL(Q_new || Q)`` (Seeger et al. 2003), see :func:`ig_score`  O(1)
+``cs``        ``p_i ((y_i - c_i) / (sn2 + s_i))^2`` (Csató & Opper 2002)     O(1)
+``sb``        ``1/2 b_new^2`` (eq. 9), on ``r`` random candidates            O(nm)
+``variance``  ``p_i`` (greedy pivoted Cholesky; label-free)                  O(1)
+============  =============================================================  =====
 
 Blocks (``batch_size = B > 1``): taking the top-``B`` scores at once loses much of
 the greedy advantage, because large errors cluster (neighbours of one badly-fit
