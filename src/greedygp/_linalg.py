@@ -19,6 +19,7 @@ __all__ = [
     "solve_lower",
     "solve_upper_from_lower",
     "tolerances",
+    "working_dtype",
 ]
 
 
@@ -56,6 +57,20 @@ def tolerances(dtype: np.dtype | type) -> Tolerances:
         jitter_start=100.0 * eps,
         jitter_max=1e4 * float(np.sqrt(eps)),
     )
+
+
+def working_dtype(dtype: np.dtype | str | type | None) -> np.dtype:
+    """The precision of the n-sized arrays and products: float64 (``None``) or float32.
+
+    Raises
+    ------
+    ValueError
+        For any other dtype.
+    """
+    dt = np.dtype(np.float64 if dtype is None else dtype)
+    if dt not in (np.dtype(np.float32), np.dtype(np.float64)):
+        raise ValueError(f"dtype must be 'float64' or 'float32', got {dtype!r}")
+    return dt
 
 
 def jittered_cholesky(matrix: np.ndarray, *, max_tries: int = 8) -> tuple[np.ndarray, float]:

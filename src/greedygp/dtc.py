@@ -28,11 +28,17 @@ import math
 
 import numpy as np
 
-from ._linalg import jittered_cholesky, solve_lower, solve_upper_from_lower, tolerances
+from ._linalg import (
+    jittered_cholesky,
+    solve_lower,
+    solve_upper_from_lower,
+    tolerances,
+    working_dtype,
+)
 from .kernels import Hyperparameters
 from .model_file import OutputPredictor
 
-__all__ = ["DTCState", "negative_log_likelihood", "predict"]
+__all__ = ["DTCState", "RankOneContraction", "negative_log_likelihood", "predict"]
 
 _LOG_2PI = math.log(2.0 * math.pi)
 
@@ -50,24 +56,44 @@ class DTCState:
     capacity : int
         Largest active-set size this state will hold; ``V`` is allocated as
         ``[capacity, n]`` once, so growth never copies it.
+    dtype : {"float64", "float32"} or None
+        Precision of ``V`` and of the products with it (default float64). The
+        m x m factors ``L``, ``L_M``, the vector ``b`` and the n-vectors ``c``,
+        ``p``, ``u2`` stay float64; the duplicate threshold is keyed by this dtype.
+    track_u2 : bool
+        Keep ``u2`` (hence ``s``) up to date at every insertion. Only the ``ig`` and
+        ``cs`` criteria read it; without it an insertion skips the ``[B, m] x [m, n]``
+        product of DESIGN §2 step 6 (a third of its flops) and updates ``c`` by two
+        matrix-vector products instead. ``u2`` is then computed when first read.
     """
 
     def __init__(
-        self, X: np.ndarray, y: np.ndarray, hyperparameters: Hyperparameters, capacity: int
+        self,
+        X: np.ndarray,
+        y: np.ndarray,
+        hyperparameters: Hyperparameters,
+        capacity: int,
+        *,
+        dtype: np.dtype | str | None = None,
+        track_u2: bool = True,
     ):
         n = X.shape[0]
         capacity = int(min(max(capacity, 0), n))
+        self.dtype = working_dtype(dtype)
         self.X = X
         self.y = y
+        self._y_work = np.asarray(y, dtype=self.dtype)
         self.capacity = capacity
-        self.tol = tolerances(X.dtype)
+        self.tol = tolerances(self.dtype)
+        self.track_u2 = bool(track_u2)
         self.L = np.zeros((capacity, capacity))
-        self.V = np.empty((capacity, n))
+        self.V = np.empty((capacity, n), dtype=self.dtype)
         self.L_M = np.zeros((capacity, capacity))
         self.b = np.zeros(capacity)
         self.c = np.zeros(n)
         self.p = np.empty(n)
-        self.u2 = np.zeros(n)
+        self._u2 = np.zeros(n)
+        self._u2_current = True
         self.active = np.empty(capacity, dtype=np.intp)
         # points that may still be inserted: not active and not a numerical duplicate
         self.available = np.ones(n, dtype=bool)
@@ -85,14 +111,17 @@ class DTCState:
         self.kernel = hyperparameters.kernel()
         self.noise_var = hyperparameters.noise_var
         self.signal_var = self.kernel.signal_var
-        self.Z = self.kernel.scale(self.X)  # X / ell, shared by every kernel evaluation
+        # X / ell, shared by every kernel evaluation (float64 for the B x B blocks)
+        self.Z = self.kernel.scale(np.asarray(self.X, dtype=np.float64))
+        self._Z_work = self.Z if self.dtype == np.float64 else self.Z.astype(self.dtype)
         self.m = 0
         self.L[:] = 0.0
         self.L_M[:] = 0.0
         self.b[:] = 0.0
         self.c[:] = 0.0
         self.p[:] = self.kernel.diag(self.X)
-        self.u2[:] = 0.0
+        self._u2[:] = 0.0
+        self._u2_current = True
         self.available[:] = True
 
     # ----------------------------------------------------------------- views
@@ -111,6 +140,19 @@ class DTCState:
         return self.y - self.c
 
     @property
+    def u2(self) -> np.ndarray:
+        """``||L_M^-1 V[:, j]||^2`` [n]; computed here (``n m^2``) if not tracked."""
+        if not self._u2_current:
+            m = self.m
+            L_M = self.L_M[:m, :m].astype(self.dtype)
+            for start in range(0, self.n, 8192):
+                cols = slice(start, min(start + 8192, self.n))
+                U = solve_lower(L_M, np.ascontiguousarray(self.V[:m, cols]))
+                self._u2[cols] = np.einsum("ij,ij->j", U, U, dtype=np.float64)
+            self._u2_current = True
+        return self._u2
+
+    @property
     def posterior_var(self) -> np.ndarray:
         """``s = p + sn2 u2`` [n], the latent posterior variance (eq. 5)."""
         return np.maximum(self.p, 0.0) + self.noise_var * self.u2
@@ -126,12 +168,16 @@ class DTCState:
 
     # ------------------------------------------------------------ insertion
     def _kernel_rows(self, rows: np.ndarray, columns: slice | np.ndarray = slice(None)):
-        """``K(x_rows, x_columns)`` from the pre-scaled inputs, shape (len(rows), n_cols)."""
+        """``K(x_rows, x_columns)`` in float64 from the pre-scaled inputs, (len(rows), n_cols)."""
         return self.kernel.evaluate_scaled(self.Z[rows], self.Z[columns])
+
+    def _kernel_rows_work(self, rows: np.ndarray) -> np.ndarray:
+        """``K(x_rows, X)`` in the working dtype, shape (len(rows), n)."""
+        return self.kernel.evaluate_scaled(self._Z_work[rows], self._Z_work)
 
     def conditional_block(self, candidates: np.ndarray) -> np.ndarray:
         """``K_JJ - V[:, J]^T V[:, J]``, the prior covariance of ``f_J`` given ``f_I``, [B, B]."""
-        VJ = self.V[: self.m, candidates]
+        VJ = self.V[: self.m, candidates].astype(np.float64, copy=False)
         return self._kernel_rows(candidates, candidates) - VJ.T @ VJ
 
     def insert(self, candidates: np.ndarray) -> np.ndarray:
@@ -159,9 +205,66 @@ class DTCState:
         if np.unique(candidates).size != candidates.size:
             raise ValueError("insert() was given the same point twice")
         candidates = candidates[: self.capacity - self.m]
+        J, L_JJ = self._pivoted_block(candidates)
+        if J.size == 0:
+            return J
         m = self.m
+        B = J.size
+        work = self.dtype
+        V_I = self.V[:m]
+        V_J = self._new_v_rows(J, L_JJ)
 
-        # 1. L_JJ = chol(K_JJ - L_JI L_JI^T), pivots checked one candidate at a time
+        # 3. P = L_M^-1 (V V_J^T)                                               [m, B]
+        L_M = self.L_M[:m, :m]
+        if m:
+            P = solve_lower(L_M, (V_I @ V_J.T).astype(np.float64, copy=False))
+        else:
+            P = np.zeros((0, B))
+
+        # 4. L_MJJ = chol(sn2 I + V_J V_J^T - P^T P)
+        V_J_V_J = (V_J @ V_J.T).astype(np.float64, copy=False)
+        L_MJJ, _ = jittered_cholesky(self.noise_var * np.eye(B) + V_J_V_J - P.T @ P)
+
+        # 5. b_J = L_MJJ^-1 (V_J y - P^T b)
+        V_J_y = (V_J @ self._y_work).astype(np.float64, copy=False)
+        b_J = solve_lower(L_MJJ, V_J_y - P.T @ self.b[:m])
+
+        # 6.-7. U_J = L_MJJ^-1 (V_J - Q^T V) with Q = L_M^-T P;  c += U_J^T b_J
+        Q = solve_upper_from_lower(L_M, P) if m else P
+        if self.track_u2 and self._u2_current:
+            U_J = V_J.copy()
+            if m:
+                U_J -= Q.T.astype(work) @ V_I
+            U_J = solve_lower(L_MJJ.astype(work), U_J)
+            self.c += U_J.T @ b_J.astype(work)
+            self._u2 += np.einsum("ij,ij->j", U_J, U_J, dtype=np.float64)
+        else:
+            # U_J^T b_J = V_J^T g - V^T (Q g), g = L_MJJ^-T b_J: two passes, no product
+            g = solve_upper_from_lower(L_MJJ, b_J)
+            self.c += V_J.T @ g.astype(work)
+            if m:
+                self.c -= V_I.T @ (Q @ g).astype(work)
+            self._u2_current = False
+
+        # 8. append the blocks to L_M and b (L, V, p, I were appended by _new_v_rows)
+        end = m + B
+        self.L_M[m:end, :m] = P.T
+        self.L_M[m:end, m:end] = L_MJJ
+        self.b[m:end] = b_J
+        self.m = end
+        return J
+
+    def _pivoted_block(self, candidates: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Step 1: ``L_JJ = chol(K_JJ - L_JI L_JI^T)``, pivots checked one at a time.
+
+        A candidate whose conditional variance given ``I`` and the candidates kept
+        before it falls below ``tol * sf2`` is dropped and marked unavailable.
+
+        Returns
+        -------
+        kept : ndarray of int, shape (B',)
+        L_JJ : ndarray of shape (B', B')
+        """
         S = self.conditional_block(candidates)
         threshold = self.variance_threshold
         keep: list[int] = []
@@ -176,54 +279,69 @@ class DTCState:
                 keep.append(t)
         dropped = candidates[np.setdiff1d(np.arange(candidates.size), keep)]
         self.available[dropped] = False
-        J = candidates[keep]
-        B = J.size
-        if B == 0:
-            return J
-        L_JJ = L_JJ[:B, :B]
+        B = len(keep)
+        return candidates[keep], L_JJ[:B, :B]
+
+    def _new_v_rows(self, J: np.ndarray, L_JJ: np.ndarray) -> np.ndarray:
+        """Step 2 for an accepted block, appending ``L``, ``V``, ``p`` and ``I``.
+
+        ``V_J = L_JJ^-1 (K_{J,.} - L_JI V)`` [B, n] with ``L_JI = V[:, J]^T``; returns
+        the view of ``V_J`` inside ``V``. ``self.m`` is not advanced.
+        """
+        m, B = self.m, J.size
+        work = self.dtype
         V_I = self.V[:m]
-        L_JI = V_I[:, J].T  # [B, m]
-
-        # 2. V_J = L_JJ^-1 (K_{J,.} - L_JI V)                                  [B, n]
-        V_J = self._kernel_rows(J)
+        L_JI = V_I[:, J].T.astype(np.float64)  # [B, m]
+        V_J = self._kernel_rows_work(J)
         if m:
-            V_J -= L_JI @ V_I
-        V_J = solve_lower(L_JJ, V_J)
-
-        # 3. P = L_M^-1 (V V_J^T)                                               [m, B]
-        L_M = self.L_M[:m, :m]
-        P = solve_lower(L_M, V_I @ V_J.T) if m else np.zeros((0, B))
-
-        # 4. L_MJJ = chol(sn2 I + V_J V_J^T - P^T P)
-        L_MJJ, _ = jittered_cholesky(self.noise_var * np.eye(B) + V_J @ V_J.T - P.T @ P)
-
-        # 5. b_J = L_MJJ^-1 (V_J y - P^T b)
-        b_J = solve_lower(L_MJJ, V_J @ self.y - P.T @ self.b[:m])
-
-        # 6. U_J = L_MJJ^-1 (V_J - (L_M^-T P)^T V)                              [B, n]
-        U_J = V_J.copy()
-        if m:
-            U_J -= solve_upper_from_lower(L_M, P).T @ V_I
-        U_J = solve_lower(L_MJJ, U_J)
-
-        # 7. c += U_J^T b_J;  p -= colsumsq(V_J);  u2 += colsumsq(U_J)
-        self.c += U_J.T @ b_J
-        self.p -= np.einsum("ij,ij->j", V_J, V_J)
-        self.p[J] = 0.0
-        self.u2 += np.einsum("ij,ij->j", U_J, U_J)
-
-        # 8. append the blocks to L, V, L_M, b and I
+            V_J -= L_JI.astype(work) @ V_I
+        V_J = solve_lower(L_JJ.astype(work), V_J)
         end = m + B
         self.L[m:end, :m] = L_JI
         self.L[m:end, m:end] = L_JJ
         self.V[m:end] = V_J
-        self.L_M[m:end, :m] = P.T
-        self.L_M[m:end, m:end] = L_MJJ
-        self.b[m:end] = b_J
+        self.p -= np.einsum("ij,ij->j", V_J, V_J, dtype=np.float64)
+        self.p[J] = 0.0
         self.active[m:end] = J
         self.available[J] = False
-        self.m = end
-        return J
+        return self.V[m:end]
+
+    def rebuild(self, hyperparameters: Hyperparameters, block_size: int = 256) -> None:
+        """The current active points (same order) under ``hyperparameters``, in place.
+
+        Points the new hyperparameters make numerical duplicates are dropped, as
+        :meth:`insert` would. Instead of the insertions' steps 3-7 per block, ``V``
+        is built block by block (step 2, ``n m^2`` flops over the whole set), then
+        ``M = sn2 I + V V^T`` by one SYRK (``n m^2``), ``L_M = chol(M)``,
+        ``b = L_M^-1 V y``, ``c = V^T L_M^-T b``: ``2 n m^2`` in all, against
+        ``3 n m^2`` for inserting the same blocks. ``u2`` follows lazily.
+        """
+        active = self.active_set.copy()
+        self.reset(hyperparameters)
+        for start in range(0, active.size, block_size):
+            block = active[start : start + block_size]
+            if block.size == 0 or self.m >= self.capacity:
+                break
+            J, L_JJ = self._pivoted_block(block[: self.capacity - self.m])
+            if J.size:
+                self._new_v_rows(J, L_JJ)
+                self.m += J.size
+        m = self.m
+        if m == 0:
+            return
+        M = np.zeros((m, m))
+        Vy = np.zeros(m)
+        for start in range(0, self.n, 8192):
+            cols = slice(start, min(start + 8192, self.n))
+            V_c = self.V[:m, cols]
+            M += V_c @ V_c.T
+            Vy += (V_c @ self._y_work[cols]).astype(np.float64, copy=False)
+        M[np.diag_indices(m)] += self.noise_var
+        L_M, _ = jittered_cholesky(M)
+        self.L_M[:m, :m] = np.tril(L_M)
+        self.b[:m] = solve_lower(L_M, Vy)
+        self.c[:] = self.V[:m].T @ solve_upper_from_lower(L_M, self.b[:m]).astype(self.dtype)
+        self._u2_current = False
 
     # ------------------------------------------------------------- outputs
     def negative_log_likelihood(self) -> float:
@@ -307,6 +425,74 @@ def predict(
     return mean, var
 
 
+class RankOneContraction:
+    """Sums over column chunks for the SE-ARD contraction of ``E = E0 - (u v^T) * K``.
+
+    The gradients of ``sum_ij W_ij K_ij`` (``E = W * K``) with respect to the
+    hyperparameters and the first argument's inputs need only ``E 1`` [m],
+    ``E Z`` [m, d] and ``(1^T E) Z^2`` [d], with ``Z = X / ell`` (see
+    :meth:`SquaredExponentialARD.contract_hyper_gradient`). When the weight is
+    ``W = W0 - u v^T``, the rank-one part is summed without forming it:
+    ``(u v^T * K) 1 = u * (K v)``, ``1^T (u v^T * K) = v * (K^T u)`` and
+    ``(u v^T * K) Z = u * (K (v Z))``; ``E0 = W0 * K`` is passed in.
+
+    Parameters
+    ----------
+    m, d : int
+        Rows of ``E`` and input dimension.
+    """
+
+    def __init__(self, m: int, d: int):
+        self.row = np.zeros(m)
+        self.EZ = np.zeros((m, d))
+        self.col_z2 = np.zeros(d)
+
+    def add(
+        self,
+        E0: np.ndarray,
+        K: np.ndarray,
+        u: np.ndarray,
+        v: np.ndarray,
+        uK: np.ndarray,
+        Z: np.ndarray,
+    ) -> None:
+        """Add one chunk.
+
+        Parameters
+        ----------
+        E0 : ndarray of shape (m, c)
+            ``W0 * K`` in the working dtype.
+        K : ndarray of shape (m, c)
+        u : ndarray of shape (m,)
+        v : ndarray of shape (c,)
+        uK : ndarray of shape (c,)
+            ``K^T u`` (already computed by the caller).
+        Z : ndarray of shape (c, d)
+            Scaled inputs of the chunk's columns.
+        """
+        work = E0.dtype
+        v_work = v.astype(work)
+        col = E0.sum(axis=0, dtype=np.float64) - v * uK
+        self.row += E0.sum(axis=1, dtype=np.float64)
+        self.row -= u * (K @ v_work).astype(np.float64, copy=False)
+        self.EZ += (E0 @ Z).astype(np.float64, copy=False)
+        self.EZ -= u[:, None] * (K @ (v_work[:, None] * Z)).astype(np.float64, copy=False)
+        Z64 = Z.astype(np.float64, copy=False)
+        self.col_z2 += col @ (Z64 * Z64)
+
+    def hyper_gradient(self, Z_I: np.ndarray) -> np.ndarray:
+        """``[sum W dK/dlog ell_k (d), sum W dK/dlog sf2]``, shape (d + 1,); Z_I (m, d)."""
+        g_ell = self.row @ (Z_I * Z_I) + self.col_z2 - 2.0 * np.einsum("ik,ik->k", Z_I, self.EZ)
+        return np.concatenate([g_ell, [self.row.sum()]])
+
+    def input_gradient(self, Z_I: np.ndarray, lengthscale: np.ndarray) -> np.ndarray:
+        """Gradient with respect to the unscaled first-argument inputs, shape (m, d).
+
+        ``-(X1 * (E 1) - E X2) / ell^2 = -(Z_I * (E 1) - E Z) / ell``.
+        """
+        return -(Z_I * self.row[:, None] - self.EZ) / lengthscale
+
+
 def negative_log_likelihood(
     theta: np.ndarray,
     X: np.ndarray,
@@ -315,6 +501,7 @@ def negative_log_likelihood(
     *,
     chunk_size: int = 8192,
     cache_bytes: int = 2 << 30,
+    dtype: np.dtype | str | None = None,
 ) -> tuple[float, np.ndarray]:
     """DTC negative log marginal likelihood (eq. 4 / corrected eq. 11) and its gradient.
 
@@ -329,9 +516,21 @@ def negative_log_likelihood(
     with ``W_mn = A^-1 K_{I,.} - a alpha^T`` [m, n] and
     ``W_mm = K_I^-1 - sn2 A^-1 - a a^T`` [m, m]; and
     ``dNLL/dlog sn2 = sn2/2 (tr Sigma^-1 - alpha^T alpha)`` with
-    ``tr Sigma^-1 = (n - m)/sn2 + tr M^-1``. Both passes over the data stream row
-    chunks, so memory is ``O(m^2 + chunk_size * m)`` and one call costs
-    ``O(n m^2 + n m d)``.
+    ``tr Sigma^-1 = (n - m)/sn2 + tr M^-1``.
+
+    Work per evaluation, in row chunks ``c`` (``4 n m^2`` flops in all):
+
+    1. ``K_c = K_{I,c}``, ``V_c = L^-1 K_c`` (a triangular solve, ``m^2 c``) and
+       ``M += V_c V_c^T`` (SYRK, ``m^2 c``): ``M`` is accumulated from ``V`` rather
+       than as ``L^-1 (K K^T) L^-T``, which would save the solve but amplify the
+       rounding of ``K K^T`` by ``cond(K_I)`` in exactly the directions where
+       ``M ~ sn2``;
+    2. ``W_c = A^-1 K_c`` (one GEMM, ``2 m^2 c``) from the ``m x m`` matrix
+       ``A^-1 = L^-T M^-1 L^-1``; the rank-one part ``a alpha_c^T`` is folded into
+       the contraction instead of being subtracted from ``W_c``.
+
+    Memory is ``O(m^2 + chunk_size * m)`` plus ``K_{I,.}`` itself when it fits
+    ``cache_bytes`` (then pass 2 does not re-evaluate the kernel).
 
     Parameters
     ----------
@@ -341,45 +540,57 @@ def negative_log_likelihood(
     active : ndarray of int, shape (m,)
     chunk_size : int
     cache_bytes : int
-        If ``K_{I,.}`` and ``V`` together fit in this many bytes, the first pass
-        keeps their chunks for the second (saving a kernel evaluation and a
-        triangular solve per chunk); otherwise the second pass recomputes them.
+        Keep ``K_{I,.}`` between the two passes if it fits in this many bytes.
+    dtype : {"float64", "float32"} or None
+        Precision of the n-sized products (``K_c``, ``V_c``, ``W_c``; default
+        float64). The m x m matrices (``L``, ``M``, ``A^-1``), their factorisations
+        and every sum over rows stay in float64.
 
     Returns
     -------
     nll : float
     grad : ndarray of shape (d + 2,)
     """
+    work = working_dtype(dtype)
     hyp = Hyperparameters.from_vector(theta)
     kernel = hyp.kernel()
     sn2 = hyp.noise_var
     n, d = X.shape
-    X_I = X[active]
-    m = X_I.shape[0]
+    active = np.asarray(active, dtype=np.intp)
+    m = active.size
+    if m == 0:
+        raise ValueError("the active set is empty")
+    X_I = np.asarray(X[active], dtype=np.float64)
     Z_I = kernel.scale(X_I)
     K_I = kernel.evaluate_scaled(Z_I, Z_I)
     L, _ = jittered_cholesky(K_I)
+    L_work = L.astype(work)
+    Z_I_work = Z_I.astype(work)
+    y64 = np.asarray(y, dtype=np.float64)
 
-    # pass 1: M = sn2 I + V V^T and V y, with V = L^-1 K_{I,.} streamed by chunks
-    M = sn2 * np.eye(m)
-    Vy = np.zeros(m)
     chunks = [slice(s, min(s + chunk_size, n)) for s in range(0, n, chunk_size)]
-    keep = 16 * m * n <= cache_bytes
-    cache: list[tuple[np.ndarray, np.ndarray]] = []
+    keep = work.itemsize * m * n <= cache_bytes
+    cache: list[np.ndarray] = []
 
-    def kernel_and_v(rows: slice) -> tuple[np.ndarray, np.ndarray]:
-        K_c = kernel.evaluate_scaled(Z_I, kernel.scale(X[rows]))
-        return K_c, solve_lower(L, K_c)
+    def scaled_rows(rows: slice) -> np.ndarray:
+        return kernel.scale(np.asarray(X[rows], dtype=np.float64)).astype(work, copy=False)
 
+    # pass 1: M = sn2 I + V V^T (lower triangle) and V y
+    VVt = np.zeros((m, m))
+    Vy = np.zeros(m)
     for rows in chunks:
-        K_c, V_c = kernel_and_v(rows)
-        M += V_c @ V_c.T
-        Vy += V_c @ y[rows]
+        K_c = kernel.evaluate_scaled(Z_I_work, scaled_rows(rows))
+        V_c = solve_lower(L_work, K_c)
+        VVt += V_c @ V_c.T  # numpy dispatches A @ A.T to SYRK
+        Vy += V_c.astype(np.float64, copy=False) @ y64[rows]
         if keep:
-            cache.append((K_c, V_c))
+            cache.append(K_c)
+        del V_c
+    M = VVt
+    M[np.diag_indices(m)] += sn2
     L_M, _ = jittered_cholesky(M)
     b = solve_lower(L_M, Vy)
-    yty = float(y @ y)
+    yty = float(y64 @ y64)
     nll = (
         0.5 * (n - m) * math.log(sn2)
         + np.sum(np.log(np.diag(L_M)))
@@ -387,29 +598,39 @@ def negative_log_likelihood(
         + 0.5 * n * _LOG_2PI
     )
 
-    # G = L^-T M^-1 (solves against the identity; the weight matrices need it)
+    # A^-1 = L^-T M^-1 L^-1 = R^T R with R = L_M^-1 L^-1; a = L^-T L_M^-T b
     eye = np.eye(m)
-    M_inv = solve_upper_from_lower(L_M, solve_lower(L_M, eye))
-    G = solve_upper_from_lower(L, M_inv)
+    L_inv = solve_lower(L, eye)
+    R = solve_lower(L_M, L_inv)
+    A_inv = R.T @ R
     a = solve_upper_from_lower(L, solve_upper_from_lower(L_M, b))
+    A_inv_work = A_inv.astype(work)
+    a_work = a.astype(work)
 
-    # pass 2: W_mn = G V - a alpha^T, contracted with dK_{I,.} chunk by chunk
+    # pass 2: <W_mn, dK_{I,.}> with W_mn = A^-1 K - a alpha^T, chunk by chunk
     grad = np.zeros(d + 2)
     alpha_sq = 0.0
+    sums = RankOneContraction(m, d)
     for index, rows in enumerate(chunks):
-        K_c, V_c = cache[index] if keep else kernel_and_v(rows)
-        alpha_c = (y[rows] - a @ K_c) / sn2
+        Z_c = scaled_rows(rows)
+        K_c = cache[index] if keep else kernel.evaluate_scaled(Z_I_work, Z_c)
+        aK = (a_work @ K_c).astype(np.float64, copy=False)  # (K_{.,I} a)_c
+        alpha_c = (y64[rows] - aK) / sn2
         alpha_sq += float(alpha_c @ alpha_c)
-        W_c = G @ V_c
-        W_c -= np.outer(a, alpha_c)
-        grad[: d + 1] += kernel.contract_hyper_gradient(W_c * K_c, X_I, X[rows])
+        E0 = A_inv_work @ K_c
+        E0 *= K_c
+        sums.add(E0, K_c, a, alpha_c, aK, Z_c)
+        if keep:
+            cache[index] = None  # type: ignore[call-overload]
+        del E0
+    grad[: d + 1] = sums.hyper_gradient(Z_I)
 
-    # K_I term: W_mm = L^-T (I - sn2 M^-1) L^-1 - a a^T
-    L_inv = solve_lower(L, eye)
-    W_mm = L_inv.T @ (eye - sn2 * M_inv) @ L_inv - np.outer(a, a)
+    # K_I term: W_mm = K_I^-1 - sn2 A^-1 - a a^T
+    W_mm = L_inv.T @ L_inv - sn2 * A_inv - np.outer(a, a)
     grad[: d + 1] -= 0.5 * kernel.contract_hyper_gradient(W_mm * K_I, X_I, X_I)
 
-    # noise: sn2/2 (tr Sigma^-1 - alpha^T alpha)
-    trace_sigma_inv = (n - m) / sn2 + float(np.trace(M_inv))
+    # noise: sn2/2 (tr Sigma^-1 - alpha^T alpha), tr M^-1 = ||L_M^-1||_F^2
+    trace_m_inv = float(np.sum(solve_lower(L_M, eye) ** 2))
+    trace_sigma_inv = (n - m) / sn2 + trace_m_inv
     grad[d + 1] = 0.5 * sn2 * (trace_sigma_inv - alpha_sq)
     return float(nll), grad

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import minimize
 
+from ._parallel import ThreadPlan
 from .criteria import Selector
 from .dtc import DTCState, negative_log_likelihood
 from .kernels import Hyperparameters
@@ -32,6 +33,8 @@ from .kernels import Hyperparameters
 __all__ = ["FitResult", "Progress", "fit_dtc", "grow", "m_step"]
 
 REBUILD_BLOCK = 256
+#: insertions of at least this many points per block count as BLAS-3 work
+BLAS3_BATCH = 16
 # bounds in log space for standardised inputs and targets
 LOG_LENGTHSCALE_BOUNDS = (math.log(1e-3), math.log(1e4))
 LOG_SIGNAL_VAR_BOUNDS = (math.log(1e-4), math.log(1e3))
@@ -111,14 +114,12 @@ def grow(
 def rebuild(state: DTCState, hyperparameters: Hyperparameters) -> DTCState:
     """The same active points (same order) under ``hyperparameters``, in place.
 
-    Inserted in blocks of ``REBUILD_BLOCK``, so the rebuild runs at BLAS-3 speed
-    whatever the batch size; points that the new hyperparameters make numerical
-    duplicates are dropped.
+    ``V`` is rebuilt in blocks of ``REBUILD_BLOCK`` and ``L_M`` from one SYRK
+    (:meth:`DTCState.rebuild`), so the rebuild runs at BLAS-3 speed whatever the
+    batch size; points that the new hyperparameters make numerical duplicates are
+    dropped.
     """
-    active = state.active_set.copy()
-    state.reset(hyperparameters)
-    for start in range(0, active.size, REBUILD_BLOCK):
-        state.insert(active[start : start + REBUILD_BLOCK])
+    state.rebuild(hyperparameters, REBUILD_BLOCK)
     return state
 
 
@@ -135,6 +136,7 @@ def m_step(
     max_iter: int,
     chunk_size: int,
     rows: np.ndarray | None = None,
+    dtype: np.dtype | str | None = None,
 ) -> tuple[Hyperparameters, float, float, bool]:
     """Bounded L-BFGS-B on the DTC NLL with ``I`` fixed (eq. 13).
 
@@ -151,6 +153,8 @@ def m_step(
     rows : ndarray of int or None
         Optional subset of training rows on which the NLL is evaluated (must
         contain ``active``); ``None`` uses all rows, as the paper does.
+    dtype : {"float64", "float32"} or None
+        Precision of the NLL's n-sized products (:func:`negative_log_likelihood`).
 
     Returns
     -------
@@ -167,7 +171,9 @@ def m_step(
 
     def objective(theta: np.ndarray) -> tuple[float, np.ndarray]:
         try:
-            value, grad = negative_log_likelihood(theta, X, y, active, chunk_size=chunk_size)
+            value, grad = negative_log_likelihood(
+                theta, X, y, active, chunk_size=chunk_size, dtype=dtype
+            )
         except np.linalg.LinAlgError:
             return math.inf, np.zeros_like(theta)
         if not (math.isfinite(value) and np.all(np.isfinite(grad))):
@@ -203,6 +209,8 @@ def fit_dtc(
     chunk_size: int = 8192,
     rng: np.random.Generator | None = None,
     callback: Callable[[Progress], None] | None = None,
+    dtype: np.dtype | str | None = None,
+    thread_plan: ThreadPlan | None = None,
 ) -> FitResult:
     """Greedy DTC with generalized-EM hyperparameter learning.
 
@@ -233,6 +241,11 @@ def fit_dtc(
     rng : numpy.random.Generator or None
     callback : callable or None
         Called with a :class:`Progress` after each block and each M-step.
+    dtype : {"float64", "float32"} or None
+        Precision of ``V`` and of every n-sized product (selection, rebuild and
+        M-step); factorisations and sums over rows stay float64.
+    thread_plan : ThreadPlan or None
+        BLAS threads per phase; ``None`` leaves the thread pool as it is.
 
     Returns
     -------
@@ -249,7 +262,16 @@ def fit_dtc(
     target = int(min(n_active, n))
     hyp = hyperparameters
     done_m_steps = 0
-    result = FitResult(state=DTCState(X, y, hyp, target), hyperparameters=hyp)
+    plan = thread_plan if thread_plan is not None else ThreadPlan(None, None)
+    track_u2 = selector.criterion in ("ig", "cs")  # the only readers of u2
+    state0 = DTCState(X, y, hyp, target, dtype=dtype, track_u2=track_u2)
+    result = FitResult(state=state0, hyperparameters=hyp)
+    # B = 1 insertions are matrix-vector work, where BLAS threads only add overhead
+    select_threads = plan.blas3 if batch_size >= BLAS3_BATCH else plan.blas2
+
+    def grow_phase(state: DTCState, goal: int) -> None:
+        with plan.limit(select_threads):
+            grow(state, selector, goal, batch_size, report)
 
     def emit(stage: str, m: int, nll: float | None = None) -> None:
         if callback is not None:
@@ -269,42 +291,45 @@ def fit_dtc(
     def do_m_step(state: DTCState) -> DTCState:
         nonlocal hyp, done_m_steps
         active = state.active_set.copy()
-        new_hyp, _, _, accepted = m_step(
-            X,
-            y,
-            active,
-            hyp,
-            max_iter=m_step_iter,
-            chunk_size=chunk_size,
-            rows=subset_rows(active),
-        )
+        with plan.limit(plan.blas3):
+            new_hyp, _, _, accepted = m_step(
+                X,
+                y,
+                active,
+                hyp,
+                max_iter=m_step_iter,
+                chunk_size=chunk_size,
+                rows=subset_rows(active),
+                dtype=dtype,
+            )
         done_m_steps += 1
         if accepted:
             result.n_m_step_accepted += 1
             hyp = new_hyp
-            state = rebuild(state, hyp)
+            with plan.limit(plan.blas3):
+                state = rebuild(state, hyp)
         result.nll_trace.append(state.negative_log_likelihood())
         emit("m_step", state.m, result.nll_trace[-1])
         return state
 
     state = result.state
     if n_em_iter == 0:
-        grow(state, selector, target, batch_size, report)
+        grow_phase(state, target)
         result.nll_trace.append(state.negative_log_likelihood())
     elif schedule == "incremental":
         for t in range(1, n_em_iter + 1):
-            grow(state, selector, math.ceil(target * t / n_em_iter), batch_size, report)
+            grow_phase(state, math.ceil(target * t / n_em_iter))
             if t == 1:
                 result.nll_trace.append(state.negative_log_likelihood())
             state = do_m_step(state)
         if state.m < target:  # the rebuild dropped points that became duplicates
-            grow(state, selector, target, batch_size, report)
+            grow_phase(state, target)
             result.nll_trace.append(state.negative_log_likelihood())
     else:  # restart
         for t in range(n_em_iter + 1):
             if t:
                 state.reset(hyp)
-            grow(state, selector, target, batch_size, report)
+            grow_phase(state, target)
             if t == 0:
                 result.nll_trace.append(state.negative_log_likelihood())
             if t < n_em_iter:

@@ -22,6 +22,7 @@ from sklearn.utils.validation import check_is_fitted, validate_data
 from threadpoolctl import threadpool_limits
 
 from . import _gpr
+from ._parallel import ThreadPlan, map_outputs, output_generators, worker_count
 from .base import GPPredictorMixin, check_integer_params, initial_hyperparameters, register
 from .criteria import CRITERIA, Selector
 from .dtc import negative_log_likelihood
@@ -80,10 +81,22 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
     chunk_size : int, default=8192
         Rows per block in the streamed likelihood and gradient.
     blas_threads : int or None, default=None
-        Limit the BLAS thread pool to this many threads during ``fit`` (through
-        threadpoolctl). On a machine that other processes keep busy, OpenBLAS's
-        spinning threads made fits several times slower than one thread did
-        (docs/benchmarks.md); ``None`` leaves the pool as it is.
+        Upper limit on BLAS threads during ``fit`` (through threadpoolctl);
+        ``None``: the pool's size (OpenBLAS: every core, or
+        ``OPENBLAS_NUM_THREADS``). Within it, matrix-vector phases (insertions in
+        blocks smaller than 16, e.g. the paper's B = 1) run on one thread, where
+        more threads only add overhead, and matrix-matrix phases (M-steps,
+        rebuilds, large blocks) on all of them (docs/benchmarks.md, "Threads").
+    n_jobs : int or None, default=None
+        Outputs fitted at the same time (scikit-learn's meaning: ``None`` is 1,
+        ``-1`` all cores). The BLAS threads are split between them, so the cores
+        are never oversubscribed; the results equal those of ``n_jobs=1``.
+    dtype : {"float64", "float32"}, default="float64"
+        Precision of ``V`` and of every n-sized product in selection, rebuild and
+        M-step. The m x m factorisations, the final model and every sum over rows
+        stay float64. float32 runs the BLAS-3 products at twice the rate and
+        halves the memory of ``V``; its accuracy is measured in
+        docs/benchmarks.md ("float32").
     random_state : int, RandomState instance or None, default=None
     callback : callable or None, default=None
         Called with a :class:`greedygp.em.Progress` after every inserted block and
@@ -155,6 +168,8 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         min_novelty: float = 0.5,
         chunk_size: int = 8192,
         blas_threads: int | None = None,
+        n_jobs: int | None = None,
+        dtype: str = "float64",
         random_state: Any = None,
         callback: Callable[[Progress], None] | None = None,
         prior_mean: Callable[[np.ndarray], Any] | None = None,
@@ -178,6 +193,8 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self.min_novelty = min_novelty
         self.chunk_size = chunk_size
         self.blas_threads = blas_threads
+        self.n_jobs = n_jobs
+        self.dtype = dtype
         self.random_state = random_state
         self.callback = callback
         self.prior_mean = prior_mean
@@ -212,6 +229,9 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             )
         if not 0.0 <= float(self.min_novelty) <= 1.0:
             raise ValueError(f"min_novelty must be in [0, 1], got {self.min_novelty!r}")
+        if self.dtype not in ("float64", "float32"):
+            raise ValueError(f"dtype must be 'float64' or 'float32', got {self.dtype!r}")
+        worker_count(self.n_jobs, 1)
 
     def fit(self, X: Any, y: Any) -> SparseGPRegressor:
         """Fit one sparse GP per target column.
@@ -235,7 +255,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         Z, Y = self._validate_fit_data(X, y)
         n, d = Z.shape
         self.n_samples_ = n
-        rng = np.random.default_rng(check_random_state(self.random_state).randint(2**31 - 1))
+        seed = int(check_random_state(self.random_state).randint(2**31 - 1))
         k = Y.shape[1]
         self.predictors_, self.active_set_, self.nll_trace_, self.fit_time_ = [], [], [], []
         self._raw_nll = []
@@ -245,7 +265,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self.n_iter_ = np.zeros(k, dtype=int)
         bar = _gpr.FitProgressBar("pt") if self.verbose else None
         try:
-            self._fit_outputs(Z, Y, rng, bar)
+            self._fit_outputs(Z, Y, seed, bar)
         finally:
             if bar is not None:
                 bar.close()
@@ -266,13 +286,15 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self,
         Z: np.ndarray,
         Y: np.ndarray,
-        rng: np.random.Generator,
+        seed: int,
         bar: _gpr.FitProgressBar | None,
     ) -> None:
         k = Y.shape[1]
-        for j in range(k):
+        # one random stream per output, so that n_jobs cannot change the results
+        generators = output_generators(seed, k)
 
-            def callback(progress: Progress, j: int = j) -> None:
+        def fit_one(j: int, plan: ThreadPlan) -> tuple[Any, float]:
+            def callback(progress: Progress) -> None:
                 progress = replace(progress, output=j, n_outputs=k)
                 if progress.stage == "m_step":
                     self.n_iter_[j] += 1
@@ -284,6 +306,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
                 if self.callback is not None:
                     self.callback(progress)
 
+            rng = generators[j]
             selector = Selector(
                 self.criterion,
                 n_candidates=self.n_candidates,
@@ -314,8 +337,14 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
                 chunk_size=self.chunk_size,
                 rng=rng,
                 callback=callback,
+                dtype=self.dtype,
+                thread_plan=plan,
             )
-            self.fit_time_.append(time.perf_counter() - start)
+            return result, time.perf_counter() - start
+
+        results = map_outputs(fit_one, k, n_jobs=self.n_jobs, blas_threads=self.blas_threads)
+        for j, (result, seconds) in enumerate(results):
+            self.fit_time_.append(seconds)
             predictor = result.state.predictor()
             predictor.y_mean, predictor.y_scale = float(self._y_mean[j]), float(self._y_scale[j])
             self.predictors_.append(predictor)

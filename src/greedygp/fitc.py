@@ -64,8 +64,9 @@ from sklearn.base import BaseEstimator, RegressorMixin
 from sklearn.utils.validation import check_is_fitted
 
 from . import _gpr
-from ._linalg import jittered_cholesky, solve_lower, solve_upper_from_lower
+from ._linalg import jittered_cholesky, solve_lower, solve_upper_from_lower, working_dtype
 from .base import GPPredictorMixin, check_integer_params, initial_hyperparameters, register
+from .dtc import RankOneContraction
 from .kernels import Hyperparameters
 from .model_file import ModelFileContents, OutputPredictor
 
@@ -76,8 +77,8 @@ _LOG_2PI = float(np.log(2.0 * np.pi))
 #: fixed jitter on K_mm relative to sf2; part of the model (so the gradient is exact)
 KMM_JITTER = 1e-8
 
-#: largest V (m×n doubles) kept between the two passes of the gradient, in bytes
-_V_CACHE_BYTES = 1 << 29
+#: largest K_mn and V (m×n each, working dtype) kept between the two passes, in bytes
+_CACHE_BYTES = 2 << 30
 
 
 def _chunks(n: int, chunk_size: int):
@@ -96,8 +97,9 @@ class _Pass1:
     beta: np.ndarray  # L_A^-1 r                      [m]
     lam: np.ndarray  # λ                              [n]
     yLy: float  # y^T Λ^-1 y
-    V_cache: list[np.ndarray] | None
+    cache: list[tuple[np.ndarray, np.ndarray]] | None  # (K_mn, V) per chunk
     K_mm: np.ndarray  # K(Z, Z) without jitter       [m, m]
+    Z_scaled: np.ndarray  # Z / ell in the working dtype  [m, d]
 
 
 def _first_pass(
@@ -106,7 +108,8 @@ def _first_pass(
     X: np.ndarray,
     y: np.ndarray,
     chunk_size: int,
-    keep_v: bool,
+    keep: bool,
+    work: np.dtype,
 ) -> _Pass1:
     kern = hyp.kernel()
     sf2, sn2 = hyp.signal_var, hyp.noise_var
@@ -114,27 +117,37 @@ def _first_pass(
     # L = chol(K_mm + j sf2 I): the fixed jitter is part of the model
     K_mm = kern.evaluate(Z, Z)
     L, _ = jittered_cholesky(K_mm + (KMM_JITTER * sf2) * np.eye(m))
-    A = np.eye(m)
+    L_work = L.astype(work)
+    Z_scaled = kern.scale(Z).astype(work)
+    A = np.zeros((m, m))
     r = np.zeros(m)
     lam = np.empty(n)
-    cache: list[np.ndarray] | None = [] if keep_v else None
+    y64 = np.asarray(y, dtype=np.float64)
+    cache: list[tuple[np.ndarray, np.ndarray]] | None = [] if keep else None
     for sl in _chunks(n, chunk_size):
         # V_c = L^-1 K_mn[:, c]
-        V_c = solve_lower(L, kern.evaluate(Z, X[sl]))
+        K_c = kern.evaluate_scaled(Z_scaled, _scaled(kern, X[sl], work))
+        V_c = solve_lower(L_work, K_c)
         # λ_j = sf2 - ||V_j||^2 + sn2 (diag(K - Q) >= 0 up to rounding: clip)
-        lam_c = np.maximum(sf2 - np.einsum("ij,ij->j", V_c, V_c), 0.0) + sn2
+        lam_c = np.maximum(sf2 - np.einsum("ij,ij->j", V_c, V_c, dtype=np.float64), 0.0) + sn2
         lam[sl] = lam_c
-        # A += V_c Λ_c^-1 V_c^T,  r += V_c Λ_c^-1 y_c
-        Vs = V_c / lam_c
-        A += Vs @ V_c.T
-        r += Vs @ y[sl]
+        # A += (V_c Λ_c^-1/2)(V_c Λ_c^-1/2)^T (SYRK),  r += V_c Λ_c^-1 y_c
+        Vs = V_c * (1.0 / np.sqrt(lam_c)).astype(work)
+        A += Vs @ Vs.T
+        del Vs
+        r += (V_c @ (y64[sl] / lam_c).astype(work)).astype(np.float64, copy=False)
         if cache is not None:
-            cache.append(V_c)
-    A = 0.5 * (A + A.T)
+            cache.append((K_c, V_c))
+    A[np.diag_indices(m)] += 1.0
     L_A, _ = jittered_cholesky(A)
     beta = solve_lower(L_A, r)
-    yLy = float(np.sum(y * y / lam))
-    return _Pass1(L, L_A, A, r, beta, lam, yLy, cache, K_mm)
+    yLy = float(np.sum(y64 * y64 / lam))
+    return _Pass1(L, L_A, A, r, beta, lam, yLy, cache, K_mm, Z_scaled)
+
+
+def _scaled(kern, X: np.ndarray, work: np.dtype) -> np.ndarray:
+    """``X / ell`` computed in float64, then stored in the working dtype, (c, d)."""
+    return kern.scale(np.asarray(X, dtype=np.float64)).astype(work, copy=False)
 
 
 def _nll_from_pass(p: _Pass1, n: int) -> float:
@@ -155,7 +168,13 @@ def _check_problem(Z: np.ndarray, X: np.ndarray, y: np.ndarray) -> None:
 
 
 def fitc_nll(
-    hyp: Hyperparameters, Z: np.ndarray, X: np.ndarray, y: np.ndarray, *, chunk_size: int = 4096
+    hyp: Hyperparameters,
+    Z: np.ndarray,
+    X: np.ndarray,
+    y: np.ndarray,
+    *,
+    chunk_size: int = 4096,
+    dtype: np.dtype | str | None = None,
 ) -> float:
     """FITC negative log marginal likelihood ``-log N(y | 0, Q + Λ)``.
 
@@ -171,13 +190,16 @@ def fitc_nll(
         Training targets.
     chunk_size : int
         Rows of ``X`` processed at a time.
+    dtype : {"float64", "float32"} or None
+        Precision of the n-sized products (default float64); m x m matrices,
+        factorisations and sums over rows stay float64.
 
     Returns
     -------
     float
     """
     _check_problem(Z, X, y)
-    p = _first_pass(hyp, Z, X, y, chunk_size, keep_v=False)
+    p = _first_pass(hyp, Z, X, y, chunk_size, False, working_dtype(dtype))
     return _nll_from_pass(p, X.shape[0])
 
 
@@ -188,8 +210,18 @@ def fitc_nll_and_grad(
     y: np.ndarray,
     *,
     chunk_size: int = 4096,
+    dtype: np.dtype | str | None = None,
+    cache_bytes: int = _CACHE_BYTES,
 ) -> tuple[float, np.ndarray, np.ndarray]:
     """FITC NLL with its analytic gradient (module docstring for the formulas).
+
+    Work per evaluation, per row chunk ``c`` (``6 n m^2`` flops in all, ``7`` when
+    ``K_mn`` and ``V`` do not fit ``cache_bytes`` and pass 2 recomputes ``V``):
+    pass 1, ``V_c = L^-1 K_c`` (triangular solve, ``m^2 c``) and ``A += V_c Λ_c^-1
+    V_c^T`` (SYRK, ``m^2 c``); pass 2, ``H_c = A^-1 V_c`` (GEMM, ``2 m^2 c``),
+    ``Σ_j w_j V_j V_j^T`` (two SYRKs over the columns with ``w_j >= 0`` and
+    ``w_j < 0``, ``m^2 c`` together) and ``W_c = L^-T (H_c Λ_c^-1 - V_c diag(w_c))``
+    (triangular solve, ``m^2 c``).
 
     Parameters
     ----------
@@ -198,6 +230,10 @@ def fitc_nll_and_grad(
     X : ndarray of shape (n, d)
     y : ndarray of shape (n,)
     chunk_size : int
+    dtype : {"float64", "float32"} or None
+        Precision of the n-sized products (default float64).
+    cache_bytes : int
+        Keep ``K_mn`` and ``V`` between the passes if both fit in this many bytes.
 
     Returns
     -------
@@ -208,49 +244,70 @@ def fitc_nll_and_grad(
         ``dNLL / dZ``.
     """
     _check_problem(Z, X, y)
+    work = working_dtype(dtype)
     kern = hyp.kernel()
     sf2, sn2 = hyp.signal_var, hyp.noise_var
     m, n, d = Z.shape[0], X.shape[0], X.shape[1]
-    keep_v = m * n * 8 <= _V_CACHE_BYTES
-    p = _first_pass(hyp, Z, X, y, chunk_size, keep_v)
+    keep = 2 * m * n * work.itemsize <= cache_bytes
+    p = _first_pass(hyp, Z, X, y, chunk_size, keep, work)
     nll = _nll_from_pass(p, n)
+    y64 = np.asarray(y, dtype=np.float64)
 
     eye = np.eye(m)
-    # A^-1 by two triangular solves against I: it is a weight matrix of the gradient
-    A_inv = solve_upper_from_lower(p.L_A, solve_lower(p.L_A, eye))
-    A_inv = 0.5 * (A_inv + A_inv.T)
+    # A^-1 = R^T R with R = L_A^-1: a weight matrix of the gradient
+    R = solve_lower(p.L_A, eye)
+    A_inv = R.T @ R
+    A_inv_work = A_inv.astype(work)
+    L_work = p.L.astype(work)
     # γ = A^-1 r = L_A^-T β;  Bα = L^-T (r - A γ + γ)
     gamma = solve_upper_from_lower(p.L_A, p.beta)
+    gamma_work = gamma.astype(work)
     B_alpha = solve_upper_from_lower(p.L, p.r - p.A @ gamma + gamma)
+    B_alpha_work = B_alpha.astype(work)
 
-    g_kern = np.zeros(d + 1)  # [log ell, log sf2] from K_mn
-    g_Z = np.zeros((m, d))
+    sums = RankOneContraction(m, d)
     VwV = np.zeros((m, m))  # Σ_j w_j V_j V_j^T
     sum_w = 0.0
     for ci, sl in enumerate(_chunks(n, chunk_size)):
-        Xc = X[sl]
-        K_c = kern.evaluate(Z, Xc)
-        V_c = p.V_cache[ci] if p.V_cache is not None else solve_lower(p.L, K_c)
+        Z_c = _scaled(kern, X[sl], work)
+        if p.cache is not None:
+            K_c, V_c = p.cache[ci]
+            p.cache[ci] = None  # type: ignore[call-overload]
+        else:
+            K_c = kern.evaluate_scaled(p.Z_scaled, Z_c)
+            V_c = solve_lower(L_work, K_c)
         lam_c = p.lam[sl]
         # α_c = (y_c - V_c^T γ) / λ_c
-        alpha_c = (y[sl] - V_c.T @ gamma) / lam_c
+        alpha_c = (y64[sl] - (gamma_work @ V_c).astype(np.float64, copy=False)) / lam_c
         # H_c = A^-1 V_c;  diag(C^-1)_j = 1/λ_j - V_j^T A^-1 V_j / λ_j^2
-        H_c = A_inv @ V_c
-        dCinv = 1.0 / lam_c - np.einsum("ij,ij->j", V_c, H_c) / lam_c**2
+        H_c = A_inv_work @ V_c
+        quad = np.einsum("ij,ij->j", V_c, H_c, dtype=np.float64)
         # w = diag(W) = diag(C^-1) - α^2
-        w_c = dCinv - alpha_c**2
+        w_c = 1.0 / lam_c - quad / lam_c**2 - alpha_c**2
         sum_w += float(w_c.sum())
-        Vw = V_c * w_c
-        VwV += Vw @ V_c.T
+        # Σ w_j V_j V_j^T as SYRK(V_+ sqrt(w_+)) - SYRK(V_- sqrt(-w_-))
+        for sign in (1.0, -1.0):
+            cols = np.flatnonzero(sign * w_c > 0.0)
+            if cols.size:
+                Vs = V_c[:, cols] * np.sqrt(sign * w_c[cols]).astype(work)
+                VwV += sign * (Vs @ Vs.T)
+                del Vs
         # W_mn[:, c] = L^-T [A^-1 V_c Λ_c^-1 - V_c diag(w_c)] - (Bα) α_c^T
-        W_c = solve_upper_from_lower(p.L, H_c / lam_c - Vw)
-        W_c -= np.outer(B_alpha, alpha_c)
-        E_c = W_c * K_c
-        g_kern += kern.contract_hyper_gradient(E_c, Z, Xc)
-        g_Z += kern.contract_input_gradient(E_c, Z, Xc)
+        H_c *= (1.0 / lam_c).astype(work)
+        H_c -= V_c * w_c.astype(work)
+        W0 = solve_upper_from_lower(L_work, H_c)
+        del H_c
+        W0 *= K_c
+        uK = (B_alpha_work @ K_c).astype(np.float64, copy=False)
+        sums.add(W0, K_c, B_alpha, alpha_c, uK, Z_c)
+        del W0
+    Z_I = np.asarray(p.Z_scaled, dtype=np.float64)
+    g_kern = sums.hyper_gradient(Z_I)
+    g_Z = sums.input_gradient(Z_I, kern.lengthscale)
 
     # W_mm = -½ (L^-T (I - A^-1 - V w V^T) L^-1 - (Bα)(Bα)^T)
-    S = eye - A_inv - 0.5 * (VwV + VwV.T)
+    VwV = np.tril(VwV) + np.tril(VwV, -1).T  # SYRK fills the lower triangle only
+    S = eye - A_inv - VwV
     T = solve_upper_from_lower(p.L, S)  # L^-T S
     LSL = solve_upper_from_lower(p.L, T.T).T  # L^-T S L^-1
     W_mm = -0.5 * (0.5 * (LSL + LSL.T) - np.outer(B_alpha, B_alpha))
@@ -327,7 +384,7 @@ def fitc_fit_state(
 ) -> FITCState:
     """Prediction state for fixed ``hyp`` and pseudo-inputs ``Z`` (one pass over X)."""
     _check_problem(Z, X, y)
-    p = _first_pass(hyp, Z, X, y, chunk_size, keep_v=False)
+    p = _first_pass(hyp, Z, X, y, chunk_size, False, np.dtype(np.float64))
     # a = L^-T γ = L^-T L_A^-T β
     alpha = solve_upper_from_lower(p.L, solve_upper_from_lower(p.L_A, p.beta))
     return FITCState(hyp, Z.copy(), alpha, p.L, p.L_A, _nll_from_pass(p, X.shape[0]))

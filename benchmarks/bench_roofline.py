@@ -1,0 +1,192 @@
+"""Roofline of the learning engine: each step's time against its flop bound (issue 11).
+
+In one run: the GEMM rate (fp64 and fp32, one BLAS thread and all of them), then,
+at fixed hyperparameters on synthetic 21-D data, for every ``(n, m)`` case:
+
+* ``select``: growing the active set to ``m`` by ME with blocks of ``B`` (32);
+* ``rebuild``: the same active set rebuilt (as after an accepted M-step);
+* ``dtc_nll_grad``: one DTC NLL + gradient (the M-step's objective);
+* ``fitc_nll_grad``: one FITC NLL + gradient with the active points as pseudo-inputs.
+
+Each step's flop bound (docs/benchmarks.md, "Roofline") is ``3 n m^2`` (plus
+``O(n m d)`` terms that are not counted). A step is reported as the GFLOP/s it
+achieves on that bound and as ``ratio = time / (bound / GEMM rate)``, the GEMM
+rate measured in the same run with the same thread count and dtype; 1.0 is the
+machine's limit.
+
+``--baseline-src DIR`` (a ``src/greedygp`` directory of another commit, e.g. from
+``git worktree add /tmp/h8_baseline 64c513b``) times that code too, interleaved
+with the current code in the same run. Nothing is cached between the two.
+
+    OPENBLAS_NUM_THREADS=1 python benchmarks/bench_roofline.py --n 50000 --m 1000,2000 \
+        --baseline-src /tmp/h8_baseline/src/greedygp
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import importlib.util
+import os
+import sys
+import time
+from pathlib import Path
+from types import ModuleType
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import machine_description  # noqa: E402
+
+import greedygp  # noqa: E402
+
+STEPS = ("select", "rebuild", "dtc_nll_grad", "fitc_nll_grad")
+
+
+def load_package(source: Path, name: str) -> ModuleType:
+    """Import the package in ``source`` (a greedygp directory) under another name."""
+    spec = importlib.util.spec_from_file_location(
+        name, source / "__init__.py", submodule_search_locations=[str(source)]
+    )
+    if spec is None or spec.loader is None:
+        raise SystemExit(f"cannot import a package from {source}")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    for sub in ("dtc", "em", "criteria", "fitc", "kernels"):
+        importlib.import_module(f"{name}.{sub}")
+    return module
+
+
+def gemm_rate(dtype: type, m: int, chunk: int = 8192, repeats: int = 3) -> float:
+    """Best-of GFLOP/s of an ``[m, m] x [m, chunk]`` product (the steps' main shape)."""
+    rng = np.random.default_rng(0)
+    A = rng.standard_normal((m, m)).astype(dtype)
+    B = rng.standard_normal((m, chunk)).astype(dtype)
+    best = np.inf
+    for _ in range(repeats):
+        start = time.perf_counter()
+        A @ B
+        best = min(best, time.perf_counter() - start)
+    return 2.0 * m * m * chunk / best / 1e9
+
+
+def synthetic(n: int, d: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """A smooth 21-D regression problem, standardised: X [n, d], y [n]."""
+    rng = np.random.default_rng(seed)
+    X = rng.standard_normal((n, d))
+    w = rng.standard_normal((d, 4)) / np.sqrt(d)
+    y = np.sin(X @ w).sum(axis=1) + 0.1 * rng.standard_normal(n)
+    return X, (y - y.mean()) / y.std()
+
+
+def time_steps(pkg: ModuleType, X, y, m: int, batch: int, dtype: str, steps) -> dict:
+    """Seconds per step for package ``pkg`` (fixed hyperparameters, ME, blocks of ``batch``)."""
+    d = X.shape[1]
+    hyp = pkg.kernels.Hyperparameters.from_values(np.sqrt(d), 1.0, 0.01, d)
+    extra = {} if dtype == "float64" else {"dtype": dtype}
+    out: dict[str, float] = {}
+    state = pkg.dtc.DTCState(X, y, hyp, m, **extra)
+    selector = pkg.criteria.Selector("me", rng=np.random.default_rng(1))
+    start = time.perf_counter()
+    pkg.em.grow(state, selector, m, batch)
+    out["select"] = time.perf_counter() - start
+    active = state.active_set.copy()
+    if "rebuild" in steps:
+        start = time.perf_counter()
+        pkg.em.rebuild(state, hyp)
+        out["rebuild"] = time.perf_counter() - start
+    del state
+    gc.collect()
+    if "dtc_nll_grad" in steps:
+        start = time.perf_counter()
+        pkg.dtc.negative_log_likelihood(hyp.to_vector(), X, y, active, **extra)
+        out["dtc_nll_grad"] = time.perf_counter() - start
+        gc.collect()
+    if "fitc_nll_grad" in steps:
+        start = time.perf_counter()
+        pkg.fitc.fitc_nll_and_grad(hyp, X[active], X, y, **extra)
+        out["fitc_nll_grad"] = time.perf_counter() - start
+        gc.collect()
+    return {k: v for k, v in out.items() if k in steps}
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--n", default="50000", help="comma-separated n (e.g. 50000,517783)")
+    parser.add_argument("--m", default="1000,2000", help="comma-separated m")
+    parser.add_argument("--d", type=int, default=21)
+    parser.add_argument("--batch", type=int, default=32)
+    parser.add_argument("--threads", default="1", help="comma-separated BLAS threads ('all')")
+    parser.add_argument("--steps", default=",".join(STEPS))
+    parser.add_argument("--dtype", default="float64", help="float64, float32 or both")
+    parser.add_argument("--baseline-src", type=Path, default=None)
+    parser.add_argument(
+        "--max-v-gb", type=float, default=4.5, help="skip cases whose V exceeds this (fp64 GB)"
+    )
+    args = parser.parse_args(argv)
+    ns = [int(v) for v in args.n.split(",")]
+    ms = [int(v) for v in args.m.split(",")]
+    steps = tuple(s for s in args.steps.split(",") if s)
+    threads = [os.cpu_count() or 1 if t == "all" else int(t) for t in args.threads.split(",")]
+    dtypes = ["float64", "float32"] if args.dtype == "both" else [args.dtype]
+
+    print(machine_description())
+    print(f"greedygp (current) from {Path(greedygp.__file__).parent}")
+    impls: list[tuple[str, ModuleType, str]] = []
+    if args.baseline_src is not None:
+        base = load_package(args.baseline_src.resolve(), "greedygp_baseline")
+        print(f"baseline from {args.baseline_src}")
+        impls.append(("baseline", base, "float64"))
+    impls += [("current", greedygp, dt) for dt in dtypes]
+
+    rates = {}
+    for t in threads:
+        with threadpool_limits(limits=t, user_api="blas"):
+            for dt in (np.float64, np.float32):
+                rates[(t, np.dtype(dt).name)] = gemm_rate(dt, max(ms))
+    print("\nGEMM rate [m, m] x [m, 8192], GFLOP/s")
+    for (t, dt), r in rates.items():
+        print(f"  {dt:8s} threads={t:2d}  {r:7.1f}")
+
+    header = (
+        f"\n{'n':>7} {'m':>5} {'thr':>3} {'code':>9} {'dtype':>8} {'step':>14} "
+        f"{'s':>8} {'GFLOP/s':>8} {'ratio':>6}"
+    )
+    print(header)
+    rows = []
+    for n in ns:
+        X, y = synthetic(n, args.d)
+        for m in ms:
+            if 8.0 * m * n / 1e9 > args.max_v_gb:
+                print(f"{n:>7} {m:>5}  skipped: V would be {8 * m * n / 1e9:.1f} GB (--max-v-gb)")
+                continue
+            for t in threads:
+                with threadpool_limits(limits=t, user_api="blas"):
+                    for label, pkg, dt in impls:
+                        Xd = X.astype(dt) if dt != "float64" else X
+                        yd = y.astype(dt) if dt != "float64" else y
+                        times = time_steps(pkg, Xd, yd, m, args.batch, dt, steps)
+                        for step, sec in times.items():
+                            bound = 3.0 * n * m * m
+                            rate = rates[(t, dt)] if dt == "float32" else rates[(t, "float64")]
+                            ratio = sec / (bound / (rate * 1e9))
+                            rows.append((n, m, t, label, dt, step, sec, bound / sec / 1e9, ratio))
+                            print(
+                                f"{n:>7} {m:>5} {t:>3} {label:>9} {dt:>8} {step:>14} "
+                                f"{sec:8.2f} {bound / sec / 1e9:8.1f} {ratio:6.2f}",
+                                flush=True,
+                            )
+                        gc.collect()
+    if args.baseline_src is not None:
+        print("\nspeed-up of the current code over the baseline (same n, m, threads, step)")
+        base = {(r[0], r[1], r[2], r[5]): r[6] for r in rows if r[3] == "baseline"}
+        for r in rows:
+            key = (r[0], r[1], r[2], r[5])
+            if r[3] == "current" and key in base:
+                print(f"  n={r[0]} m={r[1]} thr={r[2]} {r[4]} {r[5]}: {base[key] / r[6]:.2f}x")
+
+
+if __name__ == "__main__":
+    main()
