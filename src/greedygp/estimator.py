@@ -150,6 +150,26 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
     n_features_in_ : int
     n_samples_seen_ : int
         Rows used so far: the fit's plus those of every :meth:`partial_fit`.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from greedygp import SparseGPRegressor
+    >>> rng = np.random.default_rng(0)
+    >>> X = rng.uniform(-3, 3, size=(400, 2))
+    >>> y = np.sin(X[:, 0]) * np.cos(X[:, 1]) + 0.05 * rng.standard_normal(400)
+    >>> model = SparseGPRegressor(n_active=40, n_em_iter=3, random_state=0).fit(X, y)
+    >>> mean, std = model.predict(X[:5], return_std=True)  # latent std (eq. 6)
+    >>> mean.shape, std.shape
+    ((5,), (5,))
+    >>> bool(model.score(X, y) > 0.95), model.n_active_.tolist()
+    (True, [40])
+    >>> model.sample_y(X[:5], n_samples=3).shape
+    (5, 3)
+    >>> lml, grad = model.log_marginal_likelihood(model.theta_, eval_gradient=True)
+    >>> grad.shape  # d length scales, signal and noise variance
+    (4,)
+    >>> model.save("model.ggp")  # for greedygp.load or the C library
     """
 
     def __init__(

@@ -136,6 +136,20 @@ class ExactGPRegressor(RegressorMixin, BaseEstimator):
         Log marginal likelihood of all n training targets at the fitted
         hyperparameters, in the caller's target units (see
         :meth:`log_marginal_likelihood`).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from greedygp import ExactGPRegressor
+    >>> rng = np.random.default_rng(0)
+    >>> X = rng.uniform(-3, 3, size=(300, 2))
+    >>> y = np.sin(X[:, 0]) * np.cos(X[:, 1]) + 0.05 * rng.standard_normal(300)
+    >>> model = ExactGPRegressor(n_subset=100, max_iter=50, random_state=0).fit(X, y)
+    >>> bool(model.score(X, y) > 0.95)
+    True
+    >>> mean, std = model.predict(X[:3], return_std=True, include_noise=True)
+    >>> std.shape
+    (3,)
     """
 
     def __init__(

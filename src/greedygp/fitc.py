@@ -522,6 +522,22 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         The FITC log marginal likelihood at the fitted state, in the caller's
         target units (see :meth:`log_marginal_likelihood`).
     n_features_in_ : int
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from greedygp import FITCRegressor
+    >>> rng = np.random.default_rng(0)
+    >>> X = rng.uniform(-3, 3, size=(300, 2))
+    >>> y = np.sin(X[:, 0]) * np.cos(X[:, 1]) + 0.05 * rng.standard_normal(300)
+    >>> model = FITCRegressor(n_inducing=20, n_steps=40, random_state=0).fit(X, y)
+    >>> model.predictors_[0].active_inputs.shape  # the optimized pseudo-inputs
+    (20, 2)
+    >>> bool(model.score(X, y) > 0.9)
+    True
+    >>> mean, cov = model.predict(X[:4], return_cov=True)
+    >>> cov.shape
+    (4, 4)
     """
 
     def __init__(

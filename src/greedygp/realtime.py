@@ -218,6 +218,21 @@ class RealtimePredictor:
     variance_method : list of str
         Per output: ``"factor"`` (one precomputed triangular factor, the default),
         ``"solves"`` (two triangular solves per call) or ``"none"``.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from greedygp import SparseGPRegressor
+    >>> from greedygp.realtime import RealtimePredictor
+    >>> rng = np.random.default_rng(0)
+    >>> X = rng.uniform(-3, 3, size=(200, 3))
+    >>> Y = np.column_stack([np.sin(X[:, 0]), np.cos(X[:, 1])])
+    >>> Y += 0.1 * rng.standard_normal(Y.shape)
+    >>> SparseGPRegressor(n_active=30, n_em_iter=2).fit(X, Y).save("arm.ggp")
+    >>> rt = RealtimePredictor.load("arm.ggp")
+    >>> mean, latent_var, noisy_var = rt.predict(X[0], variance=True)
+    >>> mean.shape, rt.n_outputs, rt.has_variance
+    ((2,), 2, True)
     """
 
     def __init__(self, model: _LoadedModel):
