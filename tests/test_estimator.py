@@ -166,7 +166,7 @@ def test_bad_input_names_the_problem(X, y, message):
         ({"batch_size": 0}, "batch_size"),
         ({"n_em_iter": -1}, "n_em_iter"),
         ({"em_schedule": "online"}, "em_schedule"),
-        ({"noise_var": -1.0}, "must all be positive"),
+        ({"noise_var": -1.0}, "noise_var must be finite and positive"),
         ({"lengthscale": [1.0, 2.0]}, "lengthscale must be a scalar or have 3"),
         ({"blas_threads": 0}, "blas_threads must be a positive integer"),
         ({"m_step_max_samples": -5}, "m_step_max_samples must be a positive integer"),

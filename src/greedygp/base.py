@@ -11,6 +11,7 @@ from __future__ import annotations
 import datetime
 import math
 import os
+import warnings
 from typing import Any
 
 import numpy as np
@@ -19,7 +20,7 @@ from sklearn.utils.validation import check_is_fitted, validate_data
 from . import __version__, _gpr
 from .dtc import predict as predict_output
 from .kernels import Hyperparameters
-from .model_file import ModelFileContents, ModelFileError, OutputPredictor, read_model, write_model
+from .model_file import ModelFileContents, OutputPredictor, read_model, write_model
 
 __all__ = [
     "GPPredictorMixin",
@@ -68,21 +69,96 @@ def check_integer_params(
             )
 
 
-def standardize_columns(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Column means and scales (standard deviations; 1 where a column is constant).
+# Relative spread (std / max|value|) at or below which a column is constant: a few
+# units in the last place, i.e. differences that are round-off, not information.
+CONSTANT_COLUMN_RTOL = 8.0 * np.finfo(np.float64).eps
+# Largest magnitude an input may have: |x - mean| <= 2 max|x| must stay finite.
+_MAX_INPUT_MAGNITUDE = np.finfo(np.float64).max / 2.0
+# Target scales whose square (variances are reported in squared target units, and
+# the C library multiplies by y_scale^2) stays a normal double with room for sf2.
+TARGET_SCALE_RANGE = (1e-150, 1e150)
+
+
+def standardize_columns(
+    A: np.ndarray, *, what: str = "X", scale_range: tuple[float, float] | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Column means and scales, computed without overflow or underflow.
+
+    Each column is divided by its largest magnitude ``c`` before the mean and
+    standard deviation are taken, so values near 1e308 or 1e-300 standardise as
+    well as values near 1. A column is constant when its standard deviation is at
+    most :data:`CONSTANT_COLUMN_RTOL` times ``c`` (round-off relative to its own
+    magnitude, whatever that magnitude is); its scale is then ``max(c, 1)``, so
+    the standardised column stays at or below round-off size.
 
     Parameters
     ----------
     A : ndarray of shape (n, k)
+        Finite values.
+    what : str
+        Name of the table in error messages ("X", "y").
+    scale_range : (float, float) or None
+        If given, every non-constant column's scale must lie in this closed range.
 
     Returns
     -------
     mean, scale : ndarray of shape (k,)
+        ``(A - mean) / scale`` has zero mean and unit standard deviation per
+        non-constant column.
+
+    Raises
+    ------
+    ValueError
+        A value is not finite, too large to standardise (above ~9e307), or a
+        scale falls outside ``scale_range``; the message names the column.
     """
-    mean = A.mean(axis=0)
-    scale = A.std(axis=0)
-    scale = np.where(scale > np.finfo(np.float64).eps * np.maximum(np.abs(mean), 1.0), scale, 1.0)
+    A = np.asarray(A, dtype=np.float64)
+    if A.ndim != 2:
+        raise ValueError(f"{what} must be 2-D to standardise its columns, got shape {A.shape}")
+    if not np.all(np.isfinite(A)):
+        column = int(np.nonzero(~np.all(np.isfinite(A), axis=0))[0][0])
+        raise ValueError(f"{what} column {column} contains NaN or infinity")
+    magnitude = np.max(np.abs(A), axis=0) if A.shape[0] else np.zeros(A.shape[1])
+    too_large = np.nonzero(magnitude > _MAX_INPUT_MAGNITUDE)[0]
+    if too_large.size:
+        j = int(too_large[0])
+        raise ValueError(
+            f"{what} column {j} has values up to {magnitude[j]:.3g}, too large to standardise "
+            f"(the limit is {_MAX_INPUT_MAGNITUDE:.3g}); rescale it"
+        )
+    divisor = np.where(magnitude > 0, magnitude, 1.0)
+    unit = A / divisor  # every entry in [-1, 1]
+    unit_mean = unit.mean(axis=0)
+    unit_std = unit.std(axis=0)
+    mean = unit_mean * divisor
+    constant = unit_std <= CONSTANT_COLUMN_RTOL
+    scale = np.where(constant, np.maximum(magnitude, 1.0), unit_std * divisor)
+    if scale_range is not None:
+        low, high = scale_range
+        bad = np.nonzero(~constant & ((scale < low) | (scale > high)))[0]
+        if bad.size:
+            j = int(bad[0])
+            raise ValueError(
+                f"{what} column {j} has standard deviation {scale[j]:.3g}, outside "
+                f"[{low:.0e}, {high:.0e}] where its variance is representable; rescale it"
+            )
     return mean, scale
+
+
+# Standardised hyperparameters outside this range make x / ell or the kernel's
+# squared distances overflow (or the variances vanish) long before EM's bounds.
+STANDARDISED_HYPERPARAMETER_RANGE = (1e-150, 1e150)
+
+
+def _check_positive_finite(
+    name: str, values: np.ndarray, unit: str = "", limits: tuple[float, float] = (0.0, np.inf)
+) -> None:
+    """Raise ``ValueError`` naming ``name`` unless every entry is finite and in ``(low, high]``."""
+    low, high = limits
+    bad = ~(np.isfinite(values) & (values > low) & (values <= high))
+    if np.any(bad):
+        first = values[bad].ravel()[0]
+        raise ValueError(f"{name} must be finite and positive{unit}, got {float(first)!r}")
 
 
 def initial_hyperparameters(
@@ -118,27 +194,68 @@ def initial_hyperparameters(
     if lengthscale is None:
         ell = np.full(d, math.sqrt(d))
     else:
-        ell = np.asarray(lengthscale, dtype=np.float64)
+        try:
+            ell = np.asarray(lengthscale, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(
+                f"lengthscale must be a number or an array of {d}, got {lengthscale!r}"
+            ) from None
         if ell.ndim > 1 or ell.size not in (1, d):
             raise ValueError(f"lengthscale must be a scalar or have {d} entries")
-        ell = np.broadcast_to(ell, (d,)) / x_scale
+        _check_positive_finite("lengthscale", ell)
+        with np.errstate(over="ignore", under="ignore"):
+            ell = np.broadcast_to(ell, (d,)) / x_scale
+        _check_positive_finite(
+            "lengthscale",
+            ell,
+            " and within [1e-150, 1e150] after dividing by the input scales",
+            STANDARDISED_HYPERPARAMETER_RANGE,
+        )
 
     def per_output(name: str, value: Any) -> float | None:
-        if value is None or np.ndim(value) == 0:
-            return value
-        values = np.asarray(value, dtype=np.float64).ravel()
-        if values.size != n_outputs:
+        if value is None:
+            return None
+        try:
+            values = np.asarray(value, dtype=np.float64).ravel()
+        except (TypeError, ValueError):
+            raise ValueError(f"{name} must be a number or one per output, got {value!r}") from None
+        if np.ndim(value) == 0:
+            values = values[:1]
+        elif values.size != n_outputs:
             raise ValueError(
                 f"{name} must be a scalar or have one entry per output ({n_outputs}), "
                 f"got {values.size}"
             )
-        return float(values[output])
+        _check_positive_finite(name, values)
+        return float(values[0 if values.size == 1 else output])
 
     signal_var = per_output("signal_var", signal_var)
     noise_var = per_output("noise_var", noise_var)
-    sf2 = 1.0 if signal_var is None else float(signal_var) / y_scale**2
-    sn2 = default_noise if noise_var is None else float(noise_var) / y_scale**2
+    # divide twice: y_scale**2 alone can overflow or vanish where the ratio does not
+    with np.errstate(over="ignore", under="ignore"):
+        y_scale = np.float64(y_scale)
+        sf2 = 1.0 if signal_var is None else float(signal_var / y_scale / y_scale)
+        sn2 = default_noise if noise_var is None else float(noise_var / y_scale / y_scale)
+    for name, value in (("signal_var", sf2), ("noise_var", sn2)):
+        _check_positive_finite(
+            name,
+            np.asarray(value),
+            " and within [1e-150, 1e150] after dividing by the target variance",
+            STANDARDISED_HYPERPARAMETER_RANGE,
+        )
     return Hyperparameters.from_values(ell, sf2, sn2, d)
+
+
+def _column_names(table: Any) -> list[str] | None:
+    """String column names of a DataFrame (``columns``) or Series (``name``), else None."""
+    columns = getattr(table, "columns", None)
+    if columns is not None:
+        names = list(columns)
+    elif getattr(table, "name", None) is not None and getattr(table, "ndim", 0) == 1:
+        names = [table.name]
+    else:
+        return None
+    return [str(n) for n in names] if all(isinstance(n, str) for n in names) else None
 
 
 class GPPredictorMixin:
@@ -156,6 +273,13 @@ class GPPredictorMixin:
         return tags
 
     def _validate_fit_data(self, X: Any, y: Any) -> tuple[np.ndarray, np.ndarray]:
+        """Validate, record column names and standardise ``X`` (n, d) and ``y`` (n,) or (n, k).
+
+        ``feature_names_in_`` follows scikit-learn (set when ``X`` has string
+        column names); ``target_names_`` is set likewise from ``y``'s column
+        names (a DataFrame) or name (a Series). Both go into the model file.
+        """
+        target_names = _column_names(y)
         X, y = validate_data(
             self,
             X,
@@ -171,9 +295,18 @@ class GPPredictorMixin:
         prior = self._prior_mean_at_fit(X, Y.shape[1])
         if prior is not None:
             Y = Y - prior
-        self.x_mean_, self.x_scale_ = standardize_columns(X)
+        if target_names is not None and len(target_names) == Y.shape[1]:
+            self.target_names_ = np.asarray(target_names, dtype=object)
+        elif hasattr(self, "target_names_"):
+            del self.target_names_
+        self.x_mean_, self.x_scale_ = standardize_columns(X, what="X")
         # per column, so each output's model is independent of the others bit for bit
-        columns = [standardize_columns(np.ascontiguousarray(Y[:, [j]])) for j in range(Y.shape[1])]
+        columns = [
+            standardize_columns(
+                np.ascontiguousarray(Y[:, [j]]), what="y", scale_range=TARGET_SCALE_RANGE
+            )
+            for j in range(Y.shape[1])
+        ]
         y_mean = np.concatenate([mean for mean, _ in columns])
         y_scale = np.concatenate([scale for _, scale in columns])
         self._y_mean, self._y_scale = y_mean, y_scale
@@ -426,6 +559,7 @@ class GPPredictorMixin:
             "n_samples": int(getattr(self, "n_samples_", 0)),
             "y_2d": bool(self._y_2d),
             "feature_names": [str(f) for f in getattr(self, "feature_names_in_", [])],
+            "target_names": [str(t) for t in getattr(self, "target_names_", [])],
             "outputs": self._output_metadata(),
             # the file predicts only the residual: whoever loads it adds prior_mean(X)
             _gpr.PRIOR_MEAN_REQUIRED_KEY: bool(getattr(self, "_prior_mean_required", False)),
@@ -466,10 +600,16 @@ class GPPredictorMixin:
         self.x_mean_, self.x_scale_ = contents.x_mean, contents.x_scale
         self.predictors_ = contents.outputs
         self.n_features_in_ = contents.n_features
-        self._y_2d = bool(meta.get("y_2d", len(contents.outputs) > 1))
-        names = meta.get("feature_names") or []
-        if names:
-            self.feature_names_in_ = np.asarray(names, dtype=object)
+        # the prediction's shape follows the numeric sections: k > 1 outputs are
+        # always columns; only a single output may be 1-D or (n, 1)
+        self._y_2d = len(contents.outputs) > 1 or meta.get("y_2d", False) is True
+        names_in_file = (("feature_names_in_", "feature_names"), ("target_names_", "target_names"))
+        for attribute, key in names_in_file:
+            names = meta.get(key) or []
+            if names:
+                setattr(self, attribute, np.asarray(names, dtype=object))
+            elif hasattr(self, attribute):
+                delattr(self, attribute)
         self.n_samples_ = int(meta.get("n_samples", 0))
         self._prior_mean_required = meta.get(_gpr.PRIOR_MEAN_REQUIRED_KEY, False) is True
 
@@ -498,24 +638,6 @@ def stack_outputs(models: list) -> GPPredictorMixin:
     ------
     ValueError
         No models, mixed classes, or a different input standardisation.
-
-    Examples
-    --------
-    Fit two torques one at a time (e.g. with a checkpoint after each), then join
-    them into the one model file a controller loads:
-
-    >>> import numpy as np
-    >>> from greedygp import SparseGPRegressor, stack_outputs
-    >>> rng = np.random.default_rng(0)
-    >>> X = rng.uniform(-3, 3, size=(200, 3))
-    >>> Y = np.column_stack([np.sin(X[:, 0]), np.cos(X[:, 1]) * X[:, 2]])
-    >>> Y += 0.1 * rng.standard_normal(Y.shape)
-    >>> parts = [SparseGPRegressor(n_active=30, n_em_iter=2).fit(X, Y[:, j]) for j in range(2)]
-    >>> both = stack_outputs(parts)
-    >>> both.predict(X[:4]).shape
-    (4, 2)
-    >>> bool(np.allclose(both.predict(X[:4])[:, 1], parts[1].predict(X[:4])))
-    True
     """
     models = list(models)
     if not models:
@@ -537,6 +659,12 @@ def stack_outputs(models: list) -> GPPredictorMixin:
     metadata = first._metadata()
     metadata["y_2d"] = True
     metadata["outputs"] = [o for model in models for o in model._output_metadata()]
+    target_names = [list(getattr(model, "target_names_", [])) for model in models]
+    joined = [str(t) for names in target_names for t in names]
+    # names only when every model has them and they stay distinct
+    metadata["target_names"] = (
+        joined if all(target_names) and len(set(joined)) == len(joined) else []
+    )
     outputs = [o for model in models for o in model.predictors_]
     stacked = type(first)(**first.get_params())
     stacked._restore(ModelFileContents(first.x_mean_, first.x_scale_, outputs, metadata))
@@ -566,42 +694,33 @@ def load(path: str | os.PathLike, *, prior_mean: Any = None):
     estimator
         Fitted, of the class that wrote the file.
 
-    Examples
-    --------
-    >>> import numpy as np
-    >>> import greedygp
-    >>> rng = np.random.default_rng(0)
-    >>> X = rng.uniform(-3, 3, size=(200, 2))
-    >>> y = np.sin(X[:, 0]) + 0.1 * X[:, 1] + 0.1 * rng.standard_normal(200)
-    >>> model = greedygp.SparseGPRegressor(n_active=20, n_em_iter=2).fit(X, y)
-    >>> model.save("model.ggp")
-    >>> same = greedygp.load("model.ggp")
-    >>> bool(np.array_equal(same.predict(X[:5]), model.predict(X[:5])))
-    True
-
-    A model fitted with a prior mean needs it again (the file records that):
-
-    >>> trend = lambda A: 0.1 * A[:, 1]
-    >>> semi = greedygp.SparseGPRegressor(n_active=20, n_em_iter=2, prior_mean=trend)
-    >>> semi.fit(X, y).save("semi.ggp")
-    >>> loaded = greedygp.load("semi.ggp", prior_mean=trend)
-    >>> bool(np.allclose(loaded.predict(X[:5]), semi.predict(X[:5])))
-    True
-
     Raises
     ------
     greedygp.model_file.ModelFileError
-        If the file is missing, truncated, corrupted or of another version.
+        If the file is missing, truncated, corrupted, of another version, or
+        its metadata does not fit the schema.
+
+    Warns
+    -----
+    UserWarning
+        If the metadata names an estimator this greedygp does not know; the
+        model is then loaded as a ``SparseGPRegressor``, which predicts exactly
+        what the file's numeric sections define.
     """
     contents = read_model(path)
     # importing greedygp (the parent package) has registered every estimator
     name = contents.metadata.get("estimator", "SparseGPRegressor")
     cls = _REGISTRY.get(name)
     if cls is None:
-        raise ModelFileError(f"{path}: written by unknown estimator {name!r}")
-    params = {
-        k: v for k, v in contents.metadata.get("params", {}).items() if k in cls().get_params()
-    }
+        # prediction reads only the numeric sections, which every estimator shares
+        warnings.warn(
+            f"{path}: metadata names an unknown estimator {name!r}; loading it as a "
+            "SparseGPRegressor (predictions are the file's, refitting uses default parameters)",
+            stacklevel=2,
+        )
+        cls = _REGISTRY["SparseGPRegressor"]
+    known = cls().get_params()
+    params = {k: v for k, v in contents.metadata.get("params", {}).items() if k in known}
     model = cls(**params)
     model._restore(contents)
     if prior_mean is not None:

@@ -75,11 +75,16 @@ class Hyperparameters:
     def from_values(
         cls, lengthscale: np.ndarray | float, signal_var: float, noise_var: float, n_features: int
     ) -> Hyperparameters:
-        """Build from natural-scale values; a scalar length scale is broadcast to ``d``."""
+        """Build from natural-scale values; a scalar length scale is broadcast to ``d``.
+
+        Raises ``ValueError`` unless every value is finite and positive.
+        """
         ell = np.broadcast_to(np.asarray(lengthscale, dtype=np.float64), (n_features,)).copy()
-        if np.any(ell <= 0) or signal_var <= 0 or noise_var <= 0:
+        values = np.concatenate([ell, [signal_var, noise_var]]).astype(np.float64)
+        if not np.all(np.isfinite(values) & (values > 0)):
             raise ValueError(
-                "length scales, signal variance and noise variance must all be positive, got "
+                "length scales, signal variance and noise variance must all be finite and "
+                "positive, got "
                 f"lengthscale={lengthscale!r}, signal_var={signal_var!r}, noise_var={noise_var!r}"
             )
         return cls(np.log(ell), float(np.log(signal_var)), float(np.log(noise_var)))

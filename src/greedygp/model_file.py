@@ -5,15 +5,25 @@ file with a fixed header, JSON metadata, the input standardisation, one block pe
 output and a CRC-32 trailer. No pickle is used, so a C program can read it.
 
 Files are written atomically (to a temporary file in the same folder, then
-renamed), so a crash never leaves a half-written model behind.
+renamed), so a crash never leaves a half-written model behind; the new file gets
+the mode of the file it replaces (or ``0666`` less the umask), and a symbolic link
+at the path is written through: its target is replaced and the link kept.
+
+Reading checks the header before anything else, then reads exactly the declared
+size; it refuses anything that is not a regular file and files larger than
+:data:`MAX_FILE_SIZE`. Prediction depends only on the numeric sections; the JSON
+metadata is checked against a schema (:func:`validate_metadata`) so that a bad
+value is a :class:`ModelFileError`, never a crash further on.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
+import secrets
+import stat
 import struct
-import tempfile
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,7 +38,9 @@ __all__ = [
     "ModelFileError",
     "ModelFileContents",
     "OutputPredictor",
+    "MAX_FILE_SIZE",
     "read_model",
+    "validate_metadata",
     "write_model",
 ]
 
@@ -39,6 +51,13 @@ FLAG_VARIANCE = 1
 _HEADER = struct.Struct("<8sIIQIIIIQQQ")  # 64 bytes
 _TRAILER = struct.Struct("<II")
 assert _HEADER.size == 64
+# Largest model file read_model() accepts by default: 16 GiB (m = 10,000 active
+# points, 7 outputs with variance factors and d = 21 is 5.6 GB). Pass max_size to
+# read larger files.
+MAX_FILE_SIZE = 1 << 34
+# Deepest JSON nesting accepted in metadata (version 1 writes depth 3).
+_MAX_METADATA_DEPTH = 32
+_CRC_CHUNK = 1 << 20
 
 
 class ModelFileError(ValueError):
@@ -125,6 +144,7 @@ def encode_model(contents: ModelFileContents) -> bytes:
     if d < 1 or not contents.outputs:
         raise ValueError("a model file needs at least one feature and one output")
     with_variance = contents.has_variance
+    validate_metadata(contents.metadata, d, len(contents.outputs), "metadata to write")
     metadata = json.dumps(contents.metadata, allow_nan=False).encode("utf-8")
     pad = (-len(metadata)) % 8
     body = [metadata, b"\0" * pad, _as_le_f64(contents.x_mean), _as_le_f64(contents.x_scale)]
@@ -168,37 +188,224 @@ def encode_model(contents: ModelFileContents) -> bytes:
         0,
     )
     data = header + payload
-    return data + _TRAILER.pack(zlib.crc32(data) & 0xFFFFFFFF, 0)
+    return data + _TRAILER.pack(_crc32(memoryview(data)), 0)
+
+
+def _crc32(view: memoryview) -> int:
+    """CRC-32 of ``view`` computed in 1 MiB slices (no copy of the buffer)."""
+    crc = 0
+    for start in range(0, len(view), _CRC_CHUNK):
+        crc = zlib.crc32(view[start : start + _CRC_CHUNK], crc)
+    return crc & 0xFFFFFFFF
+
+
+# ------------------------------------------------------------------- metadata
+def _depth(value: object, limit: int) -> int:
+    """Nesting depth of a JSON value, counting no deeper than ``limit + 1``."""
+    stack = [(value, 1)]
+    deepest = 0
+    while stack:
+        item, level = stack.pop()
+        deepest = max(deepest, level)
+        if deepest > limit:
+            return deepest
+        if isinstance(item, dict):
+            stack.extend((v, level + 1) for v in item.values())
+        elif isinstance(item, list):
+            stack.extend((v, level + 1) for v in item)
+    return deepest
+
+
+def _is_number(value: object) -> bool:
+    return (
+        isinstance(value, (int, float))
+        and not isinstance(value, bool)
+        and math.isfinite(float(value))
+    )
+
+
+def _is_index(value: object) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+
+
+_SCALAR_TYPES = (str, int, float, bool, type(None))
+
+
+def validate_metadata(metadata: object, n_features: int, n_outputs: int, name: str) -> dict:
+    """Check metadata against the version-1 schema (``docs/model-format.md``).
+
+    Every key is optional and unknown keys are allowed; a known key must have
+    its documented type. Prediction never reads the metadata, so this only keeps
+    ``greedygp info``, :func:`greedygp.load` and the estimators' fit attributes
+    from meeting a value of the wrong shape.
+
+    Parameters
+    ----------
+    metadata : object
+        The parsed JSON.
+    n_features, n_outputs : int
+        ``d`` and ``k`` from the header (lengths of the name lists and ``outputs``).
+    name : str
+        File name for messages.
+
+    Returns
+    -------
+    dict
+        ``metadata`` itself.
+
+    Raises
+    ------
+    ModelFileError
+        Naming the first key that does not fit the schema.
+    """
+
+    def fail(what: str) -> ModelFileError:
+        return ModelFileError(f"{name}: metadata {what}")
+
+    if not isinstance(metadata, dict):
+        raise fail(f"must be a JSON object, not {type(metadata).__name__}")
+    if _depth(metadata, _MAX_METADATA_DEPTH) > _MAX_METADATA_DEPTH:
+        raise fail(f"is nested more than {_MAX_METADATA_DEPTH} levels deep")
+    for key in ("library", "library_version", "created", "estimator"):
+        if key in metadata and not isinstance(metadata[key], str):
+            raise fail(f"{key!r} must be a string")
+    params = metadata.get("params", {})
+    if not isinstance(params, dict) or not all(
+        isinstance(v, _SCALAR_TYPES) for v in params.values()
+    ):
+        raise fail("'params' must be an object of numbers, strings, booleans and nulls")
+    if "n_samples" in metadata and not _is_index(metadata["n_samples"]):
+        raise fail("'n_samples' must be a non-negative integer")
+    if "y_2d" in metadata and not isinstance(metadata["y_2d"], bool):
+        raise fail("'y_2d' must be true or false")
+    # set by an estimator fitted with prior_mean=: the file holds the GP of the residual
+    if "prior_mean_required" in metadata and not isinstance(metadata["prior_mean_required"], bool):
+        raise fail("'prior_mean_required' must be true or false")
+    if metadata.get("prior_mean_name") is not None and not isinstance(
+        metadata["prior_mean_name"], str
+    ):
+        raise fail("'prior_mean_name' must be a string or null")
+    for key, length in (("feature_names", n_features), ("target_names", n_outputs)):
+        names = metadata.get(key, [])
+        if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+            raise fail(f"{key!r} must be a list of strings")
+        if names and len(names) != length:
+            raise fail(f"{key!r} has {len(names)} names for {length} columns")
+        if len(set(names)) != len(names):
+            raise fail(f"{key!r} repeats a name")
+    outputs = metadata.get("outputs", [])
+    if not isinstance(outputs, list) or not all(isinstance(o, dict) for o in outputs):
+        raise fail("'outputs' must be a list of objects")
+    if outputs and len(outputs) != n_outputs:
+        raise fail(f"'outputs' has {len(outputs)} entries for {n_outputs} outputs")
+    for j, out in enumerate(outputs):
+        active = out.get("active_set", [])
+        if not isinstance(active, list) or not all(_is_index(i) for i in active):
+            raise fail(f"outputs[{j}].active_set must be a list of non-negative integers")
+        trace = out.get("nll_trace", [])
+        if not isinstance(trace, list) or not all(_is_number(v) for v in trace):
+            raise fail(f"outputs[{j}].nll_trace must be a list of finite numbers")
+        for key in ("negative_log_likelihood", "log_marginal_likelihood", "fit_time"):
+            if out.get(key) is not None and not _is_number(out[key]):
+                raise fail(f"outputs[{j}].{key} must be a finite number or null")
+    return metadata
+
+
+# -------------------------------------------------------------------- writing
+def _stale_temporary_files(directory: Path, name: str) -> list[Path]:
+    """Temporary files of ``name`` left by writers on this machine that no longer run.
+
+    Their names are ``.NAME.PID-TOKEN.tmp``; a process killed with SIGKILL (or
+    a power cut) cannot remove its own, so the next write does.
+    """
+    stale = []
+    prefix = f".{name}."
+    try:
+        entries = list(os.scandir(directory))
+    except OSError:
+        return []
+    for entry in entries:
+        if not (entry.name.startswith(prefix) and entry.name.endswith(".tmp")):
+            continue
+        pid_text = entry.name[len(prefix) : -len(".tmp")].split("-", 1)[0]
+        if not pid_text.isdigit() or int(pid_text) == os.getpid():
+            continue
+        try:
+            os.kill(int(pid_text), 0)
+        except ProcessLookupError:
+            stale.append(Path(entry.path))
+        except (PermissionError, OverflowError, OSError):
+            pass  # alive under another user, or not a PID we can ask about
+    return stale
 
 
 def write_model(path: str | os.PathLike, contents: ModelFileContents) -> None:
-    """Write ``contents`` to ``path`` atomically (temporary file, then rename)."""
+    """Write ``contents`` to ``path`` atomically (temporary file, then rename).
+
+    The file is complete or absent at every instant. Its mode is the replaced
+    file's, or ``0666`` less the umask for a new file. If ``path`` is a symbolic
+    link, the file it points to is replaced and the link stays (write-through);
+    a dangling link creates its target. Temporary files left by killed writers
+    of the same path are removed.
+
+    Raises
+    ------
+    OSError
+        If the folder is missing or not writable, the disk is full, and so on;
+        nothing is left behind.
+    """
     data = encode_model(contents)
-    path = Path(path)
-    directory = path.parent if str(path.parent) else Path(".")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
+    target = Path(os.path.realpath(path))
+    if target.is_dir():
+        raise IsADirectoryError(21, "is a directory, not a model file path", str(path))
+    directory = target.parent
+    for leftover in _stale_temporary_files(directory, target.name):
+        try:
+            leftover.unlink()
+        except OSError:
+            pass
+    try:
+        mode = stat.S_IMODE(os.stat(target).st_mode)
+    except FileNotFoundError:
+        mode = None
+    tmp = directory / f".{target.name}.{os.getpid()}-{secrets.token_hex(4)}.tmp"
+    # 0o666 here lets the kernel apply the umask, as for any new file
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0), 0o666)
     try:
         with os.fdopen(fd, "wb") as handle:
+            if mode is not None:
+                os.fchmod(handle.fileno(), mode)
             handle.write(data)
             handle.flush()
             os.fsync(handle.fileno())
-        os.replace(tmp, path)
+        os.replace(tmp, target)
     except BaseException:
         try:
             os.unlink(tmp)
         except FileNotFoundError:
             pass
         raise
+    try:  # make the rename itself durable
+        dir_fd = os.open(directory, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(dir_fd)
+    except OSError:
+        pass
+    finally:
+        os.close(dir_fd)
 
 
+# -------------------------------------------------------------------- reading
 class _Reader:
-    def __init__(self, data: bytes, name: str):
+    def __init__(self, data: memoryview, name: str):
         self.data = data
         self.pos = 0
         self.name = name
         self.end = len(data) - _TRAILER.size
 
-    def take(self, nbytes: int, what: str) -> bytes:
+    def take(self, nbytes: int, what: str) -> memoryview:
         if nbytes < 0 or self.pos + nbytes > self.end:
             raise ModelFileError(f"{self.name}: file ends inside {what} (truncated or corrupted)")
         chunk = self.data[self.pos : self.pos + nbytes]
@@ -212,13 +419,10 @@ class _Reader:
         return values
 
 
-def decode_model(data: bytes, name: str = "model file") -> ModelFileContents:
-    """Parse and fully validate the bytes of a model file."""
-    if len(data) < _HEADER.size + _TRAILER.size:
-        raise ModelFileError(f"{name}: only {len(data)} bytes, too short to be a greedygp model")
-    (magic, version, flags, total, kernel, d, k, res0, meta_size, res1, res2) = _HEADER.unpack_from(
-        data
-    )
+def _check_header(header: bytes | memoryview, name: str) -> tuple:
+    """Unpack and check the fixed header; returns its fields."""
+    fields = _HEADER.unpack_from(header)
+    magic, version, total = fields[0], fields[1], fields[3]
     if magic != MAGIC:
         raise ModelFileError(f"{name}: not a greedygp model file (bad magic {magic!r})")
     if version != FORMAT_VERSION:
@@ -226,12 +430,27 @@ def decode_model(data: bytes, name: str = "model file") -> ModelFileContents:
             f"{name}: unsupported format version {version} (this greedygp reads version "
             f"{FORMAT_VERSION})"
         )
-    if total != len(data):
+    if total < _HEADER.size + _TRAILER.size:
+        raise ModelFileError(f"{name}: header declares only {total} bytes (corrupted)")
+    return fields
+
+
+def decode_model(
+    data: bytes | bytearray | memoryview, name: str = "model file"
+) -> ModelFileContents:
+    """Parse and fully validate the bytes of a model file (no copy of ``data``)."""
+    view = memoryview(data).cast("B")
+    if len(view) < _HEADER.size + _TRAILER.size:
+        raise ModelFileError(f"{name}: only {len(view)} bytes, too short to be a greedygp model")
+    (magic, version, flags, total, kernel, d, k, res0, meta_size, res1, res2) = _check_header(
+        view, name
+    )
+    if total != len(view):
         raise ModelFileError(
-            f"{name}: header says {total} bytes but the file has {len(data)} (truncated or padded)"
+            f"{name}: header says {total} bytes but the file has {len(view)} (truncated or padded)"
         )
-    crc, res3 = _TRAILER.unpack_from(data, len(data) - _TRAILER.size)
-    if crc != (zlib.crc32(data[: -_TRAILER.size]) & 0xFFFFFFFF):
+    crc, res3 = _TRAILER.unpack_from(view, len(view) - _TRAILER.size)
+    if crc != _crc32(view[: -_TRAILER.size]):
         raise ModelFileError(f"{name}: checksum mismatch (the file is corrupted)")
     if kernel != KERNEL_SE_ARD:
         raise ModelFileError(f"{name}: unknown kernel id {kernel}")
@@ -239,12 +458,15 @@ def decode_model(data: bytes, name: str = "model file") -> ModelFileContents:
         raise ModelFileError(f"{name}: unknown flags or non-zero reserved fields")
     if d < 1 or k < 1:
         raise ModelFileError(f"{name}: n_features={d}, n_outputs={k}; both must be >= 1")
-    reader = _Reader(data, name)
+    reader = _Reader(view, name)
     reader.pos = _HEADER.size
     try:
-        metadata = json.loads(reader.take(meta_size, "metadata").decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        metadata = json.loads(str(reader.take(meta_size, "metadata"), "utf-8"))
+    except ValueError as exc:  # bad UTF-8, bad JSON, a number too long to convert
         raise ModelFileError(f"{name}: metadata is not valid UTF-8 JSON ({exc})") from None
+    except RecursionError:
+        raise ModelFileError(f"{name}: metadata is nested too deeply") from None
+    validate_metadata(metadata, d, k, name)
     if any(reader.take((-meta_size) % 8, "metadata padding")):
         raise ModelFileError(f"{name}: non-zero metadata padding bytes")
     x_mean = reader.doubles(d, "x_mean")
@@ -254,7 +476,7 @@ def decode_model(data: bytes, name: str = "model file") -> ModelFileContents:
     outputs = []
     for j in range(k):
         (m,) = struct.unpack("<Q", reader.take(8, f"output {j} header"))
-        if m < 1 or m > len(data) // 8:
+        if m < 1 or m > len(view) // 8:
             raise ModelFileError(f"{name}: output {j} has implausible n_active={m}")
         head = reader.doubles(d + 4, f"output {j} header")
         y_mean, y_scale = float(head[0]), float(head[1])
@@ -285,15 +507,84 @@ def decode_model(data: bytes, name: str = "model file") -> ModelFileContents:
     return ModelFileContents(x_mean, x_scale, outputs, metadata)
 
 
-def read_model(path: str | os.PathLike) -> ModelFileContents:
-    """Read and validate a model file; raises :class:`ModelFileError` naming the problem."""
+def read_model(
+    path: str | os.PathLike, *, max_size: int = MAX_FILE_SIZE
+) -> ModelFileContents:
+    """Read and validate a model file; raises :class:`ModelFileError` naming the problem.
+
+    The 64-byte header is read and checked first; then exactly the size it
+    declares, which must equal the file's size and be at most ``max_size``.
+    FIFOs, devices, sockets and directories are refused without reading them.
+
+    Parameters
+    ----------
+    path : str or path-like
+    max_size : int
+        Largest file accepted, in bytes (default :data:`MAX_FILE_SIZE`, 16 GiB).
+    """
     path = Path(path)
+    name = str(path)
     try:
-        data = path.read_bytes()
+        # O_NONBLOCK: opening a FIFO must not wait for a writer
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
     except FileNotFoundError:
-        raise ModelFileError(f"{path}: no such model file") from None
+        raise ModelFileError(f"{name}: no such model file") from None
     except IsADirectoryError:
-        raise ModelFileError(f"{path}: is a directory, not a model file") from None
+        raise ModelFileError(f"{name}: is a directory, not a model file") from None
     except OSError as exc:
-        raise ModelFileError(f"{path}: cannot read model file ({exc.strerror})") from None
-    return decode_model(data, str(path))
+        raise ModelFileError(f"{name}: cannot open model file ({exc.strerror})") from None
+    try:
+        info = os.fstat(fd)
+        if stat.S_ISDIR(info.st_mode):
+            raise ModelFileError(f"{name}: is a directory, not a model file")
+        if not stat.S_ISREG(info.st_mode):
+            raise ModelFileError(f"{name}: not a regular file (a FIFO, device or socket)")
+        if hasattr(os, "set_blocking"):
+            os.set_blocking(fd, True)
+        with os.fdopen(fd, "rb", buffering=0) as handle:
+            fd = -1  # the file object owns it now
+            header = _read_exactly(handle, _HEADER.size, name)
+            if len(header) < _HEADER.size:
+                raise ModelFileError(
+                    f"{name}: only {len(header)} bytes, too short to be a greedygp model"
+                )
+            total = _check_header(header, name)[3]
+            if total > max_size:
+                raise ModelFileError(
+                    f"{name}: header declares {total} bytes, more than the limit of {max_size} "
+                    "(pass max_size to read larger files)"
+                )
+            if total != info.st_size:
+                raise ModelFileError(
+                    f"{name}: header says {total} bytes but the file has {info.st_size} "
+                    "(truncated or padded)"
+                )
+            data = bytearray(total)
+            data[: _HEADER.size] = header
+            got = _HEADER.size + _read_into(handle, memoryview(data)[_HEADER.size :])
+            if got != total or handle.read(1):
+                raise ModelFileError(f"{name}: the file changed size while it was read")
+    except OSError as exc:
+        raise ModelFileError(f"{name}: cannot read model file ({exc.strerror})") from None
+    finally:
+        if fd >= 0:
+            os.close(fd)
+    return decode_model(data, name)
+
+
+def _read_exactly(handle, nbytes: int, name: str) -> bytes:
+    """Up to ``nbytes`` from ``handle``, fewer only at end of file."""
+    buffer = bytearray(nbytes)
+    got = _read_into(handle, memoryview(buffer))
+    return bytes(buffer[:got])
+
+
+def _read_into(handle, view: memoryview) -> int:
+    """Fill ``view`` from ``handle`` until it is full or the file ends; bytes read."""
+    got = 0
+    while got < len(view):
+        count = handle.readinto(view[got:])
+        if not count:
+            break
+        got += count
+    return got
