@@ -638,6 +638,24 @@ def stack_outputs(models: list) -> GPPredictorMixin:
     ------
     ValueError
         No models, mixed classes, or a different input standardisation.
+
+    Examples
+    --------
+    Fit two torques one at a time (e.g. with a checkpoint after each), then join
+    them into the one model file a controller loads:
+
+    >>> import numpy as np
+    >>> from greedygp import SparseGPRegressor, stack_outputs
+    >>> rng = np.random.default_rng(0)
+    >>> X = rng.uniform(-3, 3, size=(200, 3))
+    >>> Y = np.column_stack([np.sin(X[:, 0]), np.cos(X[:, 1]) * X[:, 2]])
+    >>> Y += 0.1 * rng.standard_normal(Y.shape)
+    >>> parts = [SparseGPRegressor(n_active=30, n_em_iter=2).fit(X, Y[:, j]) for j in range(2)]
+    >>> both = stack_outputs(parts)
+    >>> both.predict(X[:4]).shape
+    (4, 2)
+    >>> bool(np.allclose(both.predict(X[:4])[:, 1], parts[1].predict(X[:4])))
+    True
     """
     models = list(models)
     if not models:
@@ -706,6 +724,28 @@ def load(path: str | os.PathLike, *, prior_mean: Any = None):
         If the metadata names an estimator this greedygp does not know; the
         model is then loaded as a ``SparseGPRegressor``, which predicts exactly
         what the file's numeric sections define.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> import greedygp
+    >>> rng = np.random.default_rng(0)
+    >>> X = rng.uniform(-3, 3, size=(200, 2))
+    >>> y = np.sin(X[:, 0]) + 0.1 * X[:, 1] + 0.1 * rng.standard_normal(200)
+    >>> model = greedygp.SparseGPRegressor(n_active=20, n_em_iter=2).fit(X, y)
+    >>> model.save("model.ggp")
+    >>> same = greedygp.load("model.ggp")
+    >>> bool(np.array_equal(same.predict(X[:5]), model.predict(X[:5])))
+    True
+
+    A model fitted with a prior mean needs it again (the file records that):
+
+    >>> trend = lambda A: 0.1 * A[:, 1]
+    >>> semi = greedygp.SparseGPRegressor(n_active=20, n_em_iter=2, prior_mean=trend)
+    >>> semi.fit(X, y).save("semi.ggp")
+    >>> loaded = greedygp.load("semi.ggp", prior_mean=trend)
+    >>> bool(np.allclose(loaded.predict(X[:5]), semi.predict(X[:5])))
+    True
     """
     contents = read_model(path)
     # importing greedygp (the parent package) has registered every estimator
