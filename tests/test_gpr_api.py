@@ -14,6 +14,7 @@ from reference import DenseDTC, gaussian_nll, se_ard, smooth_problem
 from reference_fitc import KMM_JITTER
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, ConstantKernel
+from sklearn.utils.estimator_checks import parametrize_with_checks
 
 import greedygp
 from greedygp import ExactGPRegressor, FITCRegressor, SparseGPRegressor
@@ -317,3 +318,16 @@ def test_verbose_draws_a_progress_bar_on_stderr(capsys):
     assert "output 1/1" in capsys.readouterr().err
     SparseGPRegressor(n_active=10, n_em_iter=1).fit(X, y)
     assert capsys.readouterr().err == ""
+
+
+# ----------------------------------------------------------- estimator checks
+@parametrize_with_checks(
+    [
+        FITCRegressor(n_inducing=10, n_steps=5, random_state=0),
+        ExactGPRegressor(n_subset=50, max_iter=5, random_state=0),
+    ]
+)
+def test_fitc_and_exact_pass_the_sklearn_estimator_checks(estimator, check):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        check(estimator)

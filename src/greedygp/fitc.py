@@ -592,7 +592,7 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         Xs, Ys = self._validate_fit_data(X, y)
         n, d = Xs.shape
         if n < 2:
-            raise ValueError(f"FITC needs at least 2 training samples, got {n}")
+            raise ValueError(f"FITC needs at least 2 training samples, got n_samples={n}")
         self.n_samples_ = n
         m = int(min(self.n_inducing, n))
         n_steps = 150 + m // 4 if self.n_steps is None else int(self.n_steps)
