@@ -641,3 +641,20 @@ def test_huge_cholesky_entry_gives_an_error_not_a_zero_variance(value, solve_var
         assert np.isfinite(res[[0, 1, 3, 5]]).all() and res[3] >= 0
         # the mean does not involve the factor
         np.testing.assert_allclose(rt.predict(X[0]), res[:2])
+
+
+def test_c_version_comes_from_the_header_macros():
+    import re
+    from pathlib import Path
+
+    from greedygp.realtime import c_version, header_path
+
+    header = Path(__file__).resolve().parents[1] / "csrc" / "include" / "greedygp_rt.h"
+    if not header.is_file():
+        header = header_path()
+    if header is None:
+        pytest.skip("no greedygp_rt.h (neither the source tree nor the installed package)")
+    text = header.read_text()
+    parts = [re.search(rf"#define GGRT_VERSION_{p} (\d+)", text).group(1)
+             for p in ("MAJOR", "MINOR", "PATCH")]
+    assert c_version() == ".".join(parts)

@@ -32,6 +32,7 @@ __all__ = [
     "RealtimeError",
     "RealtimePredictor",
     "RealtimeUnavailableError",
+    "header_path",
     "library_path",
 ]
 
@@ -99,6 +100,17 @@ def library_path() -> Path | None:
     return None
 
 
+def header_path() -> Path | None:
+    """Path of the C header ``greedygp_rt.h`` shipped in the package, or None.
+
+    The installed package carries the header of the C library it was built from
+    (``greedygp/include/greedygp_rt.h``), so that a C or C++ controller can be
+    compiled against the same API: ``cc -I$(dirname HEADER) ...``.
+    """
+    candidate = Path(__file__).resolve().parent / "include" / "greedygp_rt.h"
+    return candidate if candidate.is_file() else None
+
+
 def _load_library() -> ctypes.CDLL:
     global _lib, _lib_error
     if _lib is not None:
@@ -108,8 +120,10 @@ def _load_library() -> ctypes.CDLL:
     path = library_path()
     if path is None:
         _lib_error = (
-            "the greedygp_rt C library is not built: reinstall greedygp with a C compiler "
-            f"available (pip install .), or set {_ENV_VAR} to a built libgreedygp_rt"
+            "the greedygp_rt C library is not built (greedygp was installed without a "
+            "working C compiler; the pure-Python estimators work without it): reinstall "
+            f"greedygp with a C compiler available (pip install .), or set {_ENV_VAR} to a "
+            "built libgreedygp_rt"
         )
         raise RealtimeUnavailableError(_lib_error)
     try:
