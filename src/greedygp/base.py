@@ -358,6 +358,7 @@ class GPPredictorMixin:
             mean, var = predict_output(out, Z, return_var=return_std)
             means.append(out.y_mean + out.y_scale * mean + (0.0 if prior is None else prior[:, j]))
             if return_std:
+                assert var is not None  # predict_output returns it when asked to
                 if include_noise:
                     var = var + out.hyperparameters.noise_var
                 spreads.append(out.y_scale * np.sqrt(var))

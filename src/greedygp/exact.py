@@ -361,11 +361,13 @@ class ExactGPRegressor(RegressorMixin, BaseEstimator):
             Ztr = kern.scale(self._X_train)
             mu = np.empty(Xs.shape[0])
             var = np.empty(Xs.shape[0]) if return_std else None
+            # the factor exists whenever a spread is asked for (checked above)
+            assert L is not None or not (return_std or return_cov)
             for start in range(0, Xs.shape[0], self.block_size):
                 rows = slice(start, start + self.block_size)
                 Ks = kern.evaluate_scaled(Ztr, kern.scale(Xs[rows]))  # [n, b]
                 mu[rows] = Ks.T @ a
-                if var is not None:
+                if var is not None and L is not None:
                     V = solve_lower(L, Ks)
                     var[rows] = np.maximum(kern.signal_var - np.einsum("ij,ij->j", V, V), 0.0)
             shift = 0.0 if prior is None else prior[:, k]
@@ -373,7 +375,7 @@ class ExactGPRegressor(RegressorMixin, BaseEstimator):
             if var is not None:
                 v = var + hyp.noise_var if include_noise else var
                 spreads.append(self.y_scale_[k] * np.sqrt(v))
-            elif return_cov:
+            elif return_cov and L is not None:
                 cov = _gpr.exact_covariance(hyp, L, self._X_train, Xs, include_noise=include_noise)
                 spreads.append(self.y_scale_[k] ** 2 * cov)
         if not self._y_2d:
