@@ -89,7 +89,7 @@ def test_c_update_equals_python_update(driver, tmp_path, forgetting):
     Y1 = np.column_stack([np.sin(X1[:, 0]), np.cos(X1[:, 1])])
     rows, out = tmp_path / "rows.bin", tmp_path / "updated.ggp"
     _write_rows(rows, X1, Y1)
-    _run([driver("plain"), "replay", path, rows, out, repr(forgetting)])
+    printed = _run([driver("plain"), "replay", path, rows, out, repr(forgetting)])
 
     python = greedygp.load(path).set_params(forgetting=forgetting)
     for i in range(len(X1)):
@@ -104,6 +104,18 @@ def test_c_update_equals_python_update(driver, tmp_path, forgetting):
     mean_p, std_p = python.predict(X_test, return_std=True)
     assert np.max(np.abs(mean_c - mean_p)) / np.max(np.abs(mean_p)) < 1e-10
     assert np.max(np.abs(std_c - std_p)) / np.max(np.abs(std_p)) < 1e-10
+
+    # what the C library itself predicts at the last row: the fused step (forgetting
+    # = 1; with forgetting the step predicts from the last refresh) and predict
+    mean_last, std_last = python.predict(X1[-1:], return_std=True)
+    for line in printed.splitlines():
+        kind, mean, var = line.split()
+        if kind == "step" and forgetting < 1.0:
+            continue  # predicted from the refresh before the rows: not comparable
+        j = [ln for ln in printed.splitlines() if ln.startswith(kind)].index(line)
+        assert abs(float(mean) - mean_last[0, j]) < 1e-10 * np.abs(mean_last).max()
+        latent_std = np.sqrt(float(var))
+        assert abs(latent_std - std_last[0, j]) < 1e-8 * np.abs(std_last).max()
 
     # and by the C predictor of greedygp_rt
     try:

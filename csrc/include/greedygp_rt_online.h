@@ -6,14 +6,21 @@
  * A new row (x, y) gives v = L^-1 k_I(x) and
  *
  *   forgetting = 1 (exact):  L_M <- chol(L_M L_M^T + v v^T),  b <- L_M'^-1 (L_M b + v y)
- *                            by one sweep of Givens rotations (O(m^2) per output);
- *                            the prediction vector a = L^-T L_M^-T b is republished
- *                            after every update;
+ *                            by one sweep of Givens rotations (O(m^2) per output),
+ *                            republished after every update;
  *   forgetting = lambda < 1: S <- lambda S + v v^T, r <- lambda r + v y (O(m^2)); only
  *                            the data terms decay, never the prior sn2 I.
  *                            ggrt_online_refresh() refactors M = sn2 I + S (O(m^3))
  *                            and republishes; it may run on another thread while
  *                            updates go on, so the update path never waits for it.
+ *
+ * Prediction uses (L_M, b) directly: w = L^-1 k, u = L_M^-1 w, mean = u . b and
+ * latent = sf2 - ||w||^2 + sn2 ||u||^2, two triangular solves (O(m^2)), so an update
+ * never spends two more solves on the prediction vector a = L^-T L_M^-T b. A control
+ * loop that updates and predicts in the same thread calls ggrt_online_step(): the
+ * forward solves of both inputs share one pass over L and the solve with the new
+ * L_M runs inside the Givens sweep, about 1.5 m^2 doubles of memory traffic per
+ * output in all. ggrt_online_save() computes a for the file.
  *
  * This is the same arithmetic as greedygp.online (Python); the C result agrees with
  * it to 1e-10 relative (tests/test_online_c.py).
@@ -63,7 +70,7 @@ GGRT_API void ggrt_online_free(ggrt_online *model);
 GGRT_API size_t ggrt_online_n_features(const ggrt_online *model);
 GGRT_API size_t ggrt_online_n_outputs(const ggrt_online *model);
 GGRT_API size_t ggrt_online_n_active(const ggrt_online *model, size_t j);
-/* Doubles of workspace ggrt_online_predict() needs for a variance (0 for the mean). */
+/* Doubles of workspace ggrt_online_predict() needs (the largest active set). */
 GGRT_API size_t ggrt_online_workspace_size(const ggrt_online *model);
 
 /*
@@ -76,6 +83,18 @@ GGRT_API int ggrt_online_update(ggrt_online *model, const double *x, const doubl
 GGRT_API int ggrt_online_update_output(ggrt_online *model, size_t j, const double *x,
                                        double y);
 /*
+ * The control-loop call: add the row (x, y) as ggrt_online_update() and predict at
+ * x_predict [n_features] from the updated state (mean [n_outputs] required,
+ * latent_var optional). No workspace needed. With forgetting < 1 the prediction is
+ * from the latest refreshed state.
+ */
+GGRT_API int ggrt_online_step(ggrt_online *model, const double *x, const double *y,
+                              const double *x_predict, double *mean, double *latent_var);
+/* The same for output j alone (y, mean, latent_var: one double each). */
+GGRT_API int ggrt_online_step_output(ggrt_online *model, size_t j, const double *x, double y,
+                                     const double *x_predict, double *mean,
+                                     double *latent_var);
+/*
  * forgetting < 1: refactor every output from its latest S, r and publish (O(m^3)).
  * At most one thread may refresh at a time; it runs alongside the writers and
  * readers. forgetting = 1: nothing to do, returns GGRT_OK. Returns GGRT_E_INVALID if
@@ -85,8 +104,9 @@ GGRT_API int ggrt_online_refresh(ggrt_online *model);
 
 /*
  * Predict from the latest published state, as ggrt_predict(): mean [n_outputs]
- * required, latent_var [n_outputs] optional (work: ggrt_online_workspace_size()
- * doubles owned by the calling thread). Safe alongside updates and refreshes.
+ * required, latent_var [n_outputs] optional; work: ggrt_online_workspace_size()
+ * doubles owned by the calling thread (required, also for the mean). Safe alongside
+ * updates and refreshes. O(m^2) per output.
  */
 GGRT_API int ggrt_online_predict(const ggrt_online *model, const double *x, double *mean,
                                  double *latent_var, double *work, size_t work_len);

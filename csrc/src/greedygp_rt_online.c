@@ -29,8 +29,7 @@
 
 typedef struct {
     double *chol_m; /* L_M, packed by columns */
-    double *b;      /* [m] */
-    double *alpha;  /* [m] */
+    double *b;      /* [m], L_M^-1 r */
 } online_copy;
 
 typedef struct {
@@ -45,7 +44,7 @@ typedef struct {
     _Atomic unsigned *pins;
     double *S[3], *r[3]; /* forgetting < 1: S packed by columns, r [m] */
     _Atomic size_t s_current, s_pinned;
-    double *writer_work; /* [2m]: k then v, then Givens vector */
+    double *writer_work; /* [2m + d]: the update's v and the step's prediction vector */
     double *refresh_work; /* [m] */
     size_t off_alpha, off_chol_m; /* byte offsets in the loaded file */
 } online_output;
@@ -122,11 +121,31 @@ static void back_solve_transposed(const double *L, size_t m, double *x) {
     }
 }
 
-/* alpha = L^-T L_M^-T b */
-static void prediction_vector(const online_output *o, online_copy *c) {
-    memcpy(c->alpha, c->b, o->m * sizeof(double));
-    back_solve_transposed(c->chol_m, o->m, c->alpha);
-    back_solve_transposed(o->chol_act, o->m, c->alpha);
+/* alpha = L^-T L_M^-T b, into out [m] (save only; updates keep b) */
+static void prediction_vector(const online_output *o, const online_copy *c, double *out) {
+    memcpy(out, c->b, o->m * sizeof(double));
+    back_solve_transposed(c->chol_m, o->m, out);
+    back_solve_transposed(o->chol_act, o->m, out);
+}
+
+/* x <- L^-1 x and y <- L^-1 y in one pass over L */
+static void forward_solve2(const double *L, size_t m, double *x, double *y) {
+    for (size_t j = 0; j < m; j++) {
+        const double *col = L + col_start(m, j);
+        double xj = x[j] / col[0], yj = y[j] / col[0];
+        x[j] = xj;
+        y[j] = yj;
+        for (size_t i = 1; i < m - j; i++) {
+            x[j + i] -= col[i] * xj;
+            y[j + i] -= col[i] * yj;
+        }
+    }
+}
+
+static double sum_squares(const double *x, size_t m) {
+    double s = 0.0;
+    for (size_t i = 0; i < m; i++) s += x[i] * x[i];
+    return s;
 }
 
 /* A (packed by columns) <- chol(A) in place; 0 on success */
@@ -180,57 +199,98 @@ static size_t free_copy(online_output *o) {
 }
 
 /* ------------------------------------------------------------------ update */
-static int update_output(ggrt_online *model, size_t j, const double *z, double y_raw) {
-    online_output *o = &model->out[j];
+/*
+ * One row (z, y) into output o, standardised. v: [m] workspace. When w is not NULL
+ * it holds L^-1 k(x_predict) on entry and the prediction is made from the new state
+ * (fused into the Givens sweep for forgetting = 1): *mean, *latent get the
+ * standardised mean and latent variance.
+ */
+static int update_standardised(ggrt_online *model, online_output *o, const double *z, double y,
+                               double *v, double *w, double *mean, double *latent) {
     const size_t m = o->m;
-    double y = (y_raw - o->y_mean) / o->y_scale;
-    double *v = o->writer_work;
-    kernel_vector(o, model->d, z, v);
-    forward_solve(o->chol_act, m, v);
     if (model->forgetting < 1.0) {
         size_t src = atomic_load(&o->s_current), pinned = atomic_load(&o->s_pinned), dst = 0;
         while (dst == src || dst == pinned) dst++;
         const double lam = model->forgetting;
-        const double *S0 = o->S[src];
-        double *S1 = o->S[dst];
+        const double *S0 = o->S[src], *r0 = o->r[src];
+        double *S1 = o->S[dst], *r1 = o->r[dst];
         for (size_t c = 0; c < m; c++) {
             size_t start = col_start(m, c);
             double vc = v[c];
             for (size_t i = 0; i < m - c; i++)
                 S1[start + i] = lam * S0[start + i] + v[c + i] * vc;
-            o->r[dst][c] = lam * o->r[src][c] + v[c] * y;
+            r1[c] = lam * r0[c] + vc * y;
         }
         atomic_store(&o->s_current, dst);
+        if (w) {
+            /* predict from the latest refreshed state */
+            double wsq = sum_squares(w, m);
+            size_t i = pin_copy(o);
+            const online_copy *cp = &o->copies[i];
+            forward_solve(cp->chol_m, m, w);
+            double mu = 0.0;
+            for (size_t a = 0; a < m; a++) mu += w[a] * cp->b[a];
+            unpin_copy(o, i);
+            *mean = mu;
+            *latent = o->sf2 - wsq + o->sn2 * sum_squares(w, m);
+        }
+        (void)z;
         return GGRT_OK;
     }
     size_t dst = free_copy(o);
     if (dst == o->n_copies) return GGRT_E_BUSY;
     const online_copy *from = &o->copies[atomic_load(&o->current)];
     online_copy *to = &o->copies[dst];
-    double eta = y;
+    double eta = y, mu = 0.0, usq = 0.0, wsq = w ? sum_squares(w, m) : 0.0;
     for (size_t c = 0; c < m; c++) {
         size_t start = col_start(m, c);
         const double *col0 = from->chol_m + start;
         double *col1 = to->chol_m + start;
-        double lcc = col0[0], wc = v[c], bc = from->b[c];
-        if (wc == 0.0) {
+        double lcc = col0[0], vc = v[c], bc = from->b[c], cs = 1.0, sn = 0.0;
+        if (vc != 0.0) {
+            double rho = hypot(lcc, vc);
+            cs = lcc / rho;
+            sn = vc / rho;
+            col1[0] = rho;
+            to->b[c] = cs * bc + sn * eta;
+            eta = cs * eta - sn * bc;
+            if (w) {
+                double uc = w[c] / rho;
+                w[c] = uc;
+                mu += uc * to->b[c];
+                usq += uc * uc;
+                for (size_t i = 1; i < m - c; i++) {
+                    double l = col0[i], t = v[c + i];
+                    double nl = cs * l + sn * t;
+                    col1[i] = nl;
+                    v[c + i] = cs * t - sn * l;
+                    w[c + i] -= nl * uc;
+                }
+            } else {
+                for (size_t i = 1; i < m - c; i++) {
+                    double l = col0[i], t = v[c + i];
+                    col1[i] = cs * l + sn * t;
+                    v[c + i] = cs * t - sn * l;
+                }
+            }
+        } else {
             memcpy(col1, col0, (m - c) * sizeof(double));
             to->b[c] = bc;
-            continue;
+            if (w) {
+                double uc = w[c] / lcc;
+                w[c] = uc;
+                mu += uc * bc;
+                usq += uc * uc;
+                for (size_t i = 1; i < m - c; i++) w[c + i] -= col0[i] * uc;
+            }
         }
-        double rho = hypot(lcc, wc);
-        double cs = lcc / rho, sn = wc / rho;
-        col1[0] = rho;
-        for (size_t i = 1; i < m - c; i++) {
-            double l = col0[i], w = v[c + i];
-            col1[i] = cs * l + sn * w;
-            v[c + i] = cs * w - sn * l;
-        }
-        to->b[c] = cs * bc + sn * eta;
-        eta = cs * eta - sn * bc;
     }
-    prediction_vector(o, to);
     atomic_store(&o->current, dst);
+    if (w) {
+        *mean = mu;
+        *latent = o->sf2 - wsq + o->sn2 * usq;
+    }
+    (void)z;
     return GGRT_OK;
 }
 
@@ -242,27 +302,67 @@ static int standardise(const ggrt_online *model, const double *x, double *z) {
     return GGRT_OK;
 }
 
-
-int ggrt_online_update_output(ggrt_online *model, size_t j, const double *x, double y) {
+static int step_output(ggrt_online *model, size_t j, const double *x, double y,
+                       const double *x_predict, double *mean, double *latent_var) {
     if (!model || !x || j >= model->k) return GGRT_E_ARGUMENT;
     if (!isfinite(y)) return GGRT_E_INPUT;
-    double z[STACK_D];
+    online_output *o = &model->out[j];
+    double z[STACK_D], zp[STACK_D];
     int st = standardise(model, x, z);
+    if (st == GGRT_OK && x_predict) st = standardise(model, x_predict, zp);
     if (st != GGRT_OK) return st;
-    return update_output(model, j, z, y);
+    double *v = o->writer_work, *w = x_predict ? o->writer_work + o->m : NULL;
+    kernel_vector(o, model->d, z, v);
+    if (w) {
+        kernel_vector(o, model->d, zp, w);
+        forward_solve2(o->chol_act, o->m, v, w);
+    } else {
+        forward_solve(o->chol_act, o->m, v);
+    }
+    double mu = 0.0, var = 0.0;
+    st = update_standardised(model, o, z, (y - o->y_mean) / o->y_scale, v, w, &mu, &var);
+    if (st == GGRT_OK && w) {
+        *mean = o->y_mean + o->y_scale * mu;
+        if (latent_var) *latent_var = o->y_scale * o->y_scale * (var > 0.0 ? var : 0.0);
+    }
+    return st;
 }
 
-int ggrt_online_update(ggrt_online *model, const double *x, const double *y) {
+int ggrt_online_update_output(ggrt_online *model, size_t j, const double *x, double y) {
+    return step_output(model, j, x, y, NULL, NULL, NULL);
+}
+
+int ggrt_online_step_output(ggrt_online *model, size_t j, const double *x, double y,
+                            const double *x_predict, double *mean, double *latent_var) {
+    if (!x_predict || !mean) return GGRT_E_ARGUMENT;
+    return step_output(model, j, x, y, x_predict, mean, latent_var);
+}
+
+static int check_row(const ggrt_online *model, const double *x, const double *y) {
     if (!model || !x || !y) return GGRT_E_ARGUMENT;
     for (size_t j = 0; j < model->k; j++)
         if (!isfinite(y[j])) return GGRT_E_INPUT;
     for (size_t c = 0; c < model->d; c++)
         if (!isfinite(x[c])) return GGRT_E_INPUT;
-    for (size_t j = 0; j < model->k; j++) {
-        int st = ggrt_online_update_output(model, j, x, y[j]);
-        if (st != GGRT_OK) return st;
-    }
     return GGRT_OK;
+}
+
+int ggrt_online_update(ggrt_online *model, const double *x, const double *y) {
+    int st = check_row(model, x, y);
+    for (size_t j = 0; st == GGRT_OK && j < model->k; j++)
+        st = step_output(model, j, x, y[j], NULL, NULL, NULL);
+    return st;
+}
+
+int ggrt_online_step(ggrt_online *model, const double *x, const double *y,
+                     const double *x_predict, double *mean, double *latent_var) {
+    int st = check_row(model, x, y);
+    if (st == GGRT_OK && (!x_predict || !mean)) st = GGRT_E_ARGUMENT;
+    for (size_t c = 0; st == GGRT_OK && c < model->d; c++)
+        if (!isfinite(x_predict[c])) st = GGRT_E_INPUT;
+    for (size_t j = 0; st == GGRT_OK && j < model->k; j++)
+        st = step_output(model, j, x, y[j], x_predict, mean + j, latent_var ? latent_var + j : NULL);
+    return st;
 }
 
 int ggrt_online_refresh(ggrt_online *model) {
@@ -294,7 +394,6 @@ int ggrt_online_refresh(ggrt_online *model) {
             continue;
         }
         forward_solve(to->chol_m, m, to->b);
-        prediction_vector(o, to);
         atomic_store(&o->current, dst);
     }
     return status;
@@ -304,7 +403,7 @@ int ggrt_online_refresh(ggrt_online *model) {
 int ggrt_online_predict(const ggrt_online *cmodel, const double *x, double *mean,
                         double *latent_var, double *work, size_t work_len) {
     if (!cmodel || !x || !mean) return GGRT_E_ARGUMENT;
-    if (latent_var && (!work || work_len < cmodel->max_m)) return GGRT_E_WORKSPACE;
+    if (!work || work_len < cmodel->max_m) return GGRT_E_WORKSPACE;
     /* the pins are the only state a reader writes, and they are atomics */
     ggrt_online *model = (ggrt_online *)(uintptr_t)cmodel;
     double z[STACK_D];
@@ -312,32 +411,21 @@ int ggrt_online_predict(const ggrt_online *cmodel, const double *x, double *mean
     if (st != GGRT_OK) return st;
     for (size_t j = 0; j < model->k; j++) {
         online_output *o = &model->out[j];
-        const size_t m = o->m, d = model->d;
+        const size_t m = o->m;
+        kernel_vector(o, model->d, z, work);
+        forward_solve(o->chol_act, m, work);
+        double wsq = sum_squares(work, m);
         size_t i = pin_copy(o);
         const online_copy *c = &o->copies[i];
+        forward_solve(c->chol_m, m, work);
         double mu = 0.0;
-        for (size_t a = 0; a < m; a++) {
-            const double *act = o->scaled_act + a * d;
-            double s = 0.0;
-            for (size_t q = 0; q < d; q++) {
-                double t = z[q] * o->inv_ell[q] - act[q];
-                s += t * t;
-            }
-            double kv = o->sf2 * exp(-0.5 * s);
-            if (latent_var) work[a] = kv;
-            mu += kv * c->alpha[a];
-        }
+        for (size_t a = 0; a < m; a++) mu += work[a] * c->b[a];
+        unpin_copy(o, i);
         mean[j] = o->y_mean + o->y_scale * mu;
         if (latent_var) {
-            forward_solve(o->chol_act, m, work);
-            double wsq = 0.0, usq = 0.0;
-            for (size_t a = 0; a < m; a++) wsq += work[a] * work[a];
-            forward_solve(c->chol_m, m, work);
-            for (size_t a = 0; a < m; a++) usq += work[a] * work[a];
-            double var = o->sf2 - wsq + o->sn2 * usq;
+            double var = o->sf2 - wsq + o->sn2 * sum_squares(work, m);
             latent_var[j] = o->y_scale * o->y_scale * (var > 0.0 ? var : 0.0);
         }
-        unpin_copy(o, i);
     }
     return GGRT_OK;
 }
@@ -355,7 +443,6 @@ void ggrt_online_free(ggrt_online *model) {
                 for (size_t i = 0; i < o->n_copies; i++) {
                     free(o->copies[i].chol_m);
                     free(o->copies[i].b);
-                    free(o->copies[i].alpha);
                 }
             free(o->copies);
             free((void *)o->pins);
@@ -479,8 +566,8 @@ int ggrt_online_load_memory(const void *data, size_t size, double forgetting, si
         o->n_copies = n_readers + 2;
         o->copies = (online_copy *)calloc(o->n_copies, sizeof(online_copy));
         o->pins = (_Atomic unsigned *)calloc(o->n_copies, sizeof(_Atomic unsigned));
-        o->writer_work = alloc_doubles(2 * m + d);
-        o->refresh_work = alloc_doubles(m);
+        o->writer_work = alloc_doubles(2 * m);
+        o->refresh_work = alloc_doubles(2 * m);
         if (!o->inv_ell || !o->scaled_act || !o->chol_act || !o->copies || !o->pins ||
             !o->writer_work || !o->refresh_work) {
             status = GGRT_E_NOMEM;
@@ -490,9 +577,8 @@ int ggrt_online_load_memory(const void *data, size_t size, double forgetting, si
         for (size_t i = 0; i < o->n_copies; i++) {
             o->copies[i].chol_m = alloc_doubles(tri);
             o->copies[i].b = alloc_doubles(m);
-            o->copies[i].alpha = alloc_doubles(m);
             atomic_init(&o->pins[i], 0u);
-            if (!o->copies[i].chol_m || !o->copies[i].b || !o->copies[i].alpha) {
+            if (!o->copies[i].chol_m || !o->copies[i].b) {
                 status = GGRT_E_NOMEM;
                 msg = "out of memory";
                 goto done;
@@ -510,7 +596,8 @@ int ggrt_online_load_memory(const void *data, size_t size, double forgetting, si
         q += 8 * m * d;
         o->off_alpha = (size_t)(q - p);
         online_copy *c0 = &o->copies[0];
-        for (size_t a = 0; a < m; a++) c0->alpha[a] = read_f64(q + 8 * a);
+        double *alpha = o->refresh_work + m; /* load-time scratch */
+        for (size_t a = 0; a < m; a++) alpha[a] = read_f64(q + 8 * a);
         q += 8 * m;
         for (size_t i = 0; i < m; i++)
             for (size_t c = 0; c <= i; c++)
@@ -545,7 +632,7 @@ int ggrt_online_load_memory(const void *data, size_t size, double forgetting, si
         for (size_t i = 0; i < m; i++) {
             const double *col = o->chol_act + col_start(m, i);
             double s = 0.0;
-            for (size_t r = 0; r < m - i; r++) s += col[r] * c0->alpha[i + r];
+            for (size_t r = 0; r < m - i; r++) s += col[r] * alpha[i + r];
             o->refresh_work[i] = s;
         }
         for (size_t i = 0; i < m; i++) {
@@ -646,20 +733,27 @@ int ggrt_online_save(const ggrt_online *cmodel, const char *path) {
     if (!cmodel || !path) return GGRT_E_ARGUMENT;
     ggrt_online *model = (ggrt_online *)(uintptr_t)cmodel;
     unsigned char *buf = (unsigned char *)malloc(model->file_size);
-    if (!buf) return GGRT_E_NOMEM;
+    double *alpha = alloc_doubles(model->max_m);
+    if (!buf || !alpha) {
+        free(buf);
+        free(alpha);
+        return GGRT_E_NOMEM;
+    }
     memcpy(buf, model->file, model->file_size);
     for (size_t j = 0; j < model->k; j++) {
         online_output *o = &model->out[j];
         const size_t m = o->m;
         size_t i = pin_copy(o);
         const online_copy *c = &o->copies[i];
-        memcpy(buf + o->off_alpha, c->alpha, m * sizeof(double));
+        prediction_vector(o, c, alpha);
+        memcpy(buf + o->off_alpha, alpha, m * sizeof(double));
         for (size_t r = 0; r < m; r++)
             for (size_t q = 0; q <= r; q++)
                 memcpy(buf + o->off_chol_m + 8 * (r * (r + 1) / 2 + q),
                        &c->chol_m[col_start(m, q) + (r - q)], 8);
         unpin_copy(o, i);
     }
+    free(alpha);
     uint32_t crc = crc32_bytes(buf, model->file_size - 8);
     memcpy(buf + model->file_size - 8, &crc, 4);
     size_t plen = strlen(path);

@@ -9,8 +9,9 @@
  *   concurrent MODEL LAMBDA N      a writer (and a refresher when LAMBDA < 1) against
  *                                  two readers; every mean a reader sees must be one a
  *                                  sequential run published (no torn reads)
- *   bench MODEL LAMBDA N           p50/p99/max of update + predict (all outputs, one
- *                                  thread), in microseconds
+ *   bench MODEL LAMBDA N [THREADS] p50/p99/max of one control step, update + predict
+ *                                  (ggrt_online_step), in microseconds; THREADS = k
+ *                                  runs one thread per output (step_output)
  */
 #define _GNU_SOURCE
 #include <linux/seccomp.h>
@@ -82,14 +83,25 @@ static int replay(const char *model_path, const char *rows_path, const char *out
     uint64_t n = 0;
     if (!f || fread(&n, 8, 1, f) != 1) die("rows file", 0);
     double *row = malloc((d + k) * sizeof(double));
+    double *mean = malloc(k * sizeof(double)), *var = malloc(k * sizeof(double));
+    double *work = malloc(ggrt_online_workspace_size(model) * sizeof(double));
     for (uint64_t i = 0; i < n; i++) {
         if (fread(row, sizeof(double), d + k, f) != d + k) die("rows file short", 0);
-        int st = ggrt_online_update(model, row, row + d);
+        /* odd rows by the fused step (predicting at the row itself), even by update */
+        int st = i % 2 ? ggrt_online_step(model, row, row + d, row, mean, var)
+                       : ggrt_online_update(model, row, row + d);
         if (st != GGRT_OK) die("update", st);
     }
     fclose(f);
+    if (n % 2 == 0) /* the last row went through the step: print what it predicted */
+        for (size_t j = 0; j < k; j++) printf("step %.17g %.17g\n", mean[j], var[j]);
     int st = ggrt_online_refresh(model);
     if (st != GGRT_OK) die("refresh", st);
+    ggrt_online_predict(model, row, mean, var, work, ggrt_online_workspace_size(model));
+    for (size_t j = 0; j < k; j++) printf("predict %.17g %.17g\n", mean[j], var[j]);
+    free(mean);
+    free(var);
+    free(work);
     st = ggrt_online_save(model, out);
     if (st != GGRT_OK) die("save", st);
     free(row);
@@ -105,7 +117,8 @@ static void exercise(ggrt_online *model, const double *rows, size_t n, double *m
         if (ggrt_online_update(model, r, r + d) != GGRT_OK) exit(5);
         if (i % 4 == 3 && ggrt_online_refresh(model) != GGRT_OK) exit(6);
         if (ggrt_online_predict(model, r, mean, var, work, wl) != GGRT_OK) exit(7);
-        if (ggrt_online_predict(model, r, mean, NULL, NULL, 0) != GGRT_OK) exit(8);
+        if (ggrt_online_predict(model, r, mean, NULL, work, wl) != GGRT_OK) exit(8);
+        if (ggrt_online_step(model, r, r + d, r, mean, var) != GGRT_OK) exit(9);
     }
 }
 
@@ -159,8 +172,10 @@ static void *reader(void *p) {
     reader_arg *a = p;
     double mean[64];
     size_t last[64] = {0};
+    size_t wl = ggrt_online_workspace_size(a->model);
+    double *work = malloc(wl * sizeof(double));
     while (!atomic_load(a->stop)) {
-        if (ggrt_online_predict(a->model, a->x0, mean, NULL, NULL, 0) != GGRT_OK) a->bad++;
+        if (ggrt_online_predict(a->model, a->x0, mean, NULL, work, wl) != GGRT_OK) a->bad++;
         for (size_t j = 0; j < a->k; j++) {
             size_t t = last[j];
             while (t <= a->n && memcmp(&a->expected[t * a->k + j], &mean[j], 8) != 0) t++;
@@ -169,6 +184,7 @@ static void *reader(void *p) {
         }
         a->reads++;
     }
+    free(work);
     return NULL;
 }
 
@@ -192,15 +208,17 @@ static int concurrent(const char *path, double lam, size_t n) {
     if (k > 64) die("k > 64", 0);
     double *rows = random_rows(n, d + k), *x0 = random_rows(1, d);
     double *expected = malloc((n + 1) * k * sizeof(double));
+    size_t wl = ggrt_online_workspace_size(seq);
+    double *work = malloc(wl * sizeof(double));
     /* the sequence of published states: after each update (and refresh); both
      * models start refreshed, so the loaded file's own alpha is never published */
     if (ggrt_online_refresh(seq) != GGRT_OK) die("refresh", 0);
-    ggrt_online_predict(seq, x0, expected, NULL, NULL, 0);
+    ggrt_online_predict(seq, x0, expected, NULL, work, wl);
     for (size_t i = 0; i < n; i++) {
         const double *r = rows + i * (d + k);
         if (ggrt_online_update(seq, r, r + d) != GGRT_OK) die("update", 0);
         if (ggrt_online_refresh(seq) != GGRT_OK) die("refresh", 0);
-        ggrt_online_predict(seq, x0, expected + (i + 1) * k, NULL, NULL, 0);
+        ggrt_online_predict(seq, x0, expected + (i + 1) * k, NULL, work, wl);
     }
     ggrt_online *model = load(path, lam, 2);
     if (ggrt_online_refresh(model) != GGRT_OK) die("refresh", 0);
@@ -230,7 +248,7 @@ static int concurrent(const char *path, double lam, size_t n) {
     atomic_store(&stop, 1);
     for (int t = 0; t < 2; t++) pthread_join(rt[t], NULL);
     double last[64];
-    ggrt_online_predict(model, x0, last, NULL, NULL, 0);
+    ggrt_online_predict(model, x0, last, NULL, work, wl);
     long bad = ra[0].bad + ra[1].bad;
     if (memcmp(last, expected + n * k, k * 8) != 0) bad++;
     printf("reads %ld bad %ld busy %ld refreshes %ld\n", ra[0].reads + ra[1].reads, bad, busy,
@@ -240,6 +258,7 @@ static int concurrent(const char *path, double lam, size_t n) {
     free(rows);
     free(x0);
     free(expected);
+    free(work);
     return bad == 0 ? 0 : 1;
 }
 
@@ -255,25 +274,76 @@ static int cmp_double(const void *a, const void *b) {
     return (x > y) - (x < y);
 }
 
-static int bench(const char *path, double lam, size_t n) {
+typedef struct {
+    ggrt_online *model;
+    size_t j, n, d, k;
+    const double *rows;
+    atomic_size_t *go, *done;
+    double *mean;
+} worker_arg;
+
+/* output j of every step, released by the timing thread through *go */
+static void *bench_worker(void *p) {
+    worker_arg *a = p;
+    for (size_t i = 0; i < a->n; i++) {
+        while (atomic_load_explicit(a->go, memory_order_acquire) <= i) {
+        }
+        const double *r = a->rows + i * (a->d + a->k), *next = r + a->d + a->k;
+        if (ggrt_online_step_output(a->model, a->j, r, r[a->d + a->j], next, &a->mean[a->j],
+                                    NULL) != GGRT_OK)
+            die("step_output", 0);
+        atomic_fetch_add_explicit(a->done, 1, memory_order_acq_rel);
+    }
+    return NULL;
+}
+
+/* threads = 0: ggrt_online_step() for all outputs on this thread; threads = k: one
+ * thread per output (spinning between steps), the step timed until all are done */
+static int bench(const char *path, double lam, size_t n, size_t threads) {
     ggrt_online *model = load(path, lam, 1);
     size_t d = ggrt_online_n_features(model), k = ggrt_online_n_outputs(model);
-    double *rows = random_rows(n + 10, d + k), *t = malloc(n * sizeof(double));
+    const size_t warm = 10, total = n + warm;
+    double *rows = random_rows(total + 1, d + k), *t = malloc(n * sizeof(double));
     double mean[64];
-    for (size_t i = 0; i < n + 10; i++) {
-        const double *r = rows + i * (d + k);
-        double t0 = now_us();
-        if (ggrt_online_update(model, r, r + d) != GGRT_OK) die("update", 0);
-        ggrt_online_predict(model, r, mean, NULL, NULL, 0);
-        if (i >= 10) t[i - 10] = now_us() - t0;
+    if (threads == 0) {
+        for (size_t i = 0; i < total; i++) {
+            const double *r = rows + i * (d + k);
+            double t0 = now_us();
+            if (ggrt_online_step(model, r, r + d, r + d + k, mean, NULL) != GGRT_OK)
+                die("step", 0);
+            if (i >= warm) t[i - warm] = now_us() - t0;
+        }
+    } else {
+        if (threads != k) die("threads must be 0 or n_outputs", 0);
+        atomic_size_t go, done;
+        atomic_init(&go, 0);
+        atomic_init(&done, 0);
+        pthread_t *tid = malloc(k * sizeof(pthread_t));
+        worker_arg *args = malloc(k * sizeof(worker_arg));
+        for (size_t j = 0; j < k; j++) {
+            args[j] = (worker_arg){model, j, total, d, k, rows, &go, &done, mean};
+            pthread_create(&tid[j], NULL, bench_worker, &args[j]);
+        }
+        for (size_t i = 0; i < total; i++) {
+            double t0 = now_us();
+            atomic_store_explicit(&go, i + 1, memory_order_release);
+            while (atomic_load_explicit(&done, memory_order_acquire) < k * (i + 1)) {
+            }
+            if (i >= warm) t[i - warm] = now_us() - t0;
+        }
+        for (size_t j = 0; j < k; j++) pthread_join(tid[j], NULL);
+        free(tid);
+        free(args);
     }
     qsort(t, n, sizeof(double), cmp_double);
     double t_refresh = now_us();
     ggrt_online_refresh(model);
     t_refresh = now_us() - t_refresh;
     size_t p99 = (size_t)ceil(0.99 * (double)n) - 1;
-    printf("m %zu k %zu lambda %g n %zu p50_us %.1f p99_us %.1f max_us %.1f refresh_us %.1f\n",
-           ggrt_online_n_active(model, 0), k, lam, n, t[n / 2], t[p99], t[n - 1], t_refresh);
+    printf("m %zu k %zu lambda %g threads %zu n %zu p50_us %.1f p99_us %.1f max_us %.1f "
+           "refresh_us %.1f\n",
+           ggrt_online_n_active(model, 0), k, lam, threads, n, t[n / 2], t[p99], t[n - 1],
+           t_refresh);
     ggrt_online_free(model);
     free(rows);
     free(t);
@@ -287,7 +357,8 @@ int main(int argc, char **argv) {
     if (argc >= 5 && !strcmp(argv[1], "concurrent"))
         return concurrent(argv[2], atof(argv[3]), (size_t)atol(argv[4]));
     if (argc >= 5 && !strcmp(argv[1], "bench"))
-        return bench(argv[2], atof(argv[3]), (size_t)atol(argv[4]));
+        return bench(argv[2], atof(argv[3]), (size_t)atol(argv[4]),
+                     argc >= 6 ? (size_t)atol(argv[5]) : 0);
     fprintf(stderr, "usage: see the comment at the top of test_online_driver.c\n");
     return 2;
 }
