@@ -12,6 +12,7 @@ from greedygp.datasets import (
     data_root,
     deduplicate_test,
     duplicate_mask,
+    load_barrett,
     load_csv,
     load_gpml_sarcos,
     load_npz,
@@ -105,3 +106,48 @@ def test_dedup_and_nmse():
     y = np.array([1.0, 2.0, 3.0, 4.0])
     assert nmse(y, y) == 0.0
     assert nmse(y, np.full(4, y.mean())) == pytest.approx(1.0)
+
+
+_HAVE_BARRETT = (data_root(collection="barrett_ias") / "Real_Barrett_data.mat").is_file()
+
+
+@pytest.mark.data
+@pytest.mark.skipif(not _HAVE_BARRETT, reason="IAS Barrett data not found in "
+                    f"{data_root(collection='barrett_ias')} (set ${DATA_ENV})")
+@pytest.mark.parametrize("kind", ["real", "sl"])
+def test_barrett_files(kind):
+    ds = load_barrett(kind)
+    assert ds.name == f"barrett-{kind}"
+    assert ds.X_train.shape == (12000, 21) and ds.Y_train.shape == (12000, 7)
+    assert ds.X_test.shape == (3000, 21) and ds.Y_test.shape == (3000, 7)
+    assert ds.X_hyper.shape == (1200, 21) and ds.Y_hyper.shape == (1200, 7)
+    assert not duplicate_mask(ds.X_train, ds.X_test).any()  # DESIGN §6: none shared
+
+
+def test_barrett_synthetic_and_errors(tmp_path):
+    rng = np.random.default_rng(1)
+    X, Y = _fake(rng, 30)
+    Xt, Yt = _fake(rng, 10)
+    Xh, Yh = X[:6], Y[:6]
+    savemat(tmp_path / "SL_Barrett_data.mat", {"X_train": X, "Y_train": Y, "X_test": Xt,
+                                               "Y_test": Yt, "X_hyper": Xh, "Y_hyper": Yh})
+    ds = load_barrett("sl", root=tmp_path)
+    np.testing.assert_array_equal(ds.X_hyper, Xh)
+    np.testing.assert_array_equal(ds.Y_hyper, Yh)
+    np.testing.assert_array_equal(ds.Y_test, Yt)
+    # the hyperparameter rows survive the training-set operations
+    assert ds.subsample_train(10).X_hyper is ds.X_hyper
+    assert ds.deduplicated().Y_hyper is ds.Y_hyper
+    savemat(tmp_path / "Real_Barrett_data.mat", {"X_train": X, "Y_train": Y, "X_test": Xt,
+                                                 "Y_test": Yt})
+    with pytest.raises(ValueError, match="X_hyper"):
+        load_barrett("real", root=tmp_path)
+    savemat(tmp_path / "Real_Barrett_data.mat", {"X_train": X, "Y_train": Y, "X_test": Xt,
+                                                 "Y_test": Yt, "X_hyper": Xh[:, :3],
+                                                 "Y_hyper": Yh})
+    with pytest.raises(ValueError, match="columns"):
+        load_barrett("real", root=tmp_path)
+    with pytest.raises(ValueError, match="kind"):
+        load_barrett("wam", root=tmp_path)
+    with pytest.raises(DatasetNotFoundError, match="Real_Barrett_data"):
+        load_barrett("real", root=tmp_path / "nowhere")

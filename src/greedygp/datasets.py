@@ -5,14 +5,20 @@
   (SL-simulated SARCOS, 14,904 / 5,520), each with ``X_train`` [n, 21] (7 joint
   positions, 7 velocities, 7 accelerations), ``Y_train`` [n, 7] (joint torques),
   ``X_test``, ``Y_test``.
+* :func:`load_barrett` — the IAS Barrett WAM files of the paper's Fig. 3(c):
+  ``Real_Barrett_data.mat`` (real robot) and ``SL_Barrett_data.mat`` (SL-simulated),
+  each 12,000 train / 3,000 test rows plus ``X_hyper`` [1200, 21], ``Y_hyper``
+  [1200, 7], a subset for fitting the hyperparameters of methods that cannot afford
+  all rows (the full GPR).
 * :func:`load_gpml_sarcos` — the GPML-book layout (``sarcos_inv.mat`` /
   ``sarcos_inv_test.mat``: one matrix each, 21 input columns then 7 torques).
 * :func:`load_csv`, :func:`load_npz` — generic tables.
 * :func:`deduplicate_test` — removes test rows whose inputs also occur in the
   training set (about half of real SARCOS's test rows, 90% of SL SARCOS's).
 
-The default directory is ``../shared/data/sarcos_lgp`` next to the repository;
-``$GREEDYGP_DATA`` or the ``root`` argument overrides it.
+The default directory is ``../shared/data/sarcos_lgp`` next to the repository
+(``../shared/data/barrett_ias`` for the Barrett files); ``$GREEDYGP_DATA`` or the
+``root`` argument overrides it.
 """
 
 from __future__ import annotations
@@ -30,6 +36,7 @@ __all__ = [
     "data_root",
     "deduplicate_test",
     "duplicate_mask",
+    "load_barrett",
     "load_csv",
     "load_gpml_sarcos",
     "load_npz",
@@ -41,8 +48,10 @@ __all__ = [
 DATA_ENV = "GREEDYGP_DATA"
 
 _SARCOS_FILES = {"real": "Sarcos_data.mat", "sl": "SL_Sarcos_data.mat"}
+_BARRETT_FILES = {"real": "Real_Barrett_data.mat", "sl": "SL_Barrett_data.mat"}
 _WHERE = (
-    "The IAS robot-learning data (Sarcos_data.mat, SL_Sarcos_data.mat) are the files of "
+    "The IAS robot-learning data (Sarcos_data.mat, SL_Sarcos_data.mat; Barrett WAM: "
+    "Real_Barrett_data.mat, SL_Barrett_data.mat) are the files of "
     "Nguyen-Tuong, Seeger & Peters, 'Model learning with local Gaussian process "
     "regression' (2009), distributed by the IAS group at TU Darmstadt; the GPML layout "
     "(sarcos_inv.mat, sarcos_inv_test.mat) is at https://gaussianprocess.org/gpml/data/. "
@@ -67,6 +76,9 @@ class Dataset:
     Y_test : ndarray of shape (n_test, k)
     source : str
         File(s) it was read from.
+    X_hyper : ndarray of shape (s, d) or None
+        Rows the data set provides for fitting hyperparameters (Barrett), else None.
+    Y_hyper : ndarray of shape (s, k) or None
     """
 
     name: str
@@ -75,6 +87,8 @@ class Dataset:
     X_test: np.ndarray
     Y_test: np.ndarray
     source: str = ""
+    X_hyper: np.ndarray | None = None
+    Y_hyper: np.ndarray | None = None
 
     @property
     def n_outputs(self) -> int:
@@ -93,16 +107,17 @@ class Dataset:
         return replace(self, X_train=self.X_train[idx], Y_train=self.Y_train[idx])
 
 
-def data_root(root: str | os.PathLike | None = None) -> Path:
-    """The data directory: ``root``, else ``$GREEDYGP_DATA``, else ``../shared/data/sarcos_lgp``
-    relative to the repository root."""
+def data_root(root: str | os.PathLike | None = None, collection: str = "sarcos_lgp") -> Path:
+    """The data directory: ``root``, else ``$GREEDYGP_DATA``, else
+    ``../shared/data/<collection>`` relative to the repository root
+    (``collection``: ``"sarcos_lgp"`` or ``"barrett_ias"``)."""
     if root is not None:
         return Path(root)
     env = os.environ.get(DATA_ENV)
     if env:
         return Path(env)
     repo = Path(__file__).resolve().parents[2]
-    return repo.parent / "shared" / "data" / "sarcos_lgp"
+    return repo.parent / "shared" / "data" / collection
 
 
 def _require(path: Path) -> Path:
@@ -171,6 +186,48 @@ def load_sarcos(kind: str = "real", root: str | os.PathLike | None = None) -> Da
         raise ValueError(f"{path}: missing variables {missing}")
     X, Y, Xt, Yt = _check_split(str(path), d["X_train"], d["Y_train"], d["X_test"], d["Y_test"])
     return Dataset(f"sarcos-{kind}", X, Y, Xt, Yt, str(path))
+
+
+def load_barrett(kind: str = "real", root: str | os.PathLike | None = None) -> Dataset:
+    """Load the IAS Barrett WAM split (the paper's Fig. 3(c)).
+
+    Parameters
+    ----------
+    kind : {"real", "sl"}
+        ``"real"``: ``Real_Barrett_data.mat`` (the real WAM); ``"sl"``:
+        ``SL_Barrett_data.mat`` (the SL-simulated WAM).
+    root : path or None
+        Directory with the MAT files (default: :func:`data_root` with
+        ``collection="barrett_ias"``).
+
+    Returns
+    -------
+    Dataset
+        ``X_train`` [12000, 21] (7 positions, 7 velocities, 7 accelerations),
+        ``Y_train`` [12000, 7] torques, ``X_test`` [3000, 21], ``Y_test`` [3000, 7],
+        and ``X_hyper`` [1200, 21], ``Y_hyper`` [1200, 7], the rows meant for fitting
+        the hyperparameters of methods that cannot use all rows.
+
+    Raises
+    ------
+    DatasetNotFoundError
+        If the file is missing (the message says where to get it).
+    ValueError
+        If a variable is missing or the shapes disagree.
+    """
+    if kind not in _BARRETT_FILES:
+        raise ValueError(f"kind must be one of {sorted(_BARRETT_FILES)}, got {kind!r}")
+    path = _require(data_root(root, "barrett_ias") / _BARRETT_FILES[kind])
+    d = _loadmat(path)
+    names = ("X_train", "Y_train", "X_test", "Y_test", "X_hyper", "Y_hyper")
+    missing = [k for k in names if k not in d]
+    if missing:
+        raise ValueError(f"{path}: missing variables {missing}")
+    X, Y, Xt, Yt = _check_split(str(path), d["X_train"], d["Y_train"], d["X_test"], d["Y_test"])
+    Xh, Yh, _, _ = _check_split(f"{path} (hyper)", d["X_hyper"], d["Y_hyper"], Xt, Yt)
+    if Xh.shape[1] != X.shape[1]:
+        raise ValueError(f"{path}: X_hyper has {Xh.shape[1]} columns, X_train {X.shape[1]}")
+    return Dataset(f"barrett-{kind}", X, Y, Xt, Yt, str(path), X_hyper=Xh, Y_hyper=Yh)
 
 
 def load_gpml_sarcos(root: str | os.PathLike | None = None, n_inputs: int = 21) -> Dataset:

@@ -1,0 +1,168 @@
+"""Fig. 3's comparison methods against obvious references on small problems."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from sklearn.svm import NuSVR
+
+from greedygp.base import standardize_columns
+from greedygp.baselines import (
+    LocalGPRegressor,
+    NuSVRRegressor,
+    RandomFourierRLS,
+    subset_hyperparameters,
+)
+from greedygp.exact import ExactGPRegressor
+from greedygp.kernels import Hyperparameters
+
+HYP = {"lengthscale": np.array([0.7, 1.3, 2.0]), "signal_var": 2.0, "noise_var": 0.05}
+
+
+def _data(n=150, n_test=60, d=3, seed=0):
+    rng = np.random.default_rng(seed)
+    X = rng.uniform(-2, 2, size=(n, d)) * np.array([1.0, 2.0, 0.5])[:d]
+    f = lambda A: np.sin(2 * A[:, 0]) + 0.5 * A[:, 1] * np.cos(A[:, -1]) + 3.0  # noqa: E731
+    Xt = rng.uniform(-2, 2, size=(n_test, d)) * np.array([1.0, 2.0, 0.5])[:d]
+    return X, f(X) + 0.1 * rng.standard_normal(n), Xt, f(Xt)
+
+
+def _exact_mean(X, y, Xt, hyp):
+    """The GP posterior mean with the prior mean mean(y), by a dense solve."""
+    kern = Hyperparameters.from_values(hyp["lengthscale"], hyp["signal_var"], hyp["noise_var"],
+                                       X.shape[1]).kernel()
+    K = kern.evaluate(X, X) + hyp["noise_var"] * np.eye(X.shape[0])
+    return y.mean() + kern.evaluate(Xt, X) @ np.linalg.solve(K, y - y.mean())
+
+
+# --- nu-SVR -------------------------------------------------------------------------------
+
+
+def test_nusvr_with_fixed_parameters_is_nusvr_on_standardised_data():
+    X, y, Xt, _ = _data()
+    ours = NuSVRRegressor(C=30.0, nu=0.4, gamma=0.2).fit(X, y)
+    assert ours.cv_results_ is None and ours.params_ == {"C": 30.0, "nu": 0.4, "gamma": 0.2}
+    # libsvm stops at tol = 1e-3, so its answer moves by ~1e-4 when y moves by one ulp:
+    # standardise exactly as the wrapper documents (column mean and standard deviation)
+    (mx, sx), (my, sy) = standardize_columns(X), standardize_columns(y[:, None])
+    ref = NuSVR(kernel="rbf", C=30.0, nu=0.4, gamma=0.2).fit((X - mx) / sx, (y - my) / sy)
+    np.testing.assert_allclose(ours.predict(Xt), my + sy * ref.predict((Xt - mx) / sx),
+                               rtol=1e-10, atol=1e-10)
+
+
+def test_nusvr_cross_validation_picks_the_best_grid_point():
+    X, y, Xt, ft = _data(n=200)
+    est = NuSVRRegressor(C_grid=(0.01, 100.0), nu_grid=(0.5,), gamma_factor_grid=(1.0,),
+                         n_cv_samples=200, random_state=0).fit(X, y)
+    # C = 0.01 leaves the model almost flat: CV must reject it
+    assert est.params_["C"] == 100.0
+    scores = est.cv_results_["mean_test_score"]
+    assert scores[list(est.cv_results_["param_C"]).index(100.0)] == scores.max()
+    assert np.mean((est.predict(Xt) - ft) ** 2) < 0.1 * np.var(ft)
+
+
+def test_nusvr_rejects_bad_input():
+    X, y, _, _ = _data(n=20)
+    with pytest.raises(ValueError, match="one output column"):
+        NuSVRRegressor(C=1.0, nu=0.5, gamma=1.0).fit(X, np.column_stack([y, y]))
+    with pytest.raises(ValueError, match="cv"):
+        NuSVRRegressor(cv=1).fit(X, y)
+
+
+# --- RFRLS --------------------------------------------------------------------------------
+
+
+def test_rfrls_is_the_gp_mean_of_its_feature_kernel():
+    """The RLS solve against a dense GP with the kernel z(x)^T z(x')."""
+    X, y, Xt, _ = _data()
+    for D in (64, 400):  # the primal (D < n) and the dual (D > n) solve
+        est = RandomFourierRLS(n_features=D, random_state=0, **HYP).fit(X, y)
+        Z, Zt = est._features(X), est._features(Xt)
+        K = Z @ Z.T + HYP["noise_var"] * np.eye(X.shape[0])
+        ref = y.mean() + Zt @ Z.T @ np.linalg.solve(K, y - y.mean())
+        np.testing.assert_allclose(est.predict(Xt), ref, rtol=1e-8, atol=1e-8)
+
+
+def test_rfrls_converges_to_the_exact_gp_as_features_grow():
+    X, y, Xt, _ = _data()
+    exact = _exact_mean(X, y, Xt, HYP)
+    # the reference itself agrees with the library's exact GP
+    gp = ExactGPRegressor(optimizer=None, **HYP).fit(X, y)
+    np.testing.assert_allclose(gp.predict(Xt), exact, rtol=1e-8, atol=1e-8)
+    errors = []
+    for D in (20, 200, 2000, 20000):
+        # average over seeds so the Monte Carlo error, not one draw, is compared
+        err = [np.sqrt(np.mean((RandomFourierRLS(D, random_state=s, **HYP).fit(X, y)
+                                .predict(Xt) - exact) ** 2)) for s in range(3)]
+        errors.append(np.mean(err))
+    assert all(b < a for a, b in zip(errors, errors[1:], strict=False)), errors
+    # O(D^-1/2): 1000x the features at least 10x smaller error (with slack)
+    assert errors[-1] < errors[0] / 10
+    assert errors[-1] < 0.03 * np.std(exact)
+
+
+def test_rfrls_learns_hyperparameters_on_a_subset_and_checks_input():
+    X, y, Xt, ft = _data(n=200)
+    est = RandomFourierRLS(n_features=400, n_subset=120, random_state=1).fit(X, y)
+    assert set(est.hyperparameters_) == {"lengthscale", "signal_var", "noise_var"}
+    assert np.mean((est.predict(Xt) - ft) ** 2) < 0.1 * np.var(ft)
+    with pytest.raises(ValueError, match="even"):
+        RandomFourierRLS(n_features=7, **HYP).fit(X, y)
+    with pytest.raises(ValueError, match="all of lengthscale"):
+        RandomFourierRLS(lengthscale=1.0).fit(X, y)
+
+
+def test_subset_hyperparameters_are_in_data_units():
+    """Scaling X and y scales the learned length scales and variances alike."""
+    X, y, _, _ = _data(n=100)
+    h1 = subset_hyperparameters(X, y, random_state=0)
+    h2 = subset_hyperparameters(10.0 * X, 3.0 * y, random_state=0)
+    np.testing.assert_allclose(h2["lengthscale"], 10.0 * h1["lengthscale"], rtol=1e-4)
+    np.testing.assert_allclose(h2["signal_var"], 9.0 * h1["signal_var"], rtol=1e-4)
+    np.testing.assert_allclose(h2["noise_var"], 9.0 * h1["noise_var"], rtol=1e-4)
+
+
+# --- LGP ----------------------------------------------------------------------------------
+
+
+def test_lgp_with_one_local_model_is_the_exact_gp():
+    X, y, Xt, _ = _data()
+    est = LocalGPRegressor(generation_threshold=0.0, max_local_size=len(X), **HYP).fit(X, y)
+    assert est.local_sizes_.tolist() == [len(X)]
+    np.testing.assert_allclose(est.centers_[0], X.mean(0), rtol=1e-10)
+    np.testing.assert_allclose(est.predict(Xt), _exact_mean(X, y, Xt, HYP), rtol=1e-8,
+                               atol=1e-8)
+
+
+def test_lgp_partition_respects_threshold_and_size_limit():
+    X, y, Xt, ft = _data(n=300)
+    est = LocalGPRegressor(generation_threshold=0.6, max_local_size=40, **HYP).fit(X, y)
+    assert est.local_sizes_.sum() == len(X) and est.local_sizes_.max() <= 40
+    assert len(est.local_sizes_) >= len(X) // 40
+    # a higher threshold makes more, smaller models
+    finer = LocalGPRegressor(generation_threshold=0.95, max_local_size=40, **HYP).fit(X, y)
+    assert len(finer.local_sizes_) > len(est.local_sizes_)
+    # the weighted local prediction is still a good regressor here
+    assert np.mean((est.predict(Xt) - ft) ** 2) < 0.1 * np.var(ft)
+
+
+def test_lgp_prediction_is_the_weighted_average_of_the_nearest_models():
+    X, y, Xt, _ = _data(n=120)
+    est = LocalGPRegressor(generation_threshold=0.8, max_local_size=30, n_predict_models=2,
+                           **HYP).fit(X, y)
+    kern = est._kernel
+    x = Xt[:1]
+    w = np.exp(-0.5 * np.sum(((x - est.centers_) / HYP["lengthscale"]) ** 2, axis=1))
+    top = np.argsort(-w)[:2]
+    mus = [kern.evaluate(x, est._local_inputs[k] * kern.lengthscale) @ est._local_alpha[k]
+           for k in top]
+    ref = est.y_mean_ + sum(w[k] * mu for k, mu in zip(top, mus, strict=True)) / w[top].sum()
+    np.testing.assert_allclose(est.predict(x), ref, rtol=1e-10)
+
+
+def test_lgp_rejects_bad_parameters():
+    X, y, _, _ = _data(n=20)
+    with pytest.raises(ValueError, match="generation_threshold"):
+        LocalGPRegressor(generation_threshold=1.5, **HYP).fit(X, y)
+    with pytest.raises(ValueError, match="max_local_size"):
+        LocalGPRegressor(max_local_size=0, **HYP).fit(X, y)
