@@ -354,7 +354,19 @@ class FitProgressBar:
         if postfix:
             self.bar.set_postfix(**postfix)
 
+    def show_progress(self, progress: Any) -> None:
+        """Draw a :class:`greedygp.em.Progress` event (active points; EM step and NLL)."""
+        postfix = {}
+        if progress.nll is not None:
+            postfix = {"em": f"{progress.em_iteration}/{progress.n_em_iter}",
+                       "nll": f"{progress.nll:.4g}"}
+        self.update(
+            progress.output, progress.n_outputs, progress.n_active, progress.n_active_target,
+            **postfix,
+        )
+
     def close(self) -> None:
+        """Close the current bar, if any."""
         if self.bar is not None:
             self.bar.close()
             self.bar = None

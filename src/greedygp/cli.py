@@ -14,11 +14,12 @@ import warnings
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from . import __version__
+from ._gpr import FitProgressBar
 from .base import load
 from .criteria import CRITERIA
+from .em import Progress
 from .estimator import SparseGPRegressor
 from .model_file import ModelFileError, read_model
 
@@ -160,36 +161,22 @@ def _inputs_and_targets(args: argparse.Namespace) -> tuple[np.ndarray, np.ndarra
 
 # ------------------------------------------------------------------ progress
 class ProgressBars:
-    """Renders :class:`greedygp.em.Progress` events as one tqdm bar per output."""
+    """Renders :class:`greedygp.em.Progress` events as one tqdm bar per output.
+
+    The bar itself is the estimators' ``verbose=True`` one; ``enabled=False``
+    (``--quiet``) draws nothing.
+    """
 
     def __init__(self, enabled: bool = True):
         self.enabled = enabled
-        self.bar: tqdm | None = None
-        self.output = -1
+        self._bar = FitProgressBar("pt")
 
-    def __call__(self, progress) -> None:
-        if not self.enabled:
-            return
-        if progress.output != self.output:
-            self.close()
-            self.output = progress.output
-            self.bar = tqdm(
-                total=progress.n_active_target,
-                unit="pt",
-                file=sys.stderr,
-                dynamic_ncols=True,
-                desc=f"output {progress.output + 1}/{progress.n_outputs}",
-            )
-        self.bar.update(progress.n_active - self.bar.n)
-        if progress.nll is not None:
-            self.bar.set_postfix(
-                em=f"{progress.em_iteration}/{progress.n_em_iter}", nll=f"{progress.nll:.4g}"
-            )
+    def __call__(self, progress: Progress) -> None:
+        if self.enabled:
+            self._bar.show_progress(progress)
 
     def close(self) -> None:
-        if self.bar is not None:
-            self.bar.close()
-            self.bar = None
+        self._bar.close()
 
 
 def _model_from_args(args: argparse.Namespace, callback=None) -> SparseGPRegressor:

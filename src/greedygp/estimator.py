@@ -319,10 +319,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
                 if progress.stage == "m_step":
                     self.n_iter_[j] += 1
                 if bar is not None:
-                    postfix = {"em": f"{progress.em_iteration}/{progress.n_em_iter}"}
-                    if progress.nll is not None:
-                        postfix["nll"] = f"{progress.nll:.4g}"
-                    bar.update(j, k, progress.n_active, progress.n_active_target, **postfix)
+                    bar.show_progress(progress)
                 if self.callback is not None:
                     self.callback(progress)
 
