@@ -2,7 +2,8 @@
 
 ``latency``  the C update + predict (csrc/src/greedygp_rt_online.c) per control
              step, 7 outputs, d = 21, at m = 300 and m = 1000, with and without
-             forgetting; and the Python partial_fit per row, for scale.
+             forgetting, on one thread and on one thread per output; and the Python
+             partial_fit per row, for scale.
 ``sarcos``   SARCOS fed row by row after a fit on the first rows: greedygp's exact
              online update (C) against I-SSGPR (benchmarks/ssgpr.py) with the same
              hyperparameters; accuracy (nMSE on the test set) and update cost.
@@ -92,9 +93,9 @@ def run_latency(args: argparse.Namespace) -> None:
         for m in args.m:
             model = tmp_path / f"m{m}.ggp"
             synthetic_model(model, m)
-            for lam in (1.0, 0.999):
+            for lam, threads in [(1.0, 0), (0.999, 0), (1.0, 7), (0.999, 7)][: args.configs]:
                 out = subprocess.run(
-                    [str(driver), "bench", str(model), repr(lam), str(args.n)],
+                    [str(driver), "bench", str(model), repr(lam), str(args.n), str(threads)],
                     check=True,
                     capture_output=True,
                     text=True,
@@ -102,6 +103,8 @@ def run_latency(args: argparse.Namespace) -> None:
                 row = dict(zip(out[::2], out[1::2], strict=True))
                 print(" ".join(f"{key}={value}" for key, value in row.items()), flush=True)
                 rows.append(row)
+            if args.no_python:
+                continue
             # Python partial_fit per row, one output, for scale
             loaded = greedygp.load(model)
             loaded.predictors_, loaded.active_set_ = loaded.predictors_[:1], loaded.active_set_[:1]
@@ -300,6 +303,13 @@ def main() -> None:
     lat.add_argument("--m", type=int, nargs="+", default=[300, 1000])
     lat.add_argument("--n", type=int, default=2000, help="timed control steps")
     lat.add_argument("--cflags", default="", help="extra compiler flags, e.g. -march=native")
+    lat.add_argument(
+        "--configs",
+        type=int,
+        default=4,
+        help="how many of: one thread, one thread with forgetting, 7 threads, 7 with forgetting",
+    )
+    lat.add_argument("--no-python", action="store_true", help="skip the partial_fit timing")
     lat.add_argument("--out", default=None)
     sar = sub.add_parser("sarcos")
     sar.add_argument("--m", type=int, default=300)

@@ -9,6 +9,8 @@
  *   concurrent MODEL LAMBDA N      a writer (and a refresher when LAMBDA < 1) against
  *                                  two readers; every mean a reader sees must be one a
  *                                  sequential run published (no torn reads)
+ *   synth OUT M D K                a random model file with the structure of a fitted
+ *                                  one (for timing on a machine without Python)
  *   bench MODEL LAMBDA N [THREADS] p50/p99/max of one control step, update + predict
  *                                  (ggrt_online_step), in microseconds; THREADS = k
  *                                  runs one thread per output (step_output)
@@ -262,6 +264,141 @@ static int concurrent(const char *path, double lam, size_t n) {
     return bad == 0 ? 0 : 1;
 }
 
+/* ---------------------------------------------------------------------- synth */
+/* full lower Cholesky in place (row-major m x m); exits on failure */
+static void chol_full(double *A, size_t m) {
+    for (size_t j = 0; j < m; j++) {
+        double s = A[j * m + j];
+        for (size_t t = 0; t < j; t++) s -= A[j * m + t] * A[j * m + t];
+        if (!(s > 0.0)) die("synth: not positive definite", 0);
+        double ljj = sqrt(s);
+        A[j * m + j] = ljj;
+        for (size_t i = j + 1; i < m; i++) {
+            double q = A[i * m + j];
+            for (size_t t = 0; t < j; t++) q -= A[i * m + t] * A[j * m + t];
+            A[i * m + j] = q / ljj;
+        }
+        for (size_t t = j + 1; t < m; t++) A[j * m + t] = 0.0;
+    }
+}
+
+static void lower_solve(const double *L, size_t m, double *x) {
+    for (size_t i = 0; i < m; i++) {
+        double s = x[i];
+        for (size_t t = 0; t < i; t++) s -= L[i * m + t] * x[t];
+        x[i] = s / L[i * m + i];
+    }
+}
+
+static void lower_solve_t(const double *L, size_t m, double *x) {
+    for (size_t i = m; i-- > 0;) {
+        double s = x[i];
+        for (size_t t = i + 1; t < m; t++) s -= L[t * m + i] * x[t];
+        x[i] = s / L[i * m + i];
+    }
+}
+
+static uint32_t crc32_of(const unsigned char *p, size_t n) {
+    uint32_t crc = 0xFFFFFFFFu;
+    for (size_t i = 0; i < n; i++) {
+        crc ^= p[i];
+        for (int b = 0; b < 8; b++) crc = (crc & 1u) ? 0xEDB88320u ^ (crc >> 1) : crc >> 1;
+    }
+    return crc ^ 0xFFFFFFFFu;
+}
+
+static void put(unsigned char **at, const void *src, size_t n) {
+    memcpy(*at, src, n);
+    *at += n;
+}
+
+/* a version-1 model file with the structure of a fitted one: L = chol(K_I) of m
+ * random active points, L_M = chol(sn2 I + V V^T) over m random rows, a from
+ * random targets (SE-ARD, ell = 0.8 sqrt(d), sf2 = 1, sn2 = 0.01) */
+static int synth(const char *path, size_t m, size_t d, size_t k) {
+    size_t tri = m * (m + 1) / 2;
+    size_t size = 64 + 8 + 16 * d + k * (8 * (5 + d + m * d + m + 2 * tri)) + 8;
+    unsigned char *buf = calloc(1, size), *at = buf;
+    uint32_t u32;
+    uint64_t u64;
+    put(&at, "GREEDYGP", 8);
+    u32 = 1; put(&at, &u32, 4);
+    u32 = 1; put(&at, &u32, 4);
+    u64 = size; put(&at, &u64, 8);
+    u32 = 1; put(&at, &u32, 4);
+    u32 = (uint32_t)d; put(&at, &u32, 4);
+    u32 = (uint32_t)k; put(&at, &u32, 4);
+    u32 = 0; put(&at, &u32, 4);
+    u64 = 2; put(&at, &u64, 8);
+    u64 = 0; put(&at, &u64, 8);
+    put(&at, &u64, 8);
+    put(&at, "{}\0\0\0\0\0\0", 8);
+    for (size_t c = 0; c < d; c++) { double z0 = 0.0; put(&at, &z0, 8); }
+    for (size_t c = 0; c < d; c++) { double one = 1.0; put(&at, &one, 8); }
+    double *X = malloc(m * d * sizeof(double)), *L = malloc(m * m * sizeof(double));
+    double *M = malloc(m * m * sizeof(double)), *v = malloc(m * sizeof(double));
+    double *r = malloc(m * sizeof(double)), *x = malloc(d * sizeof(double));
+    const double ell = 0.8 * sqrt((double)d), sf2 = 1.0, sn2 = 0.01;
+    for (size_t j = 0; j < k; j++) {
+        for (size_t i = 0; i < m * d; i++) X[i] = normal();
+        for (size_t i = 0; i < m; i++)
+            for (size_t t = 0; t <= i; t++) {
+                double s2 = 0.0;
+                for (size_t c = 0; c < d; c++) {
+                    double q = (X[i * d + c] - X[t * d + c]) / ell;
+                    s2 += q * q;
+                }
+                L[i * m + t] = L[t * m + i] = sf2 * exp(-0.5 * s2) + (i == t ? 1e-8 : 0.0);
+            }
+        chol_full(L, m);
+        memset(M, 0, m * m * sizeof(double));
+        memset(r, 0, m * sizeof(double));
+        for (size_t row = 0; row < m; row++) {
+            for (size_t c = 0; c < d; c++) x[c] = normal();
+            for (size_t i = 0; i < m; i++) {
+                double s2 = 0.0;
+                for (size_t c = 0; c < d; c++) {
+                    double q = (X[i * d + c] - x[c]) / ell;
+                    s2 += q * q;
+                }
+                v[i] = sf2 * exp(-0.5 * s2);
+            }
+            lower_solve(L, m, v);
+            double y = normal();
+            for (size_t i = 0; i < m; i++) {
+                for (size_t t = 0; t <= i; t++) M[i * m + t] += v[i] * v[t];
+                r[i] += v[i] * y;
+            }
+        }
+        for (size_t i = 0; i < m; i++) {
+            M[i * m + i] += sn2;
+            for (size_t t = 0; t < i; t++) M[t * m + i] = M[i * m + t];
+        }
+        chol_full(M, m);
+        lower_solve(M, m, r);    /* b */
+        lower_solve_t(M, m, r);  /* L_M^-T b */
+        lower_solve_t(L, m, r);  /* a */
+        u64 = m; put(&at, &u64, 8);
+        double head[2] = {0.0, 1.0};
+        put(&at, head, 16);
+        for (size_t c = 0; c < d; c++) { double le = log(ell); put(&at, &le, 8); }
+        double lsf = log(sf2), lsn = log(sn2);
+        put(&at, &lsf, 8);
+        put(&at, &lsn, 8);
+        put(&at, X, m * d * 8);
+        put(&at, r, m * 8);
+        for (size_t i = 0; i < m; i++) put(&at, L + i * m, (i + 1) * 8);
+        for (size_t i = 0; i < m; i++) put(&at, M + i * m, (i + 1) * 8);
+    }
+    u32 = crc32_of(buf, size - 8);
+    put(&at, &u32, 4);
+    if ((size_t)(at - buf) + 4 != size) die("synth: size mismatch", 0);
+    FILE *f = fopen(path, "wb");
+    if (!f || fwrite(buf, 1, size, f) != size || fclose(f) != 0) die("synth: write", 0);
+    free(buf); free(X); free(L); free(M); free(v); free(r); free(x);
+    return 0;
+}
+
 /* ---------------------------------------------------------------------- bench */
 static double now_us(void) {
     struct timespec ts;
@@ -356,6 +493,9 @@ int main(int argc, char **argv) {
     if (argc >= 4 && !strcmp(argv[1], "guarantees")) return guarantees(argv[2], atof(argv[3]));
     if (argc >= 5 && !strcmp(argv[1], "concurrent"))
         return concurrent(argv[2], atof(argv[3]), (size_t)atol(argv[4]));
+    if (argc >= 6 && !strcmp(argv[1], "synth"))
+        return synth(argv[2], (size_t)atol(argv[3]), (size_t)atol(argv[4]),
+                     (size_t)atol(argv[5]));
     if (argc >= 5 && !strcmp(argv[1], "bench"))
         return bench(argv[2], atof(argv[3]), (size_t)atol(argv[4]),
                      argc >= 6 ? (size_t)atol(argv[5]) : 0);
