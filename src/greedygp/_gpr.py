@@ -277,8 +277,9 @@ def evaluate_prior_mean(prior_mean: Callable[[np.ndarray], Any], X: np.ndarray, 
     """
     n = X.shape[0]
     name = getattr(prior_mean, "__name__", type(prior_mean).__name__)
+    result = prior_mean(X)  # the caller's own errors propagate as they are
     try:
-        values = np.asarray(prior_mean(X), dtype=np.float64)
+        values = np.asarray(result, dtype=np.float64)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"prior_mean {name!r} did not return numbers: {exc}") from None
     if values.shape == (n,) and k == 1:

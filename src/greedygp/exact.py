@@ -117,8 +117,8 @@ class ExactGPRegressor(RegressorMixin, BaseEstimator):
         models the residual ``y - prior_mean(X)`` and prediction adds it back (as
         for :class:`SparseGPRegressor`).
     verbose : bool, default=False
-        Show a tqdm progress bar per output (subset-likelihood evaluations) during
-        ``fit``.
+        Show a tqdm progress bar per output (L-BFGS-B iterations on the subset)
+        during ``fit``.
 
     Attributes
     ----------
@@ -277,16 +277,18 @@ class ExactGPRegressor(RegressorMixin, BaseEstimator):
             if self.optimizer == "lbfgs" and self.max_iter > 0:
                 Xsub, ysub = Xs[self.subset_], Ys[self.subset_, k]
 
-                evaluations = [0]
-
-                def fun(theta, Xsub=Xsub, ysub=ysub, k=k, evaluations=evaluations):
-                    evaluations[0] += 1
-                    if bar is not None:
-                        bar.update(k, n_outputs, evaluations[0], int(self.max_iter))
+                def fun(theta, Xsub=Xsub, ysub=ysub):
                     try:
                         return exact_nll_and_grad(Hyperparameters.from_vector(theta), Xsub, ysub)
                     except np.linalg.LinAlgError:
                         return np.inf, np.zeros_like(theta)
+
+                iterations = [0]
+
+                def show(_, k=k, iterations=iterations):
+                    iterations[0] += 1
+                    if bar is not None:
+                        bar.update(k, n_outputs, iterations[0], int(self.max_iter))
 
                 res = minimize(
                     fun,
@@ -295,6 +297,7 @@ class ExactGPRegressor(RegressorMixin, BaseEstimator):
                     method="L-BFGS-B",
                     bounds=bounds,
                     options={"maxiter": int(self.max_iter)},
+                    callback=show,
                 )
                 if np.isfinite(res.fun):
                     hyp = Hyperparameters.from_vector(res.x)
@@ -412,6 +415,7 @@ class ExactGPRegressor(RegressorMixin, BaseEstimator):
         return _gpr.draw_samples(means, covariances, n_samples, random_state, self._y_2d)
 
     def _prior_mean_at_prediction(self, X: np.ndarray) -> np.ndarray | None:
+        _gpr.check_prior_mean(self.prior_mean)
         required = bool(getattr(self, "_prior_mean_required", False))
         if required != (self.prior_mean is not None):
             raise ValueError(
