@@ -100,15 +100,39 @@ class ExactWithDTCHyperparameters:
         return self.exact_.predict(X)
 
 
+#: methods that take SE-ARD hyperparameters fitted once per (data set, DoF) on a subset
+SUBSET_HYPERPARAMETER_METHODS = {"rfrls", "lgp"}
+
+
 def make_estimator(method: str, m: int, seed: int, cfg: dict[str, Any]):
     """The estimator for a method name.
 
     ``dtc-<criterion>`` -> SparseGPRegressor; ``fitc`` -> FITCRegressor;
-    ``exact`` -> ExactGPRegressor; ``exact-dtc-hyp`` -> ExactWithDTCHyperparameters.
-    ``cfg`` carries ``n_em_iter``, ``fitc_steps``,
+    ``exact`` -> ExactGPRegressor (hyperparameters from a random subset, or
+    ``cfg["hyp"]`` when given); ``exact-dtc-hyp`` -> ExactWithDTCHyperparameters;
+    ``nusvr`` -> NuSVRRegressor; ``rfrls`` -> RandomFourierRLS with ``D = m``;
+    ``lgp`` -> LocalGPRegressor. ``cfg`` carries ``n_em_iter``, ``fitc_steps``,
     ``fitc_opt_samples``, ``exact_subset``, ``n_candidates``, ``m_step_max_samples``,
-    ``batch_size``.
+    ``batch_size``, ``hyp`` (a dict ``lengthscale, signal_var, noise_var`` in data
+    units, required by ``rfrls`` and ``lgp``), ``lgp_threshold``, ``lgp_max_size``,
+    ``lgp_predict_models``, ``svr_cv_samples``, ``svr_max_train``.
     """
+    if method in ("nusvr", "rfrls", "lgp"):
+        from greedygp import baselines
+
+        if method == "nusvr":
+            return baselines.NuSVRRegressor(
+                n_cv_samples=cfg.get("svr_cv_samples", 2000),
+                max_train_samples=cfg.get("svr_max_train"), random_state=seed,
+            )
+        hyp = cfg["hyp"]
+        if method == "rfrls":
+            return baselines.RandomFourierRLS(n_features=m, random_state=seed, **hyp)
+        return baselines.LocalGPRegressor(
+            generation_threshold=cfg.get("lgp_threshold", 0.5),
+            max_local_size=cfg.get("lgp_max_size", 1000),
+            n_predict_models=cfg.get("lgp_predict_models", 4), random_state=seed, **hyp,
+        )
     if method.startswith("dtc-"):
         from greedygp import SparseGPRegressor
 
@@ -131,6 +155,9 @@ def make_estimator(method: str, m: int, seed: int, cfg: dict[str, Any]):
     if method == "exact":
         from greedygp.exact import ExactGPRegressor
 
+        if cfg.get("hyp") is not None:  # hyperparameters fitted elsewhere (X_hyper)
+            return ExactGPRegressor(optimizer=None, keep_factor=False, random_state=seed,
+                                    **cfg["hyp"])
         return ExactGPRegressor(
             n_subset=cfg.get("exact_subset", 2000), keep_factor=False, random_state=seed
         )

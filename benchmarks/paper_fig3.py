@@ -1,7 +1,14 @@
-"""Paper Fig. 3: NMSE per DoF (all 7) on real SARCOS and SL SARCOS.
+"""Paper Fig. 3: NMSE per DoF (all 7) on real and SL SARCOS (a, b) and real and SL Barrett (c).
 
 Methods: DTC+ME (generalized EM), FITC (optimized pseudo-inputs), full GPR
-(hyperparameters from a random subset, exact prediction on all n) and DTC+random.
+(hyperparameters from a random subset, or from the data set's ``X_hyper`` rows where
+it has them, as the Barrett files do; exact prediction on all n) and DTC+random; and
+the paper's other methods ([5], [12]), from ``greedygp.baselines``: ``nusvr``
+(nu-SVR, C / nu / gamma by 3-fold CV on a subset), ``rfrls`` (random Fourier features
++ regularised least squares, ``--rfrls-features`` D; several values give the curve
+over D) and ``lgp`` (local GPs). RFRLS and LGP take the same SE-ARD hyperparameters
+as the full GPR, fitted once per (data set, DoF) and kept in ``<out>/hyperparameters.json``;
+their fit time includes that fit.
 Peers (scikit-learn, GPyTorch, GPflow) come from ``benchmarks/peers.py``; pass its
 CSV with ``--peers-csv`` to draw them in the same figure.
 
@@ -32,6 +39,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import numpy as np  # noqa: E402
 from _paper_common import (  # noqa: E402
+    SUBSET_HYPERPARAMETER_METHODS,
     ResultWriter,
     fit_and_score,
     machine_info,
@@ -41,26 +49,75 @@ from _paper_common import (  # noqa: E402
 )
 from tqdm import tqdm  # noqa: E402
 
-from greedygp.datasets import load_sarcos  # noqa: E402
+from greedygp.baselines import subset_hyperparameters  # noqa: E402
+from greedygp.datasets import Dataset, load_barrett, load_sarcos  # noqa: E402
 
 FIELDS = ["dataset", "dof", "method", "m", "seed", "fit_time", "predict_time", "nmse",
           "nmse_dedup", "status"]
 LABELS = {"dtc-me": "DTC+ME", "fitc": "FITC", "exact": "full GPR (subset hyp.)",
-          "dtc-random": "DTC+random", "exact-dtc-hyp": "full GPR (DTC+ME hyp.)"}
+          "dtc-random": "DTC+random", "exact-dtc-hyp": "full GPR (DTC+ME hyp.)",
+          "nusvr": "nu-SVR", "rfrls": "RFRLS", "lgp": "LGP"}
+#: --datasets names (the bare "real" / "sl" are SARCOS, as before Barrett was added)
+DATASETS = {"real": ("sarcos", "real"), "sl": ("sarcos", "sl"),
+            "sarcos-real": ("sarcos", "real"), "sarcos-sl": ("sarcos", "sl"),
+            "barrett-real": ("barrett", "real"), "barrett-sl": ("barrett", "sl")}
 
 
 def _label(r: dict) -> str:
     m = int(float(r.get("m") or 0))
-    return LABELS.get(r["method"], r["method"]) + (f" m={m}" if m else "")
+    size = "D" if r["method"] == "rfrls" else "m"
+    return LABELS.get(r["method"], r["method"]) + (f" {size}={m}" if m else "")
+
+
+def load_dataset(name: str, root: str | None = None) -> Dataset:
+    """One of :data:`DATASETS` by name."""
+    if name not in DATASETS:
+        raise ValueError(f"unknown data set {name!r}; choose from {sorted(DATASETS)}")
+    family, kind = DATASETS[name]
+    return (load_barrett if family == "barrett" else load_sarcos)(kind, root=root)
+
+
+def shared_hyperparameters(ds: Dataset, dof: int, cache_path: Path, n_subset: int,
+                           seed: int) -> tuple[dict, float]:
+    """SE-ARD hyperparameters for one output and the seconds their fit took, cached.
+
+    From ``ds.X_hyper`` where the data set provides it, else from ``n_subset`` random
+    training rows (the rows ``ExactGPRegressor(n_subset, random_state=seed)`` uses).
+    """
+    import json
+    import time
+
+    cache = json.loads(cache_path.read_text()) if cache_path.is_file() else {}
+    key = f"{ds.name}/{dof}"
+    if key not in cache:
+        if ds.X_hyper is not None:
+            X, y, source = ds.X_hyper, ds.Y_hyper[:, dof], f"X_hyper ({len(ds.X_hyper)} rows)"
+        else:
+            n = ds.X_train.shape[0]
+            rows = np.sort(np.random.default_rng(seed).choice(n, min(n_subset, n),
+                                                               replace=False))
+            X, y = ds.X_train[rows], ds.Y_train[rows, dof]
+            source = f"{len(rows)} random training rows (seed {seed})"
+        t0 = time.perf_counter()
+        hyp = subset_hyperparameters(X, y, random_state=seed)
+        cache[key] = {"lengthscale": hyp["lengthscale"].tolist(),
+                      "signal_var": hyp["signal_var"], "noise_var": hyp["noise_var"],
+                      "fit_time": time.perf_counter() - t0, "source": source}
+        cache_path.write_text(json.dumps(cache, indent=1))
+    entry = cache[key]
+    hyp = {"lengthscale": np.asarray(entry["lengthscale"]), "signal_var": entry["signal_var"],
+           "noise_var": entry["noise_var"]}
+    return hyp, float(entry["fit_time"])
 
 
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--datasets", nargs="+", default=["real", "sl"])
+    p.add_argument("--datasets", nargs="+", default=["real", "sl"],
+                   help=f"from {sorted(DATASETS)} (real, sl: SARCOS)")
     p.add_argument("--dofs", type=int, nargs="+", default=list(range(7)), help="0-based")
     p.add_argument("--methods", nargs="+", default=["dtc-me", "fitc", "exact", "dtc-random"],
                    help="dtc-me, dtc-random, fitc, exact, exact-dtc-hyp (full GPR with the "
-                        "hyperparameters DTC+ME learned)")
+                        "hyperparameters DTC+ME learned), nusvr, rfrls, lgp")
     p.add_argument("--m", type=int, default=500, help="DTC active-set size")
     p.add_argument("--n-em-iter", type=int, default=10)
     p.add_argument("--batch-size", type=int, default=1,
@@ -71,6 +128,16 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--fitc-opt-samples", type=int, default=4000,
                    help="optimize FITC on this many rows (0: all rows, as in the paper)")
     p.add_argument("--exact-subset", type=int, default=1000)
+    p.add_argument("--rfrls-features", type=int, nargs="+", default=[2000],
+                   help="RFRLS feature counts D (one row per D)")
+    p.add_argument("--lgp-threshold", type=float, default=0.5, help="LGP w_gen")
+    p.add_argument("--lgp-max-size", type=int, default=1000, help="rows per local model")
+    p.add_argument("--lgp-predict-models", type=int, default=4,
+                   help="local models averaged per prediction")
+    p.add_argument("--svr-cv-samples", type=int, default=2000,
+                   help="rows of the nu-SVR grid search")
+    p.add_argument("--svr-max-train", type=int, default=None,
+                   help="cap on the nu-SVR's final training rows (default all)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--data-root", default=None)
     p.add_argument("--n-train", type=int, default=None, help="random training subset")
@@ -98,8 +165,12 @@ def plot(rows: list[dict], peers: list[dict], path: Path, title: str) -> None:
     import matplotlib.pyplot as plt
 
     datasets = sorted({r["dataset"] for r in rows})
-    fig, axes = plt.subplots(1, len(datasets), figsize=(8 * len(datasets), 4.5), squeeze=False)
-    for ax, dsname in zip(axes[0], datasets, strict=True):
+    ncols = min(len(datasets), 2)
+    nrows = -(-len(datasets) // ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(8 * ncols, 4.5 * nrows), squeeze=False)
+    for ax in axes.ravel()[len(datasets):]:
+        ax.set_visible(False)
+    for ax, dsname in zip(axes.ravel(), datasets, strict=False):
         series: dict[str, dict[int, float]] = {}
         for r in rows:
             if r["dataset"] == dsname:
@@ -142,15 +213,24 @@ def main(argv=None) -> Path:
     cfg = {"n_em_iter": a.n_em_iter, "fitc_steps": a.fitc_steps,
            "fitc_opt_samples": a.fitc_opt_samples or None, "exact_subset": a.exact_subset,
            "m_step_max_samples": a.m_step_max_samples,
-           "batch_size": a.batch_size}
-    sizes = {"dtc-me": a.m, "dtc-random": a.m, "fitc": a.fitc_m, "exact": 0, "exact-dtc-hyp": a.m}
-    todo = [(d, dof, meth) for d in a.datasets for dof in a.dofs for meth in a.methods
-            if not w.done(dataset=f"sarcos-{d}", dof=float(dof), method=meth)]
+           "batch_size": a.batch_size, "lgp_threshold": a.lgp_threshold,
+           "lgp_max_size": a.lgp_max_size, "lgp_predict_models": a.lgp_predict_models,
+           "svr_cv_samples": a.svr_cv_samples, "svr_max_train": a.svr_max_train}
+    sizes = {"dtc-me": a.m, "dtc-random": a.m, "fitc": a.fitc_m, "exact": 0, "exact-dtc-hyp": a.m,
+             "nusvr": 0, "lgp": 0}
+    for d in a.datasets:
+        if d not in DATASETS:
+            raise SystemExit(f"unknown data set {d!r}; choose from {sorted(DATASETS)}")
+    todo = [(d, dof, meth, m) for d in a.datasets for dof in a.dofs for meth in a.methods
+            for m in (a.rfrls_features if meth == "rfrls" else [sizes.get(meth, a.m)])
+            if not w.done(dataset="-".join(DATASETS[d]), dof=float(dof), method=meth,
+                          m=float(m))]
+    hyp_cache = out / "hyperparameters.json"
     cache: dict = {}
     bar = tqdm(todo, desc="fig3", unit="fit")
-    for dname, dof, method in bar:
+    for dname, dof, method, m in bar:
         if dname not in cache:
-            ds = load_sarcos(dname, root=a.data_root)
+            ds = load_dataset(dname, root=a.data_root)
             if a.n_train:
                 ds = ds.subsample_train(a.n_train, seed=a.seed)
             cache[dname] = (ds, ds.deduplicated())
@@ -158,11 +238,17 @@ def main(argv=None) -> Path:
                        f"dedup test={cache[dname][1].X_test.shape[0]}")
         ds, dedup = cache[dname]
         bar.set_postfix_str(f"{dname} DoF {dof + 1} {method}")
-        m = sizes.get(method, a.m)
         row = {"dataset": ds.name, "dof": dof, "method": method, "m": m, "seed": a.seed}
         try:
-            row.update(fit_and_score(make_estimator(method, m, a.seed, cfg), ds, dof, dedup),
+            hyp_time = 0.0
+            mcfg = dict(cfg, hyp=None)
+            if method in SUBSET_HYPERPARAMETER_METHODS or (method == "exact"
+                                                           and ds.X_hyper is not None):
+                mcfg["hyp"], hyp_time = shared_hyperparameters(ds, dof, hyp_cache,
+                                                               a.exact_subset, a.seed)
+            row.update(fit_and_score(make_estimator(method, m, a.seed, mcfg), ds, dof, dedup),
                        status="ok")
+            row["fit_time"] += hyp_time  # the shared hyperparameter fit is part of learning
         except Exception as exc:  # publish failures as rows, keep going
             row.update(status=f"error: {type(exc).__name__}: {exc}"[:200])
         w.add(row)
