@@ -274,6 +274,7 @@ def test_loaded_model_has_the_value_but_not_other_thetas(tmp_path):
     loaded = greedygp.load(tmp_path / "m.ggp")
     assert loaded.log_marginal_likelihood() == pytest.approx(model.log_marginal_likelihood())
     np.testing.assert_allclose(loaded.theta_, model.theta_)
+    np.testing.assert_array_equal(loaded.n_active_, model.n_active_)
     with pytest.raises(ValueError, match="training data"):
         loaded.log_marginal_likelihood(loaded.theta_)
 

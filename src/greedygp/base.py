@@ -613,6 +613,7 @@ class GPPredictorMixin:
                 delattr(self, attribute)
         self.n_samples_ = int(meta.get("n_samples", 0))
         self._prior_mean_required = meta.get(_gpr.PRIOR_MEAN_REQUIRED_KEY, False) is True
+        self.n_active_ = np.array([out.n_active for out in contents.outputs], dtype=int)
 
 
 def stack_outputs(models: list) -> GPPredictorMixin:
