@@ -1,7 +1,8 @@
 """Markdown tables for docs/results.md from the CSVs of paper_fig2 / paper_fig3 / peers.
 
     python benchmarks/results_tables.py --fig2 results/fig2/fig2.csv \
-        --fig3 results/fig3/fig3.csv --peers results/peers/peers.csv
+        --fig3 results/fig3/fig3.csv --peers results/peers/peers.csv \
+        --curve results/fig3-rfrls-curve/fig3.csv
 
 Prints the tables to stdout (mean ± std over seeds where there are several).
 """
@@ -51,7 +52,8 @@ def fig2_table(rows: list[dict]) -> str:
 def fig3_table(rows: list[dict], peers: list[dict], key: str = "nmse") -> str:
     def label(r: dict, name: str) -> str:
         m = int(float(r.get("m") or 0))
-        return f"{r[name]} (m={m})" if m else r[name]
+        size = "D" if r.get(name) == "rfrls" else "m"  # RFRLS: the feature count
+        return f"{r[name]} ({size}={m})" if m else r[name]
 
     ok = [dict(r, label=label(r, "method")) for r in rows if r.get("status") == "ok"]
     ok += [dict(r, label=label(r, "peer")) for r in peers if r.get("status") == "ok"]
@@ -85,11 +87,30 @@ def fig3_table(rows: list[dict], peers: list[dict], key: str = "nmse") -> str:
     return "\n".join(out)
 
 
+def curve_table(rows: list[dict], key: str = "nmse") -> str:
+    """NMSE [%] and fit time per (data set, DoF) against the size column ``m`` of one
+    method (RFRLS: the feature count D)."""
+    ok = [r for r in rows if r.get("status") == "ok"]
+    sizes = sorted({int(r["m"]) for r in ok})
+    out = ["| data set | DoF | method | " + " | ".join(f"{s}" for s in sizes) + " |",
+           "|---" * (len(sizes) + 3) + "|"]
+    groups = sorted({(r["dataset"], int(r["dof"]), r["method"]) for r in ok})
+    for ds, dof, meth in groups:
+        val = {int(r["m"]): r for r in ok
+               if (r["dataset"], int(r["dof"]), r["method"]) == (ds, dof, meth)}
+        cells = [f"{100 * val[s][key]:.3g} ({val[s]['fit_time']:.0f} s)" if s in val else "—"
+                 for s in sizes]
+        out.append(f"| {ds} | {dof + 1} | {meth} | " + " | ".join(cells) + " |")
+    return "\n".join(out)
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--fig2")
     p.add_argument("--fig3", nargs="+", default=[], help="one or more fig3.csv")
     p.add_argument("--peers", nargs="+", default=[], help="one or more peers.csv")
+    p.add_argument("--curve", nargs="+", default=[],
+                   help="fig3 CSVs of one method over several sizes (the RFRLS D curve)")
     a = p.parse_args(argv)
     peers = [r for c in a.peers if Path(c).is_file() for r in read_csv(Path(c))]
     if a.fig2 and Path(a.fig2).is_file():
@@ -103,6 +124,10 @@ def main(argv=None) -> None:
         print(fig3_table(rows, peers, "nmse_dedup"))
     elif peers:
         print(fig3_table([], peers, "nmse"))
+    curve = [r for c in a.curve if Path(c).is_file() for r in read_csv(Path(c))]
+    if curve:
+        print("\n### NMSE [%] (fit time) over the size (published test set)\n")
+        print(curve_table(curve))
 
 
 if __name__ == "__main__":
