@@ -116,3 +116,50 @@ def test_nll_gradient_matches_finite_differences(chunk_size):
 
     fd = approx_fprime(theta, f, 1e-6)
     np.testing.assert_allclose(grad, fd, rtol=1e-4, atol=1e-5)
+
+
+def test_rebuild_matches_dense_and_fresh_insertion():
+    X, y = smooth_problem(90)
+    order = np.random.default_rng(7).permutation(90)[:40]
+    new = Hyperparameters.from_values(ELL * 1.3, SF2 * 0.8, SN2 * 2.0, 3)
+    state = DTCState(X, y, hyp(), capacity=40)
+    for start in range(0, 40, 8):
+        state.insert(order[start : start + 8])
+    state.rebuild(new, block_size=16)
+    fresh = DTCState(X, y, new, capacity=40)
+    for i in order:
+        fresh.insert(np.array([i]))
+    np.testing.assert_array_equal(state.active_set, fresh.active_set)
+    ref = DenseDTC(X, y, state.active_set, ELL * 1.3, SF2 * 0.8, SN2 * 2.0)
+    np.testing.assert_allclose(state.c, ref.c, rtol=1e-8, atol=1e-9)
+    np.testing.assert_allclose(state.posterior_var, ref.s, rtol=1e-7, atol=1e-9)
+    np.testing.assert_allclose(state.negative_log_likelihood(), ref.nll(), rtol=1e-10)
+    np.testing.assert_allclose(state.prediction_vector(), ref.a, rtol=1e-7, atol=1e-9)
+    m = state.m
+    np.testing.assert_allclose(state.L_M[:m, :m], fresh.L_M[:m, :m], atol=1e-10)
+    np.testing.assert_allclose(state.u2, fresh.u2, atol=1e-10)
+
+
+def test_rebuild_drops_points_that_became_duplicates():
+    X, y = smooth_problem(60)
+    X[7] = X[3] + 1e-3  # a near-duplicate that a long length scale cannot tell apart
+    state = DTCState(X, y, hyp(), capacity=20)
+    state.insert(np.array([3, 7, 11, 20]))
+    assert state.m == 4
+    state.rebuild(Hyperparameters.from_values(ELL * 1e3, SF2, SN2, 3))
+    assert 7 not in state.active_set.tolist() and state.m < 4
+    ref = DenseDTC(X, y, state.active_set, ELL * 1e3, SF2, SN2)
+    np.testing.assert_allclose(state.c, ref.c, rtol=1e-6, atol=1e-8)
+
+
+def test_untracked_u2_gives_the_same_state_and_computes_u2_on_demand():
+    X, y = smooth_problem(90)
+    order = np.random.default_rng(8).permutation(90)[:36]
+    tracked = DTCState(X, y, hyp(), capacity=36)
+    lazy = DTCState(X, y, hyp(), capacity=36, track_u2=False)
+    for start in range(0, 36, 6):
+        tracked.insert(order[start : start + 6])
+        lazy.insert(order[start : start + 6])
+        np.testing.assert_allclose(lazy.c, tracked.c, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(lazy.u2, tracked.u2, rtol=1e-9, atol=1e-12)
+    assert_state_matches_dense(lazy, X, y)

@@ -19,12 +19,14 @@ Two schedules:
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.optimize import minimize
 
+from ._linalg import working_dtype
 from ._parallel import ThreadPlan
 from .criteria import Selector
 from .dtc import DTCState, negative_log_likelihood
@@ -168,11 +170,12 @@ def m_step(
         position[rows] = np.arange(rows.size)
         X, y, active = X[rows], y[rows], position[active]
     theta0 = hyperparameters.to_vector()
+    precision = working_dtype(dtype)
 
     def objective(theta: np.ndarray) -> tuple[float, np.ndarray]:
         try:
             value, grad = negative_log_likelihood(
-                theta, X, y, active, chunk_size=chunk_size, dtype=dtype
+                theta, X, y, active, chunk_size=chunk_size, dtype=precision
             )
         except np.linalg.LinAlgError:
             return math.inf, np.zeros_like(theta)
@@ -181,6 +184,16 @@ def m_step(
         return value, grad
 
     nll_before, _ = objective(theta0)
+    if precision != np.float64 and not math.isfinite(nll_before):
+        # float32 sums could not hold M = sn2 I + V V^T positive definite here
+        warnings.warn(
+            "the float32 NLL failed at the current hyperparameters (M not positive "
+            "definite in single precision); this M-step runs in float64",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+        precision = np.dtype(np.float64)
+        nll_before, _ = objective(theta0)
     result = minimize(
         objective,
         theta0,
@@ -242,8 +255,8 @@ def fit_dtc(
     callback : callable or None
         Called with a :class:`Progress` after each block and each M-step.
     dtype : {"float64", "float32"} or None
-        Precision of ``V`` and of every n-sized product (selection, rebuild and
-        M-step); factorisations and sums over rows stay float64.
+        Precision of the M-step's n-sized products (:func:`m_step`). Selection and
+        rebuild always run in float64.
     thread_plan : ThreadPlan or None
         BLAS threads per phase; ``None`` leaves the thread pool as it is.
 
@@ -264,7 +277,9 @@ def fit_dtc(
     done_m_steps = 0
     plan = thread_plan if thread_plan is not None else ThreadPlan(None, None)
     track_u2 = selector.criterion in ("ig", "cs")  # the only readers of u2
-    state0 = DTCState(X, y, hyp, target, dtype=dtype, track_u2=track_u2)
+    # selection and rebuild stay float64: their Schur complements (DESIGN §2 step 4)
+    # cancel down to ~sn2, which float32 sums over n rows cannot resolve
+    state0 = DTCState(X, y, hyp, target, track_u2=track_u2)
     result = FitResult(state=state0, hyperparameters=hyp)
     # B = 1 insertions are matrix-vector work, where BLAS threads only add overhead
     select_threads = plan.blas3 if batch_size >= BLAS3_BATCH else plan.blas2

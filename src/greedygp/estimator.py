@@ -92,11 +92,13 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         ``-1`` all cores). The BLAS threads are split between them, so the cores
         are never oversubscribed; the results equal those of ``n_jobs=1``.
     dtype : {"float64", "float32"}, default="float64"
-        Precision of ``V`` and of every n-sized product in selection, rebuild and
-        M-step. The m x m factorisations, the final model and every sum over rows
-        stay float64. float32 runs the BLAS-3 products at twice the rate and
-        halves the memory of ``V``; its accuracy is measured in
-        docs/benchmarks.md ("float32").
+        Precision of the M-steps' n-sized products (the kernel chunks, ``V`` and
+        the gradient's weights), which run at twice the rate in float32; the
+        m x m matrices, their factorisations and every sum over rows stay float64.
+        Selection, rebuild and the final model are always float64: their Schur
+        complements cancel down to ``sn2``, which float32 sums over n rows cannot
+        resolve. An M-step whose float32 NLL fails falls back to float64 with a
+        warning. Accuracy and speed: docs/benchmarks.md ("float32").
     random_state : int, RandomState instance or None, default=None
     callback : callable or None, default=None
         Called with a :class:`greedygp.em.Progress` after every inserted block and

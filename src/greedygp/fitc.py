@@ -406,6 +406,7 @@ def _optimize_one(
     chunk_size: int,
     callback: Callable[[dict], None] | None,
     output: int,
+    dtype: str = "float64",
 ) -> tuple[Hyperparameters, np.ndarray, list[float]]:
     m, d = Z0.shape
     n_theta = d + 2
@@ -419,7 +420,7 @@ def _optimize_one(
     def fun(v: np.ndarray) -> tuple[float, np.ndarray]:
         hyp, Z = unpack(v)
         try:
-            nll, g_t, g_Z = fitc_nll_and_grad(hyp, Z, X, y, chunk_size=chunk_size)
+            nll, g_t, g_Z = fitc_nll_and_grad(hyp, Z, X, y, chunk_size=chunk_size, dtype=dtype)
         except np.linalg.LinAlgError:
             # a degenerate trial point: tell the line search to back off
             return np.inf, np.zeros_like(v)
@@ -493,6 +494,10 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         Seeds the random subsets (pseudo-input initialisation, optimization rows).
     callback : callable or None
         Called with a dict ``{"output", "evaluation", "nll"}`` after each evaluation.
+    dtype : {"float64", "float32"}, default="float64"
+        Precision of the n-sized products in the optimizer's NLL and gradient
+        (:func:`fitc_nll_and_grad`); the final model conditions on all rows in
+        float64.
     prior_mean : callable or None, default=None
         A function ``X (n, d) -> y (n,) or (n, k)`` in the caller's units; the GP
         models the residual ``y - prior_mean(X)`` and prediction adds it back (as
@@ -552,6 +557,7 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         optimize_max_samples: int | None = None,
         random_state: int | np.random.Generator | None = None,
         callback: Callable[[dict], None] | None = None,
+        dtype: str = "float64",
         prior_mean: Callable[[np.ndarray], Any] | None = None,
         verbose: bool = False,
     ):
@@ -567,6 +573,7 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self.callback = callback
         self.prior_mean = prior_mean
         self.verbose = verbose
+        self.dtype = dtype
 
     def _check_params(self) -> None:
         check_integer_params(
@@ -574,6 +581,8 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             {"n_inducing": 1, "n_steps": 0, "chunk_size": 1, "optimize_max_samples": 2},
             optional=("n_steps", "optimize_max_samples"),
         )
+        if self.dtype not in ("float64", "float32"):
+            raise ValueError(f"dtype must be 'float64' or 'float32', got {self.dtype!r}")
 
     def fit(self, X: Any, y: Any) -> FITCRegressor:
         """Optimize pseudo-inputs and hyperparameters for every output column.
@@ -659,6 +668,7 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
                 int(self.chunk_size),
                 callback,
                 k,
+                self.dtype,
             )
             st = fitc_fit_state(hyp, Z, Xs, Ys[:, k], chunk_size=int(self.chunk_size))
             self.predictors_.append(
