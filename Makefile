@@ -1,5 +1,5 @@
 # Two commands from a fresh clone:
-#   make demo   - installs greedygp into .venv and runs the built-in demo
+#   make demo   - installs greedygp into .venv and runs examples/demo.py (PR2 arm: ME vs random vs SoD)
 #   make test   - installs greedygp with its test extras into .venv and runs the tests
 # and, for CI: make docs (the API reference, docs/api/_build/html), make typecheck (mypy)
 PYTHON ?= python3
@@ -17,7 +17,7 @@ $(VENV)/.installed-$(EXTRAS): pyproject.toml setup.py
 install: $(VENV)/.installed-$(EXTRAS)
 
 demo: install
-	$(VENV)/bin/greedygp demo
+	$(VENV)/bin/python -m examples.demo
 
 test: install
 	$(VENV)/bin/python -m pytest -q -m "not slow"
