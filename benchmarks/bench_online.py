@@ -173,6 +173,30 @@ def run_sarcos(args: argparse.Namespace) -> None:
                 "update_us_per_row": 1e6 * c_time,
             }
         )
+    if args.refit:
+        # the batch reference: same m and hyperparameters, ME selection on every row seen
+        hyper = model.hyperparameters_
+        X_all, Y_all = X[: n0 + n_stream], Y[: n0 + n_stream]
+        start = time.perf_counter()
+        refits = [
+            greedygp.SparseGPRegressor(
+                n_active=args.m,
+                n_em_iter=0,
+                lengthscale=hyper[j]["lengthscale"],
+                signal_var=hyper[j]["signal_var"],
+                noise_var=hyper[j]["noise_var"],
+                random_state=0,
+            ).fit(X_all, Y_all[:, j])
+            for j in range(Y.shape[1])
+        ]
+        refit = greedygp.stack_outputs(refits)
+        rows.append(
+            {
+                "method": f"greedygp m={args.m}, batch refit on all rows (ME, same hyp.)",
+                "nmse": _nmse(Yt, refit.predict(Xt)),
+                "refit_seconds": time.perf_counter() - start,
+            }
+        )
     # I-SSGPR with each output's greedygp hyperparameters, standardised like greedygp
     Z0 = (X[:n0] - model.x_mean_) / model.x_scale_
     Zs = (X_stream - model.x_mean_) / model.x_scale_
@@ -214,6 +238,7 @@ def run_sarcos(args: argparse.Namespace) -> None:
             "mean_nmse": f"{float(np.mean(nmse)):.5f}",
             **{f"nmse_j{j + 1}": f"{v:.5f}" for j, v in enumerate(nmse)},
             "update_us_per_row": f"{row.get('update_us_per_row', float('nan')):.1f}",
+            "refit_seconds": f"{row.get('refit_seconds', float('nan')):.1f}",
             "n_initial": n0,
             "n_stream": n_stream,
         }
@@ -317,6 +342,7 @@ def main() -> None:
     sar.add_argument("--n-initial", type=int, default=2000)
     sar.add_argument("--n-stream", type=int, default=42484)
     sar.add_argument("--frequencies", type=int, nargs="+", default=[150])
+    sar.add_argument("--refit", action="store_true", help="also the batch refit reference")
     sar.add_argument("--out", default=None)
     gro = sub.add_parser("growth")
     gro.add_argument("--m", type=int, default=50)
