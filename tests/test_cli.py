@@ -53,7 +53,8 @@ def test_fit_predict_info_round_trip(tmp_path, table, capsys):
     assert info["params"]["n_em_iter"] == 2
     assert len(info["outputs"][1]["nll_trace"]) >= 3  # first E-step + 2 M-steps
     assert main(["info", str(model_path)]) == 0
-    assert "output 0: n_active=30" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "output 0 (t1): n_active=30" in out and "inputs: a, b, c" in out
 
 
 def test_fit_from_npz_and_mat_keys(tmp_path, table):

@@ -16,6 +16,7 @@ import struct
 import subprocess
 import sys
 import tracemalloc
+import warnings
 import zlib
 from pathlib import Path
 
@@ -400,3 +401,249 @@ def test_defect9_temporary_files_of_killed_writers_are_removed(tmp_path):
     alive.write_bytes(b"in progress")
     fitted().save(path)
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["m.ggp", alive.name])
+
+
+# ----------------------------------------------- defect 4: small length scales
+def test_defect4_lengthscale_1e_10_next_to_an_active_point_is_not_the_prior():
+    rng = np.random.default_rng(0)
+    X = rng.uniform(-1, 1, (60, 3))
+    y = np.sin(3 * X[:, 0]) + X[:, 1]
+    model = SparseGPRegressor(n_active=10, n_em_iter=0, lengthscale=1e-10, noise_var=1e-4)
+    model.fit(X, y)
+    active = model.active_set_[0][0]
+    # 5e-13 away is 0.005 length scales: the prediction is (nearly) that point's value
+    mean = model.predict(X[active][None] + 5e-13)[0]
+    assert mean == pytest.approx(y[active], abs=1e-3)
+
+
+# ------------------------------------------------------ the CLI (defects 5, 9)
+@pytest.fixture
+def csv_table(tmp_path):
+    rng = np.random.default_rng(0)
+    X = rng.uniform(-2, 2, (150, 3))
+    Y = np.column_stack([np.sin(X[:, 0]) + X[:, 1], np.cos(X[:, 2])])
+    path = tmp_path / "train.csv"
+    np.savetxt(path, np.hstack([X, Y]), delimiter=",", header="a,b,c,t1,t2", comments="")
+    return path, X, Y
+
+
+def run_cli(argv, capsys) -> tuple[int, str, str]:
+    from greedygp.cli import main
+
+    code = main([str(a) for a in argv])
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+def assert_one_line_error(code: int, err: str, message: str) -> None:
+    assert code != 0
+    assert err.count("\n") == 1 and err.startswith("greedygp: error: "), err
+    assert "Traceback" not in err
+    assert message in err, err
+
+
+FIT = ["--n-active", "15", "--n-em-iter", "0", "-q"]
+
+
+def test_defect5_fit_refuses_to_overwrite_its_training_data(tmp_path, csv_table, capsys):
+    path, _, _ = csv_table
+    before = path.read_bytes()
+    code, _, err = run_cli(["fit", path, "--targets", "t1", "-o", path, *FIT], capsys)
+    assert_one_line_error(code, err, "is the training data this command reads")
+    assert path.read_bytes() == before
+
+
+def test_defect5_fit_refuses_to_replace_a_file_that_is_not_a_model(tmp_path, csv_table, capsys):
+    path, _, _ = csv_table
+    notes = tmp_path / "notes.txt"
+    notes.write_text("important")
+    code, _, err = run_cli(["fit", path, "--targets", "t1", "-o", notes, *FIT], capsys)
+    assert_one_line_error(code, err, "exists and is not a greedygp model file")
+    assert notes.read_text() == "important"
+
+
+def test_defect5_predict_refuses_to_overwrite_the_model_or_its_data(tmp_path, csv_table, capsys):
+    path, X, _ = csv_table
+    model = tmp_path / "m.ggp"
+    assert run_cli(["fit", path, "--targets", "t1,t2", "-o", model, *FIT], capsys)[0] == 0
+    before = model.read_bytes()
+    code, _, err = run_cli(["predict", model, path, "-o", model], capsys)
+    assert_one_line_error(code, err, "is the model this command reads")
+    assert model.read_bytes() == before
+    other = tmp_path / "other.ggp"
+    other.write_bytes(before)
+    code, _, err = run_cli(["predict", model, path, "-o", other], capsys)
+    assert_one_line_error(code, err, "is a greedygp model file")
+    code, _, err = run_cli(["predict", model, path, "-o", path], capsys)
+    assert_one_line_error(code, err, "is the input data this command reads")
+
+
+@pytest.mark.parametrize("command", ["fit", "predict"])
+def test_defect5_9_output_in_a_missing_folder_or_a_folder_fails_before_the_work(
+    tmp_path, csv_table, capsys, monkeypatch, command
+):
+    path, _, _ = csv_table
+    model = tmp_path / "m.ggp"
+    assert run_cli(["fit", path, "--targets", "t1,t2", "-o", model, *FIT], capsys)[0] == 0
+    started = []
+    monkeypatch.setattr(SparseGPRegressor, "fit", lambda *a, **k: started.append(1))
+    monkeypatch.setattr(greedygp.cli, "load", lambda *a, **k: started.append(1))
+    for output, message in [
+        (tmp_path / "missing" / "out", "does not exist"),
+        (tmp_path, "is a folder"),
+    ]:
+        if command == "fit":
+            argv = ["fit", path, "--targets", "t1", "-o", output, *FIT]
+        else:
+            argv = ["predict", model, path, "-o", output]
+        code, _, err = run_cli(argv, capsys)
+        assert_one_line_error(code, err, message)
+    assert not started
+
+
+@pytest.mark.parametrize(
+    "spec, message",
+    [
+        ("1:2:3:4", "is not a slice like"),
+        ("0:4:0", "is not a slice like"),
+        ("a:b", "is not a slice like"),
+        ("9", "column 9 out of range"),
+        ("nope", "no column named 'nope'"),
+        ("4,4", "selects a column more than once"),
+        ("0:5", "no input columns are left"),
+    ],
+)
+def test_defect9_bad_column_specifications_are_one_line_errors(
+    csv_table, tmp_path, capsys, spec, message
+):
+    path, _, _ = csv_table
+    argv = ["fit", path, "--targets", spec, "-o", tmp_path / "m.ggp", *FIT]
+    code, _, err = run_cli(argv, capsys)
+    assert_one_line_error(code, err, message)
+
+
+def test_defect9_negative_slices_parse_as_the_help_says(csv_table, tmp_path, capsys):
+    path, _, _ = csv_table
+    argv = ["fit", path, "--targets", "-2:", "-o", tmp_path / "m.ggp", *FIT]
+    code, out, err = run_cli(argv, capsys)
+    assert code == 0, err
+    assert "fitted 2 output(s) on 150 samples x 3 inputs" in out
+    assert list(greedygp.load(tmp_path / "m.ggp").target_names_) == ["t1", "t2"]
+
+
+@pytest.mark.parametrize(
+    "arrays, key, message",
+    [
+        ({"X": np.float64(3.0), "Y": np.ones(3)}, "X", "has shape (); a table must be 1-D or 2-D"),
+        ({"X": np.ones((2, 2, 2)), "Y": np.ones(2)}, "X", "a table must be 1-D or 2-D"),
+        ({"X": np.ones((0, 3)), "Y": np.ones(0)}, "X", "has no data rows"),
+        ({"X": np.ones((3, 2)) * 1j, "Y": np.ones(3)}, "X", "is not real numbers"),
+        ({"X": np.ones((4, 2)), "Y": np.ones(3)}, "X", "has 4 rows but Y has 3"),
+    ],
+)
+def test_defect9_odd_npz_arrays_are_one_line_errors(tmp_path, capsys, arrays, key, message):
+    path = tmp_path / "d.npz"
+    np.savez(path, **arrays)
+    argv = ["fit", path, "--x-key", key, "--y-key", "Y", "-o", tmp_path / "m.ggp", *FIT]
+    code, _, err = run_cli(argv, capsys)
+    assert_one_line_error(code, err, message)
+
+
+def test_defect9_a_full_disk_is_one_line_and_leaves_no_partial_file(
+    tmp_path, csv_table, capsys, monkeypatch
+):
+    path, _, _ = csv_table
+    model = tmp_path / "m.ggp"
+    assert run_cli(["fit", path, "--targets", "t1,t2", "-o", model, *FIT], capsys)[0] == 0
+
+    def full(fd):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(os, "fsync", full)
+    code, _, err = run_cli(["fit", path, "--targets", "t1", "-o", tmp_path / "n.ggp", *FIT], capsys)
+    assert_one_line_error(code, err, "No space left on device")
+    code, _, err = run_cli(["predict", model, path, "-o", tmp_path / "p.csv"], capsys)
+    assert_one_line_error(code, err, "No space left on device")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.ggp", "train.csv"]
+
+
+def test_defect9_columns_are_matched_by_name_at_predict(tmp_path, csv_table, capsys):
+    path, X, _ = csv_table
+    model_path = tmp_path / "m.ggp"
+    assert run_cli(["fit", path, "--targets", "t1,t2", "-o", model_path, *FIT], capsys)[0] == 0
+    model = greedygp.load(model_path)
+    assert list(model.feature_names_in_) == ["a", "b", "c"]
+    assert list(model.target_names_) == ["t2", "t1"][::-1]
+    # the same columns in another order, plus an extra one
+    shuffled = tmp_path / "shuffled.csv"
+    np.savetxt(shuffled, np.column_stack([X[:, 2], X[:, 0], 7 * X[:, 0], X[:, 1]]),
+               delimiter=",", header="c,a,extra,b", comments="")
+    out = tmp_path / "pred.csv"
+    assert run_cli(["predict", model_path, shuffled, "--std", "-o", out], capsys)[0] == 0
+    assert out.read_text().splitlines()[0] == "t1,t2,t1_std,t2_std"
+    pred = np.loadtxt(out, delimiter=",", skiprows=1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        mean, std = model.predict(X, return_std=True)
+    # (BLAS rounding may differ with the arrays' alignment; wrong columns differ by O(1))
+    np.testing.assert_allclose(pred[:, :2], mean, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(pred[:, 2:], std, rtol=1e-10, atol=1e-12)
+    # --inputs that name other columns than the model's are refused
+    code, _, err = run_cli(["predict", model_path, shuffled, "--inputs", "0,1,3"], capsys)
+    assert_one_line_error(code, err, "but the model was fitted on ['a', 'b', 'c']")
+    missing = tmp_path / "missing.csv"
+    np.savetxt(missing, X[:, :2], delimiter=",", header="a,b", comments="")
+    code, _, err = run_cli(["predict", model_path, missing], capsys)
+    assert_one_line_error(code, err, "no column named 'c'")
+
+
+def test_defect9_a_closed_pipe_ends_quietly(tmp_path, csv_table, capsys):
+    path, _, _ = csv_table
+    model = tmp_path / "m.ggp"
+    argv = ["fit", path, "--targets", "t1", "--inputs", "a,b,c", "-o", model, *FIT]
+    assert run_cli(argv, capsys)[0] == 0
+    big = tmp_path / "big.csv"
+    rng = np.random.default_rng(0)
+    # enough output (about 3 MB) to overflow any pipe buffer
+    np.savetxt(big, rng.normal(size=(150000, 3)), delimiter=",", header="a,b,c", comments="")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "greedygp.cli", "predict", str(model), str(big)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    proc.stdout.readline()
+    proc.stdout.close()  # as `| head -1` does
+    err = proc.stderr.read().decode()
+    proc.wait(timeout=120)
+    assert proc.returncode == 141 and err == "", err
+
+
+def test_defect9_internal_errors_are_one_line_unless_debug(
+    tmp_path, csv_table, capsys, monkeypatch
+):
+    path, _, _ = csv_table
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("an unforeseen failure\nover two lines")
+
+    monkeypatch.setattr(SparseGPRegressor, "fit", broken)
+    argv = ["fit", path, "--targets", "t1", "-o", tmp_path / "m.ggp", *FIT]
+    code, _, err = run_cli(argv, capsys)
+    assert_one_line_error(code, err, "internal error: RuntimeError: an unforeseen failure over")
+    assert "--debug" in err
+    with pytest.raises(RuntimeError):
+        run_cli(["--debug", *argv], capsys)
+    with pytest.raises(RuntimeError):
+        run_cli([*argv, "--debug"], capsys)
+
+
+@pytest.mark.parametrize("metadata, message", BAD_METADATA[:6])
+def test_defect7_info_and_predict_report_bad_metadata_in_one_line(
+    tmp_path, csv_table, capsys, metadata, message
+):
+    path, _, _ = csv_table
+    bad = tmp_path / "bad.ggp"
+    bad.write_bytes(with_metadata(model_bytes(tmp_path), metadata))
+    for argv in (["info", bad], ["predict", bad, path]):
+        code, _, err = run_cli(argv, capsys)
+        assert_one_line_error(code, err, "metadata")

@@ -7,7 +7,9 @@ library arrives through the estimator's ``callback`` and is drawn with tqdm.
 from __future__ import annotations
 
 import argparse
+import io
 import json
+import os
 import sys
 import time
 import warnings
@@ -21,13 +23,18 @@ from .base import load
 from .criteria import CRITERIA
 from .em import Progress
 from .estimator import SparseGPRegressor
-from .model_file import ModelFileError, read_model
+from .model_file import ModelFileError, is_model_file, read_model, write_atomically
 
 __all__ = ["main", "read_table", "select_columns"]
 
 
 class CLIError(Exception):
     """A user-facing error: printed as ``greedygp: error: ...``, exit status 2."""
+
+
+# Options whose values may start with "-" ("-1", "-2:"), which argparse would
+# otherwise take for an option.
+_COLUMN_OPTIONS = ("--targets", "--inputs")
 
 
 # ----------------------------------------------------------------------- data
@@ -73,8 +80,14 @@ def read_table(path: str | Path, key: str | None = None) -> tuple[np.ndarray, li
         if key not in arrays:
             raise CLIError(f"{path}: no array {key!r}; it holds {sorted(arrays)}")
         table = np.asarray(arrays[key])
-        if not np.issubdtype(table.dtype, np.number):
-            raise CLIError(f"{path}: array {key!r} is not numeric (dtype {table.dtype})")
+        if not np.issubdtype(table.dtype, np.number) or np.iscomplexobj(table):
+            raise CLIError(f"{path}: array {key!r} is not real numbers (dtype {table.dtype})")
+        if table.ndim not in (1, 2):
+            raise CLIError(
+                f"{path}: array {key!r} has shape {table.shape}; a table must be 1-D or 2-D"
+            )
+        if table.shape[0] == 0 or table.size == 0:
+            raise CLIError(f"{path}: array {key!r} has no data rows")
         return table.reshape(table.shape[0], -1).astype(np.float64), None
     try:
         with path.open() as handle:
@@ -119,9 +132,15 @@ def select_columns(table: np.ndarray, spec: str, names: list[str] | None, what: 
         if ":" in part:
             bounds = part.split(":")
             try:
-                values = [int(b) if b else None for b in bounds]
+                if len(bounds) > 3:
+                    raise ValueError
+                values = [int(b) if b.strip() else None for b in bounds]
+                if len(values) == 3 and values[2] == 0:
+                    raise ValueError
             except ValueError:
-                raise CLIError(f"--{what}: {part!r} is not a slice like 0:21") from None
+                raise CLIError(
+                    f"--{what}: {part!r} is not a slice like 0:21, -7: or 0:21:2"
+                ) from None
             chosen.extend(range(k)[slice(*values)])
         elif names is not None and part in names:
             chosen.append(names.index(part))
@@ -138,13 +157,21 @@ def select_columns(table: np.ndarray, spec: str, names: list[str] | None, what: 
     return np.asarray(chosen)
 
 
-def _inputs_and_targets(args: argparse.Namespace) -> tuple[np.ndarray, np.ndarray, list[str]]:
+def _inputs_and_targets(
+    args: argparse.Namespace,
+) -> tuple[np.ndarray, np.ndarray, list[str] | None, list[str] | None]:
+    """Inputs (n, d), targets (n, k), and the input and target column names (or None)."""
     if args.x_key or args.y_key:
         X, _ = read_table(args.data, args.x_key)
         Y, _ = read_table(args.data, args.y_key)
+        if X.shape[0] != Y.shape[0]:
+            raise CLIError(
+                f"{args.data}: {args.x_key or 'inputs'} has {X.shape[0]} rows but "
+                f"{args.y_key or 'targets'} has {Y.shape[0]}"
+            )
         if args.targets:
             Y = Y[:, select_columns(Y, args.targets, None, "targets")]
-        return X, Y, [f"y{j}" for j in range(Y.shape[1])]
+        return X, Y, None, None
     table, names = read_table(args.data)
     if not args.targets:
         raise CLIError("say which columns are targets, e.g. --targets -1 or --targets 21:28")
@@ -155,8 +182,67 @@ def _inputs_and_targets(args: argparse.Namespace) -> tuple[np.ndarray, np.ndarra
         inputs = np.setdiff1d(np.arange(table.shape[1]), targets)
     if np.intersect1d(inputs, targets).size:
         raise CLIError("a column cannot be both an input and a target")
-    label = names or [f"column {i}" for i in range(table.shape[1])]
-    return table[:, inputs], table[:, targets], [label[i] for i in targets]
+    if inputs.size == 0:
+        raise CLIError("no input columns are left once the targets are taken")
+    for what, chosen in (("inputs", inputs), ("targets", targets)):
+        if np.unique(chosen).size != chosen.size:
+            raise CLIError(f"--{what} selects a column more than once")
+    if names is None:
+        return table[:, inputs], table[:, targets], None, None
+    chosen_names = [names[i] for i in np.concatenate([inputs, targets])]
+    repeated = sorted({n for n in chosen_names if chosen_names.count(n) > 1})
+    if repeated:
+        raise CLIError(
+            f"{args.data}: the header repeats the column name(s) {', '.join(repeated)}; "
+            "the model stores its columns by name, so they must be distinct"
+        )
+    return (
+        table[:, inputs],
+        table[:, targets],
+        [names[i] for i in inputs],
+        [names[i] for i in targets],
+    )
+
+
+def _same_file(a: str | Path, b: str | Path) -> bool:
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return os.path.realpath(a) == os.path.realpath(b)
+
+
+def check_output_path(output: str, inputs: dict[str, str], kind: str) -> None:
+    """Refuse an output path before any work: a folder, a missing or read-only
+    folder, one of the command's inputs, or (``kind="model"``) an existing file
+    that is not a model, (``kind="csv"``) an existing model file.
+
+    Parameters
+    ----------
+    output : str
+        The ``-o`` argument.
+    inputs : dict
+        Role ("training data", "model") -> path, files the command reads.
+    kind : {"model", "csv"}
+    """
+    out = Path(output)
+    if out.is_dir():
+        raise CLIError(f"-o {output}: is a folder; give a file name")
+    folder = Path(os.path.realpath(out)).parent  # a symlink is written through
+    if not folder.is_dir():
+        raise CLIError(f"-o {output}: the folder {folder} does not exist")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise CLIError(f"-o {output}: the folder {folder} is not writable")
+    for role, path in inputs.items():
+        if _same_file(out, path):
+            raise CLIError(
+                f"-o {output} is the {role} this command reads; refusing to overwrite it"
+            )
+    if kind == "model" and out.exists() and not is_model_file(out):
+        raise CLIError(
+            f"-o {output}: exists and is not a greedygp model file; refusing to replace it"
+        )
+    if kind == "csv" and is_model_file(out):
+        raise CLIError(f"-o {output}: is a greedygp model file; refusing to overwrite it with CSV")
 
 
 # ------------------------------------------------------------------ progress
@@ -195,7 +281,8 @@ def _model_from_args(args: argparse.Namespace, callback=None) -> SparseGPRegress
 
 # ------------------------------------------------------------------ commands
 def cmd_fit(args: argparse.Namespace) -> int:
-    X, Y, target_names = _inputs_and_targets(args)
+    check_output_path(args.output, {"training data": args.data}, "model")
+    X, Y, input_names, target_names = _inputs_and_targets(args)
     bars = ProgressBars(not args.quiet)
     model = _model_from_args(args, bars)
     start = time.perf_counter()
@@ -203,14 +290,17 @@ def cmd_fit(args: argparse.Namespace) -> int:
         model.fit(X, Y if Y.shape[1] > 1 else Y[:, 0])
     finally:
         bars.close()
+    if input_names is not None:
+        # as if fitted on a table with named columns: stored in the model file
+        model.feature_names_in_ = np.asarray(input_names, dtype=object)
+        model.target_names_ = np.asarray(target_names, dtype=object)
     model.save(args.output, include_variance=not args.mean_only)
     print(
         f"fitted {len(model.predictors_)} output(s) on {X.shape[0]} samples x {X.shape[1]} "
         f"inputs in {time.perf_counter() - start:.1f} s; wrote {args.output}"
     )
-    for name, active, hyp in zip(
-        target_names, model.active_set_, model.hyperparameters_, strict=True
-    ):
+    labels = target_names or [f"output {j}" for j in range(Y.shape[1])]
+    for name, active, hyp in zip(labels, model.active_set_, model.hyperparameters_, strict=True):
         print(
             f"  {name}: n_active={active.size}  noise_var={hyp['noise_var']:.4g}  "
             f"signal_var={hyp['signal_var']:.4g}"
@@ -218,33 +308,81 @@ def cmd_fit(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_predict(args: argparse.Namespace) -> int:
-    model = load(args.model)
+def _prediction_inputs(args: argparse.Namespace, model) -> np.ndarray:
+    """The test inputs (n, d), columns chosen by the model's input names where it has them."""
     if args.x_key:
         X, _ = read_table(args.data, args.x_key)
-    else:
-        table, names = read_table(args.data)
-        X = table[:, select_columns(table, args.inputs, names, "inputs")] if args.inputs else table
+        return X
+    table, names = read_table(args.data)
+    fitted_names = [str(n) for n in getattr(model, "feature_names_in_", [])]
+    if args.inputs:
+        columns = select_columns(table, args.inputs, names, "inputs")
+        if names is not None and fitted_names:
+            selected = [names[i] for i in columns]
+            if selected != fitted_names:
+                raise CLIError(
+                    f"--inputs selects the columns {selected}, but the model was fitted on "
+                    f"{fitted_names} (in that order)"
+                )
+        return table[:, columns]
+    if names is not None and fitted_names:
+        missing = [n for n in fitted_names if n not in names]
+        if missing:
+            raise CLIError(
+                f"{args.data}: no column named {', '.join(map(repr, missing))}; the model "
+                f"was fitted on {fitted_names} (choose columns with --inputs)"
+            )
+        if len(set(names)) != len(names):
+            raise CLIError(f"{args.data}: the header repeats a column name")
+        return table[:, [names.index(n) for n in fitted_names]]
+    return table
+
+
+def cmd_predict(args: argparse.Namespace) -> int:
+    if args.output:
+        check_output_path(args.output, {"model": args.model, "input data": args.data}, "csv")
+    model = load(args.model)
+    X = _prediction_inputs(args, model)
     if X.shape[1] != model.n_features_in_:
         raise CLIError(
             f"{args.data}: {X.shape[1]} input columns, but the model takes "
             f"{model.n_features_in_} (choose them with --inputs)"
         )
-    if args.std:
-        mean, std = model.predict(X, return_std=True, include_noise=args.noisy)
-        mean, std = mean.reshape(len(X), -1), std.reshape(len(X), -1)
-        out = np.hstack([mean, std])
-        header = [f"mean_{j}" for j in range(mean.shape[1])] + [
-            f"std_{j}" for j in range(std.shape[1])
-        ]
-    else:
-        out = np.asarray(model.predict(X)).reshape(len(X), -1)
-        header = [f"mean_{j}" for j in range(out.shape[1])]
-    target = args.output if args.output else sys.stdout
-    np.savetxt(target, out, delimiter=",", header=",".join(header), comments="", fmt="%.17g")
+    k = len(model.predictors_)
+    names = [str(t) for t in getattr(model, "target_names_", [])]
+    # columns named after the targets where the model knows them
+    means = names or [f"mean_{j}" for j in range(k)]
+    stds = [f"{t}_std" for t in names] or [f"std_{j}" for j in range(k)]
+    with warnings.catch_warnings():
+        # the columns were matched by name above; X is a plain array now
+        warnings.filterwarnings("ignore", message="X does not have valid feature names")
+        if args.std:
+            mean, std = model.predict(X, return_std=True, include_noise=args.noisy)
+            out = np.hstack([mean.reshape(len(X), -1), std.reshape(len(X), -1)])
+            header = means + stds
+        else:
+            out = np.asarray(model.predict(X)).reshape(len(X), -1)
+            header = means
+    chunks = _csv_chunks(out, header)
     if args.output:
+        # complete or absent: a full disk never leaves a truncated CSV
+        write_atomically(args.output, "".join(chunks).encode())
         print(f"wrote {len(X)} predictions to {args.output}", file=sys.stderr)
+    else:
+        # one write per chunk, so that a reader that goes away is noticed
+        for chunk in chunks:
+            sys.stdout.write(chunk)
+            sys.stdout.flush()
     return 0
+
+
+def _csv_chunks(table: np.ndarray, header: list[str], rows: int = 4096):
+    """The CSV text of ``table`` (n, k) with a header line, ``rows`` rows at a time."""
+    yield ",".join(header) + "\n"
+    for start in range(0, table.shape[0], rows):
+        text = io.StringIO()
+        np.savetxt(text, table[start : start + rows], delimiter=",", fmt="%.17g")
+        yield text.getvalue()
 
 
 def cmd_info(args: argparse.Namespace) -> int:
@@ -261,6 +399,8 @@ def cmd_info(args: argparse.Namespace) -> int:
         "n_samples": meta.get("n_samples"),
         "variance_factors": contents.has_variance,
         "params": meta.get("params"),
+        "input_names": meta.get("feature_names") or None,
+        "target_names": meta.get("target_names") or None,
         "prior_mean_required": meta.get("prior_mean_required", False) is True,
         "prior_mean_name": meta.get("prior_mean_name"),
         "outputs": [],
@@ -297,10 +437,14 @@ def cmd_info(args: argparse.Namespace) -> int:
             f"  prior mean required ({info['prior_mean_name']}): the file predicts the "
             "residual; add prior_mean(x) to the mean"
         )
-    for j, out in enumerate(info["outputs"]):
+    if info["input_names"]:
+        print(f"  inputs: {', '.join(info['input_names'])}")
+    names = info["target_names"] or [None] * len(info["outputs"])
+    for j, (out, name) in enumerate(zip(info["outputs"], names, strict=True)):
         nll = out["negative_log_likelihood"]
+        label = f"output {j}" + (f" ({name})" if name else "")
         print(
-            f"  output {j}: n_active={out['n_active']}  signal_var={out['signal_var']:.4g}  "
+            f"  {label}: n_active={out['n_active']}  signal_var={out['signal_var']:.4g}  "
             f"noise_var={out['noise_var']:.4g}" + (f"  NLL={nll:.6g}" if nll is not None else "")
         )
     return 0
@@ -400,7 +544,12 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--version", action="version", version=f"greedygp {__version__}")
+    debug_help = "show the full traceback of an error"
+    parser.add_argument("--debug", action="store_true", help=debug_help)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    # --debug after the command too; SUPPRESS keeps the top-level value otherwise
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=debug_help)
 
     def model_options(p: argparse.ArgumentParser, n_active: int) -> None:
         g = p.add_argument_group("model")
@@ -443,6 +592,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     fit = sub.add_parser(
         "fit",
+        parents=[common],
         help="fit a model to a CSV/NPZ/MAT table and save it",
         description="Fit one sparse GP per target column and write a model "
         "file (docs/model-format.md).",
@@ -476,6 +626,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     pred = sub.add_parser(
         "predict",
+        parents=[common],
         help="predict with a saved model",
         description="Write predictions as CSV (stdout unless -o).",
     )
@@ -488,13 +639,14 @@ def build_parser() -> argparse.ArgumentParser:
     pred.add_argument("-o", "--output", help="CSV file to write (default: stdout)")
     pred.set_defaults(func=cmd_predict)
 
-    info = sub.add_parser("info", help="describe a model file")
+    info = sub.add_parser("info", help="describe a model file", parents=[common])
     info.add_argument("model")
     info.add_argument("--json", action="store_true", help="machine-readable output")
     info.set_defaults(func=cmd_info)
 
     demo = sub.add_parser(
         "demo",
+        parents=[common],
         help="ME vs random on built-in synthetic robot data",
         description="Fits greedygp with the maximum-error and random criteria "
         "on built-in synthetic two-link-arm data and prints per-output NMSE.",
@@ -505,14 +657,64 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _join_column_values(argv: list[str]) -> list[str]:
+    """``--targets -2:`` -> ``--targets=-2:``, so that argparse takes the value as a value."""
+    joined: list[str] = []
+    i = 0
+    while i < len(argv):
+        if argv[i] in _COLUMN_OPTIONS and i + 1 < len(argv) and argv[i + 1].startswith("-"):
+            joined.append(f"{argv[i]}={argv[i + 1]}")
+            i += 2
+        else:
+            joined.append(argv[i])
+            i += 1
+    return joined
+
+
+def _error(message: str) -> None:
+    """One line on stderr (newlines inside a message would split it)."""
+    print(f"greedygp: error: {' '.join(str(message).split())}", file=sys.stderr)
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run the command line; returns the exit status.
+
+    Every failure is one line on stderr and a non-zero status: 2 for bad input
+    (data, options, model files), 1 for a failure of the system (a full disk, an
+    unwritable folder) or an internal error, 130 on Ctrl-C; a closed output pipe
+    (``greedygp predict ... | head``) ends quietly with status 141. ``--debug``
+    shows the traceback instead.
+    """
+    argv = _join_column_values(list(sys.argv[1:] if argv is None else argv))
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.debug:
+        return args.func(args)
     try:
         return args.func(args)
     except (CLIError, ModelFileError, ValueError) as exc:
-        print(f"greedygp: error: {exc}", file=sys.stderr)
+        _error(exc)
         return 2
+    except BrokenPipeError:
+        # the reader went away: nothing more to say, and nothing at exit either
+        try:
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())
+        except (OSError, ValueError):
+            pass
+        return 141
+    except OSError as exc:
+        where = f"{exc.filename}: " if exc.filename else ""
+        _error(f"{where}{exc.strerror or exc}")
+        return 1
+    except KeyboardInterrupt:
+        _error("interrupted")
+        return 130
+    except Exception as exc:  # noqa: BLE001 - the last line of defence of a CLI
+        _error(
+            f"internal error: {type(exc).__name__}: {exc} (run with --debug for the traceback)"
+        )
+        return 1
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -15,11 +15,12 @@ build a derivative matrix per hyperparameter.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Hyperparameters", "SquaredExponentialARD"]
+__all__ = ["Hyperparameters", "SquaredExponentialARD", "squared_distances"]
 
 
 @dataclass(frozen=True)
@@ -93,6 +94,74 @@ class Hyperparameters:
         return SquaredExponentialARD(self.log_lengthscale, self.log_signal_var)
 
 
+# Squared distances beyond which exp(-d2 / 2) < 1e-20: a kernel value that small
+# cannot matter beside sf2, so its exact distance is not needed.
+_NEGLIGIBLE_SQUARED_DISTANCE = 2.0 * 20.0 * math.log(10.0)
+# Relative kernel accuracy the repair aims at, in units of the dtype's eps
+# (450 eps = 1e-13 in float64, a tenth of the C library's 1e-12 agreement).
+_KERNEL_RTOL_EPS = 450.0
+# Entries per row block (2 MiB of float64) when close pairs are repaired.
+_REPAIR_BLOCK_ENTRIES = 1 << 18
+
+
+def squared_distances(Z1: np.ndarray, Z2: np.ndarray) -> np.ndarray:
+    """``D[i, j] = ||Z1[i] - Z2[j]||^2`` for Z1 (n1, d), Z2 (n2, d) -> (n1, n2).
+
+    One GEMM for the bulk; then, for the pairs where the GEMM formula can be
+    inaccurate where it matters, exact differences. The GEMM result's error is
+    bounded by ``c eps (||z1||^2 + ||z2||^2)`` (``c = d + 4`` for the worst
+    case, ``c = 2 + sqrt(d)`` for the typical, random-walk rounding). A row is
+    repaired when its typical error could change ``exp(-D / 2)`` by more than
+    ``450 eps`` relative (1e-13 in float64); within such a row, the pairs
+    repaired are those whose true distance can be below
+    :data:`_NEGLIGIBLE_SQUARED_DISTANCE` given the worst-case error. At the
+    usual length scales (``||z||^2`` of order d) no row qualifies and the cost is
+    the GEMM's alone.
+    """
+    eps = float(np.finfo(np.result_type(Z1, Z2, np.float32)).eps)
+    d = Z1.shape[1]
+    sq1 = np.einsum("ij,ij->i", Z1, Z1)
+    sq2 = np.einsum("ij,ij->i", Z2, Z2)
+    if sq1.size == 0 or sq2.size == 0:
+        return np.zeros((Z1.shape[0], Z2.shape[0]), dtype=np.result_type(Z1, Z2))
+    row_norm = sq1 + sq2.max()  # >= ||z1_i||^2 + ||z2_j||^2 for every j
+    repair = 0.5 * (2.0 + math.sqrt(d)) * eps * row_norm > _KERNEL_RTOL_EPS * eps
+    if not repair.any():
+        return _gemm_squared_distances(Z1, Z2, sq1, sq2)
+    # row blocks, so that finding the close pairs reads a block still in cache
+    d2 = np.empty((Z1.shape[0], Z2.shape[0]), dtype=np.result_type(Z1, Z2))
+    threshold = _NEGLIGIBLE_SQUARED_DISTANCE + (d + 4.0) * eps * row_norm
+    block = max(1, _REPAIR_BLOCK_ENTRIES // Z2.shape[0])
+    for start in range(0, Z1.shape[0], block):
+        rows = slice(start, start + block)
+        d2[rows] = _gemm_squared_distances(Z1[rows], Z2, sq1[rows], sq2)
+        if not repair[rows].any():
+            continue
+        local = np.flatnonzero(repair[rows])
+        if local.size == d2[rows].shape[0]:  # the whole block: a view, not a copy
+            near = d2[rows] < threshold[rows, None]
+        else:
+            near = d2[start + local] < threshold[start + local, None]
+        # flat indices: np.nonzero on a 2-D mask is about twice as slow
+        i, j = np.divmod(np.flatnonzero(near), Z2.shape[0])
+        i = start + local[i]
+        diff = Z1[i] - Z2[j]
+        d2[i, j] = np.einsum("ij,ij->i", diff, diff)
+    return d2
+
+
+def _gemm_squared_distances(
+    Z1: np.ndarray, Z2: np.ndarray, sq1: np.ndarray, sq2: np.ndarray
+) -> np.ndarray:
+    """``||z||^2 + ||z'||^2 - 2 z.z'`` clipped at 0, (n1, d), (n2, d) -> (n1, n2)."""
+    d2 = Z1 @ Z2.T
+    d2 *= -2.0
+    d2 += sq1[:, None]
+    d2 += sq2[None, :]
+    np.maximum(d2, 0.0, out=d2)
+    return d2
+
+
 class SquaredExponentialARD:
     """SE-ARD kernel ``k(x, x') = sf2 exp(-0.5 ||(x - x') / ell||^2)`` (eq. 14).
 
@@ -115,15 +184,13 @@ class SquaredExponentialARD:
     def evaluate_scaled(self, Z1: np.ndarray, Z2: np.ndarray) -> np.ndarray:
         """Kernel matrix from pre-scaled inputs ``Z1`` (n1, d), ``Z2`` (n2, d) -> (n1, n2).
 
-        Uses ``||z - z'||^2 = ||z||^2 + ||z'||^2 - 2 z.z'`` (one GEMM), clipped at 0.
+        The bulk uses ``||z - z'||^2 = ||z||^2 + ||z'||^2 - 2 z.z'`` (one GEMM),
+        clipped at 0. That formula's absolute error grows with
+        ``||z||^2 + ||z'||^2``, which is large at small length scales; the pairs
+        where it can change the kernel value by more than about 1e-13 relative
+        (:func:`squared_distances`) are recomputed from exact differences.
         """
-        sq1 = np.einsum("ij,ij->i", Z1, Z1)
-        sq2 = np.einsum("ij,ij->i", Z2, Z2)
-        d2 = Z1 @ Z2.T
-        d2 *= -2.0
-        d2 += sq1[:, None]
-        d2 += sq2[None, :]
-        np.maximum(d2, 0.0, out=d2)
+        d2 = squared_distances(Z1, Z2)
         d2 *= -0.5
         np.exp(d2, out=d2)
         d2 *= self.signal_var

@@ -39,8 +39,10 @@ __all__ = [
     "ModelFileContents",
     "OutputPredictor",
     "MAX_FILE_SIZE",
+    "is_model_file",
     "read_model",
     "validate_metadata",
+    "write_atomically",
     "write_model",
 ]
 
@@ -340,24 +342,37 @@ def _stale_temporary_files(directory: Path, name: str) -> list[Path]:
 
 
 def write_model(path: str | os.PathLike, contents: ModelFileContents) -> None:
-    """Write ``contents`` to ``path`` atomically (temporary file, then rename).
-
-    The file is complete or absent at every instant. Its mode is the replaced
-    file's, or ``0666`` less the umask for a new file. If ``path`` is a symbolic
-    link, the file it points to is replaced and the link stays (write-through);
-    a dangling link creates its target. Temporary files left by killed writers
-    of the same path are removed.
+    """Write ``contents`` to ``path`` atomically (see :func:`write_atomically`).
 
     Raises
     ------
     OSError
         If the folder is missing or not writable, the disk is full, and so on;
-        nothing is left behind.
+        nothing is left behind and an existing file is unchanged.
     """
-    data = encode_model(contents)
+    write_atomically(path, encode_model(contents))
+
+
+def write_atomically(path: str | os.PathLike, data: bytes) -> None:
+    """Replace the file at ``path`` by ``data`` so that it is complete or untouched.
+
+    The bytes go to a temporary file in the target's folder, are flushed to
+    disk, and the temporary file is renamed over the target. The file's mode is
+    the replaced file's, or ``0666`` less the umask for a new file. If ``path``
+    is a symbolic link, the file it points to is replaced and the link stays
+    (write-through); a dangling link creates its target. Temporary files left by
+    killed writers of the same path (``.NAME.PID-TOKEN.tmp`` whose PID no longer
+    runs on this machine) are removed.
+
+    Raises
+    ------
+    OSError
+        If the folder is missing or not writable, the disk is full, and so on;
+        the temporary file is removed and an existing file is unchanged.
+    """
     target = Path(os.path.realpath(path))
     if target.is_dir():
-        raise IsADirectoryError(21, "is a directory, not a model file path", str(path))
+        raise IsADirectoryError(21, "is a directory, not a file to write", str(path))
     directory = target.parent
     for leftover in _stale_temporary_files(directory, target.name):
         try:
@@ -395,6 +410,17 @@ def write_model(path: str | os.PathLike, contents: ModelFileContents) -> None:
         pass
     finally:
         os.close(dir_fd)
+
+
+def is_model_file(path: str | os.PathLike) -> bool:
+    """True if ``path`` is a regular file that starts with the model-file magic."""
+    try:
+        if not stat.S_ISREG(os.stat(path).st_mode):
+            return False
+        with open(path, "rb") as handle:
+            return handle.read(len(MAGIC)) == MAGIC
+    except OSError:
+        return False
 
 
 # -------------------------------------------------------------------- reading
