@@ -42,6 +42,7 @@ __all__ = [
     "evaluate_prior_mean",
     "log_marginal_likelihood_at",
     "output_covariance",
+    "sample_y",
     "theta_from_standardised",
 ]
 
@@ -171,6 +172,39 @@ def draw_samples(
         factor, _ = jittered_cholesky(cov)
         draws.append(mean[:, None] + factor @ rng.standard_normal((mean.shape[0], n_samples)))
     return np.stack(draws, axis=1) if y_2d else draws[0]
+
+
+def sample_y(
+    predict: Callable[..., Any],
+    X: Any,
+    n_samples: int,
+    random_state: Any,
+    include_noise: bool,
+) -> np.ndarray:
+    """scikit-learn's ``sample_y`` from an estimator's ``predict(X, return_cov=True)``.
+
+    Parameters
+    ----------
+    predict : callable
+        The fitted estimator's ``predict``.
+    X : array-like of shape (n_test, d)
+    n_samples : int
+    random_state : int, RandomState instance or None
+    include_noise : bool
+        Draw noisy observations instead of latent function values.
+
+    Returns
+    -------
+    samples : ndarray of shape (n_test, n_samples) or (n_test, k, n_samples)
+    """
+    mean, cov = predict(X, return_cov=True, include_noise=include_noise)
+    y_2d = mean.ndim == 2
+    if y_2d:
+        means = [mean[:, k] for k in range(mean.shape[1])]
+        covariances = [cov[:, :, k] for k in range(cov.shape[2])]
+    else:
+        means, covariances = [mean], [cov]
+    return draw_samples(means, covariances, n_samples, random_state, y_2d)
 
 
 # ---------------------------------------------------------- marginal likelihood

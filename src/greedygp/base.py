@@ -397,18 +397,7 @@ class GPPredictorMixin:
         -------
         samples : ndarray of shape (n_test, n_samples) or (n_test, k, n_samples)
         """
-        check_is_fitted(self, "predictors_")
-        X = validate_data(self, X, reset=False, dtype=np.float64)
-        Z = (X - self.x_mean_) / self.x_scale_
-        prior = self._prior_mean_at_prediction(X)
-        means, covariances = [], []
-        for j, out in enumerate(self.predictors_):
-            mean, _ = predict_output(out, Z)
-            shift = 0.0 if prior is None else prior[:, j]
-            means.append(out.y_mean + out.y_scale * mean + shift)
-            cov = _gpr.output_covariance(out, Z, include_noise=include_noise)
-            covariances.append(out.y_scale**2 * cov)
-        return _gpr.draw_samples(means, covariances, n_samples, random_state, self._y_2d)
+        return _gpr.sample_y(self.predict, X, n_samples, random_state, include_noise)
 
     # ------------------------------------------------------- marginal likelihood
     def log_marginal_likelihood(

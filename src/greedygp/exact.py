@@ -406,13 +406,7 @@ class ExactGPRegressor(RegressorMixin, BaseEstimator):
         -------
         samples : ndarray of shape (n*, n_samples) or (n*, k, n_samples)
         """
-        mean, cov = self.predict(X, return_cov=True, include_noise=include_noise)
-        if self._y_2d:
-            means = [mean[:, k] for k in range(mean.shape[1])]
-            covariances = [cov[:, :, k] for k in range(cov.shape[2])]
-        else:
-            means, covariances = [mean], [cov]
-        return _gpr.draw_samples(means, covariances, n_samples, random_state, self._y_2d)
+        return _gpr.sample_y(self.predict, X, n_samples, random_state, include_noise)
 
     def _prior_mean_at_prediction(self, X: np.ndarray) -> np.ndarray | None:
         _gpr.check_prior_mean(self.prior_mean)
