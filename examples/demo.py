@@ -15,7 +15,7 @@ Three models with the same active-set size ``m`` per joint:
 * **random**: the same DTC and EM with random selection;
 * **SoD** (subset of data, the peer-style baseline): scikit-learn's
   ``GaussianProcessRegressor`` (SE-ARD + white noise, its L-BFGS-B
-  marginal-likelihood fit capped at 100 iterations) on ``m`` random training rows.
+  marginal-likelihood fit capped at 50 iterations) on ``m`` random training rows.
 
 It prints the held-out NMSE per joint and the fit times and writes
 ``OUT/demo.png`` and ``OUT/demo.json``. The data are cached in ``OUT`` (the first
@@ -56,7 +56,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--out", type=Path, default=Path("results/demo"), help="output folder")
     p.add_argument("--tiny", action="store_true", help="seconds: tiny data and model (tests)")
     p.add_argument("--n-train", type=int, default=None, help="training rows (default 20000)")
-    p.add_argument("--n-test", type=int, default=None, help="test rows (default 5000)")
+    p.add_argument("--n-test", type=int, default=None, help="test rows (default 3000)")
     p.add_argument("--n-active", type=int, default=None, help="m per joint (default 200)")
     p.add_argument("--n-em-iter", type=int, default=None, help="EM steps (default 2)")
     p.add_argument("--m-step-max-samples", type=int, default=2000,
@@ -67,7 +67,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="length of one random motion, s (default 10, as in examples.pr2)")
     p.add_argument("--seed", type=int, default=0)
     a = p.parse_args(argv)
-    for name, tiny, full in (("n_train", 1500, 20000), ("n_test", 300, 5000),
+    for name, tiny, full in (("n_train", 1500, 20000), ("n_test", 300, 3000),
                              ("n_active", 20, 200)):
         if getattr(a, name) is None:
             setattr(a, name, tiny if a.tiny else full)
@@ -114,7 +114,7 @@ def _lbfgs(max_iter: int):
 
 
 def fit_sod(X: np.ndarray, Y: np.ndarray, m: int, seed: int,
-            max_iter: int = 100) -> tuple[object, float]:
+            max_iter: int = 50) -> tuple[object, float, float]:
     """Subset-of-data GP: one scikit-learn GPR per output on ``m`` random rows.
 
     Parameters
@@ -126,19 +126,21 @@ def fit_sod(X: np.ndarray, Y: np.ndarray, m: int, seed: int,
     seed : int
     max_iter : int
         L-BFGS-B iterations of the marginal-likelihood fit per output
-        (scikit-learn's default is 15000, which took minutes at m = 200 here).
+        (scikit-learn's default is 15000, which took minutes at m = 200 here;
+        the demo's 50 keep it within the time of the DTC fits).
 
     Returns
     -------
     predict : callable
         ``X_test (n_test, d) -> (n_test, k)``.
-    seconds : float
-        Fit time.
+    seconds, cpu_seconds : float
+        Fit time, wall clock and this process's CPU time.
     """
     from sklearn.gaussian_process import GaussianProcessRegressor
     from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
 
     t0 = time.perf_counter()
+    c0 = time.process_time()
     rows = np.random.default_rng(seed).choice(len(X), size=m, replace=False)
     mean, scale = X.mean(axis=0), X.std(axis=0)
     scale[scale == 0] = 1.0
@@ -157,12 +159,13 @@ def fit_sod(X: np.ndarray, Y: np.ndarray, m: int, seed: int,
             gpr.fit(Z, Y[rows, j])
         models.append(gpr)
     seconds = time.perf_counter() - t0
+    cpu_seconds = time.process_time() - c0
 
     def predict(X_test: np.ndarray) -> np.ndarray:
         Zt = (np.asarray(X_test) - mean) / scale
         return np.column_stack([g.predict(Zt) for g in models])
 
-    return predict, seconds
+    return predict, seconds, cpu_seconds
 
 
 def _plot(path: Path, results: dict, test: Dataset, preds: dict, m: int) -> None:
@@ -221,7 +224,7 @@ def main(argv: list[str] | None = None) -> dict:
           f"({len(np.unique(test.episode))})")
     print(f"  m = {a.n_active} per joint; DTC: {a.n_em_iter} EM steps (M-steps on "
           f"{a.m_step_max_samples} rows), blocks of {a.batch_size}; SoD: scikit-learn's "
-          "L-BFGS-B (<= 100 iterations) on m random rows")
+          "L-BFGS-B (<= 50 iterations) on m random rows")
 
     results: dict = {}
     preds: dict = {}
@@ -231,14 +234,14 @@ def main(argv: list[str] | None = None) -> dict:
             n_em_iter=a.n_em_iter, m_step_max_samples=a.m_step_max_samples,
             blas_threads=a.blas_threads, random_state=a.seed,
         )
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         model.fit(X, Y)
-        fit_s = time.perf_counter() - t0
+        results[criterion] = {"fit_s": time.perf_counter() - t0,
+                              "fit_cpu_s": time.process_time() - c0}
         preds[criterion] = model.predict(Xt)
-        results[criterion] = {"fit_s": fit_s}
-    sod_predict, sod_s = fit_sod(X, Y, a.n_active, a.seed)
+    sod_predict, sod_s, sod_cpu = fit_sod(X, Y, a.n_active, a.seed)
     preds["sod"] = sod_predict(Xt)
-    results["sod"] = {"fit_s": sod_s}
+    results["sod"] = {"fit_s": sod_s, "fit_cpu_s": sod_cpu}
     for name in METHODS:
         results[name]["nmse"] = nmse(Yt, preds[name]).tolist()
 
@@ -250,6 +253,8 @@ def main(argv: list[str] | None = None) -> dict:
     means = {n: float(np.mean(results[n]["nmse"])) for n in METHODS}
     print(f"  {'mean':<16}" + "".join(f"{means[n]:>10.4f}" for n in METHODS))
     print(f"  {'fit time (s)':<16}" + "".join(f"{results[n]['fit_s']:>10.1f}" for n in METHODS))
+    print(f"  {'  CPU time (s)':<16}"
+          + "".join(f"{results[n]['fit_cpu_s']:>10.1f}" for n in METHODS))
     wins = sum(results["me"]["nmse"][j] < results["random"]["nmse"][j] for j in range(7))
     print(f"\n  ME is more accurate than random on {wins} of 7 joints; mean NMSE ME / random "
           f"= {means['me'] / means['random']:.2f}, ME / SoD = {means['me'] / means['sod']:.2f}")
@@ -258,7 +263,8 @@ def main(argv: list[str] | None = None) -> dict:
                "results": results, "mean_nmse": means,
                "wall_time_s": time.perf_counter() - t_start}
     (out / "demo.json").write_text(json.dumps(summary, indent=1))
-    print(f"  plot: {out / 'demo.png'}; total {summary['wall_time_s']:.0f} s")
+    print(f"  plot: {out / 'demo.png'}; total {summary['wall_time_s']:.0f} s "
+          f"({time.process_time():.0f} s CPU)")
     return summary
 
 

@@ -247,7 +247,10 @@ def collect(
     episode = np.empty(n_samples, dtype=np.int64)
     lim = arm.effort_limit
     kp, kd = COLLECT_KP, COLLECT_KD
-    cb = arm.cb_coef
+    a0, a1, a2, a3, a4, a5, a6, a7, a8 = map(float, arm.cb_coef[0])
+    b0, b1, b2, b3, b4, b5, b6, b7, b8 = map(float, arm.cb_coef[1])
+    if not (np.all(m.actuator_forcelimited) and np.allclose(m.actuator_forcerange[:, 1], lim)):
+        raise ValueError("the arm's actuators must clamp their force to the effort limits")
     k = 0
     ep = 0
     edge = 0 if sensing is None else int(round(edge_s / SIM_DT))
@@ -270,12 +273,13 @@ def collect(
         for s in range(n_steps):
             lift, roll = qpos[1], qpos[2]
             cl, sl, cr, sr = math.cos(lift), math.sin(lift), math.cos(roll), math.sin(roll)
-            feats = (1.0, cl, sl, cr, sr, cl * cr, cl * sr, sl * cr, sl * sr)
-            qfrc[1] = sum(c * x for c, x in zip(cb[0], feats, strict=True))
-            qfrc[2] = sum(c * x for c, x in zip(cb[1], feats, strict=True))
-            tau = pre[s] - kp * qpos - kd * qvel
-            np.clip(tau, -lim, lim, out=tau)
-            ctrl[:] = tau
+            # the counterbalance: cb @ (1, cl, sl, cr, sr, cl cr, cl sr, sl cr, sl sr)
+            qfrc[1] = (a0 + a1 * cl + a2 * sl + a3 * cr + a4 * sr
+                       + cl * (a5 * cr + a6 * sr) + sl * (a7 * cr + a8 * sr))
+            qfrc[2] = (b0 + b1 * cl + b2 * sl + b3 * cr + b4 * sr
+                       + cl * (b5 * cr + b6 * sr) + sl * (b7 * cr + b8 * sr))
+            # MuJoCo clamps ctrl and the actuator force to the effort limits
+            ctrl[:] = pre[s] - kp * qpos - kd * qvel
             rq[s] = qpos
             rqd[s] = qvel
             mujoco.mj_step(m, d)
