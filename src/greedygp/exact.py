@@ -39,7 +39,12 @@ from sklearn.utils.validation import check_is_fitted, validate_data
 
 from . import _gpr
 from ._linalg import jittered_cholesky, solve_lower, solve_upper_from_lower
-from .base import check_integer_params, initial_hyperparameters, standardize_columns
+from .base import (
+    TARGET_SCALE_RANGE,
+    check_integer_params,
+    initial_hyperparameters,
+    standardize_columns,
+)
 from .kernels import Hyperparameters
 
 __all__ = ["ExactGPRegressor", "exact_nll_and_grad"]
@@ -226,8 +231,10 @@ class ExactGPRegressor(RegressorMixin, BaseEstimator):
         if self.prior_mean is not None:
             Y = Y - _gpr.evaluate_prior_mean(self.prior_mean, X, Y.shape[1])
         if self.standardize:
-            self.x_mean_, self.x_scale_ = standardize_columns(X)
-            self.y_mean_, self.y_scale_ = standardize_columns(Y)
+            self.x_mean_, self.x_scale_ = standardize_columns(X, what="X")
+            self.y_mean_, self.y_scale_ = standardize_columns(
+                Y, what="y", scale_range=TARGET_SCALE_RANGE
+            )
         else:
             self.x_mean_, self.x_scale_ = np.zeros(d), np.ones(d)
             self.y_mean_, self.y_scale_ = np.zeros(Y.shape[1]), np.ones(Y.shape[1])
