@@ -82,3 +82,30 @@ def test_stack_outputs_rejects_models_of_other_inputs_or_classes():
         greedygp.stack_outputs([a, c])
     with pytest.raises(ValueError, match="at least one"):
         greedygp.stack_outputs([])
+
+
+class NamedColumns:
+    """The two things fit reads from a DataFrame-like y: its values and ``columns``."""
+
+    def __init__(self, values: np.ndarray, columns: list[str]):
+        self.values, self.columns = values, columns
+        self.shape, self.ndim = values.shape, values.ndim
+
+    def __array__(self, dtype=None, copy=None):
+        return self.values if dtype is None else self.values.astype(dtype)
+
+    def __len__(self) -> int:
+        return len(self.values)
+
+
+def test_target_names_are_kept_through_the_model_file(tmp_path):
+    X, Y = _toy()
+    model = greedygp.SparseGPRegressor(n_active=10, n_em_iter=0)
+    model.fit(X, NamedColumns(Y, ["tau1", "tau2", "tau3"]))
+    assert list(model.target_names_) == ["tau1", "tau2", "tau3"]
+    model.save(tmp_path / "m.ggp")
+    assert list(greedygp.load(tmp_path / "m.ggp").target_names_) == ["tau1", "tau2", "tau3"]
+    model.fit(X, Y)  # a refit without names forgets the old ones
+    assert not hasattr(model, "target_names_")
+    model.save(tmp_path / "plain.ggp")
+    assert not hasattr(greedygp.load(tmp_path / "plain.ggp"), "target_names_")
