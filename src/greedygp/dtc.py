@@ -59,7 +59,12 @@ class DTCState:
     dtype : {"float64", "float32"} or None
         Precision of ``V`` and of the products with it (default float64). The
         m x m factors ``L``, ``L_M``, the vector ``b`` and the n-vectors ``c``,
-        ``p``, ``u2`` stay float64; the duplicate threshold is keyed by this dtype.
+        ``p``, ``u2`` stay float64; the duplicate threshold is keyed by this dtype
+        (``sqrt(eps)``: 3.4e-4 sf2 in float32, which capped real SARCOS at 931
+        active points). float32 is for experiments only and :func:`greedygp.em.fit_dtc`
+        never uses it: step 4's Schur complement ``sn2 I + V_J V_J^T - P^T P``
+        cancels down to ``~sn2``, and float32 sums of ``V V_J^T`` over n rows
+        lose that (on SARCOS with a lower threshold its Cholesky failed).
     track_u2 : bool
         Keep ``u2`` (hence ``s``) up to date at every insertion. Only the ``ig`` and
         ``cs`` criteria read it; without it an insertion skips the ``[B, m] x [m, n]``
