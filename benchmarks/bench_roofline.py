@@ -59,16 +59,16 @@ def load_package(source: Path, name: str) -> ModuleType:
     return module
 
 
-def gemm_rate(dtype: type, m: int, chunk: int = 8192, repeats: int = 3) -> float:
+def gemm_rate(dtype: type, m: int, clock, chunk: int = 8192, repeats: int = 3) -> float:
     """Best-of GFLOP/s of an ``[m, m] x [m, chunk]`` product (the steps' main shape)."""
     rng = np.random.default_rng(0)
     A = rng.standard_normal((m, m)).astype(dtype)
     B = rng.standard_normal((m, chunk)).astype(dtype)
     best = np.inf
     for _ in range(repeats):
-        start = time.perf_counter()
+        start = clock()
         A @ B
-        best = min(best, time.perf_counter() - start)
+        best = min(best, clock() - start)
     return 2.0 * m * m * chunk / best / 1e9
 
 
@@ -81,34 +81,43 @@ def synthetic(n: int, d: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     return X, (y - y.mean()) / y.std()
 
 
-def time_steps(pkg: ModuleType, X, y, m: int, batch: int, dtype: str, steps) -> dict:
-    """Seconds per step for package ``pkg`` (fixed hyperparameters, ME, blocks of ``batch``)."""
+def time_steps(pkg: ModuleType, X, y, m: int, batch: int, dtype: str, steps, clock) -> dict:
+    """Seconds per step for package ``pkg`` (fixed hyperparameters, ME, blocks of ``batch``).
+
+    float32 applies to the two NLL + gradient steps only (as in the estimator);
+    selection and rebuild are then not repeated.
+    """
     d = X.shape[1]
     hyp = pkg.kernels.Hyperparameters.from_values(np.sqrt(d), 1.0, 0.01, d)
     extra = {} if dtype == "float64" else {"dtype": dtype}
     out: dict[str, float] = {}
-    state = pkg.dtc.DTCState(X, y, hyp, m, **extra)
+    state = pkg.dtc.DTCState(X, y, hyp, m)
+    if hasattr(state, "track_u2"):
+        state.track_u2 = False  # as fit_dtc does for ME
     selector = pkg.criteria.Selector("me", rng=np.random.default_rng(1))
-    start = time.perf_counter()
+    start = clock()
     pkg.em.grow(state, selector, m, batch)
-    out["select"] = time.perf_counter() - start
+    out["select"] = clock() - start
     active = state.active_set.copy()
     if "rebuild" in steps:
-        start = time.perf_counter()
+        start = clock()
         pkg.em.rebuild(state, hyp)
-        out["rebuild"] = time.perf_counter() - start
+        out["rebuild"] = clock() - start
     del state
     gc.collect()
     if "dtc_nll_grad" in steps:
-        start = time.perf_counter()
+        start = clock()
         pkg.dtc.negative_log_likelihood(hyp.to_vector(), X, y, active, **extra)
-        out["dtc_nll_grad"] = time.perf_counter() - start
+        out["dtc_nll_grad"] = clock() - start
         gc.collect()
     if "fitc_nll_grad" in steps:
-        start = time.perf_counter()
+        start = clock()
         pkg.fitc.fitc_nll_and_grad(hyp, X[active], X, y, **extra)
-        out["fitc_nll_grad"] = time.perf_counter() - start
+        out["fitc_nll_grad"] = clock() - start
         gc.collect()
+    if dtype != "float64":
+        out.pop("select", None)
+        out.pop("rebuild", None)
     return {k: v for k, v in out.items() if k in steps}
 
 
@@ -122,6 +131,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--steps", default=",".join(STEPS))
     parser.add_argument("--dtype", default="float64", help="float64, float32 or both")
     parser.add_argument("--baseline-src", type=Path, default=None)
+    parser.add_argument(
+        "--clock",
+        choices=("wall", "cpu"),
+        default="wall",
+        help="cpu: process CPU time (with one BLAS thread, robust to other jobs' load)",
+    )
     parser.add_argument(
         "--max-v-gb", type=float, default=4.5, help="skip cases whose V exceeds this (fp64 GB)"
     )
@@ -141,11 +156,13 @@ def main(argv: list[str] | None = None) -> None:
         impls.append(("baseline", base, "float64"))
     impls += [("current", greedygp, dt) for dt in dtypes]
 
+    clock = time.perf_counter if args.clock == "wall" else time.process_time
+    print(f"clock: {args.clock}")
     rates = {}
     for t in threads:
         with threadpool_limits(limits=t, user_api="blas"):
             for dt in (np.float64, np.float32):
-                rates[(t, np.dtype(dt).name)] = gemm_rate(dt, max(ms))
+                rates[(t, np.dtype(dt).name)] = gemm_rate(dt, max(ms), clock)
     print("\nGEMM rate [m, m] x [m, 8192], GFLOP/s")
     for (t, dt), r in rates.items():
         print(f"  {dt:8s} threads={t:2d}  {r:7.1f}")
@@ -165,9 +182,7 @@ def main(argv: list[str] | None = None) -> None:
             for t in threads:
                 with threadpool_limits(limits=t, user_api="blas"):
                     for label, pkg, dt in impls:
-                        Xd = X.astype(dt) if dt != "float64" else X
-                        yd = y.astype(dt) if dt != "float64" else y
-                        times = time_steps(pkg, Xd, yd, m, args.batch, dt, steps)
+                        times = time_steps(pkg, X, y, m, args.batch, dt, steps, clock)
                         for step, sec in times.items():
                             bound = 3.0 * n * m * m
                             rate = rates[(t, dt)] if dt == "float32" else rates[(t, "float64")]
