@@ -166,3 +166,43 @@ def test_lgp_rejects_bad_parameters():
         LocalGPRegressor(generation_threshold=1.5, **HYP).fit(X, y)
     with pytest.raises(ValueError, match="max_local_size"):
         LocalGPRegressor(max_local_size=0, **HYP).fit(X, y)
+
+
+# --- the Fig. 3 driver's shared hyperparameters --------------------------------------------
+
+
+def _fig3_module():
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    bench = Path(__file__).resolve().parents[1] / "benchmarks"
+    sys.path.insert(0, str(bench))
+    spec = importlib.util.spec_from_file_location("bench_paper_fig3_h", bench / "paper_fig3.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_fig3_hyperparameters_come_from_x_hyper_and_are_cached(tmp_path):
+    from greedygp.datasets import Dataset
+
+    fig3 = _fig3_module()
+    X, y, Xt, ft = _data(n=120)
+    Y, Yt = np.column_stack([y, -y]), np.column_stack([ft, -ft])
+    ds = Dataset("toy", X, Y, Xt, Yt, X_hyper=X[:50], Y_hyper=Y[:50])
+    cache = tmp_path / "hyp.json"
+    hyp, seconds = fig3.shared_hyperparameters(ds, 1, cache, n_subset=80, seed=0)
+    ref = subset_hyperparameters(X[:50], -y[:50], random_state=0)
+    np.testing.assert_allclose(hyp["lengthscale"], ref["lengthscale"])
+    assert hyp["noise_var"] == pytest.approx(ref["noise_var"]) and seconds > 0
+    # the second call reads the cache (same values, same recorded time)
+    assert fig3.shared_hyperparameters(ds, 1, cache, n_subset=80, seed=0)[1] == seconds
+    # without X_hyper: the random rows ExactGPRegressor(n_subset, seed) would use
+    plain = Dataset("plain", X, Y, Xt, Yt)
+    hyp2, _ = fig3.shared_hyperparameters(plain, 0, cache, n_subset=80, seed=3)
+    rows = np.sort(np.random.default_rng(3).choice(120, 80, replace=False))
+    np.testing.assert_array_equal(ExactGPRegressor(n_subset=80, random_state=3, max_iter=0)
+                                  .fit(X, y).subset_, rows)
+    ref2 = subset_hyperparameters(X[rows], y[rows], random_state=3)
+    np.testing.assert_allclose(hyp2["lengthscale"], ref2["lengthscale"])
