@@ -31,7 +31,8 @@ VARIANTS = {
         "-DWRAP_MALLOC",
         "-Wl,--wrap=malloc,--wrap=calloc,--wrap=realloc,--wrap=free",
     ],
-    "tsan": ["-O1", "-fsanitize=thread"],
+    # ifunc resolvers (multi-versioning) run before ThreadSanitizer is initialised
+    "tsan": ["-O1", "-fsanitize=thread", "-DGGRT_NO_MULTIVERSION"],
     "asan": ["-O1", "-fsanitize=address,undefined", "-fno-sanitize-recover=all"],
 }
 

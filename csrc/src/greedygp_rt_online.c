@@ -23,6 +23,16 @@
 #include <stdlib.h>
 #include <string.h>
 
+/* Function multi-versioning as in greedygp_rt.c (GCC >= 11, x86-64 glibc: ifunc):
+ * x86-64-v4 (AVX-512) and x86-64-v3 (AVX2 + FMA) versions of the hot loops next to
+ * the baseline. -DGGRT_NO_MULTIVERSION turns it off. */
+#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__) && __GNUC__ >= 11 && \
+    defined(__linux__) && defined(__GLIBC__) && !defined(GGRT_NO_MULTIVERSION)
+#define ONLINE_HOT __attribute__((target_clones("arch=x86-64-v4", "arch=x86-64-v3", "default")))
+#else
+#define ONLINE_HOT
+#endif
+
 #define NO_PIN ((size_t)3)
 /* inputs are standardised into a stack buffer of this many doubles (load checks d) */
 #define STACK_D 64
@@ -102,6 +112,7 @@ static double read_f64(const unsigned char *p) {
 
 /* ------------------------------------------------------------ linear algebra */
 /* x <- L^-1 x, L packed by columns */
+ONLINE_HOT
 static void forward_solve(const double *L, size_t m, double *x) {
     for (size_t j = 0; j < m; j++) {
         const double *col = L + col_start(m, j);
@@ -112,6 +123,7 @@ static void forward_solve(const double *L, size_t m, double *x) {
 }
 
 /* x <- L^-T x */
+ONLINE_HOT
 static void back_solve_transposed(const double *L, size_t m, double *x) {
     for (size_t jj = m; jj-- > 0;) {
         const double *col = L + col_start(m, jj);
@@ -129,6 +141,7 @@ static void prediction_vector(const online_output *o, const online_copy *c, doub
 }
 
 /* x <- L^-1 x and y <- L^-1 y in one pass over L */
+ONLINE_HOT
 static void forward_solve2(const double *L, size_t m, double *x, double *y) {
     for (size_t j = 0; j < m; j++) {
         const double *col = L + col_start(m, j);
@@ -149,6 +162,7 @@ static double sum_squares(const double *x, size_t m) {
 }
 
 /* A (packed by columns) <- chol(A) in place; 0 on success */
+ONLINE_HOT
 static int cholesky_in_place(double *A, size_t m) {
     for (size_t j = 0; j < m; j++) {
         double *col = A + col_start(m, j);
@@ -166,6 +180,7 @@ static int cholesky_in_place(double *A, size_t m) {
 }
 
 /* k_i = sf2 exp(-0.5 ||z/ell - a_i/ell||^2) for standardised z */
+ONLINE_HOT
 static void kernel_vector(const online_output *o, size_t d, const double *z, double *kvec) {
     for (size_t i = 0; i < o->m; i++) {
         const double *a = o->scaled_act + i * d;
@@ -205,6 +220,7 @@ static size_t free_copy(online_output *o) {
  * (fused into the Givens sweep for forgetting = 1): *mean, *latent get the
  * standardised mean and latent variance.
  */
+ONLINE_HOT
 static int update_standardised(ggrt_online *model, online_output *o, const double *z, double y,
                                double *v, double *w, double *mean, double *latent) {
     const size_t m = o->m;

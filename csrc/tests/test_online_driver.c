@@ -406,6 +406,13 @@ static double now_us(void) {
     return (double)ts.tv_sec * 1e6 + (double)ts.tv_nsec * 1e-3;
 }
 
+/* CPU time of this thread: the step's cost without the time it was descheduled */
+static double thread_cpu_us(void) {
+    struct timespec ts;
+    clock_gettime(CLOCK_THREAD_CPUTIME_ID, &ts);
+    return (double)ts.tv_sec * 1e6 + (double)ts.tv_nsec * 1e-3;
+}
+
 static int cmp_double(const void *a, const void *b) {
     double x = *(const double *)a, y = *(const double *)b;
     return (x > y) - (x < y);
@@ -441,14 +448,19 @@ static int bench(const char *path, double lam, size_t n, size_t threads) {
     size_t d = ggrt_online_n_features(model), k = ggrt_online_n_outputs(model);
     const size_t warm = 10, total = n + warm;
     double *rows = random_rows(total + 1, d + k), *t = malloc(n * sizeof(double));
+    double *cpu = calloc(n, sizeof(double));
     double mean[64];
     if (threads == 0) {
         for (size_t i = 0; i < total; i++) {
             const double *r = rows + i * (d + k);
-            double t0 = now_us();
+            double c0 = thread_cpu_us(), t0 = now_us();
             if (ggrt_online_step(model, r, r + d, r + d + k, mean, NULL) != GGRT_OK)
                 die("step", 0);
-            if (i >= warm) t[i - warm] = now_us() - t0;
+            double t1 = now_us(), c1 = thread_cpu_us();
+            if (i >= warm) {
+                t[i - warm] = t1 - t0;
+                cpu[i - warm] = c1 - c0;
+            }
         }
     } else {
         if (threads != k) die("threads must be 0 or n_outputs", 0);
@@ -473,17 +485,19 @@ static int bench(const char *path, double lam, size_t n, size_t threads) {
         free(args);
     }
     qsort(t, n, sizeof(double), cmp_double);
+    qsort(cpu, n, sizeof(double), cmp_double);
     double t_refresh = now_us();
     ggrt_online_refresh(model);
     t_refresh = now_us() - t_refresh;
     size_t p99 = (size_t)ceil(0.99 * (double)n) - 1;
     printf("m %zu k %zu lambda %g threads %zu n %zu p50_us %.1f p99_us %.1f max_us %.1f "
-           "refresh_us %.1f\n",
+           "cpu_p50_us %.1f cpu_p99_us %.1f refresh_us %.1f\n",
            ggrt_online_n_active(model, 0), k, lam, threads, n, t[n / 2], t[p99], t[n - 1],
-           t_refresh);
+           cpu[n / 2], cpu[p99], t_refresh);
     ggrt_online_free(model);
     free(rows);
     free(t);
+    free(cpu);
     return 0;
 }
 
