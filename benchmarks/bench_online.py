@@ -341,7 +341,7 @@ def main() -> None:
     sar.add_argument("--em", type=int, default=3)
     sar.add_argument("--n-initial", type=int, default=2000)
     sar.add_argument("--n-stream", type=int, default=42484)
-    sar.add_argument("--frequencies", type=int, nargs="+", default=[150])
+    sar.add_argument("--frequencies", type=int, nargs="*", default=[150])
     sar.add_argument("--refit", action="store_true", help="also the batch refit reference")
     sar.add_argument("--out", default=None)
     gro = sub.add_parser("growth")
