@@ -31,6 +31,16 @@ pytestmark = pytest.mark.skipif(
 )
 
 RTOL = 1e-12
+# GGRT_LOAD_COMPACT_VARIANCE: relative error of a variance (the issue-11 target), and
+# absolute error relative to the prior y_scale^2 (sf2 + sn2). float32 alone fails both
+# on these models (up to 1e-4 relative, 3e-7 absolute), and float32 with an 8-bit
+# correction fails on the fitted model of test_against_estimator (5e-4 relative).
+COMPACT_RTOL, COMPACT_ATOL = 1e-5, 1e-9
+
+
+def _assert_compact_variance(got: np.ndarray, ref: np.ndarray, vscale: np.ndarray) -> None:
+    np.testing.assert_array_less(np.abs(got - ref), COMPACT_RTOL * ref + 1e-300)
+    np.testing.assert_array_less(np.abs(got - ref), COMPACT_ATOL * vscale)
 
 
 def _kernel(Z1: np.ndarray, Z2: np.ndarray, hyp: Hyperparameters) -> np.ndarray:
@@ -131,8 +141,8 @@ def _inputs(rng: np.random.Generator, contents: ModelFileContents, n: int) -> np
     ("d", "k", "m"),
     [(1, 1, 1), (3, 2, 7), (21, 7, 50), (5, 3, [1, 9, 300]), (21, 2, 257), (70, 1, 40)],
 )
-@pytest.mark.parametrize("solve_variance", [False, True])
-def test_matches_reference(tmp_path, d, k, m, solve_variance):
+@pytest.mark.parametrize("variance_mode", ["factor", "solves", "compact"])
+def test_matches_reference(tmp_path, d, k, m, variance_mode):
     rng = np.random.default_rng(zlib.crc32(repr((d, k, m)).encode()))
     contents = random_model(rng, d, k, m)
     path = tmp_path / "model.ggp"
@@ -140,17 +150,22 @@ def test_matches_reference(tmp_path, d, k, m, solve_variance):
     X = _inputs(rng, contents, 40)
     ref_mean, ref_lat, ref_noisy = reference_predict(contents, X)
 
-    with RealtimePredictor.load(path, solve_variance=solve_variance) as rt:
+    with RealtimePredictor.load(path, solve_variance=variance_mode == "solves",
+                                compact_variance=variance_mode == "compact") as rt:
         assert rt.n_features == d and rt.n_outputs == k and rt.has_variance
-        assert rt.variance_method == ["solves" if solve_variance else "factor"] * k
+        assert rt.variance_method == [variance_mode] * k
         assert rt.n_active == ([m] * k if isinstance(m, int) else m)
         mean_b, lat_b, noisy_b = rt.predict_batch(X, variance=True)
         scale = _mean_scale(contents, X)
         vscale = _var_scale(contents)
         np.testing.assert_array_less(np.abs(mean_b - ref_mean), RTOL * scale)
         vscale = np.broadcast_to(vscale, lat_b.shape)
-        np.testing.assert_array_less(np.abs(lat_b - ref_lat), RTOL * vscale)
-        np.testing.assert_array_less(np.abs(noisy_b - ref_noisy), RTOL * vscale)
+        if variance_mode == "compact":
+            _assert_compact_variance(lat_b, ref_lat, vscale)
+            _assert_compact_variance(noisy_b, ref_noisy, vscale)
+        else:
+            np.testing.assert_array_less(np.abs(lat_b - ref_lat), RTOL * vscale)
+            np.testing.assert_array_less(np.abs(noisy_b - ref_noisy), RTOL * vscale)
         # and to 1e-12 relative to itself wherever the sum cancels by less than 100x
         ok = np.abs(ref_mean) >= 1e-2 * scale
         assert ok.mean() > 0.3
@@ -491,14 +506,19 @@ def test_against_estimator(tmp_path):
     loaded_mean = np.asarray(greedygp.load(path).predict(Xt)).reshape(len(Xt), -1)
     np.testing.assert_array_equal(loaded_mean, mean_py)
     contents = read_model(path)
-    for solve_variance in (False, True):
-        with RealtimePredictor.load(path, solve_variance=solve_variance) as rt:
-            assert rt.variance_method == ["solves" if solve_variance else "factor"] * 2
+    for mode in ("factor", "solves", "compact"):
+        with RealtimePredictor.load(path, solve_variance=mode == "solves",
+                                    compact_variance=mode == "compact") as rt:
+            assert rt.variance_method == [mode] * 2
             mean_c, latent_c, noisy_c = rt.predict_batch(Xt, variance=True)
         np.testing.assert_array_less(np.abs(mean_c - mean_py), RTOL * _mean_scale(contents, Xt))
         vscale = np.broadcast_to(_var_scale(contents), latent_c.shape)
-        np.testing.assert_array_less(np.abs(latent_c - std_py**2), RTOL * vscale)
-        np.testing.assert_array_less(np.abs(noisy_c - noisy_std_py**2), RTOL * vscale)
+        if mode == "compact":
+            _assert_compact_variance(latent_c, std_py**2, vscale)
+            _assert_compact_variance(noisy_c, noisy_std_py**2, vscale)
+        else:
+            np.testing.assert_array_less(np.abs(latent_c - std_py**2), RTOL * vscale)
+            np.testing.assert_array_less(np.abs(noisy_c - noisy_std_py**2), RTOL * vscale)
 
 
 # ------------------------------------------------------------- copies and pickling
@@ -658,3 +678,15 @@ def test_c_version_comes_from_the_header_macros():
     parts = [re.search(rf"#define GGRT_VERSION_{p} (\d+)", text).group(1)
              for p in ("MAJOR", "MINOR", "PATCH")]
     assert c_version() == ".".join(parts)
+
+
+def test_compact_variance_flag_errors():
+    data = encode_model(random_model(np.random.default_rng(24), 2, 1, 5))
+    with pytest.raises(ValueError, match="exclusive"):
+        RealtimePredictor.from_bytes(data, solve_variance=True, compact_variance=True)
+    with RealtimePredictor.from_bytes(data, compact_variance=True) as rt:
+        assert rt.variance_method == ["compact"]
+    # a mean-only file: the flag changes nothing
+    data = encode_model(random_model(np.random.default_rng(24), 2, 1, 5, variance=False))
+    with RealtimePredictor.from_bytes(data, compact_variance=True) as rt:
+        assert rt.variance_method == ["none"]

@@ -1,14 +1,15 @@
 /*
  * Latency of greedygp_rt predictions, one call at a time, as a controller sees it.
  *
- *   ggrt_bench MODEL INPUTS N_CALLS [N_CALLS_VARIANCE [SECONDS_VARIANCE [solves]]]
+ *   ggrt_bench MODEL INPUTS N_CALLS [N_CALLS_VARIANCE [SECONDS_VARIANCE [solves|compact]]]
  *
  * The variance mode stops after N_CALLS_VARIANCE calls or SECONDS_VARIANCE seconds
  * (default: no limit), whichever comes first. With the environment variable
  * GGRT_BENCH_PERIOD_US=P each call starts on the next multiple of P microseconds
  * (clock_nanosleep), as in a periodic control loop, instead of back to back.
  * With "solves" the model is loaded with GGRT_LOAD_SOLVE_VARIANCE (two exact triangular
- * solves per output and call instead of the precomputed factor).
+ * solves per output and call instead of the precomputed factor), with "compact" with
+ * GGRT_LOAD_COMPACT_VARIANCE (the factor in 5 bytes per entry).
  * INPUTS is a file of raw little-endian doubles, [n_inputs][n_features]; the calls
  * cycle through them. Each call is timed with clock_gettime(CLOCK_MONOTONIC) (the
  * timer itself costs ~20-40 ns). Prints one JSON object per mode (mean, mean+var):
@@ -41,13 +42,19 @@ static double pct(const double *sorted, size_t n, double p) {
 int main(int argc, char **argv) {
     if (argc < 4 || argc > 7) {
         fprintf(stderr, "usage: %s MODEL INPUTS N_CALLS [N_CALLS_VARIANCE [SECONDS_VARIANCE "
-                "[solves]]]\n", argv[0]);
+                "[solves|compact]]]\n", argv[0]);
         return 2;
     }
     double var_budget_ns = argc >= 6 ? atof(argv[5]) * 1e9 : 0.0;
     char err[512];
     ggrt_model *model = NULL;
-    unsigned flags = (argc == 7 && strcmp(argv[6], "solves") == 0) ? GGRT_LOAD_SOLVE_VARIANCE : 0u;
+    unsigned flags = 0u;
+    if (argc == 7 && strcmp(argv[6], "solves") == 0) flags = GGRT_LOAD_SOLVE_VARIANCE;
+    else if (argc == 7 && strcmp(argv[6], "compact") == 0) flags = GGRT_LOAD_COMPACT_VARIANCE;
+    else if (argc == 7) {
+        fprintf(stderr, "unknown variance mode %s (solves or compact)\n", argv[6]);
+        return 2;
+    }
     double l0 = now_ns();
     if (ggrt_load_file_ex(argv[1], flags, &model, err, sizeof err) != GGRT_OK) {
         fprintf(stderr, "%s\n", err);
@@ -56,7 +63,8 @@ int main(int argc, char **argv) {
     double load_s = (now_ns() - l0) * 1e-9;
     size_t n_factor = 0;
     for (size_t j = 0; j < ggrt_n_outputs(model); j++)
-        n_factor += ggrt_variance_method(model, j) == GGRT_VARIANCE_FACTOR;
+        n_factor += ggrt_variance_method(model, j) == GGRT_VARIANCE_FACTOR ||
+                    ggrt_variance_method(model, j) == GGRT_VARIANCE_COMPACT;
     printf("{\"load_s\": %.3f, \"outputs_with_factor\": %zu, \"outputs\": %zu}\n", load_s,
            n_factor, ggrt_n_outputs(model));
     size_t d = ggrt_n_features(model), k = ggrt_n_outputs(model);

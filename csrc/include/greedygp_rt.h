@@ -110,16 +110,25 @@ GGRT_API int ggrt_load_memory(const void *data, size_t size, ggrt_model **out, c
 #define GGRT_LOAD_SOLVE_VARIANCE 1u /* variance by two exact triangular solves per call
                                        (as written in docs/model-format.md) instead of
                                        the precomputed factor T (see ggrt_variance_method) */
+#define GGRT_LOAD_COMPACT_VARIANCE 2u /* store the precomputed factor T in 6 bytes per
+                                       entry instead of 8: float32 plus a 16-bit correction
+                                       scaled per row (T ~ hi + q * scale_i), products
+                                       accumulated in double. 3/4 of the memory traffic of
+                                       the variance; relative error up to a few 1e-6
+                                       instead of 1e-9 on fitted models (docs/realtime.md,
+                                       "Accuracy"). Exclusive with
+                                       GGRT_LOAD_SOLVE_VARIANCE */
 
 /*
- * As ggrt_load_file() / ggrt_load_memory(), with flags (0 or GGRT_LOAD_SOLVE_VARIANCE).
+ * As ggrt_load_file() / ggrt_load_memory(), with flags (0, GGRT_LOAD_SOLVE_VARIANCE or
+ * GGRT_LOAD_COMPACT_VARIANCE).
  *
  * By default a variance model precomputes, per output, one lower triangular T with
  * ||T k||^2 = ||L^-1 k||^2 - sn2 ||L_M^-1 L^-1 k||^2 (O(m^3) at load), so that the
  * variance costs one triangular matrix-vector product: half the memory traffic of the
  * two solves and no dependency chain. Where T does not exist numerically (I - sn2 M^-1
  * not positive definite, which a fitted model never gives), that output falls back to
- * the solves.
+ * the solves (in double, also under GGRT_LOAD_COMPACT_VARIANCE).
  */
 GGRT_API int ggrt_load_file_ex(const char *path, unsigned flags, ggrt_model **out, char *err,
                                size_t err_len);
@@ -136,9 +145,11 @@ GGRT_API size_t ggrt_n_outputs(const ggrt_model *model);
 GGRT_API size_t ggrt_n_active(const ggrt_model *model, size_t j);
 /* 1 when the file holds the variance factors, else 0. */
 GGRT_API int ggrt_has_variance(const ggrt_model *model);
-/* How output j computes its variance: 0 (none), GGRT_VARIANCE_FACTOR, GGRT_VARIANCE_SOLVES. */
+/* How output j computes its variance: 0 (none), GGRT_VARIANCE_FACTOR, GGRT_VARIANCE_SOLVES,
+ * GGRT_VARIANCE_COMPACT (the factor in 6 bytes per entry, GGRT_LOAD_COMPACT_VARIANCE). */
 #define GGRT_VARIANCE_FACTOR 1
 #define GGRT_VARIANCE_SOLVES 2
+#define GGRT_VARIANCE_COMPACT 3
 GGRT_API int ggrt_variance_method(const ggrt_model *model, size_t j);
 /*
  * Number of doubles of workspace a variance prediction needs (the largest active set,

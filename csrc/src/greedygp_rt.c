@@ -14,6 +14,11 @@
  *                       latent variance is sf2 - ||T k||^2, one triangular mat-vec
  *                       (half the data of two solves, no dependency chain); see
  *                       build_variance_factor()
+ *   T_hi, T_q, T_scale  GGRT_LOAD_COMPACT_VARIANCE: T ~ T_hi + T_q * T_scale[row], float32
+ *                       [m(m+1)/2] and int16 [m(m+1)/2] in T's storage (6 of its 8 bytes
+ *                       per entry), the per-row scales [m] in L_M's (unused with T); the
+ *                       reconstruction error is at most max_row |T - T_hi| / 65534, about
+ *                       2^-40 max_row |T|, against 2^-25 |T| for float32 alone
  *   L, LM  [m(m+1)/2]   the two packed Cholesky factors as in the file, used by exact
  *                       forward solves instead when GGRT_LOAD_SOLVE_VARIANCE is given or
  *                       the factor T does not exist (I - sn2 M^-1 not positive definite)
@@ -51,8 +56,10 @@
 #define GGRT_PRAGMA(...) _Pragma(#__VA_ARGS__)
 #define GGRT_SIMD GGRT_PRAGMA(omp simd)
 #define GGRT_SIMD_SUM(v) GGRT_PRAGMA(omp simd reduction(+ : v))
+#define GGRT_SIMD_SUM2(a, b) GGRT_PRAGMA(omp simd reduction(+ : a, b))
 #define GGRT_SIMD_SUM4(a, b, c, d) GGRT_PRAGMA(omp simd reduction(+ : a, b, c, d))
 #else
+#define GGRT_SIMD_SUM2(a, b)
 #define GGRT_SIMD
 #define GGRT_SIMD_SUM(v)
 #define GGRT_SIMD_SUM4(a, b, c, d)
@@ -65,8 +72,13 @@ typedef struct ggrt_output {
     size_t m, m_pad;
     double y_mean, y_scale, sf2, sn2;
     double var_scale; /* y_scale^2 */
-    int method;       /* GGRT_VARIANCE_FACTOR: L holds T; GGRT_VARIANCE_SOLVES: L, LM */
+    int method;       /* GGRT_VARIANCE_FACTOR: L holds T; GGRT_VARIANCE_COMPACT: T_hi, T_q
+                         (in L's storage) and T_scale (in LM's) hold T; GGRT_VARIANCE_SOLVES:
+                         L, LM */
     const double *s, *zt, *alpha2, *L, *LM;
+    const float *T_hi;         /* [m(m+1)/2] float32(T), packed by rows */
+    const int16_t *T_q;        /* [m(m+1)/2] round((T - T_hi) / T_scale[row]) */
+    const double *T_scale;     /* [m] per row: max |T - T_hi| / 32767 */
 } ggrt_output;
 
 struct ggrt_model {
@@ -231,6 +243,7 @@ static double *arena_doubles(arena *a, uint64_t count) {
  * the start of the arena. Returns a status; the message is in e.
  */
 static int build_variance_factor(ggrt_output *o, double *T);
+static int compact_factor(ggrt_output *o, double *L, double *LM, uint64_t tri);
 
 static int parse(const unsigned char *p, size_t size, unsigned flags_in, arena *a, errsink *e) {
     if (size < HEADER_SIZE + TRAILER_SIZE)
@@ -407,12 +420,18 @@ static int parse(const unsigned char *p, size_t size, unsigned flags_in, arena *
             o->alpha2 = alpha2;
             o->L = L;
             o->LM = LM;
+            o->T_hi = NULL;
+            o->T_q = NULL;
+            o->T_scale = NULL;
             o->method = has_var ? GGRT_VARIANCE_SOLVES : 0;
             if (has_var && !(flags_in & GGRT_LOAD_SOLVE_VARIANCE)) {
                 int vr = build_variance_factor(o, L);
                 if (vr == GGRT_E_NOMEM)
                     return fail(e, GGRT_E_NOMEM, "cannot allocate load-time buffers");
-                if (vr == GGRT_OK) {
+                if (vr == GGRT_OK && (flags_in & GGRT_LOAD_COMPACT_VARIANCE)) {
+                    if (compact_factor(o, L, LM, tri) != GGRT_OK)
+                        return fail(e, GGRT_E_NOMEM, "cannot allocate load-time buffers");
+                } else if (vr == GGRT_OK) {
                     o->method = GGRT_VARIANCE_FACTOR;
                 } else { /* no factor: restore L (overwritten) for the exact solves */
                     for (uint64_t i = 0; i < tri; i++) L[i] = rdf64(p + l_at + 8u * i);
@@ -453,6 +472,15 @@ static int load_named(const unsigned char *p, size_t size, unsigned flags, ggrt_
     return GGRT_OK;
 }
 
+static int check_load_flags(unsigned flags, errsink *e) {
+    if (flags & ~(unsigned)(GGRT_LOAD_SOLVE_VARIANCE | GGRT_LOAD_COMPACT_VARIANCE))
+        return fail(e, GGRT_E_ARGUMENT, "unknown load flags 0x%x", flags);
+    if ((flags & GGRT_LOAD_SOLVE_VARIANCE) && (flags & GGRT_LOAD_COMPACT_VARIANCE))
+        return fail(e, GGRT_E_ARGUMENT,
+                    "GGRT_LOAD_SOLVE_VARIANCE and GGRT_LOAD_COMPACT_VARIANCE are exclusive");
+    return GGRT_OK;
+}
+
 int ggrt_load_memory(const void *data, size_t size, ggrt_model **out, char *err,
                      size_t err_len) {
     return ggrt_load_memory_ex(data, size, 0u, out, err, err_len);
@@ -469,8 +497,8 @@ int ggrt_load_memory_ex(const void *data, size_t size, unsigned flags, ggrt_mode
     if (!out) return fail(&e, GGRT_E_ARGUMENT, "out is NULL");
     *out = NULL;
     if (!data) return fail(&e, GGRT_E_ARGUMENT, "data is NULL");
-    if (flags & ~(unsigned)GGRT_LOAD_SOLVE_VARIANCE)
-        return fail(&e, GGRT_E_ARGUMENT, "unknown load flags 0x%x", flags);
+    int rc = check_load_flags(flags, &e);
+    if (rc != GGRT_OK) return rc;
     return load_named((const unsigned char *)data, size, flags, out, &e);
 }
 
@@ -596,14 +624,14 @@ int ggrt_load_file_ex(const char *path, unsigned flags, ggrt_model **out, char *
     if (!out) return fail(&e, GGRT_E_ARGUMENT, "out is NULL");
     *out = NULL;
     if (!path) return fail(&e, GGRT_E_ARGUMENT, "path is NULL");
-    if (flags & ~(unsigned)GGRT_LOAD_SOLVE_VARIANCE)
-        return fail(&e, GGRT_E_ARGUMENT, "unknown load flags 0x%x", flags);
+    int rc = check_load_flags(flags, &e);
+    if (rc != GGRT_OK) return rc;
 #if defined(_WIN32)
     model_file mf = {NULL};
 #else
     model_file mf = {-1};
 #endif
-    int rc = load_file_checked(&mf, path, flags, out, &e);
+    rc = load_file_checked(&mf, path, flags, out, &e);
     file_close(&mf);
     return rc;
 }
@@ -839,6 +867,52 @@ static int build_variance_factor(ggrt_output *o, double *T) {
     return rc;
 }
 
+/*
+ * Replace the double factor T (packed by rows in L) with its compact form:
+ * T_hi = float32(T) and T_q = round((T - T_hi) / scale_i) in [-32767, 32767] (int16)
+ * in L's storage, scale_i = max_j |T_ij - T_hi,ij| / 32767 in LM's storage (both unused
+ * once T exists). Goes through a temporary of 6 m(m+1)/2 bytes; GGRT_E_NOMEM if it
+ * cannot be allocated. (An 8-bit correction is not enough: on a fitted SARCOS model,
+ * m = 1000, the variance's cancellation sf2 - ||T k||^2 left errors up to 2e-3.)
+ */
+static int compact_factor(ggrt_output *o, double *L, double *LM, uint64_t tri) {
+    const size_t m = o->m, n = (size_t)tri;
+    unsigned char *tmp = (unsigned char *)malloc(6u * n);
+    if (!tmp) return GGRT_E_NOMEM;
+    float *hi = (float *)(void *)tmp;
+    int16_t *q = (int16_t *)(void *)(tmp + 4u * n);
+    const double *row = L;
+    float *hrow = hi;
+    int16_t *qrow = q;
+    for (size_t i = 0; i < m; i++) {
+        double rmax = 0.0;
+        for (size_t j = 0; j <= i; j++) {
+            hrow[j] = (float)row[j];
+            const double r = fabs(row[j] - (double)hrow[j]);
+            if (r > rmax) rmax = r;
+        }
+        const double scale = rmax / 32767.0;
+        for (size_t j = 0; j <= i; j++) {
+            double v = scale > 0.0 ? (row[j] - (double)hrow[j]) / scale : 0.0;
+            v = v > 32767.0 ? 32767.0 : (v < -32767.0 ? -32767.0 : v);
+            qrow[j] = (int16_t)lrint(v);
+        }
+        LM[i] = scale;
+        row += i + 1;
+        hrow += i + 1;
+        qrow += i + 1;
+    }
+    memcpy(L, tmp, 6u * n);
+    free(tmp);
+    o->T_hi = (const float *)(const void *)L;
+    o->T_q = (const int16_t *)(const void *)((const unsigned char *)L + 4u * n);
+    o->T_scale = LM;
+    o->L = NULL;
+    o->LM = NULL;
+    o->method = GGRT_VARIANCE_COMPACT;
+    return GGRT_OK;
+}
+
 /* -------------------------------------------------------------- prediction */
 
 /*
@@ -952,6 +1026,32 @@ static double tri_matvec_norm2_packed(const double *T, size_t m, const double *v
     return norm2;
 }
 
+/*
+ * ||T v||^2 for the compact factor, T ~ T_hi + T_q * scale[row] (see compact_factor):
+ * per row, the float32 part and the int16 correction are dotted with v in double and
+ * combined, s_i = (T_hi v)_i + scale_i (T_q v)_i.
+ */
+GGRT_HOT
+static double tri_matvec_norm2_compact(const float *T_hi, const int16_t *T_q,
+                                       const double *scale, size_t m, const double *v) {
+    double norm2 = 0.0;
+    const float *hrow = T_hi;
+    const int16_t *qrow = T_q;
+    for (size_t i = 0; i < m; i++) {
+        double s_hi = 0.0, s_q = 0.0;
+        GGRT_SIMD_SUM2(s_hi, s_q)
+        for (size_t j = 0; j <= i; j++) {
+            s_hi += (double)hrow[j] * v[j];
+            s_q += (double)qrow[j] * v[j];
+        }
+        const double s = s_hi + scale[i] * s_q;
+        norm2 += s * s;
+        hrow += i + 1;
+        qrow += i + 1;
+    }
+    return norm2;
+}
+
 /* v <- P^-1 v for a lower triangular P packed by rows; returns ||P^-1 v||^2. */
 GGRT_HOT
 static double forward_solve_packed(const double *P, size_t m, double *v) {
@@ -991,6 +1091,9 @@ static int predict_output(const ggrt_model *model, size_t j, const double *x, do
         double lat;
         if (o->method == GGRT_VARIANCE_FACTOR) {
             lat = sf2 - sf2 * sf2 * tri_matvec_norm2_packed(o->L, o->m, work);
+        } else if (o->method == GGRT_VARIANCE_COMPACT) {
+            lat = sf2 - sf2 * sf2 * tri_matvec_norm2_compact(o->T_hi, o->T_q, o->T_scale, o->m,
+                                                             work);
         } else {
             const double w2 = forward_solve_packed(o->L, o->m, work);
             const double u2 = forward_solve_packed(o->LM, o->m, work);

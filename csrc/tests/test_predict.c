@@ -20,8 +20,10 @@ static void check_model(size_t d, size_t k, const size_t *ms, int has_var, int n
     tu_model mod = tu_random_model(d, k, ms, has_var);
     tu_buf file = tu_encode(&mod);
     check_loaded(&mod, &file, 0u, n_inputs, has_var ? GGRT_VARIANCE_FACTOR : 0);
-    if (has_var)
+    if (has_var) {
         check_loaded(&mod, &file, GGRT_LOAD_SOLVE_VARIANCE, n_inputs, GGRT_VARIANCE_SOLVES);
+        check_loaded(&mod, &file, GGRT_LOAD_COMPACT_VARIANCE, n_inputs, GGRT_VARIANCE_COMPACT);
+    }
     free(file.p);
     tu_free_model(&mod);
 }
@@ -104,8 +106,15 @@ static void check_loaded(const tu_model *modp, const tu_buf *filep, unsigned fla
                 double vs = tu_var_scale(&mod, j);
                 double el = fabs(lat[j] - rl) / vs, en = fabs(noisy[j] - rn) / vs;
                 if (el > worst_var) worst_var = el;
-                CHECK(el <= RTOL && en <= RTOL, "out %zu: latent %.17g ref %.17g noisy %.17g ref %.17g",
+                /* the compact factor (6 bytes per entry): 1e-5 relative to the variance
+                 * itself and 1e-9 to the prior (docs/realtime.md, "Accuracy") */
+                const int compact = (flags & GGRT_LOAD_COMPACT_VARIANCE) != 0;
+                const double tol = compact ? 1e-9 : RTOL;
+                CHECK(el <= tol && en <= tol, "out %zu: latent %.17g ref %.17g noisy %.17g ref %.17g",
                       j, lat[j], rl, noisy[j], rn);
+                if (compact)
+                    CHECK(fabs(lat[j] - rl) <= 1e-5 * rl + 1e-300, "out %zu: compact latent "
+                          "%.17g ref %.17g", j, lat[j], rl);
                 CHECK(lat[j] >= 0 && noisy[j] > lat[j], "variance signs");
             }
         }
@@ -148,8 +157,11 @@ static void check_api_errors(void) {
     CHECK(ggrt_load_file("/", &model, err, sizeof err) == GGRT_E_IO, "directory");
     CHECK(ggrt_load_memory(file.p, file.len, &model, NULL, 0) == GGRT_OK, "load without err");
     ggrt_model *other = NULL;
-    CHECK(ggrt_load_memory_ex(file.p, file.len, 2u, &other, err, sizeof err) == GGRT_E_ARGUMENT,
+    CHECK(ggrt_load_memory_ex(file.p, file.len, 4u, &other, err, sizeof err) == GGRT_E_ARGUMENT,
           "unknown flag");
+    CHECK(ggrt_load_memory_ex(file.p, file.len,
+                              GGRT_LOAD_SOLVE_VARIANCE | GGRT_LOAD_COMPACT_VARIANCE, &other, err,
+                              sizeof err) == GGRT_E_ARGUMENT && !other, "exclusive flags");
     CHECK(ggrt_load_file_ex("x", 4u, &other, err, sizeof err) == GGRT_E_ARGUMENT && !other,
           "unknown flag (file)");
     CHECK(ggrt_variance_method(model, 2) == 0 && ggrt_variance_method(NULL, 0) == 0, "method");

@@ -40,6 +40,12 @@ int main(void) {
         fprintf(stderr, "load: %s\n", err);
         return 1;
     }
+    ggrt_model *compact = NULL; /* the compact variance factor takes another code path */
+    if (ggrt_load_memory_ex(file.p, file.len, GGRT_LOAD_COMPACT_VARIANCE, &compact, err,
+                            sizeof err) != GGRT_OK) {
+        fprintf(stderr, "load (compact): %s\n", err);
+        return 1;
+    }
     const size_t d = 21, k = 3, wl = ggrt_workspace_size(model);
     double *X = tu_xmalloc(N_IN * d * sizeof(double));
     double *work = tu_xmalloc(wl * sizeof(double));
@@ -56,6 +62,7 @@ int main(void) {
         for (size_t r = 0; r < N_IN; r++) {
             ggrt_predict(model, X + r * d, got, NULL, NULL, NULL, 0);
             ggrt_predict(model, X + r * d, got, got + k, got + 2 * k, work, wl);
+            ggrt_predict(compact, X + r * d, got, got + k, got + 2 * k, work, wl);
         }
     ggrt_predict_batch(model, N_IN, X, got, NULL, NULL, NULL, 0, NULL);
     double bad_x[21] = {NAN};
@@ -82,6 +89,7 @@ int main(void) {
         double bm[N_IN * 3], bl[N_IN * 3], bn[N_IN * 3];
         if (ggrt_predict_batch(model, N_IN, X, bm, bl, bn, work, wl, NULL) != GGRT_OK) ok = 0;
         if (ggrt_predict(model, bad_x, got, NULL, NULL, NULL, 0) != GGRT_E_INPUT) ok = 0;
+        if (ggrt_predict(compact, X, got, got + k, got + 2 * k, work, wl) != GGRT_OK) ok = 0;
         char status = ok ? 'Y' : 'N';
         if (write(fds[1], &status, 1) != 1) syscall(SYS_exit, 4);
         syscall(SYS_exit, 0);
@@ -97,6 +105,7 @@ int main(void) {
     CHECK(nread == 1 && status == 'Y', "child predictions wrong or failed");
 
     ggrt_free(model);
+    ggrt_free(compact);
     free(X), free(work), free(expect), free(got), free(file.p);
     tu_free_model(&mod);
     if (tu_failures) {

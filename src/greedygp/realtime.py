@@ -188,6 +188,13 @@ def c_version() -> str:
     return _load_library().ggrt_version().decode()
 
 
+def _load_flags(solve_variance: bool, compact_variance: bool) -> int:
+    """The ``GGRT_LOAD_*`` flags of greedygp_rt.h for the two load options."""
+    if solve_variance and compact_variance:
+        raise ValueError("solve_variance and compact_variance are exclusive")
+    return (1 if solve_variance else 0) | (2 if compact_variance else 0)
+
+
 class _LoadedModel:
     """Owner of one C model handle; frees it exactly once, when garbage collected.
 
@@ -231,7 +238,8 @@ class RealtimePredictor:
         Whether the file holds the factors needed for the predictive variance.
     variance_method : list of str
         Per output: ``"factor"`` (one precomputed triangular factor, the default),
-        ``"solves"`` (two triangular solves per call) or ``"none"``.
+        ``"compact"`` (that factor in 5 bytes per entry), ``"solves"`` (two triangular solves
+        per call) or ``"none"``.
 
     Examples
     --------
@@ -259,7 +267,7 @@ class RealtimePredictor:
         self.n_outputs = int(lib.ggrt_n_outputs(handle))
         self.n_active = [int(lib.ggrt_n_active(handle, j)) for j in range(self.n_outputs)]
         self.has_variance = bool(lib.ggrt_has_variance(handle))
-        names = {0: "none", 1: "factor", 2: "solves"}
+        names = {0: "none", 1: "factor", 2: "solves", 3: "compact"}
         self.variance_method = [
             names.get(int(lib.ggrt_variance_method(handle, j)), "?") for j in range(self.n_outputs)
         ]
@@ -268,7 +276,9 @@ class RealtimePredictor:
         self._work = np.zeros(max(self._work_len, 1))
 
     @classmethod
-    def load(cls, path: str | os.PathLike, solve_variance: bool = False) -> RealtimePredictor:
+    def load(
+        cls, path: str | os.PathLike, solve_variance: bool = False, compact_variance: bool = False
+    ) -> RealtimePredictor:
         """Load and validate a model file.
 
         Parameters
@@ -278,6 +288,11 @@ class RealtimePredictor:
             Compute the variance by two triangular solves per output and call (the
             formula of ``docs/model-format.md`` verbatim) instead of precomputing, at
             load, one triangular factor per output that halves the work per call.
+        compact_variance : bool, default False
+            Keep that factor in float32 (``GGRT_LOAD_FP32_VARIANCE``): half its memory
+            traffic, the variance's cost, for a relative error of about 1e-6 to 1e-5
+            instead of 1e-12 (``docs/realtime.md``, "Accuracy"). Exclusive with
+            ``solve_variance``.
 
         Returns
         -------
@@ -294,20 +309,23 @@ class RealtimePredictor:
         lib = _load_library()
         handle = _c_void_p()
         err = ctypes.create_string_buffer(_ERR_LEN)
-        rc = lib.ggrt_load_file_ex(os.fsencode(os.fspath(path)), int(bool(solve_variance)),
+        rc = lib.ggrt_load_file_ex(os.fsencode(os.fspath(path)),
+                                   _load_flags(solve_variance, compact_variance),
                                    ctypes.byref(handle), err, _ERR_LEN)
         if rc != 0:
             raise RealtimeError(rc, err.value.decode("utf-8", "replace"))
         return cls(_LoadedModel(lib, int(handle.value)))
 
     @classmethod
-    def from_bytes(cls, data: bytes, solve_variance: bool = False) -> RealtimePredictor:
+    def from_bytes(
+        cls, data: bytes, solve_variance: bool = False, compact_variance: bool = False
+    ) -> RealtimePredictor:
         """Load and validate a model from the bytes of a model file (see :meth:`load`)."""
         lib = _load_library()
         data = bytes(data)
         handle = _c_void_p()
         err = ctypes.create_string_buffer(_ERR_LEN)
-        rc = lib.ggrt_load_memory_ex(data, len(data), int(bool(solve_variance)),
+        rc = lib.ggrt_load_memory_ex(data, len(data), _load_flags(solve_variance, compact_variance),
                                      ctypes.byref(handle), err, _ERR_LEN)
         if rc != 0:
             raise RealtimeError(rc, err.value.decode("utf-8", "replace"))
