@@ -285,3 +285,22 @@ def test_growth_rule_validation():
         GrowthRule(0)
     with pytest.raises(ValueError, match="growth_error"):
         GrowthRule(5, error=-1.0)
+
+
+def test_growth_with_forgetting_and_two_outputs_saves_and_loads(tmp_path):
+    X0, Y0 = _data(100, 0, k=2)
+    X1, Y1 = _data(60, 5, shift=25.0, k=2)
+    model = SparseGPRegressor(
+        n_active=8, n_em_iter=1, random_state=0, max_active=11, forgetting=0.98, growth_error=1.0
+    ).fit(X0, Y0)
+    for i in range(len(X1)):
+        model.partial_fit(X1[i : i + 1], Y1[i : i + 1])
+    assert all(8 < out.n_active <= 11 for out in model.predictors_)
+    for state in model._online:  # S, r and L_M stay consistent through growth and removal
+        M = state.S + state.noise_var * np.eye(state.m)
+        np.testing.assert_allclose(state.L_M @ state.L_M.T, M, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(state.L_M @ state.b, state.r, rtol=1e-9, atol=1e-12)
+    path = tmp_path / "grown.ggp"
+    model.save(path)
+    loaded = greedygp.load(path)
+    np.testing.assert_allclose(loaded.predict(X1), model.predict(X1), rtol=1e-12)
