@@ -249,6 +249,8 @@ def fit_dtc(
     m_step_max_samples : int or None
         If set and ``n`` is larger, each M-step evaluates the NLL on the active
         points plus a fresh random subset of the others, this many rows in all.
+        A step that lowers the NLL on that subset but raises it on all ``n`` rows
+        is undone, so the NLL on all rows never rises in an M-step.
     chunk_size : int
         Rows per block in the streamed NLL and gradient.
     rng : numpy.random.Generator or None
@@ -306,6 +308,8 @@ def fit_dtc(
     def do_m_step(state: DTCState) -> DTCState:
         nonlocal hyp, done_m_steps
         active = state.active_set.copy()
+        rows = subset_rows(active)
+        nll_all_rows = state.negative_log_likelihood()
         with plan.limit(plan.blas3):
             new_hyp, _, _, accepted = m_step(
                 X,
@@ -314,15 +318,24 @@ def fit_dtc(
                 hyp,
                 max_iter=m_step_iter,
                 chunk_size=chunk_size,
-                rows=subset_rows(active),
+                rows=rows,
                 dtype=dtype,
             )
         done_m_steps += 1
         if accepted:
+            with plan.limit(plan.blas3):
+                state = rebuild(state, new_hyp)
+            if rows is not None and state.negative_log_likelihood() > nll_all_rows:
+                # Lower on the row subset but higher on all n rows: not a generalized-EM
+                # step (Sec. III-C). Once m nears m_step_max_samples the subset is mostly
+                # the criterion's own active points, and such steps drove IG's
+                # hyperparameters away at m = 2000 (docs/results.md, "IG/CS at m = 2000").
+                accepted = False
+                with plan.limit(plan.blas3):
+                    state = rebuild(state, hyp)
+        if accepted:
             result.n_m_step_accepted += 1
             hyp = new_hyp
-            with plan.limit(plan.blas3):
-                state = rebuild(state, hyp)
         result.nll_trace.append(state.negative_log_likelihood())
         emit("m_step", state.m, result.nll_trace[-1])
         return state

@@ -1,0 +1,60 @@
+"""M-steps on a row subset (``m_step_max_samples``) never raise the NLL on all rows.
+
+The subset is the active points plus random others; once ``m`` nears the subset size
+it is mostly the criterion's own points, and a step that helps there can hurt on all
+rows (docs/results.md, "IG/CS at m = 2000"). Such a step must be undone.
+"""
+
+import numpy as np
+from reference import smooth_problem
+
+from greedygp import em
+from greedygp.criteria import Selector
+from greedygp.dtc import negative_log_likelihood
+from greedygp.kernels import Hyperparameters
+
+
+def start(d: int = 3) -> Hyperparameters:
+    return Hyperparameters.from_values(np.full(d, 1.5), 1.0, 0.05, d)
+
+
+def test_a_subset_step_that_raises_the_all_rows_nll_is_undone(monkeypatch):
+    X, y = smooth_problem(200, noise=0.05)
+    hyp0 = start()
+    bad = Hyperparameters.from_values(np.full(3, 0.05), 1.0, 1e-5, 3)  # far worse on all rows
+
+    def subset_says_better(X, y, active, hyperparameters, **kwargs):
+        assert kwargs["rows"] is not None  # the subset path is the one under test
+        return bad, 0.0, -1.0, True
+
+    monkeypatch.setattr(em, "m_step", subset_says_better)
+    result = em.fit_dtc(X, y, hyp0, n_active=40, selector=Selector("ig"), n_em_iter=4,
+                        m_step_max_samples=60, rng=np.random.default_rng(0))
+    np.testing.assert_array_equal(result.hyperparameters.to_vector(), hyp0.to_vector())
+    assert result.n_m_step_accepted == 0
+    assert result.state.hyperparameters.noise_var == hyp0.noise_var
+
+
+def test_subset_m_steps_never_raise_the_all_rows_nll(monkeypatch):
+    X, y = smooth_problem(240, noise=0.05, seed=2)
+    real_m_step = em.m_step
+    before: list[float] = []
+
+    def recording_m_step(X, y, active, hyperparameters, **kwargs):
+        before.append(negative_log_likelihood(hyperparameters.to_vector(), X, y, active)[0])
+        return real_m_step(X, y, active, hyperparameters, **kwargs)
+
+    after: list[float] = []
+
+    def callback(progress: em.Progress) -> None:
+        if progress.stage == "m_step":
+            after.append(progress.nll)
+
+    monkeypatch.setattr(em, "m_step", recording_m_step)
+    for criterion in ("ig", "cs", "me"):
+        before.clear()
+        after.clear()
+        em.fit_dtc(X, y, start(), n_active=60, selector=Selector(criterion), n_em_iter=6,
+                   m_step_max_samples=70, rng=np.random.default_rng(1), callback=callback)
+        assert len(before) == len(after) == 6
+        np.testing.assert_array_less(np.array(after), np.array(before) + 1e-8 * np.abs(before))
