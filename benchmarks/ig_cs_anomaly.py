@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -72,6 +73,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--n-train", type=int, default=None)
     p.add_argument("--data-root", default=None)
     p.add_argument("--out", default="results/ig_cs_anomaly")
+    p.add_argument("--tag", default="",
+                   help="suffix for the em keys, e.g. the code version a rerun tests")
     p.add_argument("--report", action="store_true", help="only print the tables")
     p.add_argument("--tiny", action="store_true", help="smoke configuration (seconds)")
     a = p.parse_args(argv)
@@ -107,6 +110,16 @@ def hyp_summary(hyp: Hyperparameters) -> dict[str, Any]:
         "signal_var": hyp.signal_var,
         "noise_var": hyp.noise_var,
     }
+
+
+def code_version() -> str:
+    """``git describe --dirty`` of the checkout (records which engine produced a number)."""
+    try:
+        return subprocess.run(["git", "describe", "--always", "--dirty", "--abbrev=12"],
+                              capture_output=True, text=True, timeout=10,
+                              cwd=Path(__file__).resolve().parent).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
 
 
 # ------------------------------------------------------------------ fitting
@@ -151,6 +164,7 @@ def fit_record(problem: Problem, criterion: str, m: int, *, n_em_iter: int,
     final = est.predictors_[0].hyperparameters
     active = est.active_set_[0]
     return {
+        "code_version": code_version(),
         "criterion": criterion, "m": m, "dof": problem.dof, "n_em_iter": n_em_iter,
         "m_step_max_samples": m_step_max_samples, "seed": seed, "fit_time": fit_time,
         **problem.scores(est),
@@ -276,7 +290,8 @@ def run_dof(a: argparse.Namespace, out: Path, problem: Problem, first: bool) -> 
         return record
 
     def em(criterion: str, m: int, rows: int | None = a.m_step_max_samples) -> dict[str, Any]:
-        key = em_key(criterion, m, dof, rows, a.m_step_max_samples)
+        key = em_key(criterion, m, dof, rows, a.m_step_max_samples) + (
+            f"-{a.tag}" if a.tag else "")
         return once("em", key, lambda: fit_record(
             problem, criterion, m, n_em_iter=a.n_em_iter, m_step_max_samples=rows))
 
