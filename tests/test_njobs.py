@@ -8,7 +8,7 @@ from reference import smooth_problem
 from threadpoolctl import threadpool_info
 
 from greedygp import SparseGPRegressor
-from greedygp._parallel import ThreadPlan, map_outputs, output_generators, worker_count
+from greedygp._parallel import ThreadPlan, busy, map_outputs, output_generators, worker_count
 
 
 def rough_problem(n, seed=0, d=3):
@@ -81,7 +81,8 @@ def test_map_outputs_keeps_order_and_splits_threads():
         return j * j
 
     assert map_outputs(fit_one, 4, n_jobs=1, blas_threads=None) == [0, 1, 4, 9]
-    assert all(plan == ThreadPlan(blas2=1, blas3=None) for plan, _ in seen)
+    expect = ThreadPlan(blas2=1, blas3=1 if busy() else None)
+    assert all(plan == expect for plan, _ in seen)
     seen.clear()
     assert map_outputs(fit_one, 4, n_jobs=2, blas_threads=2) == [0, 1, 4, 9]
     # two workers share two threads: one each, set once for the whole parallel section
@@ -99,7 +100,16 @@ def test_small_blocks_select_on_one_blas_thread(batch_size, expect_one):
             threads.append(max(i["num_threads"] for i in info))
 
     pool = max(i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas")
+    if busy():
+        pool = 1  # the default plan stays on one thread on an oversubscribed machine
     X, y = smooth_problem(200)
     SparseGPRegressor(n_active=64, batch_size=batch_size, n_em_iter=1, callback=callback).fit(X, y)
     assert threads
     assert set(threads) == ({1} if expect_one else {pool})
+
+
+def test_busy_compares_the_load_with_the_cores(monkeypatch):
+    monkeypatch.setattr("os.getloadavg", lambda: (9.0, 9.0, 9.0))
+    assert busy(2) and not busy(16)
+    monkeypatch.setattr("os.getloadavg", lambda: (2.4, 0.0, 0.0))
+    assert not busy(2)  # a fit's own two threads

@@ -25,7 +25,7 @@ from typing import TypeVar
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-__all__ = ["ThreadPlan", "map_outputs", "output_generators", "worker_count"]
+__all__ = ["ThreadPlan", "busy", "map_outputs", "output_generators", "worker_count"]
 
 T = TypeVar("T")
 
@@ -54,6 +54,23 @@ class ThreadPlan:
             return
         with threadpool_limits(limits=int(threads), user_api="blas"):
             yield
+
+
+def busy(cores: int | None = None) -> bool:
+    """Whether other processes keep the cores busy: 1-minute load above ``cores + 0.5``.
+
+    On a machine that other jobs oversubscribe, OpenBLAS's spinning threads made
+    even matrix-matrix phases 3-4x slower than one thread (docs/benchmarks.md,
+    "Threads"); the default plan then stays on one thread. A fit's own threads add
+    at most ``cores`` to the load, so they alone never trigger it. Without a load
+    average (not Unix) the machine counts as not busy.
+    """
+    cores = cores if cores is not None else (os.cpu_count() or 1)
+    try:
+        load = os.getloadavg()[0]
+    except (OSError, AttributeError):
+        return False
+    return load > cores + 0.5
 
 
 def worker_count(n_jobs: int | None, n_outputs: int) -> int:
@@ -97,7 +114,8 @@ def map_outputs(
     n_jobs : int or None
         See :func:`worker_count`.
     blas_threads : int or None
-        Upper limit on BLAS threads in all (``None``: the pool's current size).
+        Upper limit on BLAS threads in all. ``None``: the pool's current size, or
+        one thread while the machine is :func:`busy`.
 
     Returns
     -------
@@ -105,6 +123,8 @@ def map_outputs(
         The results in output order.
     """
     workers = worker_count(n_jobs, n_outputs)
+    if blas_threads is None and busy():
+        blas_threads = 1
     if workers == 1:
         plan = ThreadPlan(blas2=1, blas3=blas_threads)
         return [fit_one(j, plan) for j in range(n_outputs)]

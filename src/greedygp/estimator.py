@@ -86,7 +86,8 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         ``OPENBLAS_NUM_THREADS``). Within it, matrix-vector phases (insertions in
         blocks smaller than 16, e.g. the paper's B = 1) run on one thread, where
         more threads only add overhead, and matrix-matrix phases (M-steps,
-        rebuilds, large blocks) on all of them (docs/benchmarks.md, "Threads").
+        rebuilds, large blocks) on all of them, or on one while the 1-minute load
+        average exceeds the core count (docs/benchmarks.md, "Threads").
     n_jobs : int or None, default=None
         Outputs fitted at the same time (scikit-learn's meaning: ``None`` is 1,
         ``-1`` all cores). The BLAS threads are split between them, so the cores
