@@ -7,11 +7,17 @@ call at a time:
 - ``C mean`` / ``C mean+var``: ``ggrt_predict`` from C (``csrc/bench/ggrt_bench.c``,
   compiled here with the flags ``setup.py`` uses), as a C/C++ controller sees it;
   ``C mean+var (solves)`` loads with ``GGRT_LOAD_SOLVE_VARIANCE`` (two triangular
-  solves per output instead of the precomputed factor);
+  solves per output instead of the precomputed factor), ``C mean+var (compact)`` with
+  ``GGRT_LOAD_COMPACT_VARIANCE`` (the factor in 6 bytes per entry instead of 8; the
+  ``C mean+var`` row, timed in the same run, is the default 8-byte layout);
 - ``ctypes mean`` / ``ctypes mean+var``: ``greedygp.realtime.RealtimePredictor.predict``
   from Python, as the robot example's control loop sees it;
 - ``Python predict`` / ``Python predict std``: ``greedygp.load(path).predict(x[None])``
   (``return_std=True``), the Python library.
+
+For the compact layout it also prints the largest relative error of the latent and
+the noisy variance against ``greedygp.load(path).predict(X, return_std=True)`` on 256
+of the inputs (the target is 1e-5).
 
 It prints the machine, the versions, the number of calls of every row, and min,
 median, p99 and max in microseconds (min: the cost without interference from other
@@ -117,6 +123,20 @@ def make_model(m: int, rng: np.random.Generator):
     return ModelFileContents(np.zeros(D), np.ones(D), outputs, meta)
 
 
+def compact_accuracy(path: Path, est, X: np.ndarray) -> dict:
+    """Largest relative error of the compact layout's variances against Python's."""
+    from greedygp.realtime import RealtimePredictor
+
+    with RealtimePredictor.load(path, compact_variance=True) as rt:
+        assert set(rt.variance_method) == {"compact"}, rt.variance_method
+        _, latent, noisy = rt.predict_batch(X, variance=True)
+    _, std = est.predict(X, return_std=True)
+    _, noisy_std = est.predict(X, return_std=True, include_noise=True)
+    std, noisy_std = std.reshape(latent.shape), noisy_std.reshape(noisy.shape)
+    return {"latent_rel_err": float(np.max(np.abs(latent - std**2) / std**2)),
+            "noisy_rel_err": float(np.max(np.abs(noisy - noisy_std**2) / noisy_std**2))}
+
+
 def stats(times_us: np.ndarray) -> dict:
     return {"calls": int(times_us.size), "min_us": float(times_us.min()),
             "median_us": float(np.median(times_us)),
@@ -138,10 +158,13 @@ def time_python(fn, X: np.ndarray, n_calls: int) -> dict:
 
 
 def run_c(exe: Path, model: Path, inputs: Path, n_mean: int, n_var: int, var_seconds: float,
-          solves: bool, prefix: tuple[str, ...] = (), period_us: float = 0.0) -> list:
+          solves: bool = False, prefix: tuple[str, ...] = (), period_us: float = 0.0,
+          compact: bool = False) -> list:
     cmd = [*prefix, str(exe), str(model), str(inputs), str(n_mean), str(n_var), str(var_seconds)]
     if solves:
         cmd.append("solves")
+    elif compact:
+        cmd.append("compact")
     env = dict(os.environ)
     if period_us > 0:
         env["GGRT_BENCH_PERIOD_US"] = str(period_us)
@@ -204,12 +227,19 @@ def main(argv: list[str] | None = None) -> int:
             solve_run = run_c(exe, path, inputs, 10, args.calls, args.var_seconds / 2,
                               solves=True)
             rows.append(("C mean+var (solves)", solve_run[2]))
+            compact_run = run_c(exe, path, inputs, 10, args.calls, args.var_seconds,
+                                compact=True)
+            rows.append(("C mean+var (compact)", compact_run[2]))
             if args.rt:
                 rt_run = run_c(exe, path, inputs, args.calls, args.calls,
                                min(args.var_seconds, 15.0), solves=False,
                                prefix=("chrt", "-f", "80"))
                 rows.append(("C mean, SCHED_FIFO", rt_run[1]))
                 rows.append(("C mean+var, SCHED_FIFO", rt_run[2]))
+                rt_compact = run_c(exe, path, inputs, 10, args.calls,
+                                   min(args.var_seconds, 15.0), compact=True,
+                                   prefix=("chrt", "-f", "80"))
+                rows.append(("C m+var compact, FIFO", rt_compact[2]))
                 # a 1 kHz control loop: each call starts on the next millisecond
                 n_loop = min(args.calls, 20_000)
                 loop_run = run_c(exe, path, inputs, n_loop, n_loop, n_loop * 1e-3 / 2,
@@ -223,13 +253,17 @@ def main(argv: list[str] | None = None) -> int:
                 lambda x, rt=rt: rt.predict(x, variance=True), X, min(n_var, 5000))))
             rt.close()
             est = greedygp.load(path)
+            accuracy = compact_accuracy(path, est, X[:256])
+            results.setdefault("compact_accuracy", []).append({"m": m, **accuracy})
             rows.append(("Python predict", time_python(
                 lambda x, est=est: est.predict(x[None, :]), X, args.py_calls)))
             n_std = max(20, args.py_calls // (10 if m >= 1000 else 2))
             rows.append(("Python predict std", time_python(
                 lambda x, est=est: est.predict(x[None, :], return_std=True), X, n_std)))
 
-            print(f"\nm = {m}  (C load with variance factor: {load_s:.2f} s)")
+            print(f"\nm = {m}  (C load with variance factor: {load_s:.2f} s; compact layout: "
+                  f"max relative error against Python, latent variance "
+                  f"{accuracy['latent_rel_err']:.2e}, noisy {accuracy['noisy_rel_err']:.2e})")
             print(f"{'implementation':<27}{'calls':>8}{'min µs':>10}{'median µs':>11}"
                   f"{'p99 µs':>11}{'max µs':>11}")
             for name, r in rows:
