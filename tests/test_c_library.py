@@ -18,9 +18,17 @@ CSRC = Path(__file__).resolve().parents[1] / "csrc"
 
 
 def _c_compiler() -> str | None:
-    for name in (os.environ.get("CC"), "cc", "gcc", "clang"):
-        if name and shutil.which(name):
-            return name
+    """The C compiler CMake would use, if it runs (``CC=false`` means none)."""
+    names = [os.environ["CC"]] if os.environ.get("CC") else ["cc", "gcc", "clang"]
+    for name in names:
+        if shutil.which(name.split()[0]):
+            try:
+                ok = subprocess.run([*name.split(), "--version"], capture_output=True,
+                                    timeout=30).returncode == 0
+            except (OSError, subprocess.TimeoutExpired):
+                ok = False
+            if ok:
+                return name
     return None
 
 
