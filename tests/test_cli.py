@@ -137,3 +137,18 @@ def test_demo_data_is_deterministic():
     for x, y in zip(a, b, strict=True):
         np.testing.assert_array_equal(x, y)
     assert a[0].shape == (100, 6) and a[1].shape == (100, 2)
+
+
+def test_header_names_win_over_slices_and_repeated_names_are_refused(tmp_path, capsys):
+    rng = np.random.default_rng(1)
+    data = rng.normal(size=(40, 3))
+    path = tmp_path / "odd.csv"
+    np.savetxt(path, data, delimiter=",", header="x:1,u,y", comments="")
+    argv = ["fit", str(path), "--targets", "y", "--inputs", "x:1", "-o", str(tmp_path / "m.ggp")]
+    assert main([*argv, "--n-active", "5", "--n-em-iter", "0", "-q"]) == 0
+    assert list(greedygp.load(tmp_path / "m.ggp").feature_names_in_) == ["x:1"]
+    np.savetxt(path, data, delimiter=",", header="a,a,y", comments="")
+    assert main([*argv[:3], "y", "-o", str(tmp_path / "n.ggp"), "-q"]) == 2
+    assert "repeats the column name(s) a" in capsys.readouterr().err
+    assert main([*argv[:3], "y", "--inputs", "a", "-o", str(tmp_path / "n.ggp"), "-q"]) == 2
+    assert "more than one column named 'a'" in capsys.readouterr().err

@@ -129,7 +129,11 @@ def select_columns(table: np.ndarray, spec: str, names: list[str] | None, what: 
     k = table.shape[1]
     chosen: list[int] = []
     for part in (p.strip() for p in spec.split(",") if p.strip()):
-        if ":" in part:
+        if names is not None and part in names:  # a header name wins, even "a:b" or "-1"
+            if names.count(part) > 1:
+                raise CLIError(f"--{what}: the header has more than one column named {part!r}")
+            chosen.append(names.index(part))
+        elif ":" in part:
             bounds = part.split(":")
             try:
                 if len(bounds) > 3:
@@ -142,8 +146,6 @@ def select_columns(table: np.ndarray, spec: str, names: list[str] | None, what: 
                     f"--{what}: {part!r} is not a slice like 0:21, -7: or 0:21:2"
                 ) from None
             chosen.extend(range(k)[slice(*values)])
-        elif names is not None and part in names:
-            chosen.append(names.index(part))
         else:
             try:
                 index = int(part)
