@@ -21,7 +21,6 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-HEADER = ROOT / "csrc" / "include" / "greedygp_rt.h"
 
 
 def _run(cmd: list[str], timeout: float, **kwargs) -> subprocess.CompletedProcess:
@@ -98,14 +97,15 @@ def test_wheels_install_into_a_fresh_venv_with_and_without_a_compiler(tmp_path):
     env_dir = tmp_path / "venv"
     venv.EnvBuilder(with_pip=True).create(env_dir)
     python = str(env_dir / ("Scripts" if os.name == "nt" else "bin") / "python")
-    run_env = dict(env, HEADER=str(HEADER), PYTHONNOUSERSITE="1")
+    header = src / "csrc" / "include" / "greedygp_rt.h"  # the header the wheels were built with
+    run_env = dict(env, PYTHONNOUSERSITE="1")
     run_env.pop("PYTHONPATH", None)
     work = tmp_path / "run"  # not the source tree: greedygp must come from site-packages
     work.mkdir()
     tests = [str(ROOT / "tests" / "test_realtime.py")]
 
     _run([python, "-m", "pip", "install", "-q", str(wheel_py), "pytest"], 900, env=run_env)
-    out = _run([python, "-c", _CHECK_NO_C.replace("HEADER", repr(str(HEADER)))], 300,
+    out = _run([python, "-c", _CHECK_NO_C.replace("HEADER", repr(str(header)))], 300,
                env=run_env, cwd=work)
     assert "pure-python ok" in out.stdout
     skipped = _run([python, "-m", "pytest", "-q", "-rs", "-p", "no:cacheprovider", *tests], 600,
@@ -114,7 +114,7 @@ def test_wheels_install_into_a_fresh_venv_with_and_without_a_compiler(tmp_path):
 
     _run([python, "-m", "pip", "install", "-q", "--force-reinstall", "--no-deps", str(wheel_c)],
          900, env=run_env)
-    out = _run([python, "-c", _CHECK_C.replace("HEADER", repr(str(HEADER)))], 300, env=run_env,
+    out = _run([python, "-c", _CHECK_C.replace("HEADER", repr(str(header)))], 300, env=run_env,
                cwd=work)
     assert "c ok" in out.stdout
     passed = _run([python, "-m", "pytest", "-q", "-p", "no:cacheprovider", *tests], 900,
