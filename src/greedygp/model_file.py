@@ -18,6 +18,7 @@ value is a :class:`ModelFileError`, never a crash further on.
 
 from __future__ import annotations
 
+import errno
 import json
 import math
 import os
@@ -372,8 +373,10 @@ def write_atomically(path: str | os.PathLike, data: bytes) -> None:
     """
     target = Path(os.path.realpath(path))
     if target.is_dir():
-        raise IsADirectoryError(21, "is a directory, not a file to write", str(path))
+        raise IsADirectoryError(errno.EISDIR, "is a directory, not a file to write", str(path))
     directory = target.parent
+    if not directory.is_dir():
+        raise FileNotFoundError(errno.ENOENT, "the folder does not exist", str(directory))
     for leftover in _stale_temporary_files(directory, target.name):
         try:
             leftover.unlink()
@@ -569,7 +572,7 @@ def read_model(
             os.set_blocking(fd, True)
         with os.fdopen(fd, "rb", buffering=0) as handle:
             fd = -1  # the file object owns it now
-            header = _read_exactly(handle, _HEADER.size, name)
+            header = _read_exactly(handle, _HEADER.size)
             if len(header) < _HEADER.size:
                 raise ModelFileError(
                     f"{name}: only {len(header)} bytes, too short to be a greedygp model"
@@ -598,7 +601,7 @@ def read_model(
     return decode_model(data, name)
 
 
-def _read_exactly(handle, nbytes: int, name: str) -> bytes:
+def _read_exactly(handle, nbytes: int) -> bytes:
     """Up to ``nbytes`` from ``handle``, fewer only at end of file."""
     buffer = bytearray(nbytes)
     got = _read_into(handle, memoryview(buffer))
