@@ -647,3 +647,12 @@ def test_defect7_info_and_predict_report_bad_metadata_in_one_line(
     for argv in (["info", bad], ["predict", bad, path]):
         code, _, err = run_cli(argv, capsys)
         assert_one_line_error(code, err, "metadata")
+
+
+def test_defect9_saving_into_a_missing_folder_names_the_folder(tmp_path):
+    with pytest.raises(FileNotFoundError, match="the folder does not exist") as info:
+        fitted().save(tmp_path / "missing" / "m.ggp")
+    assert info.value.filename == str(tmp_path / "missing")
+    with pytest.raises(IsADirectoryError):
+        fitted().save(tmp_path)
+    assert list(tmp_path.iterdir()) == []
