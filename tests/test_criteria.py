@@ -138,3 +138,25 @@ def test_diverse_block_skips_explained_candidates():
     block = choose_diverse_block(state, ranked, 4, min_novelty=0.5)
     assert block.tolist() == [0, 1, 2, 3]
     assert choose_diverse_block(state, ranked, 4, min_novelty=0.0).tolist() == [0, 30, 1, 31]
+
+
+@pytest.mark.parametrize("grown_by", ["ig", "cs"])
+def test_ig_cs_scores_after_many_insertions_match_dense(grown_by):
+    """After 200 rank-one updates with a small noise, the O(1) scores read from the
+    state agree with the same formulas on the dense posterior (docs/results.md,
+    "IG/CS at m = 2000", checks this at m = 2000 on SARCOS)."""
+    from greedygp.criteria import cs_score
+    from greedygp.em import grow
+
+    X, y = smooth_problem(400, d=4, seed=5, noise=0.03)
+    ell, sf2, sn2 = np.full(4, 0.7), 1.0, 1e-3
+    state = DTCState(X, y, Hyperparameters.from_values(ell, sf2, sn2, 4), capacity=200)
+    grow(state, Selector(grown_by), 200, 1)
+    ref = DenseDTC(X, y, state.active_set, ell, sf2, sn2)
+    cand = np.flatnonzero(state.candidate_mask())
+    r, p, s = y[cand] - ref.c[cand], np.maximum(ref.p[cand], 0.0), ref.s[cand]
+    dense = {"ig": ig_score(r, p, (s - p) / sn2, sn2), "cs": cs_score(r, p, s, sn2)}
+    for name, expect in dense.items():
+        score = Selector(name).scores(state, cand)
+        np.testing.assert_allclose(score, expect, rtol=0, atol=1e-8 * np.max(expect))
+        assert np.argmax(score) == np.argmax(expect)
