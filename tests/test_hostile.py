@@ -404,16 +404,23 @@ def test_defect9_temporary_files_of_killed_writers_are_removed(tmp_path):
 
 
 # ----------------------------------------------- defect 4: small length scales
-def test_defect4_lengthscale_1e_10_next_to_an_active_point_is_not_the_prior():
+@pytest.mark.parametrize("offset", [5e-13, 2e-12, 1e-11])
+def test_defect4_lengthscale_1e_10_next_to_an_active_point(offset):
+    """The old GEMM formula saw either distance 0 or the prior here, whatever the offset."""
     rng = np.random.default_rng(0)
     X = rng.uniform(-1, 1, (60, 3))
+    X[:, 0] += 3.0
     y = np.sin(3 * X[:, 0]) + X[:, 1]
     model = SparseGPRegressor(n_active=10, n_em_iter=0, lengthscale=1e-10, noise_var=1e-4)
     model.fit(X, y)
-    active = model.active_set_[0][0]
-    # 5e-13 away is 0.005 length scales: the prediction is (nearly) that point's value
-    mean = model.predict(X[active][None] + 5e-13)[0]
-    assert mean == pytest.approx(y[active], abs=1e-3)
+    x = X[model.active_set_[0][0]] + offset
+    out = model.predictors_[0]
+    kernel = out.hyperparameters.kernel()
+    z = kernel.scale(((x - model.x_mean_) / model.x_scale_)[None])
+    diff = z.astype(np.longdouble) - kernel.scale(out.active_inputs).astype(np.longdouble)
+    k = np.longdouble(kernel.signal_var) * np.exp(-np.sum(diff * diff, axis=1) / 2)
+    expected = out.y_mean + out.y_scale * float(np.sum(k * out.alpha))
+    assert model.predict(x[None])[0] == pytest.approx(expected, rel=1e-9, abs=1e-12)
 
 
 # ------------------------------------------------------ the CLI (defects 5, 9)
