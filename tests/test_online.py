@@ -304,3 +304,116 @@ def test_growth_with_forgetting_and_two_outputs_saves_and_loads(tmp_path):
     model.save(path)
     loaded = greedygp.load(path)
     np.testing.assert_allclose(loaded.predict(X1), model.predict(X1), rtol=1e-12)
+
+
+# ------------------------------------------------ online M-step on a row buffer
+def test_buffer_m_step_equals_batch_refit_with_new_hyperparameters():
+    model, X0 = _fitted(k=2, buffer_size=1000)
+    _, y0 = _data(80, 0, k=2)
+    X1, y1 = _data(60, 1, shift=0.5, k=2)
+    model.partial_fit(X1[:25], y1[:25])
+    before = [out.hyperparameters.to_vector() for out in model.predictors_]
+    accepted = model.online_m_step(max_iter=10)
+    after = [out.hyperparameters.to_vector() for out in model.predictors_]
+    assert any(accepted)
+    assert any(not np.allclose(a, b) for a, b in zip(before, after, strict=True))
+    model.partial_fit(X1[25:], y1[25:])  # online updates go on under the new hyperparameters
+    X_all, Y_all = np.vstack([X0, X1]), np.concatenate([y0, y1])
+    X_eval = np.vstack([X_all, _data(30, 2, shift=0.3)[0]])
+    reference = _dense_dtc_mean(model, X_all, Y_all, np.ones(len(X_all)), X_eval)
+    assert _relative_error(model.predict(X_eval), reference) < 1e-8
+
+
+def test_buffer_m_step_lowers_the_buffer_nll_and_drops_older_rows():
+    from greedygp.dtc import negative_log_likelihood
+
+    model, _ = _fitted(buffer_size=50, forgetting=0.99)
+    X1, y1 = _data(120, 3, shift=1.0)
+    model.partial_fit(X1, y1)
+    buffer = model._online_buffer
+    assert len(buffer) == 50 and buffer.total == 200
+    Z, Y = buffer.rows()
+    np.testing.assert_allclose(Z, (X1[-50:] - model.x_mean_) / model.x_scale_)
+    state = model._online[0]
+    X_I = state.active_inputs.copy()
+    dummy = np.arange(X_I.shape[0])
+
+    def buffer_nll(hyp) -> float:
+        return negative_log_likelihood(hyp.to_vector(), Z, Y[:, 0], dummy, active_inputs=X_I)[0]
+
+    nll_before = buffer_nll(state.hyperparameters)
+    assert model.online_m_step(max_iter=15) == [True]
+    assert buffer_nll(model._online[0].hyperparameters) < nll_before
+    # the posterior is the forgetting-weighted batch DTC of the buffer rows alone
+    weights = 0.99 ** np.arange(49, -1, -1)
+    X_test = _data(20, 4, shift=0.5)[0]
+    reference = _dense_dtc_mean(model, X1[-50:], y1[-50:], weights, X_test)
+    assert _relative_error(model.predict(X_test), reference) < 1e-8
+
+
+def test_buffer_nll_with_active_inputs_equals_the_row_form():
+    from greedygp.dtc import negative_log_likelihood
+
+    rng = np.random.default_rng(5)
+    X = rng.normal(size=(40, 3))
+    y = rng.normal(size=40)
+    theta = np.array([0.1, -0.2, 0.3, 0.2, -1.0])
+    active = np.array([3, 7, 11, 20])
+    row_form = negative_log_likelihood(theta, X, y, active)
+    input_form = negative_log_likelihood(theta, X, y, np.arange(4), active_inputs=X[active].copy())
+    np.testing.assert_allclose(input_form[0], row_form[0], rtol=1e-12)
+    np.testing.assert_allclose(input_form[1], row_form[1], rtol=1e-10, atol=1e-12)
+
+
+def test_online_m_step_swap_is_atomic_and_predictions_stay_valid():
+    import threading
+
+    model, _ = _fitted(buffer_size=400)
+    X1, y1 = _data(200, 1, shift=0.5)
+    model.partial_fit(X1[:100], y1[:100])
+    X_test = _data(15, 2)[0]
+    old = model.predict(X_test)
+    seen: list[np.ndarray] = []
+    worker = threading.Thread(target=model.online_m_step, kwargs={"max_iter": 10})
+    worker.start()
+    while worker.is_alive():
+        seen.append(model.predict(X_test))
+    worker.join()
+    new = model.predict(X_test)
+    assert not np.array_equal(old, new)
+    # every prediction made during the M-step is the old model's or the new one's
+    for mean in seen:
+        assert np.array_equal(mean, old) or np.array_equal(mean, new)
+
+
+def test_online_m_step_with_concurrent_updates_loses_no_row():
+    import threading
+
+    model, X0 = _fitted(buffer_size=1000)
+    _, y0 = _data(80, 0)
+    X1, y1 = _data(300, 1, shift=0.5)
+    model.partial_fit(X1[:20], y1[:20])
+    worker = threading.Thread(target=model.online_m_step, kwargs={"max_iter": 10})
+    worker.start()
+    for row in range(20, 300):  # the control loop goes on: one row at a time
+        model.partial_fit(X1[row : row + 1], y1[row : row + 1])
+        assert np.all(np.isfinite(model.predict(X1[row : row + 1])))
+    worker.join()
+    X_all, Y_all = np.vstack([X0, X1]), np.concatenate([y0, y1])
+    reference = _dense_dtc_mean(model, X_all, Y_all, np.ones(len(X_all)), X_all)
+    assert _relative_error(model.predict(X_all), reference) < 1e-8
+    assert model._online_buffer.total == 380
+
+
+def test_online_m_step_errors():
+    model, _ = _fitted()
+    with pytest.raises(ValueError, match="buffer_size"):
+        model.online_m_step()
+    model.set_params(buffer_size=0)
+    with pytest.raises(ValueError, match="buffer_size"):
+        model.partial_fit(*_data(3, 1))
+    model.set_params(buffer_size=10)
+    with pytest.raises(ValueError, match="max_iter"):
+        model.online_m_step(max_iter=0)
+    with pytest.raises(ValueError, match="fitted|not fitted"):
+        SparseGPRegressor(buffer_size=10).online_m_step()

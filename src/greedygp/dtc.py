@@ -507,6 +507,7 @@ def negative_log_likelihood(
     chunk_size: int = 8192,
     cache_bytes: int = 2 << 30,
     dtype: np.dtype | str | None = None,
+    active_inputs: np.ndarray | None = None,
 ) -> tuple[float, np.ndarray]:
     """DTC negative log marginal likelihood (eq. 4 / corrected eq. 11) and its gradient.
 
@@ -550,6 +551,9 @@ def negative_log_likelihood(
         Precision of the n-sized products (``K_c``, ``V_c``, ``W_c``; default
         float64). The m x m matrices (``L``, ``M``, ``A^-1``), their factorisations
         and every sum over rows stay in float64.
+    active_inputs : ndarray of shape (m, d) or None
+        Inducing inputs that are not rows of ``X`` (the online M-step on a row
+        buffer); ``active`` then only gives ``m``. ``None``: ``X[active]``.
 
     Returns
     -------
@@ -565,7 +569,7 @@ def negative_log_likelihood(
     m = active.size
     if m == 0:
         raise ValueError("the active set is empty")
-    X_I = np.asarray(X[active], dtype=np.float64)
+    X_I = np.asarray(X[active] if active_inputs is None else active_inputs, dtype=np.float64)
     Z_I = kernel.scale(X_I)
     K_I = kernel.evaluate_scaled(Z_I, Z_I)
     L, _ = jittered_cholesky(K_I)

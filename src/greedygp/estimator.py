@@ -29,7 +29,16 @@ from .dtc import negative_log_likelihood
 from .em import Progress, fit_dtc
 from .kernels import Hyperparameters
 from .model_file import ModelFileContents
-from .online import GrowthRule, OnlineDTC, check_rows
+from .online import (
+    ONLINE_LOCK,
+    REFACTOR_BLOCK,
+    GrowthRule,
+    OnlineDTC,
+    RowBuffer,
+    buffer_m_step,
+    check_rows,
+    state_from_rows,
+)
 
 __all__ = ["SparseGPRegressor"]
 
@@ -125,6 +134,10 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
     growth_variance : float, default=0.05
         ... and its conditional variance given the active set exceeds this fraction
         of ``sf2``.
+    buffer_size : int or None, default=None
+        :meth:`partial_fit` only: ``None`` keeps the hyperparameters fixed online; an
+        integer keeps a ring buffer of the last ``buffer_size`` rows (the fit's rows
+        seed it) on which :meth:`online_m_step` re-learns them.
 
     Attributes
     ----------
@@ -201,6 +214,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         max_active: int | None = None,
         growth_error: float = 2.0,
         growth_variance: float = 0.05,
+        buffer_size: int | None = None,
     ):
         self.n_active = n_active
         self.criterion = criterion
@@ -226,6 +240,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self.max_active = max_active
         self.growth_error = growth_error
         self.growth_variance = growth_variance
+        self.buffer_size = buffer_size
 
     def _check_params(self) -> None:
         if self.criterion not in CRITERIA:
@@ -284,6 +299,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self._raw_nll = []
         self._online_b: list[np.ndarray] = []  # b = L_M^-1 V y per output, for partial_fit
         self._online = None
+        self._online_buffer: RowBuffer | None = None
         self._train_data = (Z, Y)  # for log_marginal_likelihood(theta)
         self.n_iter_ = np.zeros(k, dtype=int)
         bar = _gpr.FitProgressBar("pt") if self.verbose else None
@@ -430,13 +446,34 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         Ys = [(Y[:, j] - out.y_mean) / out.y_scale for j, out in enumerate(self.predictors_)]
         for ys in Ys:
             check_rows(Z, ys, self.n_features_in_)
-        if self._online is None:
-            stored_b = getattr(self, "_online_b", None) or [None] * k
+        with ONLINE_LOCK:  # an online M-step swaps states only between two calls
+            self._partial_fit_checked(Z, np.column_stack(Ys), options)
+        return self
+
+    def _online_states(self, options: dict) -> list[OnlineDTC]:
+        """The online state per output (made from the fit at the first call)."""
+        if getattr(self, "_online", None) is None:
+            stored_b = getattr(self, "_online_b", None) or [None] * len(self.predictors_)
             self._online = [
-                OnlineDTC.from_predictor(out, b, **options)
+                OnlineDTC.from_predictor(out, b, **_state_options(options))
                 for out, b in zip(self.predictors_, stored_b, strict=True)
             ]
-        states = self._online
+        buffer = getattr(self, "_online_buffer", None)
+        if options["buffer_size"] is None:
+            self._online_buffer = None
+        elif buffer is None or buffer.capacity != options["buffer_size"]:
+            buffer = RowBuffer(options["buffer_size"], self.n_features_in_, len(self._online))
+            data = getattr(self, "_train_data", None)
+            if data is not None:  # the fit's rows (standardised, as the online rows are)
+                buffer.append(*data)
+            self._online_buffer = buffer
+        return self._online
+
+    def _partial_fit_checked(self, Z: np.ndarray, Ys: np.ndarray, options: dict) -> None:
+        """The update of :meth:`partial_fit` on checked standardised rows (lock held)."""
+        k = len(self.predictors_)
+        Ys = [Ys[:, j] for j in range(k)]
+        states = self._online_states(options)
         snapshots = [state._arrays() for state in states]
         try:
             for state, ys in zip(states, Ys, strict=True):
@@ -454,12 +491,118 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             active if state.growth is None else np.zeros(0, dtype=np.intp)
             for active, state in zip(self.active_set_, states, strict=True)
         ]
-        self.n_samples_seen_ = int(getattr(self, "n_samples_seen_", self.n_samples_)) + X.shape[0]
+        self.n_samples_seen_ = int(getattr(self, "n_samples_seen_", self.n_samples_)) + Z.shape[0]
+        if self._online_buffer is not None:
+            self._online_buffer.append(Z, np.column_stack(Ys))
         self._raw_nll = [math.nan] * k
         # the fit's rows alone no longer define the model: no likelihood at another theta
         self._train_data = None
         self.n_active_ = np.array([out.n_active for out in self.predictors_], dtype=int)
-        return self
+
+    def online_m_step(self, max_iter: int | None = None) -> list[bool]:
+        """Re-learn the hyperparameters on the row buffer and swap the new posterior in.
+
+        Needs ``buffer_size``. Meant to run on a thread of its own while the control
+        loop calls :meth:`partial_fit` and :meth:`predict`: the M-step (eq. 13 with
+        the current active inputs fixed, :func:`greedygp.online.buffer_m_step`) and
+        the rebuild of ``S, r`` from the buffer (``O(n_buffer m^2)`` per output) run
+        without the lock; rows that arrive meanwhile are replayed onto the new
+        states, also without the lock while more than a few arrived; the lock is
+        taken only to replay the last few (at most 8) and to swap
+        ``predictors_`` in one assignment, so a concurrent :meth:`predict` sees the
+        old model or the new one, never a mix. The rows older than the buffer are
+        dropped from the new posterior (:mod:`greedygp.online` says why): with a
+        buffer that holds every row seen, the result is the batch DTC of all rows
+        with the same active set under the new hyperparameters.
+
+        Parameters
+        ----------
+        max_iter : int or None
+            L-BFGS-B iterations per output; ``None``: ``m_step_iter``.
+
+        Returns
+        -------
+        accepted : list of bool
+            Per output, whether the M-step lowered the NLL on the buffer (if not,
+            the hyperparameters are kept and ``S, r`` are still rebuilt from it).
+
+        Raises
+        ------
+        ValueError
+            Unfitted model, no ``buffer_size`` or an empty buffer.
+        """
+        check_is_fitted(self, "predictors_")
+        if self.buffer_size is None:
+            raise ValueError("online_m_step needs a row buffer: set buffer_size")
+        iterations = self.m_step_iter if max_iter is None else max_iter
+        if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)):
+            raise ValueError(f"max_iter must be a positive integer, got {iterations!r}")
+        if iterations < 1:
+            raise ValueError(f"max_iter must be a positive integer, got {iterations!r}")
+        with ONLINE_LOCK:
+            options = self._online_options()
+            states = self._online_states(options)
+            buffer = self._online_buffer
+            if len(buffer) == 0:
+                raise ValueError("online_m_step: the row buffer is empty")
+            Z, Y = buffer.rows()
+            stamp = buffer.total
+            starts = [(state.hyperparameters, state.active_inputs.copy()) for state in states]
+        new_states, accepted = [], []
+        for j, (hyperparameters, active_inputs) in enumerate(starts):
+            new_hyp, ok = buffer_m_step(
+                Z,
+                Y[:, j],
+                active_inputs,
+                hyperparameters,
+                max_iter=iterations,
+                chunk_size=self.chunk_size,
+            )
+            accepted.append(ok)
+            new_states.append(
+                state_from_rows(new_hyp, active_inputs, Z, Y[:, j], **_state_options(options))
+            )
+        while True:
+            with ONLINE_LOCK:
+                if self._online_buffer is not buffer:
+                    raise ValueError("buffer_size changed during online_m_step")
+                if buffer.total - stamp > len(buffer):  # rows lost: rebuild from the buffer
+                    Z, Y = buffer.rows()
+                    new_states = [
+                        state_from_rows(
+                            s.hyperparameters,
+                            s.active_inputs,
+                            Z,
+                            Y[:, j],
+                            **_state_options(options),
+                        )
+                        for j, s in enumerate(new_states)
+                    ]
+                    stamp = buffer.total
+                Z_new, Y_new = buffer.since(stamp)
+                if Z_new.shape[0] <= REFACTOR_BLOCK:
+                    for j, state in enumerate(new_states):
+                        state.update(Z_new, Y_new[:, j])
+                    self._swap_online(new_states)
+                    return accepted
+            stamp += Z_new.shape[0]
+            for j, state in enumerate(new_states):  # catch up without the lock
+                state.update(Z_new, Y_new[:, j])
+
+    def _swap_online(self, states: list[OnlineDTC]) -> None:
+        """Publish ``states`` (lock held): one assignment of ``predictors_``."""
+        self._online = states
+        self.predictors_ = [
+            state.predictor(out.y_mean, out.y_scale)
+            for state, out in zip(states, self.predictors_, strict=True)
+        ]
+        self.active_set_ = [
+            active if state.growth is None else np.zeros(0, dtype=np.intp)
+            for active, state in zip(self.active_set_, states, strict=True)
+        ]
+        self._raw_nll = [math.nan] * len(states)
+        self._train_data = None
+        self.n_active_ = np.array([out.n_active for out in self.predictors_], dtype=int)
 
     def _online_options(self) -> dict:
         """``forgetting`` and the growth rule, checked (``ValueError`` naming the problem)."""
@@ -480,7 +623,10 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             growth = GrowthRule(
                 int(self.max_active), float(self.growth_error), float(self.growth_variance)
             )
-        return {"forgetting": float(forgetting), "growth": growth}
+        if self.buffer_size is not None:
+            check_integer_params(self, {"buffer_size": 1})
+        buffer_size = None if self.buffer_size is None else int(self.buffer_size)
+        return {"forgetting": float(forgetting), "growth": growth, "buffer_size": buffer_size}
 
     @property
     def hyperparameters_(self) -> list[dict]:
@@ -526,3 +672,8 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self.fit_time_ = [float(o.get("fit_time", math.nan)) for o in outputs]
         self.n_samples_seen_ = self.n_samples_
         self._online_b, self._online = None, None  # b is recovered from alpha if needed
+
+
+def _state_options(options: dict) -> dict:
+    """The :class:`~greedygp.online.OnlineDTC` keywords of :meth:`_online_options`."""
+    return {"forgetting": options["forgetting"], "growth": options["growth"]}

@@ -43,20 +43,49 @@ point ``i``. It is chosen because it scores exactly what the controller uses, th
 mean, from quantities the state already holds. Removing a point is exact given
 ``S`` (``K_{I',.} = P L V``, so ``S' = T S T^T`` with ``T = L'^-1 P L``) and costs
 ``O(m^3)``.
+
+Hyperparameters online (``buffer_size``): a :class:`RowBuffer` keeps the last rows
+(standardised) and :func:`buffer_m_step` runs the M-step (eq. 13, L-BFGS-B on the DTC
+NLL) on them with the current active inputs fixed. New hyperparameters change ``L``
+and ``V``, so ``S`` and ``r`` cannot be carried over: :func:`state_from_rows` rebuilds
+them **from the buffer rows alone** (forgetting-weighted by their age). The summary
+of the rows older than the buffer is **dropped**, not re-projected: it is a sum of
+``v v^T`` under the old kernel, and no linear map of it gives the same rows under
+another kernel (the rows themselves are gone). Dropping is the consistent choice:
+the posterior is then exactly the batch DTC of the buffer rows under the new
+hyperparameters, the rows the M-step was fitted to; with a buffer that holds every
+row seen it is the batch refit of all rows.
 """
 
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.optimize import minimize
 
 from ._linalg import jittered_cholesky, solve_lower, solve_upper_from_lower, tolerances
+from .dtc import negative_log_likelihood
 from .kernels import Hyperparameters
 from .model_file import OutputPredictor
 
-__all__ = ["REFACTOR_BLOCK", "GrowthRule", "OnlineDTC", "check_rows"]
+__all__ = [
+    "ONLINE_LOCK",
+    "REFACTOR_BLOCK",
+    "GrowthRule",
+    "OnlineDTC",
+    "RowBuffer",
+    "buffer_m_step",
+    "check_rows",
+    "state_from_rows",
+]
+
+#: Serialises what changes an estimator's online state: ``partial_fit`` holds it for
+#: its update, an online M-step only for replaying the last few rows and the swap.
+#: Module-level (not per model) so that models stay picklable.
+ONLINE_LOCK = threading.RLock()
 
 #: Blocks with more rows than this refactor ``M`` (BLAS-3) instead of one Givens sweep
 #: per row; both are exact.
@@ -357,3 +386,151 @@ def givens_update(L_M: np.ndarray, b: np.ndarray, v: np.ndarray, y: float) -> No
         bk = b[k]
         b[k] = c * bk + s * eta
         eta = c * eta - s * bk
+
+
+class RowBuffer:
+    """A bounded ring buffer of the last rows (standardised inputs and targets).
+
+    Parameters
+    ----------
+    capacity : int
+        Most rows kept.
+    n_features, n_outputs : int
+
+    Attributes
+    ----------
+    total : int
+        Rows ever appended (a stamp: :meth:`since` returns the rows after one).
+    """
+
+    def __init__(self, capacity: int, n_features: int, n_outputs: int):
+        if capacity < 1:
+            raise ValueError(f"buffer_size must be a positive integer, got {capacity!r}")
+        self.capacity = int(capacity)
+        self.Z = np.zeros((self.capacity, n_features))
+        self.Y = np.zeros((self.capacity, n_outputs))
+        self.total = 0
+
+    def __len__(self) -> int:
+        return min(self.total, self.capacity)
+
+    def append(self, Z: np.ndarray, Y: np.ndarray) -> None:
+        """Add rows ``Z`` (t, d) and ``Y`` (t, k); the oldest go once full."""
+        t = Z.shape[0]
+        kept = min(t, self.capacity)  # of a block longer than the buffer, the last rows
+        slots = (self.total + t - kept + np.arange(kept)) % self.capacity
+        self.Z[slots] = Z[t - kept :]
+        self.Y[slots] = Y[t - kept :]
+        self.total += t
+
+    def rows(self) -> tuple[np.ndarray, np.ndarray]:
+        """Copies of the rows held, oldest first: ``Z`` (n, d), ``Y`` (n, k)."""
+        return self.since(self.total - len(self))
+
+    def since(self, stamp: int) -> tuple[np.ndarray, np.ndarray]:
+        """Copies of the rows appended after ``total`` was ``stamp`` (oldest first).
+
+        Raises ``ValueError`` if some of them have already left the buffer.
+        """
+        if stamp < self.total - len(self) or stamp > self.total:
+            raise ValueError(
+                f"rows after {stamp} are no longer all in the buffer "
+                f"(it holds rows {self.total - len(self)} to {self.total})"
+            )
+        slots = np.arange(stamp, self.total) % self.capacity
+        return self.Z[slots].copy(), self.Y[slots].copy()
+
+
+def buffer_m_step(
+    Z: np.ndarray,
+    y: np.ndarray,
+    active_inputs: np.ndarray,
+    hyperparameters: Hyperparameters,
+    *,
+    max_iter: int,
+    chunk_size: int = 8192,
+) -> tuple[Hyperparameters, bool]:
+    """The M-step (eq. 13) on buffered rows with the active inputs fixed.
+
+    Bounded L-BFGS-B on the DTC NLL (eq. 4 / corrected eq. 11) of ``Z``, ``y`` with
+    the inducing inputs ``active_inputs``, which need not be rows of ``Z``.
+
+    Parameters
+    ----------
+    Z : ndarray of shape (n, d)
+        Standardised inputs.
+    y : ndarray of shape (n,)
+        Standardised targets.
+    active_inputs : ndarray of shape (m, d)
+    hyperparameters : Hyperparameters
+        Starting point.
+    max_iter : int
+    chunk_size : int
+
+    Returns
+    -------
+    hyperparameters : Hyperparameters
+        The new point, or the old one when no step lowered the NLL.
+    accepted : bool
+    """
+    from .em import _bounds  # the fit's bounds on log hyperparameters
+
+    dummy_active = np.arange(active_inputs.shape[0])
+
+    def objective(theta: np.ndarray) -> tuple[float, np.ndarray]:
+        try:
+            value, grad = negative_log_likelihood(
+                theta, Z, y, dummy_active, chunk_size=chunk_size, active_inputs=active_inputs
+            )
+        except np.linalg.LinAlgError:
+            return math.inf, np.zeros_like(theta)
+        if not (math.isfinite(value) and np.all(np.isfinite(grad))):
+            return math.inf, np.zeros_like(theta)
+        return value, grad
+
+    theta0 = hyperparameters.to_vector()
+    before, _ = objective(theta0)
+    result = minimize(
+        objective,
+        theta0,
+        jac=True,
+        method="L-BFGS-B",
+        bounds=_bounds(theta0.size - 2),
+        options={"maxiter": int(max_iter)},
+    )
+    if math.isfinite(result.fun) and result.fun < before:
+        return Hyperparameters.from_vector(result.x), True
+    return hyperparameters, False
+
+
+def state_from_rows(
+    hyperparameters: Hyperparameters,
+    active_inputs: np.ndarray,
+    Z: np.ndarray,
+    y: np.ndarray,
+    *,
+    forgetting: float = 1.0,
+    growth: GrowthRule | None = None,
+) -> OnlineDTC:
+    """The online state of the batch DTC on rows ``Z`` (n, d), ``y`` (n,) alone.
+
+    Row ``j`` of ``n`` carries the weight ``lambda^(n-1-j)``, as if the rows had come
+    one by one with forgetting; the rows before them contribute nothing (module doc).
+    ``active_inputs`` is ``X_I`` (m, d). ``O(n m^2 + m^3)``.
+    """
+    kernel = hyperparameters.kernel()
+    X_I = np.array(active_inputs, dtype=np.float64)
+    L, _ = jittered_cholesky(kernel.evaluate(X_I, X_I))
+    V = solve_lower(L, kernel.evaluate(X_I, Z))
+    weights = forgetting ** np.arange(Z.shape[0] - 1, -1, -1, dtype=np.float64)
+    Vw = V * weights
+    S = Vw @ V.T
+    S = 0.5 * (S + S.T)
+    r = Vw @ y
+    M = S.copy()
+    M[np.diag_indices_from(M)] += hyperparameters.noise_var
+    L_M, _ = jittered_cholesky(M)
+    b = solve_lower(L_M, r)
+    state = OnlineDTC(hyperparameters, X_I, L, L_M, b, forgetting=forgetting, growth=growth)
+    state.S, state.r = S, r  # exact, not recovered from L_M
+    return state
