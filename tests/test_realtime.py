@@ -243,7 +243,12 @@ for path in sys.argv[1:]:
     except RealtimeError as exc:
         result = f"{exc.name} {exc.message}"
     print(f"{time.perf_counter() - start:.3f}", result, flush=True)
-print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+# peak RSS of this process image: VmHWM (ru_maxrss also counts the forked parent's)
+try:
+    status = open("/proc/self/status").read().split("VmHWM:")[1]
+    print(int(status.split()[0]))
+except (OSError, IndexError):
+    print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
 """
 
 
