@@ -1,0 +1,215 @@
+"""The Dask-sharded DTC fit (greedygp.distributed) against the single-process fit."""
+
+from __future__ import annotations
+
+import os
+import signal
+
+import numpy as np
+import pytest
+
+pytest.importorskip("distributed", reason="the dask extra is not installed")
+da = pytest.importorskip("dask.array")
+from distributed import Client, LocalCluster  # noqa: E402
+
+from greedygp.criteria import Selector  # noqa: E402
+from greedygp.distributed import (  # noqa: E402
+    ShardLostError,
+    fit_dtc_distributed,
+)
+from greedygp.dtc import negative_log_likelihood, predict  # noqa: E402
+from greedygp.em import fit_dtc  # noqa: E402
+from greedygp.kernels import Hyperparameters  # noqa: E402
+
+N, D, M = 500, 3, 40
+
+
+def _data(n: int = N, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    X = rng.standard_normal((n, D))
+    y = np.sin(2 * X[:, 0]) * np.cos(X[:, 1]) + 0.3 * rng.standard_normal(n)
+    X_test = rng.standard_normal((60, D))
+    return X, y, X_test
+
+
+HYP = Hyperparameters.from_values(1.0, 1.0, 0.1, D)
+
+
+def _cluster(n_workers: int, processes: bool):
+    cluster = LocalCluster(
+        n_workers=n_workers,
+        processes=processes,
+        threads_per_worker=1,
+        dashboard_address=None,
+        silence_logs=40,
+    )
+    return cluster, Client(cluster)
+
+
+@pytest.fixture(scope="module", params=[1, 2, 4], ids=lambda k: f"{k}workers")
+def thread_client(request):
+    cluster, client = _cluster(request.param, processes=False)
+    yield client
+    client.close()
+    cluster.close()
+
+
+@pytest.fixture(scope="module")
+def process_client():
+    cluster, client = _cluster(2, processes=True)
+    yield client
+    client.close()
+    cluster.close()
+
+
+def _assert_same_model(ref_state, state, X_test, tol: float = 1e-10) -> None:
+    np.testing.assert_array_equal(ref_state.active_set, state.active_set)
+    mean_ref, var_ref = predict(ref_state.predictor(), X_test, return_var=True)
+    mean, var = predict(state.predictor(), X_test, return_var=True)
+    np.testing.assert_allclose(mean, mean_ref, rtol=0, atol=tol)
+    np.testing.assert_allclose(var, var_ref, rtol=0, atol=tol)
+
+
+@pytest.mark.parametrize(
+    ("criterion", "batch_size"),
+    [("me", 1), ("me", 8), ("ig", 4), ("cs", 1), ("variance", 1)],
+)
+def test_fixed_hyperparameters_equal_single_process(thread_client, criterion, batch_size):
+    X, y, X_test = _data()
+    ref = fit_dtc(
+        X, y, HYP, n_active=M, selector=Selector(criterion), batch_size=batch_size, n_em_iter=0
+    )
+    res = fit_dtc_distributed(
+        thread_client,
+        X,
+        y,
+        HYP,
+        n_active=M,
+        selector=Selector(criterion),
+        batch_size=batch_size,
+        n_em_iter=0,
+    )
+    _assert_same_model(ref.state, res.state, X_test)
+    assert res.nll_trace[-1] == pytest.approx(ref.nll_trace[-1], rel=1e-12)
+
+
+def test_em_fit_equal_single_process_on_processes(process_client):
+    """Generalized EM (two M-steps, rebuilds) on worker processes, dask-array input."""
+    X, y, X_test = _data()
+    kwargs = dict(n_active=M, batch_size=4, n_em_iter=2, m_step_iter=2)
+    ref = fit_dtc(X, y, HYP, selector=Selector("me"), **kwargs)
+    X_dask = da.from_array(X, chunks=(123, D))  # uneven chunks, grouped into 2 shards
+    y_dask = da.from_array(y, chunks=123)
+    res = fit_dtc_distributed(
+        process_client, X_dask, y_dask, HYP, selector=Selector("me"), **kwargs
+    )
+    np.testing.assert_allclose(
+        res.hyperparameters.to_vector(), ref.hyperparameters.to_vector(), rtol=0, atol=1e-10
+    )
+    np.testing.assert_allclose(res.nll_trace, ref.nll_trace, rtol=1e-12)
+    _assert_same_model(ref.state, res.state, X_test)
+
+
+def test_sharded_nll_and_gradient_match_dtc(process_client):
+    X, y, _ = _data()
+    res = fit_dtc_distributed(
+        process_client, X, y, HYP, n_active=M, selector=Selector("me"), n_em_iter=0
+    )
+    theta = HYP.to_vector() + np.array([0.2, -0.1, 0.3, 0.1, 0.5])
+    nll_ref, grad_ref = negative_log_likelihood(theta, X, y, res.state.active_set)
+    nll, grad = res.state.distributed_nll(theta)
+    assert nll == pytest.approx(nll_ref, rel=1e-12)
+    np.testing.assert_allclose(grad, grad_ref, rtol=1e-9, atol=1e-9)
+    # and the gradient is the NLL's: central differences in the first log-lengthscale
+    h = 1e-5
+    e = np.zeros_like(theta)
+    e[0] = h
+    fd = (res.state.distributed_nll(theta + e)[0] - res.state.distributed_nll(theta - e)[0]) / (
+        2 * h
+    )
+    assert grad[0] == pytest.approx(fd, rel=1e-5)
+
+
+class _Interrupt(Exception):
+    pass
+
+
+def test_interrupted_fit_resumes_from_last_em_step(thread_client, tmp_path):
+    X, y, X_test = _data()
+    kwargs = dict(n_active=M, batch_size=4, n_em_iter=3, m_step_iter=2)
+    full = fit_dtc_distributed(thread_client, X, y, HYP, selector=Selector("me"), **kwargs)
+    path = tmp_path / "fit.npz"
+
+    def stop_after_second_m_step(progress):
+        if progress.stage == "m_step" and progress.em_iteration == 2:
+            raise _Interrupt
+
+    with pytest.raises(_Interrupt):
+        fit_dtc_distributed(
+            thread_client,
+            X,
+            y,
+            HYP,
+            selector=Selector("me"),
+            checkpoint=path,
+            callback=stop_after_second_m_step,
+            **kwargs,
+        )
+    assert path.exists()
+    resumed = fit_dtc_distributed(
+        thread_client, X, y, HYP, selector=Selector("me"), checkpoint=path, **kwargs
+    )
+    assert resumed.resumed_from == 2
+    np.testing.assert_allclose(resumed.nll_trace, full.nll_trace, rtol=1e-10)
+    _assert_same_model(full.state, resumed.state, X_test, tol=1e-8)
+    with pytest.raises(ValueError, match="n_em_iter"):
+        fit_dtc_distributed(
+            thread_client,
+            X,
+            y,
+            HYP,
+            selector=Selector("me"),
+            checkpoint=path,
+            **{**kwargs, "n_em_iter": 4},
+        )
+
+
+def test_killed_worker_gives_a_clear_error():
+    X, y, _ = _data(n=2000)
+    cluster, client = _cluster(2, processes=True)
+    try:
+        pids = client.run(os.getpid)
+        victim = pids[sorted(pids)[1]]
+        blocks = []
+
+        def kill_midway(progress):
+            blocks.append(progress)
+            if len(blocks) == 10:
+                os.kill(victim, signal.SIGKILL)
+
+        with pytest.raises(ShardLostError, match="row shard"):
+            fit_dtc_distributed(
+                client,
+                X,
+                y,
+                HYP,
+                n_active=60,
+                selector=Selector("me"),
+                n_em_iter=1,
+                m_step_iter=2,
+                callback=kill_midway,
+            )
+    finally:
+        client.close()
+        cluster.close()
+
+
+def test_rejects_criteria_that_need_all_rows(thread_client):
+    X, y, _ = _data()
+    for criterion in ("sb", "random"):
+        with pytest.raises(ValueError, match="not available on a Dask cluster"):
+            fit_dtc_distributed(
+                thread_client, X, y, HYP, n_active=M, selector=Selector(criterion), n_em_iter=0
+            )
+    with pytest.raises(ValueError, match="same n"):
+        fit_dtc_distributed(thread_client, X, y[:-1], HYP, n_active=M, selector=Selector("me"))
