@@ -81,8 +81,10 @@ def test_map_outputs_keeps_order_and_splits_threads():
         return j * j
 
     assert map_outputs(fit_one, 4, n_jobs=1, blas_threads=None) == [0, 1, 4, 9]
-    expect = ThreadPlan(blas2=1, blas3=1 if busy() else None)
-    assert all(plan == expect for plan, _ in seen)
+    if busy():  # one thread for the whole fit, set once
+        assert all(plan == ThreadPlan(None, None) and threads == 1 for plan, threads in seen)
+    else:
+        assert all(plan == ThreadPlan(blas2=1, blas3=None) for plan, _ in seen)
     seen.clear()
     assert map_outputs(fit_one, 4, n_jobs=2, blas_threads=2) == [0, 1, 4, 9]
     # two workers share two threads: one each, set once for the whole parallel section

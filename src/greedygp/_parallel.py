@@ -126,6 +126,9 @@ def map_outputs(
     if blas_threads is None and busy():
         blas_threads = 1
     if workers == 1:
+        if blas_threads == 1:  # one limit for the whole fit, not one per phase
+            with threadpool_limits(limits=1, user_api="blas"):
+                return [fit_one(j, ThreadPlan(None, None)) for j in range(n_outputs)]
         plan = ThreadPlan(blas2=1, blas3=blas_threads)
         return [fit_one(j, plan) for j in range(n_outputs)]
     total = blas_threads if blas_threads is not None else (os.cpu_count() or 1)
