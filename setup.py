@@ -82,23 +82,25 @@ class _OptionalRealtimeBuild(build_ext):
         print(f"WARNING: {message}", file=sys.stderr)
 
     def _copy_header(self) -> None:
-        """Put ``greedygp_rt.h`` into the built package (``greedygp/include/``)."""
+        """Put the C headers (``greedygp_rt*.h``) into the built package
+        (``greedygp/include/``)."""
         if self.inplace:
             package_dir = Path(self.get_finalized_command("build_py").get_package_dir("greedygp"))
         else:
             package_dir = Path(self.build_lib) / "greedygp"
         target = package_dir / "include"
         target.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(HEADER, target / HEADER.name)
+        for header in sorted(HEADER.parent.glob("greedygp_rt*.h")):
+            shutil.copyfile(header, target / header.name)
 
 
 setup(
     ext_modules=[
         Extension(
             "greedygp._greedygp_rt",
-            sources=["csrc/src/greedygp_rt.c"],
+            sources=["csrc/src/greedygp_rt.c", "csrc/src/greedygp_rt_online.c"],
             include_dirs=["csrc/include"],
-            depends=[str(HEADER)],
+            depends=[str(HEADER), "csrc/include/greedygp_rt_online.h"],
             define_macros=[("GGRT_BUILD_SHARED", "1")],
             libraries=["m"] if os.name != "nt" else [],
         )
