@@ -4,7 +4,7 @@
 # and, for CI: make docs (the API reference, docs/api/_build/html), make typecheck (mypy)
 PYTHON ?= python3
 VENV   ?= .venv
-EXTRAS ?= test,robot,bench,docs
+EXTRAS ?= test,robot,bench,docs,dask
 
 .PHONY: demo test install lint docs typecheck clean
 

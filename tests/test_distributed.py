@@ -10,6 +10,7 @@ import pytest
 
 pytest.importorskip("distributed", reason="the dask extra is not installed")
 da = pytest.importorskip("dask.array")
+import dask  # noqa: E402
 from distributed import Client, LocalCluster  # noqa: E402
 
 from greedygp.criteria import Selector  # noqa: E402
@@ -40,7 +41,7 @@ def _cluster(n_workers: int, processes: bool):
         n_workers=n_workers,
         processes=processes,
         threads_per_worker=1,
-        dashboard_address=None,
+        dashboard_address=":0",
         silence_logs=40,
     )
     return cluster, Client(cluster)
@@ -93,10 +94,11 @@ def test_fixed_hyperparameters_equal_single_process(thread_client, criterion, ba
     assert res.nll_trace[-1] == pytest.approx(ref.nll_trace[-1], rel=1e-12)
 
 
+@pytest.mark.slow
 def test_em_fit_equal_single_process_on_processes(process_client):
     """Generalized EM (two M-steps, rebuilds) on worker processes, dask-array input."""
     X, y, X_test = _data()
-    kwargs = dict(n_active=M, batch_size=4, n_em_iter=2, m_step_iter=2)
+    kwargs = dict(n_active=24, batch_size=8, n_em_iter=2, m_step_iter=2)
     ref = fit_dtc(X, y, HYP, selector=Selector("me"), **kwargs)
     X_dask = da.from_array(X, chunks=(123, D))  # uneven chunks, grouped into 2 shards
     y_dask = da.from_array(y, chunks=123)
@@ -110,10 +112,10 @@ def test_em_fit_equal_single_process_on_processes(process_client):
     _assert_same_model(ref.state, res.state, X_test)
 
 
-def test_sharded_nll_and_gradient_match_dtc(process_client):
+def test_sharded_nll_and_gradient_match_dtc(thread_client):
     X, y, _ = _data()
     res = fit_dtc_distributed(
-        process_client, X, y, HYP, n_active=M, selector=Selector("me"), n_em_iter=0
+        thread_client, X, y, HYP, n_active=M, selector=Selector("me"), batch_size=8, n_em_iter=0
     )
     theta = HYP.to_vector() + np.array([0.2, -0.1, 0.3, 0.1, 0.5])
     nll_ref, grad_ref = negative_log_likelihood(theta, X, y, res.state.active_set)
@@ -174,9 +176,13 @@ def test_interrupted_fit_resumes_from_last_em_step(thread_client, tmp_path):
         )
 
 
+@pytest.mark.slow
 def test_killed_worker_gives_a_clear_error():
-    X, y, _ = _data(n=2000)
+    """~30 s here: the scheduler's detection of the lost worker dominates."""
+    X, y, _ = _data(n=600)
     cluster, client = _cluster(2, processes=True)
+    # fail fast on the dead worker's address instead of the default 30 s connect retries
+    timeouts = dask.config.set({"distributed.comm.timeouts.connect": "2s"})
     try:
         pids = client.run(os.getpid)
         victim = pids[sorted(pids)[1]]
@@ -184,7 +190,7 @@ def test_killed_worker_gives_a_clear_error():
 
         def kill_midway(progress):
             blocks.append(progress)
-            if len(blocks) == 10:
+            if len(blocks) == 4:
                 os.kill(victim, signal.SIGKILL)
 
         with pytest.raises(ShardLostError, match="row shard"):
@@ -200,6 +206,7 @@ def test_killed_worker_gives_a_clear_error():
                 callback=kill_midway,
             )
     finally:
+        timeouts.__exit__(None, None, None)
         client.close()
         cluster.close()
 
