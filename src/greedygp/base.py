@@ -12,7 +12,7 @@ import datetime
 import math
 import os
 import warnings
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from sklearn.utils.validation import check_is_fitted, validate_data
@@ -265,9 +265,24 @@ class GPPredictorMixin:
     BaseEstimator)``) so its scikit-learn tags extend the regressor's.
     """
 
+    # set by the estimator classes (parameters) and by fit / _restore
+    predictors_: list[OutputPredictor]
+    x_mean_: np.ndarray
+    x_scale_: np.ndarray
+    n_samples_: int
+    prior_mean: Any
+    _y_2d: bool
+    _raw_nll: list[float]
+    _prior_mean_required: bool
+    _train_data: tuple[np.ndarray, np.ndarray] | None
+
+    if TYPE_CHECKING:  # BaseEstimator's, which comes after this mixin in the bases
+
+        def get_params(self, deep: bool = True) -> dict[str, Any]: ...
+
     def __sklearn_tags__(self):
         # y may be (n,) or (n, k): one independent model per output column
-        tags = super().__sklearn_tags__()
+        tags = super().__sklearn_tags__()  # type: ignore[misc]  # RegressorMixin's
         tags.target_tags.multi_output = True
         tags.target_tags.single_output = True
         return tags

@@ -14,6 +14,7 @@ import sys
 import time
 import warnings
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -390,7 +391,7 @@ def _csv_chunks(table: np.ndarray, header: list[str], rows: int = 4096):
 def cmd_info(args: argparse.Namespace) -> int:
     contents = read_model(args.model)
     meta = contents.metadata
-    info = {
+    info: dict[str, Any] = {
         "file": str(args.model),
         "format_version": 1,
         "estimator": meta.get("estimator"),
@@ -464,16 +465,27 @@ def demo_data(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray
     freqs = rng.uniform(0.1, 0.8, (2, 3))
     phases = rng.uniform(0, 2 * np.pi, (2, 3))
     amps = rng.uniform(0.3, 1.0, (2, 3))
-    q = sum(amps[:, k, None] * np.sin(freqs[:, k, None] * t + phases[:, k, None]) for k in range(3))
-    qd = sum(
-        amps[:, k, None] * freqs[:, k, None] * np.cos(freqs[:, k, None] * t + phases[:, k, None])
-        for k in range(3)
+    q = np.sum(
+        [amps[:, k, None] * np.sin(freqs[:, k, None] * t + phases[:, k, None]) for k in range(3)],
+        axis=0,
     )
-    qdd = sum(
-        -amps[:, k, None]
-        * freqs[:, k, None] ** 2
-        * np.sin(freqs[:, k, None] * t + phases[:, k, None])
-        for k in range(3)
+    qd = np.sum(
+        [
+            amps[:, k, None]
+            * freqs[:, k, None]
+            * np.cos(freqs[:, k, None] * t + phases[:, k, None])
+            for k in range(3)
+        ],
+        axis=0,
+    )
+    qdd = np.sum(
+        [
+            -amps[:, k, None]
+            * freqs[:, k, None] ** 2
+            * np.sin(freqs[:, k, None] * t + phases[:, k, None])
+            for k in range(3)
+        ],
+        axis=0,
     )
     q1, q2 = q
     m1, m2, l1, lc1, lc2, i1, i2, g = 1.0, 0.8, 0.5, 0.25, 0.2, 0.02, 0.015, 9.81
@@ -673,7 +685,7 @@ def _join_column_values(argv: list[str]) -> list[str]:
     return joined
 
 
-def _error(message: str) -> None:
+def _error(message: object) -> None:
     """One line on stderr (newlines inside a message would split it)."""
     print(f"greedygp: error: {' '.join(str(message).split())}", file=sys.stderr)
 

@@ -844,7 +844,7 @@ def fit_dtc_distributed(
     first_t = 1 if schedule == "incremental" else 0
 
     saved = _load_checkpoint(checkpoint) if checkpoint is not None else None
-    if saved is not None:
+    if saved is not None and checkpoint is not None:
         expected = {"n": n, "n_active": target, "n_em_iter": n_em_iter}
         for key, value in expected.items():
             if int(saved[key]) != value:

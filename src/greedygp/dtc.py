@@ -421,7 +421,8 @@ def predict(
         rows = slice(start, start + chunk_size)
         K_star = kernel.evaluate_scaled(Z_active, kernel.scale(X[rows]))  # [m, chunk]
         mean[rows] = predictor.alpha @ K_star
-        if return_var:
+        if var is not None:
+            assert predictor.chol_active is not None and predictor.chol_m is not None
             W = solve_lower(predictor.chol_active, K_star)
             U = solve_lower(predictor.chol_m, W)
             v = kernel.signal_var - np.einsum("ij,ij->j", W, W)

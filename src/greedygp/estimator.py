@@ -295,10 +295,13 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self.n_samples_ = n
         seed = int(check_random_state(self.random_state).randint(2**31 - 1))
         k = Y.shape[1]
-        self.predictors_, self.active_set_, self.nll_trace_, self.fit_time_ = [], [], [], []
+        self.predictors_ = []
+        self.active_set_: list[np.ndarray] = []
+        self.nll_trace_: list[list[float]] = []
+        self.fit_time_: list[float] = []
         self._raw_nll = []
         self._online_b: list[np.ndarray] = []  # b = L_M^-1 V y per output, for partial_fit
-        self._online = None
+        self._online: list[OnlineDTC] | None = None
         self._online_buffer: RowBuffer | None = None
         self._train_data = (Z, Y)  # for log_marginal_likelihood(theta)
         self.n_iter_ = np.zeros(k, dtype=int)
@@ -452,31 +455,33 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
 
     def _online_states(self, options: dict) -> list[OnlineDTC]:
         """The online state per output (made from the fit at the first call)."""
-        if getattr(self, "_online", None) is None:
+        states = getattr(self, "_online", None)
+        if states is None:
             stored_b = getattr(self, "_online_b", None) or [None] * len(self.predictors_)
-            self._online = [
+            states = [
                 OnlineDTC.from_predictor(out, b, **_state_options(options))
                 for out, b in zip(self.predictors_, stored_b, strict=True)
             ]
+            self._online = states
         buffer = getattr(self, "_online_buffer", None)
         if options["buffer_size"] is None:
             self._online_buffer = None
         elif buffer is None or buffer.capacity != options["buffer_size"]:
-            buffer = RowBuffer(options["buffer_size"], self.n_features_in_, len(self._online))
+            buffer = RowBuffer(options["buffer_size"], self.n_features_in_, len(states))
             data = getattr(self, "_train_data", None)
             if data is not None:  # the fit's rows (standardised, as the online rows are)
                 buffer.append(*data)
             self._online_buffer = buffer
-        return self._online
+        return states
 
     def _partial_fit_checked(self, Z: np.ndarray, Ys: np.ndarray, options: dict) -> None:
         """The update of :meth:`partial_fit` on checked standardised rows (lock held)."""
         k = len(self.predictors_)
-        Ys = [Ys[:, j] for j in range(k)]
+        columns = [Ys[:, j] for j in range(k)]
         states = self._online_states(options)
         snapshots = [state._arrays() for state in states]
         try:
-            for state, ys in zip(states, Ys, strict=True):
+            for state, ys in zip(states, columns, strict=True):
                 state.forgetting, state.growth = options["forgetting"], options["growth"]
                 state.update(Z, ys)
         except Exception:
@@ -493,7 +498,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         ]
         self.n_samples_seen_ = int(getattr(self, "n_samples_seen_", self.n_samples_)) + Z.shape[0]
         if self._online_buffer is not None:
-            self._online_buffer.append(Z, np.column_stack(Ys))
+            self._online_buffer.append(Z, Ys)
         self._raw_nll = [math.nan] * k
         # the fit's rows alone no longer define the model: no likelihood at another theta
         self._train_data = None
@@ -543,6 +548,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             options = self._online_options()
             states = self._online_states(options)
             buffer = self._online_buffer
+            assert buffer is not None  # buffer_size is set (checked above)
             if len(buffer) == 0:
                 raise ValueError("online_m_step: the row buffer is empty")
             Z, Y = buffer.rows()
@@ -671,7 +677,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self._raw_nll = [math.nan if v is None else float(v) for v in nlls]
         self.fit_time_ = [float(o.get("fit_time", math.nan)) for o in outputs]
         self.n_samples_seen_ = self.n_samples_
-        self._online_b, self._online = None, None  # b is recovered from alpha if needed
+        self._online_b, self._online = [], None  # b is recovered from alpha if needed
 
 
 def _state_options(options: dict) -> dict:

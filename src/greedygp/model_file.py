@@ -173,6 +173,7 @@ def encode_model(contents: ModelFileContents) -> bytes:
         body.append(_as_le_f64(out.active_inputs))
         body.append(_as_le_f64(out.alpha))
         if with_variance:
+            assert out.chol_active is not None and out.chol_m is not None  # has_variance
             body.append(_as_le_f64(_pack_lower(out.chol_active)))
             body.append(_as_le_f64(_pack_lower(out.chol_m)))
     payload = b"".join(body)

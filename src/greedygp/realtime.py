@@ -25,6 +25,7 @@ import ctypes
 import importlib.machinery
 import os
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -164,11 +165,14 @@ def _load_library() -> ctypes.CDLL:
     # raw addresses (int) rather than ctypes pointers: the cheapest call path
     lib.ggrt_predict.argtypes = [_c_void_p] * 6 + [_c_size_t]
     lib.ggrt_predict.restype = ctypes.c_int
-    lib.ggrt_predict_output.argtypes = [_c_void_p, _c_size_t] + [_c_void_p] * 5 + [_c_size_t]
+    # lists mixing argument types: typeshed's ctypes cannot follow them (hence Any)
+    output_args: list[Any] = [_c_void_p, _c_size_t] + [_c_void_p] * 5 + [_c_size_t]
+    lib.ggrt_predict_output.argtypes = output_args
     lib.ggrt_predict_output.restype = ctypes.c_int
-    lib.ggrt_predict_batch.argtypes = (
+    batch_args: list[Any] = (
         [_c_void_p, _c_size_t] + [_c_void_p] * 5 + [_c_size_t, P(_c_size_t)]
     )
+    lib.ggrt_predict_batch.argtypes = batch_args
     lib.ggrt_predict_batch.restype = ctypes.c_int
     _lib = lib
     return lib
@@ -207,7 +211,7 @@ class _LoadedModel:
 
     def __init__(self, lib: ctypes.CDLL, handle: int):
         self.lib = lib
-        self.handle = handle
+        self.handle: int | None = handle
 
     def __del__(self) -> None:
         handle, self.handle = getattr(self, "handle", None), None
@@ -262,7 +266,7 @@ class RealtimePredictor:
         lib, handle = model.lib, model.handle
         self._lib = lib
         self._model: _LoadedModel | None = model
-        self._handle = handle
+        self._handle: int | None = handle
         self.n_features = int(lib.ggrt_n_features(handle))
         self.n_outputs = int(lib.ggrt_n_outputs(handle))
         self.n_active = [int(lib.ggrt_n_active(handle, j)) for j in range(self.n_outputs)]
@@ -314,7 +318,7 @@ class RealtimePredictor:
                                    ctypes.byref(handle), err, _ERR_LEN)
         if rc != 0:
             raise RealtimeError(rc, err.value.decode("utf-8", "replace"))
-        return cls(_LoadedModel(lib, int(handle.value)))
+        return cls(_LoadedModel(lib, int(handle.value)))  # type: ignore[arg-type]  # not NULL
 
     @classmethod
     def from_bytes(
@@ -329,7 +333,7 @@ class RealtimePredictor:
                                      ctypes.byref(handle), err, _ERR_LEN)
         if rc != 0:
             raise RealtimeError(rc, err.value.decode("utf-8", "replace"))
-        return cls(_LoadedModel(lib, int(handle.value)))
+        return cls(_LoadedModel(lib, int(handle.value)))  # type: ignore[arg-type]  # not NULL
 
     def close(self) -> None:
         """Release this predictor's reference to the C model.
@@ -501,7 +505,9 @@ class RealtimePredictor:
         if variance:
             latent = np.empty((n, self.n_outputs))
             noisy = np.empty((n, self.n_outputs))
-            ptrs = (latent.ctypes.data, noisy.ctypes.data, self._work.ctypes.data, self._work_len)
+            ptrs: tuple[int | None, ...] = (
+                latent.ctypes.data, noisy.ctypes.data, self._work.ctypes.data, self._work_len
+            )
         else:
             ptrs = (None, None, None, 0)
         rc = self._lib.ggrt_predict_batch(handle, n, Xa.ctypes.data, mean.ctypes.data, *ptrs,
