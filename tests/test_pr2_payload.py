@@ -1,0 +1,93 @@
+"""The PR2 payload experiment (examples/pr2/payload.py): pieces and a tiny run.
+
+Skipped when the optional ``robot`` extra (mujoco, example-robot-data) is absent.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+mujoco = pytest.importorskip("mujoco")
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from examples.pr2 import arm as arm_mod  # noqa: E402
+
+try:
+    arm_mod.find_pr2_urdf()
+except FileNotFoundError as exc:  # pragma: no cover - depends on the environment
+    pytest.skip(f"example-robot-data: {exc}", allow_module_level=True)
+
+from examples.pr2.arm import build_arm, inverse_dynamics  # noqa: E402
+from examples.pr2.payload import (  # noqa: E402
+    main,
+    recovery_time,
+    sliding_rmse,
+    with_payload,
+)
+
+
+@pytest.fixture(scope="module")
+def arm():
+    return build_arm()
+
+
+def test_payload_adds_its_gravity_at_the_tool(arm):
+    loaded = with_payload(arm, 1.5)
+    assert loaded.model.body_mass[arm.tool_body] == pytest.approx(
+        arm.model.body_mass[arm.tool_body] + 1.5
+    )
+    assert arm.model.body_mass[arm.tool_body] != loaded.model.body_mass[arm.tool_body]
+    q = np.array([0.2, 0.3, -0.4, -1.2, 0.5, -0.6, 0.1])
+    zero = np.zeros(7)
+    extra = inverse_dynamics(loaded, q, zero, zero) - inverse_dynamics(arm, q, zero, zero)
+    # a point mass at the tool site: J_p^T (0, 0, m g) more torque to hold the posture
+    d = mujoco.MjData(arm.model)
+    d.qpos[:] = q
+    mujoco.mj_forward(arm.model, d)
+    jac = np.zeros((3, 7))
+    mujoco.mj_jacSite(arm.model, d, jac, None, arm.tool_site)
+    g = -float(arm.model.opt.gravity[2])
+    np.testing.assert_allclose(extra, jac.T @ np.array([0.0, 0.0, 1.5 * g]), atol=1e-6)
+    with pytest.raises(ValueError, match="payload mass"):
+        with_payload(arm, -1.0)
+
+
+def test_sliding_rmse_and_recovery_time():
+    t = np.arange(0, 3, 0.01)
+    error = np.where(t < 1.5, 2.0, 0.5)
+    rmse = sliding_rmse(t, error, 0.5)
+    naive = [np.sqrt(np.mean(error[(t >= ti - 0.5) & (t <= ti)] ** 2)) for ti in t]
+    np.testing.assert_allclose(rmse, naive)
+    recovered = recovery_time(t, rmse, 0.6, 0.5)
+    assert 1.9 < recovered < 2.1  # one window after the error dropped
+    assert math.isnan(recovery_time(t, rmse, 0.1, 0.5))
+
+
+def test_tiny_payload_run(tmp_path):
+    main(["--tiny", "--laps", "1", "--shapes", "circle", "--out", str(tmp_path)])
+    with open(tmp_path / "payload_rmse.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [r["controller"] for r in rows] == [
+        "no_adaptation",
+        "online",
+        "online_growth",
+        "refit",
+        "issgpr",
+    ]
+    for r in rows:
+        assert float(r["rmse_m"]) > 0 and math.isfinite(float(r["rmse_m"]))
+    with open(tmp_path / "payload_latency.csv") as f:
+        latency = list(csv.DictReader(f))
+    by = {r["controller"]: float(r["update_median_ms"]) for r in latency}
+    assert by["no_adaptation"] < by["online"]  # the update is timed in the loop
+    assert (tmp_path / "payload_rmse.png").stat().st_size > 0
+    assert (tmp_path / "payload_rmse_over_time.csv").exists()
