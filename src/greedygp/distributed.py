@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import math
 import os
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -118,8 +119,13 @@ class ShardActor:
         self.available = np.ones(n_s, dtype=bool)
         self.m = 0
         self._nll_cache: list[np.ndarray] | None = None
+        self._busy = 0.0
 
     # ------------------------------------------------------------ bookkeeping
+    def busy_seconds(self) -> float:
+        """Seconds this shard has spent computing in :meth:`top`, :meth:`extend`, :meth:`update`."""
+        return self._busy
+
     def stats(self) -> tuple[int, int, float]:
         """``(offset, n_s, y_s^T y_s)``."""
         return self.offset, self.X.shape[0], float(self.y @ self.y)
@@ -155,6 +161,15 @@ class ShardActor:
     def top(
         self, criterion: str, k: int, noise_var: float, threshold: float
     ) -> tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        start = time.perf_counter()
+        try:
+            return self._top(criterion, k, noise_var, threshold)
+        finally:
+            self._busy += time.perf_counter() - start
+
+    def _top(
+        self, criterion: str, k: int, noise_var: float, threshold: float
+    ) -> tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """This shard's ``k`` best candidates (``available & p > threshold``).
 
         Returns
@@ -187,7 +202,15 @@ class ShardActor:
         )
 
     # -------------------------------------------------------------- insertion
-    def extend(
+    def extend(self, *args: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """Timed :meth:`_extend`."""
+        start = time.perf_counter()
+        try:
+            return self._extend(*args)
+        finally:
+            self._busy += time.perf_counter() - start
+
+    def _extend(
         self,
         accepted: np.ndarray,
         dropped: np.ndarray,
@@ -239,7 +262,15 @@ class ShardActor:
         _, rows = self._local(index)
         self.available[rows] = False
 
-    def update(
+    def update(self, *args: Any) -> None:
+        """Timed :meth:`_update`."""
+        start = time.perf_counter()
+        try:
+            self._update(*args)
+        finally:
+            self._busy += time.perf_counter() - start
+
+    def _update(
         self, m: int, Q: np.ndarray, L_MJJ: np.ndarray, b_J: np.ndarray, track_u2: bool
     ) -> None:
         """DESIGN §2 steps 6-7: ``c += U_J^T b_J`` (and ``u2``), ``V_J = V[m:m+B]``."""
@@ -813,15 +844,14 @@ def fit_dtc_distributed(
         it exists, the fit resumes from it (same data and settings assumed: ``n``,
         ``n_active``, ``n_em_iter``, ``schedule`` are checked).
     block_timer : callable or None
-        Called with ``(phase, seconds)`` for ``"select"`` / ``"insert"`` per block
-        (benchmarks).
+        Called per block with ``(phase, seconds)`` for ``"select"`` and ``"insert"``
+        (client wall time) and ``"busy"`` (the slowest shard's cumulative compute
+        seconds so far); for benchmarks.
 
     Returns
     -------
     DistributedFitResult
     """
-    import time
-
     if selector.criterion not in DISTRIBUTED_CRITERIA:
         raise ValueError(
             f"criterion {selector.criterion!r} is not available on a Dask cluster; use one of "
@@ -880,6 +910,8 @@ def fit_dtc_distributed(
             if block_timer is not None:
                 block_timer("select", picked - start)
                 block_timer("insert", time.perf_counter() - picked)
+                # the slowest shard's cumulative compute (one more round trip, benchmarks only)
+                block_timer("busy", max(state._all("busy_seconds")))
             emit("select", state.m)
 
     def save() -> None:
