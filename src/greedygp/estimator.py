@@ -108,7 +108,8 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         Selection, rebuild and the final model are always float64: their Schur
         complements cancel down to ``sn2``, which float32 sums over n rows cannot
         resolve. An M-step whose float32 NLL fails falls back to float64 with a
-        warning. Accuracy and speed: docs/benchmarks.md ("float32").
+        warning. Each M-step evaluation is ~1.9x faster, but the one full fit
+        measured was not (more evaluations; docs/benchmarks.md, "float32").
     random_state : int, RandomState instance or None, default=None
     callback : callable or None, default=None
         Called with a :class:`greedygp.em.Progress` after every inserted block and
