@@ -695,3 +695,27 @@ def test_compact_variance_flag_errors():
     data = encode_model(random_model(np.random.default_rng(24), 2, 1, 5, variance=False))
     with RealtimePredictor.from_bytes(data, compact_variance=True) as rt:
         assert rt.variance_method == ["none"]
+
+
+def test_fuzz_found_noisy_variance_overflow_is_an_error():
+    """Found by CI's fuzz campaign (seed 2026349): a file whose latent variance is finite
+    (1.37e308) but whose noisy variance ``latent + sn2`` overflows to inf. It used to come
+    back as inf with GGRT_OK; now both variances are NaN with GGRT_E_NUMERIC."""
+    from pathlib import Path
+
+    data = (Path(__file__).parent / "data" / "fuzz_noisy_variance_overflow.ggp").read_bytes()
+    with RealtimePredictor.from_bytes(data) as rt:
+        x = np.array([(i % 7) - 3.0 for i in range(rt.n_features)])
+        with pytest.raises(RealtimeError) as info:
+            rt.predict(x, variance=True)
+        assert info.value.name == "GGRT_E_NUMERIC"
+        res = np.full(3 * rt.n_outputs, -1.0)
+        addr = res.ctypes.data
+        k = rt.n_outputs
+        rc = rt._lib.ggrt_predict(rt._handle, np.ascontiguousarray(x).ctypes.data, addr,
+                                  addr + 8 * k, addr + 16 * k, rt._work.ctypes.data,
+                                  rt._work_len)
+        assert rc == 12
+        latent, noisy = res[k : 2 * k], res[2 * k :]
+        assert np.array_equal(np.isnan(latent), np.isnan(noisy)) and np.isnan(latent).any()
+        assert np.all(np.isfinite(noisy[~np.isnan(noisy)]))

@@ -1108,8 +1108,14 @@ static int predict_output(const ggrt_model *model, size_t j, const double *x, do
             lat = NAN;
             rc = GGRT_E_NUMERIC;
         }
+        double noisy = lat + o->var_scale * o->sn2;
+        if (!isnan(lat) && !isfinite(noisy)) {
+            /* a finite latent variance near DBL_MAX plus the noise overflows: broken too */
+            lat = noisy = NAN;
+            rc = GGRT_E_NUMERIC;
+        }
         if (latent_var) *latent_var = lat;
-        if (noisy_var) *noisy_var = lat + o->var_scale * o->sn2;
+        if (noisy_var) *noisy_var = noisy;
     }
     return rc;
 }
