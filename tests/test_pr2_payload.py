@@ -7,24 +7,13 @@ from __future__ import annotations
 
 import csv
 import math
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
+from pr2_available import require_pr2
 
-mujoco = pytest.importorskip("mujoco")
-
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
-
-from examples.pr2 import arm as arm_mod  # noqa: E402
-
-try:
-    arm_mod.find_pr2_urdf()
-except FileNotFoundError as exc:  # pragma: no cover - depends on the environment
-    pytest.skip(f"example-robot-data: {exc}", allow_module_level=True)
+require_pr2()
+import mujoco  # noqa: E402
 
 from examples.pr2.arm import build_arm, inverse_dynamics  # noqa: E402
 from examples.pr2.payload import (  # noqa: E402
