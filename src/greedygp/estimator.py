@@ -489,18 +489,10 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             for state, arrays in zip(states, snapshots, strict=True):
                 state._restore_arrays(arrays)
             raise
-        self.predictors_ = [
-            state.predictor(out.y_mean, out.y_scale)
-            for state, out in zip(states, self.predictors_, strict=True)
-        ]
-        self.active_set_ = [
-            active if state.growth is None else np.zeros(0, dtype=np.intp)
-            for active, state in zip(self.active_set_, states, strict=True)
-        ]
+        self._swap_online(states)
         self.n_samples_seen_ = int(getattr(self, "n_samples_seen_", self.n_samples_)) + Z.shape[0]
         if self._online_buffer is not None:
             self._online_buffer.append(Z, Ys)
-        self._raw_nll = [math.nan] * k
         # the fit's rows alone no longer define the model: no likelihood at another theta
         self._train_data = None
         self.n_active_ = np.array([out.n_active for out in self.predictors_], dtype=int)
