@@ -44,12 +44,12 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy.optimize import minimize
 
 from ._linalg import jittered_cholesky, solve_lower, solve_upper_from_lower, tolerances
+from ._optimize import LOG_2PI, guarded, hyperparameter_bounds, minimize_lbfgsb
 from .criteria import Selector, choose_diverse_block, cs_score, ig_score, me_score
 from .dtc import RankOneContraction
-from .em import REBUILD_BLOCK, Progress, _bounds
+from .em import REBUILD_BLOCK, Progress
 from .kernels import Hyperparameters
 from .model_file import OutputPredictor
 
@@ -61,7 +61,6 @@ __all__ = [
     "fit_dtc_distributed",
 ]
 
-_LOG_2PI = math.log(2.0 * math.pi)
 #: criteria whose score is a per-row function of ``c``, ``p``, ``u2`` (shardable as is)
 DISTRIBUTED_CRITERIA = ("me", "ig", "cs", "variance")
 _CHUNK = 8192
@@ -605,7 +604,7 @@ class ClusterDTCState:
             0.5 * (n - m) * math.log(self.noise_var)
             + np.sum(np.log(np.diag(self.L_M[:m, :m])))
             + (self.yty - b @ b) / (2.0 * self.noise_var)
-            + 0.5 * n * _LOG_2PI
+            + 0.5 * n * LOG_2PI
         )
 
     def predictor(self) -> OutputPredictor:
@@ -647,7 +646,7 @@ class ClusterDTCState:
             0.5 * (n - m) * math.log(sn2)
             + np.sum(np.log(np.diag(L_M)))
             + (self.yty - b @ b) / (2.0 * sn2)
-            + 0.5 * n * _LOG_2PI
+            + 0.5 * n * LOG_2PI
         )
         eye = np.eye(m)
         L_inv = solve_lower(L, eye)
@@ -974,24 +973,18 @@ def distributed_m_step(
     """:func:`greedygp.em.m_step` with the NLL and gradient summed over shards."""
     theta0 = hyperparameters.to_vector()
 
+    @guarded
     def objective(theta: np.ndarray) -> tuple[float, np.ndarray]:
-        try:
-            value, grad = state.distributed_nll(theta)
-        except np.linalg.LinAlgError:
-            return math.inf, np.zeros_like(theta)
-        if not (math.isfinite(value) and np.all(np.isfinite(grad))):
-            return math.inf, np.zeros_like(theta)
-        return value, grad
+        return state.distributed_nll(theta)
 
     nll_before, _ = objective(theta0)
-    result = minimize(
+    result, accepted = minimize_lbfgsb(
         objective,
         theta0,
-        jac=True,
-        method="L-BFGS-B",
-        bounds=_bounds(theta0.size - 2),
-        options={"maxiter": max_iter},
+        max_iter=max_iter,
+        bounds=hyperparameter_bounds(theta0.size - 2),
+        start_value=nll_before,
     )
-    if math.isfinite(result.fun) and result.fun < nll_before:
+    if accepted:
         return Hyperparameters.from_vector(result.x), True
     return hyperparameters, False

@@ -35,12 +35,11 @@ from ._linalg import (
     tolerances,
     working_dtype,
 )
+from ._optimize import LOG_2PI
 from .kernels import Hyperparameters
 from .model_file import OutputPredictor
 
 __all__ = ["DTCState", "RankOneContraction", "negative_log_likelihood", "predict"]
-
-_LOG_2PI = math.log(2.0 * math.pi)
 
 
 class DTCState:
@@ -360,7 +359,7 @@ class DTCState:
             0.5 * (n - m) * math.log(self.noise_var)
             + np.sum(np.log(np.diag(self.L_M[:m, :m])))
             + (self.yty - b @ b) / (2.0 * self.noise_var)
-            + 0.5 * n * _LOG_2PI
+            + 0.5 * n * LOG_2PI
         )
 
     def prediction_vector(self) -> np.ndarray:
@@ -605,7 +604,7 @@ def negative_log_likelihood(
         0.5 * (n - m) * math.log(sn2)
         + np.sum(np.log(np.diag(L_M)))
         + (yty - b @ b) / (2.0 * sn2)
-        + 0.5 * n * _LOG_2PI
+        + 0.5 * n * LOG_2PI
     )
 
     # A^-1 = L^-T M^-1 L^-1 = R^T R with R = L_M^-1 L^-1; a = L^-T L_M^-T b

@@ -24,9 +24,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.optimize import minimize
 
 from ._linalg import working_dtype
+from ._optimize import guarded, hyperparameter_bounds, minimize_lbfgsb
 from ._parallel import ThreadPlan
 from .criteria import Selector
 from .dtc import DTCState, negative_log_likelihood
@@ -37,10 +37,6 @@ __all__ = ["FitResult", "Progress", "fit_dtc", "grow", "m_step"]
 REBUILD_BLOCK = 256
 #: insertions of at least this many points per block count as BLAS-3 work
 BLAS3_BATCH = 16
-# bounds in log space for standardised inputs and targets
-LOG_LENGTHSCALE_BOUNDS = (math.log(1e-3), math.log(1e4))
-LOG_SIGNAL_VAR_BOUNDS = (math.log(1e-4), math.log(1e3))
-LOG_NOISE_VAR_BOUNDS = (math.log(1e-7), math.log(1e2))
 
 
 @dataclass(frozen=True)
@@ -125,10 +121,6 @@ def rebuild(state: DTCState, hyperparameters: Hyperparameters) -> DTCState:
     return state
 
 
-def _bounds(n_features: int) -> list[tuple[float, float]]:
-    return [LOG_LENGTHSCALE_BOUNDS] * n_features + [LOG_SIGNAL_VAR_BOUNDS, LOG_NOISE_VAR_BOUNDS]
-
-
 def m_step(
     X: np.ndarray,
     y: np.ndarray,
@@ -172,16 +164,9 @@ def m_step(
     theta0 = hyperparameters.to_vector()
     precision = working_dtype(dtype)
 
+    @guarded
     def objective(theta: np.ndarray) -> tuple[float, np.ndarray]:
-        try:
-            value, grad = negative_log_likelihood(
-                theta, X, y, active, chunk_size=chunk_size, dtype=precision
-            )
-        except np.linalg.LinAlgError:
-            return math.inf, np.zeros_like(theta)
-        if not (math.isfinite(value) and np.all(np.isfinite(grad))):
-            return math.inf, np.zeros_like(theta)
-        return value, grad
+        return negative_log_likelihood(theta, X, y, active, chunk_size=chunk_size, dtype=precision)
 
     nll_before, _ = objective(theta0)
     if precision != np.float64 and not math.isfinite(nll_before):
@@ -194,15 +179,14 @@ def m_step(
         )
         precision = np.dtype(np.float64)
         nll_before, _ = objective(theta0)
-    result = minimize(
+    result, accepted = minimize_lbfgsb(
         objective,
         theta0,
-        jac=True,
-        method="L-BFGS-B",
-        bounds=_bounds(theta0.size - 2),
-        options={"maxiter": max_iter},
+        max_iter=max_iter,
+        bounds=hyperparameter_bounds(theta0.size - 2),
+        start_value=nll_before,
     )
-    if math.isfinite(result.fun) and result.fun < nll_before:
+    if accepted:
         return Hyperparameters.from_vector(result.x), nll_before, float(result.fun), True
     return hyperparameters, nll_before, nll_before, False
 

@@ -33,12 +33,12 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
-from scipy.optimize import minimize
 from sklearn.base import BaseEstimator, RegressorMixin
 from sklearn.utils.validation import check_is_fitted, validate_data
 
 from . import _gpr
 from ._linalg import jittered_cholesky, solve_lower, solve_upper_from_lower
+from ._optimize import LOG_2PI, hyperparameter_bounds, minimize_lbfgsb
 from .base import (
     TARGET_SCALE_RANGE,
     check_integer_params,
@@ -48,11 +48,6 @@ from .base import (
 from .kernels import Hyperparameters
 
 __all__ = ["ExactGPRegressor", "exact_nll_and_grad"]
-
-_LOG_2PI = float(np.log(2.0 * np.pi))
-_BOUNDS_ELL = (np.log(1e-3), np.log(1e4))
-_BOUNDS_SF2 = (np.log(1e-4), np.log(1e3))
-_BOUNDS_SN2 = (np.log(1e-7), np.log(10.0))
 
 
 def exact_nll_and_grad(
@@ -78,7 +73,7 @@ def exact_nll_and_grad(
     # L = chol(K_f + sn2 I);  a = L^-T L^-1 y
     L, _ = jittered_cholesky(K_f + hyp.noise_var * np.eye(s))
     a = solve_upper_from_lower(L, solve_lower(L, y))
-    nll = 0.5 * float(y @ a) + float(np.sum(np.log(np.diag(L)))) + 0.5 * s * _LOG_2PI
+    nll = 0.5 * float(y @ a) + float(np.sum(np.log(np.diag(L)))) + 0.5 * s * LOG_2PI
     # W = K^-1 - a a^T, with K^-1 from solves against I
     K_inv = solve_upper_from_lower(L, solve_lower(L, np.eye(s)))
     W = K_inv - np.outer(a, a)
@@ -243,7 +238,7 @@ class ExactGPRegressor(RegressorMixin, BaseEstimator):
         rng = np.random.default_rng(self.random_state)
         s = min(int(self.n_subset), n)
         self.subset_ = np.sort(rng.choice(n, size=s, replace=False))
-        bounds = [_BOUNDS_ELL] * d + [_BOUNDS_SF2, _BOUNDS_SN2]
+        bounds = hyperparameter_bounds(d)
         self.hyperparameters_: list[Hyperparameters] = []
         self.alpha_: list[np.ndarray] = []
         self._factors: list[np.ndarray | None] = []
@@ -285,10 +280,7 @@ class ExactGPRegressor(RegressorMixin, BaseEstimator):
                 Xsub, ysub = Xs[self.subset_], Ys[self.subset_, k]
 
                 def fun(theta, Xsub=Xsub, ysub=ysub):
-                    try:
-                        return exact_nll_and_grad(Hyperparameters.from_vector(theta), Xsub, ysub)
-                    except np.linalg.LinAlgError:
-                        return np.inf, np.zeros_like(theta)
+                    return exact_nll_and_grad(Hyperparameters.from_vector(theta), Xsub, ysub)
 
                 iterations = [0]
 
@@ -297,16 +289,14 @@ class ExactGPRegressor(RegressorMixin, BaseEstimator):
                     if bar is not None:
                         bar.update(k, n_outputs, iterations[0], int(self.max_iter))
 
-                res = minimize(
+                res, accepted = minimize_lbfgsb(
                     fun,
                     hyp0.to_vector(),
-                    jac=True,
-                    method="L-BFGS-B",
+                    max_iter=int(self.max_iter),
                     bounds=bounds,
-                    options={"maxiter": int(self.max_iter)},
                     callback=show,
                 )
-                if np.isfinite(res.fun):
+                if accepted:
                     hyp = Hyperparameters.from_vector(res.x)
                 self.n_iter_[k] = int(res.nit)
             # exact conditioning on all n rows: a = L^-T L^-1 y
@@ -315,7 +305,7 @@ class ExactGPRegressor(RegressorMixin, BaseEstimator):
             # NLL of all n rows: ½ y^T a + Σ log L_ii + n/2 log 2π
             n = Xs.shape[0]
             self._nll.append(
-                0.5 * float(Ys[:, k] @ a) + float(np.sum(np.log(np.diag(L)))) + 0.5 * n * _LOG_2PI
+                0.5 * float(Ys[:, k] @ a) + float(np.sum(np.log(np.diag(L)))) + 0.5 * n * LOG_2PI
             )
             self.hyperparameters_.append(hyp)
             self.alpha_.append(a)

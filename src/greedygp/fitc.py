@@ -59,20 +59,18 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy.optimize import minimize
 from sklearn.base import BaseEstimator, RegressorMixin
 from sklearn.utils.validation import check_is_fitted
 
 from . import _gpr
 from ._linalg import jittered_cholesky, solve_lower, solve_upper_from_lower, working_dtype
+from ._optimize import LOG_2PI, hyperparameter_bounds, minimize_lbfgsb
 from .base import GPPredictorMixin, check_integer_params, initial_hyperparameters, register
 from .dtc import RankOneContraction
 from .kernels import Hyperparameters
 from .model_file import ModelFileContents, OutputPredictor
 
 __all__ = ["FITCRegressor", "FITCState", "fitc_fit_state", "fitc_nll", "fitc_nll_and_grad"]
-
-_LOG_2PI = float(np.log(2.0 * np.pi))
 
 #: fixed jitter on K_mm relative to sf2; part of the model (so the gradient is exact)
 KMM_JITTER = 1e-8
@@ -156,7 +154,7 @@ def _nll_from_pass(p: _Pass1, n: int) -> float:
         0.5 * np.sum(np.log(p.lam))
         + np.sum(np.log(np.diag(p.L_A)))
         + 0.5 * (p.yLy - p.beta @ p.beta)
-        + 0.5 * n * _LOG_2PI
+        + 0.5 * n * LOG_2PI
     )
 
 
@@ -390,12 +388,6 @@ def fitc_fit_state(
     return FITCState(hyp, Z.copy(), alpha, p.L, p.L_A, _nll_from_pass(p, X.shape[0]))
 
 
-# bounds in log space (standardized units) for L-BFGS-B
-_LOG_ELL_BOUNDS = (np.log(1e-3), np.log(1e4))
-_LOG_SF2_BOUNDS = (np.log(1e-4), np.log(1e3))
-_LOG_SN2_BOUNDS = (np.log(1e-7), np.log(10.0))
-
-
 def _optimize_one(
     X: np.ndarray,
     y: np.ndarray,
@@ -419,11 +411,9 @@ def _optimize_one(
 
     def fun(v: np.ndarray) -> tuple[float, np.ndarray]:
         hyp, Z = unpack(v)
-        try:
-            nll, g_t, g_Z = fitc_nll_and_grad(hyp, Z, X, y, chunk_size=chunk_size, dtype=dtype)
-        except np.linalg.LinAlgError:
-            # a degenerate trial point: tell the line search to back off
-            return np.inf, np.zeros_like(v)
+        # a degenerate trial point raises LinAlgError; minimize_lbfgsb's guard turns
+        # it into (inf, 0) so that the line search backs off
+        nll, g_t, g_Z = fitc_nll_and_grad(hyp, Z, X, y, chunk_size=chunk_size, dtype=dtype)
         trace.append(nll)
         if callback is not None:
             callback({"output": output, "evaluation": len(trace), "nll": nll})
@@ -431,24 +421,14 @@ def _optimize_one(
         return nll, g
 
     v0 = np.concatenate([hyp0.to_vector(), Z0.ravel()]) if optimize_inducing else hyp0.to_vector()
-    bounds = [_LOG_ELL_BOUNDS] * d + [_LOG_SF2_BOUNDS, _LOG_SN2_BOUNDS]
+    bounds: list[tuple[float | None, float | None]] = list(hyperparameter_bounds(d))
     if optimize_inducing:
         bounds += [(None, None)] * (m * d)
+    v = v0
     if n_steps > 0:
-        res = minimize(
-            fun,
-            v0,
-            jac=True,
-            method="L-BFGS-B",
-            bounds=bounds,
-            options={"maxiter": n_steps, "maxfun": n_steps},
-        )
-        v = res.x
-        # L-BFGS-B returns its best point; guard against a non-finite final value
-        if not np.isfinite(res.fun):
-            v = v0
-    else:
-        v = v0
+        res, accepted = minimize_lbfgsb(fun, v0, max_iter=n_steps, max_fun=n_steps, bounds=bounds)
+        if accepted:
+            v = res.x
     hyp, Z = unpack(v)
     return hyp, np.array(Z, copy=True), trace
 

@@ -64,9 +64,9 @@ import threading
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import minimize
 
 from ._linalg import jittered_cholesky, solve_lower, solve_upper_from_lower, tolerances
+from ._optimize import guarded, hyperparameter_bounds, minimize_lbfgsb
 from .dtc import negative_log_likelihood
 from .kernels import Hyperparameters
 from .model_file import OutputPredictor
@@ -473,32 +473,25 @@ def buffer_m_step(
         The new point, or the old one when no step lowered the NLL.
     accepted : bool
     """
-    from .em import _bounds  # the fit's bounds on log hyperparameters
-
     dummy_active = np.arange(active_inputs.shape[0])
 
+    @guarded
     def objective(theta: np.ndarray) -> tuple[float, np.ndarray]:
-        try:
-            value, grad = negative_log_likelihood(
-                theta, Z, y, dummy_active, chunk_size=chunk_size, active_inputs=active_inputs
-            )
-        except np.linalg.LinAlgError:
-            return math.inf, np.zeros_like(theta)
-        if not (math.isfinite(value) and np.all(np.isfinite(grad))):
-            return math.inf, np.zeros_like(theta)
-        return value, grad
+        return negative_log_likelihood(
+            theta, Z, y, dummy_active, chunk_size=chunk_size, active_inputs=active_inputs
+        )
 
     theta0 = hyperparameters.to_vector()
     before, _ = objective(theta0)
-    result = minimize(
+    # the same bounds on log hyperparameters as the batch fit
+    result, accepted = minimize_lbfgsb(
         objective,
         theta0,
-        jac=True,
-        method="L-BFGS-B",
-        bounds=_bounds(theta0.size - 2),
-        options={"maxiter": int(max_iter)},
+        max_iter=int(max_iter),
+        bounds=hyperparameter_bounds(theta0.size - 2),
+        start_value=before,
     )
-    if math.isfinite(result.fun) and result.fun < before:
+    if accepted:
         return Hyperparameters.from_vector(result.x), True
     return hyperparameters, False
 
