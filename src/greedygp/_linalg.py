@@ -8,6 +8,7 @@ Every numerical tolerance is keyed by the floating-point type through
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -16,6 +17,7 @@ from scipy.linalg import LinAlgError, cholesky, get_blas_funcs, solve_triangular
 __all__ = [
     "Tolerances",
     "jittered_cholesky",
+    "pivoted_block_cholesky",
     "solve_lower",
     "solve_upper_from_lower",
     "tolerances",
@@ -160,3 +162,40 @@ def solve_upper_from_lower(factor: np.ndarray, rhs: np.ndarray) -> np.ndarray:
     if rhs.ndim == 2 and rhs.shape[1] > 1:
         return _trsm(factor, rhs, transpose=True)
     return solve_triangular(factor, rhs, lower=True, trans="T", check_finite=False)
+
+
+def pivoted_block_cholesky(S: np.ndarray, threshold: float) -> tuple[np.ndarray, np.ndarray]:
+    """Cholesky factor of a candidate block, dropping candidates that are duplicates.
+
+    DESIGN §2 step 1: ``L_JJ = chol(S)`` for the conditional covariance
+    ``S = K_JJ - L_JI L_JI^T`` of a block, built one candidate at a time in the given
+    order; a candidate whose pivot (its conditional variance given the active set and
+    the candidates kept before it) is not above ``threshold`` is left out.
+
+    Parameters
+    ----------
+    S : ndarray of shape (B, B)
+        Symmetric conditional covariance of the candidates, highest priority first.
+    threshold : float
+        Smallest pivot accepted (``tol * sf2``).
+
+    Returns
+    -------
+    kept : ndarray of int, shape (B',)
+        Positions in ``S`` of the candidates kept, in order.
+    L_JJ : ndarray of shape (B', B')
+        Lower factor with ``L_JJ L_JJ^T = S[kept][:, kept]``.
+    """
+    B = S.shape[0]
+    keep: list[int] = []
+    L_JJ = np.zeros((B, B))
+    for t in range(B):
+        k = len(keep)
+        row = solve_lower(L_JJ[:k, :k], S[keep, t]) if k else np.zeros(0)
+        pivot = S[t, t] - row @ row
+        if pivot > threshold:
+            L_JJ[k, :k] = row
+            L_JJ[k, k] = math.sqrt(pivot)
+            keep.append(t)
+    kept = np.asarray(keep, dtype=np.intp)
+    return kept, L_JJ[: kept.size, : kept.size]

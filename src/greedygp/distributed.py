@@ -45,7 +45,13 @@ from typing import Any
 
 import numpy as np
 
-from ._linalg import jittered_cholesky, solve_lower, solve_upper_from_lower, tolerances
+from ._linalg import (
+    jittered_cholesky,
+    pivoted_block_cholesky,
+    solve_lower,
+    solve_upper_from_lower,
+    tolerances,
+)
 from ._optimize import LOG_2PI, guarded, hyperparameter_bounds, minimize_lbfgsb
 from .criteria import Selector, choose_diverse_block, cs_score, ig_score, me_score
 from .dtc import RankOneContraction
@@ -492,20 +498,7 @@ class ClusterDTCState:
         """DESIGN §2 step 1 (:meth:`DTCState._pivoted_block`): kept positions and ``L_JJ``."""
         Z_J = self.kernel.scale(X_rows)
         S = self.kernel.evaluate_scaled(Z_J, Z_J) - V_cols.T @ V_cols
-        threshold = self.variance_threshold
-        keep: list[int] = []
-        B = X_rows.shape[0]
-        L_JJ = np.zeros((B, B))
-        for t in range(B):
-            k = len(keep)
-            row = solve_lower(L_JJ[:k, :k], S[keep, t]) if k else np.zeros(0)
-            pivot = S[t, t] - row @ row
-            if pivot > threshold:
-                L_JJ[k, :k] = row
-                L_JJ[k, k] = math.sqrt(pivot)
-                keep.append(t)
-        kept = np.asarray(keep, dtype=np.intp)
-        return kept, L_JJ[: kept.size, : kept.size]
+        return pivoted_block_cholesky(S, self.variance_threshold)
 
     def _append(
         self,

@@ -30,6 +30,7 @@ import numpy as np
 
 from ._linalg import (
     jittered_cholesky,
+    pivoted_block_cholesky,
     solve_lower,
     solve_upper_from_lower,
     tolerances,
@@ -269,22 +270,12 @@ class DTCState:
         kept : ndarray of int, shape (B',)
         L_JJ : ndarray of shape (B', B')
         """
-        S = self.conditional_block(candidates)
-        threshold = self.variance_threshold
-        keep: list[int] = []
-        L_JJ = np.zeros((candidates.size, candidates.size))
-        for t in range(candidates.size):
-            k = len(keep)
-            row = solve_lower(L_JJ[:k, :k], S[keep, t]) if k else np.zeros(0)
-            pivot = S[t, t] - row @ row
-            if pivot > threshold:
-                L_JJ[k, :k] = row
-                L_JJ[k, k] = math.sqrt(pivot)
-                keep.append(t)
+        keep, L_JJ = pivoted_block_cholesky(
+            self.conditional_block(candidates), self.variance_threshold
+        )
         dropped = candidates[np.setdiff1d(np.arange(candidates.size), keep)]
         self.available[dropped] = False
-        B = len(keep)
-        return candidates[keep], L_JJ[:B, :B]
+        return candidates[keep], L_JJ
 
     def _new_v_rows(self, J: np.ndarray, L_JJ: np.ndarray) -> np.ndarray:
         """Step 2 for an accepted block, appending ``L``, ``V``, ``p`` and ``I``.
