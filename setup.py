@@ -100,7 +100,7 @@ setup(
             "greedygp._greedygp_rt",
             sources=["csrc/src/greedygp_rt.c", "csrc/src/greedygp_rt_online.c"],
             include_dirs=["csrc/include"],
-            depends=[str(HEADER), "csrc/include/greedygp_rt_online.h"],
+            depends=[str(HEADER), "csrc/include/greedygp_rt_online.h", "csrc/src/ggrt_crc32.h"],
             define_macros=[("GGRT_BUILD_SHARED", "1")],
             libraries=["m"] if os.name != "nt" else [],
         )

@@ -28,6 +28,7 @@
 #define _POSIX_C_SOURCE 200809L /* open, fstat, read, close (the file loader only) */
 #endif
 #include "greedygp_rt.h"
+#include "ggrt_crc32.h"
 
 #include <errno.h>
 #include <math.h>
@@ -170,18 +171,6 @@ static int add_ok(uint64_t a, uint64_t b, uint64_t *r) {
     return 1;
 }
 
-static uint32_t crc32_buf(const unsigned char *p, size_t n) {
-    uint32_t table[256]; /* built per call: no shared mutable state */
-    for (uint32_t i = 0; i < 256; i++) {
-        uint32_t c = i;
-        for (int j = 0; j < 8; j++) c = (c & 1u) ? 0xEDB88320u ^ (c >> 1) : c >> 1;
-        table[i] = c;
-    }
-    uint32_t crc = 0xFFFFFFFFu;
-    for (size_t i = 0; i < n; i++) crc = table[(crc ^ p[i]) & 0xFFu] ^ (crc >> 8);
-    return crc ^ 0xFFFFFFFFu;
-}
-
 /* ----------------------------------------------------------------- parser */
 
 #define HEADER_SIZE 64u
@@ -263,7 +252,7 @@ static int parse(const unsigned char *p, size_t size, unsigned flags_in, arena *
                     "header says %llu bytes but the file has %zu (truncated or padded)",
                     (unsigned long long)total, size);
     uint32_t crc = rd32(p + size - 8), res3 = rd32(p + size - 4);
-    if (crc != crc32_buf(p, size - 8))
+    if (crc != ggrt_crc32(p, size - 8))
         return fail(e, GGRT_E_CHECKSUM, "checksum mismatch (the file is corrupted)");
     if (kernel != 1) return fail(e, GGRT_E_INVALID, "unknown kernel id %u", (unsigned)kernel);
     if ((flags & ~1u) || res0 || res1 || res2 || res3)

@@ -15,6 +15,7 @@
  * that is neither `s_current` nor `s_pinned` (the one the refresher reads).
  */
 #include "greedygp_rt_online.h"
+#include "ggrt_crc32.h"
 
 #include <math.h>
 #include <stdatomic.h>
@@ -81,19 +82,7 @@ static int fail(int status, char *err, size_t err_len, const char *msg) {
     return status;
 }
 
-/* ------------------------------------------------------------------ CRC-32 */
-static uint32_t crc32_bytes(const unsigned char *p, size_t n) {
-    uint32_t table[256];
-    for (uint32_t i = 0; i < 256; i++) {
-        uint32_t c = i;
-        for (int bit = 0; bit < 8; bit++) c = (c & 1u) ? 0xEDB88320u ^ (c >> 1) : c >> 1;
-        table[i] = c;
-    }
-    uint32_t crc = 0xFFFFFFFFu;
-    for (size_t i = 0; i < n; i++) crc = table[(crc ^ p[i]) & 0xFFu] ^ (crc >> 8);
-    return crc ^ 0xFFFFFFFFu;
-}
-
+/* ------------------------------------------------------------ byte reading */
 static uint64_t read_u64(const unsigned char *p) {
     uint64_t v;
     memcpy(&v, p, 8);
@@ -505,7 +494,7 @@ int ggrt_online_load_memory(const void *data, size_t size, double forgetting, si
         return fail(GGRT_E_VERSION, err, err_len, "unsupported format version");
     uint32_t flags = read_u32(p + 12);
     if (read_u64(p + 16) != size) return fail(GGRT_E_SIZE, err, err_len, "total_size != size");
-    if (crc32_bytes(p, size - 8) != read_u32(p + size - 8))
+    if (ggrt_crc32(p, size - 8) != read_u32(p + size - 8))
         return fail(GGRT_E_CHECKSUM, err, err_len, "CRC-32 mismatch: the file is corrupted");
     if (flags & ~1u) return fail(GGRT_E_INVALID, err, err_len, "unknown flag bits");
     if (!(flags & 1u))
@@ -770,7 +759,7 @@ int ggrt_online_save(const ggrt_online *cmodel, const char *path) {
         unpin_copy(o, i);
     }
     free(alpha);
-    uint32_t crc = crc32_bytes(buf, model->file_size - 8);
+    uint32_t crc = ggrt_crc32(buf, model->file_size - 8);
     memcpy(buf + model->file_size - 8, &crc, 4);
     size_t plen = strlen(path);
     char *tmp = (char *)malloc(plen + 5);
