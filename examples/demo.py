@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .pr2.arm import ARM_JOINTS, build_arm
+from .pr2.arm import JOINT_SHORT, build_arm
 from .pr2.collect import Dataset, collect
 from .pr2.learn import nmse
 from .pr2.sensing import SensingModel
@@ -46,7 +46,6 @@ METHOD_LABELS = {
     "random": "DTC + random selection (greedygp)",
     "sod": "subset-of-data GP (scikit-learn)",
 }
-JOINT_SHORT = tuple(j.removeprefix("r_").removesuffix("_joint") for j in ARM_JOINTS)
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:

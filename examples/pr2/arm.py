@@ -55,6 +55,10 @@ ARM_JOINTS: tuple[str, ...] = (
     "r_wrist_roll_joint",
 )
 """The seven right-arm joints, proximal to distal."""
+JOINT_SHORT: tuple[str, ...] = tuple(
+    j.removeprefix("r_").removesuffix("_joint") for j in ARM_JOINTS
+)
+"""Their short names for tables and plots (``shoulder_pan``, ...)."""
 
 TOOL_LINK = "r_gripper_tool_frame"
 WRIST_LINK = "r_wrist_roll_link"

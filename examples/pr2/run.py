@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .arm import ARM_JOINTS, build_arm, nominal_arm
+from .arm import ARM_JOINTS, JOINT_SHORT, build_arm, nominal_arm
 from .collect import SIGNALS, Dataset, collect
 from .control import (
     HIGH_FACTOR,
@@ -56,7 +56,6 @@ CONTROLLER_LABELS = {
     "pd_high": f"high-gain PD ({HIGH_FACTOR:g}x)",
     "nominal_low": "low-gain PD + nominal rigid body",
 }
-JOINT_SHORT = tuple(j.removeprefix("r_").removesuffix("_joint") for j in ARM_JOINTS)
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
