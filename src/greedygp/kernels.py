@@ -1,31 +1,65 @@
-"""The squared-exponential ARD covariance function (paper eq. 14).
+"""Stationary ARD covariance functions: SE (paper eq. 14), Matern-5/2 and Matern-3/2.
 
-``k(x, x') = sf2 * exp(-0.5 * sum_k ((x_k - x'_k) / ell_k)^2)``
+Every kernel here is a function of the scaled squared distance
+``r^2 = sum_k ((x_k - x'_k) / ell_k)^2``:
+
+``k(x, x') = sf2 * g(r^2)``, with ``g(0) = 1``,
+
+* SE-ARD (eq. 14): ``g = exp(-r^2 / 2)``;
+* Matern-5/2-ARD: ``g = (1 + s + s^2 / 3) exp(-s)``, ``s = sqrt(5) r``;
+* Matern-3/2-ARD: ``g = (1 + s) exp(-s)``, ``s = sqrt(3) r``.
 
 Hyperparameters live in log space: ``log_lengthscale`` [d] and ``log_signal_var``.
 The likelihood's ``log_noise_var`` is kept beside them in :class:`Hyperparameters`
-because every model optimises the three together.
+(with the kernel's name) because every model optimises the three together.
 
-Besides :meth:`SquaredExponentialARD.evaluate`, the kernel offers *contracted*
-derivatives: for a weight matrix ``W`` of the same shape as ``K = k(X1, X2)``,
-``sum_ij W_ij dK_ij/dtheta`` for every hyperparameter, and the gradient of that sum
-with respect to ``X1``. Each reduces to GEMMs with the inputs, so the models never
-build a derivative matrix per hyperparameter.
+Derivatives. With ``K = k(X1, X2)`` and ``K' = -2 sf2 g'(r^2)`` elementwise,
+
+``dK_ij/dlog ell_k = K'_ij (z1_ik - z2_jk)^2``,  ``dK_ij/dlog sf2 = K_ij``,
+``dK_ij/dX1_ik = -K'_ij (X1_ik - X2_jk) / ell_k^2``  (``z = x / ell``).
+
+For SE, ``K' = K``. The kernels offer *contracted* derivatives: for a weight matrix
+``W`` of the shape of ``K``, ``sum_ij W_ij dK_ij/dtheta`` for every hyperparameter
+(:meth:`StationaryARD.contract_hyper_gradient`) and the gradient of ``sum_ij W_ij K_ij``
+with respect to ``X1`` (:meth:`StationaryARD.contract_input_gradient`). Both take
+``E = W * K`` and ``E' = W * K'`` and reduce to GEMMs with the inputs, so the models
+never build a derivative matrix per hyperparameter; for SE ``E' = E`` and nothing extra
+is computed. ``K'`` is finite at ``r = 0`` for all three kernels (Matern-5/2:
+``K' = 5/3 sf2 (1 + s) exp(-s)``, Matern-3/2: ``K' = 3 sf2 exp(-s)``), so no
+``dk/dr / r`` is ever formed.
+
+A new stationary ARD kernel is a subclass that names itself and gives ``g`` and
+``-2 g'`` as functions of ``r^2`` (:meth:`StationaryARD.profile`,
+:meth:`StationaryARD.profile_with_derivative`), the largest ``|d log g / d r^2|``
+and the ``r^2`` beyond which ``g < 1e-20``; :class:`Matern32ARD` is the example
+(about fifteen lines). To be saved in a model file it also needs a ``file_id``
+(docs/model-format.md) and a branch in the C predictor.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
-__all__ = ["Hyperparameters", "SquaredExponentialARD", "squared_distances"]
+__all__ = [
+    "KERNELS",
+    "Hyperparameters",
+    "Matern32ARD",
+    "Matern52ARD",
+    "SquaredExponentialARD",
+    "StationaryARD",
+    "kernel_class",
+    "kernel_from_file_id",
+    "squared_distances",
+]
 
 
 @dataclass(frozen=True)
 class Hyperparameters:
-    """SE-ARD kernel and Gaussian-noise hyperparameters, in log space.
+    """Kernel and Gaussian-noise hyperparameters, in log space, with the kernel's name.
 
     Attributes
     ----------
@@ -35,11 +69,17 @@ class Hyperparameters:
         ``log sf2``.
     log_noise_var : float
         ``log sn2``.
+    kernel_name : str
+        A key of :data:`KERNELS`: ``"se"`` (default), ``"matern52"`` or ``"matern32"``.
     """
 
     log_lengthscale: np.ndarray
     log_signal_var: float
     log_noise_var: float
+    kernel_name: str = "se"
+
+    def __post_init__(self) -> None:
+        kernel_class(self.kernel_name)  # raises ValueError for an unknown name
 
     @property
     def lengthscale(self) -> np.ndarray:
@@ -67,14 +107,23 @@ class Hyperparameters:
         ).astype(np.float64)
 
     @classmethod
-    def from_vector(cls, theta: np.ndarray) -> Hyperparameters:
+    def from_vector(cls, theta: np.ndarray, kernel_name: str = "se") -> Hyperparameters:
         """Inverse of :meth:`to_vector`; ``theta`` has shape (d + 2,)."""
         theta = np.asarray(theta, dtype=np.float64)
-        return cls(theta[:-2].copy(), float(theta[-2]), float(theta[-1]))
+        return cls(theta[:-2].copy(), float(theta[-2]), float(theta[-1]), kernel_name)
+
+    def with_vector(self, theta: np.ndarray) -> Hyperparameters:
+        """The same kernel at ``theta`` (d + 2,): ``from_vector(theta, self.kernel_name)``."""
+        return Hyperparameters.from_vector(theta, self.kernel_name)
 
     @classmethod
     def from_values(
-        cls, lengthscale: np.ndarray | float, signal_var: float, noise_var: float, n_features: int
+        cls,
+        lengthscale: np.ndarray | float,
+        signal_var: float,
+        noise_var: float,
+        n_features: int,
+        kernel_name: str = "se",
     ) -> Hyperparameters:
         """Build from natural-scale values; a scalar length scale is broadcast to ``d``.
 
@@ -88,13 +137,14 @@ class Hyperparameters:
                 "positive, got "
                 f"lengthscale={lengthscale!r}, signal_var={signal_var!r}, noise_var={noise_var!r}"
             )
-        return cls(np.log(ell), float(np.log(signal_var)), float(np.log(noise_var)))
+        return cls(np.log(ell), float(np.log(signal_var)), float(np.log(noise_var)), kernel_name)
 
-    def kernel(self) -> SquaredExponentialARD:
-        return SquaredExponentialARD(self.log_lengthscale, self.log_signal_var)
+    def kernel(self) -> StationaryARD:
+        """The covariance function named by :attr:`kernel_name` at these values."""
+        return kernel_class(self.kernel_name)(self.log_lengthscale, self.log_signal_var)
 
 
-# Squared distances beyond which exp(-d2 / 2) < 1e-20: a kernel value that small
+# Squared distances beyond which exp(-d2 / 2) < 1e-20 (SE): a kernel value that small
 # cannot matter beside sf2, so its exact distance is not needed.
 _NEGLIGIBLE_SQUARED_DISTANCE = 2.0 * 20.0 * math.log(10.0)
 # Relative kernel accuracy the repair aims at, in units of the dtype's eps
@@ -104,19 +154,26 @@ _KERNEL_RTOL_EPS = 450.0
 _REPAIR_BLOCK_ENTRIES = 1 << 18
 
 
-def squared_distances(Z1: np.ndarray, Z2: np.ndarray) -> np.ndarray:
+def squared_distances(
+    Z1: np.ndarray,
+    Z2: np.ndarray,
+    *,
+    profile_slope: float = 0.5,
+    negligible: float = _NEGLIGIBLE_SQUARED_DISTANCE,
+) -> np.ndarray:
     """``D[i, j] = ||Z1[i] - Z2[j]||^2`` for Z1 (n1, d), Z2 (n2, d) -> (n1, n2).
 
     One GEMM for the bulk; then, for the pairs where the GEMM formula can be
     inaccurate where it matters, exact differences. The GEMM result's error is
     bounded by ``c eps (||z1||^2 + ||z2||^2)`` (``c = d + 4`` for the worst
     case, ``c = 2 + sqrt(d)`` for the typical, random-walk rounding). A row is
-    repaired when its typical error could change ``exp(-D / 2)`` by more than
-    ``450 eps`` relative (1e-13 in float64); within such a row, the pairs
-    repaired are those whose true distance can be below
-    :data:`_NEGLIGIBLE_SQUARED_DISTANCE` given the worst-case error. At the
-    usual length scales (``||z||^2`` of order d) no row qualifies and the cost is
-    the GEMM's alone.
+    repaired when its typical error could change the kernel ``g(D)`` by more than
+    ``450 eps`` relative (1e-13 in float64), ``profile_slope`` being the largest
+    ``|d log g / dD|`` (1/2 for SE's ``exp(-D / 2)``); within such a row, the pairs
+    repaired are those whose true distance can be below ``negligible`` (where
+    ``g < 1e-20``; :data:`_NEGLIGIBLE_SQUARED_DISTANCE` for SE) given the
+    worst-case error. At the usual length scales (``||z||^2`` of order d) no row
+    qualifies and the cost is the GEMM's alone.
     """
     eps = float(np.finfo(np.result_type(Z1, Z2, np.float32)).eps)
     d = Z1.shape[1]
@@ -125,12 +182,12 @@ def squared_distances(Z1: np.ndarray, Z2: np.ndarray) -> np.ndarray:
     if sq1.size == 0 or sq2.size == 0:
         return np.zeros((Z1.shape[0], Z2.shape[0]), dtype=np.result_type(Z1, Z2))
     row_norm = sq1 + sq2.max()  # >= ||z1_i||^2 + ||z2_j||^2 for every j
-    repair = 0.5 * (2.0 + math.sqrt(d)) * eps * row_norm > _KERNEL_RTOL_EPS * eps
+    repair = profile_slope * (2.0 + math.sqrt(d)) * eps * row_norm > _KERNEL_RTOL_EPS * eps
     if not repair.any():
         return _gemm_squared_distances(Z1, Z2, sq1, sq2)
     # row blocks, so that finding the close pairs reads a block still in cache
     d2 = np.empty((Z1.shape[0], Z2.shape[0]), dtype=np.result_type(Z1, Z2))
-    threshold = _NEGLIGIBLE_SQUARED_DISTANCE + (d + 4.0) * eps * row_norm
+    threshold = negligible + (d + 4.0) * eps * row_norm
     block = max(1, _REPAIR_BLOCK_ENTRIES // Z2.shape[0])
     for start in range(0, Z1.shape[0], block):
         rows = slice(start, start + block)
@@ -162,8 +219,13 @@ def _gemm_squared_distances(
     return d2
 
 
-class SquaredExponentialARD:
-    """SE-ARD kernel ``k(x, x') = sf2 exp(-0.5 ||(x - x') / ell||^2)`` (eq. 14).
+class StationaryARD:
+    """A stationary ARD kernel ``k(x, x') = sf2 g(||(x - x') / ell||^2)``, ``g(0) = 1``.
+
+    Subclasses set :attr:`name`, :attr:`file_id`, :attr:`profile_slope`,
+    :attr:`negligible_squared_distance` and implement :meth:`profile` and
+    :meth:`profile_with_derivative`; everything else (scaling, evaluation, the
+    contracted derivatives) is shared.
 
     Parameters
     ----------
@@ -171,15 +233,47 @@ class SquaredExponentialARD:
     log_signal_var : float
     """
 
+    #: the ``kernel=`` string of the estimators and :attr:`Hyperparameters.kernel_name`
+    name: ClassVar[str]
+    #: the model file's ``kernel`` field (docs/model-format.md)
+    file_id: ClassVar[int]
+    #: ``max |d log g / d r^2|``, used by :func:`squared_distances` to decide what to repair
+    profile_slope: ClassVar[float]
+    #: ``r^2`` beyond which ``g(r^2) < 1e-20``
+    negligible_squared_distance: ClassVar[float]
+    #: ``K' = K`` (SE): the derivative weights are the value weights, nothing extra to compute
+    derivative_is_kernel: ClassVar[bool] = False
+
     def __init__(self, log_lengthscale: np.ndarray, log_signal_var: float):
         self.log_lengthscale = np.asarray(log_lengthscale, dtype=np.float64)
         self.log_signal_var = float(log_signal_var)
         self.lengthscale = np.exp(self.log_lengthscale)
         self.signal_var = float(np.exp(self.log_signal_var))
 
+    def profile(self, r2: np.ndarray) -> np.ndarray:
+        """``g(r^2)`` elementwise; may overwrite and return ``r2`` (any shape, float dtype)."""
+        raise NotImplementedError
+
+    def profile_with_derivative(self, r2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(g(r^2), -2 g'(r^2))`` elementwise; may overwrite ``r2``.
+
+        When :attr:`derivative_is_kernel` the two are the same array.
+        """
+        raise NotImplementedError
+
     def scale(self, X: np.ndarray) -> np.ndarray:
         """Inputs divided by the length scales, ``Z = X / ell``, shape (n, d)."""
         return X / self.lengthscale
+
+    def squared_distances(self, Z1: np.ndarray, Z2: np.ndarray) -> np.ndarray:
+        """``r^2`` [n1, n2] between scaled inputs Z1 (n1, d) and Z2 (n2, d), see
+        :func:`squared_distances` (accurate where this kernel's value needs it)."""
+        return squared_distances(
+            Z1,
+            Z2,
+            profile_slope=self.profile_slope,
+            negligible=self.negligible_squared_distance,
+        )
 
     def evaluate_scaled(self, Z1: np.ndarray, Z2: np.ndarray) -> np.ndarray:
         """Kernel matrix from pre-scaled inputs ``Z1`` (n1, d), ``Z2`` (n2, d) -> (n1, n2).
@@ -190,21 +284,52 @@ class SquaredExponentialARD:
         where it can change the kernel value by more than about 1e-13 relative
         (:func:`squared_distances`) are recomputed from exact differences.
         """
-        d2 = squared_distances(Z1, Z2)
-        d2 *= -0.5
-        np.exp(d2, out=d2)
-        d2 *= self.signal_var
-        return d2
+        K = self.profile(self.squared_distances(Z1, Z2))
+        K *= self.signal_var
+        return K
+
+    def evaluate_scaled_with_derivative(
+        self, Z1: np.ndarray, Z2: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``(K, K')`` [n1, n2] from scaled inputs, ``K' = -2 sf2 g'(r^2)``.
+
+        For SE the second is the first (the same array, no copy).
+        """
+        K, K_prime = self.profile_with_derivative(self.squared_distances(Z1, Z2))
+        K *= self.signal_var
+        if K_prime is not K:
+            K_prime *= self.signal_var
+        return K, K_prime
 
     def evaluate(self, X1: np.ndarray, X2: np.ndarray) -> np.ndarray:
         """Kernel matrix ``K[i, j] = k(X1[i], X2[j])``, X1 (n1, d), X2 (n2, d) -> (n1, n2)."""
         return self.evaluate_scaled(self.scale(X1), self.scale(X2))
 
+    def evaluate_with_derivative(
+        self, X1: np.ndarray, X2: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``(K, K')`` [n1, n2] for X1 (n1, d), X2 (n2, d); see
+        :meth:`evaluate_scaled_with_derivative`."""
+        return self.evaluate_scaled_with_derivative(self.scale(X1), self.scale(X2))
+
     def diag(self, X: np.ndarray) -> np.ndarray:
         """``k(x_i, x_i) = sf2`` for every row of X (n, d) -> (n,)."""
         return np.full(X.shape[0], self.signal_var)
 
-    def contract_hyper_gradient(self, E: np.ndarray, X1: np.ndarray, X2: np.ndarray) -> np.ndarray:
+    def weighted(
+        self, W: np.ndarray, K: np.ndarray, K_prime: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``(E, E') = (W * K, W * K')``, all (n1, n2); for SE one product, returned twice."""
+        E = W * K
+        return E, (E if K_prime is K else W * K_prime)
+
+    def contract_hyper_gradient(
+        self,
+        E: np.ndarray,
+        X1: np.ndarray,
+        X2: np.ndarray,
+        E_prime: np.ndarray | None = None,
+    ) -> np.ndarray:
         """Contracted hyperparameter derivatives of ``K = k(X1, X2)``.
 
         Parameters
@@ -213,37 +338,160 @@ class SquaredExponentialARD:
             The elementwise product ``W * K`` of a weight matrix and the kernel.
         X1 : ndarray of shape (n1, d)
         X2 : ndarray of shape (n2, d)
+        E_prime : ndarray of shape (n1, n2) or None
+            ``W * K'`` (:meth:`weighted`); ``None`` means ``E`` and is allowed only
+            when :attr:`derivative_is_kernel` (SE).
 
         Returns
         -------
         grad : ndarray of shape (d + 1,)
             ``[sum_ij W_ij dK_ij/dlog ell_k for k < d, sum_ij W_ij dK_ij/dlog sf2]``.
-            With ``dK_ij/dlog ell_k = K_ij (z1_ik - z2_jk)^2`` (``z = x / ell``) the
-            first part is ``r . z1_k^2 + q . z2_k^2 - 2 z1_k^T E z2_k`` with the row
-            sums ``r = E 1`` and column sums ``q = E^T 1``; ``dK/dlog sf2 = K``.
+            With ``dK_ij/dlog ell_k = K'_ij (z1_ik - z2_jk)^2`` (``z = x / ell``) the
+            first part is ``r . z1_k^2 + q . z2_k^2 - 2 z1_k^T E' z2_k`` with the row
+            sums ``r = E' 1`` and column sums ``q = E'^T 1``; ``dK/dlog sf2 = K``,
+            so the last entry is ``sum_ij E_ij``.
         """
+        E_prime = self._derivative_weights(E, E_prime)
         Z1 = self.scale(X1)
         Z2 = self.scale(X2)
-        row = E.sum(axis=1)
-        col = E.sum(axis=0)
-        cross = np.einsum("ik,ik->k", Z1, E @ Z2)
+        row = E_prime.sum(axis=1)
+        col = E_prime.sum(axis=0)
+        cross = np.einsum("ik,ik->k", Z1, E_prime @ Z2)
         g_ell = row @ (Z1 * Z1) + col @ (Z2 * Z2) - 2.0 * cross
-        return np.concatenate([g_ell, [row.sum()]])
+        g_sf2 = row.sum() if E_prime is E else E.sum()
+        return np.concatenate([g_ell, [g_sf2]])
 
-    def contract_input_gradient(self, E: np.ndarray, X1: np.ndarray, X2: np.ndarray) -> np.ndarray:
+    def contract_input_gradient(
+        self, E_prime: np.ndarray, X1: np.ndarray, X2: np.ndarray
+    ) -> np.ndarray:
         """Gradient of ``sum_ij W_ij K_ij`` with respect to ``X1``.
 
         Parameters
         ----------
-        E : ndarray of shape (n1, n2)
-            ``W * K``.
+        E_prime : ndarray of shape (n1, n2)
+            ``W * K'`` (for SE, ``W * K``).
         X1 : ndarray of shape (n1, d)
         X2 : ndarray of shape (n2, d)
 
         Returns
         -------
         grad : ndarray of shape (n1, d)
-            ``dK_ij/dX1_ik = -K_ij (X1_ik - X2_jk) / ell_k^2``, so the gradient is
-            ``-(X1 * (E 1) - E X2) / ell^2``.
+            ``dK_ij/dX1_ik = -K'_ij (X1_ik - X2_jk) / ell_k^2``, so the gradient is
+            ``-(X1 * (E' 1) - E' X2) / ell^2``.
         """
-        return -(X1 * E.sum(axis=1)[:, None] - E @ X2) / self.lengthscale**2
+        return -(X1 * E_prime.sum(axis=1)[:, None] - E_prime @ X2) / self.lengthscale**2
+
+    def _derivative_weights(self, E: np.ndarray, E_prime: np.ndarray | None) -> np.ndarray:
+        if E_prime is not None:
+            return E_prime
+        if not self.derivative_is_kernel:
+            raise ValueError(
+                f"the {self.name!r} kernel's derivative weights W * K' differ from W * K: "
+                "pass E_prime (see StationaryARD.weighted)"
+            )
+        return E
+
+
+class SquaredExponentialARD(StationaryARD):
+    """SE-ARD kernel ``k(x, x') = sf2 exp(-0.5 ||(x - x') / ell||^2)`` (eq. 14); ``K' = K``."""
+
+    name = "se"
+    file_id = 1
+    profile_slope = 0.5
+    negligible_squared_distance = _NEGLIGIBLE_SQUARED_DISTANCE
+    derivative_is_kernel = True
+
+    def profile(self, r2: np.ndarray) -> np.ndarray:
+        r2 *= -0.5
+        np.exp(r2, out=r2)
+        return r2
+
+    def profile_with_derivative(self, r2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        g = self.profile(r2)
+        return g, g
+
+
+class Matern52ARD(StationaryARD):
+    """Matern-5/2 ARD kernel ``k = sf2 (1 + s + s^2 / 3) exp(-s)``, ``s = sqrt(5) r``.
+
+    ``r = ||(x - x') / ell||``. Twice differentiable, against SE's infinitely
+    many: sample paths may bend more sharply, as torques with friction do.
+    ``K' = -2 dk/dr^2 = 5/3 sf2 (1 + s) exp(-s)``, ``5/3 sf2`` at ``r = 0``.
+    """
+
+    name = "matern52"
+    file_id = 2
+    profile_slope = 5.0 / 6.0  # |d log g / d r^2| is largest at r = 0
+    negligible_squared_distance = 561.0  # (1 + s + s^2/3) e^-s = 1e-20 at s^2 / 5 = 560.7
+
+    def profile(self, r2: np.ndarray) -> np.ndarray:
+        s = np.multiply(r2, 5.0, out=r2)
+        np.sqrt(s, out=s)
+        e = np.exp(-s)
+        g = s * s
+        g *= 1.0 / 3.0
+        g += s
+        g += 1.0
+        g *= e
+        return g
+
+    def profile_with_derivative(self, r2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        s = np.multiply(r2, 5.0, out=r2)
+        np.sqrt(s, out=s)
+        e = np.exp(-s)
+        one_plus_s = s + 1.0
+        g = s * s
+        g *= 1.0 / 3.0
+        g += one_plus_s
+        g *= e
+        one_plus_s *= e
+        one_plus_s *= 5.0 / 3.0
+        return g, one_plus_s
+
+
+class Matern32ARD(StationaryARD):
+    """Matern-3/2 ARD kernel ``k = sf2 (1 + s) exp(-s)``, ``s = sqrt(3) r``.
+
+    Once differentiable. ``K' = -2 dk/dr^2 = 3 sf2 exp(-s)``, ``3 sf2`` at ``r = 0``.
+    """
+
+    name = "matern32"
+    file_id = 3
+    profile_slope = 1.5  # |d log g / d r^2| = 3 / (2 (1 + s)), largest at r = 0
+    negligible_squared_distance = 833.0  # (1 + s) e^-s = 1e-20 at s^2 / 3 = 832.8
+
+    def profile(self, r2: np.ndarray) -> np.ndarray:
+        return self.profile_with_derivative(r2)[0]
+
+    def profile_with_derivative(self, r2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        s = np.multiply(r2, 3.0, out=r2)
+        np.sqrt(s, out=s)
+        e = np.exp(-s)
+        s += 1.0
+        s *= e
+        e *= 3.0
+        return s, e
+
+
+#: ``kernel=`` name -> class, for the estimators, :class:`Hyperparameters` and the model file
+KERNELS: dict[str, type[StationaryARD]] = {
+    cls.name: cls for cls in (SquaredExponentialARD, Matern52ARD, Matern32ARD)
+}
+
+
+def kernel_class(name: str) -> type[StationaryARD]:
+    """The kernel class called ``name`` (a key of :data:`KERNELS`); ``ValueError`` otherwise."""
+    try:
+        return KERNELS[name]
+    except (KeyError, TypeError):
+        raise ValueError(
+            f"unknown kernel {name!r}; use one of {', '.join(map(repr, KERNELS))}"
+        ) from None
+
+
+def kernel_from_file_id(file_id: int) -> type[StationaryARD]:
+    """The kernel class whose model-file id is ``file_id``; ``ValueError`` otherwise."""
+    for cls in KERNELS.values():
+        if cls.file_id == file_id:
+            return cls
+    raise ValueError(f"unknown kernel id {file_id}")
