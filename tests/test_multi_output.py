@@ -1,0 +1,171 @@
+"""Shared-kernel multi-output DTC against dense per-output references."""
+
+import numpy as np
+import pytest
+from reference import DenseDTC, exact_gp
+from scipy.optimize import approx_fprime
+
+from greedygp.dtc import negative_log_likelihood as single_nll
+from greedygp.multi_output import (
+    SharedDTCState,
+    SharedHyperparameters,
+    fit_shared,
+    negative_log_likelihood,
+    select_block,
+)
+from greedygp.predictor import predict
+
+ELL = np.array([0.9, 1.3, 1.7])
+SF2 = np.array([1.4, 0.6, 2.0])
+SN2 = np.array([0.05, 0.2, 0.01])
+
+
+def problem(n=150, d=3, k=3, seed=0):
+    rng = np.random.default_rng(seed)
+    X = rng.standard_normal((n, d))
+    W = rng.standard_normal((d, k))
+    F = np.sin(X @ W) + 0.5 * np.cos(2 * X[:, :1])
+    Y = F + 0.1 * rng.standard_normal((n, k))
+    Y = (Y - Y.mean(0)) / Y.std(0)
+    return X, Y
+
+
+def shared_hyp(k=3):
+    return SharedHyperparameters(np.log(ELL), np.log(SF2[:k]), np.log(SN2[:k]))
+
+
+def grown_state(X, Y, m, batch_size, seed=0):
+    state = SharedDTCState(X, Y, shared_hyp(Y.shape[1]), m)
+    rng = np.random.default_rng(seed)
+    while state.m < m:
+        block = select_block(state, "me", min(batch_size, m - state.m), rng)
+        if block.size == 0:
+            break
+        state.insert(block)
+    return state
+
+
+@pytest.mark.parametrize("batch_size", [1, 7])
+def test_state_equals_dense_per_output_dtc(batch_size):
+    X, Y = problem()
+    state = grown_state(X, Y, 40, batch_size)
+    nlls = state.negative_log_likelihoods()
+    Xs = np.random.default_rng(5).standard_normal((20, 3))
+    shared = state.shared_predictor()
+    mean_s, var_s = shared.predict(Xs, return_var=True)
+    for j, out in enumerate(state.predictors()):
+        ref = DenseDTC(X, Y[:, j], state.active_set, ELL, SF2[j], SN2[j])
+        np.testing.assert_allclose(state.c[:, j], ref.c, rtol=1e-8, atol=1e-9)
+        np.testing.assert_allclose(nlls[j], ref.nll(), rtol=1e-10)
+        mean_ref, var_ref = ref.predict(Xs)
+        mean, var = predict(out, Xs, return_var=True)
+        np.testing.assert_allclose(mean, mean_ref, rtol=1e-7, atol=1e-9)
+        np.testing.assert_allclose(var, var_ref, rtol=1e-6, atol=1e-9)
+        np.testing.assert_allclose(mean_s[:, j], mean_ref, rtol=1e-7, atol=1e-9)
+        np.testing.assert_allclose(var_s[:, j], var_ref, rtol=1e-6, atol=1e-9)
+
+
+def test_blocks_equal_one_at_a_time():
+    X, Y = problem()
+    one = grown_state(X, Y, 30, 1)
+    blocks = SharedDTCState(X, Y, shared_hyp(), 30)
+    order = one.active_set
+    for start in range(0, 30, 8):
+        blocks.insert(order[start : start + 8])
+    np.testing.assert_array_equal(blocks.active_set, order)
+    np.testing.assert_allclose(blocks.c, one.c, rtol=1e-9, atol=1e-10)
+    np.testing.assert_allclose(
+        blocks.negative_log_likelihood(), one.negative_log_likelihood(), rtol=1e-11
+    )
+
+
+def test_rebuild_equals_insertion():
+    X, Y = problem()
+    state = grown_state(X, Y, 30, 4)
+    other = shared_hyp().with_vector(shared_hyp().to_vector() + 0.1)
+    fresh = SharedDTCState(X, Y, other, 30)
+    fresh.insert(state.active_set.copy())
+    state.rebuild(other)
+    np.testing.assert_allclose(state.c, fresh.c, rtol=1e-9, atol=1e-10)
+    np.testing.assert_allclose(
+        state.negative_log_likelihood(), fresh.negative_log_likelihood(), rtol=1e-11
+    )
+
+
+def test_me_picks_largest_residual_across_outputs():
+    X, Y = problem()
+    state = grown_state(X, Y, 10, 1)
+    block = select_block(state, "me", 1, np.random.default_rng(0))
+    residual = np.abs(state.residual)
+    residual[~state.candidate_mask()] = -1.0
+    assert block[0] == np.unravel_index(np.argmax(residual), residual.shape)[0]
+
+
+def test_every_point_active_is_the_exact_gp():
+    X, Y = problem(n=60)
+    state = grown_state(X, Y, 60, 16)
+    assert state.m == 60
+    Xs = np.random.default_rng(3).standard_normal((15, 3))
+    mean_s, var_s = state.shared_predictor().predict(Xs, return_var=True)
+    for j in range(Y.shape[1]):
+        mean, var, nll = exact_gp(X, Y[:, j], Xs, ELL, SF2[j], SN2[j])
+        np.testing.assert_allclose(mean_s[:, j], mean, rtol=1e-6, atol=1e-8)
+        np.testing.assert_allclose(var_s[:, j], var, rtol=1e-5, atol=1e-8)
+        np.testing.assert_allclose(state.negative_log_likelihoods()[j], nll, rtol=1e-9)
+
+
+def test_summed_nll_equals_single_output_nlls_and_its_gradient():
+    X, Y = problem()
+    active = grown_state(X, Y, 25, 5).active_set
+    theta = shared_hyp().to_vector()
+    nll, grad = negative_log_likelihood(theta, X, Y, active, chunk_size=37)
+    d, k = 3, 3
+    total = 0.0
+    g_ell = np.zeros(d)
+    for j in range(k):
+        theta_j = np.concatenate([theta[:d], [theta[d + j], theta[d + k + j]]])
+        value, g = single_nll(theta_j, X, Y[:, j], active)
+        total += value
+        g_ell += g[:d]
+        np.testing.assert_allclose(grad[d + j], g[d], rtol=1e-7, atol=1e-8)
+        np.testing.assert_allclose(grad[d + k + j], g[d + 1], rtol=1e-7, atol=1e-8)
+    np.testing.assert_allclose(nll, total, rtol=1e-11)
+    np.testing.assert_allclose(grad[:d], g_ell, rtol=1e-7, atol=1e-8)
+
+
+@pytest.mark.parametrize("kernel_name", ["se", "matern52"])
+def test_gradient_matches_finite_differences(kernel_name):
+    X, Y = problem(n=90)
+    active = np.arange(0, 90, 4)
+    theta = shared_hyp().to_vector()
+
+    def value(t):
+        return negative_log_likelihood(t, X, Y, active, kernel_name=kernel_name)[0]
+
+    _, grad = negative_log_likelihood(theta, X, Y, active, kernel_name=kernel_name, chunk_size=20)
+    numeric = approx_fprime(theta, value, 1e-6)
+    np.testing.assert_allclose(grad, numeric, rtol=1e-4, atol=1e-4)
+
+
+def test_fit_lowers_summed_nll_and_predicts():
+    X, Y = problem(n=200)
+    hyp0 = SharedHyperparameters(np.zeros(3), np.zeros(3), np.log(np.full(3, 0.5)))
+    result = fit_shared(
+        X, Y, hyp0, n_active=40, batch_size=8, n_em_iter=3, m_step_iter=5,
+        rng=np.random.default_rng(0),
+    )  # fmt: skip
+    trace = result.nll_trace
+    assert trace[-1] < trace[0]
+    assert result.n_m_step_accepted >= 1
+    state = result.state
+    mean, _ = state.shared_predictor().predict(X)
+    nmse = np.mean((mean - Y) ** 2, axis=0) / np.var(Y, axis=0)
+    assert np.all(nmse < 0.2)
+
+
+def test_unknown_criterion_is_refused():
+    X, Y = problem(n=30)
+    with pytest.raises(ValueError, match="not available with multi_output='shared'"):
+        fit_shared(X, Y, shared_hyp(), n_active=5, criterion="ig")
+    with pytest.raises(ValueError, match="outputs' hyperparameters"):
+        SharedDTCState(X, Y[:, :2], shared_hyp(), 5)
