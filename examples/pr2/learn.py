@@ -11,6 +11,7 @@ the C predictor :mod:`greedygp.realtime` when it is built, else by
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -60,6 +61,125 @@ class FitReport:
     y_scale: np.ndarray | None = None
 
 
+class RigidBodyPriorMean:
+    """A rigid-body model's inverse dynamics as a prior mean ``X -> tau``.
+
+    The semi-parametric model of Nguyen-Tuong & Peters (2010): the GP learns the
+    residual ``tau - f(X)`` of the rigid-body torques ``f``.
+
+    Parameters
+    ----------
+    arm : Pr2Arm
+        The model to invert (the nominal rigid-body model).
+    """
+
+    def __init__(self, arm: Pr2Arm) -> None:
+        import mujoco
+
+        self.arm = arm
+        self._data = mujoco.MjData(arm.model)
+
+    def __call__(self, X: np.ndarray) -> np.ndarray:
+        """Torques, shape (n, 7), for inputs ``[q, qd, qdd]`` of shape (n, 21)."""
+        X = np.asarray(X, dtype=np.float64)
+        return inverse_dynamics(self.arm, X[:, :7], X[:, 7:14], X[:, 14:], data=self._data)
+
+
+class JointPriorMean:
+    """One joint's column of a 7-output prior mean, in that joint's output scale.
+
+    Parameters
+    ----------
+    prior_mean : callable
+        ``X (n, 21) -> tau (n, 7)``.
+    joint : int
+        Column, 0..6.
+    scale : float
+        The joint's output scale (``FitReport.y_scale``; 1 when unscaled).
+    """
+
+    def __init__(self, prior_mean: Callable[[np.ndarray], np.ndarray], joint: int,
+                 scale: float = 1.0) -> None:
+        self.prior_mean = prior_mean
+        self.joint = joint
+        self.scale = float(scale)
+
+    def __call__(self, X: np.ndarray) -> np.ndarray:
+        """``prior_mean(X)[:, joint] / scale``, shape (n,)."""
+        return np.asarray(self.prior_mean(X))[:, self.joint] / self.scale
+
+
+def _checked_inputs(X: np.ndarray, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``X`` (n, 21) and ``tau`` (n, 7) as float64, or a ValueError naming the shape."""
+    X = np.asarray(X, dtype=np.float64)
+    tau = np.asarray(tau, dtype=np.float64)
+    if X.ndim != 2 or X.shape[1] != 21:
+        raise ValueError(f"X must be (n, 21) = [q, qd, qdd], got {X.shape}")
+    if tau.shape != (X.shape[0], 7):
+        raise ValueError(f"tau must be (n, 7), got {tau.shape}")
+    return X, tau
+
+
+def _output_scale(
+    tau: np.ndarray, noise_frac: float | None
+) -> tuple[np.ndarray, np.ndarray | None, float | None]:
+    """Targets, output scale and initial noise variance for ``noise_frac``.
+
+    With ``noise_frac`` the torques are divided by their standard deviations, so
+    that the initial noise variance ``noise_frac`` is that fraction of each joint's
+    torque variance; without it the torques and greedygp's default stay.
+    """
+    if noise_frac is None:
+        return tau, None, None
+    if not 0 < noise_frac < 1:
+        raise ValueError("noise_frac must be in (0, 1)")
+    y_scale = tau.std(axis=0)
+    return tau / y_scale, y_scale, float(noise_frac)
+
+
+def _load_checkpoint(path: Path | None, params: dict, n_rows: int,
+                     lengthscale: np.ndarray | None, prior_mean: JointPriorMean | None):
+    """The joint's saved model if it was fitted on ``n_rows`` rows with ``params``, else None.
+
+    A saved model is reused only with the default initial length scales (explicit
+    ones are not recorded in the file) and with the same use of a prior mean.
+    """
+    import greedygp
+
+    if path is None or not path.exists() or lengthscale is not None:
+        return None
+    saved = greedygp.load(path)
+    if bool(getattr(saved, "_prior_mean_required", False)) != (prior_mean is not None):
+        return None
+    if saved.n_samples_ != n_rows or any(saved.get_params()[k] != v for k, v in params.items()):
+        return None
+    if prior_mean is not None:
+        saved.prior_mean = prior_mean
+    return saved
+
+
+def _fit_joint(X: np.ndarray, y: np.ndarray, params: dict, joint: str, bar, per_joint: int,
+               **estimator_options):
+    """Fit one joint's ``SparseGPRegressor``, moving ``bar`` at each EM step."""
+    import greedygp
+
+    done = {"n": 0}
+
+    def callback(p) -> None:
+        if p.stage in ("m_step", "done"):
+            bar.set_postfix_str(f"{joint} m={p.n_active}")
+            target = min(p.em_iteration + (p.stage == "done"), per_joint)
+            if target > done["n"]:
+                bar.update(target - done["n"])
+                done["n"] = target
+
+    model = greedygp.SparseGPRegressor(**params, callback=callback, **estimator_options)
+    model.fit(X, y)
+    bar.update(per_joint - done["n"])
+    model.callback = None
+    return model
+
+
 def fit_inverse_dynamics(
     X: np.ndarray,
     tau: np.ndarray,
@@ -74,6 +194,7 @@ def fit_inverse_dynamics(
     noise_frac: float | None = None,
     checkpoint_dir: str | Path | None = None,
     blas_threads: int | None = None,
+    prior_mean: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> FitReport:
     """Fit one DTC+ME sparse GP per joint with greedygp's own API.
 
@@ -112,6 +233,11 @@ def fit_inverse_dynamics(
         Folder for the per-joint model files ``<joint name>.ggp``.
     blas_threads : int, optional
         Passed to the estimator (``None``: the BLAS default).
+    prior_mean : callable, optional
+        ``X (n, 21) -> tau (n, 7)``, e.g. :class:`RigidBodyPriorMean`: each joint's
+        GP learns the residual ``tau - prior_mean(X)`` of its column and adds it
+        back at prediction (``prior_mean=`` of the estimator). The model file
+        predicts only the residual; :class:`GPFeedforward` adds the prior mean.
 
     Returns
     -------
@@ -119,20 +245,8 @@ def fit_inverse_dynamics(
     """
     import greedygp
 
-    X = np.asarray(X, dtype=np.float64)
-    tau = np.asarray(tau, dtype=np.float64)
-    if X.ndim != 2 or X.shape[1] != 21:
-        raise ValueError(f"X must be (n, 21) = [q, qd, qdd], got {X.shape}")
-    if tau.shape != (X.shape[0], 7):
-        raise ValueError(f"tau must be (n, 7), got {tau.shape}")
-    y_scale = None
-    noise_var = None
-    if noise_frac is not None:
-        if not 0 < noise_frac < 1:
-            raise ValueError("noise_frac must be in (0, 1)")
-        y_scale = tau.std(axis=0)
-        tau = tau / y_scale
-        noise_var = float(noise_frac)
+    X, tau = _checked_inputs(X, tau)
+    tau, y_scale, noise_var = _output_scale(tau, noise_frac)
     folder = None if checkpoint_dir is None else Path(checkpoint_dir)
     if folder is not None:
         folder.mkdir(parents=True, exist_ok=True)
@@ -150,32 +264,18 @@ def fit_inverse_dynamics(
             random_state=random_state + j,
             noise_var=noise_var,
         )
+        joint_prior = None if prior_mean is None else JointPriorMean(
+            prior_mean, j, 1.0 if y_scale is None else y_scale[j])
         path = None if folder is None else folder / f"{joint}.ggp"
-        if path is not None and path.exists():
-            saved = greedygp.load(path)
-            same = all(saved.get_params()[k] == v for k, v in params.items())
-            if same and lengthscale is None and saved.n_samples_ == X.shape[0]:
-                models.append(saved)
-                bar.update(per_joint)
-                continue
-        done = {"n": 0}
-
-        def callback(p, joint=joint, done=done) -> None:
-            if p.stage in ("m_step", "done"):
-                bar.set_postfix_str(f"{joint} m={p.n_active}")
-                target = min(p.em_iteration + (p.stage == "done"), per_joint)
-                if target > done["n"]:
-                    bar.update(target - done["n"])
-                    done["n"] = target
-
-        model = greedygp.SparseGPRegressor(
-            **params, lengthscale=lengthscale, blas_threads=blas_threads, callback=callback
-        )
-        model.fit(X, tau[:, j])
-        bar.update(per_joint - done["n"])
-        model.callback = None
-        if path is not None:
-            model.save(path)
+        model = _load_checkpoint(path, params, X.shape[0], lengthscale, joint_prior)
+        if model is not None:
+            bar.update(per_joint)
+        else:
+            model = _fit_joint(X, tau[:, j], params, joint, bar, per_joint,
+                               lengthscale=lengthscale, blas_threads=blas_threads,
+                               prior_mean=joint_prior)
+            if path is not None:
+                model.save(path)
         models.append(model)
     bar.close()
     model = greedygp.stack_outputs(models)
@@ -195,6 +295,10 @@ class GPFeedforward:
         :mod:`greedygp.realtime` is available, prediction goes through it.
     y_scale : ndarray, shape (7,), optional
         Output scale (see :class:`FitReport`).
+    prior_mean : callable, optional
+        ``X (n, 21) -> tau (n, 7)`` in torque units, the prior mean the model was
+        fitted with (:func:`fit_inverse_dynamics`). The C predictor returns the
+        residual alone, so it is added here; ``model.predict`` includes it already.
 
     Attributes
     ----------
@@ -203,9 +307,11 @@ class GPFeedforward:
     """
 
     def __init__(self, model: object, model_path: str | Path | None = None,
-                 y_scale: np.ndarray | None = None) -> None:
+                 y_scale: np.ndarray | None = None,
+                 prior_mean: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
         self.model = model
         self.y_scale = None if y_scale is None else np.asarray(y_scale, dtype=np.float64)
+        self.prior_mean = prior_mean
         self._x = np.empty(21)
         self._rt = None
         self.backend = "SparseGPRegressor.predict"
@@ -222,19 +328,19 @@ class GPFeedforward:
         """Torques, shape (7,), for one desired state (each shape (7,))."""
         x = self._x
         x[:7], x[7:14], x[14:] = q, qd, qdd
-        if self._rt is not None:
-            out = self._rt.predict(x)
-        else:
-            out = self.model.predict(x[None, :])[0]
-        return out if self.y_scale is None else out * self.y_scale
+        return self.predict_batch(x[None, :])[0]
 
     def predict_batch(self, X: np.ndarray) -> np.ndarray:
-        """Torques for many inputs, shape (n, 7)."""
-        if self._rt is not None:
-            out = self._rt.predict_batch(np.asarray(X, dtype=np.float64))
-        else:
+        """Torques for many inputs ``[q, qd, qdd]`` of shape (n, 21), shape (n, 7)."""
+        X = np.asarray(X, dtype=np.float64)
+        if self._rt is None:
             out = self.model.predict(X)
-        return out if self.y_scale is None else out * self.y_scale
+            return out if self.y_scale is None else out * self.y_scale
+        out = self._rt.predict(X[0]) if len(X) == 1 else self._rt.predict_batch(X)
+        out = np.atleast_2d(out)
+        if self.y_scale is not None:
+            out = out * self.y_scale
+        return out if self.prior_mean is None else out + self.prior_mean(X)
 
 
 def nominal_predict(nominal: Pr2Arm, X: np.ndarray) -> np.ndarray:
@@ -256,6 +362,8 @@ def time_per_cycle(ff, X: np.ndarray) -> np.ndarray:
 __all__ = [
     "FitReport",
     "GPFeedforward",
+    "JointPriorMean",
+    "RigidBodyPriorMean",
     "fit_inverse_dynamics",
     "nmse",
     "nominal_predict",

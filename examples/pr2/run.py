@@ -11,10 +11,12 @@ Smoke run of every stage at tiny scale (CI)::
 Stages: build the arm from the URDF; collect training and held-out test data
 with the PR2 sensing model (measured signals beside the simulator truth; cached
 in ``--out``); fit one DTC+ME model per joint on the measured signals and,
-for comparison, one on the simulator truth; NMSE per joint against the
+for comparison, one on the simulator truth (with ``--prior-mean``, also each
+with the nominal rigid-body model as prior mean); NMSE per joint against the
 measured torques and against the true inverse dynamics, beside the nominal
 rigid-body model; tracking of circle / figure-eight / star at 100 Hz and 1 kHz
-with five controllers; pushes at the tool; CSV and PNG outputs.
+with the learned controllers and three references; pushes at the tool; CSV and
+PNG outputs.
 """
 
 from __future__ import annotations
@@ -22,40 +24,56 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import platform
-import subprocess
-import sys
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from .arm import ARM_JOINTS, JOINT_SHORT, build_arm, nominal_arm
+from greedygp._machine import machine_info as _machine_info
+
+from .arm import ARM_JOINTS, JOINT_SHORT, Pr2Arm, build_arm, nominal_arm
 from .collect import SIGNALS, Dataset, collect
 from .control import (
     HIGH_FACTOR,
     LOW_KD,
     LOW_KP,
+    Feedforward,
     InverseDynamicsFeedforward,
     Push,
     TrackingResult,
     run_tracking,
 )
-from .learn import GPFeedforward, fit_inverse_dynamics, nmse, nominal_predict
+from .learn import GPFeedforward, RigidBodyPriorMean, fit_inverse_dynamics, nmse, nominal_predict
 from .sensing import SensingModel
-from .trajectories import SHAPES, make_trajectory
+from .trajectories import SHAPES, JointTrajectory, make_trajectory
 
 PAPER_N = 517_783
-CONTROLLERS = ("gp_low", "gp_truth_low", "pd_low", "pd_high", "nominal_low")
-#: The learned controllers and the signals their model was learned from.
-GP_CONTROLLERS = {"measured": "gp_low", "truth": "gp_truth_low"}
+#: The learned controllers, keyed by the model they use: the signals it was learned
+#: from, with ``_prior`` when the nominal rigid-body model is its prior mean.
+GP_CONTROLLERS = {
+    "measured": "gp_low",
+    "measured_prior": "gp_prior_low",
+    "truth": "gp_truth_low",
+    "truth_prior": "gp_truth_prior_low",
+}
+CONTROLLERS = (*GP_CONTROLLERS.values(), "pd_low", "pd_high", "nominal_low")
 CONTROLLER_LABELS = {
     "gp_low": "low-gain PD + DTC+ME learned from measurements",
+    "gp_prior_low": "low-gain PD + DTC+ME with rigid-body prior mean, from measurements",
     "gp_truth_low": "low-gain PD + DTC+ME learned from simulator truth",
+    "gp_truth_prior_low": "low-gain PD + DTC+ME with rigid-body prior mean, from truth",
     "pd_low": "low-gain PD",
     "pd_high": f"high-gain PD ({HIGH_FACTOR:g}x)",
     "nominal_low": "low-gain PD + nominal rigid body",
 }
+#: Distributions whose versions ``summary.json`` records.
+PR2_PACKAGES = ("numpy", "scipy", "scikit-learn", "mujoco", "example-robot-data", "greedygp")
+
+
+def machine_info() -> dict:
+    """This machine and the versions of the example's packages (``summary.json``)."""
+    return _machine_info(PR2_PACKAGES)
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -81,6 +99,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--train-on", nargs="+", choices=SIGNALS, default=list(SIGNALS),
                    help="signals to learn from, one model each (default: both; the measured "
                         "one is the default controller gp_low, the truth one gp_truth_low)")
+    p.add_argument("--prior-mean", action="store_true",
+                   help="also learn, from each --train-on signal, a model with the nominal "
+                        "rigid-body model as prior mean (controllers gp_prior_low, "
+                        "gp_truth_prior_low)")
     p.add_argument("--blas-threads", type=int, default=None,
                    help="BLAS threads during fitting (default: the BLAS default)")
     p.add_argument("--reuse-model", action="store_true",
@@ -128,27 +150,6 @@ def _write_csv(path: Path, header: list[str], rows: list[list]) -> None:
         w.writerow(header)
         for r in rows:
             w.writerow([f"{v:.6g}" if isinstance(v, float) else v for v in r])
-
-
-def machine_info() -> dict:
-    """CPU, Python and package versions of this machine."""
-    info = {"python": sys.version.split()[0], "platform": platform.platform()}
-    try:
-        lscpu = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout
-        for line in lscpu.splitlines():
-            k, _, v = line.partition(":")
-            if k.strip() in ("Model name", "CPU(s)", "Thread(s) per core", "L3 cache"):
-                info[k.strip()] = v.strip()
-    except (OSError, subprocess.SubprocessError):
-        pass
-    import importlib.metadata as md
-
-    for pkg in ("numpy", "scipy", "mujoco", "example-robot-data", "greedygp"):
-        try:
-            info[pkg] = md.version(pkg)
-        except md.PackageNotFoundError:
-            info[pkg] = "absent"
-    return info
 
 
 def _plots(out: Path, rmse_rows, share_rows, paths, comp_rows, lat, controllers, timed) -> None:
@@ -202,15 +203,15 @@ def _plots(out: Path, rmse_rows, share_rows, paths, comp_rows, lat, controllers,
     fig, axes = plt.subplots(1, len(SHAPES), figsize=(4.2 * len(SHAPES), 4.2), squeeze=False)
     for ax, shape in zip(axes[0], SHAPES, strict=True):
         first = True
-        for ctrl, style in (("gp_low", "-"), ("gp_truth_low", "-."), ("pd_low", ":"),
-                            ("pd_high", "--")):
+        for ctrl, style in (("gp_low", "-"), ("gp_prior_low", "--"),
+                            ("gp_truth_low", "-."), ("pd_low", ":"), ("pd_high", (0, (5, 2, 1, 2, 1, 2)))):
             res = paths.get((shape, rate, ctrl))
             if res is None:
                 continue
             if first:
                 ax.plot(res.x_des[:, 1], res.x_des[:, 2], "k-", lw=2.5, alpha=0.3, label="desired")
                 first = False
-            ax.plot(res.x[:, 1], res.x[:, 2], style, lw=1.2, label=CONTROLLER_LABELS[ctrl])
+            ax.plot(res.x[:, 1], res.x[:, 2], ls=style, lw=1.2, label=CONTROLLER_LABELS[ctrl])
         ax.set_aspect("equal", adjustable="datalim")
         ax.set_xlabel("y (m)")
         ax.set_ylabel("z (m)")
@@ -256,10 +257,214 @@ def _plots(out: Path, rmse_rows, share_rows, paths, comp_rows, lat, controllers,
         plt.close(fig)
 
 
-def _model_files(out: Path, signals: str) -> tuple[Path, Path, Path]:
-    """Model file, output-scale file and checkpoint folder of the model learned from ``signals``."""
-    tag = "" if signals == "measured" else f"_{signals}"
+def _model_files(out: Path, model_key: str) -> tuple[Path, Path, Path]:
+    """Model file, output-scale file and checkpoint folder of the model ``model_key``."""
+    tag = "" if model_key == "measured" else f"_{model_key}"
     return out / f"model{tag}.ggp", out / f"model{tag}_y_scale.json", out / f"joints{tag}"
+
+
+def _model_keys(a: argparse.Namespace) -> list[tuple[str, str, bool]]:
+    """``(model key, signals, with prior mean)`` of every model to learn, in output order."""
+    keys = [(signals, signals, False) for signals in a.train_on]
+    if a.prior_mean:
+        keys += [(f"{signals}_prior", signals, True) for signals in a.train_on]
+    return keys
+
+
+def _scaled_prior_mean(prior_mean: RigidBodyPriorMean, y_scale: np.ndarray | None):
+    """The prior mean in the units a saved model was fitted in (torques / ``y_scale``)."""
+    if y_scale is None:
+        return prior_mean
+    return lambda X: prior_mean(X) / y_scale
+
+
+def _learn_model(a: argparse.Namespace, train: Dataset, out: Path, model_key: str,
+                 signals: str, prior_mean: RigidBodyPriorMean | None,
+                 progress: bool) -> tuple[GPFeedforward, np.ndarray]:
+    """Fit (or with ``--reuse-model`` load) one 7-joint model; its feed-forward and fit times."""
+    import greedygp
+
+    model_path, scale_path, joints_dir = _model_files(out, model_key)
+    if a.reuse_model and model_path.exists():
+        y_scale = (np.array(json.loads(scale_path.read_text())) if scale_path.exists()
+                   else None)
+        model = greedygp.load(model_path, prior_mean=(
+            None if prior_mean is None else _scaled_prior_mean(prior_mean, y_scale)))
+        times = np.asarray(getattr(model, "fit_time_", [np.nan] * 7), dtype=float)
+        print(f"[learn] reusing {model_path}")
+    else:
+        X_train = train.inputs(signals)
+        t0 = time.perf_counter()
+        rep = fit_inverse_dynamics(
+            X_train, train.targets(signals), n_active=a.n_active, n_em_iter=a.n_em_iter,
+            batch_size=a.batch_size, m_step_max_samples=a.m_step_max_samples,
+            random_state=a.seed, progress=progress,
+            lengthscale=(None if a.init_lengthscale is None
+                         else a.init_lengthscale * X_train.std(axis=0)),
+            noise_frac=a.init_noise_frac, checkpoint_dir=joints_dir,
+            blas_threads=a.blas_threads, prior_mean=prior_mean,
+        )
+        model, times, y_scale = rep.model, rep.fit_time_s, rep.y_scale
+        model.save(model_path)
+        if y_scale is not None:
+            scale_path.write_text(json.dumps(y_scale.tolist()))
+        elif scale_path.exists():
+            scale_path.unlink()
+        print(f"[learn] {model_key}: {a.n_train} samples, m={a.n_active}, "
+              f"{a.n_em_iter} EM steps: {time.perf_counter() - t0:.1f} s")
+    return GPFeedforward(model, model_path, y_scale=y_scale, prior_mean=prior_mean), times
+
+
+def _learning_table(a: argparse.Namespace, test: Dataset, learned: dict[str, GPFeedforward],
+                    fit_times: dict[str, np.ndarray], nominal: Pr2Arm,
+                    summary: dict) -> list[list]:
+    """Held-out NMSE per model and joint (``learning.csv`` rows; also into ``summary``).
+
+    On the measured test signals against the logged torques (what a real robot can
+    check), and on the true test states against the true torques.
+    """
+    X_meas, X_true = test.inputs("measured"), test.inputs("truth")
+    predictors = {key: ff.predict_batch for key, ff in learned.items()}
+    predictors["nominal"] = lambda X: nominal_predict(nominal, X)
+    rows = []
+    summary["learning"] = {}
+    for name, predict in predictors.items():
+        vs_meas = nmse(test.targets("measured"), predict(X_meas))
+        vs_true = nmse(test.targets("truth"), predict(X_true))
+        times = fit_times.get(name, np.full(7, np.nan))
+        summary["learning"][name] = {"fit_time_s": times.tolist(),
+                                     "nmse_vs_measured": vs_meas.tolist(),
+                                     "nmse_vs_truth": vs_true.tolist()}
+        for j in range(7):
+            rows.append([name, ARM_JOINTS[j], a.n_train, a.n_active, a.n_em_iter,
+                         float(times[j]), float(vs_meas[j]), float(vs_true[j])])
+            print(f"  {name:14s} {ARM_JOINTS[j]:24s} fit {times[j]:8.1f} s  NMSE vs measured "
+                  f"{vs_meas[j]:.4f}  vs truth {vs_true[j]:.4f}")
+    return rows
+
+
+Gains = tuple[np.ndarray, np.ndarray, Feedforward | None]
+
+
+def _controller_gains(learned: dict[str, GPFeedforward], nominal: Pr2Arm) -> dict[str, Gains]:
+    """``controller -> (Kp, Kd, feed-forward)``, in the order of ``CONTROLLERS``."""
+    ffs: dict[str, Gains] = {GP_CONTROLLERS[key]: (LOW_KP, LOW_KD, ff)
+                             for key, ff in learned.items()}
+    ffs.update({
+        "pd_low": (LOW_KP, LOW_KD, None),
+        "pd_high": (HIGH_FACTOR * LOW_KP, HIGH_FACTOR * LOW_KD, None),
+        "nominal_low": (LOW_KP, LOW_KD, InverseDynamicsFeedforward(nominal)),
+    })
+    return {c: ffs[c] for c in CONTROLLERS if c in ffs}
+
+
+@dataclass
+class TrackingTables:
+    """Rows of the tracking outputs and the runs behind them.
+
+    Attributes
+    ----------
+    rmse, share, compliance : list of list
+        Rows of ``rmse.csv``, ``ff_share.csv`` and ``compliance.csv``.
+    paths : dict
+        ``(shape, rate, controller) -> TrackingResult`` of the runs without push.
+    latency : dict
+        ``rate -> per-cycle feed-forward times (s)`` of the timed controller.
+    """
+
+    rmse: list[list] = field(default_factory=list)
+    share: list[list] = field(default_factory=list)
+    compliance: list[list] = field(default_factory=list)
+    paths: dict[tuple, TrackingResult] = field(default_factory=dict)
+    latency: dict[float, np.ndarray] = field(default_factory=dict)
+
+
+def _track(arm: Pr2Arm, traj: JointTrajectory, shape: str, rate: float, ctrl: str,
+           gains: Gains, settle_s: float, tables: TrackingTables) -> TrackingResult:
+    """One tracking run without push; its RMSE and feed-forward share rows."""
+    kp, kd, ff = gains
+    res = run_tracking(arm, traj, kp, kd, ff, rate_hz=rate, settle_s=settle_s)
+    tables.paths[(shape, rate, ctrl)] = res
+    e = res.rmse_xyz()
+    tables.rmse.append([shape, rate, ctrl, *map(float, e),
+                        float(np.sqrt(np.mean(np.sum((res.x - res.x_des) ** 2, 1)))),
+                        float(np.abs(res.tau).max())])
+    tables.share.append([shape, rate, ctrl, *map(float, res.ff_share())])
+    print(f"[track] {shape:6s} {rate:6g} Hz {ctrl:18s} RMSE xyz (mm) "
+          f"{np.array2string(e * 1e3, precision=2)}  ff share "
+          f"{np.array2string(res.ff_share(), precision=0)}")
+    return res
+
+
+def _push(arm: Pr2Arm, traj: JointTrajectory, shape: str, rate: float, ctrl: str,
+          gains: Gains, push: Push, settle_s: float, tables: TrackingTables) -> None:
+    """The same run with a push: tool deflection and peak torques (``compliance.csv`` row)."""
+    kp, kd, ff = gains
+    base = tables.paths[(shape, rate, ctrl)]
+    res = run_tracking(arm, traj, kp, kd, ff, rate_hz=rate, push=push, settle_s=settle_s)
+    w = res.push > 0
+    defl = np.linalg.norm(res.x - base.x, axis=1)
+    peak = np.abs(res.tau[w]).max(axis=0)
+    extra = np.abs(res.tau[w] - base.tau[w]).max(axis=0)  # the push response alone
+    force = float(np.linalg.norm(push.force))
+    tables.compliance.append([shape, rate, ctrl, float(defl.max()),
+                              float(force / max(defl.max(), 1e-12)), *map(float, peak),
+                              float(np.abs(base.tau[w]).max()), *map(float, extra)])
+    print(f"[push]  {shape:6s} {rate:6g} Hz {ctrl:18s} deflection "
+          f"{defl.max() * 1e3:6.1f} mm, peak |tau| {np.array2string(peak, precision=1)}")
+
+
+def _tracking(a: argparse.Namespace, arm: Pr2Arm, ffs: dict[str, Gains],
+              timed: str) -> TrackingTables:
+    """Every shape at every rate with every controller, then the pushes."""
+    trajs = {s: make_trajectory(arm, s, period=a.period * (1.5 if s == "star" else 1.0),
+                                laps=a.laps) for s in SHAPES}
+    pushed = [c for c in ffs if c in (*GP_CONTROLLERS.values(), "pd_high")]
+    tables = TrackingTables()
+    latency: dict[float, list[np.ndarray]] = {}
+    for rate in a.rates:
+        for shape, traj in trajs.items():
+            for ctrl, gains in ffs.items():
+                res = _track(arm, traj, shape, rate, ctrl, gains, a.settle_s, tables)
+                if ctrl == timed:
+                    latency.setdefault(rate, []).append(res.ff_latency_s)
+            # compliance: the same run with a push, compliant vs. stiff
+            T = traj.duration
+            push = Push(force=np.array([-a.push_force, 0.0, 0.0]), t_start=0.4 * T,
+                        duration=min(1.0, 0.25 * T))
+            for ctrl in pushed:
+                _push(arm, traj, shape, rate, ctrl, ffs[ctrl], push, a.settle_s, tables)
+    tables.latency = {rate: np.concatenate(v) for rate, v in latency.items()}
+    return tables
+
+
+def _latency_rows(latency: dict[float, np.ndarray], backend: str) -> list[list]:
+    """``latency.csv`` rows: per-cycle feed-forward time statistics per control rate, ms."""
+    rows = []
+    for rate, v in latency.items():
+        rows.append([rate, backend, len(v), float(np.mean(v) * 1e3),
+                     float(np.median(v) * 1e3), float(np.percentile(v, 99) * 1e3),
+                     float(v.max() * 1e3)])
+        print(f"[latency] {rate:g} Hz, {backend}: mean {np.mean(v) * 1e3:.3f} ms, "
+              f"median {np.median(v) * 1e3:.3f} ms, p99 {np.percentile(v, 99) * 1e3:.3f} ms, "
+              f"max {v.max() * 1e3:.3f} ms (paper: < 3 ms for all seven)")
+    return rows
+
+
+def _write_tracking(out: Path, tables: TrackingTables, lat_rows: list[list]) -> None:
+    """``rmse.csv``, ``ff_share.csv``, ``latency.csv`` and ``compliance.csv``."""
+    _write_csv(out / "rmse.csv",
+               ["trajectory", "rate_hz", "controller", "rmse_x_m", "rmse_y_m", "rmse_z_m",
+                "rmse_norm_m", "max_abs_torque_nm"], tables.rmse)
+    _write_csv(out / "ff_share.csv", ["trajectory", "rate_hz", "controller", *JOINT_SHORT],
+               tables.share)
+    _write_csv(out / "latency.csv",
+               ["rate_hz", "backend", "cycles", "mean_ms", "median_ms", "p99_ms", "max_ms"],
+               lat_rows)
+    _write_csv(out / "compliance.csv",
+               ["trajectory", "rate_hz", "controller", "max_deflection_m", "stiffness_n_per_m",
+                *[f"peak_tau_{j}" for j in JOINT_SHORT], "peak_tau_no_push",
+                *[f"extra_tau_{j}" for j in JOINT_SHORT]], tables.compliance)
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -275,144 +480,30 @@ def main(argv: list[str] | None = None) -> dict:
                               for k, v in vars(a).items()},
                      "machine": machine_info()}
 
-    # ---------------------------------------------------------------- data
     sensing = SensingModel()
     summary["sensing"] = json.loads(sensing.to_json())
     train = _data(arm, out / "data_train.npz", a.n_train, a.seed, "train", progress, sensing)
     test = _data(arm, out / "data_test.npz", a.n_test, a.seed + 1, "test", progress, sensing)
 
-    # ---------------------------------------------------------------- learn
-    import greedygp
-
     learned: dict[str, GPFeedforward] = {}
     fit_times: dict[str, np.ndarray] = {}
-    for signals in a.train_on:
-        model_path, scale_path, joints_dir = _model_files(out, signals)
-        y_scale = None
-        if a.reuse_model and model_path.exists():
-            model = greedygp.load(model_path)
-            if scale_path.exists():
-                y_scale = np.array(json.loads(scale_path.read_text()))
-            times = np.asarray(getattr(model, "fit_time_", [np.nan] * 7), dtype=float)
-            print(f"[learn] reusing {model_path}")
-        else:
-            X_train = train.inputs(signals)
-            t0 = time.perf_counter()
-            rep = fit_inverse_dynamics(
-                X_train, train.targets(signals), n_active=a.n_active, n_em_iter=a.n_em_iter,
-                batch_size=a.batch_size, m_step_max_samples=a.m_step_max_samples,
-                random_state=a.seed, progress=progress,
-                lengthscale=(None if a.init_lengthscale is None
-                             else a.init_lengthscale * X_train.std(axis=0)),
-                noise_frac=a.init_noise_frac, checkpoint_dir=joints_dir,
-                blas_threads=a.blas_threads,
-            )
-            model, times, y_scale = rep.model, rep.fit_time_s, rep.y_scale
-            model.save(model_path)
-            if y_scale is not None:
-                scale_path.write_text(json.dumps(y_scale.tolist()))
-            elif scale_path.exists():
-                scale_path.unlink()
-            print(f"[learn] from {signals}: {a.n_train} samples, m={a.n_active}, "
-                  f"{a.n_em_iter} EM steps: {time.perf_counter() - t0:.1f} s")
-        learned[signals] = GPFeedforward(model, model_path, y_scale=y_scale)
-        fit_times[signals] = times
-
-    # held-out NMSE: on the measured test signals against the logged torques (what a
-    # real robot can check), and on the true test states against the true torques
-    X_meas, X_true = test.inputs("measured"), test.inputs("truth")
-    predictors = {s: ff.predict_batch for s, ff in learned.items()}
-    predictors["nominal"] = lambda X: nominal_predict(nominal, X)
-    learn_rows = []
-    summary["learning"] = {}
-    for name, predict in predictors.items():
-        vs_meas = nmse(test.targets("measured"), predict(X_meas))
-        vs_true = nmse(test.targets("truth"), predict(X_true))
-        times = fit_times.get(name, np.full(7, np.nan))
-        summary["learning"][name] = {"fit_time_s": times.tolist(),
-                                     "nmse_vs_measured": vs_meas.tolist(),
-                                     "nmse_vs_truth": vs_true.tolist()}
-        for j in range(7):
-            learn_rows.append([name, ARM_JOINTS[j], a.n_train, a.n_active, a.n_em_iter,
-                               float(times[j]), float(vs_meas[j]), float(vs_true[j])])
-            print(f"  {name:9s} {ARM_JOINTS[j]:24s} fit {times[j]:8.1f} s  NMSE vs measured "
-                  f"{vs_meas[j]:.4f}  vs truth {vs_true[j]:.4f}")
+    for key, signals, with_prior in _model_keys(a):
+        prior_mean = RigidBodyPriorMean(nominal) if with_prior else None
+        learned[key], fit_times[key] = _learn_model(a, train, out, key, signals, prior_mean,
+                                                    progress)
     _write_csv(out / "learning.csv",
                ["model", "joint", "n_train", "n_active", "n_em_iter", "fit_time_s",
-                "nmse_vs_measured", "nmse_vs_truth"], learn_rows)
+                "nmse_vs_measured", "nmse_vs_truth"],
+               _learning_table(a, test, learned, fit_times, nominal, summary))
 
-    # ---------------------------------------------------------------- tracking
-    ffs = {GP_CONTROLLERS[sig]: (LOW_KP, LOW_KD, ff) for sig, ff in learned.items()}
-    ffs.update({
-        "pd_low": (LOW_KP, LOW_KD, None),
-        "pd_high": (HIGH_FACTOR * LOW_KP, HIGH_FACTOR * LOW_KD, None),
-        "nominal_low": (LOW_KP, LOW_KD, InverseDynamicsFeedforward(nominal)),
-    })
-    controllers = [c for c in CONTROLLERS if c in ffs]
-    timed = next(c for c in controllers if c in GP_CONTROLLERS.values())
-    trajs = {s: make_trajectory(arm, s, period=a.period * (1.5 if s == "star" else 1.0),
-                                laps=a.laps) for s in SHAPES}
-    rmse_rows, share_rows, lat_rows, comp_rows = [], [], [], []
-    paths: dict[tuple, TrackingResult] = {}
-    lat: dict[float, list] = {}
-    for rate in a.rates:
-        for shape, traj in trajs.items():
-            for ctrl in controllers:
-                kp, kd, ff = ffs[ctrl]
-                res = run_tracking(arm, traj, kp, kd, ff, rate_hz=rate, settle_s=a.settle_s)
-                paths[(shape, rate, ctrl)] = res
-                e = res.rmse_xyz()
-                rmse_rows.append([shape, rate, ctrl, *map(float, e),
-                                  float(np.sqrt(np.mean(np.sum((res.x - res.x_des) ** 2, 1)))),
-                                  float(np.abs(res.tau).max())])
-                share_rows.append([shape, rate, ctrl, *map(float, res.ff_share())])
-                if ctrl == timed:
-                    lat.setdefault(rate, []).append(res.ff_latency_s)
-                print(f"[track] {shape:6s} {rate:6g} Hz {ctrl:12s} RMSE xyz (mm) "
-                      f"{np.array2string(e * 1e3, precision=2)}  ff share "
-                      f"{np.array2string(res.ff_share(), precision=0)}")
-            # compliance: same run with a push, compliant vs. stiff
-            T = traj.duration
-            push = Push(force=np.array([-a.push_force, 0.0, 0.0]), t_start=0.4 * T,
-                        duration=min(1.0, 0.25 * T))
-            for ctrl in [c for c in controllers if c in (*GP_CONTROLLERS.values(), "pd_high")]:
-                kp, kd, ff = ffs[ctrl]
-                base = paths[(shape, rate, ctrl)]
-                res = run_tracking(arm, traj, kp, kd, ff, rate_hz=rate, push=push,
-                                   settle_s=a.settle_s)
-                w = res.push > 0
-                defl = np.linalg.norm(res.x - base.x, axis=1)
-                peak = np.abs(res.tau[w]).max(axis=0)
-                extra = np.abs(res.tau[w] - base.tau[w]).max(axis=0)  # push response
-                comp_rows.append([shape, rate, ctrl, float(defl.max()),
-                                  float(a.push_force / max(defl.max(), 1e-12)), *map(float, peak),
-                                  float(np.abs(base.tau[w]).max()), *map(float, extra)])
-                print(f"[push]  {shape:6s} {rate:6g} Hz {ctrl:12s} deflection "
-                      f"{defl.max() * 1e3:6.1f} mm, peak |tau| "
-                      f"{np.array2string(peak, precision=1)}")
-    for rate, vs in lat.items():
-        v = np.concatenate(vs)
-        lat[rate] = v
-        lat_rows.append([rate, ffs[timed][2].backend, len(v), float(np.mean(v) * 1e3),
-                         float(np.median(v) * 1e3), float(np.percentile(v, 99) * 1e3),
-                         float(v.max() * 1e3)])
-        print(f"[latency] {rate:g} Hz, {ffs[timed][2].backend}: mean {np.mean(v) * 1e3:.3f} ms, "
-              f"median {np.median(v) * 1e3:.3f} ms, p99 {np.percentile(v, 99) * 1e3:.3f} ms, "
-              f"max {v.max() * 1e3:.3f} ms (paper: < 3 ms for all seven)")
-
-    _write_csv(out / "rmse.csv",
-               ["trajectory", "rate_hz", "controller", "rmse_x_m", "rmse_y_m", "rmse_z_m",
-                "rmse_norm_m", "max_abs_torque_nm"], rmse_rows)
-    _write_csv(out / "ff_share.csv", ["trajectory", "rate_hz", "controller", *JOINT_SHORT],
-               share_rows)
-    _write_csv(out / "latency.csv",
-               ["rate_hz", "backend", "cycles", "mean_ms", "median_ms", "p99_ms", "max_ms"],
-               lat_rows)
-    _write_csv(out / "compliance.csv",
-               ["trajectory", "rate_hz", "controller", "max_deflection_m", "stiffness_n_per_m",
-                *[f"peak_tau_{j}" for j in JOINT_SHORT], "peak_tau_no_push",
-                *[f"extra_tau_{j}" for j in JOINT_SHORT]], comp_rows)
-    _plots(out, rmse_rows, share_rows, paths, comp_rows, lat, controllers, timed)
+    ffs = _controller_gains(learned, nominal)
+    timed = next(c for c in ffs if c in GP_CONTROLLERS.values())
+    tables = _tracking(a, arm, ffs, timed)
+    backend = ffs[timed][2].backend  # type: ignore[union-attr]
+    lat_rows = _latency_rows(tables.latency, backend)
+    _write_tracking(out, tables, lat_rows)
+    _plots(out, tables.rmse, tables.share, tables.paths, tables.compliance, tables.latency,
+           list(ffs), timed)
     summary["latency"] = {str(r[0]): dict(zip(["backend", "cycles", "mean_ms", "median_ms",
                                                "p99_ms", "max_ms"], r[1:], strict=True))
                           for r in lat_rows}
