@@ -169,3 +169,45 @@ def test_unknown_criterion_is_refused():
         fit_shared(X, Y, shared_hyp(), n_active=5, criterion="ig")
     with pytest.raises(ValueError, match="outputs' hyperparameters"):
         SharedDTCState(X, Y[:, :2], shared_hyp(), 5)
+
+
+def test_estimator_shared_equals_its_per_output_dtc_and_round_trips(tmp_path):
+    import greedygp
+    from greedygp import SparseGPRegressor
+
+    X, Y = problem(n=200)
+    Y = Y * np.array([2.0, 0.5, 3.0]) + 1.0
+    model = SparseGPRegressor(
+        n_active=30, n_em_iter=2, m_step_iter=3, batch_size=4, multi_output="shared",
+        random_state=0,
+    ).fit(X, Y)  # fmt: skip
+    assert len({tuple(a) for a in model.active_set_}) == 1
+    scales = {tuple(np.round(h["lengthscale"], 12)) for h in model.hyperparameters_}
+    assert len(scales) == 1
+    Xs = X[:25] + 0.1
+    mean, std = model.predict(Xs, return_std=True)
+    # each output is the DTC of its own hyperparameters with the shared active set
+    for j in range(3):
+        h = model.hyperparameters_[j]
+        xs = (X - model.x_mean_) / model.x_scale_
+        ys = (Y[:, j] - model.predictors_[j].y_mean) / model.predictors_[j].y_scale
+        s2 = model.predictors_[j].y_scale ** 2
+        ref = DenseDTC(
+            xs, ys, model.active_set_[j], h["lengthscale"] / model.x_scale_,
+            h["signal_var"] / s2, h["noise_var"] / s2,
+        )  # fmt: skip
+        m_ref, v_ref = ref.predict((Xs - model.x_mean_) / model.x_scale_)
+        y_scale = model.predictors_[j].y_scale
+        np.testing.assert_allclose(mean[:, j], model.predictors_[j].y_mean + y_scale * m_ref,
+                                   rtol=1e-7, atol=1e-8)  # fmt: skip
+        np.testing.assert_allclose(std[:, j], y_scale * np.sqrt(v_ref), rtol=1e-6, atol=1e-8)
+    path = tmp_path / "shared.ggp"
+    model.save(path)
+    loaded = greedygp.load(path)
+    mean2, std2 = loaded.predict(Xs, return_std=True)
+    np.testing.assert_allclose(mean2, mean, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(std2, std, rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError, match="multi_output must be"):
+        SparseGPRegressor(multi_output="joint").fit(X, Y)
+    with pytest.raises(ValueError, match="not available with multi_output='shared'"):
+        SparseGPRegressor(multi_output="shared", criterion="ig").fit(X, Y)

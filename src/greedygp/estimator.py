@@ -29,6 +29,7 @@ from .dtc import negative_log_likelihood
 from .em import Progress, fit_dtc
 from .kernels import Hyperparameters
 from .model_file import ModelFileContents
+from .multi_output import SHARED_CRITERIA, SharedHyperparameters, fit_shared
 from .online import (
     ONLINE_LOCK,
     REFACTOR_BLOCK,
@@ -110,6 +111,16 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         resolve. An M-step whose float32 NLL fails falls back to float64 with a
         warning. Each M-step evaluation is ~1.9x faster, but the one full fit
         measured was not (more evaluations; docs/benchmarks.md, "float32").
+    multi_output : {"independent", "shared"}, default="independent"
+        ``"independent"``: one model per output, each with its own active set and
+        hyperparameters (the paper). ``"shared"``: one active set and one set of
+        length scales for all outputs, with a signal and a noise variance per
+        output; ME picks the largest standardised residual across outputs and EM
+        minimises the summed NLL (:mod:`greedygp.multi_output`; criteria "me",
+        "random", "variance"; float64). A k-output fit then costs about one
+        output's; ``nll_trace_`` holds the summed NLL for every output and
+        ``fit_time_`` the fit's time split evenly (docs/multi_output.md says when
+        to choose it).
     random_state : int, RandomState instance or None, default=None
     callback : callable or None, default=None
         Called with a :class:`greedygp.em.Progress` after every inserted block and
@@ -207,6 +218,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         blas_threads: int | None = None,
         n_jobs: int | None = None,
         dtype: str = "float64",
+        multi_output: str = "independent",
         random_state: Any = None,
         callback: Callable[[Progress], None] | None = None,
         prior_mean: Callable[[np.ndarray], Any] | None = None,
@@ -233,6 +245,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self.blas_threads = blas_threads
         self.n_jobs = n_jobs
         self.dtype = dtype
+        self.multi_output = multi_output
         self.random_state = random_state
         self.callback = callback
         self.prior_mean = prior_mean
@@ -270,6 +283,15 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             raise ValueError(f"min_novelty must be in [0, 1], got {self.min_novelty!r}")
         if self.dtype not in ("float64", "float32"):
             raise ValueError(f"dtype must be 'float64' or 'float32', got {self.dtype!r}")
+        if self.multi_output not in ("independent", "shared"):
+            raise ValueError(
+                f"multi_output must be 'independent' or 'shared', got {self.multi_output!r}"
+            )
+        if self.multi_output == "shared" and self.criterion not in SHARED_CRITERIA:
+            raise ValueError(
+                f"criterion {self.criterion!r} is not available with multi_output='shared'; "
+                f"choose one of {', '.join(SHARED_CRITERIA)}"
+            )
         worker_count(self.n_jobs, 1)
 
     def fit(self, X: Any, y: Any) -> SparseGPRegressor:
@@ -333,6 +355,9 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         bar: _gpr.FitProgressBar | None,
     ) -> None:
         k = Y.shape[1]
+        if self.multi_output == "shared":
+            self._fit_shared(Z, Y, seed, bar)
+            return
         # one random stream per output, so that n_jobs cannot change the results
         generators = output_generators(seed, k)
 
@@ -392,6 +417,66 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             self.nll_trace_.append(list(result.nll_trace))
             self._raw_nll.append(result.nll_trace[-1])
             self._online_b.append(result.state.b[: result.state.m].copy())
+
+    def _fit_shared(
+        self, Z: np.ndarray, Y: np.ndarray, seed: int, bar: _gpr.FitProgressBar | None
+    ) -> None:
+        """``multi_output="shared"``: one :func:`greedygp.multi_output.fit_shared` for all k."""
+        k = Y.shape[1]
+        initial = [
+            initial_hyperparameters(
+                self.lengthscale,
+                self.signal_var,
+                self.noise_var,
+                self.x_scale_,
+                float(self._y_scale[j]),
+                output=j,
+                n_outputs=k,
+                default_noise=0.5,
+            )
+            for j in range(k)
+        ]
+
+        def callback(progress: Progress) -> None:
+            if progress.stage == "m_step":
+                self.n_iter_ += 1
+            if bar is not None:
+                bar.show_progress(progress)
+            if self.callback is not None:
+                self.callback(progress)
+
+        def fit_all(_: int, plan: ThreadPlan) -> Any:
+            return fit_shared(
+                Z,
+                Y,
+                SharedHyperparameters.from_outputs(initial),
+                n_active=self.n_active,
+                criterion=self.criterion,
+                batch_size=self.batch_size,
+                n_em_iter=self.n_em_iter,
+                m_step_iter=self.m_step_iter,
+                m_step_max_samples=self.m_step_max_samples,
+                min_novelty=self.min_novelty,
+                chunk_size=self.chunk_size,
+                rng=output_generators(seed, 1)[0],
+                callback=callback,
+                thread_plan=plan,
+            )
+
+        # one fit for every output: the BLAS threads of map_outputs' plan for one output
+        start = time.perf_counter()
+        result = map_outputs(fit_all, 1, n_jobs=1, blas_threads=self.blas_threads)[0]
+        seconds = time.perf_counter() - start
+        state = result.state
+        nlls = state.negative_log_likelihoods()
+        for j, predictor in enumerate(state.predictors()):
+            predictor.y_mean, predictor.y_scale = float(self._y_mean[j]), float(self._y_scale[j])
+            self.predictors_.append(predictor)
+            self.active_set_.append(state.active_set.copy())
+            self.nll_trace_.append(list(result.nll_trace))
+            self._raw_nll.append(float(nlls[j]))
+            self._online_b.append(state.b[: state.m, j].copy())
+            self.fit_time_.append(seconds / k)
 
     def partial_fit(self, X: Any, y: Any) -> SparseGPRegressor:
         """Add rows to the fitted posterior without the rows seen before (DESIGN §8).
@@ -626,19 +711,6 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             check_integer_params(self, {"buffer_size": 1})
         buffer_size = None if self.buffer_size is None else int(self.buffer_size)
         return {"forgetting": float(forgetting), "growth": growth, "buffer_size": buffer_size}
-
-    @property
-    def hyperparameters_(self) -> list[dict]:
-        """Per output: ``lengthscale`` [d] (input units), ``signal_var``, ``noise_var``."""
-        check_is_fitted(self, "predictors_")
-        return [
-            {
-                "lengthscale": out.hyperparameters.lengthscale * self.x_scale_,
-                "signal_var": out.hyperparameters.signal_var * out.y_scale**2,
-                "noise_var": out.hyperparameters.noise_var * out.y_scale**2,
-            }
-            for out in self.predictors_
-        ]
 
     def _negative_log_likelihood(
         self, output: int, hyperparameters: Hyperparameters, X: np.ndarray, y: np.ndarray

@@ -1,0 +1,107 @@
+"""Shared-kernel multi-output model against independent models: accuracy and fit time.
+
+For each data set, fits ``SparseGPRegressor(multi_output="independent")`` (7 models)
+and ``multi_output="shared"`` (one model for the 7 outputs) with the same settings,
+and reports the test NMSE per DoF (published split, and for SARCOS also the test rows
+that are not training rows) and the fit's CPU seconds (``time.process_time`` on one
+BLAS thread, so that a loaded machine changes the numbers little). Each (data set,
+model) result is written to ``OUT/<name>-<model>.json`` as soon as it is done, and
+a rerun skips the ones already there (resume after an interruption).
+
+Usage::
+
+    OPENBLAS_NUM_THREADS=1 python benchmarks/multi_output_accuracy.py \\
+        --m 500 --out results/multi_output [--datasets sarcos-real sarcos-sl ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import machine_description  # noqa: E402
+
+from greedygp import SparseGPRegressor  # noqa: E402
+from greedygp.datasets import deduplicate_test, load_barrett, load_sarcos, nmse  # noqa: E402
+
+LOADERS = {
+    "sarcos-real": lambda: load_sarcos("real"),
+    "sarcos-sl": lambda: load_sarcos("sl"),
+    "barrett-real": lambda: load_barrett("real"),
+    "barrett-sl": lambda: load_barrett("sl"),
+}
+
+
+def run_one(name: str, mode: str, args: argparse.Namespace) -> dict:
+    data = LOADERS[name]()
+    model = SparseGPRegressor(
+        n_active=args.m,
+        batch_size=args.batch_size,
+        n_em_iter=args.em,
+        m_step_max_samples=args.m_step_rows,
+        multi_output=mode,
+        blas_threads=1,
+        random_state=args.seed,
+    )
+    cpu0, wall0 = time.process_time(), time.perf_counter()
+    model.fit(data.X_train, data.Y_train)
+    cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
+    result = {
+        "dataset": name,
+        "model": mode,
+        "m": args.m,
+        "batch_size": args.batch_size,
+        "n_em_iter": args.em,
+        "m_step_max_samples": args.m_step_rows,
+        "seed": args.seed,
+        "fit_cpu_s": cpu,
+        "fit_wall_s": wall,
+        "n_active": model.n_active_.tolist(),
+        "nmse": np.atleast_1d(nmse(data.Y_test, model.predict(data.X_test))).tolist(),
+    }
+    if name.startswith("sarcos"):
+        Xt, Yt = deduplicate_test(data.X_train, data.X_test, data.Y_test)
+        result["nmse_unseen"] = np.atleast_1d(nmse(Yt, model.predict(Xt))).tolist()
+        result["n_unseen"] = int(Xt.shape[0])
+    return result
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--datasets", nargs="+", default=list(LOADERS), choices=list(LOADERS))
+    parser.add_argument("--m", type=int, default=500)
+    parser.add_argument("--batch-size", type=int, default=32)
+    parser.add_argument("--em", type=int, default=10)
+    parser.add_argument("--m-step-rows", type=int, default=5000)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", default="results/multi_output")
+    args = parser.parse_args()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    print(machine_description(), flush=True)
+    for name in args.datasets:
+        for mode in ("independent", "shared"):
+            path = out / f"{name}-{mode}-m{args.m}.json"
+            if path.exists():
+                result = json.loads(path.read_text())
+            else:
+                with threadpool_limits(limits=1, user_api="blas"):
+                    result = run_one(name, mode, args)
+                path.write_text(json.dumps(result, indent=1))
+            print(
+                f"{name:13s} {mode:11s} m={args.m} cpu={result['fit_cpu_s']:8.1f}s "
+                f"mean NMSE={np.mean(result['nmse']):.4f} "
+                + " ".join(f"{v:.4f}" for v in result["nmse"]),
+                flush=True,
+            )
+
+
+if __name__ == "__main__":
+    main()
