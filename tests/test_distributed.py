@@ -18,9 +18,10 @@ from greedygp.distributed import (  # noqa: E402
     ShardLostError,
     fit_dtc_distributed,
 )
-from greedygp.dtc import negative_log_likelihood, predict  # noqa: E402
-from greedygp.em import fit_dtc  # noqa: E402
+from greedygp.dtc import DTCState, negative_log_likelihood  # noqa: E402
+from greedygp.em import fit_dtc, grow  # noqa: E402
 from greedygp.kernels import Hyperparameters  # noqa: E402
+from greedygp.predictor import predict  # noqa: E402
 
 N, D, M = 500, 3, 40
 
@@ -73,20 +74,33 @@ def _assert_same_model(ref_state, state, X_test, tol: float = 1e-10) -> None:
 
 @pytest.mark.parametrize(
     ("criterion", "batch_size"),
-    [("me", 1), ("me", 8), ("ig", 4), ("cs", 1), ("variance", 1)],
+    [
+        ("me", 1),
+        ("me", 8),
+        ("ig", 4),
+        ("cs", 1),
+        ("variance", 1),
+        ("random", 1),
+        ("random", 8),
+        ("sb", 1),
+        ("sb", 4),
+    ],
 )
 def test_fixed_hyperparameters_equal_single_process(thread_client, criterion, batch_size):
+    """Same seed: ``random`` and ``sb`` draw the single-process fit's candidates."""
     X, y, X_test = _data()
-    ref = fit_dtc(
-        X, y, HYP, n_active=M, selector=Selector(criterion), batch_size=batch_size, n_em_iter=0
-    )
+
+    def selector() -> Selector:
+        return Selector(criterion, n_candidates=7, rng=np.random.default_rng(5))
+
+    ref = fit_dtc(X, y, HYP, n_active=M, selector=selector(), batch_size=batch_size, n_em_iter=0)
     res = fit_dtc_distributed(
         thread_client,
         X,
         y,
         HYP,
         n_active=M,
-        selector=Selector(criterion),
+        selector=selector(),
         batch_size=batch_size,
         n_em_iter=0,
     )
@@ -211,12 +225,88 @@ def test_killed_worker_gives_a_clear_error():
         cluster.close()
 
 
-def test_rejects_criteria_that_need_all_rows(thread_client):
+def test_bad_input_is_refused(thread_client):
     X, y, _ = _data()
-    for criterion in ("sb", "random"):
-        with pytest.raises(ValueError, match="not available on a Dask cluster"):
-            fit_dtc_distributed(
-                thread_client, X, y, HYP, n_active=M, selector=Selector(criterion), n_em_iter=0
-            )
     with pytest.raises(ValueError, match="same n"):
         fit_dtc_distributed(thread_client, X, y[:-1], HYP, n_active=M, selector=Selector("me"))
+    with pytest.raises(ValueError, match="dtype"):
+        fit_dtc_distributed(
+            thread_client, X, y, HYP, n_active=M, selector=Selector("me"), dtype="float16"
+        )
+
+
+@pytest.mark.parametrize("criterion", ["me", "sb"])
+def test_float32_shards_equal_single_process_float32_state(thread_client, criterion):
+    """dtype="float32": the sharded V in float32 follows DTCState(dtype="float32")."""
+    X, y, X_test = _data()
+
+    def selector() -> Selector:
+        return Selector(criterion, n_candidates=7, rng=np.random.default_rng(2))
+
+    ref = DTCState(X, y, HYP, M, dtype="float32", track_u2=False)
+    grow(ref, selector(), M, 4)
+    res = fit_dtc_distributed(
+        thread_client,
+        X,
+        y,
+        HYP,
+        n_active=M,
+        selector=selector(),
+        batch_size=4,
+        n_em_iter=0,
+        dtype="float32",
+    )
+    # float32 rounding of per-shard against whole-n products: keyed by float32's eps
+    _assert_same_model(ref, res.state, X_test, tol=1e-4)
+    theta = HYP.to_vector() + 0.1
+    nll_ref, grad_ref = negative_log_likelihood(theta, X, y, ref.active_set, dtype="float32")
+    nll, grad = res.state.distributed_nll(theta, dtype="float32")
+    assert nll == pytest.approx(nll_ref, rel=1e-5)
+    np.testing.assert_allclose(grad, grad_ref, rtol=1e-3, atol=1e-3 * np.abs(grad_ref).max())
+
+
+def test_resume_in_the_middle_of_growth(thread_client, tmp_path):
+    """checkpoint_blocks: a fit stopped between blocks resumes with the same random stream."""
+    X, y, X_test = _data()
+    kwargs = dict(n_active=M, batch_size=4, n_em_iter=0)
+    full = fit_dtc_distributed(
+        thread_client,
+        X,
+        y,
+        HYP,
+        selector=Selector("random", rng=np.random.default_rng(1)),
+        **kwargs,
+    )
+    path = tmp_path / "growth.npz"
+
+    def stop_at_20(progress):
+        if progress.stage == "select" and progress.n_active == 20:
+            raise _Interrupt
+
+    with pytest.raises(_Interrupt):
+        fit_dtc_distributed(
+            thread_client,
+            X,
+            y,
+            HYP,
+            selector=Selector("random", rng=np.random.default_rng(1)),
+            checkpoint=path,
+            checkpoint_blocks=1,
+            callback=stop_at_20,
+            **kwargs,
+        )
+    resumed = fit_dtc_distributed(
+        thread_client,
+        X,
+        y,
+        HYP,
+        selector=Selector("random", rng=np.random.default_rng(99)),
+        checkpoint=path,
+        checkpoint_blocks=1,
+        **kwargs,
+    )
+    _assert_same_model(full.state, resumed.state, X_test, tol=1e-8)
+    with pytest.raises(ValueError, match="criterion"):
+        fit_dtc_distributed(
+            thread_client, X, y, HYP, selector=Selector("me"), checkpoint=path, **kwargs
+        )

@@ -36,28 +36,41 @@ after every completed M-step, and a new call with the same path resumes from the
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+from ._blocks import (
+    COLUMN_CHUNK,
+    gram,
+    insertion_products,
+    new_v_rows,
+    posterior_u2,
+    sb_column_sums,
+    sb_scores,
+    update_mean,
+)
 from ._linalg import (
     jittered_cholesky,
     pivoted_block_cholesky,
     solve_lower,
     solve_upper_from_lower,
     tolerances,
+    working_dtype,
 )
 from ._optimize import LOG_2PI, guarded, hyperparameter_bounds, minimize_lbfgsb
-from .criteria import Selector, choose_diverse_block, cs_score, ig_score, me_score
+from .criteria import CRITERIA, Selector, choose_diverse_block, cs_score, ig_score, me_score
 from .dtc import RankOneContraction
 from .em import REBUILD_BLOCK, Progress
 from .kernels import Hyperparameters
-from .model_file import OutputPredictor
+from .predictor import OutputPredictor
 
 __all__ = [
     "ClusterDTCState",
@@ -67,9 +80,8 @@ __all__ = [
     "fit_dtc_distributed",
 ]
 
-#: criteria whose score is a per-row function of ``c``, ``p``, ``u2`` (shardable as is)
-DISTRIBUTED_CRITERIA = ("me", "ig", "cs", "variance")
-_CHUNK = 8192
+#: criteria that draw random candidates (positions drawn on the client, rows on the shards)
+SAMPLED_CRITERIA = ("random", "sb")
 
 
 class ShardLostError(RuntimeError):
@@ -90,6 +102,10 @@ def _scores(criterion: str, r: np.ndarray, p: np.ndarray, u2: np.ndarray, sn2: f
 class ShardActor:
     """One contiguous row shard of the fit's n-sized state, kept on one worker.
 
+    The column steps of an insertion are those of :class:`greedygp.dtc.DTCState`
+    (:mod:`greedygp._blocks`, one implementation for both), applied to this
+    shard's columns; the m-sized factors live on the client.
+
     Parameters
     ----------
     offset : int
@@ -100,6 +116,9 @@ class ShardActor:
         The shard's targets.
     capacity : int
         Largest active-set size; ``V`` is ``[capacity, n_s]``.
+    dtype : {"float64", "float32"}
+        Working dtype of ``V`` and of the products with it (:func:`working_dtype`);
+        ``X``, ``y``, ``c``, ``p``, ``u2`` and every sum returned stay float64.
     """
 
     def __init__(
@@ -108,8 +127,10 @@ class ShardActor:
         X_parts: Sequence[np.ndarray],
         y_parts: Sequence[np.ndarray],
         capacity: int,
+        dtype: str = "float64",
     ):
         self.offset = int(offset)
+        self.dtype = working_dtype(dtype)
         self.X = np.ascontiguousarray(np.concatenate(list(X_parts)), dtype=np.float64)
         self.y = np.ascontiguousarray(np.concatenate(list(y_parts)).ravel(), dtype=np.float64)
         if self.X.ndim != 2 or self.X.shape[0] != self.y.shape[0]:
@@ -117,7 +138,8 @@ class ShardActor:
                 f"shard at row {offset}: X has shape {self.X.shape} but y has {self.y.shape}"
             )
         n_s = self.X.shape[0]
-        self.V = np.empty((capacity, n_s))
+        self.y_work = self.y.astype(self.dtype)
+        self.V = np.empty((capacity, n_s), dtype=self.dtype)
         self.c = np.zeros(n_s)
         self.p = np.empty(n_s)
         self.u2 = np.zeros(n_s)
@@ -125,11 +147,15 @@ class ShardActor:
         self.m = 0
         self._nll_cache: list[np.ndarray] | None = None
         self._busy = 0.0
+        self._cpu = 0.0
 
     # ------------------------------------------------------------ bookkeeping
-    def busy_seconds(self) -> float:
-        """Seconds this shard has spent computing in :meth:`top`, :meth:`extend`, :meth:`update`."""
-        return self._busy
+    def busy_seconds(self) -> tuple[float, float]:
+        """``(wall, cpu)`` seconds spent in the timed calls (select, sb sums, extend, update).
+
+        The CPU seconds are the worker process's (one thread per worker assumed).
+        """
+        return self._busy, self._cpu
 
     def stats(self) -> tuple[int, int, float]:
         """``(offset, n_s, y_s^T y_s)``."""
@@ -141,6 +167,14 @@ class ShardActor:
 
         return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024
 
+    def _timed(self, method: Callable[..., Any], *args: Any) -> Any:
+        wall, cpu = time.perf_counter(), time.process_time()
+        try:
+            return method(*args)
+        finally:
+            self._busy += time.perf_counter() - wall
+            self._cpu += time.process_time() - cpu
+
     def _local(self, index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Positions in ``index`` that this shard holds, and their local rows."""
         index = np.asarray(index, dtype=np.intp)
@@ -148,10 +182,15 @@ class ShardActor:
         mine = np.flatnonzero((local >= 0) & (local < self.X.shape[0]))
         return mine, local[mine]
 
-    def reset(self, theta: np.ndarray) -> None:
-        """Empty the active set under ``theta`` (:meth:`DTCState.reset`)."""
-        self.kernel = Hyperparameters.from_vector(np.asarray(theta)).kernel()
+    def _columns_out(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``V[:m, rows]`` in float64 [m, k] and ``X[rows]`` [k, d], copied for sending."""
+        return self.V[: self.m, rows].astype(np.float64), self.X[rows].copy()
+
+    def reset(self, hyperparameters: Hyperparameters) -> None:
+        """Empty the active set under ``hyperparameters`` (:meth:`DTCState.reset`)."""
+        self.kernel = hyperparameters.kernel()
         self.Z = self.kernel.scale(self.X)
+        self.Z_work = self.Z if self.dtype == np.float64 else self.Z.astype(self.dtype)
         self.m = 0
         self.c[:] = 0.0
         self.p[:] = self.kernel.diag(self.X)
@@ -161,21 +200,17 @@ class ShardActor:
     def columns(self, index: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(positions, V[:m, rows] [m, k'], X[rows] [k', d])`` for the rows of ``index`` here."""
         mine, rows = self._local(index)
-        return mine, self.V[: self.m, rows].copy(), self.X[rows].copy()
+        return (mine, *self._columns_out(rows))
+
+    # ------------------------------------------------------------- selection
+    def _remaining(self, threshold: float) -> np.ndarray:
+        """Local rows that may still be inserted (:meth:`DTCState.candidate_mask`)."""
+        return np.flatnonzero(self.available & (self.p > threshold))
 
     def top(
         self, criterion: str, k: int, noise_var: float, threshold: float
     ) -> tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        start = time.perf_counter()
-        try:
-            return self._top(criterion, k, noise_var, threshold)
-        finally:
-            self._busy += time.perf_counter() - start
-
-    def _top(
-        self, criterion: str, k: int, noise_var: float, threshold: float
-    ) -> tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """This shard's ``k`` best candidates (``available & p > threshold``).
+        """This shard's ``k`` best candidates by a per-row criterion.
 
         Returns
         -------
@@ -185,7 +220,10 @@ class ShardActor:
         V_cols : ndarray of shape (m, k')
         X_rows : ndarray of shape (k', d)
         """
-        remaining = np.flatnonzero(self.available & (self.p > threshold))
+        return self._timed(self._top, criterion, k, noise_var, threshold)
+
+    def _top(self, criterion: str, k: int, noise_var: float, threshold: float):
+        remaining = self._remaining(threshold)
         r = self.y[remaining] - self.c[remaining]
         p = np.maximum(self.p[remaining], 0.0)
         score = _scores(criterion, r, p, self.u2[remaining], noise_var)
@@ -198,24 +236,52 @@ class ShardActor:
             part = np.arange(remaining.size)
         order = part[np.lexsort((remaining[part], -score[part]))][:k]
         rows = remaining[order]
-        return (
-            int(remaining.size),
-            score[order],
-            rows + self.offset,
-            self.V[: self.m, rows].copy(),
-            self.X[rows].copy(),
+        return (int(remaining.size), score[order], rows + self.offset, *self._columns_out(rows))
+
+    def candidate_count(self, threshold: float) -> int:
+        """How many rows here may still be inserted."""
+        return int(self._remaining(threshold).size)
+
+    def pick(
+        self, ranks: np.ndarray, threshold: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The rows at positions ``ranks`` of this shard's remaining rows (in row order).
+
+        Returns
+        -------
+        index : ndarray of int, shape (k,), global row indices
+        V_cols : ndarray of shape (m, k)
+        X_rows : ndarray of shape (k, d)
+        p : ndarray of shape (k,)
+        """
+        rows = self._remaining(threshold)[np.asarray(ranks, dtype=np.intp)]
+        return (rows + self.offset, *self._columns_out(rows), self.p[rows].copy())
+
+    def sb_sums(
+        self,
+        Z_candidates: np.ndarray,
+        V_candidates: np.ndarray,
+        p_candidates: np.ndarray,
+        threshold: float,
+        group_size: int = 64,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:func:`greedygp._blocks.sb_column_sums` over this shard, candidates in groups."""
+        return self._timed(
+            self._sb_sums, Z_candidates, V_candidates, p_candidates, threshold, group_size
         )
 
-    # -------------------------------------------------------------- insertion
-    def extend(self, *args: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-        """Timed :meth:`_extend`."""
-        start = time.perf_counter()
-        try:
-            return self._extend(*args)
-        finally:
-            self._busy += time.perf_counter() - start
+    def _sb_sums(self, Z_c, V_c, p_c, threshold, group_size):
+        r = Z_c.shape[0]
+        Vv, vv, vy = np.zeros((self.m, r)), np.zeros(r), np.zeros(r)
+        for start in range(0, r, group_size):
+            g = slice(start, start + group_size)
+            Vv[:, g], vv[g], vy[g] = sb_column_sums(
+                self.kernel, Z_c[g], V_c[:, g], p_c[g], threshold, self.Z, self.V[: self.m], self.y
+            )
+        return Vv, vv, vy
 
-    def _extend(
+    # -------------------------------------------------------------- insertion
+    def extend(
         self,
         accepted: np.ndarray,
         dropped: np.ndarray,
@@ -224,7 +290,7 @@ class ShardActor:
         L_JJ: np.ndarray,
         products: bool,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-        """DESIGN §2 step 2 on this shard's columns, appending ``V_J``.
+        """DESIGN §2 step 2 on this shard's columns (:func:`greedygp._blocks.new_v_rows`).
 
         Parameters
         ----------
@@ -233,24 +299,23 @@ class ShardActor:
         dropped : ndarray of int
             Global indices to mark unavailable (numerical duplicates).
         Z_J : ndarray of shape (B, d)
-            Scaled inputs of the block.
+            Scaled inputs of the block (float64).
         L_JI : ndarray of shape (B, m)
         L_JJ : ndarray of shape (B, B)
         products : bool
-            Return the reductions of steps 3-5.
+            Return the sums of steps 3-5.
 
         Returns
         -------
         V_I V_J^T [m, B], V_J V_J^T [B, B], V_J y [B]  (this shard's sums), or None.
         """
+        return self._timed(self._extend, accepted, dropped, Z_J, L_JI, L_JJ, products)
+
+    def _extend(self, accepted, dropped, Z_J, L_JI, L_JJ, products):
         m, B = self.m, accepted.size
         V_I = self.V[:m]
-        V_J = self.kernel.evaluate_scaled(Z_J, self.Z)
-        if m:
-            V_J -= L_JI @ V_I
-        V_J = solve_lower(L_JJ, V_J)
-        self.V[m : m + B] = V_J
-        self.p -= np.einsum("ij,ij->j", V_J, V_J)
+        Z_J = Z_J if self.dtype == np.float64 else Z_J.astype(self.dtype)
+        self.V[m : m + B] = new_v_rows(self.kernel, Z_J, self.Z_work, L_JI, L_JJ, V_I, self.p)
         _, rows = self._local(accepted)
         self.p[rows] = 0.0
         self.available[rows] = False
@@ -259,106 +324,94 @@ class ShardActor:
         self.m = m + B
         if not products:
             return None
-        V_J = self.V[m : m + B]
-        return V_I @ V_J.T, V_J @ V_J.T, V_J @ self.y
+        return insertion_products(V_I, self.V[m : m + B], self.y_work)
 
     def mark_unavailable(self, index: np.ndarray) -> None:
         """Numerical duplicates dropped by the client's pivoting."""
         _, rows = self._local(index)
         self.available[rows] = False
 
-    def update(self, *args: Any) -> None:
-        """Timed :meth:`_update`."""
-        start = time.perf_counter()
-        try:
-            self._update(*args)
-        finally:
-            self._busy += time.perf_counter() - start
-
-    def _update(
+    def update(
         self, m: int, Q: np.ndarray, L_MJJ: np.ndarray, b_J: np.ndarray, track_u2: bool
     ) -> None:
-        """DESIGN §2 steps 6-7: ``c += U_J^T b_J`` (and ``u2``), ``V_J = V[m:m+B]``."""
-        V_I = self.V[:m]
-        V_J = self.V[m : m + b_J.size]
-        if track_u2:
-            U_J = V_J.copy()
-            if m:
-                U_J -= Q.T @ V_I
-            U_J = solve_lower(L_MJJ, U_J)
-            self.c += U_J.T @ b_J
-            self.u2 += np.einsum("ij,ij->j", U_J, U_J)
-        else:
-            g = solve_upper_from_lower(L_MJJ, b_J)
-            self.c += V_J.T @ g
-            if m:
-                self.c -= V_I.T @ (Q @ g)
+        """DESIGN §2 steps 6-7 (:func:`greedygp._blocks.update_mean`), ``V_J = V[m:m+B]``."""
+        self._timed(
+            update_mean,
+            self.V[:m],
+            self.V[m : m + b_J.size],
+            Q,
+            L_MJJ,
+            b_J,
+            self.c,
+            self.u2 if track_u2 else None,
+        )
 
     def gram(self) -> tuple[np.ndarray, np.ndarray]:
         """``(V V^T [m, m], V y [m])`` over this shard's rows (the rebuild's SYRK)."""
-        m = self.m
-        M = np.zeros((m, m))
-        Vy = np.zeros(m)
-        for start in range(0, self.X.shape[0], _CHUNK):
-            cols = slice(start, start + _CHUNK)
-            V_c = self.V[:m, cols]
-            M += V_c @ V_c.T
-            Vy += V_c @ self.y[cols]
-        return M, Vy
+        return gram(self.V[: self.m], self.y_work)
 
     def set_mean(self, w: np.ndarray) -> None:
         """``c = V^T w`` with ``w = L_M^-T b`` [m]."""
-        self.c[:] = self.V[: w.size].T @ w
+        self.c[:] = self.V[: w.size].T @ w.astype(self.dtype)
 
     def compute_u2(self, L_M: np.ndarray) -> None:
         """``u2 = ||L_M^-1 V[:, j]||^2`` from scratch (``L_M`` [m, m])."""
-        m = L_M.shape[0]
-        for start in range(0, self.X.shape[0], _CHUNK):
-            cols = slice(start, start + _CHUNK)
-            U = solve_lower(L_M, np.ascontiguousarray(self.V[:m, cols]))
-            self.u2[cols] = np.einsum("ij,ij->j", U, U)
+        posterior_u2(self.V[: L_M.shape[0]], L_M, self.u2)
 
     # ---------------------------------------------------------------- M-step
     def nll_pass1(
-        self, theta: np.ndarray, Z_I: np.ndarray, L: np.ndarray, cache_bytes: int
+        self,
+        hyperparameters: Hyperparameters,
+        Z_I: np.ndarray,
+        L: np.ndarray,
+        cache_bytes: int,
+        dtype: str,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Pass 1 of :func:`greedygp.dtc.negative_log_likelihood`: ``(V V^T, V y)`` here."""
-        kernel = Hyperparameters.from_vector(np.asarray(theta)).kernel()
+        work = working_dtype(dtype)
+        kernel = hyperparameters.kernel()
         m = Z_I.shape[0]
         n_s = self.X.shape[0]
-        keep = 8 * m * n_s <= cache_bytes
+        keep = work.itemsize * m * n_s <= cache_bytes
         self._nll_cache = [] if keep else None
+        L_work, Z_I_work = L.astype(work), Z_I.astype(work)
         VVt = np.zeros((m, m))
         Vy = np.zeros(m)
-        for start in range(0, n_s, _CHUNK):
-            rows = slice(start, start + _CHUNK)
-            K_c = kernel.evaluate_scaled(Z_I, kernel.scale(self.X[rows]))
-            V_c = solve_lower(L, K_c)
+        for start in range(0, n_s, COLUMN_CHUNK):
+            rows = slice(start, start + COLUMN_CHUNK)
+            K_c = kernel.evaluate_scaled(Z_I_work, kernel.scale(self.X[rows]).astype(work))
+            V_c = solve_lower(L_work, K_c)
             VVt += V_c @ V_c.T
-            Vy += V_c @ self.y[rows]
+            Vy += V_c.astype(np.float64, copy=False) @ self.y[rows]
             if self._nll_cache is not None:
                 self._nll_cache.append(K_c)
         return VVt, Vy
 
     def nll_pass2(
-        self, theta: np.ndarray, Z_I: np.ndarray, A_inv: np.ndarray, a: np.ndarray
+        self,
+        hyperparameters: Hyperparameters,
+        Z_I: np.ndarray,
+        A_inv: np.ndarray,
+        a: np.ndarray,
+        dtype: str,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
         """Pass 2: this shard's :class:`RankOneContraction` sums and ``alpha^T alpha``."""
-        hyp = Hyperparameters.from_vector(np.asarray(theta))
-        kernel = hyp.kernel()
-        sn2 = hyp.noise_var
+        work = working_dtype(dtype)
+        kernel = hyperparameters.kernel()
+        sn2 = hyperparameters.noise_var
         m, d = Z_I.shape
         sums = RankOneContraction(m, d)
         alpha_sq = 0.0
         cache = self._nll_cache
-        for index, start in enumerate(range(0, self.X.shape[0], _CHUNK)):
-            rows = slice(start, start + _CHUNK)
-            Z_c = kernel.scale(self.X[rows])
-            K_c = cache[index] if cache is not None else kernel.evaluate_scaled(Z_I, Z_c)
-            aK = a @ K_c
+        Z_I_work, A_inv_work, a_work = Z_I.astype(work), A_inv.astype(work), a.astype(work)
+        for index, start in enumerate(range(0, self.X.shape[0], COLUMN_CHUNK)):
+            rows = slice(start, start + COLUMN_CHUNK)
+            Z_c = kernel.scale(self.X[rows]).astype(work, copy=False)
+            K_c = cache[index] if cache is not None else kernel.evaluate_scaled(Z_I_work, Z_c)
+            aK = (a_work @ K_c).astype(np.float64, copy=False)
             alpha_c = (self.y[rows] - aK) / sn2
             alpha_sq += float(alpha_c @ alpha_c)
-            E0 = A_inv @ K_c
+            E0 = A_inv_work @ K_c
             E0 *= K_c
             sums.add(E0, K_c, a, alpha_c, aK, Z_c)
         self._nll_cache = None
@@ -392,6 +445,9 @@ class ClusterDTCState:
     hyperparameters : Hyperparameters
     capacity : int
     track_u2 : bool
+    dtype : {"float64", "float32"} or None
+        The shards' working dtype; the duplicate threshold is keyed by it, as in
+        :class:`greedygp.dtc.DTCState`.
     """
 
     def __init__(
@@ -403,13 +459,15 @@ class ClusterDTCState:
         capacity: int,
         *,
         track_u2: bool,
+        dtype: np.dtype | str | None = None,
     ):
         self.shards = shards
         self.n = int(n)
         self.yty = float(yty)
         self.capacity = int(min(capacity, n))
         self.track_u2 = bool(track_u2)
-        self.tol = tolerances(np.float64)
+        self.dtype = working_dtype(dtype)
+        self.tol = tolerances(self.dtype)
         self.bytes_moved = 0
         self.reset(hyperparameters)
 
@@ -418,6 +476,17 @@ class ClusterDTCState:
         """Call ``method(*args)`` on every shard concurrently; results in shard order."""
         futures = [getattr(shard, method)(*args) for shard in self.shards]
         self.bytes_moved += sum(_nbytes(a) for a in args) * len(self.shards)
+        out = [_result(f, method) for f in futures]
+        self.bytes_moved += sum(_nbytes(o) for o in out)
+        return out
+
+    def _each(self, method: str, per_shard: Sequence[tuple]) -> list:
+        """Call ``method(*per_shard[s])`` on shard ``s``, concurrently; results in shard order."""
+        futures = [
+            getattr(shard, method)(*args)
+            for shard, args in zip(self.shards, per_shard, strict=True)
+        ]
+        self.bytes_moved += sum(_nbytes(a) for args in per_shard for a in args)
         out = [_result(f, method) for f in futures]
         self.bytes_moved += sum(_nbytes(o) for o in out)
         return out
@@ -436,7 +505,7 @@ class ClusterDTCState:
         self.active = np.empty(cap, dtype=np.intp)
         self.X_active = np.empty((cap, 0))
         self.u2_current = True
-        self._all("reset", hyperparameters.to_vector())
+        self._all("reset", hyperparameters)
 
     @property
     def active_set(self) -> np.ndarray:
@@ -479,6 +548,8 @@ class ClusterDTCState:
         """:meth:`Selector.select` on the shards: the block, its ``V`` columns and inputs."""
         if count < 1:
             return np.zeros(0, dtype=np.intp), np.zeros((self.m, 0)), np.zeros((0, 0))
+        if selector.criterion in SAMPLED_CRITERIA:
+            return self._select_sampled(selector, count)
         k = 1 if count == 1 else max(1, selector.pool_factor * count)
         remaining, ranked, V_cols, X_rows = self.top(selector.criterion, k)
         if remaining == 0:
@@ -492,6 +563,79 @@ class ClusterDTCState:
         block = choose_diverse_block(view, ranked, count, selector.min_novelty)  # type: ignore[arg-type]
         where = view.positions(block)
         return block, V_cols[:, where], X_rows[where]
+
+    def _select_sampled(
+        self, selector: Selector, count: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``random`` and ``sb``: the draws of :meth:`Selector.select`, made shard-wise.
+
+        :meth:`Selector.select` draws ``rng.choice(remaining, size)`` from the
+        remaining rows in row order. That equals ``remaining[rng.choice(n_r, size)]``
+        (NumPy draws positions, then indexes), so the client draws the same
+        positions from the total count ``n_r`` and the same stream, and the shards,
+        contiguous and in row order, turn each position into their row: the same
+        candidates as the single-process fit, for the same seed.
+        """
+        threshold = self.variance_threshold
+        counts = np.asarray(self._all("candidate_count", threshold), dtype=np.intp)
+        total = int(counts.sum())
+        empty = np.zeros(0, dtype=np.intp), np.zeros((self.m, 0)), np.zeros((0, 0))
+        if total == 0:
+            return empty
+        count = min(count, total)
+        size = (
+            count if selector.criterion == "random" else min(total, selector.n_candidates * count)
+        )
+        positions = selector.rng.choice(total, size=size, replace=False)
+        index, V_cols, X_rows, p = self._pick(positions, counts)
+        if selector.criterion == "random":
+            return index, V_cols, X_rows
+        score = self._sb_scores(V_cols, X_rows, p)
+        if count == 1:
+            best = [int(np.argmax(score))]
+            return index[best], V_cols[:, best], X_rows[best]
+        pool = min(size, selector.pool_factor * count)
+        top = np.argpartition(-score, pool - 1)[:pool]
+        order = top[np.argsort(-score[top], kind="stable")]
+        view = _CandidateView(self.kernel, V_cols[:, order], X_rows[order], index[order])
+        block = choose_diverse_block(view, index[order], count, selector.min_novelty)  # type: ignore[arg-type]
+        where = view.positions(block)
+        return block, view.V_cols[:, where], X_rows[order][where]
+
+    def _pick(
+        self, positions: np.ndarray, counts: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Rows at ``positions`` of all remaining rows: global index, ``V`` cols, ``X``, ``p``."""
+        starts = np.concatenate([[0], np.cumsum(counts)])
+        shard_of = np.searchsorted(starts, positions, side="right") - 1
+        parts = self._each(
+            "pick",
+            [
+                (positions[shard_of == s] - starts[s], self.variance_threshold)
+                for s in range(len(self.shards))
+            ],
+        )
+        k = positions.size
+        index = np.empty(k, dtype=np.intp)
+        V_cols = np.empty((self.m, k))
+        X_rows: np.ndarray | None = None
+        p = np.empty(k)
+        for s, (idx, V_part, X_part, p_part) in enumerate(parts):
+            mine = np.flatnonzero(shard_of == s)
+            if X_rows is None:
+                X_rows = np.empty((k, X_part.shape[1]))
+            index[mine], V_cols[:, mine], X_rows[mine], p[mine] = idx, V_part, X_part, p_part
+        assert X_rows is not None
+        return index, V_cols, X_rows, p
+
+    def _sb_scores(self, V_cols: np.ndarray, X_rows: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """Smola–Bartlett scores (:func:`greedygp._blocks.sb_scores`) of the candidates."""
+        m = self.m
+        parts = self._all("sb_sums", self.kernel.scale(X_rows), V_cols, p, self.variance_threshold)
+        Vv = sum(part[0] for part in parts)
+        vv = sum(part[1] for part in parts)
+        vy = sum(part[2] for part in parts)
+        return sb_scores(Vv, vv, vy, np.tril(self.L_M[:m, :m]), self.b[:m], self.noise_var)
 
     # ------------------------------------------------------------- insertion
     def _pivot(self, V_cols: np.ndarray, X_rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -616,9 +760,32 @@ class ClusterDTCState:
             chol_m=L_M.copy(),
         )
 
-    def distributed_nll(self, theta: np.ndarray, cache_bytes: int = 2 << 30):
-        """:func:`greedygp.dtc.negative_log_likelihood` for the current active set, sharded."""
-        hyp = Hyperparameters.from_vector(theta)
+    def distributed_nll(
+        self,
+        theta: np.ndarray,
+        cache_bytes: int = 2 << 30,
+        dtype: np.dtype | str | None = None,
+    ) -> tuple[float, np.ndarray]:
+        """:func:`greedygp.dtc.negative_log_likelihood` for the current active set, sharded.
+
+        Parameters
+        ----------
+        theta : ndarray of shape (d + 2,)
+            Log hyperparameters of the state's kernel.
+        cache_bytes : int
+            Per shard: keep ``K_{I,s}`` between the passes if it fits.
+        dtype : {"float64", "float32"} or None
+            Precision of the n-sized products, as in
+            :func:`greedygp.dtc.negative_log_likelihood` (the m x m algebra and the
+            sums stay float64).
+
+        Returns
+        -------
+        nll : float
+        grad : ndarray of shape (d + 2,)
+        """
+        work = working_dtype(dtype).name
+        hyp = self.hyperparameters.with_vector(theta)
         kernel = hyp.kernel()
         sn2 = hyp.noise_var
         n, m = self.n, self.m
@@ -629,7 +796,7 @@ class ClusterDTCState:
         Z_I = kernel.scale(X_I)
         K_I = kernel.evaluate_scaled(Z_I, Z_I)
         L, _ = jittered_cholesky(K_I)
-        parts = self._all("nll_pass1", theta, Z_I, L, int(cache_bytes))
+        parts = self._all("nll_pass1", hyp, Z_I, L, int(cache_bytes), work)
         M = sum(part[0] for part in parts)
         Vy = sum(part[1] for part in parts)
         M[np.diag_indices(m)] += sn2
@@ -648,7 +815,7 @@ class ClusterDTCState:
         a = solve_upper_from_lower(L, solve_upper_from_lower(L_M, b))
         sums = RankOneContraction(m, d)
         alpha_sq = 0.0
-        for row, EZ, col_z2, part_alpha in self._all("nll_pass2", theta, Z_I, A_inv, a):
+        for row, EZ, col_z2, part_alpha in self._all("nll_pass2", hyp, Z_I, A_inv, a, work):
             sums.row += row
             sums.EZ += EZ
             sums.col_z2 += col_z2
@@ -758,7 +925,9 @@ def _row_parts(client: Any, X: Any, y: Any, n_shards: int):
     ]
 
 
-def start_shards(client: Any, X: Any, y: Any, capacity: int) -> tuple[list, int, float]:
+def start_shards(
+    client: Any, X: Any, y: Any, capacity: int, dtype: np.dtype | str | None = None
+) -> tuple[list, int, float]:
     """One :class:`ShardActor` per worker, holding a contiguous row shard.
 
     Returns
@@ -773,7 +942,15 @@ def start_shards(client: Any, X: Any, y: Any, capacity: int) -> tuple[list, int,
     parts = _row_parts(client, X, y, len(workers))
     futures = [
         client.submit(
-            ShardActor, offset, Xp, yp, int(capacity), actor=True, workers=[w], pure=False
+            ShardActor,
+            offset,
+            Xp,
+            yp,
+            int(capacity),
+            working_dtype(dtype).name,
+            actor=True,
+            workers=[w],
+            pure=False,
         )
         for (offset, Xp, yp), w in zip(parts, workers, strict=False)
     ]
@@ -814,8 +991,10 @@ def fit_dtc_distributed(
     schedule: str = "incremental",
     m_step_iter: int = 10,
     callback: Callable[[Progress], None] | None = None,
+    dtype: np.dtype | str | None = None,
     checkpoint: str | os.PathLike | None = None,
-    block_timer: Callable[[str, float], None] | None = None,
+    checkpoint_blocks: int | None = None,
+    block_timer: Callable[[str, Any], None] | None = None,
 ) -> DistributedFitResult:
     """:func:`greedygp.em.fit_dtc` with the n-sized state sharded over Dask workers.
 
@@ -828,26 +1007,38 @@ def fit_dtc_distributed(
         Standardised targets, chunked like ``X``.
     hyperparameters : Hyperparameters
     n_active, batch_size, n_em_iter, schedule, m_step_iter, callback
-        As for :func:`greedygp.em.fit_dtc`. The criterion must be one of
-        ``DISTRIBUTED_CRITERIA`` (``random`` and ``sb`` draw from all ``n`` rows on
-        the client, which this backend never holds).
+        As for :func:`greedygp.em.fit_dtc`. Every criterion of
+        :data:`greedygp.criteria.CRITERIA` is available: the per-row ones score on
+        the shards; ``random`` and ``sb`` draw the positions of their candidates on
+        the client from ``selector.rng`` exactly as :meth:`Selector.select` does,
+        and the shards map them to rows (the same candidates for the same seed).
+    dtype : {"float64", "float32"} or None
+        Working dtype of the sharded ``V`` and of every n-sized product (selection,
+        rebuild and the M-step's NLL), with the m x m factors, ``c``, ``p``, ``u2``
+        and all sums over rows in float64 (:class:`greedygp.dtc.DTCState`'s
+        ``dtype``); float32 halves the n-sized memory. An M-step whose float32 NLL
+        fails at its start runs in float64, with a warning (as :func:`greedygp.em.m_step`).
     checkpoint : path or None
-        ``.npz`` file for the small state, written after each completed M-step; if
-        it exists, the fit resumes from it (same data and settings assumed: ``n``,
-        ``n_active``, ``n_em_iter``, ``schedule`` are checked).
+        ``.npz`` file for the small state (hyperparameters, active set, NLL trace,
+        the selector's random state), written after each completed M-step and,
+        with ``checkpoint_blocks``, during growth; if it exists, the fit resumes
+        from it (same data and settings assumed: ``n``, ``n_active``,
+        ``n_em_iter``, ``schedule``, the criterion and the batch size are checked)
+        by rebuilding the saved active set.
+    checkpoint_blocks : int or None
+        Also write the checkpoint every this many inserted blocks.
     block_timer : callable or None
-        Called per block with ``(phase, seconds)`` for ``"select"`` and ``"insert"``
-        (client wall time) and ``"busy"`` (the slowest shard's cumulative compute
-        seconds so far); for benchmarks.
+        Called per block with ``(phase, value)``: ``"select"`` and ``"insert"``
+        (client wall seconds), ``"busy"`` (per shard, ``(wall, cpu)`` seconds spent
+        computing so far; one more round trip) and ``"m"``; for benchmarks.
 
     Returns
     -------
     DistributedFitResult
     """
-    if selector.criterion not in DISTRIBUTED_CRITERIA:
+    if selector.criterion not in CRITERIA:
         raise ValueError(
-            f"criterion {selector.criterion!r} is not available on a Dask cluster; use one of "
-            f"{', '.join(DISTRIBUTED_CRITERIA)}"
+            f"unknown criterion {selector.criterion!r}; choose one of {', '.join(CRITERIA)}"
         )
     if schedule not in ("incremental", "restart"):
         raise ValueError(f"unknown EM schedule {schedule!r}; use 'incremental' or 'restart'")
@@ -855,34 +1046,46 @@ def fit_dtc_distributed(
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     if n_em_iter < 0:
         raise ValueError(f"n_em_iter must be >= 0, got {n_em_iter}")
-    shards, n, yty = start_shards(client, X, y, min(int(n_active), X.shape[0]))
+    if checkpoint_blocks is not None and checkpoint_blocks < 1:
+        raise ValueError(f"checkpoint_blocks must be >= 1 or None, got {checkpoint_blocks}")
+    work = working_dtype(dtype)
+    shards, n, yty = start_shards(client, X, y, min(int(n_active), X.shape[0]), work)
     target = int(min(n_active, n))
     hyp = hyperparameters
     state = ClusterDTCState(
-        shards, n, yty, hyp, target, track_u2=selector.criterion in ("ig", "cs")
+        shards, n, yty, hyp, target, track_u2=selector.criterion in ("ig", "cs"), dtype=work
     )
     result = DistributedFitResult(state=state, hyperparameters=hyp)
     done_m_steps = 0
     first_t = 1 if schedule == "incremental" else 0
+    resumed_in_growth = False
+    settings = {
+        "n": n,
+        "n_active": target,
+        "n_em_iter": n_em_iter,
+        "batch_size": batch_size,
+        "schedule": schedule,
+        "criterion": selector.criterion,
+    }
 
     saved = _load_checkpoint(checkpoint) if checkpoint is not None else None
     if saved is not None and checkpoint is not None:
-        expected = {"n": n, "n_active": target, "n_em_iter": n_em_iter}
-        for key, value in expected.items():
-            if int(saved[key]) != value:
+        for key, value in settings.items():
+            if key not in saved or type(value)(saved[key]) != value:
+                found = saved[key].item() if key in saved else "nothing"
                 raise ValueError(
                     f"checkpoint {os.fspath(checkpoint)!r} was written for {key} = "
-                    f"{int(saved[key])}, this fit has {value}"
+                    f"{found!r}, this fit has {value!r}"
                 )
-        if str(saved["schedule"]) != schedule:
-            raise ValueError(f"checkpoint was written for schedule {str(saved['schedule'])!r}")
-        hyp = Hyperparameters.from_vector(saved["theta"])
+        hyp = hyperparameters.with_vector(saved["theta"])
         done_m_steps = int(saved["done_m_steps"])
         result.nll_trace = [float(v) for v in saved["nll_trace"]]
         result.n_m_step_accepted = int(saved["n_m_step_accepted"])
         result.resumed_from = done_m_steps
+        selector.rng.bit_generator.state = json.loads(str(saved["rng_state"]))
+        resumed_in_growth = bool(saved["in_growth"])
         state.reset(hyp)
-        if schedule == "incremental":
+        if schedule == "incremental" or resumed_in_growth:
             state._rebuild_from(np.asarray(saved["active"], dtype=np.intp), REBUILD_BLOCK)
         first_t = done_m_steps + 1 if schedule == "incremental" else done_m_steps
 
@@ -890,23 +1093,7 @@ def fit_dtc_distributed(
         if callback is not None:
             callback(Progress(stage, m, target, done_m_steps, n_em_iter, nll))
 
-    def grow(goal: int) -> None:
-        goal = min(goal, state.capacity)
-        while state.m < goal:
-            start = time.perf_counter()
-            block, V_cols, X_rows = state.select(selector, min(batch_size, goal - state.m))
-            picked = time.perf_counter()
-            if block.size == 0:
-                return
-            state.insert(block, V_cols, X_rows)
-            if block_timer is not None:
-                block_timer("select", picked - start)
-                block_timer("insert", time.perf_counter() - picked)
-                # the slowest shard's cumulative compute (one more round trip, benchmarks only)
-                block_timer("busy", max(state._all("busy_seconds")))
-            emit("select", state.m)
-
-    def save() -> None:
+    def save(in_growth: bool) -> None:
         if checkpoint is not None:
             _save_checkpoint(
                 checkpoint,
@@ -915,22 +1102,41 @@ def fit_dtc_distributed(
                 done_m_steps=done_m_steps,
                 nll_trace=np.asarray(result.nll_trace),
                 n_m_step_accepted=result.n_m_step_accepted,
-                n=n,
-                n_active=target,
-                n_em_iter=n_em_iter,
-                schedule=schedule,
+                rng_state=json.dumps(selector.rng.bit_generator.state),
+                in_growth=in_growth,
+                **settings,
             )
+
+    def grow(goal: int) -> None:
+        goal = min(goal, state.capacity)
+        blocks = 0
+        while state.m < goal:
+            start = time.perf_counter()
+            block, V_cols, X_rows = state.select(selector, min(batch_size, goal - state.m))
+            picked = time.perf_counter()
+            if block.size == 0:
+                return
+            state.insert(block, V_cols, X_rows)
+            blocks += 1
+            if block_timer is not None:
+                block_timer("select", picked - start)
+                block_timer("insert", time.perf_counter() - picked)
+                block_timer("busy", state._all("busy_seconds"))
+                block_timer("m", state.m)
+            if checkpoint_blocks is not None and blocks % checkpoint_blocks == 0:
+                save(in_growth=True)
+            emit("select", state.m)
 
     def do_m_step() -> None:
         nonlocal hyp, done_m_steps
-        new_hyp, accepted = distributed_m_step(state, hyp, max_iter=m_step_iter)
+        new_hyp, accepted = distributed_m_step(state, hyp, max_iter=m_step_iter, dtype=work)
         done_m_steps += 1
         if accepted:
             state.rebuild(new_hyp)
             result.n_m_step_accepted += 1
             hyp = new_hyp
         result.nll_trace.append(state.negative_log_likelihood())
-        save()
+        save(in_growth=False)
         emit("m_step", state.m, result.nll_trace[-1])
 
     if n_em_iter == 0:
@@ -947,8 +1153,9 @@ def fit_dtc_distributed(
             result.nll_trace.append(state.negative_log_likelihood())
     else:
         for t in range(first_t, n_em_iter + 1):
-            if t:
+            if t and not resumed_in_growth:
                 state.reset(hyp)
+            resumed_in_growth = False
             grow(target)
             if t == 0:
                 result.nll_trace.append(state.negative_log_likelihood())
@@ -961,16 +1168,30 @@ def fit_dtc_distributed(
 
 
 def distributed_m_step(
-    state: ClusterDTCState, hyperparameters: Hyperparameters, *, max_iter: int
+    state: ClusterDTCState,
+    hyperparameters: Hyperparameters,
+    *,
+    max_iter: int,
+    dtype: np.dtype | str | None = None,
 ) -> tuple[Hyperparameters, bool]:
     """:func:`greedygp.em.m_step` with the NLL and gradient summed over shards."""
     theta0 = hyperparameters.to_vector()
+    precision = working_dtype(dtype)
 
     @guarded
     def objective(theta: np.ndarray) -> tuple[float, np.ndarray]:
-        return state.distributed_nll(theta)
+        return state.distributed_nll(theta, dtype=precision)
 
     nll_before, _ = objective(theta0)
+    if precision != np.float64 and not math.isfinite(nll_before):
+        warnings.warn(
+            "the float32 NLL failed at the current hyperparameters (M not positive "
+            "definite in single precision); this M-step runs in float64",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+        precision = np.dtype(np.float64)
+        nll_before, _ = objective(theta0)
     result, accepted = minimize_lbfgsb(
         objective,
         theta0,
@@ -979,5 +1200,5 @@ def distributed_m_step(
         start_value=nll_before,
     )
     if accepted:
-        return Hyperparameters.from_vector(result.x), True
+        return hyperparameters.with_vector(result.x), True
     return hyperparameters, False

@@ -1,0 +1,275 @@
+"""The per-column steps of a block insertion (DESIGN §2), shared by every DTC state.
+
+Every n-sized quantity of the DTC fit (``V``, ``c``, ``p``, ``u2``) is a set of
+columns, one per training row, and each step of a block insertion is either a map
+over those columns or a sum over them. These pure functions take any contiguous set
+of columns (all ``n`` rows in :class:`greedygp.dtc.DTCState`, one worker's row shard
+in :class:`greedygp.distributed.ShardActor`), so both states run one implementation;
+the m x m and B x B algebra between the steps (``P``, ``L_MJJ``, ``b_J``, ``Q``) runs
+on whoever holds the factors.
+
+Precision: ``V`` is stored in the working dtype (float64, or float32 with
+``dtype="float32"``); every product with it runs in that dtype and every sum over
+columns is returned or accumulated in float64, as :class:`greedygp.dtc.DTCState`
+documents.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ._linalg import solve_lower, solve_upper_from_lower
+
+__all__ = [
+    "COLUMN_CHUNK",
+    "gram",
+    "insertion_products",
+    "new_v_rows",
+    "posterior_u2",
+    "sb_column_sums",
+    "sb_scores",
+    "update_mean",
+]
+
+#: columns per chunk where a step would otherwise hold an [m, n] temporary
+COLUMN_CHUNK = 8192
+
+
+def new_v_rows(
+    kernel,
+    Z_J: np.ndarray,
+    Z_columns: np.ndarray,
+    L_JI: np.ndarray,
+    L_JJ: np.ndarray,
+    V_I: np.ndarray,
+    p: np.ndarray,
+) -> np.ndarray:
+    """Step 2: ``V_J = L_JJ^-1 (K_{J,.} - L_JI V_I)`` on these columns; ``p -= ||V_J||^2``.
+
+    Parameters
+    ----------
+    kernel : StationaryARD
+    Z_J : ndarray of shape (B, d)
+        Scaled inputs ``x_J / ell`` of the block, in the working dtype.
+    Z_columns : ndarray of shape (n_c, d)
+        Scaled inputs of the columns, in the working dtype.
+    L_JI : ndarray of shape (B, m)
+        ``V_I[:, J]^T`` (float64).
+    L_JJ : ndarray of shape (B, B)
+        Step 1's factor (float64).
+    V_I : ndarray of shape (m, n_c)
+        The columns' current ``V`` rows, in the working dtype.
+    p : ndarray of shape (n_c,)
+        Prior conditional variances (float64), updated in place.
+
+    Returns
+    -------
+    V_J : ndarray of shape (B, n_c)
+        In ``V_I``'s dtype.
+    """
+    work = V_I.dtype
+    V_J = kernel.evaluate_scaled(Z_J, Z_columns)
+    if V_I.shape[0]:
+        V_J -= L_JI.astype(work) @ V_I
+    V_J = solve_lower(L_JJ.astype(work), V_J)
+    p -= np.einsum("ij,ij->j", V_J, V_J, dtype=np.float64)
+    return V_J
+
+
+def insertion_products(
+    V_I: np.ndarray, V_J: np.ndarray, y: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The sums over columns that steps 3-5 need, in float64.
+
+    Parameters
+    ----------
+    V_I : ndarray of shape (m, n_c)
+    V_J : ndarray of shape (B, n_c)
+    y : ndarray of shape (n_c,)
+        Targets in ``V``'s dtype.
+
+    Returns
+    -------
+    VIVJ : ndarray of shape (m, B)
+        ``V_I V_J^T``.
+    VJVJ : ndarray of shape (B, B)
+        ``V_J V_J^T``.
+    VJy : ndarray of shape (B,)
+        ``V_J y``.
+    """
+    VIVJ = (V_I @ V_J.T).astype(np.float64, copy=False)
+    VJVJ = (V_J @ V_J.T).astype(np.float64, copy=False)
+    VJy = (V_J @ y).astype(np.float64, copy=False)
+    return VIVJ, VJVJ, VJy
+
+
+def update_mean(
+    V_I: np.ndarray,
+    V_J: np.ndarray,
+    Q: np.ndarray,
+    L_MJJ: np.ndarray,
+    b_J: np.ndarray,
+    c: np.ndarray,
+    u2: np.ndarray | None,
+) -> None:
+    """Steps 6-7: ``U_J = L_MJJ^-1 (V_J - Q^T V_I)``, ``c += U_J^T b_J`` (and ``u2``), in place.
+
+    With ``u2`` (the ``ig`` and ``cs`` criteria read it) ``U_J`` is formed, a
+    ``[B, m] x [m, n_c]`` product; without it ``c`` is updated by two matrix-vector
+    products, ``U_J^T b_J = V_J^T g - V_I^T (Q g)`` with ``g = L_MJJ^-T b_J``.
+
+    Parameters
+    ----------
+    V_I : ndarray of shape (m, n_c)
+    V_J : ndarray of shape (B, n_c)
+    Q : ndarray of shape (m, B)
+        ``L_M^-T P`` (float64).
+    L_MJJ : ndarray of shape (B, B)
+    b_J : ndarray of shape (B,)
+    c : ndarray of shape (n_c,)
+        Posterior mean at the columns (float64), updated in place.
+    u2 : ndarray of shape (n_c,) or None
+        ``||L_M^-1 V[:, j]||^2`` (float64), updated in place; ``None``: not tracked.
+    """
+    work = V_J.dtype
+    m = V_I.shape[0]
+    if u2 is not None:
+        U_J = V_J.copy()
+        if m:
+            U_J -= Q.T.astype(work) @ V_I
+        U_J = solve_lower(L_MJJ.astype(work), U_J)
+        c += U_J.T @ b_J.astype(work)
+        u2 += np.einsum("ij,ij->j", U_J, U_J, dtype=np.float64)
+    else:
+        g = solve_upper_from_lower(L_MJJ, b_J)
+        c += V_J.T @ g.astype(work)
+        if m:
+            c -= V_I.T @ (Q @ g).astype(work)
+
+
+def gram(V: np.ndarray, y: np.ndarray, chunk: int = COLUMN_CHUNK) -> tuple[np.ndarray, np.ndarray]:
+    """``(V V^T [m, m], V y [m])`` in float64, by chunks of columns (the rebuild's SYRK).
+
+    Parameters
+    ----------
+    V : ndarray of shape (m, n_c)
+    y : ndarray of shape (n_c,)
+        In ``V``'s dtype.
+    chunk : int
+    """
+    m, n_c = V.shape
+    M = np.zeros((m, m))
+    Vy = np.zeros(m)
+    for start in range(0, n_c, chunk):
+        cols = slice(start, min(start + chunk, n_c))
+        V_c = V[:, cols]
+        M += V_c @ V_c.T  # numpy dispatches A @ A.T to SYRK
+        Vy += (V_c @ y[cols]).astype(np.float64, copy=False)
+    return M, Vy
+
+
+def posterior_u2(
+    V: np.ndarray, L_M: np.ndarray, out: np.ndarray, chunk: int = COLUMN_CHUNK
+) -> None:
+    """``out[j] = ||L_M^-1 V[:, j]||^2`` from scratch (``n_c m^2`` flops), in place.
+
+    Parameters
+    ----------
+    V : ndarray of shape (m, n_c)
+    L_M : ndarray of shape (m, m)
+        Lower factor of ``M`` (float64; cast to ``V``'s dtype for the solve).
+    out : ndarray of shape (n_c,)
+    chunk : int
+    """
+    m, n_c = V.shape
+    L_work = L_M.astype(V.dtype)
+    for start in range(0, n_c, chunk):
+        cols = slice(start, min(start + chunk, n_c))
+        U = solve_lower(L_work, np.ascontiguousarray(V[:, cols]))
+        out[cols] = np.einsum("ij,ij->j", U, U, dtype=np.float64)
+
+
+def sb_column_sums(
+    kernel,
+    Z_candidates: np.ndarray,
+    V_candidates: np.ndarray,
+    p_candidates: np.ndarray,
+    variance_threshold: float,
+    Z_columns: np.ndarray,
+    V_I: np.ndarray,
+    y: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The Smola–Bartlett sums over these columns for candidates taken one at a time.
+
+    For candidate ``i`` the ``B = 1`` insertion's new ``V`` row on the columns is
+    ``v = (K(x_i, .) - V[:, i]^T V_I) / sqrt(p_i)``; its sums over columns are what
+    :func:`sb_scores` needs.
+
+    Parameters
+    ----------
+    kernel : StationaryARD
+    Z_candidates : ndarray of shape (r, d)
+        Scaled inputs of the candidates (float64).
+    V_candidates : ndarray of shape (m, r)
+        ``V[:, candidates]`` (float64).
+    p_candidates : ndarray of shape (r,)
+    variance_threshold : float
+        Lower clip of ``p_i`` (``tol * sf2``).
+    Z_columns : ndarray of shape (n_c, d)
+        Scaled inputs of the columns (float64).
+    V_I : ndarray of shape (m, n_c)
+        In the working dtype (the products with it run in that dtype).
+    y : ndarray of shape (n_c,)
+        Float64 targets.
+
+    Returns
+    -------
+    Vv : ndarray of shape (m, r)
+        ``V_I v^T``.
+    vv : ndarray of shape (r,)
+        ``v^T v`` per candidate.
+    vy : ndarray of shape (r,)
+        ``v^T y`` per candidate.
+    """
+    m = V_I.shape[0]
+    work = V_I.dtype
+    v = kernel.evaluate_scaled(Z_candidates, Z_columns)
+    if m:
+        v -= V_candidates.T.astype(work) @ V_I
+    v /= np.sqrt(np.maximum(p_candidates, variance_threshold))[:, None]
+    if m:
+        Vv = (V_I @ v.T.astype(work)).astype(np.float64, copy=False)
+    else:
+        Vv = np.zeros((0, Z_candidates.shape[0]))
+    return Vv, np.einsum("ij,ij->i", v, v), v @ y
+
+
+def sb_scores(
+    Vv: np.ndarray,
+    vv: np.ndarray,
+    vy: np.ndarray,
+    L_M: np.ndarray,
+    b: np.ndarray,
+    noise_var: float,
+) -> np.ndarray:
+    """Smola–Bartlett score ``1/2 b_new^2`` (eq. 9) from :func:`sb_column_sums` over all rows.
+
+    ``q = L_M^-1 (V v^T)`` [m, r], ``l^2 = sn2 + v^T v - q^T q`` and
+    ``b_new = (v^T y - q^T b) / l``.
+
+    Parameters
+    ----------
+    Vv : ndarray of shape (m, r)
+    vv, vy : ndarray of shape (r,)
+    L_M : ndarray of shape (m, m)
+    b : ndarray of shape (m,)
+    noise_var : float
+
+    Returns
+    -------
+    score : ndarray of shape (r,)
+    """
+    q = solve_lower(L_M, Vv) if L_M.shape[0] else np.zeros((0, vv.size))
+    l2 = noise_var + vv - np.einsum("ij,ij->j", q, q)
+    b_new = (vy - q.T @ b) / np.sqrt(np.maximum(l2, noise_var * 1e-12))
+    return 0.5 * b_new**2
