@@ -14,7 +14,10 @@
  *
  * Prediction follows docs/model-format.md exactly: for a raw input x [d],
  *   z = (x - x_mean) / x_scale
- *   k_i = sf2 * exp(-0.5 * sum_k ((z_k - active_inputs[i,k]) / ell_k)^2)
+ *   r_i^2 = sum_k ((z_k - active_inputs[i,k]) / ell_k)^2
+ *   k_i = sf2 * exp(-0.5 r_i^2)                              kernel 1, SE-ARD
+ *   k_i = sf2 * (1 + s + s^2/3) exp(-s),  s = sqrt(5) r_i     kernel 2, Matern-5/2-ARD
+ *   k_i = sf2 * (1 + s) exp(-s),          s = sqrt(3) r_i     kernel 3, Matern-3/2-ARD
  *   mean = y_mean + y_scale * sum_i k_i alpha_i
  *   latent = y_scale^2 * (sf2 - ||L^-1 k||^2 + sn2 ||L_M^-1 L^-1 k||^2)
  *            (round-off below 0 clamped to 0: GGRT_VARIANCE_RTOL)
@@ -42,6 +45,13 @@ extern "C" {
 #define GGRT_VERSION_PATCH 0
 /* The model file format version this library reads. */
 #define GGRT_FORMAT_VERSION 1
+
+/* The model file's kernel field (docs/model-format.md); ggrt_kernel() returns it. */
+typedef enum ggrt_kernel_id {
+    GGRT_KERNEL_SE_ARD = 1,       /* sf2 exp(-r^2 / 2) */
+    GGRT_KERNEL_MATERN52_ARD = 2, /* sf2 (1 + s + s^2/3) exp(-s), s = sqrt(5) r */
+    GGRT_KERNEL_MATERN32_ARD = 3  /* sf2 (1 + s) exp(-s), s = sqrt(3) r */
+} ggrt_kernel_id;
 
 /* Status codes. 0 is success; every other value is an error. */
 typedef enum ggrt_status {
@@ -141,6 +151,8 @@ GGRT_API void ggrt_free(ggrt_model *model);
 /* Model shape. For a NULL model these return 0. */
 GGRT_API size_t ggrt_n_features(const ggrt_model *model);
 GGRT_API size_t ggrt_n_outputs(const ggrt_model *model);
+/* The model's covariance function, a ggrt_kernel_id (0 for a NULL model). */
+GGRT_API int ggrt_kernel(const ggrt_model *model);
 /* Active-set size of output j (0 when j is out of range). */
 GGRT_API size_t ggrt_n_active(const ggrt_model *model, size_t j);
 /* 1 when the file holds the variance factors, else 0. */

@@ -3,9 +3,12 @@
  * docs/model-format.md (format version 1) and docs/realtime.md.
  *
  * Layout after load (one allocation, 64-byte aligned arrays), per output j:
- *   s      [d]          sqrt(1/2) / (ell_k * x_scale_k): raw (x - x_mean) to the
- *                       pre-scaled space in which the kernel is exp(-||zs - zt_i||^2)
- *   zt     [d][m_pad]   active inputs pre-scaled by sqrt(1/2)/ell, transposed so that
+ *   s      [d]          c / (ell_k * x_scale_k): raw (x - x_mean) to the pre-scaled
+ *                       space in which a = ||zs - zt_i||^2 = c^2 r^2 and the kernel is
+ *                       sf2 exp(-a) (SE, c = sqrt(1/2)), sf2 (1 + s + a/3) exp(-s)
+ *                       (Matern-5/2, c = sqrt(5), s = sqrt(a)) or sf2 (1 + s) exp(-s)
+ *                       (Matern-3/2, c = sqrt(3)); see kernel_scale()
+ *   zt     [d][m_pad]   active inputs pre-scaled by c/ell, transposed so that
  *                       the loop over active points is contiguous (vectorisable);
  *                       columns m..m_pad-1 are 0
  *   alpha2 [m_pad]      alpha * sf2 * y_scale (0 in the padding)
@@ -70,6 +73,7 @@
 #define GGRT_PAD 8u   /* m is padded to a multiple of this many doubles */
 
 typedef struct ggrt_output {
+    int kernel; /* ggrt_kernel_id, the same for every output of a model */
     size_t m, m_pad;
     double y_mean, y_scale, sf2, sn2;
     double var_scale; /* y_scale^2 */
@@ -86,6 +90,7 @@ struct ggrt_model {
     void *raw; /* the malloc'ed block holding this struct and every array */
     size_t d, k, work_len;
     int has_var;
+    int kernel; /* ggrt_kernel_id */
     const double *x_mean;
     const ggrt_output *out;
 };
@@ -234,6 +239,16 @@ static double *arena_doubles(arena *a, uint64_t count) {
 static int build_variance_factor(ggrt_output *o, double *T);
 static int compact_factor(ggrt_output *o, double *L, double *LM, uint64_t tri);
 
+/* The input scaling c of the layout comment: a = c^2 r^2 is what the profile reads. */
+static double kernel_scale(uint32_t kernel) {
+    switch (kernel) {
+    case GGRT_KERNEL_SE_ARD: return sqrt(0.5);
+    case GGRT_KERNEL_MATERN52_ARD: return sqrt(5.0);
+    case GGRT_KERNEL_MATERN32_ARD: return sqrt(3.0);
+    default: return 0.0;
+    }
+}
+
 static int parse(const unsigned char *p, size_t size, unsigned flags_in, arena *a, errsink *e) {
     if (size < HEADER_SIZE + TRAILER_SIZE)
         return fail(e, GGRT_E_SIZE, "only %zu bytes, too short to be a greedygp model", size);
@@ -254,7 +269,8 @@ static int parse(const unsigned char *p, size_t size, unsigned flags_in, arena *
     uint32_t crc = rd32(p + size - 8), res3 = rd32(p + size - 4);
     if (crc != ggrt_crc32(p, size - 8))
         return fail(e, GGRT_E_CHECKSUM, "checksum mismatch (the file is corrupted)");
-    if (kernel != 1) return fail(e, GGRT_E_INVALID, "unknown kernel id %u", (unsigned)kernel);
+    if (!(kernel_scale(kernel) > 0.0))
+        return fail(e, GGRT_E_INVALID, "unknown kernel id %u", (unsigned)kernel);
     if ((flags & ~1u) || res0 || res1 || res2 || res3)
         return fail(e, GGRT_E_INVALID, "unknown flags or non-zero reserved fields");
     if (d32 < 1 || k32 < 1)
@@ -296,13 +312,14 @@ static int parse(const unsigned char *p, size_t size, unsigned flags_in, arena *
         model->d = (size_t)d;
         model->k = (size_t)k;
         model->has_var = has_var;
+        model->kernel = (int)kernel;
         model->x_mean = x_mean;
         model->out = outs;
         model->work_len = 0;
         for (uint64_t i = 0; i < d; i++) x_mean[i] = rdf64(p + xm_at + 8u * i);
     }
 
-    const double half_sqrt = sqrt(0.5);
+    const double input_scale = kernel_scale(kernel);
     uint64_t max_pad = 0;
     for (uint64_t j = 0; j < k; j++) {
         size_t jj = (size_t)j;
@@ -357,7 +374,7 @@ static int parse(const unsigned char *p, size_t size, unsigned flags_in, arena *
                         "output %zu: signal/noise variance or y_scale out of range", jj);
         for (uint64_t i = 0; i < d; i++) {
             double ell = exp(rdf64(p + head_at + 8u * (2u + i)));
-            double cs = half_sqrt / ell;
+            double cs = input_scale / ell;
             double s = cs / rdf64(p + xs_at + 8u * i);
             /* ell = +inf (cs = 0) ignores the feature, as the Python formula does */
             if (!(ell > 0.0 && isfinite(cs) && isfinite(s)))
@@ -383,6 +400,7 @@ static int parse(const unsigned char *p, size_t size, unsigned flags_in, arena *
         double *LM = has_var ? arena_doubles(a, tri) : NULL;
         if (a->base) {
             ggrt_output *o = &outs[j];
+            o->kernel = (int)kernel;
             o->m = (size_t)m;
             o->m_pad = (size_t)m_pad;
             o->y_mean = y_mean;
@@ -391,7 +409,7 @@ static int parse(const unsigned char *p, size_t size, unsigned flags_in, arena *
             o->sn2 = sn2;
             o->var_scale = var_scale;
             for (uint64_t i = 0; i < d; i++) {
-                double cs = half_sqrt / exp(rdf64(p + head_at + 8u * (2u + i)));
+                double cs = input_scale / exp(rdf64(p + head_at + 8u * (2u + i)));
                 s[i] = cs / rdf64(p + xs_at + 8u * i);
                 for (uint64_t r = 0; r < m_pad; r++)
                     zt[i * m_pad + r] = r < m ? rdf64(p + act_at + 8u * (r * d + i)) * cs : 0.0;
@@ -631,6 +649,7 @@ void ggrt_free(ggrt_model *model) {
 
 size_t ggrt_n_features(const ggrt_model *model) { return model ? model->d : 0; }
 size_t ggrt_n_outputs(const ggrt_model *model) { return model ? model->k : 0; }
+int ggrt_kernel(const ggrt_model *model) { return model ? model->kernel : 0; }
 size_t ggrt_n_active(const ggrt_model *model, size_t j) {
     return (model && j < model->k) ? model->out[j].m : 0;
 }
@@ -942,8 +961,29 @@ static inline double exp_neg(double x) {
 }
 
 /*
+ * Matern profiles in place: a[i] = c^2 r^2 (see the layout comment) becomes k_i / sf2,
+ * (1 + s + a/3) exp(-s) (Matern-5/2) or (1 + s) exp(-s) (Matern-3/2), s = sqrt(a).
+ */
+GGRT_HOT
+static void matern_profile(int kernel, double *a, size_t n) {
+    if (kernel == GGRT_KERNEL_MATERN52_ARD) {
+        GGRT_SIMD
+        for (size_t i = 0; i < n; i++) {
+            const double s = sqrt(a[i]);
+            a[i] = (1.0 + s + a[i] * (1.0 / 3.0)) * exp_neg(-s);
+        }
+    } else {
+        GGRT_SIMD
+        for (size_t i = 0; i < n; i++) {
+            const double s = sqrt(a[i]);
+            a[i] = (1.0 + s) * exp_neg(-s);
+        }
+    }
+}
+
+/*
  * Mean of one output for the raw input x [d]; when e != NULL also store
- * e_i = exp(-||zs - zt_i||^2) = k_i / sf2 for i < m_pad, where
+ * e_i = k_i / sf2 for i < m_pad (exp(-||zs - zt_i||^2) for SE), where
  * zs = (x - x_mean) * s is the input pre-scaled the same way as zt.
  *
  * Active points go in tiles of GGRT_TILE (a compile-time constant, so that the tile's
@@ -984,7 +1024,20 @@ static double output_mean(const ggrt_output *o, size_t d, const double *x,
             }
         }
         const double *al = o->alpha2 + i0;
-        if (e) {
+        if (o->kernel != GGRT_KERNEL_SE_ARD) {
+            matern_profile(o->kernel, acc, nb);
+            if (e) {
+                double *eb = e + i0;
+                GGRT_SIMD_SUM(sum)
+                for (size_t i = 0; i < nb; i++) {
+                    eb[i] = acc[i];
+                    sum += acc[i] * al[i];
+                }
+            } else {
+                GGRT_SIMD_SUM(sum)
+                for (size_t i = 0; i < nb; i++) sum += acc[i] * al[i];
+            }
+        } else if (e) {
             double *eb = e + i0;
             GGRT_SIMD_SUM(sum)
             for (size_t i = 0; i < nb; i++) {

@@ -109,7 +109,9 @@ int main(void) {
     tu_set_u32(p + good.len - 8, tu_crc32(p, good.len - 8));
     expect_reject(p, good.len, GGRT_E_SIZE, "total_size short, crc fixed");
     edit_u32(&good, 24, 0, GGRT_E_INVALID, "kernel 0");
-    edit_u32(&good, 24, 2, GGRT_E_INVALID, "kernel 2");
+    /* 1, 2, 3 = SE, Matern-5/2, Matern-3/2 (ggrt_kernel_id); the next id is unknown */
+    edit_u32(&good, 24, 4, GGRT_E_INVALID, "kernel 4");
+    edit_u32(&good, 24, 0xFFFFFFFFu, GGRT_E_INVALID, "kernel 0xFFFFFFFF");
     edit_u32(&good, 28, 0, GGRT_E_INVALID, "d = 0");
     edit_u32(&good, 28, 4, -1, "d = 4");
     edit_u32(&good, 28, 0xFFFFFFFFu, GGRT_E_SIZE, "d huge");
