@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .kernels import Hyperparameters
+from .kernels import Hyperparameters, kernel_class, kernel_from_file_id
 
 __all__ = [
     "FORMAT_VERSION",
@@ -49,7 +49,9 @@ __all__ = [
 
 MAGIC = b"GREEDYGP"
 FORMAT_VERSION = 1
-KERNEL_SE_ARD = 1
+KERNEL_SE_ARD = 1  # the header's kernel field: StationaryARD.file_id of each kernel
+KERNEL_MATERN52_ARD = 2
+KERNEL_MATERN32_ARD = 3
 FLAG_VARIANCE = 1
 _HEADER = struct.Struct("<8sIIQIIIIQQQ")  # 64 bytes
 _TRAILER = struct.Struct("<II")
@@ -147,6 +149,12 @@ def encode_model(contents: ModelFileContents) -> bytes:
     if d < 1 or not contents.outputs:
         raise ValueError("a model file needs at least one feature and one output")
     with_variance = contents.has_variance
+    kernel_names = {out.hyperparameters.kernel_name for out in contents.outputs}
+    if len(kernel_names) != 1:
+        raise ValueError(
+            f"a model file holds one kernel for all outputs, got {sorted(kernel_names)}"
+        )
+    kernel_id = kernel_class(kernel_names.pop()).file_id
     validate_metadata(contents.metadata, d, len(contents.outputs), "metadata to write")
     metadata = json.dumps(contents.metadata, allow_nan=False).encode("utf-8")
     pad = (-len(metadata)) % 8
@@ -183,7 +191,7 @@ def encode_model(contents: ModelFileContents) -> bytes:
         FORMAT_VERSION,
         FLAG_VARIANCE if with_variance else 0,
         total,
-        KERNEL_SE_ARD,
+        kernel_id,
         d,
         len(contents.outputs),
         0,
@@ -482,8 +490,10 @@ def decode_model(
     crc, res3 = _TRAILER.unpack_from(view, len(view) - _TRAILER.size)
     if crc != _crc32(view[: -_TRAILER.size]):
         raise ModelFileError(f"{name}: checksum mismatch (the file is corrupted)")
-    if kernel != KERNEL_SE_ARD:
-        raise ModelFileError(f"{name}: unknown kernel id {kernel}")
+    try:
+        kernel_name = kernel_from_file_id(kernel).name
+    except ValueError:
+        raise ModelFileError(f"{name}: unknown kernel id {kernel}") from None
     if flags & ~FLAG_VARIANCE or res0 or res1 or res2 or res3:
         raise ModelFileError(f"{name}: unknown flags or non-zero reserved fields")
     if d < 1 or k < 1:
@@ -512,7 +522,9 @@ def decode_model(
         y_mean, y_scale = float(head[0]), float(head[1])
         if y_scale <= 0:
             raise ModelFileError(f"{name}: output {j} has y_scale <= 0")
-        hyp = Hyperparameters(head[2 : 2 + d].copy(), float(head[2 + d]), float(head[3 + d]))
+        hyp = Hyperparameters(
+            head[2 : 2 + d].copy(), float(head[2 + d]), float(head[3 + d]), kernel_name
+        )
         with np.errstate(over="ignore", under="ignore"):
             natural = np.exp(head[2 : 4 + d])
         # ell may be +inf (the feature is ignored); ell = 0, sf2 or sn2 = 0 or inf cannot predict
