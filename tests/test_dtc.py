@@ -5,8 +5,9 @@ import pytest
 from reference import DenseDTC, exact_gp, smooth_problem
 from scipy.optimize import approx_fprime
 
-from greedygp.dtc import DTCState, negative_log_likelihood, predict
+from greedygp.dtc import DTCState, negative_log_likelihood
 from greedygp.kernels import Hyperparameters
+from greedygp.predictor import predict
 
 ELL = np.array([0.9, 1.3, 1.7])
 SF2, SN2 = 1.4, 0.05

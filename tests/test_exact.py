@@ -26,7 +26,7 @@ def test_equals_sklearn_with_optimizer_none(block):
     ell, sf2, sn2 = np.array([1.1, 2.3, 0.7]), 1.7, 0.02
     ours = ExactGPRegressor(
         optimizer=None, lengthscale=ell, signal_var=sf2, noise_var=sn2,
-        standardize=False, block_size=block,
+        standardize=False, chunk_size=block,
     ).fit(X, y)
     ref = GaussianProcessRegressor(
         C(sf2, "fixed") * RBF(ell, "fixed") + WhiteKernel(sn2, "fixed"),
@@ -36,23 +36,24 @@ def test_equals_sklearn_with_optimizer_none(block):
     mu, std = ours.predict(Xt, return_std=True, include_noise=True)
     np.testing.assert_allclose(mu, mu_r, rtol=1e-8, atol=1e-12)
     np.testing.assert_allclose(std, std_r, rtol=1e-8)
-    nll, _ = exact_nll_and_grad(ours.hyperparameters_[0], X, y)
+    nll, _ = exact_nll_and_grad(ours.predictors_[0].hyperparameters, X, y)
     assert -nll == pytest.approx(ref.log_marginal_likelihood_value_, rel=1e-10)
 
 
 def test_standardized_fit_matches_dense_and_multi_output():
     X, y, Xt = _data(seed=1)
     Y = np.column_stack([y, 2 * y + X[:, 2]])
-    est = ExactGPRegressor(n_subset=60, max_iter=30, random_state=0).fit(X, Y)
+    est = ExactGPRegressor(optimize_max_samples=60, max_iter=30, random_state=0).fit(X, Y)
     mu, std = est.predict(Xt, return_std=True)
     assert mu.shape == (40, 2) and std.shape == (40, 2)
     for k in range(2):
-        h = est.hyperparameters_[k]
+        out = est.predictors_[k]
+        h = out.hyperparameters
         Xs = (X - est.x_mean_) / est.x_scale_
-        ys = (Y[:, k] - est.y_mean_[k]) / est.y_scale_[k]
+        ys = (Y[:, k] - out.y_mean) / out.y_scale
         m_d, v_d, _ = exact_gp_dense(h, Xs, ys, (Xt - est.x_mean_) / est.x_scale_)
-        np.testing.assert_allclose(mu[:, k], est.y_mean_[k] + est.y_scale_[k] * m_d, rtol=1e-7)
-        np.testing.assert_allclose(std[:, k], est.y_scale_[k] * np.sqrt(v_d), rtol=1e-5)
+        np.testing.assert_allclose(mu[:, k], out.y_mean + out.y_scale * m_d, rtol=1e-7)
+        np.testing.assert_allclose(std[:, k], out.y_scale * np.sqrt(v_d), rtol=1e-5)
     assert len(est.subset_) == 60
     assert est.score(X, Y) > 0.9
 
@@ -74,26 +75,85 @@ def test_subset_likelihood_gradient_matches_finite_differences():
 
 def test_optimizer_lowers_subset_nll():
     X, y, _ = _data(n=150, seed=3)
-    est0 = ExactGPRegressor(optimizer=None, n_subset=80, random_state=0).fit(X, y)
-    est = ExactGPRegressor(n_subset=80, max_iter=50, random_state=0).fit(X, y)
+    est0 = ExactGPRegressor(optimizer=None, optimize_max_samples=80, random_state=0).fit(X, y)
+    est = ExactGPRegressor(optimize_max_samples=80, max_iter=50, random_state=0).fit(X, y)
     Xs = (X - est.x_mean_) / est.x_scale_
-    ys = (y - est.y_mean_[0]) / est.y_scale_[0]
+    out = est.predictors_[0]
+    ys = (y - out.y_mean) / out.y_scale
     sub = est.subset_
-    assert (exact_nll_and_grad(est.hyperparameters_[0], Xs[sub], ys[sub])[0]
-            < exact_nll_and_grad(est0.hyperparameters_[0], Xs[sub], ys[sub])[0])
+    assert (exact_nll_and_grad(out.hyperparameters, Xs[sub], ys[sub])[0]
+            < exact_nll_and_grad(est0.predictors_[0].hyperparameters, Xs[sub], ys[sub])[0])
 
 
 def test_errors():
     X, y, _ = _data(n=20)
     with pytest.raises(ValueError):
         ExactGPRegressor().fit(np.where(X > 1, np.inf, X), y)
-    with pytest.raises(ValueError, match="optimizer"):
+    with pytest.raises(ValueError, match="'optimizer' parameter of ExactGPRegressor"):
         ExactGPRegressor(optimizer="adam").fit(X, y)
-    with pytest.raises(ValueError, match="n_subset"):
-        ExactGPRegressor(n_subset=0).fit(X, y)
+    with pytest.raises(ValueError, match="'optimize_max_samples' parameter of ExactGPRegressor"):
+        ExactGPRegressor(optimize_max_samples=0).fit(X, y)
     est = ExactGPRegressor(keep_factor=False, max_iter=2).fit(X, y)
     assert est.predict(X).shape == (20,)
     with pytest.raises(ValueError, match="keep_factor"):
         est.predict(X, return_std=True)
-    with pytest.raises(NotImplementedError):
-        est.save("x.ggp")
+
+
+def test_hyperparameters_are_dicts_in_the_callers_units():
+    X, y, _ = _data()
+    ell, sf2, sn2 = np.array([1.1, 2.3, 0.7]), 1.7, 0.02
+    est = ExactGPRegressor(optimizer=None, lengthscale=ell, signal_var=sf2, noise_var=sn2)
+    h = est.fit(X, 10.0 * y).hyperparameters_[0]
+    np.testing.assert_allclose(h["lengthscale"], ell, rtol=1e-12)
+    np.testing.assert_allclose([h["signal_var"], h["noise_var"]], [sf2, sn2], rtol=1e-12)
+
+
+def test_the_shared_predictor_holds_the_exact_gp_and_its_file_round_trips(tmp_path):
+    import greedygp
+
+    X, y, Xt = _data(n=60)
+    est = ExactGPRegressor(optimize_max_samples=40, max_iter=10, random_state=0).fit(X, y)
+    out = est.predictors_[0]
+    assert out.n_active == 60 and est.n_active_.tolist() == [60]
+    Xs = (X - est.x_mean_) / est.x_scale_
+    m_d, v_d, nll_d = exact_gp_dense(out.hyperparameters, Xs, (y - out.y_mean) / out.y_scale,
+                                     (Xt - est.x_mean_) / est.x_scale_)
+    mean, std = est.predict(Xt, return_std=True)
+    np.testing.assert_allclose(std, out.y_scale * np.sqrt(v_d), rtol=1e-7)
+    est.save(tmp_path / "exact.ggp")
+    back = greedygp.load(tmp_path / "exact.ggp")
+    assert type(back) is ExactGPRegressor
+    mean_b, std_b = back.predict(Xt, return_std=True)
+    np.testing.assert_array_equal(mean_b, mean)
+    np.testing.assert_array_equal(std_b, std)
+    assert back.log_marginal_likelihood() == pytest.approx(est.log_marginal_likelihood(), rel=1e-15)
+    lml = est.log_marginal_likelihood()
+    assert -nll_d - 60 * np.log(out.y_scale) == pytest.approx(lml, rel=1e-9)
+
+
+def test_old_parameter_names_warn_and_still_work():
+    X, y, Xt = _data(n=50)
+    new = ExactGPRegressor(optimize_max_samples=30, chunk_size=7, max_iter=5, random_state=0)
+    old = ExactGPRegressor(n_subset=30, block_size=7, max_iter=5, random_state=0)
+    with pytest.warns(FutureWarning) as record:
+        old.fit(X, y)
+    messages = sorted(str(w.message) for w in record)
+    assert "'block_size' was renamed to 'chunk_size'" in messages[0]
+    assert "'n_subset' was renamed to 'optimize_max_samples'" in messages[1]
+    assert all(w.filename == __file__ for w in record)  # points at the caller
+    np.testing.assert_array_equal(old.subset_, new.fit(X, y).subset_)
+    np.testing.assert_array_equal(old.predict(Xt), new.predict(Xt))
+    with pytest.raises(ValueError, match="'n_subset' parameter of ExactGPRegressor"):
+        ExactGPRegressor(n_subset=0).fit(X, y)
+
+
+def test_callback_gets_progress_events():
+    from greedygp.em import Progress
+
+    X, y, _ = _data(n=40)
+    events = []
+    ExactGPRegressor(optimize_max_samples=30, max_iter=4, callback=events.append).fit(X, y)
+    assert all(isinstance(e, Progress) for e in events)
+    assert [e.stage for e in events][-1] == "done"
+    steps = [e.em_iteration for e in events if e.stage == "optimize"]
+    assert steps == list(range(1, len(steps) + 1)) and 1 <= len(steps) <= 4

@@ -9,6 +9,7 @@ from reference_fitc import exact_gp_dense, fitc_nll_dense, fitc_predict_dense
 from greedygp.fitc import FITCRegressor, fitc_fit_state, fitc_nll, fitc_nll_and_grad
 from greedygp.kernels import Hyperparameters
 from greedygp.model_file import decode_model, encode_model
+from greedygp.predictor import predict
 
 
 def _problem(n=40, m=7, d=3, seed=0):
@@ -59,7 +60,7 @@ def test_prediction_equals_dense_fitc():
     X, y, Z, hyp = _problem(seed=2)
     Xs = np.random.default_rng(3).normal(size=(15, X.shape[1]))
     st = fitc_fit_state(hyp, Z, X, y, chunk_size=9)
-    mu, var = st.predict(Xs, return_var=True, chunk_size=4)
+    mu, var = predict(st.predictor(), Xs, return_var=True, chunk_size=4)
     mu_d, var_d = fitc_predict_dense(hyp, Z, X, y, Xs)
     np.testing.assert_allclose(mu, mu_d, rtol=1e-8, atol=1e-10)
     np.testing.assert_allclose(var, var_d, rtol=1e-7, atol=1e-10)
@@ -70,7 +71,7 @@ def test_pseudo_inputs_at_training_inputs_give_exact_gp():
     X, y, _, hyp = _problem(n=15, d=2, seed=4)
     Xs = np.random.default_rng(5).normal(size=(10, 2))
     st = fitc_fit_state(hyp, X, X, y)
-    mu, var = st.predict(Xs, return_var=True)
+    mu, var = predict(st.predictor(), Xs, return_var=True)
     mu_e, var_e, nll_e = exact_gp_dense(hyp, X, y, Xs)
     np.testing.assert_allclose(mu, mu_e, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(var, var_e, rtol=1e-5, atol=1e-6)

@@ -20,7 +20,6 @@ import zlib
 import numpy as np
 import pytest
 
-from greedygp.dtc import predict as predict_output
 from greedygp.kernels import Hyperparameters
 from greedygp.model_file import (
     ModelFileContents,
@@ -29,6 +28,7 @@ from greedygp.model_file import (
     decode_model,
     encode_model,
 )
+from greedygp.predictor import predict as predict_output
 
 INTERESTING_U64 = [0, 1, 7, 8, 63, 64, 2**31 - 1, 2**31, 2**32 - 1, 2**32, 2**63, 2**64 - 1]
 INTERESTING_F64 = [0.0, -0.0, 1e308, -1e308, 5e-324, np.inf, -np.inf, np.nan, 1e154, 709.8, -745.2]

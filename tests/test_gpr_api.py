@@ -233,7 +233,7 @@ def test_exact_lml_at_another_theta_equals_the_dense_density():
     theta = model.theta_ + 0.25
     ell, sf2, sn2 = np.exp(theta[:3]), np.exp(theta[3]), np.exp(theta[4])
     K = se_ard(X, X, ell, sf2) + sn2 * np.eye(len(y))
-    expected = -gaussian_nll(y - model.y_mean_[0], K)
+    expected = -gaussian_nll(y - model.predictors_[0].y_mean, K)
     assert model.log_marginal_likelihood(theta) == pytest.approx(expected, rel=1e-9)
 
 

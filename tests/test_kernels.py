@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from greedygp import SparseGPRegressor, realtime
-from greedygp.dtc import predict as predict_output
 from greedygp.kernels import Hyperparameters, SquaredExponentialARD, squared_distances
 from greedygp.model_file import ModelFileContents, OutputPredictor, encode_model
+from greedygp.predictor import predict as predict_output
 
 needs_c = pytest.mark.skipif(not realtime.is_available(), reason="C library greedygp_rt not built")
 

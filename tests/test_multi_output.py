@@ -211,3 +211,109 @@ def test_estimator_shared_equals_its_per_output_dtc_and_round_trips(tmp_path):
         SparseGPRegressor(multi_output="joint").fit(X, Y)
     with pytest.raises(ValueError, match="not available with multi_output='shared'"):
         SparseGPRegressor(multi_output="shared", criterion="ig").fit(X, Y)
+
+
+def _fitted_shared(n=200, m=30, kernel_name=None):
+    from greedygp import SparseGPRegressor
+
+    X, Y = problem(n=n)
+    Y = Y * np.array([2.0, 0.5, 3.0]) + 1.0
+    model = SparseGPRegressor(
+        n_active=m, n_em_iter=2, m_step_iter=3, batch_size=4, multi_output="shared",
+        random_state=1,
+    ).fit(X, Y)  # fmt: skip
+    return X, Y, model
+
+
+def test_model_file_version_2_round_trip_and_old_files(tmp_path):
+    from greedygp.model_file import (
+        SHARED_FORMAT_VERSION,
+        ModelFileError,
+        decode_model,
+        read_model,
+    )
+
+    X, Y, model = _fitted_shared()
+    path = tmp_path / "shared.ggp"
+    model.save(path)
+    data = path.read_bytes()
+    assert int.from_bytes(data[8:12], "little") == SHARED_FORMAT_VERSION
+    contents = read_model(path)
+    assert contents.shared is not None
+    section, _ = model._shared_section
+    np.testing.assert_array_equal(contents.shared.transform, section.transform)
+    np.testing.assert_array_equal(contents.shared.var_weights, section.var_weights)
+    # re-saving a loaded shared model keeps the section
+    import greedygp
+
+    again = tmp_path / "again.ggp"
+    greedygp.load(path).save(again)
+    assert again.read_bytes()[8:12] == data[8:12]
+    # mean-only: version 2 without the arrays
+    model.save(tmp_path / "mean.ggp", include_variance=False)
+    assert read_model(tmp_path / "mean.ggp").shared.transform is None
+    # a version-1 file (independent models) still reads, without a section
+    from greedygp import SparseGPRegressor
+
+    SparseGPRegressor(n_active=20, n_em_iter=1).fit(X, Y).save(tmp_path / "v1.ggp")
+    v1 = read_model(tmp_path / "v1.ggp")
+    assert v1.shared is None
+    assert (tmp_path / "v1.ggp").read_bytes()[8:12] == (1).to_bytes(4, "little")
+    # the shared flag without version 2 is refused
+    bad = bytearray(data)
+    bad[8:12] = (1).to_bytes(4, "little")
+    with pytest.raises(ModelFileError, match="format version 1 with flags"):
+        decode_model(_with_crc(bad))
+
+
+def _with_crc(data):
+    import zlib
+
+    data = bytearray(data)
+    data[-8:-4] = zlib.crc32(bytes(data[:-8])).to_bytes(4, "little")
+    return bytes(data)
+
+
+def test_after_partial_fit_the_model_is_saved_as_version_1(tmp_path):
+    X, Y, model = _fitted_shared()
+    model.partial_fit(X[:5], Y[:5])
+    model.save(tmp_path / "online.ggp")
+    assert (tmp_path / "online.ggp").read_bytes()[8:12] == (1).to_bytes(4, "little")
+
+
+def test_c_shared_predictor_equals_python(tmp_path):
+    realtime = pytest.importorskip("greedygp.realtime")
+    if not realtime.is_available():
+        pytest.skip("the C library is not built")
+    from greedygp.realtime import RealtimeError, RealtimePredictor, SharedRealtimePredictor
+
+    X, Y, model = _fitted_shared(m=40)
+    path = tmp_path / "shared.ggp"
+    model.save(path)
+    Xs = X[:30] * 1.3 + 0.05
+    mean, std = model.predict(Xs, return_std=True)
+    noise = np.array([h["noise_var"] for h in model.hyperparameters_])
+    for float32, rtol in ((False, 1e-9), (True, 1e-4)):
+        rt = SharedRealtimePredictor(path, float32=float32)
+        assert (rt.n_features, rt.n_outputs, rt.n_active) == (3, 3, 40)
+        for i, x in enumerate(Xs):
+            mu, latent, noisy = rt.predict(x, variance=True)
+            np.testing.assert_allclose(mu, mean[i], rtol=1e-11, atol=1e-11)
+            np.testing.assert_allclose(latent, std[i] ** 2, rtol=rtol, atol=1e-10)
+            np.testing.assert_allclose(noisy, std[i] ** 2 + noise, rtol=rtol, atol=1e-10)
+            np.testing.assert_allclose(rt.predict(x), mu, rtol=0, atol=0)
+        rt.close()
+    # a corrupted byte is refused by the CRC; the main loader refuses version 2
+    data = bytearray(path.read_bytes())
+    data[200] ^= 1
+    (tmp_path / "bad.ggp").write_bytes(bytes(data))
+    with pytest.raises(RealtimeError, match="checksum"):
+        SharedRealtimePredictor(tmp_path / "bad.ggp")
+    with pytest.raises(RealtimeError):
+        RealtimePredictor.load(path)
+    model.save(tmp_path / "mean.ggp", include_variance=False)
+    rt = SharedRealtimePredictor(tmp_path / "mean.ggp")
+    assert not rt.has_variance
+    np.testing.assert_allclose(rt.predict(Xs[0]), mean[0], rtol=1e-11)
+    with pytest.raises(RealtimeError):
+        rt.predict(Xs[0], variance=True)

@@ -33,7 +33,9 @@ def problem(n=80, seed=0):
 ESTIMATORS = {
     "dtc": lambda **kw: SparseGPRegressor(n_active=20, n_em_iter=2, random_state=0, **kw),
     "fitc": lambda **kw: FITCRegressor(n_inducing=10, n_steps=10, random_state=0, **kw),
-    "exact": lambda **kw: ExactGPRegressor(n_subset=50, max_iter=10, random_state=0, **kw),
+    "exact": lambda **kw: ExactGPRegressor(
+        optimize_max_samples=50, max_iter=10, random_state=0, **kw
+    ),
 }
 
 
@@ -101,7 +103,7 @@ def test_several_outputs_with_one_prior_per_column():
         (lambda X: np.column_stack([X[:, 0], X[:, 0]]), r"expected \(80,\) or \(80, 1\)"),
         (lambda X: np.full(X.shape[0], np.nan), "NaN or infinity"),
         (lambda X: ["a"] * X.shape[0], "did not return numbers"),
-        (3.0, "must be None or a callable"),
+        (3.0, "prior_mean.* must be (None or )?a callable"),
     ],
 )
 def test_bad_prior_mean_is_a_clear_error(prior, message):
@@ -123,7 +125,7 @@ def test_prior_mean_must_match_the_fit():
         plain.predict(X[:2])
     exact = ExactGPRegressor(optimizer=None, prior_mean=linear_trend).fit(X, y)
     exact.set_params(prior_mean=None)
-    with pytest.raises(ValueError, match="missing"):
+    with pytest.raises(ValueError, match="fitted with a prior mean"):
         exact.predict(X[:2])
 
 

@@ -9,14 +9,13 @@ The estimator API::
     same = greedygp.load("model.ggp")
 """
 
-__version__ = "0.1.0"
-
-from .base import load, stack_outputs  # noqa: E402
-from .criteria import CRITERIA  # noqa: E402
-from .estimator import SparseGPRegressor  # noqa: E402
-from .exact import ExactGPRegressor  # noqa: E402
-from .fitc import FITCRegressor  # noqa: E402
-from .model_file import ModelFileError  # noqa: E402
+from ._version import __version__
+from .base import load, stack_outputs
+from .criteria import CRITERIA
+from .estimator import SparseGPRegressor
+from .exact import ExactGPRegressor
+from .fitc import FITCRegressor
+from .model_file import ModelFileError
 
 __all__ = [
     "CRITERIA",

@@ -2,8 +2,8 @@
 
 The pieces of that API that need more than the predictive mean and variance:
 
-* the joint predictive covariance of a set of test points (``predict(return_cov=True)``)
-  and draws from it (``sample_y``);
+* draws from the joint predictive covariance of a set of test points (``sample_y``;
+  the covariance itself is :func:`greedygp.predictor.predictive_covariance`);
 * ``log_marginal_likelihood(theta, eval_gradient)`` at hyperparameters other than the
   fitted ones, with the conversion between the caller's units and the standardised
   units the models work in;
@@ -30,9 +30,8 @@ from typing import Any
 import numpy as np
 from sklearn.utils import check_random_state
 
-from ._linalg import jittered_cholesky, solve_lower
+from ._linalg import jittered_cholesky
 from .kernels import Hyperparameters
-from .model_file import OutputPredictor
 
 __all__ = [
     "FitProgressBar",
@@ -41,7 +40,6 @@ __all__ = [
     "draw_samples",
     "evaluate_prior_mean",
     "log_marginal_likelihood_at",
-    "output_covariance",
     "sample_y",
     "theta_from_standardised",
 ]
@@ -51,87 +49,6 @@ PRIOR_MEAN_REQUIRED_KEY = "prior_mean_required"
 PRIOR_MEAN_NAME_KEY = "prior_mean_name"
 
 NegativeLogLikelihood = Callable[[int, Hyperparameters], tuple[float, np.ndarray]]
-
-
-# ----------------------------------------------------------------- covariance
-def output_covariance(
-    predictor: OutputPredictor, Z: np.ndarray, *, include_noise: bool = False
-) -> np.ndarray:
-    """Joint predictive covariance of one output at standardised test inputs.
-
-    ``cov = K_** - W^T W + sn2 U^T U`` with ``W = L^-1 K_{I,*}`` and ``U = L_M^-1 W``
-    (eq. 6 for every pair of test points; the diagonal is :func:`greedygp.dtc.predict`'s
-    latent variance). FITC's factors are stored as ``L_M = sqrt(sn2) L_A``, so the same
-    formula gives its covariance ``K_** - Q_** + K_{*,Z} Sigma K_{Z,*}``.
-
-    Parameters
-    ----------
-    predictor : OutputPredictor
-        With its Cholesky factors (a mean-only model file has none).
-    Z : ndarray of shape (n_test, d)
-        Standardised test inputs.
-    include_noise : bool
-        Add ``sn2`` to the diagonal (the covariance of noisy observations).
-
-    Returns
-    -------
-    cov : ndarray of shape (n_test, n_test)
-        Symmetric, in standardised target units; the diagonal is clipped at 0 as the
-        variance of :meth:`predict` is.
-    """
-    if predictor.chol_active is None or predictor.chol_m is None:
-        raise ValueError("this model was saved without the factors needed for the variance")
-    hyp = predictor.hyperparameters
-    kernel = hyp.kernel()
-    scaled = kernel.scale(Z)
-    K_test = kernel.evaluate_scaled(scaled, scaled)
-    W = solve_lower(predictor.chol_active, kernel.evaluate_scaled(kernel.scale(
-        predictor.active_inputs), scaled))
-    U = solve_lower(predictor.chol_m, W)
-    cov = K_test - W.T @ W + hyp.noise_var * (U.T @ U)
-    return _finish_covariance(cov, hyp.noise_var, include_noise)
-
-
-def exact_covariance(
-    hyperparameters: Hyperparameters,
-    chol: np.ndarray,
-    X_train: np.ndarray,
-    Z: np.ndarray,
-    *,
-    include_noise: bool = False,
-) -> np.ndarray:
-    """Joint latent covariance of the exact GP, ``K_** - V^T V`` with ``V = L^-1 K_{X,*}``.
-
-    Parameters
-    ----------
-    hyperparameters : Hyperparameters
-    chol : ndarray of shape (n, n)
-        ``L = chol(K(X, X) + sn2 I)``.
-    X_train : ndarray of shape (n, d)
-        Standardised training inputs.
-    Z : ndarray of shape (n_test, d)
-        Standardised test inputs.
-    include_noise : bool
-        Add ``sn2`` to the diagonal.
-
-    Returns
-    -------
-    cov : ndarray of shape (n_test, n_test)
-    """
-    kernel = hyperparameters.kernel()
-    scaled = kernel.scale(Z)
-    V = solve_lower(chol, kernel.evaluate_scaled(kernel.scale(X_train), scaled))
-    cov = kernel.evaluate_scaled(scaled, scaled) - V.T @ V
-    return _finish_covariance(cov, hyperparameters.noise_var, include_noise)
-
-
-def _finish_covariance(cov: np.ndarray, noise_var: float, include_noise: bool) -> np.ndarray:
-    cov = 0.5 * (cov + cov.T)
-    diagonal = np.einsum("ii->i", cov)
-    np.maximum(diagonal, 0.0, out=diagonal)
-    if include_noise:
-        diagonal += noise_var
-    return cov
 
 
 def draw_samples(
@@ -390,7 +307,19 @@ class FitProgressBar:
             self.bar.set_postfix(**postfix)
 
     def show_progress(self, progress: Any) -> None:
-        """Draw a :class:`greedygp.em.Progress` event (active points; EM step and NLL)."""
+        """Draw a :class:`greedygp.em.Progress` event.
+
+        Selection and M-steps: active points, with the EM step and NLL beside them;
+        ``stage="optimize"`` (FITC, the exact GP): optimiser steps and the NLL.
+        """
+        if progress.stage == "optimize":
+            self.update(
+                progress.output, progress.n_outputs, progress.em_iteration, progress.n_em_iter,
+                nll=f"{progress.nll:.4g}",
+            )
+            return
+        if progress.stage == "done" and self.unit != "pt":
+            return
         postfix = {}
         if progress.nll is not None:
             postfix = {"em": f"{progress.em_iteration}/{progress.n_em_iter}",

@@ -1,5 +1,5 @@
 """What every greedygp estimator shares: standardisation, prediction from
-:class:`~greedygp.model_file.OutputPredictor` arrays, model files, validation.
+:class:`~greedygp.predictor.OutputPredictor` arrays, model files, validation.
 
 Each fitted estimator holds ``x_mean_``, ``x_scale_`` and one ``OutputPredictor``
 per output in ``predictors_``; :meth:`GPPredictorMixin.predict` uses only those,
@@ -11,22 +11,30 @@ from __future__ import annotations
 import datetime
 import math
 import os
+import sys
 import warnings
-from typing import TYPE_CHECKING, Any
+from numbers import Integral
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
+from sklearn.utils import check_random_state
+from sklearn.utils._param_validation import Hidden, StrOptions
 from sklearn.utils.validation import check_is_fitted, validate_data
 
-from . import __version__, _gpr
-from .dtc import predict as predict_output
+from . import _gpr
+from ._version import __version__
 from .kernels import Hyperparameters
-from .model_file import ModelFileContents, OutputPredictor, read_model, write_model
+from .model_file import ModelFileContents, read_model, write_model
+from .predictor import OutputPredictor, predict, predictive_covariance
 
 __all__ = [
+    "DEPRECATED",
     "GPPredictorMixin",
     "check_integer_params",
     "initial_hyperparameters",
     "load",
+    "random_generator",
+    "random_seed",
     "stack_outputs",
     "standardize_columns",
 ]
@@ -44,6 +52,9 @@ def check_integer_params(
     estimator: Any, minimum: dict[str, int], optional: tuple[str, ...] = ()
 ) -> None:
     """Raise ``ValueError`` unless each named parameter is an integer >= its minimum.
+
+    For the baselines, which do not use ``_parameter_constraints``; the GP
+    estimators validate their parameters with scikit-learn's machinery.
 
     Parameters
     ----------
@@ -67,6 +78,53 @@ def check_integer_params(
             raise ValueError(
                 f"{name} must be {kind}{' or None' if name in optional else ''}, got {value!r}"
             )
+
+
+#: default of a renamed parameter's old name (scikit-learn's deprecation pattern)
+DEPRECATED = "deprecated"
+#: its ``_parameter_constraints`` entry, added to the new name's constraints
+DEPRECATED_CONSTRAINT = Hidden(StrOptions({DEPRECATED}))
+
+
+def random_generator(random_state: Any) -> np.random.Generator:
+    """A NumPy ``Generator`` from what scikit-learn accepts as ``random_state``, or a Generator.
+
+    Parameters
+    ----------
+    random_state : None, int, numpy.random.RandomState or numpy.random.Generator
+        ``None``: fresh OS entropy; an int: ``numpy.random.default_rng(int)`` (the
+        same draws for the same seed); a ``RandomState`` is advanced by one draw,
+        which seeds the generator (as scikit-learn consumes a passed instance); a
+        ``Generator`` is used as it is.
+
+    Returns
+    -------
+    numpy.random.Generator
+    """
+    if isinstance(random_state, np.random.Generator):
+        return random_state
+    if isinstance(random_state, np.random.RandomState):
+        return np.random.default_rng(int(random_state.randint(np.iinfo(np.int32).max)))
+    if random_state is None:
+        return np.random.default_rng()
+    if isinstance(random_state, Integral) and not isinstance(random_state, (bool, np.bool_)):
+        return np.random.default_rng(int(random_state))
+    raise ValueError(
+        "random_state must be None, an int, a numpy.random.RandomState or a "
+        f"numpy.random.Generator, got {random_state!r}"
+    )
+
+
+def random_seed(random_state: Any) -> int:
+    """One seed in ``[0, 2^31 - 1)`` drawn from ``random_state`` (as :func:`random_generator`).
+
+    An int, ``None`` or ``RandomState`` gives the seed
+    ``check_random_state(random_state).randint(2**31 - 1)`` (scikit-learn's own
+    draw); a ``Generator`` gives ``integers(2**31 - 1)``.
+    """
+    if isinstance(random_state, np.random.Generator):
+        return int(random_state.integers(2**31 - 1))
+    return int(check_random_state(random_state).randint(2**31 - 1))
 
 
 # Relative spread (std / max|value|) at or below which a column is constant: a few
@@ -276,9 +334,40 @@ class GPPredictorMixin:
     _prior_mean_required: bool
     _train_data: tuple[np.ndarray, np.ndarray] | None
 
+    #: renamed parameters, old name -> new name (the old one works for one release)
+    _renamed_params: ClassVar[dict[str, str]] = {}
+    #: test rows per block in :meth:`predict`
+    _predict_chunk_size: ClassVar[int] = 4096
+
     if TYPE_CHECKING:  # BaseEstimator's, which comes after this mixin in the bases
 
         def get_params(self, deep: bool = True) -> dict[str, Any]: ...
+
+    def _resolve_renamed_params(self) -> None:
+        """Warn about every renamed parameter set under its old name; remember its value.
+
+        scikit-learn's pattern: the old name's default is ``"deprecated"``; set to
+        anything else it takes effect with a ``FutureWarning``. Call at the start of
+        ``fit``; :meth:`_param` then reads the value in effect.
+        """
+        in_effect: dict[str, Any] = {}
+        for old, new in self._renamed_params.items():
+            value = getattr(self, old)
+            if isinstance(value, str) and value == DEPRECATED:
+                continue
+            warnings.warn(
+                f"{type(self).__name__}: '{old}' was renamed to '{new}' in greedygp 0.2 and "
+                f"will be removed in 0.3; pass {new}={value!r} instead",
+                FutureWarning,
+                stacklevel=4,  # the caller of fit (through scikit-learn's _fit_context)
+            )
+            in_effect[new] = value
+        self._renamed_in_effect = in_effect
+
+    def _param(self, name: str) -> Any:
+        """The value in effect of parameter ``name``, its old name's if that was set."""
+        in_effect = getattr(self, "_renamed_in_effect", {})
+        return in_effect[name] if name in in_effect else getattr(self, name)
 
     def __sklearn_tags__(self):
         # y may be (n,) or (n, k): one independent model per output column
@@ -287,12 +376,16 @@ class GPPredictorMixin:
         tags.target_tags.single_output = True
         return tags
 
-    def _validate_fit_data(self, X: Any, y: Any) -> tuple[np.ndarray, np.ndarray]:
+    def _validate_fit_data(
+        self, X: Any, y: Any, *, standardize: bool = True
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Validate, record column names and standardise ``X`` (n, d) and ``y`` (n,) or (n, k).
 
         ``feature_names_in_`` follows scikit-learn (set when ``X`` has string
         column names); ``target_names_`` is set likewise from ``y``'s column
         names (a DataFrame) or name (a Series). Both go into the model file.
+        With ``standardize=False`` the means are 0 and the scales 1 (the values
+        are still checked as for standardisation).
         """
         target_names = _column_names(y)
         X, y = validate_data(
@@ -324,6 +417,9 @@ class GPPredictorMixin:
         ]
         y_mean = np.concatenate([mean for mean, _ in columns])
         y_scale = np.concatenate([scale for _, scale in columns])
+        if not standardize:
+            self.x_mean_, self.x_scale_ = np.zeros(X.shape[1]), np.ones(X.shape[1])
+            y_mean, y_scale = np.zeros(Y.shape[1]), np.ones(Y.shape[1])
         self._y_mean, self._y_scale = y_mean, y_scale
         return (X - self.x_mean_) / self.x_scale_, (Y - y_mean) / y_scale
 
@@ -365,20 +461,33 @@ class GPPredictorMixin:
         if return_std and return_cov:
             raise ValueError("at most one of return_std and return_cov can be requested")
         check_is_fitted(self, "predictors_")
+        if "dask" in sys.modules:
+            from . import distributed
+
+            if distributed.is_dask_collection(X):  # lazily, chunk by chunk
+                return distributed.predict_on_blocks(
+                    self,
+                    X,
+                    return_std=return_std,
+                    return_cov=return_cov,
+                    include_noise=include_noise,
+                )
         X = validate_data(self, X, reset=False, dtype=np.float64)
         Z = (X - self.x_mean_) / self.x_scale_
         prior = self._prior_mean_at_prediction(X)
         means, spreads = [], []
         for j, out in enumerate(self.predictors_):
-            mean, var = predict_output(out, Z, return_var=return_std)
+            mean, var = predict(
+                out, Z, return_var=return_std, chunk_size=self._predict_chunk_size_in_use()
+            )
             means.append(out.y_mean + out.y_scale * mean + (0.0 if prior is None else prior[:, j]))
             if return_std:
-                assert var is not None  # predict_output returns it when asked to
+                assert var is not None  # predict returns it when asked to
                 if include_noise:
                     var = var + out.hyperparameters.noise_var
                 spreads.append(out.y_scale * np.sqrt(var))
             elif return_cov:
-                cov = _gpr.output_covariance(out, Z, include_noise=include_noise)
+                cov = predictive_covariance(out, Z, include_noise=include_noise)
                 spreads.append(out.y_scale**2 * cov)
         if not self._y_2d:
             return (means[0], spreads[0]) if spreads else means[0]
@@ -413,6 +522,26 @@ class GPPredictorMixin:
         samples : ndarray of shape (n_test, n_samples) or (n_test, k, n_samples)
         """
         return _gpr.sample_y(self.predict, X, n_samples, random_state, include_noise)
+
+    def _predict_chunk_size_in_use(self) -> int:
+        return self._predict_chunk_size
+
+    @property
+    def hyperparameters_(self) -> list[dict]:
+        """Per output: ``lengthscale`` [d] (input units), ``signal_var``, ``noise_var``.
+
+        The fitted hyperparameters in the caller's units (the variances in squared
+        target units), converted from each output's standardised ones.
+        """
+        check_is_fitted(self, "predictors_")
+        return [
+            {
+                "lengthscale": out.hyperparameters.lengthscale * self.x_scale_,
+                "signal_var": out.hyperparameters.signal_var * out.y_scale**2,
+                "noise_var": out.hyperparameters.noise_var * out.y_scale**2,
+            }
+            for out in self.predictors_
+        ]
 
     # ------------------------------------------------------- marginal likelihood
     def log_marginal_likelihood(
@@ -591,12 +720,7 @@ class GPPredictorMixin:
         check_is_fitted(self, "predictors_")
         outputs = self.predictors_
         if not include_variance:
-            outputs = [
-                OutputPredictor(
-                    o.hyperparameters, o.active_inputs, o.alpha, None, None, o.y_mean, o.y_scale
-                )
-                for o in outputs
-            ]
+            outputs = [o.mean_only() for o in outputs]
         write_model(path, ModelFileContents(self.x_mean_, self.x_scale_, outputs, self._metadata()))
 
     def _restore(self, contents: ModelFileContents) -> None:

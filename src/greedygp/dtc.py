@@ -18,8 +18,8 @@ symbol     shape      meaning
 =========  =========  ==================================================================
 
 :class:`DTCState` grows ``I`` by blocks (B = 1 is the paper's rank-one update); the
-pure functions :func:`negative_log_likelihood` and :func:`predict` serve the M-step
-and prediction.
+pure function :func:`negative_log_likelihood` serves the M-step, and
+:meth:`DTCState.predictor` hands the state to :func:`greedygp.predictor.predict`.
 """
 
 from __future__ import annotations
@@ -38,9 +38,9 @@ from ._linalg import (
 )
 from ._optimize import LOG_2PI
 from .kernels import Hyperparameters
-from .model_file import OutputPredictor
+from .predictor import OutputPredictor
 
-__all__ = ["DTCState", "RankOneContraction", "negative_log_likelihood", "predict"]
+__all__ = ["DTCState", "RankOneContraction", "negative_log_likelihood"]
 
 
 class DTCState:
@@ -372,53 +372,6 @@ class DTCState:
             chol_active=np.tril(self.L[:m, :m]).copy(),
             chol_m=np.tril(self.L_M[:m, :m]).copy(),
         )
-
-
-def predict(
-    predictor: OutputPredictor,
-    X: np.ndarray,
-    *,
-    return_var: bool = False,
-    chunk_size: int = 4096,
-) -> tuple[np.ndarray, np.ndarray | None]:
-    """Predictive mean and latent variance (eq. 6) in standardised units.
-
-    ``mean = k_*^T a``;  ``var = k_** - ||L^-1 k_*||^2 + sn2 ||L_M^-1 L^-1 k_*||^2``.
-
-    Parameters
-    ----------
-    predictor : OutputPredictor
-    X : ndarray of shape (n_test, d)
-        Standardised test inputs.
-    return_var : bool
-        Also return the latent variance (needs the Cholesky factors).
-    chunk_size : int
-        Test rows per block, so memory stays ``O(chunk_size * m)``.
-
-    Returns
-    -------
-    mean : ndarray of shape (n_test,)
-    var : ndarray of shape (n_test,) or None
-    """
-    hyp = predictor.hyperparameters
-    kernel = hyp.kernel()
-    Z_active = kernel.scale(predictor.active_inputs)
-    if return_var and (predictor.chol_active is None or predictor.chol_m is None):
-        raise ValueError("this model was saved without the factors needed for the variance")
-    mean = np.empty(X.shape[0])
-    var = np.empty(X.shape[0]) if return_var else None
-    for start in range(0, X.shape[0], chunk_size):
-        rows = slice(start, start + chunk_size)
-        K_star = kernel.evaluate_scaled(Z_active, kernel.scale(X[rows]))  # [m, chunk]
-        mean[rows] = predictor.alpha @ K_star
-        if var is not None:
-            assert predictor.chol_active is not None and predictor.chol_m is not None
-            W = solve_lower(predictor.chol_active, K_star)
-            U = solve_lower(predictor.chol_m, W)
-            v = kernel.signal_var - np.einsum("ij,ij->j", W, W)
-            v += hyp.noise_var * np.einsum("ij,ij->j", U, U)
-            var[rows] = np.maximum(v, 0.0)
-    return mean, var
 
 
 class RankOneContraction:

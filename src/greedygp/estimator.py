@@ -28,7 +28,7 @@ from .criteria import CRITERIA, Selector
 from .dtc import negative_log_likelihood
 from .em import Progress, fit_dtc
 from .kernels import Hyperparameters
-from .model_file import ModelFileContents
+from .model_file import ModelFileContents, SharedSection, write_model
 from .multi_output import SHARED_CRITERIA, SharedHyperparameters, fit_shared
 from .online import (
     ONLINE_LOCK,
@@ -477,6 +477,38 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             self._raw_nll.append(float(nlls[j]))
             self._online_b.append(state.b[: state.m, j].copy())
             self.fit_time_.append(seconds / k)
+        shared = state.shared_predictor()
+        # valid only while predictors_ is this list (partial_fit and load replace it)
+        self._shared_section = (
+            SharedSection(shared.transform, shared.var_weights),
+            self.predictors_,
+        )
+
+    def save(self, path: Any, *, include_variance: bool = True) -> None:
+        """Write the fitted model to ``path`` (format: ``docs/model-format.md``).
+
+        A ``multi_output="shared"`` model is written as a version-2 file with the
+        shared section (read by ``greedygp_rt_shared`` in C) as long as its
+        predictors are those of the fit; otherwise as version 1.
+
+        Parameters
+        ----------
+        path : str or path-like
+        include_variance : bool
+            Store the factors needed by ``predict(return_std=True)``.
+        """
+        section, owner = getattr(self, "_shared_section", None) or (None, None)
+        if section is None or owner is not getattr(self, "predictors_", None):
+            super().save(path, include_variance=include_variance)
+            return
+        outputs = self.predictors_
+        if not include_variance:
+            outputs = [o.mean_only() for o in outputs]
+            section = SharedSection(None, None)
+        write_model(
+            path,
+            ModelFileContents(self.x_mean_, self.x_scale_, outputs, self._metadata(), section),
+        )
 
     def partial_fit(self, X: Any, y: Any) -> SparseGPRegressor:
         """Add rows to the fitted posterior without the rows seen before (DESIGN §8).
@@ -743,6 +775,9 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self.fit_time_ = [float(o.get("fit_time", math.nan)) for o in outputs]
         self.n_samples_seen_ = self.n_samples_
         self._online_b, self._online = [], None  # b is recovered from alpha if needed
+        self._shared_section = (
+            None if contents.shared is None else (contents.shared, self.predictors_)
+        )
 
 
 def _state_options(options: dict) -> dict:

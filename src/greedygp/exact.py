@@ -2,15 +2,22 @@
 
 As in the paper's comparison (Sec. IV-A, after Nguyen-Tuong et al.), the SE-ARD
 hyperparameters are fitted on the exact marginal likelihood of a random subset of
-``n_subset`` training rows, and prediction then conditions on *all* n rows:
+``optimize_max_samples`` training rows, and prediction then conditions on *all* n rows:
 
     K = K(X, X) + sn2 I = L L^T,     a = K^-1 y = L^-T L^-1 y,
     mean(x*) = k(x*, X) a,           latent var(x*) = sf2 - ||L^-1 k(X, x*)||^2.
 
 Memory: ``K`` is built in row blocks straight into one n×n array and factorised
 (n = 15k: 1.8 GB for ``K`` plus the factor); test points are processed in blocks
-of ``block_size`` rows, so nothing larger than n×n and n×block is ever held. The
-factor is kept only with ``keep_factor=True`` (needed for ``return_std``).
+of ``chunk_size`` rows, so nothing larger than n×n and n×chunk is ever held. The
+factors are kept only with ``keep_factor=True`` (needed for ``return_std``).
+
+Prediction is the one path of every greedygp model (:mod:`greedygp.predictor`):
+the exact GP is held as an :class:`~greedygp.predictor.OutputPredictor` whose
+active inputs are all n training rows, with ``a`` above, ``L = L_0 / sqrt(2)`` for
+``L_0 = chol(K + sn2 I)`` and ``L_M = sqrt(2 sn2) I``, for which the shared
+formula's latent variance is exactly ``sf2 - ||L_0^-1 k_*||^2``. The second n×n
+factor doubles the memory of ``keep_factor=True`` and the cost of ``return_std``.
 
 Subset likelihood and gradient (dense, ``s = n_subset``):
 
@@ -21,31 +28,38 @@ contracted with :meth:`SquaredExponentialARD.contract_hyper_gradient`; the noise
 term is ``½ sn2 tr(K^-1 - a a^T)``. ``K^-1`` is a weight matrix of the gradient, so it
 is formed by two triangular solves against the identity.
 
-Model files: an exact GP is not written to the sparse model-file format (its
-"active set" would be all n training rows and its factors n×n); :meth:`save` raises
-``NotImplementedError`` saying so.
+Model files: :meth:`save` writes the same predictor (n active inputs; with the
+factors the file holds two packed n×n triangles, ``include_variance=False`` only
+``O(n d)``), which :func:`greedygp.load` and the C library read like any other.
 """
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
+from numbers import Integral
 from typing import Any
 
 import numpy as np
-from sklearn.base import BaseEstimator, RegressorMixin
-from sklearn.utils.validation import check_is_fitted, validate_data
+from sklearn.base import BaseEstimator, RegressorMixin, _fit_context
+from sklearn.utils._param_validation import Interval, StrOptions
 
 from . import _gpr
 from ._linalg import jittered_cholesky, solve_lower, solve_upper_from_lower
 from ._optimize import LOG_2PI, hyperparameter_bounds, minimize_lbfgsb
 from .base import (
-    TARGET_SCALE_RANGE,
-    check_integer_params,
+    DEPRECATED,
+    DEPRECATED_CONSTRAINT,
+    GPPredictorMixin,
     initial_hyperparameters,
-    standardize_columns,
+    random_generator,
+    register,
 )
+from .em import Progress
 from .kernels import Hyperparameters
+from .model_file import ModelFileContents
+from .predictor import OutputPredictor
 
 __all__ = ["ExactGPRegressor", "exact_nll_and_grad"]
 
@@ -82,13 +96,16 @@ def exact_nll_and_grad(
     return nll, np.concatenate([g_kern, [g_noise]])
 
 
-class ExactGPRegressor(RegressorMixin, BaseEstimator):
+@register
+class ExactGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
     """Exact GP regression on all n points, hyperparameters from a random subset.
 
     Parameters
     ----------
-    n_subset : int, default=2000
-        Rows used for the hyperparameter fit (capped at n).
+    optimize_max_samples : int or None, default=2000
+        Rows of the random subset whose exact marginal likelihood the
+        hyperparameters are fitted on (capped at n; ``None``: all rows, ``O(n^3)``
+        per evaluation).
     optimizer : {"lbfgs", None}, default="lbfgs"
         ``None`` keeps the initial hyperparameters (as scikit-learn's ``optimizer=None``).
     max_iter : int, default=200
@@ -103,15 +120,18 @@ class ExactGPRegressor(RegressorMixin, BaseEstimator):
         variance on purpose: that guards the DTC's first M-step, taken with a tenth
         of the active set; here the likelihood sees the whole model from the start.
     standardize : bool, default=True
-        Standardize inputs and targets internally (False: hyperparameters are in the
+        Standardize inputs and targets internally (False: the model works in the
         caller's units, which is how it is compared with scikit-learn).
     keep_factor : bool, default=True
-        Keep the n×n Cholesky factor per output, needed by ``return_std``; False
-        halves memory when only the mean is wanted.
-    block_size : int, default=2048
-        Rows per block when building ``K`` and when predicting.
-    random_state : int, Generator or None
+        Keep the n×n Cholesky factors per output, needed by ``return_std`` and
+        ``return_cov``; False keeps O(n d) per output when only the mean is wanted.
+    chunk_size : int, default=2048
+        Rows per block when building ``K`` and test rows per block when predicting.
+    random_state : int, RandomState instance, Generator or None, default=None
         Seeds the subset.
+    callback : callable or None, default=None
+        Called with a :class:`greedygp.em.Progress` (``stage="optimize"``) after
+        every L-BFGS-B iteration and once per output when it is done.
     prior_mean : callable or None, default=None
         A function ``X (n, d) -> y (n,) or (n, k)`` in the caller's units; the GP
         models the residual ``y - prior_mean(X)`` and prediction adds it back (as
@@ -119,23 +139,44 @@ class ExactGPRegressor(RegressorMixin, BaseEstimator):
     verbose : bool, default=False
         Show a tqdm progress bar per output (L-BFGS-B iterations on the subset)
         during ``fit``.
+    n_subset : int, default="deprecated"
+        Old name of ``optimize_max_samples``; setting it warns (``FutureWarning``).
+    block_size : int, default="deprecated"
+        Old name of ``chunk_size``; setting it warns (``FutureWarning``).
 
     Attributes
     ----------
-    hyperparameters_ : list of Hyperparameters
-        Per output, in the (possibly standardized) units the model works in.
+    predictors_ : list of OutputPredictor
+        What prediction uses (standardized units): every training row as an
+        active input, ``alpha = K^-1 y`` and the factors of the module docstring.
+    hyperparameters_ : list of dict
+        Per output: ``lengthscale`` (input units), ``signal_var``, ``noise_var``
+        (squared target units).
     alpha_ : list of ndarray of shape (n,)
-        ``K^-1 y`` per output.
+        ``K^-1 y`` per output (standardized units).
     subset_ : ndarray of int
         Rows of the hyperparameter subset.
     fit_time_ : list of float
         Seconds per output (subset optimization plus the exact factorisation).
+    n_active_ : ndarray of int, shape (k,)
+        Per output, the rows the model conditions on (``n``).
     n_iter_ : ndarray of int, shape (k,)
         L-BFGS-B iterations per output (0 with ``optimizer=None``).
     log_marginal_likelihood_value_ : float or ndarray of shape (k,)
         Log marginal likelihood of all n training targets at the fitted
         hyperparameters, in the caller's target units (see
         :meth:`log_marginal_likelihood`).
+    n_features_in_ : int
+
+    Notes
+    -----
+    The three estimators share one vocabulary. ``optimize_max_samples`` is, in
+    each, the number of rows the hyperparameter optimiser sees (DTC: each
+    M-step; FITC: the pseudo-input and hyperparameter optimisation; here: the
+    subset likelihood); ``chunk_size`` is rows per block of a computation whose
+    result does not depend on it (memory only); ``n_active`` is the number of
+    inputs a sparse model is built on (active points or pseudo-inputs), and the
+    fitted ``n_active_`` of every model, here ``n``.
 
     Examples
     --------
@@ -144,17 +185,36 @@ class ExactGPRegressor(RegressorMixin, BaseEstimator):
     >>> rng = np.random.default_rng(0)
     >>> X = rng.uniform(-3, 3, size=(300, 2))
     >>> y = np.sin(X[:, 0]) * np.cos(X[:, 1]) + 0.05 * rng.standard_normal(300)
-    >>> model = ExactGPRegressor(n_subset=100, max_iter=50, random_state=0).fit(X, y)
-    >>> bool(model.score(X, y) > 0.95)
+    >>> model = ExactGPRegressor(optimize_max_samples=100, max_iter=50, random_state=0)
+    >>> bool(model.fit(X, y).score(X, y) > 0.95)
     True
     >>> mean, std = model.predict(X[:3], return_std=True, include_noise=True)
     >>> std.shape
     (3,)
     """
 
+    _parameter_constraints: dict = {
+        "optimize_max_samples": [Interval(Integral, 1, None, closed="left"), None],
+        "optimizer": [StrOptions({"lbfgs"}), None],
+        "max_iter": [Interval(Integral, 0, None, closed="left")],
+        "lengthscale": "no_validation",  # checked with the data's scales
+        "signal_var": "no_validation",
+        "noise_var": "no_validation",
+        "standardize": ["boolean"],
+        "keep_factor": ["boolean"],
+        "chunk_size": [Interval(Integral, 1, None, closed="left")],
+        "random_state": ["random_state", np.random.Generator],
+        "callback": [callable, None],
+        "prior_mean": [callable, None],
+        "verbose": ["verbose"],
+        "n_subset": [Interval(Integral, 1, None, closed="left"), DEPRECATED_CONSTRAINT],
+        "block_size": [Interval(Integral, 1, None, closed="left"), DEPRECATED_CONSTRAINT],
+    }
+    _renamed_params = {"n_subset": "optimize_max_samples", "block_size": "chunk_size"}
+
     def __init__(
         self,
-        n_subset: int = 2000,
+        optimize_max_samples: int | None = 2000,
         optimizer: str | None = "lbfgs",
         max_iter: int = 200,
         lengthscale: float | np.ndarray | None = None,
@@ -162,12 +222,15 @@ class ExactGPRegressor(RegressorMixin, BaseEstimator):
         noise_var: float | None = None,
         standardize: bool = True,
         keep_factor: bool = True,
-        block_size: int = 2048,
+        chunk_size: int = 2048,
         random_state: Any = None,
+        callback: Callable[[Progress], None] | None = None,
         prior_mean: Callable[[np.ndarray], Any] | None = None,
         verbose: bool = False,
+        n_subset: Any = DEPRECATED,
+        block_size: Any = DEPRECATED,
     ):
-        self.n_subset = n_subset
+        self.optimize_max_samples = optimize_max_samples
         self.optimizer = optimizer
         self.max_iter = max_iter
         self.lengthscale = lengthscale
@@ -175,35 +238,32 @@ class ExactGPRegressor(RegressorMixin, BaseEstimator):
         self.noise_var = noise_var
         self.standardize = standardize
         self.keep_factor = keep_factor
-        self.block_size = block_size
+        self.chunk_size = chunk_size
         self.random_state = random_state
+        self.callback = callback
         self.prior_mean = prior_mean
         self.verbose = verbose
+        self.n_subset = n_subset
+        self.block_size = block_size
 
-    def __sklearn_tags__(self):
-        tags = super().__sklearn_tags__()
-        tags.target_tags.multi_output = True
-        tags.target_tags.single_output = True
-        return tags
-
-    def _check_params(self) -> None:
-        if self.optimizer not in ("lbfgs", None):
-            raise ValueError(f"optimizer must be 'lbfgs' or None, got {self.optimizer!r}")
-        check_integer_params(self, {"n_subset": 1, "block_size": 1, "max_iter": 0})
+    def _predict_chunk_size_in_use(self) -> int:
+        return int(self._param("chunk_size"))
 
     def _factorise(self, hyp: Hyperparameters, X: np.ndarray) -> np.ndarray:
         """``L = chol(K(X, X) + sn2 I)``, ``K`` built block by block in one n×n array."""
         kern = hyp.kernel()
         n = X.shape[0]
+        block = int(self._param("chunk_size"))
         K = np.empty((n, n))
         Zs = kern.scale(X)
-        for start in range(0, n, self.block_size):
-            rows = slice(start, min(start + self.block_size, n))
+        for start in range(0, n, block):
+            rows = slice(start, min(start + block, n))
             K[rows] = kern.evaluate_scaled(Zs[rows], Zs)
         K[np.diag_indices(n)] += hyp.noise_var
         L, _ = jittered_cholesky(K)
         return L
 
+    @_fit_context(prefer_skip_nested_validation=True)
     def fit(self, X: Any, y: Any) -> ExactGPRegressor:
         """Fit hyperparameters on a subset, then factorise the full kernel matrix.
 
@@ -216,102 +276,116 @@ class ExactGPRegressor(RegressorMixin, BaseEstimator):
         -------
         self
         """
-        self._check_params()
-        X, y = validate_data(self, X, y, multi_output=True, y_numeric=True, dtype=np.float64)
-        self._y_2d = y.ndim == 2
-        Y = y.reshape(y.shape[0], -1)
-        n, d = X.shape
-        _gpr.check_prior_mean(self.prior_mean)
-        self._prior_mean_required = self.prior_mean is not None
-        if self.prior_mean is not None:
-            Y = Y - _gpr.evaluate_prior_mean(self.prior_mean, X, Y.shape[1])
-        if self.standardize:
-            self.x_mean_, self.x_scale_ = standardize_columns(X, what="X")
-            self.y_mean_, self.y_scale_ = standardize_columns(
-                Y, what="y", scale_range=TARGET_SCALE_RANGE
-            )
-        else:
-            self.x_mean_, self.x_scale_ = np.zeros(d), np.ones(d)
-            self.y_mean_, self.y_scale_ = np.zeros(Y.shape[1]), np.ones(Y.shape[1])
-        Xs = (X - self.x_mean_) / self.x_scale_
-        Ys = (Y - self.y_mean_) / self.y_scale_
-        rng = np.random.default_rng(self.random_state)
-        s = min(int(self.n_subset), n)
+        self._resolve_renamed_params()
+        Xs, Ys = self._validate_fit_data(X, y, standardize=bool(self.standardize))
+        n = Xs.shape[0]
+        self.n_samples_ = n
+        rng = random_generator(self.random_state)
+        cap = self._param("optimize_max_samples")
+        s = n if cap is None else min(int(cap), n)
         self.subset_ = np.sort(rng.choice(n, size=s, replace=False))
-        bounds = hyperparameter_bounds(d)
-        self.hyperparameters_: list[Hyperparameters] = []
-        self.alpha_: list[np.ndarray] = []
-        self._factors: list[np.ndarray | None] = []
+        self.predictors_: list[OutputPredictor] = []
         self.fit_time_: list[float] = []
         self.n_iter_ = np.zeros(Ys.shape[1], dtype=int)
-        self._nll: list[float] = []
-        bar = _gpr.FitProgressBar("eval") if self.verbose else None
+        self._raw_nll: list[float] = []
+        self._train_data = (Xs, Ys)  # for log_marginal_likelihood(theta)
+        bar = _gpr.FitProgressBar("it") if self.verbose else None
         try:
-            self._fit_outputs(Xs, Ys, bounds, bar)
+            self._fit_outputs(Xs, Ys, bar)
         finally:
             if bar is not None:
                 bar.close()
-        self._X_train = Xs
-        self._Y_train = Ys
+        self.n_active_ = np.full(Ys.shape[1], n, dtype=int)
         return self
 
+    def _report(self, progress: Progress, bar: _gpr.FitProgressBar | None) -> None:
+        if bar is not None:
+            bar.show_progress(progress)
+        if self.callback is not None:
+            self.callback(progress)
+
     def _fit_outputs(
-        self,
-        Xs: np.ndarray,
-        Ys: np.ndarray,
-        bounds: list[tuple[float, float]],
-        bar: _gpr.FitProgressBar | None,
+        self, Xs: np.ndarray, Ys: np.ndarray, bar: _gpr.FitProgressBar | None
     ) -> None:
+        n, d = Xs.shape
         n_outputs = Ys.shape[1]
+        bounds = hyperparameter_bounds(d)
+        max_iter = int(self.max_iter)
         for k in range(n_outputs):
             t0 = time.perf_counter()
-            hyp0 = initial_hyperparameters(
+            hyp = initial_hyperparameters(
                 self.lengthscale,
                 self.signal_var,
                 self.noise_var,
                 self.x_scale_,
-                float(self.y_scale_[k]),
+                float(self._y_scale[k]),
                 output=k,
-                n_outputs=Ys.shape[1],
+                n_outputs=n_outputs,
                 default_noise=0.01,
             )
-            hyp = hyp0
-            if self.optimizer == "lbfgs" and self.max_iter > 0:
-                Xsub, ysub = Xs[self.subset_], Ys[self.subset_, k]
-
-                def fun(theta, Xsub=Xsub, ysub=ysub):
-                    return exact_nll_and_grad(Hyperparameters.from_vector(theta), Xsub, ysub)
-
-                iterations = [0]
-
-                def show(_, k=k, iterations=iterations):
-                    iterations[0] += 1
-                    if bar is not None:
-                        bar.update(k, n_outputs, iterations[0], int(self.max_iter))
-
-                res, accepted = minimize_lbfgsb(
-                    fun,
-                    hyp0.to_vector(),
-                    max_iter=int(self.max_iter),
-                    bounds=bounds,
-                    callback=show,
-                )
-                if accepted:
-                    hyp = Hyperparameters.from_vector(res.x)
-                self.n_iter_[k] = int(res.nit)
+            if self.optimizer == "lbfgs" and max_iter > 0:
+                hyp = self._optimise(hyp, Xs[self.subset_], Ys[self.subset_, k], k, bar, bounds)
             # exact conditioning on all n rows: a = L^-T L^-1 y
             L = self._factorise(hyp, Xs)
             a = solve_upper_from_lower(L, solve_lower(L, Ys[:, k]))
             # NLL of all n rows: ½ y^T a + Σ log L_ii + n/2 log 2π
-            n = Xs.shape[0]
-            self._nll.append(
+            self._raw_nll.append(
                 0.5 * float(Ys[:, k] @ a) + float(np.sum(np.log(np.diag(L)))) + 0.5 * n * LOG_2PI
             )
-            self.hyperparameters_.append(hyp)
-            self.alpha_.append(a)
-            self._factors.append(L if self.keep_factor else None)
+            chol_active = chol_m = None
+            if self.keep_factor:
+                # L = L_0 / sqrt(2), L_M = sqrt(2 sn2) I: the shared formula's
+                # 2q - q is the exact latent variance's q (greedygp.predictor)
+                L *= math.sqrt(0.5)
+                chol_active = L
+                chol_m = np.eye(n) * math.sqrt(2.0 * hyp.noise_var)
             del L
+            self.predictors_.append(
+                OutputPredictor(
+                    hyp, Xs, a, chol_active, chol_m, float(self._y_mean[k]),
+                    float(self._y_scale[k]),
+                )
+            )
             self.fit_time_.append(time.perf_counter() - t0)
+            self._report(
+                Progress("done", n, n, int(self.n_iter_[k]), max_iter, self._raw_nll[-1], k,
+                         n_outputs),
+                bar,
+            )
+
+    def _optimise(
+        self,
+        hyp0: Hyperparameters,
+        X_subset: np.ndarray,
+        y_subset: np.ndarray,
+        output: int,
+        bar: _gpr.FitProgressBar | None,
+        bounds: list[tuple[float, float]],
+    ) -> Hyperparameters:
+        """L-BFGS-B on the subset's exact NLL; the start is kept unless it improves."""
+        n_outputs = len(self._y_scale)
+        max_iter = int(self.max_iter)
+        last = [math.nan]
+        iterations = [0]
+
+        def fun(theta: np.ndarray) -> tuple[float, np.ndarray]:
+            nll, grad = exact_nll_and_grad(Hyperparameters.from_vector(theta), X_subset, y_subset)
+            last[0] = nll
+            return nll, grad
+
+        def show(_: np.ndarray) -> None:
+            iterations[0] += 1
+            m = X_subset.shape[0]
+            self._report(
+                Progress("optimize", m, m, iterations[0], max_iter, last[0], output, n_outputs),
+                bar,
+            )
+
+        res, accepted = minimize_lbfgsb(
+            fun, hyp0.to_vector(), max_iter=max_iter, bounds=bounds, callback=show
+        )
+        self.n_iter_[output] = int(res.nit)
+        return Hyperparameters.from_vector(res.x) if accepted else hyp0
 
     def predict(
         self,
@@ -320,175 +394,65 @@ class ExactGPRegressor(RegressorMixin, BaseEstimator):
         return_cov: bool = False,
         include_noise: bool = False,
     ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
-        """Exact predictive mean (and standard deviation or covariance), in blocks of test rows.
+        """Exact predictive mean (and standard deviation or covariance).
 
-        Conventions as :meth:`greedygp.SparseGPRegressor.predict`: latent standard
-        deviation and covariance unless ``include_noise``.
+        :meth:`greedygp.SparseGPRegressor.predict` on this model's predictors;
+        the spreads need ``keep_factor=True``.
 
         Parameters
         ----------
-        X : array-like of shape (n*, d)
+        X : array-like of shape (n_test, d)
         return_std : bool
         return_cov : bool
-            Also return the joint covariance of the test points, shape (n*, n*)
-            per output; at most one of ``return_std`` and ``return_cov``.
+            At most one of ``return_std`` and ``return_cov``.
         include_noise : bool
             With ``return_std``: ``sqrt(latent + sn2)`` instead of the latent std;
             with ``return_cov``: ``sn2`` added to the diagonal.
 
         Returns
         -------
-        mean : ndarray of shape (n*,) or (n*, k)
+        mean : ndarray of shape (n_test,) or (n_test, k)
             With ``prior_mean(X)`` added.
         std : ndarray of the same shape, if ``return_std``
-        cov : ndarray of shape (n*, n*) or (n*, n*, k), if ``return_cov``
+        cov : ndarray of shape (n_test, n_test) or (n_test, n_test, k), if ``return_cov``
         """
-        if return_std and return_cov:
-            raise ValueError("at most one of return_std and return_cov can be requested")
-        check_is_fitted(self, "alpha_")
-        X = validate_data(self, X, reset=False, dtype=np.float64)
-        if (return_std or return_cov) and any(f is None for f in self._factors):
-            raise ValueError(
-                "return_std and return_cov need the Cholesky factor: fit with keep_factor=True"
-            )
-        prior = self._prior_mean_at_prediction(X)
-        Xs = (X - self.x_mean_) / self.x_scale_
-        means, spreads = [], []
-        for k, (hyp, a, L) in enumerate(
-            zip(self.hyperparameters_, self.alpha_, self._factors, strict=True)
+        if (return_std or return_cov) and not all(
+            out.has_variance for out in getattr(self, "predictors_", [])
         ):
-            kern = hyp.kernel()
-            Ztr = kern.scale(self._X_train)
-            mu = np.empty(Xs.shape[0])
-            var = np.empty(Xs.shape[0]) if return_std else None
-            # the factor exists whenever a spread is asked for (checked above)
-            assert L is not None or not (return_std or return_cov)
-            for start in range(0, Xs.shape[0], self.block_size):
-                rows = slice(start, start + self.block_size)
-                Ks = kern.evaluate_scaled(Ztr, kern.scale(Xs[rows]))  # [n, b]
-                mu[rows] = Ks.T @ a
-                if var is not None and L is not None:
-                    V = solve_lower(L, Ks)
-                    var[rows] = np.maximum(kern.signal_var - np.einsum("ij,ij->j", V, V), 0.0)
-            shift = 0.0 if prior is None else prior[:, k]
-            means.append(self.y_mean_[k] + self.y_scale_[k] * mu + shift)
-            if var is not None:
-                v = var + hyp.noise_var if include_noise else var
-                spreads.append(self.y_scale_[k] * np.sqrt(v))
-            elif return_cov and L is not None:
-                cov = _gpr.exact_covariance(hyp, L, self._X_train, Xs, include_noise=include_noise)
-                spreads.append(self.y_scale_[k] ** 2 * cov)
-        if not self._y_2d:
-            return (means[0], spreads[0]) if spreads else means[0]
-        if return_std:
-            return np.column_stack(means), np.column_stack(spreads)
-        if return_cov:
-            return np.column_stack(means), np.stack(spreads, axis=-1)
-        return np.column_stack(means)
-
-    def sample_y(
-        self, X: Any, n_samples: int = 1, random_state: Any = 0, *, include_noise: bool = False
-    ) -> np.ndarray:
-        """Joint draws from the predictive distribution at ``X`` (scikit-learn's ``sample_y``).
-
-        Parameters
-        ----------
-        X : array-like of shape (n*, d)
-        n_samples : int
-        random_state : int, RandomState instance or None, default=0
-        include_noise : bool
-            Draw noisy observations instead of latent function values.
-
-        Returns
-        -------
-        samples : ndarray of shape (n*, n_samples) or (n*, k, n_samples)
-        """
-        return _gpr.sample_y(self.predict, X, n_samples, random_state, include_noise)
-
-    def _prior_mean_at_prediction(self, X: np.ndarray) -> np.ndarray | None:
-        _gpr.check_prior_mean(self.prior_mean)
-        required = bool(getattr(self, "_prior_mean_required", False))
-        if required != (self.prior_mean is not None):
             raise ValueError(
-                "prior_mean must be the function the model was fitted with"
-                + (" (it has none)" if not required else "; it is missing")
+                "return_std and return_cov need the Cholesky factors: fit with "
+                "keep_factor=True (and save with include_variance=True)"
             )
-        if self.prior_mean is None:
-            return None
-        return _gpr.evaluate_prior_mean(self.prior_mean, X, len(self.alpha_))
-
-    def log_marginal_likelihood(
-        self, theta: Any = None, eval_gradient: bool = False
-    ) -> float | np.ndarray | tuple[float | np.ndarray, np.ndarray]:
-        """Log marginal likelihood of all n training targets (scikit-learn's meaning).
-
-        Conventions as :meth:`greedygp.SparseGPRegressor.log_marginal_likelihood`:
-        ``theta = [log lengthscale, log signal_var, log noise_var]`` in the caller's
-        units (:attr:`theta_`), the value includes ``-n log y_scale``, one value per
-        output. A ``theta`` costs ``O(n^3)`` time and ``O(n^2)`` memory.
-
-        Parameters
-        ----------
-        theta : array-like of shape (d + 2,) or (k, d + 2), default=None
-            ``None``: :attr:`log_marginal_likelihood_value_`.
-        eval_gradient : bool
-            Also return the gradient with respect to ``theta``.
-
-        Returns
-        -------
-        log_likelihood : float or ndarray of shape (k,)
-        log_likelihood_gradient : ndarray of shape (d + 2,) or (k, d + 2)
-            Only if ``eval_gradient``.
-        """
-        check_is_fitted(self, "alpha_")
-        if theta is None:
-            if eval_gradient:
-                raise ValueError("the gradient can only be evaluated for a given theta")
-            return self.log_marginal_likelihood_value_
-
-        def nll(output: int, hyperparameters: Hyperparameters) -> tuple[float, np.ndarray]:
-            y = np.ascontiguousarray(self._Y_train[:, output])
-            return exact_nll_and_grad(hyperparameters, self._X_train, y)
-
-        return _gpr.log_marginal_likelihood_at(
-            theta,
-            eval_gradient,
-            x_scale=self.x_scale_,
-            y_scales=[float(v) for v in self.y_scale_],
-            n_samples=self._X_train.shape[0],
-            y_2d=self._y_2d,
-            negative_log_likelihood=nll,
+        return super().predict(
+            X, return_std=return_std, return_cov=return_cov, include_noise=include_noise
         )
 
     @property
-    def log_marginal_likelihood_value_(self) -> float | np.ndarray:
-        """Log marginal likelihood at the fitted hyperparameters, caller's units."""
-        check_is_fitted(self, "alpha_")
-        n = self._X_train.shape[0]
-        values = np.array(
-            [-nll - n * np.log(s) for nll, s in zip(self._nll, self.y_scale_, strict=True)]
-        )
-        return values if self._y_2d else float(values[0])
+    def alpha_(self) -> list[np.ndarray]:
+        """``K^-1 y`` per output, shape (n,) each (standardized units)."""
+        return [out.alpha for out in self.predictors_]
 
-    @property
-    def theta_(self) -> np.ndarray:
-        """Fitted ``[log lengthscale, log signal_var, log noise_var]``, caller's units.
+    def _negative_log_likelihood(
+        self, output: int, hyperparameters: Hyperparameters, X: np.ndarray, y: np.ndarray
+    ) -> tuple[float, np.ndarray]:
+        # the exact NLL of all n training rows, O(n^3)
+        return exact_nll_and_grad(hyperparameters, X, y)
 
-        Shape (d + 2,), or (k, d + 2) for 2-D targets.
-        """
-        check_is_fitted(self, "alpha_")
-        rows = np.array(
-            [
-                _gpr.theta_from_standardised(hyp, self.x_scale_, float(s))
-                for hyp, s in zip(self.hyperparameters_, self.y_scale_, strict=True)
-            ]
-        )
-        return rows if self._y_2d else rows[0]
+    def _output_metadata(self) -> list[dict]:
+        return [
+            {
+                "negative_log_likelihood": float(nll),
+                "fit_time": float(t),
+                "n_iter": int(it),
+            }
+            for nll, t, it in zip(self._raw_nll, self.fit_time_, self.n_iter_, strict=True)
+        ]
 
-    def save(self, path: Any) -> None:
-        """Not supported: see the module docstring."""
-        raise NotImplementedError(
-            "ExactGPRegressor is not written to the sparse model-file format (its factors "
-            "are n×n over all training rows); save a SparseGPRegressor or FITCRegressor, "
-            "or pickle/joblib this estimator"
-        )
+    def _restore(self, contents: ModelFileContents) -> None:
+        super()._restore(contents)
+        outputs = contents.metadata.get("outputs") or [{} for _ in contents.outputs]
+        nlls = [o.get("negative_log_likelihood") for o in outputs]
+        self._raw_nll = [math.nan if v is None else float(v) for v in nlls]
+        self.fit_time_ = [float(o.get("fit_time", math.nan)) for o in outputs]
+        self.n_iter_ = np.array([int(o.get("n_iter", 0)) for o in outputs], dtype=int)
+        self._train_data = None

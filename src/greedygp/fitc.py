@@ -60,7 +60,6 @@ from typing import Any
 
 import numpy as np
 from sklearn.base import BaseEstimator, RegressorMixin
-from sklearn.utils.validation import check_is_fitted
 
 from . import _gpr
 from ._linalg import jittered_cholesky, solve_lower, solve_upper_from_lower, working_dtype
@@ -68,7 +67,8 @@ from ._optimize import LOG_2PI, hyperparameter_bounds, minimize_lbfgsb
 from .base import GPPredictorMixin, check_integer_params, initial_hyperparameters, register
 from .dtc import RankOneContraction
 from .kernels import Hyperparameters
-from .model_file import ModelFileContents, OutputPredictor
+from .model_file import ModelFileContents
+from .predictor import OutputPredictor
 
 __all__ = ["FITCRegressor", "FITCState", "fitc_fit_state", "fitc_nll", "fitc_nll_and_grad"]
 
@@ -347,34 +347,21 @@ class FITCState:
     chol_a: np.ndarray
     nll: float
 
-    def predict(
-        self, X: np.ndarray, return_var: bool = False, chunk_size: int = 4096
-    ) -> tuple[np.ndarray, np.ndarray | None]:
-        """Mean ``k^T a`` and latent variance ``sf2 - ||L^-1 k||^2 + ||L_A^-1 L^-1 k||^2``.
+    def predictor(self, y_mean: float = 0.0, y_scale: float = 1.0) -> OutputPredictor:
+        """The state as the one prediction path holds it (:mod:`greedygp.predictor`).
 
-        Parameters
-        ----------
-        X : ndarray of shape (n*, d)
-        return_var : bool
-
-        Returns
-        -------
-        mean : ndarray of shape (n*,)
-        var : ndarray of shape (n*,) or None
-            Latent (noise-free) variance.
+        ``L_M = sqrt(sn2) L_A`` turns the DTC variance formula into FITC's latent
+        variance ``sf2 - ||L^-1 k||^2 + ||L_A^-1 L^-1 k||^2``.
         """
-        kern = self.hyperparameters.kernel()
-        mean = np.empty(X.shape[0])
-        var = np.empty(X.shape[0]) if return_var else None
-        for sl in _chunks(X.shape[0], chunk_size):
-            K = kern.evaluate(self.inducing_inputs, X[sl])  # [m, c]
-            mean[sl] = K.T @ self.alpha
-            if var is not None:
-                Wv = solve_lower(self.chol_active, K)
-                U = solve_lower(self.chol_a, Wv)
-                v = kern.signal_var - np.einsum("ij,ij->j", Wv, Wv) + np.einsum("ij,ij->j", U, U)
-                var[sl] = np.maximum(v, 0.0)
-        return mean, var
+        return OutputPredictor(
+            hyperparameters=self.hyperparameters,
+            active_inputs=self.inducing_inputs,
+            alpha=self.alpha,
+            chol_active=self.chol_active,
+            chol_m=np.sqrt(self.hyperparameters.noise_var) * self.chol_a,
+            y_mean=y_mean,
+            y_scale=y_scale,
+        )
 
 
 def fitc_fit_state(
@@ -652,33 +639,11 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             )
             st = fitc_fit_state(hyp, Z, Xs, Ys[:, k], chunk_size=int(self.chunk_size))
             self.predictors_.append(
-                OutputPredictor(
-                    hyperparameters=st.hyperparameters,
-                    active_inputs=st.inducing_inputs,
-                    alpha=st.alpha,
-                    chol_active=st.chol_active,
-                    # L_M = sqrt(sn2) L_A turns the DTC variance formula into FITC's
-                    chol_m=np.sqrt(hyp.noise_var) * st.chol_a,
-                    y_mean=float(self._y_mean[k]),
-                    y_scale=float(self._y_scale[k]),
-                )
+                st.predictor(float(self._y_mean[k]), float(self._y_scale[k]))
             )
             self.nll_trace_.append(trace)
             self._nll.append(st.nll)
             self.fit_time_.append(time.perf_counter() - t0)
-
-    @property
-    def hyperparameters_(self) -> list[dict]:
-        """Per output: ``lengthscale`` [d] (input units), ``signal_var``, ``noise_var``."""
-        check_is_fitted(self, "predictors_")
-        return [
-            {
-                "lengthscale": out.hyperparameters.lengthscale * self.x_scale_,
-                "signal_var": out.hyperparameters.signal_var * out.y_scale**2,
-                "noise_var": out.hyperparameters.noise_var * out.y_scale**2,
-            }
-            for out in self.predictors_
-        ]
 
     def _negative_log_likelihood(
         self, output: int, hyperparameters: Hyperparameters, X: np.ndarray, y: np.ndarray

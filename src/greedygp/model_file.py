@@ -33,6 +33,9 @@ import numpy as np
 
 from .kernels import Hyperparameters, kernel_class, kernel_from_file_id
 
+# re-exported: the arrays a file stores for one output (greedygp.predictor defines them)
+from .predictor import OutputPredictor
+
 __all__ = [
     "FORMAT_VERSION",
     "MAGIC",
@@ -40,6 +43,7 @@ __all__ = [
     "ModelFileContents",
     "OutputPredictor",
     "MAX_FILE_SIZE",
+    "SharedSection",
     "is_model_file",
     "read_model",
     "validate_metadata",
@@ -53,6 +57,10 @@ KERNEL_SE_ARD = 1  # the header's kernel field: StationaryARD.file_id of each ke
 KERNEL_MATERN52_ARD = 2
 KERNEL_MATERN32_ARD = 3
 FLAG_VARIANCE = 1
+#: flag bit 1: a shared-kernel multi-output section follows the outputs (version 2 only)
+FLAG_SHARED = 2
+#: the format version of files with a shared section (docs/model-format.md)
+SHARED_FORMAT_VERSION = 2
 _HEADER = struct.Struct("<8sIIQIIIIQQQ")  # 64 bytes
 _TRAILER = struct.Struct("<II")
 assert _HEADER.size == 64
@@ -67,38 +75,6 @@ _CRC_CHUNK = 1 << 20
 
 class ModelFileError(ValueError):
     """A model file is missing, truncated, corrupted or of an unsupported version."""
-
-
-@dataclass
-class OutputPredictor:
-    """What one output needs for prediction (standardised units).
-
-    Attributes
-    ----------
-    hyperparameters : Hyperparameters
-    active_inputs : ndarray of shape (m, d)
-        ``X_I``, standardised.
-    alpha : ndarray of shape (m,)
-        ``a = L^-T L_M^-T b``.
-    chol_active : ndarray of shape (m, m) or None
-        ``L``, lower triangular.
-    chol_m : ndarray of shape (m, m) or None
-        ``L_M``, lower triangular.
-    y_mean, y_scale : float
-        Target standardisation.
-    """
-
-    hyperparameters: Hyperparameters
-    active_inputs: np.ndarray
-    alpha: np.ndarray
-    chol_active: np.ndarray | None
-    chol_m: np.ndarray | None
-    y_mean: float = 0.0
-    y_scale: float = 1.0
-
-    @property
-    def n_active(self) -> int:
-        return int(self.alpha.shape[0])
 
 
 @dataclass
@@ -117,6 +93,7 @@ class ModelFileContents:
     x_scale: np.ndarray
     outputs: list[OutputPredictor]
     metadata: dict = field(default_factory=dict)
+    shared: SharedSection | None = None
 
     @property
     def n_features(self) -> int:
@@ -125,6 +102,40 @@ class ModelFileContents:
     @property
     def has_variance(self) -> bool:
         return all(o.chol_active is not None and o.chol_m is not None for o in self.outputs)
+
+
+@dataclass
+class SharedSection:
+    """The shared factorisation of a shared-kernel multi-output model (format version 2).
+
+    Every output then has the same active inputs and length scales; see
+    :class:`greedygp.multi_output.SharedPredictor` for the formulas.
+
+    Attributes
+    ----------
+    transform : ndarray of shape (m, m) or None
+        ``G = U^T L^-1`` (``None`` in a mean-only file).
+    var_weights : ndarray of shape (m, k) or None
+        ``sf2_j^2 lam_i / (sn2_j + sf2_j lam_i)``, all ``>= 0``.
+    """
+
+    transform: np.ndarray | None
+    var_weights: np.ndarray | None
+
+
+def _check_shared_outputs(outputs: list[OutputPredictor], name: str) -> None:
+    """A shared section needs identical active inputs and length scales in every output."""
+    first = outputs[0]
+    for j, out in enumerate(outputs[1:], start=1):
+        if not (
+            np.array_equal(out.active_inputs, first.active_inputs)
+            and np.array_equal(
+                out.hyperparameters.log_lengthscale, first.hyperparameters.log_lengthscale
+            )
+        ):
+            raise ModelFileError(
+                f"{name}: output {j} of a shared model has other active inputs or length scales"
+            )
 
 
 def _pack_lower(matrix: np.ndarray) -> np.ndarray:
@@ -184,12 +195,26 @@ def encode_model(contents: ModelFileContents) -> bytes:
             assert out.chol_active is not None and out.chol_m is not None  # has_variance
             body.append(_as_le_f64(_pack_lower(out.chol_active)))
             body.append(_as_le_f64(_pack_lower(out.chol_m)))
+    shared = contents.shared
+    if shared is not None:
+        _check_shared_outputs(contents.outputs, "model to write")
+        if with_variance:
+            m, k = contents.outputs[0].n_active, len(contents.outputs)
+            if shared.transform is None or shared.var_weights is None:
+                raise ValueError("the shared section lacks the variance arrays of this model")
+            if shared.transform.shape != (m, m) or shared.var_weights.shape != (m, k):
+                raise ValueError(
+                    f"shared section shapes {shared.transform.shape}, "
+                    f"{shared.var_weights.shape}; expected {(m, m)}, {(m, k)}"
+                )
+            body.append(_as_le_f64(shared.transform))
+            body.append(_as_le_f64(shared.var_weights.T))  # [k][m]
     payload = b"".join(body)
     total = _HEADER.size + len(payload) + _TRAILER.size
     header = _HEADER.pack(
         MAGIC,
-        FORMAT_VERSION,
-        FLAG_VARIANCE if with_variance else 0,
+        FORMAT_VERSION if shared is None else SHARED_FORMAT_VERSION,
+        (FLAG_VARIANCE if with_variance else 0) | (0 if shared is None else FLAG_SHARED),
         total,
         kernel_id,
         d,
@@ -463,10 +488,10 @@ def _check_header(header: bytes | memoryview, name: str) -> tuple:
     magic, version, total = fields[0], fields[1], fields[3]
     if magic != MAGIC:
         raise ModelFileError(f"{name}: not a greedygp model file (bad magic {magic!r})")
-    if version != FORMAT_VERSION:
+    if version not in (FORMAT_VERSION, SHARED_FORMAT_VERSION):
         raise ModelFileError(
             f"{name}: unsupported format version {version} (this greedygp reads version "
-            f"{FORMAT_VERSION})"
+            f"{FORMAT_VERSION} and {SHARED_FORMAT_VERSION})"
         )
     if total < _HEADER.size + _TRAILER.size:
         raise ModelFileError(f"{name}: header declares only {total} bytes (corrupted)")
@@ -494,7 +519,9 @@ def decode_model(
         kernel_name = kernel_from_file_id(kernel).name
     except ValueError:
         raise ModelFileError(f"{name}: unknown kernel id {kernel}") from None
-    if flags & ~FLAG_VARIANCE or res0 or res1 or res2 or res3:
+    if bool(flags & FLAG_SHARED) != (version == SHARED_FORMAT_VERSION):
+        raise ModelFileError(f"{name}: format version {version} with flags {flags}")
+    if flags & ~(FLAG_VARIANCE | FLAG_SHARED) or res0 or res1 or res2 or res3:
         raise ModelFileError(f"{name}: unknown flags or non-zero reserved fields")
     if d < 1 or k < 1:
         raise ModelFileError(f"{name}: n_features={d}, n_outputs={k}; both must be >= 1")
@@ -542,11 +569,21 @@ def decode_model(
             if np.any(np.diag(chol_active) <= 0) or np.any(np.diag(chol_m) <= 0):
                 raise ModelFileError(f"{name}: output {j} has a Cholesky factor with diagonal <= 0")
         outputs.append(OutputPredictor(hyp, active, alpha, chol_active, chol_m, y_mean, y_scale))
+    shared = None
+    if flags & FLAG_SHARED:
+        _check_shared_outputs(outputs, name)
+        shared = SharedSection(None, None)
+        if flags & FLAG_VARIANCE:
+            m = outputs[0].n_active
+            shared.transform = reader.doubles(m * m, "shared transform").reshape(m, m)
+            shared.var_weights = reader.doubles(k * m, "shared var_weights").reshape(k, m).T.copy()
+            if np.any(shared.var_weights < 0):
+                raise ModelFileError(f"{name}: negative shared variance weight")
     if reader.pos != reader.end:
         raise ModelFileError(
             f"{name}: {reader.end - reader.pos} unexpected bytes before the trailer"
         )
-    return ModelFileContents(x_mean, x_scale, outputs, metadata)
+    return ModelFileContents(x_mean, x_scale, outputs, metadata, shared)
 
 
 def read_model(

@@ -69,7 +69,7 @@ from ._linalg import jittered_cholesky, solve_lower, solve_upper_from_lower, tol
 from ._optimize import guarded, hyperparameter_bounds, minimize_lbfgsb
 from .dtc import negative_log_likelihood
 from .kernels import Hyperparameters
-from .model_file import OutputPredictor
+from .predictor import OutputPredictor
 
 __all__ = [
     "ONLINE_LOCK",

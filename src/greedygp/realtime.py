@@ -33,6 +33,7 @@ __all__ = [
     "RealtimeError",
     "RealtimePredictor",
     "RealtimeUnavailableError",
+    "SharedRealtimePredictor",
     "header_path",
     "library_path",
 ]
@@ -515,5 +516,107 @@ class RealtimePredictor:
         if rc:
             self._raise(rc, int(failed.value) if rc in (11, 12) else None)
         if variance:
+            return mean, latent, noisy
+        return mean
+
+
+def _bind_shared(lib: ctypes.CDLL) -> ctypes.CDLL:
+    """Declare the ``greedygp_rt_shared.h`` functions on ``lib`` (once)."""
+    if getattr(lib, "_shared_bound", False):
+        return lib
+    P = ctypes.POINTER
+    for name in ("ggrt_shared_load_file", "ggrt_shared_load_memory"):
+        first = [ctypes.c_char_p] if name.endswith("file") else [_c_void_p, _c_size_t]
+        getattr(lib, name).argtypes = first + [
+            ctypes.c_uint, P(_c_void_p), ctypes.c_char_p, _c_size_t
+        ]
+        getattr(lib, name).restype = ctypes.c_int
+    lib.ggrt_shared_free.argtypes = [_c_void_p]
+    lib.ggrt_shared_free.restype = None
+    for name in ("n_features", "n_outputs", "n_active", "workspace_size"):
+        getattr(lib, f"ggrt_shared_{name}").argtypes = [_c_void_p]
+        getattr(lib, f"ggrt_shared_{name}").restype = _c_size_t
+    lib.ggrt_shared_has_variance.argtypes = [_c_void_p]
+    lib.ggrt_shared_has_variance.restype = ctypes.c_int
+    lib.ggrt_shared_predict.argtypes = [_c_void_p] * 6 + [_c_size_t]
+    lib.ggrt_shared_predict.restype = ctypes.c_int
+    lib._shared_bound = True
+    return lib
+
+
+class SharedRealtimePredictor:
+    """A shared-kernel multi-output model file (format version 2) in ``greedygp_rt_shared``.
+
+    The variance of every output comes from one ``m x m`` product (``G r``) and
+    ``O(m)`` per output (``csrc/include/greedygp_rt_shared.h``). One instance is for
+    one thread (it owns its workspace).
+
+    Parameters
+    ----------
+    path : str or path-like
+        A file saved by ``SparseGPRegressor(multi_output="shared").save``.
+    float32 : bool, default False
+        Keep ``G`` in float32 (``GGRT_SHARED_LOAD_FLOAT32``): half the memory traffic
+        of the variance, relative variance error of order 1e-6.
+
+    Attributes
+    ----------
+    n_features, n_outputs, n_active : int
+    has_variance : bool
+    """
+
+    def __init__(self, path: str | os.PathLike, float32: bool = False):
+        lib = _bind_shared(_load_library())
+        handle = _c_void_p()
+        err = ctypes.create_string_buffer(_ERR_LEN)
+        rc = lib.ggrt_shared_load_file(
+            os.fsencode(os.fspath(path)), 1 if float32 else 0, ctypes.byref(handle), err, _ERR_LEN
+        )
+        if rc:
+            raise RealtimeError(rc, f"{os.fspath(path)}: {err.value.decode(errors='replace')}")
+        self._lib, self._handle = lib, handle.value
+        self.n_features = int(lib.ggrt_shared_n_features(self._handle))
+        self.n_outputs = int(lib.ggrt_shared_n_outputs(self._handle))
+        self.n_active = int(lib.ggrt_shared_n_active(self._handle))
+        self.has_variance = bool(lib.ggrt_shared_has_variance(self._handle))
+        self._work_len = int(lib.ggrt_shared_workspace_size(self._handle))
+        self._work = np.zeros(max(self._work_len, 1))
+
+    def close(self) -> None:
+        """Free the C model (idempotent)."""
+        handle, self._handle = getattr(self, "_handle", None), None
+        if handle:
+            self._lib.ggrt_shared_free(handle)
+
+    def __del__(self) -> None:
+        self.close()
+
+    def __reduce__(self):
+        raise TypeError("a loaded C model cannot be pickled")
+
+    def predict(
+        self, x: np.ndarray, variance: bool = False
+    ) -> np.ndarray | tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Means [k] (and latent and noisy variances [k]) for one raw input ``x`` [d]."""
+        if not self._handle:
+            raise ValueError("this SharedRealtimePredictor has been closed")
+        xa = np.ascontiguousarray(x, dtype=np.float64)
+        if xa.shape != (self.n_features,):
+            raise ValueError(f"x has shape {xa.shape}, expected ({self.n_features},)")
+        mean = np.empty(self.n_outputs)
+        latent = np.empty(self.n_outputs) if variance else None
+        noisy = np.empty(self.n_outputs) if variance else None
+        rc = self._lib.ggrt_shared_predict(
+            self._handle,
+            xa.ctypes.data,
+            mean.ctypes.data,
+            None if latent is None else latent.ctypes.data,
+            None if noisy is None else noisy.ctypes.data,
+            self._work.ctypes.data,
+            self._work_len,
+        )
+        if rc:
+            raise RealtimeError(rc, self._lib.ggrt_strerror(rc).decode())
+        if latent is not None and noisy is not None:
             return mean, latent, noisy
         return mean
