@@ -35,8 +35,9 @@ import numpy as np
 import greedygp
 from examples.pr2.arm import build_arm, nominal_arm
 from examples.pr2.collect import collect
-from examples.pr2.learn import nmse, nominal_predict
+from examples.pr2.learn import nominal_predict
 from examples.pr2.sensing import SensingModel
+from greedygp.datasets import nmse
 
 
 def _commit() -> str:

@@ -35,9 +35,10 @@ from pathlib import Path
 
 import numpy as np
 
+from greedygp.datasets import nmse
+
 from .pr2.arm import JOINT_SHORT, build_arm
 from .pr2.collect import Dataset, collect
-from .pr2.learn import nmse
 from .pr2.sensing import SensingModel
 
 METHODS = ("me", "random", "sod")

@@ -18,6 +18,7 @@ from greedygp.datasets import (
     load_npz,
     load_sarcos,
     nmse,
+    read_table,
 )
 
 _HAVE_DATA = (data_root() / "Sarcos_data.mat").is_file()
@@ -106,6 +107,82 @@ def test_dedup_and_nmse():
     y = np.array([1.0, 2.0, 3.0, 4.0])
     assert nmse(y, y) == 0.0
     assert nmse(y, np.full(4, y.mean())) == pytest.approx(1.0)
+
+
+def test_nmse_per_column_against_its_definition():
+    rng = np.random.default_rng(3)
+    Y, P = rng.normal(size=(50, 3)), rng.normal(size=(50, 3))
+    by_hand = [np.mean((Y[:, j] - P[:, j]) ** 2) / np.var(Y[:, j]) for j in range(3)]
+    np.testing.assert_allclose(nmse(Y, P), by_hand, rtol=1e-14)
+    with pytest.raises(ValueError, match="shape mismatch"):
+        nmse(np.zeros((3, 2)), np.zeros((3, 1)))
+    with pytest.raises(ValueError, match="constant column"):
+        nmse(np.column_stack([Y[:, 0], np.ones(50)]), P[:, :2])
+    with pytest.raises(ValueError, match="n > 0"):
+        nmse(np.zeros((0, 2)), np.zeros((0, 2)))
+
+
+def test_data_root_order_argument_then_env_then_checkout(tmp_path, monkeypatch):
+    import greedygp.datasets as datasets
+
+    monkeypatch.delenv(DATA_ENV, raising=False)
+    checkout = datasets._source_checkout()
+    if checkout is not None:  # a development install: ../shared/data beside the checkout
+        assert data_root(collection="barrett_ias") == (
+            checkout.parent / "shared" / "data" / "barrett_ias")
+    assert data_root(tmp_path / "given") == tmp_path / "given"
+    monkeypatch.setenv(DATA_ENV, str(tmp_path))
+    assert data_root() == tmp_path
+    (tmp_path / "barrett_ias").mkdir()  # one variable for both collections
+    assert data_root(collection="barrett_ias") == tmp_path / "barrett_ias"
+    assert data_root(collection="sarcos_lgp") == tmp_path
+    assert data_root(tmp_path / "given") == tmp_path / "given"
+    # an installed copy (not a source checkout) has no default: the error names all three
+    monkeypatch.delenv(DATA_ENV)
+    monkeypatch.setattr(datasets, "_source_checkout", lambda: None)
+    with pytest.raises(DatasetNotFoundError) as info:
+        data_root()
+    message = str(info.value)
+    assert "root=" in message and DATA_ENV in message and "../shared/data/sarcos_lgp" in message
+    assert load_sarcos("real", root=_write_sarcos(tmp_path)).X_train.shape == (30, 4)
+
+
+def _write_sarcos(folder):
+    rng = np.random.default_rng(0)
+    X, Y = _fake(rng, 30)
+    savemat(folder / "Sarcos_data.mat", {"X_train": X, "Y_train": Y, "X_test": X[:5],
+                                         "Y_test": Y[:5]})
+    return folder
+
+
+def test_read_table_reads_csv_npz_and_mat_alike(tmp_path):
+    rng = np.random.default_rng(4)
+    A = rng.normal(size=(12, 3))
+    np.savetxt(tmp_path / "named.csv", A, delimiter=",", header="a,b,c", comments="")
+    np.savetxt(tmp_path / "plain.csv", A, delimiter=",")
+    np.savetxt(tmp_path / "tabs.txt", A, delimiter="\t")
+    np.savez(tmp_path / "t.npz", A=A)
+    savemat(tmp_path / "t.mat", {"A": A, "v": A[:, :1]})
+    table, names = read_table(tmp_path / "named.csv")
+    np.testing.assert_allclose(table, A, rtol=1e-15)
+    assert names == ["a", "b", "c"]
+    assert read_table(tmp_path / "plain.csv")[1] is None
+    np.testing.assert_allclose(read_table(tmp_path / "tabs.txt", delimiter="\t")[0], A)
+    np.testing.assert_array_equal(read_table(tmp_path / "t.npz")[0], A)
+    np.testing.assert_array_equal(read_table(tmp_path / "t.mat", "A")[0], A)
+    assert read_table(tmp_path / "t.mat", "v")[0].shape == (12, 1)
+    with pytest.raises(ValueError, match="holds arrays"):
+        read_table(tmp_path / "t.mat")
+    with pytest.raises(ValueError, match="no array 'B'"):
+        read_table(tmp_path / "t.npz", "B")
+    with pytest.raises(DatasetNotFoundError, match="no such file"):
+        read_table(tmp_path / "absent.csv")
+    (tmp_path / "words.csv").write_text("a,b\n1,x\n")
+    with pytest.raises(ValueError, match="not a numeric CSV table"):
+        read_table(tmp_path / "words.csv")
+    (tmp_path / "broken.mat").write_bytes(b"not a MAT file at all" * 10)
+    with pytest.raises(ValueError, match="cannot read MAT file"):
+        read_table(tmp_path / "broken.mat")
 
 
 _HAVE_BARRETT = (data_root(collection="barrett_ias") / "Real_Barrett_data.mat").is_file()

@@ -30,7 +30,6 @@ from examples.pr2.control import (  # noqa: E402
     Push,
     run_tracking,
 )
-from examples.pr2.learn import nmse  # noqa: E402
 from examples.pr2.sensing import PR2_REDUCTION, SensingModel  # noqa: E402
 from examples.pr2.trajectories import SHAPES, ik_position, make_trajectory  # noqa: E402
 
@@ -173,8 +172,6 @@ def test_bad_inputs_raise(arm):
         build_arm(friction=np.ones(3))
     with pytest.raises(ValueError):
         collect(arm, 0)
-    with pytest.raises(ValueError):
-        nmse(np.zeros((3, 2)), np.zeros((3, 1)))
 
 
 def test_tiny_pipeline_smoke(tmp_path):

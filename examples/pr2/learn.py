@@ -21,25 +21,6 @@ from tqdm.auto import tqdm
 from .arm import ARM_JOINTS, Pr2Arm, inverse_dynamics
 
 
-def nmse(y_true: np.ndarray, y_pred: np.ndarray) -> np.ndarray:
-    """Normalised mean squared error per column: MSE / variance of ``y_true``.
-
-    Parameters
-    ----------
-    y_true, y_pred : ndarray, shape (n, k)
-
-    Returns
-    -------
-    ndarray, shape (k,)
-    """
-    y_true = np.asarray(y_true, dtype=np.float64)
-    y_pred = np.asarray(y_pred, dtype=np.float64)
-    if y_true.shape != y_pred.shape:
-        raise ValueError(f"shape mismatch {y_true.shape} vs {y_pred.shape}")
-    var = y_true.var(axis=0)
-    return np.mean((y_true - y_pred) ** 2, axis=0) / np.maximum(var, 1e-300)
-
-
 @dataclass
 class FitReport:
     """Training summary.
@@ -365,7 +346,6 @@ __all__ = [
     "JointPriorMean",
     "RigidBodyPriorMean",
     "fit_inverse_dynamics",
-    "nmse",
     "nominal_predict",
     "time_per_cycle",
 ]

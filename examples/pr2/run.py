@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from greedygp._machine import machine_info as _machine_info
+from greedygp.datasets import nmse
 
 from .arm import ARM_JOINTS, JOINT_SHORT, Pr2Arm, build_arm, nominal_arm
 from .collect import SIGNALS, Dataset, collect
@@ -44,7 +45,7 @@ from .control import (
     TrackingResult,
     run_tracking,
 )
-from .learn import GPFeedforward, RigidBodyPriorMean, fit_inverse_dynamics, nmse, nominal_predict
+from .learn import GPFeedforward, RigidBodyPriorMean, fit_inverse_dynamics, nominal_predict
 from .sensing import SensingModel
 from .trajectories import SHAPES, JointTrajectory, make_trajectory
 
@@ -203,8 +204,9 @@ def _plots(out: Path, rmse_rows, share_rows, paths, comp_rows, lat, controllers,
     fig, axes = plt.subplots(1, len(SHAPES), figsize=(4.2 * len(SHAPES), 4.2), squeeze=False)
     for ax, shape in zip(axes[0], SHAPES, strict=True):
         first = True
-        for ctrl, style in (("gp_low", "-"), ("gp_prior_low", "--"),
-                            ("gp_truth_low", "-."), ("pd_low", ":"), ("pd_high", (0, (5, 2, 1, 2, 1, 2)))):
+        dash_dot_dot = (0, (5, 2, 1, 2, 1, 2))
+        for ctrl, style in (("gp_low", "-"), ("gp_prior_low", "--"), ("gp_truth_low", "-."),
+                            ("pd_low", ":"), ("pd_high", dash_dot_dot)):
             res = paths.get((shape, rate, ctrl))
             if res is None:
                 continue

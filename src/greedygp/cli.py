@@ -22,6 +22,7 @@ from . import __version__
 from ._gpr import FitProgressBar
 from .base import load
 from .criteria import CRITERIA
+from .datasets import DatasetNotFoundError, nmse, read_table
 from .em import Progress
 from .estimator import SparseGPRegressor
 from .model_file import ModelFileError, is_model_file, read_model, write_atomically
@@ -39,79 +40,6 @@ _COLUMN_OPTIONS = ("--targets", "--inputs")
 
 
 # ----------------------------------------------------------------------- data
-def read_table(path: str | Path, key: str | None = None) -> tuple[np.ndarray, list[str] | None]:
-    """Read a numeric table from CSV, NPZ or MAT.
-
-    Parameters
-    ----------
-    path : path
-        ``.csv``/``.txt`` (comma-separated; an optional header row of column
-        names), ``.npz`` or ``.mat``.
-    key : str or None
-        For NPZ/MAT, the array to read (``None``: the only 2-D array there is).
-
-    Returns
-    -------
-    table : ndarray of shape (n, k)
-    names : list of str or None
-        Column names from a CSV header.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise CLIError(f"{path}: no such file")
-    suffix = path.suffix.lower()
-    if suffix in (".npz", ".mat"):
-        try:
-            if suffix == ".npz":
-                with np.load(path, allow_pickle=False) as archive:
-                    arrays = {k: archive[k] for k in archive.files}
-            else:
-                from scipy.io import loadmat
-
-                arrays = {k: v for k, v in loadmat(path).items() if not k.startswith("__")}
-        except Exception as exc:  # zip/MAT parsers raise many types
-            raise CLIError(f"{path}: cannot read {suffix[1:].upper()} file ({exc})") from None
-        if key is None:
-            tables = [k for k, v in arrays.items() if np.ndim(v) in (1, 2)]
-            if len(tables) != 1:
-                raise CLIError(
-                    f"{path}: holds arrays {sorted(arrays)}; choose one with --x-key/--y-key"
-                )
-            key = tables[0]
-        if key not in arrays:
-            raise CLIError(f"{path}: no array {key!r}; it holds {sorted(arrays)}")
-        table = np.asarray(arrays[key])
-        if not np.issubdtype(table.dtype, np.number) or np.iscomplexobj(table):
-            raise CLIError(f"{path}: array {key!r} is not real numbers (dtype {table.dtype})")
-        if table.ndim not in (1, 2):
-            raise CLIError(
-                f"{path}: array {key!r} has shape {table.shape}; a table must be 1-D or 2-D"
-            )
-        if table.shape[0] == 0 or table.size == 0:
-            raise CLIError(f"{path}: array {key!r} has no data rows")
-        return table.reshape(table.shape[0], -1).astype(np.float64), None
-    try:
-        with path.open() as handle:
-            first = handle.readline()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise CLIError(f"{path}: cannot read as text ({exc})") from None
-    cells = [c.strip() for c in first.strip().split(",")]
-    try:
-        [float(c) for c in cells]
-        names, skip = None, 0
-    except ValueError:
-        names, skip = cells, 1
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)  # "input contained no data"
-            table = np.loadtxt(path, delimiter=",", skiprows=skip, ndmin=2, dtype=np.float64)
-    except ValueError as exc:
-        raise CLIError(f"{path}: not a numeric CSV table ({exc})") from None
-    if table.size == 0:
-        raise CLIError(f"{path}: no data rows")
-    return table, names
-
-
 def select_columns(table: np.ndarray, spec: str, names: list[str] | None, what: str) -> np.ndarray:
     """Columns of ``table`` chosen by ``spec``: ``"0:21"``, ``"-7:"``, ``"3,5,9"`` or names.
 
@@ -530,8 +458,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
         finally:
             bars.close()
         elapsed = time.perf_counter() - start
-        nmse = np.mean((model.predict(Xt) - Yt) ** 2, axis=0) / np.var(Yt, axis=0)
-        results[criterion] = (nmse, elapsed)
+        prediction = np.asarray(model.predict(Xt)).reshape(Yt.shape)
+        results[criterion] = (np.atleast_1d(nmse(Yt, prediction)), elapsed)
     print(f"{'output':<8}{'NMSE me':>12}{'NMSE random':>14}{'random/me':>11}")
     for j in range(Y.shape[1]):
         me, rnd = results["me"][0][j], results["random"][0][j]
@@ -706,7 +634,7 @@ def main(argv: list[str] | None = None) -> int:
         return args.func(args)
     try:
         return args.func(args)
-    except (CLIError, ModelFileError, ValueError) as exc:
+    except (CLIError, ModelFileError, ValueError, DatasetNotFoundError) as exc:
         _error(exc)
         return 2
     except BrokenPipeError:

@@ -12,18 +12,21 @@
   all rows (the full GPR).
 * :func:`load_gpml_sarcos` — the GPML-book layout (``sarcos_inv.mat`` /
   ``sarcos_inv_test.mat``: one matrix each, 21 input columns then 7 torques).
-* :func:`load_csv`, :func:`load_npz` — generic tables.
+* :func:`load_csv`, :func:`load_npz` — generic tables; :func:`read_table` — one
+  numeric table from CSV, NPZ or MAT (the reader behind them and the CLI).
 * :func:`deduplicate_test` — removes test rows whose inputs also occur in the
   training set (about half of real SARCOS's test rows, 90% of SL SARCOS's).
+* :func:`nmse` — the normalised mean squared error every benchmark reports.
 
-The default directory is ``../shared/data/sarcos_lgp`` next to the repository
-(``../shared/data/barrett_ias`` for the Barrett files); ``$GREEDYGP_DATA`` or the
-``root`` argument overrides it.
+Where the files are (:func:`data_root`): the ``root`` argument, else the folder
+``$GREEDYGP_DATA`` names, else, only when greedygp is imported from a source
+checkout, ``../shared/data/<collection>`` beside the checkout.
 """
 
 from __future__ import annotations
 
 import os
+import warnings
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -42,6 +45,7 @@ __all__ = [
     "load_npz",
     "load_sarcos",
     "nmse",
+    "read_table",
 ]
 
 #: environment variable naming the data directory
@@ -55,7 +59,8 @@ _WHERE = (
     "Nguyen-Tuong, Seeger & Peters, 'Model learning with local Gaussian process "
     "regression' (2009), distributed by the IAS group at TU Darmstadt; the GPML layout "
     "(sarcos_inv.mat, sarcos_inv_test.mat) is at https://gaussianprocess.org/gpml/data/. "
-    f"Put them in one directory and pass root=... or set ${DATA_ENV}."
+    f"Put them in one directory and pass root=... or set ${DATA_ENV} to it (in a source "
+    "checkout, ../shared/data/<collection> beside the checkout is the default)."
 )
 
 
@@ -107,17 +112,60 @@ class Dataset:
         return replace(self, X_train=self.X_train[idx], Y_train=self.Y_train[idx])
 
 
+def _source_checkout() -> Path | None:
+    """The repository root when greedygp is imported from a source checkout, else None.
+
+    A checkout holds this file as ``<root>/src/greedygp/datasets.py`` beside
+    ``<root>/pyproject.toml``; an installed wheel does not.
+    """
+    package = Path(__file__).resolve().parent
+    root = package.parents[1]
+    if package.parent.name == "src" and (root / "pyproject.toml").is_file():
+        return root
+    return None
+
+
 def data_root(root: str | os.PathLike | None = None, collection: str = "sarcos_lgp") -> Path:
-    """The data directory: ``root``, else ``$GREEDYGP_DATA``, else
-    ``../shared/data/<collection>`` relative to the repository root
-    (``collection``: ``"sarcos_lgp"`` or ``"barrett_ias"``)."""
+    """The folder holding the data files of ``collection``.
+
+    Looked up in this order:
+
+    1. ``root``, when given;
+    2. ``$GREEDYGP_DATA``: the folder it names, or its ``<collection>`` subfolder
+       where there is one (so one variable serves both collections);
+    3. only when greedygp is imported from a source checkout (a development
+       install): ``../shared/data/<collection>`` beside the checkout.
+
+    Parameters
+    ----------
+    root : path or None
+    collection : {"sarcos_lgp", "barrett_ias"}
+        The SARCOS or the Barrett WAM files.
+
+    Returns
+    -------
+    Path
+        The folder (whether the files are there is checked by the loaders).
+
+    Raises
+    ------
+    DatasetNotFoundError
+        No ``root``, no ``$GREEDYGP_DATA`` and not a source checkout; the message
+        names the three ways to say where the data are.
+    """
     if root is not None:
         return Path(root)
     env = os.environ.get(DATA_ENV)
     if env:
-        return Path(env)
-    repo = Path(__file__).resolve().parents[2]
-    return repo.parent / "shared" / "data" / collection
+        base = Path(env)
+        return base / collection if (base / collection).is_dir() else base
+    checkout = _source_checkout()
+    if checkout is not None:
+        return checkout.parent / "shared" / "data" / collection
+    raise DatasetNotFoundError(
+        f"no data folder for {collection!r}: pass root=..., set ${DATA_ENV}, or run from a "
+        f"source checkout with the files in ../shared/data/{collection}. {_WHERE}"
+    )
 
 
 def _require(path: Path) -> Path:
@@ -270,6 +318,120 @@ def load_npz(path: str | os.PathLike) -> Dataset:
     return Dataset(p.stem, X, Y, Xt, Yt, str(p))
 
 
+def _read_arrays(path: Path) -> dict[str, np.ndarray]:
+    """The arrays of an NPZ or MAT file by name (MAT's ``__header__`` entries dropped)."""
+    suffix = path.suffix.lower()
+    try:
+        if suffix == ".npz":
+            with np.load(path, allow_pickle=False) as archive:
+                return {k: archive[k] for k in archive.files}
+        return {k: v for k, v in _loadmat(path).items() if not k.startswith("__")}
+    except ValueError as exc:
+        if "v7.3" in str(exc):
+            raise
+        raise ValueError(f"{path}: cannot read {suffix[1:].upper()} file ({exc})") from None
+    except Exception as exc:  # noqa: BLE001 - zip and MAT parsers raise many types
+        raise ValueError(f"{path}: cannot read {suffix[1:].upper()} file ({exc})") from None
+
+
+def _array_table(path: Path, key: str | None) -> np.ndarray:
+    """Array ``key`` (or the only 1-D/2-D one) of an NPZ or MAT file as a (n, k) table."""
+    arrays = _read_arrays(path)
+    if key is None:
+        tables = [k for k, v in arrays.items() if np.ndim(v) in (1, 2)]
+        if len(tables) != 1:
+            raise ValueError(
+                f"{path}: holds arrays {sorted(arrays)}; choose one with --x-key/--y-key"
+            )
+        key = tables[0]
+    if key not in arrays:
+        raise ValueError(f"{path}: no array {key!r}; it holds {sorted(arrays)}")
+    table = np.asarray(arrays[key])
+    if not np.issubdtype(table.dtype, np.number) or np.iscomplexobj(table):
+        raise ValueError(f"{path}: array {key!r} is not real numbers (dtype {table.dtype})")
+    if table.ndim not in (1, 2):
+        raise ValueError(
+            f"{path}: array {key!r} has shape {table.shape}; a table must be 1-D or 2-D"
+        )
+    if table.shape[0] == 0 or table.size == 0:
+        raise ValueError(f"{path}: array {key!r} has no data rows")
+    return table.reshape(table.shape[0], -1).astype(np.float64)
+
+
+def _csv_table(
+    path: Path, delimiter: str, skip_header: int | None
+) -> tuple[np.ndarray, list[str] | None]:
+    """A delimited text table and its header's column names (None without a header)."""
+    try:
+        with path.open() as handle:
+            first = handle.readline()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path}: cannot read as text ({exc})") from None
+    cells = [c.strip() for c in first.strip().split(delimiter)]
+    if skip_header is None:
+        try:
+            [float(c) for c in cells if c]
+            names, skip = None, 0
+        except ValueError:
+            names, skip = cells, 1
+    else:
+        names, skip = (cells if skip_header == 1 else None), skip_header
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # "input contained no data"
+            table = np.loadtxt(path, delimiter=delimiter, skiprows=skip, ndmin=2,
+                               dtype=np.float64)
+    except ValueError as exc:
+        raise ValueError(f"{path}: not a numeric CSV table ({exc})") from None
+    if table.size == 0:
+        raise ValueError(f"{path}: no data rows")
+    return table, names
+
+
+def read_table(
+    path: str | os.PathLike,
+    key: str | None = None,
+    *,
+    delimiter: str = ",",
+    skip_header: int | None = None,
+) -> tuple[np.ndarray, list[str] | None]:
+    """Read one numeric table from CSV, NPZ or MAT.
+
+    Parameters
+    ----------
+    path : path
+        ``.npz`` or ``.mat`` (MATLAB up to v7; v7.3 files are refused with a
+        hint), anything else is read as delimited text with an optional header
+        row of column names.
+    key : str or None
+        NPZ/MAT: the array to read (``None``: the only 1-D or 2-D array there is).
+    delimiter : str
+        Text files: the column separator.
+    skip_header : int or None
+        Text files: header lines to skip; ``None`` skips one line if the first one
+        is not numeric (its cells are then the column names).
+
+    Returns
+    -------
+    table : ndarray of shape (n, k), float64
+    names : list of str or None
+        The column names of a text file's header row.
+
+    Raises
+    ------
+    DatasetNotFoundError
+        ``path`` is not a file.
+    ValueError
+        The file is not a numeric table; the message names the file and why.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetNotFoundError(f"{path}: no such file")
+    if path.suffix.lower() in (".npz", ".mat"):
+        return _array_table(path, key), None
+    return _csv_table(path, delimiter, skip_header)
+
+
 def load_csv(
     train: str | os.PathLike,
     test: str | os.PathLike,
@@ -290,15 +452,7 @@ def load_csv(
     arrays = []
     for path in (train, test):
         p = _require(Path(path))
-        skip = skip_header
-        if skip is None:
-            first = p.open().readline()
-            try:
-                [float(v) for v in first.strip().split(delimiter) if v.strip()]
-                skip = 0
-            except ValueError:
-                skip = 1
-        A = np.loadtxt(p, delimiter=delimiter, skiprows=skip, ndmin=2, dtype=np.float64)
+        A, _ = _csv_table(p, delimiter, skip_header)
         if A.shape[1] <= n_targets:
             raise ValueError(f"{p}: {A.shape[1]} columns, need more than n_targets={n_targets}")
         arrays.append(A)
@@ -338,8 +492,31 @@ def deduplicate_test(
 
 
 def nmse(y_true: np.ndarray, y_pred: np.ndarray) -> np.ndarray | float:
-    """Normalized MSE, ``mean((y - y_hat)^2) / var(y)`` per column (DESIGN §6)."""
+    """Normalised mean squared error per column, ``mean((y - y_hat)^2) / var(y)`` (DESIGN §6).
+
+    Parameters
+    ----------
+    y_true, y_pred : ndarray of shape (n,) or (n, k)
+        Same shape.
+
+    Returns
+    -------
+    float (1-D inputs) or ndarray of shape (k,)
+
+    Raises
+    ------
+    ValueError
+        The shapes differ, there are no rows, or a column of ``y_true`` is constant
+        (its NMSE is undefined).
+    """
     y_true = np.asarray(y_true, dtype=np.float64)
     y_pred = np.asarray(y_pred, dtype=np.float64)
-    err = np.mean((y_true - y_pred) ** 2, axis=0) / np.var(y_true, axis=0)
+    if y_true.shape != y_pred.shape:
+        raise ValueError(f"nmse: shape mismatch, y_true {y_true.shape} vs y_pred {y_pred.shape}")
+    if y_true.ndim not in (1, 2) or y_true.shape[0] == 0:
+        raise ValueError(f"nmse: expected (n,) or (n, k) with n > 0, got {y_true.shape}")
+    var = np.var(y_true, axis=0)
+    if np.any(var == 0):
+        raise ValueError("nmse: y_true has a constant column; its NMSE is undefined")
+    err = np.mean((y_true - y_pred) ** 2, axis=0) / var
     return float(err) if np.ndim(err) == 0 else err
