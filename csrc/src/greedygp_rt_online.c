@@ -1,18 +1,27 @@
 /*
  * greedygp_rt_online: online DTC updates with a fixed active set (see the header).
  *
+ * State. Per output the update keeps R = L L_M (lower, the Cholesky factor of
+ * sn2 K_I + K_I,X K_X,I) and b = L_M^-1 V y = R^-1 K_I,X y instead of L_M: a new row
+ * then rotates k_I(x) into R directly, with no solve with L, and the predictive mean
+ * needs one solve, u = R^-1 k*, mean = u . b. L is read only for the variance's
+ * prior term ||L^-1 k*||^2. The file keeps L_M and alpha = R^-T b: load forms
+ * R = L L_M, save solves L_M = L^-1 R (both O(m^3), outside the control path).
+ *
  * Storage. Every triangular matrix here is lower triangular, packed by columns:
  * column j (entries j..m-1) starts at col_start(m, j) = j (2m - j + 1) / 2, so the
  * forward solves, the Givens sweep and the back solves all run down contiguous
  * columns. The model file packs by rows; load and save convert.
  *
- * Publication (per output). copies[0 .. n_copies-1] each hold (L_M, b, a); `current`
+ * Publication (per output). copies[0 .. n_copies-1] each hold (R, b); `current`
  * names the one readers use. A reader pins copy i (pins[i] += 1) and keeps it only
  * if `current` is still i afterwards; a writer fills a copy that is neither current
  * nor pinned and then stores `current`. All these atomics are sequentially
  * consistent, which makes the pin check and the writer's choice exclusive.
- * Forgetting < 1 keeps S, r in three copies the same way: the writer writes a copy
- * that is neither `s_current` nor `s_pinned` (the one the refresher reads).
+ * Forgetting < 1 keeps S = V Lambda V^T and r = V Lambda y (the V form of
+ * greedygp.online, so that the refresh factors sn2 I + S as Python does) in three
+ * copies the same way: the writer writes a copy that is neither `s_current` nor
+ * `s_pinned` (the one the refresher reads); the refresh publishes R = L L_M.
  */
 #include "greedygp_rt_online.h"
 #include "ggrt_crc32.h"
@@ -39,24 +48,24 @@
 #define STACK_D 64
 
 typedef struct {
-    double *chol_m; /* L_M, packed by columns */
-    double *b;      /* [m], L_M^-1 r */
+    double *chol; /* R = L L_M, packed by columns */
+    double *b;    /* [m], R^-1 K_I,X y = L_M^-1 V y */
 } online_copy;
 
 typedef struct {
     size_t m;
     double y_mean, y_scale, sf2, sn2;
     double *inv_ell;    /* [d] */
-    double *scaled_act; /* [m][d] active inputs / ell */
-    double *chol_act;   /* L, packed by columns */
+    double *act_by_feature; /* [d][m] active inputs / ell, one feature after another */
+    double *chol_act;       /* L, packed by columns */
     size_t n_copies;
     online_copy *copies;
     _Atomic size_t current;
     _Atomic unsigned *pins;
-    double *S[3], *r[3]; /* forgetting < 1: S packed by columns, r [m] */
-    _Atomic size_t s_current, s_pinned;
-    double *writer_work; /* [2m + d]: the update's v and the step's prediction vector */
+    double *S[3], *r[3]; /* forgetting < 1: S = V Lambda V^T packed by columns, r [m] */
     double *refresh_work; /* [m] */
+    _Atomic size_t s_current, s_pinned;
+    double *writer_work;  /* [3m]: the update's k, the step's k* and L^-1 k* */
     size_t off_alpha, off_chol_m; /* byte offsets in the loaded file */
 } online_output;
 
@@ -100,41 +109,30 @@ static double read_f64(const unsigned char *p) {
 }
 
 /* ------------------------------------------------------------ linear algebra */
-/* x <- L^-1 x, L packed by columns */
+/* x <- A22^-1 x for the trailing block A22 = A[j0:, j0:] of A (lower, packed by
+ * columns); x [m - j0] holds rows j0..m-1 */
 ONLINE_HOT
-static void forward_solve(const double *L, size_t m, double *x) {
-    for (size_t j = 0; j < m; j++) {
-        const double *col = L + col_start(m, j);
-        double xj = x[j] / col[0];
-        x[j] = xj;
-        for (size_t i = 1; i < m - j; i++) x[j + i] -= col[i] * xj;
+static void forward_solve_from(const double *restrict A, size_t m, size_t j0,
+                               double *restrict x) {
+    for (size_t j = j0; j < m; j++) {
+        const double *restrict col = A + col_start(m, j);
+        double *restrict xs = x + (j - j0);
+        const double xj = xs[0] / col[0];
+        xs[0] = xj;
+        for (size_t i = 1; i < m - j; i++) xs[i] -= col[i] * xj;
     }
 }
 
-/* x <- L^-T x */
-ONLINE_HOT
-static void back_solve_transposed(const double *L, size_t m, double *x) {
-    for (size_t jj = m; jj-- > 0;) {
-        const double *col = L + col_start(m, jj);
-        double s = x[jj];
-        for (size_t i = 1; i < m - jj; i++) s -= col[i] * x[jj + i];
-        x[jj] = s / col[0];
-    }
-}
+/* x <- A^-1 x */
+static void forward_solve(const double *A, size_t m, double *x) { forward_solve_from(A, m, 0, x); }
 
-/* alpha = L^-T L_M^-T b, into out [m] (save only; updates keep b) */
-static void prediction_vector(const online_output *o, const online_copy *c, double *out) {
-    memcpy(out, c->b, o->m * sizeof(double));
-    back_solve_transposed(c->chol_m, o->m, out);
-    back_solve_transposed(o->chol_act, o->m, out);
-}
-
-/* x <- L^-1 x and y <- L^-1 y in one pass over L */
+/* x <- A^-1 x and y <- A^-1 y in one pass over A */
 ONLINE_HOT
-static void forward_solve2(const double *L, size_t m, double *x, double *y) {
+static void forward_solve2(const double *restrict A, size_t m, double *restrict x,
+                           double *restrict y) {
     for (size_t j = 0; j < m; j++) {
-        const double *col = L + col_start(m, j);
-        double xj = x[j] / col[0], yj = y[j] / col[0];
+        const double *restrict col = A + col_start(m, j);
+        const double xj = x[j] / col[0], yj = y[j] / col[0];
         x[j] = xj;
         y[j] = yj;
         for (size_t i = 1; i < m - j; i++) {
@@ -144,9 +142,26 @@ static void forward_solve2(const double *L, size_t m, double *x, double *y) {
     }
 }
 
+/* x <- A^-T x */
+ONLINE_HOT
+static void back_solve_transposed(const double *restrict A, size_t m, double *restrict x) {
+    for (size_t jj = m; jj-- > 0;) {
+        const double *restrict col = A + col_start(m, jj);
+        double s = x[jj];
+        for (size_t i = 1; i < m - jj; i++) s -= col[i] * x[jj + i];
+        x[jj] = s / col[0];
+    }
+}
+
 static double sum_squares(const double *x, size_t m) {
     double s = 0.0;
     for (size_t i = 0; i < m; i++) s += x[i] * x[i];
+    return s;
+}
+
+static double dot(const double *x, const double *y, size_t m) {
+    double s = 0.0;
+    for (size_t i = 0; i < m; i++) s += x[i] * y[i];
     return s;
 }
 
@@ -160,26 +175,73 @@ static int cholesky_in_place(double *A, size_t m) {
         col[0] = ljj;
         for (size_t i = 1; i < m - j; i++) col[i] /= ljj;
         for (size_t kk = j + 1; kk < m; kk++) {
-            double *target = A + col_start(m, kk);
-            double f = col[kk - j];
-            for (size_t i = 0; i < m - kk; i++) target[i] -= f * col[kk - j + i];
+            double *restrict target = A + col_start(m, kk);
+            const double *restrict src = col + (kk - j);
+            double f = src[0];
+            for (size_t i = 0; i < m - kk; i++) target[i] -= f * src[i];
         }
     }
     return 0;
 }
 
-/* k_i = sf2 exp(-0.5 ||z/ell - a_i/ell||^2) for standardised z */
+/* out <- A A^T (lower part, packed by columns), A lower; load time only */
 ONLINE_HOT
-static void kernel_vector(const online_output *o, size_t d, const double *z, double *kvec) {
-    for (size_t i = 0; i < o->m; i++) {
-        const double *a = o->scaled_act + i * d;
-        double s = 0.0;
-        for (size_t c = 0; c < d; c++) {
-            double t = z[c] * o->inv_ell[c] - a[c];
-            s += t * t;
+static void lower_gram(const double *restrict A, size_t m, double *restrict out) {
+    memset(out, 0, col_start(m, m) * sizeof(double));
+    for (size_t t = 0; t < m; t++) {
+        const double *restrict at = A + col_start(m, t); /* rows t..m-1 of column t */
+        for (size_t c = t; c < m; c++) {
+            const double f = at[c - t];
+            double *restrict oc = out + col_start(m, c);
+            for (size_t i = 0; i < m - c; i++) oc[i] += f * at[c - t + i];
         }
-        kvec[i] = o->sf2 * exp(-0.5 * s);
     }
+}
+
+/* B <- A B in place, both lower and packed by columns; column j of the product
+ * needs column j of B only, copied to scratch [m] first. O(m^3 / 6), off the
+ * update path (load and refresh). */
+ONLINE_HOT
+static void lower_product_in_place(const double *restrict A, double *restrict B, size_t m,
+                                   double *restrict scratch) {
+    for (size_t j = 0; j < m; j++) {
+        double *restrict bc = B + col_start(m, j);
+        memcpy(scratch, bc, (m - j) * sizeof(double));
+        memset(bc, 0, (m - j) * sizeof(double));
+        for (size_t t = j; t < m; t++) {
+            const double f = scratch[t - j];
+            const double *restrict ac = A + col_start(m, t);
+            for (size_t i = 0; i < m - t; i++) bc[t - j + i] += f * ac[i];
+        }
+    }
+}
+
+/* y <- A x, A lower packed by columns */
+static void lower_matvec(const double *restrict A, size_t m, const double *restrict x,
+                         double *restrict y) {
+    memset(y, 0, m * sizeof(double));
+    for (size_t t = 0; t < m; t++) {
+        const double *restrict col = A + col_start(m, t);
+        for (size_t i = 0; i < m - t; i++) y[t + i] += col[i] * x[t];
+    }
+}
+
+/* k_i = sf2 exp(-0.5 ||z/ell - a_i/ell||^2) for standardised z [d], into kvec [m];
+ * the active inputs are stored by feature so the loop runs along the active set */
+ONLINE_HOT
+static void kernel_vector(const online_output *o, size_t d, const double *z,
+                          double *restrict kvec) {
+    const size_t m = o->m;
+    for (size_t i = 0; i < m; i++) kvec[i] = 0.0;
+    for (size_t c = 0; c < d; c++) {
+        const double zc = z[c] * o->inv_ell[c];
+        const double *restrict a = o->act_by_feature + c * m;
+        for (size_t i = 0; i < m; i++) {
+            const double t = zc - a[i];
+            kvec[i] += t * t;
+        }
+    }
+    for (size_t i = 0; i < m; i++) kvec[i] = o->sf2 * exp(-0.5 * kvec[i]);
 }
 
 /* ------------------------------------------------------------ publication */
@@ -204,98 +266,101 @@ static size_t free_copy(online_output *o) {
 
 /* ------------------------------------------------------------------ update */
 /*
- * One row (z, y) into output o, standardised. v: [m] workspace. When w is not NULL
- * it holds L^-1 k(x_predict) on entry and the prediction is made from the new state
- * (fused into the Givens sweep for forgetting = 1): *mean, *latent get the
- * standardised mean and latent variance.
+ * One standardised row into output o, y the standardised target. forgetting = 1: k
+ * [m] holds k_I(x) on entry (overwritten) and u, when not NULL, k_I(x_predict), on
+ * exit R'^-1 k_I(x_predict), solved with the new R' inside the Givens sweep.
+ * forgetting < 1: k holds v = L^-1 k_I(x) (S and r are in the V form of
+ * greedygp.online, so that the refresh factors sn2 I + S exactly as Python does) and
+ * u is solved with the latest refreshed R. Then *mean = u . b and *usq = ||u||^2.
  */
 ONLINE_HOT
-static int update_standardised(ggrt_online *model, online_output *o, const double *z, double y,
-                               double *v, double *w, double *mean, double *latent) {
+static int update_standardised(ggrt_online *model, online_output *o, double y,
+                               double *restrict k, double *restrict u, double *mean,
+                               double *usq) {
     const size_t m = o->m;
     if (model->forgetting < 1.0) {
+        /* S <- lambda S + v v^T, r <- lambda r + v y, into a copy no one reads */
         size_t src = atomic_load(&o->s_current), pinned = atomic_load(&o->s_pinned), dst = 0;
         while (dst == src || dst == pinned) dst++;
         const double lam = model->forgetting;
-        const double *S0 = o->S[src], *r0 = o->r[src];
-        double *S1 = o->S[dst], *r1 = o->r[dst];
+        const double *restrict T0 = o->S[src], *restrict r0 = o->r[src];
+        double *restrict T1 = o->S[dst], *restrict r1 = o->r[dst];
         for (size_t c = 0; c < m; c++) {
-            size_t start = col_start(m, c);
-            double vc = v[c];
+            const size_t start = col_start(m, c);
+            const double kc = k[c];
             for (size_t i = 0; i < m - c; i++)
-                S1[start + i] = lam * S0[start + i] + v[c + i] * vc;
-            r1[c] = lam * r0[c] + vc * y;
+                T1[start + i] = lam * T0[start + i] + k[c + i] * kc;
+            r1[c] = lam * r0[c] + kc * y;
         }
         atomic_store(&o->s_current, dst);
-        if (w) {
-            /* predict from the latest refreshed state */
-            double wsq = sum_squares(w, m);
+        if (u) {
             size_t i = pin_copy(o);
             const online_copy *cp = &o->copies[i];
-            forward_solve(cp->chol_m, m, w);
-            double mu = 0.0;
-            for (size_t a = 0; a < m; a++) mu += w[a] * cp->b[a];
+            forward_solve(cp->chol, m, u);
+            *mean = dot(u, cp->b, m);
             unpin_copy(o, i);
-            *mean = mu;
-            *latent = o->sf2 - wsq + o->sn2 * sum_squares(w, m);
+            *usq = sum_squares(u, m);
         }
-        (void)z;
         return GGRT_OK;
     }
+    /* [R, k] Q = [R', 0] by one sweep of Givens rotations, column by column; the
+     * same rotations take [b; y] to [b'; .], and u = R'^-1 u runs alongside */
     size_t dst = free_copy(o);
     if (dst == o->n_copies) return GGRT_E_BUSY;
     const online_copy *from = &o->copies[atomic_load(&o->current)];
     online_copy *to = &o->copies[dst];
-    double eta = y, mu = 0.0, usq = 0.0, wsq = w ? sum_squares(w, m) : 0.0;
+    const double *restrict b0 = from->b;
+    double *restrict b1 = to->b;
+    double eta = y, mu = 0.0, uu = 0.0;
     for (size_t c = 0; c < m; c++) {
-        size_t start = col_start(m, c);
-        const double *col0 = from->chol_m + start;
-        double *col1 = to->chol_m + start;
-        double lcc = col0[0], vc = v[c], bc = from->b[c], cs = 1.0, sn = 0.0;
-        if (vc != 0.0) {
-            double rho = hypot(lcc, vc);
-            cs = lcc / rho;
-            sn = vc / rho;
+        const size_t start = col_start(m, c);
+        const double *restrict col0 = from->chol + start;
+        double *restrict col1 = to->chol + start;
+        const double rcc = col0[0], kc = k[c], bc = b0[c];
+        if (kc != 0.0) {
+            const double rho = sqrt(rcc * rcc + kc * kc);
+            const double cs = rcc / rho, sn = kc / rho;
             col1[0] = rho;
-            to->b[c] = cs * bc + sn * eta;
+            b1[c] = cs * bc + sn * eta;
             eta = cs * eta - sn * bc;
-            if (w) {
-                double uc = w[c] / rho;
-                w[c] = uc;
-                mu += uc * to->b[c];
-                usq += uc * uc;
+            double *restrict kt = k + c, *restrict ut = u ? u + c : NULL;
+            if (ut) {
+                const double uc = ut[0] / rho;
+                ut[0] = uc;
+                mu += uc * b1[c];
+                uu += uc * uc;
                 for (size_t i = 1; i < m - c; i++) {
-                    double l = col0[i], t = v[c + i];
-                    double nl = cs * l + sn * t;
-                    col1[i] = nl;
-                    v[c + i] = cs * t - sn * l;
-                    w[c + i] -= nl * uc;
+                    const double r = col0[i], t = kt[i];
+                    const double nr = cs * r + sn * t;
+                    col1[i] = nr;
+                    kt[i] = cs * t - sn * r;
+                    ut[i] -= nr * uc;
                 }
             } else {
                 for (size_t i = 1; i < m - c; i++) {
-                    double l = col0[i], t = v[c + i];
-                    col1[i] = cs * l + sn * t;
-                    v[c + i] = cs * t - sn * l;
+                    const double r = col0[i], t = kt[i];
+                    col1[i] = cs * r + sn * t;
+                    kt[i] = cs * t - sn * r;
                 }
             }
         } else {
             memcpy(col1, col0, (m - c) * sizeof(double));
-            to->b[c] = bc;
-            if (w) {
-                double uc = w[c] / lcc;
-                w[c] = uc;
+            b1[c] = bc;
+            if (u) {
+                double *restrict ut = u + c;
+                const double uc = ut[0] / rcc;
+                ut[0] = uc;
                 mu += uc * bc;
-                usq += uc * uc;
-                for (size_t i = 1; i < m - c; i++) w[c + i] -= col0[i] * uc;
+                uu += uc * uc;
+                for (size_t i = 1; i < m - c; i++) ut[i] -= col0[i] * uc;
             }
         }
     }
     atomic_store(&o->current, dst);
-    if (w) {
+    if (u) {
         *mean = mu;
-        *latent = o->sf2 - wsq + o->sn2 * usq;
+        *usq = uu;
     }
-    (void)z;
     return GGRT_OK;
 }
 
@@ -307,28 +372,41 @@ static int standardise(const ggrt_online *model, const double *x, double *z) {
     return GGRT_OK;
 }
 
+/* latent variance sf2 - ||L^-1 k*||^2 + sn2 ||R^-1 k*||^2 in raw units, clipped at 0 */
+static double raw_latent(const online_output *o, double wsq, double usq) {
+    const double var = o->sf2 - wsq + o->sn2 * usq;
+    return o->y_scale * o->y_scale * (var > 0.0 ? var : 0.0);
+}
+
 static int step_output(ggrt_online *model, size_t j, const double *x, double y,
                        const double *x_predict, double *mean, double *latent_var) {
     if (!model || !x || j >= model->k) return GGRT_E_ARGUMENT;
     if (!isfinite(y)) return GGRT_E_INPUT;
     online_output *o = &model->out[j];
+    const size_t m = o->m;
     double z[STACK_D], zp[STACK_D];
     int st = standardise(model, x, z);
     if (st == GGRT_OK && x_predict) st = standardise(model, x_predict, zp);
     if (st != GGRT_OK) return st;
-    double *v = o->writer_work, *w = x_predict ? o->writer_work + o->m : NULL;
-    kernel_vector(o, model->d, z, v);
-    if (w) {
-        kernel_vector(o, model->d, zp, w);
-        forward_solve2(o->chol_act, o->m, v, w);
-    } else {
-        forward_solve(o->chol_act, o->m, v);
+    double *k = o->writer_work, *u = x_predict ? o->writer_work + m : NULL;
+    kernel_vector(o, model->d, z, k);
+    double wsq = 0.0, mu = 0.0, usq = 0.0, *w = o->writer_work + 2 * m;
+    if (u) {
+        kernel_vector(o, model->d, zp, u);
+        /* the variance's prior term needs L^-1 k*: one more pass, only when asked */
+        if (latent_var) memcpy(w, u, m * sizeof(double));
     }
-    double mu = 0.0, var = 0.0;
-    st = update_standardised(model, o, z, (y - o->y_mean) / o->y_scale, v, w, &mu, &var);
-    if (st == GGRT_OK && w) {
+    if (model->forgetting < 1.0 && u && latent_var) {
+        forward_solve2(o->chol_act, m, k, w);
+    } else {
+        if (model->forgetting < 1.0) forward_solve(o->chol_act, m, k);
+        if (u && latent_var) forward_solve(o->chol_act, m, w);
+    }
+    if (u && latent_var) wsq = sum_squares(w, m);
+    st = update_standardised(model, o, (y - o->y_mean) / o->y_scale, k, u, &mu, &usq);
+    if (st == GGRT_OK && u) {
         *mean = o->y_mean + o->y_scale * mu;
-        if (latent_var) *latent_var = o->y_scale * o->y_scale * (var > 0.0 ? var : 0.0);
+        if (latent_var) *latent_var = raw_latent(o, wsq, usq);
     }
     return st;
 }
@@ -376,7 +454,7 @@ int ggrt_online_refresh(ggrt_online *model) {
     int status = GGRT_OK;
     for (size_t j = 0; j < model->k; j++) {
         online_output *o = &model->out[j];
-        const size_t m = o->m;
+        const size_t m = o->m, tri = col_start(m, m);
         size_t s;
         for (;;) {
             s = atomic_load(&o->s_current);
@@ -389,16 +467,18 @@ int ggrt_online_refresh(ggrt_online *model) {
             status = GGRT_E_BUSY;
             continue;
         }
+        /* L_M = chol(sn2 I + S), b = L_M^-1 r, then R = L L_M */
         online_copy *to = &o->copies[dst];
-        memcpy(to->chol_m, o->S[s], col_start(m, m) * sizeof(double));
-        for (size_t c = 0; c < m; c++) to->chol_m[col_start(m, c)] += o->sn2;
+        memcpy(to->chol, o->S[s], tri * sizeof(double));
+        for (size_t c = 0; c < m; c++) to->chol[col_start(m, c)] += o->sn2;
         memcpy(to->b, o->r[s], m * sizeof(double));
         atomic_store(&o->s_pinned, NO_PIN);
-        if (cholesky_in_place(to->chol_m, m) != 0) {
+        if (cholesky_in_place(to->chol, m) != 0) {
             status = GGRT_E_INVALID;
             continue;
         }
-        forward_solve(to->chol_m, m, to->b);
+        forward_solve(to->chol, m, to->b);
+        lower_product_in_place(o->chol_act, to->chol, m, o->refresh_work);
         atomic_store(&o->current, dst);
     }
     return status;
@@ -408,7 +488,7 @@ int ggrt_online_refresh(ggrt_online *model) {
 int ggrt_online_predict(const ggrt_online *cmodel, const double *x, double *mean,
                         double *latent_var, double *work, size_t work_len) {
     if (!cmodel || !x || !mean) return GGRT_E_ARGUMENT;
-    if (!work || work_len < cmodel->max_m) return GGRT_E_WORKSPACE;
+    if (!work || work_len < 2 * cmodel->max_m) return GGRT_E_WORKSPACE;
     /* the pins are the only state a reader writes, and they are atomics */
     ggrt_online *model = (ggrt_online *)(uintptr_t)cmodel;
     double z[STACK_D];
@@ -417,20 +497,21 @@ int ggrt_online_predict(const ggrt_online *cmodel, const double *x, double *mean
     for (size_t j = 0; j < model->k; j++) {
         online_output *o = &model->out[j];
         const size_t m = o->m;
-        kernel_vector(o, model->d, z, work);
-        forward_solve(o->chol_act, m, work);
-        double wsq = sum_squares(work, m);
+        double *u = work, *w = work + m;
+        kernel_vector(o, model->d, z, u);
+        double wsq = 0.0;
+        if (latent_var) {
+            memcpy(w, u, m * sizeof(double));
+            forward_solve(o->chol_act, m, w);
+            wsq = sum_squares(w, m);
+        }
         size_t i = pin_copy(o);
         const online_copy *c = &o->copies[i];
-        forward_solve(c->chol_m, m, work);
-        double mu = 0.0;
-        for (size_t a = 0; a < m; a++) mu += work[a] * c->b[a];
+        forward_solve(c->chol, m, u);
+        const double mu = dot(u, c->b, m);
         unpin_copy(o, i);
         mean[j] = o->y_mean + o->y_scale * mu;
-        if (latent_var) {
-            double var = o->sf2 - wsq + o->sn2 * sum_squares(work, m);
-            latent_var[j] = o->y_scale * o->y_scale * (var > 0.0 ? var : 0.0);
-        }
+        if (latent_var) latent_var[j] = raw_latent(o, wsq, sum_squares(u, m));
     }
     return GGRT_OK;
 }
@@ -442,11 +523,11 @@ void ggrt_online_free(ggrt_online *model) {
         for (size_t j = 0; j < model->k; j++) {
             online_output *o = &model->out[j];
             free(o->inv_ell);
-            free(o->scaled_act);
+            free(o->act_by_feature);
             free(o->chol_act);
             if (o->copies)
                 for (size_t i = 0; i < o->n_copies; i++) {
-                    free(o->copies[i].chol_m);
+                    free(o->copies[i].chol);
                     free(o->copies[i].b);
                 }
             free(o->copies);
@@ -455,8 +536,8 @@ void ggrt_online_free(ggrt_online *model) {
                 free(o->S[i]);
                 free(o->r[i]);
             }
-            free(o->writer_work);
             free(o->refresh_work);
+            free(o->writer_work);
         }
     }
     free(model->out);
@@ -566,24 +647,24 @@ int ggrt_online_load_memory(const void *data, size_t size, double forgetting, si
             goto done;
         }
         o->inv_ell = alloc_doubles(d);
-        o->scaled_act = alloc_doubles(m * d);
+        o->act_by_feature = alloc_doubles(m * d);
         o->chol_act = alloc_doubles(tri);
         o->n_copies = n_readers + 2;
         o->copies = (online_copy *)calloc(o->n_copies, sizeof(online_copy));
         o->pins = (_Atomic unsigned *)calloc(o->n_copies, sizeof(_Atomic unsigned));
-        o->writer_work = alloc_doubles(2 * m);
-        o->refresh_work = alloc_doubles(2 * m);
-        if (!o->inv_ell || !o->scaled_act || !o->chol_act || !o->copies || !o->pins ||
+        o->writer_work = alloc_doubles(3 * m);
+        o->refresh_work = alloc_doubles(m);
+        if (!o->inv_ell || !o->act_by_feature || !o->chol_act || !o->copies || !o->pins ||
             !o->writer_work || !o->refresh_work) {
             status = GGRT_E_NOMEM;
             msg = "out of memory";
             goto done;
         }
         for (size_t i = 0; i < o->n_copies; i++) {
-            o->copies[i].chol_m = alloc_doubles(tri);
+            o->copies[i].chol = alloc_doubles(tri);
             o->copies[i].b = alloc_doubles(m);
             atomic_init(&o->pins[i], 0u);
-            if (!o->copies[i].chol_m || !o->copies[i].b) {
+            if (!o->copies[i].chol || !o->copies[i].b) {
                 status = GGRT_E_NOMEM;
                 msg = "out of memory";
                 goto done;
@@ -597,11 +678,12 @@ int ggrt_online_load_memory(const void *data, size_t size, double forgetting, si
         q += 16;
         for (size_t a = 0; a < m; a++)
             for (size_t c = 0; c < d; c++)
-                o->scaled_act[a * d + c] = read_f64(q + 8 * (a * d + c)) * o->inv_ell[c];
+                o->act_by_feature[c * m + a] = read_f64(q + 8 * (a * d + c)) * o->inv_ell[c];
         q += 8 * m * d;
         o->off_alpha = (size_t)(q - p);
+        /* load-time scratch: copies[1] (n_copies >= 3) holds L_M, writer_work alpha */
         online_copy *c0 = &o->copies[0];
-        double *alpha = o->refresh_work + m; /* load-time scratch */
+        double *chol_m = o->copies[1].chol, *alpha = o->writer_work;
         for (size_t a = 0; a < m; a++) alpha[a] = read_f64(q + 8 * a);
         q += 8 * m;
         for (size_t i = 0; i < m; i++)
@@ -611,7 +693,7 @@ int ggrt_online_load_memory(const void *data, size_t size, double forgetting, si
         o->off_chol_m = (size_t)(q - p);
         for (size_t i = 0; i < m; i++)
             for (size_t c = 0; c <= i; c++)
-                c0->chol_m[col_start(m, c) + (i - c)] = read_f64(q + 8 * (i * (i + 1) / 2 + c));
+                chol_m[col_start(m, c) + (i - c)] = read_f64(q + 8 * (i * (i + 1) / 2 + c));
         q += 8 * tri;
         at = (size_t)(q - p);
         if (!(o->y_scale > 0.0) || !isfinite(o->y_scale) || !isfinite(o->y_mean) ||
@@ -621,31 +703,34 @@ int ggrt_online_load_memory(const void *data, size_t size, double forgetting, si
             goto done;
         }
         for (size_t i = 0; i < m; i++) {
-            if (!(o->chol_act[col_start(m, i)] > 0.0) || !(c0->chol_m[col_start(m, i)] > 0.0)) {
+            if (!(o->chol_act[col_start(m, i)] > 0.0) || !(chol_m[col_start(m, i)] > 0.0)) {
                 status = GGRT_E_INVALID;
                 msg = "a Cholesky diagonal is not > 0";
                 goto done;
             }
         }
         for (size_t i = 0; i < tri; i++)
-            if (!isfinite(o->chol_act[i]) || !isfinite(c0->chol_m[i])) {
+            if (!isfinite(o->chol_act[i]) || !isfinite(chol_m[i])) {
                 status = GGRT_E_INVALID;
                 msg = "non-finite Cholesky entry";
                 goto done;
             }
-        /* b = L_M^T L^T alpha, as greedygp.online.OnlineDTC.from_predictor */
-        for (size_t i = 0; i < m; i++) {
-            const double *col = o->chol_act + col_start(m, i);
-            double s = 0.0;
-            for (size_t r = 0; r < m - i; r++) s += col[r] * alpha[i + r];
-            o->refresh_work[i] = s;
-        }
-        for (size_t i = 0; i < m; i++) {
-            const double *col = c0->chol_m + col_start(m, i);
-            double s = 0.0;
-            for (size_t r = 0; r < m - i; r++) s += col[r] * o->refresh_work[i + r];
-            c0->b[i] = s;
-        }
+        for (size_t a = 0; a < m; a++)
+            if (!isfinite(alpha[a])) {
+                status = GGRT_E_INVALID;
+                msg = "non-finite alpha";
+                goto done;
+            }
+        /* R = L L_M and b = R^T alpha (= L_M^T L^T alpha, as OnlineDTC.from_predictor) */
+        memcpy(c0->chol, chol_m, tri * sizeof(double));
+        lower_product_in_place(o->chol_act, c0->chol, m, o->refresh_work);
+        for (size_t i = 0; i < m; i++) c0->b[i] = dot(c0->chol + col_start(m, i), alpha + i, m - i);
+        for (size_t i = 0; i < tri; i++)
+            if (!isfinite(c0->chol[i])) {
+                status = GGRT_E_INVALID;
+                msg = "L L_M overflows";
+                goto done;
+            }
         atomic_init(&o->current, 0);
         atomic_init(&o->s_current, 0);
         atomic_init(&o->s_pinned, NO_PIN);
@@ -654,24 +739,15 @@ int ggrt_online_load_memory(const void *data, size_t size, double forgetting, si
             for (int i = 0; i < 3; i++) {
                 o->S[i] = alloc_doubles(tri);
                 o->r[i] = alloc_doubles(m);
-                if (!o->S[i] || !o->r[i]) {
-                    status = GGRT_E_NOMEM;
-                    msg = "out of memory";
-                    goto done;
-                }
             }
-            for (size_t c = 0; c < m; c++) {
-                for (size_t i = c; i < m; i++) {
-                    double s = 0.0;
-                    for (size_t t = 0; t <= c; t++)
-                        s += c0->chol_m[col_start(m, t) + (i - t)] *
-                             c0->chol_m[col_start(m, t) + (c - t)];
-                    o->S[0][col_start(m, c) + (i - c)] = s - (i == c ? o->sn2 : 0.0);
-                }
-                double s = 0.0;
-                for (size_t t = 0; t <= c; t++) s += c0->chol_m[col_start(m, t) + (c - t)] * c0->b[t];
-                o->r[0][c] = s;
+            if (!o->S[0] || !o->S[1] || !o->S[2] || !o->r[0] || !o->r[1] || !o->r[2]) {
+                status = GGRT_E_NOMEM;
+                msg = "out of memory";
+                goto done;
             }
+            lower_gram(chol_m, m, o->S[0]);
+            for (size_t c = 0; c < m; c++) o->S[0][col_start(m, c)] -= o->sn2;
+            lower_matvec(chol_m, m, c0->b, o->r[0]);
         }
     }
     if (at != end) {
@@ -730,17 +806,19 @@ size_t ggrt_online_n_active(const ggrt_online *model, size_t j) {
     return model && j < model->k ? model->out[j].m : 0;
 }
 size_t ggrt_online_workspace_size(const ggrt_online *model) {
-    return model ? model->max_m : 0;
+    return model ? 2 * model->max_m : 0;
 }
 
 /* -------------------------------------------------------------------- save */
 int ggrt_online_save(const ggrt_online *cmodel, const char *path) {
     if (!cmodel || !path) return GGRT_E_ARGUMENT;
     ggrt_online *model = (ggrt_online *)(uintptr_t)cmodel;
+    const size_t max_tri = col_start(model->max_m, model->max_m);
     unsigned char *buf = (unsigned char *)malloc(model->file_size);
-    double *alpha = alloc_doubles(model->max_m);
-    if (!buf || !alpha) {
+    double *chol = alloc_doubles(max_tri), *alpha = alloc_doubles(model->max_m);
+    if (!buf || !chol || !alpha) {
         free(buf);
+        free(chol);
         free(alpha);
         return GGRT_E_NOMEM;
     }
@@ -750,14 +828,20 @@ int ggrt_online_save(const ggrt_online *cmodel, const char *path) {
         const size_t m = o->m;
         size_t i = pin_copy(o);
         const online_copy *c = &o->copies[i];
-        prediction_vector(o, c, alpha);
+        memcpy(chol, c->chol, col_start(m, m) * sizeof(double));
+        memcpy(alpha, c->b, m * sizeof(double));
+        unpin_copy(o, i);
+        /* alpha = R^-T b; L_M = L^-1 R column by column (column j has rows j..m-1) */
+        back_solve_transposed(chol, m, alpha);
+        for (size_t col = 0; col < m; col++)
+            forward_solve_from(o->chol_act, m, col, chol + col_start(m, col));
         memcpy(buf + o->off_alpha, alpha, m * sizeof(double));
         for (size_t r = 0; r < m; r++)
             for (size_t q = 0; q <= r; q++)
                 memcpy(buf + o->off_chol_m + 8 * (r * (r + 1) / 2 + q),
-                       &c->chol_m[col_start(m, q) + (r - q)], 8);
-        unpin_copy(o, i);
+                       &chol[col_start(m, q) + (r - q)], 8);
     }
+    free(chol);
     free(alpha);
     uint32_t crc = ggrt_crc32(buf, model->file_size - 8);
     memcpy(buf + model->file_size - 8, &crc, 4);
