@@ -4,10 +4,6 @@ from __future__ import annotations
 
 import csv
 import json
-import os
-import platform
-import subprocess
-import sys
 import time
 from collections.abc import Iterable
 from pathlib import Path
@@ -15,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from greedygp import _machine
 from greedygp.datasets import Dataset, nmse
 
 #: DTC criteria whose result depends on the seed (random candidates or order)
@@ -23,54 +20,11 @@ RANDOM_METHODS = {"random", "sb", "fitc"}
 
 def machine_info() -> dict[str, Any]:
     """CPU model, core count, memory, load, library versions and BLAS (for results files)."""
-    info: dict[str, Any] = {
-        "date_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime()),
-        "python": sys.version.split()[0],
-        "platform": platform.platform(),
-        "cpu_count": os.cpu_count(),
-        "argv": " ".join(sys.argv),
-    }
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout
-        for line in out.splitlines():
-            if line.startswith("Model name:"):
-                info["cpu_model"] = line.split(":", 1)[1].strip()
-    except (OSError, subprocess.SubprocessError):
-        pass
-    try:
-        with open("/proc/meminfo") as f:
-            info["mem_total_gb"] = round(int(f.readline().split()[1]) / 2**20, 1)
-        info["load_avg_at_start"] = os.getloadavg()
-    except OSError:
-        pass
-    import scipy
-    import sklearn
-
-    import greedygp
-
-    info["versions"] = {
-        "numpy": np.__version__, "scipy": scipy.__version__,
-        "scikit-learn": sklearn.__version__, "greedygp": greedygp.__version__,
-    }
-    try:
-        from threadpoolctl import threadpool_info
-
-        info["blas"] = [
-            {k: p.get(k) for k in ("internal_api", "version", "num_threads")}
-            for p in threadpool_info()
-        ]
-    except ImportError:
-        pass
-    return info
+    return _machine.machine_info()
 
 
 def print_machine(info: dict[str, Any]) -> None:
-    print(
-        f"machine: {info.get('cpu_model', '?')}, {info.get('cpu_count')} cores, "
-        f"{info.get('mem_total_gb', '?')} GB, load {info.get('load_avg_at_start')}; "
-        f"versions {info['versions']}; BLAS {info.get('blas')}",
-        flush=True,
-    )
+    print(_machine.machine_description(info), flush=True)
 
 
 class ExactWithDTCHyperparameters:

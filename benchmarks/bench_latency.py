@@ -46,40 +46,11 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+from _common import machine_description  # noqa: E402
 
 D, K = 21, 7
 C_FLAGS = ["-std=c11", "-O3", "-ffp-contract=fast", "-fopenmp-simd", "-DGGRT_HAVE_OMP_SIMD=1"]
-
-
-def machine_description() -> str:
-    """CPU model, cores, memory, versions and load average, one line each."""
-    import platform
-
-    import scipy
-
-    import greedygp
-
-    cpu, caches = platform.processor() or "unknown CPU", []
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=False).stdout
-        for line in out.splitlines():
-            key, _, value = line.partition(":")
-            if key.strip() == "Model name":
-                cpu = value.strip()
-            elif key.strip() in ("L2 cache", "L3 cache"):
-                caches.append(f"{key.strip()} {value.strip()}")
-    except OSError:
-        pass
-    try:
-        memory = f"{os.sysconf('SC_PHYS_PAGES') * os.sysconf('SC_PAGE_SIZE') / 2**30:.0f} GiB"
-    except (ValueError, OSError):
-        memory = "unknown memory"
-    return "\n".join([
-        f"machine: {cpu}, {os.cpu_count()} cores, {memory}, {', '.join(caches)}",
-        f"python {platform.python_version()}, numpy {np.__version__}, scipy {scipy.__version__}, "
-        f"greedygp {greedygp.__version__}",
-        f"load average at start: {', '.join(f'{v:.2f}' for v in os.getloadavg())}",
-    ])
 
 
 def build_c_bench(workdir: Path) -> tuple[Path, str]:

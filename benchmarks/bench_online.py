@@ -35,6 +35,7 @@ from ssgpr import IncrementalSSGPR  # noqa: E402
 
 import greedygp  # noqa: E402
 from greedygp._linalg import jittered_cholesky, solve_lower, solve_upper_from_lower  # noqa: E402
+from greedygp.datasets import nmse as _nmse  # noqa: E402
 from greedygp.kernels import Hyperparameters  # noqa: E402
 from greedygp.model_file import ModelFileContents, OutputPredictor, write_model  # noqa: E402
 
@@ -134,10 +135,6 @@ def _write_rows(path: Path, X: np.ndarray, Y: np.ndarray) -> None:
     with open(path, "wb") as f:
         f.write(struct.pack("<Q", X.shape[0]))
         f.write(np.ascontiguousarray(np.column_stack([X, Y]), dtype="<f8").tobytes())
-
-
-def _nmse(y: np.ndarray, pred: np.ndarray) -> np.ndarray:
-    return np.mean((y - pred) ** 2, axis=0) / np.var(y, axis=0)
 
 
 def run_sarcos(args: argparse.Namespace) -> None:
