@@ -452,7 +452,10 @@ class Matern52ARD(StationaryARD):
 class Matern32ARD(StationaryARD):
     """Matern-3/2 ARD kernel ``k = sf2 (1 + s) exp(-s)``, ``s = sqrt(3) r``.
 
-    Once differentiable. ``K' = -2 dk/dr^2 = 3 sf2 exp(-s)``, ``3 sf2`` at ``r = 0``.
+    Once differentiable. ``K' = -2 dk/dr^2 = 3 sf2 exp(-s)``, ``3 sf2`` at ``r = 0``,
+    where it has a kink: the rounding of a GEMM distance ``r^2 ~ eps ||z||^2`` between
+    equal points moves ``K'`` by about ``sqrt(eps)`` relative (the kernel value by
+    ``eps``), which a gradient does not notice.
     """
 
     name = "matern32"

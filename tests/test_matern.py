@@ -1,0 +1,236 @@
+"""The stationary ARD kernels (SE, Matern-5/2, Matern-3/2) against dense formulas and
+finite differences, through the model file and the C predictor."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from greedygp import realtime
+from greedygp.kernels import (
+    KERNELS,
+    Hyperparameters,
+    Matern32ARD,
+    Matern52ARD,
+    SquaredExponentialARD,
+    kernel_class,
+)
+from greedygp.model_file import ModelFileContents, ModelFileError, decode_model, encode_model
+from greedygp.predictor import OutputPredictor
+from greedygp.predictor import predict as predict_output
+
+needs_c = pytest.mark.skipif(not realtime.is_available(), reason="C library greedygp_rt not built")
+ALL_KERNELS = sorted(KERNELS)
+
+
+def dense_kernel(name: str, X1: np.ndarray, X2: np.ndarray, ell: np.ndarray, sf2: float):
+    """The textbook formulas by explicit differences in long double."""
+    A = X1.astype(np.longdouble) / ell.astype(np.longdouble)
+    B = X2.astype(np.longdouble) / ell.astype(np.longdouble)
+    diff = A[:, None, :] - B[None, :, :]
+    r2 = np.sum(diff * diff, axis=-1)
+    r = np.sqrt(r2)
+    sf2 = np.longdouble(sf2)
+    if name == "se":
+        return sf2 * np.exp(-r2 / 2)
+    if name == "matern52":
+        s = np.sqrt(np.longdouble(5)) * r
+        return sf2 * (1 + s + s * s / 3) * np.exp(-s)
+    if name == "matern32":
+        s = np.sqrt(np.longdouble(3)) * r
+        return sf2 * (1 + s) * np.exp(-s)
+    raise AssertionError(name)
+
+
+def clustered(rng, n: int, d: int, spread: float) -> np.ndarray:
+    centres = rng.standard_normal((max(n // 4, 1), d))
+    return centres[rng.integers(0, centres.shape[0], n)] + spread * rng.standard_normal((n, d))
+
+
+def test_registry_names_classes_and_file_ids():
+    assert KERNELS == {"se": SquaredExponentialARD, "matern52": Matern52ARD,
+                       "matern32": Matern32ARD}
+    assert [KERNELS[k].file_id for k in ("se", "matern52", "matern32")] == [1, 2, 3]
+    with pytest.raises(ValueError, match="unknown kernel 'rbf'"):
+        kernel_class("rbf")
+    with pytest.raises(ValueError, match="unknown kernel"):
+        Hyperparameters(np.zeros(2), 0.0, 0.0, "matern")
+
+
+def test_hyperparameters_know_their_kernel():
+    hyp = Hyperparameters.from_values([1.0, 2.0], 1.5, 0.1, 2, "matern52")
+    assert isinstance(hyp.kernel(), Matern52ARD)
+    moved = hyp.with_vector(hyp.to_vector() + 0.1)
+    assert moved.kernel_name == "matern52"
+    np.testing.assert_allclose(moved.to_vector(), hyp.to_vector() + 0.1)
+    assert Hyperparameters.from_vector(hyp.to_vector()).kernel_name == "se"
+    assert isinstance(Hyperparameters(np.zeros(2), 0.0, 0.0).kernel(), SquaredExponentialARD)
+
+
+@pytest.mark.parametrize("name", ALL_KERNELS)
+def test_kernel_matches_the_dense_formula(name):
+    rng = np.random.default_rng(0)
+    d = 4
+    X1, X2 = rng.standard_normal((25, d)), rng.standard_normal((17, d))
+    X2[:3] = X1[:3]  # r = 0 pairs
+    ell, sf2 = rng.uniform(0.4, 2.0, d), 1.7
+    kernel = kernel_class(name)(np.log(ell), math.log(sf2))
+    ref = dense_kernel(name, X1, X2, ell, sf2)
+    np.testing.assert_allclose(kernel.evaluate(X1, X2), ref.astype(float), rtol=1e-13, atol=0)
+    K, K_prime = kernel.evaluate_with_derivative(X1, X2)
+    np.testing.assert_allclose(K, ref.astype(float), rtol=1e-13, atol=0)
+    assert (K_prime is K) == (name == "se")
+    np.testing.assert_allclose(kernel.diag(X1), sf2)
+    # K' = -2 dk/dr^2 from a central difference of the dense formula in r^2 (scaling ell)
+    h = 1e-6
+    up = dense_kernel(name, X1, X2, ell * math.exp(-h / 2), sf2)  # r^2 * e^h
+    down = dense_kernel(name, X1, X2, ell * math.exp(h / 2), sf2)
+    r2 = np.sum((X1[:, None] / ell - X2[None] / ell) ** 2, axis=-1)
+    d_dr2 = (up - down).astype(float) / np.maximum(r2 * 2 * math.sinh(h), 1e-300)
+    far = r2 > 1e-3
+    np.testing.assert_allclose(K_prime[far], -2 * d_dr2[far], rtol=1e-6)
+    at_zero = {"se": sf2, "matern52": 5 / 3 * sf2, "matern32": 3 * sf2}[name]
+    # Matern-3/2's K' = 3 sf2 exp(-sqrt(3 r^2)) has a kink at r = 0, so the GEMM's rounding of
+    # r^2 ~ eps ||z||^2 moves it by ~sqrt(eps): 1e-7 relative, harmless for a gradient
+    rtol = 1e-6 if name == "matern32" else 1e-14
+    np.testing.assert_allclose(K_prime[np.arange(3), np.arange(3)], at_zero, rtol=rtol)
+
+
+@pytest.mark.parametrize("name", ALL_KERNELS)
+@pytest.mark.parametrize("ell, spread", [(1e-3, 1e-3), (1e-10, 1e-10), (0.3, 0.3)])
+def test_kernel_matches_long_double_at_small_lengthscales(name, ell, spread):
+    """The close-pair repair of squared_distances is tuned to each kernel's profile."""
+    rng = np.random.default_rng(1)
+    d = 21
+    X = clustered(rng, 120, d, 0.1 * spread)
+    kernel = kernel_class(name)(np.full(d, math.log(ell)), math.log(2.0))
+    Z1, Z2 = kernel.scale(X[:80]), kernel.scale(X[80:])
+    K = kernel.evaluate_scaled(Z1, Z2)
+    # exact differences of the same scaled inputs (x / ell itself rounds by eps |x| / ell)
+    ref = dense_kernel(name, Z1, Z2, np.ones(d), 2.0)
+    assert np.count_nonzero(ref > 1e-3) > 10
+    err = np.abs(K - ref) / np.maximum(ref, 1e-20 * kernel.signal_var)
+    assert float(err.max()) < 1e-12, float(err.max())
+
+
+def weighted_sum(name: str, theta: np.ndarray, W: np.ndarray, X1, X2) -> float:
+    kernel = kernel_class(name)(theta[:-1], theta[-1])
+    return float(np.sum(W * kernel.evaluate(X1, X2)))
+
+
+@pytest.mark.parametrize("name", ALL_KERNELS)
+def test_contracted_hyper_and_input_gradients_match_finite_differences(name):
+    rng = np.random.default_rng(2)
+    d = 3
+    X1, X2 = rng.standard_normal((9, d)), rng.standard_normal((7, d))
+    X2[0] = X1[0]  # an r = 0 pair: its input derivative is 0 for every kernel here
+    W = rng.standard_normal((9, 7))
+    theta = np.concatenate([np.log(rng.uniform(0.5, 2.0, d)), [0.3]])
+    kernel = kernel_class(name)(theta[:-1], theta[-1])
+    K, K_prime = kernel.evaluate_with_derivative(X1, X2)
+    E, E_prime = kernel.weighted(W, K, K_prime)
+    grad = kernel.contract_hyper_gradient(E, X1, X2, E_prime)
+    h = 1e-6
+    fd = np.array([
+        (weighted_sum(name, theta + h * e, W, X1, X2)
+         - weighted_sum(name, theta - h * e, W, X1, X2)) / (2 * h)
+        for e in np.eye(d + 1)
+    ])
+    np.testing.assert_allclose(grad, fd, rtol=1e-6, atol=1e-8)
+    g_x = kernel.contract_input_gradient(E_prime, X1, X2)
+    fd_x = np.zeros_like(X1)
+    for i in range(X1.shape[0]):
+        for k in range(d):
+            step = np.zeros_like(X1)
+            step[i, k] = h
+            fd_x[i, k] = (weighted_sum(name, theta, W, X1 + step, X2)
+                          - weighted_sum(name, theta, W, X1 - step, X2)) / (2 * h)
+    # Matern-3/2 is not differentiable twice at r = 0, but once: the FD is still exact to O(h)
+    np.testing.assert_allclose(g_x, fd_x, rtol=1e-5, atol=1e-6)
+
+
+def test_matern_contraction_without_derivative_weights_is_refused():
+    kernel = Matern52ARD(np.zeros(2), 0.0)
+    X = np.eye(2)
+    with pytest.raises(ValueError, match="pass E_prime"):
+        kernel.contract_hyper_gradient(kernel.evaluate(X, X), X, X)
+    # SE: E' = E is exact and allowed
+    se = SquaredExponentialARD(np.zeros(2), 0.0)
+    K = se.evaluate(X, X)
+    np.testing.assert_array_equal(se.contract_hyper_gradient(K, X, X),
+                                  se.contract_hyper_gradient(K, X, X, K))
+
+
+def random_predictor(rng, name: str, m: int, d: int, ell: float, spread: float) -> OutputPredictor:
+    active = clustered(rng, m, d, spread)
+    hyp = Hyperparameters.from_values(ell * rng.uniform(0.7, 1.4, d), 1.7, 0.01, d, name)
+    K = hyp.kernel().evaluate(active, active) + 1e-8 * np.eye(m)
+    L = np.linalg.cholesky(K)
+    V = 0.3 * rng.standard_normal((m, 3 * m))
+    L_M = np.linalg.cholesky(hyp.noise_var * np.eye(m) + V @ V.T)
+    return OutputPredictor(hyp, active, rng.standard_normal(m), L, L_M, 0.3, 2.0)
+
+
+@pytest.mark.parametrize("name", ALL_KERNELS)
+def test_model_file_round_trip_keeps_the_kernel(name):
+    rng = np.random.default_rng(3)
+    out = random_predictor(rng, name, 12, 3, 1.0, 1.0)
+    blob = encode_model(ModelFileContents(np.zeros(3), np.ones(3), [out, out], {}))
+    assert int.from_bytes(blob[24:28], "little") == KERNELS[name].file_id
+    back = decode_model(blob)
+    for o in back.outputs:
+        assert o.hyperparameters.kernel_name == name
+        np.testing.assert_array_equal(o.hyperparameters.to_vector(),
+                                      out.hyperparameters.to_vector())
+
+
+def test_model_file_refuses_mixed_and_unknown_kernels():
+    rng = np.random.default_rng(4)
+    se = random_predictor(rng, "se", 5, 2, 1.0, 1.0)
+    matern = random_predictor(rng, "matern52", 5, 2, 1.0, 1.0)
+    with pytest.raises(ValueError, match="one kernel for all outputs"):
+        encode_model(ModelFileContents(np.zeros(2), np.ones(2), [se, matern], {}))
+    blob = bytearray(encode_model(ModelFileContents(np.zeros(2), np.ones(2), [matern], {})))
+    blob[24:28] = (4).to_bytes(4, "little")
+    import zlib
+
+    blob[-8:-4] = (zlib.crc32(bytes(blob[:-8])) & 0xFFFFFFFF).to_bytes(4, "little")
+    with pytest.raises(ModelFileError, match="unknown kernel id 4"):
+        decode_model(bytes(blob))
+    if realtime.is_available():
+        with pytest.raises(realtime.RealtimeError, match="unknown kernel id 4"):
+            realtime.RealtimePredictor.from_bytes(bytes(blob))
+
+
+@needs_c
+@pytest.mark.parametrize("name", ALL_KERNELS)
+@pytest.mark.parametrize("ell", [1.0, 1e-3])
+def test_c_predictor_equals_python(name, ell):
+    """The documented agreement (docs/realtime.md): 1e-12 of the summed terms for the mean,
+    1e-12 y_scale^2 (sf2 + sn2) for the variances."""
+    rng = np.random.default_rng(5)
+    d, m = 6, 40
+    out = random_predictor(rng, name, m, d, ell, 0.3 * ell)
+    x_mean, x_scale = rng.standard_normal(d), rng.uniform(0.5, 2.0, d)
+    contents = ModelFileContents(x_mean, x_scale, [out], {})
+    Z = out.active_inputs[rng.integers(0, m, 30)] + 0.3 * ell * rng.standard_normal((30, d))
+    Z[0] = out.active_inputs[0]  # r = 0
+    X = x_mean + x_scale * Z
+    mean, var = predict_output(out, Z, return_var=True)
+    assert var is not None
+    with realtime.RealtimePredictor.from_bytes(encode_model(contents)) as rt:
+        c = [rt.predict(x, variance=True) for x in X]
+    c_mean = np.array([r[0][0] for r in c])
+    c_latent = np.array([r[1][0] for r in c])
+    c_noisy = np.array([r[2][0] for r in c])
+    k = out.hyperparameters.kernel().evaluate(Z, out.active_inputs)
+    size = abs(out.y_mean) + out.y_scale * np.abs(k) @ np.abs(out.alpha)
+    np.testing.assert_array_less(np.abs(c_mean - (out.y_mean + out.y_scale * mean)),
+                                 1e-12 * size + 1e-300)
+    hyp = out.hyperparameters
+    vscale = out.y_scale**2 * (hyp.signal_var + hyp.noise_var)
+    np.testing.assert_allclose(c_latent, out.y_scale**2 * var, rtol=0, atol=1e-12 * vscale)
+    np.testing.assert_allclose(c_noisy - c_latent, out.y_scale**2 * hyp.noise_var,
+                               rtol=1e-12)
