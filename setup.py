@@ -98,9 +98,18 @@ setup(
     ext_modules=[
         Extension(
             "greedygp._greedygp_rt",
-            sources=["csrc/src/greedygp_rt.c", "csrc/src/greedygp_rt_online.c"],
+            sources=[
+                "csrc/src/greedygp_rt.c",
+                "csrc/src/greedygp_rt_online.c",
+                "csrc/src/greedygp_rt_shared.c",
+            ],
             include_dirs=["csrc/include"],
-            depends=[str(HEADER), "csrc/include/greedygp_rt_online.h", "csrc/src/ggrt_crc32.h"],
+            depends=[
+                str(HEADER),
+                "csrc/include/greedygp_rt_online.h",
+                "csrc/include/greedygp_rt_shared.h",
+                "csrc/src/ggrt_crc32.h",
+            ],
             define_macros=[("GGRT_BUILD_SHARED", "1")],
             libraries=["m"] if os.name != "nt" else [],
         )
