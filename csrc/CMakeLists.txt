@@ -41,7 +41,8 @@ endif()
 find_library(GGRT_LIBM m)
 
 function(ggrt_library name type)
-  add_library(${name} ${type} src/greedygp_rt.c src/greedygp_rt_online.c include/greedygp_rt.h)
+  add_library(${name} ${type} src/greedygp_rt.c src/greedygp_rt_online.c src/greedygp_rt_shared.c
+    include/greedygp_rt.h)
   target_include_directories(${name} PUBLIC
     $<BUILD_INTERFACE:${CMAKE_CURRENT_SOURCE_DIR}/include> $<INSTALL_INTERFACE:include>)
   target_compile_options(${name} PRIVATE ${GGRT_FLAGS})
@@ -84,7 +85,7 @@ add_library(greedygp_rt::greedygp_rt ALIAS greedygp_rt)
 include(GNUInstallDirs)
 install(TARGETS greedygp_rt EXPORT greedygp_rtTargets
   ARCHIVE DESTINATION ${CMAKE_INSTALL_LIBDIR} LIBRARY DESTINATION ${CMAKE_INSTALL_LIBDIR})
-install(FILES include/greedygp_rt.h DESTINATION ${CMAKE_INSTALL_INCLUDEDIR})
+install(FILES include/greedygp_rt.h include/greedygp_rt_shared.h DESTINATION ${CMAKE_INSTALL_INCLUDEDIR})
 install(EXPORT greedygp_rtTargets NAMESPACE greedygp_rt::
   DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/greedygp_rt FILE greedygp_rtConfig.cmake)
 
