@@ -57,7 +57,7 @@ FIELDS = ["dataset", "dof", "method", "m", "seed", "fit_time", "predict_time", "
 LABELS = {"dtc-me": "DTC+ME", "fitc": "FITC", "exact": "full GPR (subset hyp.)",
           "dtc-random": "DTC+random", "exact-dtc-hyp": "full GPR (DTC+ME hyp.)",
           "nusvr": "nu-SVR", "rfrls": "RFRLS", "lgp": "LGP"}
-#: --datasets names (the bare "real" / "sl" are SARCOS, as before Barrett was added)
+#: --datasets names (the bare "real" / "sl" are SARCOS)
 DATASETS = {"real": ("sarcos", "real"), "sl": ("sarcos", "sl"),
             "sarcos-real": ("sarcos", "real"), "sarcos-sl": ("sarcos", "sl"),
             "barrett-real": ("barrett", "real"), "barrett-sl": ("barrett", "sl")}

@@ -59,9 +59,10 @@ class ThreadPlan:
 def busy(cores: int | None = None) -> bool:
     """Whether other processes keep the cores busy: 1-minute load above ``cores + 0.5``.
 
-    On a machine that other jobs oversubscribe, OpenBLAS's spinning threads made
-    even matrix-matrix phases 3-4x slower than one thread (docs/benchmarks.md,
-    "Threads"); the default plan then stays on one thread. A fit's own threads add
+    On a machine that other jobs oversubscribe, OpenBLAS's spinning threads make
+    even matrix-matrix phases slower than one thread (measured in
+    docs/benchmarks.md, "Threads on a busy machine"); the default plan then stays
+    on one thread. A fit's own threads add
     at most ``cores`` to the load, so they alone never trigger it. Without a load
     average (not Unix) the machine counts as not busy.
     """
