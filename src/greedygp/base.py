@@ -229,6 +229,7 @@ def initial_hyperparameters(
     output: int = 0,
     n_outputs: int = 1,
     default_noise: float,
+    kernel: str = "se",
 ) -> Hyperparameters:
     """Initial hyperparameters in standardised units from values in the caller's units.
 
@@ -247,6 +248,8 @@ def initial_hyperparameters(
         Which output, of how many (for per-output values).
     default_noise : float
         ``sn2`` in standardised units when ``noise_var`` is ``None``.
+    kernel : str
+        The covariance function, a key of :data:`greedygp.kernels.KERNELS`.
     """
     d = x_scale.shape[0]
     if lengthscale is None:
@@ -301,7 +304,7 @@ def initial_hyperparameters(
             " and within [1e-150, 1e150] after dividing by the target variance",
             STANDARDISED_HYPERPARAMETER_RANGE,
         )
-    return Hyperparameters.from_values(ell, sf2, sn2, d)
+    return Hyperparameters.from_values(ell, sf2, sn2, d, kernel)
 
 
 def _column_names(table: Any) -> list[str] | None:
@@ -590,8 +593,13 @@ class GPPredictorMixin:
         X_std, Y_std = data
 
         def nll(output: int, hyperparameters: Hyperparameters) -> tuple[float, np.ndarray]:
+            # theta moves the values; the kernel stays the fitted one
+            fitted = self.predictors_[output].hyperparameters
             return self._negative_log_likelihood(
-                output, hyperparameters, X_std, np.ascontiguousarray(Y_std[:, output])
+                output,
+                fitted.with_vector(hyperparameters.to_vector()),
+                X_std,
+                np.ascontiguousarray(Y_std[:, output]),
             )
 
         return _gpr.log_marginal_likelihood_at(

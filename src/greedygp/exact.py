@@ -57,7 +57,7 @@ from .base import (
     register,
 )
 from .em import Progress
-from .kernels import Hyperparameters
+from .kernels import KERNELS, Hyperparameters
 from .model_file import ModelFileContents
 from .predictor import OutputPredictor
 
@@ -83,7 +83,7 @@ def exact_nll_and_grad(
     """
     kern = hyp.kernel()
     s = X.shape[0]
-    K_f = kern.evaluate(X, X)
+    K_f, K_prime = kern.evaluate_with_derivative(X, X)  # K' is K_f itself for SE
     # L = chol(K_f + sn2 I);  a = L^-T L^-1 y
     L, _ = jittered_cholesky(K_f + hyp.noise_var * np.eye(s))
     a = solve_upper_from_lower(L, solve_lower(L, y))
@@ -91,7 +91,8 @@ def exact_nll_and_grad(
     # W = K^-1 - a a^T, with K^-1 from solves against I
     K_inv = solve_upper_from_lower(L, solve_lower(L, np.eye(s)))
     W = K_inv - np.outer(a, a)
-    g_kern = 0.5 * kern.contract_hyper_gradient(W * K_f, X, X)
+    E, E_prime = kern.weighted(W, K_f, K_prime)
+    g_kern = 0.5 * kern.contract_hyper_gradient(E, X, X, E_prime)
     g_noise = 0.5 * hyp.noise_var * float(np.trace(W))
     return nll, np.concatenate([g_kern, [g_noise]])
 
@@ -119,6 +120,9 @@ class ExactGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         The noise default is lower than :class:`SparseGPRegressor`'s half of the
         variance on purpose: that guards the DTC's first M-step, taken with a tenth
         of the active set; here the likelihood sees the whole model from the start.
+    kernel : {"se", "matern52", "matern32"}, default="se"
+        The stationary ARD covariance function (:mod:`greedygp.kernels`), as for
+        ``SparseGPRegressor``.
     standardize : bool, default=True
         Standardize inputs and targets internally (False: the model works in the
         caller's units, which is how it is compared with scikit-learn).
@@ -200,6 +204,7 @@ class ExactGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         "lengthscale": "no_validation",  # checked with the data's scales
         "signal_var": "no_validation",
         "noise_var": "no_validation",
+        "kernel": [StrOptions(set(KERNELS))],
         "standardize": ["boolean"],
         "keep_factor": ["boolean"],
         "chunk_size": [Interval(Integral, 1, None, closed="left")],
@@ -220,6 +225,7 @@ class ExactGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         lengthscale: float | np.ndarray | None = None,
         signal_var: float | None = None,
         noise_var: float | None = None,
+        kernel: str = "se",
         standardize: bool = True,
         keep_factor: bool = True,
         chunk_size: int = 2048,
@@ -236,6 +242,7 @@ class ExactGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self.lengthscale = lengthscale
         self.signal_var = signal_var
         self.noise_var = noise_var
+        self.kernel = kernel
         self.standardize = standardize
         self.keep_factor = keep_factor
         self.chunk_size = chunk_size
@@ -322,6 +329,7 @@ class ExactGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
                 output=k,
                 n_outputs=n_outputs,
                 default_noise=0.01,
+                kernel=self.kernel,
             )
             if self.optimizer == "lbfgs" and max_iter > 0:
                 hyp = self._optimise(hyp, Xs[self.subset_], Ys[self.subset_, k], k, bar, bounds)
@@ -369,7 +377,7 @@ class ExactGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         iterations = [0]
 
         def fun(theta: np.ndarray) -> tuple[float, np.ndarray]:
-            nll, grad = exact_nll_and_grad(Hyperparameters.from_vector(theta), X_subset, y_subset)
+            nll, grad = exact_nll_and_grad(hyp0.with_vector(theta), X_subset, y_subset)
             last[0] = nll
             return nll, grad
 
@@ -385,7 +393,7 @@ class ExactGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             fun, hyp0.to_vector(), max_iter=max_iter, bounds=bounds, callback=show
         )
         self.n_iter_[output] = int(res.nit)
-        return Hyperparameters.from_vector(res.x) if accepted else hyp0
+        return hyp0.with_vector(res.x) if accepted else hyp0
 
     def predict(
         self,
