@@ -234,3 +234,78 @@ def test_c_predictor_equals_python(name, ell):
     np.testing.assert_allclose(c_latent, out.y_scale**2 * var, rtol=0, atol=1e-12 * vscale)
     np.testing.assert_allclose(c_noisy - c_latent, out.y_scale**2 * hyp.noise_var,
                                rtol=1e-12)
+
+
+# ------------------------------------------------------------------ the models
+def _data(n: int = 120, d: int = 3, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    X = rng.normal(size=(n, d)) * np.array([1.0, 2.0, 0.5])[:d]
+    # a kink (|x|) that the SE kernel's smoothness fits worse than a Matern
+    y = np.abs(X[:, 0]) + 0.3 * X[:, 1] + 0.1 * rng.normal(size=n)
+    return X, y, rng.normal(size=(40, d))
+
+
+def central_differences(f, theta: np.ndarray, h: float = 1e-5) -> np.ndarray:
+    return np.array([(f(theta + h * e) - f(theta - h * e)) / (2 * h) for e in np.eye(theta.size)])
+
+
+@pytest.mark.parametrize("nu, name", [(2.5, "matern52"), (1.5, "matern32")])
+def test_exact_gp_equals_sklearn_matern_ard(nu, name):
+    from sklearn.gaussian_process import GaussianProcessRegressor
+    from sklearn.gaussian_process.kernels import ConstantKernel, Matern, WhiteKernel
+
+    from greedygp import ExactGPRegressor
+    from greedygp.exact import exact_nll_and_grad
+
+    X, y, Xt = _data()
+    ell, sf2, sn2 = np.array([1.1, 2.3, 0.7]), 1.7, 0.02
+    ours = ExactGPRegressor(optimizer=None, lengthscale=ell, signal_var=sf2, noise_var=sn2,
+                            kernel=name, standardize=False).fit(X, y)
+    ref = GaussianProcessRegressor(
+        ConstantKernel(sf2, "fixed") * Matern(ell, "fixed", nu=nu) + WhiteKernel(sn2, "fixed"),
+        alpha=0.0, optimizer=None,
+    ).fit(X, y)
+    mu_r, std_r = ref.predict(Xt, return_std=True)
+    mu, std = ours.predict(Xt, return_std=True, include_noise=True)
+    np.testing.assert_allclose(mu, mu_r, rtol=1e-8, atol=1e-12)
+    np.testing.assert_allclose(std, std_r, rtol=1e-8)
+    hyp = ours.predictors_[0].hyperparameters
+    assert hyp.kernel_name == name
+    nll, grad = exact_nll_and_grad(hyp, X, y)
+    assert -nll == pytest.approx(ref.log_marginal_likelihood_value_, rel=1e-10)
+    # sklearn's gradient is in log(sf2), log(ell), log(sn2) order: ConstantKernel, Matern, White
+    free = GaussianProcessRegressor(
+        ConstantKernel(sf2) * Matern(ell, nu=nu) + WhiteKernel(sn2), alpha=0.0, optimizer=None
+    ).fit(X, y)
+    lml, g_ref = free.log_marginal_likelihood(free.kernel_.theta, eval_gradient=True)
+    assert -nll == pytest.approx(lml, rel=1e-10)
+    np.testing.assert_allclose(-grad, np.concatenate([g_ref[1:4], [g_ref[0]], [g_ref[4]]]),
+                               rtol=1e-7, atol=1e-9)
+
+
+@pytest.mark.parametrize("name", ALL_KERNELS)
+def test_exact_nll_gradient_matches_finite_differences(name):
+    from greedygp.exact import exact_nll_and_grad
+
+    X, y, _ = _data(n=50)
+    hyp = Hyperparameters(np.log([0.9, 1.5, 0.8]), 0.2, float(np.log(0.05)), name)
+    _, grad = exact_nll_and_grad(hyp, X, y)
+    fd = central_differences(lambda t: exact_nll_and_grad(hyp.with_vector(t), X, y)[0],
+                             hyp.to_vector())
+    np.testing.assert_allclose(grad, fd, rtol=1e-6, atol=1e-7)
+
+
+def test_exact_gp_fits_a_matern_model_and_saves_it(tmp_path):
+    import greedygp
+    from greedygp import ExactGPRegressor
+
+    X, y, Xt = _data(n=150)
+    model = ExactGPRegressor(kernel="matern52", max_iter=30, random_state=0).fit(X, y)
+    assert model.predictors_[0].hyperparameters.kernel_name == "matern52"
+    path = tmp_path / "m.ggp"
+    model.save(path)
+    loaded = greedygp.load(path)
+    np.testing.assert_allclose(loaded.predict(Xt), model.predict(Xt), rtol=1e-12, atol=1e-12)
+    assert loaded.predictors_[0].hyperparameters.kernel_name == "matern52"
+    with pytest.raises(ValueError, match="kernel"):
+        ExactGPRegressor(kernel="rbf").fit(X, y)
