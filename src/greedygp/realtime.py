@@ -540,7 +540,7 @@ def _bind_shared(lib: ctypes.CDLL) -> ctypes.CDLL:
     lib.ggrt_shared_has_variance.restype = ctypes.c_int
     lib.ggrt_shared_predict.argtypes = [_c_void_p] * 6 + [_c_size_t]
     lib.ggrt_shared_predict.restype = ctypes.c_int
-    lib._shared_bound = True
+    setattr(lib, "_shared_bound", True)  # noqa: B010 (a CDLL has no such attribute)
     return lib
 
 
