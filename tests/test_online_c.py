@@ -23,7 +23,7 @@ SOURCES = [
     str(ROOT / "csrc" / "tests" / "test_online_driver.c"),
     str(ROOT / "csrc" / "src" / "greedygp_rt_online.c"),
 ]
-FLAGS = ["-std=c11", "-g", f"-I{ROOT / 'csrc' / 'include'}", "-Wall", "-Wextra", "-Werror"]
+FLAGS = ["-std=c11", "-g", "-fopenmp-simd", "-DGGRT_HAVE_OMP_SIMD=1", f"-I{ROOT / 'csrc' / 'include'}", "-Wall", "-Wextra", "-Werror"]
 VARIANTS = {
     "plain": ["-O2"],
     "wrap": [
@@ -83,14 +83,16 @@ def _run(args: list) -> str:
     return result.stdout
 
 
+# readers = 0: the exclusive mode (one copy, updated in place)
+@pytest.mark.parametrize("readers", [1, 0])
 @pytest.mark.parametrize("forgetting", [1.0, 0.9])
-def test_c_update_equals_python_update(driver, tmp_path, forgetting):
+def test_c_update_equals_python_update(driver, tmp_path, forgetting, readers):
     path, rng = _model(tmp_path)
     X1 = rng.normal(size=(60, 3)) + 0.5
     Y1 = np.column_stack([np.sin(X1[:, 0]), np.cos(X1[:, 1])])
     rows, out = tmp_path / "rows.bin", tmp_path / "updated.ggp"
     _write_rows(rows, X1, Y1)
-    printed = _run([driver("plain"), "replay", path, rows, out, repr(forgetting)])
+    printed = _run([driver("plain"), "replay", path, rows, out, repr(forgetting), readers])
 
     python = greedygp.load(path).set_params(forgetting=forgetting)
     for i in range(len(X1)):
@@ -129,10 +131,12 @@ def test_c_update_equals_python_update(driver, tmp_path, forgetting):
     np.testing.assert_allclose(rt_mean, mean_p, rtol=1e-10, atol=1e-10 * np.abs(mean_p).max())
 
 
+@pytest.mark.parametrize("readers", [2, 0])
 @pytest.mark.parametrize("forgetting", [1.0, 0.95])
-def test_no_allocation_no_system_call(driver, tmp_path, forgetting):
+def test_no_allocation_no_system_call(driver, tmp_path, forgetting, readers):
     path, _ = _model(tmp_path)
-    assert _run([driver("wrap"), "guarantees", path, repr(forgetting)]).strip() == "ok"
+    printed = _run([driver("wrap"), "guarantees", path, repr(forgetting), readers])
+    assert printed.strip() == "ok"
 
 
 @pytest.mark.parametrize("sanitizer", ["tsan", pytest.param("asan", marks=pytest.mark.slow)])

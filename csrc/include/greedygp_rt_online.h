@@ -3,37 +3,47 @@
  *
  * With the active set and hyperparameters fixed, the DTC posterior of each output
  * depends on the data only through S = V V^T [m, m] and r = V y [m], V = L^-1 K_I,.
- * A new row (x, y) gives v = L^-1 k_I(x) and
+ * The library keeps R = L L_M, the Cholesky factor of sn2 K_I + K_I,X K_X,I, and
+ * b = L_M^-1 r = R^-1 K_I,X y. A new row (x, y) with k = k_I(x) gives
  *
- *   forgetting = 1 (exact):  L_M <- chol(L_M L_M^T + v v^T),  b <- L_M'^-1 (L_M b + v y)
- *                            by one sweep of Givens rotations (O(m^2) per output),
- *                            republished after every update;
- *   forgetting = lambda < 1: S <- lambda S + v v^T, r <- lambda r + v y (O(m^2)); only
- *                            the data terms decay, never the prior sn2 I.
+ *   forgetting = 1 (exact):  R <- chol(R R^T + k k^T),  b <- R'^-1 (R b + k y)
+ *                            by one sweep of Givens rotations over [R, k] (O(m^2) per
+ *                            output, no solve with L), republished after every
+ *                            update (in place when n_readers = 0, below);
+ *   forgetting = lambda < 1: S <- lambda S + v v^T, r <- lambda r + v y with
+ *                            v = L^-1 k (O(m^2)); only the data terms decay, never
+ *                            the prior sn2 I.
  *                            ggrt_online_refresh() refactors M = sn2 I + S (O(m^3))
  *                            and republishes; it may run on another thread while
  *                            updates go on, so the update path never waits for it.
  *
- * Prediction uses (L_M, b) directly: w = L^-1 k, u = L_M^-1 w, mean = u . b and
- * latent = sf2 - ||w||^2 + sn2 ||u||^2, two triangular solves (O(m^2)), so an update
- * never spends two more solves on the prediction vector a = L^-T L_M^-T b. A control
- * loop that updates and predicts in the same thread calls ggrt_online_step(): the
- * forward solves of both inputs share one pass over L and the solve with the new
- * L_M runs inside the Givens sweep, about 1.5 m^2 doubles of memory traffic per
- * output in all. ggrt_online_save() computes a for the file.
+ * Prediction uses (R, b) directly: u = R^-1 k*, mean = u . b, one triangular solve
+ * (O(m^2)); the latent variance sf2 - ||L^-1 k*||^2 + sn2 ||u||^2 costs a second
+ * solve, with L, only when asked for. An update never spends solves on the
+ * prediction vector alpha = R^-T b. A control loop that updates and predicts in the
+ * same thread calls ggrt_online_step(): the solve with the new R runs inside the
+ * Givens sweep, so a mean-only step reads R once and writes it once per output
+ * (m^2 doubles of traffic). ggrt_online_save() computes alpha and L_M = L^-1 R for
+ * the file.
  *
  * This is the same arithmetic as greedygp.online (Python); the C result agrees with
  * it to 1e-10 relative (tests/test_online_c.py).
  *
- * Threads. One writer per output (the thread that calls ggrt_online_update or
- * ggrt_online_update_output for it), one refresher (ggrt_online_refresh, forgetting
+ * Threads, n_readers >= 1. One writer per output (the thread that calls
+ * ggrt_online_update or ggrt_online_update_output for it), one refresher (ggrt_online_refresh, forgetting
  * < 1 only), and up to n_readers threads that call ggrt_online_predict /
  * ggrt_online_save at the same time. What a reader uses is published by multiple
  * buffering: each output keeps n_readers + 2 copies of (L_M, b, a); a writer fills
  * a copy no reader holds and then switches an atomic index to it, and a reader
  * pins the copy it reads with an atomic count. Nothing blocks and no read is torn.
  * When more readers than declared hold copies, an update returns GGRT_E_BUSY and
- * changes nothing.
+ * changes nothing. Each update writes a different copy than it reads, so the
+ * working set is two copies of every R.
+ *
+ * Threads, n_readers = 0 (exclusive). One copy per output, updated in place: half
+ * the working set and no write-allocate traffic, the fast mode for a control loop
+ * that updates and predicts on one thread. Every call on the model must then come
+ * from one thread at a time (the caller serialises; ggrt_online_refresh too).
  *
  * After loading, update, refresh and predict perform no allocation and no system
  * call. Load and save allocate and do I/O.
@@ -56,8 +66,9 @@ typedef struct ggrt_online ggrt_online;
 
 /*
  * Load a model file (format version 1, saved with the variance factors) for online
- * updates. forgetting in (0, 1]; n_readers >= 1 is the largest number of threads
- * that predict or save at the same time. Errors as in ggrt_load_file().
+ * updates. forgetting in (0, 1]; n_readers in [1, 1000] is the largest number of
+ * threads that predict or save while another updates; 0 selects the exclusive mode
+ * (above). Errors as in ggrt_load_file().
  */
 GGRT_API int ggrt_online_load_file(const char *path, double forgetting, size_t n_readers,
                                    ggrt_online **out, char *err, size_t err_len);
@@ -70,7 +81,7 @@ GGRT_API void ggrt_online_free(ggrt_online *model);
 GGRT_API size_t ggrt_online_n_features(const ggrt_online *model);
 GGRT_API size_t ggrt_online_n_outputs(const ggrt_online *model);
 GGRT_API size_t ggrt_online_n_active(const ggrt_online *model, size_t j);
-/* Doubles of workspace ggrt_online_predict() needs (the largest active set). */
+/* Doubles of workspace ggrt_online_predict() needs (twice the largest active set). */
 GGRT_API size_t ggrt_online_workspace_size(const ggrt_online *model);
 
 /*

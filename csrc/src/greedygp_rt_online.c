@@ -43,6 +43,16 @@
 #define ONLINE_HOT
 #endif
 
+/* `omp simd` on the loops that may run in place (source and destination the same
+ * copy when n_readers = 0): element i is read before it is written, so there is no
+ * dependence between iterations, but the compiler cannot know that the two pointers
+ * are either equal or disjoint */
+#if defined(_OPENMP) || defined(GGRT_HAVE_OMP_SIMD)
+#define ONLINE_SIMD _Pragma("omp simd")
+#else
+#define ONLINE_SIMD
+#endif
+
 #define NO_PIN ((size_t)3)
 /* inputs are standardised into a stack buffer of this many doubles (load checks d) */
 #define STACK_D 64
@@ -72,6 +82,7 @@ typedef struct {
 struct ggrt_online {
     size_t d, k, max_m;
     double forgetting;
+    int exclusive; /* n_readers = 0: one copy, updated in place, calls serialised */
     double *x_mean, *x_scale;
     online_output *out;
     unsigned char *file;
@@ -279,15 +290,20 @@ static int update_standardised(ggrt_online *model, online_output *o, double y,
                                double *usq) {
     const size_t m = o->m;
     if (model->forgetting < 1.0) {
-        /* S <- lambda S + v v^T, r <- lambda r + v y, into a copy no one reads */
+        /* S <- lambda S + v v^T, r <- lambda r + v y, into a copy no one reads (in
+         * place when exclusive) */
         size_t src = atomic_load(&o->s_current), pinned = atomic_load(&o->s_pinned), dst = 0;
-        while (dst == src || dst == pinned) dst++;
+        if (model->exclusive)
+            dst = src;
+        else
+            while (dst == src || dst == pinned) dst++;
         const double lam = model->forgetting;
-        const double *restrict T0 = o->S[src], *restrict r0 = o->r[src];
-        double *restrict T1 = o->S[dst], *restrict r1 = o->r[dst];
+        const double *T0 = o->S[src], *r0 = o->r[src];
+        double *T1 = o->S[dst], *r1 = o->r[dst];
         for (size_t c = 0; c < m; c++) {
             const size_t start = col_start(m, c);
             const double kc = k[c];
+            ONLINE_SIMD
             for (size_t i = 0; i < m - c; i++)
                 T1[start + i] = lam * T0[start + i] + k[c + i] * kc;
             r1[c] = lam * r0[c] + kc * y;
@@ -305,17 +321,18 @@ static int update_standardised(ggrt_online *model, online_output *o, double y,
     }
     /* [R, k] Q = [R', 0] by one sweep of Givens rotations, column by column; the
      * same rotations take [b; y] to [b'; .], and u = R'^-1 u runs alongside */
-    size_t dst = free_copy(o);
+    const size_t cur = atomic_load(&o->current);
+    const size_t dst = model->exclusive ? cur : free_copy(o);
     if (dst == o->n_copies) return GGRT_E_BUSY;
-    const online_copy *from = &o->copies[atomic_load(&o->current)];
-    online_copy *to = &o->copies[dst];
-    const double *restrict b0 = from->b;
-    double *restrict b1 = to->b;
+    const online_copy *from = &o->copies[cur];
+    online_copy *to = &o->copies[dst]; /* the same copy when exclusive */
+    const double *b0 = from->b;
+    double *b1 = to->b;
     double eta = y, mu = 0.0, uu = 0.0;
     for (size_t c = 0; c < m; c++) {
         const size_t start = col_start(m, c);
-        const double *restrict col0 = from->chol + start;
-        double *restrict col1 = to->chol + start;
+        const double *col0 = from->chol + start;
+        double *col1 = to->chol + start;
         const double rcc = col0[0], kc = k[c], bc = b0[c];
         if (kc != 0.0) {
             const double rho = sqrt(rcc * rcc + kc * kc);
@@ -329,6 +346,7 @@ static int update_standardised(ggrt_online *model, online_output *o, double y,
                 ut[0] = uc;
                 mu += uc * b1[c];
                 uu += uc * uc;
+                ONLINE_SIMD
                 for (size_t i = 1; i < m - c; i++) {
                     const double r = col0[i], t = kt[i];
                     const double nr = cs * r + sn * t;
@@ -337,6 +355,7 @@ static int update_standardised(ggrt_online *model, online_output *o, double y,
                     ut[i] -= nr * uc;
                 }
             } else {
+                ONLINE_SIMD
                 for (size_t i = 1; i < m - c; i++) {
                     const double r = col0[i], t = kt[i];
                     col1[i] = cs * r + sn * t;
@@ -344,7 +363,7 @@ static int update_standardised(ggrt_online *model, online_output *o, double y,
                 }
             }
         } else {
-            memcpy(col1, col0, (m - c) * sizeof(double));
+            if (col1 != col0) memcpy(col1, col0, (m - c) * sizeof(double));
             b1[c] = bc;
             if (u) {
                 double *restrict ut = u + c;
@@ -558,8 +577,8 @@ int ggrt_online_load_memory(const void *data, size_t size, double forgetting, si
     if (!data || !out) return fail(GGRT_E_ARGUMENT, err, err_len, "NULL argument");
     if (!(forgetting > 0.0 && forgetting <= 1.0))
         return fail(GGRT_E_ARGUMENT, err, err_len, "forgetting must be in (0, 1]");
-    if (n_readers < 1 || n_readers > 1000)
-        return fail(GGRT_E_ARGUMENT, err, err_len, "n_readers must be in [1, 1000]");
+    if (n_readers > 1000)
+        return fail(GGRT_E_ARGUMENT, err, err_len, "n_readers must be in [0, 1000]");
     {
         const uint16_t probe = 1;
         unsigned char first;
@@ -598,12 +617,14 @@ int ggrt_online_load_memory(const void *data, size_t size, double forgetting, si
     model->d = d;
     model->k = k;
     model->forgetting = forgetting;
+    model->exclusive = n_readers == 0;
     model->x_mean = alloc_doubles(d);
     model->x_scale = alloc_doubles(d);
     model->out = (online_output *)calloc(k, sizeof(online_output));
     model->file = (unsigned char *)malloc(size);
     int status = GGRT_OK;
     const char *msg = "";
+    double *chol_m = NULL; /* load-time scratch */
     if (!model->x_mean || !model->x_scale || !model->out || !model->file) {
         status = GGRT_E_NOMEM;
         msg = "out of memory";
@@ -649,7 +670,9 @@ int ggrt_online_load_memory(const void *data, size_t size, double forgetting, si
         o->inv_ell = alloc_doubles(d);
         o->act_by_feature = alloc_doubles(m * d);
         o->chol_act = alloc_doubles(tri);
-        o->n_copies = n_readers + 2;
+        /* exclusive: one copy, or two with forgetting so that a failed refresh
+         * publishes nothing */
+        o->n_copies = n_readers ? n_readers + 2 : (forgetting < 1.0 ? 2 : 1);
         o->copies = (online_copy *)calloc(o->n_copies, sizeof(online_copy));
         o->pins = (_Atomic unsigned *)calloc(o->n_copies, sizeof(_Atomic unsigned));
         o->writer_work = alloc_doubles(3 * m);
@@ -681,9 +704,16 @@ int ggrt_online_load_memory(const void *data, size_t size, double forgetting, si
                 o->act_by_feature[c * m + a] = read_f64(q + 8 * (a * d + c)) * o->inv_ell[c];
         q += 8 * m * d;
         o->off_alpha = (size_t)(q - p);
-        /* load-time scratch: copies[1] (n_copies >= 3) holds L_M, writer_work alpha */
+        /* load-time scratch: chol_m holds L_M, writer_work alpha */
         online_copy *c0 = &o->copies[0];
-        double *chol_m = o->copies[1].chol, *alpha = o->writer_work;
+        double *alpha = o->writer_work;
+        free(chol_m);
+        chol_m = alloc_doubles(tri);
+        if (!chol_m) {
+            status = GGRT_E_NOMEM;
+            msg = "out of memory";
+            goto done;
+        }
         for (size_t a = 0; a < m; a++) alpha[a] = read_f64(q + 8 * a);
         q += 8 * m;
         for (size_t i = 0; i < m; i++)
@@ -756,6 +786,7 @@ int ggrt_online_load_memory(const void *data, size_t size, double forgetting, si
         goto done;
     }
 done:
+    free(chol_m);
     if (status != GGRT_OK) {
         ggrt_online_free(model);
         return fail(status, err, err_len, msg);

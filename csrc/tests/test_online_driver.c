@@ -2,18 +2,24 @@
  * Driver for the greedygp_rt_online checks (run by tests/test_online_c.py and
  * benchmarks/bench_online.py, which build it with the system C compiler):
  *
- *   replay MODEL ROWS OUT LAMBDA   apply every row of ROWS (u64 n, then n rows of
- *                                  d inputs and k targets, doubles), refresh, save OUT
- *   guarantees MODEL LAMBDA        no allocation (malloc wrapped) and no system call
+ *   replay MODEL ROWS OUT LAMBDA [READERS]
+ *                                  apply every row of ROWS (u64 n, then n rows of
+ *                                  d inputs and k targets, doubles), refresh, save OUT;
+ *                                  READERS (default 1) as in ggrt_online_load_file,
+ *                                  0 = exclusive (updated in place)
+ *   guarantees MODEL LAMBDA [READERS]
+ *                                  no allocation (malloc wrapped) and no system call
  *                                  (seccomp strict child) in update/refresh/predict
  *   concurrent MODEL LAMBDA N      a writer (and a refresher when LAMBDA < 1) against
  *                                  two readers; every mean a reader sees must be one a
  *                                  sequential run published (no torn reads)
  *   synth OUT M D K                a random model file with the structure of a fitted
  *                                  one (for timing on a machine without Python)
- *   bench MODEL LAMBDA N [THREADS] p50/p99/max of one control step, update + predict
+ *   bench MODEL LAMBDA N [THREADS [READERS]]
+ *                                  p50/p99/max of one control step, update + predict
  *                                  (ggrt_online_step), in microseconds; THREADS = k
- *                                  runs one thread per output (step_output)
+ *                                  runs one thread per output (step_output); READERS
+ *                                  as for replay (default 1)
  */
 #define _GNU_SOURCE
 #include <linux/seccomp.h>
@@ -78,8 +84,9 @@ static double *random_rows(size_t n, size_t width) {
     return rows;
 }
 
-static int replay(const char *model_path, const char *rows_path, const char *out, double lam) {
-    ggrt_online *model = load(model_path, lam, 1);
+static int replay(const char *model_path, const char *rows_path, const char *out, double lam,
+                  size_t readers) {
+    ggrt_online *model = load(model_path, lam, readers);
     size_t d = ggrt_online_n_features(model), k = ggrt_online_n_outputs(model);
     FILE *f = fopen(rows_path, "rb");
     uint64_t n = 0;
@@ -124,8 +131,8 @@ static void exercise(ggrt_online *model, const double *rows, size_t n, double *m
     }
 }
 
-static int guarantees(const char *path, double lam) {
-    ggrt_online *model = load(path, lam, 2);
+static int guarantees(const char *path, double lam, size_t readers) {
+    ggrt_online *model = load(path, lam, readers);
     size_t d = ggrt_online_n_features(model), k = ggrt_online_n_outputs(model);
     size_t wl = ggrt_online_workspace_size(model);
     double *rows = random_rows(64, d + k), *work = malloc(wl * sizeof(double));
@@ -443,8 +450,8 @@ static void *bench_worker(void *p) {
 
 /* threads = 0: ggrt_online_step() for all outputs on this thread; threads = k: one
  * thread per output (spinning between steps), the step timed until all are done */
-static int bench(const char *path, double lam, size_t n, size_t threads) {
-    ggrt_online *model = load(path, lam, 1);
+static int bench(const char *path, double lam, size_t n, size_t threads, size_t readers) {
+    ggrt_online *model = load(path, lam, readers);
     size_t d = ggrt_online_n_features(model), k = ggrt_online_n_outputs(model);
     const size_t warm = 10, total = n + warm;
     double *rows = random_rows(total + 1, d + k), *t = malloc(n * sizeof(double));
@@ -490,9 +497,9 @@ static int bench(const char *path, double lam, size_t n, size_t threads) {
     ggrt_online_refresh(model);
     t_refresh = now_us() - t_refresh;
     size_t p99 = (size_t)ceil(0.99 * (double)n) - 1;
-    printf("m %zu k %zu lambda %g threads %zu n %zu p50_us %.1f p99_us %.1f max_us %.1f "
+    printf("m %zu k %zu lambda %g threads %zu readers %zu n %zu p50_us %.1f p99_us %.1f max_us %.1f "
            "cpu_p50_us %.1f cpu_p99_us %.1f refresh_us %.1f\n",
-           ggrt_online_n_active(model, 0), k, lam, threads, n, t[n / 2], t[p99], t[n - 1],
+           ggrt_online_n_active(model, 0), k, lam, threads, readers, n, t[n / 2], t[p99], t[n - 1],
            cpu[n / 2], cpu[p99], t_refresh);
     ggrt_online_free(model);
     free(rows);
@@ -503,8 +510,10 @@ static int bench(const char *path, double lam, size_t n, size_t threads) {
 
 int main(int argc, char **argv) {
     if (argc >= 6 && !strcmp(argv[1], "replay"))
-        return replay(argv[2], argv[3], argv[4], atof(argv[5]));
-    if (argc >= 4 && !strcmp(argv[1], "guarantees")) return guarantees(argv[2], atof(argv[3]));
+        return replay(argv[2], argv[3], argv[4], atof(argv[5]),
+                      argc >= 7 ? (size_t)atol(argv[6]) : 1);
+    if (argc >= 4 && !strcmp(argv[1], "guarantees"))
+        return guarantees(argv[2], atof(argv[3]), argc >= 5 ? (size_t)atol(argv[4]) : 2);
     if (argc >= 5 && !strcmp(argv[1], "concurrent"))
         return concurrent(argv[2], atof(argv[3]), (size_t)atol(argv[4]));
     if (argc >= 6 && !strcmp(argv[1], "synth"))
@@ -512,7 +521,7 @@ int main(int argc, char **argv) {
                      (size_t)atol(argv[5]));
     if (argc >= 5 && !strcmp(argv[1], "bench"))
         return bench(argv[2], atof(argv[3]), (size_t)atol(argv[4]),
-                     argc >= 6 ? (size_t)atol(argv[5]) : 0);
+                     argc >= 6 ? (size_t)atol(argv[5]) : 0, argc >= 7 ? (size_t)atol(argv[6]) : 1);
     fprintf(stderr, "usage: see the comment at the top of test_online_driver.c\n");
     return 2;
 }
