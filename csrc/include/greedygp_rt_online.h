@@ -30,10 +30,11 @@
  * it to 1e-10 relative (tests/test_online_c.py).
  *
  * Threads, n_readers >= 1. One writer per output (the thread that calls
- * ggrt_online_update or ggrt_online_update_output for it), one refresher (ggrt_online_refresh, forgetting
- * < 1 only), and up to n_readers threads that call ggrt_online_predict /
- * ggrt_online_save at the same time. What a reader uses is published by multiple
- * buffering: each output keeps n_readers + 2 copies of (L_M, b, a); a writer fills
+ * ggrt_online_update or ggrt_online_update_output for it), one refresher
+ * (ggrt_online_refresh, forgetting < 1 only), and up to n_readers threads that call
+ * ggrt_online_predict / ggrt_online_save at the same time. What a reader uses is
+ * published by multiple buffering: each output keeps n_readers + 2 copies of
+ * (R, b); a writer fills
  * a copy no reader holds and then switches an atomic index to it, and a reader
  * pins the copy it reads with an atomic count. Nothing blocks and no read is torn.
  * When more readers than declared hold copies, an update returns GGRT_E_BUSY and
