@@ -207,7 +207,7 @@ def test_estimator_shared_equals_its_per_output_dtc_and_round_trips(tmp_path):
     mean2, std2 = loaded.predict(Xs, return_std=True)
     np.testing.assert_allclose(mean2, mean, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(std2, std, rtol=1e-12, atol=1e-12)
-    with pytest.raises(ValueError, match="multi_output must be"):
+    with pytest.raises(ValueError, match="'multi_output' parameter of SparseGPRegressor"):
         SparseGPRegressor(multi_output="joint").fit(X, Y)
     with pytest.raises(ValueError, match="not available with multi_output='shared'"):
         SparseGPRegressor(multi_output="shared", criterion="ig").fit(X, Y)

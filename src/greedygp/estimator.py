@@ -479,7 +479,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             self.fit_time_.append(seconds / k)
         shared = state.shared_predictor()
         # valid only while predictors_ is this list (partial_fit and load replace it)
-        self._shared_section = (
+        self._shared_section: tuple[SharedSection, list] | None = (
             SharedSection(shared.transform, shared.var_weights),
             self.predictors_,
         )
