@@ -8,10 +8,17 @@ BLAS thread, so that a loaded machine changes the numbers little). Each (data se
 model) result is written to ``OUT/<name>-<model>.json`` as soon as it is done, and
 a rerun skips the ones already there (resume after an interruption).
 
+With ``--cost M`` it instead times, on real SARCOS (all rows, fixed hyperparameters,
+one BLAS thread, CPU seconds), the two kernels of a fit for ``m = M`` active points:
+one NLL + gradient evaluation and the greedy growth to ``M`` (blocks of 32), for one
+output (:mod:`greedygp.dtc`) and for the shared model of all 7 outputs, and prints
+their ratio (the target: a 7-output fit at most 2x one output).
+
 Usage::
 
     OPENBLAS_NUM_THREADS=1 python benchmarks/multi_output_accuracy.py \\
         --m 500 --out results/multi_output [--datasets sarcos-real sarcos-sl ...]
+    OPENBLAS_NUM_THREADS=1 python benchmarks/multi_output_accuracy.py --cost 500
 """
 
 from __future__ import annotations
@@ -45,7 +52,7 @@ def run_one(name: str, mode: str, args: argparse.Namespace) -> dict:
         n_active=args.m,
         batch_size=args.batch_size,
         n_em_iter=args.em,
-        m_step_max_samples=args.m_step_rows,
+        optimize_max_samples=args.m_step_rows,
         multi_output=mode,
         blas_threads=1,
         random_state=args.seed,
@@ -73,6 +80,55 @@ def run_one(name: str, mode: str, args: argparse.Namespace) -> dict:
     return result
 
 
+def cost(m: int, repeats: int = 3) -> None:
+    """CPU seconds of one output's NLL + gradient and growth against the shared model's."""
+    from greedygp import criteria, dtc, em, multi_output
+    from greedygp.kernels import Hyperparameters
+
+    data = load_sarcos("real")
+    X = (data.X_train - data.X_train.mean(0)) / data.X_train.std(0)
+    Y = (data.Y_train - data.Y_train.mean(0)) / data.Y_train.std(0)
+    n, d = X.shape
+    k = Y.shape[1]
+    ell = np.full(d, np.log(np.sqrt(d)))
+    single = Hyperparameters(ell, 0.0, np.log(0.1))
+    shared = multi_output.SharedHyperparameters(ell, np.zeros(k), np.full(k, np.log(0.1)))
+    active = np.random.default_rng(0).choice(n, size=m, replace=False)
+
+    def best(fn) -> float:
+        times = []
+        for _ in range(repeats):
+            t0 = time.process_time()
+            fn()
+            times.append(time.process_time() - t0)
+        return min(times)
+
+    rng = np.random.default_rng(0)
+    rows = [
+        ("NLL + gradient", best(lambda: dtc.negative_log_likelihood(
+            single.to_vector(), X, Y[:, 0], active)),
+         best(lambda: multi_output.negative_log_likelihood(shared.to_vector(), X, Y, active))),
+        ("growth to m (B = 32, ME)", best(lambda: em.grow(
+            dtc.DTCState(X, Y[:, 0], single, m, track_u2=False),
+            criteria.Selector("me", rng=rng), m, 32)),
+         best(lambda: _grow_shared(multi_output.SharedDTCState(X, Y, shared, m), m, rng))),
+    ]  # fmt: skip
+    print(f"SARCOS real, n = {n}, d = {d}, k = {k}, m = {m}; CPU seconds, best of {repeats}")
+    for name, one, all_k in rows:
+        print(f"{name:26s} one output {one:7.2f} s   shared {k} outputs {all_k:7.2f} s   "
+              f"ratio {all_k / one:5.2f}")  # fmt: skip
+
+
+def _grow_shared(state, m: int, rng: np.random.Generator) -> None:
+    from greedygp.multi_output import select_block
+
+    while state.m < m:
+        block = select_block(state, "me", min(32, m - state.m), rng)
+        if block.size == 0:
+            return
+        state.insert(block)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--datasets", nargs="+", default=list(LOADERS), choices=list(LOADERS))
@@ -82,7 +138,13 @@ def main() -> None:
     parser.add_argument("--m-step-rows", type=int, default=5000)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default="results/multi_output")
+    parser.add_argument("--cost", type=int, default=None, metavar="M")
     args = parser.parse_args()
+    if args.cost is not None:
+        print(machine_description(), flush=True)
+        with threadpool_limits(limits=1, user_api="blas"):
+            cost(args.cost)
+        return
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     print(machine_description(), flush=True)
