@@ -310,3 +310,107 @@ def test_resume_in_the_middle_of_growth(thread_client, tmp_path):
         fit_dtc_distributed(
             thread_client, X, y, HYP, selector=Selector("me"), checkpoint=path, **kwargs
         )
+
+
+# ------------------------------------------------------------------ estimator door
+def _fitted_attributes(model) -> set[str]:
+    return {name for name in vars(model) if name.endswith("_") and not name.startswith("__")}
+
+
+def _assert_same_estimator(ref, model, X_test, tol: float = 1e-10) -> None:
+    assert _fitted_attributes(model) == _fitted_attributes(ref)
+    for active_ref, active in zip(ref.active_set_, model.active_set_, strict=True):
+        np.testing.assert_array_equal(active, active_ref)
+    np.testing.assert_allclose(model.x_mean_, ref.x_mean_, rtol=1e-14, atol=1e-15)
+    np.testing.assert_allclose(model.x_scale_, ref.x_scale_, rtol=1e-14)
+    # L-BFGS-B amplifies the rounding of the per-shard sums (docs/distributed.md)
+    np.testing.assert_allclose(model.theta_, ref.theta_, rtol=0, atol=1e-9)
+    mean_ref, std_ref = ref.predict(X_test, return_std=True)
+    mean, std = model.predict(X_test, return_std=True)
+    np.testing.assert_allclose(mean, mean_ref, rtol=0, atol=tol)
+    np.testing.assert_allclose(std, std_ref, rtol=0, atol=tol)
+    np.testing.assert_array_equal(model.n_iter_, ref.n_iter_)
+    np.testing.assert_allclose(
+        model.log_marginal_likelihood_value_, ref.log_marginal_likelihood_value_, rtol=1e-10
+    )
+
+
+def test_estimator_on_dask_arrays_equals_in_memory_fit(thread_client, criterion="sb"):
+    """SparseGPRegressor.fit(dask X, dask Y): same model as fit(X, Y), per output."""
+    from greedygp import SparseGPRegressor
+
+    X, y, X_test = _data()
+    X = 3.0 * X + 1.0  # not standardised: the cluster's mean / std must do it
+    Y = np.column_stack([y, np.cos(X[:, 2]) + 0.1 * y])
+    params = dict(
+        n_active=24,
+        criterion=criterion,
+        batch_size=4,
+        n_em_iter=2,
+        m_step_iter=2,
+        n_candidates=5,
+        random_state=3,
+    )
+    ref = SparseGPRegressor(**params).fit(X, Y)
+    seen = []
+    model = SparseGPRegressor(**params, callback=seen.append).fit(
+        da.from_array(X, chunks=(130, 2)), da.from_array(Y, chunks=(70, 1))
+    )
+    _assert_same_estimator(ref, model, 3.0 * X_test + 1.0)
+    assert {p.output for p in seen} == {0, 1} and seen[-1].stage == "done"
+    # prediction on a dask array maps over its row chunks, lazily
+    X_test_dask = da.from_array(3.0 * X_test + 1.0, chunks=(25, D))
+    mean, std = model.predict(X_test_dask, return_std=True)
+    assert isinstance(mean, da.Array) and mean.shape == (60, 2)
+    mean_np, std_np = model.predict(3.0 * X_test + 1.0, return_std=True)
+    np.testing.assert_allclose(mean.compute(), mean_np, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(std.compute(), std_np, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(
+        ref.predict(X_test_dask).compute(), ref.predict(3.0 * X_test + 1.0), atol=1e-12
+    )
+
+
+def test_estimator_on_dask_arrays_refuses_what_it_cannot_do(thread_client, monkeypatch):
+    import distributed
+
+    from greedygp import SparseGPRegressor
+
+    X, y, X_test = _data()
+    X_d, y_d = da.from_array(X, chunks=100), da.from_array(y, chunks=100)
+    with pytest.raises(ValueError, match="prior_mean"):
+        SparseGPRegressor(n_active=10, prior_mean=lambda A: A[:, 0]).fit(X_d, y_d)
+    with pytest.raises(ValueError, match="optimize_max_samples"):
+        SparseGPRegressor(n_active=10, optimize_max_samples=100).fit(X_d, y_d)
+    with pytest.raises(ValueError, match="rows"):
+        SparseGPRegressor(n_active=10).fit(X_d, y_d[:-1])
+    bad = X.copy()
+    bad[7, 1] = np.nan
+    with pytest.raises(ValueError, match="X column 1 contains NaN"):
+        SparseGPRegressor(n_active=10).fit(da.from_array(bad, chunks=100), y_d)
+    model = SparseGPRegressor(n_active=10, n_em_iter=0).fit(X_d, y_d)
+    with pytest.raises(ValueError, match="return_cov"):
+        model.predict(da.from_array(X_test, chunks=20), return_cov=True)
+
+    def no_client():
+        raise ValueError("No clients found")
+
+    monkeypatch.setattr(distributed, "default_client", no_client)
+    with pytest.raises(ValueError, match="no Client is running"):
+        SparseGPRegressor(n_active=10).fit(X_d, y_d)
+
+
+@pytest.mark.slow
+def test_estimator_on_worker_processes(process_client):
+    """The estimator door on 2 worker processes (pickled actors, real transfers).
+
+    ~60 s on this loaded 2-core machine (process start-up and actor round trips).
+    """
+    from greedygp import SparseGPRegressor
+
+    X, y, X_test = _data(n=300)
+    params = dict(n_active=16, batch_size=8, n_em_iter=1, m_step_iter=1, random_state=0)
+    ref = SparseGPRegressor(**params).fit(X, y)
+    model = SparseGPRegressor(**params).fit(
+        da.from_array(X, chunks=(100, D)), da.from_array(y, chunks=100)
+    )
+    _assert_same_estimator(ref, model, X_test)

@@ -39,10 +39,11 @@ from __future__ import annotations
 import json
 import math
 import os
+import sys
 import time
 import warnings
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -1202,3 +1203,337 @@ def distributed_m_step(
     if accepted:
         return hyperparameters.with_vector(result.x), True
     return hyperparameters, False
+
+
+# ------------------------------------------------------------------ estimator door
+def is_dask_collection(*values: Any) -> bool:
+    """Whether any of ``values`` is a Dask collection (without importing Dask if unused)."""
+    if "dask" not in sys.modules:
+        return False
+    import dask
+
+    return any(dask.is_dask_collection(value) for value in values)
+
+
+def _default_client() -> Any:
+    try:
+        from distributed import default_client
+    except ImportError as error:  # pragma: no cover - the extra is missing
+        raise ImportError(
+            "fitting on dask arrays needs dask.distributed: pip install 'greedygp[dask]'"
+        ) from error
+    try:
+        return default_client()
+    except ValueError as error:
+        raise ValueError(
+            "X and y are dask arrays, so the fit runs on a dask.distributed cluster, but no "
+            "Client is running: create one first (e.g. `from distributed import Client; "
+            "client = Client()`), or pass NumPy arrays for the in-memory fit"
+        ) from error
+
+
+def _row_chunked(X: Any, y: Any) -> tuple[Any, Any]:
+    """``X`` [n, d] and ``y`` [n] or [n, k] as float64 dask arrays, all columns in one chunk."""
+    import dask.array as da
+
+    X = X if isinstance(X, da.Array) else da.asarray(np.asarray(X, dtype=np.float64))
+    if not isinstance(y, da.Array):
+        y = da.from_array(
+            np.asarray(y, dtype=np.float64), chunks=(X.chunks[0],) + (-1,) * (np.ndim(y) - 1)
+        )
+    if X.ndim != 2:
+        raise ValueError(f"X must be 2-D (n_samples, n_features), got shape {X.shape}")
+    if y.ndim not in (1, 2):
+        raise ValueError(f"y must be 1-D or 2-D, got shape {y.shape}")
+    if any(math.isnan(c) for c in X.chunks[0]) or any(math.isnan(c) for c in y.chunks[0]):
+        raise ValueError(
+            "X or y has unknown chunk sizes (e.g. after boolean indexing); call "
+            "X.compute_chunk_sizes() first"
+        )
+    if X.shape[0] != y.shape[0]:
+        raise ValueError(f"X has {X.shape[0]} rows but y has {y.shape[0]}")
+    if X.shape[0] < 1 or X.shape[1] < 1:
+        raise ValueError(f"X must have at least one row and one column, got shape {X.shape}")
+    for name, value in (("X", X), ("y", y)):
+        if not np.issubdtype(value.dtype, np.number) or np.issubdtype(
+            value.dtype, np.complexfloating
+        ):
+            raise ValueError(f"{name} must be real numbers, got dtype {value.dtype}")
+    X = X.astype(np.float64).rechunk({1: -1})
+    y = y.astype(np.float64)
+    y = y.rechunk((X.chunks[0],) + ((y.shape[1],),) if y.ndim == 2 else (X.chunks[0],))
+    return X, y
+
+
+def standardize_on_cluster(
+    A: Any, *, what: str, scale_range: tuple[float, float] | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`greedygp.base.standardize_columns` with its reductions run on the cluster.
+
+    Two passes of dask reductions over the row chunks (finiteness and the column
+    magnitudes ``c``; then the mean and standard deviation of ``A / c``), the same
+    rules for constant columns and for the scale range; only the k-vectors reach
+    the client.
+
+    Parameters
+    ----------
+    A : dask.array.Array of shape (n, k)
+    what : str
+        Name of the table in error messages.
+    scale_range : (float, float) or None
+
+    Returns
+    -------
+    mean, scale : ndarray of shape (k,)
+    """
+    import dask
+
+    from .base import _MAX_INPUT_MAGNITUDE, CONSTANT_COLUMN_RTOL
+
+    finite, magnitude = dask.compute(np.isfinite(A).all(axis=0), abs(A).max(axis=0))
+    if not np.all(finite):
+        column = int(np.flatnonzero(~finite)[0])
+        raise ValueError(f"{what} column {column} contains NaN or infinity")
+    too_large = np.flatnonzero(magnitude > _MAX_INPUT_MAGNITUDE)
+    if too_large.size:
+        j = int(too_large[0])
+        raise ValueError(
+            f"{what} column {j} has values up to {magnitude[j]:.3g}, too large to standardise "
+            f"(the limit is {_MAX_INPUT_MAGNITUDE:.3g}); rescale it"
+        )
+    divisor = np.where(magnitude > 0, magnitude, 1.0)
+    unit = A / divisor
+    unit_mean, unit_std = dask.compute(unit.mean(axis=0), unit.std(axis=0))
+    mean = unit_mean * divisor
+    constant = unit_std <= CONSTANT_COLUMN_RTOL
+    scale = np.where(constant, np.maximum(magnitude, 1.0), unit_std * divisor)
+    if scale_range is not None:
+        low, high = scale_range
+        bad = np.flatnonzero(~constant & ((scale < low) | (scale > high)))
+        if bad.size:
+            j = int(bad[0])
+            raise ValueError(
+                f"{what} column {j} has standard deviation {scale[j]:.3g}, outside "
+                f"[{low:.0e}, {high:.0e}] where its variance is representable; rescale it"
+            )
+    return mean, scale
+
+
+def fit_estimator_on_cluster(model: Any, X: Any, y: Any) -> Any:
+    """:meth:`SparseGPRegressor.fit` for dask arrays chunked by rows, on the default client.
+
+    The estimator's in-memory fit, step by step, with every n-sized operation on
+    the cluster: validation and standardisation by dask reductions
+    (:func:`standardize_on_cluster`), then per output :func:`fit_dtc_distributed`
+    with the same initial hyperparameters, selector and random stream per output
+    as the in-memory path, so the fitted model is the same (fp64: active sets,
+    hyperparameters and predictions to rounding). The training rows never reach
+    the client, so ``log_marginal_likelihood(theta)`` at another ``theta`` and the
+    seeding of ``partial_fit``'s row buffer with the fit's rows are not available.
+
+    Parameters
+    ----------
+    model : SparseGPRegressor
+        Parameters already checked.
+    X : dask.array.Array of shape (n, d)
+    y : dask.array.Array or ndarray of shape (n,) or (n, k)
+
+    Returns
+    -------
+    model
+    """
+    from sklearn.utils import check_random_state
+
+    from . import _gpr
+    from ._parallel import output_generators
+    from .base import TARGET_SCALE_RANGE, initial_hyperparameters
+
+    if getattr(model, "prior_mean", None) is not None:
+        raise ValueError(
+            "prior_mean is not supported for dask arrays: subtract it from y on the cluster "
+            "(y - prior_mean(X) by map_blocks) and add it back to the predictions"
+        )
+    if model._param("optimize_max_samples") is not None:
+        raise ValueError(
+            "optimize_max_samples is not supported for dask arrays: the sharded M-step sums "
+            "over every row (set optimize_max_samples=None)"
+        )
+    client = _default_client()
+    X, y = _row_chunked(X, y)
+    Y = y.reshape(y.shape[0], -1) if y.ndim == 1 else y
+    n, d = X.shape
+    k = Y.shape[1]
+    model._prior_mean_required = False
+    model._y_2d = y.ndim == 2
+    model.n_features_in_ = d
+    for name in ("feature_names_in_", "target_names_"):
+        if hasattr(model, name):
+            delattr(model, name)
+    model.x_mean_, model.x_scale_ = standardize_on_cluster(X, what="X")
+    columns = [
+        standardize_on_cluster(Y[:, [j]], what="y", scale_range=TARGET_SCALE_RANGE)
+        for j in range(k)
+    ]
+    model._y_mean = np.concatenate([mean for mean, _ in columns])
+    model._y_scale = np.concatenate([scale for _, scale in columns])
+    Z = (X - model.x_mean_) / model.x_scale_
+    Y_std = (Y - model._y_mean) / model._y_scale
+
+    model.n_samples_ = n
+    seed = int(check_random_state(model.random_state).randint(2**31 - 1))
+    model.predictors_ = []
+    model.active_set_ = []
+    model.nll_trace_ = []
+    model.fit_time_ = []
+    model._raw_nll = []
+    model._online_b = []
+    model._online = None
+    model._online_buffer = None
+    model._train_data = None  # the rows stay on the cluster
+    model.n_iter_ = np.zeros(k, dtype=int)
+    generators = output_generators(seed, k)
+    bar = _gpr.FitProgressBar("pt") if model.verbose else None
+    try:
+        for j in range(k):
+
+            def callback(progress: Progress, j: int = j) -> None:
+                progress = replace(progress, output=j, n_outputs=k)
+                if progress.stage == "m_step":
+                    model.n_iter_[j] += 1
+                if bar is not None:
+                    bar.show_progress(progress)
+                if model.callback is not None:
+                    model.callback(progress)
+
+            selector = Selector(
+                model.criterion,
+                n_candidates=model.n_candidates,
+                min_novelty=model.min_novelty,
+                rng=generators[j],
+            )
+            start = time.perf_counter()
+            result = fit_dtc_distributed(
+                client,
+                Z,
+                Y_std[:, j],
+                initial_hyperparameters(
+                    model.lengthscale,
+                    model.signal_var,
+                    model.noise_var,
+                    model.x_scale_,
+                    float(model._y_scale[j]),
+                    output=j,
+                    n_outputs=k,
+                    default_noise=0.5,
+                ),
+                n_active=model.n_active,
+                selector=selector,
+                batch_size=model.batch_size,
+                n_em_iter=model.n_em_iter,
+                schedule=model.em_schedule,
+                m_step_iter=model.m_step_iter,
+                callback=callback,
+                dtype=model.dtype,
+            )
+            model.fit_time_.append(time.perf_counter() - start)
+            predictor = result.state.predictor()
+            predictor.y_mean, predictor.y_scale = float(model._y_mean[j]), float(model._y_scale[j])
+            model.predictors_.append(predictor)
+            model.active_set_.append(result.state.active_set.copy())
+            model.nll_trace_.append(list(result.nll_trace))
+            model._raw_nll.append(result.nll_trace[-1])
+            model._online_b.append(result.state.b[: result.state.m].copy())
+    finally:
+        if bar is not None:
+            bar.close()
+    model.n_active_ = np.array([a.size for a in model.active_set_], dtype=int)
+    asked = min(int(model.n_active), n)
+    if np.any(model.n_active_ < asked):
+        warnings.warn(
+            f"only {model.n_active_.min()} of the {asked} active points asked for could be "
+            "used: the other points are numerical duplicates of the active set under the "
+            "learned hyperparameters (see n_active_)",
+            UserWarning,
+            stacklevel=4,
+        )
+    model.n_samples_seen_ = n
+    return model
+
+
+def predict_on_blocks(
+    model: Any,
+    X: Any,
+    *,
+    return_std: bool = False,
+    return_cov: bool = False,
+    include_noise: bool = False,
+) -> Any:
+    """``model.predict`` mapped over the row chunks of a dask array (lazy).
+
+    Each chunk is predicted by the fitted model's own ``predict`` (the model, less
+    its training rows, travels once as one graph key), so the results equal the
+    in-memory prediction row for row.
+
+    Parameters
+    ----------
+    model : fitted estimator with :class:`greedygp.base.GPPredictorMixin`
+    X : dask.array.Array of shape (n_test, d)
+    return_std, include_noise : bool
+        As for ``predict``.
+    return_cov : bool
+        Refused: the joint covariance is ``n_test^2`` and has no row-chunk layout.
+
+    Returns
+    -------
+    mean : dask.array.Array of shape (n_test,) or (n_test, k)
+    std : dask.array.Array of the same shape, if ``return_std``
+    """
+    import copy
+
+    import dask
+
+    if return_cov:
+        raise ValueError(
+            "return_cov=True is not available for dask arrays (the joint covariance is "
+            "n_test x n_test); use return_std=True, or compute X first"
+        )
+    if X.ndim != 2:
+        raise ValueError(f"X must be 2-D (n_samples, n_features), got shape {X.shape}")
+    X = X.astype(np.float64).rechunk({1: -1})
+    light = copy.copy(model)
+    light._train_data = None
+    light._online_buffer = None
+    handle = dask.delayed(light, traverse=False)
+    k = len(model.predictors_)
+    y_2d = bool(model._y_2d)
+    out_chunks: tuple = (X.chunks[0],) + (((k,),) if y_2d else ())
+    if not return_std:
+        return X.map_blocks(
+            _predict_block,
+            handle,
+            False,
+            include_noise,
+            dtype=np.float64,
+            chunks=out_chunks,
+            drop_axis=() if y_2d else 1,
+            meta=np.empty((0,) * len(out_chunks)),
+        )
+    both = X.map_blocks(
+        _predict_block,
+        handle,
+        True,
+        include_noise,
+        dtype=np.float64,
+        chunks=out_chunks + ((2,),),
+        new_axis=2 if y_2d else None,
+        meta=np.empty((0,) * (len(out_chunks) + 1)),
+    )
+    return both[..., 0], both[..., 1]
+
+
+def _predict_block(X: np.ndarray, model: Any, return_std: bool, include_noise: bool):
+    out = model.predict(X, return_std=return_std, include_noise=include_noise)
+    if return_std:
+        mean, std = out
+        return np.stack([mean, std], axis=-1)
+    return out
