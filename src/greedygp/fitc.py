@@ -1,7 +1,8 @@
 """FITC sparse GP regression (Snelson & Ghahramani 2006), the paper's main baseline.
 
-DESIGN §5. ``m`` pseudo-inputs ``Z`` [m, d] (not tied to training rows) and the SE-ARD
-hyperparameters are optimized jointly on the FITC marginal likelihood
+DESIGN §5. ``m`` pseudo-inputs ``Z`` [m, d] (not tied to training rows) and the kernel's
+hyperparameters (any stationary ARD kernel of :mod:`greedygp.kernels`) are optimized
+jointly on the FITC marginal likelihood
 
     p(y) = N(y | 0, C),    C = Q + Λ,    Q = K_nm K_mm^-1 K_mn,
     Λ = diag(K_nn - Q) + sn2 I                               (diagonal, n entries).
@@ -14,10 +15,11 @@ symbol     shape      meaning
 ``L``      [m, m]     ``chol(K_mm + j sf2 I)`` with a fixed relative jitter ``j``
 ``V``      [m, n]     ``L^-1 K_mn``
 ``lam``    [n]        ``λ_j = sf2 - ||V[:, j]||^2 + sn2`` (the diagonal of Λ)
-``A``      [m, m]     ``I + V Λ^-1 V^T``;  ``L_A = chol(A)``
-``r``      [m]        ``V Λ^-1 y``;  ``β = L_A^-1 r``
+``V~``     [m, n]     ``V Λ^-1/2`` (what the code keeps);  ``y~ = Λ^-1/2 y`` [n]
+``A``      [m, m]     ``I + V Λ^-1 V^T = I + V~ V~^T``;  ``L_A = chol(A)``
+``r``      [m]        ``V Λ^-1 y = V~ y~``;  ``β = L_A^-1 r``
 ``γ``      [m]        ``A^-1 r = L_A^-T β``
-``α``      [n]        ``C^-1 y = Λ^-1 (y - V^T γ)``
+``α``      [n]        ``C^-1 y = Λ^-1 (y - V^T γ) = Λ^-1/2 α~``, ``α~ = y~ - V~^T γ``
 =========  =========  ============================================================
 
 Negative log marginal likelihood (matrix determinant lemma and Woodbury):
@@ -37,12 +39,25 @@ with the two weight matrices
 
 using ``B C^-1 = L^-T A^-1 V Λ^-1`` and ``B C^-1 B^T = L^-T (I - A^-1) L^-1``;
 ``diag(C^-1)_j = 1/λ_j - V_j^T A^-1 V_j / λ_j^2`` and ``Bα = L^-T (r - A γ + γ)``
-(since ``V α = r - (A - I) γ``). Both weights are contracted against the SE-ARD
-derivatives by :meth:`SquaredExponentialARD.contract_hyper_gradient` and
-:meth:`~SquaredExponentialARD.contract_input_gradient` (the latter twice for
-``K_mm``, whose both arguments are ``Z``), chunk by chunk, so one evaluation costs
-O(n m^2 + n m d) time and O(m^2 + chunk·m) memory (plus ``V`` itself when it fits
-the cache budget, which saves recomputing it).
+(since ``V α = r - (A - I) γ``).
+
+In the scaled columns, with ``q~_j = V~_j^T A^-1 V~_j`` and ``t_j = q~_j + α~_j^2 >= 0``,
+``w_j = (1 - t_j) / λ_j``, so the ``w``-weighted Gram matrix is one SYRK with
+non-negative weights, ``V diag(w) V^T = (A - I) - Σ_j t_j V~_j V~_j^T``, and
+
+    W_mn = L^-T [(A^-1 V~ - V~ diag(1 - t) - b α~^T) Λ^-1/2],   b = r - A γ + γ
+    W_mm = -½ (L^-T (2 I - A - A^-1 + Σ_j t_j V~_j V~_j^T) L^-1 - (Bα)(Bα)^T)
+
+(the rank-one part of ``W_mn`` goes through the same triangular solve). Both weights
+are contracted against the kernel's derivatives by the kernel's own
+:meth:`~greedygp.kernels.StationaryARD.weighted` (``E = W * K``, ``E' = W * K'``),
+:meth:`~greedygp.kernels.StationaryARD.contract_hyper_gradient` and
+:meth:`~greedygp.kernels.StationaryARD.contract_input_gradient` (the latter twice
+for ``K_mm``, whose both arguments are ``Z``), chunk by chunk; ``K'`` is formed only
+by :meth:`~greedygp.kernels.StationaryARD.evaluate_scaled_with_derivative` (for SE
+it is ``K`` itself). One evaluation costs ``6 n m^2`` flops plus ``O(m^3 + n m d)``
+(:func:`fitc_nll_and_grad`) and O(m^2 + chunk·m) memory, plus ``K_mn`` and ``V~``
+when they fit the cache budget, which saves recomputing ``V~``.
 
 Prediction at ``x*`` with ``k = k(Z, x*)``: mean ``k^T a`` with ``a = L^-T γ``;
 latent variance ``sf2 - ||L^-1 k||^2 + ||L_A^-1 L^-1 k||^2``. This is the model-file
@@ -59,13 +74,13 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from scipy.linalg import lapack
 from sklearn.base import BaseEstimator, RegressorMixin
 
 from . import _gpr
 from ._linalg import jittered_cholesky, solve_lower, solve_upper_from_lower, working_dtype
 from ._optimize import LOG_2PI, hyperparameter_bounds, minimize_lbfgsb
 from .base import GPPredictorMixin, check_integer_params, initial_hyperparameters, register
-from .dtc import RankOneContraction
 from .kernels import Hyperparameters
 from .model_file import ModelFileContents
 from .predictor import OutputPredictor
@@ -89,14 +104,16 @@ class _Pass1:
     """Quantities of the first pass over the data (see the module docstring)."""
 
     L: np.ndarray  # chol(K_mm + j sf2 I)            [m, m]
-    L_A: np.ndarray  # chol(I + V Λ^-1 V^T)           [m, m]
-    A: np.ndarray  # I + V Λ^-1 V^T                   [m, m]
-    r: np.ndarray  # V Λ^-1 y                         [m]
+    L_A: np.ndarray  # chol(I + V~ V~^T)              [m, m]
+    A: np.ndarray  # I + V~ V~^T = I + V Λ^-1 V^T     [m, m]
+    r: np.ndarray  # V~ y~ = V Λ^-1 y                 [m]
     beta: np.ndarray  # L_A^-1 r                      [m]
     lam: np.ndarray  # λ                              [n]
-    yLy: float  # y^T Λ^-1 y
-    cache: list[tuple[np.ndarray, np.ndarray]] | None  # (K_mn, V) per chunk
+    yLy: float  # y^T Λ^-1 y = ||y~||^2
+    # per chunk (K_c, K'_c, V~_c); K'_c is K_c itself when the kernel's K' = K (SE)
+    cache: list[tuple[np.ndarray, np.ndarray, np.ndarray]] | None
     K_mm: np.ndarray  # K(Z, Z) without jitter       [m, m]
+    Kp_mm: np.ndarray  # K'(Z, Z) (K_mm itself for SE)  [m, m]
     Z_scaled: np.ndarray  # Z / ell in the working dtype  [m, d]
 
 
@@ -113,7 +130,7 @@ def _first_pass(
     sf2, sn2 = hyp.signal_var, hyp.noise_var
     m, n = Z.shape[0], X.shape[0]
     # L = chol(K_mm + j sf2 I): the fixed jitter is part of the model
-    K_mm = kern.evaluate(Z, Z)
+    K_mm, Kp_mm = kern.evaluate_with_derivative(Z, Z)
     L, _ = jittered_cholesky(K_mm + (KMM_JITTER * sf2) * np.eye(m))
     L_work = L.astype(work)
     Z_scaled = kern.scale(Z).astype(work)
@@ -121,26 +138,55 @@ def _first_pass(
     r = np.zeros(m)
     lam = np.empty(n)
     y64 = np.asarray(y, dtype=np.float64)
-    cache: list[tuple[np.ndarray, np.ndarray]] | None = [] if keep else None
+    cache: list[tuple[np.ndarray, np.ndarray, np.ndarray]] | None = [] if keep else None
     for sl in _chunks(n, chunk_size):
-        # V_c = L^-1 K_mn[:, c]
-        K_c = kern.evaluate_scaled(Z_scaled, _scaled(kern, X[sl], work))
+        Z_c = _scaled(kern, X[sl], work)
+        if cache is not None:
+            # the gradient pass needs K' too (for SE it is K, no copy)
+            K_c, Kp_c = kern.evaluate_scaled_with_derivative(Z_scaled, Z_c)
+        else:
+            K_c = Kp_c = kern.evaluate_scaled(Z_scaled, Z_c)
+        # V_c = L^-1 K_c (TRSM)
         V_c = solve_lower(L_work, K_c)
         # λ_j = sf2 - ||V_j||^2 + sn2 (diag(K - Q) >= 0 up to rounding: clip)
         lam_c = np.maximum(sf2 - np.einsum("ij,ij->j", V_c, V_c, dtype=np.float64), 0.0) + sn2
         lam[sl] = lam_c
-        # A += (V_c Λ_c^-1/2)(V_c Λ_c^-1/2)^T (SYRK),  r += V_c Λ_c^-1 y_c
-        Vs = V_c * (1.0 / np.sqrt(lam_c)).astype(work)
-        A += Vs @ Vs.T
-        del Vs
-        r += (V_c @ (y64[sl] / lam_c).astype(work)).astype(np.float64, copy=False)
+        # V~_c = V_c Λ_c^-1/2 in place;  A += V~_c V~_c^T (SYRK),  r += V~_c y~_c
+        s_c = 1.0 / np.sqrt(lam_c)
+        V_c *= s_c.astype(work)
+        A += V_c @ V_c.T
+        r += (V_c @ (y64[sl] * s_c).astype(work)).astype(np.float64, copy=False)
         if cache is not None:
-            cache.append((K_c, V_c))
+            cache.append((K_c, Kp_c, V_c))
     A[np.diag_indices(m)] += 1.0
     L_A, _ = jittered_cholesky(A)
     beta = solve_lower(L_A, r)
     yLy = float(np.sum(y64 * y64 / lam))
-    return _Pass1(L, L_A, A, r, beta, lam, yLy, cache, K_mm, Z_scaled)
+    return _Pass1(L, L_A, A, r, beta, lam, yLy, cache, K_mm, Kp_mm, Z_scaled)
+
+
+def _inverse_from_cholesky(L: np.ndarray) -> np.ndarray:
+    """``(L L^T)^-1`` [m, m] from the lower Cholesky factor ``L`` [m, m] (LAPACK potri,
+    ``2 m^3 / 3`` flops; a solve with the identity and a product would take ``3 m^3``)."""
+    inv, info = lapack.dpotri(L, lower=1)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"potri failed (info={info}): the factor is singular")
+    return np.tril(inv) + np.tril(inv, -1).T
+
+
+def _inverse_transpose_congruence(L: np.ndarray, S: np.ndarray) -> np.ndarray:
+    """``L^-T S L^-1`` [m, m] for lower-triangular ``L`` and symmetric ``S`` [m, m].
+
+    LAPACK sygst computes ``N^-1 S' N^-T`` for a lower ``N`` in ``m^3`` flops (two
+    triangular solves take ``2 m^3``). With the reversal ``J``, ``N = J L^T J`` is
+    lower triangular and ``J (L^-T S L^-1) J = N^-1 (J S J) N^-T``.
+    """
+    N = np.ascontiguousarray(L.T[::-1, ::-1])
+    out, info = lapack.dsygst(np.asfortranarray(S[::-1, ::-1]), N, itype=1, lower=1)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"sygst failed (info={info})")
+    lower = np.tril(out)
+    return (lower + np.tril(lower, -1).T)[::-1, ::-1]
 
 
 def _scaled(kern, X: np.ndarray, work: np.dtype) -> np.ndarray:
@@ -176,10 +222,12 @@ def fitc_nll(
 ) -> float:
     """FITC negative log marginal likelihood ``-log N(y | 0, Q + Λ)``.
 
+    One pass over the rows, ``2 n m^2`` flops (``V_c`` by TRSM, ``A`` by SYRK).
+
     Parameters
     ----------
     hyp : Hyperparameters
-        SE-ARD and noise hyperparameters (d length scales).
+        Kernel and noise hyperparameters (d length scales).
     Z : ndarray of shape (m, d)
         Pseudo-inputs.
     X : ndarray of shape (n, d)
@@ -213,25 +261,41 @@ def fitc_nll_and_grad(
 ) -> tuple[float, np.ndarray, np.ndarray]:
     """FITC NLL with its analytic gradient (module docstring for the formulas).
 
-    Work per evaluation, per row chunk ``c`` (``6 n m^2`` flops in all, ``7`` when
-    ``K_mn`` and ``V`` do not fit ``cache_bytes`` and pass 2 recomputes ``V``):
-    pass 1, ``V_c = L^-1 K_c`` (triangular solve, ``m^2 c``) and ``A += V_c Λ_c^-1
-    V_c^T`` (SYRK, ``m^2 c``); pass 2, ``H_c = A^-1 V_c`` (GEMM, ``2 m^2 c``),
-    ``Σ_j w_j V_j V_j^T`` (two SYRKs over the columns with ``w_j >= 0`` and
-    ``w_j < 0``, ``m^2 c`` together) and ``W_c = L^-T (H_c Λ_c^-1 - V_c diag(w_c))``
-    (triangular solve, ``m^2 c``).
+    Work per evaluation, per row chunk ``c`` of ``X``; a TRSM or SYRK with an
+    ``[m, c]`` operand counts ``m^2 c`` flops, a GEMM ``[m, m] x [m, c]`` ``2 m^2 c``:
+
+    * pass 1: ``V_c = L^-1 K_c`` (TRSM), ``A += V~_c V~_c^T`` (SYRK);
+    * pass 2: ``H_c = A^-1 V~_c`` (GEMM), ``Σ_j t_j V~_j V~_j^T`` (SYRK),
+      ``W_c = L^-T T_c`` (TRSM),
+
+    ``6 n m^2`` in all, plus ``n m^2`` when ``K_mn`` and ``V~`` do not fit
+    ``cache_bytes`` and pass 2 recomputes ``V~_c``; the kernel evaluations and the
+    contractions with the inputs add ``O(n m d)``. Why not fewer: pass 1 must form
+    ``V`` (``λ`` needs ``||V_j||^2``) and ``A`` before anything of pass 2 is known;
+    pass 2 needs ``L^-T`` applied to an ``[m, n]`` matrix (the contraction is
+    elementwise with ``K``), ``A^-1 V`` inside it (``C^-1``'s Woodbury term) and
+    one ``w``-weighted Gram matrix of ``V`` (``d diag(Q)``). The cheaper routes go
+    through ``K K^T`` and ``L^-1 ... L^-T``, which amplify rounding by ``1 / p_min``
+    (docs/benchmarks.md, "Roofline").
 
     Parameters
     ----------
     hyp : Hyperparameters
+        Kernel and noise hyperparameters (d length scales).
     Z : ndarray of shape (m, d)
+        Pseudo-inputs.
     X : ndarray of shape (n, d)
+        Training inputs.
     y : ndarray of shape (n,)
+        Training targets.
     chunk_size : int
+        Rows of ``X`` processed at a time.
     dtype : {"float64", "float32"} or None
-        Precision of the n-sized products (default float64).
+        Precision of the n-sized products (default float64); m x m matrices, their
+        factorisations and every sum over rows stay float64.
     cache_bytes : int
-        Keep ``K_mn`` and ``V`` between the passes if both fit in this many bytes.
+        Keep ``K_mn`` (and ``K'_mn`` unless it is ``K_mn``) and ``V~`` between the
+        passes if they fit in this many bytes.
 
     Returns
     -------
@@ -246,75 +310,80 @@ def fitc_nll_and_grad(
     kern = hyp.kernel()
     sf2, sn2 = hyp.signal_var, hyp.noise_var
     m, n, d = Z.shape[0], X.shape[0], X.shape[1]
-    keep = 2 * m * n * work.itemsize <= cache_bytes
+    per_chunk_arrays = 2 if kern.derivative_is_kernel else 3
+    keep = per_chunk_arrays * m * n * work.itemsize <= cache_bytes
     p = _first_pass(hyp, Z, X, y, chunk_size, keep, work)
     nll = _nll_from_pass(p, n)
     y64 = np.asarray(y, dtype=np.float64)
 
     eye = np.eye(m)
-    # A^-1 = R^T R with R = L_A^-1: a weight matrix of the gradient
-    R = solve_lower(p.L_A, eye)
-    A_inv = R.T @ R
+    # A^-1 from L_A (LAPACK potri): A >= I is well conditioned, and a GEMM with A^-1
+    # runs at twice the rate of the two triangular solves it replaces
+    A_inv = _inverse_from_cholesky(p.L_A)
     A_inv_work = A_inv.astype(work)
     L_work = p.L.astype(work)
-    # γ = A^-1 r = L_A^-T β;  Bα = L^-T (r - A γ + γ)
+    # γ = A^-1 r = L_A^-T β;  Bα = L^-T b with b = r - A γ + γ (V α = r - (A - I) γ)
     gamma = solve_upper_from_lower(p.L_A, p.beta)
     gamma_work = gamma.astype(work)
-    B_alpha = solve_upper_from_lower(p.L, p.r - p.A @ gamma + gamma)
-    B_alpha_work = B_alpha.astype(work)
+    b = p.r - p.A @ gamma + gamma
+    b_work = b.astype(work)
+    B_alpha = solve_upper_from_lower(p.L, b)
 
-    sums = RankOneContraction(m, d)
-    VwV = np.zeros((m, m))  # Σ_j w_j V_j V_j^T
+    g_kern = np.zeros(d + 1)
+    g_Z = np.zeros((m, d))
+    T_sum = np.zeros((m, m))  # Σ_j t_j V~_j V~_j^T
     sum_w = 0.0
     for ci, sl in enumerate(_chunks(n, chunk_size)):
-        Z_c = _scaled(kern, X[sl], work)
+        lam_c = p.lam[sl]
+        s_c = 1.0 / np.sqrt(lam_c)
         if p.cache is not None:
-            K_c, V_c = p.cache[ci]
+            K_c, Kp_c, Vt_c = p.cache[ci]
             p.cache[ci] = None  # type: ignore[call-overload]
         else:
-            K_c = kern.evaluate_scaled(p.Z_scaled, Z_c)
-            V_c = solve_lower(L_work, K_c)
-        lam_c = p.lam[sl]
-        # α_c = (y_c - V_c^T γ) / λ_c
-        alpha_c = (y64[sl] - (gamma_work @ V_c).astype(np.float64, copy=False)) / lam_c
-        # H_c = A^-1 V_c;  diag(C^-1)_j = 1/λ_j - V_j^T A^-1 V_j / λ_j^2
-        H_c = A_inv_work @ V_c
-        quad = np.einsum("ij,ij->j", V_c, H_c, dtype=np.float64)
-        # w = diag(W) = diag(C^-1) - α^2
-        w_c = 1.0 / lam_c - quad / lam_c**2 - alpha_c**2
-        sum_w += float(w_c.sum())
-        # Σ w_j V_j V_j^T as SYRK(V_+ sqrt(w_+)) - SYRK(V_- sqrt(-w_-))
-        for sign in (1.0, -1.0):
-            cols = np.flatnonzero(sign * w_c > 0.0)
-            if cols.size:
-                Vs = V_c[:, cols] * np.sqrt(sign * w_c[cols]).astype(work)
-                VwV += sign * (Vs @ Vs.T)
-                del Vs
-        # W_mn[:, c] = L^-T [A^-1 V_c Λ_c^-1 - V_c diag(w_c)] - (Bα) α_c^T
-        H_c *= (1.0 / lam_c).astype(work)
-        H_c -= V_c * w_c.astype(work)
-        W0 = solve_upper_from_lower(L_work, H_c)
-        del H_c
-        W0 *= K_c
-        uK = (B_alpha_work @ K_c).astype(np.float64, copy=False)
-        sums.add(W0, K_c, B_alpha, alpha_c, uK, Z_c)
-        del W0
-    Z_I = np.asarray(p.Z_scaled, dtype=np.float64)
-    g_kern = sums.hyper_gradient(Z_I)
-    g_Z = sums.input_gradient(Z_I, kern.lengthscale)
+            K_c, Kp_c = kern.evaluate_scaled_with_derivative(
+                p.Z_scaled, _scaled(kern, X[sl], work)
+            )
+            Vt_c = solve_lower(L_work, K_c)
+            Vt_c *= s_c.astype(work)
+        # α~_c = y~_c - V~_c^T γ (α = Λ^-1/2 α~)
+        alpha_t = y64[sl] * s_c - (gamma_work @ Vt_c).astype(np.float64, copy=False)
+        # H_c = A^-1 V~_c (GEMM);  q~_j = V~_j^T A^-1 V~_j
+        H_c = A_inv_work @ Vt_c
+        q_t = np.einsum("ij,ij->j", Vt_c, H_c, dtype=np.float64)
+        # w_j = 1/λ_j - V_j^T A^-1 V_j / λ_j^2 - α_j^2 = ω_j / λ_j with ω = 1 - t,
+        # t = q~ + α~^2 >= 0:  Σ w_j V_j V_j^T = (A - I) - Σ t_j V~_j V~_j^T (one SYRK)
+        t_c = q_t + alpha_t**2
+        omega = 1.0 - t_c
+        sum_w += float(np.sum(omega * s_c * s_c))
+        Vs = Vt_c * np.sqrt(t_c).astype(work)
+        T_sum += Vs @ Vs.T
+        del Vs
+        # W_mn[:, c] = L^-T T_c with T_c = (H_c - V~_c diag(ω) - b α~^T) Λ_c^-1/2:
+        # the rank-one term of W_mn, (Bα) α^T, goes through the same solve
+        H_c -= Vt_c * omega.astype(work)
+        H_c -= np.outer(b_work, alpha_t.astype(work))
+        H_c *= s_c.astype(work)
+        W_c = solve_upper_from_lower(L_work, H_c)
+        del H_c, Vt_c
+        # Σ W_mn dK_mn through the kernel's contractions (E = W * K, E' = W * K')
+        X_c = np.asarray(X[sl], dtype=np.float64)
+        E_c, Ep_c = kern.weighted(W_c, K_c, Kp_c)
+        del W_c, K_c, Kp_c
+        g_kern += kern.contract_hyper_gradient(E_c, Z, X_c, Ep_c)
+        g_Z += kern.contract_input_gradient(Ep_c, Z, X_c)
+        del E_c, Ep_c
 
-    # W_mm = -½ (L^-T (I - A^-1 - V w V^T) L^-1 - (Bα)(Bα)^T)
-    VwV = np.tril(VwV) + np.tril(VwV, -1).T  # SYRK fills the lower triangle only
-    S = eye - A_inv - VwV
-    T = solve_upper_from_lower(p.L, S)  # L^-T S
-    LSL = solve_upper_from_lower(p.L, T.T).T  # L^-T S L^-1
-    W_mm = -0.5 * (0.5 * (LSL + LSL.T) - np.outer(B_alpha, B_alpha))
-    E_mm = W_mm * p.K_mm
-    g_kern += kern.contract_hyper_gradient(E_mm, Z, Z)
+    # W_mm = -½ (L^-T S L^-1 - (Bα)(Bα)^T) with S = I - A^-1 - Σ w_j V_j V_j^T
+    #      = 2 I - A - A^-1 + Σ t_j V~_j V~_j^T
+    T_sum = np.tril(T_sum) + np.tril(T_sum, -1).T  # a SYRK may fill one triangle only
+    S = 2.0 * eye - p.A - A_inv + T_sum
+    W_mm = -0.5 * (_inverse_transpose_congruence(p.L, S) - np.outer(B_alpha, B_alpha))
+    E_mm, Ep_mm = kern.weighted(W_mm, p.K_mm, p.Kp_mm)
+    g_kern += kern.contract_hyper_gradient(E_mm, Z, Z, Ep_mm)
     # the fixed jitter j sf2 I in K_mm also scales with sf2
     g_kern[d] += KMM_JITTER * sf2 * float(np.trace(W_mm))
     # K_mm depends on Z through both arguments: twice the first-argument term
-    g_Z += 2.0 * kern.contract_input_gradient(E_mm, Z, Z)
+    g_Z += 2.0 * kern.contract_input_gradient(Ep_mm, Z, Z)
     # ½ Σ_j w_j (dK_jj + dsn2): dK_jj/dlog sf2 = sf2, dsn2/dlog sn2 = sn2
     g_kern[d] += 0.5 * sf2 * sum_w
     g_noise = 0.5 * sn2 * sum_w
@@ -392,7 +461,7 @@ def _optimize_one(
     trace: list[float] = []
 
     def unpack(v: np.ndarray) -> tuple[Hyperparameters, np.ndarray]:
-        hyp = Hyperparameters.from_vector(v[:n_theta])
+        hyp = hyp0.with_vector(v[:n_theta])  # keeps the kernel's name
         Z = v[n_theta:].reshape(m, d) if optimize_inducing else Z0
         return hyp, Z
 
