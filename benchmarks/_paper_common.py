@@ -93,13 +93,13 @@ def make_estimator(method: str, m: int, seed: int, cfg: dict[str, Any]):
         return SparseGPRegressor(
             n_active=m, criterion=method[4:], n_em_iter=cfg.get("n_em_iter", 10),
             n_candidates=cfg.get("n_candidates", 59), batch_size=cfg.get("batch_size", 1),
-            m_step_max_samples=cfg.get("m_step_max_samples"), random_state=seed,
+            optimize_max_samples=cfg.get("m_step_max_samples"), random_state=seed,
         )
     if method == "fitc":
         from greedygp.fitc import FITCRegressor
 
         return FITCRegressor(
-            n_inducing=m, n_steps=cfg.get("fitc_steps"),
+            n_active=m, n_steps=cfg.get("fitc_steps"),
             optimize_max_samples=cfg.get("fitc_opt_samples"), random_state=seed,
         )
     if method == "exact-dtc-hyp":
@@ -113,7 +113,7 @@ def make_estimator(method: str, m: int, seed: int, cfg: dict[str, Any]):
             return ExactGPRegressor(optimizer=None, keep_factor=False, random_state=seed,
                                     **cfg["hyp"])
         return ExactGPRegressor(
-            n_subset=cfg.get("exact_subset", 2000), keep_factor=False, random_state=seed
+            optimize_max_samples=cfg.get("exact_subset", 2000), keep_factor=False, random_state=seed
         )
     raise ValueError(f"unknown method {method!r}")
 

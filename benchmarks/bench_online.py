@@ -144,7 +144,7 @@ def run_sarcos(args: argparse.Namespace) -> None:
     X, Y, Xt, Yt = data.X_train, data.Y_train, data.X_test, data.Y_test
     n0, n_stream = args.n_initial, min(args.n_stream, X.shape[0] - args.n_initial)
     model = greedygp.SparseGPRegressor(
-        n_active=args.m, n_em_iter=args.em, m_step_max_samples=2000, random_state=0
+        n_active=args.m, n_em_iter=args.em, optimize_max_samples=2000, random_state=0
     ).fit(X[:n0], Y[:n0])
     rows = []
     base = _nmse(Yt, model.predict(Xt))
@@ -253,7 +253,7 @@ def run_growth(args: argparse.Namespace) -> None:
     Y, Yt = Y[:, joints], Yt[:, joints]
     n0, n_stream = args.n_initial, args.n_stream
     initial = greedygp.SparseGPRegressor(
-        n_active=args.m, n_em_iter=args.em, m_step_max_samples=2000, random_state=0
+        n_active=args.m, n_em_iter=args.em, optimize_max_samples=2000, random_state=0
     ).fit(X[:n0], Y[:n0])
     X_all, Y_all = X[: n0 + n_stream], Y[: n0 + n_stream]
     table = []

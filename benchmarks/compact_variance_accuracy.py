@@ -18,7 +18,7 @@ A SARCOS model to check (about 30 min on a busy 2-core machine)::
     from greedygp.datasets import load_sarcos
     ds = load_sarcos("real")
     idx = np.random.default_rng(0).choice(len(ds.X_train), 6000, replace=False)
-    greedygp.SparseGPRegressor(n_active=1000, n_em_iter=3, m_step_max_samples=3000,
+    greedygp.SparseGPRegressor(n_active=1000, n_em_iter=3, optimize_max_samples=3000,
                                batch_size=32, random_state=0).fit(
         ds.X_train[idx], ds.Y_train[idx]).save("sarcos_m1000.ggp")
     EOF

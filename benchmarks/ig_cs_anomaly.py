@@ -157,7 +157,7 @@ def fit_record(problem: Problem, criterion: str, m: int, *, n_em_iter: int,
                   "signal_var": hyp.signal_var * problem.y_scale**2,
                   "noise_var": hyp.noise_var * problem.y_scale**2}
     est = SparseGPRegressor(n_active=m, criterion=criterion, batch_size=1, n_em_iter=n_em_iter,
-                            m_step_max_samples=m_step_max_samples, random_state=seed, **kwargs)
+                            optimize_max_samples=m_step_max_samples, random_state=seed, **kwargs)
     t0 = time.perf_counter()
     est.fit(problem.ds.X_train, problem.ds.Y_train[:, problem.dof])
     fit_time = time.perf_counter() - t0

@@ -231,7 +231,7 @@ def main(argv: list[str] | None = None) -> dict:
     for criterion in ("me", "random"):
         model = greedygp.SparseGPRegressor(
             n_active=a.n_active, criterion=criterion, batch_size=a.batch_size,
-            n_em_iter=a.n_em_iter, m_step_max_samples=a.m_step_max_samples,
+            n_em_iter=a.n_em_iter, optimize_max_samples=a.m_step_max_samples,
             blas_threads=a.blas_threads, random_state=a.seed,
         )
         t0, c0 = time.perf_counter(), time.process_time()

@@ -53,7 +53,7 @@ def _toy(n: int = 120, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
 @pytest.mark.parametrize("cls", [greedygp.SparseGPRegressor, greedygp.FITCRegressor])
 def test_stack_outputs_predicts_as_the_single_output_models(cls, tmp_path):
     X, Y = _toy()
-    params = {"n_active": 15} if cls is greedygp.SparseGPRegressor else {"n_inducing": 10}
+    params = {"n_active": 15} if cls is greedygp.SparseGPRegressor else {"n_active": 10}
     singles = [cls(**params, random_state=j).fit(X, Y[:, j]) for j in range(3)]
     stacked = greedygp.stack_outputs(singles)
     Xt = _toy(30, seed=1)[0]
@@ -77,7 +77,7 @@ def test_stack_outputs_rejects_models_of_other_inputs_or_classes():
     b = greedygp.SparseGPRegressor(n_active=10).fit(X[:-1], Y[:-1, 1])
     with pytest.raises(ValueError, match="standardise their inputs differently"):
         greedygp.stack_outputs([a, b])
-    c = greedygp.FITCRegressor(n_inducing=5).fit(X, Y[:, 1])
+    c = greedygp.FITCRegressor(n_active=5).fit(X, Y[:, 1])
     with pytest.raises(ValueError, match="cannot stack"):
         greedygp.stack_outputs([a, c])
     with pytest.raises(ValueError, match="at least one"):

@@ -124,7 +124,7 @@ def test_float32_estimator_is_as_accurate_as_float64(batch_size):
 def test_float32_fitc_estimator_is_as_accurate_as_float64():
     X, y = rough_problem(400, seed=5)
     Xt, yt = rough_problem(150, seed=6)
-    kwargs = dict(n_inducing=30, n_steps=40, random_state=0)
+    kwargs = dict(n_active=30, n_steps=40, random_state=0)
     f64 = FITCRegressor(**kwargs).fit(X, y)
     f32 = FITCRegressor(dtype="float32", **kwargs).fit(X, y)
     assert nmse(f32, Xt, yt) <= 1.1 * nmse(f64, Xt, yt) + 2e-3
@@ -133,5 +133,5 @@ def test_float32_fitc_estimator_is_as_accurate_as_float64():
 @pytest.mark.parametrize("estimator", [SparseGPRegressor, FITCRegressor])
 def test_unknown_dtype_is_rejected(estimator):
     X, y = smooth_problem(50)
-    with pytest.raises(ValueError, match="dtype must be"):
+    with pytest.raises(ValueError, match="'dtype' parameter of \\w+ must be a str among"):
         estimator(dtype="float16").fit(X, y)

@@ -161,15 +161,17 @@ def test_bad_input_names_the_problem(X, y, message):
 @pytest.mark.parametrize(
     "params, message",
     [
-        ({"criterion": "maxerr"}, "unknown criterion"),
-        ({"n_active": 0}, "n_active must be a positive integer"),
+        ({"criterion": "maxerr"}, "'criterion' parameter of SparseGPRegressor must be a str"),
+        ({"n_active": 0}, r"'n_active' parameter of SparseGPRegressor must be an int in the"),
         ({"batch_size": 0}, "batch_size"),
         ({"n_em_iter": -1}, "n_em_iter"),
         ({"em_schedule": "online"}, "em_schedule"),
         ({"noise_var": -1.0}, "noise_var must be finite and positive"),
         ({"lengthscale": [1.0, 2.0]}, "lengthscale must be a scalar or have 3"),
-        ({"blas_threads": 0}, "blas_threads must be a positive integer"),
-        ({"m_step_max_samples": -5}, "m_step_max_samples must be a positive integer"),
+        ({"blas_threads": 0}, r"'blas_threads' parameter .* must be an int in the range \[1"),
+        ({"optimize_max_samples": -5}, "'optimize_max_samples' parameter .* must be an int"),
+        ({"m_step_max_samples": -5}, "'m_step_max_samples' parameter .* must be an int"),
+        ({"random_state": "seed"}, "'random_state' parameter"),
     ],
 )
 def test_bad_parameters_are_rejected(params, message):

@@ -83,7 +83,7 @@ def test_fixed_pseudo_inputs_at_all_training_inputs_fit_the_exact_gp():
     rng = np.random.default_rng(6)
     X = rng.uniform(-2, 2, size=(30, 1))
     y = np.sin(2 * X[:, 0]) + 0.05 * rng.normal(size=30)
-    est = FITCRegressor(n_inducing=30, n_steps=40, optimize_inducing=False, random_state=0)
+    est = FITCRegressor(n_active=30, n_steps=40, optimize_inducing=False, random_state=0)
     est.fit(X, y)
     out = est.predictors_[0]
     Z = out.active_inputs
@@ -105,7 +105,7 @@ def test_model_file_formula_gives_fitc_variance(tmp_path):
     X = rng.normal(size=(60, 3))
     Y = np.column_stack([np.sin(X[:, 0]), np.cos(X[:, 1]) + X[:, 2]])
     Y = Y + 0.1 * rng.normal(size=Y.shape)
-    est = FITCRegressor(n_inducing=8, n_steps=15, random_state=1).fit(X, Y)
+    est = FITCRegressor(n_active=8, n_steps=15, random_state=1).fit(X, Y)
     path = tmp_path / "fitc.ggp"
     est.save(path)
     contents = decode_model(path.read_bytes())
@@ -153,7 +153,7 @@ def test_regressor_learns_and_lowers_nll():
     rng = np.random.default_rng(8)
     X = rng.uniform(-3, 3, size=(300, 2))
     y = np.sin(X[:, 0]) * np.cos(X[:, 1]) + 0.05 * rng.normal(size=300)
-    est = FITCRegressor(n_inducing=20, n_steps=60, random_state=0).fit(X, y)
+    est = FITCRegressor(n_active=20, n_steps=60, random_state=0).fit(X, y)
     tr = est.nll_trace_[0]
     assert min(tr) < tr[0]
     assert est._nll[0] == pytest.approx(min(tr), rel=1e-6)
@@ -168,7 +168,7 @@ def test_optimize_on_subset_conditions_on_all_rows():
     rng = np.random.default_rng(10)
     X = rng.uniform(-3, 3, size=(200, 1))
     y = np.sin(X[:, 0]) + 0.05 * rng.normal(size=200)
-    est = FITCRegressor(n_inducing=10, n_steps=30, optimize_max_samples=50, random_state=0)
+    est = FITCRegressor(n_active=10, n_steps=30, optimize_max_samples=50, random_state=0)
     est.fit(X, y)
     out = est.predictors_[0]
     Xs = (X - est.x_mean_) / est.x_scale_
@@ -183,8 +183,8 @@ def test_multi_output_and_reproducible():
     rng = np.random.default_rng(9)
     X = rng.normal(size=(80, 2))
     Y = np.column_stack([X[:, 0], np.sin(X[:, 1]), X[:, 0] * X[:, 1]])
-    a = FITCRegressor(n_inducing=10, n_steps=10, random_state=3).fit(X, Y)
-    b = FITCRegressor(n_inducing=10, n_steps=10, random_state=3).fit(X, Y)
+    a = FITCRegressor(n_active=10, n_steps=10, random_state=3).fit(X, Y)
+    b = FITCRegressor(n_active=10, n_steps=10, random_state=3).fit(X, Y)
     pa, sa = a.predict(X[:5], return_std=True)
     assert pa.shape == (5, 3) and sa.shape == (5, 3) and np.all(sa > 0)
     np.testing.assert_array_equal(pa, b.predict(X[:5]))
@@ -199,13 +199,17 @@ def test_bad_input_raises():
         FITCRegressor(n_steps=1).fit(np.where(X > 1, np.nan, X), y)
     with pytest.raises(ValueError):
         FITCRegressor(n_steps=1).fit(X, y[:10])
-    with pytest.raises(ValueError, match="n_inducing"):
-        FITCRegressor(n_inducing=0).fit(X, y)
+    with pytest.raises(ValueError, match="'n_active' parameter of FITCRegressor"):
+        FITCRegressor(n_active=0).fit(X, y)
+    with pytest.warns(FutureWarning, match="'n_inducing' was renamed to 'n_active'"):
+        old = FITCRegressor(n_inducing=5, n_steps=2, random_state=0).fit(X, y)
+    new = FITCRegressor(n_active=5, n_steps=2, random_state=0).fit(X, y)
+    np.testing.assert_array_equal(old.predict(X), new.predict(X))
     with pytest.raises(ValueError, match="n_steps"):
         FITCRegressor(n_steps=-1).fit(X, y)
     with pytest.raises(ValueError):
         FITCRegressor().fit(np.empty((0, 2)), np.empty(0))
-    est = FITCRegressor(n_inducing=5, n_steps=2).fit(X, y)
+    est = FITCRegressor(n_active=5, n_steps=2).fit(X, y)
     with pytest.raises(ValueError):
         est.predict(np.zeros((3, 3)))
     from sklearn.exceptions import NotFittedError

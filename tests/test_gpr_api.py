@@ -80,7 +80,7 @@ def test_dtc_return_cov_equals_dense_covariance():
 def test_fitc_return_cov_equals_dense_covariance():
     X, y = raw_problem()
     Xs = make_test_inputs()
-    model = FITCRegressor(n_inducing=12, n_steps=15, random_state=0).fit(X, y)
+    model = FITCRegressor(n_active=12, n_steps=15, random_state=0).fit(X, y)
     out = model.predictors_[0]
     hyp = out.hyperparameters
     Zt = (X - model.x_mean_) / model.x_scale_
@@ -123,7 +123,7 @@ def test_return_cov_layout_for_several_outputs():
     X, y = raw_problem()
     Y = np.column_stack([y, np.cos(X[:, 0])])
     Xs = make_test_inputs()
-    for model in (dtc_model(X, Y), FITCRegressor(n_inducing=10, n_steps=5).fit(X, Y)):
+    for model in (dtc_model(X, Y), FITCRegressor(n_active=10, n_steps=5).fit(X, Y)):
         mean, cov = model.predict(Xs, return_cov=True)
         assert mean.shape == (len(Xs), 2) and cov.shape == (len(Xs), len(Xs), 2)
         _, std = model.predict(Xs, return_std=True)
@@ -192,8 +192,8 @@ def finite_difference_gradient(f, theta, h=1e-5):
 def fitted_models(X, y):
     return [
         dtc_model(X, y),
-        FITCRegressor(n_inducing=10, n_steps=10, random_state=0).fit(X, y),
-        ExactGPRegressor(n_subset=40, max_iter=10, random_state=0).fit(X, y),
+        FITCRegressor(n_active=10, n_steps=10, random_state=0).fit(X, y),
+        ExactGPRegressor(optimize_max_samples=40, max_iter=10, random_state=0).fit(X, y),
     ]
 
 
@@ -284,9 +284,9 @@ def test_n_iter_counts_the_optimiser_steps():
     X, y = raw_problem(60)
     dtc = dtc_model(X, np.column_stack([y, y[::-1]]), n_em_iter=3)
     np.testing.assert_array_equal(dtc.n_iter_, [3, 3])
-    fitc = FITCRegressor(n_inducing=8, n_steps=7, random_state=0).fit(X, y)
+    fitc = FITCRegressor(n_active=8, n_steps=7, random_state=0).fit(X, y)
     assert fitc.n_iter_.tolist() == [len(fitc.nll_trace_[0])] and 0 < fitc.n_iter_[0] <= 8
-    exact = ExactGPRegressor(n_subset=30, max_iter=4, random_state=0).fit(X, y)
+    exact = ExactGPRegressor(optimize_max_samples=30, max_iter=4, random_state=0).fit(X, y)
     assert 0 < exact.n_iter_[0] <= 4
     assert ExactGPRegressor(optimizer=None).fit(X, y).n_iter_.tolist() == [0]
 
@@ -305,7 +305,7 @@ def test_no_warning_when_every_point_asked_for_is_used():
         warnings.simplefilter("error")
         model = SparseGPRegressor(n_active=100, n_em_iter=0, lengthscale=0.5).fit(X, y)
     np.testing.assert_array_equal(model.n_active_, [30])  # n_active > n: the exact GP
-    fitc = FITCRegressor(n_inducing=50, n_steps=2).fit(X, y)
+    fitc = FITCRegressor(n_active=50, n_steps=2).fit(X, y)
     np.testing.assert_array_equal(fitc.n_active_, [30])
 
 
@@ -313,9 +313,9 @@ def test_verbose_draws_a_progress_bar_on_stderr(capsys):
     X, y = raw_problem(40)
     SparseGPRegressor(n_active=10, n_em_iter=1, verbose=True).fit(X, y)
     assert "output 1/1" in capsys.readouterr().err
-    FITCRegressor(n_inducing=5, n_steps=3, verbose=True).fit(X, np.column_stack([y, y]))
+    FITCRegressor(n_active=5, n_steps=3, verbose=True).fit(X, np.column_stack([y, y]))
     assert "output 2/2" in capsys.readouterr().err
-    ExactGPRegressor(n_subset=20, max_iter=2, verbose=True).fit(X, y)
+    ExactGPRegressor(optimize_max_samples=20, max_iter=2, verbose=True).fit(X, y)
     assert "output 1/1" in capsys.readouterr().err
     SparseGPRegressor(n_active=10, n_em_iter=1).fit(X, y)
     assert capsys.readouterr().err == ""
@@ -324,8 +324,8 @@ def test_verbose_draws_a_progress_bar_on_stderr(capsys):
 # ----------------------------------------------------------- estimator checks
 @parametrize_with_checks(
     [
-        FITCRegressor(n_inducing=10, n_steps=5, random_state=0),
-        ExactGPRegressor(n_subset=50, max_iter=5, random_state=0),
+        FITCRegressor(n_active=10, n_steps=5, random_state=0),
+        ExactGPRegressor(optimize_max_samples=50, max_iter=5, random_state=0),
     ]
 )
 def test_fitc_and_exact_pass_the_sklearn_estimator_checks(estimator, check):

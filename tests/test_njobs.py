@@ -36,7 +36,7 @@ def fitted_arrays(model):
     "params",
     [
         dict(criterion="me", batch_size=1, n_em_iter=2),
-        dict(criterion="random", batch_size=8, n_em_iter=2, m_step_max_samples=150),
+        dict(criterion="random", batch_size=8, n_em_iter=2, optimize_max_samples=150),
     ],
 )
 @pytest.mark.parametrize("blas_threads", [1, None])

@@ -32,7 +32,7 @@ def problem(n=80, seed=0):
 
 ESTIMATORS = {
     "dtc": lambda **kw: SparseGPRegressor(n_active=20, n_em_iter=2, random_state=0, **kw),
-    "fitc": lambda **kw: FITCRegressor(n_inducing=10, n_steps=10, random_state=0, **kw),
+    "fitc": lambda **kw: FITCRegressor(n_active=10, n_steps=10, random_state=0, **kw),
     "exact": lambda **kw: ExactGPRegressor(
         optimize_max_samples=50, max_iter=10, random_state=0, **kw
     ),
@@ -131,7 +131,7 @@ def test_prior_mean_must_match_the_fit():
 
 def test_model_file_records_the_prior_mean_and_load_takes_it(tmp_path):
     X, y = problem()
-    model = FITCRegressor(n_inducing=8, n_steps=5, random_state=0, prior_mean=linear_trend)
+    model = FITCRegressor(n_active=8, n_steps=5, random_state=0, prior_mean=linear_trend)
     model.fit(X, y)
     path = tmp_path / "semi.ggp"
     model.save(path)
@@ -145,7 +145,7 @@ def test_model_file_records_the_prior_mean_and_load_takes_it(tmp_path):
     np.testing.assert_array_equal(loaded.predict(X[:7]), model.predict(X[:7]))
     # a file without a prior mean refuses one
     plain_path = tmp_path / "plain.ggp"
-    FITCRegressor(n_inducing=8, n_steps=2).fit(X, y).save(plain_path)
+    FITCRegressor(n_active=8, n_steps=2).fit(X, y).save(plain_path)
     assert read_model(plain_path).metadata["prior_mean_required"] is False
     with pytest.raises(ValueError, match="without a prior mean"):
         greedygp.load(plain_path, prior_mean=linear_trend)

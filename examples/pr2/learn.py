@@ -241,7 +241,7 @@ def fit_inverse_dynamics(
             criterion="me",
             batch_size=batch_size,
             n_em_iter=n_em_iter,
-            m_step_max_samples=m_step_max_samples,
+            optimize_max_samples=m_step_max_samples,
             random_state=random_state + j,
             noise_var=noise_var,
         )

@@ -299,7 +299,7 @@ def _learn_model(a: argparse.Namespace, train: Dataset, out: Path, model_key: st
         t0 = time.perf_counter()
         rep = fit_inverse_dynamics(
             X_train, train.targets(signals), n_active=a.n_active, n_em_iter=a.n_em_iter,
-            batch_size=a.batch_size, m_step_max_samples=a.m_step_max_samples,
+            batch_size=a.batch_size, optimize_max_samples=a.m_step_max_samples,
             random_state=a.seed, progress=progress,
             lengthscale=(None if a.init_lengthscale is None
                          else a.init_lengthscale * X_train.std(axis=0)),

@@ -75,14 +75,14 @@ def subset_hyperparameters(
     if y.ndim != 1:
         raise ValueError(f"y must be one output column of shape (s,), got shape {y.shape}")
     gp = ExactGPRegressor(
-        n_subset=X.shape[0], max_iter=max_iter, keep_factor=False, random_state=random_state
+        optimize_max_samples=X.shape[0], max_iter=max_iter, keep_factor=False,
+        random_state=random_state,
     ).fit(X, y)
-    hyp = gp.hyperparameters_[0]
-    y_scale = float(gp.y_scale_[0])
+    hyp = gp.hyperparameters_[0]  # already in the units of X and y
     return {
-        "lengthscale": hyp.lengthscale * gp.x_scale_,
-        "signal_var": hyp.signal_var * y_scale**2,
-        "noise_var": hyp.noise_var * y_scale**2,
+        "lengthscale": hyp["lengthscale"],
+        "signal_var": float(hyp["signal_var"]),
+        "noise_var": float(hyp["noise_var"]),
     }
 
 

@@ -13,17 +13,25 @@ import time
 import warnings
 from collections.abc import Callable
 from dataclasses import replace
+from numbers import Integral, Real
 from typing import Any
 
 import numpy as np
-from sklearn.base import BaseEstimator, RegressorMixin
-from sklearn.utils import check_random_state
+from sklearn.base import BaseEstimator, RegressorMixin, _fit_context
+from sklearn.utils._param_validation import Interval, StrOptions
 from sklearn.utils.validation import check_is_fitted, validate_data
 from threadpoolctl import threadpool_limits
 
 from . import _gpr
 from ._parallel import ThreadPlan, map_outputs, output_generators, worker_count
-from .base import GPPredictorMixin, check_integer_params, initial_hyperparameters, register
+from .base import (
+    DEPRECATED,
+    DEPRECATED_CONSTRAINT,
+    GPPredictorMixin,
+    initial_hyperparameters,
+    random_seed,
+    register,
+)
 from .criteria import CRITERIA, Selector
 from .dtc import negative_log_likelihood
 from .em import Progress, fit_dtc
@@ -66,7 +74,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         set (the paper); ``"restart"`` re-selects from scratch every iteration.
     m_step_iter : int, default=5
         L-BFGS-B iterations per M-step.
-    m_step_max_samples : int or None, default=None
+    optimize_max_samples : int or None, default=None
         Evaluate each M-step on the active points plus a random subset, this many
         rows in all (``None``: all rows, as in the paper).
     lengthscale : float or array-like of shape (d,), default=None
@@ -121,7 +129,8 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         output's; ``nll_trace_`` holds the summed NLL for every output and
         ``fit_time_`` the fit's time split evenly (docs/multi_output.md says when
         to choose it).
-    random_state : int, RandomState instance or None, default=None
+    random_state : int, RandomState instance, Generator or None, default=None
+        Seeds the selection's random draws and the M-steps' row subsets.
     callback : callable or None, default=None
         Called with a :class:`greedygp.em.Progress` after every inserted block and
         M-step (the CLI draws its progress bar from it).
@@ -150,6 +159,8 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         :meth:`partial_fit` only: ``None`` keeps the hyperparameters fixed online; an
         integer keeps a ring buffer of the last ``buffer_size`` rows (the fit's rows
         seed it) on which :meth:`online_m_step` re-learns them.
+    m_step_max_samples : int or None, default="deprecated"
+        Old name of ``optimize_max_samples``; setting it warns (``FutureWarning``).
 
     Attributes
     ----------
@@ -179,6 +190,25 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
     n_samples_seen_ : int
         Rows used so far: the fit's plus those of every :meth:`partial_fit`.
 
+    Notes
+    -----
+    One vocabulary across :class:`SparseGPRegressor`, :class:`~greedygp.FITCRegressor`
+    and :class:`~greedygp.ExactGPRegressor`:
+
+    * ``n_active``: the number of inputs a sparse model is built on, the active
+      points here and FITC's pseudo-inputs (the model file calls both its
+      ``active_inputs``); every fitted model reports the number used in ``n_active_``.
+    * ``optimize_max_samples``: how many training rows the hyperparameter
+      optimiser sees (here each M-step; FITC: its joint optimisation; the exact
+      GP: its subset likelihood); ``None`` is all rows.
+    * ``chunk_size``: rows per block of a computation whose result does not
+      depend on it (memory only); ``batch_size`` is different: it changes the
+      selection (points inserted per step).
+
+    Old names (``m_step_max_samples`` here, FITC's ``n_inducing``, the exact GP's
+    ``n_subset`` and ``block_size``) still work in this release with a
+    ``FutureWarning``.
+
     Examples
     --------
     >>> import numpy as np
@@ -200,6 +230,39 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
     >>> model.save("model.ggp")  # for greedygp.load or the C library
     """
 
+    _parameter_constraints: dict = {
+        "n_active": [Interval(Integral, 1, None, closed="left")],
+        "criterion": [StrOptions(set(CRITERIA))],
+        "batch_size": [Interval(Integral, 1, None, closed="left")],
+        "n_em_iter": [Interval(Integral, 0, None, closed="left")],
+        "em_schedule": [StrOptions({"incremental", "restart"})],
+        "m_step_iter": [Interval(Integral, 1, None, closed="left")],
+        "optimize_max_samples": [Interval(Integral, 1, None, closed="left"), None],
+        "lengthscale": "no_validation",  # checked with the data's scales
+        "signal_var": "no_validation",
+        "noise_var": "no_validation",
+        "n_candidates": [Interval(Integral, 1, None, closed="left")],
+        "min_novelty": [Interval(Real, 0, 1, closed="both")],
+        "chunk_size": [Interval(Integral, 1, None, closed="left")],
+        "blas_threads": [Interval(Integral, 1, None, closed="left"), None],
+        "n_jobs": [Integral, None],  # range checked by worker_count
+        "dtype": [StrOptions({"float64", "float32"})],
+        "multi_output": [StrOptions({"independent", "shared"})],
+        "random_state": ["random_state", np.random.Generator],
+        "callback": [callable, None],
+        "prior_mean": [callable, None],
+        "verbose": ["verbose"],
+        "forgetting": [Interval(Real, 0, 1, closed="right")],
+        "max_active": [Interval(Integral, 1, None, closed="left"), None],
+        "growth_error": [Interval(Real, 0, None, closed="left")],
+        "growth_variance": [Interval(Real, 0, None, closed="left")],
+        "buffer_size": [Interval(Integral, 1, None, closed="left"), None],
+        "m_step_max_samples": [
+            Interval(Integral, 1, None, closed="left"), None, DEPRECATED_CONSTRAINT
+        ],
+    }
+    _renamed_params = {"m_step_max_samples": "optimize_max_samples"}
+
     def __init__(
         self,
         n_active: int = 1000,
@@ -208,7 +271,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         n_em_iter: int = 10,
         em_schedule: str = "incremental",
         m_step_iter: int = 5,
-        m_step_max_samples: int | None = None,
+        optimize_max_samples: int | None = None,
         lengthscale: float | np.ndarray | None = None,
         signal_var: float | np.ndarray | None = None,
         noise_var: float | np.ndarray | None = None,
@@ -228,6 +291,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         growth_error: float = 2.0,
         growth_variance: float = 0.05,
         buffer_size: int | None = None,
+        m_step_max_samples: Any = DEPRECATED,
     ):
         self.n_active = n_active
         self.criterion = criterion
@@ -235,7 +299,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self.n_em_iter = n_em_iter
         self.em_schedule = em_schedule
         self.m_step_iter = m_step_iter
-        self.m_step_max_samples = m_step_max_samples
+        self.optimize_max_samples = optimize_max_samples
         self.lengthscale = lengthscale
         self.signal_var = signal_var
         self.noise_var = noise_var
@@ -255,38 +319,10 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self.growth_error = growth_error
         self.growth_variance = growth_variance
         self.buffer_size = buffer_size
+        self.m_step_max_samples = m_step_max_samples
 
-    def _check_params(self) -> None:
-        if self.criterion not in CRITERIA:
-            raise ValueError(
-                f"unknown criterion {self.criterion!r}; choose one of {', '.join(CRITERIA)}"
-            )
-        check_integer_params(
-            self,
-            {
-                "n_active": 1,
-                "batch_size": 1,
-                "m_step_iter": 1,
-                "n_candidates": 1,
-                "chunk_size": 1,
-                "n_em_iter": 0,
-                "blas_threads": 1,
-                "m_step_max_samples": 1,
-            },
-            optional=("blas_threads", "m_step_max_samples"),
-        )
-        if self.em_schedule not in ("incremental", "restart"):
-            raise ValueError(
-                f"em_schedule must be 'incremental' or 'restart', got {self.em_schedule!r}"
-            )
-        if not 0.0 <= float(self.min_novelty) <= 1.0:
-            raise ValueError(f"min_novelty must be in [0, 1], got {self.min_novelty!r}")
-        if self.dtype not in ("float64", "float32"):
-            raise ValueError(f"dtype must be 'float64' or 'float32', got {self.dtype!r}")
-        if self.multi_output not in ("independent", "shared"):
-            raise ValueError(
-                f"multi_output must be 'independent' or 'shared', got {self.multi_output!r}"
-            )
+    def _check_param_combinations(self) -> None:
+        """What ``_parameter_constraints`` cannot say: parameters that exclude each other."""
         if self.multi_output == "shared" and self.criterion not in SHARED_CRITERIA:
             raise ValueError(
                 f"criterion {self.criterion!r} is not available with multi_output='shared'; "
@@ -294,6 +330,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             )
         worker_count(self.n_jobs, 1)
 
+    @_fit_context(prefer_skip_nested_validation=True)
     def fit(self, X: Any, y: Any) -> SparseGPRegressor:
         """Fit one sparse GP per target column.
 
@@ -306,7 +343,8 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         -------
         self
         """
-        self._check_params()
+        self._resolve_renamed_params()
+        self._check_param_combinations()
         if self.blas_threads is not None:
             with threadpool_limits(limits=int(self.blas_threads), user_api="blas"):
                 return self._fit(X, y)
@@ -316,7 +354,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         Z, Y = self._validate_fit_data(X, y)
         n, d = Z.shape
         self.n_samples_ = n
-        seed = int(check_random_state(self.random_state).randint(2**31 - 1))
+        seed = random_seed(self.random_state)
         k = Y.shape[1]
         self.predictors_ = []
         self.active_set_: list[np.ndarray] = []
@@ -398,7 +436,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
                 n_em_iter=self.n_em_iter,
                 schedule=self.em_schedule,
                 m_step_iter=self.m_step_iter,
-                m_step_max_samples=self.m_step_max_samples,
+                m_step_max_samples=self._param("optimize_max_samples"),
                 chunk_size=self.chunk_size,
                 rng=rng,
                 callback=callback,
@@ -455,7 +493,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
                 batch_size=self.batch_size,
                 n_em_iter=self.n_em_iter,
                 m_step_iter=self.m_step_iter,
-                m_step_max_samples=self.m_step_max_samples,
+                m_step_max_samples=self._param("optimize_max_samples"),
                 min_novelty=self.min_novelty,
                 chunk_size=self.chunk_size,
                 rng=output_generators(seed, 1)[0],
@@ -722,14 +760,11 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
 
     def _online_options(self) -> dict:
         """``forgetting`` and the growth rule, checked (``ValueError`` naming the problem)."""
+        # set_params may have changed them since fit: the same constraints as fit's
+        self._validate_params()
         forgetting = self.forgetting
-        if isinstance(forgetting, bool) or not isinstance(forgetting, (int, float, np.floating)):
-            raise ValueError(f"forgetting must be a number in (0, 1], got {forgetting!r}")
-        if not 0.0 < float(forgetting) <= 1.0:
-            raise ValueError(f"forgetting must be in (0, 1], got {forgetting!r}")
         growth = None
         if self.max_active is not None:
-            check_integer_params(self, {"max_active": 1})
             largest = max(out.n_active for out in self.predictors_)
             if self.max_active < largest:
                 raise ValueError(
@@ -739,8 +774,6 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             growth = GrowthRule(
                 int(self.max_active), float(self.growth_error), float(self.growth_variance)
             )
-        if self.buffer_size is not None:
-            check_integer_params(self, {"buffer_size": 1})
         buffer_size = None if self.buffer_size is None else int(self.buffer_size)
         return {"forgetting": float(forgetting), "growth": growth, "buffer_size": buffer_size}
 

@@ -71,16 +71,26 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from numbers import Integral
 from typing import Any
 
 import numpy as np
 from scipy.linalg import lapack
-from sklearn.base import BaseEstimator, RegressorMixin
+from sklearn.base import BaseEstimator, RegressorMixin, _fit_context
+from sklearn.utils._param_validation import Interval, StrOptions
 
 from . import _gpr
 from ._linalg import jittered_cholesky, solve_lower, solve_upper_from_lower, working_dtype
 from ._optimize import LOG_2PI, hyperparameter_bounds, minimize_lbfgsb
-from .base import GPPredictorMixin, check_integer_params, initial_hyperparameters, register
+from .base import (
+    DEPRECATED,
+    DEPRECATED_CONSTRAINT,
+    GPPredictorMixin,
+    initial_hyperparameters,
+    random_generator,
+    register,
+)
+from .em import Progress
 from .kernels import Hyperparameters
 from .model_file import ModelFileContents
 from .predictor import OutputPredictor
@@ -502,8 +512,9 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
 
     Parameters
     ----------
-    n_inducing : int, default=500
-        Number of pseudo-inputs ``m`` (capped at ``n``).
+    n_active : int, default=500
+        Number of pseudo-inputs ``m`` (capped at ``n``), the model file's active
+        inputs (the name is shared with :class:`SparseGPRegressor`; see Notes).
     n_steps : int or None, default=None
         Optimizer steps: L-BFGS-B iterations and gradient evaluations are both capped
         at this number. ``None`` uses the paper's learning-curve rule ``150 + m/4``;
@@ -526,10 +537,13 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         Optimize ``Z`` and the hyperparameters on a random subset of this many
         training rows (``None``: all rows, as in the paper); the final model always
         conditions on all rows. A budget knob: one evaluation costs O(n m^2).
-    random_state : int, Generator or None
+    random_state : int, RandomState instance, Generator or None, default=None
         Seeds the random subsets (pseudo-input initialisation, optimization rows).
     callback : callable or None
-        Called with a dict ``{"output", "evaluation", "nll"}`` after each evaluation.
+        Called with a :class:`greedygp.em.Progress` after each likelihood
+        evaluation (``stage="optimize"``, ``em_iteration``: evaluations so far,
+        ``n_em_iter``: their cap, ``nll``: the value) and once per output when it
+        is done (``stage="done"``).
     dtype : {"float64", "float32"}, default="float64"
         Precision of the n-sized products in the optimizer's NLL and gradient
         (:func:`fitc_nll_and_grad`); the final model conditions on all rows in
@@ -540,6 +554,8 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         for :class:`SparseGPRegressor`).
     verbose : bool, default=False
         Show a tqdm progress bar per output (likelihood evaluations) during ``fit``.
+    n_inducing : int, default="deprecated"
+        Old name of ``n_active``; setting it warns (``FutureWarning``).
 
     Attributes
     ----------
@@ -554,7 +570,7 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
     fit_time_ : list of float
         Seconds per output.
     n_active_ : ndarray of int, shape (k,)
-        Pseudo-inputs per output, ``min(n_inducing, n_samples)``.
+        Pseudo-inputs per output, ``min(n_active, n_samples)``.
     n_iter_ : ndarray of int, shape (k,)
         Likelihood-and-gradient evaluations per output (``n_steps`` caps both the
         L-BFGS-B iterations and these; scipy may finish its line search one
@@ -564,6 +580,14 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         target units (see :meth:`log_marginal_likelihood`).
     n_features_in_ : int
 
+    Notes
+    -----
+    The estimators share one vocabulary (:class:`SparseGPRegressor`'s Notes):
+    ``n_active`` is the number of inputs the model is built on, here the
+    pseudo-inputs; ``optimize_max_samples`` the rows the optimiser sees;
+    ``chunk_size`` rows per block (memory only). ``n_inducing`` is the old name
+    of ``n_active`` and still works in this release with a ``FutureWarning``.
+
     Examples
     --------
     >>> import numpy as np
@@ -571,7 +595,7 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
     >>> rng = np.random.default_rng(0)
     >>> X = rng.uniform(-3, 3, size=(300, 2))
     >>> y = np.sin(X[:, 0]) * np.cos(X[:, 1]) + 0.05 * rng.standard_normal(300)
-    >>> model = FITCRegressor(n_inducing=20, n_steps=40, random_state=0).fit(X, y)
+    >>> model = FITCRegressor(n_active=20, n_steps=40, random_state=0).fit(X, y)
     >>> model.predictors_[0].active_inputs.shape  # the optimized pseudo-inputs
     (20, 2)
     >>> bool(model.score(X, y) > 0.9)
@@ -581,9 +605,27 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
     (4, 4)
     """
 
+    _parameter_constraints: dict = {
+        "n_active": [Interval(Integral, 1, None, closed="left")],
+        "n_steps": [Interval(Integral, 0, None, closed="left"), None],
+        "lengthscale": "no_validation",  # checked with the data's scales
+        "signal_var": "no_validation",
+        "noise_var": "no_validation",
+        "optimize_inducing": ["boolean"],
+        "chunk_size": [Interval(Integral, 1, None, closed="left")],
+        "optimize_max_samples": [Interval(Integral, 2, None, closed="left"), None],
+        "random_state": ["random_state", np.random.Generator],
+        "callback": [callable, None],
+        "dtype": [StrOptions({"float64", "float32"})],
+        "prior_mean": [callable, None],
+        "verbose": ["verbose"],
+        "n_inducing": [Interval(Integral, 1, None, closed="left"), DEPRECATED_CONSTRAINT],
+    }
+    _renamed_params = {"n_inducing": "n_active"}
+
     def __init__(
         self,
-        n_inducing: int = 500,
+        n_active: int = 500,
         n_steps: int | None = None,
         lengthscale: float | np.ndarray | None = None,
         signal_var: float | None = None,
@@ -591,13 +633,14 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         optimize_inducing: bool = True,
         chunk_size: int = 4096,
         optimize_max_samples: int | None = None,
-        random_state: int | np.random.Generator | None = None,
-        callback: Callable[[dict], None] | None = None,
+        random_state: Any = None,
+        callback: Callable[[Progress], None] | None = None,
         dtype: str = "float64",
         prior_mean: Callable[[np.ndarray], Any] | None = None,
         verbose: bool = False,
+        n_inducing: Any = DEPRECATED,
     ):
-        self.n_inducing = n_inducing
+        self.n_active = n_active
         self.n_steps = n_steps
         self.lengthscale = lengthscale
         self.signal_var = signal_var
@@ -610,16 +653,9 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self.prior_mean = prior_mean
         self.verbose = verbose
         self.dtype = dtype
+        self.n_inducing = n_inducing
 
-    def _check_params(self) -> None:
-        check_integer_params(
-            self,
-            {"n_inducing": 1, "n_steps": 0, "chunk_size": 1, "optimize_max_samples": 2},
-            optional=("n_steps", "optimize_max_samples"),
-        )
-        if self.dtype not in ("float64", "float32"):
-            raise ValueError(f"dtype must be 'float64' or 'float32', got {self.dtype!r}")
-
+    @_fit_context(prefer_skip_nested_validation=True)
     def fit(self, X: Any, y: Any) -> FITCRegressor:
         """Optimize pseudo-inputs and hyperparameters for every output column.
 
@@ -632,16 +668,16 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         -------
         self
         """
-        self._check_params()
+        self._resolve_renamed_params()
         # validation and standardization shared with the DTC estimator
         Xs, Ys = self._validate_fit_data(X, y)
         n, d = Xs.shape
         if n < 2:
             raise ValueError(f"FITC needs at least 2 training samples, got n_samples={n}")
         self.n_samples_ = n
-        m = int(min(self.n_inducing, n))
+        m = int(min(self._param("n_active"), n))
         n_steps = 150 + m // 4 if self.n_steps is None else int(self.n_steps)
-        rng = np.random.default_rng(self.random_state)
+        rng = random_generator(self.random_state)
         self.predictors_: list[OutputPredictor] = []
         self.nll_trace_: list[list[float]] = []
         self.fit_time_: list[float] = []
@@ -669,12 +705,18 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         n = Xs.shape[0]
         n_outputs = Ys.shape[1]
 
-        def callback(event: dict) -> None:
+        def report(progress: Progress) -> None:
             if bar is not None:
-                nll = f"{event['nll']:.4g}"
-                bar.update(event["output"], n_outputs, event["evaluation"], n_steps, nll=nll)
+                bar.show_progress(progress)
             if self.callback is not None:
-                self.callback(event)
+                self.callback(progress)
+
+        def callback(event: dict) -> None:
+            evaluation = int(event["evaluation"])
+            report(
+                Progress("optimize", m, m, evaluation, n_steps, float(event["nll"]),
+                         int(event["output"]), n_outputs)
+            )
 
         for k in range(n_outputs):
             t0 = time.perf_counter()
@@ -713,6 +755,7 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             self.nll_trace_.append(trace)
             self._nll.append(st.nll)
             self.fit_time_.append(time.perf_counter() - t0)
+            report(Progress("done", m, m, len(trace), n_steps, st.nll, k, n_outputs))
 
     def _negative_log_likelihood(
         self, output: int, hyperparameters: Hyperparameters, X: np.ndarray, y: np.ndarray
