@@ -130,6 +130,11 @@ GGRT_API int ggrt_online_predict(const ggrt_online *model, const double *x, doub
  * Counts as a reader while it copies.
  */
 GGRT_API int ggrt_online_save(const ggrt_online *model, const char *path);
+/* Bytes of the model file ggrt_online_save() writes (the size of the loaded file). */
+GGRT_API size_t ggrt_online_file_size(const ggrt_online *model);
+/* The same file into buf [buf_len >= ggrt_online_file_size()]; GGRT_E_SIZE if shorter.
+ * Allocates scratch (as save). */
+GGRT_API int ggrt_online_save_memory(const ggrt_online *model, void *buf, size_t buf_len);
 
 #ifdef __cplusplus
 }

@@ -841,14 +841,13 @@ size_t ggrt_online_workspace_size(const ggrt_online *model) {
 }
 
 /* -------------------------------------------------------------------- save */
-int ggrt_online_save(const ggrt_online *cmodel, const char *path) {
-    if (!cmodel || !path) return GGRT_E_ARGUMENT;
-    ggrt_online *model = (ggrt_online *)(uintptr_t)cmodel;
+size_t ggrt_online_file_size(const ggrt_online *model) { return model ? model->file_size : 0; }
+
+/* the latest published state as a model file, into buf [file_size] */
+static int encode_state(ggrt_online *model, unsigned char *buf) {
     const size_t max_tri = col_start(model->max_m, model->max_m);
-    unsigned char *buf = (unsigned char *)malloc(model->file_size);
     double *chol = alloc_doubles(max_tri), *alpha = alloc_doubles(model->max_m);
-    if (!buf || !chol || !alpha) {
-        free(buf);
+    if (!chol || !alpha) {
         free(chol);
         free(alpha);
         return GGRT_E_NOMEM;
@@ -876,6 +875,25 @@ int ggrt_online_save(const ggrt_online *cmodel, const char *path) {
     free(alpha);
     uint32_t crc = ggrt_crc32(buf, model->file_size - 8);
     memcpy(buf + model->file_size - 8, &crc, 4);
+    return GGRT_OK;
+}
+
+int ggrt_online_save_memory(const ggrt_online *cmodel, void *buf, size_t buf_len) {
+    if (!cmodel || !buf) return GGRT_E_ARGUMENT;
+    if (buf_len < cmodel->file_size) return GGRT_E_SIZE;
+    return encode_state((ggrt_online *)(uintptr_t)cmodel, (unsigned char *)buf);
+}
+
+int ggrt_online_save(const ggrt_online *cmodel, const char *path) {
+    if (!cmodel || !path) return GGRT_E_ARGUMENT;
+    ggrt_online *model = (ggrt_online *)(uintptr_t)cmodel;
+    unsigned char *buf = (unsigned char *)malloc(model->file_size);
+    if (!buf) return GGRT_E_NOMEM;
+    int st = encode_state(model, buf);
+    if (st != GGRT_OK) {
+        free(buf);
+        return st;
+    }
     size_t plen = strlen(path);
     char *tmp = (char *)malloc(plen + 5);
     if (!tmp) {

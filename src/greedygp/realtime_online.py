@@ -1,0 +1,461 @@
+"""Online updates in the C library (``greedygp_rt_online.h``), for Python control loops.
+
+:class:`RealtimeOnlineModel` wraps ``ggrt_online_*``: the exact DTC update with the
+active set and hyperparameters fixed, optionally with forgetting (DESIGN §8,
+``docs/online.md``). It is the C counterpart of
+:meth:`greedygp.SparseGPRegressor.partial_fit` with a fixed active set and agrees with
+it to 1e-10 relative (``tests/test_online_binding.py``); growth and the buffered
+M-step exist only in Python.
+
+Each output keeps ``R = L L_M`` and ``b = R^-1 K_I,X y`` (``L L^T = K_I``,
+``L_M L_M^T = sn2 I + V V^T``): a row ``(x, y)`` rotates ``k_I(x)`` into ``R`` by one
+sweep of Givens rotations, O(m^2) per output with no allocation, and the predictive
+mean is ``(R^-1 k*) . b``. The model file keeps ``L_M`` and ``alpha``, so a saved
+model is read by :func:`greedygp.load` and by :class:`~greedygp.realtime.RealtimePredictor`.
+
+Examples
+--------
+>>> from greedygp.realtime_online import RealtimeOnlineModel
+>>> online = RealtimeOnlineModel.from_model(model)          # doctest: +SKIP
+>>> mean = online.step(x_measured, tau_measured, x_next)     # doctest: +SKIP
+>>> online.save("adapted.ggp")                              # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import tempfile
+import threading
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from greedygp.realtime import (
+    STATUS_NAMES,
+    RealtimeError,
+    RealtimeUnavailableError,
+    _load_library,
+)
+
+__all__ = ["GGRT_E_BUSY", "RealtimeOnlineModel"]
+
+#: ``ggrt_online_update`` found every spare copy held by a reader (nothing changed).
+GGRT_E_BUSY = 20
+_STATUS = {**STATUS_NAMES, GGRT_E_BUSY: "GGRT_E_BUSY"}
+_ERR_LEN = 1024
+_c_size_t = ctypes.c_size_t
+_c_void_p = ctypes.c_void_p
+_c_double = ctypes.c_double
+_declared: set[int] = set()
+
+
+def _online_library() -> ctypes.CDLL:
+    """The C library with the ``ggrt_online_*`` signatures declared (once)."""
+    lib = _load_library()
+    if id(lib) in _declared:
+        return lib
+    if not hasattr(lib, "ggrt_online_load_memory"):
+        raise RealtimeUnavailableError(
+            "this build of the greedygp_rt C library has no online update "
+            "(csrc/src/greedygp_rt_online.c): rebuild greedygp (pip install .)"
+        )
+    P = ctypes.POINTER
+    lib.ggrt_online_load_memory.argtypes = [
+        ctypes.c_char_p, _c_size_t, _c_double, _c_size_t, P(_c_void_p), ctypes.c_char_p, _c_size_t,
+    ]
+    lib.ggrt_online_load_memory.restype = ctypes.c_int
+    lib.ggrt_online_free.argtypes = [_c_void_p]
+    lib.ggrt_online_free.restype = None
+    for name in ("n_features", "n_outputs", "workspace_size", "file_size"):
+        getattr(lib, f"ggrt_online_{name}").argtypes = [_c_void_p]
+        getattr(lib, f"ggrt_online_{name}").restype = _c_size_t
+    lib.ggrt_online_n_active.argtypes = [_c_void_p, _c_size_t]
+    lib.ggrt_online_n_active.restype = _c_size_t
+    # raw addresses (int) for the per-row calls: the cheapest ctypes call path
+    rows: list[Any] = [_c_void_p, _c_void_p, _c_void_p]
+    lib.ggrt_online_update.argtypes = rows
+    lib.ggrt_online_update.restype = ctypes.c_int
+    step: list[Any] = [_c_void_p, _c_void_p, _c_void_p, _c_void_p, _c_void_p, _c_void_p]
+    lib.ggrt_online_step.argtypes = step
+    lib.ggrt_online_step.restype = ctypes.c_int
+    predict: list[Any] = [_c_void_p, _c_void_p, _c_void_p, _c_void_p, _c_void_p, _c_size_t]
+    lib.ggrt_online_predict.argtypes = predict
+    lib.ggrt_online_predict.restype = ctypes.c_int
+    lib.ggrt_online_refresh.argtypes = [_c_void_p]
+    lib.ggrt_online_refresh.restype = ctypes.c_int
+    lib.ggrt_online_save.argtypes = [_c_void_p, ctypes.c_char_p]
+    lib.ggrt_online_save.restype = ctypes.c_int
+    lib.ggrt_online_save_memory.argtypes = [_c_void_p, _c_void_p, _c_size_t]
+    lib.ggrt_online_save_memory.restype = ctypes.c_int
+    _declared.add(id(lib))
+    return lib
+
+
+class RealtimeOnlineModel:
+    """A model file loaded into the C online update (``ggrt_online``).
+
+    Build with :meth:`load` (a path), :meth:`from_bytes` or :meth:`from_model` (a
+    fitted estimator). The model must have been saved with its variance factors
+    (the default of ``save``); its kernel must be SE-ARD.
+
+    Threads. ``readers >= 1`` (the default 1): updates (:meth:`update`,
+    :meth:`step`) from one thread at a time (a lock in this object serialises
+    them), :meth:`refresh` alongside them, and :meth:`predict`, :meth:`save`,
+    :meth:`to_bytes` from up to ``readers`` other threads at the same time, each
+    reading a consistent published state (multiple buffering in C; ctypes releases
+    the GIL during the calls). ``readers=0``: the exclusive mode, one copy per
+    output updated in place (about twice as fast at m = 1000, ``docs/online.md``);
+    this object then serialises every call with one lock.
+
+    Copies and pickling. ``copy.copy`` and ``copy.deepcopy`` give an independent
+    model from the current published state (:meth:`to_bytes`, then
+    :meth:`from_bytes`); updates to one never reach the other. Pickling raises
+    :class:`TypeError` (send :meth:`to_bytes` and call :meth:`from_bytes`).
+
+    Parameters
+    ----------
+    handle : int
+        A ``ggrt_online *``; use the constructors above instead.
+
+    Attributes
+    ----------
+    n_features : int
+    n_outputs : int
+    n_active : list of int
+        Active-set size per output (fixed).
+    forgetting : float
+        In (0, 1]; below 1, old rows are down-weighted by ``forgetting`` per row
+        and predictions come from the latest :meth:`refresh`.
+    readers : int
+    """
+
+    def __init__(self, lib: ctypes.CDLL, handle: int, forgetting: float, readers: int):
+        self._lib = lib
+        self._handle: int | None = handle
+        self.forgetting = float(forgetting)
+        self.readers = int(readers)
+        self.n_features = int(lib.ggrt_online_n_features(handle))
+        self.n_outputs = int(lib.ggrt_online_n_outputs(handle))
+        self.n_active = [int(lib.ggrt_online_n_active(handle, j)) for j in range(self.n_outputs)]
+        self._work_len = int(lib.ggrt_online_workspace_size(handle))
+        self._writer = threading.Lock()
+        self._refresher = threading.Lock() if readers else self._writer
+        self._reader = self._writer if readers == 0 else None
+        self._local = threading.local()
+        # the writer's buffers (used under the writer lock only)
+        self._mean = np.empty(self.n_outputs)
+        self._latent = np.empty(self.n_outputs)
+
+    # ------------------------------------------------------------ construction
+    @classmethod
+    def from_bytes(
+        cls, data: bytes, forgetting: float = 1.0, readers: int = 1
+    ) -> RealtimeOnlineModel:
+        """Load a model from the bytes of a model file.
+
+        Parameters
+        ----------
+        data : bytes
+            A version-1 model file saved with the variance factors.
+        forgetting : float, default 1.0
+            In (0, 1]; 1 is the exact update.
+        readers : int, default 1
+            Threads that may predict while another updates, in [0, 1000]; 0 is the
+            exclusive mode (see the class docstring).
+
+        Returns
+        -------
+        RealtimeOnlineModel
+
+        Raises
+        ------
+        RealtimeError
+            Malformed or unsupported file, a file without the factors
+            (``GGRT_E_NO_VARIANCE``), forgetting or readers out of range.
+        RealtimeUnavailableError
+            The C library is not built.
+        """
+        forgetting, readers = float(forgetting), int(readers)
+        if not 0.0 < forgetting <= 1.0:
+            raise ValueError(f"forgetting must be in (0, 1], got {forgetting}")
+        if not 0 <= readers <= 1000:
+            raise ValueError(f"readers must be in [0, 1000], got {readers}")
+        lib = _online_library()
+        data = bytes(data)
+        handle = _c_void_p()
+        err = ctypes.create_string_buffer(_ERR_LEN)
+        rc = lib.ggrt_online_load_memory(
+            data, len(data), forgetting, readers, ctypes.byref(handle), err, _ERR_LEN
+        )
+        if rc != 0:
+            raise RealtimeError(rc, err.value.decode("utf-8", "replace"))
+        return cls(lib, int(handle.value), forgetting, readers)  # type: ignore[arg-type]
+
+    @classmethod
+    def load(
+        cls, path: str | os.PathLike, forgetting: float = 1.0, readers: int = 1
+    ) -> RealtimeOnlineModel:
+        """Load a model file (see :meth:`from_bytes` for the parameters)."""
+        try:
+            data = Path(path).read_bytes()
+        except OSError as exc:
+            message = f"cannot read the model file {os.fspath(path)!r}: {exc}"
+            raise RealtimeError(2, message) from None
+        return cls.from_bytes(data, forgetting, readers)
+
+    @classmethod
+    def from_model(
+        cls, model: Any, forgetting: float | None = None, readers: int = 1
+    ) -> RealtimeOnlineModel:
+        """Load a fitted estimator (anything with ``save(path)``, e.g.
+        :class:`~greedygp.SparseGPRegressor`).
+
+        ``forgetting=None`` takes the estimator's ``forgetting`` parameter when it
+        has one, else 1. The estimator's input and target standardisation is kept,
+        as ``partial_fit`` keeps it.
+        """
+        if forgetting is None:
+            forgetting = float(getattr(model, "forgetting", 1.0) or 1.0)
+        with tempfile.TemporaryDirectory() as tmp:
+            path = Path(tmp) / "model.ggp"
+            model.save(path)
+            data = path.read_bytes()
+        return cls.from_bytes(data, forgetting, readers)
+
+    def close(self) -> None:
+        """Free the C model. Updates and refreshes are waited for (locks); no
+        :meth:`predict` may be running in another thread. Closing twice is harmless."""
+        with self._writer, self._refresher:
+            handle, self._handle = self._handle, None
+            if handle:
+                self._lib.ggrt_online_free(handle)
+
+    def __del__(self) -> None:
+        handle, self._handle = getattr(self, "_handle", None), None
+        if handle:
+            self._lib.ggrt_online_free(handle)
+
+    def __enter__(self) -> RealtimeOnlineModel:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __copy__(self) -> RealtimeOnlineModel:
+        """An independent model from the current published state."""
+        return type(self).from_bytes(self.to_bytes(), self.forgetting, self.readers)
+
+    def __deepcopy__(self, memo: dict) -> RealtimeOnlineModel:
+        """As :meth:`__copy__` (the copy never shares C state)."""
+        return self.__copy__()
+
+    def __reduce__(self):
+        raise TypeError(
+            "a RealtimeOnlineModel cannot be pickled: it wraps a C model. Send "
+            "model.to_bytes() and call RealtimeOnlineModel.from_bytes() in the receiving "
+            "process"
+        )
+
+    # ----------------------------------------------------------------- checks
+    def _check_open(self) -> int:
+        if not self._handle:
+            raise ValueError("this RealtimeOnlineModel has been closed")
+        return self._handle
+
+    def _raise(self, rc: int, what: str) -> None:
+        name = _STATUS.get(rc, f"status {rc}")
+        messages = {
+            11: f"{what}: a non-finite value (NaN or inf) in the row; the model is unchanged",
+            GGRT_E_BUSY: f"{what}: every spare copy is held by a reader (more concurrent "
+            f"readers than readers={self.readers}); the model is unchanged",
+        }
+        message = messages.get(rc)
+        if message is None:
+            lib_message = self._lib.ggrt_strerror(rc) if rc < 20 else None
+            message = f"{what}: {lib_message.decode() if lib_message else name}"
+        raise RealtimeError(rc, message)
+
+    def _vector(self, x: Any, size: int, name: str) -> np.ndarray:
+        xa = np.asarray(x, dtype=np.float64)
+        if xa.size != size:
+            raise ValueError(f"{name} has {xa.size} values, the model needs {size}")
+        return np.ascontiguousarray(xa.reshape(-1))
+
+    def _rows(self, X: Any, Y: Any) -> tuple[np.ndarray, np.ndarray]:
+        Xa = np.asarray(X, dtype=np.float64)
+        if Xa.ndim == 1:
+            Xa = Xa.reshape(1, -1)
+        if Xa.ndim != 2 or Xa.shape[1] != self.n_features:
+            raise ValueError(
+                f"X must have shape (n, {self.n_features}) or ({self.n_features},), "
+                f"got {np.shape(X)}"
+            )
+        Ya = np.asarray(Y, dtype=np.float64).reshape(Xa.shape[0], -1)
+        if Ya.shape[1] != self.n_outputs:
+            raise ValueError(
+                f"Y must have {self.n_outputs} value(s) per row, got shape {np.shape(Y)}"
+            )
+        if not (np.all(np.isfinite(Xa)) and np.all(np.isfinite(Ya))):
+            bad = int(np.flatnonzero(~(np.isfinite(Xa).all(1) & np.isfinite(Ya).all(1)))[0])
+            raise RealtimeError(
+                11, f"row {bad}: a non-finite value (NaN or inf); no row was applied"
+            )
+        return np.ascontiguousarray(Xa), np.ascontiguousarray(Ya)
+
+    # ---------------------------------------------------------------- updates
+    def update(self, X: Any, Y: Any) -> None:
+        """Add rows ``(X, Y)`` in raw units, one C update per row.
+
+        Parameters
+        ----------
+        X : array-like of shape (n, n_features) or (n_features,)
+        Y : array-like of shape (n, n_outputs), (n,) for one output, or (n_outputs,)
+            for one row
+
+        Raises
+        ------
+        ValueError
+            Wrong shapes.
+        RealtimeError
+            A non-finite value (``GGRT_E_INPUT``: checked for every row first, so no
+            row is applied) or ``GGRT_E_BUSY``.
+        """
+        Xa, Ya = self._rows(X, Y)
+        with self._writer:
+            handle = self._check_open()
+            update = self._lib.ggrt_online_update
+            x0, y0 = Xa.ctypes.data, Ya.ctypes.data
+            dx, dy = 8 * self.n_features, 8 * self.n_outputs
+            for i in range(Xa.shape[0]):
+                rc = update(handle, x0 + i * dx, y0 + i * dy)
+                if rc != 0:
+                    self._raise(rc, f"row {i}")
+
+    def step(
+        self, x: Any, y: Any, x_predict: Any, variance: bool = False
+    ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+        """The control-loop call: add the row ``(x, y)`` and predict at ``x_predict``.
+
+        With forgetting = 1 the prediction uses the updated model (the solve runs
+        inside the update's sweep); with forgetting < 1 the latest :meth:`refresh`.
+
+        Parameters
+        ----------
+        x : array-like of shape (n_features,)
+        y : array-like of shape (n_outputs,)
+        x_predict : array-like of shape (n_features,)
+        variance : bool, default False
+            Also return the latent variance (one more triangular solve per output).
+
+        Returns
+        -------
+        mean : ndarray of shape (n_outputs,)
+        (mean, latent_var) : when ``variance`` is True
+        """
+        xa = self._vector(x, self.n_features, "x")
+        ya = self._vector(y, self.n_outputs, "y")
+        xp = self._vector(x_predict, self.n_features, "x_predict")
+        with self._writer:
+            handle = self._check_open()
+            rc = self._lib.ggrt_online_step(
+                handle, xa.ctypes.data, ya.ctypes.data, xp.ctypes.data,
+                self._mean.ctypes.data, self._latent.ctypes.data if variance else None,
+            )
+            if rc != 0:
+                self._raise(rc, "step")
+            mean = self._mean.copy()
+            return (mean, self._latent.copy()) if variance else mean
+
+    def refresh(self) -> None:
+        """forgetting < 1: refactor every output from its latest rows and publish
+        (O(m^3) per output; may run on its own thread while updates go on).
+        forgetting = 1: nothing to do.
+
+        Raises
+        ------
+        RealtimeError
+            ``GGRT_E_INVALID`` when the down-weighted system is not numerically
+            positive definite (that output keeps its previous state).
+        """
+        with self._refresher:
+            rc = self._lib.ggrt_online_refresh(self._check_open())
+            if rc != 0:
+                self._raise(rc, "refresh")
+
+    # -------------------------------------------------------------- readers
+    def _workspace(self) -> np.ndarray:
+        work = getattr(self._local, "work", None)
+        if work is None:
+            work = self._local.work = np.empty(max(self._work_len, 1))
+        return work
+
+    def predict(
+        self, x: Any, variance: bool = False
+    ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+        """Predict every output at one raw input from the latest published state.
+
+        Parameters
+        ----------
+        x : array-like of shape (n_features,)
+        variance : bool, default False
+            Also return the latent variance.
+
+        Returns
+        -------
+        mean : ndarray of shape (n_outputs,)
+        (mean, latent_var) : when ``variance`` is True
+        """
+        xa = self._vector(x, self.n_features, "x")
+        mean = np.empty(self.n_outputs)
+        latent = np.empty(self.n_outputs) if variance else None
+        work = self._workspace()
+        lock = self._reader or _NO_LOCK
+        with lock:
+            rc = self._lib.ggrt_online_predict(
+                self._check_open(), xa.ctypes.data, mean.ctypes.data,
+                latent.ctypes.data if latent is not None else None, work.ctypes.data, work.size,
+            )
+        if rc != 0:
+            self._raise(rc, "predict")
+        return (mean, latent) if latent is not None else mean
+
+    def predict_rows(self, X: Any) -> np.ndarray:
+        """:meth:`predict` for every row of ``X`` [n, n_features]: means [n, n_outputs]."""
+        Xa = np.asarray(X, dtype=np.float64).reshape(-1, self.n_features)
+        return np.array([self.predict(x) for x in Xa]).reshape(Xa.shape[0], self.n_outputs)
+
+    def to_bytes(self) -> bytes:
+        """The latest published state as a model file (as :meth:`save` writes)."""
+        lock = self._reader or _NO_LOCK
+        with lock:
+            handle = self._check_open()
+            buf = ctypes.create_string_buffer(int(self._lib.ggrt_online_file_size(handle)))
+            rc = self._lib.ggrt_online_save_memory(handle, buf, len(buf))
+        if rc != 0:
+            self._raise(rc, "to_bytes")
+        return buf.raw
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Write the latest published state as a version-1 model file, readable by
+        :func:`greedygp.load` and the C predictor (atomically: temporary file, rename).
+        """
+        lock = self._reader or _NO_LOCK
+        with lock:
+            rc = self._lib.ggrt_online_save(self._check_open(), os.fsencode(os.fspath(path)))
+        if rc != 0:
+            self._raise(rc, f"save {os.fspath(path)!r}")
+
+
+class _NoLock:
+    """A context manager that does nothing (readers need no lock when readers >= 1)."""
+
+    def __enter__(self) -> None:
+        return None
+
+    def __exit__(self, *exc: object) -> None:
+        return None
+
+
+_NO_LOCK = _NoLock()

@@ -1,0 +1,205 @@
+"""The Python binding of the C online update (greedygp.realtime_online) against
+SparseGPRegressor.partial_fit, which is tested against a dense reference in
+tests/test_online.py."""
+
+from __future__ import annotations
+
+import copy
+import pickle
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import greedygp
+from greedygp import SparseGPRegressor
+from greedygp.realtime import RealtimeError, RealtimeUnavailableError
+
+try:
+    from greedygp.realtime_online import RealtimeOnlineModel, _online_library
+
+    _online_library()
+except (ImportError, RealtimeUnavailableError) as error:  # pragma: no cover - build dependent
+    pytest.skip(f"the C online update is not built: {error}", allow_module_level=True)
+
+RTOL = 1e-10
+
+
+def _fitted(k: int = 2, seed: int = 0) -> tuple[SparseGPRegressor, np.random.Generator]:
+    rng = np.random.default_rng(seed)
+    X = rng.normal(size=(150, 3))
+    Y = np.column_stack([np.sin(X @ rng.normal(size=3)) + 0.3 * j for j in range(k)])
+    Y += 0.05 * rng.normal(size=Y.shape)
+    return SparseGPRegressor(n_active=20, n_em_iter=1, random_state=0).fit(X, Y), rng
+
+
+def _stream(rng: np.random.Generator, n: int = 40) -> tuple[np.ndarray, np.ndarray]:
+    X = rng.normal(size=(n, 3)) + 0.5
+    return X, np.column_stack([np.sin(X[:, 0]), np.cos(X[:, 1])])
+
+
+def _close(a: np.ndarray, b: np.ndarray, rtol: float = RTOL) -> None:
+    scale = max(float(np.max(np.abs(b))), 1e-300)
+    assert float(np.max(np.abs(np.asarray(a) - b))) / scale < rtol
+
+
+@pytest.mark.parametrize("readers", [1, 0])
+def test_equals_partial_fit_row_by_row(tmp_path, readers):
+    model, rng = _fitted()
+    X1, Y1 = _stream(rng)
+    online = RealtimeOnlineModel.from_model(model, readers=readers)
+    python = copy.deepcopy(model)
+    X_test = rng.normal(size=(15, 3))
+    for i in range(len(X1)):
+        python.partial_fit(X1[i : i + 1], Y1[i : i + 1])
+        if i % 2:
+            mean, latent = online.step(X1[i], Y1[i], X_test[i % 15], variance=True)
+            mean_p, std_p = python.predict(X_test[i % 15 : i % 15 + 1], return_std=True)
+            _close(mean, mean_p[0])
+            _close(np.sqrt(latent), std_p[0], 1e-8)
+        else:
+            online.update(X1[i], Y1[i])
+    mean_p, std_p = python.predict(X_test, return_std=True)
+    for x, m, s in zip(X_test, mean_p, std_p, strict=True):
+        mean, latent = online.predict(x, variance=True)
+        _close(mean, m)
+        _close(np.sqrt(latent), s, 1e-8)
+    # the saved file, read back by Python, holds partial_fit's alpha and L_M
+    online.save(tmp_path / "updated.ggp")
+    from_c = greedygp.load(tmp_path / "updated.ggp")
+    for a, b in zip(from_c.predictors_, python.predictors_, strict=True):
+        _close(a.alpha, b.alpha)
+        _close(a.chol_m, b.chol_m)
+    assert (tmp_path / "updated.ggp").read_bytes() == online.to_bytes()
+
+
+def test_block_update_equals_rows(tmp_path):
+    model, rng = _fitted()
+    X1, Y1 = _stream(rng, 25)
+    model.save(tmp_path / "m.ggp")
+    block, rows = (RealtimeOnlineModel.load(tmp_path / "m.ggp") for _ in range(2))
+    block.update(X1, Y1)
+    for x, y in zip(X1, Y1, strict=True):
+        rows.update(x, y)
+    assert block.to_bytes() == rows.to_bytes()
+
+
+def test_forgetting_after_refresh_equals_partial_fit():
+    model, rng = _fitted()
+    X1, Y1 = _stream(rng, 30)
+    python = copy.deepcopy(model).set_params(forgetting=0.9)
+    online = RealtimeOnlineModel.from_model(python)
+    assert online.forgetting == 0.9
+    before = online.predict(X1[0])
+    for i in range(len(X1)):
+        python.partial_fit(X1[i : i + 1], Y1[i : i + 1])
+        online.update(X1[i], Y1[i])
+    np.testing.assert_array_equal(online.predict(X1[0]), before)  # not refreshed yet
+    online.refresh()
+    X_test = rng.normal(size=(10, 3))
+    _close(online.predict_rows(X_test), python.predict(X_test))
+
+
+def test_bad_rows_leave_the_model_unchanged():
+    model, rng = _fitted()
+    online = RealtimeOnlineModel.from_model(model)
+    X1, Y1 = _stream(rng, 6)
+    state = online.to_bytes()
+    X_bad = X1.copy()
+    X_bad[3, 1] = np.nan
+    with pytest.raises(RealtimeError, match="row 3: a non-finite") as info:
+        online.update(X_bad, Y1)
+    assert info.value.name == "GGRT_E_INPUT"
+    Y_bad = Y1.copy()
+    Y_bad[5, 0] = np.inf
+    with pytest.raises(RealtimeError, match="non-finite"):
+        online.update(X1, Y_bad)
+    with pytest.raises(RealtimeError, match="non-finite"):
+        online.step(X1[0], [np.nan, 0.0], X1[1])
+    with pytest.raises(ValueError, match="shape"):
+        online.update(X1[:, :2], Y1)
+    with pytest.raises(ValueError, match="value"):
+        online.update(X1, Y1[:, :1])
+    with pytest.raises(ValueError, match="x_predict has 2 values"):
+        online.step(X1[0], Y1[0], X1[1, :2])
+    assert online.to_bytes() == state
+
+
+def test_rejects_bad_files_and_arguments(tmp_path):
+    model, _ = _fitted()
+    model.save(tmp_path / "mean_only.ggp", include_variance=False)
+    with pytest.raises(RealtimeError, match="Cholesky factors") as info:
+        RealtimeOnlineModel.load(tmp_path / "mean_only.ggp")
+    assert info.value.name == "GGRT_E_NO_VARIANCE"
+    with pytest.raises(RealtimeError, match="cannot read"):
+        RealtimeOnlineModel.load(tmp_path / "missing.ggp")
+    with pytest.raises(ValueError, match="forgetting"):
+        RealtimeOnlineModel.from_model(model, forgetting=1.5)
+    with pytest.raises(ValueError, match="readers"):
+        RealtimeOnlineModel.from_model(model, readers=-1)
+    data = bytearray((tmp_path / "mean_only.ggp").read_bytes())
+    data[70] ^= 0xFF
+    with pytest.raises(RealtimeError, match="CRC|Cholesky"):
+        RealtimeOnlineModel.from_bytes(bytes(data))
+
+
+def test_copy_is_independent_and_pickle_refuses():
+    model, rng = _fitted()
+    X1, Y1 = _stream(rng, 5)
+    online = RealtimeOnlineModel.from_model(model)
+    twin = copy.copy(online)
+    online.update(X1, Y1)
+    assert twin.to_bytes() != online.to_bytes()
+    _close(twin.predict(X1[0]), model.predict(X1[:1])[0])  # the model before the update
+    # a copy goes through the file (L_M = L^-1 R, then R = L L_M): equal to rounding
+    _close(copy.deepcopy(online).predict_rows(X1), online.predict_rows(X1), 1e-12)
+    with pytest.raises(TypeError, match="to_bytes"):
+        pickle.dumps(online)
+    online.close()
+    online.close()
+    with pytest.raises(ValueError, match="closed"):
+        online.predict(X1[0])
+    with pytest.raises(ValueError, match="closed"):
+        online.update(X1[0], Y1[0])
+
+
+def test_saved_model_is_read_by_the_c_predictor(tmp_path):
+    from greedygp.realtime import RealtimePredictor
+
+    model, rng = _fitted()
+    X1, Y1 = _stream(rng, 10)
+    with RealtimeOnlineModel.from_model(model) as online:
+        online.update(X1, Y1)
+        online.save(Path(tmp_path) / "m.ggp")
+        expected = online.predict_rows(X1)
+    rt = RealtimePredictor.load(tmp_path / "m.ggp")
+    _close(np.array([rt.predict(x) for x in X1]), expected)
+
+
+def test_a_reader_thread_sees_only_published_states():
+    model, rng = _fitted()
+    X1, Y1 = _stream(rng, 60)
+    x0 = X1[0]
+    sequential = RealtimeOnlineModel.from_model(model)
+    published = [sequential.predict(x0)]
+    for x, y in zip(X1, Y1, strict=True):
+        sequential.update(x, y)
+        published.append(sequential.predict(x0))
+    online = RealtimeOnlineModel.from_model(model, readers=1)
+    seen: list[np.ndarray] = []
+    done = threading.Event()
+
+    def read() -> None:
+        while not done.is_set():
+            seen.append(online.predict(x0))
+
+    thread = threading.Thread(target=read)
+    thread.start()
+    for x, y in zip(X1, Y1, strict=True):
+        online.update(x, y)
+    done.set()
+    thread.join()
+    table = np.array(published)
+    for mean in seen:
+        assert np.any(np.all(table == mean, axis=1)), "a prediction from no published state"
