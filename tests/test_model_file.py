@@ -83,7 +83,7 @@ def test_every_bit_flip_is_rejected():
 @pytest.mark.parametrize(
     "offset, fmt, value, message",
     [
-        (8, "<I", 2, "unsupported format version 2"),
+        (8, "<I", 3, "unsupported format version 3"),
         (0, "<8s", b"GREEDYGQ", "bad magic"),
         (24, "<I", 7, "unknown kernel"),
         (12, "<I", 4, "unknown flags"),
