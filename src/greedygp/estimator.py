@@ -9,6 +9,7 @@ paper); prediction and model files come from :class:`~greedygp.base.GPPredictorM
 from __future__ import annotations
 
 import math
+import sys
 import time
 import warnings
 from collections.abc import Callable
@@ -351,6 +352,12 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         return self._fit(X, y)
 
     def _fit(self, X: Any, y: Any) -> SparseGPRegressor:
+        if "dask" in sys.modules:
+            from . import distributed
+
+            if distributed.is_dask_collection(X, y):
+                # dask arrays chunked by rows: the fit runs on the default Dask client
+                return distributed.fit_estimator_on_cluster(self, X, y)
         Z, Y = self._validate_fit_data(X, y)
         n, d = Z.shape
         self.n_samples_ = n
