@@ -109,3 +109,76 @@ def test_target_names_are_kept_through_the_model_file(tmp_path):
     assert not hasattr(model, "target_names_")
     model.save(tmp_path / "plain.ggp")
     assert not hasattr(greedygp.load(tmp_path / "plain.ggp"), "target_names_")
+
+
+# ---------------------------------------------------------------- random_state
+ESTIMATORS = {
+    "dtc": lambda rs: SparseGPRegressor(n_active=12, n_em_iter=1, criterion="random",
+                                        random_state=rs),
+    "fitc": lambda rs: greedygp.FITCRegressor(n_active=6, n_steps=3, random_state=rs),
+    "exact": lambda rs: ExactGPRegressor(optimize_max_samples=30, max_iter=3, random_state=rs),
+}
+
+
+@pytest.mark.parametrize("name", sorted(ESTIMATORS))
+def test_random_state_takes_what_scikit_learn_takes_and_a_generator(name):
+    X, y = smooth_problem(60)
+    make = ESTIMATORS[name]
+    Xt = X[:5]
+    seeded = make(7).fit(X, y).predict(Xt)
+    np.testing.assert_array_equal(make(7).fit(X, y).predict(Xt), seeded)  # an int repeats
+    # RandomState and Generator: the same seed gives the same fit; the instance advances
+    for factory in (np.random.RandomState, np.random.default_rng):
+        first = make(factory(3)).fit(X, y).predict(Xt)
+        np.testing.assert_array_equal(make(factory(3)).fit(X, y).predict(Xt), first)
+        model = make(factory(3))
+        again = model.fit(X, y).predict(Xt)
+        np.testing.assert_array_equal(again, first)
+        assert not np.array_equal(model.fit(X, y).predict(Xt), first)  # drawn on, not reset
+    assert np.isfinite(make(None).fit(X, y).predict(Xt)).all()
+    with pytest.raises(ValueError, match="'random_state' parameter"):
+        make("seven").fit(X, y)
+
+
+def test_random_generator_and_seed_follow_scikit_learn():
+    from sklearn.utils import check_random_state
+
+    from greedygp.base import random_generator, random_seed
+
+    assert random_seed(5) == int(check_random_state(5).randint(2**31 - 1))
+    gen = np.random.default_rng(1)
+    assert random_generator(gen) is gen
+    expected = int(np.random.default_rng(1).integers(2**31 - 1))
+    assert random_seed(np.random.default_rng(1)) == expected
+    a, b = np.random.RandomState(2), np.random.RandomState(2)
+    assert random_generator(a).random() == random_generator(b).random()
+    assert random_generator(a).random() != random_generator(np.random.RandomState(2)).random()
+    np.testing.assert_array_equal(random_generator(4).random(3), np.random.default_rng(4).random(3))
+    with pytest.raises(ValueError, match="random_state must be"):
+        random_generator(True)
+
+
+# -------------------------------------------------------- one callback payload
+def test_every_estimator_reports_progress_with_the_same_type():
+    from greedygp.em import Progress
+
+    X, y = smooth_problem(50)
+    for name, make in ESTIMATORS.items():
+        events = []
+        model = make(0)
+        model.set_params(callback=events.append)
+        model.fit(X, y)
+        assert events and all(isinstance(e, Progress) for e in events), name
+        assert events[-1].stage == "done", name
+
+
+def test_cli_info_reads_the_format_version_from_the_file(tmp_path, capsys):
+    import json
+
+    from greedygp.cli import main
+    from greedygp.model_file import FORMAT_VERSION
+
+    X, y = smooth_problem(40)
+    SparseGPRegressor(n_active=8, n_em_iter=0).fit(X, y).save(tmp_path / "m.ggp")
+    assert main(["info", str(tmp_path / "m.ggp"), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["format_version"] == FORMAT_VERSION

@@ -25,7 +25,14 @@ from .criteria import CRITERIA
 from .datasets import DatasetNotFoundError, nmse, read_table
 from .em import Progress
 from .estimator import SparseGPRegressor
-from .model_file import ModelFileError, is_model_file, read_model, write_atomically
+from .model_file import (
+    FORMAT_VERSION,
+    SHARED_FORMAT_VERSION,
+    ModelFileError,
+    is_model_file,
+    read_model,
+    write_atomically,
+)
 
 __all__ = ["main", "read_table", "select_columns"]
 
@@ -321,7 +328,7 @@ def cmd_info(args: argparse.Namespace) -> int:
     meta = contents.metadata
     info: dict[str, Any] = {
         "file": str(args.model),
-        "format_version": 1,
+        "format_version": FORMAT_VERSION if contents.shared is None else SHARED_FORMAT_VERSION,
         "estimator": meta.get("estimator"),
         "library_version": meta.get("library_version"),
         "created": meta.get("created"),
@@ -353,7 +360,7 @@ def cmd_info(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(info, indent=2))
         return 0
-    print(f"{info['file']}: greedygp model file, format version 1")
+    print(f"{info['file']}: greedygp model file, format version {info['format_version']}")
     print(
         f"  estimator {info['estimator']} (greedygp {info['library_version']}), "
         f"created {info['created']}"
