@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from reference_fitc import exact_gp_dense, fitc_nll_dense, fitc_predict_dense
 
+from greedygp._linalg import tolerances
 from greedygp.fitc import FITCRegressor, fitc_fit_state, fitc_nll, fitc_nll_and_grad
 from greedygp.kernels import Hyperparameters
 from greedygp.model_file import decode_model, encode_model
@@ -216,3 +217,98 @@ def test_bad_input_raises():
 
     with pytest.raises(NotFittedError):
         FITCRegressor().predict(X)
+
+
+# float32 working precision, other kernels, and the fit's float32 fallback
+
+EPS32 = float(tolerances(np.float32).eps)
+
+
+@pytest.mark.parametrize("kernel", ["se", "matern52"])
+@pytest.mark.parametrize("cache_bytes", [2 << 30, 0])
+def test_float32_nll_and_gradient_match_float64_and_dense(kernel, cache_bytes):
+    # cache_bytes=0: pass 2 recomputes K_mn and V~ instead of reading them back
+    X, y, Z, hyp = _problem(n=150, m=9, d=3, seed=11)
+    hyp = Hyperparameters(hyp.log_lengthscale, hyp.log_signal_var, hyp.log_noise_var, kernel)
+    nll64, t64, z64 = fitc_nll_and_grad(hyp, Z, X, y, chunk_size=40, cache_bytes=cache_bytes)
+    nll32, t32, z32 = fitc_nll_and_grad(
+        hyp, Z, X, y, chunk_size=40, cache_bytes=cache_bytes, dtype="float32"
+    )
+    if kernel == "se":
+        dense = fitc_nll_dense(hyp, Z, X, y)
+        assert nll64 == pytest.approx(dense, rel=1e-10)
+        assert nll32 == pytest.approx(dense, rel=1e3 * EPS32)
+    assert nll32 == pytest.approx(nll64, rel=1e3 * EPS32)
+    assert fitc_nll(hyp, Z, X, y, dtype="float32") == pytest.approx(nll64, rel=1e3 * EPS32)
+    np.testing.assert_allclose(t32, t64, atol=1e4 * EPS32 * np.abs(t64).max())
+    np.testing.assert_allclose(z32, z64, atol=1e4 * EPS32 * np.abs(z64).max())
+    # and the float64 gradient is exact for every kernel (the cached and recomputed
+    # passes give the same numbers)
+    _, t_other, z_other = fitc_nll_and_grad(
+        hyp, Z, X, y, chunk_size=7, cache_bytes=(2 << 30) - cache_bytes
+    )
+    np.testing.assert_allclose(t_other, t64, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(z_other, z64, rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("kernel", ["matern52", "matern32"])
+def test_gradient_of_other_kernels_matches_finite_differences(kernel):
+    X, y, Z, hyp = _problem(n=30, m=6, d=2, seed=12)
+    hyp = Hyperparameters(hyp.log_lengthscale, hyp.log_signal_var, hyp.log_noise_var, kernel)
+    _, g_t, g_Z = fitc_nll_and_grad(hyp, Z, X, y, chunk_size=8)
+    theta, h = hyp.to_vector(), 1e-6
+    fd_t = np.array(
+        [
+            (fitc_nll(hyp.with_vector(theta + h * e), Z, X, y)
+             - fitc_nll(hyp.with_vector(theta - h * e), Z, X, y)) / (2 * h)
+            for e in np.eye(theta.size)
+        ]
+    )
+    np.testing.assert_allclose(g_t, fd_t, rtol=1e-5, atol=1e-7)
+    fd_Z = np.array(
+        [
+            (fitc_nll(hyp, Z + h * E, X, y) - fitc_nll(hyp, Z - h * E, X, y)) / (2 * h)
+            for E in np.eye(Z.size).reshape(Z.size, *Z.shape)
+        ]
+    ).reshape(Z.shape)
+    np.testing.assert_allclose(g_Z, fd_Z, rtol=1e-5, atol=1e-7)
+
+
+def _smooth(n, seed):
+    rng = np.random.default_rng(seed)
+    X = rng.uniform(-3, 3, size=(n, 2))
+    return X, np.sin(X[:, 0]) * np.cos(X[:, 1]) + 0.05 * rng.normal(size=n)
+
+
+def test_float32_fit_matches_float64_fit():
+    X, y = _smooth(300, 13)
+    Xt, yt = _smooth(200, 14)
+    f64 = FITCRegressor(n_active=20, n_steps=30, random_state=0).fit(X, y)
+    f32 = FITCRegressor(n_active=20, n_steps=30, random_state=0, dtype="float32").fit(X, y)
+    # the first evaluation (at the common start) agrees to float32 accuracy and is
+    # counted once; the final model conditions on all rows in float64
+    assert f32.nll_trace_[0][0] == pytest.approx(f64.nll_trace_[0][0], rel=1e3 * EPS32)
+    assert 1 <= f32.n_iter_[0] <= 31
+    assert f32.predictors_[0].alpha.dtype == np.float64
+    err64 = np.mean((f64.predict(Xt) - yt) ** 2)
+    err32 = np.mean((f32.predict(Xt) - yt) ** 2)
+    assert err32 <= 1.02 * err64 + 1e-4
+
+
+def test_float32_failure_at_the_start_falls_back_to_float64(monkeypatch):
+    import greedygp.fitc as fitc_module
+
+    original = fitc_module.fitc_nll_and_grad
+
+    def failing_in_float32(*args, dtype=None, **kwargs):
+        if dtype == "float32":
+            raise np.linalg.LinAlgError("not positive definite in float32")
+        return original(*args, dtype=dtype, **kwargs)
+
+    X, y = _smooth(120, 15)
+    f64 = FITCRegressor(n_active=10, n_steps=8, random_state=0).fit(X, y)
+    monkeypatch.setattr(fitc_module, "fitc_nll_and_grad", failing_in_float32)
+    with pytest.warns(RuntimeWarning, match="optimized in float64"):
+        f32 = FITCRegressor(n_active=10, n_steps=8, random_state=0, dtype="float32").fit(X, y)
+    np.testing.assert_array_equal(f32.predict(X), f64.predict(X))
+    assert f32.nll_trace_ == f64.nll_trace_

@@ -68,7 +68,9 @@ which is how :meth:`FITCRegressor.save` stores it (``chol_active = L``,
 
 from __future__ import annotations
 
+import math
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from numbers import Integral
@@ -81,7 +83,7 @@ from sklearn.utils._param_validation import Interval, StrOptions
 
 from . import _gpr
 from ._linalg import jittered_cholesky, solve_lower, solve_upper_from_lower, working_dtype
-from ._optimize import LOG_2PI, hyperparameter_bounds, minimize_lbfgsb
+from ._optimize import LOG_2PI, guarded, hyperparameter_bounds, minimize_lbfgsb
 from .base import (
     DEPRECATED,
     DEPRECATED_CONSTRAINT,
@@ -454,6 +456,23 @@ def fitc_fit_state(
     return FITCState(hyp, Z.copy(), alpha, p.L, p.L_A, _nll_from_pass(p, X.shape[0]))
 
 
+def _first_call_cached(
+    fun: Callable[[np.ndarray], tuple[float, np.ndarray]],
+    v0: np.ndarray,
+    value: tuple[float, np.ndarray],
+) -> Callable[[np.ndarray], tuple[float, np.ndarray]]:
+    """``fun`` that answers its first call at ``v0`` (p,) with ``value`` already computed."""
+    pending = [value]
+
+    def cached(v: np.ndarray) -> tuple[float, np.ndarray]:
+        if pending and np.array_equal(v, v0):
+            return pending.pop()
+        pending.clear()
+        return fun(v)
+
+    return cached
+
+
 def _optimize_one(
     X: np.ndarray,
     y: np.ndarray,
@@ -469,6 +488,7 @@ def _optimize_one(
     m, d = Z0.shape
     n_theta = d + 2
     trace: list[float] = []
+    precision = dtype
 
     def unpack(v: np.ndarray) -> tuple[Hyperparameters, np.ndarray]:
         hyp = hyp0.with_vector(v[:n_theta])  # keeps the kernel's name
@@ -479,7 +499,7 @@ def _optimize_one(
         hyp, Z = unpack(v)
         # a degenerate trial point raises LinAlgError; minimize_lbfgsb's guard turns
         # it into (inf, 0) so that the line search backs off
-        nll, g_t, g_Z = fitc_nll_and_grad(hyp, Z, X, y, chunk_size=chunk_size, dtype=dtype)
+        nll, g_t, g_Z = fitc_nll_and_grad(hyp, Z, X, y, chunk_size=chunk_size, dtype=precision)
         trace.append(nll)
         if callback is not None:
             callback({"output": output, "evaluation": len(trace), "nll": nll})
@@ -492,7 +512,24 @@ def _optimize_one(
         bounds += [(None, None)] * (m * d)
     v = v0
     if n_steps > 0:
-        res, accepted = minimize_lbfgsb(fun, v0, max_iter=n_steps, max_fun=n_steps, bounds=bounds)
+        objective: Callable[[np.ndarray], tuple[float, np.ndarray]] = fun
+        if precision != "float64":
+            start = guarded(fun)(v0)
+            if math.isfinite(start[0]):
+                objective = _first_call_cached(fun, v0, start)
+            else:
+                # float32 sums could not hold A (or L) positive definite at the start
+                warnings.warn(
+                    f"the {precision} FITC NLL failed at the starting point (a Gram "
+                    "matrix not positive definite in single precision); this output is "
+                    "optimized in float64",
+                    RuntimeWarning,
+                    stacklevel=3,
+                )
+                precision = "float64"
+        res, accepted = minimize_lbfgsb(
+            objective, v0, max_iter=n_steps, max_fun=n_steps, bounds=bounds
+        )
         if accepted:
             v = res.x
     hyp, Z = unpack(v)
