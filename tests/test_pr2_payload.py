@@ -76,7 +76,13 @@ def test_tiny_payload_run(tmp_path):
         assert float(r["rmse_m"]) > 0 and math.isfinite(float(r["rmse_m"]))
     with open(tmp_path / "payload_latency.csv") as f:
         latency = list(csv.DictReader(f))
-    by = {r["controller"]: float(r["update_median_ms"]) for r in latency}
-    assert by["no_adaptation"] < by["online"]  # the update is timed in the loop
+    by = {r["controller"]: r for r in latency}
+    # the Python update is timed in the loop; the C update is fused into the predict
+    assert float(by["no_adaptation"]["update_median_ms"]) < float(
+        by["online_growth"]["update_median_ms"]
+    )
+    assert float(by["online"]["update_median_ms"]) < 0.1
+    assert int(by["online"]["refreshes"]) > 0  # forgetting 0.998 < 1: the C model refreshed
+    assert all(float(r["cpu_p99_ms"]) > 0 for r in latency)
     assert (tmp_path / "payload_rmse.png").stat().st_size > 0
     assert (tmp_path / "payload_rmse_over_time.csv").exists()

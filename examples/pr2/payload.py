@@ -4,10 +4,21 @@ A payload (default 1.5 kg) is attached at the gripper of the simulated arm. The
 arm then tracks the circle, figure-eight and star paths with the low PD gains and
 the learned feed-forward, under:
 
-* ``no_adaptation``: the fitted model as it is;
-* ``online``: ``partial_fit`` with one row per control cycle (100 Hz, and the other
-  ``--rates``), forgetting ``--forgetting``, active set fixed;
-* ``online_growth``: the same with growth (``max_active = m + --extra-active``);
+* ``no_adaptation``: the fitted model as it is (predicted by the C predictor,
+  :class:`greedygp.realtime.RealtimePredictor`, when it is built);
+* ``online``: the C online update (:class:`greedygp.realtime_online.RealtimeOnlineModel`,
+  exclusive mode) with one row per control cycle at each of ``--rates``, fused with
+  the next feed-forward (``ggrt_online_step``), active set fixed, one controller per
+  ``--forgetting`` value (named ``online_f<value>``; the value is per row at
+  100 Hz and is converted to the same time constant at other rates); with
+  forgetting < 1 the C model is refreshed (``ggrt_online_refresh``) every
+  ``--refresh-s`` seconds, outside the timed update + predict (on a robot it runs
+  on its own thread; its cost is logged apart);
+* ``online_growth``: Python ``partial_fit`` with growth (``max_active = m +
+  --extra-active``; the C update has no growth), forgetting the last
+  ``--forgetting`` value, 100 Hz only;
+* ``online_python``: Python ``partial_fit`` without growth (not in the default
+  conditions; the run before the C binding used it);
 * ``refit``: the reference, a model fitted offline on rows logged with the payload
   (one pass of every path under ``no_adaptation``);
 * ``issgpr``: the peer, incremental sparse-spectrum GP regression
@@ -57,7 +68,10 @@ from .control import LOW_KD, LOW_KP
 from .sensing import SensingModel
 from .trajectories import SHAPES, JointTrajectory, make_trajectory
 
-CONDITIONS = ("no_adaptation", "online", "online_growth", "refit", "issgpr")
+CONDITIONS = ("no_adaptation", "online", "online_growth", "refit", "issgpr", "online_python")
+DEFAULT_CONDITIONS = ("no_adaptation", "online", "online_growth", "refit", "issgpr")
+SLOW_CONDITIONS = ("online_growth", "online_python", "issgpr")
+"""Run at 100 Hz only: their update costs tens to hundreds of ms per row in Python."""
 RECOVERY_FACTOR = 1.2
 """Recovered once the sliding RMSE stays within this factor of the no-payload RMSE."""
 
@@ -135,17 +149,89 @@ class Adaptive:
         self.update = update
         self.y_scale = np.ones(7) if y_scale is None else np.asarray(y_scale, float)
         self._x = np.empty((1, 21))
+        self._c = None if update else _c_predictor(self.model)
 
     def feedforward(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> np.ndarray:
         """Torques (7,) for one desired state."""
         x = self._x
         x[0, :7], x[0, 7:14], x[0, 14:] = q, qd, qdd
+        if self._c is not None:
+            return self._c.predict(x[0]) * self.y_scale
         return self.model.predict(x)[0] * self.y_scale
 
     def observe(self, x: np.ndarray, tau: np.ndarray) -> None:
         """One measured row: ``x`` (21,), logged torques ``tau`` (7,)."""
         if self.update:
             self.model.partial_fit(x[None, :], (tau / self.y_scale)[None, :])
+
+
+def _c_predictor(model):
+    """The C predictor of ``model``'s mean, or None when the C library is not built."""
+    import tempfile
+
+    from greedygp.realtime import RealtimePredictor, RealtimeUnavailableError
+
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            path = Path(tmp) / "model.ggp"
+            model.save(path, include_variance=False)
+            return RealtimePredictor.from_bytes(path.read_bytes())
+    except RealtimeUnavailableError:
+        return None
+
+
+class OnlineC:
+    """Feed-forward from the C online update, one fused update + predict per cycle.
+
+    ``observe`` keeps the measured row; the next ``feedforward`` applies it and
+    predicts at the desired state in one ``ggrt_online_step`` (the solve with the
+    updated factor runs inside the update's sweep), so the loop's update time is
+    ~0 and its predict time is the update + predict.
+
+    Parameters
+    ----------
+    model : greedygp.SparseGPRegressor
+        Fitted; its file is loaded into the C library (exclusive mode).
+    forgetting : float
+        Per row, in (0, 1].
+    refresh_every : int
+        Control cycles between two ``refresh`` calls (forgetting < 1).
+    y_scale : ndarray of shape (7,) or None
+    """
+
+    def __init__(self, model, forgetting: float, refresh_every: int,
+                 y_scale: np.ndarray | None = None) -> None:
+        from greedygp.realtime_online import RealtimeOnlineModel
+
+        self.online = RealtimeOnlineModel.from_model(model, forgetting=forgetting, readers=0)
+        self.y_scale = np.ones(7) if y_scale is None else np.asarray(y_scale, float)
+        self.refresh_every = max(1, int(refresh_every))
+        self.refresh_s: list[float] = []
+        self._pending: tuple[np.ndarray, np.ndarray] | None = None
+        self._cycles = 0
+        self._xp = np.empty(21)
+
+    def observe(self, x: np.ndarray, tau: np.ndarray) -> None:
+        self._pending = (np.array(x, float), np.asarray(tau, float) / self.y_scale)
+
+    def feedforward(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> np.ndarray:
+        xp = self._xp
+        xp[:7], xp[7:14], xp[14:] = q, qd, qdd
+        if self._pending is None:
+            return self.online.predict(xp) * self.y_scale
+        x, y = self._pending
+        self._pending = None
+        self._cycles += 1
+        return self.online.step(x, y, xp) * self.y_scale
+
+    def background(self) -> None:
+        """The refresh (forgetting < 1), every ``refresh_every`` cycles; untimed in the
+        loop, its CPU time kept in ``refresh_s``."""
+        if self.online.forgetting < 1.0 and self._cycles >= self.refresh_every:
+            self._cycles = 0
+            t0 = time.thread_time()
+            self.online.refresh()
+            self.refresh_s.append(time.thread_time() - t0)
 
 
 class IssgprPeer:
@@ -214,6 +300,9 @@ class AdaptiveRun:
         The measured stream (inputs, logged torques), one row per control cycle.
     predict_s, update_s : ndarray of shape (c,)
         Wall-clock time of the feed-forward and of the update per cycle, s.
+    cpu_s : ndarray of shape (c,)
+        Thread CPU time of update + feed-forward per cycle, s (the cost without the
+        time the process was descheduled on a busy machine).
     max_abs_torque : float
     """
 
@@ -223,6 +312,7 @@ class AdaptiveRun:
     rows_tau: np.ndarray
     predict_s: np.ndarray
     update_s: np.ndarray
+    cpu_s: np.ndarray
     max_abs_torque: float
 
 
@@ -236,12 +326,15 @@ def run_adaptive(
     settle_s: float = 0.3,
     sensing: SensingModel | None = None,
     seed: int = 0,
+    background: Callable[[], None] | None = None,
 ) -> AdaptiveRun:
     """Track ``traj`` with ``feedforward + low-gain PD``, feeding ``observe`` each cycle.
 
     Same control law, counterbalance, clamping and zero-order hold as
     :func:`examples.pr2.control.run_tracking`; ``observe(x, tau_logged)`` gets the
     row of the previous control cycle (module doc) before the next feed-forward.
+    ``background()``, when given, runs after each cycle's torque, untimed (work a
+    robot would do on another thread).
     """
     sensing = sensing or SensingModel()
     rng = np.random.default_rng(seed)
@@ -265,13 +358,14 @@ def run_adaptive(
         mujoco.mj_kinematics(m, dx)
         x_des[i] = dx.site_xpos[site]
     error = np.empty(n_run)
-    rows_X, rows_tau, predict_s, update_s = [], [], [], []
+    rows_X, rows_tau, predict_s, update_s, cpu_s = [], [], [], [], []
     tau = np.zeros(7)
     pending = None  # (q_measured, qd, tau_logged) of the previous cycle
     max_tau = 0.0
     for s in range(n_settle + n_run):
         if s % n_hold == 0:
             qd_now = d.qvel.copy()
+            c0 = time.thread_time()
             if pending is not None:
                 q_meas, qd_prev, tau_logged = pending
                 x_row = np.concatenate([q_meas, qd_prev, (qd_now - qd_prev) / period])
@@ -288,13 +382,17 @@ def run_adaptive(
             ff = (np.zeros(7) if feedforward is None
                   else np.asarray(feedforward(q_ref[s], v_ref[s], a_ref[s]), float))
             dt_predict = time.perf_counter() - t0
+            dt_cpu = time.thread_time() - c0
             if s >= n_settle:
                 predict_s.append(dt_predict)
                 update_s.append(dt_update)
+                cpu_s.append(dt_cpu)
             fb = LOW_KP * (q_ref[s] - d.qpos) + LOW_KD * (v_ref[s] - d.qvel)
             tau = np.clip(ff + fb, -lim, lim)
             tau_logged = sensing.measure_torque(tau[None, :], rng)[0]
             pending = (sensing.quantize(d.qpos.copy()[None, :])[0], qd_now, tau_logged)
+            if background is not None:
+                background()
         lift, roll = d.qpos[1], d.qpos[2]
         cl, sl, cr, sr = math.cos(lift), math.sin(lift), math.cos(roll), math.sin(roll)
         feats = np.array([1.0, cl, sl, cr, sr, cl * cr, cl * sr, sl * cr, sl * sr])
@@ -308,7 +406,8 @@ def run_adaptive(
     return AdaptiveRun(
         t=t_all[n_settle:], error=error,
         rows_X=np.array(rows_X).reshape(-1, 21), rows_tau=np.array(rows_tau).reshape(-1, 7),
-        predict_s=np.array(predict_s), update_s=np.array(update_s), max_abs_torque=max_tau,
+        predict_s=np.array(predict_s), update_s=np.array(update_s), cpu_s=np.array(cpu_s),
+        max_abs_torque=max_tau,
     )
 
 
@@ -346,7 +445,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--signals", default="measured", choices=("measured", "truth"))
     p.add_argument("--payload-kg", type=float, default=1.5)
     p.add_argument("--rates", type=float, nargs="+", default=[100.0])
-    p.add_argument("--forgetting", type=float, default=0.998)
+    p.add_argument("--forgetting", type=float, nargs="+", default=[0.998],
+                   help="per row at 100 Hz (same time constant at other rates); one "
+                        "online controller per value")
+    p.add_argument("--refresh-s", type=float, default=0.1,
+                   help="seconds between two refreshes of the C model (forgetting < 1)")
     p.add_argument("--extra-active", type=int, default=50, help="growth budget above m")
     p.add_argument("--issgpr-frequencies", type=int, default=200)
     p.add_argument("--issgpr-rows", type=int, default=20000,
@@ -355,7 +458,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--period", type=float, default=4.0)
     p.add_argument("--window", type=float, default=1.0, help="sliding RMSE window, s")
     p.add_argument("--shapes", nargs="+", default=list(SHAPES), choices=SHAPES)
-    p.add_argument("--conditions", nargs="+", default=list(CONDITIONS), choices=CONDITIONS)
+    p.add_argument("--conditions", nargs="+", default=list(DEFAULT_CONDITIONS),
+                   choices=CONDITIONS)
     p.add_argument("--seed", type=int, default=0)
     a = p.parse_args(argv)
     if a.tiny:
@@ -363,7 +467,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         a.issgpr_frequencies = min(a.issgpr_frequencies, 40)
     if a.model is None and not a.tiny:
         p.error("--model is required unless --tiny")
+    if not all(0.0 < f <= 1.0 for f in a.forgetting):
+        p.error("--forgetting values must be in (0, 1]")
     return a
+
+
+def forgetting_at(rate_hz: float, forgetting_100hz: float) -> float:
+    """The per-row forgetting at ``rate_hz`` with the time constant that
+    ``forgetting_100hz`` has at 100 Hz."""
+    return float(forgetting_100hz ** (100.0 / rate_hz))
 
 
 def _tiny_model(arm: Pr2Arm, seed: int):
@@ -375,6 +487,71 @@ def _tiny_model(arm: Pr2Arm, seed: int):
     model = greedygp.SparseGPRegressor(n_active=30, n_em_iter=1, m_step_iter=3, batch_size=8,
                                        random_state=seed)
     return model.fit(data.inputs("measured"), data.targets("measured")), data
+
+
+def _controller(cond: str, f100: float | None, rate: float, model, m: int, y_scale, runs: dict,
+                loaded: Pr2Arm, traj: JointTrajectory, base: Adaptive, peer, a):
+    """The controller of one condition (None when it cannot run: no I-SSGPR data)."""
+    import greedygp
+
+    if cond == "no_adaptation":
+        return Adaptive(model, update=False, y_scale=y_scale)
+    if cond == "online":
+        assert f100 is not None
+        refresh_every = max(1, int(round(a.refresh_s * rate)))
+        return OnlineC(model, forgetting_at(rate, f100), refresh_every, y_scale)
+    if cond == "online_python":
+        return Adaptive(model, update=True, y_scale=y_scale,
+                        forgetting=forgetting_at(rate, a.forgetting[-1]))
+    if cond == "online_growth":
+        return Adaptive(model, update=True, y_scale=y_scale,
+                        forgetting=forgetting_at(rate, a.forgetting[-1]),
+                        max_active=m + a.extra_active)
+    if cond == "refit":
+        stream = runs.get("no_adaptation") or run_adaptive(
+            loaded, traj, base.feedforward, None, rate_hz=rate, seed=a.seed)
+        refit = greedygp.SparseGPRegressor(
+            n_active=min(m, len(stream.rows_X)), n_em_iter=3, m_step_iter=5, batch_size=8,
+            random_state=a.seed)
+        refit.fit(stream.rows_X, stream.rows_tau / (1.0 if y_scale is None else y_scale))
+        return Adaptive(refit, update=False, y_scale=y_scale)
+    return None if peer is None else peer.snapshot()
+
+
+def _record(name: str, run: AdaptiveRun, ctrl, shape: str, rate: float, traj: JointTrajectory,
+            reference_rmse: float, a, curves: dict, summary_rows: list, lat_rows: list,
+            time_rows: list) -> None:
+    """Append one run's RMSE, recovery and latency rows, and print a line."""
+    rmse_t = sliding_rmse(run.t, run.error, a.window)
+    curves[(shape, rate, name)] = (run.t, rmse_t)
+    lap = traj.duration / a.laps
+    first = run.error[run.t < lap]
+    last = run.error[run.t >= traj.duration - lap]
+    rec = recovery_time(run.t, rmse_t, RECOVERY_FACTOR * reference_rmse, a.window)
+    total = run.predict_s + run.update_s
+    forgetting = getattr(getattr(ctrl, "online", None), "forgetting", None)
+    if forgetting is None:
+        forgetting = getattr(getattr(ctrl, "model", None), "forgetting", None)
+    summary_rows.append([
+        shape, rate, name, a.payload_kg, reference_rmse,
+        float(np.sqrt(np.mean(run.error**2))), float(np.sqrt(np.mean(first**2))),
+        float(np.sqrt(np.mean(last**2))), rec, run.max_abs_torque,
+        "" if forgetting is None else float(forgetting)])
+    refresh = np.array(getattr(ctrl, "refresh_s", []), float)
+    lat_rows.append([
+        shape, rate, name, len(total), float(np.median(run.predict_s) * 1e3),
+        float(np.median(run.update_s) * 1e3), float(np.median(total) * 1e3),
+        float(np.percentile(total, 99) * 1e3), float(total.max() * 1e3),
+        float(np.median(run.cpu_s) * 1e3), float(np.percentile(run.cpu_s, 99) * 1e3),
+        len(refresh), float(np.median(refresh) * 1e3) if refresh.size else ""])
+    step = max(1, int(round(0.05 / SIM_DT)))
+    for ti, ri in zip(run.t[::step], rmse_t[::step], strict=True):
+        time_rows.append([shape, rate, name, float(ti), float(ri)])
+    print(f"[payload] {shape:6s} {rate:6g} Hz {name:14s} RMSE "
+          f"{summary_rows[-1][5] * 1e3:7.2f} mm (no payload {reference_rmse * 1e3:.2f}), "
+          f"last lap {summary_rows[-1][7] * 1e3:7.2f} mm, recovered at {rec:.2f} s, "
+          f"update+predict p99 {lat_rows[-1][7]:.2f} ms wall, {lat_rows[-1][10]:.3f} ms CPU",
+          flush=True)
 
 
 def _write_csv(path: Path, header: list[str], rows: list[list]) -> None:
@@ -422,62 +599,35 @@ def main(argv: list[str] | None = None) -> dict:
             reference_rmse = float(np.sqrt(np.mean(ref_run.error**2)))
             runs: dict[str, AdaptiveRun] = {}
             for cond in a.conditions:
-                if cond == "no_adaptation":
-                    ctrl = Adaptive(model, update=False, y_scale=y_scale)
-                elif cond == "online":
-                    ctrl = Adaptive(model, update=True, y_scale=y_scale,
-                                    forgetting=a.forgetting)
-                elif cond == "online_growth":
-                    ctrl = Adaptive(model, update=True, y_scale=y_scale,
-                                    forgetting=a.forgetting, max_active=m + a.extra_active)
-                elif cond == "refit":
-                    stream = runs.get("no_adaptation") or run_adaptive(
-                        loaded, traj, base.feedforward, None, rate_hz=rate, seed=a.seed)
-                    refit = greedygp.SparseGPRegressor(
-                        n_active=min(m, len(stream.rows_X)), n_em_iter=3, m_step_iter=5,
-                        batch_size=8, random_state=a.seed)
-                    refit.fit(stream.rows_X, stream.rows_tau / (1.0 if y_scale is None
-                                                                 else y_scale))
-                    ctrl = Adaptive(refit, update=False, y_scale=y_scale)
-                else:
-                    if peer is None:
+                if rate != 100.0 and cond in SLOW_CONDITIONS:
+                    continue
+                controllers = [(cond, None)]
+                if cond == "online":
+                    controllers = [
+                        ("online" if len(a.forgetting) == 1 else f"online_f{f:g}", f)
+                        for f in a.forgetting
+                    ]
+                for name, f100 in controllers:
+                    ctrl = _controller(cond, f100, rate, model, m, y_scale, runs, loaded, traj,
+                                       base, peer, a)
+                    if ctrl is None:
                         continue
-                    ctrl = peer.snapshot()
-                run = run_adaptive(loaded, traj, ctrl.feedforward,
-                                   getattr(ctrl, "observe", None), rate_hz=rate, seed=a.seed)
-                runs[cond] = run
-                rmse_t = sliding_rmse(run.t, run.error, a.window)
-                curves[(shape, rate, cond)] = (run.t, rmse_t)
-                lap = traj.duration / a.laps
-                first = run.error[run.t < lap]
-                last = run.error[run.t >= traj.duration - lap]
-                rec = recovery_time(run.t, rmse_t, RECOVERY_FACTOR * reference_rmse, a.window)
-                total = run.predict_s + run.update_s
-                summary_rows.append([
-                    shape, rate, cond, a.payload_kg, reference_rmse,
-                    float(np.sqrt(np.mean(run.error**2))), float(np.sqrt(np.mean(first**2))),
-                    float(np.sqrt(np.mean(last**2))), rec, run.max_abs_torque])
-                lat_rows.append([
-                    shape, rate, cond, len(total), float(np.median(run.predict_s) * 1e3),
-                    float(np.median(run.update_s) * 1e3), float(np.median(total) * 1e3),
-                    float(np.percentile(total, 99) * 1e3), float(total.max() * 1e3)])
-                step = max(1, int(round(0.05 / SIM_DT)))
-                for ti, ri in zip(run.t[::step], rmse_t[::step], strict=True):
-                    time_rows.append([shape, rate, cond, float(ti), float(ri)])
-                print(f"[payload] {shape:6s} {rate:6g} Hz {cond:14s} RMSE "
-                      f"{summary_rows[-1][5] * 1e3:7.2f} mm (no payload "
-                      f"{reference_rmse * 1e3:.2f}), last lap {summary_rows[-1][7] * 1e3:7.2f} "
-                      f"mm, recovered at {rec:.2f} s, update+predict p99 "
-                      f"{lat_rows[-1][7]:.2f} ms", flush=True)
+                    run = run_adaptive(loaded, traj, ctrl.feedforward,
+                                       getattr(ctrl, "observe", None), rate_hz=rate,
+                                       seed=a.seed, background=getattr(ctrl, "background", None))
+                    runs[name] = run
+                    _record(name, run, ctrl, shape, rate, traj, reference_rmse, a, curves,
+                            summary_rows, lat_rows, time_rows)
     _write_csv(a.out / "payload_rmse.csv",
                ["trajectory", "rate_hz", "controller", "payload_kg", "no_payload_rmse_m",
                 "rmse_m", "rmse_first_lap_m", "rmse_last_lap_m", "recovery_time_s",
-                "max_abs_torque_nm"], summary_rows)
+                "max_abs_torque_nm", "forgetting_per_row"], summary_rows)
     _write_csv(a.out / "payload_rmse_over_time.csv",
                ["trajectory", "rate_hz", "controller", "t_s", "sliding_rmse_m"], time_rows)
     _write_csv(a.out / "payload_latency.csv",
                ["trajectory", "rate_hz", "controller", "cycles", "predict_median_ms",
-                "update_median_ms", "total_median_ms", "total_p99_ms", "total_max_ms"],
+                "update_median_ms", "total_median_ms", "total_p99_ms", "total_max_ms",
+                "cpu_median_ms", "cpu_p99_ms", "refreshes", "refresh_cpu_median_ms"],
                lat_rows)
     _plot(a.out / "payload_rmse.png", curves, summary_rows, a)
     from .run import machine_info
@@ -496,9 +646,10 @@ def _plot(path: Path, curves: dict, summary_rows: list, a: argparse.Namespace) -
     import matplotlib.pyplot as plt
 
     keys = sorted({(s, r) for s, r, _ in curves})
+    names = list(dict.fromkeys(name for _, _, name in curves))
     fig, axes = plt.subplots(len(keys), 1, figsize=(8, 2.6 * len(keys)), squeeze=False)
     for ax, (shape, rate) in zip(axes[:, 0], keys, strict=True):
-        for cond in CONDITIONS:
+        for cond in names:
             if (shape, rate, cond) in curves:
                 t, r = curves[(shape, rate, cond)]
                 ax.plot(t, r * 1e3, label=cond)
