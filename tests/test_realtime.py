@@ -405,7 +405,7 @@ def malformed_corpus(seed: int = 0) -> list[tuple[str, bytes, str | None]]:
     for v in (0, 2, 3, 0xFFFFFFFF):
         edited(f"version {v}", 8, "<I", v, "GGRT_E_VERSION")
     edited("unknown flag bit", 12, "<I", 3, "GGRT_E_INVALID")
-    edited("kernel 2", 24, "<I", 2, "GGRT_E_INVALID")
+    edited("kernel 4", 24, "<I", 4, "GGRT_E_INVALID")  # 1-3: SE, Matern-5/2, Matern-3/2
     edited("d = 0", 28, "<I", 0, "GGRT_E_INVALID")
     edited("d too large", 28, "<I", 0xFFFFFFFF, "GGRT_E_SIZE")
     edited("k = 0", 32, "<I", 0, "GGRT_E_INVALID")
