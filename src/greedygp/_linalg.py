@@ -12,11 +12,13 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import LinAlgError, cholesky, get_blas_funcs, solve_triangular
+from scipy.linalg import LinAlgError, cholesky, get_blas_funcs, get_lapack_funcs, solve_triangular
 
 __all__ = [
     "Tolerances",
+    "gram_of_lower_inverse",
     "jittered_cholesky",
+    "lower_inverse",
     "pivoted_block_cholesky",
     "solve_lower",
     "solve_upper_from_lower",
@@ -130,6 +132,49 @@ def jittered_cholesky(matrix: np.ndarray, *, max_tries: int = 8) -> tuple[np.nda
     )
 
 
+#: rows per diagonal block of :func:`_blocked_lower_solve`
+_TRSM_BLOCK = 128
+
+
+def _blocked_lower_solve(factor: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """``L^-1 rhs`` for a large ``L`` (k, k) and a C-ordered rhs (k, r), left-looking.
+
+    Block row ``t`` of the result is ``L_tt^-1 (rhs_t - L_{t,<t} X_{<t})``: one GEMM
+    with the rows already solved, then a small ``trsm``. The same substitution as
+    ``trsm`` (same rounding bounds), but most of its ``k^2 r`` flops run in GEMMs of
+    inner dimension up to ``k``, which OpenBLAS runs 20-30% faster than its own
+    ``trsm`` on the [1000, 8192] solves of the likelihood (one thread). Works on
+    the Fortran-ordered view ``X^T`` so every BLAS call is in place.
+    """
+    (gemm, trsm) = get_blas_funcs(("gemm", "trsm"), (factor, rhs))
+    X = rhs.copy()
+    XT = X.T  # [r, k], Fortran order: block columns are contiguous
+    k = factor.shape[0]
+    for start in range(0, k, _TRSM_BLOCK):
+        end = min(start + _TRSM_BLOCK, k)
+        if start:
+            gemm(
+                -1.0,
+                XT[:, :start],
+                factor[start:end, :start],
+                beta=1.0,
+                c=XT[:, start:end],
+                overwrite_c=1,
+                trans_b=1,
+            )
+        # X_t^T <- X_t^T L_tt^-T, in place
+        trsm(
+            1.0,
+            np.asfortranarray(factor[start:end, start:end]),
+            XT[:, start:end],
+            side=1,
+            lower=1,
+            trans_a=1,
+            overwrite_b=1,
+        )
+    return X
+
+
 def _trsm(factor: np.ndarray, rhs: np.ndarray, transpose: bool) -> np.ndarray:
     """``L^-1 rhs`` or ``L^-T rhs`` for a 2-D rhs by BLAS ``trsm``, without layout copies.
 
@@ -138,6 +183,14 @@ def _trsm(factor: np.ndarray, rhs: np.ndarray, transpose: bool) -> np.ndarray:
     problem (``X^T L^T = rhs^T``) reads both arrays in place and is 2-3x faster.
     """
     (trsm,) = get_blas_funcs(("trsm",), (factor, rhs))
+    if (
+        not transpose
+        and rhs.flags.c_contiguous
+        and factor.shape[0] >= 2 * _TRSM_BLOCK
+        and rhs.shape[1] >= _TRSM_BLOCK
+        and factor.dtype == rhs.dtype
+    ):
+        return _blocked_lower_solve(factor, rhs)
     if rhs.flags.c_contiguous:
         # rhs.T is Fortran-ordered; factor.T (Fortran view) holds L^T, upper triangular.
         # X^T op(L^T) = rhs^T with op = identity for L^-1, transpose for L^-T.
@@ -162,6 +215,35 @@ def solve_upper_from_lower(factor: np.ndarray, rhs: np.ndarray) -> np.ndarray:
     if rhs.ndim == 2 and rhs.shape[1] > 1:
         return _trsm(factor, rhs, transpose=True)
     return solve_triangular(factor, rhs, lower=True, trans="T", check_finite=False)
+
+
+def lower_inverse(factor: np.ndarray) -> np.ndarray:
+    """``L^-1`` for lower-triangular ``L`` (k, k), by LAPACK ``trtri`` (``k^3 / 3`` flops).
+
+    Only for where the inverse itself is the quantity needed (the m x m weight
+    matrices of a likelihood gradient); to apply ``L^-1`` to vectors or blocks use
+    :func:`solve_lower`. ``solve_lower(L, eye)`` gives the same matrix for ``k^3``.
+    The strict upper triangle of the result is zero.
+    """
+    if factor.shape[0] == 0:
+        return np.zeros_like(factor)
+    (trtri,) = get_lapack_funcs(("trtri",), (factor,))
+    inverse, info = trtri(factor, lower=1)
+    if info != 0:
+        raise LinAlgError(f"triangular factor is singular (trtri info {info})")
+    return np.tril(inverse)
+
+
+def gram_of_lower_inverse(inverse: np.ndarray) -> np.ndarray:
+    """``L^-T L^-1`` (the inverse of ``L L^T``) from ``L^-1`` (k, k), by ``lauum`` (``k^3 / 3``)."""
+    if inverse.shape[0] == 0:
+        return np.zeros_like(inverse)
+    (lauum,) = get_lapack_funcs(("lauum",), (inverse,))
+    product, info = lauum(inverse, lower=1)
+    if info != 0:
+        raise LinAlgError(f"lauum failed (info {info})")
+    lower = np.tril(product)
+    return lower + np.tril(lower, -1).T
 
 
 def pivoted_block_cholesky(S: np.ndarray, threshold: float) -> tuple[np.ndarray, np.ndarray]:

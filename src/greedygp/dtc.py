@@ -27,9 +27,12 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from scipy.linalg import get_blas_funcs
 
 from ._linalg import (
+    gram_of_lower_inverse,
     jittered_cholesky,
+    lower_inverse,
     pivoted_block_cholesky,
     solve_lower,
     solve_upper_from_lower,
@@ -375,15 +378,23 @@ class DTCState:
 
 
 class RankOneContraction:
-    """Sums over column chunks for the SE-ARD contraction of ``E = E0 - (u v^T) * K``.
+    """Sums over column chunks for the contraction of a weight ``W`` [m, n] with ``dK``.
 
-    The gradients of ``sum_ij W_ij K_ij`` (``E = W * K``) with respect to the
-    hyperparameters and the first argument's inputs need only ``E 1`` [m],
-    ``E Z`` [m, d] and ``(1^T E) Z^2`` [d], with ``Z = X / ell`` (see
-    :meth:`SquaredExponentialARD.contract_hyper_gradient`). When the weight is
-    ``W = W0 - u v^T``, the rank-one part is summed without forming it:
-    ``(u v^T * K) 1 = u * (K v)``, ``1^T (u v^T * K) = v * (K^T u)`` and
-    ``(u v^T * K) Z = u * (K (v Z))``; ``E0 = W0 * K`` is passed in.
+    For a stationary kernel (:class:`greedygp.kernels.StationaryARD`) the gradients
+    of ``sum_ij W_ij K_ij`` with respect to the hyperparameters and to the first
+    argument's inputs need only ``E' 1`` [m], ``E' Z`` [m, d], ``(1^T E') Z^2`` [d]
+    and ``sum_ij E_ij``, with ``E = W * K``, ``E' = W * K'`` (``K' = -2 dk/dr^2``;
+    ``K' = K`` for SE) and ``Z = X / ell`` (see
+    :meth:`StationaryARD.contract_hyper_gradient`).
+
+    Two ways to add a chunk:
+
+    * :meth:`add_weights`: the whole weight ``W_c`` [m, c] is given (the DTC
+      gradient forms ``A^-1 K_c - a alpha_c^T`` by one GEMM);
+    * :meth:`add`: ``W = W0 - u v^T`` with ``E0 = W0 * K`` given, the rank-one part
+      summed without forming it: ``(u v^T * K) 1 = u * (K v)``,
+      ``1^T (u v^T * K) = v * (K^T u)``, ``(u v^T * K) Z = u * (K (v Z))``.
+      This path assumes ``K' = K`` (SE).
 
     Parameters
     ----------
@@ -395,6 +406,40 @@ class RankOneContraction:
         self.row = np.zeros(m)
         self.EZ = np.zeros((m, d))
         self.col_z2 = np.zeros(d)
+        # sum_ij W_ij K_ij when K' is not K (the sf2 derivative); None: equal to row.sum()
+        self.value_sum: float | None = None
+
+    def add_weights(
+        self, W: np.ndarray, K: np.ndarray, K_prime: np.ndarray, Z: np.ndarray
+    ) -> None:
+        """Add one chunk given its whole weight matrix; ``W`` is overwritten.
+
+        Parameters
+        ----------
+        W : ndarray of shape (m, c)
+            Weights in the working dtype; on return it holds ``E' = W * K'``.
+        K : ndarray of shape (m, c)
+        K_prime : ndarray of shape (m, c)
+            ``K' = -2 dk/dr^2``; the same array as ``K`` for SE.
+        Z : ndarray of shape (c, d)
+            Scaled inputs of the chunk's columns, in the working dtype.
+        """
+        if K_prime is not K:
+            # the sf2 derivative contracts W with K itself
+            total = float(np.einsum("ij,ij->", W, K, dtype=np.float64))
+            self.value_sum = (self.value_sum or 0.0) + total
+        W *= K_prime  # the one place the contraction's input E' is formed
+        d = Z.shape[1]
+        # [E' Z, E' 1] from one product with [Z, 1]
+        Z1 = np.empty((Z.shape[0], d + 1), dtype=Z.dtype)
+        Z1[:, :d] = Z
+        Z1[:, d] = 1.0
+        EZ1 = (W @ Z1).astype(np.float64, copy=False)
+        self.EZ += EZ1[:, :d]
+        self.row += EZ1[:, d]
+        col = W.sum(axis=0, dtype=np.float64)
+        Z64 = Z.astype(np.float64, copy=False)
+        self.col_z2 += col @ (Z64 * Z64)
 
     def add(
         self,
@@ -405,7 +450,7 @@ class RankOneContraction:
         uK: np.ndarray,
         Z: np.ndarray,
     ) -> None:
-        """Add one chunk.
+        """Add one chunk of ``E = E0 - (u v^T) * K`` (SE: ``K' = K``).
 
         Parameters
         ----------
@@ -432,14 +477,30 @@ class RankOneContraction:
     def hyper_gradient(self, Z_I: np.ndarray) -> np.ndarray:
         """``[sum W dK/dlog ell_k (d), sum W dK/dlog sf2]``, shape (d + 1,); Z_I (m, d)."""
         g_ell = self.row @ (Z_I * Z_I) + self.col_z2 - 2.0 * np.einsum("ik,ik->k", Z_I, self.EZ)
-        return np.concatenate([g_ell, [self.row.sum()]])
+        g_sf2 = self.row.sum() if self.value_sum is None else self.value_sum
+        return np.concatenate([g_ell, [g_sf2]])
 
     def input_gradient(self, Z_I: np.ndarray, lengthscale: np.ndarray) -> np.ndarray:
         """Gradient with respect to the unscaled first-argument inputs, shape (m, d).
 
-        ``-(X1 * (E 1) - E X2) / ell^2 = -(Z_I * (E 1) - E Z) / ell``.
+        ``-(X1 * (E' 1) - E' X2) / ell^2 = -(Z_I * (E' 1) - E' Z) / ell``.
         """
         return -(Z_I * self.row[:, None] - self.EZ) / lengthscale
+
+
+def _weights_minus_rank_one(
+    A_inv: np.ndarray, K: np.ndarray, a: np.ndarray, alpha: np.ndarray
+) -> np.ndarray:
+    """``A_inv K - a alpha^T`` [m, c] by one GEMM that starts from ``-a alpha^T``.
+
+    ``A_inv`` (m, m) is symmetric and ``K`` (m, c) C-ordered; BLAS sees the
+    transposed problem ``K^T A_inv - alpha a^T`` on Fortran-ordered views, so
+    nothing is copied and no [m, c] temporary besides the result is made.
+    """
+    W = np.multiply.outer(-a, alpha)  # [m, c], C order
+    (gemm,) = get_blas_funcs(("gemm",), (K, A_inv))
+    out = gemm(1.0, K.T, A_inv.T, beta=1.0, c=W.T, overwrite_c=1)
+    return out.T
 
 
 def negative_log_likelihood(
@@ -452,6 +513,7 @@ def negative_log_likelihood(
     cache_bytes: int = 2 << 30,
     dtype: np.dtype | str | None = None,
     active_inputs: np.ndarray | None = None,
+    kernel_name: str = "se",
 ) -> tuple[float, np.ndarray]:
     """DTC negative log marginal likelihood (eq. 4 / corrected eq. 11) and its gradient.
 
@@ -468,19 +530,29 @@ def negative_log_likelihood(
     ``dNLL/dlog sn2 = sn2/2 (tr Sigma^-1 - alpha^T alpha)`` with
     ``tr Sigma^-1 = (n - m)/sn2 + tr M^-1``.
 
-    Work per evaluation, in row chunks ``c`` (``4 n m^2`` flops in all):
+    Work per evaluation, in row chunks ``c``: **``4 n m^2`` flops** (plus
+    ``O(n m d)`` for the kernel and the contraction and ``~3 m^3`` for the m x m
+    matrices):
 
-    1. ``K_c = K_{I,c}``, ``V_c = L^-1 K_c`` (a triangular solve, ``m^2 c``) and
-       ``M += V_c V_c^T`` (SYRK, ``m^2 c``): ``M`` is accumulated from ``V`` rather
-       than as ``L^-1 (K K^T) L^-T``, which would save the solve but amplify the
-       rounding of ``K K^T`` by ``cond(K_I)`` in exactly the directions where
-       ``M ~ sn2``;
-    2. ``W_c = A^-1 K_c`` (one GEMM, ``2 m^2 c``) from the ``m x m`` matrix
-       ``A^-1 = L^-T M^-1 L^-1``; the rank-one part ``a alpha_c^T`` is folded into
-       the contraction instead of being subtracted from ``W_c``.
+    1. pass 1: ``K_c = K_{I,c}``, ``V_c = L^-1 K_c`` (a triangular solve,
+       ``m^2 c``) and ``M += V_c V_c^T`` (SYRK, ``m^2 c``);
+    2. pass 2: ``W_c = A^-1 K_c - a alpha_c^T`` (one GEMM, ``2 m^2 c``, started
+       from ``-a alpha_c^T`` so the rank-one part costs nothing) from the m x m
+       ``A^-1 = R^T R``, ``R = L_M^-1 L^-1``; then ``E'_c = W_c * K'_c`` in place and
+       its sums by one ``[m, c] x [c, d + 1]`` product
+       (:meth:`RankOneContraction.add_weights`).
 
-    Memory is ``O(m^2 + chunk_size * m)`` plus ``K_{I,.}`` itself when it fits
-    ``cache_bytes`` (then pass 2 does not re-evaluate the kernel).
+    The ``3 n m^2`` of a SYRK of ``K_{I,.}`` plus the pass-2 GEMM would need
+    ``M = sn2 I + L^-1 (K K^T) L^-T``, which skips the solve but is unstable:
+    ``K K^T`` carries rounding ``~eps |K| |K|^T`` and ``L^-1 ... L^-T`` amplifies it
+    by up to ``1 / lambda_min(K_I)`` exactly where ``M ~ sn2``. Measured on real
+    SARCOS (DoF 1, m = 1000 by ME, pivots down to ``1.5e-8 sf2``): that ``M``
+    differed from ``sn2 I + V V^T`` by ``186 sn2`` and was indefinite
+    (docs/benchmarks.md, "Roofline").
+
+    Memory is ``O(m^2 + chunk_size * m)`` plus ``K_{I,.}`` itself (and ``K'`` for a
+    kernel whose ``K' != K``) when it fits ``cache_bytes``; then pass 2 does not
+    re-evaluate the kernel.
 
     Parameters
     ----------
@@ -498,6 +570,8 @@ def negative_log_likelihood(
     active_inputs : ndarray of shape (m, d) or None
         Inducing inputs that are not rows of ``X`` (the online M-step on a row
         buffer); ``active`` then only gives ``m``. ``None``: ``X[active]``.
+    kernel_name : str
+        The covariance function (:data:`greedygp.kernels.KERNELS`), SE by default.
 
     Returns
     -------
@@ -505,7 +579,7 @@ def negative_log_likelihood(
     grad : ndarray of shape (d + 2,)
     """
     work = working_dtype(dtype)
-    hyp = Hyperparameters.from_vector(theta)
+    hyp = Hyperparameters.from_vector(theta, kernel_name)
     kernel = hyp.kernel()
     sn2 = hyp.noise_var
     n, d = X.shape
@@ -515,30 +589,38 @@ def negative_log_likelihood(
         raise ValueError("the active set is empty")
     X_I = np.asarray(X[active] if active_inputs is None else active_inputs, dtype=np.float64)
     Z_I = kernel.scale(X_I)
-    K_I = kernel.evaluate_scaled(Z_I, Z_I)
+    K_I, K_I_prime = kernel.evaluate_scaled_with_derivative(Z_I, Z_I)
     L, _ = jittered_cholesky(K_I)
     L_work = L.astype(work)
     Z_I_work = Z_I.astype(work)
     y64 = np.asarray(y, dtype=np.float64)
+    y_work = y64.astype(work, copy=False)
 
     chunks = [slice(s, min(s + chunk_size, n)) for s in range(0, n, chunk_size)]
-    keep = work.itemsize * m * n <= cache_bytes
-    cache: list[np.ndarray] = []
+    same_derivative = kernel.derivative_is_kernel
+    keep = work.itemsize * m * n * (1 if same_derivative else 2) <= cache_bytes
+    cache: list[tuple[np.ndarray, np.ndarray] | None] = []
 
     def scaled_rows(rows: slice) -> np.ndarray:
         return kernel.scale(np.asarray(X[rows], dtype=np.float64)).astype(work, copy=False)
 
-    # pass 1: M = sn2 I + V V^T (lower triangle) and V y
+    def kernel_chunk(Z_c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(K_c, K'_c)`` [m, c]; one array twice for SE."""
+        return kernel.evaluate_scaled_with_derivative(Z_I_work, Z_c)
+
+    # pass 1: M = sn2 I + V V^T and V y
     VVt = np.zeros((m, m))
     Vy = np.zeros(m)
     for rows in chunks:
-        K_c = kernel.evaluate_scaled(Z_I_work, scaled_rows(rows))
+        if keep:
+            K_c, K_c_prime = kernel_chunk(scaled_rows(rows))
+            cache.append((K_c, K_c_prime))
+        else:
+            K_c = kernel.evaluate_scaled(Z_I_work, scaled_rows(rows))
         V_c = solve_lower(L_work, K_c)
         VVt += V_c @ V_c.T  # numpy dispatches A @ A.T to SYRK
-        Vy += V_c.astype(np.float64, copy=False) @ y64[rows]
-        if keep:
-            cache.append(K_c)
-        del V_c
+        Vy += (V_c @ y_work[rows]).astype(np.float64, copy=False)
+        del V_c, K_c
     M = VVt
     M[np.diag_indices(m)] += sn2
     L_M, _ = jittered_cholesky(M)
@@ -552,10 +634,9 @@ def negative_log_likelihood(
     )
 
     # A^-1 = L^-T M^-1 L^-1 = R^T R with R = L_M^-1 L^-1; a = L^-T L_M^-T b
-    eye = np.eye(m)
-    L_inv = solve_lower(L, eye)
+    L_inv = lower_inverse(L)
     R = solve_lower(L_M, L_inv)
-    A_inv = R.T @ R
+    A_inv = R.T @ R  # SYRK
     a = solve_upper_from_lower(L, solve_upper_from_lower(L_M, b))
     A_inv_work = A_inv.astype(work)
     a_work = a.astype(work)
@@ -566,24 +647,25 @@ def negative_log_likelihood(
     sums = RankOneContraction(m, d)
     for index, rows in enumerate(chunks):
         Z_c = scaled_rows(rows)
-        K_c = cache[index] if keep else kernel.evaluate_scaled(Z_I_work, Z_c)
+        entry = cache[index] if keep else None
+        K_c, K_c_prime = entry if entry is not None else kernel_chunk(Z_c)
+        if keep:
+            cache[index] = None
         aK = (a_work @ K_c).astype(np.float64, copy=False)  # (K_{.,I} a)_c
         alpha_c = (y64[rows] - aK) / sn2
         alpha_sq += float(alpha_c @ alpha_c)
-        E0 = A_inv_work @ K_c
-        E0 *= K_c
-        sums.add(E0, K_c, a, alpha_c, aK, Z_c)
-        if keep:
-            cache[index] = None  # type: ignore[call-overload]
-        del E0
+        W_c = _weights_minus_rank_one(A_inv_work, K_c, a_work, alpha_c.astype(work))
+        sums.add_weights(W_c, K_c, K_c_prime, Z_c)
+        del W_c, K_c, K_c_prime
     grad[: d + 1] = sums.hyper_gradient(Z_I)
 
     # K_I term: W_mm = K_I^-1 - sn2 A^-1 - a a^T
-    W_mm = L_inv.T @ L_inv - sn2 * A_inv - np.outer(a, a)
-    grad[: d + 1] -= 0.5 * kernel.contract_hyper_gradient(W_mm * K_I, X_I, X_I)
+    W_mm = gram_of_lower_inverse(L_inv) - sn2 * A_inv - np.outer(a, a)
+    E_mm, E_mm_prime = kernel.weighted(W_mm, K_I, K_I_prime)
+    grad[: d + 1] -= 0.5 * kernel.contract_hyper_gradient(E_mm, X_I, X_I, E_mm_prime)
 
     # noise: sn2/2 (tr Sigma^-1 - alpha^T alpha), tr M^-1 = ||L_M^-1||_F^2
-    trace_m_inv = float(np.sum(solve_lower(L_M, eye) ** 2))
+    trace_m_inv = float(np.sum(lower_inverse(L_M) ** 2))
     trace_sigma_inv = (n - m) / sn2 + trace_m_inv
     grad[d + 1] = 0.5 * sn2 * (trace_sigma_inv - alpha_sq)
     return float(nll), grad
