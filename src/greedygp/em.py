@@ -166,7 +166,15 @@ def m_step(
 
     @guarded
     def objective(theta: np.ndarray) -> tuple[float, np.ndarray]:
-        return negative_log_likelihood(theta, X, y, active, chunk_size=chunk_size, dtype=precision)
+        return negative_log_likelihood(
+            theta,
+            X,
+            y,
+            active,
+            chunk_size=chunk_size,
+            dtype=precision,
+            kernel_name=hyperparameters.kernel_name,
+        )
 
     nll_before, _ = objective(theta0)
     if precision != np.float64 and not math.isfinite(nll_before):
@@ -187,7 +195,7 @@ def m_step(
         start_value=nll_before,
     )
     if accepted:
-        return Hyperparameters.from_vector(result.x), nll_before, float(result.fun), True
+        return hyperparameters.with_vector(result.x), nll_before, float(result.fun), True
     return hyperparameters, nll_before, nll_before, False
 
 

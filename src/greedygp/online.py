@@ -478,7 +478,13 @@ def buffer_m_step(
     @guarded
     def objective(theta: np.ndarray) -> tuple[float, np.ndarray]:
         return negative_log_likelihood(
-            theta, Z, y, dummy_active, chunk_size=chunk_size, active_inputs=active_inputs
+            theta,
+            Z,
+            y,
+            dummy_active,
+            chunk_size=chunk_size,
+            active_inputs=active_inputs,
+            kernel_name=hyperparameters.kernel_name,
         )
 
     theta0 = hyperparameters.to_vector()
@@ -492,7 +498,7 @@ def buffer_m_step(
         start_value=before,
     )
     if accepted:
-        return Hyperparameters.from_vector(result.x), True
+        return hyperparameters.with_vector(result.x), True
     return hyperparameters, False
 
 
