@@ -36,7 +36,7 @@ from .base import (
 from .criteria import CRITERIA, Selector
 from .dtc import negative_log_likelihood
 from .em import Progress, fit_dtc
-from .kernels import Hyperparameters
+from .kernels import KERNELS, Hyperparameters
 from .model_file import ModelFileContents, SharedSection, write_model
 from .multi_output import SHARED_CRITERIA, SharedHyperparameters, fit_shared
 from .online import (
@@ -92,6 +92,10 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         noise" optimum (length scales at their bounds) on 2 of 7 joints of the PR2
         data set; starting at half the variance avoids it there and changed the
         SARCOS results only within their seed-to-seed spread.
+    kernel : {"se", "matern52", "matern32"}, default="se"
+        The stationary ARD covariance function (:mod:`greedygp.kernels`): the
+        paper's squared exponential (eq. 14), or Matern-5/2 / Matern-3/2, whose
+        sample paths are less smooth (docs/kernels.md measures them on robot data).
     n_candidates : int, default=59
         ``r`` for ``criterion="sb"``: random candidates scored per inserted point.
     min_novelty : float, default=0.5
@@ -242,6 +246,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         "lengthscale": "no_validation",  # checked with the data's scales
         "signal_var": "no_validation",
         "noise_var": "no_validation",
+        "kernel": [StrOptions(set(KERNELS))],
         "n_candidates": [Interval(Integral, 1, None, closed="left")],
         "min_novelty": [Interval(Real, 0, 1, closed="both")],
         "chunk_size": [Interval(Integral, 1, None, closed="left")],
@@ -276,6 +281,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         lengthscale: float | np.ndarray | None = None,
         signal_var: float | np.ndarray | None = None,
         noise_var: float | np.ndarray | None = None,
+        kernel: str = "se",
         n_candidates: int = 59,
         min_novelty: float = 0.5,
         chunk_size: int = 8192,
@@ -304,6 +310,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self.lengthscale = lengthscale
         self.signal_var = signal_var
         self.noise_var = noise_var
+        self.kernel = kernel
         self.n_candidates = n_candidates
         self.min_novelty = min_novelty
         self.chunk_size = chunk_size
@@ -436,6 +443,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
                     output=j,
                     n_outputs=k,
                     default_noise=0.5,
+                    kernel=self.kernel,
                 ),
                 n_active=self.n_active,
                 selector=selector,
@@ -478,6 +486,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
                 output=j,
                 n_outputs=k,
                 default_noise=0.5,
+                kernel=self.kernel,
             )
             for j in range(k)
         ]
@@ -789,7 +798,12 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
     ) -> tuple[float, np.ndarray]:
         # eq. 4 / corrected eq. 11 with this output's fitted active set fixed
         return negative_log_likelihood(
-            hyperparameters.to_vector(), X, y, self.active_set_[output], chunk_size=self.chunk_size
+            hyperparameters.to_vector(),
+            X,
+            y,
+            self.active_set_[output],
+            chunk_size=self.chunk_size,
+            kernel_name=hyperparameters.kernel_name,
         )
 
     def _output_metadata(self) -> list[dict]:
