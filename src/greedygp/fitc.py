@@ -93,7 +93,7 @@ from .base import (
     register,
 )
 from .em import Progress
-from .kernels import Hyperparameters
+from .kernels import KERNELS, Hyperparameters
 from .model_file import ModelFileContents
 from .predictor import OutputPredictor
 
@@ -565,6 +565,9 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         The noise default is lower than :class:`SparseGPRegressor`'s half of the
         variance on purpose: that guards the DTC's first M-step, taken with a tenth
         of the active set; here the likelihood sees the whole model from the start.
+    kernel : {"se", "matern52", "matern32"}, default="se"
+        The stationary ARD covariance function (:mod:`greedygp.kernels`), as for
+        ``SparseGPRegressor``.
     optimize_inducing : bool, default=True
         Optimize ``Z`` jointly with the hyperparameters (False: only the
         hyperparameters, ``Z`` stays at the random training subset).
@@ -648,6 +651,7 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         "lengthscale": "no_validation",  # checked with the data's scales
         "signal_var": "no_validation",
         "noise_var": "no_validation",
+        "kernel": [StrOptions(set(KERNELS))],
         "optimize_inducing": ["boolean"],
         "chunk_size": [Interval(Integral, 1, None, closed="left")],
         "optimize_max_samples": [Interval(Integral, 2, None, closed="left"), None],
@@ -667,6 +671,7 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         lengthscale: float | np.ndarray | None = None,
         signal_var: float | None = None,
         noise_var: float | None = None,
+        kernel: str = "se",
         optimize_inducing: bool = True,
         chunk_size: int = 4096,
         optimize_max_samples: int | None = None,
@@ -682,6 +687,7 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self.lengthscale = lengthscale
         self.signal_var = signal_var
         self.noise_var = noise_var
+        self.kernel = kernel
         self.optimize_inducing = optimize_inducing
         self.chunk_size = chunk_size
         self.optimize_max_samples = optimize_max_samples
@@ -766,6 +772,7 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
                 output=k,
                 n_outputs=Ys.shape[1],
                 default_noise=0.01,
+                kernel=self.kernel,
             )
             # rows the optimizer sees (all of them unless a budget is set)
             rows = np.arange(n)
