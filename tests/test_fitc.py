@@ -312,3 +312,25 @@ def test_float32_failure_at_the_start_falls_back_to_float64(monkeypatch):
         f32 = FITCRegressor(n_active=10, n_steps=8, random_state=0, dtype="float32").fit(X, y)
     np.testing.assert_array_equal(f32.predict(X), f64.predict(X))
     assert f32.nll_trace_ == f64.nll_trace_
+
+
+def test_n_jobs_gives_the_results_of_one_job():
+    rng = np.random.default_rng(16)
+    X = rng.normal(size=(120, 2))
+    Y = np.column_stack([np.sin(X[:, 0]), np.cos(X[:, 1]), X[:, 0] * X[:, 1]])
+    Y = Y + 0.05 * rng.normal(size=Y.shape)
+    kwargs = dict(n_active=8, n_steps=12, random_state=4)
+    one = FITCRegressor(n_jobs=1, **kwargs).fit(X, Y)
+    for other in (
+        FITCRegressor(n_jobs=2, **kwargs).fit(X, Y),
+        FITCRegressor(n_jobs=-1, blas_threads=1, **kwargs).fit(X, Y),
+    ):
+        assert other.nll_trace_ == one.nll_trace_
+        for a, b in zip(other.predictors_, one.predictors_, strict=True):
+            np.testing.assert_array_equal(a.active_inputs, b.active_inputs)
+            np.testing.assert_array_equal(a.alpha, b.alpha)
+        np.testing.assert_array_equal(other.predict(X), one.predict(X))
+    # each output draws its pseudo-inputs from its own random stream
+    assert not np.array_equal(one.predictors_[0].active_inputs, one.predictors_[1].active_inputs)
+    with pytest.raises(ValueError, match="n_jobs"):
+        FITCRegressor(n_jobs=0, **kwargs).fit(X, Y)

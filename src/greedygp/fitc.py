@@ -84,12 +84,13 @@ from sklearn.utils._param_validation import Interval, StrOptions
 from . import _gpr
 from ._linalg import jittered_cholesky, solve_lower, solve_upper_from_lower, working_dtype
 from ._optimize import LOG_2PI, guarded, hyperparameter_bounds, minimize_lbfgsb
+from ._parallel import ThreadPlan, map_outputs, output_generators
 from .base import (
     DEPRECATED,
     DEPRECATED_CONSTRAINT,
     GPPredictorMixin,
     initial_hyperparameters,
-    random_generator,
+    random_seed,
     register,
 )
 from .em import Progress
@@ -594,6 +595,15 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         for :class:`SparseGPRegressor`).
     verbose : bool, default=False
         Show a tqdm progress bar per output (likelihood evaluations) during ``fit``.
+    blas_threads : int or None, default=None
+        Upper limit on BLAS threads during ``fit`` (through threadpoolctl);
+        ``None``: the pool's size, or one thread while the 1-minute load average
+        exceeds the core count (as for :class:`SparseGPRegressor`).
+    n_jobs : int or None, default=None
+        Outputs fitted at the same time (scikit-learn's meaning: ``None`` is 1,
+        ``-1`` all cores), on threads with the BLAS threads split between them so
+        the cores are never oversubscribed (:mod:`greedygp._parallel`). Each output
+        has its own random stream, so the results equal those of ``n_jobs=1``.
     n_inducing : int, default="deprecated"
         Old name of ``n_active``; setting it warns (``FutureWarning``).
 
@@ -660,6 +670,8 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         "dtype": [StrOptions({"float64", "float32"})],
         "prior_mean": [callable, None],
         "verbose": ["verbose"],
+        "blas_threads": [Interval(Integral, 1, None, closed="left"), None],
+        "n_jobs": [Integral, None],  # range checked by worker_count
         "n_inducing": [Interval(Integral, 1, None, closed="left"), DEPRECATED_CONSTRAINT],
     }
     _renamed_params = {"n_inducing": "n_active"}
@@ -680,6 +692,8 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         dtype: str = "float64",
         prior_mean: Callable[[np.ndarray], Any] | None = None,
         verbose: bool = False,
+        blas_threads: int | None = None,
+        n_jobs: int | None = None,
         n_inducing: Any = DEPRECATED,
     ):
         self.n_active = n_active
@@ -695,6 +709,8 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self.callback = callback
         self.prior_mean = prior_mean
         self.verbose = verbose
+        self.blas_threads = blas_threads
+        self.n_jobs = n_jobs
         self.dtype = dtype
         self.n_inducing = n_inducing
 
@@ -720,7 +736,7 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self.n_samples_ = n
         m = int(min(self._param("n_active"), n))
         n_steps = 150 + m // 4 if self.n_steps is None else int(self.n_steps)
-        rng = random_generator(self.random_state)
+        seed = random_seed(self.random_state)
         self.predictors_: list[OutputPredictor] = []
         self.nll_trace_: list[list[float]] = []
         self.fit_time_: list[float] = []
@@ -728,7 +744,7 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self._train_data = (Xs, Ys)  # for log_marginal_likelihood(theta)
         bar = _gpr.FitProgressBar("eval") if self.verbose else None
         try:
-            self._fit_outputs(Xs, Ys, m, n_steps, rng, bar)
+            self._fit_outputs(Xs, Ys, m, n_steps, seed, bar)
         finally:
             if bar is not None:
                 bar.close()
@@ -742,11 +758,13 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         Ys: np.ndarray,
         m: int,
         n_steps: int,
-        rng: np.random.Generator,
+        seed: int,
         bar: _gpr.FitProgressBar | None,
     ) -> None:
         n = Xs.shape[0]
         n_outputs = Ys.shape[1]
+        # one random stream per output, so that n_jobs cannot change the results
+        generators = output_generators(seed, n_outputs)
 
         def report(progress: Progress) -> None:
             if bar is not None:
@@ -757,12 +775,21 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         def callback(event: dict) -> None:
             evaluation = int(event["evaluation"])
             report(
-                Progress("optimize", m, m, evaluation, n_steps, float(event["nll"]),
-                         int(event["output"]), n_outputs)
+                Progress(
+                    "optimize",
+                    m,
+                    m,
+                    evaluation,
+                    n_steps,
+                    float(event["nll"]),
+                    int(event["output"]),
+                    n_outputs,
+                )
             )
 
-        for k in range(n_outputs):
+        def fit_one(k: int, plan: ThreadPlan) -> tuple[OutputPredictor, list[float], float, float]:
             t0 = time.perf_counter()
+            rng = generators[k]
             hyp0 = initial_hyperparameters(
                 self.lengthscale,
                 self.signal_var,
@@ -780,26 +807,33 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
                 rows = np.sort(rng.choice(n, size=int(self.optimize_max_samples), replace=False))
             # initialise Z from a random subset of those training inputs
             Z0 = Xs[rows[np.sort(rng.choice(rows.size, size=min(m, rows.size), replace=False))]]
-            hyp, Z, trace = _optimize_one(
-                Xs[rows],
-                Ys[rows, k],
-                hyp0,
-                Z0,
-                n_steps,
-                self.optimize_inducing,
-                int(self.chunk_size),
-                callback,
-                k,
-                self.dtype,
-            )
-            st = fitc_fit_state(hyp, Z, Xs, Ys[:, k], chunk_size=int(self.chunk_size))
-            self.predictors_.append(
-                st.predictor(float(self._y_mean[k]), float(self._y_scale[k]))
-            )
-            self.nll_trace_.append(trace)
-            self._nll.append(st.nll)
-            self.fit_time_.append(time.perf_counter() - t0)
+            # every step of a FITC fit is matrix-matrix work
+            with plan.limit(plan.blas3):
+                hyp, Z, trace = _optimize_one(
+                    Xs[rows],
+                    Ys[rows, k],
+                    hyp0,
+                    Z0,
+                    n_steps,
+                    self.optimize_inducing,
+                    int(self.chunk_size),
+                    callback,
+                    k,
+                    self.dtype,
+                )
+                st = fitc_fit_state(hyp, Z, Xs, Ys[:, k], chunk_size=int(self.chunk_size))
+            predictor = st.predictor(float(self._y_mean[k]), float(self._y_scale[k]))
             report(Progress("done", m, m, len(trace), n_steps, st.nll, k, n_outputs))
+            return predictor, trace, st.nll, time.perf_counter() - t0
+
+        results = map_outputs(
+            fit_one, n_outputs, n_jobs=self.n_jobs, blas_threads=self.blas_threads
+        )
+        for predictor, trace, nll, seconds in results:
+            self.predictors_.append(predictor)
+            self.nll_trace_.append(trace)
+            self._nll.append(nll)
+            self.fit_time_.append(seconds)
 
     def _negative_log_likelihood(
         self, output: int, hyperparameters: Hyperparameters, X: np.ndarray, y: np.ndarray
