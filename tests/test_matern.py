@@ -309,3 +309,105 @@ def test_exact_gp_fits_a_matern_model_and_saves_it(tmp_path):
     assert loaded.predictors_[0].hyperparameters.kernel_name == "matern52"
     with pytest.raises(ValueError, match="kernel"):
         ExactGPRegressor(kernel="rbf").fit(X, y)
+
+
+def dense_kernel_matrix(hyp: Hyperparameters, X1: np.ndarray, X2: np.ndarray) -> np.ndarray:
+    return dense_kernel(hyp.kernel_name, X1, X2, hyp.lengthscale, hyp.signal_var).astype(float)
+
+
+def gaussian_nll(y: np.ndarray, cov: np.ndarray) -> float:
+    L = np.linalg.cholesky(cov)
+    a = np.linalg.solve(L, y)
+    return float(0.5 * a @ a + np.sum(np.log(np.diag(L))) + 0.5 * y.size * math.log(2 * math.pi))
+
+
+def _sparse_problem(name: str, n: int = 40, m: int = 8, d: int = 3, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    X = rng.normal(size=(n, d))
+    y = np.abs(X[:, 0]) + np.sin(X[:, 1]) + 0.1 * rng.normal(size=n)
+    hyp = Hyperparameters(np.log(rng.uniform(0.8, 2.0, d)), float(np.log(1.3)),
+                          float(np.log(0.05)), name)
+    return X, y, rng.normal(size=(m, d)), hyp
+
+
+@pytest.mark.parametrize("name", ALL_KERNELS)
+@pytest.mark.parametrize("chunk", [7, 8192])
+def test_dtc_nll_equals_dense_and_its_gradient_finite_differences(name, chunk):
+    from greedygp.dtc import negative_log_likelihood
+
+    X, y, _, hyp = _sparse_problem(name)
+    active = np.arange(0, 40, 5)
+    K_nI = dense_kernel_matrix(hyp, X, X[active])
+    Q = K_nI @ np.linalg.solve(dense_kernel_matrix(hyp, X[active], X[active]), K_nI.T)
+    dense = gaussian_nll(y, Q + hyp.noise_var * np.eye(X.shape[0]))
+
+    def nll(theta: np.ndarray) -> float:
+        return negative_log_likelihood(theta, X, y, active, chunk_size=chunk, kernel_name=name)[0]
+
+    value, grad = negative_log_likelihood(hyp.to_vector(), X, y, active, chunk_size=chunk,
+                                          kernel_name=name)
+    assert value == pytest.approx(dense, rel=1e-9)
+    np.testing.assert_allclose(grad, central_differences(nll, hyp.to_vector()),
+                               rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("name", ALL_KERNELS)
+def test_fitc_nll_gradients_match_finite_differences(name):
+    from greedygp.fitc import KMM_JITTER, fitc_nll, fitc_nll_and_grad
+
+    X, y, Z, hyp = _sparse_problem(name, n=30, m=6, d=2, seed=1)
+    # the dense FITC NLL of this kernel: Q + diag(K - Q) + sn2 I
+    K_mm = dense_kernel_matrix(hyp, Z, Z) + KMM_JITTER * hyp.signal_var * np.eye(6)
+    K_mn = dense_kernel_matrix(hyp, Z, X)
+    Q = K_mn.T @ np.linalg.solve(K_mm, K_mn)
+    C = Q + np.diag(hyp.signal_var - np.diag(Q)) + hyp.noise_var * np.eye(30)
+    nll, g_theta, g_Z = fitc_nll_and_grad(hyp, Z, X, y, chunk_size=7)
+    assert nll == pytest.approx(gaussian_nll(y, C), rel=1e-9)
+    fd_theta = central_differences(lambda t: fitc_nll(hyp.with_vector(t), Z, X, y),
+                                   hyp.to_vector(), h=1e-6)
+    np.testing.assert_allclose(g_theta, fd_theta, rtol=1e-5, atol=1e-6)
+    fd_Z = central_differences(lambda z: fitc_nll(hyp, z.reshape(Z.shape), X, y),
+                               Z.ravel(), h=1e-6).reshape(Z.shape)
+    np.testing.assert_allclose(g_Z, fd_Z, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("name", ["matern52", "matern32"])
+def test_active_set_of_all_points_is_the_exact_gp(name):
+    from greedygp import ExactGPRegressor, SparseGPRegressor
+
+    X, y, Xt = _data(n=60)
+    settings = dict(lengthscale=[1.1, 2.3, 0.7], signal_var=1.7, noise_var=0.05, kernel=name)
+    sparse = SparseGPRegressor(n_active=60, n_em_iter=0, batch_size=8, **settings).fit(X, y)
+    exact = ExactGPRegressor(optimizer=None, **settings).fit(X, y)
+    assert sparse.n_active_.tolist() == [60]
+    mu_s, std_s = sparse.predict(Xt, return_std=True)
+    mu_e, std_e = exact.predict(Xt, return_std=True)
+    np.testing.assert_allclose(mu_s, mu_e, rtol=1e-7, atol=1e-9)
+    np.testing.assert_allclose(std_s, std_e, rtol=1e-5, atol=1e-8)
+
+
+@pytest.mark.parametrize("estimator", ["SparseGPRegressor", "FITCRegressor"])
+def test_sparse_estimators_fit_save_and_predict_in_c(estimator, tmp_path):
+    import greedygp
+
+    X, y, Xt = _data(n=300)
+    cls = getattr(greedygp, estimator)
+    kwargs = (dict(n_active=40, n_em_iter=2, batch_size=8) if estimator == "SparseGPRegressor"
+              else dict(n_active=15, n_steps=20))
+    model = cls(kernel="matern52", random_state=0, **kwargs).fit(X, y)
+    assert model.predictors_[0].hyperparameters.kernel_name == "matern52"
+    assert model.get_params()["kernel"] == "matern52"
+    path = tmp_path / "m.ggp"
+    model.save(path)
+    assert int.from_bytes(path.read_bytes()[24:28], "little") == 2
+    loaded = greedygp.load(path)
+    assert loaded.get_params()["kernel"] == "matern52"
+    np.testing.assert_allclose(loaded.predict(Xt), model.predict(Xt), rtol=1e-12, atol=1e-12)
+    if realtime.is_available():
+        mean, std = model.predict(Xt, return_std=True)
+        with realtime.RealtimePredictor.load(path) as rt:
+            got = [rt.predict(x, variance=True) for x in Xt]
+        np.testing.assert_allclose([g[0][0] for g in got], mean, rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(np.sqrt([g[1][0] for g in got]), std, rtol=1e-6, atol=1e-8)
+    with pytest.raises(ValueError, match="kernel"):
+        cls(kernel="periodic", **kwargs).fit(X, y)
