@@ -126,13 +126,19 @@ def test_em_fit_equal_single_process_on_processes(process_client):
     _assert_same_model(ref.state, res.state, X_test)
 
 
-def test_sharded_nll_and_gradient_match_dtc(thread_client):
-    X, y, _ = _data()
+@pytest.mark.parametrize("kernel", ["se", "matern52"])
+def test_sharded_nll_and_gradient_match_dtc(thread_client, kernel):
+    X, y, X_test = _data()
+    hyp = Hyperparameters.from_values(1.0, 1.0, 0.1, D, kernel_name=kernel)
+    ref = fit_dtc(X, y, hyp, n_active=M, selector=Selector("me"), batch_size=8, n_em_iter=0)
     res = fit_dtc_distributed(
-        thread_client, X, y, HYP, n_active=M, selector=Selector("me"), batch_size=8, n_em_iter=0
+        thread_client, X, y, hyp, n_active=M, selector=Selector("me"), batch_size=8, n_em_iter=0
     )
-    theta = HYP.to_vector() + np.array([0.2, -0.1, 0.3, 0.1, 0.5])
-    nll_ref, grad_ref = negative_log_likelihood(theta, X, y, res.state.active_set)
+    _assert_same_model(ref.state, res.state, X_test)
+    theta = hyp.to_vector() + np.array([0.2, -0.1, 0.3, 0.1, 0.5])
+    nll_ref, grad_ref = negative_log_likelihood(
+        theta, X, y, res.state.active_set, kernel_name=kernel
+    )
     nll, grad = res.state.distributed_nll(theta)
     assert nll == pytest.approx(nll_ref, rel=1e-12)
     np.testing.assert_allclose(grad, grad_ref, rtol=1e-9, atol=1e-9)
@@ -381,6 +387,8 @@ def test_estimator_on_dask_arrays_refuses_what_it_cannot_do(thread_client, monke
         SparseGPRegressor(n_active=10, prior_mean=lambda A: A[:, 0]).fit(X_d, y_d)
     with pytest.raises(ValueError, match="optimize_max_samples"):
         SparseGPRegressor(n_active=10, optimize_max_samples=100).fit(X_d, y_d)
+    with pytest.raises(ValueError, match="shared"):
+        SparseGPRegressor(n_active=10, multi_output="shared").fit(X_d, y_d)
     with pytest.raises(ValueError, match="rows"):
         SparseGPRegressor(n_active=10).fit(X_d, y_d[:-1])
     bad = X.copy()

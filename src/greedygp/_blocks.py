@@ -25,6 +25,8 @@ __all__ = [
     "gram",
     "insertion_products",
     "new_v_rows",
+    "nll_pass1_sums",
+    "nll_pass2_sums",
     "posterior_u2",
     "sb_column_sums",
     "sb_scores",
@@ -273,3 +275,131 @@ def sb_scores(
     l2 = noise_var + vv - np.einsum("ij,ij->j", q, q)
     b_new = (vy - q.T @ b) / np.sqrt(np.maximum(l2, noise_var * 1e-12))
     return 0.5 * b_new**2
+
+
+# ------------------------------------------------------------ DTC likelihood passes
+def nll_pass1_sums(
+    kernel,
+    Z_I: np.ndarray,
+    L: np.ndarray,
+    X: np.ndarray,
+    y: np.ndarray,
+    work: np.dtype,
+    *,
+    chunk: int = COLUMN_CHUNK,
+    keep: bool = False,
+) -> tuple[np.ndarray, np.ndarray, list | None]:
+    """Pass 1 of :func:`greedygp.dtc.negative_log_likelihood` over these rows.
+
+    Per chunk ``c``: ``K_c = K_{I,c}``, ``V_c = L^-1 K_c``, ``M += V_c V_c^T``,
+    ``V y += V_c y_c`` (``2 m^2 c`` flops).
+
+    Parameters
+    ----------
+    kernel : StationaryARD
+    Z_I : ndarray of shape (m, d)
+        Scaled active inputs (float64).
+    L : ndarray of shape (m, m)
+        ``chol(K_I)`` (float64).
+    X : ndarray of shape (n_c, d)
+        The rows' inputs (float64, unscaled).
+    y : ndarray of shape (n_c,)
+        Float64 targets.
+    work : numpy.dtype
+        Working dtype of the n-sized products.
+    chunk : int
+    keep : bool
+        Return ``(K_c, K'_c)`` per chunk for pass 2.
+
+    Returns
+    -------
+    VVt : ndarray of shape (m, m)
+    Vy : ndarray of shape (m,)
+    cache : list of (K_c, K'_c) or None
+    """
+    m = Z_I.shape[0]
+    n_c = X.shape[0]
+    L_work, Z_I_work = L.astype(work), Z_I.astype(work)
+    y_work = y.astype(work, copy=False)
+    VVt = np.zeros((m, m))
+    Vy = np.zeros(m)
+    cache: list | None = [] if keep else None
+    for start in range(0, n_c, chunk):
+        rows = slice(start, min(start + chunk, n_c))
+        Z_c = kernel.scale(X[rows]).astype(work, copy=False)
+        if cache is not None:
+            K_c, K_c_prime = kernel.evaluate_scaled_with_derivative(Z_I_work, Z_c)
+            cache.append((K_c, K_c_prime))
+        else:
+            K_c = kernel.evaluate_scaled(Z_I_work, Z_c)
+        V_c = solve_lower(L_work, K_c)
+        VVt += V_c @ V_c.T  # numpy dispatches A @ A.T to SYRK
+        Vy += (V_c @ y_work[rows]).astype(np.float64, copy=False)
+        del V_c, K_c
+    return VVt, Vy, cache
+
+
+def nll_pass2_sums(
+    kernel,
+    Z_I: np.ndarray,
+    A_inv: np.ndarray,
+    a: np.ndarray,
+    noise_var: float,
+    X: np.ndarray,
+    y: np.ndarray,
+    work: np.dtype,
+    *,
+    chunk: int = COLUMN_CHUNK,
+    cache: list | None = None,
+):
+    """Pass 2 of :func:`greedygp.dtc.negative_log_likelihood` over these rows.
+
+    Per chunk: ``alpha_c = (y_c - K_c^T a) / sn2`` and the contraction of
+    ``W_c = A^-1 K_c - a alpha_c^T`` (one GEMM, ``2 m^2 c``) with the kernel's
+    derivatives (:meth:`greedygp.dtc.RankOneContraction.add_weights`).
+
+    Parameters
+    ----------
+    kernel : StationaryARD
+    Z_I : ndarray of shape (m, d)
+    A_inv : ndarray of shape (m, m)
+        ``(sn2 K_I + K_{I,.} K_{.,I})^-1`` (float64).
+    a : ndarray of shape (m,)
+    noise_var : float
+    X : ndarray of shape (n_c, d)
+    y : ndarray of shape (n_c,)
+    work : numpy.dtype
+    chunk : int
+    cache : list or None
+        Pass 1's kernel chunks (emptied here).
+
+    Returns
+    -------
+    sums : RankOneContraction
+    alpha_sq : float
+        ``alpha^T alpha`` over these rows.
+    """
+    from .dtc import RankOneContraction, _weights_minus_rank_one
+
+    m, d = Z_I.shape
+    n_c = X.shape[0]
+    Z_I_work = Z_I.astype(work)
+    A_inv_work, a_work = A_inv.astype(work), a.astype(work)
+    sums = RankOneContraction(m, d)
+    alpha_sq = 0.0
+    for index, start in enumerate(range(0, n_c, chunk)):
+        rows = slice(start, min(start + chunk, n_c))
+        Z_c = kernel.scale(X[rows]).astype(work, copy=False)
+        entry = cache[index] if cache is not None else None
+        if entry is not None:
+            K_c, K_c_prime = entry
+            cache[index] = None  # type: ignore[index]
+        else:
+            K_c, K_c_prime = kernel.evaluate_scaled_with_derivative(Z_I_work, Z_c)
+        aK = (a_work @ K_c).astype(np.float64, copy=False)  # (K_{.,I} a)_c
+        alpha_c = (y[rows] - aK) / noise_var
+        alpha_sq += float(alpha_c @ alpha_c)
+        W_c = _weights_minus_rank_one(A_inv_work, K_c, a_work, alpha_c.astype(work))
+        sums.add_weights(W_c, K_c, K_c_prime, Z_c)
+        del W_c, K_c, K_c_prime
+    return sums, alpha_sq

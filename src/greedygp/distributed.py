@@ -49,17 +49,20 @@ from typing import Any
 import numpy as np
 
 from ._blocks import (
-    COLUMN_CHUNK,
     gram,
     insertion_products,
     new_v_rows,
+    nll_pass1_sums,
+    nll_pass2_sums,
     posterior_u2,
     sb_column_sums,
     sb_scores,
     update_mean,
 )
 from ._linalg import (
+    gram_of_lower_inverse,
     jittered_cholesky,
+    lower_inverse,
     pivoted_block_cholesky,
     solve_lower,
     solve_upper_from_lower,
@@ -368,24 +371,13 @@ class ShardActor:
         cache_bytes: int,
         dtype: str,
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Pass 1 of :func:`greedygp.dtc.negative_log_likelihood`: ``(V V^T, V y)`` here."""
+        """Pass 1 of the NLL here (:func:`greedygp._blocks.nll_pass1_sums`): ``(V V^T, V y)``."""
         work = working_dtype(dtype)
         kernel = hyperparameters.kernel()
         m = Z_I.shape[0]
-        n_s = self.X.shape[0]
-        keep = work.itemsize * m * n_s <= cache_bytes
-        self._nll_cache = [] if keep else None
-        L_work, Z_I_work = L.astype(work), Z_I.astype(work)
-        VVt = np.zeros((m, m))
-        Vy = np.zeros(m)
-        for start in range(0, n_s, COLUMN_CHUNK):
-            rows = slice(start, start + COLUMN_CHUNK)
-            K_c = kernel.evaluate_scaled(Z_I_work, kernel.scale(self.X[rows]).astype(work))
-            V_c = solve_lower(L_work, K_c)
-            VVt += V_c @ V_c.T
-            Vy += V_c.astype(np.float64, copy=False) @ self.y[rows]
-            if self._nll_cache is not None:
-                self._nll_cache.append(K_c)
+        copies = 1 if kernel.derivative_is_kernel else 2
+        keep = work.itemsize * m * self.X.shape[0] * copies <= cache_bytes
+        VVt, Vy, self._nll_cache = nll_pass1_sums(kernel, Z_I, L, self.X, self.y, work, keep=keep)
         return VVt, Vy
 
     def nll_pass2(
@@ -395,28 +387,26 @@ class ShardActor:
         A_inv: np.ndarray,
         a: np.ndarray,
         dtype: str,
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-        """Pass 2: this shard's :class:`RankOneContraction` sums and ``alpha^T alpha``."""
-        work = working_dtype(dtype)
-        kernel = hyperparameters.kernel()
-        sn2 = hyperparameters.noise_var
-        m, d = Z_I.shape
-        sums = RankOneContraction(m, d)
-        alpha_sq = 0.0
-        cache = self._nll_cache
-        Z_I_work, A_inv_work, a_work = Z_I.astype(work), A_inv.astype(work), a.astype(work)
-        for index, start in enumerate(range(0, self.X.shape[0], COLUMN_CHUNK)):
-            rows = slice(start, start + COLUMN_CHUNK)
-            Z_c = kernel.scale(self.X[rows]).astype(work, copy=False)
-            K_c = cache[index] if cache is not None else kernel.evaluate_scaled(Z_I_work, Z_c)
-            aK = (a_work @ K_c).astype(np.float64, copy=False)
-            alpha_c = (self.y[rows] - aK) / sn2
-            alpha_sq += float(alpha_c @ alpha_c)
-            E0 = A_inv_work @ K_c
-            E0 *= K_c
-            sums.add(E0, K_c, a, alpha_c, aK, Z_c)
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float | None, float]:
+        """Pass 2 here (:func:`greedygp._blocks.nll_pass2_sums`): the contraction's sums.
+
+        Returns
+        -------
+        row [m], EZ [m, d], col_z2 [d], value_sum (None for SE), alpha^T alpha
+        """
+        sums, alpha_sq = nll_pass2_sums(
+            hyperparameters.kernel(),
+            Z_I,
+            A_inv,
+            a,
+            hyperparameters.noise_var,
+            self.X,
+            self.y,
+            working_dtype(dtype),
+            cache=self._nll_cache,
+        )
         self._nll_cache = None
-        return sums.row, sums.EZ, sums.col_z2, alpha_sq
+        return sums.row, sums.EZ, sums.col_z2, sums.value_sum, alpha_sq
 
 
 def _result(future: Any, what: str) -> Any:
@@ -795,7 +785,7 @@ class ClusterDTCState:
         X_I = self.X_active[:m]
         d = X_I.shape[1]
         Z_I = kernel.scale(X_I)
-        K_I = kernel.evaluate_scaled(Z_I, Z_I)
+        K_I, K_I_prime = kernel.evaluate_scaled_with_derivative(Z_I, Z_I)
         L, _ = jittered_cholesky(K_I)
         parts = self._all("nll_pass1", hyp, Z_I, L, int(cache_bytes), work)
         M = sum(part[0] for part in parts)
@@ -809,23 +799,29 @@ class ClusterDTCState:
             + (self.yty - b @ b) / (2.0 * sn2)
             + 0.5 * n * LOG_2PI
         )
-        eye = np.eye(m)
-        L_inv = solve_lower(L, eye)
+        # A^-1 = L^-T M^-1 L^-1 = R^T R with R = L_M^-1 L^-1; a = L^-T L_M^-T b
+        L_inv = lower_inverse(L)
         R = solve_lower(L_M, L_inv)
         A_inv = R.T @ R
         a = solve_upper_from_lower(L, solve_upper_from_lower(L_M, b))
         sums = RankOneContraction(m, d)
         alpha_sq = 0.0
-        for row, EZ, col_z2, part_alpha in self._all("nll_pass2", hyp, Z_I, A_inv, a, work):
+        for row, EZ, col_z2, value_sum, part_alpha in self._all(
+            "nll_pass2", hyp, Z_I, A_inv, a, work
+        ):
             sums.row += row
             sums.EZ += EZ
             sums.col_z2 += col_z2
+            if value_sum is not None:
+                sums.value_sum = (sums.value_sum or 0.0) + value_sum
             alpha_sq += part_alpha
         grad = np.zeros(d + 2)
         grad[: d + 1] = sums.hyper_gradient(Z_I)
-        W_mm = L_inv.T @ L_inv - sn2 * A_inv - np.outer(a, a)
-        grad[: d + 1] -= 0.5 * kernel.contract_hyper_gradient(W_mm * K_I, X_I, X_I)
-        trace_m_inv = float(np.sum(solve_lower(L_M, eye) ** 2))
+        # K_I term: W_mm = K_I^-1 - sn2 A^-1 - a a^T
+        W_mm = gram_of_lower_inverse(L_inv) - sn2 * A_inv - np.outer(a, a)
+        E_mm, E_mm_prime = kernel.weighted(W_mm, K_I, K_I_prime)
+        grad[: d + 1] -= 0.5 * kernel.contract_hyper_gradient(E_mm, X_I, X_I, E_mm_prime)
+        trace_m_inv = float(np.sum(lower_inverse(L_M) ** 2))
         grad[d + 1] = 0.5 * sn2 * ((n - m) / sn2 + trace_m_inv - alpha_sq)
         return float(nll), grad
 
@@ -1342,12 +1338,15 @@ def fit_estimator_on_cluster(model: Any, X: Any, y: Any) -> Any:
     -------
     model
     """
-    from sklearn.utils import check_random_state
-
     from . import _gpr
     from ._parallel import output_generators
-    from .base import TARGET_SCALE_RANGE, initial_hyperparameters
+    from .base import TARGET_SCALE_RANGE, initial_hyperparameters, random_seed
 
+    if getattr(model, "multi_output", "independent") != "independent":
+        raise ValueError(
+            "multi_output='shared' is not available for dask arrays yet; use "
+            "multi_output='independent' (one model per output, as in the paper)"
+        )
     if getattr(model, "prior_mean", None) is not None:
         raise ValueError(
             "prior_mean is not supported for dask arrays: subtract it from y on the cluster "
@@ -1380,7 +1379,7 @@ def fit_estimator_on_cluster(model: Any, X: Any, y: Any) -> Any:
     Y_std = (Y - model._y_mean) / model._y_scale
 
     model.n_samples_ = n
-    seed = int(check_random_state(model.random_state).randint(2**31 - 1))
+    seed = random_seed(model.random_state)
     model.predictors_ = []
     model.active_set_ = []
     model.nll_trace_ = []
@@ -1425,6 +1424,7 @@ def fit_estimator_on_cluster(model: Any, X: Any, y: Any) -> Any:
                     output=j,
                     n_outputs=k,
                     default_noise=0.5,
+                    kernel=model.kernel,
                 ),
                 n_active=model.n_active,
                 selector=selector,
