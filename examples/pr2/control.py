@@ -128,6 +128,55 @@ class TrackingResult:
         return 100.0 * a / np.maximum(a + b, 1e-300)
 
 
+def _steps_per_cycle(rate_hz: float) -> int:
+    """Physics steps per control cycle; the rate must divide the 1 kHz physics rate."""
+    ratio = 1.0 / (rate_hz * SIM_DT)
+    n_hold = int(round(ratio))
+    if n_hold < 1 or abs(ratio - n_hold) > 1e-9:
+        raise ValueError(f"rate_hz={rate_hz} must divide the 1 kHz physics rate")
+    return n_hold
+
+
+def _control_torque(
+    feedforward: Feedforward | None, kp: np.ndarray, kd: np.ndarray, lim: np.ndarray,
+    q_des: np.ndarray, v_des: np.ndarray, ades: np.ndarray, d: mujoco.MjData,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """One control cycle: ``(tau, tau_ff, tau_fb, feed-forward seconds)``, torques shape (7,).
+
+    ``tau = clip(tau_ff + Kp (q_d - q) + Kd (qd_d - qd))`` at the effort limits;
+    the feed-forward's wall time is measured around its call alone.
+    """
+    if feedforward is not None:
+        t0 = time.perf_counter()
+        ff = np.asarray(feedforward(q_des, v_des, ades), dtype=np.float64)
+        elapsed = time.perf_counter() - t0
+    else:
+        ff, elapsed = np.zeros(7), 0.0
+    fb = kp * (q_des - d.qpos) + kd * (v_des - d.qvel)
+    return np.clip(ff + fb, -lim, lim), ff, fb, elapsed
+
+
+def _apply_counterbalance(arm: Pr2Arm, d: mujoco.MjData) -> None:
+    """The passive counterbalance torque on shoulder lift and upper-arm roll (``cb_coef``)."""
+    lift, roll = d.qpos[1], d.qpos[2]
+    cl, sl, cr, sr = math.cos(lift), math.sin(lift), math.cos(roll), math.sin(roll)
+    feats = (1.0, cl, sl, cr, sr, cl * cr, cl * sr, sl * cr, sl * sr)
+    cb = arm.cb_coef
+    d.qfrc_applied[1] = sum(c * f for c, f in zip(cb[0], feats, strict=True))
+    d.qfrc_applied[2] = sum(c * f for c, f in zip(cb[1], feats, strict=True))
+
+
+def _apply_push(arm: Pr2Arm, d: mujoco.MjData, push: Push, t: float) -> float:
+    """The push's force at the tool site (as force and torque on the tool body); its envelope."""
+    env = push.magnitude(t)
+    F = env * np.asarray(push.force, dtype=np.float64)
+    body, site = arm.tool_body, arm.tool_site
+    r = d.site_xpos[site] - d.xipos[body]
+    d.xfrc_applied[body, :3] = F
+    d.xfrc_applied[body, 3:] = np.cross(r, F)
+    return env
+
+
 def run_tracking(
     arm: Pr2Arm,
     traj: JointTrajectory,
@@ -169,23 +218,19 @@ def run_tracking(
     kd = np.asarray(kd, dtype=np.float64)
     if kp.shape != (7,) or kd.shape != (7,):
         raise ValueError("kp and kd must have shape (7,)")
-    ratio = 1.0 / (rate_hz * SIM_DT)
-    n_hold = int(round(ratio))
-    if n_hold < 1 or abs(ratio - n_hold) > 1e-9:
-        raise ValueError(f"rate_hz={rate_hz} must divide the 1 kHz physics rate")
+    n_hold = _steps_per_cycle(rate_hz)
     m = arm.model
     d = mujoco.MjData(m)
-    lim = arm.effort_limit
     n_settle = int(round(settle_s / SIM_DT / n_hold)) * n_hold
     n_run = int(round(traj.duration / SIM_DT)) + 1
     n_total = n_settle + n_run
     # desired states at every physics step (the planner's output)
     t_all = (np.arange(n_total) - n_settle) * SIM_DT
     q_ref, v_ref, a_ref = traj(t_all)  # desired position, velocity, acceleration
-    cycles = np.arange(0, n_total, n_hold)
-    log_tau_ff = np.zeros((len(cycles), 7))
-    log_tau_fb = np.zeros((len(cycles), 7))
-    lat = np.zeros(len(cycles)) if feedforward is not None else np.zeros(0)
+    n_cycles = len(range(0, n_total, n_hold))
+    log_tau_ff = np.zeros((n_cycles, 7))
+    log_tau_fb = np.zeros((n_cycles, 7))
+    lat = np.zeros(n_cycles) if feedforward is not None else np.zeros(0)
     x = np.empty((n_run, 3))
     q_log = np.empty((n_run, 7))
     tau_log = np.empty((n_run, 7))
@@ -194,46 +239,26 @@ def run_tracking(
     d.qpos[:] = q_ref[0]
     d.qvel[:] = 0.0
     mujoco.mj_forward(m, d)
-    cb = arm.cb_coef
     tau = np.zeros(7)
-    body = arm.tool_body
-    site = arm.tool_site
     ci = 0
     for s in range(n_total):
         if s % n_hold == 0:
-            qdes, vdes, ades = q_ref[s], v_ref[s], a_ref[s]
-            if feedforward is not None:
-                t0 = time.perf_counter()
-                ff = np.asarray(feedforward(qdes, vdes, ades), dtype=np.float64)
-                lat[ci] = time.perf_counter() - t0
-            else:
-                ff = np.zeros(7)
-            fb = kp * (qdes - d.qpos) + kd * (vdes - d.qvel)
-            tau = np.clip(ff + fb, -lim, lim)
-            log_tau_ff[ci] = ff
-            log_tau_fb[ci] = fb
+            tau, log_tau_ff[ci], log_tau_fb[ci], elapsed = _control_torque(
+                feedforward, kp, kd, arm.effort_limit, q_ref[s], v_ref[s], a_ref[s], d)
+            if lat.size:
+                lat[ci] = elapsed
             ci += 1
-        lift, roll = d.qpos[1], d.qpos[2]
-        cl, sl, cr, sr = math.cos(lift), math.sin(lift), math.cos(roll), math.sin(roll)
-        feats = (1.0, cl, sl, cr, sr, cl * cr, cl * sr, sl * cr, sl * sr)
-        d.qfrc_applied[1] = sum(c * f for c, f in zip(cb[0], feats, strict=True))
-        d.qfrc_applied[2] = sum(c * f for c, f in zip(cb[1], feats, strict=True))
-        if push is not None:
-            env = push.magnitude(t_all[s])
-            F = env * np.asarray(push.force, dtype=np.float64)
-            r = d.site_xpos[site] - d.xipos[body]
-            d.xfrc_applied[body, :3] = F
-            d.xfrc_applied[body, 3:] = np.cross(r, F)
+        _apply_counterbalance(arm, d)
+        env = _apply_push(arm, d, push, t_all[s]) if push is not None else 0.0
         d.ctrl[:] = tau
         if s >= n_settle:
             i = s - n_settle
             q_log[i] = d.qpos
             tau_log[i] = tau
-            if push is not None:
-                push_log[i] = env
+            push_log[i] = env
         mujoco.mj_step(m, d)
         if s >= n_settle:
-            x[s - n_settle] = d.site_xpos[site]  # kinematics of the pre-step state
+            x[s - n_settle] = d.site_xpos[arm.tool_site]  # kinematics of the pre-step state
     q_des = q_ref[n_settle:]
     first_logged = n_settle // n_hold
     return TrackingResult(

@@ -168,7 +168,7 @@ def fit_inverse_dynamics(
     n_active: int = 1000,
     n_em_iter: int = 10,
     batch_size: int = 32,
-    m_step_max_samples: int | None = None,
+    optimize_max_samples: int | None = None,
     random_state: int = 0,
     progress: bool = True,
     lengthscale: np.ndarray | None = None,
@@ -199,7 +199,7 @@ def fit_inverse_dynamics(
         Generalised EM steps (paper: 10).
     batch_size : int
         Points inserted per block (greedygp option; 1 is the paper exactly).
-    m_step_max_samples : int, optional
+    optimize_max_samples : int, optional
         greedygp option: rows evaluated per M-step (``None``: all rows).
     random_state : int
     progress : bool
@@ -241,7 +241,7 @@ def fit_inverse_dynamics(
             criterion="me",
             batch_size=batch_size,
             n_em_iter=n_em_iter,
-            optimize_max_samples=m_step_max_samples,
+            optimize_max_samples=optimize_max_samples,
             random_state=random_state + j,
             noise_var=noise_var,
         )

@@ -29,6 +29,7 @@ estimator for one output column (``y`` of shape (n,)).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -108,12 +109,48 @@ def _natural_hyperparameters(est: Any, X: np.ndarray, y: np.ndarray) -> dict[str
     return hyp
 
 
-def _check_1d(y: np.ndarray) -> None:
+def _fit_data(
+    est: Any,
+    X: Any,
+    y: Any,
+    minimum: dict[str, int],
+    optional: tuple[str, ...] = (),
+    check: Callable[[], None] | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """A baseline's ``fit`` preamble: its parameters checked, then ``X``, ``y`` validated.
+
+    Parameters
+    ----------
+    est : estimator
+    X : array-like of shape (n, d)
+    y : array-like of shape (n,)
+    minimum, optional
+        Integer parameters and their smallest values (:func:`check_integer_params`).
+    check : callable, optional
+        The estimator's own parameter checks, run after the integer ones.
+
+    Returns
+    -------
+    X : ndarray of shape (n, d), float64
+    y : ndarray of shape (n,), float64
+        One output column (a ``ValueError`` otherwise: fit one model per column).
+    """
+    check_integer_params(est, minimum, optional=optional)
+    if check is not None:
+        check()
+    X, y = validate_data(est, X, y, y_numeric=True, multi_output=True, dtype=np.float64)
     if y.ndim != 1:
         raise ValueError(
             f"y must be one output column of shape (n,), got shape {y.shape}; fit one "
             "model per column"
         )
+    return X, y
+
+
+def _predict_data(est: Any, X: Any, fitted_attribute: str) -> np.ndarray:
+    """A baseline's ``predict`` preamble: fitted, and ``X`` (n*, d) validated as float64."""
+    check_is_fitted(est, fitted_attribute)
+    return validate_data(est, X, reset=False, dtype=np.float64)
 
 
 class NuSVRRegressor(RegressorMixin, BaseEstimator):
@@ -193,10 +230,8 @@ class NuSVRRegressor(RegressorMixin, BaseEstimator):
         from sklearn.model_selection import GridSearchCV, KFold
         from sklearn.svm import NuSVR
 
-        check_integer_params(self, {"n_cv_samples": 2, "cv": 2, "max_train_samples": 1},
-                             optional=("max_train_samples",))
-        X, y = validate_data(self, X, y, y_numeric=True, multi_output=True, dtype=np.float64)
-        _check_1d(y)
+        X, y = _fit_data(self, X, y, {"n_cv_samples": 2, "cv": 2, "max_train_samples": 1},
+                         optional=("max_train_samples",))
         n, d = X.shape
         self.x_mean_, self.x_scale_ = standardize_columns(X)
         y_mean, y_scale = standardize_columns(y[:, None])
@@ -233,8 +268,7 @@ class NuSVRRegressor(RegressorMixin, BaseEstimator):
 
     def predict(self, X: Any) -> np.ndarray:
         """Predictions in target units, shape (n*,), for ``X`` of shape (n*, d)."""
-        check_is_fitted(self, "svr_")
-        X = validate_data(self, X, reset=False, dtype=np.float64)
+        X = _predict_data(self, X, "svr_")
         return self.y_mean_ + self.y_scale_ * self.svr_.predict((X - self.x_mean_) / self.x_scale_)
 
 
@@ -294,6 +328,11 @@ class RandomFourierRLS(RegressorMixin, BaseEstimator):
         scale = np.sqrt(self.hyperparameters_["signal_var"] / self.frequencies_.shape[0])
         return scale * np.hstack([np.cos(proj), np.sin(proj)])
 
+    def _check_even_features(self) -> None:
+        if self.n_features % 2:
+            raise ValueError(f"n_features must be even (cos and sin pairs), got "
+                             f"{self.n_features}")
+
     def fit(self, X: Any, y: Any) -> RandomFourierRLS:
         """Draw the features and solve the regularised least squares.
 
@@ -306,12 +345,8 @@ class RandomFourierRLS(RegressorMixin, BaseEstimator):
         -------
         self
         """
-        check_integer_params(self, {"n_features": 2, "n_subset": 1, "block_size": 1})
-        if self.n_features % 2:
-            raise ValueError(f"n_features must be even (cos and sin pairs), got "
-                             f"{self.n_features}")
-        X, y = validate_data(self, X, y, y_numeric=True, multi_output=True, dtype=np.float64)
-        _check_1d(y)
+        X, y = _fit_data(self, X, y, {"n_features": 2, "n_subset": 1, "block_size": 1},
+                         check=self._check_even_features)
         self.hyperparameters_ = _natural_hyperparameters(self, X, y)
         rng = np.random.default_rng(self.random_state)
         if isinstance(self.random_state, (int, np.integer)):
@@ -344,8 +379,7 @@ class RandomFourierRLS(RegressorMixin, BaseEstimator):
 
     def predict(self, X: Any) -> np.ndarray:
         """``mean(y) + z(X) w``, shape (n*,), for ``X`` of shape (n*, d)."""
-        check_is_fitted(self, "coef_")
-        X = validate_data(self, X, reset=False, dtype=np.float64)
+        X = _predict_data(self, X, "coef_")
         out = np.empty(X.shape[0])
         for start in range(0, X.shape[0], self.block_size):
             rows = slice(start, start + self.block_size)
@@ -435,6 +469,11 @@ class LocalGPRegressor(RegressorMixin, BaseEstimator):
         self.centers_scaled_ = centers
         return [np.asarray(m) for m in members]
 
+    def _check_threshold(self) -> None:
+        if not 0.0 <= float(self.generation_threshold) <= 1.0:
+            raise ValueError(f"generation_threshold must lie in [0, 1], got "
+                             f"{self.generation_threshold!r}")
+
     def fit(self, X: Any, y: Any) -> LocalGPRegressor:
         """Partition the rows into local models and factorise each local GP.
 
@@ -447,13 +486,8 @@ class LocalGPRegressor(RegressorMixin, BaseEstimator):
         -------
         self
         """
-        check_integer_params(self, {"max_local_size": 1, "n_predict_models": 1,
-                                    "n_subset": 1})
-        if not 0.0 <= float(self.generation_threshold) <= 1.0:
-            raise ValueError(f"generation_threshold must lie in [0, 1], got "
-                             f"{self.generation_threshold!r}")
-        X, y = validate_data(self, X, y, y_numeric=True, multi_output=True, dtype=np.float64)
-        _check_1d(y)
+        X, y = _fit_data(self, X, y, {"max_local_size": 1, "n_predict_models": 1,
+                                      "n_subset": 1}, check=self._check_threshold)
         self.hyperparameters_ = _natural_hyperparameters(self, X, y)
         hyp = Hyperparameters.from_values(
             self.hyperparameters_["lengthscale"], self.hyperparameters_["signal_var"],
@@ -485,8 +519,7 @@ class LocalGPRegressor(RegressorMixin, BaseEstimator):
         ----------
         X : array-like of shape (n*, d)
         """
-        check_is_fitted(self, "centers_")
-        X = validate_data(self, X, reset=False, dtype=np.float64)
+        X = _predict_data(self, X, "centers_")
         Zs = self._kernel.scale(X)
         C = self.centers_scaled_
         sq = (np.einsum("ij,ij->i", Zs, Zs)[:, None] + np.einsum("kj,kj->k", C, C)[None, :]

@@ -479,66 +479,52 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 # -------------------------------------------------------------------- parser
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="greedygp",
-        description="Sparse GP regression (DTC) with greedy maximum-error active-set selection "
-        "and generalized-EM hyperparameters (Schreiter et al.).",
-        epilog="Examples:\n"
-        "  greedygp demo\n"
-        "  greedygp fit train.csv --targets -1 -o model.ggp --n-active 500\n"
-        "  greedygp fit sarcos.mat --x-key X_train --y-key Y_train -o sarcos.ggp\n"
-        "  greedygp predict model.ggp test.csv --inputs 0:21 --std -o pred.csv\n"
-        "  greedygp info model.ggp",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+_DEBUG_HELP = "show the full traceback of an error"
+
+
+def _add_model_options(parser: argparse.ArgumentParser, n_active: int) -> None:
+    """The estimator options shared by ``fit`` and ``demo`` (group "model")."""
+    g = parser.add_argument_group("model")
+    g.add_argument(
+        "--n-active",
+        type=int,
+        default=n_active,
+        metavar="M",
+        help=f"active-set size m (default {n_active})",
     )
-    parser.add_argument("--version", action="version", version=f"greedygp {__version__}")
-    debug_help = "show the full traceback of an error"
-    parser.add_argument("--debug", action="store_true", help=debug_help)
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    # --debug after the command too; SUPPRESS keeps the top-level value otherwise
-    common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=debug_help)
+    g.add_argument(
+        "--criterion",
+        choices=CRITERIA,
+        default="me",
+        help="selection criterion (default me: the paper's maximum error)",
+    )
+    g.add_argument(
+        "--batch-size",
+        type=int,
+        default=1,
+        metavar="B",
+        help="points inserted per block; 1 = the paper, 32 is much faster (default 1)",
+    )
+    g.add_argument(
+        "--n-em-iter",
+        type=int,
+        default=10,
+        metavar="K",
+        help="generalized-EM M-steps (default 10; 0 keeps initial values)",
+    )
+    g.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    g.add_argument(
+        "--blas-threads",
+        type=int,
+        default=None,
+        metavar="T",
+        help="limit BLAS threads during fitting (1 is fastest on a busy machine)",
+    )
+    g.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
 
-    def model_options(p: argparse.ArgumentParser, n_active: int) -> None:
-        g = p.add_argument_group("model")
-        g.add_argument(
-            "--n-active",
-            type=int,
-            default=n_active,
-            metavar="M",
-            help=f"active-set size m (default {n_active})",
-        )
-        g.add_argument(
-            "--criterion",
-            choices=CRITERIA,
-            default="me",
-            help="selection criterion (default me: the paper's maximum error)",
-        )
-        g.add_argument(
-            "--batch-size",
-            type=int,
-            default=1,
-            metavar="B",
-            help="points inserted per block; 1 = the paper, 32 is much faster (default 1)",
-        )
-        g.add_argument(
-            "--n-em-iter",
-            type=int,
-            default=10,
-            metavar="K",
-            help="generalized-EM M-steps (default 10; 0 keeps initial values)",
-        )
-        g.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-        g.add_argument(
-            "--blas-threads",
-            type=int,
-            default=None,
-            metavar="T",
-            help="limit BLAS threads during fitting (1 is fastest on a busy machine)",
-        )
-        g.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
 
+def _add_fit_command(sub, common: argparse.ArgumentParser) -> None:
+    """``greedygp fit DATA -o MODEL``: columns, model options, EM schedule, file contents."""
     fit = sub.add_parser(
         "fit",
         parents=[common],
@@ -552,7 +538,7 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--inputs", help="input columns (default: all non-target columns)")
     fit.add_argument("--x-key", help="NPZ/MAT: array holding the inputs")
     fit.add_argument("--y-key", help="NPZ/MAT: array holding the targets")
-    model_options(fit, 1000)
+    _add_model_options(fit, 1000)
     fit.add_argument(
         "--em-schedule",
         choices=("incremental", "restart"),
@@ -573,6 +559,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     fit.set_defaults(func=cmd_fit)
 
+
+def _add_predict_command(sub, common: argparse.ArgumentParser) -> None:
+    """``greedygp predict MODEL DATA``: input columns, std columns, output file."""
     pred = sub.add_parser(
         "predict",
         parents=[common],
@@ -588,11 +577,17 @@ def build_parser() -> argparse.ArgumentParser:
     pred.add_argument("-o", "--output", help="CSV file to write (default: stdout)")
     pred.set_defaults(func=cmd_predict)
 
+
+def _add_info_command(sub, common: argparse.ArgumentParser) -> None:
+    """``greedygp info MODEL [--json]``."""
     info = sub.add_parser("info", help="describe a model file", parents=[common])
     info.add_argument("model")
     info.add_argument("--json", action="store_true", help="machine-readable output")
     info.set_defaults(func=cmd_info)
 
+
+def _add_demo_command(sub, common: argparse.ArgumentParser) -> None:
+    """``greedygp demo``: ME vs random on the built-in synthetic data."""
     demo = sub.add_parser(
         "demo",
         parents=[common],
@@ -601,8 +596,34 @@ def build_parser() -> argparse.ArgumentParser:
         "on built-in synthetic two-link-arm data and prints per-output NMSE.",
     )
     demo.add_argument("--n-samples", type=int, default=4000, help="training samples (4000)")
-    model_options(demo, 50)
+    _add_model_options(demo, 50)
     demo.set_defaults(func=cmd_demo)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``greedygp`` parser: ``--version``, ``--debug`` and the four commands."""
+    parser = argparse.ArgumentParser(
+        prog="greedygp",
+        description="Sparse GP regression (DTC) with greedy maximum-error active-set selection "
+        "and generalized-EM hyperparameters (Schreiter et al.).",
+        epilog="Examples:\n"
+        "  greedygp demo\n"
+        "  greedygp fit train.csv --targets -1 -o model.ggp --n-active 500\n"
+        "  greedygp fit sarcos.mat --x-key X_train --y-key Y_train -o sarcos.ggp\n"
+        "  greedygp predict model.ggp test.csv --inputs 0:21 --std -o pred.csv\n"
+        "  greedygp info model.ggp",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--version", action="version", version=f"greedygp {__version__}")
+    parser.add_argument("--debug", action="store_true", help=_DEBUG_HELP)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    # --debug after the command too; SUPPRESS keeps the top-level value otherwise
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                        help=_DEBUG_HELP)
+    for add_command in (_add_fit_command, _add_predict_command, _add_info_command,
+                        _add_demo_command):
+        add_command(sub, common)
     return parser
 
 
