@@ -164,8 +164,21 @@ def m_step(
     theta0 = hyperparameters.to_vector()
     precision = working_dtype(dtype)
 
-    @guarded
+    # the optimiser's first evaluation is at theta0, which the acceptance test below
+    # has just evaluated: remember the latest point so it is not computed twice
+    latest: dict[bytes, tuple[float, np.ndarray]] = {}
+
     def objective(theta: np.ndarray) -> tuple[float, np.ndarray]:
+        key = np.asarray(theta, dtype=np.float64).tobytes()
+        if key not in latest:
+            latest.clear()
+            value, grad = evaluate(theta)
+            latest[key] = (value, grad.copy())
+        value, grad = latest[key]
+        return value, grad.copy()
+
+    @guarded
+    def evaluate(theta: np.ndarray) -> tuple[float, np.ndarray]:
         return negative_log_likelihood(
             theta,
             X,
@@ -186,6 +199,7 @@ def m_step(
             stacklevel=2,
         )
         precision = np.dtype(np.float64)
+        latest.clear()
         nll_before, _ = objective(theta0)
     result, accepted = minimize_lbfgsb(
         objective,
