@@ -326,7 +326,7 @@ def nll_pass1_sums(
     cache: list | None = [] if keep else None
     for start in range(0, n_c, chunk):
         rows = slice(start, min(start + chunk, n_c))
-        Z_c = kernel.scale(X[rows]).astype(work, copy=False)
+        Z_c = kernel.scale(np.asarray(X[rows], dtype=np.float64)).astype(work, copy=False)
         if cache is not None:
             K_c, K_c_prime = kernel.evaluate_scaled_with_derivative(Z_I_work, Z_c)
             cache.append((K_c, K_c_prime))
@@ -389,7 +389,7 @@ def nll_pass2_sums(
     alpha_sq = 0.0
     for index, start in enumerate(range(0, n_c, chunk)):
         rows = slice(start, min(start + chunk, n_c))
-        Z_c = kernel.scale(X[rows]).astype(work, copy=False)
+        Z_c = kernel.scale(np.asarray(X[rows], dtype=np.float64)).astype(work, copy=False)
         entry = cache[index] if cache is not None else None
         if entry is not None:
             K_c, K_c_prime = entry

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ._blocks import sb_column_sums, sb_scores
 from ._linalg import solve_lower
 from .dtc import DTCState
 
@@ -113,14 +114,18 @@ def sb_score(state: DTCState, candidates: np.ndarray, group_size: int = 64) -> n
     out = np.empty(candidates.size)
     for start in range(0, candidates.size, group_size):
         group = candidates[start : start + group_size]
-        v = state._kernel_rows(group)
-        if m:
-            v -= V_I[:, group].T @ V_I
-        v /= np.sqrt(np.maximum(state.p[group], state.variance_threshold))[:, None]
-        q = solve_lower(L_M, V_I @ v.T) if m else np.zeros((0, group.size))
-        l2 = state.noise_var + np.einsum("ij,ij->i", v, v) - np.einsum("ij,ij->j", q, q)
-        b_new = (v @ state.y - q.T @ b) / np.sqrt(np.maximum(l2, state.noise_var * 1e-12))
-        out[start : start + group.size] = 0.5 * b_new**2
+        # the sums over columns (greedygp._blocks, shared with the Dask shards)
+        Vv, vv, vy = sb_column_sums(
+            state.kernel,
+            state.Z[group],
+            V_I[:, group].astype(np.float64),
+            state.p[group],
+            state.variance_threshold,
+            state.Z,
+            V_I,
+            state.y,
+        )
+        out[start : start + group.size] = sb_scores(Vv, vv, vy, L_M, b, state.noise_var)
     return out
 
 

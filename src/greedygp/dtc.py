@@ -29,6 +29,15 @@ import math
 import numpy as np
 from scipy.linalg import get_blas_funcs
 
+from ._blocks import (
+    gram,
+    insertion_products,
+    new_v_rows,
+    nll_pass1_sums,
+    nll_pass2_sums,
+    posterior_u2,
+    update_mean,
+)
 from ._linalg import (
     gram_of_lower_inverse,
     jittered_cholesky,
@@ -152,11 +161,7 @@ class DTCState:
         """``||L_M^-1 V[:, j]||^2`` [n]; computed here (``n m^2``) if not tracked."""
         if not self._u2_current:
             m = self.m
-            L_M = self.L_M[:m, :m].astype(self.dtype)
-            for start in range(0, self.n, 8192):
-                cols = slice(start, min(start + 8192, self.n))
-                U = solve_lower(L_M, np.ascontiguousarray(self.V[:m, cols]))
-                self._u2[cols] = np.einsum("ij,ij->j", U, U, dtype=np.float64)
+            posterior_u2(self.V[:m], self.L_M[:m, :m], self._u2)
             self._u2_current = True
         return self._u2
 
@@ -218,40 +223,26 @@ class DTCState:
             return J
         m = self.m
         B = J.size
-        work = self.dtype
         V_I = self.V[:m]
         V_J = self._new_v_rows(J, L_JJ)
+        # the sums over columns of steps 3-5 (greedygp._blocks, shared with the Dask shards)
+        V_I_V_J, V_J_V_J, V_J_y = insertion_products(V_I, V_J, self._y_work)
 
         # 3. P = L_M^-1 (V V_J^T)                                               [m, B]
         L_M = self.L_M[:m, :m]
-        if m:
-            P = solve_lower(L_M, (V_I @ V_J.T).astype(np.float64, copy=False))
-        else:
-            P = np.zeros((0, B))
+        P = solve_lower(L_M, V_I_V_J) if m else np.zeros((0, B))
 
         # 4. L_MJJ = chol(sn2 I + V_J V_J^T - P^T P)
-        V_J_V_J = (V_J @ V_J.T).astype(np.float64, copy=False)
         L_MJJ, _ = jittered_cholesky(self.noise_var * np.eye(B) + V_J_V_J - P.T @ P)
 
         # 5. b_J = L_MJJ^-1 (V_J y - P^T b)
-        V_J_y = (V_J @ self._y_work).astype(np.float64, copy=False)
         b_J = solve_lower(L_MJJ, V_J_y - P.T @ self.b[:m])
 
-        # 6.-7. U_J = L_MJJ^-1 (V_J - Q^T V) with Q = L_M^-T P;  c += U_J^T b_J
+        # 6.-7. U_J = L_MJJ^-1 (V_J - Q^T V) with Q = L_M^-T P;  c += U_J^T b_J (and u2)
         Q = solve_upper_from_lower(L_M, P) if m else P
-        if self.track_u2 and self._u2_current:
-            U_J = V_J.copy()
-            if m:
-                U_J -= Q.T.astype(work) @ V_I
-            U_J = solve_lower(L_MJJ.astype(work), U_J)
-            self.c += U_J.T @ b_J.astype(work)
-            self._u2 += np.einsum("ij,ij->j", U_J, U_J, dtype=np.float64)
-        else:
-            # U_J^T b_J = V_J^T g - V^T (Q g), g = L_MJJ^-T b_J: two passes, no product
-            g = solve_upper_from_lower(L_MJJ, b_J)
-            self.c += V_J.T @ g.astype(work)
-            if m:
-                self.c -= V_I.T @ (Q @ g).astype(work)
+        track = self.track_u2 and self._u2_current
+        update_mean(V_I, V_J, Q, L_MJJ, b_J, self.c, self._u2 if track else None)
+        if not track:
             self._u2_current = False
 
         # 8. append the blocks to L_M and b (L, V, p, I were appended by _new_v_rows)
@@ -287,18 +278,13 @@ class DTCState:
         the view of ``V_J`` inside ``V``. ``self.m`` is not advanced.
         """
         m, B = self.m, J.size
-        work = self.dtype
         V_I = self.V[:m]
         L_JI = V_I[:, J].T.astype(np.float64)  # [B, m]
-        V_J = self._kernel_rows_work(J)
-        if m:
-            V_J -= L_JI.astype(work) @ V_I
-        V_J = solve_lower(L_JJ.astype(work), V_J)
+        V_J = new_v_rows(self.kernel, self._Z_work[J], self._Z_work, L_JI, L_JJ, V_I, self.p)
         end = m + B
         self.L[m:end, :m] = L_JI
         self.L[m:end, m:end] = L_JJ
         self.V[m:end] = V_J
-        self.p -= np.einsum("ij,ij->j", V_J, V_J, dtype=np.float64)
         self.p[J] = 0.0
         self.active[m:end] = J
         self.available[J] = False
@@ -327,13 +313,7 @@ class DTCState:
         m = self.m
         if m == 0:
             return
-        M = np.zeros((m, m))
-        Vy = np.zeros(m)
-        for start in range(0, self.n, 8192):
-            cols = slice(start, min(start + 8192, self.n))
-            V_c = self.V[:m, cols]
-            M += V_c @ V_c.T
-            Vy += (V_c @ self._y_work[cols]).astype(np.float64, copy=False)
+        M, Vy = gram(self.V[:m], self._y_work)
         M[np.diag_indices(m)] += self.noise_var
         L_M, _ = jittered_cholesky(M)
         self.L_M[:m, :m] = np.tril(L_M)
@@ -591,36 +571,12 @@ def negative_log_likelihood(
     Z_I = kernel.scale(X_I)
     K_I, K_I_prime = kernel.evaluate_scaled_with_derivative(Z_I, Z_I)
     L, _ = jittered_cholesky(K_I)
-    L_work = L.astype(work)
-    Z_I_work = Z_I.astype(work)
     y64 = np.asarray(y, dtype=np.float64)
-    y_work = y64.astype(work, copy=False)
-
-    chunks = [slice(s, min(s + chunk_size, n)) for s in range(0, n, chunk_size)]
     same_derivative = kernel.derivative_is_kernel
     keep = work.itemsize * m * n * (1 if same_derivative else 2) <= cache_bytes
-    cache: list[tuple[np.ndarray, np.ndarray] | None] = []
 
-    def scaled_rows(rows: slice) -> np.ndarray:
-        return kernel.scale(np.asarray(X[rows], dtype=np.float64)).astype(work, copy=False)
-
-    def kernel_chunk(Z_c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``(K_c, K'_c)`` [m, c]; one array twice for SE."""
-        return kernel.evaluate_scaled_with_derivative(Z_I_work, Z_c)
-
-    # pass 1: M = sn2 I + V V^T and V y
-    VVt = np.zeros((m, m))
-    Vy = np.zeros(m)
-    for rows in chunks:
-        if keep:
-            K_c, K_c_prime = kernel_chunk(scaled_rows(rows))
-            cache.append((K_c, K_c_prime))
-        else:
-            K_c = kernel.evaluate_scaled(Z_I_work, scaled_rows(rows))
-        V_c = solve_lower(L_work, K_c)
-        VVt += V_c @ V_c.T  # numpy dispatches A @ A.T to SYRK
-        Vy += (V_c @ y_work[rows]).astype(np.float64, copy=False)
-        del V_c, K_c
+    # pass 1: M = sn2 I + V V^T and V y (greedygp._blocks, shared with the Dask shards)
+    VVt, Vy, cache = nll_pass1_sums(kernel, Z_I, L, X, y64, work, chunk=chunk_size, keep=keep)
     M = VVt
     M[np.diag_indices(m)] += sn2
     L_M, _ = jittered_cholesky(M)
@@ -638,25 +594,12 @@ def negative_log_likelihood(
     R = solve_lower(L_M, L_inv)
     A_inv = R.T @ R  # SYRK
     a = solve_upper_from_lower(L, solve_upper_from_lower(L_M, b))
-    A_inv_work = A_inv.astype(work)
-    a_work = a.astype(work)
 
     # pass 2: <W_mn, dK_{I,.}> with W_mn = A^-1 K - a alpha^T, chunk by chunk
     grad = np.zeros(d + 2)
-    alpha_sq = 0.0
-    sums = RankOneContraction(m, d)
-    for index, rows in enumerate(chunks):
-        Z_c = scaled_rows(rows)
-        entry = cache[index] if keep else None
-        K_c, K_c_prime = entry if entry is not None else kernel_chunk(Z_c)
-        if keep:
-            cache[index] = None
-        aK = (a_work @ K_c).astype(np.float64, copy=False)  # (K_{.,I} a)_c
-        alpha_c = (y64[rows] - aK) / sn2
-        alpha_sq += float(alpha_c @ alpha_c)
-        W_c = _weights_minus_rank_one(A_inv_work, K_c, a_work, alpha_c.astype(work))
-        sums.add_weights(W_c, K_c, K_c_prime, Z_c)
-        del W_c, K_c, K_c_prime
+    sums, alpha_sq = nll_pass2_sums(
+        kernel, Z_I, A_inv, a, sn2, X, y64, work, chunk=chunk_size, cache=cache
+    )
     grad[: d + 1] = sums.hyper_gradient(Z_I)
 
     # K_I term: W_mm = K_I^-1 - sn2 A^-1 - a a^T
