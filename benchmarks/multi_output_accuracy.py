@@ -139,6 +139,9 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default="results/multi_output")
     parser.add_argument("--cost", type=int, default=None, metavar="M")
+    parser.add_argument(
+        "--modes", nargs="+", default=["independent", "shared"], choices=["independent", "shared"]
+    )
     args = parser.parse_args()
     if args.cost is not None:
         print(machine_description(), flush=True)
@@ -149,7 +152,7 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     print(machine_description(), flush=True)
     for name in args.datasets:
-        for mode in ("independent", "shared"):
+        for mode in args.modes:
             path = out / f"{name}-{mode}-m{args.m}.json"
             if path.exists():
                 result = json.loads(path.read_text())
