@@ -129,6 +129,20 @@ def _grow_shared(state, m: int, rng: np.random.Generator) -> None:
         state.insert(block)
 
 
+def table(out: Path) -> None:
+    """The results under ``out`` as a markdown table (docs/multi_output.md)."""
+    results = [json.loads(p.read_text()) for p in sorted(out.glob("*.json"))]
+    order = {name: i for i, name in enumerate(LOADERS)}
+    results.sort(key=lambda r: (order[r["dataset"]], r["model"] != "independent", r["m"]))
+    print("| data | model | m | fit CPU s | mean NMSE | unseen | NMSE per DoF 1-7 |")
+    print("|---|---|---:|---:|---:|---:|---|")
+    for r in results:
+        unseen = f"{np.mean(r['nmse_unseen']):.4f}" if "nmse_unseen" in r else "-"
+        per_dof = " ".join(f"{v:.4f}" for v in r["nmse"])
+        print(f"| {r['dataset']} | {r['model']} | {r['m']} | {r['fit_cpu_s']:.1f} | "
+              f"{np.mean(r['nmse']):.4f} | {unseen} | {per_dof} |")  # fmt: skip
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--datasets", nargs="+", default=list(LOADERS), choices=list(LOADERS))
@@ -142,7 +156,11 @@ def main() -> None:
     parser.add_argument(
         "--modes", nargs="+", default=["independent", "shared"], choices=["independent", "shared"]
     )
+    parser.add_argument("--table", action="store_true", help="print the results as markdown")
     args = parser.parse_args()
+    if args.table:
+        table(Path(args.out))
+        return
     if args.cost is not None:
         print(machine_description(), flush=True)
         with threadpool_limits(limits=1, user_api="blas"):
