@@ -38,7 +38,7 @@ import numpy as np
 from greedygp.datasets import nmse
 
 from .pr2.arm import JOINT_SHORT, build_arm
-from .pr2.collect import Dataset, collect
+from .pr2.collect import Dataset, collect_cached
 from .pr2.sensing import SensingModel
 
 METHODS = ("me", "random", "sod")
@@ -90,14 +90,9 @@ def _data(arm, out: Path, name: str, n: int, seed: int, sensing: SensingModel,
           episode_s: float) -> Dataset:
     """Collect ``n`` rows of random motions (seed ``seed``), or reuse the cached file."""
     path = out / f"{name}_seed{seed}_episode{episode_s:g}s.npz"
-    if path.exists():
-        ds = Dataset.load(path)
-        if len(ds) >= n and ds.sensing == sensing.to_json():
-            return ds.head(n)
-    t0 = time.perf_counter()
-    ds = collect(arm, n, seed=seed, sensing=sensing, episode_s=episode_s, progress=False)
-    ds.save(path)
-    print(f"  {name}: collected {n} rows in {time.perf_counter() - t0:.1f} s -> {path}")
+    ds, seconds = collect_cached(arm, path, n, seed=seed, sensing=sensing, episode_s=episode_s)
+    if seconds is not None:
+        print(f"  {name}: collected {n} rows in {seconds:.1f} s -> {path}")
     return ds
 
 

@@ -377,3 +377,70 @@ def test_sensing_bad_inputs_raise(arm):
         collect(arm, 20, episode_s=1.0, progress=False).inputs("exact")
     with pytest.raises(ValueError, match="edge_s"):
         collect(arm, 20, episode_s=1.0, sensing=SensingModel(), edge_s=0.5, progress=False)
+
+
+def greedygp_realtime_available() -> bool:
+    from greedygp.realtime import is_available
+
+    return is_available()
+
+
+def _linear_prior(X: np.ndarray) -> np.ndarray:
+    return 2.0 * X[:, :7] - X[:, 14:]
+
+
+@pytest.mark.parametrize("noise_frac", [None, 0.3])
+def test_prior_mean_feedforward_adds_the_prior_to_the_residual(tmp_path, noise_frac):
+    from examples.pr2.learn import GPFeedforward, fit_inverse_dynamics
+
+    rng = np.random.default_rng(1)
+    X = rng.normal(size=(250, 21))
+    tau = _linear_prior(X) + np.sin(X[:, 7:14]) + 0.05 * rng.normal(size=(250, 7))
+    rep = fit_inverse_dynamics(X, tau, n_active=15, n_em_iter=1, progress=False,
+                               noise_frac=noise_frac, prior_mean=_linear_prior,
+                               checkpoint_dir=tmp_path / "joints")
+    plain = fit_inverse_dynamics(X, tau, n_active=15, n_em_iter=1, progress=False,
+                                 noise_frac=noise_frac)
+    path = tmp_path / "model.ggp"
+    rep.model.save(path)
+    scale = np.ones(7) if rep.y_scale is None else rep.y_scale
+    expected = rep.model.predict(X[:30]) * scale  # the estimator adds its prior mean itself
+    # the semi-parametric model is a different model from the plain one, and closer to tau
+    assert not np.allclose(expected, plain.model.predict(X[:30]) * scale)
+    err = np.mean((rep.model.predict(X) * scale - tau) ** 2)
+    assert err < np.mean((plain.model.predict(X) * scale - tau) ** 2)
+    for model_path in (None, path):  # model.predict, and the C predictor where it is built
+        ff = GPFeedforward(rep.model, model_path, y_scale=rep.y_scale, prior_mean=_linear_prior)
+        if model_path is not None and greedygp_realtime_available():
+            assert ff.backend == "greedygp.realtime (C)"
+        np.testing.assert_allclose(ff.predict_batch(X[:30]), expected, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(ff(X[0, :7], X[0, 7:14], X[0, 14:]), expected[0],
+                                   rtol=1e-9, atol=1e-9)
+    # the checkpoints hold the residual models and are reused with the same prior mean
+    again = fit_inverse_dynamics(X, tau, n_active=15, n_em_iter=1, progress=False,
+                                 noise_frac=noise_frac, prior_mean=_linear_prior,
+                                 checkpoint_dir=tmp_path / "joints")
+    np.testing.assert_allclose(again.model.predict(X[:30]) * scale, expected, rtol=1e-12,
+                               atol=1e-12)
+    # ... and not by a fit without one
+    without = fit_inverse_dynamics(X, tau, n_active=15, n_em_iter=1, progress=False,
+                                   noise_frac=noise_frac, checkpoint_dir=tmp_path / "joints")
+    np.testing.assert_allclose(without.model.predict(X[:30]), plain.model.predict(X[:30]),
+                               rtol=1e-12, atol=1e-12)
+
+
+def test_collect_cached_reuses_a_file_with_enough_rows_of_the_same_sensing(arm, tmp_path):
+    from examples.pr2.collect import collect_cached
+
+    path = tmp_path / "cache.npz"
+    first, seconds = collect_cached(arm, path, 300, seed=3, sensing=SensingModel(),
+                                    episode_s=3.0)
+    assert seconds is not None and len(first) == 300 and path.exists()
+    fewer, seconds = collect_cached(arm, path, 200, seed=3, sensing=SensingModel(),
+                                    episode_s=3.0)
+    assert seconds is None
+    np.testing.assert_array_equal(fewer.q, first.q[:200])
+    np.testing.assert_array_equal(fewer.targets("measured"), first.targets("measured")[:200])
+    other = SensingModel(counts_per_motor_rev=2 * SensingModel().counts_per_motor_rev)
+    _, seconds = collect_cached(arm, path, 200, seed=3, sensing=other, episode_s=3.0)
+    assert seconds is not None  # another sensing model: collected again

@@ -20,6 +20,7 @@ signals by default.
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -306,6 +307,48 @@ def collect(
     return Dataset(out["q"], out["qd"], out["qdd"], out["tau"], episode, **extra)
 
 
+def collect_cached(
+    arm: Pr2Arm,
+    path: str | Path,
+    n_samples: int,
+    *,
+    seed: int,
+    sensing: SensingModel,
+    episode_s: float = 10.0,
+    progress: bool = False,
+    desc: str = "collect",
+) -> tuple[Dataset, float | None]:
+    """:func:`collect`, or the first ``n_samples`` rows of the file a previous call saved.
+
+    The file is reused when it holds at least ``n_samples`` rows measured with the
+    same sensing model; otherwise the data are collected and saved to ``path``.
+    The caller keeps ``path`` distinct per seed and episode length.
+
+    Parameters
+    ----------
+    arm, n_samples, seed, sensing, episode_s, progress, desc
+        As for :func:`collect`.
+    path : path
+        The ``.npz`` cache file.
+
+    Returns
+    -------
+    dataset : Dataset
+    seconds : float or None
+        Collection time, s; ``None`` when the file was reused.
+    """
+    path = Path(path)
+    if path.exists():
+        cached = Dataset.load(path)
+        if len(cached) >= n_samples and cached.sensing == sensing.to_json():
+            return cached.head(n_samples), None
+    t0 = time.perf_counter()
+    ds = collect(arm, n_samples, seed=seed, sensing=sensing, episode_s=episode_s,
+                 progress=progress, desc=desc)
+    ds.save(path)
+    return ds, time.perf_counter() - t0
+
+
 __all__ = [
     "COLLECT_KD",
     "COLLECT_KP",
@@ -313,5 +356,6 @@ __all__ = [
     "SIGNALS",
     "Dataset",
     "collect",
+    "collect_cached",
     "random_motion",
 ]

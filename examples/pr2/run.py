@@ -34,7 +34,7 @@ from greedygp._machine import machine_info as _machine_info
 from greedygp.datasets import nmse
 
 from .arm import ARM_JOINTS, JOINT_SHORT, Pr2Arm, build_arm, nominal_arm
-from .collect import SIGNALS, Dataset, collect
+from .collect import SIGNALS, Dataset, collect_cached
 from .control import (
     HIGH_FACTOR,
     LOW_KD,
@@ -130,17 +130,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return a
 
 
-def _data(arm, path: Path, n: int, seed: int, desc: str, progress: bool,
+def _data(arm: Pr2Arm, path: Path, n: int, seed: int, desc: str, progress: bool,
           sensing: SensingModel) -> Dataset:
-    if path.exists():
-        ds = Dataset.load(path)
-        if len(ds) >= n and ds.sensing == sensing.to_json():
-            print(f"[data] reusing {path} ({len(ds)} samples, using {n})")
-            return ds.head(n)
-    t0 = time.perf_counter()
-    ds = collect(arm, n, seed=seed, sensing=sensing, progress=progress, desc=desc)
-    ds.save(path)
-    print(f"[data] {desc}: {n} samples in {time.perf_counter() - t0:.1f} s -> {path}")
+    """The ``desc`` data set: collected, or reused from ``path``."""
+    ds, seconds = collect_cached(arm, path, n, seed=seed, sensing=sensing, progress=progress,
+                                 desc=desc)
+    if seconds is None:
+        print(f"[data] reusing {path} (using {n} samples)")
+    else:
+        print(f"[data] {desc}: {n} samples in {seconds:.1f} s -> {path}")
     return ds
 
 
