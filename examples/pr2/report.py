@@ -59,6 +59,8 @@ def report(out: Path) -> str:
     header = ["joint"]
     for m in models:
         label = {"measured": "learned from measurements", "truth": "learned from truth",
+                 "measured_prior": "rigid-body prior mean + GP from measurements",
+                 "truth_prior": "rigid-body prior mean + GP from truth",
                  "nominal": "nominal rigid body"}.get(m, m)
         if m != "nominal":
             header.append(f"train time (s), {label}")
@@ -85,7 +87,7 @@ def report(out: Path) -> str:
         ["trajectory", "rate (Hz)", "controller", *joints],
         [[r["trajectory"], f"{float(r['rate_hz']):g}", r["controller"],
           *(f"{float(r[j]):.0f}" for j in joints)]
-         for r in sh if r["controller"] in ("gp_low", "gp_truth_low", "nominal_low")]), ""]
+         for r in sh if r["controller"] not in ("pd_low", "pd_high")]), ""]
     lat = _rows(out / "latency.csv")
     parts += ["## 7-joint prediction latency in the loop (ms)", "", _table(
         ["rate (Hz)", "backend", "cycles", "mean", "median", "p99", "max"],
