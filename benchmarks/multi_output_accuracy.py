@@ -36,13 +36,41 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import machine_description  # noqa: E402
 
 from greedygp import SparseGPRegressor  # noqa: E402
-from greedygp.datasets import deduplicate_test, load_barrett, load_sarcos, nmse  # noqa: E402
+from greedygp.datasets import (  # noqa: E402
+    Dataset,
+    deduplicate_test,
+    load_barrett,
+    load_sarcos,
+    nmse,
+)
+
+PR2_DIR = Path(__file__).resolve().parents[1] / "results" / "pr2-measured-100k"
+
+
+def load_pr2(n_train: int = 20000, n_test: int = 5000) -> Dataset:
+    """The simulated PR2 arm's measured rows (examples/pr2, ``--train-on measured``).
+
+    Inputs ``[q, qd, qdd]`` (21), targets the 7 joint torques, from
+    ``results/pr2-measured-100k/data_{train,test}.npz`` (written by
+    ``python -m examples.pr2.run``); random rows (seed 0) to keep the run short.
+    """
+    rng = np.random.default_rng(0)
+    parts = []
+    for split, size in (("train", n_train), ("test", n_test)):
+        with np.load(PR2_DIR / f"data_{split}.npz") as f:
+            X = np.hstack([f["q_meas"], f["qd_meas"], f["qdd_meas"]])
+            Y = np.asarray(f["tau_meas"])
+        rows = rng.choice(X.shape[0], size=min(size, X.shape[0]), replace=False)
+        parts += [X[rows], Y[rows]]
+    return Dataset(f"pr2-measured-{n_train // 1000}k", *parts, str(PR2_DIR))
+
 
 LOADERS = {
     "sarcos-real": lambda: load_sarcos("real"),
     "sarcos-sl": lambda: load_sarcos("sl"),
     "barrett-real": lambda: load_barrett("real"),
     "barrett-sl": lambda: load_barrett("sl"),
+    "pr2": load_pr2,
 }
 
 
