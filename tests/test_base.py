@@ -182,3 +182,18 @@ def test_cli_info_reads_the_format_version_from_the_file(tmp_path, capsys):
     SparseGPRegressor(n_active=8, n_em_iter=0).fit(X, y).save(tmp_path / "m.ggp")
     assert main(["info", str(tmp_path / "m.ggp"), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["format_version"] == FORMAT_VERSION
+
+
+@pytest.mark.parametrize("name", sorted(ESTIMATORS))
+def test_one_metadata_and_restore_pair_keeps_the_fit_record(name, tmp_path):
+    X, y = smooth_problem(50)
+    model = ESTIMATORS[name](0).fit(X, np.column_stack([y, -y]))
+    model.save(tmp_path / "m.ggp")
+    back = greedygp.load(tmp_path / "m.ggp")
+    assert type(back) is type(model)
+    np.testing.assert_array_equal(back.n_iter_, model.n_iter_)
+    assert back.fit_time_ == model.fit_time_
+    assert back.nll_trace_ == getattr(model, "nll_trace_", [[], []])
+    np.testing.assert_array_equal(back.log_marginal_likelihood_value_,
+                                  model.log_marginal_likelihood_value_)
+    assert back.hyperparameters_[1]["noise_var"] == model.hyperparameters_[1]["noise_var"]

@@ -157,7 +157,7 @@ def test_regressor_learns_and_lowers_nll():
     est = FITCRegressor(n_active=20, n_steps=60, random_state=0).fit(X, y)
     tr = est.nll_trace_[0]
     assert min(tr) < tr[0]
-    assert est._nll[0] == pytest.approx(min(tr), rel=1e-6)
+    assert est._raw_nll[0] == pytest.approx(min(tr), rel=1e-6)
     Xt = rng.uniform(-3, 3, size=(200, 2))
     yt = np.sin(Xt[:, 0]) * np.cos(Xt[:, 1])
     assert np.mean((est.predict(Xt) - yt) ** 2) / np.var(yt) < 0.05

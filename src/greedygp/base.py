@@ -713,7 +713,33 @@ class GPPredictorMixin:
         }
 
     def _output_metadata(self) -> list[dict]:
-        return [{} for _ in self.predictors_]
+        """Per output, the fit's record every estimator keeps (model file ``outputs``).
+
+        ``nll_trace`` (``nll_trace_``), ``negative_log_likelihood`` (standardised
+        units, at the fitted state), ``fit_time`` (``fit_time_``) and ``n_iter``
+        (``n_iter_``); a value that is not known is ``null``. Estimators add
+        their own keys (the DTC's ``active_set``) to these dicts.
+        """
+        k = len(self.predictors_)
+        traces = getattr(self, "nll_trace_", None) or [[] for _ in range(k)]
+        times = getattr(self, "fit_time_", None) or [math.nan] * k
+        iterations = getattr(self, "n_iter_", None)
+        iterations = [None] * k if iterations is None else [int(i) for i in iterations]
+
+        def known(value: float) -> float | None:
+            return None if math.isnan(value) else float(value)
+
+        return [
+            {
+                "nll_trace": [float(v) for v in trace],
+                "negative_log_likelihood": known(nll),
+                "fit_time": known(seconds),
+                "n_iter": n_iter,
+            }
+            for trace, nll, seconds, n_iter in zip(
+                traces, self._fitted_negative_log_likelihoods(), times, iterations, strict=True
+            )
+        ]
 
     def save(self, path: str | os.PathLike, *, include_variance: bool = True) -> None:
         """Write the fitted model to ``path`` (format: ``docs/model-format.md``).
@@ -750,6 +776,17 @@ class GPPredictorMixin:
         self.n_samples_ = int(meta.get("n_samples", 0))
         self._prior_mean_required = meta.get(_gpr.PRIOR_MEAN_REQUIRED_KEY, False) is True
         self.n_active_ = np.array([out.n_active for out in contents.outputs], dtype=int)
+        # the fit's record (_output_metadata); a file without it gives NaN and 0
+        outputs = meta.get("outputs") or [{} for _ in contents.outputs]
+
+        def number(value: Any) -> float:
+            return math.nan if value is None else float(value)
+
+        self.nll_trace_ = [list(o.get("nll_trace", [])) for o in outputs]
+        self._raw_nll = [number(o.get("negative_log_likelihood")) for o in outputs]
+        self.fit_time_ = [number(o.get("fit_time")) for o in outputs]
+        self.n_iter_ = np.array([int(o.get("n_iter") or 0) for o in outputs], dtype=int)
+        self._train_data = None  # a file holds the model, not the training rows
 
 
 def stack_outputs(models: list) -> GPPredictorMixin:

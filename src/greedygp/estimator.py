@@ -807,26 +807,15 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         )
 
     def _output_metadata(self) -> list[dict]:
-        return [
-            {
-                "active_set": [int(i) for i in active],
-                "nll_trace": [float(v) for v in trace],
-                "negative_log_likelihood": None if math.isnan(nll) else float(nll),
-                "fit_time": float(t),
-            }
-            for active, trace, nll, t in zip(
-                self.active_set_, self.nll_trace_, self._raw_nll, self.fit_time_, strict=True
-            )
-        ]
+        records = super()._output_metadata()
+        for record, active in zip(records, self.active_set_, strict=True):
+            record["active_set"] = [int(i) for i in active]
+        return records
 
     def _restore(self, contents: ModelFileContents) -> None:
         super()._restore(contents)
         outputs = contents.metadata.get("outputs") or [{} for _ in contents.outputs]
         self.active_set_ = [np.asarray(o.get("active_set", []), dtype=np.intp) for o in outputs]
-        self.nll_trace_ = [list(o.get("nll_trace", [])) for o in outputs]
-        nlls = [o.get("negative_log_likelihood") for o in outputs]
-        self._raw_nll = [math.nan if v is None else float(v) for v in nlls]
-        self.fit_time_ = [float(o.get("fit_time", math.nan)) for o in outputs]
         self.n_samples_seen_ = self.n_samples_
         self._online_b, self._online = [], None  # b is recovered from alpha if needed
         self._shared_section = (

@@ -58,7 +58,6 @@ from .base import (
 )
 from .em import Progress
 from .kernels import KERNELS, Hyperparameters
-from .model_file import ModelFileContents
 from .predictor import OutputPredictor
 
 __all__ = ["ExactGPRegressor", "exact_nll_and_grad"]
@@ -445,22 +444,3 @@ class ExactGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
     ) -> tuple[float, np.ndarray]:
         # the exact NLL of all n training rows, O(n^3)
         return exact_nll_and_grad(hyperparameters, X, y)
-
-    def _output_metadata(self) -> list[dict]:
-        return [
-            {
-                "negative_log_likelihood": float(nll),
-                "fit_time": float(t),
-                "n_iter": int(it),
-            }
-            for nll, t, it in zip(self._raw_nll, self.fit_time_, self.n_iter_, strict=True)
-        ]
-
-    def _restore(self, contents: ModelFileContents) -> None:
-        super()._restore(contents)
-        outputs = contents.metadata.get("outputs") or [{} for _ in contents.outputs]
-        nlls = [o.get("negative_log_likelihood") for o in outputs]
-        self._raw_nll = [math.nan if v is None else float(v) for v in nlls]
-        self.fit_time_ = [float(o.get("fit_time", math.nan)) for o in outputs]
-        self.n_iter_ = np.array([int(o.get("n_iter", 0)) for o in outputs], dtype=int)
-        self._train_data = None

@@ -95,7 +95,6 @@ from .base import (
 )
 from .em import Progress
 from .kernels import KERNELS, Hyperparameters
-from .model_file import ModelFileContents
 from .predictor import OutputPredictor
 
 __all__ = ["FITCRegressor", "FITCState", "fitc_fit_state", "fitc_nll", "fitc_nll_and_grad"]
@@ -740,7 +739,7 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self.predictors_: list[OutputPredictor] = []
         self.nll_trace_: list[list[float]] = []
         self.fit_time_: list[float] = []
-        self._nll: list[float] = []
+        self._raw_nll: list[float] = []
         self._train_data = (Xs, Ys)  # for log_marginal_likelihood(theta)
         bar = _gpr.FitProgressBar("eval") if self.verbose else None
         try:
@@ -832,7 +831,7 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         for predictor, trace, nll, seconds in results:
             self.predictors_.append(predictor)
             self.nll_trace_.append(trace)
-            self._nll.append(nll)
+            self._raw_nll.append(nll)
             self.fit_time_.append(seconds)
 
     def _negative_log_likelihood(
@@ -847,24 +846,3 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             chunk_size=int(self.chunk_size),
         )
         return nll, grad_theta
-
-    def _fitted_negative_log_likelihoods(self) -> list[float]:
-        return list(self._nll)
-
-    def _output_metadata(self) -> list[dict]:
-        return [
-            {
-                "active_set": [],
-                "nll_trace": [float(v) for v in tr],
-                "negative_log_likelihood": float(nll),
-                "fit_time": float(t),
-            }
-            for tr, nll, t in zip(self.nll_trace_, self._nll, self.fit_time_, strict=True)
-        ]
-
-    def _restore(self, contents: ModelFileContents) -> None:
-        super()._restore(contents)
-        outputs = contents.metadata.get("outputs") or [{} for _ in contents.outputs]
-        self.nll_trace_ = [list(o.get("nll_trace", [])) for o in outputs]
-        self._nll = [float(o.get("negative_log_likelihood", np.nan)) for o in outputs]
-        self.fit_time_ = [float(o.get("fit_time", np.nan)) for o in outputs]
