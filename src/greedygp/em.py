@@ -41,20 +41,22 @@ BLAS3_BATCH = 16
 
 @dataclass(frozen=True)
 class Progress:
-    """One progress report, passed to the user's callback.
+    """One progress report, passed to the user's callback (by every estimator).
 
     Attributes
     ----------
-    stage : {"select", "m_step", "done"}
+    stage : {"select", "m_step", "optimize", "done"}
+        ``"optimize"``: a step of FITC's or the exact GP's optimiser, where
+        ``em_iteration`` counts the steps so far and ``n_em_iter`` is their cap.
     n_active : int
-        Current active-set size.
+        Current active-set size (FITC: pseudo-inputs; exact GP: subset rows).
     n_active_target : int
         Final active-set size being aimed at.
     em_iteration : int
         M-steps completed so far.
     n_em_iter : int
     nll : float or None
-        NLL after the latest M-step (``None`` during selection).
+        NLL after the latest M-step or optimiser step (``None`` during selection).
     output : int
         Which output is being fitted (set by the estimator).
     n_outputs : int
