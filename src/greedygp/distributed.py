@@ -1068,8 +1068,8 @@ def fit_dtc_distributed(
     saved = _load_checkpoint(checkpoint) if checkpoint is not None else None
     if saved is not None and checkpoint is not None:
         for key, value in settings.items():
-            if key not in saved or type(value)(saved[key]) != value:
-                found = saved[key].item() if key in saved else "nothing"
+            found = saved[key].item() if key in saved else None
+            if found != value:
                 raise ValueError(
                     f"checkpoint {os.fspath(checkpoint)!r} was written for {key} = "
                     f"{found!r}, this fit has {value!r}"
@@ -1174,9 +1174,21 @@ def distributed_m_step(
     """:func:`greedygp.em.m_step` with the NLL and gradient summed over shards."""
     theta0 = hyperparameters.to_vector()
     precision = working_dtype(dtype)
+    # as em.m_step: the optimiser's first evaluation is at theta0, just evaluated for
+    # the acceptance test, so the latest point is remembered (one sharded NLL fewer)
+    latest: dict[bytes, tuple[float, np.ndarray]] = {}
+
+    def objective(theta: np.ndarray) -> tuple[float, np.ndarray]:
+        key = np.asarray(theta, dtype=np.float64).tobytes()
+        if key not in latest:
+            latest.clear()
+            value, grad = evaluate(theta)
+            latest[key] = (value, grad.copy())
+        value, grad = latest[key]
+        return value, grad.copy()
 
     @guarded
-    def objective(theta: np.ndarray) -> tuple[float, np.ndarray]:
+    def evaluate(theta: np.ndarray) -> tuple[float, np.ndarray]:
         return state.distributed_nll(theta, dtype=precision)
 
     nll_before, _ = objective(theta0)
@@ -1188,6 +1200,7 @@ def distributed_m_step(
             stacklevel=2,
         )
         precision = np.dtype(np.float64)
+        latest.clear()
         nll_before, _ = objective(theta0)
     result, accepted = minimize_lbfgsb(
         objective,
@@ -1340,7 +1353,7 @@ def fit_estimator_on_cluster(model: Any, X: Any, y: Any) -> Any:
     """
     from . import _gpr
     from ._parallel import output_generators
-    from .base import TARGET_SCALE_RANGE, initial_hyperparameters, random_seed
+    from .base import TARGET_SCALE_RANGE, random_seed
 
     if getattr(model, "multi_output", "independent") != "independent":
         raise ValueError(
@@ -1415,17 +1428,7 @@ def fit_estimator_on_cluster(model: Any, X: Any, y: Any) -> Any:
                 client,
                 Z,
                 Y_std[:, j],
-                initial_hyperparameters(
-                    model.lengthscale,
-                    model.signal_var,
-                    model.noise_var,
-                    model.x_scale_,
-                    float(model._y_scale[j]),
-                    output=j,
-                    n_outputs=k,
-                    default_noise=0.5,
-                    kernel=model.kernel,
-                ),
+                model._initial_hyperparameters(j, k, default_noise=0.5),
                 n_active=model.n_active,
                 selector=selector,
                 batch_size=model.batch_size,
