@@ -1,4 +1,5 @@
-"""Cost and accuracy of the SE-ARD kernel's close-pair repair (issue 9, defect 4).
+"""Cost and accuracy of the SE-ARD kernel's close-pair repair (issue 9, defect 4), and
+the cost of the Matern kernels against SE (``--compare-kernels``).
 
 Times ``SquaredExponentialARD.evaluate_scaled`` (GEMM bulk + exact differences
 for the pairs where the GEMM formula can be inaccurate) against the plain GEMM
@@ -8,6 +9,14 @@ EM's lower bound 1e-3; and reports both formulas' worst relative error against
 exact differences in long double on a 2,000-row subset.
 
     OPENBLAS_NUM_THREADS=1 python benchmarks/bench_kernel.py [--repeat 5]
+
+``--compare-kernels`` instead times, per kernel, ``evaluate_scaled``,
+``evaluate_scaled_with_derivative`` and one DTC NLL + gradient
+(:func:`greedygp.dtc.negative_log_likelihood`) in CPU seconds, interleaved, and prints
+each as a ratio to SE's in the same run::
+
+    OPENBLAS_NUM_THREADS=1 python benchmarks/bench_kernel.py --compare-kernels \
+        --n 8192 --m 500 --repeat 3
 """
 
 from __future__ import annotations
@@ -20,7 +29,8 @@ import time
 
 import numpy as np
 
-from greedygp.kernels import SquaredExponentialARD
+from greedygp.dtc import negative_log_likelihood
+from greedygp.kernels import KERNELS, Hyperparameters, SquaredExponentialARD
 
 
 def gemm_only(kernel: SquaredExponentialARD, Z1: np.ndarray, Z2: np.ndarray) -> np.ndarray:
@@ -60,12 +70,41 @@ def interleaved(old, new, repeat: int) -> tuple[float, float]:
     return min(times[0]), min(times[1])
 
 
+def compare_kernels(X: np.ndarray, active: np.ndarray, repeat: int) -> None:
+    """CPU seconds (best of ``repeat``, kernels interleaved) and ratios to SE."""
+    n, d = X.shape
+    y = np.sin(X[:, 0]) + 0.1 * X[:, 1]
+    rng = np.random.default_rng(1)
+    active_rows = rng.choice(n, active.shape[0], replace=False)
+    tasks = {
+        "evaluate_scaled": lambda k: k.evaluate_scaled(k.scale(X), k.scale(active)),
+        "with_derivative": lambda k: k.evaluate_scaled_with_derivative(
+            k.scale(X), k.scale(active)),
+        "DTC NLL + grad": lambda k: negative_log_likelihood(
+            Hyperparameters.from_values(math.sqrt(d), 1.0, 0.01, d, k.name).to_vector(),
+            X, y, active_rows, kernel_name=k.name),
+    }
+    kernels = {name: cls(np.full(d, math.log(math.sqrt(d))), 0.0) for name, cls in KERNELS.items()}
+    print(f"{'task':>16} " + " ".join(f"{name + ' s':>12} {'/ se':>6}" for name in kernels))
+    for task, fn in tasks.items():
+        best = {name: math.inf for name in kernels}
+        for _ in range(repeat):
+            for name, kernel in kernels.items():
+                start = time.process_time()
+                fn(kernel)
+                best[name] = min(best[name], time.process_time() - start)
+        print(f"{task:>16} " + " ".join(
+            f"{best[name]:12.4f} {best[name] / best['se']:6.2f}" for name in kernels))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--n", type=int, default=20000)
     parser.add_argument("--m", type=int, default=1000)
     parser.add_argument("--d", type=int, default=21)
     parser.add_argument("--repeat", type=int, default=5)
+    parser.add_argument("--compare-kernels", action="store_true",
+                        help="time SE, Matern-5/2 and Matern-3/2 against each other")
     args = parser.parse_args()
     rng = np.random.default_rng(0)
     n, m, d = args.n, args.m, args.d
@@ -81,6 +120,9 @@ def main() -> None:
         f"machine: {machine}, {os.cpu_count()} CPUs, python {platform.python_version()}, "
         f"numpy {np.__version__}; n={n} m={m} d={d}, best of {args.repeat} (interleaved)"
     )
+    if args.compare_kernels:
+        compare_kernels(X, active, args.repeat)
+        return
     print(
         f"{'ell':>8} {'gemm s':>9} {'repaired s':>11} {'ratio':>7} {'pairs fixed':>12} "
         f"{'err gemm':>10} {'err new':>10}"

@@ -219,6 +219,18 @@ def _gemm_squared_distances(
     return d2
 
 
+def _scaled_root(r2: np.ndarray, c: float) -> np.ndarray:
+    """``s = sqrt(c r^2)``, in ``r2``'s buffer."""
+    s = np.multiply(r2, c, out=r2)
+    return np.sqrt(s, out=s)
+
+
+def _exp_minus(s: np.ndarray) -> np.ndarray:
+    """``exp(-s)`` in one new array."""
+    e = np.negative(s)
+    return np.exp(e, out=e)
+
+
 class StationaryARD:
     """A stationary ARD kernel ``k(x, x') = sf2 g(||(x - x') / ell||^2)``, ``g(0) = 1``.
 
@@ -425,28 +437,28 @@ class Matern52ARD(StationaryARD):
     negligible_squared_distance = 561.0  # (1 + s + s^2/3) e^-s = 1e-20 at s^2 / 5 = 560.7
 
     def profile(self, r2: np.ndarray) -> np.ndarray:
-        s = np.multiply(r2, 5.0, out=r2)
-        np.sqrt(s, out=s)
-        e = np.exp(-s)
-        g = s * s
-        g *= 1.0 / 3.0
-        g += s
-        g += 1.0
-        g *= e
-        return g
+        s = _scaled_root(r2, 5.0)
+        e = _exp_minus(s)
+        # 1 + s + s^2/3 = (s + 3/2)^2 / 3 + 1/4 (all terms positive), in place
+        s += 1.5
+        s *= s
+        s *= 1.0 / 3.0
+        s += 0.25
+        s *= e
+        return s
 
     def profile_with_derivative(self, r2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        s = np.multiply(r2, 5.0, out=r2)
-        np.sqrt(s, out=s)
-        e = np.exp(-s)
-        one_plus_s = s + 1.0
-        g = s * s
-        g *= 1.0 / 3.0
-        g += one_plus_s
-        g *= e
-        one_plus_s *= e
-        one_plus_s *= 5.0 / 3.0
-        return g, one_plus_s
+        s = _scaled_root(r2, 5.0)
+        e = _exp_minus(s)
+        k_prime = s + 1.0
+        k_prime *= e
+        k_prime *= 5.0 / 3.0
+        s += 1.5
+        s *= s
+        s *= 1.0 / 3.0
+        s += 0.25
+        s *= e
+        return s, k_prime
 
 
 class Matern32ARD(StationaryARD):
@@ -467,9 +479,8 @@ class Matern32ARD(StationaryARD):
         return self.profile_with_derivative(r2)[0]
 
     def profile_with_derivative(self, r2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        s = np.multiply(r2, 3.0, out=r2)
-        np.sqrt(s, out=s)
-        e = np.exp(-s)
+        s = _scaled_root(r2, 3.0)
+        e = _exp_minus(s)
         s += 1.0
         s *= e
         e *= 3.0
