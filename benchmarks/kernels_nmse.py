@@ -72,37 +72,51 @@ def sarcos_tasks(kind: str):
         yield j, ds.X_train, ds.Y_train[:, j], tests, None
 
 
-_PR2_CACHE: dict = {}
+def _pr2_data(out: Path, n_train: int, n_test: int, seed: int) -> dict[str, dict]:
+    """The PR2 train and test sets, each collected once and kept beside ``out``.
+
+    A process collects each set it can claim and writes its ``.npz``; then it waits
+    for both files, so that parallel workers fit the same data.
+    """
+    from examples.pr2.arm import build_arm
+    from examples.pr2.collect import collect
+    from examples.pr2.sensing import SensingModel
+
+    paths = {}
+    for role, n, motions in (("train", n_train, seed), ("test", n_test, seed + 1)):
+        path = paths[role] = out.with_name(f"{out.stem}_pr2_{role}_{n}_{seed}.npz")
+        if not path.exists() and _claim(out, "collect", role, n):
+            data = collect(build_arm(), n, seed=motions, sensing=SensingModel(), progress=False)
+            np.savez(path.with_suffix(".tmp.npz"), X=data.inputs("measured"),
+                     Y=data.targets("measured"), Y_truth=data.targets("truth"))
+            os.replace(path.with_suffix(".tmp.npz"), path)
+    loaded = {}
+    for role, path in paths.items():
+        while not path.exists():
+            time.sleep(10)
+        with np.load(path) as stored:
+            loaded[role] = {k: stored[k] for k in stored.files}
+    return loaded
 
 
-def pr2_tasks(n_train: int, n_test: int, seed: int, rigid_body_prior: bool):
+def pr2_tasks(out: Path, n_train: int, n_test: int, seed: int, rigid_body_prior: bool):
     """(joint, X, y, tests, prior_mean) for the PR2 wrist joints (examples/pr2's simulator)."""
     if str(ROOT) not in sys.path:
         sys.path.insert(0, str(ROOT))
     from examples.pr2.arm import build_arm, nominal_arm
-    from examples.pr2.collect import collect
     from examples.pr2.learn import nominal_predict
-    from examples.pr2.sensing import SensingModel
 
-    key = (n_train, n_test, seed)
-    if key not in _PR2_CACHE:
-        arm = build_arm()
-        sensing = SensingModel()
-        train = collect(arm, n_train, seed=seed, sensing=sensing, progress=False)
-        test = collect(arm, n_test, seed=seed + 1, sensing=sensing, progress=False)
-        _PR2_CACHE[key] = (arm, train, test)
-    arm, train, test = _PR2_CACHE[key]
-    nominal = nominal_arm(arm)
-    X, Y = train.inputs("measured"), train.targets("measured")
-    Xt = test.inputs("measured")
+    data = _pr2_data(out, n_train, n_test, seed)
+    train, test = data["train"], data["test"]
+    nominal = nominal_arm(build_arm())
     for j in PR2_WRIST:
 
         def prior_mean(X: np.ndarray, j: int = j) -> np.ndarray:
             return nominal_predict(nominal, X)[:, j]
 
-        tests = {"measured": (Xt, test.targets("measured")[:, j]),
-                 "truth": (Xt, test.targets("truth")[:, j])}
-        yield j, X, Y[:, j], tests, (prior_mean if rigid_body_prior else None)
+        tests = {"measured": (test["X"], test["Y"][:, j]),
+                 "truth": (test["X"], test["Y_truth"][:, j])}
+        yield j, train["X"], train["Y"][:, j], tests, (prior_mean if rigid_body_prior else None)
 
 
 def fit_one(kernel: str, X: np.ndarray, y: np.ndarray, prior_mean, args: argparse.Namespace
@@ -149,7 +163,8 @@ def run(args: argparse.Namespace) -> None:
                for j in (PR2_WRIST if data.startswith("pr2") else range(7))):
             continue
         if data.startswith("pr2"):
-            tasks = pr2_tasks(args.pr2_n_train, args.pr2_n_test, args.seed, data == "pr2-wrist-rb")
+            tasks = pr2_tasks(args.out, args.pr2_n_train, args.pr2_n_test, args.seed,
+                              data == "pr2-wrist-rb")
         else:
             tasks = sarcos_tasks(data.removeprefix("sarcos-"))
         for joint, X, y, tests, prior_mean in tasks:
