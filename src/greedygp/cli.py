@@ -334,6 +334,7 @@ def cmd_info(args: argparse.Namespace) -> int:
         "created": meta.get("created"),
         "n_features": contents.n_features,
         "n_outputs": len(contents.outputs),
+        "kernel": contents.outputs[0].hyperparameters.kernel_name,
         "n_samples": meta.get("n_samples"),
         "variance_factors": contents.has_variance,
         "params": meta.get("params"),
@@ -366,8 +367,8 @@ def cmd_info(args: argparse.Namespace) -> int:
         f"created {info['created']}"
     )
     print(
-        f"  {info['n_features']} inputs, {info['n_outputs']} output(s), trained on "
-        f"{info['n_samples']} samples; variance factors: "
+        f"  {info['n_features']} inputs, {info['n_outputs']} output(s), kernel "
+        f"{info['kernel']}, trained on {info['n_samples']} samples; variance factors: "
         f"{'yes' if info['variance_factors'] else 'no (mean only)'}"
     )
     if info["prior_mean_required"]:
