@@ -332,6 +332,10 @@ class GPPredictorMixin:
     x_scale_: np.ndarray
     n_samples_: int
     prior_mean: Any
+    lengthscale: Any
+    signal_var: Any
+    noise_var: Any
+    _y_scale: np.ndarray
     _y_2d: bool
     _raw_nll: list[float]
     _prior_mean_required: bool
@@ -528,6 +532,24 @@ class GPPredictorMixin:
 
     def _predict_chunk_size_in_use(self) -> int:
         return self._predict_chunk_size
+
+    def _initial_hyperparameters(
+        self, output: int, n_outputs: int, *, default_noise: float
+    ) -> Hyperparameters:
+        """:func:`initial_hyperparameters` of output ``output`` from this estimator's
+        ``lengthscale``, ``signal_var``, ``noise_var`` and ``kernel`` (after
+        :meth:`_validate_fit_data`, which sets the scales)."""
+        return initial_hyperparameters(
+            self.lengthscale,
+            self.signal_var,
+            self.noise_var,
+            self.x_scale_,
+            float(self._y_scale[output]),
+            output=output,
+            n_outputs=n_outputs,
+            default_noise=default_noise,
+            kernel=getattr(self, "kernel", "se"),
+        )
 
     @property
     def hyperparameters_(self) -> list[dict]:

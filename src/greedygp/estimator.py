@@ -29,7 +29,6 @@ from .base import (
     DEPRECATED,
     DEPRECATED_CONSTRAINT,
     GPPredictorMixin,
-    initial_hyperparameters,
     random_seed,
     register,
 )
@@ -434,17 +433,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             result = fit_dtc(
                 Z,
                 np.ascontiguousarray(Y[:, j]),
-                initial_hyperparameters(
-                    self.lengthscale,
-                    self.signal_var,
-                    self.noise_var,
-                    self.x_scale_,
-                    float(self._y_scale[j]),
-                    output=j,
-                    n_outputs=k,
-                    default_noise=0.5,
-                    kernel=self.kernel,
-                ),
+                self._initial_hyperparameters(j, k, default_noise=0.5),
                 n_active=self.n_active,
                 selector=selector,
                 batch_size=self.batch_size,
@@ -477,17 +466,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         """``multi_output="shared"``: one :func:`greedygp.multi_output.fit_shared` for all k."""
         k = Y.shape[1]
         initial = [
-            initial_hyperparameters(
-                self.lengthscale,
-                self.signal_var,
-                self.noise_var,
-                self.x_scale_,
-                float(self._y_scale[j]),
-                output=j,
-                n_outputs=k,
-                default_noise=0.5,
-                kernel=self.kernel,
-            )
+            self._initial_hyperparameters(j, k, default_noise=0.5)
             for j in range(k)
         ]
 

@@ -52,7 +52,6 @@ from .base import (
     DEPRECATED,
     DEPRECATED_CONSTRAINT,
     GPPredictorMixin,
-    initial_hyperparameters,
     random_generator,
     register,
 )
@@ -319,17 +318,7 @@ class ExactGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         max_iter = int(self.max_iter)
         for k in range(n_outputs):
             t0 = time.perf_counter()
-            hyp = initial_hyperparameters(
-                self.lengthscale,
-                self.signal_var,
-                self.noise_var,
-                self.x_scale_,
-                float(self._y_scale[k]),
-                output=k,
-                n_outputs=n_outputs,
-                default_noise=0.01,
-                kernel=self.kernel,
-            )
+            hyp = self._initial_hyperparameters(k, n_outputs, default_noise=0.01)
             if self.optimizer == "lbfgs" and max_iter > 0:
                 hyp = self._optimise(hyp, Xs[self.subset_], Ys[self.subset_, k], k, bar, bounds)
             # exact conditioning on all n rows: a = L^-T L^-1 y

@@ -89,7 +89,6 @@ from .base import (
     DEPRECATED,
     DEPRECATED_CONSTRAINT,
     GPPredictorMixin,
-    initial_hyperparameters,
     random_seed,
     register,
 )
@@ -789,17 +788,7 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         def fit_one(k: int, plan: ThreadPlan) -> tuple[OutputPredictor, list[float], float, float]:
             t0 = time.perf_counter()
             rng = generators[k]
-            hyp0 = initial_hyperparameters(
-                self.lengthscale,
-                self.signal_var,
-                self.noise_var,
-                self.x_scale_,
-                float(self._y_scale[k]),
-                output=k,
-                n_outputs=Ys.shape[1],
-                default_noise=0.01,
-                kernel=self.kernel,
-            )
+            hyp0 = self._initial_hyperparameters(k, Ys.shape[1], default_noise=0.01)
             # rows the optimizer sees (all of them unless a budget is set)
             rows = np.arange(n)
             if self.optimize_max_samples is not None and self.optimize_max_samples < n:
