@@ -94,7 +94,7 @@ from ._parallel import ThreadPlan
 from .criteria import choose_diverse_block
 from .em import BLAS3_BATCH, REBUILD_BLOCK, Progress
 from .kernels import Hyperparameters
-from .model_file import OutputPredictor
+from .predictor import OutputPredictor
 
 __all__ = [
     "SHARED_CRITERIA",
