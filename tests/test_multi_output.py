@@ -317,3 +317,11 @@ def test_c_shared_predictor_equals_python(tmp_path):
     np.testing.assert_allclose(rt.predict(Xs[0]), mean[0], rtol=1e-11)
     with pytest.raises(RealtimeError):
         rt.predict(Xs[0], variance=True)
+
+
+def test_shared_refuses_float32():
+    from greedygp import SparseGPRegressor
+
+    X, Y = problem(n=30)
+    with pytest.raises(ValueError, match="float64 only"):
+        SparseGPRegressor(multi_output="shared", dtype="float32").fit(X, Y)

@@ -335,6 +335,8 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
                 f"criterion {self.criterion!r} is not available with multi_output='shared'; "
                 f"choose one of {', '.join(SHARED_CRITERIA)}"
             )
+        if self.multi_output == "shared" and self.dtype != "float64":
+            raise ValueError("multi_output='shared' runs in float64 only; use dtype='float64'")
         worker_count(self.n_jobs, 1)
 
     @_fit_context(prefer_skip_nested_validation=True)
