@@ -411,3 +411,19 @@ def test_sparse_estimators_fit_save_and_predict_in_c(estimator, tmp_path):
         np.testing.assert_allclose(np.sqrt([g[1][0] for g in got]), std, rtol=1e-6, atol=1e-8)
     with pytest.raises(ValueError, match="kernel"):
         cls(kernel="periodic", **kwargs).fit(X, y)
+
+
+def test_partial_fit_and_online_m_step_keep_the_kernel():
+    from greedygp import SparseGPRegressor
+
+    X, y, Xt = _data(n=400)
+    model = SparseGPRegressor(n_active=30, n_em_iter=1, batch_size=8, kernel="matern52",
+                              buffer_size=200, random_state=0).fit(X[:200], y[:200])
+    model.partial_fit(X[200:], y[200:])
+    assert model.predictors_[0].hyperparameters.kernel_name == "matern52"
+    before = model.predictors_[0].hyperparameters.to_vector()
+    model.online_m_step(max_iter=5)
+    hyp = model.predictors_[0].hyperparameters
+    assert hyp.kernel_name == "matern52"
+    assert not np.array_equal(hyp.to_vector(), before)  # the M-step moved them
+    assert np.all(np.isfinite(model.predict(Xt)))
