@@ -78,7 +78,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         Evaluate each M-step on the active points plus a random subset, this many
         rows in all (``None``: all rows, as in the paper).
     lengthscale : float or array-like of shape (d,), default=None
-        Initial SE-ARD length scales in input units; ``None``: ``sqrt(d)`` input
+        Initial ARD length scales (of ``kernel``) in input units; ``None``: ``sqrt(d)`` input
         standard deviations.
     signal_var : float or array-like of shape (k,), default=None
         Initial ``sf2`` in squared target units, one for all outputs or one per
