@@ -15,8 +15,9 @@ rate measured in the same run with the same thread count and dtype; 1.0 is the
 machine's limit.
 
 ``--baseline-src DIR`` (a ``src/greedygp`` directory of another commit, e.g. from
-``git worktree add /tmp/h8_baseline 64c513b``) times that code too, interleaved
-with the current code in the same run. Nothing is cached between the two.
+``git worktree add /tmp/h8_baseline 64c513b``; may be given several times) times
+that code too, interleaved with the current code in the same run. Nothing is
+cached between them.
 
     OPENBLAS_NUM_THREADS=1 python benchmarks/bench_roofline.py --n 50000 --m 1000,2000 \
         --baseline-src /tmp/h8_baseline/src/greedygp
@@ -130,7 +131,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--threads", default="1", help="comma-separated BLAS threads ('all')")
     parser.add_argument("--steps", default=",".join(STEPS))
     parser.add_argument("--dtype", default="float64", help="float64, float32 or both")
-    parser.add_argument("--baseline-src", type=Path, default=None)
+    parser.add_argument("--baseline-src", type=Path, action="append", default=[])
     parser.add_argument(
         "--clock",
         choices=("wall", "cpu"),
@@ -150,10 +151,11 @@ def main(argv: list[str] | None = None) -> None:
     print(machine_description())
     print(f"greedygp (current) from {Path(greedygp.__file__).parent}")
     impls: list[tuple[str, ModuleType, str]] = []
-    if args.baseline_src is not None:
-        base = load_package(args.baseline_src.resolve(), "greedygp_baseline")
-        print(f"baseline from {args.baseline_src}")
-        impls.append(("baseline", base, "float64"))
+    for index, source in enumerate(args.baseline_src):
+        label = f"base{index}" if len(args.baseline_src) > 1 else "baseline"
+        base = load_package(source.resolve(), f"greedygp_{label}")
+        print(f"{label} from {source}")
+        impls.append((label, base, "float64"))
     impls += [("current", greedygp, dt) for dt in dtypes]
 
     clock = time.perf_counter if args.clock == "wall" else time.process_time
@@ -194,9 +196,9 @@ def main(argv: list[str] | None = None) -> None:
                                 flush=True,
                             )
                         gc.collect()
-    if args.baseline_src is not None:
-        print("\nspeed-up of the current code over the baseline (same n, m, threads, step)")
-        base = {(r[0], r[1], r[2], r[5]): r[6] for r in rows if r[3] == "baseline"}
+    for label in sorted({r[3] for r in rows} - {"current"}):
+        print(f"\nspeed-up of the current code over {label} (same n, m, threads, step)")
+        base = {(r[0], r[1], r[2], r[5]): r[6] for r in rows if r[3] == label}
         for r in rows:
             key = (r[0], r[1], r[2], r[5])
             if r[3] == "current" and key in base:

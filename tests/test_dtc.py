@@ -3,9 +3,11 @@
 import numpy as np
 import pytest
 from reference import DenseDTC, exact_gp, smooth_problem
+from scipy.linalg import solve_triangular
 from scipy.optimize import approx_fprime
 
-from greedygp.dtc import DTCState, negative_log_likelihood
+from greedygp._linalg import gram_of_lower_inverse, lower_inverse, solve_lower
+from greedygp.dtc import DTCState, RankOneContraction, negative_log_likelihood
 from greedygp.kernels import Hyperparameters
 from greedygp.predictor import predict
 
@@ -164,3 +166,77 @@ def test_untracked_u2_gives_the_same_state_and_computes_u2_on_demand():
         np.testing.assert_allclose(lazy.c, tracked.c, rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(lazy.u2, tracked.u2, rtol=1e-9, atol=1e-12)
     assert_state_matches_dense(lazy, X, y)
+
+
+@pytest.mark.parametrize("kernel_name", ["matern52", "matern32"])
+@pytest.mark.parametrize("cache_bytes", [2 << 30, 0])
+def test_nll_gradient_of_other_kernels_matches_finite_differences(kernel_name, cache_bytes):
+    # K' != K: the sf2 entry contracts W with K, the length scales with K'
+    X, y = smooth_problem(60)
+    active = np.arange(0, 60, 4)
+    theta = hyp().to_vector() + np.random.default_rng(6).normal(0, 0.1, 5)
+
+    def f(t):
+        return negative_log_likelihood(
+            t, X, y, active, chunk_size=17, cache_bytes=cache_bytes, kernel_name=kernel_name
+        )
+
+    _, grad = f(theta)
+    fd = approx_fprime(theta, lambda t: f(t)[0], 1e-6)
+    np.testing.assert_allclose(grad, fd, rtol=1e-4, atol=1e-5)
+
+
+def test_nll_with_large_blocks_matches_small_chunks():
+    # m >= 256 takes the blocked lower solve in _linalg; chunk sizes must not matter
+    rng = np.random.default_rng(8)
+    X = rng.standard_normal((700, 3))
+    y = np.sin(X).sum(axis=1) + 0.1 * rng.standard_normal(700)
+    active = rng.choice(700, 300, replace=False)
+    # ell = 0.7: cond(K_I) ~ 4e7 (at ell = 2 it is 1e19, jittered, rounding-dominated)
+    theta = Hyperparameters.from_values(np.full(3, 0.7), 1.0, 0.1, 3).to_vector()
+    big = negative_log_likelihood(theta, X, y, active, chunk_size=700)
+    small = negative_log_likelihood(theta, X, y, active, chunk_size=50, cache_bytes=0)
+    np.testing.assert_allclose(big[0], small[0], rtol=1e-11)
+    np.testing.assert_allclose(big[1], small[1], rtol=1e-8, atol=1e-8)
+
+
+def test_contraction_with_whole_weights_equals_the_rank_one_form():
+    rng = np.random.default_rng(9)
+    m, c, d = 7, 11, 3
+    K = rng.random((m, c))
+    W0 = rng.standard_normal((m, c))
+    u, v = rng.standard_normal(m), rng.standard_normal(c)
+    Z = rng.standard_normal((c, d))
+    Z_I = rng.standard_normal((m, d))
+    rank_one = RankOneContraction(m, d)
+    rank_one.add(W0 * K, K, u, v, K.T @ u, Z)
+    whole = RankOneContraction(m, d)
+    whole.add_weights(W0 - np.outer(u, v), K, K, Z)
+    np.testing.assert_allclose(whole.hyper_gradient(Z_I), rank_one.hyper_gradient(Z_I))
+    ell = np.array([0.5, 1.0, 2.0])
+    np.testing.assert_allclose(
+        whole.input_gradient(Z_I, ell), rank_one.input_gradient(Z_I, ell), atol=1e-12
+    )
+    # direct: sum_ij W_ij dK_ij/dlog ell_k = sum_ij E_ij (z_ik - z_jk)^2 (SE: K' = K)
+    E = (W0 - np.outer(u, v)) * K
+    direct = [np.sum(E * (Z_I[:, None, k] - Z[None, :, k]) ** 2) for k in range(d)]
+    np.testing.assert_allclose(whole.hyper_gradient(Z_I)[:d], direct, rtol=1e-10)
+    np.testing.assert_allclose(whole.hyper_gradient(Z_I)[d], E.sum(), rtol=1e-12)
+
+
+@pytest.mark.parametrize("k, r", [(300, 200), (1000, 130), (257, 128)])
+def test_lower_solves_and_inverses_match_dense(k, r):
+    rng = np.random.default_rng(k)
+    A = rng.standard_normal((k, k))
+    L = np.linalg.cholesky(A @ A.T / k + np.eye(k))
+    B = rng.standard_normal((k, r))
+    X = solve_lower(L, B)  # k >= 256 and r >= 128: the blocked path
+    np.testing.assert_allclose(L @ X, B, atol=1e-12)
+    np.testing.assert_allclose(X, solve_triangular(L, B, lower=True), rtol=1e-10, atol=1e-12)
+    L_inv = lower_inverse(L)
+    np.testing.assert_allclose(L_inv @ L, np.eye(k), atol=1e-12)
+    np.testing.assert_array_equal(np.triu(L_inv, 1), 0.0)
+    np.testing.assert_allclose(gram_of_lower_inverse(L_inv), np.linalg.inv(L @ L.T), atol=1e-10)
+    X32 = solve_lower(L.astype(np.float32), B.astype(np.float32))
+    assert X32.dtype == np.float32
+    np.testing.assert_allclose(X32, X, rtol=1e-3, atol=1e-4)
