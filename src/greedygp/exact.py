@@ -125,8 +125,9 @@ class ExactGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         Standardize inputs and targets internally (False: the model works in the
         caller's units, which is how it is compared with scikit-learn).
     keep_factor : bool, default=True
-        Keep the n×n Cholesky factors per output, needed by ``return_std`` and
-        ``return_cov``; False keeps O(n d) per output when only the mean is wanted.
+        Keep the factors per output (two n×n arrays, module docstring), needed by
+        ``return_std`` and ``return_cov``; False keeps O(n d) per output when only
+        the mean is wanted.
     chunk_size : int, default=2048
         Rows per block when building ``K`` and test rows per block when predicting.
     random_state : int, RandomState instance, Generator or None, default=None
