@@ -28,6 +28,24 @@ def test_m_step_lowers_nll_or_keeps_hyperparameters():
     assert after2 <= before2
 
 
+def test_m_step_never_evaluates_the_same_point_twice_in_a_row(monkeypatch):
+    import greedygp.em as em
+
+    X, y = smooth_problem(120, noise=0.05)
+    active = np.arange(0, 120, 6)
+    points = []
+
+    def counted(theta, *args, **kwargs):
+        points.append(np.array(theta, dtype=float))
+        return negative_log_likelihood(theta, *args, **kwargs)
+
+    monkeypatch.setattr(em, "negative_log_likelihood", counted)
+    _, before, after, accepted = m_step(X, y, active, start(), max_iter=4, chunk_size=64)
+    assert accepted and after < before
+    np.testing.assert_array_equal(points[0], start().to_vector())
+    assert all(not np.array_equal(a, b) for a, b in zip(points, points[1:], strict=False))
+
+
 def test_m_step_on_a_row_subset_uses_only_those_rows():
     X, y = smooth_problem(150)
     active = np.arange(0, 150, 10)
