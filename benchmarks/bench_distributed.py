@@ -94,6 +94,113 @@ def block_flops(m: int, B: int, n_s: float, d: int) -> float:
     return n_s * (4.0 * m * B + 2.0 * B * B + 2.0 * (m + B) + (2 * d + 10) * B)
 
 
+def summarize_blocks(records: list[dict], n: int, d: int, workers: int) -> dict:
+    """Per-block medians, the communication share and the flop rate, from the block log.
+
+    The first block of a resumed call is left out (its shards' compute counters also
+    hold the rebuild of the checkpointed active set).
+    """
+    kept, m_before = [], []
+    previous_m, previous_busy = 0, None
+    for record in records:
+        busy = np.asarray(record["busy_cumulative"])
+        # a resumed call starts new shards, whose counters start again from zero
+        resumed = previous_busy is not None and bool(np.any(busy[:, 0] < previous_busy[:, 0]))
+        if not resumed:
+            kept.append(record)
+            m_before.append(previous_m)
+        previous_m, previous_busy = record["m"], busy
+    if not kept:
+        return {}
+    block_wall = np.array([r["block_wall_s"] for r in kept])
+    compute = np.array([max(r["shard_compute_wall_s"]) for r in kept])
+    cpu = np.array([max(r["shard_compute_cpu_s"]) for r in kept])
+    comm = block_wall - compute
+    n_s = n / workers
+    flops = sum(block_flops(m0, r["m"] - m0, n_s, d) for m0, r in zip(m_before, kept, strict=True))
+    return {
+        "blocks_measured": len(kept),
+        "m_reached": int(records[-1]["m"]),
+        "block_wall_s_median": float(np.median(block_wall)),
+        "block_compute_wall_s_median": float(np.median(compute)),
+        "block_compute_cpu_s_median": float(np.median(cpu)),
+        "block_comm_and_client_s_median": float(np.median(comm)),
+        "block_comm_fraction": float(comm.sum() / block_wall.sum()),
+        "selection_wall_s_measured_blocks": float(block_wall.sum()),
+        # flop rate per worker from the measured blocks (block_flops per shard)
+        "flop_rate_per_worker_GFLOPs_wall": flops / compute.sum() / 1e9,
+        "flop_rate_per_worker_GFLOPs_cpu": flops / max(cpu.sum(), 1e-9) / 1e9,
+    }
+
+
+def project(dist: dict, B: int, d: int, dtype: str) -> dict:
+    """The cost model of docs/distributed.md at n = 1e8 rows on 64 workers, m = 1000."""
+    # per block and shard: block_flops / the measured rate, plus three round trips of
+    # latency (measured, with the client's own m^2 B work) and the messages over the links
+    rate = dist["flop_rate_per_worker_GFLOPs_wall"] * 1e9
+    latency = dist["block_comm_and_client_s_median"] / 3
+    n_big, workers_big, m_big = 10**8, 64, 1000
+    n_s_big = n_big / workers_big
+    itemsize = 4 if dtype == "float32" else 8
+    compute_big = [block_flops(mm, B, n_s_big, d) / rate for mm in range(0, m_big, B)]
+    # per worker and block: the 4B-column pool, L_JI and Q (m x B each), V_I V_J^T back
+    bytes_per_worker = (4 * B + 3 * B) * m_big * 8 + 4 * B * d * 8
+    comm_big = 3 * latency + bytes_per_worker * workers_big / 1.25e9
+    projection = {
+        "assumptions": (
+            f"n = 1e8 on 64 workers (n_s = {n_s_big:.3g} rows each), m = {m_big}, "
+            f"B = {B}, {dtype}; each worker computes at the rate measured here "
+            f"({rate / 1e9:.2f} GFLOP/s per worker, 1 thread, wall); per block three round "
+            f"trips at the latency measured here ({latency:.3f} s each, which includes "
+            "the client's own work) plus the messages over 10 Gb/s links "
+            f"({bytes_per_worker / 1e6:.1f} MB per worker per block, all through the "
+            "one client)"
+        ),
+        "V_per_worker_GB": m_big * n_s_big * itemsize / 2**30,
+        "block_compute_s_mean": float(np.mean(compute_big)),
+        "block_comm_s": comm_big,
+        "selection_wall_s": float(np.sum(compute_big) + len(compute_big) * comm_big),
+        "selection_wall_s_16_threads_per_worker": float(
+            np.sum(compute_big) / 16 + len(compute_big) * comm_big
+        ),
+    }
+    # the same at the CPU-second rate: what an unloaded worker core would do
+    rate_cpu = dist["flop_rate_per_worker_GFLOPs_cpu"] * 1e9
+    compute_cpu = [block_flops(mm, B, n_s_big, d) / rate_cpu for mm in range(0, m_big, B)]
+    projection["at_cpu_rate"] = {
+        "rate_GFLOPs_per_worker": rate_cpu / 1e9,
+        "block_compute_s_mean": float(np.mean(compute_cpu)),
+        "selection_wall_s": float(np.sum(compute_cpu) + len(compute_cpu) * comm_big),
+        "selection_wall_s_16_threads_per_worker": float(
+            np.sum(compute_cpu) / 16 + len(compute_cpu) * comm_big
+        ),
+    }
+    return projection
+
+
+def summarize_log(args: argparse.Namespace) -> dict:
+    """``--summarize-log``: the report of a (possibly unfinished) run from its block log."""
+    with open(args.summarize_log) as handle:
+        records = [json.loads(line) for line in handle if line.strip()]
+    dist = summarize_blocks(records, args.n, args.d, args.workers)
+    report = {
+        "command": " ".join(sys.argv),
+        "from_log": args.summarize_log,
+        "finished": bool(records) and records[-1]["m"] >= args.m,
+        "n": args.n,
+        "d": args.d,
+        "m": args.m,
+        "batch_size": args.batch_size,
+        "workers": args.workers,
+        "dtype": args.dtype,
+        "distributed": dist,
+        "blocks": [{key: r[key] for key in r if key != "busy_cumulative"} for r in records],
+    }
+    if dist:
+        report["projection"] = project(dist, args.batch_size, args.d, args.dtype)
+    return report
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--n", type=int, default=200_000)
@@ -110,7 +217,24 @@ def main() -> None:
     parser.add_argument("--checkpoint", default=None, help="resume file (.npz)")
     parser.add_argument("--checkpoint-blocks", type=int, default=2)
     parser.add_argument("--out", default=None, help="write the numbers as JSON here")
+    parser.add_argument(
+        "--summarize-log", default=None, help="only summarise this block log (no run)"
+    )
+    parser.add_argument(
+        "--merge", default=None, help="with --summarize-log: keys of this report to keep"
+    )
     args = parser.parse_args()
+    if args.summarize_log:
+        report = summarize_log(args)
+        if args.merge:
+            with open(args.merge) as handle:
+                report = {**json.load(handle), **report}
+        text = json.dumps(report, indent=2)
+        print(text)
+        if args.out:
+            with open(args.out, "w") as handle:
+                handle.write(text + "\n")
+        return
 
     import dask
     import dask.array
@@ -214,25 +338,7 @@ def main() -> None:
             "peak_rss_per_worker_GB": [s.peak_memory().result() / 2**30 for s in state.shards],
             "bytes_moved_this_call": int(state.bytes_moved),
         }
-        if records:
-            block_wall = np.array([r["block_wall_s"] for r in records])
-            compute = np.array([max(r["shard_compute_wall_s"]) for r in records])
-            cpu = np.array([max(r["shard_compute_cpu_s"]) for r in records])
-            comm = block_wall - compute
-            dist.update(
-                {
-                    "block_wall_s_median": float(np.median(block_wall)),
-                    "block_compute_wall_s_median": float(np.median(compute)),
-                    "block_compute_cpu_s_median": float(np.median(cpu)),
-                    "block_comm_and_client_s_median": float(np.median(comm)),
-                    "block_comm_fraction": float(comm.sum() / block_wall.sum()),
-                }
-            )
-            # flop rate per worker from the measured blocks (m grows by B per block)
-            n_s = n / args.workers
-            flops = sum(block_flops(r["m"] - B, B, n_s, d) for r in records)
-            dist["flop_rate_per_worker_GFLOPs_wall"] = flops / compute.sum() / 1e9
-            dist["flop_rate_per_worker_GFLOPs_cpu"] = flops / max(cpu.sum(), 1e-9) / 1e9
+        dist.update(summarize_blocks(records, n, d, args.workers))
         if args.nll:
             t0 = time.perf_counter()
             state.distributed_nll(hyp.to_vector(), dtype=args.dtype)
@@ -260,45 +366,8 @@ def main() -> None:
     if args.baseline_src:
         report["single_machine_path"] = single_machine_ratio(args.baseline_src)
 
-    dist = report["distributed"]
-    if "block_compute_wall_s_median" in dist:
-        # cost model: per block and shard, block_flops / rate of compute, plus three round
-        # trips of latency, the messages over the links, and the client's m^2 B algebra
-        rate = dist["flop_rate_per_worker_GFLOPs_wall"] * 1e9
-        latency = dist["block_comm_and_client_s_median"] / 3
-        n_big, workers_big, m_big = 10**8, 64, 1000
-        n_s_big = n_big / workers_big
-        itemsize = 4 if args.dtype == "float32" else 8
-        compute_big = [block_flops(mm, B, n_s_big, d) / rate for mm in range(0, m_big, B)]
-        # per worker and block: the 4B-column pool, L_JI and Q (m x B each), V_I V_J^T back
-        bytes_per_worker = (4 * B + 3 * B) * m_big * 8 + 4 * B * d * 8
-        comm_big = 3 * latency + bytes_per_worker * workers_big / 1.25e9
-        report["projection"] = {
-            "assumptions": (
-                f"n = 1e8 on 64 workers (n_s = {n_s_big:.3g} rows each), m = {m_big}, "
-                f"B = {B}, {args.dtype}; each worker computes at the rate measured here "
-                f"({rate / 1e9:.2f} GFLOP/s per worker, 1 thread, wall); per block three round "
-                f"trips at the latency measured here ({latency:.3f} s each, which includes "
-                "the client's own work) plus the messages over 10 Gb/s links "
-                f"({bytes_per_worker / 1e6:.1f} MB per worker per block, all through the "
-                "one client)"
-            ),
-            "V_per_worker_GB": m_big * n_s_big * itemsize / 2**30,
-            "block_compute_s_mean": float(np.mean(compute_big)),
-            "block_comm_s": comm_big,
-            "selection_wall_s": float(np.sum(compute_big) + len(compute_big) * comm_big),
-            "selection_wall_s_16_threads_per_worker": float(
-                np.sum(compute_big) / 16 + len(compute_big) * comm_big
-            ),
-        }
-        # the same at the CPU-second rate: what an unloaded worker core would do
-        rate_cpu = dist["flop_rate_per_worker_GFLOPs_cpu"] * 1e9
-        compute_cpu = [block_flops(mm, B, n_s_big, d) / rate_cpu for mm in range(0, m_big, B)]
-        report["projection"]["at_cpu_rate"] = {
-            "rate_GFLOPs_per_worker": rate_cpu / 1e9,
-            "block_compute_s_mean": float(np.mean(compute_cpu)),
-            "selection_wall_s": float(np.sum(compute_cpu) + len(compute_cpu) * comm_big),
-        }
+    if "block_compute_wall_s_median" in report["distributed"]:
+        report["projection"] = project(report["distributed"], B, d, args.dtype)
     text = json.dumps(report, indent=2)
     print(text)
     if args.out:
