@@ -140,7 +140,7 @@ def test_rejects_bad_files_and_arguments(tmp_path):
         RealtimeOnlineModel.from_model(model, readers=-1)
     data = bytearray((tmp_path / "mean_only.ggp").read_bytes())
     data[70] ^= 0xFF
-    with pytest.raises(RealtimeError, match="CRC|Cholesky"):
+    with pytest.raises(RealtimeError, match="checksum mismatch"):  # the shared reader
         RealtimeOnlineModel.from_bytes(bytes(data))
 
 

@@ -22,6 +22,7 @@ ROOT = Path(__file__).resolve().parents[1]
 SOURCES = [
     str(ROOT / "csrc" / "tests" / "test_online_driver.c"),
     str(ROOT / "csrc" / "src" / "greedygp_rt_online.c"),
+    str(ROOT / "csrc" / "src" / "greedygp_rt.c"),  # the model-file reader both share
 ]
 FLAGS = ["-std=c11", "-g", "-fopenmp-simd", "-DGGRT_HAVE_OMP_SIMD=1", f"-I{ROOT / 'csrc' / 'include'}", "-Wall", "-Wextra", "-Werror"]
 VARIANTS = {

@@ -32,6 +32,7 @@
 #endif
 #include "greedygp_rt.h"
 #include "ggrt_crc32.h"
+#include "ggrt_layout.h"
 
 #include <errno.h>
 #include <math.h>
@@ -234,7 +235,8 @@ static double *arena_doubles(arena *a, uint64_t count) {
 
 /*
  * Validate the file (both passes) and, when a->base != NULL, fill the model placed at
- * the start of the arena. Returns a status; the message is in e.
+ * the start of the arena; when lay != NULL, report the file's layout there
+ * (ggrt_layout.h). Returns a status; the message is in e.
  */
 static int build_variance_factor(ggrt_output *o, double *T);
 static int compact_factor(ggrt_output *o, double *L, double *LM, uint64_t tri);
@@ -249,7 +251,8 @@ static double kernel_scale(uint32_t kernel) {
     }
 }
 
-static int parse(const unsigned char *p, size_t size, unsigned flags_in, arena *a, errsink *e) {
+static int parse(const unsigned char *p, size_t size, unsigned flags_in, arena *a, errsink *e,
+                 ggrt_layout *lay) {
     if (size < HEADER_SIZE + TRAILER_SIZE)
         return fail(e, GGRT_E_SIZE, "only %zu bytes, too short to be a greedygp model", size);
     if (memcmp(p, "GREEDYGP", 8) != 0)
@@ -279,6 +282,12 @@ static int parse(const unsigned char *p, size_t size, unsigned flags_in, arena *
     const int has_var = (int)(flags & 1u);
     const uint64_t d = d32, k = k32;
     cursor c = {p, HEADER_SIZE, (uint64_t)size - TRAILER_SIZE, e};
+    if (lay) {
+        lay->kernel = kernel;
+        lay->has_var = has_var;
+        lay->d = d;
+        lay->k = k;
+    }
 
     /* metadata and its padding to a multiple of 8 */
     uint64_t meta_padded;
@@ -294,6 +303,10 @@ static int parse(const unsigned char *p, size_t size, unsigned flags_in, arena *
     xm_at = c.pos;
     xs_at = c.pos + 8u * d;
     c.pos += 16u * d;
+    if (lay) {
+        lay->xm_at = xm_at;
+        lay->xs_at = xs_at;
+    }
     if (!all_finite(p + xm_at, 2u * d))
         return fail(e, GGRT_E_INVALID, "non-finite value in x_mean or x_scale");
     for (uint64_t i = 0; i < d; i++)
@@ -353,6 +366,8 @@ static int parse(const unsigned char *p, size_t size, unsigned flags_in, arena *
         if (has_var && !(all_finite(p + l_at, tri) && all_finite(p + lm_at, tri)))
             return fail(e, GGRT_E_INVALID, "non-finite value in output %zu Cholesky factors",
                         jj);
+        if (lay && lay->out)
+            lay->out[j] = (ggrt_layout_output){m, head_at, act_at, alpha_at, l_at, lm_at};
         const double y_mean = rdf64(p + head_at), y_scale = rdf64(p + head_at + 8u);
         if (!(y_scale > 0.0)) return fail(e, GGRT_E_INVALID, "output %zu has y_scale <= 0", jj);
         if (has_var) {
@@ -458,7 +473,7 @@ static int parse(const unsigned char *p, size_t size, unsigned flags_in, arena *
 static int load_named(const unsigned char *p, size_t size, unsigned flags, ggrt_model **out,
                       errsink *e) {
     arena measure = {NULL, 0, 0};
-    int rc = parse(p, size, flags, &measure, e);
+    int rc = parse(p, size, flags, &measure, e, NULL);
     if (rc != GGRT_OK) return rc;
     uint64_t bytes;
     if (!add_ok(measure.off, GGRT_ALIGN, &bytes) || bytes > (uint64_t)SIZE_MAX)
@@ -468,7 +483,7 @@ static int load_named(const unsigned char *p, size_t size, unsigned flags, ggrt_
                           (unsigned long long)bytes);
     uintptr_t base = ((uintptr_t)raw + (GGRT_ALIGN - 1u)) & ~(uintptr_t)(GGRT_ALIGN - 1u);
     arena fill = {(unsigned char *)base, 0, 0};
-    rc = parse(p, size, flags, &fill, e);
+    rc = parse(p, size, flags, &fill, e, NULL);
     if (rc != GGRT_OK) { /* only allocation of load-time buffers can fail here */
         free(raw);
         return rc;
@@ -575,8 +590,9 @@ static void file_close(model_file *mf) {
 }
 #endif
 
-static int load_file_checked(model_file *mf, const char *path, unsigned flags, ggrt_model **out,
-                             errsink *e) {
+/* Read the whole file into *data (malloc'ed) after the header checks above. */
+static int read_file_checked(model_file *mf, const char *path, unsigned char **data,
+                             size_t *size, errsink *e) {
     uint64_t file_size = 0;
     int rc = file_open(mf, path, &file_size, e);
     if (rc != GGRT_OK) return rc;
@@ -618,8 +634,21 @@ static int load_file_checked(model_file *mf, const char *path, unsigned flags, g
         rc = fail(e, GGRT_E_SIZE, "the file is longer than its declared %llu bytes "
                   "(written to while reading?)", (unsigned long long)total);
     } else {
-        rc = load_named(buf, (size_t)total, flags, out, e);
+        *data = buf;
+        *size = (size_t)total;
+        return GGRT_OK;
     }
+    free(buf);
+    return rc;
+}
+
+static int load_file_checked(model_file *mf, const char *path, unsigned flags, ggrt_model **out,
+                             errsink *e) {
+    unsigned char *buf = NULL;
+    size_t size = 0;
+    int rc = read_file_checked(mf, path, &buf, &size, e);
+    if (rc != GGRT_OK) return rc;
+    rc = load_named(buf, size, flags, out, e);
     free(buf);
     return rc;
 }
@@ -639,6 +668,33 @@ int ggrt_load_file_ex(const char *path, unsigned flags, ggrt_model **out, char *
     model_file mf = {-1};
 #endif
     rc = load_file_checked(&mf, path, flags, out, &e);
+    file_close(&mf);
+    return rc;
+}
+
+int ggrt_internal_read_layout(const void *data, size_t size, ggrt_layout *layout, char *err,
+                              size_t err_len) {
+    errsink e = {err, err_len, "model"};
+    if (err && err_len) err[0] = '\0';
+    if (!data || !layout) return fail(&e, GGRT_E_ARGUMENT, "data or layout is NULL");
+    arena measure = {NULL, 0, 0};
+    return parse((const unsigned char *)data, size, GGRT_LOAD_SOLVE_VARIANCE, &measure, &e,
+                 layout);
+}
+
+int ggrt_internal_read_file(const char *path, unsigned char **data, size_t *size, char *err,
+                            size_t err_len) {
+    errsink e = {err, err_len, path ? path : "model"};
+    if (err && err_len) err[0] = '\0';
+    if (!path || !data || !size) return fail(&e, GGRT_E_ARGUMENT, "NULL argument");
+    *data = NULL;
+    *size = 0;
+#if defined(_WIN32)
+    model_file mf = {NULL};
+#else
+    model_file mf = {-1};
+#endif
+    int rc = read_file_checked(&mf, path, data, size, &e);
     file_close(&mf);
     return rc;
 }

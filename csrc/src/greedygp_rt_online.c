@@ -25,6 +25,7 @@
  */
 #include "greedygp_rt_online.h"
 #include "ggrt_crc32.h"
+#include "ggrt_layout.h"
 
 #include <math.h>
 #include <stdatomic.h>
@@ -64,6 +65,7 @@ typedef struct {
 
 typedef struct {
     size_t m;
+    int kernel; /* ggrt_kernel_id: SE-ARD, Matern-5/2-ARD or Matern-3/2-ARD */
     double y_mean, y_scale, sf2, sn2;
     double *inv_ell;    /* [d] */
     double *act_by_feature; /* [d][m] active inputs / ell, one feature after another */
@@ -103,16 +105,6 @@ static int fail(int status, char *err, size_t err_len, const char *msg) {
 }
 
 /* ------------------------------------------------------------ byte reading */
-static uint64_t read_u64(const unsigned char *p) {
-    uint64_t v;
-    memcpy(&v, p, 8);
-    return v;
-}
-static uint32_t read_u32(const unsigned char *p) {
-    uint32_t v;
-    memcpy(&v, p, 4);
-    return v;
-}
 static double read_f64(const unsigned char *p) {
     double v;
     memcpy(&v, p, 8);
@@ -237,7 +229,7 @@ static void lower_matvec(const double *restrict A, size_t m, const double *restr
     }
 }
 
-/* k_i = sf2 exp(-0.5 ||z/ell - a_i/ell||^2) for standardised z [d], into kvec [m];
+/* k_i = sf2 g(||z/ell - a_i/ell||^2) for standardised z [d], into kvec [m];
  * the active inputs are stored by feature so the loop runs along the active set */
 ONLINE_HOT
 static void kernel_vector(const online_output *o, size_t d, const double *z,
@@ -252,7 +244,21 @@ static void kernel_vector(const online_output *o, size_t d, const double *z,
             kvec[i] += t * t;
         }
     }
-    for (size_t i = 0; i < m; i++) kvec[i] = o->sf2 * exp(-0.5 * kvec[i]);
+    /* profiles in r^2 as greedygp.kernels: SE exp(-r^2 / 2); Matern-5/2
+     * (1 + s + s^2 / 3) exp(-s), s = sqrt(5) r; Matern-3/2 (1 + s) exp(-s), s = sqrt(3) r */
+    if (o->kernel == GGRT_KERNEL_MATERN52_ARD) {
+        for (size_t i = 0; i < m; i++) {
+            const double s = sqrt(5.0 * kvec[i]);
+            kvec[i] = o->sf2 * (1.0 + s + s * s / 3.0) * exp(-s);
+        }
+    } else if (o->kernel == GGRT_KERNEL_MATERN32_ARD) {
+        for (size_t i = 0; i < m; i++) {
+            const double s = sqrt(3.0 * kvec[i]);
+            kvec[i] = o->sf2 * (1.0 + s) * exp(-s);
+        }
+    } else {
+        for (size_t i = 0; i < m; i++) kvec[i] = o->sf2 * exp(-0.5 * kvec[i]);
+    }
 }
 
 /* ------------------------------------------------------------ publication */
@@ -568,9 +574,6 @@ void ggrt_online_free(ggrt_online *model) {
 
 static double *alloc_doubles(size_t n) { return (double *)malloc((n ? n : 1) * sizeof(double)); }
 
-/* bytes left from offset `at` in a file of `size`, or 0 */
-static int fits(size_t at, size_t need, size_t size) { return at <= size && need <= size - at; }
-
 int ggrt_online_load_memory(const void *data, size_t size, double forgetting, size_t n_readers,
                             ggrt_online **out, char *err, size_t err_len) {
     if (out) *out = NULL;
@@ -586,31 +589,22 @@ int ggrt_online_load_memory(const void *data, size_t size, double forgetting, si
         if (first != 1)
             return fail(GGRT_E_ARGUMENT, err, err_len, "big-endian hosts are not supported");
     }
-    const unsigned char *p = (const unsigned char *)data;
-    if (size < 72) return fail(GGRT_E_SIZE, err, err_len, "file shorter than header + trailer");
-    if (memcmp(p, "GREEDYGP", 8) != 0)
-        return fail(GGRT_E_NOT_MODEL, err, err_len, "bad magic: not a greedygp model file");
-    if (read_u32(p + 8) != GGRT_FORMAT_VERSION)
-        return fail(GGRT_E_VERSION, err, err_len, "unsupported format version");
-    uint32_t flags = read_u32(p + 12);
-    if (read_u64(p + 16) != size) return fail(GGRT_E_SIZE, err, err_len, "total_size != size");
-    if (ggrt_crc32(p, size - 8) != read_u32(p + size - 8))
-        return fail(GGRT_E_CHECKSUM, err, err_len, "CRC-32 mismatch: the file is corrupted");
-    if (flags & ~1u) return fail(GGRT_E_INVALID, err, err_len, "unknown flag bits");
-    if (!(flags & 1u))
+    /* the one model-file reader (greedygp_rt.c) validates the file and says where its
+     * numbers lie: a first call for the counts, a second for the output offsets */
+    ggrt_layout lay;
+    memset(&lay, 0, sizeof lay);
+    int st = ggrt_internal_read_layout(data, size, &lay, err, err_len);
+    if (st != GGRT_OK) return st;
+    if (!lay.has_var)
         return fail(GGRT_E_NO_VARIANCE, err, err_len,
                     "online updates need the Cholesky factors (save with include_variance)");
-    if (read_u32(p + 24) != 1u) return fail(GGRT_E_INVALID, err, err_len, "unknown kernel");
-    size_t d = read_u32(p + 28), k = read_u32(p + 32);
-    uint64_t meta = read_u64(p + 40);
-    if (d < 1 || k < 1) return fail(GGRT_E_INVALID, err, err_len, "n_features, n_outputs >= 1");
-    if (d > STACK_D)
+    if (lay.kernel != GGRT_KERNEL_SE_ARD && lay.kernel != GGRT_KERNEL_MATERN52_ARD &&
+        lay.kernel != GGRT_KERNEL_MATERN32_ARD)
+        return fail(GGRT_E_INVALID, err, err_len, "unknown kernel");
+    if (lay.d > STACK_D)
         return fail(GGRT_E_INVALID, err, err_len, "online updates support at most 64 features");
-    if (meta > size) return fail(GGRT_E_SIZE, err, err_len, "metadata larger than the file");
-    size_t at = 64 + (size_t)meta;
-    at += (8 - at % 8) % 8;
-    const size_t end = size - 8;
-    if (!fits(at, 16 * d, end)) return fail(GGRT_E_SIZE, err, err_len, "truncated x_mean");
+    const unsigned char *p = (const unsigned char *)data;
+    const size_t d = (size_t)lay.d, k = (size_t)lay.k;
 
     ggrt_online *model = (ggrt_online *)calloc(1, sizeof *model);
     if (!model) return fail(GGRT_E_NOMEM, err, err_len, "out of memory");
@@ -622,51 +616,37 @@ int ggrt_online_load_memory(const void *data, size_t size, double forgetting, si
     model->x_scale = alloc_doubles(d);
     model->out = (online_output *)calloc(k, sizeof(online_output));
     model->file = (unsigned char *)malloc(size);
+    ggrt_layout_output *where = (ggrt_layout_output *)calloc(k, sizeof(ggrt_layout_output));
     int status = GGRT_OK;
     const char *msg = "";
     double *chol_m = NULL; /* load-time scratch */
-    if (!model->x_mean || !model->x_scale || !model->out || !model->file) {
+    if (!model->x_mean || !model->x_scale || !model->out || !model->file || !where) {
         status = GGRT_E_NOMEM;
         msg = "out of memory";
+        goto done;
+    }
+    lay.out = where;
+    st = ggrt_internal_read_layout(data, size, &lay, err, err_len);
+    if (st != GGRT_OK) { /* the same bytes passed a moment ago */
+        status = st;
+        msg = err && err_len ? err : "";
         goto done;
     }
     memcpy(model->file, p, size);
     model->file_size = size;
     for (size_t c = 0; c < d; c++) {
-        model->x_mean[c] = read_f64(p + at + 8 * c);
-        model->x_scale[c] = read_f64(p + at + 8 * (d + c));
-        if (!isfinite(model->x_mean[c]) || !(model->x_scale[c] > 0.0) ||
-            !isfinite(model->x_scale[c])) {
-            status = GGRT_E_INVALID;
-            msg = "x_mean/x_scale not finite or x_scale <= 0";
-            goto done;
-        }
+        model->x_mean[c] = read_f64(p + lay.xm_at + 8 * c);
+        model->x_scale[c] = read_f64(p + lay.xs_at + 8 * c);
     }
-    at += 16 * d;
     for (size_t j = 0; j < k; j++) {
         online_output *o = &model->out[j];
-        if (!fits(at, 8 * (4 + d), end)) {
-            status = GGRT_E_SIZE;
-            msg = "truncated output block";
-            goto done;
-        }
-        uint64_t m64 = read_u64(p + at);
-        if (m64 < 1 || m64 > 100000) {
-            status = GGRT_E_INVALID;
-            msg = "n_active must be in [1, 100000]";
-            goto done;
-        }
-        size_t m = (size_t)m64, tri = m * (m + 1) / 2;
+        const size_t m = (size_t)where[j].m, tri = m * (m + 1) / 2;
         o->m = m;
+        o->kernel = (int)lay.kernel;
         if (m > model->max_m) model->max_m = m;
-        o->y_mean = read_f64(p + at + 8);
-        o->y_scale = read_f64(p + at + 16);
-        size_t need = 8 * (3 + d + 2 + m * d + m + 2 * tri);
-        if (!fits(at, need, end)) {
-            status = GGRT_E_SIZE;
-            msg = "truncated output block";
-            goto done;
-        }
+        const unsigned char *head = p + where[j].head_at;
+        o->y_mean = read_f64(head);
+        o->y_scale = read_f64(head + 8);
         o->inv_ell = alloc_doubles(d);
         o->act_by_feature = alloc_doubles(m * d);
         o->chol_act = alloc_doubles(tri);
@@ -677,8 +657,10 @@ int ggrt_online_load_memory(const void *data, size_t size, double forgetting, si
         o->pins = (_Atomic unsigned *)calloc(o->n_copies, sizeof(_Atomic unsigned));
         o->writer_work = alloc_doubles(3 * m);
         o->refresh_work = alloc_doubles(m);
+        free(chol_m);
+        chol_m = alloc_doubles(tri);
         if (!o->inv_ell || !o->act_by_feature || !o->chol_act || !o->copies || !o->pins ||
-            !o->writer_work || !o->refresh_work) {
+            !o->writer_work || !o->refresh_work || !chol_m) {
             status = GGRT_E_NOMEM;
             msg = "out of memory";
             goto done;
@@ -693,63 +675,24 @@ int ggrt_online_load_memory(const void *data, size_t size, double forgetting, si
                 goto done;
             }
         }
-        const unsigned char *q = p + at + 24;
-        for (size_t c = 0; c < d; c++) o->inv_ell[c] = exp(-read_f64(q + 8 * c));
-        q += 8 * d;
-        o->sf2 = exp(read_f64(q));
-        o->sn2 = exp(read_f64(q + 8));
-        q += 16;
+        for (size_t c = 0; c < d; c++) o->inv_ell[c] = exp(-read_f64(head + 16 + 8 * c));
+        o->sf2 = exp(read_f64(head + 16 + 8 * d));
+        o->sn2 = exp(read_f64(head + 24 + 8 * d));
+        const unsigned char *act = p + where[j].act_at;
         for (size_t a = 0; a < m; a++)
             for (size_t c = 0; c < d; c++)
-                o->act_by_feature[c * m + a] = read_f64(q + 8 * (a * d + c)) * o->inv_ell[c];
-        q += 8 * m * d;
-        o->off_alpha = (size_t)(q - p);
+                o->act_by_feature[c * m + a] = read_f64(act + 8 * (a * d + c)) * o->inv_ell[c];
+        o->off_alpha = (size_t)where[j].alpha_at;
+        o->off_chol_m = (size_t)where[j].lm_at;
         /* load-time scratch: chol_m holds L_M, writer_work alpha */
         online_copy *c0 = &o->copies[0];
         double *alpha = o->writer_work;
-        free(chol_m);
-        chol_m = alloc_doubles(tri);
-        if (!chol_m) {
-            status = GGRT_E_NOMEM;
-            msg = "out of memory";
-            goto done;
-        }
-        for (size_t a = 0; a < m; a++) alpha[a] = read_f64(q + 8 * a);
-        q += 8 * m;
+        for (size_t a = 0; a < m; a++) alpha[a] = read_f64(p + o->off_alpha + 8 * a);
+        const unsigned char *l_rows = p + where[j].l_at, *lm_rows = p + where[j].lm_at;
         for (size_t i = 0; i < m; i++)
-            for (size_t c = 0; c <= i; c++)
-                o->chol_act[col_start(m, c) + (i - c)] = read_f64(q + 8 * (i * (i + 1) / 2 + c));
-        q += 8 * tri;
-        o->off_chol_m = (size_t)(q - p);
-        for (size_t i = 0; i < m; i++)
-            for (size_t c = 0; c <= i; c++)
-                chol_m[col_start(m, c) + (i - c)] = read_f64(q + 8 * (i * (i + 1) / 2 + c));
-        q += 8 * tri;
-        at = (size_t)(q - p);
-        if (!(o->y_scale > 0.0) || !isfinite(o->y_scale) || !isfinite(o->y_mean) ||
-            !(o->sf2 > 0.0) || !isfinite(o->sf2) || !(o->sn2 > 0.0) || !isfinite(o->sn2)) {
-            status = GGRT_E_INVALID;
-            msg = "invalid scale or hyperparameter";
-            goto done;
-        }
-        for (size_t i = 0; i < m; i++) {
-            if (!(o->chol_act[col_start(m, i)] > 0.0) || !(chol_m[col_start(m, i)] > 0.0)) {
-                status = GGRT_E_INVALID;
-                msg = "a Cholesky diagonal is not > 0";
-                goto done;
-            }
-        }
-        for (size_t i = 0; i < tri; i++)
-            if (!isfinite(o->chol_act[i]) || !isfinite(chol_m[i])) {
-                status = GGRT_E_INVALID;
-                msg = "non-finite Cholesky entry";
-                goto done;
-            }
-        for (size_t a = 0; a < m; a++)
-            if (!isfinite(alpha[a])) {
-                status = GGRT_E_INVALID;
-                msg = "non-finite alpha";
-                goto done;
+            for (size_t c = 0; c <= i; c++) {
+                o->chol_act[col_start(m, c) + (i - c)] = read_f64(l_rows + 8 * (i * (i + 1) / 2 + c));
+                chol_m[col_start(m, c) + (i - c)] = read_f64(lm_rows + 8 * (i * (i + 1) / 2 + c));
             }
         /* R = L L_M and b = R^T alpha (= L_M^T L^T alpha, as OnlineDTC.from_predictor) */
         memcpy(c0->chol, chol_m, tri * sizeof(double));
@@ -780,15 +723,12 @@ int ggrt_online_load_memory(const void *data, size_t size, double forgetting, si
             lower_matvec(chol_m, m, c0->b, o->r[0]);
         }
     }
-    if (at != end) {
-        status = GGRT_E_SIZE;
-        msg = "the last output block does not end at the trailer";
-        goto done;
-    }
 done:
     free(chol_m);
+    free(where);
     if (status != GGRT_OK) {
         ggrt_online_free(model);
+        if (msg == err) return status; /* the reader's message is already in err */
         return fail(status, err, err_len, msg);
     }
     *out = model;
@@ -799,33 +739,11 @@ int ggrt_online_load_file(const char *path, double forgetting, size_t n_readers,
                           ggrt_online **out, char *err, size_t err_len) {
     if (out) *out = NULL;
     if (!path || !out) return fail(GGRT_E_ARGUMENT, err, err_len, "NULL argument");
-    FILE *f = fopen(path, "rb");
-    if (!f) return fail(GGRT_E_IO, err, err_len, "cannot open the model file");
     unsigned char *buf = NULL;
-    size_t len = 0, cap = 0;
-    for (;;) {
-        if (len == cap) {
-            size_t ncap = cap ? 2 * cap : (size_t)1 << 16;
-            unsigned char *nb = (unsigned char *)realloc(buf, ncap);
-            if (!nb) {
-                free(buf);
-                fclose(f);
-                return fail(GGRT_E_NOMEM, err, err_len, "out of memory");
-            }
-            buf = nb;
-            cap = ncap;
-        }
-        size_t got = fread(buf + len, 1, cap - len, f);
-        len += got;
-        if (got == 0) break;
-    }
-    int read_error = ferror(f);
-    fclose(f);
-    if (read_error) {
-        free(buf);
-        return fail(GGRT_E_IO, err, err_len, "error reading the model file");
-    }
-    int st = ggrt_online_load_memory(buf, len, forgetting, n_readers, out, err, err_len);
+    size_t len = 0;
+    int st = ggrt_internal_read_file(path, &buf, &len, err, err_len);
+    if (st != GGRT_OK) return st;
+    st = ggrt_online_load_memory(buf, len, forgetting, n_readers, out, err, err_len);
     free(buf);
     return st;
 }
