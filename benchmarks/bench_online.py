@@ -2,8 +2,9 @@
 
 ``latency``  the C update + predict (csrc/src/greedygp_rt_online.c) per control
              step, 7 outputs, d = 21, at m = 300 and m = 1000, with and without
-             forgetting, on one thread and on one thread per output; and the Python
-             partial_fit per row, for scale.
+             forgetting, published for concurrent readers (n_readers = 1) and
+             exclusive (n_readers = 0, updated in place), on one thread and on one
+             thread per output; and the Python partial_fit per row, for scale.
 ``sarcos``   SARCOS fed row by row after a fit on the first rows: greedygp's exact
              online update (C) against I-SSGPR (benchmarks/ssgpr.py) with the same
              hyperparameters; accuracy (nMSE on the test set) and update cost.
@@ -41,7 +42,7 @@ from greedygp.model_file import ModelFileContents, OutputPredictor, write_model 
 
 ROOT = Path(__file__).resolve().parents[1]
 # the flags setup.py compiles the library with (portable: no -march=native)
-C_FLAGS = ["-std=c11", "-O3", "-ffp-contract=fast", "-fopenmp-simd"]
+C_FLAGS = ["-std=c11", "-O3", "-ffp-contract=fast", "-fopenmp-simd", "-DGGRT_HAVE_OMP_SIMD=1"]
 
 
 def build_driver(out_dir: Path, extra: list[str] | None = None) -> Path:
@@ -59,6 +60,7 @@ def build_driver(out_dir: Path, extra: list[str] | None = None) -> Path:
             str(exe),
             str(ROOT / "csrc" / "tests" / "test_online_driver.c"),
             str(ROOT / "csrc" / "src" / "greedygp_rt_online.c"),
+            str(ROOT / "csrc" / "src" / "greedygp_rt.c"),
             "-lm",
             "-lpthread",
         ],
@@ -94,9 +96,13 @@ def run_latency(args: argparse.Namespace) -> None:
         for m in args.m:
             model = tmp_path / f"m{m}.ggp"
             synthetic_model(model, m)
-            for lam, threads in [(1.0, 0), (0.999, 0), (1.0, 7), (0.999, 7)][: args.configs]:
+            # (forgetting, threads, readers): readers = 0 is the exclusive mode (in place)
+            configs = [(1.0, 0, 1), (1.0, 0, 0), (0.999, 0, 1), (0.999, 0, 0), (1.0, 7, 1),
+                       (0.999, 7, 1)]
+            for lam, threads, readers in configs[: args.configs]:
                 out = subprocess.run(
-                    [str(driver), "bench", str(model), repr(lam), str(args.n), str(threads)],
+                    [str(driver), "bench", str(model), repr(lam), str(args.n), str(threads),
+                     str(readers)],
                     check=True,
                     capture_output=True,
                     text=True,
@@ -329,7 +335,8 @@ def main() -> None:
         "--configs",
         type=int,
         default=4,
-        help="how many of: one thread, one thread with forgetting, 7 threads, 7 with forgetting",
+        help="how many of: one thread (published, then exclusive), the same with "
+        "forgetting, 7 threads, 7 threads with forgetting",
     )
     lat.add_argument("--no-python", action="store_true", help="skip the partial_fit timing")
     lat.add_argument("--out", default=None)
