@@ -81,7 +81,7 @@ def load_data(name: str, n: int, d: int, dof: int) -> tuple[np.ndarray, np.ndarr
         kind = name.split("-", 1)[1]
         loader = datasets.load_sarcos if name.startswith("sarcos") else datasets.load_barrett
         data = loader(kind)
-        X, y = data.X, data.Y[:, dof]
+        X, y = data.X_train, data.Y_train[:, dof]
         if n:
             X, y = X[:n], y[:n]
     X = (X - X.mean(0)) / X.std(0)
@@ -89,14 +89,15 @@ def load_data(name: str, n: int, d: int, dof: int) -> tuple[np.ndarray, np.ndarr
     return np.ascontiguousarray(X), np.ascontiguousarray(y)
 
 
-def one_evaluation(pkg: ModuleType, X, y, Z, dtype: str, clock) -> float:
+def one_evaluation(pkg: ModuleType, X, y, Z, dtype: str, clock) -> tuple[float, float, np.ndarray]:
+    """Seconds, NLL and the gradient ``[theta (d + 2), Z (m d)]`` of one evaluation."""
     d = X.shape[1]
     hyp = pkg.kernels.Hyperparameters.from_values(np.sqrt(d), 1.0, 0.01, d)
     extra = {} if dtype == "float64" else {"dtype": dtype}
     gc.collect()
     start = clock()
-    pkg.fitc.fitc_nll_and_grad(hyp, Z, X, y, **extra)
-    return clock() - start
+    nll, g_theta, g_Z = pkg.fitc.fitc_nll_and_grad(hyp, Z, X, y, **extra)
+    return clock() - start, float(nll), np.concatenate([g_theta, np.ravel(g_Z)])
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -140,21 +141,27 @@ def main(argv: list[str] | None = None) -> None:
           f"{rates['float32']:.1f} fp32")
     print(
         f"\n{'m':>5} {'code':>10} {'dtype':>8} {'s/eval':>8} {'GFLOP/s':>8} "
-        f"{'vs 3nm2':>8} {'vs 6nm2':>8} {'proj. h':>8}"
+        f"{'vs 3nm2':>8} {'vs 6nm2':>8} {'proj. h':>8} {'NLL':>14} {'grad dev':>9}"
     )
     rng = np.random.default_rng(1)
     for m in ms:
         Z = X[np.sort(rng.choice(n, size=m, replace=False))]
         times: dict[tuple[str, str], float] = {}
-        for label, pkg, dt in impls:
-            sec = min(one_evaluation(pkg, X, y, Z, dt, clock) for _ in range(args.repeats))
+        reference: np.ndarray | None = None
+        for label, pkg, dt in sorted(impls, key=lambda i: (i[0], i[2]) != ("current", "float64")):
+            runs = [one_evaluation(pkg, X, y, Z, dt, clock) for _ in range(args.repeats)]
+            sec, nll, grad = min(runs, key=lambda r: r[0])
+            if reference is None:
+                reference = grad  # current float64 runs first
+            # max |g - g_ref| / max |g_ref| against the current float64 gradient
+            deviation = float(np.max(np.abs(grad - reference)) / np.max(np.abs(reference)))
             times[(label, dt)] = sec
             rate = rates[dt] * 1e9
             bound3, count6 = 3.0 * n * m * m, 6.0 * n * m * m
             print(
                 f"{m:>5} {label:>10} {dt:>8} {sec:8.2f} {count6 / sec / 1e9:8.1f} "
                 f"{sec / (bound3 / rate):8.2f} {sec / (count6 / rate):8.2f} "
-                f"{args.steps * sec / 3600:8.2f}",
+                f"{args.steps * sec / 3600:8.2f} {nll:14.6f} {deviation:9.1e}",
                 flush=True,
             )
         ref = times.get(("current", "float64"))
@@ -165,7 +172,10 @@ def main(argv: list[str] | None = None) -> None:
                 print(f"  m={m}: speed-up of current {dt} over current float64: {ref / sec:.2f}x")
             else:
                 print(f"  m={m}: speed-up of current float64 over {label}: {sec / ref:.2f}x")
-    print("  (GFLOP/s on the 6 n m^2 count; proj. h = --steps evaluations, one DoF)")
+    print(
+        "  (GFLOP/s on the 6 n m^2 count; proj. h = --steps evaluations, one DoF; grad dev ="
+        " max |g - g_current64| / max |g_current64|)"
+    )
 
     if args.fit_steps:
         m = ms[0]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 from reference_fitc import exact_gp_dense, fitc_nll_dense, fitc_predict_dense
@@ -283,8 +285,11 @@ def _smooth(n, seed):
 def test_float32_fit_matches_float64_fit():
     X, y = _smooth(300, 13)
     Xt, yt = _smooth(200, 14)
-    f64 = FITCRegressor(n_active=20, n_steps=30, random_state=0).fit(X, y)
-    f32 = FITCRegressor(n_active=20, n_steps=30, random_state=0, dtype="float32").fit(X, y)
+    f64 = FITCRegressor(n_active=10, n_steps=30, random_state=0).fit(X, y)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # every evaluation in float32
+        f32 = FITCRegressor(n_active=10, n_steps=30, random_state=0, dtype="float32")
+        f32.fit(X, y)
     # the first evaluation (at the common start) agrees to float32 accuracy and is
     # counted once; the final model conditions on all rows in float64
     assert f32.nll_trace_[0][0] == pytest.approx(f64.nll_trace_[0][0], rel=1e3 * EPS32)
@@ -298,16 +303,16 @@ def test_float32_fit_matches_float64_fit():
 def test_float32_failure_at_the_start_falls_back_to_float64(monkeypatch):
     import greedygp.fitc as fitc_module
 
-    original = fitc_module.fitc_nll_and_grad
+    original = fitc_module._nll_and_grad
 
-    def failing_in_float32(*args, dtype=None, **kwargs):
-        if dtype == "float32":
+    def failing_in_float32(hyp, Z, X, y, chunk_size, work, cache_bytes):
+        if work == np.float32:
             raise np.linalg.LinAlgError("not positive definite in float32")
-        return original(*args, dtype=dtype, **kwargs)
+        return original(hyp, Z, X, y, chunk_size, work, cache_bytes)
 
     X, y = _smooth(120, 15)
     f64 = FITCRegressor(n_active=10, n_steps=8, random_state=0).fit(X, y)
-    monkeypatch.setattr(fitc_module, "fitc_nll_and_grad", failing_in_float32)
+    monkeypatch.setattr(fitc_module, "_nll_and_grad", failing_in_float32)
     with pytest.warns(RuntimeWarning, match="optimized in float64"):
         f32 = FITCRegressor(n_active=10, n_steps=8, random_state=0, dtype="float32").fit(X, y)
     np.testing.assert_array_equal(f32.predict(X), f64.predict(X))
@@ -334,3 +339,25 @@ def test_n_jobs_gives_the_results_of_one_job():
     assert not np.array_equal(one.predictors_[0].active_inputs, one.predictors_[1].active_inputs)
     with pytest.raises(ValueError, match="n_jobs"):
         FITCRegressor(n_jobs=0, **kwargs).fit(X, Y)
+
+
+def test_float32_runs_in_float64_where_k_mm_is_ill_conditioned():
+    # two pseudo-inputs 1e-3 length scales apart: the smallest pivot of K_mm is ~1e-6 sf2,
+    # so eps32 sf2 / p_min ~ 0.1 exceeds FLOAT32_MAX_AMPLIFICATION
+    X, y, Z, hyp = _problem(n=60, m=6, d=2, seed=17)
+    Z[1] = Z[0] + 1e-3 * hyp.lengthscale
+    nll64, t64, z64 = fitc_nll_and_grad(hyp, Z, X, y)
+    with pytest.warns(RuntimeWarning, match="ran in float64 instead of float32"):
+        nll32, t32, z32 = fitc_nll_and_grad(hyp, Z, X, y, dtype="float32")
+    assert nll32 == nll64
+    np.testing.assert_array_equal(t32, t64)
+    np.testing.assert_array_equal(z32, z64)
+    with pytest.warns(RuntimeWarning, match="ran in float64"):
+        assert fitc_nll(hyp, Z, X, y, dtype="float32") == fitc_nll(hyp, Z, X, y)
+    # well separated pseudo-inputs stay in float32 (and differ from float64 in rounding)
+    Z[1] = Z[0] + 2.0 * hyp.lengthscale
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        nll32 = fitc_nll(hyp, Z, X, y, dtype="float32")
+    assert nll32 != fitc_nll(hyp, Z, X, y)
+    assert nll32 == pytest.approx(fitc_nll(hyp, Z, X, y), rel=1e3 * EPS32)

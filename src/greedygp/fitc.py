@@ -82,7 +82,13 @@ from sklearn.base import BaseEstimator, RegressorMixin, _fit_context
 from sklearn.utils._param_validation import Interval, StrOptions
 
 from . import _gpr
-from ._linalg import jittered_cholesky, solve_lower, solve_upper_from_lower, working_dtype
+from ._linalg import (
+    jittered_cholesky,
+    solve_lower,
+    solve_upper_from_lower,
+    tolerances,
+    working_dtype,
+)
 from ._optimize import LOG_2PI, guarded, hyperparameter_bounds, minimize_lbfgsb
 from ._parallel import ThreadPlan, map_outputs, output_generators
 from .base import (
@@ -92,6 +98,7 @@ from .base import (
     random_seed,
     register,
 )
+from .dtc import RankOneContraction
 from .em import Progress
 from .kernels import KERNELS, Hyperparameters
 from .predictor import OutputPredictor
@@ -103,6 +110,12 @@ KMM_JITTER = 1e-8
 
 #: largest K_mn and V (m×n each, working dtype) kept between the two passes, in bytes
 _CACHE_BYTES = 2 << 30
+
+#: float32 is used only while ``eps32 sf2 / p_min <= FLOAT32_MAX_AMPLIFICATION``, with
+#: ``p_min = min diag(L)^2`` the smallest Cholesky pivot of ``K_mm``: the float32 error
+#: of the gradient grows as that ratio (both solves with ``L`` amplify it; measured on
+#: SARCOS in docs/benchmarks.md, "FITC"), and above it the evaluation runs in float64
+FLOAT32_MAX_AMPLIFICATION = 1e-3
 
 
 def _chunks(n: int, chunk_size: int):
@@ -123,6 +136,7 @@ class _Pass1:
     yLy: float  # y^T Λ^-1 y = ||y~||^2
     # per chunk (K_c, K'_c, V~_c); K'_c is K_c itself when the kernel's K' = K (SE)
     cache: list[tuple[np.ndarray, np.ndarray, np.ndarray]] | None
+    work: np.dtype  # the dtype the n-sized products ran in
     K_mm: np.ndarray  # K(Z, Z) without jitter       [m, m]
     Kp_mm: np.ndarray  # K'(Z, Z) (K_mm itself for SE)  [m, m]
     Z_scaled: np.ndarray  # Z / ell in the working dtype  [m, d]
@@ -134,7 +148,7 @@ def _first_pass(
     X: np.ndarray,
     y: np.ndarray,
     chunk_size: int,
-    keep: bool,
+    cache_bytes: int,
     work: np.dtype,
 ) -> _Pass1:
     kern = hyp.kernel()
@@ -143,6 +157,10 @@ def _first_pass(
     # L = chol(K_mm + j sf2 I): the fixed jitter is part of the model
     K_mm, Kp_mm = kern.evaluate_with_derivative(Z, Z)
     L, _ = jittered_cholesky(K_mm + (KMM_JITTER * sf2) * np.eye(m))
+    work = _usable_dtype(work, L, sf2)
+    # K_mn (and K'_mn unless it is K_mn) and V~ kept for the gradient pass if they fit
+    per_chunk_arrays = 2 if kern.derivative_is_kernel else 3
+    keep = 0 < per_chunk_arrays * m * n * work.itemsize <= cache_bytes
     L_work = L.astype(work)
     Z_scaled = kern.scale(Z).astype(work)
     A = np.zeros((m, m))
@@ -173,7 +191,24 @@ def _first_pass(
     L_A, _ = jittered_cholesky(A)
     beta = solve_lower(L_A, r)
     yLy = float(np.sum(y64 * y64 / lam))
-    return _Pass1(L, L_A, A, r, beta, lam, yLy, cache, K_mm, Kp_mm, Z_scaled)
+    return _Pass1(L, L_A, A, r, beta, lam, yLy, cache, work, K_mm, Kp_mm, Z_scaled)
+
+
+def _usable_dtype(work: np.dtype, L: np.ndarray, sf2: float) -> np.dtype:
+    """``work``, or float64 where ``K_mm``'s factor ``L`` [m, m] is too ill-conditioned for it."""
+    if work == np.float64:
+        return work
+    amplification = tolerances(work).eps * sf2 / float(np.min(np.diag(L)) ** 2)
+    return work if amplification <= FLOAT32_MAX_AMPLIFICATION else np.dtype(np.float64)
+
+
+def _warn_ran_in_float64(requested: np.dtype, what: str, stacklevel: int) -> None:
+    warnings.warn(
+        f"{what} ran in float64 instead of {requested.name}: K_mm is too ill-conditioned "
+        f"(eps sf2 / smallest Cholesky pivot above {FLOAT32_MAX_AMPLIFICATION})",
+        RuntimeWarning,
+        stacklevel=stacklevel + 1,
+    )
 
 
 def _inverse_from_cholesky(L: np.ndarray) -> np.ndarray:
@@ -249,14 +284,19 @@ def fitc_nll(
         Rows of ``X`` processed at a time.
     dtype : {"float64", "float32"} or None
         Precision of the n-sized products (default float64); m x m matrices,
-        factorisations and sums over rows stay float64.
+        factorisations and sums over rows stay float64. float32 runs only while
+        ``eps32 sf2 / p_min <= FLOAT32_MAX_AMPLIFICATION`` (``p_min``: the smallest
+        Cholesky pivot of ``K_mm``); otherwise float64, with a ``RuntimeWarning``.
 
     Returns
     -------
     float
     """
     _check_problem(Z, X, y)
-    p = _first_pass(hyp, Z, X, y, chunk_size, False, working_dtype(dtype))
+    work = working_dtype(dtype)
+    p = _first_pass(hyp, Z, X, y, chunk_size, 0, work)
+    if p.work != work:
+        _warn_ran_in_float64(work, "the FITC NLL", stacklevel=2)
     return _nll_from_pass(p, X.shape[0])
 
 
@@ -303,7 +343,10 @@ def fitc_nll_and_grad(
         Rows of ``X`` processed at a time.
     dtype : {"float64", "float32"} or None
         Precision of the n-sized products (default float64); m x m matrices, their
-        factorisations and every sum over rows stay float64.
+        factorisations and every sum over rows stay float64. float32 runs only while
+        ``eps32 sf2 / p_min <= FLOAT32_MAX_AMPLIFICATION`` (``p_min``: the smallest
+        Cholesky pivot of ``K_mm``), the regime where the gradient keeps about three
+        digits; otherwise the evaluation runs in float64, with a ``RuntimeWarning``.
     cache_bytes : int
         Keep ``K_mn`` (and ``K'_mn`` unless it is ``K_mn``) and ``V~`` between the
         passes if they fit in this many bytes.
@@ -318,12 +361,27 @@ def fitc_nll_and_grad(
     """
     _check_problem(Z, X, y)
     work = working_dtype(dtype)
+    nll, grad_theta, grad_Z, used = _nll_and_grad(hyp, Z, X, y, chunk_size, work, cache_bytes)
+    if used != work:
+        _warn_ran_in_float64(work, "the FITC NLL and gradient", stacklevel=2)
+    return nll, grad_theta, grad_Z
+
+
+def _nll_and_grad(
+    hyp: Hyperparameters,
+    Z: np.ndarray,
+    X: np.ndarray,
+    y: np.ndarray,
+    chunk_size: int,
+    work: np.dtype,
+    cache_bytes: int,
+) -> tuple[float, np.ndarray, np.ndarray, np.dtype]:
+    """:func:`fitc_nll_and_grad` and the dtype its n-sized products ran in."""
     kern = hyp.kernel()
     sf2, sn2 = hyp.signal_var, hyp.noise_var
     m, n, d = Z.shape[0], X.shape[0], X.shape[1]
-    per_chunk_arrays = 2 if kern.derivative_is_kernel else 3
-    keep = per_chunk_arrays * m * n * work.itemsize <= cache_bytes
-    p = _first_pass(hyp, Z, X, y, chunk_size, keep, work)
+    p = _first_pass(hyp, Z, X, y, chunk_size, cache_bytes, work)
+    work = p.work
     nll = _nll_from_pass(p, n)
     y64 = np.asarray(y, dtype=np.float64)
 
@@ -340,20 +398,18 @@ def fitc_nll_and_grad(
     b_work = b.astype(work)
     B_alpha = solve_upper_from_lower(p.L, b)
 
-    g_kern = np.zeros(d + 1)
-    g_Z = np.zeros((m, d))
+    sums = RankOneContraction(m, d)  # Σ W_mn dK_mn, through E' = W * K'
     T_sum = np.zeros((m, m))  # Σ_j t_j V~_j V~_j^T
     sum_w = 0.0
     for ci, sl in enumerate(_chunks(n, chunk_size)):
         lam_c = p.lam[sl]
         s_c = 1.0 / np.sqrt(lam_c)
+        Z_c = _scaled(kern, X[sl], work)
         if p.cache is not None:
             K_c, Kp_c, Vt_c = p.cache[ci]
             p.cache[ci] = None  # type: ignore[call-overload]
         else:
-            K_c, Kp_c = kern.evaluate_scaled_with_derivative(
-                p.Z_scaled, _scaled(kern, X[sl], work)
-            )
+            K_c, Kp_c = kern.evaluate_scaled_with_derivative(p.Z_scaled, Z_c)
             Vt_c = solve_lower(L_work, K_c)
             Vt_c *= s_c.astype(work)
         # α~_c = y~_c - V~_c^T γ (α = Λ^-1/2 α~)
@@ -376,17 +432,14 @@ def fitc_nll_and_grad(
         H_c *= s_c.astype(work)
         W_c = solve_upper_from_lower(L_work, H_c)
         del H_c, Vt_c
-        # Σ W_mn dK_mn through the kernel's contractions (E = W * K, E' = W * K')
-        X_c = np.asarray(X[sl], dtype=np.float64)
-        E_c, Ep_c = kern.weighted(W_c, K_c, Kp_c)
+        sums.add_weights(W_c, K_c, Kp_c, Z_c)
         del W_c, K_c, Kp_c
-        g_kern += kern.contract_hyper_gradient(E_c, Z, X_c, Ep_c)
-        g_Z += kern.contract_input_gradient(Ep_c, Z, X_c)
-        del E_c, Ep_c
+    Z_I = kern.scale(np.asarray(Z, dtype=np.float64))
+    g_kern = sums.hyper_gradient(Z_I)
+    g_Z = sums.input_gradient(Z_I, kern.lengthscale)
 
     # W_mm = -½ (L^-T S L^-1 - (Bα)(Bα)^T) with S = I - A^-1 - Σ w_j V_j V_j^T
     #      = 2 I - A - A^-1 + Σ t_j V~_j V~_j^T
-    T_sum = np.tril(T_sum) + np.tril(T_sum, -1).T  # a SYRK may fill one triangle only
     S = 2.0 * eye - p.A - A_inv + T_sum
     W_mm = -0.5 * (_inverse_transpose_congruence(p.L, S) - np.outer(B_alpha, B_alpha))
     E_mm, Ep_mm = kern.weighted(W_mm, p.K_mm, p.Kp_mm)
@@ -398,7 +451,7 @@ def fitc_nll_and_grad(
     # ½ Σ_j w_j (dK_jj + dsn2): dK_jj/dlog sf2 = sf2, dsn2/dlog sn2 = sn2
     g_kern[d] += 0.5 * sf2 * sum_w
     g_noise = 0.5 * sn2 * sum_w
-    return nll, np.concatenate([g_kern, [g_noise]]), g_Z
+    return nll, np.concatenate([g_kern, [g_noise]]), g_Z, work
 
 
 @dataclass
@@ -449,7 +502,7 @@ def fitc_fit_state(
 ) -> FITCState:
     """Prediction state for fixed ``hyp`` and pseudo-inputs ``Z`` (one pass over X)."""
     _check_problem(Z, X, y)
-    p = _first_pass(hyp, Z, X, y, chunk_size, False, np.dtype(np.float64))
+    p = _first_pass(hyp, Z, X, y, chunk_size, 0, np.dtype(np.float64))
     # a = L^-T γ = L^-T L_A^-T β
     alpha = solve_upper_from_lower(p.L, solve_upper_from_lower(p.L_A, p.beta))
     return FITCState(hyp, Z.copy(), alpha, p.L, p.L_A, _nll_from_pass(p, X.shape[0]))
@@ -495,10 +548,22 @@ def _optimize_one(
         return hyp, Z
 
     def fun(v: np.ndarray) -> tuple[float, np.ndarray]:
+        nonlocal precision
         hyp, Z = unpack(v)
         # a degenerate trial point raises LinAlgError; minimize_lbfgsb's guard turns
         # it into (inf, 0) so that the line search backs off
-        nll, g_t, g_Z = fitc_nll_and_grad(hyp, Z, X, y, chunk_size=chunk_size, dtype=precision)
+        nll, g_t, g_Z, used = _nll_and_grad(
+            hyp, Z, X, y, chunk_size, np.dtype(precision), _CACHE_BYTES
+        )
+        if used.name != precision:
+            # K_mm became too ill-conditioned for float32: the remaining evaluations
+            # of this output run in float64 too, so that the objective stays one function
+            _warn_ran_in_float64(
+                np.dtype(precision),
+                f"output {output}'s FITC optimisation from evaluation {len(trace) + 1} on",
+                stacklevel=2,
+            )
+            precision = used.name
         trace.append(nll)
         if callback is not None:
             callback({"output": output, "evaluation": len(trace), "nll": nll})
@@ -586,7 +651,11 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
     dtype : {"float64", "float32"}, default="float64"
         Precision of the n-sized products in the optimizer's NLL and gradient
         (:func:`fitc_nll_and_grad`); the final model conditions on all rows in
-        float64.
+        float64. An output whose ``K_mm`` is, or becomes, too ill-conditioned for
+        float32 (many or close pseudo-inputs, long length scales: the paper's
+        m = 2000 on SARCOS) is optimized in float64 from that evaluation on, with a
+        ``RuntimeWarning``; so is one whose float32 NLL fails at the start
+        (docs/benchmarks.md, "FITC").
     prior_mean : callable or None, default=None
         A function ``X (n, d) -> y (n,) or (n, k)`` in the caller's units; the GP
         models the residual ``y - prior_mean(X)`` and prediction adds it back (as
