@@ -29,6 +29,7 @@ import gc
 import importlib.util
 import sys
 import time
+import warnings
 from pathlib import Path
 from types import ModuleType
 
@@ -117,6 +118,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--steps", type=int, default=650, help="evaluations to project")
     parser.add_argument("--fit-steps", type=int, default=0, help="also time a whole fit")
     parser.add_argument("--clock", choices=("wall", "cpu"), default="cpu")
+    parser.add_argument(
+        "--float32-unguarded",
+        action="store_true",
+        help="also time float32 with its conditioning guard off (FLOAT32_MAX_AMPLIFICATION)",
+    )
     args = parser.parse_args(argv)
     if args.data == "synthetic" and not args.n:
         args.n = 13922
@@ -131,6 +137,8 @@ def main(argv: list[str] | None = None) -> None:
         print(f"baseline{i} from {src}")
         impls.append((f"baseline{i}", pkg, "float64"))
     impls += [("current", greedygp, dt) for dt in dtypes]
+    if args.float32_unguarded:
+        impls.append(("unguarded", greedygp, "float32"))
     X, y = load_data(args.data, args.n, args.d, args.dof)
     n, d = X.shape
     print(f"data: {args.data} (dof {args.dof}), n = {n}, d = {d}; clock: {args.clock}")
@@ -149,7 +157,15 @@ def main(argv: list[str] | None = None) -> None:
         times: dict[tuple[str, str], float] = {}
         reference: np.ndarray | None = None
         for label, pkg, dt in sorted(impls, key=lambda i: (i[0], i[2]) != ("current", "float64")):
-            runs = [one_evaluation(pkg, X, y, Z, dt, clock) for _ in range(args.repeats)]
+            guard = greedygp.fitc.FLOAT32_MAX_AMPLIFICATION
+            if label == "unguarded":
+                greedygp.fitc.FLOAT32_MAX_AMPLIFICATION = np.inf
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always", RuntimeWarning)
+                runs = [one_evaluation(pkg, X, y, Z, dt, clock) for _ in range(args.repeats)]
+            greedygp.fitc.FLOAT32_MAX_AMPLIFICATION = guard
+            for w in caught:
+                print(f"  ({label} {dt}: {w.message})")
             sec, nll, grad = min(runs, key=lambda r: r[0])
             if reference is None:
                 reference = grad  # current float64 runs first
@@ -168,8 +184,8 @@ def main(argv: list[str] | None = None) -> None:
         for (label, dt), sec in times.items():
             if ref is None or (label, dt) == ("current", "float64"):
                 continue
-            if label == "current":
-                print(f"  m={m}: speed-up of current {dt} over current float64: {ref / sec:.2f}x")
+            if label in ("current", "unguarded"):
+                print(f"  m={m}: speed-up of {label} {dt} over current float64: {ref / sec:.2f}x")
             else:
                 print(f"  m={m}: speed-up of current float64 over {label}: {sec / ref:.2f}x")
     print(
@@ -184,12 +200,16 @@ def main(argv: list[str] | None = None) -> None:
         for dt in dtypes:
             gc.collect()
             est = FITCRegressor(n_active=m, n_steps=args.fit_steps, dtype=dt, random_state=0)
-            start = clock()
-            est.fit(X, y)
-            fit_times[dt] = clock() - start
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always", RuntimeWarning)
+                start = clock()
+                est.fit(X, y)
+                fit_times[dt] = clock() - start
+            for w in caught:
+                print(f"  ({dt} fit: {w.message})")
             print(
                 f"  {dt}: {fit_times[dt]:.1f} s, {est.n_iter_[0]} evaluations, "
-                f"final NLL {est._nll[0]:.6g}",
+                f"best NLL {min(est.nll_trace_[0]):.6g}",
                 flush=True,
             )
         if len(fit_times) == 2:
