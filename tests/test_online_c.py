@@ -24,7 +24,16 @@ SOURCES = [
     str(ROOT / "csrc" / "src" / "greedygp_rt_online.c"),
     str(ROOT / "csrc" / "src" / "greedygp_rt.c"),  # the model-file reader both share
 ]
-FLAGS = ["-std=c11", "-g", "-fopenmp-simd", "-DGGRT_HAVE_OMP_SIMD=1", f"-I{ROOT / 'csrc' / 'include'}", "-Wall", "-Wextra", "-Werror"]
+FLAGS = [
+    "-std=c11",
+    "-g",
+    "-fopenmp-simd",
+    "-DGGRT_HAVE_OMP_SIMD=1",
+    f"-I{ROOT / 'csrc' / 'include'}",
+    "-Wall",
+    "-Wextra",
+    "-Werror",
+]
 VARIANTS = {
     "plain": ["-O2"],
     "wrap": [
