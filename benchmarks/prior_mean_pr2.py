@@ -24,8 +24,6 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import os
-import platform
 import subprocess
 import time
 from pathlib import Path
@@ -37,6 +35,7 @@ from examples.pr2.arm import build_arm, nominal_arm
 from examples.pr2.collect import collect
 from examples.pr2.learn import nominal_predict
 from examples.pr2.sensing import SensingModel
+from greedygp._machine import machine_info
 from greedygp.datasets import nmse
 
 
@@ -109,9 +108,7 @@ def main(argv: list[str] | None = None) -> int:
                              "mean": float(np.mean(scores))})
 
     print(json.dumps({
-        "machine": f"{platform.machine()} {os.cpu_count()} cores, {platform.platform()}",
-        "python": platform.python_version(), "numpy": np.__version__,
-        "greedygp": greedygp.__version__, "commit": _commit(),
+        "machine": machine_info(("numpy", "scipy", "mujoco", "greedygp")), "commit": _commit(),
         "config": vars(args) | {"out": str(args.out)},
         "collect_s": round(collect_s, 1), "fit_s": {k: round(v, 1) for k, v in fit_s.items()},
         "n_active_": {k: m.n_active_.tolist() for k, m in models.items()},
