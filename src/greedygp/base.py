@@ -23,11 +23,12 @@ from sklearn.utils.validation import check_is_fitted, validate_data
 
 from . import _gpr
 from ._version import __version__
-from .kernels import Hyperparameters
+from .kernels import KERNELS, Hyperparameters
 from .model_file import ModelFileContents, read_model, write_model
 from .predictor import OutputPredictor, predict, predictive_covariance
 
 __all__ = [
+    "COMMON_PARAMETER_CONSTRAINTS",
     "DEPRECATED",
     "GPPredictorMixin",
     "check_integer_params",
@@ -84,6 +85,17 @@ def check_integer_params(
 DEPRECATED = "deprecated"
 #: its ``_parameter_constraints`` entry, added to the new name's constraints
 DEPRECATED_CONSTRAINT = Hidden(StrOptions({DEPRECATED}))
+#: the ``_parameter_constraints`` every GP estimator shares (its own are added to them)
+COMMON_PARAMETER_CONSTRAINTS: dict[str, Any] = {
+    "lengthscale": "no_validation",  # checked with the data's scales
+    "signal_var": "no_validation",
+    "noise_var": "no_validation",
+    "kernel": [StrOptions(set(KERNELS))],
+    "random_state": ["random_state", np.random.Generator],
+    "callback": [callable, None],
+    "prior_mean": [callable, None],
+    "verbose": ["verbose"],
+}
 
 
 def random_generator(random_state: Any) -> np.random.Generator:

@@ -26,6 +26,7 @@ from threadpoolctl import threadpool_limits
 from . import _gpr
 from ._parallel import ThreadPlan, map_outputs, output_generators, worker_count
 from .base import (
+    COMMON_PARAMETER_CONSTRAINTS,
     DEPRECATED,
     DEPRECATED_CONSTRAINT,
     GPPredictorMixin,
@@ -35,7 +36,7 @@ from .base import (
 from .criteria import CRITERIA, Selector
 from .dtc import negative_log_likelihood
 from .em import Progress, fit_dtc
-from .kernels import KERNELS, Hyperparameters
+from .kernels import Hyperparameters
 from .model_file import ModelFileContents, SharedSection, write_model
 from .multi_output import SHARED_CRITERIA, SharedHyperparameters, fit_shared
 from .online import (
@@ -235,6 +236,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
     """
 
     _parameter_constraints: dict = {
+        **COMMON_PARAMETER_CONSTRAINTS,
         "n_active": [Interval(Integral, 1, None, closed="left")],
         "criterion": [StrOptions(set(CRITERIA))],
         "batch_size": [Interval(Integral, 1, None, closed="left")],
@@ -242,10 +244,6 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         "em_schedule": [StrOptions({"incremental", "restart"})],
         "m_step_iter": [Interval(Integral, 1, None, closed="left")],
         "optimize_max_samples": [Interval(Integral, 1, None, closed="left"), None],
-        "lengthscale": "no_validation",  # checked with the data's scales
-        "signal_var": "no_validation",
-        "noise_var": "no_validation",
-        "kernel": [StrOptions(set(KERNELS))],
         "n_candidates": [Interval(Integral, 1, None, closed="left")],
         "min_novelty": [Interval(Real, 0, 1, closed="both")],
         "chunk_size": [Interval(Integral, 1, None, closed="left")],
@@ -253,10 +251,6 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         "n_jobs": [Integral, None],  # range checked by worker_count
         "dtype": [StrOptions({"float64", "float32"})],
         "multi_output": [StrOptions({"independent", "shared"})],
-        "random_state": ["random_state", np.random.Generator],
-        "callback": [callable, None],
-        "prior_mean": [callable, None],
-        "verbose": ["verbose"],
         "forgetting": [Interval(Real, 0, 1, closed="right")],
         "max_active": [Interval(Integral, 1, None, closed="left"), None],
         "growth_error": [Interval(Real, 0, None, closed="left")],

@@ -49,6 +49,7 @@ from . import _gpr
 from ._linalg import jittered_cholesky, solve_lower, solve_upper_from_lower
 from ._optimize import LOG_2PI, hyperparameter_bounds, minimize_lbfgsb
 from .base import (
+    COMMON_PARAMETER_CONSTRAINTS,
     DEPRECATED,
     DEPRECATED_CONSTRAINT,
     GPPredictorMixin,
@@ -56,7 +57,7 @@ from .base import (
     register,
 )
 from .em import Progress
-from .kernels import KERNELS, Hyperparameters
+from .kernels import Hyperparameters
 from .predictor import OutputPredictor
 
 __all__ = ["ExactGPRegressor", "exact_nll_and_grad"]
@@ -197,20 +198,13 @@ class ExactGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
     """
 
     _parameter_constraints: dict = {
+        **COMMON_PARAMETER_CONSTRAINTS,
         "optimize_max_samples": [Interval(Integral, 1, None, closed="left"), None],
         "optimizer": [StrOptions({"lbfgs"}), None],
         "max_iter": [Interval(Integral, 0, None, closed="left")],
-        "lengthscale": "no_validation",  # checked with the data's scales
-        "signal_var": "no_validation",
-        "noise_var": "no_validation",
-        "kernel": [StrOptions(set(KERNELS))],
         "standardize": ["boolean"],
         "keep_factor": ["boolean"],
         "chunk_size": [Interval(Integral, 1, None, closed="left")],
-        "random_state": ["random_state", np.random.Generator],
-        "callback": [callable, None],
-        "prior_mean": [callable, None],
-        "verbose": ["verbose"],
         "n_subset": [Interval(Integral, 1, None, closed="left"), DEPRECATED_CONSTRAINT],
         "block_size": [Interval(Integral, 1, None, closed="left"), DEPRECATED_CONSTRAINT],
     }

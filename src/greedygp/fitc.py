@@ -92,6 +92,7 @@ from ._linalg import (
 from ._optimize import LOG_2PI, guarded, hyperparameter_bounds, minimize_lbfgsb
 from ._parallel import ThreadPlan, map_outputs, output_generators
 from .base import (
+    COMMON_PARAMETER_CONSTRAINTS,
     DEPRECATED,
     DEPRECATED_CONSTRAINT,
     GPPredictorMixin,
@@ -100,7 +101,7 @@ from .base import (
 )
 from .dtc import RankOneContraction
 from .em import Progress
-from .kernels import KERNELS, Hyperparameters
+from .kernels import Hyperparameters
 from .predictor import OutputPredictor
 
 __all__ = ["FITCRegressor", "FITCState", "fitc_fit_state", "fitc_nll", "fitc_nll_and_grad"]
@@ -723,20 +724,13 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
     """
 
     _parameter_constraints: dict = {
+        **COMMON_PARAMETER_CONSTRAINTS,
         "n_active": [Interval(Integral, 1, None, closed="left")],
         "n_steps": [Interval(Integral, 0, None, closed="left"), None],
-        "lengthscale": "no_validation",  # checked with the data's scales
-        "signal_var": "no_validation",
-        "noise_var": "no_validation",
-        "kernel": [StrOptions(set(KERNELS))],
         "optimize_inducing": ["boolean"],
         "chunk_size": [Interval(Integral, 1, None, closed="left")],
         "optimize_max_samples": [Interval(Integral, 2, None, closed="left"), None],
-        "random_state": ["random_state", np.random.Generator],
-        "callback": [callable, None],
         "dtype": [StrOptions({"float64", "float32"})],
-        "prior_mean": [callable, None],
-        "verbose": ["verbose"],
         "blas_threads": [Interval(Integral, 1, None, closed="left"), None],
         "n_jobs": [Integral, None],  # range checked by worker_count
         "n_inducing": [Interval(Integral, 1, None, closed="left"), DEPRECATED_CONSTRAINT],
