@@ -31,7 +31,6 @@ __all__ = [
     "COMMON_PARAMETER_CONSTRAINTS",
     "DEPRECATED",
     "GPPredictorMixin",
-    "check_integer_params",
     "initial_hyperparameters",
     "load",
     "random_generator",
@@ -47,38 +46,6 @@ def register(cls: type) -> type:
     """Class decorator: make ``cls`` loadable by :func:`load` under its name."""
     _REGISTRY[cls.__name__] = cls
     return cls
-
-
-def check_integer_params(
-    estimator: Any, minimum: dict[str, int], optional: tuple[str, ...] = ()
-) -> None:
-    """Raise ``ValueError`` unless each named parameter is an integer >= its minimum.
-
-    For the baselines, which do not use ``_parameter_constraints``; the GP
-    estimators validate their parameters with scikit-learn's machinery.
-
-    Parameters
-    ----------
-    estimator : object
-        Read with ``getattr``.
-    minimum : dict
-        Parameter name -> smallest allowed value (1: "a positive integer").
-    optional : tuple of str
-        Names that may also be ``None``.
-    """
-    for name, low in minimum.items():
-        value = getattr(estimator, name)
-        if value is None and name in optional:
-            continue
-        if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or (
-            value < low
-        ):
-            kind = {0: "a non-negative integer", 1: "a positive integer"}.get(
-                low, f"an integer >= {low}"
-            )
-            raise ValueError(
-                f"{name} must be {kind}{' or None' if name in optional else ''}, got {value!r}"
-            )
 
 
 #: default of a renamed parameter's old name (scikit-learn's deprecation pattern)

@@ -30,14 +30,16 @@ estimator for one output column (``y`` of shape (n,)).
 from __future__ import annotations
 
 from collections.abc import Callable
+from numbers import Integral
 from typing import Any
 
 import numpy as np
 from sklearn.base import BaseEstimator, RegressorMixin
+from sklearn.utils._param_validation import Interval, validate_parameter_constraints
 from sklearn.utils.validation import check_is_fitted, validate_data
 
 from greedygp._linalg import jittered_cholesky, solve_lower, solve_upper_from_lower
-from greedygp.base import check_integer_params, standardize_columns
+from greedygp.base import standardize_columns
 from greedygp.kernels import Hyperparameters
 
 __all__ = [
@@ -125,7 +127,8 @@ def _fit_data(
     X : array-like of shape (n, d)
     y : array-like of shape (n,)
     minimum, optional
-        Integer parameters and their smallest values (:func:`check_integer_params`).
+        Integer parameters and their smallest values (``optional``: may be ``None``),
+        checked by scikit-learn's parameter validation, as the GP estimators' are.
     check : callable, optional
         The estimator's own parameter checks, run after the integer ones.
 
@@ -135,7 +138,13 @@ def _fit_data(
     y : ndarray of shape (n,), float64
         One output column (a ``ValueError`` otherwise: fit one model per column).
     """
-    check_integer_params(est, minimum, optional=optional)
+    constraints = {
+        name: [Interval(Integral, low, None, closed="left")] + ([None] if name in optional else [])
+        for name, low in minimum.items()
+    }
+    validate_parameter_constraints(
+        constraints, {name: getattr(est, name) for name in minimum}, type(est).__name__
+    )
     if check is not None:
         check()
     X, y = validate_data(est, X, y, y_numeric=True, multi_output=True, dtype=np.float64)
