@@ -207,7 +207,12 @@ def summary(paths: list[Path]) -> None:
           f"numpy {first['numpy']}; config: {json.dumps(first['config'])}")
     print()
     for data in datasets:
-        joints = sorted({r["joint"] for r in rows if r["data"] == data})
+        # the joints every kernel has finished
+        joints = sorted(set.intersection(*[
+            {r["joint"] for r in rows if r["data"] == data and r["kernel"] == k}
+            for k in kernels]))
+        if not joints:
+            continue
         tests = list(next(r for r in rows if r["data"] == data)["nmse"])
         print(f"**{data}** (n_train = {next(r for r in rows if r['data'] == data)['n_train']})")
         print()
@@ -225,6 +230,16 @@ def summary(paths: list[Path]) -> None:
                          f"{sum(g['lml'] for g in got):.0f}",
                          f"{sum(g['cpu_s'] for g in got):.0f}"]
                 print("| " + " | ".join(cells) + " |")
+            if len(kernels) == 2:
+                base, other = kernels
+                ratios = [by_key[(data, other, j)]["nmse"][test]
+                          / by_key[(data, base, j)]["nmse"][test] for j in joints]
+                lml = sum(by_key[(data, other, j)]["lml"] - by_key[(data, base, j)]["lml"]
+                          for j in joints)
+                print("| " + " | ".join([test, f"{other} / {base}",
+                                         *[f"{v:.3f}" for v in ratios],
+                                         f"{np.exp(np.mean(np.log(ratios))):.3f} (geo.)",
+                                         f"{lml:+.0f}", ""]) + " |")
         print()
 
 
