@@ -629,13 +629,14 @@ def main(argv: list[str] | None = None) -> dict:
                 "update_median_ms", "total_median_ms", "total_p99_ms", "total_max_ms",
                 "cpu_median_ms", "cpu_p99_ms", "refreshes", "refresh_cpu_median_ms"],
                lat_rows)
-    _plot(a.out / "payload_rmse.png", curves, summary_rows, a)
-    from .run import machine_info
+    from greedygp._machine import machine_info
 
     summary = {"args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(a).items()},
-               "machine": machine_info(), "m": m,
+               "machine": machine_info(("numpy", "scipy", "scikit-learn", "mujoco",
+                                        "example-robot-data", "greedygp")), "m": m,
                "wall_time_s": time.perf_counter() - t_start}
     (a.out / "summary.json").write_text(json.dumps(summary, indent=2))
+    _plot(a.out / "payload_rmse.png", curves, summary_rows, a)
     return summary
 
 
