@@ -87,11 +87,10 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
     noise_var : float or array-like of shape (k,), default=None
         Initial ``sn2`` in squared target units, likewise; ``None``: half of each
         target's variance.
-        A small initial noise with a still tiny active set makes the first
-        M-step's NLL huge, and L-BFGS-B then escaped into the "everything is
-        noise" optimum (length scales at their bounds) on 2 of 7 joints of the PR2
-        data set; starting at half the variance avoids it there and changed the
-        SARCOS results only within their seed-to-seed spread.
+        Half, because a small initial noise with a still tiny active set makes
+        the first M-step's NLL huge, which can send L-BFGS-B to the "everything
+        is noise" optimum (length scales at their bounds); the measurements are in
+        docs/robot.md ("EM collapse").
     kernel : {"se", "matern52", "matern32"}, default="se"
         The stationary ARD covariance function (:mod:`greedygp.kernels`): the
         paper's squared exponential (eq. 14), or Matern-5/2 / Matern-3/2, whose
