@@ -101,6 +101,33 @@ def one_evaluation(pkg: ModuleType, X, y, Z, dtype: str, clock) -> tuple[float, 
     return clock() - start, float(nll), np.concatenate([g_theta, np.ravel(g_Z)])
 
 
+def conditioning_table(X, y, ms: list[int], lengthscales: list[float]) -> None:
+    """float32 against float64 by the smallest Cholesky pivot of ``K_mm`` (guard off)."""
+    from greedygp.fitc import KMM_JITTER
+
+    n, d = X.shape
+    rng = np.random.default_rng(1)
+    guard = greedygp.fitc.FLOAT32_MAX_AMPLIFICATION
+    greedygp.fitc.FLOAT32_MAX_AMPLIFICATION = np.inf
+    print(f"\n{'m':>5} {'ell':>6} {'p_min/sf2':>10} {'NLL rel':>8} {'dtheta':>8} {'dZ':>8}")
+    try:
+        for m in ms:
+            Z = X[np.sort(rng.choice(n, size=m, replace=False))]
+            for ell in lengthscales:
+                hyp = greedygp.kernels.Hyperparameters.from_values(ell, 1.0, 0.01, d)
+                K_mm = hyp.kernel().evaluate(Z, Z) + KMM_JITTER * np.eye(m)
+                p_min = float(np.min(np.diag(np.linalg.cholesky(K_mm))) ** 2)
+                f64 = greedygp.fitc.fitc_nll_and_grad(hyp, Z, X, y)
+                f32 = greedygp.fitc.fitc_nll_and_grad(hyp, Z, X, y, dtype="float32")
+                rel = abs(f32[0] - f64[0]) / abs(f64[0])
+                dt = np.max(np.abs(f32[1] - f64[1])) / np.max(np.abs(f64[1]))
+                dz = np.max(np.abs(f32[2] - f64[2])) / np.max(np.abs(f64[2]))
+                print(f"{m:>5} {ell:6.2f} {p_min:10.1e} {rel:8.1e} {dt:8.1e} {dz:8.1e}", flush=True)
+    finally:
+        greedygp.fitc.FLOAT32_MAX_AMPLIFICATION = guard
+    print("  (float32 with the guard off against float64; deviations max |g32 - g64| / max |g64|)")
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument(
@@ -118,6 +145,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--steps", type=int, default=650, help="evaluations to project")
     parser.add_argument("--fit-steps", type=int, default=0, help="also time a whole fit")
     parser.add_argument("--clock", choices=("wall", "cpu"), default="cpu")
+    parser.add_argument(
+        "--conditioning",
+        action="store_true",
+        help="only the float32-vs-float64 table over --m and ell in {sqrt(d), 1}",
+    )
     parser.add_argument(
         "--float32-unguarded",
         action="store_true",
@@ -142,6 +174,9 @@ def main(argv: list[str] | None = None) -> None:
     X, y = load_data(args.data, args.n, args.d, args.dof)
     n, d = X.shape
     print(f"data: {args.data} (dof {args.dof}), n = {n}, d = {d}; clock: {args.clock}")
+    if args.conditioning:
+        conditioning_table(X, y, [int(v) for v in args.m.split(",")], [np.sqrt(d), 1.0])
+        return
 
     ms = [int(v) for v in args.m.split(",")]
     rates = {dt: gemm_rate(np.dtype(dt).type, max(ms), clock) for dt in ("float64", "float32")}
