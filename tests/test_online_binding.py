@@ -26,12 +26,15 @@ except (ImportError, RealtimeUnavailableError) as error:  # pragma: no cover - b
 RTOL = 1e-10
 
 
-def _fitted(k: int = 2, seed: int = 0) -> tuple[SparseGPRegressor, np.random.Generator]:
+def _fitted(
+    k: int = 2, seed: int = 0, kernel: str = "se"
+) -> tuple[SparseGPRegressor, np.random.Generator]:
     rng = np.random.default_rng(seed)
     X = rng.normal(size=(150, 3))
     Y = np.column_stack([np.sin(X @ rng.normal(size=3)) + 0.3 * j for j in range(k)])
     Y += 0.05 * rng.normal(size=Y.shape)
-    return SparseGPRegressor(n_active=20, n_em_iter=1, random_state=0).fit(X, Y), rng
+    model = SparseGPRegressor(n_active=20, n_em_iter=1, kernel=kernel, random_state=0)
+    return model.fit(X, Y), rng
 
 
 def _stream(rng: np.random.Generator, n: int = 40) -> tuple[np.ndarray, np.ndarray]:
@@ -72,6 +75,20 @@ def test_equals_partial_fit_row_by_row(tmp_path, readers):
         _close(a.alpha, b.alpha)
         _close(a.chol_m, b.chol_m)
     assert (tmp_path / "updated.ggp").read_bytes() == online.to_bytes()
+
+
+@pytest.mark.parametrize("kernel", ["matern52", "matern32"])
+def test_matern_kernels_equal_partial_fit(kernel):
+    model, rng = _fitted(kernel=kernel)
+    X1, Y1 = _stream(rng, 20)
+    online = RealtimeOnlineModel.from_model(model, readers=0)
+    python = copy.deepcopy(model)
+    python.partial_fit(X1, Y1)
+    online.update(X1, Y1)
+    X_test = rng.normal(size=(10, 3))
+    _close(online.predict_rows(X_test), python.predict(X_test))
+    # and the model before any row equals Python's (the kernel alone)
+    _close(RealtimeOnlineModel.from_model(model).predict_rows(X_test), model.predict(X_test))
 
 
 def test_block_update_equals_rows(tmp_path):
