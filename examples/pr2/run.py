@@ -151,14 +151,10 @@ def _write_csv(path: Path, header: list[str], rows: list[list]) -> None:
             w.writerow([f"{v:.6g}" if isinstance(v, float) else v for v in r])
 
 
-def _plots(out: Path, rmse_rows, share_rows, paths, comp_rows, lat, controllers, timed) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
+def _plot_ff_share(out: Path, share_rows: list[list], rates: list[float], timed: str) -> None:
+    """Fig. 4b: the timed controller's feed-forward share of torque per joint."""
     import matplotlib.pyplot as plt
 
-    rates = sorted({r[1] for r in rmse_rows})
-    # Fig. 4b: feed-forward share of torque per joint (learned model, low gains)
     fig, axes = plt.subplots(1, len(rates), figsize=(6 * len(rates), 3.6), squeeze=False)
     for ax, rate in zip(axes[0], rates, strict=True):
         width = 0.8 / len(SHAPES)
@@ -176,7 +172,12 @@ def _plots(out: Path, rmse_rows, share_rows, paths, comp_rows, lat, controllers,
     fig.savefig(out / "fig4b_ff_share.png", dpi=120)
     plt.close(fig)
 
-    # Fig. 4c: task-space RMSE per axis
+
+def _plot_rmse(out: Path, rmse_rows: list[list], rates: list[float],
+               controllers: list[str]) -> None:
+    """Fig. 4c: task-space RMSE per axis, path, rate and controller."""
+    import matplotlib.pyplot as plt
+
     fig, axes = plt.subplots(len(rates), len(SHAPES), figsize=(4.2 * len(SHAPES), 3.3 * len(rates)),
                              squeeze=False)
     for a, rate in enumerate(rates):
@@ -197,7 +198,11 @@ def _plots(out: Path, rmse_rows, share_rows, paths, comp_rows, lat, controllers,
     fig.savefig(out / "fig4c_rmse.png", dpi=120)
     plt.close(fig)
 
-    # Fig. 5: desired vs executed paths (y-z plane) at the paper's 100 Hz
+
+def _plot_paths(out: Path, paths: dict[tuple, TrackingResult], rates: list[float]) -> None:
+    """Fig. 5: desired vs executed paths (y-z plane) at the paper's 100 Hz."""
+    import matplotlib.pyplot as plt
+
     rate = 100.0 if 100.0 in rates else rates[0]
     fig, axes = plt.subplots(1, len(SHAPES), figsize=(4.2 * len(SHAPES), 4.2), squeeze=False)
     for ax, shape in zip(axes[0], SHAPES, strict=True):
@@ -221,40 +226,65 @@ def _plots(out: Path, rmse_rows, share_rows, paths, comp_rows, lat, controllers,
     fig.savefig(out / "fig5_paths.png", dpi=120)
     plt.close(fig)
 
-    # compliance: deflection vs peak torque
-    if comp_rows:
-        fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
-        ctrls = [c for c in CONTROLLERS if any(r[2] == c for r in comp_rows)]
-        width = 0.8 / len(ctrls)
-        for i, ctrl in enumerate(ctrls):
-            rows = [r for r in comp_rows if r[2] == ctrl]
-            shift = (i - (len(ctrls) - 1) / 2) * width
-            axes[0].bar(np.arange(len(rows)) + shift, [r[3] * 1e3 for r in rows], width,
-                        label=CONTROLLER_LABELS[ctrl])
-            axes[1].bar(np.arange(7) + shift,
-                        np.max([r[5:12] for r in rows], axis=0), width,
-                        label=CONTROLLER_LABELS[ctrl])
-        axes[0].set_xticks(np.arange(len(rows)), [f"{r[0]}\n{r[1]:g} Hz" for r in rows],
-                           fontsize=7)
-        axes[0].set_ylabel("tool deflection by the push (mm)")
-        axes[1].set_xticks(np.arange(7), JOINT_SHORT, rotation=35, ha="right", fontsize=8)
-        axes[1].set_ylabel("peak |torque| during push (Nm)")
-        axes[0].legend(fontsize=7)
-        fig.tight_layout()
-        fig.savefig(out / "fig_compliance.png", dpi=120)
-        plt.close(fig)
 
+def _plot_compliance(out: Path, comp_rows: list[list]) -> None:
+    """The push: tool deflection and peak joint torque per controller."""
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    ctrls = [c for c in CONTROLLERS if any(r[2] == c for r in comp_rows)]
+    width = 0.8 / len(ctrls)
+    for i, ctrl in enumerate(ctrls):
+        rows = [r for r in comp_rows if r[2] == ctrl]
+        shift = (i - (len(ctrls) - 1) / 2) * width
+        axes[0].bar(np.arange(len(rows)) + shift, [r[3] * 1e3 for r in rows], width,
+                    label=CONTROLLER_LABELS[ctrl])
+        axes[1].bar(np.arange(7) + shift,
+                    np.max([r[5:12] for r in rows], axis=0), width,
+                    label=CONTROLLER_LABELS[ctrl])
+    axes[0].set_xticks(np.arange(len(rows)), [f"{r[0]}\n{r[1]:g} Hz" for r in rows],
+                       fontsize=7)
+    axes[0].set_ylabel("tool deflection by the push (mm)")
+    axes[1].set_xticks(np.arange(7), JOINT_SHORT, rotation=35, ha="right", fontsize=8)
+    axes[1].set_ylabel("peak |torque| during push (Nm)")
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "fig_compliance.png", dpi=120)
+    plt.close(fig)
+
+
+def _plot_latency(out: Path, lat: dict[float, np.ndarray]) -> None:
+    """Histogram of the per-cycle feed-forward time of the timed controller."""
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.4))
+    for rate, v in sorted(lat.items()):
+        ax.hist(v * 1e6, bins=100, histtype="step", label=f"{rate:g} Hz loop")
+    ax.set_xscale("log")
+    ax.set_xlabel("7-joint prediction latency per cycle (us)")
+    ax.set_ylabel("cycles")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "fig_latency.png", dpi=120)
+    plt.close(fig)
+
+
+def _plots(out: Path, rmse_rows: list[list], share_rows: list[list],
+           paths: dict[tuple, TrackingResult], comp_rows: list[list],
+           lat: dict[float, np.ndarray], controllers: list[str], timed: str) -> None:
+    """The figures ``fig4b_ff_share``, ``fig4c_rmse``, ``fig5_paths``, ``fig_compliance`` and
+    ``fig_latency`` (PNG) in ``out``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    rates = sorted({r[1] for r in rmse_rows})
+    _plot_ff_share(out, share_rows, rates, timed)
+    _plot_rmse(out, rmse_rows, rates, controllers)
+    _plot_paths(out, paths, rates)
+    if comp_rows:
+        _plot_compliance(out, comp_rows)
     if lat:
-        fig, ax = plt.subplots(figsize=(6, 3.4))
-        for rate, v in sorted(lat.items()):
-            ax.hist(v * 1e6, bins=100, histtype="step", label=f"{rate:g} Hz loop")
-        ax.set_xscale("log")
-        ax.set_xlabel("7-joint prediction latency per cycle (us)")
-        ax.set_ylabel("cycles")
-        ax.legend()
-        fig.tight_layout()
-        fig.savefig(out / "fig_latency.png", dpi=120)
-        plt.close(fig)
+        _plot_latency(out, lat)
 
 
 def _model_files(out: Path, model_key: str) -> tuple[Path, Path, Path]:
