@@ -75,6 +75,31 @@ def test_float32_nll_and_gradient_match_float64_and_dense():
     np.testing.assert_allclose(g32, g64, atol=1e4 * EPS32 * np.abs(g64).max())
 
 
+@pytest.mark.filterwarnings("error::RuntimeWarning")
+def test_float32_nll_of_a_well_conditioned_set_stays_float32():
+    # the set above: smallest pivot above sqrt(eps32) sf2, so no float64 fallback
+    X, y = smooth_problem(200)
+    theta = hyp().to_vector()
+    nll32, _ = negative_log_likelihood(theta, X, y, np.arange(0, 200, 5), dtype="float32")
+    nll64, _ = negative_log_likelihood(theta, X, y, np.arange(0, 200, 5))
+    assert nll32 != nll64  # really computed in float32
+
+
+def test_float32_nll_of_an_ill_conditioned_set_runs_in_float64_and_warns():
+    # two active points 1e-3 length scales apart: pivot ~1e-6 sf2, below sqrt(eps32) sf2,
+    # where float32's L^-1 K would lose the gradient
+    X, y = smooth_problem(200)
+    X = X.copy()
+    X[1] = X[0] + 1e-3 * ELL
+    active = np.arange(0, 200, 1)[:40]
+    theta = hyp().to_vector()
+    with pytest.warns(RuntimeWarning, match="float32 cannot hold this active set"):
+        nll32, g32 = negative_log_likelihood(theta, X, y, active, dtype="float32")
+    nll64, g64 = negative_log_likelihood(theta, X, y, active)
+    assert nll32 == nll64
+    np.testing.assert_array_equal(g32, g64)
+
+
 def test_float32_fitc_nll_and_gradient_match_float64_and_dense():
     rng = np.random.default_rng(2)
     X = rng.normal(size=(120, 3))

@@ -25,6 +25,7 @@ pure function :func:`negative_log_likelihood` serves the M-step, and
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 from scipy.linalg import get_blas_funcs
@@ -483,6 +484,33 @@ def _weights_minus_rank_one(
     return out.T
 
 
+def _float32_or_float64(L: np.ndarray, signal_var: float, work: np.dtype) -> np.dtype:
+    """``work`` if float32 can hold the active set whose ``chol(K_I)`` is ``L`` (m, m).
+
+    ``V = L^-1 K`` in float32 has errors that grow as the smallest conditional
+    variance (pivot) ``p_min = min L_ii^2`` shrinks, and the gradient's weights
+    amplify them further. Measured on real SARCOS (m = 200, n = 13,922): gradient
+    relative errors of 1e-6 to 2e-3 for ``p_min >= 5e-5 sf2`` but 0.3-1.5 at
+    ``p_min = 9e-7 sf2``, which ME's active sets reach at learned length scales.
+    Below the float32 duplicate threshold ``sqrt(eps32) sf2`` (3.4e-4 sf2, the
+    smallest pivot a float32 state accepts) the evaluation runs in float64, with a
+    ``RuntimeWarning``.
+    """
+    min_pivot = float(np.min(np.diag(L))) ** 2
+    threshold = tolerances(work).variance * signal_var
+    if min_pivot >= threshold:
+        return work
+    warnings.warn(
+        f"float32 cannot hold this active set: its smallest conditional variance "
+        f"{min_pivot / signal_var:.1e} sf2 is below sqrt(eps32) = "
+        f"{threshold / signal_var:.1e} sf2, where float32's L^-1 K loses the likelihood "
+        "gradient; this NLL + gradient runs in float64",
+        RuntimeWarning,
+        stacklevel=3,
+    )
+    return np.dtype(np.float64)
+
+
 def negative_log_likelihood(
     theta: np.ndarray,
     X: np.ndarray,
@@ -546,7 +574,9 @@ def negative_log_likelihood(
     dtype : {"float64", "float32"} or None
         Precision of the n-sized products (``K_c``, ``V_c``, ``W_c``; default
         float64). The m x m matrices (``L``, ``M``, ``A^-1``), their factorisations
-        and every sum over rows stay in float64.
+        and every sum over rows stay in float64. float32 is used only when the
+        active set's smallest conditional variance is at least ``sqrt(eps32) sf2``;
+        otherwise this evaluation runs in float64 with a ``RuntimeWarning``.
     active_inputs : ndarray of shape (m, d) or None
         Inducing inputs that are not rows of ``X`` (the online M-step on a row
         buffer); ``active`` then only gives ``m``. ``None``: ``X[active]``.
@@ -571,6 +601,8 @@ def negative_log_likelihood(
     Z_I = kernel.scale(X_I)
     K_I, K_I_prime = kernel.evaluate_scaled_with_derivative(Z_I, Z_I)
     L, _ = jittered_cholesky(K_I)
+    if work != np.float64:
+        work = _float32_or_float64(L, kernel.signal_var, work)
     y64 = np.asarray(y, dtype=np.float64)
     same_derivative = kernel.derivative_is_kernel
     keep = work.itemsize * m * n * (1 if same_derivative else 2) <= cache_bytes
