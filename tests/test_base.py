@@ -197,3 +197,11 @@ def test_one_metadata_and_restore_pair_keeps_the_fit_record(name, tmp_path):
     np.testing.assert_array_equal(back.log_marginal_likelihood_value_,
                                   model.log_marginal_likelihood_value_)
     assert back.hyperparameters_[1]["noise_var"] == model.hyperparameters_[1]["noise_var"]
+
+
+def test_the_n_active_warning_points_at_the_caller():
+    X = np.repeat(smooth_problem(10)[0], 3, axis=0)  # every row three times
+    y = np.sin(X[:, 0])
+    with pytest.warns(UserWarning, match="active points asked for") as record:
+        SparseGPRegressor(n_active=30, n_em_iter=0, lengthscale=1.0).fit(X, y)
+    assert record[0].filename == __file__

@@ -388,7 +388,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
                 "used: the other points are numerical duplicates of the active set under the "
                 "learned hyperparameters (see n_active_)",
                 UserWarning,
-                stacklevel=3,
+                stacklevel=4,  # the caller of fit (through scikit-learn's _fit_context)
             )
         self.n_samples_seen_ = n
         return self
