@@ -71,7 +71,7 @@ from ._linalg import (
 )
 from ._optimize import LOG_2PI, guarded, hyperparameter_bounds, minimize_lbfgsb
 from .criteria import CRITERIA, Selector, choose_diverse_block, cs_score, ig_score, me_score
-from .dtc import RankOneContraction
+from .dtc import RankOneContraction, _float32_or_float64
 from .em import REBUILD_BLOCK, Progress
 from .kernels import Hyperparameters
 from .predictor import OutputPredictor
@@ -775,7 +775,7 @@ class ClusterDTCState:
         nll : float
         grad : ndarray of shape (d + 2,)
         """
-        work = working_dtype(dtype).name
+        work = working_dtype(dtype)
         hyp = self.hyperparameters.with_vector(theta)
         kernel = hyp.kernel()
         sn2 = hyp.noise_var
@@ -787,7 +787,9 @@ class ClusterDTCState:
         Z_I = kernel.scale(X_I)
         K_I, K_I_prime = kernel.evaluate_scaled_with_derivative(Z_I, Z_I)
         L, _ = jittered_cholesky(K_I)
-        parts = self._all("nll_pass1", hyp, Z_I, L, int(cache_bytes), work)
+        if work != np.float64:  # float32 only where it can hold the active set
+            work = _float32_or_float64(L, kernel.signal_var, work)
+        parts = self._all("nll_pass1", hyp, Z_I, L, int(cache_bytes), work.name)
         M = sum(part[0] for part in parts)
         Vy = sum(part[1] for part in parts)
         M[np.diag_indices(m)] += sn2
@@ -807,7 +809,7 @@ class ClusterDTCState:
         sums = RankOneContraction(m, d)
         alpha_sq = 0.0
         for row, EZ, col_z2, value_sum, part_alpha in self._all(
-            "nll_pass2", hyp, Z_I, A_inv, a, work
+            "nll_pass2", hyp, Z_I, A_inv, a, work.name
         ):
             sums.row += row
             sums.EZ += EZ
@@ -1457,7 +1459,7 @@ def fit_estimator_on_cluster(model: Any, X: Any, y: Any) -> Any:
             "used: the other points are numerical duplicates of the active set under the "
             "learned hyperparameters (see n_active_)",
             UserWarning,
-            stacklevel=4,
+            stacklevel=5,  # fit_estimator_on_cluster < _fit < fit < _fit_context < caller
         )
     model.n_samples_seen_ = n
     return model
