@@ -109,6 +109,7 @@ setup(
                 "csrc/include/greedygp_rt_online.h",
                 "csrc/include/greedygp_rt_shared.h",
                 "csrc/src/ggrt_crc32.h",
+                "csrc/src/ggrt_layout.h",
             ],
             define_macros=[("GGRT_BUILD_SHARED", "1")],
             libraries=["m"] if os.name != "nt" else [],
