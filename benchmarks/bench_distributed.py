@@ -228,7 +228,13 @@ def main() -> None:
         report = summarize_log(args)
         if args.merge:
             with open(args.merge) as handle:
-                report = {**json.load(handle), **report}
+                run = json.load(handle)
+            # the run's own numbers (wall time, peak memory) beside the log's summary
+            report = {
+                **run,
+                **report,
+                "distributed": {**run.get("distributed", {}), **report["distributed"]},
+            }
         text = json.dumps(report, indent=2)
         print(text)
         if args.out:
