@@ -1483,10 +1483,12 @@ def predict_on_blocks(
     ----------
     model : fitted estimator with :class:`greedygp.base.GPPredictorMixin`
     X : dask.array.Array of shape (n_test, d)
-    return_std, include_noise : bool
+    return_std : bool
         As for ``predict``.
     return_cov : bool
         Refused: the joint covariance is ``n_test^2`` and has no row-chunk layout.
+    include_noise : bool
+        As for ``predict``.
 
     Returns
     -------
