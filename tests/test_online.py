@@ -401,7 +401,11 @@ def test_online_m_step_with_concurrent_updates_loses_no_row():
     worker.join()
     X_all, Y_all = np.vstack([X0, X1]), np.concatenate([y0, y1])
     reference = _dense_dtc_mean(model, X_all, Y_all, np.ones(len(X_all)), X_all)
-    assert _relative_error(model.predict(X_all), reference) < 1e-8
+    # The M-step's length scales (about 17 and 32 on unit-scale inputs) and noise (3e-3)
+    # leave K_I poorly conditioned, so round-off alone reaches 4e-9 to 1.2e-8 depending on
+    # the BLAS; one lost row moves the mean by 1.5e-3. 1e-6 separates the two. The 1e-8
+    # exactness bound is tested with fixed hyperparameters above.
+    assert _relative_error(model.predict(X_all), reference) < 1e-6
     assert model._online_buffer.total == 380
 
 
