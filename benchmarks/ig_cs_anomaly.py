@@ -66,7 +66,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--criteria", nargs="+", default=list(CRITERIA))
     p.add_argument("--fixed-from", nargs="+", default=["me", "ig"],
                    help="criteria whose EM hyperparameters (at the largest m) the fixed runs use")
-    p.add_argument("--m-step-max-samples", type=int, default=3000, help="as in Fig. 2")
+    p.add_argument("--optimize-max-samples", "--m-step-max-samples",
+                   dest="m_step_max_samples", type=int, default=3000, help="as in Fig. 2")
     p.add_argument("--msub-rows", type=int, nargs="+", default=[8000],
                    help="M-step rows for the msub experiment (0: all rows)")
     p.add_argument("--n-em-iter", type=int, default=10)

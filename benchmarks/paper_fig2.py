@@ -73,7 +73,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="optimize FITC on this many rows (default: all, as in the paper)")
     p.add_argument("--batch-size", type=int, default=1,
                    help="DTC points inserted per block (1: the paper)")
-    p.add_argument("--m-step-max-samples", type=int, default=None)
+    p.add_argument("--optimize-max-samples", "--m-step-max-samples",
+                   dest="m_step_max_samples", type=int, default=None)
     p.add_argument("--n-train", type=int, default=None, help="random training subset")
     p.add_argument("--data-root", default=None)
     p.add_argument("--out", default="results/fig2")

@@ -122,7 +122,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--n-em-iter", type=int, default=10)
     p.add_argument("--batch-size", type=int, default=1,
                    help="DTC points inserted per block (1: the paper)")
-    p.add_argument("--m-step-max-samples", type=int, default=3000)
+    p.add_argument("--optimize-max-samples", "--m-step-max-samples",
+                   dest="m_step_max_samples", type=int, default=3000)
     p.add_argument("--fitc-m", type=int, default=300)
     p.add_argument("--fitc-steps", type=int, default=300)
     p.add_argument("--fitc-opt-samples", type=int, default=4000,

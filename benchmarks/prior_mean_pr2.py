@@ -54,7 +54,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--n-test", type=int, default=5_000)
     parser.add_argument("--n-active", type=int, default=300)
     parser.add_argument("--n-em-iter", type=int, default=5)
-    parser.add_argument("--m-step-max-samples", type=int, default=5_000)
+    parser.add_argument("--optimize-max-samples", "--m-step-max-samples",
+                        dest="m_step_max_samples", type=int, default=5_000)
     parser.add_argument("--fast-scale", type=float, default=1.5,
                         help="episode-length divisor of the faster test motions")
     parser.add_argument("--seed", type=int, default=0)

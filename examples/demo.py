@@ -59,7 +59,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--n-test", type=int, default=None, help="test rows (default 3000)")
     p.add_argument("--n-active", type=int, default=None, help="m per joint (default 200)")
     p.add_argument("--n-em-iter", type=int, default=None, help="EM steps (default 2)")
-    p.add_argument("--m-step-max-samples", type=int, default=2000,
+    p.add_argument("--optimize-max-samples", "--m-step-max-samples",
+                   dest="m_step_max_samples", type=int, default=2000,
                    help="rows per M-step (default 2000)")
     p.add_argument("--batch-size", type=int, default=16, help="points inserted per block")
     p.add_argument("--blas-threads", type=int, default=1, help="BLAS threads (default 1)")

@@ -89,7 +89,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--n-active", type=int, default=None, help="active set size m (default 1000)")
     p.add_argument("--n-em-iter", type=int, default=None, help="generalised EM steps (default 10)")
     p.add_argument("--batch-size", type=int, default=32, help="greedygp insertion block size")
-    p.add_argument("--m-step-max-samples", type=int, default=None,
+    p.add_argument("--optimize-max-samples", "--m-step-max-samples",
+                   dest="m_step_max_samples", type=int, default=None,
                    help="greedygp: rows per M-step (default: all rows, the paper)")
     p.add_argument("--init-lengthscale", type=float, default=None,
                    help="initial SE-ARD length scales as this many input standard deviations "

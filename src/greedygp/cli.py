@@ -547,7 +547,9 @@ def _add_fit_command(sub, common: argparse.ArgumentParser) -> None:
         help="M-steps interleaved with the growth (the paper) or restarted",
     )
     fit.add_argument(
+        "--optimize-max-samples",
         "--m-step-max-samples",
+        dest="m_step_max_samples",
         type=int,
         default=None,
         metavar="N",
