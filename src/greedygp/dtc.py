@@ -50,7 +50,7 @@ from ._linalg import (
     working_dtype,
 )
 from ._optimize import LOG_2PI
-from .kernels import Hyperparameters
+from .kernels import Hyperparameters, StationaryARD
 from .predictor import OutputPredictor
 
 __all__ = ["DTCState", "RankOneContraction", "negative_log_likelihood"]
@@ -607,40 +607,107 @@ def negative_log_likelihood(
     same_derivative = kernel.derivative_is_kernel
     keep = work.itemsize * m * n * (1 if same_derivative else 2) <= cache_bytes
 
-    # pass 1: M = sn2 I + V V^T and V y (greedygp._blocks, shared with the Dask shards)
-    VVt, Vy, cache = nll_pass1_sums(kernel, Z_I, L, X, y64, work, chunk=chunk_size, keep=keep)
+    nll, L_M, b, cache = _nll_pass1(kernel, Z_I, L, X, y64, sn2, work, chunk_size, keep)
+    L_inv, A_inv, a = _nll_middle(L, L_M, b)  # the m x m matrices between the passes
+    grad = np.zeros(d + 2)
+    grad[: d + 1], alpha_sq = _nll_pass2(
+        kernel, Z_I, A_inv, a, sn2, X, y64, work, chunk_size, cache
+    )
+    grad[: d + 1] -= 0.5 * _nll_k_i_term(kernel, X_I, K_I, K_I_prime, L_inv, A_inv, a, sn2)
+    grad[d + 1] = _nll_noise_gradient(L_M, sn2, n, m, alpha_sq)
+    return float(nll), grad
+
+
+def _nll_pass1(
+    kernel: StationaryARD,
+    Z_I: np.ndarray,
+    L: np.ndarray,
+    X: np.ndarray,
+    y: np.ndarray,
+    sn2: float,
+    work: np.dtype,
+    chunk_size: int,
+    keep: bool,
+) -> tuple[float, np.ndarray, np.ndarray, list | None]:
+    """Pass 1 of :func:`negative_log_likelihood`: the NLL value and ``L_M``, ``b``.
+
+    ``M = sn2 I + V V^T`` and ``V y`` come from one sweep over the row chunks
+    (:func:`greedygp._blocks.nll_pass1_sums`, shared with the Dask shards), which
+    also returns the ``K_{I,.}`` cache for pass 2 when ``keep``.
+    """
+    n = X.shape[0]
+    m = L.shape[0]
+    VVt, Vy, cache = nll_pass1_sums(kernel, Z_I, L, X, y, work, chunk=chunk_size, keep=keep)
     M = VVt
     M[np.diag_indices(m)] += sn2
     L_M, _ = jittered_cholesky(M)
     b = solve_lower(L_M, Vy)
-    yty = float(y64 @ y64)
+    yty = float(y @ y)
     nll = (
         0.5 * (n - m) * math.log(sn2)
         + np.sum(np.log(np.diag(L_M)))
         + (yty - b @ b) / (2.0 * sn2)
         + 0.5 * n * LOG_2PI
     )
+    return nll, L_M, b, cache
 
-    # A^-1 = L^-T M^-1 L^-1 = R^T R with R = L_M^-1 L^-1; a = L^-T L_M^-T b
+
+def _nll_middle(
+    L: np.ndarray, L_M: np.ndarray, b: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The m x m step between the passes: ``L^-1``, ``A^-1`` and ``a``.
+
+    ``A^-1 = L^-T M^-1 L^-1 = R^T R`` with ``R = L_M^-1 L^-1`` (one SYRK), and
+    ``a = L^-T L_M^-T b``.
+    """
     L_inv = lower_inverse(L)
     R = solve_lower(L_M, L_inv)
     A_inv = R.T @ R  # SYRK
     a = solve_upper_from_lower(L, solve_upper_from_lower(L_M, b))
+    return L_inv, A_inv, a
 
-    # pass 2: <W_mn, dK_{I,.}> with W_mn = A^-1 K - a alpha^T, chunk by chunk
-    grad = np.zeros(d + 2)
+
+def _nll_pass2(
+    kernel: StationaryARD,
+    Z_I: np.ndarray,
+    A_inv: np.ndarray,
+    a: np.ndarray,
+    sn2: float,
+    X: np.ndarray,
+    y: np.ndarray,
+    work: np.dtype,
+    chunk_size: int,
+    cache: list | None,
+) -> tuple[np.ndarray, float]:
+    """Pass 2 of :func:`negative_log_likelihood`: ``<W_mn, dK_{I,.}/dtheta>`` and ``alpha^T alpha``.
+
+    ``W_mn = A^-1 K - a alpha^T`` chunk by chunk (:func:`greedygp._blocks.nll_pass2_sums`,
+    shared with the Dask shards), from the pass-1 cache of ``K_{I,.}`` when there is one.
+    """
     sums, alpha_sq = nll_pass2_sums(
-        kernel, Z_I, A_inv, a, sn2, X, y64, work, chunk=chunk_size, cache=cache
+        kernel, Z_I, A_inv, a, sn2, X, y, work, chunk=chunk_size, cache=cache
     )
-    grad[: d + 1] = sums.hyper_gradient(Z_I)
+    return sums.hyper_gradient(Z_I), alpha_sq
 
-    # K_I term: W_mm = K_I^-1 - sn2 A^-1 - a a^T
+
+def _nll_k_i_term(
+    kernel: StationaryARD,
+    X_I: np.ndarray,
+    K_I: np.ndarray,
+    K_I_prime: np.ndarray,
+    L_inv: np.ndarray,
+    A_inv: np.ndarray,
+    a: np.ndarray,
+    sn2: float,
+) -> np.ndarray:
+    """``<W_mm, dK_I/dtheta>`` over the kernel parameters, ``W_mm = K_I^-1 - sn2 A^-1 - a a^T``."""
     W_mm = gram_of_lower_inverse(L_inv) - sn2 * A_inv - np.outer(a, a)
     E_mm, E_mm_prime = kernel.weighted(W_mm, K_I, K_I_prime)
-    grad[: d + 1] -= 0.5 * kernel.contract_hyper_gradient(E_mm, X_I, X_I, E_mm_prime)
+    return kernel.contract_hyper_gradient(E_mm, X_I, X_I, E_mm_prime)
 
-    # noise: sn2/2 (tr Sigma^-1 - alpha^T alpha), tr M^-1 = ||L_M^-1||_F^2
+
+def _nll_noise_gradient(L_M: np.ndarray, sn2: float, n: int, m: int, alpha_sq: float) -> float:
+    """``dNLL/dlog sn2 = sn2/2 (tr Sigma^-1 - alpha^T alpha)``, ``tr M^-1 = ||L_M^-1||_F^2``."""
     trace_m_inv = float(np.sum(lower_inverse(L_M) ** 2))
     trace_sigma_inv = (n - m) / sn2 + trace_m_inv
-    grad[d + 1] = 0.5 * sn2 * (trace_sigma_inv - alpha_sq)
-    return float(nll), grad
+    return 0.5 * sn2 * (trace_sigma_inv - alpha_sq)
