@@ -41,7 +41,7 @@ class ExactWithDTCHyperparameters:
         self.random_state = random_state
 
     def fit(self, X, y):
-        from greedygp.exact import ExactGPRegressor
+        from greedygp.estimator import ExactGPRegressor
 
         hyp = self.dtc.fit(X, y).hyperparameters_[0]
         self.exact_ = ExactGPRegressor(
@@ -96,7 +96,7 @@ def make_estimator(method: str, m: int, seed: int, cfg: dict[str, Any]):
             optimize_max_samples=cfg.get("m_step_max_samples"), random_state=seed,
         )
     if method == "fitc":
-        from greedygp.fitc import FITCRegressor
+        from greedygp.estimator import FITCRegressor
 
         return FITCRegressor(
             n_active=m, n_steps=cfg.get("fitc_steps"),
@@ -107,7 +107,7 @@ def make_estimator(method: str, m: int, seed: int, cfg: dict[str, Any]):
             make_estimator("dtc-me", m, seed, cfg), random_state=seed
         )
     if method == "exact":
-        from greedygp.exact import ExactGPRegressor
+        from greedygp.estimator import ExactGPRegressor
 
         if cfg.get("hyp") is not None:  # hyperparameters fitted elsewhere (X_hyper)
             return ExactGPRegressor(optimizer=None, keep_factor=False, random_state=seed,

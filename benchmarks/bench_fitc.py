@@ -39,7 +39,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import machine_description  # noqa: E402
 
 import greedygp  # noqa: E402
-from greedygp.fitc import FITCRegressor  # noqa: E402
+from greedygp.estimator import FITCRegressor  # noqa: E402
 
 
 def load_package(source: Path, name: str) -> ModuleType:

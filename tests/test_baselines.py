@@ -13,7 +13,7 @@ from greedygp.baselines import (
     RandomFourierRLS,
     subset_hyperparameters,
 )
-from greedygp.exact import ExactGPRegressor
+from greedygp.estimator import ExactGPRegressor
 from greedygp.kernels import Hyperparameters
 
 HYP = {"lengthscale": np.array([0.7, 1.3, 2.0]), "signal_var": 2.0, "noise_var": 0.05}

@@ -9,7 +9,8 @@ from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, WhiteKernel
 from sklearn.gaussian_process.kernels import ConstantKernel as C
 
-from greedygp.exact import ExactGPRegressor, exact_nll_and_grad
+from greedygp.estimator import ExactGPRegressor
+from greedygp.exact import exact_nll_and_grad
 from greedygp.kernels import Hyperparameters
 
 

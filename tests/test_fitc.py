@@ -9,7 +9,8 @@ import pytest
 from reference_fitc import exact_gp_dense, fitc_nll_dense, fitc_predict_dense
 
 from greedygp._linalg import tolerances
-from greedygp.fitc import FITCRegressor, fitc_fit_state, fitc_nll, fitc_nll_and_grad
+from greedygp.estimator import FITCRegressor
+from greedygp.fitc import fitc_fit_state, fitc_nll, fitc_nll_and_grad
 from greedygp.kernels import Hyperparameters
 from greedygp.model_file import decode_model, encode_model
 from greedygp.predictor import predict
@@ -361,3 +362,23 @@ def test_float32_runs_in_float64_where_k_mm_is_ill_conditioned():
         nll32 = fitc_nll(hyp, Z, X, y, dtype="float32")
     assert nll32 != fitc_nll(hyp, Z, X, y)
     assert nll32 == pytest.approx(fitc_nll(hyp, Z, X, y), rel=1e3 * EPS32)
+
+
+def test_math_modules_free_of_scikit_learn_and_old_estimator_paths_still_work():
+    # issue 10: the estimators live in greedygp.estimator; fitc and exact are array code
+    import pathlib
+    import re
+
+    import greedygp
+    import greedygp.fitc
+    from greedygp.exact import ExactGPRegressor as OldExact
+    from greedygp.fitc import FITCRegressor as OldFITC
+
+    assert OldFITC is greedygp.FITCRegressor is FITCRegressor
+    assert OldExact is greedygp.ExactGPRegressor
+    with pytest.raises(AttributeError, match="no attribute 'nothing'"):
+        greedygp.fitc.nothing  # noqa: B018
+    for module in ("fitc", "exact"):
+        src = pathlib.Path(greedygp.__file__).with_name(f"{module}.py").read_text()
+        assert not re.search(r"^\s*(from|import) sklearn", src, re.M), module
+        assert not re.search(r"^\s*from \.base import", src, re.M), module

@@ -12,9 +12,7 @@ The estimator API::
 from ._version import __version__
 from .base import load, stack_outputs
 from .criteria import CRITERIA
-from .estimator import SparseGPRegressor
-from .exact import ExactGPRegressor
-from .fitc import FITCRegressor
+from .estimator import ExactGPRegressor, FITCRegressor, SparseGPRegressor
 from .model_file import ModelFileError
 
 __all__ = [

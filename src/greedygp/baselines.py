@@ -18,7 +18,7 @@ here they are computed, on the same data and with one parameter rule for every d
   ``n_predict_models`` nearest local GPs.
 
 RFRLS and LGP share the SE-ARD hyperparameters of the full GPR: given in the caller's
-units, or learned by maximum marginal likelihood (:class:`~greedygp.exact.ExactGPRegressor`)
+units, or learned by maximum marginal likelihood (:class:`~greedygp.ExactGPRegressor`)
 on a random subset of ``n_subset`` rows; :func:`subset_hyperparameters` does the latter
 for a subset the caller chooses (the Barrett data ship one, ``X_hyper``).
 
@@ -56,7 +56,7 @@ def subset_hyperparameters(
     """SE-ARD hyperparameters by maximum marginal likelihood on all rows of ``X``, ``y``.
 
     The rows are the subset (the caller chooses it: ``X_hyper`` of the Barrett data, or
-    a random subset); L-BFGS-B as in :class:`~greedygp.exact.ExactGPRegressor`.
+    a random subset); L-BFGS-B as in :class:`~greedygp.ExactGPRegressor`.
 
     Parameters
     ----------
@@ -71,7 +71,7 @@ def subset_hyperparameters(
         ``lengthscale`` ndarray of shape (d,), ``signal_var`` and ``noise_var`` floats,
         in the units of ``X`` and ``y``.
     """
-    from greedygp.exact import ExactGPRegressor
+    from greedygp.estimator import ExactGPRegressor
 
     X = np.asarray(X, dtype=np.float64)
     y = np.asarray(y, dtype=np.float64)

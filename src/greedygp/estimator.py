@@ -1,9 +1,21 @@
-"""``SparseGPRegressor``: the scikit-learn face of greedy DTC with generalized EM.
+"""The estimator layer: the scikit-learn face of every greedygp model.
 
-Thin by design: it validates and standardises the data, builds the initial
-hyperparameters, and for every output column calls :func:`greedygp.em.fit_dtc`
-(independent models, each with its own hyperparameters and active set, as in the
-paper); prediction and model files come from :class:`~greedygp.base.GPPredictorMixin`.
+All three estimators live here, and only here (issue 10): ``SparseGPRegressor``
+(greedy DTC with generalized EM), ``FITCRegressor`` and ``ExactGPRegressor`` (the
+paper's baselines). One module rather than one per estimator because they share
+the same thin shape and the same imports (scikit-learn's ``BaseEstimator``, the
+parameter constraints and :class:`~greedygp.base.GPPredictorMixin`, which gives
+them prediction, ``score`` and model files), so scikit-learn is imported by this
+layer alone; the math modules they call (:mod:`greedygp.em`, :mod:`greedygp.dtc`,
+:mod:`greedygp.fitc`, :mod:`greedygp.exact`) are pure array code, as GPflow's
+posteriors and tinygp's solvers are. ``greedygp.fitc.FITCRegressor`` and
+``greedygp.exact.ExactGPRegressor`` still resolve, lazily, to the classes here.
+
+Each estimator is thin by design: it validates and standardises the data, builds
+the initial hyperparameters, and for every output column calls its engine
+(:func:`greedygp.em.fit_dtc`; the FITC optimiser and :func:`~greedygp.fitc.fitc_fit_state`;
+:func:`~greedygp.exact.exact_nll_and_grad` and one dense Cholesky factor), as
+independent models, each with its own hyperparameters, as in the paper.
 """
 
 from __future__ import annotations
@@ -24,18 +36,23 @@ from sklearn.utils.validation import check_is_fitted, validate_data
 from threadpoolctl import threadpool_limits
 
 from . import _gpr
+from ._linalg import jittered_cholesky, solve_lower, solve_upper_from_lower
+from ._optimize import LOG_2PI, hyperparameter_bounds, minimize_lbfgsb
 from ._parallel import ThreadPlan, map_outputs, output_generators, worker_count
 from .base import (
     COMMON_PARAMETER_CONSTRAINTS,
     DEPRECATED,
     DEPRECATED_CONSTRAINT,
     GPPredictorMixin,
+    random_generator,
     random_seed,
     register,
 )
 from .criteria import CRITERIA, Selector
 from .dtc import negative_log_likelihood
 from .em import Progress, fit_dtc
+from .exact import exact_nll_and_grad
+from .fitc import _optimize_one, fitc_fit_state, fitc_nll_and_grad
 from .kernels import Hyperparameters
 from .model_file import ModelFileContents, SharedSection, write_model
 from .multi_output import SHARED_CRITERIA, SharedHyperparameters, fit_shared
@@ -49,8 +66,9 @@ from .online import (
     check_rows,
     state_from_rows,
 )
+from .predictor import OutputPredictor
 
-__all__ = ["SparseGPRegressor"]
+__all__ = ["ExactGPRegressor", "FITCRegressor", "SparseGPRegressor"]
 
 
 @register
@@ -800,3 +818,636 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
 def _state_options(options: dict) -> dict:
     """The :class:`~greedygp.online.OnlineDTC` keywords of :meth:`_online_options`."""
     return {"forgetting": options["forgetting"], "growth": options["growth"]}
+
+
+@register
+class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
+    """FITC sparse GP regression with optimized pseudo-inputs (Snelson & Ghahramani 2006).
+
+    Inputs and targets are standardized internally (zero mean, unit variance per
+    column); the hyperparameters live in those units. ``y`` of shape (n, k) gives k
+    independent models. Prediction, ``score``, ``save`` and ``greedygp.load`` are
+    shared with :class:`greedygp.SparseGPRegressor` (``predict(X, return_std=True,
+    include_noise=False)``); the pseudo-inputs are stored as the model file's
+    ``active_inputs`` and ``chol_m = sqrt(sn2) L_A`` (module docstring).
+
+    Parameters
+    ----------
+    n_active : int, default=500
+        Number of pseudo-inputs ``m`` (capped at ``n``), the model file's active
+        inputs (the name is shared with :class:`SparseGPRegressor`; see Notes).
+    n_steps : int or None, default=None
+        Optimizer steps: L-BFGS-B iterations and gradient evaluations are both capped
+        at this number. ``None`` uses the paper's learning-curve rule ``150 + m/4``;
+        the paper's per-DoF comparison used 650.
+    lengthscale : float or array-like of shape (d,) or None
+        Initial length scales in input units (default ``sqrt(d)`` input standard
+        deviations), as for ``SparseGPRegressor``.
+    signal_var, noise_var : float, array-like of shape (k,) or None
+        Initial ``sf2``, ``sn2`` in squared target units, one for all outputs or one
+        per output (defaults: the target variance and 1% of it).
+        The noise default is lower than :class:`SparseGPRegressor`'s half of the
+        variance on purpose: that guards the DTC's first M-step, taken with a tenth
+        of the active set; here the likelihood sees the whole model from the start.
+    kernel : {"se", "matern52", "matern32"}, default="se"
+        The stationary ARD covariance function (:mod:`greedygp.kernels`), as for
+        ``SparseGPRegressor``.
+    optimize_inducing : bool, default=True
+        Optimize ``Z`` jointly with the hyperparameters (False: only the
+        hyperparameters, ``Z`` stays at the random training subset).
+    chunk_size : int, default=4096
+        Training rows per chunk in the likelihood and gradient.
+    optimize_max_samples : int or None, default=None
+        Optimize ``Z`` and the hyperparameters on a random subset of this many
+        training rows (``None``: all rows, as in the paper); the final model always
+        conditions on all rows. A budget knob: one evaluation costs O(n m^2).
+    random_state : int, RandomState instance, Generator or None, default=None
+        Seeds the random subsets (pseudo-input initialisation, optimization rows).
+    callback : callable or None
+        Called with a :class:`greedygp.em.Progress` after each likelihood
+        evaluation (``stage="optimize"``, ``em_iteration``: evaluations so far,
+        ``n_em_iter``: their cap, ``nll``: the value) and once per output when it
+        is done (``stage="done"``).
+    dtype : {"float64", "float32"}, default="float64"
+        Precision of the n-sized products in the optimizer's NLL and gradient
+        (:func:`fitc_nll_and_grad`); the final model conditions on all rows in
+        float64. An output whose ``K_mm`` is, or becomes, too ill-conditioned for
+        float32 (many or close pseudo-inputs, long length scales: the paper's
+        m = 2000 on SARCOS) is optimized in float64 from that evaluation on, with a
+        ``RuntimeWarning``; so is one whose float32 NLL fails at the start
+        (docs/benchmarks.md, "FITC").
+    prior_mean : callable or None, default=None
+        A function ``X (n, d) -> y (n,) or (n, k)`` in the caller's units; the GP
+        models the residual ``y - prior_mean(X)`` and prediction adds it back (as
+        for :class:`SparseGPRegressor`).
+    verbose : bool, default=False
+        Show a tqdm progress bar per output (likelihood evaluations) during ``fit``.
+    blas_threads : int or None, default=None
+        Upper limit on BLAS threads during ``fit`` (through threadpoolctl);
+        ``None``: the pool's size, or one thread while the 1-minute load average
+        exceeds the core count (as for :class:`SparseGPRegressor`).
+    n_jobs : int or None, default=None
+        Outputs fitted at the same time (scikit-learn's meaning: ``None`` is 1,
+        ``-1`` all cores), on threads with the BLAS threads split between them so
+        the cores are never oversubscribed (:mod:`greedygp._parallel`). Each output
+        has its own random stream, so the results equal those of ``n_jobs=1``.
+    n_inducing : int, default="deprecated"
+        Old name of ``n_active``; setting it warns (``FutureWarning``).
+
+    Attributes
+    ----------
+    predictors_ : list of OutputPredictor
+        What prediction uses (standardized units); ``active_inputs`` are the
+        optimized pseudo-inputs.
+    hyperparameters_ : list of dict
+        Per output: ``lengthscale`` (input units), ``signal_var``, ``noise_var``
+        (squared target units).
+    nll_trace_ : list of list of float
+        FITC NLL (standardized units) at every evaluation, per output.
+    fit_time_ : list of float
+        Seconds per output.
+    n_active_ : ndarray of int, shape (k,)
+        Pseudo-inputs per output, ``min(n_active, n_samples)``.
+    n_iter_ : ndarray of int, shape (k,)
+        Likelihood-and-gradient evaluations per output (``n_steps`` caps both the
+        L-BFGS-B iterations and these; scipy may finish its line search one
+        evaluation past the cap).
+    log_marginal_likelihood_value_ : float or ndarray of shape (k,)
+        The FITC log marginal likelihood at the fitted state, in the caller's
+        target units (see :meth:`log_marginal_likelihood`).
+    n_features_in_ : int
+
+    Notes
+    -----
+    The estimators share one vocabulary (:class:`SparseGPRegressor`'s Notes):
+    ``n_active`` is the number of inputs the model is built on, here the
+    pseudo-inputs; ``optimize_max_samples`` the rows the optimiser sees;
+    ``chunk_size`` rows per block (memory only). ``n_inducing`` is the old name
+    of ``n_active`` and still works in this release with a ``FutureWarning``.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from greedygp import FITCRegressor
+    >>> rng = np.random.default_rng(0)
+    >>> X = rng.uniform(-3, 3, size=(300, 2))
+    >>> y = np.sin(X[:, 0]) * np.cos(X[:, 1]) + 0.05 * rng.standard_normal(300)
+    >>> model = FITCRegressor(n_active=20, n_steps=40, random_state=0).fit(X, y)
+    >>> model.predictors_[0].active_inputs.shape  # the optimized pseudo-inputs
+    (20, 2)
+    >>> bool(model.score(X, y) > 0.9)
+    True
+    >>> mean, cov = model.predict(X[:4], return_cov=True)
+    >>> cov.shape
+    (4, 4)
+    """
+
+    _parameter_constraints: dict = {
+        **COMMON_PARAMETER_CONSTRAINTS,
+        "n_active": [Interval(Integral, 1, None, closed="left")],
+        "n_steps": [Interval(Integral, 0, None, closed="left"), None],
+        "optimize_inducing": ["boolean"],
+        "chunk_size": [Interval(Integral, 1, None, closed="left")],
+        "optimize_max_samples": [Interval(Integral, 2, None, closed="left"), None],
+        "dtype": [StrOptions({"float64", "float32"})],
+        "blas_threads": [Interval(Integral, 1, None, closed="left"), None],
+        "n_jobs": [Integral, None],  # range checked by worker_count
+        "n_inducing": [Interval(Integral, 1, None, closed="left"), DEPRECATED_CONSTRAINT],
+    }
+    _renamed_params = {"n_inducing": "n_active"}
+
+    def __init__(
+        self,
+        n_active: int = 500,
+        n_steps: int | None = None,
+        lengthscale: float | np.ndarray | None = None,
+        signal_var: float | None = None,
+        noise_var: float | None = None,
+        kernel: str = "se",
+        optimize_inducing: bool = True,
+        chunk_size: int = 4096,
+        optimize_max_samples: int | None = None,
+        random_state: Any = None,
+        callback: Callable[[Progress], None] | None = None,
+        dtype: str = "float64",
+        prior_mean: Callable[[np.ndarray], Any] | None = None,
+        verbose: bool = False,
+        blas_threads: int | None = None,
+        n_jobs: int | None = None,
+        n_inducing: Any = DEPRECATED,
+    ):
+        self.n_active = n_active
+        self.n_steps = n_steps
+        self.lengthscale = lengthscale
+        self.signal_var = signal_var
+        self.noise_var = noise_var
+        self.kernel = kernel
+        self.optimize_inducing = optimize_inducing
+        self.chunk_size = chunk_size
+        self.optimize_max_samples = optimize_max_samples
+        self.random_state = random_state
+        self.callback = callback
+        self.prior_mean = prior_mean
+        self.verbose = verbose
+        self.blas_threads = blas_threads
+        self.n_jobs = n_jobs
+        self.dtype = dtype
+        self.n_inducing = n_inducing
+
+    @_fit_context(prefer_skip_nested_validation=True)
+    def fit(self, X: Any, y: Any) -> FITCRegressor:
+        """Optimize pseudo-inputs and hyperparameters for every output column.
+
+        Parameters
+        ----------
+        X : array-like of shape (n, d)
+        y : array-like of shape (n,) or (n, k)
+
+        Returns
+        -------
+        self
+        """
+        self._resolve_renamed_params()
+        # validation and standardization shared with the DTC estimator
+        Xs, Ys = self._validate_fit_data(X, y)
+        n, d = Xs.shape
+        if n < 2:
+            raise ValueError(f"FITC needs at least 2 training samples, got n_samples={n}")
+        self.n_samples_ = n
+        m = int(min(self._param("n_active"), n))
+        n_steps = 150 + m // 4 if self.n_steps is None else int(self.n_steps)
+        seed = random_seed(self.random_state)
+        self.predictors_: list[OutputPredictor] = []
+        self.nll_trace_: list[list[float]] = []
+        self.fit_time_: list[float] = []
+        self._raw_nll: list[float] = []
+        self._train_data = (Xs, Ys)  # for log_marginal_likelihood(theta)
+        bar = _gpr.FitProgressBar("eval") if self.verbose else None
+        try:
+            self._fit_outputs(Xs, Ys, m, n_steps, seed, bar)
+        finally:
+            if bar is not None:
+                bar.close()
+        self.n_active_ = np.array([out.n_active for out in self.predictors_], dtype=int)
+        self.n_iter_ = np.array([len(trace) for trace in self.nll_trace_], dtype=int)
+        return self
+
+    def _fit_outputs(
+        self,
+        Xs: np.ndarray,
+        Ys: np.ndarray,
+        m: int,
+        n_steps: int,
+        seed: int,
+        bar: _gpr.FitProgressBar | None,
+    ) -> None:
+        n = Xs.shape[0]
+        n_outputs = Ys.shape[1]
+        # one random stream per output, so that n_jobs cannot change the results
+        generators = output_generators(seed, n_outputs)
+
+        def report(progress: Progress) -> None:
+            if bar is not None:
+                bar.show_progress(progress)
+            if self.callback is not None:
+                self.callback(progress)
+
+        def callback(event: dict) -> None:
+            evaluation = int(event["evaluation"])
+            report(
+                Progress(
+                    "optimize",
+                    m,
+                    m,
+                    evaluation,
+                    n_steps,
+                    float(event["nll"]),
+                    int(event["output"]),
+                    n_outputs,
+                )
+            )
+
+        def fit_one(k: int, plan: ThreadPlan) -> tuple[OutputPredictor, list[float], float, float]:
+            t0 = time.perf_counter()
+            rng = generators[k]
+            hyp0 = self._initial_hyperparameters(k, Ys.shape[1], default_noise=0.01)
+            # rows the optimizer sees (all of them unless a budget is set)
+            rows = np.arange(n)
+            if self.optimize_max_samples is not None and self.optimize_max_samples < n:
+                rows = np.sort(rng.choice(n, size=int(self.optimize_max_samples), replace=False))
+            # initialise Z from a random subset of those training inputs
+            Z0 = Xs[rows[np.sort(rng.choice(rows.size, size=min(m, rows.size), replace=False))]]
+            # every step of a FITC fit is matrix-matrix work
+            with plan.limit(plan.blas3):
+                hyp, Z, trace = _optimize_one(
+                    Xs[rows],
+                    Ys[rows, k],
+                    hyp0,
+                    Z0,
+                    n_steps,
+                    self.optimize_inducing,
+                    int(self.chunk_size),
+                    callback,
+                    k,
+                    self.dtype,
+                )
+                st = fitc_fit_state(hyp, Z, Xs, Ys[:, k], chunk_size=int(self.chunk_size))
+            predictor = st.predictor(float(self._y_mean[k]), float(self._y_scale[k]))
+            report(Progress("done", m, m, len(trace), n_steps, st.nll, k, n_outputs))
+            return predictor, trace, st.nll, time.perf_counter() - t0
+
+        results = map_outputs(
+            fit_one, n_outputs, n_jobs=self.n_jobs, blas_threads=self.blas_threads
+        )
+        for predictor, trace, nll, seconds in results:
+            self.predictors_.append(predictor)
+            self.nll_trace_.append(trace)
+            self._raw_nll.append(nll)
+            self.fit_time_.append(seconds)
+
+    def _negative_log_likelihood(
+        self, output: int, hyperparameters: Hyperparameters, X: np.ndarray, y: np.ndarray
+    ) -> tuple[float, np.ndarray]:
+        # the FITC NLL with this output's fitted pseudo-inputs fixed
+        nll, grad_theta, _ = fitc_nll_and_grad(
+            hyperparameters,
+            self.predictors_[output].active_inputs,
+            X,
+            y,
+            chunk_size=int(self.chunk_size),
+        )
+        return nll, grad_theta
+
+
+@register
+class ExactGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
+    """Exact GP regression on all n points, hyperparameters from a random subset.
+
+    Parameters
+    ----------
+    optimize_max_samples : int or None, default=2000
+        Rows of the random subset whose exact marginal likelihood the
+        hyperparameters are fitted on (capped at n; ``None``: all rows, ``O(n^3)``
+        per evaluation).
+    optimizer : {"lbfgs", None}, default="lbfgs"
+        ``None`` keeps the initial hyperparameters (as scikit-learn's ``optimizer=None``).
+    max_iter : int, default=200
+        L-BFGS-B iterations on the subset likelihood.
+    lengthscale : float or array-like of shape (d,) or None
+        Initial length scales in input units (default ``sqrt(d)`` input standard
+        deviations), as for ``SparseGPRegressor``.
+    signal_var, noise_var : float, array-like of shape (k,) or None
+        Initial ``sf2``, ``sn2`` in squared target units, one for all outputs or one
+        per output (defaults: the target variance and 1% of it).
+        The noise default is lower than :class:`SparseGPRegressor`'s half of the
+        variance on purpose: that guards the DTC's first M-step, taken with a tenth
+        of the active set; here the likelihood sees the whole model from the start.
+    kernel : {"se", "matern52", "matern32"}, default="se"
+        The stationary ARD covariance function (:mod:`greedygp.kernels`), as for
+        ``SparseGPRegressor``.
+    standardize : bool, default=True
+        Standardize inputs and targets internally (False: the model works in the
+        caller's units, which is how it is compared with scikit-learn).
+    keep_factor : bool, default=True
+        Keep the factors per output (two n×n arrays, module docstring), needed by
+        ``return_std`` and ``return_cov``; False keeps O(n d) per output when only
+        the mean is wanted.
+    chunk_size : int, default=2048
+        Rows per block when building ``K`` and test rows per block when predicting.
+    random_state : int, RandomState instance, Generator or None, default=None
+        Seeds the subset.
+    callback : callable or None, default=None
+        Called with a :class:`greedygp.em.Progress` (``stage="optimize"``) after
+        every L-BFGS-B iteration and once per output when it is done.
+    prior_mean : callable or None, default=None
+        A function ``X (n, d) -> y (n,) or (n, k)`` in the caller's units; the GP
+        models the residual ``y - prior_mean(X)`` and prediction adds it back (as
+        for :class:`SparseGPRegressor`).
+    verbose : bool, default=False
+        Show a tqdm progress bar per output (L-BFGS-B iterations on the subset)
+        during ``fit``.
+    n_subset : int, default="deprecated"
+        Old name of ``optimize_max_samples``; setting it warns (``FutureWarning``).
+    block_size : int, default="deprecated"
+        Old name of ``chunk_size``; setting it warns (``FutureWarning``).
+
+    Attributes
+    ----------
+    predictors_ : list of OutputPredictor
+        What prediction uses (standardized units): every training row as an
+        active input, ``alpha = K^-1 y`` and the factors of the module docstring.
+    hyperparameters_ : list of dict
+        Per output: ``lengthscale`` (input units), ``signal_var``, ``noise_var``
+        (squared target units).
+    alpha_ : list of ndarray of shape (n,)
+        ``K^-1 y`` per output (standardized units).
+    subset_ : ndarray of int
+        Rows of the hyperparameter subset.
+    fit_time_ : list of float
+        Seconds per output (subset optimization plus the exact factorisation).
+    n_active_ : ndarray of int, shape (k,)
+        Per output, the rows the model conditions on (``n``).
+    n_iter_ : ndarray of int, shape (k,)
+        L-BFGS-B iterations per output (0 with ``optimizer=None``).
+    log_marginal_likelihood_value_ : float or ndarray of shape (k,)
+        Log marginal likelihood of all n training targets at the fitted
+        hyperparameters, in the caller's target units (see
+        :meth:`log_marginal_likelihood`).
+    n_features_in_ : int
+
+    Notes
+    -----
+    The three estimators share one vocabulary. ``optimize_max_samples`` is, in
+    each, the number of rows the hyperparameter optimiser sees (DTC: each
+    M-step; FITC: the pseudo-input and hyperparameter optimisation; here: the
+    subset likelihood); ``chunk_size`` is rows per block of a computation whose
+    result does not depend on it (memory only); ``n_active`` is the number of
+    inputs a sparse model is built on (active points or pseudo-inputs), and the
+    fitted ``n_active_`` of every model, here ``n``.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from greedygp import ExactGPRegressor
+    >>> rng = np.random.default_rng(0)
+    >>> X = rng.uniform(-3, 3, size=(300, 2))
+    >>> y = np.sin(X[:, 0]) * np.cos(X[:, 1]) + 0.05 * rng.standard_normal(300)
+    >>> model = ExactGPRegressor(optimize_max_samples=100, max_iter=50, random_state=0)
+    >>> bool(model.fit(X, y).score(X, y) > 0.95)
+    True
+    >>> mean, std = model.predict(X[:3], return_std=True, include_noise=True)
+    >>> std.shape
+    (3,)
+    """
+
+    _parameter_constraints: dict = {
+        **COMMON_PARAMETER_CONSTRAINTS,
+        "optimize_max_samples": [Interval(Integral, 1, None, closed="left"), None],
+        "optimizer": [StrOptions({"lbfgs"}), None],
+        "max_iter": [Interval(Integral, 0, None, closed="left")],
+        "standardize": ["boolean"],
+        "keep_factor": ["boolean"],
+        "chunk_size": [Interval(Integral, 1, None, closed="left")],
+        "n_subset": [Interval(Integral, 1, None, closed="left"), DEPRECATED_CONSTRAINT],
+        "block_size": [Interval(Integral, 1, None, closed="left"), DEPRECATED_CONSTRAINT],
+    }
+    _renamed_params = {"n_subset": "optimize_max_samples", "block_size": "chunk_size"}
+
+    def __init__(
+        self,
+        optimize_max_samples: int | None = 2000,
+        optimizer: str | None = "lbfgs",
+        max_iter: int = 200,
+        lengthscale: float | np.ndarray | None = None,
+        signal_var: float | None = None,
+        noise_var: float | None = None,
+        kernel: str = "se",
+        standardize: bool = True,
+        keep_factor: bool = True,
+        chunk_size: int = 2048,
+        random_state: Any = None,
+        callback: Callable[[Progress], None] | None = None,
+        prior_mean: Callable[[np.ndarray], Any] | None = None,
+        verbose: bool = False,
+        n_subset: Any = DEPRECATED,
+        block_size: Any = DEPRECATED,
+    ):
+        self.optimize_max_samples = optimize_max_samples
+        self.optimizer = optimizer
+        self.max_iter = max_iter
+        self.lengthscale = lengthscale
+        self.signal_var = signal_var
+        self.noise_var = noise_var
+        self.kernel = kernel
+        self.standardize = standardize
+        self.keep_factor = keep_factor
+        self.chunk_size = chunk_size
+        self.random_state = random_state
+        self.callback = callback
+        self.prior_mean = prior_mean
+        self.verbose = verbose
+        self.n_subset = n_subset
+        self.block_size = block_size
+
+    def _predict_chunk_size_in_use(self) -> int:
+        return int(self._param("chunk_size"))
+
+    def _factorise(self, hyp: Hyperparameters, X: np.ndarray) -> np.ndarray:
+        """``L = chol(K(X, X) + sn2 I)``, ``K`` built block by block in one n×n array."""
+        kern = hyp.kernel()
+        n = X.shape[0]
+        block = int(self._param("chunk_size"))
+        K = np.empty((n, n))
+        Zs = kern.scale(X)
+        for start in range(0, n, block):
+            rows = slice(start, min(start + block, n))
+            K[rows] = kern.evaluate_scaled(Zs[rows], Zs)
+        K[np.diag_indices(n)] += hyp.noise_var
+        L, _ = jittered_cholesky(K)
+        return L
+
+    @_fit_context(prefer_skip_nested_validation=True)
+    def fit(self, X: Any, y: Any) -> ExactGPRegressor:
+        """Fit hyperparameters on a subset, then factorise the full kernel matrix.
+
+        Parameters
+        ----------
+        X : array-like of shape (n, d)
+        y : array-like of shape (n,) or (n, k)
+
+        Returns
+        -------
+        self
+        """
+        self._resolve_renamed_params()
+        Xs, Ys = self._validate_fit_data(X, y, standardize=bool(self.standardize))
+        n = Xs.shape[0]
+        self.n_samples_ = n
+        rng = random_generator(self.random_state)
+        cap = self._param("optimize_max_samples")
+        s = n if cap is None else min(int(cap), n)
+        self.subset_ = np.sort(rng.choice(n, size=s, replace=False))
+        self.predictors_: list[OutputPredictor] = []
+        self.fit_time_: list[float] = []
+        self.n_iter_ = np.zeros(Ys.shape[1], dtype=int)
+        self._raw_nll: list[float] = []
+        self._train_data = (Xs, Ys)  # for log_marginal_likelihood(theta)
+        bar = _gpr.FitProgressBar("it") if self.verbose else None
+        try:
+            self._fit_outputs(Xs, Ys, bar)
+        finally:
+            if bar is not None:
+                bar.close()
+        self.n_active_ = np.full(Ys.shape[1], n, dtype=int)
+        return self
+
+    def _report(self, progress: Progress, bar: _gpr.FitProgressBar | None) -> None:
+        if bar is not None:
+            bar.show_progress(progress)
+        if self.callback is not None:
+            self.callback(progress)
+
+    def _fit_outputs(
+        self, Xs: np.ndarray, Ys: np.ndarray, bar: _gpr.FitProgressBar | None
+    ) -> None:
+        n, d = Xs.shape
+        n_outputs = Ys.shape[1]
+        bounds = hyperparameter_bounds(d)
+        max_iter = int(self.max_iter)
+        for k in range(n_outputs):
+            t0 = time.perf_counter()
+            hyp = self._initial_hyperparameters(k, n_outputs, default_noise=0.01)
+            if self.optimizer == "lbfgs" and max_iter > 0:
+                hyp = self._optimise(hyp, Xs[self.subset_], Ys[self.subset_, k], k, bar, bounds)
+            # exact conditioning on all n rows: a = L^-T L^-1 y
+            L = self._factorise(hyp, Xs)
+            a = solve_upper_from_lower(L, solve_lower(L, Ys[:, k]))
+            # NLL of all n rows: ½ y^T a + Σ log L_ii + n/2 log 2π
+            self._raw_nll.append(
+                0.5 * float(Ys[:, k] @ a) + float(np.sum(np.log(np.diag(L)))) + 0.5 * n * LOG_2PI
+            )
+            chol_active = chol_m = None
+            if self.keep_factor:
+                # L = L_0 / sqrt(2), L_M = sqrt(2 sn2) I: the shared formula's
+                # 2q - q is the exact latent variance's q (greedygp.predictor)
+                L *= math.sqrt(0.5)
+                chol_active = L
+                chol_m = np.eye(n) * math.sqrt(2.0 * hyp.noise_var)
+            del L
+            self.predictors_.append(
+                OutputPredictor(
+                    hyp, Xs, a, chol_active, chol_m, float(self._y_mean[k]),
+                    float(self._y_scale[k]),
+                )
+            )
+            self.fit_time_.append(time.perf_counter() - t0)
+            self._report(
+                Progress("done", n, n, int(self.n_iter_[k]), max_iter, self._raw_nll[-1], k,
+                         n_outputs),
+                bar,
+            )
+
+    def _optimise(
+        self,
+        hyp0: Hyperparameters,
+        X_subset: np.ndarray,
+        y_subset: np.ndarray,
+        output: int,
+        bar: _gpr.FitProgressBar | None,
+        bounds: list[tuple[float, float]],
+    ) -> Hyperparameters:
+        """L-BFGS-B on the subset's exact NLL; the start is kept unless it improves."""
+        n_outputs = len(self._y_scale)
+        max_iter = int(self.max_iter)
+        last = [math.nan]
+        iterations = [0]
+
+        def fun(theta: np.ndarray) -> tuple[float, np.ndarray]:
+            nll, grad = exact_nll_and_grad(hyp0.with_vector(theta), X_subset, y_subset)
+            last[0] = nll
+            return nll, grad
+
+        def show(_: np.ndarray) -> None:
+            iterations[0] += 1
+            m = X_subset.shape[0]
+            self._report(
+                Progress("optimize", m, m, iterations[0], max_iter, last[0], output, n_outputs),
+                bar,
+            )
+
+        res, accepted = minimize_lbfgsb(
+            fun, hyp0.to_vector(), max_iter=max_iter, bounds=bounds, callback=show
+        )
+        self.n_iter_[output] = int(res.nit)
+        return hyp0.with_vector(res.x) if accepted else hyp0
+
+    def predict(
+        self,
+        X: Any,
+        return_std: bool = False,
+        return_cov: bool = False,
+        include_noise: bool = False,
+    ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+        """Exact predictive mean (and standard deviation or covariance).
+
+        :meth:`greedygp.SparseGPRegressor.predict` on this model's predictors;
+        the spreads need ``keep_factor=True``.
+
+        Parameters
+        ----------
+        X : array-like of shape (n_test, d)
+        return_std : bool
+        return_cov : bool
+            At most one of ``return_std`` and ``return_cov``.
+        include_noise : bool
+            With ``return_std``: ``sqrt(latent + sn2)`` instead of the latent std;
+            with ``return_cov``: ``sn2`` added to the diagonal.
+
+        Returns
+        -------
+        mean : ndarray of shape (n_test,) or (n_test, k)
+            With ``prior_mean(X)`` added.
+        std : ndarray of the same shape, if ``return_std``
+        cov : ndarray of shape (n_test, n_test) or (n_test, n_test, k), if ``return_cov``
+        """
+        if (return_std or return_cov) and not all(
+            out.has_variance for out in getattr(self, "predictors_", [])
+        ):
+            raise ValueError(
+                "return_std and return_cov need the Cholesky factors: fit with "
+                "keep_factor=True (and save with include_variance=True)"
+            )
+        return super().predict(
+            X, return_std=return_std, return_cov=return_cov, include_noise=include_noise
+        )
+
+    @property
+    def alpha_(self) -> list[np.ndarray]:
+        """``K^-1 y`` per output, shape (n,) each (standardized units)."""
+        return [out.alpha for out in self.predictors_]
+
+    def _negative_log_likelihood(
+        self, output: int, hyperparameters: Hyperparameters, X: np.ndarray, y: np.ndarray
+    ) -> tuple[float, np.ndarray]:
+        # the exact NLL of all n training rows, O(n^3)
+        return exact_nll_and_grad(hyperparameters, X, y)

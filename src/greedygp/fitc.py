@@ -62,26 +62,21 @@ when they fit the cache budget, which saves recomputing ``V~``.
 Prediction at ``x*`` with ``k = k(Z, x*)``: mean ``k^T a`` with ``a = L^-T γ``;
 latent variance ``sf2 - ||L^-1 k||^2 + ||L_A^-1 L^-1 k||^2``. This is the model-file
 formula ``sf2 - ||L^-1 k||^2 + sn2 ||L_M^-1 L^-1 k||^2`` with ``L_M = sqrt(sn2) L_A``,
-which is how :meth:`FITCRegressor.save` stores it (``chol_active = L``,
+which is how :meth:`greedygp.FITCRegressor.save` stores it (``chol_active = L``,
 ``chol_m = sqrt(sn2) L_A``, ``active_inputs = Z``, ``alpha = a``).
 """
 
 from __future__ import annotations
 
 import math
-import time
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
-from numbers import Integral
 from typing import Any
 
 import numpy as np
 from scipy.linalg import lapack
-from sklearn.base import BaseEstimator, RegressorMixin, _fit_context
-from sklearn.utils._param_validation import Interval, StrOptions
 
-from . import _gpr
 from ._linalg import (
     jittered_cholesky,
     solve_lower,
@@ -90,21 +85,11 @@ from ._linalg import (
     working_dtype,
 )
 from ._optimize import LOG_2PI, guarded, hyperparameter_bounds, minimize_lbfgsb
-from ._parallel import ThreadPlan, map_outputs, output_generators
-from .base import (
-    COMMON_PARAMETER_CONSTRAINTS,
-    DEPRECATED,
-    DEPRECATED_CONSTRAINT,
-    GPPredictorMixin,
-    random_seed,
-    register,
-)
 from .dtc import RankOneContraction
-from .em import Progress
 from .kernels import Hyperparameters
 from .predictor import OutputPredictor
 
-__all__ = ["FITCRegressor", "FITCState", "fitc_fit_state", "fitc_nll", "fitc_nll_and_grad"]
+__all__ = ["FITCState", "fitc_fit_state", "fitc_nll", "fitc_nll_and_grad"]
 
 #: fixed jitter on K_mm relative to sf2; part of the model (so the gradient is exact)
 KMM_JITTER = 1e-8
@@ -601,300 +586,14 @@ def _optimize_one(
     return hyp, np.array(Z, copy=True), trace
 
 
-@register
-class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
-    """FITC sparse GP regression with optimized pseudo-inputs (Snelson & Ghahramani 2006).
+def __getattr__(name: str) -> Any:
+    """``FITCRegressor`` from its old home, imported lazily from :mod:`greedygp.estimator`.
 
-    Inputs and targets are standardized internally (zero mean, unit variance per
-    column); the hyperparameters live in those units. ``y`` of shape (n, k) gives k
-    independent models. Prediction, ``score``, ``save`` and ``greedygp.load`` are
-    shared with :class:`greedygp.SparseGPRegressor` (``predict(X, return_std=True,
-    include_noise=False)``); the pseudo-inputs are stored as the model file's
-    ``active_inputs`` and ``chol_m = sqrt(sn2) L_A`` (module docstring).
-
-    Parameters
-    ----------
-    n_active : int, default=500
-        Number of pseudo-inputs ``m`` (capped at ``n``), the model file's active
-        inputs (the name is shared with :class:`SparseGPRegressor`; see Notes).
-    n_steps : int or None, default=None
-        Optimizer steps: L-BFGS-B iterations and gradient evaluations are both capped
-        at this number. ``None`` uses the paper's learning-curve rule ``150 + m/4``;
-        the paper's per-DoF comparison used 650.
-    lengthscale : float or array-like of shape (d,) or None
-        Initial length scales in input units (default ``sqrt(d)`` input standard
-        deviations), as for ``SparseGPRegressor``.
-    signal_var, noise_var : float, array-like of shape (k,) or None
-        Initial ``sf2``, ``sn2`` in squared target units, one for all outputs or one
-        per output (defaults: the target variance and 1% of it).
-        The noise default is lower than :class:`SparseGPRegressor`'s half of the
-        variance on purpose: that guards the DTC's first M-step, taken with a tenth
-        of the active set; here the likelihood sees the whole model from the start.
-    kernel : {"se", "matern52", "matern32"}, default="se"
-        The stationary ARD covariance function (:mod:`greedygp.kernels`), as for
-        ``SparseGPRegressor``.
-    optimize_inducing : bool, default=True
-        Optimize ``Z`` jointly with the hyperparameters (False: only the
-        hyperparameters, ``Z`` stays at the random training subset).
-    chunk_size : int, default=4096
-        Training rows per chunk in the likelihood and gradient.
-    optimize_max_samples : int or None, default=None
-        Optimize ``Z`` and the hyperparameters on a random subset of this many
-        training rows (``None``: all rows, as in the paper); the final model always
-        conditions on all rows. A budget knob: one evaluation costs O(n m^2).
-    random_state : int, RandomState instance, Generator or None, default=None
-        Seeds the random subsets (pseudo-input initialisation, optimization rows).
-    callback : callable or None
-        Called with a :class:`greedygp.em.Progress` after each likelihood
-        evaluation (``stage="optimize"``, ``em_iteration``: evaluations so far,
-        ``n_em_iter``: their cap, ``nll``: the value) and once per output when it
-        is done (``stage="done"``).
-    dtype : {"float64", "float32"}, default="float64"
-        Precision of the n-sized products in the optimizer's NLL and gradient
-        (:func:`fitc_nll_and_grad`); the final model conditions on all rows in
-        float64. An output whose ``K_mm`` is, or becomes, too ill-conditioned for
-        float32 (many or close pseudo-inputs, long length scales: the paper's
-        m = 2000 on SARCOS) is optimized in float64 from that evaluation on, with a
-        ``RuntimeWarning``; so is one whose float32 NLL fails at the start
-        (docs/benchmarks.md, "FITC").
-    prior_mean : callable or None, default=None
-        A function ``X (n, d) -> y (n,) or (n, k)`` in the caller's units; the GP
-        models the residual ``y - prior_mean(X)`` and prediction adds it back (as
-        for :class:`SparseGPRegressor`).
-    verbose : bool, default=False
-        Show a tqdm progress bar per output (likelihood evaluations) during ``fit``.
-    blas_threads : int or None, default=None
-        Upper limit on BLAS threads during ``fit`` (through threadpoolctl);
-        ``None``: the pool's size, or one thread while the 1-minute load average
-        exceeds the core count (as for :class:`SparseGPRegressor`).
-    n_jobs : int or None, default=None
-        Outputs fitted at the same time (scikit-learn's meaning: ``None`` is 1,
-        ``-1`` all cores), on threads with the BLAS threads split between them so
-        the cores are never oversubscribed (:mod:`greedygp._parallel`). Each output
-        has its own random stream, so the results equal those of ``n_jobs=1``.
-    n_inducing : int, default="deprecated"
-        Old name of ``n_active``; setting it warns (``FutureWarning``).
-
-    Attributes
-    ----------
-    predictors_ : list of OutputPredictor
-        What prediction uses (standardized units); ``active_inputs`` are the
-        optimized pseudo-inputs.
-    hyperparameters_ : list of dict
-        Per output: ``lengthscale`` (input units), ``signal_var``, ``noise_var``
-        (squared target units).
-    nll_trace_ : list of list of float
-        FITC NLL (standardized units) at every evaluation, per output.
-    fit_time_ : list of float
-        Seconds per output.
-    n_active_ : ndarray of int, shape (k,)
-        Pseudo-inputs per output, ``min(n_active, n_samples)``.
-    n_iter_ : ndarray of int, shape (k,)
-        Likelihood-and-gradient evaluations per output (``n_steps`` caps both the
-        L-BFGS-B iterations and these; scipy may finish its line search one
-        evaluation past the cap).
-    log_marginal_likelihood_value_ : float or ndarray of shape (k,)
-        The FITC log marginal likelihood at the fitted state, in the caller's
-        target units (see :meth:`log_marginal_likelihood`).
-    n_features_in_ : int
-
-    Notes
-    -----
-    The estimators share one vocabulary (:class:`SparseGPRegressor`'s Notes):
-    ``n_active`` is the number of inputs the model is built on, here the
-    pseudo-inputs; ``optimize_max_samples`` the rows the optimiser sees;
-    ``chunk_size`` rows per block (memory only). ``n_inducing`` is the old name
-    of ``n_active`` and still works in this release with a ``FutureWarning``.
-
-    Examples
-    --------
-    >>> import numpy as np
-    >>> from greedygp import FITCRegressor
-    >>> rng = np.random.default_rng(0)
-    >>> X = rng.uniform(-3, 3, size=(300, 2))
-    >>> y = np.sin(X[:, 0]) * np.cos(X[:, 1]) + 0.05 * rng.standard_normal(300)
-    >>> model = FITCRegressor(n_active=20, n_steps=40, random_state=0).fit(X, y)
-    >>> model.predictors_[0].active_inputs.shape  # the optimized pseudo-inputs
-    (20, 2)
-    >>> bool(model.score(X, y) > 0.9)
-    True
-    >>> mean, cov = model.predict(X[:4], return_cov=True)
-    >>> cov.shape
-    (4, 4)
+    The scikit-learn estimator lives in the estimator layer (this module stays free
+    of scikit-learn); ``from greedygp.fitc import FITCRegressor`` keeps working.
     """
+    if name == "FITCRegressor":
+        from .estimator import FITCRegressor
 
-    _parameter_constraints: dict = {
-        **COMMON_PARAMETER_CONSTRAINTS,
-        "n_active": [Interval(Integral, 1, None, closed="left")],
-        "n_steps": [Interval(Integral, 0, None, closed="left"), None],
-        "optimize_inducing": ["boolean"],
-        "chunk_size": [Interval(Integral, 1, None, closed="left")],
-        "optimize_max_samples": [Interval(Integral, 2, None, closed="left"), None],
-        "dtype": [StrOptions({"float64", "float32"})],
-        "blas_threads": [Interval(Integral, 1, None, closed="left"), None],
-        "n_jobs": [Integral, None],  # range checked by worker_count
-        "n_inducing": [Interval(Integral, 1, None, closed="left"), DEPRECATED_CONSTRAINT],
-    }
-    _renamed_params = {"n_inducing": "n_active"}
-
-    def __init__(
-        self,
-        n_active: int = 500,
-        n_steps: int | None = None,
-        lengthscale: float | np.ndarray | None = None,
-        signal_var: float | None = None,
-        noise_var: float | None = None,
-        kernel: str = "se",
-        optimize_inducing: bool = True,
-        chunk_size: int = 4096,
-        optimize_max_samples: int | None = None,
-        random_state: Any = None,
-        callback: Callable[[Progress], None] | None = None,
-        dtype: str = "float64",
-        prior_mean: Callable[[np.ndarray], Any] | None = None,
-        verbose: bool = False,
-        blas_threads: int | None = None,
-        n_jobs: int | None = None,
-        n_inducing: Any = DEPRECATED,
-    ):
-        self.n_active = n_active
-        self.n_steps = n_steps
-        self.lengthscale = lengthscale
-        self.signal_var = signal_var
-        self.noise_var = noise_var
-        self.kernel = kernel
-        self.optimize_inducing = optimize_inducing
-        self.chunk_size = chunk_size
-        self.optimize_max_samples = optimize_max_samples
-        self.random_state = random_state
-        self.callback = callback
-        self.prior_mean = prior_mean
-        self.verbose = verbose
-        self.blas_threads = blas_threads
-        self.n_jobs = n_jobs
-        self.dtype = dtype
-        self.n_inducing = n_inducing
-
-    @_fit_context(prefer_skip_nested_validation=True)
-    def fit(self, X: Any, y: Any) -> FITCRegressor:
-        """Optimize pseudo-inputs and hyperparameters for every output column.
-
-        Parameters
-        ----------
-        X : array-like of shape (n, d)
-        y : array-like of shape (n,) or (n, k)
-
-        Returns
-        -------
-        self
-        """
-        self._resolve_renamed_params()
-        # validation and standardization shared with the DTC estimator
-        Xs, Ys = self._validate_fit_data(X, y)
-        n, d = Xs.shape
-        if n < 2:
-            raise ValueError(f"FITC needs at least 2 training samples, got n_samples={n}")
-        self.n_samples_ = n
-        m = int(min(self._param("n_active"), n))
-        n_steps = 150 + m // 4 if self.n_steps is None else int(self.n_steps)
-        seed = random_seed(self.random_state)
-        self.predictors_: list[OutputPredictor] = []
-        self.nll_trace_: list[list[float]] = []
-        self.fit_time_: list[float] = []
-        self._raw_nll: list[float] = []
-        self._train_data = (Xs, Ys)  # for log_marginal_likelihood(theta)
-        bar = _gpr.FitProgressBar("eval") if self.verbose else None
-        try:
-            self._fit_outputs(Xs, Ys, m, n_steps, seed, bar)
-        finally:
-            if bar is not None:
-                bar.close()
-        self.n_active_ = np.array([out.n_active for out in self.predictors_], dtype=int)
-        self.n_iter_ = np.array([len(trace) for trace in self.nll_trace_], dtype=int)
-        return self
-
-    def _fit_outputs(
-        self,
-        Xs: np.ndarray,
-        Ys: np.ndarray,
-        m: int,
-        n_steps: int,
-        seed: int,
-        bar: _gpr.FitProgressBar | None,
-    ) -> None:
-        n = Xs.shape[0]
-        n_outputs = Ys.shape[1]
-        # one random stream per output, so that n_jobs cannot change the results
-        generators = output_generators(seed, n_outputs)
-
-        def report(progress: Progress) -> None:
-            if bar is not None:
-                bar.show_progress(progress)
-            if self.callback is not None:
-                self.callback(progress)
-
-        def callback(event: dict) -> None:
-            evaluation = int(event["evaluation"])
-            report(
-                Progress(
-                    "optimize",
-                    m,
-                    m,
-                    evaluation,
-                    n_steps,
-                    float(event["nll"]),
-                    int(event["output"]),
-                    n_outputs,
-                )
-            )
-
-        def fit_one(k: int, plan: ThreadPlan) -> tuple[OutputPredictor, list[float], float, float]:
-            t0 = time.perf_counter()
-            rng = generators[k]
-            hyp0 = self._initial_hyperparameters(k, Ys.shape[1], default_noise=0.01)
-            # rows the optimizer sees (all of them unless a budget is set)
-            rows = np.arange(n)
-            if self.optimize_max_samples is not None and self.optimize_max_samples < n:
-                rows = np.sort(rng.choice(n, size=int(self.optimize_max_samples), replace=False))
-            # initialise Z from a random subset of those training inputs
-            Z0 = Xs[rows[np.sort(rng.choice(rows.size, size=min(m, rows.size), replace=False))]]
-            # every step of a FITC fit is matrix-matrix work
-            with plan.limit(plan.blas3):
-                hyp, Z, trace = _optimize_one(
-                    Xs[rows],
-                    Ys[rows, k],
-                    hyp0,
-                    Z0,
-                    n_steps,
-                    self.optimize_inducing,
-                    int(self.chunk_size),
-                    callback,
-                    k,
-                    self.dtype,
-                )
-                st = fitc_fit_state(hyp, Z, Xs, Ys[:, k], chunk_size=int(self.chunk_size))
-            predictor = st.predictor(float(self._y_mean[k]), float(self._y_scale[k]))
-            report(Progress("done", m, m, len(trace), n_steps, st.nll, k, n_outputs))
-            return predictor, trace, st.nll, time.perf_counter() - t0
-
-        results = map_outputs(
-            fit_one, n_outputs, n_jobs=self.n_jobs, blas_threads=self.blas_threads
-        )
-        for predictor, trace, nll, seconds in results:
-            self.predictors_.append(predictor)
-            self.nll_trace_.append(trace)
-            self._raw_nll.append(nll)
-            self.fit_time_.append(seconds)
-
-    def _negative_log_likelihood(
-        self, output: int, hyperparameters: Hyperparameters, X: np.ndarray, y: np.ndarray
-    ) -> tuple[float, np.ndarray]:
-        # the FITC NLL with this output's fitted pseudo-inputs fixed
-        nll, grad_theta, _ = fitc_nll_and_grad(
-            hyperparameters,
-            self.predictors_[output].active_inputs,
-            X,
-            y,
-            chunk_size=int(self.chunk_size),
-        )
-        return nll, grad_theta
+        return FITCRegressor
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
