@@ -274,62 +274,145 @@ def fit_dtc(
     -------
     FitResult
     """
+    _check_fit_arguments(schedule, batch_size, n_em_iter)
+    run = _EMRun(
+        X,
+        y,
+        hyperparameters,
+        n_active=n_active,
+        selector=selector,
+        batch_size=batch_size,
+        n_em_iter=n_em_iter,
+        m_step_iter=m_step_iter,
+        m_step_max_samples=m_step_max_samples,
+        chunk_size=chunk_size,
+        rng=rng,
+        callback=callback,
+        dtype=dtype,
+        thread_plan=thread_plan,
+    )
+    state = run.result.state
+    if n_em_iter == 0:
+        run.grow_phase(state, run.target)
+        run.record_nll(state)
+    elif schedule == "incremental":
+        state = run.incremental_schedule(state)
+    else:
+        state = run.restart_schedule(state)
+    return run.finish(state)
+
+
+def _check_fit_arguments(schedule: str, batch_size: int, n_em_iter: int) -> None:
+    """The ``ValueError``s of :func:`fit_dtc` for a bad schedule, block size or M-step count."""
     if schedule not in ("incremental", "restart"):
         raise ValueError(f"unknown EM schedule {schedule!r}; use 'incremental' or 'restart'")
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     if n_em_iter < 0:
         raise ValueError(f"n_em_iter must be >= 0, got {n_em_iter}")
-    rng = rng if rng is not None else np.random.default_rng()
-    n = X.shape[0]
-    target = int(min(n_active, n))
-    hyp = hyperparameters
-    done_m_steps = 0
-    plan = thread_plan if thread_plan is not None else ThreadPlan(None, None)
-    track_u2 = selector.criterion in ("ig", "cs")  # the only readers of u2
-    # selection and rebuild stay float64: their Schur complements (DESIGN §2 step 4)
-    # cancel down to ~sn2, which float32 sums over n rows cannot resolve
-    state0 = DTCState(X, y, hyp, target, track_u2=track_u2)
-    result = FitResult(state=state0, hyperparameters=hyp)
-    # B = 1 insertions are matrix-vector work, where BLAS threads only add overhead
-    select_threads = plan.blas3 if batch_size >= BLAS3_BATCH else plan.blas2
 
-    def grow_phase(state: DTCState, goal: int) -> None:
-        with plan.limit(select_threads):
-            grow(state, selector, goal, batch_size, report)
 
-    def emit(stage: str, m: int, nll: float | None = None) -> None:
-        if callback is not None:
-            callback(Progress(stage, m, target, done_m_steps, n_em_iter, nll))
+class _EMRun:
+    """One :func:`fit_dtc` call: its set-up, the E- and M-steps and the progress reports.
 
-    def report(m: int) -> None:
-        emit("select", m)
+    Holds what the steps share: the current hyperparameters, the M-steps done, the
+    :class:`FitResult` being filled and the BLAS threads of each phase.
+    """
 
-    def subset_rows(active: np.ndarray) -> np.ndarray | None:
-        if m_step_max_samples is None or n <= m_step_max_samples:
-            return None
-        others = np.setdiff1d(np.arange(n), active, assume_unique=False)
-        extra = max(m_step_max_samples - active.size, 0)
-        picked = rng.choice(others, size=min(extra, others.size), replace=False)
-        return np.sort(np.concatenate([active, picked]))
+    def __init__(
+        self,
+        X: np.ndarray,
+        y: np.ndarray,
+        hyperparameters: Hyperparameters,
+        *,
+        n_active: int,
+        selector: Selector,
+        batch_size: int,
+        n_em_iter: int,
+        m_step_iter: int,
+        m_step_max_samples: int | None,
+        chunk_size: int,
+        rng: np.random.Generator | None,
+        callback: Callable[[Progress], None] | None,
+        dtype: np.dtype | str | None,
+        thread_plan: ThreadPlan | None,
+    ) -> None:
+        self.X = X
+        self.y = y
+        self.selector = selector
+        self.batch_size = batch_size
+        self.n_em_iter = n_em_iter
+        self.m_step_iter = m_step_iter
+        self.m_step_max_samples = m_step_max_samples
+        self.chunk_size = chunk_size
+        self.rng = rng if rng is not None else np.random.default_rng()
+        self.callback = callback
+        self.dtype = dtype
+        self.n = X.shape[0]
+        self.target = int(min(n_active, self.n))
+        self.hyp = hyperparameters
+        self.done_m_steps = 0
+        self.plan = thread_plan if thread_plan is not None else ThreadPlan(None, None)
+        track_u2 = selector.criterion in ("ig", "cs")  # the only readers of u2
+        # selection and rebuild stay float64: their Schur complements (DESIGN §2 step 4)
+        # cancel down to ~sn2, which float32 sums over n rows cannot resolve
+        state0 = DTCState(X, y, self.hyp, self.target, track_u2=track_u2)
+        self.result = FitResult(state=state0, hyperparameters=self.hyp)
+        # B = 1 insertions are matrix-vector work, where BLAS threads only add overhead
+        self.select_threads = self.plan.blas3 if batch_size >= BLAS3_BATCH else self.plan.blas2
 
-    def do_m_step(state: DTCState) -> DTCState:
-        nonlocal hyp, done_m_steps
+    # --- the two schedules -------------------------------------------------------------
+
+    def incremental_schedule(self, state: DTCState) -> DTCState:
+        """The paper's: an M-step after each ``target / n_em_iter`` insertions."""
+        for t in range(1, self.n_em_iter + 1):
+            self.grow_phase(state, math.ceil(self.target * t / self.n_em_iter))
+            if t == 1:
+                self.record_nll(state)
+            state = self.m_step_phase(state)
+        if state.m < self.target:  # the rebuild dropped points that became duplicates
+            self.grow_phase(state, self.target)
+            self.record_nll(state)
+        return state
+
+    def restart_schedule(self, state: DTCState) -> DTCState:
+        """Every EM iteration re-selects ``I`` from scratch; a final E-step at the end."""
+        for t in range(self.n_em_iter + 1):
+            if t:
+                state.reset(self.hyp)
+            self.grow_phase(state, self.target)
+            if t == 0:
+                self.record_nll(state)
+            if t < self.n_em_iter:
+                state = self.m_step_phase(state)
+        self.record_nll(state)
+        return state
+
+    # --- the steps ---------------------------------------------------------------------
+
+    def grow_phase(self, state: DTCState, goal: int) -> None:
+        """E-step part: grow ``I`` to ``goal`` points under the selection's BLAS threads."""
+        with self.plan.limit(self.select_threads):
+            grow(state, self.selector, goal, self.batch_size, self.report)
+
+    def m_step_phase(self, state: DTCState) -> DTCState:
+        """One M-step on the current ``I``, kept only if the NLL on all rows does not rise."""
         active = state.active_set.copy()
-        rows = subset_rows(active)
+        rows = self.subset_rows(active)
         nll_all_rows = state.negative_log_likelihood()
+        plan = self.plan
         with plan.limit(plan.blas3):
             new_hyp, _, _, accepted = m_step(
-                X,
-                y,
+                self.X,
+                self.y,
                 active,
-                hyp,
-                max_iter=m_step_iter,
-                chunk_size=chunk_size,
+                self.hyp,
+                max_iter=self.m_step_iter,
+                chunk_size=self.chunk_size,
                 rows=rows,
-                dtype=dtype,
+                dtype=self.dtype,
             )
-        done_m_steps += 1
+        self.done_m_steps += 1
         if accepted:
             with plan.limit(plan.blas3):
                 state = rebuild(state, new_hyp)
@@ -340,38 +423,41 @@ def fit_dtc(
                 # hyperparameters away at m = 2000 (docs/results.md, "IG/CS at m = 2000").
                 accepted = False
                 with plan.limit(plan.blas3):
-                    state = rebuild(state, hyp)
+                    state = rebuild(state, self.hyp)
         if accepted:
-            result.n_m_step_accepted += 1
-            hyp = new_hyp
-        result.nll_trace.append(state.negative_log_likelihood())
-        emit("m_step", state.m, result.nll_trace[-1])
+            self.result.n_m_step_accepted += 1
+            self.hyp = new_hyp
+        self.record_nll(state)
+        self.emit("m_step", state.m, self.result.nll_trace[-1])
         return state
 
-    state = result.state
-    if n_em_iter == 0:
-        grow_phase(state, target)
-        result.nll_trace.append(state.negative_log_likelihood())
-    elif schedule == "incremental":
-        for t in range(1, n_em_iter + 1):
-            grow_phase(state, math.ceil(target * t / n_em_iter))
-            if t == 1:
-                result.nll_trace.append(state.negative_log_likelihood())
-            state = do_m_step(state)
-        if state.m < target:  # the rebuild dropped points that became duplicates
-            grow_phase(state, target)
-            result.nll_trace.append(state.negative_log_likelihood())
-    else:  # restart
-        for t in range(n_em_iter + 1):
-            if t:
-                state.reset(hyp)
-            grow_phase(state, target)
-            if t == 0:
-                result.nll_trace.append(state.negative_log_likelihood())
-            if t < n_em_iter:
-                state = do_m_step(state)
-        result.nll_trace.append(state.negative_log_likelihood())
-    result.state = state
-    result.hyperparameters = hyp
-    emit("done", state.m, result.nll_trace[-1])
-    return result
+    def subset_rows(self, active: np.ndarray) -> np.ndarray | None:
+        """The M-step's rows: ``active`` plus a fresh random subset, or ``None`` for all."""
+        n = self.n
+        if self.m_step_max_samples is None or n <= self.m_step_max_samples:
+            return None
+        others = np.setdiff1d(np.arange(n), active, assume_unique=False)
+        extra = max(self.m_step_max_samples - active.size, 0)
+        picked = self.rng.choice(others, size=min(extra, others.size), replace=False)
+        return np.sort(np.concatenate([active, picked]))
+
+    def record_nll(self, state: DTCState) -> None:
+        """Append the NLL of ``state`` (all ``n`` rows) to the trace."""
+        self.result.nll_trace.append(state.negative_log_likelihood())
+
+    def finish(self, state: DTCState) -> FitResult:
+        """The result for the final state and hyperparameters, after the last report."""
+        result = self.result
+        result.state = state
+        result.hyperparameters = self.hyp
+        self.emit("done", state.m, result.nll_trace[-1])
+        return result
+
+    # --- progress ----------------------------------------------------------------------
+
+    def emit(self, stage: str, m: int, nll: float | None = None) -> None:
+        if self.callback is not None:
+            self.callback(Progress(stage, m, self.target, self.done_m_steps, self.n_em_iter, nll))
+
+    def report(self, m: int) -> None:
+        self.emit("select", m)
