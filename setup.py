@@ -54,6 +54,7 @@ class _OptionalRealtimeBuild(build_ext):
         try:
             super().run()
         except _BUILD_ERRORS as exc:
+            self.extensions = []
             self._skip(exc)
 
     def build_extension(self, ext: Extension) -> None:
@@ -65,6 +66,9 @@ class _OptionalRealtimeBuild(build_ext):
         try:
             super().build_extension(ext)
         except _BUILD_ERRORS as exc:
+            # an extension that was not built has no output: without this, the editable
+            # install (``pip install -e .``) fails copying the library that is not there
+            self.extensions = [other for other in self.extensions if other is not ext]
             self._skip(exc)
 
     def get_export_symbols(self, ext: Extension) -> list[str]:
