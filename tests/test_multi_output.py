@@ -309,8 +309,10 @@ def test_c_shared_predictor_equals_python(tmp_path):
     (tmp_path / "bad.ggp").write_bytes(bytes(data))
     with pytest.raises(RealtimeError, match="checksum"):
         SharedRealtimePredictor(tmp_path / "bad.ggp")
-    with pytest.raises(RealtimeError):
+    with pytest.raises(RealtimeError, match="SharedRealtimePredictor"):
         RealtimePredictor.load(path)
+    with pytest.raises(RealtimeError, match="SharedRealtimePredictor"):
+        RealtimePredictor.from_bytes(path.read_bytes())
     model.save(tmp_path / "mean.ggp", include_variance=False)
     rt = SharedRealtimePredictor(tmp_path / "mean.ggp")
     assert not rt.has_variance

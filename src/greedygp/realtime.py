@@ -223,6 +223,16 @@ class _LoadedModel:
         raise TypeError("a loaded C model cannot be pickled")
 
 
+def _with_shared_hint(code: int, message: str) -> str:
+    """The loader's message, plus where to go when the file is a shared-kernel model."""
+    if code == 5 and "version 2" in message:  # GGRT_E_VERSION on a multi_output="shared" file
+        message += (
+            "; it is a multi_output='shared' model: load it with "
+            "greedygp.realtime.SharedRealtimePredictor (C: ggrt_shared_load_file)"
+        )
+    return message
+
+
 class RealtimePredictor:
     """A model file loaded into the C predictor.
 
@@ -318,7 +328,7 @@ class RealtimePredictor:
                                    _load_flags(solve_variance, compact_variance),
                                    ctypes.byref(handle), err, _ERR_LEN)
         if rc != 0:
-            raise RealtimeError(rc, err.value.decode("utf-8", "replace"))
+            raise RealtimeError(rc, _with_shared_hint(rc, err.value.decode("utf-8", "replace")))
         return cls(_LoadedModel(lib, int(handle.value)))  # type: ignore[arg-type]  # not NULL
 
     @classmethod
@@ -333,7 +343,7 @@ class RealtimePredictor:
         rc = lib.ggrt_load_memory_ex(data, len(data), _load_flags(solve_variance, compact_variance),
                                      ctypes.byref(handle), err, _ERR_LEN)
         if rc != 0:
-            raise RealtimeError(rc, err.value.decode("utf-8", "replace"))
+            raise RealtimeError(rc, _with_shared_hint(rc, err.value.decode("utf-8", "replace")))
         return cls(_LoadedModel(lib, int(handle.value)))  # type: ignore[arg-type]  # not NULL
 
     def close(self) -> None:
