@@ -22,6 +22,7 @@ from examples.pr2.payload import (  # noqa: E402
     sliding_rmse,
     with_payload,
 )
+from greedygp.realtime import is_available  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -61,6 +62,9 @@ def test_sliding_rmse_and_recovery_time():
     assert math.isnan(recovery_time(t, rmse, 0.1, 0.5))
 
 
+@pytest.mark.skipif(
+    not is_available(), reason="greedygp_rt C library not built: payload.py runs the C update"
+)
 def test_tiny_payload_run(tmp_path):
     main(["--tiny", "--laps", "1", "--shapes", "circle", "--out", str(tmp_path)])
     with open(tmp_path / "payload_rmse.csv") as f:
