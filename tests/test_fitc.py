@@ -325,12 +325,12 @@ def test_n_jobs_gives_the_results_of_one_job():
     X = rng.normal(size=(120, 2))
     Y = np.column_stack([np.sin(X[:, 0]), np.cos(X[:, 1]), X[:, 0] * X[:, 1]])
     Y = Y + 0.05 * rng.normal(size=Y.shape)
-    kwargs = dict(n_active=8, n_steps=12, random_state=4)
+    kwargs = dict(n_active=8, n_steps=12, random_state=4, blas_threads=1)
     one = FITCRegressor(n_jobs=1, **kwargs).fit(X, Y)
-    for other in (
-        FITCRegressor(n_jobs=2, **kwargs).fit(X, Y),
-        FITCRegressor(n_jobs=-1, blas_threads=1, **kwargs).fit(X, Y),
-    ):
+    # one BLAS thread per fit everywhere: bitwise equal (test_njobs.py says why not
+    # with the default BLAS threads)
+    for other in (FITCRegressor(n_jobs=2, **kwargs).fit(X, Y),
+                  FITCRegressor(n_jobs=-1, **kwargs).fit(X, Y)):
         assert other.nll_trace_ == one.nll_trace_
         for a, b in zip(other.predictors_, one.predictors_, strict=True):
             np.testing.assert_array_equal(a.active_inputs, b.active_inputs)

@@ -39,7 +39,12 @@ def fitted_arrays(model):
         dict(criterion="random", batch_size=8, n_em_iter=2, optimize_max_samples=150),
     ],
 )
-@pytest.mark.parametrize("blas_threads", [1, None])
+# blas_threads=1 only: with blas_threads=None on an idle machine, n_jobs=1 runs each
+# output's BLAS-3 phases on every core and n_jobs=2 on one core each; OpenBLAS's threaded
+# sums then round differently, and L-BFGS-B can amplify that into a different optimum
+# (measured: NLL traces 0.07-17 % apart on this problem). Equality holds for equal BLAS
+# threads per fit, which is what this test fixes.
+@pytest.mark.parametrize("blas_threads", [1])
 def test_parallel_outputs_equal_sequential_exactly(params, blas_threads):
     X, Y = three_outputs()
     common = dict(n_active=30, random_state=3, blas_threads=blas_threads, **params)

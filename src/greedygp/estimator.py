@@ -131,7 +131,11 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
     n_jobs : int or None, default=None
         Outputs fitted at the same time (scikit-learn's meaning: ``None`` is 1,
         ``-1`` all cores). The BLAS threads are split between them, so the cores
-        are never oversubscribed; the results equal those of ``n_jobs=1``.
+        are never oversubscribed. With ``blas_threads`` set, the results equal those
+        of ``n_jobs=1`` bitwise. With ``blas_threads=None`` on an idle machine,
+        ``n_jobs=1`` runs the matrix-matrix phases on every core and ``n_jobs=2`` on
+        one each; OpenBLAS's threaded sums round differently, and the M-step's
+        optimiser can carry that into slightly different hyperparameters.
     dtype : {"float64", "float32"}, default="float64"
         Precision of the M-steps' n-sized products (the kernel chunks, ``V`` and
         the gradient's weights), which run at twice the rate in float32; the
@@ -890,7 +894,9 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         Outputs fitted at the same time (scikit-learn's meaning: ``None`` is 1,
         ``-1`` all cores), on threads with the BLAS threads split between them so
         the cores are never oversubscribed (:mod:`greedygp._parallel`). Each output
-        has its own random stream, so the results equal those of ``n_jobs=1``.
+        has its own random stream, so with ``blas_threads`` set the results equal
+        those of ``n_jobs=1`` bitwise (with ``blas_threads=None``, see
+        :class:`SparseGPRegressor`).
     n_inducing : int, default="deprecated"
         Old name of ``n_active``; setting it warns (``FutureWarning``).
 
