@@ -69,10 +69,10 @@ from ._linalg import (
     tolerances,
     working_dtype,
 )
-from ._optimize import LOG_2PI, guarded, hyperparameter_bounds, minimize_lbfgsb
+from ._optimize import LOG_2PI
 from .criteria import CRITERIA, Selector, choose_diverse_block, cs_score, ig_score, me_score
 from .dtc import RankOneContraction, _float32_or_float64
-from .em import REBUILD_BLOCK, Progress
+from .em import REBUILD_BLOCK, Progress, minimize_nll
 from .kernels import Hyperparameters
 from .predictor import OutputPredictor
 
@@ -1175,42 +1175,11 @@ def distributed_m_step(
 ) -> tuple[Hyperparameters, bool]:
     """:func:`greedygp.em.m_step` with the NLL and gradient summed over shards."""
     theta0 = hyperparameters.to_vector()
-    precision = working_dtype(dtype)
-    # as em.m_step: the optimiser's first evaluation is at theta0, just evaluated for
-    # the acceptance test, so the latest point is remembered (one sharded NLL fewer)
-    latest: dict[bytes, tuple[float, np.ndarray]] = {}
 
-    def objective(theta: np.ndarray) -> tuple[float, np.ndarray]:
-        key = np.asarray(theta, dtype=np.float64).tobytes()
-        if key not in latest:
-            latest.clear()
-            value, grad = evaluate(theta)
-            latest[key] = (value, grad.copy())
-        value, grad = latest[key]
-        return value, grad.copy()
-
-    @guarded
-    def evaluate(theta: np.ndarray) -> tuple[float, np.ndarray]:
+    def nll(theta: np.ndarray, precision: np.dtype) -> tuple[float, np.ndarray]:
         return state.distributed_nll(theta, dtype=precision)
 
-    nll_before, _ = objective(theta0)
-    if precision != np.float64 and not math.isfinite(nll_before):
-        warnings.warn(
-            "the float32 NLL failed at the current hyperparameters (M not positive "
-            "definite in single precision); this M-step runs in float64",
-            RuntimeWarning,
-            stacklevel=2,
-        )
-        precision = np.dtype(np.float64)
-        latest.clear()
-        nll_before, _ = objective(theta0)
-    result, accepted = minimize_lbfgsb(
-        objective,
-        theta0,
-        max_iter=max_iter,
-        bounds=hyperparameter_bounds(theta0.size - 2),
-        start_value=nll_before,
-    )
+    result, accepted, _ = minimize_nll(nll, theta0, working_dtype(dtype), max_iter=max_iter)
     if accepted:
         return hyperparameters.with_vector(result.x), True
     return hyperparameters, False

@@ -22,6 +22,7 @@ import math
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -32,7 +33,7 @@ from .criteria import Selector
 from .dtc import DTCState, negative_log_likelihood
 from .kernels import Hyperparameters
 
-__all__ = ["FitResult", "Progress", "fit_dtc", "grow", "m_step"]
+__all__ = ["FitResult", "Progress", "fit_dtc", "grow", "m_step", "minimize_nll"]
 
 REBUILD_BLOCK = 256
 #: insertions of at least this many points per block count as BLAS-3 work
@@ -123,6 +124,66 @@ def rebuild(state: DTCState, hyperparameters: Hyperparameters) -> DTCState:
     return state
 
 
+def minimize_nll(
+    nll: Callable[[np.ndarray, np.dtype], tuple[float, np.ndarray]],
+    theta0: np.ndarray,
+    precision: np.dtype,
+    *,
+    max_iter: int,
+) -> tuple[Any, bool, float]:
+    """The M-step's optimisation, shared by :func:`m_step` and the sharded M-step.
+
+    Bounded L-BFGS-B (:func:`greedygp._optimize.minimize_lbfgsb`) on the guarded
+    ``nll(theta, precision) -> (value, gradient)`` from ``theta0``. The optimiser's first
+    evaluation is at ``theta0``, which the acceptance test has just evaluated, so the
+    latest point is remembered and not computed twice. A float32 NLL that fails at
+    ``theta0`` (M = sn2 I + V V^T not positive definite in single precision) makes the
+    whole step run in float64, with a ``RuntimeWarning``.
+
+    Returns
+    -------
+    result : scipy.optimize.OptimizeResult
+    accepted : bool
+        Whether ``result.x`` lowered the NLL below ``nll_before``.
+    nll_before : float
+        The NLL at ``theta0``.
+    """
+    latest: dict[bytes, tuple[float, np.ndarray]] = {}
+
+    @guarded
+    def evaluate(theta: np.ndarray) -> tuple[float, np.ndarray]:
+        return nll(theta, precision)
+
+    def objective(theta: np.ndarray) -> tuple[float, np.ndarray]:
+        key = np.asarray(theta, dtype=np.float64).tobytes()
+        if key not in latest:
+            latest.clear()
+            value, grad = evaluate(theta)
+            latest[key] = (value, grad.copy())
+        value, grad = latest[key]
+        return value, grad.copy()
+
+    nll_before, _ = objective(theta0)
+    if precision != np.float64 and not math.isfinite(nll_before):
+        warnings.warn(
+            "the float32 NLL failed at the current hyperparameters (M not positive "
+            "definite in single precision); this M-step runs in float64",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+        precision = np.dtype(np.float64)
+        latest.clear()
+        nll_before, _ = objective(theta0)
+    result, accepted = minimize_lbfgsb(
+        objective,
+        theta0,
+        max_iter=max_iter,
+        bounds=hyperparameter_bounds(theta0.size - 2),
+        start_value=nll_before,
+    )
+    return result, accepted, nll_before
+
+
 def m_step(
     X: np.ndarray,
     y: np.ndarray,
@@ -166,21 +227,7 @@ def m_step(
     theta0 = hyperparameters.to_vector()
     precision = working_dtype(dtype)
 
-    # the optimiser's first evaluation is at theta0, which the acceptance test below
-    # has just evaluated: remember the latest point so it is not computed twice
-    latest: dict[bytes, tuple[float, np.ndarray]] = {}
-
-    def objective(theta: np.ndarray) -> tuple[float, np.ndarray]:
-        key = np.asarray(theta, dtype=np.float64).tobytes()
-        if key not in latest:
-            latest.clear()
-            value, grad = evaluate(theta)
-            latest[key] = (value, grad.copy())
-        value, grad = latest[key]
-        return value, grad.copy()
-
-    @guarded
-    def evaluate(theta: np.ndarray) -> tuple[float, np.ndarray]:
+    def nll(theta: np.ndarray, precision: np.dtype) -> tuple[float, np.ndarray]:
         return negative_log_likelihood(
             theta,
             X,
@@ -191,25 +238,7 @@ def m_step(
             kernel_name=hyperparameters.kernel_name,
         )
 
-    nll_before, _ = objective(theta0)
-    if precision != np.float64 and not math.isfinite(nll_before):
-        # float32 sums could not hold M = sn2 I + V V^T positive definite here
-        warnings.warn(
-            "the float32 NLL failed at the current hyperparameters (M not positive "
-            "definite in single precision); this M-step runs in float64",
-            RuntimeWarning,
-            stacklevel=2,
-        )
-        precision = np.dtype(np.float64)
-        latest.clear()
-        nll_before, _ = objective(theta0)
-    result, accepted = minimize_lbfgsb(
-        objective,
-        theta0,
-        max_iter=max_iter,
-        bounds=hyperparameter_bounds(theta0.size - 2),
-        start_value=nll_before,
-    )
+    result, accepted, nll_before = minimize_nll(nll, theta0, precision, max_iter=max_iter)
     if accepted:
         return hyperparameters.with_vector(result.x), nll_before, float(result.fun), True
     return hyperparameters, nll_before, nll_before, False

@@ -66,8 +66,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from ._linalg import jittered_cholesky, solve_lower, solve_upper_from_lower, tolerances
-from ._optimize import guarded, hyperparameter_bounds, minimize_lbfgsb
 from .dtc import negative_log_likelihood
+from .em import minimize_nll
 from .kernels import Hyperparameters
 from .predictor import OutputPredictor
 
@@ -475,27 +475,21 @@ def buffer_m_step(
     """
     dummy_active = np.arange(active_inputs.shape[0])
 
-    @guarded
-    def objective(theta: np.ndarray) -> tuple[float, np.ndarray]:
+    def nll(theta: np.ndarray, precision: np.dtype) -> tuple[float, np.ndarray]:
         return negative_log_likelihood(
             theta,
             Z,
             y,
             dummy_active,
             chunk_size=chunk_size,
+            dtype=precision,
             active_inputs=active_inputs,
             kernel_name=hyperparameters.kernel_name,
         )
 
-    theta0 = hyperparameters.to_vector()
-    before, _ = objective(theta0)
-    # the same bounds on log hyperparameters as the batch fit
-    result, accepted = minimize_lbfgsb(
-        objective,
-        theta0,
-        max_iter=int(max_iter),
-        bounds=hyperparameter_bounds(theta0.size - 2),
-        start_value=before,
+    # the same bounds on log hyperparameters, and the same acceptance, as the batch fit
+    result, accepted, _ = minimize_nll(
+        nll, hyperparameters.to_vector(), np.dtype(np.float64), max_iter=int(max_iter)
     )
     if accepted:
         return hyperparameters.with_vector(result.x), True
