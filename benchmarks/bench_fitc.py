@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import gc
-import importlib.util
 import sys
 import time
 import warnings
@@ -36,38 +35,10 @@ from types import ModuleType
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import machine_description  # noqa: E402
+from _common import gemm_rate, load_package, machine_description  # noqa: E402
 
 import greedygp  # noqa: E402
 from greedygp.estimator import FITCRegressor  # noqa: E402
-
-
-def load_package(source: Path, name: str) -> ModuleType:
-    """Import the package in ``source`` (a greedygp directory) under another name."""
-    spec = importlib.util.spec_from_file_location(
-        name, source / "__init__.py", submodule_search_locations=[str(source)]
-    )
-    if spec is None or spec.loader is None:
-        raise SystemExit(f"cannot import a package from {source}")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module
-    spec.loader.exec_module(module)
-    for sub in ("fitc", "kernels"):
-        importlib.import_module(f"{name}.{sub}")
-    return module
-
-
-def gemm_rate(dtype: type, m: int, clock, chunk: int = 8192, repeats: int = 3) -> float:
-    """GFLOP/s of ``[m, m] x [m, chunk]`` in ``dtype`` (best of ``repeats``)."""
-    rng = np.random.default_rng(0)
-    a = rng.standard_normal((m, m)).astype(dtype)
-    b = rng.standard_normal((m, chunk)).astype(dtype)
-    best = np.inf
-    for _ in range(repeats):
-        start = clock()
-        a @ b
-        best = min(best, clock() - start)
-    return 2.0 * m * m * chunk / best / 1e9
 
 
 def load_data(name: str, n: int, d: int, dof: int) -> tuple[np.ndarray, np.ndarray]:
@@ -165,7 +136,7 @@ def main(argv: list[str] | None = None) -> None:
     print(f"greedygp (current) from {Path(greedygp.__file__).parent}")
     impls: list[tuple[str, ModuleType, str]] = []
     for i, src in enumerate(args.baseline_src):
-        pkg = load_package(src.resolve(), f"greedygp_baseline{i}")
+        pkg = load_package(src.resolve(), f"greedygp_baseline{i}", ("fitc", "kernels"))
         print(f"baseline{i} from {src}")
         impls.append((f"baseline{i}", pkg, "float64"))
     impls += [("current", greedygp, dt) for dt in dtypes]

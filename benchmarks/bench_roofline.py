@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import gc
-import importlib.util
 import os
 import sys
 import time
@@ -38,39 +37,11 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import machine_description  # noqa: E402
+from _common import gemm_rate, load_package, machine_description  # noqa: E402
 
 import greedygp  # noqa: E402
 
 STEPS = ("select", "rebuild", "dtc_nll_grad", "fitc_nll_grad")
-
-
-def load_package(source: Path, name: str) -> ModuleType:
-    """Import the package in ``source`` (a greedygp directory) under another name."""
-    spec = importlib.util.spec_from_file_location(
-        name, source / "__init__.py", submodule_search_locations=[str(source)]
-    )
-    if spec is None or spec.loader is None:
-        raise SystemExit(f"cannot import a package from {source}")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module
-    spec.loader.exec_module(module)
-    for sub in ("dtc", "em", "criteria", "fitc", "kernels"):
-        importlib.import_module(f"{name}.{sub}")
-    return module
-
-
-def gemm_rate(dtype: type, m: int, clock, chunk: int = 8192, repeats: int = 3) -> float:
-    """Best-of GFLOP/s of an ``[m, m] x [m, chunk]`` product (the steps' main shape)."""
-    rng = np.random.default_rng(0)
-    A = rng.standard_normal((m, m)).astype(dtype)
-    B = rng.standard_normal((m, chunk)).astype(dtype)
-    best = np.inf
-    for _ in range(repeats):
-        start = clock()
-        A @ B
-        best = min(best, clock() - start)
-    return 2.0 * m * m * chunk / best / 1e9
 
 
 def synthetic(n: int, d: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
