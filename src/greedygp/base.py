@@ -152,27 +152,74 @@ def standardize_columns(
     A = np.asarray(A, dtype=np.float64)
     if A.ndim != 2:
         raise ValueError(f"{what} must be 2-D to standardise its columns, got shape {A.shape}")
-    if not np.all(np.isfinite(A)):
-        column = int(np.nonzero(~np.all(np.isfinite(A), axis=0))[0][0])
-        raise ValueError(f"{what} column {column} contains NaN or infinity")
+    finite = np.all(np.isfinite(A), axis=0)
     magnitude = np.max(np.abs(A), axis=0) if A.shape[0] else np.zeros(A.shape[1])
-    too_large = np.nonzero(magnitude > _MAX_INPUT_MAGNITUDE)[0]
+    divisor = _checked_column_divisor(finite, magnitude, what)
+    unit = A / divisor  # every entry in [-1, 1]
+    return _column_mean_and_scale(
+        unit.mean(axis=0), unit.std(axis=0), magnitude, divisor, what, scale_range
+    )
+
+
+def _checked_column_divisor(finite: np.ndarray, magnitude: np.ndarray, what: str) -> np.ndarray:
+    """The first pass of :func:`standardize_columns`, from its column reductions.
+
+    Parameters
+    ----------
+    finite : ndarray of bool, shape (k,)
+        Whether every entry of each column is finite.
+    magnitude : ndarray of shape (k,)
+        Largest magnitude ``c`` of each column.
+    what : str
+        Name of the table in error messages.
+
+    Returns
+    -------
+    divisor : ndarray of shape (k,)
+        ``c``, or 1 for an all-zero column.
+    """
+    if not np.all(finite):
+        column = int(np.flatnonzero(~finite)[0])
+        raise ValueError(f"{what} column {column} contains NaN or infinity")
+    too_large = np.flatnonzero(magnitude > _MAX_INPUT_MAGNITUDE)
     if too_large.size:
         j = int(too_large[0])
         raise ValueError(
             f"{what} column {j} has values up to {magnitude[j]:.3g}, too large to standardise "
             f"(the limit is {_MAX_INPUT_MAGNITUDE:.3g}); rescale it"
         )
-    divisor = np.where(magnitude > 0, magnitude, 1.0)
-    unit = A / divisor  # every entry in [-1, 1]
-    unit_mean = unit.mean(axis=0)
-    unit_std = unit.std(axis=0)
+    return np.where(magnitude > 0, magnitude, 1.0)
+
+
+def _column_mean_and_scale(
+    unit_mean: np.ndarray,
+    unit_std: np.ndarray,
+    magnitude: np.ndarray,
+    divisor: np.ndarray,
+    what: str,
+    scale_range: tuple[float, float] | None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The second pass of :func:`standardize_columns`, from the moments of ``A / c``.
+
+    Parameters
+    ----------
+    unit_mean, unit_std : ndarray of shape (k,)
+        Mean and standard deviation of each column of ``A / divisor``.
+    magnitude, divisor : ndarray of shape (k,)
+        As returned by the first pass (:func:`_checked_column_divisor`).
+    what : str
+    scale_range : (float, float) or None
+
+    Returns
+    -------
+    mean, scale : ndarray of shape (k,)
+    """
     mean = unit_mean * divisor
     constant = unit_std <= CONSTANT_COLUMN_RTOL
     scale = np.where(constant, np.maximum(magnitude, 1.0), unit_std * divisor)
     if scale_range is not None:
         low, high = scale_range
-        bad = np.nonzero(~constant & ((scale < low) | (scale > high)))[0]
+        bad = np.flatnonzero(~constant & ((scale < low) | (scale > high)))
         if bad.size:
             j = int(bad[0])
             raise ValueError(

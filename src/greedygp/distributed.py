@@ -1268,35 +1268,13 @@ def standardize_on_cluster(
     """
     import dask
 
-    from .base import _MAX_INPUT_MAGNITUDE, CONSTANT_COLUMN_RTOL
+    from .base import _checked_column_divisor, _column_mean_and_scale
 
     finite, magnitude = dask.compute(np.isfinite(A).all(axis=0), abs(A).max(axis=0))
-    if not np.all(finite):
-        column = int(np.flatnonzero(~finite)[0])
-        raise ValueError(f"{what} column {column} contains NaN or infinity")
-    too_large = np.flatnonzero(magnitude > _MAX_INPUT_MAGNITUDE)
-    if too_large.size:
-        j = int(too_large[0])
-        raise ValueError(
-            f"{what} column {j} has values up to {magnitude[j]:.3g}, too large to standardise "
-            f"(the limit is {_MAX_INPUT_MAGNITUDE:.3g}); rescale it"
-        )
-    divisor = np.where(magnitude > 0, magnitude, 1.0)
+    divisor = _checked_column_divisor(finite, magnitude, what)
     unit = A / divisor
     unit_mean, unit_std = dask.compute(unit.mean(axis=0), unit.std(axis=0))
-    mean = unit_mean * divisor
-    constant = unit_std <= CONSTANT_COLUMN_RTOL
-    scale = np.where(constant, np.maximum(magnitude, 1.0), unit_std * divisor)
-    if scale_range is not None:
-        low, high = scale_range
-        bad = np.flatnonzero(~constant & ((scale < low) | (scale > high)))
-        if bad.size:
-            j = int(bad[0])
-            raise ValueError(
-                f"{what} column {j} has standard deviation {scale[j]:.3g}, outside "
-                f"[{low:.0e}, {high:.0e}] where its variance is representable; rescale it"
-            )
-    return mean, scale
+    return _column_mean_and_scale(unit_mean, unit_std, magnitude, divisor, what, scale_range)
 
 
 def fit_estimator_on_cluster(model: Any, X: Any, y: Any) -> Any:
