@@ -41,7 +41,6 @@ import math
 import os
 import sys
 import time
-import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -1340,18 +1339,8 @@ def fit_estimator_on_cluster(model: Any, X: Any, y: Any) -> Any:
     Z = (X - model.x_mean_) / model.x_scale_
     Y_std = (Y - model._y_mean) / model._y_scale
 
-    model.n_samples_ = n
     seed = random_seed(model.random_state)
-    model.predictors_ = []
-    model.active_set_ = []
-    model.nll_trace_ = []
-    model.fit_time_ = []
-    model._raw_nll = []
-    model._online_b = []
-    model._online = None
-    model._online_buffer = None
-    model._train_data = None  # the rows stay on the cluster
-    model.n_iter_ = np.zeros(k, dtype=int)
+    model._start_fitted_attributes(n, k, train_data=None)  # the rows stay on the cluster
     generators = output_generators(seed, k)
     bar = _gpr.FitProgressBar("pt") if model.verbose else None
     try:
@@ -1387,28 +1376,12 @@ def fit_estimator_on_cluster(model: Any, X: Any, y: Any) -> Any:
                 callback=callback,
                 dtype=model.dtype,
             )
-            model.fit_time_.append(time.perf_counter() - start)
-            predictor = result.state.predictor()
-            predictor.y_mean, predictor.y_scale = float(model._y_mean[j]), float(model._y_scale[j])
-            model.predictors_.append(predictor)
-            model.active_set_.append(result.state.active_set.copy())
-            model.nll_trace_.append(list(result.nll_trace))
-            model._raw_nll.append(result.nll_trace[-1])
-            model._online_b.append(result.state.b[: result.state.m].copy())
+            model._store_output_fit(j, result, time.perf_counter() - start)
     finally:
         if bar is not None:
             bar.close()
-    model.n_active_ = np.array([a.size for a in model.active_set_], dtype=int)
-    asked = min(int(model.n_active), n)
-    if np.any(model.n_active_ < asked):
-        warnings.warn(
-            f"only {model.n_active_.min()} of the {asked} active points asked for could be "
-            "used: the other points are numerical duplicates of the active set under the "
-            "learned hyperparameters (see n_active_)",
-            UserWarning,
-            stacklevel=5,  # fit_estimator_on_cluster < _fit < fit < _fit_context < caller
-        )
-    model.n_samples_seen_ = n
+    # stacklevel 5: fit_estimator_on_cluster < _fit < fit < _fit_context < caller
+    model._finish_fitted_attributes(n, stacklevel=5)
     return model
 
 

@@ -382,10 +382,28 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
                 # dask arrays chunked by rows: the fit runs on the default Dask client
                 return distributed.fit_estimator_on_cluster(self, X, y)
         Z, Y = self._validate_fit_data(X, y)
-        n, d = Z.shape
-        self.n_samples_ = n
+        n = Z.shape[0]
         seed = random_seed(self.random_state)
-        k = Y.shape[1]
+        self._start_fitted_attributes(n, Y.shape[1], train_data=(Z, Y))
+        bar = _gpr.FitProgressBar("pt") if self.verbose else None
+        try:
+            self._fit_outputs(Z, Y, seed, bar)
+        finally:
+            if bar is not None:
+                bar.close()
+        # stacklevel 4: the caller of fit (through scikit-learn's _fit_context)
+        self._finish_fitted_attributes(n, stacklevel=4)
+        return self
+
+    def _start_fitted_attributes(
+        self, n: int, k: int, train_data: tuple[np.ndarray, np.ndarray] | None
+    ) -> None:
+        """Empty per-output fitted attributes for a fit of ``k`` outputs on ``n`` rows.
+
+        ``train_data`` (standardised ``Z`` and ``Y``) is kept for
+        :meth:`log_marginal_likelihood`; None where the rows stay elsewhere (a cluster).
+        """
+        self.n_samples_ = n
         self.predictors_ = []
         self.active_set_: list[np.ndarray] = []
         self.nll_trace_: list[list[float]] = []
@@ -394,14 +412,25 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self._online_b: list[np.ndarray] = []  # b = L_M^-1 V y per output, for partial_fit
         self._online: list[OnlineDTC] | None = None
         self._online_buffer: RowBuffer | None = None
-        self._train_data = (Z, Y)  # for log_marginal_likelihood(theta)
+        self._train_data = train_data
         self.n_iter_ = np.zeros(k, dtype=int)
-        bar = _gpr.FitProgressBar("pt") if self.verbose else None
-        try:
-            self._fit_outputs(Z, Y, seed, bar)
-        finally:
-            if bar is not None:
-                bar.close()
+
+    def _store_output_fit(self, j: int, result: Any, seconds: float) -> None:
+        """Append output ``j``'s fit (an EM result with a ``DTCState``) to the fitted attributes."""
+        self.fit_time_.append(seconds)
+        predictor = result.state.predictor()
+        predictor.y_mean, predictor.y_scale = float(self._y_mean[j]), float(self._y_scale[j])
+        self.predictors_.append(predictor)
+        self.active_set_.append(result.state.active_set.copy())
+        self.nll_trace_.append(list(result.nll_trace))
+        self._raw_nll.append(result.nll_trace[-1])
+        self._online_b.append(result.state.b[: result.state.m].copy())
+
+    def _finish_fitted_attributes(self, n: int, stacklevel: int) -> None:
+        """``n_active_`` and ``n_samples_seen_``; warn when fewer active points were usable.
+
+        ``stacklevel`` points the warning at the user's call of ``fit``.
+        """
         self.n_active_ = np.array([a.size for a in self.active_set_], dtype=int)
         asked = min(int(self.n_active), n)
         if np.any(self.n_active_ < asked):
@@ -410,10 +439,9 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
                 "used: the other points are numerical duplicates of the active set under the "
                 "learned hyperparameters (see n_active_)",
                 UserWarning,
-                stacklevel=4,  # the caller of fit (through scikit-learn's _fit_context)
+                stacklevel=stacklevel + 1,
             )
         self.n_samples_seen_ = n
-        return self
 
     def _fit_outputs(
         self,
@@ -468,14 +496,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
 
         results = map_outputs(fit_one, k, n_jobs=self.n_jobs, blas_threads=self.blas_threads)
         for j, (result, seconds) in enumerate(results):
-            self.fit_time_.append(seconds)
-            predictor = result.state.predictor()
-            predictor.y_mean, predictor.y_scale = float(self._y_mean[j]), float(self._y_scale[j])
-            self.predictors_.append(predictor)
-            self.active_set_.append(result.state.active_set.copy())
-            self.nll_trace_.append(list(result.nll_trace))
-            self._raw_nll.append(result.nll_trace[-1])
-            self._online_b.append(result.state.b[: result.state.m].copy())
+            self._store_output_fit(j, result, seconds)
 
     def _fit_shared(
         self, Z: np.ndarray, Y: np.ndarray, seed: int, bar: _gpr.FitProgressBar | None
