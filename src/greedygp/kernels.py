@@ -173,61 +173,106 @@ def squared_distances(
     repaired are those whose true distance can be below ``negligible`` (where
     ``g < 1e-20``; :data:`_NEGLIGIBLE_SQUARED_DISTANCE` for SE) given the
     worst-case error. At the usual length scales (``||z||^2`` of order d) no row
-    qualifies and the cost is the GEMM's alone.
+    qualifies and the cost is the GEMM's alone. The result is clipped at 0.
     """
-    eps = float(np.finfo(np.result_type(Z1, Z2, np.float32)).eps)
-    d = Z1.shape[1]
+    d2 = _affine_squared_distances(
+        Z1, Z2, 1.0, 0.0, profile_slope=profile_slope, negligible=negligible
+    )
+    return np.maximum(d2, 0.0, out=d2)
+
+
+def _affine_squared_distances(
+    Z1: np.ndarray,
+    Z2: np.ndarray,
+    scale: float,
+    shift: float,
+    *,
+    profile_slope: float,
+    negligible: float,
+) -> np.ndarray:
+    """``u = scale ||Z1[i] - Z2[j]||^2 + shift`` for Z1 (n1, d), Z2 (n2, d) -> (n1, n2).
+
+    One GEMM with inner dimension ``d + 2`` on operands that carry the norms and
+    the constants, ``[-2 scale Z1, scale ||z1||^2 + shift, 1] [Z2, 1, ||z2||^2]^T``,
+    so the kernel's argument leaves the GEMM finished: no elementwise pass to add
+    the norms or to scale, and the only pass left is the kernel's own profile
+    (``exp`` in place for SE). ``u`` is *not* clipped: where the GEMM's rounding
+    makes ``r^2`` slightly negative the error is the same size as anywhere else
+    (the rows where it matters are repaired, see :func:`squared_distances`), and
+    each profile clamps only where it must (``sqrt`` for the Matern kernels).
+    The close-pair repair is that of :func:`squared_distances`; its repaired
+    entries are ``scale * r^2 + shift`` from exact differences.
+    """
+    dtype = np.result_type(Z1, Z2, np.float32)
+    eps = float(np.finfo(dtype).eps)
+    n1, d = Z1.shape
+    n2 = Z2.shape[0]
+    if n1 == 0 or n2 == 0:
+        return np.full((n1, n2), shift, dtype=dtype)
     sq1 = np.einsum("ij,ij->i", Z1, Z1)
     sq2 = np.einsum("ij,ij->i", Z2, Z2)
-    if sq1.size == 0 or sq2.size == 0:
-        return np.zeros((Z1.shape[0], Z2.shape[0]), dtype=np.result_type(Z1, Z2))
+    left = np.empty((n1, d + 2), dtype=dtype)
+    np.multiply(Z1, -2.0 * scale, out=left[:, :d])  # exact for SE's scale = -1/2
+    left[:, d] = scale * sq1 + shift
+    left[:, d + 1] = 1.0
+    right = np.empty((n2, d + 2), dtype=dtype)
+    right[:, :d] = Z2
+    right[:, d] = 1.0
+    right[:, d + 1] = scale * sq2
+    u = left @ right.T
     row_norm = sq1 + sq2.max()  # >= ||z1_i||^2 + ||z2_j||^2 for every j
-    repair = profile_slope * (2.0 + math.sqrt(d)) * eps * row_norm > _KERNEL_RTOL_EPS * eps
-    if not repair.any():
-        return _gemm_squared_distances(Z1, Z2, sq1, sq2)
-    # row blocks, so that finding the close pairs reads a block still in cache
-    d2 = np.empty((Z1.shape[0], Z2.shape[0]), dtype=np.result_type(Z1, Z2))
-    threshold = negligible + (d + 4.0) * eps * row_norm
+    repair = profile_slope * (2.0 + math.sqrt(d + 2)) * eps * row_norm > _KERNEL_RTOL_EPS * eps
+    if repair.any():
+        _repair_close_pairs(u, Z1, Z2, scale, shift, row_norm, repair, negligible, eps)
+    return u
+
+
+def _repair_close_pairs(
+    u: np.ndarray,
+    Z1: np.ndarray,
+    Z2: np.ndarray,
+    scale: float,
+    shift: float,
+    row_norm: np.ndarray,
+    repair: np.ndarray,
+    negligible: float,
+    eps: float,
+) -> None:
+    """Overwrite ``u`` (n1, n2) with exact ``scale r^2 + shift`` for the close pairs of the
+    rows in ``repair`` (n1,) bool, in row blocks so the search reads cached entries."""
+    d = Z1.shape[1]
+    threshold = negligible + (d + 4.0) * eps * row_norm  # on r^2, worst-case error
     block = max(1, _REPAIR_BLOCK_ENTRIES // Z2.shape[0])
     for start in range(0, Z1.shape[0], block):
-        rows = slice(start, start + block)
-        d2[rows] = _gemm_squared_distances(Z1[rows], Z2, sq1[rows], sq2)
-        if not repair[rows].any():
+        local = np.flatnonzero(repair[start : start + block])
+        if local.size == 0:
             continue
-        local = np.flatnonzero(repair[rows])
-        if local.size == d2[rows].shape[0]:  # the whole block: a view, not a copy
-            near = d2[rows] < threshold[rows, None]
-        else:
-            near = d2[start + local] < threshold[start + local, None]
+        rows = start + local
+        d2 = u[rows]
+        d2 -= shift
+        d2 /= scale
+        near = d2 < threshold[rows, None]
         # flat indices: np.nonzero on a 2-D mask is about twice as slow
         i, j = np.divmod(np.flatnonzero(near), Z2.shape[0])
-        i = start + local[i]
+        i = rows[i]
         diff = Z1[i] - Z2[j]
-        d2[i, j] = np.einsum("ij,ij->i", diff, diff)
-    return d2
+        u[i, j] = scale * np.einsum("ij,ij->i", diff, diff) + shift
 
 
-def _gemm_squared_distances(
-    Z1: np.ndarray, Z2: np.ndarray, sq1: np.ndarray, sq2: np.ndarray
-) -> np.ndarray:
-    """``||z||^2 + ||z'||^2 - 2 z.z'`` clipped at 0, (n1, d), (n2, d) -> (n1, n2)."""
-    d2 = Z1 @ Z2.T
-    d2 *= -2.0
-    d2 += sq1[:, None]
-    d2 += sq2[None, :]
-    np.maximum(d2, 0.0, out=d2)
-    return d2
+def _root_of_argument(u: np.ndarray) -> np.ndarray:
+    """``s = sqrt(|u|)`` in ``u``'s buffer, ``u = c r^2`` from the GEMM.
+
+    ``|u|`` is the clamp: a ``u`` below 0 by rounding gives an ``s`` of the same size
+    as the rounding of a positive one (both ``~sqrt(eps ||z||^2)``), and ``abs`` is one
+    cheap pass where ``np.maximum`` costs twice as much.
+    """
+    np.abs(u, out=u)
+    return np.sqrt(u, out=u)
 
 
-def _scaled_root(r2: np.ndarray, c: float) -> np.ndarray:
-    """``s = sqrt(c r^2)``, in ``r2``'s buffer."""
-    s = np.multiply(r2, c, out=r2)
-    return np.sqrt(s, out=s)
-
-
-def _exp_minus(s: np.ndarray) -> np.ndarray:
-    """``exp(-s)`` in one new array."""
-    e = np.negative(s)
+def _scaled_exp_minus(s: np.ndarray, log_signal_var: float) -> np.ndarray:
+    """``sf2 exp(-s)`` in one new array (``exp(log sf2 - s)``: sf2 costs no pass)."""
+    e = np.subtract(log_signal_var, s, dtype=s.dtype)
     return np.exp(e, out=e)
 
 
@@ -255,6 +300,8 @@ class StationaryARD:
     negligible_squared_distance: ClassVar[float]
     #: ``K' = K`` (SE): the derivative weights are the value weights, nothing extra to compute
     derivative_is_kernel: ClassVar[bool] = False
+    #: ``c`` of the GEMM's output ``u = c r^2 + argument_shift()`` (:meth:`values_from_argument`)
+    argument_scale: ClassVar[float] = 1.0
 
     def __init__(self, log_lengthscale: np.ndarray, log_signal_var: float):
         self.log_lengthscale = np.asarray(log_lengthscale, dtype=np.float64)
@@ -287,18 +334,55 @@ class StationaryARD:
             negligible=self.negligible_squared_distance,
         )
 
+    def argument_shift(self) -> float:
+        """The constant the GEMM adds to ``argument_scale * r^2`` (0; SE: ``log sf2``)."""
+        return 0.0
+
+    def values_from_argument(
+        self, u: np.ndarray, with_derivative: bool
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """``(K, K')`` from ``u = argument_scale * r^2 + argument_shift()``, any shape.
+
+        May overwrite ``u``; ``K'`` is ``None`` unless ``with_derivative`` (and ``K``
+        itself when :attr:`derivative_is_kernel`). This generic version (``u = r^2``)
+        clamps ``u`` at 0 and applies :meth:`profile_with_derivative` and ``sf2``;
+        the kernels below override it with the fewest elementwise passes.
+        """
+        np.maximum(u, 0.0, out=u)
+        if not with_derivative:
+            K = self.profile(u)
+            K *= self.signal_var
+            return K, None
+        K, K_prime = self.profile_with_derivative(u)
+        K *= self.signal_var
+        if K_prime is not K:
+            K_prime *= self.signal_var
+        return K, K_prime
+
+    def _argument(self, Z1: np.ndarray, Z2: np.ndarray) -> np.ndarray:
+        """``u = argument_scale * r^2 + argument_shift()`` [n1, n2] by one GEMM, close pairs
+        repaired (:func:`_affine_squared_distances`)."""
+        return _affine_squared_distances(
+            Z1,
+            Z2,
+            self.argument_scale,
+            self.argument_shift(),
+            profile_slope=self.profile_slope,
+            negligible=self.negligible_squared_distance,
+        )
+
     def evaluate_scaled(self, Z1: np.ndarray, Z2: np.ndarray) -> np.ndarray:
         """Kernel matrix from pre-scaled inputs ``Z1`` (n1, d), ``Z2`` (n2, d) -> (n1, n2).
 
-        The bulk uses ``||z - z'||^2 = ||z||^2 + ||z'||^2 - 2 z.z'`` (one GEMM),
-        clipped at 0. That formula's absolute error grows with
+        The bulk is one GEMM whose operands carry the norms and the kernel's
+        constants (:func:`_affine_squared_distances`), so the GEMM returns the
+        profile's argument (``log sf2 - r^2 / 2`` for SE) and the profile runs in
+        place (SE: one ``exp``). The formula's absolute error grows with
         ``||z||^2 + ||z'||^2``, which is large at small length scales; the pairs
         where it can change the kernel value by more than about 1e-13 relative
         (:func:`squared_distances`) are recomputed from exact differences.
         """
-        K = self.profile(self.squared_distances(Z1, Z2))
-        K *= self.signal_var
-        return K
+        return self.values_from_argument(self._argument(Z1, Z2), False)[0]
 
     def evaluate_scaled_with_derivative(
         self, Z1: np.ndarray, Z2: np.ndarray
@@ -307,10 +391,8 @@ class StationaryARD:
 
         For SE the second is the first (the same array, no copy).
         """
-        K, K_prime = self.profile_with_derivative(self.squared_distances(Z1, Z2))
-        K *= self.signal_var
-        if K_prime is not K:
-            K_prime *= self.signal_var
+        K, K_prime = self.values_from_argument(self._argument(Z1, Z2), True)
+        assert K_prime is not None
         return K, K_prime
 
     def evaluate(self, X1: np.ndarray, X2: np.ndarray) -> np.ndarray:
@@ -412,6 +494,22 @@ class SquaredExponentialARD(StationaryARD):
     profile_slope = 0.5
     negligible_squared_distance = _NEGLIGIBLE_SQUARED_DISTANCE
     derivative_is_kernel = True
+    argument_scale = -0.5
+
+    def argument_shift(self) -> float:
+        return self.log_signal_var
+
+    def values_from_argument(
+        self, u: np.ndarray, with_derivative: bool
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """``K = exp(u)``, ``u = log sf2 - r^2 / 2``, in place: the only elementwise pass.
+
+        No clamp of ``r^2`` at 0: a GEMM ``r^2`` below 0 by rounding moves ``K``
+        above ``sf2`` by no more than the rounding moves any other entry, within the
+        accuracy :func:`squared_distances` guarantees.
+        """
+        K = np.exp(u, out=u)
+        return K, (K if with_derivative else None)
 
     def profile(self, r2: np.ndarray) -> np.ndarray:
         r2 *= -0.5
@@ -421,6 +519,43 @@ class SquaredExponentialARD(StationaryARD):
     def profile_with_derivative(self, r2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         g = self.profile(r2)
         return g, g
+
+
+def _matern52_values(
+    u: np.ndarray, with_derivative: bool, log_signal_var: float
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """``sf2 (1 + s + s^2/3) e^-s`` and ``5/3 sf2 (1 + s) e^-s`` from ``u = s^2`` (overwritten)."""
+    s = _root_of_argument(u)
+    e = _scaled_exp_minus(s, log_signal_var)  # sf2 e^-s
+    if not with_derivative:
+        poly = s + 3.0  # 1 + s + s^2/3 = s (s + 3) / 3 + 1, all terms positive
+        poly *= s
+        poly *= 1.0 / 3.0
+        poly += 1.0
+        poly *= e
+        return poly, None
+    k_prime = s + 1.0
+    k_prime *= e  # sf2 (1 + s) e^-s
+    s *= s
+    s *= e
+    s *= 1.0 / 3.0
+    s += k_prime  # sf2 (1 + s + s^2/3) e^-s
+    k_prime *= 5.0 / 3.0
+    return s, k_prime
+
+
+def _matern32_values(
+    u: np.ndarray, with_derivative: bool, log_signal_var: float
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """``sf2 (1 + s) e^-s`` and ``3 sf2 e^-s`` from ``u = s^2`` (overwritten)."""
+    s = _root_of_argument(u)
+    e = _scaled_exp_minus(s, log_signal_var)  # sf2 e^-s
+    s += 1.0
+    s *= e
+    if not with_derivative:
+        return s, None
+    e *= 3.0
+    return s, e
 
 
 class Matern52ARD(StationaryARD):
@@ -435,30 +570,22 @@ class Matern52ARD(StationaryARD):
     file_id = 2
     profile_slope = 5.0 / 6.0  # |d log g / d r^2| is largest at r = 0
     negligible_squared_distance = 561.0  # (1 + s + s^2/3) e^-s = 1e-20 at s^2 / 5 = 560.7
+    argument_scale = 5.0  # u = s^2
+
+    def values_from_argument(
+        self, u: np.ndarray, with_derivative: bool
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        return _matern52_values(u, with_derivative, self.log_signal_var)
 
     def profile(self, r2: np.ndarray) -> np.ndarray:
-        s = _scaled_root(r2, 5.0)
-        e = _exp_minus(s)
-        # 1 + s + s^2/3 = (s + 3/2)^2 / 3 + 1/4 (all terms positive), in place
-        s += 1.5
-        s *= s
-        s *= 1.0 / 3.0
-        s += 0.25
-        s *= e
-        return s
+        r2 *= self.argument_scale
+        return _matern52_values(r2, False, 0.0)[0]
 
     def profile_with_derivative(self, r2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        s = _scaled_root(r2, 5.0)
-        e = _exp_minus(s)
-        k_prime = s + 1.0
-        k_prime *= e
-        k_prime *= 5.0 / 3.0
-        s += 1.5
-        s *= s
-        s *= 1.0 / 3.0
-        s += 0.25
-        s *= e
-        return s, k_prime
+        r2 *= self.argument_scale
+        g, g_prime = _matern52_values(r2, True, 0.0)
+        assert g_prime is not None
+        return g, g_prime
 
 
 class Matern32ARD(StationaryARD):
@@ -474,17 +601,22 @@ class Matern32ARD(StationaryARD):
     file_id = 3
     profile_slope = 1.5  # |d log g / d r^2| = 3 / (2 (1 + s)), largest at r = 0
     negligible_squared_distance = 833.0  # (1 + s) e^-s = 1e-20 at s^2 / 3 = 832.8
+    argument_scale = 3.0  # u = s^2
+
+    def values_from_argument(
+        self, u: np.ndarray, with_derivative: bool
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        return _matern32_values(u, with_derivative, self.log_signal_var)
 
     def profile(self, r2: np.ndarray) -> np.ndarray:
-        return self.profile_with_derivative(r2)[0]
+        r2 *= self.argument_scale
+        return _matern32_values(r2, False, 0.0)[0]
 
     def profile_with_derivative(self, r2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        s = _scaled_root(r2, 3.0)
-        e = _exp_minus(s)
-        s += 1.0
-        s *= e
-        e *= 3.0
-        return s, e
+        r2 *= self.argument_scale
+        g, g_prime = _matern32_values(r2, True, 0.0)
+        assert g_prime is not None
+        return g, g_prime
 
 
 #: ``kernel=`` name -> class, for the estimators, :class:`Hyperparameters` and the model file
