@@ -53,11 +53,14 @@ def synthetic(n: int, d: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     return X, (y - y.mean()) / y.std()
 
 
-def time_steps(pkg: ModuleType, X, y, m: int, batch: int, dtype: str, steps, clock) -> dict:
+def time_steps(
+    pkg: ModuleType, X, y, m: int, batch: int, dtype: str, steps, clock, repeat: int = 1
+) -> dict:
     """Seconds per step for package ``pkg`` (fixed hyperparameters, ME, blocks of ``batch``).
 
     float32 applies to the two NLL + gradient steps only (as in the estimator);
-    selection and rebuild are then not repeated.
+    selection and rebuild are then not repeated. The NLL + gradient steps are the
+    best of ``repeat`` evaluations.
     """
     d = X.shape[1]
     hyp = pkg.kernels.Hyperparameters.from_values(np.sqrt(d), 1.0, 0.01, d)
@@ -77,16 +80,22 @@ def time_steps(pkg: ModuleType, X, y, m: int, batch: int, dtype: str, steps, clo
         out["rebuild"] = clock() - start
     del state
     gc.collect()
-    if "dtc_nll_grad" in steps:
-        start = clock()
-        pkg.dtc.negative_log_likelihood(hyp.to_vector(), X, y, active, **extra)
-        out["dtc_nll_grad"] = clock() - start
-        gc.collect()
-    if "fitc_nll_grad" in steps:
-        start = clock()
-        pkg.fitc.fitc_nll_and_grad(hyp, X[active], X, y, **extra)
-        out["fitc_nll_grad"] = clock() - start
-        gc.collect()
+    evaluations = {
+        "dtc_nll_grad": lambda: pkg.dtc.negative_log_likelihood(
+            hyp.to_vector(), X, y, active, **extra
+        ),
+        "fitc_nll_grad": lambda: pkg.fitc.fitc_nll_and_grad(hyp, X[active], X, y, **extra),
+    }
+    for step, evaluate in evaluations.items():
+        if step not in steps:
+            continue
+        best = np.inf
+        for _ in range(repeat):
+            start = clock()
+            evaluate()
+            best = min(best, clock() - start)
+            gc.collect()
+        out[step] = best
     if dtype != "float64":
         out.pop("select", None)
         out.pop("rebuild", None)
@@ -111,6 +120,9 @@ def main(argv: list[str] | None = None) -> None:
     )
     parser.add_argument(
         "--max-v-gb", type=float, default=4.5, help="skip cases whose V exceeds this (fp64 GB)"
+    )
+    parser.add_argument(
+        "--repeat", type=int, default=1, help="NLL + gradient steps: best of this many"
     )
     args = parser.parse_args(argv)
     ns = [int(v) for v in args.n.split(",")]
@@ -155,7 +167,7 @@ def main(argv: list[str] | None = None) -> None:
             for t in threads:
                 with threadpool_limits(limits=t, user_api="blas"):
                     for label, pkg, dt in impls:
-                        times = time_steps(pkg, X, y, m, args.batch, dt, steps, clock)
+                        times = time_steps(pkg, X, y, m, args.batch, dt, steps, clock, args.repeat)
                         for step, sec in times.items():
                             bound = 3.0 * n * m * m
                             rate = rates[(t, dt)] if dt == "float32" else rates[(t, "float64")]

@@ -324,6 +324,8 @@ def nll_pass1_sums(
     VVt = np.zeros((m, m))
     Vy = np.zeros(m)
     cache: list | None = [] if keep else None
+    # one buffer for every chunk's V_c (a new [m, chunk] array per chunk costs its page faults)
+    v_buffer = np.empty(m * min(chunk, n_c), dtype=work)
     for start in range(0, n_c, chunk):
         rows = slice(start, min(start + chunk, n_c))
         Z_c = kernel.scale(np.asarray(X[rows], dtype=np.float64)).astype(work, copy=False)
@@ -332,7 +334,7 @@ def nll_pass1_sums(
             cache.append((K_c, K_c_prime))
         else:
             K_c = kernel.evaluate_scaled(Z_I_work, Z_c)
-        V_c = solve_lower(L_work, K_c)
+        V_c = solve_lower(L_work, K_c, out=v_buffer[: K_c.size].reshape(K_c.shape))
         VVt += V_c @ V_c.T  # numpy dispatches A @ A.T to SYRK
         Vy += (V_c @ y_work[rows]).astype(np.float64, copy=False)
         del V_c, K_c
@@ -387,6 +389,7 @@ def nll_pass2_sums(
     A_inv_work, a_work = A_inv.astype(work), a.astype(work)
     sums = RankOneContraction(m, d)
     alpha_sq = 0.0
+    w_buffer = np.empty(m * min(chunk, n_c), dtype=work)  # every chunk's W_c, then E'_c
     for index, start in enumerate(range(0, n_c, chunk)):
         rows = slice(start, min(start + chunk, n_c))
         Z_c = kernel.scale(np.asarray(X[rows], dtype=np.float64)).astype(work, copy=False)
@@ -399,7 +402,9 @@ def nll_pass2_sums(
         aK = (a_work @ K_c).astype(np.float64, copy=False)  # (K_{.,I} a)_c
         alpha_c = (y[rows] - aK) / noise_var
         alpha_sq += float(alpha_c @ alpha_c)
-        W_c = _weights_minus_rank_one(A_inv_work, K_c, a_work, alpha_c.astype(work))
+        W_c = _weights_minus_rank_one(
+            A_inv_work, K_c, a_work, alpha_c.astype(work), w_buffer[: K_c.size].reshape(K_c.shape)
+        )
         sums.add_weights(W_c, K_c, K_c_prime, Z_c)
         del W_c, K_c, K_c_prime
     return sums, alpha_sq

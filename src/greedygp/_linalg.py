@@ -132,50 +132,53 @@ def jittered_cholesky(matrix: np.ndarray, *, max_tries: int = 8) -> tuple[np.nda
     )
 
 
-#: rows per diagonal block of :func:`_blocked_lower_solve`
-_TRSM_BLOCK = 128
+#: rows of the diagonal blocks that :func:`_recursive_lower_solve` hands to ``trsm``
+_TRSM_BLOCK = 16
+#: smallest factor and right-hand side that :func:`_recursive_lower_solve` serves
+_RECURSIVE_MIN_ROWS = 256
+_RECURSIVE_MIN_COLUMNS = 128
 
 
-def _blocked_lower_solve(factor: np.ndarray, rhs: np.ndarray) -> np.ndarray:
-    """``L^-1 rhs`` for a large ``L`` (k, k) and a C-ordered rhs (k, r), left-looking.
+def _recursive_lower_solve(
+    factor: np.ndarray, rhs: np.ndarray, out: np.ndarray | None = None
+) -> np.ndarray:
+    """``L^-1 rhs`` for a large ``L`` (k, k) and a C-ordered rhs (k, r), by recursion.
 
-    Block row ``t`` of the result is ``L_tt^-1 (rhs_t - L_{t,<t} X_{<t})``: one GEMM
-    with the rows already solved, then a small ``trsm``. The same substitution as
-    ``trsm`` (same rounding bounds), but most of its ``k^2 r`` flops run in GEMMs of
-    inner dimension up to ``k``, which OpenBLAS runs 20-30% faster than its own
-    ``trsm`` on the [1000, 8192] solves of the likelihood (one thread). Works on
-    the Fortran-ordered view ``X^T`` so every BLAS call is in place.
+    ``[L11 0; L21 L22] [X1; X2] = [R1; R2]``: ``X1 = L11^-1 R1``, then
+    ``R2 -= L21 X1`` (one GEMM), then ``X2 = L22^-1 R2``, down to diagonal blocks of
+    :data:`_TRSM_BLOCK` rows solved by ``trsm``. The same substitution as ``trsm``
+    (same rounding bounds), but half of its ``k^2 r`` flops run in one GEMM of inner
+    dimension ``k / 2``, a quarter in two of ``k / 4``, and so on: on the
+    [1000, 8192] solves of the likelihood (one OpenBLAS thread, process CPU time,
+    2-core machine under load) it costs about 1.45 GEMM-equivalents with 16-row
+    diagonal blocks (1.5 with 64, 1.65 with 128) against 1.75 for 128-row
+    left-looking blocks and 2.2 for ``trsm`` itself. Works on the Fortran-ordered view ``X^T`` so every BLAS call is
+    in place; ``out`` (k, r), C-ordered, receives the result (a new array if None).
     """
+    X = rhs.copy() if out is None else out
+    if out is not None:
+        np.copyto(X, rhs)
     (gemm, trsm) = get_blas_funcs(("gemm", "trsm"), (factor, rhs))
-    X = rhs.copy()
-    XT = X.T  # [r, k], Fortran order: block columns are contiguous
-    k = factor.shape[0]
-    for start in range(0, k, _TRSM_BLOCK):
-        end = min(start + _TRSM_BLOCK, k)
-        if start:
-            gemm(
-                -1.0,
-                XT[:, :start],
-                factor[start:end, :start],
-                beta=1.0,
-                c=XT[:, start:end],
-                overwrite_c=1,
-                trans_b=1,
-            )
-        # X_t^T <- X_t^T L_tt^-T, in place
-        trsm(
-            1.0,
-            np.asfortranarray(factor[start:end, start:end]),
-            XT[:, start:end],
-            side=1,
-            lower=1,
-            trans_a=1,
-            overwrite_b=1,
+
+    def solve_in_place(L: np.ndarray, XT: np.ndarray) -> None:  # XT <- XT L^-T
+        k = L.shape[0]
+        if k <= _TRSM_BLOCK:
+            trsm(1.0, np.asfortranarray(L), XT, side=1, lower=1, trans_a=1, overwrite_b=1)
+            return
+        half = max(_TRSM_BLOCK, (k // 2) // _TRSM_BLOCK * _TRSM_BLOCK)
+        solve_in_place(L[:half, :half], XT[:, :half])
+        gemm(
+            -1.0, XT[:, :half], L[half:, :half], beta=1.0, c=XT[:, half:], overwrite_c=1, trans_b=1
         )
+        solve_in_place(L[half:, half:], XT[:, half:])
+
+    solve_in_place(factor, X.T)
     return X
 
 
-def _trsm(factor: np.ndarray, rhs: np.ndarray, transpose: bool) -> np.ndarray:
+def _trsm(
+    factor: np.ndarray, rhs: np.ndarray, transpose: bool, out: np.ndarray | None = None
+) -> np.ndarray:
     """``L^-1 rhs`` or ``L^-T rhs`` for a 2-D rhs by BLAS ``trsm``, without layout copies.
 
     ``scipy.linalg.solve_triangular`` goes through LAPACK ``trtrs`` and converts a
@@ -186,11 +189,11 @@ def _trsm(factor: np.ndarray, rhs: np.ndarray, transpose: bool) -> np.ndarray:
     if (
         not transpose
         and rhs.flags.c_contiguous
-        and factor.shape[0] >= 2 * _TRSM_BLOCK
-        and rhs.shape[1] >= _TRSM_BLOCK
+        and factor.shape[0] >= _RECURSIVE_MIN_ROWS
+        and rhs.shape[1] >= _RECURSIVE_MIN_COLUMNS
         and factor.dtype == rhs.dtype
     ):
-        return _blocked_lower_solve(factor, rhs)
+        return _recursive_lower_solve(factor, rhs, out)
     if rhs.flags.c_contiguous:
         # rhs.T is Fortran-ordered; factor.T (Fortran view) holds L^T, upper triangular.
         # X^T op(L^T) = rhs^T with op = identity for L^-1, transpose for L^-T.
@@ -199,12 +202,16 @@ def _trsm(factor: np.ndarray, rhs: np.ndarray, transpose: bool) -> np.ndarray:
     return trsm(1.0, factor, rhs, side=0, lower=1, trans_a=1 if transpose else 0)
 
 
-def solve_lower(factor: np.ndarray, rhs: np.ndarray) -> np.ndarray:
-    """Solve ``L x = rhs`` for lower-triangular ``L`` (shape (k, k)); rhs (k,) or (k, r)."""
+def solve_lower(factor: np.ndarray, rhs: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """Solve ``L x = rhs`` for lower-triangular ``L`` (shape (k, k)); rhs (k,) or (k, r).
+
+    ``out`` (k, r), C-ordered and of ``rhs``'s dtype, is a buffer the result *may* be
+    written to (large solves reuse it instead of a new array); use the return value.
+    """
     if factor.shape[0] == 0:
         return np.zeros_like(rhs)
     if rhs.ndim == 2 and rhs.shape[1] > 1:
-        return _trsm(factor, rhs, transpose=False)
+        return _trsm(factor, rhs, transpose=False, out=out)
     return solve_triangular(factor, rhs, lower=True, check_finite=False)
 
 

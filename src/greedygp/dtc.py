@@ -470,15 +470,20 @@ class RankOneContraction:
 
 
 def _weights_minus_rank_one(
-    A_inv: np.ndarray, K: np.ndarray, a: np.ndarray, alpha: np.ndarray
+    A_inv: np.ndarray,
+    K: np.ndarray,
+    a: np.ndarray,
+    alpha: np.ndarray,
+    out: np.ndarray | None = None,
 ) -> np.ndarray:
     """``A_inv K - a alpha^T`` [m, c] by one GEMM that starts from ``-a alpha^T``.
 
     ``A_inv`` (m, m) is symmetric and ``K`` (m, c) C-ordered; BLAS sees the
     transposed problem ``K^T A_inv - alpha a^T`` on Fortran-ordered views, so
-    nothing is copied and no [m, c] temporary besides the result is made.
+    nothing is copied and no [m, c] temporary besides the result is made; ``out``
+    (m, c), C-ordered, holds the result when given.
     """
-    W = np.multiply.outer(-a, alpha)  # [m, c], C order
+    W = np.multiply.outer(-a, alpha, out=out)  # [m, c], C order
     (gemm,) = get_blas_funcs(("gemm",), (K, A_inv))
     out = gemm(1.0, K.T, A_inv.T, beta=1.0, c=W.T, overwrite_c=1)
     return out.T
