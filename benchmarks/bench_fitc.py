@@ -25,6 +25,7 @@ run and on the same arrays. ``--fit-steps K`` also times a whole
 from __future__ import annotations
 
 import argparse
+import contextlib
 import gc
 import sys
 import time
@@ -72,16 +73,25 @@ def one_evaluation(pkg: ModuleType, X, y, Z, dtype: str, clock) -> tuple[float, 
     return clock() - start, float(nll), np.concatenate([g_theta, np.ravel(g_Z)])
 
 
+@contextlib.contextmanager
+def float32_guard_off():
+    """FITC's float32 fallback (``precision_for_factor``) disabled inside the block."""
+    rule = greedygp.fitc.precision_for_factor
+    greedygp.fitc.precision_for_factor = lambda work, factor, signal_var: np.dtype(work)
+    try:
+        yield
+    finally:
+        greedygp.fitc.precision_for_factor = rule
+
+
 def conditioning_table(X, y, ms: list[int], lengthscales: list[float]) -> None:
     """float32 against float64 by the smallest Cholesky pivot of ``K_mm`` (guard off)."""
     from greedygp.fitc import KMM_JITTER
 
     n, d = X.shape
     rng = np.random.default_rng(1)
-    guard = greedygp.fitc.FLOAT32_MAX_AMPLIFICATION
-    greedygp.fitc.FLOAT32_MAX_AMPLIFICATION = np.inf
     print(f"\n{'m':>5} {'ell':>6} {'p_min/sf2':>10} {'NLL rel':>8} {'dtheta':>8} {'dZ':>8}")
-    try:
+    with float32_guard_off():
         for m in ms:
             Z = X[np.sort(rng.choice(n, size=m, replace=False))]
             for ell in lengthscales:
@@ -94,8 +104,6 @@ def conditioning_table(X, y, ms: list[int], lengthscales: list[float]) -> None:
                 dt = np.max(np.abs(f32[1] - f64[1])) / np.max(np.abs(f64[1]))
                 dz = np.max(np.abs(f32[2] - f64[2])) / np.max(np.abs(f64[2]))
                 print(f"{m:>5} {ell:6.2f} {p_min:10.1e} {rel:8.1e} {dt:8.1e} {dz:8.1e}", flush=True)
-    finally:
-        greedygp.fitc.FLOAT32_MAX_AMPLIFICATION = guard
     print("  (float32 with the guard off against float64; deviations max |g32 - g64| / max |g64|)")
 
 
@@ -124,7 +132,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--float32-unguarded",
         action="store_true",
-        help="also time float32 with its conditioning guard off (FLOAT32_MAX_AMPLIFICATION)",
+        help="also time float32 with its conditioning guard off (fitc.precision_for_factor)",
     )
     args = parser.parse_args(argv)
     if args.data == "synthetic" and not args.n:
@@ -163,13 +171,10 @@ def main(argv: list[str] | None = None) -> None:
         times: dict[tuple[str, str], float] = {}
         reference: np.ndarray | None = None
         for label, pkg, dt in sorted(impls, key=lambda i: (i[0], i[2]) != ("current", "float64")):
-            guard = greedygp.fitc.FLOAT32_MAX_AMPLIFICATION
-            if label == "unguarded":
-                greedygp.fitc.FLOAT32_MAX_AMPLIFICATION = np.inf
-            with warnings.catch_warnings(record=True) as caught:
+            guard = float32_guard_off() if label == "unguarded" else contextlib.nullcontext()
+            with guard, warnings.catch_warnings(record=True) as caught:
                 warnings.simplefilter("always", RuntimeWarning)
                 runs = [one_evaluation(pkg, X, y, Z, dt, clock) for _ in range(args.repeats)]
-            greedygp.fitc.FLOAT32_MAX_AMPLIFICATION = guard
             for w in caught:
                 print(f"  ({label} {dt}: {w.message})")
             sec, nll, grad = min(runs, key=lambda r: r[0])

@@ -8,13 +8,15 @@ multiples of ``eps32 = 1.2e-7`` (the float64 tests use ~1e-10).
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 from reference import DenseDTC, smooth_problem
 from reference_fitc import fitc_nll_dense
 
 from greedygp import FITCRegressor, SparseGPRegressor
-from greedygp._linalg import working_dtype
+from greedygp._linalg import precision_for_factor, working_dtype
 from greedygp.dtc import DTCState, negative_log_likelihood
 from greedygp.em import m_step
 from greedygp.fitc import fitc_nll, fitc_nll_and_grad
@@ -160,3 +162,42 @@ def test_unknown_dtype_is_rejected(estimator):
     X, y = smooth_problem(50)
     with pytest.raises(ValueError, match="'dtype' parameter of \\w+ must be a str among"):
         estimator(dtype="float16").fit(X, y)
+
+
+def test_one_float32_rule_keyed_by_dtype():
+    """precision_for_factor: float32 while p_min >= sqrt(eps32) sf2, float64 otherwise."""
+    sf2 = 2.5
+    threshold = np.sqrt(EPS32) * sf2
+    for p_min, expected in ((1.01 * threshold, np.float32), (0.99 * threshold, np.float64)):
+        factor = np.diag(np.sqrt([sf2, p_min, 0.5 * sf2]))
+        assert precision_for_factor(np.dtype(np.float32), factor, sf2) == expected
+    # float64 is never changed, however small the pivot
+    tiny = np.diag([1.0, 1e-12])
+    assert precision_for_factor(np.dtype(np.float64), tiny, 1.0) == np.float64
+
+
+@pytest.mark.parametrize("r2, falls_back", [(2e-4, True), (6e-4, False)])
+def test_dtc_and_fitc_fall_back_on_the_same_active_set(r2, falls_back):
+    """Two active points r^2 length scales apart: pivot ~ r^2 sf2 for SE, so 2e-4 sf2 is
+    below sqrt(eps32) sf2 = 3.5e-4 sf2 for both models (FITC's former rule kept float32
+    down to 1.2e-4 sf2) and 6e-4 sf2 is above it for both."""
+    X, y = smooth_problem(200)
+    X = X.copy()
+    X[1] = X[0] + np.sqrt(r2 / 3.0) * ELL  # ||(x1 - x0) / ell||^2 = r2
+    active = np.array([0, 1, 50, 100, 150])
+    h = hyp()
+    L = np.linalg.cholesky(h.kernel().evaluate(X[active], X[active]))
+    pivots = np.diag(L) ** 2 / SF2
+    assert pivots.min() == pytest.approx(r2, rel=0.05) and np.sort(pivots)[1] > 1e-2
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", RuntimeWarning)
+        nll32, _ = negative_log_likelihood(h.to_vector(), X, y, active, dtype="float32")
+        fitc32, _, _ = fitc_nll_and_grad(h, X[active], X, y, dtype="float32")
+    messages = [str(w.message) for w in caught]
+    dtc_warned = any("float32 cannot hold this active set" in text for text in messages)
+    fitc_warned = any("ran in float64 instead of float32" in text for text in messages)
+    assert dtc_warned == fitc_warned == falls_back, messages
+    nll64, _ = negative_log_likelihood(h.to_vector(), X, y, active)
+    fitc64, _, _ = fitc_nll_and_grad(h, X[active], X, y)
+    assert (nll32 == nll64) == falls_back
+    assert (fitc32 == fitc64) == falls_back

@@ -344,7 +344,7 @@ def test_n_jobs_gives_the_results_of_one_job():
 
 def test_float32_runs_in_float64_where_k_mm_is_ill_conditioned():
     # two pseudo-inputs 1e-3 length scales apart: the smallest pivot of K_mm is ~1e-6 sf2,
-    # so eps32 sf2 / p_min ~ 0.1 exceeds FLOAT32_MAX_AMPLIFICATION
+    # below the float32 rule p_min >= sqrt(eps32) sf2 (_linalg.precision_for_factor)
     X, y, Z, hyp = _problem(n=60, m=6, d=2, seed=17)
     Z[1] = Z[0] + 1e-3 * hyp.lengthscale
     nll64, t64, z64 = fitc_nll_and_grad(hyp, Z, X, y)

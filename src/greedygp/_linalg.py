@@ -20,6 +20,7 @@ __all__ = [
     "jittered_cholesky",
     "lower_inverse",
     "pivoted_block_cholesky",
+    "precision_for_factor",
     "solve_lower",
     "solve_upper_from_lower",
     "tolerances",
@@ -75,6 +76,26 @@ def working_dtype(dtype: np.dtype | str | type | None) -> np.dtype:
     if dt not in (np.dtype(np.float32), np.dtype(np.float64)):
         raise ValueError(f"dtype must be 'float64' or 'float32', got {dtype!r}")
     return dt
+
+
+def precision_for_factor(work: np.dtype, factor: np.ndarray, signal_var: float) -> np.dtype:
+    """The precision a likelihood evaluation may use with ``chol(K_mm) = factor`` (m, m).
+
+    The one rule for every model's reduced-precision fallback (DTC and FITC).
+    ``work`` (float32) is kept while the factor's smallest pivot
+    ``p_min = min diag(factor)^2``, the smallest conditional variance of the active
+    set, is at least ``tolerances(work).variance * signal_var`` (``sqrt(eps) sf2``:
+    3.4e-4 sf2 in float32), the duplicate threshold of a state kept in ``work``;
+    otherwise float64. The float32 errors of ``L^-1 K`` and of both likelihoods'
+    gradients grow as ``eps sf2 / p_min`` (measured on SARCOS: about three digits of
+    the gradient left at ``p_min ~ 5e-4 sf2``, none at ``1e-6 sf2``;
+    docs/benchmarks.md, "float32"). float64 is returned unchanged.
+    """
+    work = np.dtype(work)
+    if work == np.float64 or factor.shape[0] == 0:
+        return work
+    min_pivot = float(np.min(np.diag(factor))) ** 2
+    return work if min_pivot >= tolerances(work).variance * signal_var else np.dtype(np.float64)
 
 
 def jittered_cholesky(matrix: np.ndarray, *, max_tries: int = 8) -> tuple[np.ndarray, float]:
@@ -152,8 +173,9 @@ def _recursive_lower_solve(
     [1000, 8192] solves of the likelihood (one OpenBLAS thread, process CPU time,
     2-core machine under load) it costs about 1.45 GEMM-equivalents with 16-row
     diagonal blocks (1.5 with 64, 1.65 with 128) against 1.75 for 128-row
-    left-looking blocks and 2.2 for ``trsm`` itself. Works on the Fortran-ordered view ``X^T`` so every BLAS call is
-    in place; ``out`` (k, r), C-ordered, receives the result (a new array if None).
+    left-looking blocks and 2.2 for ``trsm`` itself. Works on the Fortran-ordered
+    view ``X^T`` so every BLAS call is in place; ``out`` (k, r), C-ordered,
+    receives the result (a new array if None).
     """
     X = rhs.copy() if out is None else out
     if out is not None:

@@ -44,6 +44,7 @@ from ._linalg import (
     jittered_cholesky,
     lower_inverse,
     pivoted_block_cholesky,
+    precision_for_factor,
     solve_lower,
     solve_upper_from_lower,
     tolerances,
@@ -492,19 +493,20 @@ def _weights_minus_rank_one(
 def _float32_or_float64(L: np.ndarray, signal_var: float, work: np.dtype) -> np.dtype:
     """``work`` if float32 can hold the active set whose ``chol(K_I)`` is ``L`` (m, m).
 
+    The rule is :func:`greedygp._linalg.precision_for_factor` (shared with FITC):
     ``V = L^-1 K`` in float32 has errors that grow as the smallest conditional
     variance (pivot) ``p_min = min L_ii^2`` shrinks, and the gradient's weights
     amplify them further. Measured on real SARCOS (m = 200, n = 13,922): gradient
     relative errors of 1e-6 to 2e-3 for ``p_min >= 5e-5 sf2`` but 0.3-1.5 at
     ``p_min = 9e-7 sf2``, which ME's active sets reach at learned length scales.
-    Below the float32 duplicate threshold ``sqrt(eps32) sf2`` (3.4e-4 sf2, the
-    smallest pivot a float32 state accepts) the evaluation runs in float64, with a
-    ``RuntimeWarning``.
+    Below ``sqrt(eps32) sf2`` (3.4e-4 sf2, the smallest pivot a float32 state
+    accepts) the evaluation runs in float64, with a ``RuntimeWarning``.
     """
+    used = precision_for_factor(work, L, signal_var)
+    if used == work:
+        return work
     min_pivot = float(np.min(np.diag(L))) ** 2
     threshold = tolerances(work).variance * signal_var
-    if min_pivot >= threshold:
-        return work
     warnings.warn(
         f"float32 cannot hold this active set: its smallest conditional variance "
         f"{min_pivot / signal_var:.1e} sf2 is below sqrt(eps32) = "
@@ -513,7 +515,7 @@ def _float32_or_float64(L: np.ndarray, signal_var: float, work: np.dtype) -> np.
         RuntimeWarning,
         stacklevel=3,
     )
-    return np.dtype(np.float64)
+    return used
 
 
 def negative_log_likelihood(

@@ -79,6 +79,7 @@ from scipy.linalg import lapack
 
 from ._linalg import (
     jittered_cholesky,
+    precision_for_factor,
     solve_lower,
     solve_upper_from_lower,
     tolerances,
@@ -96,13 +97,6 @@ KMM_JITTER = 1e-8
 
 #: largest K_mn and V (m×n each, working dtype) kept between the two passes, in bytes
 _CACHE_BYTES = 2 << 30
-
-#: float32 is used only while ``eps32 sf2 / p_min <= FLOAT32_MAX_AMPLIFICATION``, with
-#: ``p_min = min diag(L)^2`` the smallest Cholesky pivot of ``K_mm``: the float32 error
-#: of the gradient grows as that ratio (both solves with ``L`` amplify it; measured on
-#: SARCOS in docs/benchmarks.md, "FITC"), and above it the evaluation runs in float64
-FLOAT32_MAX_AMPLIFICATION = 1e-3
-
 
 def _chunks(n: int, chunk_size: int):
     for start in range(0, n, chunk_size):
@@ -143,7 +137,7 @@ def _first_pass(
     # L = chol(K_mm + j sf2 I): the fixed jitter is part of the model
     K_mm, Kp_mm = kern.evaluate_with_derivative(Z, Z)
     L, _ = jittered_cholesky(K_mm + (KMM_JITTER * sf2) * np.eye(m))
-    work = _usable_dtype(work, L, sf2)
+    work = precision_for_factor(work, L, sf2)
     # K_mn (and K'_mn unless it is K_mn) and V~ kept for the gradient pass if they fit
     per_chunk_arrays = 2 if kern.derivative_is_kernel else 3
     keep = 0 < per_chunk_arrays * m * n * work.itemsize <= cache_bytes
@@ -180,18 +174,11 @@ def _first_pass(
     return _Pass1(L, L_A, A, r, beta, lam, yLy, cache, work, K_mm, Kp_mm, Z_scaled)
 
 
-def _usable_dtype(work: np.dtype, L: np.ndarray, sf2: float) -> np.dtype:
-    """``work``, or float64 where ``K_mm``'s factor ``L`` [m, m] is too ill-conditioned for it."""
-    if work == np.float64:
-        return work
-    amplification = tolerances(work).eps * sf2 / float(np.min(np.diag(L)) ** 2)
-    return work if amplification <= FLOAT32_MAX_AMPLIFICATION else np.dtype(np.float64)
-
-
 def _warn_ran_in_float64(requested: np.dtype, what: str, stacklevel: int) -> None:
     warnings.warn(
         f"{what} ran in float64 instead of {requested.name}: K_mm is too ill-conditioned "
-        f"(eps sf2 / smallest Cholesky pivot above {FLOAT32_MAX_AMPLIFICATION})",
+        f"(smallest Cholesky pivot below sqrt(eps) sf2 = "
+        f"{tolerances(requested).variance:.1e} sf2)",
         RuntimeWarning,
         stacklevel=stacklevel + 1,
     )
@@ -271,8 +258,9 @@ def fitc_nll(
     dtype : {"float64", "float32"} or None
         Precision of the n-sized products (default float64); m x m matrices,
         factorisations and sums over rows stay float64. float32 runs only while
-        ``eps32 sf2 / p_min <= FLOAT32_MAX_AMPLIFICATION`` (``p_min``: the smallest
-        Cholesky pivot of ``K_mm``); otherwise float64, with a ``RuntimeWarning``.
+        ``p_min >= sqrt(eps32) sf2`` (``p_min``: the smallest Cholesky pivot of
+        ``K_mm``; :func:`greedygp._linalg.precision_for_factor`); otherwise
+        float64, with a ``RuntimeWarning``.
 
     Returns
     -------
@@ -330,9 +318,10 @@ def fitc_nll_and_grad(
     dtype : {"float64", "float32"} or None
         Precision of the n-sized products (default float64); m x m matrices, their
         factorisations and every sum over rows stay float64. float32 runs only while
-        ``eps32 sf2 / p_min <= FLOAT32_MAX_AMPLIFICATION`` (``p_min``: the smallest
-        Cholesky pivot of ``K_mm``), the regime where the gradient keeps about three
-        digits; otherwise the evaluation runs in float64, with a ``RuntimeWarning``.
+        ``p_min >= sqrt(eps32) sf2`` (``p_min``: the smallest Cholesky pivot of
+        ``K_mm``; :func:`greedygp._linalg.precision_for_factor`), the regime where
+        the gradient keeps about three digits; otherwise the evaluation runs in
+        float64, with a ``RuntimeWarning``.
     cache_bytes : int
         Keep ``K_mn`` (and ``K'_mn`` unless it is ``K_mn``) and ``V~`` between the
         passes if they fit in this many bytes.
