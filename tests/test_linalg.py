@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.linalg import solve_triangular
 
-from greedygp._linalg import solve_lower
+from greedygp._linalg import solve_lower, solve_upper_from_lower
 
 
 def lower_factor(rng: np.random.Generator, k: int) -> np.ndarray:
@@ -29,6 +29,22 @@ def test_recursive_solve_matches_substitution(k, r, dtype):
     assert err < 200 * eps, err
     # the residual is at rounding level, as for trsm
     residual = np.abs(L @ X.astype(np.float64) - R).max()
+    assert residual < 100 * eps * k**0.5, residual
+
+
+@pytest.mark.parametrize("k, r", [(256, 128), (300, 129), (1000, 200), (777, 513)])
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_recursive_transposed_solve_matches_substitution(k, r, dtype):
+    rng = np.random.default_rng(k * r)
+    L = lower_factor(rng, k)
+    R = rng.standard_normal((k, r))
+    reference = solve_triangular(L, R, lower=True, trans="T")
+    X = solve_upper_from_lower(L.astype(dtype), R.astype(dtype))
+    assert X.dtype == dtype and X.shape == (k, r)
+    eps = np.finfo(dtype).eps
+    err = np.abs(X - reference).max() / np.abs(reference).max()
+    assert err < 200 * eps, err
+    residual = np.abs(L.T @ X.astype(np.float64) - R).max()
     assert residual < 100 * eps * k**0.5, residual
 
 

@@ -153,26 +153,27 @@ def jittered_cholesky(matrix: np.ndarray, *, max_tries: int = 8) -> tuple[np.nda
     )
 
 
-#: rows of the diagonal blocks that :func:`_recursive_lower_solve` hands to ``trsm``
+#: rows of the diagonal blocks that :func:`_recursive_triangular_solve` hands to ``trsm``
 _TRSM_BLOCK = 16
-#: smallest factor and right-hand side that :func:`_recursive_lower_solve` serves
+#: smallest factor and right-hand side that :func:`_recursive_triangular_solve` serves
 _RECURSIVE_MIN_ROWS = 256
 _RECURSIVE_MIN_COLUMNS = 128
 
 
-def _recursive_lower_solve(
-    factor: np.ndarray, rhs: np.ndarray, out: np.ndarray | None = None
+def _recursive_triangular_solve(
+    factor: np.ndarray, rhs: np.ndarray, transpose: bool, out: np.ndarray | None = None
 ) -> np.ndarray:
-    """``L^-1 rhs`` for a large ``L`` (k, k) and a C-ordered rhs (k, r), by recursion.
+    """``L^-1 rhs`` (or ``L^-T rhs``) for a large lower ``L`` (k, k) and a C-ordered rhs (k, r).
 
-    ``[L11 0; L21 L22] [X1; X2] = [R1; R2]``: ``X1 = L11^-1 R1``, then
-    ``R2 -= L21 X1`` (one GEMM), then ``X2 = L22^-1 R2``, down to diagonal blocks of
+    By recursion on ``L = [L11 0; L21 L22]``: for ``L^-1``, ``X1 = L11^-1 R1``, then
+    ``R2 -= L21 X1`` (one GEMM), then ``X2 = L22^-1 R2``; for ``L^-T``, ``X2 = L22^-T R2``,
+    ``R1 -= L21^T X2``, ``X1 = L11^-T R1``; down to diagonal blocks of
     :data:`_TRSM_BLOCK` rows solved by ``trsm``. The same substitution as ``trsm``
     (same rounding bounds), but half of its ``k^2 r`` flops run in one GEMM of inner
     dimension ``k / 2``, a quarter in two of ``k / 4``, and so on: on the
     [1000, 8192] solves of the likelihood (one OpenBLAS thread, process CPU time,
-    2-core machine under load) it costs about 1.45 GEMM-equivalents with 16-row
-    diagonal blocks (1.5 with 64, 1.65 with 128) against 1.75 for 128-row
+    2-core machine under load) ``L^-1`` costs about 1.45 GEMM-equivalents with
+    16-row diagonal blocks (1.5 with 64, 1.65 with 128) against 1.75 for 128-row
     left-looking blocks and 2.2 for ``trsm`` itself. Works on the Fortran-ordered
     view ``X^T`` so every BLAS call is in place; ``out`` (k, r), C-ordered,
     receives the result (a new array if None).
@@ -181,18 +182,31 @@ def _recursive_lower_solve(
     if out is not None:
         np.copyto(X, rhs)
     (gemm, trsm) = get_blas_funcs(("gemm", "trsm"), (factor, rhs))
+    trans = 0 if transpose else 1
 
-    def solve_in_place(L: np.ndarray, XT: np.ndarray) -> None:  # XT <- XT L^-T
+    def solve_in_place(L: np.ndarray, XT: np.ndarray) -> None:  # XT <- XT op(L)^-1
         k = L.shape[0]
         if k <= _TRSM_BLOCK:
-            trsm(1.0, np.asfortranarray(L), XT, side=1, lower=1, trans_a=1, overwrite_b=1)
+            trsm(1.0, np.asfortranarray(L), XT, side=1, lower=1, trans_a=trans, overwrite_b=1)
             return
         half = max(_TRSM_BLOCK, (k // 2) // _TRSM_BLOCK * _TRSM_BLOCK)
-        solve_in_place(L[:half, :half], XT[:, :half])
-        gemm(
-            -1.0, XT[:, :half], L[half:, :half], beta=1.0, c=XT[:, half:], overwrite_c=1, trans_b=1
-        )
-        solve_in_place(L[half:, half:], XT[:, half:])
+        first, second = slice(None, half), slice(half, None)
+        if transpose:  # X^T L = R^T: the second block column first
+            solve_in_place(L[second, second], XT[:, second])
+            gemm(-1.0, XT[:, second], L[second, first], beta=1.0, c=XT[:, first], overwrite_c=1)
+            solve_in_place(L[first, first], XT[:, first])
+        else:  # X^T L^T = R^T
+            solve_in_place(L[first, first], XT[:, first])
+            gemm(
+                -1.0,
+                XT[:, first],
+                L[second, first],
+                beta=1.0,
+                c=XT[:, second],
+                overwrite_c=1,
+                trans_b=1,
+            )
+            solve_in_place(L[second, second], XT[:, second])
 
     solve_in_place(factor, X.T)
     return X
@@ -209,13 +223,12 @@ def _trsm(
     """
     (trsm,) = get_blas_funcs(("trsm",), (factor, rhs))
     if (
-        not transpose
-        and rhs.flags.c_contiguous
+        rhs.flags.c_contiguous
         and factor.shape[0] >= _RECURSIVE_MIN_ROWS
         and rhs.shape[1] >= _RECURSIVE_MIN_COLUMNS
         and factor.dtype == rhs.dtype
     ):
-        return _recursive_lower_solve(factor, rhs, out)
+        return _recursive_triangular_solve(factor, rhs, transpose, out)
     if rhs.flags.c_contiguous:
         # rhs.T is Fortran-ordered; factor.T (Fortran view) holds L^T, upper triangular.
         # X^T op(L^T) = rhs^T with op = identity for L^-1, transpose for L^-T.
