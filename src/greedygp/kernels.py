@@ -521,6 +521,33 @@ class SquaredExponentialARD(StationaryARD):
         return g, g
 
 
+#: entries per row tile of the Matern profiles (256 KiB of float64): their temporaries
+#: stay in cache, which halves the cost of their ~10 elementwise passes at [1000, 8192]
+_PROFILE_TILE_ENTRIES = 1 << 15
+
+
+def _in_row_tiles(
+    values, u: np.ndarray, with_derivative: bool, log_signal_var: float
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """``values(u, with_derivative, log_signal_var)`` applied to row tiles of a 2-D ``u``.
+
+    ``K`` is written into ``u``'s buffer, ``K'`` into one new array; the result is
+    the same, bit for bit, as one call on the whole array.
+    """
+    if u.ndim != 2 or u.size <= _PROFILE_TILE_ENTRIES:
+        return values(u, with_derivative, log_signal_var)
+    rows_per_tile = max(1, _PROFILE_TILE_ENTRIES // u.shape[1])
+    K_prime = np.empty_like(u) if with_derivative else None
+    for start in range(0, u.shape[0], rows_per_tile):
+        tile = u[start : start + rows_per_tile]
+        k, k_prime = values(tile, with_derivative, log_signal_var)
+        if k is not tile:
+            tile[...] = k
+        if K_prime is not None:
+            K_prime[start : start + rows_per_tile] = k_prime
+    return u, K_prime
+
+
 def _matern52_values(
     u: np.ndarray, with_derivative: bool, log_signal_var: float
 ) -> tuple[np.ndarray, np.ndarray | None]:
@@ -575,7 +602,7 @@ class Matern52ARD(StationaryARD):
     def values_from_argument(
         self, u: np.ndarray, with_derivative: bool
     ) -> tuple[np.ndarray, np.ndarray | None]:
-        return _matern52_values(u, with_derivative, self.log_signal_var)
+        return _in_row_tiles(_matern52_values, u, with_derivative, self.log_signal_var)
 
     def profile(self, r2: np.ndarray) -> np.ndarray:
         r2 *= self.argument_scale
@@ -606,7 +633,7 @@ class Matern32ARD(StationaryARD):
     def values_from_argument(
         self, u: np.ndarray, with_derivative: bool
     ) -> tuple[np.ndarray, np.ndarray | None]:
-        return _matern32_values(u, with_derivative, self.log_signal_var)
+        return _in_row_tiles(_matern32_values, u, with_derivative, self.log_signal_var)
 
     def profile(self, r2: np.ndarray) -> np.ndarray:
         r2 *= self.argument_scale
