@@ -10,6 +10,13 @@ exact differences in long double on a 2,000-row subset.
 
     OPENBLAS_NUM_THREADS=1 python benchmarks/bench_kernel.py [--repeat 5]
 
+``--baseline-src DIR`` (a ``src/greedygp`` of another commit) instead times, per kernel
+and dtype, ``evaluate_scaled`` and ``evaluate_scaled_with_derivative`` of that code and
+of the current one on an ``[m, 8192]`` block, interleaved, in CPU ns per entry::
+
+    git worktree add /tmp/q_base 3c33553
+    OPENBLAS_NUM_THREADS=1 python benchmarks/bench_kernel.py --baseline-src /tmp/q_base/src/greedygp
+
 ``--compare-kernels`` instead times, per kernel, ``evaluate_scaled``,
 ``evaluate_scaled_with_derivative`` and one DTC NLL + gradient
 (:func:`greedygp.dtc.negative_log_likelihood`) in CPU seconds, interleaved, and prints
@@ -25,7 +32,9 @@ import argparse
 import math
 import os
 import platform
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -97,6 +106,44 @@ def compare_kernels(X: np.ndarray, active: np.ndarray, repeat: int) -> None:
             f"{best[name]:12.4f} {best[name] / best['se']:6.2f}" for name in kernels))
 
 
+def against_baseline(source: Path, m: int, d: int, repeat: int) -> None:
+    """CPU ns per entry of the kernel evaluations, baseline code against current."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from _common import gemm_rate, load_package
+
+    base = load_package(source.resolve(), "greedygp_kernel_baseline", ("kernels",)).kernels
+    import greedygp.kernels as current
+
+    rng = np.random.default_rng(0)
+    columns = 8192
+    X1, X2 = rng.standard_normal((m, d)), rng.standard_normal((columns, d))
+    clock = time.process_time
+    rate = gemm_rate(np.float64, m, clock)
+    print(f"baseline from {source}; block [{m}, {columns}], CPU ns per entry, best of {repeat}")
+    print(f"GEMM rate [m, m] x [m, 8192] float64: {rate:.1f} GFLOP/s "
+          f"(1 unit n m^2 / rate = {m / rate:.1f} ns per entry)")
+    print(f"{'kernel':>9} {'dtype':>8} {'task':>16} {'baseline':>9} {'current':>9} {'speed-up':>9}")
+    for name in current.KERNELS:
+        for dtype in (np.float64, np.float32):
+            kernels = [
+                module.KERNELS[name](np.full(d, math.log(math.sqrt(d))), 0.3)
+                for module in (base, current)
+            ]
+            Z1 = kernels[1].scale(X1).astype(dtype)
+            Z2 = kernels[1].scale(X2).astype(dtype)
+            for task in ("evaluate_scaled", "evaluate_scaled_with_derivative"):
+                best = [math.inf, math.inf]
+                for _ in range(repeat):
+                    for which, kernel in enumerate(kernels):
+                        start = clock()
+                        getattr(kernel, task)(Z1, Z2)
+                        best[which] = min(best[which], clock() - start)
+                ns = [1e9 * b / (m * columns) for b in best]
+                label = "with_derivative" if task.endswith("derivative") else "evaluate"
+                print(f"{name:>9} {np.dtype(dtype).name:>8} {label:>16} {ns[0]:9.2f} "
+                      f"{ns[1]:9.2f} {ns[0] / ns[1]:8.2f}x")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--n", type=int, default=20000)
@@ -105,7 +152,12 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--compare-kernels", action="store_true",
                         help="time SE, Matern-5/2 and Matern-3/2 against each other")
+    parser.add_argument("--baseline-src", type=Path, default=None,
+                        help="time this greedygp source tree's kernels against the current")
     args = parser.parse_args()
+    if args.baseline_src is not None:
+        against_baseline(args.baseline_src, args.m, args.d, args.repeat)
+        return
     rng = np.random.default_rng(0)
     n, m, d = args.n, args.m, args.d
     # robot-like data: smooth trajectories, so test rows lie close to active points
