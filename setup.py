@@ -34,7 +34,10 @@ except ImportError:  # pragma: no cover - older setuptools
 HEADER = Path("csrc") / "include" / "greedygp_rt.h"
 
 # -ffp-contract=fast: fused multiply-adds (ISO C mode turns them off by default)
-_UNIX_FLAGS = ["-std=c11", "-O3", "-ffp-contract=fast", "-fopenmp-simd", "-fvisibility=hidden"]
+# -pthread: the worker pool (csrc/src/ggrt_pool.c)
+_UNIX_FLAGS = [
+    "-std=c11", "-O3", "-ffp-contract=fast", "-fopenmp-simd", "-fvisibility=hidden", "-pthread",
+]
 
 # what a missing or broken compiler raises while building one extension
 _BUILD_ERRORS = (CCompilerError, ExecError, PlatformError, OSError, ValueError)
@@ -62,6 +65,7 @@ class _OptionalRealtimeBuild(build_ext):
             ext.extra_compile_args = ["/O2"]
         else:
             ext.extra_compile_args = list(_UNIX_FLAGS)
+            ext.extra_link_args = ["-pthread"]
             ext.define_macros = [*ext.define_macros, ("GGRT_HAVE_OMP_SIMD", "1")]
         try:
             super().build_extension(ext)
@@ -106,12 +110,15 @@ setup(
                 "csrc/src/greedygp_rt.c",
                 "csrc/src/greedygp_rt_online.c",
                 "csrc/src/greedygp_rt_shared.c",
+                "csrc/src/ggrt_pool.c",
             ],
             include_dirs=["csrc/include"],
             depends=[
                 str(HEADER),
                 "csrc/include/greedygp_rt_online.h",
                 "csrc/include/greedygp_rt_shared.h",
+                "csrc/include/greedygp_rt_pool.h",
+                "csrc/src/ggrt_pool_internal.h",
                 "csrc/src/ggrt_crc32.h",
                 "csrc/src/ggrt_layout.h",
             ],

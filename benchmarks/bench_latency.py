@@ -29,6 +29,14 @@ hard-coded: every number is measured in this run. Run from the repository root::
     python benchmarks/bench_latency.py --json results/latency.json
     sudo python benchmarks/bench_latency.py --rt   # plus C rows under SCHED_FIFO, and
                                                    # in a periodic 1 kHz loop
+    python benchmarks/bench_latency.py --m 1000 --threads 2   # plus pooled C rows
+
+``--threads N`` (N >= 2) adds C rows through a worker pool of N threads
+(``ggrt_predict_pool``, ``csrc/include/greedygp_rt_pool.h``) with the blocking and the
+spinning hand-off (and, with ``--rt``, both under SCHED_FIFO); the one-thread rows of
+the same run are the baseline. ``ggrt_bench`` checks that the pooled results equal
+``ggrt_predict``'s bit for bit, and the script prints the largest relative variance
+error of ``RealtimePredictor.load(path, n_threads=N)`` against the Python library.
 """
 
 from __future__ import annotations
@@ -50,7 +58,8 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 from _common import machine_description  # noqa: E402
 
 D, K = 21, 7
-C_FLAGS = ["-std=c11", "-O3", "-ffp-contract=fast", "-fopenmp-simd", "-DGGRT_HAVE_OMP_SIMD=1"]
+C_FLAGS = ["-std=c11", "-O3", "-ffp-contract=fast", "-fopenmp-simd", "-DGGRT_HAVE_OMP_SIMD=1",
+           "-pthread"]
 
 
 def build_c_bench(workdir: Path) -> tuple[Path, str]:
@@ -58,7 +67,7 @@ def build_c_bench(workdir: Path) -> tuple[Path, str]:
     cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or "cc"
     exe = workdir / "ggrt_bench"
     cmd = [cc, *C_FLAGS, "-I", str(ROOT / "csrc" / "include"),
-           str(ROOT / "csrc" / "src" / "greedygp_rt.c"),
+           str(ROOT / "csrc" / "src" / "greedygp_rt.c"), str(ROOT / "csrc" / "src" / "ggrt_pool.c"),
            str(ROOT / "csrc" / "bench" / "ggrt_bench.c"), "-lm", "-o", str(exe)]
     subprocess.run(cmd, check=True)
     version = subprocess.run([cc, "--version"], capture_output=True, text=True).stdout
@@ -108,6 +117,17 @@ def compact_accuracy(path: Path, est, X: np.ndarray) -> dict:
             "noisy_rel_err": float(np.max(np.abs(noisy - noisy_std**2) / noisy_std**2))}
 
 
+def pooled_accuracy(path: Path, est, X: np.ndarray, n_threads: int) -> dict:
+    """Largest relative variance error of the pooled predictor against Python's."""
+    from greedygp.realtime import RealtimePredictor
+
+    with RealtimePredictor.load(path, n_threads=n_threads) as rt:
+        latent = np.array([rt.predict(x, variance=True)[1] for x in X])
+    _, std = est.predict(X, return_std=True)
+    std = std.reshape(latent.shape)
+    return {"latent_rel_err": float(np.max(np.abs(latent - std**2) / std**2))}
+
+
 def stats(times_us: np.ndarray) -> dict:
     return {"calls": int(times_us.size), "min_us": float(times_us.min()),
             "median_us": float(np.median(times_us)),
@@ -130,7 +150,7 @@ def time_python(fn, X: np.ndarray, n_calls: int) -> dict:
 
 def run_c(exe: Path, model: Path, inputs: Path, n_mean: int, n_var: int, var_seconds: float,
           solves: bool = False, prefix: tuple[str, ...] = (), period_us: float = 0.0,
-          compact: bool = False) -> list:
+          compact: bool = False, threads: int = 1, spin: bool = False) -> list:
     cmd = [*prefix, str(exe), str(model), str(inputs), str(n_mean), str(n_var), str(var_seconds)]
     if solves:
         cmd.append("solves")
@@ -139,6 +159,8 @@ def run_c(exe: Path, model: Path, inputs: Path, n_mean: int, n_var: int, var_sec
     env = dict(os.environ)
     if period_us > 0:
         env["GGRT_BENCH_PERIOD_US"] = str(period_us)
+    env["GGRT_BENCH_THREADS"] = str(threads)
+    env["GGRT_BENCH_SPIN"] = "1" if spin else "0"
     out = subprocess.run(cmd, check=True, capture_output=True, text=True, env=env).stdout
     return [json.loads(line) for line in out.splitlines() if line.strip()]
 
@@ -156,6 +178,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rt", action="store_true",
                         help="also time the C rows under SCHED_FIFO priority 80 (chrt -f 80; "
                         "needs root or CAP_SYS_NICE), as a real-time controller thread runs")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="also time C rows through a worker pool of this many threads "
+                        "(the one-thread rows are the baseline)")
+    parser.add_argument("--skip-layouts", action="store_true",
+                        help="leave out the solves and compact rows (a shorter run)")
     parser.add_argument("--json", type=Path, help="also write the results here")
     args = parser.parse_args(argv)
     if args.quick:
@@ -195,18 +222,32 @@ def main(argv: list[str] | None = None) -> int:
             rows.append(("C mean", factor_run[1]))
             rows.append(("C mean+var", factor_run[2]))
             n_var = factor_run[2]["calls"]
-            solve_run = run_c(exe, path, inputs, 10, args.calls, args.var_seconds / 2,
-                              solves=True)
-            rows.append(("C mean+var (solves)", solve_run[2]))
-            compact_run = run_c(exe, path, inputs, 10, args.calls, args.var_seconds,
-                                compact=True)
-            rows.append(("C mean+var (compact)", compact_run[2]))
+            if not args.skip_layouts:
+                solve_run = run_c(exe, path, inputs, 10, args.calls, args.var_seconds / 2,
+                                  solves=True)
+                rows.append(("C mean+var (solves)", solve_run[2]))
+                compact_run = run_c(exe, path, inputs, 10, args.calls, args.var_seconds,
+                                    compact=True)
+                rows.append(("C mean+var (compact)", compact_run[2]))
+            n_thr = args.threads
+            for spin in ((False, True) if n_thr >= 2 else ()):
+                hand_off = "spin" if spin else "block"
+                pooled = run_c(exe, path, inputs, args.calls, args.calls, args.var_seconds,
+                               threads=n_thr, spin=spin)
+                rows.append((f"C mean, {n_thr} thr {hand_off}", pooled[1]))
+                rows.append((f"C mean+var, {n_thr} thr {hand_off}", pooled[2]))
             if args.rt:
                 rt_run = run_c(exe, path, inputs, args.calls, args.calls,
                                min(args.var_seconds, 15.0), solves=False,
                                prefix=("chrt", "-f", "80"))
                 rows.append(("C mean, SCHED_FIFO", rt_run[1]))
                 rows.append(("C mean+var, SCHED_FIFO", rt_run[2]))
+                for spin in ((False, True) if n_thr >= 2 else ()):
+                    hand_off = "spin" if spin else "block"
+                    rt_pooled = run_c(exe, path, inputs, args.calls, args.calls,
+                                      min(args.var_seconds, 15.0), prefix=("chrt", "-f", "80"),
+                                      threads=n_thr, spin=spin)
+                    rows.append((f"C mean+var, {n_thr} thr {hand_off}, FIFO", rt_pooled[2]))
                 rt_compact = run_c(exe, path, inputs, 10, args.calls,
                                    min(args.var_seconds, 15.0), compact=True,
                                    prefix=("chrt", "-f", "80"))
@@ -217,6 +258,11 @@ def main(argv: list[str] | None = None) -> int:
                                  solves=False, prefix=("chrt", "-f", "80"), period_us=1000.0)
                 rows.append(("C mean, 1 kHz loop, FIFO", loop_run[1]))
                 rows.append(("C m+var, 1 kHz loop, FIFO", loop_run[2]))
+                if n_thr >= 2:
+                    loop_pooled = run_c(exe, path, inputs, n_loop, n_loop, n_loop * 1e-3 / 2,
+                                        prefix=("chrt", "-f", "80"), period_us=1000.0,
+                                        threads=n_thr)
+                    rows.append((f"C m+var, 1 kHz, {n_thr} thr block, FIFO", loop_pooled[2]))
 
             rt = RealtimePredictor.load(path)
             rows.append(("ctypes mean", time_python(rt.predict, X, min(args.calls, 20_000))))
@@ -226,6 +272,12 @@ def main(argv: list[str] | None = None) -> int:
             est = greedygp.load(path)
             accuracy = compact_accuracy(path, est, X[:256])
             results.setdefault("compact_accuracy", []).append({"m": m, **accuracy})
+            if n_thr >= 2:
+                pooled_err = pooled_accuracy(path, est, X[:256], n_thr)
+                results.setdefault("pooled_accuracy", []).append(
+                    {"m": m, "threads": n_thr, **pooled_err})
+                print(f"m = {m}: pooled ({n_thr} threads) latent variance, max relative error "
+                      f"against Python {pooled_err['latent_rel_err']:.2e}")
             rows.append(("Python predict", time_python(
                 lambda x, est=est: est.predict(x[None, :]), X, args.py_calls)))
             n_std = max(20, args.py_calls // (10 if m >= 1000 else 2))
@@ -235,10 +287,10 @@ def main(argv: list[str] | None = None) -> int:
             print(f"\nm = {m}  (C load with variance factor: {load_s:.2f} s; compact layout: "
                   f"max relative error against Python, latent variance "
                   f"{accuracy['latent_rel_err']:.2e}, noisy {accuracy['noisy_rel_err']:.2e})")
-            print(f"{'implementation':<27}{'calls':>8}{'min µs':>10}{'median µs':>11}"
+            print(f"{'implementation':<36}{'calls':>8}{'min µs':>10}{'median µs':>11}"
                   f"{'p99 µs':>11}{'max µs':>11}")
             for name, r in rows:
-                print(f"{name:<27}{r['calls']:>8}{r['min_us']:>10.1f}{r['median_us']:>11.1f}"
+                print(f"{name:<36}{r['calls']:>8}{r['min_us']:>10.1f}{r['median_us']:>11.1f}"
                       f"{r['p99_us']:>11.1f}{r['max_us']:>11.1f}")
                 results["rows"].append({"m": m, "implementation": name, **{
                     key: r[key] for key in ("calls", "min_us", "median_us", "p99_us", "max_us")}})

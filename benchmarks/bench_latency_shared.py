@@ -13,6 +13,12 @@ largest relative error of the C latent and noisy variances against
 Usage (from the repository root)::
 
     python benchmarks/bench_latency_shared.py --m 1000 --calls 20000
+    python benchmarks/bench_latency_shared.py --m 1000 --calls 20000 --threads 2 --rt
+
+``--threads N`` adds the mean+var rows through a worker pool of N threads
+(``ggrt_shared_predict_pool`` / ``ggrt_predict_pool``, blocking and spinning hand-off,
+results checked bit for bit against the one-thread rows, which stay the baseline in
+the same run); ``--rt`` runs the C program under ``chrt -f 80`` (SCHED_FIFO, root).
 """
 
 from __future__ import annotations
@@ -33,7 +39,8 @@ from _common import machine_description  # noqa: E402
 
 from greedygp import SparseGPRegressor  # noqa: E402
 
-C_FLAGS = ["-std=c11", "-O3", "-ffp-contract=fast", "-fopenmp-simd", "-DGGRT_HAVE_OMP_SIMD=1"]
+C_FLAGS = ["-std=c11", "-O3", "-ffp-contract=fast", "-fopenmp-simd", "-DGGRT_HAVE_OMP_SIMD=1",
+           "-pthread"]
 
 
 def training_data(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, str]:
@@ -54,6 +61,10 @@ def main() -> None:
     parser.add_argument("--m", type=int, default=1000)
     parser.add_argument("--n", type=int, default=4000, help="training rows for the model")
     parser.add_argument("--calls", type=int, default=20000)
+    parser.add_argument("--threads", type=int, default=1,
+                        help="also time the mean+var rows through a pool of this many threads")
+    parser.add_argument("--rt", action="store_true",
+                        help="run the C timing under SCHED_FIFO priority 80 (chrt; root)")
     args = parser.parse_args()
     rng = np.random.default_rng(0)
     print(machine_description(), flush=True)
@@ -78,7 +89,7 @@ def main() -> None:
         cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or "cc"
         exe = work / "ggrt_bench_shared"
         src = ROOT / "csrc" / "src"
-        sources = [src / "greedygp_rt.c", src / "greedygp_rt_shared.c",
+        sources = [src / "greedygp_rt.c", src / "greedygp_rt_shared.c", src / "ggrt_pool.c",
                    ROOT / "csrc" / "bench" / "ggrt_bench_shared.c"]  # fmt: skip
         include = ["-I", str(ROOT / "csrc" / "include")]
         subprocess.run(
@@ -106,12 +117,15 @@ def main() -> None:
                 f"C vs Python (G {'float32' if float32 else 'float64'}): max relative error "
                 f"mean {err_mean:.1e}, latent var {err_latent:.1e}, noisy var {err_noisy:.1e}"
             )
+        prefix = ["chrt", "-f", "80"] if args.rt else []
         out = subprocess.run(
-            [str(exe), str(shared_path), str(independent_path), str(inputs), str(Xq.shape[0]),
-             str(Xq.shape[1]), str(args.calls)],
+            [*prefix, str(exe), str(shared_path), str(independent_path), str(inputs),
+             str(Xq.shape[0]), str(Xq.shape[1]), str(args.calls), str(args.threads)],
             check=True, capture_output=True, text=True,
         )  # fmt: skip
-    print(f"{'microseconds per call':28s} {'calls':>8s} {'min':>9s} {'p50':>9s} {'p99':>9s} "
+    print(f"C timing{' under SCHED_FIFO 80' if args.rt else ''}; load average at end: "
+          f"{', '.join(f'{v:.2f}' for v in os.getloadavg())}")
+    print(f"{'microseconds per call':40s} {'calls':>8s} {'min':>9s} {'p50':>9s} {'p99':>9s} "
           f"{'max':>9s}")  # fmt: skip
     print(out.stdout, end="")
 

@@ -39,10 +39,14 @@ if(GGRT_HAS_OMP_SIMD)
   list(APPEND GGRT_DEFS GGRT_HAVE_OMP_SIMD=1)
 endif()
 find_library(GGRT_LIBM m)
+# the worker pool (src/ggrt_pool.c) uses pthreads
+set(THREADS_PREFER_PTHREAD_FLAG ON)
+find_package(Threads REQUIRED)
+set(GGRT_SOURCES src/greedygp_rt.c src/greedygp_rt_online.c src/greedygp_rt_shared.c
+  src/ggrt_pool.c)
 
 function(ggrt_library name type)
-  add_library(${name} ${type} src/greedygp_rt.c src/greedygp_rt_online.c src/greedygp_rt_shared.c
-    include/greedygp_rt.h)
+  add_library(${name} ${type} ${GGRT_SOURCES} include/greedygp_rt.h)
   target_include_directories(${name} PUBLIC
     $<BUILD_INTERFACE:${CMAKE_CURRENT_SOURCE_DIR}/include> $<INSTALL_INTERFACE:include>)
   target_compile_options(${name} PRIVATE ${GGRT_FLAGS})
@@ -50,6 +54,7 @@ function(ggrt_library name type)
   if(GGRT_LIBM)
     target_link_libraries(${name} PUBLIC ${GGRT_LIBM})
   endif()
+  target_link_libraries(${name} PUBLIC Threads::Threads)
 endfunction()
 
 # The fuzz harness with the standalone driver (no libFuzzer needed), sanitized when
@@ -85,9 +90,16 @@ add_library(greedygp_rt::greedygp_rt ALIAS greedygp_rt)
 include(GNUInstallDirs)
 install(TARGETS greedygp_rt EXPORT greedygp_rtTargets
   ARCHIVE DESTINATION ${CMAKE_INSTALL_LIBDIR} LIBRARY DESTINATION ${CMAKE_INSTALL_LIBDIR})
-install(FILES include/greedygp_rt.h include/greedygp_rt_shared.h DESTINATION ${CMAKE_INSTALL_INCLUDEDIR})
+install(FILES include/greedygp_rt.h include/greedygp_rt_shared.h include/greedygp_rt_online.h
+  include/greedygp_rt_pool.h DESTINATION ${CMAKE_INSTALL_INCLUDEDIR})
 install(EXPORT greedygp_rtTargets NAMESPACE greedygp_rt::
-  DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/greedygp_rt FILE greedygp_rtConfig.cmake)
+  DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/greedygp_rt FILE greedygp_rtTargets.cmake)
+# the package config finds Threads (a public dependency) before the targets
+file(WRITE ${CMAKE_CURRENT_BINARY_DIR}/greedygp_rtConfig.cmake
+  "include(CMakeFindDependencyMacro)\nset(THREADS_PREFER_PTHREAD_FLAG ON)\n"
+  "find_dependency(Threads)\ninclude(\"\${CMAKE_CURRENT_LIST_DIR}/greedygp_rtTargets.cmake\")\n")
+install(FILES ${CMAKE_CURRENT_BINARY_DIR}/greedygp_rtConfig.cmake
+  DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/greedygp_rt)
 
 if(GGRT_BUILD_BENCH)
   add_executable(ggrt_bench bench/ggrt_bench.c)
@@ -97,7 +109,7 @@ endif()
 
 if(GGRT_BUILD_TESTS)
   enable_testing()
-  set(GGRT_TESTS test_predict test_corpus)
+  set(GGRT_TESTS test_predict test_corpus test_pool)
   foreach(t ${GGRT_TESTS})
     add_executable(${t} tests/${t}.c)
     target_link_libraries(${t} PRIVATE greedygp_rt)
@@ -115,6 +127,14 @@ if(GGRT_BUILD_TESTS)
       -Wl,--wrap=malloc,--wrap=calloc,--wrap=realloc,--wrap=free)
     set_target_properties(test_realtime_guarantees PROPERTIES C_EXTENSIONS ON)
     add_test(NAME test_realtime_guarantees COMMAND test_realtime_guarantees)
+    # pooled predictions allocate nothing after the pool is created
+    add_executable(test_pool_no_allocation tests/test_pool.c ${GGRT_SOURCES})
+    target_include_directories(test_pool_no_allocation PRIVATE include)
+    target_compile_options(test_pool_no_allocation PRIVATE ${GGRT_FLAGS})
+    target_compile_definitions(test_pool_no_allocation PRIVATE ${GGRT_DEFS} GGRT_TEST_WRAP_MALLOC=1)
+    target_link_libraries(test_pool_no_allocation PRIVATE ${GGRT_LIBM} Threads::Threads
+      -Wl,--wrap=malloc,--wrap=calloc,--wrap=realloc,--wrap=free)
+    add_test(NAME test_pool_no_allocation COMMAND test_pool_no_allocation quick)
   endif()
 
   # the same tests with the library itself compiled under ASan + UBSan
@@ -125,13 +145,13 @@ if(GGRT_BUILD_TESTS)
     if(GGRT_HAS_SANITIZERS)
       set(SAN -fsanitize=address,undefined -fno-sanitize-recover=all -fno-omit-frame-pointer)
       foreach(t ${GGRT_TESTS})
-        add_executable(${t}_sanitized tests/${t}.c src/greedygp_rt.c)
+        add_executable(${t}_sanitized tests/${t}.c ${GGRT_SOURCES})
         target_include_directories(${t}_sanitized PRIVATE include)
         target_compile_options(${t}_sanitized PRIVATE ${GGRT_FLAGS} ${SAN} -O1 -g)
         target_compile_definitions(${t}_sanitized PRIVATE ${GGRT_DEFS})
         target_link_options(${t}_sanitized PRIVATE ${SAN})
-        target_link_libraries(${t}_sanitized PRIVATE ${GGRT_LIBM})
-        add_test(NAME ${t}_sanitized COMMAND ${t}_sanitized
+        target_link_libraries(${t}_sanitized PRIVATE ${GGRT_LIBM} Threads::Threads)
+        add_test(NAME ${t}_sanitized COMMAND ${t}_sanitized quick
           WORKING_DIRECTORY ${CMAKE_CURRENT_BINARY_DIR})
       endforeach()
     else()

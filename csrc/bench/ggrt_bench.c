@@ -10,6 +10,9 @@
  * With "solves" the model is loaded with GGRT_LOAD_SOLVE_VARIANCE (two exact triangular
  * solves per output and call instead of the precomputed factor), with "compact" with
  * GGRT_LOAD_COMPACT_VARIANCE (the factor in 5 bytes per entry).
+ * With GGRT_BENCH_THREADS=N (N >= 2) every call is ggrt_predict_pool on a pool of N
+ * threads made before the timing (blocking hand-off; GGRT_BENCH_SPIN=1: spinning), and
+ * the first call's results are compared bit for bit with ggrt_predict's.
  * INPUTS is a file of raw little-endian doubles, [n_inputs][n_features]; the calls
  * cycle through them. Each call is timed with clock_gettime(CLOCK_MONOTONIC) (the
  * timer itself costs ~20-40 ns). Prints one JSON object per mode (mean, mean+var):
@@ -22,6 +25,7 @@
 #include <time.h>
 
 #include "greedygp_rt.h"
+#include "greedygp_rt_pool.h"
 
 static double now_ns(void) {
     struct timespec ts;
@@ -90,12 +94,34 @@ int main(int argc, char **argv) {
         return 1;
     }
     fclose(f);
-    size_t wl = ggrt_workspace_size(model);
+    const char *threads_env = getenv("GGRT_BENCH_THREADS"), *spin_env = getenv("GGRT_BENCH_SPIN");
+    const size_t n_threads = threads_env ? (size_t)strtoull(threads_env, NULL, 10) : 1;
+    ggrt_pool *pool = NULL;
+    if (n_threads >= 2) {
+        unsigned pflags = spin_env && atoi(spin_env) ? GGRT_POOL_SPIN : 0u;
+        int prc = ggrt_pool_create(n_threads, pflags, NULL, &pool);
+        if (prc != GGRT_OK) {
+            fprintf(stderr, "pool_create: %s\n", ggrt_strerror(prc));
+            return 1;
+        }
+    }
+    size_t wl = ggrt_pool_workspace_size(model, pool);
     double *work = malloc((wl ? wl : 1) * sizeof(double));
     double *mean = malloc(k * sizeof(double)), *lat = malloc(k * sizeof(double));
     double *noisy = malloc(k * sizeof(double));
     double *t = malloc((n_calls ? n_calls : 1) * sizeof(double));
     if (!work || !mean || !lat || !noisy || !t) return 1;
+    if (pool && ggrt_has_variance(model)) { /* the pooled results are the one-thread ones */
+        double *m1 = malloc(3 * k * sizeof(double)), *m2 = malloc(3 * k * sizeof(double));
+        if (!m1 || !m2) return 1;
+        ggrt_predict(model, X, m1, m1 + k, m1 + 2 * k, work, wl);
+        ggrt_predict_pool(model, pool, X, m2, m2 + k, m2 + 2 * k, work, wl);
+        if (memcmp(m1, m2, 3 * k * sizeof(double)) != 0) {
+            fprintf(stderr, "pooled results differ from ggrt_predict's\n");
+            return 1;
+        }
+        free(m1), free(m2);
+    }
     volatile double sink = 0;
     const char *period_env = getenv("GGRT_BENCH_PERIOD_US");
     const long period_ns = period_env ? (long)(atof(period_env) * 1e3) : 0;
@@ -105,7 +131,8 @@ int main(int argc, char **argv) {
         size_t warm = mode ? 20 : n_calls / 10 + 10;
         for (size_t i = 0; i < warm; i++) {
             const double *x = X + (i % n_in) * d;
-            ggrt_predict(model, x, mean, mode ? lat : NULL, mode ? noisy : NULL, work, wl);
+            ggrt_predict_pool(model, pool, x, mean, mode ? lat : NULL, mode ? noisy : NULL, work,
+                              wl);
             sink += mean[0];
         }
         double start = now_ns();
@@ -126,7 +153,8 @@ int main(int argc, char **argv) {
                 clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &ts, NULL);
             }
             double t0 = now_ns();
-            int rc = ggrt_predict(model, x, mean, mode ? lat : NULL, mode ? noisy : NULL, work, wl);
+            int rc = ggrt_predict_pool(model, pool, x, mean, mode ? lat : NULL,
+                                       mode ? noisy : NULL, work, wl);
             double t1 = now_ns();
             if (rc != GGRT_OK) {
                 fprintf(stderr, "predict: %s\n", ggrt_strerror(rc));
@@ -145,6 +173,7 @@ int main(int argc, char **argv) {
     }
     (void)sink;
     free(X), free(work), free(mean), free(lat), free(noisy), free(t);
+    ggrt_pool_free(pool);
     ggrt_free(model);
     return 0;
 }

@@ -68,10 +68,12 @@ typedef enum ggrt_status {
     GGRT_E_NO_VARIANCE = 9,  /* variance requested from a model saved without factors */
     GGRT_E_WORKSPACE = 10,   /* workspace missing or shorter than ggrt_workspace_size() */
     GGRT_E_INPUT = 11,       /* a non-finite value in the input vector */
-    GGRT_E_NUMERIC = 12      /* a prediction came out non-finite, or a latent variance
+    GGRT_E_NUMERIC = 12,     /* a prediction came out non-finite, or a latent variance
                                 below -GGRT_VARIANCE_RTOL * sf2 * y_scale^2: the model's
                                 numbers are broken. The results are still written, with
                                 NaN in place of every value that is not trustworthy */
+    GGRT_E_THREAD = 13       /* a worker thread of a pool (greedygp_rt_pool.h) could not
+                                be started or pinned to its CPU */
 } ggrt_status;
 
 /*

@@ -55,13 +55,17 @@
 #include <stddef.h>
 
 #include "greedygp_rt.h"
+#include "greedygp_rt_pool.h"
 
 #ifdef __cplusplus
 extern "C" {
 #endif
 
-/* Returned by an update when every spare buffer is held by a reader. */
+/* Returned by an update when every spare buffer is held by a reader (and by a pooled
+ * call whose pool serves another call). */
+#ifndef GGRT_E_BUSY
 #define GGRT_E_BUSY 20
+#endif
 
 typedef struct ggrt_online ggrt_online;
 
@@ -106,6 +110,25 @@ GGRT_API int ggrt_online_step(ggrt_online *model, const double *x, const double 
 GGRT_API int ggrt_online_step_output(ggrt_online *model, size_t j, const double *x, double y,
                                      const double *x_predict, double *mean,
                                      double *latent_var);
+/*
+ * ggrt_online_update() and ggrt_online_step() with the outputs spread over a pool's
+ * threads (greedygp_rt_pool.h): each output is updated (and predicted) by one thread
+ * with the code of ggrt_online_update_output / ggrt_online_step_output, so the state
+ * and the results are bit for bit those of the one-thread calls. The thread that runs
+ * output j is its writer for the call; the pool's hand-off orders consecutive calls,
+ * so the one-writer-per-output rule holds across calls. Input is checked first
+ * (GGRT_E_INPUT: nothing changed). Unlike the one-thread calls, an output that
+ * returns GGRT_E_BUSY does not stop the others: each other output is updated, and
+ * the call returns the status of the lowest-numbered output that failed. The pool
+ * must not be serving another call (GGRT_E_BUSY, nothing changed). pool == NULL is
+ * the one-thread call. No allocation; no system call with a GGRT_POOL_SPIN pool.
+ */
+GGRT_API int ggrt_online_update_pool(ggrt_online *model, ggrt_pool *pool, const double *x,
+                                     const double *y);
+GGRT_API int ggrt_online_step_pool(ggrt_online *model, ggrt_pool *pool, const double *x,
+                                   const double *y, const double *x_predict, double *mean,
+                                   double *latent_var);
+
 /*
  * forgetting < 1: refactor every output from its latest S, r and publish (O(m^3)).
  * At most one thread may refresh at a time; it runs alongside the writers and

@@ -26,6 +26,7 @@
 #include <stddef.h>
 
 #include "greedygp_rt.h"
+#include "greedygp_rt_pool.h"
 
 #ifdef __cplusplus
 extern "C" {
@@ -68,6 +69,18 @@ GGRT_API size_t ggrt_shared_workspace_size(const ggrt_shared_model *model);
 GGRT_API int ggrt_shared_predict(const ggrt_shared_model *model, const double *x, double *mean,
                                  double *latent_var, double *noisy_var, double *work,
                                  size_t work_len);
+
+/*
+ * ggrt_shared_predict() with the variance's product w = G r split into blocks of 64
+ * rows over a pool's threads (greedygp_rt_pool.h); each w_i is computed by one thread
+ * with the same loop, so the results are bit for bit those of ggrt_shared_predict. The
+ * same workspace (the threads write disjoint rows of it). pool == NULL, the mean alone,
+ * or m <= 64: ggrt_shared_predict. GGRT_E_BUSY when the pool serves another call
+ * (the means are then written, the variances not).
+ */
+GGRT_API int ggrt_shared_predict_pool(const ggrt_shared_model *model, ggrt_pool *pool,
+                                      const double *x, double *mean, double *latent_var,
+                                      double *noisy_var, double *work, size_t work_len);
 
 #ifdef __cplusplus
 }

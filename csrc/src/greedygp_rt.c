@@ -113,6 +113,8 @@ const char *ggrt_strerror(int status) {
     case GGRT_E_WORKSPACE: return "workspace missing or too small";
     case GGRT_E_INPUT: return "non-finite value in the input";
     case GGRT_E_NUMERIC: return "non-finite or negative prediction (numerically broken model)";
+    case GGRT_E_THREAD: return "a worker thread could not be started or pinned to its CPU";
+    case 20: return "busy: the pool serves another call, or every spare buffer is held by a reader";
     default: return "unknown error";
     }
 }

@@ -26,6 +26,7 @@
 #include "greedygp_rt_online.h"
 #include "ggrt_crc32.h"
 #include "ggrt_layout.h"
+#include "ggrt_pool_internal.h"
 
 #include <math.h>
 #include <stdatomic.h>
@@ -471,6 +472,62 @@ int ggrt_online_step(ggrt_online *model, const double *x, const double *y,
     for (size_t j = 0; st == GGRT_OK && j < model->k; j++)
         st = step_output(model, j, x, y[j], x_predict, mean + j, latent_var ? latent_var + j : NULL);
     return st;
+}
+
+/* ------------------------------------------------------------- pooled calls */
+typedef struct {
+    ggrt_online *model;
+    const double *x, *y, *x_predict;
+    double *mean, *latent_var;
+    _Atomic uint64_t first_error; /* (j << 8) | status of the lowest output that failed */
+} online_job;
+
+static void online_task(void *p, size_t j, size_t thread) {
+    (void)thread; /* every output has its own workspace (writer_work) */
+    online_job *job = (online_job *)p;
+    const int st = step_output(job->model, j, job->x, job->y[j], job->x_predict,
+                               job->x_predict ? job->mean + j : NULL,
+                               job->latent_var ? job->latent_var + j : NULL);
+    if (st != GGRT_OK) {
+        const uint64_t mine = ((uint64_t)j << 8) | (uint64_t)st;
+        uint64_t cur = atomic_load(&job->first_error);
+        while (mine < cur && !atomic_compare_exchange_weak(&job->first_error, &cur, mine)) {
+        }
+    }
+}
+
+/* every output of a checked row, on the pool's threads */
+static int run_pooled(ggrt_online *model, ggrt_pool *pool, const double *x, const double *y,
+                      const double *x_predict, double *mean, double *latent_var) {
+    online_job job = {model, x, y, x_predict, mean, latent_var, UINT64_MAX};
+    if (model->k > GGRT_POOL_MAX_TASKS) { /* one thread, the same results */
+        for (size_t j = 0; j < model->k; j++) online_task(&job, j, 0);
+    } else {
+        const int rc = ggrt_internal_pool_run(pool, model->k, online_task, &job);
+        if (rc != GGRT_OK) return rc;
+    }
+    const uint64_t failed = atomic_load(&job.first_error);
+    return failed == UINT64_MAX ? GGRT_OK : (int)(failed & 0xffu);
+}
+
+int ggrt_online_update_pool(ggrt_online *model, ggrt_pool *pool, const double *x,
+                            const double *y) {
+    if (!pool) return ggrt_online_update(model, x, y);
+    const int st = check_row(model, x, y);
+    if (st != GGRT_OK) return st;
+    return run_pooled(model, pool, x, y, NULL, NULL, NULL);
+}
+
+int ggrt_online_step_pool(ggrt_online *model, ggrt_pool *pool, const double *x,
+                          const double *y, const double *x_predict, double *mean,
+                          double *latent_var) {
+    if (!pool) return ggrt_online_step(model, x, y, x_predict, mean, latent_var);
+    const int st = check_row(model, x, y);
+    if (st != GGRT_OK) return st;
+    if (!x_predict || !mean) return GGRT_E_ARGUMENT;
+    for (size_t c = 0; c < model->d; c++)
+        if (!isfinite(x_predict[c])) return GGRT_E_INPUT;
+    return run_pooled(model, pool, x, y, x_predict, mean, latent_var);
 }
 
 int ggrt_online_refresh(ggrt_online *model) {

@@ -20,6 +20,7 @@
 #include <string.h>
 
 #include "ggrt_crc32.h"
+#include "ggrt_pool_internal.h"
 
 #if defined(_OPENMP) || defined(GGRT_HAVE_OMP_SIMD)
 #define GGRT_PRAGMA(x) _Pragma(#x)
@@ -320,8 +321,45 @@ static void correlations(const ggrt_shared_model *model, const double *z, double
     }
 }
 
-int ggrt_shared_predict(const ggrt_shared_model *model, const double *x, double *mean,
-                        double *latent_var, double *noisy_var, double *work, size_t work_len) {
+/* w2[i] = (G r)_i^2 for the rows i0 <= i < i1 of G */
+static void g_rows_squared(const ggrt_shared_model *model, const double *r, double *w2,
+                           size_t i0, size_t i1) {
+    const size_t m = model->m;
+    for (size_t i = i0; i < i1; i++) {
+        double s = 0.0;
+        if (model->G32) {
+            const float *row = model->G32 + i * m;
+            GGRT_SIMD_SUM(s)
+            for (size_t l = 0; l < m; l++) s += (double)row[l] * r[l];
+        } else {
+            const double *row = model->G + i * m;
+            GGRT_SIMD_SUM(s)
+            for (size_t l = 0; l < m; l++) s += row[l] * r[l];
+        }
+        w2[i] = s * s;
+    }
+}
+
+/* rows of G per pooled task: 64 rows of m doubles (512 KB at m = 1000) */
+#define G_ROWS_PER_TASK 64u
+
+typedef struct {
+    const ggrt_shared_model *model;
+    const double *r;
+    double *w2;
+} g_rows_job;
+
+static void g_rows_task(void *p, size_t task, size_t thread) {
+    (void)thread; /* each task writes its own rows of w2 */
+    const g_rows_job *job = (const g_rows_job *)p;
+    const size_t i0 = task * G_ROWS_PER_TASK, m = job->model->m;
+    g_rows_squared(job->model, job->r, job->w2, i0,
+                   i0 + G_ROWS_PER_TASK < m ? i0 + G_ROWS_PER_TASK : m);
+}
+
+static int shared_predict(const ggrt_shared_model *model, ggrt_pool *pool, const double *x,
+                          double *mean, double *latent_var, double *noisy_var, double *work,
+                          size_t work_len) {
     if (!model || !x || !mean) return GGRT_E_ARGUMENT;
     const size_t m = model->m, d = model->d, k = model->k;
     if (!work || work_len < ggrt_shared_workspace_size(model)) return GGRT_E_WORKSPACE;
@@ -343,19 +381,15 @@ int ggrt_shared_predict(const ggrt_shared_model *model, const double *x, double 
         if (!isfinite(mean[j])) status = GGRT_E_NUMERIC;
     }
     if (!want_var) return status;
-    /* w = G r, one m x m product for every output; keep w_i^2 */
-    for (size_t i = 0; i < m; i++) {
-        double s = 0.0;
-        if (model->G32) {
-            const float *row = model->G32 + i * m;
-            GGRT_SIMD_SUM(s)
-            for (size_t l = 0; l < m; l++) s += (double)row[l] * r[l];
-        } else {
-            const double *row = model->G + i * m;
-            GGRT_SIMD_SUM(s)
-            for (size_t l = 0; l < m; l++) s += row[l] * r[l];
-        }
-        w2[i] = s * s;
+    /* w = G r, one m x m product for every output; keep w_i^2 (row blocks on the pool's
+     * threads: each w_i by the same loop, so the same bits) */
+    const size_t n_blocks = (m + G_ROWS_PER_TASK - 1) / G_ROWS_PER_TASK;
+    if (pool && n_blocks > 1 && n_blocks <= GGRT_POOL_MAX_TASKS) {
+        g_rows_job job = {model, r, w2};
+        const int rc = ggrt_internal_pool_run(pool, n_blocks, g_rows_task, &job);
+        if (rc != GGRT_OK) return rc;
+    } else {
+        g_rows_squared(model, r, w2, 0, m);
     }
     for (size_t j = 0; j < k; j++) {
         const double *nu = model->nu + j * m;
@@ -374,4 +408,15 @@ int ggrt_shared_predict(const ggrt_shared_model *model, const double *x, double 
         if (noisy_var) noisy_var[j] = scale2 * (latent + model->sn2[j]);
     }
     return status;
+}
+
+int ggrt_shared_predict(const ggrt_shared_model *model, const double *x, double *mean,
+                        double *latent_var, double *noisy_var, double *work, size_t work_len) {
+    return shared_predict(model, NULL, x, mean, latent_var, noisy_var, work, work_len);
+}
+
+int ggrt_shared_predict_pool(const ggrt_shared_model *model, ggrt_pool *pool, const double *x,
+                             double *mean, double *latent_var, double *noisy_var, double *work,
+                             size_t work_len) {
+    return shared_predict(model, pool, x, mean, latent_var, noisy_var, work, work_len);
 }

@@ -15,11 +15,19 @@
  *                                  sequential run published (no torn reads)
  *   synth OUT M D K                a random model file with the structure of a fitted
  *                                  one (for timing on a machine without Python)
- *   bench MODEL LAMBDA N [THREADS [READERS]]
+ *   concurrent MODEL LAMBDA N POOL the same with the writer's updates spread over a
+ *                                  pool of POOL threads (ggrt_online_update_pool)
+ *   pool MODEL LAMBDA READERS      ggrt_online_update_pool / ggrt_online_step_pool
+ *                                  against the one-thread calls, bit for bit (states,
+ *                                  predictions, saved bytes), pools of 1..4 threads,
+ *                                  both hand-offs; with WRAP_MALLOC no allocation
+ *   bench MODEL LAMBDA N [THREADS [READERS [POOL [spin]]]]
  *                                  p50/p99/max of one control step, update + predict
  *                                  (ggrt_online_step), in microseconds; THREADS = k
  *                                  runs one thread per output (step_output); READERS
- *                                  as for replay (default 1)
+ *                                  as for replay (default 1); POOL >= 1 runs
+ *                                  ggrt_online_step_pool on a pool of POOL threads
+ *                                  (blocking hand-off, or spinning with "spin")
  */
 #define _GNU_SOURCE
 #include <linux/seccomp.h>
@@ -211,7 +219,7 @@ static void *refresher(void *p) {
     return NULL;
 }
 
-static int concurrent(const char *path, double lam, size_t n) {
+static int concurrent(const char *path, double lam, size_t n, size_t pool_threads) {
     ggrt_online *seq = load(path, lam, 2);
     size_t d = ggrt_online_n_features(seq), k = ggrt_online_n_outputs(seq);
     if (k > 64) die("k > 64", 0);
@@ -242,12 +250,22 @@ static int concurrent(const char *path, double lam, size_t n) {
     refresher_arg fa = {model, &stop, 0};
     if (lam < 1.0) pthread_create(&ft, NULL, refresher, &fa);
     long busy = 0;
+    ggrt_pool *pool = NULL;
+    if (pool_threads > 0 && ggrt_pool_create(pool_threads, 0u, NULL, &pool) != GGRT_OK)
+        die("pool_create", 0);
     for (size_t i = 0; i < n; i++) {
         const double *r = rows + i * (d + k);
         int st;
-        while ((st = ggrt_online_update(model, r, r + d)) == GGRT_E_BUSY) busy++;
+        /* with no more readers than declared an update never meets GGRT_E_BUSY; the
+         * pooled one is not retried (it would apply the row twice to the outputs that
+         * took it) */
+        if (pool)
+            st = ggrt_online_update_pool(model, pool, r, r + d);
+        else
+            while ((st = ggrt_online_update(model, r, r + d)) == GGRT_E_BUSY) busy++;
         if (st != GGRT_OK) die("concurrent update", st);
     }
+    ggrt_pool_free(pool);
     if (lam < 1.0) {
         atomic_store(&stop, 1);
         pthread_join(ft, NULL);
@@ -269,6 +287,80 @@ static int concurrent(const char *path, double lam, size_t n) {
     free(expected);
     free(work);
     return bad == 0 ? 0 : 1;
+}
+
+/* ----------------------------------------------------------------------- pool */
+/* one model updated by the one-thread calls, one by the pooled calls: every
+ * prediction and the saved bytes must be the same bits */
+static int pool_equal(const char *path, double lam, size_t readers) {
+    int bad = 0;
+    for (size_t threads = 1; threads <= 4; threads++)
+        for (unsigned flags = 0; flags <= GGRT_POOL_SPIN; flags++) {
+            ggrt_online *seq = load(path, lam, readers), *par = load(path, lam, readers);
+            size_t d = ggrt_online_n_features(seq), k = ggrt_online_n_outputs(seq);
+            if (k > 64 || d + k > 128) die("k > 64 or d + k > 128", 0);
+            ggrt_pool *pool = NULL;
+            if (ggrt_pool_create(threads, flags, NULL, &pool) != GGRT_OK) die("pool_create", 0);
+            const size_t n = 24;
+            double *rows = random_rows(n + 1, d + k);
+            double ms[64], vs[64], mp[64], vp[64], nan_row[128];
+            size_t size = ggrt_online_file_size(seq);
+            unsigned char *fs = malloc(size), *fp = malloc(size);
+#ifdef WRAP_MALLOC
+            long before = n_alloc;
+#endif
+            for (size_t i = 0; i < n; i++) {
+                const double *r = rows + i * (d + k), *next = r + d + k;
+                int a, b;
+                if (i % 3 == 0) {
+                    a = ggrt_online_update(seq, r, r + d);
+                    b = ggrt_online_update_pool(par, pool, r, r + d);
+                } else {
+                    const int var = i % 3 == 1;
+                    memset(mp, 0xff, sizeof mp);
+                    memset(vp, 0xff, sizeof vp);
+                    a = ggrt_online_step(seq, r, r + d, next, ms, var ? vs : NULL);
+                    b = ggrt_online_step_pool(par, pool, r, r + d, next, mp, var ? vp : NULL);
+                    if (memcmp(ms, mp, k * 8) != 0) bad++;
+                    if (var && memcmp(vs, vp, k * 8) != 0) bad++;
+                }
+                if (a != GGRT_OK || b != GGRT_OK) die("update/step", a ? a : b);
+                if (lam < 1.0 && i % 5 == 4 &&
+                    (ggrt_online_refresh(seq) != GGRT_OK || ggrt_online_refresh(par) != GGRT_OK))
+                    die("refresh", 0);
+            }
+            /* a non-finite value is refused before any thread runs */
+            memcpy(nan_row, rows, (d + k) * 8);
+            nan_row[d] = NAN;
+            if (ggrt_online_update_pool(par, pool, nan_row, nan_row + d) != GGRT_E_INPUT) bad++;
+            nan_row[d] = 0.0;
+            nan_row[0] = INFINITY;
+            if (ggrt_online_step_pool(par, pool, rows, rows + d, nan_row, mp, NULL) !=
+                GGRT_E_INPUT)
+                bad++;
+            if (ggrt_online_step_pool(par, pool, rows, rows + d, rows, NULL, NULL) !=
+                GGRT_E_ARGUMENT)
+                bad++;
+#ifdef WRAP_MALLOC
+            if (n_alloc != before) {
+                fprintf(stderr, "%ld allocations in pooled updates\n", n_alloc - before);
+                bad++;
+            }
+#endif
+            if (ggrt_online_save_memory(seq, fs, size) != GGRT_OK ||
+                ggrt_online_save_memory(par, fp, size) != GGRT_OK)
+                die("save_memory", 0);
+            if (memcmp(fs, fp, size) != 0) bad++;
+            if (bad) fprintf(stderr, "threads %zu flags %u: %d differences\n", threads, flags, bad);
+            free(fs);
+            free(fp);
+            free(rows);
+            ggrt_pool_free(pool);
+            ggrt_online_free(seq);
+            ggrt_online_free(par);
+        }
+    printf("%s\n", bad ? "different" : "ok");
+    return bad != 0;
 }
 
 /* ---------------------------------------------------------------------- synth */
@@ -515,7 +607,10 @@ int main(int argc, char **argv) {
     if (argc >= 4 && !strcmp(argv[1], "guarantees"))
         return guarantees(argv[2], atof(argv[3]), argc >= 5 ? (size_t)atol(argv[4]) : 2);
     if (argc >= 5 && !strcmp(argv[1], "concurrent"))
-        return concurrent(argv[2], atof(argv[3]), (size_t)atol(argv[4]));
+        return concurrent(argv[2], atof(argv[3]), (size_t)atol(argv[4]),
+                          argc >= 6 ? (size_t)atol(argv[5]) : 0);
+    if (argc >= 5 && !strcmp(argv[1], "pool"))
+        return pool_equal(argv[2], atof(argv[3]), (size_t)atol(argv[4]));
     if (argc >= 6 && !strcmp(argv[1], "synth"))
         return synth(argv[2], (size_t)atol(argv[3]), (size_t)atol(argv[4]),
                      (size_t)atol(argv[5]));

@@ -58,6 +58,8 @@ STATUS_NAMES = {
     10: "GGRT_E_WORKSPACE",
     11: "GGRT_E_INPUT",
     12: "GGRT_E_NUMERIC",
+    13: "GGRT_E_THREAD",
+    20: "GGRT_E_BUSY",
 }
 
 
@@ -175,6 +177,16 @@ def _load_library() -> ctypes.CDLL:
     )
     lib.ggrt_predict_batch.argtypes = batch_args
     lib.ggrt_predict_batch.restype = ctypes.c_int
+    if hasattr(lib, "ggrt_pool_create"):  # greedygp_rt_pool.h
+        pool_args: list[Any] = [_c_size_t, ctypes.c_uint, _c_void_p, P(_c_void_p)]
+        lib.ggrt_pool_create.argtypes = pool_args
+        lib.ggrt_pool_create.restype = ctypes.c_int
+        lib.ggrt_pool_free.argtypes = [_c_void_p]
+        lib.ggrt_pool_free.restype = None
+        lib.ggrt_pool_workspace_size.argtypes = [_c_void_p, _c_void_p]
+        lib.ggrt_pool_workspace_size.restype = _c_size_t
+        lib.ggrt_predict_pool.argtypes = [_c_void_p] * 7 + [_c_size_t]
+        lib.ggrt_predict_pool.restype = ctypes.c_int
     _lib = lib
     return lib
 
@@ -198,6 +210,72 @@ def _load_flags(solve_variance: bool, compact_variance: bool) -> int:
     if solve_variance and compact_variance:
         raise ValueError("solve_variance and compact_variance are exclusive")
     return (1 if solve_variance else 0) | (2 if compact_variance else 0)
+
+
+#: ``ggrt_pool_create`` flag: workers spin between calls (``greedygp_rt_pool.h``).
+_POOL_SPIN = 1
+_POOL_MAX_THREADS = 256
+
+
+class _Pool:
+    """Owner of one C worker pool (``ggrt_pool``); stops its threads exactly once.
+
+    Parameters
+    ----------
+    lib : ctypes.CDLL
+    n_threads : int
+        Threads, the calling one included (``n_threads - 1`` workers), >= 2.
+    spin : bool
+        Workers spin between calls (``GGRT_POOL_SPIN``: lowest latency, a core each
+        at 100 %) instead of sleeping on a condition variable.
+    """
+
+    __slots__ = ("handle", "lib", "n_threads", "spin")
+
+    def __init__(self, lib: ctypes.CDLL, n_threads: int, spin: bool):
+        if not hasattr(lib, "ggrt_pool_create"):
+            raise RealtimeUnavailableError(
+                "this build of the greedygp_rt C library has no worker pool "
+                "(csrc/src/ggrt_pool.c): rebuild greedygp (pip install .)"
+            )
+        self.lib = lib
+        self.handle: int | None = None
+        self.n_threads = int(n_threads)
+        self.spin = bool(spin)
+        handle = _c_void_p()
+        rc = lib.ggrt_pool_create(self.n_threads, _POOL_SPIN if spin else 0, None,
+                                  ctypes.byref(handle))
+        if rc != 0:
+            raise RealtimeError(rc, f"cannot start a pool of {self.n_threads} threads: "
+                                f"{lib.ggrt_strerror(rc).decode()}")
+        self.handle = int(handle.value)  # type: ignore[arg-type]  # not NULL on success
+
+    def close(self) -> None:
+        handle, self.handle = getattr(self, "handle", None), None
+        if handle:
+            self.lib.ggrt_pool_free(handle)
+
+    def __del__(self) -> None:
+        self.close()
+
+    def __reduce__(self):
+        raise TypeError("a C worker pool cannot be pickled")
+
+
+def _check_n_threads(n_threads: int) -> int:
+    """``n_threads`` as an int in [1, 256], else ValueError."""
+    if isinstance(n_threads, bool) or int(n_threads) != n_threads:
+        raise ValueError(f"n_threads must be an integer, got {n_threads!r}")
+    n = int(n_threads)
+    if not 1 <= n <= _POOL_MAX_THREADS:
+        raise ValueError(f"n_threads must be in [1, {_POOL_MAX_THREADS}], got {n}")
+    return n
+
+
+def _make_pool(lib: ctypes.CDLL, n_threads: int, spin: bool) -> _Pool | None:
+    """A pool of ``n_threads`` (None for 1: the one-thread calls, no thread started)."""
+    n = _check_n_threads(n_threads)
+    return _Pool(lib, n, spin) if n > 1 else None
 
 
 class _LoadedModel:
@@ -255,6 +333,10 @@ class RealtimePredictor:
         Per output: ``"factor"`` (one precomputed triangular factor, the default),
         ``"compact"`` (that factor in 5 bytes per entry), ``"solves"`` (two triangular solves
         per call) or ``"none"``.
+    n_threads : int
+        Threads that share one :meth:`predict` call (1: the calling thread alone).
+    spin : bool
+        Whether the pool's workers spin between calls.
 
     Examples
     --------
@@ -272,12 +354,16 @@ class RealtimePredictor:
     ((2,), 2, True)
     """
 
-    def __init__(self, model: _LoadedModel):
+    def __init__(self, model: _LoadedModel, n_threads: int = 1, spin: bool = False):
         """Wrap a loaded C model; use :meth:`load` or :meth:`from_bytes` instead."""
         lib, handle = model.lib, model.handle
         self._lib = lib
         self._model: _LoadedModel | None = model
         self._handle: int | None = handle
+        # this predictor's own pool (copies start their own): one call at a time
+        self._pool = _make_pool(lib, n_threads, spin)
+        self.n_threads = _check_n_threads(n_threads)
+        self.spin = bool(spin)
         self.n_features = int(lib.ggrt_n_features(handle))
         self.n_outputs = int(lib.ggrt_n_outputs(handle))
         self.n_active = [int(lib.ggrt_n_active(handle, j)) for j in range(self.n_outputs)]
@@ -287,12 +373,19 @@ class RealtimePredictor:
             names.get(int(lib.ggrt_variance_method(handle, j)), "?") for j in range(self.n_outputs)
         ]
         self._work_len = int(lib.ggrt_workspace_size(handle))
+        if self._pool is not None:  # one slice per thread of the pool
+            self._work_len = int(lib.ggrt_pool_workspace_size(handle, self._pool.handle))
         # this predictor's own workspace: copies never share it
         self._work = np.zeros(max(self._work_len, 1))
 
     @classmethod
     def load(
-        cls, path: str | os.PathLike, solve_variance: bool = False, compact_variance: bool = False
+        cls,
+        path: str | os.PathLike,
+        solve_variance: bool = False,
+        compact_variance: bool = False,
+        n_threads: int = 1,
+        spin: bool = False,
     ) -> RealtimePredictor:
         """Load and validate a model file.
 
@@ -308,6 +401,16 @@ class RealtimePredictor:
             traffic, the variance's cost, for a relative error of about 1e-6 to 1e-5
             instead of 1e-12 (``docs/realtime.md``, "Accuracy"). Exclusive with
             ``solve_variance``.
+        n_threads : int, default 1
+            Spread the outputs of each :meth:`predict` call over this many threads,
+            the calling one included (``ggrt_predict_pool``: a pool of
+            ``n_threads - 1`` worker threads started here and stopped by
+            :meth:`close`). The results are bit for bit those of ``n_threads=1``; the
+            variance, bound by one core's memory bandwidth, gets faster on free cores
+            (``docs/realtime.md``, "Latency"). 1 starts no thread.
+        spin : bool, default False
+            The pool's workers spin between calls (lowest hand-off latency, a core
+            each at 100 %: for dedicated cores) instead of sleeping.
 
         Returns
         -------
@@ -317,10 +420,14 @@ class RealtimePredictor:
         ------
         RealtimeError
             The file is missing, unreadable, malformed or of another version; the
-            message names the problem.
+            message names the problem. ``GGRT_E_THREAD`` when the pool's threads cannot
+            be started.
         RealtimeUnavailableError
             The C library is not built.
+        ValueError
+            ``n_threads`` not an integer in [1, 256].
         """
+        _check_n_threads(n_threads)
         lib = _load_library()
         handle = _c_void_p()
         err = ctypes.create_string_buffer(_ERR_LEN)
@@ -329,13 +436,20 @@ class RealtimePredictor:
                                    ctypes.byref(handle), err, _ERR_LEN)
         if rc != 0:
             raise RealtimeError(rc, _with_shared_hint(rc, err.value.decode("utf-8", "replace")))
-        return cls(_LoadedModel(lib, int(handle.value)))  # type: ignore[arg-type]  # not NULL
+        loaded = _LoadedModel(lib, int(handle.value))  # type: ignore[arg-type]  # not NULL
+        return cls(loaded, n_threads, spin)
 
     @classmethod
     def from_bytes(
-        cls, data: bytes, solve_variance: bool = False, compact_variance: bool = False
+        cls,
+        data: bytes,
+        solve_variance: bool = False,
+        compact_variance: bool = False,
+        n_threads: int = 1,
+        spin: bool = False,
     ) -> RealtimePredictor:
         """Load and validate a model from the bytes of a model file (see :meth:`load`)."""
+        _check_n_threads(n_threads)
         lib = _load_library()
         data = bytes(data)
         handle = _c_void_p()
@@ -344,16 +458,20 @@ class RealtimePredictor:
                                      ctypes.byref(handle), err, _ERR_LEN)
         if rc != 0:
             raise RealtimeError(rc, _with_shared_hint(rc, err.value.decode("utf-8", "replace")))
-        return cls(_LoadedModel(lib, int(handle.value)))  # type: ignore[arg-type]  # not NULL
+        loaded = _LoadedModel(lib, int(handle.value))  # type: ignore[arg-type]  # not NULL
+        return cls(loaded, n_threads, spin)
 
     def close(self) -> None:
-        """Release this predictor's reference to the C model.
+        """Stop this predictor's worker threads and release its reference to the C model.
 
         The model itself is freed when the last predictor sharing it (see
         :meth:`__copy__`) is closed or garbage collected. Closing twice is harmless.
         """
         self._handle = None
         self._model = None
+        pool, self._pool = self._pool, None
+        if pool is not None:
+            pool.close()
 
     def __enter__(self) -> RealtimePredictor:
         return self
@@ -363,12 +481,13 @@ class RealtimePredictor:
 
     def __copy__(self) -> RealtimePredictor:
         """An independent predictor: the read-only C model is shared (reference
-        counted), the workspace is its own, and closing either leaves the other working.
+        counted), the workspace and the worker pool (same ``n_threads`` and ``spin``)
+        are its own, and closing either leaves the other working.
         """
         model = self._model
         if model is None:
             raise ValueError("this RealtimePredictor has been closed")
-        return type(self)(model)
+        return type(self)(model, self.n_threads, self.spin)
 
     def __deepcopy__(self, memo: dict) -> RealtimePredictor:
         """As :meth:`__copy__`: the C model is immutable, so sharing it is a deep copy."""
@@ -427,16 +546,28 @@ class RealtimePredictor:
         if not (xa.flags.c_contiguous and xa.ndim == 1):
             xa = np.ascontiguousarray(xa.reshape(-1))
         mean = np.empty(self.n_outputs)
+        pool = self._pool
         if not variance:
-            rc = self._lib.ggrt_predict(handle, xa.ctypes.data, mean.ctypes.data, None, None,
-                                        None, 0)
+            if pool is None:
+                rc = self._lib.ggrt_predict(handle, xa.ctypes.data, mean.ctypes.data, None,
+                                            None, None, 0)
+            else:
+                rc = self._lib.ggrt_predict_pool(handle, pool.handle, xa.ctypes.data,
+                                                 mean.ctypes.data, None, None, None, 0)
             if rc:
                 self._raise(rc)
             return mean
         latent = np.empty(self.n_outputs)
         noisy = np.empty(self.n_outputs)
-        rc = self._lib.ggrt_predict(handle, xa.ctypes.data, mean.ctypes.data, latent.ctypes.data,
-                                    noisy.ctypes.data, self._work.ctypes.data, self._work_len)
+        if pool is None:
+            rc = self._lib.ggrt_predict(handle, xa.ctypes.data, mean.ctypes.data,
+                                        latent.ctypes.data, noisy.ctypes.data,
+                                        self._work.ctypes.data, self._work_len)
+        else:
+            rc = self._lib.ggrt_predict_pool(handle, pool.handle, xa.ctypes.data,
+                                             mean.ctypes.data, latent.ctypes.data,
+                                             noisy.ctypes.data, self._work.ctypes.data,
+                                             self._work_len)
         if rc:
             self._raise(rc)
         return mean, latent, noisy
@@ -550,6 +681,9 @@ def _bind_shared(lib: ctypes.CDLL) -> ctypes.CDLL:
     lib.ggrt_shared_has_variance.restype = ctypes.c_int
     lib.ggrt_shared_predict.argtypes = [_c_void_p] * 6 + [_c_size_t]
     lib.ggrt_shared_predict.restype = ctypes.c_int
+    if hasattr(lib, "ggrt_shared_predict_pool"):
+        lib.ggrt_shared_predict_pool.argtypes = [_c_void_p] * 7 + [_c_size_t]
+        lib.ggrt_shared_predict_pool.restype = ctypes.c_int
     setattr(lib, "_shared_bound", True)  # noqa: B010 (a CDLL has no such attribute)
     return lib
 
@@ -568,14 +702,30 @@ class SharedRealtimePredictor:
     float32 : bool, default False
         Keep ``G`` in float32 (``GGRT_SHARED_LOAD_FLOAT32``): half the memory traffic
         of the variance, relative variance error of order 1e-6.
+    n_threads : int, default 1
+        Split the variance's product ``G r`` (blocks of 64 rows) over this many
+        threads, the calling one included (``ggrt_shared_predict_pool``; a pool
+        started here, stopped by :meth:`close`); the results are bit for bit those of
+        ``n_threads=1``.
+    spin : bool, default False
+        The pool's workers spin between calls instead of sleeping.
 
     Attributes
     ----------
     n_features, n_outputs, n_active : int
     has_variance : bool
+    n_threads : int
     """
 
-    def __init__(self, path: str | os.PathLike, float32: bool = False):
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        float32: bool = False,
+        n_threads: int = 1,
+        spin: bool = False,
+    ):
+        self._pool: _Pool | None = None
+        self.n_threads = _check_n_threads(n_threads)
         lib = _bind_shared(_load_library())
         handle = _c_void_p()
         err = ctypes.create_string_buffer(_ERR_LEN)
@@ -591,9 +741,17 @@ class SharedRealtimePredictor:
         self.has_variance = bool(lib.ggrt_shared_has_variance(self._handle))
         self._work_len = int(lib.ggrt_shared_workspace_size(self._handle))
         self._work = np.zeros(max(self._work_len, 1))
+        try:
+            self._pool = _make_pool(lib, self.n_threads, spin)
+        except BaseException:
+            self.close()
+            raise
 
     def close(self) -> None:
-        """Free the C model (idempotent)."""
+        """Stop the pool's threads and free the C model (idempotent)."""
+        pool, self._pool = getattr(self, "_pool", None), None
+        if pool is not None:
+            pool.close()
         handle, self._handle = getattr(self, "_handle", None), None
         if handle:
             self._lib.ggrt_shared_free(handle)
@@ -616,8 +774,7 @@ class SharedRealtimePredictor:
         mean = np.empty(self.n_outputs)
         latent = np.empty(self.n_outputs) if variance else None
         noisy = np.empty(self.n_outputs) if variance else None
-        rc = self._lib.ggrt_shared_predict(
-            self._handle,
+        outputs = (
             xa.ctypes.data,
             mean.ctypes.data,
             None if latent is None else latent.ctypes.data,
@@ -625,6 +782,10 @@ class SharedRealtimePredictor:
             self._work.ctypes.data,
             self._work_len,
         )
+        if self._pool is None:
+            rc = self._lib.ggrt_shared_predict(self._handle, *outputs)
+        else:
+            rc = self._lib.ggrt_shared_predict_pool(self._handle, self._pool.handle, *outputs)
         if rc:
             raise RealtimeError(rc, self._lib.ggrt_strerror(rc).decode())
         if latent is not None and noisy is not None:

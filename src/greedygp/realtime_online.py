@@ -36,7 +36,9 @@ from greedygp.realtime import (
     STATUS_NAMES,
     RealtimeError,
     RealtimeUnavailableError,
+    _check_n_threads,
     _load_library,
+    _make_pool,
 )
 
 __all__ = ["GGRT_E_BUSY", "RealtimeOnlineModel"]
@@ -83,6 +85,11 @@ def _online_library() -> ctypes.CDLL:
     predict: list[Any] = [_c_void_p, _c_void_p, _c_void_p, _c_void_p, _c_void_p, _c_size_t]
     lib.ggrt_online_predict.argtypes = predict
     lib.ggrt_online_predict.restype = ctypes.c_int
+    if hasattr(lib, "ggrt_online_step_pool"):  # the worker pool (greedygp_rt_pool.h)
+        lib.ggrt_online_update_pool.argtypes = [_c_void_p] * 4
+        lib.ggrt_online_update_pool.restype = ctypes.c_int
+        lib.ggrt_online_step_pool.argtypes = [_c_void_p] * 7
+        lib.ggrt_online_step_pool.restype = ctypes.c_int
     lib.ggrt_online_refresh.argtypes = [_c_void_p]
     lib.ggrt_online_refresh.restype = ctypes.c_int
     lib.ggrt_online_save.argtypes = [_c_void_p, ctypes.c_char_p]
@@ -109,10 +116,19 @@ class RealtimeOnlineModel:
     output updated in place (about twice as fast at m = 1000, ``docs/online.md``);
     this object then serialises every call with one lock.
 
+    Worker threads. ``n_threads >= 2`` spreads the outputs of each :meth:`update`
+    row and :meth:`step` over a pool of that many threads, the calling one included
+    (``ggrt_online_update_pool`` / ``ggrt_online_step_pool``; the pool is started at
+    load and stopped by :meth:`close`). The state and the results are bit for bit
+    those of ``n_threads=1``; the update, bound by one core's memory bandwidth, gets
+    faster on free cores (``docs/online.md``). ``spin=True`` makes the workers spin
+    between calls (dedicated cores) instead of sleeping.
+
     Copies and pickling. ``copy.copy`` and ``copy.deepcopy`` give an independent
     model from the current published state (:meth:`to_bytes`, then
-    :meth:`from_bytes`); updates to one never reach the other. Pickling raises
-    :class:`TypeError` (send :meth:`to_bytes` and call :meth:`from_bytes`).
+    :meth:`from_bytes`, with the same ``n_threads`` and ``spin``); updates to one
+    never reach the other. Pickling raises :class:`TypeError` (send :meth:`to_bytes`
+    and call :meth:`from_bytes`).
 
     Parameters
     ----------
@@ -129,13 +145,39 @@ class RealtimeOnlineModel:
         In (0, 1]; below 1, old rows are down-weighted by ``forgetting`` per row
         and predictions come from the latest :meth:`refresh`.
     readers : int
+    n_threads : int
+    spin : bool
     """
 
-    def __init__(self, lib: ctypes.CDLL, handle: int, forgetting: float, readers: int):
+    def __init__(
+        self,
+        lib: ctypes.CDLL,
+        handle: int,
+        forgetting: float,
+        readers: int,
+        n_threads: int = 1,
+        spin: bool = False,
+    ):
         self._lib = lib
         self._handle: int | None = handle
+        self._pool = None
         self.forgetting = float(forgetting)
         self.readers = int(readers)
+        self.n_threads = _check_n_threads(n_threads)
+        self.spin = bool(spin)
+        if self.n_threads > 1 and not hasattr(lib, "ggrt_online_step_pool"):
+            lib.ggrt_online_free(handle)
+            self._handle = None
+            raise RealtimeUnavailableError(
+                "this build of the greedygp_rt C library has no pooled online update: "
+                "rebuild greedygp (pip install .)"
+            )
+        try:
+            self._pool = _make_pool(lib, self.n_threads, self.spin)
+        except BaseException:
+            lib.ggrt_online_free(handle)
+            self._handle = None
+            raise
         self.n_features = int(lib.ggrt_online_n_features(handle))
         self.n_outputs = int(lib.ggrt_online_n_outputs(handle))
         self.n_active = [int(lib.ggrt_online_n_active(handle, j)) for j in range(self.n_outputs)]
@@ -151,7 +193,12 @@ class RealtimeOnlineModel:
     # ------------------------------------------------------------ construction
     @classmethod
     def from_bytes(
-        cls, data: bytes, forgetting: float = 1.0, readers: int = 1
+        cls,
+        data: bytes,
+        forgetting: float = 1.0,
+        readers: int = 1,
+        n_threads: int = 1,
+        spin: bool = False,
     ) -> RealtimeOnlineModel:
         """Load a model from the bytes of a model file.
 
@@ -164,6 +211,11 @@ class RealtimeOnlineModel:
         readers : int, default 1
             Threads that may predict while another updates, in [0, 1000]; 0 is the
             exclusive mode (see the class docstring).
+        n_threads : int, default 1
+            Threads that share each update and step, the calling one included (see
+            the class docstring); 1 starts no thread.
+        spin : bool, default False
+            The pool's workers spin between calls instead of sleeping.
 
         Returns
         -------
@@ -182,6 +234,7 @@ class RealtimeOnlineModel:
             raise ValueError(f"forgetting must be in (0, 1], got {forgetting}")
         if not 0 <= readers <= 1000:
             raise ValueError(f"readers must be in [0, 1000], got {readers}")
+        n_threads = _check_n_threads(n_threads)
         lib = _online_library()
         data = bytes(data)
         handle = _c_void_p()
@@ -191,11 +244,17 @@ class RealtimeOnlineModel:
         )
         if rc != 0:
             raise RealtimeError(rc, err.value.decode("utf-8", "replace"))
-        return cls(lib, int(handle.value), forgetting, readers)  # type: ignore[arg-type]
+        value = int(handle.value)  # type: ignore[arg-type]  # not NULL on success
+        return cls(lib, value, forgetting, readers, n_threads, spin)
 
     @classmethod
     def load(
-        cls, path: str | os.PathLike, forgetting: float = 1.0, readers: int = 1
+        cls,
+        path: str | os.PathLike,
+        forgetting: float = 1.0,
+        readers: int = 1,
+        n_threads: int = 1,
+        spin: bool = False,
     ) -> RealtimeOnlineModel:
         """Load a model file (see :meth:`from_bytes` for the parameters)."""
         try:
@@ -203,11 +262,16 @@ class RealtimeOnlineModel:
         except OSError as exc:
             message = f"cannot read the model file {os.fspath(path)!r}: {exc}"
             raise RealtimeError(2, message) from None
-        return cls.from_bytes(data, forgetting, readers)
+        return cls.from_bytes(data, forgetting, readers, n_threads, spin)
 
     @classmethod
     def from_model(
-        cls, model: Any, forgetting: float | None = None, readers: int = 1
+        cls,
+        model: Any,
+        forgetting: float | None = None,
+        readers: int = 1,
+        n_threads: int = 1,
+        spin: bool = False,
     ) -> RealtimeOnlineModel:
         """Load a fitted estimator (anything with ``save(path)``, e.g.
         :class:`~greedygp.SparseGPRegressor`).
@@ -222,17 +286,26 @@ class RealtimeOnlineModel:
             path = Path(tmp) / "model.ggp"
             model.save(path)
             data = path.read_bytes()
-        return cls.from_bytes(data, forgetting, readers)
+        return cls.from_bytes(data, forgetting, readers, n_threads, spin)
 
     def close(self) -> None:
-        """Free the C model. Updates and refreshes are waited for (locks); no
-        :meth:`predict` may be running in another thread. Closing twice is harmless."""
-        with self._writer, self._refresher:
+        """Stop the worker threads and free the C model. Updates and refreshes are
+        waited for (locks); no :meth:`predict` may be running in another thread.
+        Closing twice is harmless."""
+        # readers=0: the refresher's lock is the writer's (taken once)
+        refresher = self._refresher if self._refresher is not self._writer else _NO_LOCK
+        with self._writer, refresher:
+            pool, self._pool = self._pool, None
+            if pool is not None:
+                pool.close()
             handle, self._handle = self._handle, None
             if handle:
                 self._lib.ggrt_online_free(handle)
 
     def __del__(self) -> None:
+        pool, self._pool = getattr(self, "_pool", None), None
+        if pool is not None:
+            pool.close()
         handle, self._handle = getattr(self, "_handle", None), None
         if handle:
             self._lib.ggrt_online_free(handle)
@@ -245,7 +318,8 @@ class RealtimeOnlineModel:
 
     def __copy__(self) -> RealtimeOnlineModel:
         """An independent model from the current published state."""
-        return type(self).from_bytes(self.to_bytes(), self.forgetting, self.readers)
+        return type(self).from_bytes(self.to_bytes(), self.forgetting, self.readers,
+                                     self.n_threads, self.spin)
 
     def __deepcopy__(self, memo: dict) -> RealtimeOnlineModel:
         """As :meth:`__copy__` (the copy never shares C state)."""
@@ -325,11 +399,15 @@ class RealtimeOnlineModel:
         Xa, Ya = self._rows(X, Y)
         with self._writer:
             handle = self._check_open()
-            update = self._lib.ggrt_online_update
             x0, y0 = Xa.ctypes.data, Ya.ctypes.data
             dx, dy = 8 * self.n_features, 8 * self.n_outputs
+            pool = self._pool
             for i in range(Xa.shape[0]):
-                rc = update(handle, x0 + i * dx, y0 + i * dy)
+                if pool is None:
+                    rc = self._lib.ggrt_online_update(handle, x0 + i * dx, y0 + i * dy)
+                else:
+                    rc = self._lib.ggrt_online_update_pool(handle, pool.handle, x0 + i * dx,
+                                                           y0 + i * dy)
                 if rc != 0:
                     self._raise(rc, f"row {i}")
 
@@ -359,10 +437,12 @@ class RealtimeOnlineModel:
         xp = self._vector(x_predict, self.n_features, "x_predict")
         with self._writer:
             handle = self._check_open()
-            rc = self._lib.ggrt_online_step(
-                handle, xa.ctypes.data, ya.ctypes.data, xp.ctypes.data,
-                self._mean.ctypes.data, self._latent.ctypes.data if variance else None,
-            )
+            rows = (xa.ctypes.data, ya.ctypes.data, xp.ctypes.data, self._mean.ctypes.data,
+                    self._latent.ctypes.data if variance else None)
+            if self._pool is None:
+                rc = self._lib.ggrt_online_step(handle, *rows)
+            else:
+                rc = self._lib.ggrt_online_step_pool(handle, self._pool.handle, *rows)
             if rc != 0:
                 self._raise(rc, "step")
             mean = self._mean.copy()
