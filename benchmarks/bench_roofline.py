@@ -11,8 +11,11 @@ at fixed hyperparameters on synthetic 21-D data, for every ``(n, m)`` case:
 Each step's flop bound (docs/benchmarks.md, "Roofline") is ``3 n m^2`` (plus
 ``O(n m d)`` terms that are not counted). A step is reported as the GFLOP/s it
 achieves on that bound and as ``ratio = time / (bound / GEMM rate)``, the GEMM
-rate measured in the same run with the same thread count and dtype; 1.0 is the
-machine's limit.
+rate (column ``GEMM``, GFLOP/s) measured with the same thread count and dtype
+just before and just after each code's steps (their mean), so that the load of
+other jobs, which drifts during a run, is in both; 1.0 is the machine's limit.
+``--substeps`` instead times the sub-steps of one DTC chunk in units of
+``m^2 c / GEMM rate``.
 
 ``--baseline-src DIR`` (a ``src/greedygp`` directory of another commit, e.g. from
 ``git worktree add /tmp/h8_baseline 64c513b``; may be given several times) times
@@ -102,6 +105,51 @@ def time_steps(
     return {k: v for k, v in out.items() if k in steps}
 
 
+def substeps(pkg: ModuleType, m: int, d: int, clock, rate: float, repeat: int = 3) -> dict:
+    """Seconds of each sub-step of one DTC NLL + gradient chunk ``[m, 8192]``, in units.
+
+    The unit is ``m^2 c / GEMM rate`` (``c = 8192`` columns), so the ``4 n m^2`` flops of
+    the stable formulation are 4 units at the GEMM rate: kernel ``K_c``, ``V_c = L^-1
+    K_c``, ``V_c V_c^T`` (SYRK), ``W_c = A^-1 K_c - a alpha^T`` (GEMM, 2 units of flops)
+    and the contraction of ``W_c * K_c`` (:meth:`RankOneContraction.add_weights`).
+    """
+    rng = np.random.default_rng(0)
+    columns = 8192
+    kernel = pkg.kernels.SquaredExponentialARD(np.full(d, np.log(np.sqrt(d))), 0.0)
+    Z_I = kernel.scale(rng.standard_normal((m, d)))
+    Z_c = kernel.scale(rng.standard_normal((columns, d)))
+    G = rng.standard_normal((m, m))
+    L = np.linalg.cholesky(G @ G.T / m + np.eye(m))
+    A_inv = G @ G.T / m
+    a, alpha = rng.standard_normal(m), rng.standard_normal(columns)
+    K = kernel.evaluate_scaled(Z_I, Z_c)
+    V = pkg._linalg.solve_lower(L, K)
+    W = pkg.dtc._weights_minus_rank_one(A_inv, K, a, alpha)
+
+    def contraction() -> None:
+        pkg.dtc.RankOneContraction(m, d).add_weights(W.copy(), K, K, Z_c)
+
+    tasks = {
+        "kernel": lambda: kernel.evaluate_scaled(Z_I, Z_c),
+        "solve": lambda: pkg._linalg.solve_lower(L, K),
+        "syrk": lambda: V @ V.T,
+        "W gemm": lambda: pkg.dtc._weights_minus_rank_one(A_inv, K, a, alpha),
+        "contraction": contraction,
+        "copy [m, c]": lambda: W.copy(),
+    }
+    unit = m * m * columns / (rate * 1e9)
+    out = {}
+    for name, task in tasks.items():
+        best = np.inf
+        for _ in range(repeat):
+            start = clock()
+            task()
+            best = min(best, clock() - start)
+        out[name] = best / unit
+    out["contraction"] -= out.pop("copy [m, c]")  # the copy keeps W for the next repeat
+    return out
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--n", default="50000", help="comma-separated n (e.g. 50000,517783)")
@@ -123,6 +171,11 @@ def main(argv: list[str] | None = None) -> None:
     )
     parser.add_argument(
         "--repeat", type=int, default=1, help="NLL + gradient steps: best of this many"
+    )
+    parser.add_argument(
+        "--substeps",
+        action="store_true",
+        help="only the sub-steps of one DTC chunk [m, 8192], in units of m^2 c / GEMM rate",
     )
     args = parser.parse_args(argv)
     ns = [int(v) for v in args.n.split(",")]
@@ -152,9 +205,35 @@ def main(argv: list[str] | None = None) -> None:
     for (t, dt), r in rates.items():
         print(f"  {dt:8s} threads={t:2d}  {r:7.1f}")
 
+    if args.substeps:
+        print(
+            "\nsub-steps of one DTC NLL + gradient chunk [m, 8192], float64, units of "
+            "m^2 c / GEMM rate (the 4 n m^2 flops are 4 units at the GEMM rate)"
+        )
+        for m in ms:
+            with threadpool_limits(limits=threads[0], user_api="blas"):
+                results = [
+                    (label, substeps(pkg, m, args.d, clock, rates[(threads[0], "float64")]))
+                    for label, pkg, dt in impls
+                    if dt == "float64"
+                ]
+            names = list(results[0][1])
+            print(
+                f"{'m':>5} {'code':>9} "
+                + " ".join(f"{name:>11}" for name in names)
+                + f" {'sum':>6}"
+            )
+            for label, units in results:
+                print(
+                    f"{m:>5} {label:>9} "
+                    + " ".join(f"{units[k]:11.2f}" for k in names)
+                    + f" {sum(units.values()):6.2f}"
+                )
+        return
+
     header = (
         f"\n{'n':>7} {'m':>5} {'thr':>3} {'code':>9} {'dtype':>8} {'step':>14} "
-        f"{'s':>8} {'GFLOP/s':>8} {'ratio':>6}"
+        f"{'s':>8} {'GFLOP/s':>8} {'ratio':>6} {'GEMM':>6}"
     )
     print(header)
     rows = []
@@ -167,15 +246,18 @@ def main(argv: list[str] | None = None) -> None:
             for t in threads:
                 with threadpool_limits(limits=t, user_api="blas"):
                     for label, pkg, dt in impls:
+                        gemm_type = np.float32 if dt == "float32" else np.float64
+                        rate_before = gemm_rate(gemm_type, m, clock)
                         times = time_steps(pkg, X, y, m, args.batch, dt, steps, clock, args.repeat)
+                        # the GEMM rate next to the steps: other jobs' load drifts during a run
+                        rate = 0.5 * (rate_before + gemm_rate(gemm_type, m, clock))
                         for step, sec in times.items():
                             bound = 3.0 * n * m * m
-                            rate = rates[(t, dt)] if dt == "float32" else rates[(t, "float64")]
                             ratio = sec / (bound / (rate * 1e9))
                             rows.append((n, m, t, label, dt, step, sec, bound / sec / 1e9, ratio))
                             print(
                                 f"{n:>7} {m:>5} {t:>3} {label:>9} {dt:>8} {step:>14} "
-                                f"{sec:8.2f} {bound / sec / 1e9:8.1f} {ratio:6.2f}",
+                                f"{sec:8.2f} {bound / sec / 1e9:8.1f} {ratio:6.2f} {rate:6.1f}",
                                 flush=True,
                             )
                         gc.collect()
