@@ -28,17 +28,28 @@ is computed. ``K'`` is finite at ``r = 0`` for all three kernels (Matern-5/2:
 ``K' = 5/3 sf2 (1 + s) exp(-s)``, Matern-3/2: ``K' = 3 sf2 exp(-s)``), so no
 ``dk/dr / r`` is ever formed.
 
+Evaluation cost. One GEMM with inner dimension ``d + 2`` returns the profile's
+argument ``u = c r^2 + shift`` directly (the norms and constants ride in the
+operands, :func:`_affine_squared_distances`): for SE ``u = log sf2 - r^2 / 2`` and
+``K = exp(u)`` in place is the only elementwise pass; the Matern profiles run on
+row tiles that stay in cache. The close-pair repair keeps the accuracy at small
+length scales (:func:`squared_distances`).
+
 A new stationary ARD kernel is a subclass that names itself and gives ``g`` and
 ``-2 g'`` as functions of ``r^2`` (:meth:`StationaryARD.profile`,
-:meth:`StationaryARD.profile_with_derivative`), the largest ``|d log g / d r^2|``
-and the ``r^2`` beyond which ``g < 1e-20``; :class:`Matern32ARD` is the example
-(about fifteen lines). To be saved in a model file it also needs a ``file_id``
+:meth:`StationaryARD.profile_with_derivative`; the generic
+:meth:`StationaryARD.values_from_argument` clamps ``r^2`` and scales by ``sf2``),
+the largest ``|d log g / d r^2|`` and the ``r^2`` beyond which ``g < 1e-20``. For
+the fewest passes it gives instead an ``argument_scale`` and one function of
+``u`` for ``(K, K')``, as :class:`Matern32ARD` does with :func:`_matern32_values`
+(about twenty lines). To be saved in a model file it also needs a ``file_id``
 (docs/model-format.md) and a branch in the C predictor.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -259,21 +270,18 @@ def _repair_close_pairs(
         u[i, j] = scale * np.einsum("ij,ij->i", diff, diff) + shift
 
 
-def _root_of_argument(u: np.ndarray) -> np.ndarray:
-    """``s = sqrt(|u|)`` in ``u``'s buffer, ``u = c r^2`` from the GEMM.
+def _root_and_scaled_exp(u: np.ndarray, log_signal_var: float) -> tuple[np.ndarray, np.ndarray]:
+    """``s = sqrt(|u|)`` in ``u``'s buffer and ``sf2 exp(-s)`` in one new array.
 
-    ``|u|`` is the clamp: a ``u`` below 0 by rounding gives an ``s`` of the same size
-    as the rounding of a positive one (both ``~sqrt(eps ||z||^2)``), and ``abs`` is one
-    cheap pass where ``np.maximum`` costs twice as much.
+    ``u = c r^2`` comes from the GEMM; ``|u|`` is the clamp: a ``u`` below 0 by
+    rounding gives an ``s`` of the same size as the rounding of a positive one (both
+    ``~sqrt(eps ||z||^2)``), and ``abs`` is one cheap pass where ``np.maximum``
+    costs twice as much. ``exp(log sf2 - s)`` makes ``sf2`` cost no pass.
     """
     np.abs(u, out=u)
-    return np.sqrt(u, out=u)
-
-
-def _scaled_exp_minus(s: np.ndarray, log_signal_var: float) -> np.ndarray:
-    """``sf2 exp(-s)`` in one new array (``exp(log sf2 - s)``: sf2 costs no pass)."""
+    s = np.sqrt(u, out=u)
     e = np.subtract(log_signal_var, s, dtype=s.dtype)
-    return np.exp(e, out=e)
+    return s, np.exp(e, out=e)
 
 
 class StationaryARD:
@@ -552,8 +560,7 @@ def _matern52_values(
     u: np.ndarray, with_derivative: bool, log_signal_var: float
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """``sf2 (1 + s + s^2/3) e^-s`` and ``5/3 sf2 (1 + s) e^-s`` from ``u = s^2`` (overwritten)."""
-    s = _root_of_argument(u)
-    e = _scaled_exp_minus(s, log_signal_var)  # sf2 e^-s
+    s, e = _root_and_scaled_exp(u, log_signal_var)  # s and sf2 e^-s
     if not with_derivative:
         poly = s + 3.0  # 1 + s + s^2/3 = s (s + 3) / 3 + 1, all terms positive
         poly *= s
@@ -575,8 +582,7 @@ def _matern32_values(
     u: np.ndarray, with_derivative: bool, log_signal_var: float
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """``sf2 (1 + s) e^-s`` and ``3 sf2 e^-s`` from ``u = s^2`` (overwritten)."""
-    s = _root_of_argument(u)
-    e = _scaled_exp_minus(s, log_signal_var)  # sf2 e^-s
+    s, e = _root_and_scaled_exp(u, log_signal_var)  # s and sf2 e^-s
     s += 1.0
     s *= e
     if not with_derivative:
@@ -585,7 +591,32 @@ def _matern32_values(
     return s, e
 
 
-class Matern52ARD(StationaryARD):
+class _ClosedFormProfile(StationaryARD):
+    """A kernel whose ``(K, K')`` come from one function of ``u = argument_scale r^2``.
+
+    Subclasses set ``_values(u, with_derivative, log_signal_var) -> (K, K' or None)``;
+    it runs on row tiles of the kernel matrix (:func:`_in_row_tiles`).
+    """
+
+    _values: ClassVar[Callable[..., tuple[np.ndarray, np.ndarray | None]]]
+
+    def values_from_argument(
+        self, u: np.ndarray, with_derivative: bool
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        return _in_row_tiles(self._values, u, with_derivative, self.log_signal_var)
+
+    def profile(self, r2: np.ndarray) -> np.ndarray:
+        r2 *= self.argument_scale
+        return self._values(r2, False, 0.0)[0]
+
+    def profile_with_derivative(self, r2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        r2 *= self.argument_scale
+        g, g_prime = self._values(r2, True, 0.0)
+        assert g_prime is not None
+        return g, g_prime
+
+
+class Matern52ARD(_ClosedFormProfile):
     """Matern-5/2 ARD kernel ``k = sf2 (1 + s + s^2 / 3) exp(-s)``, ``s = sqrt(5) r``.
 
     ``r = ||(x - x') / ell||``. Twice differentiable, against SE's infinitely
@@ -598,24 +629,10 @@ class Matern52ARD(StationaryARD):
     profile_slope = 5.0 / 6.0  # |d log g / d r^2| is largest at r = 0
     negligible_squared_distance = 561.0  # (1 + s + s^2/3) e^-s = 1e-20 at s^2 / 5 = 560.7
     argument_scale = 5.0  # u = s^2
-
-    def values_from_argument(
-        self, u: np.ndarray, with_derivative: bool
-    ) -> tuple[np.ndarray, np.ndarray | None]:
-        return _in_row_tiles(_matern52_values, u, with_derivative, self.log_signal_var)
-
-    def profile(self, r2: np.ndarray) -> np.ndarray:
-        r2 *= self.argument_scale
-        return _matern52_values(r2, False, 0.0)[0]
-
-    def profile_with_derivative(self, r2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        r2 *= self.argument_scale
-        g, g_prime = _matern52_values(r2, True, 0.0)
-        assert g_prime is not None
-        return g, g_prime
+    _values = staticmethod(_matern52_values)
 
 
-class Matern32ARD(StationaryARD):
+class Matern32ARD(_ClosedFormProfile):
     """Matern-3/2 ARD kernel ``k = sf2 (1 + s) exp(-s)``, ``s = sqrt(3) r``.
 
     Once differentiable. ``K' = -2 dk/dr^2 = 3 sf2 exp(-s)``, ``3 sf2`` at ``r = 0``,
@@ -629,21 +646,7 @@ class Matern32ARD(StationaryARD):
     profile_slope = 1.5  # |d log g / d r^2| = 3 / (2 (1 + s)), largest at r = 0
     negligible_squared_distance = 833.0  # (1 + s) e^-s = 1e-20 at s^2 / 3 = 832.8
     argument_scale = 3.0  # u = s^2
-
-    def values_from_argument(
-        self, u: np.ndarray, with_derivative: bool
-    ) -> tuple[np.ndarray, np.ndarray | None]:
-        return _in_row_tiles(_matern32_values, u, with_derivative, self.log_signal_var)
-
-    def profile(self, r2: np.ndarray) -> np.ndarray:
-        r2 *= self.argument_scale
-        return _matern32_values(r2, False, 0.0)[0]
-
-    def profile_with_derivative(self, r2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        r2 *= self.argument_scale
-        g, g_prime = _matern32_values(r2, True, 0.0)
-        assert g_prime is not None
-        return g, g_prime
+    _values = staticmethod(_matern32_values)
 
 
 #: ``kernel=`` name -> class, for the estimators, :class:`Hyperparameters` and the model file
