@@ -14,6 +14,13 @@
 Every mode prints the machine and library versions first and writes a CSV.
 
 Run: ``OPENBLAS_NUM_THREADS=1 python benchmarks/bench_online.py latency``
+
+``latency --threads N`` (N >= 2) adds, for each configuration timed on one thread,
+the same step through a worker pool of N threads (``ggrt_online_step_pool``,
+blocking and spinning hand-off); the one-thread rows of the same run are the
+baseline. ``--rt`` runs the driver under ``chrt -f 80`` (SCHED_FIFO; root), and the
+pool's workers inherit that policy. ``--configs-only`` picks configurations by
+index (default: all).
 """
 
 from __future__ import annotations
@@ -42,7 +49,8 @@ from greedygp.model_file import ModelFileContents, OutputPredictor, write_model 
 
 ROOT = Path(__file__).resolve().parents[1]
 # the flags setup.py compiles the library with (portable: no -march=native)
-C_FLAGS = ["-std=c11", "-O3", "-ffp-contract=fast", "-fopenmp-simd", "-DGGRT_HAVE_OMP_SIMD=1"]
+C_FLAGS = ["-std=c11", "-O3", "-ffp-contract=fast", "-fopenmp-simd", "-DGGRT_HAVE_OMP_SIMD=1",
+           "-pthread"]
 
 
 def build_driver(out_dir: Path, extra: list[str] | None = None) -> Path:
@@ -61,6 +69,7 @@ def build_driver(out_dir: Path, extra: list[str] | None = None) -> Path:
             str(ROOT / "csrc" / "tests" / "test_online_driver.c"),
             str(ROOT / "csrc" / "src" / "greedygp_rt_online.c"),
             str(ROOT / "csrc" / "src" / "greedygp_rt.c"),
+            str(ROOT / "csrc" / "src" / "ggrt_pool.c"),
             "-lm",
             "-lpthread",
         ],
@@ -99,17 +108,25 @@ def run_latency(args: argparse.Namespace) -> None:
             # (forgetting, threads, readers): readers = 0 is the exclusive mode (in place)
             configs = [(1.0, 0, 1), (1.0, 0, 0), (0.999, 0, 1), (0.999, 0, 0), (1.0, 7, 1),
                        (0.999, 7, 1)]
-            for lam, threads, readers in configs[: args.configs]:
-                out = subprocess.run(
-                    [str(driver), "bench", str(model), repr(lam), str(args.n), str(threads),
-                     str(readers)],
-                    check=True,
-                    capture_output=True,
-                    text=True,
-                ).stdout.split()
-                row = dict(zip(out[::2], out[1::2], strict=True))
-                print(" ".join(f"{key}={value}" for key, value in row.items()), flush=True)
-                rows.append(row)
+            chosen = ([configs[i] for i in args.configs_only] if args.configs_only
+                      else configs[: args.configs])
+            prefix = ["chrt", "-f", "80"] if args.rt else []
+            for lam, threads, readers in chosen:
+                # (pool threads, hand-off): the one-thread step first, as the baseline
+                pools = [(0, "block")]
+                if args.threads >= 2 and threads == 0:
+                    pools += [(args.threads, "block"), (args.threads, "spin")]
+                for pool_threads, hand_off in pools:
+                    out = subprocess.run(
+                        [*prefix, str(driver), "bench", str(model), repr(lam), str(args.n),
+                         str(threads), str(readers), str(pool_threads), hand_off],
+                        check=True,
+                        capture_output=True,
+                        text=True,
+                    ).stdout.split()
+                    row = dict(zip(out[::2], out[1::2], strict=True))
+                    print(" ".join(f"{key}={value}" for key, value in row.items()), flush=True)
+                    rows.append(row)
             if args.no_python:
                 continue
             # Python partial_fit per row, one output, for scale
@@ -338,6 +355,14 @@ def main() -> None:
         help="how many of: one thread (published, then exclusive), the same with "
         "forgetting, 7 threads, 7 threads with forgetting",
     )
+    lat.add_argument("--threads", type=int, default=1,
+                     help="also time each one-thread configuration through a pool of this "
+                     "many threads (ggrt_online_step_pool)")
+    lat.add_argument("--configs-only", type=int, nargs="+", default=None,
+                     help="configuration indices (0: published, 1: exclusive, 2/3: the same "
+                     "with forgetting 0.999, 4/5: one thread per output)")
+    lat.add_argument("--rt", action="store_true",
+                     help="run the driver under SCHED_FIFO priority 80 (chrt; root)")
     lat.add_argument("--no-python", action="store_true", help="skip the partial_fit timing")
     lat.add_argument("--out", default=None)
     sar = sub.add_parser("sarcos")

@@ -59,6 +59,32 @@ def test_ctest(tmp_path):
     assert "100% tests passed" in tested.stdout, tested.stdout
 
 
+@pytest.mark.skipif(_c_compiler() is None, reason="no C compiler (cc/gcc/clang) found")
+def test_pool_under_thread_sanitizer(tmp_path):
+    """csrc/tests/test_pool.c (pooled = one-thread predictions, bit for bit) built with
+    -fsanitize=thread: no data race in the pool's hand-off."""
+    if not (CSRC / "tests" / "test_pool.c").is_file():
+        pytest.skip("csrc/ not present (installed package without sources)")
+    exe = tmp_path / "test_pool_tsan"
+    sources = [str(CSRC / "tests" / "test_pool.c")] + [
+        str(CSRC / "src" / name)
+        for name in ("greedygp_rt.c", "greedygp_rt_online.c", "greedygp_rt_shared.c",
+                     "ggrt_pool.c")
+    ]
+    # ifunc resolvers (multi-versioning) run before ThreadSanitizer is initialised
+    cmd = [*_c_compiler().split(), "-std=c11", "-O1", "-g", "-fsanitize=thread", "-pthread",
+           "-DGGRT_NO_MULTIVERSION", "-fopenmp-simd", "-DGGRT_HAVE_OMP_SIMD=1",
+           f"-I{CSRC / 'include'}", *sources, "-lm", "-o", str(exe)]
+    built = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    if built.returncode != 0:
+        pytest.skip(f"ThreadSanitizer unavailable: {built.stderr[-300:]}")
+    env = dict(os.environ, TSAN_OPTIONS="halt_on_error=1")
+    ran = subprocess.run([str(exe), "quick"], capture_output=True, text=True, timeout=600,
+                         env=env)
+    assert ran.returncode == 0, ran.stdout + ran.stderr
+    assert "ThreadSanitizer" not in ran.stderr, ran.stderr
+
+
 def test_missing_library_fails_on_use_not_on_import(tmp_path):
     """Without the C library, ``import greedygp`` works and use raises a clear error."""
     import sys

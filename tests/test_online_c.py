@@ -23,6 +23,7 @@ SOURCES = [
     str(ROOT / "csrc" / "tests" / "test_online_driver.c"),
     str(ROOT / "csrc" / "src" / "greedygp_rt_online.c"),
     str(ROOT / "csrc" / "src" / "greedygp_rt.c"),  # the model-file reader both share
+    str(ROOT / "csrc" / "src" / "ggrt_pool.c"),  # the worker pool of the pooled calls
 ]
 FLAGS = [
     "-std=c11",
@@ -33,6 +34,7 @@ FLAGS = [
     "-Wall",
     "-Wextra",
     "-Werror",
+    "-pthread",
 ]
 VARIANTS = {
     "plain": ["-O2"],
@@ -154,6 +156,28 @@ def test_no_allocation_no_system_call(driver, tmp_path, forgetting, readers):
 def test_concurrent_predict_and_update_under_sanitizer(driver, tmp_path, sanitizer, forgetting):
     path, _ = _model(tmp_path, k=3)
     out = _run([driver(sanitizer), "concurrent", path, repr(forgetting), "3000"])
+    counts = dict(zip(out.split()[::2], map(int, out.split()[1::2]), strict=True))
+    assert counts["bad"] == 0 and counts["reads"] > 0
+
+
+@pytest.mark.parametrize("variant", ["plain", "wrap"])
+@pytest.mark.parametrize("readers", [1, 0])
+@pytest.mark.parametrize("forgetting", [1.0, 0.9])
+def test_pooled_update_and_step_equal_one_thread_bit_for_bit(
+    driver, tmp_path, variant, readers, forgetting
+):
+    """ggrt_online_update_pool / step_pool on pools of 1..4 threads (k = 3 outputs), both
+    hand-offs: predictions and saved bytes equal the one-thread calls' (no allocation
+    in the wrap variant)."""
+    path, _ = _model(tmp_path, k=3)
+    assert _run([driver(variant), "pool", path, repr(forgetting), readers]).strip() == "ok"
+
+
+@pytest.mark.parametrize("forgetting", [1.0, 0.95])
+def test_concurrent_predict_and_pooled_update_under_tsan(driver, tmp_path, forgetting):
+    """The writer's rows go through a pool of 3 threads while two readers predict."""
+    path, _ = _model(tmp_path, k=3)
+    out = _run([driver("tsan"), "concurrent", path, repr(forgetting), "1500", "3"])
     counts = dict(zip(out.split()[::2], map(int, out.split()[1::2]), strict=True))
     assert counts["bad"] == 0 and counts["reads"] > 0
 

@@ -8,6 +8,7 @@ fitted by :class:`greedygp.SparseGPRegressor` is compared with its ``predict``.
 
 from __future__ import annotations
 
+import copy
 import struct
 import zlib
 
@@ -719,3 +720,119 @@ def test_fuzz_found_noisy_variance_overflow_is_an_error():
         latent, noisy = res[k : 2 * k], res[2 * k :]
         assert np.array_equal(np.isnan(latent), np.isnan(noisy)) and np.isnan(latent).any()
         assert np.all(np.isfinite(noisy[~np.isnan(noisy)]))
+
+
+# ----------------------------------------------------------------- worker pool
+def _bitwise_equal(a, b) -> bool:
+    return all(np.array_equal(np.asarray(u).view(np.uint64), np.asarray(v).view(np.uint64))
+               for u, v in zip(a, b, strict=True))
+
+
+@pytest.mark.parametrize("k", [1, 2, 3, 4, 5, 6, 7])
+def test_pooled_predictions_equal_one_thread_bit_for_bit(tmp_path, k):
+    """n_threads 1..4 (more threads than outputs too), both hand-offs, m from 1 to 200."""
+    rng = np.random.default_rng(100 + k)
+    ms = [1, 7, 64, 200, 3, 130, 33][:k]
+    contents = random_model(rng, 4, k, ms)
+    path = tmp_path / "model.ggp"
+    write_model(path, contents)
+    X = _inputs(rng, contents, 6)
+    with RealtimePredictor.load(path) as one:
+        expected = [one.predict(x, variance=True) for x in X]
+        expected_mean = [one.predict(x) for x in X]
+    for n_threads in (1, 2, 3, 4):
+        for spin in (False, True):
+            with RealtimePredictor.load(path, n_threads=n_threads, spin=spin) as rt:
+                assert (rt.n_threads, rt.spin) == (n_threads, spin)
+                for x, want, want_mean in zip(X, expected, expected_mean, strict=True):
+                    assert _bitwise_equal(rt.predict(x, variance=True), want)
+                    assert _bitwise_equal([rt.predict(x)], [want_mean])
+
+
+def test_pool_arguments_errors_and_copies(tmp_path):
+    rng = np.random.default_rng(7)
+    contents = random_model(rng, 3, 3, [5, 9, 2])
+    path = tmp_path / "model.ggp"
+    write_model(path, contents)
+    for bad in (0, 257, 1.5, True):
+        with pytest.raises(ValueError, match="n_threads"):
+            RealtimePredictor.load(path, n_threads=bad)
+    rt = RealtimePredictor.from_bytes(path.read_bytes(), n_threads=3)
+    twin = copy.copy(rt)  # its own pool and workspace
+    assert twin.n_threads == 3 and twin._pool is not rt._pool
+    x = _inputs(rng, contents, 1)[0]
+    assert _bitwise_equal(rt.predict(x, variance=True), twin.predict(x, variance=True))
+    with pytest.raises(RealtimeError, match="GGRT_E_INPUT"):
+        rt.predict(np.array([0.0, np.nan, 1.0]), variance=True)
+    rt.close()
+    rt.close()
+    assert twin.predict(x).shape == (3,)  # closing one leaves the other working
+    twin.close()
+
+
+def test_pooled_predictions_from_threads_sharing_the_model(tmp_path):
+    """Two Python threads, each with its own pooled copy of one C model."""
+    import threading
+
+    rng = np.random.default_rng(8)
+    contents = random_model(rng, 5, 4, 40)
+    path = tmp_path / "model.ggp"
+    write_model(path, contents)
+    X = _inputs(rng, contents, 50)
+    with RealtimePredictor.load(path) as one:
+        expected = [one.predict(x, variance=True) for x in X]
+    base = RealtimePredictor.load(path, n_threads=2)
+    bad = []
+
+    def run(rt) -> None:
+        for _ in range(3):
+            for x, want in zip(X, expected, strict=True):
+                if not _bitwise_equal(rt.predict(x, variance=True), want):
+                    bad.append(1)
+
+    workers = [threading.Thread(target=run, args=(copy.copy(base),)) for _ in range(2)]
+    for w in workers:
+        w.start()
+    for w in workers:
+        w.join()
+    base.close()
+    assert not bad
+
+
+def test_pooled_shared_predictor_equals_one_thread_bit_for_bit(tmp_path):
+    from greedygp import SparseGPRegressor
+    from greedygp.realtime import SharedRealtimePredictor
+
+    rng = np.random.default_rng(9)
+    X = rng.normal(size=(400, 3))
+    Y = np.column_stack([np.sin(X @ rng.normal(size=3)) + 0.2 * j for j in range(3)])
+    model = SparseGPRegressor(n_active=150, n_em_iter=0, batch_size=32, multi_output="shared",
+                              random_state=0).fit(X, Y + 0.05 * rng.normal(size=Y.shape))
+    path = tmp_path / "shared.ggp"
+    model.save(path)
+    Xs = X[:8] + 0.1
+    for float32 in (False, True):
+        one = SharedRealtimePredictor(path, float32=float32)
+        expected = [one.predict(x, variance=True) for x in Xs]
+        one.close()
+        for n_threads in (2, 3, 4):
+            for spin in (False, True):
+                rt = SharedRealtimePredictor(path, float32=float32, n_threads=n_threads,
+                                             spin=spin)
+                assert rt.n_threads == n_threads
+                for x, want in zip(Xs, expected, strict=True):
+                    assert _bitwise_equal(rt.predict(x, variance=True), want)
+                rt.close()
+                rt.close()
+
+
+@pytest.mark.slow
+def test_pooled_predictions_at_m_1000_equal_one_thread(tmp_path):
+    rng = np.random.default_rng(10)
+    contents = random_model(rng, 21, 7, 1000)
+    path = tmp_path / "model.ggp"
+    write_model(path, contents)
+    X = _inputs(rng, contents, 4)
+    with RealtimePredictor.load(path) as one, RealtimePredictor.load(path, n_threads=2) as two:
+        for x in X:
+            assert _bitwise_equal(two.predict(x, variance=True), one.predict(x, variance=True))

@@ -1,7 +1,8 @@
 /*
  * greedygp_rt: real-time prediction from a greedygp model file (format version 1).
  *
- * A C11 library with no dependency beyond libc and libm. ggrt_load_file() or
+ * A C11 library with no dependency beyond libc and libm (pthreads for the optional
+ * worker pool of greedygp_rt_pool.h). ggrt_load_file() or
  * ggrt_load_memory() reads a model file written by greedygp's save(), validates it
  * completely (docs/model-format.md, "Validation a reader must do") and builds a
  * read-only model laid out for fast prediction. After loading, the predict functions

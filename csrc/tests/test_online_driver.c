@@ -542,18 +542,23 @@ static void *bench_worker(void *p) {
 
 /* threads = 0: ggrt_online_step() for all outputs on this thread; threads = k: one
  * thread per output (spinning between steps), the step timed until all are done */
-static int bench(const char *path, double lam, size_t n, size_t threads, size_t readers) {
+static int bench(const char *path, double lam, size_t n, size_t threads, size_t readers,
+                 size_t pool_threads, int spin) {
     ggrt_online *model = load(path, lam, readers);
     size_t d = ggrt_online_n_features(model), k = ggrt_online_n_outputs(model);
     const size_t warm = 10, total = n + warm;
     double *rows = random_rows(total + 1, d + k), *t = malloc(n * sizeof(double));
     double *cpu = calloc(n, sizeof(double));
     double mean[64];
+    ggrt_pool *pool = NULL; /* pool_threads >= 1: ggrt_online_step_pool */
+    if (pool_threads >= 1 &&
+        ggrt_pool_create(pool_threads, spin ? GGRT_POOL_SPIN : 0u, NULL, &pool) != GGRT_OK)
+        die("pool_create", 0);
     if (threads == 0) {
         for (size_t i = 0; i < total; i++) {
             const double *r = rows + i * (d + k);
             double c0 = thread_cpu_us(), t0 = now_us();
-            if (ggrt_online_step(model, r, r + d, r + d + k, mean, NULL) != GGRT_OK)
+            if (ggrt_online_step_pool(model, pool, r, r + d, r + d + k, mean, NULL) != GGRT_OK)
                 die("step", 0);
             double t1 = now_us(), c1 = thread_cpu_us();
             if (i >= warm) {
@@ -589,10 +594,13 @@ static int bench(const char *path, double lam, size_t n, size_t threads, size_t 
     ggrt_online_refresh(model);
     t_refresh = now_us() - t_refresh;
     size_t p99 = (size_t)ceil(0.99 * (double)n) - 1;
-    printf("m %zu k %zu lambda %g threads %zu readers %zu n %zu p50_us %.1f p99_us %.1f max_us %.1f "
-           "cpu_p50_us %.1f cpu_p99_us %.1f refresh_us %.1f\n",
-           ggrt_online_n_active(model, 0), k, lam, threads, readers, n, t[n / 2], t[p99], t[n - 1],
-           cpu[n / 2], cpu[p99], t_refresh);
+    /* cpu: the calling thread's CPU time (with a pool, the workers' is not in it) */
+    printf("m %zu k %zu lambda %g threads %zu readers %zu pool %zu%s n %zu p50_us %.1f "
+           "p99_us %.1f max_us %.1f cpu_p50_us %.1f cpu_p99_us %.1f refresh_us %.1f\n",
+           ggrt_online_n_active(model, 0), k, lam, threads, readers, pool_threads,
+           pool && spin ? "_spin" : "", n, t[n / 2], t[p99], t[n - 1], cpu[n / 2], cpu[p99],
+           t_refresh);
+    ggrt_pool_free(pool);
     ggrt_online_free(model);
     free(rows);
     free(t);
@@ -616,7 +624,8 @@ int main(int argc, char **argv) {
                      (size_t)atol(argv[5]));
     if (argc >= 5 && !strcmp(argv[1], "bench"))
         return bench(argv[2], atof(argv[3]), (size_t)atol(argv[4]),
-                     argc >= 6 ? (size_t)atol(argv[5]) : 0, argc >= 7 ? (size_t)atol(argv[6]) : 1);
+                     argc >= 6 ? (size_t)atol(argv[5]) : 0, argc >= 7 ? (size_t)atol(argv[6]) : 1,
+                     argc >= 8 ? (size_t)atol(argv[7]) : 0, argc >= 9 && !strcmp(argv[8], "spin"));
     fprintf(stderr, "usage: see the comment at the top of test_online_driver.c\n");
     return 2;
 }
