@@ -220,3 +220,46 @@ def test_a_reader_thread_sees_only_published_states():
     table = np.array(published)
     for mean in seen:
         assert np.any(np.all(table == mean, axis=1)), "a prediction from no published state"
+
+
+@pytest.mark.parametrize("readers", [1, 0])
+@pytest.mark.parametrize("forgetting", [1.0, 0.9])
+def test_pooled_model_equals_one_thread_bit_for_bit(readers, forgetting):
+    """n_threads = 2..4 (spinning and blocking) against n_threads = 1: every step's
+    mean and latent variance, and the saved bytes, bit for bit; close stops the pool."""
+    model, rng = _fitted(k=2)
+    X1, Y1 = _stream(rng, 30)
+    # the same file for all (each save records its time)
+    data = RealtimeOnlineModel.from_model(model).to_bytes()
+    one = RealtimeOnlineModel.from_bytes(data, forgetting=forgetting, readers=readers)
+    pooled = [
+        RealtimeOnlineModel.from_bytes(data, forgetting=forgetting, readers=readers,
+                                       n_threads=n, spin=spin)
+        for n, spin in ((2, False), (3, True), (4, False))
+    ]
+    for i in range(len(X1)):
+        if i % 3 == 0:
+            one.update(X1[i], Y1[i])
+            for p in pooled:
+                p.update(X1[i], Y1[i])
+        else:
+            want = one.step(X1[i], Y1[i], X1[(i + 1) % len(X1)], variance=True)
+            for p in pooled:
+                got = p.step(X1[i], Y1[i], X1[(i + 1) % len(X1)], variance=True)
+                for a, b in zip(got, want, strict=True):
+                    assert np.array_equal(a.view(np.uint64), b.view(np.uint64))
+        if forgetting < 1.0 and i % 7 == 6:
+            one.refresh()
+            for p in pooled:
+                p.refresh()
+    saved = one.to_bytes()
+    for p in pooled:
+        assert p.to_bytes() == saved
+        twin = copy.copy(p)  # same pool settings, its own pool
+        assert (twin.n_threads, twin.spin) == (p.n_threads, p.spin)
+        twin.close()
+        p.close()
+        p.close()
+    one.close()
+    with pytest.raises(ValueError, match="n_threads"):
+        RealtimeOnlineModel.from_model(model, n_threads=0)
