@@ -61,11 +61,8 @@
 extern "C" {
 #endif
 
-/* Returned by an update when every spare buffer is held by a reader (and by a pooled
- * call whose pool serves another call). */
-#ifndef GGRT_E_BUSY
-#define GGRT_E_BUSY 20
-#endif
+/* GGRT_E_BUSY (greedygp_rt_pool.h) is returned by an update when every spare buffer
+ * is held by a reader, and by a pooled call whose pool serves another call. */
 
 typedef struct ggrt_online ggrt_online;
 

@@ -12,19 +12,10 @@
 #include "greedygp_rt.h"
 #include "greedygp_rt_pool.h"
 #include "../src/ggrt_pool_internal.h"
-#include "test_util.h"
-
 #ifdef GGRT_TEST_WRAP_MALLOC
-static long n_alloc = 0;
-void *__real_malloc(size_t n);
-void *__real_calloc(size_t a, size_t b);
-void *__real_realloc(void *p, size_t n);
-void __real_free(void *p);
-void *__wrap_malloc(size_t n) { n_alloc++; return __real_malloc(n); }
-void *__wrap_calloc(size_t a, size_t b) { n_alloc++; return __real_calloc(a, b); }
-void *__wrap_realloc(void *p, size_t n) { n_alloc++; return __real_realloc(p, n); }
-void __wrap_free(void *p) { if (p) n_alloc++; __real_free(p); }
+#define TU_WRAP_MALLOC
 #endif
+#include "test_util.h"
 
 #define N_IN 12
 
@@ -184,13 +175,13 @@ static void check_no_allocation(void) {
         const size_t pwl = ggrt_pool_workspace_size(model, pool);
         double *work = tu_xmalloc(pwl * sizeof(double)), x[21], m7[7], l7[7], n7[7];
         for (int q = 0; q < 21; q++) x[q] = tu_normal();
-        long before = n_alloc;
+        long before = tu_n_alloc;
         for (int r = 0; r < 200; r++) {
             ggrt_predict_pool(model, pool, x, m7, l7, n7, work, pwl);
             ggrt_predict_pool(model, pool, x, m7, NULL, NULL, NULL, 0);
         }
-        CHECK(n_alloc == before, "%ld allocations in pooled predictions (flags %u)",
-              n_alloc - before, flags);
+        CHECK(tu_n_alloc == before, "%ld allocations in pooled predictions (flags %u)",
+              tu_n_alloc - before, flags);
         ggrt_pool_free(pool);
         free(work);
     }

@@ -16,17 +16,9 @@
 #include <unistd.h>
 
 #include "greedygp_rt.h"
+#define TU_WRAP_MALLOC
 #include "test_util.h"
 
-static long n_alloc = 0;
-void *__real_malloc(size_t n);
-void *__real_calloc(size_t a, size_t b);
-void *__real_realloc(void *p, size_t n);
-void __real_free(void *p);
-void *__wrap_malloc(size_t n) { n_alloc++; return __real_malloc(n); }
-void *__wrap_calloc(size_t a, size_t b) { n_alloc++; return __real_calloc(a, b); }
-void *__wrap_realloc(void *p, size_t n) { n_alloc++; return __real_realloc(p, n); }
-void __wrap_free(void *p) { if (p) n_alloc++; __real_free(p); }
 
 #define N_IN 64
 
@@ -57,7 +49,7 @@ int main(void) {
                      expect + r * 3 * k + 2 * k, work, wl);
 
     /* 1. no allocation */
-    long before = n_alloc;
+    long before = tu_n_alloc;
     for (int rep = 0; rep < 20; rep++)
         for (size_t r = 0; r < N_IN; r++) {
             ggrt_predict(model, X + r * d, got, NULL, NULL, NULL, 0);
@@ -68,7 +60,7 @@ int main(void) {
     double bad_x[21] = {NAN};
     ggrt_predict(model, bad_x, got, NULL, NULL, NULL, 0); /* error paths too */
     ggrt_predict(model, X, got, got, NULL, NULL, 0);
-    CHECK(n_alloc == before, "%ld allocations during prediction", n_alloc - before);
+    CHECK(tu_n_alloc == before, "%ld allocations during prediction", tu_n_alloc - before);
 
     /* 2. no system call: predict under seccomp strict mode in a child */
     int fds[2];

@@ -14,6 +14,24 @@
 
 static int tu_failures = 0;
 
+/* With TU_WRAP_MALLOC (link with -Wl,--wrap=malloc,--wrap=calloc,--wrap=realloc,
+ * --wrap=free): tu_n_alloc counts every allocation and free */
+#ifdef TU_WRAP_MALLOC
+static long tu_n_alloc = 0;
+void *__real_malloc(size_t n);
+void *__real_calloc(size_t a, size_t b);
+void *__real_realloc(void *p, size_t n);
+void __real_free(void *p);
+void *__wrap_malloc(size_t n);
+void *__wrap_calloc(size_t a, size_t b);
+void *__wrap_realloc(void *p, size_t n);
+void __wrap_free(void *p);
+void *__wrap_malloc(size_t n) { tu_n_alloc++; return __real_malloc(n); }
+void *__wrap_calloc(size_t a, size_t b) { tu_n_alloc++; return __real_calloc(a, b); }
+void *__wrap_realloc(void *p, size_t n) { tu_n_alloc++; return __real_realloc(p, n); }
+void __wrap_free(void *p) { if (p) tu_n_alloc++; __real_free(p); }
+#endif
+
 #define CHECK(cond, ...)                                                                \
     do {                                                                                \
         if (!(cond)) {                                                                  \
