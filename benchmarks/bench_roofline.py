@@ -150,6 +150,48 @@ def substeps(pkg: ModuleType, m: int, d: int, clock, rate: float, repeat: int = 
     return out
 
 
+def interleaved_nll(impls, X, y, m: int, rounds: int, clock) -> None:
+    """The NLL + gradient steps of every code, alternated ``rounds`` times on one active set.
+
+    Each evaluation is preceded by a GEMM-rate measurement, and its ratio uses that
+    rate, so that a change of the other jobs' load hits every code alike; printed
+    are the best time and the best ratio of each code and step.
+    """
+    n, d = X.shape
+    rng = np.random.default_rng(2)
+    active = rng.choice(n, m, replace=False)  # random: the cost does not depend on which
+    hyp = greedygp.kernels.Hyperparameters.from_values(np.sqrt(d), 1.0, 0.01, d)
+    bound = 3.0 * n * m * m
+    best: dict[tuple[str, str, str], list[float]] = {}
+    for _ in range(rounds):
+        for label, pkg, dt in impls:
+            h = pkg.kernels.Hyperparameters.from_values(np.sqrt(d), 1.0, 0.01, d)
+            extra = {} if dt == "float64" else {"dtype": dt}
+            tasks = {
+                "dtc_nll_grad": lambda pkg=pkg, extra=extra: pkg.dtc.negative_log_likelihood(
+                    hyp.to_vector(), X, y, active, **extra
+                ),
+                "fitc_nll_grad": lambda pkg=pkg, h=h, extra=extra: pkg.fitc.fitc_nll_and_grad(
+                    h, X[active], X, y, **extra
+                ),
+            }
+            for step, task in tasks.items():
+                rate = gemm_rate(np.float32 if dt == "float32" else np.float64, m, clock)
+                start = clock()
+                task()
+                sec = clock() - start
+                gc.collect()
+                entry = best.setdefault((label, dt, step), [np.inf, np.inf, 0.0])
+                ratio = sec / (bound / (rate * 1e9))
+                if ratio < entry[1]:
+                    entry[1], entry[2] = ratio, rate
+                entry[0] = min(entry[0], sec)
+    print(f"\nNLL + gradient, {rounds} interleaved rounds, random active set, n={n} m={m}")
+    print(f"{'code':>9} {'dtype':>8} {'step':>14} {'best s':>8} {'best ratio':>10} {'GEMM':>6}")
+    for (label, dt, step), (sec, ratio, rate) in best.items():
+        print(f"{label:>9} {dt:>8} {step:>14} {sec:8.2f} {ratio:10.2f} {rate:6.1f}")
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--n", default="50000", help="comma-separated n (e.g. 50000,517783)")
@@ -171,6 +213,13 @@ def main(argv: list[str] | None = None) -> None:
     )
     parser.add_argument(
         "--repeat", type=int, default=1, help="NLL + gradient steps: best of this many"
+    )
+    parser.add_argument(
+        "--interleaved",
+        type=int,
+        default=0,
+        metavar="ROUNDS",
+        help="only the NLL + gradient steps, all codes alternated ROUNDS times",
     )
     parser.add_argument(
         "--substeps",
@@ -229,6 +278,14 @@ def main(argv: list[str] | None = None) -> None:
                     + " ".join(f"{units[k]:11.2f}" for k in names)
                     + f" {sum(units.values()):6.2f}"
                 )
+        return
+
+    if args.interleaved:
+        with threadpool_limits(limits=threads[0], user_api="blas"):
+            for n in ns:
+                X, y = synthetic(n, args.d)
+                for m in ms:
+                    interleaved_nll(impls, X, y, m, args.interleaved, clock)
         return
 
     header = (
