@@ -119,6 +119,7 @@ setup(
                 "csrc/include/greedygp_rt_shared.h",
                 "csrc/include/greedygp_rt_pool.h",
                 "csrc/src/ggrt_pool_internal.h",
+                "csrc/src/ggrt_exp.h",
                 "csrc/src/ggrt_crc32.h",
                 "csrc/src/ggrt_layout.h",
             ],

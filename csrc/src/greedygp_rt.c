@@ -32,6 +32,7 @@
 #endif
 #include "greedygp_rt.h"
 #include "ggrt_crc32.h"
+#include "ggrt_exp.h"
 #include "ggrt_layout.h"
 
 #include <errno.h>
@@ -981,42 +982,6 @@ static int compact_factor(ggrt_output *o, double *L, double *LM, uint64_t tri) {
 
 /* -------------------------------------------------------------- prediction */
 
-/*
- * exp(x) for x <= 0, branch-free so that the loops calling it vectorise. Cody-Waite
- * reduction x = n ln2 + r, |r| <= ln2/2, Taylor polynomial of degree 13 (truncation
- * error < 5e-18 relative) by Horner, scaling by 2^n through the exponent bits.
- * Relative error about 1 ulp; exp(x) for x < -708 (below 3.3e-308) returns 0.
- */
-static inline double exp_neg(double x) {
-    const double shifter = 6755399441055744.0; /* 1.5 * 2^52 */
-    const double log2e = 1.4426950408889634074;
-    const double ln2hi = 6.93147180369123816490e-01, ln2lo = 1.90821492927058770002e-10;
-    const double xc = x < -708.0 ? -708.0 : x;
-    double kd = xc * log2e + shifter;
-    uint64_t ki;
-    memcpy(&ki, &kd, sizeof ki);
-    kd -= shifter;
-    const double r = (xc - kd * ln2hi) - kd * ln2lo;
-    double q = 1.0 / 6227020800.0;
-    q = q * r + 1.0 / 479001600.0;
-    q = q * r + 1.0 / 39916800.0;
-    q = q * r + 1.0 / 3628800.0;
-    q = q * r + 1.0 / 362880.0;
-    q = q * r + 1.0 / 40320.0;
-    q = q * r + 1.0 / 5040.0;
-    q = q * r + 1.0 / 720.0;
-    q = q * r + 1.0 / 120.0;
-    q = q * r + 1.0 / 24.0;
-    q = q * r + 1.0 / 6.0;
-    q = q * r + 0.5;
-    q = q * r + 1.0;
-    q = q * r + 1.0;
-    const uint64_t sbits = (ki + 1023u) << 52;
-    double scale;
-    memcpy(&scale, &sbits, sizeof scale);
-    const double v = q * scale;
-    return x < -708.0 ? 0.0 : v;
-}
 
 /*
  * Matern profiles in place: a[i] = c^2 r^2 (see the layout comment) becomes k_i / sf2,
@@ -1028,13 +993,13 @@ static void matern_profile(int kernel, double *a, size_t n) {
         GGRT_SIMD
         for (size_t i = 0; i < n; i++) {
             const double s = sqrt(a[i]);
-            a[i] = (1.0 + s + a[i] * (1.0 / 3.0)) * exp_neg(-s);
+            a[i] = (1.0 + s + a[i] * (1.0 / 3.0)) * ggrt_exp_neg(-s);
         }
     } else {
         GGRT_SIMD
         for (size_t i = 0; i < n; i++) {
             const double s = sqrt(a[i]);
-            a[i] = (1.0 + s) * exp_neg(-s);
+            a[i] = (1.0 + s) * ggrt_exp_neg(-s);
         }
     }
 }
@@ -1099,13 +1064,13 @@ static double output_mean(const ggrt_output *o, size_t d, const double *x,
             double *eb = e + i0;
             GGRT_SIMD_SUM(sum)
             for (size_t i = 0; i < nb; i++) {
-                const double v = exp_neg(-acc[i]);
+                const double v = ggrt_exp_neg(-acc[i]);
                 eb[i] = v;
                 sum += v * al[i];
             }
         } else {
             GGRT_SIMD_SUM(sum)
-            for (size_t i = 0; i < nb; i++) sum += exp_neg(-acc[i]) * al[i];
+            for (size_t i = 0; i < nb; i++) sum += ggrt_exp_neg(-acc[i]) * al[i];
         }
     }
     return o->y_mean + sum;

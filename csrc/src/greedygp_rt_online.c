@@ -25,6 +25,7 @@
  */
 #include "greedygp_rt_online.h"
 #include "ggrt_crc32.h"
+#include "ggrt_exp.h"
 #include "ggrt_layout.h"
 #include "ggrt_pool_internal.h"
 
@@ -246,19 +247,23 @@ static void kernel_vector(const online_output *o, size_t d, const double *z,
         }
     }
     /* profiles in r^2 as greedygp.kernels: SE exp(-r^2 / 2); Matern-5/2
-     * (1 + s + s^2 / 3) exp(-s), s = sqrt(5) r; Matern-3/2 (1 + s) exp(-s), s = sqrt(3) r */
+     * (1 + s + s^2 / 3) exp(-s), s = sqrt(5) r; Matern-3/2 (1 + s) exp(-s), s = sqrt(3) r.
+     * ggrt_exp_neg (about 1 ulp) instead of libm's exp: the loops vectorise */
     if (o->kernel == GGRT_KERNEL_MATERN52_ARD) {
+        ONLINE_SIMD
         for (size_t i = 0; i < m; i++) {
             const double s = sqrt(5.0 * kvec[i]);
-            kvec[i] = o->sf2 * (1.0 + s + s * s / 3.0) * exp(-s);
+            kvec[i] = o->sf2 * (1.0 + s + s * s / 3.0) * ggrt_exp_neg(-s);
         }
     } else if (o->kernel == GGRT_KERNEL_MATERN32_ARD) {
+        ONLINE_SIMD
         for (size_t i = 0; i < m; i++) {
             const double s = sqrt(3.0 * kvec[i]);
-            kvec[i] = o->sf2 * (1.0 + s) * exp(-s);
+            kvec[i] = o->sf2 * (1.0 + s) * ggrt_exp_neg(-s);
         }
     } else {
-        for (size_t i = 0; i < m; i++) kvec[i] = o->sf2 * exp(-0.5 * kvec[i]);
+        ONLINE_SIMD
+        for (size_t i = 0; i < m; i++) kvec[i] = o->sf2 * ggrt_exp_neg(-0.5 * kvec[i]);
     }
 }
 
