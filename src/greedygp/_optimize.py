@@ -5,24 +5,44 @@ negative log marginal likelihood in log space (the DTC NLL of eq. 13, the FITC
 NLL, the exact GP's NLL), on standardised inputs and targets. This module holds
 what they share: the constant ``log 2π`` of the Gaussian normaliser, the
 log-space bounds, the guard that turns a failed trial point into a value the
-line search backs off from, and the single acceptance rule.
+line search backs off from, the single acceptance rule, and the evaluation log
+that lets an interrupted fit resume where it stopped.
+
+Evaluation log. The fits are deterministic, so a fit restarted from its
+beginning retraces the same path; what costs time is the NLL + gradient
+evaluations. :func:`logged_evaluation` answers an evaluation from an
+:class:`EvaluationLog` (the ``k``-th evaluation of the fit, keyed by the SHA-256
+digest of its argument vector and of what else it depends on) while the digests
+match, and evaluates for real, appending, from the first mismatch or the log's
+end on. The layers below the estimator see only this abstract log (the
+in-memory :class:`MemoryEvaluationLog` here); the file-backed one,
+:class:`greedygp.checkpoint.FileEvaluationLog`, is made by the estimators.
 """
 
 from __future__ import annotations
 
+import hashlib
 import math
+import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
+from typing import Protocol
 
 import numpy as np
 from scipy.optimize import OptimizeResult, minimize
 
 __all__ = [
+    "Evaluation",
+    "EvaluationLog",
     "LOG_2PI",
     "LOG_LENGTHSCALE_BOUNDS",
     "LOG_NOISE_VAR_BOUNDS",
     "LOG_SIGNAL_VAR_BOUNDS",
+    "MemoryEvaluationLog",
+    "argument_digest",
     "guarded",
     "hyperparameter_bounds",
+    "logged_evaluation",
     "minimize_lbfgsb",
 ]
 
@@ -167,3 +187,140 @@ def minimize_lbfgsb(
         start_value = at_start[0] if at_start else safe(theta0)[0]
     accepted = math.isfinite(result.fun) and float(result.fun) < start_value
     return result, accepted
+
+
+@dataclass
+class Evaluation:
+    """One NLL + gradient evaluation, as an :class:`EvaluationLog` keeps it.
+
+    Attributes
+    ----------
+    value : float
+        The objective's value (``inf`` for a guarded failure).
+    gradient : ndarray of float64, shape (p,)
+    failed : bool
+        The evaluation raised ``LinAlgError`` (replayed by raising it again).
+    state : dict of str to str
+        What the evaluation changed besides its result, e.g. FITC's
+        ``{"work": "float64"}`` when float32 had to give way.
+    seconds : float
+        Wall-clock seconds the evaluation took when it was computed.
+    """
+
+    value: float
+    gradient: np.ndarray
+    failed: bool = False
+    state: dict[str, str] = field(default_factory=dict)
+    seconds: float = 0.0
+
+
+class EvaluationLog(Protocol):
+    """An append-only sequence of :class:`Evaluation` records with a replay cursor.
+
+    ``next(digest)`` answers the evaluation at the cursor when its digest is
+    ``digest`` (and moves the cursor on); at the end of the log it returns
+    ``None``, and on a digest mismatch it drops every record from the cursor on
+    (they belong to another path) and returns ``None``. ``append`` adds a record
+    at the end, which the cursor has then reached.
+    """
+
+    def next(self, digest: bytes) -> Evaluation | None: ...
+
+    def append(self, digest: bytes, evaluation: Evaluation) -> None: ...
+
+
+class MemoryEvaluationLog:
+    """:class:`EvaluationLog` in memory (for tests and for the layers' own checks).
+
+    Attributes
+    ----------
+    records : list of (bytes, Evaluation)
+    replayed, evaluated, dropped : int
+        Evaluations answered from the log, computed and appended, and records
+        dropped at a digest mismatch.
+    """
+
+    def __init__(self) -> None:
+        self.records: list[tuple[bytes, Evaluation]] = []
+        self.cursor = 0
+        self.replayed = self.evaluated = self.dropped = 0
+
+    def next(self, digest: bytes) -> Evaluation | None:
+        if self.cursor >= len(self.records):
+            return None
+        key, evaluation = self.records[self.cursor]
+        if key != digest:
+            self.dropped += len(self.records) - self.cursor
+            del self.records[self.cursor :]
+            return None
+        self.cursor += 1
+        self.replayed += 1
+        return evaluation
+
+    def append(self, digest: bytes, evaluation: Evaluation) -> None:
+        if self.cursor != len(self.records):
+            raise RuntimeError("append before the log's end: replay it first")
+        self.records.append((bytes(digest), evaluation))
+        self.cursor += 1
+        self.evaluated += 1
+
+    def rewind(self) -> None:
+        """Start replaying from the first record again (a resumed fit, in memory)."""
+        self.cursor = 0
+
+
+def argument_digest(argument: np.ndarray, context: bytes = b"") -> bytes:
+    """SHA-256 of an argument vector (as float64) and of ``context`` (32 bytes).
+
+    Parameters
+    ----------
+    argument : ndarray of shape (p,)
+    context : bytes
+        What else the evaluation depends on and the argument does not say
+        (an M-step's active set and rows, the working precision).
+    """
+    h = hashlib.sha256(np.ascontiguousarray(argument, dtype=np.float64).tobytes())
+    h.update(len(context).to_bytes(8, "little"))
+    h.update(context)
+    return h.digest()
+
+
+def logged_evaluation(
+    log: EvaluationLog | None,
+    digest: bytes,
+    compute: Callable[[], Evaluation],
+) -> Evaluation:
+    """The evaluation with key ``digest``: from ``log`` if it holds it next, else computed.
+
+    A computed evaluation is appended to ``log``; a ``LinAlgError`` raised by
+    ``compute`` is recorded as ``failed`` and raised again, here and on replay, so
+    that the caller's guard sees the same thing either way.
+
+    Parameters
+    ----------
+    log : EvaluationLog or None
+        ``None`` computes every time.
+    digest : bytes
+        :func:`argument_digest` of the argument and its context.
+    compute : callable
+        ``() -> Evaluation``; ``seconds`` is filled in here.
+
+    Returns
+    -------
+    Evaluation
+    """
+    if log is None:
+        return compute()
+    evaluation = log.next(digest)
+    if evaluation is None:
+        start = time.perf_counter()
+        try:
+            evaluation = compute()
+        except np.linalg.LinAlgError:
+            evaluation = Evaluation(math.inf, np.zeros(0), failed=True)
+        evaluation.seconds = time.perf_counter() - start
+        log.append(digest, evaluation)
+    if evaluation.failed:
+        raise np.linalg.LinAlgError("this evaluation failed (recorded in the evaluation log)")
+    # the caller owns what it gets (the optimiser may keep or change the gradient)
+    return replace(evaluation, gradient=evaluation.gradient.copy(), state=dict(evaluation.state))

@@ -18,6 +18,7 @@ Two schedules:
 
 from __future__ import annotations
 
+import hashlib
 import math
 import warnings
 from collections.abc import Callable
@@ -27,7 +28,15 @@ from typing import Any
 import numpy as np
 
 from ._linalg import working_dtype
-from ._optimize import guarded, hyperparameter_bounds, minimize_lbfgsb
+from ._optimize import (
+    Evaluation,
+    EvaluationLog,
+    argument_digest,
+    guarded,
+    hyperparameter_bounds,
+    logged_evaluation,
+    minimize_lbfgsb,
+)
 from ._parallel import ThreadPlan
 from .criteria import Selector
 from .dtc import DTCState, negative_log_likelihood
@@ -130,6 +139,8 @@ def minimize_nll(
     precision: np.dtype,
     *,
     max_iter: int,
+    evaluation_log: EvaluationLog | None = None,
+    context: bytes = b"",
 ) -> tuple[Any, bool, float]:
     """The M-step's optimisation, shared by :func:`m_step` and the sharded M-step.
 
@@ -139,6 +150,11 @@ def minimize_nll(
     latest point is remembered and not computed twice. A float32 NLL that fails at
     ``theta0`` (M = sn2 I + V V^T not positive definite in single precision) makes the
     whole step run in float64, with a ``RuntimeWarning``.
+
+    With ``evaluation_log``, every evaluation is answered from the log while its
+    digest (of ``theta``, the precision and ``context``: what else ``nll`` depends
+    on, e.g. the active set) matches, and computed and appended otherwise
+    (:func:`greedygp._optimize.logged_evaluation`).
 
     Returns
     -------
@@ -152,7 +168,13 @@ def minimize_nll(
 
     @guarded
     def evaluate(theta: np.ndarray) -> tuple[float, np.ndarray]:
-        return nll(theta, precision)
+        def compute() -> Evaluation:
+            value, grad = nll(theta, precision)
+            return Evaluation(float(value), np.array(grad, dtype=np.float64))
+
+        digest = argument_digest(theta, precision.name.encode() + context)
+        done = logged_evaluation(evaluation_log, digest, compute)
+        return done.value, done.gradient
 
     def objective(theta: np.ndarray) -> tuple[float, np.ndarray]:
         key = np.asarray(theta, dtype=np.float64).tobytes()
@@ -194,6 +216,7 @@ def m_step(
     chunk_size: int,
     rows: np.ndarray | None = None,
     dtype: np.dtype | str | None = None,
+    evaluation_log: EvaluationLog | None = None,
 ) -> tuple[Hyperparameters, float, float, bool]:
     """Bounded L-BFGS-B on the DTC NLL with ``I`` fixed (eq. 13).
 
@@ -212,6 +235,9 @@ def m_step(
         contain ``active``); ``None`` uses all rows, as the paper does.
     dtype : {"float64", "float32"} or None
         Precision of the NLL's n-sized products (:func:`negative_log_likelihood`).
+    evaluation_log : EvaluationLog or None
+        Answers the evaluations it holds (:func:`minimize_nll`); the digests cover
+        ``active`` and ``rows``.
 
     Returns
     -------
@@ -238,7 +264,17 @@ def m_step(
             kernel_name=hyperparameters.kernel_name,
         )
 
-    result, accepted, nll_before = minimize_nll(nll, theta0, precision, max_iter=max_iter)
+    context = np.asarray(active, dtype=np.int64).tobytes()
+    if rows is not None:
+        context += b"rows" + np.asarray(rows, dtype=np.int64).tobytes()
+    result, accepted, nll_before = minimize_nll(
+        nll,
+        theta0,
+        precision,
+        max_iter=max_iter,
+        evaluation_log=evaluation_log,
+        context=hashlib.sha256(context).digest(),
+    )
     if accepted:
         return hyperparameters.with_vector(result.x), nll_before, float(result.fun), True
     return hyperparameters, nll_before, nll_before, False
@@ -261,6 +297,7 @@ def fit_dtc(
     callback: Callable[[Progress], None] | None = None,
     dtype: np.dtype | str | None = None,
     thread_plan: ThreadPlan | None = None,
+    evaluation_log: EvaluationLog | None = None,
 ) -> FitResult:
     """Greedy DTC with generalized-EM hyperparameter learning.
 
@@ -298,6 +335,11 @@ def fit_dtc(
         rebuild always run in float64.
     thread_plan : ThreadPlan or None
         BLAS threads per phase; ``None`` leaves the thread pool as it is.
+    evaluation_log : EvaluationLog or None
+        Holds every M-step evaluation (:func:`m_step`). A fit given the log of an
+        interrupted fit with the same arguments answers the logged evaluations from
+        it and equals the uninterrupted fit bitwise; selection and rebuilds are
+        re-run.
 
     Returns
     -------
@@ -319,6 +361,7 @@ def fit_dtc(
         callback=callback,
         dtype=dtype,
         thread_plan=thread_plan,
+        evaluation_log=evaluation_log,
     )
     state = run.result.state
     if n_em_iter == 0:
@@ -365,6 +408,7 @@ class _EMRun:
         callback: Callable[[Progress], None] | None,
         dtype: np.dtype | str | None,
         thread_plan: ThreadPlan | None,
+        evaluation_log: EvaluationLog | None = None,
     ) -> None:
         self.X = X
         self.y = y
@@ -377,6 +421,7 @@ class _EMRun:
         self.rng = rng if rng is not None else np.random.default_rng()
         self.callback = callback
         self.dtype = dtype
+        self.evaluation_log = evaluation_log
         self.n = X.shape[0]
         self.target = int(min(n_active, self.n))
         self.hyp = hyperparameters
@@ -440,6 +485,7 @@ class _EMRun:
                 chunk_size=self.chunk_size,
                 rows=rows,
                 dtype=self.dtype,
+                evaluation_log=self.evaluation_log,
             )
         self.done_m_steps += 1
         if accepted:

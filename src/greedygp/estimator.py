@@ -21,6 +21,7 @@ independent models, each with its own hyperparameters, as in the paper.
 from __future__ import annotations
 
 import math
+import os
 import sys
 import time
 import warnings
@@ -48,6 +49,7 @@ from .base import (
     random_seed,
     register,
 )
+from .checkpoint import FileEvaluationLog, FitCheckpoint
 from .criteria import CRITERIA, Selector
 from .dtc import negative_log_likelihood
 from .em import Progress, fit_dtc
@@ -185,6 +187,26 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         :meth:`partial_fit` only: ``None`` keeps the hyperparameters fixed online; an
         integer keeps a ring buffer of the last ``buffer_size`` rows (the fit's rows
         seed it) on which :meth:`online_m_step` re-learns them.
+    checkpoint : str, path-like or None, default=None
+        A directory in which ``fit`` logs every M-step evaluation (NLL, gradient)
+        as it is computed, one append-only file per output, flushed after each
+        record (:mod:`greedygp.checkpoint`). A ``fit`` with the same directory,
+        data and parameters (``n_jobs``, ``blas_threads``, ``callback`` and
+        ``verbose`` may differ) resumes: the logged evaluations are answered from
+        the files and the rest are computed and appended, and the fit equals an
+        uninterrupted one bitwise (hyperparameters, active sets, predictions)
+        wherever the same BLAS threads round the same way; where a resumed
+        evaluation's argument differs from the logged one, the log is cut there and
+        the fit evaluates for real. Selection and rebuilds are re-run (on the
+        paper's configuration they are a few percent of a fit; docs/results.md).
+        Data or parameters other than the log's are refused with a
+        :class:`greedygp.checkpoint.CheckpointError`. With ``random_state=None`` the
+        seed drawn by the first fit is stored and reused. Disk: ``d + 2`` floats
+        plus 82 bytes per evaluation (266 bytes at d = 21; a 10-EM fit keeps
+        a few kB). The files are kept
+        after the fit (a refit replays them in a fraction of the time); remove the
+        directory to start afresh. Not available with ``multi_output="shared"``
+        or dask inputs.
     m_step_max_samples : int or None, default="deprecated"
         Old name of ``optimize_max_samples``; setting it warns (``FutureWarning``).
 
@@ -209,6 +231,11 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         (a warning says so).
     n_iter_ : ndarray of int, shape (k,)
         Per output, the generalized-EM M-steps run.
+    checkpoint_stats_ : list of dict
+        Per output with ``checkpoint`` (else empty): ``replayed`` and ``evaluated``
+        (evaluations answered from the log and computed), ``dropped`` (records
+        dropped: a cut-short tail or a divergent path) and ``replayed_seconds``
+        (what the replayed evaluations took when they were computed).
     log_marginal_likelihood_value_ : float or ndarray of shape (k,)
         Eq. 4 at the fitted state in the caller's target units (see
         :meth:`log_marginal_likelihood`).
@@ -277,6 +304,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         "growth_error": [Interval(Real, 0, None, closed="left")],
         "growth_variance": [Interval(Real, 0, None, closed="left")],
         "buffer_size": [Interval(Integral, 1, None, closed="left"), None],
+        "checkpoint": [str, os.PathLike, None],
         "m_step_max_samples": [
             Interval(Integral, 1, None, closed="left"), None, DEPRECATED_CONSTRAINT
         ],
@@ -312,6 +340,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         growth_error: float = 2.0,
         growth_variance: float = 0.05,
         buffer_size: int | None = None,
+        checkpoint: str | os.PathLike | None = None,
         m_step_max_samples: Any = DEPRECATED,
     ):
         self.n_active = n_active
@@ -341,6 +370,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self.growth_error = growth_error
         self.growth_variance = growth_variance
         self.buffer_size = buffer_size
+        self.checkpoint = checkpoint
         self.m_step_max_samples = m_step_max_samples
 
     def _check_param_combinations(self) -> None:
@@ -352,6 +382,8 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             )
         if self.multi_output == "shared" and self.dtype != "float64":
             raise ValueError("multi_output='shared' runs in float64 only; use dtype='float64'")
+        if self.multi_output == "shared" and self.checkpoint is not None:
+            raise ValueError("checkpoint is not available with multi_output='shared'")
         worker_count(self.n_jobs, 1)
 
     @_fit_context(prefer_skip_nested_validation=True)
@@ -379,15 +411,21 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             from . import distributed
 
             if distributed.is_dask_collection(X, y):
+                if self.checkpoint is not None:
+                    raise ValueError(
+                        "checkpoint is not available with dask inputs; "
+                        "greedygp.distributed.fit_dtc_distributed has its own checkpoint="
+                    )
                 # dask arrays chunked by rows: the fit runs on the default Dask client
                 return distributed.fit_estimator_on_cluster(self, X, y)
         Z, Y = self._validate_fit_data(X, y)
         n = Z.shape[0]
-        seed = random_seed(self.random_state)
+        checkpoint = _open_checkpoint(self, Z, Y)
+        seed = random_seed(self.random_state) if checkpoint is None else checkpoint.seed
         self._start_fitted_attributes(n, Y.shape[1], train_data=(Z, Y))
         bar = _gpr.FitProgressBar("pt") if self.verbose else None
         try:
-            self._fit_outputs(Z, Y, seed, bar)
+            self._fit_outputs(Z, Y, seed, bar, checkpoint)
         finally:
             if bar is not None:
                 bar.close()
@@ -414,6 +452,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self._online_buffer: RowBuffer | None = None
         self._train_data = train_data
         self.n_iter_ = np.zeros(k, dtype=int)
+        self.checkpoint_stats_: list[dict] = []
 
     def _store_output_fit(self, j: int, result: Any, seconds: float) -> None:
         """Append output ``j``'s fit (an EM result with a ``DTCState``) to the fitted attributes."""
@@ -449,6 +488,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         Y: np.ndarray,
         seed: int,
         bar: _gpr.FitProgressBar | None,
+        checkpoint: FitCheckpoint | None = None,
     ) -> None:
         k = Y.shape[1]
         if self.multi_output == "shared":
@@ -457,7 +497,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         # one random stream per output, so that n_jobs cannot change the results
         generators = output_generators(seed, k)
 
-        def fit_one(j: int, plan: ThreadPlan) -> tuple[Any, float]:
+        def fit_one(j: int, plan: ThreadPlan) -> tuple[Any, float, dict | None]:
             def callback(progress: Progress) -> None:
                 progress = replace(progress, output=j, n_outputs=k)
                 if progress.stage == "m_step":
@@ -475,28 +515,35 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
                 rng=rng,
             )
             start = time.perf_counter()
-            result = fit_dtc(
-                Z,
-                np.ascontiguousarray(Y[:, j]),
-                self._initial_hyperparameters(j, k, default_noise=0.5),
-                n_active=self.n_active,
-                selector=selector,
-                batch_size=self.batch_size,
-                n_em_iter=self.n_em_iter,
-                schedule=self.em_schedule,
-                m_step_iter=self.m_step_iter,
-                m_step_max_samples=self._param("optimize_max_samples"),
-                chunk_size=self.chunk_size,
-                rng=rng,
-                callback=callback,
-                dtype=self.dtype,
-                thread_plan=plan,
-            )
-            return result, time.perf_counter() - start
+            log = None if checkpoint is None else checkpoint.log(j)
+            try:
+                result = fit_dtc(
+                    Z,
+                    np.ascontiguousarray(Y[:, j]),
+                    self._initial_hyperparameters(j, k, default_noise=0.5),
+                    n_active=self.n_active,
+                    selector=selector,
+                    batch_size=self.batch_size,
+                    n_em_iter=self.n_em_iter,
+                    schedule=self.em_schedule,
+                    m_step_iter=self.m_step_iter,
+                    m_step_max_samples=self._param("optimize_max_samples"),
+                    chunk_size=self.chunk_size,
+                    rng=rng,
+                    callback=callback,
+                    dtype=self.dtype,
+                    thread_plan=plan,
+                    evaluation_log=log,
+                )
+            finally:
+                stats = _close_log(log)
+            return result, time.perf_counter() - start, stats
 
         results = map_outputs(fit_one, k, n_jobs=self.n_jobs, blas_threads=self.blas_threads)
-        for j, (result, seconds) in enumerate(results):
+        for j, (result, seconds, stats) in enumerate(results):
             self._store_output_fit(j, result, seconds)
+            if stats is not None:
+                self.checkpoint_stats_.append(stats)
 
     def _fit_shared(
         self, Z: np.ndarray, Y: np.ndarray, seed: int, bar: _gpr.FitProgressBar | None
@@ -840,6 +887,28 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         )
 
 
+def _open_checkpoint(estimator: Any, X: np.ndarray, Y: np.ndarray) -> FitCheckpoint | None:
+    """The estimator's checkpoint directory for a fit on standardised ``X``, ``Y``, or None."""
+    if estimator.checkpoint is None:
+        return None
+    return FitCheckpoint(
+        estimator.checkpoint, estimator, X, Y, estimator.random_state, random_seed
+    )
+
+
+def _close_log(log: FileEvaluationLog | None) -> dict | None:
+    """Close an output's log; its counts for ``checkpoint_stats_`` (None without one)."""
+    if log is None:
+        return None
+    log.close()
+    return {
+        "replayed": log.replayed,
+        "evaluated": log.evaluated,
+        "dropped": log.dropped,
+        "replayed_seconds": log.replayed_seconds,
+    }
+
+
 def _state_options(options: dict) -> dict:
     """The :class:`~greedygp.online.OnlineDTC` keywords of :meth:`_online_options`."""
     return {"forgetting": options["forgetting"], "growth": options["growth"]}
@@ -918,6 +987,25 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         has its own random stream, so with ``blas_threads`` set the results equal
         those of ``n_jobs=1`` bitwise (with ``blas_threads=None``, see
         :class:`SparseGPRegressor`).
+    checkpoint : str, path-like or None, default=None
+        A directory in which ``fit`` logs every NLL + gradient evaluation of the
+        optimiser (with the precision it ran in), one append-only file per output,
+        flushed after each record (:mod:`greedygp.checkpoint`). A ``fit`` with the
+        same directory, data and parameters (``n_jobs``, ``blas_threads``,
+        ``callback`` and ``verbose`` may differ) resumes: the logged evaluations
+        are answered from the files and the rest computed and appended, so the fit
+        equals an uninterrupted one bitwise (pseudo-inputs, hyperparameters,
+        ``nll_trace_``, predictions; a float32 fit switches to float64 at the same
+        evaluation) wherever the same BLAS threads round the same way; where a
+        resumed evaluation's argument differs from the logged one, the log is cut
+        there and the fit evaluates for real. Data or parameters other than the
+        log's are refused with a :class:`greedygp.checkpoint.CheckpointError`; with
+        ``random_state=None`` the seed drawn by the first fit is stored and reused.
+        Disk: a record holds the gradient, ``m d + d + 2`` floats with
+        ``optimize_inducing`` (``d + 2`` without), plus 99 bytes: at m = 2000,
+        d = 21, 336 kB per evaluation and ~220 MB for the paper's 650 steps. The
+        files are kept after the fit (a refit replays them, then only re-runs the
+        final conditioning on all rows); remove the directory to start afresh.
     n_inducing : int, default="deprecated"
         Old name of ``n_active``; setting it warns (``FutureWarning``).
 
@@ -939,6 +1027,9 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         Likelihood-and-gradient evaluations per output (``n_steps`` caps both the
         L-BFGS-B iterations and these; scipy may finish its line search one
         evaluation past the cap).
+    checkpoint_stats_ : list of dict
+        Per output with ``checkpoint`` (else empty), as for
+        :class:`SparseGPRegressor`.
     log_marginal_likelihood_value_ : float or ndarray of shape (k,)
         The FITC log marginal likelihood at the fitted state, in the caller's
         target units (see :meth:`log_marginal_likelihood`).
@@ -979,6 +1070,7 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         "dtype": [StrOptions({"float64", "float32"})],
         "blas_threads": [Interval(Integral, 1, None, closed="left"), None],
         "n_jobs": [Integral, None],  # range checked by worker_count
+        "checkpoint": [str, os.PathLike, None],
         "n_inducing": [Interval(Integral, 1, None, closed="left"), DEPRECATED_CONSTRAINT],
     }
     _renamed_params = {"n_inducing": "n_active"}
@@ -1001,6 +1093,7 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         verbose: bool = False,
         blas_threads: int | None = None,
         n_jobs: int | None = None,
+        checkpoint: str | os.PathLike | None = None,
         n_inducing: Any = DEPRECATED,
     ):
         self.n_active = n_active
@@ -1019,6 +1112,7 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self.blas_threads = blas_threads
         self.n_jobs = n_jobs
         self.dtype = dtype
+        self.checkpoint = checkpoint
         self.n_inducing = n_inducing
 
     @_fit_context(prefer_skip_nested_validation=True)
@@ -1043,7 +1137,9 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self.n_samples_ = n
         m = int(min(self._param("n_active"), n))
         n_steps = 150 + m // 4 if self.n_steps is None else int(self.n_steps)
-        seed = random_seed(self.random_state)
+        checkpoint = _open_checkpoint(self, Xs, Ys)
+        seed = random_seed(self.random_state) if checkpoint is None else checkpoint.seed
+        self.checkpoint_stats_: list[dict] = []
         self.predictors_: list[OutputPredictor] = []
         self.nll_trace_: list[list[float]] = []
         self.fit_time_: list[float] = []
@@ -1051,7 +1147,7 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self._train_data = (Xs, Ys)  # for log_marginal_likelihood(theta)
         bar = _gpr.FitProgressBar("eval") if self.verbose else None
         try:
-            self._fit_outputs(Xs, Ys, m, n_steps, seed, bar)
+            self._fit_outputs(Xs, Ys, m, n_steps, seed, bar, checkpoint)
         finally:
             if bar is not None:
                 bar.close()
@@ -1067,6 +1163,7 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         n_steps: int,
         seed: int,
         bar: _gpr.FitProgressBar | None,
+        checkpoint: FitCheckpoint | None = None,
     ) -> None:
         n = Xs.shape[0]
         n_outputs = Ys.shape[1]
@@ -1094,7 +1191,9 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
                 )
             )
 
-        def fit_one(k: int, plan: ThreadPlan) -> tuple[OutputPredictor, list[float], float, float]:
+        def fit_one(
+            k: int, plan: ThreadPlan
+        ) -> tuple[OutputPredictor, list[float], float, float, dict | None]:
             t0 = time.perf_counter()
             rng = generators[k]
             hyp0 = self._initial_hyperparameters(k, Ys.shape[1], default_noise=0.01)
@@ -1105,32 +1204,39 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             # initialise Z from a random subset of those training inputs
             Z0 = Xs[rows[np.sort(rng.choice(rows.size, size=min(m, rows.size), replace=False))]]
             # every step of a FITC fit is matrix-matrix work
+            log = None if checkpoint is None else checkpoint.log(k)
             with plan.limit(plan.blas3):
-                hyp, Z, trace = _optimize_one(
-                    Xs[rows],
-                    Ys[rows, k],
-                    hyp0,
-                    Z0,
-                    n_steps,
-                    self.optimize_inducing,
-                    int(self.chunk_size),
-                    callback,
-                    k,
-                    self.dtype,
-                )
+                try:
+                    hyp, Z, trace = _optimize_one(
+                        Xs[rows],
+                        Ys[rows, k],
+                        hyp0,
+                        Z0,
+                        n_steps,
+                        self.optimize_inducing,
+                        int(self.chunk_size),
+                        callback,
+                        k,
+                        self.dtype,
+                        evaluation_log=log,
+                    )
+                finally:
+                    stats = _close_log(log)
                 st = fitc_fit_state(hyp, Z, Xs, Ys[:, k], chunk_size=int(self.chunk_size))
             predictor = st.predictor(float(self._y_mean[k]), float(self._y_scale[k]))
             report(Progress("done", m, m, len(trace), n_steps, st.nll, k, n_outputs))
-            return predictor, trace, st.nll, time.perf_counter() - t0
+            return predictor, trace, st.nll, time.perf_counter() - t0, stats
 
         results = map_outputs(
             fit_one, n_outputs, n_jobs=self.n_jobs, blas_threads=self.blas_threads
         )
-        for predictor, trace, nll, seconds in results:
+        for predictor, trace, nll, seconds, stats in results:
             self.predictors_.append(predictor)
             self.nll_trace_.append(trace)
             self._raw_nll.append(nll)
             self.fit_time_.append(seconds)
+            if stats is not None:
+                self.checkpoint_stats_.append(stats)
 
     def _negative_log_likelihood(
         self, output: int, hyperparameters: Hyperparameters, X: np.ndarray, y: np.ndarray

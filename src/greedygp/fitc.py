@@ -85,7 +85,16 @@ from ._linalg import (
     tolerances,
     working_dtype,
 )
-from ._optimize import LOG_2PI, guarded, hyperparameter_bounds, minimize_lbfgsb
+from ._optimize import (
+    LOG_2PI,
+    Evaluation,
+    EvaluationLog,
+    argument_digest,
+    guarded,
+    hyperparameter_bounds,
+    logged_evaluation,
+    minimize_lbfgsb,
+)
 from .dtc import RankOneContraction
 from .kernels import Hyperparameters
 from .predictor import OutputPredictor
@@ -511,7 +520,22 @@ def _optimize_one(
     callback: Callable[[dict], None] | None,
     output: int,
     dtype: str = "float64",
+    evaluation_log: EvaluationLog | None = None,
 ) -> tuple[Hyperparameters, np.ndarray, list[float]]:
+    """L-BFGS-B on the FITC NLL over ``theta`` (and ``Z`` if ``optimize_inducing``).
+
+    ``evaluation_log`` answers the evaluations it holds, keyed by the digest of
+    the argument and the working precision, with the precision each one ran in,
+    so that a resumed optimisation switches from float32 to float64 at the same
+    evaluation (:func:`greedygp._optimize.logged_evaluation`).
+
+    Returns
+    -------
+    hyperparameters : Hyperparameters
+    Z : ndarray of shape (m, d)
+    trace : list of float
+        The NLL at every evaluation.
+    """
     m, d = Z0.shape
     n_theta = d + 2
     trace: list[float] = []
@@ -525,11 +549,20 @@ def _optimize_one(
     def fun(v: np.ndarray) -> tuple[float, np.ndarray]:
         nonlocal precision
         hyp, Z = unpack(v)
+
+        def compute() -> Evaluation:
+            nll, g_t, g_Z, used = _nll_and_grad(
+                hyp, Z, X, y, chunk_size, np.dtype(precision), _CACHE_BYTES
+            )
+            g = np.concatenate([g_t, g_Z.ravel()]) if optimize_inducing else g_t
+            return Evaluation(float(nll), g, state={"work": used.name})
+
         # a degenerate trial point raises LinAlgError; minimize_lbfgsb's guard turns
         # it into (inf, 0) so that the line search backs off
-        nll, g_t, g_Z, used = _nll_and_grad(
-            hyp, Z, X, y, chunk_size, np.dtype(precision), _CACHE_BYTES
+        done = logged_evaluation(
+            evaluation_log, argument_digest(v, precision.encode()), compute
         )
+        nll, g, used = done.value, done.gradient, np.dtype(done.state["work"])
         if used.name != precision:
             # K_mm became too ill-conditioned for float32: the remaining evaluations
             # of this output run in float64 too, so that the objective stays one function
@@ -542,7 +575,6 @@ def _optimize_one(
         trace.append(nll)
         if callback is not None:
             callback({"output": output, "evaluation": len(trace), "nll": nll})
-        g = np.concatenate([g_t, g_Z.ravel()]) if optimize_inducing else g_t
         return nll, g
 
     v0 = np.concatenate([hyp0.to_vector(), Z0.ravel()]) if optimize_inducing else hyp0.to_vector()

@@ -1,0 +1,349 @@
+"""Checkpointed fits: an interrupted and resumed fit equals an uninterrupted one, bit for bit.
+
+Interruptions are simulated by making the evaluation log raise right after its
+k-th append (as a kill right after a record reached the disk would leave it), or,
+for a kill in the middle of a write, by cutting the last record short.
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from greedygp import FITCRegressor, SparseGPRegressor
+from greedygp._optimize import Evaluation, MemoryEvaluationLog, argument_digest
+from greedygp.checkpoint import CheckpointError, FileEvaluationLog
+from greedygp.criteria import Selector
+from greedygp.em import fit_dtc
+from greedygp.kernels import Hyperparameters
+
+
+class Interrupted(Exception):
+    """Stands in for the kill of a session."""
+
+
+def problem(n=300, d=3, seed=0, k=1):
+    rng = np.random.default_rng(seed)
+    X = rng.standard_normal((n, d))
+    Y = np.column_stack(
+        [np.sin(2 * X[:, 0] + j) * np.cos(X[:, 1]) + 0.1 * rng.standard_normal(n) for j in range(k)]
+    )
+    return X, (Y[:, 0] if k == 1 else Y)
+
+
+@pytest.fixture
+def interrupt_after(monkeypatch):
+    """``interrupt_after(k)``: every FileEvaluationLog raises Interrupted after its k-th append."""
+
+    original = FileEvaluationLog.append
+
+    def arm(k: int) -> None:
+        def append(self, digest, evaluation):
+            original(self, digest, evaluation)
+            if self.evaluated >= k:
+                raise Interrupted(f"after {k} evaluations")
+
+        monkeypatch.setattr(FileEvaluationLog, "append", append)
+
+    yield arm
+    monkeypatch.undo()
+
+
+def assert_same_dtc(a, b, X):
+    for ha, hb in zip(a.hyperparameters_, b.hyperparameters_, strict=True):
+        for key in ("lengthscale", "signal_var", "noise_var"):
+            assert np.array_equal(ha[key], hb[key]), key
+    for sa, sb in zip(a.active_set_, b.active_set_, strict=True):
+        assert np.array_equal(sa, sb)
+    assert a.nll_trace_ == b.nll_trace_
+    ma, sa_ = a.predict(X, return_std=True)
+    mb, sb_ = b.predict(X, return_std=True)
+    assert np.array_equal(ma, mb) and np.array_equal(sa_, sb_)
+
+
+def resume_after(estimator_factory, X, y, directory, k, interrupt_after):
+    """Fit into ``directory``, interrupted after ``k`` logged evaluations, then resume."""
+    interrupt_after(k)
+    with pytest.raises(Interrupted):
+        estimator_factory(checkpoint=directory).fit(X, y)
+    interrupt_after(10**9)
+    return estimator_factory(checkpoint=directory).fit(X, y)
+
+
+@pytest.mark.parametrize(
+    "batch_size, criterion, k",
+    [(1, "me", 4), (1, "me", 13), (8, "random", 7), (8, "me", 1)],
+)
+def test_interrupted_dtc_fit_resumes_bitwise(tmp_path, interrupt_after, batch_size, criterion, k):
+    X, y = problem()
+
+    def make(**extra):
+        return SparseGPRegressor(
+            n_active=30, n_em_iter=3, batch_size=batch_size, criterion=criterion,
+            random_state=0, blas_threads=1, **extra,
+        )
+
+    plain = make().fit(X, y)
+    logged = make(checkpoint=tmp_path / "whole").fit(X, y)
+    assert_same_dtc(plain, logged, X)  # logging alone changes nothing
+    total = logged.checkpoint_stats_[0]["evaluated"]
+    assert total > k
+    resumed = resume_after(make, X, y, tmp_path / "cut", k, interrupt_after)
+    assert_same_dtc(plain, resumed, X)
+    stats = resumed.checkpoint_stats_[0]
+    # only the missing evaluations were computed
+    assert (stats["replayed"], stats["evaluated"], stats["dropped"]) == (k, total - k, 0)
+
+
+def test_resume_with_random_state_none_reuses_the_stored_seed(tmp_path, interrupt_after):
+    X, y = problem()
+
+    def make(**extra):
+        return SparseGPRegressor(n_active=30, n_em_iter=3, criterion="random", blas_threads=1,
+                                 **extra)
+
+    resumed = resume_after(make, X, y, tmp_path / "cut", 5, interrupt_after)
+    assert resumed.checkpoint_stats_[0]["replayed"] == 5
+    # an uninterrupted fit from the same stored seed
+    (tmp_path / "whole").mkdir()
+    fit_json = (tmp_path / "cut" / "fit.json").read_text()
+    assert isinstance(json.loads(fit_json)["seed"], int)
+    (tmp_path / "whole" / "fit.json").write_text(fit_json)
+    whole = make(checkpoint=tmp_path / "whole").fit(X, y)
+    assert whole.checkpoint_stats_[0]["replayed"] == 0
+    assert_same_dtc(whole, resumed, X)
+    # and a fit without the stored seed draws another one
+    other = make(checkpoint=tmp_path / "other").fit(X, y)
+    assert not np.array_equal(other.active_set_[0], whole.active_set_[0])
+
+
+def test_dtc_engine_resumes_from_an_in_memory_log():
+    """The pure layer alone: fit_dtc with a MemoryEvaluationLog that stops after k appends."""
+    X, y = problem(n=200)
+
+    class StopAfter(MemoryEvaluationLog):
+        limit = 5
+
+        def append(self, digest, evaluation):
+            super().append(digest, evaluation)
+            if self.evaluated >= self.limit:
+                raise Interrupted
+
+    def fit(log):
+        hyp = Hyperparameters.from_values(np.full(3, 1.7), 1.0, 0.5, 3)
+        rng = np.random.default_rng(3)
+        return fit_dtc(X, y, hyp, n_active=25, selector=Selector("me", rng=rng), n_em_iter=3,
+                       rng=rng, evaluation_log=log)
+
+    whole = fit(None)
+    log = StopAfter()
+    with pytest.raises(Interrupted):
+        fit(log)
+    log.rewind()
+    log.limit = 10**9
+    evaluated_before = log.evaluated
+    resumed = fit(log)
+    assert np.array_equal(resumed.hyperparameters.to_vector(), whole.hyperparameters.to_vector())
+    assert np.array_equal(resumed.state.active_set, whole.state.active_set)
+    assert resumed.nll_trace == whole.nll_trace
+    assert log.replayed == 5 and log.evaluated - evaluated_before == len(log.records) - 5
+
+
+def fitc_problem():
+    """A fit whose float32 NLL gives way to float64 at evaluation 6 (K_mm's pivots shrink
+    as the length scale grows from a short start)."""
+    rng = np.random.default_rng(0)
+    X = rng.uniform(-3, 3, (300, 1))
+    return X, np.sin(X[:, 0]) + 0.01 * rng.standard_normal(300)
+
+
+def make_fitc(**extra):
+    kwargs = dict(n_active=12, n_steps=30, lengthscale=0.2, dtype="float32", random_state=0,
+                  blas_threads=1)
+    return FITCRegressor(**{**kwargs, **extra})
+
+
+@pytest.mark.parametrize("k", [3, 12])
+def test_interrupted_float32_fitc_fit_resumes_bitwise(tmp_path, interrupt_after, k):
+    """Interrupted before (k = 3) and after (k = 12) the switch to float64 at evaluation 6."""
+    X, y = fitc_problem()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", RuntimeWarning)
+        plain = make_fitc().fit(X, y)
+        resumed = resume_after(make_fitc, X, y, tmp_path, k, interrupt_after)
+    switched = [str(w.message) for w in caught if "from evaluation 6 on ran in float64" in
+                str(w.message)]
+    # the uninterrupted fit, the interrupted one (k = 12) and the resumed one switch at 6
+    assert len(switched) == (2 if k < 6 else 3), [str(w.message) for w in caught]
+    assert resumed.nll_trace_ == plain.nll_trace_
+    pa, pr = plain.predictors_[0], resumed.predictors_[0]
+    assert np.array_equal(pa.active_inputs, pr.active_inputs)
+    assert plain.hyperparameters_[0]["lengthscale"] == resumed.hyperparameters_[0]["lengthscale"]
+    assert np.array_equal(plain.predict(X, return_std=True), resumed.predict(X, return_std=True))
+    total = len(plain.nll_trace_[0])
+    stats = resumed.checkpoint_stats_[0]
+    assert (stats["replayed"], stats["evaluated"]) == (k, total - k)
+
+
+def test_fitc_pseudo_input_gradient_is_kept(tmp_path):
+    """A record holds the whole gradient, m d + d + 2 floats (the docstring's disk cost)."""
+    X, y = fitc_problem()
+    model = make_fitc(checkpoint=tmp_path, dtype="float64").fit(X, y)
+    log = tmp_path / "output_0.log"
+    n_records = model.checkpoint_stats_[0]["evaluated"]
+    header = log.read_bytes()
+    header_size = 20 + int.from_bytes(header[8:16], "little")
+    per_record = (log.stat().st_size - header_size) / n_records
+    assert per_record == 8 * (12 * 1 + 1 + 2) + 99
+
+
+def test_half_written_last_record_is_dropped(tmp_path, interrupt_after):
+    X, y = problem()
+
+    def make(**extra):
+        return SparseGPRegressor(n_active=30, n_em_iter=3, random_state=0, blas_threads=1,
+                                 **extra)
+
+    plain = make().fit(X, y)
+    interrupt_after(6)
+    with pytest.raises(Interrupted):
+        make(checkpoint=tmp_path).fit(X, y)
+    log = tmp_path / "output_0.log"
+    size = log.stat().st_size
+    with open(log, "r+b") as f:  # a kill in the middle of the 6th record's write
+        f.truncate(size - 40)
+    interrupt_after(10**9)
+    resumed = make(checkpoint=tmp_path).fit(X, y)
+    assert_same_dtc(plain, resumed, X)
+    stats = resumed.checkpoint_stats_[0]
+    assert (stats["replayed"], stats["dropped"]) == (5, 1)
+
+
+def fingerprint():
+    return {"test": 1}
+
+
+def write_log(path, n=3, p=4):
+    with FileEvaluationLog(path, fingerprint()) as log:
+        for i in range(n):
+            log.append(argument_digest(np.full(p, float(i))),
+                       Evaluation(float(i), np.arange(p, dtype=float) + i, state={"work": "x"}))
+
+
+def test_log_round_trip_and_cut_short_tail(tmp_path):
+    path = tmp_path / "a.log"
+    write_log(path)
+    with open(path, "r+b") as f:
+        f.truncate(path.stat().st_size - 3)
+    with FileEvaluationLog(path, fingerprint()) as log:
+        assert len(log) == 2 and log.dropped == 1
+        for i in range(2):
+            got = log.next(argument_digest(np.full(4, float(i))))
+            assert got is not None and got.value == i and got.state == {"work": "x"}
+            assert np.array_equal(got.gradient, np.arange(4.0) + i)
+        assert log.next(argument_digest(np.full(4, 2.0))) is None
+        log.append(argument_digest(np.full(4, 2.0)), Evaluation(2.0, np.zeros(4)))
+    with FileEvaluationLog(path, fingerprint()) as log:
+        assert len(log) == 3 and log.dropped == 0
+
+
+def test_zero_filled_tail_is_dropped(tmp_path):
+    path = tmp_path / "a.log"
+    write_log(path)
+    with open(path, "ab") as f:
+        f.write(bytes(500))
+    with FileEvaluationLog(path, fingerprint()) as log:
+        assert len(log) == 3 and log.dropped == 1
+
+
+def test_another_path_drops_the_stale_records(tmp_path):
+    path = tmp_path / "a.log"
+    write_log(path)
+    with FileEvaluationLog(path, fingerprint()) as log:
+        assert log.next(argument_digest(np.full(4, 0.0))) is not None
+        # the argument of evaluation 1 differs: it and evaluation 2 are stale
+        assert log.next(argument_digest(np.full(4, 1.5))) is None
+        assert log.dropped == 2 and len(log) == 1
+    with FileEvaluationLog(path, fingerprint()) as log:
+        assert len(log) == 1
+
+
+def test_corrupted_digest_is_detected(tmp_path):
+    path = tmp_path / "a.log"
+    write_log(path)
+    data = bytearray(path.read_bytes())
+    header_size = 20 + int.from_bytes(data[8:16], "little")
+    record_size = (len(data) - header_size) // 3
+    digest_offset = header_size + record_size + 16 + 8  # record 1: header, then its index
+    data[digest_offset] ^= 0x01
+    path.write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match="checksum of record 1 .* fails.*corrupted"):
+        FileEvaluationLog(path, fingerprint())
+
+
+def test_log_for_another_fit_is_refused(tmp_path):
+    path = tmp_path / "a.log"
+    write_log(path)
+    with pytest.raises(CheckpointError, match="written for another fit .*test"):
+        FileEvaluationLog(path, {"test": 2})
+    (tmp_path / "b.log").write_bytes(b"something else entirely")
+    with pytest.raises(CheckpointError, match="not a greedygp evaluation log"):
+        FileEvaluationLog(tmp_path / "b.log", fingerprint())
+
+
+def test_estimator_refuses_other_data_and_parameters(tmp_path):
+    X, y = problem()
+    kwargs = dict(n_active=20, n_em_iter=1, random_state=0, checkpoint=tmp_path)
+    SparseGPRegressor(**kwargs).fit(X, y)
+    with pytest.raises(CheckpointError, match="another fit \\(training Y\\)"):
+        SparseGPRegressor(**kwargs).fit(X, problem(seed=1)[1])
+    with pytest.raises(CheckpointError, match="parameter n_active"):
+        SparseGPRegressor(**dict(kwargs, n_active=21)).fit(X, y)
+    with pytest.raises(CheckpointError, match="random_state 0 != 1"):
+        SparseGPRegressor(**dict(kwargs, random_state=1)).fit(X, y)
+    with pytest.raises(CheckpointError, match="estimator 'SparseGPRegressor' != 'FITCRegressor'"):
+        FITCRegressor(n_active=5, n_steps=2, random_state=0, checkpoint=tmp_path).fit(X, y)
+    # what does not change the model may change
+    SparseGPRegressor(**kwargs, n_jobs=2, verbose=False, blas_threads=1).fit(X, y)
+
+
+def test_bad_checkpoint_arguments(tmp_path):
+    X, y = problem(n=50)
+    with pytest.raises(ValueError, match="'checkpoint' parameter"):
+        SparseGPRegressor(checkpoint=3).fit(X, y)
+    with pytest.raises(ValueError, match="multi_output='shared'"):
+        SparseGPRegressor(multi_output="shared", checkpoint=tmp_path).fit(X, y)
+    afile = tmp_path / "file"
+    afile.write_text("x")
+    with pytest.raises(CheckpointError, match="is not a directory"):
+        SparseGPRegressor(n_active=5, checkpoint=afile).fit(X, y)
+
+
+@pytest.mark.parametrize("estimator", ["dtc", "fitc"])
+def test_two_jobs_with_checkpoint_equal_one_job(tmp_path, estimator):
+    X, Y = problem(n=250, k=2)
+    if estimator == "dtc":
+        def make(**extra):
+            return SparseGPRegressor(n_active=25, n_em_iter=2, random_state=0, blas_threads=1,
+                                     **extra)
+    else:
+        def make(**extra):
+            return FITCRegressor(n_active=8, n_steps=10, random_state=0, blas_threads=1,
+                                 **extra)
+    one = make(n_jobs=1).fit(X, Y)
+    two = make(n_jobs=2, checkpoint=tmp_path).fit(X, Y)
+    assert sorted(p.name for p in Path(tmp_path).iterdir()) == [
+        "fit.json", "output_0.log", "output_1.log"
+    ]
+    assert np.array_equal(one.predict(X), two.predict(X))
+    assert one.nll_trace_ == two.nll_trace_
+    again = make(n_jobs=1, checkpoint=tmp_path).fit(X, Y)  # replays both outputs' logs
+    assert [s["evaluated"] for s in again.checkpoint_stats_] == [0, 0]
+    assert [s["replayed"] for s in again.checkpoint_stats_] == [
+        s["evaluated"] for s in two.checkpoint_stats_
+    ]
+    assert np.array_equal(one.predict(X), again.predict(X))
