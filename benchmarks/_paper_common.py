@@ -135,6 +135,51 @@ def fit_and_score(est, ds: Dataset, dof: int, dedup: Dataset) -> dict[str, float
     }
 
 
+def checkpointed_models(est) -> list:
+    """The estimators inside ``est`` that take ``checkpoint=`` (greedygp's DTC and FITC)."""
+    inner = getattr(est, "dtc", est)  # ExactWithDTCHyperparameters fits a DTC model first
+    return [inner] if "checkpoint" in getattr(inner, "get_params", dict)() else []
+
+
+def checkpointed_fit_and_score(est, ds: Dataset, dof: int, dedup: Dataset, directory: Path,
+                               resume: bool) -> dict[str, Any]:
+    """:func:`fit_and_score` with the fit's evaluations logged in ``directory``.
+
+    With ``resume`` a fit interrupted earlier continues from its evaluation log and
+    returns the row the uninterrupted fit returns; without, an old log there is removed
+    first. ``fit_time`` is then this session's seconds plus the seconds the replayed
+    evaluations took in the sessions before (the uninterrupted fit's time, less the
+    selections and rebuilds an interrupted session lost); the row also says
+    ``resumed``, ``session_fit_time``, ``replayed_evaluations`` and
+    ``replayed_seconds``. Remove ``directory`` (:func:`remove_checkpoint`) once the
+    row is written. Estimators without ``checkpoint`` run as :func:`fit_and_score`.
+    """
+    import shutil
+
+    models = checkpointed_models(est)
+    if not models:
+        return fit_and_score(est, ds, dof, dedup)
+    directory = Path(directory)
+    if not resume and directory.exists():
+        shutil.rmtree(directory)
+    models[0].set_params(checkpoint=str(directory))
+    row = fit_and_score(est, ds, dof, dedup)
+    stats = models[0].checkpoint_stats_
+    replayed = sum(s["replayed"] for s in stats)
+    replayed_seconds = sum(s["replayed_seconds"] for s in stats)
+    row.update(resumed=replayed > 0, session_fit_time=row["fit_time"],
+               replayed_evaluations=replayed, replayed_seconds=replayed_seconds)
+    row["fit_time"] += replayed_seconds
+    return row
+
+
+def remove_checkpoint(directory: Path) -> None:
+    """Delete a finished fit's checkpoint directory (a FITC m = 2000 log holds ~220 MB)."""
+    import shutil
+
+    shutil.rmtree(directory, ignore_errors=True)
+
+
 class ResultWriter:
     """Appends rows to ``<out>/<name>.csv`` as they come (a partial run is still usable)
     and writes ``<out>/<name>.json`` with the machine info and all rows at the end."""

@@ -19,7 +19,13 @@ finishes, so an interrupted run loses at most the fit in progress), ``<out>/fig2
 (machine, code version, configuration and rows) and ``<out>/fig2.png`` (panels a: NMSE
 vs m, b: time vs m, c: time vs NMSE). ``--resume`` skips every (method, m, seed) that
 already has an ``ok`` row and retries those that failed; it refuses to add to a CSV
-written with a different configuration.
+written with a different configuration. Each fit logs its NLL + gradient evaluations in
+``<out>/checkpoints/<method>_m<m>_seed<seed>/`` (:mod:`greedygp.checkpoint`), removed
+once its row is written, so with ``--resume`` the fit in progress when a run was
+interrupted continues from its last logged evaluation and writes the row an
+uninterrupted fit writes (``fit_time``: this session's seconds plus those of the
+replayed evaluations; ``fig2.json`` adds ``resumed``, ``session_fit_time``,
+``replayed_evaluations``, ``replayed_seconds``).
 """
 
 from __future__ import annotations
@@ -36,12 +42,13 @@ import numpy as np  # noqa: E402
 from _paper_common import (  # noqa: E402
     RANDOM_METHODS,
     ResultWriter,
-    fit_and_score,
+    checkpointed_fit_and_score,
     group_stats,
     machine_info,
     make_estimator,
     print_machine,
     read_csv,
+    remove_checkpoint,
 )
 from tqdm import tqdm  # noqa: E402
 
@@ -217,12 +224,16 @@ def main(argv=None) -> Path:
     for method, m, seed in bar:
         bar.set_postfix_str(f"{method} m={m} seed={seed}")
         row = {"method": method, "m": m, "seed": seed}
+        checkpoint = out / "checkpoints" / f"{method}_m{m}_seed{seed}"
         try:
-            row.update(fit_and_score(make_estimator(method, m, seed, cfg), ds, a.dof, dedup),
+            row.update(checkpointed_fit_and_score(make_estimator(method, m, seed, cfg), ds,
+                                                  a.dof, dedup, checkpoint, a.resume),
                        status="ok")
         except Exception as exc:  # publish failures as rows, keep going
             row.update(status=f"error: {type(exc).__name__}: {exc}"[:200])
         w.add(row)
+        if row["status"] == "ok":
+            remove_checkpoint(checkpoint)
         tqdm.write(f"{method:11s} m={m:5d} seed={seed}: " + (
             f"NMSE {row['nmse']:.4f} (dedup {row['nmse_dedup']:.4f}), {row['fit_time']:.1f} s"
             if row["status"] == "ok" else row["status"]))

@@ -27,6 +27,14 @@ idle machine, so whether all 14 outputs fit in an hour there is not measured.
 
 Writes ``<out>/fig3.csv`` (rows appended as they finish; ``--resume`` skips done
 rows), ``<out>/fig3.json`` and ``<out>/fig3.png``.
+
+The greedygp fits (dtc-*, fitc, exact-dtc-hyp) log their NLL + gradient evaluations
+in ``<out>/checkpoints/<data set>_dof<DoF>_<method>_m<m>/`` (:mod:`greedygp.checkpoint`),
+removed once the row is written: with ``--resume`` a fit interrupted in the middle
+(a session's end, a kill) continues from its last logged evaluation and writes the row
+an uninterrupted fit writes; its ``fit_time`` is this session's seconds plus those the
+replayed evaluations took before, and ``fig3.json`` says ``resumed``,
+``session_fit_time``, ``replayed_evaluations`` and ``replayed_seconds``.
 """
 
 from __future__ import annotations
@@ -41,11 +49,12 @@ import numpy as np  # noqa: E402
 from _paper_common import (  # noqa: E402
     SUBSET_HYPERPARAMETER_METHODS,
     ResultWriter,
-    fit_and_score,
+    checkpointed_fit_and_score,
     machine_info,
     make_estimator,
     print_machine,
     read_csv,
+    remove_checkpoint,
 )
 from tqdm import tqdm  # noqa: E402
 
@@ -240,6 +249,7 @@ def main(argv=None) -> Path:
         ds, dedup = cache[dname]
         bar.set_postfix_str(f"{dname} DoF {dof + 1} {method}")
         row = {"dataset": ds.name, "dof": dof, "method": method, "m": m, "seed": a.seed}
+        checkpoint = out / "checkpoints" / f"{ds.name}_dof{dof}_{method}_m{m}"
         try:
             hyp_time = 0.0
             mcfg = dict(cfg, hyp=None)
@@ -247,12 +257,15 @@ def main(argv=None) -> Path:
                                                            and ds.X_hyper is not None):
                 mcfg["hyp"], hyp_time = shared_hyperparameters(ds, dof, hyp_cache,
                                                                a.exact_subset, a.seed)
-            row.update(fit_and_score(make_estimator(method, m, a.seed, mcfg), ds, dof, dedup),
+            row.update(checkpointed_fit_and_score(make_estimator(method, m, a.seed, mcfg), ds,
+                                                  dof, dedup, checkpoint, a.resume),
                        status="ok")
             row["fit_time"] += hyp_time  # the shared hyperparameter fit is part of learning
         except Exception as exc:  # publish failures as rows, keep going
             row.update(status=f"error: {type(exc).__name__}: {exc}"[:200])
         w.add(row)
+        if row["status"] == "ok":
+            remove_checkpoint(checkpoint)
         tqdm.write(f"{ds.name} DoF {dof + 1} {method:10s}: " + (
             f"NMSE {row['nmse']:.4f} (dedup {row['nmse_dedup']:.4f}), {row['fit_time']:.1f} s"
             if row["status"] == "ok" else row["status"]))

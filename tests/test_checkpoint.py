@@ -347,3 +347,49 @@ def test_two_jobs_with_checkpoint_equal_one_job(tmp_path, estimator):
         s["evaluated"] for s in two.checkpoint_stats_
     ]
     assert np.array_equal(one.predict(X), again.predict(X))
+
+
+class Killed(BaseException):
+    """A kill: not an ``Exception``, so the benchmarks do not record it as a failed row."""
+
+
+@pytest.mark.data
+@pytest.mark.parametrize("method", ["dtc-me", "fitc"])
+def test_paper_fig3_tiny_interrupted_and_resumed_writes_the_same_row(
+    tmp_path, monkeypatch, method
+):
+    from test_experiments import _load, _rows
+
+    from greedygp.datasets import DATA_ENV, data_root
+
+    if not (data_root() / "Sarcos_data.mat").is_file():
+        pytest.skip(f"IAS SARCOS data not found in {data_root()} (set ${DATA_ENV})")
+    fig3 = _load("paper_fig3")
+    args = ["--tiny", "--methods", method]
+    whole = _rows(fig3.main([*args, "--out", str(tmp_path / "whole")]) / "fig3.csv")
+
+    original = FileEvaluationLog.append
+
+    def append(self, digest, evaluation):
+        original(self, digest, evaluation)
+        if self.evaluated >= 3:
+            raise Killed
+
+    monkeypatch.setattr(FileEvaluationLog, "append", append)
+    with pytest.raises(Killed):
+        fig3.main([*args, "--out", str(tmp_path / "cut")])
+    checkpoints = tmp_path / "cut" / "checkpoints"
+    assert len(list(checkpoints.iterdir())) == 1  # the interrupted fit's log is kept
+    monkeypatch.setattr(FileEvaluationLog, "append", original)
+    out = fig3.main([*args, "--resume", "--out", str(tmp_path / "cut")])
+    resumed = _rows(out / "fig3.csv")
+    columns = ["dataset", "dof", "method", "m", "seed", "nmse", "nmse_dedup", "status"]
+    assert [{c: r[c] for c in columns} for r in resumed] == [
+        {c: r[c] for c in columns} for r in whole
+    ]
+    record = json.loads((out / "fig3.json").read_text())["rows"][0]
+    assert record["resumed"] is True and record["replayed_evaluations"] == 3
+    assert record["fit_time"] == pytest.approx(
+        record["session_fit_time"] + record["replayed_seconds"]
+    )
+    assert not any(checkpoints.iterdir())  # removed once the row was written
