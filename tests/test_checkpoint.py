@@ -393,3 +393,41 @@ def test_paper_fig3_tiny_interrupted_and_resumed_writes_the_same_row(
         record["session_fit_time"] + record["replayed_seconds"]
     )
     assert not any(checkpoints.iterdir())  # removed once the row was written
+
+
+def test_pr2_joint_in_progress_resumes_from_its_log(tmp_path, monkeypatch):
+    from examples.pr2.arm import ARM_JOINTS
+    from examples.pr2.learn import fit_inverse_dynamics
+
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(300, 21))
+    tau = np.sin(X[:, :7]) + 0.05 * rng.normal(size=(300, 7))
+    kwargs = dict(n_active=12, n_em_iter=2, progress=False, blas_threads=1)
+    whole = fit_inverse_dynamics(X, tau, **kwargs)
+
+    original = FileEvaluationLog.append
+
+    def append(self, digest, evaluation):  # a kill during the second joint's fit
+        original(self, digest, evaluation)
+        if ARM_JOINTS[1] in self.path.parent.name and self.evaluated >= 4:
+            raise Killed
+
+    monkeypatch.setattr(FileEvaluationLog, "append", append)
+    with pytest.raises(Killed):
+        fit_inverse_dynamics(X, tau, checkpoint_dir=tmp_path, **kwargs)
+    assert (tmp_path / f"{ARM_JOINTS[0]}.ggp").is_file()
+    assert (tmp_path / f"{ARM_JOINTS[1]}.evaluations" / "output_0.log").is_file()
+    monkeypatch.setattr(FileEvaluationLog, "append", original)
+    replayed = []
+    count = FileEvaluationLog.next
+
+    def next_counted(self, digest):
+        got = count(self, digest)
+        replayed.append(got is not None)
+        return got
+
+    monkeypatch.setattr(FileEvaluationLog, "next", next_counted)
+    resumed = fit_inverse_dynamics(X, tau, checkpoint_dir=tmp_path, **kwargs)
+    assert sum(replayed) == 4
+    assert np.array_equal(resumed.model.predict(X[:50]), whole.model.predict(X[:50]))
+    assert not list(tmp_path.glob("*.evaluations"))  # removed with each joint's file

@@ -10,6 +10,7 @@ the C predictor :mod:`greedygp.realtime` when it is built, else by
 
 from __future__ import annotations
 
+import shutil
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -157,8 +158,30 @@ def _fit_joint(X: np.ndarray, y: np.ndarray, params: dict, joint: str, bar, per_
     model = greedygp.SparseGPRegressor(**params, callback=callback, **estimator_options)
     model.fit(X, y)
     bar.update(per_joint - done["n"])
-    model.callback = None
+    model.callback = model.checkpoint = None
     return model
+
+
+def _fit_joint_resumably(X: np.ndarray, y: np.ndarray, params: dict, joint: str, bar,
+                         per_joint: int, log_dir: Path | None, **estimator_options):
+    """:func:`_fit_joint` with its M-step evaluations logged in ``log_dir``.
+
+    A joint interrupted earlier continues from its evaluation log (and equals the
+    uninterrupted fit); a log written for other data or options, or a damaged one,
+    is removed and the joint fitted afresh.
+    """
+    from greedygp.checkpoint import CheckpointError
+
+    if log_dir is None:
+        return _fit_joint(X, y, params, joint, bar, per_joint, **estimator_options)
+    try:
+        return _fit_joint(X, y, params, joint, bar, per_joint, checkpoint=log_dir,
+                          **estimator_options)
+    except CheckpointError as exc:
+        print(f"[learn] {joint}: evaluation log not reused ({exc})")
+        shutil.rmtree(log_dir, ignore_errors=True)
+        return _fit_joint(X, y, params, joint, bar, per_joint, checkpoint=log_dir,
+                          **estimator_options)
 
 
 def fit_inverse_dynamics(
@@ -185,7 +208,10 @@ def fit_inverse_dynamics(
     loads. With ``checkpoint_dir`` each joint's model is saved as soon as it is
     fitted, and a joint whose file is already there, fitted on as many rows with the
     same options (and the default initial length scales), is loaded instead of
-    refitted, so an interrupted run loses at most one joint.
+    refitted; the joint in progress logs its M-step evaluations in
+    ``<joint name>.evaluations/`` (:mod:`greedygp.checkpoint`, removed once the joint's
+    file is written), so an interrupted run continues that joint from its last logged
+    evaluation and loses only the selections and rebuilds re-run to reach it.
 
     Parameters
     ----------
@@ -211,7 +237,8 @@ def fit_inverse_dynamics(
         (``None``: greedygp's default, half the variance). The torques are then
         divided by their standard deviations first (``FitReport.y_scale``).
     checkpoint_dir : path, optional
-        Folder for the per-joint model files ``<joint name>.ggp``.
+        Folder for the per-joint model files ``<joint name>.ggp`` and the evaluation
+        log of the joint in progress.
     blas_threads : int, optional
         Passed to the estimator (``None``: the BLAS default).
     prior_mean : callable, optional
@@ -252,11 +279,14 @@ def fit_inverse_dynamics(
         if model is not None:
             bar.update(per_joint)
         else:
-            model = _fit_joint(X, tau[:, j], params, joint, bar, per_joint,
-                               lengthscale=lengthscale, blas_threads=blas_threads,
-                               prior_mean=joint_prior)
+            log_dir = None if folder is None else folder / f"{joint}.evaluations"
+            model = _fit_joint_resumably(X, tau[:, j], params, joint, bar, per_joint, log_dir,
+                                         lengthscale=lengthscale, blas_threads=blas_threads,
+                                         prior_mean=joint_prior)
             if path is not None:
                 model.save(path)
+            if log_dir is not None:
+                shutil.rmtree(log_dir, ignore_errors=True)
         models.append(model)
     bar.close()
     model = greedygp.stack_outputs(models)

@@ -17,6 +17,14 @@ measured torques and against the true inverse dynamics, beside the nominal
 rigid-body model; tracking of circle / figure-eight / star at 100 Hz and 1 kHz
 with the learned controllers and three references; pushes at the tool; CSV and
 PNG outputs.
+
+An interrupted run resumes when the same command is run again: each joint's model
+is saved in ``OUT/joints*/`` as soon as it is fitted and read back, and the joint in
+progress continues from its evaluation log
+(:func:`examples.pr2.learn.fit_inverse_dynamics`, :mod:`greedygp.checkpoint`). With
+``--blas-threads`` set, the resumed joint equals an uninterrupted fit bit for bit;
+with the default, a different thread count after the restart can round differently,
+and the joint then evaluates for real from the first evaluation that differs.
 """
 
 from __future__ import annotations

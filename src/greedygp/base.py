@@ -738,7 +738,8 @@ class GPPredictorMixin:
         params = {
             k: v
             for k, v in self.get_params().items()
-            if isinstance(v, (int, float, str, bool, type(None)))
+            # a checkpoint directory belongs to the fit that wrote it, not to the model
+            if isinstance(v, (int, float, str, bool, type(None))) and k != "checkpoint"
         }
         return {
             "library": "greedygp",
