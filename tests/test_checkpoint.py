@@ -16,7 +16,7 @@ import pytest
 
 from greedygp import FITCRegressor, SparseGPRegressor
 from greedygp._optimize import Evaluation, MemoryEvaluationLog, argument_digest
-from greedygp.checkpoint import CheckpointError, FileEvaluationLog
+from greedygp.checkpoint import CheckpointBusyError, CheckpointError, FileEvaluationLog
 from greedygp.criteria import Selector
 from greedygp.em import fit_dtc
 from greedygp.kernels import Hyperparameters
@@ -293,6 +293,16 @@ def test_log_for_another_fit_is_refused(tmp_path):
     (tmp_path / "b.log").write_bytes(b"something else entirely")
     with pytest.raises(CheckpointError, match="not a greedygp evaluation log"):
         FileEvaluationLog(tmp_path / "b.log", fingerprint())
+
+
+def test_a_log_open_in_another_fit_is_refused(tmp_path):
+    path = tmp_path / "a.log"
+    write_log(path)
+    with FileEvaluationLog(path, fingerprint()):
+        with pytest.raises(CheckpointBusyError, match="open in another fit"):
+            FileEvaluationLog(path, fingerprint())
+    with FileEvaluationLog(path, fingerprint()) as log:  # free again once closed
+        assert len(log) == 3
 
 
 def test_estimator_refuses_other_data_and_parameters(tmp_path):

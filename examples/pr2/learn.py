@@ -166,22 +166,29 @@ def _fit_joint_resumably(X: np.ndarray, y: np.ndarray, params: dict, joint: str,
                          per_joint: int, log_dir: Path | None, **estimator_options):
     """:func:`_fit_joint` with its M-step evaluations logged in ``log_dir``.
 
+    Returns the model and whether ``log_dir`` holds its log (to remove once the
+    model is saved).
+
     A joint interrupted earlier continues from its evaluation log (and equals the
     uninterrupted fit); a log written for other data or options, or a damaged one,
-    is removed and the joint fitted afresh.
+    is removed and the joint fitted afresh; a log another process is writing (the
+    same joint fitted twice at once) is left alone and this fit keeps none.
     """
-    from greedygp.checkpoint import CheckpointError
+    from greedygp.checkpoint import CheckpointBusyError, CheckpointError
 
     if log_dir is None:
-        return _fit_joint(X, y, params, joint, bar, per_joint, **estimator_options)
+        return _fit_joint(X, y, params, joint, bar, per_joint, **estimator_options), False
     try:
         return _fit_joint(X, y, params, joint, bar, per_joint, checkpoint=log_dir,
-                          **estimator_options)
+                          **estimator_options), True
+    except CheckpointBusyError as exc:
+        print(f"[learn] {joint}: {exc}; fitting without an evaluation log")
+        return _fit_joint(X, y, params, joint, bar, per_joint, **estimator_options), False
     except CheckpointError as exc:
         print(f"[learn] {joint}: evaluation log not reused ({exc})")
         shutil.rmtree(log_dir, ignore_errors=True)
         return _fit_joint(X, y, params, joint, bar, per_joint, checkpoint=log_dir,
-                          **estimator_options)
+                          **estimator_options), True
 
 
 def fit_inverse_dynamics(
@@ -280,12 +287,12 @@ def fit_inverse_dynamics(
             bar.update(per_joint)
         else:
             log_dir = None if folder is None else folder / f"{joint}.evaluations"
-            model = _fit_joint_resumably(X, tau[:, j], params, joint, bar, per_joint, log_dir,
-                                         lengthscale=lengthscale, blas_threads=blas_threads,
-                                         prior_mean=joint_prior)
+            model, logged = _fit_joint_resumably(
+                X, tau[:, j], params, joint, bar, per_joint, log_dir, lengthscale=lengthscale,
+                blas_threads=blas_threads, prior_mean=joint_prior)
             if path is not None:
                 model.save(path)
-            if log_dir is not None:
+            if logged and log_dir is not None:
                 shutil.rmtree(log_dir, ignore_errors=True)
         models.append(model)
     bar.close()

@@ -40,7 +40,9 @@ Crash safety: a record cut short by a kill (fewer bytes than its header
 announces, or a tail of zero bytes) is dropped when the log is opened, and the
 file is truncated to the last whole record; a record whose checksum fails, or
 whose index is out of sequence, is corruption and raises a
-:class:`CheckpointError` (never misread). A record whose digest differs from
+:class:`CheckpointError` (never misread). A log is locked (``flock``) while a fit
+has it open: a second fit on the same directory at the same time gets a
+:class:`CheckpointBusyError` instead of writing into it. A record whose digest differs from
 the argument being evaluated means the fit took another path (different
 threads can round differently): that record and all after it are dropped and
 the fit evaluates for real from there.
@@ -59,10 +61,15 @@ from typing import Any
 
 import numpy as np
 
+try:
+    import fcntl
+except ImportError:  # not POSIX: logs are not locked against a second process
+    fcntl = None  # type: ignore[assignment]
+
 from ._optimize import Evaluation
 from ._version import __version__
 
-__all__ = ["CheckpointError", "FileEvaluationLog", "FitCheckpoint"]
+__all__ = ["CheckpointBusyError", "CheckpointError", "FileEvaluationLog", "FitCheckpoint"]
 
 FORMAT_VERSION = 1
 _HEADER_MAGIC = b"GGPELOG1"
@@ -80,6 +87,10 @@ UNFINGERPRINTED_PARAMS = frozenset(
 
 class CheckpointError(ValueError):
     """A checkpoint written for another fit, or a corrupted one."""
+
+
+class CheckpointBusyError(CheckpointError):
+    """An evaluation log that another fit (another process) has open."""
 
 
 def _canonical(value: Any) -> Any:
@@ -180,7 +191,7 @@ class FitCheckpoint:
                 )
         else:
             seed = int(draw_seed(random_state))
-            tmp = path.with_suffix(".json.tmp")
+            tmp = path.with_suffix(f".json.{os.getpid()}.tmp")
             tmp.write_text(json.dumps({**fingerprint, "seed": seed}, indent=1, sort_keys=True))
             os.replace(tmp, path)
         self.seed = int(seed)
@@ -235,6 +246,14 @@ class FileEvaluationLog:
         exists = self.path.is_file() and self.path.stat().st_size > 0
         self._file = open(self.path, "r+b" if exists else "w+b")  # noqa: SIM115 (kept open)
         try:
+            if fcntl is not None:
+                try:
+                    fcntl.flock(self._file.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+                except BlockingIOError:
+                    raise CheckpointBusyError(
+                        f"{self.path} is open in another fit; wait for it to finish or use "
+                        "another checkpoint directory"
+                    ) from None
             start = self._read_header(header_json) if exists else None
             if start is None:  # new, or a header cut short by a kill
                 self._file.seek(0)
