@@ -14,8 +14,8 @@ Selection and rebuilds are re-run.
 This module is the only one that touches files for it, and only the estimator
 layer creates its objects.
 
-Directory layout
-----------------
+The directory holds:
+
 ``fit.json``
     The fingerprint of the fit: library version, estimator class, its
     parameters (all but ``checkpoint``, ``callback``, ``verbose``, ``n_jobs``,
