@@ -15,7 +15,12 @@ import numpy as np
 import pytest
 
 from greedygp import FITCRegressor, SparseGPRegressor
-from greedygp._optimize import Evaluation, MemoryEvaluationLog, argument_digest
+from greedygp._optimize import (
+    Evaluation,
+    MemoryEvaluationLog,
+    argument_digest,
+    logged_evaluation,
+)
 from greedygp.checkpoint import CheckpointBusyError, CheckpointError, FileEvaluationLog
 from greedygp.criteria import Selector
 from greedygp.em import fit_dtc
@@ -75,16 +80,19 @@ def resume_after(estimator_factory, X, y, directory, k, interrupt_after):
 
 
 @pytest.mark.parametrize(
-    "batch_size, criterion, k",
-    [(1, "me", 4), (1, "me", 13), (8, "random", 7), (8, "me", 1)],
+    "batch_size, criterion, k, schedule",
+    [(1, "me", 4, "incremental"), (1, "me", 13, "incremental"), (8, "random", 7, "incremental"),
+     (8, "me", 1, "incremental"), (1, "random", 6, "restart")],
 )
-def test_interrupted_dtc_fit_resumes_bitwise(tmp_path, interrupt_after, batch_size, criterion, k):
+def test_interrupted_dtc_fit_resumes_bitwise(
+    tmp_path, interrupt_after, batch_size, criterion, k, schedule
+):
     X, y = problem()
 
     def make(**extra):
         return SparseGPRegressor(
             n_active=30, n_em_iter=3, batch_size=batch_size, criterion=criterion,
-            random_state=0, blas_threads=1, **extra,
+            em_schedule=schedule, random_state=0, blas_threads=1, **extra,
         )
 
     plain = make().fit(X, y)
@@ -151,6 +159,35 @@ def test_dtc_engine_resumes_from_an_in_memory_log():
     assert np.array_equal(resumed.state.active_set, whole.state.active_set)
     assert resumed.nll_trace == whole.nll_trace
     assert log.replayed == 5 and log.evaluated - evaluated_before == len(log.records) - 5
+
+
+def test_a_failed_evaluation_is_replayed_as_a_failure():
+    """A LinAlgError is logged as such and raised again on replay, without recomputing."""
+    calls = []
+
+    def compute_fails():
+        calls.append(1)
+        raise np.linalg.LinAlgError("not positive definite")
+
+    def compute_ok():
+        calls.append(1)
+        return Evaluation(2.0, np.ones(3))
+
+    log = MemoryEvaluationLog()
+    digests = [argument_digest(np.full(3, float(i)), b"ctx") for i in range(2)]
+    with pytest.raises(np.linalg.LinAlgError):
+        logged_evaluation(log, digests[0], compute_fails)
+    assert logged_evaluation(log, digests[1], compute_ok).value == 2.0
+    log.rewind()
+    with pytest.raises(np.linalg.LinAlgError):
+        logged_evaluation(log, digests[0], compute_fails)
+    again = logged_evaluation(log, digests[1], compute_ok)
+    assert calls == [1, 1] and log.replayed == 2
+    assert again.value == 2.0 and np.array_equal(again.gradient, np.ones(3))
+    again.gradient[:] = 5.0  # the caller's copy: the log keeps its own
+    assert np.array_equal(log.records[1][1].gradient, np.ones(3))
+    # the context is part of the key
+    assert argument_digest(np.zeros(3), b"a") != argument_digest(np.zeros(3), b"b")
 
 
 def fitc_problem():
