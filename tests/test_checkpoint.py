@@ -478,3 +478,43 @@ def test_pr2_joint_in_progress_resumes_from_its_log(tmp_path, monkeypatch):
     assert sum(replayed) == 4
     assert np.array_equal(resumed.model.predict(X[:50]), whole.model.predict(X[:50]))
     assert not list(tmp_path.glob("*.evaluations"))  # removed with each joint's file
+
+
+KILLED_FIT = """
+import os, signal, sys
+import numpy as np
+from greedygp import FITCRegressor
+rng = np.random.default_rng(0)
+X = rng.uniform(-3, 3, (300, 1))
+y = np.sin(X[:, 0]) + 0.01 * rng.standard_normal(300)
+
+def kill_after(progress):  # SIGKILL in the middle of the fit, after its 7th evaluation
+    if progress.stage == "optimize" and progress.em_iteration == 7:
+        os.kill(os.getpid(), signal.SIGKILL)
+
+FITCRegressor(n_active=12, n_steps=30, lengthscale=0.2, random_state=None, blas_threads=1,
+              checkpoint=sys.argv[1], callback=kill_after).fit(X, y)
+"""
+
+
+def test_a_killed_process_resumes_in_another(tmp_path):
+    """A real SIGKILL of the fitting process; the resumed fit runs in this process."""
+    import signal
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-c", KILLED_FIT, str(tmp_path)], timeout=120,
+                          env={"OPENBLAS_NUM_THREADS": "1", "PATH": ""})
+    assert done.returncode == -signal.SIGKILL
+    X, y = fitc_problem()
+    kwargs = dict(n_active=12, n_steps=30, lengthscale=0.2, blas_threads=1)
+    resumed = FITCRegressor(checkpoint=tmp_path, **kwargs).fit(X, y)
+    stats = resumed.checkpoint_stats_[0]
+    assert stats["replayed"] == 7 and stats["dropped"] == 0
+    # the seed the killed process drew (random_state=None) was kept and reused
+    (tmp_path / "whole").mkdir()
+    (tmp_path / "whole" / "fit.json").write_bytes((tmp_path / "fit.json").read_bytes())
+    whole = FITCRegressor(checkpoint=tmp_path / "whole", **kwargs).fit(X, y)
+    assert whole.checkpoint_stats_[0]["replayed"] == 0
+    assert resumed.nll_trace_ == whole.nll_trace_
+    assert np.array_equal(resumed.predict(X, return_std=True), whole.predict(X, return_std=True))
