@@ -364,6 +364,8 @@ def test_bad_checkpoint_arguments(tmp_path):
         SparseGPRegressor(checkpoint=3).fit(X, y)
     with pytest.raises(ValueError, match="multi_output='shared'"):
         SparseGPRegressor(multi_output="shared", checkpoint=tmp_path).fit(X, y)
+    with pytest.raises(CheckpointError, match="parameter lengthscale=<object object at"):
+        SparseGPRegressor(n_active=5, lengthscale=object(), checkpoint=tmp_path).fit(X, y)
     afile = tmp_path / "file"
     afile.write_text("x")
     with pytest.raises(CheckpointError, match="is not a directory"):

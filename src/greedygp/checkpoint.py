@@ -93,8 +93,8 @@ class CheckpointBusyError(CheckpointError):
     """An evaluation log that another fit (another process) has open."""
 
 
-def _canonical(value: Any) -> Any:
-    """A JSON-comparable form of one estimator parameter."""
+def _canonical(name: str, value: Any) -> Any:
+    """A JSON-comparable form of the estimator parameter ``name``."""
     if value is None or isinstance(value, (bool, str)):
         return value
     if isinstance(value, Integral):
@@ -106,7 +106,13 @@ def _canonical(value: Any) -> Any:
         if array.dtype.kind in "fc":
             return [float.hex(float(x)) for x in array.ravel()] + [list(array.shape)]
         return array.tolist()
-    return repr(value)
+    text = repr(value)
+    if " at 0x" in text:  # an object's address: the next process could not recognise it
+        raise CheckpointError(
+            f"parameter {name}={text} has no representation that a resumed fit could "
+            "compare; pass a plain value or fit without checkpoint"
+        )
+    return text
 
 
 def _array_digest(a: np.ndarray) -> str:
@@ -158,7 +164,7 @@ class FitCheckpoint:
             raise CheckpointError(f"checkpoint {str(self.directory)!r} is not a directory")
         self.directory.mkdir(parents=True, exist_ok=True)
         params = {
-            name: _canonical(value)
+            name: _canonical(name, value)
             for name, value in sorted(estimator.get_params(deep=False).items())
             if name not in UNFINGERPRINTED_PARAMS and name != "random_state"
         }
