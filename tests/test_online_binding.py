@@ -149,7 +149,7 @@ def test_rejects_bad_files_and_arguments(tmp_path):
     with pytest.raises(RealtimeError, match="Cholesky factors") as info:
         RealtimeOnlineModel.load(tmp_path / "mean_only.ggp")
     assert info.value.name == "GGRT_E_NO_VARIANCE"
-    with pytest.raises(RealtimeError, match="cannot read"):
+    with pytest.raises(RealtimeError, match="missing.ggp: cannot open the model file"):
         RealtimeOnlineModel.load(tmp_path / "missing.ggp")
     with pytest.raises(ValueError, match="forgetting"):
         RealtimeOnlineModel.from_model(model, forgetting=1.5)

@@ -42,9 +42,10 @@ int ggrt_internal_read_layout(const void *data, size_t size, ggrt_layout *layout
  * Read a model file as ggrt_load_file() does (regular files only, the header checked
  * before the rest is read, GGRT_MAX_FILE_SIZE), into *data (malloc'ed, the caller
  * frees it) of *size bytes. The body is not validated: pass it to
- * ggrt_internal_read_layout(). Status and message as ggrt_load_file().
+ * ggrt_internal_read_layout(). Status and message as ggrt_load_file(). version: the
+ * format version the caller reads (GGRT_E_VERSION for another), or 0 for any.
  */
-int ggrt_internal_read_file(const char *path, unsigned char **data, size_t *size, char *err,
-                            size_t err_len);
+int ggrt_internal_read_file(const char *path, uint32_t version, unsigned char **data,
+                            size_t *size, char *err, size_t err_len);
 
 #endif /* GGRT_LAYOUT_H */

@@ -594,8 +594,9 @@ static void file_close(model_file *mf) {
 #endif
 
 /* Read the whole file into *data (malloc'ed) after the header checks above. */
-static int read_file_checked(model_file *mf, const char *path, unsigned char **data,
-                             size_t *size, errsink *e) {
+/* version: the format version the caller reads; 0 leaves the check to the caller's parser. */
+static int read_file_checked(model_file *mf, const char *path, uint32_t version,
+                             unsigned char **data, size_t *size, errsink *e) {
     uint64_t file_size = 0;
     int rc = file_open(mf, path, &file_size, e);
     if (rc != GGRT_OK) return rc;
@@ -611,10 +612,10 @@ static int read_file_checked(model_file *mf, const char *path, unsigned char **d
     }
     if (memcmp(head, "GREEDYGP", 8) != 0)
         return fail(e, GGRT_E_NOT_MODEL, "not a greedygp model file (bad magic)");
-    if (rd32(head + 8) != GGRT_FORMAT_VERSION)
+    if (version != 0 && rd32(head + 8) != version)
         return fail(e, GGRT_E_VERSION,
-                    "unsupported format version %u (this library reads version %d)",
-                    (unsigned)rd32(head + 8), GGRT_FORMAT_VERSION);
+                    "unsupported format version %u (this library reads version %u)",
+                    (unsigned)rd32(head + 8), (unsigned)version);
     const uint64_t total = rd64(head + 16);
     if (total != file_size)
         return fail(e, GGRT_E_SIZE,
@@ -649,7 +650,7 @@ static int load_file_checked(model_file *mf, const char *path, unsigned flags, g
                              errsink *e) {
     unsigned char *buf = NULL;
     size_t size = 0;
-    int rc = read_file_checked(mf, path, &buf, &size, e);
+    int rc = read_file_checked(mf, path, GGRT_FORMAT_VERSION, &buf, &size, e);
     if (rc != GGRT_OK) return rc;
     rc = load_named(buf, size, flags, out, e);
     free(buf);
@@ -685,8 +686,8 @@ int ggrt_internal_read_layout(const void *data, size_t size, ggrt_layout *layout
                  layout);
 }
 
-int ggrt_internal_read_file(const char *path, unsigned char **data, size_t *size, char *err,
-                            size_t err_len) {
+int ggrt_internal_read_file(const char *path, uint32_t version, unsigned char **data,
+                            size_t *size, char *err, size_t err_len) {
     errsink e = {err, err_len, path ? path : "model"};
     if (err && err_len) err[0] = '\0';
     if (!path || !data || !size) return fail(&e, GGRT_E_ARGUMENT, "NULL argument");
@@ -697,7 +698,7 @@ int ggrt_internal_read_file(const char *path, unsigned char **data, size_t *size
 #else
     model_file mf = {-1};
 #endif
-    int rc = read_file_checked(&mf, path, data, size, &e);
+    int rc = read_file_checked(&mf, path, version, data, size, &e);
     file_close(&mf);
     return rc;
 }

@@ -803,7 +803,7 @@ int ggrt_online_load_file(const char *path, double forgetting, size_t n_readers,
     if (!path || !out) return fail(GGRT_E_ARGUMENT, err, err_len, "NULL argument");
     unsigned char *buf = NULL;
     size_t len = 0;
-    int st = ggrt_internal_read_file(path, &buf, &len, err, err_len);
+    int st = ggrt_internal_read_file(path, GGRT_FORMAT_VERSION, &buf, &len, err, err_len);
     if (st != GGRT_OK) return st;
     st = ggrt_online_load_memory(buf, len, forgetting, n_readers, out, err, err_len);
     free(buf);

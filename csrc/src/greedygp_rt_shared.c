@@ -20,6 +20,7 @@
 #include <string.h>
 
 #include "ggrt_crc32.h"
+#include "ggrt_layout.h"
 #include "ggrt_pool_internal.h"
 
 #if defined(_OPENMP) || defined(GGRT_HAVE_OMP_SIMD)
@@ -252,34 +253,19 @@ int ggrt_shared_load_file(const char *path, unsigned flags, ggrt_shared_model **
     if (!out) return GGRT_E_ARGUMENT;
     *out = NULL;
     if (!path) return GGRT_E_ARGUMENT;
-    FILE *f = fopen(path, "rb");
-    if (!f) {
-        set_error(err, err_len, "cannot open %s", path);
-        return GGRT_E_IO;
-    }
+    /* as ggrt_load_file: regular files only (a FIFO never blocks the caller), the header
+     * checked before the body is read; the messages start with the path */
     unsigned char *buf = NULL;
-    long size = -1;
-    if (fseek(f, 0, SEEK_END) == 0) size = ftell(f);
-    if (size < 0 || (unsigned long long)size > GGRT_MAX_FILE_SIZE || fseek(f, 0, SEEK_SET) != 0) {
-        fclose(f);
-        set_error(err, err_len, "cannot size %s (or larger than GGRT_MAX_FILE_SIZE)", path);
-        return size < 0 ? GGRT_E_IO : GGRT_E_SIZE;
-    }
-    buf = malloc(size ? (size_t)size : 1u);
-    if (!buf) {
-        fclose(f);
-        set_error(err, err_len, "%s", "out of memory");
-        return GGRT_E_NOMEM;
-    }
-    size_t got = fread(buf, 1, (size_t)size, f);
-    fclose(f);
-    if (got != (size_t)size) {
-        free(buf);
-        set_error(err, err_len, "cannot read %s", path);
-        return GGRT_E_IO;
-    }
-    int status = ggrt_shared_load_memory(buf, (size_t)size, flags, out, err, err_len);
+    size_t size = 0;
+    int status = ggrt_internal_read_file(path, 0, &buf, &size, err, err_len);
+    if (status != GGRT_OK) return status;
+    status = ggrt_shared_load_memory(buf, size, flags, out, err, err_len);
     free(buf);
+    if (status != GGRT_OK && err && err_len) {
+        char message[256];
+        snprintf(message, sizeof message, "%s", err);
+        snprintf(err, err_len, "%s: %s", path, message);
+    }
     return status;
 }
 

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import ctypes
 import importlib.machinery
+import operator
 import os
 from pathlib import Path
 from typing import Any
@@ -260,6 +261,51 @@ class _Pool:
 
     def __reduce__(self):
         raise TypeError("a C worker pool cannot be pickled")
+
+
+def real_array(values: Any, name: str) -> np.ndarray:
+    """``values`` as a float64 array, refusing what would convert to a wrong number.
+
+    NumPy would drop the imaginary part of complex values (a warning, then a silent
+    wrong prediction) and turn ``None`` into NaN; both are refused here, with strings
+    and other non-numeric objects.
+
+    Parameters
+    ----------
+    values : array-like
+    name : str
+        The argument's name, for the message.
+
+    Returns
+    -------
+    ndarray of float64, the shape of ``values``
+
+    Raises
+    ------
+    TypeError
+        ``values`` is not an array of real numbers (complex, strings, objects).
+    """
+    array = np.asarray(values)
+    if array.dtype.kind not in "biuf":
+        raise TypeError(
+            f"{name} must hold real numbers, got an array of dtype {array.dtype} "
+            f"({type(values).__name__})"
+        )
+    return array.astype(np.float64, copy=False)
+
+
+def output_index(j: Any, n_outputs: int) -> int:
+    """``j`` as an output index in ``[0, n_outputs)``: a ``TypeError`` for a float or a
+    string, a ``ValueError`` out of range (never a silent truncation of ``1.7`` to 1)."""
+    if isinstance(j, bool):
+        raise TypeError(f"the output index must be an integer, got {j!r}")
+    try:
+        index = operator.index(j)
+    except TypeError:
+        raise TypeError(f"the output index must be an integer, got {j!r}") from None
+    if not 0 <= index < n_outputs:
+        raise ValueError(f"output index {index} out of range for {n_outputs} outputs")
+    return index
 
 
 def _check_n_threads(n_threads: int) -> int:
@@ -538,9 +584,11 @@ class RealtimePredictor:
             numerically broken model (``GGRT_E_NUMERIC``; never a silent 0 variance).
         ValueError
             ``x`` has the wrong size.
+        TypeError
+            ``x`` is not real numbers (complex, strings, ``None``).
         """
         handle = self._check_open()
-        xa = np.asarray(x, dtype=np.float64)
+        xa = real_array(x, "x")
         if xa.size != self.n_features:
             raise ValueError(f"x has {xa.size} values, the model has {self.n_features} features")
         if not (xa.flags.c_contiguous and xa.ndim == 1):
@@ -592,9 +640,8 @@ class RealtimePredictor:
             When ``variance`` is True.
         """
         handle = self._check_open()
-        if not 0 <= int(j) < self.n_outputs:
-            raise ValueError(f"output index {j} out of range for {self.n_outputs} outputs")
-        xa = np.ascontiguousarray(x, dtype=np.float64).reshape(-1)
+        j = output_index(j, self.n_outputs)
+        xa = np.ascontiguousarray(real_array(x, "x")).reshape(-1)
         if xa.size != self.n_features:
             raise ValueError(f"x has {xa.size} values, the model has {self.n_features} features")
         res = np.empty(3)
@@ -634,9 +681,11 @@ class RealtimePredictor:
             from a model without factors.
         ValueError
             ``X`` has the wrong shape.
+        TypeError
+            ``X`` is not real numbers (complex, strings, ``None``).
         """
         handle = self._check_open()
-        Xa = np.ascontiguousarray(X, dtype=np.float64)
+        Xa = np.ascontiguousarray(real_array(X, "X"))
         if Xa.ndim != 2 or Xa.shape[1] != self.n_features:
             raise ValueError(
                 f"X has shape {Xa.shape}, expected (n_samples, {self.n_features})"
@@ -733,7 +782,8 @@ class SharedRealtimePredictor:
             os.fsencode(os.fspath(path)), 1 if float32 else 0, ctypes.byref(handle), err, _ERR_LEN
         )
         if rc:
-            raise RealtimeError(rc, f"{os.fspath(path)}: {err.value.decode(errors='replace')}")
+            # the library's message starts with the path
+            raise RealtimeError(rc, err.value.decode(errors="replace"))
         self._lib, self._handle = lib, handle.value
         self.n_features = int(lib.ggrt_shared_n_features(self._handle))
         self.n_outputs = int(lib.ggrt_shared_n_outputs(self._handle))
@@ -759,16 +809,32 @@ class SharedRealtimePredictor:
     def __del__(self) -> None:
         self.close()
 
+    def __enter__(self) -> SharedRealtimePredictor:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
     def __reduce__(self):
         raise TypeError("a loaded C model cannot be pickled")
 
     def predict(
         self, x: np.ndarray, variance: bool = False
     ) -> np.ndarray | tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Means [k] (and latent and noisy variances [k]) for one raw input ``x`` [d]."""
+        """Means [k] (and latent and noisy variances [k]) for one raw input ``x`` [d].
+
+        Raises
+        ------
+        ValueError
+            ``x`` has the wrong shape, or the predictor is closed.
+        TypeError
+            ``x`` is not real numbers (complex, strings, ``None``).
+        RealtimeError
+            Non-finite input (``GGRT_E_INPUT``) or variance asked of a mean-only file.
+        """
         if not self._handle:
             raise ValueError("this SharedRealtimePredictor has been closed")
-        xa = np.ascontiguousarray(x, dtype=np.float64)
+        xa = np.ascontiguousarray(real_array(x, "x"))
         if xa.shape != (self.n_features,):
             raise ValueError(f"x has shape {xa.shape}, expected ({self.n_features},)")
         mean = np.empty(self.n_outputs)

@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from greedygp.model_file import write_atomically
 from greedygp.realtime import (
     STATUS_NAMES,
     RealtimeError,
@@ -39,6 +40,7 @@ from greedygp.realtime import (
     _check_n_threads,
     _load_library,
     _make_pool,
+    real_array,
 )
 
 __all__ = ["GGRT_E_BUSY", "RealtimeOnlineModel"]
@@ -68,6 +70,10 @@ def _online_library() -> ctypes.CDLL:
         ctypes.c_char_p, _c_size_t, _c_double, _c_size_t, P(_c_void_p), ctypes.c_char_p, _c_size_t,
     ]
     lib.ggrt_online_load_memory.restype = ctypes.c_int
+    lib.ggrt_online_load_file.argtypes = [
+        ctypes.c_char_p, _c_double, _c_size_t, P(_c_void_p), ctypes.c_char_p, _c_size_t,
+    ]
+    lib.ggrt_online_load_file.restype = ctypes.c_int
     lib.ggrt_online_free.argtypes = [_c_void_p]
     lib.ggrt_online_free.restype = None
     for name in ("n_features", "n_outputs", "workspace_size", "file_size"):
@@ -229,12 +235,7 @@ class RealtimeOnlineModel:
         RealtimeUnavailableError
             The C library is not built.
         """
-        forgetting, readers = float(forgetting), int(readers)
-        if not 0.0 < forgetting <= 1.0:
-            raise ValueError(f"forgetting must be in (0, 1], got {forgetting}")
-        if not 0 <= readers <= 1000:
-            raise ValueError(f"readers must be in [0, 1000], got {readers}")
-        n_threads = _check_n_threads(n_threads)
+        forgetting, readers, n_threads = _check_load_options(forgetting, readers, n_threads)
         lib = _online_library()
         data = bytes(data)
         handle = _c_void_p()
@@ -243,7 +244,7 @@ class RealtimeOnlineModel:
             data, len(data), forgetting, readers, ctypes.byref(handle), err, _ERR_LEN
         )
         if rc != 0:
-            raise RealtimeError(rc, err.value.decode("utf-8", "replace"))
+            raise RealtimeError(rc, _load_message(rc, err))
         value = int(handle.value)  # type: ignore[arg-type]  # not NULL on success
         return cls(lib, value, forgetting, readers, n_threads, spin)
 
@@ -256,13 +257,27 @@ class RealtimeOnlineModel:
         n_threads: int = 1,
         spin: bool = False,
     ) -> RealtimeOnlineModel:
-        """Load a model file (see :meth:`from_bytes` for the parameters)."""
-        try:
-            data = Path(path).read_bytes()
-        except OSError as exc:
-            message = f"cannot read the model file {os.fspath(path)!r}: {exc}"
-            raise RealtimeError(2, message) from None
-        return cls.from_bytes(data, forgetting, readers, n_threads, spin)
+        """Load a model file (see :meth:`from_bytes` for the parameters).
+
+        The C loader reads it (``ggrt_online_load_file``): regular files only (a
+        directory or a FIFO is refused without blocking), the header checked before
+        the body is read; the messages start with the path.
+        """
+        forgetting, readers, n_threads = _check_load_options(forgetting, readers, n_threads)
+        lib = _online_library()
+        handle = _c_void_p()
+        err = ctypes.create_string_buffer(_ERR_LEN)
+        rc = lib.ggrt_online_load_file(
+            os.fsencode(os.fspath(path)), forgetting, readers, ctypes.byref(handle), err,
+            _ERR_LEN,
+        )
+        if rc != 0:
+            message, name = _load_message(rc, err), os.fspath(path)
+            if not message.startswith(f"{name}: "):  # the checks after the file's reading
+                message = f"{name}: {message}"
+            raise RealtimeError(rc, message)
+        value = int(handle.value)  # type: ignore[arg-type]  # not NULL on success
+        return cls(lib, value, forgetting, readers, n_threads, spin)
 
     @classmethod
     def from_model(
@@ -352,13 +367,14 @@ class RealtimeOnlineModel:
         raise RealtimeError(rc, message)
 
     def _vector(self, x: Any, size: int, name: str) -> np.ndarray:
-        xa = np.asarray(x, dtype=np.float64)
+        xa = real_array(x, name)
         if xa.size != size:
             raise ValueError(f"{name} has {xa.size} values, the model needs {size}")
         return np.ascontiguousarray(xa.reshape(-1))
 
-    def _rows(self, X: Any, Y: Any) -> tuple[np.ndarray, np.ndarray]:
-        Xa = np.asarray(X, dtype=np.float64)
+    def _inputs(self, X: Any) -> np.ndarray:
+        """``X`` as rows (n, n_features), n >= 1; a ``ValueError`` for any other shape."""
+        Xa = real_array(X, "X")
         if Xa.ndim == 1:
             Xa = Xa.reshape(1, -1)
         if Xa.ndim != 2 or Xa.shape[1] != self.n_features:
@@ -366,10 +382,21 @@ class RealtimeOnlineModel:
                 f"X must have shape (n, {self.n_features}) or ({self.n_features},), "
                 f"got {np.shape(X)}"
             )
-        Ya = np.asarray(Y, dtype=np.float64).reshape(Xa.shape[0], -1)
-        if Ya.shape[1] != self.n_outputs:
+        if Xa.shape[0] == 0:
+            raise ValueError("X has no rows")
+        return Xa
+
+    def _rows(self, X: Any, Y: Any) -> tuple[np.ndarray, np.ndarray]:
+        Xa = self._inputs(X)
+        Ya = real_array(Y, "Y")
+        n, k = Xa.shape[0], self.n_outputs
+        # (n, k); (n,) for one output; (k,) for one row
+        if Ya.shape == (n, k) or (Ya.ndim == 1 and Ya.size == n * k and (k == 1 or n == 1)):
+            Ya = Ya.reshape(n, k)
+        else:
             raise ValueError(
-                f"Y must have {self.n_outputs} value(s) per row, got shape {np.shape(Y)}"
+                f"Y must have {k} value(s) per row for the {n} row(s) of X, i.e. shape "
+                f"({n}, {k}), got shape {np.shape(Y)}"
             )
         if not (np.all(np.isfinite(Xa)) and np.all(np.isfinite(Ya))):
             bad = int(np.flatnonzero(~(np.isfinite(Xa).all(1) & np.isfinite(Ya).all(1)))[0])
@@ -503,7 +530,7 @@ class RealtimeOnlineModel:
 
     def predict_rows(self, X: Any) -> np.ndarray:
         """:meth:`predict` for every row of ``X`` [n, n_features]: means [n, n_outputs]."""
-        Xa = np.asarray(X, dtype=np.float64).reshape(-1, self.n_features)
+        Xa = self._inputs(X)
         return np.array([self.predict(x) for x in Xa]).reshape(Xa.shape[0], self.n_outputs)
 
     def to_bytes(self) -> bytes:
@@ -519,13 +546,38 @@ class RealtimeOnlineModel:
 
     def save(self, path: str | os.PathLike) -> None:
         """Write the latest published state as a version-1 model file, readable by
-        :func:`greedygp.load` and the C predictor (atomically: temporary file, rename).
+        :func:`greedygp.load` and the C predictor.
+
+        The bytes are :meth:`to_bytes`'s, written as every model file of the package
+        is (:func:`greedygp.model_file.write_atomically`: complete or untouched).
+
+        Raises
+        ------
+        OSError
+            ``path`` is a folder, its folder is missing or read-only, the disk is full.
         """
-        lock = self._reader or _NO_LOCK
-        with lock:
-            rc = self._lib.ggrt_online_save(self._check_open(), os.fsencode(os.fspath(path)))
-        if rc != 0:
-            self._raise(rc, f"save {os.fspath(path)!r}")
+        write_atomically(path, self.to_bytes())
+
+
+def _check_load_options(forgetting: Any, readers: Any, n_threads: Any) -> tuple[float, int, int]:
+    """``forgetting`` in (0, 1], ``readers`` in [0, 1000] and ``n_threads``, checked."""
+    forgetting, readers = float(forgetting), int(readers)
+    if not 0.0 < forgetting <= 1.0:
+        raise ValueError(f"forgetting must be in (0, 1], got {forgetting}")
+    if not 0 <= readers <= 1000:
+        raise ValueError(f"readers must be in [0, 1000], got {readers}")
+    return forgetting, readers, _check_n_threads(n_threads)
+
+
+def _load_message(rc: int, err: Any) -> str:
+    """The loader's message, plus what to do with a shared-kernel (version 2) file."""
+    message = err.value.decode("utf-8", "replace")
+    if rc == 5 and "version 2" in message:  # GGRT_E_VERSION
+        message += (
+            "; it is a multi_output='shared' model, which has no C online update: update it "
+            "with SparseGPRegressor.partial_fit, or fit it with multi_output='independent'"
+        )
+    return message
 
 
 class _NoLock:

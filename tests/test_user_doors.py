@@ -1,0 +1,177 @@
+"""A demanding user's probes of the public doors, each with the clear error it must give.
+
+Every case here failed before its fix: a silent wrong answer (a complex input's
+imaginary part dropped, ``predict_rows`` reshaping rows of the wrong width, an
+option the CLI accepted and ignored), a hang (a FIFO given to a C loader), or an
+error from deep inside (``IndexError``, ``AttributeError``, a NumPy broadcast
+message) instead of one that names the problem.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import greedygp
+from greedygp import realtime
+
+needs_c = pytest.mark.skipif(not realtime.is_available(), reason="the C library is not built")
+
+
+def toy(n: int = 120, d: int = 3, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    X = rng.uniform(-3, 3, size=(n, d))
+    Y = np.column_stack([np.sin(X[:, 0]), np.cos(X[:, 1])]) + 0.05 * rng.normal(size=(n, 2))
+    return X, Y
+
+
+@pytest.fixture(scope="module")
+def model_files(tmp_path_factory):
+    """A two-output model file (independent) and a shared-kernel one (format version 2)."""
+    folder = tmp_path_factory.mktemp("doors")
+    X, Y = toy()
+    independent = folder / "independent.ggp"
+    shared = folder / "shared.ggp"
+    greedygp.SparseGPRegressor(n_active=15, n_em_iter=0, random_state=0).fit(X, Y).save(
+        independent
+    )
+    greedygp.SparseGPRegressor(
+        n_active=15, n_em_iter=0, multi_output="shared", random_state=0
+    ).fit(X, Y).save(shared)
+    return independent, shared
+
+
+# ------------------------------------------------------- the C predictors' inputs
+@needs_c
+def test_complex_inputs_are_refused_not_truncated_to_their_real_part(model_files):
+    from greedygp.realtime_online import RealtimeOnlineModel
+
+    independent, shared = model_files
+    x = np.array([0.5, -0.2, 1.0]) + 1j
+    rt = realtime.RealtimePredictor.load(independent)
+    with pytest.raises(TypeError, match="x must hold real numbers.*complex"):
+        rt.predict(x)
+    with pytest.raises(TypeError, match="x must hold real numbers"):
+        rt.predict_output(0, x)
+    with pytest.raises(TypeError, match="X must hold real numbers"):
+        rt.predict_batch(np.vstack([x, x]))
+    with pytest.raises(TypeError, match="x must hold real numbers"):
+        rt.predict(None)
+    with realtime.SharedRealtimePredictor(shared) as srt:
+        with pytest.raises(TypeError, match="x must hold real numbers"):
+            srt.predict(x)
+    online = RealtimeOnlineModel.load(independent)
+    with pytest.raises(TypeError, match="x must hold real numbers"):
+        online.predict(x)
+    with pytest.raises(TypeError, match="X must hold real numbers"):
+        online.update(np.vstack([x]), np.zeros((1, 2)))
+    # integers and float32 are real numbers: converted, as before
+    np.testing.assert_array_equal(rt.predict(np.array([1, 0, 2])), rt.predict([1.0, 0.0, 2.0]))
+
+
+@needs_c
+def test_an_output_index_must_be_an_integer(model_files):
+    rt = realtime.RealtimePredictor.load(model_files[0])
+    x = np.zeros(3)
+    for bad in (1.7, "1", True):
+        with pytest.raises(TypeError, match="output index must be an integer"):
+            rt.predict_output(bad, x)
+    with pytest.raises(ValueError, match="out of range for 2 outputs"):
+        rt.predict_output(2, x)
+    assert rt.predict_output(np.int64(1), x) == rt.predict(x)[1]
+
+
+@needs_c
+def test_shared_predictor_is_a_context_manager(model_files):
+    with realtime.SharedRealtimePredictor(model_files[1]) as srt:
+        assert srt.predict(np.zeros(3)).shape == (2,)
+    with pytest.raises(ValueError, match="has been closed"):
+        srt.predict(np.zeros(3))
+
+
+@needs_c
+@pytest.mark.parametrize(
+    "loader",
+    [
+        "from greedygp.realtime import SharedRealtimePredictor as L; L(sys.argv[1])",
+        "from greedygp.realtime_online import RealtimeOnlineModel as L; L.load(sys.argv[1])",
+    ],
+)
+def test_a_fifo_given_to_a_c_loader_is_refused_without_blocking(tmp_path, loader):
+    fifo = tmp_path / "pipe.ggp"
+    os.mkfifo(fifo)
+    code = (
+        "import sys\nfrom greedygp.realtime import RealtimeError\n"
+        f"try:\n    {loader}\nexcept RealtimeError as exc:\n    print(exc)\n"
+    )
+    run = subprocess.run(
+        [sys.executable, "-c", code, str(fifo)], capture_output=True, text=True, timeout=60
+    )
+    assert f"{fifo}: not a regular file" in run.stdout, run.stderr
+
+
+@needs_c
+def test_shared_loader_messages_name_the_path_once(tmp_path, model_files):
+    with pytest.raises(realtime.RealtimeError, match="is it a directory") as info:
+        realtime.SharedRealtimePredictor(tmp_path)
+    assert str(info.value).startswith(f"{tmp_path}: not a regular file")
+    missing = tmp_path / "absent.ggp"
+    with pytest.raises(realtime.RealtimeError) as info:
+        realtime.SharedRealtimePredictor(missing)
+    assert str(info.value) == f"{missing}: cannot open the model file [GGRT_E_IO]"
+    with pytest.raises(realtime.RealtimeError) as info:  # a parser message gets the path too
+        realtime.SharedRealtimePredictor(model_files[0])
+    assert str(info.value).startswith(f"{model_files[0]}: format version 1 has no shared")
+
+
+# ------------------------------------------------------------- the C online model
+@needs_c
+def test_online_rows_of_the_wrong_shape_are_refused(model_files):
+    from greedygp.realtime_online import RealtimeOnlineModel
+
+    online = RealtimeOnlineModel.load(model_files[0])
+    X, Y = toy(6, seed=1)
+    before = online.to_bytes()
+    with pytest.raises(ValueError, match=r"X must have shape \(n, 3\)"):
+        online.predict_rows(X[:, :2])  # 12 values: once reshaped into 4 rows of 3
+    with pytest.raises(ValueError, match=r"the 3 row\(s\) of X, i.e. shape \(3, 2\)"):
+        online.update(X[:3], Y[:2])
+    with pytest.raises(ValueError, match=r"i.e. shape \(2, 2\), got shape \(2, 2, 1\)"):
+        online.update(X[:2], Y[:2, :, None])
+    with pytest.raises(ValueError, match=r"shape \(3, 2\), got shape \(2, 3\)"):
+        online.update(X[:3], Y[:3].T)  # 6 values: once reshaped, rows scrambled
+    with pytest.raises(ValueError, match="X has no rows"):
+        online.update(X[:0], Y[:0])
+    assert online.to_bytes() == before
+    online.update(X[0], Y[0])  # one row as vectors, still
+    assert online.predict_rows(X).shape == (6, 2)
+
+
+@needs_c
+def test_online_save_errors_name_the_problem(tmp_path, model_files):
+    from greedygp.realtime_online import RealtimeOnlineModel
+
+    online = RealtimeOnlineModel.load(model_files[0])
+    with pytest.raises(IsADirectoryError, match="is a directory"):
+        online.save(tmp_path)
+    with pytest.raises(FileNotFoundError, match="the folder does not exist"):
+        online.save(tmp_path / "absent" / "m.ggp")
+    online.save(tmp_path / "m.ggp")
+    assert (tmp_path / "m.ggp").read_bytes() == online.to_bytes()
+    assert os.listdir(tmp_path) == ["m.ggp"]  # no temporary file left behind
+
+
+@needs_c
+def test_online_loader_explains_a_shared_kernel_file(model_files):
+    from greedygp.realtime_online import RealtimeOnlineModel
+
+    shared = model_files[1]
+    with pytest.raises(realtime.RealtimeError, match="multi_output='shared' model") as info:
+        RealtimeOnlineModel.load(shared)
+    assert str(info.value).startswith(f"{shared}: unsupported format version 2")
+    with pytest.raises(realtime.RealtimeError, match="partial_fit"):
+        RealtimeOnlineModel.from_bytes(shared.read_bytes())
