@@ -102,6 +102,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--dtc-n", type=int, default=10000)
     p.add_argument("--dtc-m", type=int, default=500)
     p.add_argument("--n-em-iter", type=int, default=10)
+    p.add_argument("--batch-size", type=int, default=1, help="DTC points inserted per block")
+    p.add_argument("--skip-log", action="store_true", help="only part 3 (the DTC fit)")
     p.add_argument("--tmp", default=None, help="folder for the logs (default: the system's)")
     p.add_argument("--quick", action="store_true",
                    help="--records 200 --fitc-n 2500 --dtc-n 5000 --dtc-m 300 (< 3 min)")
@@ -112,66 +114,76 @@ def main(argv: list[str] | None = None) -> None:
     print(f"greedygp {greedygp.__version__}; clock: process CPU s and wall s", flush=True)
     work = Path(tempfile.mkdtemp(prefix="bench_checkpoint_", dir=a.tmp))
     try:
-        d = 21
-        print(f"\n1. log records ({a.records} per log, in {work})")
-        print(f"{'record':>22} {'bytes':>9} {'append cpu':>11} {'append wall':>12} "
-              f"{'replay cpu':>11} {'replay wall':>12}")
-        logs = {}
-        for name, n_floats in (("DTC d=21", d + 2), (f"FITC m={a.fitc_m} d=21",
-                                                      a.fitc_m * d + d + 2)):
-            r = time_log(work, n_floats, a.records)
-            logs[name] = r
-            print(f"{name:>22} {r['bytes']:9.0f} {1e3 * r['append_cpu']:9.2f}ms "
-                  f"{1e3 * r['append_wall']:10.2f}ms {1e3 * r['replay_cpu']:9.2f}ms "
-                  f"{1e3 * r['replay_wall']:10.2f}ms")
-        fitc = logs[f"FITC m={a.fitc_m} d=21"]
-        print(f"   the FITC log: {fitc['total_bytes'] / 1e6:.1f} MB, replayed in "
-              f"{fitc['total_replay_wall']:.2f} s wall")
-
-        X, y, source = data(max(a.fitc_n, a.dtc_n), d)
-        Xs = (X - X.mean(0)) / X.std(0)
-        ys = (y - y.mean()) / y.std()
-        Xf, yf = Xs[: a.fitc_n], ys[: a.fitc_n]
-        rng = np.random.default_rng(0)
-        Z = Xf[rng.choice(a.fitc_n, size=min(a.fitc_m, a.fitc_n), replace=False)]
-        hyp = Hyperparameters.from_values(np.full(d, np.sqrt(d)), 1.0, 0.01, d)
-        clock = Clock()
-        fitc_nll_and_grad(hyp, Z, Xf, yf)
-        eval_cpu, eval_wall = clock.stop()
-        print(f"\n2. one FITC NLL + gradient, m={Z.shape[0]}, n={a.fitc_n} ({source}): "
-              f"{eval_cpu:.2f} s CPU, {eval_wall:.2f} s wall")
-        print(f"   FITC record append / evaluation: {fitc['append_cpu'] / eval_cpu:.2e} (CPU), "
-              f"{fitc['append_wall'] / eval_wall:.2e} (wall); replay / evaluation: "
-              f"{fitc['replay_wall'] / eval_wall:.2e} (wall)")
-
-        Xd, yd = X[: a.dtc_n], y[: a.dtc_n]
-        kwargs = dict(n_active=a.dtc_m, n_em_iter=a.n_em_iter, batch_size=1, random_state=0,
-                      blas_threads=1)
-        print(f"\n3. DTC fit, ME, B=1, m={a.dtc_m}, {a.n_em_iter} EM on all {a.dtc_n} rows "
-              f"({source})")
-        clock = Clock()
-        base = greedygp.SparseGPRegressor(**kwargs).fit(Xd, yd)
-        base_cpu, base_wall = clock.stop()
-        clock = Clock()
-        logged = greedygp.SparseGPRegressor(checkpoint=work / "dtc", **kwargs).fit(Xd, yd)
-        log_cpu, log_wall = clock.stop()
-        clock = Clock()
-        replayed = greedygp.SparseGPRegressor(checkpoint=work / "dtc", **kwargs).fit(Xd, yd)
-        replay_cpu, replay_wall = clock.stop()
-        same = all(np.array_equal(m.predict(Xd[:500]), base.predict(Xd[:500]))
-                   for m in (logged, replayed))
-        stats = replayed.checkpoint_stats_[0]
-        print(f"{'':>26} {'CPU s':>8} {'wall s':>8} {'CPU ratio':>10}")
-        for name, cpu, wall in (("no checkpoint (baseline)", base_cpu, base_wall),
-                                ("new checkpoint", log_cpu, log_wall),
-                                ("refit from complete log", replay_cpu, replay_wall)):
-            print(f"{name:>26} {cpu:8.2f} {wall:8.2f} {cpu / base_cpu:10.3f}")
-        print(f"   {stats['replayed']} evaluations replayed, {stats['evaluated']} computed; "
-              f"predictions equal to the baseline's: {same}")
-        print(f"   selection, rebuilds and final state (what a resume re-runs): "
-              f"{100 * replay_cpu / base_cpu:.1f} % of the fit's CPU time")
+        X, y, source = data(max(a.fitc_n, a.dtc_n))
+        if not a.skip_log:
+            log_costs(a, work, X, y, source)
+        dtc_resume_share(a, work, X[: a.dtc_n], y[: a.dtc_n], source)
     finally:
         shutil.rmtree(work, ignore_errors=True)
+
+
+def log_costs(a: argparse.Namespace, work: Path, X: np.ndarray, y: np.ndarray,
+              source: str, d: int = 21) -> None:
+    """Parts 1 and 2: the log's cost per record, and one FITC evaluation beside it."""
+    print(f"\n1. log records ({a.records} per log, in {work})")
+    print(f"{'record':>22} {'bytes':>9} {'append cpu':>11} {'append wall':>12} "
+          f"{'replay cpu':>11} {'replay wall':>12}")
+    logs = {}
+    for name, n_floats in (("DTC d=21", d + 2), (f"FITC m={a.fitc_m} d=21",
+                                                  a.fitc_m * d + d + 2)):
+        r = time_log(work, n_floats, a.records)
+        logs[name] = r
+        print(f"{name:>22} {r['bytes']:9.0f} {1e3 * r['append_cpu']:9.2f}ms "
+              f"{1e3 * r['append_wall']:10.2f}ms {1e3 * r['replay_cpu']:9.2f}ms "
+              f"{1e3 * r['replay_wall']:10.2f}ms")
+    fitc = logs[f"FITC m={a.fitc_m} d=21"]
+    print(f"   the FITC log: {fitc['total_bytes'] / 1e6:.1f} MB, replayed in "
+          f"{fitc['total_replay_wall']:.2f} s wall")
+
+    Xs = (X - X.mean(0)) / X.std(0)
+    ys = (y - y.mean()) / y.std()
+    Xf, yf = Xs[: a.fitc_n], ys[: a.fitc_n]
+    rng = np.random.default_rng(0)
+    Z = Xf[rng.choice(a.fitc_n, size=min(a.fitc_m, a.fitc_n), replace=False)]
+    hyp = Hyperparameters.from_values(np.full(d, np.sqrt(d)), 1.0, 0.01, d)
+    clock = Clock()
+    fitc_nll_and_grad(hyp, Z, Xf, yf)
+    eval_cpu, eval_wall = clock.stop()
+    print(f"\n2. one FITC NLL + gradient, m={Z.shape[0]}, n={a.fitc_n} ({source}): "
+          f"{eval_cpu:.2f} s CPU, {eval_wall:.2f} s wall")
+    print(f"   FITC record append / evaluation: {fitc['append_cpu'] / eval_cpu:.2e} (CPU), "
+          f"{fitc['append_wall'] / eval_wall:.2e} (wall); replay / evaluation: "
+          f"{fitc['replay_wall'] / eval_wall:.2e} (wall)")
+
+
+def dtc_resume_share(a: argparse.Namespace, work: Path, X: np.ndarray, y: np.ndarray,
+                     source: str) -> None:
+    """Part 3: a DTC fit without, with and replayed from a checkpoint."""
+    kwargs = dict(n_active=a.dtc_m, n_em_iter=a.n_em_iter, batch_size=a.batch_size,
+                  random_state=0, blas_threads=1)
+    print(f"\n3. DTC fit, ME, B={a.batch_size}, m={a.dtc_m}, {a.n_em_iter} EM on all "
+          f"{X.shape[0]} rows ({source})")
+    clock = Clock()
+    base = greedygp.SparseGPRegressor(**kwargs).fit(X, y)
+    base_cpu, base_wall = clock.stop()
+    clock = Clock()
+    logged = greedygp.SparseGPRegressor(checkpoint=work / "dtc", **kwargs).fit(X, y)
+    log_cpu, log_wall = clock.stop()
+    clock = Clock()
+    replayed = greedygp.SparseGPRegressor(checkpoint=work / "dtc", **kwargs).fit(X, y)
+    replay_cpu, replay_wall = clock.stop()
+    same = all(np.array_equal(m.predict(X[:500]), base.predict(X[:500]))
+               for m in (logged, replayed))
+    stats = replayed.checkpoint_stats_[0]
+    print(f"{'':>26} {'CPU s':>8} {'wall s':>8} {'CPU ratio':>10}")
+    for name, cpu, wall in (("no checkpoint (baseline)", base_cpu, base_wall),
+                            ("new checkpoint", log_cpu, log_wall),
+                            ("refit from complete log", replay_cpu, replay_wall)):
+        print(f"{name:>26} {cpu:8.2f} {wall:8.2f} {cpu / base_cpu:10.3f}")
+    print(f"   {stats['replayed']} evaluations replayed, {stats['evaluated']} computed; "
+          f"predictions equal to the baseline's: {same}")
+    print(f"   selection, rebuilds and final state (what a resume re-runs): "
+          f"{100 * replay_cpu / base_cpu:.1f} % of the fit's CPU time")
 
 
 if __name__ == "__main__":

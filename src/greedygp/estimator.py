@@ -197,8 +197,9 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         uninterrupted one bitwise (hyperparameters, active sets, predictions)
         wherever the same BLAS threads round the same way; where a resumed
         evaluation's argument differs from the logged one, the log is cut there and
-        the fit evaluates for real. Selection and rebuilds are re-run (on the
-        paper's configuration they are a few percent of a fit; docs/results.md).
+        the fit evaluates for real. Selection and rebuilds are re-run: 22.6 % of
+        the CPU time of a B = 1 fit at m = 500 on 10,000 rows, 8.9 % with
+        ``batch_size=32`` (docs/results.md, "Fits that outlast a session").
         Data or parameters other than the log's are refused with a
         :class:`greedygp.checkpoint.CheckpointError`. With ``random_state=None`` the
         seed drawn by the first fit is stored and reused. Disk: ``d + 2`` floats
