@@ -175,3 +175,157 @@ def test_online_loader_explains_a_shared_kernel_file(model_files):
     assert str(info.value).startswith(f"{shared}: unsupported format version 2")
     with pytest.raises(realtime.RealtimeError, match="partial_fit"):
         RealtimeOnlineModel.from_bytes(shared.read_bytes())
+
+
+# ------------------------------------------------------------------ data loaders
+def _split(rng: np.random.Generator, n: int = 20) -> dict[str, np.ndarray]:
+    return {
+        "X_train": rng.normal(size=(n, 21)),
+        "Y_train": rng.normal(size=(n, 7)),
+        "X_test": rng.normal(size=(n, 21)),
+        "Y_test": rng.normal(size=(n, 7)),
+    }
+
+
+@pytest.mark.parametrize(
+    "content, message",
+    [
+        (b"hello world" * 10, r"cannot read MAT file \(IndexError"),
+        (b"MATLAB 5.0" * 20, r"cannot read MAT file \(ValueError: Unknown mat file type"),
+        ("half", r"cannot read MAT file \(OSError"),
+    ],
+)
+def test_a_damaged_mat_file_is_a_value_error_naming_it(tmp_path, content, message):
+    from scipy.io import savemat
+
+    from greedygp.datasets import load_barrett, load_sarcos
+
+    if content == "half":  # a real file, cut in the middle
+        savemat(tmp_path / "whole.mat", _split(np.random.default_rng(0), 2000))
+        whole = (tmp_path / "whole.mat").read_bytes()
+        content = whole[: len(whole) // 2]
+    (tmp_path / "Sarcos_data.mat").write_bytes(content)
+    (tmp_path / "Real_Barrett_data.mat").write_bytes(content)
+    for load, name in ((load_sarcos, "Sarcos_data.mat"), (load_barrett, "Real_Barrett_data.mat")):
+        with pytest.raises(ValueError, match=message) as info:
+            load("real", root=tmp_path)
+        assert str(info.value).startswith(str(tmp_path / name))
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        ({"X_train": np.array(["a", "b"])}, r"X_train is not real numbers \(dtype <U1\)"),
+        ({"X_train": np.zeros((0, 21)), "Y_train": np.zeros((0, 7))}, "X_train has no rows"),
+        ({"Y_test": np.zeros((0, 7))}, "Y_test has no rows"),
+    ],
+)
+def test_split_arrays_that_are_not_tables_are_named(tmp_path, change, message):
+    from scipy.io import savemat
+
+    from greedygp.datasets import load_npz, load_sarcos
+
+    arrays = {**_split(np.random.default_rng(0)), **change}
+    savemat(tmp_path / "Sarcos_data.mat", arrays)
+    with pytest.raises(ValueError, match=f"Sarcos_data.mat: {message}"):
+        load_sarcos("real", root=tmp_path)
+    np.savez(tmp_path / "split.npz", **arrays)
+    with pytest.raises(ValueError, match=f"split.npz: {message}"):
+        load_npz(tmp_path / "split.npz")
+
+
+def test_npz_and_csv_loaders_name_the_users_file(tmp_path):
+    from greedygp.datasets import DatasetNotFoundError, load_csv, load_npz, read_table
+
+    (tmp_path / "zip.npz").write_bytes(b"PK\x03\x04 not really a zip file")
+    with pytest.raises(ValueError, match=r"zip.npz: cannot read NPZ file \(File is not a zip"):
+        load_npz(tmp_path / "zip.npz")
+    np.savez(tmp_path / "objects.npz", X_train=np.array([1, None], dtype=object))
+    with pytest.raises(ValueError, match=r"objects.npz: cannot read NPZ file \(Object arrays"):
+        load_npz(tmp_path / "objects.npz")
+    for call in (lambda p: load_npz(p), lambda p: read_table(p), lambda p: load_csv(p, p)):
+        with pytest.raises(DatasetNotFoundError, match="is a folder, not a data file"):
+            call(tmp_path)
+        with pytest.raises(DatasetNotFoundError) as info:
+            call(tmp_path / "absent.csv")
+        assert str(info.value) == f"{tmp_path / 'absent.csv'}: no such file"  # no IAS blurb
+
+
+@pytest.mark.parametrize("n_targets", [0, -1, 1.5, True])
+def test_load_csv_needs_a_positive_number_of_targets(tmp_path, n_targets):
+    from greedygp.datasets import load_csv
+
+    path = tmp_path / "t.csv"
+    np.savetxt(path, np.random.default_rng(0).normal(size=(10, 4)), delimiter=",")
+    # n_targets=0 once gave X with no columns and Y = the whole table
+    with pytest.raises(ValueError, match="n_targets must be a positive integer"):
+        load_csv(path, path, n_targets=n_targets)
+
+
+def test_subsample_train_needs_a_positive_size():
+    from greedygp.datasets import Dataset
+
+    rng = np.random.default_rng(0)
+    data = Dataset("toy", *(_split(rng)[k] for k in ("X_train", "Y_train", "X_test", "Y_test")))
+    for n in (0, -1, 2.5):
+        with pytest.raises(ValueError, match="n must be a positive integer"):
+            data.subsample_train(n)
+    assert data.subsample_train(5).X_train.shape == (5, 21)
+
+
+def test_nmse_of_non_finite_values_is_an_error_not_nan():
+    from greedygp.datasets import nmse
+
+    y = np.array([1.0, 2.0, 3.0, 4.0])
+    with pytest.raises(ValueError, match="y_pred has 1 NaN or infinite value.*row 2"):
+        nmse(y, np.array([1.0, 2.0, np.nan, 4.0]))
+    with pytest.raises(ValueError, match="y_true has 2 NaN"):
+        nmse(np.column_stack([y, [np.inf, 1, 2, np.nan]]), np.zeros((4, 2)))
+    assert nmse(y, y) == 0.0
+
+
+# ------------------------------------------------------------------ command line
+def run_cli(argv, capsys) -> tuple[int, str, str]:
+    from greedygp.cli import main
+
+    code = main([str(a) for a in argv])
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+def test_demo_has_no_criterion_option_it_would_ignore(capsys):
+    from greedygp.cli import main
+
+    # demo always compares ME with random; --criterion sb was accepted and ignored
+    with pytest.raises(SystemExit) as info:
+        main(["demo", "--criterion", "sb"])
+    assert info.value.code == 2
+    assert "unrecognized arguments: --criterion sb" in capsys.readouterr().err
+
+
+def test_fit_names_the_first_non_finite_cell(tmp_path, capsys):
+    table = np.random.default_rng(0).normal(size=(30, 4))
+    table[7, 2] = np.nan
+    table[9, 3] = np.inf
+    path = tmp_path / "t.csv"
+    np.savetxt(path, table, delimiter=",")
+    out = tmp_path / "m.ggp"
+    code, _, err = run_cli(["fit", path, "--targets", "-1", "-o", out, "-q"], capsys)
+    assert code == 2
+    assert err == (
+        f"greedygp: error: {path}: 1 NaN or infinite input value(s), the first in data row 7 "
+        "(counting from 0), column 2\n"
+    )
+    code, _, err = run_cli(["fit", path, "--targets", "3", "--inputs", "0,1", "-o", out], capsys)
+    assert "1 NaN or infinite target value(s), the first in data row 9" in err
+    np.savez(tmp_path / "t.npz", X=table[:, :3], Y=table[:, 3])
+    code, _, err = run_cli(
+        ["fit", tmp_path / "t.npz", "--x-key", "X", "--y-key", "Y", "-o", out], capsys
+    )
+    assert "input value(s), the first in data row 7 (counting from 0), column 2" in err
+    assert not out.exists()
+
+
+def test_fit_on_a_folder_says_so(tmp_path, capsys):
+    code, _, err = run_cli(["fit", tmp_path, "--targets", "-1", "-o", tmp_path / "m.ggp"], capsys)
+    assert (code, err) == (2, f"greedygp: error: {tmp_path}: is a folder, not a data file\n")

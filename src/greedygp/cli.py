@@ -95,6 +95,30 @@ def select_columns(table: np.ndarray, spec: str, names: list[str] | None, what: 
     return np.asarray(chosen)
 
 
+def _check_finite(table: np.ndarray, columns: np.ndarray | None, data: str, what: str) -> None:
+    """A ``CLIError`` naming the first NaN or infinite cell of the chosen columns.
+
+    Parameters
+    ----------
+    table : ndarray of shape (n, k)
+        The table as read (or the chosen columns alone when ``columns`` is None).
+    columns : ndarray of int or None
+        Indices of the chosen columns in ``table``.
+    data : str
+        The file, for the message.
+    what : {"input", "target"}
+    """
+    chosen = table if columns is None else table[:, columns]
+    bad = ~np.isfinite(chosen)
+    if bad.any():
+        row, col = (int(i) for i in np.argwhere(bad)[0])
+        column = col if columns is None else int(columns[col])
+        raise CLIError(
+            f"{data}: {int(bad.sum())} NaN or infinite {what} value(s), the first in data row "
+            f"{row} (counting from 0), column {column}"
+        )
+
+
 def _inputs_and_targets(
     args: argparse.Namespace,
 ) -> tuple[np.ndarray, np.ndarray, list[str] | None, list[str] | None]:
@@ -109,6 +133,8 @@ def _inputs_and_targets(
             )
         if args.targets:
             Y = Y[:, select_columns(Y, args.targets, None, "targets")]
+        _check_finite(X, None, args.data, "input")
+        _check_finite(Y, None, args.data, "target")
         return X, Y, None, None
     table, names = read_table(args.data)
     if not args.targets:
@@ -125,6 +151,8 @@ def _inputs_and_targets(
     for what, chosen in (("inputs", inputs), ("targets", targets)):
         if np.unique(chosen).size != chosen.size:
             raise CLIError(f"--{what} selects a column more than once")
+    _check_finite(table, inputs, args.data, "input")
+    _check_finite(table, targets, args.data, "target")
     if names is None:
         return table[:, inputs], table[:, targets], None, None
     chosen_names = [names[i] for i in np.concatenate([inputs, targets])]
@@ -483,8 +511,14 @@ def cmd_demo(args: argparse.Namespace) -> int:
 _DEBUG_HELP = "show the full traceback of an error"
 
 
-def _add_model_options(parser: argparse.ArgumentParser, n_active: int) -> None:
-    """The estimator options shared by ``fit`` and ``demo`` (group "model")."""
+def _add_model_options(
+    parser: argparse.ArgumentParser, n_active: int, criterion: bool = True
+) -> None:
+    """The estimator options shared by ``fit`` and ``demo`` (group "model").
+
+    ``criterion=False`` leaves ``--criterion`` out (``demo`` always compares ME with
+    random selection).
+    """
     g = parser.add_argument_group("model")
     g.add_argument(
         "--n-active",
@@ -493,12 +527,13 @@ def _add_model_options(parser: argparse.ArgumentParser, n_active: int) -> None:
         metavar="M",
         help=f"active-set size m (default {n_active})",
     )
-    g.add_argument(
-        "--criterion",
-        choices=CRITERIA,
-        default="me",
-        help="selection criterion (default me: the paper's maximum error)",
-    )
+    if criterion:
+        g.add_argument(
+            "--criterion",
+            choices=CRITERIA,
+            default="me",
+            help="selection criterion (default me: the paper's maximum error)",
+        )
     g.add_argument(
         "--batch-size",
         type=int,
@@ -599,7 +634,7 @@ def _add_demo_command(sub, common: argparse.ArgumentParser) -> None:
         "on built-in synthetic two-link-arm data and prints per-output NMSE.",
     )
     demo.add_argument("--n-samples", type=int, default=4000, help="training samples (4000)")
-    _add_model_options(demo, 50)
+    _add_model_options(demo, 50, criterion=False)
     demo.set_defaults(func=cmd_demo)
 
 

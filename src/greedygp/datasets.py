@@ -106,6 +106,8 @@ class Dataset:
 
     def subsample_train(self, n: int, seed: int = 0) -> Dataset:
         """A random ``n``-row training subset (test set unchanged), for quick runs."""
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+            raise ValueError(f"subsample_train: n must be a positive integer, got {n!r}")
         if n >= self.X_train.shape[0]:
             return self
         idx = np.sort(np.random.default_rng(seed).choice(self.X_train.shape[0], n, replace=False))
@@ -169,8 +171,18 @@ def data_root(root: str | os.PathLike | None = None, collection: str = "sarcos_l
 
 
 def _require(path: Path) -> Path:
+    """``path``, an existing file of the IAS data (the message says where to get them)."""
     if not path.is_file():
         raise DatasetNotFoundError(f"data file not found: {path}. {_WHERE}")
+    return path
+
+
+def _require_file(path: Path) -> Path:
+    """``path``, an existing file of the caller's (a folder or a missing file is named)."""
+    if path.is_dir():
+        raise DatasetNotFoundError(f"{path}: is a folder, not a data file")
+    if not path.is_file():
+        raise DatasetNotFoundError(f"{path}: no such file")
     return path
 
 
@@ -183,10 +195,20 @@ def _loadmat(path: Path) -> dict:
         raise ValueError(
             f"{path} is a MATLAB v7.3 file; re-save it with -v7 or convert it to NPZ"
         ) from None
+    except Exception as exc:  # noqa: BLE001 - a damaged file raises IndexError, OSError, ...
+        raise ValueError(f"{path}: cannot read MAT file ({type(exc).__name__}: {exc})") from None
 
 
 def _check_split(name: str, X: np.ndarray, Y: np.ndarray, Xt: np.ndarray, Yt: np.ndarray):
-    X, Y, Xt, Yt = (np.asarray(a, dtype=np.float64) for a in (X, Y, Xt, Yt))
+    arrays = []
+    for array, what in ((X, "X_train"), (Y, "Y_train"), (Xt, "X_test"), (Yt, "Y_test")):
+        array = np.asarray(array)
+        if array.dtype.kind not in "biuf":
+            raise ValueError(f"{name}: {what} is not real numbers (dtype {array.dtype})")
+        if array.ndim == 0 or array.shape[0] == 0 or array.size == 0:
+            raise ValueError(f"{name}: {what} has no rows (shape {array.shape})")
+        arrays.append(array.astype(np.float64))
+    X, Y, Xt, Yt = arrays
     Y = Y.reshape(Y.shape[0], -1)
     Yt = Yt.reshape(Yt.shape[0], -1)
     if X.ndim != 2 or Xt.ndim != 2 or X.shape[1] != Xt.shape[1]:
@@ -308,13 +330,22 @@ def load_gpml_sarcos(root: str | os.PathLike | None = None, n_inputs: int = 21) 
 
 
 def load_npz(path: str | os.PathLike) -> Dataset:
-    """Load a split from an NPZ file with arrays ``X_train, Y_train, X_test, Y_test``."""
-    p = _require(Path(path))
-    with np.load(p, allow_pickle=False) as f:
-        missing = [k for k in ("X_train", "Y_train", "X_test", "Y_test") if k not in f]
-        if missing:
-            raise ValueError(f"{p}: missing arrays {missing}")
-        X, Y, Xt, Yt = _check_split(str(p), f["X_train"], f["Y_train"], f["X_test"], f["Y_test"])
+    """Load a split from an NPZ file with arrays ``X_train, Y_train, X_test, Y_test``.
+
+    Raises
+    ------
+    DatasetNotFoundError
+        ``path`` is missing or a folder.
+    ValueError
+        The file is not a readable NPZ of real-number arrays, an array is missing or
+        empty, or the shapes disagree; the message names the file.
+    """
+    p = _require_file(Path(path))
+    f = _read_arrays(p)
+    missing = [k for k in ("X_train", "Y_train", "X_test", "Y_test") if k not in f]
+    if missing:
+        raise ValueError(f"{p}: missing arrays {missing}")
+    X, Y, Xt, Yt = _check_split(str(p), f["X_train"], f["Y_train"], f["X_test"], f["Y_test"])
     return Dataset(p.stem, X, Y, Xt, Yt, str(p))
 
 
@@ -327,7 +358,7 @@ def _read_arrays(path: Path) -> dict[str, np.ndarray]:
                 return {k: archive[k] for k in archive.files}
         return {k: v for k, v in _loadmat(path).items() if not k.startswith("__")}
     except ValueError as exc:
-        if "v7.3" in str(exc):
+        if str(exc).startswith(str(path)):  # _loadmat's own message
             raise
         raise ValueError(f"{path}: cannot read {suffix[1:].upper()} file ({exc})") from None
     except Exception as exc:  # noqa: BLE001 - zip and MAT parsers raise many types
@@ -424,9 +455,7 @@ def read_table(
     ValueError
         The file is not a numeric table; the message names the file and why.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise DatasetNotFoundError(f"{path}: no such file")
+    path = _require_file(Path(path))
     if path.suffix.lower() in (".npz", ".mat"):
         return _array_table(path, key), None
     return _csv_table(path, delimiter, skip_header)
@@ -448,10 +477,22 @@ def load_csv(
     delimiter : str
     skip_header : int or None
         Header lines to skip; ``None`` skips one line if the first one is not numeric.
+
+    Raises
+    ------
+    DatasetNotFoundError
+        A file is missing or a folder.
+    ValueError
+        ``n_targets`` is not a positive integer, a file is not a numeric table with
+        more than ``n_targets`` columns, or it holds NaN or infinity.
     """
+    if isinstance(n_targets, bool) or not isinstance(n_targets, (int, np.integer)) or (
+        n_targets < 1
+    ):
+        raise ValueError(f"load_csv: n_targets must be a positive integer, got {n_targets!r}")
     arrays = []
     for path in (train, test):
-        p = _require(Path(path))
+        p = _require_file(Path(path))
         A, _ = _csv_table(p, delimiter, skip_header)
         if A.shape[1] <= n_targets:
             raise ValueError(f"{p}: {A.shape[1]} columns, need more than n_targets={n_targets}")
@@ -506,8 +547,9 @@ def nmse(y_true: np.ndarray, y_pred: np.ndarray) -> np.ndarray | float:
     Raises
     ------
     ValueError
-        The shapes differ, there are no rows, or a column of ``y_true`` is constant
-        (its NMSE is undefined).
+        The shapes differ, there are no rows, a value is NaN or infinite (a NaN
+        prediction would otherwise give a NaN score), or a column of ``y_true`` is
+        constant (its NMSE is undefined).
     """
     y_true = np.asarray(y_true, dtype=np.float64)
     y_pred = np.asarray(y_pred, dtype=np.float64)
@@ -515,6 +557,13 @@ def nmse(y_true: np.ndarray, y_pred: np.ndarray) -> np.ndarray | float:
         raise ValueError(f"nmse: shape mismatch, y_true {y_true.shape} vs y_pred {y_pred.shape}")
     if y_true.ndim not in (1, 2) or y_true.shape[0] == 0:
         raise ValueError(f"nmse: expected (n,) or (n, k) with n > 0, got {y_true.shape}")
+    for values, what in ((y_true, "y_true"), (y_pred, "y_pred")):
+        bad = ~np.isfinite(values)
+        if bad.any():
+            raise ValueError(
+                f"nmse: {what} has {int(bad.sum())} NaN or infinite value(s), the first in "
+                f"row {int(np.argwhere(bad)[0][0])}"
+            )
     var = np.var(y_true, axis=0)
     if np.any(var == 0):
         raise ValueError("nmse: y_true has a constant column; its NMSE is undefined")
