@@ -55,6 +55,7 @@ import json
 import os
 import struct
 import zlib
+from collections.abc import Callable
 from numbers import Integral
 from pathlib import Path
 from typing import Any
@@ -157,7 +158,7 @@ class FitCheckpoint:
         X: np.ndarray,
         Y: np.ndarray,
         random_state: Any,
-        draw_seed: Any,
+        draw_seed: Callable[[Any], int],
     ) -> None:
         self.directory = Path(directory)
         if self.directory.exists() and not self.directory.is_dir():
