@@ -206,3 +206,21 @@ def test_fig3_hyperparameters_come_from_x_hyper_and_are_cached(tmp_path):
     np.testing.assert_array_equal(exact.fit(X, y).subset_, rows)
     ref2 = subset_hyperparameters(X[rows], y[rows], random_state=3)
     np.testing.assert_allclose(hyp2["lengthscale"], ref2["lengthscale"])
+
+
+# --- scikit-learn's estimator checks --------------------------------------------------------
+from sklearn.utils.estimator_checks import parametrize_with_checks  # noqa: E402
+
+_HYP = {"lengthscale": 1.0, "signal_var": 1.0, "noise_var": 0.1}
+
+
+@parametrize_with_checks(
+    [
+        NuSVRRegressor(C=1.0, nu=0.5, gamma=0.5),
+        RandomFourierRLS(n_features=200, n_subset=100, random_state=0),
+        LocalGPRegressor(max_local_size=20, **_HYP),
+    ]
+)
+def test_baselines_pass_the_sklearn_estimator_checks(estimator, check):
+    # check_supervised_y_2d failed before y (n, 1) was accepted with a DataConversionWarning
+    check(estimator)

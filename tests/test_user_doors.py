@@ -329,3 +329,49 @@ def test_fit_names_the_first_non_finite_cell(tmp_path, capsys):
 def test_fit_on_a_folder_says_so(tmp_path, capsys):
     code, _, err = run_cli(["fit", tmp_path, "--targets", "-1", "-o", tmp_path / "m.ggp"], capsys)
     assert (code, err) == (2, f"greedygp: error: {tmp_path}: is a folder, not a data file\n")
+
+
+# ------------------------------------------------------------------- baselines
+def test_baseline_lengthscale_of_the_wrong_length_is_named():
+    from greedygp.baselines import LocalGPRegressor, RandomFourierRLS
+
+    X, Y = toy(40)
+    hyp = {"lengthscale": [1.0, 2.0], "signal_var": 1.0, "noise_var": 0.1}
+    for cls in (RandomFourierRLS, LocalGPRegressor):  # once a NumPy broadcast error
+        with pytest.raises(ValueError, match=r"lengthscale must be a scalar or have 3 entries"):
+            cls(**hyp).fit(X, Y[:, 0])
+
+
+@pytest.mark.parametrize(
+    "params, message",
+    [
+        ({"C": -1.0}, "C must hold numbers > 0, got -1.0"),
+        ({"C_grid": (1.0, 0.0)}, "C_grid must hold numbers > 0, got 0.0"),
+        ({"nu": 2.0}, r"nu must hold numbers in \(0, 1\], got 2.0"),
+        ({"gamma": float("nan")}, "gamma must hold numbers > 0, got nan"),
+        ({"gamma_factor_grid": ("a",)}, "gamma_factor_grid must hold numbers > 0, got 'a'"),
+    ],
+)
+def test_nusvr_parameters_are_checked_before_the_grid_search(params, message):
+    from greedygp.baselines import NuSVRRegressor
+
+    X, Y = toy(40)
+    # C=-1 once surfaced as GridSearchCV's "All the 18 fits failed"
+    with pytest.raises(ValueError, match=message):
+        NuSVRRegressor(**params).fit(X, Y[:, 0])
+
+
+def test_baselines_take_a_column_vector_target_like_sklearn():
+    from sklearn.exceptions import DataConversionWarning
+
+    from greedygp.baselines import RandomFourierRLS
+
+    X, Y = toy(60)
+    model = RandomFourierRLS(n_features=40, lengthscale=1.0, signal_var=1.0, noise_var=0.1,
+                             random_state=0)
+    flat = model.fit(X, Y[:, 0]).predict(X)
+    with pytest.warns(DataConversionWarning):
+        column = model.fit(X, Y[:, :1]).predict(X)
+    np.testing.assert_array_equal(column, flat)
+    with pytest.raises(ValueError, match="fit one model per column"):
+        model.fit(X, Y)

@@ -24,17 +24,20 @@ for a subset the caller chooses (the Barrett data ship one, ``X_hyper``).
 
 They live in the package, not only in the benchmarks, because they are the regressors a
 user of robot inverse-dynamics data compares greedygp against; each is a scikit-learn
-estimator for one output column (``y`` of shape (n,)).
+estimator for one output column (``y`` of shape (n,); a column vector (n, 1) is
+accepted with scikit-learn's ``DataConversionWarning``).
 """
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable
-from numbers import Integral
+from numbers import Integral, Real
 from typing import Any
 
 import numpy as np
 from sklearn.base import BaseEstimator, RegressorMixin
+from sklearn.exceptions import DataConversionWarning
 from sklearn.utils._param_validation import Interval, validate_parameter_constraints
 from sklearn.utils.validation import check_is_fitted, validate_data
 
@@ -93,7 +96,13 @@ def _natural_hyperparameters(est: Any, X: np.ndarray, y: np.ndarray) -> dict[str
     """The estimator's hyperparameters in data units: given, or from a random subset."""
     given = (est.lengthscale, est.signal_var, est.noise_var)
     if all(v is not None for v in given):
-        ell = np.broadcast_to(np.asarray(est.lengthscale, dtype=np.float64), (X.shape[1],))
+        ell = np.asarray(est.lengthscale, dtype=np.float64)
+        if ell.size not in (1, X.shape[1]) or ell.ndim > 1:
+            raise ValueError(
+                f"lengthscale must be a scalar or have {X.shape[1]} entries (one per input "
+                f"column), got shape {ell.shape}"
+            )
+        ell = np.broadcast_to(ell.reshape(-1), (X.shape[1],))
         hyp = {"lengthscale": ell.copy(), "signal_var": float(est.signal_var),
                "noise_var": float(est.noise_var)}
     elif any(v is not None for v in given):
@@ -136,7 +145,9 @@ def _fit_data(
     -------
     X : ndarray of shape (n, d), float64
     y : ndarray of shape (n,), float64
-        One output column (a ``ValueError`` otherwise: fit one model per column).
+        One output column: ``(n, 1)`` is raveled with a ``DataConversionWarning``, as
+        scikit-learn's single-output regressors do; more columns are a ``ValueError``
+        (fit one model per column).
     """
     constraints = {
         name: [Interval(Integral, low, None, closed="left")] + ([None] if name in optional else [])
@@ -148,6 +159,14 @@ def _fit_data(
     if check is not None:
         check()
     X, y = validate_data(est, X, y, y_numeric=True, multi_output=True, dtype=np.float64)
+    if y.ndim == 2 and y.shape[1] == 1:
+        warnings.warn(
+            "A column-vector y was passed when a 1d array was expected. Please change the "
+            "shape of y to (n_samples,), for example using ravel().",
+            DataConversionWarning,
+            stacklevel=3,
+        )
+        y = y[:, 0]
     if y.ndim != 1:
         raise ValueError(
             f"y must be one output column of shape (n,), got shape {y.shape}; fit one "
@@ -224,6 +243,26 @@ class NuSVRRegressor(RegressorMixin, BaseEstimator):
         self.cache_size = cache_size
         self.random_state = random_state
 
+    def _check_svr_parameters(self) -> None:
+        """``C > 0``, ``nu`` in (0, 1], ``gamma > 0`` (given or in the grids), before any fit.
+
+        A bad value would otherwise fail inside every cross-validation fit, and the
+        grid search report only that all of them failed.
+        """
+        rules = {
+            "C": (lambda v: v > 0, "> 0"),
+            "nu": (lambda v: 0 < v <= 1, "in (0, 1]"),
+            "gamma": (lambda v: v > 0, "> 0"),
+        }
+        grids = {"C": "C_grid", "nu": "nu_grid", "gamma": "gamma_factor_grid"}
+        for name, (valid, rule) in rules.items():
+            value = getattr(self, name)
+            values = [value] if value is not None else list(getattr(self, grids[name]))
+            label = name if value is not None else grids[name]
+            for v in values:
+                if isinstance(v, bool) or not isinstance(v, Real) or not valid(float(v)):
+                    raise ValueError(f"{label} must hold numbers {rule}, got {v!r}")
+
     def fit(self, X: Any, y: Any) -> NuSVRRegressor:
         """Choose the parameters left ``None`` by CV on a subset, then fit on all rows.
 
@@ -240,7 +279,7 @@ class NuSVRRegressor(RegressorMixin, BaseEstimator):
         from sklearn.svm import NuSVR
 
         X, y = _fit_data(self, X, y, {"n_cv_samples": 2, "cv": 2, "max_train_samples": 1},
-                         optional=("max_train_samples",))
+                         optional=("max_train_samples",), check=self._check_svr_parameters)
         n, d = X.shape
         self.x_mean_, self.x_scale_ = standardize_columns(X)
         y_mean, y_scale = standardize_columns(y[:, None])
