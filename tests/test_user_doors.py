@@ -375,3 +375,92 @@ def test_baselines_take_a_column_vector_target_like_sklearn():
     np.testing.assert_array_equal(column, flat)
     with pytest.raises(ValueError, match="fit one model per column"):
         model.fit(X, Y)
+
+
+# ---------------------------------------------------------------- estimators
+def test_likelihood_at_another_theta_after_partial_fit_says_why_not():
+    X, Y = toy()
+    model = greedygp.SparseGPRegressor(n_active=15, n_em_iter=0, random_state=0).fit(X, Y[:, 0])
+    theta = model.theta_
+    model.log_marginal_likelihood(theta)  # the fit's rows are kept
+    model.partial_fit(X[:5], Y[:5, 0])
+    # the message once blamed a model "loaded from a file or joined by stack_outputs"
+    with pytest.raises(ValueError, match="updated by partial_fit"):
+        model.log_marginal_likelihood(theta)
+
+
+# --------------------------------------------------------------------- Dask
+def _dask_array():
+    return pytest.importorskip("dask.array", reason="the dask extra is not installed")
+
+
+@pytest.fixture(scope="module")
+def dask_client():
+    distributed = pytest.importorskip("distributed", reason="the dask extra is not installed")
+    # threads, not processes: up in well under a second
+    with distributed.LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=False, dashboard_address=None
+    ) as cluster, distributed.Client(cluster) as client:
+        yield client
+
+
+def _distributed_fit(client, X, y, **options):
+    from greedygp.criteria import Selector
+    from greedygp.distributed import fit_dtc_distributed
+    from greedygp.kernels import Hyperparameters
+
+    hyperparameters = Hyperparameters.from_values(np.ones(3), 1.0, 0.1, 3)
+    settings = {"n_active": 10, "selector": Selector("me"), "n_em_iter": 0, **options}
+    return fit_dtc_distributed(client, X, y, hyperparameters, **settings)
+
+
+@pytest.mark.parametrize("client", [None, "tcp://127.0.0.1:8786"])
+def test_fit_dtc_distributed_needs_a_client(client):
+    _dask_array()
+    X, Y = toy()
+    with pytest.raises(TypeError, match="client must be a dask.distributed Client, got"):
+        _distributed_fit(client, X, Y[:, 0])  # once AttributeError: ... 'scheduler_info'
+
+
+@pytest.mark.parametrize(
+    "options, message",
+    [
+        ({"n_active": 0}, "n_active must be an integer >= 1, got 0"),  # an empty model, once
+        ({"n_active": -3}, "n_active must be an integer >= 1, got -3"),
+        ({"m_step_iter": 0, "n_em_iter": 1}, "m_step_iter must be an integer >= 1, got 0"),
+        ({"batch_size": 2.5}, "batch_size must be an integer >= 1, got 2.5"),
+    ],
+)
+def test_fit_dtc_distributed_checks_its_counts(dask_client, options, message):
+    X, Y = toy()
+    with pytest.raises(ValueError, match=message):
+        _distributed_fit(dask_client, X, Y[:, 0], **options)
+
+
+def test_fit_dtc_distributed_names_bad_data(dask_client):
+    X, Y = toy()
+    bad = X.copy()
+    bad[117, 1] = np.nan  # once a LinAlgError from the first Cholesky factor
+    with pytest.raises(ValueError, match="NaN or infinity in 1 row.*the first at row 117"):
+        _distributed_fit(dask_client, bad, Y[:, 0])
+    da = _dask_array()
+    chunked = da.from_array(bad, chunks=(40, 3))
+    with pytest.raises(ValueError, match="the first at row 117"):
+        _distributed_fit(dask_client, chunked, da.from_array(Y[:, 0], chunks=40))
+    with pytest.raises(ValueError, match="hyperparameters have 3 length scales, but X has 2"):
+        _distributed_fit(dask_client, X[:, :2], Y[:, 0])  # once a broadcast error
+    with pytest.raises(ValueError, match=r"y \(n,\) with the same n; got \(120, 3\), \(120, 2\)"):
+        _distributed_fit(dask_client, X, Y)  # once reported as y of shape (240,)
+
+
+def test_dask_estimator_doors(dask_client):
+    X, Y = toy()
+    Xd = _dask_array().from_array(X, chunks=(40, 3))
+    model = greedygp.SparseGPRegressor(n_active=10, n_em_iter=0, random_state=0)
+    with pytest.raises(ValueError, match=r"X has 120 rows but y has shape \(60,\)"):
+        model.fit(Xd, Y[:60, 0])  # once "Chunks do not add up to shape"
+    model.fit(Xd, Y[:, 0])
+    # at the call, not later inside compute()
+    with pytest.raises(ValueError, match="X has 2 features, but SparseGPRegressor is expecting 3"):
+        model.predict(Xd[:, :2])
+    np.testing.assert_allclose(model.predict(Xd).compute(), model.predict(X), rtol=1e-12)

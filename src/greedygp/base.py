@@ -614,8 +614,10 @@ class GPPredictorMixin:
         ----------
         theta : array-like of shape (d + 2,) or (k, d + 2), default=None
             ``None``: the value at the fitted hyperparameters,
-            :attr:`log_marginal_likelihood_value_`. Other values need the training
-            data, which a model loaded from a file does not have.
+            :attr:`log_marginal_likelihood_value_` (NaN after ``partial_fit``, whose
+            update does not keep what the likelihood needs). Other values need the training
+            data, which a model does not have once loaded from a file, joined by
+            ``stack_outputs``, fitted on dask arrays or updated by ``partial_fit``.
         eval_gradient : bool
             Also return the gradient with respect to ``theta`` (only with a
             ``theta``, as in scikit-learn).
@@ -635,8 +637,9 @@ class GPPredictorMixin:
         if data is None:
             raise ValueError(
                 "log_marginal_likelihood(theta) needs the training data, which this model "
-                "does not keep (it was loaded from a file or joined by stack_outputs); "
-                "theta=None gives the value at the fitted hyperparameters"
+                "does not keep (it was loaded from a file, joined by stack_outputs, fitted "
+                "on dask arrays or updated by partial_fit); theta=None gives the value at "
+                "the fitted hyperparameters"
             )
         X_std, Y_std = data
 

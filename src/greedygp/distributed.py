@@ -140,6 +140,13 @@ class ShardActor:
             raise ValueError(
                 f"shard at row {offset}: X has shape {self.X.shape} but y has {self.y.shape}"
             )
+        finite = np.isfinite(self.X).all(axis=1) & np.isfinite(self.y)
+        if not finite.all():  # checked here, where the rows are, in one pass
+            bad = np.flatnonzero(~finite)
+            raise ValueError(
+                f"X or y holds NaN or infinity in {bad.size} row(s) of the shard at row "
+                f"{offset}, the first at row {offset + int(bad[0])}"
+            )
         n_s = self.X.shape[0]
         self.y_work = self.y.astype(self.dtype)
         self.V = np.empty((capacity, n_s), dtype=self.dtype)
@@ -912,8 +919,8 @@ def _row_parts(client: Any, X: Any, y: Any, n_shards: int):
             if g.size
         ]
     X = np.asarray(X, dtype=np.float64)
-    y = np.asarray(y, dtype=np.float64).ravel()
-    if X.ndim != 2 or X.shape[0] != y.shape[0]:
+    y = np.asarray(y, dtype=np.float64)
+    if X.ndim != 2 or y.ndim != 1 or X.shape[0] != y.shape[0]:
         raise ValueError(f"X must be (n, d) and y (n,) with the same n; got {X.shape}, {y.shape}")
     bounds = np.linspace(0, X.shape[0], n_shards + 1).astype(int)
     return [
@@ -934,6 +941,11 @@ def start_shards(
     n : int
     yty : float
     """
+    if not callable(getattr(client, "scheduler_info", None)):
+        raise TypeError(
+            f"client must be a dask.distributed Client, got {type(client).__name__} "
+            "(e.g. `from distributed import Client; client = Client()`)"
+        )
     workers = sorted(client.scheduler_info()["workers"])
     if not workers:
         raise ValueError("the Dask client has no workers")
@@ -1040,10 +1052,20 @@ def fit_dtc_distributed(
         )
     if schedule not in ("incremental", "restart"):
         raise ValueError(f"unknown EM schedule {schedule!r}; use 'incremental' or 'restart'")
-    if batch_size < 1:
-        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-    if n_em_iter < 0:
-        raise ValueError(f"n_em_iter must be >= 0, got {n_em_iter}")
+    for name, value, low in (
+        ("n_active", n_active, 1),
+        ("batch_size", batch_size, 1),
+        ("n_em_iter", n_em_iter, 0),
+        ("m_step_iter", m_step_iter, 1),
+    ):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+            raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+    d = X.shape[1] if len(getattr(X, "shape", ())) == 2 else None
+    if d is not None and hyperparameters.lengthscale.size != d:
+        raise ValueError(
+            f"hyperparameters have {hyperparameters.lengthscale.size} length scales, but X "
+            f"has {d} columns"
+        )
     if checkpoint_blocks is not None and checkpoint_blocks < 1:
         raise ValueError(f"checkpoint_blocks must be >= 1 or None, got {checkpoint_blocks}")
     work = working_dtype(dtype)
@@ -1217,6 +1239,8 @@ def _row_chunked(X: Any, y: Any) -> tuple[Any, Any]:
 
     X = X if isinstance(X, da.Array) else da.asarray(np.asarray(X, dtype=np.float64))
     if not isinstance(y, da.Array):
+        if np.shape(y)[:1] != X.shape[:1]:
+            raise ValueError(f"X has {X.shape[0]} rows but y has shape {np.shape(y)}")
         y = da.from_array(
             np.asarray(y, dtype=np.float64), chunks=(X.chunks[0],) + (-1,) * (np.ndim(y) - 1)
         )
@@ -1426,6 +1450,11 @@ def predict_on_blocks(
         )
     if X.ndim != 2:
         raise ValueError(f"X must be 2-D (n_samples, n_features), got shape {X.shape}")
+    if X.shape[1] != model.n_features_in_:  # now, not when the result is computed
+        raise ValueError(
+            f"X has {X.shape[1]} features, but {type(model).__name__} is expecting "
+            f"{model.n_features_in_} features as input."
+        )
     X = X.astype(np.float64).rechunk({1: -1})
     light = copy.copy(model)
     light._train_data = None
