@@ -1052,14 +1052,14 @@ def fit_dtc_distributed(
         )
     if schedule not in ("incremental", "restart"):
         raise ValueError(f"unknown EM schedule {schedule!r}; use 'incremental' or 'restart'")
-    for name, value, low in (
+    for name, count, low in (
         ("n_active", n_active, 1),
         ("batch_size", batch_size, 1),
         ("n_em_iter", n_em_iter, 0),
         ("m_step_iter", m_step_iter, 1),
     ):
-        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-            raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+        if isinstance(count, bool) or not isinstance(count, (int, np.integer)) or count < low:
+            raise ValueError(f"{name} must be an integer >= {low}, got {count!r}")
     d = X.shape[1] if len(getattr(X, "shape", ())) == 2 else None
     if d is not None and hyperparameters.lengthscale.size != d:
         raise ValueError(
