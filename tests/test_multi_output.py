@@ -327,3 +327,17 @@ def test_shared_refuses_float32():
     X, Y = problem(n=30)
     with pytest.raises(ValueError, match="float64 only"):
         SparseGPRegressor(multi_output="shared", dtype="float32").fit(X, Y)
+
+
+# ------------------------------------------------------ scikit-learn's estimator checks
+from sklearn.utils.estimator_checks import parametrize_with_checks  # noqa: E402
+
+from greedygp import SparseGPRegressor  # noqa: E402
+
+
+@parametrize_with_checks(
+    [SparseGPRegressor(n_active=15, n_em_iter=1, multi_output="shared", random_state=0)]
+)
+def test_shared_model_passes_the_sklearn_estimator_checks(estimator, check):
+    # get_params/set_params/clone, fit on (n,), (n, 1) and (n, k), predict shapes
+    check(estimator)
