@@ -358,6 +358,18 @@ def test_estimator_refuses_other_data_and_parameters(tmp_path):
     SparseGPRegressor(**kwargs, n_jobs=2, verbose=False, blas_threads=1).fit(X, y)
 
 
+def test_a_log_written_by_other_code_is_refused(tmp_path, monkeypatch):
+    # the version string stays the same between commits; the sources' digest does not
+    import greedygp.checkpoint as checkpoint_module
+
+    X, y = problem()
+    kwargs = dict(n_active=20, n_em_iter=1, random_state=0, checkpoint=tmp_path)
+    SparseGPRegressor(**kwargs).fit(X, y)
+    monkeypatch.setattr(checkpoint_module, "_source_digest", lambda: "0" * 64)
+    with pytest.raises(CheckpointError, match="another fit \\(code '"):
+        SparseGPRegressor(**kwargs).fit(X, y)
+
+
 def test_bad_checkpoint_arguments(tmp_path):
     X, y = problem(n=50)
     with pytest.raises(ValueError, match="'checkpoint' parameter"):

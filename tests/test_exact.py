@@ -157,4 +157,46 @@ def test_callback_gets_progress_events():
     assert all(isinstance(e, Progress) for e in events)
     assert [e.stage for e in events][-1] == "done"
     steps = [e.em_iteration for e in events if e.stage == "optimize"]
-    assert steps == list(range(1, len(steps) + 1)) and 1 <= len(steps) <= 4
+    # iterations are counted across the n_starts = 2 runs of at most 4 each
+    assert steps == list(range(1, len(steps) + 1)) and 1 <= len(steps) <= 8
+
+
+def test_n_starts_keeps_the_best_of_the_runs():
+    # start i of n_starts multiplies the initial noise by 10**i: the two-start fit
+    # must return the lower-NLL end of the two single-start fits it combines
+    X, y, _ = _data(n=60)
+    y_var = float(np.var(y))
+    kw = dict(optimize_max_samples=60, max_iter=30, random_state=0)
+    one = [
+        ExactGPRegressor(n_starts=1, noise_var=f * y_var, **kw).fit(X, y) for f in (0.01, 0.1)
+    ]
+    both = ExactGPRegressor(n_starts=2, noise_var=0.01 * y_var, **kw).fit(X, y)
+    nll = [-m.log_marginal_likelihood_value_ for m in one]
+    winner = one[int(np.argmin(nll))]
+    for key in ("lengthscale", "signal_var", "noise_var"):
+        np.testing.assert_allclose(
+            both.hyperparameters_[0][key], winner.hyperparameters_[0][key], rtol=1e-8
+        )
+    assert both.n_iter_[0] == one[0].n_iter_[0] + one[1].n_iter_[0]
+    with pytest.raises(ValueError, match="n_starts"):
+        ExactGPRegressor(n_starts=0).fit(X, y)
+
+
+@pytest.mark.slow
+@pytest.mark.data
+def test_two_starts_avoid_the_white_noise_fit_on_barrett_dof6():
+    # regression: on the real WAM's X_hyper rows, DoF 6, the single 1 % noise start
+    # stopped after 7 iterations at length scales of 0.2 input standard deviations
+    # (a white-noise model: subset log marginal likelihood 323, test NMSE 0.99)
+    from greedygp.datasets import DatasetNotFoundError, load_barrett
+
+    try:
+        ds = load_barrett("real")
+    except DatasetNotFoundError as err:
+        pytest.skip(f"IAS Barrett data not found: {err}")
+    X, y = ds.X_hyper, ds.Y_hyper[:, 5]
+    model = ExactGPRegressor(optimize_max_samples=None, random_state=0).fit(X, y)
+    pred = model.predict(ds.X_test)
+    nmse = np.mean((pred - ds.Y_test[:, 5]) ** 2) / np.var(ds.Y_test[:, 5])
+    assert model.log_marginal_likelihood() > 1000.0
+    assert nmse < 0.5

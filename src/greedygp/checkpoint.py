@@ -17,7 +17,8 @@ layer creates its objects.
 The directory holds:
 
 ``fit.json``
-    The fingerprint of the fit: library version, estimator class, its
+    The fingerprint of the fit: library version, a SHA-256 of the package's
+    Python sources (a log written by other code is refused), estimator class, its
     parameters (all but ``checkpoint``, ``callback``, ``verbose``, ``n_jobs``,
     ``blas_threads`` and ``prior_mean``, which do not change the model's
     mathematics; the prior mean's effect is in the data digest), the SHA-256 of
@@ -50,6 +51,7 @@ the fit evaluates for real from there.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -173,6 +175,7 @@ class FitCheckpoint:
         fingerprint: dict[str, Any] = {
             "format": FORMAT_VERSION,
             "library": f"greedygp {__version__}",
+            "code": _source_digest(),
             "estimator": type(estimator).__name__,
             "params": params,
             "random_state": int(random_state) if fixed_seed else "drawn",
@@ -209,6 +212,23 @@ class FitCheckpoint:
         return FileEvaluationLog(
             self.directory / f"output_{int(output)}.log", {**self.fingerprint, "output": output}
         )
+
+
+@functools.lru_cache(maxsize=1)
+def _source_digest() -> str:
+    """SHA-256 of this package's Python sources (names and bytes).
+
+    The version string does not change between commits, while any edit of the
+    numerics can change the values a log holds; a log written by other code is
+    therefore refused rather than replayed.
+    """
+    h = hashlib.sha256()
+    package = Path(__file__).resolve().parent
+    for path in sorted(package.rglob("*.py")):
+        h.update(path.relative_to(package).as_posix().encode())
+        h.update(b"\0")
+        h.update(path.read_bytes())
+    return h.hexdigest()
 
 
 def _differences(stored: dict, current: dict) -> str:

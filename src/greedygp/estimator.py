@@ -38,7 +38,7 @@ from threadpoolctl import threadpool_limits
 
 from . import _gpr
 from ._linalg import jittered_cholesky, solve_lower, solve_upper_from_lower
-from ._optimize import LOG_2PI, hyperparameter_bounds, minimize_lbfgsb
+from ._optimize import LOG_2PI, guarded, hyperparameter_bounds, minimize_lbfgsb
 from ._parallel import ThreadPlan, map_outputs, output_generators, worker_count
 from .base import (
     COMMON_PARAMETER_CONSTRAINTS,
@@ -1266,7 +1266,16 @@ class ExactGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
     optimizer : {"lbfgs", None}, default="lbfgs"
         ``None`` keeps the initial hyperparameters (as scikit-learn's ``optimizer=None``).
     max_iter : int, default=200
-        L-BFGS-B iterations on the subset likelihood.
+        L-BFGS-B iterations on the subset likelihood, per start.
+    n_starts : int, default=2
+        L-BFGS-B runs from this many starting points and keeps the one with the
+        lowest subset NLL. Start ``i`` (0-based) is the initial hyperparameters
+        below with the noise variance times ``10**i`` (default: 1 %, then 10 % of
+        the target variance). One start can end in a white-noise fit: on the real
+        Barrett WAM's DoF 6 (``X_hyper``, 1,200 rows) the 1 % start stopped after 7
+        iterations with every length scale at 0.2 input standard deviations
+        (subset log marginal likelihood 323, test NMSE 0.99), the 10 % start found
+        length scales of 7-10^4 (log marginal likelihood 1039, NMSE 0.25).
     lengthscale : float or array-like of shape (d,) or None
         Initial length scales in input units (default ``sqrt(d)`` input standard
         deviations), as for ``SparseGPRegressor``.
@@ -1322,7 +1331,8 @@ class ExactGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
     n_active_ : ndarray of int, shape (k,)
         Per output, the rows the model conditions on (``n``).
     n_iter_ : ndarray of int, shape (k,)
-        L-BFGS-B iterations per output (0 with ``optimizer=None``).
+        L-BFGS-B iterations per output, summed over the ``n_starts`` runs (0 with
+        ``optimizer=None``).
     log_marginal_likelihood_value_ : float or ndarray of shape (k,)
         Log marginal likelihood of all n training targets at the fitted
         hyperparameters, in the caller's target units (see
@@ -1359,6 +1369,7 @@ class ExactGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         "optimize_max_samples": [Interval(Integral, 1, None, closed="left"), None],
         "optimizer": [StrOptions({"lbfgs"}), None],
         "max_iter": [Interval(Integral, 0, None, closed="left")],
+        "n_starts": [Interval(Integral, 1, None, closed="left")],
         "standardize": ["boolean"],
         "keep_factor": ["boolean"],
         "chunk_size": [Interval(Integral, 1, None, closed="left")],
@@ -1372,6 +1383,7 @@ class ExactGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         optimize_max_samples: int | None = 2000,
         optimizer: str | None = "lbfgs",
         max_iter: int = 200,
+        n_starts: int = 2,
         lengthscale: float | np.ndarray | None = None,
         signal_var: float | None = None,
         noise_var: float | None = None,
@@ -1389,6 +1401,7 @@ class ExactGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self.optimize_max_samples = optimize_max_samples
         self.optimizer = optimizer
         self.max_iter = max_iter
+        self.n_starts = n_starts
         self.lengthscale = lengthscale
         self.signal_var = signal_var
         self.noise_var = noise_var
@@ -1510,7 +1523,12 @@ class ExactGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         bar: _gpr.FitProgressBar | None,
         bounds: list[tuple[float, float]],
     ) -> Hyperparameters:
-        """L-BFGS-B on the subset's exact NLL; the start is kept unless it improves."""
+        """L-BFGS-B on the subset's exact NLL from ``n_starts`` points, the best kept.
+
+        Start ``i`` is ``hyp0`` with ``sn2 * 10**i``; each run keeps its own start
+        unless it improves on it, and the run with the lowest NLL wins (the first
+        on ties), so ``n_starts=1`` is the single run of earlier versions.
+        """
         n_outputs = len(self._y_scale)
         max_iter = int(self.max_iter)
         last = [math.nan]
@@ -1525,15 +1543,27 @@ class ExactGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             iterations[0] += 1
             m = X_subset.shape[0]
             self._report(
-                Progress("optimize", m, m, iterations[0], max_iter, last[0], output, n_outputs),
+                Progress("optimize", m, m, iterations[0], max_iter * int(self.n_starts),
+                         last[0], output, n_outputs),
                 bar,
             )
 
-        res, accepted = minimize_lbfgsb(
-            fun, hyp0.to_vector(), max_iter=max_iter, bounds=bounds, callback=show
-        )
-        self.n_iter_[output] = int(res.nit)
-        return hyp0.with_vector(res.x) if accepted else hyp0
+        best: tuple[float, Hyperparameters] | None = None
+        for start_index in range(int(self.n_starts)):
+            # theta = [log ell, log sf2, log sn2]: start i adds i log 10 to log sn2
+            theta0 = hyp0.to_vector()
+            theta0[-1] += start_index * math.log(10.0)
+            theta0 = np.clip(theta0, [b[0] for b in bounds], [b[1] for b in bounds])
+            res, accepted = minimize_lbfgsb(
+                fun, theta0, max_iter=max_iter, bounds=bounds, callback=show
+            )
+            end = hyp0.with_vector(res.x if accepted else theta0)
+            value = float(res.fun) if accepted else guarded(fun)(theta0)[0]
+            if best is None or value < best[0]:
+                best = (value, end)
+        self.n_iter_[output] = iterations[0]
+        assert best is not None  # n_starts >= 1
+        return best[1]
 
     def predict(
         self,
