@@ -111,7 +111,8 @@ class RealtimeOnlineModel:
 
     Build with :meth:`load` (a path), :meth:`from_bytes` or :meth:`from_model` (a
     fitted estimator). The model must have been saved with its variance factors
-    (the default of ``save``); its kernel must be SE-ARD.
+    (the default of ``save``); its kernel may be any of the file format's (SE-ARD,
+    Matern-5/2-ARD, Matern-3/2-ARD).
 
     Threads. ``readers >= 1`` (the default 1): updates (:meth:`update`,
     :meth:`step`) from one thread at a time (a lock in this object serialises
