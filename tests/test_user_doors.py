@@ -464,3 +464,38 @@ def test_dask_estimator_doors(dask_client):
     with pytest.raises(ValueError, match="X has 2 features, but SparseGPRegressor is expecting 3"):
         model.predict(Xd[:, :2])
     np.testing.assert_allclose(model.predict(Xd).compute(), model.predict(X), rtol=1e-12)
+
+
+@pytest.mark.parametrize(
+    "make, message",
+    [
+        (
+            lambda: greedygp.SparseGPRegressor(
+                n_active=10, optimize_max_samples=20, m_step_max_samples=50
+            ),
+            "both 'm_step_max_samples' .* and 'optimize_max_samples' are set",
+        ),
+        (
+            lambda: greedygp.FITCRegressor(n_active=10, n_inducing=5),
+            "both 'n_inducing' .* and 'n_active' are set",
+        ),
+        (
+            lambda: greedygp.ExactGPRegressor(chunk_size=100, block_size=50),
+            "both 'block_size' .* and 'chunk_size' are set",
+        ),
+    ],
+)
+def test_an_old_parameter_name_never_overrides_the_new_one_silently(make, message):
+    X, Y = toy(60)
+    with pytest.raises(ValueError, match=message):
+        make().fit(X, Y[:, 0])
+
+
+def test_the_renaming_warning_names_this_release():
+    X, Y = toy(60)
+    model = greedygp.SparseGPRegressor(n_active=5, n_em_iter=1, m_step_max_samples=30)
+    # it once said "renamed ... in greedygp 0.2", a release after this one
+    with pytest.warns(FutureWarning, match=rf"\(greedygp {greedygp.__version__}\) and will be "
+                      "removed in the next release; pass optimize_max_samples=30 instead"):
+        model.fit(X, Y[:, 0])
+    assert model._param("optimize_max_samples") == 30

@@ -9,6 +9,7 @@ so a model loaded from its file predicts exactly as the one that wrote it.
 from __future__ import annotations
 
 import datetime
+import inspect
 import math
 import os
 import sys
@@ -50,6 +51,18 @@ def register(cls: type) -> type:
 
 #: default of a renamed parameter's old name (scikit-learn's deprecation pattern)
 DEPRECATED = "deprecated"
+
+
+def _same_value(a: Any, b: Any) -> bool:
+    """Whether two parameter values are equal (False where ``==`` is not a truth value)."""
+    if a is b:
+        return True
+    try:
+        return bool(a == b)
+    except (TypeError, ValueError):  # arrays: == is elementwise
+        return False
+
+
 #: its ``_parameter_constraints`` entry, added to the new name's constraints
 DEPRECATED_CONSTRAINT = Hidden(StrOptions({DEPRECATED}))
 #: the ``_parameter_constraints`` every GP estimator shares (its own are added to them)
@@ -384,13 +397,25 @@ class GPPredictorMixin:
         ``fit``; :meth:`_param` then reads the value in effect.
         """
         in_effect: dict[str, Any] = {}
+        defaults = {
+            name: parameter.default
+            for name, parameter in inspect.signature(type(self).__init__).parameters.items()
+        }
         for old, new in self._renamed_params.items():
             value = getattr(self, old)
             if isinstance(value, str) and value == DEPRECATED:
                 continue
+            current = getattr(self, new)
+            if not _same_value(current, defaults.get(new)):
+                # the old name would silently override a value the caller chose
+                raise ValueError(
+                    f"{type(self).__name__}: both '{old}' (the old name) and '{new}' are "
+                    f"set ({old}={value!r}, {new}={current!r}); pass {new} alone"
+                )
             warnings.warn(
-                f"{type(self).__name__}: '{old}' was renamed to '{new}' in greedygp 0.2 and "
-                f"will be removed in 0.3; pass {new}={value!r} instead",
+                f"{type(self).__name__}: '{old}' was renamed to '{new}' (greedygp "
+                f"{__version__}) and will be removed in the next release; pass "
+                f"{new}={value!r} instead",
                 FutureWarning,
                 stacklevel=4,  # the caller of fit (through scikit-learn's _fit_context)
             )
