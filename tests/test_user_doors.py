@@ -499,3 +499,31 @@ def test_the_renaming_warning_names_this_release():
                       "removed in the next release; pass optimize_max_samples=30 instead"):
         model.fit(X, Y[:, 0])
     assert model._param("optimize_max_samples") == 30
+
+
+# ------------------------------------------------------------------- model files
+def _resign(data: bytes) -> bytes:
+    import struct
+    import zlib
+
+    body = data[:-8]
+    return body + struct.pack("<II", zlib.crc32(body) & 0xFFFFFFFF, 0)
+
+
+def test_a_version_that_disagrees_with_the_shared_flag_is_explained(tmp_path, model_files):
+    import struct
+
+    from greedygp.model_file import ModelFileError
+
+    independent, shared = model_files
+    v2 = tmp_path / "v2.ggp"  # version 2 without the shared section
+    data = independent.read_bytes()
+    v2.write_bytes(_resign(data[:8] + struct.pack("<I", 2) + data[12:]))
+    # the message was "format version 2 with flags 1"
+    with pytest.raises(ModelFileError, match="format version 2 needs the shared-section flag"):
+        greedygp.load(v2)
+    v1 = tmp_path / "v1.ggp"  # a shared file relabelled version 1
+    data = shared.read_bytes()
+    v1.write_bytes(_resign(data[:8] + struct.pack("<I", 1) + data[12:]))
+    with pytest.raises(ModelFileError, match="format version 1 cannot have the shared-section"):
+        greedygp.load(v1)

@@ -520,7 +520,11 @@ def decode_model(
     except ValueError:
         raise ModelFileError(f"{name}: unknown kernel id {kernel}") from None
     if bool(flags & FLAG_SHARED) != (version == SHARED_FORMAT_VERSION):
-        raise ModelFileError(f"{name}: format version {version} with flags {flags}")
+        needs = "needs" if version == SHARED_FORMAT_VERSION else "cannot have"
+        raise ModelFileError(
+            f"{name}: format version {version} {needs} the shared-section flag (bit 1), "
+            f"but the flags are {flags} (corrupted, or written by another program)"
+        )
     if flags & ~(FLAG_VARIANCE | FLAG_SHARED) or res0 or res1 or res2 or res3:
         raise ModelFileError(f"{name}: unknown flags or non-zero reserved fields")
     if d < 1 or k < 1:
