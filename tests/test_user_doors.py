@@ -322,8 +322,31 @@ def test_fit_names_the_first_non_finite_cell(tmp_path, capsys):
     code, _, err = run_cli(
         ["fit", tmp_path / "t.npz", "--x-key", "X", "--y-key", "Y", "-o", out], capsys
     )
-    assert "input value(s), the first in data row 7 (counting from 0), column 2" in err
+    assert "input value(s), the first in data row 7 (counting from 0), input column 2" in err
     assert not out.exists()
+
+
+def _row_sums(X: np.ndarray) -> np.ndarray:
+    return X.sum(axis=1)
+
+
+def test_predict_names_non_finite_inputs_and_a_prior_mean_it_cannot_supply(tmp_path, capsys):
+    X, Y = toy(60)
+    model_path, data = tmp_path / "m.ggp", tmp_path / "x.csv"
+    greedygp.SparseGPRegressor(n_active=5, n_em_iter=0).fit(X, Y[:, 0]).save(model_path)
+    bad = X[:10].copy()
+    bad[4, 1] = -np.inf
+    np.savetxt(data, bad, delimiter=",")
+    code, _, err = run_cli(["predict", model_path, data], capsys)
+    assert (code, err) == (2, f"greedygp: error: {data}: 1 NaN or infinite input value(s), "
+                              "the first in data row 4 (counting from 0), input column 1\n")
+    greedygp.SparseGPRegressor(n_active=5, n_em_iter=0, prior_mean=_row_sums).fit(
+        X, Y[:, 0] + X.sum(axis=1)
+    ).save(model_path)
+    np.savetxt(data, X[:10], delimiter=",")
+    code, _, err = run_cli(["predict", model_path, data], capsys)
+    # it said: pass the same function, greedygp.load(path, prior_mean=f) or set_params
+    assert code == 2 and "which the command line cannot supply" in err
 
 
 def test_fit_on_a_folder_says_so(tmp_path, capsys):

@@ -113,9 +113,10 @@ def _check_finite(table: np.ndarray, columns: np.ndarray | None, data: str, what
     if bad.any():
         row, col = (int(i) for i in np.argwhere(bad)[0])
         column = col if columns is None else int(columns[col])
+        where = f"column {column}" if columns is not None else f"{what} column {column}"
         raise CLIError(
             f"{data}: {int(bad.sum())} NaN or infinite {what} value(s), the first in data row "
-            f"{row} (counting from 0), column {column}"
+            f"{row} (counting from 0), {where}"
         )
 
 
@@ -308,7 +309,13 @@ def cmd_predict(args: argparse.Namespace) -> int:
     if args.output:
         check_output_path(args.output, {"model": args.model, "input data": args.data}, "csv")
     model = load(args.model)
+    if getattr(model, "_prior_mean_required", False) and model.prior_mean is None:
+        raise CLIError(
+            f"{args.model}: the model was fitted with a prior mean, which the command line "
+            "cannot supply; predict from Python with greedygp.load(path, prior_mean=f)"
+        )
     X = _prediction_inputs(args, model)
+    _check_finite(X, None, args.data, "input")
     if X.shape[1] != model.n_features_in_:
         raise CLIError(
             f"{args.data}: {X.shape[1]} input columns, but the model takes "
