@@ -251,6 +251,15 @@ def test_npz_and_csv_loaders_name_the_users_file(tmp_path):
         assert str(info.value) == f"{tmp_path / 'absent.csv'}: no such file"  # no IAS blurb
 
 
+def test_a_pipe_given_as_a_table_is_named_not_called_missing(tmp_path):
+    from greedygp.datasets import DatasetNotFoundError, read_table
+
+    fifo = tmp_path / "rows.csv"
+    os.mkfifo(fifo)  # what a shell's <(command) passes; it said "no such file"
+    with pytest.raises(DatasetNotFoundError, match="rows.csv: not a regular file"):
+        read_table(fifo)
+
+
 @pytest.mark.parametrize("n_targets", [0, -1, 1.5, True])
 def test_load_csv_needs_a_positive_number_of_targets(tmp_path, n_targets):
     from greedygp.datasets import load_csv

@@ -181,6 +181,11 @@ def _require_file(path: Path) -> Path:
     """``path``, an existing file of the caller's (a folder or a missing file is named)."""
     if path.is_dir():
         raise DatasetNotFoundError(f"{path}: is a folder, not a data file")
+    if path.exists() and not path.is_file():  # e.g. <(command) in a shell
+        raise DatasetNotFoundError(
+            f"{path}: not a regular file (a pipe or a device); tables are read from files, "
+            "so write the data to a file first"
+        )
     if not path.is_file():
         raise DatasetNotFoundError(f"{path}: no such file")
     return path
