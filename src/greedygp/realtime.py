@@ -285,6 +285,8 @@ def real_array(values: Any, name: str) -> np.ndarray:
     TypeError
         ``values`` is not an array of real numbers (complex, strings, objects).
     """
+    if type(values) is np.ndarray and values.dtype == np.float64:  # the control loop's case
+        return values
     array = np.asarray(values)
     if array.dtype.kind not in "biuf":
         raise TypeError(
