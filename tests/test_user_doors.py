@@ -559,3 +559,22 @@ def test_a_version_that_disagrees_with_the_shared_flag_is_explained(tmp_path, mo
     v1.write_bytes(_resign(data[:8] + struct.pack("<I", 1) + data[12:]))
     with pytest.raises(ModelFileError, match="format version 1 cannot have the shared-section"):
         greedygp.load(v1)
+
+
+@needs_c
+def test_from_bytes_given_a_path_points_to_load(model_files):
+    from pathlib import Path
+
+    from greedygp.realtime_online import RealtimeOnlineModel
+
+    path = model_files[0]
+    for loader, name in ((realtime.RealtimePredictor, "RealtimePredictor"),
+                         (RealtimeOnlineModel, "RealtimeOnlineModel")):
+        # a str once gave "string argument without an encoding"
+        for wrong in (str(path), Path(path)):
+            with pytest.raises(TypeError, match=rf"got .*; to read a file by its path, call "
+                               rf"{name}.load\(path\)"):
+                loader.from_bytes(wrong)
+        with pytest.raises(TypeError, match="takes the bytes of a model file, got float"):
+            loader.from_bytes(1.5)
+        assert loader.from_bytes(path.read_bytes()).n_outputs == 2

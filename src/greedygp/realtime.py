@@ -296,6 +296,22 @@ def real_array(values: Any, name: str) -> np.ndarray:
     return array.astype(np.float64, copy=False)
 
 
+def file_bytes(data: Any, loader: str) -> bytes:
+    """``data`` as the bytes of a model file; a ``TypeError`` naming ``loader``'s path
+    counterpart for a ``str`` or a path (which ``bytes()`` would refuse obscurely)."""
+    if isinstance(data, (str, os.PathLike)):
+        raise TypeError(
+            f"from_bytes takes the bytes of a model file, got {type(data).__name__}; to read "
+            f"a file by its path, call {loader}"
+        )
+    try:
+        return bytes(data)
+    except TypeError:
+        raise TypeError(
+            f"from_bytes takes the bytes of a model file, got {type(data).__name__}"
+        ) from None
+
+
 def output_index(j: Any, n_outputs: int) -> int:
     """``j`` as an output index in ``[0, n_outputs)``: a ``TypeError`` for a float or a
     string, a ``ValueError`` out of range (never a silent truncation of ``1.7`` to 1)."""
@@ -499,7 +515,7 @@ class RealtimePredictor:
         """Load and validate a model from the bytes of a model file (see :meth:`load`)."""
         _check_n_threads(n_threads)
         lib = _load_library()
-        data = bytes(data)
+        data = file_bytes(data, "RealtimePredictor.load(path)")
         handle = _c_void_p()
         err = ctypes.create_string_buffer(_ERR_LEN)
         rc = lib.ggrt_load_memory_ex(data, len(data), _load_flags(solve_variance, compact_variance),

@@ -40,6 +40,7 @@ from greedygp.realtime import (
     _check_n_threads,
     _load_library,
     _make_pool,
+    file_bytes,
     real_array,
 )
 
@@ -238,7 +239,7 @@ class RealtimeOnlineModel:
         """
         forgetting, readers, n_threads = _check_load_options(forgetting, readers, n_threads)
         lib = _online_library()
-        data = bytes(data)
+        data = file_bytes(data, "RealtimeOnlineModel.load(path)")
         handle = _c_void_p()
         err = ctypes.create_string_buffer(_ERR_LEN)
         rc = lib.ggrt_online_load_memory(
