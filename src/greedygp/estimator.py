@@ -644,7 +644,9 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         The input and target standardisation stays the one of the first ``fit``;
         the hyperparameters are not re-learned. :meth:`log_marginal_likelihood` is
         NaN after an update, and with growth ``active_set_`` is emptied (the active
-        points are no longer all training rows; ``predictors_`` holds them).
+        points are no longer all training rows; ``predictors_`` holds them). On a
+        model not fitted yet, ``partial_fit(X, y)`` is ``fit(X, y)`` (scikit-learn's
+        convention).
 
         Parameters
         ----------
