@@ -578,3 +578,15 @@ def test_from_bytes_given_a_path_points_to_load(model_files):
         with pytest.raises(TypeError, match="takes the bytes of a model file, got float"):
             loader.from_bytes(1.5)
         assert loader.from_bytes(path.read_bytes()).n_outputs == 2
+
+
+def test_predict_output_to_a_pipe_is_refused_not_replaced(tmp_path, capsys):
+    X, Y = toy(40)
+    model_path, data, fifo = tmp_path / "m.ggp", tmp_path / "x.csv", tmp_path / "out.csv"
+    greedygp.SparseGPRegressor(n_active=5, n_em_iter=0).fit(X, Y[:, 0]).save(model_path)
+    np.savetxt(data, X[:5], delimiter=",")
+    os.mkfifo(fifo)
+    code, _, err = run_cli(["predict", model_path, data, "-o", fifo], capsys)
+    # the atomic write renamed a regular file over the pipe: "wrote 5 predictions"
+    assert code == 2 and "not a regular file (a pipe or a device)" in err
+    assert not fifo.is_file()

@@ -194,6 +194,11 @@ def check_output_path(output: str, inputs: dict[str, str], kind: str) -> None:
     out = Path(output)
     if out.is_dir():
         raise CLIError(f"-o {output}: is a folder; give a file name")
+    if out.exists() and not out.is_file():  # the atomic rename would replace a pipe by a file
+        raise CLIError(
+            f"-o {output}: not a regular file (a pipe or a device); leave out -o to write "
+            "to stdout and redirect that"
+        )
     folder = Path(os.path.realpath(out)).parent  # a symlink is written through
     if not folder.is_dir():
         raise CLIError(f"-o {output}: the folder {folder} does not exist")
