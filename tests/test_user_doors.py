@@ -590,3 +590,17 @@ def test_predict_output_to_a_pipe_is_refused_not_replaced(tmp_path, capsys):
     # the atomic write renamed a regular file over the pipe: "wrote 5 predictions"
     assert code == 2 and "not a regular file (a pipe or a device)" in err
     assert not fifo.is_file()
+
+
+def test_saving_over_a_pipe_leaves_the_pipe(tmp_path):
+    import stat
+
+    X, Y = toy(40)
+    model = greedygp.SparseGPRegressor(n_active=5, n_em_iter=0).fit(X, Y[:, 0])
+    fifo = tmp_path / "m.ggp"
+    os.mkfifo(fifo)
+    # a pipe, or /dev/null: the atomic rename put a regular file in its place
+    with pytest.raises(FileExistsError, match="not a regular file.*refusing to replace it"):
+        model.save(fifo)
+    assert stat.S_ISFIFO(os.stat(fifo).st_mode)
+    assert os.listdir(tmp_path) == ["m.ggp"]

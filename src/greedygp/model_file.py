@@ -402,12 +402,19 @@ def write_atomically(path: str | os.PathLike, data: bytes) -> None:
     Raises
     ------
     OSError
-        If the folder is missing or not writable, the disk is full, and so on;
-        the temporary file is removed and an existing file is unchanged.
+        If the folder is missing or not writable, the disk is full, ``path`` is a
+        folder, a pipe or a device (``FileExistsError``: it is not replaced), and so
+        on; the temporary file is removed and an existing file is unchanged.
     """
     target = Path(os.path.realpath(path))
     if target.is_dir():
         raise IsADirectoryError(errno.EISDIR, "is a directory, not a file to write", str(path))
+    if target.exists() and not target.is_file():
+        # the rename would put a regular file in place of a pipe or of /dev/null
+        raise FileExistsError(
+            errno.EEXIST, "exists and is not a regular file (a pipe or a device); refusing to "
+            "replace it", str(path)
+        )
     directory = target.parent
     if not directory.is_dir():
         raise FileNotFoundError(errno.ENOENT, "the folder does not exist", str(directory))
