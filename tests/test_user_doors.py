@@ -604,3 +604,23 @@ def test_saving_over_a_pipe_leaves_the_pipe(tmp_path):
         model.save(fifo)
     assert stat.S_ISFIFO(os.stat(fifo).st_mode)
     assert os.listdir(tmp_path) == ["m.ggp"]
+
+
+@needs_c
+def test_the_c_online_writer_leaves_a_pipe_or_a_folder_alone(tmp_path, model_files):
+    import stat
+
+    from greedygp.realtime_online import RealtimeOnlineModel
+
+    online = RealtimeOnlineModel.load(model_files[0])
+    fifo = tmp_path / "out.ggp"
+    os.mkfifo(fifo)
+    # ggrt_online_save, the C API (Python's save writes to_bytes through write_atomically)
+    for target in (fifo, tmp_path):
+        rc = online._lib.ggrt_online_save(online._handle, os.fsencode(target))
+        assert realtime.STATUS_NAMES[rc] == "GGRT_E_IO"
+    assert stat.S_ISFIFO(os.stat(fifo).st_mode)  # it renamed a regular file over it
+    assert sorted(os.listdir(tmp_path)) == ["out.ggp"]
+    written = tmp_path / "written.ggp"
+    assert online._lib.ggrt_online_save(online._handle, os.fsencode(written)) == 0
+    assert written.read_bytes() == online.to_bytes()

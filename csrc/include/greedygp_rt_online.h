@@ -146,8 +146,9 @@ GGRT_API int ggrt_online_predict(const ggrt_online *model, const double *x, doub
 /*
  * Write the latest published state as a version-1 model file, readable by
  * greedygp.load() and ggrt_load_file(): the loaded file with each output's alpha
- * and chol_m replaced (metadata unchanged). Written to path + ".tmp" and renamed.
- * Counts as a reader while it copies.
+ * and chol_m replaced (metadata unchanged). Written to path + ".tmp" and renamed;
+ * a path that exists and is not a regular file (a folder, a pipe, /dev/null) is
+ * left alone: GGRT_E_IO. Counts as a reader while it copies.
  */
 GGRT_API int ggrt_online_save(const ggrt_online *model, const char *path);
 /* Bytes of the model file ggrt_online_save() writes (the size of the loaded file). */

@@ -23,6 +23,9 @@
  * copies the same way: the writer writes a copy that is neither `s_current` nor
  * `s_pinned` (the one the refresher reads); the refresh publishes R = L L_M.
  */
+#if !defined(_WIN32) && !defined(_POSIX_C_SOURCE)
+#define _POSIX_C_SOURCE 200809L /* stat (the file writer only) */
+#endif
 #include "greedygp_rt_online.h"
 #include "ggrt_crc32.h"
 #include "ggrt_exp.h"
@@ -35,6 +38,12 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <sys/stat.h>
+#if defined(_WIN32)
+#define IS_REGULAR_FILE(mode) (((mode) & _S_IFMT) == _S_IFREG)
+#else
+#define IS_REGULAR_FILE(mode) S_ISREG(mode)
+#endif
 
 /* Function multi-versioning as in greedygp_rt.c (GCC >= 11, x86-64 glibc: ifunc):
  * x86-64-v4 (AVX-512) and x86-64-v3 (AVX2 + FMA) versions of the hot loops next to
@@ -866,6 +875,9 @@ int ggrt_online_save_memory(const ggrt_online *cmodel, void *buf, size_t buf_len
 
 int ggrt_online_save(const ggrt_online *cmodel, const char *path) {
     if (!cmodel || !path) return GGRT_E_ARGUMENT;
+    struct stat target;
+    /* the rename would put a regular file in place of a folder, a pipe or /dev/null */
+    if (stat(path, &target) == 0 && !IS_REGULAR_FILE(target.st_mode)) return GGRT_E_IO;
     ggrt_online *model = (ggrt_online *)(uintptr_t)cmodel;
     unsigned char *buf = (unsigned char *)malloc(model->file_size);
     if (!buf) return GGRT_E_NOMEM;
