@@ -86,6 +86,25 @@ def test_an_output_index_must_be_an_integer(model_files):
 
 
 @needs_c
+def test_the_three_c_bindings_take_the_same_shapes_of_x(model_files):
+    from greedygp.realtime_online import RealtimeOnlineModel
+
+    independent, shared = model_files
+    x = np.array([0.5, -0.2, 1.0])
+    with realtime.SharedRealtimePredictor(shared) as srt:
+        expected = srt.predict(x)
+        for same in (x[None, :], x[:, None]):  # refused before, unlike the other two
+            np.testing.assert_array_equal(srt.predict(same), expected)
+        with pytest.raises(ValueError, match="x has 2 values, the model has 3 features"):
+            srt.predict(x[:2])
+    rt = realtime.RealtimePredictor.load(independent)
+    online = RealtimeOnlineModel.load(independent)
+    for same in (x[None, :], x[:, None]):
+        np.testing.assert_array_equal(rt.predict(same), rt.predict(x))
+        np.testing.assert_array_equal(online.predict(same), online.predict(x))
+
+
+@needs_c
 def test_shared_predictor_is_a_context_manager(model_files):
     with realtime.SharedRealtimePredictor(model_files[1]) as srt:
         assert srt.predict(np.zeros(3)).shape == (2,)

@@ -852,9 +852,10 @@ class SharedRealtimePredictor:
         """
         if not self._handle:
             raise ValueError("this SharedRealtimePredictor has been closed")
-        xa = np.ascontiguousarray(real_array(x, "x"))
-        if xa.shape != (self.n_features,):
-            raise ValueError(f"x has shape {xa.shape}, expected ({self.n_features},)")
+        xa = real_array(x, "x")
+        if xa.size != self.n_features:  # as RealtimePredictor.predict: (d,), (1, d), (d, 1)
+            raise ValueError(f"x has {xa.size} values, the model has {self.n_features} features")
+        xa = np.ascontiguousarray(xa.reshape(-1))
         mean = np.empty(self.n_outputs)
         latent = np.empty(self.n_outputs) if variance else None
         noisy = np.empty(self.n_outputs) if variance else None
