@@ -287,7 +287,9 @@ def test_n_iter_counts_the_optimiser_steps():
     fitc = FITCRegressor(n_active=8, n_steps=7, random_state=0).fit(X, y)
     assert fitc.n_iter_.tolist() == [len(fitc.nll_trace_[0])] and 0 < fitc.n_iter_[0] <= 8
     exact = ExactGPRegressor(optimize_max_samples=30, max_iter=4, random_state=0).fit(X, y)
-    assert 0 < exact.n_iter_[0] <= 4
+    assert 0 < exact.n_iter_[0] <= 4 * exact.n_starts  # summed over the starts
+    one = ExactGPRegressor(optimize_max_samples=30, max_iter=4, n_starts=1, random_state=0)
+    assert 0 < one.fit(X, y).n_iter_[0] <= 4
     assert ExactGPRegressor(optimizer=None).fit(X, y).n_iter_.tolist() == [0]
 
 
