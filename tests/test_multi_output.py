@@ -262,7 +262,9 @@ def test_model_file_version_2_round_trip_and_old_files(tmp_path):
     # the shared flag without version 2 is refused
     bad = bytearray(data)
     bad[8:12] = (1).to_bytes(4, "little")
-    with pytest.raises(ModelFileError, match="format version 1 cannot have the shared-section flag"):
+    with pytest.raises(
+        ModelFileError, match="format version 1 cannot have the shared-section flag"
+    ):
         decode_model(_with_crc(bad))
 
 
