@@ -200,7 +200,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         the fit evaluates for real. Selection and rebuilds are re-run: 22.6 % of
         the CPU time of a B = 1 fit at m = 500 on 10,000 rows, 8.9 % with
         ``batch_size=32`` (docs/results.md, "Fits that outlast a session").
-        Data or parameters other than the log's are refused with a
+        Data, parameters or library code other than the log's are refused with a
         :class:`greedygp.checkpoint.CheckpointError`. With ``random_state=None`` the
         seed drawn by the first fit is stored and reused. Disk: ``d + 2`` floats
         plus 82 bytes per evaluation (266 bytes at d = 21; a 10-EM fit keeps
@@ -1001,8 +1001,9 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         ``nll_trace_``, predictions; a float32 fit switches to float64 at the same
         evaluation) wherever the same BLAS threads round the same way; where a
         resumed evaluation's argument differs from the logged one, the log is cut
-        there and the fit evaluates for real. Data or parameters other than the
-        log's are refused with a :class:`greedygp.checkpoint.CheckpointError`; with
+        there and the fit evaluates for real. Data, parameters or library code
+        other than the log's are refused with a
+        :class:`greedygp.checkpoint.CheckpointError`; with
         ``random_state=None`` the seed drawn by the first fit is stored and reused.
         Disk: a record holds the gradient, ``m d + d + 2`` floats with
         ``optimize_inducing`` (``d + 2`` without), plus 99 bytes: at m = 2000,
