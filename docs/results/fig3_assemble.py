@@ -6,10 +6,10 @@ FIELDS = ["dataset", "dof", "method", "m", "seed", "fit_time", "predict_time", "
           "nmse_dedup", "status"]
 KEYS = ("barrett", "sarcos-baselines", "nusvr", "rfrls-curve")
 def key(r): return (r["dataset"], r["dof"], r["method"], r["m"], r["seed"])
-# one row per key; a session-6 rerun with the two-start hyperparameters
+# one row per key, later sessions last; a session-6 rerun with the two-start hyperparameters
 # (results/fig3-s6-hyp-*) replaces the earlier row of the same key
 by_key, session6 = {}, set()
-for f in sorted(glob.glob("results/fig3-*/fig3.csv"), key=lambda f: ("s6-hyp" in f, f)):
+for f in sorted(glob.glob("results/fig3-*/fig3.csv"), key=lambda f: ("s6-hyp" in f, "-s6" in f, f)):
     if any(k in f for k in KEYS):
         for r in csv.DictReader(open(f)):
             by_key[key(r)] = r
