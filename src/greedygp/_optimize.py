@@ -154,6 +154,7 @@ def minimize_lbfgsb(
     Returns
     -------
     result : scipy.optimize.OptimizeResult
+        With ``start_value``, the guarded objective's value at ``theta0``.
     accepted : bool
         ``result.fun`` is finite and strictly below the value at ``theta0``.
     """
@@ -185,6 +186,7 @@ def minimize_lbfgsb(
     )
     if start_value is None:
         start_value = at_start[0] if at_start else safe(theta0)[0]
+    result.start_value = float(start_value)
     accepted = math.isfinite(result.fun) and float(result.fun) < start_value
     return result, accepted
 

@@ -71,6 +71,7 @@ except ImportError:  # not POSIX: logs are not locked against a second process
 
 from ._optimize import Evaluation
 from ._version import __version__
+from .model_file import write_atomically
 
 __all__ = ["CheckpointBusyError", "CheckpointError", "FileEvaluationLog", "FitCheckpoint"]
 
@@ -201,9 +202,9 @@ class FitCheckpoint:
                 )
         else:
             seed = int(draw_seed(random_state))
-            tmp = path.with_suffix(f".json.{os.getpid()}.tmp")
-            tmp.write_text(json.dumps({**fingerprint, "seed": seed}, indent=1, sort_keys=True))
-            os.replace(tmp, path)
+            write_atomically(
+                path, json.dumps({**fingerprint, "seed": seed}, indent=1, sort_keys=True).encode()
+            )
         self.seed = int(seed)
         self.fingerprint = {**fingerprint, "seed": self.seed}
 

@@ -38,7 +38,7 @@ from threadpoolctl import threadpool_limits
 
 from . import _gpr
 from ._linalg import jittered_cholesky, solve_lower, solve_upper_from_lower
-from ._optimize import LOG_2PI, guarded, hyperparameter_bounds, minimize_lbfgsb
+from ._optimize import LOG_2PI, hyperparameter_bounds, minimize_lbfgsb
 from ._parallel import ThreadPlan, map_outputs, output_generators, worker_count
 from .base import (
     COMMON_PARAMETER_CONSTRAINTS,
@@ -1556,12 +1556,11 @@ class ExactGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             # theta = [log ell, log sf2, log sn2]: start i adds i log 10 to log sn2
             theta0 = hyp0.to_vector()
             theta0[-1] += start_index * math.log(10.0)
-            theta0 = np.clip(theta0, [b[0] for b in bounds], [b[1] for b in bounds])
             res, accepted = minimize_lbfgsb(
                 fun, theta0, max_iter=max_iter, bounds=bounds, callback=show
             )
             end = hyp0.with_vector(res.x if accepted else theta0)
-            value = float(res.fun) if accepted else guarded(fun)(theta0)[0]
+            value = float(res.fun) if accepted else res.start_value
             if best is None or value < best[0]:
                 best = (value, end)
         self.n_iter_[output] = iterations[0]
