@@ -122,6 +122,7 @@ setup(
                 "csrc/src/ggrt_exp.h",
                 "csrc/src/ggrt_crc32.h",
                 "csrc/src/ggrt_layout.h",
+                "csrc/src/ggrt_simd.h",
             ],
             define_macros=[("GGRT_BUILD_SHARED", "1")],
             libraries=["m"] if os.name != "nt" else [],

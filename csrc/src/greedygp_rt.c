@@ -34,6 +34,7 @@
 #include "ggrt_crc32.h"
 #include "ggrt_exp.h"
 #include "ggrt_layout.h"
+#include "ggrt_simd.h"
 
 #include <errno.h>
 #include <math.h>
@@ -46,29 +47,6 @@
 #if !defined(_WIN32)
 #include <fcntl.h>
 #include <unistd.h>
-#endif
-
-/* Function multi-versioning (GCC >= 11 on x86-64 glibc: ifunc, resolved once when the
- * library loads): the hot loops get x86-64-v4 (AVX-512) and x86-64-v3 (AVX2 + FMA)
- * versions next to the baseline one. -DGGRT_NO_MULTIVERSION turns it off. */
-#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__) && __GNUC__ >= 11 && \
-    defined(__linux__) && defined(__GLIBC__) && !defined(GGRT_NO_MULTIVERSION)
-#define GGRT_HOT __attribute__((target_clones("arch=x86-64-v4", "arch=x86-64-v3", "default")))
-#else
-#define GGRT_HOT
-#endif
-
-#if defined(_OPENMP) || defined(GGRT_HAVE_OMP_SIMD)
-#define GGRT_PRAGMA(...) _Pragma(#__VA_ARGS__)
-#define GGRT_SIMD GGRT_PRAGMA(omp simd)
-#define GGRT_SIMD_SUM(v) GGRT_PRAGMA(omp simd reduction(+ : v))
-#define GGRT_SIMD_SUM2(a, b) GGRT_PRAGMA(omp simd reduction(+ : a, b))
-#define GGRT_SIMD_SUM4(a, b, c, d) GGRT_PRAGMA(omp simd reduction(+ : a, b, c, d))
-#else
-#define GGRT_SIMD_SUM2(a, b)
-#define GGRT_SIMD
-#define GGRT_SIMD_SUM(v)
-#define GGRT_SIMD_SUM4(a, b, c, d)
 #endif
 
 #define GGRT_ALIGN 64u

@@ -31,6 +31,7 @@
 #include "ggrt_exp.h"
 #include "ggrt_layout.h"
 #include "ggrt_pool_internal.h"
+#include "ggrt_simd.h"
 
 #include <math.h>
 #include <stdatomic.h>
@@ -45,25 +46,10 @@
 #define IS_REGULAR_FILE(mode) S_ISREG(mode)
 #endif
 
-/* Function multi-versioning as in greedygp_rt.c (GCC >= 11, x86-64 glibc: ifunc):
- * x86-64-v4 (AVX-512) and x86-64-v3 (AVX2 + FMA) versions of the hot loops next to
- * the baseline. -DGGRT_NO_MULTIVERSION turns it off. */
-#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__) && __GNUC__ >= 11 && \
-    defined(__linux__) && defined(__GLIBC__) && !defined(GGRT_NO_MULTIVERSION)
-#define ONLINE_HOT __attribute__((target_clones("arch=x86-64-v4", "arch=x86-64-v3", "default")))
-#else
-#define ONLINE_HOT
-#endif
-
 /* `omp simd` on the loops that may run in place (source and destination the same
  * copy when n_readers = 0): element i is read before it is written, so there is no
  * dependence between iterations, but the compiler cannot know that the two pointers
- * are either equal or disjoint */
-#if defined(_OPENMP) || defined(GGRT_HAVE_OMP_SIMD)
-#define ONLINE_SIMD _Pragma("omp simd")
-#else
-#define ONLINE_SIMD
-#endif
+ * are either equal or disjoint; GGRT_SIMD (ggrt_simd.h) says so */
 
 #define NO_PIN ((size_t)3)
 /* inputs are standardised into a stack buffer of this many doubles (load checks d) */
@@ -125,7 +111,7 @@ static double read_f64(const unsigned char *p) {
 /* ------------------------------------------------------------ linear algebra */
 /* x <- A22^-1 x for the trailing block A22 = A[j0:, j0:] of A (lower, packed by
  * columns); x [m - j0] holds rows j0..m-1 */
-ONLINE_HOT
+GGRT_HOT
 static void forward_solve_from(const double *restrict A, size_t m, size_t j0,
                                double *restrict x) {
     for (size_t j = j0; j < m; j++) {
@@ -141,7 +127,7 @@ static void forward_solve_from(const double *restrict A, size_t m, size_t j0,
 static void forward_solve(const double *A, size_t m, double *x) { forward_solve_from(A, m, 0, x); }
 
 /* x <- A^-1 x and y <- A^-1 y in one pass over A */
-ONLINE_HOT
+GGRT_HOT
 static void forward_solve2(const double *restrict A, size_t m, double *restrict x,
                            double *restrict y) {
     for (size_t j = 0; j < m; j++) {
@@ -157,7 +143,7 @@ static void forward_solve2(const double *restrict A, size_t m, double *restrict 
 }
 
 /* x <- A^-T x */
-ONLINE_HOT
+GGRT_HOT
 static void back_solve_transposed(const double *restrict A, size_t m, double *restrict x) {
     for (size_t jj = m; jj-- > 0;) {
         const double *restrict col = A + col_start(m, jj);
@@ -180,7 +166,7 @@ static double dot(const double *x, const double *y, size_t m) {
 }
 
 /* A (packed by columns) <- chol(A) in place; 0 on success */
-ONLINE_HOT
+GGRT_HOT
 static int cholesky_in_place(double *A, size_t m) {
     for (size_t j = 0; j < m; j++) {
         double *col = A + col_start(m, j);
@@ -199,7 +185,7 @@ static int cholesky_in_place(double *A, size_t m) {
 }
 
 /* out <- A A^T (lower part, packed by columns), A lower; load time only */
-ONLINE_HOT
+GGRT_HOT
 static void lower_gram(const double *restrict A, size_t m, double *restrict out) {
     memset(out, 0, col_start(m, m) * sizeof(double));
     for (size_t t = 0; t < m; t++) {
@@ -215,7 +201,7 @@ static void lower_gram(const double *restrict A, size_t m, double *restrict out)
 /* B <- A B in place, both lower and packed by columns; column j of the product
  * needs column j of B only, copied to scratch [m] first. O(m^3 / 6), off the
  * update path (load and refresh). */
-ONLINE_HOT
+GGRT_HOT
 static void lower_product_in_place(const double *restrict A, double *restrict B, size_t m,
                                    double *restrict scratch) {
     for (size_t j = 0; j < m; j++) {
@@ -242,7 +228,7 @@ static void lower_matvec(const double *restrict A, size_t m, const double *restr
 
 /* k_i = sf2 g(||z/ell - a_i/ell||^2) for standardised z [d], into kvec [m];
  * the active inputs are stored by feature so the loop runs along the active set */
-ONLINE_HOT
+GGRT_HOT
 static void kernel_vector(const online_output *o, size_t d, const double *z,
                           double *restrict kvec) {
     const size_t m = o->m;
@@ -259,19 +245,19 @@ static void kernel_vector(const online_output *o, size_t d, const double *z,
      * (1 + s + s^2 / 3) exp(-s), s = sqrt(5) r; Matern-3/2 (1 + s) exp(-s), s = sqrt(3) r.
      * ggrt_exp_neg (about 1 ulp) instead of libm's exp: the loops vectorise */
     if (o->kernel == GGRT_KERNEL_MATERN52_ARD) {
-        ONLINE_SIMD
+        GGRT_SIMD
         for (size_t i = 0; i < m; i++) {
             const double s = sqrt(5.0 * kvec[i]);
             kvec[i] = o->sf2 * (1.0 + s + s * s / 3.0) * ggrt_exp_neg(-s);
         }
     } else if (o->kernel == GGRT_KERNEL_MATERN32_ARD) {
-        ONLINE_SIMD
+        GGRT_SIMD
         for (size_t i = 0; i < m; i++) {
             const double s = sqrt(3.0 * kvec[i]);
             kvec[i] = o->sf2 * (1.0 + s) * ggrt_exp_neg(-s);
         }
     } else {
-        ONLINE_SIMD
+        GGRT_SIMD
         for (size_t i = 0; i < m; i++) kvec[i] = o->sf2 * ggrt_exp_neg(-0.5 * kvec[i]);
     }
 }
@@ -305,7 +291,7 @@ static size_t free_copy(online_output *o) {
  * greedygp.online, so that the refresh factors sn2 I + S exactly as Python does) and
  * u is solved with the latest refreshed R. Then *mean = u . b and *usq = ||u||^2.
  */
-ONLINE_HOT
+GGRT_HOT
 static int update_standardised(ggrt_online *model, online_output *o, double y,
                                double *restrict k, double *restrict u, double *mean,
                                double *usq) {
@@ -324,7 +310,7 @@ static int update_standardised(ggrt_online *model, online_output *o, double y,
         for (size_t c = 0; c < m; c++) {
             const size_t start = col_start(m, c);
             const double kc = k[c];
-            ONLINE_SIMD
+            GGRT_SIMD
             for (size_t i = 0; i < m - c; i++)
                 T1[start + i] = lam * T0[start + i] + k[c + i] * kc;
             r1[c] = lam * r0[c] + kc * y;
@@ -367,7 +353,7 @@ static int update_standardised(ggrt_online *model, online_output *o, double y,
                 ut[0] = uc;
                 mu += uc * b1[c];
                 uu += uc * uc;
-                ONLINE_SIMD
+                GGRT_SIMD
                 for (size_t i = 1; i < m - c; i++) {
                     const double r = col0[i], t = kt[i];
                     const double nr = cs * r + sn * t;
@@ -376,7 +362,7 @@ static int update_standardised(ggrt_online *model, online_output *o, double y,
                     ut[i] -= nr * uc;
                 }
             } else {
-                ONLINE_SIMD
+                GGRT_SIMD
                 for (size_t i = 1; i < m - c; i++) {
                     const double r = col0[i], t = kt[i];
                     col1[i] = cs * r + sn * t;

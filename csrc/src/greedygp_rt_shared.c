@@ -22,13 +22,8 @@
 #include "ggrt_crc32.h"
 #include "ggrt_layout.h"
 #include "ggrt_pool_internal.h"
+#include "ggrt_simd.h"
 
-#if defined(_OPENMP) || defined(GGRT_HAVE_OMP_SIMD)
-#define GGRT_PRAGMA(x) _Pragma(#x)
-#define GGRT_SIMD_SUM(var) GGRT_PRAGMA(omp simd reduction(+ : var))
-#else
-#define GGRT_SIMD_SUM(var)
-#endif
 
 #define HEADER_SIZE 64u
 #define TRAILER_SIZE 8u
@@ -280,6 +275,7 @@ size_t ggrt_shared_workspace_size(const ggrt_shared_model *model) {
 }
 
 /* correlations r[i] = k(z, z_active[i]) / sf2 for i < m */
+GGRT_HOT
 static void correlations(const ggrt_shared_model *model, const double *z, double *r) {
     const size_t m = model->m, d = model->d;
     for (size_t i = 0; i < m; i++) {
@@ -307,7 +303,10 @@ static void correlations(const ggrt_shared_model *model, const double *z, double
     }
 }
 
-/* w2[i] = (G r)_i^2 for the rows i0 <= i < i1 of G */
+/* w2[i] = (G r)_i^2 for the rows i0 <= i < i1 of G. Four rows per pass over r (four
+ * independent sums) was measured as well: 1.6x faster with G in L1, no faster with G
+ * from L2 or memory, where the call's time is (session 7, docs/multi_output.md). */
+GGRT_HOT
 static void g_rows_squared(const ggrt_shared_model *model, const double *r, double *w2,
                            size_t i0, size_t i1) {
     const size_t m = model->m;
