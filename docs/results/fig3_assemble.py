@@ -1,28 +1,24 @@
 """Collect the Fig. 3(c) / baseline rows (session-3 queues, the lead's queue of 6218a62 and
-the session-6 queues) into docs/results/; later rows of a key replace earlier ones."""
+the session-6 and session-7 queues) into docs/results/; later rows of a key replace earlier
+ones. The every-row DTC+ME runs (results/fig3-everyrow*) are fig3_everyrow_assemble.py's."""
 import csv, glob, json
 from pathlib import Path
 FIELDS = ["dataset", "dof", "method", "m", "seed", "fit_time", "predict_time", "nmse",
           "nmse_dedup", "status"]
 KEYS = ("barrett", "sarcos-baselines", "nusvr", "rfrls-curve")
 def key(r): return (r["dataset"], r["dof"], r["method"], r["m"], r["seed"])
-# one row per key, later sessions last; a session-6 rerun with the two-start hyperparameters
+# one row per key, later sessions last (session 7 last); a session-6 rerun with the two-start hyperparameters
 # (results/fig3-s6-hyp-*) replaces the earlier row of the same key
-by_key, session6 = {}, set()
-for f in sorted(glob.glob("results/fig3-*/fig3.csv"), key=lambda f: ("s6-hyp" in f, "-s6" in f, f)):
-    if any(k in f for k in KEYS):
+by_key, session6, session7 = {}, set(), set()
+for f in sorted(glob.glob("results/fig3-*/fig3.csv"), key=lambda f: ("-s7-" in f, "s6-hyp" in f, "-s6" in f, f)):
+    if any(k in f for k in KEYS) and "everyrow" not in f:
         for r in csv.DictReader(open(f)):
             by_key[key(r)] = r
-            if "s6-hyp" in f:
+            if "-s6" in f:  # the session-6 queues' folders (fig3-*-s6-*, fig3-s6-hyp-*)
                 session6.add("/".join(key(r)))
+            if "-s7-" in f:
+                session7.add("/".join(key(r)))
 rows = list(by_key.values())
-# rows new since the last assembly (the docs CSVs) are this session's
-before = set()
-for name in ("fig3-barrett.csv", "fig3-baselines.csv", "fig3-rfrls-curve.csv"):
-    p = Path("docs/results") / name
-    if p.exists():
-        before |= {key(r) for r in csv.DictReader(open(p))}
-session6 |= {"/".join(k) for k in by_key if k not in before}
 def write(name, sel):
     with open(f"docs/results/{name}", "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=FIELDS, extrasaction="ignore"); w.writeheader()
@@ -38,12 +34,13 @@ for f in sorted(glob.glob("results/fig3-*/hyperparameters.json")):
     hyp.update(json.load(open(f)))
 Path("docs/results/fig3-hyperparameters.json").write_text(json.dumps(hyp, indent=1))
 runs = json.loads(Path("docs/results/fig3-barrett-baselines-runs.json").read_text())
-runs["session6"] = {
-    "commits": {"results/run_s6_*.sh": "dd035a5",
-                "results/run_s6b_*.sh, results/run_s6_hyp_rerun.sh": "7849b38"},
-    "driver": "docs/results/fig3-queue-s6.sh, one BLAS thread, nice 0, beside two helpers",
-    "rows": sorted(session6 | set(runs.get("session6", {}).get("rows", []))),
+runs["session6"]["rows"] = sorted(session6 | set(runs["session6"]["rows"]))
+runs["session7"] = {
+    "commits": {"results/run_s7.sh (docs/results/fig3-queue-s7.sh)": "8cd4a86"},
+    "driver": "docs/results/fig3-queue-s7.sh: two workers (one per core) taking jobs in order,"
+              " one BLAS thread each, nice 0, beside the lead's tests",
+    "rows": sorted(session7 | set(runs.get("session7", {}).get("rows", []))),
 }
 Path("docs/results/fig3-barrett-baselines-runs.json").write_text(
     json.dumps(runs, indent=1, default=float))
-print("session-6 rows", len(runs["session6"]["rows"]))
+print("session-7 rows", len(runs["session7"]["rows"]))

@@ -5,7 +5,8 @@ reads ``results/fig3-everyrow*/fig3.csv`` (one folder per process and session), 
 ``docs/results/fig3-everyrow.csv`` (one row per data set and DoF, the first finished
 run kept) and ``docs/results/fig3-everyrow-runs.json`` (each folder's machine record),
 and prints the markdown table of docs/results.md: every-row NMSE beside the reduced
-configuration's (``docs/results/fig3.csv``, B = 32, M-steps on 5,000 rows).
+configuration's (B = 32, M-steps on 5,000 rows: ``docs/results/fig3.csv`` for SARCOS,
+m = 2000; ``docs/results/fig3-barrett.csv`` for Barrett, m = 1000).
 """
 import csv
 import glob
@@ -28,9 +29,11 @@ with open("docs/results/fig3-everyrow.csv", "w", newline="") as fh:
     w.writeheader()
     w.writerows(rows[k] for k in sorted(rows))
 Path("docs/results/fig3-everyrow-runs.json").write_text(json.dumps(runs, indent=1))
-reduced = {(r["dataset"], int(r["dof"])): r for r in csv.DictReader(open("docs/results/fig3.csv"))
-           if r["method"] == "dtc-me"}
-print("| data set | DoF | NMSE %, every row, B = 1 | dedup | NMSE %, reduced (B = 32) | dedup "
+reduced = {(r["dataset"], int(r["dof"])): r
+           for name in ("fig3.csv", "fig3-barrett.csv")
+           for r in csv.DictReader(open(f"docs/results/{name}")) if r["method"] == "dtc-me"}
+print("| data set | DoF | NMSE %, every row, B = 1 | dedup | NMSE %, reduced (B = 32; Barrett"
+      " m = 1000) | dedup "
       "| every row / reduced | fit, wall s | run |")
 print("|---|---:|---:|---:|---:|---:|---:|---:|---|")
 for (ds, dof), r in sorted(rows.items()):
