@@ -11,6 +11,5 @@ for dof in (1, 3, 0):
     y, yt = ds.Y_test[:, dof], ds.Y_train[:, dof]
     nm = lambda p, y: float(np.mean((p - y) ** 2) / np.var(y))
     print(f"DoF {dof+1}: test NMSE {nm(est.predict(ds.X_test), y):.4g}, train NMSE {nm(est.predict(ds.X_train), yt):.4g}, {t:.0f} s")
-    print("  attrs:", [a for a in vars(est) if a.endswith('_') and not a.startswith('_')][:20])
-    for a in ("hyperparameters_", "nll_", "n_iter_", "optimize_result_", "n_steps_"):
+    for a in ("hyperparameters_", "n_iter_"):
         if hasattr(est, a): print("  ", a, getattr(est, a))
