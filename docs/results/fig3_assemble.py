@@ -1,6 +1,7 @@
 """Collect the Fig. 3(c) / baseline rows (session-3 queues, the lead's queue of 6218a62 and
 the session-6 and session-7 queues) into docs/results/; later rows of a key replace earlier
-ones. The every-row DTC+ME runs (results/fig3-everyrow*) are fig3_everyrow_assemble.py's."""
+ones. The every-row DTC+ME runs (results/fig3-everyrow*) are fig3_everyrow_assemble.py's, and the
+ablations (results/fig3-s7-ablation-*) are in docs/results.md by hand."""
 import csv, glob, json
 from pathlib import Path
 FIELDS = ["dataset", "dof", "method", "m", "seed", "fit_time", "predict_time", "nmse",
@@ -11,7 +12,7 @@ def key(r): return (r["dataset"], r["dof"], r["method"], r["m"], r["seed"])
 # (results/fig3-s6-hyp-*) replaces the earlier row of the same key
 by_key, session6, session7 = {}, set(), set()
 for f in sorted(glob.glob("results/fig3-*/fig3.csv"), key=lambda f: ("-s7-" in f, "s6-hyp" in f, "-s6" in f, f)):
-    if any(k in f for k in KEYS) and "everyrow" not in f:
+    if any(k in f for k in KEYS) and "everyrow" not in f and "ablation" not in f:
         for r in csv.DictReader(open(f)):
             by_key[key(r)] = r
             if "-s6" in f:  # the session-6 queues' folders (fig3-*-s6-*, fig3-s6-hyp-*)
