@@ -21,6 +21,7 @@ for d in 0 1 2 3 4 5 6; do for s in real sl; do
 done; done
 # then the Fig. 2 grid, resumable: the DTC criteria on one worker, FITC on the other
 jobs+=("fig2-dtc|$PY benchmarks/paper_fig2.py --paper --methods me ig cs sb random --resume --out $R/fig2-paper")
+# (this job ran the whole grid too, since --paper fixes the methods; it was stopped at 20:20 UTC)
 jobs+=("fig2-fitc|$PY benchmarks/paper_fig2.py --paper --methods fitc --resume --out $R/fig2-paper-fitc")
 for j in "${jobs[@]}"; do
   name=${j%%|*}; cmd=${j#*|}
