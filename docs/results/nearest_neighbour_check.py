@@ -8,7 +8,7 @@ interpolation; this prints how much. Run from the repository root:
 """
 import numpy as np
 
-from greedygp.datasets import load_barrett, load_sarcos
+from greedygp.datasets import load_barrett, load_sarcos, nmse
 
 
 def nearest_rows(X_train: np.ndarray, X_test: np.ndarray, block: int = 1000) -> np.ndarray:
@@ -28,6 +28,5 @@ print("dataset,dof,nmse_1nn")
 for name, ds in [("sarcos-real", load_sarcos("real")), ("sarcos-sl", load_sarcos("sl")),
                  ("barrett-real", load_barrett("real")), ("barrett-sl", load_barrett("sl"))]:
     nn = nearest_rows(ds.X_train, ds.X_test)
-    for j in range(ds.Y_test.shape[1]):
-        y = ds.Y_test[:, j]
-        print(f"{name},{j},{np.mean((ds.Y_train[nn, j] - y) ** 2) / np.var(y):.6g}")
+    for j, value in enumerate(nmse(ds.Y_test, ds.Y_train[nn])):
+        print(f"{name},{j},{value:.6g}")
