@@ -206,6 +206,17 @@ def test_tiny_pipeline_smoke(tmp_path):
     json.loads((tmp_path / "summary.json").read_text())
 
 
+def test_fit_joints_option_fits_only_those_joints(tmp_path):
+    pytest.importorskip("greedygp")
+    from examples.pr2.run import main
+
+    main(["--tiny", "--out", str(tmp_path), "--no-progress", "--train-on", "measured",
+          "--fit-joints", "5", "1"])
+    assert sorted(p.name for p in (tmp_path / "joints").glob("*.ggp")) == sorted(
+        f"{PR2_RIGHT_ARM[j]}.ggp" for j in (1, 5))
+    assert not (tmp_path / "model.ggp").exists() and not (tmp_path / "summary.json").exists()
+
+
 def test_gp_feedforward_applies_the_output_scale():
     from examples.pr2.learn import GPFeedforward, fit_inverse_dynamics
 
@@ -246,6 +257,33 @@ def test_fit_checkpoints_each_joint_and_resumes(tmp_path):
     other = fit_inverse_dynamics(X, tau, n_active=10, n_em_iter=2, progress=False,
                                  checkpoint_dir=tmp_path)
     assert [len(a) for a in other.model.active_set_] == [10] * 7
+
+
+def test_fit_split_over_processes_equals_one_fit(tmp_path):
+    from examples.pr2.learn import fit_inverse_dynamics
+
+    rng = np.random.default_rng(1)
+    X = rng.normal(size=(250, 21))
+    tau = np.cos(X[:, 7:14]) + 0.05 * rng.normal(size=(250, 7))
+    options = dict(n_active=10, n_em_iter=2, progress=False, noise_frac=0.3)
+    whole = fit_inverse_dynamics(X, tau, checkpoint_dir=tmp_path / "whole", **options)
+    # two "processes" with disjoint joints, then the run that reads them back
+    split = tmp_path / "split"
+    assert fit_inverse_dynamics(X, tau, checkpoint_dir=split, joints=[4, 0, 2, 6],
+                                **options) is None
+    assert sorted(p.stem for p in split.glob("*.ggp")) == sorted(ARM_JOINTS[j]
+                                                                 for j in (0, 2, 4, 6))
+    fit_inverse_dynamics(X, tau, checkpoint_dir=split, joints=[1, 3, 5], **options)
+    stamps = {p.name: p.stat().st_mtime_ns for p in split.glob("*.ggp")}
+    joined = fit_inverse_dynamics(X, tau, checkpoint_dir=split, **options)
+    assert {p.name: p.stat().st_mtime_ns for p in split.glob("*.ggp")} == stamps  # none refitted
+    np.testing.assert_array_equal(joined.model.predict(X[:30]), whole.model.predict(X[:30]))
+    np.testing.assert_array_equal(joined.y_scale, whole.y_scale)
+    for bad in ([], [7], [-1]):
+        with pytest.raises(ValueError, match="joints"):
+            fit_inverse_dynamics(X, tau, checkpoint_dir=split, joints=bad, **options)
+    with pytest.raises(ValueError, match="checkpoint_dir"):
+        fit_inverse_dynamics(X, tau, joints=[0], **options)
 
 
 # ---------------------------------------------------------------- sensing model

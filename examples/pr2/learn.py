@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import shutil
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -206,7 +206,8 @@ def fit_inverse_dynamics(
     checkpoint_dir: str | Path | None = None,
     blas_threads: int | None = None,
     prior_mean: Callable[[np.ndarray], np.ndarray] | None = None,
-) -> FitReport:
+    joints: Sequence[int] | None = None,
+) -> FitReport | None:
     """Fit one DTC+ME sparse GP per joint with greedygp's own API.
 
     Each joint is one single-output :class:`greedygp.SparseGPRegressor` (seeded
@@ -253,23 +254,36 @@ def fit_inverse_dynamics(
         GP learns the residual ``tau - prior_mean(X)`` of its column and adds it
         back at prediction (``prior_mean=`` of the estimator). The model file
         predicts only the residual; :class:`GPFeedforward` adds the prior mean.
+    joints : sequence of int, optional
+        Fit only these joints (indices 0-6 into ``ARM_JOINTS``) into
+        ``checkpoint_dir`` and return None. Processes given disjoint joints and the
+        same ``checkpoint_dir`` share a machine's cores; a later call without
+        ``joints`` reads their files back and fits whatever is missing.
 
     Returns
     -------
-    FitReport
+    FitReport, or None with ``joints``
     """
     import greedygp
 
     X, tau = _checked_inputs(X, tau)
     tau, y_scale, noise_var = _output_scale(tau, noise_frac)
     folder = None if checkpoint_dir is None else Path(checkpoint_dir)
+    if joints is not None:
+        joints = sorted({int(j) for j in joints})
+        if folder is None:
+            raise ValueError("joints= fits into checkpoint_dir; give checkpoint_dir")
+        if not joints or joints[0] < 0 or joints[-1] >= len(ARM_JOINTS):
+            raise ValueError(f"joints must be indices 0-{len(ARM_JOINTS) - 1}, got {joints}")
+    to_fit = range(len(ARM_JOINTS)) if joints is None else joints
     if folder is not None:
         folder.mkdir(parents=True, exist_ok=True)
 
     per_joint = n_em_iter + 1
-    bar = tqdm(total=7 * per_joint, desc="fit", unit="step", disable=not progress)
+    bar = tqdm(total=len(to_fit) * per_joint, desc="fit", unit="step", disable=not progress)
     models = []
-    for j, joint in enumerate(ARM_JOINTS):
+    for j in to_fit:
+        joint = ARM_JOINTS[j]
         params = dict(
             n_active=n_active,
             criterion="me",
@@ -296,6 +310,8 @@ def fit_inverse_dynamics(
                 shutil.rmtree(log_dir, ignore_errors=True)
         models.append(model)
     bar.close()
+    if joints is not None:
+        return None
     model = greedygp.stack_outputs(models)
     times = np.asarray(model.fit_time_, dtype=np.float64)
     return FitReport(model=model, fit_time_s=times, n_train=X.shape[0], y_scale=y_scale)

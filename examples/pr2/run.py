@@ -25,6 +25,15 @@ progress continues from its evaluation log
 ``--blas-threads`` set, the resumed joint equals an uninterrupted fit bit for bit;
 with the default, a different thread count after the restart can round differently,
 and the joint then evaluates for real from the first evaluation that differs.
+
+The joints are independent, so one machine's cores can fit them at once: start one
+process per core with disjoint ``--fit-joints`` (each fits its joints into
+``OUT/joints*/`` and stops), then the same command without ``--fit-joints`` reads the
+seven models back and runs the rest::
+
+    python -m examples.pr2.run --blas-threads 1 --fit-joints 0 2 4 6 &
+    python -m examples.pr2.run --blas-threads 1 --fit-joints 1 3 5; wait
+    python -m examples.pr2.run --blas-threads 1
 """
 
 from __future__ import annotations
@@ -115,6 +124,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         "gp_truth_prior_low)")
     p.add_argument("--blas-threads", type=int, default=None,
                    help="BLAS threads during fitting (default: the BLAS default)")
+    p.add_argument("--fit-joints", type=int, nargs="+", default=None, metavar="J",
+                   help="only fit these joints (0-6) of every model into OUT/joints*/ and "
+                        "stop: processes given disjoint joints share the cores, and the "
+                        "run without this option then reads their models back")
     p.add_argument("--reuse-model", action="store_true",
                    help="load OUT/model.ggp (and OUT/model_truth.ggp) instead of fitting, "
                         "if they exist")
@@ -335,14 +348,8 @@ def _learn_model(a: argparse.Namespace, train: Dataset, out: Path, model_key: st
         X_train = train.inputs(signals)
         t0 = time.perf_counter()
         rep = fit_inverse_dynamics(
-            X_train, train.targets(signals), n_active=a.n_active, n_em_iter=a.n_em_iter,
-            batch_size=a.batch_size, optimize_max_samples=a.m_step_max_samples,
-            random_state=a.seed, progress=progress,
-            lengthscale=(None if a.init_lengthscale is None
-                         else a.init_lengthscale * X_train.std(axis=0)),
-            noise_frac=a.init_noise_frac, checkpoint_dir=joints_dir,
-            blas_threads=a.blas_threads, prior_mean=prior_mean,
-        )
+            X_train, train.targets(signals), progress=progress, checkpoint_dir=joints_dir,
+            prior_mean=prior_mean, **_fit_options(a, X_train))
         model, times, y_scale = rep.model, rep.fit_time_s, rep.y_scale
         model.save(model_path)
         if y_scale is not None:
@@ -352,6 +359,26 @@ def _learn_model(a: argparse.Namespace, train: Dataset, out: Path, model_key: st
         print(f"[learn] {model_key}: {a.n_train} samples, m={a.n_active}, "
               f"{a.n_em_iter} EM steps: {time.perf_counter() - t0:.1f} s")
     return GPFeedforward(model, model_path, y_scale=y_scale, prior_mean=prior_mean), times
+
+
+def _fit_options(a: argparse.Namespace, X_train: np.ndarray) -> dict:
+    """The options of :func:`fit_inverse_dynamics` that the command line sets."""
+    return dict(n_active=a.n_active, n_em_iter=a.n_em_iter, batch_size=a.batch_size,
+                optimize_max_samples=a.m_step_max_samples, random_state=a.seed,
+                lengthscale=(None if a.init_lengthscale is None
+                             else a.init_lengthscale * X_train.std(axis=0)),
+                noise_frac=a.init_noise_frac, blas_threads=a.blas_threads)
+
+
+def _fit_joints_only(a: argparse.Namespace, train: Dataset, out: Path, model_key: str,
+                     signals: str, prior_mean: RigidBodyPriorMean | None,
+                     progress: bool) -> None:
+    """``--fit-joints``: fit those joints of one model into its checkpoint folder."""
+    joints_dir = _model_files(out, model_key)[2]
+    X_train = train.inputs(signals)
+    fit_inverse_dynamics(X_train, train.targets(signals), progress=progress,
+                         checkpoint_dir=joints_dir, prior_mean=prior_mean,
+                         joints=a.fit_joints, **_fit_options(a, X_train))
 
 
 def _learning_table(a: argparse.Namespace, test: Dataset, learned: dict[str, GPFeedforward],
@@ -523,6 +550,14 @@ def main(argv: list[str] | None = None) -> dict:
     summary["sensing"] = json.loads(sensing.to_json())
     train = _data(arm, out / "data_train.npz", a.n_train, a.seed, "train", progress, sensing)
     test = _data(arm, out / "data_test.npz", a.n_test, a.seed + 1, "test", progress, sensing)
+
+    if a.fit_joints is not None:
+        for key, signals, with_prior in _model_keys(a):
+            prior_mean = RigidBodyPriorMean(nominal) if with_prior else None
+            _fit_joints_only(a, train, out, key, signals, prior_mean, progress)
+        print(f"[done] joints {a.fit_joints} fitted into {out}/joints*/ "
+              f"({time.perf_counter() - t_start:.0f} s)")
+        return summary
 
     learned: dict[str, GPFeedforward] = {}
     fit_times: dict[str, np.ndarray] = {}
