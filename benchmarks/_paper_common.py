@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -180,37 +182,116 @@ def remove_checkpoint(directory: Path) -> None:
     shutil.rmtree(directory, ignore_errors=True)
 
 
+@contextmanager
+def job_claim(path: Path) -> Iterator[bool]:
+    """Hold an exclusive, non-blocking ``flock`` on ``path`` for one job; yields whether
+    this process got it.
+
+    Several processes working through one job list (the same ``--out``) each claim a job
+    before they run it and skip the jobs another process holds. The lock goes with the
+    process: a killed worker leaves no stale claim (the empty lock file stays).
+    """
+    import fcntl
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("a") as f:
+        try:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            yield False
+            return
+        try:
+            yield True
+        finally:
+            fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+
+
+def _key_value(v: Any) -> Any:
+    """A key field as read from the CSV (``"200"`` and ``200`` are the same key)."""
+    try:
+        return float(v)
+    except (TypeError, ValueError):
+        return str(v)
+
+
 class ResultWriter:
     """Appends rows to ``<out>/<name>.csv`` as they come (a partial run is still usable)
-    and writes ``<out>/<name>.json`` with the machine info and all rows at the end."""
+    and writes ``<out>/<name>.json`` with the machine info and all rows at the end.
+
+    With ``key`` (the fields that name a job), several processes may write to the same
+    ``out`` at once (each claiming its jobs with :func:`job_claim`): :meth:`refresh`
+    reads the rows the others appended, and the JSON keeps every process's rows, each
+    with the extra fields its own process recorded.
+    """
 
     def __init__(self, out: Path, name: str, info: dict[str, Any], fields: list[str],
-                 resume: bool = False):
+                 resume: bool = False, key: tuple[str, ...] | None = None):
         self.out = Path(out)
         self.out.mkdir(parents=True, exist_ok=True)
         self.csv_path = self.out / f"{name}.csv"
         self.json_path = self.out / f"{name}.json"
         self.info = info
         self.fields = fields
+        self.key = key
         self.rows: list[dict[str, Any]] = []
+        self._own: dict[tuple, dict[str, Any]] = {}
         if resume and self.csv_path.is_file():
             self.rows = read_csv(self.csv_path)
         else:
             with self.csv_path.open("w", newline="") as f:
                 csv.DictWriter(f, fieldnames=fields).writeheader()
 
+    def _row_key(self, row: dict[str, Any]) -> tuple:
+        assert self.key is not None
+        return tuple(_key_value(row.get(k)) for k in self.key)
+
+    def _merged(self, *sources: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
+        """Rows of all ``sources`` by key, a later source's row replacing an earlier's."""
+        merged: dict[tuple, dict[str, Any]] = {}
+        for rows in sources:
+            for r in rows:
+                merged[self._row_key(r)] = r
+        return list(merged.values())
+
+    def refresh(self) -> None:
+        """Re-read the CSV, for the rows other processes appended (needs ``key``)."""
+        if self.key is None:
+            raise ValueError("refresh needs the key fields (ResultWriter(key=...))")
+        self.rows = self._merged(read_csv(self.csv_path), self._own.values())
+
     def done(self, **key: Any) -> bool:
-        return any(all(str(r.get(k)) == str(v) for k, v in key.items()) for r in self.rows)
+        return any(all(_key_value(r.get(k)) == _key_value(v) for k, v in key.items())
+                   for r in self.rows)
 
     def add(self, row: dict[str, Any]) -> None:
         self.rows.append(row)
+        if self.key is not None:
+            self._own[self._row_key(row)] = row
         with self.csv_path.open("a", newline="") as f:
             csv.DictWriter(f, fieldnames=self.fields, extrasaction="ignore").writerow(row)
         self.flush_json()
 
     def flush_json(self) -> None:
-        self.json_path.write_text(json.dumps({"machine": self.info, "rows": self.rows},
-                                             indent=1, default=float))
+        if self.key is None:
+            self.json_path.write_text(json.dumps({"machine": self.info, "rows": self.rows},
+                                                 indent=1, default=float))
+            return
+        import fcntl
+
+        # one writer at a time; the CSV's rows, then those the JSON already has (with the
+        # extras of the process that wrote them), then this process's own
+        with self.json_path.with_suffix(".lock").open("a") as lock:
+            fcntl.flock(lock.fileno(), fcntl.LOCK_EX)
+            try:
+                previous = json.loads(self.json_path.read_text()).get("rows", [])
+            except (OSError, ValueError, AttributeError):
+                previous = []
+            rows = self._merged(read_csv(self.csv_path), previous, self._own.values())
+            tmp = self.json_path.with_suffix(f".json.{os.getpid()}.tmp")
+            tmp.write_text(json.dumps({"machine": self.info, "rows": rows}, indent=1,
+                                      default=float))
+            os.replace(tmp, self.json_path)
 
 
 def read_csv(path: Path) -> list[dict[str, Any]]:

@@ -26,6 +26,14 @@ interrupted continues from its last logged evaluation and writes the row an
 uninterrupted fit writes (``fit_time``: this session's seconds plus those of the
 replayed evaluations; ``fig2.json`` adds ``resumed``, ``session_fit_time``,
 ``replayed_evaluations``, ``replayed_seconds``).
+
+Several processes can share one grid: started with the same command (the same
+``--out``), each claims a fit (an ``flock`` on ``<out>/claims/<fit>.lock``, released when
+the process ends, however it ends) and skips the fits another process holds or has
+finished, so one process per core works through the grid with no fit run twice::
+
+    OPENBLAS_NUM_THREADS=1 python benchmarks/paper_fig2.py --paper &
+    OPENBLAS_NUM_THREADS=1 python benchmarks/paper_fig2.py --paper; wait
 """
 
 from __future__ import annotations
@@ -44,6 +52,7 @@ from _paper_common import (  # noqa: E402
     ResultWriter,
     checkpointed_fit_and_score,
     group_stats,
+    job_claim,
     machine_info,
     make_estimator,
     print_machine,
@@ -192,6 +201,24 @@ def plot(rows: list[dict], path: Path, title: str) -> None:
     plt.close(fig)
 
 
+def _run_one(w: ResultWriter, method: str, m: int, seed: int, cfg: dict, ds, dedup,
+             a: argparse.Namespace, checkpoint: Path) -> None:
+    """Fit and score one (method, m, seed), append its row (a failure is a row too)."""
+    row: dict = {"method": method, "m": m, "seed": seed}
+    try:
+        row.update(checkpointed_fit_and_score(make_estimator(method, m, seed, cfg), ds,
+                                              a.dof, dedup, checkpoint, a.resume),
+                   status="ok")
+    except Exception as exc:  # publish failures as rows, keep going
+        row.update(status=f"error: {type(exc).__name__}: {exc}"[:200])
+    w.add(row)
+    if row["status"] == "ok":
+        remove_checkpoint(checkpoint)
+    tqdm.write(f"{method:11s} m={m:5d} seed={seed}: " + (
+        f"NMSE {row['nmse']:.4f} (dedup {row['nmse_dedup']:.4f}), {row['fit_time']:.1f} s"
+        if row["status"] == "ok" else row["status"]))
+
+
 def main(argv=None) -> Path:
     a = parse_args(argv)
     if a.plot_only:
@@ -213,7 +240,7 @@ def main(argv=None) -> Path:
     dedup = ds.deduplicated()
     print(f"{ds.name}: n={ds.X_train.shape[0]}, test={ds.X_test.shape[0]}, "
           f"dedup test={dedup.X_test.shape[0]}, DoF {a.dof + 1}", flush=True)
-    w = ResultWriter(out, "fig2", info, FIELDS, resume=a.resume)
+    w = ResultWriter(out, "fig2", info, FIELDS, resume=a.resume, key=("method", "m", "seed"))
     cfg = {"n_em_iter": a.n_em_iter, "fitc_steps": a.fitc_steps,
            "fitc_opt_samples": a.fitc_opt_samples, "m_step_max_samples": a.m_step_max_samples,
            "batch_size": a.batch_size}
@@ -223,20 +250,18 @@ def main(argv=None) -> Path:
     bar = tqdm(todo, desc="fig2", unit="fit")
     for method, m, seed in bar:
         bar.set_postfix_str(f"{method} m={m} seed={seed}")
-        row = {"method": method, "m": m, "seed": seed}
-        checkpoint = out / "checkpoints" / f"{method}_m{m}_seed{seed}"
-        try:
-            row.update(checkpointed_fit_and_score(make_estimator(method, m, seed, cfg), ds,
-                                                  a.dof, dedup, checkpoint, a.resume),
-                       status="ok")
-        except Exception as exc:  # publish failures as rows, keep going
-            row.update(status=f"error: {type(exc).__name__}: {exc}"[:200])
-        w.add(row)
-        if row["status"] == "ok":
-            remove_checkpoint(checkpoint)
-        tqdm.write(f"{method:11s} m={m:5d} seed={seed}: " + (
-            f"NMSE {row['nmse']:.4f} (dedup {row['nmse_dedup']:.4f}), {row['fit_time']:.1f} s"
-            if row["status"] == "ok" else row["status"]))
+        name = f"{method}_m{m}_seed{seed}"
+        # several processes may share this job list (the same --out): each claims a fit
+        # before it runs it, and skips fits that another process holds or has finished
+        with job_claim(out / "claims" / f"{name}.lock") as mine:
+            if not mine:
+                tqdm.write(f"{method:11s} m={m:5d} seed={seed}: run by another process")
+                continue
+            w.refresh()
+            if w.done(method=method, m=float(m), seed=float(seed), status="ok"):
+                continue
+            _run_one(w, method, m, seed, cfg, ds, dedup, a, out / "checkpoints" / name)
+    w.refresh()
     w.flush_json()
     ok = [r for r in w.rows if r.get("status") == "ok"]
     plot(ok, out / "fig2.png", f"{ds.name} DoF {a.dof + 1}, n={ds.X_train.shape[0]}; "

@@ -94,3 +94,49 @@ def test_tiny_run_resumes_after_interruption(fig2, tmp_path):
     # and results of another configuration are not mixed in
     with pytest.raises(SystemExit, match="another configuration"):
         fig2.main(args + ["--resume", "--batch-size", "2"])
+
+
+def test_a_fit_held_by_another_process_is_skipped(fig2, tmp_path):
+    from _paper_common import job_claim
+
+    args = ["--tiny", "--out", str(tmp_path)]
+    jobs = fig2.jobs(fig2.parse_args(args))
+    method, m, seed = jobs[1]
+    # "another process" holds the second fit (flock conflicts across open files)
+    with job_claim(tmp_path / "claims" / f"{method}_m{m}_seed{seed}.lock") as mine:
+        assert mine
+        with job_claim(tmp_path / "claims" / f"{method}_m{m}_seed{seed}.lock") as again:
+            assert not again
+        fig2.main(args)
+    rows = _rows(tmp_path / "fig2.csv")
+    keys = {(r["method"], int(float(r["m"])), int(float(r["seed"]))) for r in rows}
+    assert len(rows) == len(jobs) - 1 and (method, m, seed) not in keys
+    # once it is free, a resumed run fits only that one
+    fig2.main(args + ["--resume"])
+    rows = _rows(tmp_path / "fig2.csv")
+    assert len(rows) == len(jobs) and (rows[-1]["method"], int(float(rows[-1]["m"]))) == (method, m)
+
+
+def test_result_writers_of_two_processes_share_one_folder(fig2, tmp_path):
+    import json
+
+    from _paper_common import ResultWriter
+
+    fields = ["method", "m", "seed", "nmse", "status"]
+    key = ("method", "m", "seed")
+    first = ResultWriter(tmp_path, "fig2", {"who": 1}, fields, key=key)
+    second = ResultWriter(tmp_path, "fig2", {"who": 2}, fields, resume=True, key=key)
+    first.add({"method": "dtc-me", "m": 200, "seed": 0, "nmse": 0.1, "status": "ok",
+               "resumed": True})
+    assert not second.done(method="dtc-me", m=200.0, seed=0.0, status="ok")
+    second.refresh()  # sees the row the other process appended
+    assert second.done(method="dtc-me", m=200.0, seed=0.0, status="ok")
+    second.add({"method": "fitc", "m": 200, "seed": 0, "nmse": 0.2, "status": "ok",
+                "replayed_evaluations": 3})
+    rows = json.loads((tmp_path / "fig2.json").read_text())["rows"]
+    by_method = {r["method"]: r for r in rows}
+    assert len(rows) == 2 and by_method["dtc-me"]["resumed"] is True  # the first's extra kept
+    assert by_method["fitc"]["replayed_evaluations"] == 3
+    assert len(_rows(tmp_path / "fig2.csv")) == 2
+    with pytest.raises(ValueError, match="key"):
+        ResultWriter(tmp_path, "other", {}, fields).refresh()
