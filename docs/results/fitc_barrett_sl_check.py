@@ -1,5 +1,6 @@
 """Why FITC (m = 300, 300 steps on 4,000 rows, as in the Fig. 3(c) rows) fails on SL Barrett
-DoFs 2 and 4: its learned hyperparameters (standardised units) and its train NMSE.
+DoFs 2 and 4: its learned hyperparameters (``hyperparameters_``: squared target units) and
+its train NMSE.
 Run from the repository root: python docs/results/fitc_barrett_sl_check.py"""
 import time
 
