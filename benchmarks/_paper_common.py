@@ -6,7 +6,7 @@ import csv
 import json
 import os
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -172,6 +172,29 @@ def checkpointed_fit_and_score(est, ds: Dataset, dof: int, dedup: Dataset, direc
     row.update(resumed=replayed > 0, session_fit_time=row["fit_time"],
                replayed_evaluations=replayed, replayed_seconds=replayed_seconds)
     row["fit_time"] += replayed_seconds
+    return row
+
+
+def fit_and_record(w: ResultWriter, row: dict[str, Any], fit: Callable[[], dict[str, Any]],
+                   checkpoint: Path, label: str) -> dict[str, Any]:
+    """Run one fit, append its row to ``w`` and print one line; returns the row.
+
+    ``fit()`` returns the row's measured fields (:func:`checkpointed_fit_and_score`); a
+    failure becomes the row's ``status`` (``"error: ..."``) and the run goes on. A
+    finished fit's ``checkpoint`` directory is removed once its row is written.
+    """
+    from tqdm import tqdm
+
+    try:
+        row.update(fit(), status="ok")
+    except Exception as exc:  # publish failures as rows, keep going
+        row.update(status=f"error: {type(exc).__name__}: {exc}"[:200])
+    w.add(row)
+    if row["status"] == "ok":
+        remove_checkpoint(checkpoint)
+    tqdm.write(f"{label}: " + (
+        f"NMSE {row['nmse']:.4f} (dedup {row['nmse_dedup']:.4f}), {row['fit_time']:.1f} s"
+        if row["status"] == "ok" else row["status"]))
     return row
 
 

@@ -51,13 +51,13 @@ from _paper_common import (  # noqa: E402
     RANDOM_METHODS,
     ResultWriter,
     checkpointed_fit_and_score,
+    fit_and_record,
     group_stats,
     job_claim,
     machine_info,
     make_estimator,
     print_machine,
     read_csv,
-    remove_checkpoint,
 )
 from tqdm import tqdm  # noqa: E402
 
@@ -204,19 +204,11 @@ def plot(rows: list[dict], path: Path, title: str) -> None:
 def _run_one(w: ResultWriter, method: str, m: int, seed: int, cfg: dict, ds, dedup,
              a: argparse.Namespace, checkpoint: Path) -> None:
     """Fit and score one (method, m, seed), append its row (a failure is a row too)."""
-    row: dict = {"method": method, "m": m, "seed": seed}
-    try:
-        row.update(checkpointed_fit_and_score(make_estimator(method, m, seed, cfg), ds,
-                                              a.dof, dedup, checkpoint, a.resume),
-                   status="ok")
-    except Exception as exc:  # publish failures as rows, keep going
-        row.update(status=f"error: {type(exc).__name__}: {exc}"[:200])
-    w.add(row)
-    if row["status"] == "ok":
-        remove_checkpoint(checkpoint)
-    tqdm.write(f"{method:11s} m={m:5d} seed={seed}: " + (
-        f"NMSE {row['nmse']:.4f} (dedup {row['nmse_dedup']:.4f}), {row['fit_time']:.1f} s"
-        if row["status"] == "ok" else row["status"]))
+    fit_and_record(
+        w, {"method": method, "m": m, "seed": seed},
+        lambda: checkpointed_fit_and_score(make_estimator(method, m, seed, cfg), ds, a.dof,
+                                           dedup, checkpoint, a.resume),
+        checkpoint, f"{method:11s} m={m:5d} seed={seed}")
 
 
 def main(argv=None) -> Path:

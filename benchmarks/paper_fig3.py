@@ -50,11 +50,11 @@ from _paper_common import (  # noqa: E402
     SUBSET_HYPERPARAMETER_METHODS,
     ResultWriter,
     checkpointed_fit_and_score,
+    fit_and_record,
     machine_info,
     make_estimator,
     print_machine,
     read_csv,
-    remove_checkpoint,
 )
 from tqdm import tqdm  # noqa: E402
 
@@ -248,27 +248,23 @@ def main(argv=None) -> Path:
                        f"dedup test={cache[dname][1].X_test.shape[0]}")
         ds, dedup = cache[dname]
         bar.set_postfix_str(f"{dname} DoF {dof + 1} {method}")
-        row = {"dataset": ds.name, "dof": dof, "method": method, "m": m, "seed": a.seed}
         checkpoint = out / "checkpoints" / f"{ds.name}_dof{dof}_{method}_m{m}"
-        try:
+
+        def fit(ds=ds, dedup=dedup, dof=dof, method=method, m=m, checkpoint=checkpoint):
             hyp_time = 0.0
             mcfg = dict(cfg, hyp=None)
             if method in SUBSET_HYPERPARAMETER_METHODS or (method == "exact"
                                                            and ds.X_hyper is not None):
                 mcfg["hyp"], hyp_time = shared_hyperparameters(ds, dof, hyp_cache,
                                                                a.exact_subset, a.seed)
-            row.update(checkpointed_fit_and_score(make_estimator(method, m, a.seed, mcfg), ds,
-                                                  dof, dedup, checkpoint, a.resume),
-                       status="ok")
+            row = checkpointed_fit_and_score(make_estimator(method, m, a.seed, mcfg), ds, dof,
+                                             dedup, checkpoint, a.resume)
             row["fit_time"] += hyp_time  # the shared hyperparameter fit is part of learning
-        except Exception as exc:  # publish failures as rows, keep going
-            row.update(status=f"error: {type(exc).__name__}: {exc}"[:200])
-        w.add(row)
-        if row["status"] == "ok":
-            remove_checkpoint(checkpoint)
-        tqdm.write(f"{ds.name} DoF {dof + 1} {method:10s}: " + (
-            f"NMSE {row['nmse']:.4f} (dedup {row['nmse_dedup']:.4f}), {row['fit_time']:.1f} s"
-            if row["status"] == "ok" else row["status"]))
+            return row
+
+        fit_and_record(w, {"dataset": ds.name, "dof": dof, "method": method, "m": m,
+                           "seed": a.seed}, fit, checkpoint,
+                       f"{ds.name} DoF {dof + 1} {method:10s}")
     w.flush_json()
     peers = read_csv(Path(a.peers_csv)) if a.peers_csv and Path(a.peers_csv).is_file() else []
     ok = [r for r in w.rows if r.get("status") == "ok"]
