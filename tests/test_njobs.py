@@ -8,7 +8,14 @@ from reference import smooth_problem
 from threadpoolctl import threadpool_info
 
 from greedygp import SparseGPRegressor
-from greedygp._parallel import ThreadPlan, busy, map_outputs, output_generators, worker_count
+from greedygp._parallel import (
+    POOL_MIN_WORK,
+    ThreadPlan,
+    busy,
+    map_outputs,
+    output_generators,
+    worker_count,
+)
 
 
 def rough_problem(n, seed=0, d=3):
@@ -89,16 +96,32 @@ def test_map_outputs_keeps_order_and_splits_threads():
     if busy():  # one thread for the whole fit, set once
         assert all(plan == ThreadPlan(None, None) and threads == 1 for plan, threads in seen)
     else:
-        assert all(plan == ThreadPlan(blas2=1, blas3=None) for plan, _ in seen)
+        assert all(plan == ThreadPlan(blas2=1, blas3=None, min_pool_work=POOL_MIN_WORK)
+                   for plan, _ in seen)
+    seen.clear()
+    map_outputs(fit_one, 2, n_jobs=1, blas_threads=2)  # an explicit count: for every size
+    assert all(plan == ThreadPlan(blas2=1, blas3=2, min_pool_work=0.0) for plan, _ in seen)
     seen.clear()
     assert map_outputs(fit_one, 4, n_jobs=2, blas_threads=2) == [0, 1, 4, 9]
     # two workers share two threads: one each, set once for the whole parallel section
     assert all(plan == ThreadPlan(None, None) and threads == 1 for plan, threads in seen)
 
 
-@pytest.mark.parametrize("batch_size, expect_one", [(1, True), (32, False)])
-def test_small_blocks_select_on_one_blas_thread(batch_size, expect_one):
-    """Insertions in small blocks are matrix-vector work: one thread (issue 11, item 4)."""
+def test_matrix_phases_get_the_pool_only_from_the_minimum_work():
+    plan = ThreadPlan(blas2=1, blas3=None, min_pool_work=5e10)
+    assert plan.matrix_threads(6000, 300) == 1  # 5e8: one thread (measured faster)
+    assert plan.matrix_threads(100_000, 1000) is None  # 1e11: the whole pool
+    assert plan.matrix_threads(50_000, 1000) is None  # the threshold itself
+    assert ThreadPlan(blas2=1, blas3=2).matrix_threads(10, 2) == 2  # 0: always
+
+
+@pytest.mark.parametrize("batch_size, min_work, expect_one",
+                         [(1, 0.0, True), (32, 0.0, False), (32, None, True)])
+def test_small_blocks_select_on_one_blas_thread(batch_size, min_work, expect_one, monkeypatch):
+    """Insertions in small blocks are matrix-vector work: one thread (issue 11, item 4);
+    large blocks get the pool, but by default only from ``POOL_MIN_WORK`` on."""
+    if min_work is not None:
+        monkeypatch.setattr("greedygp._parallel.POOL_MIN_WORK", min_work)
     threads = []
 
     def callback(progress):

@@ -7,7 +7,8 @@ a user's callback be any callable). OpenBLAS has one process-wide thread count,
 so while several outputs run at once it is set once, to ``cores // workers``,
 and the fits leave it alone. A single worker instead chooses the threads per
 phase (:class:`ThreadPlan`): matrix-vector work on one thread, matrix-matrix
-products on the whole pool.
+products on the whole pool once they are large enough to gain from it
+(:data:`POOL_MIN_WORK`), else on one thread too.
 
 Each output's random stream is derived from the estimator's seed and the
 output's index alone, so the results do not depend on ``n_jobs``.
@@ -25,9 +26,25 @@ from typing import TypeVar
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-__all__ = ["ThreadPlan", "busy", "map_outputs", "output_generators", "worker_count"]
+__all__ = [
+    "POOL_MIN_WORK",
+    "ThreadPlan",
+    "busy",
+    "map_outputs",
+    "output_generators",
+    "worker_count",
+]
 
 T = TypeVar("T")
+
+
+#: Smallest ``rows * m**2`` of a matrix-matrix phase that the default plan gives the whole
+#: BLAS pool. Below it one thread was as fast or faster: on the 2-core machine of
+#: docs/benchmarks.md ("Threads and n_jobs", session 8, quiet), two OpenBLAS threads ran an
+#: NLL + gradient, a B = 32 selection and a rebuild at 0.86x / 0.41x / 0.53x the speed of
+#: one thread at n = 6,000, m = 300 (5e8), at 1.03x / 0.74x / 1.01x at n = 20,000,
+#: m = 1000 (2e10), and at 1.21x / 1.09x / 1.21x at n = 100,000, m = 1000 (1e11).
+POOL_MIN_WORK = 5e10
 
 
 @dataclass(frozen=True)
@@ -40,11 +57,25 @@ class ThreadPlan:
         Threads for matrix-vector work (insertions in small blocks): on 2 cores,
         OpenBLAS's two threads made a B = 1 fit 4.6x slower than one (issue 11).
     blas3 : int or None
-        Threads for matrix-matrix work (M-steps, rebuilds, large blocks).
+        Threads for matrix-matrix work (M-steps, rebuilds, large blocks) of at least
+        ``min_pool_work``; smaller ones run on ``blas2``'s threads (:meth:`matrix_threads`).
+    min_pool_work : float
+        ``rows * m**2`` from which a matrix-matrix phase gets ``blas3`` (0: always).
     """
 
     blas2: int | None
     blas3: int | None
+    min_pool_work: float = 0.0
+
+    def matrix_threads(self, rows: int, m: int) -> int | None:
+        """Threads for a matrix-matrix phase over ``rows`` rows and ``m`` active points.
+
+        ``blas3`` if ``rows * m**2 >= min_pool_work``, else ``blas2``: below that size the
+        pool's threads cost more than they gain.
+        """
+        if float(rows) * float(m) ** 2 >= self.min_pool_work:
+            return self.blas3
+        return self.blas2
 
     @contextmanager
     def limit(self, threads: int | None) -> Iterator[None]:
@@ -130,7 +161,10 @@ def map_outputs(
         if blas_threads == 1:  # one limit for the whole fit, not one per phase
             with threadpool_limits(limits=1, user_api="blas"):
                 return [fit_one(j, ThreadPlan(None, None)) for j in range(n_outputs)]
-        plan = ThreadPlan(blas2=1, blas3=blas_threads)
+        # the default gives the pool only to matrix-matrix phases large enough to gain
+        # from it; an explicit blas_threads is the user's choice for all of them
+        plan = ThreadPlan(blas2=1, blas3=blas_threads,
+                          min_pool_work=POOL_MIN_WORK if blas_threads is None else 0.0)
         return [fit_one(j, plan) for j in range(n_outputs)]
     total = blas_threads if blas_threads is not None else (os.cpu_count() or 1)
     per_worker = max(1, int(total) // workers)

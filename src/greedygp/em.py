@@ -433,7 +433,8 @@ class _EMRun:
         state0 = DTCState(X, y, self.hyp, self.target, track_u2=track_u2)
         self.result = FitResult(state=state0, hyperparameters=self.hyp)
         # B = 1 insertions are matrix-vector work, where BLAS threads only add overhead
-        self.select_threads = self.plan.blas3 if batch_size >= BLAS3_BATCH else self.plan.blas2
+        self.select_threads = (self.plan.matrix_threads(self.n, self.target)
+                               if batch_size >= BLAS3_BATCH else self.plan.blas2)
 
     # --- the two schedules -------------------------------------------------------------
 
@@ -475,7 +476,9 @@ class _EMRun:
         rows = self.subset_rows(active)
         nll_all_rows = state.negative_log_likelihood()
         plan = self.plan
-        with plan.limit(plan.blas3):
+        m_step_threads = plan.matrix_threads(self.n if rows is None else rows.size, active.size)
+        rebuild_threads = plan.matrix_threads(self.n, active.size)
+        with plan.limit(m_step_threads):
             new_hyp, _, _, accepted = m_step(
                 self.X,
                 self.y,
@@ -489,7 +492,7 @@ class _EMRun:
             )
         self.done_m_steps += 1
         if accepted:
-            with plan.limit(plan.blas3):
+            with plan.limit(rebuild_threads):
                 state = rebuild(state, new_hyp)
             if rows is not None and state.negative_log_likelihood() > nll_all_rows:
                 # Lower on the row subset but higher on all n rows: not a generalized-EM
@@ -497,7 +500,7 @@ class _EMRun:
                 # the criterion's own active points, and such steps drove IG's
                 # hyperparameters away at m = 2000 (docs/results.md, "IG/CS at m = 2000").
                 accepted = False
-                with plan.limit(plan.blas3):
+                with plan.limit(rebuild_threads):
                     state = rebuild(state, self.hyp)
         if accepted:
             self.result.n_m_step_accepted += 1

@@ -128,8 +128,11 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         ``OPENBLAS_NUM_THREADS``). Within it, matrix-vector phases (insertions in
         blocks smaller than 16, e.g. the paper's B = 1) run on one thread, where
         more threads only add overhead, and matrix-matrix phases (M-steps,
-        rebuilds, large blocks) on all of them, or on one while the 1-minute load
-        average exceeds the core count (docs/benchmarks.md, "Threads").
+        rebuilds, large blocks) on all of them if the phase is large enough to gain
+        from them (``rows * m**2 >= 5e10``; smaller ones were as fast or faster on
+        one thread), or on one while the 1-minute load average exceeds the core
+        count (docs/benchmarks.md, "Threads"). An explicit ``blas_threads`` applies
+        to every matrix-matrix phase, whatever its size.
     n_jobs : int or None, default=None
         Outputs fitted at the same time (scikit-learn's meaning: ``None`` is 1,
         ``-1`` all cores). The BLAS threads are split between them, so the cores
@@ -981,8 +984,9 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         Show a tqdm progress bar per output (likelihood evaluations) during ``fit``.
     blas_threads : int or None, default=None
         Upper limit on BLAS threads during ``fit`` (through threadpoolctl);
-        ``None``: the pool's size, or one thread while the 1-minute load average
-        exceeds the core count (as for :class:`SparseGPRegressor`).
+        ``None``: the pool's size for evaluations of at least ``rows * m**2 = 5e10``,
+        else one thread, and one thread while the 1-minute load average exceeds the
+        core count (as for :class:`SparseGPRegressor`).
     n_jobs : int or None, default=None
         Outputs fitted at the same time (scikit-learn's meaning: ``None`` is 1,
         ``-1`` all cores), on threads with the BLAS threads split between them so
@@ -1209,7 +1213,7 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             Z0 = Xs[rows[np.sort(rng.choice(rows.size, size=min(m, rows.size), replace=False))]]
             # every step of a FITC fit is matrix-matrix work
             log = None if checkpoint is None else checkpoint.log(k)
-            with plan.limit(plan.blas3):
+            with plan.limit(plan.matrix_threads(rows.size, m)):
                 try:
                     hyp, Z, trace = _optimize_one(
                         Xs[rows],

@@ -837,7 +837,7 @@ def fit_shared(
     target = int(min(n_active, n))
     state = SharedDTCState(X, Y, hyperparameters, target)
     result = SharedFitResult(state=state, hyperparameters=hyperparameters)
-    select_threads = plan.blas3 if batch_size >= BLAS3_BATCH else plan.blas2
+    select_threads = plan.matrix_threads(n, target) if batch_size >= BLAS3_BATCH else plan.blas2
     done = 0
 
     def emit(stage: str, nll: float | None = None) -> None:
@@ -869,7 +869,8 @@ def fit_shared(
         hyp = result.hyperparameters
         rows = subset_rows(state.active_set)
         nll_all_rows = state.negative_log_likelihood()
-        with plan.limit(plan.blas3):
+        # k outputs share the M-step's products: k times one output's work
+        with plan.limit(plan.matrix_threads(k * (n if rows is None else rows.size), state.m)):
             new_hyp, accepted = m_step(
                 X,
                 Y,
