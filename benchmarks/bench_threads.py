@@ -13,6 +13,16 @@ for one output and for all 7, with ``B = 1`` and ``B = 32``. Configurations are
 interleaved and repeated ``--repeats`` times; the median is reported.
 
     python benchmarks/bench_threads.py --baseline-src /tmp/h8_baseline/src/greedygp
+
+Two probes behind the numbers (each instead of the fits above):
+
+* ``--phases``: one NLL + gradient, a B = 32 selection and a rebuild on one and on
+  two BLAS threads, at the ``(n, m)`` sizes of ``--phase-sizes`` (random 21-D data, a
+  random active set; best of two per thread count): where the pool starts to pay
+  (``greedygp._parallel.POOL_MIN_WORK``).
+* ``--gil``: throughput of the same call from two Python threads against one (one
+  BLAS thread each), for a GEMM (numpy) and for scipy's f2py BLAS/LAPACK wrappers that
+  the fit calls; a wrapper that holds the GIL stays near 1x, which caps ``n_jobs``.
 """
 
 from __future__ import annotations
@@ -31,6 +41,81 @@ import greedygp  # noqa: E402
 from greedygp.datasets import load_sarcos  # noqa: E402
 
 
+def phases(sizes: list[tuple[int, int]]) -> None:
+    """``--phases``: seconds per phase on one and on two BLAS threads."""
+    import numpy as np
+    from threadpoolctl import threadpool_limits
+
+    from greedygp import criteria, dtc, em, kernels
+
+    rng = np.random.default_rng(0)
+    d = 21
+    for n, m in sizes:
+        X = rng.normal(size=(n, d))
+        y = np.sin(X[:, 0]) + 0.1 * rng.normal(size=n)
+        hyp = kernels.Hyperparameters.from_values(np.sqrt(d), 1.0, 0.01, d)
+        active = rng.choice(n, m, replace=False)
+        best: dict[int, np.ndarray] = {}
+        for threads in (1, 2, 1, 2):
+            with threadpool_limits(threads, user_api="blas"):
+                t0 = time.perf_counter()
+                dtc.negative_log_likelihood(hyp.to_vector(), X, y, active)
+                t1 = time.perf_counter()
+                state = dtc.DTCState(X, y, hyp, m, track_u2=False)
+                em.grow(state, criteria.Selector("me", rng=np.random.default_rng(1)), m, 32)
+                t2 = time.perf_counter()
+                em.rebuild(state, hyp)
+                t3 = time.perf_counter()
+            row = np.array([t1 - t0, t2 - t1, t3 - t2])
+            best[threads] = np.minimum(best.get(threads, row), row)
+        for threads, (nll, grow, rebuild) in best.items():
+            print(f"n={n} m={m} threads={threads}: nll+grad {nll:.3f} s, grow B=32 {grow:.3f} s,"
+                  f" rebuild {rebuild:.3f} s", flush=True)
+        gain = best[1] / best[2]
+        print(f"n={n} m={m} two threads / one: nll+grad {gain[0]:.2f}x, grow {gain[1]:.2f}x, "
+              f"rebuild {gain[2]:.2f}x", flush=True)
+
+
+def gil(seconds: float = 2.0) -> None:
+    """``--gil``: calls per second from two Python threads over one (one BLAS thread)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    import numpy as np
+    from scipy.linalg import blas, lapack, solve_triangular
+    from threadpoolctl import threadpool_limits
+
+    m, c = 600, 4096
+    rng = np.random.default_rng(0)
+    A = rng.random((m, m))
+    spd = A @ A.T + m * np.eye(m)
+    L = np.linalg.cholesky(spd)
+    Lf, R = np.asfortranarray(L), rng.random((m, c))
+    big = rng.random((1500, 1500))
+    calls = {
+        "numpy matmul [600,600] x [600,4096]": lambda: L @ R,
+        "numpy matmul [1500,1500]^2": lambda: big @ big,
+        "numpy exp [600,4096]": lambda: np.exp(R),
+        "scipy solve_triangular": lambda: solve_triangular(L, R, lower=True),
+        "scipy blas.dtrsm": lambda: blas.dtrsm(1.0, Lf, R, lower=1),
+        "scipy blas.dsyrk": lambda: blas.dsyrk(1.0, R),
+        "scipy lapack.dpotrf": lambda: lapack.dpotrf(spd),
+    }
+
+    def rate(call) -> float:
+        count, start = 0, time.perf_counter()
+        while time.perf_counter() - start < seconds:
+            call()
+            count += 1
+        return count / (time.perf_counter() - start)
+
+    with threadpool_limits(1, user_api="blas"):
+        for name, call in calls.items():
+            one = rate(call)
+            with ThreadPoolExecutor(2) as pool:
+                two = sum(f.result() for f in [pool.submit(rate, call) for _ in range(2)])
+            print(f"{name:38s} two threads / one: {two / one:.2f}x", flush=True)
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--n", type=int, default=6000)
@@ -40,8 +125,20 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--outputs", default="1,7")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--baseline-src", type=Path, default=None)
+    parser.add_argument("--phases", action="store_true",
+                        help="time the phases on one and two BLAS threads instead")
+    parser.add_argument("--phase-sizes", default="6000x300,20000x1000,100000x1000",
+                        help="n x m sizes for --phases")
+    parser.add_argument("--gil", action="store_true",
+                        help="calls from two Python threads against one instead")
     args = parser.parse_args(argv)
     print(machine_description(), flush=True)
+    if args.phases:
+        phases([tuple(int(v) for v in size.split("x")) for size in args.phase_sizes.split(",")])
+        return
+    if args.gil:
+        gil()
+        return
     data = load_sarcos("real")
     X, Y = data.X_train[: args.n], data.Y_train[: args.n]
     base = None
