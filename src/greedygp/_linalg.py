@@ -12,7 +12,9 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import LinAlgError, cholesky, get_blas_funcs, get_lapack_funcs, solve_triangular
+from scipy.linalg import LinAlgError, cholesky, get_lapack_funcs, solve_triangular
+
+from ._blas import blas_funcs
 
 __all__ = [
     "Tolerances",
@@ -181,7 +183,7 @@ def _recursive_triangular_solve(
     X = rhs.copy() if out is None else out
     if out is not None:
         np.copyto(X, rhs)
-    (gemm, trsm) = get_blas_funcs(("gemm", "trsm"), (factor, rhs))
+    (gemm, trsm) = blas_funcs(("gemm", "trsm"), (factor, rhs))
     trans = 0 if transpose else 1
 
     def solve_in_place(L: np.ndarray, XT: np.ndarray) -> None:  # XT <- XT op(L)^-1
@@ -221,7 +223,7 @@ def _trsm(
     C-ordered right-hand side to Fortran order; calling ``trsm`` on the transposed
     problem (``X^T L^T = rhs^T``) reads both arrays in place and is 2-3x faster.
     """
-    (trsm,) = get_blas_funcs(("trsm",), (factor, rhs))
+    (trsm,) = blas_funcs(("trsm",), (factor, rhs))
     if (
         rhs.flags.c_contiguous
         and factor.shape[0] >= _RECURSIVE_MIN_ROWS

@@ -28,8 +28,8 @@ import math
 import warnings
 
 import numpy as np
-from scipy.linalg import get_blas_funcs
 
+from ._blas import blas_funcs
 from ._blocks import (
     gram,
     insertion_products,
@@ -485,7 +485,7 @@ def _weights_minus_rank_one(
     (m, c), C-ordered, holds the result when given.
     """
     W = np.multiply.outer(-a, alpha, out=out)  # [m, c], C order
-    (gemm,) = get_blas_funcs(("gemm",), (K, A_inv))
+    (gemm,) = blas_funcs(("gemm",), (K, A_inv))
     out = gemm(1.0, K.T, A_inv.T, beta=1.0, c=W.T, overwrite_c=1)
     return out.T
 
