@@ -6,7 +6,7 @@ active points, ``--em`` EM steps, ME) under:
 * ``default``: every threading parameter at its default;
 * ``blas1``: ``blas_threads=1``;
 * ``jobs``: ``n_jobs=-1`` (7 outputs only);
-* ``baseline-default`` / ``baseline-blas1``: the code of ``--baseline-src`` (a
+* ``baseline-default`` / ``baseline-blas1`` / ``baseline-jobs``: the code of ``--baseline-src`` (a
   ``src/greedygp`` directory of another commit), same fits.
 
 for one output and for all 7, with ``B = 1`` and ``B = 32``. Configurations are
@@ -158,6 +158,8 @@ def main(argv: list[str] | None = None) -> None:
             if base is not None:
                 configs["baseline-default"] = (base.SparseGPRegressor, {})
                 configs["baseline-blas1"] = (base.SparseGPRegressor, {"blas_threads": 1})
+                if k > 1:
+                    configs["baseline-jobs"] = (base.SparseGPRegressor, {"n_jobs": -1})
             times: dict[str, list[float]] = {name: [] for name in configs}
             for _ in range(args.repeats):
                 for name, (cls, extra) in configs.items():
