@@ -115,3 +115,28 @@ def test_gemm_releases_the_gil():
         stop.set()
         worker.join()
     assert min(progress["ours"]) > 3 * max(progress["scipy"]), progress
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+@pytest.mark.parametrize("order", ["C", "F"])
+@pytest.mark.parametrize("shape", [(23,), (23, 1)])
+def test_column_solves_equal_solve_triangular_bitwise(dtype, order, shape):
+    from scipy.linalg import solve_triangular
+
+    from greedygp._linalg import solve_lower, solve_upper_from_lower
+
+    rng = np.random.default_rng(4)
+    L = (np.tril(rng.normal(size=(23, 23))) + 23 * np.eye(23)).astype(dtype)
+    L = np.asfortranarray(L) if order == "F" else np.ascontiguousarray(L)
+    b = rng.normal(size=shape).astype(dtype)
+    for ours, trans in ((solve_lower, 0), (solve_upper_from_lower, 1)):
+        got = ours(L, b)
+        expect = solve_triangular(L, b, lower=True, trans=trans, check_finite=False)
+        assert got.shape == b.shape and got.dtype == expect.dtype
+        assert np.array_equal(got, expect)
+    singular = L.copy()
+    singular[5, 5] = 0.0
+    with pytest.raises(np.linalg.LinAlgError, match="diagonal 5"):
+        solve_lower(singular, b)
+    mixed = solve_lower(L.astype(np.float64), b.astype(np.float32))  # scipy's upcast
+    assert mixed.dtype == np.float64

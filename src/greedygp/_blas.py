@@ -1,4 +1,4 @@
-"""BLAS ``gemm`` and ``trsm`` that release the GIL while they run.
+"""BLAS ``gemm``, ``trsm`` and ``trsv`` that release the GIL while they run.
 
 scipy's f2py wrappers (``scipy.linalg.get_blas_funcs``) hold the GIL for the whole
 call, so the fits that ``n_jobs`` runs on Python threads took turns in their
@@ -29,7 +29,7 @@ from scipy.linalg import get_blas_funcs
 __all__ = ["blas_funcs"]
 
 _SCALAR = {"d": ctypes.c_double, "s": ctypes.c_float}
-_ARGUMENTS = {"gemm": 13, "trsm": 11}
+_ARGUMENTS = {"gemm": 13, "trsm": 11, "trsv": 8}
 _TRANS = (b"N", b"T", b"C")
 
 
@@ -135,16 +135,44 @@ def _trsm(prefix: str, routine: Callable[..., None]) -> Callable[..., np.ndarray
     return trsm
 
 
-_WRAPPERS = {"gemm": _gemm, "trsm": _trsm}
+def _trsv(prefix: str, routine: Callable[..., None]) -> Callable[..., np.ndarray]:
+    dtype = np.dtype(np.float64 if prefix == "d" else np.float32)
+
+    def trsv(a: np.ndarray, x: np.ndarray, lower: int = 0, trans: int = 0, diag: int = 0,
+             overwrite_x: int = 0) -> np.ndarray:
+        """``op(a)^-1 x`` for a vector ``x`` (n,), as ``scipy.linalg.blas.?trsv`` (unit
+        stride)."""
+        a = _fortran(a, dtype)
+        if x.ndim != 1:
+            raise ValueError(f"trsv: x must be 1-D, got shape {x.shape}")
+        if overwrite_x and x.dtype == dtype and x.flags.c_contiguous and x.flags.writeable:
+            out = x
+        else:
+            out = np.array(x, dtype=dtype, copy=True)
+        n = out.shape[0]
+        if a.shape != (n, n):
+            raise ValueError(f"trsv: a has shape {a.shape}, expected {(n, n)}")
+        if n == 0:
+            return out
+        routine(_ref(ctypes.c_char(b"L" if lower else b"U")),
+                _ref(ctypes.c_char(_TRANS[trans])), _ref(ctypes.c_char(b"U" if diag else b"N")),
+                _ref(ctypes.c_int(n)), a.ctypes.data, _ref(_lead(a)), out.ctypes.data,
+                _ref(ctypes.c_int(1)))
+        return out
+
+    return trsv
+
+
+_WRAPPERS = {"gemm": _gemm, "trsm": _trsm, "trsv": _trsv}
 
 
 def blas_funcs(names: tuple[str, ...], arrays: tuple[np.ndarray, ...]) -> list[Callable]:
-    """``scipy.linalg.get_blas_funcs(names, arrays)``, GIL-free for ``gemm`` and ``trsm``.
+    """``scipy.linalg.get_blas_funcs(names, arrays)``, GIL-free for ``gemm``, ``trsm``, ``trsv``.
 
     Parameters
     ----------
     names : tuple of str
-        ``"gemm"`` and/or ``"trsm"`` (others: scipy's wrappers).
+        ``"gemm"``, ``"trsm"``, ``"trsv"`` (others: scipy's wrappers).
     arrays : tuple of ndarray
         The operands; their common type picks the routine (float64 -> ``d``, float32 ->
         ``s``), as in scipy.

@@ -239,6 +239,27 @@ def _trsm(
     return trsm(1.0, factor, rhs, side=0, lower=1, trans_a=1 if transpose else 0)
 
 
+def _column_solve(factor: np.ndarray, rhs: np.ndarray, transpose: bool) -> np.ndarray:
+    """``L^-1 rhs`` or ``L^-T rhs`` for rhs (k,) or (k, 1): the BLAS call that
+    ``scipy.linalg.solve_triangular`` makes (LAPACK ``trtrs``, which OpenBLAS runs for
+    one right-hand side as a zero-pivot check and one ``trsv``), without scipy's per-call
+    wrappers and without the GIL (:mod:`greedygp._blas`); bitwise the same result. Mixed
+    dtypes go to scipy."""
+    if factor.dtype != rhs.dtype or factor.dtype not in (np.float64, np.float32):
+        return solve_triangular(factor, rhs, lower=True, trans=1 if transpose else 0,
+                                check_finite=False)
+    diagonal = np.diagonal(factor)
+    if not diagonal.all():  # what trtrs reports, and scipy raises
+        first = int(np.flatnonzero(diagonal == 0)[0])
+        raise LinAlgError(f"singular matrix: resolution failed at diagonal {first}")
+    (trsv,) = blas_funcs(("trsv",), (factor, rhs))
+    if factor.flags.f_contiguous:
+        x = trsv(factor, rhs.reshape(-1), lower=1, trans=1 if transpose else 0)
+    else:  # as scipy: the transposed (upper, Fortran-ordered) view, with trans flipped
+        x = trsv(factor.T, rhs.reshape(-1), lower=0, trans=0 if transpose else 1)
+    return x.reshape(rhs.shape)
+
+
 def solve_lower(factor: np.ndarray, rhs: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     """Solve ``L x = rhs`` for lower-triangular ``L`` (shape (k, k)); rhs (k,) or (k, r).
 
@@ -249,7 +270,7 @@ def solve_lower(factor: np.ndarray, rhs: np.ndarray, out: np.ndarray | None = No
         return np.zeros_like(rhs)
     if rhs.ndim == 2 and rhs.shape[1] > 1:
         return _trsm(factor, rhs, transpose=False, out=out)
-    return solve_triangular(factor, rhs, lower=True, check_finite=False)
+    return _column_solve(factor, rhs, transpose=False)
 
 
 def solve_upper_from_lower(factor: np.ndarray, rhs: np.ndarray) -> np.ndarray:
@@ -258,7 +279,7 @@ def solve_upper_from_lower(factor: np.ndarray, rhs: np.ndarray) -> np.ndarray:
         return np.zeros_like(rhs)
     if rhs.ndim == 2 and rhs.shape[1] > 1:
         return _trsm(factor, rhs, transpose=True)
-    return solve_triangular(factor, rhs, lower=True, trans="T", check_finite=False)
+    return _column_solve(factor, rhs, transpose=True)
 
 
 def lower_inverse(factor: np.ndarray) -> np.ndarray:
