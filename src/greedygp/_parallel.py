@@ -21,10 +21,11 @@ from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass
+from functools import cache
 from typing import TypeVar
 
 import numpy as np
-from threadpoolctl import threadpool_limits
+from threadpoolctl import ThreadpoolController, threadpool_limits
 
 __all__ = [
     "POOL_MIN_WORK",
@@ -79,12 +80,22 @@ class ThreadPlan:
 
     @contextmanager
     def limit(self, threads: int | None) -> Iterator[None]:
-        """Limit the BLAS pool to ``threads`` inside the block (``None``: no change)."""
+        """Limit the BLAS pool to ``threads`` inside the block (``None``: no change).
+
+        Through one cached ``ThreadpoolController`` (0.04 ms per block against 1.3 ms
+        for ``threadpool_limits``, which looks up the loaded libraries every time).
+        """
         if threads is None:
             yield
             return
-        with threadpool_limits(limits=int(threads), user_api="blas"):
+        with _controller().limit(limits=int(threads), user_api="blas"):
             yield
+
+
+@cache
+def _controller() -> ThreadpoolController:
+    """The BLAS libraries loaded when the first phase asks (numpy's and scipy's)."""
+    return ThreadpoolController()
 
 
 def busy(cores: int | None = None) -> bool:
