@@ -11,8 +11,8 @@ and return bitwise the same arrays (``tests/test_blas.py``); without
 
 BLAS is column-major: an operand is passed as is when it is Fortran-contiguous,
 else as a Fortran-ordered copy (as f2py does). The output operand (``c`` of
-``gemm``, ``b`` of ``trsm``) is written in place when ``overwrite_*`` is set and it
-is Fortran-contiguous of the right dtype; otherwise into a Fortran-ordered copy,
+``gemm``, ``b`` of ``trsm``, ``x`` of ``trsv``) is written in place when
+``overwrite_*`` is set and it is contiguous of the right dtype; otherwise into a copy,
 which is returned.
 """
 
@@ -29,6 +29,7 @@ from scipy.linalg import get_blas_funcs
 __all__ = ["blas_funcs"]
 
 _SCALAR = {"d": ctypes.c_double, "s": ctypes.c_float}
+_DTYPE: dict[str, np.dtype] = {"d": np.dtype(np.float64), "s": np.dtype(np.float32)}
 _ARGUMENTS = {"gemm": 13, "trsm": 11, "trsv": 8}
 _TRANS = (b"N", b"T", b"C")
 
@@ -76,8 +77,7 @@ def _lead(a: np.ndarray) -> ctypes.c_int:
 
 
 def _gemm(prefix: str, routine: Callable[..., None]) -> Callable[..., np.ndarray]:
-    scalar = _SCALAR[prefix]
-    dtype = np.dtype(np.float64 if prefix == "d" else np.float32)
+    scalar, dtype = _SCALAR[prefix], _DTYPE[prefix]
 
     def gemm(alpha: float, a: np.ndarray, b: np.ndarray, beta: float = 0.0,
              c: np.ndarray | None = None, trans_a: int = 0, trans_b: int = 0,
@@ -110,8 +110,7 @@ def _gemm(prefix: str, routine: Callable[..., None]) -> Callable[..., np.ndarray
 
 
 def _trsm(prefix: str, routine: Callable[..., None]) -> Callable[..., np.ndarray]:
-    scalar = _SCALAR[prefix]
-    dtype = np.dtype(np.float64 if prefix == "d" else np.float32)
+    scalar, dtype = _SCALAR[prefix], _DTYPE[prefix]
 
     def trsm(alpha: float, a: np.ndarray, b: np.ndarray, side: int = 0, lower: int = 0,
              trans_a: int = 0, diag: int = 0, overwrite_b: int = 0) -> np.ndarray:
@@ -136,7 +135,7 @@ def _trsm(prefix: str, routine: Callable[..., None]) -> Callable[..., np.ndarray
 
 
 def _trsv(prefix: str, routine: Callable[..., None]) -> Callable[..., np.ndarray]:
-    dtype = np.dtype(np.float64 if prefix == "d" else np.float32)
+    dtype = _DTYPE[prefix]
 
     def trsv(a: np.ndarray, x: np.ndarray, lower: int = 0, trans: int = 0, diag: int = 0,
              overwrite_x: int = 0) -> np.ndarray:
@@ -185,14 +184,15 @@ def blas_funcs(names: tuple[str, ...], arrays: tuple[np.ndarray, ...]) -> list[C
     scipy_funcs = get_blas_funcs(names, arrays)
     out = []
     for name, fallback in zip(names, scipy_funcs, strict=True):
-        prefix = getattr(fallback, "prefix", "")
-        routine = _routine(prefix + name) if name in _WRAPPERS and prefix in _SCALAR else None
-        out.append(fallback if routine is None else _cached_wrapper(prefix, name))
+        wrapper = _wrapper(getattr(fallback, "prefix", ""), name)
+        out.append(fallback if wrapper is None else wrapper)
     return out
 
 
 @cache
-def _cached_wrapper(prefix: str, name: str) -> Callable[..., np.ndarray]:
+def _wrapper(prefix: str, name: str) -> Callable[..., np.ndarray] | None:
+    """The GIL-free ``prefix + name`` routine with scipy's signature, or None (scipy's)."""
+    if name not in _WRAPPERS or prefix not in _SCALAR:
+        return None
     routine = _routine(prefix + name)
-    assert routine is not None
-    return _WRAPPERS[name](prefix, routine)
+    return None if routine is None else _WRAPPERS[name](prefix, routine)
