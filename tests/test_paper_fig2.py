@@ -96,6 +96,7 @@ def test_tiny_run_resumes_after_interruption(fig2, tmp_path):
         fig2.main(args + ["--resume", "--batch-size", "2"])
 
 
+@needs_data
 def test_a_fit_held_by_another_process_is_skipped(fig2, tmp_path):
     from _paper_common import job_claim
 
