@@ -8,11 +8,15 @@ from reference import smooth_problem
 from threadpoolctl import threadpool_info
 
 from greedygp import SparseGPRegressor
+from greedygp._blocks import MAX_SHARDS, SHARD_MIN_ROWS, row_shards
 from greedygp._parallel import (
     POOL_MIN_WORK,
+    CoreBudget,
     ThreadPlan,
     busy,
+    job_count,
     map_outputs,
+    map_shards,
     output_generators,
     worker_count,
 )
@@ -82,6 +86,11 @@ def test_output_generators_depend_on_seed_and_index_only():
     assert a == b[:3] and len(set(a)) == 3
 
 
+def threads_of(plan):
+    """A plan's thread fields, without its budget (compared by identity)."""
+    return (plan.blas2, plan.blas3, plan.min_pool_work, plan.shard_blas)
+
+
 def test_map_outputs_keeps_order_and_splits_threads():
     def blas_threads() -> int:
         return max(i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas")
@@ -93,18 +102,155 @@ def test_map_outputs_keeps_order_and_splits_threads():
         return j * j
 
     assert map_outputs(fit_one, 4, n_jobs=1, blas_threads=None) == [0, 1, 4, 9]
+    assert all(plan.budget is None for plan, _ in seen)  # n_jobs=1 lends no core
     if busy():  # one thread for the whole fit, set once
-        assert all(plan == ThreadPlan(None, None) and threads == 1 for plan, threads in seen)
+        assert all(threads_of(plan) == (None, None, 0.0, None) and threads == 1
+                   for plan, threads in seen)
     else:
-        assert all(plan == ThreadPlan(blas2=1, blas3=None, min_pool_work=POOL_MIN_WORK)
-                   for plan, _ in seen)
+        assert all(threads_of(plan) == (1, None, POOL_MIN_WORK, 1) for plan, _ in seen)
     seen.clear()
     map_outputs(fit_one, 2, n_jobs=1, blas_threads=2)  # an explicit count: for every size
-    assert all(plan == ThreadPlan(blas2=1, blas3=2, min_pool_work=0.0) for plan, _ in seen)
+    assert all(threads_of(plan) == (1, 2, 0.0, 1) for plan, _ in seen)
     seen.clear()
     assert map_outputs(fit_one, 4, n_jobs=2, blas_threads=2) == [0, 1, 4, 9]
     # two workers share two threads: one each, set once for the whole parallel section
-    assert all(plan == ThreadPlan(None, None) and threads == 1 for plan, threads in seen)
+    assert all(threads_of(plan) == (None, None, 0.0, None) and threads == 1
+               for plan, threads in seen)
+    assert len({id(plan.budget) for plan, _ in seen}) == 1  # one budget for the workers
+
+
+def test_cores_beyond_the_outputs_and_idle_workers_go_to_the_budget():
+    budgets = []
+
+    def fit_one(j, plan):
+        budgets.append(plan.budget.idle)
+        return j
+
+    assert map_outputs(fit_one, 1, n_jobs=3, blas_threads=1) == [0]
+    assert budgets == [2]  # one output, three cores: two to lend
+    # two workers, three outputs: each worker lends its core once no output is left
+    plans = []
+    map_outputs(lambda j, plan: plans.append(plan), 3, n_jobs=2, blas_threads=2)
+    assert plans[0].budget.idle == 2  # both workers' cores, once all were done
+
+
+def test_map_outputs_raises_the_first_outputs_error():
+    def fit_one(j, plan):
+        if j in (1, 2):
+            raise RuntimeError(f"output {j}")
+        return j
+
+    with pytest.raises(RuntimeError, match="output 1"):
+        map_outputs(fit_one, 4, n_jobs=2, blas_threads=2)
+
+
+def test_map_shards_borrows_idle_cores_keeps_order_and_gives_them_back():
+    import threading
+
+    budget = CoreBudget(3)
+    plan = ThreadPlan(None, None, budget=budget)
+    threads = set()
+    barrier = threading.Barrier(4, timeout=10)
+
+    def square(x):
+        threads.add(threading.get_ident())
+        barrier.wait()  # only passes if four shards run at once
+        return x * x
+
+    assert map_shards(square, range(4), plan) == [0, 1, 4, 9]
+    assert len(threads) == 4 and budget.idle == 3
+    assert map_shards(lambda x: -x, range(5), None) == [0, -1, -2, -3, -4]
+    taken = budget.borrow(3)
+    assert taken == 3 and budget.idle == 0 and budget.borrow(1) == 0  # never waits
+    budget.give(taken)
+
+    def fail(x):
+        raise ValueError("shard")
+
+    with pytest.raises(ValueError, match="shard"):
+        map_shards(fail, range(3), plan)
+    assert budget.idle == 3  # given back after an error too
+    with pytest.raises(ValueError, match="idle"):
+        CoreBudget(-1)
+
+
+def test_row_shards_depend_on_the_row_count_only():
+    assert row_shards(100) == [slice(0, 100)]
+    assert row_shards(2 * SHARD_MIN_ROWS - 1) == [slice(0, 2 * SHARD_MIN_ROWS - 1)]
+    for n in (2 * SHARD_MIN_ROWS, 13_922, 517_783):
+        shards = row_shards(n)
+        assert 2 <= len(shards) <= MAX_SHARDS
+        assert shards[0].start == 0 and shards[-1].stop == n
+        assert all(a.stop == b.start for a, b in zip(shards[:-1], shards[1:], strict=True))
+        sizes = [s.stop - s.start for s in shards]
+        assert max(sizes) - min(sizes) <= 1 and min(sizes) >= SHARD_MIN_ROWS
+
+
+def test_job_count_is_the_uncapped_worker_count():
+    assert job_count(None) == 1 and job_count(5) == 5
+    assert job_count(-1) >= 1
+    assert worker_count(5, 2) == 2
+
+
+def sharded_problem(n=2 * SHARD_MIN_ROWS + 500, k=1):
+    X, y = rough_problem(n, seed=5)
+    Y = np.column_stack([y, np.cos(3 * X[:, 1]), np.sin(2 * X[:, 0])][:k])
+    return X, (Y[:, 0] if k == 1 else Y)
+
+
+def test_sharded_nll_is_the_one_shard_nll_and_bitwise_the_same_on_borrowed_cores():
+    from greedygp.dtc import negative_log_likelihood
+
+    X, y = sharded_problem()
+    assert len(row_shards(X.shape[0])) == 2
+    active = np.arange(0, X.shape[0], 97)
+    theta = np.array([np.log(0.7)] * 3 + [0.1, np.log(0.01)])
+    # chunks of 600 rows: pass 1 and 2 sum 8 chunks in one shard, or 4 + 4 in two
+    alone = negative_log_likelihood(theta, X, y, active, chunk_size=600)
+    for idle in (1, 3):
+        plan = ThreadPlan(None, None, budget=CoreBudget(idle))
+        shared = negative_log_likelihood(theta, X, y, active, chunk_size=600, thread_plan=plan)
+        assert shared[0] == alone[0]
+        np.testing.assert_array_equal(shared[1], alone[1])
+    # against one pass over all the rows in one shard, the sums only regroup
+    from greedygp import _blocks
+
+    one_shard = [slice(0, X.shape[0])]
+    original = _blocks.row_shards
+    try:
+        import greedygp.dtc as dtc
+
+        dtc.row_shards = lambda n: one_shard
+        whole = negative_log_likelihood(theta, X, y, active, chunk_size=600)
+    finally:
+        dtc.row_shards = original
+    np.testing.assert_allclose(whole[0], alone[0], rtol=1e-12)
+    np.testing.assert_allclose(whole[1], alone[1], rtol=1e-9, atol=1e-9 * np.abs(alone[1]).max())
+
+
+@pytest.mark.parametrize("k", [1, 3])
+def test_fits_on_borrowed_cores_equal_n_jobs_1_exactly(k, monkeypatch):
+    """One output with n_jobs=2 lends the second core to the M-step's row shards; three
+    outputs on two workers lend it once one worker runs out of outputs."""
+    import greedygp.dtc as dtc
+
+    borrowed = []
+    original = dtc.map_shards
+
+    def watched(function, shards, plan):
+        borrowed.append(plan is not None and plan.budget is not None and plan.budget.idle > 0)
+        return original(function, shards, plan)
+
+    monkeypatch.setattr(dtc, "map_shards", watched)
+    X, Y = sharded_problem(k=k)
+    common = dict(n_active=25, random_state=2, blas_threads=1, n_em_iter=2, batch_size=8)
+    one = SparseGPRegressor(n_jobs=1, **common).fit(X, Y)
+    assert not any(borrowed)
+    two = SparseGPRegressor(n_jobs=2, **common).fit(X, Y)
+    if k == 1:  # from the start (with three outputs it depends on which worker ends first)
+        assert any(borrowed)
+    for a, b in zip(fitted_arrays(one), fitted_arrays(two), strict=True):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_matrix_phases_get_the_pool_only_from_the_minimum_work():

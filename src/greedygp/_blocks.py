@@ -28,6 +28,7 @@ __all__ = [
     "nll_pass1_sums",
     "nll_pass2_sums",
     "posterior_u2",
+    "row_shards",
     "sb_column_sums",
     "sb_scores",
     "update_mean",
@@ -35,6 +36,32 @@ __all__ = [
 
 #: columns per chunk where a step would otherwise hold an [m, n] temporary
 COLUMN_CHUNK = 8192
+
+#: rows per shard at least, and shards at most, of a sum split by :func:`row_shards`
+SHARD_MIN_ROWS = 2048
+MAX_SHARDS = 8
+
+
+def row_shards(n: int) -> list[slice]:
+    """Contiguous row ranges of nearly equal size whose partial sums make a pass's total.
+
+    ``min(MAX_SHARDS, n // SHARD_MIN_ROWS)`` shards (one below ``2 * SHARD_MIN_ROWS``
+    rows), fixed by ``n`` alone: a sum over the shards, taken in their order, has the
+    same bits whether the shards ran on one thread or on several
+    (:func:`greedygp._parallel.map_shards`).
+
+    Parameters
+    ----------
+    n : int
+        Rows.
+
+    Returns
+    -------
+    list of slice
+    """
+    count = max(1, min(MAX_SHARDS, n // SHARD_MIN_ROWS))
+    edges = [(i * n) // count for i in range(count + 1)]
+    return [slice(edges[i], edges[i + 1]) for i in range(count)]
 
 
 def new_v_rows(

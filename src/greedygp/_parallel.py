@@ -10,6 +10,13 @@ phase (:class:`ThreadPlan`): matrix-vector work on one thread, matrix-matrix
 products on the whole pool once they are large enough to gain from it
 (:data:`POOL_MIN_WORK`), else on one thread too.
 
+Cores that no output fit holds (``n_jobs`` above the number of outputs, or the
+workers left idle once the last outputs run) go to a :class:`CoreBudget`. A DTC
+NLL + gradient borrows from it to run its row shards (:func:`map_shards`) on more
+than one thread; the shards are fixed by the row count alone
+(:func:`greedygp._blocks.row_shards`) and summed in their order, so the threads a
+fit borrows do not change its results either.
+
 Each output's random stream is derived from the estimator's seed and the
 output's index alone, so the results do not depend on ``n_jobs``.
 """
@@ -17,7 +24,8 @@ output's index alone, so the results do not depend on ``n_jobs``.
 from __future__ import annotations
 
 import os
-from collections.abc import Callable, Iterator
+import threading
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -29,14 +37,18 @@ from threadpoolctl import ThreadpoolController, threadpool_limits
 
 __all__ = [
     "POOL_MIN_WORK",
+    "CoreBudget",
     "ThreadPlan",
     "busy",
+    "job_count",
     "map_outputs",
+    "map_shards",
     "output_generators",
     "worker_count",
 ]
 
 T = TypeVar("T")
+R = TypeVar("R")
 
 
 #: Smallest ``rows * m**2`` of a matrix-matrix phase that the default plan gives the whole
@@ -46,6 +58,45 @@ T = TypeVar("T")
 #: one thread at n = 6,000, m = 300 (5e8), at 1.03x / 0.74x / 1.01x at n = 20,000,
 #: m = 1000 (2e10), and at 1.21x / 1.09x / 1.21x at n = 100,000, m = 1000 (1e11).
 POOL_MIN_WORK = 5e10
+
+
+class CoreBudget:
+    """Cores of an ``n_jobs`` fit that no output fit holds, lent to row shards.
+
+    A fit's row-sharded phase (:func:`map_shards`) borrows what it can use without
+    waiting and gives it back when done. :func:`map_outputs` starts the budget with the
+    cores beyond the number of outputs and adds a worker's core once no output is left
+    for it, so the last outputs of a 7-output fit on 2 cores run on both.
+
+    Parameters
+    ----------
+    idle : int
+        Cores free at the start.
+    """
+
+    def __init__(self, idle: int = 0) -> None:
+        if idle < 0:
+            raise ValueError(f"idle must be >= 0, got {idle}")
+        self._idle = int(idle)
+        self._lock = threading.Lock()
+
+    @property
+    def idle(self) -> int:
+        """Cores free now."""
+        with self._lock:
+            return self._idle
+
+    def borrow(self, wanted: int) -> int:
+        """Take up to ``wanted`` free cores at once (never waits); returns how many."""
+        with self._lock:
+            taken = max(0, min(int(wanted), self._idle))
+            self._idle -= taken
+            return taken
+
+    def give(self, count: int) -> None:
+        """Return ``count`` cores (borrowed ones, or a worker's own once it is done)."""
+        with self._lock:
+            self._idle += int(count)
 
 
 @dataclass(frozen=True)
@@ -62,11 +113,19 @@ class ThreadPlan:
         ``min_pool_work``; smaller ones run on ``blas2``'s threads (:meth:`matrix_threads`).
     min_pool_work : float
         ``rows * m**2`` from which a matrix-matrix phase gets ``blas3`` (0: always).
+    budget : CoreBudget or None
+        Idle cores the row shards of a phase may borrow (:func:`map_shards`); ``None``:
+        the shards run one after another on the calling thread.
+    shard_blas : int or None
+        BLAS threads while shards run on borrowed cores (``None``: leave the pool). Set
+        only where this fit is the process's one worker, since the pool is process-wide.
     """
 
     blas2: int | None
     blas3: int | None
     min_pool_work: float = 0.0
+    budget: CoreBudget | None = None
+    shard_blas: int | None = None
 
     def matrix_threads(self, rows: int, m: int) -> int | None:
         """Threads for a matrix-matrix phase over ``rows`` rows and ``m`` active points.
@@ -116,8 +175,8 @@ def busy(cores: int | None = None) -> bool:
     return load > cores + 0.5
 
 
-def worker_count(n_jobs: int | None, n_outputs: int) -> int:
-    """Workers for ``n_outputs`` fits: ``None`` -> 1, ``-1`` -> all cores, ``-2`` -> all but one.
+def job_count(n_jobs: int | None) -> int:
+    """Cores ``n_jobs`` asks for: ``None`` -> 1, ``-1`` -> all cores, ``-2`` -> all but one.
 
     Raises
     ------
@@ -131,8 +190,18 @@ def worker_count(n_jobs: int | None, n_outputs: int) -> int:
     if n_jobs == 0:
         raise ValueError("n_jobs must not be 0 (use 1, a larger count, or -1 for all cores)")
     cores = os.cpu_count() or 1
-    workers = int(n_jobs) if n_jobs > 0 else max(1, cores + 1 + int(n_jobs))
-    return max(1, min(workers, n_outputs))
+    return int(n_jobs) if n_jobs > 0 else max(1, cores + 1 + int(n_jobs))
+
+
+def worker_count(n_jobs: int | None, n_outputs: int) -> int:
+    """Output fits that run at once: :func:`job_count`, at most ``n_outputs``.
+
+    Raises
+    ------
+    ValueError
+        If ``n_jobs`` is 0 or not an integer.
+    """
+    return max(1, min(job_count(n_jobs), n_outputs))
 
 
 def output_generators(seed: int, n_outputs: int) -> list[np.random.Generator]:
@@ -149,13 +218,17 @@ def map_outputs(
 ) -> list[T]:
     """``[fit_one(j, plan) for j in range(n_outputs)]``, on up to ``n_jobs`` threads.
 
+    The cores ``n_jobs`` asks for beyond the outputs running at a time, and each
+    worker's core once no output is left for it, go to the plan's
+    :class:`CoreBudget`, which the outputs still running borrow for their row shards.
+
     Parameters
     ----------
     fit_one : callable
         Fits output ``j`` under the given :class:`ThreadPlan`.
     n_outputs : int
     n_jobs : int or None
-        See :func:`worker_count`.
+        See :func:`job_count`.
     blas_threads : int or None
         Upper limit on BLAS threads in all. ``None``: the pool's current size, or
         one thread while the machine is :func:`busy`.
@@ -165,22 +238,85 @@ def map_outputs(
     list
         The results in output order.
     """
-    workers = worker_count(n_jobs, n_outputs)
+    jobs = job_count(n_jobs)
+    workers = max(1, min(jobs, n_outputs))
+    budget = CoreBudget(jobs - workers) if jobs > 1 else None
     if blas_threads is None and busy():
         blas_threads = 1
     if workers == 1:
         if blas_threads == 1:  # one limit for the whole fit, not one per phase
             with threadpool_limits(limits=1, user_api="blas"):
-                return [fit_one(j, ThreadPlan(None, None)) for j in range(n_outputs)]
+                plan = ThreadPlan(None, None, budget=budget)
+                return [fit_one(j, plan) for j in range(n_outputs)]
         # the default gives the pool only to matrix-matrix phases large enough to gain
         # from it; an explicit blas_threads is the user's choice for all of them
         plan = ThreadPlan(blas2=1, blas3=blas_threads,
-                          min_pool_work=POOL_MIN_WORK if blas_threads is None else 0.0)
+                          min_pool_work=POOL_MIN_WORK if blas_threads is None else 0.0,
+                          budget=budget, shard_blas=1)
         return [fit_one(j, plan) for j in range(n_outputs)]
     total = blas_threads if blas_threads is not None else (os.cpu_count() or 1)
     per_worker = max(1, int(total) // workers)
-    untouched = ThreadPlan(None, None)  # the pool is process-wide: set once, below
+    # the pool is process-wide: set once, below; the fits and their shards leave it alone
+    plan = ThreadPlan(None, None, budget=budget)
+    results: list = [None] * n_outputs
+    errors: dict[int, BaseException] = {}
+    pending = iter(range(n_outputs))
+    lock = threading.Lock()
+
+    def worker() -> None:
+        while True:
+            with lock:
+                j = None if errors else next(pending, None)
+            if j is None:
+                assert budget is not None
+                budget.give(1)  # nothing left to start: lend this core to the others
+                return
+            try:
+                results[j] = fit_one(j, plan)
+            except BaseException as error:  # re-raised below, for the first output
+                with lock:
+                    errors[j] = error
+
     with threadpool_limits(limits=per_worker, user_api="blas"):
         with ThreadPoolExecutor(max_workers=workers) as pool:
-            futures = [pool.submit(fit_one, j, untouched) for j in range(n_outputs)]
-            return [f.result() for f in futures]
+            for future in [pool.submit(worker) for _ in range(workers)]:
+                future.result()
+    if errors:
+        raise errors[min(errors)]
+    return results
+
+
+def map_shards(
+    function: Callable[[T], R], shards: Iterable[T], plan: ThreadPlan | None
+) -> list[R]:
+    """``[function(s) for s in shards]``, on the calling thread and the cores it can borrow.
+
+    The cores come from ``plan.budget`` (:class:`CoreBudget`), without waiting, and go
+    back when the shards are done; while they run, the BLAS pool is ``plan.shard_blas``
+    threads. The results keep the order of ``shards``, so a caller that sums them in
+    that order gets the same bits on any number of threads.
+
+    Parameters
+    ----------
+    function : callable
+        Applied to each shard; must be safe to run on several threads at once.
+    shards : iterable
+    plan : ThreadPlan or None
+
+    Returns
+    -------
+    list
+        ``function(s)`` for each shard, in order.
+    """
+    shards = list(shards)
+    budget = plan.budget if plan is not None else None
+    extra = budget.borrow(len(shards) - 1) if budget is not None and len(shards) > 1 else 0
+    if extra == 0:
+        return [function(s) for s in shards]
+    assert plan is not None and budget is not None
+    try:
+        with plan.limit(plan.shard_blas):
+            with ThreadPoolExecutor(max_workers=1 + extra) as pool:
+                return list(pool.map(function, shards))
+    finally:
+        budget.give(extra)

@@ -37,6 +37,7 @@ from ._blocks import (
     nll_pass1_sums,
     nll_pass2_sums,
     posterior_u2,
+    row_shards,
     update_mean,
 )
 from ._linalg import (
@@ -51,6 +52,7 @@ from ._linalg import (
     working_dtype,
 )
 from ._optimize import LOG_2PI
+from ._parallel import ThreadPlan, map_shards
 from .kernels import Hyperparameters, StationaryARD
 from .predictor import OutputPredictor
 
@@ -456,6 +458,14 @@ class RankOneContraction:
         Z64 = Z.astype(np.float64, copy=False)
         self.col_z2 += col @ (Z64 * Z64)
 
+    def merge(self, other: RankOneContraction) -> None:
+        """Add the sums of ``other`` (the same m and d, other columns) to these."""
+        self.row += other.row
+        self.EZ += other.EZ
+        self.col_z2 += other.col_z2
+        if other.value_sum is not None:
+            self.value_sum = (self.value_sum or 0.0) + other.value_sum
+
     def hyper_gradient(self, Z_I: np.ndarray) -> np.ndarray:
         """``[sum W dK/dlog ell_k (d), sum W dK/dlog sf2]``, shape (d + 1,); Z_I (m, d)."""
         g_ell = self.row @ (Z_I * Z_I) + self.col_z2 - 2.0 * np.einsum("ik,ik->k", Z_I, self.EZ)
@@ -529,6 +539,7 @@ def negative_log_likelihood(
     dtype: np.dtype | str | None = None,
     active_inputs: np.ndarray | None = None,
     kernel_name: str = "se",
+    thread_plan: ThreadPlan | None = None,
 ) -> tuple[float, np.ndarray]:
     """DTC negative log marginal likelihood (eq. 4 / corrected eq. 11) and its gradient.
 
@@ -565,9 +576,14 @@ def negative_log_likelihood(
     differed from ``sn2 I + V V^T`` by ``186 sn2`` and was indefinite
     (docs/benchmarks.md, "Roofline").
 
-    Memory is ``O(m^2 + chunk_size * m)`` plus ``K_{I,.}`` itself (and ``K'`` for a
-    kernel whose ``K' != K``) when it fits ``cache_bytes``; then pass 2 does not
-    re-evaluate the kernel.
+    Both passes are sums over the fixed row shards of
+    :func:`greedygp._blocks.row_shards`, taken in shard order; the shards run on the
+    cores ``thread_plan`` can borrow (:func:`greedygp._parallel.map_shards`), which
+    leaves the result's bits unchanged.
+
+    Memory is ``O(m^2 + chunk_size * m)`` per running shard plus ``K_{I,.}`` itself
+    (and ``K'`` for a kernel whose ``K' != K``) when it fits ``cache_bytes``; then
+    pass 2 does not re-evaluate the kernel.
 
     Parameters
     ----------
@@ -589,6 +605,8 @@ def negative_log_likelihood(
         buffer); ``active`` then only gives ``m``. ``None``: ``X[active]``.
     kernel_name : str
         The covariance function (:data:`greedygp.kernels.KERNELS`), SE by default.
+    thread_plan : ThreadPlan or None
+        Where the row shards may borrow idle cores (``None``: one thread).
 
     Returns
     -------
@@ -614,11 +632,14 @@ def negative_log_likelihood(
     same_derivative = kernel.derivative_is_kernel
     keep = work.itemsize * m * n * (1 if same_derivative else 2) <= cache_bytes
 
-    nll, L_M, b, cache = _nll_pass1(kernel, Z_I, L, X, y64, sn2, work, chunk_size, keep)
+    shards = row_shards(n)
+    nll, L_M, b, caches = _nll_pass1(
+        kernel, Z_I, L, X, y64, sn2, work, chunk_size, keep, shards, thread_plan
+    )
     L_inv, A_inv, a = _nll_middle(L, L_M, b)  # the m x m matrices between the passes
     grad = np.zeros(d + 2)
     grad[: d + 1], alpha_sq = _nll_pass2(
-        kernel, Z_I, A_inv, a, sn2, X, y64, work, chunk_size, cache
+        kernel, Z_I, A_inv, a, sn2, X, y64, work, chunk_size, caches, shards, thread_plan
     )
     grad[: d + 1] -= 0.5 * _nll_k_i_term(kernel, X_I, K_I, K_I_prime, L_inv, A_inv, a, sn2)
     grad[d + 1] = _nll_noise_gradient(L_M, sn2, n, m, alpha_sq)
@@ -635,17 +656,28 @@ def _nll_pass1(
     work: np.dtype,
     chunk_size: int,
     keep: bool,
-) -> tuple[float, np.ndarray, np.ndarray, list | None]:
+    shards: list[slice],
+    thread_plan: ThreadPlan | None,
+) -> tuple[float, np.ndarray, np.ndarray, list]:
     """Pass 1 of :func:`negative_log_likelihood`: the NLL value and ``L_M``, ``b``.
 
-    ``M = sn2 I + V V^T`` and ``V y`` come from one sweep over the row chunks
-    (:func:`greedygp._blocks.nll_pass1_sums`, shared with the Dask shards), which
-    also returns the ``K_{I,.}`` cache for pass 2 when ``keep``.
+    ``M = sn2 I + V V^T`` and ``V y`` are sums over the row shards, each from one sweep
+    over its chunks (:func:`greedygp._blocks.nll_pass1_sums`, shared with the Dask
+    shards), which also returns the shard's ``K_{I,.}`` cache for pass 2 when ``keep``.
     """
     n = X.shape[0]
     m = L.shape[0]
-    VVt, Vy, cache = nll_pass1_sums(kernel, Z_I, L, X, y, work, chunk=chunk_size, keep=keep)
-    M = VVt
+
+    def shard_sums(rows: slice) -> tuple[np.ndarray, np.ndarray, list | None]:
+        return nll_pass1_sums(kernel, Z_I, L, X[rows], y[rows], work, chunk=chunk_size,
+                              keep=keep)
+
+    parts = map_shards(shard_sums, shards, thread_plan)
+    M, Vy = parts[0][0], parts[0][1]
+    for VVt_s, Vy_s, _ in parts[1:]:  # in shard order: the same bits on any threads
+        M += VVt_s
+        Vy += Vy_s
+    caches = [part[2] for part in parts]
     M[np.diag_indices(m)] += sn2
     L_M, _ = jittered_cholesky(M)
     b = solve_lower(L_M, Vy)
@@ -656,7 +688,7 @@ def _nll_pass1(
         + (yty - b @ b) / (2.0 * sn2)
         + 0.5 * n * LOG_2PI
     )
-    return nll, L_M, b, cache
+    return nll, L_M, b, caches
 
 
 def _nll_middle(
@@ -684,16 +716,28 @@ def _nll_pass2(
     y: np.ndarray,
     work: np.dtype,
     chunk_size: int,
-    cache: list | None,
+    caches: list,
+    shards: list[slice],
+    thread_plan: ThreadPlan | None,
 ) -> tuple[np.ndarray, float]:
     """Pass 2 of :func:`negative_log_likelihood`: ``<W_mn, dK_{I,.}/dtheta>`` and ``alpha^T alpha``.
 
     ``W_mn = A^-1 K - a alpha^T`` chunk by chunk (:func:`greedygp._blocks.nll_pass2_sums`,
-    shared with the Dask shards), from the pass-1 cache of ``K_{I,.}`` when there is one.
+    shared with the Dask shards), from each shard's pass-1 cache of ``K_{I,.}`` when it
+    has one; the shards' sums are added in shard order.
     """
-    sums, alpha_sq = nll_pass2_sums(
-        kernel, Z_I, A_inv, a, sn2, X, y, work, chunk=chunk_size, cache=cache
-    )
+
+    def shard_sums(index: int) -> tuple[RankOneContraction, float]:
+        rows = shards[index]
+        cache, caches[index] = caches[index], None  # pass 2 empties it: free it as it goes
+        return nll_pass2_sums(kernel, Z_I, A_inv, a, sn2, X[rows], y[rows], work,
+                              chunk=chunk_size, cache=cache)
+
+    parts = map_shards(shard_sums, range(len(shards)), thread_plan)
+    sums, alpha_sq = parts[0]
+    for sums_s, alpha_sq_s in parts[1:]:
+        sums.merge(sums_s)
+        alpha_sq += alpha_sq_s
     return sums.hyper_gradient(Z_I), alpha_sq
 
 

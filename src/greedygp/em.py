@@ -217,6 +217,7 @@ def m_step(
     rows: np.ndarray | None = None,
     dtype: np.dtype | str | None = None,
     evaluation_log: EvaluationLog | None = None,
+    thread_plan: ThreadPlan | None = None,
 ) -> tuple[Hyperparameters, float, float, bool]:
     """Bounded L-BFGS-B on the DTC NLL with ``I`` fixed (eq. 13).
 
@@ -238,6 +239,8 @@ def m_step(
     evaluation_log : EvaluationLog or None
         Answers the evaluations it holds (:func:`minimize_nll`); the digests cover
         ``active`` and ``rows``.
+    thread_plan : ThreadPlan or None
+        Idle cores the NLL's row shards may borrow (the result does not depend on it).
 
     Returns
     -------
@@ -262,6 +265,7 @@ def m_step(
             chunk_size=chunk_size,
             dtype=precision,
             kernel_name=hyperparameters.kernel_name,
+            thread_plan=thread_plan,
         )
 
     context = np.asarray(active, dtype=np.int64).tobytes()
@@ -489,6 +493,7 @@ class _EMRun:
                 rows=rows,
                 dtype=self.dtype,
                 evaluation_log=self.evaluation_log,
+                thread_plan=plan,
             )
         self.done_m_steps += 1
         if accepted:

@@ -134,12 +134,15 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         count (docs/benchmarks.md, "Threads"). An explicit ``blas_threads`` applies
         to every matrix-matrix phase, whatever its size.
     n_jobs : int or None, default=None
-        Outputs fitted at the same time (scikit-learn's meaning: ``None`` is 1,
-        ``-1`` all cores). The BLAS threads are split between them, so the cores
-        are never oversubscribed. With ``blas_threads`` set, the results equal those
-        of ``n_jobs=1`` bitwise. With ``blas_threads=None`` on an idle machine,
-        ``n_jobs=1`` runs the matrix-matrix phases on every core and ``n_jobs=2`` on
-        one each; OpenBLAS's threaded sums round differently, and the M-step's
+        Cores for ``fit`` (scikit-learn's meaning: ``None`` is 1, ``-1`` all
+        cores). Outputs fit at the same time, with the BLAS threads split between
+        them so the cores are never oversubscribed. Cores that no output holds
+        (more cores than outputs, or a worker's core once no output is left for it)
+        run the M-steps' NLL row shards of the outputs still fitting, so a single
+        output fits on every core too (:mod:`greedygp._parallel`). With
+        ``blas_threads`` set, the results equal those of ``n_jobs=1`` bitwise. With
+        ``blas_threads=None`` on an idle machine, ``n_jobs=1`` runs the
+        matrix-matrix phases on every core and ``n_jobs=2`` on one each; OpenBLAS's threaded sums round differently, and the M-step's
         optimiser can carry that into slightly different hyperparameters.
     dtype : {"float64", "float32"}, default="float64"
         Precision of the M-steps' n-sized products (the kernel chunks, ``V`` and
