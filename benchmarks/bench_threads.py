@@ -5,7 +5,7 @@ active points, ``--em`` EM steps, ME) under:
 
 * ``default``: every threading parameter at its default;
 * ``blas1``: ``blas_threads=1``;
-* ``jobs``: ``n_jobs=-1`` (7 outputs only);
+* ``jobs``: ``n_jobs=-1`` (for one output, the second core runs the M-steps' row shards);
 * ``baseline-default`` / ``baseline-blas1`` / ``baseline-jobs``: the code of ``--baseline-src`` (a
   ``src/greedygp`` directory of another commit), same fits.
 
@@ -125,6 +125,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--outputs", default="1,7")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--baseline-src", type=Path, default=None)
+    parser.add_argument("--configs", default=None,
+                        help="comma-separated subset of the configurations (default: all)")
     parser.add_argument("--phases", action="store_true",
                         help="time the phases on one and two BLAS threads instead")
     parser.add_argument("--phase-sizes", default="6000x300,20000x1000,100000x1000",
@@ -153,23 +155,28 @@ def main(argv: list[str] | None = None) -> None:
                 "default": (greedygp.SparseGPRegressor, {}),
                 "blas1": (greedygp.SparseGPRegressor, {"blas_threads": 1}),
             }
-            if k > 1:
-                configs["jobs"] = (greedygp.SparseGPRegressor, {"n_jobs": -1})
+            configs["jobs"] = (greedygp.SparseGPRegressor, {"n_jobs": -1})
             if base is not None:
                 configs["baseline-default"] = (base.SparseGPRegressor, {})
                 configs["baseline-blas1"] = (base.SparseGPRegressor, {"blas_threads": 1})
-                if k > 1:
-                    configs["baseline-jobs"] = (base.SparseGPRegressor, {"n_jobs": -1})
+                configs["baseline-jobs"] = (base.SparseGPRegressor, {"n_jobs": -1})
+            if args.configs is not None:
+                wanted = set(args.configs.split(",")) | {"blas1"}  # blas1 is the reference
+                configs = {name: c for name, c in configs.items() if name in wanted}
             times: dict[str, list[float]] = {name: [] for name in configs}
+            predictions: dict[str, object] = {}
             for _ in range(args.repeats):
                 for name, (cls, extra) in configs.items():
                     start = time.perf_counter()
-                    cls(**common, **extra).fit(X, Y[:, :k] if k > 1 else Y[:, 0])
+                    model = cls(**common, **extra).fit(X, Y[:, :k] if k > 1 else Y[:, 0])
                     times[name].append(time.perf_counter() - start)
+                    predictions[name] = model.predict(data.X_test[:500])
             ref = statistics.median(times["blas1"])
             for name, values in times.items():
                 med = statistics.median(values)
-                print(f"{k:>7} {batch:>3} {name:>17} {med:8.2f} {med / ref:8.2f}", flush=True)
+                same = (predictions[name] == predictions["blas1"]).all()
+                print(f"{k:>7} {batch:>3} {name:>17} {med:8.2f} {med / ref:8.2f}"
+                      f"  predictions == blas1's: {bool(same)}", flush=True)
 
 
 if __name__ == "__main__":

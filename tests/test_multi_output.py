@@ -133,6 +133,37 @@ def test_summed_nll_equals_single_output_nlls_and_its_gradient():
     np.testing.assert_allclose(grad[:d], g_ell, rtol=1e-7, atol=1e-8)
 
 
+@pytest.mark.parametrize("cache_bytes", [2 << 30, 0])
+def test_row_shards_give_the_single_output_nlls_and_the_same_bits_on_borrowed_cores(
+    cache_bytes,
+):
+    """n = 4,600 rows: two row shards of 2,300 in 700-row chunks, with and without the
+    kernel cache; on borrowed cores the result keeps its bits (n_jobs > 1)."""
+    from greedygp._blocks import row_shards
+    from greedygp._parallel import CoreBudget, ThreadPlan
+
+    X, Y = problem(n=4600, seed=3)
+    assert len(row_shards(X.shape[0])) == 2
+    active = np.arange(0, 4600, 151)
+    theta = shared_hyp().to_vector()
+    nll, grad = negative_log_likelihood(theta, X, Y, active, chunk_size=700,
+                                        cache_bytes=cache_bytes)
+    plan = ThreadPlan(None, None, budget=CoreBudget(1))
+    again = negative_log_likelihood(theta, X, Y, active, chunk_size=700,
+                                    cache_bytes=cache_bytes, thread_plan=plan)
+    assert again[0] == nll and plan.budget.idle == 1
+    np.testing.assert_array_equal(again[1], grad)
+    d, k = 3, 3
+    total, g_ell = 0.0, np.zeros(d)
+    for j in range(k):
+        theta_j = np.concatenate([theta[:d], [theta[d + j], theta[d + k + j]]])
+        value, g = single_nll(theta_j, X, Y[:, j], active)
+        total += value
+        g_ell += g[:d]
+    np.testing.assert_allclose(nll, total, rtol=1e-11)
+    np.testing.assert_allclose(grad[:d], g_ell, rtol=1e-7, atol=1e-7 * np.abs(g_ell).max())
+
+
 @pytest.mark.parametrize("kernel_name", ["se", "matern52"])
 def test_gradient_matches_finite_differences(kernel_name):
     X, Y = problem(n=90)

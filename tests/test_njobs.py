@@ -228,11 +228,14 @@ def test_sharded_nll_is_the_one_shard_nll_and_bitwise_the_same_on_borrowed_cores
     np.testing.assert_allclose(whole[1], alone[1], rtol=1e-9, atol=1e-9 * np.abs(alone[1]).max())
 
 
-@pytest.mark.parametrize("k", [1, 3])
-def test_fits_on_borrowed_cores_equal_n_jobs_1_exactly(k, monkeypatch):
-    """One output with n_jobs=2 lends the second core to the M-step's row shards; three
-    outputs on two workers lend it once one worker runs out of outputs."""
+@pytest.mark.parametrize("k, multi_output", [(1, "independent"), (3, "independent"),
+                                             (3, "shared")])
+def test_fits_on_borrowed_cores_equal_n_jobs_1_exactly(k, multi_output, monkeypatch):
+    """One output with n_jobs=2 lends the second core to the M-step's row shards, and so
+    does the shared model's one fit; three independent outputs on two workers lend it
+    once one worker runs out of outputs."""
     import greedygp.dtc as dtc
+    import greedygp.multi_output as shared
 
     borrowed = []
     original = dtc.map_shards
@@ -242,12 +245,14 @@ def test_fits_on_borrowed_cores_equal_n_jobs_1_exactly(k, monkeypatch):
         return original(function, shards, plan)
 
     monkeypatch.setattr(dtc, "map_shards", watched)
+    monkeypatch.setattr(shared, "map_shards", watched)
     X, Y = sharded_problem(k=k)
-    common = dict(n_active=25, random_state=2, blas_threads=1, n_em_iter=2, batch_size=8)
+    common = dict(n_active=25, random_state=2, blas_threads=1, n_em_iter=2, batch_size=8,
+                  multi_output=multi_output)
     one = SparseGPRegressor(n_jobs=1, **common).fit(X, Y)
-    assert not any(borrowed)
+    assert borrowed and not any(borrowed)
     two = SparseGPRegressor(n_jobs=2, **common).fit(X, Y)
-    if k == 1:  # from the start (with three outputs it depends on which worker ends first)
+    if k == 1 or multi_output == "shared":  # from the start (else: which worker ends first)
         assert any(borrowed)
     for a, b in zip(fitted_arrays(one), fitted_arrays(two), strict=True):
         np.testing.assert_array_equal(a, b)

@@ -142,8 +142,9 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         output fits on every core too (:mod:`greedygp._parallel`). With
         ``blas_threads`` set, the results equal those of ``n_jobs=1`` bitwise. With
         ``blas_threads=None`` on an idle machine, ``n_jobs=1`` runs the
-        matrix-matrix phases on every core and ``n_jobs=2`` on one each; OpenBLAS's threaded sums round differently, and the M-step's
-        optimiser can carry that into slightly different hyperparameters.
+        matrix-matrix phases on every core and ``n_jobs=2`` on one each; OpenBLAS's
+        threaded sums round differently, and the M-step's optimiser can carry that
+        into slightly different hyperparameters.
     dtype : {"float64", "float32"}, default="float64"
         Precision of the M-steps' n-sized products (the kernel chunks, ``V`` and
         the gradient's weights), which run at twice the rate in float32; the
@@ -588,9 +589,10 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
                 thread_plan=plan,
             )
 
-        # one fit for every output: the BLAS threads of map_outputs' plan for one output
+        # one fit for every output: the BLAS threads of map_outputs' plan for one output,
+        # and the cores n_jobs asks for beyond it for the M-steps' row shards
         start = time.perf_counter()
-        result = map_outputs(fit_all, 1, n_jobs=1, blas_threads=self.blas_threads)[0]
+        result = map_outputs(fit_all, 1, n_jobs=self.n_jobs, blas_threads=self.blas_threads)[0]
         seconds = time.perf_counter() - start
         state = result.state
         nlls = state.negative_log_likelihoods()

@@ -76,6 +76,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ._blocks import row_shards
 from ._linalg import (
     jittered_cholesky,
     pivoted_block_cholesky,
@@ -90,7 +91,7 @@ from ._optimize import (
     LOG_SIGNAL_VAR_BOUNDS,
     minimize_lbfgsb,
 )
-from ._parallel import ThreadPlan
+from ._parallel import ThreadPlan, map_shards
 from .criteria import choose_diverse_block
 from .em import BLAS3_BATCH, REBUILD_BLOCK, Progress
 from .kernels import Hyperparameters
@@ -602,6 +603,7 @@ def negative_log_likelihood(
     kernel_name: str = "se",
     chunk_size: int = 8192,
     cache_bytes: int = 2 << 30,
+    thread_plan: ThreadPlan | None = None,
 ) -> tuple[float, np.ndarray]:
     """Summed DTC NLL of ``k`` outputs with a shared correlation kernel, and its gradient.
 
@@ -621,6 +623,9 @@ def negative_log_likelihood(
         Rows per block.
     cache_bytes : int
         Keep ``R_{I,.}`` between the two passes if it fits in this many bytes.
+    thread_plan : ThreadPlan or None
+        Idle cores the row shards (:func:`greedygp._blocks.row_shards`) may borrow
+        (:func:`greedygp._parallel.map_shards`); the result does not depend on it.
 
     Returns
     -------
@@ -646,24 +651,38 @@ def negative_log_likelihood(
     R_I, R_I_prime = kernel.evaluate_scaled_with_derivative(Z_I, Z_I)
     L, _ = jittered_cholesky(R_I)
     Y = np.asarray(Y, dtype=np.float64)
-    chunks = [slice(s, min(s + chunk_size, n)) for s in range(0, n, chunk_size)]
+    # both passes sum over the fixed row shards in order: the same bits on any threads
+    shards = row_shards(n)
     keep = 8 * m * n * (1 if kernel.derivative_is_kernel else 2) <= cache_bytes
-    cache: list[tuple[np.ndarray, np.ndarray] | None] = []
 
     def scaled_rows(rows: slice) -> np.ndarray:
         return kernel.scale(np.asarray(X[rows], dtype=np.float64))
 
+    def chunks_of(shard: slice) -> list[slice]:
+        return [slice(s, min(s + chunk_size, shard.stop))
+                for s in range(shard.start, shard.stop, chunk_size)]
+
     # pass 1: S = V V^T and V Y, shared by every output
-    S = np.zeros((m, m))
-    VY = np.zeros((m, k))
-    for rows in chunks:
-        R_c, R_c_prime = kernel.evaluate_scaled_with_derivative(Z_I, scaled_rows(rows))
-        V_c = solve_lower(L, R_c)
-        S += V_c @ V_c.T
-        VY += V_c @ Y[rows]
-        if keep:
-            cache.append((R_c, R_c_prime))
-        del V_c
+    def pass1(shard: slice) -> tuple[np.ndarray, np.ndarray, list]:
+        S_s, VY_s = np.zeros((m, m)), np.zeros((m, k))
+        cache_s: list[tuple[np.ndarray, np.ndarray] | None] = []
+        for rows in chunks_of(shard):
+            R_c, R_c_prime = kernel.evaluate_scaled_with_derivative(Z_I, scaled_rows(rows))
+            V_c = solve_lower(L, R_c)
+            S_s += V_c @ V_c.T
+            VY_s += V_c @ Y[rows]
+            if keep:
+                cache_s.append((R_c, R_c_prime))
+            del V_c
+        return S_s, VY_s, cache_s
+
+    parts = map_shards(pass1, shards, thread_plan)
+    S, VY = parts[0][0], parts[0][1]
+    for S_s, VY_s, _ in parts[1:]:
+        S += S_s
+        VY += VY_s
+    caches = [part[2] for part in parts]
+    del parts
     lam, U = np.linalg.eigh(S)
     lam = np.maximum(lam, 0.0)
     q = U.T @ VY  # [m, k]
@@ -692,23 +711,31 @@ def negative_log_likelihood(
     H = solve_upper_from_lower(L, U)  # L^-T U
     A_hat = H @ (sf2[None, :] * q / t)  # [m, k], column j = sf2_j a_j
     C = (H * np.sum(sf2[None, :] / t, axis=1)[None, :]) @ H.T
-    g_ell = np.zeros(d)
-    for index, rows in enumerate(chunks):
-        Z_c = scaled_rows(rows)
-        cached = cache[index] if keep else None
-        if cached is None:
-            R_c, R_c_prime = kernel.evaluate_scaled_with_derivative(Z_I, Z_c)
-        else:
-            R_c, R_c_prime = cached
-            cache[index] = None
-        alpha = (Y[rows] - R_c.T @ A_hat) / sn2[None, :]  # [c, k]
-        W = C @ R_c
-        W -= A_hat @ alpha.T
-        E, E_prime = kernel.weighted(W, R_c, R_c_prime)
-        g_ell += kernel.contract_hyper_gradient(
-            E, X_I, np.asarray(X[rows], dtype=np.float64), E_prime
-        )[:d]
-        del W, E, E_prime
+
+    def pass2(index: int) -> np.ndarray:
+        cache_s, caches[index] = caches[index], []  # emptied as it goes
+        g_s = np.zeros(d)
+        for position, rows in enumerate(chunks_of(shards[index])):
+            Z_c = scaled_rows(rows)
+            if keep:
+                R_c, R_c_prime = cache_s[position]
+                cache_s[position] = None
+            else:
+                R_c, R_c_prime = kernel.evaluate_scaled_with_derivative(Z_I, Z_c)
+            alpha = (Y[rows] - R_c.T @ A_hat) / sn2[None, :]  # [c, k]
+            W = C @ R_c
+            W -= A_hat @ alpha.T
+            E, E_prime = kernel.weighted(W, R_c, R_c_prime)
+            g_s += kernel.contract_hyper_gradient(
+                E, X_I, np.asarray(X[rows], dtype=np.float64), E_prime
+            )[:d]
+            del W, E, E_prime
+        return g_s
+
+    g_parts = map_shards(pass2, range(len(shards)), thread_plan)
+    g_ell = g_parts[0]
+    for g_s in g_parts[1:]:
+        g_ell += g_s
     W_I = (H * np.sum(sf2[None, :] * lam[:, None] / t, axis=1)[None, :]) @ H.T
     W_I -= (A_hat / sf2[None, :]) @ A_hat.T
     E, E_prime = kernel.weighted(W_I, R_I, R_I_prime)
@@ -745,10 +772,12 @@ def m_step(
     max_iter: int,
     chunk_size: int,
     rows: np.ndarray | None = None,
+    thread_plan: ThreadPlan | None = None,
 ) -> tuple[SharedHyperparameters, bool]:
     """Bounded L-BFGS-B on the summed NLL with ``I`` fixed; the old point if no step lowered it.
 
-    ``rows`` (sorted, containing ``active``) restricts the NLL to a row subset.
+    ``rows`` (sorted, containing ``active``) restricts the NLL to a row subset;
+    ``thread_plan`` lends the NLL's row shards idle cores.
     """
     if rows is not None:
         position = np.full(X.shape[0], -1)
@@ -758,7 +787,8 @@ def m_step(
 
     def objective(theta: np.ndarray) -> tuple[float, np.ndarray]:
         return negative_log_likelihood(
-            theta, X, Y, active, kernel_name=hyperparameters.kernel_name, chunk_size=chunk_size
+            theta, X, Y, active, kernel_name=hyperparameters.kernel_name, chunk_size=chunk_size,
+            thread_plan=thread_plan,
         )
 
     result, accepted = minimize_lbfgsb(
@@ -879,6 +909,7 @@ def fit_shared(
                 max_iter=m_step_iter,
                 chunk_size=chunk_size,
                 rows=rows,
+                thread_plan=plan,
             )
             done += 1
             if accepted:
