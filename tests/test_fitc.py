@@ -306,10 +306,10 @@ def test_float32_failure_at_the_start_falls_back_to_float64(monkeypatch):
 
     original = fitc_module._nll_and_grad
 
-    def failing_in_float32(hyp, Z, X, y, chunk_size, work, cache_bytes):
+    def failing_in_float32(hyp, Z, X, y, chunk_size, work, cache_bytes, thread_plan=None):
         if work == np.float32:
             raise np.linalg.LinAlgError("not positive definite in float32")
-        return original(hyp, Z, X, y, chunk_size, work, cache_bytes)
+        return original(hyp, Z, X, y, chunk_size, work, cache_bytes, thread_plan)
 
     X, y = _smooth(120, 15)
     f64 = FITCRegressor(n_active=10, n_steps=8, random_state=0).fit(X, y)
@@ -340,6 +340,46 @@ def test_n_jobs_gives_the_results_of_one_job():
     assert not np.array_equal(one.predictors_[0].active_inputs, one.predictors_[1].active_inputs)
     with pytest.raises(ValueError, match="n_jobs"):
         FITCRegressor(n_jobs=0, **kwargs).fit(X, Y)
+
+
+@pytest.mark.parametrize("kernel, cache_bytes", [("se", 2 << 30), ("se", 0),
+                                                  ("matern52", 2 << 30)])
+def test_row_shards_regroup_the_sums_only_and_keep_their_bits_on_borrowed_cores(
+    kernel, cache_bytes, monkeypatch
+):
+    """n = 4,600: two row shards in 500-row chunks, against one shard over all rows
+    (monkeypatched), and bitwise the same when the shards run on a borrowed core."""
+    import greedygp.fitc as fitc_module
+    from greedygp._blocks import row_shards
+    from greedygp._parallel import CoreBudget, ThreadPlan
+
+    X, y, Z, hyp = _problem(n=4600, m=12, d=3, seed=21)
+    hyp = Hyperparameters(hyp.log_lengthscale, hyp.log_signal_var, hyp.log_noise_var, kernel)
+    assert len(row_shards(X.shape[0])) == 2
+    args = (hyp, Z, X, y, 500, np.dtype(np.float64), cache_bytes)
+    nll, g_theta, g_Z, _ = fitc_module._nll_and_grad(*args)
+    plan = ThreadPlan(None, None, budget=CoreBudget(1))
+    again = fitc_module._nll_and_grad(*args, plan)
+    assert again[0] == nll and plan.budget.idle == 1
+    np.testing.assert_array_equal(again[1], g_theta)
+    np.testing.assert_array_equal(again[2], g_Z)
+    monkeypatch.setattr(fitc_module, "row_shards", lambda n: [slice(0, n)])
+    whole = fitc_module._nll_and_grad(*args)
+    assert whole[0] == pytest.approx(nll, rel=1e-12)
+    np.testing.assert_allclose(whole[1], g_theta, rtol=1e-9, atol=1e-9 * np.abs(g_theta).max())
+    np.testing.assert_allclose(whole[2], g_Z, rtol=1e-9, atol=1e-9 * np.abs(g_Z).max())
+
+
+def test_one_output_on_two_jobs_equals_one_job():
+    """n_jobs=2 for one output lends the second core to the NLL's row shards."""
+    rng = np.random.default_rng(17)
+    X = rng.normal(size=(4300, 2))
+    y = np.sin(X[:, 0]) * np.cos(X[:, 1]) + 0.05 * rng.normal(size=4300)
+    kwargs = dict(n_active=10, n_steps=6, random_state=1, blas_threads=1)
+    one = FITCRegressor(n_jobs=1, **kwargs).fit(X, y)
+    two = FITCRegressor(n_jobs=2, **kwargs).fit(X, y)
+    assert two.nll_trace_ == one.nll_trace_
+    np.testing.assert_array_equal(two.predict(X[:50]), one.predict(X[:50]))
 
 
 def test_float32_runs_in_float64_where_k_mm_is_ill_conditioned():

@@ -1232,6 +1232,7 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
                         k,
                         self.dtype,
                         evaluation_log=log,
+                        thread_plan=plan,
                     )
                 finally:
                     stats = _close_log(log)

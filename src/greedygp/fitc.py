@@ -77,6 +77,7 @@ from typing import Any
 import numpy as np
 from scipy.linalg import lapack
 
+from ._blocks import row_shards
 from ._linalg import (
     jittered_cholesky,
     precision_for_factor,
@@ -95,6 +96,7 @@ from ._optimize import (
     logged_evaluation,
     minimize_lbfgsb,
 )
+from ._parallel import ThreadPlan, map_shards
 from .dtc import RankOneContraction
 from .kernels import Hyperparameters
 from .predictor import OutputPredictor
@@ -107,9 +109,10 @@ KMM_JITTER = 1e-8
 #: largest K_mn and V (m×n each, working dtype) kept between the two passes, in bytes
 _CACHE_BYTES = 2 << 30
 
-def _chunks(n: int, chunk_size: int):
-    for start in range(0, n, chunk_size):
-        yield slice(start, min(start + chunk_size, n))
+def _chunks_of(shard: slice, chunk_size: int):
+    """The row chunks of one row shard (:func:`greedygp._blocks.row_shards`)."""
+    for start in range(shard.start, shard.stop, chunk_size):
+        yield slice(start, min(start + chunk_size, shard.stop))
 
 
 @dataclass
@@ -123,8 +126,8 @@ class _Pass1:
     beta: np.ndarray  # L_A^-1 r                      [m]
     lam: np.ndarray  # λ                              [n]
     yLy: float  # y^T Λ^-1 y = ||y~||^2
-    # per chunk (K_c, K'_c, V~_c); K'_c is K_c itself when the kernel's K' = K (SE)
-    cache: list[tuple[np.ndarray, np.ndarray, np.ndarray]] | None
+    # per row shard, per chunk (K_c, K'_c, V~_c); K'_c is K_c itself when K' = K (SE)
+    cache: list[list[Any]] | None
     work: np.dtype  # the dtype the n-sized products ran in
     K_mm: np.ndarray  # K(Z, Z) without jitter       [m, m]
     Kp_mm: np.ndarray  # K'(Z, Z) (K_mm itself for SE)  [m, m]
@@ -139,6 +142,7 @@ def _first_pass(
     chunk_size: int,
     cache_bytes: int,
     work: np.dtype,
+    thread_plan: ThreadPlan | None = None,
 ) -> _Pass1:
     kern = hyp.kernel()
     sf2, sn2 = hyp.signal_var, hyp.noise_var
@@ -152,30 +156,42 @@ def _first_pass(
     keep = 0 < per_chunk_arrays * m * n * work.itemsize <= cache_bytes
     L_work = L.astype(work)
     Z_scaled = kern.scale(Z).astype(work)
-    A = np.zeros((m, m))
-    r = np.zeros(m)
     lam = np.empty(n)
     y64 = np.asarray(y, dtype=np.float64)
-    cache: list[tuple[np.ndarray, np.ndarray, np.ndarray]] | None = [] if keep else None
-    for sl in _chunks(n, chunk_size):
-        Z_c = _scaled(kern, X[sl], work)
-        if cache is not None:
-            # the gradient pass needs K' too (for SE it is K, no copy)
-            K_c, Kp_c = kern.evaluate_scaled_with_derivative(Z_scaled, Z_c)
-        else:
-            K_c = Kp_c = kern.evaluate_scaled(Z_scaled, Z_c)
-        # V_c = L^-1 K_c (TRSM)
-        V_c = solve_lower(L_work, K_c)
-        # λ_j = sf2 - ||V_j||^2 + sn2 (diag(K - Q) >= 0 up to rounding: clip)
-        lam_c = np.maximum(sf2 - np.einsum("ij,ij->j", V_c, V_c, dtype=np.float64), 0.0) + sn2
-        lam[sl] = lam_c
-        # V~_c = V_c Λ_c^-1/2 in place;  A += V~_c V~_c^T (SYRK),  r += V~_c y~_c
-        s_c = 1.0 / np.sqrt(lam_c)
-        V_c *= s_c.astype(work)
-        A += V_c @ V_c.T
-        r += (V_c @ (y64[sl] * s_c).astype(work)).astype(np.float64, copy=False)
-        if cache is not None:
-            cache.append((K_c, Kp_c, V_c))
+
+    def shard_sums(shard: slice) -> tuple[np.ndarray, np.ndarray, list[Any]]:
+        A_s, r_s = np.zeros((m, m)), np.zeros(m)
+        cache_s: list[Any] = []  # filled when keep
+        for sl in _chunks_of(shard, chunk_size):
+            Z_c = _scaled(kern, X[sl], work)
+            if keep:
+                # the gradient pass needs K' too (for SE it is K, no copy)
+                K_c, Kp_c = kern.evaluate_scaled_with_derivative(Z_scaled, Z_c)
+            else:
+                K_c = Kp_c = kern.evaluate_scaled(Z_scaled, Z_c)
+            # V_c = L^-1 K_c (TRSM)
+            V_c = solve_lower(L_work, K_c)
+            # λ_j = sf2 - ||V_j||^2 + sn2 (diag(K - Q) >= 0 up to rounding: clip)
+            lam_c = np.maximum(sf2 - np.einsum("ij,ij->j", V_c, V_c, dtype=np.float64), 0.0)
+            lam_c += sn2
+            lam[sl] = lam_c  # each shard writes its own rows
+            # V~_c = V_c Λ_c^-1/2 in place;  A += V~_c V~_c^T (SYRK),  r += V~_c y~_c
+            s_c = 1.0 / np.sqrt(lam_c)
+            V_c *= s_c.astype(work)
+            A_s += V_c @ V_c.T
+            r_s += (V_c @ (y64[sl] * s_c).astype(work)).astype(np.float64, copy=False)
+            if keep:
+                cache_s.append((K_c, Kp_c, V_c))
+        return A_s, r_s, cache_s
+
+    # sums over the fixed row shards, in their order: the same bits on any threads
+    parts = map_shards(shard_sums, row_shards(n), thread_plan)
+    A, r = parts[0][0], parts[0][1]
+    for A_s, r_s, _ in parts[1:]:
+        A += A_s
+        r += r_s
+    cache = [part[2] for part in parts] if keep else None
+    del parts
     A[np.diag_indices(m)] += 1.0
     L_A, _ = jittered_cholesky(A)
     beta = solve_lower(L_A, r)
@@ -359,12 +375,19 @@ def _nll_and_grad(
     chunk_size: int,
     work: np.dtype,
     cache_bytes: int,
+    thread_plan: ThreadPlan | None = None,
 ) -> tuple[float, np.ndarray, np.ndarray, np.dtype]:
-    """:func:`fitc_nll_and_grad` and the dtype its n-sized products ran in."""
+    """:func:`fitc_nll_and_grad` and the dtype its n-sized products ran in.
+
+    Both passes are sums over the fixed row shards of
+    :func:`greedygp._blocks.row_shards` in shard order, run on the cores
+    ``thread_plan`` can borrow (:func:`greedygp._parallel.map_shards`); the result
+    does not depend on how many.
+    """
     kern = hyp.kernel()
     sf2, sn2 = hyp.signal_var, hyp.noise_var
     m, n, d = Z.shape[0], X.shape[0], X.shape[1]
-    p = _first_pass(hyp, Z, X, y, chunk_size, cache_bytes, work)
+    p = _first_pass(hyp, Z, X, y, chunk_size, cache_bytes, work, thread_plan)
     work = p.work
     nll = _nll_from_pass(p, n)
     y64 = np.asarray(y, dtype=np.float64)
@@ -382,42 +405,57 @@ def _nll_and_grad(
     b_work = b.astype(work)
     B_alpha = solve_upper_from_lower(p.L, b)
 
-    sums = RankOneContraction(m, d)  # Σ W_mn dK_mn, through E' = W * K'
-    T_sum = np.zeros((m, m))  # Σ_j t_j V~_j V~_j^T
-    sum_w = 0.0
-    for ci, sl in enumerate(_chunks(n, chunk_size)):
-        lam_c = p.lam[sl]
-        s_c = 1.0 / np.sqrt(lam_c)
-        Z_c = _scaled(kern, X[sl], work)
+    shards = row_shards(n)
+
+    def shard_sums(index: int) -> tuple[RankOneContraction, np.ndarray, float]:
+        sums = RankOneContraction(m, d)  # Σ W_mn dK_mn, through E' = W * K'
+        T_sum = np.zeros((m, m))  # Σ_j t_j V~_j V~_j^T
+        sum_w = 0.0
+        cache_s = None
         if p.cache is not None:
-            K_c, Kp_c, Vt_c = p.cache[ci]
-            p.cache[ci] = None  # type: ignore[call-overload]
-        else:
-            K_c, Kp_c = kern.evaluate_scaled_with_derivative(p.Z_scaled, Z_c)
-            Vt_c = solve_lower(L_work, K_c)
-            Vt_c *= s_c.astype(work)
-        # α~_c = y~_c - V~_c^T γ (α = Λ^-1/2 α~)
-        alpha_t = y64[sl] * s_c - (gamma_work @ Vt_c).astype(np.float64, copy=False)
-        # H_c = A^-1 V~_c (GEMM);  q~_j = V~_j^T A^-1 V~_j
-        H_c = A_inv_work @ Vt_c
-        q_t = np.einsum("ij,ij->j", Vt_c, H_c, dtype=np.float64)
-        # w_j = 1/λ_j - V_j^T A^-1 V_j / λ_j^2 - α_j^2 = ω_j / λ_j with ω = 1 - t,
-        # t = q~ + α~^2 >= 0:  Σ w_j V_j V_j^T = (A - I) - Σ t_j V~_j V~_j^T (one SYRK)
-        t_c = q_t + alpha_t**2
-        omega = 1.0 - t_c
-        sum_w += float(np.sum(omega * s_c * s_c))
-        Vs = Vt_c * np.sqrt(t_c).astype(work)
-        T_sum += Vs @ Vs.T
-        del Vs
-        # W_mn[:, c] = L^-T T_c with T_c = (H_c - V~_c diag(ω) - b α~^T) Λ_c^-1/2:
-        # the rank-one term of W_mn, (Bα) α^T, goes through the same solve
-        H_c -= Vt_c * omega.astype(work)
-        H_c -= np.outer(b_work, alpha_t.astype(work))
-        H_c *= s_c.astype(work)
-        W_c = solve_upper_from_lower(L_work, H_c)
-        del H_c, Vt_c
-        sums.add_weights(W_c, K_c, Kp_c, Z_c)
-        del W_c, K_c, Kp_c
+            cache_s, p.cache[index] = p.cache[index], []  # freed as the pass goes
+        for ci, sl in enumerate(_chunks_of(shards[index], chunk_size)):
+            lam_c = p.lam[sl]
+            s_c = 1.0 / np.sqrt(lam_c)
+            Z_c = _scaled(kern, X[sl], work)
+            if cache_s is not None:
+                K_c, Kp_c, Vt_c = cache_s[ci]
+                cache_s[ci] = None
+            else:
+                K_c, Kp_c = kern.evaluate_scaled_with_derivative(p.Z_scaled, Z_c)
+                Vt_c = solve_lower(L_work, K_c)
+                Vt_c *= s_c.astype(work)
+            # α~_c = y~_c - V~_c^T γ (α = Λ^-1/2 α~)
+            alpha_t = y64[sl] * s_c - (gamma_work @ Vt_c).astype(np.float64, copy=False)
+            # H_c = A^-1 V~_c (GEMM);  q~_j = V~_j^T A^-1 V~_j
+            H_c = A_inv_work @ Vt_c
+            q_t = np.einsum("ij,ij->j", Vt_c, H_c, dtype=np.float64)
+            # w_j = 1/λ_j - V_j^T A^-1 V_j / λ_j^2 - α_j^2 = ω_j / λ_j with ω = 1 - t,
+            # t = q~ + α~^2 >= 0:  Σ w_j V_j V_j^T = (A - I) - Σ t_j V~_j V~_j^T (one SYRK)
+            t_c = q_t + alpha_t**2
+            omega = 1.0 - t_c
+            sum_w += float(np.sum(omega * s_c * s_c))
+            Vs = Vt_c * np.sqrt(t_c).astype(work)
+            T_sum += Vs @ Vs.T
+            del Vs
+            # W_mn[:, c] = L^-T T_c with T_c = (H_c - V~_c diag(ω) - b α~^T) Λ_c^-1/2:
+            # the rank-one term of W_mn, (Bα) α^T, goes through the same solve
+            H_c -= Vt_c * omega.astype(work)
+            H_c -= np.outer(b_work, alpha_t.astype(work))
+            H_c *= s_c.astype(work)
+            W_c = solve_upper_from_lower(L_work, H_c)
+            del H_c, Vt_c
+            sums.add_weights(W_c, K_c, Kp_c, Z_c)
+            del W_c, K_c, Kp_c
+        return sums, T_sum, sum_w
+
+    parts = map_shards(shard_sums, range(len(shards)), thread_plan)
+    sums, T_sum, sum_w = parts[0]
+    for sums_s, T_s, sum_w_s in parts[1:]:  # in shard order
+        sums.merge(sums_s)
+        T_sum += T_s
+        sum_w += sum_w_s
+    del parts
     Z_I = kern.scale(np.asarray(Z, dtype=np.float64))
     g_kern = sums.hyper_gradient(Z_I)
     g_Z = sums.input_gradient(Z_I, kern.lengthscale)
@@ -521,8 +559,11 @@ def _optimize_one(
     output: int,
     dtype: str = "float64",
     evaluation_log: EvaluationLog | None = None,
+    thread_plan: ThreadPlan | None = None,
 ) -> tuple[Hyperparameters, np.ndarray, list[float]]:
     """L-BFGS-B on the FITC NLL over ``theta`` (and ``Z`` if ``optimize_inducing``).
+
+    ``thread_plan`` lends each evaluation's row shards idle cores.
 
     ``evaluation_log`` answers the evaluations it holds, keyed by the digest of
     the argument and the working precision, with the precision each one ran in,
@@ -552,7 +593,7 @@ def _optimize_one(
 
         def compute() -> Evaluation:
             nll, g_t, g_Z, used = _nll_and_grad(
-                hyp, Z, X, y, chunk_size, np.dtype(precision), _CACHE_BYTES
+                hyp, Z, X, y, chunk_size, np.dtype(precision), _CACHE_BYTES, thread_plan
             )
             g = np.concatenate([g_t, g_Z.ravel()]) if optimize_inducing else g_t
             return Evaluation(float(nll), g, state={"work": used.name})
