@@ -9,7 +9,10 @@ active points, ``--em`` EM steps, ME) under:
 * ``baseline-default`` / ``baseline-blas1`` / ``baseline-jobs``: the code of ``--baseline-src`` (a
   ``src/greedygp`` directory of another commit), same fits.
 
-for one output and for all 7, with ``B = 1`` and ``B = 32``. Configurations are
+for one output and for all 7, with ``B = 1`` and ``B = 32``. ``--model shared`` fits
+``multi_output="shared"`` instead (one fit for all outputs), ``--model fitc``
+:class:`greedygp.FITCRegressor` with ``--fitc-steps`` evaluations (``B`` and ``--em``
+do not apply). Configurations are
 interleaved and repeated ``--repeats`` times; the median is reported.
 
     python benchmarks/bench_threads.py --baseline-src /tmp/h8_baseline/src/greedygp
@@ -125,6 +128,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--outputs", default="1,7")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--baseline-src", type=Path, default=None)
+    parser.add_argument("--model", choices=("dtc", "shared", "fitc"), default="dtc")
+    parser.add_argument("--fitc-steps", type=int, default=30)
     parser.add_argument("--configs", default=None,
                         help="comma-separated subset of the configurations (default: all)")
     parser.add_argument("--phases", action="store_true",
@@ -146,20 +151,30 @@ def main(argv: list[str] | None = None) -> None:
     base = None
     if args.baseline_src is not None:
         base = load_package(args.baseline_src.resolve(), "greedygp_baseline")
-    print(f"n={args.n} m={args.m} n_em_iter={args.em}, median of {args.repeats}")
+    print(f"model {args.model}: n={args.n} m={args.m} n_em_iter={args.em} "
+          f"fitc_steps={args.fitc_steps}, median of {args.repeats}")
     print(f"{'outputs':>7} {'B':>3} {'config':>17} {'wall s':>8} {'vs blas1':>8}")
     for k in [int(v) for v in args.outputs.split(",")]:
         for batch in [int(v) for v in args.batch.split(",")]:
-            common = dict(n_active=args.m, batch_size=batch, n_em_iter=args.em, random_state=0)
+            common: dict = dict(n_active=args.m, random_state=0)
+            name = "FITCRegressor" if args.model == "fitc" else "SparseGPRegressor"
+            if args.model == "fitc":
+                common["n_steps"] = args.fitc_steps
+            else:
+                common.update(batch_size=batch, n_em_iter=args.em)
+            if args.model == "shared":
+                common["multi_output"] = "shared"
+            current = getattr(greedygp, name)
             configs = {
-                "default": (greedygp.SparseGPRegressor, {}),
-                "blas1": (greedygp.SparseGPRegressor, {"blas_threads": 1}),
+                "default": (current, {}),
+                "blas1": (current, {"blas_threads": 1}),
+                "jobs": (current, {"n_jobs": -1}),
             }
-            configs["jobs"] = (greedygp.SparseGPRegressor, {"n_jobs": -1})
             if base is not None:
-                configs["baseline-default"] = (base.SparseGPRegressor, {})
-                configs["baseline-blas1"] = (base.SparseGPRegressor, {"blas_threads": 1})
-                configs["baseline-jobs"] = (base.SparseGPRegressor, {"n_jobs": -1})
+                baseline = getattr(base, name)
+                configs["baseline-default"] = (baseline, {})
+                configs["baseline-blas1"] = (baseline, {"blas_threads": 1})
+                configs["baseline-jobs"] = (baseline, {"n_jobs": -1})
             if args.configs is not None:
                 wanted = set(args.configs.split(",")) | {"blas1"}  # blas1 is the reference
                 configs = {name: c for name, c in configs.items() if name in wanted}
