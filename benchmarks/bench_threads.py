@@ -23,6 +23,8 @@ Two probes behind the numbers (each instead of the fits above):
   two BLAS threads, at the ``(n, m)`` sizes of ``--phase-sizes`` (random 21-D data, a
   random active set; best of two per thread count): where the pool starts to pay
   (``greedygp._parallel.POOL_MIN_WORK``).
+* ``--processes``: outputs 0 and 1 each alone, then both at once as two processes
+  (``blas_threads=1`` each): how much two fits slow each other with no GIL shared.
 * ``--gil``: throughput of the same call from two Python threads against one (one
   BLAS thread each), for a GEMM (numpy) and for scipy's f2py BLAS/LAPACK wrappers that
   the fit calls; a wrapper that holds the GIL stays near 1x, which caps ``n_jobs``.
@@ -119,6 +121,38 @@ def gil(seconds: float = 2.0) -> None:
             print(f"{name:38s} two threads / one: {two / one:.2f}x", flush=True)
 
 
+_ONE_FIT = """
+import sys, time, greedygp
+from greedygp.datasets import load_sarcos
+n, m, em, batch, j = (int(v) for v in sys.argv[1:])
+data = load_sarcos("real")
+start = time.perf_counter()
+greedygp.SparseGPRegressor(n_active=m, batch_size=batch, n_em_iter=em, random_state=0,
+                           blas_threads=1).fit(data.X_train[:n], data.Y_train[:n, j])
+print(f"output {j}: {time.perf_counter() - start:.2f} s", flush=True)
+"""
+
+
+def processes(n: int, m: int, em: int, batch: int) -> None:
+    """``--processes``: outputs 0 and 1 alone, then as two processes at the same time."""
+    import subprocess
+
+    def run(outputs: list[int]) -> tuple[float, list[str]]:
+        start = time.perf_counter()
+        children = [
+            subprocess.Popen([sys.executable, "-c", _ONE_FIT, str(n), str(m), str(em),
+                              str(batch), str(j)], stdout=subprocess.PIPE, text=True)
+            for j in outputs
+        ]
+        lines = [child.communicate()[0].strip() for child in children]
+        return time.perf_counter() - start, lines
+
+    print(f"n={n} m={m} n_em_iter={em} B={batch}, blas_threads=1 per process", flush=True)
+    for label, outputs in [("alone", [0]), ("alone", [1]), ("two processes", [0, 1])]:
+        wall, lines = run(outputs)
+        print(f"{label}: wall {wall:.2f} s; {'; '.join(lines)}", flush=True)
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--n", type=int, default=6000)
@@ -136,6 +170,8 @@ def main(argv: list[str] | None = None) -> None:
                         help="time the phases on one and two BLAS threads instead")
     parser.add_argument("--phase-sizes", default="6000x300,20000x1000,100000x1000",
                         help="n x m sizes for --phases")
+    parser.add_argument("--processes", action="store_true",
+                        help="two fits as two processes against each alone instead")
     parser.add_argument("--gil", action="store_true",
                         help="calls from two Python threads against one instead")
     args = parser.parse_args(argv)
@@ -145,6 +181,9 @@ def main(argv: list[str] | None = None) -> None:
         return
     if args.gil:
         gil()
+        return
+    if args.processes:
+        processes(args.n, args.m, args.em, int(args.batch.split(",")[-1]))
         return
     data = load_sarcos("real")
     X, Y = data.X_train[: args.n], data.Y_train[: args.n]
