@@ -294,3 +294,31 @@ def test_busy_compares_the_load_with_the_cores(monkeypatch):
     assert busy(2) and not busy(16)
     monkeypatch.setattr("os.getloadavg", lambda: (2.4, 0.0, 0.0))
     assert not busy(2)  # a fit's own two threads
+
+
+def test_an_interrupt_starts_no_further_output(monkeypatch):
+    """Ctrl-C while the workers run: the outputs already started finish, no other starts."""
+    import threading
+
+    started = []
+    release = threading.Event()
+
+    def fit_one(j, plan):
+        started.append(j)
+        release.wait(10)
+        return j
+
+    real_result = __import__("concurrent.futures").futures.Future.result
+    calls = []
+
+    def interrupted(self, timeout=None):
+        if not calls:
+            calls.append(1)
+            threading.Timer(0.3, release.set).start()  # the running outputs end after it
+            raise KeyboardInterrupt
+        return real_result(self, timeout)
+
+    monkeypatch.setattr("concurrent.futures.Future.result", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        map_outputs(fit_one, 6, n_jobs=2, blas_threads=2)
+    assert sorted(started) == [0, 1]  # the two that were running, and no other

@@ -279,8 +279,13 @@ def map_outputs(
 
     with threadpool_limits(limits=per_worker, user_api="blas"):
         with ThreadPoolExecutor(max_workers=workers) as pool:
-            for future in [pool.submit(worker) for _ in range(workers)]:
-                future.result()
+            try:
+                for future in [pool.submit(worker) for _ in range(workers)]:
+                    future.result()
+            except BaseException as error:  # Ctrl-C: start no further output, then raise
+                with lock:
+                    errors[n_outputs] = error
+                raise
     if errors:
         raise errors[min(errors)]
     return results
