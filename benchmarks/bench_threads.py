@@ -6,6 +6,7 @@ active points, ``--em`` EM steps, ME) under:
 * ``default``: every threading parameter at its default;
 * ``blas1``: ``blas_threads=1``;
 * ``jobs``: ``n_jobs=-1`` (for one output, the second core runs the M-steps' row shards);
+* ``jobs-float32``: ``n_jobs=-1, dtype="float32"`` (not for the shared model);
 * ``baseline-default`` / ``baseline-blas1`` / ``baseline-jobs``: the code of ``--baseline-src`` (a
   ``src/greedygp`` directory of another commit), same fits.
 
@@ -37,6 +38,8 @@ import statistics
 import sys
 import time
 from pathlib import Path
+
+import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import machine_description  # noqa: E402
@@ -209,6 +212,8 @@ def main(argv: list[str] | None = None) -> None:
                 "blas1": (current, {"blas_threads": 1}),
                 "jobs": (current, {"n_jobs": -1}),
             }
+            if args.model != "shared":  # the shared model is float64 only
+                configs["jobs-float32"] = (current, {"n_jobs": -1, "dtype": "float32"})
             if base is not None:
                 baseline = getattr(base, name)
                 configs["baseline-default"] = (baseline, {})
@@ -224,13 +229,17 @@ def main(argv: list[str] | None = None) -> None:
                     start = time.perf_counter()
                     model = cls(**common, **extra).fit(X, Y[:, :k] if k > 1 else Y[:, 0])
                     times[name].append(time.perf_counter() - start)
-                    predictions[name] = model.predict(data.X_test[:500])
+                    predictions[name] = model.predict(data.X_test)
             ref = statistics.median(times["blas1"])
+            truth = data.Y_test[:, :k]
             for name, values in times.items():
                 med = statistics.median(values)
                 same = (predictions[name] == predictions["blas1"]).all()
+                guess = np.asarray(predictions[name]).reshape(truth.shape)
+                nmse = float(np.mean(((truth - guess) ** 2).mean(axis=0) / truth.var(axis=0)))
                 print(f"{k:>7} {batch:>3} {name:>17} {med:8.2f} {med / ref:8.2f}"
-                      f"  predictions == blas1's: {bool(same)}", flush=True)
+                      f"  mean NMSE {nmse:.6f}  predictions == blas1's: {bool(same)}",
+                      flush=True)
 
 
 if __name__ == "__main__":
