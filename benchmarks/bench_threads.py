@@ -51,7 +51,6 @@ from greedygp.datasets import load_sarcos  # noqa: E402
 
 def phases(sizes: list[tuple[int, int]]) -> None:
     """``--phases``: seconds per phase on one and on two BLAS threads."""
-    import numpy as np
     from threadpoolctl import threadpool_limits
 
     from greedygp import criteria, dtc, em, kernels
@@ -88,7 +87,6 @@ def gil(seconds: float = 2.0) -> None:
     """``--gil``: calls per second from two Python threads over one (one BLAS thread)."""
     from concurrent.futures import ThreadPoolExecutor
 
-    import numpy as np
     from scipy.linalg import blas, lapack, solve_triangular
     from threadpoolctl import threadpool_limits
 
