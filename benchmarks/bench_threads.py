@@ -228,6 +228,7 @@ def main(argv: list[str] | None = None) -> None:
                     model = cls(**common, **extra).fit(X, Y[:, :k] if k > 1 else Y[:, 0])
                     times[name].append(time.perf_counter() - start)
                     predictions[name] = model.predict(data.X_test)
+                    print(f"  [{name}: {times[name][-1]:.2f} s]", file=sys.stderr, flush=True)
             ref = statistics.median(times["blas1"])
             truth = data.Y_test[:, :k]
             for name, values in times.items():
