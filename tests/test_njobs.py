@@ -157,9 +157,9 @@ def test_map_shards_borrows_idle_cores_keeps_order_and_gives_them_back():
         barrier.wait()  # only passes if four shards run at once
         return x * x
 
-    assert map_shards(square, range(4), plan) == [0, 1, 4, 9]
+    assert list(map_shards(square, range(4), plan)) == [0, 1, 4, 9]
     assert len(threads) == 4 and budget.idle == 3
-    assert map_shards(lambda x: -x, range(5), None) == [0, -1, -2, -3, -4]
+    assert list(map_shards(lambda x: -x, range(5), None)) == [0, -1, -2, -3, -4]
     taken = budget.borrow(3)
     assert taken == 3 and budget.idle == 0 and budget.borrow(1) == 0  # never waits
     budget.give(taken)
@@ -168,7 +168,7 @@ def test_map_shards_borrows_idle_cores_keeps_order_and_gives_them_back():
         raise ValueError("shard")
 
     with pytest.raises(ValueError, match="shard"):
-        map_shards(fail, range(3), plan)
+        list(map_shards(fail, range(3), plan))
     assert budget.idle == 3  # given back after an error too
     with pytest.raises(ValueError, match="idle"):
         CoreBudget(-1)
@@ -322,3 +322,24 @@ def test_an_interrupt_starts_no_further_output(monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         map_outputs(fit_one, 6, n_jobs=2, blas_threads=2)
     assert sorted(started) == [0, 1]  # the two that were running, and no other
+
+
+def test_map_shards_yields_lazily_and_returns_the_cores_when_closed():
+    """Serially, shard i + 1 starts only once result i was taken (a running sum holds one
+    partial); a generator closed early gives its borrowed cores back."""
+    calls = []
+
+    def record(x):
+        calls.append(x)
+        return x
+
+    results = map_shards(record, range(3), None)
+    assert calls == []  # nothing runs before the first result is asked for
+    assert next(results) == 0 and calls == [0]
+    assert next(results) == 1 and calls == [0, 1]
+    budget = CoreBudget(1)
+    early = map_shards(record, range(4), ThreadPlan(None, None, budget=budget))
+    next(early)
+    assert budget.idle == 0  # borrowed while the shards run
+    early.close()
+    assert budget.idle == 1

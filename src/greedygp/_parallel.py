@@ -293,13 +293,16 @@ def map_outputs(
 
 def map_shards(
     function: Callable[[T], R], shards: Iterable[T], plan: ThreadPlan | None
-) -> list[R]:
-    """``[function(s) for s in shards]``, on the calling thread and the cores it can borrow.
+) -> Iterator[R]:
+    """``function(s)`` for each shard, in order, on the calling thread and the cores it can borrow.
 
-    The cores come from ``plan.budget`` (:class:`CoreBudget`), without waiting, and go
-    back when the shards are done; while they run, the BLAS pool is ``plan.shard_blas``
-    threads. The results keep the order of ``shards``, so a caller that sums them in
-    that order gets the same bits on any number of threads.
+    A generator: a caller that adds each result into a running sum as it comes holds
+    only the partial sums still in flight (one per thread), not one per shard. The cores
+    come from ``plan.budget`` (:class:`CoreBudget`), without waiting, when the first
+    result is asked for, and go back once the generator is exhausted or closed; while
+    the shards run, the BLAS pool is ``plan.shard_blas`` threads. The results keep the
+    order of ``shards``, so a caller that sums them in that order gets the same bits on
+    any number of threads.
 
     Parameters
     ----------
@@ -308,20 +311,22 @@ def map_shards(
     shards : iterable
     plan : ThreadPlan or None
 
-    Returns
-    -------
-    list
+    Yields
+    ------
+    object
         ``function(s)`` for each shard, in order.
     """
     shards = list(shards)
     budget = plan.budget if plan is not None else None
     extra = budget.borrow(len(shards) - 1) if budget is not None and len(shards) > 1 else 0
     if extra == 0:
-        return [function(s) for s in shards]
+        for shard in shards:
+            yield function(shard)
+        return
     assert plan is not None and budget is not None
     try:
         with plan.limit(plan.shard_blas):
             with ThreadPoolExecutor(max_workers=1 + extra) as pool:
-                return list(pool.map(function, shards))
+                yield from pool.map(function, shards)
     finally:
         budget.give(extra)

@@ -581,9 +581,10 @@ def negative_log_likelihood(
     cores ``thread_plan`` can borrow (:func:`greedygp._parallel.map_shards`), which
     leaves the result's bits unchanged.
 
-    Memory is ``O(m^2 + chunk_size * m)`` per running shard plus ``K_{I,.}`` itself
-    (and ``K'`` for a kernel whose ``K' != K``) when it fits ``cache_bytes``; then
-    pass 2 does not re-evaluate the kernel.
+    Memory is ``O(m^2 + chunk_size * m)`` per running shard (the shards' sums are
+    added as they come) plus ``K_{I,.}`` itself (and ``K'`` for a kernel whose
+    ``K' != K``) when it fits ``cache_bytes``; then pass 2 does not re-evaluate the
+    kernel.
 
     Parameters
     ----------
@@ -673,11 +674,12 @@ def _nll_pass1(
                               keep=keep)
 
     parts = map_shards(shard_sums, shards, thread_plan)
-    M, Vy = parts[0][0], parts[0][1]
-    for VVt_s, Vy_s, _ in parts[1:]:  # in shard order: the same bits on any threads
+    M, Vy, cache = next(parts)
+    caches = [cache]
+    for VVt_s, Vy_s, cache_s in parts:  # in shard order: the same bits on any threads
         M += VVt_s
         Vy += Vy_s
-    caches = [part[2] for part in parts]
+        caches.append(cache_s)
     M[np.diag_indices(m)] += sn2
     L_M, _ = jittered_cholesky(M)
     b = solve_lower(L_M, Vy)
@@ -734,8 +736,8 @@ def _nll_pass2(
                               chunk=chunk_size, cache=cache)
 
     parts = map_shards(shard_sums, range(len(shards)), thread_plan)
-    sums, alpha_sq = parts[0]
-    for sums_s, alpha_sq_s in parts[1:]:
+    sums, alpha_sq = next(parts)
+    for sums_s, alpha_sq_s in parts:  # in shard order
         sums.merge(sums_s)
         alpha_sq += alpha_sq_s
     return sums.hyper_gradient(Z_I), alpha_sq

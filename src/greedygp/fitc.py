@@ -186,12 +186,13 @@ def _first_pass(
 
     # sums over the fixed row shards, in their order: the same bits on any threads
     parts = map_shards(shard_sums, row_shards(n), thread_plan)
-    A, r = parts[0][0], parts[0][1]
-    for A_s, r_s, _ in parts[1:]:
+    A, r, first = next(parts)
+    shard_caches = [first]
+    for A_s, r_s, cache_s in parts:  # in shard order: the same bits on any threads
         A += A_s
         r += r_s
-    cache = [part[2] for part in parts] if keep else None
-    del parts
+        shard_caches.append(cache_s)
+    cache = shard_caches if keep else None
     A[np.diag_indices(m)] += 1.0
     L_A, _ = jittered_cholesky(A)
     beta = solve_lower(L_A, r)
@@ -450,12 +451,11 @@ def _nll_and_grad(
         return sums, T_sum, sum_w
 
     parts = map_shards(shard_sums, range(len(shards)), thread_plan)
-    sums, T_sum, sum_w = parts[0]
-    for sums_s, T_s, sum_w_s in parts[1:]:  # in shard order
+    sums, T_sum, sum_w = next(parts)
+    for sums_s, T_s, sum_w_s in parts:  # in shard order
         sums.merge(sums_s)
         T_sum += T_s
         sum_w += sum_w_s
-    del parts
     Z_I = kern.scale(np.asarray(Z, dtype=np.float64))
     g_kern = sums.hyper_gradient(Z_I)
     g_Z = sums.input_gradient(Z_I, kern.lengthscale)

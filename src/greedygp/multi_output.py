@@ -677,12 +677,12 @@ def negative_log_likelihood(
         return S_s, VY_s, cache_s
 
     parts = map_shards(pass1, shards, thread_plan)
-    S, VY = parts[0][0], parts[0][1]
-    for S_s, VY_s, _ in parts[1:]:
+    S, VY, first = next(parts)
+    caches = [first]
+    for S_s, VY_s, cache_s in parts:  # in shard order: the same bits on any threads
         S += S_s
         VY += VY_s
-    caches = [part[2] for part in parts]
-    del parts
+        caches.append(cache_s)
     lam, U = np.linalg.eigh(S)
     lam = np.maximum(lam, 0.0)
     q = U.T @ VY  # [m, k]
@@ -733,8 +733,8 @@ def negative_log_likelihood(
         return g_s
 
     g_parts = map_shards(pass2, range(len(shards)), thread_plan)
-    g_ell = g_parts[0]
-    for g_s in g_parts[1:]:
+    g_ell = next(g_parts)
+    for g_s in g_parts:
         g_ell += g_s
     W_I = (H * np.sum(sf2[None, :] * lam[:, None] / t, axis=1)[None, :]) @ H.T
     W_I -= (A_hat / sf2[None, :]) @ A_hat.T
