@@ -343,3 +343,13 @@ def test_map_shards_yields_lazily_and_returns_the_cores_when_closed():
     assert budget.idle == 0  # borrowed while the shards run
     early.close()
     assert budget.idle == 1
+
+
+def test_sum_in_order_adds_into_the_first_shards_arrays():
+    from greedygp._parallel import sum_in_order
+
+    a, b = np.array([1.0, 2.0]), np.array([10.0, 20.0])
+    (total, count), caches = sum_in_order(iter([(a, 1, "c0"), (b, 2, "c1")]), collect_last=True)
+    assert total is a and list(total) == [11.0, 22.0] and count == 3 and caches == ["c0", "c1"]
+    (only,), none = sum_in_order(iter([(5.0,)]))
+    assert only == 5.0 and none == []

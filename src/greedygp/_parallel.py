@@ -43,6 +43,7 @@ __all__ = [
     "job_count",
     "map_outputs",
     "map_shards",
+    "sum_in_order",
     "output_generators",
     "worker_count",
 ]
@@ -330,3 +331,36 @@ def map_shards(
                 yield from pool.map(function, shards)
     finally:
         budget.give(extra)
+
+
+def sum_in_order(parts: Iterator[tuple], *, collect_last: bool = False) -> tuple[list, list]:
+    """Entry-wise sums of the shards' result tuples, taken in shard order.
+
+    The first shard's entries become the running sums, and every later shard's entries
+    are added to them with ``+=`` (in place for arrays), so the sum has the same bits
+    whether :func:`map_shards` ran the shards on one thread or on several.
+
+    Parameters
+    ----------
+    parts : iterator of tuple
+        One tuple per shard (:func:`map_shards`), all of the same length.
+    collect_last : bool
+        Keep each tuple's last entry apart (a per-shard cache) instead of summing it.
+
+    Returns
+    -------
+    sums : list
+        The summed entries.
+    last : list
+        Each shard's last entry in order when ``collect_last``, else empty.
+    """
+    first = next(parts)
+    summed = len(first) - 1 if collect_last else len(first)
+    sums = list(first[:summed])
+    last = [first[-1]] if collect_last else []
+    for part in parts:
+        for index in range(summed):
+            sums[index] += part[index]
+        if collect_last:
+            last.append(part[-1])
+    return sums, last

@@ -52,7 +52,7 @@ from ._linalg import (
     working_dtype,
 )
 from ._optimize import LOG_2PI
-from ._parallel import ThreadPlan, map_shards
+from ._parallel import ThreadPlan, map_shards, sum_in_order
 from .kernels import Hyperparameters, StationaryARD
 from .predictor import OutputPredictor
 
@@ -458,13 +458,14 @@ class RankOneContraction:
         Z64 = Z.astype(np.float64, copy=False)
         self.col_z2 += col @ (Z64 * Z64)
 
-    def merge(self, other: RankOneContraction) -> None:
+    def __iadd__(self, other: RankOneContraction) -> RankOneContraction:
         """Add the sums of ``other`` (the same m and d, other columns) to these."""
         self.row += other.row
         self.EZ += other.EZ
         self.col_z2 += other.col_z2
         if other.value_sum is not None:
             self.value_sum = (self.value_sum or 0.0) + other.value_sum
+        return self
 
     def hyper_gradient(self, Z_I: np.ndarray) -> np.ndarray:
         """``[sum W dK/dlog ell_k (d), sum W dK/dlog sf2]``, shape (d + 1,); Z_I (m, d)."""
@@ -673,13 +674,8 @@ def _nll_pass1(
         return nll_pass1_sums(kernel, Z_I, L, X[rows], y[rows], work, chunk=chunk_size,
                               keep=keep)
 
-    parts = map_shards(shard_sums, shards, thread_plan)
-    M, Vy, cache = next(parts)
-    caches = [cache]
-    for VVt_s, Vy_s, cache_s in parts:  # in shard order: the same bits on any threads
-        M += VVt_s
-        Vy += Vy_s
-        caches.append(cache_s)
+    (M, Vy), caches = sum_in_order(map_shards(shard_sums, shards, thread_plan),
+                                   collect_last=True)
     M[np.diag_indices(m)] += sn2
     L_M, _ = jittered_cholesky(M)
     b = solve_lower(L_M, Vy)
@@ -735,11 +731,7 @@ def _nll_pass2(
         return nll_pass2_sums(kernel, Z_I, A_inv, a, sn2, X[rows], y[rows], work,
                               chunk=chunk_size, cache=cache)
 
-    parts = map_shards(shard_sums, range(len(shards)), thread_plan)
-    sums, alpha_sq = next(parts)
-    for sums_s, alpha_sq_s in parts:  # in shard order
-        sums.merge(sums_s)
-        alpha_sq += alpha_sq_s
+    (sums, alpha_sq), _ = sum_in_order(map_shards(shard_sums, range(len(shards)), thread_plan))
     return sums.hyper_gradient(Z_I), alpha_sq
 
 

@@ -96,7 +96,7 @@ from ._optimize import (
     logged_evaluation,
     minimize_lbfgsb,
 )
-from ._parallel import ThreadPlan, map_shards
+from ._parallel import ThreadPlan, map_shards, sum_in_order
 from .dtc import RankOneContraction
 from .kernels import Hyperparameters
 from .predictor import OutputPredictor
@@ -185,13 +185,8 @@ def _first_pass(
         return A_s, r_s, cache_s
 
     # sums over the fixed row shards, in their order: the same bits on any threads
-    parts = map_shards(shard_sums, row_shards(n), thread_plan)
-    A, r, first = next(parts)
-    shard_caches = [first]
-    for A_s, r_s, cache_s in parts:  # in shard order: the same bits on any threads
-        A += A_s
-        r += r_s
-        shard_caches.append(cache_s)
+    (A, r), shard_caches = sum_in_order(map_shards(shard_sums, row_shards(n), thread_plan),
+                                        collect_last=True)
     cache = shard_caches if keep else None
     A[np.diag_indices(m)] += 1.0
     L_A, _ = jittered_cholesky(A)
@@ -450,12 +445,9 @@ def _nll_and_grad(
             del W_c, K_c, Kp_c
         return sums, T_sum, sum_w
 
-    parts = map_shards(shard_sums, range(len(shards)), thread_plan)
-    sums, T_sum, sum_w = next(parts)
-    for sums_s, T_s, sum_w_s in parts:  # in shard order
-        sums.merge(sums_s)
-        T_sum += T_s
-        sum_w += sum_w_s
+    (sums, T_sum, sum_w), _ = sum_in_order(
+        map_shards(shard_sums, range(len(shards)), thread_plan)
+    )
     Z_I = kern.scale(np.asarray(Z, dtype=np.float64))
     g_kern = sums.hyper_gradient(Z_I)
     g_Z = sums.input_gradient(Z_I, kern.lengthscale)

@@ -91,7 +91,7 @@ from ._optimize import (
     LOG_SIGNAL_VAR_BOUNDS,
     minimize_lbfgsb,
 )
-from ._parallel import ThreadPlan, map_shards
+from ._parallel import ThreadPlan, map_shards, sum_in_order
 from .criteria import choose_diverse_block
 from .em import BLAS3_BATCH, REBUILD_BLOCK, Progress
 from .kernels import Hyperparameters
@@ -676,13 +676,7 @@ def negative_log_likelihood(
             del V_c
         return S_s, VY_s, cache_s
 
-    parts = map_shards(pass1, shards, thread_plan)
-    S, VY, first = next(parts)
-    caches = [first]
-    for S_s, VY_s, cache_s in parts:  # in shard order: the same bits on any threads
-        S += S_s
-        VY += VY_s
-        caches.append(cache_s)
+    (S, VY), caches = sum_in_order(map_shards(pass1, shards, thread_plan), collect_last=True)
     lam, U = np.linalg.eigh(S)
     lam = np.maximum(lam, 0.0)
     q = U.T @ VY  # [m, k]
@@ -712,7 +706,7 @@ def negative_log_likelihood(
     A_hat = H @ (sf2[None, :] * q / t)  # [m, k], column j = sf2_j a_j
     C = (H * np.sum(sf2[None, :] / t, axis=1)[None, :]) @ H.T
 
-    def pass2(index: int) -> np.ndarray:
+    def pass2(index: int) -> tuple[np.ndarray]:
         cache_s, caches[index] = caches[index], []  # emptied as it goes
         g_s = np.zeros(d)
         for position, rows in enumerate(chunks_of(shards[index])):
@@ -730,12 +724,9 @@ def negative_log_likelihood(
                 E, X_I, np.asarray(X[rows], dtype=np.float64), E_prime
             )[:d]
             del W, E, E_prime
-        return g_s
+        return (g_s,)
 
-    g_parts = map_shards(pass2, range(len(shards)), thread_plan)
-    g_ell = next(g_parts)
-    for g_s in g_parts:
-        g_ell += g_s
+    (g_ell,), _ = sum_in_order(map_shards(pass2, range(len(shards)), thread_plan))
     W_I = (H * np.sum(sf2[None, :] * lam[:, None] / t, axis=1)[None, :]) @ H.T
     W_I -= (A_hat / sf2[None, :]) @ A_hat.T
     E, E_prime = kernel.weighted(W_I, R_I, R_I_prime)
