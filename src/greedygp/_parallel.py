@@ -11,11 +11,12 @@ products on the whole pool once they are large enough to gain from it
 (:data:`POOL_MIN_WORK`), else on one thread too.
 
 Cores that no output fit holds (``n_jobs`` above the number of outputs, or the
-workers left idle once the last outputs run) go to a :class:`CoreBudget`. A DTC
-NLL + gradient borrows from it to run its row shards (:func:`map_shards`) on more
-than one thread; the shards are fixed by the row count alone
-(:func:`greedygp._blocks.row_shards`) and summed in their order, so the threads a
-fit borrows do not change its results either.
+workers left idle once the last outputs run) go to a :class:`CoreBudget`. The
+M-steps' NLL + gradient (DTC, the shared multi-output model, FITC) borrows from it
+to run its row shards (:func:`map_shards`) on more than one thread; the shards are
+fixed by the row count alone (:func:`greedygp._blocks.row_shards`) and summed in
+their order (:func:`sum_in_order`), so the threads a fit borrows do not change its
+results either.
 
 Each output's random stream is derived from the estimator's seed and the
 output's index alone, so the results do not depend on ``n_jobs``.
@@ -43,8 +44,8 @@ __all__ = [
     "job_count",
     "map_outputs",
     "map_shards",
-    "sum_in_order",
     "output_generators",
+    "sum_in_order",
     "worker_count",
 ]
 
