@@ -993,11 +993,13 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         else one thread, and one thread while the 1-minute load average exceeds the
         core count (as for :class:`SparseGPRegressor`).
     n_jobs : int or None, default=None
-        Outputs fitted at the same time (scikit-learn's meaning: ``None`` is 1,
-        ``-1`` all cores), on threads with the BLAS threads split between them so
-        the cores are never oversubscribed (:mod:`greedygp._parallel`). Each output
-        has its own random stream, so with ``blas_threads`` set the results equal
-        those of ``n_jobs=1`` bitwise (with ``blas_threads=None``, see
+        Cores for ``fit`` (scikit-learn's meaning: ``None`` is 1, ``-1`` all
+        cores). Outputs fit at the same time, on threads with the BLAS threads split
+        between them so the cores are never oversubscribed; cores that no output
+        holds run the likelihood's row shards of the outputs still fitting, so one
+        output uses every core too (:mod:`greedygp._parallel`). Each output has its
+        own random stream, so with ``blas_threads`` set the results equal those of
+        ``n_jobs=1`` bitwise (with ``blas_threads=None``, see
         :class:`SparseGPRegressor`).
     checkpoint : str, path-like or None, default=None
         A directory in which ``fit`` logs every NLL + gradient evaluation of the
