@@ -8,7 +8,7 @@ from reference import smooth_problem
 from threadpoolctl import threadpool_info
 
 from greedygp import SparseGPRegressor
-from greedygp._blocks import MAX_SHARDS, SHARD_MIN_ROWS, row_shards
+from greedygp._blocks import MAX_SHARDS, SHARD_MIN_ROWS, row_shards, shard_chunks
 from greedygp._parallel import (
     POOL_MIN_WORK,
     CoreBudget,
@@ -184,6 +184,10 @@ def test_row_shards_depend_on_the_row_count_only():
         assert all(a.stop == b.start for a, b in zip(shards[:-1], shards[1:], strict=True))
         sizes = [s.stop - s.start for s in shards]
         assert max(sizes) - min(sizes) <= 1 and min(sizes) >= SHARD_MIN_ROWS
+    # each shard is swept in chunks that tile it exactly, the last one shorter
+    assert shard_chunks(slice(100, 350), 100) == [slice(100, 200), slice(200, 300),
+                                                  slice(300, 350)]
+    assert shard_chunks(slice(5, 5), 100) == []
 
 
 def test_job_count_is_the_uncapped_worker_count():

@@ -30,6 +30,7 @@ __all__ = [
     "posterior_u2",
     "row_shards",
     "sb_column_sums",
+    "shard_chunks",
     "sb_scores",
     "update_mean",
 ]
@@ -62,6 +63,12 @@ def row_shards(n: int) -> list[slice]:
     count = max(1, min(MAX_SHARDS, n // SHARD_MIN_ROWS))
     edges = [(i * n) // count for i in range(count + 1)]
     return [slice(edges[i], edges[i + 1]) for i in range(count)]
+
+
+def shard_chunks(shard: slice, chunk: int) -> list[slice]:
+    """The row chunks of ``chunk`` rows (the last shorter) that one row shard is swept in."""
+    return [slice(start, min(start + chunk, shard.stop))
+            for start in range(shard.start, shard.stop, chunk)]
 
 
 def new_v_rows(

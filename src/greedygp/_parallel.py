@@ -241,7 +241,7 @@ def map_outputs(
         The results in output order.
     """
     jobs = job_count(n_jobs)
-    workers = max(1, min(jobs, n_outputs))
+    workers = worker_count(n_jobs, n_outputs)
     budget = CoreBudget(jobs - workers) if jobs > 1 else None
     if blas_threads is None and busy():
         blas_threads = 1

@@ -77,7 +77,7 @@ from typing import Any
 import numpy as np
 from scipy.linalg import lapack
 
-from ._blocks import row_shards
+from ._blocks import row_shards, shard_chunks
 from ._linalg import (
     jittered_cholesky,
     precision_for_factor,
@@ -108,12 +108,6 @@ KMM_JITTER = 1e-8
 
 #: largest K_mn and V (m×n each, working dtype) kept between the two passes, in bytes
 _CACHE_BYTES = 2 << 30
-
-def _chunks_of(shard: slice, chunk_size: int):
-    """The row chunks of one row shard (:func:`greedygp._blocks.row_shards`)."""
-    for start in range(shard.start, shard.stop, chunk_size):
-        yield slice(start, min(start + chunk_size, shard.stop))
-
 
 @dataclass
 class _Pass1:
@@ -162,7 +156,7 @@ def _first_pass(
     def shard_sums(shard: slice) -> tuple[np.ndarray, np.ndarray, list[Any]]:
         A_s, r_s = np.zeros((m, m)), np.zeros(m)
         cache_s: list[Any] = []  # filled when keep
-        for sl in _chunks_of(shard, chunk_size):
+        for sl in shard_chunks(shard, chunk_size):
             Z_c = _scaled(kern, X[sl], work)
             if keep:
                 # the gradient pass needs K' too (for SE it is K, no copy)
@@ -410,7 +404,7 @@ def _nll_and_grad(
         cache_s = None
         if p.cache is not None:
             cache_s, p.cache[index] = p.cache[index], []  # freed as the pass goes
-        for ci, sl in enumerate(_chunks_of(shards[index], chunk_size)):
+        for ci, sl in enumerate(shard_chunks(shards[index], chunk_size)):
             lam_c = p.lam[sl]
             s_c = 1.0 / np.sqrt(lam_c)
             Z_c = _scaled(kern, X[sl], work)

@@ -76,7 +76,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ._blocks import row_shards
+from ._blocks import row_shards, shard_chunks
 from ._linalg import (
     jittered_cholesky,
     pivoted_block_cholesky,
@@ -658,15 +658,11 @@ def negative_log_likelihood(
     def scaled_rows(rows: slice) -> np.ndarray:
         return kernel.scale(np.asarray(X[rows], dtype=np.float64))
 
-    def chunks_of(shard: slice) -> list[slice]:
-        return [slice(s, min(s + chunk_size, shard.stop))
-                for s in range(shard.start, shard.stop, chunk_size)]
-
     # pass 1: S = V V^T and V Y, shared by every output
     def pass1(shard: slice) -> tuple[np.ndarray, np.ndarray, list]:
         S_s, VY_s = np.zeros((m, m)), np.zeros((m, k))
         cache_s: list[tuple[np.ndarray, np.ndarray] | None] = []
-        for rows in chunks_of(shard):
+        for rows in shard_chunks(shard, chunk_size):
             R_c, R_c_prime = kernel.evaluate_scaled_with_derivative(Z_I, scaled_rows(rows))
             V_c = solve_lower(L, R_c)
             S_s += V_c @ V_c.T
@@ -709,7 +705,7 @@ def negative_log_likelihood(
     def pass2(index: int) -> tuple[np.ndarray]:
         cache_s, caches[index] = caches[index], []  # emptied as it goes
         g_s = np.zeros(d)
-        for position, rows in enumerate(chunks_of(shards[index])):
+        for position, rows in enumerate(shard_chunks(shards[index], chunk_size)):
             Z_c = scaled_rows(rows)
             if keep:
                 R_c, R_c_prime = cache_s[position]
