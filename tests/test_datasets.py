@@ -185,6 +185,38 @@ def test_read_table_reads_csv_npz_and_mat_alike(tmp_path):
         read_table(tmp_path / "broken.mat")
 
 
+
+def test_read_table_text_as_spreadsheets_and_numpy_write_it(tmp_path):
+    A = np.arange(12.0).reshape(4, 3) + 0.5
+    rows = "".join(",".join(str(float(v)) for v in row) + "\n" for row in A)
+    # a byte-order mark (Excel's "CSV UTF-8") before numbers: the old reader took
+    # the first row for a header and dropped it, so predict lost a row silently
+    (tmp_path / "bom.csv").write_bytes(b"\xef\xbb\xbf" + rows.encode())
+    table, names = read_table(tmp_path / "bom.csv")
+    np.testing.assert_array_equal(table, A)
+    assert names is None
+    # ... and before a header: the first name was stored as '\ufeffa'
+    (tmp_path / "bomh.csv").write_bytes(b"\xef\xbb\xbfa,b,c\n" + rows.encode())
+    assert read_table(tmp_path / "bomh.csv")[1] == ["a", "b", "c"]
+    # quoted names, as csv writers quote them
+    (tmp_path / "quoted.csv").write_text('"a","b, c","d"\n' + rows)
+    assert read_table(tmp_path / "quoted.csv")[1] == ["a", "b, c", "d"]
+    # comment lines are comments (np.loadtxt skips them), the header comes after
+    (tmp_path / "comment.csv").write_text("# logged at 1 kHz\n\na,b,c\n" + rows)
+    table, names = read_table(tmp_path / "comment.csv")
+    np.testing.assert_array_equal(table, A)
+    assert names == ["a", "b", "c"]
+    np.savetxt(tmp_path / "savetxt.csv", A, delimiter=",", header="a,b,c")  # "# a,b,c"
+    table, names = read_table(tmp_path / "savetxt.csv")
+    np.testing.assert_array_equal(table, A)
+    assert names is None
+    # a header of another width than the rows (the CLI died with an IndexError)
+    for header in ("a,b", "a,b,c,d"):
+        (tmp_path / "width.csv").write_text(header + "\n" + rows)
+        with pytest.raises(ValueError, match=r"width.csv: the header row has \d names but the "
+                           "rows have 3 columns"):
+            read_table(tmp_path / "width.csv")
+
 _HAVE_BARRETT = (data_root(collection="barrett_ias") / "Real_Barrett_data.mat").is_file()
 
 

@@ -25,6 +25,7 @@ checkout, ``../shared/data/<collection>`` beside the checkout.
 
 from __future__ import annotations
 
+import csv
 import os
 import warnings
 from dataclasses import dataclass, replace
@@ -394,33 +395,64 @@ def _array_table(path: Path, key: str | None) -> np.ndarray:
     return table.reshape(table.shape[0], -1).astype(np.float64)
 
 
+def _header_cells(line: str, delimiter: str) -> list[str]:
+    """The cells of one text line, quotes removed as a CSV writer puts them."""
+    if len(delimiter) == 1:
+        return [c.strip() for c in next(csv.reader([line.strip()], delimiter=delimiter), [])]
+    return [c.strip() for c in line.strip().split(delimiter)]
+
+
+def _is_numeric(cells: list[str]) -> bool:
+    try:
+        [float(c) for c in cells if c]
+    except ValueError:
+        return False
+    return True
+
+
 def _csv_table(
     path: Path, delimiter: str, skip_header: int | None
 ) -> tuple[np.ndarray, list[str] | None]:
-    """A delimited text table and its header's column names (None without a header)."""
+    """A delimited text table and its header's column names (None without a header).
+
+    A byte-order mark is ignored, and so are lines that start with ``#`` (comments,
+    as ``np.loadtxt`` reads them). With ``skip_header=None`` the first line that is
+    neither blank nor a comment is a header if it is not numeric; its names (CSV
+    quotes removed) must then match the width of the table.
+    """
+    leading: list[str] = []  # the lines up to and including the first row
     try:
-        with path.open() as handle:
-            first = handle.readline()
+        with path.open(encoding="utf-8-sig") as handle:
+            for line in handle:
+                leading.append(line)
+                if skip_header is not None or (line.strip() and not line.lstrip().startswith("#")):
+                    break
     except (OSError, UnicodeDecodeError) as exc:
         raise ValueError(f"{path}: cannot read as text ({exc})") from None
-    cells = [c.strip() for c in first.strip().split(delimiter)]
-    if skip_header is None:
-        try:
-            [float(c) for c in cells if c]
-            names, skip = None, 0
-        except ValueError:
-            names, skip = cells, 1
+    first = _header_cells(leading[-1], delimiter) if leading else []
+    if skip_header is not None:
+        names, skip = (first if skip_header == 1 else None), skip_header
+    elif leading and not leading[-1].lstrip().startswith("#") and not _is_numeric(first):
+        names, skip = first, len(leading)
     else:
-        names, skip = (cells if skip_header == 1 else None), skip_header
+        names, skip = None, 0
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)  # "input contained no data"
             table = np.loadtxt(path, delimiter=delimiter, skiprows=skip, ndmin=2,
-                               dtype=np.float64)
+                               dtype=np.float64, encoding="utf-8-sig")
     except ValueError as exc:
         raise ValueError(f"{path}: not a numeric CSV table ({exc})") from None
     if table.size == 0:
         raise ValueError(f"{path}: no data rows")
+    if names is not None and len(names) != table.shape[1]:
+        if skip_header is not None:
+            names = None  # the lines skipped were not a header of this table
+        else:
+            raise ValueError(
+                f"{path}: the header row has {len(names)} names but the rows have "
+                f"{table.shape[1]} columns"
+            )
     return table, names
 
 
