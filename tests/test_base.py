@@ -82,6 +82,10 @@ def test_stack_outputs_rejects_models_of_other_inputs_or_classes():
         greedygp.stack_outputs([a, c])
     with pytest.raises(ValueError, match="at least one"):
         greedygp.stack_outputs([])
+    # the joined model predicted, but its save() failed: one kernel per model file
+    d = greedygp.SparseGPRegressor(n_active=10, kernel="matern52").fit(X, Y[:, 1])
+    with pytest.raises(ValueError, match=r"different kernels \(matern52, se\)"):
+        greedygp.stack_outputs([a, d])
 
 
 class NamedColumns:

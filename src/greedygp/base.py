@@ -889,7 +889,7 @@ def stack_outputs(models: list) -> GPPredictorMixin:
     Raises
     ------
     ValueError
-        No models, mixed classes, or a different input standardisation.
+        No models, mixed classes or kernels, or a different input standardisation.
 
     Examples
     --------
@@ -926,6 +926,13 @@ def stack_outputs(models: list) -> GPPredictorMixin:
             raise ValueError(
                 "models standardise their inputs differently: they were not fitted on the same X"
             )
+    kernels = sorted({o.hyperparameters.kernel_name for model in models for o in model.predictors_})
+    if len(kernels) > 1:
+        # the model file (and the C predictor) hold one kernel for all outputs
+        raise ValueError(
+            f"cannot stack models of different kernels ({', '.join(kernels)}): a model "
+            "file holds one kernel for all outputs"
+        )
     metadata = first._metadata()
     metadata["y_2d"] = True
     metadata["outputs"] = [o for model in models for o in model._output_metadata()]
