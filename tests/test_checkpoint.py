@@ -370,7 +370,7 @@ def test_a_log_written_by_other_code_is_refused(tmp_path, monkeypatch):
         SparseGPRegressor(**kwargs).fit(X, y)
 
 
-def test_bad_checkpoint_arguments(tmp_path):
+def test_bad_checkpoint_arguments(tmp_path, monkeypatch):
     X, y = problem(n=50)
     with pytest.raises(ValueError, match="'checkpoint' parameter"):
         SparseGPRegressor(checkpoint=3).fit(X, y)
@@ -382,6 +382,12 @@ def test_bad_checkpoint_arguments(tmp_path):
     afile.write_text("x")
     with pytest.raises(CheckpointError, match="is not a directory"):
         SparseGPRegressor(n_active=5, checkpoint=afile).fit(X, y)
+    # "" is Path("."): the logs were written into the working directory
+    monkeypatch.chdir(tmp_path)
+    for estimator in (SparseGPRegressor(n_active=5), FITCRegressor(n_active=5)):
+        with pytest.raises(CheckpointError, match="names no directory; use None"):
+            estimator.set_params(checkpoint="").fit(X, y)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]
 
 
 @pytest.mark.parametrize("estimator", ["dtc", "fitc"])

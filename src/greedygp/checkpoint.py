@@ -163,6 +163,9 @@ class FitCheckpoint:
         random_state: Any,
         draw_seed: Callable[[Any], int],
     ) -> None:
+        if not os.fspath(directory):
+            # Path("") is the working directory: the logs would land there unasked
+            raise CheckpointError("checkpoint '' names no directory; use None for no checkpoint")
         self.directory = Path(directory)
         if self.directory.exists() and not self.directory.is_dir():
             raise CheckpointError(f"checkpoint {str(self.directory)!r} is not a directory")
