@@ -86,6 +86,41 @@ def test_fit_from_npz_and_mat_keys(tmp_path, table):
         assert greedygp.load(out).predict(X[:3]).shape == (3,)
 
 
+def test_array_keys_take_inputs_and_are_refused_for_text(tmp_path, table, capsys):
+    path, X, Y = table
+    fit = ["-q", "--n-active", "10", "--n-em-iter", "0"]
+    # --x-key on a CSV was ignored: X and Y were both the whole table, so the target
+    # column became an input too
+    assert main(["fit", str(path), "--x-key", "X", "--targets", "t1", "-o",
+                 str(tmp_path / "x.ggp"), *fit]) == 2
+    assert "a text table holds no named arrays (key 'X'" in capsys.readouterr().err
+    assert not (tmp_path / "x.ggp").exists()
+    # --inputs with --x-key was ignored at fit and at predict (whose error said to use it)
+    np.savez(tmp_path / "d.npz", X=np.hstack([X, Y]), Y=Y)
+    npz = str(tmp_path / "d.npz")
+    assert main(["fit", npz, "--x-key", "X", "--y-key", "Y", "--inputs", "0:3", "--targets",
+                 "0", "-o", str(tmp_path / "keys.ggp"), *fit]) == 0
+    # one array for both (the GPML layout): split by --targets as a CSV's columns
+    assert main(["fit", npz, "--x-key", "X", "--y-key", "X", "--targets", "3", "--inputs",
+                 "0:3", "-o", str(tmp_path / "one.ggp"), *fit]) == 0
+    assert main(["fit", str(path), "--targets", "t1", "--inputs", "a,b,c", "-o",
+                 str(tmp_path / "csv.ggp"), *fit]) == 0
+    reference = greedygp.load(tmp_path / "csv.ggp").predict(X[:5])
+    for name in ("keys.ggp", "one.ggp"):
+        model = greedygp.load(tmp_path / name)
+        assert model.n_features_in_ == 3
+        np.testing.assert_allclose(model.predict(X[:5]), reference, rtol=1e-12)
+    capsys.readouterr()
+    assert main(["predict", str(tmp_path / "keys.ggp"), npz, "--x-key", "X", "--inputs",
+                 "0:3"]) == 0
+    pred = np.loadtxt(capsys.readouterr().out.splitlines(), delimiter=",", skiprows=1)
+    np.testing.assert_allclose(pred[:5], reference, rtol=1e-12)
+    # the same array for inputs and targets, no --inputs: the targets are not inputs
+    assert main(["fit", npz, "--x-key", "X", "--y-key", "X", "--targets", "3:", "-o",
+                 str(tmp_path / "rest.ggp"), *fit]) == 0
+    assert greedygp.load(tmp_path / "rest.ggp").n_features_in_ == 3
+
+
 @pytest.mark.parametrize(
     "content, argv_extra, message",
     [

@@ -124,7 +124,7 @@ def _inputs_and_targets(
     args: argparse.Namespace,
 ) -> tuple[np.ndarray, np.ndarray, list[str] | None, list[str] | None]:
     """Inputs (n, d), targets (n, k), and the input and target column names (or None)."""
-    if args.x_key or args.y_key:
+    if (args.x_key or args.y_key) and args.x_key != args.y_key:
         X, _ = read_table(args.data, args.x_key)
         Y, _ = read_table(args.data, args.y_key)
         if X.shape[0] != Y.shape[0]:
@@ -132,12 +132,15 @@ def _inputs_and_targets(
                 f"{args.data}: {args.x_key or 'inputs'} has {X.shape[0]} rows but "
                 f"{args.y_key or 'targets'} has {Y.shape[0]}"
             )
+        if args.inputs:
+            X = X[:, select_columns(X, args.inputs, None, "inputs")]
         if args.targets:
             Y = Y[:, select_columns(Y, args.targets, None, "targets")]
         _check_finite(X, None, args.data, "input")
         _check_finite(Y, None, args.data, "target")
         return X, Y, None, None
-    table, names = read_table(args.data)
+    # a text table, or one array holding both (--x-key A --y-key A): columns as in a CSV
+    table, names = read_table(args.data, args.x_key)
     if not args.targets:
         raise CLIError("say which columns are targets, e.g. --targets -1 or --targets 21:28")
     targets = select_columns(table, args.targets, names, "targets")
@@ -284,6 +287,8 @@ def _prediction_inputs(args: argparse.Namespace, model) -> np.ndarray:
     """The test inputs (n, d), columns chosen by the model's input names where it has them."""
     if args.x_key:
         X, _ = read_table(args.data, args.x_key)
+        if args.inputs:
+            X = X[:, select_columns(X, args.inputs, None, "inputs")]
         return X
     table, names = read_table(args.data)
     fitted_names = [str(n) for n in getattr(model, "feature_names_in_", [])]
@@ -583,9 +588,15 @@ def _add_fit_command(sub, common: argparse.ArgumentParser) -> None:
     fit.add_argument("data", help="training data: .csv (optional header row), .npz or .mat")
     fit.add_argument("-o", "--output", required=True, help="model file to write")
     fit.add_argument("--targets", help="target columns: '-1', '21:28', '5,6' or header names")
-    fit.add_argument("--inputs", help="input columns (default: all non-target columns)")
+    fit.add_argument(
+        "--inputs",
+        help="input columns (default: all non-target columns; with --x-key: of that array)",
+    )
     fit.add_argument("--x-key", help="NPZ/MAT: array holding the inputs")
-    fit.add_argument("--y-key", help="NPZ/MAT: array holding the targets")
+    fit.add_argument(
+        "--y-key",
+        help="NPZ/MAT: array holding the targets (the --x-key array: split by --targets)",
+    )
     _add_model_options(fit, 1000)
     fit.add_argument(
         "--em-schedule",
@@ -620,7 +631,9 @@ def _add_predict_command(sub, common: argparse.ArgumentParser) -> None:
     )
     pred.add_argument("model", help="model file written by 'greedygp fit' or save()")
     pred.add_argument("data", help="inputs: .csv, .npz or .mat")
-    pred.add_argument("--inputs", help="input columns (default: all columns)")
+    pred.add_argument(
+        "--inputs", help="input columns (default: all columns; with --x-key: of that array)"
+    )
     pred.add_argument("--x-key", help="NPZ/MAT: array holding the inputs")
     pred.add_argument("--std", action="store_true", help="also write predictive std columns")
     pred.add_argument("--noisy", action="store_true", help="std of a noisy observation")

@@ -473,6 +473,7 @@ def read_table(
         row of column names.
     key : str or None
         NPZ/MAT: the array to read (``None``: the only 1-D or 2-D array there is).
+        Must be ``None`` for a text file.
     delimiter : str
         Text files: the column separator.
     skip_header : int or None
@@ -490,11 +491,18 @@ def read_table(
     DatasetNotFoundError
         ``path`` is not a file.
     ValueError
-        The file is not a numeric table; the message names the file and why.
+        The file is not a numeric table, or ``key`` is given for a text file; the
+        message names the file and why.
     """
     path = _require_file(Path(path))
     if path.suffix.lower() in (".npz", ".mat"):
         return _array_table(path, key), None
+    if key is not None:
+        # ignoring it read the whole table: inputs and targets alike
+        raise ValueError(
+            f"{path}: a text table holds no named arrays (key {key!r} is for .npz and "
+            ".mat files)"
+        )
     return _csv_table(path, delimiter, skip_header)
 
 
