@@ -111,6 +111,10 @@ def test_array_keys_take_inputs_and_are_refused_for_text(tmp_path, table, capsys
         assert model.n_features_in_ == 3
         np.testing.assert_allclose(model.predict(X[:5]), reference, rtol=1e-12)
     capsys.readouterr()
+    # --noisy alone was ignored: means only, no std of either kind
+    assert main(["predict", str(tmp_path / "keys.ggp"), npz, "--x-key", "X", "--inputs",
+                 "0:3", "--noisy"]) == 2
+    assert "--noisy chooses the std columns' kind: give --std too" in capsys.readouterr().err
     assert main(["predict", str(tmp_path / "keys.ggp"), npz, "--x-key", "X", "--inputs",
                  "0:3"]) == 0
     pred = np.loadtxt(capsys.readouterr().out.splitlines(), delimiter=",", skiprows=1)

@@ -316,6 +316,8 @@ def _prediction_inputs(args: argparse.Namespace, model) -> np.ndarray:
 
 
 def cmd_predict(args: argparse.Namespace) -> int:
+    if args.noisy and not args.std:
+        raise CLIError("--noisy chooses the std columns' kind: give --std too")
     if args.output:
         check_output_path(args.output, {"model": args.model, "input data": args.data}, "csv")
     model = load(args.model)
@@ -636,7 +638,7 @@ def _add_predict_command(sub, common: argparse.ArgumentParser) -> None:
     )
     pred.add_argument("--x-key", help="NPZ/MAT: array holding the inputs")
     pred.add_argument("--std", action="store_true", help="also write predictive std columns")
-    pred.add_argument("--noisy", action="store_true", help="std of a noisy observation")
+    pred.add_argument("--noisy", action="store_true", help="with --std: std of a noisy observation")
     pred.add_argument("-o", "--output", help="CSV file to write (default: stdout)")
     pred.set_defaults(func=cmd_predict)
 
