@@ -210,6 +210,11 @@ def test_read_table_text_as_spreadsheets_and_numpy_write_it(tmp_path):
     table, names = read_table(tmp_path / "savetxt.csv")
     np.testing.assert_array_equal(table, A)
     assert names is None
+    # delimiter=None (np.loadtxt's any whitespace) keeps working with a header
+    (tmp_path / "spaces.txt").write_text("a  b\tc\n" + rows.replace(",", "  "))
+    table, names = read_table(tmp_path / "spaces.txt", delimiter=None)
+    np.testing.assert_array_equal(table, A)
+    assert names == ["a", "b", "c"]
     # a header of another width than the rows (the CLI died with an IndexError)
     for header in ("a,b", "a,b,c,d"):
         (tmp_path / "width.csv").write_text(header + "\n" + rows)

@@ -395,11 +395,11 @@ def _array_table(path: Path, key: str | None) -> np.ndarray:
     return table.reshape(table.shape[0], -1).astype(np.float64)
 
 
-def _header_cells(line: str, delimiter: str) -> list[str]:
+def _header_cells(line: str, delimiter: str | None) -> list[str]:
     """The cells of one text line, quotes removed as a CSV writer puts them."""
-    if len(delimiter) == 1:
+    if delimiter is not None and len(delimiter) == 1:
         return [c.strip() for c in next(csv.reader([line.strip()], delimiter=delimiter), [])]
-    return [c.strip() for c in line.strip().split(delimiter)]
+    return [c.strip() for c in line.strip().split(delimiter)]  # None: any whitespace
 
 
 def _is_numeric(cells: list[str]) -> bool:
