@@ -24,7 +24,8 @@ if [ "$n" = 7 ] && mkdir $R/s8/pr2-final.claim 2>/dev/null; then
   run_pr2 >> $R/s8/pr2-final.log 2>&1
   log "PR2 final run rc $?"
 fi
-log "Fig. 2 grid (code /work/runs8/src)"
+# session 10: nice 19, so the PR2 joint still running (joint 6, results/run_s10_j6.sh) keeps a core
+log "Fig. 2 grid (code /work/runs8/src, nice 19)"
 cd /work/runs8
-PYTHONPATH=/work/runs8/src $PY benchmarks/paper_fig2.py --paper --out $R/fig2-paper >> $R/s8/fig2-$W.log 2>&1
+PYTHONPATH=/work/runs8/src nice -n 19 $PY benchmarks/paper_fig2.py --paper --out $R/fig2-paper >> $R/s8/fig2-$W.log 2>&1
 log "Fig. 2 rc $?"
