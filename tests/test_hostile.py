@@ -212,6 +212,7 @@ BAD_METADATA = [
     (b'{"estimator": 7}', "'estimator' must be a string"),
     (b'{"n_samples": -3}', "'n_samples' must be a non-negative integer"),
     (b'{"n_samples": "many"}', "'n_samples' must be a non-negative integer"),
+    (b'{"n_samples_seen": 1.5}', "'n_samples_seen' must be a non-negative integer"),
     (b'{"y_2d": "yes"}', "'y_2d' must be true or false"),
     (b'{"a": ' * 40 + b"1" + b"}" * 40, "nested more than 32 levels"),
     (b"[" * 100000 + b"]" * 100000, "nested too deeply|must be a JSON object"),

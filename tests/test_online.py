@@ -221,6 +221,9 @@ def test_saved_and_loaded_model_continues_the_same(tmp_path):
     loaded.partial_fit(X1[20:], y1[20:])  # b recovered from alpha, L and L_M
     X_test, _ = _data(20, 2)
     assert _relative_error(loaded.predict(X_test), model.predict(X_test)) < 1e-8
+    # the rows seen before the save count too (a loaded model counted from the fit's 80)
+    assert loaded.n_samples_seen_ == model.n_samples_seen_ == 120
+    assert loaded.n_samples_ == 80
 
 
 # ------------------------------------------------------------------ growth

@@ -881,6 +881,12 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             kernel_name=hyperparameters.kernel_name,
         )
 
+    def _metadata(self) -> dict:
+        metadata = super()._metadata()
+        # partial_fit's rows count too: a loaded model keeps counting from here
+        metadata["n_samples_seen"] = int(getattr(self, "n_samples_seen_", metadata["n_samples"]))
+        return metadata
+
     def _output_metadata(self) -> list[dict]:
         records = super()._output_metadata()
         for record, active in zip(records, self.active_set_, strict=True):
@@ -891,7 +897,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         super()._restore(contents)
         outputs = contents.metadata.get("outputs") or [{} for _ in contents.outputs]
         self.active_set_ = [np.asarray(o.get("active_set", []), dtype=np.intp) for o in outputs]
-        self.n_samples_seen_ = self.n_samples_
+        self.n_samples_seen_ = int(contents.metadata.get("n_samples_seen", self.n_samples_))
         self._online_b, self._online = [], None  # b is recovered from alpha if needed
         self._shared_section = (
             None if contents.shared is None else (contents.shared, self.predictors_)

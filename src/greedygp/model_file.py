@@ -311,8 +311,9 @@ def validate_metadata(metadata: object, n_features: int, n_outputs: int, name: s
         isinstance(v, _SCALAR_TYPES) for v in params.values()
     ):
         raise fail("'params' must be an object of numbers, strings, booleans and nulls")
-    if "n_samples" in metadata and not _is_index(metadata["n_samples"]):
-        raise fail("'n_samples' must be a non-negative integer")
+    for key in ("n_samples", "n_samples_seen"):
+        if key in metadata and not _is_index(metadata[key]):
+            raise fail(f"{key!r} must be a non-negative integer")
     if "y_2d" in metadata and not isinstance(metadata["y_2d"], bool):
         raise fail("'y_2d' must be true or false")
     # set by an estimator fitted with prior_mean=: the file holds the GP of the residual
