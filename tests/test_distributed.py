@@ -376,6 +376,25 @@ def test_estimator_on_dask_arrays_equals_in_memory_fit(thread_client, criterion=
     )
 
 
+def test_predict_on_dask_array_with_an_empty_row_chunk(thread_client):
+    """A chunk left empty by boolean indexing predicts as no rows, not as an error."""
+    from greedygp import SparseGPRegressor
+
+    X, y, X_test = _data(n=200)
+    X_d = da.from_array(X, chunks=(50, D))
+    for Y in (y, np.column_stack([y, -y])):
+        model = SparseGPRegressor(n_active=8, n_em_iter=0).fit(X, Y)
+        keep = np.ones(len(X), dtype=bool)
+        keep[50:100] = False  # chunk 1 keeps no row
+        X_kept = X_d[da.from_array(keep, chunks=50)]
+        assert np.isnan(X_kept.chunks[0]).all()  # unknown chunk sizes, as after a filter
+        expected_mean, expected_std = model.predict(X[keep], return_std=True)
+        np.testing.assert_allclose(model.predict(X_kept).compute(), expected_mean, atol=1e-12)
+        mean, std = model.predict(X_kept, return_std=True)
+        np.testing.assert_allclose(mean.compute(), expected_mean, atol=1e-12)
+        np.testing.assert_allclose(std.compute(), expected_std, atol=1e-12)
+
+
 def test_estimator_on_dask_arrays_refuses_what_it_cannot_do(thread_client, monkeypatch):
     import distributed
 

@@ -1488,6 +1488,9 @@ def predict_on_blocks(
 
 
 def _predict_block(X: np.ndarray, model: Any, return_std: bool, include_noise: bool):
+    if X.shape[0] == 0:  # an empty row chunk (e.g. of a boolean-indexed array)
+        shape = (0, len(model.predictors_)) if model._y_2d else (0,)
+        return np.empty(shape + ((2,) if return_std else ()))
     out = model.predict(X, return_std=return_std, include_noise=include_noise)
     if return_std:
         mean, std = out
