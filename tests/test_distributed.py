@@ -395,6 +395,30 @@ def test_predict_on_dask_array_with_an_empty_row_chunk(thread_client):
         np.testing.assert_allclose(std.compute(), expected_std, atol=1e-12)
 
 
+def test_no_workers_or_a_closed_client_is_a_clear_error():
+    """No worker: refused at once (a Dask computation would wait forever); closed: said so."""
+    import concurrent.futures
+
+    from greedygp import SparseGPRegressor
+
+    X, y, _ = _data(n=100)
+    X_d, y_d = da.from_array(X, chunks=50), da.from_array(y, chunks=50)
+    cluster, client = _cluster(0, processes=False)
+    pool = concurrent.futures.ThreadPoolExecutor(1)
+    try:
+        fit = pool.submit(SparseGPRegressor(n_active=5, n_em_iter=0).fit, X_d, y_d)
+        with pytest.raises(ValueError, match="no workers"):
+            fit.result(timeout=60)  # without the check: waits for a worker forever
+        with pytest.raises(ValueError, match="no workers"):
+            fit_dtc_distributed(client, X, y, HYP, n_active=5, selector=Selector("me"))
+    finally:
+        pool.shutdown(wait=False)
+        client.close()
+        cluster.close()
+    with pytest.raises(ValueError, match="client is closed"):
+        fit_dtc_distributed(client, X, y, HYP, n_active=5, selector=Selector("me"))
+
+
 def test_estimator_on_dask_arrays_refuses_what_it_cannot_do(thread_client, monkeypatch):
     import distributed
 

@@ -930,6 +930,26 @@ def _row_parts(client: Any, X: Any, y: Any, n_shards: int):
     ]
 
 
+def client_workers(client: Any) -> list[str]:
+    """The addresses of the client's workers, sorted; refuses a closed client or no workers.
+
+    Checked before anything is computed: with no worker, a Dask computation waits
+    for one forever.
+    """
+    if getattr(client, "status", "running") in ("closing", "closed"):
+        raise ValueError(
+            "the Dask client is closed: start a new one (e.g. `from distributed import "
+            "Client; client = Client()`)"
+        )
+    workers = sorted(client.scheduler_info().get("workers", {}))
+    if not workers:
+        raise ValueError(
+            "the Dask client has no workers (the fit would wait for one forever): start "
+            "some, or call client.wait_for_workers(n) first"
+        )
+    return workers
+
+
 def start_shards(
     client: Any, X: Any, y: Any, capacity: int, dtype: np.dtype | str | None = None
 ) -> tuple[list, int, float]:
@@ -946,9 +966,7 @@ def start_shards(
             f"client must be a dask.distributed Client, got {type(client).__name__} "
             "(e.g. `from distributed import Client; client = Client()`)"
         )
-    workers = sorted(client.scheduler_info()["workers"])
-    if not workers:
-        raise ValueError("the Dask client has no workers")
+    workers = client_workers(client)
     parts = _row_parts(client, X, y, len(workers))
     futures = [
         client.submit(
@@ -1343,6 +1361,7 @@ def fit_estimator_on_cluster(model: Any, X: Any, y: Any) -> Any:
             "over every row (set optimize_max_samples=None)"
         )
     client = _default_client()
+    client_workers(client)  # before the standardisation's reductions run on the cluster
     X, y = _row_chunked(X, y)
     Y = y.reshape(y.shape[0], -1) if y.ndim == 1 else y
     n, d = X.shape
