@@ -239,6 +239,23 @@ def test_bad_input_is_refused(thread_client):
         fit_dtc_distributed(
             thread_client, X, y, HYP, n_active=M, selector=Selector("me"), dtype="float16"
         )
+    X_d, y_d = da.from_array(X, chunks=(100, D)), da.from_array(y, chunks=100)
+    with pytest.raises(ValueError, match="same n"):  # not dask's "Chunks do not add up"
+        fit_dtc_distributed(thread_client, X_d, y[:-1], HYP, n_active=M, selector=Selector("me"))
+    with pytest.raises(ValueError, match="y has unknown chunk sizes"):
+        fit_dtc_distributed(
+            thread_client, X_d, y_d[y_d > -100], HYP, n_active=M, selector=Selector("me")
+        )
+    with pytest.raises(ValueError, match="checkpoint_blocks must be an integer"):
+        fit_dtc_distributed(
+            thread_client, X, y, HYP, n_active=M, selector=Selector("me"), checkpoint_blocks=1.5
+        )
+    # lists are arrays, as for the in-memory fit
+    res = fit_dtc_distributed(
+        thread_client, X.tolist(), y.tolist(), HYP, n_active=5, selector=Selector("me"),
+        n_em_iter=0,
+    )
+    assert res.state.m == 5
 
 
 @pytest.mark.parametrize("criterion", ["me", "sb"])
@@ -434,6 +451,8 @@ def test_estimator_on_dask_arrays_refuses_what_it_cannot_do(thread_client, monke
         SparseGPRegressor(n_active=10, multi_output="shared").fit(X_d, y_d)
     with pytest.raises(ValueError, match="rows"):
         SparseGPRegressor(n_active=10).fit(X_d, y_d[:-1])
+    with pytest.raises(ValueError, match="X has unknown chunk sizes"):  # not "X has nan rows"
+        SparseGPRegressor(n_active=10).fit(X_d[X_d[:, 0] > -100], y)
     bad = X.copy()
     bad[7, 1] = np.nan
     with pytest.raises(ValueError, match="X column 1 contains NaN"):

@@ -892,16 +892,17 @@ def _row_parts(client: Any, X: Any, y: Any, n_shards: int):
     except ImportError as error:  # pragma: no cover - the extra is missing
         raise ImportError("the Dask backend needs `pip install greedygp[dask]`") from error
     if isinstance(X, da.Array) or isinstance(y, da.Array):
+        _known_row_chunks(X=X, y=y)
+        if np.ndim(X) != 2 or np.ndim(y) != 1 or np.shape(X)[0] != np.shape(y)[0]:
+            raise ValueError(
+                f"X must be (n, d) and y (n,) with the same n; got {np.shape(X)}, {np.shape(y)}"
+            )
         X = (
             X
             if isinstance(X, da.Array)
             else da.from_array(np.asarray(X), chunks=(X.shape[0] // n_shards or 1, -1))
         )
         y = y if isinstance(y, da.Array) else da.from_array(np.asarray(y), chunks=(X.chunks[0],))
-        if X.ndim != 2 or y.ndim != 1 or X.shape[0] != y.shape[0]:
-            raise ValueError(
-                f"X must be (n, d) and y (n,) with the same n; got {X.shape}, {y.shape}"
-            )
         if X.numblocks[1] != 1:
             X = X.rechunk({1: -1})
         if y.chunks[0] != X.chunks[0]:
@@ -1078,14 +1079,24 @@ def fit_dtc_distributed(
     ):
         if isinstance(count, bool) or not isinstance(count, (int, np.integer)) or count < low:
             raise ValueError(f"{name} must be an integer >= {low}, got {count!r}")
+    if not hasattr(X, "shape"):  # a list: as NumPy does (dask arrays have a shape)
+        X = np.asarray(X, dtype=np.float64)
+    if not hasattr(y, "shape"):
+        y = np.asarray(y, dtype=np.float64)
     d = X.shape[1] if len(getattr(X, "shape", ())) == 2 else None
     if d is not None and hyperparameters.lengthscale.size != d:
         raise ValueError(
             f"hyperparameters have {hyperparameters.lengthscale.size} length scales, but X "
             f"has {d} columns"
         )
-    if checkpoint_blocks is not None and checkpoint_blocks < 1:
-        raise ValueError(f"checkpoint_blocks must be >= 1 or None, got {checkpoint_blocks}")
+    if checkpoint_blocks is not None and (
+        isinstance(checkpoint_blocks, bool)
+        or not isinstance(checkpoint_blocks, (int, np.integer))
+        or checkpoint_blocks < 1
+    ):
+        raise ValueError(
+            f"checkpoint_blocks must be an integer >= 1 or None, got {checkpoint_blocks!r}"
+        )
     work = working_dtype(dtype)
     shards, n, yty = start_shards(client, X, y, min(int(n_active), X.shape[0]), work)
     target = int(min(n_active, n))
@@ -1251,11 +1262,24 @@ def _default_client() -> Any:
         ) from error
 
 
+def _known_row_chunks(**arrays: Any) -> None:
+    """Refuse dask arrays whose row chunk sizes are unknown (NaN), naming the array."""
+    import dask.array as da
+
+    for name, A in arrays.items():
+        if isinstance(A, da.Array) and A.ndim and any(math.isnan(c) for c in A.chunks[0]):
+            raise ValueError(
+                f"{name} has unknown chunk sizes (e.g. after boolean indexing); call "
+                f"{name}.compute_chunk_sizes() first"
+            )
+
+
 def _row_chunked(X: Any, y: Any) -> tuple[Any, Any]:
     """``X`` [n, d] and ``y`` [n] or [n, k] as float64 dask arrays, all columns in one chunk."""
     import dask.array as da
 
     X = X if isinstance(X, da.Array) else da.asarray(np.asarray(X, dtype=np.float64))
+    _known_row_chunks(X=X, y=y)
     if not isinstance(y, da.Array):
         if np.shape(y)[:1] != X.shape[:1]:
             raise ValueError(f"X has {X.shape[0]} rows but y has shape {np.shape(y)}")
@@ -1266,11 +1290,6 @@ def _row_chunked(X: Any, y: Any) -> tuple[Any, Any]:
         raise ValueError(f"X must be 2-D (n_samples, n_features), got shape {X.shape}")
     if y.ndim not in (1, 2):
         raise ValueError(f"y must be 1-D or 2-D, got shape {y.shape}")
-    if any(math.isnan(c) for c in X.chunks[0]) or any(math.isnan(c) for c in y.chunks[0]):
-        raise ValueError(
-            "X or y has unknown chunk sizes (e.g. after boolean indexing); call "
-            "X.compute_chunk_sizes() first"
-        )
     if X.shape[0] != y.shape[0]:
         raise ValueError(f"X has {X.shape[0]} rows but y has {y.shape[0]}")
     if X.shape[0] < 1 or X.shape[1] < 1:
