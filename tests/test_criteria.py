@@ -160,3 +160,18 @@ def test_ig_cs_scores_after_many_insertions_match_dense(grown_by):
         score = Selector(name).scores(state, cand)
         np.testing.assert_allclose(score, expect, rtol=0, atol=1e-8 * np.max(expect))
         assert np.argmax(score) == np.argmax(expect)
+
+
+def test_block_pool_breaks_ties_by_row_index():
+    """Tied scores at the pool's cut: the lower rows, best first, as np.argmax and the Dask
+    fit's merge of per-shard top lists choose (argpartition alone picks any tied subset)."""
+    X, y = smooth_problem(300, seed=1)
+    state = DTCState(X, y, Hyperparameters.from_values(ELL, SF2, SN2, 3), capacity=30)
+    # empty active set: every conditional variance is sf2, so all 300 rows tie
+    block = Selector("variance", min_novelty=0.0).select(state, 5)
+    np.testing.assert_array_equal(block, np.arange(5))
+    pool = Selector("variance").select(state, 3)  # the diverse pick from rows 0..11
+    assert pool[0] == 0 and (pool < 12).all()
+    y_const = np.zeros(300)  # me: every residual 0, tied everywhere
+    flat = DTCState(X, y_const, Hyperparameters.from_values(ELL, SF2, SN2, 3), capacity=30)
+    np.testing.assert_array_equal(Selector("me", min_novelty=0.0).select(flat, 4), np.arange(4))

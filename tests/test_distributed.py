@@ -80,6 +80,7 @@ def _assert_same_model(ref_state, state, X_test, tol: float = 1e-10) -> None:
         ("ig", 4),
         ("cs", 1),
         ("variance", 1),
+        ("variance", 5),  # ties: all p = sf2 in the first block; lower rows first in both
         ("random", 1),
         ("random", 8),
         ("sb", 1),

@@ -129,6 +129,23 @@ def sb_score(state: DTCState, candidates: np.ndarray, group_size: int = 64) -> n
     return out
 
 
+def top_ranked(score: np.ndarray, labels: np.ndarray, count: int) -> np.ndarray:
+    """Positions of the ``count`` largest scores, best first; ties: lower label first.
+
+    ``np.argpartition`` alone picks an arbitrary subset of the scores tied at the
+    cut (which one depends on the array's layout), so the rows tied there (e.g. the
+    variance criterion's first block: every ``p`` is ``sf2``) are chosen by their
+    label (the row index), as ``np.argmax`` does for one point and the Dask fit's
+    merge of per-shard top lists does; O(n) plus a sort of the pool and its ties.
+    """
+    if score.size > count:
+        part = np.argpartition(-score, count - 1)[:count]
+        part = np.union1d(part, np.flatnonzero(score == score[part].min()))
+    else:
+        part = np.arange(score.size)
+    return part[np.lexsort((labels[part], -score[part]))][:count]
+
+
 def choose_diverse_block(
     state: DTCState, ranked: np.ndarray, count: int, min_novelty: float
 ) -> np.ndarray:
@@ -243,6 +260,5 @@ class Selector:
         if count == 1:
             return remaining[[int(np.argmax(score))]]
         pool = min(remaining.size, self.pool_factor * count)
-        top = np.argpartition(-score, pool - 1)[:pool]
-        ranked = remaining[top[np.argsort(-score[top], kind="stable")]]
+        ranked = remaining[top_ranked(score, remaining, pool)]
         return choose_diverse_block(state, ranked, count, self.min_novelty)

@@ -69,7 +69,15 @@ from ._linalg import (
     working_dtype,
 )
 from ._optimize import LOG_2PI
-from .criteria import CRITERIA, Selector, choose_diverse_block, cs_score, ig_score, me_score
+from .criteria import (
+    CRITERIA,
+    Selector,
+    choose_diverse_block,
+    cs_score,
+    ig_score,
+    me_score,
+    top_ranked,
+)
 from .dtc import RankOneContraction, _float32_or_float64
 from .em import REBUILD_BLOCK, Progress, minimize_nll
 from .kernels import Hyperparameters
@@ -592,8 +600,7 @@ class ClusterDTCState:
             best = [int(np.argmax(score))]
             return index[best], V_cols[:, best], X_rows[best]
         pool = min(size, selector.pool_factor * count)
-        top = np.argpartition(-score, pool - 1)[:pool]
-        order = top[np.argsort(-score[top], kind="stable")]
+        order = top_ranked(score, index, pool)  # as Selector.select ranks its pool
         view = _CandidateView(self.kernel, V_cols[:, order], X_rows[order], index[order])
         block = choose_diverse_block(view, index[order], count, selector.min_novelty)  # type: ignore[arg-type]
         where = view.positions(block)
