@@ -67,6 +67,24 @@ def test_nusvr_rejects_bad_input():
         NuSVRRegressor(C=1.0, nu=0.5, gamma=1.0).fit(X, np.column_stack([y, y]))
     with pytest.raises(ValueError, match="cv"):
         NuSVRRegressor(cv=1).fit(X, y)
+    with pytest.raises(ValueError, match="C_grid must be a sequence"):  # not "not iterable"
+        NuSVRRegressor(C_grid=5.0).fit(X, y)
+
+
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda: NuSVRRegressor(C=1.0, nu=0.5, gamma=1.0),
+        lambda: RandomFourierRLS(n_features=10, **HYP),
+        lambda: LocalGPRegressor(**HYP),
+    ],
+    ids=["nusvr", "rfrls", "lgp"],
+)
+def test_baselines_refuse_string_targets(make):
+    """y of strings: a clear error at validation, not a ufunc error from deep in fit."""
+    X, y, _, _ = _data(n=20)
+    with pytest.raises(ValueError, match="y must hold real numbers"):
+        make().fit(X, y.astype(str))
 
 
 # --- RFRLS --------------------------------------------------------------------------------
@@ -164,6 +182,9 @@ def test_lgp_rejects_bad_parameters():
     X, y, _, _ = _data(n=20)
     with pytest.raises(ValueError, match="generation_threshold"):
         LocalGPRegressor(generation_threshold=1.5, **HYP).fit(X, y)
+    for bad in ("0.5", None, True):  # a TypeError deep in the partition before
+        with pytest.raises(ValueError, match="generation_threshold"):
+            LocalGPRegressor(generation_threshold=bad, **HYP).fit(X, y)
     with pytest.raises(ValueError, match="max_local_size"):
         LocalGPRegressor(max_local_size=0, **HYP).fit(X, y)
 

@@ -159,6 +159,9 @@ def _fit_data(
     if check is not None:
         check()
     X, y = validate_data(est, X, y, y_numeric=True, multi_output=True, dtype=np.float64)
+    if y.dtype.kind not in "biuf":  # y_numeric converts object arrays only, not strings
+        raise ValueError(f"y must hold real numbers, got dtype {y.dtype}")
+    y = y.astype(np.float64, copy=False)
     if y.ndim == 2 and y.shape[1] == 1:
         warnings.warn(
             "A column-vector y was passed when a 1d array was expected. Please change the "
@@ -257,8 +260,11 @@ class NuSVRRegressor(RegressorMixin, BaseEstimator):
         grids = {"C": "C_grid", "nu": "nu_grid", "gamma": "gamma_factor_grid"}
         for name, (valid, rule) in rules.items():
             value = getattr(self, name)
-            values = [value] if value is not None else list(getattr(self, grids[name]))
             label = name if value is not None else grids[name]
+            grid = getattr(self, grids[name])
+            if value is None and not np.iterable(grid):
+                raise ValueError(f"{label} must be a sequence of numbers, got {grid!r}")
+            values = [value] if value is not None else list(grid)
             for v in values:
                 if isinstance(v, bool) or not isinstance(v, Real) or not valid(float(v)):
                     raise ValueError(f"{label} must hold numbers {rule}, got {v!r}")
@@ -518,7 +524,8 @@ class LocalGPRegressor(RegressorMixin, BaseEstimator):
         return [np.asarray(m) for m in members]
 
     def _check_threshold(self) -> None:
-        if not 0.0 <= float(self.generation_threshold) <= 1.0:
+        w = self.generation_threshold
+        if isinstance(w, bool) or not isinstance(w, Real) or not 0.0 <= float(w) <= 1.0:
             raise ValueError(f"generation_threshold must lie in [0, 1], got "
                              f"{self.generation_threshold!r}")
 
