@@ -158,6 +158,19 @@ def test_defect10_every_estimator_validates_hyperparameters(cls):
             cls(**{name: np.nan}).fit(X, y)
 
 
+@pytest.mark.parametrize(
+    "cls", [SparseGPRegressor, greedygp.FITCRegressor, greedygp.ExactGPRegressor]
+)
+def test_targets_of_strings_are_refused_at_validation(cls):
+    # scikit-learn's y_numeric converts object arrays only: a str y went on to a
+    # UFuncTypeError in the standardisation
+    X, y = toy(40)
+    with pytest.raises(ValueError, match="y must hold real numbers, got dtype <U"):
+        cls().fit(X, y.astype(str))
+    with pytest.raises(ValueError, match="y must hold real numbers"):
+        cls().fit(X, np.stack([y, y], axis=1).astype(str))
+
+
 # --------------------------- defect 7: prediction from the numeric sections only
 def model_bytes(tmp_path, n_outputs=2) -> bytes:
     fitted(n_outputs).save(tmp_path / "m.ggp")

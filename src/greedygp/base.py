@@ -455,6 +455,9 @@ class GPPredictorMixin:
             dtype=np.float64,
             ensure_min_samples=1,
         )
+        if y.dtype.kind not in "biuf":  # y_numeric converts object arrays only, not strings
+            raise ValueError(f"y must hold real numbers, got dtype {y.dtype}")
+        y = y.astype(np.float64, copy=False)
         self._y_2d = y.ndim == 2
         Y = y.reshape(y.shape[0], -1)
         # the GP models the residual of the prior mean (semi-parametric model)
