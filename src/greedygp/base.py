@@ -36,6 +36,7 @@ __all__ = [
     "load",
     "random_generator",
     "random_seed",
+    "real_targets",
     "stack_outputs",
     "standardize_columns",
 ]
@@ -127,6 +128,17 @@ _MAX_INPUT_MAGNITUDE = np.finfo(np.float64).max / 2.0
 # Target scales whose square (variances are reported in squared target units, and
 # the C library multiplies by y_scale^2) stays a normal double with room for sf2.
 TARGET_SCALE_RANGE = (1e-150, 1e150)
+
+
+def real_targets(y: np.ndarray) -> np.ndarray:
+    """``y`` as float64, refusing a dtype that is not real numbers (strings, complex).
+
+    scikit-learn's ``validate_data(y_numeric=True)`` converts object arrays only, so a
+    ``y`` of strings would otherwise fail later inside the arithmetic.
+    """
+    if y.dtype.kind not in "biuf":
+        raise ValueError(f"y must hold real numbers, got dtype {y.dtype}")
+    return y.astype(np.float64, copy=False)
 
 
 def standardize_columns(
@@ -455,9 +467,7 @@ class GPPredictorMixin:
             dtype=np.float64,
             ensure_min_samples=1,
         )
-        if y.dtype.kind not in "biuf":  # y_numeric converts object arrays only, not strings
-            raise ValueError(f"y must hold real numbers, got dtype {y.dtype}")
-        y = y.astype(np.float64, copy=False)
+        y = real_targets(y)
         self._y_2d = y.ndim == 2
         Y = y.reshape(y.shape[0], -1)
         # the GP models the residual of the prior mean (semi-parametric model)

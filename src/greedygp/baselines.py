@@ -42,7 +42,7 @@ from sklearn.utils._param_validation import Interval, validate_parameter_constra
 from sklearn.utils.validation import check_is_fitted, validate_data
 
 from greedygp._linalg import jittered_cholesky, solve_lower, solve_upper_from_lower
-from greedygp.base import standardize_columns
+from greedygp.base import real_targets, standardize_columns
 from greedygp.kernels import Hyperparameters
 
 __all__ = [
@@ -159,9 +159,7 @@ def _fit_data(
     if check is not None:
         check()
     X, y = validate_data(est, X, y, y_numeric=True, multi_output=True, dtype=np.float64)
-    if y.dtype.kind not in "biuf":  # y_numeric converts object arrays only, not strings
-        raise ValueError(f"y must hold real numbers, got dtype {y.dtype}")
-    y = y.astype(np.float64, copy=False)
+    y = real_targets(y)
     if y.ndim == 2 and y.shape[1] == 1:
         warnings.warn(
             "A column-vector y was passed when a 1d array was expected. Please change the "
