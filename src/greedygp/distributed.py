@@ -1078,14 +1078,18 @@ def fit_dtc_distributed(
         )
     if schedule not in ("incremental", "restart"):
         raise ValueError(f"unknown EM schedule {schedule!r}; use 'incremental' or 'restart'")
-    for name, count, low in (
-        ("n_active", n_active, 1),
-        ("batch_size", batch_size, 1),
-        ("n_em_iter", n_em_iter, 0),
-        ("m_step_iter", m_step_iter, 1),
+    for name, count, low, optional in (
+        ("n_active", n_active, 1, False),
+        ("batch_size", batch_size, 1, False),
+        ("n_em_iter", n_em_iter, 0, False),
+        ("m_step_iter", m_step_iter, 1, False),
+        ("checkpoint_blocks", checkpoint_blocks, 1, True),
     ):
+        if optional and count is None:
+            continue
         if isinstance(count, bool) or not isinstance(count, (int, np.integer)) or count < low:
-            raise ValueError(f"{name} must be an integer >= {low}, got {count!r}")
+            either = " or None" if optional else ""
+            raise ValueError(f"{name} must be an integer >= {low}{either}, got {count!r}")
     if not hasattr(X, "shape"):  # a list: as NumPy does (dask arrays have a shape)
         X = np.asarray(X, dtype=np.float64)
     if not hasattr(y, "shape"):
@@ -1095,14 +1099,6 @@ def fit_dtc_distributed(
         raise ValueError(
             f"hyperparameters have {hyperparameters.lengthscale.size} length scales, but X "
             f"has {d} columns"
-        )
-    if checkpoint_blocks is not None and (
-        isinstance(checkpoint_blocks, bool)
-        or not isinstance(checkpoint_blocks, (int, np.integer))
-        or checkpoint_blocks < 1
-    ):
-        raise ValueError(
-            f"checkpoint_blocks must be an integer >= 1 or None, got {checkpoint_blocks!r}"
         )
     work = working_dtype(dtype)
     shards, n, yty = start_shards(client, X, y, min(int(n_active), X.shape[0]), work)
