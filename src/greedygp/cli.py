@@ -120,22 +120,25 @@ def _check_finite(table: np.ndarray, columns: np.ndarray | None, data: str, what
         )
 
 
+def _keyed_array(args: argparse.Namespace, key: str | None, columns: str | None,
+                 what: str) -> np.ndarray:
+    """The NPZ/MAT array ``key`` of ``args.data`` (n, c), cut to ``columns`` if given."""
+    A, _ = read_table(args.data, key)
+    return A[:, select_columns(A, columns, None, what)] if columns else A
+
+
 def _inputs_and_targets(
     args: argparse.Namespace,
 ) -> tuple[np.ndarray, np.ndarray, list[str] | None, list[str] | None]:
     """Inputs (n, d), targets (n, k), and the input and target column names (or None)."""
     if (args.x_key or args.y_key) and args.x_key != args.y_key:
-        X, _ = read_table(args.data, args.x_key)
-        Y, _ = read_table(args.data, args.y_key)
+        X = _keyed_array(args, args.x_key, args.inputs, "inputs")
+        Y = _keyed_array(args, args.y_key, args.targets, "targets")
         if X.shape[0] != Y.shape[0]:
             raise CLIError(
                 f"{args.data}: {args.x_key or 'inputs'} has {X.shape[0]} rows but "
                 f"{args.y_key or 'targets'} has {Y.shape[0]}"
             )
-        if args.inputs:
-            X = X[:, select_columns(X, args.inputs, None, "inputs")]
-        if args.targets:
-            Y = Y[:, select_columns(Y, args.targets, None, "targets")]
         _check_finite(X, None, args.data, "input")
         _check_finite(Y, None, args.data, "target")
         return X, Y, None, None
@@ -286,10 +289,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
 def _prediction_inputs(args: argparse.Namespace, model) -> np.ndarray:
     """The test inputs (n, d), columns chosen by the model's input names where it has them."""
     if args.x_key:
-        X, _ = read_table(args.data, args.x_key)
-        if args.inputs:
-            X = X[:, select_columns(X, args.inputs, None, "inputs")]
-        return X
+        return _keyed_array(args, args.x_key, args.inputs, "inputs")
     table, names = read_table(args.data)
     fitted_names = [str(n) for n in getattr(model, "feature_names_in_", [])]
     if args.inputs:
