@@ -161,6 +161,33 @@ def test_rejects_bad_files_and_arguments(tmp_path):
         RealtimeOnlineModel.from_bytes(bytes(data))
 
 
+@pytest.mark.parametrize("estimator", ["FITCRegressor", "ExactGPRegressor"])
+def test_refuses_models_whose_factors_are_not_a_dtc_state(tmp_path, estimator):
+    # FITC's L_M carries its row weights and the exact GP's L is chol(K + sn2 I) / sqrt 2:
+    # the DTC update loaded and updated both without a word, to a wrong posterior
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(40, 3))
+    y = np.sin(X[:, 0])
+    if estimator == "FITCRegressor":
+        model = greedygp.FITCRegressor(n_active=8, n_steps=3, random_state=0).fit(X, y)
+    else:
+        model = greedygp.ExactGPRegressor(max_iter=2, n_starts=1, random_state=0).fit(X, y)
+    model.save(tmp_path / "other.ggp")
+    message = f"a {estimator} model cannot be updated online"
+    with pytest.raises(ValueError, match=message):
+        RealtimeOnlineModel.from_model(model)
+    with pytest.raises(ValueError, match=message):
+        RealtimeOnlineModel.from_bytes((tmp_path / "other.ggp").read_bytes())
+    with pytest.raises(ValueError, match=f"other.ggp: {message}"):
+        RealtimeOnlineModel.load(tmp_path / "other.ggp")
+    # a SparseGPRegressor file, and one the C online update saved, still load
+    sparse, _ = _fitted()
+    sparse.save(tmp_path / "dtc.ggp")
+    with RealtimeOnlineModel.load(tmp_path / "dtc.ggp") as online:
+        data = online.to_bytes()
+    RealtimeOnlineModel.from_bytes(data).close()
+
+
 def test_copy_is_independent_and_pickle_refuses():
     model, rng = _fitted()
     X1, Y1 = _stream(rng, 5)

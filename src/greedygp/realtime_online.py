@@ -24,7 +24,9 @@ Examples
 from __future__ import annotations
 
 import ctypes
+import json
 import os
+import struct
 import tempfile
 import threading
 from pathlib import Path
@@ -54,6 +56,13 @@ _c_size_t = ctypes.c_size_t
 _c_void_p = ctypes.c_void_p
 _c_double = ctypes.c_double
 _declared: set[int] = set()
+#: Estimators whose file factors are not the DTC state the update needs, and why.
+_NOT_DTC = {
+    "FITCRegressor": "a FITC model's L_M holds FITC's row weights (L_M = sqrt(sn2) "
+    "chol(I + V Lambda^-1 V^T)), which the update would not give the new rows",
+    "ExactGPRegressor": "an exact GP's factors are chol(K + sn2 I) / sqrt(2) and "
+    "sqrt(2 sn2) I, not chol(K_I) and chol(sn2 I + V V^T)",
+}
 
 
 def _online_library() -> ctypes.CDLL:
@@ -111,9 +120,12 @@ class RealtimeOnlineModel:
     """A model file loaded into the C online update (``ggrt_online``).
 
     Build with :meth:`load` (a path), :meth:`from_bytes` or :meth:`from_model` (a
-    fitted estimator). The model must have been saved with its variance factors
+    fitted estimator). The model must be a DTC (``SparseGPRegressor``; a FITC or
+    exact-GP file is refused with a ``ValueError``) saved with its variance factors
     (the default of ``save``); its kernel may be any of the file format's (SE-ARD,
-    Matern-5/2-ARD, Matern-3/2-ARD).
+    Matern-5/2-ARD, Matern-3/2-ARD). A model fitted with ``prior_mean=f`` holds the
+    GP of the residual: pass ``y - f(x)`` to :meth:`update` and :meth:`step` and add
+    ``f(x)`` to the means, as with :class:`~greedygp.realtime.RealtimePredictor`.
 
     Threads. ``readers >= 1`` (the default 1): updates (:meth:`update`,
     :meth:`step`) from one thread at a time (a lock in this object serialises
@@ -213,7 +225,8 @@ class RealtimeOnlineModel:
         Parameters
         ----------
         data : bytes
-            A version-1 model file saved with the variance factors.
+            A version-1 model file of a ``SparseGPRegressor`` (or of this class's
+            :meth:`save`), saved with the variance factors.
         forgetting : float, default 1.0
             In (0, 1]; 1 is the exact update.
         readers : int, default 1
@@ -234,6 +247,9 @@ class RealtimeOnlineModel:
         RealtimeError
             Malformed or unsupported file, a file without the factors
             (``GGRT_E_NO_VARIANCE``), forgetting or readers out of range.
+        ValueError
+            A ``FITCRegressor`` or ``ExactGPRegressor`` file (its metadata's
+            ``"estimator"``): their factors are not the DTC state the update needs.
         RealtimeUnavailableError
             The C library is not built.
         """
@@ -248,6 +264,7 @@ class RealtimeOnlineModel:
         if rc != 0:
             raise RealtimeError(rc, _load_message(rc, err))
         value = int(handle.value)  # type: ignore[arg-type]  # not NULL on success
+        _refuse_other_estimators(lib, value, data, "model file")
         return cls(lib, value, forgetting, readers, n_threads, spin)
 
     @classmethod
@@ -279,6 +296,14 @@ class RealtimeOnlineModel:
                 message = f"{name}: {message}"
             raise RealtimeError(rc, message)
         value = int(handle.value)  # type: ignore[arg-type]  # not NULL on success
+        try:
+            with open(path, "rb") as handle_file:  # a regular file: the C loader read it
+                head = handle_file.read(_METADATA_OFFSET)
+                if len(head) == _METADATA_OFFSET:
+                    head += handle_file.read(struct.unpack_from("<Q", head, 40)[0])
+        except OSError:
+            head = b""  # gone since the C loader read it: nothing to check
+        _refuse_other_estimators(lib, value, head, os.fspath(path))
         return cls(lib, value, forgetting, readers, n_threads, spin)
 
     @classmethod
@@ -569,6 +594,37 @@ def _check_load_options(forgetting: Any, readers: Any, n_threads: Any) -> tuple[
     if not 0 <= readers <= 1000:
         raise ValueError(f"readers must be in [0, 1000], got {readers}")
     return forgetting, readers, _check_n_threads(n_threads)
+
+
+_METADATA_OFFSET = 64  # the header's size; metadata_size is its uint64 at offset 40
+
+
+def _refuse_other_estimators(lib: ctypes.CDLL, handle: int, head: bytes, name: str) -> None:
+    """Free ``handle`` and raise ``ValueError`` if the file is a FITC or exact-GP model.
+
+    The C loader does not read the metadata, and every version-1 file has the same
+    numeric sections; only a DTC's factors (``SparseGPRegressor``) are the state the
+    online update needs (``docs/online.md``). ``head`` holds the file's header and
+    metadata; a file without readable metadata is not refused.
+    """
+    estimator = None
+    if len(head) >= _METADATA_OFFSET:
+        (size,) = struct.unpack_from("<Q", head, 40)
+        try:
+            metadata = json.loads(bytes(head[_METADATA_OFFSET : _METADATA_OFFSET + size]))
+        except (ValueError, RecursionError):
+            metadata = None
+        if isinstance(metadata, dict):
+            estimator = metadata.get("estimator")
+    reason = _NOT_DTC.get(estimator) if isinstance(estimator, str) else None
+    if reason is None:
+        return
+    lib.ggrt_online_free(handle)
+    raise ValueError(
+        f"{name}: a {estimator} model cannot be updated online: the C online update is "
+        f"the DTC's (SparseGPRegressor.partial_fit's) and {reason}; fit a "
+        "SparseGPRegressor to update a model online, or refit this one on all the rows"
+    )
 
 
 def _load_message(rc: int, err: Any) -> str:
