@@ -202,3 +202,41 @@ def test_variances_per_output():
     np.testing.assert_allclose([hyp[0]["signal_var"], hyp[1]["signal_var"]], [30.0, 0.003])
     with pytest.raises(ValueError, match="one entry per output"):
         SparseGPRegressor(noise_var=[1.0, 2.0, 3.0], **kwargs).fit(X, Y)
+
+
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda cb: SparseGPRegressor(n_active=8, n_em_iter=1, m_step_iter=2, callback=cb),
+        lambda cb: greedygp.FITCRegressor(n_active=6, n_steps=3, callback=cb),
+        lambda cb: greedygp.ExactGPRegressor(max_iter=3, n_starts=1, callback=cb),
+    ],
+)
+def test_a_failed_fit_leaves_the_model_unfitted(make):
+    # a fit that raised (an interrupt, a callback, a bad y) left predictors_ in place: the
+    # exact GP predicted the outputs that had finished, the others said "need at least
+    # one array to concatenate", and a refit that failed in validation predicted the old
+    # outputs with the new input standardisation
+    from sklearn.exceptions import NotFittedError
+
+    X, y, _ = raw_problem(40)
+    Y = np.column_stack([y, 2.0 * y])
+
+    def stop(progress):
+        if progress.output == 1:
+            raise KeyboardInterrupt
+
+    model = make(stop)
+    with pytest.raises(KeyboardInterrupt):
+        model.fit(X, Y)
+    with pytest.raises(NotFittedError):
+        model.predict(X[:2])
+    model.set_params(callback=None).fit(X, Y)
+    assert model.predict(X[:2]).shape == (2, 2)
+    with pytest.raises(ValueError, match="standard deviation"):
+        model.fit(10.0 * X + 5.0, 1e200 * Y)
+    with pytest.raises(NotFittedError):
+        model.predict(X[:2])
+    if isinstance(model, SparseGPRegressor):  # partial_fit on it is fit, as unfitted
+        model.partial_fit(X, Y)
+        assert model.n_samples_seen_ == 40

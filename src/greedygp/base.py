@@ -446,6 +446,17 @@ class GPPredictorMixin:
         tags.target_tags.single_output = True
         return tags
 
+    def _discard_fit(self) -> None:
+        """Leave the estimator unfitted after a ``fit`` that raised (call, then re-raise).
+
+        ``fit`` overwrites the standardisation and starts new per-output lists before
+        the outputs are fitted: an interrupted or failed fit would otherwise leave a
+        model that ``check_is_fitted`` accepts and that predicts the outputs that
+        finished only, or the old outputs with the new standardisation.
+        """
+        if hasattr(self, "predictors_"):
+            del self.predictors_
+
     def _validate_fit_data(
         self, X: Any, y: Any, *, standardize: bool = True
     ) -> tuple[np.ndarray, np.ndarray]:

@@ -409,10 +409,14 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         """
         self._resolve_renamed_params()
         self._check_param_combinations()
-        if self.blas_threads is not None:
-            with threadpool_limits(limits=int(self.blas_threads), user_api="blas"):
-                return self._fit(X, y)
-        return self._fit(X, y)
+        try:
+            if self.blas_threads is not None:
+                with threadpool_limits(limits=int(self.blas_threads), user_api="blas"):
+                    return self._fit(X, y)
+            return self._fit(X, y)
+        except BaseException:
+            self._discard_fit()  # unfitted, not half fitted (an interrupt included)
+            raise
 
     def _fit(self, X: Any, y: Any) -> SparseGPRegressor:
         if "dask" in sys.modules:
@@ -1150,6 +1154,13 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self
         """
         self._resolve_renamed_params()
+        try:
+            return self._fit(X, y)
+        except BaseException:
+            self._discard_fit()  # unfitted, not half fitted (an interrupt included)
+            raise
+
+    def _fit(self, X: Any, y: Any) -> FITCRegressor:
         # validation and standardization shared with the DTC estimator
         Xs, Ys = self._validate_fit_data(X, y)
         n, d = Xs.shape
@@ -1468,6 +1479,13 @@ class ExactGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self
         """
         self._resolve_renamed_params()
+        try:
+            return self._fit(X, y)
+        except BaseException:
+            self._discard_fit()  # unfitted, not half fitted (an interrupt included)
+            raise
+
+    def _fit(self, X: Any, y: Any) -> ExactGPRegressor:
         Xs, Ys = self._validate_fit_data(X, y, standardize=bool(self.standardize))
         n = Xs.shape[0]
         self.n_samples_ = n
