@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pytest
 
@@ -174,6 +176,34 @@ def test_bad_rows_rejected_and_model_unchanged(warm: bool, max_active):
         with pytest.raises(ValueError, match=message):
             model.partial_fit(X_bad, Y_bad)
         _assert_bitwise_equal(before, _snapshot(model))
+
+
+@pytest.mark.parametrize("max_active", [None, 14])
+def test_interrupted_update_leaves_the_model_unchanged(monkeypatch, max_active):
+    # Ctrl-C (not an Exception) in the second output's update left the first output's
+    # state updated: the retried rows then counted twice there
+    model, _ = _fitted(k=2, max_active=max_active)
+    X1, Y1 = _data(10, 1, k=2)
+    model.partial_fit(X1[:3], Y1[:3])
+    twin = copy.deepcopy(model)
+    before = _snapshot(model)
+    calls = []
+    update = OnlineDTC.update
+
+    def interrupted(state, Z, y):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        update(state, Z, y)
+
+    monkeypatch.setattr(OnlineDTC, "update", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        model.partial_fit(X1[3:], Y1[3:])
+    monkeypatch.setattr(OnlineDTC, "update", update)
+    _assert_bitwise_equal(before, _snapshot(model))
+    model.partial_fit(X1[3:], Y1[3:])
+    twin.partial_fit(X1[3:], Y1[3:])
+    _assert_bitwise_equal(_snapshot(twin), _snapshot(model))
 
 
 def test_bad_online_parameters():

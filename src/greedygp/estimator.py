@@ -735,7 +735,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             for state, ys in zip(states, columns, strict=True):
                 state.forgetting, state.growth = options["forgetting"], options["growth"]
                 state.update(Z, ys)
-        except Exception:
+        except BaseException:  # Ctrl-C too: no output may keep rows the others lack
             for state, arrays in zip(states, snapshots, strict=True):
                 state._restore_arrays(arrays)
             raise

@@ -244,7 +244,7 @@ class OnlineDTC:
             try:
                 for row in range(Z.shape[0]):
                     self._update_growing(Z[row], float(y[row]))
-            except Exception:
+            except BaseException:  # Ctrl-C too
                 self._restore_arrays(snapshot)
                 raise
             return
