@@ -171,6 +171,8 @@ def test_bad_rows_rejected_and_model_unchanged(warm: bool, max_active):
         (X1[:, :2], Y1, "features"),
         (X1, Y1[:, 0], "shape"),
         (X1, Y1[:5], "shape"),
+        (X1, Y1 + 1j, "real numbers"),  # was taken without its imaginary part
+        (X1, Y1.astype(str), "real numbers"),
     ]
     for X_bad, Y_bad, message in cases:
         with pytest.raises(ValueError, match=message):

@@ -47,6 +47,7 @@ from .base import (
     GPPredictorMixin,
     random_generator,
     random_seed,
+    real_targets,
     register,
 )
 from .checkpoint import FileEvaluationLog, FitCheckpoint
@@ -682,7 +683,10 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         X = validate_data(
             self, X, reset=False, dtype=np.float64, ensure_all_finite=False, ensure_2d=True
         )
-        Y = np.asarray(y, dtype=np.float64)
+        Y = np.asarray(y)
+        if Y.dtype.kind == "O":  # converted, as fit's validation converts object arrays
+            Y = Y.astype(np.float64)
+        Y = real_targets(Y)  # as in fit: complex was cast with its imaginary part dropped
         k = len(self.predictors_)
         if Y.ndim == 1 and k == 1:
             Y = Y[:, None]
