@@ -161,6 +161,34 @@ def test_rejects_bad_files_and_arguments(tmp_path):
         RealtimeOnlineModel.from_bytes(bytes(data))
 
 
+class _BusyOnRow:
+    """The C library, except that ``ggrt_online_update`` answers GGRT_E_BUSY at row ``n``."""
+
+    def __init__(self, lib, n: int):
+        self._lib, self._n, self._calls = lib, n, 0
+
+    def __getattr__(self, name):
+        return getattr(self._lib, name)
+
+    def ggrt_online_update(self, *args):
+        self._calls += 1
+        return 20 if self._calls == self._n + 1 else self._lib.ggrt_online_update(*args)
+
+
+def test_busy_says_what_was_applied():
+    # the message said "the model is unchanged" when rows before it had been applied
+    # (and, in C, the outputs before the busy one had taken the row)
+    model, rng = _fitted()
+    X1, Y1 = _stream(rng, 5)
+    online = RealtimeOnlineModel.from_model(model)
+    online._lib = _BusyOnRow(online._lib, 3)
+    with pytest.raises(RealtimeError, match="rows 0 to 2 of the block were applied") as info:
+        online.update(X1, Y1)
+    assert info.value.name == "GGRT_E_BUSY"
+    assert "unchanged" not in str(info.value)
+    assert "the outputs before it took the row" in str(info.value)
+
+
 @pytest.mark.parametrize("estimator", ["FITCRegressor", "ExactGPRegressor"])
 def test_refuses_models_whose_factors_are_not_a_dtc_state(tmp_path, estimator):
     # FITC's L_M carries its row weights and the exact GP's L is chol(K + sn2 I) / sqrt 2:

@@ -38,8 +38,9 @@
  * a copy no reader holds and then switches an atomic index to it, and a reader
  * pins the copy it reads with an atomic count. Nothing blocks and no read is torn.
  * When more readers than declared hold copies, an update returns GGRT_E_BUSY and
- * changes nothing. Each update writes a different copy than it reads, so the
- * working set is two copies of every R.
+ * leaves that output unchanged; ggrt_online_update stops there (the outputs before
+ * it have taken the row), the pooled update goes on with the others. Each update
+ * writes a different copy than it reads, so the working set is two copies of every R.
  *
  * Threads, n_readers = 0 (exclusive). One copy per output, updated in place: half
  * the working set and no write-allocate traffic, the fast mode for a control loop

@@ -380,12 +380,24 @@ class RealtimeOnlineModel:
             raise ValueError("this RealtimeOnlineModel has been closed")
         return self._handle
 
-    def _raise(self, rc: int, what: str) -> None:
+    def _raise(self, rc: int, what: str, applied: int = 0) -> None:
+        """Raise the :class:`RealtimeError` of status ``rc`` for ``what``.
+
+        ``applied``: rows of the block that were applied before this one.
+        """
         name = _STATUS.get(rc, f"status {rc}")
+        if what == "refresh":
+            busy = "every other output was refreshed, it keeps its previous state"
+        elif self._pool is not None:  # the pooled call updates every other output
+            busy = "every other output took the row, it did not"
+        else:  # the one-thread call stops at the busy output
+            busy = "the outputs before it took the row, it and the later ones did not"
+        if applied:
+            busy += f"; rows 0 to {applied - 1} of the block were applied"
         messages = {
             11: f"{what}: a non-finite value (NaN or inf) in the row; the model is unchanged",
-            GGRT_E_BUSY: f"{what}: every spare copy is held by a reader (more concurrent "
-            f"readers than readers={self.readers}); the model is unchanged",
+            GGRT_E_BUSY: f"{what}: every spare copy of an output is held by a reader (more "
+            f"concurrent readers than readers={self.readers}): {busy}",
         }
         message = messages.get(rc)
         if message is None:
@@ -448,7 +460,9 @@ class RealtimeOnlineModel:
             Wrong shapes.
         RealtimeError
             A non-finite value (``GGRT_E_INPUT``: checked for every row first, so no
-            row is applied) or ``GGRT_E_BUSY``.
+            row is applied) or ``GGRT_E_BUSY`` (more concurrent readers than
+            ``readers``), which is not all-or-nothing: the rows before it were applied,
+            and the row itself to some of the outputs (the message says which).
         """
         Xa, Ya = self._rows(X, Y)
         with self._writer:
@@ -463,7 +477,7 @@ class RealtimeOnlineModel:
                     rc = self._lib.ggrt_online_update_pool(handle, pool.handle, x0 + i * dx,
                                                            y0 + i * dy)
                 if rc != 0:
-                    self._raise(rc, f"row {i}")
+                    self._raise(rc, f"row {i}", applied=i)
 
     def step(
         self, x: Any, y: Any, x_predict: Any, variance: bool = False
