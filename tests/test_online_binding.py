@@ -272,9 +272,16 @@ def test_a_reader_thread_sees_only_published_states():
         online.update(x, y)
     done.set()
     thread.join()
+    # per output, in order, as csrc/tests/test_online_driver.c checks: each output is
+    # published on its own, so one predict may join outputs of different rows (the
+    # whole-vector check failed about once in 50 runs on a loaded machine)
     table = np.array(published)
+    last = np.zeros(table.shape[1], dtype=int)
     for mean in seen:
-        assert np.any(np.all(table == mean, axis=1)), "a prediction from no published state"
+        for j, value in enumerate(mean):
+            states = np.flatnonzero(table[last[j] :, j] == value)
+            assert states.size, f"output {j}: a prediction from no published state, or an older one"
+            last[j] += states[0]
 
 
 @pytest.mark.parametrize("readers", [1, 0])

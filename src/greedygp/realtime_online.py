@@ -131,8 +131,10 @@ class RealtimeOnlineModel:
     :meth:`step`) from one thread at a time (a lock in this object serialises
     them), :meth:`refresh` alongside them, and :meth:`predict`, :meth:`save`,
     :meth:`to_bytes` from up to ``readers`` other threads at the same time, each
-    reading a consistent published state (multiple buffering in C; ctypes releases
-    the GIL during the calls). ``readers=0``: the exclusive mode, one copy per
+    output read from one published state of that output (multiple buffering in C;
+    ctypes releases the GIL during the calls). The outputs are published one after
+    another, so the outputs of one concurrent :meth:`predict` (or file) may come from
+    different rows. ``readers=0``: the exclusive mode, one copy per
     output updated in place (about twice as fast at m = 1000, ``docs/online.md``);
     this object then serialises every call with one lock.
 
