@@ -218,6 +218,7 @@ def test_a_failed_fit_leaves_the_model_unfitted(make):
     # one array to concatenate", and a refit that failed in validation predicted the old
     # outputs with the new input standardisation
     from sklearn.exceptions import NotFittedError
+    from sklearn.utils.validation import check_is_fitted
 
     X, y, _ = raw_problem(40)
     Y = np.column_stack([y, 2.0 * y])
@@ -231,12 +232,17 @@ def test_a_failed_fit_leaves_the_model_unfitted(make):
         model.fit(X, Y)
     with pytest.raises(NotFittedError):
         model.predict(X[:2])
+    with pytest.raises(NotFittedError):  # scikit-learn's own check (Pipeline, clone users)
+        check_is_fitted(model)
     model.set_params(callback=None).fit(X, Y)
     assert model.predict(X[:2]).shape == (2, 2)
+    check_is_fitted(model)
     with pytest.raises(ValueError, match="standard deviation"):
         model.fit(10.0 * X + 5.0, 1e200 * Y)
     with pytest.raises(NotFittedError):
         model.predict(X[:2])
+    with pytest.raises(NotFittedError):
+        check_is_fitted(model)
     if isinstance(model, SparseGPRegressor):  # partial_fit on it is fit, as unfitted
         model.partial_fit(X, Y)
         assert model.n_samples_seen_ == 40

@@ -446,6 +446,15 @@ class GPPredictorMixin:
         tags.target_tags.single_output = True
         return tags
 
+    def __sklearn_is_fitted__(self) -> bool:
+        """Fitted when it holds its predictors (scikit-learn's ``check_is_fitted(model)``).
+
+        Without it, scikit-learn counts any attribute ending in ``_``: after a ``fit``
+        that raised (:meth:`_discard_fit`), ``x_mean_`` and ``n_features_in_`` made
+        ``check_is_fitted(model)`` accept a model that cannot predict.
+        """
+        return hasattr(self, "predictors_")
+
     def _discard_fit(self) -> None:
         """Leave the estimator unfitted after a ``fit`` that raised (call, then re-raise).
 
