@@ -242,6 +242,9 @@ def test_estimator_shared_equals_its_per_output_dtc_and_round_trips(tmp_path):
         SparseGPRegressor(multi_output="joint").fit(X, Y)
     with pytest.raises(ValueError, match="not available with multi_output='shared'"):
         SparseGPRegressor(multi_output="shared", criterion="ig").fit(X, Y)
+    # fit_shared has the incremental schedule only: "restart" ran it silently
+    with pytest.raises(ValueError, match="em_schedule 'restart' is not available"):
+        SparseGPRegressor(multi_output="shared", em_schedule="restart").fit(X, Y)
 
 
 def _fitted_shared(n=200, m=30, kernel_name=None):

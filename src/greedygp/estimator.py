@@ -161,10 +161,10 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         length scales for all outputs, with a signal and a noise variance per
         output; ME picks the largest standardised residual across outputs and EM
         minimises the summed NLL (:mod:`greedygp.multi_output`; criteria "me",
-        "random", "variance"; float64). A k-output fit then costs about one
-        output's; ``nll_trace_`` holds the summed NLL for every output and
-        ``fit_time_`` the fit's time split evenly (docs/multi_output.md says when
-        to choose it).
+        "random", "variance"; float64; the incremental ``em_schedule``). A k-output
+        fit then costs about one output's; ``nll_trace_`` holds the summed NLL for
+        every output and ``fit_time_`` the fit's time split evenly
+        (docs/multi_output.md says when to choose it).
     random_state : int, RandomState instance, Generator or None, default=None
         Seeds the selection's random draws and the M-steps' row subsets.
     callback : callable or None, default=None
@@ -388,6 +388,13 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             raise ValueError(
                 f"criterion {self.criterion!r} is not available with multi_output='shared'; "
                 f"choose one of {', '.join(SHARED_CRITERIA)}"
+            )
+        if self.multi_output == "shared" and self.em_schedule != "incremental":
+            # fit_shared interleaves its M-steps with the growth; it has no restart
+            raise ValueError(
+                f"em_schedule {self.em_schedule!r} is not available with "
+                "multi_output='shared', which runs the incremental schedule; use "
+                "em_schedule='incremental'"
             )
         if self.multi_output == "shared" and self.dtype != "float64":
             raise ValueError("multi_output='shared' runs in float64 only; use dtype='float64'")
