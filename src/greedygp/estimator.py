@@ -229,7 +229,8 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
     nll_trace_ : list of list of float
         Per output, the NLL (standardised units) after the first E-step, after
         every M-step, and once more if the active set had to be regrown because
-        the new hyperparameters made some active points numerical duplicates.
+        the new hyperparameters made some active points numerical duplicates
+        (``em_schedule="restart"``: once more after the final E-step, always).
     predictors_ : list of OutputPredictor
         What prediction uses, in standardised units.
     fit_time_ : list of float
