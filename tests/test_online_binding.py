@@ -91,6 +91,23 @@ def test_matern_kernels_equal_partial_fit(kernel):
     _close(RealtimeOnlineModel.from_model(model).predict_rows(X_test), model.predict(X_test))
 
 
+@pytest.mark.parametrize("kernel", ["matern52", "matern32"])
+def test_matern_kernels_predict_the_prior_far_from_the_data(kernel):
+    """An input whose r^2 overflows to inf: k = 0, not (1 + s + ...) * 0 = NaN.
+
+    The C online Matern profiles returned a NaN mean with latent variance 0 (the NaN
+    clipped at 0: "certain") for a finite input ~1e154 length scales from the data.
+    """
+    model, rng = _fitted(kernel=kernel)
+    online = RealtimeOnlineModel.from_model(model, readers=0)
+    online.update(*_stream(rng, 5))
+    hyp = model.hyperparameters_
+    for v in (1e160, 1e200, 1.7e308):
+        mean, latent = online.predict(np.array([v, 0.0, -v]), variance=True)
+        np.testing.assert_allclose(mean, model._y_mean, rtol=1e-12)
+        np.testing.assert_allclose(latent, [h["signal_var"] for h in hyp], rtol=1e-12)
+
+
 def test_block_update_equals_rows(tmp_path):
     model, rng = _fitted()
     X1, Y1 = _stream(rng, 25)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import copy
 import struct
 import zlib
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -667,6 +668,53 @@ def test_huge_cholesky_entry_gives_an_error_not_a_zero_variance(value, solve_var
         assert np.isfinite(res[[0, 1, 3, 5]]).all() and res[3] >= 0
         # the mean does not involve the factor
         np.testing.assert_allclose(rt.predict(X[0]), res[:2])
+
+
+@pytest.mark.parametrize("kernel", ["matern52", "matern32"])
+def test_matern_models_predict_the_prior_far_from_the_data(tmp_path, kernel):
+    """An input ~1e154 length scales away overflows r^2 to inf: k is 0, not inf * 0 = NaN.
+
+    The C Matern profiles computed (1 + s + s^2 / 3) exp(-s) at s = inf: the
+    predictor and the shared-kernel predictor returned GGRT_E_NUMERIC for a valid
+    model and a finite input (the SE kernel gives the prior there).
+    """
+    from greedygp import SparseGPRegressor
+    from greedygp.realtime import SharedRealtimePredictor
+
+    rng = np.random.default_rng(3)
+    contents = random_model(rng, 3, 2, 7)
+    contents.outputs = [
+        OutputPredictor(replace(o.hyperparameters, kernel_name=kernel), o.active_inputs,
+                        o.alpha, o.chol_active, o.chol_m, o.y_mean, o.y_scale)
+        for o in contents.outputs
+    ]
+    path = tmp_path / "matern.ggp"
+    write_model(path, contents)
+    prior_mean = np.array([o.y_mean for o in contents.outputs])
+    prior_var = np.array([o.y_scale**2 * np.exp(o.hyperparameters.log_signal_var)
+                          for o in contents.outputs])
+    noise = np.array([o.y_scale**2 * np.exp(o.hyperparameters.log_noise_var)
+                      for o in contents.outputs])
+    far = [np.array([v, 0.0, -v]) for v in (1e160, 1e200, 1e300, 1.7e308)]
+    for flags in ({}, {"solve_variance": True}, {"compact_variance": True}):
+        with RealtimePredictor.load(path, **flags) as rt:
+            for x in far:
+                mean, latent, noisy = rt.predict(x, variance=True)
+                np.testing.assert_array_equal(mean, prior_mean)
+                np.testing.assert_allclose(latent, prior_var, rtol=1e-12)
+                np.testing.assert_allclose(noisy, prior_var + noise, rtol=1e-12)
+    X = rng.normal(size=(120, 3))
+    Y = np.column_stack([np.sin(X[:, 0]), np.cos(X[:, 1])]) + 0.05 * rng.normal(size=(120, 2))
+    shared = SparseGPRegressor(n_active=15, n_em_iter=0, kernel=kernel, multi_output="shared",
+                               random_state=0).fit(X, Y)
+    shared.save(tmp_path / "shared.ggp")
+    hyp = shared.hyperparameters_
+    with SharedRealtimePredictor(tmp_path / "shared.ggp") as rt:
+        for x in far:
+            mean, latent, noisy = rt.predict(x, variance=True)
+            np.testing.assert_allclose(mean, shared._y_mean, rtol=1e-12)
+            np.testing.assert_allclose(latent, [h["signal_var"] for h in hyp], rtol=1e-12)
+            assert np.all(np.isfinite(noisy))
 
 
 def test_c_version_comes_from_the_header_macros():

@@ -10,6 +10,15 @@
 #include <string.h>
 
 /*
+ * Squared scaled distances from this on give a kernel value of exactly 0 in every
+ * profile (sqrt(1e6) = 1000: exp(-1000) underflows, as exp(-1e6 / 2) does), so the
+ * Matern profiles clamp their argument here: a squared distance that overflowed to
+ * inf (an input some 1e154 length scales from the data) then gives k = 0, the prior,
+ * instead of (1 + s + ...) * 0 = inf * 0 = NaN. Below it nothing changes.
+ */
+#define GGRT_FAR_SQUARED_DISTANCE 1e6
+
+/*
  * exp(x) for x <= 0, branch-free so that the loops calling it vectorise. Cody-Waite
  * reduction x = n ln2 + r, |r| <= ln2/2, Taylor polynomial of degree 13 (truncation
  * error < 5e-18 relative) by Horner, scaling by 2^n through the exponent bits.

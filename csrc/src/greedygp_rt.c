@@ -964,20 +964,25 @@ static int compact_factor(ggrt_output *o, double *L, double *LM, uint64_t tri) {
 
 /*
  * Matern profiles in place: a[i] = c^2 r^2 (see the layout comment) becomes k_i / sf2,
- * (1 + s + a/3) exp(-s) (Matern-5/2) or (1 + s) exp(-s) (Matern-3/2), s = sqrt(a).
+ * (1 + s + a/3) exp(-s) (Matern-5/2) or (1 + s) exp(-s) (Matern-3/2), s = sqrt(a);
+ * a is clamped at GGRT_FAR_SQUARED_DISTANCE (ggrt_exp.h), where k is 0 anyway, so that
+ * an a that overflowed to inf gives 0 and not inf * 0 = NaN.
  */
 GGRT_HOT
 static void matern_profile(int kernel, double *a, size_t n) {
+    const double far = GGRT_FAR_SQUARED_DISTANCE;
     if (kernel == GGRT_KERNEL_MATERN52_ARD) {
         GGRT_SIMD
         for (size_t i = 0; i < n; i++) {
-            const double s = sqrt(a[i]);
-            a[i] = (1.0 + s + a[i] * (1.0 / 3.0)) * ggrt_exp_neg(-s);
+            const double ac = a[i] < far ? a[i] : far;
+            const double s = sqrt(ac);
+            a[i] = (1.0 + s + ac * (1.0 / 3.0)) * ggrt_exp_neg(-s);
         }
     } else {
         GGRT_SIMD
         for (size_t i = 0; i < n; i++) {
-            const double s = sqrt(a[i]);
+            const double ac = a[i] < far ? a[i] : far;
+            const double s = sqrt(ac);
             a[i] = (1.0 + s) * ggrt_exp_neg(-s);
         }
     }

@@ -243,17 +243,20 @@ static void kernel_vector(const online_output *o, size_t d, const double *z,
     }
     /* profiles in r^2 as greedygp.kernels: SE exp(-r^2 / 2); Matern-5/2
      * (1 + s + s^2 / 3) exp(-s), s = sqrt(5) r; Matern-3/2 (1 + s) exp(-s), s = sqrt(3) r.
-     * ggrt_exp_neg (about 1 ulp) instead of libm's exp: the loops vectorise */
+     * ggrt_exp_neg (about 1 ulp) instead of libm's exp: the loops vectorise. r^2 is
+     * clamped at GGRT_FAR_SQUARED_DISTANCE (k = 0 from there), so that an r^2 that
+     * overflowed to inf gives k = 0, not inf * 0 = NaN */
+    const double far = GGRT_FAR_SQUARED_DISTANCE;
     if (o->kernel == GGRT_KERNEL_MATERN52_ARD) {
         GGRT_SIMD
         for (size_t i = 0; i < m; i++) {
-            const double s = sqrt(5.0 * kvec[i]);
+            const double s = sqrt(5.0 * (kvec[i] < far ? kvec[i] : far));
             kvec[i] = o->sf2 * (1.0 + s + s * s / 3.0) * ggrt_exp_neg(-s);
         }
     } else if (o->kernel == GGRT_KERNEL_MATERN32_ARD) {
         GGRT_SIMD
         for (size_t i = 0; i < m; i++) {
-            const double s = sqrt(3.0 * kvec[i]);
+            const double s = sqrt(3.0 * (kvec[i] < far ? kvec[i] : far));
             kvec[i] = o->sf2 * (1.0 + s) * ggrt_exp_neg(-s);
         }
     } else {

@@ -20,6 +20,7 @@
 #include <string.h>
 
 #include "ggrt_crc32.h"
+#include "ggrt_exp.h"
 #include "ggrt_layout.h"
 #include "ggrt_pool_internal.h"
 #include "ggrt_simd.h"
@@ -291,13 +292,16 @@ static void correlations(const ggrt_shared_model *model, const double *z, double
     if (model->kernel == GGRT_KERNEL_SE_ARD) {
         for (size_t i = 0; i < m; i++) r[i] = exp(-0.5 * r[i]);
     } else if (model->kernel == GGRT_KERNEL_MATERN52_ARD) {
+        /* r^2 clamped where k is 0 anyway (ggrt_exp.h): inf gives 0, not inf * 0 = NaN */
         for (size_t i = 0; i < m; i++) {
-            double s = sqrt(5.0 * r[i]);
-            r[i] = (1.0 + s + 5.0 * r[i] / 3.0) * exp(-s);
+            const double a = r[i] < GGRT_FAR_SQUARED_DISTANCE ? r[i] : GGRT_FAR_SQUARED_DISTANCE;
+            double s = sqrt(5.0 * a);
+            r[i] = (1.0 + s + 5.0 * a / 3.0) * exp(-s);
         }
     } else {
         for (size_t i = 0; i < m; i++) {
-            double s = sqrt(3.0 * r[i]);
+            const double a = r[i] < GGRT_FAR_SQUARED_DISTANCE ? r[i] : GGRT_FAR_SQUARED_DISTANCE;
+            double s = sqrt(3.0 * a);
             r[i] = (1.0 + s) * exp(-s);
         }
     }
