@@ -183,6 +183,25 @@ def test_optimize_on_subset_conditions_on_all_rows():
         FITCRegressor(optimize_max_samples=1).fit(X, y)
 
 
+def test_optimize_max_samples_below_n_active_keeps_n_active_pseudo_inputs():
+    """The pseudo-inputs start at random training rows; with fewer optimizer rows than
+    n_active they were drawn from those rows alone, so the model silently had
+    optimize_max_samples pseudo-inputs (20 for n_active=50), against n_active_'s
+    min(n_active, n)."""
+    rng = np.random.default_rng(11)
+    X = rng.uniform(-3, 3, size=(120, 2))
+    y = np.sin(X[:, 0]) + 0.05 * rng.normal(size=120)
+    est = FITCRegressor(n_active=50, n_steps=3, optimize_max_samples=20, random_state=0)
+    est.fit(X, y)
+    assert est.n_active_.tolist() == [50]
+    Z = est.predictors_[0].active_inputs
+    assert Z.shape == (50, 2)
+    assert len(np.unique(Z, axis=0)) == 50
+    # n_active above n is still capped at n
+    small = FITCRegressor(n_active=500, n_steps=2, optimize_max_samples=20, random_state=0)
+    assert small.fit(X, y).n_active_.tolist() == [120]
+
+
 def test_multi_output_and_reproducible():
     rng = np.random.default_rng(9)
     X = rng.normal(size=(80, 2))

@@ -1245,8 +1245,11 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             rows = np.arange(n)
             if self.optimize_max_samples is not None and self.optimize_max_samples < n:
                 rows = np.sort(rng.choice(n, size=int(self.optimize_max_samples), replace=False))
-            # initialise Z from a random subset of those training inputs
-            Z0 = Xs[rows[np.sort(rng.choice(rows.size, size=min(m, rows.size), replace=False))]]
+            # initialise Z from a random subset of those training inputs (of all of them
+            # when the optimizer sees fewer rows than there are pseudo-inputs, so that
+            # the model has the m = min(n_active, n) pseudo-inputs asked for)
+            pool = rows if rows.size >= m else np.arange(n)
+            Z0 = Xs[pool[np.sort(rng.choice(pool.size, size=m, replace=False))]]
             # every step of a FITC fit is matrix-matrix work
             log = None if checkpoint is None else checkpoint.log(k)
             with plan.limit(plan.matrix_threads(rows.size, m)):
