@@ -1062,8 +1062,9 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         Pseudo-inputs per output, ``min(n_active, n_samples)``.
     n_iter_ : ndarray of int, shape (k,)
         Likelihood-and-gradient evaluations per output (``n_steps`` caps both the
-        L-BFGS-B iterations and these; scipy may finish its line search one
-        evaluation past the cap).
+        L-BFGS-B iterations and these; scipy checks the cap between iterations, so
+        the line search under way when it is reached ends a few evaluations past
+        it: 8 evaluations for ``n_steps=5`` were seen).
     checkpoint_stats_ : list of dict
         Per output with ``checkpoint`` (else empty), as for
         :class:`SparseGPRegressor`.
