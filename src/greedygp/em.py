@@ -326,9 +326,10 @@ def fit_dtc(
         L-BFGS-B iterations per M-step.
     m_step_max_samples : int or None
         If set and ``n`` is larger, each M-step evaluates the NLL on the active
-        points plus a fresh random subset of the others, this many rows in all.
-        A step that lowers the NLL on that subset but raises it on all ``n`` rows
-        is undone, so the NLL on all rows never rises in an M-step.
+        points plus a fresh random subset of the others, this many rows in all
+        (the active points alone once they are more). A step that lowers the NLL
+        on that subset but raises it on all ``n`` rows is undone, so the NLL on all
+        rows never rises in an M-step.
     chunk_size : int
         Rows per block in the streamed NLL and gradient.
     rng : numpy.random.Generator or None

@@ -98,7 +98,8 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         L-BFGS-B iterations per M-step.
     optimize_max_samples : int or None, default=None
         Evaluate each M-step on the active points plus a random subset, this many
-        rows in all (``None``: all rows, as in the paper).
+        rows in all, or on the active points alone once they are more (``None``:
+        all rows, as in the paper).
     lengthscale : float or array-like of shape (d,), default=None
         Initial ARD length scales (of ``kernel``) in input units; ``None``: ``sqrt(d)`` input
         standard deviations.
