@@ -178,6 +178,18 @@ def test_lgp_prediction_is_the_weighted_average_of_the_nearest_models():
     np.testing.assert_allclose(est.predict(x), ref, rtol=1e-10)
 
 
+def test_lgp_weights_do_not_depend_on_an_input_offset():
+    """LGP works on the raw inputs; the weights' ||z - c||^2 by |z|^2 + |c|^2 - 2 z c
+    cancelled to O(1) errors for inputs 1e8 from the origin, which moved the prediction
+    by 0.11 (the exact GP on the same data moves by 5e-9, the rounding of X itself)."""
+    X, y, Xt, _ = _data(n=200)
+    est = LocalGPRegressor(generation_threshold=0.5, max_local_size=40, **HYP)
+    near = est.fit(X, y).predict(Xt)
+    for offset in (1e4, 1e8):
+        shifted = est.fit(X + offset, y).predict(Xt + offset)
+        np.testing.assert_allclose(shifted, near, rtol=0, atol=1e-14 * offset)
+
+
 def test_lgp_rejects_bad_parameters():
     X, y, _, _ = _data(n=20)
     with pytest.raises(ValueError, match="generation_threshold"):

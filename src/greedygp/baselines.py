@@ -439,6 +439,12 @@ class RandomFourierRLS(RegressorMixin, BaseEstimator):
         return out
 
 
+#: |z|^2 + |c|^2 above which the expansion of ||z - c||^2 can be off by 1e-8 or more
+_FAR_SQUARED_NORM = 1e-8 / (4.0 * float(np.finfo(np.float64).eps))
+#: entries of the (rows, K, d) differences formed at a time for such rows
+_DIFFERENCE_BLOCK_ENTRIES = 1 << 18
+
+
 class LocalGPRegressor(RegressorMixin, BaseEstimator):
     """Local GP regression (LGP) after Nguyen-Tuong, Seeger & Peters (2009).
 
@@ -575,8 +581,17 @@ class LocalGPRegressor(RegressorMixin, BaseEstimator):
         X = _predict_data(self, X, "centers_")
         Zs = self._kernel.scale(X)
         C = self.centers_scaled_
-        sq = (np.einsum("ij,ij->i", Zs, Zs)[:, None] + np.einsum("kj,kj->k", C, C)[None, :]
-              - 2.0 * Zs @ C.T)
+        zz, cc = np.einsum("ij,ij->i", Zs, Zs), np.einsum("kj,kj->k", C, C)
+        sq = zz[:, None] + cc[None, :] - 2.0 * Zs @ C.T
+        # the expansion rounds to ~4 eps (|z|^2 + |c|^2): rows where that could move a
+        # log-weight by more than 1e-8 (inputs thousands of length scales from the
+        # origin, e.g. a large offset) take exact differences instead
+        far = np.flatnonzero(zz + cc.max() > _FAR_SQUARED_NORM)
+        block = max(1, _DIFFERENCE_BLOCK_ENTRIES // (C.shape[0] * C.shape[1]))
+        for start in range(0, far.size, block):
+            rows = far[start : start + block]
+            diff = Zs[rows, None, :] - C[None, :, :]
+            sq[rows] = np.einsum("ikj,ikj->ik", diff, diff)
         log_w = -0.5 * np.maximum(sq, 0.0)  # [n*, K]
         M = min(int(self.n_predict_models), C.shape[0])
         nearest = np.argpartition(-log_w, M - 1, axis=1)[:, :M]  # [n*, M]
