@@ -323,6 +323,36 @@ def test_verbose_draws_a_progress_bar_on_stderr(capsys):
     assert capsys.readouterr().err == ""
 
 
+def test_progress_bar_keeps_one_bar_per_output_when_outputs_interleave(monkeypatch):
+    # n_jobs fits outputs at the same time: their events interleave, and the bar was
+    # closed and a new one opened at every switch (80 bars for 3 outputs, m = 60)
+    import tqdm
+
+    from greedygp._gpr import FitProgressBar
+    from greedygp.em import Progress
+
+    opened = []
+
+    class Counted(tqdm.tqdm):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            opened.append(self)
+
+    monkeypatch.setattr(tqdm, "tqdm", Counted)
+    bar = FitProgressBar("pt")
+    for m in range(1, 6):
+        for output in (0, 1):
+            bar.show_progress(Progress("select", m, 5, 0, 1, None, output, 3))
+    assert len(opened) == 2 and [b.n for b in opened] == [5, 5]
+    for output in (0, 1):
+        bar.show_progress(Progress("done", 5, 5, 1, 1, -1.0, output, 3))
+    bar.show_progress(Progress("select", 1, 5, 0, 1, None, 2, 3))
+    # outputs one after another: a done output's bar closes when the next one opens
+    assert len(opened) == 3 and list(bar.bars) == [2]
+    bar.close()
+    assert not bar.bars
+
+
 # ----------------------------------------------------------- estimator checks
 @parametrize_with_checks(
     [

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 import sys
+import threading
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -277,6 +278,10 @@ class StackedPriorMean:
 class FitProgressBar:
     """One tqdm bar per output on standard error, for ``verbose=True`` fits.
 
+    Outputs that fit at the same time (``n_jobs``) keep a bar each; an output's bar
+    is closed once that output is done (``stage="done"``) and another output's bar
+    opens, so outputs fitted one after another show one bar at a time.
+
     Parameters
     ----------
     unit : str
@@ -285,26 +290,29 @@ class FitProgressBar:
 
     def __init__(self, unit: str):
         self.unit = unit
-        self.bar: Any = None
-        self.output = -1
+        self.bars: dict[int, Any] = {}  # output -> its open tqdm bar
+        self.finished: set[int] = set()  # outputs whose "done" event has come
+        self._lock = threading.Lock()  # the outputs' fits report from their threads
 
     def update(self, output: int, n_outputs: int, done: int, total: int, **postfix: Any) -> None:
         """Move output ``output``'s bar to ``done`` of ``total``; ``postfix`` is shown beside it."""
         from tqdm import tqdm
 
-        if output != self.output or self.bar is None:
-            self.close()
-            self.output = output
-            self.bar = tqdm(
-                total=total,
-                unit=self.unit,
-                file=sys.stderr,
-                dynamic_ncols=True,
-                desc=f"output {output + 1}/{n_outputs}",
-            )
-        self.bar.update(done - self.bar.n)
-        if postfix:
-            self.bar.set_postfix(**postfix)
+        with self._lock:
+            bar = self.bars.get(output)
+            if bar is None:
+                for finished in sorted(self.finished & self.bars.keys()):
+                    self.bars.pop(finished).close()
+                bar = self.bars[output] = tqdm(
+                    total=total,
+                    unit=self.unit,
+                    file=sys.stderr,
+                    dynamic_ncols=True,
+                    desc=f"output {output + 1}/{n_outputs}",
+                )
+            bar.update(done - bar.n)
+            if postfix:
+                bar.set_postfix(**postfix)
 
     def show_progress(self, progress: Any) -> None:
         """Draw a :class:`greedygp.em.Progress` event.
@@ -319,6 +327,7 @@ class FitProgressBar:
             )
             return
         if progress.stage == "done" and self.unit != "pt":
+            self._finish(progress.output)
             return
         postfix = {}
         if progress.nll is not None:
@@ -328,9 +337,18 @@ class FitProgressBar:
             progress.output, progress.n_outputs, progress.n_active, progress.n_active_target,
             **postfix,
         )
+        if progress.stage == "done":
+            self._finish(progress.output)
+
+    def _finish(self, output: int) -> None:
+        """Mark ``output`` done: its bar closes when another output's bar opens."""
+        with self._lock:
+            self.finished.add(output)
 
     def close(self) -> None:
-        """Close the current bar, if any."""
-        if self.bar is not None:
-            self.bar.close()
-            self.bar = None
+        """Close every open bar."""
+        with self._lock:
+            for bar in self.bars.values():
+                bar.close()
+            self.bars.clear()
+            self.finished.clear()
