@@ -170,7 +170,9 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         Seeds the selection's random draws and the M-steps' row subsets.
     callback : callable or None, default=None
         Called with a :class:`greedygp.em.Progress` after every inserted block and
-        M-step (the CLI draws its progress bar from it).
+        M-step (the CLI draws its progress bar from it). With ``n_jobs`` > 1 it is
+        called from the threads of the outputs fitting at once, possibly at the
+        same time (``Progress.output`` says which output).
     prior_mean : callable or None, default=None
         A function ``X (n, d) -> y (n,) or (n, k)`` in the caller's units: the GP
         models ``y - prior_mean(X)`` and prediction adds ``prior_mean(X)`` back
