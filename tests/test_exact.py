@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 from reference_fitc import exact_gp_dense
@@ -39,6 +41,22 @@ def test_equals_sklearn_with_optimizer_none(block):
     np.testing.assert_allclose(std, std_r, rtol=1e-8)
     nll, _ = exact_nll_and_grad(ours.predictors_[0].hyperparameters, X, y)
     assert -nll == pytest.approx(ref.log_marginal_likelihood_value_, rel=1e-10)
+
+
+def test_unstandardized_optimisation_warns_off_unit_scale():
+    """standardize=False optimises with the standardized bounds and defaults in the
+    caller's units: targets of variance 1e6 fitted sf2 = 1e3 (its bound), every
+    length scale 1e-3 and test NMSE 1.0, silently."""
+    X, y, _ = _data()
+    with pytest.warns(UserWarning, match="y column 0 has standard deviation"):
+        ExactGPRegressor(standardize=False, max_iter=3).fit(X, 1e3 * y)
+    with pytest.warns(UserWarning, match="X column 1 has standard deviation"):
+        ExactGPRegressor(standardize=False, max_iter=3).fit(X * [1.0, 1e4, 1.0], y)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        ExactGPRegressor(standardize=False, max_iter=3).fit(X, y)  # about unit scale
+        ExactGPRegressor(standardize=False, optimizer=None).fit(X, 1e3 * y)  # fixed
+        ExactGPRegressor(max_iter=3).fit(X, 1e3 * y)  # standardized
 
 
 def test_standardized_fit_matches_dense_and_multi_output():

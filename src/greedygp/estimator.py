@@ -1341,7 +1341,12 @@ class ExactGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         ``SparseGPRegressor``.
     standardize : bool, default=True
         Standardize inputs and targets internally (False: the model works in the
-        caller's units, which is how it is compared with scikit-learn).
+        caller's units, which is how it is compared with scikit-learn). Without it
+        the defaults above become ``sqrt(d)``, 1 and 0.01 in the caller's units, and
+        the optimizer's bounds (length scales in [1e-3, 1e4], ``sf2`` in [1e-4, 1e3],
+        ``sn2`` in [1e-7, 1e2]) apply in those units too: they suit data of about
+        unit scale, so ``fit`` warns when an input's or a target's standard
+        deviation is more than 10 times away from 1 and hyperparameters are optimised.
     keep_factor : bool, default=True
         Keep the factors per output (two n×n arrays, module docstring), needed by
         ``return_std`` and ``return_cov``; False keeps O(n d) per output when only
@@ -1467,6 +1472,33 @@ class ExactGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self.n_subset = n_subset
         self.block_size = block_size
 
+    @staticmethod
+    def _warn_off_unit_scale(X: np.ndarray, Y: np.ndarray) -> None:
+        """Warn when ``X`` (n, d) or ``Y`` (n, k), in the caller's units, is far from unit scale.
+
+        ``ExactGPRegressor(standardize=False)`` optimises with the bounds and defaults
+        meant for standardized data; an input or target standard deviation more than
+        10 times from 1 puts its fitted hyperparameters near or at those bounds (e.g.
+        targets of variance 1e6 ended at ``sf2 = 1e3``, every length scale at 1e-3 and
+        test NMSE 1.0).
+        """
+        for what, A in (("X", X), ("y", Y)):
+            std = np.std(A, axis=0)
+            off = np.flatnonzero((std > 0) & ((std > 10.0) | (std < 0.1)))
+            if off.size:
+                j = int(off[0])
+                warnings.warn(
+                    f"ExactGPRegressor(standardize=False): {what} column {j} has standard "
+                    f"deviation {std[j]:.3g}, but the optimizer's bounds and defaults are for "
+                    "data of about unit scale (length scales 1e-3..1e4, default sqrt(d); sf2 "
+                    "1e-4..1e3, default 1; sn2 1e-7..1e2, default 0.01, in the caller's "
+                    "units); use standardize=True, rescale the data, or fix the "
+                    "hyperparameters (optimizer=None)",
+                    UserWarning,
+                    stacklevel=5,  # the caller of fit (through scikit-learn's _fit_context)
+                )
+                return
+
     def _predict_chunk_size_in_use(self) -> int:
         return int(self._param("chunk_size"))
 
@@ -1506,6 +1538,8 @@ class ExactGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
 
     def _fit(self, X: Any, y: Any) -> ExactGPRegressor:
         Xs, Ys = self._validate_fit_data(X, y, standardize=bool(self.standardize))
+        if not self.standardize and self.optimizer == "lbfgs" and self.max_iter > 0:
+            self._warn_off_unit_scale(Xs, Ys)
         n = Xs.shape[0]
         self.n_samples_ = n
         rng = random_generator(self.random_state)
