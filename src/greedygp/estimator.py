@@ -986,7 +986,10 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         Optimize ``Z`` jointly with the hyperparameters (False: only the
         hyperparameters, ``Z`` stays at the random training subset).
     chunk_size : int, default=4096
-        Training rows per chunk in the likelihood and gradient.
+        Training rows per chunk in the likelihood and gradient. The sums over the
+        chunks round differently for each size, and the optimizer can carry that
+        into the fit (300 rows, m = 12, 40 steps: chunk sizes 7 and 4096 fitted
+        log hyperparameters 0.03 apart and predictions 3e-5 apart).
     optimize_max_samples : int or None, default=None
         Optimize ``Z`` and the hyperparameters on a random subset of this many
         training rows (``None``: all rows, as in the paper); the final model always
@@ -1081,8 +1084,9 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
     The estimators share one vocabulary (:class:`SparseGPRegressor`'s Notes):
     ``n_active`` is the number of inputs the model is built on, here the
     pseudo-inputs; ``optimize_max_samples`` the rows the optimiser sees;
-    ``chunk_size`` rows per block (memory only). ``n_inducing`` is the old name
-    of ``n_active`` and still works in this release with a ``FutureWarning``.
+    ``chunk_size`` rows per block (memory, and rounding: see above). ``n_inducing``
+    is the old name of ``n_active`` and still works in this release with a
+    ``FutureWarning``.
 
     Examples
     --------
