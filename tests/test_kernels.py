@@ -130,3 +130,33 @@ def test_python_and_c_agree_at_the_lengthscale_bounds(ell):
         tolerance = 8 * math.sqrt(d) * z_rounding
         assert tolerance < 1e-3
     assert np.all(np.abs(py_mean - c_mean) <= tolerance * size)
+
+
+@pytest.mark.parametrize("kernel_name", ["matern52", "matern32"])
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_matern_far_from_the_data_is_zero_not_nan(kernel_name, dtype):
+    # 1e160-1e200 length scales apart the distance GEMM overflows (inf, or inf - inf =
+    # nan) and the profile's polynomial times e^-s was inf * 0 = nan: predictions far
+    # from the data were nan instead of the prior
+    from greedygp import ExactGPRegressor
+    from greedygp.kernels import kernel_class
+
+    kernel = kernel_class(kernel_name)(np.zeros(2), 0.0)
+    near = np.array([[0.0, 0.0], [1.0, -1.0]])
+    far = np.array([[1e200, -1e200], [1e160, 0.0]])
+    K, K_prime = kernel.evaluate_with_derivative(near.astype(dtype), far.astype(dtype))
+    assert np.all(K == 0) and np.all(K_prime == 0)
+    # below the cap nothing changes: the value at a moderate distance is the formula's
+    s = math.sqrt(5.0 if kernel_name == "matern52" else 3.0) * 30.0
+    poly = 1 + s + s * s / 3 if kernel_name == "matern52" else 1 + s
+    value = kernel.evaluate(np.zeros((1, 2)), np.array([[30.0, 0.0]]))[0, 0]
+    assert value == pytest.approx(poly * math.exp(-s), rel=1e-12)
+
+    rng = np.random.default_rng(0)
+    X = rng.standard_normal((40, 2))
+    y = np.sin(X[:, 0])
+    model = ExactGPRegressor(optimizer=None, kernel=kernel_name).fit(X, y)
+    mean, std = model.predict(far, return_std=True)
+    prior_mean, prior_std = model.predict(np.full((1, 2), 1e3), return_std=True)
+    np.testing.assert_allclose(mean, prior_mean[0], rtol=1e-12)
+    np.testing.assert_allclose(std, prior_std[0], rtol=1e-12)

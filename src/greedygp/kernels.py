@@ -270,6 +270,10 @@ def _repair_close_pairs(
         u[i, j] = scale * np.einsum("ij,ij->i", diff, diff) + shift
 
 
+#: cap on ``u = s^2`` in the Matern profiles: ``e^-1000`` is 0 in float64 and float32
+_MAX_ROOT_ARGUMENT = 1e6
+
+
 def _root_and_scaled_exp(u: np.ndarray, log_signal_var: float) -> tuple[np.ndarray, np.ndarray]:
     """``s = sqrt(|u|)`` in ``u``'s buffer and ``sf2 exp(-s)`` in one new array.
 
@@ -277,8 +281,15 @@ def _root_and_scaled_exp(u: np.ndarray, log_signal_var: float) -> tuple[np.ndarr
     rounding gives an ``s`` of the same size as the rounding of a positive one (both
     ``~sqrt(eps ||z||^2)``), and ``abs`` is one cheap pass where ``np.maximum``
     costs twice as much. ``exp(log sf2 - s)`` makes ``sf2`` cost no pass.
+
+    ``u`` is then capped at ``_MAX_ROOT_ARGUMENT`` (``s <= 1000``, where ``e^-s`` is 0
+    in either dtype): points ~1e154 length scales apart overflow the distance GEMM to
+    ``inf`` (or ``inf - inf = nan``), and the Matern polynomial times ``e^-s`` would be
+    ``inf * 0 = nan``; ``fmin`` maps both to the cap, so such entries are exactly 0, as
+    the kernel is. Below the cap nothing changes.
     """
     np.abs(u, out=u)
+    np.fmin(u, _MAX_ROOT_ARGUMENT, out=u)
     s = np.sqrt(u, out=u)
     e = np.subtract(log_signal_var, s, dtype=s.dtype)
     return s, np.exp(e, out=e)
