@@ -58,3 +58,32 @@ def test_subset_m_steps_never_raise_the_all_rows_nll(monkeypatch):
                    m_step_max_samples=70, rng=np.random.default_rng(1), callback=callback)
         assert len(before) == len(after) == 6
         np.testing.assert_array_less(np.array(after), np.array(before) + 1e-8 * np.abs(before))
+
+
+def test_the_undone_step_restores_the_active_set_it_started_from(monkeypatch):
+    # the rejected hyperparameters' rebuild drops points that they make duplicates; the
+    # revert rebuilt the shrunk set under the old hyperparameters, so those points stayed
+    # lost (m 70 -> 62 in an audit case); it must rebuild the set from before the step
+    X, y = smooth_problem(200, noise=0.05)
+    hyp0 = start()
+    flat = Hyperparameters.from_values(np.full(3, 1e4), 1.0, 1e-5, 3)  # all points alike
+
+    def subset_says_better(X, y, active, hyperparameters, **kwargs):
+        return flat, 0.0, -1.0, True
+
+    steps = []
+    real_phase = em._EMRun.m_step_phase
+
+    def recorded_phase(self, state):
+        before = state.active_set.copy()
+        state = real_phase(self, state)
+        steps.append((before, state.active_set.copy()))
+        return state
+
+    monkeypatch.setattr(em, "m_step", subset_says_better)
+    monkeypatch.setattr(em._EMRun, "m_step_phase", recorded_phase)
+    result = em.fit_dtc(X, y, hyp0, n_active=40, selector=Selector("me"), n_em_iter=3,
+                        m_step_max_samples=60, rng=np.random.default_rng(0))
+    assert result.n_m_step_accepted == 0 and len(steps) == 3
+    for before, after in steps:
+        np.testing.assert_array_equal(after, before)

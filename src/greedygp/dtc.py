@@ -294,17 +294,25 @@ class DTCState:
         self.available[J] = False
         return self.V[m:end]
 
-    def rebuild(self, hyperparameters: Hyperparameters, block_size: int = 256) -> None:
+    def rebuild(
+        self,
+        hyperparameters: Hyperparameters,
+        block_size: int = 256,
+        active: np.ndarray | None = None,
+    ) -> None:
         """The current active points (same order) under ``hyperparameters``, in place.
 
-        Points the new hyperparameters make numerical duplicates are dropped, as
-        :meth:`insert` would. Instead of the insertions' steps 3-7 per block, ``V``
-        is built block by block (step 2, ``n m^2`` flops over the whole set), then
+        ``active`` (int array of shape (m',)), if given, replaces the current points:
+        the EM's revert of a rejected M-step rebuilds the set it had before that step,
+        including points the rejected hyperparameters dropped. Points the new
+        hyperparameters make numerical duplicates are dropped, as :meth:`insert` would.
+        Instead of the insertions' steps 3-7 per block, ``V`` is built block by block
+        (step 2, ``n m^2`` flops over the whole set), then
         ``M = sn2 I + V V^T`` by one SYRK (``n m^2``), ``L_M = chol(M)``,
         ``b = L_M^-1 V y``, ``c = V^T L_M^-T b``: ``2 n m^2`` in all, against
         ``3 n m^2`` for inserting the same blocks. ``u2`` follows lazily.
         """
-        active = self.active_set.copy()
+        active = self.active_set.copy() if active is None else np.asarray(active, dtype=np.intp)
         self.reset(hyperparameters)
         for start in range(0, active.size, block_size):
             block = active[start : start + block_size]

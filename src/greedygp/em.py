@@ -121,15 +121,20 @@ def grow(
             report(state.m)
 
 
-def rebuild(state: DTCState, hyperparameters: Hyperparameters) -> DTCState:
+def rebuild(
+    state: DTCState, hyperparameters: Hyperparameters, active: np.ndarray | None = None
+) -> DTCState:
     """The same active points (same order) under ``hyperparameters``, in place.
+
+    ``active`` (int array of shape (m',)), if given, is rebuilt instead of the
+    current points (the revert of a rejected M-step restores the set from before it).
 
     ``V`` is rebuilt in blocks of ``REBUILD_BLOCK`` and ``L_M`` from one SYRK
     (:meth:`DTCState.rebuild`), so the rebuild runs at BLAS-3 speed whatever the
     batch size; points that the new hyperparameters make numerical duplicates are
     dropped.
     """
-    state.rebuild(hyperparameters, REBUILD_BLOCK)
+    state.rebuild(hyperparameters, REBUILD_BLOCK, active)
     return state
 
 
@@ -505,9 +510,11 @@ class _EMRun:
                 # step (Sec. III-C). Once m nears m_step_max_samples the subset is mostly
                 # the criterion's own active points, and such steps drove IG's
                 # hyperparameters away at m = 2000 (docs/results.md, "IG/CS at m = 2000").
+                # The revert rebuilds the set from before the step: the rejected
+                # hyperparameters' rebuild may have dropped points as duplicates.
                 accepted = False
                 with plan.limit(rebuild_threads):
-                    state = rebuild(state, self.hyp)
+                    state = rebuild(state, self.hyp, active)
         if accepted:
             self.result.n_m_step_accepted += 1
             self.hyp = new_hyp

@@ -422,14 +422,22 @@ class SharedDTCState:
         self.m = end
         return J
 
-    def rebuild(self, hyperparameters: SharedHyperparameters, block_size: int = REBUILD_BLOCK):
+    def rebuild(
+        self,
+        hyperparameters: SharedHyperparameters,
+        block_size: int = REBUILD_BLOCK,
+        active: np.ndarray | None = None,
+    ):
         """The current active points (same order) under ``hyperparameters``, in place.
+
+        ``active`` (int array of shape (m',)), if given, replaces the current points
+        (the revert of a rejected M-step restores the set from before that step).
 
         ``V`` block by block (``n m^2``), ``S = V V^T`` and ``V Y`` (``n m^2``), then per
         output ``F_j = chol(rho_j I + S)`` and ``b_j`` (``m^3 / 3`` each) and all the
         means ``c = V^T [F_j^-T b_j]`` in one product.
         """
-        active = self.active_set.copy()
+        active = self.active_set.copy() if active is None else np.asarray(active, dtype=np.intp)
         self.reset(hyperparameters)
         for start in range(0, active.size, block_size):
             block = active[start : start + block_size]
@@ -884,14 +892,15 @@ def fit_shared(
     def do_m_step() -> None:
         nonlocal done
         hyp = result.hyperparameters
-        rows = subset_rows(state.active_set)
+        active = state.active_set.copy()
+        rows = subset_rows(active)
         nll_all_rows = state.negative_log_likelihood()
         # k outputs share the M-step's products: k times one output's work
         with plan.limit(plan.matrix_threads(k * (n if rows is None else rows.size), state.m)):
             new_hyp, accepted = m_step(
                 X,
                 Y,
-                state.active_set.copy(),
+                active,
                 hyp,
                 max_iter=m_step_iter,
                 chunk_size=chunk_size,
@@ -903,7 +912,7 @@ def fit_shared(
                 state.rebuild(new_hyp)
                 if rows is not None and state.negative_log_likelihood() > nll_all_rows:
                     accepted = False  # lower on the subset, higher on all rows
-                    state.rebuild(hyp)
+                    state.rebuild(hyp, active=active)  # the set from before the step
         if accepted:
             result.n_m_step_accepted += 1
             result.hyperparameters = new_hyp
