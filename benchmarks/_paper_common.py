@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import subprocess
 import time
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
@@ -27,6 +28,33 @@ def machine_info() -> dict[str, Any]:
 
 def print_machine(info: dict[str, Any]) -> None:
     print(_machine.machine_description(info), flush=True)
+
+
+def code_version() -> str:
+    """``git describe`` of the checkout that runs (``-dirty`` if it has local changes)."""
+    try:
+        return subprocess.run(
+            ["git", "describe", "--always", "--dirty", "--abbrev=12"], capture_output=True,
+            text=True, timeout=10, cwd=Path(__file__).resolve().parent,
+        ).stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def check_resumable(out: Path, name: str, a: Any, settings: Iterable[str]) -> None:
+    """Refuse to resume (``a.resume``) into ``<out>/<name>.json`` results that were
+    produced with other values of ``settings`` (attributes of ``a``)."""
+    meta_path = Path(out) / f"{name}.json"
+    if not (a.resume and meta_path.is_file()):
+        return
+    old = json.loads(meta_path.read_text()).get("machine", {}).get("config", {})
+    differ = {k: (old.get(k), getattr(a, k)) for k in settings
+              if k in old and old.get(k) != getattr(a, k)}
+    if differ:
+        raise SystemExit(
+            f"{out} holds results of another configuration ({differ}, old vs new); "
+            "use another --out or the same settings"
+        )
 
 
 class ExactWithDTCHyperparameters:
@@ -161,16 +189,32 @@ def checkpointed_fit_and_score(est, ds: Dataset, dof: int, dedup: Dataset, direc
     models = checkpointed_models(est)
     if not models:
         return fit_and_score(est, ds, dof, dedup)
+    from greedygp.checkpoint import CheckpointBusyError, CheckpointError
+
     directory = Path(directory)
     if not resume and directory.exists():
         shutil.rmtree(directory)
     models[0].set_params(checkpoint=str(directory))
-    row = fit_and_score(est, ds, dof, dedup)
+    discarded = None
+    try:
+        row = fit_and_score(est, ds, dof, dedup)
+    except CheckpointBusyError:
+        raise
+    except CheckpointError as exc:
+        # a log this fit cannot replay (written by other code or for another fit, or
+        # corrupt) would fail the fit in every later session: start it afresh instead
+        if not directory.exists():
+            raise
+        discarded = f"{exc}"[:200]
+        shutil.rmtree(directory)
+        row = fit_and_score(est, ds, dof, dedup)
     stats = models[0].checkpoint_stats_
     replayed = sum(s["replayed"] for s in stats)
     replayed_seconds = sum(s["replayed_seconds"] for s in stats)
     row.update(resumed=replayed > 0, session_fit_time=row["fit_time"],
                replayed_evaluations=replayed, replayed_seconds=replayed_seconds)
+    if discarded is not None:
+        row["checkpoint_discarded"] = discarded
     row["fit_time"] += replayed_seconds
     return row
 
@@ -246,6 +290,12 @@ class ResultWriter:
     ``out`` at once (each claiming its jobs with :func:`job_claim`): :meth:`refresh`
     reads the rows the others appended, and the JSON keeps every process's rows, each
     with the extra fields its own process recorded.
+
+    The JSON's ``machine`` is the latest session's; ``sessions`` lists every session's
+    (a resumed run keeps the earlier ones), and each row records the ``session``
+    (``date_utc``) and ``code_version`` of the process that wrote it. Without
+    ``resume`` the CSV and the JSON start empty. With ``resume``, a last CSV line cut
+    short by a kill is ended first, so the next row starts on a line of its own.
     """
 
     def __init__(self, out: Path, name: str, info: dict[str, Any], fields: list[str],
@@ -259,11 +309,46 @@ class ResultWriter:
         self.key = key
         self.rows: list[dict[str, Any]] = []
         self._own: dict[tuple, dict[str, Any]] = {}
+        self._previous_sessions: list[dict[str, Any]] = []
+        self._previous_rows: list[dict[str, Any]] = []
         if resume and self.csv_path.is_file():
+            # a run killed in mid-write can leave a line without its newline
+            if not self.csv_path.read_bytes().endswith(b"\n"):
+                with self.csv_path.open("a", newline="") as f:
+                    f.write("\r\n")
             self.rows = read_csv(self.csv_path)
+            self._previous_sessions, self._previous_rows = self._read_json()
         else:
             with self.csv_path.open("w", newline="") as f:
                 csv.DictWriter(f, fieldnames=fields).writeheader()
+            if self.json_path.is_file():  # a fresh run: no rows or sessions of the old one
+                self.json_path.unlink()
+
+    def _read_json(self) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+        """The sessions and rows of the JSON there is (none if missing or unreadable)."""
+        try:
+            old = json.loads(self.json_path.read_text())
+            sessions = old.get("sessions") or ([old["machine"]] if "machine" in old else [])
+            return list(sessions), list(old.get("rows", []))
+        except (OSError, ValueError, AttributeError, TypeError):
+            return [], []
+
+    def _sessions(self, previous: list[dict[str, Any]]) -> list[dict[str, Any]]:
+        """``previous`` sessions and this one, each once."""
+        out, seen = [], set()
+        for info in [*previous, self.info]:
+            tag = json.dumps(info, sort_keys=True, default=str)
+            if tag not in seen:
+                seen.add(tag)
+                out.append(json.loads(tag))
+        return out
+
+    def _agrees(self, a: dict[str, Any], b: dict[str, Any]) -> bool:
+        """Whether two rows hold the same CSV fields (a JSON row and the CSV's)."""
+        def value(v: Any) -> Any:
+            return "" if v is None else _key_value(v)  # the CSV writes None as ""
+
+        return all(value(a.get(f)) == value(b.get(f)) for f in self.fields)
 
     def _row_key(self, row: dict[str, Any]) -> tuple:
         assert self.key is not None
@@ -288,6 +373,8 @@ class ResultWriter:
                    for r in self.rows)
 
     def add(self, row: dict[str, Any]) -> None:
+        row.setdefault("session", self.info.get("date_utc"))
+        row.setdefault("code_version", self.info.get("code_version"))
         self.rows.append(row)
         if self.key is not None:
             self._own[self._row_key(row)] = row
@@ -297,23 +384,34 @@ class ResultWriter:
 
     def flush_json(self) -> None:
         if self.key is None:
-            self.json_path.write_text(json.dumps({"machine": self.info, "rows": self.rows},
-                                                 indent=1, default=float))
+            # the rows read back from the CSV, with the extras an earlier session's JSON
+            # recorded for them
+            previous = list(self._previous_rows)
+            rows = []
+            for r in self.rows:
+                match = next((i for i, p in enumerate(previous) if self._agrees(p, r)), None)
+                rows.append(r if match is None else previous.pop(match))
+            self.json_path.write_text(json.dumps(
+                {"machine": self.info, "sessions": self._sessions(self._previous_sessions),
+                 "rows": rows}, indent=1, default=float))
             return
         import fcntl
 
-        # one writer at a time; the CSV's rows, then those the JSON already has (with the
-        # extras of the process that wrote them), then this process's own
+        # one writer at a time; the CSV's rows, each replaced by the JSON's row for it
+        # where the two agree (the extras of the process that wrote it), then this
+        # process's own; a JSON row the CSV does not hold is not kept
         with self.json_path.with_suffix(".lock").open("a") as lock:
             fcntl.flock(lock.fileno(), fcntl.LOCK_EX)
-            try:
-                previous = json.loads(self.json_path.read_text()).get("rows", [])
-            except (OSError, ValueError, AttributeError):
-                previous = []
-            rows = self._merged(read_csv(self.csv_path), previous, self._own.values())
+            sessions, previous = self._read_json()
+            known = {self._row_key(r): r for r in previous}
+            rows = []
+            for r in self._merged(read_csv(self.csv_path)):
+                p = known.get(self._row_key(r))
+                rows.append(p if p is not None and self._agrees(p, r) else r)
+            rows = self._merged(rows, self._own.values())
             tmp = self.json_path.with_suffix(f".json.{os.getpid()}.tmp")
-            tmp.write_text(json.dumps({"machine": self.info, "rows": rows}, indent=1,
-                                      default=float))
+            tmp.write_text(json.dumps({"machine": self.info, "sessions": self._sessions(sessions),
+                                       "rows": rows}, indent=1, default=float))
             os.replace(tmp, self.json_path)
 
 

@@ -39,8 +39,6 @@ finished, so one process per core works through the grid with no fit run twice::
 from __future__ import annotations
 
 import argparse
-import json
-import subprocess
 import sys
 from pathlib import Path
 
@@ -51,6 +49,7 @@ from _paper_common import (  # noqa: E402
     RANDOM_METHODS,
     ResultWriter,
     checkpointed_fit_and_score,
+    code_version,
     fit_and_record,
     group_stats,
     job_claim,
@@ -59,6 +58,7 @@ from _paper_common import (  # noqa: E402
     print_machine,
     read_csv,
 )
+from _paper_common import check_resumable as _check_resumable  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from greedygp.datasets import load_sarcos  # noqa: E402
@@ -122,35 +122,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     return a
 
 
-def code_version() -> str:
-    """``git describe`` of the checkout that runs (``-dirty`` if it has local changes)."""
-    try:
-        return subprocess.run(
-            ["git", "describe", "--always", "--dirty", "--abbrev=12"], capture_output=True,
-            text=True, timeout=10, cwd=Path(__file__).resolve().parent,
-        ).stdout.strip() or "unknown"
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-
-
 def check_resumable(out: Path, a: argparse.Namespace) -> None:
     """Refuse to resume into results that were produced with other settings."""
-    meta_path = out / "fig2.json"
-    if not (a.resume and meta_path.is_file()):
-        return
-    old = json.loads(meta_path.read_text()).get("machine", {}).get("config", {})
-    differ = {k: (old.get(k), getattr(a, k)) for k in RESULT_SETTINGS
-              if k in old and old.get(k) != getattr(a, k)}
-    if differ:
-        raise SystemExit(
-            f"{out} holds results of another configuration ({differ}, old vs new); "
-            "use another --out or the same settings"
-        )
-    csv_path = out / "fig2.csv"
-    # a run killed in mid-write can leave a line without its newline
-    if csv_path.is_file() and not csv_path.read_bytes().endswith(b"\n"):
-        with csv_path.open("a") as f:
-            f.write("\n")
+    _check_resumable(out, "fig2", a, RESULT_SETTINGS)
 
 
 def jobs(a: argparse.Namespace) -> list[tuple[str, int, int]]:

@@ -25,8 +25,10 @@ hyperparameters from 1000 rows). On the shared 2-core machine (load 8-11) that t
 about 12 min per output (all four methods) with single-threaded BLAS; it was not timed on an
 idle machine, so whether all 14 outputs fit in an hour there is not measured.
 
-Writes ``<out>/fig3.csv`` (rows appended as they finish; ``--resume`` skips done
-rows), ``<out>/fig3.json`` and ``<out>/fig3.png``.
+Writes ``<out>/fig3.csv`` (rows appended as they finish; ``--resume`` skips the fits
+that have an ``ok`` row, retries those that failed, and refuses to add to a CSV written
+with other settings), ``<out>/fig3.json`` (machine, code version, configuration and
+rows) and ``<out>/fig3.png``.
 
 The greedygp fits (dtc-*, fitc, exact-dtc-hyp) log their NLL + gradient evaluations
 in ``<out>/checkpoints/<data set>_dof<DoF>_<method>_m<m>/`` (:mod:`greedygp.checkpoint`),
@@ -49,7 +51,9 @@ import numpy as np  # noqa: E402
 from _paper_common import (  # noqa: E402
     SUBSET_HYPERPARAMETER_METHODS,
     ResultWriter,
+    check_resumable,
     checkpointed_fit_and_score,
+    code_version,
     fit_and_record,
     machine_info,
     make_estimator,
@@ -66,6 +70,12 @@ FIELDS = ["dataset", "dof", "method", "m", "seed", "fit_time", "predict_time", "
 LABELS = {"dtc-me": "DTC+ME", "fitc": "FITC", "exact": "full GPR (subset hyp.)",
           "dtc-random": "DTC+random", "exact-dtc-hyp": "full GPR (DTC+ME hyp.)",
           "nusvr": "nu-SVR", "rfrls": "RFRLS", "lgp": "LGP"}
+#: settings that change the numbers (the sizes are in each row's m); a resumed run must
+#: use the same ones
+RESULT_SETTINGS = ("n_em_iter", "batch_size", "m_step_max_samples", "fitc_steps",
+                   "fitc_opt_samples", "exact_subset", "lgp_threshold", "lgp_max_size",
+                   "lgp_predict_models", "svr_cv_samples", "svr_max_train", "seed", "n_train")
+KEY = ("dataset", "dof", "method", "m", "seed")
 #: --datasets names (the bare "real" / "sl" are SARCOS)
 DATASETS = {"real": ("sarcos", "real"), "sl": ("sarcos", "sl"),
             "sarcos-real": ("sarcos", "real"), "sarcos-sl": ("sarcos", "sl"),
@@ -217,9 +227,11 @@ def main(argv=None) -> Path:
         return out
     info = machine_info()
     info["config"] = vars(a)
+    info["code_version"] = code_version()
     print_machine(info)
     out = Path(a.out)
-    w = ResultWriter(out, "fig3", info, FIELDS, resume=a.resume)
+    check_resumable(out, "fig3", a, RESULT_SETTINGS)
+    w = ResultWriter(out, "fig3", info, FIELDS, resume=a.resume, key=KEY)
     cfg = {"n_em_iter": a.n_em_iter, "fitc_steps": a.fitc_steps,
            "fitc_opt_samples": a.fitc_opt_samples or None, "exact_subset": a.exact_subset,
            "m_step_max_samples": a.m_step_max_samples,
@@ -234,7 +246,7 @@ def main(argv=None) -> Path:
     todo = [(d, dof, meth, m) for d in a.datasets for dof in a.dofs for meth in a.methods
             for m in (a.rfrls_features if meth == "rfrls" else [sizes.get(meth, a.m)])
             if not w.done(dataset="-".join(DATASETS[d]), dof=float(dof), method=meth,
-                          m=float(m))]
+                          m=float(m), seed=float(a.seed), status="ok")]
     hyp_cache = out / "hyperparameters.json"
     cache: dict = {}
     bar = tqdm(todo, desc="fig3", unit="fit")

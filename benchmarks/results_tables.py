@@ -4,7 +4,10 @@
         --fig3 results/fig3/fig3.csv --peers results/peers/peers.csv \
         --curve results/fig3-rfrls-curve/fig3.csv
 
-Prints the tables to stdout (mean ± std over seeds where there are several).
+Prints the tables to stdout (mean ± std over seeds where there are several; the std is
+the population standard deviation, ``np.std`` with ``ddof = 0``: for two seeds half their
+difference). A fit's last row counts: a failed row that a resumed run retried is not
+listed, and a fit written twice is counted once.
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import numpy as np  # noqa: E402
-from _paper_common import group_stats, read_csv  # noqa: E402
+from _paper_common import _key_value, group_stats, read_csv  # noqa: E402
 
 
 def _fmt(stat, pct=False, digits=4):
@@ -29,8 +32,13 @@ def _fmt(stat, pct=False, digits=4):
     return s + (f" ± {f * std:.2g}" if n > 1 else "")
 
 
+def _fig2_key(r: dict) -> tuple:
+    return tuple(_key_value(r.get(k)) for k in ("method", "m", "seed"))
+
+
 def fig2_table(rows: list[dict]) -> str:
-    ok = [r for r in rows if r.get("status") == "ok"]
+    last = {_fig2_key(r): r for r in rows}  # each fit's latest row (a resume retries)
+    ok = [r for r in last.values() if r.get("status") == "ok"]
     nm = group_stats(ok, ("method", "m"), "nmse")
     nd = group_stats(ok, ("method", "m"), "nmse_dedup")
     tm = group_stats(ok, ("method", "m"), "fit_time")
@@ -43,9 +51,12 @@ def fig2_table(rows: list[dict]) -> str:
             if (meth, m) in nm:
                 out.append(f"| {meth} | {int(m)} | {nm[(meth, m)][2]} | {_fmt(nm[(meth, m)])} | "
                            f"{_fmt(nd[(meth, m)])} | {_fmt(tm[(meth, m)], digits=3)} |")
-    bad = [r for r in rows if r.get("status") != "ok"]
+    bad = [r for r in last.values() if r.get("status") != "ok"]
     for r in bad:
-        out.append(f"| {r['method']} | {int(r['m'])} | failed | {r['status']} | | |")
+        m = r.get("m")
+        m = int(m) if isinstance(m, float) and np.isfinite(m) else m
+        out.append(f"| {r.get('method')} | {m} | failed | {r.get('status') or 'no status'}"
+                   " | | |")
     return "\n".join(out)
 
 
