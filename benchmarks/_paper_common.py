@@ -182,7 +182,10 @@ def checkpointed_fit_and_score(est, ds: Dataset, dof: int, dedup: Dataset, direc
     selections and rebuilds an interrupted session lost); the row also says
     ``resumed``, ``session_fit_time``, ``replayed_evaluations`` and
     ``replayed_seconds``. Remove ``directory`` (:func:`remove_checkpoint`) once the
-    row is written. Estimators without ``checkpoint`` run as :func:`fit_and_score`.
+    row is written. A log the fit cannot replay (written by other code or for another
+    fit, or corrupt) is removed and the fit starts afresh; the row then says
+    ``checkpoint_discarded``. Estimators without ``checkpoint`` run as
+    :func:`fit_and_score`.
     """
     import shutil
 
