@@ -482,3 +482,75 @@ def test_collect_cached_reuses_a_file_with_enough_rows_of_the_same_sensing(arm, 
     other = SensingModel(counts_per_motor_rev=2 * SensingModel().counts_per_motor_rev)
     _, seconds = collect_cached(arm, path, 200, seed=3, sensing=other, episode_s=3.0)
     assert seconds is not None  # another sensing model: collected again
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--n-active", "0"], "--n-active must be positive"),
+    (["--n-train", "0"], "--n-train must be positive"),
+    (["--n-test", "0"], "--n-test must be positive"),
+    (["--n-em-iter", "-1"], "--n-em-iter"),
+    (["--tiny", "--n-active", "2000"], "must not exceed --n-train"),
+    (["--optimize-max-samples", "0"], "--optimize-max-samples must be positive"),
+    (["--blas-threads", "0"], "--blas-threads must be positive"),
+    (["--init-noise-frac", "1.5"], "--init-noise-frac"),
+    (["--init-lengthscale", "0"], "--init-lengthscale"),
+    (["--fit-joints", "7"], "--fit-joints takes joint indices 0-6"),
+    (["--fit-joints", "-1"], "--fit-joints takes joint indices 0-6"),
+    (["--rates", "0"], "--rates"),
+    (["--rates", "300"], "--rates"),
+])
+def test_run_refuses_bad_options_before_collecting(argv, message, capsys):
+    # an explicit 0 used to become the paper's size (517,783 rows, m = 1000), and the
+    # others failed only after the data collection (or the fits) with a traceback
+    from examples.pr2.run import parse_args
+
+    with pytest.raises(SystemExit):
+        parse_args(argv)
+    assert message in capsys.readouterr().err
+
+
+def test_run_options_in_range_are_taken():
+    from examples.pr2.run import parse_args
+
+    a = parse_args(["--tiny", "--fit-joints", "0", "6", "--rates", "100", "250", "1000",
+                    "--init-noise-frac", "0.1", "--n-em-iter", "0"])
+    assert a.fit_joints == [0, 6] and a.rates == [100.0, 250.0, 1000.0]
+    assert (a.n_train, a.n_test, a.n_active, a.n_em_iter) == (1000, 300, 30, 0)
+
+
+def test_run_data_cache_is_kept_per_seed(tmp_path):
+    # the cache checks the rows and the sensing model, not the seed: one file per seed,
+    # else --seed 1 after a --seed 0 run silently reused the seed-0 motions
+    from examples.pr2.run import _data_files
+
+    assert _data_files(tmp_path, 0) == (tmp_path / "data_train.npz",
+                                        tmp_path / "data_test.npz")
+    seeded = _data_files(tmp_path, 1)
+    assert len({*seeded, *_data_files(tmp_path, 0)}) == 4
+
+
+def test_reuse_model_refuses_another_examples_model_and_reports_the_models_sizes(tmp_path):
+    import argparse
+
+    import greedygp
+    from examples.pr2.learn import GPFeedforward
+    from examples.pr2.run import _learn_model, _learning_table
+
+    rng = np.random.default_rng(0)
+    a = argparse.Namespace(reuse_model=True, n_train=999, n_active=77, n_em_iter=9)
+    # the CLI demo's kind of model: 6 inputs, 2 outputs
+    greedygp.SparseGPRegressor(n_active=5, n_em_iter=0).fit(
+        rng.normal(size=(40, 6)), rng.normal(size=(40, 2))).save(tmp_path / "model.ggp")
+    with pytest.raises(ValueError, match="not a PR2 arm model"):
+        _learn_model(a, None, tmp_path, "measured", "measured", None, False)
+    # a PR2 model fitted with other options: learning.csv gives the model's sizes
+    X, tau = rng.normal(size=(60, 21)), rng.normal(size=(60, 7))
+    greedygp.SparseGPRegressor(n_active=8, n_em_iter=1).fit(X, tau).save(tmp_path / "model.ggp")
+    ff, _ = _learn_model(a, None, tmp_path, "measured", "measured", None, False)
+    assert isinstance(ff, GPFeedforward)
+    test = Dataset(q=X[:, :7], qd=X[:, 7:14], qdd=X[:, 14:], tau=tau,
+                   episode=np.zeros(60, dtype=int), q_meas=X[:, :7], qd_meas=X[:, 7:14],
+                   qdd_meas=X[:, 14:], tau_meas=tau)
+    rows = _learning_table(a, test, {"measured": ff}, {}, nominal_arm(build_arm()), {})
+    measured = [r for r in rows if r[0] == "measured"]
+    assert [r[2:5] for r in measured] == [[60, 8, 1]] * 7

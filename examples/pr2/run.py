@@ -50,7 +50,7 @@ import numpy as np
 from greedygp._machine import machine_info as _machine_info
 from greedygp.datasets import nmse
 
-from .arm import ARM_JOINTS, JOINT_SHORT, Pr2Arm, build_arm, nominal_arm
+from .arm import ARM_JOINTS, JOINT_SHORT, SIM_DT, Pr2Arm, build_arm, nominal_arm
 from .collect import SIGNALS, Dataset, collect_cached
 from .control import (
     HIGH_FACTOR,
@@ -138,18 +138,48 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
     tiny = a.tiny
-    a.n_train = a.n_train or (1000 if tiny else PAPER_N)
-    a.n_test = a.n_test or (300 if tiny else 30000)
-    a.n_active = a.n_active or (30 if tiny else 1000)
-    if a.n_em_iter is None:
-        a.n_em_iter = 1 if tiny else 10
-    for name in ("n_train", "n_test", "n_active", "batch_size"):
-        if getattr(a, name) < 1:
-            p.error(f"--{name.replace('_', '-')} must be positive")
+    # "is None", not "or": an explicit 0 is refused below, not replaced by the paper's size
+    for name, small, full in (("n_train", 1000, PAPER_N), ("n_test", 300, 30000),
+                              ("n_active", 30, 1000), ("n_em_iter", 1, 10)):
+        if getattr(a, name) is None:
+            setattr(a, name, small if tiny else full)
+    # every option is checked here, before minutes of data collection and hours of fitting
+    for name in ("n_train", "n_test", "n_active", "batch_size", "m_step_max_samples",
+                 "blas_threads"):
+        value = getattr(a, name)
+        if value is not None and value < 1:
+            flag = "optimize-max-samples" if name == "m_step_max_samples" else name
+            p.error(f"--{flag.replace('_', '-')} must be positive")
+    if a.n_em_iter < 0:
+        p.error("--n-em-iter must be non-negative")
+    if a.n_active > a.n_train:
+        p.error("--n-active must not exceed --n-train")
+    if a.init_noise_frac is not None and not 0 < a.init_noise_frac < 1:
+        p.error("--init-noise-frac must be in (0, 1)")
+    if a.init_lengthscale is not None and not (np.isfinite(a.init_lengthscale)
+                                               and a.init_lengthscale > 0):
+        p.error("--init-lengthscale must be a positive number")
+    if a.fit_joints is not None and any(not 0 <= j < len(ARM_JOINTS) for j in a.fit_joints):
+        p.error(f"--fit-joints takes joint indices 0-{len(ARM_JOINTS) - 1} "
+                f"({', '.join(ARM_JOINTS)}), got {a.fit_joints}")
+    for rate in a.rates:
+        steps = 1.0 / (rate * SIM_DT) if np.isfinite(rate) and rate > 0 else 0.0
+        if round(steps) < 1 or abs(steps - round(steps)) > 1e-9:  # as control.run_tracking
+            p.error(f"--rates: {rate:g} Hz does not divide the 1 kHz physics rate")
+    if a.out.exists() and not a.out.is_dir():
+        p.error(f"--out {a.out} is a file, not a folder")
     a.period = 1.5 if tiny else 4.0
     a.laps = 1 if tiny else 2
     a.settle_s = 0.3 if tiny else 1.0
     return a
+
+
+def _data_files(out: Path, seed: int) -> tuple[Path, Path]:
+    """The cached training and test data of ``seed``: ``data_train.npz`` and
+    ``data_test.npz`` for seed 0, ``data_train_seed<seed>.npz``, ... for the others (the
+    cache does not record the seed, so one file per seed)."""
+    tag = "" if seed == 0 else f"_seed{seed}"
+    return out / f"data_train{tag}.npz", out / f"data_test{tag}.npz"
 
 
 def _data(arm: Pr2Arm, path: Path, n: int, seed: int, desc: str, progress: bool,
@@ -342,8 +372,16 @@ def _learn_model(a: argparse.Namespace, train: Dataset, out: Path, model_key: st
                    else None)
         model = greedygp.load(model_path, prior_mean=(
             None if prior_mean is None else _scaled_prior_mean(prior_mean, y_scale)))
+        n_outputs = np.atleast_1d(getattr(model, "n_active_", [])).size
+        if getattr(model, "n_features_in_", None) != 21 or n_outputs != 7:
+            raise ValueError(
+                f"--reuse-model: {model_path} is not a PR2 arm model (it has "
+                f"{getattr(model, 'n_features_in_', '?')} inputs and {n_outputs} outputs, "
+                "not [q, qd, qdd] = 21 and 7 torques); run without --reuse-model to fit one")
         times = np.asarray(getattr(model, "fit_time_", [np.nan] * 7), dtype=float)
-        print(f"[learn] reusing {model_path}")
+        print(f"[learn] reusing {model_path} (fitted on {model.n_samples_} samples, "
+              f"m={max(np.atleast_1d(model.n_active_))}, "
+              f"{model.get_params()['n_em_iter']} EM steps)")
     else:
         X_train = train.inputs(signals)
         t0 = time.perf_counter()
@@ -401,8 +439,14 @@ def _learning_table(a: argparse.Namespace, test: Dataset, learned: dict[str, GPF
         summary["learning"][name] = {"fit_time_s": times.tolist(),
                                      "nmse_vs_measured": vs_meas.tolist(),
                                      "nmse_vs_truth": vs_true.tolist()}
+        # a model's own sizes: with --reuse-model they can differ from this run's options
+        model = learned[name].model if name in learned else None
+        n_train = a.n_train if model is None else int(model.n_samples_)
+        n_active = (np.full(7, a.n_active) if model is None
+                    else np.broadcast_to(np.atleast_1d(model.n_active_), (7,)))
+        n_em_iter = a.n_em_iter if model is None else int(model.get_params()["n_em_iter"])
         for j in range(7):
-            rows.append([name, ARM_JOINTS[j], a.n_train, a.n_active, a.n_em_iter,
+            rows.append([name, ARM_JOINTS[j], n_train, int(n_active[j]), n_em_iter,
                          float(times[j]), float(vs_meas[j]), float(vs_true[j])])
             print(f"  {name:14s} {ARM_JOINTS[j]:24s} fit {times[j]:8.1f} s  NMSE vs measured "
                   f"{vs_meas[j]:.4f}  vs truth {vs_true[j]:.4f}")
@@ -548,8 +592,9 @@ def main(argv: list[str] | None = None) -> dict:
 
     sensing = SensingModel()
     summary["sensing"] = json.loads(sensing.to_json())
-    train = _data(arm, out / "data_train.npz", a.n_train, a.seed, "train", progress, sensing)
-    test = _data(arm, out / "data_test.npz", a.n_test, a.seed + 1, "test", progress, sensing)
+    train_path, test_path = _data_files(out, a.seed)
+    train = _data(arm, train_path, a.n_train, a.seed, "train", progress, sensing)
+    test = _data(arm, test_path, a.n_test, a.seed + 1, "test", progress, sensing)
 
     if a.fit_joints is not None:
         for key, signals, with_prior in _model_keys(a):
