@@ -90,3 +90,16 @@ def test_tiny_payload_run(tmp_path):
     assert all(float(r["cpu_p99_ms"]) > 0 for r in latency)
     assert (tmp_path / "payload_rmse.png").stat().st_size > 0
     assert (tmp_path / "payload_rmse_over_time.csv").exists()
+
+
+def test_a_model_of_another_example_is_refused(tmp_path):
+    # the CLI demo's kind of model (6 inputs, 2 outputs) used to fail deep in the first
+    # control cycle ("x has 21 values, the model has 6 features")
+    import greedygp
+
+    rng = np.random.default_rng(0)
+    greedygp.SparseGPRegressor(n_active=5, n_em_iter=0).fit(
+        rng.normal(size=(40, 6)), rng.normal(size=(40, 2))).save(tmp_path / "other.ggp")
+    with pytest.raises(ValueError, match="not a PR2 arm model"):
+        main(["--model", str(tmp_path / "other.ggp"), "--conditions", "no_adaptation",
+              "--shapes", "circle", "--laps", "1", "--out", str(tmp_path / "out")])

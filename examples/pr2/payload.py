@@ -575,6 +575,12 @@ def main(argv: list[str] | None = None) -> dict:
         model, data = _tiny_model(arm, a.seed)
     else:
         model = greedygp.load(a.model)
+        n_outputs = np.atleast_1d(model.n_active_).size
+        if model.n_features_in_ != 21 or n_outputs != 7:
+            raise ValueError(
+                f"--model {a.model} is not a PR2 arm model (it has {model.n_features_in_} "
+                f"inputs and {n_outputs} outputs, not [q, qd, qdd] = 21 and 7 torques): "
+                "give the model.ggp of examples.pr2.run")
         scale = a.model.with_name(a.model.stem + "_y_scale.json")  # as examples.pr2.run
         if scale.exists():
             y_scale = np.array(json.loads(scale.read_text()))
