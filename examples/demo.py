@@ -34,6 +34,7 @@ import warnings
 from pathlib import Path
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from greedygp.datasets import nmse
 
@@ -84,6 +85,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         p.error("--n-em-iter must be non-negative")
     if a.n_active > a.n_train:
         p.error("--n-active must not exceed --n-train")
+    if a.out.exists() and not a.out.is_dir():
+        p.error(f"--out {a.out} is a file, not a folder")
     return a
 
 
@@ -219,8 +222,8 @@ def main(argv: list[str] | None = None) -> dict:
           f"of {a.episode_s:g} s; {len(Xt)} test rows from other motions "
           f"({len(np.unique(test.episode))})")
     print(f"  m = {a.n_active} per joint; DTC: {a.n_em_iter} EM steps (M-steps on "
-          f"{a.m_step_max_samples} rows), blocks of {a.batch_size}; SoD: scikit-learn's "
-          "L-BFGS-B (<= 50 iterations) on m random rows")
+          f"{min(a.m_step_max_samples, len(X))} rows), blocks of {a.batch_size}; "
+          "SoD: scikit-learn's L-BFGS-B (<= 50 iterations) on m random rows")
 
     results: dict = {}
     preds: dict = {}
@@ -235,8 +238,10 @@ def main(argv: list[str] | None = None) -> dict:
         results[criterion] = {"fit_s": time.perf_counter() - t0,
                               "fit_cpu_s": time.process_time() - c0}
         preds[criterion] = model.predict(Xt)
-    sod_predict, sod_s, sod_cpu = fit_sod(X, Y, a.n_active, a.seed)
-    preds["sod"] = sod_predict(Xt)
+    # the baseline under the same BLAS thread limit as the DTC fits (blas_threads)
+    with threadpool_limits(a.blas_threads):
+        sod_predict, sod_s, sod_cpu = fit_sod(X, Y, a.n_active, a.seed)
+        preds["sod"] = sod_predict(Xt)
     results["sod"] = {"fit_s": sod_s, "fit_cpu_s": sod_cpu}
     for name in METHODS:
         results[name]["nmse"] = nmse(Yt, preds[name]).tolist()

@@ -53,3 +53,28 @@ def test_bad_options_are_refused():
         demo.parse_args(["--n-active", "0"])
     with pytest.raises(SystemExit):
         demo.parse_args(["--n-train", "100", "--n-active", "200"])
+
+
+def test_out_that_is_a_file_is_refused(tmp_path, capsys):
+    (tmp_path / "demo.png").write_bytes(b"")
+    with pytest.raises(SystemExit):
+        demo.parse_args(["--out", str(tmp_path / "demo.png")])
+    assert "is a file" in capsys.readouterr().err
+
+
+def test_sod_baseline_runs_under_the_blas_thread_limit(tmp_path, monkeypatch):
+    # --blas-threads limited only the DTC fits: the scikit-learn baseline it is timed
+    # against ran on every BLAS thread
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    seen = []
+    fit_sod = demo.fit_sod
+
+    def recording(*args, **kwargs):
+        seen.extend(p["num_threads"] for p in threadpool_info())
+        return fit_sod(*args, **kwargs)
+
+    monkeypatch.setattr(demo, "fit_sod", recording)
+    with threadpool_limits(2):
+        demo.main(["--tiny", "--out", str(tmp_path), "--blas-threads", "1"])
+    assert seen and max(seen) == 1
