@@ -103,3 +103,28 @@ def test_a_model_of_another_example_is_refused(tmp_path):
     with pytest.raises(ValueError, match="not a PR2 arm model"):
         main(["--model", str(tmp_path / "other.ggp"), "--conditions", "no_adaptation",
               "--shapes", "circle", "--laps", "1", "--out", str(tmp_path / "out")])
+
+
+@pytest.mark.parametrize("argv", [
+    ["--laps", "0"], ["--rates", "0"], ["--rates", "300"], ["--window", "0"],
+    ["--window", "-1"], ["--period", "0"], ["--refresh-s", "0"], ["--payload-kg", "-1"],
+    ["--extra-active", "-1"], ["--issgpr-rows", "0"],
+])
+def test_bad_options_are_refused_by_the_parser(argv):
+    # --laps 0 and --rates 0 ended in a ZeroDivisionError, --window 0 or -1 ran
+    from examples.pr2.payload import parse_args
+
+    with pytest.raises(SystemExit):
+        parse_args(["--tiny", *argv])
+
+
+def test_tiny_sets_defaults_only():
+    # --tiny replaced an explicit --period by 1.5 s and capped --laps at 2
+    from examples.pr2.payload import parse_args
+
+    a = parse_args(["--tiny"])
+    assert (a.laps, a.period, a.issgpr_frequencies) == (2, 1.5, 40)
+    a = parse_args(["--tiny", "--laps", "3", "--period", "2.5", "--issgpr-frequencies", "60"])
+    assert (a.laps, a.period, a.issgpr_frequencies) == (3, 2.5, 60)
+    a = parse_args(["--model", "m.ggp"])
+    assert (a.laps, a.period, a.issgpr_frequencies) == (3, 4.0, 200)

@@ -451,20 +451,41 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--refresh-s", type=float, default=0.1,
                    help="seconds between two refreshes of the C model (forgetting < 1)")
     p.add_argument("--extra-active", type=int, default=50, help="growth budget above m")
-    p.add_argument("--issgpr-frequencies", type=int, default=200)
+    p.add_argument("--issgpr-frequencies", type=int, default=None,
+                   help="I-SSGPR's random features (default 200; 40 with --tiny)")
     p.add_argument("--issgpr-rows", type=int, default=20000,
                    help="training rows the peer is fitted on (the first ones)")
-    p.add_argument("--laps", type=int, default=3)
-    p.add_argument("--period", type=float, default=4.0)
+    p.add_argument("--laps", type=int, default=None,
+                   help="laps per path (default 3; 2 with --tiny)")
+    p.add_argument("--period", type=float, default=None,
+                   help="seconds per lap, 1.5x for the star (default 4; 1.5 with --tiny)")
     p.add_argument("--window", type=float, default=1.0, help="sliding RMSE window, s")
     p.add_argument("--shapes", nargs="+", default=list(SHAPES), choices=SHAPES)
     p.add_argument("--conditions", nargs="+", default=list(DEFAULT_CONDITIONS),
                    choices=CONDITIONS)
     p.add_argument("--seed", type=int, default=0)
     a = p.parse_args(argv)
-    if a.tiny:
-        a.laps, a.period = min(a.laps, 2), 1.5
-        a.issgpr_frequencies = min(a.issgpr_frequencies, 40)
+    # --tiny sets the defaults only: a value given beside it is used
+    for name, small, full in (("laps", 2, 3), ("period", 1.5, 4.0),
+                              ("issgpr_frequencies", 40, 200)):
+        if getattr(a, name) is None:
+            setattr(a, name, small if a.tiny else full)
+    for name in ("laps", "issgpr_frequencies", "issgpr_rows"):
+        if getattr(a, name) < 1:
+            p.error(f"--{name.replace('_', '-')} must be positive")
+    for name in ("period", "window", "refresh_s"):
+        if not (math.isfinite(getattr(a, name)) and getattr(a, name) > 0):
+            p.error(f"--{name.replace('_', '-')} must be a positive number of seconds")
+    if a.extra_active < 0:
+        p.error("--extra-active must be non-negative")
+    if not (math.isfinite(a.payload_kg) and a.payload_kg >= 0):
+        p.error("--payload-kg must be a finite number >= 0")
+    for rate in a.rates:
+        steps = 1.0 / (rate * SIM_DT) if math.isfinite(rate) and rate > 0 else 0.0
+        if round(steps) < 1 or abs(steps - round(steps)) > 1e-9:  # as run_adaptive
+            p.error(f"--rates: {rate:g} Hz does not divide the 1 kHz physics rate")
+    if a.out.exists() and not a.out.is_dir():
+        p.error(f"--out {a.out} is a file, not a folder")
     if a.model is None and not a.tiny:
         p.error("--model is required unless --tiny")
     if not all(0.0 < f <= 1.0 for f in a.forgetting):
