@@ -554,3 +554,28 @@ def test_reuse_model_refuses_another_examples_model_and_reports_the_models_sizes
     rows = _learning_table(a, test, {"measured": ff}, {}, nominal_arm(build_arm()), {})
     measured = [r for r in rows if r[0] == "measured"]
     assert [r[2:5] for r in measured] == [[60, 8, 1]] * 7
+
+
+def test_collect_cached_recollects_over_a_damaged_file(arm, tmp_path, monkeypatch):
+    # a run killed while saving left a truncated .npz, and every rerun then failed with
+    # zipfile.BadZipFile until the file was deleted by hand
+    from examples.pr2 import collect as collect_module
+
+    path = tmp_path / "cache.npz"
+    first, _ = collect_module.collect_cached(arm, path, 200, seed=3, sensing=SensingModel(),
+                                             episode_s=3.0)
+    path.write_bytes(path.read_bytes()[:1000])
+    again, seconds = collect_module.collect_cached(arm, path, 200, seed=3,
+                                                   sensing=SensingModel(), episode_s=3.0)
+    assert seconds is not None
+    np.testing.assert_array_equal(again.q, first.q)
+    # and a save cut short leaves the previous file whole, and no partial file
+    def broken_savez(f, **arrays):
+        f.write(b"PK")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(collect_module.np, "savez", broken_savez)
+    with pytest.raises(KeyboardInterrupt):
+        again.head(100).save(path)
+    monkeypatch.undo()
+    assert len(Dataset.load(path)) == 200 and list(tmp_path.iterdir()) == [path]

@@ -20,7 +20,9 @@ signals by default.
 from __future__ import annotations
 
 import math
+import os
 import time
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -114,13 +116,23 @@ class Dataset:
         return {k: getattr(self, k) for k in names}
 
     def save(self, path: str | Path) -> None:
-        """Write an ``.npz`` file (float64 arrays; the sensing parameters as JSON)."""
+        """Write an ``.npz`` file (float64 arrays; the sensing parameters as JSON).
+
+        The file is written beside ``path`` and renamed into place, so a run
+        interrupted while saving leaves no truncated cache behind.
+        """
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         arrays = {k: v for k, v in self._arrays().items() if v is not None}
         if self.sensing is not None:
             arrays["sensing"] = np.array(self.sensing)
-        np.savez(path, **arrays)
+        tmp = path.with_name(f".{path.name}.partial")
+        try:
+            with open(tmp, "wb") as f:
+                np.savez(f, **arrays)
+            os.replace(tmp, path)
+        finally:
+            tmp.unlink(missing_ok=True)
 
     @classmethod
     def load(cls, path: str | Path) -> Dataset:
@@ -339,8 +351,12 @@ def collect_cached(
     """
     path = Path(path)
     if path.exists():
-        cached = Dataset.load(path)
-        if len(cached) >= n_samples and cached.sensing == sensing.to_json():
+        try:
+            cached = Dataset.load(path)
+        except (OSError, EOFError, ValueError, zipfile.BadZipFile):
+            cached = None  # damaged (a save cut short before saves were atomic): collect anew
+        if (cached is not None and len(cached) >= n_samples
+                and cached.sensing == sensing.to_json()):
             return cached.head(n_samples), None
     t0 = time.perf_counter()
     ds = collect(arm, n_samples, seed=seed, sensing=sensing, episode_s=episode_s,
