@@ -191,3 +191,28 @@ def test_header_names_win_over_slices_and_repeated_names_are_refused(tmp_path, c
     assert "repeats the column name(s) a" in capsys.readouterr().err
     assert main([*argv[:3], "y", "--inputs", "a", "-o", str(tmp_path / "n.ggp"), "-q"]) == 2
     assert "more than one column named 'a'" in capsys.readouterr().err
+
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--n-samples", "0"], "--n-samples: must be at least 2, got 0"),
+        (["--n-active", "0"], "--n-active: must be at least 1, got 0"),
+        (["--n-active", "many"], "'many' is not an integer"),
+    ],
+)
+def test_demo_sizes_are_refused_by_the_parser(argv, message, capsys):
+    # --n-samples 0 printed the header and then failed in scikit-learn's check
+    with pytest.raises(SystemExit):
+        main(["demo", "-q", *argv])
+    captured = capsys.readouterr()
+    assert message in captured.err and captured.out == ""
+
+
+def test_demo_refuses_more_active_points_than_samples(capsys):
+    # it was capped silently while the header named the larger n_active
+    assert main(["demo", "-q", "--n-samples", "100", "--n-active", "200"]) == 2
+    captured = capsys.readouterr()
+    assert "--n-active 200 is more than --n-samples 100" in captured.err
+    assert captured.out == ""

@@ -13,6 +13,7 @@ import os
 import sys
 import time
 import warnings
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -39,6 +40,21 @@ __all__ = ["main", "read_table", "select_columns"]
 
 class CLIError(Exception):
     """A user-facing error: printed as ``greedygp: error: ...``, exit status 2."""
+
+
+def _int_at_least(low: int) -> Callable[[str], int]:
+    """An argparse ``type``: an integer of at least ``low`` (refused by the parser)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"must be at least {low}, got {value}")
+        return value
+
+    return parse
 
 
 # Options whose values may start with "-" ("-1", "-2:"), which argparse would
@@ -489,6 +505,11 @@ def demo_data(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
+    if args.n_active > args.n_samples:
+        raise CLIError(
+            f"--n-active {args.n_active} is more than --n-samples {args.n_samples}: "
+            "the active set is drawn from the training samples"
+        )
     X, Y, Xt, Yt = demo_data(args.n_samples, args.seed)
     print(
         f"greedygp {__version__} demo: synthetic two-link-arm inverse dynamics, "
@@ -541,7 +562,7 @@ def _add_model_options(
     g = parser.add_argument_group("model")
     g.add_argument(
         "--n-active",
-        type=int,
+        type=_int_at_least(1),
         default=n_active,
         metavar="M",
         help=f"active-set size m (default {n_active})",
@@ -660,7 +681,8 @@ def _add_demo_command(sub, common: argparse.ArgumentParser) -> None:
         description="Fits greedygp with the maximum-error and random criteria "
         "on built-in synthetic two-link-arm data and prints per-output NMSE.",
     )
-    demo.add_argument("--n-samples", type=int, default=4000, help="training samples (4000)")
+    demo.add_argument("--n-samples", type=_int_at_least(2), default=4000,
+                      help="training samples (4000; at least 2)")
     _add_model_options(demo, 50, criterion=False)
     demo.set_defaults(func=cmd_demo)
 
