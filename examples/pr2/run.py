@@ -389,11 +389,13 @@ def _learn_model(a: argparse.Namespace, train: Dataset, out: Path, model_key: st
             X_train, train.targets(signals), progress=progress, checkpoint_dir=joints_dir,
             prior_mean=prior_mean, **_fit_options(a, X_train))
         model, times, y_scale = rep.model, rep.fit_time_s, rep.y_scale
-        model.save(model_path)
+        # the output scale first: a kill between the two leaves no model (the next run
+        # fits again), never a model that --reuse-model would read without its scale
         if y_scale is not None:
             scale_path.write_text(json.dumps(y_scale.tolist()))
         elif scale_path.exists():
             scale_path.unlink()
+        model.save(model_path)
         print(f"[learn] {model_key}: {a.n_train} samples, m={a.n_active}, "
               f"{a.n_em_iter} EM steps: {time.perf_counter() - t0:.1f} s")
     return GPFeedforward(model, model_path, y_scale=y_scale, prior_mean=prior_mean), times
