@@ -389,8 +389,10 @@ def _learn_model(a: argparse.Namespace, train: Dataset, out: Path, model_key: st
             X_train, train.targets(signals), progress=progress, checkpoint_dir=joints_dir,
             prior_mean=prior_mean, **_fit_options(a, X_train))
         model, times, y_scale = rep.model, rep.fit_time_s, rep.y_scale
-        # the output scale first: a kill between the two leaves no model (the next run
-        # fits again), never a model that --reuse-model would read without its scale
+        # the output scale first, after the old model is gone: a kill between the two
+        # leaves no model (the next run fits again), never a model that --reuse-model
+        # would read with another run's scale or without one
+        model_path.unlink(missing_ok=True)
         if y_scale is not None:
             scale_path.write_text(json.dumps(y_scale.tolist()))
         elif scale_path.exists():
