@@ -205,16 +205,9 @@ def test_lgp_rejects_bad_parameters():
 
 
 def _fig3_module():
-    import importlib.util
-    import sys
-    from pathlib import Path
+    from benchmark_scripts import load_benchmark
 
-    bench = Path(__file__).resolve().parents[1] / "benchmarks"
-    sys.path.insert(0, str(bench))
-    spec = importlib.util.spec_from_file_location("bench_paper_fig3_h", bench / "paper_fig3.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("paper_fig3")
 
 
 def test_fig3_hyperparameters_come_from_x_hyper_and_are_cached(tmp_path):

@@ -5,17 +5,13 @@ They need the IAS SARCOS files; without them the tests skip and say where to put
 
 from __future__ import annotations
 
-import csv
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
 import pytest
+from benchmark_scripts import csv_rows, load_benchmark
 
 from greedygp.datasets import DATA_ENV, data_root
 
-BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
 pytestmark = [
     pytest.mark.data,
     pytest.mark.skipif(
@@ -25,17 +21,8 @@ pytestmark = [
 ]
 
 
-def _load(name: str):
-    sys.path.insert(0, str(BENCH))
-    spec = importlib.util.spec_from_file_location(f"bench_{name}", BENCH / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-def _rows(path: Path) -> list[dict]:
-    with path.open() as f:
-        return list(csv.DictReader(f))
+_load = load_benchmark
+_rows = csv_rows
 
 
 def test_fig2_tiny(tmp_path):

@@ -2,17 +2,13 @@
 
 from __future__ import annotations
 
-import csv
-import importlib.util
-import sys
 from collections import Counter
-from pathlib import Path
 
 import pytest
+from benchmark_scripts import csv_rows, load_benchmark
 
 from greedygp.datasets import DATA_ENV, data_root
 
-BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
 needs_data = pytest.mark.skipif(
     not (data_root() / "Sarcos_data.mat").is_file(),
     reason=f"IAS SARCOS data not found in {data_root()} (set ${DATA_ENV})",
@@ -21,16 +17,10 @@ needs_data = pytest.mark.skipif(
 
 @pytest.fixture(scope="module")
 def fig2():
-    sys.path.insert(0, str(BENCH))
-    spec = importlib.util.spec_from_file_location("bench_paper_fig2", BENCH / "paper_fig2.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("paper_fig2")
 
 
-def _rows(path: Path) -> list[dict]:
-    with path.open() as f:
-        return list(csv.DictReader(f))
+_rows = csv_rows
 
 
 def test_paper_configuration_is_the_papers_grid(fig2):

@@ -4,18 +4,14 @@ results_tables.py): resuming, the JSON records, stale checkpoints, the tables.""
 from __future__ import annotations
 
 import csv
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
+from benchmark_scripts import csv_rows, load_benchmark
 
 from greedygp.datasets import DATA_ENV, Dataset, data_root
 
-BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
-sys.path.insert(0, str(BENCH))
 needs_data = pytest.mark.skipif(
     not (data_root() / "Sarcos_data.mat").is_file(),
     reason=f"IAS SARCOS data not found in {data_root()} (set ${DATA_ENV})",
@@ -24,16 +20,8 @@ FIELDS = ["method", "m", "seed", "nmse", "status"]
 KEY = ("method", "m", "seed")
 
 
-def _load(name: str):
-    spec = importlib.util.spec_from_file_location(f"bench_h_{name}", BENCH / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-def _rows(path: Path) -> list[dict]:
-    with path.open() as f:
-        return list(csv.DictReader(f))
+_load = load_benchmark
+_rows = csv_rows
 
 
 @pytest.mark.parametrize("key", [KEY, None])
