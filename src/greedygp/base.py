@@ -14,6 +14,7 @@ import math
 import os
 import sys
 import warnings
+from collections.abc import Callable
 from numbers import Integral
 from typing import TYPE_CHECKING, Any, ClassVar
 
@@ -450,21 +451,26 @@ class GPPredictorMixin:
         """Fitted when it holds its predictors (scikit-learn's ``check_is_fitted(model)``).
 
         Without it, scikit-learn counts any attribute ending in ``_``: after a ``fit``
-        that raised (:meth:`_discard_fit`), ``x_mean_`` and ``n_features_in_`` made
+        that raised (:meth:`_fit_or_unfitted`), ``x_mean_`` and ``n_features_in_`` made
         ``check_is_fitted(model)`` accept a model that cannot predict.
         """
         return hasattr(self, "predictors_")
 
-    def _discard_fit(self) -> None:
-        """Leave the estimator unfitted after a ``fit`` that raised (call, then re-raise).
+    def _fit_or_unfitted(self, fit: Callable[[Any, Any], Any], X: Any, y: Any) -> Any:
+        """``fit(X, y)``; if it raises (an interrupt included), the estimator is left
+        unfitted before the exception goes on.
 
         ``fit`` overwrites the standardisation and starts new per-output lists before
         the outputs are fitted: an interrupted or failed fit would otherwise leave a
         model that ``check_is_fitted`` accepts and that predicts the outputs that
         finished only, or the old outputs with the new standardisation.
         """
-        if hasattr(self, "predictors_"):
-            del self.predictors_
+        try:
+            return fit(X, y)
+        except BaseException:
+            if hasattr(self, "predictors_"):
+                del self.predictors_
+            raise
 
     def _validate_fit_data(
         self, X: Any, y: Any, *, standardize: bool = True

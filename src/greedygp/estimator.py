@@ -421,14 +421,10 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         """
         self._resolve_renamed_params()
         self._check_param_combinations()
-        try:
-            if self.blas_threads is not None:
-                with threadpool_limits(limits=int(self.blas_threads), user_api="blas"):
-                    return self._fit(X, y)
-            return self._fit(X, y)
-        except BaseException:
-            self._discard_fit()  # unfitted, not half fitted (an interrupt included)
-            raise
+        if self.blas_threads is not None:
+            with threadpool_limits(limits=int(self.blas_threads), user_api="blas"):
+                return self._fit_or_unfitted(self._fit, X, y)
+        return self._fit_or_unfitted(self._fit, X, y)
 
     def _fit(self, X: Any, y: Any) -> SparseGPRegressor:
         if "dask" in sys.modules:
@@ -1174,11 +1170,7 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self
         """
         self._resolve_renamed_params()
-        try:
-            return self._fit(X, y)
-        except BaseException:
-            self._discard_fit()  # unfitted, not half fitted (an interrupt included)
-            raise
+        return self._fit_or_unfitted(self._fit, X, y)
 
     def _fit(self, X: Any, y: Any) -> FITCRegressor:
         # validation and standardization shared with the DTC estimator
@@ -1534,11 +1526,7 @@ class ExactGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self
         """
         self._resolve_renamed_params()
-        try:
-            return self._fit(X, y)
-        except BaseException:
-            self._discard_fit()  # unfitted, not half fitted (an interrupt included)
-            raise
+        return self._fit_or_unfitted(self._fit, X, y)
 
     def _fit(self, X: Any, y: Any) -> ExactGPRegressor:
         Xs, Ys = self._validate_fit_data(X, y, standardize=bool(self.standardize))
