@@ -322,6 +322,25 @@ def test_corrupted_digest_is_detected(tmp_path):
         FileEvaluationLog(path, fingerprint())
 
 
+@pytest.mark.parametrize("where", ["header", "record 0", "record 1"])
+@pytest.mark.parametrize("byte", [0, 4, 7])
+def test_corrupted_length_field_is_detected_not_truncated(tmp_path, where, byte):
+    # a length reaching past the file's end looked like a record cut short by a kill:
+    # the log was truncated there (the header's: emptied), or the read ran out of memory
+    path = tmp_path / "a.log"
+    write_log(path)
+    data = bytearray(path.read_bytes())
+    header_size = 20 + int.from_bytes(data[8:16], "little")
+    record_size = (len(data) - header_size) // 3
+    offset = {"header": 8, "record 0": header_size + 8,
+              "record 1": header_size + record_size + 8}[where]
+    data[offset + byte] ^= 0xFF
+    path.write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match="(length|checksum) .*corrupted: remove"):
+        FileEvaluationLog(path, fingerprint())
+    assert path.read_bytes() == bytes(data)
+
+
 def test_log_for_another_fit_is_refused(tmp_path):
     path = tmp_path / "a.log"
     write_log(path)

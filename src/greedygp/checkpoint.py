@@ -39,8 +39,9 @@ The directory holds:
 
 Crash safety: a record cut short by a kill (fewer bytes than its header
 announces, or a tail of zero bytes) is dropped when the log is opened, and the
-file is truncated to the last whole record; a record whose checksum fails, or
-whose index is out of sequence, is corruption and raises a
+file is truncated to the last whole record; a record whose checksum fails, whose
+index is out of sequence, or whose length (or the header's) reaches past a later
+record's marker, is corruption and raises a
 :class:`CheckpointError` (never misread). A log is locked (``flock``) while a fit
 has it open: a second fit on the same directory at the same time gets a
 :class:`CheckpointBusyError` instead of writing into it. A record whose digest differs from
@@ -382,9 +383,16 @@ class FileEvaluationLog:
         magic, length, crc = _HEADER.unpack(head)
         if magic != _HEADER_MAGIC:
             raise CheckpointError(f"{self.path} is not a greedygp evaluation log")
-        text = f.read(length)
-        if len(text) < length:
+        size = f.seek(0, os.SEEK_END)
+        if _HEADER.size + length > size:
+            # a header cut short by a kill has no records after it; a length field that
+            # reaches past records is corrupted (rewriting the header would lose them)
+            f.seek(_HEADER.size)
+            if self._record_marker_in_rest():
+                raise self._corrupt("the header's length field is wrong")
             return None
+        f.seek(_HEADER.size)
+        text = f.read(length)
         if zlib.crc32(text) != crc:
             raise self._corrupt("the header's checksum fails")
         if text != expected:
@@ -413,6 +421,12 @@ class FileEvaluationLog:
                         raise self._corrupt(f"no record marker at byte {offset}")
                     cut_short = True
                 elif offset + _RECORD.size + length > size:
+                    # the last record, cut short by a kill; records after it mean that
+                    # its length field is corrupted (truncating would lose them)
+                    if self._record_marker_in_rest():
+                        raise self._corrupt(
+                            f"the length of record {len(records)} (byte {offset}) is wrong"
+                        )
                     cut_short = True
             if cut_short:
                 self.dropped += 1
@@ -429,6 +443,16 @@ class FileEvaluationLog:
             records.append((offset, digest))
             offset += _RECORD.size + length
         return records
+
+    def _record_marker_in_rest(self) -> bool:
+        """Whether the file holds a record marker from its current position on."""
+        f = self._file
+        tail = b""
+        while block := f.read(1 << 20):
+            if _RECORD_MAGIC in tail + block:
+                return True
+            tail = block[-(len(_RECORD_MAGIC) - 1) :]
+        return False
 
     def _zeros_from(self, offset: int) -> bool:
         """Whether the file holds only zero bytes from ``offset`` on (an unwritten tail)."""
