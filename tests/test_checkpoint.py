@@ -377,6 +377,16 @@ def test_estimator_refuses_other_data_and_parameters(tmp_path):
     SparseGPRegressor(**kwargs, n_jobs=2, verbose=False, blas_threads=1).fit(X, y)
 
 
+@pytest.mark.parametrize("content", ["", "{bad", "[]", "1", "null"])
+def test_an_unreadable_fit_json_is_refused(tmp_path, content):
+    X, y = problem(n=60)
+    kwargs = dict(n_active=5, n_em_iter=1, random_state=0, checkpoint=tmp_path)
+    SparseGPRegressor(**kwargs).fit(X, y)
+    (tmp_path / "fit.json").write_text(content)  # valid JSON but no object: AttributeError
+    with pytest.raises(CheckpointError, match="fit.json: unreadable .*remove it"):
+        SparseGPRegressor(**kwargs).fit(X, y)
+
+
 def test_a_log_written_by_other_code_is_refused(tmp_path, monkeypatch):
     # the version string stays the same between commits; the sources' digest does not
     import greedygp.checkpoint as checkpoint_module

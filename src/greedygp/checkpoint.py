@@ -195,6 +195,11 @@ class FitCheckpoint:
                 raise CheckpointError(
                     f"{path}: unreadable ({exc}); remove it to start afresh"
                 ) from exc
+            if not isinstance(stored, dict):
+                raise CheckpointError(
+                    f"{path}: unreadable (a JSON {type(stored).__name__}, not an object); "
+                    "remove it to start afresh"
+                )
         if stored is not None:
             seed = stored.get("seed")
             rest = {k: v for k, v in stored.items() if k != "seed"}
