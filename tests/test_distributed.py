@@ -13,6 +13,7 @@ da = pytest.importorskip("dask.array")
 import dask  # noqa: E402
 from distributed import Client, LocalCluster  # noqa: E402
 
+from greedygp.checkpoint import CheckpointError  # noqa: E402
 from greedygp.criteria import Selector  # noqa: E402
 from greedygp.distributed import (  # noqa: E402
     ShardLostError,
@@ -195,6 +196,57 @@ def test_interrupted_fit_resumes_from_last_em_step(thread_client, tmp_path):
             checkpoint=path,
             **{**kwargs, "n_em_iter": 4},
         )
+
+
+def test_an_unreadable_checkpoint_is_refused_by_name(thread_client, tmp_path):
+    X, y, _ = _data()
+    kwargs = dict(n_active=M, batch_size=4, n_em_iter=1, m_step_iter=1, selector=Selector("me"))
+    path = tmp_path / "fit.npz"
+    fit_dtc_distributed(thread_client, X, y, HYP, checkpoint=path, **kwargs)
+    good = path.read_bytes()
+    np.save(tmp_path / "array.npy", np.zeros(3))
+    middle = len(good) // 2
+    for content in (b"", good[:middle], b"hello world", (tmp_path / "array.npy").read_bytes(),
+                    good[:middle] + bytes([good[middle] ^ 0xFF]) + good[middle + 1 :]):
+        path.write_bytes(content)  # EOFError, BadZipFile, a pickle ValueError, ...
+        with pytest.raises(CheckpointError, match="fit.npz' is unreadable .*remove it"):
+            fit_dtc_distributed(thread_client, X, y, HYP, checkpoint=path, **kwargs)
+    np.savez(path, n=len(X))
+    with pytest.raises(CheckpointError, match="not one of fit_dtc_distributed .*theta"):
+        fit_dtc_distributed(thread_client, X, y, HYP, checkpoint=path, **kwargs)
+    # the estimators' checkpoint is a directory: IsADirectoryError from np.load
+    with pytest.raises(CheckpointError, match="is a directory; .*pass a file path"):
+        fit_dtc_distributed(thread_client, X, y, HYP, checkpoint=tmp_path, **kwargs)
+
+
+def test_concurrent_checkpoint_writes_stay_whole(tmp_path):
+    # both writers used the same PATH.tmp.npz: one's rename found it gone, or the file
+    # renamed into place was the other's half-written one
+    import threading
+
+    from greedygp.distributed import _load_checkpoint, _save_checkpoint
+
+    path = tmp_path / "fit.npz"
+    state = {key: np.arange(2000.0) for key in (
+        "theta", "active", "done_m_steps", "nll_trace", "n_m_step_accepted", "rng_state",
+        "in_growth")}
+    errors = []
+
+    def write() -> None:
+        try:
+            for _ in range(40):
+                _save_checkpoint(path, **state)
+        except Exception as error:  # noqa: BLE001 (reported below)
+            errors.append(error)
+
+    threads = [threading.Thread(target=write) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert errors == []
+    assert np.array_equal(_load_checkpoint(path)["theta"], state["theta"])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["fit.npz"]
 
 
 @pytest.mark.slow

@@ -36,11 +36,13 @@ after every completed M-step, and a new call with the same path resumes from the
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import os
 import sys
 import time
+import zipfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -69,6 +71,7 @@ from ._linalg import (
     working_dtype,
 )
 from ._optimize import LOG_2PI
+from .checkpoint import CheckpointError
 from .criteria import (
     CRITERIA,
     Selector,
@@ -81,6 +84,7 @@ from .criteria import (
 from .dtc import RankOneContraction, _float32_or_float64
 from .em import REBUILD_BLOCK, Progress, minimize_nll
 from .kernels import Hyperparameters
+from .model_file import write_atomically
 from .predictor import OutputPredictor
 
 __all__ = [
@@ -998,20 +1002,56 @@ def start_shards(
     return shards, int(sum(st[1] for st in stats)), float(sum(st[2] for st in stats))
 
 
+#: what a checkpoint of :func:`fit_dtc_distributed` holds besides its settings
+_CHECKPOINT_STATE = (
+    "theta", "active", "done_m_steps", "nll_trace", "n_m_step_accepted", "rng_state", "in_growth"
+)
+
+
 def _save_checkpoint(path: str | os.PathLike, **state: Any) -> None:
-    """Write the small EM state atomically (``.npz``: hyperparameters, active set, trace)."""
-    path = os.fspath(path)
-    tmp = path + ".tmp.npz"
-    np.savez(tmp, **state)
-    os.replace(tmp, path)
+    """Write the small EM state atomically (``.npz``: hyperparameters, active set, trace).
+
+    The file is complete or untouched, also after a power loss and with two writers
+    (:func:`greedygp.model_file.write_atomically`).
+    """
+    buffer = io.BytesIO()
+    np.savez(buffer, **state)
+    write_atomically(path, buffer.getvalue())
 
 
 def _load_checkpoint(path: str | os.PathLike) -> dict | None:
+    """The state :func:`_save_checkpoint` wrote at ``path``; None if there is no file.
+
+    Raises
+    ------
+    CheckpointError
+        If ``path`` is a directory, or the file is not a readable checkpoint of
+        :func:`fit_dtc_distributed` (the message names it and what to do).
+    """
     path = os.fspath(path)
+    if os.path.isdir(path):
+        raise CheckpointError(
+            f"checkpoint {path!r} is a directory; fit_dtc_distributed keeps its checkpoint "
+            "in one .npz file (a directory is the estimators' checkpoint=): pass a file path"
+        )
     if not os.path.exists(path):
         return None
-    with np.load(path) as data:
-        return {key: data[key] for key in data.files}
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            saved = {key: data[key] for key in data.files}
+    except (OSError, EOFError, ValueError, TypeError, AttributeError, zipfile.BadZipFile) as exc:
+        # TypeError, AttributeError: a plain .npy file (an array, not an archive)
+        raise CheckpointError(
+            f"checkpoint {path!r} is unreadable ({type(exc).__name__}: {exc}); remove it to "
+            "start the fit afresh"
+        ) from exc
+    missing = [key for key in _CHECKPOINT_STATE if key not in saved]
+    if missing:
+        raise CheckpointError(
+            f"checkpoint {path!r} is not one of fit_dtc_distributed (it has no "
+            f"{', '.join(missing)}); remove it or use another path"
+        )
+    return saved
 
 
 def fit_dtc_distributed(
@@ -1060,7 +1100,8 @@ def fit_dtc_distributed(
         with ``checkpoint_blocks``, during growth; if it exists, the fit resumes
         from it (same data and settings assumed: ``n``, ``n_active``,
         ``n_em_iter``, ``schedule``, the criterion and the batch size are checked)
-        by rebuilding the saved active set.
+        by rebuilding the saved active set. A directory, or a file that is not a
+        readable checkpoint, raises :class:`greedygp.checkpoint.CheckpointError`.
     checkpoint_blocks : int or None
         Also write the checkpoint every this many inserted blocks.
     block_timer : callable or None
