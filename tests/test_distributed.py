@@ -219,6 +219,38 @@ def test_an_unreadable_checkpoint_is_refused_by_name(thread_client, tmp_path):
         fit_dtc_distributed(thread_client, X, y, HYP, checkpoint=tmp_path, **kwargs)
 
 
+def test_a_client_closed_mid_fit_gives_a_clear_error_and_resumes(tmp_path):
+    # the actor handle raised distributed's RuntimeError("Worker holding Actor was
+    # lost") on the method lookup, before any future: not ShardLostError
+    X, y, X_test = _data()
+    kwargs = dict(n_active=M, batch_size=4, n_em_iter=3, m_step_iter=2, selector=Selector("me"))
+    path = tmp_path / "fit.npz"
+    cluster, client = _cluster(1, processes=False)
+    try:
+        full = fit_dtc_distributed(client, X, y, HYP, **kwargs)
+
+        def close_after_second_m_step(progress):
+            if progress.stage == "m_step" and progress.em_iteration == 2:
+                client.close()
+
+        with pytest.raises(ShardLostError, match="same checkpoint= path to resume"):
+            fit_dtc_distributed(
+                client, X, y, HYP, checkpoint=path, callback=close_after_second_m_step, **kwargs
+            )
+    finally:
+        client.close()
+        cluster.close()
+    cluster, client = _cluster(1, processes=False)
+    try:
+        resumed = fit_dtc_distributed(client, X, y, HYP, checkpoint=path, **kwargs)
+    finally:
+        client.close()
+        cluster.close()
+    assert resumed.resumed_from == 2
+    np.testing.assert_allclose(resumed.nll_trace, full.nll_trace, rtol=1e-10)
+    _assert_same_model(full.state, resumed.state, X_test, tol=1e-8)
+
+
 def test_concurrent_checkpoint_writes_stay_whole(tmp_path):
     # both writers used the same PATH.tmp.npz: one's rename found it gone, or the file
     # renamed into place was the other's half-written one

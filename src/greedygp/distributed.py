@@ -427,19 +427,31 @@ class ShardActor:
         return sums.row, sums.EZ, sums.col_z2, sums.value_sum, alpha_sq
 
 
+def _lost(what: str, error: Exception) -> ShardLostError:
+    return ShardLostError(
+        f"a Dask worker holding a row shard failed during {what} "
+        f"({type(error).__name__}: {error}); its rows are gone, so the fit stops here "
+        "rather than return a model built from partial state. Restart the cluster and "
+        "call again with the same checkpoint= path to resume from the last completed "
+        "EM step."
+    )
+
+
 def _result(future: Any, what: str) -> Any:
     try:
         return future.result()
     except (ValueError, np.linalg.LinAlgError):
         raise
     except Exception as error:  # a lost worker surfaces as comm / cancelled errors
-        raise ShardLostError(
-            f"a Dask worker holding a row shard failed during {what} "
-            f"({type(error).__name__}: {error}); its rows are gone, so the fit stops here "
-            "rather than return a model built from partial state. Restart the cluster and "
-            "call again with the same checkpoint= path to resume from the last completed "
-            "EM step."
-        ) from error
+        raise _lost(what, error) from error
+
+
+def _call(shard: Any, method: str, *args: Any) -> Any:
+    """``shard.method(*args)``'s future; an actor whose worker is gone raises on the call."""
+    try:
+        return getattr(shard, method)(*args)
+    except Exception as error:  # RuntimeError("Worker holding Actor was lost ...")
+        raise _lost(method, error) from error
 
 
 class ClusterDTCState:
@@ -483,7 +495,7 @@ class ClusterDTCState:
     # --------------------------------------------------------------- helpers
     def _all(self, method: str, *args: Any) -> list:
         """Call ``method(*args)`` on every shard concurrently; results in shard order."""
-        futures = [getattr(shard, method)(*args) for shard in self.shards]
+        futures = [_call(shard, method, *args) for shard in self.shards]
         self.bytes_moved += sum(_nbytes(a) for a in args) * len(self.shards)
         out = [_result(f, method) for f in futures]
         self.bytes_moved += sum(_nbytes(o) for o in out)
@@ -492,7 +504,7 @@ class ClusterDTCState:
     def _each(self, method: str, per_shard: Sequence[tuple]) -> list:
         """Call ``method(*per_shard[s])`` on shard ``s``, concurrently; results in shard order."""
         futures = [
-            getattr(shard, method)(*args)
+            _call(shard, method, *args)
             for shard, args in zip(self.shards, per_shard, strict=True)
         ]
         self.bytes_moved += sum(_nbytes(a) for args in per_shard for a in args)
@@ -995,7 +1007,7 @@ def start_shards(
         for (offset, Xp, yp), w in zip(parts, workers, strict=False)
     ]
     shards = [_result(f, "shard start-up") for f in futures]
-    stats = [_result(s.stats(), "shard start-up") for s in shards]
+    stats = [_result(_call(s, "stats"), "shard start-up") for s in shards]
     offsets = [st[0] for st in stats]
     if offsets != sorted(offsets):
         raise RuntimeError("row shards are out of order")
