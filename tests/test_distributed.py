@@ -569,3 +569,29 @@ def test_estimator_on_worker_processes(process_client):
         da.from_array(X, chunks=(100, D)), da.from_array(y, chunks=100)
     )
     _assert_same_estimator(ref, model, X_test)
+
+
+def test_a_resume_with_other_data_or_settings_is_refused(thread_client, tmp_path):
+    # only n, n_active, n_em_iter, batch size, schedule and criterion were checked: a
+    # resume with float32, another m_step_iter or the same-size data reversed went on
+    # silently and mixed two fits (hyperparameters 2.6e-5, 9.8e-2 and 2.4 apart)
+    X, y, _ = _data()
+    kwargs = dict(n_active=M, batch_size=4, n_em_iter=2, m_step_iter=2)
+    path = tmp_path / "fit.npz"
+    fit_dtc_distributed(thread_client, X, y, HYP, selector=Selector("me"), checkpoint=path,
+                        **kwargs)
+    for change, match in (
+        ({"dtype": "float32"}, "dtype"),
+        ({"m_step_iter": 5}, "m_step_iter"),
+        ({"X": X[::-1], "y": y[::-1]}, "other data"),
+        ({"hyperparameters": HYP.with_vector(HYP.to_vector() + 0.1)}, "theta0"),
+    ):
+        call = {"X": X, "y": y, "hyperparameters": HYP, **kwargs, **change}
+        with pytest.raises(ValueError, match=match):
+            fit_dtc_distributed(thread_client, call.pop("X"), call.pop("y"),
+                                call.pop("hyperparameters"), selector=Selector("me"),
+                                checkpoint=path, **call)
+    # the same call still resumes (the completed fit: nothing left to compute)
+    again = fit_dtc_distributed(thread_client, X, y, HYP, selector=Selector("me"),
+                                checkpoint=path, **kwargs)
+    assert again.resumed_from == 2

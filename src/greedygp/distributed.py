@@ -1020,6 +1020,11 @@ _CHECKPOINT_STATE = (
 )
 
 
+def _computed(array: Any) -> np.ndarray:
+    """``array`` as NumPy: a dask array is computed, anything else converted."""
+    return np.asarray(array.compute() if hasattr(array, "compute") else array)
+
+
 def _save_checkpoint(path: str | os.PathLike, **state: Any) -> None:
     """Write the small EM state atomically (``.npz``: hyperparameters, active set, trace).
 
@@ -1110,8 +1115,10 @@ def fit_dtc_distributed(
         ``.npz`` file for the small state (hyperparameters, active set, NLL trace,
         the selector's random state), written after each completed M-step and,
         with ``checkpoint_blocks``, during growth; if it exists, the fit resumes
-        from it (same data and settings assumed: ``n``, ``n_active``,
-        ``n_em_iter``, ``schedule``, the criterion and the batch size are checked)
+        from it (same data and settings: ``n``, ``n_active``, ``n_em_iter``,
+        ``schedule``, the criterion and the batch size are checked, and, in files
+        written since this check, ``dtype``, ``m_step_iter``, the kernel, the starting
+        hyperparameters and the first, middle and last rows of ``X`` and ``y``)
         by rebuilding the saved active set. A directory, or a file that is not a
         readable checkpoint, raises :class:`greedygp.checkpoint.CheckpointError`.
     checkpoint_blocks : int or None
@@ -1173,6 +1180,22 @@ def fit_dtc_distributed(
         "criterion": selector.criterion,
     }
 
+    # checked too, but only where the file has them (files before these were saved
+    # resume as before): the dtype, the M-step's iterations, the kernel, the starting
+    # hyperparameters and three rows of the data (first, middle, last), which catch
+    # other data of the same size without a pass over it
+    probe = np.unique([0, n // 2, n - 1])
+    settings_since_v2 = {
+        "dtype": work.name,
+        "m_step_iter": int(m_step_iter),
+        "kernel": hyperparameters.kernel_name,
+        "theta0": hyperparameters.to_vector(),
+        "data_probe": np.concatenate(
+            [np.asarray(_computed(X[probe]), dtype=np.float64).ravel(),
+             np.asarray(_computed(y[probe]), dtype=np.float64).ravel()]
+        ),
+    }
+
     saved = _load_checkpoint(checkpoint) if checkpoint is not None else None
     if saved is not None and checkpoint is not None:
         for key, value in settings.items():
@@ -1181,6 +1204,14 @@ def fit_dtc_distributed(
                 raise ValueError(
                     f"checkpoint {os.fspath(checkpoint)!r} was written for {key} = "
                     f"{found!r}, this fit has {value!r}"
+                )
+        for key, value in settings_since_v2.items():
+            if key in saved and not np.array_equal(saved[key], np.asarray(value)):
+                what = ("other data (rows 0, n/2 and n-1 differ)" if key == "data_probe"
+                        else f"{key} = {saved[key]!r}, this fit has {value!r}")
+                raise ValueError(
+                    f"checkpoint {os.fspath(checkpoint)!r} was written for {what}; "
+                    "resume with the same data and settings, or use another path"
                 )
         hyp = hyperparameters.with_vector(saved["theta"])
         done_m_steps = int(saved["done_m_steps"])
@@ -1210,6 +1241,7 @@ def fit_dtc_distributed(
                 rng_state=json.dumps(selector.rng.bit_generator.state),
                 in_growth=in_growth,
                 **settings,
+                **settings_since_v2,
             )
 
     def grow(goal: int) -> None:
