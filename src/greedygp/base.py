@@ -8,13 +8,14 @@ so a model loaded from its file predicts exactly as the one that wrote it.
 
 from __future__ import annotations
 
+import contextlib
 import datetime
 import inspect
 import math
 import os
 import sys
 import warnings
-from collections.abc import Callable
+from collections.abc import Iterator
 from numbers import Integral
 from typing import TYPE_CHECKING, Any, ClassVar
 
@@ -451,14 +452,16 @@ class GPPredictorMixin:
         """Fitted when it holds its predictors (scikit-learn's ``check_is_fitted(model)``).
 
         Without it, scikit-learn counts any attribute ending in ``_``: after a ``fit``
-        that raised (:meth:`_fit_or_unfitted`), ``x_mean_`` and ``n_features_in_`` made
+        that raised (:meth:`_unfitted_on_error`), ``x_mean_`` and ``n_features_in_`` made
         ``check_is_fitted(model)`` accept a model that cannot predict.
         """
         return hasattr(self, "predictors_")
 
-    def _fit_or_unfitted(self, fit: Callable[[Any, Any], Any], X: Any, y: Any) -> Any:
-        """``fit(X, y)``; if it raises (an interrupt included), the estimator is left
-        unfitted before the exception goes on.
+    @contextlib.contextmanager
+    def _unfitted_on_error(self) -> Iterator[None]:
+        """Around ``fit``'s work: if it raises (an interrupt included), the estimator is
+        left unfitted before the exception goes on (a context manager, not a wrapper
+        call, so the warnings' ``stacklevel`` still points at the caller of ``fit``).
 
         ``fit`` overwrites the standardisation and starts new per-output lists before
         the outputs are fitted: an interrupted or failed fit would otherwise leave a
@@ -466,7 +469,7 @@ class GPPredictorMixin:
         finished only, or the old outputs with the new standardisation.
         """
         try:
-            return fit(X, y)
+            yield
         except BaseException:
             if hasattr(self, "predictors_"):
                 del self.predictors_

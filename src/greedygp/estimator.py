@@ -421,10 +421,11 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         """
         self._resolve_renamed_params()
         self._check_param_combinations()
-        if self.blas_threads is not None:
-            with threadpool_limits(limits=int(self.blas_threads), user_api="blas"):
-                return self._fit_or_unfitted(self._fit, X, y)
-        return self._fit_or_unfitted(self._fit, X, y)
+        with self._unfitted_on_error():
+            if self.blas_threads is not None:
+                with threadpool_limits(limits=int(self.blas_threads), user_api="blas"):
+                    return self._fit(X, y)
+            return self._fit(X, y)
 
     def _fit(self, X: Any, y: Any) -> SparseGPRegressor:
         if "dask" in sys.modules:
@@ -1170,7 +1171,8 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self
         """
         self._resolve_renamed_params()
-        return self._fit_or_unfitted(self._fit, X, y)
+        with self._unfitted_on_error():
+            return self._fit(X, y)
 
     def _fit(self, X: Any, y: Any) -> FITCRegressor:
         # validation and standardization shared with the DTC estimator
@@ -1526,7 +1528,8 @@ class ExactGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self
         """
         self._resolve_renamed_params()
-        return self._fit_or_unfitted(self._fit, X, y)
+        with self._unfitted_on_error():
+            return self._fit(X, y)
 
     def _fit(self, X: Any, y: Any) -> ExactGPRegressor:
         Xs, Ys = self._validate_fit_data(X, y, standardize=bool(self.standardize))
