@@ -128,9 +128,10 @@ class TrackingResult:
         return 100.0 * a / np.maximum(a + b, 1e-300)
 
 
-def _steps_per_cycle(rate_hz: float) -> int:
-    """Physics steps per control cycle; the rate must divide the 1 kHz physics rate."""
-    ratio = 1.0 / (rate_hz * SIM_DT)
+def steps_per_cycle(rate_hz: float) -> int:
+    """Physics steps per control cycle; the rate must divide the 1 kHz physics rate
+    (``ValueError`` otherwise, also for a rate that is not a positive number)."""
+    ratio = 1.0 / (rate_hz * SIM_DT) if np.isfinite(rate_hz) and rate_hz > 0 else 0.0
     n_hold = int(round(ratio))
     if n_hold < 1 or abs(ratio - n_hold) > 1e-9:
         raise ValueError(f"rate_hz={rate_hz} must divide the 1 kHz physics rate")
@@ -218,7 +219,7 @@ def run_tracking(
     kd = np.asarray(kd, dtype=np.float64)
     if kp.shape != (7,) or kd.shape != (7,):
         raise ValueError("kp and kd must have shape (7,)")
-    n_hold = _steps_per_cycle(rate_hz)
+    n_hold = steps_per_cycle(rate_hz)
     m = arm.model
     d = mujoco.MjData(m)
     n_settle = int(round(settle_s / SIM_DT / n_hold)) * n_hold

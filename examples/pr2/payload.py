@@ -64,7 +64,7 @@ import mujoco
 import numpy as np
 
 from .arm import SIM_DT, Pr2Arm, build_arm
-from .control import LOW_KD, LOW_KP
+from .control import LOW_KD, LOW_KP, steps_per_cycle
 from .sensing import SensingModel
 from .trajectories import SHAPES, JointTrajectory, make_trajectory
 
@@ -338,9 +338,7 @@ def run_adaptive(
     """
     sensing = sensing or SensingModel()
     rng = np.random.default_rng(seed)
-    n_hold = int(round(1.0 / (rate_hz * SIM_DT)))
-    if n_hold < 1 or abs(1.0 / (rate_hz * SIM_DT) - n_hold) > 1e-9:
-        raise ValueError(f"rate_hz={rate_hz} must divide the 1 kHz physics rate")
+    n_hold = steps_per_cycle(rate_hz)
     period = n_hold * SIM_DT
     m, d = arm.model, mujoco.MjData(arm.model)
     lim, cb, site = arm.effort_limit, arm.cb_coef, arm.tool_site
@@ -481,8 +479,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     if not (math.isfinite(a.payload_kg) and a.payload_kg >= 0):
         p.error("--payload-kg must be a finite number >= 0")
     for rate in a.rates:
-        steps = 1.0 / (rate * SIM_DT) if math.isfinite(rate) and rate > 0 else 0.0
-        if round(steps) < 1 or abs(steps - round(steps)) > 1e-9:  # as run_adaptive
+        try:
+            steps_per_cycle(rate)
+        except ValueError:
             p.error(f"--rates: {rate:g} Hz does not divide the 1 kHz physics rate")
     if a.out.exists() and not a.out.is_dir():
         p.error(f"--out {a.out} is a file, not a folder")

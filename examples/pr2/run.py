@@ -50,7 +50,7 @@ import numpy as np
 from greedygp._machine import machine_info as _machine_info
 from greedygp.datasets import nmse
 
-from .arm import ARM_JOINTS, JOINT_SHORT, SIM_DT, Pr2Arm, build_arm, nominal_arm
+from .arm import ARM_JOINTS, JOINT_SHORT, Pr2Arm, build_arm, nominal_arm
 from .collect import SIGNALS, Dataset, collect_cached
 from .control import (
     HIGH_FACTOR,
@@ -61,6 +61,7 @@ from .control import (
     Push,
     TrackingResult,
     run_tracking,
+    steps_per_cycle,
 )
 from .learn import GPFeedforward, RigidBodyPriorMean, fit_inverse_dynamics, nominal_predict
 from .sensing import SensingModel
@@ -163,8 +164,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         p.error(f"--fit-joints takes joint indices 0-{len(ARM_JOINTS) - 1} "
                 f"({', '.join(ARM_JOINTS)}), got {a.fit_joints}")
     for rate in a.rates:
-        steps = 1.0 / (rate * SIM_DT) if np.isfinite(rate) and rate > 0 else 0.0
-        if round(steps) < 1 or abs(steps - round(steps)) > 1e-9:  # as control.run_tracking
+        try:
+            steps_per_cycle(rate)
+        except ValueError:
             p.error(f"--rates: {rate:g} Hz does not divide the 1 kHz physics rate")
     if a.out.exists() and not a.out.is_dir():
         p.error(f"--out {a.out} is a file, not a folder")
