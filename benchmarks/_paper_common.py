@@ -223,12 +223,13 @@ def checkpointed_fit_and_score(est, ds: Dataset, dof: int, dedup: Dataset, direc
 
 
 def fit_and_record(w: ResultWriter, row: dict[str, Any], fit: Callable[[], dict[str, Any]],
-                   checkpoint: Path, label: str) -> dict[str, Any]:
+                   checkpoint: Path | None, label: str) -> dict[str, Any]:
     """Run one fit, append its row to ``w`` and print one line; returns the row.
 
     ``fit()`` returns the row's measured fields (:func:`checkpointed_fit_and_score`); a
     failure becomes the row's ``status`` (``"error: ..."``) and the run goes on. A
-    finished fit's ``checkpoint`` directory is removed once its row is written.
+    finished fit's ``checkpoint`` directory is removed once its row is written (``None``:
+    the fit keeps no checkpoint, as the peers' do not).
     """
     from tqdm import tqdm
 
@@ -237,7 +238,7 @@ def fit_and_record(w: ResultWriter, row: dict[str, Any], fit: Callable[[], dict[
     except Exception as exc:  # publish failures as rows, keep going
         row.update(status=f"error: {type(exc).__name__}: {exc}"[:200])
     w.add(row)
-    if row["status"] == "ok":
+    if row["status"] == "ok" and checkpoint is not None:
         remove_checkpoint(checkpoint)
     tqdm.write(f"{label}: " + (
         f"NMSE {row['nmse']:.4f} (dedup {row['nmse_dedup']:.4f}), {row['fit_time']:.1f} s"

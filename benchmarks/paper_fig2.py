@@ -29,9 +29,10 @@ replayed evaluations; ``fig2.json`` adds ``resumed``, ``session_fit_time``,
 
 Several processes can share one grid: started with the same command (the same
 ``--out``, and ``--resume``, which ``--paper`` implies: a process started without it
-empties the CSV the others append to), each claims a fit (an ``flock`` on ``<out>/claims/<fit>.lock``, released when
-the process ends, however it ends) and skips the fits another process holds or has
-finished, so one process per core works through the grid with no fit run twice::
+empties the CSV the others append to), each claims a fit (an ``flock`` on
+``<out>/claims/<fit>.lock``, released when the process ends, however it ends) and skips
+the fits another process holds or has finished, so one process per core works through
+the grid with no fit run twice::
 
     OPENBLAS_NUM_THREADS=1 python benchmarks/paper_fig2.py --paper &
     OPENBLAS_NUM_THREADS=1 python benchmarks/paper_fig2.py --paper; wait

@@ -18,7 +18,14 @@ land in the same CSV::
     /path/to/gpflow-venv/bin/python benchmarks/peers.py --peers gpflow-sgpr gpflow-fitc --resume
     python benchmarks/peers.py --tiny          # CI smoke run (whatever is installed)
 
-Writes ``<out>/peers.csv`` and ``<out>/peers.json``.
+Writes ``<out>/peers.csv`` (rows appended as they finish) and ``<out>/peers.json``
+(every session's machine, interpreter, code version and configuration; each row its
+``session`` and ``code_version``), with the paper scripts' resume rules
+(``benchmarks/_paper_common.py``): ``--resume`` skips the (data set, DoF, peer, m,
+steps, seed) fits that have an ``ok`` row, retries those that failed, ends a last CSV
+line cut short by a kill before it appends, and refuses to add to results written with
+other :data:`RESULT_SETTINGS`. The peers that did not import are listed in the
+session's ``not_installed``.
 """
 
 from __future__ import annotations
@@ -28,11 +35,19 @@ import os
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import numpy as np  # noqa: E402
-from _paper_common import ResultWriter, machine_info, print_machine  # noqa: E402
+from _paper_common import (  # noqa: E402
+    ResultWriter,
+    check_resumable,
+    code_version,
+    fit_and_record,
+    machine_info,
+    print_machine,
+)
 from tqdm import tqdm  # noqa: E402
 
 from greedygp.datasets import load_sarcos, nmse  # noqa: E402
@@ -40,6 +55,12 @@ from greedygp.datasets import load_sarcos, nmse  # noqa: E402
 FIELDS = ["dataset", "dof", "peer", "m", "steps", "seed", "fit_time", "predict_time", "nmse",
           "nmse_dedup", "version", "status"]
 ALL_PEERS = ["sklearn-subset", "gpytorch-sgpr", "gpflow-sgpr", "gpflow-fitc"]
+#: the fields that name one fit (a row's ``m`` is ``--subset`` for sklearn-subset)
+KEY = ("dataset", "dof", "peer", "m", "steps", "seed")
+#: settings that change the numbers; a resumed run must use the same ones. All of a
+#: run's peers draw from one generator (the pseudo-inputs Z, ``--m`` of them, first,
+#: then sklearn's subset), so sklearn-subset's rows depend on ``--m`` too
+RESULT_SETTINGS = ("m", "steps", "subset", "seed", "n_train")
 
 
 def _init(d: int) -> tuple[np.ndarray, float, float]:
@@ -157,20 +178,30 @@ def main(argv=None) -> Path:
     a = parse_args(argv)
     info = machine_info()
     info["config"] = vars(a)
+    info["code_version"] = code_version()
     info["python_executable"] = sys.executable
-    print_machine(info)
     out = Path(a.out)
-    w = ResultWriter(out, "peers", info, FIELDS, resume=a.resume)
+    check_resumable(out, "peers", a, RESULT_SETTINGS)
     available = {}
+    info["not_installed"] = {}
     for peer in a.peers:
         try:
             __import__(_IMPORTS[peer])
             available[peer] = True
         except Exception as exc:  # ImportError, or a broken binary stack
             available[peer] = False
+            info["not_installed"][peer] = f"{type(exc).__name__}: {exc}"[:200]
             print(f"{peer}: not installed in {sys.executable} ({type(exc).__name__}: {exc})")
+    print_machine(info)
+    w = ResultWriter(out, "peers", info, FIELDS, resume=a.resume, key=KEY)
+
+    def size(peer: str) -> int:
+        return a.subset if peer == "sklearn-subset" else a.m
+
     todo = [(d, dof, peer) for d in a.datasets for dof in a.dofs for peer in a.peers
-            if available[peer] and not w.done(dataset=f"sarcos-{d}", dof=float(dof), peer=peer)]
+            if available[peer] and not w.done(dataset=f"sarcos-{d}", dof=dof, peer=peer,
+                                              m=size(peer), steps=a.steps, seed=a.seed,
+                                              status="ok")]
     cache: dict = {}
     for dname, dof, peer in (bar := tqdm(todo, desc="peers", unit="fit")):
         if dname not in cache:
@@ -180,17 +211,15 @@ def main(argv=None) -> Path:
             cache[dname] = (ds, ds.deduplicated())
         ds, dedup = cache[dname]
         bar.set_postfix_str(f"{dname} DoF {dof + 1} {peer}")
-        # same standardization and initial pseudo-inputs for every peer
-        xm, xs = ds.X_train.mean(0), ds.X_train.std(0)
-        y = ds.Y_train[:, dof]
-        ym, ys = y.mean(), y.std()
-        X = (ds.X_train - xm) / xs
-        rng = np.random.default_rng(a.seed)
-        Z = X[np.sort(rng.choice(X.shape[0], size=min(a.m, X.shape[0]), replace=False))]
-        m = a.subset if peer == "sklearn-subset" else a.m
-        row = {"dataset": ds.name, "dof": dof, "peer": peer, "m": m, "steps": a.steps,
-               "seed": a.seed}
-        try:
+
+        def fit(ds=ds, dedup=dedup, dof=dof, peer=peer) -> dict[str, Any]:
+            # same standardization and initial pseudo-inputs for every peer
+            xm, xs = ds.X_train.mean(0), ds.X_train.std(0)
+            y = ds.Y_train[:, dof]
+            ym, ys = y.mean(), y.std()
+            X = (ds.X_train - xm) / xs
+            rng = np.random.default_rng(a.seed)
+            Z = X[np.sort(rng.choice(X.shape[0], size=min(a.m, X.shape[0]), replace=False))]
             t0 = time.perf_counter()
             predict, version = PEERS[peer](X, (y - ym) / ys, Z, a.steps, a.subset, rng)
             fit_time = time.perf_counter() - t0
@@ -198,16 +227,14 @@ def main(argv=None) -> Path:
             pred = ym + ys * predict((ds.X_test - xm) / xs)
             predict_time = time.perf_counter() - t1
             pred_d = ym + ys * predict((dedup.X_test - xm) / xs)
-            row.update(fit_time=fit_time, predict_time=predict_time,
-                       nmse=float(nmse(ds.Y_test[:, dof], pred)),
-                       nmse_dedup=float(nmse(dedup.Y_test[:, dof], pred_d)),
-                       version=version, status="ok")
-        except Exception as exc:
-            row.update(status=f"error: {type(exc).__name__}: {exc}"[:200])
-        w.add(row)
-        tqdm.write(f"{ds.name} DoF {dof + 1} {peer:15s}: " + (
-            f"NMSE {row['nmse']:.4f} (dedup {row['nmse_dedup']:.4f}), {row['fit_time']:.1f} s"
-            if row["status"] == "ok" else row["status"]))
+            return {"fit_time": fit_time, "predict_time": predict_time,
+                    "nmse": float(nmse(ds.Y_test[:, dof], pred)),
+                    "nmse_dedup": float(nmse(dedup.Y_test[:, dof], pred_d)),
+                    "version": version}
+
+        fit_and_record(w, {"dataset": ds.name, "dof": dof, "peer": peer, "m": size(peer),
+                           "steps": a.steps, "seed": a.seed}, fit, None,
+                       f"{ds.name} DoF {dof + 1} {peer:15s}")
     w.flush_json()
     print(f"wrote {w.csv_path}, {w.json_path}")
     return out

@@ -163,3 +163,54 @@ def test_fig2_table_lists_only_failures_that_were_not_retried():
     assert "MemoryError" not in table
     assert "| fitc | 500 | failed | error: LinAlgError |" in table
     assert "| dtc-me | None | failed | no status |" in table
+
+
+def _toy_sarcos(kind: str, root=None) -> Dataset:
+    """Two outputs named as ``load_sarcos(kind)`` names its data set (no data files)."""
+    rng = np.random.default_rng(1)
+    X, Xt = rng.uniform(-3, 3, (120, 2)), rng.uniform(-3, 3, (40, 2))
+
+    def f(x):
+        return np.column_stack([np.sin(x[:, 0]) + 0.5 * x[:, 1], np.cos(x[:, 1])])
+
+    return Dataset(f"sarcos-{kind}", X, f(X) + 0.05 * rng.standard_normal((120, 2)), Xt, f(Xt))
+
+
+@pytest.mark.filterwarnings("ignore::sklearn.exceptions.ConvergenceWarning")
+def test_peers_resume_retries_failures_ends_a_cut_line_and_refuses_other_settings(
+        tmp_path, monkeypatch):
+    peers = _load("peers")
+    monkeypatch.setattr(peers, "load_sarcos", _toy_sarcos)
+    real_fit = peers.PEERS["sklearn-subset"]
+
+    def out_of_memory(*args):
+        raise MemoryError("toy")
+
+    monkeypatch.setitem(peers.PEERS, "sklearn-subset", out_of_memory)
+    monkeypatch.setitem(peers._IMPORTS, "gpflow-sgpr", "greedygp_no_such_module")
+    args = ["--peers", "sklearn-subset", "gpflow-sgpr", "--datasets", "real", "--m", "10",
+            "--steps", "3", "--subset", "40", "--n-train", "100", "--dofs", "0",
+            "--out", str(tmp_path)]
+    peers.main(args)
+    (failed,) = _rows(tmp_path / "peers.csv")
+    assert failed["status"] == "error: MemoryError: toy"
+    monkeypatch.setitem(peers.PEERS, "sklearn-subset", real_fit)
+    peers.main(args + ["--resume"])  # the failed fit is retried
+    rows = _rows(tmp_path / "peers.csv")
+    assert [r["status"] for r in rows] == ["error: MemoryError: toy", "ok"]
+    assert float(rows[1]["nmse"]) < 1
+    meta = json.loads((tmp_path / "peers.json").read_text())
+    assert len(meta["sessions"]) == 2 and meta["machine"]["code_version"]
+    assert "ModuleNotFoundError" in meta["machine"]["not_installed"]["gpflow-sgpr"]
+    (row,) = meta["rows"]  # one row per fit: the retry replaced the failure
+    assert row["status"] == "ok" and row["code_version"] == meta["machine"]["code_version"]
+    peers.main(args + ["--resume"])  # nothing left to do
+    assert len(_rows(tmp_path / "peers.csv")) == 2
+    with (tmp_path / "peers.csv").open("a") as f:
+        f.write("sarcos-real,1,sklearn-subset,40,3,0,0.0")  # a row cut by a kill
+    peers.main(args + ["--resume", "--dofs", "0", "1"])  # not a result setting
+    rows = _rows(tmp_path / "peers.csv")
+    assert rows[2]["status"] is None  # the cut row, ended: no status
+    assert (rows[3]["dof"], rows[3]["status"]) == ("1", "ok")
+    with pytest.raises(SystemExit, match="another configuration"):
+        peers.main(args + ["--resume", "--steps", "5"])
