@@ -40,6 +40,7 @@ from greedygp.datasets import nmse
 
 from .pr2.arm import JOINT_SHORT, build_arm
 from .pr2.collect import Dataset, collect_cached
+from .pr2.options import check_out_folder
 from .pr2.sensing import SensingModel
 
 METHODS = ("me", "random", "sod")
@@ -85,8 +86,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         p.error("--n-em-iter must be non-negative")
     if a.n_active > a.n_train:
         p.error("--n-active must not exceed --n-train")
-    if a.out.exists() and not a.out.is_dir():
-        p.error(f"--out {a.out} is a file, not a folder")
+    check_out_folder(p, a.out)
     return a
 
 

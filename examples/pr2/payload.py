@@ -65,6 +65,7 @@ import numpy as np
 
 from .arm import SIM_DT, Pr2Arm, build_arm
 from .control import LOW_KD, LOW_KP, steps_per_cycle
+from .options import check_out_folder
 from .sensing import SensingModel
 from .trajectories import SHAPES, JointTrajectory, make_trajectory
 
@@ -483,8 +484,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
             steps_per_cycle(rate)
         except ValueError:
             p.error(f"--rates: {rate:g} Hz does not divide the 1 kHz physics rate")
-    if a.out.exists() and not a.out.is_dir():
-        p.error(f"--out {a.out} is a file, not a folder")
+    check_out_folder(p, a.out)
     if a.model is None and not a.tiny:
         p.error("--model is required unless --tiny")
     if not all(0.0 < f <= 1.0 for f in a.forgetting):

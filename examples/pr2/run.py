@@ -64,6 +64,7 @@ from .control import (
     steps_per_cycle,
 )
 from .learn import GPFeedforward, RigidBodyPriorMean, fit_inverse_dynamics, nominal_predict
+from .options import check_out_folder
 from .sensing import SensingModel
 from .trajectories import SHAPES, JointTrajectory, make_trajectory
 
@@ -168,8 +169,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
             steps_per_cycle(rate)
         except ValueError:
             p.error(f"--rates: {rate:g} Hz does not divide the 1 kHz physics rate")
-    if a.out.exists() and not a.out.is_dir():
-        p.error(f"--out {a.out} is a file, not a folder")
+    check_out_folder(p, a.out)
     a.period = 1.5 if tiny else 4.0
     a.laps = 1 if tiny else 2
     a.settle_s = 0.3 if tiny else 1.0
