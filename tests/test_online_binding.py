@@ -342,3 +342,99 @@ def test_pooled_model_equals_one_thread_bit_for_bit(readers, forgetting):
     one.close()
     with pytest.raises(ValueError, match="n_threads"):
         RealtimeOnlineModel.from_model(model, n_threads=0)
+
+
+# ------------------------------------------------ non-finite and negative variances
+def _factor_file(chol_active: float, k: int = 1, chol_m: float = 1e4,
+                 y_scale: float = 1.0) -> bytes:
+    """m = 1, d = 1, sf2 = 2, sn2 = 1e-2 per output: at x = 0, latent = sf2 - sf2^2 / L^2
+    + sn2 sf2^2 / (L chol_m)^2 (``chol_m = 1e4`` makes the last term ~1e-10). Output 0
+    has ``L = chol_active``, the others ``L = 2`` (latent ~ sf2 / 2)."""
+    from greedygp.kernels import Hyperparameters
+    from greedygp.model_file import ModelFileContents, OutputPredictor, encode_model
+
+    hyp = Hyperparameters(np.zeros(1), float(np.log(2.0)), float(np.log(1e-2)))
+    outputs = [
+        OutputPredictor(hyp, np.zeros((1, 1)), np.ones(1),
+                        np.array([[chol_active if j == 0 else 2.0]]), np.array([[chol_m]]),
+                        y_mean=0.0, y_scale=y_scale)
+        for j in range(k)
+    ]
+    return encode_model(ModelFileContents(np.zeros(1), np.ones(1), outputs, {"test": True}))
+
+
+@pytest.mark.parametrize("n_threads", [1, 2])
+def test_a_nan_variance_is_reported_never_clamped_to_zero(n_threads):
+    """A valid file (finite, positive factors) whose ||L^-1 k||^2 and ||R^-1 k||^2 both
+    overflow: latent = sf2 - inf + sn2 inf = NaN. ggrt_online_predict / step clamped it
+    with ``var > 0 ? var : 0`` to 0 ("certain") with GGRT_OK; now GGRT_E_NUMERIC with NaN
+    in place of that output's variance, as ggrt_predict does for the same file."""
+    data = _factor_file(1e-200, k=2, chol_m=1.0)
+    x = np.zeros(1)
+    online = RealtimeOnlineModel.from_bytes(data, n_threads=n_threads)
+    assert np.isfinite(online.predict(x)).all()  # the mean does not involve L alone
+    with pytest.raises(RealtimeError, match="NaN, never 0") as info:
+        online.predict(x, variance=True)
+    assert info.value.name == "GGRT_E_NUMERIC"
+    # the raw C call writes NaN for output 0 and a valid variance for output 1
+    mean, latent = np.empty(2), np.full(2, -1.0)
+    work = np.empty(online._work_len)
+    rc = online._lib.ggrt_online_predict(online._handle, x.ctypes.data, mean.ctypes.data,
+                                         latent.ctypes.data, work.ctypes.data, work.size)
+    assert rc == 12 and np.isnan(latent[0]) and 0.9 < latent[1] < 1.1
+    assert np.isfinite(mean).all()
+    # step: every output takes the row (the state changes), then the prediction is
+    # reported broken; the C predictor agrees on the same file
+    before = online.to_bytes()
+    with pytest.raises(RealtimeError, match="every output took the row") as info:
+        online.step(x + 1.0, [0.5, 0.5], x, variance=True)
+    assert info.value.name == "GGRT_E_NUMERIC"
+    after = online.to_bytes()
+    assert after != before
+    twin = RealtimeOnlineModel.from_bytes(before)
+    twin.update(x + 1.0, [0.5, 0.5])
+    assert twin.to_bytes() == after  # the same row, applied by update
+    online.step(x + 1.0, [0.5, 0.5], x)  # the mean alone is fine
+    online.close()
+    from greedygp.realtime import RealtimePredictor
+
+    with RealtimePredictor.from_bytes(data) as rt, pytest.raises(RealtimeError) as info:
+        rt.predict(x, variance=True)
+    assert info.value.name == "GGRT_E_NUMERIC"
+
+
+@pytest.mark.parametrize("readers", [1, 0])
+def test_round_off_below_zero_is_zero_but_a_real_negative_is_an_error(readers):
+    """The rule of ggrt_predict: a latent variance in [-1e-6 sf2, 0) is round-off and 0,
+    anything lower is GGRT_E_NUMERIC (it was clamped to 0 too)."""
+    sf2 = 2.0
+    for eps, ok in ((1e-9, True), (5e-7, True), (1e-4, False), (0.5, False)):
+        online = RealtimeOnlineModel.from_bytes(_factor_file(np.sqrt(sf2 * (1 - eps))),
+                                                readers=readers)
+        if ok:
+            assert online.predict(np.zeros(1), variance=True)[1][0] == 0.0, eps
+        else:
+            with pytest.raises(RealtimeError) as info:
+                online.predict(np.zeros(1), variance=True)
+            assert info.value.name == "GGRT_E_NUMERIC", eps
+            assert online.predict(np.zeros(1))[0] == pytest.approx(sf2)
+    # a positive variance is untouched: L^2 = 2 sf2 gives sf2 / 2
+    online = RealtimeOnlineModel.from_bytes(_factor_file(2.0))
+    assert online.predict(np.zeros(1), variance=True)[1][0] == pytest.approx(1.0, rel=1e-7)
+
+
+def test_a_target_whose_standardised_value_overflows_is_refused():
+    """y = 1e300 is finite, but (y - y_mean) / y_scale with y_scale = 1e-10 is inf: it went
+    into b and made every later mean inf or NaN. Now GGRT_E_INPUT, nothing changed."""
+    online = RealtimeOnlineModel.from_bytes(_factor_file(2.0, y_scale=1e-10))
+    state = online.to_bytes()
+    with pytest.raises(RealtimeError, match="overflows; the model is unchanged") as info:
+        online.update(np.ones(1), [1e300])
+    assert info.value.name == "GGRT_E_INPUT"
+    with pytest.raises(RealtimeError, match="standardised"):
+        online.step(np.ones(1), [1e300], np.zeros(1))
+    with pytest.raises(RealtimeError, match="row 1: .* this row was not applied; rows 0 to 0"):
+        online.update(np.ones((2, 1)), [[1e-10], [1e300]])
+    online.update(np.ones(1), [1e-10])
+    assert np.isfinite(online.predict(np.zeros(1))).all()
+    assert online.to_bytes() != state

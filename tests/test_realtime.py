@@ -884,3 +884,27 @@ def test_pooled_predictions_at_m_1000_equal_one_thread(tmp_path):
     with RealtimePredictor.load(path) as one, RealtimePredictor.load(path, n_threads=2) as two:
         for x in X:
             assert _bitwise_equal(two.predict(x, variance=True), one.predict(x, variance=True))
+
+
+def test_shared_model_whose_raw_variance_overflows_is_refused(tmp_path):
+    """A version-2 file with y_scale = 1e160 (finite; y_scale^2 = inf): the shared
+    predictor returned latent = inf * latent (inf, or NaN where latent is 0) with GGRT_OK.
+    Its loader now refuses it as ggrt_load_* does (GGRT_E_INVALID)."""
+    from greedygp import SparseGPRegressor
+    from greedygp.realtime import SharedRealtimePredictor
+
+    rng = np.random.default_rng(3)
+    X = rng.normal(size=(60, 2))
+    Y = np.column_stack([np.sin(X[:, 0]), np.cos(X[:, 1])])
+    SparseGPRegressor(n_active=8, n_em_iter=0, multi_output="shared",
+                      random_state=0).fit(X, Y).save(tmp_path / "shared.ggp")
+    good = (tmp_path / "shared.ggp").read_bytes()
+    data = bytearray(good)
+    struct.pack_into("<d", data, _offsets(read_model(tmp_path / "shared.ggp"), good)["y_scale"],
+                     1e160)
+    (tmp_path / "huge.ggp").write_bytes(_refresh(data))
+    with pytest.raises(RealtimeError, match="overflows") as info:
+        SharedRealtimePredictor(tmp_path / "huge.ggp")
+    assert info.value.name == "GGRT_E_INVALID"
+    with SharedRealtimePredictor(tmp_path / "shared.ggp") as rt:
+        assert np.isfinite(np.concatenate(rt.predict(X[0], variance=True))).all()

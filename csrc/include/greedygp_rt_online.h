@@ -90,7 +90,8 @@ GGRT_API size_t ggrt_online_workspace_size(const ggrt_online *model);
 /*
  * Add one row: raw input x [n_features], raw targets y [n_outputs]. Every output is
  * updated; the first error stops the loop (outputs before it are updated).
- * Returns GGRT_E_INPUT for a non-finite x or y (nothing changed).
+ * Returns GGRT_E_INPUT for a non-finite x or y, or a finite y whose standardised value
+ * (y - y_mean) / y_scale overflows (nothing changed).
  */
 GGRT_API int ggrt_online_update(ggrt_online *model, const double *x, const double *y);
 /* The same for output j alone, with y its raw target: lets k threads share the work. */
@@ -100,7 +101,11 @@ GGRT_API int ggrt_online_update_output(ggrt_online *model, size_t j, const doubl
  * The control-loop call: add the row (x, y) as ggrt_online_update() and predict at
  * x_predict [n_features] from the updated state (mean [n_outputs] required,
  * latent_var optional). No workspace needed. With forgetting < 1 the prediction is
- * from the latest refreshed state.
+ * from the latest refreshed state. GGRT_E_NUMERIC: every output took the row, but a
+ * prediction is broken (non-finite, or a latent variance below
+ * -GGRT_VARIANCE_RTOL * sf2; round-off above that is 0, as in ggrt_predict): NaN is
+ * written in place of each broken value, never a variance of 0. Any other error takes
+ * precedence over it.
  */
 GGRT_API int ggrt_online_step(ggrt_online *model, const double *x, const double *y,
                               const double *x_predict, double *mean, double *latent_var);
@@ -139,7 +144,9 @@ GGRT_API int ggrt_online_refresh(ggrt_online *model);
  * Predict from the latest published state, as ggrt_predict(): mean [n_outputs]
  * required, latent_var [n_outputs] optional; work: ggrt_online_workspace_size()
  * doubles owned by the calling thread (required, also for the mean). Safe alongside
- * updates and refreshes. O(m^2) per output.
+ * updates and refreshes. O(m^2) per output. GGRT_E_NUMERIC as in ggrt_predict(): every
+ * output is written, NaN in place of a non-finite mean or a latent variance that is NaN,
+ * infinite or below -GGRT_VARIANCE_RTOL * sf2 (never clamped to 0).
  */
 GGRT_API int ggrt_online_predict(const ggrt_online *model, const double *x, double *mean,
                                  double *latent_var, double *work, size_t work_len);

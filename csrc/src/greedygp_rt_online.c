@@ -401,17 +401,44 @@ static int standardise(const ggrt_online *model, const double *x, double *z) {
     return GGRT_OK;
 }
 
-/* latent variance sf2 - ||L^-1 k*||^2 + sn2 ||R^-1 k*||^2 in raw units, clipped at 0 */
-static double raw_latent(const online_output *o, double wsq, double usq) {
+/*
+ * Latent variance sf2 - ||L^-1 k*||^2 + sn2 ||R^-1 k*||^2 into *out in raw units, by the
+ * rule of ggrt_predict (greedygp_rt.h): round-off in [-GGRT_VARIANCE_RTOL sf2, 0) is 0;
+ * a NaN (e.g. inf - inf from a factor whose solves overflow), an infinity or anything
+ * lower is NaN and GGRT_E_NUMERIC, never 0 ("certain"). NaN fails every comparison.
+ */
+static int raw_latent(const online_output *o, double wsq, double usq, double *out) {
     const double var = o->sf2 - wsq + o->sn2 * usq;
-    return o->y_scale * o->y_scale * (var > 0.0 ? var : 0.0);
+    const double scaled = o->y_scale * o->y_scale * var;
+    if (var >= 0.0 && isfinite(scaled)) {
+        *out = scaled;
+        return GGRT_OK;
+    }
+    if (var < 0.0 && var >= -GGRT_VARIANCE_RTOL * o->sf2) {
+        *out = 0.0;
+        return GGRT_OK;
+    }
+    *out = NAN;
+    return GGRT_E_NUMERIC;
+}
+
+/* the raw mean y_mean + y_scale mu into *out; NaN and GGRT_E_NUMERIC if not finite */
+static int raw_mean(const online_output *o, double mu, double *out) {
+    const double mean = o->y_mean + o->y_scale * mu;
+    if (isfinite(mean)) {
+        *out = mean;
+        return GGRT_OK;
+    }
+    *out = NAN;
+    return GGRT_E_NUMERIC;
 }
 
 static int step_output(ggrt_online *model, size_t j, const double *x, double y,
                        const double *x_predict, double *mean, double *latent_var) {
     if (!model || !x || j >= model->k) return GGRT_E_ARGUMENT;
-    if (!isfinite(y)) return GGRT_E_INPUT;
     online_output *o = &model->out[j];
+    const double ys = (y - o->y_mean) / o->y_scale; /* standardised */
+    if (!isfinite(ys)) return GGRT_E_INPUT;
     const size_t m = o->m;
     double z[STACK_D], zp[STACK_D];
     int st = standardise(model, x, z);
@@ -432,10 +459,11 @@ static int step_output(ggrt_online *model, size_t j, const double *x, double y,
         if (u && latent_var) forward_solve(o->chol_act, m, w);
     }
     if (u && latent_var) wsq = sum_squares(w, m);
-    st = update_standardised(model, o, (y - o->y_mean) / o->y_scale, k, u, &mu, &usq);
+    st = update_standardised(model, o, ys, k, u, &mu, &usq);
     if (st == GGRT_OK && u) {
-        *mean = o->y_mean + o->y_scale * mu;
-        if (latent_var) *latent_var = raw_latent(o, wsq, usq);
+        /* the row is applied; GGRT_E_NUMERIC now concerns the prediction alone */
+        st = raw_mean(o, mu, mean);
+        if (latent_var && raw_latent(o, wsq, usq, latent_var) != GGRT_OK) st = GGRT_E_NUMERIC;
     }
     return st;
 }
@@ -450,10 +478,14 @@ int ggrt_online_step_output(ggrt_online *model, size_t j, const double *x, doubl
     return step_output(model, j, x, y, x_predict, mean, latent_var);
 }
 
+/* a row every output can take: x finite, each y[j] finite once standardised (a finite
+ * y that overflows (y - y_mean) / y_scale would put inf into b for good) */
 static int check_row(const ggrt_online *model, const double *x, const double *y) {
     if (!model || !x || !y) return GGRT_E_ARGUMENT;
-    for (size_t j = 0; j < model->k; j++)
-        if (!isfinite(y[j])) return GGRT_E_INPUT;
+    for (size_t j = 0; j < model->k; j++) {
+        const online_output *o = &model->out[j];
+        if (!isfinite((y[j] - o->y_mean) / o->y_scale)) return GGRT_E_INPUT;
+    }
     for (size_t c = 0; c < model->d; c++)
         if (!isfinite(x[c])) return GGRT_E_INPUT;
     return GGRT_OK;
@@ -472,9 +504,17 @@ int ggrt_online_step(ggrt_online *model, const double *x, const double *y,
     if (st == GGRT_OK && (!x_predict || !mean)) st = GGRT_E_ARGUMENT;
     for (size_t c = 0; st == GGRT_OK && c < model->d; c++)
         if (!isfinite(x_predict[c])) st = GGRT_E_INPUT;
-    for (size_t j = 0; st == GGRT_OK && j < model->k; j++)
+    /* GGRT_E_NUMERIC (a broken prediction of an output that took the row) does not stop
+     * the loop: every output takes the row, and the call reports it at the end */
+    int numeric = 0;
+    for (size_t j = 0; st == GGRT_OK && j < model->k; j++) {
         st = step_output(model, j, x, y[j], x_predict, mean + j, latent_var ? latent_var + j : NULL);
-    return st;
+        if (st == GGRT_E_NUMERIC) {
+            numeric = 1;
+            st = GGRT_OK;
+        }
+    }
+    return st == GGRT_OK && numeric ? GGRT_E_NUMERIC : st;
 }
 
 /* ------------------------------------------------------------- pooled calls */
@@ -482,7 +522,9 @@ typedef struct {
     ggrt_online *model;
     const double *x, *y, *x_predict;
     double *mean, *latent_var;
-    _Atomic uint64_t first_error; /* (j << 8) | status of the lowest output that failed */
+    /* (numeric << 62) | (j << 8) | status of the lowest output that failed, numeric = 1
+     * for GGRT_E_NUMERIC: any other failure (the row not taken) is reported first */
+    _Atomic uint64_t first_error;
 } online_job;
 
 static void online_task(void *p, size_t j, size_t thread) {
@@ -492,7 +534,8 @@ static void online_task(void *p, size_t j, size_t thread) {
                                job->x_predict ? job->mean + j : NULL,
                                job->latent_var ? job->latent_var + j : NULL);
     if (st != GGRT_OK) {
-        const uint64_t mine = ((uint64_t)j << 8) | (uint64_t)st;
+        const uint64_t mine = ((uint64_t)(st == GGRT_E_NUMERIC) << 62) | ((uint64_t)j << 8) |
+                              (uint64_t)st;
         uint64_t cur = atomic_load(&job->first_error);
         while (mine < cur && !atomic_compare_exchange_weak(&job->first_error, &cur, mine)) {
         }
@@ -595,10 +638,11 @@ int ggrt_online_predict(const ggrt_online *cmodel, const double *x, double *mean
         forward_solve(c->chol, m, u);
         const double mu = dot(u, c->b, m);
         unpin_copy(o, i);
-        mean[j] = o->y_mean + o->y_scale * mu;
-        if (latent_var) latent_var[j] = raw_latent(o, wsq, sum_squares(u, m));
+        if (raw_mean(o, mu, mean + j) != GGRT_OK) st = GGRT_E_NUMERIC;
+        if (latent_var && raw_latent(o, wsq, sum_squares(u, m), latent_var + j) != GGRT_OK)
+            st = GGRT_E_NUMERIC;
     }
-    return GGRT_OK;
+    return st;
 }
 
 /* -------------------------------------------------------------------- load */

@@ -206,6 +206,10 @@ int ggrt_shared_load_memory(const void *data, size_t size, unsigned flags,
         if (!(model->y_scale[j] > 0) || !(model->sf2[j] > 0) || !isfinite(model->sf2[j]) ||
             !(model->sn2[j] > 0) || !isfinite(model->sn2[j]))
             FAIL(GGRT_E_INVALID, "%s", "y_scale, sf2 and sn2 must be positive and finite");
+        /* as ggrt_load_*: the raw variances y_scale^2 (latent + sn2), latent in [0, sf2],
+         * must not overflow (they came back as inf, or NaN = inf * 0, with GGRT_OK) */
+        if (!isfinite(model->y_scale[j] * model->y_scale[j] * (model->sf2[j] + model->sn2[j])))
+            FAIL(GGRT_E_INVALID, "%s", "y_scale^2 (sf2 + sn2) overflows");
         for (uint64_t i = 0; i < m; i++)
             model->mean_w[j * m + i] = model->sf2[j] * get_double(alpha, (size_t)i);
     }

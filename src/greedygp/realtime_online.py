@@ -394,13 +394,22 @@ class RealtimeOnlineModel:
             busy = "every other output took the row, it did not"
         else:  # the one-thread call stops at the busy output
             busy = "the outputs before it took the row, it and the later ones did not"
-        if applied:
-            busy += f"; rows 0 to {applied - 1} of the block were applied"
+        before = f"; rows 0 to {applied - 1} of the block were applied" if applied else ""
+        busy += before
         messages = {
-            11: f"{what}: a non-finite value (NaN or inf) in the row; the model is unchanged",
+            11: f"{what}: a non-finite value (NaN or inf) in the row, or a target whose "
+            "standardised value (y - y_mean) / y_scale overflows; "
+            + ("this row was not applied" + before if applied else "the model is unchanged"),
             GGRT_E_BUSY: f"{what}: every spare copy of an output is held by a reader (more "
             f"concurrent readers than readers={self.readers}): {busy}",
         }
+        if rc == 12:  # GGRT_E_NUMERIC: a broken prediction, never a silent 0 variance
+            applied_row = "every output took the row, but " if what == "step" else ""
+            messages[12] = (
+                f"{what}: {applied_row}the prediction is non-finite or its latent variance "
+                "negative beyond round-off (NaN, never 0): the model's numbers are broken "
+                "for this input"
+            )
         message = messages.get(rc)
         if message is None:
             lib_message = self._lib.ggrt_strerror(rc) if rc < 20 else None
