@@ -310,11 +310,83 @@ def _with_crc(data):
     return bytes(data)
 
 
-def test_after_partial_fit_the_model_is_saved_as_version_1(tmp_path):
+def _file_version(path) -> int:
+    return int.from_bytes(path.read_bytes()[8:12], "little")
+
+
+def _assert_loads_as_in_memory(model, path, X):
+    import greedygp
+
+    loaded = greedygp.load(path)
+    mean, std = model.predict(X, return_std=True)
+    mean2, std2 = loaded.predict(X, return_std=True)
+    np.testing.assert_array_equal(mean2, mean)
+    np.testing.assert_array_equal(std2, std)
+    return loaded
+
+
+@pytest.mark.parametrize("forgetting", [1.0, 0.99])
+def test_after_partial_fit_the_model_is_still_saved_shared_version_2(tmp_path, forgetting):
+    # partial_fit with a fixed active set keeps one kernel and active set for every
+    # output, but save() wrote the independent layout (version 1) that the C shared
+    # predictor refuses, because its section was the fit's
+    X, Y, model = _fitted_shared(m=40)
+    model.set_params(forgetting=forgetting).partial_fit(X[:20] * 1.1, Y[:20])
+    path = tmp_path / "online.ggp"
+    model.save(path)
+    assert _file_version(path) == 2
+    Xs = X[:30] * 1.3 + 0.05
+    loaded = _assert_loads_as_in_memory(model, path, Xs)
+    loaded.save(tmp_path / "again.ggp")  # and the loaded model saves version 2 again
+    assert _file_version(tmp_path / "again.ggp") == 2
+    model.save(tmp_path / "mean.ggp", include_variance=False)
+    assert _file_version(tmp_path / "mean.ggp") == 2
+    # the section recomputed from the outputs is the fit's to rounding (G up to the
+    # eigenvectors' signs: compare the variance's quadratic forms G^T diag(nu_j) G)
+    from greedygp.multi_output import shared_section_arrays
+
+    _, _, fitted = _fitted_shared(m=40)
+    section, _ = fitted._shared_section
+    G, nu = shared_section_arrays(fitted.predictors_)
+    for j in range(nu.shape[1]):
+        form = G.T @ (nu[:, j, None] * G)
+        expected = section.transform.T @ (section.var_weights[:, j, None] * section.transform)
+        np.testing.assert_allclose(form, expected, rtol=0, atol=1e-9 * np.abs(expected).max())
+    realtime = pytest.importorskip("greedygp.realtime")
+    if not realtime.is_available():
+        pytest.skip("the C library is not built")
+    rt = realtime.SharedRealtimePredictor(path)
+    mean, std = model.predict(Xs, return_std=True)
+    for i, x in enumerate(Xs):
+        mu, latent, _ = rt.predict(x, variance=True)
+        np.testing.assert_allclose(mu, mean[i], rtol=1e-11, atol=1e-11)
+        np.testing.assert_allclose(latent, std[i] ** 2, rtol=1e-9, atol=1e-10)
+
+
+@pytest.mark.parametrize("online", ["growth", "m_step"])
+def test_outputs_that_no_longer_share_are_saved_as_version_1(tmp_path, online):
     X, Y, model = _fitted_shared()
-    model.partial_fit(X[:5], Y[:5])
-    model.save(tmp_path / "online.ggp")
-    assert (tmp_path / "online.ggp").read_bytes()[8:12] == (1).to_bytes(4, "little")
+    rng = np.random.default_rng(5)
+    X_new = rng.uniform(-4, 4, (60, X.shape[1]))
+    Y_new = rng.normal(size=(60, Y.shape[1])) * 3.0  # errors that make outputs grow
+    if online == "growth":
+        model.set_params(max_active=45).partial_fit(X_new, Y_new)
+        inputs = [p.active_inputs for p in model.predictors_]
+        assert any(not np.array_equal(a, inputs[0]) for a in inputs)
+    else:
+        model.set_params(buffer_size=100).partial_fit(X_new, Y_new)
+        model.online_m_step(max_iter=3)
+    path = tmp_path / "online.ggp"
+    model.save(path)
+    assert _file_version(path) == 1
+    _assert_loads_as_in_memory(model, path, X[:20] * 1.2)
+
+
+def test_a_shared_model_refitted_independent_is_saved_as_version_1(tmp_path):
+    X, Y, model = _fitted_shared()
+    model.set_params(multi_output="independent").fit(X, Y[:, 0])  # one output: trivially "shared"
+    model.save(tmp_path / "one.ggp")
+    assert _file_version(tmp_path / "one.ggp") == 1
 
 
 def test_c_shared_predictor_equals_python(tmp_path):

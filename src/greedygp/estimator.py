@@ -58,7 +58,12 @@ from .exact import exact_nll_and_grad
 from .fitc import _optimize_one, fitc_fit_state, fitc_nll_and_grad
 from .kernels import Hyperparameters
 from .model_file import ModelFileContents, SharedSection, write_model
-from .multi_output import SHARED_CRITERIA, SharedHyperparameters, fit_shared
+from .multi_output import (
+    SHARED_CRITERIA,
+    SharedHyperparameters,
+    fit_shared,
+    shared_section_arrays,
+)
 from .online import (
     ONLINE_LOCK,
     REFACTOR_BLOCK,
@@ -471,6 +476,9 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self._online_b: list[np.ndarray] = []  # b = L_M^-1 V y per output, for partial_fit
         self._online: list[OnlineDTC] | None = None
         self._online_buffer: RowBuffer | None = None
+        # multi_output="shared": the file's shared section and the predictors_ list it
+        # was computed for (save() recomputes it for another list)
+        self._shared_section: tuple[SharedSection, list] | None = None
         self._train_data = train_data
         self.n_iter_ = np.zeros(k, dtype=int)
         self.checkpoint_stats_: list[dict] = []
@@ -619,7 +627,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             self.fit_time_.append(seconds / k)
         shared = state.shared_predictor()
         # valid only while predictors_ is this list (partial_fit and load replace it)
-        self._shared_section: tuple[SharedSection, list] | None = (
+        self._shared_section = (
             SharedSection(shared.transform, shared.var_weights),
             self.predictors_,
         )
@@ -628,8 +636,14 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         """Write the fitted model to ``path`` (format: ``docs/model-format.md``).
 
         A ``multi_output="shared"`` model is written as a version-2 file with the
-        shared section (read by ``greedygp_rt_shared`` in C) as long as its
-        predictors are those of the fit; otherwise as version 1.
+        shared section (read by ``greedygp_rt_shared`` in C) as long as its outputs
+        still share one kernel and active set: after the fit, after loading such a
+        file, and after :meth:`partial_fit` with a fixed active set (with or without
+        ``forgetting``), the section then recomputed from the updated outputs
+        (:func:`greedygp.multi_output.shared_section_arrays`). Once online growth or
+        :meth:`online_m_step` has given the outputs their own active sets or length
+        scales it is written as version 1 (independent outputs); either file
+        predicts what the model in memory predicts.
 
         Parameters
         ----------
@@ -637,11 +651,12 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         include_variance : bool
             Store the factors needed by ``predict(return_std=True)``.
         """
-        section, owner = getattr(self, "_shared_section", None) or (None, None)
-        if section is None or owner is not getattr(self, "predictors_", None):
+        check_is_fitted(self, "predictors_")
+        outputs = self.predictors_  # one read: an online_m_step may swap it meanwhile
+        section = self._current_shared_section(outputs)
+        if section is None:
             super().save(path, include_variance=include_variance)
             return
-        outputs = self.predictors_
         if not include_variance:
             outputs = [o.mean_only() for o in outputs]
             section = SharedSection(None, None)
@@ -649,6 +664,25 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             path,
             ModelFileContents(self.x_mean_, self.x_scale_, outputs, self._metadata(), section),
         )
+
+    def _current_shared_section(self, outputs: list) -> SharedSection | None:
+        """The shared section of ``outputs`` (the current ``predictors_``), or None.
+
+        None for a model not fitted (or loaded) as ``multi_output="shared"``, and
+        for one whose outputs no longer share their kernel and active set.
+        """
+        cached = getattr(self, "_shared_section", None)
+        if cached is None:
+            return None
+        section, owner = cached
+        if owner is outputs:
+            return section
+        arrays = shared_section_arrays(outputs)
+        if arrays is None:
+            return None
+        section = SharedSection(*arrays)
+        self._shared_section = (section, outputs)
+        return section
 
     def partial_fit(self, X: Any, y: Any) -> SparseGPRegressor:
         """Add rows to the fitted posterior without the rows seen before (DESIGN §8).

@@ -106,6 +106,7 @@ __all__ = [
     "fit_shared",
     "negative_log_likelihood",
     "select_block",
+    "shared_section_arrays",
 ]
 
 #: criteria that the shared model can use (ME across outputs, and the label-free ones)
@@ -561,6 +562,74 @@ def shared_predictor_from(
         transform=np.ascontiguousarray(H.T),
         var_weights=sf2[None, :] ** 2 * lam[:, None] / t,
     )
+
+
+def shared_section_arrays(
+    outputs: list[OutputPredictor],
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """``G = U^T L^-1`` [m, m] and the variance weights [m, k] of per-output predictors
+    that still form one shared-kernel model; ``None`` where they do not.
+
+    The shared factorisation (model file version 2) is recovered from the outputs'
+    own factors: with ``sf2_j``, ``sn2_j`` output ``j``'s variances,
+    ``L = L_j / sqrt(sf2_j)`` and ``V V^T = (L_Mj L_Mj^T - sn2_j I) / sf2_j``. This is
+    what ``partial_fit`` needs: its updates change every output's ``L_Mj`` and keep
+    these two shared (the same rows, the same weights, the same active set), so the
+    model stays a shared one and is saved as such.
+
+    ``None`` (the outputs are written as independent ones, version 1) when an output
+    lacks the variance factors, when the outputs' active inputs, length scales or
+    kernels differ (online growth or ``online_m_step`` made them), or when ``L`` or
+    ``V V^T`` differ between outputs by more than ``sqrt(eps)`` of their largest entry
+    (more than rounding).
+
+    Parameters
+    ----------
+    outputs : list of OutputPredictor
+        The ``k`` outputs (standardised units).
+
+    Returns
+    -------
+    (transform, var_weights) : tuple of ndarray of shapes (m, m) and (m, k), or None
+    """
+    if not outputs or not all(o.has_variance for o in outputs):
+        return None
+    first = outputs[0]
+    for out in outputs[1:]:
+        if not (
+            out.hyperparameters.kernel_name == first.hyperparameters.kernel_name
+            and np.array_equal(out.active_inputs, first.active_inputs)
+            and np.array_equal(
+                out.hyperparameters.log_lengthscale, first.hyperparameters.log_lengthscale
+            )
+        ):
+            return None
+    m = first.n_active
+    if m == 0:
+        return None
+    factors, data_terms = [], []
+    for out in outputs:
+        assert out.chol_active is not None and out.chol_m is not None  # has_variance
+        hyp = out.hyperparameters
+        L_M = np.tril(out.chol_m)
+        S = L_M @ L_M.T
+        S[np.diag_indices_from(S)] -= hyp.noise_var
+        factors.append(np.tril(out.chol_active) / math.sqrt(hyp.signal_var))
+        data_terms.append(S / hyp.signal_var)
+    tol = tolerances(np.float64).variance
+    for stack in (np.stack(factors), np.stack(data_terms)):
+        scale = max(float(np.abs(stack[0]).max()), 1.0)
+        if float(np.abs(stack - stack[0]).max()) > tol * scale:
+            return None
+    S = np.mean(data_terms, axis=0)
+    shared = shared_predictor_from(
+        SharedHyperparameters.from_outputs([o.hyperparameters for o in outputs]),
+        first.active_inputs,
+        factors[0],
+        0.5 * (S + S.T),
+        np.zeros((m, len(outputs))),  # the means come from the outputs' own alpha
+    )
+    return shared.transform, shared.var_weights
 
 
 def select_block(
