@@ -364,3 +364,35 @@ def test_fitc_and_exact_pass_the_sklearn_estimator_checks(estimator, check):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
         check(estimator)
+
+
+def test_sample_y_takes_a_numpy_generator_and_keeps_scikit_learns_draws():
+    # check_random_state refused np.random.default_rng() with a ValueError; int,
+    # RandomState and None must keep drawing as scikit-learn's sample_y does
+    from greedygp._linalg import jittered_cholesky
+
+    X, y = raw_problem()
+    Xs = make_test_inputs(n=5)
+    model = dtc_model(X, y)
+    mean, cov = model.predict(Xs, return_cov=True)
+    factor, _ = jittered_cholesky(cov)
+
+    def expected(normal):
+        return mean[:, None] + factor @ normal((len(Xs), 4))
+
+    np.testing.assert_array_equal(
+        model.sample_y(Xs, 4, random_state=np.random.default_rng(3)),
+        expected(np.random.default_rng(3).standard_normal))
+    for state in (0, 7, np.random.RandomState(7)):
+        seed = state if isinstance(state, int) else 7
+        np.testing.assert_array_equal(model.sample_y(Xs, 4, random_state=state),
+                                      expected(np.random.RandomState(seed).standard_normal))
+    rng = np.random.default_rng(5)  # a Generator is advanced, as a RandomState is
+    first, second = model.sample_y(Xs, 4, random_state=rng), model.sample_y(Xs, 4, random_state=rng)
+    assert not np.array_equal(first, second)
+    assert model.sample_y(Xs, 2, random_state=None).shape == (len(Xs), 2)
+    Y = np.column_stack([y, 2.0 * y])
+    assert dtc_model(X, Y).sample_y(Xs, 3, random_state=np.random.default_rng(0)).shape == (
+        len(Xs), 2, 3)
+    with pytest.raises(ValueError, match="numpy.random.Generator, got 'seed'"):
+        model.sample_y(Xs, 2, random_state="seed")

@@ -52,6 +52,29 @@ PRIOR_MEAN_NAME_KEY = "prior_mean_name"
 NegativeLogLikelihood = Callable[[int, Hyperparameters], tuple[float, np.ndarray]]
 
 
+def random_state_for_draws(
+    random_state: Any,
+) -> np.random.RandomState | np.random.Generator:
+    """The generator ``sample_y`` draws from: a ``numpy.random.Generator`` as it is, else
+    scikit-learn's ``check_random_state(random_state)`` (int, RandomState or None), so
+    that the draws for those stay scikit-learn's.
+
+    Raises
+    ------
+    ValueError
+        For anything else, naming what is accepted.
+    """
+    if isinstance(random_state, np.random.Generator):
+        return random_state
+    try:
+        return check_random_state(random_state)
+    except ValueError:
+        raise ValueError(
+            "random_state must be None, an int, a numpy.random.RandomState or a "
+            f"numpy.random.Generator, got {random_state!r}"
+        ) from None
+
+
 def draw_samples(
     means: Sequence[np.ndarray],
     covariances: Sequence[np.ndarray],
@@ -70,8 +93,9 @@ def draw_samples(
     means : sequence of ndarray of shape (n_test,)
     covariances : sequence of ndarray of shape (n_test, n_test)
     n_samples : int
-    random_state : int, RandomState instance or None
-        As in scikit-learn (``check_random_state``).
+    random_state : int, RandomState instance, Generator or None
+        As in scikit-learn (``check_random_state``), or a ``numpy.random.Generator``,
+        which draws (and advances) itself.
     y_2d : bool
         The model was fitted on 2-D targets.
 
@@ -84,7 +108,7 @@ def draw_samples(
         raise ValueError(f"n_samples must be a positive integer, got {n_samples!r}")
     if n_samples < 1:
         raise ValueError(f"n_samples must be a positive integer, got {n_samples!r}")
-    rng = check_random_state(random_state)
+    rng = random_state_for_draws(random_state)
     draws = []
     for mean, cov in zip(means, covariances, strict=True):
         factor, _ = jittered_cholesky(cov)
@@ -107,7 +131,8 @@ def sample_y(
         The fitted estimator's ``predict``.
     X : array-like of shape (n_test, d)
     n_samples : int
-    random_state : int, RandomState instance or None
+    random_state : int, RandomState instance, Generator or None
+        As in :func:`draw_samples`.
     include_noise : bool
         Draw noisy observations instead of latent function values.
 

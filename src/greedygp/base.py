@@ -612,8 +612,10 @@ class GPPredictorMixin:
         X : array-like of shape (n_test, d)
         n_samples : int
             Draws per output.
-        random_state : int, RandomState instance or None, default=0
-            scikit-learn's default of 0 makes repeated calls return the same draws.
+        random_state : int, RandomState instance, Generator or None, default=0
+            scikit-learn's default of 0 makes repeated calls return the same draws;
+            an int, a ``RandomState`` or ``None`` draws as scikit-learn does, a
+            ``numpy.random.Generator`` draws from (and advances) that generator.
         include_noise : bool
             Draw noisy observations instead of latent function values.
 
