@@ -160,3 +160,35 @@ def test_matern_far_from_the_data_is_zero_not_nan(kernel_name, dtype):
     prior_mean, prior_std = model.predict(np.full((1, 2), 1e3), return_std=True)
     np.testing.assert_allclose(mean, prior_mean[0], rtol=1e-12)
     np.testing.assert_allclose(std, prior_std[0], rtol=1e-12)
+
+
+@pytest.mark.parametrize("kernel_name", ["se", "matern52", "matern32"])
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_a_point_far_out_is_itself_at_distance_zero_and_far_from_the_rest(kernel_name, dtype):
+    # ~1e154 length scales from the origin ||z||^2 overflows and the distance GEMM gives
+    # inf - inf = nan: SE gave nan for the pair of a point and itself (the covariance
+    # return_cov=True gives), and nan for far pairs past ~1e308 (predictions nan without
+    # an error); the Matern cap made the point's own kernel value 0 instead of sf2
+    from greedygp import ExactGPRegressor
+    from greedygp.kernels import kernel_class
+
+    big = float(np.finfo(dtype).max) / 2
+    far = np.array([[big, 0.0], [0.0, -big], [big / 1e10, big / 1e10]], dtype=dtype)
+    near = np.array([[0.0, 0.0], [1.0, -1.0]], dtype=dtype)
+    kernel = kernel_class(kernel_name)(np.zeros(2), math.log(2.0))
+    np.testing.assert_array_equal(kernel.evaluate(far, far), 2.0 * np.eye(3))
+    np.testing.assert_array_equal(kernel.evaluate(near, far), np.zeros((2, 3)))
+    if dtype is np.float32:
+        return
+    rng = np.random.default_rng(0)
+    X = rng.standard_normal((40, 2))
+    model = ExactGPRegressor(optimizer=None, kernel=kernel_name).fit(X, np.sin(X[:, 0]))
+    far = np.array([[1.7e308, 0.0], [0.0, -1.7e308], [1e200, 1e200]])
+    mean, std = model.predict(far, return_std=True)
+    _, cov = model.predict(far, return_cov=True)
+    prior_mean, prior_std = model.predict(np.full((1, 2), 1e3), return_std=True)
+    np.testing.assert_allclose(mean, prior_mean[0], rtol=1e-12)
+    np.testing.assert_allclose(std, prior_std[0], rtol=1e-12)
+    np.testing.assert_allclose(cov, prior_std[0] ** 2 * np.eye(3), rtol=1e-12, atol=0)
+    samples = model.sample_y(far, 3)
+    assert np.all(np.isfinite(samples))

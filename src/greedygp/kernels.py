@@ -250,7 +250,13 @@ def _repair_close_pairs(
     eps: float,
 ) -> None:
     """Overwrite ``u`` (n1, n2) with exact ``scale r^2 + shift`` for the close pairs of the
-    rows in ``repair`` (n1,) bool, in row blocks so the search reads cached entries."""
+    rows in ``repair`` (n1,) bool, in row blocks so the search reads cached entries.
+
+    The entries the GEMM left ``nan`` count as close: rows of norm ``inf`` (inputs of
+    about 1e154 length scales or more, where ``||z||^2`` overflows) always qualify, and
+    their exact differences are ``0`` for a point and itself and ``inf`` (a kernel of
+    0) for a far pair.
+    """
     d = Z1.shape[1]
     threshold = negligible + (d + 4.0) * eps * row_norm  # on r^2, worst-case error
     block = max(1, _REPAIR_BLOCK_ENTRIES // Z2.shape[0])
@@ -262,7 +268,9 @@ def _repair_close_pairs(
         d2 = u[rows]
         d2 -= shift
         d2 /= scale
-        near = d2 < threshold[rows, None]
+        # "not >=" rather than "<": a nan (the GEMM's inf - inf at inputs ~1e154 length
+        # scales from the origin, even for a point and itself) is repaired too
+        near = np.logical_not(d2 >= threshold[rows, None])
         # flat indices: np.nonzero on a 2-D mask is about twice as slow
         i, j = np.divmod(np.flatnonzero(near), Z2.shape[0])
         i = rows[i]
