@@ -53,7 +53,8 @@ def test_missing_file_says_where_to_get_it(tmp_path, monkeypatch):
         load_sarcos("wam", root=tmp_path)
 
 
-def _fake(rng, n, d=4, k=2):
+def _fake(rng, n, d=21, k=7):
+    """Inputs (n, d) and targets (n, k), by default in the IAS files' layout."""
     return rng.normal(size=(n, d)), rng.normal(size=(n, k))
 
 
@@ -71,7 +72,7 @@ def test_synthetic_mat_npz_csv(tmp_path):
     np.testing.assert_array_equal(load_npz(tmp_path / "s.npz").Y_test, Yt)
     np.savetxt(tmp_path / "tr.csv", np.hstack([X, Y]), delimiter=",", header="a,b,c,d,y1,y2")
     np.savetxt(tmp_path / "te.csv", np.hstack([Xt, Yt]), delimiter=",")
-    c = load_csv(tmp_path / "tr.csv", tmp_path / "te.csv", n_targets=2)
+    c = load_csv(tmp_path / "tr.csv", tmp_path / "te.csv", n_targets=7)
     np.testing.assert_allclose(c.X_train, X)
     np.testing.assert_allclose(c.Y_test, Yt)
     # GPML layout: 21 inputs then 7 torques in one matrix per file
@@ -144,7 +145,7 @@ def test_data_root_order_argument_then_env_then_checkout(tmp_path, monkeypatch):
         data_root()
     message = str(info.value)
     assert "root=" in message and DATA_ENV in message and "../shared/data/sarcos_lgp" in message
-    assert load_sarcos("real", root=_write_sarcos(tmp_path)).X_train.shape == (30, 4)
+    assert load_sarcos("real", root=_write_sarcos(tmp_path)).X_train.shape == (30, 21)
 
 
 def _write_sarcos(folder):
@@ -265,3 +266,127 @@ def test_barrett_synthetic_and_errors(tmp_path):
         load_barrett("wam", root=tmp_path)
     with pytest.raises(DatasetNotFoundError, match="Real_Barrett_data"):
         load_barrett("real", root=tmp_path / "nowhere")
+
+
+@pytest.mark.parametrize(
+    "loader, name, shapes",
+    [
+        (load_sarcos, "Sarcos_data.mat", ((20, 7), (20, 7))),  # a position column dropped
+        (load_sarcos, "Sarcos_data.mat", ((28, 7), (28, 7))),  # torques left in X as well
+        (load_barrett, "Real_Barrett_data.mat", ((21, 6), (21, 6))),
+    ],
+)
+def test_ias_loaders_refuse_another_column_layout(tmp_path, loader, name, shapes):
+    """A file with other than 21 input and 7 torque columns was loaded silently (and
+    a model fitted on 20 or 28 columns, or on 6 of the 7 joints, labelled as SARCOS)."""
+    rng = np.random.default_rng(5)
+    (d, k), (d_test, k_test) = shapes
+    X, Y = _fake(rng, 30, d, k)
+    Xt, Yt = _fake(rng, 10, d_test, k_test)
+    savemat(tmp_path / name, {"X_train": X, "Y_train": Y, "X_test": Xt, "Y_test": Yt,
+                              "X_hyper": X[:6], "Y_hyper": Y[:6]})
+    with pytest.raises(ValueError, match=rf"{name}: X_train has {d} columns and Y_train {k}; "
+                       "the IAS files have 21 .* and 7 "):
+        loader("real", root=tmp_path)
+
+
+def test_gpml_loader_needs_a_positive_number_of_inputs(tmp_path):
+    rng = np.random.default_rng(6)
+    savemat(tmp_path / "sarcos_inv.mat", {"sarcos_inv": rng.normal(size=(20, 28))})
+    savemat(tmp_path / "sarcos_inv_test.mat", {"sarcos_inv_test": rng.normal(size=(5, 28))})
+    # n_inputs=-7 gave the first 21 columns as inputs: the right split of this file only
+    # by accident, and n_inputs=0 said that X_train 'has no rows'
+    for bad in (-7, 0, 2.5, True):
+        with pytest.raises(ValueError, match="n_inputs must be a positive integer"):
+            load_gpml_sarcos(tmp_path, n_inputs=bad)
+    assert load_gpml_sarcos(tmp_path, n_inputs=27).Y_train.shape == (20, 1)
+
+
+def test_a_split_array_without_columns_is_named_as_such(tmp_path):
+    rng = np.random.default_rng(7)
+    X, Y = _fake(rng, 10)
+    np.savez(tmp_path / "s.npz", X_train=X, Y_train=Y[:, :0], X_test=X, Y_test=Y[:, :0])
+    with pytest.raises(ValueError, match=r"Y_train has no columns \(shape \(10, 0\)\)"):
+        load_npz(tmp_path / "s.npz")  # it said 'has no rows'
+
+
+def test_subsample_train_of_more_rows_than_there_are_warns(tmp_path):
+    rng = np.random.default_rng(8)
+    X, Y = _fake(rng, 30)
+    savemat(tmp_path / "Sarcos_data.mat", {"X_train": X, "Y_train": Y, "X_test": X[:5],
+                                           "Y_test": Y[:5]})
+    ds = load_sarcos("real", root=tmp_path)
+    # it returned the 30 rows silently: a run asked for 100 and reported as such had 30
+    with pytest.warns(UserWarning, match=r"subsample_train\(100\): sarcos-real has only 30 "
+                      "training rows; all of them are used"):
+        assert ds.subsample_train(100) is ds
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert ds.subsample_train(30) is ds  # exactly all rows: no warning
+        sub = ds.subsample_train(12, seed=1)
+    assert sub.X_train.shape == (12, 21) and sub.Y_train.shape == (12, 7)
+    rows = [int(np.flatnonzero((X == r).all(1))[0]) for r in sub.X_train]
+    assert rows == sorted(rows) and len(set(rows)) == 12
+    np.testing.assert_array_equal(sub.Y_train, Y[rows])
+    assert sub.X_train.dtype == np.float64 and sub.X_test is ds.X_test
+
+
+def test_read_table_reads_npy_files(tmp_path):
+    A = np.arange(12, dtype=np.int32).reshape(4, 3)
+    np.save(tmp_path / "a.npy", A)
+    np.save(tmp_path / "v.npy", A[:, 0])
+    table, names = read_table(tmp_path / "a.npy")
+    # an .npy was read as text: 'cannot read as text (utf-8 codec can't decode byte 0x93)'
+    np.testing.assert_array_equal(table, A)
+    assert table.dtype == np.float64 and names is None
+    assert read_table(tmp_path / "v.npy")[0].shape == (4, 1)
+    with pytest.raises(ValueError, match=r"a.npy: an NPY file holds one array \(key 'X'"):
+        read_table(tmp_path / "a.npy", "X")
+    np.save(tmp_path / "cube.npy", np.zeros((2, 2, 2)))
+    with pytest.raises(ValueError, match=r"cube.npy: the array has shape \(2, 2, 2\)"):
+        read_table(tmp_path / "cube.npy")
+    np.save(tmp_path / "words.npy", np.array(["a", "b"]))
+    with pytest.raises(ValueError, match="words.npy: the array is not real numbers"):
+        read_table(tmp_path / "words.npy")
+    (tmp_path / "cut.npy").write_bytes((tmp_path / "a.npy").read_bytes()[:100])
+    with pytest.raises(ValueError, match="cut.npy: cannot read NPY file"):
+        read_table(tmp_path / "cut.npy")
+    np.savez(tmp_path / "zipped.npz", A=A)
+    (tmp_path / "zipped.npy").write_bytes((tmp_path / "zipped.npz").read_bytes())
+    with pytest.raises(ValueError, match="zipped.npy: is an NPZ archive, not an NPY file"):
+        read_table(tmp_path / "zipped.npy")
+
+
+@pytest.mark.parametrize(
+    "content, message",
+    [
+        # numpy said "could not convert string '4;5;6' to float64 at row 0, column 1":
+        # row 0 after the first line (taken for a header), columns from 1
+        ("1;2;3\n4;5;6\n", r"line 2, column 0 \(counting lines from 1, columns from 0\): "
+         "'4;5;6' is not a number; the columns seem to be separated by ';', but they are "
+         "read as separated by ','"),
+        ("a,b,c\n1,2,3\n4 5 6\n", "line 3, column 0 .*separated by spaces"),
+        ("a,b,c\n1,2,3\n4,,6\n", r"line 3, column 1 \(counting lines .*\): an empty cell"),
+        # numpy: "the number of columns changed from 3 to 2 at row 2; use `usecols` ..."
+        ("# log\na,b,c\n1,2,3\n\n4,5\n", r"line 5 \(counting from 1\) has 2 columns, but line "
+         "3, the first data line, has 3"),
+    ],
+)
+def test_text_table_errors_name_the_line_of_the_file(tmp_path, content, message):
+    (tmp_path / "t.csv").write_text(content)
+    with pytest.raises(ValueError, match=f"t.csv: not a numeric CSV table \\({message}") as info:
+        read_table(tmp_path / "t.csv")
+    assert "usecols" not in str(info.value)
+
+
+def test_a_binary_file_is_not_read_as_text(tmp_path):
+    (tmp_path / "data.bin").write_bytes(b"\x93NUMPY\x01\x00" + bytes(range(256)))
+    with pytest.raises(ValueError, match=r"data.bin: not a text table \(byte 0x93 at offset 0 "
+                       r"is not UTF-8\); tables are read from UTF-8 text \(.csv, .txt\), .npy"):
+        read_table(tmp_path / "data.bin")
+    # the same far down a file (read by np.loadtxt, not by the header sniffing)
+    (tmp_path / "late.csv").write_bytes(b"1,2\n" * 3 + b"3,\xff\n")
+    with pytest.raises(ValueError, match=r"late.csv: not a text table \(byte 0xff"):
+        read_table(tmp_path / "late.csv")

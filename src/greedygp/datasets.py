@@ -13,7 +13,7 @@
 * :func:`load_gpml_sarcos` — the GPML-book layout (``sarcos_inv.mat`` /
   ``sarcos_inv_test.mat``: one matrix each, 21 input columns then 7 torques).
 * :func:`load_csv`, :func:`load_npz` — generic tables; :func:`read_table` — one
-  numeric table from CSV, NPZ or MAT (the reader behind them and the CLI).
+  numeric table from CSV, NPY, NPZ or MAT (the reader behind them and the CLI).
 * :func:`deduplicate_test` — removes test rows whose inputs also occur in the
   training set (about half of real SARCOS's test rows, 90% of SL SARCOS's).
 * :func:`nmse` — the normalised mean squared error every benchmark reports.
@@ -106,10 +106,32 @@ class Dataset:
         return replace(self, name=self.name + "-dedup", X_test=X_test, Y_test=Y_test)
 
     def subsample_train(self, n: int, seed: int = 0) -> Dataset:
-        """A random ``n``-row training subset (test set unchanged), for quick runs."""
+        """A random ``n``-row training subset (test set unchanged), for quick runs.
+
+        Parameters
+        ----------
+        n : int
+            Rows to keep, at least 1. With ``n`` at least the training rows there
+            are, the data set itself is returned (a ``UserWarning`` says so when
+            ``n`` is more).
+        seed : int
+
+        Returns
+        -------
+        Dataset
+            ``X_train`` (n, d) and ``Y_train`` (n, k): the chosen rows in their
+            original order.
+        """
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
             raise ValueError(f"subsample_train: n must be a positive integer, got {n!r}")
         if n >= self.X_train.shape[0]:
+            if n > self.X_train.shape[0]:
+                warnings.warn(
+                    f"subsample_train({n}): {self.name} has only {self.X_train.shape[0]} "
+                    "training rows; all of them are used",
+                    UserWarning,
+                    stacklevel=2,
+                )
             return self
         idx = np.sort(np.random.default_rng(seed).choice(self.X_train.shape[0], n, replace=False))
         return replace(self, X_train=self.X_train[idx], Y_train=self.Y_train[idx])
@@ -211,8 +233,10 @@ def _check_split(name: str, X: np.ndarray, Y: np.ndarray, Xt: np.ndarray, Yt: np
         array = np.asarray(array)
         if array.dtype.kind not in "biuf":
             raise ValueError(f"{name}: {what} is not real numbers (dtype {array.dtype})")
-        if array.ndim == 0 or array.shape[0] == 0 or array.size == 0:
+        if array.ndim == 0 or array.shape[0] == 0:
             raise ValueError(f"{name}: {what} has no rows (shape {array.shape})")
+        if array.size == 0:
+            raise ValueError(f"{name}: {what} has no columns (shape {array.shape})")
         arrays.append(array.astype(np.float64))
     X, Y, Xt, Yt = arrays
     Y = Y.reshape(Y.shape[0], -1)
@@ -230,6 +254,20 @@ def _check_split(name: str, X: np.ndarray, Y: np.ndarray, Xt: np.ndarray, Yt: np
         if not np.all(np.isfinite(arr)):
             raise ValueError(f"{name}: {what} contains NaN or infinite values")
     return X, Y, Xt, Yt
+
+
+#: the IAS files' layout (DESIGN §6): 7 positions, 7 velocities, 7 accelerations -> 7 torques
+_IAS_INPUTS, _IAS_OUTPUTS = 21, 7
+
+
+def _check_ias_layout(path: Path, X: np.ndarray, Y: np.ndarray) -> None:
+    """A ``ValueError`` unless ``X`` has the IAS files' 21 columns and ``Y`` their 7."""
+    if X.shape[1] != _IAS_INPUTS or Y.shape[1] != _IAS_OUTPUTS:
+        raise ValueError(
+            f"{path}: X_train has {X.shape[1]} columns and Y_train {Y.shape[1]}; the IAS files "
+            f"have {_IAS_INPUTS} (7 joint positions, 7 velocities, 7 accelerations) and "
+            f"{_IAS_OUTPUTS} (joint torques). For another layout use load_npz or load_csv"
+        )
 
 
 def load_sarcos(kind: str = "real", root: str | os.PathLike | None = None) -> Dataset:
@@ -252,6 +290,10 @@ def load_sarcos(kind: str = "real", root: str | os.PathLike | None = None) -> Da
     ------
     DatasetNotFoundError
         If the file is missing (the message says where to get it).
+    ValueError
+        If the file is damaged, a variable is missing, the shapes disagree, a value
+        is NaN or infinite, or the columns are not the IAS layout (21 inputs, 7
+        torques).
     """
     if kind not in _SARCOS_FILES:
         raise ValueError(f"kind must be one of {sorted(_SARCOS_FILES)}, got {kind!r}")
@@ -261,6 +303,7 @@ def load_sarcos(kind: str = "real", root: str | os.PathLike | None = None) -> Da
     if missing:
         raise ValueError(f"{path}: missing variables {missing}")
     X, Y, Xt, Yt = _check_split(str(path), d["X_train"], d["Y_train"], d["X_test"], d["Y_test"])
+    _check_ias_layout(path, X, Y)
     return Dataset(f"sarcos-{kind}", X, Y, Xt, Yt, str(path))
 
 
@@ -289,7 +332,9 @@ def load_barrett(kind: str = "real", root: str | os.PathLike | None = None) -> D
     DatasetNotFoundError
         If the file is missing (the message says where to get it).
     ValueError
-        If a variable is missing or the shapes disagree.
+        If the file is damaged, a variable is missing, the shapes disagree, a value
+        is NaN or infinite, or the columns are not the IAS layout (21 inputs, 7
+        torques).
     """
     if kind not in _BARRETT_FILES:
         raise ValueError(f"kind must be one of {sorted(_BARRETT_FILES)}, got {kind!r}")
@@ -300,6 +345,7 @@ def load_barrett(kind: str = "real", root: str | os.PathLike | None = None) -> D
     if missing:
         raise ValueError(f"{path}: missing variables {missing}")
     X, Y, Xt, Yt = _check_split(str(path), d["X_train"], d["Y_train"], d["X_test"], d["Y_test"])
+    _check_ias_layout(path, X, Y)
     Xh, Yh, _, _ = _check_split(f"{path} (hyper)", d["X_hyper"], d["Y_hyper"], Xt, Yt)
     if Xh.shape[1] != X.shape[1]:
         raise ValueError(f"{path}: X_hyper has {Xh.shape[1]} columns, X_train {X.shape[1]}")
@@ -316,8 +362,22 @@ def load_gpml_sarcos(root: str | os.PathLike | None = None, n_inputs: int = 21) 
     ----------
     root : path or None
     n_inputs : int
-        Number of leading input columns.
+        Number of leading input columns (at least 1; the rest are targets).
+
+    Raises
+    ------
+    DatasetNotFoundError
+        If a file is missing.
+    ValueError
+        If ``n_inputs`` is not a positive integer, or a file is not one matrix with
+        more than ``n_inputs`` columns.
     """
+    if isinstance(n_inputs, bool) or not isinstance(n_inputs, (int, np.integer)) or (
+        n_inputs < 1
+    ):
+        # a negative one cut the columns from the end (-7: 21 inputs and 7 targets of a
+        # 28-column file, but the other way round for any other width)
+        raise ValueError(f"load_gpml_sarcos: n_inputs must be a positive integer, got {n_inputs!r}")
     base = data_root(root)
     out = []
     for stem in ("sarcos_inv", "sarcos_inv_test"):
@@ -383,16 +443,40 @@ def _array_table(path: Path, key: str | None) -> np.ndarray:
         key = tables[0]
     if key not in arrays:
         raise ValueError(f"{path}: no array {key!r}; it holds {sorted(arrays)}")
-    table = np.asarray(arrays[key])
+    return _as_table(path, f"array {key!r}", arrays[key])
+
+
+def _as_table(path: Path, what: str, array: np.ndarray) -> np.ndarray:
+    """A 1-D or 2-D array of real numbers as a float64 (n, k) table, else a ``ValueError``.
+
+    Parameters
+    ----------
+    path : Path
+        The file, for messages.
+    what : str
+        The array within it, for messages (``"array 'X'"``, ``"the array"``).
+    array : ndarray of shape (n,) or (n, k)
+    """
+    table = np.asarray(array)
     if not np.issubdtype(table.dtype, np.number) or np.iscomplexobj(table):
-        raise ValueError(f"{path}: array {key!r} is not real numbers (dtype {table.dtype})")
+        raise ValueError(f"{path}: {what} is not real numbers (dtype {table.dtype})")
     if table.ndim not in (1, 2):
-        raise ValueError(
-            f"{path}: array {key!r} has shape {table.shape}; a table must be 1-D or 2-D"
-        )
+        raise ValueError(f"{path}: {what} has shape {table.shape}; a table must be 1-D or 2-D")
     if table.shape[0] == 0 or table.size == 0:
-        raise ValueError(f"{path}: array {key!r} has no data rows")
+        raise ValueError(f"{path}: {what} has no data rows")
     return table.reshape(table.shape[0], -1).astype(np.float64)
+
+
+def _npy_table(path: Path) -> np.ndarray:
+    """The one array of an NPY file (``np.save``) as a float64 (n, k) table."""
+    try:
+        array = np.load(path, allow_pickle=False)
+    except Exception as exc:  # noqa: BLE001 - a damaged header raises ValueError, EOFError, ...
+        raise ValueError(f"{path}: cannot read NPY file ({exc})") from None
+    if not isinstance(array, np.ndarray):  # an NPZ archive under an .npy name
+        array.close()
+        raise ValueError(f"{path}: is an NPZ archive, not an NPY file; name it .npz")
+    return _as_table(path, "the array", array)
 
 
 def _header_cells(line: str, delimiter: str | None) -> list[str]:
@@ -408,6 +492,69 @@ def _is_numeric(cells: list[str]) -> bool:
     except ValueError:
         return False
     return True
+
+
+def _not_text(path: Path, exc: UnicodeDecodeError) -> str:
+    """The message for a file that is not UTF-8 text (a binary file given as a table)."""
+    byte = exc.object[exc.start : exc.start + 1].hex()
+    return (
+        f"{path}: not a text table (byte 0x{byte} at offset {exc.start} is not UTF-8); tables "
+        "are read from UTF-8 text (.csv, .txt), .npy, .npz or .mat files"
+    )
+
+
+def _first_bad_line(path: Path, delimiter: str | None, skip: int) -> str | None:
+    """Where a text table stops being numeric: its first line (counting from 1) that has a
+    cell that is not a number or another number of cells than the first data line.
+
+    Read the way ``np.loadtxt`` reads (``#`` starts a comment, blank lines are
+    skipped), after the ``skip`` header lines; ``None`` when no such line is found
+    (the caller then gives numpy's own message).
+    """
+    width = first = None
+    try:
+        with path.open(encoding="utf-8-sig") as handle:
+            for number, line in enumerate(handle, start=1):
+                body = line.split("#", 1)[0].strip()
+                if number <= skip or not body:
+                    continue
+                cells = [c.strip() for c in body.split(delimiter)]
+                for column, cell in enumerate(cells):
+                    try:
+                        float(cell)
+                    except ValueError:
+                        what = "an empty cell" if not cell else f"{cell!r} is not a number"
+                        return (
+                            f"line {number}, column {column} (counting lines from 1, columns "
+                            f"from 0): {what}{_separator_hint(cell, delimiter)}"
+                        )
+                if width is None:
+                    width, first = len(cells), number
+                elif len(cells) != width:
+                    return (
+                        f"line {number} (counting from 1) has {len(cells)} columns, but line "
+                        f"{first}, the first data line, has {width}"
+                    )
+    except (OSError, UnicodeDecodeError):
+        return None
+    return None
+
+
+def _separator_hint(cell: str, delimiter: str | None) -> str:
+    """``"; ... separated by ';'"`` when ``cell`` is numbers joined by another separator."""
+    for separator, name in ((";", "';'"), ("\t", "tabs"), ("|", "'|'"), (None, "spaces")):
+        parts = cell.split(separator)
+        if separator == delimiter or len(parts) < 2:
+            continue
+        try:
+            [float(part) for part in parts]
+        except ValueError:
+            continue
+        return (
+            f"; the columns seem to be separated by {name}, but they are read as separated "
+            f"by {delimiter!r}"
+        )
+    return ""
 
 
 def _csv_table(
@@ -427,7 +574,9 @@ def _csv_table(
                 leading.append(line)
                 if skip_header is not None or (line.strip() and not line.lstrip().startswith("#")):
                     break
-    except (OSError, UnicodeDecodeError) as exc:
+    except UnicodeDecodeError as exc:
+        raise ValueError(_not_text(path, exc)) from None
+    except OSError as exc:
         raise ValueError(f"{path}: cannot read as text ({exc})") from None
     first = _header_cells(leading[-1], delimiter) if leading else []
     if skip_header is not None:
@@ -441,8 +590,13 @@ def _csv_table(
             warnings.simplefilter("ignore", UserWarning)  # "input contained no data"
             table = np.loadtxt(path, delimiter=delimiter, skiprows=skip, ndmin=2,
                                dtype=np.float64, encoding="utf-8-sig")
+    except UnicodeDecodeError as exc:  # further down than the lines read above
+        raise ValueError(_not_text(path, exc)) from None
     except ValueError as exc:
-        raise ValueError(f"{path}: not a numeric CSV table ({exc})") from None
+        # numpy counts rows after the skipped lines and columns from 1, and suggests
+        # its own arguments: name the file's line instead where it can be found
+        where = _first_bad_line(path, delimiter, skip)
+        raise ValueError(f"{path}: not a numeric CSV table ({where or exc})") from None
     if table.size == 0:
         raise ValueError(f"{path}: no data rows")
     if names is not None and len(names) != table.shape[1]:
@@ -463,17 +617,17 @@ def read_table(
     delimiter: str = ",",
     skip_header: int | None = None,
 ) -> tuple[np.ndarray, list[str] | None]:
-    """Read one numeric table from CSV, NPZ or MAT.
+    """Read one numeric table from CSV, NPY, NPZ or MAT.
 
     Parameters
     ----------
     path : path
-        ``.npz`` or ``.mat`` (MATLAB up to v7; v7.3 files are refused with a
-        hint), anything else is read as delimited text with an optional header
-        row of column names.
+        ``.npy`` (one array, ``np.save``), ``.npz`` or ``.mat`` (MATLAB up to v7;
+        v7.3 files are refused with a hint), anything else is read as delimited
+        UTF-8 text with an optional header row of column names.
     key : str or None
         NPZ/MAT: the array to read (``None``: the only 1-D or 2-D array there is).
-        Must be ``None`` for a text file.
+        Must be ``None`` for an NPY or a text file.
     delimiter : str
         Text files: the column separator.
     skip_header : int or None
@@ -491,18 +645,20 @@ def read_table(
     DatasetNotFoundError
         ``path`` is not a file.
     ValueError
-        The file is not a numeric table, or ``key`` is given for a text file; the
-        message names the file and why.
+        The file is not a numeric table, or ``key`` is given for an NPY or a text
+        file; the message names the file and why (for text: the first line that is
+        not numbers, or whose number of cells differs from the first data line's).
     """
     path = _require_file(Path(path))
     if path.suffix.lower() in (".npz", ".mat"):
         return _array_table(path, key), None
+    kind = "an NPY file holds one array" if path.suffix.lower() == ".npy" else (
+        "a text table holds no named arrays")
     if key is not None:
         # ignoring it read the whole table: inputs and targets alike
-        raise ValueError(
-            f"{path}: a text table holds no named arrays (key {key!r} is for .npz and "
-            ".mat files)"
-        )
+        raise ValueError(f"{path}: {kind} (key {key!r} is for .npz and .mat files)")
+    if path.suffix.lower() == ".npy":
+        return _npy_table(path), None
     return _csv_table(path, delimiter, skip_header)
 
 
