@@ -438,3 +438,66 @@ def test_a_target_whose_standardised_value_overflows_is_refused():
     online.update(np.ones(1), [1e-10])
     assert np.isfinite(online.predict(np.zeros(1))).all()
     assert online.to_bytes() != state
+
+
+# ------------------------------------------------------------------ prior mean
+def _trends(X):
+    return np.column_stack([3.0 * X[:, 0] + 5.0, np.cos(X[:, 2])])
+
+
+def test_a_prior_mean_model_needs_prior_mean_and_then_takes_raw_targets(tmp_path):
+    """A model fitted with prior_mean=f was updated with whatever targets the caller
+    passed (raw ones corrupted it silently) and predicted the residual. Now the loaders
+    refuse it without prior_mean=; with f, update/step take raw targets and the means
+    include f, as partial_fit and predict of the estimator; 'residual' is the old
+    arithmetic, on purpose."""
+    from greedygp.realtime import PriorMeanRequiredError
+
+    rng = np.random.default_rng(4)
+    X = rng.normal(size=(150, 3))
+    Y = _trends(X) + np.column_stack([np.sin(X[:, 1]), np.sin(X[:, 0])])
+    model = SparseGPRegressor(n_active=20, n_em_iter=1, random_state=0,
+                              prior_mean=_trends).fit(X, Y)
+    model.save(tmp_path / "prior.ggp")
+    with pytest.raises(PriorMeanRequiredError, match="update and step then subtract"):
+        RealtimeOnlineModel.from_model(model)
+    with pytest.raises(PriorMeanRequiredError, match="prior.ggp: this model"):
+        RealtimeOnlineModel.load(tmp_path / "prior.ggp")
+    with pytest.raises(PriorMeanRequiredError):
+        RealtimeOnlineModel.from_bytes((tmp_path / "prior.ggp").read_bytes())
+    assert RealtimeOnlineModel.from_model(model, prior_mean=model.prior_mean).prior_mean_required
+    # the same file for both (from_model's save records another time; to_bytes rounds)
+    online = RealtimeOnlineModel.from_bytes((tmp_path / "prior.ggp").read_bytes(),
+                                            prior_mean=model.prior_mean)
+    residual = RealtimeOnlineModel.load(tmp_path / "prior.ggp", prior_mean="residual")
+    assert online.prior_mean_required and residual.prior_mean == "residual"
+    python = copy.deepcopy(model)
+    X1, Y1 = _stream(rng, 12)
+    Y1 = Y1 + _trends(X1)
+    X_test = rng.normal(size=(5, 3))
+    online.update(X1[:6], Y1[:6])
+    residual.update(X1[:6], Y1[:6] - _trends(X1[:6]))
+    python.partial_fit(X1[:6], Y1[:6])
+    for i in range(6, 12):
+        mean, latent = online.step(X1[i], Y1[i], X_test[i % 5], variance=True)
+        r_mean, r_latent = residual.step(X1[i], Y1[i] - _trends(X1[i : i + 1])[0],
+                                         X_test[i % 5], variance=True)
+        python.partial_fit(X1[i : i + 1], Y1[i : i + 1])
+        want, std = python.predict(X_test[i % 5 : i % 5 + 1], return_std=True)
+        # C against partial_fit: 1e-8 here (this model's own agreement, also without a
+        # prior mean: 1.7e-9); f against "residual": the same arithmetic, to the bit
+        _close(mean, want[0], 1e-8)
+        np.testing.assert_array_equal(mean, r_mean + _trends(X_test[i % 5 : i % 5 + 1])[0])
+        _close(np.sqrt(latent), std[0], 1e-8)
+        np.testing.assert_array_equal(latent, r_latent)
+    _close(online.predict_rows(X_test), python.predict(X_test), 1e-8)
+    assert online.to_bytes() == residual.to_bytes()  # the same residual state
+    twin = copy.copy(online)
+    assert twin.prior_mean is _trends
+    _close(twin.predict(X_test[0]), python.predict(X_test[:1])[0], 1e-8)
+    # the file keeps the flag: what the online model saves needs prior_mean again
+    online.save(tmp_path / "adapted.ggp")
+    with pytest.raises(PriorMeanRequiredError):
+        RealtimeOnlineModel.load(tmp_path / "adapted.ggp")
+    with pytest.raises(ValueError, match="fitted without a prior mean"):
+        RealtimeOnlineModel.from_model(_fitted()[0], prior_mean=_trends)

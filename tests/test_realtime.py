@@ -908,3 +908,121 @@ def test_shared_model_whose_raw_variance_overflows_is_refused(tmp_path):
     assert info.value.name == "GGRT_E_INVALID"
     with SharedRealtimePredictor(tmp_path / "shared.ggp") as rt:
         assert np.isfinite(np.concatenate(rt.predict(X[0], variance=True))).all()
+
+
+# ------------------------------------------------------------------ prior mean
+def _trends(X):
+    """A prior mean of two outputs, f(X) (n, 2), in raw units."""
+    return np.column_stack([4.0 * X[:, 0] - 2.0 * X[:, 1] + 10.0, np.sin(X[:, 2])])
+
+
+def _prior_mean_files(tmp_path, multi_output: str = "independent"):
+    from greedygp import SparseGPRegressor
+
+    rng = np.random.default_rng(11)
+    X = rng.normal(size=(120, 3))
+    Y = _trends(X) + np.column_stack([np.sin(X[:, 1]), np.cos(X[:, 0])])
+    Y += 0.05 * rng.normal(size=Y.shape)
+    kw = dict(n_active=15, n_em_iter=1, random_state=0, multi_output=multi_output)
+    with_prior = SparseGPRegressor(prior_mean=_trends, **kw).fit(X, Y)
+    plain = SparseGPRegressor(**kw).fit(X, Y)
+    with_prior.save(tmp_path / "prior.ggp")
+    plain.save(tmp_path / "plain.ggp")
+    return with_prior, tmp_path / "prior.ggp", tmp_path / "plain.ggp", rng.normal(size=(9, 3))
+
+
+def test_a_prior_mean_model_is_refused_unless_the_caller_says_what_to_do(tmp_path):
+    """A file with "prior_mean_required": true: RealtimePredictor returned the residual's
+    mean (without f(x)) silently. Now PriorMeanRequiredError at load, naming f and both
+    ways out; prior_mean=f adds f(x) (= greedygp.load(path, prior_mean=f).predict), and
+    prior_mean='residual' is the C library's residual, on purpose."""
+    from greedygp.realtime import PriorMeanRequiredError
+
+    est, path, plain, X = _prior_mean_files(tmp_path)
+    for load in (lambda **kw: RealtimePredictor.load(path, **kw),
+                 lambda **kw: RealtimePredictor.from_bytes(path.read_bytes(), **kw)):
+        with pytest.raises(PriorMeanRequiredError, match="prior_mean=.*_trends") as info:
+            load()
+        assert "prior_mean='residual'" in str(info.value) and "without f(x)" in str(info.value)
+        with pytest.raises(ValueError, match="'residual' or None, got 'resid'"):
+            load(prior_mean="resid")
+        with pytest.raises(TypeError, match="got int"):
+            load(prior_mean=3)
+    want, std = est.predict(X, return_std=True)
+    scale = np.abs(want).max()
+    for n_threads in (1, 2):
+        with RealtimePredictor.load(path, prior_mean=_trends, n_threads=n_threads) as rt:
+            assert rt.prior_mean_required and rt.prior_mean is _trends
+            assert rt.prior_mean_name is not None and rt.prior_mean_name.endswith("_trends")
+            np.testing.assert_allclose(rt.predict_batch(X), want, rtol=0, atol=1e-10 * scale)
+            mean, latent, _ = rt.predict(X[0], variance=True)
+            np.testing.assert_allclose(mean, want[0], rtol=0, atol=1e-10 * scale)
+            np.testing.assert_allclose(np.sqrt(latent), std[0], rtol=1e-8)
+            np.testing.assert_allclose(rt.predict(X[1]), want[1], rtol=0, atol=1e-10 * scale)
+            assert rt.predict_output(1, X[2]) == pytest.approx(want[2, 1], abs=1e-10 * scale)
+            twin = copy.copy(rt)
+            assert twin.prior_mean is _trends
+            np.testing.assert_array_equal(twin.predict(X[3]), rt.predict(X[3]))
+            twin.close()
+        with RealtimePredictor.load(path, prior_mean="residual", n_threads=n_threads) as rt:
+            assert rt.prior_mean == "residual" and rt.prior_mean_required
+            np.testing.assert_allclose(rt.predict_batch(X) + _trends(X), want, rtol=0,
+                                       atol=1e-10 * scale)
+            np.testing.assert_allclose(rt.predict(X[0], variance=True)[1], latent, rtol=1e-12)
+    # a model fitted without a prior mean: nothing required, and f is refused
+    with RealtimePredictor.load(plain) as rt:
+        assert not rt.prior_mean_required and rt.prior_mean is None
+        assert rt.prior_mean_name is None
+    with pytest.raises(ValueError, match="fitted without a prior mean"):
+        RealtimePredictor.load(plain, prior_mean=_trends)
+    with RealtimePredictor.load(plain, prior_mean="residual") as rt:
+        assert rt.prior_mean == "residual"
+
+
+def test_a_prior_mean_function_that_returns_a_wrong_shape_is_an_error(tmp_path):
+    _, path, _, X = _prior_mean_files(tmp_path)
+    with RealtimePredictor.load(path, prior_mean=lambda X: X[:, 0]) as rt:
+        with pytest.raises(ValueError, match="shape"):
+            rt.predict(X[0])
+    with RealtimePredictor.load(path, prior_mean=lambda X: np.full((len(X), 2), np.nan)) as rt:
+        with pytest.raises(ValueError, match="NaN"):
+            rt.predict_batch(X)
+
+
+def test_a_shared_prior_mean_model_is_refused_unless_the_caller_says_what_to_do(tmp_path):
+    from greedygp.realtime import PriorMeanRequiredError, SharedRealtimePredictor
+
+    est, path, _, X = _prior_mean_files(tmp_path, multi_output="shared")
+    with pytest.raises(PriorMeanRequiredError, match="prior_mean='residual'"):
+        SharedRealtimePredictor(path)
+    want = est.predict(X)
+    with SharedRealtimePredictor(path, prior_mean=_trends) as rt:
+        assert rt.prior_mean_required
+        got = np.array([rt.predict(x) for x in X])
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-10 * np.abs(want).max())
+    with SharedRealtimePredictor(path, prior_mean="residual") as rt:
+        got = np.array([rt.predict(x) for x in X])
+        np.testing.assert_allclose(got + _trends(X), want, rtol=0,
+                                   atol=1e-10 * np.abs(want).max())
+
+
+def test_a_file_replaced_while_loading_is_refused(tmp_path, monkeypatch):
+    """The metadata is read from the file the C loader read: a save() of another model
+    between the two reads is GGRT_E_IO, not one file's numbers with the other's flag."""
+    import greedygp.realtime as realtime
+
+    _, path, plain, _ = _prior_mean_files(tmp_path)
+    original = realtime.load_with_metadata
+
+    def replacing(p, load):
+        def load_then_replace():
+            loaded = load()
+            plain.replace(p)  # an atomic save of another model over the path
+            return loaded
+
+        return original(p, load_then_replace)
+
+    monkeypatch.setattr(realtime, "load_with_metadata", replacing)
+    with pytest.raises(RealtimeError, match="replaced while it was being loaded") as info:
+        RealtimePredictor.load(path, prior_mean="residual")
+    assert info.value.name == "GGRT_E_IO"

@@ -23,14 +23,19 @@ from __future__ import annotations
 
 import ctypes
 import importlib.machinery
+import json
 import operator
 import os
+import stat
+import struct
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
 __all__ = [
+    "PriorMeanRequiredError",
     "RealtimeError",
     "RealtimePredictor",
     "RealtimeUnavailableError",
@@ -38,6 +43,11 @@ __all__ = [
     "header_path",
     "library_path",
 ]
+
+#: What the loaders' ``prior_mean=`` takes: the function ``f(X) -> Y`` the model was
+#: fitted with (the binding adds ``f(x)`` to every mean), ``"residual"`` (the caller
+#: adds it), or None (only for a model fitted without a prior mean).
+PriorMean = Callable[[np.ndarray], Any] | Literal["residual"] | None
 
 _ENV_VAR = "GREEDYGP_RT_LIBRARY"
 _ERR_LEN = 1024
@@ -66,6 +76,16 @@ STATUS_NAMES = {
 
 class RealtimeUnavailableError(RuntimeError):
     """The C library was not built or cannot be loaded."""
+
+
+class PriorMeanRequiredError(ValueError):
+    """A model fitted with ``prior_mean=f`` was loaded without saying how to handle ``f``.
+
+    Its file holds the GP of the residual ``y - f(x)`` (``"prior_mean_required": true``
+    in the metadata, ``docs/model-format.md``); the C library computes the residual's
+    mean. Pass ``prior_mean=f`` (the binding adds ``f(x)``) or ``prior_mean="residual"``
+    (the caller adds it) to the loader.
+    """
 
 
 class RealtimeError(ValueError):
@@ -342,19 +362,194 @@ def _make_pool(lib: ctypes.CDLL, n_threads: int, spin: bool) -> _Pool | None:
     return _Pool(lib, n, spin) if n > 1 else None
 
 
+_HEADER_SIZE = 64  # the model file's header; metadata_size is its uint64 at offset 40
+_RESIDUAL: Literal["residual"] = "residual"
+
+
+def metadata_of_bytes(data: bytes) -> dict:
+    """The JSON metadata of a model file's bytes, ``{}`` when it has none or it is not an
+    object (the C loader skips the metadata; call this only on bytes it accepted).
+
+    Parameters
+    ----------
+    data : bytes
+        The file's first bytes: the 64-byte header and at least the metadata.
+
+    Returns
+    -------
+    dict
+    """
+    if len(data) < _HEADER_SIZE:
+        return {}
+    (size,) = struct.unpack_from("<Q", data, 40)
+    try:
+        metadata = json.loads(bytes(data[_HEADER_SIZE : _HEADER_SIZE + size]))
+    except (ValueError, RecursionError):
+        return {}
+    return metadata if isinstance(metadata, dict) else {}
+
+
+def _identity(st: os.stat_result) -> tuple[int, int, int, int]:
+    return (st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns)
+
+
+def load_with_metadata(path: str | os.PathLike, load: Callable[[], Any]) -> tuple[Any, dict]:
+    """Run the C loader ``load()`` on ``path`` and read the metadata of the file it read.
+
+    The file is opened (without blocking) before ``load`` runs and identified by
+    device, inode, size and modification time; the metadata is read from that open file
+    only if ``path`` still names it afterwards, so a model file replaced while loading
+    (an atomic ``save`` of another model) cannot pair one model's numbers with another's
+    ``prior_mean_required``.
+
+    Parameters
+    ----------
+    path : str or path-like
+    load : callable
+        The C loading, returning what this function returns first; it raises on a
+        file it refuses (missing, a FIFO, malformed), whose message then stands.
+
+    Returns
+    -------
+    (loaded, metadata) : what ``load()`` returned, and the file's metadata (a dict)
+
+    Raises
+    ------
+    RealtimeError
+        ``GGRT_E_IO``: the file was replaced while it was being loaded.
+    """
+    flags = os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_BINARY", 0)
+    try:
+        fd: int | None = os.open(os.fspath(path), flags)
+    except OSError:
+        fd = None  # the C loader reports it
+    try:
+        before = os.fstat(fd) if fd is not None else None
+        if before is not None and not stat.S_ISREG(before.st_mode):
+            before = None  # a FIFO or a device: the C loader refuses it
+        loaded = load()
+        try:
+            now = os.stat(os.fspath(path))
+        except OSError:
+            now = None
+        if fd is None or before is None or now is None or _identity(now) != _identity(before):
+            raise RealtimeError(
+                2, f"{os.fspath(path)}: the file was replaced while it was being loaded; "
+                "load it again"
+            )
+        head = os.pread(fd, _HEADER_SIZE, 0)
+        if len(head) == _HEADER_SIZE:  # the C loader checked metadata_size against the file
+            head += os.pread(fd, struct.unpack_from("<Q", head, 40)[0], _HEADER_SIZE)
+        return loaded, metadata_of_bytes(head)
+    finally:
+        if fd is not None:
+            os.close(fd)
+
+
+def resolve_prior_mean(prior_mean: Any, metadata: dict, where: str, what: str) -> PriorMean:
+    """Check ``prior_mean=`` against the file's ``"prior_mean_required"``.
+
+    Parameters
+    ----------
+    prior_mean : callable, "residual" or None
+        The loader's argument.
+    metadata : dict
+        The file's metadata.
+    where : str
+        The file's name (or "model file"), for the messages.
+    what : str
+        How the caller gets the means, for the messages (e.g. "predict adds f(x) to
+        every mean").
+
+    Returns
+    -------
+    callable, "residual" or None
+
+    Raises
+    ------
+    PriorMeanRequiredError
+        The file requires a prior mean and ``prior_mean`` is None.
+    ValueError
+        ``prior_mean`` is a callable but the model was fitted without one, or a string
+        other than ``"residual"``.
+    TypeError
+        ``prior_mean`` is neither None, a callable nor a string.
+    """
+    required = metadata.get("prior_mean_required") is True
+    if prior_mean is None:
+        if required:
+            name = metadata.get("prior_mean_name")
+            fitted = f"prior_mean={name}" if isinstance(name, str) else "a prior_mean"
+            raise PriorMeanRequiredError(
+                f"{where}: this model was fitted with {fitted}: it holds the GP of the "
+                "residual y - f(x), and the C library computes the residual's mean, "
+                f"without f(x). Pass prior_mean=f ({what}, as greedygp.load(path, "
+                "prior_mean=f) does), or prior_mean='residual' to get the residual's mean "
+                "and add f(x) yourself; the variances are the same either way"
+            )
+        return None
+    if isinstance(prior_mean, str):
+        if prior_mean != _RESIDUAL:
+            raise ValueError(
+                f"prior_mean must be a callable X -> Y, 'residual' or None, got {prior_mean!r}"
+            )
+        return _RESIDUAL
+    if not callable(prior_mean):
+        raise TypeError(
+            "prior_mean must be a callable X -> Y, 'residual' or None, got "
+            f"{type(prior_mean).__name__}"
+        )
+    if not required:
+        raise ValueError(
+            f"{where}: this model was fitted without a prior mean; load it without prior_mean"
+        )
+    return prior_mean
+
+
+def prior_mean_values(prior_mean: PriorMean, X: np.ndarray, k: int) -> np.ndarray | None:
+    """``prior_mean(X)`` as (n, k) float64 when ``prior_mean`` is a function, else None.
+
+    Parameters
+    ----------
+    prior_mean : callable, "residual" or None
+    X : ndarray of shape (n, n_features)
+        Raw inputs.
+    k : int
+        Number of outputs.
+
+    Returns
+    -------
+    ndarray of shape (n, k), or None
+
+    Raises
+    ------
+    ValueError
+        The function returned another shape, non-numbers, NaN or infinity.
+    """
+    if prior_mean is None or isinstance(prior_mean, str):
+        return None
+    from greedygp._gpr import evaluate_prior_mean
+
+    return evaluate_prior_mean(prior_mean, X, k)
+
+
 class _LoadedModel:
     """Owner of one C model handle; frees it exactly once, when garbage collected.
 
     Every :class:`RealtimePredictor` built on the handle (the original and its copies)
     holds a reference to this object, so the handle outlives all of them and is never
-    freed twice: Python's reference counting is the C model's reference count.
+    freed twice: Python's reference counting is the C model's reference count. It also
+    keeps the file's metadata (the C library does not read it).
     """
 
-    __slots__ = ("handle", "lib")
+    __slots__ = ("handle", "lib", "metadata", "name")
 
-    def __init__(self, lib: ctypes.CDLL, handle: int):
+    def __init__(self, lib: ctypes.CDLL, handle: int, metadata: dict | None = None,
+                 name: str = "model file"):
         self.lib = lib
         self.handle: int | None = handle
+        self.metadata: dict = {} if metadata is None else metadata
+        self.name = name
 
     def __del__(self) -> None:
         handle, self.handle = getattr(self, "handle", None), None
@@ -385,6 +580,15 @@ class RealtimePredictor:
     collected) and owns its workspace. Pickling raises :class:`TypeError` (send the
     file's bytes and use :meth:`from_bytes`). ``predict`` returns fresh arrays.
 
+    Prior mean. A model fitted with ``prior_mean=f`` holds the GP of the residual
+    ``y - f(x)`` (its file says ``"prior_mean_required": true``); the C library, which
+    does not read the metadata, computes the residual's mean. The loaders therefore
+    refuse such a file (:class:`PriorMeanRequiredError`) unless ``prior_mean=`` says
+    what to do: ``f`` (every mean then includes ``f(x)``, as
+    ``greedygp.load(path, prior_mean=f).predict`` does; one Python call of ``f`` per
+    predict) or ``"residual"`` (the residual's mean, the caller adds ``f(x)``, as a C
+    controller does). The variances are the same either way.
+
     Attributes
     ----------
     n_features : int
@@ -395,12 +599,18 @@ class RealtimePredictor:
         Whether the file holds the factors needed for the predictive variance.
     variance_method : list of str
         Per output: ``"factor"`` (one precomputed triangular factor, the default),
-        ``"compact"`` (that factor in 5 bytes per entry), ``"solves"`` (two triangular solves
+        ``"compact"`` (that factor in 6 bytes per entry), ``"solves"`` (two triangular solves
         per call) or ``"none"``.
     n_threads : int
         Threads that share one :meth:`predict` call (1: the calling thread alone).
     spin : bool
         Whether the pool's workers spin between calls.
+    prior_mean_required : bool
+        The file's ``"prior_mean_required"``: the model was fitted with a prior mean.
+    prior_mean_name : str or None
+        The file's ``"prior_mean_name"`` (the function's name, for information).
+    prior_mean : callable, "residual" or None
+        The loader's ``prior_mean=``: a function is added to every mean.
 
     Examples
     --------
@@ -418,12 +628,18 @@ class RealtimePredictor:
     ((2,), 2, True)
     """
 
-    def __init__(self, model: _LoadedModel, n_threads: int = 1, spin: bool = False):
+    def __init__(self, model: _LoadedModel, n_threads: int = 1, spin: bool = False,
+                 prior_mean: PriorMean = None):
         """Wrap a loaded C model; use :meth:`load` or :meth:`from_bytes` instead."""
         lib, handle = model.lib, model.handle
         self._lib = lib
         self._model: _LoadedModel | None = model
         self._handle: int | None = handle
+        self.prior_mean = resolve_prior_mean(prior_mean, model.metadata, model.name,
+                                             "predict then adds f(x) to every mean")
+        self.prior_mean_required = model.metadata.get("prior_mean_required") is True
+        name = model.metadata.get("prior_mean_name")
+        self.prior_mean_name: str | None = name if isinstance(name, str) else None
         # this predictor's own pool (copies start their own): one call at a time
         self._pool = _make_pool(lib, n_threads, spin)
         self.n_threads = _check_n_threads(n_threads)
@@ -450,6 +666,7 @@ class RealtimePredictor:
         compact_variance: bool = False,
         n_threads: int = 1,
         spin: bool = False,
+        prior_mean: PriorMean = None,
     ) -> RealtimePredictor:
         """Load and validate a model file.
 
@@ -461,10 +678,10 @@ class RealtimePredictor:
             formula of ``docs/model-format.md`` verbatim) instead of precomputing, at
             load, one triangular factor per output that halves the work per call.
         compact_variance : bool, default False
-            Keep that factor in float32 (``GGRT_LOAD_FP32_VARIANCE``): half its memory
-            traffic, the variance's cost, for a relative error of about 1e-6 to 1e-5
-            instead of 1e-12 (``docs/realtime.md``, "Accuracy"). Exclusive with
-            ``solve_variance``.
+            Keep that factor in 6 bytes per entry (``GGRT_LOAD_COMPACT_VARIANCE``:
+            float32 plus an int16 correction): 3/4 of its memory, for a relative error
+            of the variance up to about 1e-5 instead of 1e-12 (``docs/realtime.md``,
+            "Accuracy"). Exclusive with ``solve_variance``.
         n_threads : int, default 1
             Spread the outputs of each :meth:`predict` call over this many threads,
             the calling one included (``ggrt_predict_pool``: a pool of
@@ -475,6 +692,12 @@ class RealtimePredictor:
         spin : bool, default False
             The pool's workers spin between calls (lowest hand-off latency, a core
             each at 100 %: for dedicated cores) instead of sleeping.
+        prior_mean : callable, "residual" or None, default None
+            Required for a model fitted with ``prior_mean=f`` (see the class
+            docstring): ``f`` itself, ``X (n, n_features) -> (n, n_outputs)`` (or
+            ``(n,)`` for one output) in raw units, added to every mean; or
+            ``"residual"`` to get the residual's mean. A function is refused for a
+            model fitted without one; ``"residual"`` is accepted for any model.
 
         Returns
         -------
@@ -486,22 +709,34 @@ class RealtimePredictor:
             The file is missing, unreadable, malformed or of another version; the
             message names the problem. ``GGRT_E_THREAD`` when the pool's threads cannot
             be started.
+        PriorMeanRequiredError
+            The model was fitted with a prior mean and ``prior_mean`` is None.
         RealtimeUnavailableError
             The C library is not built.
         ValueError
-            ``n_threads`` not an integer in [1, 256].
+            ``n_threads`` not an integer in [1, 256]; ``prior_mean`` a function for a
+            model fitted without one, or a string other than ``"residual"``.
         """
         _check_n_threads(n_threads)
         lib = _load_library()
-        handle = _c_void_p()
-        err = ctypes.create_string_buffer(_ERR_LEN)
-        rc = lib.ggrt_load_file_ex(os.fsencode(os.fspath(path)),
-                                   _load_flags(solve_variance, compact_variance),
-                                   ctypes.byref(handle), err, _ERR_LEN)
-        if rc != 0:
-            raise RealtimeError(rc, _with_shared_hint(rc, err.value.decode("utf-8", "replace")))
-        loaded = _LoadedModel(lib, int(handle.value))  # type: ignore[arg-type]  # not NULL
-        return cls(loaded, n_threads, spin)
+        flags = _load_flags(solve_variance, compact_variance)
+
+        def load() -> int:
+            handle = _c_void_p()
+            err = ctypes.create_string_buffer(_ERR_LEN)
+            rc = lib.ggrt_load_file_ex(os.fsencode(os.fspath(path)), flags,
+                                       ctypes.byref(handle), err, _ERR_LEN)
+            if rc != 0:
+                raise RealtimeError(rc, _with_shared_hint(rc, err.value.decode("utf-8",
+                                                                               "replace")))
+            return int(handle.value)  # type: ignore[arg-type]  # not NULL on success
+
+        # the handle is owned (and freed when collected) as soon as it exists
+        model, metadata = load_with_metadata(
+            path, lambda: _LoadedModel(lib, load(), name=os.fspath(path))
+        )
+        model.metadata = metadata
+        return cls(model, n_threads, spin, prior_mean)
 
     @classmethod
     def from_bytes(
@@ -511,8 +746,10 @@ class RealtimePredictor:
         compact_variance: bool = False,
         n_threads: int = 1,
         spin: bool = False,
+        prior_mean: PriorMean = None,
     ) -> RealtimePredictor:
-        """Load and validate a model from the bytes of a model file (see :meth:`load`)."""
+        """Load and validate a model from the bytes of a model file (see :meth:`load`,
+        ``prior_mean`` included)."""
         _check_n_threads(n_threads)
         lib = _load_library()
         data = file_bytes(data, "RealtimePredictor.load(path)")
@@ -522,8 +759,9 @@ class RealtimePredictor:
                                      ctypes.byref(handle), err, _ERR_LEN)
         if rc != 0:
             raise RealtimeError(rc, _with_shared_hint(rc, err.value.decode("utf-8", "replace")))
-        loaded = _LoadedModel(lib, int(handle.value))  # type: ignore[arg-type]  # not NULL
-        return cls(loaded, n_threads, spin)
+        loaded = _LoadedModel(lib, int(handle.value),  # type: ignore[arg-type]  # not NULL
+                              metadata_of_bytes(data))
+        return cls(loaded, n_threads, spin, prior_mean)
 
     def close(self) -> None:
         """Stop this predictor's worker threads and release its reference to the C model.
@@ -551,7 +789,7 @@ class RealtimePredictor:
         model = self._model
         if model is None:
             raise ValueError("this RealtimePredictor has been closed")
-        return type(self)(model, self.n_threads, self.spin)
+        return type(self)(model, self.n_threads, self.spin, self.prior_mean)
 
     def __deepcopy__(self, memo: dict) -> RealtimePredictor:
         """As :meth:`__copy__`: the C model is immutable, so sharing it is a deep copy."""
@@ -590,7 +828,8 @@ class RealtimePredictor:
         Returns
         -------
         mean : ndarray of shape (n_outputs,)
-            When ``variance`` is False.
+            When ``variance`` is False; ``prior_mean(x)`` included when the predictor
+            was loaded with ``prior_mean=f``.
         (mean, latent_var, noisy_var) : tuple of three ndarrays of shape (n_outputs,)
             When ``variance`` is True.
 
@@ -622,6 +861,7 @@ class RealtimePredictor:
                                                  mean.ctypes.data, None, None, None, 0)
             if rc:
                 self._raise(rc)
+            self._add_prior_mean(mean, xa)
             return mean
         latent = np.empty(self.n_outputs)
         noisy = np.empty(self.n_outputs)
@@ -636,7 +876,15 @@ class RealtimePredictor:
                                              self._work_len)
         if rc:
             self._raise(rc)
+        self._add_prior_mean(mean, xa)
         return mean, latent, noisy
+
+    def _add_prior_mean(self, mean: np.ndarray, x: np.ndarray) -> None:
+        """``mean`` [(n,) k] += ``prior_mean(x)`` for x [(n,) d] when it is a function."""
+        values = prior_mean_values(self.prior_mean, x.reshape(-1, self.n_features),
+                                   self.n_outputs)
+        if values is not None:
+            mean += values.reshape(mean.shape)
 
     def predict_output(
         self, j: int, x: np.ndarray, variance: bool = False
@@ -672,6 +920,9 @@ class RealtimePredictor:
                                                None, 0)
         if rc:
             self._raise(rc)
+        values = prior_mean_values(self.prior_mean, xa[None, :], self.n_outputs)
+        if values is not None:
+            res[0] += values[0, j]
         return (float(res[0]), float(res[1]), float(res[2])) if variance else float(res[0])
 
     def predict_batch(
@@ -723,6 +974,7 @@ class RealtimePredictor:
                                           ctypes.byref(failed))
         if rc:
             self._raise(rc, int(failed.value) if rc in (11, 12) else None)
+        self._add_prior_mean(mean, Xa)
         if variance:
             return mean, latent, noisy
         return mean
@@ -777,11 +1029,24 @@ class SharedRealtimePredictor:
     spin : bool, default False
         The pool's workers spin between calls instead of sleeping.
 
+    prior_mean : callable, "residual" or None, default None
+        Required for a model fitted with ``prior_mean=f``, as for
+        :meth:`RealtimePredictor.load`: ``f`` (added to every mean) or ``"residual"``.
+
     Attributes
     ----------
     n_features, n_outputs, n_active : int
     has_variance : bool
     n_threads : int
+    prior_mean_required : bool
+    prior_mean_name : str or None
+    prior_mean : callable, "residual" or None
+        As :class:`RealtimePredictor`'s.
+
+    Raises
+    ------
+    PriorMeanRequiredError
+        The model was fitted with a prior mean and ``prior_mean`` is None.
     """
 
     def __init__(
@@ -790,19 +1055,34 @@ class SharedRealtimePredictor:
         float32: bool = False,
         n_threads: int = 1,
         spin: bool = False,
+        prior_mean: PriorMean = None,
     ):
         self._pool: _Pool | None = None
+        self._handle: int | None = None
         self.n_threads = _check_n_threads(n_threads)
         lib = _bind_shared(_load_library())
-        handle = _c_void_p()
-        err = ctypes.create_string_buffer(_ERR_LEN)
-        rc = lib.ggrt_shared_load_file(
-            os.fsencode(os.fspath(path)), 1 if float32 else 0, ctypes.byref(handle), err, _ERR_LEN
-        )
-        if rc:
-            # the library's message starts with the path
-            raise RealtimeError(rc, err.value.decode(errors="replace"))
-        self._lib, self._handle = lib, handle.value
+        self._lib = lib
+
+        def load() -> None:
+            handle = _c_void_p()
+            err = ctypes.create_string_buffer(_ERR_LEN)
+            rc = lib.ggrt_shared_load_file(os.fsencode(os.fspath(path)), 1 if float32 else 0,
+                                           ctypes.byref(handle), err, _ERR_LEN)
+            if rc:
+                # the library's message starts with the path
+                raise RealtimeError(rc, err.value.decode(errors="replace"))
+            self._handle = handle.value  # owned from here: close() frees it
+
+        try:
+            _, metadata = load_with_metadata(path, load)
+            self.prior_mean = resolve_prior_mean(prior_mean, metadata, os.fspath(path),
+                                                 "predict then adds f(x) to every mean")
+        except BaseException:
+            self.close()
+            raise
+        self.prior_mean_required = metadata.get("prior_mean_required") is True
+        name = metadata.get("prior_mean_name")
+        self.prior_mean_name: str | None = name if isinstance(name, str) else None
         self.n_features = int(lib.ggrt_shared_n_features(self._handle))
         self.n_outputs = int(lib.ggrt_shared_n_outputs(self._handle))
         self.n_active = int(lib.ggrt_shared_n_active(self._handle))
@@ -873,6 +1153,9 @@ class SharedRealtimePredictor:
             rc = self._lib.ggrt_shared_predict_pool(self._handle, self._pool.handle, *outputs)
         if rc:
             raise RealtimeError(rc, self._lib.ggrt_strerror(rc).decode())
+        values = prior_mean_values(self.prior_mean, xa[None, :], self.n_outputs)
+        if values is not None:
+            mean += values[0]
         if latent is not None and noisy is not None:
             return mean, latent, noisy
         return mean

@@ -24,9 +24,7 @@ Examples
 from __future__ import annotations
 
 import ctypes
-import json
 import os
-import struct
 import tempfile
 import threading
 from pathlib import Path
@@ -37,13 +35,18 @@ import numpy as np
 from greedygp.model_file import write_atomically
 from greedygp.realtime import (
     STATUS_NAMES,
+    PriorMean,
     RealtimeError,
     RealtimeUnavailableError,
     _check_n_threads,
     _load_library,
     _make_pool,
     file_bytes,
+    load_with_metadata,
+    metadata_of_bytes,
+    prior_mean_values,
     real_array,
+    resolve_prior_mean,
 )
 
 __all__ = ["GGRT_E_BUSY", "RealtimeOnlineModel"]
@@ -123,9 +126,16 @@ class RealtimeOnlineModel:
     fitted estimator). The model must be a DTC (``SparseGPRegressor``; a FITC or
     exact-GP file is refused with a ``ValueError``) saved with its variance factors
     (the default of ``save``); its kernel may be any of the file format's (SE-ARD,
-    Matern-5/2-ARD, Matern-3/2-ARD). A model fitted with ``prior_mean=f`` holds the
-    GP of the residual: pass ``y - f(x)`` to :meth:`update` and :meth:`step` and add
-    ``f(x)`` to the means, as with :class:`~greedygp.realtime.RealtimePredictor`.
+    Matern-5/2-ARD, Matern-3/2-ARD).
+
+    Prior mean. A model fitted with ``prior_mean=f`` holds the GP of the residual
+    ``y - f(x)``, and the C update works on residuals. The loaders refuse such a file
+    (:class:`~greedygp.realtime.PriorMeanRequiredError`) unless ``prior_mean=`` says
+    what to do, as for :class:`~greedygp.realtime.RealtimePredictor`: ``f`` (then
+    :meth:`update` and :meth:`step` take the raw targets and subtract ``f(x)``, and
+    every mean includes ``f(x)``, as ``partial_fit`` and ``predict`` of the estimator
+    do), or ``"residual"`` (the caller passes ``y - f(x)`` and adds ``f(x)`` to the
+    means). Feeding raw targets to a residual model would corrupt it silently.
 
     Threads. ``readers >= 1`` (the default 1): updates (:meth:`update`,
     :meth:`step`) from one thread at a time (a lock in this object serialises
@@ -169,6 +179,10 @@ class RealtimeOnlineModel:
     readers : int
     n_threads : int
     spin : bool
+    prior_mean_required : bool
+        The file's ``"prior_mean_required"``.
+    prior_mean : callable, "residual" or None
+        The loader's ``prior_mean=``.
     """
 
     def __init__(
@@ -179,10 +193,24 @@ class RealtimeOnlineModel:
         readers: int,
         n_threads: int = 1,
         spin: bool = False,
+        prior_mean: PriorMean = None,
+        metadata: dict | None = None,
+        name: str = "model file",
     ):
         self._lib = lib
         self._handle: int | None = handle
         self._pool = None
+        metadata = {} if metadata is None else metadata
+        try:
+            self.prior_mean = resolve_prior_mean(
+                prior_mean, metadata, name,
+                "update and step then subtract f(x) from the targets and every mean adds it",
+            )
+        except BaseException:
+            lib.ggrt_online_free(handle)
+            self._handle = None
+            raise
+        self.prior_mean_required = metadata.get("prior_mean_required") is True
         self.forgetting = float(forgetting)
         self.readers = int(readers)
         self.n_threads = _check_n_threads(n_threads)
@@ -221,6 +249,7 @@ class RealtimeOnlineModel:
         readers: int = 1,
         n_threads: int = 1,
         spin: bool = False,
+        prior_mean: PriorMean = None,
     ) -> RealtimeOnlineModel:
         """Load a model from the bytes of a model file.
 
@@ -239,6 +268,10 @@ class RealtimeOnlineModel:
             the class docstring); 1 starts no thread.
         spin : bool, default False
             The pool's workers spin between calls instead of sleeping.
+        prior_mean : callable, "residual" or None, default None
+            Required for a model fitted with ``prior_mean=f`` (see the class
+            docstring): ``f``, ``X (n, n_features) -> (n, n_outputs)`` in raw units, or
+            ``"residual"``. A function is refused for a model fitted without one.
 
         Returns
         -------
@@ -249,9 +282,12 @@ class RealtimeOnlineModel:
         RealtimeError
             Malformed or unsupported file, a file without the factors
             (``GGRT_E_NO_VARIANCE``), forgetting or readers out of range.
+        PriorMeanRequiredError
+            The model was fitted with a prior mean and ``prior_mean`` is None.
         ValueError
             A ``FITCRegressor`` or ``ExactGPRegressor`` file (its metadata's
-            ``"estimator"``): their factors are not the DTC state the update needs.
+            ``"estimator"``): their factors are not the DTC state the update needs;
+            ``prior_mean`` a function for a model fitted without one.
         RealtimeUnavailableError
             The C library is not built.
         """
@@ -266,8 +302,9 @@ class RealtimeOnlineModel:
         if rc != 0:
             raise RealtimeError(rc, _load_message(rc, err))
         value = int(handle.value)  # type: ignore[arg-type]  # not NULL on success
-        _refuse_other_estimators(lib, value, data, "model file")
-        return cls(lib, value, forgetting, readers, n_threads, spin)
+        metadata = metadata_of_bytes(data)
+        _refuse_other_estimators(lib, value, metadata, "model file")
+        return cls(lib, value, forgetting, readers, n_threads, spin, prior_mean, metadata)
 
     @classmethod
     def load(
@@ -277,36 +314,45 @@ class RealtimeOnlineModel:
         readers: int = 1,
         n_threads: int = 1,
         spin: bool = False,
+        prior_mean: PriorMean = None,
     ) -> RealtimeOnlineModel:
         """Load a model file (see :meth:`from_bytes` for the parameters).
 
         The C loader reads it (``ggrt_online_load_file``): regular files only (a
         directory or a FIFO is refused without blocking), the header checked before
-        the body is read; the messages start with the path.
+        the body is read; the messages start with the path. The metadata is read from
+        the same file (a file replaced while loading is ``GGRT_E_IO``).
         """
         forgetting, readers, n_threads = _check_load_options(forgetting, readers, n_threads)
         lib = _online_library()
-        handle = _c_void_p()
-        err = ctypes.create_string_buffer(_ERR_LEN)
-        rc = lib.ggrt_online_load_file(
-            os.fsencode(os.fspath(path)), forgetting, readers, ctypes.byref(handle), err,
-            _ERR_LEN,
-        )
-        if rc != 0:
-            message, name = _load_message(rc, err), os.fspath(path)
-            if not message.startswith(f"{name}: "):  # the checks after the file's reading
-                message = f"{name}: {message}"
-            raise RealtimeError(rc, message)
-        value = int(handle.value)  # type: ignore[arg-type]  # not NULL on success
+        name = os.fspath(path)
+
+        def load() -> int:
+            handle = _c_void_p()
+            err = ctypes.create_string_buffer(_ERR_LEN)
+            rc = lib.ggrt_online_load_file(os.fsencode(name), forgetting, readers,
+                                           ctypes.byref(handle), err, _ERR_LEN)
+            if rc != 0:
+                message = _load_message(rc, err)
+                if not message.startswith(f"{name}: "):  # the checks after the file's reading
+                    message = f"{name}: {message}"
+                raise RealtimeError(rc, message)
+            return int(handle.value)  # type: ignore[arg-type]  # not NULL on success
+
+        handles: list[int] = []  # freed below if reading the metadata fails
+
+        def load_kept() -> int:
+            handles.append(load())
+            return handles[0]
+
         try:
-            with open(path, "rb") as handle_file:  # a regular file: the C loader read it
-                head = handle_file.read(_METADATA_OFFSET)
-                if len(head) == _METADATA_OFFSET:
-                    head += handle_file.read(struct.unpack_from("<Q", head, 40)[0])
-        except OSError:
-            head = b""  # gone since the C loader read it: nothing to check
-        _refuse_other_estimators(lib, value, head, os.fspath(path))
-        return cls(lib, value, forgetting, readers, n_threads, spin)
+            value, metadata = load_with_metadata(path, load_kept)
+        except BaseException:
+            for h in handles:
+                lib.ggrt_online_free(h)
+            raise
+        _refuse_other_estimators(lib, value, metadata, name)
+        return cls(lib, value, forgetting, readers, n_threads, spin, prior_mean, metadata, name)
 
     @classmethod
     def from_model(
@@ -316,13 +362,17 @@ class RealtimeOnlineModel:
         readers: int = 1,
         n_threads: int = 1,
         spin: bool = False,
+        prior_mean: PriorMean = None,
     ) -> RealtimeOnlineModel:
         """Load a fitted estimator (anything with ``save(path)``, e.g.
         :class:`~greedygp.SparseGPRegressor`).
 
         ``forgetting=None`` takes the estimator's ``forgetting`` parameter when it
         has one, else 1. The estimator's input and target standardisation is kept,
-        as ``partial_fit`` keeps it.
+        as ``partial_fit`` keeps it. An estimator fitted with ``prior_mean=f`` needs
+        ``prior_mean=`` here too (``model.prior_mean`` or ``"residual"``, see the class
+        docstring): it is not taken from the estimator, so that code written for the
+        residual never has ``f`` subtracted twice.
         """
         if forgetting is None:
             forgetting = float(getattr(model, "forgetting", 1.0) or 1.0)
@@ -330,7 +380,7 @@ class RealtimeOnlineModel:
             path = Path(tmp) / "model.ggp"
             model.save(path)
             data = path.read_bytes()
-        return cls.from_bytes(data, forgetting, readers, n_threads, spin)
+        return cls.from_bytes(data, forgetting, readers, n_threads, spin, prior_mean)
 
     def close(self) -> None:
         """Stop the worker threads and free the C model. Updates and refreshes are
@@ -361,9 +411,10 @@ class RealtimeOnlineModel:
         self.close()
 
     def __copy__(self) -> RealtimeOnlineModel:
-        """An independent model from the current published state."""
+        """An independent model from the current published state (same options,
+        ``prior_mean`` included)."""
         return type(self).from_bytes(self.to_bytes(), self.forgetting, self.readers,
-                                     self.n_threads, self.spin)
+                                     self.n_threads, self.spin, self.prior_mean)
 
     def __deepcopy__(self, memo: dict) -> RealtimeOnlineModel:
         """As :meth:`__copy__` (the copy never shares C state)."""
@@ -476,6 +527,9 @@ class RealtimeOnlineModel:
             and the row itself to some of the outputs (the message says which).
         """
         Xa, Ya = self._rows(X, Y)
+        prior = prior_mean_values(self.prior_mean, Xa, self.n_outputs)
+        if prior is not None:  # the model is the residual's
+            Ya = np.ascontiguousarray(Ya - prior)
         with self._writer:
             handle = self._check_open()
             x0, y0 = Xa.ctypes.data, Ya.ctypes.data
@@ -514,6 +568,12 @@ class RealtimeOnlineModel:
         xa = self._vector(x, self.n_features, "x")
         ya = self._vector(y, self.n_outputs, "y")
         xp = self._vector(x_predict, self.n_features, "x_predict")
+        rows_in = np.stack([xa, xp])
+        prior = None
+        if np.isfinite(rows_in).all():  # else GGRT_E_INPUT from C, before f sees a NaN
+            prior = prior_mean_values(self.prior_mean, rows_in, self.n_outputs)
+        if prior is not None:  # the model is the residual's
+            ya = ya - prior[0]
         with self._writer:
             handle = self._check_open()
             rows = (xa.ctypes.data, ya.ctypes.data, xp.ctypes.data, self._mean.ctypes.data,
@@ -524,8 +584,10 @@ class RealtimeOnlineModel:
                 rc = self._lib.ggrt_online_step_pool(handle, self._pool.handle, *rows)
             if rc != 0:
                 self._raise(rc, "step")
-            mean = self._mean.copy()
-            return (mean, self._latent.copy()) if variance else mean
+            mean, latent = self._mean.copy(), self._latent.copy()
+        if prior is not None:
+            mean += prior[1]
+        return (mean, latent) if variance else mean
 
     def refresh(self) -> None:
         """forgetting < 1: refactor every output from its latest rows and publish
@@ -578,6 +640,9 @@ class RealtimeOnlineModel:
             )
         if rc != 0:
             self._raise(rc, "predict")
+        prior = prior_mean_values(self.prior_mean, xa[None, :], self.n_outputs)
+        if prior is not None:
+            mean += prior[0]
         return (mean, latent) if latent is not None else mean
 
     def predict_rows(self, X: Any) -> np.ndarray:
@@ -621,26 +686,15 @@ def _check_load_options(forgetting: Any, readers: Any, n_threads: Any) -> tuple[
     return forgetting, readers, _check_n_threads(n_threads)
 
 
-_METADATA_OFFSET = 64  # the header's size; metadata_size is its uint64 at offset 40
-
-
-def _refuse_other_estimators(lib: ctypes.CDLL, handle: int, head: bytes, name: str) -> None:
+def _refuse_other_estimators(lib: ctypes.CDLL, handle: int, metadata: dict, name: str) -> None:
     """Free ``handle`` and raise ``ValueError`` if the file is a FITC or exact-GP model.
 
     The C loader does not read the metadata, and every version-1 file has the same
     numeric sections; only a DTC's factors (``SparseGPRegressor``) are the state the
-    online update needs (``docs/online.md``). ``head`` holds the file's header and
-    metadata; a file without readable metadata is not refused.
+    online update needs (``docs/online.md``). ``metadata`` is the file's; a file
+    without readable metadata is not refused.
     """
-    estimator = None
-    if len(head) >= _METADATA_OFFSET:
-        (size,) = struct.unpack_from("<Q", head, 40)
-        try:
-            metadata = json.loads(bytes(head[_METADATA_OFFSET : _METADATA_OFFSET + size]))
-        except (ValueError, RecursionError):
-            metadata = None
-        if isinstance(metadata, dict):
-            estimator = metadata.get("estimator")
+    estimator = metadata.get("estimator")
     reason = _NOT_DTC.get(estimator) if isinstance(estimator, str) else None
     if reason is None:
         return
