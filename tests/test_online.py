@@ -456,3 +456,59 @@ def test_online_m_step_errors():
         model.online_m_step(max_iter=0)
     with pytest.raises(ValueError, match="fitted|not fitted"):
         SparseGPRegressor(buffer_size=10).online_m_step()
+
+
+class _NamedTable:
+    """The two things of a DataFrame (or Series, ``name=``) that the estimators read:
+    column names and ``__array__`` (pandas itself is not a test dependency)."""
+
+    def __init__(self, values, columns=None, name=None):
+        self._values = np.asarray(values, dtype=np.float64)
+        self.ndim = self._values.ndim
+        self.shape = self._values.shape
+        if columns is not None:
+            self.columns = list(columns)
+        self.name = name
+
+    def __len__(self):
+        return self.shape[0]
+
+    def __array__(self, dtype=None, copy=None):
+        return self._values if dtype is None else self._values.astype(dtype)
+
+
+def _tables():
+    yield lambda values, columns: _NamedTable(values, columns=columns)
+    try:
+        import pandas as pd
+    except ImportError:
+        return
+    yield lambda values, columns: pd.DataFrame(values, columns=columns)
+
+
+@pytest.mark.parametrize("table", list(_tables()))
+def test_partial_fit_refuses_targets_named_in_another_order(table):
+    # partial_fit took np.asarray(y): a DataFrame with the target columns reordered
+    # updated each output with another output's rows, silently
+    X, Y = _two_outputs()
+    model = SparseGPRegressor(n_active=15, n_em_iter=0, random_state=0)
+    model.fit(X, table(Y, ["tau1", "tau2"]))
+    assert list(model.target_names_) == ["tau1", "tau2"]
+    before = model.predict(X[:5])
+    with pytest.raises(ValueError, match=r"\['tau2', 'tau1'\] are not the targets"):
+        model.partial_fit(X[:10], table(Y[:10, ::-1], ["tau2", "tau1"]))
+    with pytest.raises(ValueError, match="are not the targets"):
+        model.partial_fit(X[:10], table(Y[:10], ["tau1", "other"]))
+    np.testing.assert_array_equal(model.predict(X[:5]), before)  # unchanged
+    model.partial_fit(X[:10], table(Y[:10], ["tau1", "tau2"]))  # the same names
+    model.partial_fit(X[10:20], Y[10:20])  # a plain array: no names to compare
+    single = SparseGPRegressor(n_active=15, n_em_iter=0, random_state=0)
+    single.fit(X, _NamedTable(Y[:, 0], name="tau1"))
+    with pytest.raises(ValueError, match="are not the targets"):
+        single.partial_fit(X[:10], _NamedTable(Y[:10, 1], name="tau2"))
+
+
+def _two_outputs():
+    rng = np.random.default_rng(4)
+    X = rng.uniform(-3, 3, (120, 2))
+    return X, np.column_stack([np.sin(X[:, 0]), 3.0 * np.cos(X[:, 1])])

@@ -475,6 +475,28 @@ class GPPredictorMixin:
                 del self.predictors_
             raise
 
+    def _check_target_names(self, y: Any) -> None:
+        """Refuse targets ``y`` whose column names (a DataFrame's) or name (a Series')
+        are not ``target_names_`` in the same order, as scikit-learn refuses ``X``
+        with other feature names; targets without names, or a model fitted without
+        them, pass.
+
+        Raises
+        ------
+        ValueError
+            Naming both lists.
+        """
+        fitted = getattr(self, "target_names_", None)
+        names = _column_names(y)
+        if fitted is None or names is None:
+            return
+        if [str(t) for t in fitted] != names:
+            raise ValueError(
+                f"y's column names {names} are not the targets this model was fitted on, "
+                f"{[str(t) for t in fitted]} (same names, same order); reorder or rename "
+                "the columns, or pass a plain array"
+            )
+
     def _validate_fit_data(
         self, X: Any, y: Any, *, standardize: bool = True
     ) -> tuple[np.ndarray, np.ndarray]:

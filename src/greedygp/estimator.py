@@ -716,8 +716,9 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         Raises
         ------
         ValueError
-            Rows with NaN or inf, a wrong number of features or outputs, or bad
-            online parameters; the model is then left unchanged.
+            Rows with NaN or inf, a wrong number of features or outputs, targets
+            whose column names are not ``target_names_`` (in order), or bad online
+            parameters; the model is then left unchanged.
         """
         if not hasattr(self, "predictors_"):
             return self.fit(X, y)
@@ -725,6 +726,9 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         X = validate_data(
             self, X, reset=False, dtype=np.float64, ensure_all_finite=False, ensure_2d=True
         )
+        # np.asarray(y) drops a DataFrame's column names: outputs in another order
+        # would update the wrong models
+        self._check_target_names(y)
         Y = np.asarray(y)
         if Y.dtype.kind == "O":  # converted, as fit's validation converts object arrays
             Y = Y.astype(np.float64)
