@@ -512,3 +512,11 @@ def _two_outputs():
     rng = np.random.default_rng(4)
     X = rng.uniform(-3, 3, (120, 2))
     return X, np.column_stack([np.sin(X[:, 0]), 3.0 * np.cos(X[:, 1])])
+
+
+def test_a_wrong_target_shape_is_reported_as_given():
+    # the message showed the (t, 1) that a 1-D y becomes, not the shape the caller passed
+    X, Y = _two_outputs()
+    model = SparseGPRegressor(n_active=15, n_em_iter=0, random_state=0).fit(X, Y[:, 0])
+    with pytest.raises(ValueError, match=r"expected targets of shape \(10,\) .* got shape \(5,\)$"):
+        model.partial_fit(X[:10], Y[:5, 0])

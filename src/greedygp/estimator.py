@@ -734,12 +734,13 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             Y = Y.astype(np.float64)
         Y = real_targets(Y)  # as in fit: complex was cast with its imaginary part dropped
         k = len(self.predictors_)
+        given = Y.shape  # for the message: (5,), not the (5, 1) it becomes below
         if Y.ndim == 1 and k == 1:
             Y = Y[:, None]
         if Y.ndim != 2 or Y.shape != (X.shape[0], k):
             raise ValueError(
                 f"expected targets of shape ({X.shape[0]},{'' if k == 1 else f' {k}'}) "
-                f"for {X.shape[0]} rows and {k} output(s), got shape {Y.shape}"
+                f"for {X.shape[0]} rows and {k} output(s), got shape {given}"
             )
         if np.all(np.isfinite(X)):  # (bad rows are refused below, by check_rows)
             # the GP models the residual of the prior mean, as in fit
