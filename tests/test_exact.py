@@ -218,3 +218,32 @@ def test_two_starts_avoid_the_white_noise_fit_on_barrett_dof6():
     nmse = np.mean((pred - ds.Y_test[:, 5]) ** 2) / np.var(ds.Y_test[:, 5])
     assert model.log_marginal_likelihood() > 1000.0
     assert nmse < 0.5
+
+
+def test_one_failed_evaluation_does_not_end_the_optimisation(monkeypatch):
+    """A subset NLL that raised LinAlgError once (the guard's (inf, 0)) made L-BFGS-B stop
+    there: failing the 3rd evaluation ended the fit after 1 iteration (log marginal
+    likelihood 77.5 against 124.4 without the failure; checked on the old
+    _optimize.minimize_lbfgsb)."""
+    import greedygp.estimator as estimator_module
+
+    rng = np.random.default_rng(0)
+    X = rng.uniform(-3, 3, size=(100, 2))
+    y = np.sin(X[:, 0]) + 0.05 * rng.normal(size=100)
+    kwargs = dict(max_iter=40, n_starts=1, random_state=0)
+    clean = ExactGPRegressor(**kwargs).fit(X, y)
+    original = estimator_module.exact_nll_and_grad
+    calls = [0]
+
+    def failing_once(*args):
+        calls[0] += 1
+        if calls[0] == 3:
+            raise np.linalg.LinAlgError("degenerate trial point")
+        return original(*args)
+
+    monkeypatch.setattr(estimator_module, "exact_nll_and_grad", failing_once)
+    once = ExactGPRegressor(**kwargs).fit(X, y)
+    assert once.n_iter_[0] >= 10
+    assert once.log_marginal_likelihood_value_ == pytest.approx(
+        clean.log_marginal_likelihood_value_, abs=1e-3
+    )

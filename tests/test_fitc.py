@@ -441,3 +441,51 @@ def test_math_modules_free_of_scikit_learn_and_old_estimator_paths_still_work():
         src = pathlib.Path(greedygp.__file__).with_name(f"{module}.py").read_text()
         assert not re.search(r"^\s*(from|import) sklearn", src, re.M), module
         assert not re.search(r"^\s*from \.base import", src, re.M), module
+
+
+def _failing_evaluations(monkeypatch, module, name, fails):
+    """Make ``module.name`` raise LinAlgError at the calls ``fails(call)`` says (1-based)."""
+    original = getattr(module, name)
+    calls = [0]
+
+    def sometimes_failing(*args, **kwargs):
+        calls[0] += 1
+        if fails(calls[0]):
+            raise np.linalg.LinAlgError("degenerate trial point")
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(module, name, sometimes_failing)
+
+
+def test_one_failed_evaluation_does_not_end_the_fit(monkeypatch):
+    """A trial point whose NLL raised LinAlgError (the guard's (inf, 0)) made L-BFGS-B stop
+    at once: failing the 3rd of 40 evaluations left the fit at its start (NLL 56.7, against
+    -89.7 without the failure; checked on the old _optimize.minimize_lbfgsb)."""
+    import greedygp.fitc as fitc_module
+
+    rng = np.random.default_rng(0)
+    X = rng.uniform(-3, 3, size=(100, 2))
+    y = np.sin(X[:, 0]) + 0.05 * rng.normal(size=100)
+    kwargs = dict(n_active=8, n_steps=40, random_state=0)
+    clean = FITCRegressor(**kwargs).fit(X, y)
+    _failing_evaluations(monkeypatch, fitc_module, "_nll_and_grad", lambda call: call == 3)
+    once = FITCRegressor(**kwargs).fit(X, y)
+    assert once.n_iter_[0] >= 30
+    start = once.nll_trace_[0][0]
+    assert once._raw_nll[0] - clean._raw_nll[0] < 0.05 * (start - clean._raw_nll[0])
+
+
+def test_the_best_point_is_kept_when_the_later_evaluations_fail(monkeypatch):
+    """SciPy's result after failed trials holds the last good iterate with fun = inf; the
+    acceptance rule read fun and kept the start (final NLL 56.7 with -4.98 in the trace;
+    checked on the old code)."""
+    import greedygp.fitc as fitc_module
+
+    rng = np.random.default_rng(0)
+    X = rng.uniform(-3, 3, size=(100, 2))
+    y = np.sin(X[:, 0]) + 0.05 * rng.normal(size=100)
+    _failing_evaluations(monkeypatch, fitc_module, "_nll_and_grad", lambda call: call > 5)
+    est = FITCRegressor(n_active=8, n_steps=30, random_state=0).fit(X, y)
+    trace = est.nll_trace_[0]
+    assert len(trace) == 5 and min(trace) < trace[0]
+    assert est._raw_nll[0] == pytest.approx(min(trace), rel=1e-9)

@@ -167,3 +167,72 @@ def test_minimize_honours_max_fun_and_callback():
 def test_minimize_rejects_mismatched_bounds():
     with pytest.raises(ValueError, match="bounds"):
         minimize_lbfgsb(quadratic, np.zeros(3), max_iter=5, bounds=[(-1, 1)] * 2)
+
+
+def rosenbrock(theta: np.ndarray) -> tuple[float, np.ndarray]:
+    """SciPy's Rosenbrock function with its gradient; minimum 0 at ones."""
+    from scipy.optimize import rosen, rosen_der
+
+    return float(rosen(theta)), rosen_der(theta)
+
+
+def failing_from(first_failure: int, only_once: bool):
+    """Rosenbrock whose evaluation number ``first_failure`` (1-based) raises LinAlgError,
+    and every later one too unless ``only_once``; the finite values it returned."""
+    values: list[float] = []
+    calls = [0]
+
+    def objective(theta: np.ndarray) -> tuple[float, np.ndarray]:
+        calls[0] += 1
+        if calls[0] == first_failure or (calls[0] > first_failure and not only_once):
+            raise np.linalg.LinAlgError("degenerate trial point")
+        value, grad = rosenbrock(theta)
+        values.append(value)
+        return value, grad
+
+    return objective, values
+
+
+@pytest.mark.parametrize("first_failure", [6, 9, 13])
+def test_minimize_keeps_the_best_point_when_every_later_evaluation_fails(first_failure):
+    """SciPy returns x = the last good iterate but fun = inf (the failed trial's value):
+    the acceptance rule, read off fun, threw away every step taken before the failure
+    and the caller kept its start (checked: accepted was False on the old code)."""
+    objective, values = failing_from(first_failure, only_once=False)
+    result, accepted = minimize_lbfgsb(
+        objective, np.array([-1.2, 1.0]), max_iter=50, bounds=[(-10.0, 10.0)] * 2
+    )
+    assert accepted
+    assert result.fun == min(values) < values[0]
+    assert rosenbrock(result.x)[0] == result.fun
+    assert result.n_failed >= 1
+
+
+@pytest.mark.parametrize("first_failure", [4, 6])
+def test_minimize_backs_off_from_one_failed_trial_instead_of_stopping(first_failure):
+    """An (inf, 0) trial made SciPy's line search stop at once, reporting convergence
+    (at Rosenbrock values 24.2 and 4.7 on the old code); a finite penalty makes it back
+    off and go on to the minimum."""
+    objective, _ = failing_from(first_failure, only_once=True)
+    result, accepted = minimize_lbfgsb(
+        objective, np.array([-1.2, 1.0]), max_iter=200, bounds=[(-10.0, 10.0)] * 2
+    )
+    assert accepted and result.n_failed == 1
+    assert result.fun < 1e-8
+    np.testing.assert_allclose(result.x, np.ones(2), atol=1e-3)
+
+
+def test_minimize_returns_the_values_of_the_function_not_the_penalty():
+    # a region where every evaluation fails, across the path to the minimum: the
+    # result is a point evaluated for real, below the start
+    def walled(theta):
+        if -0.9 < theta[0] < -0.5:
+            raise np.linalg.LinAlgError("degenerate region")
+        return rosenbrock(theta)
+
+    result, accepted = minimize_lbfgsb(
+        walled, np.array([-1.2, 1.0]), max_iter=200, bounds=[(-10.0, 10.0)] * 2
+    )
+    assert accepted and result.n_failed > 0
+    assert result.fun == rosenbrock(result.x)[0] < rosenbrock(np.array([-1.2, 1.0]))[0]
+    assert not -0.9 < result.x[0] < -0.5

@@ -89,8 +89,9 @@ def guarded(objective: Objective) -> Objective:
     """Wrap an objective so that a degenerate trial point reads as ``(inf, 0)``.
 
     A ``LinAlgError`` (a Gram matrix not positive definite at this point) or a
-    non-finite value or gradient becomes ``(inf, zeros)``, which makes
-    L-BFGS-B's line search back off instead of stopping with an error.
+    non-finite value or gradient becomes ``(inf, zeros)`` instead of an error;
+    :func:`minimize_lbfgsb` shows L-BFGS-B such a point as a finite penalty, so
+    that its line search backs off (SciPy's stops on an ``inf``).
 
     Parameters
     ----------
@@ -129,8 +130,22 @@ def minimize_lbfgsb(
 ) -> tuple[OptimizeResult, bool]:
     """Bounded L-BFGS-B on the guarded ``objective``, with one acceptance rule.
 
-    The result is accepted only when its value is finite and strictly below the
-    value at ``theta0``; callers keep their starting point otherwise.
+    The result is the evaluated point with the lowest finite value, and it is
+    accepted only when that value is strictly below the value at ``theta0``;
+    callers keep their starting point otherwise.
+
+    Failed evaluations. :func:`guarded` reads a degenerate point as ``(inf, 0)``,
+    which SciPy's L-BFGS-B does not handle: its line search usually stops at once and
+    reports convergence (a single failed trial at the third of 40 FITC evaluations
+    ended the fit at its start), and its ``fun`` is then the failed trial's ``inf``
+    while its ``x`` is the last good iterate, so the rule above, read off SciPy's
+    result, threw away every step taken before the failure. So L-BFGS-B is shown a
+    failed point as a finite penalty above every value seen so far,
+    ``f_max + 1 + |f_max|`` with a zero gradient, which no line search accepts and
+    from which it backs off; and the result is the lowest finite evaluation, not
+    SciPy's ``fun`` (which after an abnormal line-search end is also the last
+    trial's). A failure before any finite value is passed on as ``inf``. Runs
+    without a failed evaluation are SciPy's own.
 
     Parameters
     ----------
@@ -154,7 +169,9 @@ def minimize_lbfgsb(
     Returns
     -------
     result : scipy.optimize.OptimizeResult
-        With ``start_value``, the guarded objective's value at ``theta0``.
+        ``x``, ``fun`` and ``jac`` are those of the lowest finite evaluation
+        (``inf`` if none was finite); ``start_value``, the guarded objective's
+        value at ``theta0``; ``n_failed``, the number of failed evaluations.
     accepted : bool
         ``result.fun`` is finite and strictly below the value at ``theta0``.
     """
@@ -165,11 +182,24 @@ def minimize_lbfgsb(
         raise ValueError(f"max_iter must be non-negative, got {max_iter!r}")
     safe = guarded(objective)
     at_start: list[float] = []
+    # the lowest finite evaluation (value, theta, gradient) and the highest value
+    best: list[tuple[float, np.ndarray, np.ndarray]] = []
+    highest = [-math.inf]
+    failed = [0]
 
     def recorded(theta: np.ndarray) -> tuple[float, np.ndarray]:
         value, grad = safe(theta)
         if not at_start and np.array_equal(theta, theta0):
             at_start.append(value)
+        if not math.isfinite(value):
+            failed[0] += 1
+            if math.isfinite(highest[0]):
+                # finite and above every value seen: the line search backs off
+                return highest[0] + 1.0 + abs(highest[0]), grad
+            return value, grad
+        highest[0] = max(highest[0], value)
+        if not best or value < best[0][0]:
+            best[:] = [(value, np.array(theta, dtype=np.float64), np.array(grad, copy=True))]
         return value, grad
 
     options: dict[str, int] = {"maxiter": int(max_iter)}
@@ -184,6 +214,13 @@ def minimize_lbfgsb(
         options=options,
         callback=callback,
     )
+    if best:
+        if not (math.isfinite(result.fun) and float(result.fun) <= best[0][0]):
+            value, x, grad = best[0]
+            result.x, result.fun, result.jac = x.copy(), value, grad.copy()
+    else:
+        result.fun = math.inf
+    result.n_failed = failed[0]
     if start_value is None:
         start_value = at_start[0] if at_start else safe(theta0)[0]
     result.start_value = float(start_value)
