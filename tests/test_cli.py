@@ -1,6 +1,7 @@
 """The greedygp command line, driven through ``main(argv)``."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -216,3 +217,119 @@ def test_demo_refuses_more_active_points_than_samples(capsys):
     captured = capsys.readouterr()
     assert "--n-active 200 is more than --n-samples 100" in captured.err
     assert captured.out == ""
+
+
+_QUICK = ["-q", "--n-active", "10", "--n-em-iter", "0"]
+
+
+@pytest.mark.parametrize("key", ["--x-key", "--y-key"])
+def test_a_lone_array_key_is_refused_not_read_as_inputs_and_targets(tmp_path, table, capsys,
+                                                                    key):
+    # with one array in the file, the missing key meant 'the only array': the whole of it
+    # became the inputs and --targets chose the targets from it, so the target was an
+    # input too (the model had 3 + 2 inputs and learned y from y)
+    _, X, Y = table
+    np.savez(tmp_path / "one.npz", A=np.hstack([X, Y]))
+    out = tmp_path / "leak.ggp"
+    assert main(["fit", str(tmp_path / "one.npz"), key, "A", "--targets", "3:", "-o", str(out),
+                 *_QUICK]) == 2
+    other = "--y-key" if key == "--x-key" else "--x-key"
+    assert f"{key} without {other}: name the array of the" in capsys.readouterr().err
+    assert not out.exists()
+    # the same key twice is the documented way to split one array
+    assert main(["fit", str(tmp_path / "one.npz"), "--x-key", "A", "--y-key", "A", "--targets",
+                 "3:", "-o", str(out), *_QUICK]) == 0
+    assert greedygp.load(out).n_features_in_ == 3
+
+
+@pytest.mark.parametrize(
+    ("option", "value", "message"),
+    [
+        ("--batch-size", "0", "argument --batch-size: must be at least 1, got 0"),
+        ("--n-em-iter", "-1", "argument --n-em-iter: must be at least 0, got -1"),
+        ("--blas-threads", "0", "argument --blas-threads: must be at least 1, got 0"),
+        ("--optimize-max-samples", "0",
+         "argument --optimize-max-samples/--m-step-max-samples: must be at least 1, got 0"),
+        ("--seed", "-1", "argument --seed: must be at least 0, got -1"),
+        ("--seed", str(2**32), f"argument --seed: must be at most {2**32 - 1}, got {2**32}"),
+    ],
+)
+def test_fit_options_out_of_range_are_refused_by_the_parser(tmp_path, capsys, option, value,
+                                                            message):
+    # they were refused by the estimator, after the data were read, in its own words
+    # ("The 'batch_size' parameter of SparseGPRegressor must be an int in the range ...")
+    with pytest.raises(SystemExit) as info:
+        main(["fit", str(tmp_path / "not-read.csv"), "--targets", "-1", "-o",
+              str(tmp_path / "m.ggp"), option, value])
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert message in err and "SparseGPRegressor" not in err
+
+
+def test_library_warnings_are_one_line(tmp_path, capsys):
+    path = tmp_path / "dup.csv"
+    path.write_text("a,t\n1,5\n1,5\n1,5\n")  # three copies of one row: one active point
+    assert main(["fit", str(path), "--targets", "t", "-o", str(tmp_path / "m.ggp"), "-q"]) == 0
+    err = capsys.readouterr().err
+    # Python's format named a line of cli.py and echoed its source on a second line
+    assert err.startswith("greedygp: warning: only 1 of the 3 active points asked for")
+    assert err.count("\n") == 1 and "cli.py" not in err and "model.fit(" not in err
+
+
+def test_a_failed_write_names_the_output_not_its_temporary_file(tmp_path, table, capsys,
+                                                                monkeypatch):
+    import errno
+    import os
+
+    import greedygp.cli as cli
+    import greedygp.model_file as model_file
+
+    path, X, _ = table
+    model = tmp_path / "m.ggp"
+    assert main(["fit", str(path), "--targets", "t1,t2", "-o", str(model), *_QUICK]) == 0
+    np.savetxt(tmp_path / "x.csv", X[:5], delimiter=",")
+
+    def full_disk(target, data):  # as write_atomically's os.open of its temporary file fails
+        tmp = Path(target).parent / f".{Path(target).name}.1234-abcd.tmp"
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(tmp))
+
+    monkeypatch.setattr(cli, "write_atomically", full_disk)
+    monkeypatch.setattr(model_file, "write_atomically", full_disk)
+    capsys.readouterr()
+    for argv, out in (
+        (["predict", str(model), str(tmp_path / "x.csv"), "-o"], tmp_path / "p.csv"),
+        (["fit", str(path), "--targets", "t1", *_QUICK, "-o"], tmp_path / "n.ggp"),
+    ):
+        assert main([*argv, str(out)]) == 1
+        err = capsys.readouterr().err
+        assert err == f"greedygp: error: -o {out}: cannot write it (No space left on device)\n"
+        assert not out.exists()
+
+
+def test_std_from_a_mean_only_model_names_the_file_before_reading_data(tmp_path, table,
+                                                                      capsys):
+    path, X, _ = table
+    model = tmp_path / "mean.ggp"
+    assert main(["fit", str(path), "--targets", "t1", "-o", str(model), "--mean-only",
+                 *_QUICK]) == 0
+    capsys.readouterr()
+    # the library's 'this model was saved without the factors needed for the variance'
+    # came after the data were read, and named neither the file nor what to do
+    assert main(["predict", str(model), str(tmp_path / "not-read.csv"), "--std"]) == 2
+    assert (f"{model}: the model was saved mean-only (greedygp fit --mean-only, or "
+            "save(include_variance=False)), without the factors --std needs; leave out --std"
+            in capsys.readouterr().err)
+
+
+def test_fit_and_predict_read_npy_files(tmp_path, table, capsys):
+    _, X, Y = table
+    np.save(tmp_path / "train.npy", np.hstack([X, Y[:, :1]]))
+    np.save(tmp_path / "x.npy", X[:7])
+    model = tmp_path / "m.ggp"
+    # an .npy was read as text: "cannot read as text ('utf-8' codec can't decode ...)"
+    assert main(["fit", str(tmp_path / "train.npy"), "--targets", "-1", "-o", str(model),
+                 *_QUICK]) == 0
+    capsys.readouterr()
+    assert main(["predict", str(model), str(tmp_path / "x.npy")]) == 0
+    pred = np.loadtxt(capsys.readouterr().out.splitlines(), delimiter=",", skiprows=1)
+    np.testing.assert_allclose(pred, greedygp.load(model).predict(X[:7]), rtol=1e-15)

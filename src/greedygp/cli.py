@@ -7,13 +7,14 @@ library arrives through the estimator's ``callback`` and is drawn with tqdm.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import io
 import json
 import os
 import sys
 import time
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -42,8 +43,13 @@ class CLIError(Exception):
     """A user-facing error: printed as ``greedygp: error: ...``, exit status 2."""
 
 
-def _int_at_least(low: int) -> Callable[[str], int]:
-    """An argparse ``type``: an integer of at least ``low`` (refused by the parser)."""
+def _int_at_least(low: int, high: int | None = None) -> Callable[[str], int]:
+    """An argparse ``type``: an integer of at least ``low`` (and at most ``high``).
+
+    Values out of range are refused by the parser, with the option's name, before
+    any data are read (the estimator's own check named its parameter instead, e.g.
+    "The 'batch_size' parameter of SparseGPRegressor", after reading the file).
+    """
 
     def parse(text: str) -> int:
         try:
@@ -52,9 +58,15 @@ def _int_at_least(low: int) -> Callable[[str], int]:
             raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
         if value < low:
             raise argparse.ArgumentTypeError(f"must be at least {low}, got {value}")
+        if high is not None and value > high:
+            raise argparse.ArgumentTypeError(f"must be at most {high}, got {value}")
         return value
 
     return parse
+
+
+#: the seeds numpy's RandomState (scikit-learn's random_state) takes
+_MAX_SEED = 2**32 - 1
 
 
 # Options whose values may start with "-" ("-1", "-2:"), which argparse would
@@ -147,6 +159,19 @@ def _inputs_and_targets(
     args: argparse.Namespace,
 ) -> tuple[np.ndarray, np.ndarray, list[str] | None, list[str] | None]:
     """Inputs (n, d), targets (n, k), and the input and target column names (or None)."""
+    if bool(args.x_key) != bool(args.y_key) and Path(args.data).suffix.lower() in (
+        ".npz",
+        ".mat",
+    ):
+        # the other array was "the only one in the file": with one array, the whole of it
+        # became the inputs and --targets chose the targets from it, so every target
+        # column was an input as well
+        given, missing = ("--x-key", "--y-key") if args.x_key else ("--y-key", "--x-key")
+        role = "targets" if args.x_key else "inputs"
+        raise CLIError(
+            f"{given} without {missing}: name the array of the {role} with {missing} (the "
+            f"same key for one array holding both, split by --targets)"
+        )
     if (args.x_key or args.y_key) and args.x_key != args.y_key:
         X = _keyed_array(args, args.x_key, args.inputs, "inputs")
         Y = _keyed_array(args, args.y_key, args.targets, "targets")
@@ -273,6 +298,23 @@ def _model_from_args(args: argparse.Namespace, callback=None) -> SparseGPRegress
     )
 
 
+@contextlib.contextmanager
+def _writing(output: str) -> Iterator[None]:
+    """Around the write of ``-o output``: an ``OSError`` names ``output``.
+
+    The file is written to a temporary file beside it and renamed; a failure (a
+    full disk, a folder that refuses new files) named that temporary file, which
+    the user never asked for.
+    """
+    try:
+        yield
+    except BrokenPipeError:
+        raise
+    except OSError as exc:
+        raise OSError(exc.errno, f"cannot write it ({exc.strerror or exc})",
+                      f"-o {output}") from exc
+
+
 # ------------------------------------------------------------------ commands
 def cmd_fit(args: argparse.Namespace) -> int:
     check_output_path(args.output, {"training data": args.data}, "model")
@@ -288,7 +330,8 @@ def cmd_fit(args: argparse.Namespace) -> int:
         # as if fitted on a table with named columns: stored in the model file
         model.feature_names_in_ = np.asarray(input_names, dtype=object)
         model.target_names_ = np.asarray(target_names, dtype=object)
-    model.save(args.output, include_variance=not args.mean_only)
+    with _writing(args.output):
+        model.save(args.output, include_variance=not args.mean_only)
     print(
         f"fitted {len(model.predictors_)} output(s) on {X.shape[0]} samples x {X.shape[1]} "
         f"inputs in {time.perf_counter() - start:.1f} s; wrote {args.output}"
@@ -342,6 +385,12 @@ def cmd_predict(args: argparse.Namespace) -> int:
             f"{args.model}: the model was fitted with a prior mean, which the command line "
             "cannot supply; predict from Python with greedygp.load(path, prior_mean=f)"
         )
+    if args.std and not all(p.has_variance for p in model.predictors_):
+        # before the data are read; the library's message named neither file nor option
+        raise CLIError(
+            f"{args.model}: the model was saved mean-only (greedygp fit --mean-only, or "
+            "save(include_variance=False)), without the factors --std needs; leave out --std"
+        )
     X = _prediction_inputs(args, model)
     _check_finite(X, None, args.data, "input")
     if X.shape[1] != model.n_features_in_:
@@ -367,7 +416,8 @@ def cmd_predict(args: argparse.Namespace) -> int:
     chunks = _csv_chunks(out, header)
     if args.output:
         # complete or absent: a full disk never leaves a truncated CSV
-        write_atomically(args.output, "".join(chunks).encode())
+        with _writing(args.output):
+            write_atomically(args.output, "".join(chunks).encode())
         print(f"wrote {len(X)} predictions to {args.output}", file=sys.stderr)
     else:
         # one write per chunk, so that a reader that goes away is noticed
@@ -576,22 +626,23 @@ def _add_model_options(
         )
     g.add_argument(
         "--batch-size",
-        type=int,
+        type=_int_at_least(1),
         default=1,
         metavar="B",
         help="points inserted per block; 1 = the paper, 32 is much faster (default 1)",
     )
     g.add_argument(
         "--n-em-iter",
-        type=int,
+        type=_int_at_least(0),
         default=10,
         metavar="K",
         help="generalized-EM M-steps (default 10; 0 keeps initial values)",
     )
-    g.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    g.add_argument("--seed", type=_int_at_least(0, _MAX_SEED), default=0,
+                   help=f"random seed, 0 to {_MAX_SEED} (default 0)")
     g.add_argument(
         "--blas-threads",
-        type=int,
+        type=_int_at_least(1),
         default=None,
         metavar="T",
         help="limit BLAS threads during fitting (1 is fastest on a busy machine)",
@@ -604,11 +655,12 @@ def _add_fit_command(sub, common: argparse.ArgumentParser) -> None:
     fit = sub.add_parser(
         "fit",
         parents=[common],
-        help="fit a model to a CSV/NPZ/MAT table and save it",
+        help="fit a model to a CSV/NPY/NPZ/MAT table and save it",
         description="Fit one sparse GP per target column and write a model "
         "file (docs/model-format.md).",
     )
-    fit.add_argument("data", help="training data: .csv (optional header row), .npz or .mat")
+    fit.add_argument("data",
+                     help="training data: .csv (optional header row), .npy, .npz or .mat")
     fit.add_argument("-o", "--output", required=True, help="model file to write")
     fit.add_argument("--targets", help="target columns: '-1', '21:28', '5,6' or header names")
     fit.add_argument(
@@ -631,7 +683,7 @@ def _add_fit_command(sub, common: argparse.ArgumentParser) -> None:
         "--optimize-max-samples",
         "--m-step-max-samples",
         dest="m_step_max_samples",
-        type=int,
+        type=_int_at_least(1),
         default=None,
         metavar="N",
         help="evaluate each M-step on at most N rows (default: all rows)",
@@ -653,7 +705,7 @@ def _add_predict_command(sub, common: argparse.ArgumentParser) -> None:
         description="Write predictions as CSV (stdout unless -o).",
     )
     pred.add_argument("model", help="model file written by 'greedygp fit' or save()")
-    pred.add_argument("data", help="inputs: .csv, .npz or .mat")
+    pred.add_argument("data", help="inputs: .csv, .npy, .npz or .mat")
     pred.add_argument(
         "--inputs", help="input columns (default: all columns; with --x-key: of that array)"
     )
@@ -728,9 +780,19 @@ def _join_column_values(argv: list[str]) -> list[str]:
     return joined
 
 
-def _error(message: object) -> None:
+def _error(message: object, kind: str = "error") -> None:
     """One line on stderr (newlines inside a message would split it)."""
-    print(f"greedygp: error: {' '.join(str(message).split())}", file=sys.stderr)
+    print(f"greedygp: {kind}: {' '.join(str(message).split())}", file=sys.stderr)
+
+
+def _show_warning(message: Warning | str, category: type[Warning], filename: str, lineno: int,
+                  file: Any = None, line: str | None = None) -> None:
+    """``warnings.showwarning`` for the command line: one ``greedygp: warning:`` line.
+
+    Python's own format named a line of cli.py and echoed its source
+    (``cli.py:284: UserWarning: ...`` and ``  model.fit(X, ...)``).
+    """
+    _error(message, "warning")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -739,14 +801,22 @@ def main(argv: list[str] | None = None) -> int:
     Every failure is one line on stderr and a non-zero status: 2 for bad input
     (data, options, model files), 1 for a failure of the system (a full disk, an
     unwritable folder) or an internal error, 130 on Ctrl-C; a closed output pipe
-    (``greedygp predict ... | head``) ends quietly with status 141. ``--debug``
-    shows the traceback instead.
+    (``greedygp predict ... | head``) ends quietly with status 141. A warning of
+    the library is one ``greedygp: warning: ...`` line. ``--debug`` shows the
+    traceback (and Python's warning format) instead.
     """
     argv = _join_column_values(list(sys.argv[1:] if argv is None else argv))
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.debug:
         return args.func(args)
+    with warnings.catch_warnings():  # restores showwarning on the way out
+        warnings.showwarning = _show_warning
+        return _run(args)
+
+
+def _run(args: argparse.Namespace) -> int:
+    """``args.func(args)``, every failure as one line and an exit status (see :func:`main`)."""
     try:
         return args.func(args)
     except (CLIError, ModelFileError, ValueError, DatasetNotFoundError) as exc:
