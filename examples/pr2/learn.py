@@ -353,7 +353,11 @@ class GPFeedforward:
             try:
                 from greedygp.realtime import RealtimePredictor
 
-                self._rt = RealtimePredictor.load(model_path)
+                # the C library computes the residual's mean; prior_mean(X) is added
+                # in predict_batch after the output scale (a file that requires a
+                # prior mean and gets none is refused: PriorMeanRequiredError)
+                self._rt = RealtimePredictor.load(
+                    model_path, prior_mean=None if prior_mean is None else "residual")
                 self.backend = "greedygp.realtime (C)"
             except (ImportError, RuntimeError, OSError):
                 self._rt = None
