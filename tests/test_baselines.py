@@ -250,3 +250,67 @@ _HYP = {"lengthscale": 1.0, "signal_var": 1.0, "noise_var": 0.1}
 def test_baselines_pass_the_sklearn_estimator_checks(estimator, check):
     # check_supervised_y_2d failed before y (n, 1) was accepted with a DataConversionWarning
     check(estimator)
+
+
+# --- a fit that fails or is interrupted leaves no half-updated model --------------------------
+
+
+@pytest.mark.parametrize(
+    "make, step, calls",
+    [
+        # the inputs' standardisation done, the target's interrupted
+        (lambda: NuSVRRegressor(C=1.0, nu=0.5, gamma=0.5),
+         "greedygp.baselines.standardize_columns", 1),
+        (lambda: RandomFourierRLS(n_features=40, random_state=0, **HYP),
+         "greedygp.baselines.jittered_cholesky", 0),
+        (lambda: LocalGPRegressor(max_local_size=30, **HYP),
+         "greedygp.baselines.jittered_cholesky", 0),
+    ],
+    ids=["nusvr", "rfrls", "lgp"],
+)
+def test_an_interrupted_refit_leaves_the_baseline_unfitted(monkeypatch, make, step, calls):
+    """fit replaces its fitted attributes one after another: a refit interrupted after
+    the new standardisation, frequencies or kernel predicted with the old model and the
+    new half (here on 3x the inputs and 2y + 5: nu-SVR off by up to 9.8 and RFRLS by 5.9,
+    silently, for targets of standard deviation 1.7-1.9; LGP died with an IndexError)."""
+    import importlib
+
+    from sklearn.exceptions import NotFittedError
+
+    X, y, Xt, _ = _data(n=80)
+    est = make().fit(X, y)
+    est.predict(Xt)
+    module, name = step.rsplit(".", 1)
+    real = getattr(importlib.import_module(module), name)
+    done = []
+
+    def interrupt(*args, **kwargs):
+        if len(done) == calls:
+            raise KeyboardInterrupt
+        done.append(1)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(step, interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        est.fit(3.0 * X, 2.0 * y + 5.0)
+    with pytest.raises(NotFittedError):
+        est.predict(3.0 * Xt)
+    monkeypatch.undo()
+    np.testing.assert_allclose(est.fit(X, y).predict(Xt), make().fit(X, y).predict(Xt),
+                               rtol=1e-12)
+
+
+@pytest.mark.parametrize("cls", [RandomFourierRLS, LocalGPRegressor], ids=["rfrls", "lgp"])
+def test_a_failed_refit_with_other_columns_leaves_the_baseline_unfitted(cls):
+    """A refit on 2 columns with 3 length scales failed after recording n_features_in_ = 2:
+    predict then took 2 columns and died in numpy ('matmul: Input operand 1 has a
+    mismatch', 'operands could not be broadcast') instead of saying it is not fitted."""
+    from sklearn.exceptions import NotFittedError
+
+    X, y, Xt, _ = _data(n=60)
+    est = cls(**HYP).fit(X, y)
+    with pytest.raises(ValueError, match="lengthscale must be a scalar or have 2 entries"):
+        est.fit(X[:, :2], y)
+    for columns in (2, 3):
+        with pytest.raises(NotFittedError):
+            est.predict(Xt[:, :columns])

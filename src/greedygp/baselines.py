@@ -30,8 +30,9 @@ accepted with scikit-learn's ``DataConversionWarning``).
 
 from __future__ import annotations
 
+import contextlib
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from numbers import Integral, Real
 from typing import Any
 
@@ -176,6 +177,25 @@ def _fit_data(
     return X, y
 
 
+@contextlib.contextmanager
+def _unfitted_on_error(est: Any) -> Iterator[None]:
+    """Around a baseline's ``fit``: if it raises (an interrupt included), the estimator
+    is left unfitted (its fitted attributes, the names ending in ``_``, removed) before
+    the exception goes on.
+
+    ``fit`` replaces the fitted attributes one after another: a refit that failed
+    half-way left the old model with new hyperparameters, a new kernel or a new
+    ``n_features_in_``, which predicted wrong numbers or failed with a numpy error.
+    (A context manager, not a wrapper call, so warnings still point at the caller.)
+    """
+    try:
+        yield
+    except BaseException:
+        for name in [n for n in vars(est) if n.endswith("_") and not n.startswith("__")]:
+            delattr(est, name)
+        raise
+
+
 def _predict_data(est: Any, X: Any, fitted_attribute: str) -> np.ndarray:
     """A baseline's ``predict`` preamble: fitted, and ``X`` (n*, d) validated as float64."""
     check_is_fitted(est, fitted_attribute)
@@ -279,44 +299,45 @@ class NuSVRRegressor(RegressorMixin, BaseEstimator):
         -------
         self
         """
-        from sklearn.model_selection import GridSearchCV, KFold
-        from sklearn.svm import NuSVR
+        with _unfitted_on_error(self):
+            from sklearn.model_selection import GridSearchCV, KFold
+            from sklearn.svm import NuSVR
 
-        X, y = _fit_data(self, X, y, {"n_cv_samples": 2, "cv": 2, "max_train_samples": 1},
-                         optional=("max_train_samples",), check=self._check_svr_parameters)
-        n, d = X.shape
-        self.x_mean_, self.x_scale_ = standardize_columns(X)
-        y_mean, y_scale = standardize_columns(y[:, None])
-        self.y_mean_, self.y_scale_ = float(y_mean[0]), float(y_scale[0])
-        Xs = (X - self.x_mean_) / self.x_scale_
-        ys = (y - self.y_mean_) / self.y_scale_
-        rng = np.random.default_rng(self.random_state)
-        grid = {
-            "C": [self.C] if self.C is not None else list(self.C_grid),
-            "nu": [self.nu] if self.nu is not None else list(self.nu_grid),
-            "gamma": [self.gamma] if self.gamma is not None
-            else [g / d for g in self.gamma_factor_grid],
-        }
-        if any(len(v) == 0 for v in grid.values()):
-            raise ValueError(f"empty parameter grid: {grid}")
-        self.cv_results_ = None
-        if max(len(v) for v in grid.values()) > 1:
-            rows = rng.choice(n, size=min(int(self.n_cv_samples), n), replace=False)
-            search = GridSearchCV(
-                NuSVR(kernel="rbf", cache_size=self.cache_size), grid,
-                scoring="neg_mean_squared_error",
-                cv=KFold(int(self.cv), shuffle=True, random_state=int(rng.integers(2**31))),
-            ).fit(Xs[rows], ys[rows])
-            self.params_ = dict(search.best_params_)
-            self.cv_results_ = search.cv_results_
-        else:
-            self.params_ = {k: v[0] for k, v in grid.items()}
-        rows = np.arange(n)
-        if self.max_train_samples is not None and self.max_train_samples < n:
-            rows = np.sort(rng.choice(n, size=int(self.max_train_samples), replace=False))
-        self.svr_ = NuSVR(kernel="rbf", cache_size=self.cache_size, **self.params_)
-        self.svr_.fit(Xs[rows], ys[rows])
-        return self
+            X, y = _fit_data(self, X, y, {"n_cv_samples": 2, "cv": 2, "max_train_samples": 1},
+                             optional=("max_train_samples",), check=self._check_svr_parameters)
+            n, d = X.shape
+            self.x_mean_, self.x_scale_ = standardize_columns(X)
+            y_mean, y_scale = standardize_columns(y[:, None])
+            self.y_mean_, self.y_scale_ = float(y_mean[0]), float(y_scale[0])
+            Xs = (X - self.x_mean_) / self.x_scale_
+            ys = (y - self.y_mean_) / self.y_scale_
+            rng = np.random.default_rng(self.random_state)
+            grid = {
+                "C": [self.C] if self.C is not None else list(self.C_grid),
+                "nu": [self.nu] if self.nu is not None else list(self.nu_grid),
+                "gamma": [self.gamma] if self.gamma is not None
+                else [g / d for g in self.gamma_factor_grid],
+            }
+            if any(len(v) == 0 for v in grid.values()):
+                raise ValueError(f"empty parameter grid: {grid}")
+            self.cv_results_ = None
+            if max(len(v) for v in grid.values()) > 1:
+                rows = rng.choice(n, size=min(int(self.n_cv_samples), n), replace=False)
+                search = GridSearchCV(
+                    NuSVR(kernel="rbf", cache_size=self.cache_size), grid,
+                    scoring="neg_mean_squared_error",
+                    cv=KFold(int(self.cv), shuffle=True, random_state=int(rng.integers(2**31))),
+                ).fit(Xs[rows], ys[rows])
+                self.params_ = dict(search.best_params_)
+                self.cv_results_ = search.cv_results_
+            else:
+                self.params_ = {k: v[0] for k, v in grid.items()}
+            rows = np.arange(n)
+            if self.max_train_samples is not None and self.max_train_samples < n:
+                rows = np.sort(rng.choice(n, size=int(self.max_train_samples), replace=False))
+            self.svr_ = NuSVR(kernel="rbf", cache_size=self.cache_size, **self.params_)
+            self.svr_.fit(Xs[rows], ys[rows])
+            return self
 
     def predict(self, X: Any) -> np.ndarray:
         """Predictions in target units, shape (n*,), for ``X`` of shape (n*, d)."""
@@ -397,37 +418,38 @@ class RandomFourierRLS(RegressorMixin, BaseEstimator):
         -------
         self
         """
-        X, y = _fit_data(self, X, y, {"n_features": 2, "n_subset": 1, "block_size": 1},
-                         check=self._check_even_features)
-        self.hyperparameters_ = _natural_hyperparameters(self, X, y)
-        rng = np.random.default_rng(self.random_state)
-        if isinstance(self.random_state, (int, np.integer)):
-            rng = np.random.default_rng([int(self.random_state), 1])  # apart from the subset
-        ell = self.hyperparameters_["lengthscale"]
-        self.frequencies_ = rng.standard_normal((self.n_features // 2, X.shape[1])) / ell
-        self.y_mean_ = float(y.mean())
-        D, n = self.n_features, X.shape[0]
-        sn2 = self.hyperparameters_["noise_var"]
-        if D > n:
-            # fewer rows than features: the same w by the dual (n x n) system,
-            # w = Z^T (Z Z^T + sn2 I)^-1 (y - mean)
-            Z = self._features(X)
-            gram = Z @ Z.T
-            gram[np.diag_indices(n)] += sn2
+        with _unfitted_on_error(self):
+            X, y = _fit_data(self, X, y, {"n_features": 2, "n_subset": 1, "block_size": 1},
+                             check=self._check_even_features)
+            self.hyperparameters_ = _natural_hyperparameters(self, X, y)
+            rng = np.random.default_rng(self.random_state)
+            if isinstance(self.random_state, (int, np.integer)):
+                rng = np.random.default_rng([int(self.random_state), 1])  # apart from the subset
+            ell = self.hyperparameters_["lengthscale"]
+            self.frequencies_ = rng.standard_normal((self.n_features // 2, X.shape[1])) / ell
+            self.y_mean_ = float(y.mean())
+            D, n = self.n_features, X.shape[0]
+            sn2 = self.hyperparameters_["noise_var"]
+            if D > n:
+                # fewer rows than features: the same w by the dual (n x n) system,
+                # w = Z^T (Z Z^T + sn2 I)^-1 (y - mean)
+                Z = self._features(X)
+                gram = Z @ Z.T
+                gram[np.diag_indices(n)] += sn2
+                L, _ = jittered_cholesky(gram)
+                self.coef_ = Z.T @ solve_upper_from_lower(L, solve_lower(L, y - self.y_mean_))
+                return self
+            gram = np.zeros((D, D))
+            rhs = np.zeros(D)
+            for start in range(0, n, self.block_size):
+                rows = slice(start, start + self.block_size)
+                Z = self._features(X[rows])
+                gram += Z.T @ Z
+                rhs += Z.T @ (y[rows] - self.y_mean_)
+            gram[np.diag_indices(D)] += sn2
             L, _ = jittered_cholesky(gram)
-            self.coef_ = Z.T @ solve_upper_from_lower(L, solve_lower(L, y - self.y_mean_))
+            self.coef_ = solve_upper_from_lower(L, solve_lower(L, rhs))
             return self
-        gram = np.zeros((D, D))
-        rhs = np.zeros(D)
-        for start in range(0, n, self.block_size):
-            rows = slice(start, start + self.block_size)
-            Z = self._features(X[rows])
-            gram += Z.T @ Z
-            rhs += Z.T @ (y[rows] - self.y_mean_)
-        gram[np.diag_indices(D)] += sn2
-        L, _ = jittered_cholesky(gram)
-        self.coef_ = solve_upper_from_lower(L, solve_lower(L, rhs))
-        return self
 
     def predict(self, X: Any) -> np.ndarray:
         """``mean(y) + z(X) w``, shape (n*,), for ``X`` of shape (n*, d)."""
@@ -545,31 +567,32 @@ class LocalGPRegressor(RegressorMixin, BaseEstimator):
         -------
         self
         """
-        X, y = _fit_data(self, X, y, {"max_local_size": 1, "n_predict_models": 1,
-                                      "n_subset": 1}, check=self._check_threshold)
-        self.hyperparameters_ = _natural_hyperparameters(self, X, y)
-        hyp = Hyperparameters.from_values(
-            self.hyperparameters_["lengthscale"], self.hyperparameters_["signal_var"],
-            self.hyperparameters_["noise_var"], X.shape[1],
-        )
-        self._kernel = hyp.kernel()
-        Z = self._kernel.scale(X)
-        self.y_mean_ = float(y.mean())
-        groups = self._partition(Z)
-        self._local_inputs: list[np.ndarray] = []
-        self._local_alpha: list[np.ndarray] = []
-        for rows in groups:
-            Zk = Z[rows]
-            K = self._kernel.evaluate_scaled(Zk, Zk)
-            K[np.diag_indices(len(rows))] += hyp.noise_var
-            L, _ = jittered_cholesky(K)
-            self._local_inputs.append(Zk)
-            self._local_alpha.append(
-                solve_upper_from_lower(L, solve_lower(L, y[rows] - self.y_mean_))
+        with _unfitted_on_error(self):
+            X, y = _fit_data(self, X, y, {"max_local_size": 1, "n_predict_models": 1,
+                                          "n_subset": 1}, check=self._check_threshold)
+            self.hyperparameters_ = _natural_hyperparameters(self, X, y)
+            hyp = Hyperparameters.from_values(
+                self.hyperparameters_["lengthscale"], self.hyperparameters_["signal_var"],
+                self.hyperparameters_["noise_var"], X.shape[1],
             )
-        self.local_sizes_ = np.array([len(g) for g in groups])
-        self.centers_ = self.centers_scaled_ * self._kernel.lengthscale
-        return self
+            self._kernel = hyp.kernel()
+            Z = self._kernel.scale(X)
+            self.y_mean_ = float(y.mean())
+            groups = self._partition(Z)
+            self._local_inputs: list[np.ndarray] = []
+            self._local_alpha: list[np.ndarray] = []
+            for rows in groups:
+                Zk = Z[rows]
+                K = self._kernel.evaluate_scaled(Zk, Zk)
+                K[np.diag_indices(len(rows))] += hyp.noise_var
+                L, _ = jittered_cholesky(K)
+                self._local_inputs.append(Zk)
+                self._local_alpha.append(
+                    solve_upper_from_lower(L, solve_lower(L, y[rows] - self.y_mean_))
+                )
+            self.local_sizes_ = np.array([len(g) for g in groups])
+            self.centers_ = self.centers_scaled_ * self._kernel.lengthscale
+            return self
 
     def predict(self, X: Any) -> np.ndarray:
         """Weighted average of the nearest local GPs' means, shape (n*,).
