@@ -333,3 +333,35 @@ def test_fit_and_predict_read_npy_files(tmp_path, table, capsys):
     assert main(["predict", str(model), str(tmp_path / "x.npy")]) == 0
     pred = np.loadtxt(capsys.readouterr().out.splitlines(), delimiter=",", skiprows=1)
     np.testing.assert_allclose(pred, greedygp.load(model).predict(X[:7]), rtol=1e-15)
+
+
+def test_predict_minds_only_repeats_of_the_models_own_column_names(tmp_path, table, capsys):
+    path, X, _ = table
+    model = tmp_path / "m.ggp"
+    assert main(["fit", str(path), "--targets", "t1,t2", "-o", str(model), *_QUICK]) == 0
+    capsys.readouterr()
+    data = tmp_path / "x.csv"
+    # two 'note' columns beside a, b, c were refused: 'the header repeats a column name'
+    zeros = np.zeros(4)
+    np.savetxt(data, np.column_stack([zeros, X[:4, 2], X[:4, 0], zeros, X[:4, 1]]),
+               delimiter=",", header="note,c,a,note,b", comments="")
+    assert main(["predict", str(model), str(data)]) == 0
+    pred = np.loadtxt(capsys.readouterr().out.splitlines(), delimiter=",", skiprows=1)
+    np.testing.assert_allclose(pred, greedygp.load(model).predict(X[:4]), rtol=1e-10)
+    # a repeated name that the model takes is ambiguous, and said to be
+    np.savetxt(data, X[:4, [0, 1, 2, 0]], delimiter=",", header="a,b,c,a", comments="")
+    assert main(["predict", str(model), str(data)]) == 2
+    assert ("the header has more than one column named 'a', an input of the model; choose "
+            "the columns by index with --inputs" in capsys.readouterr().err)
+
+
+def test_predict_on_an_npz_of_several_arrays_names_an_option_it_has(tmp_path, table, capsys):
+    path, X, Y = table
+    model = tmp_path / "m.ggp"
+    assert main(["fit", str(path), "--targets", "t1", "-o", str(model), *_QUICK]) == 0
+    np.savez(tmp_path / "d.npz", X=X, Y=Y)
+    capsys.readouterr()
+    # it said 'choose one with --x-key/--y-key', and predict has no --y-key
+    assert main(["predict", str(model), str(tmp_path / "d.npz")]) == 2
+    err = capsys.readouterr().err
+    assert "holds arrays ['X', 'Y']; choose one with key= (on the command line: --x-key" in err

@@ -368,8 +368,14 @@ def _prediction_inputs(args: argparse.Namespace, model) -> np.ndarray:
                 f"{args.data}: no column named {', '.join(map(repr, missing))}; the model "
                 f"was fitted on {fitted_names} (choose columns with --inputs)"
             )
-        if len(set(names)) != len(names):
-            raise CLIError(f"{args.data}: the header repeats a column name")
+        # only the model's own columns must be unambiguous ("note,note" beside them is not)
+        repeated = sorted({n for n in fitted_names if names.count(n) > 1})
+        if repeated:
+            raise CLIError(
+                f"{args.data}: the header has more than one column named "
+                f"{', '.join(map(repr, repeated))}, an input of the model; choose the columns "
+                "by index with --inputs"
+            )
         return table[:, [names.index(n) for n in fitted_names]]
     return table
 

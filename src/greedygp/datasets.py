@@ -438,7 +438,8 @@ def _array_table(path: Path, key: str | None) -> np.ndarray:
         tables = [k for k, v in arrays.items() if np.ndim(v) in (1, 2)]
         if len(tables) != 1:
             raise ValueError(
-                f"{path}: holds arrays {sorted(arrays)}; choose one with --x-key/--y-key"
+                f"{path}: holds arrays {sorted(arrays)}; choose one with key= (on the command "
+                "line: --x-key, and --y-key for the targets of fit)"
             )
         key = tables[0]
     if key not in arrays:
