@@ -390,3 +390,19 @@ def test_a_binary_file_is_not_read_as_text(tmp_path):
     (tmp_path / "late.csv").write_bytes(b"1,2\n" * 3 + b"3,\xff\n")
     with pytest.raises(ValueError, match=r"late.csv: not a text table \(byte 0xff"):
         read_table(tmp_path / "late.csv")
+
+
+def test_root_is_read_like_the_variable_and_a_file_or_missing_folder_is_named(tmp_path):
+    sarcos = tmp_path / "sarcos_lgp"
+    sarcos.mkdir()
+    _write_sarcos(sarcos)
+    # the parent of the collections: $GREEDYGP_DATA found the subfolder, root= did not
+    assert data_root(tmp_path) == sarcos
+    assert load_sarcos("real", root=tmp_path).X_train.shape == (30, 21)
+    # the file itself: it looked for .../Sarcos_data.mat/Sarcos_data.mat
+    with pytest.raises(DatasetNotFoundError, match=r"root='.*Sarcos_data.mat' is a file; pass "
+                       "the folder that holds the data files"):
+        load_sarcos("real", root=sarcos / "Sarcos_data.mat")
+    with pytest.raises(DatasetNotFoundError, match=r"data folder not found: .*nowhere does not "
+                       "exist"):
+        load_sarcos("real", root=tmp_path / "nowhere")

@@ -155,7 +155,8 @@ def data_root(root: str | os.PathLike | None = None, collection: str = "sarcos_l
 
     Looked up in this order:
 
-    1. ``root``, when given;
+    1. ``root``, when given: the folder, or its ``<collection>`` subfolder where
+       there is one (as for the variable);
     2. ``$GREEDYGP_DATA``: the folder it names, or its ``<collection>`` subfolder
        where there is one (so one variable serves both collections);
     3. only when greedygp is imported from a source checkout (a development
@@ -175,11 +176,17 @@ def data_root(root: str | os.PathLike | None = None, collection: str = "sarcos_l
     Raises
     ------
     DatasetNotFoundError
-        No ``root``, no ``$GREEDYGP_DATA`` and not a source checkout; the message
-        names the three ways to say where the data are.
+        No ``root``, no ``$GREEDYGP_DATA`` and not a source checkout (the message
+        names the three ways to say where the data are), or ``root`` is a file.
     """
     if root is not None:
-        return Path(root)
+        base = Path(root)
+        if base.is_file():  # it looked for <the file>/Sarcos_data.mat
+            raise DatasetNotFoundError(
+                f"root={str(root)!r} is a file; pass the folder that holds the data files"
+            )
+        # root=../shared/data found nothing while $GREEDYGP_DATA=../shared/data did
+        return base / collection if (base / collection).is_dir() else base
     env = os.environ.get(DATA_ENV)
     if env:
         base = Path(env)
@@ -195,6 +202,8 @@ def data_root(root: str | os.PathLike | None = None, collection: str = "sarcos_l
 
 def _require(path: Path) -> Path:
     """``path``, an existing file of the IAS data (the message says where to get them)."""
+    if not path.parent.is_dir():
+        raise DatasetNotFoundError(f"data folder not found: {path.parent} does not exist. {_WHERE}")
     if not path.is_file():
         raise DatasetNotFoundError(f"data file not found: {path}. {_WHERE}")
     return path
