@@ -247,3 +247,25 @@ def test_one_failed_evaluation_does_not_end_the_optimisation(monkeypatch):
     assert once.log_marginal_likelihood_value_ == pytest.approx(
         clean.log_marginal_likelihood_value_, abs=1e-3
     )
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        # on the old code: a NaN or inf NLL returned, LinAlgError 'non-finite diagonal',
+        # numpy's 'trsv: a has shape (20, 20), expected (5, 5)' and broadcasting errors
+        (lambda X, y, h: (X, np.where(y > 0, np.nan, y), h), "y contains NaN"),
+        (lambda X, y, h: (np.where(X > 1, np.inf, X), y, h), "X contains NaN or infinity"),
+        (lambda X, y, h: (X, y[:5], h), r"y must have shape \(20,\), got \(5,\)"),
+        (lambda X, y, h: (X[:, 0], y, h), "X must be 2-D"),
+        (lambda X, y, h: (X, y, Hyperparameters(np.zeros(2), 0.0, -2.0)),
+         "2 length scales for inputs of 3 columns"),
+        (lambda X, y, h: (X, y + 1j, h), "y must hold real numbers"),
+    ],
+)
+def test_exact_nll_names_bad_arguments(change, message):
+    X, y, _ = _data(n=20)
+    hyp = Hyperparameters(np.zeros(3), 0.0, -2.0)
+    X, y, hyp = change(X, y, hyp)
+    with pytest.raises(ValueError, match=message):
+        exact_nll_and_grad(hyp, X, y)

@@ -489,3 +489,39 @@ def test_the_best_point_is_kept_when_the_later_evaluations_fail(monkeypatch):
     trace = est.nll_trace_[0]
     assert len(trace) == 5 and min(trace) < trace[0]
     assert est._raw_nll[0] == pytest.approx(min(trace), rel=1e-9)
+
+
+def _bad_fitc_arguments():
+    X, y, Z, hyp = _problem(n=20, m=4, d=2, seed=30)
+    with_nan = X.copy()
+    with_nan[3, 1] = np.nan
+    y_inf = y.copy()
+    y_inf[0] = np.inf
+    three = Hyperparameters(np.zeros(3), 0.0, -2.0)
+    return [
+        # (hyp, Z, X, y, keywords, message); on the old code: LAPACK's stderr line and
+        # 'potri failed ... the factor is singular', LinAlgError 'non-finite diagonal', a
+        # NaN NLL returned, numpy's broadcasting and range() errors, AttributeError
+        ("no pseudo-input", hyp, Z[:0], X, y, {}, "at least one pseudo-input"),
+        ("NaN in X", hyp, Z, with_nan, y, {}, "X contains NaN"),
+        ("NaN in Z", hyp, np.where(Z > 0, np.nan, Z), X, y, {}, "Z contains NaN"),
+        ("inf in y", hyp, Z, X, y_inf, {}, "y contains NaN or infinity"),
+        ("d mismatch", three, Z, X, y, {}, "3 length scales for inputs of 2 columns"),
+        ("chunk 0", hyp, Z, X, y, {"chunk_size": 0}, "chunk_size must be a positive"),
+        ("complex", hyp, Z + 0j, X, y, {}, "Z must hold real numbers"),
+    ]
+
+
+@pytest.mark.parametrize("function", [fitc_nll, fitc_nll_and_grad, fitc_fit_state])
+@pytest.mark.parametrize(
+    "case", _bad_fitc_arguments(), ids=[c[0] for c in _bad_fitc_arguments()]
+)
+def test_public_functions_name_bad_arguments(function, case):
+    _, hyp, Z, X, y, keywords, message = case
+    with pytest.raises(ValueError, match=message):
+        function(hyp, Z, X, y, **keywords)
+
+
+def test_public_functions_take_array_likes():
+    X, y, Z, hyp = _problem(n=20, m=4, d=2, seed=31)
+    assert fitc_nll(hyp, Z.tolist(), X.tolist(), y.tolist()) == fitc_nll(hyp, Z, X, y)

@@ -42,6 +42,7 @@ import numpy as np
 
 from ._linalg import jittered_cholesky, solve_lower, solve_upper_from_lower
 from ._optimize import LOG_2PI
+from .fitc import real_array
 from .kernels import Hyperparameters
 
 __all__ = ["exact_nll_and_grad"]
@@ -63,7 +64,26 @@ def exact_nll_and_grad(
     nll : float
     grad : ndarray of shape (d + 2,)
         ``dNLL / d[log ell, log sf2, log sn2]``.
+
+    Raises
+    ------
+    ValueError
+        ``X`` not 2-D, ``y`` not of shape (s,), length scales for another ``d``, or a
+        value that is not finite.
     """
+    X, y = real_array("X", X), real_array("y", y)
+    if X.ndim != 2:
+        raise ValueError(f"X must be 2-D (s, d), got shape {X.shape}")
+    if y.shape != (X.shape[0],):
+        raise ValueError(f"y must have shape ({X.shape[0]},), got {y.shape}")
+    if hyp.n_features != X.shape[1]:
+        raise ValueError(
+            f"the hyperparameters have {hyp.n_features} length scales for inputs of "
+            f"{X.shape[1]} columns"
+        )
+    for name, A in (("X", X), ("y", y)):
+        if not np.all(np.isfinite(A)):
+            raise ValueError(f"{name} contains NaN or infinity")
     kern = hyp.kernel()
     s = X.shape[0]
     K_f, K_prime = kern.evaluate_with_derivative(X, X)  # K' is K_f itself for SE

@@ -238,11 +238,47 @@ def _nll_from_pass(p: _Pass1, n: int) -> float:
     )
 
 
-def _check_problem(Z: np.ndarray, X: np.ndarray, y: np.ndarray) -> None:
+def real_array(name: str, value: Any) -> np.ndarray:
+    """``value`` as a float64 array; ``ValueError`` naming ``name`` unless it holds real
+    numbers (a complex array would lose its imaginary part, a string one fail later)."""
+    try:
+        array = np.asarray(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be an array of real numbers") from None
+    if array.dtype.kind not in "biuf":
+        raise ValueError(f"{name} must hold real numbers, got dtype {array.dtype}")
+    return array.astype(np.float64, copy=False)
+
+
+def _check_problem(
+    hyp: Hyperparameters, Z: Any, X: Any, y: Any, chunk_size: Any
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``Z`` (m, d), ``X`` (n, d) and ``y`` (n,) as float64 arrays, checked.
+
+    ``ValueError`` naming the problem for what would otherwise fail deep inside (or
+    give a number): shapes that do not fit, no pseudo-input, length scales for
+    another ``d``, values that are not finite, a ``chunk_size`` below 1.
+    """
+    Z, X, y = (real_array(name, value) for name, value in (("Z", Z), ("X", X), ("y", y)))
     if Z.ndim != 2 or X.ndim != 2 or Z.shape[1] != X.shape[1]:
         raise ValueError(f"Z {Z.shape} and X {X.shape} must be 2-D with the same columns")
     if y.shape != (X.shape[0],):
         raise ValueError(f"y must have shape ({X.shape[0]},), got {y.shape}")
+    if Z.shape[0] == 0:
+        raise ValueError("FITC needs at least one pseudo-input, Z has 0 rows")
+    if hyp.n_features != X.shape[1]:
+        raise ValueError(
+            f"the hyperparameters have {hyp.n_features} length scales for inputs of "
+            f"{X.shape[1]} columns"
+        )
+    for name, A in (("Z", Z), ("X", X), ("y", y)):
+        if not np.all(np.isfinite(A)):
+            raise ValueError(f"{name} contains NaN or infinity")
+    if isinstance(chunk_size, (bool, np.bool_)) or not isinstance(chunk_size, (int, np.integer)):
+        raise ValueError(f"chunk_size must be a positive integer, got {chunk_size!r}")
+    if chunk_size < 1:
+        raise ValueError(f"chunk_size must be a positive integer, got {chunk_size!r}")
+    return Z, X, y
 
 
 def fitc_nll(
@@ -280,8 +316,14 @@ def fitc_nll(
     Returns
     -------
     float
+
+    Raises
+    ------
+    ValueError
+        Shapes that do not fit, no pseudo-input, length scales for another ``d``,
+        a value that is not finite, or ``chunk_size`` below 1.
     """
-    _check_problem(Z, X, y)
+    Z, X, y = _check_problem(hyp, Z, X, y, chunk_size)
     work = working_dtype(dtype)
     p = _first_pass(hyp, Z, X, y, chunk_size, 0, work)
     if p.work != work:
@@ -348,8 +390,14 @@ def fitc_nll_and_grad(
         ``dNLL / d[log ell, log sf2, log sn2]``.
     grad_Z : ndarray of shape (m, d)
         ``dNLL / dZ``.
+
+    Raises
+    ------
+    ValueError
+        Shapes that do not fit, no pseudo-input, length scales for another ``d``,
+        a value that is not finite, or ``chunk_size`` below 1.
     """
-    _check_problem(Z, X, y)
+    Z, X, y = _check_problem(hyp, Z, X, y, chunk_size)
     work = working_dtype(dtype)
     nll, grad_theta, grad_Z, used = _nll_and_grad(hyp, Z, X, y, chunk_size, work, cache_bytes)
     if used != work:
@@ -508,8 +556,32 @@ class FITCState:
 def fitc_fit_state(
     hyp: Hyperparameters, Z: np.ndarray, X: np.ndarray, y: np.ndarray, *, chunk_size: int = 4096
 ) -> FITCState:
-    """Prediction state for fixed ``hyp`` and pseudo-inputs ``Z`` (one pass over X)."""
-    _check_problem(Z, X, y)
+    """Prediction state for fixed ``hyp`` and pseudo-inputs ``Z`` (one pass over X).
+
+    Parameters
+    ----------
+    hyp : Hyperparameters
+        Kernel and noise hyperparameters (d length scales).
+    Z : ndarray of shape (m, d)
+        Pseudo-inputs.
+    X : ndarray of shape (n, d)
+        Training inputs.
+    y : ndarray of shape (n,)
+        Training targets.
+    chunk_size : int
+        Rows of ``X`` processed at a time.
+
+    Returns
+    -------
+    FITCState
+
+    Raises
+    ------
+    ValueError
+        Shapes that do not fit, no pseudo-input, length scales for another ``d``,
+        a value that is not finite, or ``chunk_size`` below 1.
+    """
+    Z, X, y = _check_problem(hyp, Z, X, y, chunk_size)
     p = _first_pass(hyp, Z, X, y, chunk_size, 0, np.dtype(np.float64))
     # a = L^-T γ = L^-T L_A^-T β
     alpha = solve_upper_from_lower(p.L, solve_upper_from_lower(p.L_A, p.beta))
