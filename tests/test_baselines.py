@@ -71,6 +71,20 @@ def test_nusvr_rejects_bad_input():
         NuSVRRegressor(C_grid=5.0).fit(X, y)
 
 
+def test_nusvr_cross_validation_on_too_few_rows_says_how_to_avoid_it():
+    X, y, Xt, _ = _data(n=20)
+    # scikit-learn's "Cannot have number of splits n_splits=3 greater than the number of
+    # samples: n_samples=2" named neither n_cv_samples nor the way out
+    message = (r"cross-validation in 3 folds needs at least 3 rows, got 2 "
+               r"\(min\(n_cv_samples, n\)\); give C, nu and gamma")
+    with pytest.raises(ValueError, match=message):
+        NuSVRRegressor().fit(X[:2], y[:2])
+    with pytest.raises(ValueError, match=message):
+        NuSVRRegressor(n_cv_samples=2).fit(X, y)
+    # with every parameter given there is no search, and two rows fit
+    assert NuSVRRegressor(C=1.0, nu=0.5, gamma=0.5).fit(X[:2], y[:2]).predict(Xt).shape == (60,)
+
+
 @pytest.mark.parametrize(
     "make",
     [

@@ -322,6 +322,14 @@ class NuSVRRegressor(RegressorMixin, BaseEstimator):
                 raise ValueError(f"empty parameter grid: {grid}")
             self.cv_results_ = None
             if max(len(v) for v in grid.values()) > 1:
+                if min(int(self.n_cv_samples), n) < int(self.cv):
+                    # scikit-learn: "Cannot have number of splits n_splits=3 greater than
+                    # the number of samples: n_samples=2", with no word of the way out
+                    raise ValueError(
+                        f"cross-validation in {self.cv} folds needs at least {self.cv} rows, "
+                        f"got {min(int(self.n_cv_samples), n)} (min(n_cv_samples, n)); give C, "
+                        "nu and gamma (or one-value grids) to fit without it"
+                    )
                 rows = rng.choice(n, size=min(int(self.n_cv_samples), n), replace=False)
                 search = GridSearchCV(
                     NuSVR(kernel="rbf", cache_size=self.cache_size), grid,
