@@ -1003,9 +1003,12 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         Number of pseudo-inputs ``m`` (capped at ``n``), the model file's active
         inputs (the name is shared with :class:`SparseGPRegressor`; see Notes).
     n_steps : int or None, default=None
-        Optimizer steps: L-BFGS-B iterations and gradient evaluations are both capped
-        at this number. ``None`` uses the paper's learning-curve rule ``150 + m/4``;
-        the paper's per-DoF comparison used 650.
+        Optimizer steps: L-BFGS-B iterations are capped at this number, and so are
+        likelihood evaluations, except that SciPy checks the evaluation cap only
+        between iterations, so the fit ends with the line search under way and
+        ``n_iter_`` is ``n_steps + 1`` or a few more when the cap is reached.
+        ``None`` uses the paper's learning-curve rule ``150 + m/4``; the paper's
+        per-DoF comparison used 650.
     lengthscale : float or array-like of shape (d,) or None
         Initial length scales in input units (default ``sqrt(d)`` input standard
         deviations), as for ``SparseGPRegressor``.
