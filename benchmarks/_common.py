@@ -9,10 +9,11 @@ one description every benchmark header and results file uses.
 
 from __future__ import annotations
 
+import argparse
 import importlib
 import importlib.util
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from types import ModuleType
 
@@ -20,7 +21,14 @@ import numpy as np
 
 from greedygp._machine import machine_description, machine_info
 
-__all__ = ["gemm_rate", "load_package", "machine_description", "machine_info"]
+__all__ = [
+    "check_dofs",
+    "dof_index",
+    "gemm_rate",
+    "load_package",
+    "machine_description",
+    "machine_info",
+]
 
 
 def load_package(
@@ -43,6 +51,32 @@ def load_package(
     for sub in submodules:
         importlib.import_module(f"{name}.{sub}")
     return module
+
+
+def dof_index(text: str) -> int:
+    """argparse type of a 0-based DoF (output column): an integer >= 0.
+
+    A negative index would silently select a joint counted from the end and be
+    labelled with a DoF number that does not exist.
+    """
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{value} is negative; DoFs are 0-based (0 is the first)")
+    return value
+
+
+def check_dofs(dofs: int | Iterable[int], n_outputs: int, data_name: str) -> None:
+    """Refuse (SystemExit) DoFs that the data set ``data_name`` with ``n_outputs``
+    output columns does not have, before any fit runs."""
+    bad = [d for d in ([dofs] if isinstance(dofs, int) else dofs) if not 0 <= d < n_outputs]
+    if bad:
+        raise SystemExit(
+            f"DoF {', '.join(map(str, bad))}: {data_name} has {n_outputs} outputs, "
+            f"0-based DoFs 0-{n_outputs - 1}"
+        )
 
 
 def gemm_rate(

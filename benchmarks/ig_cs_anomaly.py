@@ -42,6 +42,7 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import numpy as np  # noqa: E402
+from _common import check_dofs, dof_index  # noqa: E402
 from _paper_common import machine_info, print_machine  # noqa: E402
 
 from greedygp import SparseGPRegressor  # noqa: E402
@@ -60,7 +61,8 @@ EXPERIMENTS = ("em", "fixed", "msub", "scores")
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--experiments", nargs="+", default=list(EXPERIMENTS), choices=EXPERIMENTS)
-    p.add_argument("--dofs", type=int, nargs="+", default=[0, 1], help="0-based output columns")
+    p.add_argument("--dofs", type=dof_index, nargs="+", default=[0, 1],
+                   help="0-based output columns")
     p.add_argument("--dataset", default="real", choices=["real", "sl"])
     p.add_argument("--m", type=int, nargs="+", default=[1000, 2000])
     p.add_argument("--criteria", nargs="+", default=list(CRITERIA))
@@ -268,6 +270,7 @@ def run(a: argparse.Namespace) -> None:
     out.mkdir(parents=True, exist_ok=True)
     (out / "machine.json").write_text(json.dumps(info, indent=1, default=float))
     ds = load_sarcos(a.dataset, root=a.data_root)
+    check_dofs(a.dofs, ds.Y_train.shape[1], ds.name)
     if a.n_train:
         ds = ds.subsample_train(a.n_train)
     for dof in a.dofs:

@@ -47,6 +47,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import numpy as np  # noqa: E402
+from _common import check_dofs, dof_index  # noqa: E402
 from _paper_common import (  # noqa: E402
     RANDOM_METHODS,
     ResultWriter,
@@ -82,7 +83,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--seeds", type=int, default=10, help="repeats of the seed-dependent methods")
     p.add_argument("--method-seeds", nargs="+", default=[], metavar="METHOD=N",
                    help="repeats for one method, e.g. random=10 sb=1 (overrides --seeds)")
-    p.add_argument("--dof", type=int, default=0)
+    p.add_argument("--dof", type=dof_index, default=0, help="0-based")
     p.add_argument("--dataset", default="real", choices=["real", "sl"])
     p.add_argument("--n-em-iter", type=int, default=10)
     p.add_argument("--fitc-steps", type=int, default=None, help="default 150 + m/4 (paper)")
@@ -203,6 +204,7 @@ def main(argv=None) -> Path:
     out = Path(a.out)
     check_resumable(out, a)
     ds = load_sarcos(a.dataset, root=a.data_root)
+    check_dofs(a.dof, ds.Y_train.shape[1], ds.name)
     if a.n_train:
         ds = ds.subsample_train(a.n_train)
     dedup = ds.deduplicated()

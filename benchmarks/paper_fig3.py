@@ -48,6 +48,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import numpy as np  # noqa: E402
+from _common import check_dofs, dof_index  # noqa: E402
 from _paper_common import (  # noqa: E402
     SUBSET_HYPERPARAMETER_METHODS,
     ResultWriter,
@@ -133,7 +134,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--datasets", nargs="+", default=["real", "sl"],
                    help=f"from {sorted(DATASETS)} (real, sl: SARCOS)")
-    p.add_argument("--dofs", type=int, nargs="+", default=list(range(7)), help="0-based")
+    p.add_argument("--dofs", type=dof_index, nargs="+", default=list(range(7)), help="0-based")
     p.add_argument("--methods", nargs="+", default=["dtc-me", "fitc", "exact", "dtc-random"],
                    help="dtc-me, dtc-random, fitc, exact, exact-dtc-hyp (full GPR with the "
                         "hyperparameters DTC+ME learned), nusvr, rfrls, lgp")
@@ -253,6 +254,7 @@ def main(argv=None) -> Path:
     for dname, dof, method, m in bar:
         if dname not in cache:
             ds = load_dataset(dname, root=a.data_root)
+            check_dofs(a.dofs, ds.Y_train.shape[1], ds.name)
             if a.n_train:
                 ds = ds.subsample_train(a.n_train, seed=a.seed)
             cache[dname] = (ds, ds.deduplicated())

@@ -40,6 +40,7 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import numpy as np  # noqa: E402
+from _common import check_dofs, dof_index  # noqa: E402
 from _paper_common import (  # noqa: E402
     ResultWriter,
     check_resumable,
@@ -157,7 +158,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--peers", nargs="+", default=ALL_PEERS, choices=ALL_PEERS)
     p.add_argument("--datasets", nargs="+", default=["real", "sl"])
-    p.add_argument("--dofs", type=int, nargs="+", default=list(range(7)), help="0-based")
+    p.add_argument("--dofs", type=dof_index, nargs="+", default=list(range(7)), help="0-based")
     p.add_argument("--m", type=int, default=500, help="inducing points (sparse peers)")
     p.add_argument("--steps", type=int, default=200,
                    help="optimizer iterations (L-BFGS for GPflow, Adam for GPyTorch)")
@@ -206,6 +207,7 @@ def main(argv=None) -> Path:
     for dname, dof, peer in (bar := tqdm(todo, desc="peers", unit="fit")):
         if dname not in cache:
             ds = load_sarcos(dname, root=a.data_root)
+            check_dofs(a.dofs, ds.Y_train.shape[1], ds.name)
             if a.n_train:
                 ds = ds.subsample_train(a.n_train, seed=a.seed)
             cache[dname] = (ds, ds.deduplicated())

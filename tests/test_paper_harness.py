@@ -214,3 +214,23 @@ def test_peers_resume_retries_failures_ends_a_cut_line_and_refuses_other_setting
     assert (rows[3]["dof"], rows[3]["status"]) == ("1", "ok")
     with pytest.raises(SystemExit, match="another configuration"):
         peers.main(args + ["--resume", "--steps", "5"])
+
+
+@pytest.mark.parametrize("script", ["paper_fig3", "peers", "ig_cs_anomaly"])
+def test_a_negative_dof_is_refused_by_the_parser(script, capsys):
+    # -1 used to fit the last joint silently and label it "DoF 0"
+    module = load_benchmark(script)
+    with pytest.raises(SystemExit):
+        module.parse_args(["--dofs", "-1"])
+    assert "negative" in capsys.readouterr().err
+    assert load_benchmark("paper_fig2").parse_args(["--dof", "0"]).dof == 0
+
+
+def test_a_dof_the_data_set_lacks_is_refused_before_any_fit():
+    # DoF 7 of a 7-output set used to fail with an IndexError after the data were loaded
+    common = load_benchmark("_common")
+    common.check_dofs([0, 6], 7, "sarcos-real")
+    with pytest.raises(SystemExit, match="DoF 7, 9: sarcos-real has 7 outputs"):
+        common.check_dofs([0, 7, 9], 7, "sarcos-real")
+    with pytest.raises(SystemExit, match="DoF 7"):
+        common.check_dofs(7, 7, "sarcos-real")
