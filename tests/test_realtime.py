@@ -1026,3 +1026,55 @@ def test_a_file_replaced_while_loading_is_refused(tmp_path, monkeypatch):
     with pytest.raises(RealtimeError, match="replaced while it was being loaded") as info:
         RealtimePredictor.load(path, prior_mean="residual")
     assert info.value.name == "GGRT_E_IO"
+
+
+# ------------------------------------------------------- accuracy of the factor
+def _long_double_latent(contents: ModelFileContents, X: np.ndarray) -> np.ndarray:
+    """The latent variance of docs/model-format.md for a Matern-5/2 file, by explicit
+    differences and forward substitution in long double (80-bit on x86), raw units."""
+    ld = np.longdouble
+    out = contents.outputs[0]
+    hyp = out.hyperparameters
+    Z = (X.astype(ld) - contents.x_mean.astype(ld)) / contents.x_scale.astype(ld)
+    diff = (Z[:, None, :] - out.active_inputs.astype(ld)[None]) / np.exp(
+        hyp.log_lengthscale.astype(ld))
+    s = np.sqrt(ld(5) * np.sum(diff * diff, axis=-1))
+    sf2, sn2 = np.exp(ld(hyp.log_signal_var)), np.exp(ld(hyp.log_noise_var))
+    K = sf2 * (1 + s + s * s / 3) * np.exp(-s)
+
+    def solve(L: np.ndarray, B: np.ndarray) -> np.ndarray:
+        L, B = L.astype(ld), np.array(B, dtype=ld)
+        for i in range(L.shape[0]):
+            B[i] = (B[i] - L[i, :i] @ B[:i]) / L[i, i]
+        return B
+
+    W = solve(out.chol_active, K.T)
+    U = solve(out.chol_m, W)
+    latent = sf2 - np.sum(W * W, axis=0) + sn2 * np.sum(U * U, axis=0)
+    return (ld(out.y_scale) ** 2 * np.maximum(latent, 0)).astype(np.float64)
+
+
+def test_precomputed_factor_is_accurate_on_an_ill_conditioned_fitc_matern_model():
+    """tests/data/fitc_matern52_ill_conditioned.ggp: FITCRegressor(kernel="matern52",
+    n_active=20, n_steps=200, random_state=1) fitted on 200 rows, d = 2, targets of scale
+    1e3; cond(L) = 4.3e4, cond(L_M) = 3.8e4. The loader formed T = R^T L^-1 with an
+    explicit L^-1, and the default variance was 4.2e-13 of the prior from the long-double
+    reference (the solves: 9e-15). T by back substitution: 3.6e-14; the exact T rounded
+    to double, the limit of any precomputed double factor, is 1.9e-14 here. 1e-13 of the
+    prior holds the default path to within a few times that limit."""
+    from pathlib import Path
+
+    path = Path(__file__).parent / "data" / "fitc_matern52_ill_conditioned.ggp"
+    contents = read_model(path)
+    out = contents.outputs[0]
+    rng = np.random.default_rng(0)
+    X = np.vstack([rng.normal(size=(200, 2)) * 1.5,
+                   contents.x_mean + contents.x_scale * out.active_inputs])
+    ref = _long_double_latent(contents, X)
+    vscale = out.y_scale**2 * (out.hyperparameters.signal_var + out.hyperparameters.noise_var)
+    for solve_variance in (False, True):
+        with RealtimePredictor.load(path, solve_variance=solve_variance) as rt:
+            assert rt.variance_method == ["solves" if solve_variance else "factor"]
+            latent = rt.predict_batch(X, variance=True)[1][:, 0]
+        err = float(np.max(np.abs(latent - ref))) / vscale
+        assert err < 1e-13, (solve_variance, err)

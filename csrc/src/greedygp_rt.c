@@ -849,7 +849,8 @@ static int cholesky_dense_lower(double *A, size_t m) {
  * positive definite matrix of a DTC model: M = sn2 I + V V^T), factor P = R R^T with R
  * upper triangular (Cholesky of P in reversed order); then T = R^T S is lower
  * triangular and
- *     ||L^-1 k||^2 - sn2 ||L_M^-1 L^-1 k||^2 = k^T S^T P S k = ||T k||^2.
+ *     ||L^-1 k||^2 - sn2 ||L_M^-1 L^-1 k||^2 = k^T S^T P S k = ||T k||^2,
+ * computed as T^T = L^-T R by back substitution (S itself is never formed).
  * Cost O(m^3) once at load; returns GGRT_E_INVALID when P is not numerically positive
  * definite or T is not finite (the caller then keeps the exact solves), GGRT_E_NOMEM
  * when the two m x m temporaries cannot be allocated.
@@ -877,35 +878,58 @@ static int build_variance_factor(ggrt_output *o, double *T) {
         }
     if (!cholesky_dense_lower(A, m)) rc = GGRT_E_INVALID;
     if (rc == GGRT_OK) {
-        /* B = S = L^-1; T[i][0..i] = sum_{k <= i} R_ki S[k][0..k] with
-         * R_ki = Lf(m-1-k, m-1-i), four rows of T at a time */
-        invert_lower_packed(o->L, m, B);
+        /* T = R^T L^-1 by back substitution, T^T = L^-T R, not by forming L^-1: the
+         * explicit inverse carries errors of order eps cond(L) |L^-1| into every entry,
+         * which the cancellation sf2 - ||T k||^2 then amplified (a FITC Matern-5/2 model,
+         * m = 20, cond(L) = 4e4: 4.2e-13 of the prior instead of 2e-14). Row i of T
+         * solves L^T t = R[:, i] (entries 0..i); B = U = L^T dense (row j of U is column
+         * j of L, contiguous), and the rows of T go four at a time so that each row of
+         * U read serves four dot products. R_ji = Lf(m-1-j, m-1-i) is in A. */
+        const double *Lp = o->L; /* read into B before T (the same storage) is written */
+        for (size_t l = 0; l < m; l++) {
+            const double *row = Lp + l * (l + 1) / 2;
+            for (size_t j = 0; j <= l; j++) B[j * m + l] = row[j];
+        }
         for (size_t i0 = 0; i0 < m && rc == GGRT_OK; i0 += 4) {
             const size_t nb = (m - i0) < 4 ? (m - i0) : 4;
             double *t0 = T + i0 * (i0 + 1) / 2;
             double *tr[4] = {t0, t0 + i0 + 1, t0 + 2 * i0 + 3, t0 + 3 * i0 + 6};
+            /* j > i0: the rows i >= j alone, dot products shorter than 4 */
+            for (size_t j = i0 + nb - 1; j > i0; j--) {
+                const double *uj = B + j * m;
+                for (size_t r = j - i0; r < nb; r++) {
+                    const size_t i = i0 + r;
+                    double acc = 0.0;
+                    for (size_t l = j + 1; l <= i; l++) acc += uj[l] * tr[r][l];
+                    tr[r][j] = (A[(m - 1 - j) * m + (m - 1 - i)] - acc) / uj[j];
+                }
+            }
+            /* j <= i0: every row of the block; sum over l = j+1..i0 shared, then each
+             * row's tail l = i0+1..i */
+            for (size_t jj = i0 + 1; jj-- > 0;) {
+                const double *uj = B + jj * m;
+                const double *x0 = tr[0], *x1 = nb > 1 ? tr[1] : tr[0],
+                             *x2 = nb > 2 ? tr[2] : tr[0], *x3 = nb > 3 ? tr[3] : tr[0];
+                double s0 = 0.0, s1 = 0.0, s2 = 0.0, s3 = 0.0;
+                GGRT_SIMD_SUM4(s0, s1, s2, s3)
+                for (size_t l = jj + 1; l <= i0; l++) {
+                    const double u = uj[l];
+                    s0 += u * x0[l];
+                    s1 += u * x1[l];
+                    s2 += u * x2[l];
+                    s3 += u * x3[l];
+                }
+                double sums[4] = {s0, s1, s2, s3};
+                for (size_t r = 0; r < nb; r++) {
+                    const size_t i = i0 + r;
+                    double acc = sums[r];
+                    for (size_t l = i0 + 1; l <= i; l++) acc += uj[l] * tr[r][l];
+                    tr[r][jj] = (A[(m - 1 - jj) * m + (m - 1 - i)] - acc) / uj[jj];
+                }
+            }
             for (size_t r = 0; r < nb; r++)
-                for (size_t j = 0; j <= i0 + r; j++) tr[r][j] = 0.0;
-            if (nb == 4) {
-                for (size_t k = 0; k <= i0; k++) {
-                    const double *lf = A + (m - 1 - k) * m + (m - 1 - i0);
-                    /* R_k,i0+r = Lf(m-1-k, m-1-i0-r) = lf[-r] */
-                    axpy4_sub(k + 1, B + k * m, tr[0], tr[1], tr[2], tr[3], -lf[0], -lf[-1],
-                              -lf[-2], -lf[-3]);
-                }
-            }
-            for (size_t r = 0; r < nb; r++) {
-                const size_t i = i0 + r;
-                for (size_t k = (nb == 4 ? i0 + 1 : 0); k <= i; k++) {
-                    const double rki = A[(m - 1 - k) * m + (m - 1 - i)];
-                    const double *sk = B + k * m;
-                    double *ti = tr[r];
-                    GGRT_SIMD
-                    for (size_t j = 0; j <= k; j++) ti[j] += rki * sk[j];
-                }
-                for (size_t j = 0; j <= i; j++)
+                for (size_t j = 0; j <= i0 + r; j++)
                     if (!isfinite(tr[r][j])) rc = GGRT_E_INVALID;
-            }
         }
     }
     free(A);
