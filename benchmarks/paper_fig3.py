@@ -109,7 +109,11 @@ def shared_hyperparameters(ds: Dataset, dof: int, cache_path: Path, n_subset: in
 
     cache = json.loads(cache_path.read_text()) if cache_path.is_file() else {}
     key = f"{ds.name}/{dof}"
-    if key not in cache:
+    # what the entry was computed from: a run on other rows (``--n-train`` keeps the
+    # data set's name), another subset size or seed in the same --out must not reuse it
+    # (entries written before these were recorded are taken as they are)
+    settings = {"n_train": int(ds.X_train.shape[0]), "n_subset": int(n_subset), "seed": int(seed)}
+    if key not in cache or cache[key].get("settings", settings) != settings:
         if ds.X_hyper is not None:
             X, y, source = ds.X_hyper, ds.Y_hyper[:, dof], f"X_hyper ({len(ds.X_hyper)} rows)"
         else:
@@ -122,7 +126,8 @@ def shared_hyperparameters(ds: Dataset, dof: int, cache_path: Path, n_subset: in
         hyp = subset_hyperparameters(X, y, random_state=seed)
         cache[key] = {"lengthscale": hyp["lengthscale"].tolist(),
                       "signal_var": hyp["signal_var"], "noise_var": hyp["noise_var"],
-                      "fit_time": time.perf_counter() - t0, "source": source}
+                      "fit_time": time.perf_counter() - t0, "source": source,
+                      "settings": settings}
         cache_path.write_text(json.dumps(cache, indent=1))
     entry = cache[key]
     hyp = {"lengthscale": np.asarray(entry["lengthscale"]), "signal_var": entry["signal_var"],

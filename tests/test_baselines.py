@@ -328,3 +328,26 @@ def test_a_failed_refit_with_other_columns_leaves_the_baseline_unfitted(cls):
     for columns in (2, 3):
         with pytest.raises(NotFittedError):
             est.predict(Xt[:, :columns])
+
+
+def test_fig3_hyperparameter_cache_is_not_reused_for_other_rows_or_settings(tmp_path):
+    # --n-train keeps the data set's name, and the cache is keyed by name/DoF: a run on
+    # fewer rows, another subset size or seed in the same --out reused the entry
+    from greedygp.datasets import Dataset
+
+    fig3 = _fig3_module()
+    X, y, Xt, ft = _data(n=120)
+    Y, Yt = np.column_stack([y, -y]), np.column_stack([ft, -ft])
+    cache = tmp_path / "hyp.json"
+    full = Dataset("plain", X, Y, Xt, Yt)
+    first, seconds = fig3.shared_hyperparameters(full, 0, cache, n_subset=80, seed=3)
+    assert fig3.shared_hyperparameters(full, 0, cache, n_subset=80, seed=3)[1] == seconds
+    fewer = Dataset("plain", X[:90], Y[:90], Xt, Yt)
+    rows = np.sort(np.random.default_rng(3).choice(90, 80, replace=False))
+    ref = subset_hyperparameters(X[:90][rows], y[:90][rows], random_state=3)
+    hyp, _ = fig3.shared_hyperparameters(fewer, 0, cache, n_subset=80, seed=3)
+    np.testing.assert_allclose(hyp["lengthscale"], ref["lengthscale"])
+    assert not np.allclose(hyp["lengthscale"], first["lengthscale"])
+    for n_subset, seed in [(60, 3), (80, 4)]:
+        entry = fig3.shared_hyperparameters(full, 0, cache, n_subset=n_subset, seed=seed)
+        assert entry[1] != seconds  # recomputed, not the cached entry
