@@ -243,6 +243,8 @@ def test_a_failed_fit_leaves_the_model_unfitted(make):
         model.predict(X[:2])
     with pytest.raises(NotFittedError):
         check_is_fitted(model)
+    # and none of the first fit's attributes (n_active_, hyperparameters_...) lingers
+    assert [k for k in vars(model) if k.endswith("_") and not k.startswith("_")] == []
     if isinstance(model, SparseGPRegressor):  # partial_fit on it is fit, as unfitted
         model.partial_fit(X, Y)
         assert model.n_samples_seen_ == 40

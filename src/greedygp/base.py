@@ -466,13 +466,18 @@ class GPPredictorMixin:
         ``fit`` overwrites the standardisation and starts new per-output lists before
         the outputs are fitted: an interrupted or failed fit would otherwise leave a
         model that ``check_is_fitted`` accepts and that predicts the outputs that
-        finished only, or the old outputs with the new standardisation.
+        finished only, or the old outputs with the new standardisation. All fitted
+        attributes go, not ``predictors_`` alone: an earlier fit's ``n_active_`` or
+        ``hyperparameters_`` would describe a model that no longer predicts.
         """
         try:
             yield
         except BaseException:
-            if hasattr(self, "predictors_"):
-                del self.predictors_
+            # every fitted attribute (scikit-learn's rule: a public name ending in "_"),
+            # so that none of an earlier fit's (``n_active_``, ``hyperparameters_``...)
+            # lingers beside an estimator that is no longer fitted
+            for name in [k for k in vars(self) if k.endswith("_") and not k.startswith("_")]:
+                delattr(self, name)
             raise
 
     def _check_target_names(self, y: Any) -> None:
