@@ -209,3 +209,11 @@ def test_the_n_active_warning_points_at_the_caller():
     with pytest.warns(UserWarning, match="active points asked for") as record:
         SparseGPRegressor(n_active=30, n_em_iter=0, lengthscale=1.0).fit(X, y)
     assert record[0].filename == __file__
+
+
+def test_the_n_active_warning_names_the_cap_when_n_active_exceeds_n():
+    # n_active=500 on 30 rows said "only 10 of the 30 active points asked for"
+    X = np.repeat(smooth_problem(10)[0], 3, axis=0)
+    y = np.sin(X[:, 0])
+    with pytest.warns(UserWarning, match=r"of the 30 training rows \(n_active=500 asks for all\)"):
+        SparseGPRegressor(n_active=500, n_em_iter=0, lengthscale=1.0).fit(X, y)

@@ -272,7 +272,7 @@ def test_library_warnings_are_one_line(tmp_path, capsys):
     assert main(["fit", str(path), "--targets", "t", "-o", str(tmp_path / "m.ggp"), "-q"]) == 0
     err = capsys.readouterr().err
     # Python's format named a line of cli.py and echoed its source on a second line
-    assert err.startswith("greedygp: warning: only 1 of the 3 active points asked for")
+    assert err.startswith("greedygp: warning: only 1 of the 3 training rows (n_active=")
     assert err.count("\n") == 1 and "cli.py" not in err and "model.fit(" not in err
 
 

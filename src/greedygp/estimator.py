@@ -502,10 +502,13 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self.n_active_ = np.array([a.size for a in self.active_set_], dtype=int)
         asked = min(int(self.n_active), n)
         if np.any(self.n_active_ < asked):
+            # n_active >= n asks for every row: name both numbers, not the cap as if asked
+            wanted = (f"{asked} active points asked for" if asked == int(self.n_active) else
+                      f"{asked} training rows (n_active={int(self.n_active)} asks for all)")
             warnings.warn(
-                f"only {self.n_active_.min()} of the {asked} active points asked for could be "
-                "used: the other points are numerical duplicates of the active set under the "
-                "learned hyperparameters (see n_active_)",
+                f"only {self.n_active_.min()} of the {wanted} could be used: the other "
+                "points are numerical duplicates of the active set under the learned "
+                "hyperparameters (see n_active_)",
                 UserWarning,
                 stacklevel=stacklevel + 1,
             )
