@@ -501,3 +501,30 @@ def test_a_prior_mean_model_needs_prior_mean_and_then_takes_raw_targets(tmp_path
         RealtimeOnlineModel.load(tmp_path / "adapted.ggp")
     with pytest.raises(ValueError, match="fitted without a prior mean"):
         RealtimeOnlineModel.from_model(_fitted()[0], prior_mean=_trends)
+
+
+def test_ambiguous_shapes_and_non_integer_readers_are_refused():
+    """x of the right size but shape (1, 4) / (4, 1) is a vector; (2, 2) would be
+    flattened in a guessed order (refused, as RealtimePredictor does). readers=2.5 was
+    truncated to 2, and 0.5 to 0 (the exclusive mode)."""
+    rng = np.random.default_rng(5)
+    X = rng.normal(size=(100, 4))
+    model = SparseGPRegressor(n_active=10, n_em_iter=0, random_state=0).fit(
+        X, np.sin(X[:, 0]) + X[:, 3])
+    online = RealtimeOnlineModel.from_model(model)
+    x = rng.normal(size=4)
+    want = online.predict(x)
+    np.testing.assert_array_equal(online.predict(x.reshape(1, 4)), want)
+    np.testing.assert_array_equal(online.predict(x.reshape(4, 1)), want)
+    state = online.to_bytes()
+    for call in (lambda: online.predict(x.reshape(2, 2)),
+                 lambda: online.step(x.reshape(2, 2), [0.5], x),
+                 lambda: online.step(x, [0.5], x.reshape(2, 2).T)):
+        with pytest.raises(ValueError, match="guess the order"):
+            call()
+    assert online.to_bytes() == state
+    for readers in (2.5, 0.5, "2", True):
+        with pytest.raises(ValueError, match="readers"):
+            RealtimeOnlineModel.from_model(model, readers=readers)
+    assert RealtimeOnlineModel.from_model(model, readers=np.int64(2)).readers == 2
+    assert RealtimeOnlineModel.from_model(model, readers=2.0).readers == 2

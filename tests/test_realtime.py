@@ -1078,3 +1078,118 @@ def test_precomputed_factor_is_accurate_on_an_ill_conditioned_fitc_matern_model(
             latent = rt.predict_batch(X, variance=True)[1][:, 0]
         err = float(np.max(np.abs(latent - ref))) / vscale
         assert err < 1e-13, (solve_variance, err)
+
+
+# ------------------------------------------------------- binding audit: inputs, threads
+def test_threads_sharing_one_predictor_get_the_one_thread_variances():
+    """The workspace was one per predictor: threads calling the same predictor wrote
+    into each other's workspace through the C call (ctypes releases the GIL), and got
+    wrong variances silently (7 of 9000 calls) or GGRT_E_NUMERIC (34). Now each calling
+    thread has its own workspace."""
+    import threading
+
+    rng = np.random.default_rng(21)
+    contents = random_model(rng, 6, 2, 300)
+    X = _inputs(rng, contents, 32)
+    rt = RealtimePredictor.from_bytes(encode_model(contents))
+    want = [rt.predict(x, variance=True) for x in X]
+    want_out = [rt.predict_output(1, x, variance=True) for x in X]
+    failures: list[str] = []
+
+    def run(seed: int) -> None:
+        for it in range(600):
+            i = (7 * it + seed) % len(X)
+            try:
+                got = rt.predict(X[i], variance=True)
+                if not _bitwise_equal(got, want[i]):
+                    failures.append(f"predict row {i}")
+                if it % 5 == 0 and rt.predict_output(1, X[i], variance=True) != want_out[i]:
+                    failures.append(f"predict_output row {i}")
+                if it % 50 == 0 and not _bitwise_equal(
+                        rt.predict_batch(X[i : i + 1], variance=True),
+                        tuple(w[None] for w in want[i])):
+                    failures.append(f"predict_batch row {i}")
+            except RealtimeError as exc:
+                failures.append(f"row {i}: {exc}")
+
+    threads = [threading.Thread(target=run, args=(s,)) for s in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    rt.close()
+    assert not failures, failures[:5]
+
+
+def test_threads_sharing_one_shared_predictor_get_the_one_thread_results(tmp_path):
+    import threading
+
+    from greedygp import SparseGPRegressor
+    from greedygp.realtime import SharedRealtimePredictor
+
+    rng = np.random.default_rng(22)
+    X = rng.normal(size=(300, 3))
+    Y = np.column_stack([np.sin(X @ rng.normal(size=3)) + 0.2 * j for j in range(3)])
+    SparseGPRegressor(n_active=150, n_em_iter=0, batch_size=32, multi_output="shared",
+                      random_state=0).fit(X, Y).save(tmp_path / "shared.ggp")
+    rt = SharedRealtimePredictor(tmp_path / "shared.ggp")
+    Xs = X[:16] + 0.05
+    want = [rt.predict(x, variance=True) for x in Xs]
+    failures: list[int] = []
+
+    def run(seed: int) -> None:
+        for it in range(400):
+            i = (5 * it + seed) % len(Xs)
+            if not _bitwise_equal(rt.predict(Xs[i], variance=True), want[i]):
+                failures.append(i)
+
+    threads = [threading.Thread(target=run, args=(s,)) for s in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    rt.close()
+    assert not failures
+
+
+def test_an_input_of_the_right_size_but_an_ambiguous_shape_is_refused():
+    """x of shape (2, 2) for 4 features was flattened in C order without a word: [q, qd]
+    stacked as columns instead of rows gave another input and a wrong prediction."""
+    rng = np.random.default_rng(23)
+    contents = random_model(rng, 4, 2, 20)
+    x = _inputs(rng, contents, 1)[0]
+    with RealtimePredictor.from_bytes(encode_model(contents)) as rt:
+        want = rt.predict(x, variance=True)
+        for shaped in (x.reshape(1, 4), x.reshape(4, 1), x.reshape(1, 1, 4)):
+            assert _bitwise_equal(rt.predict(shaped, variance=True), want)
+            assert rt.predict_output(0, shaped) == want[0][0]
+        for bad in (x.reshape(2, 2), x.reshape(2, 2).T):
+            with pytest.raises(ValueError, match=r"shape \(4,\), \(1, 4\) or \(4, 1\)"):
+                rt.predict(bad)
+            with pytest.raises(ValueError, match="guess the order"):
+                rt.predict_output(1, bad)
+        with pytest.raises(ValueError, match="x has 3 values, the model has 4 features"):
+            rt.predict(x[:3])
+
+
+def test_inputs_of_any_layout_predict_what_a_plain_vector_does():
+    """Big-endian, float32, integer, strided, Fortran-ordered and unaligned inputs are
+    converted (the C library reads native, aligned, contiguous doubles)."""
+    rng = np.random.default_rng(24)
+    contents = random_model(rng, 4, 2, 20)
+    X = _inputs(rng, contents, 6)
+    with RealtimePredictor.from_bytes(encode_model(contents)) as rt:
+        want = rt.predict(X[0], variance=True)
+        buf = np.zeros(4 * 8 + 1, dtype=np.uint8)
+        unaligned = np.frombuffer(buf.data, dtype=np.float64, count=4, offset=1)
+        unaligned[:] = X[0]
+        assert not unaligned.flags.aligned
+        wide = np.zeros((4, 3))
+        wide[:, 1] = X[0]
+        for x in (X[0].astype(">f8"), unaligned, wide[:, 1], list(X[0])):
+            assert _bitwise_equal(rt.predict(x, variance=True), want)
+        batch = rt.predict_batch(X, variance=True)
+        for Xv in (np.asfortranarray(X), X.astype(">f8"), np.repeat(X, 2, axis=0)[::2]):
+            assert _bitwise_equal(rt.predict_batch(Xv, variance=True), batch)
+        ints = np.round(X[0]).astype(np.int64)
+        assert _bitwise_equal(rt.predict(ints), rt.predict(ints.astype(np.float64)))

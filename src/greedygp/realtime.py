@@ -28,6 +28,7 @@ import operator
 import os
 import stat
 import struct
+import threading
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Literal
@@ -316,6 +317,49 @@ def real_array(values: Any, name: str) -> np.ndarray:
     return array.astype(np.float64, copy=False)
 
 
+def input_vector(values: Any, size: int, name: str) -> np.ndarray:
+    """``values`` as a C-contiguous, aligned float64 vector of ``size`` values.
+
+    Accepts shape ``(size,)``, ``(1, size)`` or ``(size, 1)`` (any shape with one axis
+    of ``size`` and the others 1); an array of the right size but another shape, e.g.
+    ``(2, 7)`` for 14 features, is refused: flattening it guesses an order (``[q, qd]``
+    stacked by rows or by columns give different inputs).
+
+    Parameters
+    ----------
+    values : array-like
+    size : int
+        Expected number of values.
+    name : str
+        The argument's name, for the messages.
+
+    Returns
+    -------
+    ndarray of shape (size,), float64
+
+    Raises
+    ------
+    ValueError
+        Wrong size or an ambiguous shape.
+    TypeError
+        Not real numbers (see :func:`real_array`).
+    """
+    array = real_array(values, name)
+    if (array.ndim == 1 and array.shape[0] == size and array.flags.c_contiguous
+            and array.flags.aligned):
+        return array  # the control loop's case
+    if array.size != size:
+        raise ValueError(f"{name} has {array.size} values, the model has {size} features"
+                         if name in ("x", "x_predict") else
+                         f"{name} has {array.size} values, the model needs {size}")
+    if array.ndim > 1 and max(array.shape) != size:
+        raise ValueError(
+            f"{name} must have shape ({size},), (1, {size}) or ({size}, 1), got {array.shape}: "
+            "flattening it would guess the order of its values"
+        )
+    return np.require(array.reshape(-1), np.float64, ["C", "A"])
+
+
 def file_bytes(data: Any, loader: str) -> bytes:
     """``data`` as the bytes of a model file; a ``TypeError`` naming ``loader``'s path
     counterpart for a ``str`` or a path (which ``bytes()`` would refuse obscurely)."""
@@ -574,11 +618,14 @@ class RealtimePredictor:
     """A model file loaded into the C predictor.
 
     Build with :meth:`load` (a path) or :meth:`from_bytes`. The loaded model is
-    read-only on the C side; an instance reuses its own variance workspace, so it is
-    meant for one thread. For another thread take ``copy.copy(rt)``: the copy shares
-    the C model (reference counted: freed once, when the last sharer is closed or
-    collected) and owns its workspace. Pickling raises :class:`TypeError` (send the
-    file's bytes and use :meth:`from_bytes`). ``predict`` returns fresh arrays.
+    read-only on the C side, and each thread that calls an instance gets its own
+    variance workspace (allocated at its first call), so threads may share one
+    instance without a pool; with ``n_threads > 1`` the pool serves one call at a time
+    and a concurrent call raises ``GGRT_E_BUSY``. ``copy.copy(rt)`` gives a predictor
+    that shares the C model (reference counted: freed once, when the last sharer is
+    closed or collected) and owns its workspace and pool. Pickling raises
+    :class:`TypeError` (send the file's bytes and use :meth:`from_bytes`). ``predict``
+    returns fresh arrays.
 
     Prior mean. A model fitted with ``prior_mean=f`` holds the GP of the residual
     ``y - f(x)`` (its file says ``"prior_mean_required": true``); the C library, which
@@ -655,8 +702,11 @@ class RealtimePredictor:
         self._work_len = int(lib.ggrt_workspace_size(handle))
         if self._pool is not None:  # one slice per thread of the pool
             self._work_len = int(lib.ggrt_pool_workspace_size(handle, self._pool.handle))
-        # this predictor's own workspace: copies never share it
+        # this predictor's own workspace (copies never share it), and one per other thread
+        # that calls it: two threads sharing self._work overwrote each other's variance
         self._work = np.zeros(max(self._work_len, 1))
+        self._owner = threading.get_ident()
+        self._local = threading.local()
 
     @classmethod
     def load(
@@ -807,6 +857,15 @@ class RealtimePredictor:
             raise ValueError("this RealtimePredictor has been closed")
         return self._handle
 
+    def _workspace(self) -> np.ndarray:
+        """The calling thread's workspace (the creating thread's is ``self._work``)."""
+        if threading.get_ident() == self._owner:
+            return self._work
+        work = getattr(self._local, "work", None)
+        if work is None:
+            work = self._local.work = np.zeros(max(self._work_len, 1))
+        return work
+
     def _raise(self, rc: int, row: int | None = None) -> None:
         message = self._lib.ggrt_strerror(rc).decode()
         if row is not None:
@@ -845,11 +904,7 @@ class RealtimePredictor:
             ``x`` is not real numbers (complex, strings, ``None``).
         """
         handle = self._check_open()
-        xa = real_array(x, "x")
-        if xa.size != self.n_features:
-            raise ValueError(f"x has {xa.size} values, the model has {self.n_features} features")
-        if not (xa.flags.c_contiguous and xa.ndim == 1):
-            xa = np.ascontiguousarray(xa.reshape(-1))
+        xa = input_vector(x, self.n_features, "x")
         mean = np.empty(self.n_outputs)
         pool = self._pool
         if not variance:
@@ -865,14 +920,15 @@ class RealtimePredictor:
             return mean
         latent = np.empty(self.n_outputs)
         noisy = np.empty(self.n_outputs)
+        work = self._workspace()
         if pool is None:
             rc = self._lib.ggrt_predict(handle, xa.ctypes.data, mean.ctypes.data,
                                         latent.ctypes.data, noisy.ctypes.data,
-                                        self._work.ctypes.data, self._work_len)
+                                        work.ctypes.data, self._work_len)
         else:
             rc = self._lib.ggrt_predict_pool(handle, pool.handle, xa.ctypes.data,
                                              mean.ctypes.data, latent.ctypes.data,
-                                             noisy.ctypes.data, self._work.ctypes.data,
+                                             noisy.ctypes.data, work.ctypes.data,
                                              self._work_len)
         if rc:
             self._raise(rc)
@@ -907,14 +963,13 @@ class RealtimePredictor:
         """
         handle = self._check_open()
         j = output_index(j, self.n_outputs)
-        xa = np.ascontiguousarray(real_array(x, "x")).reshape(-1)
-        if xa.size != self.n_features:
-            raise ValueError(f"x has {xa.size} values, the model has {self.n_features} features")
+        xa = input_vector(x, self.n_features, "x")
         res = np.empty(3)
         addr = res.ctypes.data
         if variance:
             rc = self._lib.ggrt_predict_output(handle, int(j), xa.ctypes.data, addr, addr + 8,
-                                               addr + 16, self._work.ctypes.data, self._work_len)
+                                               addr + 16, self._workspace().ctypes.data,
+                                               self._work_len)
         else:
             rc = self._lib.ggrt_predict_output(handle, int(j), xa.ctypes.data, addr, None, None,
                                                None, 0)
@@ -954,11 +1009,12 @@ class RealtimePredictor:
             ``X`` is not real numbers (complex, strings, ``None``).
         """
         handle = self._check_open()
-        Xa = np.ascontiguousarray(real_array(X, "X"))
+        Xa = real_array(X, "X")
         if Xa.ndim != 2 or Xa.shape[1] != self.n_features:
             raise ValueError(
                 f"X has shape {Xa.shape}, expected (n_samples, {self.n_features})"
             )
+        Xa = np.require(Xa, np.float64, ["C", "A"])
         n = Xa.shape[0]
         mean = np.empty((n, self.n_outputs))
         failed = _c_size_t(0)
@@ -966,7 +1022,8 @@ class RealtimePredictor:
             latent = np.empty((n, self.n_outputs))
             noisy = np.empty((n, self.n_outputs))
             ptrs: tuple[int | None, ...] = (
-                latent.ctypes.data, noisy.ctypes.data, self._work.ctypes.data, self._work_len
+                latent.ctypes.data, noisy.ctypes.data, self._workspace().ctypes.data,
+                self._work_len,
             )
         else:
             ptrs = (None, None, None, 0)
@@ -1011,8 +1068,8 @@ class SharedRealtimePredictor:
     """A shared-kernel multi-output model file (format version 2) in ``greedygp_rt_shared``.
 
     The variance of every output comes from one ``m x m`` product (``G r``) and
-    ``O(m)`` per output (``csrc/include/greedygp_rt_shared.h``). One instance is for
-    one thread (it owns its workspace).
+    ``O(m)`` per output (``csrc/include/greedygp_rt_shared.h``). Each calling thread
+    gets its own workspace, so threads may share one instance (without a pool).
 
     Parameters
     ----------
@@ -1088,7 +1145,8 @@ class SharedRealtimePredictor:
         self.n_active = int(lib.ggrt_shared_n_active(self._handle))
         self.has_variance = bool(lib.ggrt_shared_has_variance(self._handle))
         self._work_len = int(lib.ggrt_shared_workspace_size(self._handle))
-        self._work = np.zeros(max(self._work_len, 1))
+        # one workspace per calling thread: even the mean uses it (z and r)
+        self._local = threading.local()
         try:
             self._pool = _make_pool(lib, self.n_threads, spin)
         except BaseException:
@@ -1132,10 +1190,10 @@ class SharedRealtimePredictor:
         """
         if not self._handle:
             raise ValueError("this SharedRealtimePredictor has been closed")
-        xa = real_array(x, "x")
-        if xa.size != self.n_features:  # as RealtimePredictor.predict: (d,), (1, d), (d, 1)
-            raise ValueError(f"x has {xa.size} values, the model has {self.n_features} features")
-        xa = np.ascontiguousarray(xa.reshape(-1))
+        xa = input_vector(x, self.n_features, "x")  # (d,), (1, d), (d, 1)
+        work = getattr(self._local, "work", None)
+        if work is None:
+            work = self._local.work = np.zeros(max(self._work_len, 1))
         mean = np.empty(self.n_outputs)
         latent = np.empty(self.n_outputs) if variance else None
         noisy = np.empty(self.n_outputs) if variance else None
@@ -1144,7 +1202,7 @@ class SharedRealtimePredictor:
             mean.ctypes.data,
             None if latent is None else latent.ctypes.data,
             None if noisy is None else noisy.ctypes.data,
-            self._work.ctypes.data,
+            work.ctypes.data,
             self._work_len,
         )
         if self._pool is None:

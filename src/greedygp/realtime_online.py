@@ -24,6 +24,7 @@ Examples
 from __future__ import annotations
 
 import ctypes
+import operator
 import os
 import tempfile
 import threading
@@ -42,6 +43,7 @@ from greedygp.realtime import (
     _load_library,
     _make_pool,
     file_bytes,
+    input_vector,
     load_with_metadata,
     metadata_of_bytes,
     prior_mean_values,
@@ -468,10 +470,8 @@ class RealtimeOnlineModel:
         raise RealtimeError(rc, message)
 
     def _vector(self, x: Any, size: int, name: str) -> np.ndarray:
-        xa = real_array(x, name)
-        if xa.size != size:
-            raise ValueError(f"{name} has {xa.size} values, the model needs {size}")
-        return np.ascontiguousarray(xa.reshape(-1))
+        """(size,), (1, size) or (size, 1) as a contiguous vector (``input_vector``)."""
+        return input_vector(x, size, name)
 
     def _inputs(self, X: Any) -> np.ndarray:
         """``X`` as rows (n, n_features), n >= 1; a ``ValueError`` for any other shape."""
@@ -677,8 +677,20 @@ class RealtimeOnlineModel:
 
 
 def _check_load_options(forgetting: Any, readers: Any, n_threads: Any) -> tuple[float, int, int]:
-    """``forgetting`` in (0, 1], ``readers`` in [0, 1000] and ``n_threads``, checked."""
-    forgetting, readers = float(forgetting), int(readers)
+    """``forgetting`` in (0, 1], ``readers`` an integer in [0, 1000] and ``n_threads``,
+    checked (``readers=2.5`` was truncated to 2, and ``0.5`` to 0, the exclusive mode)."""
+    if isinstance(forgetting, (bool, str)) or isinstance(readers, (bool, str)):
+        raise ValueError(
+            f"forgetting must be a number and readers an integer, got {forgetting!r} and "
+            f"{readers!r}"
+        )
+    try:
+        index = operator.index(readers)
+    except TypeError:
+        if not (isinstance(readers, (float, np.floating)) and float(readers).is_integer()):
+            raise ValueError(f"readers must be an integer, got {readers!r}") from None
+        index = int(readers)
+    forgetting, readers = float(forgetting), index
     if not 0.0 < forgetting <= 1.0:
         raise ValueError(f"forgetting must be in (0, 1], got {forgetting}")
     if not 0 <= readers <= 1000:
