@@ -248,3 +248,26 @@ def test_a_failed_fit_leaves_the_model_unfitted(make):
     if isinstance(model, SparseGPRegressor):  # partial_fit on it is fit, as unfitted
         model.partial_fit(X, Y)
         assert model.n_samples_seen_ == 40
+
+
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda: SparseGPRegressor(n_active=12, n_em_iter=2, m_step_iter=3, batch_size=4,
+                                  random_state=0),
+        lambda: greedygp.FITCRegressor(n_active=6, n_steps=4, random_state=0),
+        lambda: greedygp.ExactGPRegressor(max_iter=4, n_starts=1, random_state=0),
+    ],
+)
+def test_the_memory_layout_of_x_does_not_change_the_model(make):
+    # a column-major X (a DataFrame, a MATLAB file) rounded the products differently:
+    # predictions 6e-10 apart from the same numbers in row-major order
+    X, y, _ = raw_problem(60)
+    Y = np.column_stack([y, np.cos(y)])
+    Xf, Xt = np.asfortranarray(X), X[:7]
+    rowmajor, colmajor = make().fit(X, Y), make().fit(Xf, Y)
+    mean, std = rowmajor.predict(Xt, return_std=True)
+    mean_f, std_f = colmajor.predict(np.asfortranarray(Xt), return_std=True)
+    np.testing.assert_array_equal(mean_f, mean)
+    np.testing.assert_array_equal(std_f, std)
+    np.testing.assert_array_equal(colmajor.predict(Xt), mean)

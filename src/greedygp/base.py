@@ -521,6 +521,10 @@ class GPPredictorMixin:
             multi_output=True,
             y_numeric=True,
             dtype=np.float64,
+            # row-major whatever the caller's layout (a DataFrame or a MATLAB file is
+            # column-major): the products round alike, so the same numbers give the
+            # same model bit for bit (a Fortran-ordered X moved predictions by 6e-10)
+            order="C",
             ensure_min_samples=1,
         )
         y = real_targets(y)
@@ -599,7 +603,7 @@ class GPPredictorMixin:
                     return_cov=return_cov,
                     include_noise=include_noise,
                 )
-        X = validate_data(self, X, reset=False, dtype=np.float64)
+        X = validate_data(self, X, reset=False, dtype=np.float64, order="C")
         Z = (X - self.x_mean_) / self.x_scale_
         prior = self._prior_mean_at_prediction(X)
         means, spreads = [], []

@@ -727,7 +727,8 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             return self.fit(X, y)
         options = self._online_options()
         X = validate_data(
-            self, X, reset=False, dtype=np.float64, ensure_all_finite=False, ensure_2d=True
+            self, X, reset=False, dtype=np.float64, order="C", ensure_all_finite=False,
+            ensure_2d=True,
         )
         # np.asarray(y) drops a DataFrame's column names: outputs in another order
         # would update the wrong models
