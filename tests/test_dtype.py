@@ -102,6 +102,16 @@ def test_float32_nll_of_an_ill_conditioned_set_runs_in_float64_and_warns():
     np.testing.assert_array_equal(g32, g64)
 
 
+def test_the_float32_fallback_in_an_m_step_warns_at_the_caller():
+    # the evaluation runs inside SciPy's L-BFGS-B: a fixed stacklevel pointed into greedygp
+    X, y = smooth_problem(200)
+    X = X.copy()
+    X[1] = X[0] + 1e-3 * ELL
+    with pytest.warns(RuntimeWarning, match="float32 cannot hold this active set") as record:
+        m_step(X, y, np.arange(40), hyp(), max_iter=2, chunk_size=64, dtype="float32")
+    assert record and {w.filename for w in record} == {__file__}
+
+
 def test_float32_fitc_nll_and_gradient_match_float64_and_dense():
     rng = np.random.default_rng(2)
     X = rng.normal(size=(120, 3))

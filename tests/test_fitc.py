@@ -525,3 +525,19 @@ def test_public_functions_name_bad_arguments(function, case):
 def test_public_functions_take_array_likes():
     X, y, Z, hyp = _problem(n=20, m=4, d=2, seed=31)
     assert fitc_nll(hyp, Z.tolist(), X.tolist(), y.tolist()) == fitc_nll(hyp, Z, X, y)
+
+
+def test_the_float32_fallback_warning_points_at_the_caller_of_fit():
+    # raised in an evaluation that SciPy's L-BFGS-B calls back, with a fixed stacklevel
+    # it was attributed to greedygp/fitc.py; on worker threads (n_jobs=2) as well
+    rng = np.random.default_rng(0)
+    X = rng.uniform(-3, 3, (300, 1))
+    y = np.sin(X[:, 0]) + 0.01 * rng.standard_normal(300)
+    for n_jobs, Y in ((1, y), (2, np.column_stack([y, y]))):
+        model = FITCRegressor(n_active=12, n_steps=8, lengthscale=0.2, dtype="float32",
+                              random_state=0, blas_threads=1, n_jobs=n_jobs)
+        with pytest.warns(RuntimeWarning, match="ran in float64 instead of float32") as record:
+            model.fit(X, Y)
+        switched = [w for w in record if "ran in float64" in str(w.message)]
+        assert len(switched) == (1 if Y.ndim == 1 else 2)
+        assert {w.filename for w in switched} == {__file__}

@@ -36,6 +36,8 @@ from typing import TypeVar
 import numpy as np
 from threadpoolctl import ThreadpoolController, threadpool_limits
 
+from ._warnings import set_parent_thread
+
 __all__ = [
     "POOL_MIN_WORK",
     "CoreBudget",
@@ -264,8 +266,11 @@ def map_outputs(
     errors: dict[int, BaseException] = {}
     pending = iter(range(n_outputs))
     lock = threading.Lock()
+    parent = threading.get_ident()
 
     def worker() -> None:
+        # a warning from an output's fit is attributed to the caller of fit on this thread
+        set_parent_thread(parent)
         while True:
             with lock:
                 j = None if errors else next(pending, None)

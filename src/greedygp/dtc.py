@@ -25,7 +25,6 @@ pure function :func:`negative_log_likelihood` serves the M-step, and
 from __future__ import annotations
 
 import math
-import warnings
 
 import numpy as np
 
@@ -53,6 +52,7 @@ from ._linalg import (
 )
 from ._optimize import LOG_2PI
 from ._parallel import ThreadPlan, map_shards, sum_in_order
+from ._warnings import warn_at_caller
 from .kernels import Hyperparameters, StationaryARD
 from .predictor import OutputPredictor
 
@@ -526,13 +526,14 @@ def _float32_or_float64(L: np.ndarray, signal_var: float, work: np.dtype) -> np.
         return work
     min_pivot = float(np.min(np.diag(L))) ** 2
     threshold = tolerances(work).variance * signal_var
-    warnings.warn(
+    # at the user's call (of fit, or of negative_log_likelihood): inside a fit this runs
+    # in an M-step's evaluation, which SciPy's L-BFGS-B calls back
+    warn_at_caller(
         f"float32 cannot hold this active set: its smallest conditional variance "
         f"{min_pivot / signal_var:.1e} sf2 is below sqrt(eps32) = "
         f"{threshold / signal_var:.1e} sf2, where float32's L^-1 K loses the likelihood "
         "gradient; this NLL + gradient runs in float64",
         RuntimeWarning,
-        stacklevel=3,
     )
     return used
 

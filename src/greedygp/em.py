@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import hashlib
 import math
-import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -38,6 +37,7 @@ from ._optimize import (
     minimize_lbfgsb,
 )
 from ._parallel import ThreadPlan
+from ._warnings import warn_at_caller
 from .criteria import Selector
 from .dtc import DTCState, negative_log_likelihood
 from .kernels import Hyperparameters
@@ -192,11 +192,10 @@ def minimize_nll(
 
     nll_before, _ = objective(theta0)
     if precision != np.float64 and not math.isfinite(nll_before):
-        warnings.warn(
+        warn_at_caller(  # at the user's call (of fit or m_step), not at this layer
             "the float32 NLL failed at the current hyperparameters (M not positive "
             "definite in single precision); this M-step runs in float64",
             RuntimeWarning,
-            stacklevel=3,
         )
         precision = np.dtype(np.float64)
         latest.clear()

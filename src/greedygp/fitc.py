@@ -69,7 +69,6 @@ which is how :meth:`greedygp.FITCRegressor.save` stores it (``chol_active = L``,
 from __future__ import annotations
 
 import math
-import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -97,6 +96,7 @@ from ._optimize import (
     minimize_lbfgsb,
 )
 from ._parallel import ThreadPlan, map_shards, sum_in_order
+from ._warnings import warn_at_caller
 from .dtc import RankOneContraction
 from .kernels import Hyperparameters
 from .predictor import OutputPredictor
@@ -189,13 +189,14 @@ def _first_pass(
     return _Pass1(L, L_A, A, r, beta, lam, yLy, cache, work, K_mm, Kp_mm, Z_scaled)
 
 
-def _warn_ran_in_float64(requested: np.dtype, what: str, stacklevel: int) -> None:
-    warnings.warn(
+def _warn_ran_in_float64(requested: np.dtype, what: str) -> None:
+    # attributed to the user's call (of fit, or of fitc_nll): from an optimiser
+    # evaluation, a fixed stacklevel pointed into SciPy's L-BFGS-B, which calls it back
+    warn_at_caller(
         f"{what} ran in float64 instead of {requested.name}: K_mm is too ill-conditioned "
         f"(smallest Cholesky pivot below sqrt(eps) sf2 = "
         f"{tolerances(requested).variance:.1e} sf2)",
         RuntimeWarning,
-        stacklevel=stacklevel + 1,
     )
 
 
@@ -327,7 +328,7 @@ def fitc_nll(
     work = working_dtype(dtype)
     p = _first_pass(hyp, Z, X, y, chunk_size, 0, work)
     if p.work != work:
-        _warn_ran_in_float64(work, "the FITC NLL", stacklevel=2)
+        _warn_ran_in_float64(work, "the FITC NLL")
     return _nll_from_pass(p, X.shape[0])
 
 
@@ -401,7 +402,7 @@ def fitc_nll_and_grad(
     work = working_dtype(dtype)
     nll, grad_theta, grad_Z, used = _nll_and_grad(hyp, Z, X, y, chunk_size, work, cache_bytes)
     if used != work:
-        _warn_ran_in_float64(work, "the FITC NLL and gradient", stacklevel=2)
+        _warn_ran_in_float64(work, "the FITC NLL and gradient")
     return nll, grad_theta, grad_Z
 
 
@@ -668,7 +669,6 @@ def _optimize_one(
             _warn_ran_in_float64(
                 np.dtype(precision),
                 f"output {output}'s FITC optimisation from evaluation {len(trace) + 1} on",
-                stacklevel=2,
             )
             precision = used.name
         trace.append(nll)
@@ -689,12 +689,11 @@ def _optimize_one(
                 objective = _first_call_cached(fun, v0, start)
             else:
                 # float32 sums could not hold A (or L) positive definite at the start
-                warnings.warn(
+                warn_at_caller(
                     f"the {precision} FITC NLL failed at the starting point (a Gram "
                     "matrix not positive definite in single precision); this output is "
                     "optimized in float64",
                     RuntimeWarning,
-                    stacklevel=3,
                 )
                 precision = "float64"
         res, accepted = minimize_lbfgsb(
