@@ -177,6 +177,8 @@ def test_callback_gets_progress_events():
     steps = [e.em_iteration for e in events if e.stage == "optimize"]
     # iterations are counted across the n_starts = 2 runs of at most 4 each
     assert steps == list(range(1, len(steps) + 1)) and 1 <= len(steps) <= 8
+    # the total is that of both runs (the "done" event said max_iter = 4 alone)
+    assert all(e.em_iteration <= e.n_em_iter == 8 for e in events)
 
 
 def test_n_starts_keeps_the_best_of_the_runs():

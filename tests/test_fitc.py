@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import warnings
 
 import numpy as np
@@ -541,3 +542,18 @@ def test_the_float32_fallback_warning_points_at_the_caller_of_fit():
         switched = [w for w in record if "ran in float64" in str(w.message)]
         assert len(switched) == (1 if Y.ndim == 1 else 2)
         assert {w.filename for w in switched} == {__file__}
+
+
+def test_the_progress_never_passes_its_total(capsys):
+    # SciPy checks the evaluation cap between iterations only, so n_steps=3 made four
+    # evaluations, reported as evaluation 4 of 3 to the callback and as 4/3 on the bar
+    X, y, _, _ = _problem(n=60, m=5, d=2, seed=3)
+    events = []
+    model = FITCRegressor(n_active=5, n_steps=3, random_state=0, callback=events.append,
+                          verbose=True).fit(X, y)
+    assert model.n_iter_[0] > 3  # the cap was passed
+    assert events and all(e.em_iteration <= e.n_em_iter for e in events)
+    done = [e for e in events if e.stage == "done"]
+    assert [(e.em_iteration, e.n_em_iter) for e in done] == [(model.n_iter_[0],) * 2]
+    counts = re.findall(r"(\d+)/(\d+) \[", capsys.readouterr().err)
+    assert counts and all(int(a) <= int(b) for a, b in counts), counts

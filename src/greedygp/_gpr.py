@@ -335,6 +335,8 @@ class FitProgressBar:
                     dynamic_ncols=True,
                     desc=f"output {output + 1}/{n_outputs}",
                 )
+            if total > bar.total:  # a cap passed by a few (FITC): the total follows
+                bar.total = total
             bar.update(done - bar.n)
             if postfix:
                 bar.set_postfix(**postfix)

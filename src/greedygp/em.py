@@ -57,7 +57,10 @@ class Progress:
     ----------
     stage : {"select", "m_step", "optimize", "done"}
         ``"optimize"``: a step of FITC's or the exact GP's optimiser, where
-        ``em_iteration`` counts the steps so far and ``n_em_iter`` is their cap.
+        ``em_iteration`` counts the steps so far and ``n_em_iter`` is their cap
+        (FITC's evaluations can pass their cap by a few, as SciPy checks it between
+        iterations only: ``n_em_iter`` then follows ``em_iteration``, so it is never
+        below it).
     n_active : int
         Current active-set size (FITC: pseudo-inputs; exact GP: subset rows).
     n_active_target : int

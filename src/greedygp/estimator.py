@@ -1042,8 +1042,9 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
     callback : callable or None
         Called with a :class:`greedygp.em.Progress` after each likelihood
         evaluation (``stage="optimize"``, ``em_iteration``: evaluations so far,
-        ``n_em_iter``: their cap, ``nll``: the value) and once per output when it
-        is done (``stage="done"``).
+        ``n_em_iter``: their cap ``n_steps``, or the evaluations so far once the
+        fit has passed it (see ``n_steps``), ``nll``: the value) and once per output
+        when it is done (``stage="done"``).
     dtype : {"float64", "float32"}, default="float64"
         Precision of the n-sized products in the optimizer's NLL and gradient
         (:func:`fitc_nll_and_grad`); the final model conditions on all rows in
@@ -1276,7 +1277,9 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
                     m,
                     m,
                     evaluation,
-                    n_steps,
+                    # SciPy checks the evaluation cap between iterations only, so a fit
+                    # can pass n_steps: the total then follows the count (never "41 of 40")
+                    max(n_steps, evaluation),
                     float(event["nll"]),
                     int(event["output"]),
                     n_outputs,
@@ -1320,7 +1323,9 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
                     stats = _close_log(log)
                 st = fitc_fit_state(hyp, Z, Xs, Ys[:, k], chunk_size=int(self.chunk_size))
             predictor = st.predictor(float(self._y_mean[k]), float(self._y_scale[k]))
-            report(Progress("done", m, m, len(trace), n_steps, st.nll, k, n_outputs))
+            report(
+                Progress("done", m, m, len(trace), max(n_steps, len(trace)), st.nll, k, n_outputs)
+            )
             return predictor, trace, st.nll, time.perf_counter() - t0, stats
 
         results = map_outputs(
@@ -1642,8 +1647,8 @@ class ExactGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             )
             self.fit_time_.append(time.perf_counter() - t0)
             self._report(
-                Progress("done", n, n, int(self.n_iter_[k]), max_iter, self._raw_nll[-1], k,
-                         n_outputs),
+                Progress("done", n, n, int(self.n_iter_[k]), max_iter * int(self.n_starts),
+                         self._raw_nll[-1], k, n_outputs),
                 bar,
             )
 
