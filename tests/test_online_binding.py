@@ -241,8 +241,9 @@ def test_copy_is_independent_and_pickle_refuses():
     online.update(X1, Y1)
     assert twin.to_bytes() != online.to_bytes()
     _close(twin.predict(X1[0]), model.predict(X1[:1])[0])  # the model before the update
-    # a copy goes through the file (L_M = L^-1 R, then R = L L_M): equal to rounding
-    _close(copy.deepcopy(online).predict_rows(X1), online.predict_rows(X1), 1e-12)
+    # a copy holds the C state itself (test_a_copy_is_exact)
+    np.testing.assert_array_equal(copy.deepcopy(online).predict_rows(X1),
+                                  online.predict_rows(X1))
     with pytest.raises(TypeError, match="to_bytes"):
         pickle.dumps(online)
     online.close()
@@ -251,6 +252,52 @@ def test_copy_is_independent_and_pickle_refuses():
         online.predict(X1[0])
     with pytest.raises(ValueError, match="closed"):
         online.update(X1[0], Y1[0])
+
+
+@pytest.mark.parametrize("forgetting", [1.0, 0.9])
+@pytest.mark.parametrize("readers", [1, 0])
+def test_a_copy_is_exact(readers, forgetting):
+    """copy.copy / copy.deepcopy went through to_bytes / from_bytes, which solves
+    L_M = L^-1 R and alpha = R^-T b and then forms R = L L_M and b = R^T alpha again:
+    the copy's state was rounded (1e-13 at once, 3e-9 relative after 6 updates on one
+    model). The copy now holds the C state itself (ggrt_online_clone): the same updates
+    give the same predictions, to the bit, and with forgetting the S and r since the
+    last refresh are copied too."""
+    model, rng = _fitted()
+    X1, Y1 = _stream(rng, 30)
+    X_test = rng.normal(size=(6, 3))
+    online = RealtimeOnlineModel.from_model(model, forgetting=forgetting, readers=readers)
+    for i in range(12):
+        online.update(X1[i], Y1[i])
+        if forgetting < 1.0 and i % 5 == 4:
+            online.refresh()
+    twins = [copy.copy(online), copy.deepcopy(online)]  # rows 10, 11 not yet refreshed
+    for twin in twins:
+        assert (twin.forgetting, twin.readers) == (forgetting, readers)
+        assert twin.to_bytes() == online.to_bytes()
+    for i in range(12, 30):
+        if i % 3:
+            want = online.step(X1[i], Y1[i], X_test[i % 6], variance=True)
+            for twin in twins:
+                got = twin.step(X1[i], Y1[i], X_test[i % 6], variance=True)
+                for a, b in zip(got, want, strict=True):
+                    assert np.array_equal(a.view(np.uint64), b.view(np.uint64)), i
+        else:
+            for m in [online, *twins]:
+                m.update(X1[i], Y1[i])
+        if forgetting < 1.0 and i % 5 == 4:
+            for m in [online, *twins]:
+                m.refresh()
+    for x in X_test:
+        want = online.predict(x, variance=True)
+        for twin in twins:
+            got = twin.predict(x, variance=True)
+            for a, b in zip(got, want, strict=True):
+                assert np.array_equal(a.view(np.uint64), b.view(np.uint64))
+    for twin in twins:
+        assert twin.to_bytes() == online.to_bytes()
+        twin.close()
+    online.close()
 
 
 def test_saved_model_is_read_by_the_c_predictor(tmp_path):

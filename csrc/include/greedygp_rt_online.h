@@ -78,6 +78,17 @@ GGRT_API int ggrt_online_load_file(const char *path, double forgetting, size_t n
 GGRT_API int ggrt_online_load_memory(const void *data, size_t size, double forgetting,
                                      size_t n_readers, ggrt_online **out, char *err,
                                      size_t err_len);
+/*
+ * An independent copy of model's latest state, bit for bit: the same file, forgetting
+ * and constants, each output's latest published (R, b) and, with forgetting < 1, its
+ * latest S and r (not only the refreshed state). The same updates then give the same
+ * predictions bit for bit; ggrt_online_save() of the copy writes the bytes the model's
+ * would. n_readers as for the loaders (the copy's own mode). Unlike a save and load,
+ * nothing is rounded (save solves L_M = L^-1 R and alpha = R^-T b). No update or
+ * refresh of model may run at the same time (S and r are read as they are); readers
+ * may. Allocates (as load); GGRT_E_ARGUMENT for NULL or n_readers > 1000.
+ */
+GGRT_API int ggrt_online_clone(const ggrt_online *model, size_t n_readers, ggrt_online **out);
 /* Release (NULL is allowed). No other call may be running on it. */
 GGRT_API void ggrt_online_free(ggrt_online *model);
 

@@ -852,6 +852,37 @@ int ggrt_online_load_file(const char *path, double forgetting, size_t n_readers,
     return st;
 }
 
+/* ------------------------------------------------------------------ clone */
+int ggrt_online_clone(const ggrt_online *cmodel, size_t n_readers, ggrt_online **out) {
+    if (out) *out = NULL;
+    if (!cmodel || !out) return GGRT_E_ARGUMENT;
+    if (n_readers > 1000) return GGRT_E_ARGUMENT;
+    /* the pins are the only state written here, and they are atomics */
+    ggrt_online *model = (ggrt_online *)(uintptr_t)cmodel;
+    ggrt_online *copy = NULL;
+    /* the loaded file again (validated once already): the same constants, copies and
+     * scratch; then the state itself, bit for bit, in place of the file's */
+    int st = ggrt_online_load_memory(model->file, model->file_size, model->forgetting,
+                                     n_readers, &copy, NULL, 0);
+    if (st != GGRT_OK) return st;
+    for (size_t j = 0; j < model->k; j++) {
+        online_output *o = &model->out[j];
+        online_output *c = &copy->out[j];
+        const size_t m = o->m, tri = col_start(m, m);
+        size_t i = pin_copy(o);
+        memcpy(c->copies[0].chol, o->copies[i].chol, tri * sizeof(double));
+        memcpy(c->copies[0].b, o->copies[i].b, m * sizeof(double));
+        unpin_copy(o, i);
+        if (model->forgetting < 1.0) {
+            const size_t s = atomic_load(&o->s_current);
+            memcpy(c->S[0], o->S[s], tri * sizeof(double));
+            memcpy(c->r[0], o->r[s], m * sizeof(double));
+        }
+    }
+    *out = copy;
+    return GGRT_OK;
+}
+
 /* -------------------------------------------------------------- accessors */
 size_t ggrt_online_n_features(const ggrt_online *model) { return model ? model->d : 0; }
 size_t ggrt_online_n_outputs(const ggrt_online *model) { return model ? model->k : 0; }

@@ -117,6 +117,9 @@ def _online_library() -> ctypes.CDLL:
     lib.ggrt_online_save.restype = ctypes.c_int
     lib.ggrt_online_save_memory.argtypes = [_c_void_p, _c_void_p, _c_size_t]
     lib.ggrt_online_save_memory.restype = ctypes.c_int
+    if hasattr(lib, "ggrt_online_clone"):  # an older build copies through to_bytes
+        lib.ggrt_online_clone.argtypes = [_c_void_p, _c_size_t, P(_c_void_p)]
+        lib.ggrt_online_clone.restype = ctypes.c_int
     _declared.add(id(lib))
     return lib
 
@@ -159,9 +162,12 @@ class RealtimeOnlineModel:
     between calls (dedicated cores) instead of sleeping.
 
     Copies and pickling. ``copy.copy`` and ``copy.deepcopy`` give an independent
-    model from the current published state (:meth:`to_bytes`, then
-    :meth:`from_bytes`, with the same ``n_threads`` and ``spin``); updates to one
-    never reach the other. Pickling raises :class:`TypeError` (send :meth:`to_bytes`
+    model with the current state bit for bit (``ggrt_online_clone``: the C state
+    ``R``, ``b`` and, with forgetting, ``S`` and ``r`` are copied, not re-derived
+    from a file, which would round them), with the same ``forgetting``, ``readers``,
+    ``n_threads``, ``spin`` and ``prior_mean``: the same updates then give the same
+    predictions bit for bit. Updates to one never reach the other; the copy waits
+    for a running update or refresh. Pickling raises :class:`TypeError` (send :meth:`to_bytes`
     and call :meth:`from_bytes`).
 
     Parameters
@@ -213,6 +219,7 @@ class RealtimeOnlineModel:
             self._handle = None
             raise
         self.prior_mean_required = metadata.get("prior_mean_required") is True
+        self._metadata, self._name = metadata, name
         self.forgetting = float(forgetting)
         self.readers = int(readers)
         self.n_threads = _check_n_threads(n_threads)
@@ -413,10 +420,29 @@ class RealtimeOnlineModel:
         self.close()
 
     def __copy__(self) -> RealtimeOnlineModel:
-        """An independent model from the current published state (same options,
-        ``prior_mean`` included)."""
-        return type(self).from_bytes(self.to_bytes(), self.forgetting, self.readers,
-                                     self.n_threads, self.spin, self.prior_mean)
+        """An independent model with the current state bit for bit (same options,
+        ``prior_mean`` included).
+
+        ``ggrt_online_clone`` copies the C state; a round trip through
+        :meth:`to_bytes` solved ``L_M = L^-1 R`` and ``alpha = R^-T b`` and formed
+        ``R = L L_M`` and ``b = R^T alpha`` again, which rounded the state (1e-13 at
+        once, 3e-9 relative after 6 updates on one model). A library built without
+        ``ggrt_online_clone`` falls back to that round trip.
+        """
+        if not hasattr(self._lib, "ggrt_online_clone"):
+            return type(self).from_bytes(self.to_bytes(), self.forgetting, self.readers,
+                                         self.n_threads, self.spin, self.prior_mean)
+        # no update or refresh while the state is copied (S and r are read as they are)
+        refresher = self._refresher if self._refresher is not self._writer else _NO_LOCK
+        with self._writer, refresher:
+            handle = _c_void_p()
+            rc = self._lib.ggrt_online_clone(self._check_open(), self.readers,
+                                             ctypes.byref(handle))
+        if rc != 0:
+            self._raise(rc, "copy")
+        value = int(handle.value)  # type: ignore[arg-type]  # not NULL on success
+        return type(self)(self._lib, value, self.forgetting, self.readers, self.n_threads,
+                          self.spin, self.prior_mean, self._metadata, self._name)
 
     def __deepcopy__(self, memo: dict) -> RealtimeOnlineModel:
         """As :meth:`__copy__` (the copy never shares C state)."""
