@@ -575,3 +575,32 @@ def test_ambiguous_shapes_and_non_integer_readers_are_refused():
             RealtimeOnlineModel.from_model(model, readers=readers)
     assert RealtimeOnlineModel.from_model(model, readers=np.int64(2)).readers == 2
     assert RealtimeOnlineModel.from_model(model, readers=2.0).readers == 2
+
+
+def test_masked_and_boolean_rows_are_refused():
+    """A masked array lost its mask and the values under it were learned and predicted
+    as if measured; booleans were read as 0 and 1. A TypeError naming the problem, for
+    inputs and targets of update, step and predict; the model is unchanged."""
+    model, rng = _fitted()
+    X1, Y1 = _stream(rng, 3)
+    online = RealtimeOnlineModel.from_model(model)
+    before = online.to_bytes()
+    masked_x = np.ma.masked_array(X1, mask=np.zeros(X1.shape, dtype=bool))
+    masked_y = np.ma.masked_array(Y1, mask=[[False, True]] + [[False, False]] * 2)
+    for bad, what in ((masked_x, "X is a masked array"), (X1 > 0, "X holds booleans")):
+        with pytest.raises(TypeError, match=what):
+            online.update(bad, Y1)
+        with pytest.raises(TypeError, match=what.replace("X ", "x ")):
+            online.predict(bad[0])
+        with pytest.raises(TypeError, match=what.replace("X ", "x ")):
+            online.step(bad[0], Y1[0], X1[1])
+        with pytest.raises(TypeError, match=what.replace("X ", "x_predict ")):
+            online.step(X1[0], Y1[0], bad[1])
+    for bad, what in ((masked_y, "Y is a masked array"), (Y1 > 0, "Y holds booleans")):
+        with pytest.raises(TypeError, match=what):
+            online.update(X1, bad)
+        with pytest.raises(TypeError, match=what.replace("Y ", "y ")):
+            online.step(X1[0], bad[0], X1[1])
+    assert online.to_bytes() == before
+    online.update(X1, Y1)  # the same rows as float arrays
+    online.close()

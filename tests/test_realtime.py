@@ -1193,3 +1193,40 @@ def test_inputs_of_any_layout_predict_what_a_plain_vector_does():
             assert _bitwise_equal(rt.predict_batch(Xv, variance=True), batch)
         ints = np.round(X[0]).astype(np.int64)
         assert _bitwise_equal(rt.predict(ints), rt.predict(ints.astype(np.float64)))
+
+
+# ------------------------------------------------------- masked and boolean inputs
+def test_masked_and_boolean_inputs_are_refused(tmp_path):
+    """A masked array lost its mask (np.asarray) and the values under it were predicted
+    as if measured; a boolean array was read as 0 and 1. Both are a TypeError naming
+    the problem, in RealtimePredictor (predict, predict_output, predict_batch) and
+    SharedRealtimePredictor; float arrays of the same values still predict."""
+    from greedygp import SparseGPRegressor
+    from greedygp.realtime import SharedRealtimePredictor
+
+    rng = np.random.default_rng(8)
+    X = rng.normal(size=(100, 3))
+    Y = np.column_stack([np.sin(X[:, 0]), np.cos(X[:, 1])])
+    SparseGPRegressor(n_active=10, n_em_iter=0, random_state=0).fit(X, Y).save(
+        tmp_path / "m.ggp")
+    SparseGPRegressor(n_active=10, n_em_iter=0, multi_output="shared",
+                      random_state=0).fit(X, Y).save(tmp_path / "s.ggp")
+    masked = np.ma.masked_array(X[:2], mask=[[False, True, False], [False] * 3])
+    flags = X[:2] > 0
+    with RealtimePredictor.load(tmp_path / "m.ggp") as rt, \
+            SharedRealtimePredictor(tmp_path / "s.ggp") as shared:
+        calls = [rt.predict, lambda x: rt.predict_output(1, x), shared.predict]
+        for call in calls:
+            with pytest.raises(TypeError, match="x is a masked array.*filled"):
+                call(masked[0])
+            with pytest.raises(TypeError, match="x holds booleans.*astype"):
+                call(flags[0])
+            call(flags[0].astype(float))
+            call(masked[1].filled(0.0))
+        with pytest.raises(TypeError, match="X is a masked array"):
+            rt.predict_batch(masked)
+        with pytest.raises(TypeError, match="X holds booleans"):
+            rt.predict_batch(flags)
+        # a masked array without a masked value is refused too: it is not what predicts
+        with pytest.raises(TypeError, match="masked array"):
+            rt.predict(np.ma.masked_array(X[0]))

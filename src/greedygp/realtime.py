@@ -289,7 +289,10 @@ def real_array(values: Any, name: str) -> np.ndarray:
 
     NumPy would drop the imaginary part of complex values (a warning, then a silent
     wrong prediction) and turn ``None`` into NaN; both are refused here, with strings
-    and other non-numeric objects.
+    and other non-numeric objects. So are masked arrays (``np.asarray`` drops the
+    mask, and the values under it would be predicted or learned as if measured) and
+    booleans (read as 0 and 1, most likely a mask or a comparison passed by mistake;
+    ``values.astype(float)`` says it is meant).
 
     Parameters
     ----------
@@ -304,12 +307,23 @@ def real_array(values: Any, name: str) -> np.ndarray:
     Raises
     ------
     TypeError
-        ``values`` is not an array of real numbers (complex, strings, objects).
+        ``values`` is not an array of real numbers (complex, strings, objects,
+        booleans) or is a masked array.
     """
     if type(values) is np.ndarray and values.dtype == np.float64:  # the control loop's case
         return values
+    if isinstance(values, np.ma.MaskedArray):
+        raise TypeError(
+            f"{name} is a masked array: its mask would be dropped and the values under "
+            f"it used as they are; pass {name}.filled(value) or leave out the masked rows"
+        )
     array = np.asarray(values)
-    if array.dtype.kind not in "biuf":
+    if array.dtype.kind == "b":
+        raise TypeError(
+            f"{name} holds booleans (dtype bool), which would be read as 0 and 1; pass "
+            f"{name}.astype(float) if that is meant"
+        )
+    if array.dtype.kind not in "iuf":
         raise TypeError(
             f"{name} must hold real numbers, got an array of dtype {array.dtype} "
             f"({type(values).__name__})"
