@@ -604,3 +604,40 @@ def test_masked_and_boolean_rows_are_refused():
     assert online.to_bytes() == before
     online.update(X1, Y1)  # the same rows as float arrays
     online.close()
+
+
+def _size_of_terms(model: SparseGPRegressor, X: np.ndarray) -> np.ndarray:
+    """|y_mean| + y_scale sum_i |k_i a_i| per row and output: the size of the terms the
+    mean sums (the unit of docs/online.md's agreement, as in docs/realtime.md)."""
+    Z = (X - model.x_mean_) / model.x_scale_
+    columns = []
+    for j, p in enumerate(model.predictors_):
+        K = p.hyperparameters.kernel().evaluate(Z, p.active_inputs)
+        columns.append(abs(model._y_mean[j]) + model._y_scale[j] * np.abs(K * p.alpha).sum(1))
+    return np.column_stack(columns)
+
+
+def test_agreement_with_partial_fit_on_a_noise_free_model():
+    """docs/online.md: C and partial_fit agree to 1e-10 of the size of the terms the mean
+    sums, and to 1e-10 of the mean itself only on a well-conditioned model. Targets
+    without noise (this model: sn2 = 4e-8 and 7e-8 of the standardised variance) make
+    R = L L_M ill-conditioned and the mean a sum of terms 1e6 times larger than it; the
+    two implementations (C rotates k into R; Python rotates v = L^-1 k into L_M and
+    predicts through alpha) then differ by 3.5e-8 of the mean, 4.2e-12 of the terms
+    (the worst of 12 fitted models measured)."""
+    rng = np.random.default_rng(2)
+    X = rng.normal(size=(150, 3))
+    Y = np.column_stack([np.sin(X[:, 1]), np.sin(X[:, 0])])  # no noise
+    model = SparseGPRegressor(n_active=20, n_em_iter=1, random_state=0).fit(X, Y)
+    assert max(h["noise_var"] for h in model.hyperparameters_) < 1e-6  # ill-conditioned
+    online = RealtimeOnlineModel.from_model(model)
+    python = copy.deepcopy(model)
+    X1 = rng.normal(size=(40, 3)) + 0.5
+    Y1 = np.column_stack([np.sin(X1[:, 0]), np.cos(X1[:, 1])])
+    for i in range(40):
+        online.update(X1[i], Y1[i])
+        python.partial_fit(X1[i : i + 1], Y1[i : i + 1])
+    X_test = rng.normal(size=(30, 3))
+    got, want = online.predict_rows(X_test), python.predict(X_test)
+    assert np.max(np.abs(got - want) / _size_of_terms(python, X_test)) < RTOL
+    online.close()

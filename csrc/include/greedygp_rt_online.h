@@ -27,7 +27,8 @@
  * the file.
  *
  * This is the same arithmetic as greedygp.online (Python); the C result agrees with
- * it to 1e-10 relative (tests/test_online_c.py).
+ * it to 1e-10 relative on well-conditioned models (tests/test_online_c.py), and to
+ * 1e-10 of the size of the terms the mean sums on ill-conditioned ones (docs/online.md).
  *
  * Threads, n_readers >= 1. One writer per output (the thread that calls
  * ggrt_online_update or ggrt_online_update_output for it), one refresher
