@@ -851,6 +851,16 @@ static int cholesky_dense_lower(double *A, size_t m) {
  * triangular and
  *     ||L^-1 k||^2 - sn2 ||L_M^-1 L^-1 k||^2 = k^T S^T P S k = ||T k||^2,
  * computed as T^T = L^-T R by back substitution (S itself is never formed).
+ * L_M^-1 is formed on purpose: sn2 M^-1 is the quantity P needs, not an intermediate
+ * that a solve could replace, and P = I - sn2 M^-1 is the Schur complement of the SPD
+ * matrix [[M, sqrt(sn2) I], [sqrt(sn2) I, I]], whose Cholesky factor's off-diagonal
+ * block is sqrt(sn2) L_M^-T: the forward substitution against the identity below is
+ * that block, and the subtraction is at the scale of 1 (sn2 M^-1 <= I). The form
+ * without an inverse, R = L_M^-T chol_rev(L_M^T L_M - sn2 I) by back substitution,
+ * cancels at the scale of ||M|| instead: measured on 66 fitted models (DTC and FITC,
+ * SE and Matern-5/2, docs/realtime.md Accuracy) it was up to 50 times less accurate
+ * and failed on more models, while this form is within a few times the exact T
+ * rounded to double.
  * Cost O(m^3) once at load; returns GGRT_E_INVALID when P is not numerically positive
  * definite or T is not finite (the caller then keeps the exact solves), GGRT_E_NOMEM
  * when the two m x m temporaries cannot be allocated.
