@@ -11,6 +11,7 @@ from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, WhiteKernel
 from sklearn.gaussian_process.kernels import ConstantKernel as C
 
+from greedygp._optimize import minimize_lbfgsb
 from greedygp.estimator import ExactGPRegressor
 from greedygp.exact import exact_nll_and_grad
 from greedygp.kernels import Hyperparameters
@@ -200,6 +201,43 @@ def test_n_starts_keeps_the_best_of_the_runs():
     assert both.n_iter_[0] == one[0].n_iter_[0] + one[1].n_iter_[0]
     with pytest.raises(ValueError, match="n_starts"):
         ExactGPRegressor(n_starts=0).fit(X, y)
+
+
+def test_every_start_is_distinct_and_within_the_noise_bounds(monkeypatch):
+    # start i multiplied the 1 % noise by 10**i: from the 6th start (sn2 = 1e3) on, every
+    # start lay past the upper bound 1e2, L-BFGS-B clipped it there and reran start 5
+    import greedygp.estimator as estimator_module
+    from greedygp._optimize import LOG_NOISE_VAR_BOUNDS
+
+    starts = []
+
+    def recording(objective, theta0, **kwargs):
+        starts.append(np.array(theta0, copy=True))
+        return minimize_lbfgsb(objective, theta0, **kwargs)
+
+    monkeypatch.setattr(estimator_module, "minimize_lbfgsb", recording)
+    X, y, _ = _data(n=40)
+    ExactGPRegressor(n_starts=7, max_iter=2, random_state=0).fit(X, y)
+    noise = np.array([theta[-1] for theta in starts])
+    low, high = LOG_NOISE_VAR_BOUNDS
+    assert noise.size == 7 and np.unique(noise).size == 7
+    assert np.all((noise >= low - 1e-9) & (noise <= high + 1e-9))
+    # the in-bound starts are those of before, bit for bit: 1 % times 10**i, i <= 4
+    first = starts[0][-1]
+    assert [float(v) for v in noise[:5]] == [first + i * np.log(10.0) for i in range(5)]
+    # past the upper bound they go down: 1e-3, 1e-4 of the target variance
+    np.testing.assert_allclose(noise[5:], [first - np.log(10.0), first - 2 * np.log(10.0)])
+    for theta in starts[1:]:
+        np.testing.assert_array_equal(theta[:-1], starts[0][:-1])
+    # 1e-7 .. 1e2 holds 10 starts for the default 1 %; one more is refused by name
+    with pytest.raises(ValueError, match=r"n_starts=11 asks for more starts.*n_starts <= 10"):
+        ExactGPRegressor(n_starts=11, max_iter=2).fit(X, y)
+    # a start past the bound runs from the bound: the next start is 10 times below it
+    starts.clear()
+    ExactGPRegressor(n_starts=2, noise_var=1e3 * np.var(y), max_iter=2).fit(X, y)
+    assert starts[0][-1] == pytest.approx(np.log(1e3))
+    assert starts[1][-1] == pytest.approx(np.log(1e1))
+    ExactGPRegressor(n_starts=11, optimizer=None).fit(X, y)  # no starts: nothing to refuse
 
 
 @pytest.mark.slow

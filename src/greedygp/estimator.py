@@ -38,7 +38,7 @@ from threadpoolctl import threadpool_limits
 
 from . import _gpr
 from ._linalg import jittered_cholesky, solve_lower, solve_upper_from_lower
-from ._optimize import LOG_2PI, hyperparameter_bounds, minimize_lbfgsb
+from ._optimize import LOG_2PI, LOG_NOISE_VAR_BOUNDS, hyperparameter_bounds, minimize_lbfgsb
 from ._parallel import ThreadPlan, map_outputs, output_generators, worker_count
 from .base import (
     COMMON_PARAMETER_CONSTRAINTS,
@@ -1371,7 +1371,14 @@ class ExactGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         L-BFGS-B runs from this many starting points and keeps the one with the
         lowest subset NLL. Start ``i`` (0-based) is the initial hyperparameters
         below with the noise variance times ``10**i`` (default: 1 %, then 10 % of
-        the target variance). One start can end in a white-noise fit: on the real
+        the target variance), as long as that stays within the optimiser's noise
+        bounds (``sn2`` in [1e-7, 1e2], standardized units); the starts that would
+        pass the upper bound go down instead, to the initial noise variance divided
+        by 10, 100, ... down to the lower bound, so that every start is distinct
+        (past a bound, L-BFGS-B clipped them all to it and reran one optimisation).
+        That leaves 10 starts for the default noise (1e-7 to 1e2 of the target
+        variance); more than the starts a ``noise_var`` leaves is a ``ValueError``
+        naming the limit. One start can end in a white-noise fit: on the real
         Barrett WAM's DoF 6 (``X_hyper``, 1,200 rows) the 1 % start stopped after 7
         iterations with every length scale at 0.2 input standard deviations
         (subset log marginal likelihood 323, test NMSE 0.99), the 10 % start found
@@ -1612,6 +1619,43 @@ class ExactGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         if self.callback is not None:
             self.callback(progress)
 
+    def _noise_starts(self, hyp0: Hyperparameters, output: int) -> list[float]:
+        """``log sn2`` of each of the ``n_starts`` starts from ``hyp0`` (see ``n_starts``).
+
+        Start 0 is ``hyp0``'s own; then ``+ j log 10`` for ``j = 1, 2, ...`` while
+        within the upper noise bound, then ``- j log 10`` while within the lower one.
+
+        Raises
+        ------
+        ValueError
+            ``n_starts`` is more than the distinct starts within the bounds.
+        """
+        low, high = LOG_NOISE_VAR_BOUNDS
+        first = float(hyp0.to_vector()[-1])
+        slack = 1e-9  # a start on a bound up to rounding (1 % times 10**4 = 1e2) counts
+        clipped = min(max(first, low), high)  # where L-BFGS-B starts start 0
+        starts = [first]
+        step = math.log(10.0)
+        for direction in (1, -1):
+            j = 1
+            while len(starts) < int(self.n_starts):
+                value = first + direction * j * step
+                if not low - slack <= value <= high + slack:
+                    break
+                if abs(value - clipped) > slack:
+                    starts.append(value)
+                j += 1
+        if len(starts) < int(self.n_starts):
+            units = "standardized" if self.standardize else "the caller's"
+            raise ValueError(
+                f"n_starts={int(self.n_starts)} asks for more starts than the noise bounds "
+                f"hold: from output {output}'s initial noise variance {math.exp(first):.3g} "
+                f"({units} units), {len(starts)} starts 10 times apart lie within the "
+                f"optimizer's bounds sn2 in [{math.exp(low):.0e}, {math.exp(high):.0e}]; "
+                f"use n_starts <= {len(starts)}"
+            )
+        return starts
+
     def _fit_outputs(
         self, Xs: np.ndarray, Ys: np.ndarray, bar: _gpr.FitProgressBar | None
     ) -> None:
@@ -1619,11 +1663,20 @@ class ExactGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         n_outputs = Ys.shape[1]
         bounds = hyperparameter_bounds(d)
         max_iter = int(self.max_iter)
+        optimise = self.optimizer == "lbfgs" and max_iter > 0
+        initial = [
+            self._initial_hyperparameters(k, n_outputs, default_noise=0.01)
+            for k in range(n_outputs)
+        ]
+        # every output's starts are checked before the first is fitted
+        noise_starts = [self._noise_starts(h, k) for k, h in enumerate(initial)] if optimise else []
         for k in range(n_outputs):
             t0 = time.perf_counter()
-            hyp = self._initial_hyperparameters(k, n_outputs, default_noise=0.01)
-            if self.optimizer == "lbfgs" and max_iter > 0:
-                hyp = self._optimise(hyp, Xs[self.subset_], Ys[self.subset_, k], k, bar, bounds)
+            hyp = initial[k]
+            if optimise:
+                hyp = self._optimise(
+                    hyp, Xs[self.subset_], Ys[self.subset_, k], k, bar, bounds, noise_starts[k]
+                )
             # exact conditioning on all n rows: a = L^-T L^-1 y
             L = self._factorise(hyp, Xs)
             a = solve_upper_from_lower(L, solve_lower(L, Ys[:, k]))
@@ -1660,12 +1713,14 @@ class ExactGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         output: int,
         bar: _gpr.FitProgressBar | None,
         bounds: list[tuple[float, float]],
+        noise_starts: list[float],
     ) -> Hyperparameters:
         """L-BFGS-B on the subset's exact NLL from ``n_starts`` points, the best kept.
 
-        Start ``i`` is ``hyp0`` with ``sn2 * 10**i``; each run keeps its own start
-        unless it improves on it, and the run with the lowest NLL wins (the first
-        on ties), so ``n_starts=1`` is the single run of earlier versions.
+        Start ``i`` is ``hyp0`` with ``log sn2 = noise_starts[i]``
+        (:meth:`_noise_starts`); each run keeps its own start unless it improves on
+        it, and the run with the lowest NLL wins (the first on ties), so
+        ``n_starts=1`` is the single run of earlier versions.
         """
         n_outputs = len(self._y_scale)
         max_iter = int(self.max_iter)
@@ -1687,10 +1742,11 @@ class ExactGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             )
 
         best: tuple[float, Hyperparameters] | None = None
-        for start_index in range(int(self.n_starts)):
-            # theta = [log ell, log sf2, log sn2]: start i adds i log 10 to log sn2
+        for start_index, log_noise in enumerate(noise_starts):
+            # theta = [log ell, log sf2, log sn2]; start 0 is hyp0's own, bit for bit
             theta0 = hyp0.to_vector()
-            theta0[-1] += start_index * math.log(10.0)
+            if start_index:
+                theta0[-1] = log_noise
             res, accepted = minimize_lbfgsb(
                 fun, theta0, max_iter=max_iter, bounds=bounds, callback=show
             )
