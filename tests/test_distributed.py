@@ -466,6 +466,9 @@ def test_estimator_on_dask_arrays_equals_in_memory_fit(thread_client, criterion=
     )
     _assert_same_estimator(ref, model, 3.0 * X_test + 1.0)
     assert {p.output for p in seen} == {0, 1} and seen[-1].stage == "done"
+    # the M-steps' outcome is recorded on the cluster too
+    assert model.n_optimizer_runs_.tolist() == ref.n_optimizer_runs_.tolist() == [2, 2]
+    assert model.optimizer_status_.tolist() == ref.optimizer_status_.tolist()
     # prediction on a dask array maps over its row chunks, lazily
     X_test_dask = da.from_array(3.0 * X_test + 1.0, chunks=(25, D))
     mean, std = model.predict(X_test_dask, return_std=True)

@@ -7,6 +7,7 @@ import warnings
 import numpy as np
 import pytest
 from reference_fitc import exact_gp_dense
+from sklearn.exceptions import ConvergenceWarning
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, WhiteKernel
 from sklearn.gaussian_process.kernels import ConstantKernel as C
@@ -55,6 +56,9 @@ def test_unstandardized_optimisation_warns_off_unit_scale():
         ExactGPRegressor(standardize=False, max_iter=3).fit(X * [1.0, 1e4, 1.0], y)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
+        # max_iter=3 stops at its cap, which warns as scikit-learn does (ConvergenceWarning,
+        # tests/test_optimizer_outcome.py); here only the unit-scale UserWarning is at issue
+        warnings.simplefilter("ignore", ConvergenceWarning)
         ExactGPRegressor(standardize=False, max_iter=3).fit(X, y)  # about unit scale
         ExactGPRegressor(standardize=False, optimizer=None).fit(X, 1e3 * y)  # fixed
         ExactGPRegressor(max_iter=3).fit(X, 1e3 * y)  # standardized

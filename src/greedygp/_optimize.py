@@ -39,6 +39,9 @@ __all__ = [
     "LOG_NOISE_VAR_BOUNDS",
     "LOG_SIGNAL_VAR_BOUNDS",
     "MemoryEvaluationLog",
+    "OptimizerRecord",
+    "STATUS_ABNORMAL",
+    "STATUS_CAP",
     "argument_digest",
     "guarded",
     "hyperparameter_bounds",
@@ -226,6 +229,55 @@ def minimize_lbfgsb(
     result.start_value = float(start_value)
     accepted = math.isfinite(result.fun) and float(result.fun) < start_value
     return result, accepted
+
+
+#: SciPy's L-BFGS-B ``status`` of a run that stopped at its iteration or evaluation cap
+STATUS_CAP = 1
+#: SciPy's L-BFGS-B ``status`` of a run that ended abnormally (e.g.
+#: ``ABNORMAL_TERMINATION_IN_LNSRCH``: the line search found no lower point)
+STATUS_ABNORMAL = 2
+
+
+@dataclass
+class OptimizerRecord:
+    """How the :func:`minimize_lbfgsb` runs of one output's fit ended, over all its runs.
+
+    A DTC fit makes one run per M-step, FITC one, the exact GP one per start.
+
+    Attributes
+    ----------
+    status : int
+        The highest status of the runs, SciPy's L-BFGS-B ``status`` (0 converged, 1
+        stopped at an iteration or evaluation cap, 2 ended abnormally) except that a
+        run whose message says it ended abnormally counts as 2: SciPy reports such
+        a run as 1 when its evaluations had passed ``maxfun`` by then (a FITC line
+        search that failed past ``n_steps``); -1 while no run was made.
+    message : str
+        SciPy's message of the first run that ended with ``status`` (``""``: no run;
+        SciPy 1.17 says ``"ABNORMAL: "`` for an abnormal end, without its reason).
+    n_runs : int
+    n_accepted : int
+        Runs whose result was taken (it lowered the NLL below the run's start).
+    n_failed : int
+        Failed evaluations (``result.n_failed``), summed over the runs.
+    """
+
+    status: int = -1
+    message: str = ""
+    n_runs: int = 0
+    n_accepted: int = 0
+    n_failed: int = 0
+
+    def add(self, result: OptimizeResult, accepted: bool) -> None:
+        """Count one run (the result and acceptance :func:`minimize_lbfgsb` returned)."""
+        status = int(result.status)
+        if str(result.message).startswith("ABNORMAL"):
+            status = STATUS_ABNORMAL
+        if status > self.status:
+            self.status, self.message = status, str(result.message)
+        self.n_runs += 1
+        self.n_accepted += int(bool(accepted))
+        self.n_failed += int(getattr(result, "n_failed", 0))
 
 
 @dataclass

@@ -15,17 +15,20 @@ import math
 import os
 import sys
 import warnings
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from numbers import Integral
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
+from sklearn.exceptions import ConvergenceWarning
 from sklearn.utils import check_random_state
 from sklearn.utils._param_validation import Hidden, StrOptions
 from sklearn.utils.validation import check_is_fitted, validate_data
 
 from . import _gpr
+from ._optimize import STATUS_ABNORMAL, STATUS_CAP, OptimizerRecord
 from ._version import __version__
+from ._warnings import warn_at_caller
 from .kernels import KERNELS, Hyperparameters
 from .model_file import ModelFileContents, read_model, write_model
 from .predictor import OutputPredictor, predict, predictive_covariance
@@ -370,6 +373,12 @@ def _column_names(table: Any) -> list[str] | None:
     else:
         return None
     return [str(n) for n in names] if all(isinstance(n, str) for n in names) else None
+
+
+#: the integer fitted attributes of the optimiser's outcome (without the trailing "_"),
+#: stored per output under these keys of the model file's metadata
+_OPTIMIZER_COUNTS = ("optimizer_status", "n_failed_evaluations", "n_optimizer_runs",
+                     "n_accepted_runs")
 
 
 class GPPredictorMixin:
@@ -836,6 +845,51 @@ class GPPredictorMixin:
         _gpr.check_prior_mean(prior_mean)
         return _gpr.evaluate_prior_mean(prior_mean, X, len(self.predictors_))
 
+    # ------------------------------------------------------------------ optimiser outcome
+    def _record_optimizer_outcome(
+        self,
+        records: list[OptimizerRecord],
+        warn_for: Callable[[OptimizerRecord], bool],
+        advice: str,
+    ) -> None:
+        """Set the optimiser's fitted attributes from one record per output; warn for some.
+
+        ``optimizer_status_``, ``optimizer_message_``, ``n_failed_evaluations_``,
+        ``n_optimizer_runs_`` and ``n_accepted_runs_`` (the estimators' docstrings).
+        The outputs whose record ``warn_for`` picks, and those whose runs all kept
+        their start after an abnormal end or a failed evaluation (every estimator:
+        SciPy reports convergence when each trial point failed), are named in one
+        ``ConvergenceWarning`` at the user's call of ``fit``, followed by ``advice``.
+        """
+        self.optimizer_status_ = np.array([r.status for r in records], dtype=int)
+        self.optimizer_message_ = [r.message for r in records]
+        self.n_failed_evaluations_ = np.array([r.n_failed for r in records], dtype=int)
+        self.n_optimizer_runs_ = np.array([r.n_runs for r in records], dtype=int)
+        self.n_accepted_runs_ = np.array([r.n_accepted for r in records], dtype=int)
+        lines = []
+        for j, r in enumerate(records):
+            stuck = r.n_runs > 0 and r.n_accepted == 0 and (
+                r.status == STATUS_ABNORMAL or r.n_failed > 0
+            )
+            if not (stuck or warn_for(r)):
+                continue
+            endings = {0: "reported convergence", STATUS_CAP: "stopped at its iteration cap",
+                       STATUS_ABNORMAL: "ended abnormally"}
+            how = endings.get(r.status, f"ended with status {r.status}")
+            line = f"output {j}: L-BFGS-B {how} ({r.message})"
+            if r.n_failed:
+                line += f", {r.n_failed} failed evaluation{'s' if r.n_failed > 1 else ''}"
+            if r.n_accepted == 0:
+                line += ", and no run lowered the NLL below its start: the start was kept"
+            lines.append(line)
+        if lines:
+            warn_at_caller(
+                f"{type(self).__name__}: the hyperparameter optimisation may not have "
+                f"converged: {'; '.join(lines)}. {advice} (see optimizer_status_, "
+                "optimizer_message_, n_failed_evaluations_ and n_accepted_runs_)",
+                ConvergenceWarning,
+            )
+
     # ------------------------------------------------------------------ files
     def _metadata(self) -> dict:
         params = {
@@ -868,9 +922,12 @@ class GPPredictorMixin:
         """Per output, the fit's record every estimator keeps (model file ``outputs``).
 
         ``nll_trace`` (``nll_trace_``), ``negative_log_likelihood`` (standardised
-        units, at the fitted state), ``fit_time`` (``fit_time_``) and ``n_iter``
-        (``n_iter_``); a value that is not known is ``null``. Estimators add
-        their own keys (the DTC's ``active_set``) to these dicts.
+        units, at the fitted state), ``fit_time`` (``fit_time_``), ``n_iter``
+        (``n_iter_``) and the optimiser's outcome (``optimizer_status``,
+        ``optimizer_message``, ``n_failed_evaluations``, ``n_optimizer_runs``,
+        ``n_accepted_runs``: the attributes of those names); a value that is not
+        known is ``null``. Estimators add their own keys (the DTC's ``active_set``)
+        to these dicts.
         """
         k = len(self.predictors_)
         traces = getattr(self, "nll_trace_", None) or [[] for _ in range(k)]
@@ -881,15 +938,24 @@ class GPPredictorMixin:
         def known(value: float) -> float | None:
             return None if math.isnan(value) else float(value)
 
+        outcome: list[dict] = [{} for _ in range(k)]
+        messages = getattr(self, "optimizer_message_", None)
+        if messages is not None and len(messages) == k:
+            for j in range(k):
+                outcome[j] = {"optimizer_message": str(messages[j])}
+                for key in _OPTIMIZER_COUNTS:
+                    outcome[j][key] = int(getattr(self, key + "_")[j])
         return [
             {
                 "nll_trace": [float(v) for v in trace],
                 "negative_log_likelihood": known(nll),
                 "fit_time": known(seconds),
                 "n_iter": n_iter,
+                **extra,
             }
-            for trace, nll, seconds, n_iter in zip(
-                traces, self._fitted_negative_log_likelihoods(), times, iterations, strict=True
+            for trace, nll, seconds, n_iter, extra in zip(
+                traces, self._fitted_negative_log_likelihoods(), times, iterations, outcome,
+                strict=True,
             )
         ]
 
@@ -938,6 +1004,13 @@ class GPPredictorMixin:
         self._raw_nll = [number(o.get("negative_log_likelihood")) for o in outputs]
         self.fit_time_ = [number(o.get("fit_time")) for o in outputs]
         self.n_iter_ = np.array([int(o.get("n_iter") or 0) for o in outputs], dtype=int)
+        # the optimiser's outcome; a file written before it was recorded: -1 (no run), 0s
+        self.optimizer_message_ = [str(o.get("optimizer_message") or "") for o in outputs]
+        for key in _OPTIMIZER_COUNTS:
+            default = -1 if key == "optimizer_status" else 0
+            values = [o.get(key) for o in outputs]
+            setattr(self, key + "_", np.array(
+                [default if v is None else int(v) for v in values], dtype=int))
         self._train_data = None  # a file holds the model, not the training rows
 
 

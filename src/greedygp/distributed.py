@@ -70,7 +70,7 @@ from ._linalg import (
     tolerances,
     working_dtype,
 )
-from ._optimize import LOG_2PI
+from ._optimize import LOG_2PI, OptimizerRecord
 from .checkpoint import CheckpointError
 from .criteria import (
     CRITERIA,
@@ -895,6 +895,8 @@ class DistributedFitResult:
     n_m_step_accepted : int
     resumed_from : int or None
         The completed M-step a checkpoint resumed from, if any.
+    optimizer : OptimizerRecord
+        How the M-steps' L-BFGS-B runs ended; after a resume, the runs of this call only.
     """
 
     state: ClusterDTCState
@@ -902,6 +904,7 @@ class DistributedFitResult:
     nll_trace: list[float] = field(default_factory=list)
     n_m_step_accepted: int = 0
     resumed_from: int | None = None
+    optimizer: OptimizerRecord = field(default_factory=OptimizerRecord)
 
 
 def _row_parts(client: Any, X: Any, y: Any, n_shards: int):
@@ -1266,7 +1269,9 @@ def fit_dtc_distributed(
 
     def do_m_step() -> None:
         nonlocal hyp, done_m_steps
-        new_hyp, accepted = distributed_m_step(state, hyp, max_iter=m_step_iter, dtype=work)
+        new_hyp, accepted = distributed_m_step(
+            state, hyp, max_iter=m_step_iter, dtype=work, record=result.optimizer
+        )
         done_m_steps += 1
         if accepted:
             state.rebuild(new_hyp)
@@ -1310,14 +1315,20 @@ def distributed_m_step(
     *,
     max_iter: int,
     dtype: np.dtype | str | None = None,
+    record: OptimizerRecord | None = None,
 ) -> tuple[Hyperparameters, bool]:
-    """:func:`greedygp.em.m_step` with the NLL and gradient summed over shards."""
+    """:func:`greedygp.em.m_step` with the NLL and gradient summed over shards.
+
+    ``record`` counts the run (:class:`greedygp._optimize.OptimizerRecord`).
+    """
     theta0 = hyperparameters.to_vector()
 
     def nll(theta: np.ndarray, precision: np.dtype) -> tuple[float, np.ndarray]:
         return state.distributed_nll(theta, dtype=precision)
 
     result, accepted, _ = minimize_nll(nll, theta0, working_dtype(dtype), max_iter=max_iter)
+    if record is not None:
+        record.add(result, accepted)
     if accepted:
         return hyperparameters.with_vector(result.x), True
     return hyperparameters, False

@@ -30,6 +30,7 @@ from ._linalg import working_dtype
 from ._optimize import (
     Evaluation,
     EvaluationLog,
+    OptimizerRecord,
     argument_digest,
     guarded,
     hyperparameter_bounds,
@@ -98,12 +99,15 @@ class FitResult:
         NLL after the initial E-step and after every M-step (final state last).
     n_m_step_accepted : int
         M-steps whose result lowered the NLL.
+    optimizer : OptimizerRecord
+        How the M-steps' L-BFGS-B runs ended (``n_accepted``: the M-steps taken).
     """
 
     state: DTCState
     hyperparameters: Hyperparameters
     nll_trace: list[float] = field(default_factory=list)
     n_m_step_accepted: int = 0
+    optimizer: OptimizerRecord = field(default_factory=OptimizerRecord)
 
 
 def grow(
@@ -225,6 +229,7 @@ def m_step(
     dtype: np.dtype | str | None = None,
     evaluation_log: EvaluationLog | None = None,
     thread_plan: ThreadPlan | None = None,
+    record: OptimizerRecord | None = None,
 ) -> tuple[Hyperparameters, float, float, bool]:
     """Bounded L-BFGS-B on the DTC NLL with ``I`` fixed (eq. 13).
 
@@ -248,6 +253,8 @@ def m_step(
         ``active`` and ``rows``.
     thread_plan : ThreadPlan or None
         Idle cores the NLL's row shards may borrow (the result does not depend on it).
+    record : OptimizerRecord or None
+        Counts this run (its status, message, failed evaluations and acceptance).
 
     Returns
     -------
@@ -286,6 +293,8 @@ def m_step(
         evaluation_log=evaluation_log,
         context=hashlib.sha256(context).digest(),
     )
+    if record is not None:
+        record.add(result, accepted)
     if accepted:
         return hyperparameters.with_vector(result.x), nll_before, float(result.fun), True
     return hyperparameters, nll_before, nll_before, False
@@ -502,6 +511,7 @@ class _EMRun:
                 dtype=self.dtype,
                 evaluation_log=self.evaluation_log,
                 thread_plan=plan,
+                record=self.result.optimizer,
             )
         self.done_m_steps += 1
         if accepted:
@@ -515,6 +525,7 @@ class _EMRun:
                 # The revert rebuilds the set from before the step: the rejected
                 # hyperparameters' rebuild may have dropped points as duplicates.
                 accepted = False
+                self.result.optimizer.n_accepted -= 1  # counted by m_step, not taken
                 with plan.limit(rebuild_threads):
                     state = rebuild(state, self.hyp, active)
         if accepted:

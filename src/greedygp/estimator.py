@@ -38,7 +38,14 @@ from threadpoolctl import threadpool_limits
 
 from . import _gpr
 from ._linalg import jittered_cholesky, solve_lower, solve_upper_from_lower
-from ._optimize import LOG_2PI, LOG_NOISE_VAR_BOUNDS, hyperparameter_bounds, minimize_lbfgsb
+from ._optimize import (
+    LOG_2PI,
+    LOG_NOISE_VAR_BOUNDS,
+    STATUS_ABNORMAL,
+    OptimizerRecord,
+    hyperparameter_bounds,
+    minimize_lbfgsb,
+)
 from ._parallel import ThreadPlan, map_outputs, output_generators, worker_count
 from .base import (
     COMMON_PARAMETER_CONSTRAINTS,
@@ -249,6 +256,28 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         (a warning says so).
     n_iter_ : ndarray of int, shape (k,)
         Per output, the generalized-EM M-steps run.
+    optimizer_status_ : ndarray of int, shape (k,)
+        Per output, the highest SciPy L-BFGS-B ``status`` of its M-steps: 0 converged,
+        1 stopped at ``m_step_iter`` (an M-step's normal end), 2 ended abnormally
+        (e.g. ``ABNORMAL_TERMINATION_IN_LNSRCH``: the line search found no lower
+        point); -1 with no M-step (``n_em_iter=0``). With
+        ``multi_output="shared"``, the shared M-steps', for every output.
+    optimizer_message_ : list of str
+        Per output, SciPy's message of the first M-step that ended with that status
+        (``""`` with none).
+    n_failed_evaluations_ : ndarray of int, shape (k,)
+        Per output, NLL evaluations that failed (a Gram matrix not positive
+        definite, a non-finite value) over all M-steps; the line search backs off
+        from them (:func:`greedygp._optimize.minimize_lbfgsb`).
+    n_optimizer_runs_ : ndarray of int, shape (k,)
+        Per output, L-BFGS-B runs: one per M-step.
+    n_accepted_runs_ : ndarray of int, shape (k,)
+        Per output, M-steps whose step was taken (0: the initial hyperparameters
+        were kept). Only an output whose M-steps ended abnormally and were all
+        rejected, or whose M-steps all failed to move after a failed evaluation,
+        warns (``sklearn.exceptions.ConvergenceWarning``); an M-step that stops at
+        ``m_step_iter``, or ends abnormally after others moved, does not.
+        These five attributes are saved in the model file with ``n_iter_``.
     checkpoint_stats_ : list of dict
         Per output with ``checkpoint`` (else empty): ``replayed`` and ``evaluated``
         (evaluations answered from the log and computed), ``dropped`` (records
@@ -482,6 +511,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self._train_data = train_data
         self.n_iter_ = np.zeros(k, dtype=int)
         self.checkpoint_stats_: list[dict] = []
+        self._optimizer_records: list[OptimizerRecord] = []
 
     def _store_output_fit(self, j: int, result: Any, seconds: float) -> None:
         """Append output ``j``'s fit (an EM result with a ``DTCState``) to the fitted attributes."""
@@ -493,12 +523,25 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self.nll_trace_.append(list(result.nll_trace))
         self._raw_nll.append(result.nll_trace[-1])
         self._online_b.append(result.state.b[: result.state.m].copy())
+        self._optimizer_records.append(result.optimizer)
 
     def _finish_fitted_attributes(self, n: int, stacklevel: int) -> None:
-        """``n_active_`` and ``n_samples_seen_``; warn when fewer active points were usable.
+        """``n_active_``, ``n_samples_seen_`` and the optimiser's outcome; warn when fewer
+        active points were usable, and when no M-step moved an output's hyperparameters
+        because they ended abnormally or their trial points failed (``ConvergenceWarning``).
 
-        ``stacklevel`` points the warning at the user's call of ``fit``.
+        ``stacklevel`` points the first warning at the user's call of ``fit``.
         """
+        # an M-step is a few iterations of an optimiser restarted at each one: its cap
+        # (m_step_iter) is its normal end, and an abnormal end is made good by the next
+        # M-step; only an output whose M-steps all failed to move is worth a warning
+        # (the rule every estimator shares: no warn_for of its own)
+        self._record_optimizer_outcome(
+            self._optimizer_records,
+            warn_for=lambda r: False,
+            advice="The initial hyperparameters were kept; give closer ones (lengthscale, "
+            "signal_var, noise_var) or fit in float64",
+        )
         self.n_active_ = np.array([a.size for a in self.active_set_], dtype=int)
         asked = min(int(self.n_active), n)
         if np.any(self.n_active_ < asked):
@@ -628,6 +671,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             self._raw_nll.append(float(nlls[j]))
             self._online_b.append(state.b[: state.m, j].copy())
             self.fit_time_.append(seconds / k)
+            self._optimizer_records.append(replace(result.optimizer))  # one for all k
         shared = state.shared_predictor()
         # valid only while predictors_ is this list (partial_fit and load replace it)
         self._shared_section = (
@@ -1115,6 +1159,26 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         L-BFGS-B iterations and these; scipy checks the cap between iterations, so
         the line search under way when it is reached ends a few evaluations past
         it: 8 evaluations for ``n_steps=5`` were seen).
+    optimizer_status_ : ndarray of int, shape (k,)
+        Per output, SciPy's L-BFGS-B ``status``: 0 converged, 1 stopped at the
+        ``n_steps`` cap (FITC's normal end), 2 ended abnormally before it (e.g.
+        ``ABNORMAL_TERMINATION_IN_LNSRCH``: the line search found no lower point;
+        also a run that SciPy reports as 1 because its evaluations had passed
+        ``n_steps`` when the line search failed, its message then ``"ABNORMAL: "``),
+        which warns (``sklearn.exceptions.ConvergenceWarning``), as does a run that
+        failed evaluations and kept its start; -1 with ``n_steps=0``.
+    optimizer_message_ : list of str
+        Per output, SciPy's message (``""`` with no run).
+    n_failed_evaluations_ : ndarray of int, shape (k,)
+        Per output, evaluations that failed (a Gram matrix not positive definite, a
+        non-finite value); the line search backs off from them and the fit keeps the
+        lowest NLL evaluated (:func:`greedygp._optimize.minimize_lbfgsb`).
+    n_optimizer_runs_ : ndarray of int, shape (k,)
+        Per output, L-BFGS-B runs (1; 0 with ``n_steps=0``).
+    n_accepted_runs_ : ndarray of int, shape (k,)
+        Per output, 1 if the run lowered the NLL below the start's, else 0 (the
+        initial pseudo-inputs and hyperparameters were kept). These five attributes
+        are saved in the model file with ``n_iter_``.
     checkpoint_stats_ : list of dict
         Per output with ``checkpoint`` (else empty), as for
         :class:`SparseGPRegressor`.
@@ -1237,6 +1301,7 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self.nll_trace_: list[list[float]] = []
         self.fit_time_: list[float] = []
         self._raw_nll: list[float] = []
+        self._optimizer_records: list[OptimizerRecord] = []
         self._train_data = (Xs, Ys)  # for log_marginal_likelihood(theta)
         bar = _gpr.FitProgressBar("eval") if self.verbose else None
         try:
@@ -1246,6 +1311,14 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
                 bar.close()
         self.n_active_ = np.array([out.n_active for out in self.predictors_], dtype=int)
         self.n_iter_ = np.array([len(trace) for trace in self.nll_trace_], dtype=int)
+        # the n_steps cap is FITC's normal end; an abnormal one stopped short of it
+        self._record_optimizer_outcome(
+            self._optimizer_records,
+            warn_for=lambda r: r.status == STATUS_ABNORMAL,
+            advice="The fitted model is the one of the lowest NLL evaluated; other "
+            "initial hyperparameters (lengthscale, noise_var) or dtype='float64' may "
+            "get further",
+        )
         return self
 
     def _fit_outputs(
@@ -1288,8 +1361,9 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
 
         def fit_one(
             k: int, plan: ThreadPlan
-        ) -> tuple[OutputPredictor, list[float], float, float, dict | None]:
+        ) -> tuple[OutputPredictor, list[float], float, float, dict | None, OptimizerRecord]:
             t0 = time.perf_counter()
+            record = OptimizerRecord()
             rng = generators[k]
             hyp0 = self._initial_hyperparameters(k, Ys.shape[1], default_noise=0.01)
             # rows the optimizer sees (all of them unless a budget is set)
@@ -1318,6 +1392,7 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
                         self.dtype,
                         evaluation_log=log,
                         thread_plan=plan,
+                        record=record,
                     )
                 finally:
                     stats = _close_log(log)
@@ -1326,12 +1401,13 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             report(
                 Progress("done", m, m, len(trace), max(n_steps, len(trace)), st.nll, k, n_outputs)
             )
-            return predictor, trace, st.nll, time.perf_counter() - t0, stats
+            return predictor, trace, st.nll, time.perf_counter() - t0, stats, record
 
         results = map_outputs(
             fit_one, n_outputs, n_jobs=self.n_jobs, blas_threads=self.blas_threads
         )
-        for predictor, trace, nll, seconds, stats in results:
+        for predictor, trace, nll, seconds, stats, record in results:
+            self._optimizer_records.append(record)
             self.predictors_.append(predictor)
             self.nll_trace_.append(trace)
             self._raw_nll.append(nll)
@@ -1445,6 +1521,27 @@ class ExactGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
     n_iter_ : ndarray of int, shape (k,)
         L-BFGS-B iterations per output, summed over the ``n_starts`` runs (0 with
         ``optimizer=None``).
+    optimizer_status_ : ndarray of int, shape (k,)
+        Per output, the highest SciPy L-BFGS-B ``status`` of its ``n_starts`` runs:
+        0 converged, 1 stopped at ``max_iter``, 2 ended abnormally (e.g.
+        ``ABNORMAL_TERMINATION_IN_LNSRCH``: the line search found no lower point);
+        -1 with ``optimizer=None`` or ``max_iter=0``. As with scikit-learn's
+        ``GaussianProcessRegressor``, a status above 0 warns
+        (``sklearn.exceptions.ConvergenceWarning``), as do runs that all failed
+        evaluations and kept their starts.
+    optimizer_message_ : list of str
+        Per output, SciPy's message of the first run that ended with that status
+        (``""`` with no run).
+    n_failed_evaluations_ : ndarray of int, shape (k,)
+        Per output, evaluations that failed (``K`` not positive definite, a
+        non-finite value) over the runs; the line search backs off from them
+        (:func:`greedygp._optimize.minimize_lbfgsb`).
+    n_optimizer_runs_ : ndarray of int, shape (k,)
+        Per output, L-BFGS-B runs (``n_starts``; 0 without optimisation).
+    n_accepted_runs_ : ndarray of int, shape (k,)
+        Per output, runs that lowered the subset NLL below their start's (0: the
+        hyperparameters are one of the starts). These five attributes are saved in
+        the model file with ``n_iter_``.
     log_marginal_likelihood_value_ : float or ndarray of shape (k,)
         Log marginal likelihood of all n training targets at the fitted
         hyperparameters, in the caller's target units (see
@@ -1603,6 +1700,7 @@ class ExactGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         self.fit_time_: list[float] = []
         self.n_iter_ = np.zeros(Ys.shape[1], dtype=int)
         self._raw_nll: list[float] = []
+        self._optimizer_records: list[OptimizerRecord] = []
         self._train_data = (Xs, Ys)  # for log_marginal_likelihood(theta)
         bar = _gpr.FitProgressBar("it") if self.verbose else None
         try:
@@ -1611,6 +1709,14 @@ class ExactGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             if bar is not None:
                 bar.close()
         self.n_active_ = np.full(Ys.shape[1], n, dtype=int)
+        # as scikit-learn's GaussianProcessRegressor: any start that did not converge,
+        # max_iter reached included, warns
+        self._record_optimizer_outcome(
+            self._optimizer_records,
+            warn_for=lambda r: r.status > 0,
+            advice=f"Increase max_iter (now {int(self.max_iter)}) or n_starts, or give "
+            "initial hyperparameters closer to the optimum",
+        )
         return self
 
     def _report(self, progress: Progress, bar: _gpr.FitProgressBar | None) -> None:
@@ -1673,10 +1779,13 @@ class ExactGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         for k in range(n_outputs):
             t0 = time.perf_counter()
             hyp = initial[k]
+            record = OptimizerRecord()
             if optimise:
                 hyp = self._optimise(
-                    hyp, Xs[self.subset_], Ys[self.subset_, k], k, bar, bounds, noise_starts[k]
+                    hyp, Xs[self.subset_], Ys[self.subset_, k], k, bar, bounds, noise_starts[k],
+                    record,
                 )
+            self._optimizer_records.append(record)
             # exact conditioning on all n rows: a = L^-T L^-1 y
             L = self._factorise(hyp, Xs)
             a = solve_upper_from_lower(L, solve_lower(L, Ys[:, k]))
@@ -1714,13 +1823,14 @@ class ExactGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         bar: _gpr.FitProgressBar | None,
         bounds: list[tuple[float, float]],
         noise_starts: list[float],
+        record: OptimizerRecord,
     ) -> Hyperparameters:
         """L-BFGS-B on the subset's exact NLL from ``n_starts`` points, the best kept.
 
         Start ``i`` is ``hyp0`` with ``log sn2 = noise_starts[i]``
         (:meth:`_noise_starts`); each run keeps its own start unless it improves on
         it, and the run with the lowest NLL wins (the first on ties), so
-        ``n_starts=1`` is the single run of earlier versions.
+        ``n_starts=1`` is the single run of earlier versions. ``record`` counts the runs.
         """
         n_outputs = len(self._y_scale)
         max_iter = int(self.max_iter)
@@ -1750,6 +1860,7 @@ class ExactGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             res, accepted = minimize_lbfgsb(
                 fun, theta0, max_iter=max_iter, bounds=bounds, callback=show
             )
+            record.add(res, accepted)
             end = hyp0.with_vector(res.x if accepted else theta0)
             value = float(res.fun) if accepted else res.start_value
             if best is None or value < best[0]:

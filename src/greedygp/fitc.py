@@ -89,6 +89,7 @@ from ._optimize import (
     LOG_2PI,
     Evaluation,
     EvaluationLog,
+    OptimizerRecord,
     argument_digest,
     guarded,
     hyperparameter_bounds,
@@ -619,10 +620,12 @@ def _optimize_one(
     dtype: str = "float64",
     evaluation_log: EvaluationLog | None = None,
     thread_plan: ThreadPlan | None = None,
+    record: OptimizerRecord | None = None,
 ) -> tuple[Hyperparameters, np.ndarray, list[float]]:
     """L-BFGS-B on the FITC NLL over ``theta`` (and ``Z`` if ``optimize_inducing``).
 
-    ``thread_plan`` lends each evaluation's row shards idle cores.
+    ``thread_plan`` lends each evaluation's row shards idle cores; ``record`` counts
+    the run (none with ``n_steps=0``).
 
     ``evaluation_log`` answers the evaluations it holds, keyed by the digest of
     the argument and the working precision, with the precision each one ran in,
@@ -699,6 +702,8 @@ def _optimize_one(
         res, accepted = minimize_lbfgsb(
             objective, v0, max_iter=n_steps, max_fun=n_steps, bounds=bounds
         )
+        if record is not None:
+            record.add(res, accepted)
         if accepted:
             v = res.x
     hyp, Z = unpack(v)

@@ -346,6 +346,16 @@ def validate_metadata(metadata: object, n_features: int, n_outputs: int, name: s
         for key in ("negative_log_likelihood", "log_marginal_likelihood", "fit_time"):
             if out.get(key) is not None and not _is_number(out[key]):
                 raise fail(f"outputs[{j}].{key} must be a finite number or null")
+        # the optimiser's outcome (the estimators' optimizer_status_ and companions)
+        for key in ("n_failed_evaluations", "n_optimizer_runs", "n_accepted_runs"):
+            if out.get(key) is not None and not _is_index(out[key]):
+                raise fail(f"outputs[{j}].{key} must be a non-negative integer or null")
+        status = out.get("optimizer_status")
+        if status is not None and not (_is_index(status) or status == -1):
+            raise fail(f"outputs[{j}].optimizer_status must be an integer >= -1 or null")
+        message = out.get("optimizer_message")
+        if message is not None and not isinstance(message, str):
+            raise fail(f"outputs[{j}].optimizer_message must be a string or null")
     return metadata
 
 

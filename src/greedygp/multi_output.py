@@ -89,6 +89,7 @@ from ._optimize import (
     LOG_LENGTHSCALE_BOUNDS,
     LOG_NOISE_VAR_BOUNDS,
     LOG_SIGNAL_VAR_BOUNDS,
+    OptimizerRecord,
     minimize_lbfgsb,
 )
 from ._parallel import ThreadPlan, map_shards, sum_in_order
@@ -819,12 +820,15 @@ class SharedFitResult:
     nll_trace : list of float
         Summed NLL after the first E-step and after every M-step.
     n_m_step_accepted : int
+    optimizer : OptimizerRecord
+        How the M-steps' L-BFGS-B runs ended (``n_accepted``: the M-steps taken).
     """
 
     state: SharedDTCState
     hyperparameters: SharedHyperparameters
     nll_trace: list[float] = field(default_factory=list)
     n_m_step_accepted: int = 0
+    optimizer: OptimizerRecord = field(default_factory=OptimizerRecord)
 
 
 def m_step(
@@ -837,11 +841,13 @@ def m_step(
     chunk_size: int,
     rows: np.ndarray | None = None,
     thread_plan: ThreadPlan | None = None,
+    record: OptimizerRecord | None = None,
 ) -> tuple[SharedHyperparameters, bool]:
     """Bounded L-BFGS-B on the summed NLL with ``I`` fixed; the old point if no step lowered it.
 
     ``rows`` (sorted, containing ``active``) restricts the NLL to a row subset;
-    ``thread_plan`` lends the NLL's row shards idle cores.
+    ``thread_plan`` lends the NLL's row shards idle cores; ``record`` counts the run
+    (:class:`greedygp._optimize.OptimizerRecord`).
     """
     if rows is not None:
         position = np.full(X.shape[0], -1)
@@ -861,6 +867,8 @@ def m_step(
         max_iter=max_iter,
         bounds=bounds(X.shape[1], hyperparameters.n_outputs),
     )
+    if record is not None:
+        record.add(result, accepted)
     if accepted:
         return hyperparameters.with_vector(result.x), True
     return hyperparameters, False
@@ -975,12 +983,14 @@ def fit_shared(
                 chunk_size=chunk_size,
                 rows=rows,
                 thread_plan=plan,
+                record=result.optimizer,
             )
             done += 1
             if accepted:
                 state.rebuild(new_hyp)
                 if rows is not None and state.negative_log_likelihood() > nll_all_rows:
                     accepted = False  # lower on the subset, higher on all rows
+                    result.optimizer.n_accepted -= 1  # counted by m_step, not taken
                     state.rebuild(hyp, active=active)  # the set from before the step
         if accepted:
             result.n_m_step_accepted += 1
