@@ -271,3 +271,23 @@ def test_the_memory_layout_of_x_does_not_change_the_model(make):
     np.testing.assert_array_equal(mean_f, mean)
     np.testing.assert_array_equal(std_f, std)
     np.testing.assert_array_equal(colmajor.predict(Xt), mean)
+
+
+def test_masked_arrays_are_refused_not_unmasked():
+    # np.asarray (scikit-learn's validation) drops the mask: the values under it were
+    # fitted and predicted from as they are
+    X, y, _ = raw_problem(40)
+    Xm = np.ma.masked_array(X, mask=np.zeros_like(X, dtype=bool))
+    Xm[3, 1] = np.ma.masked
+    model = SparseGPRegressor(n_active=8, n_em_iter=0)
+    with pytest.raises(TypeError, match=r"X is a masked array.*X.filled"):
+        model.fit(Xm, y)
+    with pytest.raises(TypeError, match="y is a masked array"):
+        model.fit(X, np.ma.masked_less(y, 0.0))
+    model.fit(X, y)
+    with pytest.raises(TypeError, match="X is a masked array"):
+        model.predict(Xm)
+    with pytest.raises(TypeError, match="X is a masked array"):
+        model.partial_fit(Xm, y)
+    with pytest.raises(TypeError, match="X is a masked array"):
+        greedygp.FITCRegressor(n_active=5, n_steps=2).fit(Xm, y)

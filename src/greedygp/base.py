@@ -26,6 +26,7 @@ from sklearn.utils._param_validation import Hidden, StrOptions
 from sklearn.utils.validation import check_is_fitted, validate_data
 
 from . import _gpr
+from ._inputs import refuse_masked
 from ._optimize import STATUS_ABNORMAL, STATUS_CAP, OptimizerRecord
 from ._version import __version__
 from ._warnings import warn_at_caller
@@ -523,6 +524,7 @@ class GPPredictorMixin:
         are still checked as for standardisation).
         """
         target_names = _column_names(y)
+        refuse_masked(X=X, y=y)
         X, y = validate_data(
             self,
             X,
@@ -612,6 +614,7 @@ class GPPredictorMixin:
                     return_cov=return_cov,
                     include_noise=include_noise,
                 )
+        refuse_masked(X=X)
         X = validate_data(self, X, reset=False, dtype=np.float64, order="C")
         Z = (X - self.x_mean_) / self.x_scale_
         prior = self._prior_mean_at_prediction(X)

@@ -37,6 +37,7 @@ from sklearn.utils.validation import check_is_fitted, validate_data
 from threadpoolctl import threadpool_limits
 
 from . import _gpr
+from ._inputs import refuse_masked
 from ._linalg import jittered_cholesky, solve_lower, solve_upper_from_lower
 from ._optimize import (
     LOG_2PI,
@@ -770,6 +771,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         if not hasattr(self, "predictors_"):
             return self.fit(X, y)
         options = self._online_options()
+        refuse_masked(X=X, y=y)
         X = validate_data(
             self, X, reset=False, dtype=np.float64, order="C", ensure_all_finite=False,
             ensure_2d=True,

@@ -35,6 +35,8 @@ from typing import Any, Literal
 
 import numpy as np
 
+from ._inputs import refuse_masked
+
 __all__ = [
     "PriorMeanRequiredError",
     "RealtimeError",
@@ -312,11 +314,7 @@ def real_array(values: Any, name: str) -> np.ndarray:
     """
     if type(values) is np.ndarray and values.dtype == np.float64:  # the control loop's case
         return values
-    if isinstance(values, np.ma.MaskedArray):
-        raise TypeError(
-            f"{name} is a masked array: its mask would be dropped and the values under "
-            f"it used as they are; pass {name}.filled(value) or leave out the masked rows"
-        )
+    refuse_masked(**{name: values})
     array = np.asarray(values)
     if array.dtype.kind == "b":
         raise TypeError(
