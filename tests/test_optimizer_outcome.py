@@ -192,3 +192,15 @@ def test_the_record_survives_save_and_load_and_old_files_load(make, tmp_path):
     with pytest.raises(ModelFileError, match=r"outputs\[1\].optimizer_status"):
         write_model(tmp_path / "bad.ggp", ModelFileContents(
             contents.x_mean, contents.x_scale, contents.outputs, contents.metadata))
+
+
+@pytest.mark.parametrize("value", ["3", -1, 2.5, [3]])
+def test_a_malformed_n_iter_is_a_model_file_error(tmp_path, value):
+    # it was not checked: load raised a bare ValueError/TypeError from int(...)
+    X, y = smooth_problem(30)
+    FITCRegressor(n_active=4, n_steps=2, random_state=0).fit(X, y).save(tmp_path / "m.ggp")
+    contents = read_model(tmp_path / "m.ggp")
+    contents.metadata["outputs"][0]["n_iter"] = value
+    with pytest.raises(ModelFileError, match=r"outputs\[0\].n_iter"):
+        write_model(tmp_path / "bad.ggp", ModelFileContents(
+            contents.x_mean, contents.x_scale, contents.outputs, contents.metadata))

@@ -347,7 +347,7 @@ def validate_metadata(metadata: object, n_features: int, n_outputs: int, name: s
             if out.get(key) is not None and not _is_number(out[key]):
                 raise fail(f"outputs[{j}].{key} must be a finite number or null")
         # the optimiser's outcome (the estimators' optimizer_status_ and companions)
-        for key in ("n_failed_evaluations", "n_optimizer_runs", "n_accepted_runs"):
+        for key in ("n_iter", "n_failed_evaluations", "n_optimizer_runs", "n_accepted_runs"):
             if out.get(key) is not None and not _is_index(out[key]):
                 raise fail(f"outputs[{j}].{key} must be a non-negative integer or null")
         status = out.get("optimizer_status")
