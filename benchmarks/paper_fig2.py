@@ -100,12 +100,20 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--resume", action="store_true")
     p.add_argument("--plot-only", action="store_true",
                    help="only redraw fig2.png from the CSV already in --out")
+    p.add_argument("--first", nargs="+", default=[], metavar="METHOD",
+                   help="run the fits of these methods (names as in --methods) before the "
+                        "others, e.g. fitc: its fits are the longest, and one that a session's "
+                        "end interrupts resumes only where its checkpoint survives; the order "
+                        "changes no number")
     p.add_argument("--tiny", action="store_true", help="CI configuration")
     p.add_argument("--paper", action="store_true",
                    help="the paper's full grid (see above); implies --resume")
     a = p.parse_args(argv)
     if a.tiny and a.paper:
         p.error("--tiny and --paper are two different configurations; pick one")
+    unknown = sorted(set(a.first) - set(a.methods) - {"me", "ig", "cs", "sb", "random", "fitc"})
+    if unknown:
+        p.error(f"--first {' '.join(unknown)}: not a method (names as in --methods)")
     a.seeds_by_method = {}
     for item in a.method_seeds:
         name, _, count = item.partition("=")
@@ -140,7 +148,9 @@ def jobs(a: argparse.Namespace) -> list[tuple[str, int, int]]:
             count = a.seeds_by_method.get(name, a.seeds if name in RANDOM_METHODS else 1)
             seeds = range(count) if name in RANDOM_METHODS else range(1)
             out += [(method, m, s) for s in seeds]
-    return out
+    # --first: those methods' fits first, each group in the grid's order (a stable sort)
+    first = {"fitc" if name == "fitc" else f"dtc-{name}" for name in a.first}
+    return sorted(out, key=lambda job: job[0] not in first)
 
 
 def plot(rows: list[dict], path: Path, title: str) -> None:

@@ -131,3 +131,13 @@ def test_result_writers_of_two_processes_share_one_folder(fig2, tmp_path):
     assert len(_rows(tmp_path / "fig2.csv")) == 2
     with pytest.raises(ValueError, match="key"):
         ResultWriter(tmp_path, "other", {}, fields).refresh()
+
+
+def test_first_runs_those_methods_fits_first_and_changes_nothing_else(fig2):
+    plain = fig2.jobs(fig2.parse_args(["--paper"]))
+    first = fig2.jobs(fig2.parse_args(["--paper", "--first", "fitc"]))
+    assert sorted(first) == sorted(plain)
+    assert first[:10] == [("fitc", m, 0) for m in range(200, 2001, 200)]
+    assert first[10:] == [j for j in plain if j[0] != "fitc"]
+    with pytest.raises(SystemExit):
+        fig2.parse_args(["--first", "fitcc"])
