@@ -10,16 +10,18 @@
 #
 # Worker a / b:
 # 1. The Fig. 2 grid: package code /work/runs8/src = 8cd4a86 (the code of all but the first
-#    five fits), harness benchmarks/ of 898ee42 (flock claims, resume fixes). Both workers
-#    claim fits one at a time (flock in results/fig2-paper/claims/); a fit's checkpoint
-#    resumes it only with the same package code.
+#    five fits), harness benchmarks/ of bf5612c (flock claims, resume fixes, --first).
+#    Both workers claim fits one at a time (flock in results/fig2-paper/claims/); a fit's
+#    checkpoint resumes it only with the same package code. Worker a takes the FITC fits
+#    first (--first fitc): they are the longest (1-3 h at m >= 1400) and their evaluation
+#    logs are too big for the snapshot, so they must start early in a session to finish.
 # 2. Fig. 3 FITC at the paper's size (m = 2000, 650 steps, every row), one DoF after
 #    another, each resumable per evaluation: a on real SARCOS then real Barrett, b on SL
 #    SARCOS then SL Barrett, package code /work/runs10 (912e454), harness of 898ee42.
 # Both run with the worker's autogroup at nice 19, so interactive work keeps its core.
 set -u
 M=/work/main; R=$M/results; PY=$M/.venv/bin/python
-HARNESS=898ee42
+HARNESS=bf5612c
 SNAP_CSV=$M/docs/results/fig2-paper-partial.csv
 SNAP_CKPT=$M/docs/results/fig2-paper-inprogress.tar.gz
 
@@ -70,8 +72,9 @@ log() { echo "$(date -u +%FT%TZ) worker $W: $*" >> $R/s8/notes.txt; }
 # nice alone does not reach across autogroups (each setsid worker is one)
 echo 19 > /proc/self/autogroup 2>/dev/null
 log "Fig. 2 grid (code /work/runs8/src, autogroup nice 19)"
+if [ "$W" = a ]; then ORDER="--first fitc"; else ORDER=""; fi
 (cd /work/runs8 && PYTHONPATH=/work/runs8/src nice -n 19 $PY benchmarks/paper_fig2.py --paper \
-   --out $R/fig2-paper >> $R/s8/fig2-$W.log 2>&1)
+   $ORDER --out $R/fig2-paper >> $R/s8/fig2-$W.log 2>&1)
 rc=$?; log "Fig. 2 rc $rc"
 [ "$rc" = 0 ] || exit $rc
 if [ "$W" = a ]; then SETS="real barrett-real"; else SETS="sl barrett-sl"; fi
