@@ -204,3 +204,53 @@ def test_a_malformed_n_iter_is_a_model_file_error(tmp_path, value):
     with pytest.raises(ModelFileError, match=r"outputs\[0\].n_iter"):
         write_model(tmp_path / "bad.ggp", ModelFileContents(
             contents.x_mean, contents.x_scale, contents.outputs, contents.metadata))
+
+
+def test_online_m_steps_add_to_the_record_and_n_iter(monkeypatch, tmp_path):
+    import greedygp.online as online_module
+
+    X, y = smooth_problem(80)
+    model = SparseGPRegressor(n_active=12, n_em_iter=2, m_step_iter=2, buffer_size=200,
+                              random_state=0).fit(X, np.column_stack([y, -y]))
+    fit = {name: getattr(model, name).copy() for name in (*OUTCOME, "n_iter_")}
+    assert fit["n_optimizer_runs_"].tolist() == fit["n_iter_"].tolist() == [2, 2]
+    model.partial_fit(X[:10] + 0.1, np.column_stack([y[:10], -y[:10]]))
+    accepted = model.online_m_step(max_iter=2)
+    assert model.n_iter_.tolist() == model.n_optimizer_runs_.tolist() == [3, 3]
+    assert model.n_accepted_runs_.tolist() == (fit["n_accepted_runs_"] + accepted).tolist()
+    assert model.optimizer_status_.tolist() == [1, 1]  # its max_iter cap, as the fit's
+    # a run whose trial points all fail: counted, its status the highest, not hidden later
+    nll = online_module.negative_log_likelihood
+    starts = {tuple(out.hyperparameters.to_vector()) for out in model.predictors_}
+    calls = {"failed": 0}
+
+    def failing(theta, *args, **kwargs):
+        if tuple(theta) not in starts:  # each output's start evaluates, its trial points fail
+            calls["failed"] += 1
+            raise np.linalg.LinAlgError("not positive definite")
+        return nll(theta, *args, **kwargs)
+
+    monkeypatch.setattr(online_module, "negative_log_likelihood", failing)
+    model.set_params(buffer_size=200)
+    accepted_before = model.n_accepted_runs_.copy()
+    assert model.online_m_step(max_iter=3) == [False, False]
+    assert calls["failed"] > 0
+    assert model.n_failed_evaluations_.sum() == fit["n_failed_evaluations_"].sum() + calls["failed"]
+    assert model.n_accepted_runs_.tolist() == accepted_before.tolist()
+    assert model.n_iter_.tolist() == model.n_optimizer_runs_.tolist() == [4, 4]
+    monkeypatch.setattr(online_module, "negative_log_likelihood",
+                        uphill(nll, (1,)))  # the line search fails: an abnormal end
+    model.online_m_step(max_iter=5)
+    assert model.optimizer_status_[0] == 2
+    message = model.optimizer_message_[0]
+    assert message.startswith("ABNORMAL")
+    monkeypatch.setattr(online_module, "negative_log_likelihood", nll)
+    model.online_m_step(max_iter=2)
+    assert model.optimizer_status_[0] == 2 and model.optimizer_message_[0] == message
+    assert model.n_optimizer_runs_.tolist() == [6, 6]
+    # the model file keeps the counts of the fit and of the online M-steps
+    model.save(tmp_path / "online.ggp")
+    back = greedygp.load(tmp_path / "online.ggp")
+    for name in (*OUTCOME, "n_iter_"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(model, name))
+    assert back.optimizer_message_ == model.optimizer_message_

@@ -279,6 +279,18 @@ class OptimizerRecord:
         self.n_accepted += int(bool(accepted))
         self.n_failed += int(getattr(result, "n_failed", 0))
 
+    def merge(self, later: OptimizerRecord) -> None:
+        """Count the runs of ``later``, made after this record's, as if added one by one.
+
+        The counts add up; ``status`` is the higher of the two and ``message`` the
+        first run's of that status (this record's on a tie).
+        """
+        if later.status > self.status:
+            self.status, self.message = later.status, later.message
+        self.n_runs += later.n_runs
+        self.n_accepted += later.n_accepted
+        self.n_failed += later.n_failed
+
 
 @dataclass
 class Evaluation:

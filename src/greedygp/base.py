@@ -864,11 +864,7 @@ class GPPredictorMixin:
         SciPy reports convergence when each trial point failed), are named in one
         ``ConvergenceWarning`` at the user's call of ``fit``, followed by ``advice``.
         """
-        self.optimizer_status_ = np.array([r.status for r in records], dtype=int)
-        self.optimizer_message_ = [r.message for r in records]
-        self.n_failed_evaluations_ = np.array([r.n_failed for r in records], dtype=int)
-        self.n_optimizer_runs_ = np.array([r.n_runs for r in records], dtype=int)
-        self.n_accepted_runs_ = np.array([r.n_accepted for r in records], dtype=int)
+        self._set_optimizer_attributes(records)
         lines = []
         for j, r in enumerate(records):
             stuck = r.n_runs > 0 and r.n_accepted == 0 and (
@@ -892,6 +888,38 @@ class GPPredictorMixin:
                 "optimizer_message_, n_failed_evaluations_ and n_accepted_runs_)",
                 ConvergenceWarning,
             )
+
+    def _set_optimizer_attributes(self, records: list[OptimizerRecord]) -> None:
+        """The optimiser's five fitted attributes from one record per output (no warning).
+
+        Each attribute is a new object, so a reader on another thread sees the old
+        values or the new ones.
+        """
+        self.optimizer_status_ = np.array([r.status for r in records], dtype=int)
+        self.optimizer_message_ = [r.message for r in records]
+        self.n_failed_evaluations_ = np.array([r.n_failed for r in records], dtype=int)
+        self.n_optimizer_runs_ = np.array([r.n_runs for r in records], dtype=int)
+        self.n_accepted_runs_ = np.array([r.n_accepted for r in records], dtype=int)
+
+    def _optimizer_records_from_attributes(self, n_outputs: int) -> list[OptimizerRecord]:
+        """The optimiser's fitted attributes as one record per output.
+
+        A model without them (or with another number of outputs) gives records of no
+        run, as a model file written before they were recorded loads.
+        """
+        messages = getattr(self, "optimizer_message_", None)
+        if messages is None or len(messages) != n_outputs:
+            return [OptimizerRecord() for _ in range(n_outputs)]
+        return [
+            OptimizerRecord(
+                status=int(self.optimizer_status_[j]),
+                message=str(messages[j]),
+                n_runs=int(self.n_optimizer_runs_[j]),
+                n_accepted=int(self.n_accepted_runs_[j]),
+                n_failed=int(self.n_failed_evaluations_[j]),
+            )
+            for j in range(n_outputs)
+        ]
 
     # ------------------------------------------------------------------ files
     def _metadata(self) -> dict:

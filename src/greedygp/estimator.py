@@ -256,9 +256,11 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         when the rest of the points were numerical duplicates of the active set
         (a warning says so).
     n_iter_ : ndarray of int, shape (k,)
-        Per output, the generalized-EM M-steps run.
+        Per output, the generalized-EM M-steps run, :meth:`online_m_step`'s included.
     optimizer_status_ : ndarray of int, shape (k,)
-        Per output, the highest SciPy L-BFGS-B ``status`` of its M-steps: 0 converged,
+        Per output, the highest SciPy L-BFGS-B ``status`` of its M-steps (those of
+        :meth:`online_m_step` included, which add to the five attributes below as
+        its docstring says): 0 converged,
         1 stopped at ``m_step_iter`` (an M-step's normal end), 2 ended abnormally
         (e.g. ``ABNORMAL_TERMINATION_IN_LNSRCH``: the line search found no lower
         point); -1 with no M-step (``n_em_iter=0``). With
@@ -864,6 +866,19 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         buffer that holds every row seen, the result is the batch DTC of all rows
         with the same active set under the new hyperparameters.
 
+        Each output's run counts as one more M-step of the model, in the same
+        attributes as the fit's M-steps (published with the new posterior): ``n_iter_``
+        and ``n_optimizer_runs_`` grow by 1, ``n_accepted_runs_`` by 1 where it was
+        accepted, ``n_failed_evaluations_`` by its failed evaluations, and
+        ``optimizer_status_`` stays the highest status of all the runs, fit and
+        online, with ``optimizer_message_`` that of the first run to reach it (so an
+        abnormal end is not hidden by a later run; the latest run's acceptance is the
+        return value). These attributes, and the model file that saves them, then
+        describe the batch fit and every online M-step since; ``nll_trace_`` stays the
+        fit's (an online M-step's NLL is of the buffer, not of the fit's rows). No
+        ``ConvergenceWarning`` is raised here: the return value says whether the
+        step was taken.
+
         Parameters
         ----------
         max_iter : int or None
@@ -899,6 +914,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             stamp = buffer.total
             starts = [(state.hyperparameters, state.active_inputs.copy()) for state in states]
         new_states, accepted = [], []
+        records = [OptimizerRecord() for _ in starts]
         for j, (hyperparameters, active_inputs) in enumerate(starts):
             new_hyp, ok = buffer_m_step(
                 Z,
@@ -907,6 +923,7 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
                 hyperparameters,
                 max_iter=iterations,
                 chunk_size=self.chunk_size,
+                record=records[j],
             )
             accepted.append(ok)
             new_states.append(
@@ -934,10 +951,29 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
                     for j, state in enumerate(new_states):
                         state.update(Z_new, Y_new[:, j])
                     self._swap_online(new_states)
+                    self._count_online_m_step(records)
                     return accepted
             stamp += Z_new.shape[0]
             for j, state in enumerate(new_states):  # catch up without the lock
                 state.update(Z_new, Y_new[:, j])
+
+    def _count_online_m_step(self, records: list[OptimizerRecord]) -> None:
+        """Add one online M-step's runs (a record per output) to the fitted counts (lock held).
+
+        ``n_iter_`` counts it as an M-step; the optimiser's attributes merge it as one
+        more run (:meth:`greedygp._optimize.OptimizerRecord.merge`).
+        """
+        k = len(records)
+        merged = self._optimizer_records_from_attributes(k)
+        for total, record in zip(merged, records, strict=True):
+            total.merge(record)
+        self._set_optimizer_attributes(merged)
+        n_iter = getattr(self, "n_iter_", None)
+        if n_iter is None or len(n_iter) != k:
+            n_iter = np.zeros(k, dtype=int)
+        self.n_iter_ = np.asarray(n_iter, dtype=int) + np.array(
+            [r.n_runs for r in records], dtype=int
+        )
 
     def _swap_online(self, states: list[OnlineDTC]) -> None:
         """Publish ``states`` (lock held): one assignment of ``predictors_``."""

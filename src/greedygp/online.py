@@ -66,6 +66,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ._linalg import jittered_cholesky, solve_lower, solve_upper_from_lower, tolerances
+from ._optimize import OptimizerRecord
 from .dtc import negative_log_likelihood
 from .em import minimize_nll
 from .kernels import Hyperparameters
@@ -449,6 +450,7 @@ def buffer_m_step(
     *,
     max_iter: int,
     chunk_size: int = 8192,
+    record: OptimizerRecord | None = None,
 ) -> tuple[Hyperparameters, bool]:
     """The M-step (eq. 13) on buffered rows with the active inputs fixed.
 
@@ -466,6 +468,9 @@ def buffer_m_step(
         Starting point.
     max_iter : int
     chunk_size : int
+    record : OptimizerRecord or None
+        Counts this run (its status, message, failed evaluations and acceptance), as
+        :func:`greedygp.em.m_step` does.
 
     Returns
     -------
@@ -491,6 +496,8 @@ def buffer_m_step(
     result, accepted, _ = minimize_nll(
         nll, hyperparameters.to_vector(), np.dtype(np.float64), max_iter=int(max_iter)
     )
+    if record is not None:
+        record.add(result, accepted)
     if accepted:
         return hyperparameters.with_vector(result.x), True
     return hyperparameters, False
