@@ -365,3 +365,43 @@ def test_predict_on_an_npz_of_several_arrays_names_an_option_it_has(tmp_path, ta
     assert main(["predict", str(model), str(tmp_path / "d.npz")]) == 2
     err = capsys.readouterr().err
     assert "holds arrays ['X', 'Y']; choose one with key= (on the command line: --x-key" in err
+
+
+def test_info_shows_how_the_optimisation_ended_and_tolerates_old_files(tmp_path, table, capsys):
+    from greedygp.model_file import read_model, write_model
+
+    path, X, Y = table
+    model_path = tmp_path / "m.ggp"
+    assert main(["fit", str(path), "--targets", "t1,t2", "-o", str(model_path), "--n-active",
+                 "20", "--n-em-iter", "2", "-q"]) == 0
+    model = greedygp.load(model_path)
+    capsys.readouterr()
+    assert main(["info", str(model_path), "--json"]) == 0
+    outputs = json.loads(capsys.readouterr().out)["outputs"]
+    for j, out in enumerate(outputs):
+        assert out["optimizer_status"] == model.optimizer_status_[j]
+        assert out["optimizer_message"] == model.optimizer_message_[j]
+        assert out["n_optimizer_runs"] == model.n_optimizer_runs_[j] == out["n_iter"] == 2
+        assert out["n_accepted_runs"] == model.n_accepted_runs_[j]
+        assert out["n_failed_evaluations"] == model.n_failed_evaluations_[j]
+    assert main(["info", str(model_path)]) == 0
+    lines = [line for line in capsys.readouterr().out.splitlines() if "optimiser:" in line]
+    assert len(lines) == 2  # one per output
+    assert lines[0].strip().startswith(
+        f"optimiser: 2 L-BFGS-B runs, {model.n_accepted_runs_[0]} accepted, 0 failed "
+        f"evaluations; worst end: stopped at its cap ({model.optimizer_message_[0]})"
+    )
+    # a file written before the outcome was recorded: said so, null in the JSON
+    contents = read_model(model_path)
+    for out in contents.metadata["outputs"]:
+        for key in ("optimizer_status", "optimizer_message", "n_optimizer_runs",
+                    "n_accepted_runs", "n_failed_evaluations"):
+            del out[key]
+    write_model(tmp_path / "old.ggp", contents)
+    assert main(["info", str(tmp_path / "old.ggp")]) == 0
+    text = capsys.readouterr().out
+    assert text.count("optimiser: not recorded (a file written before") == 2
+    assert main(["info", str(tmp_path / "old.ggp"), "--json"]) == 0
+    old = json.loads(capsys.readouterr().out)["outputs"]
+    assert old[0]["optimizer_status"] is None and old[0]["n_optimizer_runs"] is None
+    assert old[0]["n_iter"] == 2

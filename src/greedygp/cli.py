@@ -442,6 +442,14 @@ def _csv_chunks(table: np.ndarray, header: list[str], rows: int = 4096):
         yield text.getvalue()
 
 
+#: the per-output metadata keys of the optimiser's outcome that ``info`` reports
+#: (the estimators' attributes of these names with a trailing ``_``)
+OPTIMIZER_KEYS = ("n_iter", "optimizer_status", "optimizer_message", "n_optimizer_runs",
+                  "n_accepted_runs", "n_failed_evaluations")
+
+_STATUS_WORDS = {0: "converged", 1: "stopped at its cap", 2: "ended abnormally"}
+
+
 def cmd_info(args: argparse.Namespace) -> int:
     contents = read_model(args.model)
     meta = contents.metadata
@@ -475,6 +483,8 @@ def cmd_info(args: argparse.Namespace) -> int:
                 "negative_log_likelihood": more.get("negative_log_likelihood"),
                 "nll_trace": more.get("nll_trace"),
                 "fit_time_s": more.get("fit_time"),
+                # how the hyperparameter optimisation ended (null: not in the file)
+                **{key: more.get(key) for key in OPTIMIZER_KEYS},
             }
         )
     if args.json:
@@ -505,7 +515,36 @@ def cmd_info(args: argparse.Namespace) -> int:
             f"  {label}: n_active={out['n_active']}  signal_var={out['signal_var']:.4g}  "
             f"noise_var={out['noise_var']:.4g}" + (f"  NLL={nll:.6g}" if nll is not None else "")
         )
+        print(f"    optimiser: {describe_optimizer_outcome(out)}")
     return 0
+
+
+def describe_optimizer_outcome(output: dict) -> str:
+    """One line on how an output's hyperparameter optimisation ended, for ``info``.
+
+    ``output`` holds the :data:`OPTIMIZER_KEYS` as a model file's per-output metadata
+    does; a file written before they were recorded (any of them missing or ``null``)
+    says so instead of guessing.
+
+    For instance ``2 L-BFGS-B runs, 2 accepted, 0 failed evaluations; worst end:
+    stopped at its cap (STOP: TOTAL NO. OF ITERATIONS REACHED LIMIT)``.
+    """
+    runs, accepted = output.get("n_optimizer_runs"), output.get("n_accepted_runs")
+    failed, status = output.get("n_failed_evaluations"), output.get("optimizer_status")
+    if runs is None or accepted is None or failed is None or status is None:
+        return "not recorded (a file written before greedygp kept the optimiser's outcome)"
+    if runs == 0:
+        return "no run (the initial hyperparameters were kept as given)"
+    how = _STATUS_WORDS.get(status, f"status {status}")
+    message = output.get("optimizer_message") or ""
+    line = (
+        f"{runs} L-BFGS-B run{'s' if runs != 1 else ''}, {accepted} accepted, "
+        f"{failed} failed evaluation{'s' if failed != 1 else ''}; worst end: {how}"
+        + (f" ({message})" if message else "")
+    )
+    if accepted == 0:
+        line += "; no run lowered the NLL: the start was kept"
+    return line
 
 
 def demo_data(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
