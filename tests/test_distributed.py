@@ -198,6 +198,50 @@ def test_interrupted_fit_resumes_from_last_em_step(thread_client, tmp_path):
         )
 
 
+def test_a_resumed_fit_records_the_optimiser_outcome_of_the_whole_fit(thread_client, tmp_path):
+    from greedygp.distributed import _load_checkpoint, _save_checkpoint
+
+    X, y, _ = _data()
+    kwargs = dict(n_active=M, batch_size=4, n_em_iter=3, m_step_iter=2)
+    full = fit_dtc_distributed(thread_client, X, y, HYP, selector=Selector("me"), **kwargs)
+    assert full.optimizer.n_runs == 3
+    path = tmp_path / "fit.npz"
+
+    def stop_after_second_m_step(progress):
+        if progress.stage == "m_step" and progress.em_iteration == 2:
+            raise _Interrupt
+
+    def interrupted() -> None:
+        path.unlink(missing_ok=True)
+        with pytest.raises(_Interrupt):
+            fit_dtc_distributed(thread_client, X, y, HYP, selector=Selector("me"),
+                                checkpoint=path, callback=stop_after_second_m_step, **kwargs)
+
+    interrupted()
+    resumed = fit_dtc_distributed(
+        thread_client, X, y, HYP, selector=Selector("me"), checkpoint=path, **kwargs
+    )
+    assert resumed.resumed_from == 2
+    assert resumed.optimizer == full.optimizer  # every M-step, not the last one only
+    assert resumed.optimizer_unknown_runs == full.optimizer_unknown_runs == 0
+    # a checkpoint written before the record was saved: it resumes, its two M-steps are
+    # counted (runs, accepted) and marked unknown for status and failed evaluations
+    interrupted()
+    saved = _load_checkpoint(path)
+    for key in ("optimizer_status", "optimizer_message", "optimizer_n_failed",
+                "optimizer_unknown_runs"):
+        del saved[key]
+    _save_checkpoint(path, **saved)
+    old = fit_dtc_distributed(
+        thread_client, X, y, HYP, selector=Selector("me"), checkpoint=path, **kwargs
+    )
+    assert old.optimizer.n_runs == 3 and old.optimizer_unknown_runs == 2
+    assert old.optimizer.n_accepted == full.optimizer.n_accepted
+    assert old.optimizer.status >= 0  # the third M-step's, known
+    # a checkpoint written after that resume keeps the unknown count
+    assert int(_load_checkpoint(path)["optimizer_unknown_runs"]) == 2
+
+
 def test_an_unreadable_checkpoint_is_refused_by_name(thread_client, tmp_path):
     X, y, _ = _data()
     kwargs = dict(n_active=M, batch_size=4, n_em_iter=1, m_step_iter=1, selector=Selector("me"))

@@ -896,7 +896,17 @@ class DistributedFitResult:
     resumed_from : int or None
         The completed M-step a checkpoint resumed from, if any.
     optimizer : OptimizerRecord
-        How the M-steps' L-BFGS-B runs ended; after a resume, the runs of this call only.
+        How the M-steps' L-BFGS-B runs ended, over the whole fit: a resumed fit
+        continues the record its checkpoint saved, so it equals the uninterrupted
+        fit's. ``n_runs`` and ``n_accepted`` always cover every M-step (every
+        checkpoint has ``done_m_steps`` and ``n_m_step_accepted``); ``status``,
+        ``message`` and ``n_failed`` do not cover the first
+        ``optimizer_unknown_runs`` of them.
+    optimizer_unknown_runs : int
+        The first M-steps whose status, message and failed evaluations are not
+        known: those run before a resume from a checkpoint written before they were
+        saved there (0 otherwise). Then ``optimizer.status`` is the highest of the
+        other runs' (-1 if none) and ``optimizer.n_failed`` a lower bound.
     """
 
     state: ClusterDTCState
@@ -905,6 +915,7 @@ class DistributedFitResult:
     n_m_step_accepted: int = 0
     resumed_from: int | None = None
     optimizer: OptimizerRecord = field(default_factory=OptimizerRecord)
+    optimizer_unknown_runs: int = 0
 
 
 def _row_parts(client: Any, X: Any, y: Any, n_shards: int):
@@ -1021,6 +1032,13 @@ def start_shards(
 _CHECKPOINT_STATE = (
     "theta", "active", "done_m_steps", "nll_trace", "n_m_step_accepted", "rng_state", "in_growth"
 )
+#: the optimiser's record of the M-steps done, in checkpoints written since it was
+#: kept (optional: an older checkpoint resumes with those runs' outcome unknown,
+#: :attr:`DistributedFitResult.optimizer_unknown_runs`); its run and acceptance counts
+#: are ``done_m_steps`` and ``n_m_step_accepted``
+_CHECKPOINT_OPTIMIZER = (
+    "optimizer_status", "optimizer_message", "optimizer_n_failed", "optimizer_unknown_runs"
+)
 
 
 def _computed(array: Any) -> np.ndarray:
@@ -1074,6 +1092,26 @@ def _load_checkpoint(path: str | os.PathLike) -> dict | None:
     return saved
 
 
+def _saved_optimizer_record(
+    saved: dict, done_m_steps: int, n_accepted: int
+) -> tuple[OptimizerRecord, int]:
+    """The optimiser's record of a checkpoint's ``done_m_steps`` M-steps, and its unknown runs.
+
+    A checkpoint written before the record was saved gives the counts it has (runs,
+    accepted) with no status and no failed evaluation, and all its M-steps unknown.
+    """
+    if not all(key in saved for key in _CHECKPOINT_OPTIMIZER):
+        return OptimizerRecord(n_runs=done_m_steps, n_accepted=n_accepted), done_m_steps
+    record = OptimizerRecord(
+        status=int(saved["optimizer_status"]),
+        message=str(saved["optimizer_message"]),
+        n_runs=done_m_steps,
+        n_accepted=n_accepted,
+        n_failed=int(saved["optimizer_n_failed"]),
+    )
+    return record, int(saved["optimizer_unknown_runs"])
+
+
 def fit_dtc_distributed(
     client: Any,
     X: Any,
@@ -1122,8 +1160,13 @@ def fit_dtc_distributed(
         ``schedule``, the criterion and the batch size are checked, and, in files
         written since this check, ``dtype``, ``m_step_iter``, the kernel, the starting
         hyperparameters and the first, middle and last rows of ``X`` and ``y``)
-        by rebuilding the saved active set. A directory, or a file that is not a
-        readable checkpoint, raises :class:`greedygp.checkpoint.CheckpointError`.
+        by rebuilding the saved active set. The optimiser's record of the M-steps
+        done is saved too, so a resumed fit's ``optimizer`` covers the whole fit; a
+        checkpoint written before it was saved still resumes, its M-steps counted in
+        ``optimizer.n_runs`` and ``n_accepted`` but their status and failed
+        evaluations unknown (``optimizer_unknown_runs``). A directory, or a file
+        that is not a readable checkpoint, raises
+        :class:`greedygp.checkpoint.CheckpointError`.
     checkpoint_blocks : int or None
         Also write the checkpoint every this many inserted blocks.
     block_timer : callable or None
@@ -1221,6 +1264,9 @@ def fit_dtc_distributed(
         result.nll_trace = [float(v) for v in saved["nll_trace"]]
         result.n_m_step_accepted = int(saved["n_m_step_accepted"])
         result.resumed_from = done_m_steps
+        result.optimizer, result.optimizer_unknown_runs = _saved_optimizer_record(
+            saved, done_m_steps, result.n_m_step_accepted
+        )
         selector.rng.bit_generator.state = json.loads(str(saved["rng_state"]))
         resumed_in_growth = bool(saved["in_growth"])
         state.reset(hyp)
@@ -1241,6 +1287,10 @@ def fit_dtc_distributed(
                 done_m_steps=done_m_steps,
                 nll_trace=np.asarray(result.nll_trace),
                 n_m_step_accepted=result.n_m_step_accepted,
+                optimizer_status=result.optimizer.status,
+                optimizer_message=result.optimizer.message,
+                optimizer_n_failed=result.optimizer.n_failed,
+                optimizer_unknown_runs=result.optimizer_unknown_runs,
                 rng_state=json.dumps(selector.rng.bit_generator.state),
                 in_growth=in_growth,
                 **settings,
