@@ -33,6 +33,7 @@ pytestmark = pytest.mark.skipif(
 )
 
 RTOL = 1e-12
+EPS = float(np.finfo(np.float64).eps)
 # GGRT_LOAD_COMPACT_VARIANCE: relative error of a variance (the issue-11 target), and
 # absolute error relative to the prior y_scale^2 (sf2 + sn2). float32 alone fails both
 # on these models (up to 1e-4 relative, 3e-7 absolute), and float32 with an 8-bit
@@ -130,6 +131,21 @@ def _var_scale(contents: ModelFileContents) -> np.ndarray:
     ])
 
 
+def _var_tolerance(contents: ModelFileContents) -> np.ndarray:
+    """Per output, the bound docs/realtime.md states for a variance (not the compact one).
+
+    ``y_scale^2 (sf2 + sn2) max(1e-12, 2 eps cond(L))``, ``cond(L)`` the 2-norm condition
+    number of the stored ``chol_active``: the variance subtracts from ``sf2`` a quadratic
+    form in the kernel vector whose terms grow like ``cond(L)``, so the rounding of the
+    double kernel values (C and Python alike) moves it by up to about ``eps cond(L)`` of
+    the prior (at most 0.36 of that on 117 fitted models, C against Python). The bound is
+    1e-12 where ``cond(L)`` <= 2250: every random model of :func:`random_model`.
+    """
+    return _var_scale(contents) * np.array([
+        max(RTOL, 2 * EPS * float(np.linalg.cond(o.chol_active))) for o in contents.outputs
+    ])
+
+
 def _inputs(rng: np.random.Generator, contents: ModelFileContents, n: int) -> np.ndarray:
     """Raw inputs near and between the active points (some far away)."""
     d = contents.n_features
@@ -166,8 +182,9 @@ def test_matches_reference(tmp_path, d, k, m, variance_mode):
             _assert_compact_variance(lat_b, ref_lat, vscale)
             _assert_compact_variance(noisy_b, ref_noisy, vscale)
         else:
-            np.testing.assert_array_less(np.abs(lat_b - ref_lat), RTOL * vscale)
-            np.testing.assert_array_less(np.abs(noisy_b - ref_noisy), RTOL * vscale)
+            vtol = np.broadcast_to(_var_tolerance(contents), lat_b.shape)
+            np.testing.assert_array_less(np.abs(lat_b - ref_lat), vtol)
+            np.testing.assert_array_less(np.abs(noisy_b - ref_noisy), vtol)
         # and to 1e-12 relative to itself wherever the sum cancels by less than 100x
         ok = np.abs(ref_mean) >= 1e-2 * scale
         assert ok.mean() > 0.3
@@ -524,8 +541,9 @@ def test_against_estimator(tmp_path):
             _assert_compact_variance(latent_c, std_py**2, vscale)
             _assert_compact_variance(noisy_c, noisy_std_py**2, vscale)
         else:
-            np.testing.assert_array_less(np.abs(latent_c - std_py**2), RTOL * vscale)
-            np.testing.assert_array_less(np.abs(noisy_c - noisy_std_py**2), RTOL * vscale)
+            vtol = np.broadcast_to(_var_tolerance(contents), latent_c.shape)
+            np.testing.assert_array_less(np.abs(latent_c - std_py**2), vtol)
+            np.testing.assert_array_less(np.abs(noisy_c - noisy_std_py**2), vtol)
 
 
 # ------------------------------------------------------------- copies and pickling
@@ -1030,7 +1048,7 @@ def test_a_file_replaced_while_loading_is_refused(tmp_path, monkeypatch):
 
 # ------------------------------------------------------- accuracy of the factor
 def _long_double_latent(contents: ModelFileContents, X: np.ndarray) -> np.ndarray:
-    """The latent variance of docs/model-format.md for a Matern-5/2 file, by explicit
+    """The latent variance of docs/model-format.md for a Matern-5/2 or SE file, by explicit
     differences and forward substitution in long double (80-bit on x86), raw units."""
     ld = np.longdouble
     out = contents.outputs[0]
@@ -1038,9 +1056,14 @@ def _long_double_latent(contents: ModelFileContents, X: np.ndarray) -> np.ndarra
     Z = (X.astype(ld) - contents.x_mean.astype(ld)) / contents.x_scale.astype(ld)
     diff = (Z[:, None, :] - out.active_inputs.astype(ld)[None]) / np.exp(
         hyp.log_lengthscale.astype(ld))
-    s = np.sqrt(ld(5) * np.sum(diff * diff, axis=-1))
+    r2 = np.sum(diff * diff, axis=-1)
     sf2, sn2 = np.exp(ld(hyp.log_signal_var)), np.exp(ld(hyp.log_noise_var))
-    K = sf2 * (1 + s + s * s / 3) * np.exp(-s)
+    assert hyp.kernel_name in ("se", "matern52"), hyp.kernel_name
+    if hyp.kernel_name == "se":
+        K = sf2 * np.exp(-r2 / 2)
+    else:
+        s = np.sqrt(ld(5) * r2)
+        K = sf2 * (1 + s + s * s / 3) * np.exp(-s)
 
     def solve(L: np.ndarray, B: np.ndarray) -> np.ndarray:
         L, B = L.astype(ld), np.array(B, dtype=ld)
@@ -1078,6 +1101,40 @@ def test_precomputed_factor_is_accurate_on_an_ill_conditioned_fitc_matern_model(
             latent = rt.predict_batch(X, variance=True)[1][:, 0]
         err = float(np.max(np.abs(latent - ref))) / vscale
         assert err < 1e-13, (solve_variance, err)
+
+
+def test_the_variance_bound_is_keyed_by_conditioning_on_an_ill_conditioned_fitted_model():
+    """tests/data/dtc_se_ill_conditioned.ggp: SparseGPRegressor(n_active=28, n_em_iter=2,
+    m_step_iter=10, random_state=17, lengthscale=1.967) on 400 rows of 10 sin(x), x in
+    [-3, 3], noise 1e-3 (18 active points usable); sn2 at its lower bound 1e-7 of the
+    standardised variance, cond(L) = 1.9e6. A legitimate, nearly noise-free model on
+    which the 1e-12-of-the-prior tolerance cannot hold for any double implementation:
+    measured (x86-64) against the long-double reference at these 218 inputs, Python's
+    variance is 1.0e-10 of the prior off, the C factor path 7.8e-11, the solves 7.9e-11,
+    and C and Python 1.5e-10 apart; the bound 2 eps cond(L) is 8.6e-10. The kernel
+    vector's rounding, not the factor, is the limit (docs/realtime.md, Accuracy)."""
+    from pathlib import Path
+
+    greedygp = pytest.importorskip("greedygp")
+    path = Path(__file__).parent / "data" / "dtc_se_ill_conditioned.ggp"
+    contents = read_model(path)
+    out = contents.outputs[0]
+    cond = float(np.linalg.cond(out.chol_active))
+    assert cond > 1e6  # the regime in which the bound is eps cond(L), not 1e-12
+    rng = np.random.default_rng(0)
+    X = np.vstack([contents.x_mean + contents.x_scale * rng.normal(size=(200, 1)) * 1.5,
+                   contents.x_mean + contents.x_scale * out.active_inputs])
+    reference = _long_double_latent(contents, X)
+    _, std = greedygp.load(path).predict(X, return_std=True)
+    python = np.asarray(std) ** 2
+    bound = float(_var_tolerance(contents)[0])
+    assert bound == pytest.approx(2 * EPS * cond * float(_var_scale(contents)[0]))
+    np.testing.assert_array_less(np.abs(python - reference), bound)
+    for solve_variance in (False, True):
+        with RealtimePredictor.load(path, solve_variance=solve_variance) as rt:
+            latent = rt.predict_batch(X, variance=True)[1][:, 0]
+        np.testing.assert_array_less(np.abs(latent - python), bound)
+        np.testing.assert_array_less(np.abs(latent - reference), bound)
 
 
 # ------------------------------------------------------- binding audit: inputs, threads
