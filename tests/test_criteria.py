@@ -175,3 +175,91 @@ def test_block_pool_breaks_ties_by_row_index():
     y_const = np.zeros(300)  # me: every residual 0, tied everywhere
     flat = DTCState(X, y_const, Hyperparameters.from_values(ELL, SF2, SN2, 3), capacity=30)
     np.testing.assert_array_equal(Selector("me", min_novelty=0.0).select(flat, 4), np.arange(4))
+
+
+def test_a_nan_score_is_never_preferred(problem, monkeypatch):
+    """np.argmax returns the first NaN, so a one-point selection inserted a NaN-scored
+    row while a block (partition and sort put NaN last) never did; both rank NaN last."""
+    X, y, state, ref, remaining = problem
+    selector = Selector("me", min_novelty=0.0)
+    real = selector.scores(state, remaining)
+    best = int(np.argmax(real))
+    poisoned = real.copy()
+    poisoned[[0, 3]] = np.nan  # rows ranked before the best in index order
+    monkeypatch.setattr(selector, "scores", lambda state, candidates: poisoned)
+    assert selector.select(state, 1).tolist() == [remaining[best]]
+    block = selector.select(state, 3)
+    assert remaining[0] not in block and remaining[3] not in block
+    assert block[0] == remaining[best]
+    everything_nan = np.full(remaining.size, np.nan)
+    monkeypatch.setattr(selector, "scores", lambda state, candidates: everything_nan)
+    assert selector.select(state, 1).tolist() == [remaining[0]]  # no number: lowest row
+
+
+def test_sb_score_never_exceeds_its_exact_bound():
+    """l^2 = sn2 + v^T v - q^T q >= sn2 exactly; where the subtraction cancels, rounding
+    put it below sn2 (here by half) and the floor of 1e-12 sn2 let the score double."""
+    from greedygp._blocks import sb_scores
+
+    sn2 = 1e-6
+    L_M, b = np.array([[1.0]]), np.array([0.3])
+    Vv = np.array([[1e4, 2e4]])  # q = Vv, q^T q = 1e8 and 4e8
+    vv = np.array([1e8 - 0.5 * sn2, 4e8])  # the first rounded below q^T q
+    vy = np.array([3e3 + 1e-3, 6e3 + 2e-3])
+    score = sb_scores(Vv, vv, vy, L_M, b, sn2)
+    bound = 0.5 * (vy - Vv[0] * b[0]) ** 2 / sn2
+    assert np.all(score <= bound * (1 + 1e-12))
+    np.testing.assert_allclose(score, bound, rtol=1e-12)
+
+
+def _dense_scores(X, y, active, cand, ell, sf2, sn2):
+    ref = DenseDTC(X, y, active, ell, sf2, sn2)
+    r, p, s = y[cand] - ref.c[cand], np.maximum(ref.p[cand], 0.0), ref.s[cand]
+    base = ref.b_norm_sq()
+    return {
+        "me": np.abs(r),
+        "cs": p * (r / (sn2 + s)) ** 2,
+        "variance": p,
+        "ig": np.array([dense_ig(X, y, active, i) for i in cand]),
+        "sb": np.array(
+            [0.5 * (DenseDTC(X, y, np.append(active, i), ell, sf2, sn2).b_norm_sq() - base)
+             for i in cand]
+        ),
+    }
+
+
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+@pytest.mark.parametrize("m", [1, 8, 37])
+def test_every_score_matches_the_dense_formula(m, dtype):
+    """Every criterion, every candidate, at m = 1, small m and m = n - 3, in both dtypes;
+    tolerance 10 sqrt(eps) of the largest score (audit: float64 <= 4e-9 against a long-double
+    reference, float32 <= 2e-4)."""
+    X, y = smooth_problem(40, seed=3)
+    state = DTCState(X, y, Hyperparameters.from_values(ELL, SF2, SN2, 3), capacity=40, dtype=dtype)
+    state.insert(np.random.default_rng(m).permutation(40)[:m])
+    assert state.m == m
+    cand = np.flatnonzero(state.candidate_mask())
+    dense = _dense_scores(X, y, state.active_set, cand, ELL, SF2, SN2)
+    tol = 10.0 * np.sqrt(np.finfo(np.dtype(dtype)).eps)
+    for name, expect in dense.items():
+        score = Selector(name).scores(state, cand)
+        np.testing.assert_allclose(score, expect, rtol=0, atol=tol * np.max(np.abs(expect)),
+                                   err_msg=name)
+
+
+@pytest.mark.parametrize("criterion", ["me", "ig", "cs", "sb", "variance", "random"])
+@pytest.mark.parametrize("count", [1, 4])
+def test_duplicates_of_active_points_are_never_selected(criterion, count):
+    X, y = smooth_problem(50, seed=2)
+    X = np.vstack([X, X[:10]])
+    y = np.concatenate([y, y[:10] + 0.5])  # large residuals: ME would want them
+    state = DTCState(X, y, Hyperparameters.from_values(ELL, SF2, SN2, 3), capacity=40)
+    state.insert(np.arange(10))
+    assert not state.candidate_mask()[50:].any()
+    assert np.all(ig_score(y[50:] - state.c[50:], np.maximum(state.p[50:], 0.0),
+                           state.u2[50:], SN2) < 1e-6)
+    selector = Selector(criterion, rng=np.random.default_rng(0))
+    for _ in range(5):
+        block = selector.select(state, count)
+        assert block.size and np.all(block < 50)
+        state.insert(block)

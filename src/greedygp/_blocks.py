@@ -291,7 +291,9 @@ def sb_scores(
     """Smola–Bartlett score ``1/2 b_new^2`` (eq. 9) from :func:`sb_column_sums` over all rows.
 
     ``q = L_M^-1 (V v^T)`` [m, r], ``l^2 = sn2 + v^T v - q^T q`` and
-    ``b_new = (v^T y - q^T b) / l``.
+    ``b_new = (v^T y - q^T b) / l``. ``l^2 >= sn2`` exactly (``v^T v - q^T q`` is
+    ``sn2 v^T (sn2 I + V^T V)^-1 v``), so a rounded ``l^2`` below ``sn2`` is raised to
+    it, and ``score <= (v^T y - q^T b)^2 / (2 sn2)`` always holds.
 
     Parameters
     ----------
@@ -306,8 +308,12 @@ def sb_scores(
     score : ndarray of shape (r,)
     """
     q = solve_lower(L_M, Vv) if L_M.shape[0] else np.zeros((0, vv.size))
-    l2 = noise_var + vv - np.einsum("ij,ij->j", q, q)
-    b_new = (vy - q.T @ b) / np.sqrt(np.maximum(l2, noise_var * 1e-12))
+    # l^2 - sn2 = v^T v - q^T q = sn2 v^T (sn2 I + V^T V)^-1 v >= 0 exactly: the Schur
+    # complement of M in the grown M is at least sn2. Where the subtraction cancels
+    # (v^T v >> sn2) rounding can put it below 0, so l^2 is floored at its exact bound
+    # sn2 rather than at a fixed fraction of it (which let b_new grow without limit)
+    l2 = noise_var + np.maximum(vv - np.einsum("ij,ij->j", q, q), 0.0)
+    b_new = (vy - q.T @ b) / np.sqrt(l2)
     return 0.5 * b_new**2
 
 

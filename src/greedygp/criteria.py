@@ -129,6 +129,21 @@ def sb_score(state: DTCState, candidates: np.ndarray, group_size: int = 64) -> n
     return out
 
 
+def _nan_last(score: np.ndarray) -> np.ndarray:
+    """``score`` with every NaN replaced by ``-inf`` (a copy only when there is one).
+
+    ``np.argmax`` returns the first NaN it meets, so a NaN score (a state broken by
+    non-finite targets, say) would be inserted first by a one-point selection, while
+    :func:`top_ranked`'s partition and sort put NaN last and a block never took it.
+    Both paths now rank a NaN below every finite score: it is chosen only when no
+    candidate has a number.
+    """
+    nan = np.isnan(score)
+    if not nan.any():
+        return score
+    return np.where(nan, -np.inf, score)
+
+
 def top_ranked(score: np.ndarray, labels: np.ndarray, count: int) -> np.ndarray:
     """Positions of the ``count`` largest scores, best first; ties: lower label first.
 
@@ -256,7 +271,7 @@ class Selector:
         if self.criterion == "sb":
             size = min(remaining.size, self.n_candidates * count)
             remaining = self.rng.choice(remaining, size=size, replace=False)
-        score = self.scores(state, remaining)
+        score = _nan_last(self.scores(state, remaining))
         if count == 1:
             return remaining[[int(np.argmax(score))]]
         pool = min(remaining.size, self.pool_factor * count)
