@@ -240,3 +240,57 @@ def test_lower_solves_and_inverses_match_dense(k, r):
     X32 = solve_lower(L.astype(np.float32), B.astype(np.float32))
     assert X32.dtype == np.float32
     np.testing.assert_allclose(X32, X, rtol=1e-3, atol=1e-4)
+
+
+@pytest.mark.parametrize("B", [1, 2, 7, 32])
+def test_blocks_of_b_match_singles_dense_and_central_differences(B):
+    """Blocks of B against one-at-a-time insertion and the dense DTC (mean, variance, NLL),
+    and the NLL gradient on that set against central differences of the dense NLL."""
+    X, y = smooth_problem(100, seed=11)
+    order = np.random.default_rng(11).permutation(100)[:64]
+    blocks, singles = DTCState(X, y, hyp(), capacity=64), DTCState(X, y, hyp(), capacity=64)
+    for start in range(0, 64, B):
+        blocks.insert(order[start : start + B])
+    for i in order:
+        singles.insert(np.array([i]))
+    np.testing.assert_array_equal(blocks.active_set, singles.active_set)
+    for name in ("c", "p", "u2"):
+        np.testing.assert_allclose(getattr(blocks, name), getattr(singles, name), atol=1e-10)
+    ref = DenseDTC(X, y, blocks.active_set, ELL, SF2, SN2)
+    np.testing.assert_allclose(blocks.c, ref.c, rtol=1e-8, atol=1e-9)
+    np.testing.assert_allclose(blocks.posterior_var, ref.s, rtol=1e-7, atol=1e-9)
+    np.testing.assert_allclose(blocks.negative_log_likelihood(), ref.nll(), rtol=1e-10)
+    # a itself (entries up to 150 here) is as ill-determined as K_I (64 of 100 rows):
+    # the predictions below are what it must get right
+    Xs = np.random.default_rng(0).standard_normal((20, 3))
+    mean, var = predict(blocks.predictor(), Xs, return_var=True)
+    ref_mean, ref_var = DenseDTC(X, y, blocks.active_set, ELL, SF2, SN2).predict(Xs)
+    np.testing.assert_allclose(mean, ref_mean, rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(var, ref_var, rtol=1e-7, atol=1e-10)
+    theta = hyp().to_vector()
+    _, grad = negative_log_likelihood(theta, X, y, blocks.active_set, chunk_size=29)
+
+    def dense_nll(t):
+        h = Hyperparameters.from_vector(t)
+        return DenseDTC(X, y, blocks.active_set, h.lengthscale, h.signal_var, h.noise_var).nll()
+
+    step = 1e-5
+    central = [(dense_nll(theta + e) - dense_nll(theta - e)) / (2 * step)
+               for e in step * np.eye(theta.size)]
+    np.testing.assert_allclose(grad, central, rtol=1e-6, atol=1e-6)
+
+
+def test_nll_and_gradient_with_every_point_active_are_the_exact_gp():
+    X, y = smooth_problem(50, seed=12)
+    theta = hyp().to_vector()
+    nll, grad = negative_log_likelihood(theta, X, y, np.arange(50), chunk_size=16)
+
+    def exact_nll(t):
+        h = Hyperparameters.from_vector(t)
+        return exact_gp(X, y, X[:1], h.lengthscale, h.signal_var, h.noise_var)[2]
+
+    np.testing.assert_allclose(nll, exact_nll(theta), rtol=1e-11)
+    step = 1e-5
+    central = [(exact_nll(theta + e) - exact_nll(theta - e)) / (2 * step)
+               for e in step * np.eye(theta.size)]
+    np.testing.assert_allclose(grad, central, rtol=1e-6, atol=1e-6)

@@ -93,3 +93,56 @@ def test_bad_schedule_is_rejected():
     X, y = smooth_problem(20)
     with pytest.raises(ValueError, match="unknown EM schedule"):
         fit_dtc(X, y, start(), n_active=5, selector=Selector("me"), schedule="batch")
+
+
+def _recorded_m_steps(monkeypatch):
+    """Record (m, active set, NLL) before and after every M-step of a fit."""
+    import greedygp.em as em
+
+    steps = []
+    real = em._EMRun.m_step_phase
+
+    def phase(self, state):
+        before = (state.active_set.copy(), state.negative_log_likelihood())
+        state = real(self, state)
+        steps.append((before, (state.active_set.copy(), state.negative_log_likelihood())))
+        return state
+
+    monkeypatch.setattr(em._EMRun, "m_step_phase", phase)
+    return steps
+
+
+@pytest.mark.parametrize("batch_size", [1, 3])
+def test_incremental_schedule_bookkeeping_and_monotone_m_steps(monkeypatch, batch_size):
+    """M-step t runs on ceil(t m / n_em_iter) points, which grow by extension (earlier points
+    stay, in order); no M-step raises the all-rows NLL; the trace is the first E-step's NLL,
+    then the NLL after every M-step."""
+    steps = _recorded_m_steps(monkeypatch)
+    X, y = smooth_problem(150, noise=0.05, seed=4)
+    result = fit_dtc(X, y, start(), n_active=25, selector=Selector("me"),
+                     batch_size=batch_size, n_em_iter=4, m_step_iter=5)
+    assert [before[0].size for before, _ in steps] == [7, 13, 19, 25]
+    for (before, after), (next_before, _) in zip(steps, steps[1:], strict=False):
+        np.testing.assert_array_equal(after[0], before[0])  # no point lost at these scales
+        np.testing.assert_array_equal(next_before[0][: after[0].size], after[0])
+    for before, after in steps:
+        assert after[1] <= before[1]
+    np.testing.assert_allclose(result.nll_trace[1:], [after[1] for _, after in steps],
+                               rtol=0, atol=0)
+    np.testing.assert_array_equal(result.state.active_set, steps[-1][1][0])
+
+
+@pytest.mark.parametrize("criterion", ["random", "sb", "me"])
+def test_a_fit_is_reproducible_from_its_generators(criterion):
+    X, y = smooth_problem(160, noise=0.05, seed=6)
+
+    def fit():
+        rng = np.random.default_rng(42)
+        return fit_dtc(X, y, start(), n_active=30, selector=Selector(criterion, rng=rng),
+                       batch_size=4, n_em_iter=3, m_step_iter=4, m_step_max_samples=60, rng=rng)
+
+    first, second = fit(), fit()
+    np.testing.assert_array_equal(first.state.active_set, second.state.active_set)
+    np.testing.assert_array_equal(first.hyperparameters.to_vector(),
+                                  second.hyperparameters.to_vector())
+    assert first.nll_trace == second.nll_trace

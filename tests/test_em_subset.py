@@ -87,3 +87,25 @@ def test_the_undone_step_restores_the_active_set_it_started_from(monkeypatch):
     assert result.n_m_step_accepted == 0 and len(steps) == 3
     for before, after in steps:
         np.testing.assert_array_equal(after, before)
+
+
+def test_subset_rows_are_the_active_points_plus_fresh_others(monkeypatch):
+    """Each subset M-step sees every active point plus max_samples - m distinct others (the
+    active points alone once m >= max_samples), drawn afresh per M-step."""
+    X, y = smooth_problem(200, noise=0.05)
+    seen: list[tuple[np.ndarray, np.ndarray]] = []
+    real_m_step = em.m_step
+
+    def recording(X, y, active, hyperparameters, **kwargs):
+        seen.append((active.copy(), kwargs["rows"].copy()))
+        return real_m_step(X, y, active, hyperparameters, **kwargs)
+
+    monkeypatch.setattr(em, "m_step", recording)
+    em.fit_dtc(X, y, start(), n_active=60, selector=Selector("me"), n_em_iter=4,
+               m_step_iter=3, m_step_max_samples=45, rng=np.random.default_rng(3))
+    assert [a.size for a, _ in seen] == [15, 30, 45, 60]
+    for active, rows in seen:
+        assert np.unique(rows).size == rows.size and np.all(np.diff(rows) > 0)
+        assert np.isin(active, rows).all()
+        assert rows.size == max(45, active.size)
+    assert not np.array_equal(seen[0][1], seen[1][1])
