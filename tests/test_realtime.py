@@ -1138,12 +1138,23 @@ def test_the_variance_bound_is_keyed_by_conditioning_on_an_ill_conditioned_fitte
 
 
 # ------------------------------------------------------- binding audit: inputs, threads
+
+
+def _in_threads(run, count: int) -> None:
+    """``run(seed)`` for seeds ``0..count-1``, each in its own thread, all joined."""
+    import threading
+
+    threads = [threading.Thread(target=run, args=(s,)) for s in range(count)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+
 def test_threads_sharing_one_predictor_get_the_one_thread_variances():
     """The workspace was one per predictor: threads calling the same predictor wrote
     into each other's workspace through the C call (ctypes releases the GIL), and got
     wrong variances silently (7 of 9000 calls) or GGRT_E_NUMERIC (34). Now each calling
     thread has its own workspace."""
-    import threading
 
     rng = np.random.default_rng(21)
     contents = random_model(rng, 6, 2, 300)
@@ -1169,17 +1180,12 @@ def test_threads_sharing_one_predictor_get_the_one_thread_variances():
             except RealtimeError as exc:
                 failures.append(f"row {i}: {exc}")
 
-    threads = [threading.Thread(target=run, args=(s,)) for s in range(3)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
+    _in_threads(run, 3)
     rt.close()
     assert not failures, failures[:5]
 
 
 def test_threads_sharing_one_shared_predictor_get_the_one_thread_results(tmp_path):
-    import threading
 
     from greedygp import SparseGPRegressor
     from greedygp.realtime import SharedRealtimePredictor
@@ -1200,11 +1206,7 @@ def test_threads_sharing_one_shared_predictor_get_the_one_thread_results(tmp_pat
             if not _bitwise_equal(rt.predict(Xs[i], variance=True), want[i]):
                 failures.append(i)
 
-    threads = [threading.Thread(target=run, args=(s,)) for s in range(3)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
+    _in_threads(run, 3)
     rt.close()
     assert not failures
 
