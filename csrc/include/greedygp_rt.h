@@ -23,6 +23,11 @@
  *   latent = y_scale^2 * (sf2 - ||L^-1 k||^2 + sn2 ||L_M^-1 L^-1 k||^2)
  *            (round-off below 0 clamped to 0: GGRT_VARIANCE_RTOL)
  *   noisy = latent + y_scale^2 * sn2
+ *
+ * A model fitted with prior_mean=f (metadata "prior_mean_required": true) holds the GP
+ * of the residual y - f(x); this library does not read the metadata, so mean is the
+ * residual's and the caller adds f(x) (the variances are used as they are). The
+ * Python binding (greedygp.realtime) refuses such a file unless told prior_mean=.
  */
 #ifndef GREEDYGP_RT_H
 #define GREEDYGP_RT_H

@@ -2,8 +2,8 @@
  * greedygp_rt_shared: real-time prediction for a shared-kernel multi-output model
  * (SparseGPRegressor(multi_output="shared"), docs/multi_output.md).
  *
- * A shared model file is a version-2 model file (docs/model-format.md, "Shared
- * section"): the k output blocks of version 1 (one active set and one set of length
+ * A shared model file is a version-2 model file (docs/model-format.md, "Version 2:
+ * the shared section"): the k output blocks of version 1 (one active set and one set of length
  * scales for all of them) followed by the shared factorisation, G = U^T L^-1 [m, m]
  * and the variance weights nu [k, m]. For a raw input x [d]:
  *

@@ -19,8 +19,11 @@
 * :func:`nmse` — the normalised mean squared error every benchmark reports.
 
 Where the files are (:func:`data_root`): the ``root`` argument, else the folder
-``$GREEDYGP_DATA`` names, else, only when greedygp is imported from a source
-checkout, ``../shared/data/<collection>`` beside the checkout.
+``$GREEDYGP_DATA`` names (in either, its ``<collection>`` subfolder,
+``sarcos_lgp`` or ``barrett_ias``, where there is one), else, only when greedygp is
+imported from a source checkout, ``../shared/data/<collection>`` beside the
+checkout. :func:`load_sarcos` and :func:`load_barrett` refuse files that are not the
+IAS layout (21 inputs, 7 torques).
 """
 
 from __future__ import annotations
@@ -288,7 +291,8 @@ def load_sarcos(kind: str = "real", root: str | os.PathLike | None = None) -> Da
         ``"real"``: the real SARCOS master arm (13,922 / 5,569); ``"sl"``: the
         SL-simulated SARCOS arm (14,904 / 5,520).
     root : path or None
-        Directory with the MAT files (default: :func:`data_root`).
+        Directory with the MAT files, or one with a ``sarcos_lgp`` subfolder that
+        holds them (default: :func:`data_root`).
 
     Returns
     -------
@@ -325,8 +329,8 @@ def load_barrett(kind: str = "real", root: str | os.PathLike | None = None) -> D
         ``"real"``: ``Real_Barrett_data.mat`` (the real WAM); ``"sl"``:
         ``SL_Barrett_data.mat`` (the SL-simulated WAM).
     root : path or None
-        Directory with the MAT files (default: :func:`data_root` with
-        ``collection="barrett_ias"``).
+        Directory with the MAT files, or one with a ``barrett_ias`` subfolder that
+        holds them (default: :func:`data_root` with ``collection="barrett_ias"``).
 
     Returns
     -------
@@ -370,6 +374,8 @@ def load_gpml_sarcos(root: str | os.PathLike | None = None, n_inputs: int = 21) 
     Parameters
     ----------
     root : path or None
+        Directory with the two files, or one with a ``sarcos_lgp`` subfolder that
+        holds them (default: :func:`data_root`).
     n_inputs : int
         Number of leading input columns (at least 1; the rest are targets).
 

@@ -455,6 +455,25 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         Returns
         -------
         self
+
+        Raises
+        ------
+        ValueError
+            Bad data (NaN or inf, mismatched lengths, no rows) or parameters; the
+            message names the problem.
+        TypeError
+            ``X`` or ``y`` is a masked array (its mask would be dropped and the values
+            under it fitted as they are): pass ``X.filled(value)`` or leave the
+            masked rows out.
+
+        Notes
+        -----
+        A fit that raises once it has begun on the data (or is interrupted) leaves
+        the estimator unfitted: every fitted attribute is removed, an earlier fit's
+        included. A parameter refused by the validation before that (e.g.
+        ``batch_size=0``) changes nothing. ``X`` is taken in row-major order (a
+        column-major array is copied), so the same numbers give the same model
+        whatever their layout.
         """
         self._resolve_renamed_params()
         self._check_param_combinations()
@@ -769,6 +788,8 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             Rows with NaN or inf, a wrong number of features or outputs, targets
             whose column names are not ``target_names_`` (in order), or bad online
             parameters; the model is then left unchanged.
+        TypeError
+            ``X`` or ``y`` is a masked array; the model is left unchanged.
         """
         if not hasattr(self, "predictors_"):
             return self.fit(X, y)
@@ -1318,6 +1339,25 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         Returns
         -------
         self
+
+        Raises
+        ------
+        ValueError
+            Bad data (NaN or inf, mismatched lengths, no rows) or parameters; the
+            message names the problem.
+        TypeError
+            ``X`` or ``y`` is a masked array (its mask would be dropped and the values
+            under it fitted as they are): pass ``X.filled(value)`` or leave the
+            masked rows out.
+
+        Notes
+        -----
+        A fit that raises once it has begun on the data (or is interrupted) leaves
+        the estimator unfitted: every fitted attribute is removed, an earlier fit's
+        included. A parameter refused by the validation before that (e.g.
+        ``batch_size=0``) changes nothing. ``X`` is taken in row-major order (a
+        column-major array is copied), so the same numbers give the same model
+        whatever their layout.
         """
         self._resolve_renamed_params()
         with self._unfitted_on_error():
@@ -1719,6 +1759,27 @@ class ExactGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         Returns
         -------
         self
+
+        Raises
+        ------
+        ValueError
+            Bad data (NaN or inf, mismatched lengths, no rows) or parameters; the
+            message names the problem. Also ``n_starts`` above the distinct
+            starts the noise bounds hold (see ``n_starts``), before any output is
+            fitted.
+        TypeError
+            ``X`` or ``y`` is a masked array (its mask would be dropped and the values
+            under it fitted as they are): pass ``X.filled(value)`` or leave the
+            masked rows out.
+
+        Notes
+        -----
+        A fit that raises once it has begun on the data (or is interrupted) leaves
+        the estimator unfitted: every fitted attribute is removed, an earlier fit's
+        included. A parameter refused by the validation before that (e.g.
+        ``batch_size=0``) changes nothing. ``X`` is taken in row-major order (a
+        column-major array is copied), so the same numbers give the same model
+        whatever their layout.
         """
         self._resolve_renamed_params()
         with self._unfitted_on_error():

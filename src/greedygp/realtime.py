@@ -891,7 +891,7 @@ class RealtimePredictor:
 
         Parameters
         ----------
-        x : array-like of shape (n_features,)
+        x : array-like of shape (n_features,), (1, n_features) or (n_features, 1)
         variance : bool, default False
             Also return the latent and noisy predictive variances (needs a model
             saved with variance factors).
@@ -902,7 +902,7 @@ class RealtimePredictor:
             When ``variance`` is False; ``prior_mean(x)`` included when the predictor
             was loaded with ``prior_mean=f``.
         (mean, latent_var, noisy_var) : tuple of three ndarrays of shape (n_outputs,)
-            When ``variance`` is True.
+            When ``variance`` is True (the mean as above).
 
         Raises
         ------
@@ -911,9 +911,11 @@ class RealtimePredictor:
             without factors (``GGRT_E_NO_VARIANCE``), or a non-finite result from a
             numerically broken model (``GGRT_E_NUMERIC``; never a silent 0 variance).
         ValueError
-            ``x`` has the wrong size.
+            ``x`` has the wrong size, or another shape of ``n_features`` values
+            (e.g. ``(2, 7)`` for 14 features: flattening it would guess the order).
         TypeError
-            ``x`` is not real numbers (complex, strings, ``None``).
+            ``x`` is not real numbers (complex, strings, ``None``, booleans) or is a
+            masked array.
         """
         handle = self._check_open()
         xa = input_vector(x, self.n_features, "x")
@@ -963,15 +965,22 @@ class RealtimePredictor:
         ----------
         j : int
             Output index, ``0 <= j < n_outputs``.
-        x : array-like of shape (n_features,)
+        x : array-like of shape (n_features,), (1, n_features) or (n_features, 1)
         variance : bool, default False
 
         Returns
         -------
         mean : float
-            When ``variance`` is False.
+            When ``variance`` is False; ``prior_mean(x)[j]`` included when the
+            predictor was loaded with ``prior_mean=f``.
         (mean, latent_var, noisy_var) : tuple of float
             When ``variance`` is True.
+
+        Raises
+        ------
+        RealtimeError, ValueError, TypeError
+            As :meth:`predict`; also ``TypeError`` for a ``j`` that is not an
+            integer and ``ValueError`` for one out of range.
         """
         handle = self._check_open()
         j = output_index(j, self.n_outputs)
@@ -1005,7 +1014,8 @@ class RealtimePredictor:
         Returns
         -------
         mean : ndarray of shape (n_samples, n_outputs)
-            When ``variance`` is False.
+            When ``variance`` is False; ``prior_mean(X)`` included when the predictor
+            was loaded with ``prior_mean=f``.
         (mean, latent_var, noisy_var) : tuple of three such arrays
             When ``variance`` is True.
 
@@ -1018,7 +1028,8 @@ class RealtimePredictor:
         ValueError
             ``X`` has the wrong shape.
         TypeError
-            ``X`` is not real numbers (complex, strings, ``None``).
+            ``X`` is not real numbers (complex, strings, ``None``, booleans) or is a
+            masked array.
         """
         handle = self._check_open()
         Xa = real_array(X, "X")
@@ -1189,14 +1200,18 @@ class SharedRealtimePredictor:
     def predict(
         self, x: np.ndarray, variance: bool = False
     ) -> np.ndarray | tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Means [k] (and latent and noisy variances [k]) for one raw input ``x`` [d].
+        """Means [k] (and latent and noisy variances [k]) for one raw input ``x``
+        of shape (d,), (1, d) or (d, 1); the means include ``prior_mean(x)`` when the
+        predictor was loaded with ``prior_mean=f``.
 
         Raises
         ------
         ValueError
-            ``x`` has the wrong shape, or the predictor is closed.
+            ``x`` has the wrong size or another shape of ``d`` values, or the
+            predictor is closed.
         TypeError
-            ``x`` is not real numbers (complex, strings, ``None``).
+            ``x`` is not real numbers (complex, strings, ``None``, booleans) or is a
+            masked array.
         RealtimeError
             Non-finite input (``GGRT_E_INPUT``) or variance asked of a mean-only file.
         """

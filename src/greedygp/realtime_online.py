@@ -3,9 +3,13 @@
 :class:`RealtimeOnlineModel` wraps ``ggrt_online_*``: the exact DTC update with the
 active set and hyperparameters fixed, optionally with forgetting (DESIGN §8,
 ``docs/online.md``). It is the C counterpart of
-:meth:`greedygp.SparseGPRegressor.partial_fit` with a fixed active set and agrees with
-it to 1e-10 relative (``tests/test_online_binding.py``); growth and the buffered
-M-step exist only in Python.
+:meth:`greedygp.SparseGPRegressor.partial_fit` with a fixed active set: the same
+posterior in another order of rounding, so the two agree to 1e-10 relative on
+well-conditioned models (noisy targets) and, on ill-conditioned ones (little or no
+noise), to 1e-10 of the size of the terms the mean sums, ``|y_mean| + y_scale
+sum_i |k_i alpha_i|``, not of the mean itself (``docs/online.md``,
+``tests/test_online_binding.py``); growth and the buffered M-step exist only in
+Python.
 
 Each output keeps ``R = L L_M`` and ``b = R^-1 K_I,X y`` (``L L^T = K_I``,
 ``L_M L_M^T = sn2 I + V V^T``): a row ``(x, y)`` rotates ``k_I(x)`` into ``R`` by one
@@ -546,6 +550,9 @@ class RealtimeOnlineModel:
         ------
         ValueError
             Wrong shapes.
+        TypeError
+            ``X`` or ``Y`` is not real numbers (complex, strings, ``None``,
+            booleans) or is a masked array; no row is applied.
         RealtimeError
             A non-finite value (``GGRT_E_INPUT``: checked for every row first, so no
             row is applied) or ``GGRT_E_BUSY`` (more concurrent readers than
@@ -580,16 +587,31 @@ class RealtimeOnlineModel:
 
         Parameters
         ----------
-        x : array-like of shape (n_features,)
-        y : array-like of shape (n_outputs,)
-        x_predict : array-like of shape (n_features,)
+        x : array-like of shape (n_features,), (1, n_features) or (n_features, 1)
+        y : array-like of shape (n_outputs,), (1, n_outputs) or (n_outputs, 1)
+            The measured targets in raw units (with ``prior_mean=f`` the binding
+            subtracts ``f(x)``; with ``"residual"`` pass ``y - f(x)``).
+        x_predict : array-like of shape (n_features,), (1, n_features) or (n_features, 1)
         variance : bool, default False
             Also return the latent variance (one more triangular solve per output).
 
         Returns
         -------
         mean : ndarray of shape (n_outputs,)
+            ``f(x_predict)`` included with ``prior_mean=f``.
         (mean, latent_var) : when ``variance`` is True
+
+        Raises
+        ------
+        ValueError
+            A wrong size, or another shape of that many values.
+        TypeError
+            An argument is not real numbers (complex, strings, ``None``, booleans) or
+            is a masked array; nothing is applied.
+        RealtimeError
+            ``GGRT_E_INPUT`` (a non-finite value; nothing applied), ``GGRT_E_NUMERIC``
+            (a broken prediction; the message says whether the row was applied) or
+            ``GGRT_E_BUSY`` (more concurrent readers than ``readers``).
         """
         xa = self._vector(x, self.n_features, "x")
         ya = self._vector(y, self.n_outputs, "y")
@@ -645,14 +667,23 @@ class RealtimeOnlineModel:
 
         Parameters
         ----------
-        x : array-like of shape (n_features,)
+        x : array-like of shape (n_features,), (1, n_features) or (n_features, 1)
         variance : bool, default False
             Also return the latent variance.
 
         Returns
         -------
         mean : ndarray of shape (n_outputs,)
+            ``f(x)`` included with ``prior_mean=f``.
         (mean, latent_var) : when ``variance`` is True
+
+        Raises
+        ------
+        ValueError, TypeError
+            As :meth:`step`.
+        RealtimeError
+            ``GGRT_E_INPUT`` (a non-finite value) or ``GGRT_E_NUMERIC`` (a broken
+            prediction).
         """
         xa = self._vector(x, self.n_features, "x")
         mean = np.empty(self.n_outputs)
