@@ -133,7 +133,8 @@ GGRT_API int ggrt_load_memory(const void *data, size_t size, ggrt_model **out, c
                                        scaled per row (T ~ hi + q * scale_i), products
                                        accumulated in double. 3/4 of the memory traffic of
                                        the variance; relative error up to a few 1e-6
-                                       instead of 1e-9 on fitted models (docs/realtime.md,
+                                       (3.3e-6 on a fitted SARCOS model, against 3.0e-8
+                                       for the 8-byte factor: docs/realtime.md,
                                        "Accuracy"). Exclusive with
                                        GGRT_LOAD_SOLVE_VARIANCE */
 

@@ -742,8 +742,9 @@ class RealtimePredictor:
         compact_variance : bool, default False
             Keep that factor in 6 bytes per entry (``GGRT_LOAD_COMPACT_VARIANCE``:
             float32 plus an int16 correction): 3/4 of its memory, for a relative error
-            of the variance up to about 1e-5 instead of 1e-12 (``docs/realtime.md``,
-            "Accuracy"). Exclusive with ``solve_variance``.
+            of the variance up to about 1e-5 (3.3e-6 on a fitted SARCOS model, where
+            the default 8-byte factor gave 3.0e-8; ``docs/realtime.md``, "Accuracy").
+            Exclusive with ``solve_variance``.
         n_threads : int, default 1
             Spread the outputs of each :meth:`predict` call over this many threads,
             the calling one included (``ggrt_predict_pool``: a pool of
