@@ -470,8 +470,8 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         -----
         A fit that raises once it has begun on the data (or is interrupted) leaves
         the estimator unfitted: every fitted attribute is removed, an earlier fit's
-        included. A parameter refused by the validation before that (e.g.
-        ``batch_size=0``) changes nothing. ``X`` is taken in row-major order (a
+        included. A parameter value that scikit-learn's validation refuses before
+        that (one out of its range) changes nothing. ``X`` is taken in row-major order (a
         column-major array is copied), so the same numbers give the same model
         whatever their layout.
         """
@@ -1354,8 +1354,8 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         -----
         A fit that raises once it has begun on the data (or is interrupted) leaves
         the estimator unfitted: every fitted attribute is removed, an earlier fit's
-        included. A parameter refused by the validation before that (e.g.
-        ``batch_size=0``) changes nothing. ``X`` is taken in row-major order (a
+        included. A parameter value that scikit-learn's validation refuses before
+        that (one out of its range) changes nothing. ``X`` is taken in row-major order (a
         column-major array is copied), so the same numbers give the same model
         whatever their layout.
         """
@@ -1776,8 +1776,8 @@ class ExactGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         -----
         A fit that raises once it has begun on the data (or is interrupted) leaves
         the estimator unfitted: every fitted attribute is removed, an earlier fit's
-        included. A parameter refused by the validation before that (e.g.
-        ``batch_size=0``) changes nothing. ``X`` is taken in row-major order (a
+        included. A parameter value that scikit-learn's validation refuses before
+        that (one out of its range) changes nothing. ``X`` is taken in row-major order (a
         column-major array is copied), so the same numbers give the same model
         whatever their layout.
         """

@@ -11,12 +11,20 @@ The shared library is built by the package's normal install (``pip install .`` o
 Importing :mod:`greedygp` never fails because the library is missing; using
 :class:`RealtimePredictor` then raises :class:`RealtimeUnavailableError`.
 
+Unlike the C library, the binding reads the file's metadata: a model fitted with
+``prior_mean=f`` is refused (:class:`PriorMeanRequiredError`) unless the loader is
+given ``prior_mean=f`` (the means then include ``f(x)``) or ``prior_mean="residual"``
+(the C library's residual mean; the caller adds ``f(x)``). One input ``x`` may have
+shape ``(d,)``, ``(1, d)`` or ``(d, 1)``; masked and boolean arrays are refused with
+a ``TypeError``, as are complex numbers and strings.
+
 Examples
 --------
 >>> from greedygp.realtime import RealtimePredictor
 >>> rt = RealtimePredictor.load("model.ggp")            # doctest: +SKIP
 >>> mean = rt.predict(x)                                 # doctest: +SKIP
 >>> mean, latent_var, noisy_var = rt.predict(x, variance=True)  # doctest: +SKIP
+>>> rt = RealtimePredictor.load("residual.ggp", prior_mean=f)   # doctest: +SKIP
 """
 
 from __future__ import annotations
