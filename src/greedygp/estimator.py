@@ -705,10 +705,13 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         """Write the fitted model to ``path`` (format: ``docs/model-format.md``).
 
         A ``multi_output="shared"`` model is written as a version-2 file with the
-        shared section (read by ``greedygp_rt_shared`` in C) as long as its outputs
-        still share one kernel and active set: after the fit, after loading such a
-        file, and after :meth:`partial_fit` with a fixed active set (with or without
-        ``forgetting``), the section then recomputed from the updated outputs
+        shared section (read by ``greedygp_rt_shared`` in C and
+        :class:`~greedygp.realtime.SharedRealtimePredictor`; ``ggrt_load_file``,
+        ``RealtimePredictor`` and ``RealtimeOnlineModel`` read version 1 only) as
+        long as its outputs still share one kernel and active set: after the fit,
+        after loading such a file, and after :meth:`partial_fit` with a fixed active
+        set (with or without ``forgetting``), the section then recomputed from the
+        updated outputs
         (:func:`greedygp.multi_output.shared_section_arrays`). Once online growth or
         :meth:`online_m_step` has given the outputs their own active sets or length
         scales it is written as version 1 (independent outputs); either file
