@@ -642,3 +642,47 @@ def test_a_resume_with_other_data_or_settings_is_refused(thread_client, tmp_path
     again = fit_dtc_distributed(thread_client, X, y, HYP, selector=Selector("me"),
                                 checkpoint=path, **kwargs)
     assert again.resumed_from == 2
+
+
+@pytest.mark.parametrize(("criterion", "batch_size"), [("me", 1), ("me", 8), ("sb", 1), ("sb", 4)])
+def test_nan_scores_are_ranked_last_as_in_the_single_process_fit(
+    thread_client, monkeypatch, criterion, batch_size
+):
+    """A NaN score is chosen last (criteria._nan_last), by the shards' top lists and the SB pick.
+
+    The score functions are patched alike on both paths: ``me`` makes every residual
+    above 0.1 NaN (most rows, so a shard has fewer finite scores than its top list is
+    long: its cut was NaN and it sent no candidate); ``sb`` makes the best score NaN
+    (``np.argmax`` took it).
+    """
+    import greedygp.criteria as criteria
+    import greedygp.distributed as distributed
+
+    if criterion == "me":
+        def patched(residual):
+            score = np.abs(residual)
+            return np.where(score > 0.1, np.nan, score)
+
+        monkeypatch.setattr(criteria, "me_score", patched)
+        monkeypatch.setattr(distributed, "me_score", patched)
+    else:
+        original = criteria.sb_scores
+
+        def patched(*args):
+            score = np.array(original(*args), dtype=np.float64)
+            score[int(np.argmax(score))] = np.nan
+            return score
+
+        monkeypatch.setattr(criteria, "sb_scores", patched)
+        monkeypatch.setattr(distributed, "sb_scores", patched)
+    X, y, X_test = _data()
+
+    def selector() -> Selector:
+        return Selector(criterion, n_candidates=7, rng=np.random.default_rng(5))
+
+    ref = fit_dtc(X, y, HYP, n_active=M, selector=selector(), batch_size=batch_size, n_em_iter=0)
+    res = fit_dtc_distributed(
+        thread_client, X, y, HYP, n_active=M, selector=selector(), batch_size=batch_size,
+        n_em_iter=0,
+    )  # fmt: skip
+    _assert_same_model(ref.state, res.state, X_test)

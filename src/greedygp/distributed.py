@@ -75,6 +75,7 @@ from .checkpoint import CheckpointError
 from .criteria import (
     CRITERIA,
     Selector,
+    _nan_last,
     choose_diverse_block,
     cs_score,
     ig_score,
@@ -248,7 +249,9 @@ class ShardActor:
         remaining = self._remaining(threshold)
         r = self.y[remaining] - self.c[remaining]
         p = np.maximum(self.p[remaining], 0.0)
-        score = _scores(criterion, r, p, self.u2[remaining], noise_var)
+        # NaN last, as Selector.select ranks it: a NaN k-th score made the cut NaN and
+        # ``score >= cut`` empty, so the shard sent no candidate at all
+        score = _nan_last(_scores(criterion, r, p, self.u2[remaining], noise_var))
         if remaining.size > k:
             part = np.argpartition(-score, k - 1)[:k]
             # keep every row tied with the k-th score, so the merge breaks ties by index
@@ -611,7 +614,7 @@ class ClusterDTCState:
         index, V_cols, X_rows, p = self._pick(positions, counts)
         if selector.criterion == "random":
             return index, V_cols, X_rows
-        score = self._sb_scores(V_cols, X_rows, p)
+        score = _nan_last(self._sb_scores(V_cols, X_rows, p))  # np.argmax takes a NaN first
         if count == 1:
             best = [int(np.argmax(score))]
             return index[best], V_cols[:, best], X_rows[best]
