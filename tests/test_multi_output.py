@@ -449,3 +449,36 @@ from greedygp import SparseGPRegressor  # noqa: E402
 def test_shared_model_passes_the_sklearn_estimator_checks(estimator, check):
     # get_params/set_params/clone, fit on (n,), (n, 1) and (n, k), predict shapes
     check(estimator)
+
+
+def test_selection_ties_and_nan_are_ranked_as_for_one_output():
+    """Ties at the pool's cut go to the lower rows, a NaN score is chosen last.
+
+    As :meth:`greedygp.criteria.Selector.select` (``top_ranked``, ``_nan_last``): the
+    variance criterion's first block (every ``p`` is 1) took an arbitrary tied subset
+    from ``np.argpartition`` (rows near 3000 of 3000, where one output takes rows 0, 3,
+    4, ...), and a one-point ``me`` selection took a NaN-scored row first.
+    """
+    from greedygp.criteria import Selector
+    from greedygp.dtc import DTCState
+    from greedygp.kernels import Hyperparameters
+
+    rng = np.random.default_rng(0)
+    n, d = 3000, 2
+    X = rng.standard_normal((n, d))
+    Y = rng.standard_normal((n, 2))
+    hyp = SharedHyperparameters(np.zeros(d), np.zeros(2), np.log([0.1, 0.1]))
+    state = SharedDTCState(X, Y, hyp, 40)
+    single = DTCState(X, Y[:, 0], Hyperparameters(np.zeros(d), 0.0, np.log(0.1)), 40)
+    for count in (1, 16):
+        np.testing.assert_array_equal(
+            select_block(state, "variance", count, np.random.default_rng(0)),
+            Selector("variance", rng=np.random.default_rng(0)).select(single, count),
+        )
+    state.insert(np.array([0, 1, 2]))
+    residual = np.max(np.abs(state.Y - state.c), axis=1)
+    state.c[5, 0] = np.nan
+    finite = np.flatnonzero(state.candidate_mask() & (np.arange(n) != 5))
+    best = finite[np.argmax(residual[finite])]
+    assert select_block(state, "me", 1, rng).tolist() == [best]
+    assert 5 not in select_block(state, "me", 8, rng)

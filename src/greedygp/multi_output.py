@@ -93,7 +93,7 @@ from ._optimize import (
     minimize_lbfgsb,
 )
 from ._parallel import ThreadPlan, map_shards, sum_in_order
-from .criteria import choose_diverse_block
+from .criteria import _nan_last, choose_diverse_block, top_ranked
 from .em import BLAS3_BATCH, REBUILD_BLOCK, Progress
 from .kernels import Hyperparameters
 from .predictor import OutputPredictor
@@ -647,7 +647,9 @@ def select_block(
     ``"me"``: ``max_j |y_ij - c_ij|`` on the standardised targets; ``"variance"``:
     the conditional correlation variance ``p_i``; ``"random"``: uniform. Blocks
     (``count > 1``) come from the ``pool_factor * count`` best through
-    :func:`greedygp.criteria.choose_diverse_block`, as for one output.
+    :func:`greedygp.criteria.choose_diverse_block`, as for one output, and ranked as
+    :meth:`greedygp.criteria.Selector.select` ranks them: ties go to the lower row, a
+    NaN score (a row of a broken state) comes last.
     """
     if criterion not in SHARED_CRITERIA:
         raise ValueError(
@@ -664,11 +666,12 @@ def select_block(
         score = np.max(np.abs(state.Y[remaining] - state.c[remaining]), axis=1)
     else:
         score = state.p[remaining]
+    score = _nan_last(score)  # np.argmax would take a NaN first
     if count == 1:
         return remaining[[int(np.argmax(score))]]
     pool = min(remaining.size, pool_factor * count)
-    top = np.argpartition(-score, pool - 1)[:pool]
-    ranked = remaining[top[np.argsort(-score[top], kind="stable")]]
+    # ties at the pool's cut: the lower rows (np.argpartition alone takes any of them)
+    ranked = remaining[top_ranked(score, remaining, pool)]
     return choose_diverse_block(state, ranked, count, min_novelty)  # type: ignore[arg-type]
 
 
