@@ -51,9 +51,9 @@ setup)
   exit 0 ;;
 snapshot)
   cp $R/fig2-paper/fig2.csv $SNAP_CSV
-  # checkpoints under 5 MB (the DTC fits'; a FITC log holds its pseudo-inputs per
-  # evaluation, about 1 MB a minute, and is left out)
-  (cd $R/fig2-paper && find checkpoints -mindepth 1 -maxdepth 1 -type d | while read -r d; do
+  # the DTC fits' checkpoints under 5 MB (a FITC log holds a gradient per evaluation,
+  # 0.2-0.35 MB each, and is left out)
+  (cd $R/fig2-paper && find checkpoints -mindepth 1 -maxdepth 1 -type d -name 'dtc-*' | while read -r d; do
      [ "$(du -sk "$d" | cut -f1)" -lt 5120 ] && echo "$d"; done) > /tmp/ckpt_list
   if [ -s /tmp/ckpt_list ]; then
     tar -C $R/fig2-paper -czf $SNAP_CKPT -T /tmp/ckpt_list
