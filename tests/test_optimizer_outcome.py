@@ -9,6 +9,7 @@ fails) and check what the estimators report, that the normal caps (DTC's
 
 from __future__ import annotations
 
+import json
 import warnings
 
 import numpy as np
@@ -254,3 +255,81 @@ def test_online_m_steps_add_to_the_record_and_n_iter(monkeypatch, tmp_path):
     for name in (*OUTCOME, "n_iter_"):
         np.testing.assert_array_equal(getattr(back, name), getattr(model, name))
     assert back.optimizer_message_ == model.optimizer_message_
+
+
+def _without_the_record(path, out_path, outputs=None) -> None:
+    """Write ``path`` again as a file from before the optimiser's outcome was kept."""
+    contents = read_model(path)
+    for j, out in enumerate(contents.metadata["outputs"]):
+        if outputs is None or j in outputs:
+            for key in ("optimizer_status", "optimizer_message", "n_failed_evaluations",
+                        "n_optimizer_runs", "n_accepted_runs"):
+                del out[key]
+    write_model(out_path, contents)
+
+
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda: SparseGPRegressor(n_active=12, n_em_iter=2, m_step_iter=2, random_state=0),
+        lambda: SparseGPRegressor(n_active=12, n_em_iter=2, m_step_iter=2, random_state=0,
+                                  multi_output="shared"),
+        lambda: FITCRegressor(n_active=5, n_steps=3, random_state=0),
+        lambda: ExactGPRegressor(max_iter=2, random_state=0),
+    ],
+)
+def test_an_old_file_saved_again_still_says_not_recorded(make, tmp_path, capsys):
+    # the re-saved file said status -1 and 0 runs: that the optimiser never ran
+    from greedygp.cli import main
+
+    X, y = smooth_problem(50)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)  # the exact GP's max_iter=2
+        model = make().fit(X, np.column_stack([y, -y]))
+    model.save(tmp_path / "m.ggp")
+    _without_the_record(tmp_path / "m.ggp", tmp_path / "old.ggp")
+    old = greedygp.load(tmp_path / "old.ggp")
+    old.save(tmp_path / "resaved.ggp")
+    for out in read_model(tmp_path / "resaved.ggp").metadata["outputs"]:
+        for key in ("optimizer_status", "optimizer_message", "n_failed_evaluations",
+                    "n_optimizer_runs", "n_accepted_runs"):
+            assert out[key] is None, key  # not recorded, not "no run"
+        assert out["n_iter"] == 2 or isinstance(model, FITCRegressor | ExactGPRegressor)
+    capsys.readouterr()
+    assert main(["info", str(tmp_path / "resaved.ggp")]) == 0
+    assert capsys.readouterr().out.count("optimiser: not recorded (a file written before") == 2
+    # and through any number of load/save round trips
+    greedygp.load(tmp_path / "resaved.ggp").save(tmp_path / "twice.ggp")
+    assert main(["info", str(tmp_path / "twice.ggp"), "--json"]) == 0
+    outputs = json.loads(capsys.readouterr().out)["outputs"]
+    assert [o["optimizer_status"] for o in outputs] == [None, None]
+    assert [o["n_optimizer_runs"] for o in outputs] == [None, None]
+    # a refit records the outcome again
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        old.fit(X, np.column_stack([y, -y]))
+    old.save(tmp_path / "refit.ggp")
+    refit = read_model(tmp_path / "refit.ggp").metadata["outputs"]
+    assert [o["n_optimizer_runs"] for o in refit] == model.n_optimizer_runs_.tolist()
+
+
+def test_not_recorded_is_kept_per_output_when_stacked_and_after_online_m_steps(tmp_path):
+    X, y = smooth_problem(60)
+    make = lambda: SparseGPRegressor(n_active=10, n_em_iter=2, m_step_iter=2,  # noqa: E731
+                                     buffer_size=100, random_state=0)
+    make().fit(X, y).save(tmp_path / "a.ggp")
+    _without_the_record(tmp_path / "a.ggp", tmp_path / "old.ggp")
+    fresh = make().fit(X, -y)
+    both = greedygp.stack_outputs([greedygp.load(tmp_path / "old.ggp"), fresh])
+    both.save(tmp_path / "both.ggp")
+    outputs = read_model(tmp_path / "both.ggp").metadata["outputs"]
+    assert outputs[0]["n_optimizer_runs"] is None and outputs[0]["optimizer_status"] is None
+    assert outputs[1]["n_optimizer_runs"] == fresh.n_optimizer_runs_[0] == 2
+    # an online M-step on a model whose fit was not recorded: the attributes count the
+    # online runs, but the file cannot say how many the fit made: still not recorded
+    old = greedygp.load(tmp_path / "old.ggp")
+    old.partial_fit(X[:20], y[:20])
+    old.online_m_step(max_iter=2)
+    assert old.n_optimizer_runs_.tolist() == [1]
+    old.save(tmp_path / "online.ggp")
+    assert read_model(tmp_path / "online.ggp").metadata["outputs"][0]["n_optimizer_runs"] is None

@@ -31,7 +31,16 @@ from ._optimize import STATUS_ABNORMAL, STATUS_CAP, OptimizerRecord
 from ._version import __version__
 from ._warnings import warn_at_caller
 from .kernels import KERNELS, Hyperparameters
-from .model_file import ModelFileContents, read_model, write_model
+from .model_file import (
+    PARAM_VALUES_KEY,
+    PARAMS_NOT_STORED_KEY,
+    ModelFileContents,
+    ParameterNotStoredWarning,
+    decode_parameter,
+    encode_parameter,
+    read_model,
+    write_model,
+)
 from .predictor import OutputPredictor, predict, predictive_covariance
 
 __all__ = [
@@ -380,6 +389,98 @@ def _column_names(table: Any) -> list[str] | None:
 #: stored per output under these keys of the model file's metadata
 _OPTIMIZER_COUNTS = ("optimizer_status", "n_failed_evaluations", "n_optimizer_runs",
                      "n_accepted_runs")
+
+#: parameters a model file never stores: the checkpoint directory is the log of the
+#: fit that wrote the file, not part of the model (a resumed fit equals an
+#: uninterrupted one, so a refit without it computes the same model)
+_PARAMS_NEVER_STORED = frozenset({"checkpoint"})
+#: parameters :func:`load` does not warn about when the file lacks them: the
+#: checkpoint (above) and the prior mean, which the file records as required
+#: (``load(path, prior_mean=f)`` takes it again; predicting without it refuses)
+_PARAMS_NOT_WARNED = frozenset({"checkpoint", "prior_mean"})
+_JSON_SCALARS = (str, int, float, bool, type(None))
+
+
+def _type_name(value: object) -> str:
+    """``value``'s type for messages: ``function``, ``pathlib.PosixPath``, ..."""
+    kind = type(value)
+    return kind.__qualname__ if kind.__module__ == "builtins" else (
+        f"{kind.__module__}.{kind.__qualname__}"
+    )
+
+
+def parameters_for_file(params: dict[str, Any]) -> tuple[dict, dict, dict]:
+    """Split an estimator's parameters into the model file's three metadata keys.
+
+    Parameters
+    ----------
+    params : dict
+        ``get_params(deep=False)``.
+
+    Returns
+    -------
+    plain : dict
+        ``"params"``: the values JSON writes as numbers, strings, booleans and nulls
+        (instances of those types, NumPy's float64 and string scalars included; the
+        key that greedygp versions before ``"param_values"`` read).
+    typed : dict
+        ``"param_values"``: every value that ``plain`` does not hold exactly (another
+        type, or a non-finite float), encoded by
+        :func:`greedygp.model_file.encode_parameter`; it overrides ``plain`` on load.
+    not_stored : dict
+        ``"params_not_stored"``: name -> type name of the values that cannot be
+        stored (callables, other objects) and of a ``checkpoint`` that is set
+        (never stored).
+    """
+    plain: dict[str, Any] = {}
+    typed: dict[str, Any] = {}
+    not_stored: dict[str, str] = {}
+    for name, value in params.items():
+        if name in _PARAMS_NEVER_STORED:
+            if value is not None:
+                not_stored[name] = _type_name(value)
+            continue
+        if isinstance(value, _JSON_SCALARS) and not (
+            isinstance(value, float) and not math.isfinite(value)
+        ):
+            plain[name] = value
+            if type(value) in _JSON_SCALARS:
+                continue  # exactly this type: JSON holds it as it is
+        try:
+            typed[name] = encode_parameter(value)
+        except TypeError:
+            if name not in plain:
+                not_stored[name] = _type_name(value)
+    return plain, typed, not_stored
+
+
+def parameters_from_file(metadata: dict, known: dict[str, Any]) -> tuple[dict, dict]:
+    """The parameters a model file's metadata holds, and those it names as not stored.
+
+    Parameters
+    ----------
+    metadata : dict
+        Validated metadata (:func:`greedygp.model_file.validate_metadata`).
+    known : dict
+        The estimator class's parameters (``cls().get_params()``): other names are
+        ignored.
+
+    Returns
+    -------
+    params : dict
+        ``"params"`` overridden by the decoded ``"param_values"`` (a file written
+        before those existed holds only the scalar parameters).
+    not_stored : dict
+        ``"params_not_stored"``: name -> type name of the value that was not stored.
+    """
+    params = {k: v for k, v in metadata.get("params", {}).items() if k in known}
+    for name, encoded in metadata.get(PARAM_VALUES_KEY, {}).items():
+        if name in known:
+            params[name] = decode_parameter(encoded)
+    not_stored = {
+        k: str(v) for k, v in metadata.get(PARAMS_NOT_STORED_KEY, {}).items() if k in known
+    }
+    return params, not_stored
 
 
 class GPPredictorMixin:
@@ -865,6 +966,8 @@ class GPPredictorMixin:
         ``ConvergenceWarning`` at the user's call of ``fit``, followed by ``advice``.
         """
         self._set_optimizer_attributes(records)
+        # a fit's record: known for every output (a loaded old file's may not be)
+        self._optimizer_recorded = [True] * len(records)
         lines = []
         for j, r in enumerate(records):
             stuck = r.n_runs > 0 and r.n_accepted == 0 and (
@@ -923,18 +1026,15 @@ class GPPredictorMixin:
 
     # ------------------------------------------------------------------ files
     def _metadata(self) -> dict:
-        params = {
-            k: v
-            for k, v in self.get_params().items()
-            # a checkpoint directory belongs to the fit that wrote it, not to the model
-            if isinstance(v, (int, float, str, bool, type(None))) and k != "checkpoint"
-        }
+        params, typed, not_stored = parameters_for_file(self.get_params(deep=False))
         return {
             "library": "greedygp",
             "library_version": __version__,
             "created": datetime.datetime.now(datetime.timezone.utc).isoformat(),
             "estimator": type(self).__name__,
             "params": params,
+            PARAM_VALUES_KEY: typed,
+            PARAMS_NOT_STORED_KEY: not_stored,
             "n_samples": int(getattr(self, "n_samples_", 0)),
             "y_2d": bool(self._y_2d),
             "feature_names": [str(f) for f in getattr(self, "feature_names_in_", [])],
@@ -957,8 +1057,9 @@ class GPPredictorMixin:
         (``n_iter_``) and the optimiser's outcome (``optimizer_status``,
         ``optimizer_message``, ``n_failed_evaluations``, ``n_optimizer_runs``,
         ``n_accepted_runs``: the attributes of those names); a value that is not
-        known is ``null``. Estimators add their own keys (the DTC's ``active_set``)
-        to these dicts.
+        known is ``null``, as is the whole outcome of an output loaded from a file
+        that did not record it (not "no run"). Estimators add their own keys (the
+        DTC's ``active_set``) to these dicts.
         """
         k = len(self.predictors_)
         traces = getattr(self, "nll_trace_", None) or [[] for _ in range(k)]
@@ -971,8 +1072,15 @@ class GPPredictorMixin:
 
         outcome: list[dict] = [{} for _ in range(k)]
         messages = getattr(self, "optimizer_message_", None)
+        recorded = getattr(self, "_optimizer_recorded", None)
+        if recorded is None or len(recorded) != k:
+            recorded = [True] * k
         if messages is not None and len(messages) == k:
             for j in range(k):
+                if not recorded[j]:
+                    # loaded from a file without the record: still not recorded
+                    outcome[j] = dict.fromkeys(("optimizer_message", *_OPTIMIZER_COUNTS))
+                    continue
                 outcome[j] = {"optimizer_message": str(messages[j])}
                 for key in _OPTIMIZER_COUNTS:
                     outcome[j][key] = int(getattr(self, key + "_")[j])
@@ -1035,7 +1143,11 @@ class GPPredictorMixin:
         self._raw_nll = [number(o.get("negative_log_likelihood")) for o in outputs]
         self.fit_time_ = [number(o.get("fit_time")) for o in outputs]
         self.n_iter_ = np.array([int(o.get("n_iter") or 0) for o in outputs], dtype=int)
-        # the optimiser's outcome; a file written before it was recorded: -1 (no run), 0s
+        # the optimiser's outcome; a file written before it was recorded: -1, "" and 0s,
+        # and not recorded (_output_metadata writes it so again, not as "no run")
+        self._optimizer_recorded = [
+            all(o.get(key) is not None for key in _OPTIMIZER_COUNTS) for o in outputs
+        ]
         self.optimizer_message_ = [str(o.get("optimizer_message") or "") for o in outputs]
         for key in _OPTIMIZER_COUNTS:
             default = -1 if key == "optimizer_status" else 0
@@ -1137,6 +1249,19 @@ def stack_outputs(models: list) -> GPPredictorMixin:
 def load(path: str | os.PathLike, *, prior_mean: Any = None):
     """Load a model file written by ``save()``; returns a fitted estimator.
 
+    The estimator gets the constructor parameters of the one that saved the file,
+    exactly: scalars, NumPy scalars and arrays (dtype and shape), lists, tuples and
+    a ``RandomState`` or ``Generator`` (its state at the time of ``save``), so
+    ``sklearn.base.clone(greedygp.load(path)).fit(X, y)`` computes what refitting a
+    clone of the saved estimator does. Not stored, and left at their defaults:
+    ``checkpoint`` (the directory belongs to the fit that wrote the file; a refit
+    without it computes the same model), ``prior_mean`` (pass it here) and any value
+    no file can hold (a ``callback``, another callable or object), about which a
+    :class:`~greedygp.model_file.ParameterNotStoredWarning` names the parameters. A
+    file written before greedygp stored the non-scalar parameters holds only the
+    scalars (numbers, strings, booleans, None); the others get their defaults,
+    without a warning (the file does not say which were set).
+
     Parameters
     ----------
     path : str or path-like
@@ -1162,6 +1287,8 @@ def load(path: str | os.PathLike, *, prior_mean: Any = None):
         If the metadata names an estimator this greedygp does not know; the
         model is then loaded as a ``SparseGPRegressor``, which predicts exactly
         what the file's numeric sections define.
+    greedygp.model_file.ParameterNotStoredWarning
+        If the file names parameters it could not hold (above).
 
     Examples
     --------
@@ -1174,6 +1301,19 @@ def load(path: str | os.PathLike, *, prior_mean: Any = None):
     >>> model.save("model.ggp")
     >>> same = greedygp.load("model.ggp")
     >>> bool(np.array_equal(same.predict(X[:5]), model.predict(X[:5])))
+    True
+
+    The parameters come back exactly, arrays included, so a clone refits the same:
+
+    >>> from sklearn.base import clone
+    >>> ard = greedygp.SparseGPRegressor(n_active=20, n_em_iter=2, blas_threads=1,
+    ...                                  lengthscale=np.array([1.0, 3.0]), random_state=0)
+    >>> ard.fit(X, y).save("ard.ggp")
+    >>> back = greedygp.load("ard.ggp")
+    >>> back.get_params()["lengthscale"]
+    array([1., 3.])
+    >>> again = clone(back).fit(X, y).predict(X[:5])
+    >>> bool(np.array_equal(again, clone(ard).fit(X, y).predict(X[:5])))
     True
 
     A model fitted with a prior mean needs it again (the file records that):
@@ -1197,8 +1337,7 @@ def load(path: str | os.PathLike, *, prior_mean: Any = None):
             stacklevel=2,
         )
         cls = _REGISTRY["SparseGPRegressor"]
-    known = cls().get_params()
-    params = {k: v for k, v in contents.metadata.get("params", {}).items() if k in known}
+    params, not_stored = parameters_from_file(contents.metadata, cls().get_params())
     model = cls(**params)
     model._restore(contents)
     if prior_mean is not None:
@@ -1206,4 +1345,14 @@ def load(path: str | os.PathLike, *, prior_mean: Any = None):
         if not model._prior_mean_required:
             raise ValueError(f"{path}: this model was fitted without a prior mean")
         model.prior_mean = prior_mean
+    lost = {k: v for k, v in not_stored.items() if k not in _PARAMS_NOT_WARNED}
+    if lost:
+        described = ", ".join(f"{k} (a {v})" for k, v in lost.items())
+        warnings.warn(
+            f"{path}: the {name} that wrote this file had parameters that a model file "
+            f"cannot hold, set to their defaults here: {described}; set them again "
+            "(set_params) before refitting",
+            ParameterNotStoredWarning,
+            stacklevel=2,
+        )
     return model

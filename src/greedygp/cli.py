@@ -29,8 +29,11 @@ from .em import Progress
 from .estimator import SparseGPRegressor
 from .model_file import (
     FORMAT_VERSION,
+    PARAM_VALUES_KEY,
+    PARAMS_NOT_STORED_KEY,
     SHARED_FORMAT_VERSION,
     ModelFileError,
+    decode_parameter,
     is_model_file,
     read_model,
     write_atomically,
@@ -330,6 +333,9 @@ def cmd_fit(args: argparse.Namespace) -> int:
         # as if fitted on a table with named columns: stored in the model file
         model.feature_names_in_ = np.asarray(input_names, dtype=object)
         model.target_names_ = np.asarray(target_names, dtype=object)
+    # the progress bars are this command's, not the model's: a callback is a parameter
+    # no model file holds, and greedygp.load would warn about it
+    model.callback = None
     with _writing(args.output):
         model.save(args.output, include_variance=not args.mean_only)
     print(
@@ -465,6 +471,13 @@ def cmd_info(args: argparse.Namespace) -> int:
         "n_samples": meta.get("n_samples"),
         "variance_factors": contents.has_variance,
         "params": meta.get("params"),
+        # the parameters "params" cannot hold exactly (arrays, NumPy scalars, random
+        # generators), as Python writes them, and those the file does not hold
+        "param_values": {
+            key: _describe_parameter(value)
+            for key, value in meta.get(PARAM_VALUES_KEY, {}).items()
+        },
+        "params_not_stored": meta.get(PARAMS_NOT_STORED_KEY, {}),
         "input_names": meta.get("feature_names") or None,
         "target_names": meta.get("target_names") or None,
         "prior_mean_required": meta.get("prior_mean_required", False) is True,
@@ -507,6 +520,14 @@ def cmd_info(args: argparse.Namespace) -> int:
         )
     if info["input_names"]:
         print(f"  inputs: {', '.join(info['input_names'])}")
+    if info["param_values"]:
+        print("  parameters stored with their types: " + "; ".join(
+            f"{key}={text}" for key, text in info["param_values"].items()))
+    if info["params_not_stored"]:
+        print(
+            "  parameters not stored (greedygp.load sets them to their defaults): "
+            + ", ".join(f"{key} (a {kind})" for key, kind in info["params_not_stored"].items())
+        )
     names = info["target_names"] or [None] * len(info["outputs"])
     for j, (out, name) in enumerate(zip(info["outputs"], names, strict=True)):
         nll = out["negative_log_likelihood"]
@@ -517,6 +538,18 @@ def cmd_info(args: argparse.Namespace) -> int:
         )
         print(f"    optimiser: {describe_optimizer_outcome(out)}")
     return 0
+
+
+def _describe_parameter(encoded: Any) -> str:
+    """A parameter's value from a model file's ``param_values``, as Python writes it."""
+    value = decode_parameter(encoded)  # read_model has checked that it decodes
+    if isinstance(value, np.random.Generator):
+        return f"Generator({type(value.bit_generator).__name__}, its state at save)"
+    if isinstance(value, np.random.RandomState):
+        bits = value.get_state(legacy=False)["bit_generator"]
+        return f"RandomState({bits}, its state at save)"
+    with np.printoptions(threshold=20, precision=17):
+        return repr(value)
 
 
 def describe_optimizer_outcome(output: dict) -> str:

@@ -13,11 +13,16 @@ Reading checks the header before anything else, then reads exactly the declared
 size; it refuses anything that is not a regular file and files larger than
 :data:`MAX_FILE_SIZE`. Prediction depends only on the numeric sections; the JSON
 metadata is checked against a schema (:func:`validate_metadata`) so that a bad
-value is a :class:`ModelFileError`, never a crash further on.
+value is a :class:`ModelFileError`, never a crash further on. The estimator's
+constructor parameters are stored in the metadata, exactly (:func:`encode_parameter`:
+arrays with their dtype and shape, random generators with their state); those that
+cannot be (a callable) are named there and :func:`greedygp.load` warns about them
+(:class:`ParameterNotStoredWarning`).
 """
 
 from __future__ import annotations
 
+import base64
 import errno
 import json
 import math
@@ -28,6 +33,7 @@ import struct
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -43,7 +49,12 @@ __all__ = [
     "ModelFileContents",
     "OutputPredictor",
     "MAX_FILE_SIZE",
+    "PARAMS_NOT_STORED_KEY",
+    "PARAM_VALUES_KEY",
+    "ParameterNotStoredWarning",
     "SharedSection",
+    "decode_parameter",
+    "encode_parameter",
     "is_model_file",
     "read_model",
     "validate_metadata",
@@ -75,6 +86,14 @@ _CRC_CHUNK = 1 << 20
 
 class ModelFileError(ValueError):
     """A model file is missing, truncated, corrupted or of an unsupported version."""
+
+
+class ParameterNotStoredWarning(UserWarning):
+    """:func:`greedygp.load` set parameters that the model file could not hold to their defaults.
+
+    A callable (``callback``), an object of no type the file can encode, and so on:
+    ``docs/model-format.md`` ("Parameters") lists what is stored.
+    """
 
 
 @dataclass
@@ -268,6 +287,205 @@ def _is_index(value: object) -> bool:
 _SCALAR_TYPES = (str, int, float, bool, type(None))
 
 
+# ----------------------------------------------------------------- parameters
+#: metadata key: the constructor parameters that ``"params"`` cannot hold exactly,
+#: each encoded by :func:`encode_parameter` (docs/model-format.md, "Parameters")
+PARAM_VALUES_KEY = "param_values"
+#: metadata key: the parameters the file does not hold, name -> the value's type name
+PARAMS_NOT_STORED_KEY = "params_not_stored"
+#: dtype kinds an encoded array or NumPy scalar may have: booleans, integers, reals,
+#: complex numbers, timedeltas, datetimes, byte and unicode strings (no objects)
+_ARRAY_KINDS = frozenset("biufcmMSU")
+#: containers (lists, tuples, dicts) nested deeper than this are not stored; each
+#: adds two or three JSON levels, which keeps an encoded value within _MAX_METADATA_DEPTH
+_MAX_PARAMETER_DEPTH = 8
+#: the bit generators of numpy.random whose state a file can hold
+_BIT_GENERATORS = ("MT19937", "PCG64", "PCG64DXSM", "Philox", "SFC64")
+
+
+def _is_plain_json(value: object) -> bool:
+    """True for exactly a ``str``, ``int``, ``bool``, None or finite ``float``: JSON's own."""
+    if isinstance(value, float) and type(value) is float:
+        return math.isfinite(value)
+    return type(value) in (str, int, bool, type(None))
+
+
+def _array_dtype(dtype: np.dtype) -> str:
+    if dtype.kind not in _ARRAY_KINDS or dtype.fields is not None or dtype.itemsize == 0:
+        raise TypeError(f"an array of dtype {dtype} cannot be stored")
+    return dtype.str
+
+
+def encode_parameter(value: Any, _depth: int = 0) -> Any:
+    """A constructor parameter's value as JSON that :func:`decode_parameter` inverts exactly.
+
+    Parameters
+    ----------
+    value : object
+        ``str``, ``int``, ``bool``, None and finite ``float`` (exactly these types)
+        encode as themselves; a non-finite ``float``, a NumPy scalar or array (any
+        shape; booleans, integers, reals, complex numbers, datetimes and strings,
+        with its dtype and byte order), a ``list``, ``tuple`` or ``dict`` with string
+        keys of such values, a ``numpy.random.RandomState`` or ``Generator`` of one of
+        NumPy's bit generators (its state) as an object with a ``"type"`` key.
+
+    Returns
+    -------
+    object
+        JSON-serialisable (``json.dumps(..., allow_nan=False)`` accepts it).
+
+    Raises
+    ------
+    TypeError
+        Any other value (a callable, a path, an object array, ...): it cannot be stored.
+    """
+    if _is_plain_json(value):
+        return value
+    if type(value) is float:  # inf, -inf or nan
+        return {"type": "float", "hex": value.hex()}
+    if _depth >= _MAX_PARAMETER_DEPTH and (
+        type(value) in (list, tuple, dict, np.random.RandomState, np.random.Generator)
+    ):
+        raise TypeError(f"containers nested more than {_MAX_PARAMETER_DEPTH} deep")
+    if isinstance(value, np.ndarray) and type(value) is np.ndarray:
+        return {
+            "type": "ndarray",
+            "dtype": _array_dtype(value.dtype),
+            "shape": [int(n) for n in value.shape],
+            "data": base64.b64encode(np.ascontiguousarray(value).tobytes()).decode("ascii"),
+        }
+    if isinstance(value, np.generic):
+        raw = np.asarray(value)
+        return {
+            "type": "scalar",
+            "dtype": _array_dtype(raw.dtype),
+            "data": base64.b64encode(raw.tobytes()).decode("ascii"),
+        }
+    if type(value) in (list, tuple):
+        return {
+            "type": type(value).__name__,
+            "items": [encode_parameter(item, _depth + 1) for item in value],
+        }
+    if type(value) is dict:
+        if not all(type(key) is str for key in value):
+            raise TypeError("a dict with keys that are not strings cannot be stored")
+        return {
+            "type": "dict",
+            "items": [[key, encode_parameter(item, _depth + 1)] for key, item in value.items()],
+        }
+    if type(value) is np.random.RandomState:
+        state = value.get_state(legacy=False)
+        if state["bit_generator"] not in _BIT_GENERATORS:
+            raise TypeError(f"a RandomState of bit generator {state['bit_generator']}")
+        return {"type": "random_state", "state": encode_parameter(state, _depth + 1)}
+    if type(value) is np.random.Generator:
+        bit_generator = value.bit_generator
+        name = type(bit_generator).__name__
+        if name not in _BIT_GENERATORS or type(bit_generator) is not getattr(np.random, name):
+            raise TypeError(f"a Generator of bit generator {name}")
+        return {"type": "generator", "state": encode_parameter(bit_generator.state, _depth + 1)}
+    raise TypeError(f"a value of type {type(value).__qualname__} cannot be stored")
+
+
+def _decode_bytes(encoded: dict, dtype: np.dtype, count: int) -> np.ndarray:
+    data = encoded.get("data")
+    if not isinstance(data, str):
+        raise ValueError("'data' must be a base64 string")
+    raw = base64.b64decode(data.encode("ascii"), validate=True)
+    if len(raw) != count * dtype.itemsize:
+        raise ValueError(
+            f"'data' holds {len(raw)} bytes, {count} values of {dtype} need "
+            f"{count * dtype.itemsize}"
+        )
+    return np.frombuffer(raw, dtype=dtype).copy()
+
+
+def _decode_dtype(encoded: dict) -> np.dtype:
+    text = encoded.get("dtype")
+    if not isinstance(text, str):
+        raise ValueError("'dtype' must be a string")
+    dtype = np.dtype(text)
+    _array_dtype(dtype)
+    return dtype
+
+
+def decode_parameter(encoded: Any, _depth: int = 0) -> Any:
+    """The value that :func:`encode_parameter` encoded as ``encoded``.
+
+    Parameters
+    ----------
+    encoded : object
+        Parsed JSON.
+
+    Returns
+    -------
+    object
+        Equal to the encoded value, of its type; arrays with their dtype and shape.
+
+    Raises
+    ------
+    ValueError
+        ``encoded`` is not an encoding :func:`encode_parameter` writes (the message
+        says what does not fit).
+    """
+    if not isinstance(encoded, dict):
+        if not _is_plain_json(encoded):
+            raise ValueError(f"{encoded!r:.40} is not an encoded value")
+        return encoded
+    kind = encoded.get("type")
+    if _depth >= _MAX_PARAMETER_DEPTH and kind in (
+        "list", "tuple", "dict", "random_state", "generator"
+    ):
+        raise ValueError(f"containers nested more than {_MAX_PARAMETER_DEPTH} deep")
+    try:
+        if kind == "float":
+            text = encoded.get("hex")
+            if not isinstance(text, str):
+                raise ValueError("'hex' must be a string")
+            return float.fromhex(text)
+        if kind == "ndarray":
+            dtype = _decode_dtype(encoded)
+            shape = encoded.get("shape")
+            if not isinstance(shape, list) or not all(_is_index(n) for n in shape):
+                raise ValueError("'shape' must be a list of non-negative integers")
+            if len(shape) > 32:
+                raise ValueError("'shape' has more than 32 dimensions")
+            return _decode_bytes(encoded, dtype, math.prod(shape)).reshape(shape)
+        if kind == "scalar":
+            dtype = _decode_dtype(encoded)
+            return _decode_bytes(encoded, dtype, 1)[0]
+        if kind in ("list", "tuple"):
+            items = encoded.get("items")
+            if not isinstance(items, list):
+                raise ValueError("'items' must be a list")
+            values = [decode_parameter(item, _depth + 1) for item in items]
+            return values if kind == "list" else tuple(values)
+        if kind == "dict":
+            items = encoded.get("items")
+            if not isinstance(items, list) or not all(
+                isinstance(pair, list) and len(pair) == 2 and isinstance(pair[0], str)
+                for pair in items
+            ):
+                raise ValueError("'items' must be a list of [string, value] pairs")
+            return {key: decode_parameter(item, _depth + 1) for key, item in items}
+        if kind in ("random_state", "generator"):
+            state = decode_parameter(encoded.get("state"), _depth + 1)
+            if not isinstance(state, dict) or state.get("bit_generator") not in _BIT_GENERATORS:
+                raise ValueError(
+                    f"'state' must be the state of one of {', '.join(_BIT_GENERATORS)}"
+                )
+            bit_generator = getattr(np.random, state["bit_generator"])()
+            if kind == "random_state":
+                random_state = np.random.RandomState(bit_generator)
+                random_state.set_state(state)
+                return random_state
+            bit_generator.state = state
+            return np.random.Generator(bit_generator)
+    except (TypeError, KeyError, IndexError, OverflowError, AttributeError) as exc:
+        raise ValueError(f"{kind}: {exc}") from None
+    raise ValueError(f"unknown encoded type {kind!r}")
+
+
 def validate_metadata(metadata: object, n_features: int, n_outputs: int, name: str) -> dict:
     """Check metadata against the version-1 schema (``docs/model-format.md``).
 
@@ -311,6 +529,19 @@ def validate_metadata(metadata: object, n_features: int, n_outputs: int, name: s
         isinstance(v, _SCALAR_TYPES) for v in params.values()
     ):
         raise fail("'params' must be an object of numbers, strings, booleans and nulls")
+    values = metadata.get(PARAM_VALUES_KEY, {})
+    if not isinstance(values, dict):
+        raise fail(f"{PARAM_VALUES_KEY!r} must be an object")
+    for key, encoded in values.items():
+        try:
+            decode_parameter(encoded)
+        except ValueError as exc:
+            raise fail(f"{PARAM_VALUES_KEY}.{key}: {exc}") from None
+    not_stored = metadata.get(PARAMS_NOT_STORED_KEY, {})
+    if not isinstance(not_stored, dict) or not all(
+        isinstance(v, str) for v in not_stored.values()
+    ):
+        raise fail(f"{PARAMS_NOT_STORED_KEY!r} must be an object of strings")
     for key in ("n_samples", "n_samples_seen"):
         if key in metadata and not _is_index(metadata[key]):
             raise fail(f"{key!r} must be a non-negative integer")
