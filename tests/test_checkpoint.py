@@ -532,7 +532,9 @@ def test_pr2_joint_in_progress_resumes_from_its_log(tmp_path, monkeypatch):
 KILLED_FIT = """
 import os, signal, sys
 import numpy as np
+import greedygp.checkpoint
 from greedygp import FITCRegressor
+greedygp.checkpoint.STATE_INTERVAL = float(sys.argv[2])  # 30 s by default: no state here
 rng = np.random.default_rng(0)
 X = rng.uniform(-3, 3, (300, 1))
 y = np.sin(X[:, 0]) + 0.01 * rng.standard_normal(300)
@@ -552,7 +554,7 @@ def test_a_killed_process_resumes_in_another(tmp_path):
     import subprocess
     import sys
 
-    done = subprocess.run([sys.executable, "-c", KILLED_FIT, str(tmp_path)], timeout=120,
+    done = subprocess.run([sys.executable, "-c", KILLED_FIT, str(tmp_path), "30"], timeout=120,
                           env={"OPENBLAS_NUM_THREADS": "1", "PATH": ""})
     assert done.returncode == -signal.SIGKILL
     X, y = fitc_problem()
@@ -565,5 +567,158 @@ def test_a_killed_process_resumes_in_another(tmp_path):
     (tmp_path / "whole" / "fit.json").write_bytes((tmp_path / "fit.json").read_bytes())
     whole = FITCRegressor(checkpoint=tmp_path / "whole", **kwargs).fit(X, y)
     assert whole.checkpoint_stats_[0]["replayed"] == 0
+    assert resumed.nll_trace_ == whole.nll_trace_
+    assert np.array_equal(resumed.predict(X, return_std=True), whole.predict(X, return_std=True))
+
+
+# --- FITC's optimizer states and compacted logs -------------------------------------------
+
+
+@pytest.fixture
+def state_every_iteration(monkeypatch):
+    """Save FITC's optimizer state at every iteration (it is every 30 s otherwise)."""
+    import greedygp.checkpoint as checkpoint_module
+
+    monkeypatch.setattr(checkpoint_module, "STATE_INTERVAL", 0.0)
+
+
+@pytest.mark.parametrize("dtype, k", [("float64", 9), ("float32", 4), ("float32", 12)])
+def test_fitc_resumes_from_its_state_with_a_compacted_log(
+    tmp_path, interrupt_after, state_every_iteration, dtype, k
+):
+    """Interrupted after k evaluations, compacted, resumed: bitwise the uninterrupted fit,
+    without the records before the state (float32: before and after its switch at 6)."""
+    from greedygp.checkpoint import compact
+
+    X, y = fitc_problem()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", RuntimeWarning)
+        plain = make_fitc(dtype=dtype).fit(X, y)
+        interrupt_after(k)
+        with pytest.raises(Interrupted):
+            make_fitc(dtype=dtype, checkpoint=tmp_path).fit(X, y)
+        interrupt_after(10**9)
+        log = tmp_path / "output_0.log"
+        before = log.stat().st_size
+        (done,) = compact(tmp_path)
+        position = done["position"]
+        assert 0 < position <= k and done["bytes_before"] == before
+        assert log.stat().st_size == done["bytes_after"] < before
+        resumed = make_fitc(dtype=dtype, checkpoint=tmp_path).fit(X, y)
+    switched = [w for w in caught if "from evaluation 6 on ran in float64" in str(w.message)]
+    if dtype == "float32":  # the plain fit, the interrupted one past 6, and the resumed one
+        assert len(switched) == (2 if k < 6 else 3)
+    assert resumed.nll_trace_ == plain.nll_trace_
+    assert np.array_equal(plain.predictors_[0].active_inputs, resumed.predictors_[0].active_inputs)
+    assert np.array_equal(plain.predict(X, return_std=True), resumed.predict(X, return_std=True))
+    stats = resumed.checkpoint_stats_[0]
+    total = len(plain.nll_trace_[0])
+    if dtype == "float64":  # the records after the state are replayed
+        assert stats["skipped"] == position and stats["replayed"] == k - position
+        assert stats["evaluated"] == total - k
+    else:
+        # float32 evaluates its start before L-BFGS-B: that record is gone, so it is
+        # made again, the log restarts there, and the state's seek starts it afresh
+        assert stats["skipped"] == position - 1 and stats["replayed"] == 0
+        assert stats["evaluated"] == total - position + 1
+
+
+def test_a_state_beside_a_whole_log_skips_the_replay(tmp_path, interrupt_after,
+                                                    state_every_iteration):
+    X, y = fitc_problem()
+    plain = make_fitc(dtype="float64").fit(X, y)
+    resumed = resume_after(lambda **kw: make_fitc(dtype="float64", **kw), X, y, tmp_path, 10,
+                           interrupt_after)
+    assert resumed.nll_trace_ == plain.nll_trace_
+    stats = resumed.checkpoint_stats_[0]
+    assert stats["skipped"] > 0 and stats["replayed"] == 10 - stats["skipped"]
+    # a refit of the finished checkpoint goes on from the last state: the same model
+    again = make_fitc(dtype="float64", checkpoint=tmp_path).fit(X, y)
+    assert again.nll_trace_ == plain.nll_trace_ and again.checkpoint_stats_[0]["evaluated"] == 0
+
+
+def test_a_compacted_log_reopens_and_checks_its_records(tmp_path, interrupt_after,
+                                                      state_every_iteration):
+    from greedygp.checkpoint import compact
+
+    X, y = fitc_problem()
+    interrupt_after(9)
+    with pytest.raises(Interrupted):
+        make_fitc(dtype="float64", checkpoint=tmp_path).fit(X, y)
+    (done,) = compact(tmp_path)
+    fingerprint = {**json.loads((tmp_path / "fit.json").read_text()), "output": 0}
+    path = tmp_path / "output_0.log"
+    with FileEvaluationLog(path, fingerprint) as log:
+        assert log.base == done["position"] and len(log) == 9 - done["position"]
+    data = bytearray(path.read_bytes())
+    assert data[:8] == b"GGPELOG2"
+    data[20] ^= 1  # the first record's position, covered by the header's CRC
+    path.write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match="header's checksum fails"):
+        FileEvaluationLog(path, fingerprint)
+
+
+def test_a_damaged_or_foreign_state_file_is_refused(tmp_path, interrupt_after,
+                                                   state_every_iteration):
+    X, y = fitc_problem()
+    interrupt_after(9)
+    with pytest.raises(Interrupted):
+        make_fitc(dtype="float64", checkpoint=tmp_path).fit(X, y)
+    interrupt_after(10**9)
+    state = tmp_path / "output_0.state"
+    good = state.read_bytes()
+    state.write_bytes(good[: len(good) // 2])
+    with pytest.raises(CheckpointError, match="unreadable optimizer state"):
+        make_fitc(dtype="float64", checkpoint=tmp_path).fit(X, y)
+    # a state of another fit (copied over): refused, never used
+    other = tmp_path / "other"
+    interrupt_after(9)
+    with pytest.raises(Interrupted):
+        make_fitc(dtype="float64", n_steps=29, checkpoint=other).fit(X, y)
+    interrupt_after(10**9)
+    state.write_bytes((other / "output_0.state").read_bytes())
+    with pytest.raises(CheckpointError, match="written for another fit"):
+        make_fitc(dtype="float64", checkpoint=tmp_path).fit(X, y)
+    state.write_bytes(good)
+    plain = make_fitc(dtype="float64").fit(X, y)
+    assert make_fitc(dtype="float64", checkpoint=tmp_path).fit(X, y).nll_trace_ == \
+        plain.nll_trace_
+
+
+def test_compact_refuses_a_checkpoint_in_use(tmp_path):
+    from greedygp.checkpoint import compact
+
+    X, y = fitc_problem()
+    make_fitc(dtype="float64", checkpoint=tmp_path).fit(X, y)
+    fingerprint = {**json.loads((tmp_path / "fit.json").read_text()), "output": 0}
+    (tmp_path / "output_0.state").write_bytes(b"")  # compact reads no state while it is busy
+    with FileEvaluationLog(tmp_path / "output_0.log", fingerprint):
+        with pytest.raises(CheckpointBusyError):
+            compact(tmp_path)
+    with pytest.raises(CheckpointError, match="no readable fit.json"):
+        compact(tmp_path / "missing")
+
+
+def test_a_killed_process_resumes_in_another_from_its_state(tmp_path):
+    """SIGKILL with a state saved at every iteration, the log compacted, the fit resumed
+    here: nothing of L-BFGS-B lives outside the state file."""
+    import signal
+    import subprocess
+    import sys
+
+    from greedygp.checkpoint import compact
+
+    done = subprocess.run([sys.executable, "-c", KILLED_FIT, str(tmp_path), "0"], timeout=120,
+                          env={"OPENBLAS_NUM_THREADS": "1", "PATH": ""})
+    assert done.returncode == -signal.SIGKILL
+    (compacted,) = compact(tmp_path)
+    assert compacted["position"] > 0
+    X, y = fitc_problem()
+    kwargs = dict(n_active=12, n_steps=30, lengthscale=0.2, blas_threads=1)
+    resumed = FITCRegressor(checkpoint=tmp_path, **kwargs).fit(X, y)
+    assert resumed.checkpoint_stats_[0]["skipped"] == compacted["position"]
+    (tmp_path / "whole").mkdir()
+    (tmp_path / "whole" / "fit.json").write_bytes((tmp_path / "fit.json").read_bytes())
+    whole = FITCRegressor(checkpoint=tmp_path / "whole", **kwargs).fit(X, y)
     assert resumed.nll_trace_ == whole.nll_trace_
     assert np.array_equal(resumed.predict(X, return_std=True), whole.predict(X, return_std=True))

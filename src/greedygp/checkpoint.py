@@ -35,7 +35,21 @@ The directory holds:
     ``LinAlgError``), seconds it took (f64), the length of a JSON object of the
     state it changed (u32) and that object, then the gradient (f64 each). All
     little-endian. Every record is written with one ``write`` and then flushed
-    and ``fsync``-ed.
+    and ``fsync``-ed. A compacted log (:func:`compact`) starts at a later
+    evaluation: its header is ``GGPELOG2`` with that position (u64) after the
+    CRC-32, which then covers the JSON and the position, and its first record has
+    that index.
+``output_<j>.state``
+    FITC only: the last optimizer state of output ``j``'s L-BFGS-B run
+    (:class:`greedygp._optimize.OptimizerState`), saved between iterations at most
+    every :data:`STATE_INTERVAL` seconds and replaced atomically: a NumPy ``.npz``
+    of L-BFGS-B's arrays (about ``2 maxcor p`` floats for ``p`` parameters: 7 MB for
+    a FITC fit with pseudo-inputs at m = 2000, d = 21) and a JSON ``meta`` entry
+    with the fingerprint, the run's key and the log's position. A resumed fit
+    goes on from that state instead of replaying the evaluations before it; so
+    :func:`compact` can drop those from the log, which leaves the state, the
+    records after it and ``fit.json`` (a few MB instead of hundreds) to move or
+    keep.
 
 Crash safety: a record cut short by a kill (fewer bytes than its header
 announces, or a tail of zero bytes) is dropped when the log is opened, and the
@@ -47,16 +61,19 @@ has it open: a second fit on the same directory at the same time gets a
 :class:`CheckpointBusyError` instead of writing into it. A record whose digest differs from
 the argument being evaluated means the fit took another path (different
 threads can round differently): that record and all after it are dropped and
-the fit evaluates for real from there.
+the fit evaluates for real from there. A state file that cannot be read, or
+whose fingerprint is another fit's, is refused like a log.
 """
 
 from __future__ import annotations
 
 import functools
 import hashlib
+import io
 import json
 import os
 import struct
+import zipfile
 import zlib
 from collections.abc import Callable
 from numbers import Integral
@@ -70,15 +87,27 @@ try:
 except ImportError:  # not POSIX: logs are not locked against a second process
     fcntl = None  # type: ignore[assignment]
 
-from ._optimize import Evaluation
+from ._optimize import Evaluation, OptimizerState
 from ._version import __version__
 from .model_file import write_atomically
 
-__all__ = ["CheckpointBusyError", "CheckpointError", "FileEvaluationLog", "FitCheckpoint"]
+__all__ = [
+    "CheckpointBusyError",
+    "CheckpointError",
+    "FileEvaluationLog",
+    "FileOptimizerState",
+    "FitCheckpoint",
+    "STATE_INTERVAL",
+    "compact",
+]
 
 FORMAT_VERSION = 1
 _HEADER_MAGIC = b"GGPELOG1"
 _HEADER = struct.Struct("<8sQI")  # magic, JSON length, CRC-32 of the JSON
+_BASED_MAGIC = b"GGPELOG2"
+_BASE = struct.Struct("<Q")  # GGPELOG2: the first record's position, after the CRC-32
+#: least seconds between two saves of an optimizer state (each is ``2 maxcor p`` floats)
+STATE_INTERVAL = 30.0
 _RECORD_MAGIC = b"GGPR"
 _RECORD = struct.Struct("<4sIQ")  # magic, CRC-32 of the payload, payload length
 _PAYLOAD = struct.Struct("<Q32sdIdI")  # index, digest, value, flags, seconds, state length
@@ -223,6 +252,14 @@ class FitCheckpoint:
             self.directory / f"output_{int(output)}.log", {**self.fingerprint, "output": output}
         )
 
+    def optimizer_state(self, output: int, log: FileEvaluationLog) -> FileOptimizerState:
+        """Output ``output``'s optimizer state file, going with its open ``log``."""
+        return FileOptimizerState(
+            self.directory / f"output_{int(output)}.state",
+            {**self.fingerprint, "output": output},
+            log,
+        )
+
 
 @functools.lru_cache(maxsize=1)
 def _source_digest() -> str:
@@ -239,6 +276,14 @@ def _source_digest() -> str:
         h.update(b"\0")
         h.update(path.read_bytes())
     return h.hexdigest()
+
+
+def _header_bytes(text: bytes, base: int) -> bytes:
+    """A log's header for the fingerprint JSON ``text`` (``GGPELOG2`` when ``base`` > 0)."""
+    if base == 0:
+        return _HEADER.pack(_HEADER_MAGIC, len(text), zlib.crc32(text)) + text
+    based = _BASE.pack(int(base))
+    return _HEADER.pack(_BASED_MAGIC, len(text), zlib.crc32(text + based)) + based + text
 
 
 def _differences(stored: dict, current: dict) -> str:
@@ -268,18 +313,25 @@ class FileEvaluationLog:
 
     Attributes
     ----------
-    replayed, evaluated, dropped : int
-        Evaluations answered from the file, computed and appended, and records
-        dropped (a cut-short tail when opened, or a digest mismatch).
+    base : int
+        The position of the first record (0 unless compacted).
+    cursor : int
+        The replay cursor's position.
+    replayed, evaluated, dropped, skipped : int
+        Evaluations answered from the file, computed and appended, records
+        dropped (a cut-short tail when opened, a digest mismatch, a cursor before
+        ``base``, a seek outside the records), and positions jumped over by
+        :meth:`seek` (evaluations a loaded optimizer state made unnecessary).
     replayed_seconds : float
         Seconds the replayed evaluations took when they were computed.
     """
 
     def __init__(self, path: str | os.PathLike, fingerprint: dict) -> None:
         self.path = Path(path)
-        self.replayed = self.evaluated = self.dropped = 0
+        self.replayed = self.evaluated = self.dropped = self.skipped = 0
         self.replayed_seconds = 0.0
-        header_json = json.dumps(fingerprint, sort_keys=True).encode()
+        self._header_json = json.dumps(fingerprint, sort_keys=True).encode()
+        self.base = 0
         exists = self.path.is_file() and self.path.stat().st_size > 0
         self._file = open(self.path, "r+b" if exists else "w+b")  # noqa: SIM115 (kept open)
         try:
@@ -291,47 +343,47 @@ class FileEvaluationLog:
                         f"{self.path} is open in another fit; wait for it to finish or use "
                         "another checkpoint directory"
                     ) from None
-            start = self._read_header(header_json) if exists else None
+            start = self._read_header(self._header_json) if exists else None
             if start is None:  # new, or a header cut short by a kill
-                self._file.seek(0)
-                self._file.truncate()
-                self._write(_HEADER.pack(_HEADER_MAGIC, len(header_json),
-                                         zlib.crc32(header_json)) + header_json)
-                start = self._file.tell()
+                start = self._write_header(0)
             # (offset, digest) of every whole record, in order
             self._records: list[tuple[int, bytes]] = self._scan(start)
         except BaseException:
             self._file.close()
             raise
-        self._cursor = 0
+        self.cursor = 0
 
     # --- the EvaluationLog protocol -------------------------------------------------
 
     def next(self, digest: bytes) -> Evaluation | None:
-        if self._cursor >= len(self._records):
+        if self.cursor < self.base:  # the records start later (compacted): none can answer
+            self._restart_at(self.cursor)
             return None
-        offset, stored = self._records[self._cursor]
+        index = self.cursor - self.base
+        if index >= len(self._records):
+            return None
+        offset, stored = self._records[index]
         if stored != digest:  # another path from here on: those records are stale
-            self.dropped += len(self._records) - self._cursor
-            del self._records[self._cursor :]
+            self.dropped += len(self._records) - index
+            del self._records[index:]
             self._file.seek(offset)
             self._file.truncate()
             self._sync()
             return None
-        evaluation = self._read_record(offset, self._cursor)
-        self._cursor += 1
+        evaluation = self._read_record(offset, self.cursor)
+        self.cursor += 1
         self.replayed += 1
         self.replayed_seconds += evaluation.seconds
         return evaluation
 
     def append(self, digest: bytes, evaluation: Evaluation) -> None:
-        if self._cursor != len(self._records):
+        if self.cursor != self.base + len(self._records):
             raise RuntimeError("append before the log's end: replay it first")
         state = json.dumps(evaluation.state, sort_keys=True).encode()
         gradient = np.ascontiguousarray(evaluation.gradient, dtype="<f8")
         payload = (
             _PAYLOAD.pack(
-                self._cursor,
+                self.cursor,
                 bytes(digest),
                 float(evaluation.value),
                 _FAILED if evaluation.failed else 0,
@@ -345,8 +397,15 @@ class FileEvaluationLog:
         offset = self._file.tell()
         self._write(_RECORD.pack(_RECORD_MAGIC, zlib.crc32(payload), len(payload)) + payload)
         self._records.append((offset, bytes(digest)))
-        self._cursor += 1
+        self.cursor += 1
         self.evaluated += 1
+
+    def seek(self, position: int) -> None:
+        position = int(position)
+        self.skipped += max(0, position - self.cursor)
+        if not self.base <= position <= self.base + len(self._records):
+            self._restart_at(position)
+        self.cursor = position
 
     # --- file handling --------------------------------------------------------------
 
@@ -361,6 +420,21 @@ class FileEvaluationLog:
 
     def __len__(self) -> int:
         return len(self._records)
+
+    def _restart_at(self, position: int) -> None:
+        """Drop every record; the log goes on from ``position`` (a new header)."""
+        self.dropped += len(self._records)
+        self._records = []
+        self._file.seek(0)
+        self._file.truncate()
+        self._write_header(position)
+
+    def _write_header(self, base: int) -> int:
+        """Write the header on an empty file; its size."""
+        self.base = int(base)
+        self._file.seek(0)
+        self._write(_header_bytes(self._header_json, self.base))
+        return self._file.tell()
 
     def _sync(self) -> None:
         self._file.flush()
@@ -377,19 +451,21 @@ class FileEvaluationLog:
         )
 
     def _read_header(self, expected: bytes) -> int | None:
-        """Offset of the first record, or ``None`` when the header was cut short."""
+        """Offset of the first record (and ``base``), or ``None`` when cut short."""
         f = self._file
         f.seek(0)
         head = f.read(_HEADER.size)
+        magics = (_HEADER_MAGIC, _BASED_MAGIC)
         if len(head) < _HEADER.size:
-            if not _HEADER_MAGIC.startswith(head[: len(_HEADER_MAGIC)]):
+            if not any(m.startswith(head[: len(m)]) for m in magics):
                 raise CheckpointError(f"{self.path} is not a greedygp evaluation log")
             return None
         magic, length, crc = _HEADER.unpack(head)
-        if magic != _HEADER_MAGIC:
+        if magic not in magics:
             raise CheckpointError(f"{self.path} is not a greedygp evaluation log")
+        extra = _BASE.size if magic == _BASED_MAGIC else 0
         size = f.seek(0, os.SEEK_END)
-        if _HEADER.size + length > size:
+        if _HEADER.size + extra + length > size:
             # a header cut short by a kill has no records after it; a length field that
             # reaches past records is corrupted (rewriting the header would lose them)
             f.seek(_HEADER.size)
@@ -397,8 +473,9 @@ class FileEvaluationLog:
                 raise self._corrupt("the header's length field is wrong")
             return None
         f.seek(_HEADER.size)
+        based = f.read(extra)
         text = f.read(length)
-        if zlib.crc32(text) != crc:
+        if zlib.crc32(text + based) != crc:
             raise self._corrupt("the header's checksum fails")
         if text != expected:
             stored = json.loads(text)
@@ -407,7 +484,8 @@ class FileEvaluationLog:
                 f"({_differences(stored, json.loads(expected))}); use another checkpoint "
                 "directory or remove this one"
             )
-        return _HEADER.size + length
+        self.base = _BASE.unpack(based)[0] if extra else 0
+        return _HEADER.size + extra + length
 
     def _scan(self, start: int) -> list[tuple[int, bytes]]:
         """Check every record from ``start``; drop (truncate) a tail cut short by a kill."""
@@ -430,7 +508,8 @@ class FileEvaluationLog:
                     # its length field is corrupted (truncating would lose them)
                     if self._record_marker_in_rest():
                         raise self._corrupt(
-                            f"the length of record {len(records)} (byte {offset}) is wrong"
+                            f"the length of record {self.base + len(records)} (byte "
+                            f"{offset}) is wrong"
                         )
                     cut_short = True
             if cut_short:
@@ -440,11 +519,12 @@ class FileEvaluationLog:
                 self._sync()
                 break
             payload = f.read(length)
+            position = self.base + len(records)
             if zlib.crc32(payload) != crc or length < _PAYLOAD.size:
-                raise self._corrupt(f"the checksum of record {len(records)} (byte {offset}) fails")
+                raise self._corrupt(f"the checksum of record {position} (byte {offset}) fails")
             index, digest = _PAYLOAD.unpack_from(payload)[:2]
-            if index != len(records):
-                raise self._corrupt(f"record {len(records)} (byte {offset}) has index {index}")
+            if index != position:
+                raise self._corrupt(f"record {position} (byte {offset}) has index {index}")
             records.append((offset, digest))
             offset += _RECORD.size + length
         return records
@@ -480,3 +560,134 @@ class FileEvaluationLog:
         state = json.loads(payload[_PAYLOAD.size : state_end])
         gradient = np.frombuffer(payload[state_end:], dtype="<f8").astype(np.float64)
         return Evaluation(value, gradient, bool(flags & _FAILED), state, seconds)
+
+
+class FileOptimizerState:
+    """:class:`greedygp._optimize.OptimizerStateStore` in a file beside a log.
+
+    Parameters
+    ----------
+    path : path-like
+        The state file (``output_<j>.state``); absent until the first save.
+    fingerprint : dict
+        The fit's fingerprint with ``output`` (as in the log's header); a file with
+        another one is refused.
+    log : FileEvaluationLog
+        The open log the states' positions refer to.
+
+    Attributes
+    ----------
+    interval : float
+        Least seconds between two saves (:data:`STATE_INTERVAL` when made).
+    saves, loads : int
+    """
+
+    def __init__(self, path: str | os.PathLike, fingerprint: dict, log: FileEvaluationLog) -> None:
+        self.path = Path(path)
+        self.fingerprint = json.loads(json.dumps(fingerprint, sort_keys=True))
+        self.log = log
+        self.interval = float(STATE_INTERVAL)
+        self.saves = self.loads = 0
+
+    def save(self, key: bytes, state: OptimizerState) -> None:
+        meta = {
+            **state.meta,
+            "fingerprint": self.fingerprint,
+            "key": key.hex(),
+            "log_position": self.log.cursor,
+        }
+        buffer = io.BytesIO()
+        entries: dict[str, Any] = {
+            "meta": np.frombuffer(json.dumps(meta, sort_keys=True).encode(), dtype=np.uint8),
+            **state.arrays,
+        }
+        np.savez(buffer, **entries)
+        write_atomically(self.path, buffer.getvalue())
+        self.saves += 1
+
+    def read(self) -> tuple[dict[str, np.ndarray], dict[str, Any]] | None:
+        """The file's arrays and meta (fingerprint checked), or ``None`` when absent."""
+        if not self.path.is_file():
+            return None
+        try:
+            with np.load(self.path, allow_pickle=False) as archive:
+                arrays = {name: archive[name] for name in archive.files}
+            meta = json.loads(arrays.pop("meta").tobytes())
+            if not isinstance(meta, dict) or not {"fingerprint", "key", "log_position"} <= set(
+                meta
+            ):
+                raise ValueError("its meta entry is incomplete")
+        except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError) as exc:
+            raise CheckpointError(
+                f"{self.path}: unreadable optimizer state ({exc}); remove it (the fit then "
+                "replays its evaluation log) or the checkpoint directory "
+                f"{str(self.path.parent)!r} to start afresh"
+            ) from exc
+        if meta["fingerprint"] != self.fingerprint:
+            raise CheckpointError(
+                f"{self.path} was written for another fit "
+                f"({_differences(meta['fingerprint'], self.fingerprint)}); use another "
+                "checkpoint directory or remove this one"
+            )
+        return arrays, meta
+
+    def load(self, key: bytes) -> OptimizerState | None:
+        found = self.read()
+        if found is None or found[1]["key"] != key.hex():
+            return None  # none, or another run's
+        arrays, meta = found
+        self.log.seek(int(meta["log_position"]))
+        self.loads += 1
+        return OptimizerState(arrays, meta)
+
+
+def compact(directory: str | os.PathLike) -> list[dict[str, Any]]:
+    """Drop from each log of a checkpoint the evaluations before its optimizer state.
+
+    A FITC fit that learns its pseudo-inputs logs ``m d + d + 2`` floats per
+    evaluation; a resumed fit that finds an optimizer state goes on from it and
+    never reads the records before the state's position. This rewrites each
+    ``output_<j>.log`` that has an ``output_<j>.state`` to hold only the records
+    from that position on (a ``GGPELOG2`` header; atomically), so that the
+    directory can be moved or kept at a few MB. A fit resumed from it ends bitwise
+    as an uninterrupted one. Logs without a state are left as they are.
+
+    Parameters
+    ----------
+    directory : str or path-like
+        A checkpoint directory no fit has open (:class:`CheckpointBusyError`
+        otherwise).
+
+    Returns
+    -------
+    list of dict
+        Per compacted log: ``output``, ``position`` (its new first record),
+        ``bytes_before`` and ``bytes_after``.
+    """
+    directory = Path(directory)
+    try:
+        fingerprint = json.loads((directory / "fit.json").read_text())
+    except (OSError, ValueError) as exc:
+        raise CheckpointError(f"{directory}: no readable fit.json ({exc})") from exc
+    done = []
+    for state_path in sorted(directory.glob("output_*.state")):
+        output = int(state_path.stem.split("_", 1)[1])
+        log_path = directory / f"output_{output}.log"
+        with FileEvaluationLog(log_path, {**fingerprint, "output": output}) as log:
+            found = FileOptimizerState(state_path, {**fingerprint, "output": output}, log).read()
+            if found is None:
+                continue
+            position = int(found[1]["log_position"])
+            before = log_path.stat().st_size
+            # the records from the state's position on, byte for byte (they carry their
+            # positions), after a header that starts there; none when the state lies
+            # outside the records (a resumed fit then evaluates from the state on)
+            kept = b""
+            first = position - log.base
+            if 0 <= first < len(log._records):
+                log._file.seek(log._records[first][0])
+                kept = log._file.read()
+            write_atomically(log_path, _header_bytes(log._header_json, position) + kept)
+            done.append({"output": output, "position": position, "bytes_before": before,
+                         "bytes_after": log_path.stat().st_size})
+    return done

@@ -284,7 +284,8 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
     checkpoint_stats_ : list of dict
         Per output with ``checkpoint`` (else empty): ``replayed`` and ``evaluated``
         (evaluations answered from the log and computed), ``dropped`` (records
-        dropped: a cut-short tail or a divergent path) and ``replayed_seconds``
+        dropped: a cut-short tail or a divergent path), ``skipped`` (evaluations
+        an optimizer state made unnecessary; FITC only) and ``replayed_seconds``
         (what the replayed evaluations took when they were computed).
     log_marginal_likelihood_value_ : float or ndarray of shape (k,)
         Eq. 4 at the fitted state in the caller's target units (see
@@ -1087,6 +1088,7 @@ def _close_log(log: FileEvaluationLog | None) -> dict | None:
         "replayed": log.replayed,
         "evaluated": log.evaluated,
         "dropped": log.dropped,
+        "skipped": log.skipped,
         "replayed_seconds": log.replayed_seconds,
     }
 
@@ -1196,9 +1198,15 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         ``random_state=None`` the seed drawn by the first fit is stored and reused.
         Disk: a record holds the gradient, ``m d + d + 2`` floats with
         ``optimize_inducing`` (``d + 2`` without), plus 99 bytes: at m = 2000,
-        d = 21, 336 kB per evaluation and ~220 MB for the paper's 650 steps. The
-        files are kept after the fit (a refit replays them, then only re-runs the
-        final conditioning on all rows); remove the directory to start afresh.
+        d = 21, 336 kB per evaluation and ~220 MB for the paper's 650 steps. So
+        L-BFGS-B's own state is saved beside each log too (``output_<j>.state``,
+        at most every 30 s; about ``2 maxcor p`` floats, 7 MB at that size): a
+        resumed fit goes on from it without the records before it, and
+        :func:`greedygp.checkpoint.compact` drops those records, which leaves a
+        directory of a few MB to move to another machine or keep. The files are
+        kept after the fit (a refit goes on from the last state or replays, then
+        only re-runs the final conditioning on all rows); remove the directory to
+        start afresh.
     n_inducing : int, default="deprecated"
         Old name of ``n_active``; setting it warns (``FutureWarning``).
 
@@ -1458,6 +1466,11 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
             Z0 = Xs[pool[np.sort(rng.choice(pool.size, size=m, replace=False))]]
             # every step of a FITC fit is matrix-matrix work
             log = None if checkpoint is None else checkpoint.log(k)
+            # FITC's records hold the pseudo-input gradient: L-BFGS-B's state is kept too,
+            # so that a resumed fit needs no records before it (checkpoint.compact)
+            states = None if checkpoint is None or log is None else checkpoint.optimizer_state(
+                k, log
+            )
             with plan.limit(plan.matrix_threads(rows.size, m)):
                 try:
                     hyp, Z, trace = _optimize_one(
@@ -1474,6 +1487,7 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
                         evaluation_log=log,
                         thread_plan=plan,
                         record=record,
+                        state_store=states,
                     )
                 finally:
                     stats = _close_log(log)

@@ -90,6 +90,7 @@ from ._optimize import (
     Evaluation,
     EvaluationLog,
     OptimizerRecord,
+    OptimizerStateStore,
     argument_digest,
     guarded,
     hyperparameter_bounds,
@@ -621,6 +622,7 @@ def _optimize_one(
     evaluation_log: EvaluationLog | None = None,
     thread_plan: ThreadPlan | None = None,
     record: OptimizerRecord | None = None,
+    state_store: OptimizerStateStore | None = None,
 ) -> tuple[Hyperparameters, np.ndarray, list[float]]:
     """L-BFGS-B on the FITC NLL over ``theta`` (and ``Z`` if ``optimize_inducing``).
 
@@ -630,7 +632,10 @@ def _optimize_one(
     ``evaluation_log`` answers the evaluations it holds, keyed by the digest of
     the argument and the working precision, with the precision each one ran in,
     so that a resumed optimisation switches from float32 to float64 at the same
-    evaluation (:func:`greedygp._optimize.logged_evaluation`).
+    evaluation (:func:`greedygp._optimize.logged_evaluation`). ``state_store``
+    keeps L-BFGS-B's state (with the working precision and the NLL trace), so that
+    a resumed optimisation goes on from its last saved iteration without the
+    evaluations before it (:func:`greedygp._optimize.minimize_lbfgsb`).
 
     Returns
     -------
@@ -643,6 +648,8 @@ def _optimize_one(
     n_theta = d + 2
     trace: list[float] = []
     precision = dtype
+    # the evaluation (1-based) from which float32 gave way to float64, if it did
+    switched_at: list[int] = []
 
     def unpack(v: np.ndarray) -> tuple[Hyperparameters, np.ndarray]:
         hyp = hyp0.with_vector(v[:n_theta])  # keeps the kernel's name
@@ -673,6 +680,7 @@ def _optimize_one(
                 np.dtype(precision),
                 f"output {output}'s FITC optimisation from evaluation {len(trace) + 1} on",
             )
+            switched_at[:] = [len(trace) + 1]
             precision = used.name
         trace.append(nll)
         if callback is not None:
@@ -699,8 +707,26 @@ def _optimize_one(
                     RuntimeWarning,
                 )
                 precision = "float64"
+
+        def get_state() -> dict[str, Any]:
+            return {"precision": precision, "trace": list(trace), "switched_at": switched_at}
+
+        def set_state(state: dict[str, Any]) -> None:
+            nonlocal precision
+            trace[:] = [float(v) for v in state["trace"]]
+            if state["precision"] != precision and state["switched_at"]:
+                # the switch happened before the state: say so as the first fit did
+                _warn_ran_in_float64(
+                    np.dtype(precision),
+                    f"output {output}'s FITC optimisation from evaluation "
+                    f"{state['switched_at'][0]} on",
+                )
+            precision = str(state["precision"])
+            switched_at[:] = [int(v) for v in state["switched_at"]]
+
         res, accepted = minimize_lbfgsb(
-            objective, v0, max_iter=n_steps, max_fun=n_steps, bounds=bounds
+            objective, v0, max_iter=n_steps, max_fun=n_steps, bounds=bounds,
+            state_store=state_store, caller_state=(get_state, set_state),
         )
         if record is not None:
             record.add(res, accepted)
