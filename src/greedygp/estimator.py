@@ -185,7 +185,9 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         Called with a :class:`greedygp.em.Progress` after every inserted block and
         M-step (the CLI draws its progress bar from it). With ``n_jobs`` > 1 it is
         called from the threads of the outputs fitting at once, possibly at the
-        same time (``Progress.output`` says which output).
+        same time (``Progress.output`` says which output). Not stored in model
+        files: ``greedygp.load`` warns that it is set to None (a
+        ``ParameterNotStoredWarning``).
     prior_mean : callable or None, default=None
         A function ``X (n, d) -> y (n,) or (n, k)`` in the caller's units: the GP
         models ``y - prior_mean(X)`` and prediction adds ``prior_mean(X)`` back
@@ -280,7 +282,9 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         rejected, or whose M-steps all failed to move after a failed evaluation,
         warns (``sklearn.exceptions.ConvergenceWarning``); an M-step that stops at
         ``m_step_iter``, or ends abnormally after others moved, does not.
-        These five attributes are saved in the model file with ``n_iter_``.
+        These five attributes are saved in the model file with ``n_iter_``. A model
+        loaded from a file that did not record them has -1, ``""`` and 0, and saving
+        it again writes them as not recorded (docs/model-format.md).
     checkpoint_stats_ : list of dict
         Per output with ``checkpoint`` (else empty): ``replayed`` and ``evaluated``
         (evaluations answered from the log and computed), ``dropped`` (records
@@ -1152,7 +1156,8 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         evaluation (``stage="optimize"``, ``em_iteration``: evaluations so far,
         ``n_em_iter``: their cap ``n_steps``, or the evaluations so far once the
         fit has passed it (see ``n_steps``), ``nll``: the value) and once per output
-        when it is done (``stage="done"``).
+        when it is done (``stage="done"``). Not stored in model files: ``greedygp.load``
+        warns that it is set to None (a ``ParameterNotStoredWarning``).
     dtype : {"float64", "float32"}, default="float64"
         Precision of the n-sized products in the optimizer's NLL and gradient
         (:func:`fitc_nll_and_grad`); the final model conditions on all rows in
@@ -1248,7 +1253,9 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
     n_accepted_runs_ : ndarray of int, shape (k,)
         Per output, 1 if the run lowered the NLL below the start's, else 0 (the
         initial pseudo-inputs and hyperparameters were kept). These five attributes
-        are saved in the model file with ``n_iter_``.
+        are saved in the model file with ``n_iter_``. A model loaded from a file that did
+        not record them has -1, ``""`` and 0, and saving it again writes them as not
+        recorded (docs/model-format.md).
     checkpoint_stats_ : list of dict
         Per output with ``checkpoint`` (else empty), as for
         :class:`SparseGPRegressor`.
@@ -1584,7 +1591,9 @@ class ExactGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         Seeds the subset.
     callback : callable or None, default=None
         Called with a :class:`greedygp.em.Progress` (``stage="optimize"``) after
-        every L-BFGS-B iteration and once per output when it is done.
+        every L-BFGS-B iteration and once per output when it is done. Not stored in
+        model files: ``greedygp.load`` warns that it is set to None (a
+        ``ParameterNotStoredWarning``).
     prior_mean : callable or None, default=None
         A function ``X (n, d) -> y (n,) or (n, k)`` in the caller's units; the GP
         models the residual ``y - prior_mean(X)`` and prediction adds it back (as
@@ -1636,7 +1645,9 @@ class ExactGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
     n_accepted_runs_ : ndarray of int, shape (k,)
         Per output, runs that lowered the subset NLL below their start's (0: the
         hyperparameters are one of the starts). These five attributes are saved in
-        the model file with ``n_iter_``.
+        the model file with ``n_iter_``. A model loaded from a file that did
+        not record them has -1, ``""`` and 0, and saving it again writes them as not
+        recorded (docs/model-format.md).
     log_marginal_likelihood_value_ : float or ndarray of shape (k,)
         Log marginal likelihood of all n training targets at the fitted
         hyperparameters, in the caller's target units (see
