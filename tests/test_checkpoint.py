@@ -722,3 +722,37 @@ def test_a_killed_process_resumes_in_another_from_its_state(tmp_path):
     whole = FITCRegressor(checkpoint=tmp_path / "whole", **kwargs).fit(X, y)
     assert resumed.nll_trace_ == whole.nll_trace_
     assert np.array_equal(resumed.predict(X, return_std=True), whole.predict(X, return_std=True))
+
+
+def test_rekey_moves_a_checkpoint_to_other_code_and_the_records_still_replay(
+    tmp_path, interrupt_after, monkeypatch
+):
+    """benchmarks/rekey_checkpoint.py: a checkpoint of "other code" (another source
+    digest) is refused; rekeyed, it resumes and replays every record bitwise."""
+    from benchmark_scripts import load_benchmark
+
+    import greedygp.checkpoint as checkpoint_module
+
+    X, y = fitc_problem()
+    plain = make_fitc(dtype="float64").fit(X, y)
+    real_digest = checkpoint_module._source_digest()
+    monkeypatch.setattr(checkpoint_module, "_source_digest", lambda: "0" * 64)  # "old code"
+    interrupt_after(9)
+    with pytest.raises(Interrupted):
+        make_fitc(dtype="float64", checkpoint=tmp_path).fit(X, y)
+    interrupt_after(10**9)
+    monkeypatch.setattr(checkpoint_module, "_source_digest", lambda: real_digest)  # "new code"
+    (tmp_path / "output_0.state").unlink(missing_ok=True)  # the "old code" had no states
+    with pytest.raises(CheckpointError, match="written for another fit"):
+        make_fitc(dtype="float64", checkpoint=tmp_path).fit(X, y)
+    done = load_benchmark("rekey_checkpoint").rekey(tmp_path)
+    assert done["old_code"] == "0" * 64 and done["new_code"] == real_digest
+    resumed = make_fitc(dtype="float64", checkpoint=tmp_path).fit(X, y)
+    assert resumed.checkpoint_stats_[0]["replayed"] == 9
+    assert resumed.nll_trace_ == plain.nll_trace_
+    assert np.array_equal(plain.predict(X, return_std=True), resumed.predict(X, return_std=True))
+    # a log in use is not rewritten
+    fingerprint = {**json.loads((tmp_path / "fit.json").read_text()), "output": 0}
+    with FileEvaluationLog(tmp_path / "output_0.log", fingerprint):
+        with pytest.raises(CheckpointBusyError):
+            load_benchmark("rekey_checkpoint").rekey(tmp_path)

@@ -43,7 +43,7 @@ The directory holds:
     FITC only: the last optimizer state of output ``j``'s L-BFGS-B run
     (:class:`greedygp._optimize.OptimizerState`), saved between iterations at most
     every :data:`STATE_INTERVAL` seconds and replaced atomically: a NumPy ``.npz``
-    of L-BFGS-B's arrays (about ``2 maxcor p`` floats for ``p`` parameters: 7 MB for
+    of L-BFGS-B's arrays (about ``(2 maxcor + 11) p`` floats for ``p`` parameters: 11 MB for
     a FITC fit with pseudo-inputs at m = 2000, d = 21) and a JSON ``meta`` entry
     with the fingerprint, the run's key and the log's position. A resumed fit
     goes on from that state instead of replaying the evaluations before it; so
@@ -106,7 +106,7 @@ _HEADER_MAGIC = b"GGPELOG1"
 _HEADER = struct.Struct("<8sQI")  # magic, JSON length, CRC-32 of the JSON
 _BASED_MAGIC = b"GGPELOG2"
 _BASE = struct.Struct("<Q")  # GGPELOG2: the first record's position, after the CRC-32
-#: least seconds between two saves of an optimizer state (each is ``2 maxcor p`` floats)
+#: least seconds between two saves of an optimizer state (each is ``(2 maxcor + 11) p`` floats)
 STATE_INTERVAL = 30.0
 _RECORD_MAGIC = b"GGPR"
 _RECORD = struct.Struct("<4sIQ")  # magic, CRC-32 of the payload, payload length
