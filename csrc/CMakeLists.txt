@@ -57,14 +57,15 @@ function(ggrt_library name type)
   target_link_libraries(${name} PUBLIC Threads::Threads)
 endfunction()
 
-# The fuzz harness with the standalone driver (no libFuzzer needed), sanitized when
-# the compiler supports ASan + UBSan.
+# The fuzz harness (the predictor's, the online model's and the shared model's
+# loaders) with the standalone driver (no libFuzzer needed), sanitized when the
+# compiler supports ASan + UBSan.
 function(ggrt_fuzz_standalone name)
-  add_executable(${name} fuzz/fuzz_load.c fuzz/fuzz_main.c src/greedygp_rt.c)
+  add_executable(${name} fuzz/fuzz_load.c fuzz/fuzz_main.c ${GGRT_SOURCES})
   target_include_directories(${name} PRIVATE include tests)
   target_compile_options(${name} PRIVATE ${GGRT_FLAGS})
   target_compile_definitions(${name} PRIVATE ${GGRT_DEFS})
-  target_link_libraries(${name} PRIVATE ${GGRT_LIBM})
+  target_link_libraries(${name} PRIVATE ${GGRT_LIBM} Threads::Threads)
   set(CMAKE_REQUIRED_LINK_OPTIONS -fsanitize=address,undefined)
   check_c_compiler_flag(-fsanitize=address,undefined GGRT_FUZZ_HAS_SANITIZERS)
   unset(CMAKE_REQUIRED_LINK_OPTIONS)
@@ -135,7 +136,25 @@ if(GGRT_BUILD_TESTS)
     target_link_libraries(test_pool_no_allocation PRIVATE ${GGRT_LIBM} Threads::Threads
       -Wl,--wrap=malloc,--wrap=calloc,--wrap=realloc,--wrap=free)
     add_test(NAME test_pool_no_allocation COMMAND test_pool_no_allocation quick)
+    # what the fuzz harness found in the shared loader, malloc wrapped to see the
+    # largest request
+    add_executable(test_fuzz_findings tests/test_fuzz_findings.c ${GGRT_SOURCES})
+    target_include_directories(test_fuzz_findings PRIVATE include tests)
+    target_compile_options(test_fuzz_findings PRIVATE ${GGRT_FLAGS})
+    target_compile_definitions(test_fuzz_findings PRIVATE ${GGRT_DEFS})
+    target_link_libraries(test_fuzz_findings PRIVATE ${GGRT_LIBM} Threads::Threads
+      -Wl,--wrap=malloc,--wrap=calloc,--wrap=realloc)
+    add_test(NAME test_fuzz_findings COMMAND test_fuzz_findings)
   endif()
+
+  # the online model: ggrt_online_clone and the all-or-nothing update, from the
+  # library's sources with the test hook ggrt_online_test_hold (GGRT_TEST_HOOKS)
+  add_executable(test_online tests/test_online.c ${GGRT_SOURCES})
+  target_include_directories(test_online PRIVATE include tests)
+  target_compile_options(test_online PRIVATE ${GGRT_FLAGS})
+  target_compile_definitions(test_online PRIVATE ${GGRT_DEFS} GGRT_TEST_HOOKS=1)
+  target_link_libraries(test_online PRIVATE ${GGRT_LIBM} Threads::Threads)
+  add_test(NAME test_online COMMAND test_online)
 
   # the same tests with the library itself compiled under ASan + UBSan
   if(GGRT_SANITIZE_TESTS)
@@ -154,6 +173,13 @@ if(GGRT_BUILD_TESTS)
         add_test(NAME ${t}_sanitized COMMAND ${t}_sanitized quick
           WORKING_DIRECTORY ${CMAKE_CURRENT_BINARY_DIR})
       endforeach()
+      add_executable(test_online_sanitized tests/test_online.c ${GGRT_SOURCES})
+      target_include_directories(test_online_sanitized PRIVATE include tests)
+      target_compile_options(test_online_sanitized PRIVATE ${GGRT_FLAGS} ${SAN} -O1 -g)
+      target_compile_definitions(test_online_sanitized PRIVATE ${GGRT_DEFS} GGRT_TEST_HOOKS=1)
+      target_link_options(test_online_sanitized PRIVATE ${SAN})
+      target_link_libraries(test_online_sanitized PRIVATE ${GGRT_LIBM} Threads::Threads)
+      add_test(NAME test_online_sanitized COMMAND test_online_sanitized quick)
     else()
       message(STATUS "greedygp_rt: sanitizers unavailable, sanitized tests skipped")
     endif()
@@ -172,12 +198,12 @@ endif()
 if(GGRT_FUZZ)
   if(CMAKE_C_COMPILER_ID MATCHES "Clang")
     set(FUZZ -fsanitize=fuzzer,address,undefined -fno-sanitize-recover=all -g -O1)
-    add_executable(fuzz_load fuzz/fuzz_load.c src/greedygp_rt.c)
+    add_executable(fuzz_load fuzz/fuzz_load.c ${GGRT_SOURCES})
     target_include_directories(fuzz_load PRIVATE include)
     target_compile_options(fuzz_load PRIVATE ${FUZZ} ${GGRT_FLAGS})
     target_compile_definitions(fuzz_load PRIVATE ${GGRT_DEFS})
     target_link_options(fuzz_load PRIVATE ${FUZZ})
-    target_link_libraries(fuzz_load PRIVATE ${GGRT_LIBM})
+    target_link_libraries(fuzz_load PRIVATE ${GGRT_LIBM} Threads::Threads)
   elseif(NOT TARGET fuzz_load_standalone)
     ggrt_fuzz_standalone(fuzz_load_standalone)
   endif()

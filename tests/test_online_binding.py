@@ -5,7 +5,11 @@ tests/test_online.py."""
 from __future__ import annotations
 
 import copy
+import ctypes
 import pickle
+import shutil
+import subprocess
+import sys
 import threading
 from pathlib import Path
 
@@ -194,7 +198,6 @@ class _BusyOnRow:
 
 def test_busy_says_what_was_applied():
     # the message said "the model is unchanged" when rows before it had been applied
-    # (and, in C, the outputs before the busy one had taken the row)
     model, rng = _fitted()
     X1, Y1 = _stream(rng, 5)
     online = RealtimeOnlineModel.from_model(model)
@@ -203,7 +206,139 @@ def test_busy_says_what_was_applied():
         online.update(X1, Y1)
     assert info.value.name == "GGRT_E_BUSY"
     assert "unchanged" not in str(info.value)
-    assert "the outputs before it took the row" in str(info.value)
+    assert "no output took this row or a later one" in str(info.value)
+
+
+@pytest.fixture(scope="module")
+def hooks_library(tmp_path_factory):
+    """The C library built with its test hook (``-DGGRT_TEST_HOOKS``):
+    ``ggrt_online_test_hold(model, j, +1)`` pins every copy of output ``j``, as that
+    many readers would that each still read a different published copy, so that an
+    update of output ``j`` meets ``GGRT_E_BUSY`` on purpose (``-1`` lets go)."""
+    compiler = shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
+    csrc = Path(__file__).resolve().parents[1] / "csrc"
+    if compiler is None or sys.platform == "win32":
+        pytest.skip("no C compiler (or Windows): the busy-update tests need a hook build")
+    if not (csrc / "src" / "greedygp_rt_online.c").is_file():
+        pytest.skip("csrc/ not present (installed package without sources)")
+    out = tmp_path_factory.mktemp("hooks") / "libgreedygp_rt_hooks.so"
+    sources = [str(csrc / "src" / name) for name in
+               ("greedygp_rt.c", "greedygp_rt_online.c", "greedygp_rt_shared.c", "ggrt_pool.c")]
+    cmd = [compiler, "-std=c11", "-O1", "-shared", "-fPIC", "-pthread", "-fvisibility=hidden",
+           "-fopenmp-simd", "-DGGRT_HAVE_OMP_SIMD=1", "-DGGRT_BUILD_SHARED=1",
+           "-DGGRT_TEST_HOOKS=1", f"-I{csrc / 'include'}", *sources, "-lm", "-o", str(out)]
+    built = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert built.returncode == 0, built.stderr
+    return out
+
+
+@pytest.fixture
+def hold(hooks_library, monkeypatch):
+    """The binding on the hook build (restored after the test); ``hold(model, j, +-1)``."""
+    import greedygp.realtime as realtime
+
+    monkeypatch.setenv("GREEDYGP_RT_LIBRARY", str(hooks_library))
+    monkeypatch.setattr(realtime, "_lib", None)
+    monkeypatch.setattr(realtime, "_lib_error", None)
+    lib = _online_library()
+    lib.ggrt_online_test_hold.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
+    lib.ggrt_online_test_hold.restype = ctypes.c_int
+
+    def call(online: RealtimeOnlineModel, j: int, delta: int) -> None:
+        assert lib.ggrt_online_test_hold(online._handle, j, delta) == 0
+
+    return call
+
+
+def _bits(a: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(a).view(np.uint64)
+
+
+@pytest.mark.parametrize("n_threads", [1, 2])
+@pytest.mark.parametrize("busy", [0, 1])
+def test_a_busy_row_changes_no_output(hold, n_threads, busy):
+    """Every spare copy of one output held by readers (more readers than declared):
+    update and step raise GGRT_E_BUSY and the model is exactly as before, bit for bit;
+    the retry then equals the row applied once. The one-thread C update used to stop
+    at the busy output after the outputs before it had taken the row, and the pooled
+    one updated all the others: a retry gave them the row twice."""
+    model, rng = _fitted()
+    X1, Y1 = _stream(rng, 4)
+    online = RealtimeOnlineModel.from_model(model, n_threads=n_threads)
+    online.update(X1[0], Y1[0])
+    twin = copy.copy(online)
+    state, means = online.to_bytes(), online.predict_rows(X1)
+    hold(online, busy, 1)
+    try:
+        with pytest.raises(RealtimeError, match="no output took the row, the model is "
+                           "unchanged") as info:
+            online.update(X1[1:3], Y1[1:3])
+        assert info.value.name == "GGRT_E_BUSY"
+        with pytest.raises(RealtimeError, match="no output took the row") as info:
+            online.step(X1[1], Y1[1], X1[2], variance=True)
+        assert info.value.name == "GGRT_E_BUSY"
+    finally:
+        hold(online, busy, -1)
+    assert online.to_bytes() == state
+    assert np.array_equal(_bits(online.predict_rows(X1)), _bits(means))
+    online.update(X1[1:3], Y1[1:3])
+    twin.update(X1[1:3], Y1[1:3])
+    assert online.to_bytes() == twin.to_bytes()
+    online.close()
+    twin.close()
+
+
+class _HoldOnRow:
+    """The hook build, with output ``j`` held by readers during the C update of row ``n``."""
+
+    def __init__(self, lib, hold, online, n: int, j: int):
+        self._lib, self._hold, self._online, self._n, self._j = lib, hold, online, n, j
+        self._calls = 0
+
+    def __getattr__(self, name):
+        return getattr(self._lib, name)
+
+    def _held(self, name, *args):
+        self._calls += 1
+        if self._calls != self._n + 1:
+            return getattr(self._lib, name)(*args)
+        self._hold(self._online, self._j, 1)
+        try:
+            return getattr(self._lib, name)(*args)
+        finally:
+            self._hold(self._online, self._j, -1)
+
+    def ggrt_online_update(self, *args):
+        return self._held("ggrt_online_update", *args)
+
+    def ggrt_online_update_pool(self, *args):
+        return self._held("ggrt_online_update_pool", *args)
+
+
+@pytest.mark.parametrize("n_threads", [1, 2])
+def test_a_block_stops_at_the_busy_row_with_that_row_untaken(hold, n_threads):
+    """A block whose row 2 finds output 1 busy: rows 0 and 1 are applied, row 2 by no
+    output, so the model equals one given rows 0 and 1 alone, bit for bit, and
+    update(X[2:], Y[2:]) resumes to the state of the whole block."""
+    model, rng = _fitted()
+    X1, Y1 = _stream(rng, 5)
+    online = RealtimeOnlineModel.from_model(model, n_threads=n_threads)
+    twin = copy.copy(online)
+    lib = online._lib
+    online._lib = _HoldOnRow(lib, hold, online, 2, 1)
+    with pytest.raises(RealtimeError, match="no output took this row or a later one; rows "
+                       "0 to 1 of the block were applied") as info:
+        online.update(X1, Y1)
+    assert info.value.name == "GGRT_E_BUSY"
+    online._lib = lib
+    twin.update(X1[:2], Y1[:2])
+    assert online.to_bytes() == twin.to_bytes()
+    online.update(X1[2:], Y1[2:])
+    twin.update(X1[2:], Y1[2:])
+    assert online.to_bytes() == twin.to_bytes()
+    assert np.array_equal(_bits(online.predict_rows(X1)), _bits(twin.predict_rows(X1)))
+    online.close()
+    twin.close()
 
 
 @pytest.mark.parametrize("estimator", ["FITCRegressor", "ExactGPRegressor"])

@@ -4,19 +4,24 @@
  * compiler has them (CMakeLists.txt). The same harness links with clang's
  * -fsanitize=fuzzer instead; this file is then not used.
  *
- *   fuzz_load_standalone [-seed=N] [-runs=N] [-max_total_time=SECONDS] [DIR_OR_FILE...]
+ *   fuzz_load_standalone [-seed=N] [-runs=N] [-max_total_time=SECONDS] [-crash=FILE]
+ *                        [DIR_OR_FILE...]
  *
- * (-max_total_time is wall-clock seconds, default 20; -runs has no default bound.)
+ * (-max_total_time is wall-clock seconds, default 20; -runs has no default bound.) An
+ * input that fails is written to FILE (default fuzz-crash.ggp in the working folder);
+ * `-runs=0 FILE` runs it again, as every corpus entry is run once before mutating.
  *
  * The corpus is every regular file under the given directories (or the given files)
  * plus built-in seeds: valid model files of a few shapes, with and without variance,
- * encoded by the test utilities. Each run picks a corpus entry, applies 1 to 8
- * mutations (bit flips, random bytes, "interesting" 32/64-bit integers and doubles at
- * aligned offsets, insertions, deletions, truncation, splicing with another entry) and
- * calls LLVMFuzzerTestOneInput, which loads the result as is and with its size and CRC
- * fixed up. A mutant that loads is added to the corpus, so that later mutations start
- * from deeper inside the parser. Exit status 0: no crash, sanitizer report or harness
- * failure (the harness traps on a violated invariant).
+ * encoded by the test utilities, version 1 (the predictor's and the online model's)
+ * and version 2 (the shared-kernel model's). Each run picks a corpus entry, applies
+ * 1 to 8 mutations (bit flips, random bytes, "interesting" 32/64-bit integers and
+ * doubles at aligned offsets, insertions, deletions, truncation, splicing with another
+ * entry) and calls LLVMFuzzerTestOneInput, which gives the result to the three loaders
+ * as is and with its size and CRC fixed up. A mutant that loads is added to the
+ * corpus, so that later mutations start from deeper inside the parser. Exit status 0:
+ * no crash, sanitizer report or harness failure (the harness traps on a violated
+ * invariant).
  */
 #if !defined(_WIN32) && !defined(_POSIX_C_SOURCE)
 #define _POSIX_C_SOURCE 200809L /* opendir, stat, clock_gettime */
@@ -29,8 +34,22 @@
 #include <string.h>
 #include <sys/stat.h>
 #include <time.h>
+#include <fcntl.h>
+#include <signal.h>
+#include <unistd.h>
+#if defined(__SANITIZE_ADDRESS__) || defined(__SANITIZE_UNDEFINED__)
+#define GGRT_FUZZ_DEATH_CALLBACK 1
+#elif defined(__has_feature)
+#if __has_feature(address_sanitizer) || __has_feature(undefined_behavior_sanitizer)
+#define GGRT_FUZZ_DEATH_CALLBACK 1
+#endif
+#endif
+#ifdef GGRT_FUZZ_DEATH_CALLBACK
+#include <sanitizer/common_interface_defs.h>
+#endif
 
 #include "greedygp_rt.h"
+#include "greedygp_rt_shared.h"
 #include "test_util.h"
 
 int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size);
@@ -109,6 +128,14 @@ static void add_builtin_seeds(void) {
             tu_free_model(&mod);
         }
     }
+    /* version 2 (shared-kernel) files: d, k, m; with and without the shared section */
+    const size_t shared[][3] = {{1, 1, 1}, {2, 2, 3}, {3, 3, 5}};
+    for (size_t s = 0; s < sizeof shared / sizeof shared[0]; s++)
+        for (int var = 0; var < 2; var++) {
+            tu_buf b = tu_encode_shared(shared[s][0], shared[s][1], shared[s][2], var);
+            add_entry(b.p, b.len);
+            free(b.p);
+        }
 }
 
 static const uint64_t interesting_u64[] = {
@@ -192,22 +219,67 @@ static void mutate_once(unsigned char *buf, size_t *len) {
     }
 }
 
-/* Whether p loads once its total_size and CRC are fixed up (as the harness does);
- * when it does, p is left fixed up. */
 static double now_seconds(void) {
     struct timespec ts;
     clock_gettime(CLOCK_MONOTONIC, &ts);
     return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
 }
 
+/* Whether p loads (as a version-1 or a version-2 file) once its total_size and CRC are
+ * fixed up (as the harness does); when it does, p is left fixed up. The online loader
+ * reads the version-1 files the predictor reads. */
 static int loads_fixed(unsigned char *p, size_t len) {
     if (len < 72) return 0;
     tu_refresh(p, len);
     ggrt_model *model = NULL;
     char err[64];
-    if (ggrt_load_memory(p, len, &model, err, sizeof err) != GGRT_OK) return 0;
-    ggrt_free(model);
-    return 1;
+    if (ggrt_load_memory(p, len, &model, err, sizeof err) == GGRT_OK) {
+        ggrt_free(model);
+        return 1;
+    }
+    ggrt_shared_model *shared = NULL;
+    if (ggrt_shared_load_memory(p, len, 0, &shared, err, sizeof err) == GGRT_OK) {
+        ggrt_shared_free(shared);
+        return 1;
+    }
+    return 0;
+}
+
+/* The input being run, written to crash_path when the run dies (a sanitizer report,
+ * or a signal: the harness's trap is SIGILL), so that `fuzz_load_standalone -runs=0
+ * FILE` replays it. Only async-signal-safe calls. */
+static const unsigned char *current_p = NULL;
+static size_t current_len = 0;
+static char crash_path[4096] = "fuzz-crash.ggp";
+
+static void save_current_input(void) {
+    if (!current_p) return;
+    int fd = open(crash_path, O_WRONLY | O_CREAT | O_TRUNC, 0644);
+    if (fd < 0) return;
+    size_t done = 0;
+    while (done < current_len) {
+        ssize_t n = write(fd, current_p + done, current_len - done);
+        if (n <= 0) break;
+        done += (size_t)n;
+    }
+    close(fd);
+    static const char msg[] = "fuzz_load_standalone: the failing input is saved (-crash=)\n";
+    ssize_t ignored = write(2, msg, sizeof msg - 1);
+    (void)ignored;
+    current_p = NULL;
+}
+
+static void on_signal(int sig) {
+    save_current_input();
+    signal(sig, SIG_DFL);
+    raise(sig);
+}
+
+static void run_one(const unsigned char *p, size_t len) {
+    current_p = p;
+    current_len = len;
+    LLVMFuzzerTestOneInput(p, len);
+    current_p = NULL;
 }
 
 int main(int argc, char **argv) {
@@ -218,10 +290,13 @@ int main(int argc, char **argv) {
             seed = strtoull(argv[i] + 6, NULL, 10);
         } else if (strncmp(argv[i], "-runs=", 6) == 0) {
             runs = strtoull(argv[i] + 6, NULL, 10);
+        } else if (strncmp(argv[i], "-crash=", 7) == 0) {
+            snprintf(crash_path, sizeof crash_path, "%s", argv[i] + 7);
         } else if (strncmp(argv[i], "-max_total_time=", 16) == 0) {
             max_time = strtod(argv[i] + 16, NULL);
         } else if (argv[i][0] == '-') {
-            fprintf(stderr, "usage: %s [-seed=N] [-runs=N] [-max_total_time=S] [DIR...]\n",
+            fprintf(stderr, "usage: %s [-seed=N] [-runs=N] [-max_total_time=S] [-crash=FILE] "
+                    "[DIR...]\n",
                     argv[0]);
             return 2;
         } else {
@@ -230,7 +305,12 @@ int main(int argc, char **argv) {
     }
     rng_state = seed;
     add_builtin_seeds();
-    for (size_t i = 0; i < n_corpus; i++) LLVMFuzzerTestOneInput(corpus[i].p, corpus[i].len);
+#ifdef GGRT_FUZZ_DEATH_CALLBACK
+    __sanitizer_set_death_callback(save_current_input);
+#endif
+    const int sigs[] = {SIGILL, SIGSEGV, SIGBUS, SIGFPE, SIGABRT};
+    for (size_t i = 0; i < sizeof sigs / sizeof sigs[0]; i++) signal(sigs[i], on_signal);
+    for (size_t i = 0; i < n_corpus; i++) run_one(corpus[i].p, corpus[i].len);
     unsigned char *buf = malloc(MAX_LEN);
     if (!buf) return 1;
     const double start = now_seconds();
@@ -241,7 +321,7 @@ int main(int argc, char **argv) {
         size_t len = base->len;
         memcpy(buf, base->p, len);
         for (size_t k = 1 + below(8); k > 0; k--) mutate_once(buf, &len);
-        LLVMFuzzerTestOneInput(buf, len);
+        run_one(buf, len);
         if (n_corpus < MAX_CORPUS && below(8) == 0 && loads_fixed(buf, len)) {
             add_entry(buf, len);
             kept++;

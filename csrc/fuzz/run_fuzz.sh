@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Bounded fuzz run over the greedygp_rt loader (+ prediction of files that load).
+# Bounded fuzz run over the greedygp_rt loaders: the predictor's, the online model's and
+# the shared model's (+ prediction, and online updates, of files that load).
 #   csrc/fuzz/run_fuzz.sh [SECONDS] [SEED]     (default 300 s, seed 1)
 # With clang: libFuzzer (coverage-guided). Without it: the standalone seeded mutation
 # loop of fuzz_main.c, built with the default compiler under ASan + UBSan when available.

@@ -39,8 +39,10 @@
  * a copy no reader holds and then switches an atomic index to it, and a reader
  * pins the copy it reads with an atomic count. Nothing blocks and no read is torn.
  * When more readers than declared hold copies, an update returns GGRT_E_BUSY and
- * leaves that output unchanged; ggrt_online_update stops there (the outputs before
- * it have taken the row), the pooled update goes on with the others. Each update
+ * changes nothing: a call on a whole row (ggrt_online_update, _step and their pooled
+ * forms) reserves a copy for every output before it writes any, so that every output
+ * takes the row or none does (forgetting < 1: an update writes S and r, which always
+ * have a spare copy, and is never busy; a refresh can be, for one output). Each update
  * writes a different copy than it reads, so the working set is two copies of every R.
  *
  * Threads, n_readers = 0 (exclusive). One copy per output, updated in place: half
@@ -64,7 +66,8 @@ extern "C" {
 #endif
 
 /* GGRT_E_BUSY (greedygp_rt_pool.h) is returned by an update when every spare buffer
- * is held by a reader, and by a pooled call whose pool serves another call. */
+ * of an output is held by a reader, and by a pooled call whose pool serves another
+ * call; in both cases nothing changed. */
 
 typedef struct ggrt_online ggrt_online;
 
@@ -87,7 +90,9 @@ GGRT_API int ggrt_online_load_memory(const void *data, size_t size, double forge
  * would. n_readers as for the loaders (the copy's own mode). Unlike a save and load,
  * nothing is rounded (save solves L_M = L^-1 R and alpha = R^-T b). No update or
  * refresh of model may run at the same time (S and r are read as they are); readers
- * may. Allocates (as load); GGRT_E_ARGUMENT for NULL or n_readers > 1000.
+ * may, and a model whose spare copies are all held by readers can still be cloned
+ * (the clone reads the current copy and needs no spare one: never GGRT_E_BUSY).
+ * Allocates (as load); GGRT_E_ARGUMENT (*out NULL) for NULL or n_readers > 1000.
  */
 GGRT_API int ggrt_online_clone(const ggrt_online *model, size_t n_readers, ggrt_online **out);
 /* Release (NULL is allowed). No other call may be running on it. */
@@ -100,10 +105,11 @@ GGRT_API size_t ggrt_online_n_active(const ggrt_online *model, size_t j);
 GGRT_API size_t ggrt_online_workspace_size(const ggrt_online *model);
 
 /*
- * Add one row: raw input x [n_features], raw targets y [n_outputs]. Every output is
- * updated; the first error stops the loop (outputs before it are updated).
- * Returns GGRT_E_INPUT for a non-finite x or y, or a finite y whose standardised value
- * (y - y_mean) / y_scale overflows (nothing changed).
+ * Add one row: raw input x [n_features], raw targets y [n_outputs]. Every output takes
+ * the row, or none does: GGRT_E_INPUT for a non-finite x or y, or a finite y whose
+ * standardised value (y - y_mean) / y_scale overflows, and GGRT_E_BUSY (an output
+ * whose spare copies readers all hold; the copies are reserved before any output is
+ * written) change nothing.
  */
 GGRT_API int ggrt_online_update(ggrt_online *model, const double *x, const double *y);
 /* The same for output j alone, with y its raw target: lets k threads share the work. */
@@ -116,8 +122,8 @@ GGRT_API int ggrt_online_update_output(ggrt_online *model, size_t j, const doubl
  * from the latest refreshed state. GGRT_E_NUMERIC: every output took the row, but a
  * prediction is broken (non-finite, or a latent variance below
  * -GGRT_VARIANCE_RTOL * sf2; round-off above that is 0, as in ggrt_predict): NaN is
- * written in place of each broken value, never a variance of 0. Any other error takes
- * precedence over it.
+ * written in place of each broken value, never a variance of 0. Any other error
+ * (GGRT_E_ARGUMENT, GGRT_E_INPUT, GGRT_E_BUSY) changes nothing and writes nothing.
  */
 GGRT_API int ggrt_online_step(ggrt_online *model, const double *x, const double *y,
                               const double *x_predict, double *mean, double *latent_var);
@@ -131,12 +137,13 @@ GGRT_API int ggrt_online_step_output(ggrt_online *model, size_t j, const double 
  * with the code of ggrt_online_update_output / ggrt_online_step_output, so the state
  * and the results are bit for bit those of the one-thread calls. The thread that runs
  * output j is its writer for the call; the pool's hand-off orders consecutive calls,
- * so the one-writer-per-output rule holds across calls. Input is checked first
- * (GGRT_E_INPUT: nothing changed). Unlike the one-thread calls, an output that
- * returns GGRT_E_BUSY does not stop the others: each other output is updated, and
- * the call returns the status of the lowest-numbered output that failed. The pool
- * must not be serving another call (GGRT_E_BUSY, nothing changed). pool == NULL is
- * the one-thread call. No allocation; no system call with a GGRT_POOL_SPIN pool.
+ * so the one-writer-per-output rule holds across calls. Input is checked and every
+ * output's copy reserved first, on the calling thread, so that, as with the
+ * one-thread calls, the row is taken by every output or by none (GGRT_E_INPUT,
+ * GGRT_E_BUSY: nothing changed); the step's GGRT_E_NUMERIC is as in
+ * ggrt_online_step(). The pool must not be serving another call (GGRT_E_BUSY,
+ * nothing changed). pool == NULL is the one-thread call. No allocation; no system
+ * call with a GGRT_POOL_SPIN pool.
  */
 GGRT_API int ggrt_online_update_pool(ggrt_online *model, ggrt_pool *pool, const double *x,
                                      const double *y);

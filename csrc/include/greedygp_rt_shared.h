@@ -64,7 +64,8 @@ GGRT_API size_t ggrt_shared_workspace_size(const ggrt_shared_model *model);
  * Predict every output at one raw input x [d]: mean [k]; latent_var and noisy_var
  * [k] may each be NULL (both NULL: the mean only, O(m d + m k)). Returns GGRT_OK,
  * GGRT_E_ARGUMENT, GGRT_E_WORKSPACE, GGRT_E_INPUT (non-finite x), GGRT_E_NO_VARIANCE
- * or GGRT_E_NUMERIC (as in ggrt_predict).
+ * or GGRT_E_NUMERIC (as in ggrt_predict: every output written, NaN in place of each
+ * broken mean or variance).
  */
 GGRT_API int ggrt_shared_predict(const ggrt_shared_model *model, const double *x, double *mean,
                                  double *latent_var, double *noisy_var, double *work,

@@ -22,6 +22,14 @@
  * greedygp.online, so that the refresh factors sn2 I + S as Python does) in three
  * copies the same way: the writer writes a copy that is neither `s_current` nor
  * `s_pinned` (the one the refresher reads); the refresh publishes R = L L_M.
+ *
+ * All or nothing. A row changes either every output or none: the calls that update
+ * several outputs (ggrt_online_update, _step, _update_pool, _step_pool) reserve the
+ * copy each output will write (reserve_copy) before any output is written, and return
+ * GGRT_E_BUSY with nothing changed when one has none. Once reserved, an update
+ * cannot fail. (Updating output by output, the first busy output used to stop the
+ * loop after the outputs before it had taken the row, and the pooled call updated
+ * all the others: a retry then gave those outputs the row twice.)
  */
 #if !defined(_WIN32) && !defined(_POSIX_C_SOURCE)
 #define _POSIX_C_SOURCE 200809L /* stat (the file writer only) */
@@ -75,6 +83,7 @@ typedef struct {
     double *refresh_work; /* [m] */
     _Atomic size_t s_current, s_pinned;
     double *writer_work;  /* [3m]: the update's k, the step's k* and L^-1 k* */
+    size_t next;          /* forgetting = 1: the copy the next update writes (reserve_copy) */
     size_t off_alpha, off_chol_m; /* byte offsets in the loaded file */
 } online_output;
 
@@ -285,6 +294,52 @@ static size_t free_copy(online_output *o) {
     return o->n_copies;
 }
 
+/*
+ * Reserve the copy output o's next update writes (o->next): the current one when
+ * exclusive, else one that is neither current nor pinned; GGRT_E_BUSY, and nothing
+ * changed, when every other copy is held by a reader. The choice stays good until the
+ * writer publishes: only the writer moves `current` (a refresh does nothing at
+ * forgetting = 1), and a reader pins only a copy it read as current, so a reader that
+ * pins o->next meanwhile (one that read `current` before the last publication) finds
+ * it is no longer current and lets it go unread, as with a copy chosen just before
+ * the write. forgetting < 1: an update writes S and r, of which a spare copy always
+ * exists (three: the writer's, the refresher's, one more), so there is nothing to
+ * reserve.
+ */
+static int reserve_copy(const ggrt_online *model, online_output *o) {
+    if (model->forgetting < 1.0) return GGRT_OK;
+    const size_t dst = model->exclusive ? atomic_load(&o->current) : free_copy(o);
+    if (dst == o->n_copies) return GGRT_E_BUSY;
+    o->next = dst;
+    return GGRT_OK;
+}
+
+#ifdef GGRT_TEST_HOOKS
+/*
+ * Tests only (a build with -DGGRT_TEST_HOOKS; the library never has it): delta = +1
+ * pins every copy of output j, as n_copies readers would that each pinned a
+ * different copy (one per publication) and have not finished; delta = -1 lets go of
+ * them. While held, an update of output j finds no spare copy (GGRT_E_BUSY).
+ */
+GGRT_API int ggrt_online_test_hold(ggrt_online *model, size_t j, int delta);
+int ggrt_online_test_hold(ggrt_online *model, size_t j, int delta) {
+    if (!model || j >= model->k || (delta != 1 && delta != -1)) return GGRT_E_ARGUMENT;
+    online_output *o = &model->out[j];
+    for (size_t i = 0; i < o->n_copies; i++) {
+        if (delta > 0) atomic_fetch_add(&o->pins[i], 1u);
+        else atomic_fetch_sub(&o->pins[i], 1u);
+    }
+    return GGRT_OK;
+}
+#endif
+
+/* every output's copy, before any output is written (the calls on whole rows) */
+static int reserve_all(ggrt_online *model) {
+    for (size_t j = 0; j < model->k; j++)
+        if (reserve_copy(model, &model->out[j]) != GGRT_OK) return GGRT_E_BUSY;
+    return GGRT_OK;
+}
+
 /* ------------------------------------------------------------------ update */
 /*
  * One standardised row into output o, y the standardised target. forgetting = 1: k
@@ -293,11 +348,12 @@ static size_t free_copy(online_output *o) {
  * forgetting < 1: k holds v = L^-1 k_I(x) (S and r are in the V form of
  * greedygp.online, so that the refresh factors sn2 I + S exactly as Python does) and
  * u is solved with the latest refreshed R. Then *mean = u . b and *usq = ||u||^2.
+ * forgetting = 1 writes the copy reserve_copy() reserved; nothing here can fail.
  */
 GGRT_HOT
-static int update_standardised(ggrt_online *model, online_output *o, double y,
-                               double *restrict k, double *restrict u, double *mean,
-                               double *usq) {
+static void update_standardised(ggrt_online *model, online_output *o, double y,
+                                double *restrict k, double *restrict u, double *mean,
+                                double *usq) {
     const size_t m = o->m;
     if (model->forgetting < 1.0) {
         /* S <- lambda S + v v^T, r <- lambda r + v y, into a copy no one reads (in
@@ -327,13 +383,11 @@ static int update_standardised(ggrt_online *model, online_output *o, double y,
             unpin_copy(o, i);
             *usq = sum_squares(u, m);
         }
-        return GGRT_OK;
+        return;
     }
     /* [R, k] Q = [R', 0] by one sweep of Givens rotations, column by column; the
      * same rotations take [b; y] to [b'; .], and u = R'^-1 u runs alongside */
-    const size_t cur = atomic_load(&o->current);
-    const size_t dst = model->exclusive ? cur : free_copy(o);
-    if (dst == o->n_copies) return GGRT_E_BUSY;
+    const size_t cur = atomic_load(&o->current), dst = o->next; /* dst = cur when exclusive */
     const online_copy *from = &o->copies[cur];
     online_copy *to = &o->copies[dst]; /* the same copy when exclusive */
     const double *b0 = from->b;
@@ -390,7 +444,6 @@ static int update_standardised(ggrt_online *model, online_output *o, double y,
         *mean = mu;
         *usq = uu;
     }
-    return GGRT_OK;
 }
 
 static int standardise(const ggrt_online *model, const double *x, double *z) {
@@ -433,8 +486,11 @@ static int raw_mean(const online_output *o, double mu, double *out) {
     return GGRT_E_NUMERIC;
 }
 
+/* Output j takes the row; reserved: its copy is already reserved (reserve_all), else
+ * it is reserved here, after the input is checked. */
 static int step_output(ggrt_online *model, size_t j, const double *x, double y,
-                       const double *x_predict, double *mean, double *latent_var) {
+                       const double *x_predict, double *mean, double *latent_var,
+                       int reserved) {
     if (!model || !x || j >= model->k) return GGRT_E_ARGUMENT;
     online_output *o = &model->out[j];
     const double ys = (y - o->y_mean) / o->y_scale; /* standardised */
@@ -443,6 +499,7 @@ static int step_output(ggrt_online *model, size_t j, const double *x, double y,
     double z[STACK_D], zp[STACK_D];
     int st = standardise(model, x, z);
     if (st == GGRT_OK && x_predict) st = standardise(model, x_predict, zp);
+    if (st == GGRT_OK && !reserved) st = reserve_copy(model, o);
     if (st != GGRT_OK) return st;
     double *k = o->writer_work, *u = x_predict ? o->writer_work + m : NULL;
     kernel_vector(o, model->d, z, k);
@@ -459,8 +516,8 @@ static int step_output(ggrt_online *model, size_t j, const double *x, double y,
         if (u && latent_var) forward_solve(o->chol_act, m, w);
     }
     if (u && latent_var) wsq = sum_squares(w, m);
-    st = update_standardised(model, o, ys, k, u, &mu, &usq);
-    if (st == GGRT_OK && u) {
+    update_standardised(model, o, ys, k, u, &mu, &usq);
+    if (u) {
         /* the row is applied; GGRT_E_NUMERIC now concerns the prediction alone */
         st = raw_mean(o, mu, mean);
         if (latent_var && raw_latent(o, wsq, usq, latent_var) != GGRT_OK) st = GGRT_E_NUMERIC;
@@ -469,13 +526,13 @@ static int step_output(ggrt_online *model, size_t j, const double *x, double y,
 }
 
 int ggrt_online_update_output(ggrt_online *model, size_t j, const double *x, double y) {
-    return step_output(model, j, x, y, NULL, NULL, NULL);
+    return step_output(model, j, x, y, NULL, NULL, NULL, 0);
 }
 
 int ggrt_online_step_output(ggrt_online *model, size_t j, const double *x, double y,
                             const double *x_predict, double *mean, double *latent_var) {
     if (!x_predict || !mean) return GGRT_E_ARGUMENT;
-    return step_output(model, j, x, y, x_predict, mean, latent_var);
+    return step_output(model, j, x, y, x_predict, mean, latent_var, 0);
 }
 
 /* a row every output can take: x finite, each y[j] finite once standardised (a finite
@@ -493,8 +550,9 @@ static int check_row(const ggrt_online *model, const double *x, const double *y)
 
 int ggrt_online_update(ggrt_online *model, const double *x, const double *y) {
     int st = check_row(model, x, y);
+    if (st == GGRT_OK) st = reserve_all(model); /* GGRT_E_BUSY: nothing changed */
     for (size_t j = 0; st == GGRT_OK && j < model->k; j++)
-        st = step_output(model, j, x, y[j], NULL, NULL, NULL);
+        st = step_output(model, j, x, y[j], NULL, NULL, NULL, 1);
     return st;
 }
 
@@ -504,11 +562,13 @@ int ggrt_online_step(ggrt_online *model, const double *x, const double *y,
     if (st == GGRT_OK && (!x_predict || !mean)) st = GGRT_E_ARGUMENT;
     for (size_t c = 0; st == GGRT_OK && c < model->d; c++)
         if (!isfinite(x_predict[c])) st = GGRT_E_INPUT;
+    if (st == GGRT_OK) st = reserve_all(model); /* GGRT_E_BUSY: nothing changed */
     /* GGRT_E_NUMERIC (a broken prediction of an output that took the row) does not stop
      * the loop: every output takes the row, and the call reports it at the end */
     int numeric = 0;
     for (size_t j = 0; st == GGRT_OK && j < model->k; j++) {
-        st = step_output(model, j, x, y[j], x_predict, mean + j, latent_var ? latent_var + j : NULL);
+        st = step_output(model, j, x, y[j], x_predict, mean + j,
+                         latent_var ? latent_var + j : NULL, 1);
         if (st == GGRT_E_NUMERIC) {
             numeric = 1;
             st = GGRT_OK;
@@ -532,7 +592,7 @@ static void online_task(void *p, size_t j, size_t thread) {
     online_job *job = (online_job *)p;
     const int st = step_output(job->model, j, job->x, job->y[j], job->x_predict,
                                job->x_predict ? job->mean + j : NULL,
-                               job->latent_var ? job->latent_var + j : NULL);
+                               job->latent_var ? job->latent_var + j : NULL, 1);
     if (st != GGRT_OK) {
         const uint64_t mine = ((uint64_t)(st == GGRT_E_NUMERIC) << 62) | ((uint64_t)j << 8) |
                               (uint64_t)st;
@@ -542,9 +602,12 @@ static void online_task(void *p, size_t j, size_t thread) {
     }
 }
 
-/* every output of a checked row, on the pool's threads */
+/* every output of a checked row, on the pool's threads; each output's copy is reserved
+ * here first (the pool's hand-off then orders the choice before the thread that
+ * writes it), so that the row is taken by every output or, GGRT_E_BUSY, by none */
 static int run_pooled(ggrt_online *model, ggrt_pool *pool, const double *x, const double *y,
                       const double *x_predict, double *mean, double *latent_var) {
+    if (reserve_all(model) != GGRT_OK) return GGRT_E_BUSY;
     online_job job = {model, x, y, x_predict, mean, latent_var, UINT64_MAX};
     if (model->k > GGRT_POOL_MAX_TASKS) { /* one thread, the same results */
         for (size_t j = 0; j < model->k; j++) online_task(&job, j, 0);

@@ -148,6 +148,12 @@ int ggrt_shared_load_memory(const void *data, size_t size, unsigned flags,
     const unsigned char *x_mean = take_doubles(&r, d, &bad);
     const unsigned char *x_scale = take_doubles(&r, d, &bad);
     if (!x_mean || !x_scale) FAIL(GGRT_E_SIZE, "%s", "file ends inside the standardisation");
+    /* every output block holds at least n_active, its head [d + 4], one active point
+     * [d] and its alpha: refuse a k (and below an n_active) that the bytes left cannot
+     * hold before allocating by it (a 400-byte file with k = 2^31 - 1 asked malloc for
+     * 64 GiB, found by the fuzzer) */
+    if (k > (r.end - r.pos) / (8u * (2u * (uint64_t)d + 6u)))
+        FAIL(GGRT_E_SIZE, "%s", "file ends inside an output block");
 
     model = calloc(1, sizeof *model);
     if (!model) FAIL(GGRT_E_NOMEM, "%s", "out of memory");
@@ -173,7 +179,9 @@ int ggrt_shared_load_memory(const void *data, size_t size, unsigned flags,
         r.pos += 8u;
         if (j == 0) {
             m = mj;
-            if (m < 1 || m > size / 8u) FAIL(GGRT_E_SIZE, "%s", "implausible n_active");
+            /* the k blocks hold m (d + 1) doubles each at least */
+            if (m < 1 || m > (r.end - r.pos) / 8u / ((uint64_t)d + 1u) / k)
+                FAIL(GGRT_E_SIZE, "%s", "implausible n_active");
             model->m = (size_t)m;
             model->mean_w = malloc(sizeof(double) * (size_t)m * k);
             model->z_active = malloc(sizeof(double) * (size_t)m * d);
@@ -371,7 +379,12 @@ static int shared_predict(const ggrt_shared_model *model, ggrt_pool *pool, const
         GGRT_SIMD_SUM(s)
         for (size_t i = 0; i < m; i++) s += r[i] * wj[i];
         mean[j] = model->y_mean[j] + model->y_scale[j] * s;
-        if (!isfinite(mean[j])) status = GGRT_E_NUMERIC;
+        /* as ggrt_predict: NaN marks a broken mean (an overflow to inf was returned
+         * as is, found by the fuzzer: sf2 alpha near DBL_MAX) */
+        if (!isfinite(mean[j])) {
+            mean[j] = NAN;
+            status = GGRT_E_NUMERIC;
+        }
     }
     if (!want_var) return status;
     /* w = G r, one m x m product for every output; keep w_i^2 (row blocks on the pool's

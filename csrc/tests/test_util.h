@@ -282,6 +282,54 @@ static inline tu_buf tu_encode(const tu_model *mod) {
     return b;
 }
 
+/*
+ * A random shared-kernel model (version 2, docs/model-format.md "Version 2"): k outputs
+ * with m active points each, output 0's active inputs and length scales copied to
+ * every output (as the format requires), encoded with its shared section. The section
+ * is well-formed, not the fitted one: G = L_0^-1 sqrt(sf2_0) (L_0 = chol of output 0's
+ * K_I, so G r has norm <= 1 for a correlation vector r) and nu[j][i] in [0, 0.9 sf2_j],
+ * so that every latent variance lies in [0.1 sf2_j, sf2_j]. Without has_var the
+ * section is empty. The caller frees .p.
+ */
+static inline tu_buf tu_encode_shared(size_t d, size_t k, size_t m, int has_var) {
+    size_t *ms = tu_xmalloc(k * sizeof(size_t));
+    for (size_t j = 0; j < k; j++) ms[j] = m;
+    tu_model mod = tu_random_model(d, k, ms, 1);
+    free(ms);
+    for (size_t j = 1; j < k; j++) {
+        memcpy(mod.out[j].active, mod.out[0].active, m * d * sizeof(double));
+        memcpy(mod.out[j].log_ell, mod.out[0].log_ell, d * sizeof(double));
+    }
+    mod.has_var = has_var;
+    tu_buf v1 = tu_encode(&mod);
+    tu_buf b = {NULL, 0, 0};
+    tu_put(&b, v1.p, v1.len - 8);
+    tu_set_u32(b.p + 8, 2);                            /* version 2 */
+    tu_set_u32(b.p + 12, has_var ? 3u : 2u);           /* variance, shared */
+    if (has_var) {
+        /* G = (L_0 / sqrt(sf2_0))^-1, row-major, by forward substitution per column */
+        const double *L = mod.out[0].L, scale = sqrt(exp(mod.out[0].log_sf2));
+        double *G = tu_xmalloc(m * m * sizeof(double));
+        for (size_t c = 0; c < m; c++)
+            for (size_t i = c; i < m; i++) {
+                long double s = i == c ? 1.0L : 0.0L;
+                for (size_t q = c; q < i; q++) s -= (long double)L[i * (i + 1) / 2 + q] / scale * G[q * m + c];
+                G[i * m + c] = (double)(s / (L[i * (i + 1) / 2 + i] / scale));
+            }
+        for (size_t i = 0; i < m * m; i++) tu_f64(&b, G[i]);
+        for (size_t j = 0; j < k; j++)
+            for (size_t i = 0; i < m; i++)
+                tu_f64(&b, 0.9 * tu_uniform() * exp(mod.out[j].log_sf2));
+        free(G);
+    }
+    tu_u32(&b, 0);
+    tu_u32(&b, 0);
+    tu_refresh(b.p, b.len);
+    free(v1.p);
+    tu_free_model(&mod);
+    return b;
+}
+
 /* --------------------------------------------------------------- reference */
 
 /*

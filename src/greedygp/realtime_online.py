@@ -471,14 +471,13 @@ class RealtimeOnlineModel:
         ``applied``: rows of the block that were applied before this one.
         """
         name = _STATUS.get(rc, f"status {rc}")
+        before = f"; rows 0 to {applied - 1} of the block were applied" if applied else ""
         if what == "refresh":
             busy = "every other output was refreshed, it keeps its previous state"
-        elif self._pool is not None:  # the pooled call updates every other output
-            busy = "every other output took the row, it did not"
-        else:  # the one-thread call stops at the busy output
-            busy = "the outputs before it took the row, it and the later ones did not"
-        before = f"; rows 0 to {applied - 1} of the block were applied" if applied else ""
-        busy += before
+        elif applied:  # a row is all or nothing (the C update reserves every output first)
+            busy = "no output took this row or a later one" + before
+        else:
+            busy = "no output took the row, the model is unchanged"
         messages = {
             11: f"{what}: a non-finite value (NaN or inf) in the row, or a target whose "
             "standardised value (y - y_mean) / y_scale overflows; "
@@ -556,8 +555,9 @@ class RealtimeOnlineModel:
         RealtimeError
             A non-finite value (``GGRT_E_INPUT``: checked for every row first, so no
             row is applied) or ``GGRT_E_BUSY`` (more concurrent readers than
-            ``readers``), which is not all-or-nothing: the rows before it were applied,
-            and the row itself to some of the outputs (the message says which).
+            ``readers``). Each row is all or nothing: the rows before the busy one
+            were applied (the message says how many), that row and the later ones to
+            no output, so ``update(X[i:], Y[i:])`` resumes.
         """
         Xa, Ya = self._rows(X, Y)
         prior = prior_mean_values(self.prior_mean, Xa, self.n_outputs)
@@ -611,7 +611,8 @@ class RealtimeOnlineModel:
         RealtimeError
             ``GGRT_E_INPUT`` (a non-finite value; nothing applied), ``GGRT_E_NUMERIC``
             (a broken prediction; the message says whether the row was applied) or
-            ``GGRT_E_BUSY`` (more concurrent readers than ``readers``).
+            ``GGRT_E_BUSY`` (more concurrent readers than ``readers``; no output took
+            the row, nothing was predicted).
         """
         xa = self._vector(x, self.n_features, "x")
         ya = self._vector(y, self.n_outputs, "y")
