@@ -600,6 +600,10 @@ def test_fitc_resumes_from_its_state_with_a_compacted_log(
         interrupt_after(10**9)
         log = tmp_path / "output_0.log"
         before = log.stat().st_size
+        fingerprint = {**json.loads((tmp_path / "fit.json").read_text()), "output": 0}
+        with FileEvaluationLog(log, fingerprint) as opened:  # what the k evaluations took
+            logged_seconds = sum(opened._read_record(offset, i).seconds
+                                 for i, (offset, _) in enumerate(opened._records))
         (done,) = compact(tmp_path)
         position = done["position"]
         assert 0 < position <= k and done["bytes_before"] == before
@@ -616,6 +620,8 @@ def test_fitc_resumes_from_its_state_with_a_compacted_log(
     if dtype == "float64":  # the records after the state are replayed
         assert stats["skipped"] == position and stats["replayed"] == k - position
         assert stats["evaluated"] == total - k
+        # the skipped evaluations' time is counted as the replayed ones' is
+        assert stats["replayed_seconds"] == pytest.approx(logged_seconds, rel=1e-9)
     else:
         # float32 evaluates its start before L-BFGS-B: that record is gone, so it is
         # made again, the log restarts there, and the state's seek starts it afresh

@@ -379,6 +379,7 @@ class MemoryStateStore:
         meta = dict(state.meta)
         if self.log is not None:
             meta["log_position"] = self.log.cursor
+            meta["log_elapsed"] = self.log.elapsed
         self.key = bytes(key)
         self.state = OptimizerState({k: v.copy() for k, v in state.arrays.items()}, meta)
         self.saves += 1
@@ -388,7 +389,9 @@ class MemoryStateStore:
             return None
         self.loads += 1
         if self.log is not None:
-            self.log.seek(int(self.state.meta["log_position"]))
+            self.log.seek(
+                int(self.state.meta["log_position"]), self.state.meta.get("log_elapsed")
+            )
         return OptimizerState(
             {k: v.copy() for k, v in self.state.arrays.items()}, dict(self.state.meta)
         )
@@ -737,16 +740,20 @@ class EvaluationLog(Protocol):
     adds a record at the end, which the cursor has then reached. ``seek(position)``
     moves the cursor to where a loaded :class:`OptimizerState` left the fit: inside
     the records or at their end; anywhere else, every record is dropped and the log
-    goes on from ``position``. ``cursor`` is the cursor's position.
+    goes on from ``position``; ``elapsed``, the seconds of the evaluations before
+    ``position`` as a state recorded them, lets the log count the skipped ones'
+    time. ``cursor`` is the cursor's position, ``elapsed`` the seconds of the
+    evaluations before it.
     """
 
     cursor: int
+    elapsed: float
 
     def next(self, digest: bytes) -> Evaluation | None: ...
 
     def append(self, digest: bytes, evaluation: Evaluation) -> None: ...
 
-    def seek(self, position: int) -> None: ...
+    def seek(self, position: int, elapsed: float | None = None) -> None: ...
 
 
 class MemoryEvaluationLog:
@@ -768,6 +775,7 @@ class MemoryEvaluationLog:
         self.records: list[tuple[bytes, Evaluation]] = []
         self.base = self.cursor = 0
         self.replayed = self.evaluated = self.dropped = self.skipped = 0
+        self.elapsed = self.skipped_seconds = 0.0
 
     def _drop_from(self, index: int) -> None:
         self.dropped += len(self.records) - index
@@ -787,6 +795,7 @@ class MemoryEvaluationLog:
             return None
         self.cursor += 1
         self.replayed += 1
+        self.elapsed += evaluation.seconds
         return evaluation
 
     def append(self, digest: bytes, evaluation: Evaluation) -> None:
@@ -795,10 +804,16 @@ class MemoryEvaluationLog:
         self.records.append((bytes(digest), evaluation))
         self.cursor += 1
         self.evaluated += 1
+        self.elapsed += evaluation.seconds
 
-    def seek(self, position: int) -> None:
+    def seek(self, position: int, elapsed: float | None = None) -> None:
         position = int(position)
-        self.skipped += max(0, position - self.cursor)
+        if position > self.cursor:
+            self.skipped += position - self.cursor
+            if elapsed is not None:
+                self.skipped_seconds += max(0.0, float(elapsed) - self.elapsed)
+        if elapsed is not None:
+            self.elapsed = float(elapsed)
         if not self.base <= position <= self.base + len(self.records):
             self._drop_from(0)
             self.base = position

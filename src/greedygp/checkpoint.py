@@ -322,14 +322,17 @@ class FileEvaluationLog:
         dropped (a cut-short tail when opened, a digest mismatch, a cursor before
         ``base``, a seek outside the records), and positions jumped over by
         :meth:`seek` (evaluations a loaded optimizer state made unnecessary).
-    replayed_seconds : float
-        Seconds the replayed evaluations took when they were computed.
+    replayed_seconds, skipped_seconds : float
+        Seconds the replayed evaluations took when they were computed, and those
+        the skipped ones took (as the state that skipped them recorded).
+    elapsed : float
+        Seconds of all evaluations before the cursor, when they were computed.
     """
 
     def __init__(self, path: str | os.PathLike, fingerprint: dict) -> None:
         self.path = Path(path)
         self.replayed = self.evaluated = self.dropped = self.skipped = 0
-        self.replayed_seconds = 0.0
+        self.replayed_seconds = self.skipped_seconds = self.elapsed = 0.0
         self._header_json = json.dumps(fingerprint, sort_keys=True).encode()
         self.base = 0
         exists = self.path.is_file() and self.path.stat().st_size > 0
@@ -374,6 +377,7 @@ class FileEvaluationLog:
         self.cursor += 1
         self.replayed += 1
         self.replayed_seconds += evaluation.seconds
+        self.elapsed += evaluation.seconds
         return evaluation
 
     def append(self, digest: bytes, evaluation: Evaluation) -> None:
@@ -399,10 +403,17 @@ class FileEvaluationLog:
         self._records.append((offset, bytes(digest)))
         self.cursor += 1
         self.evaluated += 1
+        self.elapsed += float(evaluation.seconds)
 
-    def seek(self, position: int) -> None:
+    def seek(self, position: int, elapsed: float | None = None) -> None:
+        """Move the cursor to ``position`` (protocol); ``elapsed``: seconds before it."""
         position = int(position)
-        self.skipped += max(0, position - self.cursor)
+        if position > self.cursor:
+            self.skipped += position - self.cursor
+            if elapsed is not None:
+                self.skipped_seconds += max(0.0, float(elapsed) - self.elapsed)
+        if elapsed is not None:
+            self.elapsed = float(elapsed)
         if not self.base <= position <= self.base + len(self._records):
             self._restart_at(position)
         self.cursor = position
@@ -595,6 +606,7 @@ class FileOptimizerState:
             "fingerprint": self.fingerprint,
             "key": key.hex(),
             "log_position": self.log.cursor,
+            "log_elapsed": self.log.elapsed,
         }
         buffer = io.BytesIO()
         entries: dict[str, Any] = {
@@ -636,7 +648,7 @@ class FileOptimizerState:
         if found is None or found[1]["key"] != key.hex():
             return None  # none, or another run's
         arrays, meta = found
-        self.log.seek(int(meta["log_position"]))
+        self.log.seek(int(meta["log_position"]), meta.get("log_elapsed"))
         self.loads += 1
         return OptimizerState(arrays, meta)
 

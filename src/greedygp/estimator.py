@@ -290,7 +290,8 @@ class SparseGPRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         (evaluations answered from the log and computed), ``dropped`` (records
         dropped: a cut-short tail or a divergent path), ``skipped`` (evaluations
         an optimizer state made unnecessary; FITC only) and ``replayed_seconds``
-        (what the replayed evaluations took when they were computed).
+        (what the replayed and the skipped evaluations took when they were
+        computed).
     log_marginal_likelihood_value_ : float or ndarray of shape (k,)
         Eq. 4 at the fitted state in the caller's target units (see
         :meth:`log_marginal_likelihood`).
@@ -1093,7 +1094,8 @@ def _close_log(log: FileEvaluationLog | None) -> dict | None:
         "evaluated": log.evaluated,
         "dropped": log.dropped,
         "skipped": log.skipped,
-        "replayed_seconds": log.replayed_seconds,
+        # the skipped evaluations were answered too (by the state that stood for them)
+        "replayed_seconds": log.replayed_seconds + log.skipped_seconds,
     }
 
 
