@@ -617,16 +617,12 @@ def test_fitc_resumes_from_its_state_with_a_compacted_log(
     assert np.array_equal(plain.predict(X, return_std=True), resumed.predict(X, return_std=True))
     stats = resumed.checkpoint_stats_[0]
     total = len(plain.nll_trace_[0])
-    if dtype == "float64":  # the records after the state are replayed
-        assert stats["skipped"] == position and stats["replayed"] == k - position
-        assert stats["evaluated"] == total - k
-        # the skipped evaluations' time is counted as the replayed ones' is
-        assert stats["replayed_seconds"] == pytest.approx(logged_seconds, rel=1e-9)
-    else:
-        # float32 evaluates its start before L-BFGS-B: that record is gone, so it is
-        # made again, the log restarts there, and the state's seek starts it afresh
-        assert stats["skipped"] == position - 1 and stats["replayed"] == 0
-        assert stats["evaluated"] == total - position + 1
+    # the records after the state are replayed, in float32 too: its check of the start
+    # (the log's first record, compacted away) belongs to the run the state goes on from
+    assert stats["skipped"] == position and stats["replayed"] == k - position
+    assert stats["evaluated"] == total - k and stats["dropped"] == 0
+    # the skipped evaluations' time is counted as the replayed ones' is
+    assert stats["replayed_seconds"] == pytest.approx(logged_seconds, rel=1e-9)
 
 
 def test_a_state_beside_a_whole_log_skips_the_replay(tmp_path, interrupt_after,

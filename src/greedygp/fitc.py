@@ -591,23 +591,6 @@ def fitc_fit_state(
     return FITCState(hyp, Z.copy(), alpha, p.L, p.L_A, _nll_from_pass(p, X.shape[0]))
 
 
-def _first_call_cached(
-    fun: Callable[[np.ndarray], tuple[float, np.ndarray]],
-    v0: np.ndarray,
-    value: tuple[float, np.ndarray],
-) -> Callable[[np.ndarray], tuple[float, np.ndarray]]:
-    """``fun`` that answers its first call at ``v0`` (p,) with ``value`` already computed."""
-    pending = [value]
-
-    def cached(v: np.ndarray) -> tuple[float, np.ndarray]:
-        if pending and np.array_equal(v, v0):
-            return pending.pop()
-        pending.clear()
-        return fun(v)
-
-    return cached
-
-
 def _optimize_one(
     X: np.ndarray,
     y: np.ndarray,
@@ -693,26 +676,38 @@ def _optimize_one(
         bounds += [(None, None)] * (m * d)
     v = v0
     if n_steps > 0:
-        objective: Callable[[np.ndarray], tuple[float, np.ndarray]] = fun
-        if precision != "float64":
-            start = guarded(fun)(v0)
-            if math.isfinite(start[0]):
-                objective = _first_call_cached(fun, v0, start)
-            else:
-                # float32 sums could not hold A (or L) positive definite at the start
-                warn_at_caller(
-                    f"the {precision} FITC NLL failed at the starting point (a Gram "
-                    "matrix not positive definite in single precision); this output is "
-                    "optimized in float64",
-                    RuntimeWarning,
-                )
-                precision = "float64"
+        # In float32, the start is checked first (the run's first evaluation, at v0):
+        # where float32 fails there, the whole run is float64. The check is made at the
+        # optimiser's first call, not before the run, so that a run that goes on from a
+        # saved state (which holds the precision) skips it with the evaluations before
+        # the state: made before the run, it would ask a compacted log for its first
+        # record and drop every record after the state.
+        start_checked = precision == "float64"
+
+        def objective(v: np.ndarray) -> tuple[float, np.ndarray]:
+            nonlocal precision, start_checked
+            if not start_checked:
+                start_checked = True
+                start = guarded(fun)(v0)
+                if not math.isfinite(start[0]):
+                    # float32 sums could not hold A (or L) positive definite at the start
+                    warn_at_caller(
+                        f"the {precision} FITC NLL failed at the starting point (a Gram "
+                        "matrix not positive definite in single precision); this output "
+                        "is optimized in float64",
+                        RuntimeWarning,
+                    )
+                    precision = "float64"
+                elif np.array_equal(v, v0):
+                    return start
+            return fun(v)
 
         def get_state() -> dict[str, Any]:
             return {"precision": precision, "trace": list(trace), "switched_at": switched_at}
 
         def set_state(state: dict[str, Any]) -> None:
-            nonlocal precision
+            nonlocal precision, start_checked
+            start_checked = True  # by the run the state goes on from
             trace[:] = [float(v) for v in state["trace"]]
             if state["precision"] != precision and state["switched_at"]:
                 # the switch happened before the state: say so as the first fit did
