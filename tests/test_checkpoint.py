@@ -687,6 +687,32 @@ def test_a_damaged_or_foreign_state_file_is_refused(tmp_path, interrupt_after,
         plain.nll_trace_
 
 
+def test_a_state_file_with_damaged_contents_is_refused_before_the_log_moves(
+    tmp_path, interrupt_after, state_every_iteration
+):
+    """A whole archive (its CRCs pass) whose arrays no L-BFGS-B run holds: refused with
+    the file named, and the log, past whose end the state lies, keeps its records."""
+    X, y = fitc_problem()
+    interrupt_after(9)
+    with pytest.raises(Interrupted):
+        make_fitc(dtype="float64", checkpoint=tmp_path).fit(X, y)
+    interrupt_after(10**9)
+    state = tmp_path / "output_0.state"
+    with np.load(state) as archive:
+        arrays = {name: archive[name] for name in archive.files}
+    meta = json.loads(arrays["meta"].tobytes())
+    meta["log_position"] = 10**6  # as if the log had lost its tail
+    arrays["meta"] = np.frombuffer(json.dumps(meta, sort_keys=True).encode(), np.uint8)
+    arrays["wa"][0] = np.nan
+    np.savez(state, **arrays)
+    state.with_suffix(".state.npz").rename(state)
+    log = tmp_path / "output_0.log"
+    before = log.read_bytes()
+    with pytest.raises(CheckpointError, match=r"output_0\.state: .*it is damaged"):
+        make_fitc(dtype="float64", checkpoint=tmp_path).fit(X, y)
+    assert log.read_bytes() == before
+
+
 def test_compact_refuses_a_checkpoint_in_use(tmp_path):
     from greedygp.checkpoint import compact
 

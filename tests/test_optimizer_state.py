@@ -291,3 +291,87 @@ def test_a_store_never_changes_a_run_without_an_interruption_warning_free():
         a, _ = run("failed evaluations", store=MemoryStateStore(interval=1e9))
     b, _ = run("failed evaluations")
     assert_same_result(a, b)
+
+
+# --- a state with the right shapes but damaged contents -----------------------------------
+
+
+def interrupted_state(stop_after=4):
+    store = MemoryStateStore()
+    with pytest.raises(Interrupted):
+        run("bounded", store=store, stop_after=stop_after)
+    assert store.state is not None
+    return store
+
+
+DAMAGES = {
+    "nan in wa": lambda a: a["wa"].__setitem__(slice(None), np.nan),
+    "nan in x": lambda a: a["x"].__setitem__(0, np.nan),
+    "inf in last_g": lambda a: a["last_g"].__setitem__(3, np.inf),
+    "task START": lambda a: a["task"].__setitem__(slice(None), 0),
+    "lsave": lambda a: a["lsave"].__setitem__(0, 7),
+    "isave's layout": lambda a: a["isave"].__setitem__(slice(0, 16), 10**8),
+    "isave's head": lambda a: a["isave"].__setitem__(26, 10),
+    "isave's nfree": lambda a: a["isave"].__setitem__(37, 13),
+    "iwa's index": lambda a: a["iwa"].__setitem__(slice(None), 10**8),
+    "iwa's bound status": lambda a: a["iwa"].__setitem__(12, 9),
+}
+# what setulb made of them: a segfault (an offset or index outside its arrays), or
+# another result, reported as converged
+SEGFAULTS = ("isave's layout", "iwa's index")
+
+
+@pytest.mark.parametrize("damage", sorted(set(DAMAGES) - set(SEGFAULTS)))
+def test_a_state_with_damaged_contents_is_refused(damage):
+    store = interrupted_state()
+    DAMAGES[damage](store.state.arrays)
+    with pytest.raises(ValueError, match="it is damaged"):
+        run("bounded", store=store)
+    assert store.loads == 0
+
+
+REFUSED_IN_A_CHILD = """
+import sys
+sys.path.insert(0, sys.argv[1])
+from test_optimizer_state import DAMAGES, SEGFAULTS, interrupted_state, run
+for damage in SEGFAULTS:
+    store = interrupted_state()
+    DAMAGES[damage](store.state.arrays)
+    try:
+        run("bounded", store=store)
+    except ValueError as exc:
+        assert "it is damaged" in str(exc), exc
+        print("refused", damage, flush=True)
+"""
+
+
+def test_a_state_whose_offsets_or_indices_are_damaged_is_refused_not_a_segfault():
+    """Before setulb reads them: it takes its arrays' offsets from isave and indexes
+    them with iwa, so these crashed the process (in a child here, so as to see it)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    done = subprocess.run(
+        [sys.executable, "-c", REFUSED_IN_A_CHILD, str(Path(__file__).parent)],
+        capture_output=True, text=True, timeout=120,
+    )
+    assert done.returncode == 0, (done.returncode, done.stderr[-2000:])
+    assert done.stdout.splitlines() == [f"refused {damage}" for damage in SEGFAULTS]
+
+
+def test_a_refused_state_leaves_its_log_as_it_was():
+    """The check comes before the seek: a state past the log's records (its tail lost)
+    would otherwise have the log drop every record before the state is refused."""
+    log = MemoryEvaluationLog()
+    store = MemoryStateStore(log)
+    with pytest.raises(Interrupted):
+        logged_run(log, store, stop_after=9, counter=[])
+    position = store.state.meta["log_position"]
+    del log.records[position - 1:]  # the tail, lost
+    kept = list(log.records)
+    store.state.arrays["wa"][0] = np.nan
+    log.rewind()
+    with pytest.raises(ValueError, match="it is damaged"):
+        logged_run(log, store)
+    assert log.records == kept and log.base == 0 and log.dropped == 0

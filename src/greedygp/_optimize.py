@@ -180,7 +180,10 @@ def minimize_lbfgsb(
     through SciPy's ``setulb`` here, saves its state to the store between
     iterations (at most every ``state_store.interval`` seconds) and, when the store
     holds a state of this run (same start, bounds and caps), goes on from it instead
-    of starting afresh. The result is bitwise that of ``scipy.optimize.minimize``.
+    of starting afresh. The result is bitwise that of ``scipy.optimize.minimize``. A
+    state whose arrays do not fit the run, or hold values no run saves (offsets and
+    indices outside ``setulb``'s arrays, on which it would crash the process, or a
+    non-finite float), is refused with a ``ValueError`` before the log is moved.
 
     Parameters
     ----------
@@ -338,15 +341,18 @@ class OptimizerState:
 class OptimizerStateStore(Protocol):
     """Where :func:`minimize_lbfgsb` saves a run's :class:`OptimizerState`.
 
-    ``load(key)`` returns the state saved under ``key`` (and puts the evaluation log
-    it goes with at the position it had then), or ``None``; ``save(key, state)``
-    replaces the saved state. ``interval`` is the least number of seconds between
-    two saves.
+    ``load(key, check)`` returns the state saved under ``key`` (and puts the evaluation
+    log it goes with at the position it had then), or ``None``; ``check``, when given,
+    is called with the state first and raises to refuse it, before the log is moved
+    (a seek outside the log's records drops them). ``save(key, state)`` replaces the
+    saved state. ``interval`` is the least number of seconds between two saves.
     """
 
     interval: float
 
-    def load(self, key: bytes) -> OptimizerState | None: ...
+    def load(
+        self, key: bytes, check: Callable[[OptimizerState], None] | None = None
+    ) -> OptimizerState | None: ...
 
     def save(self, key: bytes, state: OptimizerState) -> None: ...
 
@@ -384,17 +390,20 @@ class MemoryStateStore:
         self.state = OptimizerState({k: v.copy() for k, v in state.arrays.items()}, meta)
         self.saves += 1
 
-    def load(self, key: bytes) -> OptimizerState | None:
+    def load(
+        self, key: bytes, check: Callable[[OptimizerState], None] | None = None
+    ) -> OptimizerState | None:
         if self.state is None or self.key != key:
             return None
-        self.loads += 1
-        if self.log is not None:
-            self.log.seek(
-                int(self.state.meta["log_position"]), self.state.meta.get("log_elapsed")
-            )
-        return OptimizerState(
+        state = OptimizerState(
             {k: v.copy() for k, v in self.state.arrays.items()}, dict(self.state.meta)
         )
+        if check is not None:
+            check(state)
+        self.loads += 1
+        if self.log is not None:
+            self.log.seek(int(state.meta["log_position"]), state.meta.get("log_elapsed"))
+        return state
 
 
 def _lbfgsb_defaults() -> dict[str, Any]:
@@ -468,7 +477,10 @@ def _lbfgsb_resumable(
         value, grad = tracked(np.copy(point))
         return float(value), np.atleast_1d(grad)
 
-    state = store.load(key) if store is not None else None
+    def check(state: OptimizerState) -> None:
+        _check_state(state.arrays, n, maxcor)
+
+    state = store.load(key, check) if store is not None else None
     if state is None:
         restored = 0
         x = np.clip(theta0, low, high)
@@ -486,7 +498,7 @@ def _lbfgsb_resumable(
         dsave = np.zeros(29, np.float64)
     else:
         a, meta = state.arrays, state.meta
-        _check_state(a, n, maxcor)
+        _check_state(a, n, maxcor)  # (again: for a store that does not call check)
         x, g, wa, iwa = a["x"], a["g"], a["wa"], a["iwa"]
         task, ln_task, lsave, isave, dsave = (
             a["task"], a["ln_task"], a["lsave"], a["isave"], a["dsave"]
@@ -576,6 +588,12 @@ def _check_state(arrays: dict[str, np.ndarray], n: int, maxcor: int) -> None:
         "iwa": (np.int32, 3 * n), "task": (np.int32, 2), "ln_task": (np.int32, 2),
         "lsave": (np.int32, 4), "isave": (np.int32, 44), "dsave": (np.float64, 29),
     }
+    if "best_x" in arrays or "best_jac" in arrays:  # the best evaluation (float32 jac too)
+        expected["best_x"] = (np.float64, n)
+        jac = arrays.get("best_jac")
+        expected["best_jac"] = (
+            jac.dtype.type if jac is not None and jac.dtype.kind == "f" else np.float64, n
+        )
     for name, (dtype, size) in expected.items():
         array = arrays.get(name)
         if array is None or array.dtype != dtype or array.shape != (size,):
@@ -586,6 +604,43 @@ def _check_state(arrays: dict[str, np.ndarray], n: int, maxcor: int) -> None:
             )
         if not array.flags.writeable or not array.flags.c_contiguous:
             arrays[name] = np.array(array, dtype=dtype, copy=True)
+    # Contents. setulb takes the offsets of its work arrays and the positions it indexes
+    # them with (ring-buffer head and tail, free and active sets) from isave and iwa: a
+    # value no run of this size holds makes it read and write outside the arrays (a
+    # segfault, not an error); a non-finite float goes on silently to another result.
+    # A state saved here always holds what is checked (saved at NEW_X, after the first
+    # iteration, with every evaluation guarded finite).
+    m = maxcor
+    isave, iwa = arrays["isave"], arrays["iwa"]
+    layout = [m * n, m * m, 4 * m * m, 0]
+    for size in (m * n, m * n, m * m, m * m, m * m, 4 * m * m, 4 * m * m, n, n, n, n, n):
+        layout.append(layout[-1] + size)
+    # isave[21:] is mainlb's: head 26, col 27, itail 28, nfree 37, nact 38, ileave 39,
+    # nenter 40 (SciPy's __lbfgsb.c)
+    positions = {26: (0, m - 1), 27: (0, m), 28: (0, m - 1), 37: (0, n), 38: (0, n),
+                 39: (0, n), 40: (0, n)}
+    problems = []
+    if isave[:16].tolist() != layout:
+        problems.append("isave's work-array layout")
+    problems += [f"isave[{i}]" for i, (lo, hi) in positions.items() if not lo <= isave[i] <= hi]
+    if iwa[:n].size and not (0 <= iwa[:n].min() and iwa[:n].max() < n):
+        problems.append("iwa's free-variable index")
+    if iwa[n:2 * n].size and not (-3 <= iwa[n:2 * n].min() and iwa[n:2 * n].max() <= 3):
+        problems.append("iwa's bound status")
+    if iwa[2 * n:].size and not (0 <= iwa[2 * n:].min() and iwa[2 * n:].max() < n):
+        problems.append("iwa's entering/leaving index")
+    if not np.isin(arrays["lsave"], (0, 1)).all():
+        problems.append("lsave")
+    if arrays["task"][0] != 1:  # NEW_X: states are saved between iterations
+        problems.append("task")
+    problems += [name for name in ("x", "g", "last_x", "last_g", "wa", "dsave", "best_x",
+                                   "best_jac")
+                 if name in arrays and not np.isfinite(arrays[name]).all()]
+    if problems:
+        raise ValueError(
+            f"the optimizer state holds values no L-BFGS-B run of {n} parameters (maxcor "
+            f"{maxcor}) saves, in {', '.join(problems)}: it is damaged"
+        )
 
 
 def _check_problem(theta: np.ndarray) -> tuple[float, np.ndarray]:

@@ -643,14 +643,25 @@ class FileOptimizerState:
             )
         return arrays, meta
 
-    def load(self, key: bytes) -> OptimizerState | None:
+    def load(
+        self, key: bytes, check: Callable[[OptimizerState], None] | None = None
+    ) -> OptimizerState | None:
         found = self.read()
         if found is None or found[1]["key"] != key.hex():
             return None  # none, or another run's
-        arrays, meta = found
-        self.log.seek(int(meta["log_position"]), meta.get("log_elapsed"))
+        state = OptimizerState(*found)
+        if check is not None:
+            try:
+                check(state)  # before the log moves: a refused state leaves it as it was
+            except ValueError as exc:
+                raise CheckpointError(
+                    f"{self.path}: {exc}; remove it (the fit then replays its evaluation "
+                    "log) or the checkpoint directory "
+                    f"{str(self.path.parent)!r} to start afresh"
+                ) from exc
+        self.log.seek(int(state.meta["log_position"]), state.meta.get("log_elapsed"))
         self.loads += 1
-        return OptimizerState(arrays, meta)
+        return state
 
 
 def compact(directory: str | os.PathLike) -> list[dict[str, Any]]:
