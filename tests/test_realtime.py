@@ -138,7 +138,8 @@ def _var_tolerance(contents: ModelFileContents) -> np.ndarray:
     number of the stored ``chol_active``: the variance subtracts from ``sf2`` a quadratic
     form in the kernel vector whose terms grow like ``cond(L)``, so the rounding of the
     double kernel values (C and Python alike) moves it by up to about ``eps cond(L)`` of
-    the prior (at most 0.36 of that on 117 fitted models, C against Python). The bound is
+    the prior (at most 0.46 of that, C against Python, on the fitted models with
+    cond(L) >= 2250 of benchmarks/bench_c_variance_accuracy.py). The bound is
     1e-12 where ``cond(L)`` <= 2250: every random model of :func:`random_model`.
     """
     return _var_scale(contents) * np.array([

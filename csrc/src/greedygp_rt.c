@@ -858,9 +858,9 @@ static int cholesky_dense_lower(double *A, size_t m) {
  * that block, and the subtraction is at the scale of 1 (sn2 M^-1 <= I). The form
  * without an inverse, R = L_M^-T chol_rev(L_M^T L_M - sn2 I) by back substitution,
  * cancels at the scale of ||M|| instead: measured on 66 fitted models (DTC and FITC,
- * SE and Matern-5/2, docs/realtime.md Accuracy) it was up to 50 times less accurate
- * and failed on more models, while this form is within a few times the exact T
- * rounded to double.
+ * SE and Matern-5/2; benchmarks/bench_c_variance_accuracy.py, docs/realtime.md
+ * Accuracy) it was up to 11 times less accurate, while this form is within 6.6 times
+ * the exact T rounded to double.
  * Cost O(m^3) once at load; returns GGRT_E_INVALID when P is not numerically positive
  * definite or T is not finite (the caller then keeps the exact solves), GGRT_E_NOMEM
  * when the two m x m temporaries cannot be allocated.
