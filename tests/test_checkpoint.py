@@ -784,3 +784,36 @@ def test_rekey_moves_a_checkpoint_to_other_code_and_the_records_still_replay(
     with FileEvaluationLog(tmp_path / "output_0.log", fingerprint):
         with pytest.raises(CheckpointBusyError):
             load_benchmark("rekey_checkpoint").rekey(tmp_path)
+
+
+def test_rekey_moves_a_checkpoint_with_an_optimizer_state(
+    tmp_path, interrupt_after, state_every_iteration, monkeypatch
+):
+    """The state's meta holds the fit's fingerprint too: rekeyed with the log, the
+    resumed fit goes on from it (else it is refused as another fit's)."""
+    from benchmark_scripts import load_benchmark
+
+    import greedygp.checkpoint as checkpoint_module
+
+    X, y = fitc_problem()
+    plain = make_fitc(dtype="float64").fit(X, y)
+    real_digest = checkpoint_module._source_digest()
+    monkeypatch.setattr(checkpoint_module, "_source_digest", lambda: "0" * 64)  # "old code"
+    interrupt_after(9)
+    with pytest.raises(Interrupted):
+        make_fitc(dtype="float64", checkpoint=tmp_path).fit(X, y)
+    interrupt_after(10**9)
+    monkeypatch.setattr(checkpoint_module, "_source_digest", lambda: real_digest)  # "new code"
+    state = tmp_path / "output_0.state"
+    with np.load(state) as archive:
+        arrays_before = {name: archive[name] for name in archive.files if name != "meta"}
+    done = load_benchmark("rekey_checkpoint").rekey(tmp_path)
+    assert done["states"] == [str(state)]
+    with np.load(state) as archive:
+        assert sorted(archive.files) == sorted([*arrays_before, "meta"])
+        assert all(np.array_equal(archive[k], v) for k, v in arrays_before.items())
+    resumed = make_fitc(dtype="float64", checkpoint=tmp_path).fit(X, y)
+    stats = resumed.checkpoint_stats_[0]
+    assert stats["skipped"] > 0 and stats["replayed"] == 9 - stats["skipped"]
+    assert resumed.nll_trace_ == plain.nll_trace_
+    assert np.array_equal(plain.predict(X, return_std=True), resumed.predict(X, return_std=True))
