@@ -817,3 +817,32 @@ def test_rekey_moves_a_checkpoint_with_an_optimizer_state(
     assert stats["skipped"] > 0 and stats["replayed"] == 9 - stats["skipped"]
     assert resumed.nll_trace_ == plain.nll_trace_
     assert np.array_equal(plain.predict(X, return_std=True), resumed.predict(X, return_std=True))
+
+
+def test_a_state_past_the_end_of_its_log_resumes_bitwise(tmp_path, interrupt_after,
+                                                        state_every_iteration):
+    """A log that lost its tail (the records up to the state's position and after it):
+    the state still stands for them, and the log starts again at its position."""
+    X, y = fitc_problem()
+    plain = make_fitc(dtype="float64").fit(X, y)
+    interrupt_after(9)
+    with pytest.raises(Interrupted):
+        make_fitc(dtype="float64", checkpoint=tmp_path).fit(X, y)
+    interrupt_after(10**9)
+    fingerprint = {**json.loads((tmp_path / "fit.json").read_text()), "output": 0}
+    path = tmp_path / "output_0.log"
+    with np.load(tmp_path / "output_0.state") as archive:
+        position = json.loads(archive["meta"].tobytes())["log_position"]
+    assert 2 <= position <= 9
+    with FileEvaluationLog(path, fingerprint) as log:
+        cut = log._records[position - 2][0]  # records position - 2 on are lost
+    with path.open("r+b") as f:
+        f.truncate(cut)
+    resumed = make_fitc(dtype="float64", checkpoint=tmp_path).fit(X, y)
+    assert resumed.nll_trace_ == plain.nll_trace_
+    assert np.array_equal(plain.predict(X, return_std=True), resumed.predict(X, return_std=True))
+    stats = resumed.checkpoint_stats_[0]
+    assert stats["skipped"] == position and stats["replayed"] == 0
+    assert stats["evaluated"] == len(plain.nll_trace_[0]) - position
+    with FileEvaluationLog(path, fingerprint) as log:
+        assert log.base == position and len(log) == stats["evaluated"]

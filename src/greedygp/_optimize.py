@@ -25,10 +25,11 @@ evaluation at m = 2000, d = 21; 100-230 MB for a fit). Given an
 L-BFGS-B itself, through the reverse-communication routine ``setulb`` that
 ``scipy.optimize.minimize`` calls, and saves L-BFGS-B's whole state between two
 iterations (its work arrays: the last ``maxcor`` correction pairs, the iterate,
-the line-search state; about ``(2 maxcor + 11) p`` floats, 11 MB at p = 42,023) with the
-log's position. A resumed run loads the state and goes on from there, bit for
-bit as if uninterrupted: the evaluations before it are neither replayed nor
-needed (:func:`greedygp.checkpoint.compact` drops them from a log). The driver
+the line-search state; ``(2 maxcor + 11) p`` float64 and ``3 p`` int32, that is
+``(16 maxcor + 100) p`` bytes, 10.9 MB at p = 42,023) with the log's position. A
+resumed run loads the state and goes on from there, bit for bit as if uninterrupted:
+the evaluations before it are neither replayed nor needed
+(:func:`greedygp.checkpoint.compact` drops them from a log). The driver
 mirrors SciPy's own loop; it is checked against ``scipy.optimize.minimize``
 once per process (:func:`lbfgsb_driver_matches_scipy`), and where it does not
 match (another SciPy), runs fall back to SciPy's ``minimize`` without states.

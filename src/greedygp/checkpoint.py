@@ -43,8 +43,9 @@ The directory holds:
     FITC only: the last optimizer state of output ``j``'s L-BFGS-B run
     (:class:`greedygp._optimize.OptimizerState`), saved between iterations at most
     every :data:`STATE_INTERVAL` seconds and replaced atomically: a NumPy ``.npz``
-    of L-BFGS-B's arrays (about ``(2 maxcor + 11) p`` floats for ``p`` parameters: 11 MB for
-    a FITC fit with pseudo-inputs at m = 2000, d = 21) and a JSON ``meta`` entry
+    of L-BFGS-B's arrays (``(2 maxcor + 11) p`` float64 and ``3 p`` int32 for ``p``
+    parameters, ``(16 maxcor + 100) p`` bytes: 7.7 MB for a FITC fit with pseudo-inputs
+    at m = 1400, d = 21, 10.9 MB at m = 2000) and a JSON ``meta`` entry
     with the fingerprint, the run's key and the log's position. A resumed fit
     goes on from that state instead of replaying the evaluations before it; so
     :func:`compact` can drop those from the log, which leaves the state, the
@@ -106,7 +107,7 @@ _HEADER_MAGIC = b"GGPELOG1"
 _HEADER = struct.Struct("<8sQI")  # magic, JSON length, CRC-32 of the JSON
 _BASED_MAGIC = b"GGPELOG2"
 _BASE = struct.Struct("<Q")  # GGPELOG2: the first record's position, after the CRC-32
-#: least seconds between two saves of an optimizer state (each is ``(2 maxcor + 11) p`` floats)
+#: least seconds between two saves of an optimizer state (each ``(16 maxcor + 100) p`` bytes)
 STATE_INTERVAL = 30.0
 _RECORD_MAGIC = b"GGPR"
 _RECORD = struct.Struct("<4sIQ")  # magic, CRC-32 of the payload, payload length

@@ -1207,7 +1207,7 @@ class FITCRegressor(GPPredictorMixin, RegressorMixin, BaseEstimator):
         ``optimize_inducing`` (``d + 2`` without), plus 99 bytes: at m = 2000,
         d = 21, 336 kB per evaluation and ~220 MB for the paper's 650 steps. So
         L-BFGS-B's own state is saved beside each log too (``output_<j>.state``,
-        at most every 30 s; about ``(2 maxcor + 11) p`` floats, 11 MB at that size): a
+        at most every 30 s; ``(16 maxcor + 100) p`` bytes, 10.9 MB at that size): a
         resumed fit goes on from it without the records before it, and
         :func:`greedygp.checkpoint.compact` drops those records, which leaves a
         directory of a few MB to move to another machine or keep. The files are
