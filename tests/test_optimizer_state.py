@@ -375,3 +375,17 @@ def test_a_refused_state_leaves_its_log_as_it_was():
     with pytest.raises(ValueError, match="it is damaged"):
         logged_run(log, store)
     assert log.records == kept and log.base == 0 and log.dropped == 0
+
+
+def test_a_nan_bound_is_no_bound_as_in_scipy():
+    """minimize reads a NaN bound as None (new_bounds_to_old): the driven run too."""
+    objective = make_problem()
+    bounds = [(np.nan, 0.5), (-0.5, np.nan)] + [(None, None)] * 10
+    points = [[], []]
+    theirs, _ = minimize_lbfgsb(recording(objective, points[0]), np.full(12, 0.1),
+                                max_iter=200, bounds=bounds)
+    ours, _ = minimize_lbfgsb(recording(objective, points[1]), np.full(12, 0.1),
+                              max_iter=200, bounds=bounds, state_store=MemoryStateStore())
+    assert len(points[0]) == len(points[1])
+    assert all(np.array_equal(a, b) for a, b in zip(*points, strict=True))
+    assert_same_result(theirs, ours)

@@ -463,6 +463,8 @@ def _lbfgsb_resumable(
     n = theta0.size
     low = np.array([-np.inf if b[0] is None else float(b[0]) for b in bounds])
     high = np.array([np.inf if b[1] is None else float(b[1]) for b in bounds])
+    # minimize passes the bounds through new_bounds_to_old, which reads a NaN as None
+    low, high = np.where(low > -np.inf, low, -np.inf), np.where(high < np.inf, high, np.inf)
     if (low > high).any():
         raise ValueError("LBFGSB - one of the lower bounds is greater than an upper bound.")
     # setulb's bound codes: 0 none, 1 lower only, 2 both, 3 upper only
