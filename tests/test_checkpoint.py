@@ -752,11 +752,10 @@ def test_a_killed_process_resumes_in_another_from_its_state(tmp_path):
     assert np.array_equal(resumed.predict(X, return_std=True), whole.predict(X, return_std=True))
 
 
-def test_rekey_moves_a_checkpoint_to_other_code_and_the_records_still_replay(
-    tmp_path, interrupt_after, monkeypatch
-):
-    """benchmarks/rekey_checkpoint.py: a checkpoint of "other code" (another source
-    digest) is refused; rekeyed, it resumes and replays every record bitwise."""
+def interrupted_under_old_code(tmp_path, interrupt_after, monkeypatch):
+    """A FITC fit interrupted after 9 evaluations in a checkpoint of "other code" (another
+    source digest), the real code back in place; ``(X, y, uninterrupted fit, real digest,
+    rekey)``."""
     from benchmark_scripts import load_benchmark
 
     import greedygp.checkpoint as checkpoint_module
@@ -770,10 +769,21 @@ def test_rekey_moves_a_checkpoint_to_other_code_and_the_records_still_replay(
         make_fitc(dtype="float64", checkpoint=tmp_path).fit(X, y)
     interrupt_after(10**9)
     monkeypatch.setattr(checkpoint_module, "_source_digest", lambda: real_digest)  # "new code"
+    return X, y, plain, real_digest, load_benchmark("rekey_checkpoint").rekey
+
+
+def test_rekey_moves_a_checkpoint_to_other_code_and_the_records_still_replay(
+    tmp_path, interrupt_after, monkeypatch
+):
+    """benchmarks/rekey_checkpoint.py: a checkpoint of "other code" (another source
+    digest) is refused; rekeyed, it resumes and replays every record bitwise."""
+    X, y, plain, real_digest, rekey = interrupted_under_old_code(
+        tmp_path, interrupt_after, monkeypatch
+    )
     (tmp_path / "output_0.state").unlink(missing_ok=True)  # the "old code" had no states
     with pytest.raises(CheckpointError, match="written for another fit"):
         make_fitc(dtype="float64", checkpoint=tmp_path).fit(X, y)
-    done = load_benchmark("rekey_checkpoint").rekey(tmp_path)
+    done = rekey(tmp_path)
     assert done["old_code"] == "0" * 64 and done["new_code"] == real_digest
     resumed = make_fitc(dtype="float64", checkpoint=tmp_path).fit(X, y)
     assert resumed.checkpoint_stats_[0]["replayed"] == 9
@@ -783,7 +793,7 @@ def test_rekey_moves_a_checkpoint_to_other_code_and_the_records_still_replay(
     fingerprint = {**json.loads((tmp_path / "fit.json").read_text()), "output": 0}
     with FileEvaluationLog(tmp_path / "output_0.log", fingerprint):
         with pytest.raises(CheckpointBusyError):
-            load_benchmark("rekey_checkpoint").rekey(tmp_path)
+            rekey(tmp_path)
 
 
 def test_rekey_moves_a_checkpoint_with_an_optimizer_state(
@@ -791,23 +801,13 @@ def test_rekey_moves_a_checkpoint_with_an_optimizer_state(
 ):
     """The state's meta holds the fit's fingerprint too: rekeyed with the log, the
     resumed fit goes on from it (else it is refused as another fit's)."""
-    from benchmark_scripts import load_benchmark
-
-    import greedygp.checkpoint as checkpoint_module
-
-    X, y = fitc_problem()
-    plain = make_fitc(dtype="float64").fit(X, y)
-    real_digest = checkpoint_module._source_digest()
-    monkeypatch.setattr(checkpoint_module, "_source_digest", lambda: "0" * 64)  # "old code"
-    interrupt_after(9)
-    with pytest.raises(Interrupted):
-        make_fitc(dtype="float64", checkpoint=tmp_path).fit(X, y)
-    interrupt_after(10**9)
-    monkeypatch.setattr(checkpoint_module, "_source_digest", lambda: real_digest)  # "new code"
+    X, y, plain, real_digest, rekey = interrupted_under_old_code(
+        tmp_path, interrupt_after, monkeypatch
+    )
     state = tmp_path / "output_0.state"
     with np.load(state) as archive:
         arrays_before = {name: archive[name] for name in archive.files if name != "meta"}
-    done = load_benchmark("rekey_checkpoint").rekey(tmp_path)
+    done = rekey(tmp_path)
     assert done["states"] == [str(state)]
     with np.load(state) as archive:
         assert sorted(archive.files) == sorted([*arrays_before, "meta"])

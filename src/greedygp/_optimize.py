@@ -866,13 +866,7 @@ class MemoryEvaluationLog:
 
     def seek(self, position: int, elapsed: float | None = None) -> None:
         position = int(position)
-        if position > self.cursor:
-            self.skipped += position - self.cursor
-            if elapsed is not None:
-                self.skipped_seconds += max(0.0, float(elapsed) - self.elapsed)
-        if elapsed is not None:
-            self.elapsed = float(elapsed)
-        if not self.base <= position <= self.base + len(self.records):
+        if not count_seek(self, position, elapsed, len(self.records)):
             self._drop_from(0)
             self.base = position
         self.cursor = position
@@ -887,6 +881,24 @@ class MemoryEvaluationLog:
     def rewind(self) -> None:
         """Start replaying from the first position again (a resumed fit, in memory)."""
         self.cursor = 0
+
+
+def count_seek(log: Any, position: int, elapsed: float | None, n_records: int) -> bool:
+    """The bookkeeping of an :meth:`EvaluationLog.seek` to ``position``, for both logs.
+
+    Positions jumped forward count as ``skipped`` and, with ``elapsed`` (the seconds
+    of the evaluations before ``position``, as a state recorded them), the time they
+    took as ``skipped_seconds``; ``elapsed`` becomes the log's. Returns whether
+    ``position`` lies inside the records (``base`` to ``base + n_records``), where
+    the log keeps them; elsewhere the caller drops them and starts there.
+    """
+    if position > log.cursor:
+        log.skipped += position - log.cursor
+        if elapsed is not None:
+            log.skipped_seconds += max(0.0, float(elapsed) - log.elapsed)
+    if elapsed is not None:
+        log.elapsed = float(elapsed)
+    return bool(log.base <= position <= log.base + n_records)
 
 
 def argument_digest(argument: np.ndarray, context: bytes = b"") -> bytes:

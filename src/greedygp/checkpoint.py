@@ -88,7 +88,7 @@ try:
 except ImportError:  # not POSIX: logs are not locked against a second process
     fcntl = None  # type: ignore[assignment]
 
-from ._optimize import Evaluation, OptimizerState
+from ._optimize import Evaluation, OptimizerState, count_seek
 from ._version import __version__
 from .model_file import write_atomically
 
@@ -409,13 +409,7 @@ class FileEvaluationLog:
     def seek(self, position: int, elapsed: float | None = None) -> None:
         """Move the cursor to ``position`` (protocol); ``elapsed``: seconds before it."""
         position = int(position)
-        if position > self.cursor:
-            self.skipped += position - self.cursor
-            if elapsed is not None:
-                self.skipped_seconds += max(0.0, float(elapsed) - self.elapsed)
-        if elapsed is not None:
-            self.elapsed = float(elapsed)
-        if not self.base <= position <= self.base + len(self._records):
+        if not count_seek(self, position, elapsed, len(self._records)):
             self._restart_at(position)
         self.cursor = position
 
