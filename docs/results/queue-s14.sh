@@ -24,7 +24,7 @@
 set -u
 M=/work/main; R=$M/results; PY=$M/.venv/bin/python
 HARNESS=bf5612c
-FIG3_CODE=15287cd
+FIG3_CODE=bf14bf7
 SNAP_CSV=$M/docs/results/fig2-paper-partial.csv
 SNAP_CKPT=$M/docs/results/fig2-paper-inprogress.tar.gz
 PATCH=$M/docs/results/grid-fitc-states.patch
