@@ -259,6 +259,28 @@ def test_fit_checkpoints_each_joint_and_resumes(tmp_path):
     assert [len(a) for a in other.model.active_set_] == [10] * 7
 
 
+def test_checkpoints_with_explicit_length_scales_are_reused_only_with_the_same_ones(tmp_path):
+    """Model files keep array parameters: a joint fitted with explicit initial length
+    scales is read back with the same ones (no warning about the progress callback),
+    and refitted with others."""
+    import warnings
+
+    from examples.pr2.learn import fit_inverse_dynamics
+
+    rng = np.random.default_rng(2)
+    X = rng.normal(size=(200, 21))
+    tau = np.sin(X[:, :7]) + 0.05 * rng.normal(size=(200, 7))
+    options = dict(n_active=8, n_em_iter=1, progress=False, checkpoint_dir=tmp_path)
+    fit_inverse_dynamics(X, tau, lengthscale=np.full(21, 2.0), **options)
+    stamps = {p.name: p.stat().st_mtime_ns for p in tmp_path.glob("*.ggp")}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # ParameterNotStoredWarning included
+        fit_inverse_dynamics(X, tau, lengthscale=np.full(21, 2.0), **options)
+    assert {p.name: p.stat().st_mtime_ns for p in tmp_path.glob("*.ggp")} == stamps
+    fit_inverse_dynamics(X, tau, lengthscale=np.full(21, 3.0), **options)
+    assert all(p.stat().st_mtime_ns != stamps[p.name] for p in tmp_path.glob("*.ggp"))
+
+
 def test_fit_split_over_processes_equals_one_fit(tmp_path):
     from examples.pr2.learn import fit_inverse_dynamics
 

@@ -123,14 +123,20 @@ def _load_checkpoint(path: Path | None, params: dict, n_rows: int,
                      lengthscale: np.ndarray | None, prior_mean: JointPriorMean | None):
     """The joint's saved model if it was fitted on ``n_rows`` rows with ``params``, else None.
 
-    A saved model is reused only with the default initial length scales (explicit
-    ones are not recorded in the file) and with the same use of a prior mean.
+    A saved model is reused only with the same initial length scales (files written
+    before greedygp kept array parameters hold none, so theirs count as the default)
+    and with the same use of a prior mean.
     """
     import greedygp
 
-    if path is None or not path.exists() or lengthscale is not None:
+    if path is None or not path.exists():
         return None
     saved = greedygp.load(path)
+    stored = saved.get_params().get("lengthscale")
+    if (stored is None) != (lengthscale is None) or (
+        lengthscale is not None and not np.array_equal(np.asarray(stored), lengthscale)
+    ):
+        return None
     if bool(getattr(saved, "_prior_mean_required", False)) != (prior_mean is not None):
         return None
     if saved.n_samples_ != n_rows or any(saved.get_params()[k] != v for k, v in params.items()):
@@ -157,6 +163,8 @@ def _fit_joint(X: np.ndarray, y: np.ndarray, params: dict, joint: str, bar, per_
 
     model = greedygp.SparseGPRegressor(**params, callback=callback, **estimator_options)
     model.fit(X, y)
+    # the progress bar's callback is not a model parameter (a saved file cannot hold it)
+    model.set_params(callback=None)
     bar.update(per_joint - done["n"])
     model.callback = model.checkpoint = None
     return model
