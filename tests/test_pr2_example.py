@@ -439,6 +439,36 @@ def test_sensing_bad_inputs_raise(arm):
         collect(arm, 20, episode_s=1.0, sensing=SensingModel(), edge_s=0.5, progress=False)
 
 
+@pytest.mark.parametrize("options, message", [
+    # NaN or inf passed every range check and made the measured signals NaN (or inf)
+    ({"counts_per_motor_rev": np.nan}, "counts_per_motor_rev must be finite"),
+    ({"counts_per_motor_rev": np.inf}, "counts_per_motor_rev must be finite"),
+    ({"reduction": np.full(7, np.nan)}, "reduction must be finite"),
+    ({"torque_noise_std": np.full(7, np.nan)}, "torque_noise_std must be finite"),
+    ({"torque_bias": np.full(7, np.inf)}, "torque_bias must be finite"),
+    # NaN got past the rate check and was reported as a cutoff "in (0, nan) Hz"
+    ({"sample_hz": np.nan}, "sample_hz must be finite"),
+    # 2.7 ran the filters at order 2 but was recorded as 2.7 in the data files
+    ({"filter_order": 2.7}, "filter_order must be a positive integer"),
+    ({"filter_order": 0}, "filter_order must be a positive integer"),
+    # numpy refused it only when the collection drew the torque noise
+    ({"seed": -1}, "seed must be a non-negative integer"),
+])
+def test_sensing_model_refuses_parameters_it_cannot_use(options, message):
+    with pytest.raises(ValueError, match=message):
+        SensingModel(**options)
+
+
+@pytest.mark.parametrize("force", [[np.nan, 0.0, 0.0], [-np.inf, 0.0, 0.0], [1.0, 2.0]])
+def test_push_refuses_a_force_that_is_not_three_finite_numbers(force):
+    # a NaN force made MuJoCo reset the simulation in the middle of the pushed run
+    # (only a warning), so the run looked like a finite deflection of about 0.4 m
+    with pytest.raises(ValueError, match="push force"):
+        Push(force=np.array(force), t_start=0.5, duration=0.5)
+    with pytest.raises(ValueError, match="duration"):
+        Push(force=np.array([-15.0, 0.0, 0.0]), t_start=0.5, duration=0.0)
+
+
 def greedygp_realtime_available() -> bool:
     from greedygp.realtime import is_available
 
@@ -520,6 +550,16 @@ def test_collect_cached_reuses_a_file_with_enough_rows_of_the_same_sensing(arm, 
     (["--fit-joints", "-1"], "--fit-joints takes joint indices 0-6"),
     (["--rates", "0"], "--rates"),
     (["--rates", "300"], "--rates"),
+    # a repeated rate ran every path twice and merged both into one latency row
+    (["--rates", "100", "100"], "--rates: each rate once"),
+    # NaN / inf made MuJoCo reset the pushed runs (a warning only) and compliance.csv held
+    # the numbers of a restarted simulation; 0 gave a stiffness of 0 N/m
+    (["--push-force", "nan"], "--push-force must be a positive number"),
+    (["--push-force", "inf"], "--push-force must be a positive number"),
+    (["--push-force", "0"], "--push-force must be a positive number"),
+    (["--push-force", "-15"], "--push-force must be a positive number"),
+    # numpy refused it only when the data collection started
+    (["--seed", "-1"], "--seed must be non-negative"),
 ])
 def test_run_refuses_bad_options_before_collecting(argv, message, capsys):
     # an explicit 0 used to become the paper's size (517,783 rows, m = 1000), and the

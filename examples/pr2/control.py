@@ -65,6 +65,17 @@ class Push:
     duration: float
     edge: float = 0.1
 
+    def __post_init__(self) -> None:
+        # a NaN or inf force made MuJoCo reset the simulation mid-run (a warning only),
+        # and the run's logs then looked like a large, finite deflection
+        self.force = np.asarray(self.force, dtype=np.float64)
+        if self.force.shape != (3,) or not np.all(np.isfinite(self.force)):
+            raise ValueError(f"push force must be 3 finite numbers (N), got {self.force}")
+        if not (math.isfinite(self.t_start) and math.isfinite(self.duration)
+                and self.duration > 0 and math.isfinite(self.edge) and self.edge >= 0):
+            raise ValueError("push t_start must be finite, duration positive and edge >= 0 "
+                             f"(s), got {self.t_start}, {self.duration}, {self.edge}")
+
     def magnitude(self, t: float) -> float:
         """Envelope in [0, 1] at time ``t``."""
         u = t - self.t_start

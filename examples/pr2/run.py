@@ -135,8 +135,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         "if they exist")
     p.add_argument("--rates", type=float, nargs="+", default=[100.0, 1000.0],
                    help="control rates, Hz")
-    p.add_argument("--push-force", type=float, default=15.0, help="push at the tool, N")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--push-force", type=float, default=15.0,
+                   help="push at the tool along -x, N (a positive number)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the motions and fits (>= 0)")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
     tiny = a.tiny
@@ -169,6 +170,18 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
             steps_per_cycle(rate)
         except ValueError:
             p.error(f"--rates: {rate:g} Hz does not divide the 1 kHz physics rate")
+    if len(set(a.rates)) != len(a.rates):
+        # a repeated rate tracked every path twice and merged both runs into one latency row
+        p.error(f"--rates: each rate once, got {' '.join(f'{r:g}' for r in a.rates)}")
+    # NaN or inf made MuJoCo reset the pushed runs (its "Nan, Inf or huge value in QACC"
+    # warning) and compliance.csv then held finite numbers of a simulation that had been
+    # restarted; 0 gave a stiffness of 0 N/m
+    if not (np.isfinite(a.push_force) and a.push_force > 0):
+        p.error(f"--push-force must be a positive number of newtons (the push is along -x), "
+                f"got {a.push_force:g}")
+    if a.seed < 0:
+        # numpy refuses a negative seed, but only once the data collection starts
+        p.error(f"--seed must be non-negative, got {a.seed}")
     check_out_folder(p, a.out)
     a.period = 1.5 if tiny else 4.0
     a.laps = 1 if tiny else 2

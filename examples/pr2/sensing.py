@@ -118,6 +118,11 @@ class SensingModel:
         for name in ("reduction", "torque_noise_std", "torque_bias"):
             if getattr(self, name).shape != (7,):
                 raise ValueError(f"{name} must have shape (7,), got {getattr(self, name).shape}")
+        # NaN or inf passed every comparison below and made the measured signals NaN
+        for name in ("reduction", "torque_noise_std", "torque_bias", "counts_per_motor_rev",
+                     "sample_hz"):
+            if not np.all(np.isfinite(getattr(self, name))):
+                raise ValueError(f"{name} must be finite, got {getattr(self, name)}")
         if np.any(self.reduction <= 0) or self.counts_per_motor_rev <= 0:
             raise ValueError("reduction and counts_per_motor_rev must be positive")
         if np.any(self.torque_noise_std < 0):
@@ -128,8 +133,15 @@ class SensingModel:
         for name in ("velocity_cutoff_hz", "acceleration_cutoff_hz"):
             if not 0 < getattr(self, name) < nyquist:
                 raise ValueError(f"{name} must be in (0, {nyquist:g}) Hz")
-        if int(self.filter_order) < 1:
-            raise ValueError("filter_order must be a positive integer")
+        # the filters use the order as an integer; a fraction (2.7 ran as 2 but was
+        # recorded as 2.7 in the data files) or a bool is refused
+        if (isinstance(self.filter_order, bool)
+                or not isinstance(self.filter_order, (int, np.integer))
+                or self.filter_order < 1):
+            raise ValueError(f"filter_order must be a positive integer, got {self.filter_order!r}")
+        if (isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer))
+                or self.seed < 0):
+            raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, SensingModel):
