@@ -105,6 +105,41 @@ def test_a_model_of_another_example_is_refused(tmp_path):
               "--shapes", "circle", "--laps", "1", "--out", str(tmp_path / "out")])
 
 
+def test_tiny_uses_a_model_given_beside_it(tmp_path, monkeypatch):
+    # --tiny fitted its own model and silently ignored an explicit --model
+    import greedygp
+    from examples.pr2 import payload
+
+    def no_tiny_model(*args, **kwargs):
+        raise AssertionError("the tiny model was fitted although --model was given")
+
+    monkeypatch.setattr(payload, "_tiny_model", no_tiny_model)
+    rng = np.random.default_rng(0)
+    greedygp.SparseGPRegressor(n_active=5, n_em_iter=0).fit(
+        rng.normal(size=(40, 6)), rng.normal(size=(40, 2))).save(tmp_path / "other.ggp")
+    with pytest.raises(ValueError, match="not a PR2 arm model"):  # the given model is read
+        main(["--tiny", "--model", str(tmp_path / "other.ggp"), "--conditions",
+              "no_adaptation", "--shapes", "circle", "--laps", "1", "--out",
+              str(tmp_path / "out")])
+
+
+def test_a_prior_mean_model_is_refused_with_a_clear_error(tmp_path):
+    # a model of examples.pr2.run --prior-mean holds the residual's GP only; it failed in
+    # the first control cycle with "pass prior_mean=f", which this command cannot do
+    import greedygp
+
+    rng = np.random.default_rng(0)
+    greedygp.SparseGPRegressor(n_active=5, n_em_iter=0, prior_mean=_zero_prior).fit(
+        rng.normal(size=(40, 21)), rng.normal(size=(40, 7))).save(tmp_path / "prior.ggp")
+    with pytest.raises(ValueError, match="fitted with the rigid-body prior mean"):
+        main(["--model", str(tmp_path / "prior.ggp"), "--conditions", "no_adaptation",
+              "--shapes", "circle", "--laps", "1", "--out", str(tmp_path / "out")])
+
+
+def _zero_prior(X: np.ndarray) -> np.ndarray:
+    return np.zeros((len(X), 7))
+
+
 @pytest.mark.parametrize("argv", [
     ["--laps", "0"], ["--rates", "0"], ["--rates", "300"], ["--window", "0"],
     ["--window", "-1"], ["--period", "0"], ["--refresh-s", "0"], ["--payload-kg", "-1"],

@@ -25,11 +25,12 @@ the learned feed-forward, under:
   (``benchmarks/ssgpr.py``) started from the same training rows and updated on the
   same stream.
 
-Each row of the stream is formed one control period late, from what the
-controller can measure: the encoder-quantised position (sensing model), the
-velocity at the cycle, the acceleration as the velocity difference over the
-period, and the logged effort (the applied torque plus the sensing model's bias
-and noise). Every controller starts each path from the fitted model (the online
+Each row of the stream is formed one control period late: the encoder-quantised
+position (sensing model), the simulator's exact velocity at the cycle (the one the
+PD feedback uses; a PR2 would estimate it by filtered differences, which this
+stream does not model), the acceleration as the difference of those velocities
+over the period, and the logged effort (the applied torque plus the sensing
+model's bias and noise). Every controller starts each path from the fitted model (the online
 state does not carry over between paths).
 
 Outputs in ``--out``: ``payload_rmse.csv`` (per path, rate, controller: RMSE of the
@@ -37,7 +38,7 @@ first and the last lap, recovery time), ``payload_rmse_over_time.csv`` (sliding
 window), ``payload_latency.csv`` (update + predict per control cycle),
 ``payload_rmse.png``, ``summary.json``.
 
-Tiny run (CI, fits its own tiny model)::
+Tiny run (CI; fits its own tiny model unless --model is given)::
 
     python -m examples.pr2.payload --tiny --out /tmp/pr2-payload-tiny
 
@@ -437,8 +438,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m examples.pr2.payload", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", type=Path, default=Path("results/pr2-payload"))
-    p.add_argument("--tiny", action="store_true", help="fit a tiny model; short paths (CI)")
-    p.add_argument("--model", type=Path, default=None, help="fitted model file (.ggp)")
+    p.add_argument("--tiny", action="store_true",
+                   help="short paths and, without --model, a tiny model fitted here (CI)")
+    p.add_argument("--model", type=Path, default=None,
+                   help="fitted model file (.ggp; required unless --tiny, used with it too)")
     p.add_argument("--train-data", type=Path, default=None,
                    help="the model's training data (.npz of examples.pr2.collect), for I-SSGPR")
     p.add_argument("--signals", default="measured", choices=("measured", "truth"))
@@ -591,9 +594,9 @@ def main(argv: list[str] | None = None) -> dict:
     loaded = with_payload(arm, a.payload_kg)
     t_start = time.perf_counter()
     y_scale = None
-    if a.tiny:
+    if a.model is None:  # --tiny (the parser requires --model otherwise)
         model, data = _tiny_model(arm, a.seed)
-    else:
+    else:  # also with --tiny: it sets defaults only, and an explicit --model was ignored
         model = greedygp.load(a.model)
         n_outputs = np.atleast_1d(model.n_active_).size
         if model.n_features_in_ != 21 or n_outputs != 7:
@@ -601,6 +604,14 @@ def main(argv: list[str] | None = None) -> dict:
                 f"--model {a.model} is not a PR2 arm model (it has {model.n_features_in_} "
                 f"inputs and {n_outputs} outputs, not [q, qd, qdd] = 21 and 7 torques): "
                 "give the model.ggp of examples.pr2.run")
+        if getattr(model, "_prior_mean_required", False):
+            # its file holds the GP of the residual tau - f(X) only; the controllers here
+            # would have failed in the first cycle, telling the user to pass prior_mean=f,
+            # which this command has no option for
+            raise ValueError(
+                f"--model {a.model} was fitted with the rigid-body prior mean "
+                "(examples.pr2.run --prior-mean) and predicts only the residual; the "
+                "payload experiment runs the plain GP: give model.ggp or model_truth.ggp")
         scale = a.model.with_name(a.model.stem + "_y_scale.json")  # as examples.pr2.run
         if scale.exists():
             y_scale = np.array(json.loads(scale.read_text()))
