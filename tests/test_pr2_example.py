@@ -281,6 +281,42 @@ def test_checkpoints_with_explicit_length_scales_are_reused_only_with_the_same_o
     assert all(p.stat().st_mtime_ns != stamps[p.name] for p in tmp_path.glob("*.ggp"))
 
 
+def test_checkpoints_are_not_reused_for_other_data_of_the_same_size(tmp_path):
+    """A joint's file was reused whenever the row count and the options matched, so a
+    data file collected again (another sensing model) or a robot's logs put in its place
+    gave back the models of the old data."""
+    from examples.pr2.learn import fit_inverse_dynamics
+
+    rng = np.random.default_rng(3)
+    X = rng.normal(size=(200, 21))
+    tau = np.sin(X[:, :7]) + 0.05 * rng.normal(size=(200, 7))
+    options = dict(n_active=8, n_em_iter=1, progress=False, checkpoint_dir=tmp_path)
+    first = fit_inverse_dynamics(X, tau, **options)
+    assert len(list(tmp_path.glob("*.ggp.data-sha256"))) == 7
+    stamps = {p.name: p.stat().st_mtime_ns for p in tmp_path.glob("*.ggp")}
+    fit_inverse_dynamics(X, tau, **options)  # the same data: read back
+    assert {p.name: p.stat().st_mtime_ns for p in tmp_path.glob("*.ggp")} == stamps
+    tau_other = tau.copy()
+    tau_other[:, 2] += 0.3 * np.cos(X[:, 9])  # one joint's torques differ
+    other = fit_inverse_dynamics(X, tau_other, **options)
+    refitted = [p.stem for p in tmp_path.glob("*.ggp") if p.stat().st_mtime_ns != stamps[p.name]]
+    assert refitted == [ARM_JOINTS[2]]
+    fresh = fit_inverse_dynamics(X, tau_other, n_active=8, n_em_iter=1, progress=False)
+    np.testing.assert_array_equal(other.model.predict(X[:20]), fresh.model.predict(X[:20]))
+    assert not np.allclose(other.model.predict(X[:20])[:, 2], first.model.predict(X[:20])[:, 2])
+    X_other = X.copy()
+    X_other[:, 0] += 1e-9  # other inputs: every joint refitted
+    stamps = {p.name: p.stat().st_mtime_ns for p in tmp_path.glob("*.ggp")}
+    fit_inverse_dynamics(X_other, tau_other, **options)
+    assert all(p.stat().st_mtime_ns != stamps[p.name] for p in tmp_path.glob("*.ggp"))
+    # a checkpoint written before the digests existed is still reused on its options
+    for p in tmp_path.glob("*.ggp.data-sha256"):
+        p.unlink()
+    stamps = {p.name: p.stat().st_mtime_ns for p in tmp_path.glob("*.ggp")}
+    fit_inverse_dynamics(X, tau, **options)
+    assert {p.name: p.stat().st_mtime_ns for p in tmp_path.glob("*.ggp")} == stamps
+
+
 def test_fit_split_over_processes_equals_one_fit(tmp_path):
     from examples.pr2.learn import fit_inverse_dynamics
 

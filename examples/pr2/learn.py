@@ -10,6 +10,8 @@ the C predictor :mod:`greedygp.realtime` when it is built, else by
 
 from __future__ import annotations
 
+import hashlib
+import os
 import shutil
 import time
 from collections.abc import Callable, Sequence
@@ -119,17 +121,37 @@ def _output_scale(
     return tau / y_scale, y_scale, float(noise_frac)
 
 
+def _data_digest_path(path: Path) -> Path:
+    """The file beside a joint's model file that holds the digest of its training data."""
+    return path.with_name(path.name + ".data-sha256")
+
+
+def _data_digest(inputs: hashlib._Hash, y: np.ndarray) -> str:
+    """SHA-256 of the inputs (``inputs``: a hash of ``X`` already) and one joint's targets."""
+    h = inputs.copy()
+    h.update(np.ascontiguousarray(y, dtype=np.float64).tobytes())
+    return h.hexdigest()
+
+
 def _load_checkpoint(path: Path | None, params: dict, n_rows: int,
-                     lengthscale: np.ndarray | None, prior_mean: JointPriorMean | None):
+                     lengthscale: np.ndarray | None, prior_mean: JointPriorMean | None,
+                     digest: str | None = None):
     """The joint's saved model if it was fitted on ``n_rows`` rows with ``params``, else None.
 
     A saved model is reused only with the same initial length scales (files written
-    before greedygp kept array parameters hold none, so theirs count as the default)
-    and with the same use of a prior mean.
+    before greedygp kept array parameters hold none, so theirs count as the default),
+    with the same use of a prior mean and, when its data digest is beside it
+    (:func:`_data_digest_path`), on the same data: as many rows of other data (a data
+    file collected again with another sensing model, a robot's logs put in place of the
+    simulated ones) used to give back the model of the old data. Files written before
+    the digests existed have none and are reused on the options alone.
     """
     import greedygp
 
     if path is None or not path.exists():
+        return None
+    digest_path = _data_digest_path(path)
+    if digest is not None and digest_path.exists() and digest_path.read_text().strip() != digest:
         return None
     saved = greedygp.load(path)
     stored = saved.get_params().get("lengthscale")
@@ -144,6 +166,24 @@ def _load_checkpoint(path: Path | None, params: dict, n_rows: int,
     if prior_mean is not None:
         saved.prior_mean = prior_mean
     return saved
+
+
+def _save_checkpoint(model, path: Path, digest: str | None) -> None:
+    """Save a joint's model with the digest of its data beside it.
+
+    The old digest goes first: a kill before the new model is in place then leaves
+    the old model without a digest (reused on its options alone, as before digests
+    existed) rather than the old model under the new data's digest, and a kill after
+    it leaves the new model without one.
+    """
+    digest_path = _data_digest_path(path)
+    digest_path.unlink(missing_ok=True)
+    path.unlink(missing_ok=True)
+    model.save(path)
+    if digest is not None:
+        tmp = digest_path.with_name(f".{digest_path.name}.{os.getpid()}.tmp")
+        tmp.write_text(digest + "\n")
+        os.replace(tmp, digest_path)
 
 
 def _fit_joint(X: np.ndarray, y: np.ndarray, params: dict, joint: str, bar, per_joint: int,
@@ -222,9 +262,10 @@ def fit_inverse_dynamics(
     ``random_state + joint``); the seven are joined by
     :func:`greedygp.stack_outputs` into the one 7-output model the controller
     loads. With ``checkpoint_dir`` each joint's model is saved as soon as it is
-    fitted, and a joint whose file is already there, fitted on as many rows with the
-    same options (and the default initial length scales), is loaded instead of
-    refitted; the joint in progress logs its M-step evaluations in
+    fitted (with the SHA-256 of its training data beside it,
+    ``<joint name>.ggp.data-sha256``), and a joint whose file is already there, fitted
+    on the same data with the same options (initial length scales included), is loaded
+    instead of refitted; the joint in progress logs its M-step evaluations in
     ``<joint name>.evaluations/`` (:mod:`greedygp.checkpoint`, removed once the joint's
     file is written), so an interrupted run continues that joint from its last logged
     evaluation and loses only the selections and rebuilds re-run to reach it.
@@ -287,6 +328,7 @@ def fit_inverse_dynamics(
     if folder is not None:
         folder.mkdir(parents=True, exist_ok=True)
 
+    inputs = hashlib.sha256(np.ascontiguousarray(X).tobytes()) if folder is not None else None
     per_joint = n_em_iter + 1
     bar = tqdm(total=len(to_fit) * per_joint, desc="fit", unit="step", disable=not progress)
     models = []
@@ -304,7 +346,8 @@ def fit_inverse_dynamics(
         joint_prior = None if prior_mean is None else JointPriorMean(
             prior_mean, j, 1.0 if y_scale is None else y_scale[j])
         path = None if folder is None else folder / f"{joint}.ggp"
-        model = _load_checkpoint(path, params, X.shape[0], lengthscale, joint_prior)
+        digest = None if inputs is None else _data_digest(inputs, tau[:, j])
+        model = _load_checkpoint(path, params, X.shape[0], lengthscale, joint_prior, digest)
         if model is not None:
             bar.update(per_joint)
         else:
@@ -313,7 +356,7 @@ def fit_inverse_dynamics(
                 X, tau[:, j], params, joint, bar, per_joint, log_dir, lengthscale=lengthscale,
                 blas_threads=blas_threads, prior_mean=joint_prior)
             if path is not None:
-                model.save(path)
+                _save_checkpoint(model, path, digest)
             if logged and log_dir is not None:
                 shutil.rmtree(log_dir, ignore_errors=True)
         models.append(model)
