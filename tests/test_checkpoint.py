@@ -204,6 +204,15 @@ def make_fitc(**extra):
     return FITCRegressor(**{**kwargs, **extra})
 
 
+def interrupt_fitc(directory, k, interrupt_after, X, y):
+    """A float64 ``make_fitc`` fit into ``directory``, interrupted after ``k`` logged
+    evaluations; the log's later appends no longer interrupt."""
+    interrupt_after(k)
+    with pytest.raises(Interrupted):
+        make_fitc(dtype="float64", checkpoint=directory).fit(X, y)
+    interrupt_after(10**9)
+
+
 @pytest.mark.parametrize("k", [3, 12])
 def test_interrupted_float32_fitc_fit_resumes_bitwise(tmp_path, interrupt_after, k):
     """Interrupted before (k = 3) and after (k = 12) the switch to float64 at evaluation 6."""
@@ -644,9 +653,7 @@ def test_a_compacted_log_reopens_and_checks_its_records(tmp_path, interrupt_afte
     from greedygp.checkpoint import compact
 
     X, y = fitc_problem()
-    interrupt_after(9)
-    with pytest.raises(Interrupted):
-        make_fitc(dtype="float64", checkpoint=tmp_path).fit(X, y)
+    interrupt_fitc(tmp_path, 9, interrupt_after, X, y)
     (done,) = compact(tmp_path)
     fingerprint = {**json.loads((tmp_path / "fit.json").read_text()), "output": 0}
     path = tmp_path / "output_0.log"
@@ -663,10 +670,7 @@ def test_a_compacted_log_reopens_and_checks_its_records(tmp_path, interrupt_afte
 def test_a_damaged_or_foreign_state_file_is_refused(tmp_path, interrupt_after,
                                                    state_every_iteration):
     X, y = fitc_problem()
-    interrupt_after(9)
-    with pytest.raises(Interrupted):
-        make_fitc(dtype="float64", checkpoint=tmp_path).fit(X, y)
-    interrupt_after(10**9)
+    interrupt_fitc(tmp_path, 9, interrupt_after, X, y)
     state = tmp_path / "output_0.state"
     good = state.read_bytes()
     state.write_bytes(good[: len(good) // 2])
@@ -693,10 +697,7 @@ def test_a_state_file_with_damaged_contents_is_refused_before_the_log_moves(
     """A whole archive (its CRCs pass) whose arrays no L-BFGS-B run holds: refused with
     the file named, and the log, past whose end the state lies, keeps its records."""
     X, y = fitc_problem()
-    interrupt_after(9)
-    with pytest.raises(Interrupted):
-        make_fitc(dtype="float64", checkpoint=tmp_path).fit(X, y)
-    interrupt_after(10**9)
+    interrupt_fitc(tmp_path, 9, interrupt_after, X, y)
     state = tmp_path / "output_0.state"
     with np.load(state) as archive:
         arrays = {name: archive[name] for name in archive.files}
@@ -764,10 +765,7 @@ def interrupted_under_old_code(tmp_path, interrupt_after, monkeypatch):
     plain = make_fitc(dtype="float64").fit(X, y)
     real_digest = checkpoint_module._source_digest()
     monkeypatch.setattr(checkpoint_module, "_source_digest", lambda: "0" * 64)  # "old code"
-    interrupt_after(9)
-    with pytest.raises(Interrupted):
-        make_fitc(dtype="float64", checkpoint=tmp_path).fit(X, y)
-    interrupt_after(10**9)
+    interrupt_fitc(tmp_path, 9, interrupt_after, X, y)
     monkeypatch.setattr(checkpoint_module, "_source_digest", lambda: real_digest)  # "new code"
     return X, y, plain, real_digest, load_benchmark("rekey_checkpoint").rekey
 
@@ -825,10 +823,7 @@ def test_a_state_past_the_end_of_its_log_resumes_bitwise(tmp_path, interrupt_aft
     the state still stands for them, and the log starts again at its position."""
     X, y = fitc_problem()
     plain = make_fitc(dtype="float64").fit(X, y)
-    interrupt_after(9)
-    with pytest.raises(Interrupted):
-        make_fitc(dtype="float64", checkpoint=tmp_path).fit(X, y)
-    interrupt_after(10**9)
+    interrupt_fitc(tmp_path, 9, interrupt_after, X, y)
     fingerprint = {**json.loads((tmp_path / "fit.json").read_text()), "output": 0}
     path = tmp_path / "output_0.log"
     with np.load(tmp_path / "output_0.state") as archive:
