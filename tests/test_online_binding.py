@@ -776,3 +776,23 @@ def test_agreement_with_partial_fit_on_a_noise_free_model():
     got, want = online.predict_rows(X_test), python.predict(X_test)
     assert np.max(np.abs(got - want) / _size_of_terms(python, X_test)) < RTOL
     online.close()
+
+
+def test_every_library_loaded_gets_the_signatures(monkeypatch):
+    """A library loaded after another was freed has its signatures declared too. The
+    binding used to remember declared libraries by ``id``; CPython gives a new object the
+    id of one just freed, so the hook build loaded anew for each test (``hold``) was
+    taken as declared and called without argtypes (a ctypes ArgumentError in CI)."""
+    import gc
+
+    import greedygp.realtime as realtime
+
+    monkeypatch.setattr(realtime, "_lib", None)  # restored after the test
+    monkeypatch.setattr(realtime, "_lib_error", None)
+    for _ in range(20):
+        realtime._lib = None
+        lib = _online_library()
+        assert lib.ggrt_online_load_memory.argtypes is not None
+        del lib
+        realtime._lib = None
+        gc.collect()

@@ -32,6 +32,7 @@ import operator
 import os
 import tempfile
 import threading
+import weakref
 from pathlib import Path
 from typing import Any
 
@@ -64,7 +65,10 @@ _ERR_LEN = 1024
 _c_size_t = ctypes.c_size_t
 _c_void_p = ctypes.c_void_p
 _c_double = ctypes.c_double
-_declared: set[int] = set()
+#: Libraries whose signatures are declared. Weak, not ``id``s: a freed library's id can be
+#: reused by the next one loaded (a test loading the hook build once per test), which
+#: would then be taken as declared and called without argtypes.
+_declared: weakref.WeakSet[ctypes.CDLL] = weakref.WeakSet()
 #: Estimators whose file factors are not the DTC state the update needs, and why.
 _NOT_DTC = {
     "FITCRegressor": "a FITC model's L_M holds FITC's row weights (L_M = sqrt(sn2) "
@@ -77,7 +81,7 @@ _NOT_DTC = {
 def _online_library() -> ctypes.CDLL:
     """The C library with the ``ggrt_online_*`` signatures declared (once)."""
     lib = _load_library()
-    if id(lib) in _declared:
+    if lib in _declared:
         return lib
     if not hasattr(lib, "ggrt_online_load_memory"):
         raise RealtimeUnavailableError(
@@ -124,7 +128,7 @@ def _online_library() -> ctypes.CDLL:
     if hasattr(lib, "ggrt_online_clone"):  # an older build copies through to_bytes
         lib.ggrt_online_clone.argtypes = [_c_void_p, _c_size_t, P(_c_void_p)]
         lib.ggrt_online_clone.restype = ctypes.c_int
-    _declared.add(id(lib))
+    _declared.add(lib)
     return lib
 
 
