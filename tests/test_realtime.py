@@ -1050,32 +1050,12 @@ def test_a_file_replaced_while_loading_is_refused(tmp_path, monkeypatch):
 # ------------------------------------------------------- accuracy of the factor
 def _long_double_latent(contents: ModelFileContents, X: np.ndarray) -> np.ndarray:
     """The latent variance of docs/model-format.md for a Matern-5/2 or SE file, by explicit
-    differences and forward substitution in long double (80-bit on x86), raw units."""
-    ld = np.longdouble
-    out = contents.outputs[0]
-    hyp = out.hyperparameters
-    Z = (X.astype(ld) - contents.x_mean.astype(ld)) / contents.x_scale.astype(ld)
-    diff = (Z[:, None, :] - out.active_inputs.astype(ld)[None]) / np.exp(
-        hyp.log_lengthscale.astype(ld))
-    r2 = np.sum(diff * diff, axis=-1)
-    sf2, sn2 = np.exp(ld(hyp.log_signal_var)), np.exp(ld(hyp.log_noise_var))
-    assert hyp.kernel_name in ("se", "matern52"), hyp.kernel_name
-    if hyp.kernel_name == "se":
-        K = sf2 * np.exp(-r2 / 2)
-    else:
-        s = np.sqrt(ld(5) * r2)
-        K = sf2 * (1 + s + s * s / 3) * np.exp(-s)
+    differences and forward substitution in long double (80-bit on x86), raw units: the
+    reference of benchmarks/bench_c_variance_accuracy.py, one implementation for both."""
+    from benchmark_scripts import load_benchmark
 
-    def solve(L: np.ndarray, B: np.ndarray) -> np.ndarray:
-        L, B = L.astype(ld), np.array(B, dtype=ld)
-        for i in range(L.shape[0]):
-            B[i] = (B[i] - L[i, :i] @ B[:i]) / L[i, i]
-        return B
-
-    W = solve(out.chol_active, K.T)
-    U = solve(out.chol_m, W)
-    latent = sf2 - np.sum(W * W, axis=0) + sn2 * np.sum(U * U, axis=0)
-    return (ld(out.y_scale) ** 2 * np.maximum(latent, 0)).astype(np.float64)
+    reference = load_benchmark("bench_c_variance_accuracy").long_double_reference
+    return reference(contents, X)["latent"]
 
 
 def test_precomputed_factor_is_accurate_on_an_ill_conditioned_fitc_matern_model():
