@@ -757,8 +757,6 @@ def interrupted_under_old_code(tmp_path, interrupt_after, monkeypatch):
     """A FITC fit interrupted after 9 evaluations in a checkpoint of "other code" (another
     source digest), the real code back in place; ``(X, y, uninterrupted fit, real digest,
     rekey)``."""
-    from benchmark_scripts import load_benchmark
-
     import greedygp.checkpoint as checkpoint_module
 
     X, y = fitc_problem()
@@ -767,14 +765,14 @@ def interrupted_under_old_code(tmp_path, interrupt_after, monkeypatch):
     monkeypatch.setattr(checkpoint_module, "_source_digest", lambda: "0" * 64)  # "old code"
     interrupt_fitc(tmp_path, 9, interrupt_after, X, y)
     monkeypatch.setattr(checkpoint_module, "_source_digest", lambda: real_digest)  # "new code"
-    return X, y, plain, real_digest, load_benchmark("rekey_checkpoint").rekey
+    return X, y, plain, real_digest, checkpoint_module.rekey
 
 
 def test_rekey_moves_a_checkpoint_to_other_code_and_the_records_still_replay(
     tmp_path, interrupt_after, monkeypatch
 ):
-    """benchmarks/rekey_checkpoint.py: a checkpoint of "other code" (another source
-    digest) is refused; rekeyed, it resumes and replays every record bitwise."""
+    """greedygp.checkpoint.rekey: a checkpoint of "other code" (another source digest)
+    is refused; rekeyed, it resumes and replays every record bitwise."""
     X, y, plain, real_digest, rekey = interrupted_under_old_code(
         tmp_path, interrupt_after, monkeypatch
     )
@@ -792,21 +790,26 @@ def test_rekey_moves_a_checkpoint_to_other_code_and_the_records_still_replay(
     with FileEvaluationLog(tmp_path / "output_0.log", fingerprint):
         with pytest.raises(CheckpointBusyError):
             rekey(tmp_path)
+    with pytest.raises(CheckpointError, match="no readable fit.json"):
+        rekey(tmp_path / "not_a_checkpoint")
 
 
 def test_rekey_moves_a_checkpoint_with_an_optimizer_state(
     tmp_path, interrupt_after, state_every_iteration, monkeypatch
 ):
-    """The state's meta holds the fit's fingerprint too: rekeyed with the log, the
-    resumed fit goes on from it (else it is refused as another fit's)."""
-    X, y, plain, real_digest, rekey = interrupted_under_old_code(
+    """The state's meta holds the fit's fingerprint too: rekeyed with the log (by the
+    command line, benchmarks/rekey_checkpoint.py), the resumed fit goes on from it (else
+    it is refused as another fit's)."""
+    from benchmark_scripts import load_benchmark
+
+    X, y, plain, real_digest, _ = interrupted_under_old_code(
         tmp_path, interrupt_after, monkeypatch
     )
     state = tmp_path / "output_0.state"
     with np.load(state) as archive:
         arrays_before = {name: archive[name] for name in archive.files if name != "meta"}
-    done = rekey(tmp_path)
-    assert done["states"] == [str(state)]
+    assert load_benchmark("rekey_checkpoint").main([str(tmp_path)]) == 0
+    assert json.loads((tmp_path / "fit.json").read_text())["code"] == real_digest
     with np.load(state) as archive:
         assert sorted(archive.files) == sorted([*arrays_before, "meta"])
         assert all(np.array_equal(archive[k], v) for k, v in arrays_before.items())

@@ -100,6 +100,7 @@ __all__ = [
     "FitCheckpoint",
     "STATE_INTERVAL",
     "compact",
+    "rekey",
 ]
 
 FORMAT_VERSION = 1
@@ -709,3 +710,77 @@ def compact(directory: str | os.PathLike) -> list[dict[str, Any]]:
             done.append({"output": output, "position": position, "bytes_before": before,
                          "bytes_after": log_path.stat().st_size})
     return done
+
+
+def rekey(directory: str | os.PathLike) -> dict[str, Any]:
+    """Move a checkpoint to the package code that runs now, keeping every record and state.
+
+    A checkpoint's ``fit.json``, log headers and optimizer states hold a SHA-256 of the
+    package's Python sources, and a fit refuses a checkpoint of other code: an edit
+    could change the values its records hold. When a later commit is known to compute
+    the same numbers for this kind of fit, this rewrites the code digest and library
+    version in ``fit.json``, in each ``output_<j>.log`` header and in each
+    ``output_<j>.state``'s fingerprint (atomically, file by file) and keeps the records
+    and the states' arrays as they are. A resumed fit still checks each record's
+    argument digest, so a path that departs from the log drops the records from there
+    and evaluates for real; a state is used only by the run it was saved for (its key:
+    SciPy's version, the start, the bounds and the caps).
+
+    Parameters
+    ----------
+    directory : str or path-like
+        A checkpoint directory no fit has open (:class:`CheckpointBusyError`
+        otherwise: every log is held while the files are rewritten).
+
+    Returns
+    -------
+    dict
+        ``directory``, ``old_code`` and ``new_code`` (the digests), ``logs`` and
+        ``states`` (the files rewritten).
+    """
+    directory = Path(directory)
+    fit_path = directory / "fit.json"
+    try:
+        stored = json.loads(fit_path.read_text())
+    except (OSError, ValueError) as exc:
+        raise CheckpointError(f"{directory}: no readable fit.json ({exc})") from exc
+    new = {**stored, "code": _source_digest(), "library": f"greedygp {__version__}"}
+    opened: list[tuple[Path, int, FileEvaluationLog]] = []
+    states: list[str] = []
+    try:
+        for path in sorted(directory.glob("output_*.log")):
+            output = int(path.stem.split("_", 1)[1])
+            opened.append((path, output, FileEvaluationLog(path, {**stored, "output": output})))
+        for path, output, log in opened:
+            log._file.seek(0)
+            data = log._file.read()
+            start = _HEADER.size + len(log._header_json)
+            if data[:8] == _BASED_MAGIC:
+                start += _BASE.size
+            text = json.dumps({**new, "output": output}, sort_keys=True).encode()
+            write_atomically(path, _header_bytes(text, log.base) + data[start:])
+        for path in sorted(directory.glob("output_*.state")):
+            # the state's meta names the fit it belongs to: without this, the rekeyed
+            # fit refuses its state ("written for another fit")
+            output = int(path.stem.split("_", 1)[1])
+            found = FileOptimizerState(path, {**stored, "output": output}, None).read()  # type: ignore[arg-type]
+            if found is None:
+                continue
+            arrays, meta = found
+            meta["fingerprint"] = json.loads(json.dumps({**new, "output": output}))
+            buffer = io.BytesIO()
+            entries: dict[str, Any] = {
+                "meta": np.frombuffer(json.dumps(meta, sort_keys=True).encode(), dtype=np.uint8),
+                **arrays,
+            }
+            np.savez(buffer, **entries)
+            write_atomically(path, buffer.getvalue())
+            states.append(str(path))
+        write_atomically(fit_path, json.dumps(new, indent=1, sort_keys=True).encode())
+    finally:
+        for _, _, log in opened:
+            log.close()
+    for path, output, _ in opened:  # the rewritten logs open with the new fingerprint
+        FileEvaluationLog(path, {**new, "output": output}).close()
+    return {"directory": str(directory), "old_code": stored["code"], "new_code": new["code"],
+            "logs": [str(p) for p, _, _ in opened], "states": states}
