@@ -91,7 +91,12 @@ def threads_of(plan):
     return (plan.blas2, plan.blas3, plan.min_pool_work, plan.shard_blas)
 
 
-def test_map_outputs_keeps_order_and_splits_threads():
+# busy() reads the 1-minute load, which other jobs on a CI machine move across cores +
+# 0.5 at any time: asked by a test and again inside map_outputs, it can answer differently,
+# and the test then checks the other branch's plan. The tests of the default plan fix its
+# answer instead; test_busy_compares_the_load_with_the_cores tests busy itself.
+@pytest.mark.parametrize("machine_busy", [False, True], ids=["idle", "busy"])
+def test_map_outputs_keeps_order_and_splits_threads(machine_busy, monkeypatch):
     def blas_threads() -> int:
         return max(i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas")
 
@@ -101,9 +106,10 @@ def test_map_outputs_keeps_order_and_splits_threads():
         seen.append((plan, blas_threads()))
         return j * j
 
+    monkeypatch.setattr("greedygp._parallel.busy", lambda cores=None: machine_busy)
     assert map_outputs(fit_one, 4, n_jobs=1, blas_threads=None) == [0, 1, 4, 9]
     assert all(plan.budget is None for plan, _ in seen)  # n_jobs=1 lends no core
-    if busy():  # one thread for the whole fit, set once
+    if machine_busy:  # one thread for the whole fit, set once
         assert all(threads_of(plan) == (None, None, 0.0, None) and threads == 1
                    for plan, threads in seen)
     else:
@@ -284,9 +290,10 @@ def test_small_blocks_select_on_one_blas_thread(batch_size, min_work, expect_one
             info = [i for i in threadpool_info() if i["user_api"] == "blas"]
             threads.append(max(i["num_threads"] for i in info))
 
+    # an idle machine, whatever the load is now (the busy plan: the [busy] case of
+    # test_map_outputs_keeps_order_and_splits_threads)
+    monkeypatch.setattr("greedygp._parallel.busy", lambda cores=None: False)
     pool = max(i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas")
-    if busy():
-        pool = 1  # the default plan stays on one thread on an oversubscribed machine
     X, y = smooth_problem(200)
     SparseGPRegressor(n_active=64, batch_size=batch_size, n_em_iter=1, callback=callback).fit(X, y)
     assert threads
