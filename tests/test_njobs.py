@@ -364,3 +364,17 @@ def test_sum_in_order_adds_into_the_first_shards_arrays():
     assert total is a and list(total) == [11.0, 22.0] and count == 3 and caches == ["c0", "c1"]
     (only,), none = sum_in_order(iter([(5.0,)]))
     assert only == 5.0 and none == []
+
+
+def test_a_sum_that_stops_early_gives_the_cores_back_at_once():
+    """A shard result the sum cannot add (or an interrupt while it adds) used to leave
+    map_shards' generator open, its borrowed cores held until the traceback was freed."""
+    from greedygp._parallel import sum_in_order
+
+    budget = CoreBudget(1)
+    plan = ThreadPlan(None, None, budget=budget)
+    parts = [(np.zeros(2),), (np.zeros(3),), (np.zeros(2),)]  # the second cannot be added
+    with pytest.raises(ValueError, match="broadcast") as info:
+        sum_in_order(map_shards(lambda i: parts[i], range(3), plan))
+    assert info.traceback is not None  # the frames are still alive here
+    assert budget.idle == 1

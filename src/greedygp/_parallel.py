@@ -360,13 +360,21 @@ def sum_in_order(parts: Iterator[tuple], *, collect_last: bool = False) -> tuple
     last : list
         Each shard's last entry in order when ``collect_last``, else empty.
     """
-    first = next(parts)
-    summed = len(first) - 1 if collect_last else len(first)
-    sums = list(first[:summed])
-    last = [first[-1]] if collect_last else []
-    for part in parts:
-        for index in range(summed):
-            sums[index] += part[index]
-        if collect_last:
-            last.append(part[-1])
+    try:
+        first = next(parts)
+        summed = len(first) - 1 if collect_last else len(first)
+        sums = list(first[:summed])
+        last = [first[-1]] if collect_last else []
+        for part in parts:
+            for index in range(summed):
+                sums[index] += part[index]
+            if collect_last:
+                last.append(part[-1])
+    finally:
+        # a sum that stops early (an error here, or an interrupt) closes map_shards'
+        # generator now, which gives the borrowed cores and the BLAS pool back; left
+        # open, it would hold them for as long as the traceback keeps this frame
+        close = getattr(parts, "close", None)
+        if close is not None:
+            close()
     return sums, last
