@@ -162,7 +162,10 @@ def test_cli_info_shows_the_flag(tmp_path, capsys):
     assert main(["info", "--json", str(path)]) == 0
     assert json.loads(capsys.readouterr().out)["prior_mean_required"] is True
     assert main(["info", str(path)]) == 0
-    assert "prior mean required" in capsys.readouterr().out
+    text = capsys.readouterr().out
+    assert "prior mean required" in text
+    # not listed as a parameter that load defaults: load requires it again
+    assert "prior_mean (a function; required again: greedygp.load(path, prior_mean=f))" in text
 
 
 def test_stack_outputs_joins_the_prior_means(tmp_path):

@@ -524,9 +524,15 @@ def cmd_info(args: argparse.Namespace) -> int:
         print("  parameters stored with their types: " + "; ".join(
             f"{key}={text}" for key, text in info["param_values"].items()))
     if info["params_not_stored"]:
+        # the prior mean is the exception: load does not default it, it requires it again
         print(
             "  parameters not stored (greedygp.load sets them to their defaults): "
-            + ", ".join(f"{key} (a {kind})" for key, kind in info["params_not_stored"].items())
+            + ", ".join(
+                f"{key} (a {kind}; required again: greedygp.load(path, prior_mean=f))"
+                if key == "prior_mean" and info["prior_mean_required"]
+                else f"{key} (a {kind})"
+                for key, kind in info["params_not_stored"].items()
+            )
         )
     names = info["target_names"] or [None] * len(info["outputs"])
     for j, (out, name) in enumerate(zip(info["outputs"], names, strict=True)):
