@@ -288,6 +288,17 @@ def _header_bytes(text: bytes, base: int) -> bytes:
     return _HEADER.pack(_BASED_MAGIC, len(text), zlib.crc32(text + based)) + based + text
 
 
+def _state_bytes(meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> bytes:
+    """An ``output_<j>.state`` file: ``.npz`` of ``arrays`` and the JSON ``meta`` entry."""
+    buffer = io.BytesIO()
+    entries: dict[str, Any] = {
+        "meta": np.frombuffer(json.dumps(meta, sort_keys=True).encode(), dtype=np.uint8),
+        **arrays,
+    }
+    np.savez(buffer, **entries)
+    return buffer.getvalue()
+
+
 def _differences(stored: dict, current: dict) -> str:
     """Which fingerprint entries differ, for the error message."""
     keys = []
@@ -604,13 +615,7 @@ class FileOptimizerState:
             "log_position": self.log.cursor,
             "log_elapsed": self.log.elapsed,
         }
-        buffer = io.BytesIO()
-        entries: dict[str, Any] = {
-            "meta": np.frombuffer(json.dumps(meta, sort_keys=True).encode(), dtype=np.uint8),
-            **state.arrays,
-        }
-        np.savez(buffer, **entries)
-        write_atomically(self.path, buffer.getvalue())
+        write_atomically(self.path, _state_bytes(meta, state.arrays))
         self.saves += 1
 
     def read(self) -> tuple[dict[str, np.ndarray], dict[str, Any]] | None:
@@ -752,13 +757,11 @@ def rekey(directory: str | os.PathLike) -> dict[str, Any]:
             output = int(path.stem.split("_", 1)[1])
             opened.append((path, output, FileEvaluationLog(path, {**stored, "output": output})))
         for path, output, log in opened:
-            log._file.seek(0)
-            data = log._file.read()
-            start = _HEADER.size + len(log._header_json)
-            if data[:8] == _BASED_MAGIC:
-                start += _BASE.size
+            # the records after the old header, byte for byte, behind the new one
+            log._file.seek(len(_header_bytes(log._header_json, log.base)))
+            records = log._file.read()
             text = json.dumps({**new, "output": output}, sort_keys=True).encode()
-            write_atomically(path, _header_bytes(text, log.base) + data[start:])
+            write_atomically(path, _header_bytes(text, log.base) + records)
         for path in sorted(directory.glob("output_*.state")):
             # the state's meta names the fit it belongs to: without this, the rekeyed
             # fit refuses its state ("written for another fit")
@@ -768,13 +771,7 @@ def rekey(directory: str | os.PathLike) -> dict[str, Any]:
                 continue
             arrays, meta = found
             meta["fingerprint"] = json.loads(json.dumps({**new, "output": output}))
-            buffer = io.BytesIO()
-            entries: dict[str, Any] = {
-                "meta": np.frombuffer(json.dumps(meta, sort_keys=True).encode(), dtype=np.uint8),
-                **arrays,
-            }
-            np.savez(buffer, **entries)
-            write_atomically(path, buffer.getvalue())
+            write_atomically(path, _state_bytes(meta, arrays))
             states.append(str(path))
         write_atomically(fit_path, json.dumps(new, indent=1, sort_keys=True).encode())
     finally:
