@@ -60,6 +60,31 @@ def fig2_table(rows: list[dict]) -> str:
     return "\n".join(out)
 
 
+def fig2_ratio_table(rows: list[dict], reference: str = "dtc-me") -> str:
+    """NMSE (published test set) by m, one column per method, each cell with its ratio
+    to ``reference`` at the same m: ``value (ratio)``; several seeds give their mean
+    ± population std and count, and the ratio is that of the mean."""
+    last = {_fig2_key(r): r for r in rows}
+    ok = [r for r in last.values() if r.get("status") == "ok"]
+    nm = group_stats(ok, ("method", "m"), "nmse")
+    methods = sorted({k[0] for k in nm}, key=lambda meth: (meth != reference, meth))
+    out = ["| m | " + " | ".join(methods) + " |", "|---" * (len(methods) + 1) + "|"]
+    for m in sorted({k[1] for k in nm}):
+        ref = nm.get((reference, m))
+        cells = []
+        for meth in methods:
+            stat = nm.get((meth, m))
+            if stat is None:
+                cells.append("—")
+                continue
+            cell = _fmt(stat) + (f" (n = {stat[2]})" if stat[2] > 1 else "")
+            if ref is not None and meth != reference:
+                cell += f" ({stat[0] / ref[0]:.2f})"
+            cells.append(cell)
+        out.append(f"| {int(m)} | " + " | ".join(cells) + " |")
+    return "\n".join(out)
+
+
 def fig3_table(rows: list[dict], peers: list[dict], key: str = "nmse") -> str:
     def label(r: dict, name: str) -> str:
         m = int(float(r.get("m") or 0))
@@ -126,7 +151,10 @@ def main(argv=None) -> None:
     peers = [r for c in a.peers if Path(c).is_file() for r in read_csv(Path(c))]
     if a.fig2 and Path(a.fig2).is_file():
         print("### Fig. 2\n")
-        print(fig2_table(read_csv(Path(a.fig2))))
+        fig2_rows = read_csv(Path(a.fig2))
+        print(fig2_table(fig2_rows))
+        print("\n### Fig. 2, NMSE by m (published test set; in brackets: ratio to dtc-me)\n")
+        print(fig2_ratio_table(fig2_rows))
     rows = [r for c in a.fig3 if Path(c).is_file() for r in read_csv(Path(c))]
     if rows:
         print("\n### Fig. 3 (published test set)")

@@ -165,6 +165,22 @@ def test_fig2_table_lists_only_failures_that_were_not_retried():
     assert "| dtc-me | None | failed | no status |" in table
 
 
+def test_fig2_ratio_table_divides_each_mean_by_the_reference_at_the_same_m():
+    tables = _load("results_tables")
+    rows = [
+        {"method": "dtc-me", "m": 200.0, "seed": 0.0, "nmse": 0.02, "status": "ok"},
+        {"method": "dtc-random", "m": 200.0, "seed": 0.0, "nmse": 0.03, "status": "ok"},
+        {"method": "dtc-random", "m": 200.0, "seed": 1.0, "nmse": 0.05, "status": "ok"},
+        {"method": "dtc-ig", "m": 400.0, "seed": 0.0, "nmse": 0.01, "status": "ok"},
+        {"method": "dtc-me", "m": 400.0, "seed": 0.0, "nmse": 0.04, "status": "ok"},
+        {"method": "dtc-ig", "m": 200.0, "seed": 0.0, "status": "error: LinAlgError"},
+    ]
+    table = tables.fig2_ratio_table(rows).splitlines()
+    assert table[0] == "| m | dtc-me | dtc-ig | dtc-random |"  # the reference first
+    assert table[2] == "| 200 | 0.02 | — | 0.04 ± 0.01 (n = 2) (2.00) |"
+    assert table[3] == "| 400 | 0.04 | 0.01 (0.25) | — |"
+
+
 def _toy_sarcos(kind: str, root=None) -> Dataset:
     """Two outputs named as ``load_sarcos(kind)`` names its data set (no data files)."""
     rng = np.random.default_rng(1)
