@@ -1,4 +1,6 @@
 #!/bin/bash
+# SUPERSEDED by docs/results/queue-s15.sh since the Fig. 2 grid finished (session 15); its snapshot
+# files (fig2-paper-partial.csv, fig2-paper-inprogress.tar.gz) gave way to fig2-paper.csv.
 # Queue from session 13 on. A session may start on a fresh machine (session 12 did: results/,
 # the git worktrees and .venv gone; session 13 found them kept). So the queue sets itself up
 # from what is in git, and its progress is snapshotted into git before a session stops.
