@@ -77,7 +77,7 @@ def fig2_ratio_table(rows: list[dict], reference: str = "dtc-me") -> str:
             if stat is None:
                 cells.append("—")
                 continue
-            cell = _fmt(stat) + (f" (n = {stat[2]})" if stat[2] > 1 else "")
+            cell = _fmt(stat) + (f", n = {stat[2]}" if stat[2] > 1 else "")
             if ref is not None and meth != reference:
                 cell += f" ({stat[0] / ref[0]:.2f})"
             cells.append(cell)

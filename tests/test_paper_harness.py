@@ -177,7 +177,7 @@ def test_fig2_ratio_table_divides_each_mean_by_the_reference_at_the_same_m():
     ]
     table = tables.fig2_ratio_table(rows).splitlines()
     assert table[0] == "| m | dtc-me | dtc-ig | dtc-random |"  # the reference first
-    assert table[2] == "| 200 | 0.02 | — | 0.04 ± 0.01 (n = 2) (2.00) |"
+    assert table[2] == "| 200 | 0.02 | — | 0.04 ± 0.01, n = 2 (2.00) |"
     assert table[3] == "| 400 | 0.04 | 0.01 (0.25) | — |"
 
 
