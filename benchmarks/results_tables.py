@@ -36,9 +36,14 @@ def _fig2_key(r: dict) -> tuple:
     return tuple(_key_value(r.get(k)) for k in ("method", "m", "seed"))
 
 
+def _latest_fig2_rows(rows: list[dict]) -> list[dict]:
+    """Each fit's latest row (a resume retries a failed fit; a fit written twice counts once)."""
+    return list({_fig2_key(r): r for r in rows}.values())
+
+
 def fig2_table(rows: list[dict]) -> str:
-    last = {_fig2_key(r): r for r in rows}  # each fit's latest row (a resume retries)
-    ok = [r for r in last.values() if r.get("status") == "ok"]
+    latest = _latest_fig2_rows(rows)
+    ok = [r for r in latest if r.get("status") == "ok"]
     nm = group_stats(ok, ("method", "m"), "nmse")
     nd = group_stats(ok, ("method", "m"), "nmse_dedup")
     tm = group_stats(ok, ("method", "m"), "fit_time")
@@ -51,7 +56,7 @@ def fig2_table(rows: list[dict]) -> str:
             if (meth, m) in nm:
                 out.append(f"| {meth} | {int(m)} | {nm[(meth, m)][2]} | {_fmt(nm[(meth, m)])} | "
                            f"{_fmt(nd[(meth, m)])} | {_fmt(tm[(meth, m)], digits=3)} |")
-    bad = [r for r in last.values() if r.get("status") != "ok"]
+    bad = [r for r in latest if r.get("status") != "ok"]
     for r in bad:
         m = r.get("m")
         m = int(m) if isinstance(m, float) and np.isfinite(m) else m
@@ -64,8 +69,7 @@ def fig2_ratio_table(rows: list[dict], reference: str = "dtc-me") -> str:
     """NMSE (published test set) by m, one column per method, each cell with its ratio
     to ``reference`` at the same m: ``value (ratio)``; several seeds give their mean
     ± population std and count, and the ratio is that of the mean."""
-    last = {_fig2_key(r): r for r in rows}
-    ok = [r for r in last.values() if r.get("status") == "ok"]
+    ok = [r for r in _latest_fig2_rows(rows) if r.get("status") == "ok"]
     nm = group_stats(ok, ("method", "m"), "nmse")
     methods = sorted({k[0] for k in nm}, key=lambda meth: (meth != reference, meth))
     out = ["| m | " + " | ".join(methods) + " |", "|---" * (len(methods) + 1) + "|"]
