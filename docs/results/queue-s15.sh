@@ -10,6 +10,7 @@
 #   for w in a b; do (nohup setsid bash results/run_s15.sh $w >/dev/null 2>&1 &); sleep 3; done
 #   bash docs/results/queue-s15.sh snapshot   # before the session stops: rows + checkpoints
 #
+# Packages: docs/results/fig3-fitc-paper/constraints.txt (setup installs them; workers check).
 # Code: package of main at FIG3_CODE (/work/runs15, with the optimizer states), harness
 # benchmarks/ of bf5612c; one BLAS thread per worker, autogroup nice 19.
 # Worker a: real SARCOS, then real Barrett; worker b: SL SARCOS, then SL Barrett.
@@ -21,6 +22,7 @@ FIG3_CODE=bf14bf7
 SNAP_ROWS=$M/docs/results/fig3-fitc-paper
 SNAP_CKPT=$M/docs/results/fig3-fitc-paper-inprogress.tar.gz
 SETS="real barrett-real sl barrett-sl"
+PINS=$SNAP_ROWS/constraints.txt  # pip freeze of the .venv the fits started in (session 15)
 
 worktree() {  # worktree <dir> <package commit>
   if [ ! -d "$1/src/greedygp" ]; then
@@ -32,7 +34,10 @@ worktree() {  # worktree <dir> <package commit>
 
 case "${1:-}" in
 setup)
-  [ -x $PY ] || make -C $M install
+  # a fresh machine gets the package versions the fits started with: pip would now install
+  # newer numpy and scipy, and an optimizer state is keyed by SciPy's version (a state that
+  # does not match is not used; bf14bf7 then restarts the DoF from its first evaluation)
+  [ -x $PY ] || PIP_CONSTRAINT=$PINS make -C $M install
   worktree /work/runs15 $FIG3_CODE
   mkdir -p $R/s8
   for D in $SETS; do  # finished rows not on disk come back from the snapshot
@@ -80,6 +85,15 @@ esac
 
 export OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1
 W=$1
+# refuse to run on other numpy / scipy / scikit-learn than the pinned ones (see setup)
+for pkg in numpy scipy scikit-learn; do
+  want=$(grep -i "^$pkg==" $PINS | cut -d= -f3)
+  have=$($PY -c "from importlib.metadata import version; print(version('$pkg'))")
+  if [ "$want" != "$have" ]; then
+    echo "$(date -u +%FT%TZ) worker $W: $pkg $have, not the pinned $want; not started" >> $R/s8/notes.txt
+    exit 3
+  fi
+done
 log() { echo "$(date -u +%FT%TZ) worker $W: $*" >> $R/s8/notes.txt; }
 echo 19 > /proc/self/autogroup 2>/dev/null  # nice alone does not reach across autogroups
 if [ "$W" = a ]; then MINE="real barrett-real"; else MINE="sl barrett-sl"; fi
