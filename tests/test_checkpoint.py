@@ -844,3 +844,92 @@ def test_a_state_past_the_end_of_its_log_resumes_bitwise(tmp_path, interrupt_aft
     assert stats["evaluated"] == len(plain.nll_trace_[0]) - position
     with FileEvaluationLog(path, fingerprint) as log:
         assert log.base == position and len(log) == stats["evaluated"]
+
+
+# --- defects found by the checkpoint audit ------------------------------------------------
+
+
+def compacted_fitc(tmp_path, interrupt_after):
+    """A float64 ``make_fitc`` fit interrupted after 9 evaluations and compacted;
+    ``(X, y, position, {name: bytes} of the directory's files)``."""
+    from greedygp.checkpoint import compact
+
+    X, y = fitc_problem()
+    interrupt_fitc(tmp_path, 9, interrupt_after, X, y)
+    (done,) = compact(tmp_path)
+    assert done["position"] > 0
+    files = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    return X, y, done["position"], files
+
+
+def test_a_compacted_log_without_its_state_is_refused_not_wiped(
+    tmp_path, interrupt_after, state_every_iteration
+):
+    """The state removed: the fit restarted at evaluation 0 and emptied the compacted
+    log, without a word. Now refused, naming the compaction, and no file changes."""
+    X, y, position, files = compacted_fitc(tmp_path, interrupt_after)
+    (tmp_path / "output_0.state").unlink()
+    with pytest.raises(CheckpointError, match=rf"compacted at evaluation {position} .*"
+                       r"output_0\.state is missing.*remove the checkpoint directory"):
+        make_fitc(dtype="float64", checkpoint=tmp_path).fit(X, y)
+    assert (tmp_path / "output_0.log").read_bytes() == files["output_0.log"]
+
+
+def test_a_compacted_log_whose_state_another_scipy_wrote_is_refused(
+    tmp_path, interrupt_after, state_every_iteration, monkeypatch
+):
+    """Another SciPy (the state's run key holds its version): refused, naming both
+    versions; the log and the state are left as they were, and resume under the SciPy
+    that wrote them."""
+    import scipy
+
+    X, y, position, files = compacted_fitc(tmp_path, interrupt_after)
+    real = scipy.__version__
+    monkeypatch.setattr(scipy, "__version__", real + "+other")
+    with pytest.raises(CheckpointError, match=rf"compacted at evaluation {position} .*"
+                       rf"written under SciPy {real} and this is SciPy {real}\+other.*"
+                       rf"install SciPy {real}"):
+        make_fitc(dtype="float64", checkpoint=tmp_path).fit(X, y)
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == files
+    monkeypatch.setattr(scipy, "__version__", real)
+    resumed = make_fitc(dtype="float64", checkpoint=tmp_path).fit(X, y)
+    assert resumed.checkpoint_stats_[0]["skipped"] == position
+    assert resumed.nll_trace_ == make_fitc(dtype="float64").fit(X, y).nll_trace_
+
+
+def test_a_compacted_log_asked_for_a_record_before_its_first_is_left_as_it_is(tmp_path):
+    """No state loaded at all (no store, or SciPy's L-BFGS-B not the driver's): the log
+    emptied itself at the first ``next``; now it raises and keeps its records."""
+    from greedygp._optimize import OptimizerState
+    from greedygp.checkpoint import FileOptimizerState, compact
+
+    fp = {"code": "x", "seed": 1}
+    (tmp_path / "fit.json").write_text(json.dumps(fp))
+    with FileEvaluationLog(tmp_path / "output_0.log", {**fp, "output": 0}) as log:
+        for i in range(4):
+            log.append(argument_digest(np.full(2, float(i))), Evaluation(i, np.zeros(2)))
+            if i == 1:
+                FileOptimizerState(tmp_path / "output_0.state", {**fp, "output": 0}, log).save(
+                    b"k", OptimizerState({"x": np.zeros(2)}, {}))
+    compact(tmp_path)
+    before = (tmp_path / "output_0.log").read_bytes()
+    with FileEvaluationLog(tmp_path / "output_0.log", {**fp, "output": 0}) as log:
+        assert log.base == 2 and len(log) == 2
+        with pytest.raises(CheckpointError, match="compacted at evaluation 2 .*evaluation 0"):
+            log.next(argument_digest(np.full(2, 0.0)))
+    assert (tmp_path / "output_0.log").read_bytes() == before
+
+
+def test_a_damaged_state_beside_a_compacted_log_is_not_advised_away(
+    tmp_path, interrupt_after, state_every_iteration
+):
+    """"remove it (the fit then replays its evaluation log)" is wrong for a compacted
+    log: it has no records before the state to replay."""
+    X, y, position, files = compacted_fitc(tmp_path, interrupt_after)
+    state = tmp_path / "output_0.state"
+    state.write_bytes(files["output_0.state"][:100])
+    with pytest.raises(CheckpointError, match="unreadable optimizer state") as refused:
+        make_fitc(dtype="float64", checkpoint=tmp_path).fit(X, y)
+    assert "replays its evaluation log" not in str(refused.value)
+    assert f"compacted at evaluation {position}" in str(refused.value)
+    assert (tmp_path / "output_0.log").read_bytes() == files["output_0.log"]

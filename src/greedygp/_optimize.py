@@ -794,7 +794,9 @@ class EvaluationLog(Protocol):
     digest is ``digest`` (and moves the cursor on); at the end of the log it
     returns ``None``, and on a digest mismatch it drops every record from the
     cursor on (they belong to another path) and returns ``None``; so does a cursor
-    before ``base`` (all records are dropped, the fit evaluates from there). ``append``
+    before ``base`` (all records are dropped, the fit evaluates from there; a
+    :class:`greedygp.checkpoint.FileEvaluationLog` raises a ``CheckpointError``
+    instead, leaving its file as it is: its records are on disk). ``append``
     adds a record at the end, which the cursor has then reached. ``seek(position)``
     moves the cursor to where a loaded :class:`OptimizerState` left the fit: inside
     the records or at their end; anywhere else, every record is dropped and the log

@@ -46,11 +46,15 @@ The directory holds:
     of L-BFGS-B's arrays (``(2 maxcor + 11) p`` float64 and ``3 p`` int32 for ``p``
     parameters, ``(16 maxcor + 100) p`` bytes: 7.7 MB for a FITC fit with pseudo-inputs
     at m = 1400, d = 21, 10.9 MB at m = 2000) and a JSON ``meta`` entry
-    with the fingerprint, the run's key and the log's position. A resumed fit
+    with the fingerprint, the run's key, SciPy's version (``scipy``; states saved
+    before it was recorded lack it) and the log's position. A resumed fit
     goes on from that state instead of replaying the evaluations before it; so
     :func:`compact` can drop those from the log, which leaves the state, the
     records after it and ``fit.json`` (a few MB instead of hundreds) to move or
-    keep.
+    keep. A compacted log then needs its state: when the state is missing or
+    cannot be used (the run's key holds SciPy's version, so another SciPy's state
+    is never used), the fit is refused with a :class:`CheckpointError` that says
+    why, and the files are left as they were.
 
 Crash safety: a record cut short by a kill (fewer bytes than its header
 announces, or a tail of zero bytes) is dropped when the log is opened, and the
@@ -280,6 +284,13 @@ def _source_digest() -> str:
     return h.hexdigest()
 
 
+def _scipy_version() -> str:
+    """SciPy's version, which keys an optimizer state (:func:`greedygp._optimize._run_key`)."""
+    import scipy
+
+    return str(scipy.__version__)
+
+
 def _header_bytes(text: bytes, base: int) -> bytes:
     """A log's header for the fingerprint JSON ``text`` (``GGPELOG2`` when ``base`` > 0)."""
     if base == 0:
@@ -332,8 +343,8 @@ class FileEvaluationLog:
         The replay cursor's position.
     replayed, evaluated, dropped, skipped : int
         Evaluations answered from the file, computed and appended, records
-        dropped (a cut-short tail when opened, a digest mismatch, a cursor before
-        ``base``, a seek outside the records), and positions jumped over by
+        dropped (a cut-short tail when opened, a digest mismatch, a seek outside
+        the records), and positions jumped over by
         :meth:`seek` (evaluations a loaded optimizer state made unnecessary).
     replayed_seconds, skipped_seconds : float
         Seconds the replayed evaluations took when they were computed, and those
@@ -372,9 +383,17 @@ class FileEvaluationLog:
     # --- the EvaluationLog protocol -------------------------------------------------
 
     def next(self, digest: bytes) -> Evaluation | None:
-        if self.cursor < self.base:  # the records start later (compacted): none can answer
-            self._restart_at(self.cursor)
-            return None
+        if self.cursor < self.base:
+            # the records start later (compacted): only an optimizer state could stand for
+            # the evaluations before them, and none was loaded; starting again at the
+            # cursor would throw the records away
+            raise self._compacted_error(
+                f"the fit asks for evaluation {self.cursor} and no optimizer state was "
+                "loaded to stand for the evaluations before the first record (a fit uses "
+                "none when greedygp's L-BFGS-B driver does not match this SciPy, "
+                f"{_scipy_version()}: a RuntimeWarning says so)",
+                "install the SciPy the checkpoint was written with",
+            )
         index = self.cursor - self.base
         if index >= len(self._records):
             return None
@@ -461,6 +480,15 @@ class FileEvaluationLog:
     def _write(self, data: bytes) -> None:
         self._file.write(data)
         self._sync()
+
+    def _compacted_error(self, why: str, fix: str) -> CheckpointError:
+        """The refusal of a compacted log that the fit cannot resume (files left as they are)."""
+        return CheckpointError(
+            f"{self.path}: the log was compacted at evaluation {self.base} (the records "
+            f"before it were dropped by greedygp.checkpoint.compact), but {why}; {fix}, or "
+            f"remove the checkpoint directory {str(self.path.parent)!r} to start the fit "
+            "afresh (the checkpoint's files are left as they were)"
+        )
 
     def _corrupt(self, what: str) -> CheckpointError:
         return CheckpointError(
@@ -614,6 +642,7 @@ class FileOptimizerState:
             "key": key.hex(),
             "log_position": self.log.cursor,
             "log_elapsed": self.log.elapsed,
+            "scipy": _scipy_version(),  # (the key holds it too, as a digest)
         }
         write_atomically(self.path, _state_bytes(meta, state.arrays))
         self.saves += 1
@@ -632,9 +661,7 @@ class FileOptimizerState:
                 raise ValueError("its meta entry is incomplete")
         except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError) as exc:
             raise CheckpointError(
-                f"{self.path}: unreadable optimizer state ({exc}); remove it (the fit then "
-                "replays its evaluation log) or the checkpoint directory "
-                f"{str(self.path.parent)!r} to start afresh"
+                f"{self.path}: unreadable optimizer state ({exc}); {self._remedy()}"
             ) from exc
         if meta["fingerprint"] != self.fingerprint:
             raise CheckpointError(
@@ -648,21 +675,64 @@ class FileOptimizerState:
         self, key: bytes, check: Callable[[OptimizerState], None] | None = None
     ) -> OptimizerState | None:
         found = self.read()
-        if found is None or found[1]["key"] != key.hex():
-            return None  # none, or another run's
+        if found is None or found[1]["key"] != key.hex():  # none, or another run's
+            if self.log.cursor < self.log.base:
+                # a compacted log: without this state the fit cannot go on, and starting
+                # afresh would throw its records away
+                raise self._unusable(found)
+            return None
         state = OptimizerState(*found)
         if check is not None:
             try:
                 check(state)  # before the log moves: a refused state leaves it as it was
             except ValueError as exc:
-                raise CheckpointError(
-                    f"{self.path}: {exc}; remove it (the fit then replays its evaluation "
-                    "log) or the checkpoint directory "
-                    f"{str(self.path.parent)!r} to start afresh"
-                ) from exc
+                raise CheckpointError(f"{self.path}: {exc}; {self._remedy()}") from exc
         self.log.seek(int(state.meta["log_position"]), state.meta.get("log_elapsed"))
         self.loads += 1
         return state
+
+    def _remedy(self) -> str:
+        """What to do about a state file that is refused (depends on its log)."""
+        directory = str(self.path.parent)
+        if self.log is not None and self.log.base > 0:
+            return (
+                f"its log {self.log.path.name} was compacted at evaluation {self.log.base} "
+                "and cannot resume the fit without it: put back the state saved with the "
+                f"log, or remove the checkpoint directory {directory!r} to start afresh"
+            )
+        return (
+            "remove it (the fit then replays its evaluation log) or the checkpoint "
+            f"directory {directory!r} to start afresh"
+        )
+
+    def _unusable(
+        self, found: tuple[dict[str, np.ndarray], dict[str, Any]] | None
+    ) -> CheckpointError:
+        """The refusal of a compacted log whose state is missing or another run's."""
+        name, scipy_now = self.path.name, _scipy_version()
+        saved_under = None if found is None else found[1].get("scipy")
+        if found is None:
+            why = f"its optimizer state {name} is missing"
+            fix = "put back the state saved with the log"
+        elif isinstance(saved_under, str) and saved_under != scipy_now:
+            # the run's key holds SciPy's version: another SciPy's state is never used
+            why = (
+                f"its optimizer state {name} was written under SciPy {saved_under} and this "
+                f"is SciPy {scipy_now} (a state is used only by the SciPy that wrote it)"
+            )
+            fix = f"install SciPy {saved_under} to resume the fit"
+        else:
+            why = (
+                f"its optimizer state {name} was saved by another run: its key (SciPy's "
+                f"version, this is SciPy {scipy_now}; the start, the bounds and the "
+                "options) is not this run's"
+            )
+            fix = (
+                "install the SciPy the state was written with (a state saved before "
+                "greedygp recorded SciPy's version does not name it), or put back the "
+                "state saved with the log"
+            )
+        return self.log._compacted_error(why, fix)
 
 
 def compact(directory: str | os.PathLike) -> list[dict[str, Any]]:
