@@ -933,3 +933,101 @@ def test_a_damaged_state_beside_a_compacted_log_is_not_advised_away(
     assert "replays its evaluation log" not in str(refused.value)
     assert f"compacted at evaluation {position}" in str(refused.value)
     assert (tmp_path / "output_0.log").read_bytes() == files["output_0.log"]
+
+
+def old_code_checkpoint(directory, fit=None):
+    """A synthetic checkpoint of "old code": fit.json, two logs of one record and a state
+    for output 0; ``{name: bytes}`` of its files."""
+    from greedygp._optimize import OptimizerState
+    from greedygp.checkpoint import FileOptimizerState
+
+    directory.mkdir(exist_ok=True)
+    fp = {"code": "0" * 64, "library": "greedygp old", "seed": 1} if fit is None else fit
+    (directory / "fit.json").write_text(json.dumps(fp))
+    for j in range(2):
+        with FileEvaluationLog(directory / f"output_{j}.log", {**fp, "output": j}) as log:
+            log.append(argument_digest(np.full(2, float(j))), Evaluation(1.0 + j, np.ones(2)))
+            if j == 0:
+                FileOptimizerState(directory / "output_0.state", {**fp, "output": 0}, log).save(
+                    b"k", OptimizerState({"x": np.arange(2.0)}, {}))
+    return {p.name: p.read_bytes() for p in directory.iterdir()}
+
+
+def test_rekey_cut_short_can_be_run_again(tmp_path, monkeypatch):
+    """Killed after rewriting the first log: nothing opened the checkpoint afterwards
+    (the rerun opened every log with the old fingerprint). Now the rerun completes it."""
+    import greedygp.checkpoint as checkpoint_module
+
+    old_code_checkpoint(tmp_path)
+    real, writes = checkpoint_module.write_atomically, []
+
+    def dying(path, data):
+        writes.append(Path(path).name)
+        if len(writes) == 2:
+            raise KeyboardInterrupt("killed during rekey")
+        real(path, data)
+
+    monkeypatch.setattr(checkpoint_module, "write_atomically", dying)
+    with pytest.raises(KeyboardInterrupt):
+        checkpoint_module.rekey(tmp_path)
+    monkeypatch.setattr(checkpoint_module, "write_atomically", real)
+    assert writes == ["output_0.log", "output_1.log"]  # one log under the new fingerprint
+    done = checkpoint_module.rekey(tmp_path)
+    assert done["old_code"] == "0" * 64 and done["new_code"] == checkpoint_module._source_digest()
+    assert len(done["logs"]) == 2 and len(done["states"]) == 1
+    new = json.loads((tmp_path / "fit.json").read_text())
+    assert new["code"] == done["new_code"]
+    for j in range(2):
+        with FileEvaluationLog(tmp_path / f"output_{j}.log", {**new, "output": j}) as log:
+            assert log.next(argument_digest(np.full(2, float(j)))).value == 1.0 + j
+    with np.load(tmp_path / "output_0.state") as archive:
+        assert json.loads(archive["meta"].tobytes())["fingerprint"] == {**new, "output": 0}
+    assert checkpoint_module.rekey(tmp_path)["old_code"] == done["new_code"]  # again: a no-op
+
+
+@pytest.mark.parametrize("fit, stray, match", [
+    ({"seed": 1}, None, "no code digest"),
+    ([1], None, "a JSON list, not an object"),
+    (None, "output_old.log", r"output_old\.log: not a file of this checkpoint"),
+    (None, "output_1x.state", r"output_1x\.state: not a file of this checkpoint"),
+])
+def test_rekey_checks_everything_before_writing_anything(tmp_path, fit, stray, match):
+    """fit.json without 'code' (KeyError after the files were rewritten), a stray
+    output_old.log (ValueError from int()), fit.json a list (TypeError): now a
+    CheckpointError, and no file changes."""
+    from greedygp.checkpoint import rekey
+
+    old_code_checkpoint(tmp_path)
+    if fit is not None:
+        (tmp_path / "fit.json").write_text(json.dumps(fit))
+    if stray is not None:
+        (tmp_path / stray).write_bytes(b"")
+    files = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    with pytest.raises(CheckpointError, match=match):
+        rekey(tmp_path)
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == files
+
+
+def test_compact_refuses_a_bad_fit_json_or_a_stray_file(tmp_path):
+    from greedygp.checkpoint import compact
+
+    old_code_checkpoint(tmp_path)
+    (tmp_path / "output_old.state").write_bytes(b"")
+    files = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    with pytest.raises(CheckpointError, match=r"output_old\.state: not a file"):
+        compact(tmp_path)
+    (tmp_path / "fit.json").write_text("[1]")
+    with pytest.raises(CheckpointError, match="no readable fit.json .*a JSON list"):
+        compact(tmp_path)
+    del files["fit.json"]
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir() if p.name != "fit.json"} == files
+
+
+def test_compact_leaves_a_state_without_a_log_alone(tmp_path):
+    """The log was created (and reported at bytes_before 57, a file that did not exist)."""
+    from greedygp.checkpoint import compact
+
+    old_code_checkpoint(tmp_path)
+    (tmp_path / "output_0.log").unlink()
+    assert compact(tmp_path) == []
+    assert not (tmp_path / "output_0.log").exists()

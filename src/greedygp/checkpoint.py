@@ -133,6 +133,10 @@ class CheckpointBusyError(CheckpointError):
     """An evaluation log that another fit (another process) has open."""
 
 
+class _OtherFitError(CheckpointError):
+    """A log or state whose fingerprint is not the one asked for (:func:`rekey` tries both)."""
+
+
 def _canonical(name: str, value: Any) -> Any:
     """A JSON-comparable form of the estimator parameter ``name``."""
     if value is None or isinstance(value, (bool, str)):
@@ -525,7 +529,7 @@ class FileEvaluationLog:
             raise self._corrupt("the header's checksum fails")
         if text != expected:
             stored = json.loads(text)
-            raise CheckpointError(
+            raise _OtherFitError(
                 f"{self.path} was written for another fit "
                 f"({_differences(stored, json.loads(expected))}); use another checkpoint "
                 "directory or remove this one"
@@ -664,7 +668,7 @@ class FileOptimizerState:
                 f"{self.path}: unreadable optimizer state ({exc}); {self._remedy()}"
             ) from exc
         if meta["fingerprint"] != self.fingerprint:
-            raise CheckpointError(
+            raise _OtherFitError(
                 f"{self.path} was written for another fit "
                 f"({_differences(meta['fingerprint'], self.fingerprint)}); use another "
                 "checkpoint directory or remove this one"
@@ -735,6 +739,41 @@ class FileOptimizerState:
         return self.log._compacted_error(why, fix)
 
 
+def _fit_json(directory: Path) -> dict[str, Any]:
+    """The object in a checkpoint's ``fit.json`` (for :func:`compact` and :func:`rekey`)."""
+    try:
+        stored = json.loads((directory / "fit.json").read_text())
+    except (OSError, ValueError) as exc:
+        raise CheckpointError(f"{directory}: no readable fit.json ({exc})") from exc
+    if not isinstance(stored, dict):
+        raise CheckpointError(
+            f"{directory}: no readable fit.json (a JSON {type(stored).__name__}, not an object)"
+        )
+    return stored
+
+
+def _output_files(directory: Path, suffix: str) -> list[tuple[Path, int]]:
+    """The checkpoint's ``output_<j><suffix>`` files and their ``j``, all checked first.
+
+    Raises
+    ------
+    CheckpointError
+        For a file that matches ``output_*<suffix>`` without a plain output number
+        (``output_old.log``): no fit writes it, and nothing has been changed yet.
+    """
+    found = []
+    for path in sorted(directory.glob(f"output_*{suffix}")):
+        number = path.name[len("output_") : -len(suffix)]
+        if not (number.isascii() and number.isdigit() and number == str(int(number))):
+            raise CheckpointError(
+                f"{path}: not a file of this checkpoint (a fit writes output_<j>{suffix} "
+                f"for output j = 0, 1, ...); move it out of {str(directory)!r} and run "
+                "again (no file has been changed)"
+            )
+        found.append((path, int(number)))
+    return found
+
+
 def compact(directory: str | os.PathLike) -> list[dict[str, Any]]:
     """Drop from each log of a checkpoint the evaluations before its optimizer state.
 
@@ -744,7 +783,8 @@ def compact(directory: str | os.PathLike) -> list[dict[str, Any]]:
     ``output_<j>.log`` that has an ``output_<j>.state`` to hold only the records
     from that position on (a ``GGPELOG2`` header; atomically), so that the
     directory can be moved or kept at a few MB. A fit resumed from it ends bitwise
-    as an uninterrupted one. Logs without a state are left as they are.
+    as an uninterrupted one. Logs without a state, and states without a log (a
+    resumed fit starts that log at the state), are left as they are.
 
     Parameters
     ----------
@@ -757,16 +797,21 @@ def compact(directory: str | os.PathLike) -> list[dict[str, Any]]:
     list of dict
         Per compacted log: ``output``, ``position`` (its new first record),
         ``bytes_before`` and ``bytes_after``.
+
+    Raises
+    ------
+    CheckpointError
+        When ``fit.json`` is missing or holds no JSON object, a file is named like
+        a log or a state without being one (checked before anything is written), or
+        a log or state is refused.
     """
     directory = Path(directory)
-    try:
-        fingerprint = json.loads((directory / "fit.json").read_text())
-    except (OSError, ValueError) as exc:
-        raise CheckpointError(f"{directory}: no readable fit.json ({exc})") from exc
+    fingerprint = _fit_json(directory)
     done = []
-    for state_path in sorted(directory.glob("output_*.state")):
-        output = int(state_path.stem.split("_", 1)[1])
+    for state_path, output in _output_files(directory, ".state"):
         log_path = directory / f"output_{output}.log"
+        if not log_path.is_file():
+            continue  # no records to drop; opening the log would create it
         with FileEvaluationLog(log_path, {**fingerprint, "output": output}) as log:
             found = FileOptimizerState(state_path, {**fingerprint, "output": output}, log).read()
             if found is None:
@@ -801,6 +846,12 @@ def rekey(directory: str | os.PathLike) -> dict[str, Any]:
     and evaluates for real; a state is used only by the run it was saved for (its key:
     SciPy's version, the start, the bounds and the caps).
 
+    Every file is read and checked before the first one is written, so a refused
+    checkpoint is left as it was. ``fit.json`` is written last; a rekey cut short
+    (killed) leaves some logs and states under the new fingerprint and ``fit.json``
+    under the old one, which no fit opens, and running rekey again (it accepts a
+    file already rewritten) completes it.
+
     Parameters
     ----------
     directory : str or path-like
@@ -811,43 +862,72 @@ def rekey(directory: str | os.PathLike) -> dict[str, Any]:
     -------
     dict
         ``directory``, ``old_code`` and ``new_code`` (the digests), ``logs`` and
-        ``states`` (the files rewritten).
+        ``states`` (the files that now carry the new digest, rewritten by this call
+        or by the rekey it completes).
+
+    Raises
+    ------
+    CheckpointError
+        When ``fit.json`` is missing, holds no JSON object or no code digest, a file
+        is named like a log or a state without being one, or a log or state is
+        refused (another fit's, corrupted); nothing has been written then.
     """
     directory = Path(directory)
     fit_path = directory / "fit.json"
-    try:
-        stored = json.loads(fit_path.read_text())
-    except (OSError, ValueError) as exc:
-        raise CheckpointError(f"{directory}: no readable fit.json ({exc})") from exc
+    stored = _fit_json(directory)
+    if not isinstance(stored.get("code"), str):
+        raise CheckpointError(
+            f"{fit_path}: no code digest ('code'): not a greedygp checkpoint that rekey "
+            "can move (no file has been changed)"
+        )
     new = {**stored, "code": _source_digest(), "library": f"greedygp {__version__}"}
+    log_files = _output_files(directory, ".log")
+    state_files = _output_files(directory, ".state")
     opened: list[tuple[Path, int, FileEvaluationLog]] = []
-    states: list[str] = []
+    states: list[tuple[Path, int, dict[str, np.ndarray], dict[str, Any]]] = []
     try:
-        for path in sorted(directory.glob("output_*.log")):
-            output = int(path.stem.split("_", 1)[1])
-            opened.append((path, output, FileEvaluationLog(path, {**stored, "output": output})))
+        # read and check everything (holding every log) before writing anything
+        for path, output in log_files:
+            old_fp, new_fp = {**stored, "output": output}, {**new, "output": output}
+            try:
+                log = FileEvaluationLog(path, old_fp)
+            except _OtherFitError as refused:
+                try:
+                    log = FileEvaluationLog(path, new_fp)  # rewritten by a rekey cut short
+                except _OtherFitError:
+                    raise refused from None
+            opened.append((path, output, log))
+        for path, output in state_files:
+            old_fp, new_fp = {**stored, "output": output}, {**new, "output": output}
+            try:
+                found = FileOptimizerState(path, old_fp, None).read()  # type: ignore[arg-type]
+            except _OtherFitError as refused:
+                try:
+                    found = FileOptimizerState(path, new_fp, None).read()  # type: ignore[arg-type]
+                except _OtherFitError:
+                    raise refused from None
+            if found is not None:
+                states.append((path, output, *found))
         for path, output, log in opened:
-            # the records after the old header, byte for byte, behind the new one
-            log._file.seek(len(_header_bytes(log._header_json, log.base)))
-            records = log._file.read()
             text = json.dumps({**new, "output": output}, sort_keys=True).encode()
-            write_atomically(path, _header_bytes(text, log.base) + records)
-        for path in sorted(directory.glob("output_*.state")):
+            if log._header_json != text:
+                # the records after the old header, byte for byte, behind the new one
+                log._file.seek(len(_header_bytes(log._header_json, log.base)))
+                records = log._file.read()
+                write_atomically(path, _header_bytes(text, log.base) + records)
+        for path, output, arrays, meta in states:
             # the state's meta names the fit it belongs to: without this, the rekeyed
             # fit refuses its state ("written for another fit")
-            output = int(path.stem.split("_", 1)[1])
-            found = FileOptimizerState(path, {**stored, "output": output}, None).read()  # type: ignore[arg-type]
-            if found is None:
-                continue
-            arrays, meta = found
-            meta["fingerprint"] = json.loads(json.dumps({**new, "output": output}))
-            write_atomically(path, _state_bytes(meta, arrays))
-            states.append(str(path))
-        write_atomically(fit_path, json.dumps(new, indent=1, sort_keys=True).encode())
+            fingerprint = json.loads(json.dumps({**new, "output": output}, sort_keys=True))
+            if meta["fingerprint"] != fingerprint:
+                meta["fingerprint"] = fingerprint
+                write_atomically(path, _state_bytes(meta, arrays))
+        if new != stored:
+            write_atomically(fit_path, json.dumps(new, indent=1, sort_keys=True).encode())
     finally:
         for _, _, log in opened:
             log.close()
     for path, output, _ in opened:  # the rewritten logs open with the new fingerprint
         FileEvaluationLog(path, {**new, "output": output}).close()
     return {"directory": str(directory), "old_code": stored["code"], "new_code": new["code"],
-            "logs": [str(p) for p, _, _ in opened], "states": states}
+            "logs": [str(p) for p, _, _ in opened], "states": [str(p) for p, *_ in states]}
