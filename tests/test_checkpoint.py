@@ -1031,3 +1031,60 @@ def test_compact_leaves_a_state_without_a_log_alone(tmp_path):
     (tmp_path / "output_0.log").unlink()
     assert compact(tmp_path) == []
     assert not (tmp_path / "output_0.log").exists()
+
+
+def test_a_refused_second_opener_leaves_the_live_log_as_it_is(tmp_path, monkeypatch):
+    """A second fit that found no log, then opened it after the first fit had created and
+    written it, opened it with "w+b": truncated before its lock was refused."""
+    path = tmp_path / "a.log"
+    write_log(path)
+    with FileEvaluationLog(path, fingerprint()) as live:
+        before = path.read_bytes()
+        is_file = Path.is_file
+        # the second fit looked before the first one created the file
+        monkeypatch.setattr(Path, "is_file", lambda self: self != path and is_file(self))
+        with pytest.raises(CheckpointBusyError):
+            FileEvaluationLog(path, fingerprint())
+        monkeypatch.undo()
+        assert path.read_bytes() == before
+        live.seek(3)
+        live.append(argument_digest(np.full(4, 3.0)), Evaluation(3.0, np.zeros(4)))
+    with FileEvaluationLog(path, fingerprint()) as log:
+        assert len(log) == 4 and log.dropped == 0
+
+
+def test_a_log_replaced_between_open_and_lock_is_opened_again(tmp_path, monkeypatch):
+    """compact (another process) renames a new log over the old one while a fit is between
+    its open and its flock: the fit locked and appended to the replaced file, and its
+    records were lost. Now it sees the file changed and opens the new one."""
+    import types
+
+    import greedygp.checkpoint as checkpoint_module
+    from greedygp._optimize import OptimizerState
+    from greedygp.checkpoint import FileOptimizerState, compact
+
+    fp = {"code": "x", "seed": 1, "output": 0}
+    (tmp_path / "fit.json").write_text(json.dumps({"code": "x", "seed": 1}))
+    path = tmp_path / "output_0.log"
+    with FileEvaluationLog(path, fp) as log:
+        for i in range(4):
+            log.append(argument_digest(np.full(2, float(i))), Evaluation(i, np.zeros(2)))
+        FileOptimizerState(tmp_path / "output_0.state", fp, log).save(
+            b"k", OptimizerState({"x": np.zeros(2)}, {}))
+    real = checkpoint_module.fcntl
+    armed = [True]
+
+    def flock(fd, operation):
+        if armed.pop() if armed else False:
+            assert compact(tmp_path)[0]["position"] == 4  # between this open and its lock
+        return real.flock(fd, operation)
+
+    monkeypatch.setattr(checkpoint_module, "fcntl", types.SimpleNamespace(
+        flock=flock, LOCK_EX=real.LOCK_EX, LOCK_NB=real.LOCK_NB))
+    with FileEvaluationLog(path, fp) as log:
+        assert (log.base, len(log)) == (4, 0)  # the compacted log
+        log.seek(4)
+        log.append(argument_digest(np.full(2, 4.0)), Evaluation(4, np.zeros(2)))
+    monkeypatch.undo()
+    with FileEvaluationLog(path, fp) as log:
+        assert (log.base, len(log)) == (4, 1)

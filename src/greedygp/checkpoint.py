@@ -63,7 +63,9 @@ index is out of sequence, or whose length (or the header's) reaches past a later
 record's marker, is corruption and raises a
 :class:`CheckpointError` (never misread). A log is locked (``flock``) while a fit
 has it open: a second fit on the same directory at the same time gets a
-:class:`CheckpointBusyError` instead of writing into it. A record whose digest differs from
+:class:`CheckpointBusyError` instead of writing into it (and has changed nothing: a log
+is opened without truncation and read only once locked; the lock is taken again when
+:func:`compact` or :func:`rekey` replaced the file meanwhile). A record whose digest differs from
 the argument being evaluated means the fit took another path (different
 threads can round differently): that record and all after it are dropped and
 the fit evaluates for real from there. A state file that cannot be read, or
@@ -363,18 +365,9 @@ class FileEvaluationLog:
         self.replayed_seconds = self.skipped_seconds = self.elapsed = 0.0
         self._header_json = json.dumps(fingerprint, sort_keys=True).encode()
         self.base = 0
-        exists = self.path.is_file() and self.path.stat().st_size > 0
-        self._file = open(self.path, "r+b" if exists else "w+b")  # noqa: SIM115 (kept open)
+        self._file, self._opened_size = self._open_locked()
         try:
-            if fcntl is not None:
-                try:
-                    fcntl.flock(self._file.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-                except BlockingIOError:
-                    raise CheckpointBusyError(
-                        f"{self.path} is open in another fit; wait for it to finish or use "
-                        "another checkpoint directory"
-                    ) from None
-            start = self._read_header(self._header_json) if exists else None
+            start = self._read_header(self._header_json) if self._opened_size else None
             if start is None:  # new, or a header cut short by a kill
                 start = self._write_header(0)
             # (offset, digest) of every whole record, in order
@@ -449,6 +442,39 @@ class FileEvaluationLog:
         self.cursor = position
 
     # --- file handling --------------------------------------------------------------
+
+    def _open_locked(self) -> tuple[io.BufferedRandom, int]:
+        """The file at ``path`` (created if missing, never truncated), locked; its size.
+
+        The size is read after the lock: a file that another fit created and wrote
+        meanwhile is not taken for a new one (and is left as it is when that fit
+        holds the lock). A file that :func:`compact` or :func:`rekey` replaced (by a
+        rename) between the open and the lock is not the one at ``path`` any more:
+        the lock would guard a file no one reads, so it is opened again.
+        """
+        while True:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o666)
+            file = os.fdopen(fd, "r+b")
+            try:
+                if fcntl is not None:
+                    try:
+                        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                    except BlockingIOError:
+                        raise CheckpointBusyError(
+                            f"{self.path} is open in another fit; wait for it to finish or "
+                            "use another checkpoint directory"
+                        ) from None
+                held = os.fstat(fd)
+                try:
+                    now = os.stat(self.path)
+                except FileNotFoundError:  # removed meanwhile: create it again
+                    now = None
+            except BaseException:
+                file.close()
+                raise
+            if now is not None and (now.st_ino, now.st_dev) == (held.st_ino, held.st_dev):
+                return file, held.st_size
+            file.close()
 
     def close(self) -> None:
         self._file.close()
@@ -817,7 +843,7 @@ def compact(directory: str | os.PathLike) -> list[dict[str, Any]]:
             if found is None:
                 continue
             position = int(found[1]["log_position"])
-            before = log_path.stat().st_size
+            before = log._opened_size  # (an empty file has been given its header since)
             # the records from the state's position on, byte for byte (they carry their
             # positions), after a header that starts there; none when the state lies
             # outside the records (a resumed fit then evaluates from the state on)
