@@ -1088,3 +1088,57 @@ def test_a_log_replaced_between_open_and_lock_is_opened_again(tmp_path, monkeypa
     monkeypatch.undo()
     with FileEvaluationLog(path, fp) as log:
         assert (log.base, len(log)) == (4, 1)
+
+
+def test_two_fits_starting_at_once_agree_on_the_drawn_seed(tmp_path):
+    """random_state=None: a second fit wrote its fit.json while the first one drew its
+    seed; the first one then overwrote it with its own seed, and the checkpoint refused
+    the second fit's log ever after. Now the first one reads the winner's fit.json."""
+    from greedygp.checkpoint import FitCheckpoint
+
+    X, Y, est = np.zeros((5, 2)), np.zeros((5, 1)), SparseGPRegressor(random_state=None)
+    second = {}
+
+    def draw_first(random_state):
+        # the second fit starts (and works) between the first one's look and its write
+        other = FitCheckpoint(tmp_path, est, X, Y, None, lambda rs: 222)
+        second["log"] = other.log(0)
+        second["log"].append(argument_digest(np.zeros(3)), Evaluation(1.0, np.zeros(3)))
+        return 111
+
+    first = FitCheckpoint(tmp_path, est, X, Y, None, draw_first)
+    assert first.seed == 222 and json.loads((tmp_path / "fit.json").read_text())["seed"] == 222
+    with pytest.raises(CheckpointBusyError):
+        first.log(0)
+    second["log"].close()  # killed
+    again = FitCheckpoint(tmp_path, est, X, Y, None, lambda rs: 333)
+    with again.log(0) as log:
+        assert again.seed == 222 and len(log) == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["fit.json", "output_0.log"]
+
+
+def test_fit_json_is_created_where_hard_links_are_not_available(tmp_path, monkeypatch):
+    import os
+
+    from greedygp.checkpoint import FitCheckpoint
+
+    def no_link(src, dst):
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "link", no_link)
+    X, Y, est = np.zeros((5, 2)), np.zeros((5, 1)), SparseGPRegressor(random_state=None)
+    first = FitCheckpoint(tmp_path, est, X, Y, None, lambda rs: 7)
+    assert FitCheckpoint(tmp_path, est, X, Y, None, lambda rs: 8).seed == first.seed == 7
+    assert [p.name for p in tmp_path.iterdir()] == ["fit.json"]
+
+
+def test_an_unreadable_fit_json_is_advised_away_with_its_directory(tmp_path):
+    """"remove it to start afresh": with random_state=None the refit then draws another
+    seed, and every log (headed by the old one) is refused."""
+    X, y = problem(n=60)
+    kwargs = dict(n_active=5, n_em_iter=1, random_state=None, checkpoint=tmp_path)
+    SparseGPRegressor(**kwargs).fit(X, y)
+    (tmp_path / "fit.json").write_text("{trunc")
+    with pytest.raises(CheckpointError, match=r"fit.json: unreadable .*remove it together "
+                       rf"with the rest of the checkpoint directory '{tmp_path}'"):
+        SparseGPRegressor(**kwargs).fit(X, y)

@@ -25,7 +25,9 @@ The directory holds:
     the standardised training inputs and targets, and the random seed. A refit
     whose fingerprint differs is refused with a :class:`CheckpointError` naming
     what changed. With ``random_state`` ``None`` or a generator, the seed drawn
-    by the first fit is kept here and reused, so that the refit retraces it.
+    by the first fit is kept here and reused, so that the refit retraces it. The
+    file is created whole and exclusively: of two fits started on a new directory
+    at once, the one that comes second reads (and uses the seed of) the other's.
 ``output_<j>.log``
     Output ``j``'s evaluations. A header (magic ``GGPELOG1``, length, CRC-32,
     the fingerprint as JSON with ``output = j``) and then one record per
@@ -228,19 +230,18 @@ class FitCheckpoint:
             "data": {"X": _array_digest(X), "Y": _array_digest(Y)},
         }
         path = self.directory / "fit.json"
-        stored = None
-        if path.is_file():
-            try:
-                stored = json.loads(path.read_text())
-            except (OSError, ValueError) as exc:
-                raise CheckpointError(
-                    f"{path}: unreadable ({exc}); remove it to start afresh"
-                ) from exc
-            if not isinstance(stored, dict):
-                raise CheckpointError(
-                    f"{path}: unreadable (a JSON {type(stored).__name__}, not an object); "
-                    "remove it to start afresh"
-                )
+        stored = self._stored(path)
+        seed: Any = None
+        if stored is None:
+            seed = int(draw_seed(random_state))
+            text = json.dumps({**fingerprint, "seed": seed}, indent=1, sort_keys=True).encode()
+            if not _create_exclusively(path, text):
+                # another fit created it since: its seed is the one its logs are under
+                stored = self._stored(path)
+                if stored is None:
+                    raise CheckpointError(
+                        f"{path}: created and removed by another process; fit again"
+                    )
         if stored is not None:
             seed = stored.get("seed")
             rest = {k: v for k, v in stored.items() if k != "seed"}
@@ -250,13 +251,28 @@ class FitCheckpoint:
                     f"({_differences(rest, fingerprint)}); use another directory or remove "
                     "this one"
                 )
-        else:
-            seed = int(draw_seed(random_state))
-            write_atomically(
-                path, json.dumps({**fingerprint, "seed": seed}, indent=1, sort_keys=True).encode()
-            )
         self.seed = int(seed)
         self.fingerprint = {**fingerprint, "seed": self.seed}
+
+    def _stored(self, path: Path) -> dict[str, Any] | None:
+        """The object in ``fit.json``, or ``None`` when there is none."""
+        try:
+            stored = json.loads(path.read_text())
+        except FileNotFoundError:
+            return None
+        except (OSError, ValueError) as exc:
+            what = str(exc)
+        else:
+            if isinstance(stored, dict):
+                return stored
+            what = f"a JSON {type(stored).__name__}, not an object"
+        # the logs' headers hold the fingerprint and seed it recorded: a fit.json written
+        # again (a seed drawn again, for random_state None) would not open them
+        raise CheckpointError(
+            f"{path}: unreadable ({what}); remove it together with the rest of the "
+            f"checkpoint directory {str(self.directory)!r} to start afresh (its logs hold "
+            "the fingerprint and seed it recorded)"
+        )
 
     def log(self, output: int) -> FileEvaluationLog:
         """Output ``output``'s evaluation log (opened, replay cursor at its start)."""
@@ -288,6 +304,53 @@ def _source_digest() -> str:
         h.update(b"\0")
         h.update(path.read_bytes())
     return h.hexdigest()
+
+
+def _create_exclusively(path: Path, data: bytes) -> bool:
+    """Create the file ``path`` holding ``data``, complete, unless it exists; whether it did.
+
+    The bytes go to a temporary file that is flushed to disk and then linked to
+    ``path``, which fails when ``path`` exists: of two fits that start on the same
+    directory at once, one creates ``fit.json`` and the other reads it (its seed,
+    for ``random_state=None``, is then the one both use). Where hard links are not
+    available, ``path`` is created with ``O_EXCL`` and written.
+    """
+    tmp = path.with_name(f".{path.name}.{os.getpid()}-{os.urandom(4).hex()}.tmp")
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0)
+    try:
+        with os.fdopen(os.open(tmp, flags, 0o666), "wb") as handle:
+            handle.write(data)
+            handle.flush()
+            os.fsync(handle.fileno())
+        try:
+            os.link(tmp, path)
+        except FileExistsError:
+            return False
+        except OSError:  # no hard links here (some file systems)
+            try:
+                fd = os.open(path, flags, 0o666)
+            except FileExistsError:
+                return False
+            with os.fdopen(fd, "wb") as handle:
+                handle.write(data)
+                handle.flush()
+                os.fsync(handle.fileno())
+    finally:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+    try:  # make the new name durable
+        dir_fd = os.open(path.parent, os.O_RDONLY)
+    except OSError:
+        return True
+    try:
+        os.fsync(dir_fd)
+    except OSError:
+        pass
+    finally:
+        os.close(dir_fd)
+    return True
 
 
 def _scipy_version() -> str:
