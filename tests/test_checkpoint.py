@@ -1142,3 +1142,46 @@ def test_an_unreadable_fit_json_is_advised_away_with_its_directory(tmp_path):
     with pytest.raises(CheckpointError, match=r"fit.json: unreadable .*remove it together "
                        rf"with the rest of the checkpoint directory '{tmp_path}'"):
         SparseGPRegressor(**kwargs).fit(X, y)
+
+
+@pytest.mark.parametrize("zeros_from", ["payload", "record header"])
+def test_a_last_record_with_a_zero_filled_end_is_dropped(tmp_path, zeros_from):
+    """Power loss: the file's size reached the disk, the end of the last record's bytes
+    did not (zeros). It was refused as a checksum failure, with the advice to remove the
+    whole directory (the fsynced records before it too)."""
+    path = tmp_path / "a.log"
+    write_log(path, n=3, p=50)
+    with FileEvaluationLog(path, fingerprint()) as log:
+        last = log._records[2][0]
+    data = bytearray(path.read_bytes())
+    start = len(data) - 200 if zeros_from == "payload" else last + 4  # after its marker
+    data[start:] = bytes(len(data) - start)
+    path.write_bytes(bytes(data))
+    with FileEvaluationLog(path, fingerprint()) as log:
+        assert len(log) == 2 and log.dropped == 1
+        for i in range(2):
+            assert log.next(argument_digest(np.full(50, float(i)))).value == i
+    assert path.stat().st_size == last
+    # a last record damaged otherwise (its end not zero) is still corruption
+    write_log(path.with_name("b.log"), n=3, p=50)
+    data = bytearray(path.with_name("b.log").read_bytes())
+    data[-100] ^= 0xFF
+    path.with_name("b.log").write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match="checksum of record 2 .* fails"):
+        FileEvaluationLog(path.with_name("b.log"), fingerprint())
+
+
+@pytest.mark.parametrize("size", [10, 4096])
+def test_a_log_of_zero_bytes_only_starts_again(tmp_path, size):
+    """Its header never reached the disk (only the file's size did): it was refused as
+    "not a greedygp evaluation log", with no advice."""
+    path = tmp_path / "a.log"
+    path.write_bytes(bytes(size))
+    with FileEvaluationLog(path, fingerprint()) as log:
+        assert len(log) == 0 and log.base == 0
+        log.append(argument_digest(np.zeros(4)), Evaluation(0.0, np.zeros(4)))
+    with FileEvaluationLog(path, fingerprint()) as log:
+        assert len(log) == 1 and log.dropped == 0
+    (tmp_path / "b.log").write_bytes(bytes(8) + b"x")  # not zeros only: still refused
+    with pytest.raises(CheckpointError, match="not a greedygp evaluation log"):
+        FileEvaluationLog(tmp_path / "b.log", fingerprint())

@@ -58,20 +58,22 @@ The directory holds:
     is never used), the fit is refused with a :class:`CheckpointError` that says
     why, and the files are left as they were.
 
-Crash safety: a record cut short by a kill (fewer bytes than its header
-announces, or a tail of zero bytes) is dropped when the log is opened, and the
-file is truncated to the last whole record; a record whose checksum fails, whose
-index is out of sequence, or whose length (or the header's) reaches past a later
-record's marker, is corruption and raises a
-:class:`CheckpointError` (never misread). A log is locked (``flock``) while a fit
-has it open: a second fit on the same directory at the same time gets a
-:class:`CheckpointBusyError` instead of writing into it (and has changed nothing: a log
-is opened without truncation and read only once locked; the lock is taken again when
-:func:`compact` or :func:`rekey` replaced the file meanwhile). A record whose digest differs from
-the argument being evaluated means the fit took another path (different
-threads can round differently): that record and all after it are dropped and
-the fit evaluates for real from there. A state file that cannot be read, or
-whose fingerprint is another fit's, is refused like a log.
+Crash safety: a record cut short by a kill (fewer bytes than its header announces,
+or a tail of zero bytes, also one that starts inside the last record: a write whose
+end did not reach the disk while the file's size did) is dropped when the log is
+opened, and the file is truncated to the last whole record; a log of zero bytes only
+(its header never reached the disk) is started again. A record whose checksum fails
+otherwise, whose index is out of sequence, or whose length (or the header's) reaches
+past a later record's marker, is corruption and raises a :class:`CheckpointError`
+(never misread). A log is locked (``flock``) while a fit has it open: a second fit
+on the same directory at the same time gets a :class:`CheckpointBusyError` instead
+of writing into it (and has changed nothing: a log is opened without truncation and
+read only once locked; the lock is taken again when :func:`compact` or :func:`rekey`
+replaced the file meanwhile). A record whose digest differs from the argument being
+evaluated means the fit took another path (different threads can round differently):
+that record and all after it are dropped and the fit evaluates for real from there.
+A state file that cannot be read, or whose fingerprint is another fit's, is refused
+like a log.
 """
 
 from __future__ import annotations
@@ -431,7 +433,8 @@ class FileEvaluationLog:
         self._file, self._opened_size = self._open_locked()
         try:
             start = self._read_header(self._header_json) if self._opened_size else None
-            if start is None:  # new, or a header cut short by a kill
+            if start is None:  # new, a header cut short by a kill, or zeros only
+                self._file.truncate(0)
                 start = self._write_header(0)
             # (offset, digest) of every whole record, in order
             self._records: list[tuple[int, bytes]] = self._scan(start)
@@ -597,10 +600,14 @@ class FileEvaluationLog:
         magics = (_HEADER_MAGIC, _BASED_MAGIC)
         if len(head) < _HEADER.size:
             if not any(m.startswith(head[: len(m)]) for m in magics):
+                if self._last_nonzero() < 0:
+                    return None  # only zeros: nothing of the header reached the disk
                 raise CheckpointError(f"{self.path} is not a greedygp evaluation log")
             return None
         magic, length, crc = _HEADER.unpack(head)
         if magic not in magics:
+            if self._last_nonzero() < 0:
+                return None
             raise CheckpointError(f"{self.path} is not a greedygp evaluation log")
         extra = _BASE.size if magic == _BASED_MAGIC else 0
         size = f.seek(0, os.SEEK_END)
@@ -651,16 +658,24 @@ class FileEvaluationLog:
                             f"{offset}) is wrong"
                         )
                     cut_short = True
+            position = self.base + len(records)
+            if not cut_short:
+                f.seek(offset + _RECORD.size)
+                payload = f.read(length)
+                if zlib.crc32(payload) != crc or length < _PAYLOAD.size:
+                    # the last record with the end of its bytes zero through the file's
+                    # end: a write whose tail never reached the disk (the file's size did)
+                    if self._last_nonzero() >= offset + _RECORD.size + length - 1:
+                        raise self._corrupt(
+                            f"the checksum of record {position} (byte {offset}) fails"
+                        )
+                    cut_short = True
             if cut_short:
                 self.dropped += 1
                 f.seek(offset)
                 f.truncate()
                 self._sync()
                 break
-            payload = f.read(length)
-            position = self.base + len(records)
-            if zlib.crc32(payload) != crc or length < _PAYLOAD.size:
-                raise self._corrupt(f"the checksum of record {position} (byte {offset}) fails")
             index, digest = _PAYLOAD.unpack_from(payload)[:2]
             if index != position:
                 raise self._corrupt(f"record {position} (byte {offset}) has index {index}")
@@ -677,6 +692,19 @@ class FileEvaluationLog:
                 return True
             tail = block[-(len(_RECORD_MAGIC) - 1) :]
         return False
+
+    def _last_nonzero(self) -> int:
+        """The offset of the file's last byte that is not zero (-1: none)."""
+        f = self._file
+        end = f.seek(0, os.SEEK_END)
+        while end > 0:
+            start = max(0, end - (1 << 20))
+            f.seek(start)
+            block = f.read(end - start).rstrip(b"\0")
+            if block:
+                return start + len(block) - 1
+            end = start
+        return -1
 
     def _zeros_from(self, offset: int) -> bool:
         """Whether the file holds only zero bytes from ``offset`` on (an unwritten tail)."""
