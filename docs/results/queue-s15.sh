@@ -34,9 +34,10 @@ worktree() {  # worktree <dir> <package commit>
 
 case "${1:-}" in
 setup)
-  # a fresh machine gets the package versions the fits started with: pip would now install
-  # newer numpy and scipy, and an optimizer state is keyed by SciPy's version (a state that
-  # does not match is not used; bf14bf7 then restarts the DoF from its first evaluation)
+  # a fresh machine gets the package versions the fits started with: the package index
+  # serves numpy 2.4.6 and scipy 1.17.1 as the newest today, but PyPI lists 2.5.5 and 1.18.1,
+  # and an optimizer state is keyed by SciPy's version (a state that does not match is not
+  # used; bf14bf7 then restarts the DoF from its first evaluation)
   [ -x $PY ] || PIP_CONSTRAINT=$PINS make -C $M install
   worktree /work/runs15 $FIG3_CODE
   mkdir -p $R/s8
