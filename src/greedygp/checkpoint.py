@@ -100,7 +100,7 @@ except ImportError:  # not POSIX: logs are not locked against a second process
 
 from ._optimize import Evaluation, OptimizerState, count_seek
 from ._version import __version__
-from .model_file import write_atomically
+from .model_file import fsync_directory, write_atomically
 
 __all__ = [
     "CheckpointBusyError",
@@ -342,16 +342,7 @@ def _create_exclusively(path: Path, data: bytes) -> bool:
             os.unlink(tmp)
         except FileNotFoundError:
             pass
-    try:  # make the new name durable
-        dir_fd = os.open(path.parent, os.O_RDONLY)
-    except OSError:
-        return True
-    try:
-        os.fsync(dir_fd)
-    except OSError:
-        pass
-    finally:
-        os.close(dir_fd)
+    fsync_directory(path.parent)  # make the new name durable
     return True
 
 

@@ -686,7 +686,16 @@ def write_atomically(path: str | os.PathLike, data: bytes) -> None:
         except FileNotFoundError:
             pass
         raise
-    try:  # make the rename itself durable
+    fsync_directory(directory)  # make the rename itself durable
+
+
+def fsync_directory(directory: str | os.PathLike) -> None:
+    """Flush ``directory``'s entries to disk (a new or renamed name in it), where possible.
+
+    A folder that cannot be opened or flushed (not every platform or file system
+    allows it) is left as it is.
+    """
+    try:
         dir_fd = os.open(directory, os.O_RDONLY)
     except OSError:
         return
