@@ -89,7 +89,7 @@ import zlib
 from collections.abc import Callable
 from numbers import Integral
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -129,6 +129,9 @@ _FAILED = 1
 UNFINGERPRINTED_PARAMS = frozenset(
     {"checkpoint", "callback", "verbose", "n_jobs", "blas_threads", "prior_mean"}
 )
+
+
+T = TypeVar("T")
 
 
 class CheckpointError(ValueError):
@@ -319,24 +322,24 @@ def _create_exclusively(path: Path, data: bytes) -> bool:
     """
     tmp = path.with_name(f".{path.name}.{os.getpid()}-{os.urandom(4).hex()}.tmp")
     flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0)
-    try:
-        with os.fdopen(os.open(tmp, flags, 0o666), "wb") as handle:
+
+    def write_new(target: Path) -> None:  # raises FileExistsError if it exists
+        with os.fdopen(os.open(target, flags, 0o666), "wb") as handle:
             handle.write(data)
             handle.flush()
             os.fsync(handle.fileno())
+
+    try:
+        write_new(tmp)
         try:
             os.link(tmp, path)
         except FileExistsError:
             return False
         except OSError:  # no hard links here (some file systems)
             try:
-                fd = os.open(path, flags, 0o666)
+                write_new(path)
             except FileExistsError:
                 return False
-            with os.fdopen(fd, "wb") as handle:
-                handle.write(data)
-                handle.flush()
-                os.fsync(handle.fileno())
     finally:
         try:
             os.unlink(tmp)
@@ -882,6 +885,31 @@ def _output_files(directory: Path, suffix: str) -> list[tuple[Path, int]]:
     return found
 
 
+def _under_either(
+    open_with: Callable[[dict[str, Any]], T], old: dict[str, Any], new: dict[str, Any],
+    output: int,
+) -> T:
+    """``open_with`` output ``output``'s fingerprint under ``old``, else under ``new``.
+
+    For :func:`rekey`: a file that a rekey cut short has rewritten already carries the
+    new fingerprint. A file under neither is refused with the old fingerprint's error.
+    """
+    try:
+        return open_with({**old, "output": output})
+    except _OtherFitError as refused:
+        try:
+            return open_with({**new, "output": output})
+        except _OtherFitError:
+            raise refused from None
+
+
+def _read_state(
+    path: Path, fingerprint: dict[str, Any]
+) -> tuple[dict[str, np.ndarray], dict[str, Any]] | None:
+    """The arrays and meta of the state file ``path`` of this fingerprint (no log needed)."""
+    return FileOptimizerState(path, fingerprint, None).read()  # type: ignore[arg-type]
+
+
 def compact(directory: str | os.PathLike) -> list[dict[str, Any]]:
     """Drop from each log of a checkpoint the evaluations before its optimizer state.
 
@@ -996,24 +1024,10 @@ def rekey(directory: str | os.PathLike) -> dict[str, Any]:
     try:
         # read and check everything (holding every log) before writing anything
         for path, output in log_files:
-            old_fp, new_fp = {**stored, "output": output}, {**new, "output": output}
-            try:
-                log = FileEvaluationLog(path, old_fp)
-            except _OtherFitError as refused:
-                try:
-                    log = FileEvaluationLog(path, new_fp)  # rewritten by a rekey cut short
-                except _OtherFitError:
-                    raise refused from None
+            log = _under_either(functools.partial(FileEvaluationLog, path), stored, new, output)
             opened.append((path, output, log))
         for path, output in state_files:
-            old_fp, new_fp = {**stored, "output": output}, {**new, "output": output}
-            try:
-                found = FileOptimizerState(path, old_fp, None).read()  # type: ignore[arg-type]
-            except _OtherFitError as refused:
-                try:
-                    found = FileOptimizerState(path, new_fp, None).read()  # type: ignore[arg-type]
-                except _OtherFitError:
-                    raise refused from None
+            found = _under_either(functools.partial(_read_state, path), stored, new, output)
             if found is not None:
                 states.append((path, output, *found))
         for path, output, log in opened:
